@@ -1,0 +1,88 @@
+//! Per-step cost of the control core with the paper's inner-loop tuning
+//! (N1 = 1, N2 = 4, Nu = 2, λ = 0.5; na = 2, nb = 3; β_min = 0.8).
+//!
+//! * `adaptive_inner_step`: RLS update + rebuild of G/H/K from the new estimate + unconstrained
+//!   solve, i.e. everything the inner loop does per 15 s scan.
+//! * `constrained_inner_step`: the same loop with rate limits tight enough that the QP is active
+//!   on every step.
+//!
+//! Run: `cargo bench --bench control_step`.
+
+use criterion::{Criterion, criterion_group, criterion_main};
+use std::hint::black_box;
+use filmline::control::rls::{GainSign, Identifier, ModelChecks, RlsConfig};
+use filmline::control::{Carima, Constraints, Gpc, GpcTuning, MoveBlock, Reference};
+
+fn setup(du_max: f64) -> (Gpc, Identifier, Carima) {
+    let plant = Carima::new(&[1.0, -1.2, 0.35], &[-0.05, -0.07, -0.03], 2).expect("plant");
+    let initial = Carima::new(&[1.0, -1.0, 0.2], &[-0.1, -0.05, -0.02], 2).expect("initial");
+    let cfg = RlsConfig {
+        na: 2,
+        nb: 3,
+        delay: 2,
+        beta_min: 0.8,
+        sigma0: 0.5,
+        p0: 100.0,
+        trace_max: 1e4,
+        excitation_min: 1e-9,
+        dead_zone: 0.0,
+    };
+    let checks = ModelChecks { gain_sign: GainSign::Negative, gain_min_abs: 0.01, gain_max_abs: 100.0, pole_radius_max: 0.999 };
+    let ident = Identifier::new(cfg, checks, &initial).expect("ident");
+    let c = Constraints { u_min: -50.0, u_max: 50.0, du_max };
+    let gpc = Gpc::new(initial.clone(), GpcTuning::PAPER_INNER, c).expect("gpc");
+    (gpc, ident, plant)
+}
+
+/// A tiny deterministic plant + setpoint square wave driving the loop.
+struct Loop {
+    gpc: Gpc,
+    ident: Identifier,
+    plant: filmline::control::design::Plant,
+    u: f64,
+    k: u64,
+}
+
+impl Loop {
+    fn step(&mut self) -> f64 {
+        let y = self.plant.output();
+        let r = *self.ident.update(Some(y), self.u, None);
+        if r.accepted {
+            let _ = self.gpc.update_coefficients(self.ident.good_a(), self.ident.good_b());
+        }
+        let _ = self.gpc.observe(y, self.u);
+        let w = if (self.k / 20) % 2 == 0 { 1.0 } else { -1.0 };
+        let u = self.gpc.compute(&Reference::constant(w), MoveBlock::default()).u;
+        self.plant.apply(u);
+        self.u = u;
+        self.k += 1;
+        u
+    }
+}
+
+fn make(du_max: f64) -> Loop {
+    let (gpc, ident, plant) = setup(du_max);
+    let plant = filmline::control::design::Plant::new(&plant);
+    let mut l = Loop { gpc, ident, plant, u: 0.0, k: 0 };
+    for _ in 0..200 {
+        l.step();
+    }
+    l
+}
+
+fn bench(c: &mut Criterion) {
+    let mut l = make(f64::INFINITY);
+    c.bench_function("adaptive_inner_step", |b| b.iter(|| black_box(l.step())));
+    let mut l = make(0.05);
+    let constrained = (0..100)
+        .filter(|_| {
+            l.step();
+            l.gpc.report().status == filmline::control::SolveStatus::Constrained
+        })
+        .count();
+    assert!(constrained >= 50, "the constrained bench must exercise the QP ({constrained}/100 steps did)");
+    c.bench_function("constrained_inner_step", |b| b.iter(|| black_box(l.step())));
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);

@@ -1,0 +1,974 @@
+//! Cascade coordination of the two loops (paper §3.2), in engineering units at the boundary and
+//! normalised units inside.
+//!
+//! * The **inner** loop (thick sheet → cast-drum speed) runs every inner sample `T_in` (15 s,
+//!   one gauge-1 scan).
+//! * The **outer** loop (thin film → inner setpoint) runs every `M` inner samples
+//!   (`T_out = M · T_in`, 2 min with `M = 8`) on the mean of the last `M` thin-film scans.
+//! * In `CAS` the outer GPC's optimal sequence `u1(s), u1(s+1), …` (constant after `Nu`) becomes
+//!   the inner setpoint trajectory `W2`, zero-order held from `T_out` onto `T_in`: at `k` inner
+//!   samples after the outer update, `w2(t+j) = u1(s + ⌊(k+j)/M⌋)`. The inner horizon in seconds
+//!   (`N2_in · T_in`) must not exceed the outer one (`N2_out · T_out`).
+//! * Anti-windup: every controller differences the *applied* input (inner: the speed read back
+//!   from the line; outer: the inner working setpoint), and while the inner output sits at a limit
+//!   the outer loop may not move its output further in the direction the inner loop cannot follow.
+//! * Bumpless transfer: outputs start from the current applied value; while the cascade is open
+//!   the outer output tracks the inner setpoint, so closing it moves nothing; `MAN → AUTO` can set
+//!   `SP := PV`. Output limits and rate limits hold in every mode, MAN included.
+//!
+//! [`Cascade::step`] is the per-sample entry point; commands are plain methods returning
+//! `Result`, refused with a reason and without side effects when not allowed.
+
+use super::gpc::{Constraints, Gpc, GpcTuning, MoveBlock, Reference, SolveStatus};
+use super::model::Carima;
+use super::modes::{Conditions, LoopId, Mode, ModeError, ModeState, Transition};
+use super::pid::{Pi, PiTuning, fopdt, simc};
+use super::rls::{GainSign, IdentMode, Identifier, ModelChecks, Rejection, RlsConfig, RlsReport, SkipReason};
+use super::{ControlError, Scaling};
+use serde::{Deserialize, Serialize};
+
+/// A model in normalised units, as configured or persisted.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelSpec {
+    /// `[1, a1 … a_na]`.
+    pub a: Vec<f64>,
+    /// `[b0 … b_{nb−1}]`.
+    pub b: Vec<f64>,
+    /// Dead time in loop samples.
+    pub delay: usize,
+}
+
+impl ModelSpec {
+    /// Builds the validated model.
+    pub fn to_model(&self) -> Result<Carima, ControlError> {
+        Carima::new(&self.a, &self.b, self.delay)
+    }
+}
+
+/// Which algorithm drives both loops.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Algorithm {
+    /// Cascade GPC (the paper).
+    Gpc,
+    /// PI cascade, SIMC-tuned from the loop models (the baseline).
+    Pi,
+}
+
+/// One loop's settings, engineering units unless stated.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LoopConfig {
+    /// Normalisation (percent of nominal).
+    pub scaling: Scaling,
+    /// Lowest output.
+    pub out_min: f64,
+    /// Highest output.
+    pub out_max: f64,
+    /// Largest output change per loop sample (> 0).
+    pub out_rate_max: f64,
+    /// Lowest setpoint.
+    pub sp_min: f64,
+    /// Highest setpoint.
+    pub sp_max: f64,
+    /// Initial setpoint.
+    pub setpoint: f64,
+    /// GPC horizons and weight.
+    pub tuning: GpcTuning,
+    /// Initial model (normalised units, loop samples).
+    pub model: ModelSpec,
+    /// Identifier settings (`na`, `nb`, `delay` must match `model`).
+    pub rls: RlsConfig,
+    /// Acceptance checks for identified models.
+    pub checks: ModelChecks,
+    /// Identification running at start.
+    pub identification: bool,
+    /// On `MAN → AUTO`, set the setpoint to the measurement.
+    pub sp_tracks_pv: bool,
+    /// Consecutive bad samples held before the loop sheds to MAN.
+    pub max_bad_samples: u32,
+    /// SIMC closed-loop time constant for the PI baseline (s); `None`: `τc = θ`.
+    #[serde(default)]
+    pub pi_tau_c_s: Option<f64>,
+}
+
+/// Both loops.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CascadeConfig {
+    /// Inner sample and control period (s).
+    pub inner_period_s: f64,
+    /// Outer control period (s), an integer multiple `M` of the inner one.
+    pub outer_period_s: f64,
+    /// GPC or PI.
+    pub algorithm: Algorithm,
+    /// Thin film → thick-sheet setpoint.
+    pub outer: LoopConfig,
+    /// Thick sheet → cast-drum speed.
+    pub inner: LoopConfig,
+}
+
+/// Errors of cascade commands and construction.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum CascadeError {
+    /// A parameter is invalid.
+    #[error(transparent)]
+    Control(#[from] ControlError),
+    /// The mode request is refused.
+    #[error(transparent)]
+    Mode(#[from] ModeError),
+    /// The command does not apply in the loop's current mode.
+    #[error("{0}")]
+    WrongMode(&'static str),
+}
+
+impl CascadeError {
+    /// The field the error is about, when there is one.
+    pub fn field(&self) -> Option<&'static str> {
+        match self {
+            CascadeError::Control(e) => e.field(),
+            CascadeError::Mode(_) => Some("mode"),
+            CascadeError::WrongMode(_) => Some("mode"),
+        }
+    }
+}
+
+/// Output saturation of a loop.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Saturation {
+    /// Inside the limits.
+    #[default]
+    None,
+    /// At the upper output limit.
+    High,
+    /// At the lower output limit.
+    Low,
+}
+
+/// Per-loop figures of the last sample (engineering units).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct LoopReport {
+    /// Mode.
+    pub mode: Mode,
+    /// Last good measurement.
+    pub pv: Option<f64>,
+    /// The last sample's measurement was good.
+    pub pv_good: bool,
+    /// Consecutive bad samples.
+    pub bad_samples: u32,
+    /// Local setpoint.
+    pub sp: f64,
+    /// Setpoint actually followed now (inner in CAS: the cascade setpoint).
+    pub working_sp: f64,
+    /// Output commanded.
+    pub out: f64,
+    /// Output change this sample.
+    pub dout: f64,
+    /// Output saturation.
+    pub saturated: Saturation,
+    /// The output is tracking instead of computing (cascade open, or measurement held).
+    pub tracking: bool,
+    /// How the GPC move was obtained (when it ran this sample).
+    pub solve: Option<SolveStatus>,
+    /// What the identifier did.
+    pub ident: RlsReport,
+    /// Steady-state gain of the model in use (normalised).
+    pub model_gain: Option<f64>,
+    /// This loop computed this sample (always for inner; outer every `M` samples).
+    pub ran: bool,
+}
+
+/// Something the runtime should log.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum CascadeEvent {
+    /// A mode changed without an operator request.
+    ModeForced {
+        /// Loop.
+        loop_id: LoopId,
+        /// Before.
+        from: Mode,
+        /// After.
+        to: Mode,
+        /// Why.
+        reason: &'static str,
+    },
+    /// A bad or missing measurement: output held.
+    MeasurementHeld {
+        /// Loop.
+        loop_id: LoopId,
+    },
+    /// Measurements good again.
+    MeasurementRecovered {
+        /// Loop.
+        loop_id: LoopId,
+    },
+    /// An identified model was rejected (first of a run); the last good one stays in use.
+    ModelRejected {
+        /// Loop.
+        loop_id: LoopId,
+        /// Why.
+        rejection: Rejection,
+    },
+    /// The controller could not use an accepted model (singular design); kept the old one.
+    ModelUnusable {
+        /// Loop.
+        loop_id: LoopId,
+    },
+}
+
+/// What [`Cascade::step`] computed.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct CascadeReport {
+    /// Inner samples since start.
+    pub tick: u64,
+    /// Cast-drum speed to command (m/min).
+    pub speed_cmd: f64,
+    /// Outer loop.
+    pub outer: LoopReport,
+    /// Inner loop.
+    pub inner: LoopReport,
+    /// Events of this sample.
+    pub events: Vec<CascadeEvent>,
+}
+
+/// Measurements for one inner sample.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CascadeInput {
+    /// Thick-sheet scan mean (µm), `None` when stale or bad.
+    pub thick_um: Option<f64>,
+    /// Thin-film scan mean (µm), `None` when stale or bad.
+    pub thin_um: Option<f64>,
+    /// Cast-drum speed setpoint the line applied last sample (m/min, read back).
+    pub speed_applied: f64,
+}
+
+#[derive(Debug, Clone)]
+struct Loop {
+    id: LoopId,
+    cfg: LoopConfig,
+    period_s: f64,
+    gpc: Gpc,
+    pi: Pi,
+    ident: Identifier,
+    sp: f64,
+    out: f64,
+    man_target: f64,
+    pv: Option<f64>,
+    pv_good: bool,
+    bad: u32,
+    rejected_run: bool,
+    report: LoopReport,
+}
+
+const EVENTS_CAP: usize = 16;
+
+impl Loop {
+    fn new(id: LoopId, cfg: LoopConfig, period_s: f64, initial_out: f64) -> Result<Self, ControlError> {
+        cfg.scaling.validate()?;
+        validate_limits(&cfg)?;
+        let model = cfg.model.to_model()?;
+        cfg.checks
+            .check(&model.a()[1..], model.b())
+            .map_err(|r| ControlError::invalid("model", format!("initial model fails its checks: {r}")))?;
+        let gpc = Gpc::new(model.clone(), cfg.tuning, constraints_pct(&cfg))?;
+        let pi = Pi::new(simc(&fopdt(&model, period_s)?, cfg.pi_tau_c_s)?, period_s, constraints_pct(&cfg))?;
+        let mut ident = Identifier::new(cfg.rls, cfg.checks, &model)?;
+        ident.set_mode(if cfg.identification { IdentMode::Run } else { IdentMode::Freeze });
+        let out = initial_out.clamp(cfg.out_min, cfg.out_max);
+        let report = LoopReport {
+            mode: Mode::Man,
+            pv: None,
+            pv_good: false,
+            bad_samples: 0,
+            sp: cfg.setpoint,
+            working_sp: cfg.setpoint,
+            out,
+            dout: 0.0,
+            saturated: Saturation::None,
+            tracking: false,
+            solve: None,
+            ident: *ident.last_report(),
+            model_gain: model.steady_state_gain(),
+            ran: false,
+        };
+        Ok(Self {
+            id,
+            sp: cfg.setpoint,
+            cfg,
+            period_s,
+            gpc,
+            pi,
+            ident,
+            out,
+            man_target: out,
+            pv: None,
+            pv_good: false,
+            bad: 0,
+            rejected_run: false,
+            report,
+        })
+    }
+
+    fn s(&self) -> &Scaling {
+        &self.cfg.scaling
+    }
+
+    /// Records a sample into controller and identifier histories.
+    fn observe(
+        &mut self,
+        pv: Option<f64>,
+        u_applied: f64,
+        inhibit: Option<SkipReason>,
+        algorithm: Algorithm,
+        events: &mut Vec<CascadeEvent>,
+    ) {
+        let pv = pv.filter(|v| v.is_finite());
+        let u_pct = self.s().out_to_pct(u_applied);
+        let was_good = self.pv_good || self.bad == 0;
+        match pv {
+            Some(v) => {
+                if self.bad > 0 && events.len() < EVENTS_CAP {
+                    events.push(CascadeEvent::MeasurementRecovered { loop_id: self.id });
+                }
+                self.pv = Some(v);
+                self.pv_good = true;
+                self.bad = 0;
+            }
+            None => {
+                if was_good && self.bad == 0 && events.len() < EVENTS_CAP {
+                    events.push(CascadeEvent::MeasurementHeld { loop_id: self.id });
+                }
+                self.pv_good = false;
+                self.bad = self.bad.saturating_add(1);
+            }
+        }
+        // Hold the last good value in the controller history while the measurement is bad.
+        if let Some(held) = self.pv {
+            let _ = self.gpc.observe(self.s().pv_to_pct(held), u_pct);
+        }
+        let y_pct = pv.map(|v| self.s().pv_to_pct(v));
+        let r = *self.ident.update(y_pct, u_pct, inhibit);
+        self.report.ident = r;
+        if r.accepted {
+            self.rejected_run = false;
+            if algorithm == Algorithm::Gpc
+                && self.gpc.update_coefficients(self.ident.good_a(), self.ident.good_b()).is_err()
+                && events.len() < EVENTS_CAP
+            {
+                events.push(CascadeEvent::ModelUnusable { loop_id: self.id });
+            }
+        } else if let Some(rejection) = r.rejection {
+            if !self.rejected_run && events.len() < EVENTS_CAP {
+                events.push(CascadeEvent::ModelRejected { loop_id: self.id, rejection });
+            }
+            self.rejected_run = true;
+        }
+        self.report.model_gain = self.gpc.model().steady_state_gain();
+    }
+
+    /// Moves the output toward `target` within the rate and amplitude limits.
+    fn ramp(&self, from: f64, target: f64, rate: f64) -> f64 {
+        let target = target.clamp(self.cfg.out_min, self.cfg.out_max);
+        (from + (target - from).clamp(-rate, rate)).clamp(self.cfg.out_min, self.cfg.out_max)
+    }
+
+    /// Runs the algorithm on `reference` (normalised) from the applied output; returns the new
+    /// output in engineering units and the GPC plan (normalised moves) in the report of the GPC.
+    fn compute(&mut self, algorithm: Algorithm, reference: &Reference<'_>, u_applied: f64, block: MoveBlock) -> f64 {
+        let u_app_pct = self.s().out_to_pct(u_applied);
+        match algorithm {
+            Algorithm::Gpc => {
+                let r = self.gpc.compute(reference, block);
+                let (status, u) = (r.status, r.u);
+                self.report.solve = Some(status);
+                self.s().out_from_pct(u)
+            }
+            Algorithm::Pi => {
+                self.report.solve = None;
+                let y = self.pv.map(|v| self.s().pv_to_pct(v)).unwrap_or(reference.setpoint);
+                let w = reference.future.and_then(|f| f.first().copied()).unwrap_or(reference.setpoint);
+                let r = self.pi.step(y, w, u_app_pct, block);
+                self.s().out_from_pct(r.u)
+            }
+        }
+    }
+
+    fn saturation(&self, out: f64) -> Saturation {
+        let tol = 1e-9 * (1.0 + self.cfg.out_max.abs().max(self.cfg.out_min.abs()));
+        if out >= self.cfg.out_max - tol {
+            Saturation::High
+        } else if out <= self.cfg.out_min + tol {
+            Saturation::Low
+        } else {
+            Saturation::None
+        }
+    }
+}
+
+fn validate_limits(cfg: &LoopConfig) -> Result<(), ControlError> {
+    let finite =
+        |f: &'static str, v: f64| if v.is_finite() { Ok(()) } else { Err(ControlError::invalid(f, "must be finite")) };
+    finite("out_min", cfg.out_min)?;
+    finite("out_max", cfg.out_max)?;
+    finite("sp_min", cfg.sp_min)?;
+    finite("sp_max", cfg.sp_max)?;
+    finite("setpoint", cfg.setpoint)?;
+    if cfg.out_min >= cfg.out_max {
+        return Err(ControlError::invalid("out_max", "must be greater than out_min"));
+    }
+    if cfg.sp_min >= cfg.sp_max {
+        return Err(ControlError::invalid("sp_max", "must be greater than sp_min"));
+    }
+    if !(cfg.out_rate_max > 0.0) || !cfg.out_rate_max.is_finite() {
+        return Err(ControlError::invalid("out_rate_max", "must be finite and > 0"));
+    }
+    if !(cfg.sp_min..=cfg.sp_max).contains(&cfg.setpoint) {
+        return Err(ControlError::invalid("setpoint", "must lie within [sp_min, sp_max]"));
+    }
+    Ok(())
+}
+
+fn constraints_pct(cfg: &LoopConfig) -> Constraints {
+    let s = cfg.scaling;
+    let (a, b) = (s.out_to_pct(cfg.out_min), s.out_to_pct(cfg.out_max));
+    Constraints { u_min: a.min(b), u_max: a.max(b), du_max: (s.out_to_pct(cfg.out_rate_max)).abs() }
+}
+
+/// The cascade controller: both loops, their modes and the coordination between them.
+#[derive(Debug, Clone)]
+pub struct Cascade {
+    inner_period_s: f64,
+    m: usize,
+    algorithm: Algorithm,
+    modes: ModeState,
+    outer: Loop,
+    inner: Loop,
+    /// Outer plan `u1(s), u1(s+1), …` in engineering units (µm), constant after the last entry.
+    plan: Vec<f64>,
+    /// Inner samples since the plan was made.
+    plan_age: usize,
+    window_sum: f64,
+    window_good: usize,
+    window_len: usize,
+    w2: Vec<f64>,
+    tick: u64,
+    report: CascadeReport,
+}
+
+impl Cascade {
+    /// Builds both loops; `speed` and `thick_sp` start values are taken from the configuration
+    /// (inner setpoint) and `initial_speed` (usually the line's current speed).
+    pub fn new(cfg: CascadeConfig, initial_speed: f64) -> Result<Self, ControlError> {
+        if !(cfg.inner_period_s > 0.0) || !cfg.inner_period_s.is_finite() {
+            return Err(ControlError::invalid("inner_period_s", "must be finite and > 0"));
+        }
+        let ratio = cfg.outer_period_s / cfg.inner_period_s;
+        if !ratio.is_finite() || ratio < 1.0 || (ratio - ratio.round()).abs() > 1e-9 {
+            return Err(ControlError::invalid("outer_period_s", "must be an integer multiple (≥ 1) of inner_period_s"));
+        }
+        let m = ratio.round() as usize;
+        let inner_h = cfg.inner.tuning.n2 as f64 * cfg.inner_period_s;
+        let outer_h = cfg.outer.tuning.n2 as f64 * cfg.outer_period_s;
+        if inner_h > outer_h {
+            return Err(ControlError::invalid(
+                "inner.tuning.n2",
+                "the inner horizon N2·T_in must not exceed the outer horizon N2·T_out",
+            ));
+        }
+        if cfg.outer.out_min < cfg.inner.sp_min || cfg.outer.out_max > cfg.inner.sp_max {
+            return Err(ControlError::invalid(
+                "outer.out_min",
+                "outer output limits must lie within the inner setpoint limits",
+            ));
+        }
+        let inner_sp = cfg.inner.setpoint;
+        let outer_period_s = cfg.outer_period_s;
+        let inner = Loop::new(LoopId::Inner, cfg.inner, cfg.inner_period_s, initial_speed)?;
+        let outer = Loop::new(LoopId::Outer, cfg.outer, outer_period_s, inner_sp)?;
+        let report = CascadeReport {
+            tick: 0,
+            speed_cmd: inner.out,
+            outer: outer.report,
+            inner: inner.report,
+            events: Vec::with_capacity(EVENTS_CAP),
+        };
+        let mut plan = Vec::with_capacity(super::gpc::MAX_NU + 1);
+        plan.push(inner_sp);
+        Ok(Self {
+            inner_period_s: cfg.inner_period_s,
+            m,
+            algorithm: cfg.algorithm,
+            modes: ModeState::default(),
+            outer,
+            inner,
+            plan,
+            plan_age: 0,
+            window_sum: 0.0,
+            window_good: 0,
+            window_len: 0,
+            w2: Vec::with_capacity(super::gpc::MAX_N2),
+            tick: 0,
+            report,
+        })
+    }
+
+    /// Modes of both loops.
+    pub fn modes(&self) -> ModeState {
+        self.modes
+    }
+    /// Algorithm in use.
+    pub fn algorithm(&self) -> Algorithm {
+        self.algorithm
+    }
+    /// Inner samples per outer sample (`M`).
+    pub fn samples_per_outer(&self) -> usize {
+        self.m
+    }
+    /// Inner sample period (s).
+    pub fn inner_period_s(&self) -> f64 {
+        self.inner_period_s
+    }
+    /// The last step's report.
+    pub fn report(&self) -> &CascadeReport {
+        &self.report
+    }
+    /// One loop's GPC (model, tuning, last plan).
+    pub fn gpc(&self, id: LoopId) -> &Gpc {
+        &self.lp(id).gpc
+    }
+    /// One loop's PI.
+    pub fn pi(&self, id: LoopId) -> &Pi {
+        &self.lp(id).pi
+    }
+    /// One loop's identifier.
+    pub fn identifier(&self, id: LoopId) -> &Identifier {
+        &self.lp(id).ident
+    }
+    /// One loop's configuration (limits as now in force).
+    pub fn loop_config(&self, id: LoopId) -> &LoopConfig {
+        &self.lp(id).cfg
+    }
+    /// The outer plan `u1(s), u1(s+1), …` now used as the inner trajectory (µm).
+    pub fn plan(&self) -> &[f64] {
+        &self.plan
+    }
+
+    fn lp(&self, id: LoopId) -> &Loop {
+        match id {
+            LoopId::Outer => &self.outer,
+            LoopId::Inner => &self.inner,
+        }
+    }
+    fn lp_mut(&mut self, id: LoopId) -> &mut Loop {
+        match id {
+            LoopId::Outer => &mut self.outer,
+            LoopId::Inner => &mut self.inner,
+        }
+    }
+
+    /// The facts mode requests are judged on.
+    pub fn conditions(&self) -> Conditions {
+        Conditions {
+            inner_pv_good: self.inner.pv_good,
+            outer_pv_good: self.outer.pv_good,
+            inner_ready: true,
+            outer_ready: true,
+        }
+    }
+
+    /// Modes `id` could be switched to now.
+    pub fn permitted_modes(&self, id: LoopId) -> Vec<Mode> {
+        self.modes.permitted(id, &self.conditions())
+    }
+
+    /// Requests a mode; on success applies the bumpless initialisation of the new mode.
+    pub fn set_mode(&mut self, id: LoopId, mode: Mode) -> Result<Transition, CascadeError> {
+        let t = self.modes.request(id, mode, &self.conditions())?;
+        self.apply_transition(&t);
+        Ok(t)
+    }
+
+    /// Sheds both loops to MAN (line failure); returns the transition.
+    pub fn shed(&mut self, reason: &'static str) -> Transition {
+        let t = self.modes.shed();
+        self.apply_transition(&t);
+        for (id, from, to) in [(LoopId::Outer, t.from.outer, t.to.outer), (LoopId::Inner, t.from.inner, t.to.inner)] {
+            if from != to && self.report.events.len() < EVENTS_CAP {
+                self.report.events.push(CascadeEvent::ModeForced { loop_id: id, from, to, reason });
+            }
+        }
+        t
+    }
+
+    fn apply_transition(&mut self, t: &Transition) {
+        // Inner.
+        if t.from.inner != t.to.inner {
+            let inner = &mut self.inner;
+            match t.to.inner {
+                Mode::Man => inner.man_target = inner.out,
+                Mode::Auto => {
+                    if t.from.inner == Mode::Cas {
+                        // Keep following the cascade setpoint it had.
+                        inner.sp =
+                            self.plan.first().copied().unwrap_or(inner.sp).clamp(inner.cfg.sp_min, inner.cfg.sp_max);
+                    } else if inner.cfg.sp_tracks_pv {
+                        if let Some(pv) = inner.pv {
+                            inner.sp = pv.clamp(inner.cfg.sp_min, inner.cfg.sp_max);
+                        }
+                    }
+                    inner.pi.reset();
+                }
+                Mode::Cas => {
+                    // Closing: the outer output already tracks the inner setpoint.
+                    self.plan.clear();
+                    self.plan.push(inner.sp);
+                    self.plan_age = 0;
+                    self.outer.out = inner.sp;
+                    self.outer.man_target = inner.sp;
+                    inner.pi.reset();
+                }
+            }
+        }
+        if t.from.outer != t.to.outer {
+            let outer = &mut self.outer;
+            match t.to.outer {
+                Mode::Man => outer.man_target = outer.out,
+                Mode::Auto => {
+                    if outer.cfg.sp_tracks_pv {
+                        if let Some(pv) = outer.pv {
+                            outer.sp = pv.clamp(outer.cfg.sp_min, outer.cfg.sp_max);
+                        }
+                    }
+                    outer.pi.reset();
+                }
+                Mode::Cas => {}
+            }
+        }
+        self.modes = t.to;
+    }
+
+    /// Sets a loop's local setpoint (within its limits). The inner setpoint cannot be set while
+    /// the cascade provides it.
+    pub fn set_setpoint(&mut self, id: LoopId, value: f64) -> Result<(), CascadeError> {
+        if id == LoopId::Inner && self.modes.inner == Mode::Cas {
+            return Err(CascadeError::WrongMode(
+                "the inner setpoint comes from the outer loop in CAS; set the outer setpoint",
+            ));
+        }
+        let lp = self.lp_mut(id);
+        if !value.is_finite() || value < lp.cfg.sp_min || value > lp.cfg.sp_max {
+            return Err(ControlError::invalid(
+                "value",
+                format!("setpoint must be within [{}, {}]", lp.cfg.sp_min, lp.cfg.sp_max),
+            )
+            .into());
+        }
+        lp.sp = value;
+        Ok(())
+    }
+
+    /// Sets a loop's manual output target (MAN only, within the output limits); the output
+    /// ramps there at the rate limit.
+    pub fn set_output(&mut self, id: LoopId, value: f64) -> Result<(), CascadeError> {
+        if self.modes.get(id) != Mode::Man {
+            return Err(CascadeError::WrongMode("the output can only be set in MAN"));
+        }
+        if id == LoopId::Outer && self.modes.inner != Mode::Cas {
+            return Err(CascadeError::WrongMode(
+                "the outer output tracks the inner setpoint while the cascade is open",
+            ));
+        }
+        let lp = self.lp_mut(id);
+        if !value.is_finite() || value < lp.cfg.out_min || value > lp.cfg.out_max {
+            return Err(ControlError::invalid(
+                "value",
+                format!("output must be within [{}, {}]", lp.cfg.out_min, lp.cfg.out_max),
+            )
+            .into());
+        }
+        lp.man_target = value;
+        Ok(())
+    }
+
+    /// Replaces a loop's GPC tuning (validated against the cascade horizon rule too).
+    pub fn set_tuning(&mut self, id: LoopId, tuning: GpcTuning) -> Result<(), CascadeError> {
+        tuning.validate()?;
+        let (inner_n2, outer_n2) = match id {
+            LoopId::Inner => (tuning.n2, self.outer.cfg.tuning.n2),
+            LoopId::Outer => (self.inner.cfg.tuning.n2, tuning.n2),
+        };
+        if inner_n2 as f64 * self.inner_period_s > outer_n2 as f64 * self.inner_period_s * self.m as f64 {
+            return Err(ControlError::invalid(
+                "n2",
+                "the inner horizon N2·T_in must not exceed the outer horizon N2·T_out",
+            )
+            .into());
+        }
+        let lp = self.lp_mut(id);
+        lp.gpc.set_tuning(tuning)?;
+        lp.cfg.tuning = tuning;
+        Ok(())
+    }
+
+    /// Replaces a loop's output limits and rate limit (engineering units, validated).
+    pub fn set_limits(
+        &mut self,
+        id: LoopId,
+        out_min: f64,
+        out_max: f64,
+        out_rate_max: f64,
+    ) -> Result<(), CascadeError> {
+        let mut cfg = self.lp(id).cfg.clone();
+        cfg.out_min = out_min;
+        cfg.out_max = out_max;
+        cfg.out_rate_max = out_rate_max;
+        validate_limits(&cfg)?;
+        if id == LoopId::Outer && (out_min < self.inner.cfg.sp_min || out_max > self.inner.cfg.sp_max) {
+            return Err(ControlError::invalid(
+                "out_min",
+                "outer output limits must lie within the inner setpoint limits",
+            )
+            .into());
+        }
+        let c = constraints_pct(&cfg);
+        let lp = self.lp_mut(id);
+        lp.gpc.set_constraints(c)?;
+        lp.pi.set_constraints(c)?;
+        lp.cfg = cfg;
+        Ok(())
+    }
+
+    /// Identification controls: run/freeze, `β_min`, covariance reset. Validated first; on error
+    /// nothing changes.
+    pub fn set_identification(
+        &mut self,
+        id: LoopId,
+        enabled: Option<bool>,
+        beta_min: Option<f64>,
+        reset: bool,
+    ) -> Result<(), CascadeError> {
+        let lp = self.lp_mut(id);
+        if let Some(b) = beta_min {
+            lp.ident.set_beta_min(b)?;
+            lp.cfg.rls.beta_min = b;
+        }
+        if let Some(on) = enabled {
+            lp.ident.set_mode(if on { IdentMode::Run } else { IdentMode::Freeze });
+            lp.cfg.identification = on;
+        }
+        if reset {
+            lp.ident.reset_covariance();
+        }
+        Ok(())
+    }
+
+    /// Re-tunes a loop's PI by SIMC from the model its GPC uses now.
+    pub fn retune_pi(&mut self, id: LoopId) -> Result<PiTuning, CascadeError> {
+        let lp = self.lp_mut(id);
+        let t = simc(&fopdt(lp.gpc.model(), lp.period_s)?, lp.cfg.pi_tau_c_s)?;
+        lp.pi.set_tuning(t)?;
+        Ok(t)
+    }
+
+    /// One inner sample: record the measurements, run the outer loop when its window is full,
+    /// then the inner loop. Returns the speed to command and everything computed.
+    pub fn step(&mut self, input: CascadeInput) -> &CascadeReport {
+        self.report.events.clear();
+        self.tick += 1;
+        self.outer.report.ran = false;
+        let u_app = if input.speed_applied.is_finite() { input.speed_applied } else { self.inner.out };
+
+        // ---- Inner: record.
+        let inner_inhibit = match self.modes.inner {
+            Mode::Man => Some(SkipReason::Manual),
+            _ if self.inner.report.saturated != Saturation::None => Some(SkipReason::Saturated),
+            _ => None,
+        };
+        self.inner.observe(input.thick_um, u_app, inner_inhibit, self.algorithm, &mut self.report.events);
+
+        // ---- Outer: window of M thin-film scans.
+        if let Some(v) = input.thin_um.filter(|v| v.is_finite()) {
+            self.window_sum += v;
+            self.window_good += 1;
+        }
+        self.window_len += 1;
+        if self.window_len >= self.m {
+            self.outer_sample();
+        }
+
+        // ---- Inner setpoint and output.
+        let inner_rate = self.inner.cfg.out_rate_max;
+        let (working_sp, tracking, out) = match self.modes.inner {
+            Mode::Man => {
+                if self.inner.cfg.sp_tracks_pv {
+                    if let Some(pv) = self.inner.pv {
+                        self.inner.sp = pv.clamp(self.inner.cfg.sp_min, self.inner.cfg.sp_max);
+                    }
+                }
+                self.inner.report.solve = None;
+                (self.inner.sp, false, self.inner.ramp(u_app, self.inner.man_target, inner_rate))
+            }
+            mode => {
+                let cas = mode == Mode::Cas;
+                let wsp = if cas { self.plan_at(self.plan_age) } else { self.inner.sp };
+                if self.inner.pv_good {
+                    let n2 = self.inner.gpc.tuning().n2;
+                    let s = self.inner.cfg.scaling;
+                    self.w2.clear();
+                    if cas {
+                        for j in 1..=n2 {
+                            let w = self.plan_at(self.plan_age + j);
+                            self.w2.push(s.pv_to_pct(w));
+                        }
+                    }
+                    let reference =
+                        Reference { setpoint: s.pv_to_pct(wsp), future: if cas { Some(&self.w2) } else { None } };
+                    let out = self.inner.compute(self.algorithm, &reference, u_app, MoveBlock::default());
+                    (wsp, false, out)
+                } else {
+                    self.inner.report.solve = None;
+                    if self.inner.bad > self.inner.cfg.max_bad_samples {
+                        self.shed("thick-sheet measurement lost");
+                    }
+                    (wsp, true, self.inner.ramp(u_app, u_app, inner_rate))
+                }
+            }
+        };
+        self.inner.out = out;
+        if self.modes.inner == Mode::Man && tracking {
+            self.inner.man_target = out;
+        }
+        self.plan_age += 1;
+
+        // Outer output tracking and manual ramp between outer samples.
+        if self.modes.inner != Mode::Cas {
+            self.outer.out = self.inner.sp;
+            self.outer.man_target = self.inner.sp;
+        } else if self.modes.outer == Mode::Man {
+            let rate = self.outer.cfg.out_rate_max / self.m as f64;
+            let next = self.outer.ramp(self.plan_at(self.plan_age.saturating_sub(1)), self.outer.man_target, rate);
+            if (next - self.outer.out).abs() > 0.0 || self.plan.len() != 1 {
+                self.plan.clear();
+                self.plan.push(next);
+                self.plan_age = 0;
+            }
+            self.outer.out = next;
+        }
+
+        // ---- Reports.
+        let inner_sat = self.inner.saturation(out);
+        let ir = &mut self.inner.report;
+        ir.dout = out - u_app;
+        ir.mode = self.modes.inner;
+        ir.pv = self.inner.pv;
+        ir.pv_good = self.inner.pv_good;
+        ir.bad_samples = self.inner.bad;
+        ir.sp = self.inner.sp;
+        ir.working_sp = working_sp;
+        ir.out = out;
+        ir.saturated = inner_sat;
+        ir.tracking = tracking;
+        ir.ran = true;
+        let outer_sat = self.outer.saturation(self.outer.out);
+        let or = &mut self.outer.report;
+        or.mode = self.modes.outer;
+        or.pv = self.outer.pv;
+        or.pv_good = self.outer.pv_good;
+        or.bad_samples = self.outer.bad;
+        or.sp = self.outer.sp;
+        or.working_sp = self.outer.sp;
+        or.out = self.outer.out;
+        or.tracking = self.modes.inner != Mode::Cas;
+        or.saturated = outer_sat;
+        self.report.tick = self.tick;
+        self.report.speed_cmd = out;
+        self.report.inner = self.inner.report;
+        self.report.outer = self.outer.report;
+        &self.report
+    }
+
+    /// `u1` planned for `k` inner samples after the plan was made (ZOH of the outer sequence).
+    fn plan_at(&self, k: usize) -> f64 {
+        let idx = (k / self.m).min(self.plan.len().saturating_sub(1));
+        self.plan.get(idx).copied().unwrap_or(self.inner.sp)
+    }
+
+    fn outer_sample(&mut self) {
+        let min_good = self.m.div_ceil(2);
+        let mean = (self.window_good >= min_good).then(|| self.window_sum / self.window_good as f64);
+        self.window_sum = 0.0;
+        self.window_good = 0;
+        self.window_len = 0;
+        // The outer loop's applied output is the setpoint the inner loop is following now.
+        let u1_applied = match self.modes.inner {
+            Mode::Cas => self.plan_at(self.plan_age),
+            _ => self.inner.sp,
+        };
+        let inhibit = match (self.modes.outer, self.inner.report.saturated) {
+            (Mode::Man, _) => Some(SkipReason::Manual),
+            (_, Saturation::High | Saturation::Low) => Some(SkipReason::Saturated),
+            _ => None,
+        };
+        self.outer.observe(mean, u1_applied, inhibit, self.algorithm, &mut self.report.events);
+        self.outer.report.ran = true;
+        if self.modes.outer != Mode::Auto || self.modes.inner != Mode::Cas {
+            self.outer.report.solve = None;
+            return;
+        }
+        if !self.outer.pv_good {
+            self.outer.report.solve = None;
+            self.plan.clear();
+            self.plan.push(u1_applied);
+            self.plan_age = 0;
+            self.outer.out = u1_applied;
+            if self.outer.bad > self.outer.cfg.max_bad_samples {
+                let t = self.modes;
+                if let Ok(tr) = t.request(LoopId::Outer, Mode::Man, &self.conditions()) {
+                    self.apply_transition(&tr);
+                    if self.report.events.len() < EVENTS_CAP {
+                        self.report.events.push(CascadeEvent::ModeForced {
+                            loop_id: LoopId::Outer,
+                            from: Mode::Auto,
+                            to: Mode::Man,
+                            reason: "thin-film measurement lost",
+                        });
+                    }
+                }
+            }
+            return;
+        }
+        // Anti-windup: do not push further into a saturated inner loop.
+        let inner_sign = match self.inner.cfg.checks.gain_sign {
+            GainSign::Negative => -1.0,
+            GainSign::Positive => 1.0,
+            GainSign::Any => self.inner.report.model_gain.map_or(0.0, f64::signum),
+        };
+        let outer_out_sign = self.outer.cfg.scaling.out_nominal.signum() * self.inner.cfg.scaling.pv_nominal.signum();
+        let blocked_dir = match self.inner.report.saturated {
+            Saturation::High => inner_sign * outer_out_sign,
+            Saturation::Low => -inner_sign * outer_out_sign,
+            Saturation::None => 0.0,
+        };
+        let block = MoveBlock { increase: blocked_dir > 0.0, decrease: blocked_dir < 0.0 };
+        let s = self.outer.cfg.scaling;
+        let reference = Reference::constant(s.pv_to_pct(self.outer.sp));
+        let first = self.outer.compute(self.algorithm, &reference, u1_applied, block);
+        self.plan.clear();
+        match self.algorithm {
+            Algorithm::Gpc => {
+                let mut u = s.out_to_pct(u1_applied);
+                for du in &self.outer.gpc.report().planned_du {
+                    u += du;
+                    self.plan.push(s.out_from_pct(u).clamp(self.outer.cfg.out_min, self.outer.cfg.out_max));
+                }
+            }
+            Algorithm::Pi => self.plan.push(first),
+        }
+        self.plan_age = 0;
+        self.outer.out = self.plan[0];
+        self.outer.report.dout = self.outer.out - u1_applied;
+    }
+}

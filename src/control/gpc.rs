@@ -1,0 +1,603 @@
+//! Generalized predictive control (Clarke, Mohtadi & Tuffs 1987) on a [`Carima`] model, with
+//! optional input, rate and move-direction constraints solved as a QP.
+//!
+//! With the conventions of the [module root](super), the predictions over the costing horizon are
+//!
+//! ```text
+//! Ŷ = G Ũ + P,   Ŷ = [ŷ(t+N1) … ŷ(t+N2)]ᵀ,   Ũ = [Δu(t) … Δu(t+Nu−1)]ᵀ,   G[j][i] = g_{N1+j−i}
+//! ```
+//!
+//! where `P` is the free response (future `Δu = 0`) computed from the measured past `y` and the
+//! *applied* past `Δu`. The cost `J = Σ (ŷ − w)² + λ Σ Δu²` is minimised by
+//!
+//! ```text
+//! Ũ = (GᵀG + λI)⁻¹ Gᵀ (W − P),      Δu(t) = K (W − P),   K = first row of (GᵀG + λI)⁻¹Gᵀ
+//! ```
+//!
+//! when no constraint binds. Otherwise `min ½ ŨᵀHŨ − (Gᵀ(W−P))ᵀŨ` subject to
+//! `Δu_lo ≤ Δu(t+i) ≤ Δu_hi` and `u_min ≤ u(t−1) + Σ_{k≤i} Δu(t+k) ≤ u_max` for every
+//! `i < Nu` is solved by [`ActiveSetQp`].
+//!
+//! **T-filter.** With `T ≠ 1` the free response is `P = T(q⁻¹) ŷ_f`, where `ŷ_f` is the free
+//! prediction of `y_f = y / T` driven by `Δu_f = Δu / T` (future `Δu = 0`); `G` is unchanged.
+//!
+//! **Units.** The controller works in whatever units it is given; `λ` weighs squared output
+//! error against squared moves, so it is only meaningful once both are normalised. The loops in
+//! [`cascade`](super::cascade) feed it values in *percent of the nominal operating point*
+//! (see [`Scaling`](super::Scaling)), so the paper's `λ = 0.5` means "a 1 % speed move costs as
+//! much as a 0.71 % thickness error".
+
+use super::ControlError;
+use super::linalg::{cholesky_in_place, cholesky_solve};
+use super::model::{Carima, MAX_DELAY, MAX_NA, MAX_NB, MAX_NT};
+use super::qp::{ActiveSetQp, FEAS_TOL};
+use serde::{Deserialize, Serialize};
+
+/// Largest maximum costing horizon `N2`.
+pub const MAX_N2: usize = 64;
+/// Largest control horizon `Nu`.
+pub const MAX_NU: usize = 10;
+
+const HY: usize = MAX_NA + MAX_NT + 2;
+const HU: usize = MAX_DELAY + MAX_NB + MAX_NT + 2;
+
+/// GPC horizons and weights.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GpcTuning {
+    /// Minimum costing horizon `N1 ≥ 1` (samples).
+    pub n1: usize,
+    /// Maximum costing horizon `N2 ≥ N1` (samples).
+    pub n2: usize,
+    /// Control horizon `1 ≤ Nu ≤ N2 − N1 + 1`.
+    pub nu: usize,
+    /// Move weighting `λ ≥ 0` (in normalised units).
+    pub lambda: f64,
+    /// First-order reference trajectory `r(t+j) = α r(t+j−1) + (1−α) w(t+j)`, `r(t) = y(t)`;
+    /// `0 ≤ α < 1`, `0` = follow the setpoint directly.
+    #[serde(default)]
+    pub alpha: f64,
+}
+
+impl GpcTuning {
+    /// The paper's inner (thick sheet) tuning: N1 = 1, N2 = 4, Nu = 2, λ = 0.5.
+    pub const PAPER_INNER: Self = Self { n1: 1, n2: 4, nu: 2, lambda: 0.5, alpha: 0.0 };
+    /// The paper's outer (thin film) tuning: N1 = 3, N2 = 8, Nu = 2, λ = 0.3.
+    pub const PAPER_OUTER: Self = Self { n1: 3, n2: 8, nu: 2, lambda: 0.3, alpha: 0.0 };
+
+    /// Number of costed predictions `N2 − N1 + 1`.
+    pub fn ny(&self) -> usize {
+        self.n2 + 1 - self.n1
+    }
+
+    /// Checks every field; the error names the first bad one.
+    pub fn validate(&self) -> Result<(), ControlError> {
+        if self.n1 < 1 {
+            return Err(ControlError::invalid("n1", "N1 must be at least 1"));
+        }
+        if self.n2 < self.n1 {
+            return Err(ControlError::invalid("n2", "N2 must be at least N1"));
+        }
+        if self.n2 > MAX_N2 {
+            return Err(ControlError::invalid("n2", format!("N2 must be at most {MAX_N2}")));
+        }
+        if self.nu < 1 || self.nu > self.ny() {
+            return Err(ControlError::invalid("nu", "Nu must be in 1..=N2−N1+1"));
+        }
+        if self.nu > MAX_NU {
+            return Err(ControlError::invalid("nu", format!("Nu must be at most {MAX_NU}")));
+        }
+        if !self.lambda.is_finite() || self.lambda < 0.0 {
+            return Err(ControlError::invalid("lambda", "λ must be finite and ≥ 0"));
+        }
+        if !self.alpha.is_finite() || !(0.0..1.0).contains(&self.alpha) {
+            return Err(ControlError::invalid("alpha", "α must be in [0, 1)"));
+        }
+        Ok(())
+    }
+}
+
+/// Input constraints in the controller's units; `±∞` disables a bound.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Constraints {
+    /// Lower bound on `u`.
+    pub u_min: f64,
+    /// Upper bound on `u`.
+    pub u_max: f64,
+    /// Bound on `|Δu|` per sample (`> 0`).
+    pub du_max: f64,
+}
+
+impl Constraints {
+    /// No constraint at all.
+    pub const NONE: Self = Self { u_min: f64::NEG_INFINITY, u_max: f64::INFINITY, du_max: f64::INFINITY };
+
+    /// Checks the bounds; the error names the bad field.
+    pub fn validate(&self) -> Result<(), ControlError> {
+        if self.u_min.is_nan() || self.u_max.is_nan() || self.u_min == f64::INFINITY || self.u_max == f64::NEG_INFINITY
+        {
+            return Err(ControlError::invalid("u_min", "output limits must be numbers"));
+        }
+        if self.u_min >= self.u_max {
+            return Err(ControlError::invalid("u_max", "u_max must be greater than u_min"));
+        }
+        if self.du_max.is_nan() || self.du_max <= 0.0 {
+            return Err(ControlError::invalid("du_max", "rate limit must be > 0"));
+        }
+        Ok(())
+    }
+}
+
+/// Per-step restriction of the move direction (cascade anti-windup: the outer loop may not push
+/// further into a saturated inner loop).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct MoveBlock {
+    /// Forbid `Δu > 0` over the whole control horizon.
+    pub increase: bool,
+    /// Forbid `Δu < 0` over the whole control horizon.
+    pub decrease: bool,
+}
+
+/// Setpoint for one step: `w(t+j) = future[j−1]` (the last value held beyond its end) when a
+/// future sequence is given, otherwise `setpoint` for every `j`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Reference<'a> {
+    /// Constant setpoint.
+    pub setpoint: f64,
+    /// Known future setpoints `w(t+1), w(t+2), …` (e.g. the cascade trajectory `W2`).
+    pub future: Option<&'a [f64]>,
+}
+
+impl Reference<'_> {
+    /// A constant setpoint.
+    pub fn constant(setpoint: f64) -> Self {
+        Reference { setpoint, future: None }
+    }
+
+    fn at(&self, j: usize) -> f64 {
+        match self.future {
+            Some(f) if !f.is_empty() => f[(j - 1).min(f.len() - 1)],
+            _ => self.setpoint,
+        }
+    }
+}
+
+/// How the move of the last step was obtained.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SolveStatus {
+    /// The closed-form optimum respected every constraint.
+    Unconstrained,
+    /// The QP was solved with at least one constraint active.
+    Constrained,
+    /// The QP failed (should not happen); a feasible move towards the limits was used.
+    Fallback,
+}
+
+/// What one controller step computed, for trending and diagnosis.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GpcReport {
+    /// `u(t)` to apply.
+    pub u: f64,
+    /// `Δu(t) = u(t) − u(t−1)`.
+    pub du: f64,
+    /// Planned moves `Δu(t) … Δu(t+Nu−1)`.
+    pub planned_du: Vec<f64>,
+    /// Predicted outputs `ŷ(t+N1) … ŷ(t+N2)` under the planned moves.
+    pub predicted: Vec<f64>,
+    /// Free response `P`.
+    pub free: Vec<f64>,
+    /// Reference `W` used.
+    pub reference: Vec<f64>,
+    /// How the move was obtained.
+    pub status: SolveStatus,
+    /// Constraints active at the optimum.
+    pub active_constraints: usize,
+    /// Active-set iterations (0 when unconstrained).
+    pub qp_iterations: usize,
+}
+
+/// Past filtered outputs and applied moves, newest first. Sized for the largest model orders so
+/// that a model or tuning change never reallocates.
+#[derive(Debug, Clone)]
+struct History {
+    /// `yf[i] = y_f(t − i)`.
+    yf: [f64; HY],
+    /// `duf[i] = Δu_f(t − 1 − i)`.
+    duf: [f64; HU],
+    /// Last applied `u`, to difference the next read-back.
+    u_last: f64,
+    initialised: bool,
+}
+
+/// Matrices derived from a model and a tuning.
+#[derive(Debug, Clone)]
+struct Design {
+    g: Vec<f64>,
+    gm: Vec<f64>,
+    h: Vec<f64>,
+    l: Vec<f64>,
+    k: Vec<f64>,
+}
+
+impl Design {
+    fn new() -> Self {
+        Self {
+            g: vec![0.0; MAX_N2],
+            gm: vec![0.0; MAX_N2 * MAX_NU],
+            h: vec![0.0; MAX_NU * MAX_NU],
+            l: vec![0.0; MAX_NU * MAX_NU],
+            k: vec![0.0; MAX_N2],
+        }
+    }
+
+    /// Step response, `G`, `H = GᵀG + λI`, its Cholesky factor and `K`. No allocation.
+    fn build(&mut self, model: &Carima, t: &GpcTuning) -> Result<(), ControlError> {
+        let (ny, nu) = (t.ny(), t.nu);
+        model.step_response(&mut self.g[..t.n2]);
+        for j in 0..ny {
+            for i in 0..nu {
+                // G[j][i] = g_{N1+j−i}, zero when the index is below 1.
+                let idx = t.n1 + j;
+                self.gm[j * nu + i] = if idx > i { self.g[idx - i - 1] } else { 0.0 };
+            }
+        }
+        for r in 0..nu {
+            for c in 0..nu {
+                let mut s: f64 = (0..ny).map(|j| self.gm[j * nu + r] * self.gm[j * nu + c]).sum();
+                if r == c {
+                    s += t.lambda;
+                }
+                self.h[r * nu + c] = s;
+            }
+        }
+        self.l[..nu * nu].copy_from_slice(&self.h[..nu * nu]);
+        cholesky_in_place(&mut self.l[..nu * nu], nu).map_err(|_| ControlError::Singular)?;
+        // First row of H⁻¹ (H symmetric): c = H⁻¹ e1; K_j = Σ_i c_i G[j][i].
+        let mut c = [0.0_f64; MAX_NU];
+        c[0] = 1.0;
+        cholesky_solve(&self.l[..nu * nu], nu, &mut c[..nu]);
+        for j in 0..ny {
+            self.k[j] = (0..nu).map(|i| c[i] * self.gm[j * nu + i]).sum();
+        }
+        if !self.k[..ny].iter().all(|v| v.is_finite()) {
+            return Err(ControlError::Singular);
+        }
+        Ok(())
+    }
+}
+
+/// A GPC controller: validated at construction; [`Gpc::observe`] and [`Gpc::compute`] do not
+/// allocate.
+#[derive(Debug, Clone)]
+pub struct Gpc {
+    model: Carima,
+    staged_model: Carima,
+    tuning: GpcTuning,
+    constraints: Constraints,
+    design: Design,
+    staged: Design,
+    hist: History,
+    ext_y: Vec<f64>,
+    ext_du: Vec<f64>,
+    e: Vec<f64>,
+    rhs: Vec<f64>,
+    x: Vec<f64>,
+    neg_rhs: Vec<f64>,
+    qp: ActiveSetQp,
+    report: GpcReport,
+}
+
+impl Gpc {
+    /// Builds a controller. Errors (never panics) for an invalid tuning or constraint set, or a
+    /// singular `GᵀG + λI`.
+    pub fn new(model: Carima, tuning: GpcTuning, constraints: Constraints) -> Result<Self, ControlError> {
+        tuning.validate()?;
+        constraints.validate()?;
+        let mut design = Design::new();
+        design.build(&model, &tuning)?;
+        let report = GpcReport {
+            u: 0.0,
+            du: 0.0,
+            planned_du: Vec::with_capacity(MAX_NU),
+            predicted: Vec::with_capacity(MAX_N2),
+            free: Vec::with_capacity(MAX_N2),
+            reference: Vec::with_capacity(MAX_N2),
+            status: SolveStatus::Unconstrained,
+            active_constraints: 0,
+            qp_iterations: 0,
+        };
+        Ok(Self {
+            staged_model: model.clone(),
+            model,
+            tuning,
+            constraints,
+            staged: design.clone(),
+            design,
+            hist: History { yf: [0.0; HY], duf: [0.0; HU], u_last: 0.0, initialised: false },
+            ext_y: vec![0.0; HY + MAX_N2],
+            ext_du: vec![0.0; HU + MAX_N2],
+            e: vec![0.0; MAX_N2],
+            rhs: vec![0.0; MAX_NU],
+            x: vec![0.0; MAX_NU],
+            neg_rhs: vec![0.0; MAX_NU],
+            qp: ActiveSetQp::new(tuning.nu, 4 * tuning.nu),
+            report,
+        })
+    }
+
+    /// The model in use.
+    pub fn model(&self) -> &Carima {
+        &self.model
+    }
+    /// The tuning in use.
+    pub fn tuning(&self) -> &GpcTuning {
+        &self.tuning
+    }
+    /// The constraints in use.
+    pub fn constraints(&self) -> &Constraints {
+        &self.constraints
+    }
+    /// Step response `g_1 … g_N2` of the model in use.
+    pub fn step_response(&self) -> &[f64] {
+        &self.design.g[..self.tuning.n2]
+    }
+    /// `G`, row-major `(N2−N1+1) × Nu`.
+    pub fn g_matrix(&self) -> &[f64] {
+        &self.design.gm[..self.tuning.ny() * self.tuning.nu]
+    }
+    /// `K`, the first row of `(GᵀG + λI)⁻¹Gᵀ`.
+    pub fn gain(&self) -> &[f64] {
+        &self.design.k[..self.tuning.ny()]
+    }
+    /// The last step's report.
+    pub fn report(&self) -> &GpcReport {
+        &self.report
+    }
+    /// The last applied input seen by [`Gpc::observe`].
+    pub fn last_applied(&self) -> f64 {
+        self.hist.u_last
+    }
+
+    /// Replaces `a1 …` and `b0 …` of the model (same orders and delay) and rebuilds `G` and `K`
+    /// without allocating. On error (singular `GᵀG + λI`) the previous model stays in use.
+    pub fn update_coefficients(&mut self, a_tail: &[f64], b: &[f64]) -> Result<(), ControlError> {
+        self.staged_model.set_coefficients(a_tail, b)?;
+        self.staged.build(&self.staged_model, &self.tuning)?;
+        std::mem::swap(&mut self.model, &mut self.staged_model);
+        std::mem::swap(&mut self.design, &mut self.staged);
+        Ok(())
+    }
+
+    /// Replaces the model (any structure; keeps the I/O history). Not for the per-step path.
+    pub fn set_model(&mut self, model: Carima) -> Result<(), ControlError> {
+        let mut d = Design::new();
+        d.build(&model, &self.tuning)?;
+        if model.t() != self.model.t() {
+            self.hist.initialised = false;
+        }
+        self.staged_model = model.clone();
+        self.model = model;
+        self.design = d;
+        Ok(())
+    }
+
+    /// Replaces the tuning; on error nothing changes.
+    pub fn set_tuning(&mut self, tuning: GpcTuning) -> Result<(), ControlError> {
+        tuning.validate()?;
+        let mut d = Design::new();
+        d.build(&self.model, &tuning)?;
+        self.design = d;
+        self.staged = self.design.clone();
+        self.tuning = tuning;
+        self.qp = ActiveSetQp::new(tuning.nu, 4 * tuning.nu);
+        Ok(())
+    }
+
+    /// Replaces the constraints; on error nothing changes.
+    pub fn set_constraints(&mut self, constraints: Constraints) -> Result<(), ControlError> {
+        constraints.validate()?;
+        self.constraints = constraints;
+        Ok(())
+    }
+
+    /// Forgets the past: the next [`Gpc::observe`] assumes the process at rest there.
+    pub fn reset_history(&mut self) {
+        self.hist.initialised = false;
+    }
+
+    /// Records the measurement `y(t)` and the input `u(t−1)` the line actually applied (read
+    /// back, so saturation downstream never winds the controller up). Call once per sample in
+    /// every mode. Non-finite values are refused and change nothing.
+    pub fn observe(&mut self, y: f64, u_applied: f64) -> Result<(), ControlError> {
+        if !y.is_finite() {
+            return Err(ControlError::invalid("y", "measurement is not finite"));
+        }
+        if !u_applied.is_finite() {
+            return Err(ControlError::invalid("u", "applied input is not finite"));
+        }
+        let t = self.model.t();
+        let h = &mut self.hist;
+        if !h.initialised {
+            let t1: f64 = t.iter().sum();
+            h.yf.fill(y / t1);
+            h.duf.fill(0.0);
+            h.u_last = u_applied;
+            h.initialised = true;
+            return Ok(());
+        }
+        let du = u_applied - h.u_last;
+        h.u_last = u_applied;
+        h.duf.copy_within(0..HU - 1, 1);
+        h.duf[0] = du - (1..t.len()).map(|i| t[i] * h.duf[i]).sum::<f64>();
+        h.yf.copy_within(0..HY - 1, 1);
+        h.yf[0] = y - (1..t.len()).map(|i| t[i] * h.yf[i]).sum::<f64>();
+        Ok(())
+    }
+
+    /// Computes the free response `P` into `ext_y` and the report's `free` vector.
+    fn free_response(&mut self) {
+        let (a, b, t, d) = (self.model.a(), self.model.b(), self.model.t(), self.model.delay());
+        let (na, nt, n2, n1) = (a.len() - 1, t.len() - 1, self.tuning.n2, self.tuning.n1);
+        for i in 0..HY {
+            self.ext_y[HY - 1 - i] = self.hist.yf[i];
+        }
+        for i in 0..HU {
+            self.ext_du[HU - 1 - i] = self.hist.duf[i];
+        }
+        // Future Δu = 0, so Δu_f(t+m) = −Σ t_i Δu_f(t+m−i).
+        for m in 0..n2 {
+            let idx = HU + m;
+            self.ext_du[idx] = -(1..=nt).map(|i| t[i] * self.ext_du[idx - i]).sum::<f64>();
+        }
+        let a_of = |i: usize| if i <= na { a[i] } else { 0.0 };
+        for j in 1..=n2 {
+            let idx = HY - 1 + j;
+            let mut acc = 0.0;
+            // Ã = A Δ: ã_i = a_i − a_{i−1}.
+            for i in 1..=na + 1 {
+                acc -= (a_of(i) - a_of(i - 1)) * self.ext_y[idx - i];
+            }
+            for (k, bk) in b.iter().enumerate() {
+                acc += bk * self.ext_du[HU + j - d - k];
+            }
+            self.ext_y[idx] = acc;
+        }
+        self.report.free.clear();
+        for j in n1..=n2 {
+            let idx = HY - 1 + j;
+            let f: f64 = (0..=nt).map(|i| t[i] * self.ext_y[idx - i]).sum();
+            self.report.free.push(f);
+        }
+    }
+
+    /// Computes `u(t)` from the history recorded by [`Gpc::observe`]. Returns the report.
+    pub fn compute(&mut self, reference: &Reference<'_>, block: MoveBlock) -> &GpcReport {
+        let (n1, ny, nu) = (self.tuning.n1, self.tuning.ny(), self.tuning.nu);
+        self.free_response();
+        // Reference W, optionally through the first-order trajectory from r(t) = y(t).
+        let y_now = self.current_output();
+        let alpha = self.tuning.alpha;
+        self.report.reference.clear();
+        let mut r = y_now;
+        for j in 1..=self.tuning.n2 {
+            r = alpha * r + (1.0 - alpha) * reference.at(j);
+            if j >= n1 {
+                self.report.reference.push(r);
+            }
+        }
+        for j in 0..ny {
+            self.e[j] = self.report.reference[j] - self.report.free[j];
+        }
+        for i in 0..nu {
+            self.rhs[i] = (0..ny).map(|j| self.design.gm[j * nu + i] * self.e[j]).sum();
+        }
+        self.x[..nu].copy_from_slice(&self.rhs[..nu]);
+        cholesky_solve(&self.design.l[..nu * nu], nu, &mut self.x[..nu]);
+
+        let u_prev = self.hist.u_last;
+        let c = self.constraints;
+        let dlo = if block.decrease { 0.0 } else { -c.du_max };
+        let dhi = if block.increase { 0.0 } else { c.du_max };
+        let feasible = {
+            let mut u = u_prev;
+            let mut ok = true;
+            for &xi in &self.x[..nu] {
+                u += xi;
+                ok &=
+                    xi >= dlo - FEAS_TOL && xi <= dhi + FEAS_TOL && u >= c.u_min - FEAS_TOL && u <= c.u_max + FEAS_TOL;
+            }
+            ok
+        };
+        let (status, active, iters) =
+            if feasible { (SolveStatus::Unconstrained, 0, 0) } else { self.solve_constrained(u_prev, dlo, dhi) };
+        self.report.planned_du.clear();
+        self.report.planned_du.extend_from_slice(&self.x[..nu]);
+        self.report.predicted.clear();
+        let gm = &self.design.gm;
+        for j in 0..ny {
+            let gx: f64 = (0..nu).map(|i| gm[j * nu + i] * self.x[i]).sum();
+            self.report.predicted.push(self.report.free[j] + gx);
+        }
+        self.report.du = self.x[0];
+        self.report.u = u_prev + self.x[0];
+        self.report.status = status;
+        self.report.active_constraints = active;
+        self.report.qp_iterations = iters;
+        &self.report
+    }
+
+    /// Records `y(t)`, `u(t−1)` and computes `u(t)`: [`Gpc::observe`] then [`Gpc::compute`].
+    pub fn step(
+        &mut self,
+        y: f64,
+        u_applied: f64,
+        reference: &Reference<'_>,
+        block: MoveBlock,
+    ) -> Result<&GpcReport, ControlError> {
+        self.observe(y, u_applied)?;
+        Ok(self.compute(reference, block))
+    }
+
+    fn current_output(&self) -> f64 {
+        let t = self.model.t();
+        (0..t.len()).map(|i| t[i] * self.hist.yf[i]).sum()
+    }
+
+    /// Sets up and solves the QP; leaves the moves in `x`.
+    fn solve_constrained(&mut self, u_prev: f64, dlo: f64, dhi: f64) -> (SolveStatus, usize, usize) {
+        let nu = self.tuning.nu;
+        let c = self.constraints;
+        self.qp.clear();
+        // Amplitude bounds, narrowed to what is reachable under the rate limit so the problem is
+        // always feasible: when u(t−1) lies outside [u_min, u_max] the plan returns as fast as
+        // the rate limit allows.
+        let mut u = u_prev;
+        for i in 0..nu {
+            let steps = (i + 1) as f64;
+            let (reach_lo, reach_hi) = (u_prev + steps * dlo, u_prev + steps * dhi);
+            let (mut lo, mut hi) = (c.u_min.max(reach_lo), c.u_max.min(reach_hi));
+            if lo > hi {
+                if c.u_max < reach_lo {
+                    (lo, hi) = (reach_lo, reach_lo);
+                } else {
+                    (lo, hi) = (reach_hi, reach_hi);
+                }
+            }
+            // Feasible start: greedy move into the band.
+            let target = u.clamp(lo, hi);
+            let step = (target - u).clamp(dlo, dhi);
+            u += step;
+            self.x[i] = step;
+            if dhi.is_finite() {
+                let _ = self.qp.push(dhi, |r| r[i] = 1.0);
+            }
+            if dlo.is_finite() {
+                let _ = self.qp.push(-dlo, |r| r[i] = -1.0);
+            }
+            if hi.is_finite() {
+                let _ = self.qp.push(hi - u_prev, |r| r[..=i].fill(1.0));
+            }
+            if lo.is_finite() {
+                let _ = self.qp.push(u_prev - lo, |r| r[..=i].fill(-1.0));
+            }
+        }
+        for i in 0..nu {
+            self.neg_rhs[i] = -self.rhs[i];
+        }
+        let fallback = {
+            let mut f = [0.0_f64; MAX_NU];
+            f[..nu].copy_from_slice(&self.x[..nu]);
+            f
+        };
+        let d = &self.design;
+        match self.qp.solve(&d.h[..nu * nu], &d.l[..nu * nu], &self.neg_rhs[..nu], &mut self.x[..nu]) {
+            Ok(info) if info.active == 0 => (SolveStatus::Unconstrained, 0, info.iterations),
+            Ok(info) => (SolveStatus::Constrained, info.active, info.iterations),
+            Err(_) => {
+                self.x[..nu].copy_from_slice(&fallback[..nu]);
+                (SolveStatus::Fallback, 0, 0)
+            }
+        }
+    }
+}

@@ -1,0 +1,217 @@
+//! PI baseline in velocity form, tuned by Skogestad's SIMC rules from a model, so that the
+//! comparison with CGPC starts from the same identified models.
+//!
+//! ```text
+//! Δu(t) = Kc [ (e(t) − e(t−1)) + (T / τI) e(t) ],   e = w − y,   u(t) = u_applied(t−1) + Δu(t)
+//! ```
+//!
+//! Because the increment is added to the *applied* input read back from the line and then
+//! limited, the integrator cannot wind up (velocity-form anti-windup).
+//!
+//! SIMC (Skogestad 2003) for a first-order-plus-dead-time model `k e^{−θs} / (τs + 1)`:
+//! `Kc = τ / (k (τc + θ))`, `τI = min(τ, 4 (τc + θ))`, with `τc = θ` by default ("tight" tuning).
+
+use super::ControlError;
+use super::gpc::{Constraints, MoveBlock};
+use super::model::Carima;
+use serde::{Deserialize, Serialize};
+
+/// PI settings in the loop's normalised units.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PiTuning {
+    /// Proportional gain `Kc` (sign included: negative for a negative-gain process).
+    pub kc: f64,
+    /// Integral time `τI` in seconds.
+    pub ti_s: f64,
+}
+
+impl PiTuning {
+    /// Checks the fields.
+    pub fn validate(&self) -> Result<(), ControlError> {
+        if !self.kc.is_finite() || self.kc == 0.0 {
+            return Err(ControlError::invalid("kc", "must be finite and non-zero"));
+        }
+        if !self.ti_s.is_finite() || self.ti_s <= 0.0 {
+            return Err(ControlError::invalid("ti_s", "must be finite and > 0"));
+        }
+        Ok(())
+    }
+}
+
+/// First-order-plus-dead-time approximation of a model.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Fopdt {
+    /// Steady-state gain `k`.
+    pub gain: f64,
+    /// Time constant `τ` (s).
+    pub tau_s: f64,
+    /// Dead time `θ` (s).
+    pub theta_s: f64,
+}
+
+/// Fits a FOPDT to `model` sampled every `period_s`: `k = B(1)/A(1)`; `θ = (d − ½) T` (the pure
+/// delay less one sample, plus half a sample for the zero-order hold); `τ = t63 − θ`, where `t63`
+/// is when the step response first reaches 63.2 % of `k` (at least `T/2`).
+pub fn fopdt(model: &Carima, period_s: f64) -> Result<Fopdt, ControlError> {
+    if !period_s.is_finite() || period_s <= 0.0 {
+        return Err(ControlError::invalid("period_s", "must be finite and > 0"));
+    }
+    let gain = model.steady_state_gain().filter(|g| g.is_finite() && *g != 0.0).ok_or_else(|| {
+        ControlError::invalid("model", "SIMC needs a model with a finite, non-zero steady-state gain")
+    })?;
+    if !model.is_stable(1.0) {
+        return Err(ControlError::invalid("model", "SIMC needs a stable model"));
+    }
+    const N: usize = 4000;
+    let mut g = vec![0.0; N];
+    model.step_response(&mut g);
+    let target = 0.632 * gain.abs();
+    let mut t63 = None;
+    let mut prev = 0.0_f64;
+    for (k, gk) in g.iter().enumerate() {
+        let v = gk * gain.signum();
+        if v >= target {
+            let frac = if v > prev { (target - prev) / (v - prev) } else { 1.0 };
+            t63 = Some((k as f64 + frac) * period_s);
+            break;
+        }
+        prev = v;
+    }
+    let t63 = t63.ok_or_else(|| ControlError::invalid("model", "step response too slow to fit"))?;
+    let theta_s = (model.delay() as f64 - 0.5) * period_s;
+    let tau_s = (t63 - theta_s).max(0.5 * period_s);
+    Ok(Fopdt { gain, tau_s, theta_s })
+}
+
+/// SIMC PI rules; `tau_c_s = None` uses `τc = θ`.
+pub fn simc(f: &Fopdt, tau_c_s: Option<f64>) -> Result<PiTuning, ControlError> {
+    let tau_c = tau_c_s.unwrap_or(f.theta_s);
+    if !tau_c.is_finite() || tau_c < 0.0 || tau_c + f.theta_s <= 0.0 {
+        return Err(ControlError::invalid("tau_c_s", "must be finite, ≥ 0 and τc + θ > 0"));
+    }
+    let kc = f.tau_s / (f.gain * (tau_c + f.theta_s));
+    let ti_s = f.tau_s.min(4.0 * (tau_c + f.theta_s));
+    let t = PiTuning { kc, ti_s };
+    t.validate()?;
+    Ok(t)
+}
+
+/// What one PI step computed.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct PiReport {
+    /// `u(t)` to apply.
+    pub u: f64,
+    /// `Δu(t)` after limiting.
+    pub du: f64,
+    /// Proportional part of the unlimited increment.
+    pub p_term: f64,
+    /// Integral part of the unlimited increment.
+    pub i_term: f64,
+    /// The increment was cut by a rate, amplitude or direction limit.
+    pub limited: bool,
+}
+
+/// Velocity-form PI controller.
+#[derive(Debug, Clone)]
+pub struct Pi {
+    tuning: PiTuning,
+    period_s: f64,
+    constraints: Constraints,
+    e_prev: Option<f64>,
+}
+
+impl Pi {
+    /// A PI for a loop sampled every `period_s`.
+    pub fn new(tuning: PiTuning, period_s: f64, constraints: Constraints) -> Result<Self, ControlError> {
+        tuning.validate()?;
+        constraints.validate()?;
+        if !period_s.is_finite() || period_s <= 0.0 {
+            return Err(ControlError::invalid("period_s", "must be finite and > 0"));
+        }
+        Ok(Self { tuning, period_s, constraints, e_prev: None })
+    }
+
+    /// Tuning in use.
+    pub fn tuning(&self) -> &PiTuning {
+        &self.tuning
+    }
+    /// Constraints in use.
+    pub fn constraints(&self) -> &Constraints {
+        &self.constraints
+    }
+    /// Replaces the tuning (validated).
+    pub fn set_tuning(&mut self, t: PiTuning) -> Result<(), ControlError> {
+        t.validate()?;
+        self.tuning = t;
+        Ok(())
+    }
+    /// Replaces the constraints (validated).
+    pub fn set_constraints(&mut self, c: Constraints) -> Result<(), ControlError> {
+        c.validate()?;
+        self.constraints = c;
+        Ok(())
+    }
+    /// Bumpless start: the next step has no proportional kick.
+    pub fn reset(&mut self) {
+        self.e_prev = None;
+    }
+
+    /// One step from the measurement `y`, setpoint `w` and applied input `u(t−1)`.
+    pub fn step(&mut self, y: f64, w: f64, u_applied: f64, block: MoveBlock) -> PiReport {
+        let e = w - y;
+        let e_prev = self.e_prev.unwrap_or(e);
+        self.e_prev = Some(e);
+        let p_term = self.tuning.kc * (e - e_prev);
+        let i_term = self.tuning.kc * self.period_s / self.tuning.ti_s * e;
+        let raw = p_term + i_term;
+        let c = self.constraints;
+        let dlo = if block.decrease { 0.0 } else { -c.du_max };
+        let dhi = if block.increase { 0.0 } else { c.du_max };
+        let du_rate = raw.clamp(dlo, dhi);
+        let u = (u_applied + du_rate).clamp(c.u_min, c.u_max);
+        let du = u - u_applied;
+        PiReport { u, du, p_term, i_term, limited: (du - raw).abs() > 1e-12 }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use approx::assert_relative_eq;
+
+    #[test]
+    fn fopdt_of_a_sampled_first_order_lag() {
+        // y(t) = 0.8 y(t−1) + 0.2·2 u(t−3): k = 2, τ = −T / ln 0.8, pure delay 2 T.
+        let m = Carima::new(&[1.0, -0.8], &[0.4], 3).expect("model");
+        let f = fopdt(&m, 15.0).expect("fit");
+        assert_relative_eq!(f.gain, 2.0, epsilon = 1e-12);
+        assert_relative_eq!(f.theta_s, 37.5, epsilon = 1e-12);
+        // t63: continuous τ = 67.2 s after the 30 s pure delay; sampled: within a sample.
+        let tau_cont = -15.0 / 0.8_f64.ln();
+        assert!((f.tau_s - (tau_cont + 30.0 - 37.5)).abs() < 15.0, "τ = {}", f.tau_s);
+        let t = simc(&f, None).expect("simc");
+        assert_relative_eq!(t.kc, f.tau_s / (2.0 * 2.0 * f.theta_s), epsilon = 1e-12);
+        assert_relative_eq!(t.ti_s, f.tau_s.min(8.0 * f.theta_s), epsilon = 1e-12);
+    }
+
+    #[test]
+    fn velocity_form_does_not_wind_up() {
+        let c = Constraints { u_min: 0.0, u_max: 1.0, du_max: 10.0 };
+        let mut pi = Pi::new(PiTuning { kc: 1.0, ti_s: 1.0 }, 1.0, c).expect("pi");
+        let mut u = 0.0;
+        // Large persistent error: output saturates at 1.
+        for _ in 0..50 {
+            u = pi.step(0.0, 5.0, u, MoveBlock::default()).u;
+        }
+        assert_eq!(u, 1.0);
+        // Error reverses: the output leaves the limit at once (no stored windup).
+        let r = pi.step(6.0, 5.0, u, MoveBlock::default());
+        assert!(r.u < 1.0, "{r:?}");
+    }
+
+    #[test]
+    fn rejects_bad_tuning() {
+        assert_eq!(PiTuning { kc: 0.0, ti_s: 1.0 }.validate().unwrap_err().field(), Some("kc"));
+        assert_eq!(PiTuning { kc: 1.0, ti_s: -1.0 }.validate().unwrap_err().field(), Some("ti_s"));
+    }
+}

@@ -1,0 +1,243 @@
+//! Exact primal active-set solver for the small, strictly convex QPs of constrained GPC:
+//!
+//! ```text
+//! minimise ½ xᵀ H x + fᵀ x   subject to   A x ≤ b,     H = Hᵀ ≻ 0 (n × n),  A: m × n
+//! ```
+//!
+//! Algorithm 16.3 of Nocedal & Wright (*Numerical Optimization*, 2nd ed.) started from a feasible
+//! point. Each equality-constrained sub-problem is solved by the Schur complement on the Cholesky
+//! factor of `H` (computed once per model, not per iteration):
+//! `S μ = −A_W H⁻¹ g`, `S = A_W H⁻¹ A_Wᵀ`, `p = −H⁻¹ (g + A_Wᵀ μ)` with `g = H x + f`.
+//! A constraint whose normal lies in the span of the working set has `aᵀp = 0` and is never
+//! added, so the working set stays linearly independent and `S` positive definite.
+//!
+//! All buffers are sized at construction; [`ActiveSetQp::solve`] does not allocate. The tests
+//! check it against the interior-point solver Clarabel.
+
+use super::linalg::{cholesky_in_place, cholesky_solve};
+
+/// Why a QP could not be solved.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum QpError {
+    /// The starting point violates a constraint: the caller must supply a feasible start.
+    #[error("starting point violates constraint {0}")]
+    InfeasibleStart(usize),
+    /// The working set became numerically dependent.
+    #[error("working set became degenerate")]
+    Degenerate,
+    /// No convergence within the iteration limit (cycling).
+    #[error("no convergence within {0} iterations")]
+    IterationLimit(usize),
+}
+
+/// What one solve did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct QpInfo {
+    /// Active-set iterations used.
+    pub iterations: usize,
+    /// Constraints in the final working set.
+    pub active: usize,
+}
+
+/// Workspace and constraint store of the active-set solver.
+#[derive(Debug, Clone)]
+pub struct ActiveSetQp {
+    n: usize,
+    m_cap: usize,
+    m: usize,
+    /// Constraint rows, row-major, `m_cap × n`.
+    a: Vec<f64>,
+    b: Vec<f64>,
+    working: Vec<usize>,
+    in_working: Vec<bool>,
+    g: Vec<f64>,
+    v: Vec<f64>,
+    z: Vec<f64>,
+    s: Vec<f64>,
+    mu: Vec<f64>,
+    p: Vec<f64>,
+}
+
+/// Feasibility tolerance on `a_iᵀx ≤ b_i` (absolute, in the problem's units).
+pub const FEAS_TOL: f64 = 1e-9;
+
+impl ActiveSetQp {
+    /// A solver for `n` variables and at most `m_cap` constraints.
+    pub fn new(n: usize, m_cap: usize) -> Self {
+        Self {
+            n,
+            m_cap,
+            m: 0,
+            a: vec![0.0; m_cap * n],
+            b: vec![0.0; m_cap],
+            working: Vec::with_capacity(n),
+            in_working: vec![false; m_cap],
+            g: vec![0.0; n],
+            v: vec![0.0; n],
+            z: vec![0.0; n * n],
+            s: vec![0.0; n * n],
+            mu: vec![0.0; n],
+            p: vec![0.0; n],
+        }
+    }
+
+    /// Number of variables.
+    pub fn n(&self) -> usize {
+        self.n
+    }
+
+    /// Removes every constraint.
+    pub fn clear(&mut self) {
+        self.m = 0;
+    }
+
+    /// Adds `rowᵀ x ≤ rhs` and returns its index; the row is written through `fill`, which gets
+    /// a zeroed slice of length `n`. Returns `None` when `m_cap` constraints are stored already.
+    pub fn push(&mut self, rhs: f64, fill: impl FnOnce(&mut [f64])) -> Option<usize> {
+        if self.m == self.m_cap {
+            return None;
+        }
+        let i = self.m;
+        let row = &mut self.a[i * self.n..(i + 1) * self.n];
+        row.fill(0.0);
+        fill(row);
+        self.b[i] = rhs;
+        self.m += 1;
+        Some(i)
+    }
+
+    /// Number of stored constraints.
+    pub fn len(&self) -> usize {
+        self.m
+    }
+
+    /// Whether no constraint is stored.
+    pub fn is_empty(&self) -> bool {
+        self.m == 0
+    }
+
+    /// Whether constraint `i` is in the final working set of the last solve.
+    pub fn is_active(&self, i: usize) -> bool {
+        self.in_working.get(i).copied().unwrap_or(false)
+    }
+
+    /// Largest violation `max_i (a_iᵀx − b_i)` of the stored constraints (≤ 0 when feasible).
+    pub fn max_violation(&self, x: &[f64]) -> f64 {
+        (0..self.m).map(|i| self.row_dot(i, x) - self.b[i]).fold(f64::NEG_INFINITY, f64::max)
+    }
+
+    fn row_dot(&self, i: usize, x: &[f64]) -> f64 {
+        self.a[i * self.n..(i + 1) * self.n].iter().zip(x).map(|(a, x)| a * x).sum()
+    }
+
+    /// Solves the QP for `H` (row-major), its Cholesky factor `l` (from
+    /// [`cholesky_in_place`](super::linalg::cholesky_in_place)) and `f`. `x` holds a feasible
+    /// start on entry and the minimiser on return.
+    pub fn solve(&mut self, h: &[f64], l: &[f64], f: &[f64], x: &mut [f64]) -> Result<QpInfo, QpError> {
+        let n = self.n;
+        for i in 0..self.m {
+            if self.row_dot(i, x) - self.b[i] > FEAS_TOL {
+                return Err(QpError::InfeasibleStart(i));
+            }
+        }
+        self.working.clear();
+        self.in_working[..self.m].fill(false);
+        let max_iter = 4 * (self.m + n) + 10;
+        let xscale = 1.0 + x.iter().fold(0.0_f64, |a, v| a.max(v.abs()));
+        for iter in 1..=max_iter {
+            // g = H x + f, v = H⁻¹ g
+            for r in 0..n {
+                self.g[r] = f[r] + (0..n).map(|c| h[r * n + c] * x[c]).sum::<f64>();
+            }
+            self.v.copy_from_slice(&self.g);
+            cholesky_solve(l, n, &mut self.v);
+            let q = self.working.len();
+            if q > 0 {
+                // z_c = H⁻¹ a_{W[c]} stored as column c of an n × q block (row-major n × n).
+                for c in 0..q {
+                    let wi = self.working[c];
+                    self.p.copy_from_slice(&self.a[wi * n..(wi + 1) * n]);
+                    cholesky_solve(l, n, &mut self.p);
+                    for r in 0..n {
+                        self.z[r * n + c] = self.p[r];
+                    }
+                }
+                for r in 0..q {
+                    let wr = self.working[r];
+                    for c in 0..q {
+                        let dot: f64 = (0..n).map(|k| self.a[wr * n + k] * self.z[k * n + c]).sum();
+                        self.s[r * q + c] = dot;
+                    }
+                    self.mu[r] = -(0..n).map(|k| self.a[wr * n + k] * self.v[k]).sum::<f64>();
+                }
+                // Symmetrise against round-off before factorising.
+                for r in 0..q {
+                    for c in (r + 1)..q {
+                        let avg = 0.5 * (self.s[r * q + c] + self.s[c * q + r]);
+                        self.s[r * q + c] = avg;
+                        self.s[c * q + r] = avg;
+                    }
+                }
+                if cholesky_in_place(&mut self.s[..q * q], q).is_err() {
+                    return Err(QpError::Degenerate);
+                }
+                cholesky_solve(&self.s[..q * q], q, &mut self.mu[..q]);
+                for r in 0..n {
+                    let zmu: f64 = (0..q).map(|c| self.z[r * n + c] * self.mu[c]).sum();
+                    self.p[r] = -(self.v[r] + zmu);
+                }
+            } else {
+                for r in 0..n {
+                    self.p[r] = -self.v[r];
+                }
+            }
+            let pnorm = self.p.iter().fold(0.0_f64, |a, v| a.max(v.abs()));
+            if pnorm <= 1e-12 * xscale {
+                // Stationary on the working set: check the multipliers.
+                let mut worst = None;
+                let mut worst_mu = -1e-12;
+                for c in 0..q {
+                    if self.mu[c] < worst_mu {
+                        worst_mu = self.mu[c];
+                        worst = Some(c);
+                    }
+                }
+                match worst {
+                    None => return Ok(QpInfo { iterations: iter, active: q }),
+                    Some(c) => {
+                        let idx = self.working.remove(c);
+                        self.in_working[idx] = false;
+                    }
+                }
+            } else {
+                let mut alpha = 1.0;
+                let mut blocking = None;
+                for i in 0..self.m {
+                    if self.in_working[i] {
+                        continue;
+                    }
+                    let ap = self.row_dot(i, &self.p);
+                    if ap > 1e-14 {
+                        let slack = (self.b[i] - self.row_dot(i, x)).max(0.0);
+                        let ai = slack / ap;
+                        if ai < alpha {
+                            alpha = ai;
+                            blocking = Some(i);
+                        }
+                    }
+                }
+                for r in 0..n {
+                    x[r] += alpha * self.p[r];
+                }
+                if let Some(i) = blocking {
+                    if self.working.len() == n {
+                        return Err(QpError::Degenerate);
+                    }
+                    self.working.push(i);
+                    self.in_working[i] = true;
+                }
+            }
+        }
+        Err(QpError::IterationLimit(max_iter))
+    }
+}

@@ -1,0 +1,5 @@
+//! The `filmline` binary: everything lives in the library.
+
+fn main() -> std::process::ExitCode {
+    filmline::cli::run()
+}

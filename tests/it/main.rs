@@ -1,0 +1,3 @@
+//! The one integration-test binary (modules link once).
+
+mod control_vectors;
