@@ -9,9 +9,9 @@
 //! Run: `cargo bench --bench control_step`.
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use std::hint::black_box;
 use filmline::control::rls::{GainSign, Identifier, ModelChecks, RlsConfig};
 use filmline::control::{Carima, Constraints, Gpc, GpcTuning, MoveBlock, Reference};
+use std::hint::black_box;
 
 fn setup(du_max: f64) -> (Gpc, Identifier, Carima) {
     let plant = Carima::new(&[1.0, -1.2, 0.35], &[-0.05, -0.07, -0.03], 2).expect("plant");
@@ -27,7 +27,8 @@ fn setup(du_max: f64) -> (Gpc, Identifier, Carima) {
         excitation_min: 1e-9,
         dead_zone: 0.0,
     };
-    let checks = ModelChecks { gain_sign: GainSign::Negative, gain_min_abs: 0.01, gain_max_abs: 100.0, pole_radius_max: 0.999 };
+    let checks =
+        ModelChecks { gain_sign: GainSign::Negative, gain_min_abs: 0.01, gain_max_abs: 100.0, pole_radius_max: 0.999 };
     let ident = Identifier::new(cfg, checks, &initial).expect("ident");
     let c = Constraints { u_min: -50.0, u_max: 50.0, du_max };
     let gpc = Gpc::new(initial.clone(), GpcTuning::PAPER_INNER, c).expect("gpc");

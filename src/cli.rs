@@ -110,7 +110,7 @@ pub struct IdentifyArgs {
     #[arg(long, default_value_t = 1.0)]
     pub sigma0: f64,
     /// Initial covariance P0 = p0·I.
-    #[arg(long, default_value_t = 1000.0)]
+    #[arg(long, default_value_t = 1e6)]
     pub p0: f64,
     /// Expected sign of the steady-state gain for the checks.
     #[arg(long, value_enum, default_value_t = GainSignArg::Any)]

@@ -902,11 +902,30 @@ impl Cascade {
         self.window_sum = 0.0;
         self.window_good = 0;
         self.window_len = 0;
-        // The outer loop's applied output is the setpoint the inner loop is following now.
-        let u1_applied = match self.modes.inner {
+        // Anti-windup: the direction (in inner-setpoint terms) the saturated inner loop cannot
+        // follow, from the expected sign of the inner gain.
+        let inner_sign = match self.inner.cfg.checks.gain_sign {
+            GainSign::Negative => -1.0,
+            GainSign::Positive => 1.0,
+            GainSign::Any => self.inner.report.model_gain.map_or(0.0, f64::signum),
+        };
+        let blocked_dir = match self.inner.report.saturated {
+            Saturation::High => inner_sign,
+            Saturation::Low => -inner_sign,
+            Saturation::None => 0.0,
+        };
+        // The outer loop's applied output is the setpoint the inner loop is following now, except
+        // that while the inner loop is saturated it is the thick sheet actually achieved
+        // (external reset feedback): a setpoint beyond what the drum can deliver was not applied.
+        let mut u1_applied = match self.modes.inner {
             Mode::Cas => self.plan_at(self.plan_age),
             _ => self.inner.sp,
         };
+        if let (Mode::Cas, Some(pv)) = (self.modes.inner, self.inner.pv) {
+            if (blocked_dir < 0.0 && u1_applied < pv) || (blocked_dir > 0.0 && u1_applied > pv) {
+                u1_applied = pv.clamp(self.outer.cfg.out_min, self.outer.cfg.out_max);
+            }
+        }
         let inhibit = match (self.modes.outer, self.inner.report.saturated) {
             (Mode::Man, _) => Some(SkipReason::Manual),
             (_, Saturation::High | Saturation::Low) => Some(SkipReason::Saturated),
@@ -940,18 +959,7 @@ impl Cascade {
             }
             return;
         }
-        // Anti-windup: do not push further into a saturated inner loop.
-        let inner_sign = match self.inner.cfg.checks.gain_sign {
-            GainSign::Negative => -1.0,
-            GainSign::Positive => 1.0,
-            GainSign::Any => self.inner.report.model_gain.map_or(0.0, f64::signum),
-        };
-        let outer_out_sign = self.outer.cfg.scaling.out_nominal.signum() * self.inner.cfg.scaling.pv_nominal.signum();
-        let blocked_dir = match self.inner.report.saturated {
-            Saturation::High => inner_sign * outer_out_sign,
-            Saturation::Low => -inner_sign * outer_out_sign,
-            Saturation::None => 0.0,
-        };
+        // Do not push further into a saturated inner loop.
         let block = MoveBlock { increase: blocked_dir > 0.0, decrease: blocked_dir < 0.0 };
         let s = self.outer.cfg.scaling;
         let reference = Reference::constant(s.pv_to_pct(self.outer.sp));

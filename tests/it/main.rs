@@ -1,3 +1,11 @@
 //! The one integration-test binary (modules link once).
+#![allow(clippy::unwrap_used)] // test code: a panic is the failure report
 
+mod alloc;
+mod cascade;
+mod cli;
 mod control_vectors;
+mod gpc_props;
+mod helpers;
+mod qp_vs_clarabel;
+mod rls_props;

@@ -1,0 +1,114 @@
+//! No allocation in the per-step path once a controller is built.
+//!
+//! A counting global allocator counts allocations *of the current thread only*, so tests running
+//! in parallel on other threads do not disturb the count.
+#![allow(unsafe_code)] // GlobalAlloc is an unsafe trait; this impl only forwards to System.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+
+struct Counting;
+
+thread_local! {
+    static ALLOCS: Cell<u64> = const { Cell::new(0) };
+}
+
+// SAFETY: forwards every call to the system allocator unchanged; the counter is a const-init
+// thread-local `Cell` that never allocates.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
+        // SAFETY: same contract as the caller's.
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: same contract as the caller's.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
+        // SAFETY: same contract as the caller's.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+fn allocations_during(f: impl FnOnce()) -> u64 {
+    let before = ALLOCS.with(Cell::get);
+    f();
+    ALLOCS.with(Cell::get) - before
+}
+
+use crate::helpers::{LinearLine, test_config};
+use filmline::control::cascade::Cascade;
+use filmline::control::modes::{LoopId, Mode};
+use filmline::control::rls::{GainSign, Identifier, ModelChecks, RlsConfig};
+use filmline::control::{Carima, Constraints, Gpc, GpcTuning, MoveBlock, Reference};
+
+#[test]
+fn adaptive_and_constrained_gpc_steps_do_not_allocate() {
+    let model = Carima::new(&[1.0, -1.2, 0.35], &[-0.05, -0.07, -0.03], 2).unwrap();
+    let cfg = RlsConfig {
+        na: 2,
+        nb: 3,
+        delay: 2,
+        beta_min: 0.8,
+        sigma0: 0.5,
+        p0: 100.0,
+        trace_max: 1e4,
+        excitation_min: 0.0,
+        dead_zone: 0.0,
+    };
+    let checks =
+        ModelChecks { gain_sign: GainSign::Negative, gain_min_abs: 0.0, gain_max_abs: 1e3, pole_radius_max: 1.0 };
+    let mut ident = Identifier::new(cfg, checks, &model).unwrap();
+    let c = Constraints { u_min: -3.0, u_max: 3.0, du_max: 0.05 };
+    let mut gpc = Gpc::new(model.clone(), GpcTuning::PAPER_INNER, c).unwrap();
+    let mut plant =
+        filmline::control::design::Plant::new(&Carima::new(&[1.0, -1.1, 0.3], &[-0.06, -0.05, -0.04], 2).unwrap());
+    let mut u = 0.0;
+    let mut constrained = 0;
+    let n = allocations_during(|| {
+        for k in 0..400u32 {
+            let y = plant.output();
+            if ident.update(Some(y), u, None).accepted {
+                let _ = gpc.update_coefficients(ident.good_a(), ident.good_b());
+            }
+            gpc.observe(y, u).unwrap();
+            let w = if (k / 25) % 2 == 0 { 1.0 } else { -1.0 };
+            let r = gpc.compute(&Reference::constant(w), MoveBlock::default());
+            if r.active_constraints > 0 {
+                constrained += 1;
+            }
+            u = r.u;
+            plant.apply(u);
+        }
+    });
+    assert!(constrained > 20, "the QP path must be exercised ({constrained} constrained steps)");
+    assert_eq!(n, 0, "the per-step path allocated {n} times");
+}
+
+#[test]
+fn cascade_step_does_not_allocate() {
+    let mut line = LinearLine::new();
+    let mut c = Cascade::new(test_config(), line.speed()).unwrap();
+    // Bring it to closed cascade first (mode changes may allocate: they are commands).
+    for _ in 0..16 {
+        line.step(&mut c);
+    }
+    c.set_mode(LoopId::Inner, Mode::Auto).unwrap();
+    c.set_mode(LoopId::Inner, Mode::Cas).unwrap();
+    for _ in 0..8 {
+        line.step(&mut c);
+    }
+    c.set_mode(LoopId::Outer, Mode::Auto).unwrap();
+    c.set_setpoint(LoopId::Outer, 84.0).unwrap();
+    let n = allocations_during(|| {
+        for _ in 0..400 {
+            line.step(&mut c);
+        }
+    });
+    assert_eq!(n, 0, "Cascade::step allocated {n} times");
+}

@@ -1,0 +1,211 @@
+//! Cascade behaviour: the two-step commissioning, bumpless transfer, the W2 hold, the outer mean,
+//! anti-windup, limits in MAN and shedding on lost measurements.
+
+use crate::helpers::{LinearLine, SPEED, THICK_UM, THIN_UM, test_config};
+use approx::assert_abs_diff_eq;
+use filmline::control::cascade::{Algorithm, Cascade, CascadeError, CascadeEvent, Saturation};
+use filmline::control::modes::{LoopId, Mode, ModeError};
+
+fn run(line: &mut LinearLine, c: &mut Cascade, n: usize) {
+    for _ in 0..n {
+        line.step(c);
+    }
+}
+
+fn commissioned(algorithm: Algorithm) -> (LinearLine, Cascade) {
+    let mut line = LinearLine::new();
+    let mut cfg = test_config();
+    cfg.algorithm = algorithm;
+    let mut c = Cascade::new(cfg, line.speed()).unwrap();
+    run(&mut line, &mut c, 16);
+    c.set_mode(LoopId::Inner, Mode::Auto).unwrap();
+    run(&mut line, &mut c, 8);
+    c.set_mode(LoopId::Inner, Mode::Cas).unwrap();
+    run(&mut line, &mut c, 8);
+    c.set_mode(LoopId::Outer, Mode::Auto).unwrap();
+    (line, c)
+}
+
+#[test]
+fn two_step_commissioning_is_bumpless_and_offset_free() {
+    let mut line = LinearLine::new();
+    let mut c = Cascade::new(test_config(), line.speed()).unwrap();
+    run(&mut line, &mut c, 16);
+    // Step 1: outer MAN, inner AUTO on an operator setpoint.
+    c.set_mode(LoopId::Inner, Mode::Auto).unwrap();
+    let (speed_before, _) = (line.speed(), ());
+    run(&mut line, &mut c, 1);
+    assert_abs_diff_eq!(line.speed(), speed_before, epsilon = 1e-9);
+    c.set_setpoint(LoopId::Inner, 1060.0).unwrap();
+    run(&mut line, &mut c, 60);
+    assert_abs_diff_eq!(line.thick_um(), 1060.0, epsilon = 0.5);
+    assert!(line.speed() < SPEED, "thicker sheet needs a slower drum");
+    // Step 2: close the cascade: nothing moves.
+    let speed = line.speed();
+    c.set_mode(LoopId::Inner, Mode::Cas).unwrap();
+    run(&mut line, &mut c, 8);
+    assert_abs_diff_eq!(line.speed(), speed, epsilon = 1e-6);
+    assert_abs_diff_eq!(c.report().inner.working_sp, 1060.0, epsilon = 1e-9);
+    assert_abs_diff_eq!(c.report().outer.out, 1060.0, epsilon = 1e-9);
+    c.set_mode(LoopId::Outer, Mode::Auto).unwrap();
+    c.set_setpoint(LoopId::Outer, 84.0).unwrap();
+    run(&mut line, &mut c, 8 * 40);
+    assert!((line.thin_um() - 84.0).abs() < 0.84 * 0.1, "thin {} µm", line.thin_um());
+    assert_eq!(c.modes().outer, Mode::Auto);
+}
+
+#[test]
+fn closing_the_cascade_is_refused_without_inner_auto_or_good_measurement() {
+    let mut line = LinearLine::new();
+    let mut c = Cascade::new(test_config(), line.speed()).unwrap();
+    run(&mut line, &mut c, 2);
+    assert_eq!(c.set_mode(LoopId::Inner, Mode::Cas), Err(CascadeError::Mode(ModeError::CascadeNeedsInnerAuto)));
+    c.set_mode(LoopId::Inner, Mode::Auto).unwrap();
+    line.step_with(&mut c, None, Some(THIN_UM));
+    assert_eq!(c.set_mode(LoopId::Inner, Mode::Cas), Err(CascadeError::Mode(ModeError::BadMeasurement(LoopId::Inner))));
+    assert_eq!(c.modes().inner, Mode::Auto);
+    assert_eq!(c.set_mode(LoopId::Outer, Mode::Auto), Err(CascadeError::Mode(ModeError::OuterNeedsCascade)));
+}
+
+#[test]
+fn outer_loop_runs_every_m_samples_on_the_mean_of_the_window() {
+    let mut line = LinearLine::new();
+    let mut c = Cascade::new(test_config(), line.speed()).unwrap();
+    let thins = [84.0, 85.0, 86.0, 87.0, 83.0, 85.5, 84.5, 86.5];
+    let mut ran = 0;
+    for (k, th) in thins.iter().enumerate() {
+        line.step_with(&mut c, Some(THICK_UM), Some(*th));
+        if c.report().outer.ran {
+            ran += 1;
+            assert_eq!(k, 7);
+        }
+    }
+    assert_eq!(ran, 1);
+    let mean = thins.iter().sum::<f64>() / 8.0;
+    assert_abs_diff_eq!(c.report().outer.pv.unwrap(), mean, epsilon = 1e-12);
+    // A window with too few good scans is a bad outer sample.
+    for k in 0..8 {
+        line.step_with(&mut c, Some(THICK_UM), if k < 3 { Some(85.0) } else { None });
+    }
+    assert!(!c.report().outer.pv_good);
+}
+
+#[test]
+fn inner_reference_is_the_outer_plan_held_onto_the_inner_grid() {
+    let (mut line, mut c) = commissioned(Algorithm::Gpc);
+    // Wait for an outer sample, with a big setpoint change so the plan has distinct values.
+    c.set_setpoint(LoopId::Outer, 80.0).unwrap();
+    loop {
+        line.step(&mut c);
+        if c.report().outer.ran {
+            break;
+        }
+    }
+    let plan = c.plan().to_vec();
+    assert_eq!(plan.len(), 2, "Nu = 2 planned values");
+    assert!((plan[0] - plan[1]).abs() > 1e-6, "plan {plan:?}");
+    let s = c.loop_config(LoopId::Inner).scaling;
+    let m = c.samples_per_outer();
+    let n2 = c.gpc(LoopId::Inner).tuning().n2;
+    // The step that made the plan already used it at age 0.
+    for age in 0..m {
+        if age > 0 {
+            line.step(&mut c);
+        }
+        assert_abs_diff_eq!(c.report().inner.working_sp, plan[0], epsilon = 1e-9);
+        let reference = &c.gpc(LoopId::Inner).report().reference;
+        for j in 1..=n2 {
+            let want = plan[((age + j) / m).min(1)];
+            assert_abs_diff_eq!(reference[j - 1], s.pv_to_pct(want), epsilon = 1e-9);
+        }
+    }
+}
+
+#[test]
+fn saturated_inner_loop_does_not_wind_up_the_outer_loop() {
+    let (mut line, mut c) = commissioned(Algorithm::Gpc);
+    run(&mut line, &mut c, 80);
+    // Limit the drum just above the current speed, then ask for much thinner film.
+    let speed = line.speed();
+    c.set_limits(LoopId::Inner, 20.0, speed + 0.3, 0.6).unwrap();
+    c.set_setpoint(LoopId::Outer, 70.0).unwrap();
+    run(&mut line, &mut c, 8 * 30);
+    assert_eq!(c.report().inner.saturated, Saturation::High);
+    let sp_sat = c.report().outer.out;
+    // External reset feedback: the cascade setpoint sits at the thick sheet the drum achieves.
+    assert!((sp_sat - line.thick_um()).abs() < 2.0, "{sp_sat} vs {}", line.thick_um());
+    run(&mut line, &mut c, 8 * 30);
+    // The inner setpoint stops where the saturated inner loop left it: no creeping.
+    assert!((c.report().outer.out - sp_sat).abs() < 1.0, "{} vs {}", c.report().outer.out, sp_sat);
+    // Setpoint back: the drum leaves the limit within two outer periods (nothing stored to unwind).
+    c.set_setpoint(LoopId::Outer, THIN_UM).unwrap();
+    let mut left = None;
+    for k in 0..8 * 6 {
+        line.step(&mut c);
+        if c.report().inner.saturated == Saturation::None {
+            left = Some(k);
+            break;
+        }
+    }
+    assert!(left.is_some_and(|k| k <= 16 + 8), "left saturation after {left:?} samples");
+}
+
+#[test]
+fn limits_hold_in_man_and_bad_writes_change_nothing() {
+    let mut line = LinearLine::new();
+    let mut c = Cascade::new(test_config(), line.speed()).unwrap();
+    run(&mut line, &mut c, 2);
+    let e = c.set_output(LoopId::Inner, 45.0).unwrap_err();
+    assert_eq!(e.field(), Some("value"));
+    let e = c.set_output(LoopId::Outer, 1000.0).unwrap_err();
+    assert!(matches!(e, CascadeError::WrongMode(_)), "{e:?}");
+    c.set_output(LoopId::Inner, 40.0).unwrap();
+    let mut prev = line.speed();
+    for _ in 0..40 {
+        line.step(&mut c);
+        assert!(line.speed() - prev <= 0.6 + 1e-9, "rate limit broken in MAN");
+        assert!(line.speed() <= 40.0);
+        prev = line.speed();
+    }
+    assert_abs_diff_eq!(line.speed(), 40.0, epsilon = 1e-9);
+    let before = c.loop_config(LoopId::Inner).clone();
+    assert!(c.set_limits(LoopId::Inner, 30.0, 25.0, 0.5).is_err());
+    assert!(c.set_setpoint(LoopId::Inner, f64::NAN).is_err());
+    assert!(c.set_setpoint(LoopId::Inner, 2000.0).is_err());
+    assert_eq!(c.loop_config(LoopId::Inner), &before);
+    assert_eq!(c.report().inner.sp, THICK_UM);
+}
+
+#[test]
+fn lost_measurement_holds_then_sheds_to_man() {
+    let (mut line, mut c) = commissioned(Algorithm::Gpc);
+    run(&mut line, &mut c, 8);
+    let speed = line.speed();
+    line.step_with(&mut c, None, Some(THIN_UM));
+    assert!(c.report().events.contains(&CascadeEvent::MeasurementHeld { loop_id: LoopId::Inner }));
+    assert_abs_diff_eq!(line.speed(), speed, epsilon = 1e-12);
+    assert!(c.report().inner.tracking);
+    for _ in 0..4 {
+        line.step_with(&mut c, None, Some(THIN_UM));
+        assert_abs_diff_eq!(line.speed(), speed, epsilon = 1e-12);
+    }
+    assert_eq!(c.modes().inner, Mode::Man);
+    assert_eq!(c.modes().outer, Mode::Man);
+    assert!(
+        c.report()
+            .events
+            .iter()
+            .any(|e| matches!(e, CascadeEvent::ModeForced { loop_id: LoopId::Inner, to: Mode::Man, .. }))
+    );
+    // Recovery needs an operator: the loop stays in MAN.
+    run(&mut line, &mut c, 8);
+    assert_eq!(c.modes().inner, Mode::Man);
+}
+
+#[test]
+fn pi_cascade_runs_the_same_modes_and_is_offset_free() {
+    let (mut line, mut c) = commissioned(Algorithm::Pi);
+    c.set_setpoint(LoopId::Outer, 84.0).unwrap();
+    run(&mut line, &mut c, 8 * 60);
+    assert!((line.thin_um() - 84.0).abs() < 0.1, "thin {} µm", line.thin_um());
+}

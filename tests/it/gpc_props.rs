@@ -1,0 +1,146 @@
+//! Properties of the GPC: offset-free unconstrained loops, bounds never broken by constrained
+//! moves, and the T-filter leaving the nominal setpoint response unchanged.
+
+use approx::assert_abs_diff_eq;
+use filmline::control::design::{Plant, design};
+use filmline::control::{Carima, Constraints, Gpc, GpcTuning, MoveBlock, Reference};
+use proptest::prelude::*;
+
+/// Stable second-order models with real poles |p| ≤ 0.8 and a B of one sign (gain ≥ 0.2).
+fn stable_model() -> impl Strategy<Value = Carima> {
+    (-0.8f64..0.8, -0.8f64..0.8, prop::collection::vec(0.2f64..1.0, 1..4), 1usize..4, prop::bool::ANY).prop_map(
+        |(p1, p2, b, d, neg)| {
+            let b: Vec<f64> = b.into_iter().map(|v| if neg { -v } else { v }).collect();
+            Carima::new(&[1.0, -(p1 + p2), p1 * p2], &b, d).unwrap()
+        },
+    )
+}
+
+fn tuning_for(d: usize) -> impl Strategy<Value = GpcTuning> {
+    (0usize..=1, 15usize..30, 1usize..=2, 0.01f64..2.0).prop_map(move |(n1_off, h, nu, lambda)| {
+        let n1 = (d + n1_off).max(1);
+        GpcTuning { n1, n2: n1 + h, nu, lambda, alpha: 0.0 }
+    })
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(96))]
+
+    #[test]
+    fn unconstrained_loop_is_offset_free((model, tuning) in stable_model().prop_flat_map(|m| { let d = m.delay(); (Just(m), tuning_for(d)) })) {
+        let d = design(&model, tuning, Constraints::NONE, 1500).unwrap();
+        let y_end = d.closed_loop.y[1499];
+        prop_assert!((y_end - 1.0).abs() < 1e-6, "y(1499) = {y_end}");
+    }
+
+    #[test]
+    fn constrained_moves_never_break_a_bound(
+        (model, tuning) in stable_model().prop_flat_map(|m| { let d = m.delay(); (Just(m), tuning_for(d)) }),
+        u_max in 0.2f64..3.0,
+        du_max in 0.01f64..0.5,
+        setpoints in prop::collection::vec(-5.0f64..5.0, 4),
+        disturbance in -2.0f64..2.0,
+    ) {
+        let c = Constraints { u_min: -u_max, u_max, du_max };
+        let mut gpc = Gpc::new(model.clone(), tuning, c).unwrap();
+        let mut plant = Plant::new(&model);
+        let mut u_prev = 0.0;
+        for k in 0..160 {
+            let w = setpoints[k / 40];
+            let y = plant.output() + if k >= 80 { disturbance } else { 0.0 };
+            let r = gpc.step(y, u_prev, &Reference::constant(w), MoveBlock::default()).unwrap();
+            let mut u = u_prev;
+            for du in &r.planned_du {
+                prop_assert!(du.abs() <= du_max + 1e-9, "|Δu| = {} > {du_max}", du.abs());
+                u += du;
+                prop_assert!(u <= u_max + 1e-9 && u >= -u_max - 1e-9, "u = {u} outside ±{u_max}");
+            }
+            u_prev = r.u;
+            plant.apply(r.u);
+        }
+    }
+
+    #[test]
+    fn move_block_is_respected(model in stable_model(), w in -3.0f64..3.0) {
+        let t = GpcTuning { n1: model.delay(), n2: model.delay() + 10, nu: 2, lambda: 0.5, alpha: 0.0 };
+        let mut gpc = Gpc::new(model, t, Constraints::NONE).unwrap();
+        let block = MoveBlock { increase: true, decrease: false };
+        let r = gpc.step(0.0, 0.0, &Reference::constant(w), block).unwrap();
+        prop_assert!(r.planned_du.iter().all(|du| *du <= 1e-12), "{:?}", r.planned_du);
+    }
+}
+
+#[test]
+fn t_filter_leaves_the_nominal_setpoint_response_unchanged_but_not_the_disturbance_response() {
+    let base = Carima::new(&[1.0, -1.5, 0.7], &[0.5, 0.3], 1).unwrap();
+    let filtered = base.clone().with_t_filter(&[1.0, -0.8]).unwrap();
+    let t = GpcTuning { n1: 1, n2: 10, nu: 2, lambda: 0.3, alpha: 0.0 };
+    let a = design(&base, t, Constraints::NONE, 40).unwrap();
+    let b = design(&filtered, t, Constraints::NONE, 40).unwrap();
+    for (ya, yb) in a.closed_loop.y.iter().zip(&b.closed_loop.y) {
+        assert_abs_diff_eq!(ya, yb, epsilon = 1e-9);
+    }
+    // An output step disturbance is rejected differently (and still without offset).
+    let run = |m: &Carima| {
+        let mut gpc = Gpc::new(m.clone(), t, Constraints::NONE).unwrap();
+        let mut plant = Plant::new(&base);
+        let mut u = 0.0;
+        let mut ys = Vec::new();
+        for k in 0..80 {
+            let y = plant.output() + if k >= 10 { 1.0 } else { 0.0 };
+            u = gpc.step(y, u, &Reference::constant(0.0), MoveBlock::default()).unwrap().u;
+            plant.apply(u);
+            ys.push(y);
+        }
+        ys
+    };
+    let (ya, yb) = (run(&base), run(&filtered));
+    assert!(ya.iter().zip(&yb).any(|(a, b)| (a - b).abs() > 1e-3), "T must change the disturbance response");
+    assert_abs_diff_eq!(ya[79], 0.0, epsilon = 1e-6);
+    assert_abs_diff_eq!(yb[79], 0.0, epsilon = 1e-6);
+}
+
+#[test]
+fn invalid_tunings_are_errors_naming_the_field() {
+    let m = Carima::new(&[1.0, -0.8], &[0.4], 2).unwrap();
+    let cases = [
+        (GpcTuning { n1: 0, n2: 4, nu: 1, lambda: 0.1, alpha: 0.0 }, "n1"),
+        (GpcTuning { n1: 3, n2: 2, nu: 1, lambda: 0.1, alpha: 0.0 }, "n2"),
+        (GpcTuning { n1: 1, n2: 4, nu: 0, lambda: 0.1, alpha: 0.0 }, "nu"),
+        (GpcTuning { n1: 1, n2: 4, nu: 5, lambda: 0.1, alpha: 0.0 }, "nu"),
+        (GpcTuning { n1: 1, n2: 4, nu: 1, lambda: -0.1, alpha: 0.0 }, "lambda"),
+        (GpcTuning { n1: 1, n2: 4, nu: 1, lambda: f64::NAN, alpha: 0.0 }, "lambda"),
+        (GpcTuning { n1: 1, n2: 4, nu: 1, lambda: 0.1, alpha: 1.0 }, "alpha"),
+        // λ = 0 with N1 = N2 = 1 < d: G = 0, GᵀG + λI singular.
+        (GpcTuning { n1: 1, n2: 1, nu: 1, lambda: 0.0, alpha: 0.0 }, "lambda"),
+    ];
+    for (t, field) in cases {
+        let e = Gpc::new(m.clone(), t, Constraints::NONE).unwrap_err();
+        assert_eq!(e.field(), Some(field), "{t:?}: {e}");
+    }
+    let bad = Constraints { u_min: 1.0, u_max: 0.0, du_max: 1.0 };
+    assert_eq!(Gpc::new(m.clone(), GpcTuning::PAPER_INNER, bad).unwrap_err().field(), Some("u_max"));
+    let bad = Constraints { u_min: 0.0, u_max: 1.0, du_max: f64::NAN };
+    assert_eq!(Gpc::new(m, GpcTuning::PAPER_INNER, bad).unwrap_err().field(), Some("du_max"));
+}
+
+#[test]
+fn reference_trajectory_alpha_softens_the_first_move() {
+    let m = Carima::new(&[1.0, -0.8], &[0.4, 0.6], 1).unwrap();
+    let sharp = design(&m, GpcTuning { n1: 1, n2: 3, nu: 3, lambda: 0.8, alpha: 0.0 }, Constraints::NONE, 60).unwrap();
+    let soft = design(&m, GpcTuning { n1: 1, n2: 3, nu: 3, lambda: 0.8, alpha: 0.7 }, Constraints::NONE, 60).unwrap();
+    assert!(soft.closed_loop.u[0] < sharp.closed_loop.u[0]);
+    assert_abs_diff_eq!(soft.closed_loop.y[59], 1.0, epsilon = 1e-6);
+}
+
+#[test]
+fn output_outside_limits_returns_at_the_rate_limit() {
+    // u(t−1) = 2 above u_max = 1: the plan comes back as fast as |Δu| ≤ 0.25 allows.
+    let m = Carima::new(&[1.0, -0.8], &[0.4], 1).unwrap();
+    let c = Constraints { u_min: -1.0, u_max: 1.0, du_max: 0.25 };
+    let mut gpc = Gpc::new(m, GpcTuning { n1: 1, n2: 6, nu: 3, lambda: 0.5, alpha: 0.0 }, c).unwrap();
+    gpc.observe(10.0, 2.0).unwrap();
+    let r = gpc.compute(&Reference::constant(10.0), MoveBlock::default());
+    assert_abs_diff_eq!(r.planned_du[0], -0.25, epsilon = 1e-9);
+    assert_abs_diff_eq!(r.u, 1.75, epsilon = 1e-9);
+}
