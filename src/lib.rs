@@ -19,3 +19,4 @@
 
 pub mod cli;
 pub mod control;
+pub mod plant;

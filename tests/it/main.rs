@@ -7,5 +7,6 @@ mod cli;
 mod control_vectors;
 mod gpc_props;
 mod helpers;
+mod plant_physics;
 mod qp_vs_clarabel;
 mod rls_props;

@@ -1,0 +1,468 @@
+//! Physically grounded film-line simulator.
+//!
+//! * **Mass balance at the drum.** Melt throughput `Q` (kg/h) cast into a sheet of width `W` (m)
+//!   and density `ρ` (kg/m³) at drum speed `v` (m/min) gives `h1 = Q / (ρ · W · v)`.
+//! * **Drive.** First-order lag towards the accepted setpoint, with a rate limit and speed limits.
+//! * **Plug flow.** Every slice of sheet keeps the thickness it was cast with. Up to the MD
+//!   stretcher at `stretch_m` it moves at the drum speed, after it at drum speed × `r_MD`. With
+//!   `L(t) = ∫ v dt` and `L_md(t) = ∫ v·r_MD dt`, the sheet under gauge 1 (at `gauge1_m` < `stretch_m`)
+//!   was cast when `L(t_c) = L(t) − gauge1_m`; the film under gauge 2 passed the stretcher when
+//!   `L_md(t_s) = L_md(t) − (gauge2_m − stretch_m)` and was cast when `L(t_c) = L(t_s) − stretch_m`.
+//!   Delays therefore follow the speed, and mass is conserved across speed changes.
+//! * **Stretching.** `h2 = h1 / (r_MD · r_TD)`, both ratios taken when the slice passes the stretcher.
+//! * **Scanning gauges.** The head crosses the web and comes back in one scan period, one lane
+//!   reading per simulation step in zig-zag order (`0 … L−1, L−1 … 0`); a cross-direction profile
+//!   (edge beads and the die lip's "smile") and white gauge noise are superimposed; the scan mean
+//!   is the machine-direction value.
+//!
+//! The simulation step is `scan_period_s / (2 · lanes)`. Randomness comes from a seeded SplitMix64
+//! generator in this file, so runs are bit-for-bit reproducible across crate upgrades.
+
+use super::{GaugeId, LineCommand, LineEvent, ScanStatus};
+use serde::{Deserialize, Serialize};
+
+/// Simulator parameters (units in the names). `Default` is a nominal BOPET line: 3 t/h,
+/// 85 µm thin film at 30 m/min with r_MD = 3.4 and r_TD = 3.6.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimConfig {
+    /// Melt throughput (kg/h).
+    pub throughput_kg_per_h: f64,
+    /// Polymer density (kg/m³), PET ≈ 1380.
+    pub density_kg_per_m3: f64,
+    /// Cast sheet width (m).
+    pub cast_width_m: f64,
+    /// Initial drum speed (m/min).
+    pub speed_initial_m_per_min: f64,
+    /// Drum speed limits (m/min).
+    pub speed_min_m_per_min: f64,
+    /// Drum speed limits (m/min).
+    pub speed_max_m_per_min: f64,
+    /// Drive first-order lag (s).
+    pub drive_lag_s: f64,
+    /// Drive rate limit (m/min per s).
+    pub drive_rate_m_per_min_per_s: f64,
+    /// Distance drum → gauge 1 (m).
+    pub gauge1_m: f64,
+    /// Distance drum → MD stretcher (m), beyond gauge 1.
+    pub stretch_m: f64,
+    /// Distance drum → gauge 2 (m).
+    pub gauge2_m: f64,
+    /// MD stretch ratio.
+    pub md_ratio: f64,
+    /// TD stretch ratio.
+    pub td_ratio: f64,
+    /// Scan period, across and back (s).
+    pub scan_period_s: f64,
+    /// Lanes across the web (≥ 32).
+    pub lanes: u16,
+    /// Edge-bead height at the outermost lanes (% of thickness).
+    pub cd_edge_bead_pct: f64,
+    /// Die-lip "smile": centre-to-edge bow (% of thickness).
+    pub cd_smile_pct: f64,
+    /// Gauge 1 noise, standard deviation per reading (µm).
+    pub noise_thick_um: f64,
+    /// Gauge 2 noise, standard deviation per reading (µm).
+    pub noise_thin_um: f64,
+    /// Random seed.
+    pub seed: u64,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        let (q, rho, v, thin, md, td) = (3000.0, 1380.0, 30.0, 85.0, 3.4, 3.6);
+        // Width so that h2 = 85 µm at the nominal speed: W = Q / (ρ · v · h1).
+        let h1_m = thin * md * td * 1e-6;
+        let width = (q / 60.0) / (rho * v * h1_m);
+        Self {
+            throughput_kg_per_h: q,
+            density_kg_per_m3: rho,
+            cast_width_m: width,
+            speed_initial_m_per_min: v,
+            speed_min_m_per_min: 10.0,
+            speed_max_m_per_min: 60.0,
+            drive_lag_s: 2.0,
+            drive_rate_m_per_min_per_s: 1.0,
+            gauge1_m: 15.0,
+            stretch_m: 25.0,
+            gauge2_m: 165.0,
+            md_ratio: md,
+            td_ratio: td,
+            scan_period_s: 15.0,
+            lanes: 32,
+            cd_edge_bead_pct: 4.0,
+            cd_smile_pct: 1.0,
+            noise_thick_um: 2.0,
+            noise_thin_um: 0.2,
+            seed: 1,
+        }
+    }
+}
+
+/// An invalid simulator parameter, named.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{field}: {message}")]
+pub struct SimConfigError {
+    /// The parameter.
+    pub field: &'static str,
+    /// What is wrong.
+    pub message: String,
+}
+
+impl SimConfig {
+    /// Checks every field.
+    pub fn validate(&self) -> Result<(), SimConfigError> {
+        let err = |field: &'static str, message: &str| Err(SimConfigError { field, message: message.to_string() });
+        let pos = [
+            ("throughput_kg_per_h", self.throughput_kg_per_h),
+            ("density_kg_per_m3", self.density_kg_per_m3),
+            ("cast_width_m", self.cast_width_m),
+            ("speed_min_m_per_min", self.speed_min_m_per_min),
+            ("drive_rate_m_per_min_per_s", self.drive_rate_m_per_min_per_s),
+            ("gauge1_m", self.gauge1_m),
+            ("md_ratio", self.md_ratio),
+            ("td_ratio", self.td_ratio),
+            ("scan_period_s", self.scan_period_s),
+        ];
+        for (f, v) in pos {
+            if !(v > 0.0) || !v.is_finite() {
+                return err(f, "must be finite and > 0");
+            }
+        }
+        for (f, v) in [
+            ("drive_lag_s", self.drive_lag_s),
+            ("cd_edge_bead_pct", self.cd_edge_bead_pct),
+            ("cd_smile_pct", self.cd_smile_pct),
+            ("noise_thick_um", self.noise_thick_um),
+            ("noise_thin_um", self.noise_thin_um),
+        ] {
+            if !(v >= 0.0) || !v.is_finite() {
+                return err(f, "must be finite and ≥ 0");
+            }
+        }
+        if !(self.speed_max_m_per_min > self.speed_min_m_per_min) || !self.speed_max_m_per_min.is_finite() {
+            return err("speed_max_m_per_min", "must be finite and above speed_min_m_per_min");
+        }
+        if !(self.speed_min_m_per_min..=self.speed_max_m_per_min).contains(&self.speed_initial_m_per_min) {
+            return err("speed_initial_m_per_min", "must lie within the speed limits");
+        }
+        if !(self.stretch_m > self.gauge1_m) || !self.stretch_m.is_finite() {
+            return err("stretch_m", "the MD stretcher must lie beyond gauge 1");
+        }
+        if !(self.gauge2_m > self.stretch_m) || !self.gauge2_m.is_finite() {
+            return err("gauge2_m", "gauge 2 must lie beyond the MD stretcher");
+        }
+        if self.lanes < 32 || self.lanes > 1024 {
+            return err("lanes", "must be in 32..=1024");
+        }
+        Ok(())
+    }
+
+    /// Simulation step (s): one lane reading.
+    pub fn step_s(&self) -> f64 {
+        self.scan_period_s / (2.0 * f64::from(self.lanes))
+    }
+
+    /// Thick-sheet thickness cast at drum speed `v` (µm): `Q / (ρ W v)`.
+    pub fn cast_thickness_um(&self, throughput_kg_per_h: f64, speed_m_per_min: f64) -> f64 {
+        (throughput_kg_per_h / 60.0) / (self.density_kg_per_m3 * self.cast_width_m * speed_m_per_min) * 1e6
+    }
+
+    /// Cross-direction profile factor of `lane` (mean over all lanes exactly 1).
+    fn cd_profile(&self) -> Vec<f64> {
+        let n = usize::from(self.lanes);
+        let raw: Vec<f64> = (0..n)
+            .map(|i| {
+                let x = 2.0 * (i as f64 + 0.5) / n as f64 - 1.0; // −1 … 1 across the web
+                let smile = self.cd_smile_pct / 100.0 * (x * x);
+                let bead = self.cd_edge_bead_pct / 100.0 * (-(1.0 - x.abs()) * n as f64 / 3.0).exp();
+                1.0 + smile + bead
+            })
+            .collect();
+        let mean = raw.iter().sum::<f64>() / n as f64;
+        raw.into_iter().map(|v| v / mean).collect()
+    }
+}
+
+/// SplitMix64 with Box–Muller normals: small, seeded, stable across dependency upgrades.
+#[derive(Debug, Clone)]
+pub struct Rng {
+    state: u64,
+    spare: Option<f64>,
+}
+
+impl Rng {
+    /// A generator from `seed`.
+    pub fn new(seed: u64) -> Self {
+        Self { state: seed, spare: None }
+    }
+    /// Next 64 random bits.
+    pub fn next_u64(&mut self) -> u64 {
+        self.state = self.state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.state;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+    /// Uniform in [0, 1).
+    pub fn uniform(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+    }
+    /// Standard normal.
+    pub fn normal(&mut self) -> f64 {
+        if let Some(v) = self.spare.take() {
+            return v;
+        }
+        let u1 = self.uniform().max(f64::MIN_POSITIVE);
+        let u2 = self.uniform();
+        let r = (-2.0 * u1.ln()).sqrt();
+        let (s, c) = (std::f64::consts::TAU * u2).sin_cos();
+        self.spare = Some(r * s);
+        r * c
+    }
+}
+
+/// One simulation step of history: cumulative lengths and what was cast / stretched then.
+#[derive(Debug, Clone, Copy, Default)]
+struct Record {
+    /// `L(t) = ∫ v dt` (m).
+    len_m: f64,
+    /// `L_md(t) = ∫ v · r_MD dt` (m).
+    len_md_m: f64,
+    /// Thickness cast at t (µm).
+    cast_um: f64,
+    /// `r_MD · r_TD` at t.
+    stretch: f64,
+}
+
+#[derive(Debug, Clone)]
+struct Gauge {
+    id: GaugeId,
+    scan_id: u8,
+    /// Reading index within the scan, 0 … 2·lanes−1.
+    pos: usize,
+    sum: f64,
+    valid: u16,
+    noise_um: f64,
+}
+
+/// The simulated line.
+#[derive(Debug, Clone)]
+pub struct SimLine {
+    cfg: SimConfig,
+    rng: Rng,
+    profile: Vec<f64>,
+    t_s: f64,
+    speed: f64,
+    setpoint: f64,
+    enabled: bool,
+    /// Additive disturbances, as factors (1 = none).
+    pub throughput_factor: f64,
+    /// Multiplier on the MD ratio (stretch disturbance).
+    pub md_factor: f64,
+    /// Multiplier on the TD ratio.
+    pub td_factor: f64,
+    hist: Vec<Record>,
+    head: usize,
+    count: usize,
+    g1: Gauge,
+    g2: Gauge,
+}
+
+impl SimLine {
+    /// A line at steady state at the initial speed.
+    pub fn new(cfg: SimConfig) -> Result<Self, SimConfigError> {
+        cfg.validate()?;
+        let step = cfg.step_s();
+        // Longest transport to gauge 2 happens at the lowest speed.
+        let v_min = cfg.speed_min_m_per_min / 60.0;
+        let worst_s = cfg.stretch_m / v_min + (cfg.gauge2_m - cfg.stretch_m) / (v_min * cfg.md_ratio * 0.5);
+        let cap = (worst_s / step).ceil() as usize + 16;
+        let v = cfg.speed_initial_m_per_min;
+        let h1 = cfg.cast_thickness_um(cfg.throughput_kg_per_h, v);
+        let stretch = cfg.md_ratio * cfg.td_ratio;
+        // Steady-state history: constant speed back to the start of the buffer.
+        let mut hist = vec![Record::default(); cap];
+        for (k, r) in hist.iter_mut().enumerate() {
+            let back = (cap - 1 - k) as f64 * step;
+            *r =
+                Record { len_m: -(v / 60.0) * back, len_md_m: -(v / 60.0) * cfg.md_ratio * back, cast_um: h1, stretch };
+        }
+        let profile = cfg.cd_profile();
+        let gauge = |id, noise_um| Gauge { id, scan_id: 0, pos: 0, sum: 0.0, valid: 0, noise_um };
+        Ok(Self {
+            rng: Rng::new(cfg.seed),
+            profile,
+            t_s: 0.0,
+            speed: v,
+            setpoint: v,
+            enabled: true,
+            throughput_factor: 1.0,
+            md_factor: 1.0,
+            td_factor: 1.0,
+            head: cap - 1,
+            count: cap,
+            hist,
+            g1: gauge(GaugeId::Thick, cfg.noise_thick_um),
+            g2: gauge(GaugeId::Thin, cfg.noise_thin_um),
+            cfg,
+        })
+    }
+
+    /// Parameters.
+    pub fn config(&self) -> &SimConfig {
+        &self.cfg
+    }
+    /// Simulated time (s).
+    pub fn time_s(&self) -> f64 {
+        self.t_s
+    }
+    /// Actual drum speed (m/min).
+    pub fn speed(&self) -> f64 {
+        self.speed
+    }
+    /// Accepted speed setpoint (m/min).
+    pub fn applied_setpoint(&self) -> f64 {
+        self.setpoint
+    }
+
+    /// Applies a command.
+    pub fn command(&mut self, cmd: LineCommand) {
+        match cmd {
+            LineCommand::Speed { m_per_min } if m_per_min.is_finite() => {
+                self.setpoint = m_per_min.clamp(self.cfg.speed_min_m_per_min, self.cfg.speed_max_m_per_min);
+            }
+            LineCommand::Speed { .. } => {}
+            LineCommand::Enable { on } => self.enabled = on,
+        }
+    }
+
+    fn rec(&self, back: usize) -> &Record {
+        let cap = self.hist.len();
+        &self.hist[(self.head + cap - back) % cap]
+    }
+
+    /// Steps back (0 = now) until `f(record) ≤ target`, by binary search over the monotone
+    /// history, and interpolates the cast thickness / stretch between the bracketing records.
+    fn lookup(&self, key: impl Fn(&Record) -> f64, target: f64) -> (f64, f64, f64) {
+        let n = self.count.min(self.hist.len());
+        let (mut lo, mut hi) = (0usize, n - 1); // key(rec(lo)) ≥ target ≥ key(rec(hi))
+        if key(self.rec(hi)) > target {
+            let r = self.rec(hi);
+            return (r.cast_um, r.stretch, r.len_m);
+        }
+        while hi - lo > 1 {
+            let mid = (lo + hi) / 2;
+            if key(self.rec(mid)) > target {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
+        }
+        let (a, b) = (self.rec(lo), self.rec(hi));
+        let (ka, kb) = (key(a), key(b));
+        let w = if ka > kb { (target - kb) / (ka - kb) } else { 0.0 };
+        // The thickness of a slice is that of the step it was cast in (no interpolation of h).
+        let r = if w >= 0.5 { a } else { b };
+        (r.cast_um, r.stretch, b.len_m + w * (a.len_m - b.len_m))
+    }
+
+    /// True thick-sheet thickness now under gauge 1 (µm), no profile or noise.
+    pub fn thick_at_gauge_um(&self) -> f64 {
+        let now = self.rec(0).len_m;
+        self.lookup(|r| r.len_m, now - self.cfg.gauge1_m).0
+    }
+
+    /// True thin-film thickness now under gauge 2 (µm), no profile or noise.
+    pub fn thin_at_gauge_um(&self) -> f64 {
+        let now_md = self.rec(0).len_md_m;
+        let (_, stretch, len_at_stretch) =
+            self.lookup(|r| r.len_md_m, now_md - (self.cfg.gauge2_m - self.cfg.stretch_m));
+        let (cast, _, _) = self.lookup(|r| r.len_m, len_at_stretch - self.cfg.stretch_m);
+        cast / stretch
+    }
+
+    /// Thickness being cast now (µm).
+    pub fn cast_now_um(&self) -> f64 {
+        self.rec(0).cast_um
+    }
+
+    /// Advances one simulation step (one lane reading per gauge); pushes events into `out`.
+    pub fn advance(&mut self, out: &mut Vec<LineEvent>) {
+        let dt = self.cfg.step_s();
+        // Drive: rate-limited first-order lag to the accepted setpoint.
+        let target = if self.enabled { self.setpoint } else { self.speed };
+        let lag = if self.cfg.drive_lag_s > 0.0 {
+            (1.0 - (-dt / self.cfg.drive_lag_s).exp()) * (target - self.speed)
+        } else {
+            target - self.speed
+        };
+        let max = self.cfg.drive_rate_m_per_min_per_s * dt;
+        self.speed =
+            (self.speed + lag.clamp(-max, max)).clamp(self.cfg.speed_min_m_per_min, self.cfg.speed_max_m_per_min);
+        self.t_s += dt;
+        let prev = *self.rec(0);
+        let v = self.speed / 60.0;
+        let md = self.cfg.md_ratio * self.md_factor;
+        let rec = Record {
+            len_m: prev.len_m + v * dt,
+            len_md_m: prev.len_md_m + v * md * dt,
+            cast_um: self.cfg.cast_thickness_um(self.cfg.throughput_kg_per_h * self.throughput_factor, self.speed),
+            stretch: md * self.cfg.td_ratio * self.td_factor,
+        };
+        let cap = self.hist.len();
+        self.head = (self.head + 1) % cap;
+        self.hist[self.head] = rec;
+        self.count = (self.count + 1).min(cap);
+        let thick = self.thick_at_gauge_um();
+        let thin = self.thin_at_gauge_um();
+        let mut g1 = std::mem::replace(
+            &mut self.g1,
+            Gauge { id: GaugeId::Thick, scan_id: 0, pos: 0, sum: 0.0, valid: 0, noise_um: 0.0 },
+        );
+        self.read(&mut g1, thick, out);
+        self.g1 = g1;
+        let mut g2 = std::mem::replace(
+            &mut self.g2,
+            Gauge { id: GaugeId::Thin, scan_id: 0, pos: 0, sum: 0.0, valid: 0, noise_um: 0.0 },
+        );
+        self.read(&mut g2, thin, out);
+        self.g2 = g2;
+        out.push(LineEvent::Drive {
+            actual_m_per_min: self.speed,
+            applied_setpoint_m_per_min: self.setpoint,
+            ready: self.enabled,
+            fault: None,
+        });
+    }
+
+    /// Lane index of reading `pos` of a scan: zig-zag `0 … L−1, L−1 … 0`.
+    pub fn lane_of(lanes: u16, pos: usize) -> u16 {
+        let l = usize::from(lanes);
+        let p = pos % (2 * l);
+        (if p < l { p } else { 2 * l - 1 - p }) as u16
+    }
+
+    fn read(&mut self, g: &mut Gauge, md_um: f64, out: &mut Vec<LineEvent>) {
+        let lanes = self.cfg.lanes;
+        let lane = Self::lane_of(lanes, g.pos);
+        let value = md_um * self.profile[usize::from(lane)] + g.noise_um * self.rng.normal();
+        g.sum += value;
+        g.valid += 1;
+        out.push(LineEvent::Lane { gauge: g.id, scan_id: g.scan_id, lane, lanes, thickness_um: value, valid: true });
+        g.pos += 1;
+        if g.pos == 2 * usize::from(lanes) {
+            out.push(LineEvent::Scan {
+                gauge: g.id,
+                scan_id: g.scan_id,
+                mean_um: (g.valid > 0).then(|| g.sum / f64::from(g.valid)),
+                valid_lanes: g.valid,
+                status: ScanStatus::Ok,
+            });
+            g.scan_id = g.scan_id.wrapping_add(1);
+            g.pos = 0;
+            g.sum = 0.0;
+            g.valid = 0;
+        }
+    }
+}

@@ -1,0 +1,179 @@
+//! Physics of the line simulator: mass balance, transport delays, mass conservation across a
+//! speed change, zig-zag scanning, and scan means.
+
+use approx::assert_abs_diff_eq;
+use filmline::plant::sim::{SimConfig, SimLine};
+use filmline::plant::{GaugeId, LineCommand, LineEvent};
+
+fn quiet() -> SimConfig {
+    SimConfig {
+        cd_edge_bead_pct: 0.0,
+        cd_smile_pct: 0.0,
+        noise_thick_um: 0.0,
+        noise_thin_um: 0.0,
+        ..SimConfig::default()
+    }
+}
+
+#[test]
+fn steady_state_matches_the_mass_balance() {
+    let cfg = quiet();
+    let mut line = SimLine::new(cfg.clone()).unwrap();
+    let mut ev = Vec::new();
+    for _ in 0..2000 {
+        line.advance(&mut ev);
+    }
+    let h1 = (3000.0 / 60.0) / (1380.0 * cfg.cast_width_m * 30.0) * 1e6;
+    assert_abs_diff_eq!(line.thick_at_gauge_um(), h1, epsilon = 1e-9);
+    assert_abs_diff_eq!(line.thin_at_gauge_um(), h1 / (3.4 * 3.6), epsilon = 1e-9);
+    assert_abs_diff_eq!(line.thin_at_gauge_um(), 85.0, epsilon = 1e-9);
+}
+
+/// Time from a throughput step at the drum until the gauge sees it.
+fn delay_s(speed: f64, gauge: GaugeId) -> f64 {
+    let cfg = SimConfig { speed_initial_m_per_min: speed, ..quiet() };
+    let mut line = SimLine::new(cfg).unwrap();
+    let mut ev = Vec::new();
+    for _ in 0..100 {
+        line.advance(&mut ev);
+    }
+    let before = match gauge {
+        GaugeId::Thick => line.thick_at_gauge_um(),
+        GaugeId::Thin => line.thin_at_gauge_um(),
+    };
+    line.throughput_factor = 1.1;
+    // The first slice cast with the new throughput is the one recorded at the end of the next step.
+    let t0 = line.time_s() + line.config().step_s();
+    loop {
+        line.advance(&mut ev);
+        let now = match gauge {
+            GaugeId::Thick => line.thick_at_gauge_um(),
+            GaugeId::Thin => line.thin_at_gauge_um(),
+        };
+        if (now - before).abs() > 1e-6 * before {
+            return line.time_s() - t0;
+        }
+        assert!(line.time_s() - t0 < 3600.0, "no response");
+    }
+}
+
+#[test]
+fn transport_delay_is_distance_over_speed() {
+    let step = quiet().step_s();
+    for speed in [20.0, 30.0, 45.0] {
+        let v = speed / 60.0;
+        let d1 = delay_s(speed, GaugeId::Thick);
+        assert!((d1 - 15.0 / v).abs() <= step + 1e-9, "gauge 1 at {speed} m/min: {d1} s vs {} s", 15.0 / v);
+        let want2 = 25.0 / v + 140.0 / (v * 3.4);
+        let d2 = delay_s(speed, GaugeId::Thin);
+        assert!((d2 - want2).abs() <= step + 1e-9, "gauge 2 at {speed} m/min: {d2} s vs {want2} s");
+    }
+}
+
+#[test]
+fn a_speed_change_conserves_mass() {
+    let cfg = SimConfig { drive_rate_m_per_min_per_s: 0.5, ..quiet() };
+    let mut line = SimLine::new(cfg.clone()).unwrap();
+    let mut ev = Vec::new();
+    let dt = cfg.step_s();
+    let rho_w = cfg.density_kg_per_m3 * cfg.cast_width_m;
+    let h_before = line.thick_at_gauge_um() * 1e-6;
+    line.command(LineCommand::Speed { m_per_min: 36.0 });
+    let mut passed_kg = 0.0;
+    let n = 20_000;
+    for _ in 0..n {
+        line.advance(&mut ev);
+        passed_kg += rho_w * line.thick_at_gauge_um() * 1e-6 * (line.speed() / 60.0) * dt;
+    }
+    let h_after = line.thick_at_gauge_um() * 1e-6;
+    let cast_kg = cfg.throughput_kg_per_h / 3600.0 * dt * n as f64;
+    // Mass cast = mass past gauge 1 + growth of the mass between drum and gauge 1.
+    let in_segment_change = rho_w * 15.0 * (h_after - h_before);
+    let err = (cast_kg - (passed_kg + in_segment_change)).abs();
+    assert!(err < 1e-3 * cast_kg, "mass balance off by {err} kg of {cast_kg} kg");
+    assert_abs_diff_eq!(line.speed(), 36.0, epsilon = 1e-6);
+    assert_abs_diff_eq!(h_after / h_before, 30.0 / 36.0, epsilon = 1e-9);
+}
+
+#[test]
+fn scans_are_zig_zag_and_a_flat_profile_mean_is_the_true_thickness() {
+    let cfg = quiet();
+    let mut line = SimLine::new(cfg.clone()).unwrap();
+    let mut ev = Vec::new();
+    let lanes = usize::from(cfg.lanes);
+    for _ in 0..2 * lanes {
+        line.advance(&mut ev);
+    }
+    let order: Vec<u16> = ev
+        .iter()
+        .filter_map(|e| match e {
+            LineEvent::Lane { gauge: GaugeId::Thick, lane, .. } => Some(*lane),
+            _ => None,
+        })
+        .collect();
+    let want: Vec<u16> = (0..lanes as u16).chain((0..lanes as u16).rev()).collect();
+    assert_eq!(order, want);
+    let scans: Vec<_> = ev
+        .iter()
+        .filter_map(|e| match e {
+            LineEvent::Scan { gauge, mean_um, .. } => Some((*gauge, *mean_um)),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(scans.len(), 2, "one scan per gauge per scan period");
+    for (gauge, mean) in scans {
+        let truth = if gauge == GaugeId::Thick { line.thick_at_gauge_um() } else { line.thin_at_gauge_um() };
+        assert_abs_diff_eq!(mean.unwrap(), truth, epsilon = 1e-9);
+    }
+}
+
+#[test]
+fn the_cd_profile_averages_out_and_runs_are_reproducible() {
+    let run = |seed| {
+        let mut line =
+            SimLine::new(SimConfig { seed, noise_thick_um: 0.0, noise_thin_um: 0.0, ..SimConfig::default() }).unwrap();
+        let mut ev = Vec::new();
+        for _ in 0..64 {
+            line.advance(&mut ev);
+        }
+        ev
+    };
+    let ev = run(7);
+    let mean = ev
+        .iter()
+        .find_map(|e| match e {
+            LineEvent::Scan { gauge: GaugeId::Thin, mean_um, .. } => *mean_um,
+            _ => None,
+        })
+        .unwrap();
+    assert_abs_diff_eq!(mean, 85.0, epsilon = 1e-9);
+    let lanes: Vec<f64> = ev
+        .iter()
+        .filter_map(|e| match e {
+            LineEvent::Lane { gauge: GaugeId::Thin, thickness_um, .. } => Some(*thickness_um),
+            _ => None,
+        })
+        .collect();
+    let spread = lanes.iter().cloned().fold(f64::MIN, f64::max) - lanes.iter().cloned().fold(f64::MAX, f64::min);
+    assert!(spread > 1.0, "edge beads and smile must show across the web");
+    let noisy = |seed| {
+        let mut line = SimLine::new(SimConfig { seed, ..SimConfig::default() }).unwrap();
+        let mut ev = Vec::new();
+        for _ in 0..640 {
+            line.advance(&mut ev);
+        }
+        format!("{ev:?}")
+    };
+    assert_eq!(noisy(3), noisy(3));
+    assert_ne!(noisy(3), noisy(4));
+}
+
+#[test]
+fn invalid_parameters_are_named() {
+    let e = SimLine::new(SimConfig { gauge2_m: 10.0, ..SimConfig::default() }).unwrap_err();
+    assert_eq!(e.field, "gauge2_m");
+    let e = SimLine::new(SimConfig { lanes: 8, ..SimConfig::default() }).unwrap_err();
+    assert_eq!(e.field, "lanes");
+    let e = SimLine::new(SimConfig { density_kg_per_m3: f64::NAN, ..SimConfig::default() }).unwrap_err();
+    assert_eq!(e.field, "density_kg_per_m3");
+}
