@@ -32,6 +32,7 @@ pub enum Command {
 
 /// `filmline design` arguments.
 #[derive(Debug, Args)]
+#[command(allow_negative_numbers = true)]
 pub struct DesignArgs {
     /// A polynomial `1,a1,…,a_na`.
     #[arg(long, value_delimiter = ',', allow_hyphen_values = true, required = true)]
@@ -90,6 +91,7 @@ pub enum GainSignArg {
 
 /// `filmline identify` arguments.
 #[derive(Debug, Args)]
+#[command(allow_negative_numbers = true)]
 pub struct IdentifyArgs {
     /// CSV file with a header row and columns `u` and `y` (optionally `t`).
     #[arg(long)]
@@ -136,6 +138,9 @@ impl ArgError {
     }
     fn from_control(e: ControlError) -> Self {
         let arg = match e.field() {
+            // Derived settings are reported against the option they come from.
+            Some("trace_max") => "--p0".to_string(),
+            Some("gain_max_abs") => "--gain-max".to_string(),
             Some(f) => format!("--{}", f.replace('_', "-")),
             None => "arguments".to_string(),
         };
@@ -149,7 +154,21 @@ impl ArgError {
 
 /// Parses the command line and runs it.
 pub fn run() -> ExitCode {
-    let cli = Cli::parse();
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(e) if e.use_stderr() => {
+            // One line naming the argument, as for every other bad argument.
+            let text = e.to_string();
+            let first: Vec<&str> = text.lines().take_while(|l| !l.trim().is_empty()).map(str::trim).collect();
+            eprintln!("{}", first.join(" "));
+            return ExitCode::from(2);
+        }
+        Err(e) => {
+            // --help and --version.
+            let _ = e.print();
+            return ExitCode::SUCCESS;
+        }
+    };
     let result = match cli.command {
         None | Some(Command::Serve) => {
             println!(

@@ -371,8 +371,10 @@ impl Loop {
 
     /// Moves the output toward `target` within the rate and amplitude limits.
     fn ramp(&self, from: f64, target: f64, rate: f64) -> f64 {
+        // Limit the target to the output range first, then the move to the rate: an output left
+        // outside the range (limits changed) returns at the rate limit, never in one jump.
         let target = target.clamp(self.cfg.out_min, self.cfg.out_max);
-        (from + (target - from).clamp(-rate, rate)).clamp(self.cfg.out_min, self.cfg.out_max)
+        from + (target - from).clamp(-rate, rate)
     }
 
     /// Runs the algorithm on `reference` (normalised) from the applied output; returns the new
@@ -389,8 +391,8 @@ impl Loop {
             Algorithm::Pi => {
                 self.report.solve = None;
                 let y = self.pv.map(|v| self.s().pv_to_pct(v)).unwrap_or(reference.setpoint);
-                let w = reference.future.and_then(|f| f.first().copied()).unwrap_or(reference.setpoint);
-                let r = self.pi.step(y, w, u_app_pct, block);
+                // PI acts on w(t), the setpoint in force now (not the trajectory ahead).
+                let r = self.pi.step(y, reference.setpoint, u_app_pct, block);
                 self.s().out_from_pct(r.u)
             }
         }
@@ -462,6 +464,9 @@ impl Cascade {
     /// Builds both loops; `speed` and `thick_sp` start values are taken from the configuration
     /// (inner setpoint) and `initial_speed` (usually the line's current speed).
     pub fn new(cfg: CascadeConfig, initial_speed: f64) -> Result<Self, ControlError> {
+        if !initial_speed.is_finite() {
+            return Err(ControlError::invalid("initial_speed", "the line's speed must be a finite number"));
+        }
         if !(cfg.inner_period_s > 0.0) || !cfg.inner_period_s.is_finite() {
             return Err(ControlError::invalid("inner_period_s", "must be finite and > 0"));
         }
@@ -574,8 +579,9 @@ impl Cascade {
         Conditions {
             inner_pv_good: self.inner.pv_good,
             outer_pv_good: self.outer.pv_good,
-            inner_ready: true,
-            outer_ready: true,
+            // Ready = holds an accepted model (the initial one must pass the checks at build).
+            inner_ready: self.inner.ident.good_gain().is_some(),
+            outer_ready: self.outer.ident.good_gain().is_some(),
         }
     }
 
@@ -606,15 +612,17 @@ impl Cascade {
     fn apply_transition(&mut self, t: &Transition) {
         // Inner.
         if t.from.inner != t.to.inner {
+            let wsp = self.plan_at(self.plan_age.saturating_sub(1));
             let inner = &mut self.inner;
+            if t.from.inner == Mode::Cas {
+                // Leaving CAS (to AUTO or MAN): the local setpoint takes over the cascade
+                // setpoint the loop was following, so nothing jumps now or at the next AUTO.
+                inner.sp = wsp.clamp(inner.cfg.sp_min, inner.cfg.sp_max);
+            }
             match t.to.inner {
                 Mode::Man => inner.man_target = inner.out,
                 Mode::Auto => {
-                    if t.from.inner == Mode::Cas {
-                        // Keep following the cascade setpoint it had.
-                        inner.sp =
-                            self.plan.first().copied().unwrap_or(inner.sp).clamp(inner.cfg.sp_min, inner.cfg.sp_max);
-                    } else if inner.cfg.sp_tracks_pv {
+                    if t.from.inner != Mode::Cas && inner.cfg.sp_tracks_pv {
                         if let Some(pv) = inner.pv {
                             inner.sp = pv.clamp(inner.cfg.sp_min, inner.cfg.sp_max);
                         }
@@ -914,11 +922,15 @@ impl Cascade {
             Saturation::Low => -inner_sign,
             Saturation::None => 0.0,
         };
-        // The outer loop's applied output is the setpoint the inner loop is following now, except
-        // that while the inner loop is saturated it is the thick sheet actually achieved
-        // (external reset feedback): a setpoint beyond what the drum can deliver was not applied.
+        // The outer loop's applied output is the setpoint the inner loop followed, except that
+        // while the inner loop is saturated it is the thick sheet actually achieved (external
+        // reset feedback): a setpoint beyond what the drum can deliver was not applied. This
+        // re-initialisation may move the cascade setpoint by more than the outer rate limit,
+        // towards the measurement; the drum itself never moves faster than its own rate limit.
         let mut u1_applied = match self.modes.inner {
-            Mode::Cas => self.plan_at(self.plan_age),
+            // `plan_age` samples have passed since the plan was made; the last one followed
+            // the value at age `plan_age − 1` (the first planned value, receding horizon).
+            Mode::Cas => self.plan_at(self.plan_age.saturating_sub(1)),
             _ => self.inner.sp,
         };
         if let (Mode::Cas, Some(pv)) = (self.modes.inner, self.inner.pv) {
@@ -926,10 +938,10 @@ impl Cascade {
                 u1_applied = pv.clamp(self.outer.cfg.out_min, self.outer.cfg.out_max);
             }
         }
-        let inhibit = match (self.modes.outer, self.inner.report.saturated) {
-            (Mode::Man, _) => Some(SkipReason::Manual),
-            (_, Saturation::High | Saturation::Low) => Some(SkipReason::Saturated),
-            _ => None,
+        let inhibit = match (self.modes.outer, self.inner.report.saturated, self.outer.report.saturated) {
+            (Mode::Man, _, _) => Some(SkipReason::Manual),
+            (_, Saturation::None, Saturation::None) => None,
+            _ => Some(SkipReason::Saturated),
         };
         self.outer.observe(mean, u1_applied, inhibit, self.algorithm, &mut self.report.events);
         self.outer.report.ran = true;

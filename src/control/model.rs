@@ -152,7 +152,9 @@ fn validate_monic(field: &'static str, p: &[f64], max_order: usize) -> Result<()
 /// Schur–Cohn (Jury) test: are all roots of `p(z) = z^n + p1 z^(n−1) + … + pn` inside the circle
 /// of radius `radius`? `p = [1, p1 … pn]`, `n ≤ MAX_NA`. No allocation.
 pub fn is_stable(p: &[f64], radius: f64) -> bool {
-    let n = p.len() - 1;
+    let Some(n) = p.len().checked_sub(1) else {
+        return false;
+    };
     if n == 0 {
         return true;
     }

@@ -167,9 +167,11 @@ impl Pi {
         let c = self.constraints;
         let dlo = if block.decrease { 0.0 } else { -c.du_max };
         let dhi = if block.increase { 0.0 } else { c.du_max };
-        let du_rate = raw.clamp(dlo, dhi);
-        let u = (u_applied + du_rate).clamp(c.u_min, c.u_max);
-        let du = u - u_applied;
+        // Amplitude first, then rate and direction: an input outside the range (limits changed)
+        // returns at the rate limit rather than in one jump.
+        let target = (u_applied + raw).clamp(c.u_min, c.u_max);
+        let du = (target - u_applied).clamp(dlo, dhi);
+        let u = u_applied + du;
         PiReport { u, du, p_term, i_term, limited: (du - raw).abs() > 1e-12 }
     }
 }

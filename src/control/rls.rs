@@ -104,7 +104,7 @@ impl ModelChecks {
 
     /// Checks `A = [1, a_tail…]`, `B = b`; returns the steady-state gain when accepted.
     pub fn check(&self, a_tail: &[f64], b: &[f64]) -> Result<f64, Rejection> {
-        if a_tail.iter().chain(b).any(|v| !v.is_finite()) {
+        if a_tail.len() > MAX_NA || a_tail.iter().chain(b).any(|v| !v.is_finite()) {
             return Err(Rejection::NonFinite);
         }
         let mut a = [0.0_f64; MAX_NA + 1];
@@ -548,9 +548,12 @@ impl<L: ForgettingLaw> Identifier<L> {
         let finite = self.theta.iter().chain(self.p.iter()).all(|v| v.is_finite());
         let trace = self.p.trace();
         if !finite || (0..n).any(|i| self.p[(i, i)] <= 0.0) {
+            // Roll the update back: it did not happen.
             self.theta.copy_from(&self.saved_theta);
             self.reset_covariance();
             report.covariance_guard = true;
+            report.trace = self.p.trace();
+            return report;
         } else if trace > self.cfg.trace_max {
             self.p.scale_mut(self.cfg.trace_max / trace);
             report.covariance_guard = true;

@@ -209,3 +209,65 @@ fn pi_cascade_runs_the_same_modes_and_is_offset_free() {
     run(&mut line, &mut c, 8 * 60);
     assert!((line.thin_um() - 84.0).abs() < 0.1, "thin {} µm", line.thin_um());
 }
+
+#[test]
+fn leaving_cas_keeps_the_cascade_setpoint_and_sp_can_track_pv() {
+    let (mut line, mut c) = commissioned(Algorithm::Gpc);
+    c.set_setpoint(LoopId::Outer, 83.0).unwrap();
+    run(&mut line, &mut c, 8 * 6);
+    let wsp = c.report().inner.working_sp;
+    assert!((wsp - THICK_UM).abs() > 5.0, "the cascade must have moved the inner setpoint");
+    c.set_mode(LoopId::Inner, Mode::Man).unwrap();
+    assert_eq!(c.modes().outer, Mode::Man);
+    let speed = line.speed();
+    run(&mut line, &mut c, 1);
+    assert_abs_diff_eq!(line.speed(), speed, epsilon = 1e-12);
+    // Outer output tracks the (taken-over) inner setpoint, which is the cascade one.
+    assert_abs_diff_eq!(c.report().inner.sp, wsp, epsilon = 1.0);
+    assert_abs_diff_eq!(c.report().outer.out, c.report().inner.sp, epsilon = 1e-12);
+
+    // SP := PV on MAN → AUTO when configured.
+    let mut cfg = test_config();
+    cfg.inner.sp_tracks_pv = true;
+    let mut line = LinearLine::new();
+    line.thick_disturbance_pct = 2.0;
+    let mut c = Cascade::new(cfg, line.speed()).unwrap();
+    run(&mut line, &mut c, 4);
+    c.set_mode(LoopId::Inner, Mode::Auto).unwrap();
+    assert_abs_diff_eq!(c.report().inner.sp, line.thick_um(), epsilon = 1e-9);
+    let speed = line.speed();
+    run(&mut line, &mut c, 3);
+    assert!((line.speed() - speed).abs() < 1e-6, "no bump with SP = PV");
+}
+
+#[test]
+fn lost_thin_film_sheds_the_outer_loop_only() {
+    let (mut line, mut c) = commissioned(Algorithm::Gpc);
+    run(&mut line, &mut c, 8);
+    for _ in 0..8 * 4 {
+        let thick = line.thick_um();
+        line.step_with(&mut c, Some(thick), None);
+    }
+    assert_eq!(c.modes().outer, Mode::Man);
+    assert_eq!(c.modes().inner, Mode::Cas);
+}
+
+#[test]
+fn outer_loop_records_the_setpoint_the_inner_loop_followed() {
+    let (mut line, mut c) = commissioned(Algorithm::Gpc);
+    c.set_setpoint(LoopId::Outer, 80.0).unwrap();
+    loop {
+        line.step(&mut c);
+        if c.report().outer.ran {
+            break;
+        }
+    }
+    let followed = c.plan()[0];
+    for _ in 0..8 {
+        line.step(&mut c);
+    }
+    assert!(c.report().outer.ran);
+    // The new plan starts from what was applied (plan[0] of the last plan) within one rate limit.
+    let first = c.plan()[0];
+    assert!((first - followed).abs() <= c.loop_config(LoopId::Outer).out_rate_max + 1e-9, "{first} vs {followed}");
+}

@@ -47,12 +47,27 @@ fn bad_arguments_name_the_argument_and_exit_2() {
         (vec!["design", "--a", "1,x", "--b", "0.4", "--n2", "3", "--lambda", "1"], "--a"),
         (vec!["identify", "--csv", "/nonexistent.csv", "--na", "1", "--nb", "1"], "--csv"),
         (vec!["identify", "--csv", "/dev/null", "--na", "1", "--nb", "1", "--beta-min", "1.5"], "--beta-min"),
+        (vec!["identify", "--csv", "/dev/null", "--na", "1", "--nb", "1", "--p0", "1e308"], "--p0"),
+        (vec!["identify", "--csv", "/dev/null", "--na", "1", "--nb", "1", "--gain-max", "-1"], "--gain-max"),
+        (vec!["design", "--a", "1,-0.8", "--b", "0.4", "--lambda", "1"], "--n2"),
+        (vec!["design", "--a", "1,-0.8", "--b", "0.4", "--n2", "3", "--lambda", "abc"], "--lambda"),
+        (vec!["design", "--frobnicate"], "--frobnicate"),
     ] {
         let out = filmline(&args);
         assert_eq!(out.status.code(), Some(2), "{args:?}");
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(err.contains(needle), "{args:?}: {err}");
+        assert_eq!(err.trim_end().lines().count(), 1, "{args:?}: not one line: {err}");
     }
+}
+
+#[test]
+fn design_prints_a_readable_table_without_json() {
+    let out = filmline(&["design", "--a", "1,-0.8", "--b", "0.4", "--delay", "2", "--n2", "4", "--lambda", "0.1"]);
+    assert!(out.status.success());
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("K = [0.000000, 0.231084, 0.415950, 0.563844]"), "{text}");
+    assert!(text.contains("closed loop"), "{text}");
 }
 
 #[test]

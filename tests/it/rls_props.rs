@@ -185,3 +185,40 @@ fn covariance_reset_restores_p0() {
     id.reset_covariance();
     assert_eq!(id.covariance().trace(), 2.0 * c.p0);
 }
+
+#[test]
+fn no_excitation_and_dead_zone_skip_updates() {
+    let c = RlsConfig { excitation_min: 1e-3, dead_zone: 0.5, ..cfg(1, 1, 1, 0.8) };
+    let init = Carima::new(&[1.0, -0.5], &[0.5], 1).unwrap();
+    let mut id = Identifier::new(c, ANY, &init).unwrap();
+    // Constant data: no excitation.
+    for _ in 0..10 {
+        id.update(Some(1.0), 1.0, None);
+    }
+    assert_eq!(id.last_report().skipped, Some(SkipReason::NotExcited));
+    // Small moves predicted within the dead zone.
+    let mut y = 1.0;
+    let mut u = 1.0;
+    for k in 0..10 {
+        let du = if k % 2 == 0 { 0.1 } else { -0.1 };
+        u += du;
+        y += 0.5 * du;
+        id.update(Some(y), u, None);
+    }
+    assert_eq!(id.last_report().skipped, Some(SkipReason::DeadZone));
+    assert_eq!(id.updates(), 0);
+}
+
+#[test]
+fn another_forgetting_law_can_be_swapped_in() {
+    use filmline::control::rls::ConstantForgetting;
+    let c = cfg(1, 1, 1, 0.5);
+    let mut id = Identifier::from_theta(c, ANY, ConstantForgetting(0.9), &[0.0, 0.0]).unwrap();
+    let mut sim = Sim { a: vec![-0.7], b: vec![0.2], d: 1, y: vec![], u: vec![], seed: 5 };
+    for _ in 0..300 {
+        let (y, u) = sim.sample();
+        let r = *id.update(Some(y), u, None);
+        assert!(!r.updated || (r.beta - 0.9).abs() < 1e-15);
+    }
+    assert!((id.theta()[0] + 0.7).abs() < 1e-6 && (id.theta()[1] - 0.2).abs() < 1e-6, "{:?}", id.theta());
+}
