@@ -12,6 +12,16 @@ fn run(line: &mut LinearLine, c: &mut Cascade, n: usize) {
     }
 }
 
+/// Steps until the outer loop has run in the last sample.
+fn step_until_outer_runs(line: &mut LinearLine, c: &mut Cascade) {
+    loop {
+        line.step(c);
+        if c.report().outer.ran {
+            return;
+        }
+    }
+}
+
 fn commissioned(algorithm: Algorithm) -> (LinearLine, Cascade) {
     let mut line = LinearLine::new();
     let mut cfg = test_config();
@@ -95,12 +105,7 @@ fn inner_reference_is_the_outer_plan_held_onto_the_inner_grid() {
     let (mut line, mut c) = commissioned(Algorithm::Gpc);
     // Wait for an outer sample, with a big setpoint change so the plan has distinct values.
     c.set_setpoint(LoopId::Outer, 80.0).unwrap();
-    loop {
-        line.step(&mut c);
-        if c.report().outer.ran {
-            break;
-        }
-    }
+    step_until_outer_runs(&mut line, &mut c);
     let plan = c.plan().to_vec();
     assert_eq!(plan.len(), 2, "Nu = 2 planned values");
     assert!((plan[0] - plan[1]).abs() > 1e-6, "plan {plan:?}");
@@ -256,12 +261,7 @@ fn lost_thin_film_sheds_the_outer_loop_only() {
 fn outer_loop_records_the_setpoint_the_inner_loop_followed() {
     let (mut line, mut c) = commissioned(Algorithm::Gpc);
     c.set_setpoint(LoopId::Outer, 80.0).unwrap();
-    loop {
-        line.step(&mut c);
-        if c.report().outer.ran {
-            break;
-        }
-    }
+    step_until_outer_runs(&mut line, &mut c);
     let followed = c.plan()[0];
     for _ in 0..8 {
         line.step(&mut c);
