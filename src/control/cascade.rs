@@ -327,7 +327,6 @@ impl Loop {
     ) {
         let pv = pv.filter(|v| v.is_finite());
         let u_pct = self.s().out_to_pct(u_applied);
-        let was_good = self.pv_good || self.bad == 0;
         match pv {
             Some(v) => {
                 if self.bad > 0 && events.len() < EVENTS_CAP {
@@ -338,7 +337,7 @@ impl Loop {
                 self.bad = 0;
             }
             None => {
-                if was_good && self.bad == 0 && events.len() < EVENTS_CAP {
+                if self.bad == 0 && events.len() < EVENTS_CAP {
                     events.push(CascadeEvent::MeasurementHeld { loop_id: self.id });
                 }
                 self.pv_good = false;
