@@ -27,8 +27,13 @@ fn setup(du_max: f64) -> (Gpc, Identifier, Carima) {
         excitation_min: 1e-9,
         dead_zone: 0.0,
     };
-    let checks =
-        ModelChecks { gain_sign: GainSign::Negative, gain_min_abs: 0.01, gain_max_abs: 100.0, pole_radius_max: 0.999 };
+    let checks = ModelChecks {
+        gain_sign: GainSign::Negative,
+        gain_min_abs: 0.01,
+        gain_max_abs: 100.0,
+        pole_radius_max: 0.999,
+        inverse_response_max: f64::INFINITY,
+    };
     let ident = Identifier::new(cfg, checks, &initial).expect("ident");
     let c = Constraints { u_min: -50.0, u_max: 50.0, du_max };
     let gpc = Gpc::new(initial.clone(), GpcTuning::PAPER_INNER, c).expect("gpc");

@@ -18,5 +18,9 @@
 //! ```
 
 pub mod cli;
+pub mod config;
 pub mod control;
 pub mod plant;
+pub mod runner;
+pub mod runtime;
+pub mod scenario;

@@ -93,6 +93,14 @@ pub struct LoopConfig {
     pub pi_tau_c_s: Option<f64>,
 }
 
+impl LoopConfig {
+    /// Checks the loop on its own, as it would run with a `period_s` sample (limits, model,
+    /// checks, tuning, identifier); the error names the field within the loop.
+    pub fn validate(&self, period_s: f64) -> Result<(), ControlError> {
+        Loop::new(LoopId::Inner, self.clone(), period_s, self.out_min).map(|_| ())
+    }
+}
+
 /// Both loops.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -246,27 +254,27 @@ pub struct CascadeInput {
 }
 
 #[derive(Debug, Clone)]
-struct Loop {
-    id: LoopId,
-    cfg: LoopConfig,
-    period_s: f64,
-    gpc: Gpc,
-    pi: Pi,
-    ident: Identifier,
-    sp: f64,
-    out: f64,
-    man_target: f64,
-    pv: Option<f64>,
-    pv_good: bool,
-    bad: u32,
-    rejected_run: bool,
-    report: LoopReport,
+pub(super) struct Loop {
+    pub(super) id: LoopId,
+    pub(super) cfg: LoopConfig,
+    pub(super) period_s: f64,
+    pub(super) gpc: Gpc,
+    pub(super) pi: Pi,
+    pub(super) ident: Identifier,
+    pub(super) sp: f64,
+    pub(super) out: f64,
+    pub(super) man_target: f64,
+    pub(super) pv: Option<f64>,
+    pub(super) pv_good: bool,
+    pub(super) bad: u32,
+    pub(super) rejected_run: bool,
+    pub(super) report: LoopReport,
 }
 
-const EVENTS_CAP: usize = 16;
+pub(super) const EVENTS_CAP: usize = 16;
 
 impl Loop {
-    fn new(id: LoopId, cfg: LoopConfig, period_s: f64, initial_out: f64) -> Result<Self, ControlError> {
+    pub(super) fn new(id: LoopId, cfg: LoopConfig, period_s: f64, initial_out: f64) -> Result<Self, ControlError> {
         cfg.scaling.validate()?;
         validate_limits(&cfg)?;
         let model = cfg.model.to_model()?;
@@ -317,7 +325,7 @@ impl Loop {
     }
 
     /// Records a sample into controller and identifier histories.
-    fn observe(
+    pub(super) fn observe(
         &mut self,
         pv: Option<f64>,
         u_applied: f64,
@@ -369,7 +377,7 @@ impl Loop {
     }
 
     /// Moves the output toward `target` within the rate and amplitude limits.
-    fn ramp(&self, from: f64, target: f64, rate: f64) -> f64 {
+    pub(super) fn ramp(&self, from: f64, target: f64, rate: f64) -> f64 {
         // Limit the target to the output range first, then the move to the rate: an output left
         // outside the range (limits changed) returns at the rate limit, never in one jump.
         let target = target.clamp(self.cfg.out_min, self.cfg.out_max);
@@ -378,11 +386,18 @@ impl Loop {
 
     /// Runs the algorithm on `reference` (normalised) from the applied output; returns the new
     /// output in engineering units and the GPC plan (normalised moves) in the report of the GPC.
-    fn compute(&mut self, algorithm: Algorithm, reference: &Reference<'_>, u_applied: f64, block: MoveBlock) -> f64 {
+    pub(super) fn compute(
+        &mut self,
+        algorithm: Algorithm,
+        reference: &Reference<'_>,
+        u_applied: f64,
+        block: MoveBlock,
+        pending_pct: f64,
+    ) -> f64 {
         let u_app_pct = self.s().out_to_pct(u_applied);
         match algorithm {
             Algorithm::Gpc => {
-                let r = self.gpc.compute(reference, block);
+                let r = self.gpc.compute_with_pending(reference, block, pending_pct);
                 let (status, u) = (r.status, r.u);
                 self.report.solve = Some(status);
                 self.s().out_from_pct(u)
@@ -397,7 +412,7 @@ impl Loop {
         }
     }
 
-    fn saturation(&self, out: f64) -> Saturation {
+    pub(super) fn saturation(&self, out: f64) -> Saturation {
         let tol = 1e-9 * (1.0 + self.cfg.out_max.abs().max(self.cfg.out_min.abs()));
         if out >= self.cfg.out_max - tol {
             Saturation::High
@@ -409,7 +424,7 @@ impl Loop {
     }
 }
 
-fn validate_limits(cfg: &LoopConfig) -> Result<(), ControlError> {
+pub(super) fn validate_limits(cfg: &LoopConfig) -> Result<(), ControlError> {
     let finite =
         |f: &'static str, v: f64| if v.is_finite() { Ok(()) } else { Err(ControlError::invalid(f, "must be finite")) };
     finite("out_min", cfg.out_min)?;
@@ -432,7 +447,7 @@ fn validate_limits(cfg: &LoopConfig) -> Result<(), ControlError> {
     Ok(())
 }
 
-fn constraints_pct(cfg: &LoopConfig) -> Constraints {
+pub(super) fn constraints_pct(cfg: &LoopConfig) -> Constraints {
     let s = cfg.scaling;
     let (a, b) = (s.out_to_pct(cfg.out_min), s.out_to_pct(cfg.out_max));
     Constraints { u_min: a.min(b), u_max: a.max(b), du_max: (s.out_to_pct(cfg.out_rate_max)).abs() }
@@ -454,6 +469,9 @@ pub struct Cascade {
     window_sum: f64,
     window_good: usize,
     window_len: usize,
+    /// Good thick-sheet measurements over the same window (the outer GPC's input).
+    window_thick_sum: f64,
+    window_thick_good: usize,
     w2: Vec<f64>,
     tick: u64,
     report: CascadeReport,
@@ -513,6 +531,8 @@ impl Cascade {
             window_sum: 0.0,
             window_good: 0,
             window_len: 0,
+            window_thick_sum: 0.0,
+            window_thick_good: 0,
             w2: Vec::with_capacity(super::gpc::MAX_N2),
             tick: 0,
             report,
@@ -780,6 +800,38 @@ impl Cascade {
         Ok(t)
     }
 
+    /// Switches both loops to `algorithm`, bumplessly: the new controllers start from the applied
+    /// outputs. Switching to PI tunes both PIs by SIMC from the models the GPCs use now (the
+    /// identified ones) and freezes identification, since a fixed PI would not use it; switching
+    /// to GPC hands the GPCs the identifiers' last accepted models.
+    pub fn set_algorithm(&mut self, algorithm: Algorithm) -> Result<(), CascadeError> {
+        if algorithm == self.algorithm {
+            return Ok(());
+        }
+        match algorithm {
+            Algorithm::Pi => {
+                let mut tunings = [PiTuning { kc: 0.0, ti_s: 1.0 }; 2];
+                for (k, lp) in [&self.outer, &self.inner].into_iter().enumerate() {
+                    tunings[k] = simc(&fopdt(lp.gpc.model(), lp.period_s)?, lp.cfg.pi_tau_c_s)?;
+                }
+                for (lp, t) in [&mut self.outer, &mut self.inner].into_iter().zip(tunings) {
+                    lp.pi.set_tuning(t)?;
+                    lp.pi.reset();
+                    lp.ident.set_mode(IdentMode::Freeze);
+                    lp.cfg.identification = false;
+                }
+            }
+            Algorithm::Gpc => {
+                for lp in [&mut self.outer, &mut self.inner] {
+                    let (a, b) = (lp.ident.good_a().to_vec(), lp.ident.good_b().to_vec());
+                    lp.gpc.update_coefficients(&a, &b)?;
+                }
+            }
+        }
+        self.algorithm = algorithm;
+        Ok(())
+    }
+
     /// One inner sample: record the measurements, run the outer loop when its window is full,
     /// then the inner loop. Returns the speed to command and everything computed.
     pub fn step(&mut self, input: CascadeInput) -> &CascadeReport {
@@ -787,6 +839,16 @@ impl Cascade {
         self.tick += 1;
         self.outer.report.ran = false;
         let u_app = if input.speed_applied.is_finite() { input.speed_applied } else { self.inner.out };
+        // The drive did not follow the last command (its own speed or rate limit): the loop is
+        // saturated on that side even inside its configured output limits.
+        let drive_tol = 1e-4 * (1.0 + self.inner.cfg.out_max.abs().max(self.inner.cfg.out_min.abs()));
+        let drive_limited = if u_app < self.inner.out - drive_tol {
+            Saturation::High
+        } else if u_app > self.inner.out + drive_tol {
+            Saturation::Low
+        } else {
+            Saturation::None
+        };
 
         // ---- Inner: record.
         let inner_inhibit = match self.modes.inner {
@@ -796,7 +858,11 @@ impl Cascade {
         };
         self.inner.observe(input.thick_um, u_app, inner_inhibit, self.algorithm, &mut self.report.events);
 
-        // ---- Outer: window of M thin-film scans.
+        // ---- Outer: window of M thin-film scans (and the thick sheet under gauge 1 meanwhile).
+        if let (true, Some(v)) = (self.inner.pv_good, self.inner.pv) {
+            self.window_thick_sum += v;
+            self.window_thick_good += 1;
+        }
         if let Some(v) = input.thin_um.filter(|v| v.is_finite()) {
             self.window_sum += v;
             self.window_good += 1;
@@ -833,7 +899,7 @@ impl Cascade {
                     }
                     let reference =
                         Reference { setpoint: s.pv_to_pct(wsp), future: if cas { Some(&self.w2) } else { None } };
-                    let out = self.inner.compute(self.algorithm, &reference, u_app, MoveBlock::default());
+                    let out = self.inner.compute(self.algorithm, &reference, u_app, MoveBlock::default(), 0.0);
                     (wsp, false, out)
                 } else {
                     self.inner.report.solve = None;
@@ -866,7 +932,10 @@ impl Cascade {
         }
 
         // ---- Reports.
-        let inner_sat = self.inner.saturation(out);
+        let inner_sat = match self.inner.saturation(out) {
+            Saturation::None => drive_limited,
+            limit => limit,
+        };
         let ir = &mut self.inner.report;
         ir.dout = out - u_app;
         ir.mode = self.modes.inner;
@@ -906,9 +975,13 @@ impl Cascade {
     fn outer_sample(&mut self) {
         let min_good = self.m.div_ceil(2);
         let mean = (self.window_good >= min_good).then(|| self.window_sum / self.window_good as f64);
+        let thick_mean =
+            (self.window_thick_good >= min_good).then(|| self.window_thick_sum / self.window_thick_good as f64);
         self.window_sum = 0.0;
         self.window_good = 0;
         self.window_len = 0;
+        self.window_thick_sum = 0.0;
+        self.window_thick_good = 0;
         // Anti-windup: the direction (in inner-setpoint terms) the saturated inner loop cannot
         // follow, from the expected sign of the inner gain.
         let inner_sign = match self.inner.cfg.checks.gain_sign {
@@ -942,7 +1015,19 @@ impl Cascade {
             (_, Saturation::None, Saturation::None) => None,
             _ => Some(SkipReason::Saturated),
         };
-        self.outer.observe(mean, u1_applied, inhibit, self.algorithm, &mut self.report.events);
+        // The outer GPC's model input is the thick sheet actually delivered (the window mean at
+        // gauge 1), not the setpoint: a thick-sheet transient the inner loop is already removing
+        // is then predicted to pass through the thin film and is not corrected a second time.
+        // The inner loop's remaining error is a known step of the input now (`pending`): it will
+        // bring the thick sheet to the setpoint in force. PI has no predictor to tell it this and
+        // keeps the setpoint as its input.
+        let u1_hist = match (self.algorithm, thick_mean) {
+            (Algorithm::Gpc, Some(m)) => m,
+            _ => u1_applied,
+        };
+        let so = self.outer.cfg.scaling;
+        let pending_pct = so.out_to_pct(u1_applied) - so.out_to_pct(u1_hist);
+        self.outer.observe(mean, u1_hist, inhibit, self.algorithm, &mut self.report.events);
         self.outer.report.ran = true;
         if self.modes.outer != Mode::Auto || self.modes.inner != Mode::Cas {
             self.outer.report.solve = None;
@@ -974,7 +1059,7 @@ impl Cascade {
         let block = MoveBlock { increase: blocked_dir > 0.0, decrease: blocked_dir < 0.0 };
         let s = self.outer.cfg.scaling;
         let reference = Reference::constant(s.pv_to_pct(self.outer.sp));
-        let first = self.outer.compute(self.algorithm, &reference, u1_applied, block);
+        let first = self.outer.compute(self.algorithm, &reference, u1_applied, block, pending_pct);
         self.plan.clear();
         match self.algorithm {
             Algorithm::Gpc => {

@@ -473,8 +473,23 @@ impl Gpc {
 
     /// Computes `u(t)` from the history recorded by [`Gpc::observe`]. Returns the report.
     pub fn compute(&mut self, reference: &Reference<'_>, block: MoveBlock) -> &GpcReport {
+        self.compute_with_pending(reference, block, 0.0)
+    }
+
+    /// [`Gpc::compute`] when the input is already known to step by `pending` at `t`, on top of
+    /// the history (the cascade's outer loop: the inner loop will bring the thick sheet it has
+    /// measured to the setpoint in force). The step is part of `Δu(t)`, so the free response
+    /// becomes `f + G[·,0]·pending`, the moves are planned from `u(t−1) + pending`, and
+    /// `report.u = u(t−1) + pending + Δu*(t)`; `report.du` is the optimised part `Δu*(t)` only.
+    pub fn compute_with_pending(&mut self, reference: &Reference<'_>, block: MoveBlock, pending: f64) -> &GpcReport {
         let (n1, ny, nu) = (self.tuning.n1, self.tuning.ny(), self.tuning.nu);
         self.free_response();
+        let pending = if pending.is_finite() { pending } else { 0.0 };
+        if pending != 0.0 {
+            for j in 0..ny {
+                self.report.free[j] += self.design.gm[j * nu] * pending;
+            }
+        }
         // Reference W, optionally through the first-order trajectory from r(t) = y(t).
         let y_now = self.current_output();
         let alpha = self.tuning.alpha;
@@ -495,7 +510,7 @@ impl Gpc {
         self.x[..nu].copy_from_slice(&self.rhs[..nu]);
         cholesky_solve(&self.design.l[..nu * nu], nu, &mut self.x[..nu]);
 
-        let u_prev = self.hist.u_last;
+        let u_prev = self.hist.u_last + pending;
         let c = self.constraints;
         let dlo = if block.decrease { 0.0 } else { -c.du_max };
         let dhi = if block.increase { 0.0 } else { c.du_max };

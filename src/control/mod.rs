@@ -33,6 +33,7 @@ pub mod modes;
 pub mod pid;
 pub mod qp;
 pub mod rls;
+pub mod single;
 
 pub use gpc::{Constraints, Gpc, GpcReport, GpcTuning, MoveBlock, Reference, SolveStatus};
 pub use model::Carima;

@@ -87,6 +87,9 @@ pub enum ModeError {
     /// Closing the cascade needs inner AUTO first.
     #[error("closing the cascade needs the inner loop in AUTO first")]
     CascadeNeedsInnerAuto,
+    /// A single loop has no cascade to follow.
+    #[error("a single loop has no CAS mode")]
+    NoCasOnSingle,
     /// Outer AUTO needs the cascade closed.
     #[error("outer AUTO needs the cascade closed (inner loop in CAS)")]
     OuterNeedsCascade,

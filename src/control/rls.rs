@@ -85,6 +85,20 @@ pub struct ModelChecks {
     pub gain_max_abs: f64,
     /// All poles of `A` must lie inside this radius (< 1 leaves a stability margin).
     pub pole_radius_max: f64,
+    /// Largest accepted step-response value of the wrong sign, as a fraction of `|gain|`
+    /// (checked over the first [`INVERSE_RESPONSE_SAMPLES`] samples; not with [`GainSign::Any`]).
+    /// Thickness answers speed without inverse response, so an estimate whose early response
+    /// points the wrong way (RLS catching a disturbance step) would drive a short-horizon
+    /// controller the wrong way.
+    #[serde(default = "default_inverse_response_max")]
+    pub inverse_response_max: f64,
+}
+
+/// Samples of the step response [`ModelChecks::inverse_response_max`] looks at.
+pub const INVERSE_RESPONSE_SAMPLES: usize = 32;
+
+fn default_inverse_response_max() -> f64 {
+    0.1
 }
 
 impl ModelChecks {
@@ -98,6 +112,9 @@ impl ModelChecks {
         }
         if !(self.pole_radius_max > 0.0 && self.pole_radius_max <= 1.0) {
             return Err(ControlError::invalid("pole_radius_max", "must be in (0, 1]"));
+        }
+        if !(self.inverse_response_max >= 0.0) || self.inverse_response_max.is_nan() {
+            return Err(ControlError::invalid("inverse_response_max", "must be ≥ 0"));
         }
         Ok(())
     }
@@ -129,6 +146,26 @@ impl ModelChecks {
         if gain.abs() < self.gain_min_abs || gain.abs() > self.gain_max_abs {
             return Err(Rejection::GainRange { gain });
         }
+        let sign = match self.gain_sign {
+            GainSign::Negative => -1.0,
+            GainSign::Positive => 1.0,
+            GainSign::Any => return Ok(gain),
+        };
+        // Unit-step response of B/A (delay omitted: it only shifts the response).
+        let na = a_tail.len();
+        let mut y = [0.0_f64; INVERSE_RESPONSE_SAMPLES];
+        let mut b_sum = 0.0;
+        for k in 0..INVERSE_RESPONSE_SAMPLES {
+            b_sum += b.get(k).copied().unwrap_or(0.0);
+            let mut v = b_sum;
+            for i in 1..=na.min(k) {
+                v -= a[i] * y[k - i];
+            }
+            y[k] = v;
+            if sign * v < -self.inverse_response_max * gain.abs() {
+                return Err(Rejection::InverseResponse { sample: k, value: v });
+            }
+        }
         Ok(gain)
     }
 }
@@ -143,6 +180,14 @@ pub enum Rejection {
     /// `A` has a pole outside the accepted radius.
     #[error("A has a pole outside the stability margin")]
     Unstable,
+    /// The step response points the wrong way early on.
+    #[error("step response {value:.4} at sample {sample} has the wrong sign (inverse response)")]
+    InverseResponse {
+        /// Sample after the delay.
+        sample: usize,
+        /// Response value.
+        value: f64,
+    },
     /// The steady-state gain has the wrong sign.
     #[error("steady-state gain {gain:.4} has the wrong sign")]
     GainSign {

@@ -2,6 +2,7 @@
 //! real. A line emits [`LineEvent`]s (gauge lane readings, completed scans, drive status) and
 //! takes [`LineCommand`]s (cast-drum speed setpoint, enable).
 
+pub mod disturbance;
 pub mod sim;
 
 use serde::{Deserialize, Serialize};

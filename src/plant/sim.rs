@@ -2,7 +2,9 @@
 //!
 //! * **Mass balance at the drum.** Melt throughput `Q` (kg/h) cast into a sheet of width `W` (m)
 //!   and density `ρ` (kg/m³) at drum speed `v` (m/min) gives `h1 = Q / (ρ · W · v)`.
-//! * **Drive.** First-order lag towards the accepted setpoint, with a rate limit and speed limits.
+//! * **Drive.** A ramp generator moves the followed setpoint toward the commanded one at the rate
+//!   limit (this is the setpoint the drive reports as applied); the speed follows it with a
+//!   first-order lag, within the speed limits.
 //! * **Plug flow.** Every slice of sheet keeps the thickness it was cast with. Up to the MD
 //!   stretcher at `stretch_m` it moves at the drum speed, after it at drum speed × `r_MD`. With
 //!   `L(t) = ∫ v dt` and `L_md(t) = ∫ v·r_MD dt`, the sheet under gauge 1 (at `gauge1_m` < `stretch_m`)
@@ -15,9 +17,14 @@
 //!   (edge beads and the die lip's "smile") and white gauge noise are superimposed; the scan mean
 //!   is the machine-direction value.
 //!
+//! * **Disturbances and faults** ([`Disturbances`]): throughput steps, ramps, random walk and
+//!   surging; MD/TD stretch-ratio offsets; gauge dropout, frozen value, spikes and off-sheet;
+//!   drive trip, rate-limit and speed-limit saturation.
+//!
 //! The simulation step is `scan_period_s / (2 · lanes)`. Randomness comes from a seeded SplitMix64
 //! generator in this file, so runs are bit-for-bit reproducible across crate upgrades.
 
+use super::disturbance::{DRIVE_TRIP_CODE, DisturbanceError, Disturbances, DriveFault, GaugeFault};
 use super::{GaugeId, LineCommand, LineEvent, ScanStatus};
 use serde::{Deserialize, Serialize};
 
@@ -244,24 +251,63 @@ struct Gauge {
     sum: f64,
     valid: u16,
     noise_um: f64,
+    /// Multiplier of this scan's readings (a spike scan ≠ 1).
+    spike: f64,
+    /// The last complete scan's readings and mean, replayed by a frozen gauge.
+    last: Vec<f64>,
+    last_mean: Option<f64>,
+    /// Readings of the scan in progress.
+    current: Vec<f64>,
+}
+
+impl Gauge {
+    fn new(id: GaugeId, lanes: u16, noise_um: f64) -> Self {
+        let n = 2 * usize::from(lanes);
+        Self {
+            id,
+            scan_id: 0,
+            pos: 0,
+            sum: 0.0,
+            valid: 0,
+            noise_um,
+            spike: 1.0,
+            last: vec![0.0; n],
+            last_mean: None,
+            current: vec![0.0; n],
+        }
+    }
+}
+
+/// State of the drive.
+#[derive(Debug, Clone, Copy)]
+struct Drive {
+    /// Setpoint commanded (after the speed limits).
+    setpoint: f64,
+    /// Ramp generator output: the setpoint the drive follows now (reported as applied).
+    ramp: f64,
+    /// Actual speed.
+    speed: f64,
+    enabled: bool,
 }
 
 /// The simulated line.
 #[derive(Debug, Clone)]
 pub struct SimLine {
     cfg: SimConfig,
+    /// Gauge noise.
     rng: Rng,
+    /// Disturbance processes (walk) and faults (spikes): separate streams, so switching a fault
+    /// on does not change the noise sequence.
+    process_rng: Rng,
+    fault_rng: Rng,
     profile: Vec<f64>,
-    t_s: f64,
-    speed: f64,
-    setpoint: f64,
-    enabled: bool,
-    /// Additive disturbances, as factors (1 = none).
-    pub throughput_factor: f64,
-    /// Multiplier on the MD ratio (stretch disturbance).
-    pub md_factor: f64,
-    /// Multiplier on the TD ratio.
-    pub td_factor: f64,
+    step: u64,
+    drive: Drive,
+    dist: Disturbances,
+    /// Throughput offset now (%), moving to `dist.throughput_pct`.
+    throughput_now_pct: f64,
+    /// Random-walk state (%).
+    walk_pct: f64,
     hist: Vec<Record>,
     head: usize,
     count: usize,
@@ -274,7 +320,7 @@ impl SimLine {
     pub fn new(cfg: SimConfig) -> Result<Self, SimConfigError> {
         cfg.validate()?;
         let step = cfg.step_s();
-        // Longest transport to gauge 2 happens at the lowest speed.
+        // Longest transport to gauge 2 happens at the lowest speed (and an MD ratio down 20 %).
         let v_min = cfg.speed_min_m_per_min / 60.0;
         let worst_s = cfg.stretch_m / v_min + (cfg.gauge2_m - cfg.stretch_m) / (v_min * cfg.md_ratio * 0.5);
         let cap = (worst_s / step).ceil() as usize + 16;
@@ -289,22 +335,21 @@ impl SimLine {
                 Record { len_m: -(v / 60.0) * back, len_md_m: -(v / 60.0) * cfg.md_ratio * back, cast_um: h1, stretch };
         }
         let profile = cfg.cd_profile();
-        let gauge = |id, noise_um| Gauge { id, scan_id: 0, pos: 0, sum: 0.0, valid: 0, noise_um };
         Ok(Self {
             rng: Rng::new(cfg.seed),
+            process_rng: Rng::new(cfg.seed ^ 0x5EED_5EED_0000_0002),
+            fault_rng: Rng::new(cfg.seed ^ 0xFA17_0000_0000_0001),
             profile,
-            t_s: 0.0,
-            speed: v,
-            setpoint: v,
-            enabled: true,
-            throughput_factor: 1.0,
-            md_factor: 1.0,
-            td_factor: 1.0,
+            step: 0,
+            drive: Drive { setpoint: v, ramp: v, speed: v, enabled: true },
+            dist: Disturbances::default(),
+            throughput_now_pct: 0.0,
+            walk_pct: 0.0,
             head: cap - 1,
             count: cap,
             hist,
-            g1: gauge(GaugeId::Thick, cfg.noise_thick_um),
-            g2: gauge(GaugeId::Thin, cfg.noise_thin_um),
+            g1: Gauge::new(GaugeId::Thick, cfg.lanes, cfg.noise_thick_um),
+            g2: Gauge::new(GaugeId::Thin, cfg.lanes, cfg.noise_thin_um),
             cfg,
         })
     }
@@ -315,26 +360,62 @@ impl SimLine {
     }
     /// Simulated time (s).
     pub fn time_s(&self) -> f64 {
-        self.t_s
+        self.step as f64 * self.cfg.step_s()
+    }
+    /// Simulation steps taken.
+    pub fn steps(&self) -> u64 {
+        self.step
     }
     /// Actual drum speed (m/min).
     pub fn speed(&self) -> f64 {
-        self.speed
+        self.drive.speed
     }
-    /// Accepted speed setpoint (m/min).
+    /// Setpoint the drive follows now (m/min): the commanded one after its speed limits and ramp.
     pub fn applied_setpoint(&self) -> f64 {
-        self.setpoint
+        self.drive.ramp
+    }
+    /// Disturbances and faults in force.
+    pub fn disturbances(&self) -> &Disturbances {
+        &self.dist
+    }
+    /// Throughput now (kg/h), all disturbances included.
+    pub fn throughput_kg_per_h(&self) -> f64 {
+        self.cfg.throughput_kg_per_h * self.throughput_factor()
     }
 
-    /// Applies a command.
+    /// Replaces the disturbance setting (validated; on error nothing changes). Processes keep
+    /// their state: a ramp continues from where the throughput is now.
+    pub fn set_disturbances(&mut self, d: Disturbances) -> Result<(), DisturbanceError> {
+        d.validate()?;
+        if !matches!(d.thick_gauge, GaugeFault::Spikes { .. }) {
+            self.g1.spike = 1.0;
+        }
+        if !matches!(d.thin_gauge, GaugeFault::Spikes { .. }) {
+            self.g2.spike = 1.0;
+        }
+        self.dist = d;
+        Ok(())
+    }
+
+    /// Applies a command. A non-finite speed is ignored; a tripped drive stores the setpoint but
+    /// follows it only once the trip clears.
     pub fn command(&mut self, cmd: LineCommand) {
         match cmd {
             LineCommand::Speed { m_per_min } if m_per_min.is_finite() => {
-                self.setpoint = m_per_min.clamp(self.cfg.speed_min_m_per_min, self.cfg.speed_max_m_per_min);
+                self.drive.setpoint = m_per_min.clamp(self.cfg.speed_min_m_per_min, self.cfg.speed_max_m_per_min);
             }
             LineCommand::Speed { .. } => {}
-            LineCommand::Enable { on } => self.enabled = on,
+            LineCommand::Enable { on } => self.drive.enabled = on,
         }
+    }
+
+    fn throughput_factor(&self) -> f64 {
+        let surge = if self.dist.surge_amplitude_pct > 0.0 {
+            self.dist.surge_amplitude_pct * (std::f64::consts::TAU * self.time_s() / self.dist.surge_period_s).sin()
+        } else {
+            0.0
+        };
+        1.0 + (self.throughput_now_pct + self.walk_pct + surge) / 100.0
     }
 
     fn rec(&self, back: usize) -> &Record {
@@ -390,25 +471,18 @@ impl SimLine {
     /// Advances one simulation step (one lane reading per gauge); pushes events into `out`.
     pub fn advance(&mut self, out: &mut Vec<LineEvent>) {
         let dt = self.cfg.step_s();
-        // Drive: rate-limited first-order lag to the accepted setpoint.
-        let target = if self.enabled { self.setpoint } else { self.speed };
-        let lag = if self.cfg.drive_lag_s > 0.0 {
-            (1.0 - (-dt / self.cfg.drive_lag_s).exp()) * (target - self.speed)
-        } else {
-            target - self.speed
-        };
-        let max = self.cfg.drive_rate_m_per_min_per_s * dt;
-        self.speed =
-            (self.speed + lag.clamp(-max, max)).clamp(self.cfg.speed_min_m_per_min, self.cfg.speed_max_m_per_min);
-        self.t_s += dt;
+        self.step_drive(dt);
+        self.step_processes(dt);
+        self.step += 1;
         let prev = *self.rec(0);
-        let v = self.speed / 60.0;
-        let md = self.cfg.md_ratio * self.md_factor;
+        let v = self.drive.speed / 60.0;
+        let md = self.cfg.md_ratio * (1.0 + self.dist.md_stretch_pct / 100.0);
+        let td = self.cfg.td_ratio * (1.0 + self.dist.td_stretch_pct / 100.0);
         let rec = Record {
             len_m: prev.len_m + v * dt,
             len_md_m: prev.len_md_m + v * md * dt,
-            cast_um: self.cfg.cast_thickness_um(self.cfg.throughput_kg_per_h * self.throughput_factor, self.speed),
-            stretch: md * self.cfg.td_ratio * self.td_factor,
+            cast_um: self.cfg.cast_thickness_um(self.throughput_kg_per_h(), self.drive.speed),
+            stretch: md * td,
         };
         let cap = self.hist.len();
         self.head = (self.head + 1) % cap;
@@ -416,24 +490,62 @@ impl SimLine {
         self.count = (self.count + 1).min(cap);
         let thick = self.thick_at_gauge_um();
         let thin = self.thin_at_gauge_um();
-        let mut g1 = std::mem::replace(
-            &mut self.g1,
-            Gauge { id: GaugeId::Thick, scan_id: 0, pos: 0, sum: 0.0, valid: 0, noise_um: 0.0 },
-        );
-        self.read(&mut g1, thick, out);
+        let mut g1 = std::mem::replace(&mut self.g1, Gauge::new(GaugeId::Thick, 0, 0.0));
+        self.read(&mut g1, thick, self.dist.thick_gauge, out);
         self.g1 = g1;
-        let mut g2 = std::mem::replace(
-            &mut self.g2,
-            Gauge { id: GaugeId::Thin, scan_id: 0, pos: 0, sum: 0.0, valid: 0, noise_um: 0.0 },
-        );
-        self.read(&mut g2, thin, out);
+        let mut g2 = std::mem::replace(&mut self.g2, Gauge::new(GaugeId::Thin, 0, 0.0));
+        self.read(&mut g2, thin, self.dist.thin_gauge, out);
         self.g2 = g2;
+        let tripped = self.dist.drive == DriveFault::Trip;
         out.push(LineEvent::Drive {
-            actual_m_per_min: self.speed,
-            applied_setpoint_m_per_min: self.setpoint,
-            ready: self.enabled,
-            fault: None,
+            actual_m_per_min: self.drive.speed,
+            applied_setpoint_m_per_min: self.drive.ramp,
+            ready: self.drive.enabled && !tripped,
+            fault: tripped.then_some(DRIVE_TRIP_CODE),
         });
+    }
+
+    /// Drive: the ramp generator moves the followed setpoint toward the commanded one at the
+    /// rate limit; the speed follows it with a first-order lag.
+    fn step_drive(&mut self, dt: f64) {
+        let d = &mut self.drive;
+        let (mut target, mut rate) = (d.setpoint, self.cfg.drive_rate_m_per_min_per_s);
+        match self.dist.drive {
+            DriveFault::None => {}
+            DriveFault::Trip => target = d.ramp,
+            DriveFault::RateLimit { m_per_min_per_s } => rate = rate.min(m_per_min_per_s),
+            DriveFault::SpeedLimit { max_m_per_min } => target = target.min(max_m_per_min),
+        }
+        if !d.enabled {
+            target = d.ramp;
+        }
+        let max = rate * dt;
+        d.ramp += (target - d.ramp).clamp(-max, max);
+        let lag = if self.cfg.drive_lag_s > 0.0 { 1.0 - (-dt / self.cfg.drive_lag_s).exp() } else { 1.0 };
+        d.speed =
+            (d.speed + lag * (d.ramp - d.speed)).clamp(self.cfg.speed_min_m_per_min, self.cfg.speed_max_m_per_min);
+    }
+
+    /// Throughput ramp and random walk.
+    fn step_processes(&mut self, dt: f64) {
+        let target = self.dist.throughput_pct;
+        if self.dist.throughput_ramp_pct_per_min > 0.0 {
+            let max = self.dist.throughput_ramp_pct_per_min / 60.0 * dt;
+            self.throughput_now_pct += (target - self.throughput_now_pct).clamp(-max, max);
+        } else {
+            self.throughput_now_pct = target;
+        }
+        let sigma = self.dist.throughput_walk_pct_per_sqrt_h;
+        if sigma > 0.0 {
+            let tau = self.dist.throughput_walk_tau_s;
+            let revert = if tau > 0.0 { -self.walk_pct * dt / tau } else { 0.0 };
+            self.walk_pct += revert + sigma * (dt / 3600.0).sqrt() * self.process_rng.normal();
+        } else if self.walk_pct != 0.0 {
+            // Walk switched off: the throughput stays where the walk left it, as a real one would.
+            self.throughput_now_pct += self.walk_pct;
+            self.dist.throughput_pct += self.walk_pct;
+            self.walk_pct = 0.0;
+        }
     }
 
     /// Lane index of reading `pos` of a scan: zig-zag `0 … L−1, L−1 … 0`.
@@ -443,22 +555,55 @@ impl SimLine {
         (if p < l { p } else { 2 * l - 1 - p }) as u16
     }
 
-    fn read(&mut self, g: &mut Gauge, md_um: f64, out: &mut Vec<LineEvent>) {
+    fn read(&mut self, g: &mut Gauge, md_um: f64, fault: GaugeFault, out: &mut Vec<LineEvent>) {
         let lanes = self.cfg.lanes;
         let lane = Self::lane_of(lanes, g.pos);
-        let value = md_um * self.profile[usize::from(lane)] + g.noise_um * self.rng.normal();
-        g.sum += value;
-        g.valid += 1;
-        out.push(LineEvent::Lane { gauge: g.id, scan_id: g.scan_id, lane, lanes, thickness_um: value, valid: true });
+        if g.pos == 0 {
+            g.spike = match fault {
+                GaugeFault::Spikes { probability, size_pct } if self.fault_rng.uniform() < probability => {
+                    let sign = if self.fault_rng.uniform() < 0.5 { -1.0 } else { 1.0 };
+                    1.0 + sign * size_pct / 100.0
+                }
+                _ => 1.0,
+            };
+        }
+        // Noise is drawn for every reading whatever the fault, so a fault never shifts the noise
+        // sequence of the rest of the run.
+        let noise = g.noise_um * self.rng.normal();
+        let value = (md_um * self.profile[usize::from(lane)] + noise) * g.spike;
+        let (reading, valid) = match fault {
+            GaugeFault::Frozen => (g.last[g.pos], true),
+            GaugeFault::OffSheet => (0.0, false),
+            _ => (value, true),
+        };
+        g.current[g.pos] = reading;
+        if valid {
+            g.sum += reading;
+            g.valid += 1;
+        }
+        if fault != GaugeFault::Dropout {
+            out.push(LineEvent::Lane { gauge: g.id, scan_id: g.scan_id, lane, lanes, thickness_um: reading, valid });
+        }
         g.pos += 1;
         if g.pos == 2 * usize::from(lanes) {
-            out.push(LineEvent::Scan {
-                gauge: g.id,
-                scan_id: g.scan_id,
-                mean_um: (g.valid > 0).then(|| g.sum / f64::from(g.valid)),
-                valid_lanes: g.valid,
-                status: ScanStatus::Ok,
-            });
+            let (mean, status) = match fault {
+                GaugeFault::Frozen => (g.last_mean, ScanStatus::Ok),
+                GaugeFault::OffSheet => (None, ScanStatus::OffSheet),
+                _ => ((g.valid > 0).then(|| g.sum / f64::from(g.valid)), ScanStatus::Ok),
+            };
+            if fault != GaugeFault::Dropout {
+                out.push(LineEvent::Scan {
+                    gauge: g.id,
+                    scan_id: g.scan_id,
+                    mean_um: mean,
+                    valid_lanes: g.valid,
+                    status,
+                });
+                if fault != GaugeFault::Frozen {
+                    std::mem::swap(&mut g.last, &mut g.current);
+                    g.last_mean = mean;
+                }
+            }
             g.scan_id = g.scan_id.wrapping_add(1);
             g.pos = 0;
             g.sum = 0.0;

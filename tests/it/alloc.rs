@@ -61,8 +61,13 @@ fn adaptive_and_constrained_gpc_steps_do_not_allocate() {
         excitation_min: 0.0,
         dead_zone: 0.0,
     };
-    let checks =
-        ModelChecks { gain_sign: GainSign::Negative, gain_min_abs: 0.0, gain_max_abs: 1e3, pole_radius_max: 1.0 };
+    let checks = ModelChecks {
+        gain_sign: GainSign::Negative,
+        gain_min_abs: 0.0,
+        gain_max_abs: 1e3,
+        pole_radius_max: 1.0,
+        inverse_response_max: f64::INFINITY,
+    };
     let mut ident = Identifier::new(cfg, checks, &model).unwrap();
     let c = Constraints { u_min: -3.0, u_max: 3.0, du_max: 0.05 };
     let mut gpc = Gpc::new(model.clone(), GpcTuning::PAPER_INNER, c).unwrap();

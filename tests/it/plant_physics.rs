@@ -2,6 +2,7 @@
 //! speed change, zig-zag scanning, and scan means.
 
 use approx::assert_abs_diff_eq;
+use filmline::plant::disturbance::Disturbances;
 use filmline::plant::sim::{SimConfig, SimLine};
 use filmline::plant::{GaugeId, LineCommand, LineEvent};
 
@@ -41,7 +42,7 @@ fn delay_s(speed: f64, gauge: GaugeId) -> f64 {
         GaugeId::Thick => line.thick_at_gauge_um(),
         GaugeId::Thin => line.thin_at_gauge_um(),
     };
-    line.throughput_factor = 1.1;
+    line.set_disturbances(Disturbances { throughput_pct: 10.0, ..Disturbances::default() }).unwrap();
     // The first slice cast with the new throughput is the one recorded at the end of the next step.
     let t0 = line.time_s() + line.config().step_s();
     loop {

@@ -9,8 +9,13 @@ fn cfg(na: usize, nb: usize, delay: usize, beta_min: f64) -> RlsConfig {
     RlsConfig { na, nb, delay, beta_min, sigma0: 1e-14, p0: 1e4, trace_max: 1e7, excitation_min: 0.0, dead_zone: 0.0 }
 }
 
-const ANY: ModelChecks =
-    ModelChecks { gain_sign: GainSign::Any, gain_min_abs: 0.0, gain_max_abs: 1e6, pole_radius_max: 1.0 };
+const ANY: ModelChecks = ModelChecks {
+    gain_sign: GainSign::Any,
+    gain_min_abs: 0.0,
+    gain_max_abs: 1e6,
+    pole_radius_max: 1.0,
+    inverse_response_max: f64::INFINITY,
+};
 
 /// y(t) = −Σ a_i y(t−i) + Σ b_k u(t−d−k), driven by a ±1 pseudo-random input.
 struct Sim {
@@ -140,8 +145,13 @@ fn inhibited_and_bad_samples_do_not_update() {
 #[test]
 fn wrong_gain_sign_is_rejected_and_the_last_good_model_kept() {
     // The process has a positive gain; the checks expect a negative one.
-    let checks =
-        ModelChecks { gain_sign: GainSign::Negative, gain_min_abs: 0.01, gain_max_abs: 10.0, pole_radius_max: 0.99 };
+    let checks = ModelChecks {
+        gain_sign: GainSign::Negative,
+        gain_min_abs: 0.01,
+        gain_max_abs: 10.0,
+        pole_radius_max: 0.99,
+        inverse_response_max: f64::INFINITY,
+    };
     let c = cfg(1, 1, 1, 0.8);
     let init = Carima::new(&[1.0, -0.5], &[-0.5], 1).unwrap();
     let mut id = Identifier::new(c, checks, &init).unwrap();
@@ -162,8 +172,13 @@ fn wrong_gain_sign_is_rejected_and_the_last_good_model_kept() {
 
 #[test]
 fn checks_reject_unstable_and_out_of_range_models() {
-    let checks =
-        ModelChecks { gain_sign: GainSign::Negative, gain_min_abs: 0.5, gain_max_abs: 2.0, pole_radius_max: 0.99 };
+    let checks = ModelChecks {
+        gain_sign: GainSign::Negative,
+        gain_min_abs: 0.5,
+        gain_max_abs: 2.0,
+        pole_radius_max: 0.99,
+        inverse_response_max: f64::INFINITY,
+    };
     assert_eq!(checks.check(&[-1.2], &[-0.1]), Err(Rejection::Unstable));
     assert!(matches!(checks.check(&[-0.5], &[-0.05]), Err(Rejection::GainRange { .. })));
     assert!(matches!(checks.check(&[-0.5], &[0.5]), Err(Rejection::GainSign { .. })));

@@ -10,6 +10,8 @@ use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+pub mod offline;
+
 /// filmline: cascade GPC of film thickness on a biaxial film line.
 #[derive(Debug, Parser)]
 #[command(name = "filmline", version, about)]
@@ -28,6 +30,10 @@ pub enum Command {
     Design(DesignArgs),
     /// Identify a CARIMA model from a `u,y` CSV with VFF-RLS.
     Identify(IdentifyArgs),
+    /// Run a scenario against the simulated line, faster than real time, and print KPIs.
+    Simulate(offline::SimulateArgs),
+    /// Run a scenario (or the whole library) with CGPC, PI cascade and single-loop GPC side by side.
+    Compare(offline::CompareArgs),
 }
 
 /// `filmline design` arguments.
@@ -133,7 +139,7 @@ pub struct ArgError {
 }
 
 impl ArgError {
-    fn new(arg: &str, message: impl Into<String>) -> Self {
+    pub(crate) fn new(arg: &str, message: impl Into<String>) -> Self {
         Self { arg: arg.to_string(), message: message.into() }
     }
     fn from_control(e: ControlError) -> Self {
@@ -179,6 +185,8 @@ pub fn run() -> ExitCode {
         }
         Some(Command::Design(args)) => run_design(&args),
         Some(Command::Identify(args)) => run_identify(&args),
+        Some(Command::Simulate(args)) => offline::run_simulate(&args),
+        Some(Command::Compare(args)) => offline::run_compare(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -319,6 +327,7 @@ pub fn identify_output(args: &IdentifyArgs) -> Result<IdentifyOutput, ArgError> 
         gain_min_abs: 0.0,
         gain_max_abs: args.gain_max,
         pole_radius_max: 1.0,
+        inverse_response_max: f64::INFINITY,
     };
     let zeros = vec![0.0; cfg.n_params()];
     let mut ident = Identifier::from_theta(cfg, checks, Fortescue { sigma0: cfg.sigma0 }, &zeros)

@@ -1,0 +1,357 @@
+//! `filmline simulate` and `filmline compare`: the offline runner on the command line.
+
+use super::ArgError;
+use crate::config::{DEFAULT_TOML, parse_table};
+use crate::runner::{self, ControllerKind, Row, RunOptions, RunOutput, RunReport};
+use crate::scenario::{Scenario, Seconds};
+use clap::{Args, ValueEnum};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+/// Controller choice on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ControllerArg {
+    /// Cascade GPC (the paper).
+    Cgpc,
+    /// PI cascade, SIMC-tuned from the identified models.
+    Pi,
+    /// Single-loop GPC, thin film → drum speed.
+    Gpc,
+}
+
+impl From<ControllerArg> for ControllerKind {
+    fn from(c: ControllerArg) -> Self {
+        match c {
+            ControllerArg::Cgpc => ControllerKind::Cgpc,
+            ControllerArg::Pi => ControllerKind::Pi,
+            ControllerArg::Gpc => ControllerKind::Gpc,
+        }
+    }
+}
+
+/// `filmline simulate` arguments.
+#[derive(Debug, Args)]
+pub struct SimulateArgs {
+    /// Scenario file (`scenarios/*.toml`).
+    #[arg(long)]
+    pub scenario: PathBuf,
+    /// Controller.
+    #[arg(long, value_enum, default_value_t = ControllerArg::Cgpc)]
+    pub controller: ControllerArg,
+    /// Run length instead of the scenario's (`24h`, `90min`, `3600`).
+    #[arg(long, value_parser = parse_duration)]
+    pub duration: Option<Seconds>,
+    /// Write one CSV row per inner sample here.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    pub json: bool,
+    /// Configuration file instead of the shipped `config/default.toml`.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+}
+
+/// `filmline compare` arguments.
+#[derive(Debug, Args)]
+pub struct CompareArgs {
+    /// Scenario file.
+    #[arg(long, required_unless_present = "all", conflicts_with = "all")]
+    pub scenario: Option<PathBuf>,
+    /// Run every `*.toml` in `--dir` and print one summary table.
+    #[arg(long)]
+    pub all: bool,
+    /// Scenario library for `--all`.
+    #[arg(long, default_value = "scenarios")]
+    pub dir: PathBuf,
+    /// Draw the trends of the three controllers into this SVG (single scenario only).
+    #[arg(long, conflicts_with = "all")]
+    pub plot: Option<PathBuf>,
+    /// Run length instead of the scenario's.
+    #[arg(long, value_parser = parse_duration)]
+    pub duration: Option<Seconds>,
+    /// Print JSON (an array of reports) instead of tables.
+    #[arg(long)]
+    pub json: bool,
+    /// Configuration file instead of the shipped `config/default.toml`.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+}
+
+fn parse_duration(s: &str) -> Result<Seconds, String> {
+    let d = Seconds::parse(s)?;
+    if d.0 < 60.0 {
+        return Err("must be at least one minute".into());
+    }
+    Ok(d)
+}
+
+fn base_config(path: Option<&Path>) -> Result<toml::Table, ArgError> {
+    let text = match path {
+        Some(p) => {
+            std::fs::read_to_string(p).map_err(|e| ArgError::new("--config", format!("{}: {e}", p.display())))?
+        }
+        None => DEFAULT_TOML.to_string(),
+    };
+    let table = parse_table(&text).map_err(|e| ArgError::new("--config", e.to_string()))?;
+    // Check the file on its own, so its errors are not blamed on a scenario.
+    crate::config::Config::from_table(table.clone()).map_err(|e| ArgError::new("--config", e.to_string()))?;
+    Ok(table)
+}
+
+/// Loads a scenario; errors name the file and the key.
+pub fn load_scenario(path: &Path, base: &toml::Table) -> Result<Scenario, ArgError> {
+    Scenario::load(path, base).map_err(|e| {
+        let key = if e.key.is_empty() { String::new() } else { format!("{}: ", e.key) };
+        ArgError::new("--scenario", format!("{}: {key}{}", path.display(), e.message))
+    })
+}
+
+fn run_one(
+    s: &Scenario,
+    kind: ControllerKind,
+    duration: Option<Seconds>,
+    keep_rows: bool,
+) -> Result<RunOutput, ArgError> {
+    runner::run(s, kind, RunOptions { duration_s: duration.map(|d| d.0), keep_rows })
+        .map_err(|e| ArgError::new("--scenario", e.to_string()))
+}
+
+/// Runs `filmline simulate`.
+pub fn run_simulate(args: &SimulateArgs) -> Result<(), ArgError> {
+    let base = base_config(args.config.as_deref())?;
+    let s = load_scenario(&args.scenario, &base)?;
+    let out = run_one(&s, args.controller.into(), args.duration, args.out.is_some())?;
+    if let Some(path) = &args.out {
+        write_csv(path, &out.rows).map_err(|e| ArgError::new("--out", format!("{}: {e}", path.display())))?;
+    }
+    let mut stdout = std::io::stdout().lock();
+    let res = if args.json {
+        writeln!(stdout, "{}", serde_json::to_string(&out.report).unwrap_or_default())
+    } else {
+        write_report(&mut stdout, &out.report)
+    };
+    res.map_err(|e| ArgError::new("stdout", e.to_string()))
+}
+
+/// Runs `filmline compare`.
+pub fn run_compare(args: &CompareArgs) -> Result<(), ArgError> {
+    let base = base_config(args.config.as_deref())?;
+    let mut stdout = std::io::stdout().lock();
+    if args.all {
+        let files = scenario_files(&args.dir)?;
+        let mut all = Vec::new();
+        for f in &files {
+            let s = load_scenario(f, &base)?;
+            let mut reports = Vec::new();
+            for kind in ControllerKind::ALL {
+                reports.push(run_one(&s, kind, args.duration, false)?.report);
+            }
+            let file = f.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            all.push((file, reports));
+        }
+        let res = if args.json {
+            let flat: Vec<&RunReport> = all.iter().flat_map(|(_, r)| r.iter()).collect();
+            writeln!(stdout, "{}", serde_json::to_string(&flat).unwrap_or_default())
+        } else {
+            write_summary(&mut stdout, &all)
+        };
+        return res.map_err(|e| ArgError::new("stdout", e.to_string()));
+    }
+    let Some(path) = &args.scenario else {
+        return Err(ArgError::new("--scenario", "required unless --all is given"));
+    };
+    let s = load_scenario(path, &base)?;
+    let mut outs = Vec::new();
+    for kind in ControllerKind::ALL {
+        outs.push(run_one(&s, kind, args.duration, args.plot.is_some())?);
+    }
+    if let Some(p) = &args.plot {
+        let series: Vec<(&str, &[Row])> =
+            outs.iter().map(|o| (o.report.controller.label(), o.rows.as_slice())).collect();
+        runner::plot::draw(p, &s.name, &series)
+            .map_err(|e| ArgError::new("--plot", format!("{}: {e}", p.display())))?;
+    }
+    let reports: Vec<&RunReport> = outs.iter().map(|o| &o.report).collect();
+    let res = if args.json {
+        writeln!(stdout, "{}", serde_json::to_string(&reports).unwrap_or_default())
+    } else {
+        write_side_by_side(&mut stdout, &s.name, &reports)
+    };
+    res.map_err(|e| ArgError::new("stdout", e.to_string()))
+}
+
+/// The `*.toml` files of a directory, sorted.
+pub fn scenario_files(dir: &Path) -> Result<Vec<PathBuf>, ArgError> {
+    let rd = std::fs::read_dir(dir).map_err(|e| ArgError::new("--dir", format!("{}: {e}", dir.display())))?;
+    let mut files: Vec<PathBuf> =
+        rd.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|x| x == "toml")).collect();
+    files.sort();
+    if files.is_empty() {
+        return Err(ArgError::new("--dir", format!("{}: no *.toml scenarios", dir.display())));
+    }
+    Ok(files)
+}
+
+/// Writes the rows as CSV.
+pub fn write_csv(path: &Path, rows: &[Row]) -> Result<(), String> {
+    let mut w = csv::Writer::from_path(path).map_err(|e| e.to_string())?;
+    w.write_record([
+        "t_s",
+        "phase",
+        "outer_mode",
+        "inner_mode",
+        "thin_pv_um",
+        "thin_true_um",
+        "thin_sp_um",
+        "outer_out_um",
+        "thick_pv_um",
+        "thick_true_um",
+        "thick_sp_um",
+        "speed_cmd_m_per_min",
+        "speed_actual_m_per_min",
+        "drive_ready",
+        "inner_model_gain",
+        "outer_model_gain",
+    ])
+    .map_err(|e| e.to_string())?;
+    let opt = |v: Option<f64>| v.map(|x| format!("{x:.6}")).unwrap_or_default();
+    for r in rows {
+        w.write_record([
+            format!("{:.3}", r.t_s),
+            format!("{:?}", r.phase).to_lowercase(),
+            format!("{:?}", r.outer_mode).to_uppercase(),
+            format!("{:?}", r.inner_mode).to_uppercase(),
+            opt(r.thin_pv_um),
+            format!("{:.6}", r.thin_true_um),
+            format!("{:.6}", r.thin_sp_um),
+            opt(r.outer_out_um),
+            opt(r.thick_pv_um),
+            format!("{:.6}", r.thick_true_um),
+            format!("{:.6}", r.thick_sp_um),
+            format!("{:.6}", r.speed_cmd_m_per_min),
+            format!("{:.6}", r.speed_actual_m_per_min),
+            r.drive_ready.to_string(),
+            opt(r.inner_gain),
+            opt(r.outer_gain),
+        ])
+        .map_err(|e| e.to_string())?;
+    }
+    w.flush().map_err(|e| e.to_string())
+}
+
+fn fmt_recovery(r: Option<f64>) -> String {
+    r.map_or("not recovered".into(), |s| format!("{s:.0} s"))
+}
+
+/// Prints one run's KPIs.
+pub fn write_report(w: &mut impl Write, r: &RunReport) -> std::io::Result<()> {
+    writeln!(
+        w,
+        "{} — {} ({:.1} h simulated in {:.3} s)",
+        r.scenario,
+        r.controller.label(),
+        r.sim_s / 3600.0,
+        r.wall_s
+    )?;
+    writeln!(w, "KPIs from t = {:.0} s (end of commissioning):", r.kpi_from_s)?;
+    writeln!(w, "  {:<10} {:>10} {:>9} {:>12} {:>9} {:>9}", "", "within±1%", "2σ %", "IAE µm·s", "max %", "mean %")?;
+    for (name, k) in [("thin film", &r.thin), ("thick", &r.thick)] {
+        writeln!(
+            w,
+            "  {:<10} {:>9.2}% {:>9.3} {:>12.0} {:>9.3} {:>9.3}",
+            name,
+            100.0 * k.within_1pct,
+            k.two_sigma_pct,
+            k.iae,
+            k.max_dev_pct,
+            k.mean_err_pct
+        )?;
+    }
+    writeln!(
+        w,
+        "  drum-speed travel {:.2} m/min, thick-setpoint travel {:.0} µm",
+        r.actuator_travel_m_per_min, r.thick_sp_travel_um
+    )?;
+    writeln!(
+        w,
+        "  held samples {}, rejected scans thick {} / thin {}, modes forced {}",
+        r.held_samples, r.rejected_scans.thick, r.rejected_scans.thin, r.modes_forced
+    )?;
+    for rec in &r.recovery {
+        writeln!(
+            w,
+            "  at {:>6.0} s  {:<40} recovery {:>14}  worst {:.2} %  overshoot {:.2} %",
+            rec.at_s,
+            rec.event,
+            fmt_recovery(rec.recovery_s),
+            rec.max_dev_pct,
+            rec.overshoot_pct
+        )?;
+    }
+    Ok(())
+}
+
+fn write_side_by_side(w: &mut impl Write, name: &str, rs: &[&RunReport]) -> std::io::Result<()> {
+    writeln!(w, "{name}")?;
+    write!(w, "  {:<28}", "")?;
+    for r in rs {
+        write!(w, " {:>14}", r.controller.label())?;
+    }
+    writeln!(w)?;
+    type Cell = fn(&RunReport) -> String;
+    let rows: [(&str, Cell); 11] = [
+        ("thin within ±1 %", |r| format!("{:.2} %", 100.0 * r.thin.within_1pct)),
+        ("thin 2σ %", |r| format!("{:.3}", r.thin.two_sigma_pct)),
+        ("thin IAE µm·s", |r| format!("{:.0}", r.thin.iae)),
+        ("thin worst %", |r| format!("{:.3}", r.thin.max_dev_pct)),
+        ("thin mean error %", |r| format!("{:.3}", r.thin.mean_err_pct)),
+        ("thick within ±1 %", |r| format!("{:.2} %", 100.0 * r.thick.within_1pct)),
+        ("thick 2σ %", |r| format!("{:.3}", r.thick.two_sigma_pct)),
+        ("thick IAE µm·s", |r| format!("{:.0}", r.thick.iae)),
+        ("speed travel m/min", |r| format!("{:.2}", r.actuator_travel_m_per_min)),
+        ("worst recovery", |r| worst_recovery(r)),
+        ("wall s", |r| format!("{:.3}", r.wall_s)),
+    ];
+    for (label, f) in rows {
+        write!(w, "  {label:<28}")?;
+        for r in rs {
+            write!(w, " {:>14}", f(r))?;
+        }
+        writeln!(w)?;
+    }
+    Ok(())
+}
+
+fn worst_recovery(r: &RunReport) -> String {
+    if r.recovery.iter().any(|x| x.recovery_s.is_none()) {
+        return "not recovered".into();
+    }
+    r.recovery
+        .iter()
+        .filter_map(|x| x.recovery_s)
+        .fold(None, |m: Option<f64>, v| Some(m.map_or(v, |m| m.max(v))))
+        .map_or("—".into(), |v| format!("{v:.0} s"))
+}
+
+/// The `--all` table (Markdown, so it pastes into the README).
+pub fn write_summary(w: &mut impl Write, all: &[(String, Vec<RunReport>)]) -> std::io::Result<()> {
+    writeln!(
+        w,
+        "| scenario | thin within ±1 % (CGPC / PI / GPC) | thin IAE µm·s (CGPC / PI / GPC) | IAE CGPC/PI | worst recovery CGPC | max overshoot CGPC % |"
+    )?;
+    writeln!(w, "|---|---|---|---|---|---|")?;
+    for (file, rs) in all {
+        let within: Vec<String> = rs.iter().map(|r| format!("{:.2}", 100.0 * r.thin.within_1pct)).collect();
+        let iae: Vec<String> = rs.iter().map(|r| format!("{:.0}", r.thin.iae)).collect();
+        let ratio = match (rs.first(), rs.get(1)) {
+            (Some(c), Some(p)) if p.thin.iae > 0.0 => format!("{:.2}", c.thin.iae / p.thin.iae),
+            _ => "—".into(),
+        };
+        let (rec, over) = rs.first().map_or(("—".into(), 0.0), |c| {
+            (worst_recovery(c), c.recovery.iter().map(|x| x.overshoot_pct).fold(0.0, f64::max))
+        });
+        writeln!(w, "| {file} | {} | {} | {ratio} | {rec} | {over:.2} |", within.join(" / "), iae.join(" / "))?;
+    }
+    Ok(())
+}

@@ -1,0 +1,142 @@
+//! Configuration: `config/default.toml`, compiled into the binary so `filmline` runs from any
+//! directory, optionally replaced by a file and overridden by scenario tables. Unknown keys and
+//! impossible values are rejected with the key's path.
+
+use crate::control::ControlError;
+use crate::control::cascade::{Cascade, CascadeConfig};
+use crate::control::single::{SingleLoop, SingleLoopConfig};
+use crate::plant::sim::SimConfig;
+use crate::runtime::measurement::ScanChecks;
+use serde::{Deserialize, Serialize};
+
+/// The default configuration file, as shipped.
+pub const DEFAULT_TOML: &str = include_str!("../config/default.toml");
+
+/// Scan acceptance of both gauges.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GaugeChecks {
+    /// Gauge 1.
+    pub thick: ScanChecks,
+    /// Gauge 2.
+    pub thin: ScanChecks,
+}
+
+/// Everything configurable.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    /// Simulated line.
+    pub sim: SimConfig,
+    /// Scan acceptance.
+    pub gauges: GaugeChecks,
+    /// The cascade.
+    pub cascade: CascadeConfig,
+    /// The single-loop baseline.
+    pub single: SingleLoopConfig,
+}
+
+/// A configuration error, naming the key (`cascade.inner.out_max`).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{key}: {message}")]
+pub struct ConfigError {
+    /// Dotted path of the key (empty when the file does not parse at all).
+    pub key: String,
+    /// What is wrong.
+    pub message: String,
+}
+
+impl ConfigError {
+    fn new(key: impl Into<String>, message: impl Into<String>) -> Self {
+        Self { key: key.into(), message: message.into() }
+    }
+}
+
+impl Config {
+    /// The shipped defaults.
+    pub fn shipped() -> Result<Self, ConfigError> {
+        Self::from_table(parse_table(DEFAULT_TOML)?)
+    }
+
+    /// A configuration from TOML text (a complete file).
+    pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
+        Self::from_table(parse_table(text)?)
+    }
+
+    /// A configuration from a parsed table, validated.
+    pub fn from_table(table: toml::Table) -> Result<Self, ConfigError> {
+        let cfg: Config = toml::Value::Table(table).try_into().map_err(|e: toml::de::Error| de_error(&e))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Checks every section by building what it configures.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        self.sim.validate().map_err(|e| ConfigError::new(format!("sim.{}", e.field), e.message))?;
+        for (name, c) in [("thick", self.gauges.thick), ("thin", self.gauges.thin)] {
+            c.validate().map_err(|(f, m)| ConfigError::new(format!("gauges.{name}.{f}"), m))?;
+        }
+        Cascade::new(self.cascade.clone(), self.sim.speed_initial_m_per_min)
+            .map_err(|e| control_error("cascade", &e, &self.cascade))?;
+        SingleLoop::new(self.single.clone(), self.sim.speed_initial_m_per_min).map_err(|e| match e.field() {
+            Some("period_s") => ConfigError::new("single.period_s", message(&e)),
+            Some(f) => ConfigError::new(format!("single.loop.{f}"), message(&e)),
+            None => ConfigError::new("single.loop", e.to_string()),
+        })?;
+        Ok(())
+    }
+}
+
+/// Parses TOML text into a table; syntax errors carry line and column.
+pub fn parse_table(text: &str) -> Result<toml::Table, ConfigError> {
+    text.parse::<toml::Table>().map_err(|e| {
+        let mut err = de_error(&e);
+        if let Some(span) = e.span() {
+            let line = text[..span.start.min(text.len())].matches('\n').count() + 1;
+            err.message = format!("{} (line {line})", err.message);
+        }
+        err
+    })
+}
+
+/// Merges `over` into `base`, table by table (`over` wins on leaves).
+pub fn merge(base: &mut toml::Table, over: &toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            _ => {
+                base.insert(k.clone(), v.clone());
+            }
+        }
+    }
+}
+
+fn de_error(e: &toml::de::Error) -> ConfigError {
+    // toml's message names the unknown or mistyped key; keep it on one line.
+    ConfigError::new("", e.message().trim().replace('\n', " "))
+}
+
+/// Prefixes a control-core field with the loop it belongs to: each loop is checked alone first,
+/// then the cascade's cross-checks (their fields come dotted already: `inner.tuning.n2`).
+fn control_error(prefix: &str, e: &ControlError, cfg: &CascadeConfig) -> ConfigError {
+    for (name, lp, period) in [("inner", &cfg.inner, cfg.inner_period_s), ("outer", &cfg.outer, cfg.outer_period_s)] {
+        if let Err(le) = lp.validate(period) {
+            return match le.field() {
+                Some(f) => ConfigError::new(format!("{prefix}.{name}.{f}"), message(&le)),
+                None => ConfigError::new(format!("{prefix}.{name}"), le.to_string()),
+            };
+        }
+    }
+    match e.field() {
+        Some(f) => ConfigError::new(format!("{prefix}.{f}"), message(e)),
+        None => ConfigError::new(prefix, e.to_string()),
+    }
+}
+
+/// The message of a control error without its field (the caller prefixes the full key).
+fn message(e: &ControlError) -> String {
+    match e {
+        ControlError::Invalid { message, .. } => message.clone(),
+        other => other.to_string(),
+    }
+}

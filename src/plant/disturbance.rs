@@ -1,0 +1,134 @@
+//! Disturbances and faults of the simulated line: what a scenario (or, later, an engineer over the
+//! API) can inject. [`Disturbances`] is the complete current setting; the simulator evolves the
+//! stochastic processes (random walk, surging phase, spikes) from its own seeded generators.
+
+use serde::{Deserialize, Serialize};
+
+/// A gauge fault mode.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum GaugeFault {
+    /// Healthy.
+    #[default]
+    None,
+    /// The gauge stops reporting: no lane readings, no scans.
+    Dropout,
+    /// The gauge repeats its last scan, reading for reading.
+    Frozen,
+    /// Each scan is, with `probability`, offset by ±`size_pct` (a glitch on the whole scan).
+    Spikes {
+        /// Chance per scan, 0 … 1.
+        probability: f64,
+        /// Size of a spike (% of the reading).
+        size_pct: f64,
+    },
+    /// The head is off the sheet: readings invalid, scans flagged `off_sheet` with no mean.
+    OffSheet,
+}
+
+/// A cast-drum drive fault mode.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum DriveFault {
+    /// Healthy.
+    #[default]
+    None,
+    /// Tripped: not ready, ignores setpoints and holds its speed until the fault clears.
+    Trip,
+    /// The drive's ramp is slowed to `m_per_min_per_s` (rate-limit saturation).
+    RateLimit {
+        /// Ramp rate while the fault lasts.
+        m_per_min_per_s: f64,
+    },
+    /// The drive accepts no setpoint above `max_m_per_min` (speed-limit saturation).
+    SpeedLimit {
+        /// Highest accepted setpoint.
+        max_m_per_min: f64,
+    },
+}
+
+/// Drive fault code reported on [`crate::plant::LineEvent::Drive`] while tripped.
+pub const DRIVE_TRIP_CODE: u8 = 1;
+
+/// Every disturbance and fault now in force. `Default` is none.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Disturbances {
+    /// Throughput offset target (% of the configured throughput).
+    pub throughput_pct: f64,
+    /// Rate at which the offset moves to its target (% per minute); 0 = a step.
+    pub throughput_ramp_pct_per_min: f64,
+    /// Throughput random walk: standard deviation of its change over one hour (%).
+    pub throughput_walk_pct_per_sqrt_h: f64,
+    /// Mean-reversion time of the walk (s), an Ornstein–Uhlenbeck process; 0 = pure random walk.
+    pub throughput_walk_tau_s: f64,
+    /// Periodic extruder surging: amplitude (% of throughput).
+    pub surge_amplitude_pct: f64,
+    /// Surging period (s).
+    pub surge_period_s: f64,
+    /// MD stretch-ratio offset (%).
+    pub md_stretch_pct: f64,
+    /// TD stretch-ratio offset (%).
+    pub td_stretch_pct: f64,
+    /// Gauge 1 (thick sheet) fault.
+    pub thick_gauge: GaugeFault,
+    /// Gauge 2 (thin film) fault.
+    pub thin_gauge: GaugeFault,
+    /// Cast-drum drive fault.
+    pub drive: DriveFault,
+}
+
+/// An invalid disturbance setting, named by its key.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{field}: {message}")]
+pub struct DisturbanceError {
+    /// The key, e.g. `thick_gauge.probability`.
+    pub field: &'static str,
+    /// What is wrong.
+    pub message: String,
+}
+
+impl Disturbances {
+    /// Checks every value is physically possible.
+    pub fn validate(&self) -> Result<(), DisturbanceError> {
+        let err = |field: &'static str, message: &str| Err(DisturbanceError { field, message: message.into() });
+        for (f, v, lo, hi) in [
+            ("throughput_pct", self.throughput_pct, -50.0, 50.0),
+            ("md_stretch_pct", self.md_stretch_pct, -20.0, 20.0),
+            ("td_stretch_pct", self.td_stretch_pct, -20.0, 20.0),
+            ("surge_amplitude_pct", self.surge_amplitude_pct, 0.0, 20.0),
+            ("throughput_walk_pct_per_sqrt_h", self.throughput_walk_pct_per_sqrt_h, 0.0, 20.0),
+            ("throughput_ramp_pct_per_min", self.throughput_ramp_pct_per_min, 0.0, 100.0),
+            ("throughput_walk_tau_s", self.throughput_walk_tau_s, 0.0, 1e7),
+        ] {
+            if !(lo..=hi).contains(&v) {
+                return Err(DisturbanceError { field: f, message: format!("must be within [{lo}, {hi}]") });
+            }
+        }
+        if self.surge_amplitude_pct > 0.0 && !(self.surge_period_s >= 1.0 && self.surge_period_s.is_finite()) {
+            return err("surge_period_s", "must be finite and ≥ 1 s when surging is on");
+        }
+        for (prefix, g) in [("thick_gauge", self.thick_gauge), ("thin_gauge", self.thin_gauge)] {
+            if let GaugeFault::Spikes { probability, size_pct } = g {
+                if !(0.0..=1.0).contains(&probability) {
+                    let field =
+                        if prefix == "thick_gauge" { "thick_gauge.probability" } else { "thin_gauge.probability" };
+                    return err(field, "must be within [0, 1]");
+                }
+                if !(size_pct > 0.0 && size_pct <= 100.0) {
+                    let field = if prefix == "thick_gauge" { "thick_gauge.size_pct" } else { "thin_gauge.size_pct" };
+                    return err(field, "must be within (0, 100]");
+                }
+            }
+        }
+        match self.drive {
+            DriveFault::RateLimit { m_per_min_per_s } if !(m_per_min_per_s > 0.0 && m_per_min_per_s.is_finite()) => {
+                err("drive.m_per_min_per_s", "must be finite and > 0")
+            }
+            DriveFault::SpeedLimit { max_m_per_min } if !(max_m_per_min > 0.0 && max_m_per_min.is_finite()) => {
+                err("drive.max_m_per_min", "must be finite and > 0")
+            }
+            _ => Ok(()),
+        }
+    }
+}

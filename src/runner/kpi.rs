@@ -1,0 +1,164 @@
+//! Key performance indicators of a run, accumulated online (no stored trend needed).
+
+use serde::Serialize;
+
+/// Deviation statistics of one measurement against its setpoint.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct LoopKpi {
+    /// Fraction (0…1) of the samples within ±`band_pct` of the setpoint.
+    pub within_1pct: f64,
+    /// Two standard deviations of the deviation (% of setpoint).
+    pub two_sigma_pct: f64,
+    /// Integral of the absolute deviation, ∫|PV − SP| dt (µm·s).
+    pub iae: f64,
+    /// Worst deviation (% of setpoint).
+    pub max_dev_pct: f64,
+    /// Mean deviation (% of setpoint).
+    pub mean_err_pct: f64,
+    /// Samples counted.
+    pub samples: u64,
+}
+
+/// Accumulates a [`LoopKpi`].
+#[derive(Debug, Clone, Default)]
+pub struct KpiAcc {
+    n: u64,
+    within: u64,
+    sum: f64,
+    sum2: f64,
+    iae: f64,
+    max_abs: f64,
+}
+
+impl KpiAcc {
+    /// Adds one sample of `dt_s` seconds.
+    pub fn push(&mut self, pv: f64, sp: f64, dt_s: f64, band_pct: f64) {
+        let e = pv - sp;
+        let e_pct = 100.0 * e / sp;
+        self.n += 1;
+        if e_pct.abs() <= band_pct {
+            self.within += 1;
+        }
+        self.sum += e_pct;
+        self.sum2 += e_pct * e_pct;
+        self.iae += e.abs() * dt_s;
+        self.max_abs = self.max_abs.max(e_pct.abs());
+    }
+
+    /// The indicators so far.
+    pub fn finish(&self) -> LoopKpi {
+        let n = self.n.max(1) as f64;
+        let mean = self.sum / n;
+        let var = (self.sum2 / n - mean * mean).max(0.0);
+        LoopKpi {
+            within_1pct: if self.n == 0 { 0.0 } else { self.within as f64 / n },
+            two_sigma_pct: 2.0 * var.sqrt(),
+            iae: self.iae,
+            max_dev_pct: self.max_abs,
+            mean_err_pct: mean,
+            samples: self.n,
+        }
+    }
+}
+
+/// How the thin film came back after one event.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Recovery {
+    /// The event.
+    pub event: String,
+    /// When it happened (s).
+    pub at_s: f64,
+    /// Time until the thin film was back within the band and stayed there for the hold time
+    /// (s); 0 when it never left; `None` when it had not recovered by the next event or the end.
+    pub recovery_s: Option<f64>,
+    /// Worst deviation until the next event (% of setpoint).
+    pub max_dev_pct: f64,
+    /// Swing past the setpoint against the first deviation (% of setpoint): windup shows here.
+    pub overshoot_pct: f64,
+}
+
+/// Tracks the recovery after the current event.
+#[derive(Debug, Clone)]
+pub struct RecoveryTracker {
+    band_pct: f64,
+    hold_s: f64,
+    current: Option<Open>,
+    done: Vec<Recovery>,
+}
+
+#[derive(Debug, Clone)]
+struct Open {
+    event: String,
+    at_s: f64,
+    in_band_since: Option<f64>,
+    left: bool,
+    first_sign: f64,
+    max_dev: f64,
+    overshoot: f64,
+    last_t: f64,
+}
+
+impl RecoveryTracker {
+    /// A tracker for a `band_pct` band that must hold for `hold_s`.
+    pub fn new(band_pct: f64, hold_s: f64) -> Self {
+        Self { band_pct, hold_s, current: None, done: Vec::new() }
+    }
+
+    /// A new event at `t_s` closes the previous one.
+    pub fn event(&mut self, label: String, t_s: f64) {
+        self.close();
+        self.current = Some(Open {
+            event: label,
+            at_s: t_s,
+            in_band_since: Some(t_s),
+            left: false,
+            first_sign: 0.0,
+            max_dev: 0.0,
+            overshoot: 0.0,
+            last_t: t_s,
+        });
+    }
+
+    /// One thin-film sample: deviation in % of setpoint.
+    pub fn sample(&mut self, t_s: f64, e_pct: f64) {
+        let band = self.band_pct;
+        let Some(o) = self.current.as_mut() else { return };
+        o.last_t = t_s;
+        o.max_dev = o.max_dev.max(e_pct.abs());
+        if o.first_sign == 0.0 && e_pct.abs() > band {
+            o.first_sign = e_pct.signum();
+        }
+        if o.first_sign != 0.0 {
+            o.overshoot = o.overshoot.max(-o.first_sign * e_pct);
+        }
+        if e_pct.abs() > band {
+            o.left = true;
+            o.in_band_since = None;
+        } else if o.in_band_since.is_none() {
+            o.in_band_since = Some(t_s);
+        }
+    }
+
+    fn close(&mut self) {
+        if let Some(o) = self.current.take() {
+            let recovery_s = match o.in_band_since {
+                _ if !o.left => Some(0.0),
+                Some(since) if o.last_t - since >= self.hold_s => Some(since - o.at_s),
+                _ => None,
+            };
+            self.done.push(Recovery {
+                event: o.event,
+                at_s: o.at_s,
+                recovery_s,
+                max_dev_pct: o.max_dev,
+                overshoot_pct: o.overshoot,
+            });
+        }
+    }
+
+    /// Closes the last event and returns every recovery.
+    pub fn finish(mut self) -> Vec<Recovery> {
+        self.close();
+        self.done
+    }
+}

@@ -1,0 +1,659 @@
+//! The offline runner: plays a [`Scenario`] against the simulated line with CGPC, the PI cascade
+//! or the single-loop GPC, faster than real time and deterministically (same scenario and seed →
+//! identical output), and reports KPIs.
+//!
+//! Time advances in simulator steps (one lane reading); every inner period the
+//! [`Station`](crate::runtime::Station) takes a control tick, exactly as the server's control
+//! task does on a clock. KPIs are computed on the true thickness under each gauge averaged over
+//! the scan (the simulator knows it), so a faulty gauge cannot flatter the controller; the CSV
+//! carries both the true and the measured values.
+
+pub mod kpi;
+pub mod plot;
+
+use crate::config::Config;
+use crate::control::cascade::{Algorithm, Cascade, CascadeError, CascadeEvent, ModelSpec};
+use crate::control::modes::{LoopId, Mode};
+use crate::control::single::SingleLoop;
+use crate::plant::GaugeId;
+use crate::plant::disturbance::{DriveFault, GaugeFault};
+use crate::plant::sim::{Rng, SimLine};
+use crate::runtime::measurement::{QualityEvent, Verdict};
+use crate::runtime::{Controller, Station};
+use crate::scenario::{Action, Commissioning, LoopName, Scenario};
+use kpi::{KpiAcc, LoopKpi, Recovery, RecoveryTracker};
+use serde::{Deserialize, Serialize};
+
+/// Which controller a run uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ControllerKind {
+    /// Cascade GPC (the paper).
+    Cgpc,
+    /// PI cascade, SIMC-tuned from the models the commissioning identified.
+    Pi,
+    /// Single loop GPC, thin film → speed.
+    Gpc,
+}
+
+impl ControllerKind {
+    /// Every kind, in table order.
+    pub const ALL: [ControllerKind; 3] = [ControllerKind::Cgpc, ControllerKind::Pi, ControllerKind::Gpc];
+
+    /// Column label.
+    pub fn label(self) -> &'static str {
+        match self {
+            ControllerKind::Cgpc => "CGPC",
+            ControllerKind::Pi => "PI cascade",
+            ControllerKind::Gpc => "single GPC",
+        }
+    }
+}
+
+/// Run options.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct RunOptions {
+    /// Replace the scenario's duration (s); events after it do not happen.
+    pub duration_s: Option<f64>,
+    /// Keep one [`Row`] per inner sample (for CSV and plots).
+    pub keep_rows: bool,
+}
+
+/// Commissioning phase of a sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Phase {
+    /// Step 1: inner loop identification, outer loop open.
+    Step1,
+    /// Step 2: cascade closed, outer identification.
+    Step2,
+    /// Production: KPIs count.
+    Run,
+}
+
+/// One inner sample of a run.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Row {
+    /// Time (s).
+    pub t_s: f64,
+    /// Commissioning phase.
+    pub phase: Phase,
+    /// Outer (or single) loop mode.
+    pub outer_mode: Mode,
+    /// Inner loop mode (`MAN` for the single loop, which has none).
+    pub inner_mode: Mode,
+    /// Thin-film scan mean the controller used (µm), empty when held.
+    pub thin_pv_um: Option<f64>,
+    /// True thin film under gauge 2, averaged over the sample (µm).
+    pub thin_true_um: f64,
+    /// Thin-film setpoint (µm).
+    pub thin_sp_um: f64,
+    /// Outer output: the thick-sheet setpoint it asks for (µm); the single loop has none.
+    pub outer_out_um: Option<f64>,
+    /// Thick-sheet scan mean the controller used (µm).
+    pub thick_pv_um: Option<f64>,
+    /// True thick sheet under gauge 1, averaged over the sample (µm).
+    pub thick_true_um: f64,
+    /// Thick-sheet setpoint in force (µm): the cascade setpoint in CAS.
+    pub thick_sp_um: f64,
+    /// Speed commanded (m/min).
+    pub speed_cmd_m_per_min: f64,
+    /// Actual drum speed (m/min).
+    pub speed_actual_m_per_min: f64,
+    /// Drive ready.
+    pub drive_ready: bool,
+    /// Steady-state gain of the inner (or single) loop's model in use (normalised).
+    pub inner_gain: Option<f64>,
+    /// Steady-state gain of the outer loop's model in use.
+    pub outer_gain: Option<f64>,
+}
+
+/// Something that happened during a run.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct LogEntry {
+    /// When (s).
+    pub t_s: f64,
+    /// `scenario`, `control`, `measurement` or `commissioning`.
+    pub source: &'static str,
+    /// What.
+    pub text: String,
+}
+
+/// Models in use at the end of commissioning (normalised units).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct IdentifiedModels {
+    /// Inner (or the single loop's) model.
+    pub inner: ModelSpec,
+    /// Outer model (cascades only).
+    pub outer: Option<ModelSpec>,
+}
+
+/// Result of a run.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RunReport {
+    /// Scenario name.
+    pub scenario: String,
+    /// Controller.
+    pub controller: ControllerKind,
+    /// When the KPIs start (s): end of commissioning.
+    pub kpi_from_s: f64,
+    /// Thin-film KPIs.
+    pub thin: LoopKpi,
+    /// Thick-sheet KPIs.
+    pub thick: LoopKpi,
+    /// Recovery after each scenario event in the KPI window.
+    pub recovery: Vec<Recovery>,
+    /// Total drum-speed travel Σ|Δv| in the KPI window (m/min).
+    pub actuator_travel_m_per_min: f64,
+    /// Total travel of the thick-sheet setpoint in the KPI window (µm).
+    pub thick_sp_travel_um: f64,
+    /// Samples in which a loop held its output on a stale or rejected scan.
+    pub held_samples: u64,
+    /// Scans rejected, per gauge.
+    pub rejected_scans: RejectedScans,
+    /// Modes forced by the controller (measurement lost, drive fault).
+    pub modes_forced: u64,
+    /// Models at the end of commissioning.
+    pub models: IdentifiedModels,
+    /// Simulated time (s).
+    pub sim_s: f64,
+    /// Wall-clock time of the run (s).
+    pub wall_s: f64,
+}
+
+/// Scans rejected per gauge.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct RejectedScans {
+    /// Gauge 1.
+    pub thick: u64,
+    /// Gauge 2.
+    pub thin: u64,
+}
+
+/// A run's report, its rows (when kept) and its log.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunOutput {
+    /// KPIs and figures.
+    pub report: RunReport,
+    /// One row per inner sample.
+    pub rows: Vec<Row>,
+    /// What happened.
+    pub log: Vec<LogEntry>,
+}
+
+/// A run that could not be set up.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RunError {
+    /// The configuration cannot be run.
+    #[error("{0}")]
+    Setup(String),
+}
+
+/// Thickness band of the KPIs (± %).
+pub const BAND_PCT: f64 = 1.0;
+/// How long the film must stay in the band to count as recovered (s).
+pub const RECOVERY_HOLD_S: f64 = 120.0;
+
+/// Pseudo-random binary excitation: ±1, switching at random after at least `min_hold` samples.
+#[derive(Debug, Clone)]
+struct Prbs {
+    rng: Rng,
+    level: f64,
+    hold: u32,
+    min_hold: u32,
+}
+
+impl Prbs {
+    fn new(seed: u64, min_hold: u32) -> Self {
+        Self { rng: Rng::new(seed), level: 1.0, hold: 0, min_hold }
+    }
+    fn next(&mut self) -> f64 {
+        self.hold += 1;
+        if self.hold >= self.min_hold && self.rng.uniform() < 0.5 {
+            self.level = -self.level;
+            self.hold = 0;
+        }
+        self.level
+    }
+}
+
+/// Automatic commissioning and operator actions for one run.
+#[derive(Debug)]
+struct Operator {
+    kind: ControllerKind,
+    commissioning: Commissioning,
+    phase: Phase,
+    started: bool,
+    step2_started: bool,
+    thick_sp: f64,
+    thin_sp: f64,
+    prbs_inner: Prbs,
+    prbs_outer: Prbs,
+    models: Option<IdentifiedModels>,
+}
+
+impl Operator {
+    fn before_tick(&mut self, t: f64, ticks: u64, st: &mut Station, log: &mut Vec<LogEntry>) {
+        if ticks == 0 {
+            return; // the first sample only measures
+        }
+        let (step1_end, end) = match self.commissioning {
+            Commissioning::Configured => (0.0, 0.0),
+            Commissioning::Auto { step1, step2, .. } => (step1.0, step1.0 + step2.0),
+        };
+        let (exc_in, exc_out) = match self.commissioning {
+            Commissioning::Configured => (0.0, 0.0),
+            Commissioning::Auto { inner_excitation_pct, outer_excitation_pct, .. } => {
+                (inner_excitation_pct, outer_excitation_pct)
+            }
+        };
+        let mut note = |text: String| log.push(LogEntry { t_s: t, source: "commissioning", text });
+        match st.controller_mut() {
+            Controller::Cascade(c) => {
+                if !self.started {
+                    if self.kind == ControllerKind::Pi && self.commissioning == Commissioning::Configured {
+                        if let Err(e) = c.set_algorithm(Algorithm::Pi) {
+                            note(format!("PI tuning failed: {e}"));
+                        }
+                    }
+                    if self.phase == Phase::Step1 {
+                        let _ = c.set_identification(LoopId::Inner, Some(true), None, true);
+                    }
+                    match c.set_mode(LoopId::Inner, Mode::Auto) {
+                        Ok(_) => {
+                            self.started = true;
+                            note("inner loop AUTO".into());
+                        }
+                        Err(e) => note(format!("inner AUTO refused: {e}")),
+                    }
+                }
+                if !self.started {
+                    return;
+                }
+                if self.phase == Phase::Step1 && t >= step1_end {
+                    let _ = c.set_setpoint(LoopId::Inner, self.thick_sp);
+                    self.phase = Phase::Step2;
+                }
+                if self.phase == Phase::Step1 {
+                    let v = self.thick_sp * (1.0 + exc_in / 100.0 * self.prbs_inner.next());
+                    let _ = c.set_setpoint(LoopId::Inner, v);
+                }
+                if self.phase != Phase::Step1 && !self.step2_started {
+                    if matches!(self.commissioning, Commissioning::Auto { .. }) {
+                        let _ = c.set_identification(LoopId::Outer, Some(true), None, true);
+                    }
+                    let r = c.set_mode(LoopId::Inner, Mode::Cas).and_then(|_| c.set_mode(LoopId::Outer, Mode::Auto));
+                    match r {
+                        Ok(_) => {
+                            self.step2_started = true;
+                            note("cascade closed: inner CAS, outer AUTO".into());
+                        }
+                        Err(e) => note(format!("closing the cascade refused: {e}")),
+                    }
+                }
+                if self.phase == Phase::Step2 {
+                    if t >= end {
+                        let _ = c.set_setpoint(LoopId::Outer, self.thin_sp);
+                        self.models = Some(IdentifiedModels {
+                            inner: spec(c.gpc(LoopId::Inner).model()),
+                            outer: Some(spec(c.gpc(LoopId::Outer).model())),
+                        });
+                        if self.kind == ControllerKind::Pi && c.algorithm() != Algorithm::Pi {
+                            match c.set_algorithm(Algorithm::Pi) {
+                                Ok(()) => note(format!(
+                                    "PI cascade SIMC-tuned from the identified models: inner {:?}, outer {:?}",
+                                    c.pi(LoopId::Inner).tuning(),
+                                    c.pi(LoopId::Outer).tuning()
+                                )),
+                                Err(e) => note(format!("PI tuning failed, GPC kept: {e}")),
+                            }
+                        }
+                        self.phase = Phase::Run;
+                        note("commissioning complete".into());
+                    } else if self.step2_started {
+                        let v = self.thin_sp * (1.0 + exc_out / 100.0 * self.prbs_outer.next());
+                        let _ = c.set_setpoint(LoopId::Outer, v);
+                    }
+                }
+            }
+            Controller::Single(s) => {
+                if !self.started {
+                    match s.set_mode(Mode::Auto) {
+                        Ok(()) => {
+                            self.started = true;
+                            note("single loop AUTO".into());
+                        }
+                        Err(e) => note(format!("single loop AUTO refused: {e}")),
+                    }
+                }
+                if !self.started || self.phase == Phase::Run {
+                    return;
+                }
+                if t >= end {
+                    let _ = s.set_setpoint(self.thin_sp);
+                    self.models = Some(IdentifiedModels { inner: spec(s.gpc().model()), outer: None });
+                    self.phase = Phase::Run;
+                    note("commissioning complete".into());
+                } else {
+                    let v = self.thin_sp * (1.0 + exc_out / 100.0 * self.prbs_outer.next());
+                    let _ = s.set_setpoint(v);
+                }
+            }
+        }
+    }
+}
+
+fn spec(m: &crate::control::Carima) -> ModelSpec {
+    ModelSpec { a: m.a().to_vec(), b: m.b().to_vec(), delay: m.delay() }
+}
+
+/// Runs `scenario` with `kind`.
+pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Result<RunOutput, RunError> {
+    let wall = std::time::Instant::now();
+    let cfg: &Config = &scenario.config;
+    let mut sim = SimLine::new(cfg.sim.clone()).map_err(|e| RunError::Setup(format!("sim.{e}")))?;
+    sim.set_disturbances(scenario.initial_disturbances()).map_err(|e| RunError::Setup(format!("noise.{e}")))?;
+    let speed0 = sim.speed();
+    let controller = match kind {
+        ControllerKind::Cgpc | ControllerKind::Pi => {
+            let mut cc = cfg.cascade.clone();
+            cc.algorithm = Algorithm::Gpc;
+            Controller::Cascade(Box::new(
+                Cascade::new(cc, speed0).map_err(|e| RunError::Setup(format!("cascade: {e}")))?,
+            ))
+        }
+        ControllerKind::Gpc => Controller::Single(Box::new(
+            SingleLoop::new(cfg.single.clone(), speed0).map_err(|e| RunError::Setup(format!("single: {e}")))?,
+        )),
+    };
+    let mut station = Station::new(controller, cfg.gauges.thick, cfg.gauges.thin);
+    let step_s = cfg.sim.step_s();
+    let period = cfg.cascade.inner_period_s;
+    let spt = (period / step_s).round();
+    if spt < 1.0 || (spt * step_s - period).abs() > 1e-9 * period {
+        return Err(RunError::Setup(format!(
+            "cascade.inner_period_s ({period} s) must be a whole number of simulator steps ({step_s} s)"
+        )));
+    }
+    let spt = spt as u64;
+    let duration = opts.duration_s.unwrap_or(scenario.duration_s).max(period);
+    let total_ticks = (duration / period).floor() as u64;
+    let kpi_from = scenario.commissioning.end_s();
+    let m = (cfg.cascade.outer_period_s / period).round() as u32;
+    let mut op = Operator {
+        kind,
+        commissioning: scenario.commissioning.clone(),
+        phase: if matches!(scenario.commissioning, Commissioning::Configured) { Phase::Run } else { Phase::Step1 },
+        started: false,
+        step2_started: false,
+        thick_sp: cfg.cascade.inner.setpoint,
+        thin_sp: cfg.cascade.outer.setpoint,
+        prbs_inner: Prbs::new(scenario.seed ^ 0x1111, 3),
+        prbs_outer: Prbs::new(scenario.seed ^ 0x2222, if kind == ControllerKind::Gpc { 12 } else { 2 * m }),
+        models: None,
+    };
+    if let Controller::Single(s) = station.controller_mut() {
+        let _ = s.set_setpoint(op.thin_sp);
+    }
+    let stretch_nominal = cfg.sim.md_ratio * cfg.sim.td_ratio;
+    let mut log = Vec::new();
+    let mut rows = Vec::with_capacity(if opts.keep_rows { total_ticks as usize } else { 0 });
+    let mut events = scenario.events.iter().filter(|e| e.at.0 <= duration).peekable();
+    let mut clears: Vec<(f64, Clear)> = Vec::new();
+    let (mut thin_acc, mut thick_acc) = (KpiAcc::default(), KpiAcc::default());
+    let mut recovery = RecoveryTracker::new(BAND_PCT, RECOVERY_HOLD_S);
+    let (mut travel, mut sp_travel, mut held, mut forced) = (0.0, 0.0, 0u64, 0u64);
+    let mut prev: Option<(f64, f64)> = None;
+    let mut line_events = Vec::with_capacity(8);
+    for tick in 0..total_ticks {
+        let (mut thin_sum, mut thick_sum) = (0.0, 0.0);
+        for _ in 0..spt {
+            sim.advance(&mut line_events);
+            for e in line_events.drain(..) {
+                station.ingest(&e);
+            }
+            thin_sum += sim.thin_at_gauge_um();
+            thick_sum += sim.thick_at_gauge_um();
+            let now = sim.time_s() + 1e-9;
+            while let Some(e) = events.next_if(|e| e.at.0 <= now) {
+                let ts = sim.time_s();
+                let judged = apply(&e.action, &mut sim, &mut station, &mut clears, ts, &mut log);
+                if judged && e.at.0 >= kpi_from {
+                    recovery.event(e.action.label(), e.at.0);
+                }
+            }
+            clears.retain(|(at, c)| {
+                if *at <= now {
+                    let mut d = sim.disturbances().clone();
+                    let label = match c {
+                        Clear::Gauge(GaugeId::Thick) => {
+                            d.thick_gauge = GaugeFault::None;
+                            "thick gauge fault cleared"
+                        }
+                        Clear::Gauge(GaugeId::Thin) => {
+                            d.thin_gauge = GaugeFault::None;
+                            "thin gauge fault cleared"
+                        }
+                        Clear::Drive => {
+                            d.drive = DriveFault::None;
+                            "drive fault cleared"
+                        }
+                    };
+                    // Clearing a fault always validates (it only removes one).
+                    let _ = sim.set_disturbances(d);
+                    log.push(LogEntry { t_s: *at, source: "scenario", text: label.into() });
+                    if *at >= kpi_from {
+                        recovery.event(label.into(), *at);
+                    }
+                    false
+                } else {
+                    true
+                }
+            });
+        }
+        let t = sim.time_s();
+        op.before_tick(t, tick, &mut station, &mut log);
+        let (tk, cmd) = station.tick();
+        sim.command(cmd);
+        for q in &tk.quality {
+            log.push(LogEntry { t_s: t, source: "measurement", text: quality_text(q) });
+        }
+        for c in &tk.control {
+            if matches!(c, CascadeEvent::ModeForced { .. }) {
+                forced += 1;
+            }
+            if !matches!(c, CascadeEvent::MeasurementHeld { .. } | CascadeEvent::MeasurementRecovered { .. }) {
+                log.push(LogEntry { t_s: t, source: "control", text: control_text(c) });
+            }
+        }
+        let n = spt as f64;
+        let (thin_true, thick_true) = (thin_sum / n, thick_sum / n);
+        let (outer_mode, inner_mode, thin_sp, outer_out, thick_sp, any_held, gains) = match station.controller() {
+            Controller::Cascade(c) => {
+                let r = c.report();
+                let held = (r.inner.mode != Mode::Man && !r.inner.pv_good)
+                    || (r.outer.mode != Mode::Man && r.outer.ran && !r.outer.pv_good);
+                let gains = (r.inner.model_gain, r.outer.model_gain);
+                (r.outer.mode, r.inner.mode, r.outer.sp, Some(r.outer.out), r.inner.working_sp, held, gains)
+            }
+            Controller::Single(s) => {
+                let r = s.report();
+                let held = r.mode != Mode::Man && !r.pv_good;
+                (r.mode, Mode::Man, r.sp, None, r.sp * stretch_nominal, held, (r.model_gain, None))
+            }
+        };
+        if any_held {
+            held += 1;
+        }
+        let in_kpi = t > kpi_from + 1e-9 && op.phase == Phase::Run;
+        if in_kpi {
+            thin_acc.push(thin_true, thin_sp, period, BAND_PCT);
+            thick_acc.push(thick_true, thick_sp, period, BAND_PCT);
+            recovery.sample(t, 100.0 * (thin_true - thin_sp) / thin_sp);
+            if let Some((pv, psp)) = prev {
+                travel += (tk.speed_cmd - pv).abs();
+                sp_travel += (thick_sp - psp).abs();
+            }
+            prev = Some((tk.speed_cmd, thick_sp));
+        }
+        if opts.keep_rows {
+            rows.push(Row {
+                t_s: t,
+                phase: op.phase,
+                outer_mode,
+                inner_mode,
+                thin_pv_um: tk.thin.value(),
+                thin_true_um: thin_true,
+                thin_sp_um: thin_sp,
+                outer_out_um: outer_out,
+                thick_pv_um: tk.thick.value(),
+                thick_true_um: thick_true,
+                thick_sp_um: thick_sp,
+                speed_cmd_m_per_min: tk.speed_cmd,
+                speed_actual_m_per_min: sim.speed(),
+                drive_ready: tk.drive.is_none_or(|d| d.ready),
+                inner_gain: gains.0,
+                outer_gain: gains.1,
+            });
+        }
+    }
+    let models = op.models.clone().unwrap_or_else(|| match station.controller() {
+        Controller::Cascade(c) => IdentifiedModels {
+            inner: spec(c.gpc(LoopId::Inner).model()),
+            outer: Some(spec(c.gpc(LoopId::Outer).model())),
+        },
+        Controller::Single(s) => IdentifiedModels { inner: spec(s.gpc().model()), outer: None },
+    });
+    let report = RunReport {
+        scenario: scenario.name.clone(),
+        controller: kind,
+        kpi_from_s: kpi_from,
+        thin: thin_acc.finish(),
+        thick: thick_acc.finish(),
+        recovery: recovery.finish(),
+        actuator_travel_m_per_min: travel,
+        thick_sp_travel_um: sp_travel,
+        held_samples: held,
+        rejected_scans: RejectedScans {
+            thick: station.gauge(GaugeId::Thick).counts().1,
+            thin: station.gauge(GaugeId::Thin).counts().1,
+        },
+        modes_forced: forced,
+        models,
+        sim_s: sim.time_s(),
+        wall_s: wall.elapsed().as_secs_f64(),
+    };
+    Ok(RunOutput { report, rows, log })
+}
+
+#[derive(Debug, Clone, Copy)]
+enum Clear {
+    Gauge(GaugeId),
+    Drive,
+}
+
+/// Applies a scenario event; returns whether its recovery is judged.
+fn apply(
+    a: &Action,
+    sim: &mut SimLine,
+    st: &mut Station,
+    clears: &mut Vec<(f64, Clear)>,
+    t: f64,
+    log: &mut Vec<LogEntry>,
+) -> bool {
+    let mut d = sim.disturbances().clone();
+    let mut result: Result<(), String> = Ok(());
+    match *a {
+        Action::ThroughputStep { pct } => {
+            d.throughput_pct = pct;
+            d.throughput_ramp_pct_per_min = 0.0;
+        }
+        Action::ThroughputRamp { pct, over } => {
+            d.throughput_ramp_pct_per_min = ((pct - d.throughput_pct).abs() / (over.0 / 60.0)).max(1e-9);
+            d.throughput_pct = pct;
+        }
+        Action::ThroughputWalk { pct_per_sqrt_h, tau_s } => {
+            d.throughput_walk_pct_per_sqrt_h = pct_per_sqrt_h;
+            d.throughput_walk_tau_s = tau_s;
+        }
+        Action::Surging { amplitude_pct, period_s } => {
+            d.surge_amplitude_pct = amplitude_pct;
+            d.surge_period_s = period_s;
+        }
+        Action::StretchStep { md_pct, td_pct } => {
+            d.md_stretch_pct = md_pct;
+            d.td_stretch_pct = td_pct;
+        }
+        Action::GaugeFault { gauge, fault, duration } => {
+            match gauge {
+                GaugeId::Thick => d.thick_gauge = fault,
+                GaugeId::Thin => d.thin_gauge = fault,
+            }
+            if let Some(dur) = duration {
+                clears.push((t + dur.0, Clear::Gauge(gauge)));
+            }
+        }
+        Action::DriveFault { fault, duration } => {
+            d.drive = fault;
+            if let Some(dur) = duration {
+                clears.push((t + dur.0, Clear::Drive));
+            }
+        }
+        Action::Setpoint { lp, value } => {
+            result = match st.controller_mut() {
+                Controller::Cascade(c) => c.set_setpoint(lp.into(), value).map_err(|e| e.to_string()),
+                Controller::Single(s) if lp == LoopName::Outer => s.set_setpoint(value).map_err(|e| e.to_string()),
+                Controller::Single(_) => Err("the single loop has no thick-sheet setpoint".into()),
+            };
+        }
+        Action::Mode { lp, mode } => {
+            result = match st.controller_mut() {
+                Controller::Cascade(c) => {
+                    c.set_mode(lp.into(), mode).map(|_| ()).map_err(|e: CascadeError| e.to_string())
+                }
+                // The single loop stands for the whole cascade: outer AUTO ↔ its AUTO, any MAN ↔ MAN.
+                Controller::Single(s) => match (lp, mode) {
+                    (LoopName::Outer, Mode::Auto) => s.set_mode(Mode::Auto).map_err(|e| e.to_string()),
+                    (_, Mode::Man) => s.set_mode(Mode::Man).map_err(|e| e.to_string()),
+                    _ => Ok(()),
+                },
+            };
+        }
+    }
+    if let Err(e) = sim.set_disturbances(d) {
+        result = Err(e.to_string());
+    }
+    let text = match &result {
+        Ok(()) => a.label(),
+        Err(e) => format!("{} refused: {e}", a.label()),
+    };
+    log.push(LogEntry { t_s: t, source: "scenario", text });
+    a.is_disturbance()
+}
+
+fn quality_text(q: &QualityEvent) -> String {
+    match q {
+        QualityEvent::Rejected { gauge, reason } => format!("{gauge:?} gauge: scan not used ({reason})").to_lowercase(),
+        QualityEvent::Recovered { gauge, after_samples } => {
+            format!("{gauge:?} gauge: good again after {after_samples} samples").to_lowercase()
+        }
+    }
+}
+
+fn control_text(c: &CascadeEvent) -> String {
+    match c {
+        CascadeEvent::ModeForced { loop_id, from, to, reason } => format!("{loop_id} loop {from:?} → {to:?}: {reason}"),
+        CascadeEvent::MeasurementHeld { loop_id } => format!("{loop_id} loop holds its output"),
+        CascadeEvent::MeasurementRecovered { loop_id } => format!("{loop_id} loop measurement recovered"),
+        CascadeEvent::ModelRejected { loop_id, rejection } => format!("{loop_id} model rejected: {rejection}"),
+        CascadeEvent::ModelUnusable { loop_id } => format!("{loop_id} model unusable, previous kept"),
+    }
+}
+
+/// A verdict as a CSV cell.
+pub fn verdict_cell(v: Verdict) -> String {
+    match v {
+        Verdict::Good(x) => format!("{x}"),
+        Verdict::Rejected(_) => String::new(),
+    }
+}

@@ -1,0 +1,161 @@
+//! The control runtime: what runs the loops against a line.
+//!
+//! [`Station`] is its synchronous core, shared by the offline runner and the server's control
+//! task: it takes the line's events as they come, judges every scan ([`measurement`]), and at
+//! each control tick turns the newest verdicts and the drive's read-back into one controller
+//! step and the speed command to send. It does no I/O and never blocks; whoever owns it decides
+//! when the ticks happen (simulated steps or a clock).
+
+pub mod measurement;
+
+use crate::control::cascade::{Cascade, CascadeEvent, CascadeInput};
+use crate::control::modes::Mode;
+use crate::control::single::SingleLoop;
+use crate::plant::{GaugeId, LineCommand, LineEvent};
+use measurement::{GaugeChannel, QualityEvent, ScanChecks, Verdict};
+
+/// The controller a station runs.
+#[derive(Debug, Clone)]
+pub enum Controller {
+    /// The cascade (GPC or PI).
+    Cascade(Box<Cascade>),
+    /// One loop, thin film → speed (the baseline).
+    Single(Box<SingleLoop>),
+}
+
+/// The drive's last reported state.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DriveStatus {
+    /// Actual speed (m/min).
+    pub actual_m_per_min: f64,
+    /// Setpoint the drive follows (m/min).
+    pub applied_setpoint_m_per_min: f64,
+    /// Ready.
+    pub ready: bool,
+    /// Fault code.
+    pub fault: Option<u8>,
+}
+
+/// What one control tick did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Tick {
+    /// Verdict on the thick-sheet scan used.
+    pub thick: Verdict,
+    /// Verdict on the thin-film scan used.
+    pub thin: Verdict,
+    /// Speed command to send (m/min).
+    pub speed_cmd: f64,
+    /// Drive state the tick saw.
+    pub drive: Option<DriveStatus>,
+    /// Measurement-quality changes.
+    pub quality: Vec<QualityEvent>,
+    /// Controller events (mode forced, measurement held, model rejected, …).
+    pub control: Vec<CascadeEvent>,
+}
+
+/// The runtime's synchronous core: conditions measurements and steps the controller.
+#[derive(Debug, Clone)]
+pub struct Station {
+    controller: Controller,
+    thick: GaugeChannel,
+    thin: GaugeChannel,
+    drive: Option<DriveStatus>,
+    readings_per_scan: [u16; 2],
+}
+
+impl Station {
+    /// A station around `controller` with scan checks for both gauges.
+    pub fn new(controller: Controller, thick: ScanChecks, thin: ScanChecks) -> Self {
+        Self {
+            controller,
+            thick: GaugeChannel::new(GaugeId::Thick, thick),
+            thin: GaugeChannel::new(GaugeId::Thin, thin),
+            drive: None,
+            readings_per_scan: [0; 2],
+        }
+    }
+
+    /// The controller.
+    pub fn controller(&self) -> &Controller {
+        &self.controller
+    }
+
+    /// The controller, for commands.
+    pub fn controller_mut(&mut self) -> &mut Controller {
+        &mut self.controller
+    }
+
+    /// A gauge's channel (counts, last accepted value).
+    pub fn gauge(&self, g: GaugeId) -> &GaugeChannel {
+        match g {
+            GaugeId::Thick => &self.thick,
+            GaugeId::Thin => &self.thin,
+        }
+    }
+
+    /// The drive's last reported state.
+    pub fn drive(&self) -> Option<DriveStatus> {
+        self.drive
+    }
+
+    /// Takes one line event.
+    pub fn ingest(&mut self, e: &LineEvent) {
+        match *e {
+            LineEvent::Lane { gauge, lanes, .. } => self.readings_per_scan[gauge as usize] = 2 * lanes,
+            LineEvent::Scan { gauge, mean_um, valid_lanes, status, .. } => {
+                let readings = self.readings_per_scan[gauge as usize].max(1);
+                let ch = match gauge {
+                    GaugeId::Thick => &mut self.thick,
+                    GaugeId::Thin => &mut self.thin,
+                };
+                ch.on_scan(mean_um, valid_lanes, readings, status);
+            }
+            LineEvent::Drive { actual_m_per_min, applied_setpoint_m_per_min, ready, fault } => {
+                self.drive = Some(DriveStatus { actual_m_per_min, applied_setpoint_m_per_min, ready, fault })
+            }
+        }
+    }
+
+    /// One control sample. A drive that is not ready sheds every loop to MAN first (the output
+    /// then tracks the drive), so nothing winds up while the line cannot follow.
+    pub fn tick(&mut self) -> (Tick, LineCommand) {
+        let mut quality = Vec::new();
+        let thick = self.thick.take(&mut quality);
+        let thin = self.thin.take(&mut quality);
+        let drive = self.drive;
+        let ready = drive.is_none_or(|d| d.ready);
+        let (speed_cmd, control) = match &mut self.controller {
+            Controller::Cascade(c) => {
+                let applied = drive.map_or(c.report().speed_cmd, |d| d.applied_setpoint_m_per_min);
+                let mut shed = Vec::new();
+                if !ready && (c.modes().inner != Mode::Man || c.modes().outer != Mode::Man) {
+                    c.shed("cast-drum drive not ready");
+                    shed.extend_from_slice(&c.report().events);
+                }
+                let r = c.step(CascadeInput { thick_um: thick.value(), thin_um: thin.value(), speed_applied: applied });
+                shed.extend_from_slice(&r.events);
+                (r.speed_cmd, shed)
+            }
+            Controller::Single(s) => {
+                let applied = drive.map_or(s.report().out, |d| d.applied_setpoint_m_per_min);
+                let mut events = Vec::new();
+                if !ready && s.mode() != Mode::Man {
+                    let from = s.mode();
+                    if s.set_mode(Mode::Man).is_ok() {
+                        events.push(CascadeEvent::ModeForced {
+                            loop_id: crate::control::modes::LoopId::Inner,
+                            from,
+                            to: Mode::Man,
+                            reason: "cast-drum drive not ready",
+                        });
+                    }
+                }
+                let out = s.step(thin.value(), applied);
+                events.extend_from_slice(s.events());
+                (out, events)
+            }
+        };
+        let tick = Tick { thick, thin, speed_cmd, drive, quality, control };
+        (tick, LineCommand::Speed { m_per_min: speed_cmd })
+    }
+}

@@ -1,0 +1,564 @@
+//! Scenario files (`scenarios/*.toml`): what the offline runner plays against the simulated line.
+//!
+//! ```toml
+//! name = "throughput step"                  # required
+//! description = "−3 % melt throughput at 2 h"
+//! duration = "6h"                           # "30s", "90min", "2h30min", "1d", or seconds
+//! seed = 7                                  # every random process derives from it
+//!
+//! [initial]                                 # optional; defaults from the configuration
+//! speed_m_per_min = 30.0
+//! thin_sp_um = 85.0
+//!
+//! [commissioning]
+//! mode = "auto"                             # or "configured": start from the configured models
+//! step1 = "30min"                           # auto: inner identification, outer loop open
+//! step2 = "60min"                           # auto: cascade closed, outer identification
+//! inner_excitation_pct = 1.0                # PRBS amplitude on the inner setpoint in step 1
+//! outer_excitation_pct = 0.5                # PRBS amplitude on the outer setpoint in step 2
+//!
+//! [noise]                                   # processes running from t = 0
+//! throughput_walk_pct_per_sqrt_h = 0.5
+//! throughput_walk_tau_s = 3600.0
+//! surge_amplitude_pct = 0.0
+//! surge_period_s = 600.0
+//! thick_gauge_um = 2.0                      # gauge noise per reading (σ)
+//! thin_gauge_um = 0.2
+//!
+//! [config]                                  # overrides of config/default.toml, same keys
+//! sim.drive_lag_s = 3.0
+//!
+//! [[events]]                                # timed events, any order
+//! at = "2h"
+//! kind = "throughput_step"                  # see [`Action`] for every kind and its keys
+//! pct = -3.0
+//! ```
+//!
+//! Times are measured from the start of the run. Unknown keys and impossible values are rejected
+//! with the key's path (`events[2].pct: …`).
+
+use crate::config::{Config, ConfigError, merge, parse_table};
+use crate::control::modes::{LoopId, Mode};
+use crate::plant::GaugeId;
+use crate::plant::disturbance::{Disturbances, DriveFault, GaugeFault};
+use serde::{Deserialize, Deserializer, Serialize};
+use std::path::Path;
+
+/// A span of time in seconds, written `"90s"`, `"15min"`, `"2h"`, `"1d"`, combinations such as
+/// `"1h30min"`, or a plain number of seconds.
+#[derive(Debug, Clone, Copy, PartialEq, PartialOrd, Serialize)]
+pub struct Seconds(pub f64);
+
+impl Seconds {
+    /// Parses the text form.
+    pub fn parse(text: &str) -> Result<Self, String> {
+        let t = text.trim();
+        if t.is_empty() {
+            return Err("empty duration".into());
+        }
+        if let Ok(v) = t.parse::<f64>() {
+            return Self::checked(v);
+        }
+        let (mut total, mut rest) = (0.0, t);
+        while !rest.is_empty() {
+            let num_len = rest.find(|c: char| !(c.is_ascii_digit() || c == '.')).unwrap_or(rest.len());
+            if num_len == 0 {
+                return Err(format!("`{text}` is not a duration (e.g. 90s, 15min, 2h, 1h30min, 1d)"));
+            }
+            let n: f64 = rest[..num_len].parse().map_err(|_| format!("`{text}`: bad number"))?;
+            rest = &rest[num_len..];
+            let unit_len = rest.find(|c: char| c.is_ascii_digit() || c == '.').unwrap_or(rest.len());
+            let unit = rest[..unit_len].trim();
+            let scale = match unit {
+                "s" | "sec" => 1.0,
+                "m" | "min" => 60.0,
+                "h" => 3600.0,
+                "d" => 86400.0,
+                _ => return Err(format!("`{text}`: unknown unit `{unit}` (use s, min, h or d)")),
+            };
+            total += n * scale;
+            rest = &rest[unit_len..];
+        }
+        Self::checked(total)
+    }
+
+    fn checked(v: f64) -> Result<Self, String> {
+        if v.is_finite() && v >= 0.0 { Ok(Self(v)) } else { Err("a duration must be finite and ≥ 0".into()) }
+    }
+}
+
+impl<'de> Deserialize<'de> for Seconds {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(untagged)]
+        enum Raw {
+            Num(f64),
+            Text(String),
+        }
+        match Raw::deserialize(d)? {
+            Raw::Num(v) => Seconds::checked(v),
+            Raw::Text(t) => Seconds::parse(&t),
+        }
+        .map_err(serde::de::Error::custom)
+    }
+}
+
+/// Starting point, overriding the configuration.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Initial {
+    /// Drum speed at t = 0 (m/min); the line starts at steady state there.
+    pub speed_m_per_min: Option<f64>,
+    /// Thin-film setpoint (µm).
+    pub thin_sp_um: Option<f64>,
+    /// Thick-sheet setpoint (µm); default: the thin setpoint times the stretch ratios.
+    pub thick_sp_um: Option<f64>,
+}
+
+/// How the run gets its models.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "mode", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Commissioning {
+    /// Start with the configured models, cascade closed from the first good sample.
+    Configured,
+    /// The two-step commissioning of the paper, run automatically.
+    Auto {
+        /// Step 1: outer loop open (MAN), inner in AUTO identifying its model under a PRBS on
+        /// its setpoint.
+        step1: Seconds,
+        /// Step 2: cascade closed (inner CAS, outer AUTO), outer model identified under a PRBS
+        /// on the outer setpoint.
+        step2: Seconds,
+        /// PRBS amplitude on the inner setpoint (% of it).
+        #[serde(default = "default_inner_exc")]
+        inner_excitation_pct: f64,
+        /// PRBS amplitude on the outer setpoint (% of it).
+        #[serde(default = "default_outer_exc")]
+        outer_excitation_pct: f64,
+    },
+}
+
+fn default_inner_exc() -> f64 {
+    1.0
+}
+fn default_outer_exc() -> f64 {
+    0.5
+}
+
+impl Commissioning {
+    /// Time at which commissioning is over and KPIs start (s).
+    pub fn end_s(&self) -> f64 {
+        match self {
+            Commissioning::Configured => 0.0,
+            Commissioning::Auto { step1, step2, .. } => step1.0 + step2.0,
+        }
+    }
+}
+
+/// Noise processes running from the start.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Noise {
+    /// Throughput random walk (σ of its change over an hour, %).
+    #[serde(default)]
+    pub throughput_walk_pct_per_sqrt_h: f64,
+    /// Mean reversion of the walk (s); 0 = pure random walk.
+    #[serde(default)]
+    pub throughput_walk_tau_s: f64,
+    /// Extruder surging amplitude (%).
+    #[serde(default)]
+    pub surge_amplitude_pct: f64,
+    /// Surging period (s).
+    #[serde(default)]
+    pub surge_period_s: f64,
+    /// Gauge 1 noise per reading (µm σ); default from the configuration.
+    pub thick_gauge_um: Option<f64>,
+    /// Gauge 2 noise per reading (µm σ).
+    pub thin_gauge_um: Option<f64>,
+}
+
+/// Which loop an event addresses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LoopName {
+    /// Thin film.
+    Outer,
+    /// Thick sheet.
+    Inner,
+}
+
+impl From<LoopName> for LoopId {
+    fn from(l: LoopName) -> Self {
+        match l {
+            LoopName::Outer => LoopId::Outer,
+            LoopName::Inner => LoopId::Inner,
+        }
+    }
+}
+
+/// What a timed event does.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Action {
+    /// Melt throughput offset steps to `pct` (% of nominal, absolute, not added).
+    ThroughputStep {
+        /// New offset.
+        pct: f64,
+    },
+    /// Throughput offset ramps to `pct` over `over`.
+    ThroughputRamp {
+        /// Target offset.
+        pct: f64,
+        /// Ramp duration.
+        over: Seconds,
+    },
+    /// Sets the throughput random walk.
+    ThroughputWalk {
+        /// σ of the change over an hour (%); 0 switches it off.
+        pct_per_sqrt_h: f64,
+        /// Mean reversion (s).
+        #[serde(default)]
+        tau_s: f64,
+    },
+    /// Sets extruder surging.
+    Surging {
+        /// Amplitude (%); 0 switches it off.
+        amplitude_pct: f64,
+        /// Period (s).
+        period_s: f64,
+    },
+    /// Stretch-ratio offsets step (absolute %, the outer loop's disturbance).
+    StretchStep {
+        /// MD ratio offset.
+        #[serde(default)]
+        md_pct: f64,
+        /// TD ratio offset.
+        #[serde(default)]
+        td_pct: f64,
+    },
+    /// A gauge fault, cleared after `duration` (or never).
+    GaugeFault {
+        /// Gauge.
+        gauge: GaugeId,
+        /// The fault.
+        fault: GaugeFault,
+        /// How long it lasts.
+        duration: Option<Seconds>,
+    },
+    /// A drive fault, cleared after `duration` (or never).
+    DriveFault {
+        /// The fault.
+        fault: DriveFault,
+        /// How long it lasts.
+        duration: Option<Seconds>,
+    },
+    /// A setpoint change (grade change: `loop = "outer"`, `value = 75.0`).
+    Setpoint {
+        /// Loop.
+        #[serde(rename = "loop")]
+        lp: LoopName,
+        /// New setpoint (µm).
+        value: f64,
+    },
+    /// An operator mode switch.
+    Mode {
+        /// Loop.
+        #[serde(rename = "loop")]
+        lp: LoopName,
+        /// Mode.
+        mode: Mode,
+    },
+}
+
+impl Action {
+    /// Short name for tables.
+    pub fn label(&self) -> String {
+        match self {
+            Action::ThroughputStep { pct } => format!("throughput step {pct:+}%"),
+            Action::ThroughputRamp { pct, over } => format!("throughput ramp to {pct:+}% over {:.0}s", over.0),
+            Action::ThroughputWalk { pct_per_sqrt_h, .. } => format!("throughput walk {pct_per_sqrt_h}%/√h"),
+            Action::Surging { amplitude_pct, period_s } => format!("surging ±{amplitude_pct}% / {period_s}s"),
+            Action::StretchStep { md_pct, td_pct } => format!("stretch step MD {md_pct:+}% TD {td_pct:+}%"),
+            Action::GaugeFault { gauge, fault, .. } => format!("{gauge:?} gauge {fault:?}").to_lowercase(),
+            Action::DriveFault { fault, .. } => format!("drive {fault:?}").to_lowercase(),
+            Action::Setpoint { lp, value } => format!("{lp:?} setpoint {value}").to_lowercase(),
+            Action::Mode { lp, mode } => format!("{lp:?} mode {mode:?}").to_lowercase(),
+        }
+    }
+
+    /// Whether the event disturbs the line or the setpoint (its recovery is a KPI); mode
+    /// switches and fault clearings are not judged on their own.
+    pub fn is_disturbance(&self) -> bool {
+        !matches!(self, Action::Mode { .. })
+    }
+}
+
+/// A timed event.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Event {
+    /// When (s from the start).
+    pub at: Seconds,
+    /// What.
+    pub action: Action,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawScenario {
+    name: String,
+    #[serde(default)]
+    description: String,
+    duration: Seconds,
+    seed: u64,
+    #[serde(default)]
+    initial: Initial,
+    commissioning: Commissioning,
+    #[serde(default)]
+    noise: Noise,
+    #[serde(default)]
+    config: toml::Table,
+    #[serde(default)]
+    events: Vec<toml::Table>,
+}
+
+/// A loaded, validated scenario with the configuration it runs under.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Scenario {
+    /// Name.
+    pub name: String,
+    /// What it shows.
+    pub description: String,
+    /// Run length (s).
+    pub duration_s: f64,
+    /// Seed.
+    pub seed: u64,
+    /// Start.
+    pub initial: Initial,
+    /// Commissioning.
+    pub commissioning: Commissioning,
+    /// Noise processes.
+    pub noise: Noise,
+    /// Events, sorted by time.
+    pub events: Vec<Event>,
+    /// The configuration: defaults, the `[config]` overrides, the seed and the noise levels.
+    pub config: Config,
+}
+
+/// A scenario error naming the key.
+pub type ScenarioError = ConfigError;
+
+fn err(key: impl Into<String>, message: impl Into<String>) -> ScenarioError {
+    ConfigError { key: key.into(), message: message.into() }
+}
+
+impl Scenario {
+    /// Reads and validates a scenario file against `base` (usually the shipped configuration).
+    pub fn load(path: &Path, base: &toml::Table) -> Result<Self, ScenarioError> {
+        let text = std::fs::read_to_string(path).map_err(|e| err("", format!("{}: {e}", path.display())))?;
+        Self::from_toml(&text, base)
+    }
+
+    /// Parses and validates scenario text.
+    pub fn from_toml(text: &str, base: &toml::Table) -> Result<Self, ScenarioError> {
+        let table = parse_table(text)?;
+        let raw: RawScenario =
+            toml::Value::Table(table).try_into().map_err(|e: toml::de::Error| err("", e.message().trim()))?;
+        if raw.name.trim().is_empty() {
+            return Err(err("name", "must not be empty"));
+        }
+        if !(raw.duration.0 >= 60.0) {
+            return Err(err("duration", "must be at least one minute"));
+        }
+        let mut cfg_table = base.clone();
+        merge(&mut cfg_table, &raw.config);
+        let mut config = Config::from_table(cfg_table).map_err(|e| err(prefixed("config", &e.key), e.message))?;
+        config.sim.seed = raw.seed;
+        let i = &raw.initial;
+        if let Some(v) = i.speed_m_per_min {
+            config.sim.speed_initial_m_per_min = v;
+        }
+        let n = &raw.noise;
+        if let Some(v) = n.thick_gauge_um {
+            config.sim.noise_thick_um = v;
+        }
+        if let Some(v) = n.thin_gauge_um {
+            config.sim.noise_thin_um = v;
+        }
+        config.sim.validate().map_err(|e| match e.field {
+            "speed_initial_m_per_min" => err("initial.speed_m_per_min", e.message),
+            "noise_thick_um" => err("noise.thick_gauge_um", e.message),
+            "noise_thin_um" => err("noise.thin_gauge_um", e.message),
+            f => err(format!("config.sim.{f}"), e.message),
+        })?;
+        if let Some(sp) = i.thin_sp_um {
+            let c = &config.cascade.outer;
+            if !(c.sp_min..=c.sp_max).contains(&sp) {
+                return Err(err("initial.thin_sp_um", format!("must lie within [{}, {}]", c.sp_min, c.sp_max)));
+            }
+            config.cascade.outer.setpoint = sp;
+            config.single.lp.setpoint = sp.clamp(config.single.lp.sp_min, config.single.lp.sp_max);
+        }
+        let stretch = config.sim.md_ratio * config.sim.td_ratio;
+        let thick_sp = i.thick_sp_um.unwrap_or(if i.thin_sp_um.is_some() {
+            config.cascade.outer.setpoint * stretch
+        } else {
+            config.cascade.inner.setpoint
+        });
+        let c = &config.cascade.inner;
+        if !(c.sp_min..=c.sp_max).contains(&thick_sp) {
+            return Err(err("initial.thick_sp_um", format!("must lie within [{}, {}]", c.sp_min, c.sp_max)));
+        }
+        config.cascade.inner.setpoint = thick_sp;
+        if let Commissioning::Auto { step1, step2, inner_excitation_pct, outer_excitation_pct } = &raw.commissioning {
+            let samples = config.cascade.outer_period_s;
+            if step1.0 < 10.0 * samples {
+                return Err(err(
+                    "commissioning.step1",
+                    format!("must be at least 10 outer samples ({} s)", 10.0 * samples),
+                ));
+            }
+            if step2.0 < 10.0 * samples {
+                return Err(err(
+                    "commissioning.step2",
+                    format!("must be at least 10 outer samples ({} s)", 10.0 * samples),
+                ));
+            }
+            if step1.0 + step2.0 >= raw.duration.0 {
+                return Err(err("commissioning.step2", "commissioning must end before the run does"));
+            }
+            for (k, v) in
+                [("inner_excitation_pct", *inner_excitation_pct), ("outer_excitation_pct", *outer_excitation_pct)]
+            {
+                if !(v > 0.0 && v <= 10.0) {
+                    return Err(err(format!("commissioning.{k}"), "must be within (0, 10]"));
+                }
+            }
+        }
+        let d = Disturbances {
+            throughput_walk_pct_per_sqrt_h: n.throughput_walk_pct_per_sqrt_h,
+            throughput_walk_tau_s: n.throughput_walk_tau_s,
+            surge_amplitude_pct: n.surge_amplitude_pct,
+            surge_period_s: n.surge_period_s,
+            ..Disturbances::default()
+        };
+        d.validate().map_err(|e| {
+            let key = match e.field {
+                "throughput_walk_pct_per_sqrt_h"
+                | "throughput_walk_tau_s"
+                | "surge_amplitude_pct"
+                | "surge_period_s" => {
+                    format!("noise.{}", e.field)
+                }
+                f => format!("noise.{f}"),
+            };
+            err(key, e.message)
+        })?;
+        let mut events = Vec::with_capacity(raw.events.len());
+        for (k, mut t) in raw.events.into_iter().enumerate() {
+            let key = |f: &str| format!("events[{k}].{f}");
+            let at = t.remove("at").ok_or_else(|| err(format!("events[{k}]"), "missing key `at`"))?;
+            let at: Seconds = at.try_into().map_err(|e: toml::de::Error| err(key("at"), e.message().trim()))?;
+            if at.0 > raw.duration.0 {
+                return Err(err(key("at"), "after the end of the run"));
+            }
+            let action: Action = toml::Value::Table(t)
+                .try_into()
+                .map_err(|e: toml::de::Error| err(format!("events[{k}]"), e.message().trim()))?;
+            validate_action(&action, &config).map_err(|(f, m)| err(key(f), m))?;
+            events.push(Event { at, action });
+        }
+        events.sort_by(|a, b| a.at.0.total_cmp(&b.at.0));
+        Ok(Self {
+            name: raw.name,
+            description: raw.description,
+            duration_s: raw.duration.0,
+            seed: raw.seed,
+            initial: raw.initial,
+            commissioning: raw.commissioning,
+            noise: raw.noise,
+            events,
+            config,
+        })
+    }
+
+    /// The disturbances in force at t = 0 (the noise processes).
+    pub fn initial_disturbances(&self) -> Disturbances {
+        Disturbances {
+            throughput_walk_pct_per_sqrt_h: self.noise.throughput_walk_pct_per_sqrt_h,
+            throughput_walk_tau_s: self.noise.throughput_walk_tau_s,
+            surge_amplitude_pct: self.noise.surge_amplitude_pct,
+            surge_period_s: self.noise.surge_period_s,
+            ..Disturbances::default()
+        }
+    }
+}
+
+fn prefixed(prefix: &str, key: &str) -> String {
+    if key.is_empty() { prefix.to_string() } else { format!("{prefix}.{key}") }
+}
+
+/// Checks an event's values; the error names the key inside the event.
+fn validate_action(a: &Action, cfg: &Config) -> Result<(), (&'static str, String)> {
+    let probe = |d: Disturbances| d.validate().map_err(|e| (e.field, e.message));
+    match *a {
+        Action::ThroughputStep { pct } => {
+            probe(Disturbances { throughput_pct: pct, ..Default::default() }).map_err(|(_, m)| ("pct", m))
+        }
+        Action::ThroughputRamp { pct, over } => {
+            probe(Disturbances { throughput_pct: pct, ..Default::default() }).map_err(|(_, m)| ("pct", m))?;
+            if !(over.0 > 0.0) {
+                return Err(("over", "must be > 0".into()));
+            }
+            Ok(())
+        }
+        Action::ThroughputWalk { pct_per_sqrt_h, tau_s } => probe(Disturbances {
+            throughput_walk_pct_per_sqrt_h: pct_per_sqrt_h,
+            throughput_walk_tau_s: tau_s,
+            ..Default::default()
+        })
+        .map_err(|(f, m)| (if f == "throughput_walk_tau_s" { "tau_s" } else { "pct_per_sqrt_h" }, m)),
+        Action::Surging { amplitude_pct, period_s } => {
+            probe(Disturbances { surge_amplitude_pct: amplitude_pct, surge_period_s: period_s, ..Default::default() })
+                .map_err(|(f, m)| (if f == "surge_period_s" { "period_s" } else { "amplitude_pct" }, m))
+        }
+        Action::StretchStep { md_pct, td_pct } => {
+            probe(Disturbances { md_stretch_pct: md_pct, td_stretch_pct: td_pct, ..Default::default() })
+                .map_err(|(f, m)| (if f == "md_stretch_pct" { "md_pct" } else { "td_pct" }, m))
+        }
+        Action::GaugeFault { fault, duration, .. } => {
+            probe(Disturbances { thick_gauge: fault, ..Default::default() }).map_err(|(f, m)| {
+                (if f.ends_with("probability") { "fault.probability" } else { "fault.size_pct" }, m)
+            })?;
+            check_duration(duration)
+        }
+        Action::DriveFault { fault, duration } => {
+            probe(Disturbances { drive: fault, ..Default::default() }).map_err(|(f, m)| {
+                (if f.ends_with("max_m_per_min") { "fault.max_m_per_min" } else { "fault.m_per_min_per_s" }, m)
+            })?;
+            check_duration(duration)
+        }
+        Action::Setpoint { lp, value } => {
+            let c = match lp {
+                LoopName::Outer => &cfg.cascade.outer,
+                LoopName::Inner => &cfg.cascade.inner,
+            };
+            if !(c.sp_min..=c.sp_max).contains(&value) {
+                return Err(("value", format!("must lie within [{}, {}]", c.sp_min, c.sp_max)));
+            }
+            Ok(())
+        }
+        Action::Mode { lp, mode } => {
+            if lp == LoopName::Outer && mode == Mode::Cas {
+                return Err(("mode", "the outer loop has no CAS mode".into()));
+            }
+            Ok(())
+        }
+    }
+}
+
+fn check_duration(d: Option<Seconds>) -> Result<(), (&'static str, String)> {
+    match d {
+        Some(s) if !(s.0 > 0.0) => Err(("duration", "must be > 0".into())),
+        _ => Ok(()),
+    }
+}
