@@ -78,6 +78,43 @@ impl Config {
         }
         Cascade::new(self.cascade.clone(), self.sim.speed_initial_m_per_min)
             .map_err(|e| control_error("cascade", &e, &self.cascade))?;
+        for (key, v) in [("sim.noise_thick_um", self.sim.noise_thick_um), ("sim.noise_thin_um", self.sim.noise_thin_um)]
+        {
+            if !(v > 0.0) {
+                return Err(ConfigError::new(
+                    key,
+                    "must be > 0: a noise-free gauge repeats its scans bit for bit, which the frozen-gauge check rejects",
+                ));
+            }
+        }
+        let per_scan = self.cascade.inner_period_s / self.sim.scan_period_s;
+        if !(per_scan >= 1.0 && (per_scan - per_scan.round()).abs() < 1e-9) {
+            return Err(ConfigError::new(
+                "cascade.inner_period_s",
+                format!(
+                    "must be a whole multiple of the scan period ({} s): the inner loop runs on scans",
+                    self.sim.scan_period_s
+                ),
+            ));
+        }
+        if (self.single.period_s - self.cascade.inner_period_s).abs() > 1e-9 {
+            return Err(ConfigError::new(
+                "single.period_s",
+                format!(
+                    "must equal cascade.inner_period_s ({} s): both run on the same ticks",
+                    self.cascade.inner_period_s
+                ),
+            ));
+        }
+        for (key, lp) in [("cascade.inner", &self.cascade.inner), ("single.loop", &self.single.lp)] {
+            let v = self.sim.speed_initial_m_per_min;
+            if !(lp.out_min..=lp.out_max).contains(&v) {
+                return Err(ConfigError::new(
+                    "sim.speed_initial_m_per_min",
+                    format!("must lie within {key}.out_min … out_max ({} … {} m/min)", lp.out_min, lp.out_max),
+                ));
+            }
+        }
         SingleLoop::new(self.single.clone(), self.sim.speed_initial_m_per_min).map_err(|e| match e.field() {
             Some("period_s") => ConfigError::new("single.period_s", message(&e)),
             Some(f) => ConfigError::new(format!("single.loop.{f}"), message(&e)),
@@ -111,9 +148,32 @@ pub fn merge(base: &mut toml::Table, over: &toml::Table) {
     }
 }
 
-fn de_error(e: &toml::de::Error) -> ConfigError {
-    // toml's message names the unknown or mistyped key; keep it on one line.
-    ConfigError::new("", e.message().trim().replace('\n', " "))
+/// A deserialisation error with the dotted path of the key it is about: toml reports the path
+/// as a last line "in `a.b`" (the table, for an unknown key, whose name the message carries).
+pub fn de_error(e: &toml::de::Error) -> ConfigError {
+    let message = e.message().trim().replace('\n', " ");
+    let text = e.to_string();
+    let mut key = text
+        .lines()
+        .rev()
+        .find_map(|l| l.trim().strip_prefix("in `").and_then(|r| r.strip_suffix('`')))
+        .unwrap_or("")
+        .to_string();
+    if let Some(rest) = message.strip_prefix("unknown field `") {
+        if let Some(name) = rest.split('`').next() {
+            key = if key.is_empty() { name.to_string() } else { format!("{key}.{name}") };
+        }
+    }
+    ConfigError::new(key, message)
+}
+
+/// `key` under `prefix` (`prefix` alone when `key` is empty).
+pub fn join_key(prefix: &str, key: &str) -> String {
+    match (prefix.is_empty(), key.is_empty()) {
+        (_, true) => prefix.to_string(),
+        (true, false) => key.to_string(),
+        (false, false) => format!("{prefix}.{key}"),
+    }
 }
 
 /// Prefixes a control-core field with the loop it belongs to: each loop is checked alone first,

@@ -37,12 +37,15 @@
 //! Times are measured from the start of the run. Unknown keys and impossible values are rejected
 //! with the key's path (`events[2].pct: …`).
 
-use crate::config::{Config, ConfigError, merge, parse_table};
+use crate::config::{Config, ConfigError, de_error, join_key, merge, parse_table};
 use crate::control::modes::{LoopId, Mode};
 use crate::plant::GaugeId;
 use crate::plant::disturbance::{Disturbances, DriveFault, GaugeFault};
 use serde::{Deserialize, Deserializer, Serialize};
 use std::path::Path;
+
+/// Longest scenario (s): 31 days.
+pub const MAX_DURATION_S: f64 = 31.0 * 86400.0;
 
 /// A span of time in seconds, written `"90s"`, `"15min"`, `"2h"`, `"1d"`, combinations such as
 /// `"1h30min"`, or a plain number of seconds.
@@ -117,7 +120,7 @@ pub struct Initial {
 
 /// How the run gets its models.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "mode", rename_all = "snake_case", deny_unknown_fields)]
+#[serde(tag = "mode", rename_all = "snake_case", try_from = "RawCommissioning")]
 pub enum Commissioning {
     /// Start with the configured models, cascade closed from the first good sample.
     Configured,
@@ -129,11 +132,9 @@ pub enum Commissioning {
         /// Step 2: cascade closed (inner CAS, outer AUTO), outer model identified under a PRBS
         /// on the outer setpoint.
         step2: Seconds,
-        /// PRBS amplitude on the inner setpoint (% of it).
-        #[serde(default = "default_inner_exc")]
+        /// PRBS amplitude on the inner setpoint (% of it), default 1.
         inner_excitation_pct: f64,
-        /// PRBS amplitude on the outer setpoint (% of it).
-        #[serde(default = "default_outer_exc")]
+        /// PRBS amplitude on the outer setpoint (% of it), default 0.5.
         outer_excitation_pct: f64,
     },
 }
@@ -143,6 +144,50 @@ fn default_inner_exc() -> f64 {
 }
 fn default_outer_exc() -> f64 {
     0.5
+}
+
+// Read flat and checked key by key: serde would ignore extra keys next to a unit variant's tag.
+#[derive(Deserialize)]
+#[serde(rename_all = "snake_case")]
+enum CommissioningMode {
+    Configured,
+    Auto,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawCommissioning {
+    mode: CommissioningMode,
+    step1: Option<Seconds>,
+    step2: Option<Seconds>,
+    inner_excitation_pct: Option<f64>,
+    outer_excitation_pct: Option<f64>,
+}
+
+impl TryFrom<RawCommissioning> for Commissioning {
+    type Error = String;
+    fn try_from(r: RawCommissioning) -> Result<Self, String> {
+        match r.mode {
+            CommissioningMode::Configured => {
+                let auto_only = [
+                    ("step1", r.step1.is_some()),
+                    ("step2", r.step2.is_some()),
+                    ("inner_excitation_pct", r.inner_excitation_pct.is_some()),
+                    ("outer_excitation_pct", r.outer_excitation_pct.is_some()),
+                ];
+                match auto_only.iter().find(|(_, set)| *set) {
+                    Some((key, _)) => Err(format!("`{key}` applies only to mode = \"auto\"")),
+                    None => Ok(Commissioning::Configured),
+                }
+            }
+            CommissioningMode::Auto => Ok(Commissioning::Auto {
+                step1: r.step1.ok_or("mode = \"auto\" needs `step1`")?,
+                step2: r.step2.ok_or("mode = \"auto\" needs `step2`")?,
+                inner_excitation_pct: r.inner_excitation_pct.unwrap_or_else(default_inner_exc),
+                outer_excitation_pct: r.outer_excitation_pct.unwrap_or_else(default_outer_exc),
+            }),
+        }
+    }
 }
 
 impl Commissioning {
@@ -287,7 +332,7 @@ impl Action {
     }
 
     /// Whether the event disturbs the line or the setpoint (its recovery is a KPI); mode
-    /// switches and fault clearings are not judged on their own.
+    /// switches are not (the runner also judges the moment a timed fault clears).
     pub fn is_disturbance(&self) -> bool {
         !matches!(self, Action::Mode { .. })
     }
@@ -361,8 +406,7 @@ impl Scenario {
     /// Parses and validates scenario text.
     pub fn from_toml(text: &str, base: &toml::Table) -> Result<Self, ScenarioError> {
         let table = parse_table(text)?;
-        let raw: RawScenario =
-            toml::Value::Table(table).try_into().map_err(|e: toml::de::Error| err("", e.message().trim()))?;
+        let raw: RawScenario = toml::Value::Table(table).try_into().map_err(|e: toml::de::Error| de_error(&e))?;
         if raw.name.trim().is_empty() {
             return Err(err("name", "must not be empty"));
         }
@@ -371,7 +415,7 @@ impl Scenario {
         }
         let mut cfg_table = base.clone();
         merge(&mut cfg_table, &raw.config);
-        let mut config = Config::from_table(cfg_table).map_err(|e| err(prefixed("config", &e.key), e.message))?;
+        let mut config = Config::from_table(cfg_table).map_err(|e| err(join_key("config", &e.key), e.message))?;
         config.sim.seed = raw.seed;
         let i = &raw.initial;
         if let Some(v) = i.speed_m_per_min {
@@ -384,19 +428,29 @@ impl Scenario {
         if let Some(v) = n.thin_gauge_um {
             config.sim.noise_thin_um = v;
         }
-        config.sim.validate().map_err(|e| match e.field {
-            "speed_initial_m_per_min" => err("initial.speed_m_per_min", e.message),
-            "noise_thick_um" => err("noise.thick_gauge_um", e.message),
-            "noise_thin_um" => err("noise.thin_gauge_um", e.message),
-            f => err(format!("config.sim.{f}"), e.message),
+        config.validate().map_err(|e| match e.key.as_str() {
+            "sim.speed_initial_m_per_min" => err("initial.speed_m_per_min", e.message),
+            "sim.noise_thick_um" => err("noise.thick_gauge_um", e.message),
+            "sim.noise_thin_um" => err("noise.thin_gauge_um", e.message),
+            k => err(join_key("config", k), e.message),
         })?;
+        if !(raw.duration.0 <= MAX_DURATION_S) {
+            return Err(err("duration", format!("must be at most {MAX_DURATION_S} s (31 days)")));
+        }
         if let Some(sp) = i.thin_sp_um {
             let c = &config.cascade.outer;
             if !(c.sp_min..=c.sp_max).contains(&sp) {
                 return Err(err("initial.thin_sp_um", format!("must lie within [{}, {}]", c.sp_min, c.sp_max)));
             }
             config.cascade.outer.setpoint = sp;
-            config.single.lp.setpoint = sp.clamp(config.single.lp.sp_min, config.single.lp.sp_max);
+            let c = &config.single.lp;
+            if !(c.sp_min..=c.sp_max).contains(&sp) {
+                return Err(err(
+                    "initial.thin_sp_um",
+                    format!("must lie within single.loop [{}, {}]", c.sp_min, c.sp_max),
+                ));
+            }
+            config.single.lp.setpoint = sp;
         }
         let stretch = config.sim.md_ratio * config.sim.td_ratio;
         let thick_sp = i.thick_sp_um.unwrap_or(if i.thin_sp_um.is_some() {
@@ -457,14 +511,24 @@ impl Scenario {
         for (k, mut t) in raw.events.into_iter().enumerate() {
             let key = |f: &str| format!("events[{k}].{f}");
             let at = t.remove("at").ok_or_else(|| err(format!("events[{k}]"), "missing key `at`"))?;
-            let at: Seconds = at.try_into().map_err(|e: toml::de::Error| err(key("at"), e.message().trim()))?;
+            let at: Seconds = at.try_into().map_err(|e: toml::de::Error| err(key("at"), de_error(&e).message))?;
             if at.0 > raw.duration.0 {
                 return Err(err(key("at"), "after the end of the run"));
             }
-            let action: Action = toml::Value::Table(t)
-                .try_into()
-                .map_err(|e: toml::de::Error| err(format!("events[{k}]"), e.message().trim()))?;
+            let action: Action = toml::Value::Table(t).try_into().map_err(|e: toml::de::Error| {
+                let d = de_error(&e);
+                err(join_key(&format!("events[{k}]"), &d.key), d.message)
+            })?;
             validate_action(&action, &config).map_err(|(f, m)| err(key(f), m))?;
+            let commissioning_end = raw.commissioning.end_s();
+            if matches!(action, Action::Setpoint { .. } | Action::Mode { .. }) && at.0 < commissioning_end {
+                return Err(err(
+                    key("at"),
+                    format!(
+                        "setpoint and mode events must come after commissioning ({commissioning_end} s): the commissioning sets both itself"
+                    ),
+                ));
+            }
             events.push(Event { at, action });
         }
         events.sort_by(|a, b| a.at.0.total_cmp(&b.at.0));
@@ -493,10 +557,6 @@ impl Scenario {
     }
 }
 
-fn prefixed(prefix: &str, key: &str) -> String {
-    if key.is_empty() { prefix.to_string() } else { format!("{prefix}.{key}") }
-}
-
 /// Checks an event's values; the error names the key inside the event.
 fn validate_action(a: &Action, cfg: &Config) -> Result<(), (&'static str, String)> {
     let probe = |d: Disturbances| d.validate().map_err(|e| (e.field, e.message));
@@ -506,8 +566,8 @@ fn validate_action(a: &Action, cfg: &Config) -> Result<(), (&'static str, String
         }
         Action::ThroughputRamp { pct, over } => {
             probe(Disturbances { throughput_pct: pct, ..Default::default() }).map_err(|(_, m)| ("pct", m))?;
-            if !(over.0 > 0.0) {
-                return Err(("over", "must be > 0".into()));
+            if !(over.0 >= 1.0) {
+                return Err(("over", "must be at least 1 s".into()));
             }
             Ok(())
         }

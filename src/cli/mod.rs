@@ -180,7 +180,9 @@ pub fn run() -> ExitCode {
             println!(
                 "filmline serve: the HMI server (runtime, REST/WebSocket API, historian, dashboard) is not built yet."
             );
-            println!("Available now: `filmline design …` and `filmline identify …` (see --help).");
+            println!(
+                "Available now: `filmline design`, `identify`, `simulate` and `compare` (see --help), e.g.\n  filmline compare --scenario scenarios/throughput_step.toml"
+            );
             Ok(())
         }
         Some(Command::Design(args)) => run_design(&args),

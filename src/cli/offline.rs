@@ -80,8 +80,8 @@ pub struct CompareArgs {
 
 fn parse_duration(s: &str) -> Result<Seconds, String> {
     let d = Seconds::parse(s)?;
-    if d.0 < 60.0 {
-        return Err("must be at least one minute".into());
+    if d.0 < 60.0 || d.0 > crate::scenario::MAX_DURATION_S {
+        return Err("must be between one minute and 31 days".into());
     }
     Ok(d)
 }
@@ -113,8 +113,10 @@ fn run_one(
     duration: Option<Seconds>,
     keep_rows: bool,
 ) -> Result<RunOutput, ArgError> {
-    runner::run(s, kind, RunOptions { duration_s: duration.map(|d| d.0), keep_rows })
-        .map_err(|e| ArgError::new("--scenario", e.to_string()))
+    runner::run(s, kind, RunOptions { duration_s: duration.map(|d| d.0), keep_rows }).map_err(|e| match e {
+        runner::RunError::Duration(m) => ArgError::new("--duration", m),
+        runner::RunError::Setup(m) => ArgError::new("--scenario", m),
+    })
 }
 
 /// Runs `filmline simulate`.

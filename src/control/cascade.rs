@@ -412,6 +412,20 @@ impl Loop {
         }
     }
 
+    /// Saturation seen in the read-back: the drive did not follow the last command (its own
+    /// speed or rate limit), so the loop is saturated on that side even inside its configured
+    /// output limits.
+    pub(super) fn drive_limited(&self, u_applied: f64) -> Saturation {
+        let tol = 1e-4 * (1.0 + self.cfg.out_max.abs().max(self.cfg.out_min.abs()));
+        if u_applied < self.out - tol {
+            Saturation::High
+        } else if u_applied > self.out + tol {
+            Saturation::Low
+        } else {
+            Saturation::None
+        }
+    }
+
     pub(super) fn saturation(&self, out: f64) -> Saturation {
         let tol = 1e-9 * (1.0 + self.cfg.out_max.abs().max(self.cfg.out_min.abs()));
         if out >= self.cfg.out_max - tol {
@@ -472,6 +486,8 @@ pub struct Cascade {
     /// Good thick-sheet measurements over the same window (the outer GPC's input).
     window_thick_sum: f64,
     window_thick_good: usize,
+    /// The last window's thick-sheet mean, held while gauge 1 has no good scans.
+    last_thick_mean: Option<f64>,
     w2: Vec<f64>,
     tick: u64,
     report: CascadeReport,
@@ -533,6 +549,7 @@ impl Cascade {
             window_len: 0,
             window_thick_sum: 0.0,
             window_thick_good: 0,
+            last_thick_mean: None,
             w2: Vec::with_capacity(super::gpc::MAX_N2),
             tick: 0,
             report,
@@ -839,16 +856,7 @@ impl Cascade {
         self.tick += 1;
         self.outer.report.ran = false;
         let u_app = if input.speed_applied.is_finite() { input.speed_applied } else { self.inner.out };
-        // The drive did not follow the last command (its own speed or rate limit): the loop is
-        // saturated on that side even inside its configured output limits.
-        let drive_tol = 1e-4 * (1.0 + self.inner.cfg.out_max.abs().max(self.inner.cfg.out_min.abs()));
-        let drive_limited = if u_app < self.inner.out - drive_tol {
-            Saturation::High
-        } else if u_app > self.inner.out + drive_tol {
-            Saturation::Low
-        } else {
-            Saturation::None
-        };
+        let drive_limited = self.inner.drive_limited(u_app);
 
         // ---- Inner: record.
         let inner_inhibit = match self.modes.inner {
@@ -1021,9 +1029,18 @@ impl Cascade {
         // The inner loop's remaining error is a known step of the input now (`pending`): it will
         // bring the thick sheet to the setpoint in force. PI has no predictor to tell it this and
         // keeps the setpoint as its input.
-        let u1_hist = match (self.algorithm, thick_mean) {
+        // Without good thick-sheet scans in the window the last mean is held (switching to the
+        // setpoint would put a false step into the history) and identification skips the sample.
+        if thick_mean.is_some() {
+            self.last_thick_mean = thick_mean;
+        }
+        let u1_hist = match (self.algorithm, thick_mean.or(self.last_thick_mean)) {
             (Algorithm::Gpc, Some(m)) => m,
             _ => u1_applied,
+        };
+        let inhibit = match inhibit {
+            None if self.algorithm == Algorithm::Gpc && thick_mean.is_none() => Some(SkipReason::BadData),
+            other => other,
         };
         let so = self.outer.cfg.scaling;
         let pending_pct = so.out_to_pct(u1_applied) - so.out_to_pct(u1_hist);

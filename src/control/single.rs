@@ -10,7 +10,7 @@ use super::ControlError;
 use super::cascade::{Algorithm, CascadeError, CascadeEvent, EVENTS_CAP, Loop, LoopConfig, LoopReport, Saturation};
 use super::gpc::{MoveBlock, Reference};
 use super::modes::{Conditions, LoopId, Mode, ModeError, ModeState};
-use super::rls::SkipReason;
+use super::rls::{IdentMode, SkipReason};
 use serde::{Deserialize, Serialize};
 
 /// The single loop's settings.
@@ -126,11 +126,24 @@ impl SingleLoop {
         Ok(())
     }
 
+    /// Identification controls: run/freeze and covariance reset.
+    pub fn set_identification(&mut self, enabled: Option<bool>, reset: bool) -> Result<(), CascadeError> {
+        if let Some(on) = enabled {
+            self.lp.ident.set_mode(if on { IdentMode::Run } else { IdentMode::Freeze });
+            self.lp.cfg.identification = on;
+        }
+        if reset {
+            self.lp.ident.reset_covariance();
+        }
+        Ok(())
+    }
+
     /// One sample: the thin-film scan mean (`None` when stale or bad) and the speed the drive
     /// applied. Returns the speed to command.
     pub fn step(&mut self, thin_um: Option<f64>, speed_applied: f64) -> f64 {
         self.events.clear();
         let u_app = if speed_applied.is_finite() { speed_applied } else { self.lp.out };
+        let drive_limited = self.lp.drive_limited(u_app);
         let inhibit = match self.mode {
             Mode::Man => Some(SkipReason::Manual),
             _ if self.lp.report.saturated != Saturation::None => Some(SkipReason::Saturated),
@@ -170,7 +183,10 @@ impl SingleLoop {
             }
         };
         self.lp.out = out;
-        let saturated = self.lp.saturation(out);
+        let saturated = match self.lp.saturation(out) {
+            Saturation::None => drive_limited,
+            limit => limit,
+        };
         let r = &mut self.lp.report;
         r.mode = self.mode;
         r.pv = self.lp.pv;

@@ -1,12 +1,14 @@
 //! Disturbances and faults of the simulated line: what a scenario (or, later, an engineer over the
 //! API) can inject. [`Disturbances`] is the complete current setting; the simulator evolves the
-//! stochastic processes (random walk, surging phase, spikes) from its own seeded generators.
+//! ramp and the random walk and draws the spikes from its own seeded generators; surging is a
+//! sine of the simulated time.
 
 use serde::{Deserialize, Serialize};
 
-/// A gauge fault mode.
+/// A gauge fault mode. Written `{ kind = "spikes", probability = 0.1, size_pct = 10.0 }`; a key
+/// that does not belong to the kind is refused.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+#[serde(tag = "kind", rename_all = "snake_case", try_from = "RawGaugeFault")]
 pub enum GaugeFault {
     /// Healthy.
     #[default]
@@ -26,9 +28,9 @@ pub enum GaugeFault {
     OffSheet,
 }
 
-/// A cast-drum drive fault mode.
+/// A cast-drum drive fault mode, written like [`GaugeFault`].
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+#[serde(tag = "kind", rename_all = "snake_case", try_from = "RawDriveFault")]
 pub enum DriveFault {
     /// Healthy.
     #[default]
@@ -45,6 +47,93 @@ pub enum DriveFault {
         /// Highest accepted setpoint.
         max_m_per_min: f64,
     },
+}
+
+// serde ignores unknown keys next to the tag of a unit variant even with `deny_unknown_fields`,
+// so the fault tables are read as flat records and checked key by key.
+#[derive(Deserialize)]
+#[serde(rename_all = "snake_case")]
+enum GaugeFaultKind {
+    None,
+    Dropout,
+    Frozen,
+    Spikes,
+    OffSheet,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawGaugeFault {
+    kind: GaugeFaultKind,
+    probability: Option<f64>,
+    size_pct: Option<f64>,
+}
+
+impl TryFrom<RawGaugeFault> for GaugeFault {
+    type Error = String;
+    fn try_from(r: RawGaugeFault) -> Result<Self, String> {
+        let simple = |f: GaugeFault| match (r.probability, r.size_pct) {
+            (None, None) => Ok(f),
+            (Some(_), _) => Err("`probability` applies only to kind = \"spikes\"".to_string()),
+            (_, Some(_)) => Err("`size_pct` applies only to kind = \"spikes\"".to_string()),
+        };
+        match r.kind {
+            GaugeFaultKind::None => simple(GaugeFault::None),
+            GaugeFaultKind::Dropout => simple(GaugeFault::Dropout),
+            GaugeFaultKind::Frozen => simple(GaugeFault::Frozen),
+            GaugeFaultKind::OffSheet => simple(GaugeFault::OffSheet),
+            GaugeFaultKind::Spikes => match (r.probability, r.size_pct) {
+                (Some(probability), Some(size_pct)) => Ok(GaugeFault::Spikes { probability, size_pct }),
+                (None, _) => Err("kind = \"spikes\" needs `probability`".into()),
+                (_, None) => Err("kind = \"spikes\" needs `size_pct`".into()),
+            },
+        }
+    }
+}
+
+#[derive(Deserialize)]
+#[serde(rename_all = "snake_case")]
+enum DriveFaultKind {
+    None,
+    Trip,
+    RateLimit,
+    SpeedLimit,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawDriveFault {
+    kind: DriveFaultKind,
+    m_per_min_per_s: Option<f64>,
+    max_m_per_min: Option<f64>,
+}
+
+impl TryFrom<RawDriveFault> for DriveFault {
+    type Error = String;
+    fn try_from(r: RawDriveFault) -> Result<Self, String> {
+        let only = |want: Option<&str>| {
+            for (key, v) in [("m_per_min_per_s", r.m_per_min_per_s), ("max_m_per_min", r.max_m_per_min)] {
+                if v.is_some() && Some(key) != want {
+                    return Err(format!("`{key}` does not apply to this kind of drive fault"));
+                }
+            }
+            Ok(())
+        };
+        match r.kind {
+            DriveFaultKind::None => only(None).map(|_| DriveFault::None),
+            DriveFaultKind::Trip => only(None).map(|_| DriveFault::Trip),
+            DriveFaultKind::RateLimit => {
+                only(Some("m_per_min_per_s"))?;
+                let m_per_min_per_s = r.m_per_min_per_s.ok_or("kind = \"rate_limit\" needs `m_per_min_per_s`")?;
+                Ok(DriveFault::RateLimit { m_per_min_per_s })
+            }
+            DriveFaultKind::SpeedLimit => {
+                only(Some("max_m_per_min"))?;
+                let max_m_per_min = r.max_m_per_min.ok_or("kind = \"speed_limit\" needs `max_m_per_min`")?;
+                Ok(DriveFault::SpeedLimit { max_m_per_min })
+            }
+        }
+    }
 }
 
 /// Drive fault code reported on [`crate::plant::LineEvent::Drive`] while tripped.

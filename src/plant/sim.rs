@@ -162,7 +162,25 @@ impl SimConfig {
         if self.lanes < 32 || self.lanes > 1024 {
             return err("lanes", "must be in 32..=1024");
         }
+        if !(1.0..=600.0).contains(&self.scan_period_s) {
+            return err("scan_period_s", "must be within [1, 600] s");
+        }
+        if self.history_steps() > MAX_HISTORY_STEPS {
+            return err(
+                "speed_min_m_per_min",
+                "too low for this scan rate: the transport history to gauge 2 would exceed 4 million steps",
+            );
+        }
         Ok(())
+    }
+
+    /// Steps of history the plug-flow lookup needs: the longest transport to gauge 2 (at the
+    /// lowest speed, with half the MD ratio as margin for stretch disturbances) plus slack.
+    fn history_steps(&self) -> usize {
+        let v_min = self.speed_min_m_per_min / 60.0;
+        let worst_s = self.stretch_m / v_min + (self.gauge2_m - self.stretch_m) / (v_min * self.md_ratio * 0.5);
+        let steps = (worst_s / self.step_s()).ceil();
+        if steps.is_finite() && steps < 1e12 { steps as usize + 16 } else { usize::MAX }
     }
 
     /// Simulation step (s): one lane reading.
@@ -190,6 +208,12 @@ impl SimConfig {
         raw.into_iter().map(|v| v / mean).collect()
     }
 }
+
+/// Largest throughput offset a step, ramp or walk can reach (%), as `Disturbances::validate` allows.
+const MAX_OFFSET_PCT: f64 = 50.0;
+
+/// Bound on the transport history (steps): 4 M records of 32 bytes.
+const MAX_HISTORY_STEPS: usize = 4_000_000;
 
 /// SplitMix64 with Box–Muller normals: small, seeded, stable across dependency upgrades.
 #[derive(Debug, Clone)]
@@ -320,10 +344,7 @@ impl SimLine {
     pub fn new(cfg: SimConfig) -> Result<Self, SimConfigError> {
         cfg.validate()?;
         let step = cfg.step_s();
-        // Longest transport to gauge 2 happens at the lowest speed (and an MD ratio down 20 %).
-        let v_min = cfg.speed_min_m_per_min / 60.0;
-        let worst_s = cfg.stretch_m / v_min + (cfg.gauge2_m - cfg.stretch_m) / (v_min * cfg.md_ratio * 0.5);
-        let cap = (worst_s / step).ceil() as usize + 16;
+        let cap = cfg.history_steps();
         let v = cfg.speed_initial_m_per_min;
         let h1 = cfg.cast_thickness_um(cfg.throughput_kg_per_h, v);
         let stretch = cfg.md_ratio * cfg.td_ratio;
@@ -378,6 +399,11 @@ impl SimLine {
     pub fn disturbances(&self) -> &Disturbances {
         &self.dist
     }
+    /// Throughput offset now (% of the configured throughput): step/ramp part only.
+    pub fn throughput_offset_pct(&self) -> f64 {
+        self.throughput_now_pct
+    }
+
     /// Throughput now (kg/h), all disturbances included.
     pub fn throughput_kg_per_h(&self) -> f64 {
         self.cfg.throughput_kg_per_h * self.throughput_factor()
@@ -415,7 +441,8 @@ impl SimLine {
         } else {
             0.0
         };
-        1.0 + (self.throughput_now_pct + self.walk_pct + surge) / 100.0
+        // Never below 5 % of nominal, however far a pure random walk wanders.
+        (1.0 + (self.throughput_now_pct + self.walk_pct + surge) / 100.0).max(0.05)
     }
 
     fn rec(&self, back: usize) -> &Record {
@@ -539,11 +566,14 @@ impl SimLine {
         if sigma > 0.0 {
             let tau = self.dist.throughput_walk_tau_s;
             let revert = if tau > 0.0 { -self.walk_pct * dt / tau } else { 0.0 };
-            self.walk_pct += revert + sigma * (dt / 3600.0).sqrt() * self.process_rng.normal();
+            let w = self.walk_pct + revert + sigma * (dt / 3600.0).sqrt() * self.process_rng.normal();
+            self.walk_pct = w.clamp(-MAX_OFFSET_PCT, MAX_OFFSET_PCT);
         } else if self.walk_pct != 0.0 {
-            // Walk switched off: the throughput stays where the walk left it, as a real one would.
-            self.throughput_now_pct += self.walk_pct;
-            self.dist.throughput_pct += self.walk_pct;
+            // Walk switched off: the throughput stays where the walk left it, as a real one would
+            // (within the offset range a step may set).
+            self.throughput_now_pct = (self.throughput_now_pct + self.walk_pct).clamp(-MAX_OFFSET_PCT, MAX_OFFSET_PCT);
+            self.dist.throughput_pct =
+                (self.dist.throughput_pct + self.walk_pct).clamp(-MAX_OFFSET_PCT, MAX_OFFSET_PCT);
             self.walk_pct = 0.0;
         }
     }

@@ -69,7 +69,8 @@ pub struct Recovery {
     /// When it happened (s).
     pub at_s: f64,
     /// Time until the thin film was back within the band and stayed there for the hold time
-    /// (s); 0 when it never left; `None` when it had not recovered by the next event or the end.
+    /// (s, the first time it did); 0 when it never left; `None` when it had not recovered by the
+    /// next event or the end. Events at the same instant share one entry.
     pub recovery_s: Option<f64>,
     /// Worst deviation until the next event (% of setpoint).
     pub max_dev_pct: f64,
@@ -91,6 +92,8 @@ struct Open {
     event: String,
     at_s: f64,
     in_band_since: Option<f64>,
+    /// Start of the first in-band stretch that lasted the hold time after leaving the band.
+    recovered_at: Option<f64>,
     left: bool,
     first_sign: f64,
     max_dev: f64,
@@ -104,13 +107,20 @@ impl RecoveryTracker {
         Self { band_pct, hold_s, current: None, done: Vec::new() }
     }
 
-    /// A new event at `t_s` closes the previous one.
+    /// A new event at `t_s` closes the previous one; events at the same instant share a window.
     pub fn event(&mut self, label: String, t_s: f64) {
+        if let Some(o) = self.current.as_mut() {
+            if (o.at_s - t_s).abs() < 1e-6 {
+                o.event = format!("{} + {label}", o.event);
+                return;
+            }
+        }
         self.close();
         self.current = Some(Open {
             event: label,
             at_s: t_s,
             in_band_since: Some(t_s),
+            recovered_at: None,
             left: false,
             first_sign: 0.0,
             max_dev: 0.0,
@@ -137,15 +147,16 @@ impl RecoveryTracker {
         } else if o.in_band_since.is_none() {
             o.in_band_since = Some(t_s);
         }
+        if let (true, None, Some(since)) = (o.left, o.recovered_at, o.in_band_since) {
+            if t_s - since >= self.hold_s {
+                o.recovered_at = Some(since);
+            }
+        }
     }
 
     fn close(&mut self) {
         if let Some(o) = self.current.take() {
-            let recovery_s = match o.in_band_since {
-                _ if !o.left => Some(0.0),
-                Some(since) if o.last_t - since >= self.hold_s => Some(since - o.at_s),
-                _ => None,
-            };
+            let recovery_s = if o.left { o.recovered_at.map(|since| since - o.at_s) } else { Some(0.0) };
             self.done.push(Recovery {
                 event: o.event,
                 at_s: o.at_s,

@@ -153,7 +153,7 @@ pub struct RunReport {
     pub rejected_scans: RejectedScans,
     /// Modes forced by the controller (measurement lost, drive fault).
     pub modes_forced: u64,
-    /// Models at the end of commissioning.
+    /// Models at the end of commissioning (auto), or at the end of the run (configured).
     pub models: IdentifiedModels,
     /// Simulated time (s).
     pub sim_s: f64,
@@ -187,7 +187,12 @@ pub enum RunError {
     /// The configuration cannot be run.
     #[error("{0}")]
     Setup(String),
+    /// The requested run length cannot be run.
+    #[error("{0}")]
+    Duration(String),
 }
+
+pub use crate::scenario::MAX_DURATION_S;
 
 /// Thickness band of the KPIs (± %).
 pub const BAND_PCT: f64 = 1.0;
@@ -318,6 +323,9 @@ impl Operator {
             }
             Controller::Single(s) => {
                 if !self.started {
+                    if self.phase != Phase::Run {
+                        let _ = s.set_identification(Some(true), true);
+                    }
                     match s.set_mode(Mode::Auto) {
                         Ok(()) => {
                             self.started = true;
@@ -376,9 +384,14 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
         )));
     }
     let spt = spt as u64;
-    let duration = opts.duration_s.unwrap_or(scenario.duration_s).max(period);
-    let total_ticks = (duration / period).floor() as u64;
+    let duration = opts.duration_s.unwrap_or(scenario.duration_s);
     let kpi_from = scenario.commissioning.end_s();
+    if !(duration > kpi_from + period) || duration > MAX_DURATION_S {
+        return Err(RunError::Duration(format!(
+            "the run must last longer than commissioning ({kpi_from} s) plus one sample, and at most {MAX_DURATION_S} s; got {duration} s"
+        )));
+    }
+    let total_ticks = (duration / period).floor() as u64;
     let m = (cfg.cascade.outer_period_s / period).round() as u32;
     let mut op = Operator {
         kind,
@@ -439,11 +452,16 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
                             "drive fault cleared"
                         }
                     };
-                    // Clearing a fault always validates (it only removes one).
-                    let _ = sim.set_disturbances(d);
-                    log.push(LogEntry { t_s: *at, source: "scenario", text: label.into() });
-                    if *at >= kpi_from {
-                        recovery.event(label.into(), *at);
+                    match sim.set_disturbances(d) {
+                        Ok(()) => {
+                            log.push(LogEntry { t_s: *at, source: "scenario", text: label.into() });
+                            if *at >= kpi_from {
+                                recovery.event(label.into(), *at);
+                            }
+                        }
+                        Err(e) => {
+                            log.push(LogEntry { t_s: *at, source: "scenario", text: format!("{label}: refused: {e}") })
+                        }
                     }
                     false
                 } else {
@@ -546,13 +564,24 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
     Ok(RunOutput { report, rows, log })
 }
 
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 enum Clear {
     Gauge(GaugeId),
     Drive,
 }
 
-/// Applies a scenario event; returns whether its recovery is judged.
+impl Clear {
+    fn same_target(self, other: Clear) -> bool {
+        self == other
+    }
+}
+
+/// Fastest throughput ramp the simulator accepts (% per minute).
+const MAX_RAMP_PCT_PER_MIN: f64 = 100.0;
+
+/// Applies a scenario event; returns whether its recovery is judged (applied disturbances and
+/// setpoint changes). A fault with a duration queues its clearing; a new fault on the same
+/// target replaces the pending clearing of the previous one.
 fn apply(
     a: &Action,
     sim: &mut SimLine,
@@ -563,13 +592,17 @@ fn apply(
 ) -> bool {
     let mut d = sim.disturbances().clone();
     let mut result: Result<(), String> = Ok(());
+    let mut target: Option<(Clear, Option<f64>)> = None;
     match *a {
         Action::ThroughputStep { pct } => {
             d.throughput_pct = pct;
             d.throughput_ramp_pct_per_min = 0.0;
         }
         Action::ThroughputRamp { pct, over } => {
-            d.throughput_ramp_pct_per_min = ((pct - d.throughput_pct).abs() / (over.0 / 60.0)).max(1e-9);
+            // From where the throughput is now, so an interrupted ramp still takes `over`; never
+            // faster than the simulator's fastest ramp.
+            let rate = (pct - sim.throughput_offset_pct()).abs() / (over.0 / 60.0);
+            d.throughput_ramp_pct_per_min = rate.clamp(1e-9, MAX_RAMP_PCT_PER_MIN);
             d.throughput_pct = pct;
         }
         Action::ThroughputWalk { pct_per_sqrt_h, tau_s } => {
@@ -589,15 +622,11 @@ fn apply(
                 GaugeId::Thick => d.thick_gauge = fault,
                 GaugeId::Thin => d.thin_gauge = fault,
             }
-            if let Some(dur) = duration {
-                clears.push((t + dur.0, Clear::Gauge(gauge)));
-            }
+            target = Some((Clear::Gauge(gauge), duration.map(|s| t + s.0)));
         }
         Action::DriveFault { fault, duration } => {
             d.drive = fault;
-            if let Some(dur) = duration {
-                clears.push((t + dur.0, Clear::Drive));
-            }
+            target = Some((Clear::Drive, duration.map(|s| t + s.0)));
         }
         Action::Setpoint { lp, value } => {
             result = match st.controller_mut() {
@@ -620,15 +649,21 @@ fn apply(
             };
         }
     }
-    if let Err(e) = sim.set_disturbances(d) {
-        result = Err(e.to_string());
+    if result.is_ok() && &d != sim.disturbances() {
+        result = sim.set_disturbances(d).map_err(|e| e.to_string());
+    }
+    if let (Ok(()), Some((which, until))) = (&result, target) {
+        clears.retain(|(_, c)| !c.same_target(which));
+        if let Some(at) = until {
+            clears.push((at, which));
+        }
     }
     let text = match &result {
         Ok(()) => a.label(),
         Err(e) => format!("{} refused: {e}", a.label()),
     };
     log.push(LogEntry { t_s: t, source: "scenario", text });
-    a.is_disturbance()
+    result.is_ok() && a.is_disturbance()
 }
 
 fn quality_text(q: &QualityEvent) -> String {

@@ -101,7 +101,7 @@ impl Station {
     /// Takes one line event.
     pub fn ingest(&mut self, e: &LineEvent) {
         match *e {
-            LineEvent::Lane { gauge, lanes, .. } => self.readings_per_scan[gauge as usize] = 2 * lanes,
+            LineEvent::Lane { gauge, lanes, .. } => self.readings_per_scan[gauge as usize] = lanes.saturating_mul(2),
             LineEvent::Scan { gauge, mean_um, valid_lanes, status, .. } => {
                 let readings = self.readings_per_scan[gauge as usize].max(1);
                 let ch = match gauge {
@@ -116,8 +116,9 @@ impl Station {
         }
     }
 
-    /// One control sample. A drive that is not ready sheds every loop to MAN first (the output
-    /// then tracks the drive), so nothing winds up while the line cannot follow.
+    /// One control sample. A drive that is not ready sheds every loop to MAN first (the manual
+    /// output holds the last command, and the controllers difference the speed the drive reports
+    /// as applied), so nothing winds up while the line cannot follow.
     pub fn tick(&mut self) -> (Tick, LineCommand) {
         let mut quality = Vec::new();
         let thick = self.thick.take(&mut quality);

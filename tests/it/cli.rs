@@ -118,3 +118,138 @@ fn identify_recovers_a_model_from_csv() {
     assert!((0.8..=1.0).contains(&ff));
     std::fs::remove_dir_all(&dir).ok();
 }
+
+fn scenario_path(name: &str) -> String {
+    format!("{}/scenarios/{name}", env!("CARGO_MANIFEST_DIR"))
+}
+
+#[test]
+fn simulate_prints_the_documented_json_and_writes_the_csv() {
+    let dir = tempdir();
+    let csv = dir.join("run.csv");
+    let out = filmline(&[
+        "simulate",
+        "--scenario",
+        &scenario_path("nominal.toml"),
+        "--duration",
+        "2h",
+        "--out",
+        csv.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    for side in ["thin", "thick"] {
+        for k in ["within_1pct", "two_sigma_pct", "iae", "max_dev_pct", "mean_err_pct"] {
+            assert!(v[side][k].is_number(), "{side}.{k} missing: {v}");
+        }
+        let w = v[side]["within_1pct"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&w));
+    }
+    assert_eq!(v["sim_s"].as_f64().unwrap(), 7200.0);
+    assert!(v["wall_s"].as_f64().unwrap() > 0.0);
+    assert_eq!(v["controller"], "cgpc");
+    let text = std::fs::read_to_string(&csv).unwrap();
+    let mut lines = text.lines();
+    let header = lines.next().unwrap();
+    for col in [
+        "t_s",
+        "outer_mode",
+        "inner_mode",
+        "thin_pv_um",
+        "thin_sp_um",
+        "outer_out_um",
+        "thick_pv_um",
+        "thick_sp_um",
+        "speed_cmd_m_per_min",
+    ] {
+        assert!(header.split(',').any(|c| c == col), "no {col} in {header}");
+    }
+    assert_eq!(lines.count(), 7200 / 15);
+}
+
+#[test]
+fn simulate_is_deterministic_across_processes() {
+    let run = || {
+        let out = filmline(&[
+            "simulate",
+            "--scenario",
+            &scenario_path("throughput_step.toml"),
+            "--duration",
+            "3h",
+            "--controller",
+            "pi",
+            "--json",
+        ]);
+        assert!(out.status.success());
+        let mut v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        v["wall_s"] = serde_json::Value::Null;
+        v
+    };
+    assert_eq!(run(), run());
+}
+
+#[test]
+fn bad_scenarios_and_arguments_are_named() {
+    let dir = tempdir();
+    let bad = dir.join("bad.toml");
+    std::fs::write(&bad, "name = \"x\"\nduration = \"2h\"\nseed = 1\n[commissioning]\nmode = \"configured\"\n[[events]]\nat = \"1h\"\nkind = \"throughput_step\"\npct = 99.0\n").unwrap();
+    let out = filmline(&["simulate", "--scenario", bad.to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--scenario") && err.contains("events[0].pct"), "{err}");
+    let out = filmline(&["simulate", "--scenario", &scenario_path("nominal.toml"), "--duration", "a while"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--duration"));
+    let out = filmline(&["simulate", "--scenario", &scenario_path("nominal.toml"), "--controller", "mpc"]);
+    assert_eq!(out.status.code(), Some(2));
+    let out = filmline(&["simulate", "--scenario", "/nonexistent.toml"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent.toml"));
+}
+
+#[test]
+fn compare_prints_all_three_controllers_and_draws_the_plot() {
+    let dir = tempdir();
+    let svg = dir.join("trend.svg");
+    let out = filmline(&[
+        "compare",
+        "--scenario",
+        &scenario_path("throughput_step.toml"),
+        "--duration",
+        "3h",
+        "--plot",
+        svg.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8_lossy(&out.stdout);
+    for col in ["CGPC", "PI cascade", "single GPC", "thin within ±1 %", "thin IAE"] {
+        assert!(text.contains(col), "{col} missing:\n{text}");
+    }
+    let svg = std::fs::read_to_string(&svg).unwrap();
+    assert!(svg.starts_with("<svg") && (svg.contains("<polyline") || svg.contains("<path")), "not a plot");
+    assert!(svg.contains("PI cascade"));
+}
+
+#[test]
+fn compare_all_runs_a_library_into_one_table() {
+    let dir = tempdir();
+    for f in ["nominal.toml", "grade_change.toml"] {
+        std::fs::copy(scenario_path(f), dir.join(f)).unwrap();
+    }
+    let out = filmline(&["compare", "--all", "--dir", dir.to_str().unwrap(), "--duration", "3h"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(text.lines().filter(|l| l.starts_with("| ") && l.contains(".toml")).count(), 2, "{text}");
+    let out = filmline(&["compare", "--all", "--dir", "/nonexistent"]);
+    assert_eq!(out.status.code(), Some(2));
+}
+
+fn tempdir() -> std::path::PathBuf {
+    use std::sync::atomic::{AtomicU32, Ordering};
+    static N: AtomicU32 = AtomicU32::new(0);
+    let d =
+        std::env::temp_dir().join(format!("filmline-cli-{}-{}", std::process::id(), N.fetch_add(1, Ordering::Relaxed)));
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}

@@ -1,0 +1,233 @@
+//! The simulator's disturbances and faults, and the scan checks that guard the loops from them.
+
+use approx::assert_abs_diff_eq;
+use filmline::plant::disturbance::{DRIVE_TRIP_CODE, Disturbances, DriveFault, GaugeFault};
+use filmline::plant::sim::{SimConfig, SimLine};
+use filmline::plant::{GaugeId, LineCommand, LineEvent, ScanStatus};
+use filmline::runtime::measurement::{GaugeChannel, QualityEvent, Rejection, ScanChecks, Verdict};
+
+fn quiet() -> SimConfig {
+    SimConfig { noise_thick_um: 0.0, noise_thin_um: 0.0, ..SimConfig::default() }
+}
+
+/// Advances `n` steps; returns the events.
+fn advance(line: &mut SimLine, n: usize) -> Vec<LineEvent> {
+    let mut ev = Vec::new();
+    for _ in 0..n {
+        line.advance(&mut ev);
+    }
+    ev
+}
+
+fn scans(ev: &[LineEvent], g: GaugeId) -> Vec<(Option<f64>, u16, ScanStatus)> {
+    ev.iter()
+        .filter_map(|e| match *e {
+            LineEvent::Scan { gauge, mean_um, valid_lanes, status, .. } if gauge == g => {
+                Some((mean_um, valid_lanes, status))
+            }
+            _ => None,
+        })
+        .collect()
+}
+
+fn set(line: &mut SimLine, f: impl FnOnce(&mut Disturbances)) {
+    let mut d = line.disturbances().clone();
+    f(&mut d);
+    line.set_disturbances(d).unwrap();
+}
+
+#[test]
+fn throughput_and_stretch_offsets_scale_the_sheet_and_the_film() {
+    let mut line = SimLine::new(quiet()).unwrap();
+    advance(&mut line, 10);
+    set(&mut line, |d| d.throughput_pct = -3.0);
+    advance(&mut line, 64 * 20);
+    assert_abs_diff_eq!(line.thick_at_gauge_um(), 1040.4 * 0.97, epsilon = 1e-6);
+    assert_abs_diff_eq!(line.thin_at_gauge_um(), 85.0 * 0.97, epsilon = 1e-6);
+    set(&mut line, |d| d.md_stretch_pct = 2.0);
+    advance(&mut line, 64 * 20);
+    assert_abs_diff_eq!(line.thick_at_gauge_um(), 1040.4 * 0.97, epsilon = 1e-6);
+    assert_abs_diff_eq!(line.thin_at_gauge_um(), 85.0 * 0.97 / 1.02, epsilon = 1e-6);
+}
+
+#[test]
+fn a_ramp_takes_its_time_and_surging_has_its_period() {
+    let mut line = SimLine::new(quiet()).unwrap();
+    set(&mut line, |d| {
+        d.throughput_pct = 2.0;
+        d.throughput_ramp_pct_per_min = 1.0;
+    });
+    let t0 = line.time_s();
+    // Halfway (1 min) the throughput is up 1 %.
+    while line.time_s() < t0 + 60.0 - 1e-9 {
+        advance(&mut line, 1);
+    }
+    assert_abs_diff_eq!(line.throughput_kg_per_h(), 3000.0 * 1.01, epsilon = 0.1);
+    advance(&mut line, 64 * 8);
+    assert_abs_diff_eq!(line.throughput_kg_per_h(), 3000.0 * 1.02, epsilon = 1e-9);
+    let mut line = SimLine::new(quiet()).unwrap();
+    set(&mut line, |d| {
+        d.surge_amplitude_pct = 1.5;
+        d.surge_period_s = 120.0;
+    });
+    let mut q = Vec::new();
+    for _ in 0..(240.0 / line.config().step_s()) as usize {
+        advance(&mut line, 1);
+        q.push(line.throughput_kg_per_h());
+    }
+    let (lo, hi) = q.iter().fold((f64::MAX, f64::MIN), |(a, b), &v| (a.min(v), b.max(v)));
+    assert_abs_diff_eq!(hi, 3000.0 * 1.015, epsilon = 0.5);
+    assert_abs_diff_eq!(lo, 3000.0 * 0.985, epsilon = 0.5);
+}
+
+#[test]
+fn the_random_walk_is_seeded_and_mean_reverting() {
+    let walk = |seed| {
+        let mut line = SimLine::new(SimConfig { seed, ..quiet() }).unwrap();
+        set(&mut line, |d| {
+            d.throughput_walk_pct_per_sqrt_h = 2.0;
+            d.throughput_walk_tau_s = 600.0;
+        });
+        let mut q = Vec::new();
+        for _ in 0..4 * 3600 {
+            advance(&mut line, 4); // ~1 s
+            q.push(line.throughput_kg_per_h() / 30.0 - 100.0);
+        }
+        q
+    };
+    let (a, b, c) = (walk(1), walk(1), walk(2));
+    assert_eq!(a, b);
+    assert_ne!(a, c);
+    // Stationary σ of an OU walk: σ_h · √(τ / 2h) = 2 · √(600 / 7200) ≈ 0.58 %.
+    let var = a.iter().map(|v| v * v).sum::<f64>() / a.len() as f64;
+    assert!(var.sqrt() > 0.25 && var.sqrt() < 1.2, "σ = {}", var.sqrt());
+}
+
+#[test]
+fn gauge_faults_show_on_the_gauge_only() {
+    let mut line = SimLine::new(SimConfig::default()).unwrap();
+    let ev = advance(&mut line, 64 * 2);
+    let good = scans(&ev, GaugeId::Thick);
+    assert_eq!(good.len(), 2);
+    // Frozen: the last scan again, bit for bit.
+    set(&mut line, |d| d.thick_gauge = GaugeFault::Frozen);
+    let ev = advance(&mut line, 64 * 2);
+    let frozen = scans(&ev, GaugeId::Thick);
+    assert_eq!(frozen[0].0.unwrap().to_bits(), good[1].0.unwrap().to_bits());
+    assert_eq!(frozen[1].0, frozen[0].0);
+    // Dropout: silence.
+    set(&mut line, |d| d.thick_gauge = GaugeFault::Dropout);
+    let ev = advance(&mut line, 64 * 2);
+    assert!(!ev.iter().any(|e| matches!(
+        e,
+        LineEvent::Lane { gauge: GaugeId::Thick, .. } | LineEvent::Scan { gauge: GaugeId::Thick, .. }
+    )));
+    assert_eq!(scans(&ev, GaugeId::Thin).len(), 2, "the other gauge carries on");
+    // Off-sheet: flagged, no mean, no valid readings.
+    set(&mut line, |d| d.thick_gauge = GaugeFault::OffSheet);
+    let ev = advance(&mut line, 64);
+    assert_eq!(scans(&ev, GaugeId::Thick), vec![(None, 0, ScanStatus::OffSheet)]);
+    // Spikes: whole scans offset by ±size.
+    set(&mut line, |d| d.thick_gauge = GaugeFault::Spikes { probability: 1.0, size_pct: 20.0 });
+    let ev = advance(&mut line, 64 * 4);
+    for (m, _, _) in scans(&ev, GaugeId::Thick) {
+        let r = m.unwrap() / line.thick_at_gauge_um();
+        assert!((r - 1.2).abs() < 0.01 || (r - 0.8).abs() < 0.01, "{r}");
+    }
+    set(&mut line, |d| d.thick_gauge = GaugeFault::None);
+    let ev = advance(&mut line, 64);
+    let m = scans(&ev, GaugeId::Thick)[0].0.unwrap();
+    assert!((m / line.thick_at_gauge_um() - 1.0).abs() < 0.01);
+}
+
+#[test]
+fn drive_faults_trip_slow_and_cap_the_drum() {
+    let mut line = SimLine::new(quiet()).unwrap();
+    set(&mut line, |d| d.drive = DriveFault::Trip);
+    line.command(LineCommand::Speed { m_per_min: 35.0 });
+    let ev = advance(&mut line, 64);
+    assert_abs_diff_eq!(line.speed(), 30.0, epsilon = 1e-9);
+    assert!(matches!(ev.last(), Some(LineEvent::Drive { ready: false, fault: Some(DRIVE_TRIP_CODE), .. })));
+    // Cleared: it follows the stored setpoint at its own rate (1 m/min/s).
+    set(&mut line, |d| d.drive = DriveFault::None);
+    let ev = advance(&mut line, 64);
+    assert_abs_diff_eq!(line.applied_setpoint(), 35.0, epsilon = 1e-9);
+    assert!(matches!(ev.last(), Some(LineEvent::Drive { ready: true, fault: None, .. })));
+    // Rate limit: 0.01 m/min/s for 15 s moves the ramp 0.15 m/min.
+    set(&mut line, |d| d.drive = DriveFault::RateLimit { m_per_min_per_s: 0.01 });
+    line.command(LineCommand::Speed { m_per_min: 30.0 });
+    advance(&mut line, 64);
+    assert_abs_diff_eq!(line.applied_setpoint(), 35.0 - 0.15, epsilon = 1e-6);
+    // Speed limit: the accepted setpoint stops at the cap.
+    set(&mut line, |d| d.drive = DriveFault::SpeedLimit { max_m_per_min: 31.0 });
+    line.command(LineCommand::Speed { m_per_min: 40.0 });
+    advance(&mut line, 64 * 4);
+    assert_abs_diff_eq!(line.applied_setpoint(), 31.0, epsilon = 1e-9);
+    assert!(line.speed() <= 31.0 + 1e-9);
+}
+
+#[test]
+fn impossible_disturbances_are_refused_and_change_nothing() {
+    let mut line = SimLine::new(quiet()).unwrap();
+    let before = line.disturbances().clone();
+    for (d, field) in [
+        (Disturbances { throughput_pct: 90.0, ..Disturbances::default() }, "throughput_pct"),
+        (Disturbances { surge_amplitude_pct: 1.0, surge_period_s: 0.0, ..Disturbances::default() }, "surge_period_s"),
+        (
+            Disturbances {
+                thin_gauge: GaugeFault::Spikes { probability: 1.5, size_pct: 5.0 },
+                ..Disturbances::default()
+            },
+            "thin_gauge.probability",
+        ),
+        (
+            Disturbances { drive: DriveFault::SpeedLimit { max_m_per_min: f64::NAN }, ..Disturbances::default() },
+            "drive.max_m_per_min",
+        ),
+    ] {
+        assert_eq!(line.set_disturbances(d).unwrap_err().field, field);
+        assert_eq!(line.disturbances(), &before);
+    }
+}
+
+fn channel() -> GaugeChannel {
+    GaugeChannel::new(GaugeId::Thick, ScanChecks::around(1000.0))
+}
+
+#[test]
+fn scan_checks_reject_flags_frozen_values_and_spikes_and_accept_a_confirmed_step() {
+    let mut ch = channel();
+    let mut ev = Vec::new();
+    let mut take = |ch: &mut GaugeChannel| ch.take(&mut ev);
+    assert_eq!(take(&mut ch), Verdict::Rejected(Rejection::Stale));
+    ch.on_scan(Some(1000.0), 64, 64, ScanStatus::Ok);
+    assert_eq!(take(&mut ch), Verdict::Good(1000.0));
+    ch.on_scan(Some(1000.0), 64, 64, ScanStatus::Ok);
+    assert_eq!(take(&mut ch), Verdict::Rejected(Rejection::Frozen));
+    ch.on_scan(Some(1001.0), 20, 64, ScanStatus::Ok);
+    assert_eq!(take(&mut ch), Verdict::Rejected(Rejection::TooFewReadings));
+    ch.on_scan(None, 0, 64, ScanStatus::OffSheet);
+    assert_eq!(take(&mut ch), Verdict::Rejected(Rejection::Status(ScanStatus::OffSheet)));
+    ch.on_scan(Some(2000.0), 64, 64, ScanStatus::Ok);
+    assert_eq!(take(&mut ch), Verdict::Rejected(Rejection::OutOfRange));
+    // A spike is rejected; the next normal scan is good again.
+    ch.on_scan(Some(1150.0), 64, 64, ScanStatus::Ok);
+    assert_eq!(take(&mut ch), Verdict::Rejected(Rejection::Jump));
+    ch.on_scan(Some(1002.0), 64, 64, ScanStatus::Ok);
+    assert_eq!(take(&mut ch), Verdict::Good(1002.0));
+    // A real step of 10 % is accepted once three scans agree on it.
+    for k in 0..3 {
+        ch.on_scan(Some(1102.0 + k as f64), 64, 64, ScanStatus::Ok);
+        let v = take(&mut ch);
+        if k < 2 {
+            assert_eq!(v, Verdict::Rejected(Rejection::Jump));
+        } else {
+            assert_eq!(v, Verdict::Good(1104.0));
+        }
+    }
+    // Quality changes are reported once per run.
+    let rejected = ev.iter().filter(|e| matches!(e, QualityEvent::Rejected { .. })).count();
+    let recovered = ev.iter().filter(|e| matches!(e, QualityEvent::Recovered { .. })).count();
+    assert_eq!((rejected, recovered), (3, 3), "{ev:?}");
+    assert_eq!(ch.counts(), (10, 7));
+}

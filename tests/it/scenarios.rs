@@ -1,0 +1,253 @@
+//! Scenario files and configuration: every shipped file loads; unknown keys and impossible
+//! values are refused with the key's path; durations parse.
+
+use filmline::config::{Config, DEFAULT_TOML, parse_table};
+use filmline::scenario::{Action, Commissioning, Scenario, Seconds};
+use std::path::PathBuf;
+
+pub fn base() -> toml::Table {
+    parse_table(DEFAULT_TOML).unwrap()
+}
+
+pub fn library() -> Vec<PathBuf> {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("scenarios");
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "toml"))
+        .collect();
+    v.sort();
+    v
+}
+
+const MINIMAL: &str = r#"
+name = "t"
+duration = "2h"
+seed = 3
+[commissioning]
+mode = "configured"
+"#;
+
+fn load(extra: &str) -> Result<Scenario, filmline::config::ConfigError> {
+    Scenario::from_toml(&format!("{MINIMAL}{extra}"), &base())
+}
+
+fn key_of(extra: &str) -> (String, String) {
+    let e = load(extra).unwrap_err();
+    (e.key, e.message)
+}
+
+#[test]
+fn the_shipped_configuration_is_valid() {
+    let c = Config::shipped().unwrap();
+    // 85 µm at 30 m/min with the paper's stretch ratios.
+    let thin = c.sim.cast_thickness_um(c.sim.throughput_kg_per_h, 30.0) / (c.sim.md_ratio * c.sim.td_ratio);
+    assert!((thin - 85.0).abs() < 1e-6, "{thin}");
+    assert_eq!(c.cascade.inner.tuning, filmline::control::GpcTuning::PAPER_INNER);
+    assert_eq!(c.cascade.outer.tuning, filmline::control::GpcTuning::PAPER_OUTER);
+    assert_eq!((c.cascade.inner.rls.na, c.cascade.inner.rls.nb), (2, 3));
+    assert_eq!((c.cascade.outer.rls.na, c.cascade.outer.rls.nb), (2, 4));
+    assert_eq!(c.cascade.inner.rls.beta_min, 0.8);
+}
+
+#[test]
+fn the_library_has_the_eight_required_scenarios_and_all_load() {
+    let files = library();
+    let names: Vec<String> = files.iter().map(|p| p.file_stem().unwrap().to_string_lossy().into_owned()).collect();
+    for want in ["nominal", "throughput_step", "throughput_walk", "throughput_surging", "stretch_step"] {
+        assert!(names.iter().any(|n| n == want), "missing {want}: {names:?}");
+    }
+    for part in ["grade", "fault", "saturation"] {
+        assert!(names.iter().any(|n| n.contains(part)), "no *{part}* scenario: {names:?}");
+    }
+    assert!(files.len() >= 8);
+    for f in &files {
+        let s = Scenario::load(f, &base()).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
+        assert!(!s.description.is_empty(), "{}: describe it", f.display());
+        assert_eq!(s.config.sim.seed, s.seed);
+    }
+}
+
+#[test]
+fn durations_parse_in_every_documented_form() {
+    for (text, s) in
+        [("90s", 90.0), ("15min", 900.0), ("2h", 7200.0), ("1h30min", 5400.0), ("1d", 86400.0), ("600", 600.0)]
+    {
+        assert_eq!(Seconds::parse(text).unwrap().0, s, "{text}");
+    }
+    for bad in ["", "h", "5 parsecs", "-3h", "1e400"] {
+        assert!(Seconds::parse(bad).is_err(), "{bad} accepted");
+    }
+}
+
+#[test]
+fn events_are_sorted_and_typed() {
+    let s = load(
+        r#"
+[[events]]
+at = "1h"
+kind = "setpoint"
+loop = "outer"
+value = 75.0
+[[events]]
+at = "30min"
+kind = "gauge_fault"
+gauge = "thin"
+fault = { kind = "spikes", probability = 0.1, size_pct = 10.0 }
+duration = "5min"
+"#,
+    )
+    .unwrap();
+    assert_eq!(s.events.len(), 2);
+    assert_eq!(s.events[0].at.0, 1800.0);
+    assert!(matches!(s.events[0].action, Action::GaugeFault { .. }));
+    assert!(matches!(s.events[1].action, Action::Setpoint { value, .. } if value == 75.0));
+    assert_eq!(s.commissioning, Commissioning::Configured);
+}
+
+#[test]
+fn unknown_keys_are_refused_naming_the_key() {
+    let e = Scenario::from_toml(&format!("colour = \"red\"\n{MINIMAL}"), &base()).unwrap_err();
+    assert!(e.message.contains("colour"), "{e}");
+    // Inside a tagged table too (serde ignores extra keys on unit variants unless told).
+    let e = Scenario::from_toml(&format!("{MINIMAL}step1 = \"1h\"\n"), &base()).unwrap_err();
+    assert!(e.message.contains("step1"), "{e}");
+    let (key, msg) = key_of("[[events]]\nat = \"1h\"\nkind = \"throughput_step\"\npct = 1.0\npcnt = 2.0\n");
+    assert_eq!(key, "events[0].pcnt");
+    assert!(msg.contains("pcnt"), "{msg}");
+    let (key, msg) = key_of("[[events]]\nat = \"1h\"\nkind = \"throughput_jump\"\npct = 1.0\n");
+    assert!(key.starts_with("events[0]"), "{key}");
+    assert!(msg.contains("throughput_jump"), "{msg}");
+    let (key, msg) = key_of("[config.sim]\ndrive_lag = 3.0\n");
+    assert_eq!(key, "config.sim.drive_lag");
+    assert!(msg.contains("drive_lag"), "{msg}");
+    let (_, msg) = key_of("[noise]\nsurge_pct = 1.0\n");
+    assert!(msg.contains("surge_pct"), "{msg}");
+    let fault =
+        |f: &str| key_of(&format!("[[events]]\nat = \"1h\"\nkind = \"gauge_fault\"\ngauge = \"thin\"\nfault = {f}\n"));
+    for (f, word) in [
+        ("{ kind = \"frozen\", size_pct = 3.0 }", "size_pct"),
+        ("{ kind = \"frozen\", colour = 3.0 }", "colour"),
+        ("{ kind = \"spikes\", probability = 0.1 }", "size_pct"),
+        ("{ kind = \"melted\" }", "melted"),
+    ] {
+        let (key, msg) = fault(f);
+        assert!(key.starts_with("events[0]"), "{f}: {key}");
+        assert!(msg.contains(word), "{f}: {msg}");
+    }
+    let (_, msg) =
+        key_of("[[events]]\nat = \"1h\"\nkind = \"drive_fault\"\nfault = { kind = \"trip\", max_m_per_min = 3.0 }\n");
+    assert!(msg.contains("max_m_per_min"), "{msg}");
+}
+
+#[test]
+fn impossible_values_are_refused_naming_the_key() {
+    let cases = [
+        ("[[events]]\nat = \"1h\"\nkind = \"throughput_step\"\npct = 80.0\n", "events[0].pct"),
+        ("[[events]]\nat = \"3h\"\nkind = \"throughput_step\"\npct = 1.0\n", "events[0].at"),
+        ("[[events]]\nat = \"1h\"\nkind = \"setpoint\"\nloop = \"outer\"\nvalue = 500.0\n", "events[0].value"),
+        ("[[events]]\nat = \"1h\"\nkind = \"mode\"\nloop = \"outer\"\nmode = \"CAS\"\n", "events[0].mode"),
+        (
+            "[[events]]\nat = \"1h\"\nkind = \"gauge_fault\"\ngauge = \"thick\"\nfault = { kind = \"spikes\", probability = 2.0, size_pct = 5.0 }\n",
+            "events[0].fault.probability",
+        ),
+        (
+            "[[events]]\nat = \"1h\"\nkind = \"drive_fault\"\nfault = { kind = \"rate_limit\", m_per_min_per_s = 0.0 }\n",
+            "events[0].fault.m_per_min_per_s",
+        ),
+        ("[[events]]\nat = \"1h\"\nkind = \"surging\"\namplitude_pct = 1.0\nperiod_s = 0.0\n", "events[0].period_s"),
+        ("[initial]\nthin_sp_um = 300.0\n", "initial.thin_sp_um"),
+        ("[initial]\nspeed_m_per_min = 99.0\n", "initial.speed_m_per_min"),
+        ("[noise]\nthick_gauge_um = -1.0\n", "noise.thick_gauge_um"),
+        ("[noise]\nsurge_amplitude_pct = 1.0\n", "noise.surge_period_s"),
+        ("[config.sim]\nmd_ratio = -3.4\n", "config.sim.md_ratio"),
+        ("[config.cascade.inner]\nout_max = 10.0\n", "config.cascade.inner.out_max"),
+        ("[config.cascade.outer.tuning]\nnu = 0\n", "config.cascade.outer.nu"),
+        ("[config.gauges.thin]\njump_max_pct = 0.0\n", "config.gauges.thin.jump_max_pct"),
+    ];
+    for (extra, want) in cases {
+        let (key, msg) = key_of(extra);
+        assert_eq!(key, want, "{extra} → {key}: {msg}");
+        assert!(!msg.is_empty());
+    }
+    let e = Scenario::from_toml(
+        "name = \"t\"\nduration = \"2h\"\nseed = 1\n[commissioning]\nmode = \"auto\"\nstep1 = \"5min\"\nstep2 = \"1h\"\n",
+        &base(),
+    )
+    .unwrap_err();
+    assert_eq!(e.key, "commissioning.step1", "{e}");
+    let e = Scenario::from_toml(
+        "name = \"t\"\nduration = \"soon\"\nseed = 1\n[commissioning]\nmode = \"configured\"\n",
+        &base(),
+    )
+    .unwrap_err();
+    assert!(e.message.contains("soon"), "{e}");
+    assert_eq!(e.key, "duration");
+    let (key, _) = key_of("[config.sim]\nlanes = \"many\"\n");
+    assert_eq!(key, "config.sim.lanes");
+}
+
+#[test]
+fn a_broken_configuration_file_names_the_key() {
+    let text = DEFAULT_TOML.replace("lanes = 32", "lanes = 8");
+    let e = Config::from_toml(&text).unwrap_err();
+    assert_eq!(e.key, "sim.lanes", "{e}");
+    let text = DEFAULT_TOML.replace("outer_period_s = 120.0", "outer_period_s = 100.0");
+    assert_eq!(Config::from_toml(&text).unwrap_err().key, "cascade.outer_period_s");
+    let e = Config::from_toml("[sim\n").unwrap_err();
+    assert!(e.message.contains("line 1"), "{e}");
+}
+
+#[test]
+fn scenario_rules_that_protect_the_run() {
+    // Setpoint and mode events belong after commissioning.
+    let auto = "name = \"t\"\nduration = \"4h\"\nseed = 1\n[commissioning]\nmode = \"auto\"\nstep1 = \"30min\"\nstep2 = \"30min\"\n";
+    let e = Scenario::from_toml(
+        &format!("{auto}[[events]]\nat = \"20min\"\nkind = \"setpoint\"\nloop = \"outer\"\nvalue = 80.0\n"),
+        &base(),
+    )
+    .unwrap_err();
+    assert_eq!(e.key, "events[0].at", "{e}");
+    // A noise-free gauge would be judged frozen.
+    let (key, _) = key_of("[noise]\nthin_gauge_um = 0.0\n");
+    assert_eq!(key, "noise.thin_gauge_um");
+    // The single loop runs on the cascade's ticks; the inner loop on scans.
+    let (key, _) = key_of("[config.single]\nperiod_s = 30.0\n");
+    assert_eq!(key, "config.single.period_s");
+    let (key, _) =
+        key_of("[config.cascade]\ninner_period_s = 10.0\nouter_period_s = 80.0\n[config.single]\nperiod_s = 10.0\n");
+    assert_eq!(key, "config.cascade.inner_period_s");
+    // A start outside the drum-speed limits of the loops.
+    let (key, _) = key_of("[initial]\nspeed_m_per_min = 45.0\n");
+    assert_eq!(key, "initial.speed_m_per_min");
+    let (key, _) = key_of("[[events]]\nat = \"1h\"\nkind = \"throughput_ramp\"\npct = 2.0\nover = 0.5\n");
+    assert_eq!(key, "events[0].over");
+    let e = Scenario::from_toml(&MINIMAL.replace("\"2h\"", "\"40d\""), &base()).unwrap_err();
+    assert_eq!(e.key, "duration");
+}
+
+#[test]
+fn recovery_is_the_first_time_the_film_is_back_and_stays() {
+    use filmline::runner::kpi::RecoveryTracker;
+    let mut r = RecoveryTracker::new(1.0, 60.0);
+    r.event("a".into(), 0.0);
+    r.event("b".into(), 0.0); // same instant: one window
+    for (t, e) in
+        [(15.0, 3.0), (30.0, 0.5), (45.0, 0.2), (60.0, 0.1), (75.0, 0.0), (90.0, 0.3), (105.0, 2.0), (120.0, 0.0)]
+    {
+        r.sample(t, e);
+    }
+    r.event("c".into(), 200.0);
+    for t in [215.0, 230.0] {
+        r.sample(t, 0.1);
+    }
+    r.event("d".into(), 300.0);
+    r.sample(315.0, -2.0);
+    let out = r.finish();
+    assert_eq!(out.len(), 3);
+    assert_eq!(out[0].event, "a + b");
+    assert_eq!(out[0].recovery_s, Some(30.0), "latched at the first stretch that held 60 s");
+    assert_eq!(out[0].max_dev_pct, 3.0);
+    assert_eq!(out[1].recovery_s, Some(0.0), "never left the band");
+    assert_eq!(out[2].recovery_s, None);
+}
