@@ -22,10 +22,50 @@ pub struct GaugeChecks {
     pub thin: ScanChecks,
 }
 
+/// `[server]`: the HMI server.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ServerConfig {
+    /// Listen address.
+    pub bind: String,
+    /// SQLite file.
+    pub db: String,
+    /// `sim` or `can`.
+    pub line: String,
+    /// Line time per real time.
+    pub speedup: f64,
+    /// Directory of the dashboard's static files.
+    pub static_dir: String,
+    /// Unauthenticated reads of status, loops and alarms (a kiosk).
+    pub allow_anonymous_status: bool,
+    /// Session lifetime (h).
+    pub session_hours: f64,
+    /// Failed logins per user name and minute before 429.
+    pub login_failures_per_minute: u32,
+    /// Largest request body (bytes).
+    pub body_limit_bytes: usize,
+}
+
+/// `[history]`: the historian.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HistoryConfig {
+    /// Records held while the database is unavailable.
+    pub buffer_records: usize,
+    /// Raw-sample retention (days).
+    pub retention_raw_days: f64,
+    /// One-minute rollup retention (days).
+    pub retention_1m_days: f64,
+}
+
 /// Everything configurable.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Config {
+    /// The server.
+    pub server: ServerConfig,
+    /// The historian.
+    pub history: HistoryConfig,
     /// Simulated line.
     pub sim: SimConfig,
     /// Scan acceptance.
@@ -72,6 +112,41 @@ impl Config {
 
     /// Checks every section by building what it configures.
     pub fn validate(&self) -> Result<(), ConfigError> {
+        let sv = &self.server;
+        if sv.bind.parse::<std::net::SocketAddr>().is_err() {
+            return Err(ConfigError::new(
+                "server.bind",
+                format!("`{}` is not an address such as 127.0.0.1:8080", sv.bind),
+            ));
+        }
+        if sv.db.trim().is_empty() {
+            return Err(ConfigError::new("server.db", "must name a file"));
+        }
+        if sv.line != "sim" && sv.line != "can" {
+            return Err(ConfigError::new("server.line", "must be \"sim\" or \"can\""));
+        }
+        if !(sv.speedup >= 0.01 && sv.speedup <= 10_000.0) {
+            return Err(ConfigError::new("server.speedup", "must be within [0.01, 10000]"));
+        }
+        if !(sv.session_hours > 0.0 && sv.session_hours <= 24.0 * 30.0) {
+            return Err(ConfigError::new("server.session_hours", "must be within (0, 720]"));
+        }
+        if sv.login_failures_per_minute == 0 {
+            return Err(ConfigError::new("server.login_failures_per_minute", "must be ≥ 1"));
+        }
+        if !(1024..=16 << 20).contains(&sv.body_limit_bytes) {
+            return Err(ConfigError::new("server.body_limit_bytes", "must be within [1024, 16777216]"));
+        }
+        let h = &self.history;
+        if !(1000..=10_000_000).contains(&h.buffer_records) {
+            return Err(ConfigError::new("history.buffer_records", "must be within [1000, 10000000]"));
+        }
+        if !(h.retention_raw_days > 0.0 && h.retention_1m_days >= h.retention_raw_days) {
+            return Err(ConfigError::new(
+                "history.retention_1m_days",
+                "retention must be > 0 and the 1-min rollups kept at least as long as the raw samples",
+            ));
+        }
         self.sim.validate().map_err(|e| ConfigError::new(format!("sim.{}", e.field), e.message))?;
         for (name, c) in [("thick", self.gauges.thick), ("thin", self.gauges.thin)] {
             c.validate().map_err(|(f, m)| ConfigError::new(format!("gauges.{name}.{f}"), m))?;
@@ -122,6 +197,40 @@ impl Config {
         })?;
         Ok(())
     }
+}
+
+/// Applies `FILMLINE_<SECTION>__<KEY>=value` overrides from `vars` (the environment) to a
+/// configuration table: `FILMLINE_SERVER__SPEEDUP=60` sets `server.speedup`. A value is read as
+/// a TOML literal when it parses as one (numbers, booleans, quoted strings), else as a string.
+/// Unknown keys are caught by the validation that follows, naming the key.
+pub fn apply_env(table: &mut toml::Table, vars: impl IntoIterator<Item = (String, String)>) -> Result<(), ConfigError> {
+    for (name, value) in vars {
+        let Some(path) = name.strip_prefix("FILMLINE_") else { continue };
+        if !path.contains("__") {
+            continue; // FILMLINE_ADMIN_PASSWORD and friends are not configuration keys
+        }
+        let keys: Vec<String> = path.split("__").map(|k| k.to_ascii_lowercase()).collect();
+        if keys.iter().any(|k| k.is_empty()) {
+            return Err(ConfigError::new(name.clone(), "empty key segment"));
+        }
+        let parsed = format!("v = {value}")
+            .parse::<toml::Table>()
+            .ok()
+            .and_then(|mut t| t.remove("v"))
+            .unwrap_or(toml::Value::String(value.clone()));
+        let mut t = &mut *table;
+        for k in &keys[..keys.len() - 1] {
+            let entry = t.entry(k.clone()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+            t = match entry {
+                toml::Value::Table(inner) => inner,
+                _ => return Err(ConfigError::new(keys.join("."), format!("{name}: `{k}` is not a section"))),
+            };
+        }
+        if let Some(last) = keys.last() {
+            t.insert(last.clone(), parsed);
+        }
+    }
+    Ok(())
 }
 
 /// Parses TOML text into a table; syntax errors carry line and column.

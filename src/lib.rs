@@ -17,9 +17,12 @@
 //! # Ok::<(), filmline::control::ControlError>(())
 //! ```
 
+pub mod api;
+pub mod app;
 pub mod cli;
 pub mod config;
 pub mod control;
+pub mod history;
 pub mod plant;
 pub mod runner;
 pub mod runtime;

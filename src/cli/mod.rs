@@ -11,6 +11,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 pub mod offline;
+pub mod server;
 
 /// filmline: cascade GPC of film thickness on a biaxial film line.
 #[derive(Debug, Parser)]
@@ -24,8 +25,10 @@ pub struct Cli {
 /// Subcommands.
 #[derive(Debug, Subcommand)]
 pub enum Command {
-    /// Run the HMI server on a simulated or CAN-connected line.
-    Serve,
+    /// Run the HMI server on a simulated or CAN-connected line (the default command).
+    Serve(server::ServeArgs),
+    /// Manage users (`filmline user add NAME --role R`).
+    User(server::UserArgs),
     /// GPC design: step response, G, K and the closed loop of a model.
     Design(DesignArgs),
     /// Identify a CARIMA model from a `u,y` CSV with VFF-RLS.
@@ -176,15 +179,9 @@ pub fn run() -> ExitCode {
         }
     };
     let result = match cli.command {
-        None | Some(Command::Serve) => {
-            println!(
-                "filmline serve: the HMI server (runtime, REST/WebSocket API, historian, dashboard) is not built yet."
-            );
-            println!(
-                "Available now: `filmline design`, `identify`, `simulate` and `compare` (see --help), e.g.\n  filmline compare --scenario scenarios/throughput_step.toml"
-            );
-            Ok(())
-        }
+        None => server::run_serve(&server::ServeArgs::default()),
+        Some(Command::Serve(args)) => server::run_serve(&args),
+        Some(Command::User(args)) => server::run_user(&args),
         Some(Command::Design(args)) => run_design(&args),
         Some(Command::Identify(args)) => run_identify(&args),
         Some(Command::Simulate(args)) => offline::run_simulate(&args),

@@ -809,6 +809,38 @@ impl Cascade {
         Ok(())
     }
 
+    /// Restores a loop's identifier (estimate and covariance, e.g. after a restart) and hands
+    /// its accepted model to the GPC. Validated first; on error nothing changes.
+    pub fn restore_identifier(&mut self, id: LoopId, theta: &[f64], p: &[f64]) -> Result<(), CascadeError> {
+        let lp = self.lp_mut(id);
+        let mut ident = lp.ident.clone();
+        ident.restore(theta, p)?;
+        let mut gpc = lp.gpc.clone();
+        gpc.update_coefficients(ident.good_a(), ident.good_b())?;
+        lp.ident = ident;
+        lp.gpc = gpc;
+        lp.report.model_gain = lp.gpc.model().steady_state_gain();
+        Ok(())
+    }
+
+    /// One loop's part of the last report.
+    pub fn loop_report(&self, id: LoopId) -> &LoopReport {
+        match id {
+            LoopId::Outer => &self.report.outer,
+            LoopId::Inner => &self.report.inner,
+        }
+    }
+
+    /// A loop's local setpoint now (the report shows it from the next sample on).
+    pub fn setpoint(&self, id: LoopId) -> f64 {
+        self.lp(id).sp
+    }
+
+    /// The manual output target of a loop.
+    pub fn manual_target(&self, id: LoopId) -> f64 {
+        self.lp(id).man_target
+    }
+
     /// Re-tunes a loop's PI by SIMC from the model its GPC uses now.
     pub fn retune_pi(&mut self, id: LoopId) -> Result<PiTuning, CascadeError> {
         let lp = self.lp_mut(id);

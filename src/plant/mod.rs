@@ -91,3 +91,43 @@ pub enum LineCommand {
         on: bool,
     },
 }
+
+/// A line the control runtime can drive: the simulator here, the CAN-connected line later.
+pub trait Line: Send + 'static {
+    /// Lets `dt_s` of line time pass (the simulator computes it; a real line delivers what it
+    /// received meanwhile) and pushes what the line reported into `out`. Never blocks.
+    fn advance(&mut self, dt_s: f64, out: &mut Vec<LineEvent>);
+    /// Sends a command.
+    fn command(&mut self, cmd: LineCommand);
+    /// `sim` or `can`.
+    fn kind(&self) -> &'static str;
+    /// The simulator behind this line, if it is one (disturbance injection).
+    fn as_sim_mut(&mut self) -> Option<&mut sim::SimLine> {
+        None
+    }
+    /// The simulator behind this line, if it is one.
+    fn as_sim(&self) -> Option<&sim::SimLine> {
+        None
+    }
+}
+
+impl Line for sim::SimLine {
+    fn advance(&mut self, dt_s: f64, out: &mut Vec<LineEvent>) {
+        let steps = (dt_s / self.config().step_s()).round().max(0.0) as u64;
+        for _ in 0..steps {
+            sim::SimLine::advance(self, out);
+        }
+    }
+    fn command(&mut self, cmd: LineCommand) {
+        sim::SimLine::command(self, cmd);
+    }
+    fn kind(&self) -> &'static str {
+        "sim"
+    }
+    fn as_sim_mut(&mut self) -> Option<&mut sim::SimLine> {
+        Some(self)
+    }
+    fn as_sim(&self) -> Option<&sim::SimLine> {
+        Some(self)
+    }
+}

@@ -6,7 +6,9 @@
 //! step and the speed command to send. It does no I/O and never blocks; whoever owns it decides
 //! when the ticks happen (simulated steps or a clock).
 
+pub mod alarms;
 pub mod measurement;
+pub mod task;
 
 use crate::control::cascade::{Cascade, CascadeEvent, CascadeInput};
 use crate::control::modes::Mode;

@@ -2,6 +2,7 @@
 #![allow(clippy::unwrap_used)] // test code: a panic is the failure report
 
 mod alloc;
+mod api;
 mod cascade;
 mod cli;
 mod control_vectors;

@@ -1,0 +1,377 @@
+//! Users, roles, sessions. Passwords are argon2id with OWASP parameters (m = 19 MiB, t = 2,
+//! p = 1); session tokens are 256 random bits, stored only as their SHA-256. The browser gets an
+//! `HttpOnly; SameSite=Strict` cookie, scripts a bearer token. Cookie-authenticated writes must
+//! come from the same origin (Fetch-Metadata `Sec-Fetch-Site` or `Origin` = `Host`): CSRF.
+//! Failed logins are counted per user name; past the limit a minute gets 429.
+
+use super::ApiContext;
+use super::error::ApiError;
+use crate::history::{EventRecord, Record, queries};
+use argon2::password_hash::rand_core::{OsRng, RngCore};
+use argon2::password_hash::{PasswordHash, PasswordHasher, PasswordVerifier, SaltString};
+use argon2::{Algorithm, Argon2, Params, Version};
+use axum::Json;
+use axum::extract::{FromRequestParts, State};
+use axum::http::request::Parts;
+use axum::http::{HeaderMap, HeaderValue, Method, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use std::collections::HashMap;
+use std::sync::Mutex;
+use std::time::Instant;
+
+/// Session cookie name.
+pub const COOKIE: &str = "filmline_session";
+
+/// Roles, each with the rights of the ones before it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Role {
+    /// Reads.
+    Viewer,
+    /// + modes, setpoints, manual output, alarm ack.
+    Operator,
+    /// + tuning, identification, simulator disturbances.
+    Engineer,
+    /// + users.
+    Admin,
+}
+
+impl Role {
+    /// Parses `viewer` … `admin`.
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "viewer" => Some(Role::Viewer),
+            "operator" => Some(Role::Operator),
+            "engineer" => Some(Role::Engineer),
+            "admin" => Some(Role::Admin),
+            _ => None,
+        }
+    }
+    /// The name.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Role::Viewer => "viewer",
+            Role::Operator => "operator",
+            Role::Engineer => "engineer",
+            Role::Admin => "admin",
+        }
+    }
+}
+
+/// How a request authenticated.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Via {
+    /// Session cookie (browser).
+    Cookie,
+    /// `Authorization: Bearer` (scripts).
+    Bearer,
+}
+
+/// An authenticated user.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct User {
+    /// Name.
+    pub name: String,
+    /// Role.
+    pub role: Role,
+    /// How.
+    pub via: Via,
+    /// Session expiry (ms).
+    pub expires_ms: i64,
+}
+
+impl User {
+    /// Refuses (403) unless the user has at least `role`.
+    pub fn require(&self, role: Role) -> Result<(), ApiError> {
+        if self.role >= role { Ok(()) } else { Err(ApiError::forbidden(role.as_str())) }
+    }
+}
+
+/// Login throttling state.
+#[derive(Debug, Default)]
+pub struct AuthState {
+    failures: Mutex<HashMap<String, Vec<Instant>>>,
+}
+
+impl AuthState {
+    fn recent_failures(&self, name: &str) -> usize {
+        let mut m = self.failures.lock().unwrap_or_else(|p| p.into_inner());
+        let v = m.entry(name.to_string()).or_default();
+        v.retain(|t| t.elapsed().as_secs_f64() < 60.0);
+        v.len()
+    }
+    fn fail(&self, name: &str) {
+        let mut m = self.failures.lock().unwrap_or_else(|p| p.into_inner());
+        m.entry(name.to_string()).or_default().push(Instant::now());
+    }
+    fn clear(&self, name: &str) {
+        let mut m = self.failures.lock().unwrap_or_else(|p| p.into_inner());
+        m.remove(name);
+    }
+}
+
+fn argon2() -> Argon2<'static> {
+    // OWASP: argon2id, m = 19 MiB, t = 2, p = 1.
+    let params = Params::new(19 * 1024, 2, 1, None).unwrap_or_default();
+    Argon2::new(Algorithm::Argon2id, Version::V0x13, params)
+}
+
+/// Hashes a password (PHC string).
+pub fn hash_password(password: &str) -> Result<String, String> {
+    let salt = SaltString::generate(&mut OsRng);
+    argon2().hash_password(password.as_bytes(), &salt).map(|h| h.to_string()).map_err(|e| e.to_string())
+}
+
+/// Checks a password against a PHC string.
+pub fn verify_password(password: &str, phc: &str) -> bool {
+    PasswordHash::new(phc).is_ok_and(|h| argon2().verify_password(password.as_bytes(), &h).is_ok())
+}
+
+/// Checks a new user name and password.
+pub fn check_new_user(name: &str, password: &str) -> Result<(), ApiError> {
+    if name.is_empty() || name.len() > 64 || !name.chars().all(|c| c.is_ascii_alphanumeric() || "._-".contains(c)) {
+        return Err(ApiError::invalid("name", "1–64 characters of letters, digits, '.', '_' or '-'"));
+    }
+    if password.chars().count() < 10 || password.len() > 256 {
+        return Err(ApiError::invalid("password", "10–256 characters"));
+    }
+    Ok(())
+}
+
+/// 256 random bits, hex.
+pub fn new_token() -> String {
+    let mut b = [0u8; 32];
+    OsRng.fill_bytes(&mut b);
+    b.iter().map(|x| format!("{x:02x}")).collect()
+}
+
+fn token_hash(token: &str) -> String {
+    Sha256::digest(token.as_bytes()).iter().map(|x| format!("{x:02x}")).collect()
+}
+
+fn cookie_token(headers: &HeaderMap) -> Option<String> {
+    headers.get_all(header::COOKIE).iter().filter_map(|v| v.to_str().ok()).flat_map(|v| v.split(';')).find_map(|c| {
+        let (k, v) = c.trim().split_once('=')?;
+        (k == COOKIE).then(|| v.to_string())
+    })
+}
+
+fn bearer_token(headers: &HeaderMap) -> Option<String> {
+    let v = headers.get(header::AUTHORIZATION)?.to_str().ok()?;
+    v.strip_prefix("Bearer ").map(|t| t.trim().to_string())
+}
+
+/// The request comes from the page's own origin (for cookie-authenticated writes and the
+/// WebSocket upgrade). With neither Fetch-Metadata nor `Origin` it is not a browser request
+/// made by another site, which always carries one of them.
+pub fn same_origin(headers: &HeaderMap) -> bool {
+    if let Some(site) = headers.get("sec-fetch-site").and_then(|v| v.to_str().ok()) {
+        return site == "same-origin" || site == "none";
+    }
+    match (
+        headers.get(header::ORIGIN).and_then(|v| v.to_str().ok()),
+        headers.get(header::HOST).and_then(|v| v.to_str().ok()),
+    ) {
+        (Some(origin), Some(host)) => {
+            origin.strip_prefix("http://").or_else(|| origin.strip_prefix("https://")).is_some_and(|o| o == host)
+        }
+        (Some(_), None) => false,
+        (None, _) => true,
+    }
+}
+
+/// Looks the caller up; `None` when there is no (live) session.
+pub async fn authenticate(ctx: &ApiContext, parts: &Parts) -> Result<Option<User>, ApiError> {
+    let (token, via) = match (bearer_token(&parts.headers), cookie_token(&parts.headers)) {
+        (Some(t), _) => (t, Via::Bearer),
+        (None, Some(t)) => (t, Via::Cookie),
+        (None, None) => return Ok(None),
+    };
+    let now = super::now_ms();
+    let Some((name, role, expires_ms)) =
+        queries::session(&ctx.db, &token_hash(&token), now).await.map_err(ApiError::internal)?
+    else {
+        return Ok(None);
+    };
+    let role = Role::parse(&role).unwrap_or(Role::Viewer);
+    if via == Via::Cookie && !matches!(parts.method, Method::GET | Method::HEAD) && !same_origin(&parts.headers) {
+        return Err(ApiError::new(
+            StatusCode::FORBIDDEN,
+            "csrf",
+            "cross-site request refused (Origin / Sec-Fetch-Site)",
+        ));
+    }
+    Ok(Some(User { name, role, via, expires_ms }))
+}
+
+impl FromRequestParts<ApiContext> for User {
+    type Rejection = ApiError;
+    async fn from_request_parts(parts: &mut Parts, ctx: &ApiContext) -> Result<Self, ApiError> {
+        authenticate(ctx, parts).await?.ok_or_else(ApiError::unauthorized)
+    }
+}
+
+/// A reader: a logged-in user, or nobody when the kiosk setting allows anonymous status reads.
+#[derive(Debug, Clone)]
+pub struct Reader(pub Option<User>);
+
+impl FromRequestParts<ApiContext> for Reader {
+    type Rejection = ApiError;
+    async fn from_request_parts(parts: &mut Parts, ctx: &ApiContext) -> Result<Self, ApiError> {
+        match authenticate(ctx, parts).await? {
+            Some(u) => Ok(Reader(Some(u))),
+            None if ctx.cfg.server.allow_anonymous_status => Ok(Reader(None)),
+            None => Err(ApiError::unauthorized()),
+        }
+    }
+}
+
+/// `POST /auth/login` body.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Login {
+    /// User name.
+    pub username: String,
+    /// Password.
+    pub password: String,
+}
+
+/// `POST /auth/login` answer.
+#[derive(Debug, Serialize, Deserialize)]
+pub struct LoginReply {
+    /// Bearer token (also set as the session cookie).
+    pub token: String,
+    /// Role.
+    pub role: Role,
+    /// RFC 3339.
+    pub expires_at: String,
+}
+
+fn audit(ctx: &ApiContext, user: &str, action: &str, result: &str, message: String) {
+    let e = EventRecord {
+        id: 0,
+        t_ms: super::now_ms(),
+        kind: "auth".into(),
+        user: Some(user.to_string()),
+        action: Some(action.to_string()),
+        old: None,
+        new: None,
+        result: Some(result.to_string()),
+        message,
+    };
+    if ctx.history.try_send(Record::Event(e)).is_err() {
+        ctx.db.health.count_dropped(1);
+    }
+}
+
+/// `POST /api/v1/auth/login`.
+pub async fn login(State(ctx): State<ApiContext>, body: super::ApiJson<Login>) -> Result<Response, ApiError> {
+    let Login { username, password } = body.0;
+    if ctx.auth.recent_failures(&username) >= ctx.cfg.server.login_failures_per_minute as usize {
+        audit(&ctx, &username, "login", "rejected: rate limited", format!("login for {username} throttled"));
+        return Err(ApiError::new(
+            StatusCode::TOO_MANY_REQUESTS,
+            "rate_limited",
+            "too many failed logins; wait a minute",
+        ));
+    }
+    let row = queries::user(&ctx.db, &username).await.map_err(ApiError::internal)?;
+    // Verify even for unknown users, so timing does not tell which names exist.
+    let phc = row.as_ref().map(|r| r.hash.clone()).unwrap_or_else(|| ctx.dummy_hash.clone());
+    let pw = password.clone();
+    let ok = tokio::task::spawn_blocking(move || verify_password(&pw, &phc)).await.unwrap_or(false);
+    let Some(row) = row.filter(|_| ok) else {
+        ctx.auth.fail(&username);
+        audit(&ctx, &username, "login", "rejected: bad credentials", format!("failed login for {username}"));
+        return Err(ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "wrong user name or password"));
+    };
+    ctx.auth.clear(&username);
+    let token = new_token();
+    let now = super::now_ms();
+    let expires_ms = now + (ctx.cfg.server.session_hours * 3_600_000.0) as i64;
+    queries::put_session(&ctx.db, &token_hash(&token), &row.name, &row.role, expires_ms)
+        .await
+        .map_err(ApiError::internal)?;
+    audit(&ctx, &row.name, "login", "ok", format!("{} logged in ({})", row.name, row.role));
+    let role = Role::parse(&row.role).unwrap_or(Role::Viewer);
+    let max_age = (ctx.cfg.server.session_hours * 3600.0) as i64;
+    let cookie = format!("{COOKIE}={token}; HttpOnly; SameSite=Strict; Path=/; Max-Age={max_age}");
+    let reply = LoginReply { token, role, expires_at: super::rfc3339(expires_ms) };
+    let mut resp = Json(reply).into_response();
+    if let Ok(v) = HeaderValue::from_str(&cookie) {
+        resp.headers_mut().insert(header::SET_COOKIE, v);
+    }
+    Ok(resp)
+}
+
+/// `POST /api/v1/auth/logout`.
+pub async fn logout(State(ctx): State<ApiContext>, user: User, headers: HeaderMap) -> Result<Response, ApiError> {
+    if let Some(t) = bearer_token(&headers).or_else(|| cookie_token(&headers)) {
+        queries::delete_session(&ctx.db, &token_hash(&t)).await.map_err(ApiError::internal)?;
+    }
+    audit(&ctx, &user.name, "logout", "ok", format!("{} logged out", user.name));
+    let mut resp = StatusCode::NO_CONTENT.into_response();
+    resp.headers_mut().insert(
+        header::SET_COOKIE,
+        HeaderValue::from_static("filmline_session=; HttpOnly; SameSite=Strict; Path=/; Max-Age=0"),
+    );
+    Ok(resp)
+}
+
+/// `GET /api/v1/auth/me` answer.
+#[derive(Debug, Serialize)]
+pub struct Me {
+    /// Name.
+    pub username: String,
+    /// Role.
+    pub role: Role,
+    /// RFC 3339.
+    pub expires_at: String,
+}
+
+/// `GET /api/v1/auth/me`.
+pub async fn me(user: User) -> Json<Me> {
+    Json(Me { username: user.name, role: user.role, expires_at: super::rfc3339(user.expires_ms) })
+}
+
+/// `POST /api/v1/users` body.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NewUser {
+    /// Name.
+    pub name: String,
+    /// Role.
+    pub role: String,
+    /// Password.
+    pub password: String,
+}
+
+/// `POST /api/v1/users` (admin): creates or replaces a user.
+pub async fn add_user(
+    State(ctx): State<ApiContext>,
+    user: User,
+    body: super::ApiJson<NewUser>,
+) -> Result<Response, ApiError> {
+    user.require(Role::Admin)?;
+    let NewUser { name, role, password } = body.0;
+    let Some(r) = Role::parse(&role) else {
+        audit(
+            &ctx,
+            &user.name,
+            "user.add",
+            "rejected: bad role",
+            format!("{} tried to add {name} as {role}", user.name),
+        );
+        return Err(ApiError::invalid("role", "one of viewer, operator, engineer, admin"));
+    };
+    check_new_user(&name, &password)?;
+    let hash = tokio::task::spawn_blocking(move || hash_password(&password))
+        .await
+        .map_err(ApiError::internal)?
+        .map_err(ApiError::internal)?;
+    queries::put_user(&ctx.db, &name, r.as_str(), &hash, super::now_ms()).await.map_err(ApiError::internal)?;
+    audit(&ctx, &user.name, "user.add", "ok", format!("{} added {name} as {}", user.name, r.as_str()));
+    Ok((StatusCode::CREATED, Json(serde_json::json!({"name": name, "role": r}))).into_response())
+}

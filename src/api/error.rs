@@ -1,0 +1,130 @@
+//! The one API error: every failure is `{"error": {"code", "message", "field"}}` with a 4xx/5xx
+//! status, and nothing was changed.
+
+use crate::runtime::task::CommandError;
+use axum::Json;
+use axum::extract::rejection::{JsonRejection, PathRejection, QueryRejection};
+use axum::http::StatusCode;
+use axum::response::{IntoResponse, Response};
+use serde::Serialize;
+
+/// An API error.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ApiError {
+    /// HTTP status.
+    pub status: StatusCode,
+    /// Machine-readable code: `invalid`, `wrong_mode`, `refused`, `not_found`, `unauthorized`,
+    /// `forbidden`, `csrf`, `rate_limited`, `not_simulated`, `unavailable`, `internal`.
+    pub code: &'static str,
+    /// Human-readable text.
+    pub message: String,
+    /// The request field at fault.
+    pub field: Option<String>,
+}
+
+#[derive(Serialize)]
+struct Body<'a> {
+    error: Inner<'a>,
+}
+#[derive(Serialize)]
+struct Inner<'a> {
+    code: &'a str,
+    message: &'a str,
+    field: Option<&'a str>,
+}
+
+impl ApiError {
+    /// An error with a status, code and message.
+    pub fn new(status: StatusCode, code: &'static str, message: impl Into<String>) -> Self {
+        Self { status, code, message: message.into(), field: None }
+    }
+    /// 400 `invalid` naming `field`.
+    pub fn invalid(field: &str, message: impl Into<String>) -> Self {
+        Self { status: StatusCode::BAD_REQUEST, code: "invalid", message: message.into(), field: Some(field.into()) }
+    }
+    /// 404.
+    pub fn not_found(field: &str, message: impl Into<String>) -> Self {
+        Self { status: StatusCode::NOT_FOUND, code: "not_found", message: message.into(), field: Some(field.into()) }
+    }
+    /// 401.
+    pub fn unauthorized() -> Self {
+        Self::new(StatusCode::UNAUTHORIZED, "unauthorized", "log in first (session cookie or bearer token)")
+    }
+    /// 403.
+    pub fn forbidden(need: &str) -> Self {
+        Self::new(StatusCode::FORBIDDEN, "forbidden", format!("needs the {need} role"))
+    }
+    /// 500, with the cause logged to stderr rather than shown.
+    pub fn internal(e: impl std::fmt::Display) -> Self {
+        eprintln!("internal error: {e}");
+        Self::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", "internal error")
+    }
+    /// Names the field.
+    pub fn with_field(mut self, field: &str) -> Self {
+        self.field = Some(field.into());
+        self
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        let body = Body { error: Inner { code: self.code, message: &self.message, field: self.field.as_deref() } };
+        (self.status, Json(body)).into_response()
+    }
+}
+
+impl From<CommandError> for ApiError {
+    fn from(e: CommandError) -> Self {
+        let status = match e.code {
+            "invalid" => StatusCode::BAD_REQUEST,
+            "wrong_mode" | "refused" | "not_simulated" => StatusCode::CONFLICT,
+            "not_found" => StatusCode::NOT_FOUND,
+            "unavailable" => StatusCode::SERVICE_UNAVAILABLE,
+            _ => StatusCode::BAD_REQUEST,
+        };
+        Self { status, code: e.code, message: e.message, field: e.field }
+    }
+}
+
+/// The field named in a serde message (``missing field `value` `` → `value`).
+fn field_of(message: &str) -> Option<String> {
+    let start = message.find('`')? + 1;
+    let len = message[start..].find('`')?;
+    Some(message[start..start + len].to_string())
+}
+
+/// The field of a JSON body error: serde's path (`mode: unknown variant …`), else the name
+/// in backticks (``missing field `value` ``).
+fn json_field(text: &str) -> Option<String> {
+    let rest = text.split_once("target type: ").map_or(text, |(_, r)| r);
+    if let Some((path, _)) = rest.split_once(": ") {
+        if !path.is_empty() && path.chars().all(|c| c.is_ascii_alphanumeric() || "_.[]".contains(c)) {
+            return Some(path.to_string());
+        }
+    }
+    field_of(rest)
+}
+
+impl From<JsonRejection> for ApiError {
+    fn from(r: JsonRejection) -> Self {
+        let text = r.body_text();
+        let status = r.status();
+        let field = json_field(&text).unwrap_or_else(|| "body".into());
+        let code = if status == StatusCode::PAYLOAD_TOO_LARGE { "too_large" } else { "invalid" };
+        let status = if status == StatusCode::PAYLOAD_TOO_LARGE { status } else { StatusCode::BAD_REQUEST };
+        Self { status, code, message: text, field: Some(field) }
+    }
+}
+
+impl From<QueryRejection> for ApiError {
+    fn from(r: QueryRejection) -> Self {
+        let text = r.body_text();
+        Self::invalid(&field_of(&text).unwrap_or_else(|| "query".into()), text)
+    }
+}
+
+impl From<PathRejection> for ApiError {
+    fn from(r: PathRejection) -> Self {
+        Self::invalid("path", r.body_text())
+    }
+}

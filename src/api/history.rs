@@ -1,0 +1,166 @@
+//! Trends (`/history`, `/history.csv`) and the event log (`/events`).
+
+use super::auth::Reader;
+use super::error::ApiError;
+use super::{ApiContext, parse_rfc3339, rfc3339};
+use crate::history::{self, queries};
+use axum::Json;
+use axum::extract::rejection::QueryRejection;
+use axum::extract::{Query, State};
+use axum::http::header;
+use axum::response::{IntoResponse, Response};
+use serde::Deserialize;
+use std::collections::BTreeMap;
+
+/// `GET /history` query.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HistoryQuery {
+    /// Comma-separated tag names (see `history::TAGS`).
+    pub tags: String,
+    /// RFC 3339; default one hour before `to`.
+    pub from: Option<String>,
+    /// RFC 3339; default now (line time).
+    pub to: Option<String>,
+    /// Points per tag at most (1 … 10 000, default 500).
+    pub max_points: Option<u32>,
+}
+
+struct Resolved {
+    tags: Vec<&'static str>,
+    from_ms: i64,
+    to_ms: i64,
+    max_points: u32,
+}
+
+fn resolve(ctx: &ApiContext, q: &HistoryQuery) -> Result<Resolved, ApiError> {
+    let mut tags = Vec::new();
+    for t in q.tags.split(',').map(str::trim).filter(|t| !t.is_empty()) {
+        let known = history::tag(t).ok_or_else(|| {
+            let all: Vec<&str> = history::TAGS.iter().map(|(n, _)| *n).collect();
+            ApiError::invalid("tags", format!("unknown tag `{t}`; known: {}", all.join(", ")))
+        })?;
+        if !tags.contains(&known) {
+            tags.push(known);
+        }
+    }
+    if tags.is_empty() {
+        return Err(ApiError::invalid("tags", "name at least one tag"));
+    }
+    let now = ctx.runtime.snapshot.borrow().t_ms;
+    let to_ms = q.to.as_deref().map(|s| parse_rfc3339("to", s)).transpose()?.unwrap_or(now + 1);
+    let from_ms = q.from.as_deref().map(|s| parse_rfc3339("from", s)).transpose()?.unwrap_or(to_ms - 3_600_000);
+    if to_ms <= from_ms {
+        return Err(ApiError::invalid("to", "must be after `from`"));
+    }
+    let max_points = q.max_points.unwrap_or(500);
+    if !(1..=10_000).contains(&max_points) {
+        return Err(ApiError::invalid("max_points", "must be within 1 … 10000"));
+    }
+    Ok(Resolved { tags, from_ms, to_ms, max_points })
+}
+
+fn query_error(e: history::HistoryError) -> ApiError {
+    match e {
+        history::HistoryError::Invalid { field, message } => ApiError::invalid(field, message),
+        other => ApiError::internal(other),
+    }
+}
+
+async fn fetch(ctx: &ApiContext, r: &Resolved) -> Result<BTreeMap<&'static str, serde_json::Value>, ApiError> {
+    let period_ms = (ctx.cfg.cascade.inner_period_s * 1000.0) as i64;
+    let mut out = BTreeMap::new();
+    for tag in &r.tags {
+        let (source, points) =
+            queries::trend(&ctx.db, tag, r.from_ms, r.to_ms, r.max_points, period_ms).await.map_err(query_error)?;
+        let rows: Vec<[serde_json::Value; 4]> =
+            points.iter().map(|p| [p.t_ms.into(), p.mean.into(), p.min.into(), p.max.into()]).collect();
+        out.insert(
+            *tag,
+            serde_json::json!({ "source": source, "columns": ["t_ms", "mean", "min", "max"], "points": rows }),
+        );
+    }
+    Ok(out)
+}
+
+/// `GET /api/v1/history?tags=…&from=…&to=…&max_points=…`.
+pub async fn history(
+    State(ctx): State<ApiContext>,
+    _r: Reader,
+    q: Result<Query<HistoryQuery>, QueryRejection>,
+) -> Result<Response, ApiError> {
+    let Query(q) = q?;
+    let r = resolve(&ctx, &q)?;
+    let tags = fetch(&ctx, &r).await?;
+    Ok(Json(serde_json::json!({
+        "from": rfc3339(r.from_ms),
+        "to": rfc3339(r.to_ms),
+        "max_points": r.max_points,
+        "tags": tags,
+    }))
+    .into_response())
+}
+
+/// `GET /api/v1/history.csv`: `tag,t,t_ms,mean,min,max`.
+pub async fn history_csv(
+    State(ctx): State<ApiContext>,
+    _r: Reader,
+    q: Result<Query<HistoryQuery>, QueryRejection>,
+) -> Result<Response, ApiError> {
+    let Query(q) = q?;
+    let r = resolve(&ctx, &q)?;
+    let period_ms = (ctx.cfg.cascade.inner_period_s * 1000.0) as i64;
+    let mut text = String::from("tag,t,t_ms,mean,min,max\n");
+    for tag in &r.tags {
+        let (_, points) =
+            queries::trend(&ctx.db, tag, r.from_ms, r.to_ms, r.max_points, period_ms).await.map_err(query_error)?;
+        for p in points {
+            text.push_str(&format!("{tag},{},{},{},{},{}\n", rfc3339(p.t_ms), p.t_ms, p.mean, p.min, p.max));
+        }
+    }
+    Ok(([(header::CONTENT_TYPE, "text/csv; charset=utf-8")], text).into_response())
+}
+
+/// `GET /events` query.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EventsQuery {
+    /// RFC 3339; default 24 h before now (line time).
+    pub since: Option<String>,
+    /// `operator`, `mode`, `control`, `measurement`, `alarm`, `system`, `auth`.
+    pub kind: Option<String>,
+    /// At most this many (1 … 10 000, default 1000).
+    pub limit: Option<u32>,
+}
+
+const KINDS: [&str; 7] = ["operator", "mode", "control", "measurement", "alarm", "system", "auth"];
+
+/// `GET /api/v1/events?since=…&kind=…&limit=…`.
+pub async fn events(
+    State(ctx): State<ApiContext>,
+    _r: Reader,
+    q: Result<Query<EventsQuery>, QueryRejection>,
+) -> Result<Response, ApiError> {
+    let Query(q) = q?;
+    let now = ctx.runtime.snapshot.borrow().t_ms.max(super::now_ms());
+    let since = q.since.as_deref().map(|s| parse_rfc3339("since", s)).transpose()?.unwrap_or(now - 86_400_000);
+    if let Some(k) = q.kind.as_deref() {
+        if !KINDS.contains(&k) {
+            return Err(ApiError::invalid("kind", format!("one of {}", KINDS.join(", "))));
+        }
+    }
+    let limit = q.limit.unwrap_or(1000);
+    if !(1..=10_000).contains(&limit) {
+        return Err(ApiError::invalid("limit", "must be within 1 … 10000"));
+    }
+    let rows = queries::events(&ctx.db, since, q.kind.as_deref(), limit).await.map_err(query_error)?;
+    let rows: Vec<serde_json::Value> = rows
+        .into_iter()
+        .map(|e| {
+            let mut v = serde_json::to_value(&e).unwrap_or_default();
+            v["time"] = rfc3339(e.t_ms).into();
+            v
+        })
+        .collect();
+    Ok(Json(rows).into_response())
+}

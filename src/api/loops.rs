@@ -1,0 +1,411 @@
+//! Status, loops (mode, setpoint, output, tuning, model, identification), design preview,
+//! alarms and simulator disturbances.
+
+use super::auth::{Reader, Role, User};
+use super::error::ApiError;
+use super::{ApiContext, ApiJson};
+use crate::control::design::design as gpc_design;
+use crate::control::modes::{LoopId, Mode};
+use crate::control::{Carima, Constraints, GpcTuning};
+use crate::plant::disturbance::Disturbances;
+use crate::runtime::task::{LoopSnapshot, Request, Snapshot, TuningRequest};
+use axum::Json;
+use axum::extract::{Path, State};
+use axum::http::StatusCode;
+use axum::response::{IntoResponse, Response};
+use serde::{Deserialize, Serialize};
+use std::sync::Arc;
+
+fn loop_id(name: &str) -> Result<LoopId, ApiError> {
+    match name {
+        "outer" => Ok(LoopId::Outer),
+        "inner" => Ok(LoopId::Inner),
+        _ => Err(ApiError::not_found("loop", format!("no loop `{name}` (outer | inner)"))),
+    }
+}
+
+fn snapshot(ctx: &ApiContext) -> Arc<Snapshot> {
+    ctx.runtime.snapshot.borrow().clone()
+}
+
+/// `GET /status` body.
+#[derive(Debug, Serialize)]
+pub struct StatusDto<'a> {
+    /// Line time (RFC 3339).
+    pub time: String,
+    /// Line time (ms since the Unix epoch).
+    pub t_ms: i64,
+    /// Control ticks since start.
+    pub tick: u64,
+    /// Line time per real time.
+    pub speedup: f64,
+    /// `gpc` or `pi`.
+    pub algorithm: crate::control::cascade::Algorithm,
+    /// Line and drive.
+    pub line: &'a crate::runtime::task::LineSnapshot,
+    /// Both loops.
+    pub loops: LoopsDto<'a>,
+    /// Alarms not in the normal state.
+    pub alarms: &'a [crate::runtime::alarms::Alarm],
+    /// Commissioning progress.
+    pub commissioning: &'a crate::runtime::task::Commissioning,
+    /// Simulator disturbances (simulated line only).
+    pub disturbances: &'a Option<Disturbances>,
+    /// Control-loop timing.
+    pub timing: crate::runtime::task::Timing,
+    /// Units of the values.
+    pub units: Units,
+}
+
+/// `loops` of the status.
+#[derive(Debug, Serialize)]
+pub struct LoopsDto<'a> {
+    /// Thin film → thick-sheet setpoint.
+    pub outer: &'a LoopSnapshot,
+    /// Thick sheet → drum speed.
+    pub inner: &'a LoopSnapshot,
+}
+
+/// Units of the status values.
+#[derive(Debug, Serialize)]
+pub struct Units {
+    /// Thicknesses.
+    pub thickness: &'static str,
+    /// Speeds.
+    pub speed: &'static str,
+}
+
+const UNITS: Units = Units { thickness: "µm", speed: "m/min" };
+
+/// `GET /api/v1/status`.
+pub async fn status(State(ctx): State<ApiContext>, _r: Reader) -> Response {
+    let s = snapshot(&ctx);
+    let dto = StatusDto {
+        time: super::rfc3339(s.t_ms),
+        t_ms: s.t_ms,
+        tick: s.tick,
+        speedup: s.speedup,
+        algorithm: s.algorithm,
+        line: &s.line,
+        loops: LoopsDto { outer: &s.outer, inner: &s.inner },
+        alarms: &s.alarms,
+        commissioning: &s.commissioning,
+        disturbances: &s.disturbances,
+        timing: s.timing,
+        units: UNITS,
+    };
+    Json(dto).into_response()
+}
+
+fn pick(s: &Snapshot, id: LoopId) -> &LoopSnapshot {
+    match id {
+        LoopId::Outer => &s.outer,
+        LoopId::Inner => &s.inner,
+    }
+}
+
+/// `GET /api/v1/loops/{loop}`.
+pub async fn get_loop(
+    State(ctx): State<ApiContext>,
+    _r: Reader,
+    Path(name): Path<String>,
+) -> Result<Response, ApiError> {
+    let id = loop_id(&name)?;
+    let s = snapshot(&ctx);
+    Ok(Json(pick(&s, id)).into_response())
+}
+
+/// `{"mode": "MAN" | "AUTO" | "CAS"}`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModeBody {
+    /// Mode.
+    pub mode: Mode,
+}
+
+/// `{"value": …}`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ValueBody {
+    /// Value (µm or m/min).
+    pub value: f64,
+}
+
+async fn ask(ctx: &ApiContext, user: &User, id: LoopId, req: Request) -> Result<Response, ApiError> {
+    let s = ctx.runtime.request(&user.name, req).await?;
+    Ok(Json(pick(&s, id)).into_response())
+}
+
+/// `PUT /api/v1/loops/{loop}/mode`.
+pub async fn put_mode(
+    State(ctx): State<ApiContext>,
+    user: User,
+    Path(name): Path<String>,
+    body: ApiJson<ModeBody>,
+) -> Result<Response, ApiError> {
+    user.require(Role::Operator)?;
+    let id = loop_id(&name)?;
+    ask(&ctx, &user, id, Request::Mode(id, body.0.mode)).await
+}
+
+/// `PUT /api/v1/loops/{loop}/setpoint`.
+pub async fn put_setpoint(
+    State(ctx): State<ApiContext>,
+    user: User,
+    Path(name): Path<String>,
+    body: ApiJson<ValueBody>,
+) -> Result<Response, ApiError> {
+    user.require(Role::Operator)?;
+    let id = loop_id(&name)?;
+    ask(&ctx, &user, id, Request::Setpoint(id, body.0.value)).await
+}
+
+/// `PUT /api/v1/loops/{loop}/output`.
+pub async fn put_output(
+    State(ctx): State<ApiContext>,
+    user: User,
+    Path(name): Path<String>,
+    body: ApiJson<ValueBody>,
+) -> Result<Response, ApiError> {
+    user.require(Role::Operator)?;
+    let id = loop_id(&name)?;
+    ask(&ctx, &user, id, Request::Output(id, body.0.value)).await
+}
+
+/// Tuning as the API shows and takes it.
+#[derive(Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TuningDto {
+    /// N1.
+    #[serde(default)]
+    pub n1: Option<usize>,
+    /// N2.
+    #[serde(default)]
+    pub n2: Option<usize>,
+    /// Nu.
+    #[serde(default)]
+    pub nu: Option<usize>,
+    /// λ.
+    #[serde(default)]
+    pub lambda: Option<f64>,
+    /// Lowest output.
+    #[serde(default)]
+    pub out_min: Option<f64>,
+    /// Highest output.
+    #[serde(default)]
+    pub out_max: Option<f64>,
+    /// Largest output change per sample.
+    #[serde(default)]
+    pub out_rate_max: Option<f64>,
+}
+
+fn tuning_of(l: &LoopSnapshot) -> TuningDto {
+    TuningDto {
+        n1: Some(l.tuning.n1),
+        n2: Some(l.tuning.n2),
+        nu: Some(l.tuning.nu),
+        lambda: Some(l.tuning.lambda),
+        out_min: Some(l.out_min),
+        out_max: Some(l.out_max),
+        out_rate_max: Some(l.out_rate_max),
+    }
+}
+
+/// `GET /api/v1/loops/{loop}/tuning`.
+pub async fn get_tuning(
+    State(ctx): State<ApiContext>,
+    _r: Reader,
+    Path(name): Path<String>,
+) -> Result<Response, ApiError> {
+    let id = loop_id(&name)?;
+    let s = snapshot(&ctx);
+    Ok(Json(tuning_of(pick(&s, id))).into_response())
+}
+
+/// `PUT /api/v1/loops/{loop}/tuning`: absent fields keep their value.
+pub async fn put_tuning(
+    State(ctx): State<ApiContext>,
+    user: User,
+    Path(name): Path<String>,
+    body: ApiJson<TuningDto>,
+) -> Result<Response, ApiError> {
+    user.require(Role::Engineer)?;
+    let id = loop_id(&name)?;
+    let b = body.0;
+    let req = TuningRequest {
+        n1: b.n1,
+        n2: b.n2,
+        nu: b.nu,
+        lambda: b.lambda,
+        out_min: b.out_min,
+        out_max: b.out_max,
+        out_rate_max: b.out_rate_max,
+    };
+    let s = ctx.runtime.request(&user.name, Request::Tuning(id, req)).await?;
+    Ok(Json(tuning_of(pick(&s, id))).into_response())
+}
+
+/// `GET /api/v1/loops/{loop}/model`.
+pub async fn get_model(
+    State(ctx): State<ApiContext>,
+    _r: Reader,
+    Path(name): Path<String>,
+) -> Result<Response, ApiError> {
+    let id = loop_id(&name)?;
+    let s = snapshot(&ctx);
+    let m = &pick(&s, id).model;
+    let mut v = serde_json::to_value(m).map_err(ApiError::internal)?;
+    if let Some(t) = m.last_update_ms {
+        v["last_update"] = serde_json::Value::String(super::rfc3339(t));
+    }
+    Ok(Json(v).into_response())
+}
+
+/// `PUT /api/v1/loops/{loop}/identification` body.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct IdentBody {
+    /// Run (true) or freeze (false).
+    #[serde(default)]
+    pub enabled: Option<bool>,
+    /// New `β_min` in (0, 1].
+    #[serde(default)]
+    pub beta_min: Option<f64>,
+    /// Reset the covariance.
+    #[serde(default)]
+    pub reset: bool,
+}
+
+/// `PUT /api/v1/loops/{loop}/identification`.
+pub async fn put_identification(
+    State(ctx): State<ApiContext>,
+    user: User,
+    Path(name): Path<String>,
+    body: ApiJson<IdentBody>,
+) -> Result<Response, ApiError> {
+    user.require(Role::Engineer)?;
+    let id = loop_id(&name)?;
+    let b = body.0;
+    let s = ctx
+        .runtime
+        .request(
+            &user.name,
+            Request::Identification { lp: id, enabled: b.enabled, beta_min: b.beta_min, reset: b.reset },
+        )
+        .await?;
+    Ok(Json(&pick(&s, id).model).into_response())
+}
+
+/// `POST /api/v1/design` body: the `filmline design` arguments.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DesignBody {
+    /// `[1, a1, …]`.
+    pub a: Vec<f64>,
+    /// `[b0, …]`.
+    pub b: Vec<f64>,
+    /// Dead time.
+    #[serde(default = "one")]
+    pub delay: usize,
+    /// T filter.
+    #[serde(default)]
+    pub t: Option<Vec<f64>>,
+    /// N1.
+    #[serde(default = "one")]
+    pub n1: usize,
+    /// N2.
+    pub n2: usize,
+    /// Nu.
+    #[serde(default = "one")]
+    pub nu: usize,
+    /// λ.
+    pub lambda: f64,
+    /// α.
+    #[serde(default)]
+    pub alpha: f64,
+    /// Closed-loop samples.
+    #[serde(default = "thirty")]
+    pub samples: usize,
+    /// Input bounds.
+    #[serde(default)]
+    pub u_min: Option<f64>,
+    /// Input bounds.
+    #[serde(default)]
+    pub u_max: Option<f64>,
+    /// Move bound.
+    #[serde(default)]
+    pub du_max: Option<f64>,
+}
+
+fn one() -> usize {
+    1
+}
+fn thirty() -> usize {
+    30
+}
+
+/// `POST /api/v1/design`.
+pub async fn design(_r: Reader, body: ApiJson<DesignBody>) -> Result<Response, ApiError> {
+    let b = body.0;
+    if b.samples > 1000 {
+        return Err(ApiError::invalid("samples", "at most 1000"));
+    }
+    let ctl = |e: crate::control::ControlError| {
+        let field = e.field().unwrap_or("body").to_string();
+        let msg = match e {
+            crate::control::ControlError::Invalid { message, .. } => message,
+            other => other.to_string(),
+        };
+        ApiError::invalid(&field, msg)
+    };
+    let mut model = Carima::new(&b.a, &b.b, b.delay).map_err(ctl)?;
+    if let Some(t) = &b.t {
+        model = model.with_t_filter(t).map_err(ctl)?;
+    }
+    let tuning = GpcTuning { n1: b.n1, n2: b.n2, nu: b.nu, lambda: b.lambda, alpha: b.alpha };
+    let c = Constraints {
+        u_min: b.u_min.unwrap_or(f64::NEG_INFINITY),
+        u_max: b.u_max.unwrap_or(f64::INFINITY),
+        du_max: b.du_max.unwrap_or(f64::INFINITY),
+    };
+    let d = gpc_design(&model, tuning, c, b.samples).map_err(ctl)?;
+    Ok(Json(d).into_response())
+}
+
+/// `GET /api/v1/alarms`.
+pub async fn alarms(State(ctx): State<ApiContext>, _r: Reader) -> Response {
+    let s = snapshot(&ctx);
+    Json(&s.alarms).into_response()
+}
+
+/// `POST /api/v1/alarms/{id}/ack`.
+pub async fn ack_alarm(
+    State(ctx): State<ApiContext>,
+    user: User,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    user.require(Role::Operator)?;
+    let s = ctx.runtime.request(&user.name, Request::AckAlarm(id)).await?;
+    Ok(Json(&s.alarms).into_response())
+}
+
+/// `GET /api/v1/sim/disturbances`.
+pub async fn get_disturbances(State(ctx): State<ApiContext>, user: User) -> Result<Response, ApiError> {
+    user.require(Role::Engineer)?;
+    let s = snapshot(&ctx);
+    match &s.disturbances {
+        Some(d) => Ok(Json(d).into_response()),
+        None => Err(ApiError::new(StatusCode::CONFLICT, "not_simulated", "the line is not simulated")),
+    }
+}
+
+/// `PUT /api/v1/sim/disturbances`: the complete setting (absent keys: none).
+pub async fn put_disturbances(
+    State(ctx): State<ApiContext>,
+    user: User,
+    body: ApiJson<Disturbances>,
+) -> Result<Response, ApiError> {
+    user.require(Role::Engineer)?;
+    let s = ctx.runtime.request(&user.name, Request::Disturbances(body.0)).await?;
+    Ok(Json(&s.disturbances).into_response())
+}

@@ -1,0 +1,165 @@
+//! The REST + WebSocket API (`/api/v1`): the only module that knows HTTP and JSON. Handlers
+//! validate, then ask the control task ([`RuntimeHandle`]) or read the historian; DTOs live
+//! here, separate from the control types.
+
+pub mod auth;
+pub mod error;
+pub mod history;
+pub mod loops;
+pub mod meta;
+pub mod ws;
+
+use crate::config::Config;
+use crate::history::{Db, Record};
+use crate::runtime::task::{RuntimeHandle, Timing};
+use auth::AuthState;
+use axum::extract::{FromRequest, Request};
+use axum::routing::{get, post, put};
+use axum::{Json, Router};
+use error::ApiError;
+use serde::de::DeserializeOwned;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use tokio::sync::mpsc;
+
+/// Counters for `/metrics`.
+#[derive(Debug, Default)]
+pub struct Metrics {
+    /// HTTP requests answered, by class: 2xx, 4xx, 5xx (index 0, 1, 2; others in 0).
+    pub requests: [AtomicU64; 3],
+    /// WebSocket clients connected now.
+    pub ws_clients: AtomicU64,
+    /// WebSocket clients dropped for being too slow.
+    pub ws_dropped: AtomicU64,
+    /// WebSocket resynchronisations after a lag.
+    pub ws_resyncs: AtomicU64,
+}
+
+/// What every handler gets.
+#[derive(Debug, Clone)]
+pub struct ApiContext {
+    /// The control task.
+    pub runtime: RuntimeHandle,
+    /// The historian.
+    pub db: Db,
+    /// The historian's channel (audit of logins).
+    pub history: mpsc::Sender<Record>,
+    /// Configuration.
+    pub cfg: Arc<Config>,
+    /// Login throttling.
+    pub auth: Arc<AuthState>,
+    /// A hash verified when the user does not exist (constant-time-ish logins).
+    pub dummy_hash: String,
+    /// Control-loop timing.
+    pub timing: Arc<Mutex<Timing>>,
+    /// Counters.
+    pub metrics: Arc<Metrics>,
+}
+
+/// JSON body extractor whose rejection is the API error naming the field.
+#[derive(Debug)]
+pub struct ApiJson<T>(pub T);
+
+impl<T: DeserializeOwned, S: Send + Sync> FromRequest<S> for ApiJson<T> {
+    type Rejection = ApiError;
+    async fn from_request(req: Request, state: &S) -> Result<Self, ApiError> {
+        let Json(v) = Json::<T>::from_request(req, state).await?;
+        Ok(ApiJson(v))
+    }
+}
+
+/// Wall-clock time (ms since the Unix epoch).
+pub fn now_ms() -> i64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_millis() as i64)
+}
+
+/// RFC 3339 of a time in ms.
+pub fn rfc3339(ms: i64) -> String {
+    time::OffsetDateTime::from_unix_timestamp_nanos(i128::from(ms) * 1_000_000)
+        .ok()
+        .and_then(|t| t.format(&time::format_description::well_known::Rfc3339).ok())
+        .unwrap_or_default()
+}
+
+/// Parses RFC 3339 into ms.
+pub fn parse_rfc3339(field: &str, s: &str) -> Result<i64, ApiError> {
+    time::OffsetDateTime::parse(s, &time::format_description::well_known::Rfc3339)
+        .map(|t| (t.unix_timestamp_nanos() / 1_000_000) as i64)
+        .map_err(|e| ApiError::invalid(field, format!("`{s}` is not an RFC 3339 time: {e}")))
+}
+
+/// Every route: `(method, path, least role, summary)`. The OpenAPI document is built from this
+/// table and a test calls every entry, so the two cannot drift apart.
+pub const ROUTES: &[(&str, &str, &str, &str)] = &[
+    ("GET", "/api/v1/status", "viewer", "Line, both loops, alarms, commissioning, timing"),
+    ("GET", "/api/v1/loops/{loop}", "viewer", "One loop (outer | inner)"),
+    ("PUT", "/api/v1/loops/{loop}/mode", "operator", "Set MAN | AUTO | CAS (CAS: inner only)"),
+    ("PUT", "/api/v1/loops/{loop}/setpoint", "operator", "Set the local setpoint"),
+    ("PUT", "/api/v1/loops/{loop}/output", "operator", "Set the manual output (MAN only)"),
+    ("GET", "/api/v1/loops/{loop}/tuning", "viewer", "N1, N2, Nu, λ and the output limits"),
+    ("PUT", "/api/v1/loops/{loop}/tuning", "engineer", "Change tuning and output limits"),
+    ("GET", "/api/v1/loops/{loop}/model", "viewer", "A, B, d, source, last update, checks"),
+    ("PUT", "/api/v1/loops/{loop}/identification", "engineer", "Run or freeze RLS, β_min, covariance reset"),
+    ("POST", "/api/v1/design", "viewer", "GPC design of a model (tuning preview)"),
+    ("GET", "/api/v1/history", "viewer", "Downsampled trends of tags"),
+    ("GET", "/api/v1/history.csv", "viewer", "The same as CSV"),
+    ("GET", "/api/v1/events", "viewer", "Audit trail and system events"),
+    ("GET", "/api/v1/alarms", "viewer", "Alarms not in the normal state"),
+    ("POST", "/api/v1/alarms/{id}/ack", "operator", "Acknowledge an alarm"),
+    ("POST", "/api/v1/auth/login", "none", "Log in: token, role, expiry and a session cookie"),
+    ("POST", "/api/v1/auth/logout", "viewer", "End the session"),
+    ("GET", "/api/v1/auth/me", "viewer", "Who am I"),
+    ("POST", "/api/v1/users", "admin", "Create or replace a user"),
+    ("GET", "/api/v1/sim/disturbances", "engineer", "Simulator disturbances in force"),
+    ("PUT", "/api/v1/sim/disturbances", "engineer", "Inject simulator disturbances"),
+    ("GET", "/api/v1/ws", "viewer", "WebSocket: snapshot, then sample / event / alarm messages"),
+    ("GET", "/api/v1/openapi.json", "none", "This document"),
+    ("GET", "/metrics", "none", "Prometheus metrics"),
+];
+
+/// The API router.
+pub fn router(ctx: ApiContext) -> Router {
+    let limit = ctx.cfg.server.body_limit_bytes;
+    let api = Router::new()
+        .route("/status", get(loops::status))
+        .route("/loops/{loop}", get(loops::get_loop))
+        .route("/loops/{loop}/mode", put(loops::put_mode))
+        .route("/loops/{loop}/setpoint", put(loops::put_setpoint))
+        .route("/loops/{loop}/output", put(loops::put_output))
+        .route("/loops/{loop}/tuning", get(loops::get_tuning).put(loops::put_tuning))
+        .route("/loops/{loop}/model", get(loops::get_model))
+        .route("/loops/{loop}/identification", put(loops::put_identification))
+        .route("/design", post(loops::design))
+        .route("/history", get(history::history))
+        .route("/history.csv", get(history::history_csv))
+        .route("/events", get(history::events))
+        .route("/alarms", get(loops::alarms))
+        .route("/alarms/{id}/ack", post(loops::ack_alarm))
+        .route("/auth/login", post(auth::login))
+        .route("/auth/logout", post(auth::logout))
+        .route("/auth/me", get(auth::me))
+        .route("/users", post(auth::add_user))
+        .route("/sim/disturbances", get(loops::get_disturbances).put(loops::put_disturbances))
+        .route("/ws", get(ws::upgrade))
+        .route("/openapi.json", get(meta::openapi))
+        .fallback(|| async { ApiError::not_found("path", "no such API route") });
+    let metrics = ctx.metrics.clone();
+    Router::new()
+        .nest("/api/v1", api)
+        .route("/metrics", get(meta::metrics))
+        .layer(tower_http::limit::RequestBodyLimitLayer::new(limit))
+        .layer(axum::middleware::from_fn(move |req: Request, next: axum::middleware::Next| {
+            let metrics = metrics.clone();
+            async move {
+                let resp = next.run(req).await;
+                let class = match resp.status().as_u16() {
+                    400..=499 => 1,
+                    500..=599 => 2,
+                    _ => 0,
+                };
+                metrics.requests[class].fetch_add(1, Ordering::Relaxed);
+                resp
+            }
+        }))
+        .with_state(ctx)
+}

@@ -1,0 +1,86 @@
+//! `GET /api/v1/ws`: on connect a full `{"type":"snapshot", …}`, then `sample`, `event` and
+//! `alarm` messages as they happen. Each client has its own broadcast receiver: a client that
+//! falls behind gets a fresh snapshot (`"resync": true`) instead of the messages it missed, and a
+//! client that cannot take a message within 2 s is dropped; neither slows the loop or the others.
+
+use super::ApiContext;
+use super::auth::{Reader, same_origin};
+use super::error::ApiError;
+use crate::runtime::task::{Broadcast, Snapshot};
+use axum::extract::State;
+use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
+use axum::http::{HeaderMap, StatusCode};
+use axum::response::Response;
+use std::sync::atomic::Ordering;
+use std::time::Duration;
+use tokio::sync::broadcast::error::RecvError;
+
+const SEND_TIMEOUT: Duration = Duration::from_secs(2);
+
+/// Upgrades after checking the login and the `Origin`.
+pub async fn upgrade(
+    State(ctx): State<ApiContext>,
+    _r: Reader,
+    headers: HeaderMap,
+    ws: WebSocketUpgrade,
+) -> Result<Response, ApiError> {
+    if !same_origin(&headers) {
+        return Err(ApiError::new(StatusCode::FORBIDDEN, "csrf", "WebSocket from another origin refused"));
+    }
+    Ok(ws.on_upgrade(move |socket| client(ctx, socket)))
+}
+
+fn snapshot_msg(s: &Snapshot, resync: bool) -> String {
+    let mut v = serde_json::to_value(s).unwrap_or_default();
+    v["type"] = "snapshot".into();
+    v["resync"] = resync.into();
+    v.to_string()
+}
+
+async fn send(socket: &mut WebSocket, text: String) -> bool {
+    matches!(tokio::time::timeout(SEND_TIMEOUT, socket.send(Message::Text(text.into()))).await, Ok(Ok(())))
+}
+
+async fn client(ctx: ApiContext, mut socket: WebSocket) {
+    ctx.metrics.ws_clients.fetch_add(1, Ordering::Relaxed);
+    let mut rx = ctx.runtime.live.subscribe();
+    let first = snapshot_msg(&ctx.runtime.snapshot.borrow().clone(), false);
+    let mut ok = send(&mut socket, first).await;
+    while ok {
+        tokio::select! {
+            msg = rx.recv() => {
+                let text = match msg {
+                    Ok(Broadcast::Sample(s)) => {
+                        let values: serde_json::Map<String, serde_json::Value> =
+                            s.values.iter().map(|(k, v)| ((*k).to_string(), (*v).into())).collect();
+                        serde_json::json!({"type": "sample", "t_ms": s.t_ms, "values": values}).to_string()
+                    }
+                    Ok(Broadcast::Event(e)) => {
+                        let mut v = serde_json::to_value(&*e).unwrap_or_default();
+                        v["type"] = "event".into();
+                        v.to_string()
+                    }
+                    Ok(Broadcast::Alarm(a)) => {
+                        let mut v = serde_json::to_value(&*a).unwrap_or_default();
+                        v["type"] = "alarm".into();
+                        v.to_string()
+                    }
+                    Err(RecvError::Lagged(_)) => {
+                        ctx.metrics.ws_resyncs.fetch_add(1, Ordering::Relaxed);
+                        snapshot_msg(&ctx.runtime.snapshot.borrow().clone(), true)
+                    }
+                    Err(RecvError::Closed) => break,
+                };
+                ok = send(&mut socket, text).await;
+                if !ok {
+                    ctx.metrics.ws_dropped.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+            incoming = socket.recv() => match incoming {
+                Some(Ok(Message::Close(_))) | None | Some(Err(_)) => break,
+                Some(Ok(_)) => {} // clients only listen
+            }
+        }
+    }
+    ctx.metrics.ws_clients.fetch_sub(1, Ordering::Relaxed);
+}

@@ -1,0 +1,234 @@
+//! `Application::build`: everything `filmline serve` starts, in one place, so tests spawn the
+//! same server on port 0 with a temporary database (`spawn_app` in `tests/it/api.rs`).
+//!
+//! Start-up: open the database (migrations), create the first admin when there are no users,
+//! load the persisted control state, start the history writer and the control task, bind, serve.
+//! Shutdown ([`Application::stop`]): stop accepting, let the control task persist its state,
+//! let the writer drain, close the database. Every task is tracked and awaited.
+
+use crate::api::{self, ApiContext, Metrics, auth};
+use crate::config::Config;
+use crate::history::{Db, EventRecord, Record, queries, writer};
+use crate::plant::Line;
+use crate::plant::sim::SimLine;
+use crate::runtime::task::{self, PersistedState, RuntimeHandle, TaskSettings};
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use tokio::sync::{mpsc, watch};
+use tokio::task::JoinHandle;
+
+/// A start-up failure, naming what to fix.
+#[derive(Debug, thiserror::Error)]
+pub enum AppError {
+    /// Configuration.
+    #[error("{0}")]
+    Config(#[from] crate::config::ConfigError),
+    /// Database.
+    #[error("database {path}: {source}")]
+    Db {
+        /// File.
+        path: String,
+        /// Why.
+        source: crate::history::HistoryError,
+    },
+    /// Binding the address.
+    #[error("server.bind {addr}: {source}")]
+    Bind {
+        /// Address.
+        addr: String,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// Something else at start-up.
+    #[error("{0}")]
+    Other(String),
+}
+
+/// A running server.
+#[derive(Debug)]
+pub struct Application {
+    addr: SocketAddr,
+    shutdown: watch::Sender<bool>,
+    server: JoinHandle<std::io::Result<()>>,
+    control: JoinHandle<()>,
+    writer: JoinHandle<()>,
+    db: Db,
+    runtime: RuntimeHandle,
+    /// The generated admin password, when this start created the admin user without
+    /// `FILMLINE_ADMIN_PASSWORD` (printed once by `filmline serve`).
+    pub generated_admin_password: Option<String>,
+}
+
+impl Application {
+    /// Builds and starts everything; serves until [`Application::stop`]. The first admin's
+    /// password comes from `FILMLINE_ADMIN_PASSWORD`, or is generated.
+    pub async fn build(cfg: Config) -> Result<Self, AppError> {
+        Self::build_with(cfg, std::env::var("FILMLINE_ADMIN_PASSWORD").ok()).await
+    }
+
+    /// [`Application::build`] with the first admin's password given (tests).
+    pub async fn build_with(cfg: Config, admin_password: Option<String>) -> Result<Self, AppError> {
+        cfg.validate()?;
+        let db_path = PathBuf::from(&cfg.server.db);
+        let db_err = |source| AppError::Db { path: cfg.server.db.clone(), source };
+        let db = Db::open(&db_path).await.map_err(db_err)?;
+        let now = api::now_ms();
+
+        // First start: an admin, never a default password.
+        let mut generated_admin_password = None;
+        if queries::user_count(&db).await.map_err(db_err)? == 0 {
+            let password = match admin_password {
+                Some(p) => p,
+                None => {
+                    let p = auth::new_token()[..20].to_string();
+                    generated_admin_password = Some(p.clone());
+                    p
+                }
+            };
+            auth::check_new_user("admin", &password)
+                .map_err(|e| AppError::Other(format!("FILMLINE_ADMIN_PASSWORD: {}", e.message)))?;
+            let hash = auth::hash_password(&password).map_err(AppError::Other)?;
+            queries::put_user(&db, "admin", "admin", &hash, now).await.map_err(db_err)?;
+        }
+
+        // Resume: line time continues after the newest stored record; the state carries the
+        // modes, setpoints, tuning and models.
+        let period_ms = (cfg.cascade.inner_period_s * 1000.0) as i64;
+        let latest = queries::latest_time(&db).await.map_err(db_err)?;
+        let start_ms = latest.map_or(now, |t| (t + period_ms).max(now));
+        let mut notes = Vec::new();
+        let state: Option<PersistedState> = match queries::load_state(&db).await.map_err(db_err)? {
+            Some((_, json)) => match serde_json::from_str(&json) {
+                Ok(s) => Some(s),
+                Err(e) => {
+                    notes.push(format!(
+                        "saved control state ignored (unreadable: {e}); starting from the configuration"
+                    ));
+                    None
+                }
+            },
+            None => None,
+        };
+        let line: Box<dyn Line> = match cfg.server.line.as_str() {
+            "sim" => {
+                let mut sc = cfg.sim.clone();
+                if let Some(s) = &state {
+                    sc.speed_initial_m_per_min =
+                        s.speed_m_per_min.clamp(sc.speed_min_m_per_min, sc.speed_max_m_per_min);
+                }
+                Box::new(SimLine::new(sc).map_err(|e| AppError::Other(format!("sim.{e}")))?)
+            }
+            other => {
+                return Err(AppError::Other(format!(
+                    "server.line: \"{other}\" is not available in this build (only \"sim\"; the CAN line is issue 6)"
+                )));
+            }
+        };
+        let speed0 = state.as_ref().map_or(cfg.sim.speed_initial_m_per_min, |s| s.speed_m_per_min);
+        let cascade = match task::build_cascade(&cfg, state.as_ref(), speed0) {
+            Ok(c) => c,
+            Err(e) => {
+                notes.push(format!("saved control state not usable ({e}); starting from the configuration"));
+                task::build_cascade(&cfg, None, cfg.sim.speed_initial_m_per_min).map_err(AppError::Other)?
+            }
+        };
+        let resume = state.as_ref().map(|s| s.modes);
+
+        let (shutdown, shutdown_rx) = watch::channel(false);
+        let (hist_tx, hist_rx) = mpsc::channel::<Record>(8192);
+        let wcfg = writer::WriterConfig {
+            buffer_records: cfg.history.buffer_records,
+            batch_records: 2000,
+            retention_raw_days: cfg.history.retention_raw_days,
+            retention_1m_days: cfg.history.retention_1m_days,
+        };
+        let writer = tokio::spawn(writer::run(db.clone(), wcfg, hist_rx, shutdown_rx.clone()));
+        for n in notes {
+            let _ = hist_tx.try_send(Record::Event(EventRecord::system(start_ms, "system", n)));
+        }
+        let settings = TaskSettings { speedup: cfg.server.speedup, start_ms };
+        let (runtime, timing, control) = task::spawn(
+            cfg.clone(),
+            settings,
+            line,
+            cascade,
+            resume,
+            hist_tx.clone(),
+            db.health.clone(),
+            shutdown_rx.clone(),
+        );
+
+        let dummy_hash = auth::hash_password("not a password of anyone").map_err(AppError::Other)?;
+        let ctx = ApiContext {
+            runtime: runtime.clone(),
+            db: db.clone(),
+            history: hist_tx,
+            cfg: Arc::new(cfg.clone()),
+            auth: Arc::new(auth::AuthState::default()),
+            dummy_hash,
+            timing,
+            metrics: Arc::new(Metrics::default()),
+        };
+        let app = api::router(ctx).fallback_service(tower_http::services::ServeDir::new(&cfg.server.static_dir));
+        let listener = tokio::net::TcpListener::bind(&cfg.server.bind)
+            .await
+            .map_err(|source| AppError::Bind { addr: cfg.server.bind.clone(), source })?;
+        let addr = listener.local_addr().map_err(|source| AppError::Bind { addr: cfg.server.bind.clone(), source })?;
+        let mut stop = shutdown_rx;
+        let server = tokio::spawn(async move {
+            axum::serve(listener, app)
+                .with_graceful_shutdown(async move {
+                    let _ = stop.wait_for(|s| *s).await;
+                })
+                .await
+        });
+        Ok(Self { addr, shutdown, server, control, writer, db, runtime, generated_admin_password })
+    }
+
+    /// The bound address (port 0 resolved).
+    pub fn addr(&self) -> SocketAddr {
+        self.addr
+    }
+
+    /// The control task's handle (tests, benches).
+    pub fn runtime(&self) -> &RuntimeHandle {
+        &self.runtime
+    }
+
+    /// The database (tests).
+    pub fn db(&self) -> &Db {
+        &self.db
+    }
+
+    /// Stops gracefully: the server stops accepting and finishes requests, the control task
+    /// persists its state, the writer drains, the database closes.
+    pub async fn stop(self) {
+        let _ = self.shutdown.send(true);
+        let _ = self.server.await;
+        let _ = self.control.await;
+        let _ = self.writer.await;
+        self.db.close().await;
+    }
+
+    /// Serves until Ctrl-C or SIGTERM, then stops gracefully.
+    pub async fn run_until_signal(self) {
+        let ctrl_c = async {
+            let _ = tokio::signal::ctrl_c().await;
+        };
+        #[cfg(unix)]
+        let term = async {
+            if let Ok(mut s) = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+                s.recv().await;
+            }
+        };
+        #[cfg(not(unix))]
+        let term = std::future::pending::<()>();
+        tokio::select! {
+            _ = ctrl_c => {}
+            _ = term => {}
+        }
+        eprintln!("filmline: stopping");
+        self.stop().await;
+    }
+}

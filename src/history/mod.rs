@@ -1,0 +1,191 @@
+//! The historian: the only module that knows SQL (sqlx + SQLite, `migrations/`).
+//!
+//! * One **writer connection** (WAL journal, `synchronous = NORMAL` for samples) owned by the
+//!   [`writer`] task, which batches records into `BEGIN IMMEDIATE` transactions; audit and event
+//!   rows are committed with `synchronous = FULL` so they survive a power cut. Multi-row inserts
+//!   stay far below SQLite's 32 766 bound-parameter limit ([`ROWS_PER_INSERT`]).
+//! * A **read pool** for queries; reads never block the writer (WAL).
+//! * The control loop only ever `try_send`s [`Record`]s to the writer's bounded channel; the
+//!   writer keeps a bounded buffer, so a database outage (locked, read-only, disk full) loses
+//!   nothing the buffer covers, and what overflows is counted ([`Health`]).
+
+pub mod queries;
+pub mod writer;
+
+use serde::Serialize;
+use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous};
+use std::path::Path;
+use std::str::FromStr;
+use std::sync::Arc;
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicBool, AtomicI64, AtomicU64, Ordering};
+use std::time::Duration;
+
+/// Rows per multi-row `INSERT` (3–6 parameters each: far below 32 766).
+pub const ROWS_PER_INSERT: usize = 500;
+
+/// Errors of the historian.
+#[derive(Debug, thiserror::Error)]
+pub enum HistoryError {
+    /// SQLite said no.
+    #[error("database: {0}")]
+    Db(#[from] sqlx::Error),
+    /// Migrations failed.
+    #[error("migrations: {0}")]
+    Migrate(#[from] sqlx::migrate::MigrateError),
+    /// A query argument is invalid.
+    #[error("{field}: {message}")]
+    Invalid {
+        /// The query parameter.
+        field: &'static str,
+        /// What is wrong.
+        message: String,
+    },
+}
+
+/// Something to store.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Record {
+    /// Values of tags at one instant.
+    Samples {
+        /// Time (ms since the Unix epoch, line time).
+        t_ms: i64,
+        /// `(tag, value)`.
+        values: Vec<(&'static str, f64)>,
+    },
+    /// An event or operator action.
+    Event(EventRecord),
+    /// The control state to resume from (JSON), replacing the previous one.
+    State {
+        /// Time.
+        t_ms: i64,
+        /// Serialised state.
+        json: String,
+    },
+}
+
+/// An event row.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EventRecord {
+    /// Database id (0 until stored).
+    pub id: i64,
+    /// Time (ms since the Unix epoch).
+    pub t_ms: i64,
+    /// `operator`, `mode`, `control`, `measurement`, `alarm`, `system`, `auth`.
+    pub kind: String,
+    /// Who (operator actions).
+    pub user: Option<String>,
+    /// What was asked (`outer.setpoint`).
+    pub action: Option<String>,
+    /// Value before.
+    pub old: Option<String>,
+    /// Value asked for / after.
+    pub new: Option<String>,
+    /// `ok` or `rejected: …`.
+    pub result: Option<String>,
+    /// Human-readable text.
+    pub message: String,
+}
+
+impl EventRecord {
+    /// A system event.
+    pub fn system(t_ms: i64, kind: &str, message: impl Into<String>) -> Self {
+        Self {
+            id: 0,
+            t_ms,
+            kind: kind.to_string(),
+            user: None,
+            action: None,
+            old: None,
+            new: None,
+            result: None,
+            message: message.into(),
+        }
+    }
+}
+
+/// The writer's health, shared with the control loop (alarm) and `/metrics`.
+#[derive(Debug, Default)]
+pub struct Health {
+    /// Records written since start.
+    pub written: AtomicU64,
+    /// Records lost: the control loop found the channel full, or the buffer overflowed.
+    pub dropped: AtomicU64,
+    /// Records waiting in the writer's buffer.
+    pub buffered: AtomicU64,
+    /// The last write failed.
+    pub failing: AtomicBool,
+    /// Time of the oldest buffered record (ms), 0 when none: the writer's lag.
+    pub oldest_buffered_ms: AtomicI64,
+    /// Last error text.
+    pub last_error: Mutex<String>,
+}
+
+impl Health {
+    /// Counts a record the sender could not queue.
+    pub fn count_dropped(&self, n: u64) {
+        self.dropped.fetch_add(n, Ordering::Relaxed);
+    }
+}
+
+/// The database: the writer's connection and the read pool.
+#[derive(Debug, Clone)]
+pub struct Db {
+    /// The one connection that writes (owned by the writer task; also used at start-up).
+    pub writer: SqlitePool,
+    /// Connections for queries.
+    pub reader: SqlitePool,
+    /// Writer health.
+    pub health: Arc<Health>,
+}
+
+impl Db {
+    /// Opens (creating when missing) the database at `path` and runs the migrations.
+    pub async fn open(path: &Path) -> Result<Self, HistoryError> {
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(|e| HistoryError::Invalid {
+                field: "db",
+                message: format!("cannot create {}: {e}", dir.display()),
+            })?;
+        }
+        let base = SqliteConnectOptions::from_str("sqlite://")?
+            .filename(path)
+            .create_if_missing(true)
+            // sqlx defaults to journal DELETE and synchronous FULL: say what we want.
+            .journal_mode(SqliteJournalMode::Wal)
+            .synchronous(SqliteSynchronous::Normal)
+            .foreign_keys(true)
+            .busy_timeout(Duration::from_secs(5));
+        let writer = SqlitePoolOptions::new().max_connections(1).min_connections(1).connect_with(base.clone()).await?;
+        sqlx::migrate!("./migrations").run(&writer).await?;
+        let reader = SqlitePoolOptions::new().max_connections(4).connect_with(base.read_only(true)).await?;
+        Ok(Self { writer, reader, health: Arc::new(Health::default()) })
+    }
+
+    /// Closes both pools (waits for connections to be returned).
+    pub async fn close(&self) {
+        self.reader.close().await;
+        self.writer.close().await;
+    }
+}
+
+/// Tag names of the sample history (`GET /history?tags=…`).
+pub const TAGS: [(&str, &str); 12] = [
+    ("outer.pv", "thin film, scan mean used by the outer loop (µm)"),
+    ("outer.sp", "thin-film setpoint (µm)"),
+    ("outer.out", "outer output: thick-sheet setpoint asked for (µm)"),
+    ("inner.pv", "thick sheet, scan mean (µm)"),
+    ("inner.sp", "thick-sheet setpoint in force (µm)"),
+    ("inner.out", "inner output: cast-drum speed command (m/min)"),
+    ("drive.speed", "cast-drum actual speed (m/min)"),
+    ("drive.applied", "speed setpoint the drive follows (m/min)"),
+    ("outer.mode", "outer mode: 0 MAN, 1 AUTO"),
+    ("inner.mode", "inner mode: 0 MAN, 1 AUTO, 2 CAS"),
+    ("inner.gain", "steady-state gain of the inner model in use (%/%)"),
+    ("outer.gain", "steady-state gain of the outer model in use (%/%)"),
+];
+
+/// The tag name as stored, if known.
+pub fn tag(name: &str) -> Option<&'static str> {
+    TAGS.iter().map(|(t, _)| *t).find(|t| *t == name)
+}

@@ -1,0 +1,210 @@
+//! Read queries (trend with server-side downsampling, events, state) and the user/session rows.
+
+use super::{Db, EventRecord, HistoryError};
+use serde::Serialize;
+use sqlx::Row;
+
+/// One trend point: bucket start and the mean, min and max of the samples in it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Point {
+    /// Bucket start (ms since the Unix epoch).
+    pub t_ms: i64,
+    /// Mean.
+    pub mean: f64,
+    /// Smallest sample.
+    pub min: f64,
+    /// Largest sample.
+    pub max: f64,
+}
+
+/// Which table served a trend query.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Source {
+    /// Raw samples.
+    Raw,
+    /// One-minute rollups.
+    Rollup1m,
+    /// One-hour rollups.
+    Rollup1h,
+}
+
+/// Trend of one tag between `from_ms` and `to_ms` in at most `max_points` buckets (min/max kept
+/// per bucket, so no spike is lost to downsampling). The source table is the finest whose row
+/// count for the range stays within 20 × `max_points`, so a week of data never scans raw rows.
+pub async fn trend(
+    db: &Db,
+    tag: &str,
+    from_ms: i64,
+    to_ms: i64,
+    max_points: u32,
+    sample_period_ms: i64,
+) -> Result<(Source, Vec<Point>), HistoryError> {
+    if to_ms <= from_ms {
+        return Err(HistoryError::Invalid { field: "to", message: "must be after `from`".into() });
+    }
+    if max_points == 0 {
+        return Err(HistoryError::Invalid { field: "max_points", message: "must be ≥ 1".into() });
+    }
+    let span = to_ms - from_ms;
+    let bucket = (span + i64::from(max_points) - 1) / i64::from(max_points);
+    let budget = 20 * i64::from(max_points);
+    let source = if span / sample_period_ms.max(1) <= budget {
+        Source::Raw
+    } else if span / 60_000 <= budget {
+        Source::Rollup1m
+    } else {
+        Source::Rollup1h
+    };
+    let sql = match source {
+        Source::Raw => {
+            "SELECT (t_ms - ?1) / ?2 AS b, avg(value), min(value), max(value) FROM samples \
+             WHERE tag = ?3 AND t_ms >= ?1 AND t_ms < ?4 GROUP BY b ORDER BY b"
+        }
+        Source::Rollup1m => {
+            "SELECT (t_ms - ?1) / ?2 AS b, sum(vsum) / sum(n), min(vmin), max(vmax) FROM samples_1m \
+             WHERE tag = ?3 AND t_ms >= ?1 AND t_ms < ?4 GROUP BY b ORDER BY b"
+        }
+        Source::Rollup1h => {
+            "SELECT (t_ms - ?1) / ?2 AS b, sum(vsum) / sum(n), min(vmin), max(vmax) FROM samples_1h \
+             WHERE tag = ?3 AND t_ms >= ?1 AND t_ms < ?4 GROUP BY b ORDER BY b"
+        }
+    };
+    let rows = sqlx::query(sql).bind(from_ms).bind(bucket.max(1)).bind(tag).bind(to_ms).fetch_all(&db.reader).await?;
+    let mut out = Vec::with_capacity(rows.len());
+    for r in rows {
+        let b: i64 = r.try_get(0)?;
+        out.push(Point {
+            t_ms: from_ms + b * bucket.max(1),
+            mean: r.try_get(1)?,
+            min: r.try_get(2)?,
+            max: r.try_get(3)?,
+        });
+    }
+    Ok((source, out))
+}
+
+/// Events at or after `since_ms`, optionally of one kind, oldest first, at most `limit`.
+pub async fn events(db: &Db, since_ms: i64, kind: Option<&str>, limit: u32) -> Result<Vec<EventRecord>, HistoryError> {
+    let rows = sqlx::query(
+        "SELECT id, t_ms, kind, user, action, old, new, result, message FROM events \
+         WHERE t_ms >= ?1 AND (?2 IS NULL OR kind = ?2) ORDER BY t_ms, id LIMIT ?3",
+    )
+    .bind(since_ms)
+    .bind(kind)
+    .bind(i64::from(limit))
+    .fetch_all(&db.reader)
+    .await?;
+    rows.into_iter()
+        .map(|r| {
+            Ok(EventRecord {
+                id: r.try_get(0)?,
+                t_ms: r.try_get(1)?,
+                kind: r.try_get(2)?,
+                user: r.try_get(3)?,
+                action: r.try_get(4)?,
+                old: r.try_get(5)?,
+                new: r.try_get(6)?,
+                result: r.try_get(7)?,
+                message: r.try_get(8)?,
+            })
+        })
+        .collect()
+}
+
+/// Rows in the raw sample table (tests, metrics).
+pub async fn sample_count(db: &Db, tag: Option<&str>) -> Result<i64, HistoryError> {
+    Ok(sqlx::query_scalar("SELECT count(*) FROM samples WHERE ?1 IS NULL OR tag = ?1")
+        .bind(tag)
+        .fetch_one(&db.reader)
+        .await?)
+}
+
+/// The persisted control state, if any: `(t_ms, json)`.
+pub async fn load_state(db: &Db) -> Result<Option<(i64, String)>, HistoryError> {
+    let row = sqlx::query("SELECT t_ms, json FROM control_state WHERE id = 1").fetch_optional(&db.writer).await?;
+    row.map(|r| Ok((r.try_get(0)?, r.try_get(1)?))).transpose()
+}
+
+/// The newest time stored anywhere (ms), to continue line time after a restart.
+pub async fn latest_time(db: &Db) -> Result<Option<i64>, HistoryError> {
+    let t: Option<i64> = sqlx::query_scalar(
+        "SELECT max(t) FROM (SELECT max(t_ms) AS t FROM samples UNION ALL SELECT max(t_ms) FROM events \
+         UNION ALL SELECT max(t_ms) FROM control_state)",
+    )
+    .fetch_one(&db.writer)
+    .await?;
+    Ok(t)
+}
+
+/// A user row.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct UserRow {
+    /// Name.
+    pub name: String,
+    /// Role name.
+    pub role: String,
+    /// PHC string of the password hash.
+    pub hash: String,
+}
+
+/// Inserts or replaces a user.
+pub async fn put_user(db: &Db, name: &str, role: &str, hash: &str, now_ms: i64) -> Result<(), HistoryError> {
+    sqlx::query(
+        "INSERT INTO users (name, role, hash, created_ms) VALUES (?, ?, ?, ?) \
+         ON CONFLICT (name) DO UPDATE SET role = excluded.role, hash = excluded.hash",
+    )
+    .bind(name)
+    .bind(role)
+    .bind(hash)
+    .bind(now_ms)
+    .execute(&db.writer)
+    .await?;
+    Ok(())
+}
+
+/// A user by name.
+pub async fn user(db: &Db, name: &str) -> Result<Option<UserRow>, HistoryError> {
+    let row =
+        sqlx::query("SELECT name, role, hash FROM users WHERE name = ?").bind(name).fetch_optional(&db.reader).await?;
+    row.map(|r| Ok(UserRow { name: r.try_get(0)?, role: r.try_get(1)?, hash: r.try_get(2)? })).transpose()
+}
+
+/// Number of users.
+pub async fn user_count(db: &Db) -> Result<i64, HistoryError> {
+    Ok(sqlx::query_scalar("SELECT count(*) FROM users").fetch_one(&db.writer).await?)
+}
+
+/// Stores a session.
+pub async fn put_session(
+    db: &Db,
+    token_hash: &str,
+    user: &str,
+    role: &str,
+    expires_ms: i64,
+) -> Result<(), HistoryError> {
+    sqlx::query("INSERT INTO sessions (token_hash, user, role, expires_ms) VALUES (?, ?, ?, ?)")
+        .bind(token_hash)
+        .bind(user)
+        .bind(role)
+        .bind(expires_ms)
+        .execute(&db.writer)
+        .await?;
+    Ok(())
+}
+
+/// A live session: `(user, role, expires_ms)`.
+pub async fn session(db: &Db, token_hash: &str, now_ms: i64) -> Result<Option<(String, String, i64)>, HistoryError> {
+    let row = sqlx::query("SELECT user, role, expires_ms FROM sessions WHERE token_hash = ? AND expires_ms > ?")
+        .bind(token_hash)
+        .bind(now_ms)
+        .fetch_optional(&db.reader)
+        .await?;
+    row.map(|r| Ok((r.try_get(0)?, r.try_get(1)?, r.try_get(2)?))).transpose()
+}
+
+/// Ends a session.
+pub async fn delete_session(db: &Db, token_hash: &str) -> Result<(), HistoryError> {
+    sqlx::query("DELETE FROM sessions WHERE token_hash = ?").bind(token_hash).execute(&db.writer).await?;
+    Ok(())
+}

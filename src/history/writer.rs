@@ -1,0 +1,208 @@
+//! The writer task: drains the bounded channel into a bounded buffer and writes it in batches.
+//! When a write fails the batch stays in the buffer and is retried with back-off; new records
+//! keep queueing; if the buffer is full the oldest samples give way (events and state are kept
+//! while any sample can be dropped instead), and every lost record is counted.
+
+use super::{Db, EventRecord, HistoryError, ROWS_PER_INSERT, Record};
+use sqlx::SqliteConnection;
+use std::collections::VecDeque;
+use std::sync::atomic::Ordering;
+use std::time::Duration;
+use tokio::sync::{mpsc, watch};
+
+/// Writer settings.
+#[derive(Debug, Clone, Copy)]
+pub struct WriterConfig {
+    /// Records held while the database is unavailable.
+    pub buffer_records: usize,
+    /// Records per transaction at most.
+    pub batch_records: usize,
+    /// Raw samples older than this are deleted (days, line time); rollups are kept.
+    pub retention_raw_days: f64,
+    /// One-minute rollups older than this are deleted (days).
+    pub retention_1m_days: f64,
+}
+
+impl Default for WriterConfig {
+    fn default() -> Self {
+        Self { buffer_records: 200_000, batch_records: 2_000, retention_raw_days: 30.0, retention_1m_days: 365.0 }
+    }
+}
+
+/// Runs until `shutdown` turns true and the channel is drained (or the last flush fails).
+pub async fn run(db: Db, cfg: WriterConfig, mut rx: mpsc::Receiver<Record>, mut shutdown: watch::Receiver<bool>) {
+    let mut buf: VecDeque<Record> = VecDeque::new();
+    let mut backoff = Duration::from_millis(50);
+    let mut last_retention_ms = i64::MIN;
+    let health = db.health.clone();
+    loop {
+        let stopping = *shutdown.borrow();
+        if buf.is_empty() && !stopping {
+            tokio::select! {
+                r = rx.recv() => match r {
+                    Some(r) => push(&mut buf, r, &cfg, &db),
+                    None => break,
+                },
+                _ = shutdown.changed() => {}
+            }
+        }
+        while let Ok(r) = rx.try_recv() {
+            push(&mut buf, r, &cfg, &db);
+        }
+        health.buffered.store(buf.len() as u64, Ordering::Relaxed);
+        health.oldest_buffered_ms.store(buf.front().map_or(0, record_time), Ordering::Relaxed);
+        if buf.is_empty() {
+            if *shutdown.borrow() {
+                break;
+            }
+            continue;
+        }
+        let n = buf.len().min(cfg.batch_records);
+        match write_batch(&db, buf.range(..n)).await {
+            Ok(()) => {
+                buf.drain(..n);
+                health.written.fetch_add(n as u64, Ordering::Relaxed);
+                health.failing.store(false, Ordering::Relaxed);
+                backoff = Duration::from_millis(50);
+                let newest = buf.back().map(record_time).unwrap_or(0);
+                if newest > 0 && newest - last_retention_ms > 3_600_000 {
+                    last_retention_ms = newest;
+                    let _ = retention(&db, &cfg, newest).await;
+                }
+            }
+            Err(e) => {
+                health.failing.store(true, Ordering::Relaxed);
+                if let Ok(mut s) = health.last_error.lock() {
+                    *s = e.to_string();
+                }
+                if *shutdown.borrow() && backoff > Duration::from_secs(2) {
+                    // Stopping and the database does not come back: give up, counting the loss.
+                    health.count_dropped(buf.len() as u64);
+                    break;
+                }
+                tokio::select! {
+                    _ = tokio::time::sleep(backoff) => {}
+                    _ = shutdown.changed() => {}
+                }
+                backoff = (backoff * 2).min(Duration::from_secs(5));
+            }
+        }
+    }
+    health.buffered.store(0, Ordering::Relaxed);
+}
+
+fn record_time(r: &Record) -> i64 {
+    match r {
+        Record::Samples { t_ms, .. } | Record::State { t_ms, .. } => *t_ms,
+        Record::Event(e) => e.t_ms,
+    }
+}
+
+fn push(buf: &mut VecDeque<Record>, r: Record, cfg: &WriterConfig, db: &Db) {
+    // Only the newest state matters.
+    if let Record::State { .. } = r {
+        buf.retain(|x| !matches!(x, Record::State { .. }));
+    }
+    if buf.len() >= cfg.buffer_records {
+        let victim = buf.iter().position(|x| matches!(x, Record::Samples { .. })).unwrap_or(0);
+        if let Some(Record::Samples { values, .. }) = buf.remove(victim) {
+            db.health.count_dropped(values.len().max(1) as u64);
+        } else {
+            db.health.count_dropped(1);
+        }
+    }
+    buf.push_back(r);
+}
+
+async fn write_batch<'a>(db: &Db, batch: impl Iterator<Item = &'a Record> + Clone) -> Result<(), HistoryError> {
+    let mut conn = db.writer.acquire().await?;
+    let has_events = batch.clone().any(|r| matches!(r, Record::Event(_)));
+    if has_events {
+        // Audit rows must survive a power cut.
+        sqlx::query("PRAGMA synchronous = FULL").execute(&mut *conn).await?;
+    }
+    // A write transaction takes the write lock up front: a deferred one that reads first would
+    // get SQLITE_BUSY without waiting.
+    sqlx::query("BEGIN IMMEDIATE").execute(&mut *conn).await?;
+    let result = write_rows(&mut conn, batch).await;
+    let end = if result.is_ok() { "COMMIT" } else { "ROLLBACK" };
+    let end_result = sqlx::query(end).execute(&mut *conn).await;
+    if has_events {
+        let _ = sqlx::query("PRAGMA synchronous = NORMAL").execute(&mut *conn).await;
+    }
+    result?;
+    end_result?;
+    Ok(())
+}
+
+async fn write_rows<'a>(
+    conn: &mut SqliteConnection,
+    batch: impl Iterator<Item = &'a Record>,
+) -> Result<(), HistoryError> {
+    let mut samples: Vec<(&'static str, i64, f64)> = Vec::new();
+    let mut events: Vec<&EventRecord> = Vec::new();
+    let mut state: Option<(i64, &str)> = None;
+    for r in batch {
+        match r {
+            Record::Samples { t_ms, values } => {
+                samples.extend(values.iter().filter(|(_, v)| v.is_finite()).map(|(tag, v)| (*tag, *t_ms, *v)))
+            }
+            Record::Event(e) => events.push(e),
+            Record::State { t_ms, json } => state = Some((*t_ms, json)),
+        }
+    }
+    for chunk in samples.chunks(ROWS_PER_INSERT) {
+        let mut qb = sqlx::QueryBuilder::new("INSERT OR REPLACE INTO samples (tag, t_ms, value) ");
+        qb.push_values(chunk, |mut b, (tag, t, v)| {
+            b.push_bind(*tag).push_bind(*t).push_bind(*v);
+        });
+        qb.build().execute(&mut *conn).await?;
+        for (table, bucket) in [("samples_1m", 60_000_i64), ("samples_1h", 3_600_000)] {
+            let mut qb = sqlx::QueryBuilder::new(format!("INSERT INTO {table} (tag, t_ms, n, vmin, vmax, vsum) "));
+            qb.push_values(chunk, |mut b, (tag, t, v)| {
+                b.push_bind(*tag)
+                    .push_bind(t.div_euclid(bucket) * bucket)
+                    .push_bind(1_i64)
+                    .push_bind(*v)
+                    .push_bind(*v)
+                    .push_bind(*v);
+            });
+            qb.push(
+                " ON CONFLICT (tag, t_ms) DO UPDATE SET n = n + excluded.n, vmin = min(vmin, excluded.vmin), \
+                 vmax = max(vmax, excluded.vmax), vsum = vsum + excluded.vsum",
+            );
+            qb.build().execute(&mut *conn).await?;
+        }
+    }
+    for chunk in events.chunks(ROWS_PER_INSERT) {
+        let mut qb =
+            sqlx::QueryBuilder::new("INSERT INTO events (t_ms, kind, user, action, old, new, result, message) ");
+        qb.push_values(chunk, |mut b, e| {
+            b.push_bind(e.t_ms)
+                .push_bind(e.kind.clone())
+                .push_bind(e.user.clone())
+                .push_bind(e.action.clone())
+                .push_bind(e.old.clone())
+                .push_bind(e.new.clone())
+                .push_bind(e.result.clone())
+                .push_bind(e.message.clone());
+        });
+        qb.build().execute(&mut *conn).await?;
+    }
+    if let Some((t, json)) = state {
+        sqlx::query("INSERT INTO control_state (id, t_ms, json) VALUES (1, ?, ?) ON CONFLICT (id) DO UPDATE SET t_ms = excluded.t_ms, json = excluded.json")
+            .bind(t)
+            .bind(json)
+            .execute(&mut *conn)
+            .await?;
+    }
+    Ok(())
+}
+
+async fn retention(db: &Db, cfg: &WriterConfig, now_ms: i64) -> Result<(), HistoryError> {
+    let raw = now_ms - (cfg.retention_raw_days * 86_400_000.0) as i64;
+    let m1 = now_ms - (cfg.retention_1m_days * 86_400_000.0) as i64;
+    sqlx::query("DELETE FROM samples WHERE t_ms < ?").bind(raw).execute(&db.writer).await?;
+    sqlx::query("DELETE FROM samples_1m WHERE t_ms < ?").bind(m1).execute(&db.writer).await?;
+    Ok(())
+}

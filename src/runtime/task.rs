@@ -1,0 +1,1121 @@
+//! The control task: owns the line and the [`Station`], runs one control tick per inner period
+//! of line time, applies operator commands as they arrive, publishes a [`Snapshot`] (`watch`)
+//! and [`Broadcast`] messages, and `try_send`s history [`Record`]s. It never awaits HTTP or SQL:
+//! its only awaits are its own timer, the command channel and the shutdown signal.
+//!
+//! **Time.** Line time advances one inner period per tick. At `speedup = N` a tick is due every
+//! `period / N` of real time (a demo or test runs an hour of line in seconds with the same
+//! control behaviour). Timestamps are line time: `start_ms` plus the simulated seconds, so at
+//! `N = 1` they are wall-clock time. A late tick is skipped and counted, never replayed back to
+//! back (`MissedTickBehavior::Skip`): several control moves in a row would be a bump.
+
+use super::alarms::{AlarmChange, Alarms, Debounce};
+use super::measurement::Verdict;
+use super::{Controller, Station};
+use crate::config::Config;
+use crate::control::GpcTuning;
+use crate::control::cascade::{Algorithm, Cascade, CascadeError, CascadeEvent, ModelSpec, Saturation};
+use crate::control::modes::{LoopId, Mode, ModeState};
+use crate::history::{EventRecord, Health, Record};
+use crate::plant::disturbance::Disturbances;
+use crate::plant::{GaugeId, Line, LineEvent};
+use serde::{Deserialize, Serialize};
+use std::sync::atomic::Ordering;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use tokio::sync::{broadcast, mpsc, oneshot, watch};
+
+/// What an operator (or script) asks of the control task.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Request {
+    /// `MAN`, `AUTO` or `CAS`.
+    Mode(LoopId, Mode),
+    /// Local setpoint.
+    Setpoint(LoopId, f64),
+    /// Manual output target (MAN only).
+    Output(LoopId, f64),
+    /// GPC tuning and output limits.
+    Tuning(LoopId, TuningRequest),
+    /// Identification controls.
+    Identification {
+        /// Loop.
+        lp: LoopId,
+        /// Run or freeze.
+        enabled: Option<bool>,
+        /// New `β_min`.
+        beta_min: Option<f64>,
+        /// Reset the covariance.
+        reset: bool,
+    },
+    /// Simulator disturbances (simulated line only).
+    Disturbances(Disturbances),
+    /// Acknowledge an alarm.
+    AckAlarm(String),
+}
+
+/// New tuning; absent fields keep their value.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct TuningRequest {
+    /// N1.
+    pub n1: Option<usize>,
+    /// N2.
+    pub n2: Option<usize>,
+    /// Nu.
+    pub nu: Option<usize>,
+    /// λ.
+    pub lambda: Option<f64>,
+    /// Lowest output.
+    pub out_min: Option<f64>,
+    /// Highest output.
+    pub out_max: Option<f64>,
+    /// Largest output change per sample.
+    pub out_rate_max: Option<f64>,
+}
+
+/// A command with who asked and where the answer goes.
+#[derive(Debug)]
+pub struct Command {
+    /// User name, for the audit trail.
+    pub user: String,
+    /// What.
+    pub request: Request,
+    /// The answer: the snapshot after the change, or why not.
+    pub reply: oneshot::Sender<Result<Arc<Snapshot>, CommandError>>,
+}
+
+/// A refused command: nothing changed.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{message}")]
+pub struct CommandError {
+    /// `invalid` (a value), `wrong_mode`, `refused` (mode request), `not_found`, `not_simulated`.
+    pub code: &'static str,
+    /// What is wrong.
+    pub message: String,
+    /// The request field at fault.
+    pub field: Option<String>,
+}
+
+impl CommandError {
+    fn new(code: &'static str, message: impl Into<String>, field: Option<&str>) -> Self {
+        Self { code, message: message.into(), field: field.map(str::to_string) }
+    }
+    fn from_cascade(e: &CascadeError) -> Self {
+        let code = match e {
+            CascadeError::Control(_) => "invalid",
+            CascadeError::Mode(_) => "refused",
+            CascadeError::WrongMode(_) => "wrong_mode",
+        };
+        let message = match e {
+            CascadeError::Control(crate::control::ControlError::Invalid { message, .. }) => message.clone(),
+            other => other.to_string(),
+        };
+        Self { code, message, field: e.field().map(str::to_string) }
+    }
+}
+
+/// Quality of a loop's measurement now.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Quality {
+    /// The last sample's scan was good.
+    Good,
+    /// No scan since the last sample.
+    Stale,
+    /// The last scan was rejected.
+    Bad,
+    /// Nothing received yet.
+    None,
+}
+
+/// One loop as the HMI sees it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct LoopSnapshot {
+    /// Mode.
+    pub mode: Mode,
+    /// Modes it may be switched to now.
+    pub permitted_modes: Vec<Mode>,
+    /// Last good measurement (µm).
+    pub pv: Option<f64>,
+    /// Quality of the measurement now.
+    pub pv_quality: Quality,
+    /// Why the last scan was not used.
+    pub pv_rejection: Option<String>,
+    /// When the last good measurement was taken (ms).
+    pub pv_t_ms: Option<i64>,
+    /// Local setpoint.
+    pub sp: f64,
+    /// Setpoint followed now (inner in CAS: the outer plan).
+    pub working_sp: f64,
+    /// Output (outer: thick-sheet setpoint µm; inner: speed m/min).
+    pub out: f64,
+    /// Output saturation.
+    pub saturated: Saturation,
+    /// Setpoint limits.
+    pub sp_min: f64,
+    /// Setpoint limits.
+    pub sp_max: f64,
+    /// Output limits.
+    pub out_min: f64,
+    /// Output limits.
+    pub out_max: f64,
+    /// Largest output change per sample.
+    pub out_rate_max: f64,
+    /// GPC tuning.
+    pub tuning: GpcTuning,
+    /// The model in use.
+    pub model: ModelSnapshot,
+}
+
+/// A loop's model.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ModelSnapshot {
+    /// `[1, a1 …]`.
+    pub a: Vec<f64>,
+    /// `[b0 …]`.
+    pub b: Vec<f64>,
+    /// Dead time (loop samples).
+    pub delay: usize,
+    /// Steady-state gain (%/%).
+    pub gain: Option<f64>,
+    /// `configured` until the identifier has accepted an estimate, then `identified`.
+    pub source: &'static str,
+    /// When an estimate was last accepted (ms).
+    pub last_update_ms: Option<i64>,
+    /// Identification running.
+    pub identification: bool,
+    /// `β_min`.
+    pub beta_min: f64,
+    /// Forgetting factor of the last update.
+    pub beta: f64,
+    /// Updates made.
+    pub updates: u64,
+    /// Why the last estimate was rejected, if it was.
+    pub last_rejection: Option<String>,
+}
+
+/// The drive and line.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct LineSnapshot {
+    /// `sim` or `can`.
+    pub kind: &'static str,
+    /// Actual drum speed (m/min).
+    pub speed_m_per_min: Option<f64>,
+    /// Setpoint the drive follows (m/min).
+    pub applied_m_per_min: Option<f64>,
+    /// Drive ready.
+    pub ready: bool,
+    /// Drive fault code.
+    pub fault: Option<u8>,
+    /// Simulator: throughput now (kg/h).
+    pub throughput_kg_per_h: Option<f64>,
+    /// Simulator: true thin film under gauge 2 (µm).
+    pub thin_true_um: Option<f64>,
+}
+
+/// Loop timing.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+pub struct Timing {
+    /// Nominal real-time period (s) = inner period / speedup.
+    pub period_s: f64,
+    /// Ticks run.
+    pub ticks: u64,
+    /// Ticks skipped because the loop was late (never replayed).
+    pub overruns: u64,
+    /// Last |actual − nominal| interval (ms).
+    pub jitter_last_ms: f64,
+    /// Largest jitter seen (ms).
+    pub jitter_max_ms: f64,
+    /// 99th percentile of the last 1000 jitters (ms).
+    pub jitter_p99_ms: f64,
+    /// Time the last tick's work took (ms).
+    pub work_last_ms: f64,
+}
+
+/// Everything the HMI shows, published after every tick and every command.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Snapshot {
+    /// Line time (ms since the Unix epoch).
+    pub t_ms: i64,
+    /// Ticks since start.
+    pub tick: u64,
+    /// Speed-up of line time over real time.
+    pub speedup: f64,
+    /// GPC or PI.
+    pub algorithm: Algorithm,
+    /// Line and drive.
+    pub line: LineSnapshot,
+    /// Thin film → thick-sheet setpoint.
+    pub outer: LoopSnapshot,
+    /// Thick sheet → drum speed.
+    pub inner: LoopSnapshot,
+    /// Alarms not in the normal state.
+    pub alarms: Vec<super::alarms::Alarm>,
+    /// Commissioning progress.
+    pub commissioning: Commissioning,
+    /// Simulator disturbances in force (simulated line only).
+    pub disturbances: Option<Disturbances>,
+    /// Loop timing.
+    pub timing: Timing,
+}
+
+/// Where the two-step commissioning stands, derived from the modes and models.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Commissioning {
+    /// `step1` (outer open, tune the inner loop), `step2` (cascade closed, outer loop
+    /// identifying) or `done`.
+    pub step: &'static str,
+    /// Inner model accepted by its identifier at least once.
+    pub inner_identified: bool,
+    /// Outer model accepted at least once.
+    pub outer_identified: bool,
+}
+
+/// One tick's values, as streamed to WebSocket clients.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Sample {
+    /// Line time (ms).
+    pub t_ms: i64,
+    /// Tag values (`outer.pv`, …; see `history::TAGS`).
+    pub values: Vec<(&'static str, f64)>,
+}
+
+/// Messages to live subscribers.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Broadcast {
+    /// One tick.
+    Sample(Arc<Sample>),
+    /// An event or operator action.
+    Event(Arc<EventRecord>),
+    /// An alarm changed state.
+    Alarm(Arc<AlarmChange>),
+}
+
+/// The control state persisted on change, to resume after a restart (also after `kill -9`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PersistedState {
+    /// Format version.
+    pub version: u32,
+    /// GPC or PI.
+    pub algorithm: Algorithm,
+    /// Modes.
+    pub modes: ModeState,
+    /// Drum speed when saved (the simulator restarts there).
+    pub speed_m_per_min: f64,
+    /// Outer loop.
+    pub outer: PersistedLoop,
+    /// Inner loop.
+    pub inner: PersistedLoop,
+}
+
+/// One loop's persisted state.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PersistedLoop {
+    /// Local setpoint.
+    pub sp: f64,
+    /// Output (outer: the thick-sheet setpoint in force).
+    pub out: f64,
+    /// Manual output target.
+    pub man_target: f64,
+    /// Tuning.
+    pub tuning: GpcTuning,
+    /// Output limits.
+    pub out_min: f64,
+    /// Output limits.
+    pub out_max: f64,
+    /// Rate limit.
+    pub out_rate_max: f64,
+    /// Identification running.
+    pub identification: bool,
+    /// `β_min`.
+    pub beta_min: f64,
+    /// RLS estimate.
+    pub theta: Vec<f64>,
+    /// RLS covariance (column-major).
+    pub p: Vec<f64>,
+    /// Model in use.
+    pub model: ModelSpec,
+}
+
+/// Settings of the task.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TaskSettings {
+    /// Line time per real time.
+    pub speedup: f64,
+    /// Line time at start (ms since the Unix epoch).
+    pub start_ms: i64,
+}
+
+/// What the rest of the server holds to talk to the control task.
+#[derive(Debug, Clone)]
+pub struct RuntimeHandle {
+    /// Commands (bounded).
+    pub commands: mpsc::Sender<Command>,
+    /// Latest snapshot.
+    pub snapshot: watch::Receiver<Arc<Snapshot>>,
+    /// Live messages.
+    pub live: broadcast::Sender<Broadcast>,
+}
+
+impl RuntimeHandle {
+    /// Sends a command and waits for its answer.
+    pub async fn request(&self, user: &str, request: Request) -> Result<Arc<Snapshot>, CommandError> {
+        let (tx, rx) = oneshot::channel();
+        let cmd = Command { user: user.to_string(), request, reply: tx };
+        self.commands
+            .send(cmd)
+            .await
+            .map_err(|_| CommandError::new("unavailable", "the control task has stopped", None))?;
+        rx.await.map_err(|_| CommandError::new("unavailable", "the control task has stopped", None))?
+    }
+}
+
+/// Builds the cascade from the configuration and, when given, a persisted state.
+pub fn build_cascade(cfg: &Config, state: Option<&PersistedState>, speed: f64) -> Result<Cascade, String> {
+    let mut cc = cfg.cascade.clone();
+    if let Some(s) = state {
+        cc.algorithm = s.algorithm;
+        for (lc, ps) in [(&mut cc.outer, &s.outer), (&mut cc.inner, &s.inner)] {
+            lc.model = ps.model.clone();
+            lc.tuning = ps.tuning;
+            lc.out_min = ps.out_min;
+            lc.out_max = ps.out_max;
+            lc.out_rate_max = ps.out_rate_max;
+            lc.identification = ps.identification;
+            lc.rls.beta_min = ps.beta_min;
+            lc.setpoint = ps.sp.clamp(lc.sp_min, lc.sp_max);
+        }
+    }
+    let mut c = Cascade::new(cc, speed).map_err(|e| e.to_string())?;
+    if let Some(s) = state {
+        for (id, ps) in [(LoopId::Outer, &s.outer), (LoopId::Inner, &s.inner)] {
+            // An estimate that no longer fits the configuration is dropped, not fatal.
+            let _ = c.restore_identifier(id, &ps.theta, &ps.p);
+        }
+    }
+    Ok(c)
+}
+
+struct Task {
+    cfg: Config,
+    settings: TaskSettings,
+    line: Box<dyn Line>,
+    station: Station,
+    history: mpsc::Sender<Record>,
+    health: Arc<Health>,
+    snapshot: watch::Sender<Arc<Snapshot>>,
+    live: broadcast::Sender<Broadcast>,
+    timing: Arc<Mutex<Timing>>,
+    jitters: Vec<f64>,
+    alarms: Alarms,
+    thin_dev: Debounce,
+    thick_dev: Debounce,
+    events: Vec<LineEvent>,
+    tick: u64,
+    line_s: f64,
+    /// Modes to re-establish after a restart, once the measurements are good.
+    resume: Option<ModeState>,
+    last_pv_ms: [Option<i64>; 2],
+    last_model_ms: [Option<i64>; 2],
+    last_verdict: [Option<Verdict>; 2],
+    state_dirty: bool,
+}
+
+/// Spawns the control task. `resume` carries the persisted state's modes to re-establish.
+#[allow(clippy::too_many_arguments)]
+pub fn spawn(
+    cfg: Config,
+    settings: TaskSettings,
+    line: Box<dyn Line>,
+    cascade: Cascade,
+    resume: Option<ModeState>,
+    history: mpsc::Sender<Record>,
+    health: Arc<Health>,
+    shutdown: watch::Receiver<bool>,
+) -> (RuntimeHandle, Arc<Mutex<Timing>>, tokio::task::JoinHandle<()>) {
+    let (cmd_tx, cmd_rx) = mpsc::channel(64);
+    let (live, _) = broadcast::channel(1024);
+    let station = Station::new(Controller::Cascade(Box::new(cascade)), cfg.gauges.thick, cfg.gauges.thin);
+    let timing =
+        Arc::new(Mutex::new(Timing { period_s: cfg.cascade.inner_period_s / settings.speedup, ..Timing::default() }));
+    let mut task = Task {
+        thin_dev: Debounce::new(1.0, 0.2, 4),
+        thick_dev: Debounce::new(1.0, 0.2, 4),
+        cfg,
+        settings,
+        line,
+        station,
+        history,
+        health,
+        snapshot: watch::channel(Arc::new(empty_snapshot())).0,
+        live: live.clone(),
+        timing: timing.clone(),
+        jitters: Vec::with_capacity(1000),
+        alarms: Alarms::default(),
+        events: Vec::with_capacity(512),
+        tick: 0,
+        line_s: 0.0,
+        resume,
+        last_pv_ms: [None; 2],
+        last_model_ms: [None; 2],
+        last_verdict: [None; 2],
+        state_dirty: false,
+    };
+    let first = Arc::new(task.build_snapshot());
+    let (snap_tx, snap_rx) = watch::channel(first);
+    task.snapshot = snap_tx;
+    let handle = RuntimeHandle { commands: cmd_tx, snapshot: snap_rx, live };
+    let join = tokio::spawn(task.run(cmd_rx, shutdown));
+    (handle, timing, join)
+}
+
+fn empty_snapshot() -> Snapshot {
+    let lp = LoopSnapshot {
+        mode: Mode::Man,
+        permitted_modes: Vec::new(),
+        pv: None,
+        pv_quality: Quality::None,
+        pv_rejection: None,
+        pv_t_ms: None,
+        sp: 0.0,
+        working_sp: 0.0,
+        out: 0.0,
+        saturated: Saturation::None,
+        sp_min: 0.0,
+        sp_max: 0.0,
+        out_min: 0.0,
+        out_max: 0.0,
+        out_rate_max: 0.0,
+        tuning: GpcTuning::PAPER_INNER,
+        model: ModelSnapshot {
+            a: Vec::new(),
+            b: Vec::new(),
+            delay: 0,
+            gain: None,
+            source: "configured",
+            last_update_ms: None,
+            identification: false,
+            beta_min: 0.0,
+            beta: 1.0,
+            updates: 0,
+            last_rejection: None,
+        },
+    };
+    Snapshot {
+        t_ms: 0,
+        tick: 0,
+        speedup: 1.0,
+        algorithm: Algorithm::Gpc,
+        line: LineSnapshot {
+            kind: "sim",
+            speed_m_per_min: None,
+            applied_m_per_min: None,
+            ready: false,
+            fault: None,
+            throughput_kg_per_h: None,
+            thin_true_um: None,
+        },
+        outer: lp.clone(),
+        inner: lp,
+        alarms: Vec::new(),
+        commissioning: Commissioning { step: "step1", inner_identified: false, outer_identified: false },
+        disturbances: None,
+        timing: Timing::default(),
+    }
+}
+
+impl Task {
+    fn cascade(&self) -> &Cascade {
+        match self.station.controller() {
+            Controller::Cascade(c) => c,
+            // The server only ever builds a cascade station.
+            Controller::Single(_) => unreachable!("the control task runs a cascade"),
+        }
+    }
+    fn cascade_mut(&mut self) -> &mut Cascade {
+        match self.station.controller_mut() {
+            Controller::Cascade(c) => c,
+            Controller::Single(_) => unreachable!("the control task runs a cascade"),
+        }
+    }
+
+    fn now_ms(&self) -> i64 {
+        self.settings.start_ms + (self.line_s * 1000.0).round() as i64
+    }
+
+    async fn run(mut self, mut commands: mpsc::Receiver<Command>, mut shutdown: watch::Receiver<bool>) {
+        let period = Duration::from_secs_f64(self.cfg.cascade.inner_period_s / self.settings.speedup);
+        let mut interval = tokio::time::interval_at(tokio::time::Instant::now() + period, period);
+        interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+        let mut last: Option<Instant> = None;
+        self.record_event(EventRecord::system(self.now_ms(), "system", "control task started"));
+        loop {
+            tokio::select! {
+                biased;
+                _ = shutdown.changed() => break,
+                cmd = commands.recv() => match cmd {
+                    Some(cmd) => self.handle(cmd),
+                    None => break,
+                },
+                _ = interval.tick() => {
+                    let now = Instant::now();
+                    let skipped = last.map_or(0, |l| {
+                        let gap = now.duration_since(l).as_secs_f64() / period.as_secs_f64();
+                        (gap - 0.5).floor().max(0.0) as u64
+                    });
+                    let jitter_ms = last.map_or(0.0, |l| {
+                        let gap = now.duration_since(l).as_secs_f64();
+                        ((gap - period.as_secs_f64() * (skipped + 1) as f64).abs()) * 1000.0
+                    });
+                    last = Some(now);
+                    self.step();
+                    self.update_timing(jitter_ms, skipped, now.elapsed().as_secs_f64() * 1000.0);
+                }
+            }
+        }
+        self.persist();
+        self.record_event(EventRecord::system(self.now_ms(), "system", "control task stopped"));
+    }
+
+    fn update_timing(&mut self, jitter_ms: f64, skipped: u64, work_ms: f64) {
+        if self.jitters.len() == 1000 {
+            self.jitters.remove(0);
+        }
+        self.jitters.push(jitter_ms);
+        let mut sorted = self.jitters.clone();
+        sorted.sort_by(f64::total_cmp);
+        let p99 = sorted[((sorted.len() as f64 * 0.99).ceil() as usize).saturating_sub(1).min(sorted.len() - 1)];
+        if let Ok(mut t) = self.timing.lock() {
+            t.ticks = self.tick;
+            t.overruns += skipped;
+            t.jitter_last_ms = jitter_ms;
+            t.jitter_max_ms = t.jitter_max_ms.max(jitter_ms);
+            t.jitter_p99_ms = p99;
+            t.work_last_ms = work_ms;
+        }
+        if skipped > 0 {
+            let t = self.now_ms();
+            let change =
+                self.alarms.set("loop_overrun", true, || format!("control loop late: {skipped} tick(s) skipped"), t);
+            self.publish_alarm(change);
+        }
+    }
+
+    /// One control tick.
+    fn step(&mut self) {
+        let dt = self.cfg.cascade.inner_period_s;
+        self.line.advance(dt, &mut self.events);
+        self.line_s += dt;
+        self.tick += 1;
+        for e in self.events.drain(..) {
+            self.station.ingest(&e);
+        }
+        let (tick, cmd) = self.station.tick();
+        self.line.command(cmd);
+        let t = self.now_ms();
+        for (k, v) in [tick.thick, tick.thin].into_iter().enumerate() {
+            if let Verdict::Good(_) = v {
+                self.last_pv_ms[k] = Some(t);
+            }
+            self.last_verdict[k] = Some(v);
+        }
+        for q in &tick.quality {
+            let text = match q {
+                super::measurement::QualityEvent::Rejected { gauge, reason } => {
+                    format!("{gauge:?} gauge: scan not used ({reason})").to_lowercase()
+                }
+                super::measurement::QualityEvent::Recovered { gauge, after_samples } => {
+                    format!("{gauge:?} gauge: good again after {after_samples} samples").to_lowercase()
+                }
+            };
+            self.record_event(EventRecord::system(t, "measurement", text));
+        }
+        for c in &tick.control {
+            match c {
+                CascadeEvent::ModeForced { loop_id, from, to, reason } => {
+                    self.record_event(EventRecord::system(
+                        t,
+                        "mode",
+                        format!("{loop_id} loop {from:?} → {to:?}: {reason}"),
+                    ));
+                    self.state_dirty = true;
+                }
+                CascadeEvent::ModelRejected { loop_id, rejection } => {
+                    self.record_event(EventRecord::system(
+                        t,
+                        "control",
+                        format!("{loop_id} model rejected: {rejection}"),
+                    ));
+                }
+                CascadeEvent::ModelUnusable { loop_id } => {
+                    self.record_event(EventRecord::system(
+                        t,
+                        "control",
+                        format!("{loop_id} model unusable, previous kept"),
+                    ));
+                }
+                CascadeEvent::MeasurementHeld { .. } | CascadeEvent::MeasurementRecovered { .. } => {}
+            }
+        }
+        self.try_resume();
+        let r = self.cascade().report().clone();
+        for (k, lr) in [(0usize, &r.outer), (1, &r.inner)] {
+            if lr.ident.accepted {
+                self.last_model_ms[k] = Some(t);
+            }
+        }
+        if r.outer.ran {
+            // Persist each outer sample: the models and covariance move slowly.
+            self.state_dirty = true;
+        }
+        self.evaluate_alarms(&tick);
+        let mode_num = |m: Mode| match m {
+            Mode::Man => 0.0,
+            Mode::Auto => 1.0,
+            Mode::Cas => 2.0,
+        };
+        let drive = self.station.drive();
+        let mut values: Vec<(&'static str, f64)> = Vec::with_capacity(12);
+        if let Some(v) = r.outer.pv.filter(|_| r.outer.pv_good) {
+            values.push(("outer.pv", v));
+        }
+        values.push(("outer.sp", r.outer.sp));
+        values.push(("outer.out", r.outer.out));
+        if let Some(v) = tick.thick.value() {
+            values.push(("inner.pv", v));
+        }
+        values.push(("inner.sp", r.inner.working_sp));
+        values.push(("inner.out", r.inner.out));
+        if let Some(d) = drive {
+            values.push(("drive.speed", d.actual_m_per_min));
+            values.push(("drive.applied", d.applied_setpoint_m_per_min));
+        }
+        values.push(("outer.mode", mode_num(r.outer.mode)));
+        values.push(("inner.mode", mode_num(r.inner.mode)));
+        if let Some(g) = r.inner.model_gain {
+            values.push(("inner.gain", g));
+        }
+        if let Some(g) = r.outer.model_gain {
+            values.push(("outer.gain", g));
+        }
+        let sample = Arc::new(Sample { t_ms: t, values });
+        self.send_history(Record::Samples { t_ms: t, values: sample.values.clone() });
+        let _ = self.live.send(Broadcast::Sample(sample));
+        if self.state_dirty {
+            self.persist();
+        }
+        self.publish();
+    }
+
+    /// After a restart: once both measurements are good, re-establish the saved modes in the
+    /// order the mode table allows (inner AUTO → CAS, then outer AUTO), bumplessly.
+    fn try_resume(&mut self) {
+        let Some(want) = self.resume else { return };
+        let c = self.cascade().conditions();
+        if !c.inner_pv_good || (want.outer == Mode::Auto && !c.outer_pv_good) {
+            return;
+        }
+        let t = self.now_ms();
+        let cascade = self.cascade_mut();
+        let mut ok = true;
+        if want.inner != Mode::Man {
+            ok &= cascade.set_mode(LoopId::Inner, Mode::Auto).is_ok();
+        }
+        if want.inner == Mode::Cas {
+            ok &= cascade.set_mode(LoopId::Inner, Mode::Cas).is_ok();
+        }
+        if want.outer == Mode::Auto {
+            ok &= cascade.set_mode(LoopId::Outer, Mode::Auto).is_ok();
+        }
+        let got = cascade.modes();
+        self.resume = None;
+        let text = if ok {
+            format!("resumed after restart: outer {:?}, inner {:?}", got.outer, got.inner)
+        } else {
+            format!(
+                "resume after restart incomplete: wanted outer {:?} / inner {:?}, now {:?} / {:?}",
+                want.outer, want.inner, got.outer, got.inner
+            )
+        };
+        self.record_event(EventRecord::system(t, "mode", text));
+        self.state_dirty = true;
+    }
+
+    fn evaluate_alarms(&mut self, tick: &super::Tick) {
+        let t = self.now_ms();
+        let r = self.cascade().report().clone();
+        let dev = |pv: Option<f64>, sp: f64| pv.map(|v| 100.0 * (v - sp) / sp);
+        let thin_active = self.thin_dev.update(dev(tick.thin.value(), r.outer.sp));
+        let thick_active = self.thick_dev.update(dev(tick.thick.value(), r.inner.working_sp));
+        let mut changes = Vec::new();
+        let thin_pv = tick.thin.value().unwrap_or(f64::NAN);
+        let thick_pv = tick.thick.value().unwrap_or(f64::NAN);
+        changes.push(self.alarms.set(
+            "thin_deviation",
+            thin_active,
+            || format!("thin film {thin_pv:.2} µm off setpoint {:.2} µm by more than 1 %", r.outer.sp),
+            t,
+        ));
+        changes.push(self.alarms.set(
+            "thick_deviation",
+            thick_active,
+            || format!("thick sheet {thick_pv:.1} µm off setpoint {:.1} µm by more than 1 %", r.inner.working_sp),
+            t,
+        ));
+        for (id, gauge, v, bad) in [
+            ("thick_gauge", GaugeId::Thick, tick.thick, r.inner.bad_samples),
+            ("thin_gauge", GaugeId::Thin, tick.thin, 0),
+        ] {
+            // Gauge 2 is judged per scan too (the outer loop only counts windows).
+            let active = matches!(v, Verdict::Rejected(_)) && (bad >= 2 || gauge == GaugeId::Thin);
+            let text = match v {
+                Verdict::Rejected(reason) => {
+                    format!("gauge {} scans not usable: {reason}", if gauge == GaugeId::Thick { 1 } else { 2 })
+                }
+                Verdict::Good(_) => String::new(),
+            };
+            changes.push(self.alarms.set(id, active, || text, t));
+        }
+        for (id, lr) in [("inner_model", &r.inner), ("outer_model", &r.outer)] {
+            if lr.ran && (lr.ident.updated || lr.ident.rejection.is_some()) {
+                let active = lr.ident.rejection.is_some();
+                let text = lr.ident.rejection.map(|x| format!("identified model rejected: {x}")).unwrap_or_default();
+                changes.push(self.alarms.set(id, active, || text, t));
+            }
+        }
+        let drive = self.station.drive();
+        let drive_bad = drive.is_some_and(|d| !d.ready);
+        changes.push(self.alarms.set(
+            "drive_fault",
+            drive_bad,
+            || format!("cast-drum drive not ready (fault {:?}); loops shed to MAN", drive.and_then(|d| d.fault)),
+            t,
+        ));
+        let sat = r.inner.saturated != Saturation::None && r.inner.mode != Mode::Man;
+        changes.push(self.alarms.set(
+            "output_saturated",
+            sat,
+            || format!("drum speed saturated ({:?}) at {:.2} m/min", r.inner.saturated, r.inner.out),
+            t,
+        ));
+        let failing = self.health.failing.load(Ordering::Relaxed);
+        let lag_ms = match self.health.oldest_buffered_ms.load(Ordering::Relaxed) {
+            0 => 0,
+            oldest => t - oldest,
+        };
+        let behind = failing || lag_ms > 60_000 * self.settings.speedup.max(1.0) as i64;
+        let dropped = self.health.dropped.load(Ordering::Relaxed);
+        changes.push(self.alarms.set(
+            "history",
+            behind,
+            || {
+                let err = self.health.last_error.lock().map(|s| s.clone()).unwrap_or_default();
+                format!("history writer behind or failing ({err}); buffering, {dropped} records lost so far")
+            },
+            t,
+        ));
+        for c in changes.into_iter().flatten() {
+            self.publish_alarm(Some(c));
+        }
+    }
+
+    fn publish_alarm(&mut self, change: Option<AlarmChange>) {
+        let Some(c) = change else { return };
+        let t = self.now_ms();
+        let state = c.state.map_or("normal".to_string(), |s| format!("{s:?}"));
+        self.record_event(EventRecord::system(t, "alarm", format!("{}: {} ({})", c.id, state, c.message)));
+        let _ = self.live.send(Broadcast::Alarm(Arc::new(c)));
+    }
+
+    fn send_history(&self, r: Record) {
+        if self.history.try_send(r).is_err() {
+            self.health.count_dropped(1);
+        }
+    }
+
+    fn record_event(&self, e: EventRecord) {
+        self.send_history(Record::Event(e.clone()));
+        let _ = self.live.send(Broadcast::Event(Arc::new(e)));
+    }
+
+    fn publish(&mut self) {
+        let s = Arc::new(self.build_snapshot());
+        self.snapshot.send_replace(s);
+    }
+
+    fn persist(&mut self) {
+        self.state_dirty = false;
+        let c = self.cascade();
+        let lp = |id: LoopId| {
+            let cfg = c.loop_config(id);
+            let ident = c.identifier(id);
+            let rep = match id {
+                LoopId::Outer => &c.report().outer,
+                LoopId::Inner => &c.report().inner,
+            };
+            let m = c.gpc(id).model();
+            PersistedLoop {
+                // In CAS the inner loop follows the outer plan: resume from that setpoint, so
+                // re-closing the cascade after a restart moves nothing.
+                sp: if id == LoopId::Inner && c.modes().inner == Mode::Cas { rep.working_sp } else { c.setpoint(id) },
+                out: rep.out,
+                man_target: c.manual_target(id),
+                tuning: cfg.tuning,
+                out_min: cfg.out_min,
+                out_max: cfg.out_max,
+                out_rate_max: cfg.out_rate_max,
+                identification: cfg.identification,
+                beta_min: cfg.rls.beta_min,
+                theta: ident.theta().to_vec(),
+                p: ident.covariance().as_slice().to_vec(),
+                model: ModelSpec { a: m.a().to_vec(), b: m.b().to_vec(), delay: m.delay() },
+            }
+        };
+        let speed = self.station.drive().map_or(c.report().speed_cmd, |d| d.actual_m_per_min);
+        let state = PersistedState {
+            version: 1,
+            algorithm: c.algorithm(),
+            // Until a restart's resume is done, keep what was saved.
+            modes: self.resume.unwrap_or(c.modes()),
+            speed_m_per_min: speed,
+            outer: lp(LoopId::Outer),
+            inner: lp(LoopId::Inner),
+        };
+        match serde_json::to_string(&state) {
+            Ok(json) => self.send_history(Record::State { t_ms: self.now_ms(), json }),
+            Err(e) => self.record_event(EventRecord::system(self.now_ms(), "system", format!("state not saved: {e}"))),
+        }
+    }
+
+    fn build_snapshot(&self) -> Snapshot {
+        let c = self.cascade();
+        let r = c.report();
+        let t = self.now_ms();
+        let lp = |id: LoopId, k: usize| {
+            let cfg = c.loop_config(id);
+            let rep = match id {
+                LoopId::Outer => &r.outer,
+                LoopId::Inner => &r.inner,
+            };
+            let ident = c.identifier(id);
+            let m = c.gpc(id).model();
+            let (quality, rejection) = match self.last_verdict[k] {
+                None => (Quality::None, None),
+                Some(Verdict::Good(_)) => (Quality::Good, None),
+                Some(Verdict::Rejected(super::measurement::Rejection::Stale)) => (Quality::Stale, None),
+                Some(Verdict::Rejected(x)) => (Quality::Bad, Some(x.to_string())),
+            };
+            let last = ident.last_report();
+            LoopSnapshot {
+                mode: c.modes().get(id),
+                permitted_modes: c.permitted_modes(id),
+                pv: rep.pv,
+                pv_quality: quality,
+                pv_rejection: rejection,
+                pv_t_ms: self.last_pv_ms[k],
+                sp: c.setpoint(id),
+                working_sp: rep.working_sp,
+                out: rep.out,
+                saturated: rep.saturated,
+                sp_min: cfg.sp_min,
+                sp_max: cfg.sp_max,
+                out_min: cfg.out_min,
+                out_max: cfg.out_max,
+                out_rate_max: cfg.out_rate_max,
+                tuning: cfg.tuning,
+                model: ModelSnapshot {
+                    a: m.a().to_vec(),
+                    b: m.b().to_vec(),
+                    delay: m.delay(),
+                    gain: m.steady_state_gain(),
+                    source: if self.last_model_ms[if id == LoopId::Outer { 0 } else { 1 }].is_some() {
+                        "identified"
+                    } else {
+                        "configured"
+                    },
+                    last_update_ms: self.last_model_ms[if id == LoopId::Outer { 0 } else { 1 }],
+                    identification: cfg.identification,
+                    beta_min: cfg.rls.beta_min,
+                    beta: last.beta,
+                    updates: ident.updates(),
+                    last_rejection: last.rejection.map(|x| x.to_string()),
+                },
+            }
+        };
+        // Verdict slots: 0 = thick (inner), 1 = thin (outer).
+        let outer = lp(LoopId::Outer, 1);
+        let inner = lp(LoopId::Inner, 0);
+        let drive = self.station.drive();
+        let sim = self.line.as_sim();
+        let modes = c.modes();
+        let step = match (modes.inner, modes.outer) {
+            (Mode::Cas, Mode::Auto) if self.last_model_ms[0].is_some() => "done",
+            (Mode::Cas, _) => "step2",
+            _ => "step1",
+        };
+        Snapshot {
+            t_ms: t,
+            tick: self.tick,
+            speedup: self.settings.speedup,
+            algorithm: c.algorithm(),
+            line: LineSnapshot {
+                kind: self.line.kind(),
+                speed_m_per_min: drive.map(|d| d.actual_m_per_min),
+                applied_m_per_min: drive.map(|d| d.applied_setpoint_m_per_min),
+                ready: drive.is_some_and(|d| d.ready),
+                fault: drive.and_then(|d| d.fault),
+                throughput_kg_per_h: sim.map(|s| s.throughput_kg_per_h()),
+                thin_true_um: sim.map(|s| s.thin_at_gauge_um()),
+            },
+            outer,
+            inner,
+            alarms: self.alarms.list().to_vec(),
+            commissioning: Commissioning {
+                step,
+                inner_identified: self.last_model_ms[1].is_some(),
+                outer_identified: self.last_model_ms[0].is_some(),
+            },
+            disturbances: sim.map(|s| s.disturbances().clone()),
+            timing: self.timing.lock().map(|t| *t).unwrap_or_default(),
+        }
+    }
+
+    fn handle(&mut self, cmd: Command) {
+        let t = self.now_ms();
+        let (action, old, new, result) = self.apply(&cmd.request);
+        let result_text = match &result {
+            Ok(()) => "ok".to_string(),
+            Err(e) => format!("rejected: {e}"),
+        };
+        let message = match &result {
+            Ok(()) => format!("{} set {action}: {old} → {new}", cmd.user),
+            Err(e) => format!("{} asked {action} = {new}: rejected ({e})", cmd.user),
+        };
+        self.record_event(EventRecord {
+            id: 0,
+            t_ms: t,
+            kind: "operator".into(),
+            user: Some(cmd.user.clone()),
+            action: Some(action),
+            old: Some(old),
+            new: Some(new),
+            result: Some(result_text),
+            message,
+        });
+        if result.is_ok() {
+            self.persist();
+        }
+        self.publish();
+        let reply = result.map(|()| self.snapshot.borrow().clone());
+        let _ = cmd.reply.send(reply);
+    }
+
+    /// Applies a request: `(action, old, new, result)` for the audit trail.
+    fn apply(&mut self, req: &Request) -> (String, String, String, Result<(), CommandError>) {
+        let t = self.now_ms();
+        match req {
+            Request::Mode(id, mode) => {
+                let old = format!("{:?}", self.cascade().modes().get(*id)).to_uppercase();
+                let r = self.cascade_mut().set_mode(*id, *mode).map(|_| ()).map_err(|e| CommandError::from_cascade(&e));
+                if r.is_ok() {
+                    self.resume = None;
+                }
+                (format!("{id}.mode"), old, format!("{mode:?}").to_uppercase(), r)
+            }
+            Request::Setpoint(id, v) => {
+                let old = format!("{}", self.cascade().setpoint(*id));
+                let r = self.cascade_mut().set_setpoint(*id, *v).map_err(|e| CommandError::from_cascade(&e));
+                (format!("{id}.setpoint"), old, format!("{v}"), r)
+            }
+            Request::Output(id, v) => {
+                let old = format!("{}", self.cascade().loop_report(*id).out);
+                let r = self.cascade_mut().set_output(*id, *v).map_err(|e| CommandError::from_cascade(&e));
+                (format!("{id}.output"), old, format!("{v}"), r)
+            }
+            Request::Tuning(id, tr) => {
+                let cfg = self.cascade().loop_config(*id).clone();
+                let old = format!(
+                    "N1={} N2={} Nu={} λ={} out=[{}, {}] rate={}",
+                    cfg.tuning.n1,
+                    cfg.tuning.n2,
+                    cfg.tuning.nu,
+                    cfg.tuning.lambda,
+                    cfg.out_min,
+                    cfg.out_max,
+                    cfg.out_rate_max
+                );
+                let tuning = GpcTuning {
+                    n1: tr.n1.unwrap_or(cfg.tuning.n1),
+                    n2: tr.n2.unwrap_or(cfg.tuning.n2),
+                    nu: tr.nu.unwrap_or(cfg.tuning.nu),
+                    lambda: tr.lambda.unwrap_or(cfg.tuning.lambda),
+                    alpha: cfg.tuning.alpha,
+                };
+                let (lo, hi, rate) = (
+                    tr.out_min.unwrap_or(cfg.out_min),
+                    tr.out_max.unwrap_or(cfg.out_max),
+                    tr.out_rate_max.unwrap_or(cfg.out_rate_max),
+                );
+                let new = format!(
+                    "N1={} N2={} Nu={} λ={} out=[{lo}, {hi}] rate={rate}",
+                    tuning.n1, tuning.n2, tuning.nu, tuning.lambda
+                );
+                // Both or neither: try on a copy first so a bad limit leaves the tuning untouched.
+                let mut trial = self.cascade().clone();
+                let r = trial
+                    .set_tuning(*id, tuning)
+                    .and_then(|()| trial.set_limits(*id, lo, hi, rate))
+                    .map_err(|e| CommandError::from_cascade(&e));
+                if r.is_ok() {
+                    *self.cascade_mut() = trial;
+                }
+                (format!("{id}.tuning"), old, new, r)
+            }
+            Request::Identification { lp, enabled, beta_min, reset } => {
+                let cfg = self.cascade().loop_config(*lp).clone();
+                let old = format!("enabled={} beta_min={}", cfg.identification, cfg.rls.beta_min);
+                let new = format!(
+                    "enabled={} beta_min={} reset={reset}",
+                    enabled.unwrap_or(cfg.identification),
+                    beta_min.unwrap_or(cfg.rls.beta_min)
+                );
+                let mut trial = self.cascade().clone();
+                let r = trial
+                    .set_identification(*lp, *enabled, *beta_min, *reset)
+                    .map_err(|e| CommandError::from_cascade(&e));
+                if r.is_ok() {
+                    *self.cascade_mut() = trial;
+                }
+                (format!("{lp}.identification"), old, new, r)
+            }
+            Request::Disturbances(d) => {
+                let new = serde_json::to_string(d).unwrap_or_default();
+                let Some(sim) = self.line.as_sim_mut() else {
+                    return (
+                        "sim.disturbances".into(),
+                        String::new(),
+                        new,
+                        Err(CommandError::new("not_simulated", "the line is not simulated", None)),
+                    );
+                };
+                let old = serde_json::to_string(sim.disturbances()).unwrap_or_default();
+                let r =
+                    sim.set_disturbances(d.clone()).map_err(|e| CommandError::new("invalid", e.message, Some(e.field)));
+                ("sim.disturbances".into(), old, new, r)
+            }
+            Request::AckAlarm(id) => {
+                let r = self.alarms.ack(id, t);
+                let (old, res) = match r {
+                    Ok(change) => {
+                        let _ = self.live.send(Broadcast::Alarm(Arc::new(change)));
+                        ("unacked".to_string(), Ok(()))
+                    }
+                    Err(e @ super::alarms::AckError::Unknown(_)) => {
+                        (String::new(), Err(CommandError::new("not_found", e.to_string(), Some("id"))))
+                    }
+                    Err(e) => (String::new(), Err(CommandError::new("invalid", e.to_string(), Some("id")))),
+                };
+                (format!("alarm.{id}.ack"), old, "acked".into(), res)
+            }
+        }
+    }
+}

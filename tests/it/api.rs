@@ -1,0 +1,619 @@
+//! The HMI server over HTTP: spawned on port 0 with a temporary database at high speed-up, as
+//! a script or a browser would use it.
+
+use filmline::app::Application;
+use filmline::config::Config;
+use reqwest::StatusCode;
+use serde_json::{Value, json};
+use std::path::PathBuf;
+use std::time::Duration;
+
+pub const ADMIN_PW: &str = "admin-password-1";
+
+pub struct TestApp {
+    pub app: Option<Application>,
+    pub base: String,
+    pub client: reqwest::Client,
+    pub dir: PathBuf,
+    pub token: String,
+}
+
+pub fn temp_dir(tag: &str) -> PathBuf {
+    use std::sync::atomic::{AtomicU32, Ordering};
+    static N: AtomicU32 = AtomicU32::new(0);
+    let d = std::env::temp_dir().join(format!(
+        "filmline-{tag}-{}-{}",
+        std::process::id(),
+        N.fetch_add(1, Ordering::Relaxed)
+    ));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+pub fn test_config(dir: &std::path::Path, speedup: f64) -> Config {
+    let mut c = Config::shipped().unwrap();
+    c.server.bind = "127.0.0.1:0".into();
+    c.server.db = dir.join("filmline.db").to_string_lossy().into_owned();
+    c.server.speedup = speedup;
+    c
+}
+
+pub async fn spawn_app_with(cfg: Config, dir: PathBuf) -> TestApp {
+    let app = Application::build_with(cfg, Some(ADMIN_PW.into())).await.unwrap();
+    let base = format!("http://{}", app.addr());
+    let client = reqwest::Client::builder().cookie_store(true).build().unwrap();
+    let mut t = TestApp { app: Some(app), base, client, dir, token: String::new() };
+    t.token = t.login("admin", ADMIN_PW).await;
+    t
+}
+
+pub async fn spawn_app(speedup: f64) -> TestApp {
+    let dir = temp_dir("api");
+    spawn_app_with(test_config(&dir, speedup), dir).await
+}
+
+impl TestApp {
+    pub fn url(&self, path: &str) -> String {
+        format!("{}{path}", self.base)
+    }
+    pub async fn login(&self, user: &str, pw: &str) -> String {
+        let r = self
+            .client
+            .post(self.url("/api/v1/auth/login"))
+            .json(&json!({"username": user, "password": pw}))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), StatusCode::OK, "login {user}");
+        r.json::<Value>().await.unwrap()["token"].as_str().unwrap().to_string()
+    }
+    /// A request with a bearer token (no cookies: a fresh client).
+    pub async fn call(
+        &self,
+        token: &str,
+        method: reqwest::Method,
+        path: &str,
+        body: Option<Value>,
+    ) -> (StatusCode, Value) {
+        let c = reqwest::Client::new();
+        let mut rb = c.request(method, self.url(path)).bearer_auth(token);
+        if let Some(b) = body {
+            rb = rb.json(&b);
+        }
+        let r = rb.send().await.unwrap();
+        let status = r.status();
+        let text = r.text().await.unwrap();
+        (status, serde_json::from_str(&text).unwrap_or(Value::String(text)))
+    }
+    pub async fn get(&self, path: &str) -> Value {
+        let (s, v) = self.call(&self.token, reqwest::Method::GET, path, None).await;
+        assert_eq!(s, StatusCode::OK, "{path}: {v}");
+        v
+    }
+    pub async fn put(&self, path: &str, body: Value) -> (StatusCode, Value) {
+        self.call(&self.token, reqwest::Method::PUT, path, Some(body)).await
+    }
+    pub async fn status(&self) -> Value {
+        self.get("/api/v1/status").await
+    }
+    /// Waits until line time has advanced by `line_s` seconds.
+    pub async fn wait_line(&self, line_s: f64) {
+        let t0 = self.status().await["t_ms"].as_i64().unwrap();
+        for _ in 0..20_000 {
+            if self.status().await["t_ms"].as_i64().unwrap() >= t0 + (line_s * 1000.0) as i64 {
+                return;
+            }
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+        panic!("line time did not advance");
+    }
+    pub async fn add_user(&self, name: &str, role: &str) -> String {
+        let pw = format!("{name}-password-1");
+        let (s, v) = self
+            .call(
+                &self.token,
+                reqwest::Method::POST,
+                "/api/v1/users",
+                Some(json!({"name": name, "role": role, "password": pw})),
+            )
+            .await;
+        assert_eq!(s, StatusCode::CREATED, "{v}");
+        self.login(name, &pw).await
+    }
+    /// Events of `kind` once one matches `pred` (the writer stores them asynchronously).
+    pub async fn event_where(&self, kind: &str, pred: impl Fn(&Value) -> bool) -> Value {
+        for _ in 0..300 {
+            let ev = self.get(&format!("/api/v1/events?kind={kind}&limit=10000")).await;
+            if let Some(e) = ev.as_array().unwrap().iter().find(|e| pred(e)) {
+                return e.clone();
+            }
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+        panic!("no matching {kind} event");
+    }
+    pub async fn stop(mut self) -> PathBuf {
+        if let Some(app) = self.app.take() {
+            app.stop().await;
+        }
+        self.dir.clone()
+    }
+}
+
+fn assert_error(status: StatusCode, v: &Value, want_status: StatusCode, field: &str) {
+    assert_eq!(status, want_status, "{v}");
+    assert!(v["error"]["code"].is_string() && v["error"]["message"].is_string(), "{v}");
+    assert_eq!(v["error"]["field"], field, "{v}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_step_commissioning_over_rest_then_history_events_and_kpis() {
+    let t = spawn_app(2000.0).await;
+    let s = t.status().await;
+    assert_eq!(s["loops"]["outer"]["mode"], "MAN");
+    assert_eq!(s["units"]["thickness"], "µm");
+    assert!(s["loops"]["inner"]["permitted_modes"].as_array().unwrap().contains(&json!("AUTO")));
+    // Step 1: outer MAN, inner AUTO, RLS on and reset, small setpoint steps to excite it.
+    let (st, v) = t
+        .call(
+            &t.token,
+            reqwest::Method::PUT,
+            "/api/v1/loops/inner/identification",
+            Some(json!({"enabled": true, "reset": true})),
+        )
+        .await;
+    assert_eq!(st, StatusCode::OK, "{v}");
+    let (st, v) = t.put("/api/v1/loops/inner/mode", json!({"mode": "AUTO"})).await;
+    assert_eq!(st, StatusCode::OK, "{v}");
+    assert_eq!(v["mode"], "AUTO");
+    for k in 0..16 {
+        let sp = if k % 2 == 0 { 1050.4 } else { 1030.4 };
+        let (st, v) = t.put("/api/v1/loops/inner/setpoint", json!({"value": sp})).await;
+        assert_eq!(st, StatusCode::OK, "{v}");
+        t.wait_line(90.0).await;
+    }
+    t.put("/api/v1/loops/inner/setpoint", json!({"value": 1040.4})).await;
+    t.wait_line(300.0).await;
+    let m = t.get("/api/v1/loops/inner/model").await;
+    assert_eq!(m["source"], "identified", "{m}");
+    let g = m["gain"].as_f64().unwrap();
+    assert!((g + 1.0).abs() < 0.25, "inner gain {g}");
+    // Step 2: inner CAS, outer AUTO, outer identification, a few setpoint moves.
+    t.call(
+        &t.token,
+        reqwest::Method::PUT,
+        "/api/v1/loops/outer/identification",
+        Some(json!({"enabled": true, "reset": true})),
+    )
+    .await;
+    let (st, v) = t.put("/api/v1/loops/inner/mode", json!({"mode": "CAS"})).await;
+    assert_eq!(st, StatusCode::OK, "{v}");
+    let (st, v) = t.put("/api/v1/loops/outer/mode", json!({"mode": "AUTO"})).await;
+    assert_eq!(st, StatusCode::OK, "{v}");
+    for k in 0..10 {
+        let sp = if k % 2 == 0 { 85.4 } else { 84.6 };
+        t.put("/api/v1/loops/outer/setpoint", json!({"value": sp})).await;
+        t.wait_line(480.0).await;
+    }
+    t.put("/api/v1/loops/outer/setpoint", json!({"value": 85.0})).await;
+    t.wait_line(1800.0).await;
+    let s = t.status().await;
+    assert_eq!(s["commissioning"]["step"], "done", "{}", s["commissioning"]);
+    assert_eq!(s["loops"]["outer"]["model"]["source"], "identified");
+    // History: every tag has rows; the thin film has been within ±1 % over the last 20 min.
+    let to = s["time"].as_str().unwrap().to_string();
+    let h = t.get(&format!("/api/v1/history?tags=outer.pv,inner.out&max_points=40&to={}", urlencode(&to))).await;
+    let pts = h["tags"]["outer.pv"]["points"].as_array().unwrap();
+    assert!(!pts.is_empty() && pts.len() <= 40, "{}", pts.len());
+    let recent: Vec<&Value> = pts.iter().rev().take(13).collect();
+    for p in recent {
+        let (lo, hi) = (p[2].as_f64().unwrap(), p[3].as_f64().unwrap());
+        assert!(lo > 85.0 * 0.99 && hi < 85.0 * 1.01, "thin film out of ±1 %: {p}");
+    }
+    let csv = reqwest::Client::new()
+        .get(t.url("/api/v1/history.csv?tags=inner.pv&max_points=10"))
+        .bearer_auth(&t.token)
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(csv.starts_with("tag,t,t_ms,mean,min,max\ninner.pv,"), "{csv}");
+    // The audit trail has the operator actions with user, old → new and result.
+    let close = t.event_where("operator", |e| e["action"] == "inner.mode" && e["new"] == "CAS").await;
+    assert_eq!(close["user"], "admin");
+    assert_eq!(close["old"], "AUTO");
+    assert_eq!(close["result"], "ok");
+    t.stop().await;
+}
+
+fn urlencode(s: &str) -> String {
+    s.replace(':', "%3A").replace('+', "%2B")
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_write_route_refuses_bad_input_naming_the_field_and_changes_nothing() {
+    let t = spawn_app(200.0).await;
+    t.wait_line(30.0).await;
+    let before = t.status().await;
+    use reqwest::Method as M;
+    let cases: Vec<(M, &str, Value, StatusCode, &str)> = vec![
+        (M::PUT, "/api/v1/loops/inner/mode", json!({"mode": "TURBO"}), StatusCode::BAD_REQUEST, "mode"),
+        (M::PUT, "/api/v1/loops/outer/mode", json!({"mode": "CAS"}), StatusCode::CONFLICT, "mode"),
+        (M::PUT, "/api/v1/loops/outer/mode", json!({"mode": "AUTO"}), StatusCode::CONFLICT, "mode"),
+        (M::PUT, "/api/v1/loops/inner/mode", json!({"mod": "AUTO"}), StatusCode::BAD_REQUEST, "mod"),
+        (M::PUT, "/api/v1/loops/middle/mode", json!({"mode": "AUTO"}), StatusCode::NOT_FOUND, "loop"),
+        (M::PUT, "/api/v1/loops/inner/setpoint", json!({"value": 5000.0}), StatusCode::BAD_REQUEST, "value"),
+        (M::PUT, "/api/v1/loops/inner/setpoint", json!({"value": "thick"}), StatusCode::BAD_REQUEST, "value"),
+        (M::PUT, "/api/v1/loops/inner/setpoint", json!({}), StatusCode::BAD_REQUEST, "value"),
+        (M::PUT, "/api/v1/loops/inner/output", json!({"value": 99.0}), StatusCode::BAD_REQUEST, "value"),
+        (M::PUT, "/api/v1/loops/outer/output", json!({"value": 1000.0}), StatusCode::CONFLICT, "mode"),
+        (M::PUT, "/api/v1/loops/inner/tuning", json!({"nu": 0}), StatusCode::BAD_REQUEST, "nu"),
+        (M::PUT, "/api/v1/loops/inner/tuning", json!({"n2": 4, "out_min": 50.0}), StatusCode::BAD_REQUEST, "out_max"),
+        (M::PUT, "/api/v1/loops/inner/tuning", json!({"lambda": -1.0}), StatusCode::BAD_REQUEST, "lambda"),
+        (M::PUT, "/api/v1/loops/inner/identification", json!({"beta_min": 2.0}), StatusCode::BAD_REQUEST, "beta_min"),
+        (
+            M::PUT,
+            "/api/v1/sim/disturbances",
+            json!({"throughput_pct": 90.0}),
+            StatusCode::BAD_REQUEST,
+            "throughput_pct",
+        ),
+        (
+            M::PUT,
+            "/api/v1/sim/disturbances",
+            json!({"thick_gauge": {"kind": "melted"}}),
+            StatusCode::BAD_REQUEST,
+            "thick_gauge.kind",
+        ),
+        (M::POST, "/api/v1/alarms/no_such_alarm/ack", json!({}), StatusCode::NOT_FOUND, "id"),
+        (M::POST, "/api/v1/alarms/thin_deviation/ack", json!({}), StatusCode::BAD_REQUEST, "id"),
+        (
+            M::POST,
+            "/api/v1/design",
+            json!({"a": [1.0, -0.8], "b": [0.4], "n2": 3, "nu": 5, "lambda": 0.8}),
+            StatusCode::BAD_REQUEST,
+            "nu",
+        ),
+        (
+            M::POST,
+            "/api/v1/users",
+            json!({"name": "x y", "role": "viewer", "password": "long-enough-1"}),
+            StatusCode::BAD_REQUEST,
+            "name",
+        ),
+        (
+            M::POST,
+            "/api/v1/users",
+            json!({"name": "bob", "role": "king", "password": "long-enough-1"}),
+            StatusCode::BAD_REQUEST,
+            "role",
+        ),
+        (
+            M::POST,
+            "/api/v1/users",
+            json!({"name": "bob", "role": "viewer", "password": "short"}),
+            StatusCode::BAD_REQUEST,
+            "password",
+        ),
+    ];
+    for (m, path, body, want, field) in cases {
+        let (s, v) = t.call(&t.token, m.clone(), path, Some(body.clone())).await;
+        assert_error(s, &v, want, field);
+        let _ = (m, path);
+    }
+    let (s, v) = t.call(&t.token, M::GET, "/api/v1/history?tags=outer.nonsense", None).await;
+    assert_error(s, &v, StatusCode::BAD_REQUEST, "tags");
+    let (s, v) = t.call(&t.token, M::GET, "/api/v1/history?tags=outer.pv&from=yesterday", None).await;
+    assert_error(s, &v, StatusCode::BAD_REQUEST, "from");
+    let (s, v) = t.call(&t.token, M::GET, "/api/v1/history?tags=outer.pv&max_points=0", None).await;
+    assert_error(s, &v, StatusCode::BAD_REQUEST, "max_points");
+    let (s, v) = t.call(&t.token, M::GET, "/api/v1/events?kind=gossip", None).await;
+    assert_error(s, &v, StatusCode::BAD_REQUEST, "kind");
+    // Nothing changed.
+    let after = t.status().await;
+    for lp in ["outer", "inner"] {
+        for k in ["mode", "sp", "tuning", "out_min", "out_max", "out_rate_max"] {
+            assert_eq!(before["loops"][lp][k], after["loops"][lp][k], "{lp}.{k}");
+        }
+        assert_eq!(before["loops"][lp]["model"]["beta_min"], after["loops"][lp]["model"]["beta_min"]);
+    }
+    assert_eq!(before["disturbances"], after["disturbances"]);
+    // Rejections are audited too.
+    t.event_where("operator", |e| {
+        e["action"] == "inner.setpoint" && e["result"].as_str().unwrap_or("").starts_with("rejected")
+    })
+    .await;
+    // A body over the limit.
+    let big = "x".repeat(100_000);
+    let r = reqwest::Client::new()
+        .put(t.url("/api/v1/loops/inner/setpoint"))
+        .bearer_auth(&t.token)
+        .header("content-type", "application/json")
+        .body(format!("{{\"value\": 1.0, \"pad\": \"{big}\"}}"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::PAYLOAD_TOO_LARGE);
+    t.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn roles_are_enforced_on_every_route() {
+    let t = spawn_app(200.0).await;
+    let viewer = t.add_user("vera", "viewer").await;
+    let operator = t.add_user("otto", "operator").await;
+    let engineer = t.add_user("erin", "engineer").await;
+    t.wait_line(30.0).await;
+    use reqwest::Method as M;
+    // (method, path, body, least role)
+    let routes: Vec<(M, &str, Value, u8)> = vec![
+        (M::GET, "/api/v1/status", json!(null), 0),
+        (M::GET, "/api/v1/loops/inner", json!(null), 0),
+        (M::GET, "/api/v1/loops/inner/tuning", json!(null), 0),
+        (M::GET, "/api/v1/loops/inner/model", json!(null), 0),
+        (M::GET, "/api/v1/history?tags=inner.out", json!(null), 0),
+        (M::GET, "/api/v1/events", json!(null), 0),
+        (M::GET, "/api/v1/alarms", json!(null), 0),
+        (M::GET, "/api/v1/auth/me", json!(null), 0),
+        (M::POST, "/api/v1/design", json!({"a": [1.0, -0.8], "b": [0.4, 0.6], "n2": 3, "lambda": 0.8}), 0),
+        (M::PUT, "/api/v1/loops/inner/setpoint", json!({"value": 1040.4}), 1),
+        (M::PUT, "/api/v1/loops/inner/output", json!({"value": 30.0}), 1),
+        (M::PUT, "/api/v1/loops/inner/mode", json!({"mode": "MAN"}), 1),
+        (M::PUT, "/api/v1/loops/inner/tuning", json!({"lambda": 0.5}), 2),
+        (M::PUT, "/api/v1/loops/inner/identification", json!({"enabled": true}), 2),
+        (M::GET, "/api/v1/sim/disturbances", json!(null), 2),
+        (M::PUT, "/api/v1/sim/disturbances", json!({}), 2),
+        (M::POST, "/api/v1/users", json!({"name": "zed", "role": "viewer", "password": "zed-password-1"}), 3),
+    ];
+    let tokens = [&viewer, &operator, &engineer, &t.token];
+    for (m, path, body, least) in &routes {
+        let body = (!body.is_null()).then(|| body.clone());
+        let (s, v) = t.call("not-a-token", m.clone(), path, body.clone()).await;
+        assert_eq!(s, StatusCode::UNAUTHORIZED, "{m} {path} anonymous: {v}");
+        for (level, tok) in tokens.iter().enumerate() {
+            let (s, v) = t.call(tok, m.clone(), path, body.clone()).await;
+            if level as u8 >= *least {
+                assert!(s.is_success(), "{m} {path} as level {level}: {s} {v}");
+            } else {
+                assert_eq!(s, StatusCode::FORBIDDEN, "{m} {path} as level {level}: {v}");
+            }
+        }
+    }
+    // Alarm ack is an operator action (nothing to ack → 400, but not 403).
+    let (s, _) = t.call(&viewer, M::POST, "/api/v1/alarms/thin_deviation/ack", None).await;
+    assert_eq!(s, StatusCode::FORBIDDEN);
+    let (s, _) = t.call(&operator, M::POST, "/api/v1/alarms/thin_deviation/ack", None).await;
+    assert_eq!(s, StatusCode::BAD_REQUEST);
+    let me = t.call(&engineer, M::GET, "/api/v1/auth/me", None).await.1;
+    assert_eq!(me["role"], "engineer");
+    t.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn browser_sessions_csrf_login_flood_and_logout() {
+    let t = spawn_app(200.0).await;
+    // The login set an HttpOnly SameSite=Strict cookie; the cookie alone authenticates reads.
+    let r = t
+        .client
+        .post(t.url("/api/v1/auth/login"))
+        .json(&json!({"username": "admin", "password": ADMIN_PW}))
+        .send()
+        .await
+        .unwrap();
+    let cookie = r.headers()["set-cookie"].to_str().unwrap().to_string();
+    assert!(cookie.contains("HttpOnly") && cookie.contains("SameSite=Strict"), "{cookie}");
+    let r = t.client.get(t.url("/api/v1/auth/me")).send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::OK);
+    // A cookie-authenticated write from another origin is refused; from the page's own, taken.
+    let host = t.base.trim_start_matches("http://").to_string();
+    let r = t
+        .client
+        .put(t.url("/api/v1/loops/inner/setpoint"))
+        .header("origin", "http://evil.example")
+        .json(&json!({"value": 1040.4}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::FORBIDDEN);
+    let v: Value = r.json().await.unwrap();
+    assert_eq!(v["error"]["code"], "csrf");
+    let r = t
+        .client
+        .put(t.url("/api/v1/loops/inner/setpoint"))
+        .header("origin", format!("http://{host}"))
+        .json(&json!({"value": 1040.4}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::OK);
+    let r = t
+        .client
+        .put(t.url("/api/v1/loops/inner/setpoint"))
+        .header("sec-fetch-site", "cross-site")
+        .json(&json!({"value": 1040.4}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::FORBIDDEN);
+    // A login flood: the sixth failure within a minute is 429, even with the right password.
+    let c = reqwest::Client::new();
+    for _ in 0..5 {
+        let r = c
+            .post(t.url("/api/v1/auth/login"))
+            .json(&json!({"username": "admin", "password": "wrong-password"}))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), StatusCode::UNAUTHORIZED);
+    }
+    let r = c
+        .post(t.url("/api/v1/auth/login"))
+        .json(&json!({"username": "admin", "password": ADMIN_PW}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::TOO_MANY_REQUESTS);
+    // Logout ends the session.
+    let r =
+        t.client.post(t.url("/api/v1/auth/logout")).header("origin", format!("http://{host}")).send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::NO_CONTENT);
+    let r = t.client.get(t.url("/api/v1/auth/me")).send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::UNAUTHORIZED);
+    t.event_where("auth", |e| e["result"] == "rejected: bad credentials").await;
+    t.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn websocket_gets_a_snapshot_then_samples() {
+    use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+    let t = spawn_app(500.0).await;
+    let url = t.base.replace("http://", "ws://") + "/api/v1/ws";
+    let mut req = url.clone().into_client_request().unwrap();
+    req.headers_mut().insert("authorization", format!("Bearer {}", t.token).parse().unwrap());
+    let (mut ws, _) = tokio_tungstenite::connect_async(req).await.unwrap();
+    use futures_util::StreamExt;
+    let first: Value = serde_json::from_str(ws.next().await.unwrap().unwrap().to_text().unwrap()).unwrap();
+    assert_eq!(first["type"], "snapshot");
+    assert!(first["outer"]["mode"].is_string());
+    let mut samples = 0;
+    for _ in 0..200 {
+        let m = tokio::time::timeout(Duration::from_secs(5), ws.next()).await.unwrap().unwrap().unwrap();
+        let v: Value = serde_json::from_str(m.to_text().unwrap()).unwrap();
+        if v["type"] == "sample" {
+            assert!(v["values"]["inner.out"].is_number(), "{v}");
+            samples += 1;
+            if samples == 3 {
+                break;
+            }
+        }
+    }
+    assert_eq!(samples, 3);
+    // Without a login, or from another origin, no upgrade.
+    let req = url.clone().into_client_request().unwrap();
+    assert!(tokio_tungstenite::connect_async(req).await.is_err());
+    let mut req = url.into_client_request().unwrap();
+    req.headers_mut().insert("authorization", format!("Bearer {}", t.token).parse().unwrap());
+    req.headers_mut().insert("origin", "http://evil.example".parse().unwrap());
+    assert!(tokio_tungstenite::connect_async(req).await.is_err());
+    t.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn restart_resumes_modes_setpoints_and_models_without_a_bump() {
+    let dir = temp_dir("restart");
+    let t = spawn_app_with(test_config(&dir, 1000.0), dir.clone()).await;
+    t.wait_line(150.0).await; // one outer window, so the thin film is measured
+    assert_eq!(t.put("/api/v1/loops/inner/mode", json!({"mode": "AUTO"})).await.0, StatusCode::OK);
+    assert_eq!(t.put("/api/v1/loops/inner/mode", json!({"mode": "CAS"})).await.0, StatusCode::OK);
+    assert_eq!(t.put("/api/v1/loops/outer/mode", json!({"mode": "AUTO"})).await.0, StatusCode::OK);
+    assert_eq!(t.put("/api/v1/loops/outer/setpoint", json!({"value": 84.0})).await.0, StatusCode::OK);
+    assert_eq!(t.put("/api/v1/loops/inner/tuning", json!({"lambda": 0.7})).await.0, StatusCode::OK);
+    t.wait_line(1800.0).await;
+    // Freeze the identifiers so the models can be compared across the restart.
+    for lp in ["inner", "outer"] {
+        let (s, v) = t
+            .call(
+                &t.token,
+                reqwest::Method::PUT,
+                &format!("/api/v1/loops/{lp}/identification"),
+                Some(json!({"enabled": false})),
+            )
+            .await;
+        assert_eq!(s, StatusCode::OK, "{v}");
+    }
+    let before = t.status().await;
+    let dir = t.stop().await;
+    let t = spawn_app_with(test_config(&dir, 1000.0), dir.clone()).await;
+    // The modes come back once both gauges are measured again (one outer window).
+    t.wait_line(200.0).await;
+    let after = t.status().await;
+    assert!(after["t_ms"].as_i64() > before["t_ms"].as_i64(), "line time continues");
+    assert_eq!(after["loops"]["outer"]["mode"], "AUTO");
+    assert_eq!(after["loops"]["inner"]["mode"], "CAS");
+    assert_eq!(after["loops"]["outer"]["sp"], 84.0);
+    assert_eq!(after["loops"]["inner"]["tuning"]["lambda"], 0.7);
+    assert_eq!(after["loops"]["inner"]["model"]["identification"], false);
+    assert_eq!(before["loops"]["inner"]["model"]["a"], after["loops"]["inner"]["model"]["a"]);
+    assert_eq!(before["loops"]["outer"]["model"]["b"], after["loops"]["outer"]["model"]["b"]);
+    let (v0, v1) =
+        (before["line"]["speed_m_per_min"].as_f64().unwrap(), after["line"]["speed_m_per_min"].as_f64().unwrap());
+    assert!((v0 - v1).abs() < 0.1, "speed bump on restart: {v0} → {v1}");
+    let (w0, w1) = (
+        before["loops"]["inner"]["working_sp"].as_f64().unwrap(),
+        after["loops"]["inner"]["working_sp"].as_f64().unwrap(),
+    );
+    assert!((w0 - w1).abs() < 3.0, "thick-sheet setpoint bump on restart: {w0} → {w1}");
+    let thin = after["line"]["thin_true_um"].as_f64().unwrap();
+    assert!((thin - 84.0).abs() < 0.84, "thin film {thin} after restart");
+    t.event_where("mode", |e| e["message"].as_str().unwrap_or("").starts_with("resumed after restart")).await;
+    t.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_database_outage_loses_no_samples_and_raises_an_alarm() {
+    let t = spawn_app(100.0).await;
+    t.wait_line(60.0).await;
+    // Another process holds the write lock for a while (as a backup tool or a stuck reader might).
+    let db_path = PathBuf::from(test_config(&t.dir, 1.0).server.db);
+    use sqlx::Connection;
+    let mut blocker =
+        sqlx::SqliteConnection::connect_with(&sqlx::sqlite::SqliteConnectOptions::new().filename(&db_path))
+            .await
+            .unwrap();
+    sqlx::query("BEGIN EXCLUSIVE").execute(&mut blocker).await.unwrap();
+    let t_lock = t.status().await["t_ms"].as_i64().unwrap();
+    tokio::time::sleep(Duration::from_secs(8)).await;
+    let during = t.status().await;
+    let ids: Vec<&str> = during["alarms"].as_array().unwrap().iter().map(|a| a["id"].as_str().unwrap()).collect();
+    assert!(ids.contains(&"history"), "no history alarm during the outage: {ids:?}");
+    sqlx::query("ROLLBACK").execute(&mut blocker).await.unwrap();
+    drop(blocker);
+    let t_unlock = t.status().await["t_ms"].as_i64().unwrap();
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let app = t.app.as_ref().unwrap();
+    // Every tick of the outage is in the table: one `inner.out` row per 15 s of line time.
+    let rows: i64 =
+        sqlx::query_scalar("SELECT count(*) FROM samples WHERE tag = 'inner.out' AND t_ms >= ? AND t_ms <= ?")
+            .bind(t_lock)
+            .bind(t_unlock)
+            .fetch_one(&app.db().reader)
+            .await
+            .unwrap();
+    let expected = (t_unlock - t_lock) / 15_000;
+    assert!(rows >= expected - 1 && expected > 20, "{rows} rows for {expected} ticks");
+    assert_eq!(app.db().health.dropped.load(std::sync::atomic::Ordering::Relaxed), 0);
+    let m = reqwest::get(t.url("/metrics")).await.unwrap().text().await.unwrap();
+    assert!(m.contains("filmline_history_dropped_total 0"), "{m}");
+    t.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn openapi_lists_every_route_and_each_answers_metrics_are_prometheus_text() {
+    let t = spawn_app(200.0).await;
+    let doc: Value = reqwest::get(t.url("/api/v1/openapi.json")).await.unwrap().json().await.unwrap();
+    for (method, path, _, _) in filmline::api::ROUTES {
+        assert!(doc["paths"][path][method.to_lowercase()].is_object(), "{method} {path} not documented");
+        let concrete = path.replace("{loop}", "inner").replace("{id}", "thin_deviation");
+        let m = reqwest::Method::from_bytes(method.as_bytes()).unwrap();
+        let (s, v) = t.call(&t.token, m, &concrete, None).await;
+        assert!(
+            s != StatusCode::NOT_FOUND && s != StatusCode::METHOD_NOT_ALLOWED || v["error"]["field"] == "id",
+            "{method} {path}: {s} {v}"
+        );
+    }
+    let m = reqwest::get(t.url("/metrics")).await.unwrap().text().await.unwrap();
+    for name in [
+        "filmline_loop_period_seconds",
+        "filmline_loop_jitter_p99_seconds",
+        "filmline_loop_overruns_total",
+        "filmline_history_queue_depth",
+        "filmline_history_lag_seconds",
+        "filmline_ws_clients",
+        "filmline_http_requests_total",
+    ] {
+        assert!(m.contains(&format!("# TYPE {name}")), "{name} missing");
+    }
+    t.stop().await;
+}
