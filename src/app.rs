@@ -49,7 +49,12 @@ pub enum AppError {
 #[derive(Debug)]
 pub struct Application {
     addr: SocketAddr,
-    shutdown: watch::Sender<bool>,
+    /// Stops the listener and the WebSocket clients.
+    stop_server: watch::Sender<bool>,
+    /// Stops the control task (after the server).
+    stop_control: watch::Sender<bool>,
+    /// Stops the writer (after the control task: it drains what both sent).
+    stop_writer: watch::Sender<bool>,
     server: JoinHandle<std::io::Result<()>>,
     control: JoinHandle<()>,
     writer: JoinHandle<()>,
@@ -133,9 +138,10 @@ impl Application {
                 task::build_cascade(&cfg, None, cfg.sim.speed_initial_m_per_min).map_err(AppError::Other)?
             }
         };
-        let resume = state.as_ref().map(|s| s.modes);
 
-        let (shutdown, shutdown_rx) = watch::channel(false);
+        let (stop_server, server_rx) = watch::channel(false);
+        let (stop_control, control_rx) = watch::channel(false);
+        let (stop_writer, writer_rx) = watch::channel(false);
         let (hist_tx, hist_rx) = mpsc::channel::<Record>(8192);
         let wcfg = writer::WriterConfig {
             buffer_records: cfg.history.buffer_records,
@@ -143,7 +149,7 @@ impl Application {
             retention_raw_days: cfg.history.retention_raw_days,
             retention_1m_days: cfg.history.retention_1m_days,
         };
-        let writer = tokio::spawn(writer::run(db.clone(), wcfg, hist_rx, shutdown_rx.clone()));
+        let writer = tokio::spawn(writer::run(db.clone(), wcfg, hist_rx, writer_rx));
         for n in notes {
             let _ = hist_tx.try_send(Record::Event(EventRecord::system(start_ms, "system", n)));
         }
@@ -153,10 +159,10 @@ impl Application {
             settings,
             line,
             cascade,
-            resume,
+            state.as_ref(),
             hist_tx.clone(),
             db.health.clone(),
-            shutdown_rx.clone(),
+            control_rx,
         );
 
         let dummy_hash = auth::hash_password("not a password of anyone").map_err(AppError::Other)?;
@@ -169,13 +175,14 @@ impl Application {
             dummy_hash,
             timing,
             metrics: Arc::new(Metrics::default()),
+            shutdown: server_rx.clone(),
         };
         let app = api::router(ctx).fallback_service(tower_http::services::ServeDir::new(&cfg.server.static_dir));
         let listener = tokio::net::TcpListener::bind(&cfg.server.bind)
             .await
             .map_err(|source| AppError::Bind { addr: cfg.server.bind.clone(), source })?;
         let addr = listener.local_addr().map_err(|source| AppError::Bind { addr: cfg.server.bind.clone(), source })?;
-        let mut stop = shutdown_rx;
+        let mut stop = server_rx;
         let server = tokio::spawn(async move {
             axum::serve(listener, app)
                 .with_graceful_shutdown(async move {
@@ -183,7 +190,18 @@ impl Application {
                 })
                 .await
         });
-        Ok(Self { addr, shutdown, server, control, writer, db, runtime, generated_admin_password })
+        Ok(Self {
+            addr,
+            stop_server,
+            stop_control,
+            stop_writer,
+            server,
+            control,
+            writer,
+            db,
+            runtime,
+            generated_admin_password,
+        })
     }
 
     /// The bound address (port 0 resolved).
@@ -204,9 +222,14 @@ impl Application {
     /// Stops gracefully: the server stops accepting and finishes requests, the control task
     /// persists its state, the writer drains, the database closes.
     pub async fn stop(self) {
-        let _ = self.shutdown.send(true);
+        // In order: no new requests (in-flight ones finish, WebSocket clients close), then the
+        // control task (it persists its state), then the writer, which drains everything both
+        // sent before it exits.
+        let _ = self.stop_server.send(true);
         let _ = self.server.await;
+        let _ = self.stop_control.send(true);
         let _ = self.control.await;
+        let _ = self.stop_writer.send(true);
         let _ = self.writer.await;
         self.db.close().await;
     }

@@ -80,6 +80,8 @@ pub struct User {
     pub via: Via,
     /// Session expiry (ms).
     pub expires_ms: i64,
+    /// SHA-256 of the session token (to re-check a long-lived WebSocket).
+    pub token_hash: String,
 }
 
 impl User {
@@ -89,25 +91,41 @@ impl User {
     }
 }
 
-/// Login throttling state.
-#[derive(Debug, Default)]
+/// Login throttling: attempts per user name in the last minute (an attempt counts from the
+/// moment it starts, so parallel guesses cannot slip past the check), and at most
+/// [`VERIFY_PARALLEL`] password verifications at once (each takes 19 MiB).
+#[derive(Debug)]
 pub struct AuthState {
-    failures: Mutex<HashMap<String, Vec<Instant>>>,
+    attempts: Mutex<HashMap<String, Vec<Instant>>>,
+    verify: tokio::sync::Semaphore,
+}
+
+/// Concurrent argon2 verifications.
+pub const VERIFY_PARALLEL: usize = 2;
+
+impl Default for AuthState {
+    fn default() -> Self {
+        Self { attempts: Mutex::new(HashMap::new()), verify: tokio::sync::Semaphore::new(VERIFY_PARALLEL) }
+    }
 }
 
 impl AuthState {
-    fn recent_failures(&self, name: &str) -> usize {
-        let mut m = self.failures.lock().unwrap_or_else(|p| p.into_inner());
+    /// Records an attempt unless `limit` attempts were made in the last minute.
+    fn try_attempt(&self, name: &str, limit: usize) -> bool {
+        let mut m = self.attempts.lock().unwrap_or_else(|p| p.into_inner());
+        m.retain(|_, v| {
+            v.retain(|t| t.elapsed().as_secs_f64() < 60.0);
+            !v.is_empty()
+        });
         let v = m.entry(name.to_string()).or_default();
-        v.retain(|t| t.elapsed().as_secs_f64() < 60.0);
-        v.len()
+        if v.len() >= limit {
+            return false;
+        }
+        v.push(Instant::now());
+        true
     }
-    fn fail(&self, name: &str) {
-        let mut m = self.failures.lock().unwrap_or_else(|p| p.into_inner());
-        m.entry(name.to_string()).or_default().push(Instant::now());
-    }
-    fn clear(&self, name: &str) {
-        let mut m = self.failures.lock().unwrap_or_else(|p| p.into_inner());
+    fn succeeded(&self, name: &str) {
+        let mut m = self.attempts.lock().unwrap_or_else(|p| p.into_inner());
         m.remove(name);
     }
 }
@@ -182,6 +200,12 @@ pub fn same_origin(headers: &HeaderMap) -> bool {
     }
 }
 
+/// The user name behind a request's credentials, best effort (for the audit of rejections).
+pub async fn user_name(ctx: &ApiContext, headers: &HeaderMap) -> Option<String> {
+    let token = bearer_token(headers).or_else(|| cookie_token(headers))?;
+    queries::session(&ctx.db, &token_hash(&token), super::now_ms()).await.ok().flatten().map(|(name, _, _)| name)
+}
+
 /// Looks the caller up; `None` when there is no (live) session.
 pub async fn authenticate(ctx: &ApiContext, parts: &Parts) -> Result<Option<User>, ApiError> {
     let (token, via) = match (bearer_token(&parts.headers), cookie_token(&parts.headers)) {
@@ -190,8 +214,8 @@ pub async fn authenticate(ctx: &ApiContext, parts: &Parts) -> Result<Option<User
         (None, None) => return Ok(None),
     };
     let now = super::now_ms();
-    let Some((name, role, expires_ms)) =
-        queries::session(&ctx.db, &token_hash(&token), now).await.map_err(ApiError::internal)?
+    let hash = token_hash(&token);
+    let Some((name, role, expires_ms)) = queries::session(&ctx.db, &hash, now).await.map_err(ApiError::internal)?
     else {
         return Ok(None);
     };
@@ -203,7 +227,7 @@ pub async fn authenticate(ctx: &ApiContext, parts: &Parts) -> Result<Option<User
             "cross-site request refused (Origin / Sec-Fetch-Site)",
         ));
     }
-    Ok(Some(User { name, role, via, expires_ms }))
+    Ok(Some(User { name, role, via, expires_ms, token_hash: hash }))
 }
 
 impl FromRequestParts<ApiContext> for User {
@@ -213,7 +237,30 @@ impl FromRequestParts<ApiContext> for User {
     }
 }
 
-/// A reader: a logged-in user, or nobody when the kiosk setting allows anonymous status reads.
+macro_rules! role_extractor {
+    ($name:ident, $role:expr, $doc:literal) => {
+        #[doc = $doc]
+        #[derive(Debug, Clone)]
+        pub struct $name(pub User);
+
+        impl FromRequestParts<ApiContext> for $name {
+            type Rejection = ApiError;
+            async fn from_request_parts(parts: &mut Parts, ctx: &ApiContext) -> Result<Self, ApiError> {
+                let user = User::from_request_parts(parts, ctx).await?;
+                // Checked before the body is read: a viewer sending a bad body gets 403.
+                user.require($role)?;
+                Ok($name(user))
+            }
+        }
+    };
+}
+
+role_extractor!(Operator, Role::Operator, "A user with at least the operator role.");
+role_extractor!(Engineer, Role::Engineer, "A user with at least the engineer role.");
+role_extractor!(Admin, Role::Admin, "A user with the admin role.");
+
+/// A reader of the status-class routes (status, loops, alarms): a logged-in user, or nobody
+/// when the kiosk setting allows anonymous status reads.
 #[derive(Debug, Clone)]
 pub struct Reader(pub Option<User>);
 
@@ -249,11 +296,12 @@ pub struct LoginReply {
     pub expires_at: String,
 }
 
-fn audit(ctx: &ApiContext, user: &str, action: &str, result: &str, message: String) {
+pub(crate) fn audit_as(ctx: &ApiContext, kind: &str, user: &str, action: &str, result: &str, message: String) {
     let e = EventRecord {
         id: 0,
-        t_ms: super::now_ms(),
-        kind: "auth".into(),
+        // Line time, like every other event.
+        t_ms: ctx.runtime.snapshot.borrow().t_ms,
+        kind: kind.into(),
         user: Some(user.to_string()),
         action: Some(action.to_string()),
         old: None,
@@ -266,10 +314,17 @@ fn audit(ctx: &ApiContext, user: &str, action: &str, result: &str, message: Stri
     }
 }
 
+fn audit(ctx: &ApiContext, user: &str, action: &str, result: &str, message: String) {
+    audit_as(ctx, "auth", user, action, result, message)
+}
+
 /// `POST /api/v1/auth/login`.
 pub async fn login(State(ctx): State<ApiContext>, body: super::ApiJson<Login>) -> Result<Response, ApiError> {
     let Login { username, password } = body.0;
-    if ctx.auth.recent_failures(&username) >= ctx.cfg.server.login_failures_per_minute as usize {
+    if username.len() > 64 || password.len() > 256 {
+        return Err(ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "wrong user name or password"));
+    }
+    if !ctx.auth.try_attempt(&username, ctx.cfg.server.login_failures_per_minute as usize) {
         audit(&ctx, &username, "login", "rejected: rate limited", format!("login for {username} throttled"));
         return Err(ApiError::new(
             StatusCode::TOO_MANY_REQUESTS,
@@ -277,17 +332,17 @@ pub async fn login(State(ctx): State<ApiContext>, body: super::ApiJson<Login>) -
             "too many failed logins; wait a minute",
         ));
     }
+    let _permit = ctx.auth.verify.acquire().await.map_err(ApiError::internal)?;
     let row = queries::user(&ctx.db, &username).await.map_err(ApiError::internal)?;
     // Verify even for unknown users, so timing does not tell which names exist.
     let phc = row.as_ref().map(|r| r.hash.clone()).unwrap_or_else(|| ctx.dummy_hash.clone());
     let pw = password.clone();
     let ok = tokio::task::spawn_blocking(move || verify_password(&pw, &phc)).await.unwrap_or(false);
     let Some(row) = row.filter(|_| ok) else {
-        ctx.auth.fail(&username);
         audit(&ctx, &username, "login", "rejected: bad credentials", format!("failed login for {username}"));
         return Err(ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "wrong user name or password"));
     };
-    ctx.auth.clear(&username);
+    ctx.auth.succeeded(&username);
     let token = new_token();
     let now = super::now_ms();
     let expires_ms = now + (ctx.cfg.server.session_hours * 3_600_000.0) as i64;
@@ -351,10 +406,9 @@ pub struct NewUser {
 /// `POST /api/v1/users` (admin): creates or replaces a user.
 pub async fn add_user(
     State(ctx): State<ApiContext>,
-    user: User,
+    Admin(user): Admin,
     body: super::ApiJson<NewUser>,
 ) -> Result<Response, ApiError> {
-    user.require(Role::Admin)?;
     let NewUser { name, role, password } = body.0;
     let Some(r) = Role::parse(&role) else {
         audit(

@@ -20,7 +20,13 @@ pub struct ApiError {
     pub message: String,
     /// The request field at fault.
     pub field: Option<String>,
+    /// Already in the audit trail (the control task records its own rejections).
+    pub audited: bool,
 }
+
+/// Response extension: this rejection is already audited.
+#[derive(Debug, Clone, Copy)]
+pub struct Audited;
 
 #[derive(Serialize)]
 struct Body<'a> {
@@ -36,15 +42,27 @@ struct Inner<'a> {
 impl ApiError {
     /// An error with a status, code and message.
     pub fn new(status: StatusCode, code: &'static str, message: impl Into<String>) -> Self {
-        Self { status, code, message: message.into(), field: None }
+        Self { status, code, message: message.into(), field: None, audited: false }
     }
     /// 400 `invalid` naming `field`.
     pub fn invalid(field: &str, message: impl Into<String>) -> Self {
-        Self { status: StatusCode::BAD_REQUEST, code: "invalid", message: message.into(), field: Some(field.into()) }
+        Self {
+            status: StatusCode::BAD_REQUEST,
+            code: "invalid",
+            message: message.into(),
+            field: Some(field.into()),
+            audited: false,
+        }
     }
     /// 404.
     pub fn not_found(field: &str, message: impl Into<String>) -> Self {
-        Self { status: StatusCode::NOT_FOUND, code: "not_found", message: message.into(), field: Some(field.into()) }
+        Self {
+            status: StatusCode::NOT_FOUND,
+            code: "not_found",
+            message: message.into(),
+            field: Some(field.into()),
+            audited: false,
+        }
     }
     /// 401.
     pub fn unauthorized() -> Self {
@@ -69,7 +87,11 @@ impl ApiError {
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         let body = Body { error: Inner { code: self.code, message: &self.message, field: self.field.as_deref() } };
-        (self.status, Json(body)).into_response()
+        let mut resp = (self.status, Json(body)).into_response();
+        if self.audited {
+            resp.extensions_mut().insert(Audited);
+        }
+        resp
     }
 }
 
@@ -77,12 +99,12 @@ impl From<CommandError> for ApiError {
     fn from(e: CommandError) -> Self {
         let status = match e.code {
             "invalid" => StatusCode::BAD_REQUEST,
-            "wrong_mode" | "refused" | "not_simulated" => StatusCode::CONFLICT,
+            "wrong_mode" | "refused" | "not_simulated" | "wrong_state" => StatusCode::CONFLICT,
             "not_found" => StatusCode::NOT_FOUND,
             "unavailable" => StatusCode::SERVICE_UNAVAILABLE,
             _ => StatusCode::BAD_REQUEST,
         };
-        Self { status, code: e.code, message: e.message, field: e.field }
+        Self { status, code: e.code, message: e.message, field: e.field, audited: true }
     }
 }
 
@@ -112,7 +134,7 @@ impl From<JsonRejection> for ApiError {
         let field = json_field(&text).unwrap_or_else(|| "body".into());
         let code = if status == StatusCode::PAYLOAD_TOO_LARGE { "too_large" } else { "invalid" };
         let status = if status == StatusCode::PAYLOAD_TOO_LARGE { status } else { StatusCode::BAD_REQUEST };
-        Self { status, code, message: text, field: Some(field) }
+        Self { status, code, message: text, field: Some(field), audited: false }
     }
 }
 

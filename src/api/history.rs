@@ -1,6 +1,6 @@
 //! Trends (`/history`, `/history.csv`) and the event log (`/events`).
 
-use super::auth::Reader;
+use super::auth::User;
 use super::error::ApiError;
 use super::{ApiContext, parse_rfc3339, rfc3339};
 use crate::history::{self, queries};
@@ -86,7 +86,7 @@ async fn fetch(ctx: &ApiContext, r: &Resolved) -> Result<BTreeMap<&'static str, 
 /// `GET /api/v1/history?tags=…&from=…&to=…&max_points=…`.
 pub async fn history(
     State(ctx): State<ApiContext>,
-    _r: Reader,
+    _u: User,
     q: Result<Query<HistoryQuery>, QueryRejection>,
 ) -> Result<Response, ApiError> {
     let Query(q) = q?;
@@ -104,7 +104,7 @@ pub async fn history(
 /// `GET /api/v1/history.csv`: `tag,t,t_ms,mean,min,max`.
 pub async fn history_csv(
     State(ctx): State<ApiContext>,
-    _r: Reader,
+    _u: User,
     q: Result<Query<HistoryQuery>, QueryRejection>,
 ) -> Result<Response, ApiError> {
     let Query(q) = q?;
@@ -138,7 +138,7 @@ const KINDS: [&str; 7] = ["operator", "mode", "control", "measurement", "alarm",
 /// `GET /api/v1/events?since=…&kind=…&limit=…`.
 pub async fn events(
     State(ctx): State<ApiContext>,
-    _r: Reader,
+    _u: User,
     q: Result<Query<EventsQuery>, QueryRejection>,
 ) -> Result<Response, ApiError> {
     let Query(q) = q?;

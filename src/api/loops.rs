@@ -1,7 +1,7 @@
 //! Status, loops (mode, setpoint, output, tuning, model, identification), design preview,
 //! alarms and simulator disturbances.
 
-use super::auth::{Reader, Role, User};
+use super::auth::{Engineer, Operator, Reader, User};
 use super::error::ApiError;
 use super::{ApiContext, ApiJson};
 use crate::control::design::design as gpc_design;
@@ -139,11 +139,10 @@ async fn ask(ctx: &ApiContext, user: &User, id: LoopId, req: Request) -> Result<
 /// `PUT /api/v1/loops/{loop}/mode`.
 pub async fn put_mode(
     State(ctx): State<ApiContext>,
-    user: User,
+    Operator(user): Operator,
     Path(name): Path<String>,
     body: ApiJson<ModeBody>,
 ) -> Result<Response, ApiError> {
-    user.require(Role::Operator)?;
     let id = loop_id(&name)?;
     ask(&ctx, &user, id, Request::Mode(id, body.0.mode)).await
 }
@@ -151,11 +150,10 @@ pub async fn put_mode(
 /// `PUT /api/v1/loops/{loop}/setpoint`.
 pub async fn put_setpoint(
     State(ctx): State<ApiContext>,
-    user: User,
+    Operator(user): Operator,
     Path(name): Path<String>,
     body: ApiJson<ValueBody>,
 ) -> Result<Response, ApiError> {
-    user.require(Role::Operator)?;
     let id = loop_id(&name)?;
     ask(&ctx, &user, id, Request::Setpoint(id, body.0.value)).await
 }
@@ -163,11 +161,10 @@ pub async fn put_setpoint(
 /// `PUT /api/v1/loops/{loop}/output`.
 pub async fn put_output(
     State(ctx): State<ApiContext>,
-    user: User,
+    Operator(user): Operator,
     Path(name): Path<String>,
     body: ApiJson<ValueBody>,
 ) -> Result<Response, ApiError> {
-    user.require(Role::Operator)?;
     let id = loop_id(&name)?;
     ask(&ctx, &user, id, Request::Output(id, body.0.value)).await
 }
@@ -214,7 +211,7 @@ fn tuning_of(l: &LoopSnapshot) -> TuningDto {
 /// `GET /api/v1/loops/{loop}/tuning`.
 pub async fn get_tuning(
     State(ctx): State<ApiContext>,
-    _r: Reader,
+    _u: User,
     Path(name): Path<String>,
 ) -> Result<Response, ApiError> {
     let id = loop_id(&name)?;
@@ -225,11 +222,10 @@ pub async fn get_tuning(
 /// `PUT /api/v1/loops/{loop}/tuning`: absent fields keep their value.
 pub async fn put_tuning(
     State(ctx): State<ApiContext>,
-    user: User,
+    Engineer(user): Engineer,
     Path(name): Path<String>,
     body: ApiJson<TuningDto>,
 ) -> Result<Response, ApiError> {
-    user.require(Role::Engineer)?;
     let id = loop_id(&name)?;
     let b = body.0;
     let req = TuningRequest {
@@ -248,7 +244,7 @@ pub async fn put_tuning(
 /// `GET /api/v1/loops/{loop}/model`.
 pub async fn get_model(
     State(ctx): State<ApiContext>,
-    _r: Reader,
+    _u: User,
     Path(name): Path<String>,
 ) -> Result<Response, ApiError> {
     let id = loop_id(&name)?;
@@ -279,11 +275,10 @@ pub struct IdentBody {
 /// `PUT /api/v1/loops/{loop}/identification`.
 pub async fn put_identification(
     State(ctx): State<ApiContext>,
-    user: User,
+    Engineer(user): Engineer,
     Path(name): Path<String>,
     body: ApiJson<IdentBody>,
 ) -> Result<Response, ApiError> {
-    user.require(Role::Engineer)?;
     let id = loop_id(&name)?;
     let b = body.0;
     let s = ctx
@@ -345,7 +340,7 @@ fn thirty() -> usize {
 }
 
 /// `POST /api/v1/design`.
-pub async fn design(_r: Reader, body: ApiJson<DesignBody>) -> Result<Response, ApiError> {
+pub async fn design(_u: User, body: ApiJson<DesignBody>) -> Result<Response, ApiError> {
     let b = body.0;
     if b.samples > 1000 {
         return Err(ApiError::invalid("samples", "at most 1000"));
@@ -381,17 +376,15 @@ pub async fn alarms(State(ctx): State<ApiContext>, _r: Reader) -> Response {
 /// `POST /api/v1/alarms/{id}/ack`.
 pub async fn ack_alarm(
     State(ctx): State<ApiContext>,
-    user: User,
+    Operator(user): Operator,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
-    user.require(Role::Operator)?;
     let s = ctx.runtime.request(&user.name, Request::AckAlarm(id)).await?;
     Ok(Json(&s.alarms).into_response())
 }
 
 /// `GET /api/v1/sim/disturbances`.
-pub async fn get_disturbances(State(ctx): State<ApiContext>, user: User) -> Result<Response, ApiError> {
-    user.require(Role::Engineer)?;
+pub async fn get_disturbances(State(ctx): State<ApiContext>, _e: Engineer) -> Result<Response, ApiError> {
     let s = snapshot(&ctx);
     match &s.disturbances {
         Some(d) => Ok(Json(d).into_response()),
@@ -402,10 +395,9 @@ pub async fn get_disturbances(State(ctx): State<ApiContext>, user: User) -> Resu
 /// `PUT /api/v1/sim/disturbances`: the complete setting (absent keys: none).
 pub async fn put_disturbances(
     State(ctx): State<ApiContext>,
-    user: User,
+    Engineer(user): Engineer,
     body: ApiJson<Disturbances>,
 ) -> Result<Response, ApiError> {
-    user.require(Role::Engineer)?;
     let s = ctx.runtime.request(&user.name, Request::Disturbances(body.0)).await?;
     Ok(Json(&s.disturbances).into_response())
 }

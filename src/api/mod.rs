@@ -54,6 +54,8 @@ pub struct ApiContext {
     pub timing: Arc<Mutex<Timing>>,
     /// Counters.
     pub metrics: Arc<Metrics>,
+    /// Turns true when the server stops (WebSocket clients close).
+    pub shutdown: tokio::sync::watch::Receiver<bool>,
 }
 
 /// JSON body extractor whose rejection is the API error naming the field.
@@ -143,23 +145,56 @@ pub fn router(ctx: ApiContext) -> Router {
         .route("/ws", get(ws::upgrade))
         .route("/openapi.json", get(meta::openapi))
         .fallback(|| async { ApiError::not_found("path", "no such API route") });
-    let metrics = ctx.metrics.clone();
     Router::new()
         .nest("/api/v1", api)
         .route("/metrics", get(meta::metrics))
         .layer(tower_http::limit::RequestBodyLimitLayer::new(limit))
-        .layer(axum::middleware::from_fn(move |req: Request, next: axum::middleware::Next| {
-            let metrics = metrics.clone();
-            async move {
-                let resp = next.run(req).await;
-                let class = match resp.status().as_u16() {
-                    400..=499 => 1,
-                    500..=599 => 2,
-                    _ => 0,
-                };
-                metrics.requests[class].fetch_add(1, Ordering::Relaxed);
-                resp
-            }
-        }))
+        .layer(axum::middleware::from_fn_with_state(ctx.clone(), observe))
         .with_state(ctx)
+}
+
+/// Counts every response, gives the body-limit 413 the API's error body, and writes refused
+/// writes that the control task did not see (403, 400 on a bad body, 404 …) to the audit trail:
+/// rejections are audited too.
+async fn observe(
+    axum::extract::State(ctx): axum::extract::State<ApiContext>,
+    req: Request,
+    next: axum::middleware::Next,
+) -> axum::response::Response {
+    use axum::response::IntoResponse;
+    let method = req.method().clone();
+    let path = req.uri().path().to_string();
+    let headers = req.headers().clone();
+    let mut resp = next.run(req).await;
+    let status = resp.status();
+    let class = match status.as_u16() {
+        400..=499 => 1,
+        500..=599 => 2,
+        _ => 0,
+    };
+    ctx.metrics.requests[class].fetch_add(1, Ordering::Relaxed);
+    let is_json = resp
+        .headers()
+        .get(axum::http::header::CONTENT_TYPE)
+        .is_some_and(|v| v.to_str().is_ok_and(|s| s.starts_with("application/json")));
+    if status == axum::http::StatusCode::PAYLOAD_TOO_LARGE && !is_json {
+        resp =
+            ApiError::new(status, "too_large", format!("request body over {} bytes", ctx.cfg.server.body_limit_bytes))
+                .with_field("body")
+                .into_response();
+    }
+    let write = !matches!(method, axum::http::Method::GET | axum::http::Method::HEAD);
+    let own_audit = path.starts_with("/api/v1/auth/");
+    if write && status.is_client_error() && !own_audit && resp.extensions().get::<error::Audited>().is_none() {
+        let user = auth::user_name(&ctx, &headers).await.unwrap_or_else(|| "anonymous".into());
+        auth::audit_as(
+            &ctx,
+            "operator",
+            &user,
+            &format!("{method} {path}"),
+            &format!("rejected: {}", status.as_u16()),
+            format!("{user}: {method} {path} refused ({status})"),
+        );
+    }
+    resp
 }

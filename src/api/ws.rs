@@ -4,8 +4,9 @@
 //! client that cannot take a message within 2 s is dropped; neither slows the loop or the others.
 
 use super::ApiContext;
-use super::auth::{Reader, same_origin};
+use super::auth::{User, same_origin};
 use super::error::ApiError;
+use crate::history::queries;
 use crate::runtime::task::{Broadcast, Snapshot};
 use axum::extract::State;
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
@@ -20,14 +21,14 @@ const SEND_TIMEOUT: Duration = Duration::from_secs(2);
 /// Upgrades after checking the login and the `Origin`.
 pub async fn upgrade(
     State(ctx): State<ApiContext>,
-    _r: Reader,
+    user: User,
     headers: HeaderMap,
     ws: WebSocketUpgrade,
 ) -> Result<Response, ApiError> {
     if !same_origin(&headers) {
         return Err(ApiError::new(StatusCode::FORBIDDEN, "csrf", "WebSocket from another origin refused"));
     }
-    Ok(ws.on_upgrade(move |socket| client(ctx, socket)))
+    Ok(ws.on_upgrade(move |socket| client(ctx, socket, user)))
 }
 
 fn snapshot_msg(s: &Snapshot, resync: bool) -> String {
@@ -41,19 +42,33 @@ async fn send(socket: &mut WebSocket, text: String) -> bool {
     matches!(tokio::time::timeout(SEND_TIMEOUT, socket.send(Message::Text(text.into()))).await, Ok(Ok(())))
 }
 
-async fn client(ctx: ApiContext, mut socket: WebSocket) {
+async fn client(ctx: ApiContext, mut socket: WebSocket, user: User) {
     ctx.metrics.ws_clients.fetch_add(1, Ordering::Relaxed);
     let mut rx = ctx.runtime.live.subscribe();
     let first = snapshot_msg(&ctx.runtime.snapshot.borrow().clone(), false);
     let mut ok = send(&mut socket, first).await;
+    let mut stop = ctx.shutdown.clone();
+    let expiry = user.expires_ms;
+    let mut recheck = tokio::time::interval(Duration::from_secs(30));
+    recheck.tick().await;
     while ok {
         tokio::select! {
+            _ = stop.changed() => break,
+            _ = recheck.tick() => {
+                // The session may have ended (logout, expiry, user changed) since the upgrade.
+                let live = matches!(queries::session(&ctx.db, &user.token_hash, super::now_ms()).await, Ok(Some(_)));
+                if !live || super::now_ms() >= expiry {
+                    break;
+                }
+            }
             msg = rx.recv() => {
                 let text = match msg {
                     Ok(Broadcast::Sample(s)) => {
                         let values: serde_json::Map<String, serde_json::Value> =
                             s.values.iter().map(|(k, v)| ((*k).to_string(), (*v).into())).collect();
-                        serde_json::json!({"type": "sample", "t_ms": s.t_ms, "values": values}).to_string()
+                        // `server_ms`: wall clock when sent, so a client can measure delivery latency.
+                        serde_json::json!({"type": "sample", "t_ms": s.t_ms, "server_ms": super::now_ms(), "values": values})
+                            .to_string()
                     }
                     Ok(Broadcast::Event(e)) => {
                         let mut v = serde_json::to_value(&*e).unwrap_or_default();

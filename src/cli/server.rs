@@ -11,6 +11,7 @@ use std::path::PathBuf;
 
 /// `filmline serve` arguments; each overrides `config/default.toml` and `FILMLINE_*`.
 #[derive(Debug, Args, Default)]
+#[command(allow_negative_numbers = true)]
 pub struct ServeArgs {
     /// Configuration file instead of the shipped defaults.
     #[arg(long)]

@@ -160,6 +160,8 @@ pub async fn put_user(db: &Db, name: &str, role: &str, hash: &str, now_ms: i64) 
     .bind(now_ms)
     .execute(&db.writer)
     .await?;
+    // A new password or role ends the user's sessions.
+    sqlx::query("DELETE FROM sessions WHERE user = ?").bind(name).execute(&db.writer).await?;
     Ok(())
 }
 
@@ -195,11 +197,15 @@ pub async fn put_session(
 
 /// A live session: `(user, role, expires_ms)`.
 pub async fn session(db: &Db, token_hash: &str, now_ms: i64) -> Result<Option<(String, String, i64)>, HistoryError> {
-    let row = sqlx::query("SELECT user, role, expires_ms FROM sessions WHERE token_hash = ? AND expires_ms > ?")
-        .bind(token_hash)
-        .bind(now_ms)
-        .fetch_optional(&db.reader)
-        .await?;
+    // The role comes from the user row, so a changed role applies to live sessions at once.
+    let row = sqlx::query(
+        "SELECT s.user, u.role, s.expires_ms FROM sessions s JOIN users u ON u.name = s.user \
+         WHERE s.token_hash = ? AND s.expires_ms > ?",
+    )
+    .bind(token_hash)
+    .bind(now_ms)
+    .fetch_optional(&db.reader)
+    .await?;
     row.map(|r| Ok((r.try_get(0)?, r.try_get(1)?, r.try_get(2)?))).transpose()
 }
 

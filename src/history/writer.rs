@@ -33,7 +33,7 @@ impl Default for WriterConfig {
 pub async fn run(db: Db, cfg: WriterConfig, mut rx: mpsc::Receiver<Record>, mut shutdown: watch::Receiver<bool>) {
     let mut buf: VecDeque<Record> = VecDeque::new();
     let mut backoff = Duration::from_millis(50);
-    let mut last_retention_ms = i64::MIN;
+    let mut last_retention_ms: Option<i64> = None;
     let health = db.health.clone();
     loop {
         let stopping = *shutdown.borrow();
@@ -58,16 +58,21 @@ pub async fn run(db: Db, cfg: WriterConfig, mut rx: mpsc::Receiver<Record>, mut 
             continue;
         }
         let n = buf.len().min(cfg.batch_records);
+        let newest = buf.range(..n).map(record_time).max().unwrap_or(0);
         match write_batch(&db, buf.range(..n)).await {
             Ok(()) => {
                 buf.drain(..n);
                 health.written.fetch_add(n as u64, Ordering::Relaxed);
                 health.failing.store(false, Ordering::Relaxed);
                 backoff = Duration::from_millis(50);
-                let newest = buf.back().map(record_time).unwrap_or(0);
-                if newest > 0 && newest - last_retention_ms > 3_600_000 {
-                    last_retention_ms = newest;
-                    let _ = retention(&db, &cfg, newest).await;
+                // Retention once per hour of line time, measured on what was just written.
+                if last_retention_ms.is_none_or(|last| newest.saturating_sub(last) > 3_600_000) {
+                    last_retention_ms = Some(newest);
+                    if let Err(e) = retention(&db, &cfg, newest).await {
+                        if let Ok(mut s) = health.last_error.lock() {
+                            *s = format!("retention: {e}");
+                        }
+                    }
                 }
             }
             Err(e) => {
@@ -105,11 +110,9 @@ fn push(buf: &mut VecDeque<Record>, r: Record, cfg: &WriterConfig, db: &Db) {
     }
     if buf.len() >= cfg.buffer_records {
         let victim = buf.iter().position(|x| matches!(x, Record::Samples { .. })).unwrap_or(0);
-        if let Some(Record::Samples { values, .. }) = buf.remove(victim) {
-            db.health.count_dropped(values.len().max(1) as u64);
-        } else {
-            db.health.count_dropped(1);
-        }
+        // Counted in records, as the control loop counts what it could not queue.
+        let _ = buf.remove(victim);
+        db.health.count_dropped(1);
     }
     buf.push_back(r);
 }
@@ -121,18 +124,30 @@ async fn write_batch<'a>(db: &Db, batch: impl Iterator<Item = &'a Record> + Clon
         // Audit rows must survive a power cut.
         sqlx::query("PRAGMA synchronous = FULL").execute(&mut *conn).await?;
     }
-    // A write transaction takes the write lock up front: a deferred one that reads first would
-    // get SQLITE_BUSY without waiting.
-    sqlx::query("BEGIN IMMEDIATE").execute(&mut *conn).await?;
-    let result = write_rows(&mut conn, batch).await;
-    let end = if result.is_ok() { "COMMIT" } else { "ROLLBACK" };
-    let end_result = sqlx::query(end).execute(&mut *conn).await;
+    let result = transaction(&mut conn, batch).await;
     if has_events {
         let _ = sqlx::query("PRAGMA synchronous = NORMAL").execute(&mut *conn).await;
     }
-    result?;
-    end_result?;
-    Ok(())
+    result
+}
+
+/// One `BEGIN IMMEDIATE` … `COMMIT`; on any failure the connection is rolled back, so the one
+/// writer connection is never left inside a transaction.
+async fn transaction<'a>(
+    conn: &mut SqliteConnection,
+    batch: impl Iterator<Item = &'a Record>,
+) -> Result<(), HistoryError> {
+    // A write transaction takes the write lock up front: a deferred one that reads first would
+    // get SQLITE_BUSY without waiting.
+    sqlx::query("BEGIN IMMEDIATE").execute(&mut *conn).await?;
+    let result = match write_rows(conn, batch).await {
+        Ok(()) => sqlx::query("COMMIT").execute(&mut *conn).await.map(|_| ()).map_err(HistoryError::from),
+        Err(e) => Err(e),
+    };
+    if result.is_err() {
+        let _ = sqlx::query("ROLLBACK").execute(&mut *conn).await;
+    }
+    result
 }
 
 async fn write_rows<'a>(

@@ -305,6 +305,9 @@ pub struct PersistedState {
     pub outer: PersistedLoop,
     /// Inner loop.
     pub inner: PersistedLoop,
+    /// When each identifier last had an estimate accepted (`[outer, inner]`, ms).
+    #[serde(default)]
+    pub identified_ms: [Option<i64>; 2],
 }
 
 /// One loop's persisted state.
@@ -417,6 +420,7 @@ struct Task {
     last_pv_ms: [Option<i64>; 2],
     last_model_ms: [Option<i64>; 2],
     last_verdict: [Option<Verdict>; 2],
+    bad_scans: [u32; 2],
     state_dirty: bool,
 }
 
@@ -427,7 +431,7 @@ pub fn spawn(
     settings: TaskSettings,
     line: Box<dyn Line>,
     cascade: Cascade,
-    resume: Option<ModeState>,
+    resume: Option<&PersistedState>,
     history: mpsc::Sender<Record>,
     health: Arc<Health>,
     shutdown: watch::Receiver<bool>,
@@ -454,10 +458,11 @@ pub fn spawn(
         events: Vec::with_capacity(512),
         tick: 0,
         line_s: 0.0,
-        resume,
+        resume: resume.map(|s| s.modes),
         last_pv_ms: [None; 2],
-        last_model_ms: [None; 2],
+        last_model_ms: resume.map_or([None; 2], |s| s.identified_ms),
         last_verdict: [None; 2],
+        bad_scans: [0; 2],
         state_dirty: false,
     };
     let first = Arc::new(task.build_snapshot());
@@ -550,26 +555,28 @@ impl Task {
         self.record_event(EventRecord::system(self.now_ms(), "system", "control task started"));
         loop {
             tokio::select! {
+                // The tick first: a stream of commands must not delay control.
                 biased;
                 _ = shutdown.changed() => break,
-                cmd = commands.recv() => match cmd {
-                    Some(cmd) => self.handle(cmd),
-                    None => break,
-                },
                 _ = interval.tick() => {
                     let now = Instant::now();
+                    // Whole periods missed (Skip fires a late tick once, at most a period late).
                     let skipped = last.map_or(0, |l| {
                         let gap = now.duration_since(l).as_secs_f64() / period.as_secs_f64();
-                        (gap - 0.5).floor().max(0.0) as u64
+                        (gap - 1.0).floor().max(0.0) as u64
                     });
                     let jitter_ms = last.map_or(0.0, |l| {
                         let gap = now.duration_since(l).as_secs_f64();
                         ((gap - period.as_secs_f64() * (skipped + 1) as f64).abs()) * 1000.0
                     });
                     last = Some(now);
-                    self.step();
+                    self.step(skipped);
                     self.update_timing(jitter_ms, skipped, now.elapsed().as_secs_f64() * 1000.0);
                 }
+                cmd = commands.recv() => match cmd {
+                    Some(cmd) => self.handle(cmd),
+                    None => break,
+                },
             }
         }
         self.persist();
@@ -592,17 +599,17 @@ impl Task {
             t.jitter_p99_ms = p99;
             t.work_last_ms = work_ms;
         }
-        if skipped > 0 {
-            let t = self.now_ms();
-            let change =
-                self.alarms.set("loop_overrun", true, || format!("control loop late: {skipped} tick(s) skipped"), t);
-            self.publish_alarm(change);
-        }
+        let t = self.now_ms();
+        let change =
+            self.alarms.set("loop_overrun", skipped > 0, || format!("control loop late: {skipped} tick(s) skipped"), t);
+        self.publish_alarm(change);
     }
 
-    /// One control tick.
-    fn step(&mut self) {
-        let dt = self.cfg.cascade.inner_period_s;
+    /// One control tick. After `skipped` missed periods the line still advances by all of them
+    /// (line time keeps up with the clock) but the controller moves once: missed ticks are
+    /// never replayed back to back.
+    fn step(&mut self, skipped: u64) {
+        let dt = self.cfg.cascade.inner_period_s * (1 + skipped) as f64;
         self.line.advance(dt, &mut self.events);
         self.line_s += dt;
         self.tick += 1;
@@ -761,12 +768,14 @@ impl Task {
             || format!("thick sheet {thick_pv:.1} µm off setpoint {:.1} µm by more than 1 %", r.inner.working_sp),
             t,
         ));
-        for (id, gauge, v, bad) in [
-            ("thick_gauge", GaugeId::Thick, tick.thick, r.inner.bad_samples),
-            ("thin_gauge", GaugeId::Thin, tick.thin, 0),
-        ] {
-            // Gauge 2 is judged per scan too (the outer loop only counts windows).
-            let active = matches!(v, Verdict::Rejected(_)) && (bad >= 2 || gauge == GaugeId::Thin);
+        for (k, (id, gauge, v)) in
+            [("thick_gauge", GaugeId::Thick, tick.thick), ("thin_gauge", GaugeId::Thin, tick.thin)]
+                .into_iter()
+                .enumerate()
+        {
+            // Two bad scans in a row: a single spike is rejected quietly.
+            self.bad_scans[k] = if matches!(v, Verdict::Rejected(_)) { self.bad_scans[k] + 1 } else { 0 };
+            let active = self.bad_scans[k] >= 2;
             let text = match v {
                 Verdict::Rejected(reason) => {
                     format!("gauge {} scans not usable: {reason}", if gauge == GaugeId::Thick { 1 } else { 2 })
@@ -879,6 +888,7 @@ impl Task {
             speed_m_per_min: speed,
             outer: lp(LoopId::Outer),
             inner: lp(LoopId::Inner),
+            identified_ms: self.last_model_ms,
         };
         match serde_json::to_string(&state) {
             Ok(json) => self.send_history(Record::State { t_ms: self.now_ms(), json }),
@@ -1112,7 +1122,7 @@ impl Task {
                     Err(e @ super::alarms::AckError::Unknown(_)) => {
                         (String::new(), Err(CommandError::new("not_found", e.to_string(), Some("id"))))
                     }
-                    Err(e) => (String::new(), Err(CommandError::new("invalid", e.to_string(), Some("id")))),
+                    Err(e) => (String::new(), Err(CommandError::new("wrong_state", e.to_string(), Some("id")))),
                 };
                 (format!("alarm.{id}.ack"), old, "acked".into(), res)
             }

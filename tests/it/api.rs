@@ -268,7 +268,7 @@ async fn every_write_route_refuses_bad_input_naming_the_field_and_changes_nothin
             "thick_gauge.kind",
         ),
         (M::POST, "/api/v1/alarms/no_such_alarm/ack", json!({}), StatusCode::NOT_FOUND, "id"),
-        (M::POST, "/api/v1/alarms/thin_deviation/ack", json!({}), StatusCode::BAD_REQUEST, "id"),
+        (M::POST, "/api/v1/alarms/thin_deviation/ack", json!({}), StatusCode::CONFLICT, "id"),
         (
             M::POST,
             "/api/v1/design",
@@ -336,6 +336,8 @@ async fn every_write_route_refuses_bad_input_naming_the_field_and_changes_nothin
         .await
         .unwrap();
     assert_eq!(r.status(), StatusCode::PAYLOAD_TOO_LARGE);
+    let v: Value = r.json().await.unwrap();
+    assert_eq!(v["error"]["code"], "too_large", "{v}");
     t.stop().await;
 }
 
@@ -385,7 +387,24 @@ async fn roles_are_enforced_on_every_route() {
     let (s, _) = t.call(&viewer, M::POST, "/api/v1/alarms/thin_deviation/ack", None).await;
     assert_eq!(s, StatusCode::FORBIDDEN);
     let (s, _) = t.call(&operator, M::POST, "/api/v1/alarms/thin_deviation/ack", None).await;
-    assert_eq!(s, StatusCode::BAD_REQUEST);
+    assert_eq!(s, StatusCode::CONFLICT, "nothing to acknowledge");
+    // A refusal by role is in the audit trail with the user.
+    t.event_where("operator", |e| e["user"] == "vera" && e["result"] == "rejected: 403").await;
+    // A viewer sending a malformed body is refused for the role, not the body.
+    let (s, _) = t.call(&viewer, M::PUT, "/api/v1/loops/inner/setpoint", Some(json!({"nonsense": 1}))).await;
+    assert_eq!(s, StatusCode::FORBIDDEN);
+    // Changing a user's role or password ends their sessions.
+    let (s, _) = t
+        .call(
+            &t.token,
+            M::POST,
+            "/api/v1/users",
+            Some(json!({"name": "otto", "role": "viewer", "password": "otto-password-2"})),
+        )
+        .await;
+    assert_eq!(s, StatusCode::CREATED);
+    let (s, _) = t.call(&operator, M::GET, "/api/v1/auth/me", None).await;
+    assert_eq!(s, StatusCode::UNAUTHORIZED);
     let me = t.call(&engineer, M::GET, "/api/v1/auth/me", None).await.1;
     assert_eq!(me["role"], "engineer");
     t.stop().await;

@@ -253,3 +253,97 @@ fn tempdir() -> std::path::PathBuf {
     std::fs::create_dir_all(&d).unwrap();
     d
 }
+
+/// `filmline serve` as a process: an invalid setting stops start-up naming the key; after
+/// `kill -9` the next start resumes the modes and setpoints.
+#[test]
+fn serve_refuses_bad_settings_and_survives_kill_9() {
+    let out = filmline(&["serve", "--speedup", "-5"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--speedup"), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = Command::new(env!("CARGO_BIN_EXE_filmline"))
+        .args(["serve"])
+        .env("FILMLINE_SERVER__BIND", "not-an-address")
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("server.bind"));
+    let out = Command::new(env!("CARGO_BIN_EXE_filmline"))
+        .args(["serve"])
+        .env("FILMLINE_SERVER__COLOUR", "red")
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("colour"));
+
+    let dir = tempdir();
+    let db = dir.join("f.db");
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    let start = || {
+        use std::io::BufRead;
+        let mut child = Command::new(env!("CARGO_BIN_EXE_filmline"))
+            .args(["serve", "--bind", "127.0.0.1:0", "--speedup", "1000", "--db", db.to_str().unwrap()])
+            .env("FILMLINE_ADMIN_PASSWORD", "kill-nine-password")
+            .stdout(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let mut line = String::new();
+        std::io::BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
+        let addr = line.split("http://").nth(1).unwrap().split_whitespace().next().unwrap().to_string();
+        (child, format!("http://{addr}"))
+    };
+    let (mut child, base) = start();
+    rt.block_on(async {
+        let c = reqwest::Client::new();
+        let tok: serde_json::Value = c
+            .post(format!("{base}/api/v1/auth/login"))
+            .json(&serde_json::json!({"username": "admin", "password": "kill-nine-password"}))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        let tok = tok["token"].as_str().unwrap().to_string();
+        tokio::time::sleep(std::time::Duration::from_millis(400)).await; // > one outer window
+        for (path, body) in [
+            ("inner/mode", serde_json::json!({"mode": "AUTO"})),
+            ("inner/mode", serde_json::json!({"mode": "CAS"})),
+            ("outer/mode", serde_json::json!({"mode": "AUTO"})),
+            ("outer/setpoint", serde_json::json!({"value": 86.0})),
+        ] {
+            let r = c.put(format!("{base}/api/v1/loops/{path}")).bearer_auth(&tok).json(&body).send().await.unwrap();
+            assert!(r.status().is_success(), "{path}: {}", r.text().await.unwrap());
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(500)).await;
+    });
+    child.kill().unwrap(); // SIGKILL: no graceful shutdown
+    child.wait().unwrap();
+    let (mut child, base) = start();
+    rt.block_on(async {
+        let c = reqwest::Client::new();
+        let tok: serde_json::Value = c
+            .post(format!("{base}/api/v1/auth/login"))
+            .json(&serde_json::json!({"username": "admin", "password": "kill-nine-password"}))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        let tok = tok["token"].as_str().unwrap().to_string();
+        let mut s = serde_json::Value::Null;
+        for _ in 0..100 {
+            tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+            s = c.get(format!("{base}/api/v1/status")).bearer_auth(&tok).send().await.unwrap().json().await.unwrap();
+            if s["loops"]["outer"]["mode"] == "AUTO" {
+                break;
+            }
+        }
+        assert_eq!(s["loops"]["outer"]["mode"], "AUTO", "{}", s["loops"]);
+        assert_eq!(s["loops"]["inner"]["mode"], "CAS");
+        assert_eq!(s["loops"]["outer"]["sp"], 86.0);
+    });
+    child.kill().unwrap();
+    child.wait().unwrap();
+}

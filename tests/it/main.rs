@@ -1,6 +1,7 @@
 //! The one integration-test binary (modules link once).
 #![allow(clippy::unwrap_used)] // test code: a panic is the failure report
 
+mod alarms;
 mod alloc;
 mod api;
 mod cascade;
@@ -9,6 +10,7 @@ mod control_vectors;
 mod disturbances;
 mod gpc_props;
 mod helpers;
+mod historian;
 mod plant_physics;
 mod qp_vs_clarabel;
 mod rls_props;

@@ -1,0 +1,48 @@
+//! The ISA-18.2 alarm states and the debounced thresholds.
+
+use filmline::runtime::alarms::{AckError, AlarmState, Alarms, Debounce};
+
+#[test]
+fn raise_ack_clear_and_return_to_normal_unacked() {
+    let mut a = Alarms::default();
+    let msg = || "thin film off".to_string();
+    // Raised: active-unacked.
+    let c = a.set("thin_deviation", true, msg, 1).unwrap();
+    assert_eq!(c.state, Some(AlarmState::ActiveUnacked));
+    assert!(a.set("thin_deviation", true, msg, 2).is_none(), "no change while it stays active");
+    // Ack: active-acked; clearing then removes it.
+    assert_eq!(a.ack("thin_deviation", 3).unwrap().state, Some(AlarmState::ActiveAcked));
+    assert_eq!(a.ack("thin_deviation", 3), Err(AckError::NothingToAck("thin_deviation".into())));
+    assert_eq!(a.set("thin_deviation", false, msg, 4).unwrap().state, None);
+    assert!(a.list().is_empty());
+    // Cleared before the ack: cleared-unacked until acknowledged, re-raised if it comes back.
+    a.set("drive_fault", true, || "trip".into(), 5);
+    assert_eq!(a.set("drive_fault", false, || "trip".into(), 6).unwrap().state, Some(AlarmState::ClearedUnacked));
+    assert_eq!(a.list()[0].state, AlarmState::ClearedUnacked);
+    assert_eq!(a.set("drive_fault", true, || "trip again".into(), 7).unwrap().state, Some(AlarmState::ActiveUnacked));
+    assert_eq!(a.list()[0].message, "trip again");
+    a.set("drive_fault", false, String::new, 8);
+    assert_eq!(a.ack("drive_fault", 9).unwrap().state, None);
+    assert!(a.list().is_empty());
+    assert_eq!(a.ack("warp_core", 9), Err(AckError::Unknown("warp_core".into())));
+}
+
+#[test]
+fn debounce_needs_the_delay_and_clears_inside_the_deadband() {
+    let mut d = Debounce::new(1.0, 0.2, 3);
+    assert!(!d.update(Some(1.5)));
+    assert!(!d.update(Some(1.5)));
+    assert!(!d.update(Some(0.5)), "a sample back inside restarts the count");
+    for _ in 0..2 {
+        assert!(!d.update(Some(-1.2)));
+    }
+    assert!(d.update(Some(-1.2)));
+    // 0.9 is inside the limit but not inside limit − deadband: stays active.
+    for _ in 0..5 {
+        assert!(d.update(Some(0.9)));
+    }
+    assert!(d.update(None), "no measurement holds the state");
+    assert!(d.update(Some(0.7)));
+    assert!(d.update(Some(0.7)));
+    assert!(!d.update(Some(0.7)));
+}

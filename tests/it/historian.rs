@@ -1,0 +1,55 @@
+//! The historian on its own: a week of samples through the writer, trend queries that stay
+//! within max_points without losing a spike, events and state round trips.
+
+use filmline::history::queries::{self, Source};
+use filmline::history::writer::{WriterConfig, run};
+use filmline::history::{Db, EventRecord, Record};
+use tokio::sync::{mpsc, watch};
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_week_of_samples_downsamples_to_max_points_and_keeps_the_spike() {
+    let dir = crate::api::temp_dir("hist");
+    let db = Db::open(&dir.join("h.db")).await.unwrap();
+    let (tx, rx) = mpsc::channel(1024);
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let writer = tokio::spawn(run(db.clone(), WriterConfig::default(), rx, stop_rx));
+    let t0: i64 = 1_800_000_000_000;
+    let n = 7 * 24 * 240; // one sample per 15 s for a week
+    let spike_at = n / 3;
+    for k in 0..n {
+        let v = if k == spike_at { 95.0 } else { 85.0 + 0.1 * ((k as f64) * 0.01).sin() };
+        tx.send(Record::Samples { t_ms: t0 + k as i64 * 15_000, values: vec![("outer.pv", v), ("inner.out", 30.0)] })
+            .await
+            .unwrap();
+    }
+    tx.send(Record::Event(EventRecord::system(t0 + 5, "system", "hello"))).await.unwrap();
+    tx.send(Record::State { t_ms: t0, json: "{\"a\":1}".into() }).await.unwrap();
+    tx.send(Record::State { t_ms: t0 + 1, json: "{\"a\":2}".into() }).await.unwrap();
+    drop(tx);
+    let _ = stop_tx.send(true);
+    writer.await.unwrap();
+    assert_eq!(queries::sample_count(&db, Some("outer.pv")).await.unwrap(), n as i64);
+    let to = t0 + n as i64 * 15_000;
+    let (source, pts) = queries::trend(&db, "outer.pv", t0, to, 500, 15_000).await.unwrap();
+    assert_eq!(source, Source::Rollup1h);
+    assert!(pts.len() <= 500 && pts.len() >= 150, "{}", pts.len());
+    let top = pts.iter().map(|p| p.max).fold(f64::MIN, f64::max);
+    assert_eq!(top, 95.0, "the spike survives downsampling as a bucket max");
+    let mean = pts.iter().map(|p| p.mean).sum::<f64>() / pts.len() as f64;
+    assert!((mean - 85.0).abs() < 0.05, "{mean}");
+    // An hour: raw samples, one point each.
+    let (source, pts) = queries::trend(&db, "outer.pv", t0, t0 + 3_600_000, 500, 15_000).await.unwrap();
+    assert_eq!(source, Source::Raw);
+    assert_eq!(pts.len(), 240);
+    // A day at 100 points: 1-minute rollups.
+    let (source, pts) = queries::trend(&db, "outer.pv", t0, t0 + 86_400_000, 100, 15_000).await.unwrap();
+    assert_eq!(source, Source::Rollup1m);
+    assert!(pts.len() <= 100);
+    assert!(queries::trend(&db, "outer.pv", t0, t0, 10, 15_000).await.is_err());
+    let ev = queries::events(&db, t0, Some("system"), 10).await.unwrap();
+    assert_eq!(ev.len(), 1);
+    assert_eq!(ev[0].message, "hello");
+    assert_eq!(queries::load_state(&db).await.unwrap().unwrap().1, "{\"a\":2}");
+    assert_eq!(db.health.dropped.load(std::sync::atomic::Ordering::Relaxed), 0);
+    db.close().await;
+}
