@@ -4,7 +4,8 @@
 //! 2. 200 WebSocket clients: delivery latency of `sample` messages (client receive time minus
 //!    the server's `server_ms` stamp), p50 and p99, with the control loop at speed-up 100
 //!    (a tick every 150 ms) and the REST load of (1) running at the same time.
-//! 3. Control-loop jitter p99 while both run, from `/metrics`.
+//! 3. Control-loop jitter p99 while both run, from `/metrics` (over every tick of the run, about
+//!    100, 80 of them under the combined load).
 //!
 //! Prints one table; the figures go to BENCHMARKS.md by hand with the date.
 
@@ -24,6 +25,31 @@ fn pct(v: &mut [f64], p: f64) -> f64 {
 
 fn now_ms() -> f64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64() * 1000.0)
+}
+
+/// `GET /status` from 8 clients for `secs`; returns requests per second.
+async fn status_load_for(base: &str, token: &str, secs: f64) -> f64 {
+    let client = reqwest::Client::new();
+    let t0 = Instant::now();
+    let mut tasks = Vec::new();
+    for _ in 0..8 {
+        let (c, url, tok) = (client.clone(), format!("{base}/api/v1/status"), token.to_string());
+        tasks.push(tokio::spawn(async move {
+            let mut n = 0u64;
+            while t0.elapsed().as_secs_f64() < secs {
+                let r = c.get(&url).bearer_auth(&tok).send().await.expect("status");
+                assert!(r.status().is_success());
+                let _ = r.bytes().await;
+                n += 1;
+            }
+            n
+        }));
+    }
+    let mut total = 0;
+    for t in tasks {
+        total += t.await.expect("client task");
+    }
+    total as f64 / t0.elapsed().as_secs_f64()
 }
 
 async fn status_load(base: &str, token: &str, requests: usize) -> f64 {
@@ -106,7 +132,8 @@ fn main() {
                 lat
             }));
         }
-        let rps_with_ws = status_load(&base, &token, 4000).await;
+        // REST load for the whole time the WebSocket clients listen.
+        let rps_with_ws = status_load_for(&base, &token, 11.0).await;
         let mut all = Vec::new();
         for r in readers {
             all.extend(r.await.expect("reader"));
