@@ -7,7 +7,8 @@
 //! `period / N` of real time (a demo or test runs an hour of line in seconds with the same
 //! control behaviour). Timestamps are line time: `start_ms` plus the simulated seconds, so at
 //! `N = 1` they are wall-clock time. A late tick is skipped and counted, never replayed back to
-//! back (`MissedTickBehavior::Skip`): several control moves in a row would be a bump.
+//! back (`MissedTickBehavior::Skip`): several control moves in a row would be a bump. The clock
+//! is tokio's, so a test can run the task on paused time and step it precisely.
 
 use super::alarms::{AlarmChange, Alarms, Debounce};
 use super::measurement::Verdict;
@@ -191,6 +192,8 @@ pub struct ModelSnapshot {
     pub updates: u64,
     /// Why the last estimate was rejected, if it was.
     pub last_rejection: Option<String>,
+    /// The acceptance checks an estimate must pass before the controller uses it.
+    pub checks: crate::control::rls::ModelChecks,
 }
 
 /// The drive and line.
@@ -503,6 +506,13 @@ fn empty_snapshot() -> Snapshot {
             beta: 1.0,
             updates: 0,
             last_rejection: None,
+            checks: crate::control::rls::ModelChecks {
+                gain_sign: crate::control::rls::GainSign::Any,
+                gain_min_abs: 0.0,
+                gain_max_abs: 1.0,
+                pole_radius_max: 1.0,
+                inverse_response_max: 0.0,
+            },
         },
     };
     Snapshot {
@@ -551,7 +561,8 @@ impl Task {
         let period = Duration::from_secs_f64(self.cfg.cascade.inner_period_s / self.settings.speedup);
         let mut interval = tokio::time::interval_at(tokio::time::Instant::now() + period, period);
         interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
-        let mut last: Option<Instant> = None;
+        // tokio's clock, so tests on paused time see the same gaps the loop would in real time.
+        let mut last: Option<tokio::time::Instant> = None;
         self.record_event(EventRecord::system(self.now_ms(), "system", "control task started"));
         loop {
             tokio::select! {
@@ -559,7 +570,8 @@ impl Task {
                 biased;
                 _ = shutdown.changed() => break,
                 _ = interval.tick() => {
-                    let now = Instant::now();
+                    let now = tokio::time::Instant::now();
+                    let work = Instant::now();
                     // Whole periods missed (Skip fires a late tick once, at most a period late).
                     let skipped = last.map_or(0, |l| {
                         let gap = now.duration_since(l).as_secs_f64() / period.as_secs_f64();
@@ -571,7 +583,7 @@ impl Task {
                     });
                     last = Some(now);
                     self.step(skipped);
-                    self.update_timing(jitter_ms, skipped, now.elapsed().as_secs_f64() * 1000.0);
+                    self.update_timing(jitter_ms, skipped, work.elapsed().as_secs_f64() * 1000.0);
                 }
                 cmd = commands.recv() => match cmd {
                     Some(cmd) => self.handle(cmd),
@@ -599,10 +611,6 @@ impl Task {
             t.jitter_p99_ms = p99;
             t.work_last_ms = work_ms;
         }
-        let t = self.now_ms();
-        let change =
-            self.alarms.set("loop_overrun", skipped > 0, || format!("control loop late: {skipped} tick(s) skipped"), t);
-        self.publish_alarm(change);
     }
 
     /// One control tick. After `skipped` missed periods the line still advances by all of them
@@ -675,6 +683,9 @@ impl Task {
             self.state_dirty = true;
         }
         self.evaluate_alarms(&tick);
+        let change =
+            self.alarms.set("loop_overrun", skipped > 0, || format!("control loop late: {skipped} tick(s) skipped"), t);
+        self.publish_alarm(change);
         let mode_num = |m: Mode| match m {
             Mode::Man => 0.0,
             Mode::Auto => 1.0,
@@ -948,6 +959,7 @@ impl Task {
                     beta: last.beta,
                     updates: ident.updates(),
                     last_rejection: last.rejection.map(|x| x.to_string()),
+                    checks: cfg.checks,
                 },
             }
         };

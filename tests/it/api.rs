@@ -636,3 +636,96 @@ async fn openapi_lists_every_route_and_each_answers_metrics_are_prometheus_text(
     }
     t.stop().await;
 }
+
+/// The control task alone on paused time: one tick per period; after a stall the missed ticks
+/// are skipped and counted, line time keeps up, and the controller moves once.
+#[tokio::test(start_paused = true)]
+async fn a_late_tick_is_skipped_and_counted_never_replayed() {
+    use filmline::history::Health;
+    use filmline::runtime::task::{TaskSettings, build_cascade, spawn};
+    let cfg = Config::shipped().unwrap();
+    let line = Box::new(filmline::plant::sim::SimLine::new(cfg.sim.clone()).unwrap());
+    let cascade = build_cascade(&cfg, None, 30.0).unwrap();
+    let (hist_tx, mut hist_rx) = tokio::sync::mpsc::channel(100_000);
+    let (_stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let health = std::sync::Arc::new(Health::default());
+    let settings = TaskSettings { speedup: 1.0, start_ms: 0 };
+    let (rt, timing, _join) = spawn(cfg, settings, line, cascade, None, hist_tx, health, stop_rx);
+    let mut snap = rt.snapshot.clone();
+    for k in 1..=4u64 {
+        tokio::time::sleep(Duration::from_secs(15)).await;
+        snap.changed().await.unwrap();
+        assert_eq!(snap.borrow().tick, k);
+        assert_eq!(snap.borrow().t_ms, k as i64 * 15_000);
+    }
+    // A stall of ten periods: the runtime is blocked (here: the clock jumps).
+    tokio::time::advance(Duration::from_secs(150)).await;
+    snap.changed().await.unwrap();
+    let s = snap.borrow().clone();
+    assert_eq!(s.tick, 5, "one tick, not a burst of ten");
+    assert_eq!(s.t_ms, 14 * 15_000, "line time kept up");
+    assert_eq!(timing.lock().unwrap().overruns, 9);
+    assert!(s.alarms.iter().any(|a| a.id == "loop_overrun"));
+    // The controller made one move, at most its rate limit.
+    let mut outs = Vec::new();
+    while let Ok(r) = hist_rx.try_recv() {
+        if let filmline::history::Record::Samples { values, .. } = r {
+            outs.push(values.iter().find(|(t, _)| *t == "inner.out").map(|(_, v)| *v).unwrap());
+        }
+    }
+    assert_eq!(outs.len(), 5);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_alarm_is_raised_acknowledged_and_cleared_through_the_api() {
+    let t = spawn_app(500.0).await;
+    t.wait_line(150.0).await;
+    // Gauge 2 off the sheet (an engineer's simulator disturbance).
+    let (s, v) = t.put("/api/v1/sim/disturbances", json!({"thin_gauge": {"kind": "off_sheet"}})).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    assert_eq!(v["thin_gauge"]["kind"], "off_sheet");
+    t.wait_line(60.0).await;
+    let alarms = t.get("/api/v1/alarms").await;
+    let a = alarms.as_array().unwrap().iter().find(|a| a["id"] == "thin_gauge").cloned().expect("thin_gauge alarm");
+    assert_eq!(a["state"], "active_unacked");
+    assert_eq!(t.get("/api/v1/status").await["loops"]["outer"]["pv_quality"], "bad");
+    let (s, v) = t.call(&t.token, reqwest::Method::POST, "/api/v1/alarms/thin_gauge/ack", None).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    assert_eq!(v.as_array().unwrap().iter().find(|a| a["id"] == "thin_gauge").unwrap()["state"], "active_acked");
+    t.event_where("operator", |e| e["action"] == "alarm.thin_gauge.ack" && e["result"] == "ok").await;
+    // Cleared after the ack: gone.
+    t.put("/api/v1/sim/disturbances", json!({})).await;
+    t.wait_line(60.0).await;
+    let alarms = t.get("/api/v1/alarms").await;
+    assert!(!alarms.as_array().unwrap().iter().any(|a| a["id"] == "thin_gauge"), "{alarms}");
+    t.event_where("alarm", |e| e["message"].as_str().unwrap_or("").starts_with("thin_gauge: normal")).await;
+    t.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_kiosk_reads_status_only_and_sessions_expire() {
+    let dir = temp_dir("kiosk");
+    let mut cfg = test_config(&dir, 100.0);
+    cfg.server.allow_anonymous_status = true;
+    cfg.server.session_hours = 1.5 / 3600.0; // 1.5 s
+    let t = spawn_app_with(cfg, dir).await;
+    let anon = reqwest::Client::new();
+    for (path, want) in [
+        ("/api/v1/status", StatusCode::OK),
+        ("/api/v1/loops/outer", StatusCode::OK),
+        ("/api/v1/alarms", StatusCode::OK),
+        ("/api/v1/events", StatusCode::UNAUTHORIZED),
+        ("/api/v1/history?tags=outer.pv", StatusCode::UNAUTHORIZED),
+        ("/api/v1/loops/outer/model", StatusCode::UNAUTHORIZED),
+    ] {
+        assert_eq!(anon.get(t.url(path)).send().await.unwrap().status(), want, "{path}");
+    }
+    let r = anon.put(t.url("/api/v1/loops/inner/setpoint")).json(&json!({"value": 1040.4})).send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::UNAUTHORIZED, "writes always need a login");
+    let (s, _) = t.call(&t.token, reqwest::Method::GET, "/api/v1/auth/me", None).await;
+    assert_eq!(s, StatusCode::OK);
+    tokio::time::sleep(Duration::from_millis(1700)).await;
+    let (s, _) = t.call(&t.token, reqwest::Method::GET, "/api/v1/auth/me", None).await;
+    assert_eq!(s, StatusCode::UNAUTHORIZED, "expired session");
+    t.stop().await;
+}

@@ -347,3 +347,38 @@ fn serve_refuses_bad_settings_and_survives_kill_9() {
     child.kill().unwrap();
     child.wait().unwrap();
 }
+
+#[test]
+fn user_add_creates_a_user_who_can_log_in() {
+    let dir = tempdir();
+    let db = dir.join("u.db");
+    let out = Command::new(env!("CARGO_BIN_EXE_filmline"))
+        .args(["user", "add", "olga", "--role", "operator", "--db", db.to_str().unwrap()])
+        .env("FILMLINE_USER_PASSWORD", "olga-password-1")
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = Command::new(env!("CARGO_BIN_EXE_filmline"))
+        .args(["user", "add", "olga", "--role", "pilot", "--db", db.to_str().unwrap()])
+        .env("FILMLINE_USER_PASSWORD", "olga-password-1")
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--role"));
+    let out = Command::new(env!("CARGO_BIN_EXE_filmline"))
+        .args(["user", "add", "olga", "--role", "viewer", "--db", db.to_str().unwrap()])
+        .env("FILMLINE_USER_PASSWORD", "short")
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("password"));
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    rt.block_on(async {
+        let db = filmline::history::Db::open(&db).await.unwrap();
+        let u = filmline::history::queries::user(&db, "olga").await.unwrap().unwrap();
+        assert_eq!(u.role, "operator");
+        assert!(u.hash.starts_with("$argon2id$v=19$m=19456,t=2,p=1$"), "{}", u.hash);
+        assert!(filmline::api::auth::verify_password("olga-password-1", &u.hash));
+        db.close().await;
+    });
+}
