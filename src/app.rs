@@ -177,7 +177,11 @@ impl Application {
             metrics: Arc::new(Metrics::default()),
             shutdown: server_rx.clone(),
         };
-        let app = api::router(ctx).fallback_service(tower_http::services::ServeDir::new(&cfg.server.static_dir));
+        let app = if cfg.server.static_dir.is_empty() {
+            api::router(ctx).fallback(api::static_files::serve)
+        } else {
+            api::router(ctx).fallback_service(tower_http::services::ServeDir::new(&cfg.server.static_dir))
+        };
         let listener = tokio::net::TcpListener::bind(&cfg.server.bind)
             .await
             .map_err(|source| AppError::Bind { addr: cfg.server.bind.clone(), source })?;

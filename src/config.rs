@@ -34,7 +34,7 @@ pub struct ServerConfig {
     pub line: String,
     /// Line time per real time.
     pub speedup: f64,
-    /// Directory of the dashboard's static files.
+    /// Directory to serve the dashboard from; empty: the copy compiled into the binary.
     pub static_dir: String,
     /// Unauthenticated reads of status, loops and alarms (a kiosk).
     pub allow_anonymous_status: bool,

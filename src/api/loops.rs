@@ -401,3 +401,9 @@ pub async fn put_disturbances(
     let s = ctx.runtime.request(&user.name, Request::Disturbances(body.0)).await?;
     Ok(Json(&s.disturbances).into_response())
 }
+
+/// `GET /api/v1/profile`: the latest CD profile of each gauge.
+pub async fn profile(State(ctx): State<ApiContext>, _r: Reader) -> Response {
+    let p = ctx.runtime.profiles.lock().map(|p| p.clone()).unwrap_or_default();
+    Json(serde_json::json!({"thick": p[0], "thin": p[1]})).into_response()
+}

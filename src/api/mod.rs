@@ -7,6 +7,7 @@ pub mod error;
 pub mod history;
 pub mod loops;
 pub mod meta;
+pub mod static_files;
 pub mod ws;
 
 use crate::config::Config;
@@ -107,6 +108,7 @@ pub const ROUTES: &[(&str, &str, &str, &str)] = &[
     ("GET", "/api/v1/history.csv", "viewer", "The same as CSV"),
     ("GET", "/api/v1/events", "viewer", "Audit trail and system events"),
     ("GET", "/api/v1/alarms", "viewer", "Alarms not in the normal state"),
+    ("GET", "/api/v1/profile", "viewer", "Latest cross-direction profile of each gauge"),
     ("POST", "/api/v1/alarms/{id}/ack", "operator", "Acknowledge an alarm"),
     ("POST", "/api/v1/auth/login", "none", "Log in: token, role, expiry and a session cookie"),
     ("POST", "/api/v1/auth/logout", "viewer", "End the session"),
@@ -136,6 +138,7 @@ pub fn router(ctx: ApiContext) -> Router {
         .route("/history.csv", get(history::history_csv))
         .route("/events", get(history::events))
         .route("/alarms", get(loops::alarms))
+        .route("/profile", get(loops::profile))
         .route("/alarms/{id}/ack", post(loops::ack_alarm))
         .route("/auth/login", post(auth::login))
         .route("/auth/logout", post(auth::logout))

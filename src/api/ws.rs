@@ -75,6 +75,11 @@ async fn client(ctx: ApiContext, mut socket: WebSocket, user: User) {
                         v["type"] = "event".into();
                         v.to_string()
                     }
+                    Ok(Broadcast::Profile(p)) => {
+                        let mut v = serde_json::to_value(&*p).unwrap_or_default();
+                        v["type"] = "profile".into();
+                        v.to_string()
+                    }
                     Ok(Broadcast::Alarm(a)) => {
                         let mut v = serde_json::to_value(&*a).unwrap_or_default();
                         v["type"] = "alarm".into();

@@ -213,6 +213,8 @@ pub struct LineSnapshot {
     pub throughput_kg_per_h: Option<f64>,
     /// Simulator: true thin film under gauge 2 (µm).
     pub thin_true_um: Option<f64>,
+    /// Simulator: MD and TD stretch ratios in force.
+    pub stretch_ratios: Option<[f64; 2]>,
 }
 
 /// Loop timing.
@@ -282,9 +284,23 @@ pub struct Sample {
     pub values: Vec<(&'static str, f64)>,
 }
 
+/// A gauge's cross-direction profile from its latest complete scan: the mean of the two
+/// readings of each lane (across and back), `None` for a lane without a valid reading.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Profile {
+    /// Gauge.
+    pub gauge: GaugeId,
+    /// Line time of the scan (ms).
+    pub t_ms: i64,
+    /// Per lane, operator side first (µm).
+    pub lanes_um: Vec<Option<f64>>,
+}
+
 /// Messages to live subscribers.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Broadcast {
+    /// A gauge scan's CD profile.
+    Profile(Arc<Profile>),
     /// One tick.
     Sample(Arc<Sample>),
     /// An event or operator action.
@@ -360,6 +376,8 @@ pub struct RuntimeHandle {
     pub snapshot: watch::Receiver<Arc<Snapshot>>,
     /// Live messages.
     pub live: broadcast::Sender<Broadcast>,
+    /// The latest CD profile of each gauge (`[thick, thin]`).
+    pub profiles: Arc<Mutex<[Option<Arc<Profile>>; 2]>>,
 }
 
 impl RuntimeHandle {
@@ -424,6 +442,10 @@ struct Task {
     last_model_ms: [Option<i64>; 2],
     last_verdict: [Option<Verdict>; 2],
     bad_scans: [u32; 2],
+    /// Lane sums and counts of the scan in progress, per gauge.
+    lane_acc: [Vec<(f64, u32)>; 2],
+    /// The latest complete profile per gauge.
+    profiles: Arc<Mutex<[Option<Arc<Profile>>; 2]>>,
     state_dirty: bool,
 }
 
@@ -440,6 +462,7 @@ pub fn spawn(
     shutdown: watch::Receiver<bool>,
 ) -> (RuntimeHandle, Arc<Mutex<Timing>>, tokio::task::JoinHandle<()>) {
     let (cmd_tx, cmd_rx) = mpsc::channel(64);
+    let profiles: Arc<Mutex<[Option<Arc<Profile>>; 2]>> = Arc::new(Mutex::new([None, None]));
     let (live, _) = broadcast::channel(1024);
     let station = Station::new(Controller::Cascade(Box::new(cascade)), cfg.gauges.thick, cfg.gauges.thin);
     let timing =
@@ -466,12 +489,14 @@ pub fn spawn(
         last_model_ms: resume.map_or([None; 2], |s| s.identified_ms),
         last_verdict: [None; 2],
         bad_scans: [0; 2],
+        lane_acc: [Vec::new(), Vec::new()],
+        profiles: profiles.clone(),
         state_dirty: false,
     };
     let first = Arc::new(task.build_snapshot());
     let (snap_tx, snap_rx) = watch::channel(first);
     task.snapshot = snap_tx;
-    let handle = RuntimeHandle { commands: cmd_tx, snapshot: snap_rx, live };
+    let handle = RuntimeHandle { commands: cmd_tx, snapshot: snap_rx, live, profiles };
     let join = tokio::spawn(task.run(cmd_rx, shutdown));
     (handle, timing, join)
 }
@@ -528,6 +553,7 @@ fn empty_snapshot() -> Snapshot {
             fault: None,
             throughput_kg_per_h: None,
             thin_true_um: None,
+            stretch_ratios: None,
         },
         outer: lp.clone(),
         inner: lp,
@@ -621,7 +647,9 @@ impl Task {
         self.line.advance(dt, &mut self.events);
         self.line_s += dt;
         self.tick += 1;
-        for e in self.events.drain(..) {
+        let t_line = self.now_ms();
+        for e in std::mem::take(&mut self.events) {
+            self.profile_event(&e, t_line);
             self.station.ingest(&e);
         }
         let (tick, cmd) = self.station.tick();
@@ -722,6 +750,36 @@ impl Task {
             self.persist();
         }
         self.publish();
+    }
+
+    /// Collects lane readings into per-gauge profiles; a completed scan publishes one.
+    fn profile_event(&mut self, e: &LineEvent, t_ms: i64) {
+        match *e {
+            LineEvent::Lane { gauge, lane, lanes, thickness_um, valid, .. } => {
+                let acc = &mut self.lane_acc[gauge as usize];
+                if acc.len() != usize::from(lanes) {
+                    *acc = vec![(0.0, 0); usize::from(lanes)];
+                }
+                if let (true, Some(slot)) = (valid && thickness_um.is_finite(), acc.get_mut(usize::from(lane))) {
+                    slot.0 += thickness_um;
+                    slot.1 += 1;
+                }
+            }
+            LineEvent::Scan { gauge, .. } => {
+                let acc = std::mem::take(&mut self.lane_acc[gauge as usize]);
+                if acc.is_empty() {
+                    return;
+                }
+                let lanes_um = acc.iter().map(|&(s, n)| (n > 0).then(|| s / f64::from(n))).collect();
+                let p = Arc::new(Profile { gauge, t_ms, lanes_um });
+                if let Ok(mut slot) = self.profiles.lock() {
+                    slot[gauge as usize] = Some(p.clone());
+                }
+                let _ = self.live.send(Broadcast::Profile(p));
+                self.lane_acc[gauge as usize] = vec![(0.0, 0); acc.len()];
+            }
+            LineEvent::Drive { .. } => {}
+        }
     }
 
     /// After a restart: once both measurements are good, re-establish the saved modes in the
@@ -987,6 +1045,10 @@ impl Task {
                 fault: drive.and_then(|d| d.fault),
                 throughput_kg_per_h: sim.map(|s| s.throughput_kg_per_h()),
                 thin_true_um: sim.map(|s| s.thin_at_gauge_um()),
+                stretch_ratios: sim.map(|s| {
+                    let (c, d) = (s.config(), s.disturbances());
+                    [c.md_ratio * (1.0 + d.md_stretch_pct / 100.0), c.td_ratio * (1.0 + d.td_stretch_pct / 100.0)]
+                }),
             },
             outer,
             inner,

@@ -8,6 +8,7 @@ mod cascade;
 mod cli;
 mod control_vectors;
 mod disturbances;
+mod e2e;
 mod gpc_props;
 mod helpers;
 mod historian;

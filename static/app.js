@@ -1,0 +1,643 @@
+// filmline dashboard: plain JavaScript on the REST + WebSocket API, uPlot for trends.
+// The server enforces every rule; the page hides what a role may not do and never sends
+// anything typed while the connection is down.
+"use strict";
+
+const ROLES = ["viewer", "operator", "engineer", "admin"];
+const S = {
+  me: null,            // {username, role}
+  snap: null,          // last status (REST shape: loops.outer / loops.inner)
+  connected: false,    // WebSocket up and a fresh snapshot received
+  ws: null,
+  backoff: 1000,
+  reconnectTimer: null,
+  statusTimer: null,
+  tab: "overview",
+  trend: { windowS: 3600, live: true, from: null, to: null, charts: {}, data: {} },
+  profiles: { thick: [], thin: [] },
+  events: [],
+};
+
+const $ = (sel) => document.querySelector(sel);
+const $$ = (sel) => Array.from(document.querySelectorAll(sel));
+const fmt = (v, d = 2) => (v === null || v === undefined || Number.isNaN(v) ? "—" : Number(v).toFixed(d));
+const roleAtLeast = (r) => S.me && ROLES.indexOf(S.me.role) >= ROLES.indexOf(r);
+const iso = (ms) => new Date(ms).toISOString();
+
+class ApiError extends Error {
+  constructor(status, body) {
+    const e = (body && body.error) || {};
+    super(e.message || `HTTP ${status}`);
+    this.status = status;
+    this.code = e.code;
+    this.field = e.field;
+  }
+}
+
+async function api(method, path, body) {
+  const opts = { method, credentials: "same-origin", headers: {} };
+  if (body !== undefined) {
+    opts.headers["content-type"] = "application/json";
+    opts.body = JSON.stringify(body);
+  }
+  const r = await fetch(path, opts);
+  const text = await r.text();
+  let data = null;
+  try { data = text ? JSON.parse(text) : null; } catch (_) { data = text; }
+  if (!r.ok) throw new ApiError(r.status, data);
+  return data;
+}
+
+// ---------------------------------------------------------------- login
+
+async function boot() {
+  try {
+    S.me = await api("GET", "/api/v1/auth/me");
+    startApp();
+  } catch (_) {
+    showLogin();
+  }
+}
+
+function showLogin() {
+  $("#app-view").hidden = true;
+  $("#login-view").hidden = false;
+  $("#login-user").focus();
+}
+
+$("#login-form").addEventListener("submit", async (ev) => {
+  ev.preventDefault();
+  $("#login-error").textContent = "";
+  try {
+    await api("POST", "/api/v1/auth/login", { username: $("#login-user").value, password: $("#login-pass").value });
+    $("#login-pass").value = "";
+    S.me = await api("GET", "/api/v1/auth/me");
+    startApp();
+  } catch (e) {
+    $("#login-error").textContent = e.message;
+  }
+});
+
+$("#logout-btn").addEventListener("click", async () => {
+  try { await api("POST", "/api/v1/auth/logout"); } catch (_) { /* the session may be gone already */ }
+  S.me = null;
+  if (S.ws) { S.ws.onclose = null; S.ws.close(); }
+  clearInterval(S.statusTimer);
+  showLogin();
+});
+
+function startApp() {
+  $("#login-view").hidden = true;
+  $("#app-view").hidden = false;
+  $("#who").textContent = `${S.me.username} (${S.me.role})`;
+  for (const el of $$("[data-role]")) el.hidden = !roleAtLeast(el.dataset.role);
+  setConnected(false);
+  connect();
+  clearInterval(S.statusTimer);
+  S.statusTimer = setInterval(() => { if (S.connected) refreshStatus(); }, 1000);
+}
+
+// ---------------------------------------------------------------- connection
+
+function setConnected(on, note) {
+  S.connected = on;
+  document.body.classList.toggle("disconnected", !on);
+  const c = $("#conn");
+  c.classList.toggle("down", !on);
+  c.textContent = on ? "connected" : (note || "disconnected");
+  // Every control is blocked while disconnected; inputs are cleared so nothing typed now is
+  // sent later.
+  for (const el of $$("main button, main input, main select, #alarm-table button")) {
+    if (el.closest("#tab-trends") || el.id === "ev-kind" || el.id === "ev-refresh" || el.id === "tun-loop") continue;
+    el.disabled = !on;
+    if (!on && el.tagName === "INPUT") el.value = "";
+  }
+  if (on) render();
+}
+
+function connect() {
+  if (S.ws) { S.ws.onclose = null; try { S.ws.close(); } catch (_) {} }
+  const ws = new WebSocket(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/api/v1/ws`);
+  S.ws = ws;
+  ws.onmessage = (m) => {
+    let msg;
+    try { msg = JSON.parse(m.data); } catch (_) { return; }
+    if (msg.type === "snapshot") {
+      // A fresh snapshot before the controls come back.
+      refreshStatus().then(() => {
+        S.backoff = 1000;
+        setConnected(true);
+        loadTrends();
+        loadEvents();
+      });
+    } else if (msg.type === "sample") {
+      onSample(msg);
+    } else if (msg.type === "profile") {
+      onProfile(msg);
+    } else if (msg.type === "alarm" || msg.type === "event") {
+      if (msg.type === "event") { S.events.unshift(msg); S.events.length = Math.min(S.events.length, 500); renderEvents(); }
+      refreshStatus();
+    }
+  };
+  ws.onclose = () => {
+    S.ws = null;
+    const wait = S.backoff;
+    S.backoff = Math.min(S.backoff * 2, 10000);
+    setConnected(false, `disconnected — reconnecting in ${Math.round(wait / 1000)} s`);
+    clearTimeout(S.reconnectTimer);
+    S.reconnectTimer = setTimeout(async () => {
+      // After a server restart the session may be gone: back to the login.
+      try { S.me = await api("GET", "/api/v1/auth/me"); } catch (e) {
+        if (e.status === 401) { showLogin(); return; }
+      }
+      connect();
+    }, wait);
+  };
+}
+
+async function refreshStatus() {
+  try {
+    S.snap = await api("GET", "/api/v1/status");
+    render();
+  } catch (e) {
+    if (e.status === 401) showLogin();
+  }
+}
+
+// ---------------------------------------------------------------- rendering
+
+function render() {
+  const s = S.snap;
+  if (!s) return;
+  $("#line-time").textContent = new Date(s.t_ms).toLocaleString();
+  $("#algorithm").textContent = s.algorithm.toUpperCase();
+  renderOverview(s);
+  renderFaceplate("outer", s);
+  renderFaceplate("inner", s);
+  renderAlarms(s);
+  renderWizard(s);
+  if (!S.tuningLoaded) loadTuningForm();
+}
+
+function qClass(q) {
+  return q === "stale" ? "q-stale" : q === "bad" ? "q-bad" : "";
+}
+
+function renderOverview(s) {
+  const l = s.line, o = s.loops.outer, i = s.loops.inner;
+  $("#ov-speed").textContent = fmt(l.speed_m_per_min, 2);
+  $("#ov-applied").textContent = fmt(l.applied_m_per_min, 2);
+  $("#ov-drive").textContent = l.ready ? "drive ready" : `drive NOT READY${l.fault ? " (fault " + l.fault + ")" : ""}`;
+  $("#ov-drive").className = l.ready ? "muted" : "alarm sev-high";
+  const thick = $("#ov-thick"); thick.textContent = fmt(i.pv, 1); thick.className = qClass(i.pv_quality);
+  const thin = $("#ov-thin"); thin.textContent = fmt(o.pv, 2); thin.className = qClass(o.pv_quality);
+  $("#ov-thick-sp").textContent = fmt(i.working_sp, 1);
+  $("#ov-thin-sp").textContent = fmt(o.sp, 2);
+  const r = l.stretch_ratios;
+  $("#ov-stretch").textContent = r ? `${fmt(r[0], 3)} × ${fmt(r[1], 3)}` : "—";
+  $("#ov-q").textContent = fmt(l.throughput_kg_per_h, 0);
+}
+
+const LOOP_TEXT = {
+  outer: { title: "Outer loop · thin film", pv: "µm", out: "µm (thick-sheet SP)", spStep: 0.01 },
+  inner: { title: "Inner loop · thick sheet", pv: "µm", out: "m/min (drum speed)", spStep: 0.1 },
+};
+
+function renderFaceplate(id, s) {
+  const l = s.loops[id];
+  const el = $(`.faceplate[data-loop="${id}"]`);
+  if (!el.dataset.built) buildFaceplate(el, id);
+  const t = LOOP_TEXT[id];
+  const age = l.pv_t_ms ? Math.max(0, (s.t_ms - l.pv_t_ms) / 1000) : null;
+  const set = (k, v, cls) => { const x = el.querySelector(`[data-k="${k}"]`); x.textContent = v; if (cls !== undefined) x.className = "v " + cls; };
+  set("pv", `${fmt(l.pv, id === "outer" ? 3 : 1)} ${t.pv}`, qClass(l.pv_quality));
+  set("quality", `${l.pv_quality}${l.pv_rejection ? " — " + l.pv_rejection : ""}${age !== null ? ` · ${fmt(age, 0)} s old` : ""}`, qClass(l.pv_quality));
+  set("sp", `${fmt(l.sp, 3)} (${fmt(l.sp_min, 0)} … ${fmt(l.sp_max, 0)})`);
+  set("wsp", fmt(l.working_sp, 3));
+  set("out", `${fmt(l.out, 3)} ${t.out}${l.saturated !== "none" ? " — saturated " + l.saturated : ""}`, l.saturated !== "none" ? "sev-medium" : "");
+  set("limits", `out ${fmt(l.out_min, 1)} … ${fmt(l.out_max, 1)}, rate ${fmt(l.out_rate_max, 2)}/sample`);
+  set("model", `gain ${fmt(l.model.gain, 3)} · ${l.model.source} · ${l.model.identification ? "RLS on" : "RLS frozen"}`);
+  el.querySelector('[data-k="mode"]').textContent = l.mode;
+  for (const b of el.querySelectorAll("button[data-mode]")) {
+    const m = b.dataset.mode;
+    b.classList.toggle("active-mode", m === l.mode);
+    b.disabled = !S.connected || m === l.mode || !l.permitted_modes.includes(m);
+    b.hidden = !roleAtLeast("operator") || (id === "outer" && m === "CAS");
+  }
+  const spIn = el.querySelector('[data-k="sp-in"]');
+  spIn.placeholder = `${l.sp_min} … ${l.sp_max}`;
+  spIn.min = l.sp_min; spIn.max = l.sp_max;
+  const outIn = el.querySelector('[data-k="out-in"]');
+  outIn.placeholder = `${l.out_min} … ${l.out_max}`;
+  const manual = l.mode === "MAN" && !(id === "outer" && s.loops.inner.mode !== "CAS");
+  el.querySelector('[data-k="out-row"]').hidden = !manual || !roleAtLeast("operator");
+  el.querySelector('[data-k="sp-row"]').hidden = !roleAtLeast("operator") || (id === "inner" && s.loops.inner.mode === "CAS");
+}
+
+function buildFaceplate(el, id) {
+  const t = LOOP_TEXT[id];
+  el.dataset.built = "1";
+  el.innerHTML = `
+    <h3><span>${t.title}</span><span>mode <strong data-k="mode">—</strong></span></h3>
+    <div class="fp-grid">
+      <span>PV</span><span class="v" data-k="pv">—</span>
+      <span>quality</span><span class="v" data-k="quality">—</span>
+      <span>setpoint</span><span class="v" data-k="sp">—</span>
+      <span>working SP</span><span class="v" data-k="wsp">—</span>
+      <span>output</span><span class="v" data-k="out">—</span>
+      <span>limits</span><span class="v" data-k="limits">—</span>
+      <span>model</span><span class="v" data-k="model">—</span>
+    </div>
+    <div class="row fp-modes">
+      <button type="button" data-mode="MAN">MAN</button>
+      <button type="button" data-mode="AUTO">AUTO</button>
+      <button type="button" data-mode="CAS">CAS</button>
+    </div>
+    <div class="row" data-k="sp-row">
+      <label>new setpoint <input type="number" step="${t.spStep}" data-k="sp-in"></label>
+      <button type="button" data-k="sp-set">Set SP</button>
+    </div>
+    <div class="row" data-k="out-row">
+      <label>manual output <input type="number" step="any" data-k="out-in"></label>
+      <button type="button" data-k="out-set">Set output</button>
+    </div>
+    <p class="error" data-k="msg" role="alert"></p>`;
+  const msg = el.querySelector('[data-k="msg"]');
+  for (const b of el.querySelectorAll("button[data-mode]")) {
+    b.addEventListener("click", () => changeMode(id, b.dataset.mode, msg));
+  }
+  el.querySelector('[data-k="sp-set"]').addEventListener("click", () =>
+    changeValue(id, "setpoint", el.querySelector('[data-k="sp-in"]'), msg));
+  el.querySelector('[data-k="out-set"]').addEventListener("click", () =>
+    changeValue(id, "output", el.querySelector('[data-k="out-in"]'), msg));
+}
+
+function confirmChange(text) {
+  return new Promise((resolve) => {
+    const d = $("#confirm");
+    $("#confirm-text").textContent = text;
+    d.returnValue = "";
+    d.onclose = () => resolve(d.returnValue === "ok");
+    d.showModal();
+  });
+}
+
+async function changeMode(id, mode, msgEl) {
+  if (!S.connected) return;
+  const old = S.snap.loops[id].mode;
+  msgEl.textContent = "";
+  if (!(await confirmChange(`${id} loop mode: ${old} → ${mode}`))) return;
+  if (!S.connected) return;
+  try {
+    await api("PUT", `/api/v1/loops/${id}/mode`, { mode });
+    await refreshStatus();
+  } catch (e) {
+    msgEl.textContent = e.message;
+  }
+}
+
+async function changeValue(id, what, input, msgEl) {
+  if (!S.connected) return;
+  msgEl.textContent = "";
+  if (input.value.trim() === "") { msgEl.textContent = "enter a value"; return; }
+  const v = Number(input.value);
+  const l = S.snap.loops[id];
+  const old = what === "setpoint" ? l.sp : l.out;
+  // Large steps (over 2 % of the value) ask for an "old → new" confirmation. Out-of-range
+  // values are sent as typed: the server's refusal is shown, never silently clamped here.
+  if (Number.isFinite(v) && Math.abs(v - old) > 0.02 * Math.abs(old)) {
+    if (!(await confirmChange(`${id} ${what}: ${fmt(old, 3)} → ${fmt(v, 3)}`))) return;
+  }
+  if (!S.connected) return;
+  try {
+    await api("PUT", `/api/v1/loops/${id}/${what}`, { value: Number.isFinite(v) ? v : input.value });
+    input.value = "";
+    await refreshStatus();
+  } catch (e) {
+    msgEl.textContent = e.message;
+  }
+}
+
+// ---------------------------------------------------------------- alarms & events
+
+function alarmHtml(a) {
+  return `<span class="alarm sev-${a.severity} state-${a.state}">${a.id}</span>`;
+}
+
+function renderAlarms(s) {
+  const banner = $("#alarm-banner");
+  const active = s.alarms;
+  banner.hidden = active.length === 0;
+  banner.innerHTML = active.map((a) => `${alarmHtml(a)} ${a.state.replace("_", " ")}: ${escapeHtml(a.message)}`).join("<br>");
+  const tb = $("#alarm-table tbody");
+  tb.innerHTML = active.map((a) => `<tr>
+      <td>${alarmHtml(a)}</td><td>${a.id}</td><td>${a.state.replace("_", " ")}</td><td>${escapeHtml(a.message)}</td>
+      <td>${iso(a.raised_ms)}</td>
+      <td>${roleAtLeast("operator") && a.state !== "active_acked" ? `<button class="small ack" data-id="${a.id}" ${S.connected ? "" : "disabled"}>Ack</button>` : ""}</td>
+    </tr>`).join("") || `<tr><td colspan="6" class="muted">no alarms</td></tr>`;
+  for (const b of tb.querySelectorAll("button.ack")) {
+    b.addEventListener("click", async () => {
+      $("#alarm-msg").textContent = "";
+      try { await api("POST", `/api/v1/alarms/${b.dataset.id}/ack`); await refreshStatus(); }
+      catch (e) { $("#alarm-msg").textContent = e.message; }
+    });
+  }
+}
+
+function escapeHtml(t) {
+  return String(t ?? "").replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" }[c]));
+}
+
+async function loadEvents() {
+  const kind = $("#ev-kind").value;
+  try {
+    const rows = await api("GET", `/api/v1/events?limit=300${kind ? "&kind=" + kind : ""}&since=${encodeURIComponent(iso((S.snap ? S.snap.t_ms : Date.now()) - 7 * 86400e3))}`);
+    S.events = rows.reverse();
+    renderEvents();
+  } catch (_) { /* shown as empty */ }
+}
+
+function renderEvents() {
+  const kind = $("#ev-kind").value;
+  const rows = S.events.filter((e) => !kind || e.kind === kind).slice(0, 300);
+  $("#ev-table tbody").innerHTML = rows.map((e) => `<tr>
+      <td>${iso(e.t_ms)}</td><td>${e.kind}</td><td>${escapeHtml(e.user || "")}</td><td>${escapeHtml(e.action || "")}</td>
+      <td>${e.old !== null && e.old !== undefined ? escapeHtml(e.old) + " → " + escapeHtml(e.new) : ""}</td>
+      <td>${escapeHtml(e.result || "")}</td><td>${escapeHtml(e.message)}</td></tr>`).join("");
+}
+
+$("#ev-kind").addEventListener("change", loadEvents);
+$("#ev-refresh").addEventListener("click", loadEvents);
+
+// ---------------------------------------------------------------- trends
+
+const TREND_TAGS = {
+  outer: ["outer.pv", "outer.sp", "outer.out"],
+  inner: ["inner.pv", "inner.sp", "inner.out"],
+};
+
+function makeChart(id) {
+  const el = $(`#chart-${id}`);
+  const opts = {
+    width: Math.max(300, el.clientWidth || 900),
+    height: 240,
+    scales: { x: { time: true }, y: {}, out: {} },
+    series: [
+      {},
+      { label: id === "outer" ? "thin film µm" : "thick sheet µm", stroke: "#1a1a1a", width: 1.5, scale: "y" },
+      { label: "setpoint", stroke: "#555", dash: [6, 4], width: 1, scale: "y" },
+      { label: id === "outer" ? "output µm" : "speed m/min", stroke: "#2a5db0", width: 1, scale: "out" },
+    ],
+    axes: [{}, { scale: "y" }, { scale: "out", side: 1, grid: { show: false } }],
+    cursor: { drag: { x: true, y: false } },
+    hooks: {
+      setSelect: [(u) => {
+        if (u.select.width < 5) return;
+        const from = u.posToVal(u.select.left, "x") * 1000;
+        const to = u.posToVal(u.select.left + u.select.width, "x") * 1000;
+        u.setSelect({ width: 0, height: 0 }, false);
+        S.trend.live = false;
+        S.trend.from = from; S.trend.to = to;
+        loadTrends();
+      }],
+    },
+  };
+  return new uPlot(opts, [[], [], [], []], el);
+}
+
+function trendRange() {
+  const now = S.snap ? S.snap.t_ms : Date.now();
+  if (S.trend.live) return [now - S.trend.windowS * 1000, now + 1];
+  return [S.trend.from, S.trend.to];
+}
+
+async function loadTrends() {
+  const [from, to] = trendRange();
+  for (const id of ["outer", "inner"]) {
+    if (!S.trend.charts[id]) S.trend.charts[id] = makeChart(id);
+    try {
+      const tags = TREND_TAGS[id];
+      const h = await api("GET", `/api/v1/history?tags=${tags.join(",")}&from=${encodeURIComponent(iso(from))}&to=${encodeURIComponent(iso(to))}&max_points=800`);
+      // Merge the tags onto one time axis (bucket starts coincide per query).
+      const times = new Map();
+      tags.forEach((tag, k) => {
+        for (const p of h.tags[tag].points) {
+          if (!times.has(p[0])) times.set(p[0], [null, null, null]);
+          times.get(p[0])[k] = p[1];
+        }
+      });
+      const ts = Array.from(times.keys()).sort((a, b) => a - b);
+      const data = [ts.map((t) => t / 1000), ts.map((t) => times.get(t)[0]), ts.map((t) => times.get(t)[1]), ts.map((t) => times.get(t)[2])];
+      S.trend.data[id] = data;
+      S.trend.charts[id].setData(data);
+    } catch (_) { /* the chart keeps what it had */ }
+  }
+  const tags = [...TREND_TAGS.outer, ...TREND_TAGS.inner].join(",");
+  $("#trend-csv").href = `/api/v1/history.csv?tags=${tags}&from=${encodeURIComponent(iso(from))}&to=${encodeURIComponent(iso(to))}&max_points=800`;
+}
+
+function onSample(msg) {
+  if (!S.trend.live) return;
+  for (const id of ["outer", "inner"]) {
+    const d = S.trend.data[id];
+    const c = S.trend.charts[id];
+    if (!d || !c) continue;
+    const [pv, sp, out] = TREND_TAGS[id].map((t) => (t in msg.values ? msg.values[t] : null));
+    d[0].push(msg.t_ms / 1000); d[1].push(pv); d[2].push(sp); d[3].push(out);
+    const cut = msg.t_ms / 1000 - S.trend.windowS;
+    while (d[0].length && d[0][0] < cut) { for (const a of d) a.shift(); }
+    if (S.tab === "trends") c.setData(d);
+  }
+}
+
+$("#trend-window").addEventListener("change", (e) => { S.trend.windowS = Number(e.target.value); S.trend.live = true; loadTrends(); });
+$("#trend-live").addEventListener("click", () => { S.trend.live = true; loadTrends(); });
+function shiftTrend(sign) {
+  const [from, to] = trendRange();
+  const span = to - from;
+  S.trend.live = false;
+  S.trend.from = from + sign * span / 2; S.trend.to = to + sign * span / 2;
+  loadTrends();
+}
+$("#trend-back").addEventListener("click", () => shiftTrend(-1));
+$("#trend-fwd").addEventListener("click", () => shiftTrend(1));
+
+// ---------------------------------------------------------------- commissioning wizard
+
+function check(ok, text) { return `<li class="${ok ? "ok" : "no"}">${escapeHtml(text)}</li>`; }
+
+function modelText(m) {
+  return `A = [${m.a.map((x) => fmt(x, 4)).join(", ")}]\nB = [${m.b.map((x) => fmt(x, 4)).join(", ")}]  d = ${m.delay}\n` +
+    `gain ${fmt(m.gain, 4)} · ${m.source}${m.last_update_ms ? " " + iso(m.last_update_ms) : ""} · updates ${m.updates} · β ${fmt(m.beta, 3)} (β_min ${m.beta_min})` +
+    `${m.last_rejection ? "\nlast rejection: " + m.last_rejection : ""}\nRLS ${m.identification ? "running" : "frozen"}`;
+}
+
+function renderWizard(s) {
+  const o = s.loops.outer, i = s.loops.inner;
+  const names = { step1: "step 1 — tune the inner loop", step2: "step 2 — cascade closed, outer loop identifying", done: "commissioned" };
+  $("#wiz-step").textContent = names[s.commissioning.step] || s.commissioning.step;
+  $("#wiz-1-pre").innerHTML = [
+    check(o.mode === "MAN", "outer loop in MAN (cascade open)"),
+    check(i.pv_quality === "good", "thick-sheet measurement good"),
+    check(i.mode !== "MAN", "inner loop in AUTO"),
+    check(s.commissioning.inner_identified, "inner model identified"),
+  ].join("");
+  $("#wiz-2-pre").innerHTML = [
+    check(i.mode !== "MAN", "inner loop in AUTO with a good measurement"),
+    check(s.commissioning.inner_identified, "inner model identified (step 1)"),
+    check(o.pv_quality === "good", "thin-film measurement good"),
+    check(i.mode === "CAS", "cascade closed (inner CAS)"),
+    check(o.mode === "AUTO", "outer loop in AUTO"),
+    check(s.commissioning.outer_identified, "outer model identified"),
+  ].join("");
+  $("#wiz-inner-model").textContent = modelText(i.model);
+  $("#wiz-outer-model").textContent = modelText(o.model);
+  $("#wiz-inner-sp").placeholder = `${i.sp_min} … ${i.sp_max} (now ${fmt(i.sp, 1)})`;
+  $("#wiz-outer-sp").placeholder = `${o.sp_min} … ${o.sp_max} (now ${fmt(o.sp, 2)})`;
+  const key = i.model.a.join() + i.model.b.join();
+  if (key !== S.stepKey && S.connected) { S.stepKey = key; drawStepResponse(i); }
+}
+
+async function drawStepResponse(l) {
+  try {
+    const d = await api("POST", "/api/v1/design", { a: l.model.a, b: l.model.b, delay: l.model.delay, n1: l.tuning.n1, n2: Math.max(l.tuning.n2, l.model.delay + 12), nu: 1, lambda: l.tuning.lambda, samples: 2 });
+    const g = d.step_response;
+    const data = [g.map((_, k) => k + 1), g];
+    const el = $("#wiz-inner-step");
+    if (S.stepChart) S.stepChart.destroy();
+    S.stepChart = new uPlot({ width: Math.max(300, el.clientWidth || 400), height: 160, scales: { x: { time: false } },
+      series: [{ label: "sample" }, { label: "inner model step response (%/%)", stroke: "#1a1a1a" }] }, data, el);
+  } catch (_) { /* the model text still shows */ }
+}
+
+function wizardAction(btn, msgSel, fn) {
+  $(btn).addEventListener("click", async () => {
+    $(msgSel).textContent = "";
+    if (!S.connected) return;
+    try { await fn(); await refreshStatus(); } catch (e) { $(msgSel).textContent = e.message; }
+  });
+}
+
+async function wizardMode(id, mode) {
+  const old = S.snap.loops[id].mode;
+  if (!(await confirmChange(`${id} loop mode: ${old} → ${mode}`))) return;
+  await api("PUT", `/api/v1/loops/${id}/mode`, { mode });
+}
+
+async function wizardSetpoint(id, sel) {
+  const input = $(sel);
+  if (input.value.trim() === "") throw new Error("enter a setpoint");
+  await api("PUT", `/api/v1/loops/${id}/setpoint`, { value: Number(input.value) });
+  input.value = "";
+}
+
+wizardAction("#wiz-inner-sp-set", "#wiz-1-msg", () => wizardSetpoint("inner", "#wiz-inner-sp"));
+wizardAction("#wiz-inner-auto", "#wiz-1-msg", () => wizardMode("inner", "AUTO"));
+wizardAction("#wiz-inner-id-on", "#wiz-1-msg", () => api("PUT", "/api/v1/loops/inner/identification", { enabled: true }));
+wizardAction("#wiz-inner-id-off", "#wiz-1-msg", () => api("PUT", "/api/v1/loops/inner/identification", { enabled: false }));
+wizardAction("#wiz-inner-id-reset", "#wiz-1-msg", () => api("PUT", "/api/v1/loops/inner/identification", { reset: true }));
+wizardAction("#wiz-cas", "#wiz-2-msg", () => wizardMode("inner", "CAS"));
+wizardAction("#wiz-outer-auto", "#wiz-2-msg", () => wizardMode("outer", "AUTO"));
+wizardAction("#wiz-outer-id-on", "#wiz-2-msg", () => api("PUT", "/api/v1/loops/outer/identification", { enabled: true }));
+wizardAction("#wiz-outer-id-off", "#wiz-2-msg", () => api("PUT", "/api/v1/loops/outer/identification", { enabled: false }));
+wizardAction("#wiz-outer-id-reset", "#wiz-2-msg", () => api("PUT", "/api/v1/loops/outer/identification", { reset: true }));
+wizardAction("#wiz-outer-sp-set", "#wiz-2-msg", () => wizardSetpoint("outer", "#wiz-outer-sp"));
+
+// ---------------------------------------------------------------- tuning
+
+function loadTuningForm() {
+  if (!S.snap) return;
+  const l = S.snap.loops[$("#tun-loop").value];
+  $("#tun-n1").value = l.tuning.n1; $("#tun-n2").value = l.tuning.n2; $("#tun-nu").value = l.tuning.nu;
+  $("#tun-lambda").value = l.tuning.lambda; $("#tun-out-min").value = l.out_min; $("#tun-out-max").value = l.out_max;
+  $("#tun-rate").value = l.out_rate_max;
+  S.tuningLoaded = true;
+}
+$("#tun-loop").addEventListener("change", loadTuningForm);
+$("#tun-reload").addEventListener("click", loadTuningForm);
+
+function tuningForm() {
+  const n = (sel) => Number($(sel).value);
+  return { n1: n("#tun-n1"), n2: n("#tun-n2"), nu: n("#tun-nu"), lambda: n("#tun-lambda"), out_min: n("#tun-out-min"), out_max: n("#tun-out-max"), out_rate_max: n("#tun-rate") };
+}
+
+$("#tun-preview").addEventListener("click", async () => {
+  $("#tun-msg").textContent = "";
+  const l = S.snap.loops[$("#tun-loop").value];
+  const t = tuningForm();
+  try {
+    const d = await api("POST", "/api/v1/design", { a: l.model.a, b: l.model.b, delay: l.model.delay, n1: t.n1, n2: t.n2, nu: t.nu, lambda: t.lambda, samples: 40 });
+    const y = d.closed_loop.y, u = d.closed_loop.u;
+    const data = [y.map((_, k) => k), y.map(() => 1), y, u];
+    const el = $("#tun-chart");
+    if (S.tunChart) S.tunChart.destroy();
+    S.tunChart = new uPlot({ width: Math.max(300, el.clientWidth || 800), height: 260, scales: { x: { time: false }, u: {} },
+      series: [{ label: "sample" }, { label: "setpoint", stroke: "#555", dash: [6, 4] }, { label: "predicted PV (%)", stroke: "#1a1a1a", width: 1.5 }, { label: "input (%)", stroke: "#2a5db0", scale: "u" }],
+      axes: [{}, {}, { scale: "u", side: 1, grid: { show: false } }] }, data, el);
+  } catch (e) { $("#tun-msg").textContent = e.message; }
+});
+
+$("#tun-apply").addEventListener("click", async () => {
+  $("#tun-msg").textContent = "";
+  const id = $("#tun-loop").value;
+  const l = S.snap.loops[id], t = tuningForm();
+  const text = `${id} tuning: N1 ${l.tuning.n1}→${t.n1}, N2 ${l.tuning.n2}→${t.n2}, Nu ${l.tuning.nu}→${t.nu}, λ ${l.tuning.lambda}→${t.lambda}, out [${l.out_min}, ${l.out_max}]→[${t.out_min}, ${t.out_max}], rate ${l.out_rate_max}→${t.out_rate_max}`;
+  if (!(await confirmChange(text))) return;
+  try { await api("PUT", `/api/v1/loops/${id}/tuning`, t); await refreshStatus(); loadTuningForm(); }
+  catch (e) { $("#tun-msg").textContent = e.message; }
+});
+
+// ---------------------------------------------------------------- CD profile
+
+function onProfile(msg) {
+  const list = S.profiles[msg.gauge];
+  list.unshift(msg);
+  if (list.length > 120) list.pop();
+  if (S.tab === "profile") drawProfile(msg.gauge);
+}
+
+function drawProfile(gauge) {
+  const list = S.profiles[gauge];
+  const cv = $(`#cd-${gauge}`);
+  if (!list.length) return;
+  const lanes = list[0].lanes_um.length;
+  const rows = Math.min(list.length, 120);
+  cv.width = lanes; cv.height = 120;
+  const ctx = cv.getContext("2d");
+  const img = ctx.createImageData(lanes, 120);
+  for (let r = 0; r < rows; r++) {
+    const p = list[r].lanes_um;
+    const vals = p.filter((v) => v !== null);
+    const mean = vals.reduce((a, b) => a + b, 0) / Math.max(1, vals.length);
+    for (let c = 0; c < lanes; c++) {
+      const i = 4 * (r * lanes + c);
+      if (p[c] === null) { img.data[i] = img.data[i + 1] = img.data[i + 2] = 128; img.data[i + 3] = 255; continue; }
+      const dev = Math.max(-1, Math.min(1, (p[c] - mean) / mean / 0.05));
+      // Neutral grey at the mean; thicker towards dark, thinner towards light.
+      const g = Math.round(170 - 110 * dev);
+      img.data[i] = g; img.data[i + 1] = g; img.data[i + 2] = Math.min(255, g + 30 * Math.abs(dev)); img.data[i + 3] = 255;
+    }
+  }
+  ctx.putImageData(img, 0, 0);
+  const p = list[0].lanes_um.filter((v) => v !== null);
+  $(`#cd-${gauge}-last`).textContent = p.length
+    ? `latest scan ${iso(list[0].t_ms)}: min ${fmt(Math.min(...p), 2)} · max ${fmt(Math.max(...p), 2)} µm over ${lanes} lanes`
+    : "latest scan: no valid lane";
+}
+
+// ---------------------------------------------------------------- tabs
+
+for (const b of $$(".tab")) {
+  b.addEventListener("click", () => {
+    S.tab = b.dataset.tab;
+    for (const x of $$(".tab")) x.classList.toggle("active", x === b);
+    for (const p of $$(".tab-page")) p.hidden = p.id !== `tab-${S.tab}`;
+    if (S.tab === "trends") loadTrends();
+    if (S.tab === "profile") { drawProfile("thick"); drawProfile("thin"); }
+    if (S.tab === "alarms") loadEvents();
+    if (S.tab === "tuning") loadTuningForm();
+  });
+}
+
+window.filmline = S; // for tests and curious engineers
+boot();

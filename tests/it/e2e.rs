@@ -1,0 +1,287 @@
+//! The dashboard in headless Chromium against the real server (simulated line, high speed-up),
+//! driven over the Chrome DevTools Protocol on the WebSocket client the suite already has.
+//!
+//! Skips with a message when Chromium is absent, unless `FILMLINE_E2E=require` (as `.ci/run`
+//! sets it). Screenshots go to `target/e2e-artifacts/`.
+
+use crate::api::{ADMIN_PW, spawn_app_with, temp_dir, test_config};
+use futures_util::{SinkExt, StreamExt};
+use serde_json::{Value, json};
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+use tokio::io::AsyncBufReadExt;
+
+type Ws = tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
+
+struct Browser {
+    child: tokio::process::Child,
+    ws: Ws,
+    next: u64,
+    session: String,
+    errors: Vec<String>,
+    _profile: PathBuf,
+}
+
+fn chromium() -> Option<PathBuf> {
+    ["/usr/bin/chromium", "/usr/bin/chromium-browser", "/usr/bin/google-chrome"]
+        .iter()
+        .map(PathBuf::from)
+        .find(|p| p.exists())
+}
+
+impl Browser {
+    async fn launch(exe: &PathBuf) -> Browser {
+        let profile = temp_dir("chromium");
+        let mut child = tokio::process::Command::new(exe)
+            .args([
+                "--headless",
+                "--no-sandbox",
+                "--disable-gpu",
+                "--disable-background-networking",
+                "--disable-dev-shm-usage",
+                "--no-first-run",
+                "--remote-debugging-port=0",
+                "--window-size=1280,800",
+                &format!("--user-data-dir={}", profile.display()),
+                "about:blank",
+            ])
+            .stderr(std::process::Stdio::piped())
+            .stdout(std::process::Stdio::null())
+            .kill_on_drop(true)
+            .spawn()
+            .expect("start chromium");
+        let mut lines = tokio::io::BufReader::new(child.stderr.take().unwrap()).lines();
+        let url = tokio::time::timeout(Duration::from_secs(30), async {
+            while let Ok(Some(l)) = lines.next_line().await {
+                if let Some(u) = l.split("DevTools listening on ").nth(1) {
+                    return u.trim().to_string();
+                }
+            }
+            panic!("chromium did not print its DevTools address");
+        })
+        .await
+        .expect("chromium start timeout");
+        // Keep draining stderr so Chromium never blocks on a full pipe.
+        tokio::spawn(async move { while let Ok(Some(_)) = lines.next_line().await {} });
+        let (ws, _) = tokio_tungstenite::connect_async(url.as_str()).await.expect("devtools ws");
+        let mut b = Browser { child, ws, next: 0, session: String::new(), errors: Vec::new(), _profile: profile };
+        let t = b.call_browser("Target.createTarget", json!({"url": "about:blank"})).await;
+        let target = t["targetId"].as_str().unwrap().to_string();
+        let a = b.call_browser("Target.attachToTarget", json!({"targetId": target, "flatten": true})).await;
+        b.session = a["sessionId"].as_str().unwrap().to_string();
+        b.call("Runtime.enable", json!({})).await;
+        b.call("Page.enable", json!({})).await;
+        b.call(
+            "Emulation.setDeviceMetricsOverride",
+            json!({"width": 1280, "height": 800, "deviceScaleFactor": 1, "mobile": false}),
+        )
+        .await;
+        b
+    }
+
+    async fn send(&mut self, msg: Value) -> Value {
+        self.next += 1;
+        let id = self.next;
+        let mut msg = msg;
+        msg["id"] = id.into();
+        self.ws.send(tokio_tungstenite::tungstenite::Message::Text(msg.to_string().into())).await.unwrap();
+        loop {
+            let m = tokio::time::timeout(Duration::from_secs(30), self.ws.next())
+                .await
+                .expect("devtools reply")
+                .unwrap()
+                .unwrap();
+            let Ok(text) = m.to_text() else { continue };
+            let v: Value = serde_json::from_str(text).unwrap();
+            match v["method"].as_str() {
+                Some("Runtime.exceptionThrown") => self.errors.push(v["params"]["exceptionDetails"].to_string()),
+                Some("Runtime.consoleAPICalled") if v["params"]["type"] == "error" => {
+                    self.errors.push(v["params"]["args"].to_string())
+                }
+                _ => {}
+            }
+            if v["id"].as_u64() == Some(id) {
+                assert!(v["error"].is_null(), "devtools error: {v}");
+                return v["result"].clone();
+            }
+        }
+    }
+    async fn call_browser(&mut self, method: &str, params: Value) -> Value {
+        self.send(json!({"method": method, "params": params})).await
+    }
+    async fn call(&mut self, method: &str, params: Value) -> Value {
+        let s = self.session.clone();
+        self.send(json!({"method": method, "params": params, "sessionId": s})).await
+    }
+    async fn eval(&mut self, expr: &str) -> Value {
+        let r = self
+            .call("Runtime.evaluate", json!({"expression": expr, "awaitPromise": true, "returnByValue": true}))
+            .await;
+        assert!(r["exceptionDetails"].is_null(), "{expr}: {}", r["exceptionDetails"]);
+        r["result"]["value"].clone()
+    }
+    async fn wait(&mut self, expr: &str, secs: u64) {
+        let t0 = Instant::now();
+        while t0.elapsed() < Duration::from_secs(secs) {
+            if self.eval(&format!("Boolean({expr})")).await == json!(true) {
+                return;
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+        panic!("timed out waiting for {expr}");
+    }
+    async fn goto(&mut self, url: &str) {
+        self.call("Page.navigate", json!({"url": url})).await;
+        self.wait("document.readyState === 'complete'", 20).await;
+    }
+    async fn click(&mut self, sel: &str) {
+        let ok = self.eval(&format!("(() => {{ const e = document.querySelector({sel:?}); if (!e || e.disabled) return false; e.click(); return true; }})()")).await;
+        assert_eq!(ok, json!(true), "cannot click {sel}");
+    }
+    async fn fill(&mut self, sel: &str, value: &str) {
+        self.eval(&format!("(() => {{ const e = document.querySelector({sel:?}); e.value = {value:?}; e.dispatchEvent(new Event('input')); }})()")).await;
+    }
+    async fn text(&mut self, sel: &str) -> String {
+        self.eval(&format!("(document.querySelector({sel:?}) || {{}}).textContent || ''"))
+            .await
+            .as_str()
+            .unwrap_or("")
+            .to_string()
+    }
+    /// Clicks a button that opens the confirmation dialog, then confirms.
+    async fn click_confirm(&mut self, sel: &str) {
+        self.click(sel).await;
+        self.wait("document.querySelector('#confirm').open", 10).await;
+        self.click("#confirm-ok").await;
+    }
+    async fn screenshot(&mut self, name: &str) {
+        let r = self.call("Page.captureScreenshot", json!({"format": "png"})).await;
+        use base64::Engine;
+        let png = base64::engine::general_purpose::STANDARD.decode(r["data"].as_str().unwrap()).unwrap();
+        let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("target/e2e-artifacts");
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join(format!("{name}.png")), png).unwrap();
+    }
+    async fn login(&mut self, base: &str, user: &str, pw: &str) {
+        self.goto(base).await;
+        self.wait("!document.querySelector('#login-view').hidden || !document.querySelector('#app-view').hidden", 20)
+            .await;
+        if self.eval("!document.querySelector('#app-view').hidden").await == json!(true) {
+            self.click("#logout-btn").await;
+            self.wait("!document.querySelector('#login-view').hidden", 10).await;
+        }
+        self.fill("#login-user", user).await;
+        self.fill("#login-pass", pw).await;
+        self.click("#login-btn").await;
+        self.wait("!document.querySelector('#app-view').hidden", 20).await;
+        self.wait("document.querySelector('#conn').textContent === 'connected'", 20).await;
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser() {
+    let required = std::env::var("FILMLINE_E2E").is_ok_and(|v| v == "require");
+    let Some(exe) = chromium() else {
+        assert!(!required, "FILMLINE_E2E=require but Chromium is not installed (apt-get install chromium)");
+        eprintln!(
+            "SKIPPED: browser end-to-end test — Chromium not found (install Debian `chromium`, or set FILMLINE_E2E=require to fail instead)"
+        );
+        return;
+    };
+    let dir = temp_dir("e2e");
+    let cfg = test_config(&dir, 400.0);
+    let t = spawn_app_with(cfg.clone(), dir.clone()).await;
+    let operator = "otto";
+    t.add_user(operator, "operator").await;
+    t.add_user("vera", "viewer").await;
+    let base = t.base.clone();
+    let mut b = Browser::launch(&exe).await;
+
+    // Log in; the overview shows live values.
+    b.login(&base, "admin", ADMIN_PW).await;
+    b.wait("document.querySelector('#ov-thin').textContent !== '—'", 20).await;
+    b.screenshot("overview").await;
+    let pv1 = b.text(".faceplate[data-loop=inner] [data-k=pv]").await;
+
+    // Step 1 in the wizard: identification on and reset, inner AUTO, setpoint moves.
+    b.click(".tab[data-tab=wizard]").await;
+    b.click("#wiz-inner-id-on").await;
+    b.click("#wiz-inner-id-reset").await;
+    b.click_confirm("#wiz-inner-auto").await;
+    b.wait("window.filmline.snap.loops.inner.mode === 'AUTO'", 20).await;
+    for sp in ["1050", "1030", "1050", "1030", "1040.4"] {
+        b.fill("#wiz-inner-sp", sp).await;
+        b.click("#wiz-inner-sp-set").await;
+        tokio::time::sleep(Duration::from_millis(400)).await;
+    }
+    b.wait("window.filmline.snap.commissioning.inner_identified", 30).await;
+    // Step 2: close the cascade, outer AUTO; the wizard reports done once the outer model is in.
+    b.click_confirm("#wiz-cas").await;
+    b.wait("window.filmline.snap.loops.inner.mode === 'CAS'", 20).await;
+    b.click("#wiz-outer-id-on").await;
+    b.click_confirm("#wiz-outer-auto").await;
+    b.wait("window.filmline.snap.loops.outer.mode === 'AUTO'", 20).await;
+    for sp in ["85.4", "84.6", "85.0"] {
+        b.fill("#wiz-outer-sp", sp).await;
+        b.click("#wiz-outer-sp-set").await;
+        tokio::time::sleep(Duration::from_millis(800)).await;
+    }
+    b.wait("document.querySelector('#wiz-step').textContent === 'commissioned'", 60).await;
+    b.screenshot("wizard").await;
+
+    // Values move; a bad setpoint is refused with the server's message.
+    b.click(".tab[data-tab=overview]").await;
+    let pv2 = b.text(".faceplate[data-loop=inner] [data-k=pv]").await;
+    assert_ne!(pv1, pv2, "faceplate PV did not change");
+    b.fill(".faceplate[data-loop=outer] [data-k=sp-in]", "500").await;
+    b.click_confirm(".faceplate[data-loop=outer] [data-k=sp-set]").await;
+    b.wait("document.querySelector('.faceplate[data-loop=outer] [data-k=msg]').textContent.includes('setpoint must be within')", 10).await;
+    assert_eq!(b.eval("window.filmline.snap.loops.outer.sp").await.as_f64(), Some(85.0));
+
+    // Trends from the historian.
+    b.click(".tab[data-tab=trends]").await;
+    b.wait("window.filmline.trend.data.outer && window.filmline.trend.data.outer[0].length > 10", 20).await;
+    b.screenshot("trends").await;
+
+    // The server goes away: disconnected, controls blocked; it comes back: fresh snapshot.
+    let addr = t.base.trim_start_matches("http://").to_string();
+    let dir = t.stop().await;
+    b.click(".tab[data-tab=overview]").await;
+    b.wait("document.querySelector('#conn').classList.contains('down')", 20).await;
+    assert_eq!(
+        b.eval("document.querySelector('.faceplate[data-loop=outer] button[data-mode=MAN]').disabled").await,
+        json!(true)
+    );
+    let mut cfg2 = cfg.clone();
+    cfg2.server.bind = addr;
+    let t = spawn_app_with(cfg2, dir).await;
+    b.wait("document.querySelector('#conn').textContent === 'connected'", 40).await;
+    b.wait("window.filmline.snap.loops.outer.mode === 'AUTO'", 30).await;
+
+    // An alarm: acknowledged by an operator; a viewer sees no ack and the server refuses one.
+    let (s, v) = t.put("/api/v1/sim/disturbances", json!({"thin_gauge": {"kind": "off_sheet"}})).await;
+    assert!(s.is_success(), "{v}");
+    b.login(&base_of(&t), operator, "otto-password-1").await;
+    b.click(".tab[data-tab=alarms]").await;
+    b.wait("document.querySelector('#alarm-table button.ack[data-id=thin_gauge]')", 30).await;
+    b.click("#alarm-table button.ack[data-id=thin_gauge]").await;
+    b.wait("window.filmline.snap.alarms.some(a => a.id === 'thin_gauge' && a.state === 'active_acked')", 20).await;
+    b.login(&base_of(&t), "vera", "vera-password-1").await;
+    b.click(".tab[data-tab=alarms]").await;
+    assert_eq!(b.eval("document.querySelectorAll('#alarm-table button.ack').length").await, json!(0));
+    let status = b.eval("fetch('/api/v1/alarms/thin_deviation/ack', {method: 'POST', credentials: 'same-origin'}).then(r => r.status)").await;
+    assert_eq!(status, json!(403));
+    assert_eq!(
+        b.eval("document.querySelectorAll('.faceplate button[data-mode]:not([hidden])').length").await,
+        json!(0),
+        "viewer sees no mode buttons"
+    );
+
+    assert!(b.errors.is_empty(), "console errors: {:#?}", b.errors);
+    let _ = b.child.kill().await;
+    t.stop().await;
+}
+
+fn base_of(t: &crate::api::TestApp) -> String {
+    t.base.clone()
+}
