@@ -108,7 +108,7 @@ function setConnected(on, note) {
   // Every control is blocked while disconnected; inputs are cleared so nothing typed now is
   // sent later.
   for (const el of $$("main button, main input, main select, #alarm-table button")) {
-    if (el.closest("#tab-trends") || el.id === "ev-kind" || el.id === "ev-refresh" || el.id === "tun-loop") continue;
+    if (el.closest("#tab-trends") || ["ev-kind", "ev-refresh", "tun-loop", "wiz-inner-tune", "wiz-outer-tune"].includes(el.id)) continue;
     el.disabled = !on;
     if (!on && el.tagName === "INPUT") el.value = "";
   }
@@ -542,6 +542,13 @@ wizardAction("#wiz-outer-id-on", "#wiz-2-msg", () => api("PUT", "/api/v1/loops/o
 wizardAction("#wiz-outer-id-off", "#wiz-2-msg", () => api("PUT", "/api/v1/loops/outer/identification", { enabled: false }));
 wizardAction("#wiz-outer-id-reset", "#wiz-2-msg", () => api("PUT", "/api/v1/loops/outer/identification", { reset: true }));
 wizardAction("#wiz-outer-sp-set", "#wiz-2-msg", () => wizardSetpoint("outer", "#wiz-outer-sp"));
+
+function openTuning(id) {
+  $("#tun-loop").value = id;
+  $('.tab[data-tab="tuning"]').click();
+}
+$("#wiz-inner-tune").addEventListener("click", () => openTuning("inner"));
+$("#wiz-outer-tune").addEventListener("click", () => openTuning("outer"));
 
 // ---------------------------------------------------------------- tuning
 
