@@ -19,6 +19,7 @@
 
 pub mod api;
 pub mod app;
+pub mod can;
 pub mod cli;
 pub mod config;
 pub mod control;
