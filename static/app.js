@@ -16,7 +16,13 @@ const S = {
   trend: { windowS: 3600, live: true, from: null, to: null, charts: {}, data: {} },
   profiles: { thick: [], thin: [] },
   events: [],
+  epoch: 0,            // +1 on every disconnect: a confirmation opened before one is void
+  statusBusy: false,
+  alarmsKey: "",
 };
+
+// Any CSP violation shows up as a console error (the browser tests fail on those).
+document.addEventListener("securitypolicyviolation", (e) => console.error(`CSP: ${e.violatedDirective} ${e.blockedURI}`));
 
 const $ = (sel) => document.querySelector(sel);
 const $$ = (sel) => Array.from(document.querySelectorAll(sel));
@@ -81,8 +87,12 @@ $("#login-form").addEventListener("submit", async (ev) => {
 $("#logout-btn").addEventListener("click", async () => {
   try { await api("POST", "/api/v1/auth/logout"); } catch (_) { /* the session may be gone already */ }
   S.me = null;
-  if (S.ws) { S.ws.onclose = null; S.ws.close(); }
+  S.snap = null;
+  S.events = [];
+  if (S.ws) { S.ws.onclose = null; S.ws.close(); S.ws = null; }
   clearInterval(S.statusTimer);
+  clearTimeout(S.reconnectTimer);
+  setConnected(false);
   showLogin();
 });
 
@@ -100,6 +110,13 @@ function startApp() {
 // ---------------------------------------------------------------- connection
 
 function setConnected(on, note) {
+  if (!on && S.connected) S.epoch++;
+  if (!on) {
+    // A confirmation opened before the drop is cancelled; nothing typed is kept.
+    const d = $("#confirm");
+    if (d.open) d.close("cancel");
+    S.tuningLoaded = false;
+  }
   S.connected = on;
   document.body.classList.toggle("disconnected", !on);
   const c = $("#conn");
@@ -123,12 +140,16 @@ function connect() {
     let msg;
     try { msg = JSON.parse(m.data); } catch (_) { return; }
     if (msg.type === "snapshot") {
-      // A fresh snapshot before the controls come back.
-      refreshStatus().then(() => {
+      // A fresh snapshot before the controls come back, and only if this socket is still the
+      // live one.
+      S.snap = null;
+      refreshStatus().then((ok) => {
+        if (!ok || S.ws !== ws || ws.readyState !== WebSocket.OPEN) return;
         S.backoff = 1000;
         setConnected(true);
         loadTrends();
         loadEvents();
+        loadProfiles();
       });
     } else if (msg.type === "sample") {
       onSample(msg);
@@ -155,12 +176,20 @@ function connect() {
   };
 }
 
+/// Fetches the status; returns whether it succeeded. Older answers never replace newer ones.
 async function refreshStatus() {
+  if (S.statusBusy) return S.snap !== null;
+  S.statusBusy = true;
   try {
-    S.snap = await api("GET", "/api/v1/status");
+    const s = await api("GET", "/api/v1/status");
+    if (!S.snap || s.tick >= S.snap.tick || s.t_ms < S.snap.t_ms) S.snap = s;
     render();
+    return true;
   } catch (e) {
     if (e.status === 401) showLogin();
+    return false;
+  } finally {
+    S.statusBusy = false;
   }
 }
 
@@ -212,7 +241,7 @@ function renderFaceplate(id, s) {
   const set = (k, v, cls) => { const x = el.querySelector(`[data-k="${k}"]`); x.textContent = v; if (cls !== undefined) x.className = "v " + cls; };
   set("pv", `${fmt(l.pv, id === "outer" ? 3 : 1)} ${t.pv}`, qClass(l.pv_quality));
   set("quality", `${l.pv_quality}${l.pv_rejection ? " — " + l.pv_rejection : ""}${age !== null ? ` · ${fmt(age, 0)} s old` : ""}`, qClass(l.pv_quality));
-  set("sp", `${fmt(l.sp, 3)} (${fmt(l.sp_min, 0)} … ${fmt(l.sp_max, 0)})`);
+  set("sp", `${fmt(l.sp, 3)} (${l.sp_min} … ${l.sp_max})`);
   set("wsp", fmt(l.working_sp, 3));
   set("out", `${fmt(l.out, 3)} ${t.out}${l.saturated !== "none" ? " — saturated " + l.saturated : ""}`, l.saturated !== "none" ? "sev-medium" : "");
   set("limits", `out ${fmt(l.out_min, 1)} … ${fmt(l.out_max, 1)}, rate ${fmt(l.out_rate_max, 2)}/sample`);
@@ -272,14 +301,25 @@ function buildFaceplate(el, id) {
     changeValue(id, "output", el.querySelector('[data-k="out-in"]'), msg));
 }
 
+/// Asks "old → new"; true only if confirmed and the connection did not drop meanwhile.
 function confirmChange(text) {
+  const epoch = S.epoch;
   return new Promise((resolve) => {
     const d = $("#confirm");
     $("#confirm-text").textContent = text;
     d.returnValue = "";
-    d.onclose = () => resolve(d.returnValue === "ok");
+    d.onclose = () => resolve(d.returnValue === "ok" && S.connected && S.epoch === epoch);
     d.showModal();
   });
+}
+
+/// Reads a number from an input; refuses blanks and non-numbers with a message.
+function numberFrom(input, what) {
+  const t = input.value.trim();
+  if (t === "") throw new Error(`enter ${what}`);
+  const v = Number(t);
+  if (!Number.isFinite(v)) throw new Error(`${what}: "${t}" is not a number`);
+  return v;
 }
 
 async function changeMode(id, mode, msgEl) {
@@ -296,26 +336,26 @@ async function changeMode(id, mode, msgEl) {
   }
 }
 
-async function changeValue(id, what, input, msgEl) {
-  if (!S.connected) return;
-  msgEl.textContent = "";
-  if (input.value.trim() === "") { msgEl.textContent = "enter a value"; return; }
-  const v = Number(input.value);
+/// Sends a setpoint or manual output. Large steps (over 2 % of the value) ask for an
+/// "old → new" confirmation. Out-of-range values are sent as typed: the server's refusal is
+/// shown, never silently clamped here.
+async function sendValue(id, what, input) {
+  const v = numberFrom(input, what);
   const l = S.snap.loops[id];
   const old = what === "setpoint" ? l.sp : l.out;
-  // Large steps (over 2 % of the value) ask for an "old → new" confirmation. Out-of-range
-  // values are sent as typed: the server's refusal is shown, never silently clamped here.
-  if (Number.isFinite(v) && Math.abs(v - old) > 0.02 * Math.abs(old)) {
+  if (Math.abs(v - old) > 0.02 * Math.abs(old)) {
     if (!(await confirmChange(`${id} ${what}: ${fmt(old, 3)} → ${fmt(v, 3)}`))) return;
   }
   if (!S.connected) return;
-  try {
-    await api("PUT", `/api/v1/loops/${id}/${what}`, { value: Number.isFinite(v) ? v : input.value });
-    input.value = "";
-    await refreshStatus();
-  } catch (e) {
-    msgEl.textContent = e.message;
-  }
+  await api("PUT", `/api/v1/loops/${id}/${what}`, { value: v });
+  input.value = "";
+  await refreshStatus();
+}
+
+async function changeValue(id, what, input, msgEl) {
+  if (!S.connected) return;
+  msgEl.textContent = "";
+  try { await sendValue(id, what, input); } catch (e) { msgEl.textContent = e.message; }
 }
 
 // ---------------------------------------------------------------- alarms & events
@@ -329,6 +369,9 @@ function renderAlarms(s) {
   const active = s.alarms;
   banner.hidden = active.length === 0;
   banner.innerHTML = active.map((a) => `${alarmHtml(a)} ${a.state.replace("_", " ")}: ${escapeHtml(a.message)}`).join("<br>");
+  const key = JSON.stringify(active) + S.connected;
+  if (key === S.alarmsKey) return;
+  S.alarmsKey = key;
   const tb = $("#alarm-table tbody");
   tb.innerHTML = active.map((a) => `<tr>
       <td>${alarmHtml(a)}</td><td>${a.id}</td><td>${a.state.replace("_", " ")}</td><td>${escapeHtml(a.message)}</td>
@@ -351,8 +394,8 @@ function escapeHtml(t) {
 async function loadEvents() {
   const kind = $("#ev-kind").value;
   try {
-    const rows = await api("GET", `/api/v1/events?limit=300${kind ? "&kind=" + kind : ""}&since=${encodeURIComponent(iso((S.snap ? S.snap.t_ms : Date.now()) - 7 * 86400e3))}`);
-    S.events = rows.reverse();
+    const rows = await api("GET", `/api/v1/events?limit=300&order=desc${kind ? "&kind=" + kind : ""}&since=${encodeURIComponent(iso((S.snap ? S.snap.t_ms : Date.now()) - 7 * 86400e3))}`);
+    S.events = rows;
     renderEvents();
   } catch (_) { /* shown as empty */ }
 }
@@ -361,7 +404,7 @@ function renderEvents() {
   const kind = $("#ev-kind").value;
   const rows = S.events.filter((e) => !kind || e.kind === kind).slice(0, 300);
   $("#ev-table tbody").innerHTML = rows.map((e) => `<tr>
-      <td>${iso(e.t_ms)}</td><td>${e.kind}</td><td>${escapeHtml(e.user || "")}</td><td>${escapeHtml(e.action || "")}</td>
+      <td>${iso(e.t_ms)}</td><td>${escapeHtml(e.kind)}</td><td>${escapeHtml(e.user || "")}</td><td>${escapeHtml(e.action || "")}</td>
       <td>${e.old !== null && e.old !== undefined ? escapeHtml(e.old) + " → " + escapeHtml(e.new) : ""}</td>
       <td>${escapeHtml(e.result || "")}</td><td>${escapeHtml(e.message)}</td></tr>`).join("");
 }
@@ -483,7 +526,7 @@ function renderWizard(s) {
     check(s.commissioning.inner_identified, "inner model identified"),
   ].join("");
   $("#wiz-2-pre").innerHTML = [
-    check(i.mode !== "MAN", "inner loop in AUTO with a good measurement"),
+    check(i.mode !== "MAN" && i.pv_quality === "good", "inner loop in AUTO (or CAS) with a good measurement"),
     check(s.commissioning.inner_identified, "inner model identified (step 1)"),
     check(o.pv_quality === "good", "thin-film measurement good"),
     check(i.mode === "CAS", "cascade closed (inner CAS)"),
@@ -525,10 +568,7 @@ async function wizardMode(id, mode) {
 }
 
 async function wizardSetpoint(id, sel) {
-  const input = $(sel);
-  if (input.value.trim() === "") throw new Error("enter a setpoint");
-  await api("PUT", `/api/v1/loops/${id}/setpoint`, { value: Number(input.value) });
-  input.value = "";
+  await sendValue(id, "setpoint", $(sel));
 }
 
 wizardAction("#wiz-inner-sp-set", "#wiz-1-msg", () => wizardSetpoint("inner", "#wiz-inner-sp"));
@@ -564,15 +604,15 @@ $("#tun-loop").addEventListener("change", loadTuningForm);
 $("#tun-reload").addEventListener("click", loadTuningForm);
 
 function tuningForm() {
-  const n = (sel) => Number($(sel).value);
-  return { n1: n("#tun-n1"), n2: n("#tun-n2"), nu: n("#tun-nu"), lambda: n("#tun-lambda"), out_min: n("#tun-out-min"), out_max: n("#tun-out-max"), out_rate_max: n("#tun-rate") };
+  const n = (sel, what) => numberFrom($(sel), what);
+  return { n1: n("#tun-n1", "N1"), n2: n("#tun-n2", "N2"), nu: n("#tun-nu", "Nu"), lambda: n("#tun-lambda", "λ"), out_min: n("#tun-out-min", "output min"), out_max: n("#tun-out-max", "output max"), out_rate_max: n("#tun-rate", "rate limit") };
 }
 
 $("#tun-preview").addEventListener("click", async () => {
   $("#tun-msg").textContent = "";
   const l = S.snap.loops[$("#tun-loop").value];
-  const t = tuningForm();
   try {
+    const t = tuningForm();
     const d = await api("POST", "/api/v1/design", { a: l.model.a, b: l.model.b, delay: l.model.delay, n1: t.n1, n2: t.n2, nu: t.nu, lambda: t.lambda, samples: 40 });
     const y = d.closed_loop.y, u = d.closed_loop.u;
     const data = [y.map((_, k) => k), y.map(() => 1), y, u];
@@ -587,7 +627,9 @@ $("#tun-preview").addEventListener("click", async () => {
 $("#tun-apply").addEventListener("click", async () => {
   $("#tun-msg").textContent = "";
   const id = $("#tun-loop").value;
-  const l = S.snap.loops[id], t = tuningForm();
+  const l = S.snap.loops[id];
+  let t;
+  try { t = tuningForm(); } catch (e) { $("#tun-msg").textContent = e.message; return; }
   const text = `${id} tuning: N1 ${l.tuning.n1}→${t.n1}, N2 ${l.tuning.n2}→${t.n2}, Nu ${l.tuning.nu}→${t.nu}, λ ${l.tuning.lambda}→${t.lambda}, out [${l.out_min}, ${l.out_max}]→[${t.out_min}, ${t.out_max}], rate ${l.out_rate_max}→${t.out_rate_max}`;
   if (!(await confirmChange(text))) return;
   try { await api("PUT", `/api/v1/loops/${id}/tuning`, t); await refreshStatus(); loadTuningForm(); }
@@ -595,6 +637,15 @@ $("#tun-apply").addEventListener("click", async () => {
 });
 
 // ---------------------------------------------------------------- CD profile
+
+async function loadProfiles() {
+  try {
+    const p = await api("GET", "/api/v1/profile");
+    for (const g of ["thick", "thin"]) {
+      if (p[g] && !S.profiles[g].length) { S.profiles[g].push(p[g]); if (S.tab === "profile") drawProfile(g); }
+    }
+  } catch (_) { /* live profiles still arrive */ }
+}
 
 function onProfile(msg) {
   const list = S.profiles[msg.gauge];

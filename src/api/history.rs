@@ -131,6 +131,8 @@ pub struct EventsQuery {
     pub kind: Option<String>,
     /// At most this many (1 … 10 000, default 1000).
     pub limit: Option<u32>,
+    /// `asc` (oldest first, default) or `desc` (the newest `limit`, newest first).
+    pub order: Option<String>,
 }
 
 const KINDS: [&str; 7] = ["operator", "mode", "control", "measurement", "alarm", "system", "auth"];
@@ -153,7 +155,12 @@ pub async fn events(
     if !(1..=10_000).contains(&limit) {
         return Err(ApiError::invalid("limit", "must be within 1 … 10000"));
     }
-    let rows = queries::events(&ctx.db, since, q.kind.as_deref(), limit).await.map_err(query_error)?;
+    let newest_first = match q.order.as_deref() {
+        None | Some("asc") => false,
+        Some("desc") => true,
+        Some(_) => return Err(ApiError::invalid("order", "`asc` or `desc`")),
+    };
+    let rows = queries::events(&ctx.db, since, q.kind.as_deref(), limit, newest_first).await.map_err(query_error)?;
     let rows: Vec<serde_json::Value> = rows
         .into_iter()
         .map(|e| {

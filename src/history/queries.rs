@@ -84,17 +84,23 @@ pub async fn trend(
     Ok((source, out))
 }
 
-/// Events at or after `since_ms`, optionally of one kind, oldest first, at most `limit`.
-pub async fn events(db: &Db, since_ms: i64, kind: Option<&str>, limit: u32) -> Result<Vec<EventRecord>, HistoryError> {
-    let rows = sqlx::query(
+/// Events at or after `since_ms`, optionally of one kind, at most `limit`: the oldest first,
+/// or with `newest_first` the newest `limit`, newest first.
+pub async fn events(
+    db: &Db,
+    since_ms: i64,
+    kind: Option<&str>,
+    limit: u32,
+    newest_first: bool,
+) -> Result<Vec<EventRecord>, HistoryError> {
+    let sql = if newest_first {
         "SELECT id, t_ms, kind, user, action, old, new, result, message FROM events \
-         WHERE t_ms >= ?1 AND (?2 IS NULL OR kind = ?2) ORDER BY t_ms, id LIMIT ?3",
-    )
-    .bind(since_ms)
-    .bind(kind)
-    .bind(i64::from(limit))
-    .fetch_all(&db.reader)
-    .await?;
+         WHERE t_ms >= ?1 AND (?2 IS NULL OR kind = ?2) ORDER BY t_ms DESC, id DESC LIMIT ?3"
+    } else {
+        "SELECT id, t_ms, kind, user, action, old, new, result, message FROM events \
+         WHERE t_ms >= ?1 AND (?2 IS NULL OR kind = ?2) ORDER BY t_ms, id LIMIT ?3"
+    };
+    let rows = sqlx::query(sql).bind(since_ms).bind(kind).bind(i64::from(limit)).fetch_all(&db.reader).await?;
     rows.into_iter()
         .map(|r| {
             Ok(EventRecord {

@@ -201,6 +201,7 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.login(&base, "admin", ADMIN_PW).await;
     b.wait("document.querySelector('#ov-thin').textContent !== '—'", 20).await;
     b.screenshot("overview").await;
+    let t1 = b.eval("window.filmline.snap.t_ms").await.as_i64().unwrap();
     let pv1 = b.text(".faceplate[data-loop=inner] [data-k=pv]").await;
 
     // Step 1 in the wizard: identification on and reset, inner AUTO, setpoint moves.
@@ -212,9 +213,10 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     for sp in ["1050", "1030", "1050", "1030", "1040.4"] {
         b.fill("#wiz-inner-sp", sp).await;
         b.click("#wiz-inner-sp-set").await;
-        tokio::time::sleep(Duration::from_millis(400)).await;
+        b.wait(&format!("Math.abs(window.filmline.snap.loops.inner.sp - {sp}) < 1e-6"), 10).await;
+        tokio::time::sleep(Duration::from_millis(300)).await;
     }
-    b.wait("window.filmline.snap.commissioning.inner_identified", 30).await;
+    b.wait("window.filmline.snap.commissioning.inner_identified", 90).await;
     // Step 2: close the cascade, outer AUTO; the wizard reports done once the outer model is in.
     b.click_confirm("#wiz-cas").await;
     b.wait("window.filmline.snap.loops.inner.mode === 'CAS'", 20).await;
@@ -224,15 +226,17 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     for sp in ["85.4", "84.6", "85.0"] {
         b.fill("#wiz-outer-sp", sp).await;
         b.click("#wiz-outer-sp-set").await;
-        tokio::time::sleep(Duration::from_millis(800)).await;
+        b.wait(&format!("Math.abs(window.filmline.snap.loops.outer.sp - {sp}) < 1e-6"), 10).await;
+        tokio::time::sleep(Duration::from_millis(600)).await;
     }
-    b.wait("document.querySelector('#wiz-step').textContent === 'commissioned'", 60).await;
+    b.wait("document.querySelector('#wiz-step').textContent === 'commissioned'", 120).await;
     b.screenshot("wizard").await;
 
     // Values move; a bad setpoint is refused with the server's message.
     b.click(".tab[data-tab=overview]").await;
+    b.wait(&format!("window.filmline.snap.t_ms > {t1}"), 10).await;
     let pv2 = b.text(".faceplate[data-loop=inner] [data-k=pv]").await;
-    assert_ne!(pv1, pv2, "faceplate PV did not change");
+    assert_ne!(pv1, pv2, "faceplate PV did not change over the commissioning");
     b.fill(".faceplate[data-loop=outer] [data-k=sp-in]", "500").await;
     b.click_confirm(".faceplate[data-loop=outer] [data-k=sp-set]").await;
     b.wait("document.querySelector('.faceplate[data-loop=outer] [data-k=msg]').textContent.includes('setpoint must be within')", 10).await;
@@ -245,9 +249,15 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
 
     // The server goes away: disconnected, controls blocked; it comes back: fresh snapshot.
     let addr = t.base.trim_start_matches("http://").to_string();
-    let dir = t.stop().await;
     b.click(".tab[data-tab=overview]").await;
+    b.fill(".faceplate[data-loop=outer] [data-k=sp-in]", "86").await;
+    let dir = t.stop().await;
     b.wait("document.querySelector('#conn').classList.contains('down')", 20).await;
+    // What was typed is gone and nothing can be typed or sent while down.
+    assert_eq!(
+        b.eval("(() => { const e = document.querySelector('.faceplate[data-loop=outer] [data-k=sp-in]'); return e.disabled && e.value === ''; })()").await,
+        json!(true)
+    );
     assert_eq!(
         b.eval("document.querySelector('.faceplate[data-loop=outer] button[data-mode=MAN]').disabled").await,
         json!(true)

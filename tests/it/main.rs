@@ -4,6 +4,7 @@
 mod alarms;
 mod alloc;
 mod api;
+mod can_codec;
 mod cascade;
 mod cli;
 mod control_vectors;
