@@ -445,7 +445,10 @@ function makeChart(id) {
       }],
     },
   };
-  return new uPlot(opts, [[], [], [], []], el);
+  const u = new uPlot(opts, [[], [], [], []], el);
+  // Charts made while their tab was hidden get their real width once shown (tablets too).
+  new ResizeObserver(() => { if (el.clientWidth > 0) u.setSize({ width: el.clientWidth, height: 240 }); }).observe(el);
+  return u;
 }
 
 function trendRange() {
@@ -455,6 +458,7 @@ function trendRange() {
 }
 
 async function loadTrends() {
+  const token = (S.trend.token = (S.trend.token || 0) + 1);
   const [from, to] = trendRange();
   for (const id of ["outer", "inner"]) {
     if (!S.trend.charts[id]) S.trend.charts[id] = makeChart(id);
@@ -469,31 +473,62 @@ async function loadTrends() {
           times.get(p[0])[k] = p[1];
         }
       });
+      if (token !== S.trend.token) return; // a newer zoom or pan is on its way
       const ts = Array.from(times.keys()).sort((a, b) => a - b);
       const data = [ts.map((t) => t / 1000), ts.map((t) => times.get(t)[0]), ts.map((t) => times.get(t)[1]), ts.map((t) => times.get(t)[2])];
       S.trend.data[id] = data;
       S.trend.charts[id].setData(data);
     } catch (_) { /* the chart keeps what it had */ }
   }
-  const tags = [...TREND_TAGS.outer, ...TREND_TAGS.inner].join(",");
-  $("#trend-csv").href = `/api/v1/history.csv?tags=${tags}&from=${encodeURIComponent(iso(from))}&to=${encodeURIComponent(iso(to))}&max_points=800`;
 }
 
 function onSample(msg) {
   if (!S.trend.live) return;
+  // Live points are kept at the history's resolution (window / 800): a 7-day window holds
+  // 800 points, not every 15-s sample.
+  const bucket = S.trend.windowS / 800;
   for (const id of ["outer", "inner"]) {
     const d = S.trend.data[id];
-    const c = S.trend.charts[id];
-    if (!d || !c) continue;
-    const [pv, sp, out] = TREND_TAGS[id].map((t) => (t in msg.values ? msg.values[t] : null));
-    d[0].push(msg.t_ms / 1000); d[1].push(pv); d[2].push(sp); d[3].push(out);
-    const cut = msg.t_ms / 1000 - S.trend.windowS;
-    while (d[0].length && d[0][0] < cut) { for (const a of d) a.shift(); }
-    if (S.tab === "trends") c.setData(d);
+    if (!d) continue;
+    const t = msg.t_ms / 1000;
+    const [pv, sp, out] = TREND_TAGS[id].map((tag) => (tag in msg.values ? msg.values[tag] : null));
+    const n = d[0].length;
+    if (n && t - d[0][n - 1] < bucket) {
+      d[1][n - 1] = pv ?? d[1][n - 1]; d[2][n - 1] = sp ?? d[2][n - 1]; d[3][n - 1] = out ?? d[3][n - 1];
+    } else {
+      d[0].push(t); d[1].push(pv); d[2].push(sp); d[3].push(out);
+    }
+    let drop = 0;
+    while (drop < d[0].length && d[0][drop] < t - S.trend.windowS) drop++;
+    if (drop) for (const a of d) a.splice(0, drop);
+  }
+  if (S.tab === "trends" && !S.trend.redraw) {
+    S.trend.redraw = requestAnimationFrame(() => {
+      S.trend.redraw = 0;
+      for (const id of ["outer", "inner"]) if (S.trend.data[id] && S.trend.charts[id]) S.trend.charts[id].setData(S.trend.data[id]);
+    });
   }
 }
 
-$("#trend-window").addEventListener("change", (e) => { S.trend.windowS = Number(e.target.value); S.trend.live = true; loadTrends(); });
+// The CSV is of what is shown now: the charts' visible range.
+$("#trend-csv").addEventListener("click", () => {
+  const u = S.trend.charts.outer;
+  const [from, to] = u && Number.isFinite(u.scales.x.min) ? [u.scales.x.min * 1000, u.scales.x.max * 1000] : trendRange();
+  const tags = [...TREND_TAGS.outer, ...TREND_TAGS.inner].join(",");
+  $("#trend-csv").href = `/api/v1/history.csv?tags=${tags}&from=${encodeURIComponent(iso(from))}&to=${encodeURIComponent(iso(to + 1))}&max_points=800`;
+});
+
+$("#trend-window").addEventListener("change", (e) => {
+  S.trend.windowS = Number(e.target.value);
+  S.trend.live = true;
+  sessionStorage.setItem("filmline.trendWindow", String(S.trend.windowS));
+  loadTrends();
+});
+// The chosen window survives a reload.
+{
+  const w = Number(sessionStorage.getItem("filmline.trendWindow"));
+  if ([600, 3600, 28800, 86400, 604800].includes(w)) { S.trend.windowS = w; $("#trend-window").value = String(w); }
+}
 $("#trend-live").addEventListener("click", () => { S.trend.live = true; loadTrends(); });
 function shiftTrend(sign) {
   const [from, to] = trendRange();
