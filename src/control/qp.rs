@@ -217,7 +217,11 @@ impl ActiveSetQp {
                         continue;
                     }
                     let ap = self.row_dot(i, &self.p);
-                    if ap > 1e-14 {
+                    // Relative test: a row in the span of the working set has aᵢᵀp = 0 up to
+                    // round-off, and must not block (adding it would make the working set
+                    // linearly dependent).
+                    let anorm = self.a[i * n..(i + 1) * n].iter().fold(0.0_f64, |m, v| m.max(v.abs()));
+                    if ap > 1e-10 * anorm * pnorm.max(f64::MIN_POSITIVE) && ap > 1e-14 {
                         let slack = (self.b[i] - self.row_dot(i, x)).max(0.0);
                         let ai = slack / ap;
                         if ai < alpha {
