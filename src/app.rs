@@ -124,10 +124,16 @@ impl Application {
                 }
                 Box::new(SimLine::new(sc).map_err(|e| AppError::Other(format!("sim.{e}")))?)
             }
-            other => {
-                return Err(AppError::Other(format!(
-                    "server.line: \"{other}\" is not available in this build (only \"sim\"; the CAN line is issue 6)"
-                )));
+            _ => {
+                let port = crate::can::bus::open(&cfg.server.can)
+                    .await
+                    .map_err(|e| AppError::Other(format!("server.can: {e}")))?;
+                let timeouts = crate::plant::can_line::CanTimeouts {
+                    drive: std::time::Duration::from_millis(cfg.server.can_drive_timeout_ms),
+                    heartbeat: std::time::Duration::from_millis(cfg.server.can_heartbeat_timeout_ms),
+                };
+                let speed = state.as_ref().map_or(cfg.sim.speed_initial_m_per_min, |s| s.speed_m_per_min);
+                Box::new(crate::plant::can_line::CanLine::new(port, timeouts, speed))
             }
         };
         let speed0 = state.as_ref().map_or(cfg.sim.speed_initial_m_per_min, |s| s.speed_m_per_min);

@@ -32,6 +32,12 @@ pub struct ServerConfig {
     pub db: String,
     /// `sim` or `can`.
     pub line: String,
+    /// Bus URL for the CAN line (`socketcand://HOST:PORT/BUS`).
+    pub can: String,
+    /// Drive status timeout (ms).
+    pub can_drive_timeout_ms: u64,
+    /// Gauge heartbeat timeout (ms).
+    pub can_heartbeat_timeout_ms: u64,
     /// Line time per real time.
     pub speedup: f64,
     /// Directory to serve the dashboard from; empty: the copy compiled into the binary.
@@ -124,6 +130,15 @@ impl Config {
         }
         if sv.line != "sim" && sv.line != "can" {
             return Err(ConfigError::new("server.line", "must be \"sim\" or \"can\""));
+        }
+        if sv.line == "can" {
+            crate::can::bus::parse_url(&sv.can).map_err(|e| ConfigError::new("server.can", e.to_string()))?;
+        }
+        if !(50..=60_000).contains(&sv.can_drive_timeout_ms) {
+            return Err(ConfigError::new("server.can_drive_timeout_ms", "must be within [50, 60000]"));
+        }
+        if !(50..=60_000).contains(&sv.can_heartbeat_timeout_ms) {
+            return Err(ConfigError::new("server.can_heartbeat_timeout_ms", "must be within [50, 60000]"));
         }
         if !(sv.speedup >= 0.01 && sv.speedup <= 10_000.0) {
             return Err(ConfigError::new("server.speedup", "must be within [0.01, 10000]"));

@@ -407,3 +407,9 @@ pub async fn profile(State(ctx): State<ApiContext>, _r: Reader) -> Response {
     let p = ctx.runtime.profiles.lock().map(|p| p.clone()).unwrap_or_default();
     Json(serde_json::json!({"thick": p[0], "thin": p[1]})).into_response()
 }
+
+/// `POST /api/v1/line/drive-reset`: an `Enable` edge to a tripped drive (operator, audited).
+pub async fn drive_reset(State(ctx): State<ApiContext>, Operator(user): Operator) -> Result<Response, ApiError> {
+    let s = ctx.runtime.request(&user.name, Request::DriveReset).await?;
+    Ok(Json(&s.line).into_response())
+}

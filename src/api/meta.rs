@@ -131,5 +131,31 @@ pub async fn metrics(State(ctx): State<ApiContext>) -> Response {
         let _ =
             writeln!(s, "filmline_http_requests_total{{class=\"{class}\"}} {}", m.requests[i].load(Ordering::Relaxed));
     }
+    if let Some(b) = &ctx.runtime.snapshot.borrow().line.bus {
+        let _ = writeln!(
+            s,
+            "# HELP filmline_can_frames_total CAN frames by direction and outcome\n# TYPE filmline_can_frames_total counter"
+        );
+        for (kind, v) in [
+            ("rx", b.rx_frames),
+            ("tx", b.tx_frames),
+            ("bad", b.bad_frames),
+            ("crc_error", b.crc_errors),
+            ("counter_error", b.counter_errors),
+            ("dropped", b.dropped),
+        ] {
+            let _ = writeln!(s, "filmline_can_frames_total{{kind=\"{kind}\"}} {v}");
+        }
+        let _ = writeln!(
+            s,
+            "# HELP filmline_can_timeouts_total Drive status or heartbeat timeouts\n# TYPE filmline_can_timeouts_total counter\nfilmline_can_timeouts_total {}",
+            b.timeouts
+        );
+        let _ = writeln!(
+            s,
+            "# HELP filmline_can_disconnected 1 while the bus connection is down\n# TYPE filmline_can_disconnected gauge\nfilmline_can_disconnected {}",
+            u8::from(b.disconnected)
+        );
+    }
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], s).into_response()
 }

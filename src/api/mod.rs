@@ -109,6 +109,7 @@ pub const ROUTES: &[(&str, &str, &str, &str)] = &[
     ("GET", "/api/v1/events", "viewer", "Audit trail and system events"),
     ("GET", "/api/v1/alarms", "viewer", "Alarms not in the normal state"),
     ("GET", "/api/v1/profile", "viewer", "Latest cross-direction profile of each gauge"),
+    ("POST", "/api/v1/line/drive-reset", "operator", "Enable edge to a tripped drive (CAN line)"),
     ("POST", "/api/v1/alarms/{id}/ack", "operator", "Acknowledge an alarm"),
     ("POST", "/api/v1/auth/login", "none", "Log in: token, role, expiry and a session cookie"),
     ("POST", "/api/v1/auth/logout", "viewer", "End the session"),
@@ -139,6 +140,7 @@ pub fn router(ctx: ApiContext) -> Router {
         .route("/events", get(history::events))
         .route("/alarms", get(loops::alarms))
         .route("/profile", get(loops::profile))
+        .route("/line/drive-reset", post(loops::drive_reset))
         .route("/alarms/{id}/ack", post(loops::ack_alarm))
         .route("/auth/login", post(auth::login))
         .route("/auth/logout", post(auth::logout))

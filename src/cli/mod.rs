@@ -29,6 +29,10 @@ pub enum Command {
     Serve(server::ServeArgs),
     /// Manage users (`filmline user add NAME --role R`).
     User(server::UserArgs),
+    /// A virtual CAN bus (socketcand protocol) for the HMI, the simulated line and other tools.
+    CanHub(server::HubArgs),
+    /// The simulated line as drive and gauge nodes on a CAN bus.
+    LineSim(server::LineSimArgs),
     /// GPC design: step response, G, K and the closed loop of a model.
     Design(DesignArgs),
     /// Identify a CARIMA model from a `u,y` CSV with VFF-RLS.
@@ -182,6 +186,8 @@ pub fn run() -> ExitCode {
         None => server::run_serve(&server::ServeArgs::default()),
         Some(Command::Serve(args)) => server::run_serve(&args),
         Some(Command::User(args)) => server::run_user(&args),
+        Some(Command::CanHub(args)) => server::run_hub(&args),
+        Some(Command::LineSim(args)) => server::run_line_sim(&args),
         Some(Command::Design(args)) => run_design(&args),
         Some(Command::Identify(args)) => run_identify(&args),
         Some(Command::Simulate(args)) => offline::run_simulate(&args),

@@ -28,6 +28,35 @@ pub struct ServeArgs {
     /// `sim` or `can` (server.line).
     #[arg(long)]
     pub line: Option<String>,
+    /// Bus for `--line can`: socketcand://HOST:PORT/BUS (server.can).
+    #[arg(long)]
+    pub can: Option<String>,
+}
+
+/// `filmline can-hub` arguments.
+#[derive(Debug, Args)]
+pub struct HubArgs {
+    /// Address to listen on.
+    #[arg(long, default_value = "127.0.0.1:29536")]
+    pub listen: String,
+}
+
+/// `filmline line-sim` arguments.
+#[derive(Debug, Args)]
+#[command(allow_negative_numbers = true)]
+pub struct LineSimArgs {
+    /// Bus: socketcand://HOST:PORT/BUS.
+    #[arg(long)]
+    pub can: String,
+    /// Scenario whose simulator settings and noise to use (its events are not played).
+    #[arg(long)]
+    pub scenario: Option<PathBuf>,
+    /// Line time per real time.
+    #[arg(long, default_value_t = 1.0)]
+    pub speedup: f64,
+    /// Drive watchdog: no valid DriveCmd for this long trips the drive (ms).
+    #[arg(long, default_value_t = 500)]
+    pub watchdog_ms: u64,
 }
 
 /// `filmline user …`.
@@ -83,6 +112,7 @@ pub fn load_config(
             "server.db" => "--db",
             "server.speedup" => "--speedup",
             "server.line" => "--line",
+            "server.can" => "--can",
             _ => "config",
         };
         ArgError::new(arg, e.to_string())
@@ -110,6 +140,9 @@ pub fn run_serve(args: &ServeArgs) -> Result<(), ArgError> {
     }
     if let Some(l) = &args.line {
         flags.push(("line", toml::Value::String(l.clone())));
+    }
+    if let Some(c) = &args.can {
+        flags.push(("can", toml::Value::String(c.clone())));
     }
     let cfg = load_config(args.config.as_deref(), std::env::vars(), &flags)?;
     runtime()?.block_on(async move {
@@ -151,6 +184,51 @@ pub fn run_user(args: &UserArgs) -> Result<(), ArgError> {
             .map_err(|e| ArgError::new("--db", e.to_string()))?;
         db.close().await;
         println!("user {name} ({}) saved in {}", r.as_str(), cfg.server.db);
+        Ok(())
+    })
+}
+
+/// `filmline can-hub`: a virtual CAN bus speaking socketcand to any number of clients.
+pub fn run_hub(args: &HubArgs) -> Result<(), ArgError> {
+    runtime()?.block_on(async {
+        let listener =
+            tokio::net::TcpListener::bind(&args.listen).await.map_err(|e| ArgError::new("--listen", e.to_string()))?;
+        let addr = listener.local_addr().map_err(|e| ArgError::new("--listen", e.to_string()))?;
+        println!("filmline can-hub: socketcand on {addr} (bus name: any)");
+        let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+        let stats = std::sync::Arc::new(crate::can::socketcand::HubStats::default());
+        let hub = tokio::spawn(crate::can::socketcand::hub(listener, stats, stop_rx));
+        let _ = tokio::signal::ctrl_c().await;
+        let _ = stop_tx.send(true);
+        let _ = hub.await;
+        Ok(())
+    })
+}
+
+/// `filmline line-sim`: the simulated line as CAN nodes.
+pub fn run_line_sim(args: &LineSimArgs) -> Result<(), ArgError> {
+    if !(args.speedup >= 0.01 && args.speedup <= 10_000.0) {
+        return Err(ArgError::new("--speedup", "must be within [0.01, 10000]"));
+    }
+    let sim_cfg = match &args.scenario {
+        Some(p) => {
+            let base = parse_table(DEFAULT_TOML).map_err(|e| ArgError::new("config", e.to_string()))?;
+            super::offline::load_scenario(p, &base)?.config.sim
+        }
+        None => Config::shipped().map_err(|e| ArgError::new("config", e.to_string()))?.sim,
+    };
+    let sim = crate::plant::sim::SimLine::new(sim_cfg).map_err(|e| ArgError::new("--scenario", e.to_string()))?;
+    runtime()?.block_on(async {
+        let port = crate::can::bus::open(&args.can).await.map_err(|e| ArgError::new("--can", e.to_string()))?;
+        println!("filmline line-sim: drive and gauges on {} at speed-up {}", args.can, args.speedup);
+        let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+        let watchdog = std::time::Duration::from_millis(args.watchdog_ms.clamp(50, 60_000));
+        let node = tokio::spawn(crate::plant::can_node::run(sim, port, args.speedup, watchdog, stop_rx));
+        tokio::select! {
+            _ = tokio::signal::ctrl_c() => {}
+            _ = node => return Err(ArgError::new("--can", "the bus connection closed")),
+        }
+        let _ = stop_tx.send(true);
         Ok(())
     })
 }

@@ -2,6 +2,8 @@
 //! real. A line emits [`LineEvent`]s (gauge lane readings, completed scans, drive status) and
 //! takes [`LineCommand`]s (cast-drum speed setpoint, enable).
 
+pub mod can_line;
+pub mod can_node;
 pub mod disturbance;
 pub mod sim;
 
@@ -109,6 +111,13 @@ pub trait Line: Send + 'static {
     fn as_sim(&self) -> Option<&sim::SimLine> {
         None
     }
+    /// Bus statistics, for a CAN-connected line.
+    fn bus_stats(&self) -> Option<crate::can::bus::BusCounts> {
+        None
+    }
+    /// Operator reset of a tripped drive: an `Enable` edge (off, then on). Whether the drive
+    /// recovers is the drive's business; it reports its state as usual.
+    fn reset_drive(&mut self) {}
 }
 
 impl Line for sim::SimLine {

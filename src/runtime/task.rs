@@ -52,6 +52,8 @@ pub enum Request {
     Disturbances(Disturbances),
     /// Acknowledge an alarm.
     AckAlarm(String),
+    /// Reset a tripped drive (an `Enable` edge).
+    DriveReset,
 }
 
 /// New tuning; absent fields keep their value.
@@ -215,6 +217,8 @@ pub struct LineSnapshot {
     pub thin_true_um: Option<f64>,
     /// Simulator: MD and TD stretch ratios in force.
     pub stretch_ratios: Option<[f64; 2]>,
+    /// CAN line: bus statistics.
+    pub bus: Option<crate::can::bus::BusCounts>,
 }
 
 /// Loop timing.
@@ -554,6 +558,7 @@ fn empty_snapshot() -> Snapshot {
             throughput_kg_per_h: None,
             thin_true_um: None,
             stretch_ratios: None,
+            bus: None,
         },
         outer: lp.clone(),
         inner: lp,
@@ -1045,6 +1050,7 @@ impl Task {
                 fault: drive.and_then(|d| d.fault),
                 throughput_kg_per_h: sim.map(|s| s.throughput_kg_per_h()),
                 thin_true_um: sim.map(|s| s.thin_at_gauge_um()),
+                bus: self.line.bus_stats(),
                 stretch_ratios: sim.map(|s| {
                     let (c, d) = (s.config(), s.disturbances());
                     [c.md_ratio * (1.0 + d.md_stretch_pct / 100.0), c.td_ratio * (1.0 + d.td_stretch_pct / 100.0)]
@@ -1185,6 +1191,11 @@ impl Task {
                 let r =
                     sim.set_disturbances(d.clone()).map_err(|e| CommandError::new("invalid", e.message, Some(e.field)));
                 ("sim.disturbances".into(), old, new, r)
+            }
+            Request::DriveReset => {
+                self.line.reset_drive();
+                let ready = self.station.drive().is_some_and(|d| d.ready);
+                ("drive.reset".into(), if ready { "ready" } else { "not ready" }.into(), "enable edge".into(), Ok(()))
             }
             Request::AckAlarm(id) => {
                 let r = self.alarms.ack(id, t);

@@ -123,14 +123,16 @@ impl TestApp {
     }
     /// Events of `kind` once one matches `pred` (the writer stores them asynchronously).
     pub async fn event_where(&self, kind: &str, pred: impl Fn(&Value) -> bool) -> Value {
-        for _ in 0..300 {
+        let mut last = Value::Null;
+        for _ in 0..500 {
             let ev = self.get(&format!("/api/v1/events?kind={kind}&limit=10000")).await;
             if let Some(e) = ev.as_array().unwrap().iter().find(|e| pred(e)) {
                 return e.clone();
             }
+            last = ev;
             tokio::time::sleep(Duration::from_millis(10)).await;
         }
-        panic!("no matching {kind} event");
+        panic!("no matching {kind} event in {last:#}");
     }
     pub async fn stop(mut self) -> PathBuf {
         if let Some(app) = self.app.take() {

@@ -1,0 +1,311 @@
+//! The socketcand ASCII protocol (linux-can/socketcand, raw mode): `< hi >`, `< open can0 >`,
+//! `< rawmode >`, `< ok >`, `< send ID LEN B0 B1 … >` (client → server) and
+//! `< frame ID SECS.USECS HEXDATA >` (server → client); IDs and bytes in hex.
+//!
+//! [`Client`] is filmline as a client of a socketcand gateway; [`hub`] is a virtual bus that
+//! speaks the server side to any number of clients and delivers every frame to all the others.
+//! A connection that sends anything that is not a well-formed element is closed with an error;
+//! the hub goes on.
+
+use super::codec::Frame;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::net::tcp::{OwnedReadHalf, OwnedWriteHalf};
+use tokio::net::{TcpListener, TcpStream};
+use tokio::sync::{broadcast, watch};
+
+/// Longest element accepted (bytes): a frame element is under 60.
+const MAX_ELEMENT: usize = 256;
+
+/// A protocol or connection failure.
+#[derive(Debug, thiserror::Error)]
+pub enum ProtocolError {
+    /// Socket error.
+    #[error("connection: {0}")]
+    Io(#[from] std::io::Error),
+    /// The peer sent something that is not a socketcand element.
+    #[error("protocol: {0}")]
+    Garbage(String),
+    /// The peer refused (`< error … >`) or closed.
+    #[error("peer: {0}")]
+    Peer(String),
+}
+
+/// Reads `< … >` elements from a byte stream.
+#[derive(Debug)]
+pub struct Reader {
+    rd: OwnedReadHalf,
+    buf: Vec<u8>,
+    pos: usize,
+}
+
+impl Reader {
+    /// Wraps the read half.
+    pub fn new(rd: OwnedReadHalf) -> Self {
+        Self { rd, buf: Vec::with_capacity(4096), pos: 0 }
+    }
+
+    /// The next element's words (`["frame", "200", "1.000000", "11AA"]`); `None` at a clean end.
+    pub async fn next(&mut self) -> Result<Option<Vec<String>>, ProtocolError> {
+        loop {
+            // Skip whitespace between elements.
+            while self.pos < self.buf.len() && self.buf[self.pos].is_ascii_whitespace() {
+                self.pos += 1;
+            }
+            if self.pos < self.buf.len() {
+                if self.buf[self.pos] != b'<' {
+                    return Err(ProtocolError::Garbage(format!("expected '<', got {:?}", self.buf[self.pos] as char)));
+                }
+                if let Some(end) = self.buf[self.pos..].iter().position(|&b| b == b'>') {
+                    let inner = &self.buf[self.pos + 1..self.pos + end];
+                    let text = std::str::from_utf8(inner).map_err(|_| ProtocolError::Garbage("not ASCII".into()))?;
+                    if text.contains('<') {
+                        return Err(ProtocolError::Garbage("'<' inside an element".into()));
+                    }
+                    let words: Vec<String> = text.split_whitespace().map(str::to_string).collect();
+                    self.pos += end + 1;
+                    if self.pos > 4096 {
+                        self.buf.drain(..self.pos);
+                        self.pos = 0;
+                    }
+                    return Ok(Some(words));
+                }
+                if self.buf.len() - self.pos > MAX_ELEMENT {
+                    return Err(ProtocolError::Garbage("element too long".into()));
+                }
+            }
+            let mut chunk = [0u8; 4096];
+            let n = self.rd.read(&mut chunk).await?;
+            if n == 0 {
+                return if self.pos >= self.buf.len() {
+                    Ok(None)
+                } else {
+                    Err(ProtocolError::Garbage("truncated element".into()))
+                };
+            }
+            self.buf.extend_from_slice(&chunk[..n]);
+        }
+    }
+
+    async fn expect(&mut self, word: &str) -> Result<Vec<String>, ProtocolError> {
+        match self.next().await? {
+            Some(w) if w.first().map(String::as_str) == Some(word) => Ok(w),
+            Some(w) => Err(ProtocolError::Peer(format!("expected < {word} >, got < {} >", w.join(" ")))),
+            None => Err(ProtocolError::Peer(format!("closed while waiting for < {word} >"))),
+        }
+    }
+}
+
+/// `< send ID LEN B0 … >` of a frame.
+pub fn send_element(f: &Frame) -> String {
+    let mut s = format!("< send {:X} {}", f.id, f.len);
+    for b in f.bytes() {
+        s.push_str(&format!(" {b:02X}"));
+    }
+    s.push_str(" >");
+    s
+}
+
+/// `< frame ID SECS.USECS HEX >` of a frame.
+pub fn frame_element(f: &Frame, t: std::time::Duration) -> String {
+    let hex: String = f.bytes().iter().map(|b| format!("{b:02X}")).collect();
+    format!("< frame {:X} {}.{:06} {hex} >", f.id, t.as_secs(), t.subsec_micros())
+}
+
+fn parse_id(s: &str) -> Result<u16, ProtocolError> {
+    let id = u32::from_str_radix(s, 16).map_err(|_| ProtocolError::Garbage(format!("bad id {s:?}")))?;
+    if id > 0x7FF {
+        return Err(ProtocolError::Garbage(format!("id {s} is not an 11-bit identifier")));
+    }
+    Ok(id as u16)
+}
+
+/// Parses the words of a `send` element.
+pub fn parse_send(w: &[String]) -> Result<Frame, ProtocolError> {
+    if w.len() < 3 || w[0] != "send" {
+        return Err(ProtocolError::Garbage(format!("not a send element: {}", w.join(" "))));
+    }
+    let id = parse_id(&w[1])?;
+    let len: u8 = w[2].parse().map_err(|_| ProtocolError::Garbage(format!("bad length {:?}", w[2])))?;
+    if len > 8 || w.len() != 3 + usize::from(len) {
+        return Err(ProtocolError::Garbage(format!("length {len} does not match the data")));
+    }
+    let mut data = [0u8; 8];
+    for (k, b) in w[3..].iter().enumerate() {
+        data[k] = u8::from_str_radix(b, 16).map_err(|_| ProtocolError::Garbage(format!("bad byte {b:?}")))?;
+    }
+    Ok(Frame { id, len, data })
+}
+
+/// Parses the words of a `frame` element.
+pub fn parse_frame(w: &[String]) -> Result<Frame, ProtocolError> {
+    if w.len() < 3 || w[0] != "frame" {
+        return Err(ProtocolError::Garbage(format!("not a frame element: {}", w.join(" "))));
+    }
+    let id = parse_id(&w[1])?;
+    let hex = w.get(3).map(String::as_str).unwrap_or("");
+    if hex.len() % 2 != 0 || hex.len() > 16 {
+        return Err(ProtocolError::Garbage(format!("bad data {hex:?}")));
+    }
+    let mut data = [0u8; 8];
+    for k in 0..hex.len() / 2 {
+        data[k] = u8::from_str_radix(&hex[2 * k..2 * k + 2], 16)
+            .map_err(|_| ProtocolError::Garbage(format!("bad data {hex:?}")))?;
+    }
+    Ok(Frame { id, len: (hex.len() / 2) as u8, data })
+}
+
+/// filmline as a client of a socketcand server (a gateway or [`hub`]).
+#[derive(Debug)]
+pub struct Client {
+    rd: Reader,
+    wr: OwnedWriteHalf,
+}
+
+impl Client {
+    /// Connects to `addr`, opens `bus` and switches to raw mode.
+    pub async fn connect(addr: &str, bus: &str) -> Result<Self, ProtocolError> {
+        let s = TcpStream::connect(addr).await?;
+        s.set_nodelay(true)?;
+        let (rd, mut wr) = s.into_split();
+        let mut rd = Reader::new(rd);
+        rd.expect("hi").await?;
+        wr.write_all(format!("< open {bus} >").as_bytes()).await?;
+        rd.expect("ok").await?;
+        wr.write_all(b"< rawmode >").await?;
+        rd.expect("ok").await?;
+        Ok(Self { rd, wr })
+    }
+
+    /// Splits into a receiving and a sending half.
+    pub fn split(self) -> (Reader, OwnedWriteHalf) {
+        (self.rd, self.wr)
+    }
+}
+
+/// Sends a frame on a client's write half.
+pub async fn send(wr: &mut OwnedWriteHalf, f: &Frame) -> Result<(), ProtocolError> {
+    wr.write_all(send_element(f).as_bytes()).await?;
+    Ok(())
+}
+
+/// Receives the next frame on a client's read half (`None`: the server closed).
+pub async fn recv(rd: &mut Reader) -> Result<Option<Frame>, ProtocolError> {
+    loop {
+        match rd.next().await? {
+            None => return Ok(None),
+            Some(w) if w.first().map(String::as_str) == Some("frame") => return parse_frame(&w).map(Some),
+            Some(w) if w.first().map(String::as_str) == Some("error") => return Err(ProtocolError::Peer(w.join(" "))),
+            Some(_) => {} // `< ok >` and others carry nothing for us
+        }
+    }
+}
+
+/// Hub counters (for tests and the log).
+#[derive(Debug, Default)]
+pub struct HubStats {
+    /// Clients connected since start.
+    pub clients: AtomicU64,
+    /// Frames relayed.
+    pub frames: AtomicU64,
+    /// Connections closed for protocol errors.
+    pub protocol_errors: AtomicU64,
+}
+
+/// A virtual CAN bus on `listener`: every frame a client sends reaches every other client.
+/// Runs until `stop` turns true.
+pub async fn hub(listener: TcpListener, stats: Arc<HubStats>, mut stop: watch::Receiver<bool>) {
+    let (bus, _) = broadcast::channel::<(u64, Frame)>(8192);
+    let t0 = std::time::Instant::now();
+    let mut next_id = 0u64;
+    loop {
+        tokio::select! {
+            _ = stop.changed() => break,
+            accepted = listener.accept() => {
+                let Ok((sock, _)) = accepted else { continue };
+                next_id += 1;
+                stats.clients.fetch_add(1, Ordering::Relaxed);
+                let (id, bus, stats, stop) = (next_id, bus.clone(), stats.clone(), stop.clone());
+                tokio::spawn(async move {
+                    if let Err(e) = hub_client(id, sock, bus, &stats, t0, stop).await {
+                        if matches!(e, ProtocolError::Garbage(_) | ProtocolError::Peer(_)) {
+                            stats.protocol_errors.fetch_add(1, Ordering::Relaxed);
+                        }
+                    }
+                });
+            }
+        }
+    }
+}
+
+async fn hub_client(
+    me: u64,
+    sock: TcpStream,
+    bus: broadcast::Sender<(u64, Frame)>,
+    stats: &HubStats,
+    t0: std::time::Instant,
+    mut stop: watch::Receiver<bool>,
+) -> Result<(), ProtocolError> {
+    sock.set_nodelay(true)?;
+    let (rd, mut wr) = sock.into_split();
+    let mut rd = Reader::new(rd);
+    wr.write_all(b"< hi >").await?;
+    let open = rd.expect("open").await;
+    let open = match open {
+        Ok(o) => o,
+        Err(e) => {
+            let _ = wr.write_all(b"< error expected open >").await;
+            return Err(e);
+        }
+    };
+    if open.len() != 2 {
+        let _ = wr.write_all(b"< error open needs a bus name >").await;
+        return Err(ProtocolError::Garbage("open without a bus name".into()));
+    }
+    wr.write_all(b"< ok >").await?;
+    if let Err(e) = rd.expect("rawmode").await {
+        let _ = wr.write_all(b"< error expected rawmode >").await;
+        return Err(e);
+    }
+    wr.write_all(b"< ok >").await?;
+    // python-can's client wants each `< ok >` to arrive alone: pause before the first frame.
+    tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    let mut rx = bus.subscribe();
+    loop {
+        tokio::select! {
+            _ = stop.changed() => return Ok(()),
+            el = rd.next() => match el {
+                Ok(None) => return Ok(()),
+                Ok(Some(w)) => match w.first().map(String::as_str) {
+                    Some("send") => match parse_send(&w) {
+                        Ok(f) => {
+                            stats.frames.fetch_add(1, Ordering::Relaxed);
+                            let _ = bus.send((me, f));
+                        }
+                        Err(e) => {
+                            let _ = wr.write_all(format!("< error {e} >").as_bytes()).await;
+                            return Err(e);
+                        }
+                    },
+                    Some("echo") => wr.write_all(b"< echo >").await?,
+                    _ => {
+                        let _ = wr.write_all(b"< error unknown command >").await;
+                        return Err(ProtocolError::Garbage(format!("unknown command < {} >", w.join(" "))));
+                    }
+                },
+                Err(e) => {
+                    let _ = wr.write_all(format!("< error {e} >").as_bytes()).await;
+                    return Err(e);
+                }
+            },
+            got = rx.recv() => match got {
+                Ok((from, f)) if from != me => wr.write_all(frame_element(&f, t0.elapsed()).as_bytes()).await?,
+                Ok(_) => {}
+                // A client that cannot keep up loses frames, as on a real bus under overload.
+                Err(broadcast::error::RecvError::Lagged(_)) => {}
+                Err(broadcast::error::RecvError::Closed) => return Ok(()),
+            },
+        }
+    }
+}

@@ -1,0 +1,217 @@
+//! The line over CAN, as the HMI sees it: a [`Line`] whose events come from the bus (drive
+//! status, gauge lanes and scans) and whose commands go out as cyclic `DriveCmd` frames.
+//!
+//! Nothing from a bad frame is acted on: the codec refuses unknown ids, wrong lengths and bad
+//! CRCs, a broken `DriveStatus` counter is counted and the frame dropped. When `DriveStatus`
+//! stops for longer than its timeout the drive is reported not ready (the runtime sheds every
+//! loop to MAN and raises the drive alarm); a gauge whose heartbeat stops delivers no scans,
+//! so its loop holds and then sheds. Nothing resumes by itself when the bus returns.
+
+use super::{GaugeId, Line, LineCommand, LineEvent};
+use crate::can::bus::{BusStats, Port};
+use crate::can::codec::{CodecError, CounterCheck, Message, Node, decode, encode};
+use std::sync::atomic::Ordering;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use tokio::sync::mpsc;
+use tokio::time::Instant;
+
+/// Fault code reported while the drive's status is missing.
+pub const FAULT_DRIVE_SILENT: u8 = 0xFE;
+
+/// Timeouts of the CAN line (real time).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CanTimeouts {
+    /// `DriveStatus` missing this long: the drive is lost.
+    pub drive: Duration,
+    /// A gauge heartbeat missing this long: the gauge is lost.
+    pub heartbeat: Duration,
+}
+
+impl Default for CanTimeouts {
+    fn default() -> Self {
+        Self { drive: Duration::from_millis(500), heartbeat: Duration::from_millis(1500) }
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Cmd {
+    speed: f64,
+    enable: bool,
+}
+
+/// The CAN-connected line.
+#[derive(Debug)]
+pub struct CanLine {
+    rx: mpsc::Receiver<crate::can::Frame>,
+    stats: Arc<BusStats>,
+    cmd: Arc<Mutex<Cmd>>,
+    timeouts: CanTimeouts,
+    counter: CounterCheck,
+    last_drive: Option<Instant>,
+    last_hb: [Option<Instant>; 2],
+    drive_lost: bool,
+    gauge_lost: [bool; 2],
+    last_speed: f64,
+    _sender: tokio::task::JoinHandle<()>,
+}
+
+impl CanLine {
+    /// A line on `port`; the drive is commanded to `initial_speed` until the controller says
+    /// otherwise.
+    pub fn new(port: Port, timeouts: CanTimeouts, initial_speed: f64) -> Self {
+        let cmd = Arc::new(Mutex::new(Cmd { speed: initial_speed, enable: true }));
+        let (tx, stats) = (port.tx.clone(), port.stats.clone());
+        let c = cmd.clone();
+        // DriveCmd every 50 ms, the HMI heartbeat every 500 ms.
+        let sender = tokio::spawn(async move {
+            let mut tick = tokio::time::interval(Duration::from_millis(50));
+            tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+            let mut counter = 0u8;
+            let mut n = 0u64;
+            loop {
+                tick.tick().await;
+                let Cmd { speed, enable } = *c.lock().unwrap_or_else(|p| p.into_inner());
+                let frame = encode(&Message::DriveCmd { counter, enable, speed_setpoint_m_per_min: speed.max(0.0) });
+                counter = (counter + 1) & 0x0F;
+                if let Ok(f) = frame {
+                    if tx.send(f).await.is_err() {
+                        break;
+                    }
+                }
+                if n % 10 == 0 {
+                    if let Ok(f) = encode(&Message::Heartbeat { node: Node::Hmi, state: 1 }) {
+                        let _ = tx.send(f).await;
+                    }
+                }
+                n += 1;
+            }
+        });
+        Self {
+            rx: port.rx,
+            stats,
+            cmd,
+            timeouts,
+            counter: CounterCheck::new(3),
+            last_drive: None,
+            last_hb: [None; 2],
+            drive_lost: false,
+            gauge_lost: [false; 2],
+            last_speed: initial_speed,
+            _sender: sender,
+        }
+    }
+
+    /// Bus statistics.
+    pub fn stats(&self) -> Arc<BusStats> {
+        self.stats.clone()
+    }
+}
+
+impl Line for CanLine {
+    fn advance(&mut self, _dt_s: f64, out: &mut Vec<LineEvent>) {
+        let now = Instant::now();
+        while let Ok(f) = self.rx.try_recv() {
+            let m = match decode(&f) {
+                Ok(m) => m,
+                Err(CodecError::BadCrc { .. }) => {
+                    self.stats.crc_errors.fetch_add(1, Ordering::Relaxed);
+                    continue;
+                }
+                Err(_) => {
+                    self.stats.bad_frames.fetch_add(1, Ordering::Relaxed);
+                    continue;
+                }
+            };
+            match m {
+                Message::DriveStatus { counter, ready, fault, actual_speed_m_per_min, fault_code } => {
+                    if self.counter.check(counter).is_err() {
+                        self.stats.counter_errors.fetch_add(1, Ordering::Relaxed);
+                        continue;
+                    }
+                    self.last_drive = Some(now);
+                    self.drive_lost = false;
+                    self.last_speed = actual_speed_m_per_min;
+                    out.push(LineEvent::Drive {
+                        actual_m_per_min: actual_speed_m_per_min,
+                        applied_setpoint_m_per_min: actual_speed_m_per_min,
+                        ready: ready && !fault,
+                        fault: fault.then_some(fault_code),
+                    });
+                }
+                Message::Lane { gauge, scan_id, lane, lanes, thickness_um, valid } => {
+                    out.push(LineEvent::Lane { gauge, scan_id, lane, lanes, thickness_um, valid })
+                }
+                Message::Scan { gauge, scan_id, mean_um, valid_lanes, status } => out.push(LineEvent::Scan {
+                    gauge,
+                    scan_id,
+                    mean_um: (valid_lanes > 0).then_some(mean_um),
+                    valid_lanes,
+                    status,
+                }),
+                Message::Heartbeat { node: Node::Gauge1, .. } => self.last_hb[0] = Some(now),
+                Message::Heartbeat { node: Node::Gauge2, .. } => self.last_hb[1] = Some(now),
+                // Our own DriveCmd echoed by a gateway, other heartbeats: nothing to do.
+                _ => {}
+            }
+        }
+        let silent = self.last_drive.is_none_or(|t| now.duration_since(t) > self.timeouts.drive);
+        if silent {
+            if !self.drive_lost && self.last_drive.is_some() {
+                self.stats.timeouts.fetch_add(1, Ordering::Relaxed);
+            }
+            self.drive_lost = self.last_drive.is_some() || self.drive_lost;
+            out.push(LineEvent::Drive {
+                actual_m_per_min: self.last_speed,
+                applied_setpoint_m_per_min: self.last_speed,
+                ready: false,
+                fault: Some(FAULT_DRIVE_SILENT),
+            });
+        }
+        for (k, g) in [GaugeId::Thick, GaugeId::Thin].into_iter().enumerate() {
+            let lost = self.last_hb[k].is_some_and(|t| now.duration_since(t) > self.timeouts.heartbeat);
+            if lost && !self.gauge_lost[k] {
+                self.stats.timeouts.fetch_add(1, Ordering::Relaxed);
+            }
+            self.gauge_lost[k] = lost;
+            if lost {
+                // A silent gauge is a faulty measurement: its loop holds, then sheds, and the
+                // gauge alarm is raised.
+                out.push(LineEvent::Scan {
+                    gauge: g,
+                    scan_id: 0,
+                    mean_um: None,
+                    valid_lanes: 0,
+                    status: super::ScanStatus::Fault,
+                });
+            }
+        }
+    }
+
+    fn command(&mut self, cmd: LineCommand) {
+        let mut c = self.cmd.lock().unwrap_or_else(|p| p.into_inner());
+        match cmd {
+            LineCommand::Speed { m_per_min } if m_per_min.is_finite() => c.speed = m_per_min,
+            LineCommand::Speed { .. } => {}
+            LineCommand::Enable { on } => c.enable = on,
+        }
+    }
+
+    fn kind(&self) -> &'static str {
+        "can"
+    }
+
+    fn reset_drive(&mut self) {
+        // Off for three DriveCmd periods, then on: the drive sees the edge.
+        self.cmd.lock().unwrap_or_else(|p| p.into_inner()).enable = false;
+        let c = self.cmd.clone();
+        tokio::spawn(async move {
+            tokio::time::sleep(Duration::from_millis(150)).await;
+            c.lock().unwrap_or_else(|p| p.into_inner()).enable = true;
+        });
+    }
+
+    fn bus_stats(&self) -> Option<crate::can::bus::BusCounts> {
+        Some(self.stats.counts())
+    }
+}

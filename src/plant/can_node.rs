@@ -1,0 +1,116 @@
+//! `filmline line-sim`: the simulator as the drive and two gauge nodes on a CAN bus.
+//!
+//! The drive obeys valid `DriveCmd` frames (CRC and counter checked) and reports `DriveStatus`
+//! every 50 ms; its watchdog trips when no valid `DriveCmd` came for 500 ms (configurable): it holds its speed,
+//! raises `Fault` with [`FAULT_WATCHDOG`], and recovers only on a new `Enable` edge (off → on).
+//! The gauges send every lane reading and every scan; all three nodes send heartbeats.
+
+use super::disturbance::DriveFault;
+use super::sim::SimLine;
+use super::{LineCommand, LineEvent};
+use crate::can::bus::Port;
+use crate::can::codec::{CounterCheck, Message, Node, decode, encode};
+use std::time::Duration;
+use tokio::sync::watch;
+use tokio::time::Instant;
+
+/// Fault code of the drive watchdog.
+pub const FAULT_WATCHDOG: u8 = 2;
+
+/// Runs the simulated line on `port` at `speedup` until `stop` turns true; the drive watchdog
+/// trips after `watchdog` without a valid `DriveCmd` (500 ms on the bus of the message set).
+pub async fn run(mut sim: SimLine, mut port: Port, speedup: f64, watchdog: Duration, mut stop: watch::Receiver<bool>) {
+    let step = sim.config().step_s();
+    let batch = Duration::from_millis(10);
+    let mut tick = tokio::time::interval(batch);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let mut owed = 0.0_f64; // simulator steps due
+    let mut events = Vec::with_capacity(256);
+    let mut counter = CounterCheck::new(3);
+    let mut last_cmd: Option<Instant> = None;
+    let mut enable_prev = true;
+    let mut tripped = false;
+    let mut status_counter = 0u8;
+    let mut last_status = Instant::now();
+    let mut last_hb = Instant::now();
+    loop {
+        tokio::select! {
+            _ = stop.changed() => break,
+            _ = tick.tick() => {}
+        }
+        let now = Instant::now();
+        // Commands.
+        while let Ok(f) = port.rx.try_recv() {
+            let Ok(Message::DriveCmd { counter: c, enable, speed_setpoint_m_per_min }) = decode(&f) else { continue };
+            if counter.check(c).is_err() {
+                continue;
+            }
+            last_cmd = Some(now);
+            if tripped && enable && !enable_prev {
+                tripped = false;
+                let mut d = sim.disturbances().clone();
+                d.drive = DriveFault::None;
+                let _ = sim.set_disturbances(d);
+            }
+            enable_prev = enable;
+            if !tripped {
+                sim.command(LineCommand::Enable { on: enable });
+                sim.command(LineCommand::Speed { m_per_min: speed_setpoint_m_per_min });
+            }
+        }
+        // Watchdog.
+        if !tripped && last_cmd.is_some_and(|t| now.duration_since(t) > watchdog) {
+            tripped = true;
+            enable_prev = true; // a new edge is needed: off first
+            let mut d = sim.disturbances().clone();
+            d.drive = DriveFault::Trip;
+            let _ = sim.set_disturbances(d);
+        }
+        // The line, at speed-up.
+        owed += batch.as_secs_f64() * speedup / step;
+        let n = owed.floor();
+        owed -= n;
+        for _ in 0..n as u64 {
+            sim.advance(&mut events);
+        }
+        for e in events.drain(..) {
+            let m = match e {
+                LineEvent::Lane { gauge, scan_id, lane, lanes, thickness_um, valid } => {
+                    Message::Lane { gauge, scan_id, lane, lanes, thickness_um: thickness_um.max(0.0), valid }
+                }
+                LineEvent::Scan { gauge, scan_id, mean_um, valid_lanes, status } => {
+                    Message::Scan { gauge, scan_id, mean_um: mean_um.unwrap_or(0.0).max(0.0), valid_lanes, status }
+                }
+                LineEvent::Drive { .. } => continue,
+            };
+            if let Ok(f) = encode(&m) {
+                if port.tx.send(f).await.is_err() {
+                    return;
+                }
+            }
+        }
+        if now.duration_since(last_status) >= Duration::from_millis(50) {
+            last_status = now;
+            let fault = tripped;
+            let m = Message::DriveStatus {
+                counter: status_counter,
+                ready: !fault,
+                fault,
+                actual_speed_m_per_min: sim.speed(),
+                fault_code: if fault { FAULT_WATCHDOG } else { 0 },
+            };
+            status_counter = (status_counter + 1) & 0x0F;
+            if let Ok(f) = encode(&m) {
+                let _ = port.tx.send(f).await;
+            }
+        }
+        if now.duration_since(last_hb) >= Duration::from_millis(500) {
+            last_hb = now;
+            for node in [Node::Drive, Node::Gauge1, Node::Gauge2] {
+                if let Ok(f) = encode(&Message::Heartbeat { node, state: 1 }) {
+                    let _ = port.tx.send(f).await;
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,168 @@
+//! The line over CAN: `can-hub` + the simulated line as CAN nodes + the HMI on `--line can`,
+//! all in this process on loopback sockets, at high speed-up.
+
+use crate::api::{ADMIN_PW, TestApp, temp_dir, test_config};
+use filmline::app::Application;
+use filmline::can::socketcand::{self, HubStats};
+use reqwest::StatusCode;
+use serde_json::json;
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::sync::watch;
+
+async fn start_hub() -> (String, Arc<HubStats>, watch::Sender<bool>) {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap().to_string();
+    let stats = Arc::new(HubStats::default());
+    let (tx, rx) = watch::channel(false);
+    tokio::spawn(socketcand::hub(listener, stats.clone(), rx));
+    (addr, stats, tx)
+}
+
+async fn start_line(url: &str, speedup: f64) -> (watch::Sender<bool>, tokio::task::JoinHandle<()>) {
+    let cfg = filmline::config::Config::shipped().unwrap();
+    let sim = filmline::plant::sim::SimLine::new(cfg.sim).unwrap();
+    let port = filmline::can::bus::open(url).await.unwrap();
+    let (tx, rx) = watch::channel(false);
+    // Generous timeouts: the whole suite shares two cores with a browser.
+    (tx, tokio::spawn(filmline::plant::can_node::run(sim, port, speedup, Duration::from_secs(3), rx)))
+}
+
+async fn start_hmi(url: &str, speedup: f64) -> TestApp {
+    let dir = temp_dir("can-hmi");
+    let mut cfg = test_config(&dir, speedup);
+    cfg.server.line = "can".into();
+    cfg.server.can = url.into();
+    cfg.server.can_drive_timeout_ms = 2000;
+    cfg.server.can_heartbeat_timeout_ms = 4000;
+    crate::api::spawn_app_with(cfg, dir).await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn commissioning_over_can_holds_the_thin_film_and_a_dead_drive_sheds_the_loops() {
+    let speedup = 300.0;
+    let (addr, hub, _hub_stop) = start_hub().await;
+    let url = format!("socketcand://{addr}/vcan0");
+    let (line_stop, line_task) = start_line(&url, speedup).await;
+    let t = start_hmi(&url, speedup).await;
+    t.wait_line(150.0).await;
+    let s = t.status().await;
+    assert_eq!(s["line"]["kind"], "can");
+    assert!(s["line"]["ready"].as_bool().unwrap(), "{}", s["line"]);
+    assert_eq!(s["loops"]["inner"]["pv_quality"], "good", "{}", s["loops"]["inner"]);
+    // Two-step commissioning over REST, as in tests/it/api.rs but shorter.
+    t.call(
+        &t.token,
+        reqwest::Method::PUT,
+        "/api/v1/loops/inner/identification",
+        Some(json!({"enabled": true, "reset": true})),
+    )
+    .await;
+    assert_eq!(t.put("/api/v1/loops/inner/mode", json!({"mode": "AUTO"})).await.0, StatusCode::OK);
+    for k in 0..8 {
+        t.put("/api/v1/loops/inner/setpoint", json!({"value": if k % 2 == 0 { 1050.4 } else { 1030.4 }})).await;
+        t.wait_line(90.0).await;
+    }
+    t.put("/api/v1/loops/inner/setpoint", json!({"value": 1040.4})).await;
+    t.wait_line(180.0).await;
+    assert_eq!(t.put("/api/v1/loops/inner/mode", json!({"mode": "CAS"})).await.0, StatusCode::OK);
+    t.call(
+        &t.token,
+        reqwest::Method::PUT,
+        "/api/v1/loops/outer/identification",
+        Some(json!({"enabled": true, "reset": true})),
+    )
+    .await;
+    let (st, v) = t.put("/api/v1/loops/outer/mode", json!({"mode": "AUTO"})).await;
+    assert_eq!(st, StatusCode::OK, "{v}");
+    t.wait_line(1200.0).await;
+    // The film is on target: the last 10 minutes of the thin film within ±1 %.
+    let s = t.status().await;
+    let to = s["time"].as_str().unwrap().replace(':', "%3A").replace('+', "%2B");
+    let h = t.get(&format!("/api/v1/history?tags=outer.pv&max_points=40&to={to}")).await;
+    let pts = h["tags"]["outer.pv"]["points"].as_array().unwrap();
+    for p in pts.iter().rev().take(5) {
+        let (lo, hi) = (p[2].as_f64().unwrap(), p[3].as_f64().unwrap());
+        assert!(lo > 85.0 * 0.99 && hi < 85.0 * 1.01, "thin film off ±1 % over CAN: {p}");
+    }
+    let bus = &s["line"]["bus"];
+    assert!(bus["rx_frames"].as_u64().unwrap() > 1000 && bus["tx_frames"].as_u64().unwrap() > 10, "{bus}");
+    assert_eq!(bus["crc_errors"], 0);
+    let m = reqwest::get(t.url("/metrics")).await.unwrap().text().await.unwrap();
+    assert!(m.contains("filmline_can_frames_total{kind=\"rx\"}"), "{m}");
+    assert!(hub.frames.load(std::sync::atomic::Ordering::Relaxed) > 1000);
+
+    // The drive node dies: within the timeout the HMI reports it, sheds to MAN, raises the alarm.
+    let _ = line_stop.send(true);
+    let _ = line_task.await;
+    let mut shed = false;
+    for _ in 0..250 {
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        let s = t.status().await;
+        if s["loops"]["inner"]["mode"] == "MAN"
+            && s["loops"]["outer"]["mode"] == "MAN"
+            && !s["line"]["ready"].as_bool().unwrap()
+        {
+            assert!(s["alarms"].as_array().unwrap().iter().any(|a| a["id"] == "drive_fault"), "{}", s["alarms"]);
+            shed = true;
+            break;
+        }
+    }
+    assert!(shed, "loops not shed within 5 s of the drive going silent (timeout 2 s)");
+    // The node carried the gauges too: whichever the HMI noticed first (a lost measurement or
+    // the silent drive), the loops were shed with an event.
+    t.event_where("mode", |e| e["message"].as_str().unwrap_or("").contains("→ Man")).await;
+    // The bus comes back (a new line node): nothing resumes until an operator says so.
+    let (_line_stop2, _line_task2) = start_line(&url, speedup).await;
+    tokio::time::sleep(Duration::from_millis(800)).await;
+    let s = t.status().await;
+    assert_eq!(s["loops"]["inner"]["mode"], "MAN");
+    assert_eq!(s["loops"]["outer"]["mode"], "MAN");
+    t.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn garbage_on_a_socketcand_connection_closes_it_and_the_hub_goes_on() {
+    let (addr, stats, _stop) = start_hub().await;
+    let mut s = tokio::net::TcpStream::connect(&addr).await.unwrap();
+    let mut buf = [0u8; 256];
+    let n = s.read(&mut buf).await.unwrap();
+    assert_eq!(&buf[..n], b"< hi >");
+    s.write_all(b"< open can0 >< rawmode >").await.unwrap();
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    s.write_all(b"GARBAGE!!").await.unwrap();
+    let mut text = Vec::new();
+    let _ = tokio::time::timeout(Duration::from_secs(2), s.read_to_end(&mut text)).await;
+    let text = String::from_utf8_lossy(&text);
+    assert!(text.contains("< error"), "{text}");
+    assert_eq!(stats.protocol_errors.load(std::sync::atomic::Ordering::Relaxed), 1);
+    // Two well-behaved clients still exchange frames.
+    let a = filmline::can::socketcand::Client::connect(&addr, "can0").await.unwrap();
+    let b = filmline::can::socketcand::Client::connect(&addr, "can0").await.unwrap();
+    let (_ra, mut wa) = a.split();
+    let (mut rb, _wb) = b.split();
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    let f = filmline::can::encode(&filmline::can::Message::DriveCmd {
+        counter: 3,
+        enable: true,
+        speed_setpoint_m_per_min: 31.25,
+    })
+    .unwrap();
+    socketcand::send(&mut wa, &f).await.unwrap();
+    let got = tokio::time::timeout(Duration::from_secs(2), socketcand::recv(&mut rb)).await.unwrap().unwrap().unwrap();
+    assert_eq!(got, f);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_hmi_refuses_a_bus_it_cannot_reach_naming_the_key() {
+    let dir = temp_dir("can-bad");
+    let mut cfg = test_config(&dir, 10.0);
+    cfg.server.line = "can".into();
+    cfg.server.can = "socketcand://127.0.0.1:1/can0".into();
+    let e = Application::build_with(cfg.clone(), Some(ADMIN_PW.into())).await.unwrap_err();
+    assert!(e.to_string().starts_with("server.can:"), "{e}");
+    cfg.server.can = "can0".into();
+    let e = Application::build_with(cfg, Some(ADMIN_PW.into())).await.unwrap_err();
+    assert!(e.to_string().contains("server.can"), "{e}");
+}
