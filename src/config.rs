@@ -131,7 +131,7 @@ impl Config {
         if sv.line != "sim" && sv.line != "can" {
             return Err(ConfigError::new("server.line", "must be \"sim\" or \"can\""));
         }
-        if sv.line == "can" {
+        if sv.line == "can" && sv.can.strip_prefix("socketcan:").is_none_or(|i| i.is_empty()) {
             crate::can::bus::parse_url(&sv.can).map_err(|e| ConfigError::new("server.can", e.to_string()))?;
         }
         if !(50..=60_000).contains(&sv.can_drive_timeout_ms) {

@@ -1,5 +1,6 @@
 //! A connection to the bus as two channels: frames to send, frames received. [`open`] takes the
-//! URL of `--can`: `socketcand://HOST:PORT/BUS` (a socketcand gateway or `filmline can-hub`).
+//! URL of `--can`: `socketcand://HOST:PORT/BUS` (a socketcand gateway or `filmline can-hub`) or
+//! `socketcan:IFACE` (a Linux CAN interface through the kernel's AF_CAN sockets).
 
 use super::codec::Frame;
 use super::socketcand::{self, Client};
@@ -85,8 +86,16 @@ pub struct Port {
 #[derive(Debug, thiserror::Error)]
 pub enum BusError {
     /// Not a supported URL.
-    #[error("`{0}`: use socketcand://HOST:PORT/BUS")]
+    #[error("`{0}`: use socketcand://HOST:PORT/BUS or socketcan:IFACE")]
     Url(String),
+    /// The CAN interface could not be opened (no AF_CAN in this kernel, no such interface).
+    #[error("{url}: {source}")]
+    Socketcan {
+        /// The URL.
+        url: String,
+        /// Why.
+        source: std::io::Error,
+    },
     /// Connecting failed.
     #[error("{url}: {source}")]
     Connect {
@@ -95,6 +104,52 @@ pub enum BusError {
         /// Why.
         source: socketcand::ProtocolError,
     },
+}
+
+/// Opens a kernel CAN interface (SocketCAN, Linux).
+fn open_socketcan(url: &str, iface: &str) -> Result<Port, BusError> {
+    use socketcan::{CanFrame, EmbeddedFrame, Id, StandardId};
+    let sock =
+        socketcan::tokio::CanSocket::open(iface).map_err(|source| BusError::Socketcan { url: url.into(), source })?;
+    let (tx, mut to_bus) = mpsc::channel::<Frame>(4096);
+    let (from_bus, rx) = mpsc::channel::<Frame>(65_536);
+    let stats = Arc::new(BusStats::default());
+    let st = stats.clone();
+    let task = tokio::spawn(async move {
+        loop {
+            tokio::select! {
+                f = to_bus.recv() => match f {
+                    Some(f) => {
+                        let Some(frame) = StandardId::new(f.id).and_then(|id| CanFrame::new(id, f.bytes())) else {
+                            st.bad_frames.fetch_add(1, Ordering::Relaxed);
+                            continue;
+                        };
+                        if sock.write_frame(frame).await.is_err() { break; }
+                        st.tx_frames.fetch_add(1, Ordering::Relaxed);
+                    }
+                    None => break,
+                },
+                got = sock.read_frame() => match got {
+                    Ok(frame) => {
+                        st.rx_frames.fetch_add(1, Ordering::Relaxed);
+                        let (Id::Standard(id), data) = (frame.id(), frame.data()) else {
+                            st.bad_frames.fetch_add(1, Ordering::Relaxed);
+                            continue;
+                        };
+                        let mut d = [0u8; 8];
+                        let n = data.len().min(8);
+                        d[..n].copy_from_slice(&data[..n]);
+                        if from_bus.try_send(Frame { id: id.as_raw(), len: n as u8, data: d }).is_err() {
+                            st.dropped.fetch_add(1, Ordering::Relaxed);
+                        }
+                    }
+                    Err(_) => break,
+                },
+            }
+        }
+        st.disconnected.store(1, Ordering::Relaxed);
+    });
+    Ok(Port { tx, rx, stats, task })
 }
 
 /// Parses `socketcand://HOST:PORT/BUS` into `(HOST:PORT, BUS)`.
@@ -109,6 +164,12 @@ pub fn parse_url(url: &str) -> Result<(String, String), BusError> {
 
 /// Opens the bus at `url`.
 pub async fn open(url: &str) -> Result<Port, BusError> {
+    if let Some(iface) = url.strip_prefix("socketcan:") {
+        if iface.is_empty() {
+            return Err(BusError::Url(url.into()));
+        }
+        return open_socketcan(url, iface);
+    }
     let (addr, bus) = parse_url(url)?;
     let client = Client::connect(&addr, &bus).await.map_err(|source| BusError::Connect { url: url.into(), source })?;
     let (mut rd, mut wr) = client.split();

@@ -166,3 +166,28 @@ async fn the_hmi_refuses_a_bus_it_cannot_reach_naming_the_key() {
     let e = Application::build_with(cfg, Some(ADMIN_PW.into())).await.unwrap_err();
     assert!(e.to_string().contains("server.can"), "{e}");
 }
+
+/// SocketCAN needs AF_CAN and a CAN interface (`vcan0`, e.g. `ip link add dev vcan0 type vcan`):
+/// two sockets on it exchange a frame. Where the kernel has no AF_CAN it says so and skips.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn socketcan_transport_where_the_kernel_has_can() {
+    let iface = std::env::var("FILMLINE_SOCKETCAN_IFACE").unwrap_or_else(|_| "vcan0".into());
+    let url = format!("socketcan:{iface}");
+    let a = match filmline::can::bus::open(&url).await {
+        Ok(p) => p,
+        Err(filmline::can::bus::BusError::Socketcan { source, .. }) => {
+            eprintln!(
+                "SKIPPED: SocketCAN test — cannot open {iface}: {source} (no AF_CAN in this kernel, or no such interface)"
+            );
+            return;
+        }
+        Err(e) => panic!("{e}"),
+    };
+    let mut b = filmline::can::bus::open(&url).await.unwrap();
+    let f =
+        filmline::can::encode(&filmline::can::Message::Heartbeat { node: filmline::can::codec::Node::Hmi, state: 7 })
+            .unwrap();
+    a.tx.send(f).await.unwrap();
+    let got = tokio::time::timeout(Duration::from_secs(2), b.rx.recv()).await.unwrap().unwrap();
+    assert_eq!(got, f);
+}

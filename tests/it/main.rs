@@ -5,6 +5,7 @@ mod alarms;
 mod alloc;
 mod api;
 mod can_codec;
+mod can_interop;
 mod can_line;
 mod cascade;
 mod cli;
