@@ -382,3 +382,79 @@ fn user_add_creates_a_user_who_can_log_in() {
         db.close().await;
     });
 }
+
+/// `filmline can-hub`, `filmline line-sim` and `filmline serve --line can` as three processes
+/// on one bus: the HMI sees a ready drive and good gauges.
+#[test]
+fn can_hub_line_sim_and_serve_as_processes() {
+    use std::io::BufRead;
+    let exe = env!("CARGO_BIN_EXE_filmline");
+    let first_line = |child: &mut std::process::Child| {
+        let mut line = String::new();
+        std::io::BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
+        line
+    };
+    let mut hub = Command::new(exe)
+        .args(["can-hub", "--listen", "127.0.0.1:0"])
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let line = first_line(&mut hub);
+    let addr = line.split("socketcand on ").nth(1).unwrap().split_whitespace().next().unwrap().to_string();
+    let url = format!("socketcand://{addr}/can0");
+    let mut sim = Command::new(exe)
+        .args(["line-sim", "--can", &url, "--speedup", "100", "--watchdog-ms", "3000"])
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    assert!(first_line(&mut sim).contains("line-sim"));
+    let dir = tempdir();
+    let mut hmi = Command::new(exe)
+        .args(["serve", "--line", "can", "--can", &url, "--bind", "127.0.0.1:0", "--speedup", "100"])
+        .args(["--db", dir.join("c.db").to_str().unwrap()])
+        .env("FILMLINE_ADMIN_PASSWORD", "can-process-pw1")
+        .env("FILMLINE_SERVER__CAN_DRIVE_TIMEOUT_MS", "3000")
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let line = first_line(&mut hmi);
+    let base = format!("http://{}", line.split("http://").nth(1).unwrap().split_whitespace().next().unwrap());
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    let result = rt.block_on(async {
+        let c = reqwest::Client::new();
+        let tok: serde_json::Value = c
+            .post(format!("{base}/api/v1/auth/login"))
+            .json(&serde_json::json!({"username": "admin", "password": "can-process-pw1"}))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        let tok = tok["token"].as_str().unwrap().to_string();
+        let mut s = serde_json::Value::Null;
+        for _ in 0..100 {
+            tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+            s = c.get(format!("{base}/api/v1/status")).bearer_auth(&tok).send().await.unwrap().json().await.unwrap();
+            if s["line"]["ready"] == true
+                && s["loops"]["inner"]["pv_quality"] == "good"
+                && s["loops"]["outer"]["pv_quality"] == "good"
+            {
+                break;
+            }
+        }
+        // An operator can send the drive an enable edge (audited).
+        let r = c.post(format!("{base}/api/v1/line/drive-reset")).bearer_auth(&tok).send().await.unwrap();
+        (s, r.status())
+    });
+    for mut p in [hmi, sim, hub] {
+        let _ = p.kill();
+        let _ = p.wait();
+    }
+    let (s, reset) = result;
+    assert_eq!(s["line"]["kind"], "can");
+    assert_eq!(s["line"]["ready"], true, "{}", s["line"]);
+    assert_eq!(s["loops"]["outer"]["pv_quality"], "good", "{}", s["loops"]["outer"]);
+    assert!((s["loops"]["inner"]["pv"].as_f64().unwrap() - 1040.4).abs() < 10.0);
+    assert!(reset.is_success());
+}
