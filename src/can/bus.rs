@@ -162,16 +162,55 @@ pub fn parse_url(url: &str) -> Result<(String, String), BusError> {
     Ok((addr.to_string(), bus.to_string()))
 }
 
-/// Opens the bus at `url`.
+/// One interface for every transport: open a connection to the bus as a [`Port`].
+pub trait Transport: Send + Sync {
+    /// Opens the connection.
+    fn open(&self) -> impl std::future::Future<Output = Result<Port, BusError>> + Send;
+}
+
+/// A socketcand server (a gateway or `filmline can-hub`): `socketcand://HOST:PORT/BUS`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Socketcand {
+    /// `HOST:PORT`.
+    pub addr: String,
+    /// Bus name to open.
+    pub bus: String,
+}
+
+/// A kernel CAN interface through AF_CAN sockets: `socketcan:IFACE`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SocketCan {
+    /// Interface name (`can0`, `vcan0`).
+    pub iface: String,
+}
+
+impl Transport for Socketcand {
+    async fn open(&self) -> Result<Port, BusError> {
+        open_socketcand(&self.addr, &self.bus).await
+    }
+}
+
+impl Transport for SocketCan {
+    async fn open(&self) -> Result<Port, BusError> {
+        open_socketcan(&format!("socketcan:{}", self.iface), &self.iface)
+    }
+}
+
+/// Opens the bus at `url` with the transport it names.
 pub async fn open(url: &str) -> Result<Port, BusError> {
     if let Some(iface) = url.strip_prefix("socketcan:") {
         if iface.is_empty() {
             return Err(BusError::Url(url.into()));
         }
-        return open_socketcan(url, iface);
+        return SocketCan { iface: iface.into() }.open().await;
     }
     let (addr, bus) = parse_url(url)?;
-    let client = Client::connect(&addr, &bus).await.map_err(|source| BusError::Connect { url: url.into(), source })?;
+    Socketcand { addr, bus }.open().await
+}
+
+async fn open_socketcand(addr: &str, bus: &str) -> Result<Port, BusError> {
+    let url = format!("socketcand://{addr}/{bus}");
+    let client = Client::connect(addr, bus).await.map_err(|source| BusError::Connect { url, source })?;
     let (mut rd, mut wr) = client.split();
     let (tx, mut to_bus) = mpsc::channel::<Frame>(4096);
     let (from_bus, rx) = mpsc::channel::<Frame>(65_536);

@@ -48,7 +48,7 @@ pub struct LineSimArgs {
     /// Bus: socketcand://HOST:PORT/BUS.
     #[arg(long)]
     pub can: String,
-    /// Scenario whose simulator settings and noise to use (its events are not played).
+    /// Scenario whose simulator settings and noise processes to use (its timed events are not played).
     #[arg(long)]
     pub scenario: Option<PathBuf>,
     /// Line time per real time.
@@ -210,14 +210,17 @@ pub fn run_line_sim(args: &LineSimArgs) -> Result<(), ArgError> {
     if !(args.speedup >= 0.01 && args.speedup <= 10_000.0) {
         return Err(ArgError::new("--speedup", "must be within [0.01, 10000]"));
     }
-    let sim_cfg = match &args.scenario {
+    let (sim_cfg, noise) = match &args.scenario {
         Some(p) => {
             let base = parse_table(DEFAULT_TOML).map_err(|e| ArgError::new("config", e.to_string()))?;
-            super::offline::load_scenario(p, &base)?.config.sim
+            let s = super::offline::load_scenario(p, &base)?;
+            (s.config.sim.clone(), s.initial_disturbances())
         }
-        None => Config::shipped().map_err(|e| ArgError::new("config", e.to_string()))?.sim,
+        None => (Config::shipped().map_err(|e| ArgError::new("config", e.to_string()))?.sim, Default::default()),
     };
-    let sim = crate::plant::sim::SimLine::new(sim_cfg).map_err(|e| ArgError::new("--scenario", e.to_string()))?;
+    let mut sim = crate::plant::sim::SimLine::new(sim_cfg).map_err(|e| ArgError::new("--scenario", e.to_string()))?;
+    // The scenario's noise processes run; its timed events are the runner's, not played here.
+    sim.set_disturbances(noise).map_err(|e| ArgError::new("--scenario", e.to_string()))?;
     runtime()?.block_on(async {
         let port = crate::can::bus::open(&args.can).await.map_err(|e| ArgError::new("--can", e.to_string()))?;
         println!("filmline line-sim: drive and gauges on {} at speed-up {}", args.can, args.speedup);

@@ -860,8 +860,12 @@ impl Task {
         }
         for (id, lr) in [("inner_model", &r.inner), ("outer_model", &r.outer)] {
             if lr.ran && (lr.ident.updated || lr.ident.rejection.is_some()) {
-                let active = lr.ident.rejection.is_some();
-                let text = lr.ident.rejection.map(|x| format!("identified model rejected: {x}")).unwrap_or_default();
+                // Rejected estimates and a covariance that ran into its bound (RLS diverging).
+                let active = lr.ident.rejection.is_some() || lr.ident.covariance_guard;
+                let text = match lr.ident.rejection {
+                    Some(x) => format!("identified model rejected: {x}"),
+                    None => "RLS covariance at its bound (estimate diverging); last good model kept".into(),
+                };
                 changes.push(self.alarms.set(id, active, || text, t));
             }
         }

@@ -365,6 +365,8 @@ async fn roles_are_enforced_on_every_route() {
         (M::PUT, "/api/v1/loops/inner/setpoint", json!({"value": 1040.4}), 1),
         (M::PUT, "/api/v1/loops/inner/output", json!({"value": 30.0}), 1),
         (M::PUT, "/api/v1/loops/inner/mode", json!({"mode": "MAN"}), 1),
+        (M::POST, "/api/v1/line/drive-reset", json!(null), 1),
+        (M::GET, "/api/v1/profile", json!(null), 0),
         (M::PUT, "/api/v1/loops/inner/tuning", json!({"lambda": 0.5}), 2),
         (M::PUT, "/api/v1/loops/inner/identification", json!({"enabled": true}), 2),
         (M::GET, "/api/v1/sim/disturbances", json!(null), 2),

@@ -20,9 +20,13 @@ async fn start_hub() -> (String, Arc<HubStats>, watch::Sender<bool>) {
     (addr, stats, tx)
 }
 
+/// The line of `scenarios/nominal.toml` (its simulator settings, seed and noise) as CAN nodes.
 async fn start_line(url: &str, speedup: f64) -> (watch::Sender<bool>, tokio::task::JoinHandle<()>) {
-    let cfg = filmline::config::Config::shipped().unwrap();
-    let sim = filmline::plant::sim::SimLine::new(cfg.sim).unwrap();
+    let base = filmline::config::parse_table(filmline::config::DEFAULT_TOML).unwrap();
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/nominal.toml");
+    let s = filmline::scenario::Scenario::load(&path, &base).unwrap();
+    let mut sim = filmline::plant::sim::SimLine::new(s.config.sim.clone()).unwrap();
+    sim.set_disturbances(s.initial_disturbances()).unwrap();
     let port = filmline::can::bus::open(url).await.unwrap();
     let (tx, rx) = watch::channel(false);
     // Generous timeouts: the whole suite shares two cores with a browser.
@@ -190,4 +194,79 @@ async fn socketcan_transport_where_the_kernel_has_can() {
     a.tx.send(f).await.unwrap();
     let got = tokio::time::timeout(Duration::from_secs(2), b.rx.recv()).await.unwrap().unwrap();
     assert_eq!(got, f);
+}
+
+/// `CanLine` on a hand-fed port: a gauge whose heartbeat stops reports a faulty scan (its loop
+/// holds, then sheds), a drive that falls silent is reported not ready, and bad frames are
+/// counted without effect.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_silent_node_is_reported_and_bad_frames_are_only_counted() {
+    use filmline::can::bus::{BusStats, Port};
+    use filmline::can::codec::Node;
+    use filmline::plant::can_line::{CanLine, CanTimeouts};
+    use filmline::plant::{GaugeId, Line, LineEvent, ScanStatus};
+    let (to_hmi, rx) = tokio::sync::mpsc::channel(1024);
+    let (tx, mut from_hmi) = tokio::sync::mpsc::channel(1024);
+    let port = Port { tx, rx, stats: Arc::new(BusStats::default()), task: tokio::spawn(async {}) };
+    let timeouts = CanTimeouts { drive: Duration::from_millis(300), heartbeat: Duration::from_millis(300) };
+    let mut line = CanLine::new(port, timeouts, 30.0);
+    let status = |counter| {
+        filmline::can::encode(&filmline::can::Message::DriveStatus {
+            counter,
+            ready: true,
+            fault: false,
+            actual_speed_m_per_min: 30.0,
+            fault_code: 0,
+        })
+        .unwrap()
+    };
+    let hb = |node| filmline::can::encode(&filmline::can::Message::Heartbeat { node, state: 1 }).unwrap();
+    let mut ev = Vec::new();
+    for k in 0..4u8 {
+        to_hmi.send(status(k)).await.unwrap();
+        to_hmi.send(hb(Node::Gauge1)).await.unwrap();
+        to_hmi.send(hb(Node::Gauge2)).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        line.advance(15.0, &mut ev);
+    }
+    assert!(ev.iter().any(|e| matches!(e, LineEvent::Drive { ready: true, .. })));
+    assert!(!ev.iter().any(|e| matches!(e, LineEvent::Scan { status: ScanStatus::Fault, .. })));
+    // A corrupted status and a repeated counter: counted, no event.
+    let mut bad = status(4);
+    bad.data[2] ^= 0xFF;
+    to_hmi.send(bad).await.unwrap();
+    to_hmi.send(status(3)).await.unwrap();
+    ev.clear();
+    line.advance(15.0, &mut ev);
+    assert!(!ev.iter().any(|e| matches!(e, LineEvent::Drive { ready: true, .. })), "{ev:?}");
+    let c = line.bus_stats().unwrap();
+    assert_eq!((c.crc_errors, c.counter_errors), (1, 1));
+    // Gauge 2 falls silent, the drive and gauge 1 go on.
+    for k in 5..15u8 {
+        to_hmi.send(status(k % 16)).await.unwrap();
+        to_hmi.send(hb(Node::Gauge1)).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    ev.clear();
+    line.advance(15.0, &mut ev);
+    assert!(
+        ev.iter().any(|e| matches!(e, LineEvent::Scan { gauge: GaugeId::Thin, status: ScanStatus::Fault, .. })),
+        "{ev:?}"
+    );
+    assert!(!ev.iter().any(|e| matches!(e, LineEvent::Scan { gauge: GaugeId::Thick, status: ScanStatus::Fault, .. })));
+    // Then the drive too.
+    tokio::time::sleep(Duration::from_millis(400)).await;
+    ev.clear();
+    line.advance(15.0, &mut ev);
+    assert!(ev.iter().any(|e| matches!(e, LineEvent::Drive { ready: false, fault: Some(0xFE), .. })), "{ev:?}");
+    assert!(line.bus_stats().unwrap().timeouts >= 2);
+    // All the while the HMI kept commanding the drive, every 50 ms with a rolling counter.
+    let mut counters = Vec::new();
+    while let Ok(f) = from_hmi.try_recv() {
+        if let Ok(filmline::can::Message::DriveCmd { counter, .. }) = filmline::can::decode(&f) {
+            counters.push(counter);
+        }
+    }
+    assert!(counters.len() >= 10, "{counters:?}");
+    assert!(counters.windows(2).all(|w| (w[0] + 1) % 16 == w[1]), "{counters:?}");
 }
