@@ -233,6 +233,11 @@ async fn open_socketcand(addr: &str, bus: &str) -> Result<Port, BusError> {
                             st.dropped.fetch_add(1, Ordering::Relaxed);
                         }
                     }
+                    // A frame of another bus user (extended id): counted, not acted on.
+                    Err(socketcand::ProtocolError::Foreign(_)) => {
+                        st.rx_frames.fetch_add(1, Ordering::Relaxed);
+                        st.bad_frames.fetch_add(1, Ordering::Relaxed);
+                    }
                     _ => break,
                 },
             }

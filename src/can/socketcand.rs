@@ -30,6 +30,10 @@ pub enum ProtocolError {
     /// The peer refused (`< error … >`) or closed.
     #[error("peer: {0}")]
     Peer(String),
+    /// A well-formed frame this bus does not use (an extended 29-bit identifier): counted by
+    /// the caller, the connection goes on.
+    #[error("foreign frame: {0}")]
+    Foreign(String),
 }
 
 /// Reads `< … >` elements from a byte stream.
@@ -53,22 +57,29 @@ impl Reader {
             while self.pos < self.buf.len() && self.buf[self.pos].is_ascii_whitespace() {
                 self.pos += 1;
             }
+            if self.pos == self.buf.len() {
+                // Everything consumed (whitespace included): start the buffer afresh.
+                self.buf.clear();
+                self.pos = 0;
+            } else if self.pos > 0 {
+                self.buf.drain(..self.pos);
+                self.pos = 0;
+            }
             if self.pos < self.buf.len() {
                 if self.buf[self.pos] != b'<' {
                     return Err(ProtocolError::Garbage(format!("expected '<', got {:?}", self.buf[self.pos] as char)));
                 }
                 if let Some(end) = self.buf[self.pos..].iter().position(|&b| b == b'>') {
                     let inner = &self.buf[self.pos + 1..self.pos + end];
+                    if !inner.is_ascii() {
+                        return Err(ProtocolError::Garbage("not ASCII".into()));
+                    }
                     let text = std::str::from_utf8(inner).map_err(|_| ProtocolError::Garbage("not ASCII".into()))?;
                     if text.contains('<') {
                         return Err(ProtocolError::Garbage("'<' inside an element".into()));
                     }
                     let words: Vec<String> = text.split_whitespace().map(str::to_string).collect();
                     self.pos += end + 1;
-                    if self.pos > 4096 {
-                        self.buf.drain(..self.pos);
-                        self.pos = 0;
-                    }
                     return Ok(Some(words));
                 }
                 if self.buf.len() - self.pos > MAX_ELEMENT {
@@ -115,8 +126,11 @@ pub fn frame_element(f: &Frame, t: std::time::Duration) -> String {
 
 fn parse_id(s: &str) -> Result<u16, ProtocolError> {
     let id = u32::from_str_radix(s, 16).map_err(|_| ProtocolError::Garbage(format!("bad id {s:?}")))?;
+    if id > 0x1FFF_FFFF {
+        return Err(ProtocolError::Garbage(format!("bad id {s:?}")));
+    }
     if id > 0x7FF {
-        return Err(ProtocolError::Garbage(format!("id {s} is not an 11-bit identifier")));
+        return Err(ProtocolError::Foreign(format!("extended identifier {s}")));
     }
     Ok(id as u16)
 }
@@ -143,16 +157,16 @@ pub fn parse_frame(w: &[String]) -> Result<Frame, ProtocolError> {
     if w.len() < 3 || w[0] != "frame" {
         return Err(ProtocolError::Garbage(format!("not a frame element: {}", w.join(" "))));
     }
-    let id = parse_id(&w[1])?;
-    let hex = w.get(3).map(String::as_str).unwrap_or("");
+    let hex = w.get(3).map(String::as_str).unwrap_or("").as_bytes();
     if hex.len() % 2 != 0 || hex.len() > 16 {
-        return Err(ProtocolError::Garbage(format!("bad data {hex:?}")));
+        return Err(ProtocolError::Garbage("bad frame data".into()));
     }
     let mut data = [0u8; 8];
-    for k in 0..hex.len() / 2 {
-        data[k] = u8::from_str_radix(&hex[2 * k..2 * k + 2], 16)
-            .map_err(|_| ProtocolError::Garbage(format!("bad data {hex:?}")))?;
+    for (k, pair) in hex.chunks(2).enumerate() {
+        let digit = |c: u8| (c as char).to_digit(16).ok_or_else(|| ProtocolError::Garbage("bad frame data".into()));
+        data[k] = (digit(pair[0])? * 16 + digit(pair[1])?) as u8;
     }
+    let id = parse_id(&w[1])?;
     Ok(Frame { id, len: (hex.len() / 2) as u8, data })
 }
 
@@ -164,8 +178,14 @@ pub struct Client {
 }
 
 impl Client {
-    /// Connects to `addr`, opens `bus` and switches to raw mode.
+    /// Connects to `addr`, opens `bus` and switches to raw mode (within 5 s).
     pub async fn connect(addr: &str, bus: &str) -> Result<Self, ProtocolError> {
+        tokio::time::timeout(std::time::Duration::from_secs(5), Self::handshake(addr, bus))
+            .await
+            .map_err(|_| ProtocolError::Peer("no socketcand handshake within 5 s".into()))?
+    }
+
+    async fn handshake(addr: &str, bus: &str) -> Result<Self, ProtocolError> {
         let s = TcpStream::connect(addr).await?;
         s.set_nodelay(true)?;
         let (rd, mut wr) = s.into_split();
@@ -251,7 +271,11 @@ async fn hub_client(
     let (rd, mut wr) = sock.into_split();
     let mut rd = Reader::new(rd);
     wr.write_all(b"< hi >").await?;
-    let open = rd.expect("open").await;
+    // A client that does not finish the handshake within 5 s is dropped.
+    let open = match tokio::time::timeout(std::time::Duration::from_secs(5), rd.expect("open")).await {
+        Ok(r) => r,
+        Err(_) => return Err(ProtocolError::Peer("handshake timeout".into())),
+    };
     let open = match open {
         Ok(o) => o,
         Err(e) => {
@@ -264,9 +288,13 @@ async fn hub_client(
         return Err(ProtocolError::Garbage("open without a bus name".into()));
     }
     wr.write_all(b"< ok >").await?;
-    if let Err(e) = rd.expect("rawmode").await {
-        let _ = wr.write_all(b"< error expected rawmode >").await;
-        return Err(e);
+    match tokio::time::timeout(std::time::Duration::from_secs(5), rd.expect("rawmode")).await {
+        Ok(Ok(_)) => {}
+        Ok(Err(e)) => {
+            let _ = wr.write_all(b"< error expected rawmode >").await;
+            return Err(e);
+        }
+        Err(_) => return Err(ProtocolError::Peer("handshake timeout".into())),
     }
     wr.write_all(b"< ok >").await?;
     // python-can's client wants each `< ok >` to arrive alone: pause before the first frame.
@@ -300,7 +328,14 @@ async fn hub_client(
                 }
             },
             got = rx.recv() => match got {
-                Ok((from, f)) if from != me => wr.write_all(frame_element(&f, t0.elapsed()).as_bytes()).await?,
+                // A client that cannot take a frame within 2 s is dropped, not waited for.
+                Ok((from, f)) if from != me => {
+                    let el = frame_element(&f, t0.elapsed());
+                    match tokio::time::timeout(std::time::Duration::from_secs(2), wr.write_all(el.as_bytes())).await {
+                        Ok(r) => r?,
+                        Err(_) => return Err(ProtocolError::Peer("client too slow".into())),
+                    }
+                }
                 Ok(_) => {}
                 // A client that cannot keep up loses frames, as on a real bus under overload.
                 Err(broadcast::error::RecvError::Lagged(_)) => {}

@@ -38,7 +38,13 @@ impl Default for CanTimeouts {
 struct Cmd {
     speed: f64,
     enable: bool,
+    /// When the control task last ran (`advance`): the sender stops commanding a drive whose
+    /// controller has stopped, so the drive's own watchdog trips.
+    alive: Instant,
 }
+
+/// The sender goes quiet when the control task has not advanced the line for this long.
+const CONTROLLER_SILENT: Duration = Duration::from_secs(2);
 
 /// The CAN-connected line.
 #[derive(Debug)]
@@ -53,15 +59,23 @@ pub struct CanLine {
     drive_lost: bool,
     gauge_lost: [bool; 2],
     last_speed: f64,
-    _sender: tokio::task::JoinHandle<()>,
+    sender: tokio::task::JoinHandle<()>,
+}
+
+impl Drop for CanLine {
+    fn drop(&mut self) {
+        // No commands for a drive whose HMI is gone.
+        self.sender.abort();
+    }
 }
 
 impl CanLine {
     /// A line on `port`; the drive is commanded to `initial_speed` until the controller says
     /// otherwise.
     pub fn new(port: Port, timeouts: CanTimeouts, initial_speed: f64) -> Self {
-        let cmd = Arc::new(Mutex::new(Cmd { speed: initial_speed, enable: true }));
+        let cmd = Arc::new(Mutex::new(Cmd { speed: initial_speed, enable: true, alive: Instant::now() }));
         let (tx, stats) = (port.tx.clone(), port.stats.clone());
+        let stats_out = stats.clone();
         let c = cmd.clone();
         // DriveCmd every 50 ms, the HMI heartbeat every 500 ms.
         let sender = tokio::spawn(async move {
@@ -71,12 +85,23 @@ impl CanLine {
             let mut n = 0u64;
             loop {
                 tick.tick().await;
-                let Cmd { speed, enable } = *c.lock().unwrap_or_else(|p| p.into_inner());
-                let frame = encode(&Message::DriveCmd { counter, enable, speed_setpoint_m_per_min: speed.max(0.0) });
+                let Cmd { speed, enable, alive } = *c.lock().unwrap_or_else(|p| p.into_inner());
+                if alive.elapsed() > CONTROLLER_SILENT {
+                    // No control task behind the commands: say nothing, the drive's watchdog acts.
+                    continue;
+                }
+                // Within the signal's range (0 … 16 777.215 m/min); never silently skipped.
+                let speed = speed.clamp(0.0, 16_777.0);
+                let frame = encode(&Message::DriveCmd { counter, enable, speed_setpoint_m_per_min: speed });
                 counter = (counter + 1) & 0x0F;
-                if let Ok(f) = frame {
-                    if tx.send(f).await.is_err() {
-                        break;
+                match frame {
+                    Ok(f) => {
+                        if tx.send(f).await.is_err() {
+                            break;
+                        }
+                    }
+                    Err(_) => {
+                        stats.bad_frames.fetch_add(1, Ordering::Relaxed);
                     }
                 }
                 if n % 10 == 0 {
@@ -87,18 +112,20 @@ impl CanLine {
                 n += 1;
             }
         });
+        let started = Instant::now();
         Self {
             rx: port.rx,
-            stats,
+            stats: stats_out,
             cmd,
             timeouts,
             counter: CounterCheck::new(3),
             last_drive: None,
-            last_hb: [None; 2],
+            // Timed from the start: a gauge never heard of is lost too.
+            last_hb: [Some(started); 2],
             drive_lost: false,
             gauge_lost: [false; 2],
             last_speed: initial_speed,
-            _sender: sender,
+            sender,
         }
     }
 
@@ -111,6 +138,7 @@ impl CanLine {
 impl Line for CanLine {
     fn advance(&mut self, _dt_s: f64, out: &mut Vec<LineEvent>) {
         let now = Instant::now();
+        self.cmd.lock().unwrap_or_else(|p| p.into_inner()).alive = now;
         while let Ok(f) = self.rx.try_recv() {
             let m = match decode(&f) {
                 Ok(m) => m,
@@ -159,6 +187,8 @@ impl Line for CanLine {
         if silent {
             if !self.drive_lost && self.last_drive.is_some() {
                 self.stats.timeouts.fetch_add(1, Ordering::Relaxed);
+                // A restarted drive starts its counter anew.
+                self.counter = CounterCheck::new(3);
             }
             self.drive_lost = self.last_drive.is_some() || self.drive_lost;
             out.push(LineEvent::Drive {

@@ -1,7 +1,8 @@
 //! `filmline line-sim`: the simulator as the drive and two gauge nodes on a CAN bus.
 //!
 //! The drive obeys valid `DriveCmd` frames (CRC and counter checked) and reports `DriveStatus`
-//! every 50 ms; its watchdog trips when no valid `DriveCmd` came for 500 ms (configurable): it holds its speed,
+//! every 50 ms (not ready until the first valid `DriveCmd` with Enable); its watchdog trips
+//! when no valid `DriveCmd` came for 500 ms (configurable): it holds its speed,
 //! raises `Fault` with [`FAULT_WATCHDOG`], and recovers only on a new `Enable` edge (off → on).
 //! The gauges send every lane reading and every scan; all three nodes send heartbeats.
 
@@ -29,10 +30,12 @@ pub async fn run(mut sim: SimLine, mut port: Port, speedup: f64, watchdog: Durat
     let mut counter = CounterCheck::new(3);
     let mut last_cmd: Option<Instant> = None;
     let mut enable_prev = true;
+    // Until the first valid DriveCmd the drive is not ready and holds its speed.
     let mut tripped = false;
+    let mut waiting = true;
     let mut status_counter = 0u8;
-    let mut last_status = Instant::now();
-    let mut last_hb = Instant::now();
+    let mut next_status = Instant::now();
+    let mut next_hb = Instant::now();
     loop {
         tokio::select! {
             _ = stop.changed() => break,
@@ -46,6 +49,9 @@ pub async fn run(mut sim: SimLine, mut port: Port, speedup: f64, watchdog: Durat
                 continue;
             }
             last_cmd = Some(now);
+            if waiting && enable {
+                waiting = false;
+            }
             if tripped && enable && !enable_prev {
                 tripped = false;
                 let mut d = sim.disturbances().clone();
@@ -53,7 +59,7 @@ pub async fn run(mut sim: SimLine, mut port: Port, speedup: f64, watchdog: Durat
                 let _ = sim.set_disturbances(d);
             }
             enable_prev = enable;
-            if !tripped {
+            if !tripped && !waiting {
                 sim.command(LineCommand::Enable { on: enable });
                 sim.command(LineCommand::Speed { m_per_min: speed_setpoint_m_per_min });
             }
@@ -89,12 +95,16 @@ pub async fn run(mut sim: SimLine, mut port: Port, speedup: f64, watchdog: Durat
                 }
             }
         }
-        if now.duration_since(last_status) >= Duration::from_millis(50) {
-            last_status = now;
+        if now >= next_status {
+            // On a fixed 50 ms schedule (not "50 ms after the last tick").
+            next_status += Duration::from_millis(50);
+            if next_status < now {
+                next_status = now + Duration::from_millis(50);
+            }
             let fault = tripped;
             let m = Message::DriveStatus {
                 counter: status_counter,
-                ready: !fault,
+                ready: !fault && !waiting,
                 fault,
                 actual_speed_m_per_min: sim.speed(),
                 fault_code: if fault { FAULT_WATCHDOG } else { 0 },
@@ -104,8 +114,11 @@ pub async fn run(mut sim: SimLine, mut port: Port, speedup: f64, watchdog: Durat
                 let _ = port.tx.send(f).await;
             }
         }
-        if now.duration_since(last_hb) >= Duration::from_millis(500) {
-            last_hb = now;
+        if now >= next_hb {
+            next_hb += Duration::from_millis(500);
+            if next_hb < now {
+                next_hb = now + Duration::from_millis(500);
+            }
             for node in [Node::Drive, Node::Gauge1, Node::Gauge2] {
                 if let Ok(f) = encode(&Message::Heartbeat { node, state: 1 }) {
                     let _ = port.tx.send(f).await;

@@ -13,8 +13,9 @@ pub mod task;
 use crate::control::cascade::{Cascade, CascadeEvent, CascadeInput};
 use crate::control::modes::Mode;
 use crate::control::single::SingleLoop;
+use crate::plant::ScanStatus;
 use crate::plant::{GaugeId, LineCommand, LineEvent};
-use measurement::{GaugeChannel, QualityEvent, ScanChecks, Verdict};
+use measurement::{GaugeChannel, QualityEvent, Rejection, ScanChecks, Verdict};
 
 /// The controller a station runs.
 #[derive(Debug, Clone)]
@@ -127,6 +128,9 @@ impl Station {
         let thin = self.thin.take(&mut quality);
         let drive = self.drive;
         let ready = drive.is_none_or(|d| d.ready);
+        // A gauge that reports itself faulted (or a CAN gauge gone silent) takes its loops to
+        // MAN at once, rather than after the measurement-hold timeout.
+        let faulted = |v: Verdict| matches!(v, Verdict::Rejected(Rejection::Status(ScanStatus::Fault)));
         let (speed_cmd, control) = match &mut self.controller {
             Controller::Cascade(c) => {
                 let applied = drive.map_or(c.report().speed_cmd, |d| d.applied_setpoint_m_per_min);
@@ -134,6 +138,19 @@ impl Station {
                 if !ready && (c.modes().inner != Mode::Man || c.modes().outer != Mode::Man) {
                     c.shed("cast-drum drive not ready");
                     shed.extend_from_slice(&c.report().events);
+                } else if faulted(thick) && (c.modes().inner != Mode::Man || c.modes().outer != Mode::Man) {
+                    c.shed("gauge 1 faulted");
+                    shed.extend_from_slice(&c.report().events);
+                } else if faulted(thin) && c.modes().outer != Mode::Man {
+                    let from = c.modes().outer;
+                    if c.set_mode(crate::control::modes::LoopId::Outer, Mode::Man).is_ok() {
+                        shed.push(CascadeEvent::ModeForced {
+                            loop_id: crate::control::modes::LoopId::Outer,
+                            from,
+                            to: Mode::Man,
+                            reason: "gauge 2 faulted",
+                        });
+                    }
                 }
                 let r = c.step(CascadeInput { thick_um: thick.value(), thin_um: thin.value(), speed_applied: applied });
                 shed.extend_from_slice(&r.events);

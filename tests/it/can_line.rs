@@ -45,7 +45,9 @@ async fn start_hmi(url: &str, speedup: f64) -> TestApp {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn commissioning_over_can_holds_the_thin_film_and_a_dead_drive_sheds_the_loops() {
-    let speedup = 300.0;
+    // Real-time coupled over sockets: keep the speed-up moderate so a loaded CI machine still
+    // delivers every scan on time.
+    let speedup = 150.0;
     let (addr, hub, _hub_stop) = start_hub().await;
     let url = format!("socketcand://{addr}/vcan0");
     let (line_stop, line_task) = start_line(&url, speedup).await;
@@ -269,4 +271,56 @@ async fn a_silent_node_is_reported_and_bad_frames_are_only_counted() {
     }
     assert!(counters.len() >= 10, "{counters:?}");
     assert!(counters.windows(2).all(|w| (w[0] + 1) % 16 == w[1]), "{counters:?}");
+}
+
+/// The simulated drive: not ready before the first command, watchdog trip after 500 ms of
+/// silence (speed held, Fault with its code), recovery only on a new Enable edge.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_drive_watchdog_trips_on_silence_and_needs_an_enable_edge() {
+    use filmline::can::{Message, decode, encode};
+    let (addr, _hub, _stop) = start_hub().await;
+    let url = format!("socketcand://{addr}/vcan0");
+    let cfg = filmline::config::Config::shipped().unwrap();
+    let sim = filmline::plant::sim::SimLine::new(cfg.sim).unwrap();
+    let port = filmline::can::bus::open(&url).await.unwrap();
+    let (_node_stop, rx) = watch::channel(false);
+    tokio::spawn(filmline::plant::can_node::run(sim, port, 10.0, Duration::from_millis(500), rx));
+    let mut me = filmline::can::bus::open(&url).await.unwrap();
+    // Latest DriveStatus seen within `ms`.
+    async fn status(me: &mut filmline::can::bus::Port, ms: u64) -> (bool, bool, u8) {
+        let mut last = None;
+        let end = tokio::time::Instant::now() + Duration::from_millis(ms);
+        while let Ok(Some(f)) = tokio::time::timeout_at(end, me.rx.recv()).await {
+            if let Ok(Message::DriveStatus { ready, fault, fault_code, .. }) = decode(&f) {
+                last = Some((ready, fault, fault_code));
+            }
+        }
+        last.expect("no DriveStatus")
+    }
+    assert_eq!(status(&mut me, 300).await, (false, false, 0), "not ready before the first command");
+    let mut counter = 0u8;
+    let mut send = |enable: bool| {
+        let f = encode(&Message::DriveCmd { counter, enable, speed_setpoint_m_per_min: 31.0 }).unwrap();
+        counter = (counter + 1) % 16;
+        f
+    };
+    for _ in 0..6 {
+        me.tx.send(send(true)).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert_eq!(status(&mut me, 150).await, (true, false, 0));
+    // Silence: the watchdog trips.
+    assert_eq!(status(&mut me, 900).await, (false, true, filmline::plant::can_node::FAULT_WATCHDOG));
+    // Commands again, Enable still on: no edge, still tripped.
+    for _ in 0..4 {
+        me.tx.send(send(true)).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert!(status(&mut me, 150).await.1, "an Enable edge is needed");
+    // Off, then on: recovered.
+    for enable in [false, false, true, true, true] {
+        me.tx.send(send(enable)).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert_eq!(status(&mut me, 150).await, (true, false, 0));
 }
