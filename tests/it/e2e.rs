@@ -287,6 +287,18 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
         "viewer sees no mode buttons"
     );
 
+    // A tablet in portrait: nothing wider than the screen.
+    b.call(
+        "Emulation.setDeviceMetricsOverride",
+        json!({"width": 768, "height": 1024, "deviceScaleFactor": 1, "mobile": true}),
+    )
+    .await;
+    b.click(".tab[data-tab=overview]").await;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let w = b.eval("document.documentElement.scrollWidth").await.as_f64().unwrap();
+    assert!(w <= 769.0, "page {w} px wide on a 768 px tablet");
+    b.screenshot("tablet-overview").await;
+
     assert!(b.errors.is_empty(), "console errors: {:#?}", b.errors);
     let _ = b.child.kill().await;
     t.stop().await;
