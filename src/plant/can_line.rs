@@ -41,6 +41,9 @@ struct Cmd {
     /// When the control task last ran (`advance`): the sender stops commanding a drive whose
     /// controller has stopped, so the drive's own watchdog trips.
     alive: Instant,
+    /// Incremented by every reset; a reset's delayed "on" applies only if no newer reset or
+    /// explicit Enable came since.
+    generation: u64,
 }
 
 /// The sender goes quiet when the control task has not advanced the line for this long.
@@ -60,12 +63,15 @@ pub struct CanLine {
     gauge_lost: [bool; 2],
     last_speed: f64,
     sender: tokio::task::JoinHandle<()>,
+    forwarder: tokio::task::JoinHandle<()>,
+    scans: tokio::sync::watch::Receiver<u64>,
 }
 
 impl Drop for CanLine {
     fn drop(&mut self) {
         // No commands for a drive whose HMI is gone.
         self.sender.abort();
+        self.forwarder.abort();
     }
 }
 
@@ -73,7 +79,8 @@ impl CanLine {
     /// A line on `port`; the drive is commanded to `initial_speed` until the controller says
     /// otherwise.
     pub fn new(port: Port, timeouts: CanTimeouts, initial_speed: f64) -> Self {
-        let cmd = Arc::new(Mutex::new(Cmd { speed: initial_speed, enable: true, alive: Instant::now() }));
+        let cmd =
+            Arc::new(Mutex::new(Cmd { speed: initial_speed, enable: true, alive: Instant::now(), generation: 0 }));
         let (tx, stats) = (port.tx.clone(), port.stats.clone());
         let stats_out = stats.clone();
         let c = cmd.clone();
@@ -85,7 +92,7 @@ impl CanLine {
             let mut n = 0u64;
             loop {
                 tick.tick().await;
-                let Cmd { speed, enable, alive } = *c.lock().unwrap_or_else(|p| p.into_inner());
+                let Cmd { speed, enable, alive, .. } = *c.lock().unwrap_or_else(|p| p.into_inner());
                 if alive.elapsed() > CONTROLLER_SILENT {
                     // No control task behind the commands: say nothing, the drive's watchdog acts.
                     continue;
@@ -113,9 +120,26 @@ impl CanLine {
             }
         });
         let started = Instant::now();
+        // Frames pass through a forwarder that signals every completed gauge-1 scan, which the
+        // runtime ticks on.
+        let (fwd_tx, rx) = mpsc::channel(65_536);
+        let (scan_tx, scans) = tokio::sync::watch::channel(0u64);
+        let mut port_rx = port.rx;
+        let st = stats_out.clone();
+        let forwarder = tokio::spawn(async move {
+            while let Some(f) = port_rx.recv().await {
+                let scan = f.id == 0x311;
+                if fwd_tx.try_send(f).is_err() {
+                    st.dropped.fetch_add(1, Ordering::Relaxed);
+                }
+                if scan {
+                    scan_tx.send_modify(|n| *n += 1);
+                }
+            }
+        });
         Self {
-            rx: port.rx,
-            stats: stats_out,
+            rx,
+            stats: stats_out.clone(),
             cmd,
             timeouts,
             counter: CounterCheck::new(3),
@@ -126,6 +150,8 @@ impl CanLine {
             gauge_lost: [false; 2],
             last_speed: initial_speed,
             sender,
+            forwarder,
+            scans,
         }
     }
 
@@ -223,7 +249,10 @@ impl Line for CanLine {
         match cmd {
             LineCommand::Speed { m_per_min } if m_per_min.is_finite() => c.speed = m_per_min,
             LineCommand::Speed { .. } => {}
-            LineCommand::Enable { on } => c.enable = on,
+            LineCommand::Enable { on } => {
+                c.enable = on;
+                c.generation += 1;
+            }
         }
     }
 
@@ -232,13 +261,26 @@ impl Line for CanLine {
     }
 
     fn reset_drive(&mut self) {
-        // Off for three DriveCmd periods, then on: the drive sees the edge.
-        self.cmd.lock().unwrap_or_else(|p| p.into_inner()).enable = false;
+        // Off for three DriveCmd periods, then on: the drive sees the edge. A newer reset or an
+        // explicit Enable meanwhile wins.
+        let generation = {
+            let mut c = self.cmd.lock().unwrap_or_else(|p| p.into_inner());
+            c.enable = false;
+            c.generation += 1;
+            c.generation
+        };
         let c = self.cmd.clone();
         tokio::spawn(async move {
             tokio::time::sleep(Duration::from_millis(150)).await;
-            c.lock().unwrap_or_else(|p| p.into_inner()).enable = true;
+            let mut c = c.lock().unwrap_or_else(|p| p.into_inner());
+            if c.generation == generation {
+                c.enable = true;
+            }
         });
+    }
+
+    fn scan_signal(&self) -> Option<tokio::sync::watch::Receiver<u64>> {
+        Some(self.scans.clone())
     }
 
     fn bus_stats(&self) -> Option<crate::can::bus::BusCounts> {

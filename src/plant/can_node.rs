@@ -44,8 +44,23 @@ pub async fn run(mut sim: SimLine, mut port: Port, speedup: f64, watchdog: Durat
         let now = Instant::now();
         // Commands.
         while let Ok(f) = port.rx.try_recv() {
-            let Ok(Message::DriveCmd { counter: c, enable, speed_setpoint_m_per_min }) = decode(&f) else { continue };
+            // Only DriveCmd concerns the drive; a broken one is counted and ignored.
+            let (c, enable, speed_setpoint_m_per_min) = match decode(&f) {
+                Ok(Message::DriveCmd { counter: c, enable, speed_setpoint_m_per_min }) => {
+                    (c, enable, speed_setpoint_m_per_min)
+                }
+                Ok(_) => continue,
+                Err(crate::can::CodecError::BadCrc { .. }) => {
+                    port.stats.crc_errors.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    continue;
+                }
+                Err(_) => {
+                    port.stats.bad_frames.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    continue;
+                }
+            };
             if counter.check(c).is_err() {
+                port.stats.counter_errors.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                 continue;
             }
             last_cmd = Some(now);

@@ -118,6 +118,12 @@ pub trait Line: Send + 'static {
     /// Operator reset of a tripped drive: an `Enable` edge (off, then on). Whether the drive
     /// recovers is the drive's business; it reports its state as usual.
     fn reset_drive(&mut self) {}
+    /// For a line with its own clock (a real gauge): changes each time gauge 1 completes a
+    /// scan, so the runtime ticks on the scan instead of a free-running timer that would drift
+    /// against it. `None`: the runtime's timer paces the line (the simulator).
+    fn scan_signal(&self) -> Option<tokio::sync::watch::Receiver<u64>> {
+        None
+    }
 }
 
 impl Line for sim::SimLine {

@@ -595,6 +595,10 @@ impl Task {
         // tokio's clock, so tests on paused time see the same gaps the loop would in real time.
         let mut last: Option<tokio::time::Instant> = None;
         self.record_event(EventRecord::system(self.now_ms(), "system", "control task started"));
+        if let Some(scans) = self.line.scan_signal() {
+            self.run_on_scans(scans, period, commands, shutdown).await;
+            return;
+        }
         loop {
             tokio::select! {
                 // The tick first: a stream of commands must not delay control.
@@ -621,6 +625,51 @@ impl Task {
                     None => break,
                 },
             }
+        }
+        self.persist();
+        self.record_event(EventRecord::system(self.now_ms(), "system", "control task stopped"));
+    }
+
+    /// The loop for a line with its own clock: a tick follows each gauge-1 scan (after a short
+    /// grace so the other gauge's scan of the same instant is in too); when a scan is a whole
+    /// period late the loop ticks anyway, so a silent gauge is seen as stale and held.
+    async fn run_on_scans(
+        mut self,
+        mut scans: watch::Receiver<u64>,
+        period: Duration,
+        mut commands: mpsc::Receiver<Command>,
+        mut shutdown: watch::Receiver<bool>,
+    ) {
+        let grace = (period / 20).min(Duration::from_millis(20));
+        let mut last = tokio::time::Instant::now();
+        loop {
+            let deadline = last + 2 * period;
+            let on_scan = tokio::select! {
+                biased;
+                _ = shutdown.changed() => break,
+                r = scans.changed() => {
+                    if r.is_err() { break; }
+                    true
+                }
+                _ = tokio::time::sleep_until(deadline) => false,
+                cmd = commands.recv() => {
+                    match cmd {
+                        Some(cmd) => self.handle(cmd),
+                        None => break,
+                    }
+                    continue;
+                }
+            };
+            if on_scan {
+                tokio::time::sleep(grace).await;
+            }
+            let now = tokio::time::Instant::now();
+            let work = Instant::now();
+            let gap = now.duration_since(last).as_secs_f64();
+            let jitter_ms = (gap - period.as_secs_f64()).abs() * 1000.0;
+            last = now;
+            self.step(0);
+            self.update_timing(jitter_ms, u64::from(!on_scan), work.elapsed().as_secs_f64() * 1000.0);
         }
         self.persist();
         self.record_event(EventRecord::system(self.now_ms(), "system", "control task stopped"));

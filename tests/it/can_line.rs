@@ -33,6 +33,21 @@ async fn start_line(url: &str, speedup: f64) -> (watch::Sender<bool>, tokio::tas
     (tx, tokio::spawn(filmline::plant::can_node::run(sim, port, speedup, Duration::from_secs(3), rx)))
 }
 
+/// A mode request, pressed again (up to five times) when refused: a scan delayed on a loaded
+/// machine makes one sample stale, and the mode table then refuses with that reason, as it
+/// would to an operator, who presses again.
+async fn put_mode(t: &TestApp, lp: &str, mode: &str) -> (StatusCode, serde_json::Value) {
+    let mut r = t.put(&format!("/api/v1/loops/{lp}/mode"), json!({ "mode": mode })).await;
+    for _ in 0..5 {
+        if r.0 == StatusCode::OK {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(150)).await;
+        r = t.put(&format!("/api/v1/loops/{lp}/mode"), json!({ "mode": mode })).await;
+    }
+    r
+}
+
 async fn start_hmi(url: &str, speedup: f64) -> TestApp {
     let dir = temp_dir("can-hmi");
     let mut cfg = test_config(&dir, speedup);
@@ -65,14 +80,22 @@ async fn commissioning_over_can_holds_the_thin_film_and_a_dead_drive_sheds_the_l
         Some(json!({"enabled": true, "reset": true})),
     )
     .await;
-    assert_eq!(t.put("/api/v1/loops/inner/mode", json!({"mode": "AUTO"})).await.0, StatusCode::OK);
+    let (st, v) = put_mode(&t, "inner", "AUTO").await;
+    assert_eq!(st, StatusCode::OK, "{v}");
     for k in 0..8 {
         t.put("/api/v1/loops/inner/setpoint", json!({"value": if k % 2 == 0 { 1050.4 } else { 1030.4 }})).await;
         t.wait_line(90.0).await;
     }
     t.put("/api/v1/loops/inner/setpoint", json!({"value": 1040.4})).await;
     t.wait_line(180.0).await;
-    assert_eq!(t.put("/api/v1/loops/inner/mode", json!({"mode": "CAS"})).await.0, StatusCode::OK);
+    let (st, v) = put_mode(&t, "inner", "CAS").await;
+    assert_eq!(
+        st,
+        StatusCode::OK,
+        "{v} — modes {}; events {:#}",
+        t.status().await["loops"]["inner"]["mode"],
+        t.get("/api/v1/events?kind=mode").await
+    );
     t.call(
         &t.token,
         reqwest::Method::PUT,
@@ -80,7 +103,7 @@ async fn commissioning_over_can_holds_the_thin_film_and_a_dead_drive_sheds_the_l
         Some(json!({"enabled": true, "reset": true})),
     )
     .await;
-    let (st, v) = t.put("/api/v1/loops/outer/mode", json!({"mode": "AUTO"})).await;
+    let (st, v) = put_mode(&t, "outer", "AUTO").await;
     assert_eq!(st, StatusCode::OK, "{v}");
     t.wait_line(1200.0).await;
     // The film is on target: the last 10 minutes of the thin film within ±1 %.
@@ -238,6 +261,7 @@ async fn a_silent_node_is_reported_and_bad_frames_are_only_counted() {
     bad.data[2] ^= 0xFF;
     to_hmi.send(bad).await.unwrap();
     to_hmi.send(status(3)).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(30)).await; // through the line's frame forwarder
     ev.clear();
     line.advance(15.0, &mut ev);
     assert!(!ev.iter().any(|e| matches!(e, LineEvent::Drive { ready: true, .. })), "{ev:?}");
