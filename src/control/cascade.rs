@@ -227,6 +227,21 @@ pub enum CascadeEvent {
     },
 }
 
+impl std::fmt::Display for CascadeEvent {
+    /// The event-log text.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            CascadeEvent::ModeForced { loop_id, from, to, reason } => {
+                write!(f, "{loop_id} loop {from:?} → {to:?}: {reason}")
+            }
+            CascadeEvent::MeasurementHeld { loop_id } => write!(f, "{loop_id} loop holds its output"),
+            CascadeEvent::MeasurementRecovered { loop_id } => write!(f, "{loop_id} loop measurement recovered"),
+            CascadeEvent::ModelRejected { loop_id, rejection } => write!(f, "{loop_id} model rejected: {rejection}"),
+            CascadeEvent::ModelUnusable { loop_id } => write!(f, "{loop_id} model unusable, previous kept"),
+        }
+    }
+}
+
 /// What [`Cascade::step`] computed.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct CascadeReport {

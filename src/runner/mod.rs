@@ -18,7 +18,6 @@ use crate::control::single::SingleLoop;
 use crate::plant::GaugeId;
 use crate::plant::disturbance::{DriveFault, GaugeFault};
 use crate::plant::sim::{Rng, SimLine};
-use crate::runtime::measurement::{QualityEvent, Verdict};
 use crate::runtime::{Controller, Station};
 use crate::scenario::{Action, Commissioning, LoopName, Scenario};
 use kpi::{KpiAcc, LoopKpi, Recovery, RecoveryTracker};
@@ -474,14 +473,14 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
         let (tk, cmd) = station.tick();
         sim.command(cmd);
         for q in &tk.quality {
-            log.push(LogEntry { t_s: t, source: "measurement", text: quality_text(q) });
+            log.push(LogEntry { t_s: t, source: "measurement", text: q.to_string() });
         }
         for c in &tk.control {
             if matches!(c, CascadeEvent::ModeForced { .. }) {
                 forced += 1;
             }
             if !matches!(c, CascadeEvent::MeasurementHeld { .. } | CascadeEvent::MeasurementRecovered { .. }) {
-                log.push(LogEntry { t_s: t, source: "control", text: control_text(c) });
+                log.push(LogEntry { t_s: t, source: "control", text: c.to_string() });
             }
         }
         let n = spt as f64;
@@ -664,31 +663,4 @@ fn apply(
     };
     log.push(LogEntry { t_s: t, source: "scenario", text });
     result.is_ok() && a.is_disturbance()
-}
-
-fn quality_text(q: &QualityEvent) -> String {
-    match q {
-        QualityEvent::Rejected { gauge, reason } => format!("{gauge:?} gauge: scan not used ({reason})").to_lowercase(),
-        QualityEvent::Recovered { gauge, after_samples } => {
-            format!("{gauge:?} gauge: good again after {after_samples} samples").to_lowercase()
-        }
-    }
-}
-
-fn control_text(c: &CascadeEvent) -> String {
-    match c {
-        CascadeEvent::ModeForced { loop_id, from, to, reason } => format!("{loop_id} loop {from:?} → {to:?}: {reason}"),
-        CascadeEvent::MeasurementHeld { loop_id } => format!("{loop_id} loop holds its output"),
-        CascadeEvent::MeasurementRecovered { loop_id } => format!("{loop_id} loop measurement recovered"),
-        CascadeEvent::ModelRejected { loop_id, rejection } => format!("{loop_id} model rejected: {rejection}"),
-        CascadeEvent::ModelUnusable { loop_id } => format!("{loop_id} model unusable, previous kept"),
-    }
-}
-
-/// A verdict as a CSV cell.
-pub fn verdict_cell(v: Verdict) -> String {
-    match v {
-        Verdict::Good(x) => format!("{x}"),
-        Verdict::Rejected(_) => String::new(),
-    }
 }

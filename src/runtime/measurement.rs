@@ -139,6 +139,19 @@ pub enum QualityEvent {
     },
 }
 
+impl std::fmt::Display for QualityEvent {
+    /// The event-log text (lower case): `thick gauge: scan not used (…)`.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let text = match self {
+            QualityEvent::Rejected { gauge, reason } => format!("{gauge:?} gauge: scan not used ({reason})"),
+            QualityEvent::Recovered { gauge, after_samples } => {
+                format!("{gauge:?} gauge: good again after {after_samples} samples")
+            }
+        };
+        f.write_str(&text.to_lowercase())
+    }
+}
+
 /// One gauge's scans, judged.
 #[derive(Debug, Clone)]
 pub struct GaugeChannel {

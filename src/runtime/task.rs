@@ -433,7 +433,9 @@ struct Task {
     snapshot: watch::Sender<Arc<Snapshot>>,
     live: broadcast::Sender<Broadcast>,
     timing: Arc<Mutex<Timing>>,
-    jitters: Vec<f64>,
+    /// The last 1000 jitters (ring) and a scratch buffer for the percentile (no per-tick alloc).
+    jitters: std::collections::VecDeque<f64>,
+    jitter_scratch: Vec<f64>,
     alarms: Alarms,
     thin_dev: Debounce,
     thick_dev: Debounce,
@@ -483,7 +485,8 @@ pub fn spawn(
         snapshot: watch::channel(Arc::new(empty_snapshot())).0,
         live: live.clone(),
         timing: timing.clone(),
-        jitters: Vec::with_capacity(1000),
+        jitters: std::collections::VecDeque::with_capacity(1000),
+        jitter_scratch: Vec::with_capacity(1000),
         alarms: Alarms::default(),
         events: Vec::with_capacity(512),
         tick: 0,
@@ -677,12 +680,15 @@ impl Task {
 
     fn update_timing(&mut self, jitter_ms: f64, skipped: u64, work_ms: f64) {
         if self.jitters.len() == 1000 {
-            self.jitters.remove(0);
+            self.jitters.pop_front();
         }
-        self.jitters.push(jitter_ms);
-        let mut sorted = self.jitters.clone();
-        sorted.sort_by(f64::total_cmp);
-        let p99 = sorted[((sorted.len() as f64 * 0.99).ceil() as usize).saturating_sub(1).min(sorted.len() - 1)];
+        self.jitters.push_back(jitter_ms);
+        // The 99th percentile by selection (O(n)) in a reused buffer.
+        let buf = &mut self.jitter_scratch;
+        buf.clear();
+        buf.extend(self.jitters.iter().copied());
+        let k = ((buf.len() as f64 * 0.99).ceil() as usize).saturating_sub(1).min(buf.len() - 1);
+        let p99 = *buf.select_nth_unstable_by(k, f64::total_cmp).1;
         if let Ok(mut t) = self.timing.lock() {
             t.ticks = self.tick;
             t.overruns += skipped;
@@ -716,42 +722,18 @@ impl Task {
             self.last_verdict[k] = Some(v);
         }
         for q in &tick.quality {
-            let text = match q {
-                super::measurement::QualityEvent::Rejected { gauge, reason } => {
-                    format!("{gauge:?} gauge: scan not used ({reason})").to_lowercase()
-                }
-                super::measurement::QualityEvent::Recovered { gauge, after_samples } => {
-                    format!("{gauge:?} gauge: good again after {after_samples} samples").to_lowercase()
-                }
-            };
-            self.record_event(EventRecord::system(t, "measurement", text));
+            self.record_event(EventRecord::system(t, "measurement", q.to_string()));
         }
         for c in &tick.control {
-            match c {
-                CascadeEvent::ModeForced { loop_id, from, to, reason } => {
-                    self.record_event(EventRecord::system(
-                        t,
-                        "mode",
-                        format!("{loop_id} loop {from:?} → {to:?}: {reason}"),
-                    ));
+            let kind = match c {
+                CascadeEvent::ModeForced { .. } => {
                     self.state_dirty = true;
+                    "mode"
                 }
-                CascadeEvent::ModelRejected { loop_id, rejection } => {
-                    self.record_event(EventRecord::system(
-                        t,
-                        "control",
-                        format!("{loop_id} model rejected: {rejection}"),
-                    ));
-                }
-                CascadeEvent::ModelUnusable { loop_id } => {
-                    self.record_event(EventRecord::system(
-                        t,
-                        "control",
-                        format!("{loop_id} model unusable, previous kept"),
-                    ));
-                }
-                CascadeEvent::MeasurementHeld { .. } | CascadeEvent::MeasurementRecovered { .. } => {}
-            }
+                CascadeEvent::ModelRejected { .. } | CascadeEvent::ModelUnusable { .. } => "control",
+                CascadeEvent::MeasurementHeld { .. } | CascadeEvent::MeasurementRecovered { .. } => continue,
+            };
+            self.record_event(EventRecord::system(t, kind, c.to_string()));
         }
         self.try_resume();
         let r = self.cascade().report().clone();
@@ -764,7 +746,7 @@ impl Task {
             // Persist each outer sample: the models and covariance move slowly.
             self.state_dirty = true;
         }
-        self.evaluate_alarms(&tick);
+        self.evaluate_alarms(&tick, &r);
         let change =
             self.alarms.set("loop_overrun", skipped > 0, || format!("control loop late: {skipped} tick(s) skipped"), t);
         self.publish_alarm(change);
@@ -870,9 +852,8 @@ impl Task {
         self.state_dirty = true;
     }
 
-    fn evaluate_alarms(&mut self, tick: &super::Tick) {
+    fn evaluate_alarms(&mut self, tick: &super::Tick, r: &crate::control::cascade::CascadeReport) {
         let t = self.now_ms();
-        let r = self.cascade().report().clone();
         let dev = |pv: Option<f64>, sp: f64| pv.map(|v| 100.0 * (v - sp) / sp);
         let thin_active = self.thin_dev.update(dev(tick.thin.value(), r.outer.sp));
         let thick_active = self.thick_dev.update(dev(tick.thick.value(), r.inner.working_sp));

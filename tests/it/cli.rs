@@ -295,16 +295,7 @@ fn serve_refuses_bad_settings_and_survives_kill_9() {
     let (mut child, base) = start();
     rt.block_on(async {
         let c = reqwest::Client::new();
-        let tok: serde_json::Value = c
-            .post(format!("{base}/api/v1/auth/login"))
-            .json(&serde_json::json!({"username": "admin", "password": "kill-nine-password"}))
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
-        let tok = tok["token"].as_str().unwrap().to_string();
+        let tok = login(&c, &base, "admin", "kill-nine-password").await;
         tokio::time::sleep(std::time::Duration::from_millis(400)).await; // > one outer window
         for (path, body) in [
             ("inner/mode", serde_json::json!({"mode": "AUTO"})),
@@ -322,16 +313,7 @@ fn serve_refuses_bad_settings_and_survives_kill_9() {
     let (mut child, base) = start();
     rt.block_on(async {
         let c = reqwest::Client::new();
-        let tok: serde_json::Value = c
-            .post(format!("{base}/api/v1/auth/login"))
-            .json(&serde_json::json!({"username": "admin", "password": "kill-nine-password"}))
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
-        let tok = tok["token"].as_str().unwrap().to_string();
+        let tok = login(&c, &base, "admin", "kill-nine-password").await;
         let mut s = serde_json::Value::Null;
         for _ in 0..100 {
             tokio::time::sleep(std::time::Duration::from_millis(50)).await;
@@ -422,16 +404,7 @@ fn can_hub_line_sim_and_serve_as_processes() {
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
     let result = rt.block_on(async {
         let c = reqwest::Client::new();
-        let tok: serde_json::Value = c
-            .post(format!("{base}/api/v1/auth/login"))
-            .json(&serde_json::json!({"username": "admin", "password": "can-process-pw1"}))
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
-        let tok = tok["token"].as_str().unwrap().to_string();
+        let tok = login(&c, &base, "admin", "can-process-pw1").await;
         let mut s = serde_json::Value::Null;
         for _ in 0..100 {
             tokio::time::sleep(std::time::Duration::from_millis(100)).await;
@@ -457,4 +430,18 @@ fn can_hub_line_sim_and_serve_as_processes() {
     assert_eq!(s["loops"]["outer"]["pv_quality"], "good", "{}", s["loops"]["outer"]);
     assert!((s["loops"]["inner"]["pv"].as_f64().unwrap() - 1040.4).abs() < 10.0);
     assert!(reset.is_success());
+}
+
+/// Logs in over HTTP; the bearer token.
+async fn login(c: &reqwest::Client, base: &str, user: &str, pw: &str) -> String {
+    let v: serde_json::Value = c
+        .post(format!("{base}/api/v1/auth/login"))
+        .json(&serde_json::json!({"username": user, "password": pw}))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    v["token"].as_str().unwrap().to_string()
 }
