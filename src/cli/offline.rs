@@ -2,6 +2,7 @@
 
 use super::ArgError;
 use crate::config::{DEFAULT_TOML, parse_table};
+use crate::runner::kpi::{LoopKpi, MvBenchmark};
 use crate::runner::{self, ControllerKind, Row, RunOptions, RunOutput, RunReport};
 use crate::scenario::{Scenario, Seconds};
 use clap::{Args, ValueEnum};
@@ -270,6 +271,15 @@ pub fn write_report(w: &mut impl Write, r: &RunReport) -> std::io::Result<()> {
             k.mean_err_pct
         )?;
     }
+    for (name, k) in [("thin film", &r.thin), ("thick", &r.thick)] {
+        if let Some(m) = &k.mv {
+            writeln!(
+                w,
+                "  {name}: minimum-variance bound 2σ {:.3} %, Harris index {:.2} (delay {} samples)",
+                m.two_sigma_pct, m.harris, m.delay
+            )?;
+        }
+    }
     writeln!(
         w,
         "  drum-speed travel {:.2} m/min, thick-setpoint travel {:.0} µm",
@@ -302,15 +312,18 @@ fn write_side_by_side(w: &mut impl Write, name: &str, rs: &[&RunReport]) -> std:
     }
     writeln!(w)?;
     type Cell = fn(&RunReport) -> String;
-    let rows: [(&str, Cell); 11] = [
+    let rows: [(&str, Cell); 14] = [
         ("thin within ±1 %", |r| format!("{:.2} %", 100.0 * r.thin.within_1pct)),
         ("thin 2σ %", |r| format!("{:.3}", r.thin.two_sigma_pct)),
+        ("thin 2σ at MV bound %", |r| mv_cell(&r.thin, |m| format!("{:.3}", m.two_sigma_pct))),
+        ("thin Harris index", |r| mv_cell(&r.thin, |m| format!("{:.2}", m.harris))),
         ("thin IAE µm·s", |r| format!("{:.0}", r.thin.iae)),
         ("thin worst %", |r| format!("{:.3}", r.thin.max_dev_pct)),
         ("thin mean error %", |r| format!("{:.3}", r.thin.mean_err_pct)),
         ("thick within ±1 %", |r| format!("{:.2} %", 100.0 * r.thick.within_1pct)),
         ("thick 2σ %", |r| format!("{:.3}", r.thick.two_sigma_pct)),
         ("thick IAE µm·s", |r| format!("{:.0}", r.thick.iae)),
+        ("thick Harris index", |r| mv_cell(&r.thick, |m| format!("{:.2}", m.harris))),
         ("speed travel m/min", |r| format!("{:.2}", r.actuator_travel_m_per_min)),
         ("worst recovery", |r| worst_recovery(r)),
         ("wall s", |r| format!("{:.3}", r.wall_s)),
@@ -323,6 +336,10 @@ fn write_side_by_side(w: &mut impl Write, name: &str, rs: &[&RunReport]) -> std:
         writeln!(w)?;
     }
     Ok(())
+}
+
+fn mv_cell(k: &LoopKpi, f: fn(&MvBenchmark) -> String) -> String {
+    k.mv.as_ref().map_or("—".into(), f)
 }
 
 fn worst_recovery(r: &RunReport) -> String {
@@ -340,9 +357,9 @@ fn worst_recovery(r: &RunReport) -> String {
 pub fn write_summary(w: &mut impl Write, all: &[(String, Vec<RunReport>)]) -> std::io::Result<()> {
     writeln!(
         w,
-        "| scenario | thin within ±1 % (CGPC / PI / GPC) | thin IAE µm·s (CGPC / PI / GPC) | IAE CGPC/PI | worst recovery CGPC | max overshoot CGPC % |"
+        "| scenario | thin within ±1 % (CGPC / PI / GPC) | thin IAE µm·s (CGPC / PI / GPC) | IAE CGPC/PI | thin Harris index (CGPC / PI) | worst recovery CGPC | max overshoot CGPC % |"
     )?;
-    writeln!(w, "|---|---|---|---|---|---|")?;
+    writeln!(w, "|---|---|---|---|---|---|---|")?;
     for (file, rs) in all {
         let within: Vec<String> = rs.iter().map(|r| format!("{:.2}", 100.0 * r.thin.within_1pct)).collect();
         let iae: Vec<String> = rs.iter().map(|r| format!("{:.0}", r.thin.iae)).collect();
@@ -353,7 +370,14 @@ pub fn write_summary(w: &mut impl Write, all: &[(String, Vec<RunReport>)]) -> st
         let (rec, over) = rs.first().map_or(("—".into(), 0.0), |c| {
             (worst_recovery(c), c.recovery.iter().map(|x| x.overshoot_pct).fold(0.0, f64::max))
         });
-        writeln!(w, "| {file} | {} | {} | {ratio} | {rec} | {over:.2} |", within.join(" / "), iae.join(" / "))?;
+        let harris: Vec<String> = rs.iter().take(2).map(|r| mv_cell(&r.thin, |m| format!("{:.2}", m.harris))).collect();
+        writeln!(
+            w,
+            "| {file} | {} | {} | {ratio} | {} | {rec} | {over:.2} |",
+            within.join(" / "),
+            iae.join(" / "),
+            harris.join(" / ")
+        )?;
     }
     Ok(())
 }

@@ -1,6 +1,22 @@
-//! Key performance indicators of a run, accumulated online (no stored trend needed).
+//! Key performance indicators of a run. Most are accumulated online; the minimum-variance
+//! benchmark needs the deviation series itself, which is kept (8 bytes per sample).
 
+use crate::control::assess;
 use serde::Serialize;
+
+/// AR order of the minimum-variance benchmark of a run.
+pub const MV_AR_ORDER: usize = 16;
+
+/// The minimum-variance benchmark of a run's deviation ([`assess::harris`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct MvBenchmark {
+    /// Two standard deviations a minimum-variance controller would leave (% of setpoint).
+    pub two_sigma_pct: f64,
+    /// Harris index `η = σ²_mv / E[e²]` (0…1; 1 = nothing left to gain).
+    pub harris: f64,
+    /// Loop delay the bound assumes (inner samples).
+    pub delay: usize,
+}
 
 /// Deviation statistics of one measurement against its setpoint.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -17,6 +33,8 @@ pub struct LoopKpi {
     pub mean_err_pct: f64,
     /// Samples counted.
     pub samples: u64,
+    /// Minimum-variance benchmark; `None` when the run is too short to estimate it.
+    pub mv: Option<MvBenchmark>,
 }
 
 /// Accumulates a [`LoopKpi`].
@@ -28,6 +46,7 @@ pub struct KpiAcc {
     sum2: f64,
     iae: f64,
     max_abs: f64,
+    series_pct: Vec<f64>,
 }
 
 impl KpiAcc {
@@ -43,10 +62,12 @@ impl KpiAcc {
         self.sum2 += e_pct * e_pct;
         self.iae += e.abs() * dt_s;
         self.max_abs = self.max_abs.max(e_pct.abs());
+        self.series_pct.push(e_pct);
     }
 
-    /// The indicators so far.
-    pub fn finish(&self) -> LoopKpi {
+    /// The indicators so far, with the minimum-variance benchmark for a loop whose moves act
+    /// `mv_delay` samples later.
+    pub fn finish(&self, mv_delay: usize) -> LoopKpi {
         let n = self.n.max(1) as f64;
         let mean = self.sum / n;
         let var = (self.sum2 / n - mean * mean).max(0.0);
@@ -57,6 +78,11 @@ impl KpiAcc {
             max_dev_pct: self.max_abs,
             mean_err_pct: mean,
             samples: self.n,
+            mv: assess::harris(&self.series_pct, mv_delay, MV_AR_ORDER).ok().map(|a| MvBenchmark {
+                two_sigma_pct: 2.0 * a.mv_sigma,
+                harris: a.harris,
+                delay: mv_delay,
+            }),
         }
     }
 }

@@ -136,7 +136,10 @@ pub struct RunReport {
     pub controller: ControllerKind,
     /// When the KPIs start (s): end of commissioning.
     pub kpi_from_s: f64,
-    /// Thin-film KPIs.
+    /// Thin-film KPIs. Their minimum-variance benchmark takes the delay of the inner (or the
+    /// single loop's) model: for a cascade that is the drum → gauge 1 delay, the shortest path
+    /// from any drum move to any gauge, so the bound is a lower bound for every controller
+    /// acting on the drum (stretch disturbances, seen only at gauge 2, make it optimistic).
     pub thin: LoopKpi,
     /// Thick-sheet KPIs.
     pub thick: LoopKpi,
@@ -541,12 +544,15 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
         },
         Controller::Single(s) => IdentifiedModels { inner: spec(s.gpc().model()), outer: None },
     });
+    // The delay from a drum-speed move to the first gauge that reports it: gauge 1 for the
+    // cascades, gauge 2 for the single loop (see `RunReport::thin`).
+    let mv_delay = models.inner.delay;
     let report = RunReport {
         scenario: scenario.name.clone(),
         controller: kind,
         kpi_from_s: kpi_from,
-        thin: thin_acc.finish(),
-        thick: thick_acc.finish(),
+        thin: thin_acc.finish(mv_delay),
+        thick: thick_acc.finish(mv_delay),
         recovery: recovery.finish(),
         actuator_travel_m_per_min: travel,
         thick_sp_travel_um: sp_travel,

@@ -113,11 +113,25 @@ fn acceptance_thresholds_on_shortened_runs() {
         if name.contains("throughput") {
             let pi = go(&s, ControllerKind::Pi, Some(d), false).report;
             let ratio = cgpc.thin.iae / pi.thin.iae;
-            // See BENCHMARKS.md / the README table: on the slow random walk both loops are bound
-            // by the same transport delay and CGPC is ~0.87× PI, not ≤ 0.7×.
+            // On the slow random walk ≤ 0.7× is out of reach of any controller acting on the
+            // drum: CGPC is already at the minimum-variance bound set by the drum → gauge-1
+            // delay, and 0.7× the PI cascade's spread lies below that bound (README, "Status").
             let bound = if name.contains("walk") { 0.95 } else { 0.7 };
             if ratio > bound {
                 failures.push(format!("{name}: IAE CGPC/PI {ratio:.3} > {bound}"));
+            }
+            if name.contains("walk") {
+                let (Some(mv_c), Some(mv_p)) = (cgpc.thin.mv, pi.thin.mv) else {
+                    failures.push(format!("{name}: no minimum-variance benchmark"));
+                    continue;
+                };
+                if cgpc.thin.two_sigma_pct > 1.1 * mv_c.two_sigma_pct || mv_c.harris < 0.8 {
+                    failures.push(format!("{name}: CGPC not at its MV bound: {:?} vs {mv_c:?}", cgpc.thin));
+                }
+                let target = 0.7 * pi.thin.two_sigma_pct;
+                if target >= mv_c.two_sigma_pct.min(mv_p.two_sigma_pct) {
+                    failures.push(format!("{name}: 0.7× PI (2σ {target:.3} %) is reachable: {mv_c:?} {mv_p:?}"));
+                }
             }
         }
     }

@@ -1,0 +1,224 @@
+//! Control performance assessment: the minimum-variance benchmark (Harris 1989).
+//!
+//! With the conventions of the [module root](super) a move computed at sample `t` first
+//! reaches the output at `t + d`. Write the closed-loop error as its Wold (moving-average)
+//! expansion in the innovations `a`:
+//!
+//! ```text
+//! e(t) = ψ0 a(t) + ψ1 a(t−1) + … + ψ_{d−1} a(t−d+1)  +  ψ_d a(t−d) + …,      ψ0 = 1
+//!        └──────────── feedback-invariant ───────────┘     └ what the controller shapes ┘
+//! ```
+//!
+//! The first `d` terms are innovations that arrived after the last move able to act on
+//! `e(t)` was computed, so *no* controller can remove them; a minimum-variance controller
+//! removes all the rest. Hence the bound and the index
+//!
+//! ```text
+//! σ²_mv = σ²_a · (ψ0² + … + ψ²_{d−1}),        η = σ²_mv / E[e²]   (0 < η ≤ 1)
+//! ```
+//!
+//! `η` near 1: the loop is as good as any linear controller can be with this delay; near 0:
+//! most of its variance could be removed. Both are estimated from routine closed-loop data,
+//! without a model of the disturbance: an AR(`p`) model `e(t) = Σ φ_k e(t−k) + a(t)` is fitted
+//! to the mean-removed error by least squares, `σ²_a` is its residual mean square, and the `ψ`
+//! are its impulse response, `ψ_i = Σ_{k=1}^{min(i,p)} φ_k ψ_{i−k}`. `E[e²]` is the mean square
+//! of the error itself, so a steady offset counts against the loop.
+//!
+//! The estimate assumes the error is stationary over the window (a regulation period, not a
+//! setpoint change) and that `d` is the loop's true delay; a delay taken too long makes every
+//! loop look good (`η → 1`), one taken too short makes it look worse than it is.
+//!
+//! No allocation: the normal equations live in fixed arrays of order [`MAX_AR_ORDER`].
+
+use super::ControlError;
+use super::linalg::{cholesky_in_place, cholesky_solve};
+use serde::Serialize;
+
+/// Largest AR order the estimator fits.
+pub const MAX_AR_ORDER: usize = 24;
+
+/// Fewest samples per AR coefficient accepted (`n ≥ MIN_SAMPLES_PER_COEF · p`).
+pub const MIN_SAMPLES_PER_COEF: usize = 5;
+
+/// The minimum-variance benchmark of one error series.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Assessment {
+    /// Root mean square of the error (its units).
+    pub rms: f64,
+    /// Estimated standard deviation a minimum-variance controller would leave, `σ_mv`.
+    pub mv_sigma: f64,
+    /// Harris index `η = σ²_mv / E[e²]`, clipped to `[0, 1]`.
+    pub harris: f64,
+    /// Samples used.
+    pub samples: usize,
+}
+
+/// Estimates the minimum-variance benchmark of `error` (one value per loop sample) for a loop
+/// whose moves first act `delay ≥ 1` samples later, with an AR model of `order` (1 …
+/// [`MAX_AR_ORDER`]). Needs at least `MIN_SAMPLES_PER_COEF · order` finite samples.
+pub fn harris(error: &[f64], delay: usize, order: usize) -> Result<Assessment, ControlError> {
+    if order == 0 || order > MAX_AR_ORDER {
+        return Err(ControlError::invalid("order", format!("must be 1 … {MAX_AR_ORDER}")));
+    }
+    if delay == 0 {
+        return Err(ControlError::invalid("delay", "must be ≥ 1 sample"));
+    }
+    let n = error.len();
+    if n < MIN_SAMPLES_PER_COEF * order {
+        return Err(ControlError::invalid(
+            "error",
+            format!("{n} samples; an AR({order}) fit needs at least {}", MIN_SAMPLES_PER_COEF * order),
+        ));
+    }
+    if error.iter().any(|v| !v.is_finite()) {
+        return Err(ControlError::invalid("error", "contains a non-finite value"));
+    }
+    let p = order;
+    let mean = error.iter().sum::<f64>() / n as f64;
+    let ms = error.iter().map(|v| v * v).sum::<f64>() / n as f64;
+
+    // Normal equations R φ = r over t = p … n−1, on the mean-removed series.
+    let mut r_mat = [0.0; MAX_AR_ORDER * MAX_AR_ORDER];
+    let mut phi = [0.0; MAX_AR_ORDER];
+    for t in p..n {
+        let y = error[t] - mean;
+        for i in 0..p {
+            let xi = error[t - 1 - i] - mean;
+            phi[i] += xi * y;
+            for j in 0..=i {
+                r_mat[i * p + j] += xi * (error[t - 1 - j] - mean);
+            }
+        }
+    }
+    for i in 0..p {
+        for j in 0..i {
+            r_mat[j * p + i] = r_mat[i * p + j];
+        }
+    }
+    if cholesky_in_place(&mut r_mat[..p * p], p).is_err() {
+        // A constant (or perfectly periodic, rank-deficient) error: nothing is predictable
+        // beyond what the series already shows, so the whole variance is taken as the bound.
+        return Ok(Assessment { rms: ms.sqrt(), mv_sigma: ms.sqrt(), harris: 1.0, samples: n });
+    }
+    cholesky_solve(&r_mat[..p * p], p, &mut phi[..p]);
+
+    let mut rss = 0.0;
+    for t in p..n {
+        let mut pred = 0.0;
+        for k in 0..p {
+            pred += phi[k] * (error[t - 1 - k] - mean);
+        }
+        let a = error[t] - mean - pred;
+        rss += a * a;
+    }
+    let sigma2_a = rss / (n - p) as f64;
+
+    // Impulse response ψ of 1 / (1 − Σ φ_k q⁻ᵏ), only the first `delay` terms are needed;
+    // ψ_i depends on at most the last `p` of them, kept in a ring.
+    let mut ring = [0.0; MAX_AR_ORDER];
+    let mut sum_psi2 = 0.0;
+    for i in 0..delay {
+        let psi = if i == 0 { 1.0 } else { (1..=i.min(p)).map(|k| phi[k - 1] * ring[(i - k) % MAX_AR_ORDER]).sum() };
+        ring[i % MAX_AR_ORDER] = psi;
+        sum_psi2 += psi * psi;
+    }
+    let mv = (sigma2_a * sum_psi2).min(ms);
+    let harris = if ms > 0.0 { (mv / ms).clamp(0.0, 1.0) } else { 1.0 };
+    Ok(Assessment { rms: ms.sqrt(), mv_sigma: mv.sqrt(), harris, samples: n })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Deterministic standard-normal-ish noise (sum of 12 uniforms − 6).
+    fn noise(n: usize, seed: u64) -> Vec<f64> {
+        let mut s = seed;
+        let mut next = || {
+            s = s.wrapping_add(0x9E37_79B9_7F4A_7C15);
+            let mut z = s;
+            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+        };
+        (0..n).map(|_| (0..12).map(|_| next()).sum::<f64>() - 6.0).collect()
+    }
+
+    #[test]
+    fn white_noise_is_at_the_bound() {
+        let e = noise(20_000, 1);
+        for d in [1, 3, 8] {
+            let a = harris(&e, d, 10).expect("fit");
+            assert!(a.harris > 0.98, "d {d}: η {}", a.harris);
+        }
+    }
+
+    #[test]
+    fn ar1_matches_the_analytic_bound() {
+        // e(t) = 0.9 e(t−1) + a(t): E[e²] = σa²/(1 − 0.81), σ²_mv(d=3) = σa² (1 + 0.81 + 0.6561).
+        let a = noise(40_000, 2);
+        let mut e = vec![0.0; a.len()];
+        for t in 1..a.len() {
+            e[t] = 0.9 * e[t - 1] + a[t];
+        }
+        let got = harris(&e, 3, 8).expect("fit");
+        let expected = (1.0 + 0.81 + 0.6561) * (1.0 - 0.81);
+        assert!((got.harris - expected).abs() < 0.03, "η {} vs {expected}", got.harris);
+        assert!((got.mv_sigma - (1.0f64 + 0.81 + 0.6561).sqrt()).abs() < 0.05, "σ_mv {}", got.mv_sigma);
+    }
+
+    #[test]
+    fn a_minimum_variance_loop_scores_one_and_a_sluggish_one_does_not() {
+        // Under MV control with d = 3 the error is an MA(2) in the innovations.
+        let a = noise(20_000, 3);
+        let mv: Vec<f64> = (2..a.len()).map(|t| a[t] + 0.8 * a[t - 1] + 0.5 * a[t - 2]).collect();
+        assert!(harris(&mv, 3, 12).expect("fit").harris > 0.95);
+        // The same disturbance left to an error that keeps ringing is far from the bound.
+        let slow: Vec<f64> = (10..a.len()).map(|t| (0..10).map(|k| 0.9f64.powi(k) * a[t - k as usize]).sum()).collect();
+        assert!(harris(&slow, 3, 16).expect("fit").harris < 0.7);
+    }
+
+    #[test]
+    fn an_offset_counts_against_the_loop() {
+        let e: Vec<f64> = noise(5_000, 4).iter().map(|v| v + 2.0).collect();
+        let a = harris(&e, 2, 4).expect("fit");
+        assert!(a.harris < 0.3, "η {}", a.harris);
+    }
+
+    #[test]
+    fn a_constant_error_does_not_fail() {
+        let a = harris(&[0.5; 100], 3, 4).expect("constant");
+        assert_eq!(a.harris, 1.0);
+        assert!((a.rms - 0.5).abs() < 1e-12);
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn the_index_is_a_fraction_and_scale_free(
+            e in proptest::collection::vec(-50.0f64..50.0, 60..400),
+            delay in 1usize..12,
+            order in 1usize..10,
+            scale in 0.01f64..100.0,
+        ) {
+            let a = harris(&e, delay, order).expect("fit");
+            proptest::prop_assert!((0.0..=1.0).contains(&a.harris));
+            proptest::prop_assert!(a.mv_sigma <= a.rms * (1.0 + 1e-12));
+            let scaled: Vec<f64> = e.iter().map(|v| v * scale).collect();
+            let b = harris(&scaled, delay, order).expect("fit");
+            proptest::prop_assert!((a.harris - b.harris).abs() < 1e-6, "{} vs {}", a.harris, b.harris);
+            proptest::prop_assert!((b.rms - scale * a.rms).abs() <= 1e-9 * b.rms.max(1.0));
+        }
+    }
+
+    #[test]
+    fn bad_arguments_name_the_field() {
+        let e = noise(100, 5);
+        assert_eq!(harris(&e, 3, 0).unwrap_err().field(), Some("order"));
+        assert_eq!(harris(&e, 3, MAX_AR_ORDER + 1).unwrap_err().field(), Some("order"));
+        assert_eq!(harris(&e, 0, 4).unwrap_err().field(), Some("delay"));
+        assert_eq!(harris(&e[..19], 3, 4).unwrap_err().field(), Some("error"));
+        let mut bad = e.clone();
+        bad[7] = f64::NAN;
+        assert_eq!(harris(&bad, 3, 4).unwrap_err().field(), Some("error"));
+    }
+}
