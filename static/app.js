@@ -246,6 +246,7 @@ function renderFaceplate(id, s) {
   set("out", `${fmt(l.out, 3)} ${t.out}${l.saturated !== "none" ? " — saturated " + l.saturated : ""}`, l.saturated !== "none" ? "sev-medium" : "");
   set("limits", `out ${fmt(l.out_min, 1)} … ${fmt(l.out_max, 1)}, rate ${fmt(l.out_rate_max, 2)}/sample`);
   set("model", `gain ${fmt(l.model.gain, 3)} · ${l.model.source} · ${l.model.identification ? "RLS on" : "RLS frozen"}`);
+  set("perf", perfText(l));
   el.querySelector('[data-k="mode"]').textContent = l.mode;
   for (const b of el.querySelectorAll("button[data-mode]")) {
     const m = b.dataset.mode;
@@ -263,6 +264,15 @@ function renderFaceplate(id, s) {
   el.querySelector('[data-k="sp-row"]').hidden = !roleAtLeast("operator") || (id === "inner" && s.loops.inner.mode === "CAS");
 }
 
+/** The loop's minimum-variance benchmark, or how far its window has got. */
+function perfText(l) {
+  const p = l.performance;
+  if (l.mode === "MAN") return "— (loop open)";
+  if (!p.benchmark) return `collecting ${p.collected}/${p.needed} samples`;
+  const b = p.benchmark;
+  return `Harris ${fmt(b.harris, 2)} · 2σ ${fmt(b.two_sigma_pct, 3)} % (bound ${fmt(b.mv_two_sigma_pct, 3)} %) · ${b.samples} samples`;
+}
+
 function buildFaceplate(el, id) {
   const t = LOOP_TEXT[id];
   el.dataset.built = "1";
@@ -276,6 +286,7 @@ function buildFaceplate(el, id) {
       <span>output</span><span class="v" data-k="out">—</span>
       <span>limits</span><span class="v" data-k="limits">—</span>
       <span>model</span><span class="v" data-k="model">—</span>
+      <span title="Harris index: 1 = no controller could do better with this loop's delay">performance</span><span class="v" data-k="perf">—</span>
     </div>
     <div class="row fp-modes">
       <button type="button" data-mode="MAN">MAN</button>

@@ -131,6 +131,18 @@ pub async fn metrics(State(ctx): State<ApiContext>) -> Response {
         let _ =
             writeln!(s, "filmline_http_requests_total{{class=\"{class}\"}} {}", m.requests[i].load(Ordering::Relaxed));
     }
+    {
+        let snap = ctx.runtime.snapshot.borrow();
+        let _ = writeln!(
+            s,
+            "# HELP filmline_loop_harris_index Minimum-variance benchmark of a loop (1 = at the bound; absent while its window fills)\n# TYPE filmline_loop_harris_index gauge"
+        );
+        for (name, lp) in [("outer", &snap.outer), ("inner", &snap.inner)] {
+            if let Some(b) = lp.performance.benchmark {
+                let _ = writeln!(s, "filmline_loop_harris_index{{loop=\"{name}\"}} {}", b.harris);
+            }
+        }
+    }
     if let Some(b) = &ctx.runtime.snapshot.borrow().line.bus {
         let _ = writeln!(
             s,

@@ -8,6 +8,7 @@
 
 pub mod alarms;
 pub mod measurement;
+pub mod performance;
 pub mod task;
 
 use crate::control::cascade::{Cascade, CascadeEvent, CascadeInput};

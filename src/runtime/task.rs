@@ -12,6 +12,7 @@
 
 use super::alarms::{AlarmChange, Alarms, Debounce};
 use super::measurement::Verdict;
+use super::performance::{PerformanceMonitor, PerformanceStatus};
 use super::{Controller, Station};
 use crate::config::Config;
 use crate::control::GpcTuning;
@@ -167,6 +168,8 @@ pub struct LoopSnapshot {
     pub tuning: GpcTuning,
     /// The model in use.
     pub model: ModelSnapshot,
+    /// Minimum-variance benchmark over the loop's recent closed-loop samples.
+    pub performance: PerformanceStatus,
 }
 
 /// A loop's model.
@@ -452,8 +455,15 @@ struct Task {
     lane_acc: [Vec<(f64, u32)>; 2],
     /// The latest complete profile per gauge.
     profiles: Arc<Mutex<[Option<Arc<Profile>>; 2]>>,
+    /// Minimum-variance benchmark per loop; slots as `last_verdict`: 0 = inner, 1 = outer.
+    performance: [PerformanceMonitor; 2],
     state_dirty: bool,
 }
+
+/// Inner-loop benchmark window: the last hour of scans, published after 30 min.
+const PERF_INNER: (usize, usize, usize) = (240, 120, 10);
+/// Outer-loop benchmark window: the last 2 h of outer samples, published after 1 h.
+const PERF_OUTER: (usize, usize, usize) = (60, 30, 5);
 
 /// Spawns the control task. `resume` carries the persisted state's modes to re-establish.
 #[allow(clippy::too_many_arguments)]
@@ -498,6 +508,7 @@ pub fn spawn(
         bad_scans: [0; 2],
         lane_acc: [Vec::new(), Vec::new()],
         profiles: profiles.clone(),
+        performance: [PERF_INNER, PERF_OUTER].map(|(w, min, order)| PerformanceMonitor::new(w, min, order)),
         state_dirty: false,
     };
     let first = Arc::new(task.build_snapshot());
@@ -546,6 +557,7 @@ fn empty_snapshot() -> Snapshot {
                 inverse_response_max: 0.0,
             },
         },
+        performance: PerformanceStatus { benchmark: None, collected: 0, needed: 0 },
     };
     Snapshot {
         t_ms: 0,
@@ -737,6 +749,12 @@ impl Task {
         }
         self.try_resume();
         let r = self.cascade().report().clone();
+        let delays = [LoopId::Inner, LoopId::Outer].map(|id| self.cascade().gpc(id).model().delay());
+        for (k, lr) in [(0usize, &r.inner), (1, &r.outer)] {
+            if lr.ran {
+                self.performance[k].sample(lr.mode, lr.sp, lr.working_sp, lr.pv.filter(|_| lr.pv_good), delays[k]);
+            }
+        }
         for (k, lr) in [(0usize, &r.outer), (1, &r.inner)] {
             if lr.ident.accepted {
                 self.last_model_ms[k] = Some(t);
@@ -1058,9 +1076,10 @@ impl Task {
                     last_rejection: last.rejection.map(|x| x.to_string()),
                     checks: cfg.checks,
                 },
+                performance: self.performance[k].status(),
             }
         };
-        // Verdict slots: 0 = thick (inner), 1 = thin (outer).
+        // Verdict (and benchmark) slots: 0 = thick (inner), 1 = thin (outer).
         let outer = lp(LoopId::Outer, 1);
         let inner = lp(LoopId::Inner, 0);
         let drive = self.station.drive();

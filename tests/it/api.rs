@@ -202,6 +202,24 @@ async fn two_step_commissioning_over_rest_then_history_events_and_kpis() {
     let s = t.status().await;
     assert_eq!(s["commissioning"]["step"], "done", "{}", s["commissioning"]);
     assert_eq!(s["loops"]["outer"]["model"]["source"], "identified");
+    // The minimum-variance benchmark: the inner loop has a full hour in CAS behind it; the outer
+    // window restarted at its last setpoint change and is still filling.
+    let perf = &s["loops"]["inner"]["performance"];
+    let b = &perf["benchmark"];
+    assert_eq!(b["samples"], 240, "{perf}");
+    assert_eq!(b["delay"], s["loops"]["inner"]["model"]["delay"]);
+    let (eta, rms, mv) =
+        (b["harris"].as_f64().unwrap(), b["two_sigma_pct"].as_f64().unwrap(), b["mv_two_sigma_pct"].as_f64().unwrap());
+    assert!(eta > 0.0 && eta <= 1.0 && mv <= rms && rms < 1.0, "{perf}");
+    let perf = &s["loops"]["outer"]["performance"];
+    assert!(perf["benchmark"].is_null(), "{perf}");
+    let (got, needed) = (perf["collected"].as_u64().unwrap(), perf["needed"].as_u64().unwrap());
+    assert!(got >= 12 && got < needed, "{perf}");
+    let m = reqwest::get(t.url("/metrics")).await.unwrap().text().await.unwrap();
+    let line = m.lines().find(|l| l.starts_with("filmline_loop_harris_index{loop=\"inner\"} ")).expect("inner index");
+    let v: f64 = line.rsplit(' ').next().unwrap().parse().unwrap();
+    assert!(v > 0.0 && v <= 1.0, "{line}");
+    assert!(!m.contains("filmline_loop_harris_index{loop=\"outer\"}"), "outer window is still filling");
     // History: every tag has rows; the thin film has been within ±1 % over the last 20 min.
     let to = s["time"].as_str().unwrap().to_string();
     let h = t.get(&format!("/api/v1/history?tags=outer.pv,inner.out&max_points=40&to={}", urlencode(&to))).await;

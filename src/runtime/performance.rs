@@ -1,0 +1,185 @@
+//! Online control performance monitoring: the minimum-variance benchmark of each loop over a
+//! rolling window of its own samples ([`crate::control::assess`]).
+//!
+//! A loop sample counts when the loop is closed (AUTO or CAS) and its measurement is good; its
+//! deviation is `100 · (PV − working SP) / working SP`. The benchmark assumes regulation, so the
+//! window starts again when the loop's mode changes or its *local* setpoint is changed (an operator
+//! action or a grade change); a cascade setpoint moving under the outer plan is part of normal
+//! operation and stays in. A bad or stale sample is skipped, not zero-filled. The window,
+//! the buffers and the estimate are preallocated: no allocation per sample. The window is not
+//! persisted: after a restart it fills again.
+
+use crate::control::assess::{self, MAX_AR_ORDER};
+use crate::control::modes::Mode;
+use serde::Serialize;
+use std::collections::VecDeque;
+
+/// The benchmark of one loop, as published in its snapshot.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct PerformanceSnapshot {
+    /// Harris index `η = σ²_mv / E[e²]` (0…1; 1 = no controller could do better with this
+    /// delay).
+    pub harris: f64,
+    /// Two standard deviations (RMS) of the deviation over the window (% of setpoint).
+    pub two_sigma_pct: f64,
+    /// What a minimum-variance controller would leave (% of setpoint).
+    pub mv_two_sigma_pct: f64,
+    /// Loop samples in the window.
+    pub samples: usize,
+    /// Loop delay assumed (samples): the model's.
+    pub delay: usize,
+}
+
+/// A loop's benchmark and how far the window is towards the next one.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct PerformanceStatus {
+    /// The latest benchmark; `None` until the window holds `needed` samples.
+    pub benchmark: Option<PerformanceSnapshot>,
+    /// Loop samples in the window now.
+    pub collected: usize,
+    /// Samples needed before the first benchmark of a window.
+    pub needed: usize,
+}
+
+/// Rolling benchmark of one loop.
+#[derive(Debug, Clone)]
+pub struct PerformanceMonitor {
+    window: VecDeque<f64>,
+    capacity: usize,
+    min_samples: usize,
+    order: usize,
+    scratch: Vec<f64>,
+    local_sp: Option<f64>,
+    mode: Option<Mode>,
+    last: Option<PerformanceSnapshot>,
+}
+
+impl PerformanceMonitor {
+    /// A monitor over the last `capacity` loop samples, publishing once it holds `min_samples`
+    /// (at least five per AR coefficient), with an AR model of `order` (clamped to 1 …
+    /// [`MAX_AR_ORDER`]).
+    pub fn new(capacity: usize, min_samples: usize, order: usize) -> Self {
+        let order = order.clamp(1, MAX_AR_ORDER);
+        let min_samples = min_samples.max(assess::MIN_SAMPLES_PER_COEF * order);
+        let capacity = capacity.max(min_samples);
+        Self {
+            window: VecDeque::with_capacity(capacity),
+            capacity,
+            min_samples,
+            order,
+            scratch: Vec::with_capacity(capacity),
+            local_sp: None,
+            mode: None,
+            last: None,
+        }
+    }
+
+    /// One loop sample. `pv` is `None` when the measurement was not good.
+    pub fn sample(&mut self, mode: Mode, local_sp: f64, working_sp: f64, pv: Option<f64>, delay: usize) {
+        let changed = self.local_sp.is_some_and(|s| s != local_sp) || self.mode.is_some_and(|m| m != mode);
+        self.local_sp = Some(local_sp);
+        self.mode = Some(mode);
+        if mode == Mode::Man || changed {
+            self.reset();
+            if mode == Mode::Man {
+                return;
+            }
+        }
+        let Some(pv) = pv.filter(|v| v.is_finite()) else { return };
+        if !(working_sp.is_finite() && working_sp != 0.0) {
+            return;
+        }
+        if self.window.len() == self.capacity {
+            self.window.pop_front();
+        }
+        self.window.push_back(100.0 * (pv - working_sp) / working_sp);
+        if self.window.len() < self.min_samples {
+            return;
+        }
+        self.scratch.clear();
+        self.scratch.extend(self.window.iter().copied());
+        self.last = assess::harris(&self.scratch, delay, self.order).ok().map(|a| PerformanceSnapshot {
+            harris: a.harris,
+            two_sigma_pct: 2.0 * a.rms,
+            mv_two_sigma_pct: 2.0 * a.mv_sigma,
+            samples: a.samples,
+            delay,
+        });
+    }
+
+    /// The latest benchmark; `None` until the window holds enough samples.
+    pub fn snapshot(&self) -> Option<PerformanceSnapshot> {
+        self.last
+    }
+
+    /// Samples collected towards the next benchmark.
+    pub fn collected(&self) -> usize {
+        self.window.len()
+    }
+
+    /// The benchmark with the window's progress.
+    pub fn status(&self) -> PerformanceStatus {
+        PerformanceStatus { benchmark: self.last, collected: self.window.len(), needed: self.min_samples }
+    }
+
+    fn reset(&mut self) {
+        self.window.clear();
+        self.last = None;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn wiggle(k: usize) -> f64 {
+        // A deterministic, aperiodic error around 100.
+        100.0 + 0.5 * ((k as f64 * 0.731).sin() + (k as f64 * 1.913).cos() * 0.7)
+    }
+
+    #[test]
+    fn publishes_once_the_window_is_long_enough_and_only_while_closed() {
+        let mut m = PerformanceMonitor::new(240, 120, 10);
+        for k in 0..119 {
+            m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(k)), 3);
+        }
+        assert!(m.snapshot().is_none());
+        m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(119)), 3);
+        let s = m.snapshot().expect("published");
+        assert_eq!(s.samples, 120);
+        assert!((0.0..=1.0).contains(&s.harris));
+        assert!(s.mv_two_sigma_pct <= s.two_sigma_pct);
+        // A bad sample is skipped, not counted.
+        m.sample(Mode::Auto, 100.0, 100.0, None, 3);
+        assert_eq!(m.collected(), 120);
+        // The window is bounded.
+        for k in 0..500 {
+            m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(k)), 3);
+        }
+        assert_eq!(m.snapshot().expect("published").samples, 240);
+        // Opening the loop, changing its mode or its setpoint starts again.
+        m.sample(Mode::Man, 100.0, 100.0, Some(100.0), 3);
+        assert!(m.snapshot().is_none());
+        assert_eq!(m.collected(), 0);
+        for k in 0..130 {
+            m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(k)), 3);
+        }
+        assert!(m.snapshot().is_some());
+        m.sample(Mode::Auto, 95.0, 95.0, Some(95.2), 3);
+        assert!(m.snapshot().is_none());
+        assert_eq!(m.collected(), 1);
+        m.sample(Mode::Cas, 95.0, 95.0, Some(95.2), 3);
+        assert_eq!(m.collected(), 1, "a mode change restarts the window");
+    }
+
+    #[test]
+    fn a_moving_cascade_setpoint_does_not_restart_the_window() {
+        let mut m = PerformanceMonitor::new(100, 50, 5);
+        for k in 0..80 {
+            let working = 100.0 + 0.01 * k as f64;
+            m.sample(Mode::Auto, 100.0, working, Some(working + wiggle(k) - 100.0), 2);
+        }
+        assert_eq!(m.collected(), 80);
+        assert!(m.snapshot().is_some());
+    }
+}
