@@ -168,6 +168,11 @@ pub async fn metrics(State(ctx): State<ApiContext>) -> Response {
             "# HELP filmline_can_disconnected 1 while the bus connection is down\n# TYPE filmline_can_disconnected gauge\nfilmline_can_disconnected {}",
             u8::from(b.disconnected)
         );
+        let _ = writeln!(
+            s,
+            "# HELP filmline_can_reconnects_total Reconnections after a lost bus connection\n# TYPE filmline_can_reconnects_total counter\nfilmline_can_reconnects_total {}",
+            b.reconnects
+        );
     }
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], s).into_response()
 }

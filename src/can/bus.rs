@@ -1,12 +1,14 @@
 //! A connection to the bus as two channels: frames to send, frames received. [`open`] takes the
 //! URL of `--can`: `socketcand://HOST:PORT/BUS` (a socketcand gateway or `filmline can-hub`) or
-//! `socketcan:IFACE` (a Linux CAN interface through the kernel's AF_CAN sockets).
+//! `socketcan:IFACE` (a Linux CAN interface through the kernel's AF_CAN sockets). A port
+//! outlives its connection: a restarted gateway or hub is reconnected to with back-off.
 
 use super::codec::Frame;
 use super::socketcand::{self, Client};
 use serde::Serialize;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Duration;
 use tokio::sync::mpsc;
 use tokio::task::JoinHandle;
 
@@ -25,10 +27,12 @@ pub struct BusStats {
     pub counter_errors: AtomicU64,
     /// Timeouts (drive status or a heartbeat missing).
     pub timeouts: AtomicU64,
-    /// Frames dropped because the receiver was behind.
+    /// Frames dropped: received while the receiver was behind, or sent while disconnected.
     pub dropped: AtomicU64,
     /// The connection failed (then 1 until reconnected).
     pub disconnected: AtomicU64,
+    /// Reconnections after a lost connection.
+    pub reconnects: AtomicU64,
 }
 
 /// A snapshot of [`BusStats`].
@@ -50,6 +54,8 @@ pub struct BusCounts {
     pub dropped: u64,
     /// Connection down.
     pub disconnected: bool,
+    /// Reconnections.
+    pub reconnects: u64,
 }
 
 impl BusStats {
@@ -65,6 +71,7 @@ impl BusStats {
             timeouts: g(&self.timeouts),
             dropped: g(&self.dropped),
             disconnected: g(&self.disconnected) != 0,
+            reconnects: g(&self.reconnects),
         }
     }
 }
@@ -106,52 +113,6 @@ pub enum BusError {
     },
 }
 
-/// Opens a kernel CAN interface (SocketCAN, Linux).
-fn open_socketcan(url: &str, iface: &str) -> Result<Port, BusError> {
-    use socketcan::{CanFrame, EmbeddedFrame, Id, StandardId};
-    let sock =
-        socketcan::tokio::CanSocket::open(iface).map_err(|source| BusError::Socketcan { url: url.into(), source })?;
-    let (tx, mut to_bus) = mpsc::channel::<Frame>(4096);
-    let (from_bus, rx) = mpsc::channel::<Frame>(65_536);
-    let stats = Arc::new(BusStats::default());
-    let st = stats.clone();
-    let task = tokio::spawn(async move {
-        loop {
-            tokio::select! {
-                f = to_bus.recv() => match f {
-                    Some(f) => {
-                        let Some(frame) = StandardId::new(f.id).and_then(|id| CanFrame::new(id, f.bytes())) else {
-                            st.bad_frames.fetch_add(1, Ordering::Relaxed);
-                            continue;
-                        };
-                        if sock.write_frame(frame).await.is_err() { break; }
-                        st.tx_frames.fetch_add(1, Ordering::Relaxed);
-                    }
-                    None => break,
-                },
-                got = sock.read_frame() => match got {
-                    Ok(frame) => {
-                        st.rx_frames.fetch_add(1, Ordering::Relaxed);
-                        let (Id::Standard(id), data) = (frame.id(), frame.data()) else {
-                            st.bad_frames.fetch_add(1, Ordering::Relaxed);
-                            continue;
-                        };
-                        let mut d = [0u8; 8];
-                        let n = data.len().min(8);
-                        d[..n].copy_from_slice(&data[..n]);
-                        if from_bus.try_send(Frame { id: id.as_raw(), len: n as u8, data: d }).is_err() {
-                            st.dropped.fetch_add(1, Ordering::Relaxed);
-                        }
-                    }
-                    Err(_) => break,
-                },
-            }
-        }
-        st.disconnected.store(1, Ordering::Relaxed);
-    });
-    Ok(Port { tx, rx, stats, task })
-}
-
 /// Parses `socketcand://HOST:PORT/BUS` into `(HOST:PORT, BUS)`.
 pub fn parse_url(url: &str) -> Result<(String, String), BusError> {
     let rest = url.strip_prefix("socketcand://").ok_or_else(|| BusError::Url(url.into()))?;
@@ -162,10 +123,171 @@ pub fn parse_url(url: &str) -> Result<(String, String), BusError> {
     Ok((addr.to_string(), bus.to_string()))
 }
 
-/// One interface for every transport: open a connection to the bus as a [`Port`].
-pub trait Transport: Send + Sync {
-    /// Opens the connection.
-    fn open(&self) -> impl std::future::Future<Output = Result<Port, BusError>> + Send;
+/// One interface for every transport: how to (re)connect to the bus. [`Transport::open`] makes
+/// a [`Port`] of it that stays usable across connection losses.
+pub trait Transport: Send + Sync + 'static {
+    /// Connects once.
+    fn connect(&self) -> impl std::future::Future<Output = Result<Link, BusError>> + Send;
+
+    /// Connects, then keeps the connection: when it drops, the port reports `disconnected`,
+    /// discards (and counts as dropped) what is sent meanwhile, and reconnects with back-off
+    /// ([`RECONNECT_MIN`] doubling up to [`RECONNECT_MAX`]). The first connection must succeed,
+    /// so a wrong address fails at start-up instead of looking like a lost bus.
+    fn open(self) -> impl std::future::Future<Output = Result<Port, BusError>> + Send
+    where
+        Self: Sized,
+    {
+        async move {
+            let first = self.connect().await?;
+            Ok(supervise(self, first))
+        }
+    }
+}
+
+/// First wait before reconnecting.
+pub const RECONNECT_MIN: Duration = Duration::from_millis(100);
+/// Longest wait between reconnection attempts.
+pub const RECONNECT_MAX: Duration = Duration::from_secs(5);
+
+/// One live connection of either transport.
+pub enum Link {
+    /// A socketcand session in raw mode.
+    Socketcand {
+        /// Read half.
+        rd: socketcand::Reader,
+        /// Write half.
+        wr: tokio::net::tcp::OwnedWriteHalf,
+    },
+    /// A kernel CAN socket.
+    SocketCan(socketcan::tokio::CanSocket),
+}
+
+impl std::fmt::Debug for Link {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Link::Socketcand { .. } => "Link::Socketcand",
+            Link::SocketCan(_) => "Link::SocketCan",
+        })
+    }
+}
+
+/// How a connection's pump ended.
+enum Ended {
+    /// The port was dropped: stop.
+    Closed,
+    /// The connection failed: reconnect.
+    Lost,
+}
+
+/// Moves frames between the port's channels and one connection until either ends.
+async fn pump(
+    link: &mut Link,
+    to_bus: &mut mpsc::Receiver<Frame>,
+    from_bus: &mpsc::Sender<Frame>,
+    st: &BusStats,
+) -> Ended {
+    let deliver = |f: Frame| {
+        st.rx_frames.fetch_add(1, Ordering::Relaxed);
+        if from_bus.try_send(f).is_err() {
+            st.dropped.fetch_add(1, Ordering::Relaxed);
+        }
+    };
+    match link {
+        Link::Socketcand { rd, wr } => loop {
+            tokio::select! {
+                f = to_bus.recv() => match f {
+                    Some(f) => {
+                        if socketcand::send(wr, &f).await.is_err() { return Ended::Lost; }
+                        st.tx_frames.fetch_add(1, Ordering::Relaxed);
+                    }
+                    None => return Ended::Closed,
+                },
+                got = socketcand::recv(rd) => match got {
+                    Ok(Some(f)) => deliver(f),
+                    // A frame of another bus user (extended id): counted, not acted on.
+                    Err(socketcand::ProtocolError::Foreign(_)) => {
+                        st.rx_frames.fetch_add(1, Ordering::Relaxed);
+                        st.bad_frames.fetch_add(1, Ordering::Relaxed);
+                    }
+                    _ => return Ended::Lost,
+                },
+            }
+        },
+        Link::SocketCan(sock) => {
+            use socketcan::{CanFrame, EmbeddedFrame, Id, StandardId};
+            loop {
+                tokio::select! {
+                    f = to_bus.recv() => match f {
+                        Some(f) => {
+                            let Some(frame) = StandardId::new(f.id).and_then(|id| CanFrame::new(id, f.bytes())) else {
+                                st.bad_frames.fetch_add(1, Ordering::Relaxed);
+                                continue;
+                            };
+                            if sock.write_frame(frame).await.is_err() { return Ended::Lost; }
+                            st.tx_frames.fetch_add(1, Ordering::Relaxed);
+                        }
+                        None => return Ended::Closed,
+                    },
+                    got = sock.read_frame() => match got {
+                        Ok(frame) => {
+                            let (Id::Standard(id), data) = (frame.id(), frame.data()) else {
+                                st.rx_frames.fetch_add(1, Ordering::Relaxed);
+                                st.bad_frames.fetch_add(1, Ordering::Relaxed);
+                                continue;
+                            };
+                            let mut d = [0u8; 8];
+                            let n = data.len().min(8);
+                            d[..n].copy_from_slice(&data[..n]);
+                            deliver(Frame { id: id.as_raw(), len: n as u8, data: d });
+                        }
+                        Err(_) => return Ended::Lost,
+                    },
+                }
+            }
+        }
+    }
+}
+
+/// The port's task: pump the connection, and reconnect when it drops.
+fn supervise<T: Transport>(transport: T, first: Link) -> Port {
+    let (tx, mut to_bus) = mpsc::channel::<Frame>(4096);
+    let (from_bus, rx) = mpsc::channel::<Frame>(65_536);
+    let stats = Arc::new(BusStats::default());
+    let st = stats.clone();
+    let task = tokio::spawn(async move {
+        let mut link = first;
+        loop {
+            if let Ended::Closed = pump(&mut link, &mut to_bus, &from_bus, &st).await {
+                break;
+            }
+            drop(link);
+            st.disconnected.store(1, Ordering::Relaxed);
+            let mut wait = RECONNECT_MIN;
+            link = loop {
+                let sleep = tokio::time::sleep(wait);
+                tokio::pin!(sleep);
+                loop {
+                    tokio::select! {
+                        _ = &mut sleep => break,
+                        f = to_bus.recv() => match f {
+                            // Nothing to send it on: counted, never queued for later (a stale
+                            // drive command must not arrive after the reconnection).
+                            Some(_) => { st.dropped.fetch_add(1, Ordering::Relaxed); }
+                            None => return,
+                        },
+                    }
+                }
+                match transport.connect().await {
+                    Ok(l) => break l,
+                    Err(_) => wait = (wait * 2).min(RECONNECT_MAX),
+                }
+            };
+            st.disconnected.store(0, Ordering::Relaxed);
+            st.reconnects.fetch_add(1, Ordering::Relaxed);
+        }
+        st.disconnected.store(1, Ordering::Relaxed);
+    });
+    Port { tx, rx, stats, task }
 }
 
 /// A socketcand server (a gateway or `filmline can-hub`): `socketcand://HOST:PORT/BUS`.
@@ -185,14 +307,20 @@ pub struct SocketCan {
 }
 
 impl Transport for Socketcand {
-    async fn open(&self) -> Result<Port, BusError> {
-        open_socketcand(&self.addr, &self.bus).await
+    async fn connect(&self) -> Result<Link, BusError> {
+        let url = format!("socketcand://{}/{}", self.addr, self.bus);
+        let client =
+            Client::connect(&self.addr, &self.bus).await.map_err(|source| BusError::Connect { url, source })?;
+        let (rd, wr) = client.split();
+        Ok(Link::Socketcand { rd, wr })
     }
 }
 
 impl Transport for SocketCan {
-    async fn open(&self) -> Result<Port, BusError> {
-        open_socketcan(&format!("socketcan:{}", self.iface), &self.iface)
+    async fn connect(&self) -> Result<Link, BusError> {
+        let sock = socketcan::tokio::CanSocket::open(&self.iface)
+            .map_err(|source| BusError::Socketcan { url: format!("socketcan:{}", self.iface), source })?;
+        Ok(Link::SocketCan(sock))
     }
 }
 
@@ -206,43 +334,4 @@ pub async fn open(url: &str) -> Result<Port, BusError> {
     }
     let (addr, bus) = parse_url(url)?;
     Socketcand { addr, bus }.open().await
-}
-
-async fn open_socketcand(addr: &str, bus: &str) -> Result<Port, BusError> {
-    let url = format!("socketcand://{addr}/{bus}");
-    let client = Client::connect(addr, bus).await.map_err(|source| BusError::Connect { url, source })?;
-    let (mut rd, mut wr) = client.split();
-    let (tx, mut to_bus) = mpsc::channel::<Frame>(4096);
-    let (from_bus, rx) = mpsc::channel::<Frame>(65_536);
-    let stats = Arc::new(BusStats::default());
-    let st = stats.clone();
-    let task = tokio::spawn(async move {
-        loop {
-            tokio::select! {
-                f = to_bus.recv() => match f {
-                    Some(f) => {
-                        if socketcand::send(&mut wr, &f).await.is_err() { break; }
-                        st.tx_frames.fetch_add(1, Ordering::Relaxed);
-                    }
-                    None => break,
-                },
-                got = socketcand::recv(&mut rd) => match got {
-                    Ok(Some(f)) => {
-                        st.rx_frames.fetch_add(1, Ordering::Relaxed);
-                        if from_bus.try_send(f).is_err() {
-                            st.dropped.fetch_add(1, Ordering::Relaxed);
-                        }
-                    }
-                    // A frame of another bus user (extended id): counted, not acted on.
-                    Err(socketcand::ProtocolError::Foreign(_)) => {
-                        st.rx_frames.fetch_add(1, Ordering::Relaxed);
-                        st.bad_frames.fetch_add(1, Ordering::Relaxed);
-                    }
-                    _ => break,
-                },
-            }
-        }
-        st.disconnected.store(1, Ordering::Relaxed);
-    });
-    Ok(Port { tx, rx, stats, task })
 }

@@ -31,7 +31,7 @@ pub enum Severity {
 }
 
 /// Every alarm the runtime knows, with its id (stable, used in the API) and severity.
-pub const ALARMS: [(&str, Severity); 10] = [
+pub const ALARMS: [(&str, Severity); 11] = [
     ("thin_deviation", Severity::High),
     ("thick_deviation", Severity::Medium),
     ("thick_gauge", Severity::High),
@@ -39,6 +39,7 @@ pub const ALARMS: [(&str, Severity); 10] = [
     ("inner_model", Severity::Medium),
     ("outer_model", Severity::Medium),
     ("drive_fault", Severity::High),
+    ("can_bus", Severity::High),
     ("output_saturated", Severity::Medium),
     ("history", Severity::Medium),
     ("loop_overrun", Severity::Low),

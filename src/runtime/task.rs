@@ -925,6 +925,13 @@ impl Task {
             || format!("cast-drum drive not ready (fault {:?}); loops shed to MAN", drive.and_then(|d| d.fault)),
             t,
         ));
+        let bus = self.line.bus_stats();
+        changes.push(self.alarms.set(
+            "can_bus",
+            bus.is_some_and(|b| b.disconnected),
+            || "CAN bus connection lost; reconnecting (drive and gauges unreachable)".into(),
+            t,
+        ));
         let sat = r.inner.saturated != Saturation::None && r.inner.mode != Mode::Man;
         changes.push(self.alarms.set(
             "output_saturated",

@@ -12,7 +12,11 @@ use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::sync::watch;
 
 async fn start_hub() -> (String, Arc<HubStats>, watch::Sender<bool>) {
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    start_hub_at("127.0.0.1:0").await
+}
+
+async fn start_hub_at(addr: &str) -> (String, Arc<HubStats>, watch::Sender<bool>) {
+    let listener = tokio::net::TcpListener::bind(addr).await.unwrap();
     let addr = listener.local_addr().unwrap().to_string();
     let stats = Arc::new(HubStats::default());
     let (tx, rx) = watch::channel(false);
@@ -347,4 +351,111 @@ async fn the_drive_watchdog_trips_on_silence_and_needs_an_enable_edge() {
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     assert_eq!(status(&mut me, 150).await, (true, false, 0));
+}
+
+/// A restarted hub (or gateway) is reconnected to: while it is gone the port says
+/// `disconnected` and counts what could not be sent, never queueing it for later; afterwards
+/// frames flow again both ways.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_restarted_hub_is_reconnected_and_nothing_stale_is_sent_after() {
+    use filmline::can::bus::Port;
+    use filmline::can::codec::{Frame, Node};
+    let (addr, _, stop) = start_hub().await;
+    let url = format!("socketcand://{addr}/can0");
+    let mut a = filmline::can::bus::open(&url).await.unwrap();
+    let mut b = filmline::can::bus::open(&url).await.unwrap();
+    let hb = |state| filmline::can::encode(&filmline::can::Message::Heartbeat { node: Node::Hmi, state }).unwrap();
+    async fn until(what: &str, cond: impl Fn() -> bool) {
+        for _ in 0..100 {
+            if cond() {
+                return;
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        panic!("timed out waiting for {what}");
+    }
+    // The hub subscribes a new client shortly after its handshake: send until one arrives.
+    async fn relay(from: &Port, to: &mut Port, f: Frame) -> Frame {
+        for _ in 0..30 {
+            from.tx.send(f).await.unwrap();
+            if let Ok(got) = tokio::time::timeout(Duration::from_millis(100), to.rx.recv()).await {
+                return got.unwrap();
+            }
+        }
+        panic!("no frame relayed");
+    }
+    assert_eq!(relay(&a, &mut b, hb(1)).await, hb(1));
+
+    stop.send(true).unwrap();
+    until("a disconnected", || a.stats.counts().disconnected).await;
+    until("b disconnected", || b.stats.counts().disconnected).await;
+    // Sent while there is no connection: dropped and counted.
+    let before = a.stats.counts().dropped;
+    a.tx.send(hb(2)).await.unwrap();
+    until("the frame counted as dropped", || a.stats.counts().dropped > before).await;
+
+    let (_, _, _stop2) = start_hub_at(&addr).await;
+    until("both reconnected", || {
+        let (ca, cb) = (a.stats.counts(), b.stats.counts());
+        !ca.disconnected && !cb.disconnected && ca.reconnects == 1 && cb.reconnects == 1
+    })
+    .await;
+    // What b still holds is hb(1) repeats from before the restart, never the dropped hb(2).
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    while let Ok(f) = b.rx.try_recv() {
+        assert_eq!(f, hb(1), "a frame sent while disconnected arrived after the reconnection");
+    }
+    assert_eq!(relay(&a, &mut b, hb(3)).await, hb(3));
+    while a.rx.try_recv().is_ok() {}
+    assert_eq!(relay(&b, &mut a, hb(4)).await, hb(4));
+}
+
+/// The HMI on a bus whose hub restarts: the `can_bus` alarm is raised while it is gone, both
+/// the HMI and the line node reconnect by themselves, the alarm clears and drive status flows
+/// again; the loops stay as the operator left them (here MAN).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_hmi_raises_the_bus_alarm_and_reconnects_after_a_hub_restart() {
+    let speedup = 150.0;
+    let (addr, _, hub_stop) = start_hub().await;
+    let url = format!("socketcand://{addr}/vcan0");
+    let (_line_stop, _line_task) = start_line(&url, speedup).await;
+    let t = start_hmi(&url, speedup).await;
+    t.wait_line(60.0).await;
+    assert!(t.status().await["line"]["ready"].as_bool().unwrap());
+
+    hub_stop.send(true).unwrap();
+    let alarm = |s: &serde_json::Value| s["alarms"].as_array().unwrap().iter().find(|a| a["id"] == "can_bus").cloned();
+    let mut raised = None;
+    for _ in 0..100 {
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        let s = t.status().await;
+        if let Some(a) = alarm(&s).filter(|a| a["state"] == "active_unacked") {
+            assert!(s["line"]["bus"]["disconnected"].as_bool().unwrap(), "{}", s["line"]);
+            raised = Some(a);
+            break;
+        }
+    }
+    let raised = raised.expect("no can_bus alarm within 2 s of the hub going away");
+    assert!(raised["message"].as_str().unwrap().contains("reconnecting"), "{raised}");
+
+    let (_, _, _hub2) = start_hub_at(&addr).await;
+    let mut back = false;
+    for _ in 0..150 {
+        tokio::time::sleep(Duration::from_millis(40)).await;
+        let s = t.status().await;
+        let bus = &s["line"]["bus"];
+        if !bus["disconnected"].as_bool().unwrap()
+            && s["line"]["ready"].as_bool().unwrap()
+            && alarm(&s).is_some_and(|a| a["state"] == "cleared_unacked")
+        {
+            assert_eq!(bus["reconnects"], 1, "{bus}");
+            assert_eq!(s["loops"]["inner"]["mode"], "MAN");
+            back = true;
+            break;
+        }
+    }
+    assert!(back, "not reconnected within 6 s: {}", t.status().await["line"]);
+    let m = reqwest::get(t.url("/metrics")).await.unwrap().text().await.unwrap();
+    assert!(m.contains("filmline_can_reconnects_total 1"), "{m}");
+    t.stop().await;
 }
