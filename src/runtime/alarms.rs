@@ -4,10 +4,10 @@
 //! alarms disappear. Conditions with a deadband and a delay (thickness deviation) are debounced
 //! by [`Debounce`] before they reach [`Alarms::set`].
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// ISA-18.2 alarm state (the normal state is not listed).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum AlarmState {
     /// Condition present, not acknowledged.
@@ -62,6 +62,22 @@ pub struct Alarm {
     pub changed_ms: i64,
 }
 
+/// An alarm as kept in the persisted state, so an unacknowledged alarm survives a restart
+/// (ISA-18.2: only an operator's acknowledgement ends it). The severity comes from [`ALARMS`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SavedAlarm {
+    /// Id.
+    pub id: String,
+    /// State when saved.
+    pub state: AlarmState,
+    /// Its text.
+    pub message: String,
+    /// When it was raised (ms).
+    pub raised_ms: i64,
+    /// When its state last changed (ms).
+    pub changed_ms: i64,
+}
+
 /// A change of an alarm's state, for the event log.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct AlarmChange {
@@ -94,6 +110,43 @@ impl Alarms {
     /// Alarms not in the normal state, in the order they were raised.
     pub fn list(&self) -> &[Alarm] {
         &self.list
+    }
+
+    /// The table as saved in the persisted state.
+    pub fn saved(&self) -> Vec<SavedAlarm> {
+        self.list
+            .iter()
+            .map(|a| SavedAlarm {
+                id: a.id.to_string(),
+                state: a.state,
+                message: a.message.clone(),
+                raised_ms: a.raised_ms,
+                changed_ms: a.changed_ms,
+            })
+            .collect()
+    }
+
+    /// Restores a saved table; returns the ids it does not know (a newer or older version's),
+    /// which are not restored. An alarm restored active is re-judged at the next evaluation:
+    /// if its condition has gone, it clears as it would have without the restart.
+    pub fn restore(&mut self, saved: &[SavedAlarm]) -> Vec<String> {
+        let mut unknown = Vec::new();
+        self.list.clear();
+        for a in saved {
+            match ALARMS.iter().find(|(k, _)| *k == a.id) {
+                Some(&(id, severity)) if !self.list.iter().any(|x| x.id == id) => self.list.push(Alarm {
+                    id,
+                    severity,
+                    state: a.state,
+                    message: a.message.clone(),
+                    raised_ms: a.raised_ms,
+                    changed_ms: a.changed_ms,
+                }),
+                Some(_) => {}
+                None => unknown.push(a.id.clone()),
+            }
+        }
+        unknown
     }
 
     /// Sets the condition of `id`; returns the state change, if any.

@@ -334,6 +334,9 @@ pub struct PersistedState {
     /// When each identifier last had an estimate accepted (`[outer, inner]`, ms).
     #[serde(default)]
     pub identified_ms: [Option<i64>; 2],
+    /// Alarms not in the normal state (unacknowledged ones must survive a restart).
+    #[serde(default)]
+    pub alarms: Vec<super::alarms::SavedAlarm>,
 }
 
 /// One loop's persisted state.
@@ -511,6 +514,15 @@ pub fn spawn(
         performance: [PERF_INNER, PERF_OUTER].map(|(w, min, order)| PerformanceMonitor::new(w, min, order)),
         state_dirty: false,
     };
+    if let Some(saved) = resume {
+        for id in task.alarms.restore(&saved.alarms) {
+            task.record_event(EventRecord::system(
+                task.now_ms(),
+                "alarm",
+                format!("{id}: saved alarm not restored (unknown to this version)"),
+            ));
+        }
+    }
     let first = Arc::new(task.build_snapshot());
     let (snap_tx, snap_rx) = watch::channel(first);
     task.snapshot = snap_tx;
@@ -966,6 +978,7 @@ impl Task {
         let state = c.state.map_or("normal".to_string(), |s| format!("{s:?}"));
         self.record_event(EventRecord::system(t, "alarm", format!("{}: {} ({})", c.id, state, c.message)));
         let _ = self.live.send(Broadcast::Alarm(Arc::new(c)));
+        self.state_dirty = true;
     }
 
     fn send_history(&self, r: Record) {
@@ -1022,6 +1035,7 @@ impl Task {
             outer: lp(LoopId::Outer),
             inner: lp(LoopId::Inner),
             identified_ms: self.last_model_ms,
+            alarms: self.alarms.saved(),
         };
         match serde_json::to_string(&state) {
             Ok(json) => self.send_history(Record::State { t_ms: self.now_ms(), json }),

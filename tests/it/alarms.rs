@@ -46,3 +46,27 @@ fn debounce_needs_the_delay_and_clears_inside_the_deadband() {
     assert!(d.update(Some(0.7)));
     assert!(!d.update(Some(0.7)));
 }
+
+#[test]
+fn a_saved_table_is_restored_without_unknown_or_repeated_ids() {
+    use filmline::runtime::alarms::{AlarmState, Alarms, SavedAlarm};
+    let mut a = Alarms::default();
+    a.set("thin_gauge", true, || "gauge 2 off sheet".into(), 1_000);
+    a.set("thin_gauge", false, String::new, 2_000);
+    a.set("drive_fault", true, || "drive".into(), 3_000);
+    let mut saved = a.saved();
+    saved.push(SavedAlarm {
+        id: "retired_alarm".into(),
+        state: AlarmState::ActiveUnacked,
+        message: "from another version".into(),
+        raised_ms: 0,
+        changed_ms: 0,
+    });
+    saved.push(saved[0].clone());
+    let mut b = Alarms::default();
+    assert_eq!(b.restore(&saved), vec!["retired_alarm".to_string()]);
+    assert_eq!(b.list(), a.list());
+    // Restored active, its condition gone at the first evaluation: cleared, still to be acked.
+    let change = b.set("drive_fault", false, String::new, 4_000).expect("a state change");
+    assert_eq!(change.state, Some(AlarmState::ClearedUnacked));
+}

@@ -698,6 +698,35 @@ async fn a_late_tick_is_skipped_and_counted_never_replayed() {
     assert_eq!(outs.len(), 5);
 }
 
+/// ISA-18.2: an alarm nobody acknowledged is still there after a restart, with its times.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_unacknowledged_alarm_survives_a_restart() {
+    let dir = temp_dir("alarm-restart");
+    let t = spawn_app_with(test_config(&dir, 500.0), dir.clone()).await;
+    t.wait_line(150.0).await;
+    t.put("/api/v1/sim/disturbances", json!({"thin_gauge": {"kind": "off_sheet"}})).await;
+    t.wait_line(60.0).await;
+    t.put("/api/v1/sim/disturbances", json!({})).await;
+    t.wait_line(120.0).await;
+    let find = |v: &Value| v.as_array().unwrap().iter().find(|a| a["id"] == "thin_gauge").cloned();
+    let before = find(&t.get("/api/v1/alarms").await).expect("thin_gauge alarm");
+    assert_eq!(before["state"], "cleared_unacked", "{before}");
+    let dir = t.stop().await;
+
+    let t = spawn_app_with(test_config(&dir, 500.0), dir.clone()).await;
+    t.wait_line(60.0).await;
+    let after = find(&t.get("/api/v1/alarms").await).expect("thin_gauge alarm lost in the restart");
+    assert_eq!(after, before);
+    let (s, v) = t.call(&t.token, reqwest::Method::POST, "/api/v1/alarms/thin_gauge/ack", None).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    assert!(find(&v).is_none(), "{v}");
+    // Acknowledged and cleared: not brought back by the next restart either.
+    let dir = t.stop().await;
+    let t = spawn_app_with(test_config(&dir, 500.0), dir.clone()).await;
+    assert!(find(&t.get("/api/v1/alarms").await).is_none());
+    t.stop().await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_alarm_is_raised_acknowledged_and_cleared_through_the_api() {
     let t = spawn_app(500.0).await;
