@@ -5,6 +5,8 @@
 //!   solve, i.e. everything the inner loop does per 15 s scan.
 //! * `constrained_inner_step`: the same loop with rate limits tight enough that the QP is active
 //!   on every step.
+//! * `harris_inner_window`: the minimum-variance benchmark the runtime refits on every inner
+//!   sample (AR(10) on the last 240 deviations, delay 3).
 //!
 //! Run: `cargo bench --bench control_step`.
 
@@ -88,6 +90,10 @@ fn bench(c: &mut Criterion) {
         .count();
     assert!(constrained >= 50, "the constrained bench must exercise the QP ({constrained}/100 steps did)");
     c.bench_function("constrained_inner_step", |b| b.iter(|| black_box(l.step())));
+    let window: Vec<f64> = (0..240).map(|k| (k as f64 * 0.37).sin() + 0.5 * (k as f64 * 1.71).cos()).collect();
+    c.bench_function("harris_inner_window", |b| {
+        b.iter(|| black_box(filmline::control::assess::harris(black_box(&window), 3, 10)))
+    });
 }
 
 criterion_group!(benches, bench);

@@ -117,3 +117,21 @@ fn cascade_step_does_not_allocate() {
     });
     assert_eq!(n, 0, "Cascade::step allocated {n} times");
 }
+
+#[test]
+fn the_performance_monitor_does_not_allocate_per_sample() {
+    use filmline::runtime::performance::PerformanceMonitor;
+    let mut m = PerformanceMonitor::new(240, 120, 10);
+    let pv = |k: usize| 1040.0 + 5.0 * ((k as f64 * 0.37).sin() + 0.5 * (k as f64 * 1.71).cos());
+    // Fill the window first (the deque and scratch are preallocated, but fill them anyway).
+    for k in 0..300 {
+        m.sample(Mode::Auto, 1040.0, 1040.0, Some(pv(k)), 3);
+    }
+    assert!(m.status().benchmark.is_some());
+    let n = allocations_during(|| {
+        for k in 300..600 {
+            m.sample(Mode::Auto, 1040.0, 1040.0, Some(pv(k)), 3);
+        }
+    });
+    assert_eq!(n, 0, "{n} allocations in 300 monitored samples (each refits the AR model)");
+}
