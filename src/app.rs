@@ -188,7 +188,7 @@ impl Application {
         } else {
             api::router(ctx).fallback_service(tower_http::services::ServeDir::new(&cfg.server.static_dir))
         };
-        let listener = tokio::net::TcpListener::bind(&cfg.server.bind)
+        let listener = listen(&cfg.server.bind, cfg.server.socket_send_buffer_bytes)
             .await
             .map_err(|source| AppError::Bind { addr: cfg.server.bind.clone(), source })?;
         let addr = listener.local_addr().map_err(|source| AppError::Bind { addr: cfg.server.bind.clone(), source })?;
@@ -264,4 +264,22 @@ impl Application {
         eprintln!("filmline: stopping");
         self.stop().await;
     }
+}
+
+/// Binds the HTTP listener. A non-zero `send_buffer` fixes the kernel send buffer of the
+/// listening socket, which accepted connections inherit (Linux), instead of letting each grow
+/// to the autotuning maximum: a WebSocket client that stops reading then holds at most that
+/// much, and its send times out (and it is dropped) soon after.
+async fn listen(bind: &str, send_buffer: u32) -> std::io::Result<tokio::net::TcpListener> {
+    let addr = tokio::net::lookup_host(bind)
+        .await?
+        .next()
+        .ok_or_else(|| std::io::Error::new(std::io::ErrorKind::AddrNotAvailable, "no address"))?;
+    let sock = if addr.is_ipv4() { tokio::net::TcpSocket::new_v4()? } else { tokio::net::TcpSocket::new_v6()? };
+    sock.set_reuseaddr(true)?;
+    if send_buffer > 0 {
+        sock.set_send_buffer_size(send_buffer)?;
+    }
+    sock.bind(addr)?;
+    sock.listen(1024)
 }

@@ -50,6 +50,9 @@ pub struct ServerConfig {
     pub login_failures_per_minute: u32,
     /// Largest request body (bytes).
     pub body_limit_bytes: usize,
+    /// Kernel send buffer of each connection (bytes; `0`: the kernel's autotuning). Bounds the
+    /// memory a client that stopped reading holds, and how long it takes to notice it.
+    pub socket_send_buffer_bytes: u32,
 }
 
 /// `[history]`: the historian.
@@ -151,6 +154,12 @@ impl Config {
         }
         if !(1024..=16 << 20).contains(&sv.body_limit_bytes) {
             return Err(ConfigError::new("server.body_limit_bytes", "must be within [1024, 16777216]"));
+        }
+        if sv.socket_send_buffer_bytes != 0 && !(4096..=16 << 20).contains(&sv.socket_send_buffer_bytes) {
+            return Err(ConfigError::new(
+                "server.socket_send_buffer_bytes",
+                "must be 0 (kernel autotuning) or within [4096, 16777216]",
+            ));
         }
         let h = &self.history;
         if !(1000..=10_000_000).contains(&h.buffer_records) {

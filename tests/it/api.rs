@@ -541,6 +541,86 @@ async fn websocket_gets_a_snapshot_then_samples() {
     t.stop().await;
 }
 
+/// A WebSocket client that reads too slowly is resynchronised with a fresh snapshot, one that
+/// stops reading is dropped after the send timeout; meanwhile the loop runs on time and a
+/// normal client keeps getting every sample.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn slow_and_stuck_websocket_clients_are_resynced_or_dropped_never_waited_for() {
+    use futures_util::StreamExt;
+    use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+    // A small kernel send buffer per connection (the shipped 256 KiB takes minutes to fill at
+    // test speed); the server logic under test is the same.
+    let dir = temp_dir("ws-slow");
+    let mut cfg = test_config(&dir, 2000.0);
+    cfg.server.socket_send_buffer_bytes = 8192;
+    let t = spawn_app_with(cfg, dir).await;
+    let url = t.base.replace("http://", "ws://") + "/api/v1/ws";
+    let request = || {
+        let mut req = url.clone().into_client_request().unwrap();
+        req.headers_mut().insert("authorization", format!("Bearer {}", t.token).parse().unwrap());
+        req
+    };
+    // A small receive buffer, so the server's sends block after a few kilobytes.
+    let small = || async {
+        let sock = tokio::net::TcpSocket::new_v4().unwrap();
+        sock.set_recv_buffer_size(4096).unwrap();
+        let stream = sock.connect(t.base.trim_start_matches("http://").parse().unwrap()).await.unwrap();
+        tokio_tungstenite::client_async(request(), stream).await.unwrap().0
+    };
+    let metric = |m: &str, name: &str| -> u64 {
+        m.lines().find_map(|l| l.strip_prefix(&format!("{name} "))).and_then(|v| v.parse().ok()).unwrap_or(0)
+    };
+    let metrics = || async { reqwest::get(t.url("/metrics")).await.unwrap().text().await.unwrap() };
+    let _stuck = small().await; // never read
+    let mut slow = small().await;
+    let (mut normal, _) = tokio_tungstenite::connect_async(request()).await.unwrap();
+
+    // The slow client takes a message every 20 ms while the server produces hundreds a second.
+    let mut resynced = false;
+    for k in 0..750 {
+        tokio::time::timeout(Duration::from_secs(5), slow.next()).await.unwrap().unwrap().unwrap();
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        if k % 25 == 0 && metric(&metrics().await, "filmline_ws_resyncs_total") > 0 {
+            resynced = true;
+            break;
+        }
+    }
+    assert!(resynced, "the slow client was never resynchronised");
+    // Reading at full speed now, it gets the fresh snapshot marked as a resync.
+    let mut saw = false;
+    for _ in 0..20_000 {
+        let m = tokio::time::timeout(Duration::from_secs(5), slow.next()).await.unwrap().unwrap().unwrap();
+        let v: Value = serde_json::from_str(m.to_text().unwrap()).unwrap();
+        if v["type"] == "snapshot" && v["resync"] == true {
+            assert!(v["outer"]["mode"].is_string(), "{v}");
+            saw = true;
+            break;
+        }
+    }
+    assert!(saw, "no resync snapshot reached the slow client");
+    // The stuck one is dropped once a send has waited the timeout.
+    let mut dropped = false;
+    for _ in 0..100 {
+        if metric(&metrics().await, "filmline_ws_dropped_total") > 0 {
+            dropped = true;
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    assert!(dropped, "the stuck client was never dropped");
+    // The normal client still gets samples, and the loop never overran.
+    let mut samples = 0;
+    while samples < 3 {
+        let m = tokio::time::timeout(Duration::from_secs(5), normal.next()).await.unwrap().unwrap().unwrap();
+        let v: Value = serde_json::from_str(m.to_text().unwrap()).unwrap();
+        if v["type"] == "sample" {
+            samples += 1;
+        }
+    }
+    assert_eq!(metric(&metrics().await, "filmline_loop_overruns_total"), 0);
+    t.stop().await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn restart_resumes_modes_setpoints_and_models_without_a_bump() {
     let dir = temp_dir("restart");

@@ -251,3 +251,17 @@ fn recovery_is_the_first_time_the_film_is_back_and_stays() {
     assert_eq!(out[1].recovery_s, Some(0.0), "never left the band");
     assert_eq!(out[2].recovery_s, None);
 }
+
+#[test]
+fn a_socket_send_buffer_out_of_range_is_refused_naming_the_key() {
+    let with = |v: i64| {
+        let mut t = base();
+        t["server"].as_table_mut().unwrap().insert("socket_send_buffer_bytes".into(), v.into());
+        Config::from_table(t).and_then(|c| c.validate().map(|()| c))
+    };
+    assert_eq!(with(0).unwrap().server.socket_send_buffer_bytes, 0, "0 = kernel autotuning");
+    assert_eq!(with(65536).unwrap().server.socket_send_buffer_bytes, 65536);
+    for bad in [100, 64 << 20] {
+        assert_eq!(with(bad).unwrap_err().key, "server.socket_send_buffer_bytes", "{bad}");
+    }
+}
