@@ -170,7 +170,7 @@ impl Db {
 }
 
 /// Tag names of the sample history (`GET /history?tags=…`).
-pub const TAGS: [(&str, &str); 12] = [
+pub const TAGS: [(&str, &str); 14] = [
     ("outer.pv", "thin film, scan mean used by the outer loop (µm)"),
     ("outer.sp", "thin-film setpoint (µm)"),
     ("outer.out", "outer output: thick-sheet setpoint asked for (µm)"),
@@ -183,6 +183,8 @@ pub const TAGS: [(&str, &str); 12] = [
     ("inner.mode", "inner mode: 0 MAN, 1 AUTO, 2 CAS"),
     ("inner.gain", "steady-state gain of the inner model in use (%/%)"),
     ("outer.gain", "steady-state gain of the outer model in use (%/%)"),
+    ("inner.harris", "Harris index of the inner loop over its last hour in AUTO/CAS (0…1)"),
+    ("outer.harris", "Harris index of the outer loop over its last 2 h in AUTO (0…1)"),
 ];
 
 /// The tag name as stored, if known.

@@ -786,7 +786,7 @@ impl Task {
             Mode::Cas => 2.0,
         };
         let drive = self.station.drive();
-        let mut values: Vec<(&'static str, f64)> = Vec::with_capacity(12);
+        let mut values: Vec<(&'static str, f64)> = Vec::with_capacity(crate::history::TAGS.len());
         if let Some(v) = r.outer.pv.filter(|_| r.outer.pv_good) {
             values.push(("outer.pv", v));
         }
@@ -808,6 +808,11 @@ impl Task {
         }
         if let Some(g) = r.outer.model_gain {
             values.push(("outer.gain", g));
+        }
+        for (k, tag) in [(0, "inner.harris"), (1, "outer.harris")] {
+            if let Some(b) = self.performance[k].status().benchmark {
+                values.push((tag, b.harris));
+            }
         }
         let sample = Arc::new(Sample { t_ms: t, values });
         self.send_history(Record::Samples { t_ms: t, values: sample.values.clone() });

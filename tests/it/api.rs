@@ -220,6 +220,12 @@ async fn two_step_commissioning_over_rest_then_history_events_and_kpis() {
     let v: f64 = line.rsplit(' ').next().unwrap().parse().unwrap();
     assert!(v > 0.0 && v <= 1.0, "{line}");
     assert!(!m.contains("filmline_loop_harris_index{loop=\"outer\"}"), "outer window is still filling");
+    let h = t
+        .get(&format!("/api/v1/history?tags=inner.harris&max_points=10&to={}", urlencode(s["time"].as_str().unwrap())))
+        .await;
+    let pts = h["tags"]["inner.harris"]["points"].as_array().unwrap();
+    assert!(!pts.is_empty(), "{h}");
+    assert!(pts.iter().all(|p| p[2].as_f64().unwrap() > 0.0 && p[3].as_f64().unwrap() <= 1.0), "{h}");
     // History: every tag has rows; the thin film has been within ±1 % over the last 20 min.
     let to = s["time"].as_str().unwrap().to_string();
     let h = t.get(&format!("/api/v1/history?tags=outer.pv,inner.out&max_points=40&to={}", urlencode(&to))).await;
