@@ -2,7 +2,7 @@
 
 use super::ArgError;
 use crate::config::{DEFAULT_TOML, parse_table};
-use crate::runner::kpi::{LoopKpi, MvBenchmark};
+use crate::runner::kpi::{LoopKpi, MvBenchmark, Recovery};
 use crate::runner::{self, ControllerKind, Row, RunOptions, RunOutput, RunReport};
 use crate::scenario::{Scenario, Seconds};
 use clap::{Args, ValueEnum};
@@ -290,16 +290,18 @@ pub fn write_report(w: &mut impl Write, r: &RunReport) -> std::io::Result<()> {
         "  held samples {}, rejected scans thick {} / thin {}, modes forced {}",
         r.held_samples, r.rejected_scans.thick, r.rejected_scans.thin, r.modes_forced
     )?;
-    for rec in &r.recovery {
-        writeln!(
-            w,
-            "  at {:>6.0} s  {:<40} recovery {:>14}  worst {:.2} %  overshoot {:.2} %",
-            rec.at_s,
-            rec.event,
-            fmt_recovery(rec.recovery_s),
-            rec.max_dev_pct,
-            rec.overshoot_pct
-        )?;
+    for (name, list) in [("thin film", &r.recovery), ("thick", &r.thick_recovery)] {
+        for rec in list {
+            writeln!(
+                w,
+                "  {name:<9} at {:>6.0} s  {:<40} recovery {:>14}  worst {:.2} %  overshoot {:.2} %",
+                rec.at_s,
+                rec.event,
+                fmt_recovery(rec.recovery_s),
+                rec.max_dev_pct,
+                rec.overshoot_pct
+            )?;
+        }
     }
     Ok(())
 }
@@ -312,7 +314,7 @@ fn write_side_by_side(w: &mut impl Write, name: &str, rs: &[&RunReport]) -> std:
     }
     writeln!(w)?;
     type Cell = fn(&RunReport) -> String;
-    let rows: [(&str, Cell); 14] = [
+    let rows: [(&str, Cell); 15] = [
         ("thin within ±1 %", |r| format!("{:.2} %", 100.0 * r.thin.within_1pct)),
         ("thin 2σ %", |r| format!("{:.3}", r.thin.two_sigma_pct)),
         ("thin 2σ at MV bound %", |r| mv_cell(&r.thin, |m| format!("{:.3}", m.two_sigma_pct))),
@@ -326,6 +328,7 @@ fn write_side_by_side(w: &mut impl Write, name: &str, rs: &[&RunReport]) -> std:
         ("thick Harris index", |r| mv_cell(&r.thick, |m| format!("{:.2}", m.harris))),
         ("speed travel m/min", |r| format!("{:.2}", r.actuator_travel_m_per_min)),
         ("worst recovery", |r| worst_recovery(r)),
+        ("thick worst recovery", |r| worst_of(&r.thick_recovery)),
         ("wall s", |r| format!("{:.3}", r.wall_s)),
     ];
     for (label, f) in rows {
@@ -343,10 +346,14 @@ fn mv_cell(k: &LoopKpi, f: fn(&MvBenchmark) -> String) -> String {
 }
 
 fn worst_recovery(r: &RunReport) -> String {
-    if r.recovery.iter().any(|x| x.recovery_s.is_none()) {
+    worst_of(&r.recovery)
+}
+
+fn worst_of(recovery: &[Recovery]) -> String {
+    if recovery.iter().any(|x| x.recovery_s.is_none()) {
         return "not recovered".into();
     }
-    r.recovery
+    recovery
         .iter()
         .filter_map(|x| x.recovery_s)
         .fold(None, |m: Option<f64>, v| Some(m.map_or(v, |m| m.max(v))))

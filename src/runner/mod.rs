@@ -143,8 +143,10 @@ pub struct RunReport {
     pub thin: LoopKpi,
     /// Thick-sheet KPIs.
     pub thick: LoopKpi,
-    /// Recovery after each scenario event in the KPI window.
+    /// Recovery of the thin film after each scenario event in the KPI window.
     pub recovery: Vec<Recovery>,
+    /// Recovery of the thick sheet (against the setpoint in force) after the same events.
+    pub thick_recovery: Vec<Recovery>,
     /// Total drum-speed travel Σ|Δv| in the KPI window (m/min).
     pub actuator_travel_m_per_min: f64,
     /// Total travel of the thick-sheet setpoint in the KPI window (µm).
@@ -416,7 +418,9 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
     let mut events = scenario.events.iter().filter(|e| e.at.0 <= duration).peekable();
     let mut clears: Vec<(f64, Clear)> = Vec::new();
     let (mut thin_acc, mut thick_acc) = (KpiAcc::default(), KpiAcc::default());
-    let mut recovery = RecoveryTracker::new(BAND_PCT, RECOVERY_HOLD_S);
+    // Recovery of the thin film and of the thick sheet (each against its own setpoint).
+    let mut recovery =
+        [RecoveryTracker::new(BAND_PCT, RECOVERY_HOLD_S), RecoveryTracker::new(BAND_PCT, RECOVERY_HOLD_S)];
     let (mut travel, mut sp_travel, mut held, mut forced) = (0.0, 0.0, 0u64, 0u64);
     let mut prev: Option<(f64, f64)> = None;
     let mut line_events = Vec::with_capacity(8);
@@ -434,7 +438,9 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
                 let ts = sim.time_s();
                 let judged = apply(&e.action, &mut sim, &mut station, &mut clears, ts, &mut log);
                 if judged && e.at.0 >= kpi_from {
-                    recovery.event(e.action.label(), e.at.0);
+                    let label = e.action.label();
+                    recovery[1].event(label.clone(), e.at.0);
+                    recovery[0].event(label, e.at.0);
                 }
             }
             clears.retain(|(at, c)| {
@@ -458,7 +464,9 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
                         Ok(()) => {
                             log.push(LogEntry { t_s: *at, source: "scenario", text: label.into() });
                             if *at >= kpi_from {
-                                recovery.event(label.into(), *at);
+                                for r in &mut recovery {
+                                    r.event(label.into(), *at);
+                                }
                             }
                         }
                         Err(e) => {
@@ -509,7 +517,8 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
         if in_kpi {
             thin_acc.push(thin_true, thin_sp, period, BAND_PCT);
             thick_acc.push(thick_true, thick_sp, period, BAND_PCT);
-            recovery.sample(t, 100.0 * (thin_true - thin_sp) / thin_sp);
+            recovery[0].sample(t, 100.0 * (thin_true - thin_sp) / thin_sp);
+            recovery[1].sample(t, 100.0 * (thick_true - thick_sp) / thick_sp);
             if let Some((pv, psp)) = prev {
                 travel += (tk.speed_cmd - pv).abs();
                 sp_travel += (thick_sp - psp).abs();
@@ -547,13 +556,15 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
     // The delay from a drum-speed move to the first gauge that reports it: gauge 1 for the
     // cascades, gauge 2 for the single loop (see `RunReport::thin`).
     let mv_delay = models.inner.delay;
+    let [thin_recovery, thick_recovery] = recovery;
     let report = RunReport {
         scenario: scenario.name.clone(),
         controller: kind,
         kpi_from_s: kpi_from,
         thin: thin_acc.finish(mv_delay),
         thick: thick_acc.finish(mv_delay),
-        recovery: recovery.finish(),
+        recovery: thin_recovery.finish(),
+        thick_recovery: thick_recovery.finish(),
         actuator_travel_m_per_min: travel,
         thick_sp_travel_um: sp_travel,
         held_samples: held,

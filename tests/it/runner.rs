@@ -224,3 +224,20 @@ fn a_run_shorter_than_commissioning_is_refused() {
     let e = run(&s, ControllerKind::Cgpc, RunOptions { duration_s: Some(3600.0), keep_rows: false }).unwrap_err();
     assert!(matches!(e, filmline::runner::RunError::Duration(_)), "{e}");
 }
+
+/// Recovery is judged for the thick sheet too, after the same events: on a throughput step the
+/// inner loop brings the thick sheet back before the thin film (150 m further on) is back.
+#[test]
+fn the_thick_sheet_recovers_from_a_throughput_step_before_the_thin_film() {
+    let s = scenario("throughput_step.toml");
+    let r = go(&s, ControllerKind::Cgpc, Some(shortened(&s)), false).report;
+    assert!(!r.recovery.is_empty());
+    let events =
+        |v: &[filmline::runner::kpi::Recovery]| v.iter().map(|x| (x.event.clone(), x.at_s)).collect::<Vec<_>>();
+    assert_eq!(events(&r.thick_recovery), events(&r.recovery));
+    for (thick, thin) in r.thick_recovery.iter().zip(&r.recovery) {
+        let (a, b) = (thick.recovery_s.expect("thick recovered"), thin.recovery_s.expect("thin recovered"));
+        assert!(a > 0.0 && a < b, "{}: thick {a} s, thin {b} s", thick.event);
+        assert!(thick.overshoot_pct < 1.0, "{thick:?}");
+    }
+}
