@@ -6,7 +6,7 @@
 //! * `constrained_inner_step`: the same loop with rate limits tight enough that the QP is active
 //!   on every step.
 //! * `harris_inner_window`: the minimum-variance benchmark the runtime refits on every inner
-//!   sample (AR(10) on the last 240 deviations, delay 3).
+//!   sample (AR(10) on the last 240 deviations, delay 3 as the shipped inner model).
 //!
 //! Run: `cargo bench --bench control_step`.
 
@@ -90,7 +90,20 @@ fn bench(c: &mut Criterion) {
         .count();
     assert!(constrained >= 50, "the constrained bench must exercise the QP ({constrained}/100 steps did)");
     c.bench_function("constrained_inner_step", |b| b.iter(|| black_box(l.step())));
-    let window: Vec<f64> = (0..240).map(|k| (k as f64 * 0.37).sin() + 0.5 * (k as f64 * 1.71).cos()).collect();
+    // Seeded AR(1) noise, so the fit is full rank (a sum of sinusoids would be degenerate).
+    let mut s = 0x9E37_79B9_7F4A_7C15_u64;
+    let mut e = 0.0;
+    let window: Vec<f64> = (0..240)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            e = 0.8 * e + ((s >> 11) as f64 / (1u64 << 53) as f64 - 0.5);
+            e
+        })
+        .collect();
+    let a = filmline::control::assess::harris(&window, 3, 10).expect("fit");
+    assert!(a.harris > 0.05 && a.harris < 0.95, "the bench must exercise a real fit: {a:?}");
     c.bench_function("harris_inner_window", |b| {
         b.iter(|| black_box(filmline::control::assess::harris(black_box(&window), 3, 10)))
     });

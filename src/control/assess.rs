@@ -43,8 +43,10 @@ pub const MIN_SAMPLES_PER_COEF: usize = 5;
 /// The minimum-variance benchmark of one error series.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Assessment {
-    /// Root mean square of the error (its units).
+    /// Root mean square of the error (its units), offset included.
     pub rms: f64,
+    /// Mean of the error (the offset).
+    pub mean: f64,
     /// Estimated standard deviation a minimum-variance controller would leave, `σ_mv`.
     pub mv_sigma: f64,
     /// Harris index `η = σ²_mv / E[e²]`, clipped to `[0, 1]`.
@@ -90,15 +92,23 @@ pub fn harris(error: &[f64], delay: usize, order: usize) -> Result<Assessment, C
             }
         }
     }
+    let trace: f64 = (0..p).map(|i| r_mat[i * p + i]).sum();
+    if trace <= 0.0 {
+        // The mean-removed error is identically zero: what is left is the offset, which a
+        // controller with integral action removes entirely.
+        return Ok(finish(ms, 0.0, mean, n));
+    }
     for i in 0..p {
         for j in 0..i {
             r_mat[j * p + i] = r_mat[i * p + j];
         }
+        // A ridge far below any noise level keeps R positive definite when the series is
+        // (nearly) exactly predictable by fewer than `p` coefficients, e.g. a pure sinusoid;
+        // the fit then finds that predictor and σ²_a ≈ 0, as it should.
+        r_mat[i * p + i] += RIDGE * trace / p as f64;
     }
     if cholesky_in_place(&mut r_mat[..p * p], p).is_err() {
-        // A constant (or perfectly periodic, rank-deficient) error: nothing is predictable
-        // beyond what the series already shows, so the whole variance is taken as the bound.
-        return Ok(Assessment { rms: ms.sqrt(), mv_sigma: ms.sqrt(), harris: 1.0, samples: n });
+        return Err(ControlError::invalid("error", "the AR normal equations are singular"));
     }
     cholesky_solve(&r_mat[..p * p], p, &mut phi[..p]);
 
@@ -122,9 +132,18 @@ pub fn harris(error: &[f64], delay: usize, order: usize) -> Result<Assessment, C
         ring[i % MAX_AR_ORDER] = psi;
         sum_psi2 += psi * psi;
     }
-    let mv = (sigma2_a * sum_psi2).min(ms);
+    Ok(finish(ms, sigma2_a * sum_psi2, mean, n))
+}
+
+/// Relative ridge added to the diagonal of the AR normal equations.
+const RIDGE: f64 = 1e-9;
+
+fn finish(ms: f64, mv: f64, mean: f64, n: usize) -> Assessment {
+    // The bound on the mean-removed error cannot exceed its variance (an estimate can, by a
+    // rounding or a short-series bias).
+    let mv = mv.clamp(0.0, (ms - mean * mean).max(0.0));
     let harris = if ms > 0.0 { (mv / ms).clamp(0.0, 1.0) } else { 1.0 };
-    Ok(Assessment { rms: ms.sqrt(), mv_sigma: mv.sqrt(), harris, samples: n })
+    Assessment { rms: ms.sqrt(), mean, mv_sigma: mv.sqrt(), harris, samples: n }
 }
 
 #[cfg(test)]
@@ -186,10 +205,20 @@ mod tests {
     }
 
     #[test]
-    fn a_constant_error_does_not_fail() {
+    fn a_pure_offset_or_a_predictable_signal_is_far_from_the_bound() {
+        // A constant offset is all removable: η = 0.
         let a = harris(&[0.5; 100], 3, 4).expect("constant");
-        assert_eq!(a.harris, 1.0);
-        assert!((a.rms - 0.5).abs() < 1e-12);
+        assert_eq!(a.harris, 0.0);
+        assert!((a.rms - 0.5).abs() < 1e-12 && (a.mean - 0.5).abs() < 1e-12);
+        // Two sinusoids follow an exact AR(4) recurrence: an AR(10) fit is rank-deficient, yet
+        // it must find that the signal is predictable, not call it unimprovable.
+        let e: Vec<f64> = (0..400).map(|k| (k as f64 * 0.37).sin() + 0.5 * (k as f64 * 1.71).cos()).collect();
+        for order in [4, 5, 10, 24] {
+            let a = harris(&e, 3, order).expect("fit");
+            assert!(a.harris < 0.01, "AR({order}): η {}", a.harris);
+        }
+        // All zeros: nothing to gain.
+        assert_eq!(harris(&[0.0; 50], 2, 3).expect("zeros").harris, 1.0);
     }
 
     proptest::proptest! {
@@ -203,6 +232,7 @@ mod tests {
             let a = harris(&e, delay, order).expect("fit");
             proptest::prop_assert!((0.0..=1.0).contains(&a.harris));
             proptest::prop_assert!(a.mv_sigma <= a.rms * (1.0 + 1e-12));
+            proptest::prop_assert!(a.mv_sigma * a.mv_sigma <= a.rms * a.rms - a.mean * a.mean + 1e-9 * a.rms * a.rms);
             let scaled: Vec<f64> = e.iter().map(|v| v * scale).collect();
             let b = harris(&scaled, delay, order).expect("fit");
             proptest::prop_assert!((a.harris - b.harris).abs() < 1e-6, "{} vs {}", a.harris, b.harris);

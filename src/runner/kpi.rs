@@ -50,6 +50,11 @@ pub struct KpiAcc {
 }
 
 impl KpiAcc {
+    /// An accumulator with room for `samples` deviations.
+    pub fn with_capacity(samples: usize) -> Self {
+        Self { series_pct: Vec::with_capacity(samples), ..Self::default() }
+    }
+
     /// Adds one sample of `dt_s` seconds.
     pub fn push(&mut self, pv: f64, sp: f64, dt_s: f64, band_pct: f64) {
         let e = pv - sp;

@@ -417,7 +417,8 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
     let mut rows = Vec::with_capacity(if opts.keep_rows { total_ticks as usize } else { 0 });
     let mut events = scenario.events.iter().filter(|e| e.at.0 <= duration).peekable();
     let mut clears: Vec<(f64, Clear)> = Vec::new();
-    let (mut thin_acc, mut thick_acc) = (KpiAcc::default(), KpiAcc::default());
+    let samples = (duration / period).ceil() as usize;
+    let (mut thin_acc, mut thick_acc) = (KpiAcc::with_capacity(samples), KpiAcc::with_capacity(samples));
     // Recovery of the thin film and of the thick sheet (each against its own setpoint).
     let mut recovery =
         [RecoveryTracker::new(BAND_PCT, RECOVERY_HOLD_S), RecoveryTracker::new(BAND_PCT, RECOVERY_HOLD_S)];
@@ -554,15 +555,17 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
         Controller::Single(s) => IdentifiedModels { inner: spec(s.gpc().model()), outer: None },
     });
     // The delay from a drum-speed move to the first gauge that reports it: gauge 1 for the
-    // cascades, gauge 2 for the single loop (see `RunReport::thin`).
+    // cascades, gauge 2 for the single loop (see `RunReport::thin`). The thick sheet is always
+    // judged with the drum → gauge-1 delay.
     let mv_delay = models.inner.delay;
+    let thick_delay = if models.outer.is_some() { models.inner.delay } else { cfg.cascade.inner.model.delay };
     let [thin_recovery, thick_recovery] = recovery;
     let report = RunReport {
         scenario: scenario.name.clone(),
         controller: kind,
         kpi_from_s: kpi_from,
         thin: thin_acc.finish(mv_delay),
-        thick: thick_acc.finish(mv_delay),
+        thick: thick_acc.finish(thick_delay),
         recovery: thin_recovery.finish(),
         thick_recovery: thick_recovery.finish(),
         actuator_travel_m_per_min: travel,

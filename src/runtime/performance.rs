@@ -5,7 +5,9 @@
 //! deviation is `100 · (PV − working SP) / working SP`. The benchmark assumes regulation, so the
 //! window starts again when the loop's mode changes or its *local* setpoint is changed (an operator
 //! action or a grade change); a cascade setpoint moving under the outer plan is part of normal
-//! operation and stays in. A bad or stale sample is skipped, not zero-filled. The window,
+//! operation and stays in. A bad or stale sample is skipped, not zero-filled; after more than
+//! [`MAX_GAP`] skipped in a row the window starts again, since the fit assumes equally spaced
+//! samples. The window,
 //! the buffers and the estimate are preallocated: no allocation per sample. The window is not
 //! persisted: after a restart it fills again.
 
@@ -20,8 +22,10 @@ pub struct PerformanceSnapshot {
     /// Harris index `η = σ²_mv / E[e²]` (0…1; 1 = no controller could do better with this
     /// delay).
     pub harris: f64,
-    /// Two standard deviations (RMS) of the deviation over the window (% of setpoint).
+    /// Two standard deviations of the deviation over the window (% of setpoint).
     pub two_sigma_pct: f64,
+    /// Mean deviation over the window (% of setpoint); the index counts it against the loop.
+    pub mean_pct: f64,
     /// What a minimum-variance controller would leave (% of setpoint).
     pub mv_two_sigma_pct: f64,
     /// Loop samples in the window.
@@ -51,8 +55,12 @@ pub struct PerformanceMonitor {
     scratch: Vec<f64>,
     local_sp: Option<f64>,
     mode: Option<Mode>,
+    gap: u32,
     last: Option<PerformanceSnapshot>,
 }
+
+/// Skipped samples in a row after which the window starts again.
+pub const MAX_GAP: u32 = 2;
 
 impl PerformanceMonitor {
     /// A monitor over the last `capacity` loop samples, publishing once it holds `min_samples`
@@ -70,6 +78,7 @@ impl PerformanceMonitor {
             scratch: Vec::with_capacity(capacity),
             local_sp: None,
             mode: None,
+            gap: 0,
             last: None,
         }
     }
@@ -85,10 +94,14 @@ impl PerformanceMonitor {
                 return;
             }
         }
-        let Some(pv) = pv.filter(|v| v.is_finite()) else { return };
-        if !(working_sp.is_finite() && working_sp != 0.0) {
+        let Some(pv) = pv.filter(|v| v.is_finite() && working_sp.is_finite() && working_sp != 0.0) else {
+            self.gap += 1;
             return;
+        };
+        if self.gap > MAX_GAP {
+            self.reset();
         }
+        self.gap = 0;
         if self.window.len() == self.capacity {
             self.window.pop_front();
         }
@@ -100,7 +113,8 @@ impl PerformanceMonitor {
         self.scratch.extend(self.window.iter().copied());
         self.last = assess::harris(&self.scratch, delay, self.order).ok().map(|a| PerformanceSnapshot {
             harris: a.harris,
-            two_sigma_pct: 2.0 * a.rms,
+            two_sigma_pct: 2.0 * (a.rms * a.rms - a.mean * a.mean).max(0.0).sqrt(),
+            mean_pct: a.mean,
             mv_two_sigma_pct: 2.0 * a.mv_sigma,
             samples: a.samples,
             delay,
@@ -124,6 +138,7 @@ impl PerformanceMonitor {
 
     fn reset(&mut self) {
         self.window.clear();
+        self.gap = 0;
         self.last = None;
     }
 }
@@ -132,9 +147,17 @@ impl PerformanceMonitor {
 mod tests {
     use super::*;
 
+    /// A deterministic AR(1) error around 100 (seeded noise, not a predictable sinusoid).
     fn wiggle(k: usize) -> f64 {
-        // A deterministic, aperiodic error around 100.
-        100.0 + 0.5 * ((k as f64 * 0.731).sin() + (k as f64 * 1.913).cos() * 0.7)
+        let mut e = 0.0;
+        let mut s = 0x2545_F491_4F6C_DD1D_u64;
+        for _ in 0..=k {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            e = 0.8 * e + ((s >> 11) as f64 / (1u64 << 53) as f64 - 0.5);
+        }
+        100.0 + e
     }
 
     #[test]
@@ -149,9 +172,13 @@ mod tests {
         assert_eq!(s.samples, 120);
         assert!((0.0..=1.0).contains(&s.harris));
         assert!(s.mv_two_sigma_pct <= s.two_sigma_pct);
-        // A bad sample is skipped, not counted.
+        // An AR(1) error is partly predictable: well inside (0, 1).
+        assert!(s.harris > 0.2 && s.harris < 0.9, "{s:?}");
+        // A bad sample is skipped, not counted; a longer gap starts the window again.
         m.sample(Mode::Auto, 100.0, 100.0, None, 3);
         assert_eq!(m.collected(), 120);
+        m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(120)), 3);
+        assert_eq!(m.collected(), 121);
         // The window is bounded.
         for k in 0..500 {
             m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(k)), 3);
@@ -181,5 +208,20 @@ mod tests {
         }
         assert_eq!(m.collected(), 80);
         assert!(m.snapshot().is_some());
+    }
+
+    #[test]
+    fn a_long_gap_restarts_the_window() {
+        let mut m = PerformanceMonitor::new(100, 50, 5);
+        for k in 0..60 {
+            m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(k)), 2);
+        }
+        for _ in 0..=MAX_GAP {
+            m.sample(Mode::Auto, 100.0, 100.0, None, 2);
+        }
+        assert_eq!(m.collected(), 60, "skipped samples are not counted");
+        m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(61)), 2);
+        assert_eq!(m.collected(), 1);
+        assert!(m.snapshot().is_none());
     }
 }

@@ -122,12 +122,25 @@ fn cascade_step_does_not_allocate() {
 fn the_performance_monitor_does_not_allocate_per_sample() {
     use filmline::runtime::performance::PerformanceMonitor;
     let mut m = PerformanceMonitor::new(240, 120, 10);
-    let pv = |k: usize| 1040.0 + 5.0 * ((k as f64 * 0.37).sin() + 0.5 * (k as f64 * 1.71).cos());
+    // Seeded AR(1) noise: a full-rank fit, so the solve and the ψ recursion run every sample.
+    let mut s = 0x9E37_79B9_7F4A_7C15_u64;
+    let mut e = 0.0;
+    let series: Vec<f64> = (0..600)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            e = 0.8 * e + ((s >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 10.0;
+            1040.0 + e
+        })
+        .collect();
+    let pv = |k: usize| series[k];
     // Fill the window first (the deque and scratch are preallocated, but fill them anyway).
     for k in 0..300 {
         m.sample(Mode::Auto, 1040.0, 1040.0, Some(pv(k)), 3);
     }
-    assert!(m.status().benchmark.is_some());
+    let b = m.status().benchmark.expect("published");
+    assert!(b.harris > 0.05 && b.harris < 0.95, "a real fit, not a degenerate one: {b:?}");
     let n = allocations_during(|| {
         for k in 300..600 {
             m.sample(Mode::Auto, 1040.0, 1040.0, Some(pv(k)), 3);
