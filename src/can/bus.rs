@@ -33,10 +33,12 @@ pub struct BusStats {
     pub disconnected: AtomicU64,
     /// Reconnections after a lost connection.
     pub reconnects: AtomicU64,
+    /// Why the connection was last lost, or why the last reconnection failed.
+    pub last_error: std::sync::Mutex<Option<String>>,
 }
 
 /// A snapshot of [`BusStats`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
 pub struct BusCounts {
     /// Frames received.
     pub rx_frames: u64,
@@ -56,6 +58,8 @@ pub struct BusCounts {
     pub disconnected: bool,
     /// Reconnections.
     pub reconnects: u64,
+    /// Why the connection was last lost, or the last failed reconnection.
+    pub last_error: Option<String>,
 }
 
 impl BusStats {
@@ -72,6 +76,14 @@ impl BusStats {
             dropped: g(&self.dropped),
             disconnected: g(&self.disconnected) != 0,
             reconnects: g(&self.reconnects),
+            last_error: self.last_error.lock().ok().and_then(|e| e.clone()),
+        }
+    }
+
+    /// Records why the connection is down.
+    pub fn set_last_error(&self, why: String) {
+        if let Ok(mut e) = self.last_error.lock() {
+            *e = Some(why);
         }
     }
 }
@@ -175,9 +187,13 @@ impl std::fmt::Debug for Link {
 enum Ended {
     /// The port was dropped: stop.
     Closed,
-    /// The connection failed: reconnect.
-    Lost,
+    /// The connection failed (why): reconnect.
+    Lost(String),
 }
+
+/// Longest a frame may take to be written before the connection counts as lost (a gateway
+/// that stopped reading).
+pub const WRITE_TIMEOUT: Duration = Duration::from_secs(1);
 
 /// Moves frames between the port's channels and one connection until either ends.
 async fn pump(
@@ -192,14 +208,20 @@ async fn pump(
             st.dropped.fetch_add(1, Ordering::Relaxed);
         }
     };
+    // A frame that could not be written is counted as dropped.
+    let lost = |why: String| {
+        st.dropped.fetch_add(1, Ordering::Relaxed);
+        Ended::Lost(why)
+    };
     match link {
         Link::Socketcand { rd, wr } => loop {
             tokio::select! {
                 f = to_bus.recv() => match f {
-                    Some(f) => {
-                        if socketcand::send(wr, &f).await.is_err() { return Ended::Lost; }
-                        st.tx_frames.fetch_add(1, Ordering::Relaxed);
-                    }
+                    Some(f) => match tokio::time::timeout(WRITE_TIMEOUT, socketcand::send(wr, &f)).await {
+                        Ok(Ok(())) => { st.tx_frames.fetch_add(1, Ordering::Relaxed); }
+                        Ok(Err(e)) => return lost(format!("send failed: {e}")),
+                        Err(_) => return lost(format!("send blocked for {} ms", WRITE_TIMEOUT.as_millis())),
+                    },
                     None => return Ended::Closed,
                 },
                 got = socketcand::recv(rd) => match got {
@@ -209,7 +231,8 @@ async fn pump(
                         st.rx_frames.fetch_add(1, Ordering::Relaxed);
                         st.bad_frames.fetch_add(1, Ordering::Relaxed);
                     }
-                    _ => return Ended::Lost,
+                    Ok(None) => return Ended::Lost("the server closed the connection".into()),
+                    Err(e) => return Ended::Lost(e.to_string()),
                 },
             }
         },
@@ -223,8 +246,11 @@ async fn pump(
                                 st.bad_frames.fetch_add(1, Ordering::Relaxed);
                                 continue;
                             };
-                            if sock.write_frame(frame).await.is_err() { return Ended::Lost; }
-                            st.tx_frames.fetch_add(1, Ordering::Relaxed);
+                            match tokio::time::timeout(WRITE_TIMEOUT, sock.write_frame(frame)).await {
+                                Ok(Ok(())) => { st.tx_frames.fetch_add(1, Ordering::Relaxed); }
+                                Ok(Err(e)) => return lost(format!("send failed: {e}")),
+                                Err(_) => return lost(format!("send blocked for {} ms", WRITE_TIMEOUT.as_millis())),
+                            }
                         }
                         None => return Ended::Closed,
                     },
@@ -240,10 +266,30 @@ async fn pump(
                             d[..n].copy_from_slice(&data[..n]);
                             deliver(Frame { id: id.as_raw(), len: n as u8, data: d });
                         }
-                        Err(_) => return Ended::Lost,
+                        Err(e) => return Ended::Lost(format!("receive failed: {e}")),
                     },
                 }
             }
+        }
+    }
+}
+
+/// Runs `fut` while discarding (and counting as dropped) every frame handed to the port: with
+/// no connection, nothing is queued to arrive late (a stale drive command must never be sent
+/// after a reconnection). `None` when the port was dropped meanwhile.
+async fn discarding<F: std::future::Future>(
+    fut: F,
+    to_bus: &mut mpsc::Receiver<Frame>,
+    st: &BusStats,
+) -> Option<F::Output> {
+    tokio::pin!(fut);
+    loop {
+        tokio::select! {
+            out = &mut fut => return Some(out),
+            f = to_bus.recv() => match f {
+                Some(_) => { st.dropped.fetch_add(1, Ordering::Relaxed); }
+                None => return None,
+            },
         }
     }
 }
@@ -257,29 +303,25 @@ fn supervise<T: Transport>(transport: T, first: Link) -> Port {
     let task = tokio::spawn(async move {
         let mut link = first;
         loop {
-            if let Ended::Closed = pump(&mut link, &mut to_bus, &from_bus, &st).await {
-                break;
-            }
+            let why = match pump(&mut link, &mut to_bus, &from_bus, &st).await {
+                Ended::Closed => break,
+                Ended::Lost(why) => why,
+            };
             drop(link);
             st.disconnected.store(1, Ordering::Relaxed);
+            st.set_last_error(why);
             let mut wait = RECONNECT_MIN;
             link = loop {
-                let sleep = tokio::time::sleep(wait);
-                tokio::pin!(sleep);
-                loop {
-                    tokio::select! {
-                        _ = &mut sleep => break,
-                        f = to_bus.recv() => match f {
-                            // Nothing to send it on: counted, never queued for later (a stale
-                            // drive command must not arrive after the reconnection).
-                            Some(_) => { st.dropped.fetch_add(1, Ordering::Relaxed); }
-                            None => return,
-                        },
-                    }
+                if discarding(tokio::time::sleep(wait), &mut to_bus, &st).await.is_none() {
+                    return;
                 }
-                match transport.connect().await {
-                    Ok(l) => break l,
-                    Err(_) => wait = (wait * 2).min(RECONNECT_MAX),
+                match discarding(transport.connect(), &mut to_bus, &st).await {
+                    None => return,
+                    Some(Ok(l)) => break l,
+                    Some(Err(e)) => {
+                        st.set_last_error(format!("reconnecting: {e}"));
+                        wait = (wait * 2).min(RECONNECT_MAX);
+                    }
                 }
             };
             st.disconnected.store(0, Ordering::Relaxed);

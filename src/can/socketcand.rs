@@ -188,6 +188,18 @@ impl Client {
     async fn handshake(addr: &str, bus: &str) -> Result<Self, ProtocolError> {
         let s = TcpStream::connect(addr).await?;
         s.set_nodelay(true)?;
+        // A gateway that loses power or its cable never closes the connection: keepalive finds
+        // an idle connection dead within ~5 s, and the user timeout drops one whose frames stay
+        // unacknowledged for 3 s, instead of the kernel's ~15 min of retransmissions.
+        let sock = socket2::SockRef::from(&s);
+        sock.set_tcp_keepalive(
+            &socket2::TcpKeepalive::new()
+                .with_time(std::time::Duration::from_secs(2))
+                .with_interval(std::time::Duration::from_secs(1))
+                .with_retries(3),
+        )?;
+        #[cfg(target_os = "linux")]
+        sock.set_tcp_user_timeout(Some(std::time::Duration::from_secs(3)))?;
         let (rd, mut wr) = s.into_split();
         let mut rd = Reader::new(rd);
         rd.expect("hi").await?;

@@ -242,6 +242,12 @@ impl Debounce {
         Self { limit, deadband, delay: delay.max(1), active: false, count: 0 }
     }
 
+    /// Starts from `active` (an alarm restored after a restart), as if the debounce had settled.
+    pub fn seed(&mut self, active: bool) {
+        self.active = active;
+        self.count = 0;
+    }
+
     /// Feeds one sample (`None`: no measurement, the state holds); returns the debounced state.
     pub fn update(&mut self, x: Option<f64>) -> bool {
         let Some(x) = x else { return self.active };

@@ -522,6 +522,22 @@ pub fn spawn(
                 format!("{id}: saved alarm not restored (unknown to this version)"),
             ));
         }
+        // The conditions behind restored alarms start where they were, so an active alarm is
+        // cleared by its own debounce, not by the restart (and an acknowledged one stays so).
+        let active: Vec<&'static str> = task
+            .alarms
+            .list()
+            .iter()
+            .filter(|a| a.state != super::alarms::AlarmState::ClearedUnacked)
+            .map(|a| a.id)
+            .collect();
+        task.thin_dev.seed(active.contains(&"thin_deviation"));
+        task.thick_dev.seed(active.contains(&"thick_deviation"));
+        for (k, id) in [(0, "thick_gauge"), (1, "thin_gauge")] {
+            if active.contains(&id) {
+                task.bad_scans[k] = 2;
+            }
+        }
     }
     let first = Arc::new(task.build_snapshot());
     let (snap_tx, snap_rx) = watch::channel(first);
@@ -945,8 +961,11 @@ impl Task {
         let bus = self.line.bus_stats();
         changes.push(self.alarms.set(
             "can_bus",
-            bus.is_some_and(|b| b.disconnected),
-            || "CAN bus connection lost; reconnecting (drive and gauges unreachable)".into(),
+            bus.as_ref().is_some_and(|b| b.disconnected),
+            || {
+                let why = bus.as_ref().and_then(|b| b.last_error.clone()).unwrap_or_default();
+                format!("CAN bus connection lost ({why}); reconnecting (drive and gauges unreachable)")
+            },
             t,
         ));
         let sat = r.inner.saturated != Saturation::None && r.inner.mode != Mode::Man;

@@ -810,6 +810,21 @@ async fn an_unacknowledged_alarm_survives_a_restart() {
     let dir = t.stop().await;
     let t = spawn_app_with(test_config(&dir, 500.0), dir.clone()).await;
     assert!(find(&t.get("/api/v1/alarms").await).is_none());
+    // An acknowledged alarm whose condition holds across the restart stays acknowledged: the
+    // thin film (85 µm, loops in MAN) is 3.5 % off a thin-film setpoint of 88 µm.
+    assert_eq!(t.put("/api/v1/loops/outer/setpoint", json!({"value": 88.0})).await.0, StatusCode::OK);
+    t.wait_line(240.0).await;
+    let dev = |v: &Value| v.as_array().unwrap().iter().find(|a| a["id"] == "thin_deviation").cloned();
+    assert_eq!(dev(&t.get("/api/v1/alarms").await).expect("thin_deviation")["state"], "active_unacked");
+    let (s, v) = t.call(&t.token, reqwest::Method::POST, "/api/v1/alarms/thin_deviation/ack", None).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    let acked = dev(&v).expect("still active");
+    assert_eq!(acked["state"], "active_acked");
+    let dir = t.stop().await;
+    let t = spawn_app_with(test_config(&dir, 500.0), dir.clone()).await;
+    t.wait_line(240.0).await;
+    let after = dev(&t.get("/api/v1/alarms").await).expect("thin_deviation after restart");
+    assert_eq!(after, acked, "re-raised or lost its acknowledgement in the restart");
     t.stop().await;
 }
 

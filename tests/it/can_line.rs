@@ -389,10 +389,37 @@ async fn a_restarted_hub_is_reconnected_and_nothing_stale_is_sent_after() {
     stop.send(true).unwrap();
     until("a disconnected", || a.stats.counts().disconnected).await;
     until("b disconnected", || b.stats.counts().disconnected).await;
-    // Sent while there is no connection: dropped and counted.
+    assert!(a.stats.counts().last_error.is_some_and(|e| e.contains("closed")), "{:?}", a.stats.counts());
+    // A gateway that accepts but never answers the handshake: the port stays in its connect
+    // attempt, and what is sent meanwhile is dropped and counted there, not queued for later.
+    let silent = tokio::net::TcpListener::bind(&addr).await.unwrap();
+    let hold = tokio::spawn(async move {
+        let mut held = Vec::new();
+        while let Ok((sock, _)) = silent.accept().await {
+            held.push(sock);
+        }
+    });
+    tokio::time::sleep(Duration::from_millis(400)).await; // past the first back-off: connecting
     let before = a.stats.counts().dropped;
-    a.tx.send(hb(2)).await.unwrap();
-    until("the frame counted as dropped", || a.stats.counts().dropped > before).await;
+    for _ in 0..10 {
+        a.tx.send(hb(2)).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    // Within a second, not after the 5 s handshake timeout.
+    assert!(a.stats.counts().disconnected);
+    for _ in 0..20 {
+        if a.stats.counts().dropped >= before + 10 {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert!(
+        a.stats.counts().dropped >= before + 10,
+        "frames queued during the connect attempt: {:?}",
+        a.stats.counts()
+    );
+    hold.abort();
+    let _ = hold.await;
 
     let (_, _, _stop2) = start_hub_at(&addr).await;
     until("both reconnected", || {
