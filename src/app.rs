@@ -266,20 +266,27 @@ impl Application {
     }
 }
 
-/// Binds the HTTP listener. A non-zero `send_buffer` fixes the kernel send buffer of the
-/// listening socket, which accepted connections inherit (Linux), instead of letting each grow
-/// to the autotuning maximum: a WebSocket client that stops reading then holds at most that
-/// much, and its send times out (and it is dropped) soon after.
+/// Binds the HTTP listener to the first address of `bind` that accepts, as
+/// `TcpListener::bind` would. A non-zero `send_buffer` fixes the kernel send buffer of the
+/// listening socket, which accepted connections inherit (Linux doubles the value for its own
+/// bookkeeping), instead of letting each grow to the autotuning maximum: a WebSocket client that
+/// stops reading then holds at most that much, and its send times out (and it is dropped) soon.
 async fn listen(bind: &str, send_buffer: u32) -> std::io::Result<tokio::net::TcpListener> {
-    let addr = tokio::net::lookup_host(bind)
-        .await?
-        .next()
-        .ok_or_else(|| std::io::Error::new(std::io::ErrorKind::AddrNotAvailable, "no address"))?;
-    let sock = if addr.is_ipv4() { tokio::net::TcpSocket::new_v4()? } else { tokio::net::TcpSocket::new_v6()? };
-    sock.set_reuseaddr(true)?;
-    if send_buffer > 0 {
-        sock.set_send_buffer_size(send_buffer)?;
+    let mut last = None;
+    for addr in tokio::net::lookup_host(bind).await? {
+        let attempt = (|| {
+            let sock = if addr.is_ipv4() { tokio::net::TcpSocket::new_v4()? } else { tokio::net::TcpSocket::new_v6()? };
+            sock.set_reuseaddr(true)?;
+            if send_buffer > 0 {
+                sock.set_send_buffer_size(send_buffer)?;
+            }
+            sock.bind(addr)?;
+            sock.listen(1024)
+        })();
+        match attempt {
+            Ok(l) => return Ok(l),
+            Err(e) => last = Some(e),
+        }
     }
-    sock.bind(addr)?;
-    sock.listen(1024)
+    Err(last.unwrap_or_else(|| std::io::Error::new(std::io::ErrorKind::AddrNotAvailable, "no address to bind")))
 }
