@@ -91,14 +91,11 @@ fn bench(c: &mut Criterion) {
     assert!(constrained >= 50, "the constrained bench must exercise the QP ({constrained}/100 steps did)");
     c.bench_function("constrained_inner_step", |b| b.iter(|| black_box(l.step())));
     // Seeded AR(1) noise, so the fit is full rank (a sum of sinusoids would be degenerate).
-    let mut s = 0x9E37_79B9_7F4A_7C15_u64;
+    let mut rng = filmline::plant::sim::Rng::new(7);
     let mut e = 0.0;
     let window: Vec<f64> = (0..240)
         .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            e = 0.8 * e + ((s >> 11) as f64 / (1u64 << 53) as f64 - 0.5);
+            e = 0.8 * e + rng.normal();
             e
         })
         .collect();

@@ -150,17 +150,10 @@ fn finish(ms: f64, mv: f64, mean: f64, n: usize) -> Assessment {
 mod tests {
     use super::*;
 
-    /// Deterministic standard-normal-ish noise (sum of 12 uniforms − 6).
+    /// Seeded standard-normal noise (the simulator's generator; test-only use of `plant`).
     fn noise(n: usize, seed: u64) -> Vec<f64> {
-        let mut s = seed;
-        let mut next = || {
-            s = s.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = s;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-        };
-        (0..n).map(|_| (0..12).map(|_| next()).sum::<f64>() - 6.0).collect()
+        let mut rng = crate::plant::sim::Rng::new(seed);
+        (0..n).map(|_| rng.normal()).collect()
     }
 
     #[test]

@@ -147,17 +147,16 @@ impl PerformanceMonitor {
 mod tests {
     use super::*;
 
-    /// A deterministic AR(1) error around 100 (seeded noise, not a predictable sinusoid).
+    /// A seeded AR(1) error around 100 (noise, not a predictable sinusoid), sample `k`.
     fn wiggle(k: usize) -> f64 {
-        let mut e = 0.0;
-        let mut s = 0x2545_F491_4F6C_DD1D_u64;
-        for _ in 0..=k {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            e = 0.8 * e + ((s >> 11) as f64 / (1u64 << 53) as f64 - 0.5);
+        thread_local! {
+            static SERIES: Vec<f64> = {
+                let mut rng = crate::plant::sim::Rng::new(11);
+                let mut e = 0.0;
+                (0..2000).map(|_| { e = 0.8 * e + 0.3 * rng.normal(); 100.0 + e }).collect()
+            };
         }
-        100.0 + e
+        SERIES.with(|s| s[k % s.len()])
     }
 
     #[test]

@@ -123,14 +123,11 @@ fn the_performance_monitor_does_not_allocate_per_sample() {
     use filmline::runtime::performance::PerformanceMonitor;
     let mut m = PerformanceMonitor::new(240, 120, 10);
     // Seeded AR(1) noise: a full-rank fit, so the solve and the ψ recursion run every sample.
-    let mut s = 0x9E37_79B9_7F4A_7C15_u64;
+    let mut rng = filmline::plant::sim::Rng::new(7);
     let mut e = 0.0;
     let series: Vec<f64> = (0..600)
         .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            e = 0.8 * e + ((s >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 10.0;
+            e = 0.8 * e + 3.0 * rng.normal();
             1040.0 + e
         })
         .collect();
