@@ -428,13 +428,23 @@ $("#ev-refresh").addEventListener("click", loadEvents);
 const TREND_TAGS = {
   outer: ["outer.pv", "outer.sp", "outer.out"],
   inner: ["inner.pv", "inner.sp", "inner.out"],
+  perf: ["inner.harris", "outer.harris"],
 };
+const TREND_IDS = Object.keys(TREND_TAGS);
 
-function makeChart(id) {
-  const el = $(`#chart-${id}`);
-  const opts = {
-    width: Math.max(300, el.clientWidth || 900),
-    height: 240,
+function chartSeries(id) {
+  if (id === "perf") {
+    return {
+      scales: { x: { time: true }, y: { range: [0, 1] } },
+      series: [
+        {},
+        { label: "inner loop", stroke: "#1a1a1a", width: 1.5, scale: "y" },
+        { label: "outer loop", stroke: "#2a5db0", width: 1.5, scale: "y" },
+      ],
+      axes: [{}, { scale: "y" }],
+    };
+  }
+  return {
     scales: { x: { time: true }, y: {}, out: {} },
     series: [
       {},
@@ -443,6 +453,15 @@ function makeChart(id) {
       { label: id === "outer" ? "output µm" : "speed m/min", stroke: "#2a5db0", width: 1, scale: "out" },
     ],
     axes: [{}, { scale: "y" }, { scale: "out", side: 1, grid: { show: false } }],
+  };
+}
+
+function makeChart(id) {
+  const el = $(`#chart-${id}`);
+  const opts = {
+    width: Math.max(300, el.clientWidth || 900),
+    height: 240,
+    ...chartSeries(id),
     cursor: { drag: { x: true, y: false } },
     hooks: {
       setSelect: [(u) => {
@@ -456,7 +475,7 @@ function makeChart(id) {
       }],
     },
   };
-  const u = new uPlot(opts, [[], [], [], []], el);
+  const u = new uPlot(opts, [[], ...TREND_TAGS[id].map(() => [])], el);
   // Charts made while their tab was hidden get their real width once shown (tablets too).
   new ResizeObserver(() => { if (el.clientWidth > 0) u.setSize({ width: el.clientWidth, height: 240 }); }).observe(el);
   return u;
@@ -471,7 +490,7 @@ function trendRange() {
 async function loadTrends() {
   const token = (S.trend.token = (S.trend.token || 0) + 1);
   const [from, to] = trendRange();
-  for (const id of ["outer", "inner"]) {
+  for (const id of TREND_IDS) {
     if (!S.trend.charts[id]) S.trend.charts[id] = makeChart(id);
     try {
       const tags = TREND_TAGS[id];
@@ -480,13 +499,13 @@ async function loadTrends() {
       const times = new Map();
       tags.forEach((tag, k) => {
         for (const p of h.tags[tag].points) {
-          if (!times.has(p[0])) times.set(p[0], [null, null, null]);
+          if (!times.has(p[0])) times.set(p[0], tags.map(() => null));
           times.get(p[0])[k] = p[1];
         }
       });
       if (token !== S.trend.token) return; // a newer zoom or pan is on its way
       const ts = Array.from(times.keys()).sort((a, b) => a - b);
-      const data = [ts.map((t) => t / 1000), ts.map((t) => times.get(t)[0]), ts.map((t) => times.get(t)[1]), ts.map((t) => times.get(t)[2])];
+      const data = [ts.map((t) => t / 1000), ...tags.map((_, k) => ts.map((t) => times.get(t)[k]))];
       S.trend.data[id] = data;
       S.trend.charts[id].setData(data);
     } catch (_) { /* the chart keeps what it had */ }
@@ -498,16 +517,17 @@ function onSample(msg) {
   // Live points are kept at the history's resolution (window / 800): a 7-day window holds
   // 800 points, not every 15-s sample.
   const bucket = S.trend.windowS / 800;
-  for (const id of ["outer", "inner"]) {
+  for (const id of TREND_IDS) {
     const d = S.trend.data[id];
     if (!d) continue;
     const t = msg.t_ms / 1000;
-    const [pv, sp, out] = TREND_TAGS[id].map((tag) => (tag in msg.values ? msg.values[tag] : null));
+    const vals = TREND_TAGS[id].map((tag) => (tag in msg.values ? msg.values[tag] : null));
     const n = d[0].length;
     if (n && t - d[0][n - 1] < bucket) {
-      d[1][n - 1] = pv ?? d[1][n - 1]; d[2][n - 1] = sp ?? d[2][n - 1]; d[3][n - 1] = out ?? d[3][n - 1];
+      vals.forEach((v, k) => { d[k + 1][n - 1] = v ?? d[k + 1][n - 1]; });
     } else {
-      d[0].push(t); d[1].push(pv); d[2].push(sp); d[3].push(out);
+      d[0].push(t);
+      vals.forEach((v, k) => d[k + 1].push(v));
     }
     let drop = 0;
     while (drop < d[0].length && d[0][drop] < t - S.trend.windowS) drop++;
@@ -516,7 +536,7 @@ function onSample(msg) {
   if (S.tab === "trends" && !S.trend.redraw) {
     S.trend.redraw = requestAnimationFrame(() => {
       S.trend.redraw = 0;
-      for (const id of ["outer", "inner"]) if (S.trend.data[id] && S.trend.charts[id]) S.trend.charts[id].setData(S.trend.data[id]);
+      for (const id of TREND_IDS) if (S.trend.data[id] && S.trend.charts[id]) S.trend.charts[id].setData(S.trend.data[id]);
     });
   }
 }
@@ -525,7 +545,7 @@ function onSample(msg) {
 $("#trend-csv").addEventListener("click", () => {
   const u = S.trend.charts.outer;
   const [from, to] = u && Number.isFinite(u.scales.x.min) ? [u.scales.x.min * 1000, u.scales.x.max * 1000] : trendRange();
-  const tags = [...TREND_TAGS.outer, ...TREND_TAGS.inner].join(",");
+  const tags = TREND_IDS.flatMap((id) => TREND_TAGS[id]).join(",");
   $("#trend-csv").href = `/api/v1/history.csv?tags=${tags}&from=${encodeURIComponent(iso(from))}&to=${encodeURIComponent(iso(to + 1))}&max_points=800`;
 });
 
