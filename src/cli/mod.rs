@@ -37,6 +37,8 @@ pub enum Command {
     Design(DesignArgs),
     /// Identify a CARIMA model from a `u,y` CSV with VFF-RLS.
     Identify(IdentifyArgs),
+    /// Minimum-variance benchmark (Harris index) of a loop from logged data.
+    Assess(AssessArgs),
     /// Run a scenario against the simulated line, faster than real time, and print KPIs.
     Simulate(offline::SimulateArgs),
     /// Run a scenario (or the whole library) with CGPC, PI cascade and single-loop GPC side by side.
@@ -135,6 +137,62 @@ pub struct IdentifyArgs {
     pub gain_max: f64,
 }
 
+/// `filmline assess` arguments.
+#[derive(Debug, Args)]
+#[command(allow_negative_numbers = true)]
+pub struct AssessArgs {
+    /// CSV file with a header row: one row per loop sample, equally spaced (a historian export of
+    /// any loop, or the CSV of `filmline simulate --out`).
+    #[arg(long)]
+    pub csv: PathBuf,
+    /// Column of the measurement.
+    #[arg(long, default_value = "y")]
+    pub column: String,
+    /// Column of the setpoint (default: `--setpoint`, or else the measurement's mean).
+    #[arg(long)]
+    pub sp_column: Option<String>,
+    /// A constant setpoint.
+    #[arg(long, allow_hyphen_values = true, conflicts_with = "sp_column")]
+    pub setpoint: Option<f64>,
+    /// Only rows where a column has a value, `COLUMN=VALUE` (e.g. `phase=run` for the
+    /// production part of a `simulate` CSV).
+    #[arg(long = "where")]
+    pub filter: Option<String>,
+    /// The loop's dead time d ≥ 1 in samples: a move first shows in the measurement d samples
+    /// later (for a filmline inner loop, the model's `delay`).
+    #[arg(long)]
+    pub delay: usize,
+    /// Order of the AR model fitted to the deviation.
+    #[arg(long, default_value_t = 16)]
+    pub order: usize,
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Result of `filmline assess`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct AssessOutput {
+    /// Samples used.
+    pub samples: usize,
+    /// Rows without a measurement (empty cell), left out.
+    pub skipped_rows: usize,
+    /// Mean deviation (measurement units).
+    pub mean: f64,
+    /// Two standard deviations of the deviation (measurement units).
+    pub two_sigma: f64,
+    /// Two standard deviations a minimum-variance controller would leave.
+    pub mv_two_sigma: f64,
+    /// Harris index `σ²_mv / E[e²]` (1: no controller could do better with this delay).
+    pub harris: f64,
+    /// How much of the spread (2σ) a minimum-variance controller would remove, 0…1.
+    pub achievable_reduction: f64,
+    /// `two_sigma` in percent of the mean setpoint, when there is one.
+    pub two_sigma_pct: Option<f64>,
+    /// Delay assumed.
+    pub delay: usize,
+}
+
 /// A failure that names the argument at fault (exit code 2).
 #[derive(Debug, thiserror::Error)]
 #[error("{arg}: {message}")]
@@ -190,6 +248,7 @@ pub fn run() -> ExitCode {
         Some(Command::LineSim(args)) => server::run_line_sim(&args),
         Some(Command::Design(args)) => run_design(&args),
         Some(Command::Identify(args)) => run_identify(&args),
+        Some(Command::Assess(args)) => run_assess(&args),
         Some(Command::Simulate(args)) => offline::run_simulate(&args),
         Some(Command::Compare(args)) => offline::run_compare(&args),
     };
@@ -384,5 +443,115 @@ pub fn identify_output(args: &IdentifyArgs) -> Result<IdentifyOutput, ArgError> 
         rejection: check.err().map(|r| r.to_string()),
         samples: u.len(),
         updates: ident.updates(),
+    })
+}
+
+/// Runs `filmline assess`.
+pub fn run_assess(args: &AssessArgs) -> Result<(), ArgError> {
+    let out = assess_output(args)?;
+    if args.json {
+        println!("{}", serde_json::to_string(&out).unwrap_or_default());
+        return Ok(());
+    }
+    println!(
+        "{} samples ({} rows without a measurement left out), delay {} samples",
+        out.samples, out.skipped_rows, out.delay
+    );
+    let pct = out.two_sigma_pct.map_or(String::new(), |p| format!(" ({p:.3} % of setpoint)"));
+    println!("  deviation: mean {:.4}, 2σ {:.4}{pct}", out.mean, out.two_sigma);
+    println!("  minimum-variance bound: 2σ {:.4}", out.mv_two_sigma);
+    println!(
+        "  Harris index {:.3}: a minimum-variance controller would cut the RMS deviation by {:.0} %",
+        out.harris,
+        100.0 * out.achievable_reduction
+    );
+    Ok(())
+}
+
+/// The `assess` computation from CLI arguments.
+pub fn assess_output(args: &AssessArgs) -> Result<AssessOutput, ArgError> {
+    if args.delay == 0 {
+        return Err(ArgError::new("--delay", "must be ≥ 1 sample"));
+    }
+    if args.order == 0 || args.order > crate::control::assess::MAX_AR_ORDER {
+        return Err(ArgError::new("--order", format!("must be 1 … {}", crate::control::assess::MAX_AR_ORDER)));
+    }
+    if let Some(sp) = args.setpoint.filter(|v| !v.is_finite()) {
+        return Err(ArgError::new("--setpoint", format!("must be a finite number, not {sp}")));
+    }
+    let mut rdr = csv::ReaderBuilder::new()
+        .trim(csv::Trim::All)
+        .from_path(&args.csv)
+        .map_err(|e| ArgError::new("--csv", e.to_string()))?;
+    let headers = rdr.headers().map_err(|e| ArgError::new("--csv", e.to_string()))?.clone();
+    let col = |name: &str, arg: &str| {
+        headers.iter().position(|h| h.eq_ignore_ascii_case(name)).ok_or_else(|| {
+            ArgError::new(
+                arg,
+                format!("no column `{name}` in the header ({})", headers.iter().collect::<Vec<_>>().join(", ")),
+            )
+        })
+    };
+    let ipv = col(&args.column, "--column")?;
+    let isp = args.sp_column.as_deref().map(|c| col(c, "--sp-column")).transpose()?;
+    let filter = match args.filter.as_deref() {
+        None => None,
+        Some(f) => {
+            let (name, value) =
+                f.split_once('=').ok_or_else(|| ArgError::new("--where", format!("`{f}`: use COLUMN=VALUE")))?;
+            Some((col(name.trim(), "--where")?, value.trim().to_string()))
+        }
+    };
+    let (mut pv, mut sp, mut skipped) = (Vec::new(), Vec::new(), 0usize);
+    for (i, rec) in rdr.records().enumerate() {
+        let rec = rec.map_err(|e| ArgError::new("--csv", e.to_string()))?;
+        let cell = |idx: usize| rec.get(idx).unwrap_or("");
+        let num = |idx: usize, name: &str| -> Result<f64, ArgError> {
+            let s = cell(idx);
+            s.parse::<f64>().ok().filter(|v| v.is_finite()).ok_or_else(|| {
+                ArgError::new("--csv", format!("row {}: column `{name}` is not a finite number: {s:?}", i + 2))
+            })
+        };
+        if filter.as_ref().is_some_and(|(k, v)| cell(*k) != v) {
+            continue;
+        }
+        if cell(ipv).is_empty() {
+            skipped += 1;
+            continue;
+        }
+        pv.push(num(ipv, &args.column)?);
+        if let (Some(k), Some(name)) = (isp, args.sp_column.as_deref()) {
+            sp.push(num(k, name)?);
+        }
+    }
+    if pv.is_empty() {
+        let rows = if args.filter.is_some() { " in the rows selected by --where" } else { "" };
+        return Err(ArgError::new("--csv", format!("no values in column `{}`{rows}", args.column)));
+    }
+    let mean_pv = pv.iter().sum::<f64>() / pv.len() as f64;
+    let sp_at = |k: usize| match (sp.get(k), args.setpoint) {
+        (Some(&v), _) => v,
+        (None, Some(v)) => v,
+        (None, None) => mean_pv,
+    };
+    let e: Vec<f64> = pv.iter().enumerate().map(|(k, v)| v - sp_at(k)).collect();
+    let a = crate::control::assess::harris(&e, args.delay, args.order).map_err(|err| match err.field() {
+        Some("error") => ArgError::new("--csv", err.to_string()),
+        Some(f) => ArgError::new(&format!("--{f}"), err.to_string()),
+        None => ArgError::new("--csv", err.to_string()),
+    })?;
+    let two_sigma = 2.0 * (a.rms * a.rms - a.mean * a.mean).max(0.0).sqrt();
+    let mean_sp = (0..pv.len()).map(sp_at).sum::<f64>() / pv.len() as f64;
+    let with_sp = args.sp_column.is_some() || args.setpoint.is_some();
+    Ok(AssessOutput {
+        samples: a.samples,
+        skipped_rows: skipped,
+        mean: a.mean,
+        two_sigma,
+        mv_two_sigma: 2.0 * a.mv_sigma,
+        harris: a.harris,
+        achievable_reduction: if a.rms > 0.0 { 1.0 - a.harris.sqrt() } else { 0.0 },
+        two_sigma_pct: (with_sp && mean_sp != 0.0).then(|| 100.0 * two_sigma / mean_sp.abs()),
+        delay: args.delay,
     })
 }

@@ -52,6 +52,10 @@ fn bad_arguments_name_the_argument_and_exit_2() {
         (vec!["design", "--a", "1,-0.8", "--b", "0.4", "--lambda", "1"], "--n2"),
         (vec!["design", "--a", "1,-0.8", "--b", "0.4", "--n2", "3", "--lambda", "abc"], "--lambda"),
         (vec!["design", "--frobnicate"], "--frobnicate"),
+        (vec!["assess", "--csv", "/nonexistent.csv", "--delay", "3"], "--csv"),
+        (vec!["assess", "--csv", "/dev/null", "--delay", "0"], "--delay"),
+        (vec!["assess", "--csv", "/dev/null", "--delay", "3", "--order", "99"], "--order"),
+        (vec!["assess", "--csv", "/dev/null", "--delay", "3", "--setpoint", "inf"], "--setpoint"),
     ] {
         let out = filmline(&args);
         assert_eq!(out.status.code(), Some(2), "{args:?}");
@@ -116,6 +120,80 @@ fn identify_recovers_a_model_from_csv() {
     assert!(v["residual_rms"].as_f64().unwrap() < 1e-6);
     let ff = v["forgetting_factor"].as_f64().unwrap();
     assert!((0.8..=1.0).contains(&ff));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// `assess` on logged data: an AR(1) deviation around a setpoint column, with rows of another
+/// phase and rows without a measurement that must be left out, gives the analytic index.
+#[test]
+fn assess_gives_the_minimum_variance_benchmark_of_logged_data() {
+    // e(t) = 0.9 e(t−1) + a(t): η(d = 3) = (1 + 0.81 + 0.6561)(1 − 0.81) = 0.4686.
+    let mut rng = filmline::plant::sim::Rng::new(5);
+    let mut e = 0.0;
+    let mut text = String::from("t,phase,pv,sp\n");
+    for t in 0..8000 {
+        e = 0.9 * e + rng.normal();
+        let sp = if t < 4000 { 100.0 } else { 110.0 };
+        text.push_str(&format!("{t},run,{},{sp}\n", sp + e));
+        if t % 500 == 0 {
+            text.push_str(&format!("{t},run,,{sp}\n")); // no measurement: skipped and counted
+            text.push_str(&format!("{t},step1,999,{sp}\n")); // another phase: left out
+        }
+    }
+    let dir = tempdir();
+    let path = dir.join("log.csv");
+    std::fs::write(&path, text).unwrap();
+    let p = path.to_str().unwrap();
+    let out = filmline(&[
+        "assess",
+        "--csv",
+        p,
+        "--column",
+        "pv",
+        "--sp-column",
+        "sp",
+        "--delay",
+        "3",
+        "--where",
+        "phase=run",
+        "--json",
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["samples"], 8000);
+    assert_eq!(v["skipped_rows"], 16);
+    let eta = v["harris"].as_f64().unwrap();
+    assert!((eta - 0.4686).abs() < 0.04, "{v}");
+    let red = v["achievable_reduction"].as_f64().unwrap();
+    assert!((red - (1.0 - eta.sqrt())).abs() < 1e-12, "{v}");
+    // Without the filter the 999 rows are in, and the error names the column that is missing.
+    let out = filmline(&["assess", "--csv", p, "--column", "pv", "--sp-column", "sp", "--delay", "3", "--json"]);
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["samples"], 8016);
+    let out = filmline(&["assess", "--csv", p, "--column", "thickness", "--delay", "3"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--column: no column `thickness`"));
+    let out = filmline(&["assess", "--csv", p, "--column", "pv", "--delay", "3", "--where", "phase"]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--where"));
+    // The table form says it in words.
+    let out = filmline(&[
+        "assess",
+        "--csv",
+        p,
+        "--column",
+        "pv",
+        "--sp-column",
+        "sp",
+        "--delay",
+        "3",
+        "--where",
+        "phase=run",
+    ]);
+    assert!(
+        String::from_utf8_lossy(&out.stdout).contains("Harris index 0.4"),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
 
