@@ -435,7 +435,9 @@ const TREND_IDS = Object.keys(TREND_TAGS);
 function chartSeries(id) {
   if (id === "perf") {
     return {
-      scales: { x: { time: true }, y: { range: [0, 1] } },
+      // The index exists only while a loop is closed with a full window: keep this chart's time
+      // axis on the requested range, aligned with the loop charts above, not on its own data.
+      scales: { x: { time: true, range: () => trendRange().map((t) => t / 1000) }, y: { range: [0, 1] } },
       series: [
         {},
         { label: "inner loop", stroke: "#1a1a1a", width: 1.5, scale: "y" },

@@ -308,8 +308,8 @@ fn supervise<T: Transport>(transport: T, first: Link) -> Port {
                 Ended::Lost(why) => why,
             };
             drop(link);
+            st.set_last_error(why); // first, so whoever sees `disconnected` also sees why
             st.disconnected.store(1, Ordering::Relaxed);
-            st.set_last_error(why);
             let mut wait = RECONNECT_MIN;
             link = loop {
                 if discarding(tokio::time::sleep(wait), &mut to_bus, &st).await.is_none() {

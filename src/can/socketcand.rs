@@ -188,9 +188,9 @@ impl Client {
     async fn handshake(addr: &str, bus: &str) -> Result<Self, ProtocolError> {
         let s = TcpStream::connect(addr).await?;
         s.set_nodelay(true)?;
-        // A gateway that loses power or its cable never closes the connection: keepalive finds
-        // an idle connection dead within ~5 s, and the user timeout drops one whose frames stay
-        // unacknowledged for 3 s, instead of the kernel's ~15 min of retransmissions.
+        // A gateway that loses power or its cable never closes the connection: keepalive probes
+        // an idle connection after 2 s, and the user timeout drops one whose data (frames or
+        // probes) stays unacknowledged for 3 s, instead of the kernel's ~15 min of retransmissions.
         let sock = socket2::SockRef::from(&s);
         sock.set_tcp_keepalive(
             &socket2::TcpKeepalive::new()

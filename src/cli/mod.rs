@@ -142,7 +142,8 @@ pub struct IdentifyArgs {
 #[command(allow_negative_numbers = true)]
 pub struct AssessArgs {
     /// CSV file with a header row: one row per loop sample, equally spaced (a historian export of
-    /// any loop, or the CSV of `filmline simulate --out`).
+    /// any loop, or the CSV of `filmline simulate --out`). Rows left out (empty measurement, or
+    /// not selected by `--where`) join the series there; the output counts those gaps.
     #[arg(long)]
     pub csv: PathBuf,
     /// Column of the measurement.
@@ -185,8 +186,12 @@ pub struct AssessOutput {
     pub mv_two_sigma: f64,
     /// Harris index `σ²_mv / E[e²]` (1: no controller could do better with this delay).
     pub harris: f64,
-    /// How much of the spread (2σ) a minimum-variance controller would remove, 0…1.
+    /// How much of the RMS deviation (offset included) a minimum-variance controller would
+    /// remove, `1 − √η`, 0…1.
     pub achievable_reduction: f64,
+    /// Places where rows were left out between used ones (no measurement, or not selected by
+    /// `--where`): the series is joined there, which the fit takes as consecutive samples.
+    pub joined_gaps: usize,
     /// `two_sigma` in percent of the mean setpoint, when there is one.
     pub two_sigma_pct: Option<f64>,
     /// Delay assumed.
@@ -457,6 +462,12 @@ pub fn run_assess(args: &AssessArgs) -> Result<(), ArgError> {
         "{} samples ({} rows without a measurement left out), delay {} samples",
         out.samples, out.skipped_rows, out.delay
     );
+    if out.joined_gaps > 0 {
+        println!(
+            "  note: the series is joined across {} gap(s) of left-out rows; the fit takes them as consecutive",
+            out.joined_gaps
+        );
+    }
     let pct = out.two_sigma_pct.map_or(String::new(), |p| format!(" ({p:.3} % of setpoint)"));
     println!("  deviation: mean {:.4}, 2σ {:.4}{pct}", out.mean, out.two_sigma);
     println!("  minimum-variance bound: 2σ {:.4}", out.mv_two_sigma);
@@ -503,6 +514,7 @@ pub fn assess_output(args: &AssessArgs) -> Result<AssessOutput, ArgError> {
         }
     };
     let (mut pv, mut sp, mut skipped) = (Vec::new(), Vec::new(), 0usize);
+    let (mut gaps, mut left_out) = (0usize, false);
     for (i, rec) in rdr.records().enumerate() {
         let rec = rec.map_err(|e| ArgError::new("--csv", e.to_string()))?;
         let cell = |idx: usize| rec.get(idx).unwrap_or("");
@@ -513,12 +525,18 @@ pub fn assess_output(args: &AssessArgs) -> Result<AssessOutput, ArgError> {
             })
         };
         if filter.as_ref().is_some_and(|(k, v)| cell(*k) != v) {
+            left_out = true;
             continue;
         }
         if cell(ipv).is_empty() {
             skipped += 1;
+            left_out = true;
             continue;
         }
+        if left_out && !pv.is_empty() {
+            gaps += 1;
+        }
+        left_out = false;
         pv.push(num(ipv, &args.column)?);
         if let (Some(k), Some(name)) = (isp, args.sp_column.as_deref()) {
             sp.push(num(k, name)?);
@@ -552,6 +570,7 @@ pub fn assess_output(args: &AssessArgs) -> Result<AssessOutput, ArgError> {
         harris: a.harris,
         achievable_reduction: if a.rms > 0.0 { 1.0 - a.harris.sqrt() } else { 0.0 },
         two_sigma_pct: (with_sp && mean_sp != 0.0).then(|| 100.0 * two_sigma / mean_sp.abs()),
+        joined_gaps: gaps,
         delay: args.delay,
     })
 }

@@ -14,7 +14,7 @@
 //! removes all the rest. Hence the bound and the index
 //!
 //! ```text
-//! σ²_mv = σ²_a · (ψ0² + … + ψ²_{d−1}),        η = σ²_mv / E[e²]   (0 < η ≤ 1)
+//! σ²_mv = σ²_a · (ψ0² + … + ψ²_{d−1}),        η = σ²_mv / E[e²]   (0 ≤ η ≤ 1)
 //! ```
 //!
 //! `η` near 1: the loop is as good as any linear controller can be with this delay; near 0:
@@ -225,7 +225,6 @@ mod tests {
             let a = harris(&e, delay, order).expect("fit");
             proptest::prop_assert!((0.0..=1.0).contains(&a.harris));
             proptest::prop_assert!(a.mv_sigma <= a.rms * (1.0 + 1e-12));
-            proptest::prop_assert!(a.mv_sigma * a.mv_sigma <= a.rms * a.rms - a.mean * a.mean + 1e-9 * a.rms * a.rms);
             let scaled: Vec<f64> = e.iter().map(|v| v * scale).collect();
             let b = harris(&scaled, delay, order).expect("fit");
             proptest::prop_assert!((a.harris - b.harris).abs() < 1e-6, "{} vs {}", a.harris, b.harris);

@@ -96,6 +96,11 @@ impl PerformanceMonitor {
         }
         let Some(pv) = pv.filter(|v| v.is_finite() && working_sp.is_finite() && working_sp != 0.0) else {
             self.gap += 1;
+            if self.gap > MAX_GAP {
+                // Not current any more: withdrawn now, not at the next good sample.
+                self.window.clear();
+                self.last = None;
+            }
             return;
         };
         if self.gap > MAX_GAP {
@@ -215,12 +220,15 @@ mod tests {
         for k in 0..60 {
             m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(k)), 2);
         }
-        for _ in 0..=MAX_GAP {
+        for _ in 0..MAX_GAP {
             m.sample(Mode::Auto, 100.0, 100.0, None, 2);
         }
         assert_eq!(m.collected(), 60, "skipped samples are not counted");
+        assert!(m.snapshot().is_some(), "a short gap keeps the benchmark");
+        m.sample(Mode::Auto, 100.0, 100.0, None, 2);
+        assert_eq!(m.collected(), 0);
+        assert!(m.snapshot().is_none(), "a long gap withdraws it at once");
         m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(61)), 2);
         assert_eq!(m.collected(), 1);
-        assert!(m.snapshot().is_none());
     }
 }

@@ -963,8 +963,8 @@ impl Task {
             "can_bus",
             bus.as_ref().is_some_and(|b| b.disconnected),
             || {
-                let why = bus.as_ref().and_then(|b| b.last_error.clone()).unwrap_or_default();
-                format!("CAN bus connection lost ({why}); reconnecting (drive and gauges unreachable)")
+                let why = bus.as_ref().and_then(|b| b.last_error.clone()).map_or(String::new(), |w| format!(" ({w})"));
+                format!("CAN bus connection lost{why}; reconnecting (drive and gauges unreachable)")
             },
             t,
         ));

@@ -55,7 +55,10 @@ fn bad_arguments_name_the_argument_and_exit_2() {
         (vec!["assess", "--csv", "/nonexistent.csv", "--delay", "3"], "--csv"),
         (vec!["assess", "--csv", "/dev/null", "--delay", "0"], "--delay"),
         (vec!["assess", "--csv", "/dev/null", "--delay", "3", "--order", "99"], "--order"),
-        (vec!["assess", "--csv", "/dev/null", "--delay", "3", "--setpoint", "inf"], "--setpoint"),
+        (
+            vec!["assess", "--csv", "/dev/null", "--delay", "3", "--setpoint", "inf"],
+            "--setpoint: must be a finite number",
+        ),
     ] {
         let out = filmline(&args);
         assert_eq!(out.status.code(), Some(2), "{args:?}");
@@ -162,6 +165,7 @@ fn assess_gives_the_minimum_variance_benchmark_of_logged_data() {
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["samples"], 8000);
     assert_eq!(v["skipped_rows"], 16);
+    assert_eq!(v["joined_gaps"], 16, "each left-out pair of rows is one joint in the series");
     let eta = v["harris"].as_f64().unwrap();
     assert!((eta - 0.4686).abs() < 0.04, "{v}");
     let red = v["achievable_reduction"].as_f64().unwrap();
@@ -189,11 +193,8 @@ fn assess_gives_the_minimum_variance_benchmark_of_logged_data() {
         "--where",
         "phase=run",
     ]);
-    assert!(
-        String::from_utf8_lossy(&out.stdout).contains("Harris index 0.4"),
-        "{}",
-        String::from_utf8_lossy(&out.stdout)
-    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains(&format!("Harris index {eta:.3}")) && text.contains("joined across 16 gap(s)"), "{text}");
     std::fs::remove_dir_all(&dir).ok();
 }
 
