@@ -603,6 +603,9 @@ function renderWizard(s) {
   ].join("");
   $("#wiz-inner-model").textContent = modelText(i.model);
   $("#wiz-outer-model").textContent = modelText(o.model);
+  // The check after tuning: how near the loop runs to the best any controller could do.
+  $("#wiz-inner-perf").textContent = `performance: ${perfText(i)}`;
+  $("#wiz-outer-perf").textContent = `performance: ${perfText(o)}`;
   $("#wiz-inner-sp").placeholder = `${i.sp_min} … ${i.sp_max} (now ${fmt(i.sp, 1)})`;
   $("#wiz-outer-sp").placeholder = `${o.sp_min} … ${o.sp_max} (now ${fmt(o.sp, 2)})`;
   const key = i.model.a.join() + i.model.b.join();

@@ -237,10 +237,12 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.wait(&format!("window.filmline.snap.t_ms > {t1}"), 10).await;
     let pv2 = b.text(".faceplate[data-loop=inner] [data-k=pv]").await;
     assert_ne!(pv1, pv2, "faceplate PV did not change over the commissioning");
-    // The inner faceplate shows its minimum-variance benchmark once the window is full.
+    // The inner faceplate shows its minimum-variance benchmark once the window holds enough samples.
     b.wait("window.filmline.snap.loops.inner.performance.benchmark !== null", 30).await;
     b.wait("document.querySelector('.faceplate[data-loop=inner] [data-k=perf]').textContent.startsWith('Harris ')", 10)
         .await;
+    // The commissioning wizard shows it too, as the check after tuning.
+    b.wait("document.querySelector('#wiz-inner-perf').textContent.startsWith('performance: Harris ')", 10).await;
     b.fill(".faceplate[data-loop=outer] [data-k=sp-in]", "500").await;
     b.click_confirm(".faceplate[data-loop=outer] [data-k=sp-set]").await;
     b.wait("document.querySelector('.faceplate[data-loop=outer] [data-k=msg]').textContent.includes('setpoint must be within')", 10).await;
