@@ -3,6 +3,7 @@
 use super::auth::User;
 use super::error::ApiError;
 use super::{ApiContext, parse_rfc3339, rfc3339};
+use crate::history::queries::{Point, Source};
 use crate::history::{self, queries};
 use axum::Json;
 use axum::extract::rejection::QueryRejection;
@@ -67,16 +68,25 @@ fn query_error(e: history::HistoryError) -> ApiError {
     }
 }
 
-async fn fetch(ctx: &ApiContext, r: &Resolved) -> Result<BTreeMap<&'static str, serde_json::Value>, ApiError> {
+/// The trend of every requested tag, in request order.
+async fn trends(ctx: &ApiContext, r: &Resolved) -> Result<Vec<(&'static str, Source, Vec<Point>)>, ApiError> {
     let period_ms = (ctx.cfg.cascade.inner_period_s * 1000.0) as i64;
-    let mut out = BTreeMap::new();
+    let mut out = Vec::with_capacity(r.tags.len());
     for tag in &r.tags {
         let (source, points) =
             queries::trend(&ctx.db, tag, r.from_ms, r.to_ms, r.max_points, period_ms).await.map_err(query_error)?;
+        out.push((*tag, source, points));
+    }
+    Ok(out)
+}
+
+async fn fetch(ctx: &ApiContext, r: &Resolved) -> Result<BTreeMap<&'static str, serde_json::Value>, ApiError> {
+    let mut out = BTreeMap::new();
+    for (tag, source, points) in trends(ctx, r).await? {
         let rows: Vec<[serde_json::Value; 4]> =
             points.iter().map(|p| [p.t_ms.into(), p.mean.into(), p.min.into(), p.max.into()]).collect();
         out.insert(
-            *tag,
+            tag,
             serde_json::json!({ "source": source, "columns": ["t_ms", "mean", "min", "max"], "points": rows }),
         );
     }
@@ -109,11 +119,8 @@ pub async fn history_csv(
 ) -> Result<Response, ApiError> {
     let Query(q) = q?;
     let r = resolve(&ctx, &q)?;
-    let period_ms = (ctx.cfg.cascade.inner_period_s * 1000.0) as i64;
     let mut text = String::from("tag,t,t_ms,mean,min,max\n");
-    for tag in &r.tags {
-        let (_, points) =
-            queries::trend(&ctx.db, tag, r.from_ms, r.to_ms, r.max_points, period_ms).await.map_err(query_error)?;
+    for (tag, _, points) in trends(&ctx, &r).await? {
         for p in points {
             text.push_str(&format!("{tag},{},{},{},{},{}\n", rfc3339(p.t_ms), p.t_ms, p.mean, p.min, p.max));
         }

@@ -55,124 +55,116 @@ pub async fn metrics(State(ctx): State<ApiContext>) -> Response {
         oldest => (now - oldest).max(0) as f64 / 1000.0,
     };
     let m = &ctx.metrics;
-    let mut s = String::new();
-    let mut metric = |name: &str, kind: &str, help: &str, value: String| {
-        let _ = write!(s, "# HELP {name} {help}\n# TYPE {name} {kind}\n{name} {value}\n");
-    };
-    metric("filmline_loop_period_seconds", "gauge", "Nominal real-time control period", t.period_s.to_string());
-    metric("filmline_loop_ticks_total", "counter", "Control ticks run", t.ticks.to_string());
-    metric(
-        "filmline_loop_overruns_total",
-        "counter",
-        "Control ticks skipped because the loop was late",
-        t.overruns.to_string(),
-    );
-    metric(
+    let mut x = Exposition::default();
+    x.metric("filmline_loop_period_seconds", "gauge", "Nominal real-time control period", t.period_s);
+    x.metric("filmline_loop_ticks_total", "counter", "Control ticks run", t.ticks);
+    x.metric("filmline_loop_overruns_total", "counter", "Control ticks skipped because the loop was late", t.overruns);
+    x.metric(
         "filmline_loop_jitter_seconds",
         "gauge",
         "Last tick's |actual - nominal| interval",
-        (t.jitter_last_ms / 1000.0).to_string(),
+        t.jitter_last_ms / 1000.0,
     );
-    metric(
+    x.metric(
         "filmline_loop_jitter_p99_seconds",
         "gauge",
         "99th percentile jitter of the last 1000 ticks",
-        (t.jitter_p99_ms / 1000.0).to_string(),
+        t.jitter_p99_ms / 1000.0,
     );
-    metric("filmline_loop_jitter_max_seconds", "gauge", "Largest jitter seen", (t.jitter_max_ms / 1000.0).to_string());
-    metric(
+    x.metric("filmline_loop_jitter_max_seconds", "gauge", "Largest jitter seen", t.jitter_max_ms / 1000.0);
+    x.metric(
         "filmline_history_queue_depth",
         "gauge",
         "Records waiting in the history writer's buffer",
-        h.buffered.load(Ordering::Relaxed).to_string(),
+        h.buffered.load(Ordering::Relaxed),
     );
-    metric("filmline_history_lag_seconds", "gauge", "Line-time age of the oldest unwritten record", lag_s.to_string());
-    metric(
-        "filmline_history_written_total",
-        "counter",
-        "Records written",
-        h.written.load(Ordering::Relaxed).to_string(),
-    );
-    metric(
+    x.metric("filmline_history_lag_seconds", "gauge", "Line-time age of the oldest unwritten record", lag_s);
+    x.metric("filmline_history_written_total", "counter", "Records written", h.written.load(Ordering::Relaxed));
+    x.metric(
         "filmline_history_dropped_total",
         "counter",
         "Records lost (queue full or buffer overflow)",
-        h.dropped.load(Ordering::Relaxed).to_string(),
+        h.dropped.load(Ordering::Relaxed),
     );
-    metric(
+    x.metric(
         "filmline_history_failing",
         "gauge",
         "1 while the last write failed",
-        u8::from(h.failing.load(Ordering::Relaxed)).to_string(),
+        u8::from(h.failing.load(Ordering::Relaxed)),
     );
-    metric(
-        "filmline_ws_clients",
-        "gauge",
-        "WebSocket clients connected",
-        m.ws_clients.load(Ordering::Relaxed).to_string(),
-    );
-    metric(
+    x.metric("filmline_ws_clients", "gauge", "WebSocket clients connected", m.ws_clients.load(Ordering::Relaxed));
+    x.metric(
         "filmline_ws_dropped_total",
         "counter",
         "WebSocket clients dropped as too slow",
-        m.ws_dropped.load(Ordering::Relaxed).to_string(),
+        m.ws_dropped.load(Ordering::Relaxed),
     );
-    metric(
+    x.metric(
         "filmline_ws_resyncs_total",
         "counter",
         "WebSocket resynchronisations after lagging",
-        m.ws_resyncs.load(Ordering::Relaxed).to_string(),
+        m.ws_resyncs.load(Ordering::Relaxed),
     );
-    let _ = writeln!(
-        s,
-        "# HELP filmline_http_requests_total HTTP requests answered, by status class\n# TYPE filmline_http_requests_total counter"
+    let requests =
+        ["2xx", "4xx", "5xx"].iter().enumerate().map(|(i, class)| (*class, m.requests[i].load(Ordering::Relaxed)));
+    x.labelled("filmline_http_requests_total", "counter", "HTTP requests answered, by status class", "class", requests);
+    let snap = ctx.runtime.snapshot.borrow();
+    let harris = [("outer", &snap.outer), ("inner", &snap.inner)]
+        .into_iter()
+        .filter_map(|(name, lp)| lp.performance.benchmark.map(|b| (name, b.harris)));
+    x.labelled(
+        "filmline_loop_harris_index",
+        "gauge",
+        "Minimum-variance benchmark of a loop (1 = at the bound; absent while its window fills)",
+        "loop",
+        harris,
     );
-    for (i, class) in ["2xx", "4xx", "5xx"].iter().enumerate() {
-        let _ =
-            writeln!(s, "filmline_http_requests_total{{class=\"{class}\"}} {}", m.requests[i].load(Ordering::Relaxed));
-    }
-    {
-        let snap = ctx.runtime.snapshot.borrow();
-        let _ = writeln!(
-            s,
-            "# HELP filmline_loop_harris_index Minimum-variance benchmark of a loop (1 = at the bound; absent while its window fills)\n# TYPE filmline_loop_harris_index gauge"
-        );
-        for (name, lp) in [("outer", &snap.outer), ("inner", &snap.inner)] {
-            if let Some(b) = lp.performance.benchmark {
-                let _ = writeln!(s, "filmline_loop_harris_index{{loop=\"{name}\"}} {}", b.harris);
-            }
-        }
-    }
-    if let Some(b) = &ctx.runtime.snapshot.borrow().line.bus {
-        let _ = writeln!(
-            s,
-            "# HELP filmline_can_frames_total CAN frames by direction and outcome\n# TYPE filmline_can_frames_total counter"
-        );
-        for (kind, v) in [
+    if let Some(b) = &snap.line.bus {
+        let frames = [
             ("rx", b.rx_frames),
             ("tx", b.tx_frames),
             ("bad", b.bad_frames),
             ("crc_error", b.crc_errors),
             ("counter_error", b.counter_errors),
             ("dropped", b.dropped),
-        ] {
-            let _ = writeln!(s, "filmline_can_frames_total{{kind=\"{kind}\"}} {v}");
-        }
-        let _ = writeln!(
-            s,
-            "# HELP filmline_can_timeouts_total Drive status or heartbeat timeouts\n# TYPE filmline_can_timeouts_total counter\nfilmline_can_timeouts_total {}",
-            b.timeouts
-        );
-        let _ = writeln!(
-            s,
-            "# HELP filmline_can_disconnected 1 while the bus connection is down\n# TYPE filmline_can_disconnected gauge\nfilmline_can_disconnected {}",
-            u8::from(b.disconnected)
-        );
-        let _ = writeln!(
-            s,
-            "# HELP filmline_can_reconnects_total Reconnections after a lost bus connection\n# TYPE filmline_can_reconnects_total counter\nfilmline_can_reconnects_total {}",
-            b.reconnects
-        );
+        ];
+        x.labelled("filmline_can_frames_total", "counter", "CAN frames by direction and outcome", "kind", frames);
+        x.metric("filmline_can_timeouts_total", "counter", "Drive status or heartbeat timeouts", b.timeouts);
+        x.metric("filmline_can_disconnected", "gauge", "1 while the bus connection is down", u8::from(b.disconnected));
+        x.metric("filmline_can_reconnects_total", "counter", "Reconnections after a lost bus connection", b.reconnects);
     }
-    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], s).into_response()
+    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], x.text).into_response()
+}
+
+/// Prometheus text exposition, written metric by metric.
+#[derive(Default)]
+struct Exposition {
+    text: String,
+}
+
+impl Exposition {
+    fn header(&mut self, name: &str, kind: &str, help: &str) {
+        let _ = write!(self.text, "# HELP {name} {help}\n# TYPE {name} {kind}\n");
+    }
+
+    /// One unlabelled sample.
+    fn metric(&mut self, name: &str, kind: &str, help: &str, value: impl std::fmt::Display) {
+        self.header(name, kind, help);
+        let _ = writeln!(self.text, "{name} {value}");
+    }
+
+    /// One sample per value of `label` (the header even when there is none).
+    fn labelled<V: std::fmt::Display>(
+        &mut self,
+        name: &str,
+        kind: &str,
+        help: &str,
+        label: &str,
+        samples: impl IntoIterator<Item = (&'static str, V)>,
+    ) {
+        self.header(name, kind, help);
+        for (key, value) in samples {
+            let _ = writeln!(self.text, "{name}{{{label}=\"{key}\"}} {value}");
+        }
+    }
 }

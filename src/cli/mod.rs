@@ -345,28 +345,61 @@ pub fn run_identify(args: &IdentifyArgs) -> Result<(), ArgError> {
     Ok(())
 }
 
+/// A CSV file with a header row, as `--csv` takes it (fields trimmed, header names matched
+/// without regard to case).
+struct CsvInput {
+    rdr: csv::Reader<std::fs::File>,
+    headers: csv::StringRecord,
+}
+
+impl CsvInput {
+    fn open(path: &std::path::Path) -> Result<Self, ArgError> {
+        let mut rdr = csv::ReaderBuilder::new()
+            .trim(csv::Trim::All)
+            .from_path(path)
+            .map_err(|e| ArgError::new("--csv", e.to_string()))?;
+        let headers = rdr.headers().map_err(|e| ArgError::new("--csv", e.to_string()))?.clone();
+        Ok(Self { rdr, headers })
+    }
+
+    /// Index of column `name`; the error names `arg` and lists the header.
+    fn column(&self, name: &str, arg: &str) -> Result<usize, ArgError> {
+        self.headers.iter().position(|h| h.eq_ignore_ascii_case(name)).ok_or_else(|| {
+            ArgError::new(
+                arg,
+                format!("no column `{name}` in the header ({})", self.headers.iter().collect::<Vec<_>>().join(", ")),
+            )
+        })
+    }
+
+    /// The data rows, each with its index (0 = the first row after the header).
+    fn rows(&mut self) -> impl Iterator<Item = Result<(usize, csv::StringRecord), ArgError>> + '_ {
+        self.rdr
+            .records()
+            .enumerate()
+            .map(|(i, r)| r.map(|r| (i, r)).map_err(|e| ArgError::new("--csv", e.to_string())))
+    }
+}
+
+/// Cell `idx` of data row `row` as a finite number; the error names the row and column.
+fn finite_cell(rec: &csv::StringRecord, row: usize, idx: usize, name: &str) -> Result<f64, ArgError> {
+    let s = rec.get(idx).unwrap_or("");
+    s.parse::<f64>().ok().filter(|v| v.is_finite()).ok_or_else(|| {
+        ArgError::new("--csv", format!("row {}: column `{name}` is not a finite number: {s:?}", row + 2))
+    })
+}
+
 /// Reads the CSV's `u` and `y` columns.
 pub fn read_uy_csv(path: &std::path::Path) -> Result<(Vec<f64>, Vec<f64>), ArgError> {
-    let mut rdr = csv::ReaderBuilder::new()
-        .trim(csv::Trim::All)
-        .from_path(path)
-        .map_err(|e| ArgError::new("--csv", e.to_string()))?;
-    let headers = rdr.headers().map_err(|e| ArgError::new("--csv", e.to_string()))?.clone();
-    let col = |name: &str| headers.iter().position(|h| h.eq_ignore_ascii_case(name));
-    let (Some(iu), Some(iy)) = (col("u"), col("y")) else {
+    let mut input = CsvInput::open(path)?;
+    let (Ok(iu), Ok(iy)) = (input.column("u", "--csv"), input.column("y", "--csv")) else {
         return Err(ArgError::new("--csv", "header must name columns `u` and `y`"));
     };
     let (mut u, mut y) = (Vec::new(), Vec::new());
-    for (i, rec) in rdr.records().enumerate() {
-        let rec = rec.map_err(|e| ArgError::new("--csv", e.to_string()))?;
-        let parse = |idx: usize, name: &str| -> Result<f64, ArgError> {
-            let s = rec.get(idx).unwrap_or("");
-            s.parse::<f64>().ok().filter(|v| v.is_finite()).ok_or_else(|| {
-                ArgError::new("--csv", format!("row {}: column `{name}` is not a finite number: {s:?}", i + 2))
-            })
-        };
-        u.push(parse(iu, "u")?);
-        y.push(parse(iy, "y")?);
+    for row in input.rows() {
+        let (i, rec) = row?;
+        u.push(finite_cell(&rec, i, iu, "u")?);
+        y.push(finite_cell(&rec, i, iy, "y")?);
     }
     if u.len() < 2 {
         return Err(ArgError::new("--csv", "needs at least two data rows"));
@@ -490,40 +523,22 @@ pub fn assess_output(args: &AssessArgs) -> Result<AssessOutput, ArgError> {
     if let Some(sp) = args.setpoint.filter(|v| !v.is_finite()) {
         return Err(ArgError::new("--setpoint", format!("must be a finite number, not {sp}")));
     }
-    let mut rdr = csv::ReaderBuilder::new()
-        .trim(csv::Trim::All)
-        .from_path(&args.csv)
-        .map_err(|e| ArgError::new("--csv", e.to_string()))?;
-    let headers = rdr.headers().map_err(|e| ArgError::new("--csv", e.to_string()))?.clone();
-    let col = |name: &str, arg: &str| {
-        headers.iter().position(|h| h.eq_ignore_ascii_case(name)).ok_or_else(|| {
-            ArgError::new(
-                arg,
-                format!("no column `{name}` in the header ({})", headers.iter().collect::<Vec<_>>().join(", ")),
-            )
-        })
-    };
-    let ipv = col(&args.column, "--column")?;
-    let isp = args.sp_column.as_deref().map(|c| col(c, "--sp-column")).transpose()?;
+    let mut input = CsvInput::open(&args.csv)?;
+    let ipv = input.column(&args.column, "--column")?;
+    let isp = args.sp_column.as_deref().map(|c| input.column(c, "--sp-column")).transpose()?;
     let filter = match args.filter.as_deref() {
         None => None,
         Some(f) => {
             let (name, value) =
                 f.split_once('=').ok_or_else(|| ArgError::new("--where", format!("`{f}`: use COLUMN=VALUE")))?;
-            Some((col(name.trim(), "--where")?, value.trim().to_string()))
+            Some((input.column(name.trim(), "--where")?, value.trim().to_string()))
         }
     };
     let (mut pv, mut sp, mut skipped) = (Vec::new(), Vec::new(), 0usize);
     let (mut gaps, mut left_out) = (0usize, false);
-    for (i, rec) in rdr.records().enumerate() {
-        let rec = rec.map_err(|e| ArgError::new("--csv", e.to_string()))?;
+    for row in input.rows() {
+        let (i, rec) = row?;
         let cell = |idx: usize| rec.get(idx).unwrap_or("");
-        let num = |idx: usize, name: &str| -> Result<f64, ArgError> {
-            let s = cell(idx);
-            s.parse::<f64>().ok().filter(|v| v.is_finite()).ok_or_else(|| {
-                ArgError::new("--csv", format!("row {}: column `{name}` is not a finite number: {s:?}", i + 2))
-            })
-        };
         if filter.as_ref().is_some_and(|(k, v)| cell(*k) != v) {
             left_out = true;
             continue;
@@ -537,9 +552,9 @@ pub fn assess_output(args: &AssessArgs) -> Result<AssessOutput, ArgError> {
             gaps += 1;
         }
         left_out = false;
-        pv.push(num(ipv, &args.column)?);
+        pv.push(finite_cell(&rec, i, ipv, &args.column)?);
         if let (Some(k), Some(name)) = (isp, args.sp_column.as_deref()) {
-            sp.push(num(k, name)?);
+            sp.push(finite_cell(&rec, i, k, name)?);
         }
     }
     if pv.is_empty() {
@@ -558,7 +573,7 @@ pub fn assess_output(args: &AssessArgs) -> Result<AssessOutput, ArgError> {
         Some(f) => ArgError::new(&format!("--{f}"), err.to_string()),
         None => ArgError::new("--csv", err.to_string()),
     })?;
-    let two_sigma = 2.0 * (a.rms * a.rms - a.mean * a.mean).max(0.0).sqrt();
+    let two_sigma = 2.0 * a.sigma();
     let mean_sp = (0..pv.len()).map(sp_at).sum::<f64>() / pv.len() as f64;
     let with_sp = args.sp_column.is_some() || args.setpoint.is_some();
     Ok(AssessOutput {

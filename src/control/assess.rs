@@ -55,6 +55,13 @@ pub struct Assessment {
     pub samples: usize,
 }
 
+impl Assessment {
+    /// Standard deviation of the error (the offset removed).
+    pub fn sigma(&self) -> f64 {
+        (self.rms * self.rms - self.mean * self.mean).max(0.0).sqrt()
+    }
+}
+
 /// Estimates the minimum-variance benchmark of `error` (one value per loop sample) for a loop
 /// whose moves first act `delay ≥ 1` samples later, with an AR model of `order` (1 …
 /// [`MAX_AR_ORDER`]). Needs at least `MIN_SAMPLES_PER_COEF · order` finite samples.

@@ -1,5 +1,5 @@
-//! Key performance indicators of a run. Most are accumulated online; the minimum-variance
-//! benchmark needs the deviation series itself, which is kept (8 bytes per sample).
+//! Key performance indicators of a run, from the deviation series of the KPI window (kept,
+//! 8 bytes per sample, since the minimum-variance benchmark needs it anyway).
 
 use crate::control::assess;
 use serde::Serialize;
@@ -40,12 +40,9 @@ pub struct LoopKpi {
 /// Accumulates a [`LoopKpi`].
 #[derive(Debug, Clone, Default)]
 pub struct KpiAcc {
-    n: u64,
     within: u64,
-    sum: f64,
-    sum2: f64,
     iae: f64,
-    max_abs: f64,
+    /// Deviation of every sample (% of setpoint): the statistics and the benchmark come from it.
     series_pct: Vec<f64>,
 }
 
@@ -59,31 +56,28 @@ impl KpiAcc {
     pub fn push(&mut self, pv: f64, sp: f64, dt_s: f64, band_pct: f64) {
         let e = pv - sp;
         let e_pct = 100.0 * e / sp;
-        self.n += 1;
         if e_pct.abs() <= band_pct {
             self.within += 1;
         }
-        self.sum += e_pct;
-        self.sum2 += e_pct * e_pct;
         self.iae += e.abs() * dt_s;
-        self.max_abs = self.max_abs.max(e_pct.abs());
         self.series_pct.push(e_pct);
     }
 
     /// The indicators so far, with the minimum-variance benchmark for a loop whose moves act
     /// `mv_delay` samples later.
     pub fn finish(&self, mv_delay: usize) -> LoopKpi {
-        let n = self.n.max(1) as f64;
-        let mean = self.sum / n;
-        let var = (self.sum2 / n - mean * mean).max(0.0);
+        let s = &self.series_pct;
+        let n = s.len().max(1) as f64;
+        let mean = s.iter().sum::<f64>() / n;
+        let var = (s.iter().map(|e| e * e).sum::<f64>() / n - mean * mean).max(0.0);
         LoopKpi {
-            within_1pct: if self.n == 0 { 0.0 } else { self.within as f64 / n },
+            within_1pct: if s.is_empty() { 0.0 } else { self.within as f64 / n },
             two_sigma_pct: 2.0 * var.sqrt(),
             iae: self.iae,
-            max_dev_pct: self.max_abs,
+            max_dev_pct: s.iter().fold(0.0, |m: f64, e| m.max(e.abs())),
             mean_err_pct: mean,
-            samples: self.n,
-            mv: assess::harris(&self.series_pct, mv_delay, MV_AR_ORDER).ok().map(|a| MvBenchmark {
+            samples: s.len() as u64,
+            mv: assess::harris(s, mv_delay, MV_AR_ORDER).ok().map(|a| MvBenchmark {
                 two_sigma_pct: 2.0 * a.mv_sigma,
                 harris: a.harris,
                 delay: mv_delay,

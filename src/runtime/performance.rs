@@ -52,7 +52,6 @@ pub struct PerformanceMonitor {
     capacity: usize,
     min_samples: usize,
     order: usize,
-    scratch: Vec<f64>,
     local_sp: Option<f64>,
     mode: Option<Mode>,
     gap: u32,
@@ -75,7 +74,6 @@ impl PerformanceMonitor {
             capacity,
             min_samples,
             order,
-            scratch: Vec::with_capacity(capacity),
             local_sp: None,
             mode: None,
             gap: 0,
@@ -114,26 +112,16 @@ impl PerformanceMonitor {
         if self.window.len() < self.min_samples {
             return;
         }
-        self.scratch.clear();
-        self.scratch.extend(self.window.iter().copied());
-        self.last = assess::harris(&self.scratch, delay, self.order).ok().map(|a| PerformanceSnapshot {
-            harris: a.harris,
-            two_sigma_pct: 2.0 * (a.rms * a.rms - a.mean * a.mean).max(0.0).sqrt(),
-            mean_pct: a.mean,
-            mv_two_sigma_pct: 2.0 * a.mv_sigma,
-            samples: a.samples,
-            delay,
-        });
-    }
-
-    /// The latest benchmark; `None` until the window holds enough samples.
-    pub fn snapshot(&self) -> Option<PerformanceSnapshot> {
-        self.last
-    }
-
-    /// Samples collected towards the next benchmark.
-    pub fn collected(&self) -> usize {
-        self.window.len()
+        // Rotated in place into one slice (no copy, no allocation).
+        self.last =
+            assess::harris(self.window.make_contiguous(), delay, self.order).ok().map(|a| PerformanceSnapshot {
+                harris: a.harris,
+                two_sigma_pct: 2.0 * a.sigma(),
+                mean_pct: a.mean,
+                mv_two_sigma_pct: 2.0 * a.mv_sigma,
+                samples: a.samples,
+                delay,
+            });
     }
 
     /// The benchmark with the window's progress.
@@ -170,9 +158,9 @@ mod tests {
         for k in 0..119 {
             m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(k)), 3);
         }
-        assert!(m.snapshot().is_none());
+        assert!(m.status().benchmark.is_none());
         m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(119)), 3);
-        let s = m.snapshot().expect("published");
+        let s = m.status().benchmark.expect("published");
         assert_eq!(s.samples, 120);
         assert!((0.0..=1.0).contains(&s.harris));
         assert!(s.mv_two_sigma_pct <= s.two_sigma_pct);
@@ -180,27 +168,27 @@ mod tests {
         assert!(s.harris > 0.2 && s.harris < 0.9, "{s:?}");
         // A bad sample is skipped, not counted; a longer gap starts the window again.
         m.sample(Mode::Auto, 100.0, 100.0, None, 3);
-        assert_eq!(m.collected(), 120);
+        assert_eq!(m.status().collected, 120);
         m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(120)), 3);
-        assert_eq!(m.collected(), 121);
+        assert_eq!(m.status().collected, 121);
         // The window is bounded.
         for k in 0..500 {
             m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(k)), 3);
         }
-        assert_eq!(m.snapshot().expect("published").samples, 240);
+        assert_eq!(m.status().benchmark.expect("published").samples, 240);
         // Opening the loop, changing its mode or its setpoint starts again.
         m.sample(Mode::Man, 100.0, 100.0, Some(100.0), 3);
-        assert!(m.snapshot().is_none());
-        assert_eq!(m.collected(), 0);
+        assert!(m.status().benchmark.is_none());
+        assert_eq!(m.status().collected, 0);
         for k in 0..130 {
             m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(k)), 3);
         }
-        assert!(m.snapshot().is_some());
+        assert!(m.status().benchmark.is_some());
         m.sample(Mode::Auto, 95.0, 95.0, Some(95.2), 3);
-        assert!(m.snapshot().is_none());
-        assert_eq!(m.collected(), 1);
+        assert!(m.status().benchmark.is_none());
+        assert_eq!(m.status().collected, 1);
         m.sample(Mode::Cas, 95.0, 95.0, Some(95.2), 3);
-        assert_eq!(m.collected(), 1, "a mode change restarts the window");
+        assert_eq!(m.status().collected, 1, "a mode change restarts the window");
     }
 
     #[test]
@@ -210,8 +198,8 @@ mod tests {
             let working = 100.0 + 0.01 * k as f64;
             m.sample(Mode::Auto, 100.0, working, Some(working + wiggle(k) - 100.0), 2);
         }
-        assert_eq!(m.collected(), 80);
-        assert!(m.snapshot().is_some());
+        assert_eq!(m.status().collected, 80);
+        assert!(m.status().benchmark.is_some());
     }
 
     #[test]
@@ -223,12 +211,12 @@ mod tests {
         for _ in 0..MAX_GAP {
             m.sample(Mode::Auto, 100.0, 100.0, None, 2);
         }
-        assert_eq!(m.collected(), 60, "skipped samples are not counted");
-        assert!(m.snapshot().is_some(), "a short gap keeps the benchmark");
+        assert_eq!(m.status().collected, 60, "skipped samples are not counted");
+        assert!(m.status().benchmark.is_some(), "a short gap keeps the benchmark");
         m.sample(Mode::Auto, 100.0, 100.0, None, 2);
-        assert_eq!(m.collected(), 0);
-        assert!(m.snapshot().is_none(), "a long gap withdraws it at once");
+        assert_eq!(m.status().collected, 0);
+        assert!(m.status().benchmark.is_none(), "a long gap withdraws it at once");
         m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(61)), 2);
-        assert_eq!(m.collected(), 1);
+        assert_eq!(m.status().collected, 1);
     }
 }
