@@ -205,6 +205,7 @@ function render() {
   renderFaceplate("inner", s);
   renderAlarms(s);
   renderWizard(s);
+  renderAlgorithm(s);
   if (!S.tuningLoaded) loadTuningForm();
 }
 
@@ -705,6 +706,33 @@ $("#tun-apply").addEventListener("click", async () => {
   if (!(await confirmChange(text))) return;
   try { await api("PUT", `/api/v1/loops/${id}/tuning`, t); await refreshStatus(); loadTuningForm(); }
   catch (e) { $("#tun-msg").textContent = e.message; }
+});
+
+// ---------------------------------------------------------------- controller (GPC / PI backup)
+
+const ALGO_NAME = { gpc: "GPC", pi: "PI backup" };
+function otherAlgorithm(a) { return a === "gpc" ? "pi" : "gpc"; }
+
+function renderAlgorithm(s) {
+  $("#algo-now").textContent = ALGO_NAME[s.algorithm] || s.algorithm;
+  $("#algo-switch").textContent = `Switch to ${ALGO_NAME[otherAlgorithm(s.algorithm)]}…`;
+  const rows = ["inner", "outer"].map((id) => {
+    const l = s.loops[id];
+    const t = l.tuning;
+    const pi = s.algorithm === "pi" ? `Kc ${fmt(l.pi.kc, 3)} · τI ${fmt(l.pi.ti_s, 0)} s` : "tuned at the switch";
+    return `<tr><td>${id}</td><td>N1 ${t.n1} · N2 ${t.n2} · Nu ${t.nu} · λ ${t.lambda}</td><td>${pi}</td><td>${escapeHtml(perfText(l))}</td></tr>`;
+  });
+  $("#algo-table tbody").innerHTML = rows.join("");
+}
+
+$("#algo-switch").addEventListener("click", async () => {
+  $("#algo-msg").textContent = "";
+  const from = S.snap.algorithm, to = otherAlgorithm(from);
+  const text = `Controller of both loops: ${ALGO_NAME[from]} → ${ALGO_NAME[to]}` +
+    (to === "pi" ? " (identification will be frozen)" : " (on the models last identified)");
+  if (!(await confirmChange(text))) return;
+  try { await api("PUT", "/api/v1/algorithm", { algorithm: to }); await refreshStatus(); }
+  catch (e) { $("#algo-msg").textContent = e.message; }
 });
 
 // ---------------------------------------------------------------- CD profile

@@ -79,7 +79,10 @@ const UNITS: Units = Units { thickness: "µm", speed: "m/min" };
 
 /// `GET /api/v1/status`.
 pub async fn status(State(ctx): State<ApiContext>, _r: Reader) -> Response {
-    let s = snapshot(&ctx);
+    status_of(&snapshot(&ctx))
+}
+
+fn status_of(s: &Snapshot) -> Response {
     let dto = StatusDto {
         time: super::rfc3339(s.t_ms),
         t_ms: s.t_ms,
@@ -217,6 +220,25 @@ pub async fn get_tuning(
     let id = loop_id(&name)?;
     let s = snapshot(&ctx);
     Ok(Json(tuning_of(pick(&s, id))).into_response())
+}
+
+/// `{"algorithm": "gpc" | "pi"}`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AlgorithmBody {
+    /// The algorithm for both loops.
+    pub algorithm: crate::control::cascade::Algorithm,
+}
+
+/// `PUT /api/v1/algorithm`: both loops on GPC or on the PI backup, bumplessly; answers with the
+/// status after the switch (the PI tunings it derived are in each loop's `pi`).
+pub async fn put_algorithm(
+    State(ctx): State<ApiContext>,
+    Engineer(user): Engineer,
+    body: ApiJson<AlgorithmBody>,
+) -> Result<Response, ApiError> {
+    let s = ctx.runtime.request(&user.name, Request::Algorithm(body.0.algorithm)).await?;
+    Ok(status_of(&s))
 }
 
 /// `PUT /api/v1/loops/{loop}/tuning`: absent fields keep their value.

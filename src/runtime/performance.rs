@@ -3,8 +3,8 @@
 //!
 //! A loop sample counts when the loop is closed (AUTO or CAS) and its measurement is good; its
 //! deviation is `100 · (PV − working SP) / working SP`. The benchmark assumes regulation, so the
-//! window starts again when the loop's mode changes or its *local* setpoint is changed (an operator
-//! action or a grade change); a cascade setpoint moving under the outer plan is part of normal
+//! window starts again when the loop's mode changes, its *local* setpoint is changed (an operator
+//! action or a grade change) or the cascade switches between GPC and PI; a cascade setpoint moving under the outer plan is part of normal
 //! operation and stays in. A bad or stale sample is skipped, not zero-filled; after more than
 //! [`MAX_GAP`] skipped in a row the window starts again, since the fit assumes equally spaced
 //! samples. The window,
@@ -127,6 +127,11 @@ impl PerformanceMonitor {
     /// The benchmark with the window's progress.
     pub fn status(&self) -> PerformanceStatus {
         PerformanceStatus { benchmark: self.last, collected: self.window.len(), needed: self.min_samples }
+    }
+
+    /// Starts the window again (the controller changed: its samples are not comparable).
+    pub fn restart(&mut self) {
+        self.reset();
     }
 
     fn reset(&mut self) {

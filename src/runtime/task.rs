@@ -18,6 +18,7 @@ use crate::config::Config;
 use crate::control::GpcTuning;
 use crate::control::cascade::{Algorithm, Cascade, CascadeError, CascadeEvent, ModelSpec, Saturation};
 use crate::control::modes::{LoopId, Mode, ModeState};
+use crate::control::pid::PiTuning;
 use crate::history::{EventRecord, Health, Record};
 use crate::plant::disturbance::Disturbances;
 use crate::plant::{GaugeId, Line, LineEvent};
@@ -55,6 +56,9 @@ pub enum Request {
     AckAlarm(String),
     /// Reset a tripped drive (an `Enable` edge).
     DriveReset,
+    /// Run both loops on GPC or on the SIMC-tuned PI backup (bumpless; see
+    /// [`Cascade::set_algorithm`]).
+    Algorithm(Algorithm),
 }
 
 /// New tuning; absent fields keep their value.
@@ -166,6 +170,9 @@ pub struct LoopSnapshot {
     pub out_rate_max: f64,
     /// GPC tuning.
     pub tuning: GpcTuning,
+    /// The PI backup's tuning in the loop's normalised units (`kc` in % output per % PV, `ti_s`
+    /// in seconds): SIMC from the model, re-derived each time the cascade switches to PI.
+    pub pi: PiTuning,
     /// The model in use.
     pub model: ModelSnapshot,
     /// Minimum-variance benchmark over the loop's recent closed-loop samples.
@@ -565,6 +572,7 @@ fn empty_snapshot() -> Snapshot {
         out_max: 0.0,
         out_rate_max: 0.0,
         tuning: GpcTuning::PAPER_INNER,
+        pi: PiTuning { kc: 0.0, ti_s: 1.0 },
         model: ModelSnapshot {
             a: Vec::new(),
             b: Vec::new(),
@@ -1103,6 +1111,7 @@ impl Task {
                 out_max: cfg.out_max,
                 out_rate_max: cfg.out_rate_max,
                 tuning: cfg.tuning,
+                pi: *c.pi(id).tuning(),
                 model: ModelSnapshot {
                     a: m.a().to_vec(),
                     b: m.b().to_vec(),
@@ -1308,6 +1317,25 @@ impl Task {
                     Err(e) => (String::new(), Err(CommandError::new("wrong_state", e.to_string(), Some("id")))),
                 };
                 (format!("alarm.{id}.ack"), old, "acked".into(), res)
+            }
+            Request::Algorithm(algorithm) => {
+                let name = |a: Algorithm| match a {
+                    Algorithm::Gpc => "gpc",
+                    Algorithm::Pi => "pi",
+                };
+                let old = name(self.cascade().algorithm());
+                // Both loops or neither: a PI that cannot be tuned from one loop's model (or a GPC
+                // refusing a model) leaves the running algorithm untouched.
+                let mut trial = self.cascade().clone();
+                let r = trial.set_algorithm(*algorithm).map_err(|e| CommandError::from_cascade(&e));
+                if r.is_ok() && old != name(*algorithm) {
+                    *self.cascade_mut() = trial;
+                    // A benchmark window must not mix two controllers.
+                    for m in &mut self.performance {
+                        m.restart();
+                    }
+                }
+                ("algorithm".into(), old.into(), name(*algorithm).into(), r)
             }
         }
     }

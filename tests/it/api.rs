@@ -279,6 +279,8 @@ async fn every_write_route_refuses_bad_input_naming_the_field_and_changes_nothin
         (M::PUT, "/api/v1/loops/inner/tuning", json!({"n2": 4, "out_min": 50.0}), StatusCode::BAD_REQUEST, "out_max"),
         (M::PUT, "/api/v1/loops/inner/tuning", json!({"lambda": -1.0}), StatusCode::BAD_REQUEST, "lambda"),
         (M::PUT, "/api/v1/loops/inner/identification", json!({"beta_min": 2.0}), StatusCode::BAD_REQUEST, "beta_min"),
+        (M::PUT, "/api/v1/algorithm", json!({"algorithm": "mpc"}), StatusCode::BAD_REQUEST, "algorithm"),
+        (M::PUT, "/api/v1/algorithm", json!({}), StatusCode::BAD_REQUEST, "algorithm"),
         (
             M::PUT,
             "/api/v1/sim/disturbances",
@@ -346,6 +348,7 @@ async fn every_write_route_refuses_bad_input_naming_the_field_and_changes_nothin
         assert_eq!(before["loops"][lp]["model"]["beta_min"], after["loops"][lp]["model"]["beta_min"]);
     }
     assert_eq!(before["disturbances"], after["disturbances"]);
+    assert_eq!(before["algorithm"], after["algorithm"]);
     // Rejections are audited too.
     t.event_where("operator", |e| {
         e["action"] == "inner.setpoint" && e["result"].as_str().unwrap_or("").starts_with("rejected")
@@ -393,6 +396,7 @@ async fn roles_are_enforced_on_every_route() {
         (M::GET, "/api/v1/profile", json!(null), 0),
         (M::PUT, "/api/v1/loops/inner/tuning", json!({"lambda": 0.5}), 2),
         (M::PUT, "/api/v1/loops/inner/identification", json!({"enabled": true}), 2),
+        (M::PUT, "/api/v1/algorithm", json!({"algorithm": "gpc"}), 2),
         (M::GET, "/api/v1/sim/disturbances", json!(null), 2),
         (M::PUT, "/api/v1/sim/disturbances", json!({}), 2),
         (M::POST, "/api/v1/users", json!({"name": "zed", "role": "viewer", "password": "zed-password-1"}), 3),
@@ -675,6 +679,80 @@ async fn restart_resumes_modes_setpoints_and_models_without_a_bump() {
     let thin = after["line"]["thin_true_um"].as_f64().unwrap();
     assert!((thin - 84.0).abs() < 0.84, "thin film {thin} after restart");
     t.event_where("mode", |e| e["message"].as_str().unwrap_or("").starts_with("resumed after restart")).await;
+    t.stop().await;
+}
+
+/// Largest step of the drum-speed command between consecutive samples over the last hour of line
+/// time (raw samples: 240 of them).
+async fn largest_speed_step(t: &TestApp) -> f64 {
+    let v = t.get("/api/v1/history?tags=inner.out&max_points=10000").await;
+    let pts: Vec<f64> =
+        v["tags"]["inner.out"]["points"].as_array().unwrap().iter().map(|p| p[1].as_f64().unwrap()).collect();
+    assert!(pts.len() > 150, "{} samples in the last hour", pts.len());
+    pts.windows(2).map(|w| (w[1] - w[0]).abs()).fold(0.0, f64::max)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn switching_to_the_pi_backup_and_back_is_bumpless_audited_and_survives_a_restart() {
+    let dir = temp_dir("algorithm");
+    let t = spawn_app_with(test_config(&dir, 1000.0), dir.clone()).await;
+    t.wait_line(150.0).await;
+    for (lp, mode) in [("inner", "AUTO"), ("inner", "CAS"), ("outer", "AUTO")] {
+        assert_eq!(t.put(&format!("/api/v1/loops/{lp}/mode"), json!({"mode": mode})).await.0, StatusCode::OK);
+    }
+    t.wait_line(1800.0).await;
+    let before = t.status().await;
+    assert_eq!(before["algorithm"], "gpc");
+    assert!(before["loops"]["inner"]["performance"]["collected"].as_u64().unwrap() > 0, "{before:#}");
+
+    let (s, v) = t.put("/api/v1/algorithm", json!({"algorithm": "pi"})).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    assert_eq!(v["algorithm"], "pi");
+    for lp in ["inner", "outer"] {
+        let l = &v["loops"][lp];
+        // SIMC from the model in use: the sign of the process gain, a positive integral time.
+        let (kc, gain) = (l["pi"]["kc"].as_f64().unwrap(), l["model"]["gain"].as_f64().unwrap());
+        assert!(kc * gain > 0.0 && l["pi"]["ti_s"].as_f64().unwrap() > 0.0, "{lp}: {l:#}");
+        assert_eq!(l["model"]["identification"], false, "a fixed PI freezes identification");
+        assert_eq!(l["mode"], before["loops"][lp]["mode"], "modes are kept");
+        // The benchmark window starts again: GPC samples are not PI's.
+        assert_eq!(l["performance"]["collected"], 0, "{lp}");
+        assert!(l["performance"]["benchmark"].is_null());
+    }
+    t.event_where("operator", |e| e["action"] == "algorithm" && e["old"] == "gpc" && e["new"] == "pi").await;
+    t.wait_line(1200.0).await;
+    let after = t.status().await;
+    assert_eq!(after["algorithm"], "pi");
+    let thin = after["line"]["thin_true_um"].as_f64().unwrap();
+    assert!((thin - 85.0).abs() < 0.85, "thin film {thin} on the PI backup");
+    // Bumpless: over the hour around the switch the speed never moved by more than a sixth of
+    // the rate limit (0.6 m/min) in one sample.
+    let step = largest_speed_step(&t).await;
+    assert!(step < 0.1, "speed step {step} m/min after the switch");
+
+    // The choice survives a restart, with the same PI tuning.
+    let dir = t.stop().await;
+    let t = spawn_app_with(test_config(&dir, 1000.0), dir.clone()).await;
+    t.wait_line(200.0).await;
+    let restarted = t.status().await;
+    assert_eq!(restarted["algorithm"], "pi");
+    for lp in ["inner", "outer"] {
+        assert_eq!(restarted["loops"][lp]["pi"], after["loops"][lp]["pi"], "{lp}");
+        assert_eq!(restarted["loops"][lp]["mode"], after["loops"][lp]["mode"], "{lp}");
+    }
+
+    // And back to GPC, on the models the identifiers last accepted.
+    let (s, v) = t.put("/api/v1/algorithm", json!({"algorithm": "gpc"})).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    assert_eq!(v["algorithm"], "gpc");
+    assert_eq!(v["loops"]["inner"]["model"]["a"], before["loops"]["inner"]["model"]["a"]);
+    t.wait_line(1200.0).await;
+    let back = t.status().await;
+    let thin = back["line"]["thin_true_um"].as_f64().unwrap();
+    assert!((thin - 85.0).abs() < 0.85, "thin film {thin} back on GPC");
+    let step = largest_speed_step(&t).await;
+    assert!(step < 0.1, "speed step {step} m/min after switching back");
+    t.event_where("operator", |e| e["action"] == "algorithm" && e["old"] == "pi" && e["new"] == "gpc").await;
     t.stop().await;
 }
 

@@ -255,6 +255,18 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.wait("(window.filmline.trend.data.perf || [[], []])[1].some((v) => v !== null && v > 0 && v <= 1)", 20).await;
     b.screenshot("trends").await;
 
+    // The PI backup from the Tuning page and back: confirmed, shown in the header and the table.
+    b.click(".tab[data-tab=tuning]").await;
+    b.wait("document.querySelector('#algo-now').textContent === 'GPC'", 10).await;
+    b.click_confirm("#algo-switch").await;
+    b.wait("window.filmline.snap.algorithm === 'pi' && document.querySelector('#algorithm').textContent === 'PI'", 20)
+        .await;
+    b.wait("document.querySelector('#algo-table tbody').textContent.includes('Kc ')", 10).await;
+    b.wait("document.querySelector('#algo-switch').textContent === 'Switch to GPC…'", 10).await;
+    b.screenshot("pi-backup").await;
+    b.click_confirm("#algo-switch").await;
+    b.wait("window.filmline.snap.algorithm === 'gpc'", 20).await;
+
     // The server goes away: disconnected, controls blocked; it comes back: fresh snapshot.
     let addr = t.base.trim_start_matches("http://").to_string();
     b.click(".tab[data-tab=overview]").await;
