@@ -91,7 +91,7 @@ fn bench(c: &mut Criterion) {
     assert!(constrained >= 50, "the constrained bench must exercise the QP ({constrained}/100 steps did)");
     c.bench_function("constrained_inner_step", |b| b.iter(|| black_box(l.step())));
     // Seeded AR(1) noise, so the fit is full rank (a sum of sinusoids would be degenerate).
-    let mut rng = filmline::plant::sim::Rng::new(7);
+    let mut rng = filmline::rng::Rng::new(7);
     let mut e = 0.0;
     let window: Vec<f64> = (0..240)
         .map(|_| {

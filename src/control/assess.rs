@@ -159,7 +159,7 @@ mod tests {
 
     /// Seeded standard-normal noise (the simulator's generator; test-only use of `plant`).
     fn noise(n: usize, seed: u64) -> Vec<f64> {
-        let mut rng = crate::plant::sim::Rng::new(seed);
+        let mut rng = crate::rng::Rng::new(seed);
         (0..n).map(|_| rng.normal()).collect()
     }
 

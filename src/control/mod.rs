@@ -27,6 +27,7 @@
 pub mod assess;
 pub mod cascade;
 pub mod design;
+pub mod excitation;
 pub mod gpc;
 pub mod linalg;
 pub mod model;

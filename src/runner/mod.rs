@@ -13,11 +13,12 @@ pub mod plot;
 
 use crate::config::Config;
 use crate::control::cascade::{Algorithm, Cascade, CascadeError, CascadeEvent, ModelSpec};
+use crate::control::excitation::Prbs;
 use crate::control::modes::{LoopId, Mode};
 use crate::control::single::SingleLoop;
 use crate::plant::GaugeId;
 use crate::plant::disturbance::{DriveFault, GaugeFault};
-use crate::plant::sim::{Rng, SimLine};
+use crate::plant::sim::SimLine;
 use crate::runtime::{Controller, Station};
 use crate::scenario::{Action, Commissioning, LoopName, Scenario};
 use kpi::{KpiAcc, LoopKpi, Recovery, RecoveryTracker};
@@ -203,29 +204,6 @@ pub const BAND_PCT: f64 = 1.0;
 /// How long the film must stay in the band to count as recovered (s).
 pub const RECOVERY_HOLD_S: f64 = 120.0;
 
-/// Pseudo-random binary excitation: ±1, switching at random after at least `min_hold` samples.
-#[derive(Debug, Clone)]
-struct Prbs {
-    rng: Rng,
-    level: f64,
-    hold: u32,
-    min_hold: u32,
-}
-
-impl Prbs {
-    fn new(seed: u64, min_hold: u32) -> Self {
-        Self { rng: Rng::new(seed), level: 1.0, hold: 0, min_hold }
-    }
-    fn next(&mut self) -> f64 {
-        self.hold += 1;
-        if self.hold >= self.min_hold && self.rng.uniform() < 0.5 {
-            self.level = -self.level;
-            self.hold = 0;
-        }
-        self.level
-    }
-}
-
 /// Automatic commissioning and operator actions for one run.
 #[derive(Debug)]
 struct Operator {
@@ -284,7 +262,7 @@ impl Operator {
                     self.phase = Phase::Step2;
                 }
                 if self.phase == Phase::Step1 {
-                    let v = self.thick_sp * (1.0 + exc_in / 100.0 * self.prbs_inner.next());
+                    let v = self.thick_sp * (1.0 + exc_in / 100.0 * self.prbs_inner.next_level());
                     let _ = c.set_setpoint(LoopId::Inner, v);
                 }
                 if self.phase != Phase::Step1 && !self.step2_started {
@@ -320,7 +298,7 @@ impl Operator {
                         self.phase = Phase::Run;
                         note("commissioning complete".into());
                     } else if self.step2_started {
-                        let v = self.thin_sp * (1.0 + exc_out / 100.0 * self.prbs_outer.next());
+                        let v = self.thin_sp * (1.0 + exc_out / 100.0 * self.prbs_outer.next_level());
                         let _ = c.set_setpoint(LoopId::Outer, v);
                     }
                 }
@@ -347,7 +325,7 @@ impl Operator {
                     self.phase = Phase::Run;
                     note("commissioning complete".into());
                 } else {
-                    let v = self.thin_sp * (1.0 + exc_out / 100.0 * self.prbs_outer.next());
+                    let v = self.thin_sp * (1.0 + exc_out / 100.0 * self.prbs_outer.next_level());
                     let _ = s.set_setpoint(v);
                 }
             }

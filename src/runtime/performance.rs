@@ -149,7 +149,7 @@ mod tests {
     fn wiggle(k: usize) -> f64 {
         thread_local! {
             static SERIES: Vec<f64> = {
-                let mut rng = crate::plant::sim::Rng::new(11);
+                let mut rng = crate::rng::Rng::new(11);
                 let mut e = 0.0;
                 (0..2000).map(|_| { e = 0.8 * e + 0.3 * rng.normal(); 100.0 + e }).collect()
             };

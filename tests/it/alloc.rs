@@ -123,7 +123,7 @@ fn the_performance_monitor_does_not_allocate_per_sample() {
     use filmline::runtime::performance::PerformanceMonitor;
     let mut m = PerformanceMonitor::new(240, 120, 10);
     // Seeded AR(1) noise: a full-rank fit, so the solve and the ψ recursion run every sample.
-    let mut rng = filmline::plant::sim::Rng::new(7);
+    let mut rng = filmline::rng::Rng::new(7);
     let mut e = 0.0;
     let series: Vec<f64> = (0..600)
         .map(|_| {

@@ -131,7 +131,7 @@ fn identify_recovers_a_model_from_csv() {
 #[test]
 fn assess_gives_the_minimum_variance_benchmark_of_logged_data() {
     // e(t) = 0.9 e(t−1) + a(t): η(d = 3) = (1 + 0.81 + 0.6561)(1 − 0.81) = 0.4686.
-    let mut rng = filmline::plant::sim::Rng::new(5);
+    let mut rng = filmline::rng::Rng::new(5);
     let mut e = 0.0;
     let mut text = String::from("t,phase,pv,sp\n");
     for t in 0..8000 {

@@ -1,0 +1,98 @@
+//! Identification excitation: a pseudo-random binary sequence (PRBS) to add to a loop's
+//! setpoint while its model is identified.
+//!
+//! RLS only learns what the data excite. The paper's two-step commissioning identifies the inner
+//! model with the outer loop open, then the outer model with the cascade closed; in both steps the
+//! loop runs in closed loop, where the input is a function of the output and an estimate can lock
+//! onto the controller instead of the process. A small PRBS on the setpoint, independent of the
+//! noise, is the textbook remedy (Ljung, *System Identification*, §13.4):
+//!
+//! ```text
+//! w(t) = w̄ · (1 + a/100 · s(t)),   s(t) ∈ {−1, +1}
+//! ```
+//!
+//! `s` holds each level for at least `min_hold` samples and then switches with probability ½
+//! per sample, so its spectrum is flat up to about `1 / (2 · min_hold)` of the sampling rate and
+//! it never dwells at one level long enough to look like a setpoint change. Seeded: the same seed
+//! gives the same sequence.
+
+use crate::rng::Rng;
+
+/// Pseudo-random binary sequence `s(t) ∈ {−1, +1}`.
+#[derive(Debug, Clone)]
+pub struct Prbs {
+    rng: Rng,
+    level: f64,
+    hold: u32,
+    min_hold: u32,
+}
+
+impl Prbs {
+    /// A sequence from `seed` that starts at +1 and holds each level at least `min_hold`
+    /// samples (0 is taken as 1).
+    pub fn new(seed: u64, min_hold: u32) -> Self {
+        Self { rng: Rng::new(seed), level: 1.0, hold: 0, min_hold: min_hold.max(1) }
+    }
+
+    /// The level for the next sample.
+    pub fn next_level(&mut self) -> f64 {
+        self.hold += 1;
+        if self.hold >= self.min_hold && self.rng.uniform() < 0.5 {
+            self.level = -self.level;
+            self.hold = 0;
+        }
+        self.level
+    }
+
+    /// Shortest hold (samples).
+    pub fn min_hold(&self) -> u32 {
+        self.min_hold
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn runs(levels: &[f64]) -> Vec<usize> {
+        let mut out = Vec::new();
+        let mut n = 1;
+        for w in levels.windows(2) {
+            if w[0] == w[1] {
+                n += 1;
+            } else {
+                out.push(n);
+                n = 1;
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn binary_balanced_and_never_shorter_than_the_hold() {
+        for min_hold in [1u32, 3, 16] {
+            let mut p = Prbs::new(42, min_hold);
+            let s: Vec<f64> = (0..20_000).map(|_| p.next_level()).collect();
+            assert!(s.iter().all(|&v| v == 1.0 || v == -1.0));
+            let mean = s.iter().sum::<f64>() / s.len() as f64;
+            assert!(mean.abs() < 0.1, "hold {min_hold}: mean {mean}");
+            // Every completed level (not the first, which started before the sequence) lasts at
+            // least min_hold samples, and on average min_hold + 1 (geometric tail, p = ½).
+            let r = runs(&s);
+            assert!(r.iter().skip(1).all(|&n| n >= min_hold as usize), "hold {min_hold}: {:?}", &r[..10]);
+            let avg = r.iter().skip(1).sum::<usize>() as f64 / (r.len() - 1) as f64;
+            assert!((avg - (min_hold as f64 + 1.0)).abs() < 0.2 * (min_hold as f64 + 1.0), "hold {min_hold}: {avg}");
+        }
+    }
+
+    #[test]
+    fn seeded() {
+        let (mut a, mut b, mut c) = (Prbs::new(7, 3), Prbs::new(7, 3), Prbs::new(8, 3));
+        let sa: Vec<f64> = (0..200).map(|_| a.next_level()).collect();
+        let sb: Vec<f64> = (0..200).map(|_| b.next_level()).collect();
+        let sc: Vec<f64> = (0..200).map(|_| c.next_level()).collect();
+        assert_eq!(sa, sb);
+        assert_ne!(sa, sc);
+        assert_eq!(Prbs::new(1, 0).min_hold(), 1);
+    }
+}
