@@ -607,6 +607,7 @@ function renderWizard(s) {
   // The check after tuning: how near the loop runs to the best any controller could do.
   $("#wiz-inner-perf").textContent = `performance: ${perfText(i)}`;
   $("#wiz-outer-perf").textContent = `performance: ${perfText(o)}`;
+  for (const id of ["inner", "outer"]) renderExcitation(id, s);
   $("#wiz-inner-sp").placeholder = `${i.sp_min} … ${i.sp_max} (now ${fmt(i.sp, 1)})`;
   $("#wiz-outer-sp").placeholder = `${o.sp_min} … ${o.sp_max} (now ${fmt(o.sp, 2)})`;
   const key = i.model.a.join() + i.model.b.join();
@@ -654,6 +655,40 @@ wizardAction("#wiz-outer-id-on", "#wiz-2-msg", () => api("PUT", "/api/v1/loops/o
 wizardAction("#wiz-outer-id-off", "#wiz-2-msg", () => api("PUT", "/api/v1/loops/outer/identification", { enabled: false }));
 wizardAction("#wiz-outer-id-reset", "#wiz-2-msg", () => api("PUT", "/api/v1/loops/outer/identification", { reset: true }));
 wizardAction("#wiz-outer-sp-set", "#wiz-2-msg", () => wizardSetpoint("outer", "#wiz-outer-sp"));
+
+// The identification experiment: a PRBS on the loop's setpoint (POST / DELETE …/excitation).
+const EXC_DEFAULT = { inner: { a: 1, min: 30 }, outer: { a: 0.5, min: 60 } };
+
+function renderExcitation(id, s) {
+  const x = s.excitation;
+  const a = $(`#wiz-${id}-exc-a`), m = $(`#wiz-${id}-exc-min`);
+  // Defaults in empty fields (after a reconnect too), never over what is being typed.
+  if (a.value === "" && document.activeElement !== a) a.value = EXC_DEFAULT[id].a;
+  if (m.value === "" && document.activeElement !== m) m.value = EXC_DEFAULT[id].min;
+  const el = $(`#wiz-${id}-exc`);
+  if (x && x.loop === id) {
+    const left = Math.max(0, (x.ends_ms - s.t_ms) / 60000);
+    el.textContent = `excitation running: ±${x.amplitude_pct} % around ${fmt(x.base_sp, id === "inner" ? 1 : 2)} µm, ` +
+      `level ${x.level > 0 ? "+" : "−"}, ${x.switches} switches, ${fmt(left, 1)} min left`;
+  } else {
+    el.textContent = x ? `excitation running on the ${x.loop} loop` : "no excitation running";
+  }
+}
+
+async function startExcitation(id) {
+  const l = S.snap.loops[id];
+  const amplitude_pct = numberFrom($(`#wiz-${id}-exc-a`), "the amplitude");
+  const minutes = numberFrom($(`#wiz-${id}-exc-min`), "the duration");
+  const text = `${id} setpoint: PRBS ±${amplitude_pct} % around ${l.sp} µm for ${minutes} min ` +
+    `(the setpoint returns to ${l.sp} µm at the end)`;
+  if (!(await confirmChange(text))) return;
+  await api("POST", `/api/v1/loops/${id}/excitation`, { amplitude_pct, duration_s: minutes * 60 });
+}
+
+wizardAction("#wiz-inner-exc-start", "#wiz-1-msg", () => startExcitation("inner"));
+wizardAction("#wiz-inner-exc-stop", "#wiz-1-msg", () => api("DELETE", "/api/v1/loops/inner/excitation"));
+wizardAction("#wiz-outer-exc-start", "#wiz-2-msg", () => startExcitation("outer"));
+wizardAction("#wiz-outer-exc-stop", "#wiz-2-msg", () => api("DELETE", "/api/v1/loops/outer/excitation"));
 
 function openTuning(id) {
   $("#tun-loop").value = id;

@@ -8,6 +8,7 @@ use crate::control::design::design as gpc_design;
 use crate::control::modes::{LoopId, Mode};
 use crate::control::{Carima, Constraints, GpcTuning};
 use crate::plant::disturbance::Disturbances;
+use crate::runtime::excitation::ExcitationRequest;
 use crate::runtime::task::{LoopSnapshot, Request, Snapshot, TuningRequest};
 use axum::Json;
 use axum::extract::{Path, State};
@@ -51,6 +52,8 @@ pub struct StatusDto<'a> {
     pub commissioning: &'a crate::runtime::task::Commissioning,
     /// Simulator disturbances (simulated line only).
     pub disturbances: &'a Option<Disturbances>,
+    /// The identification experiment running, if any.
+    pub excitation: Option<crate::runtime::excitation::ExcitationStatus>,
     /// Control-loop timing.
     pub timing: crate::runtime::task::Timing,
     /// Units of the values.
@@ -94,6 +97,7 @@ fn status_of(s: &Snapshot) -> Response {
         alarms: &s.alarms,
         commissioning: &s.commissioning,
         disturbances: &s.disturbances,
+        excitation: s.excitation,
         timing: s.timing,
         units: UNITS,
     };
@@ -239,6 +243,44 @@ pub async fn put_algorithm(
 ) -> Result<Response, ApiError> {
     let s = ctx.runtime.request(&user.name, Request::Algorithm(body.0.algorithm)).await?;
     Ok(status_of(&s))
+}
+
+/// `POST /api/v1/loops/{loop}/excitation` body.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExcitationBody {
+    /// Amplitude (± % of the setpoint now).
+    pub amplitude_pct: f64,
+    /// Length (s of line time).
+    pub duration_s: f64,
+    /// Shortest time at one level (s); default three inner or two outer samples.
+    #[serde(default)]
+    pub min_hold_s: Option<f64>,
+}
+
+/// `POST /api/v1/loops/{loop}/excitation`: starts a PRBS on the loop's setpoint (loop in AUTO);
+/// answers 201 with the experiment.
+pub async fn post_excitation(
+    State(ctx): State<ApiContext>,
+    Engineer(user): Engineer,
+    Path(name): Path<String>,
+    body: ApiJson<ExcitationBody>,
+) -> Result<Response, ApiError> {
+    let id = loop_id(&name)?;
+    let b = body.0;
+    let req = ExcitationRequest { amplitude_pct: b.amplitude_pct, duration_s: b.duration_s, min_hold_s: b.min_hold_s };
+    let s = ctx.runtime.request(&user.name, Request::Excite(id, req)).await?;
+    Ok((StatusCode::CREATED, Json(s.excitation)).into_response())
+}
+
+/// `DELETE /api/v1/loops/{loop}/excitation`: stops it; answers with the loop (setpoint restored).
+pub async fn delete_excitation(
+    State(ctx): State<ApiContext>,
+    Engineer(user): Engineer,
+    Path(name): Path<String>,
+) -> Result<Response, ApiError> {
+    let id = loop_id(&name)?;
+    ask(&ctx, &user, id, Request::StopExcitation(id)).await
 }
 
 /// `PUT /api/v1/loops/{loop}/tuning`: absent fields keep their value.

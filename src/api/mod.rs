@@ -103,6 +103,18 @@ pub const ROUTES: &[(&str, &str, &str, &str)] = &[
     ("PUT", "/api/v1/loops/{loop}/tuning", "engineer", "Change tuning and output limits"),
     ("GET", "/api/v1/loops/{loop}/model", "viewer", "A, B, d, source, last update, checks"),
     ("PUT", "/api/v1/loops/{loop}/identification", "engineer", "Run or freeze RLS, β_min, covariance reset"),
+    (
+        "POST",
+        "/api/v1/loops/{loop}/excitation",
+        "engineer",
+        "Start a PRBS on the loop's setpoint (identification experiment)",
+    ),
+    (
+        "DELETE",
+        "/api/v1/loops/{loop}/excitation",
+        "engineer",
+        "Stop it; the setpoint returns to its value at the start",
+    ),
     ("PUT", "/api/v1/algorithm", "engineer", "Both loops on GPC or on the SIMC-tuned PI backup (bumpless)"),
     ("POST", "/api/v1/design", "viewer", "GPC design of a model (tuning preview)"),
     ("GET", "/api/v1/history", "viewer", "Downsampled trends of tags"),
@@ -135,6 +147,7 @@ pub fn router(ctx: ApiContext) -> Router {
         .route("/loops/{loop}/tuning", get(loops::get_tuning).put(loops::put_tuning))
         .route("/loops/{loop}/model", get(loops::get_model))
         .route("/loops/{loop}/identification", put(loops::put_identification))
+        .route("/loops/{loop}/excitation", post(loops::post_excitation).delete(loops::delete_excitation))
         .route("/algorithm", put(loops::put_algorithm))
         .route("/design", post(loops::design))
         .route("/history", get(history::history))

@@ -7,6 +7,7 @@
 //! when the ticks happen (simulated steps or a clock).
 
 pub mod alarms;
+pub mod excitation;
 pub mod measurement;
 pub mod performance;
 pub mod task;

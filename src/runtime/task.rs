@@ -11,6 +11,7 @@
 //! is tokio's, so a test can run the task on paused time and step it precisely.
 
 use super::alarms::{AlarmChange, Alarms, Debounce};
+use super::excitation::{End, ExcitationRequest, ExcitationStatus, Experiment};
 use super::measurement::Verdict;
 use super::performance::{PerformanceMonitor, PerformanceStatus};
 use super::{Controller, Station};
@@ -59,6 +60,10 @@ pub enum Request {
     /// Run both loops on GPC or on the SIMC-tuned PI backup (bumpless; see
     /// [`Cascade::set_algorithm`]).
     Algorithm(Algorithm),
+    /// Start an identification experiment: a PRBS on the loop's local setpoint.
+    Excite(LoopId, ExcitationRequest),
+    /// Stop the loop's experiment; its setpoint returns to the value at the start.
+    StopExcitation(LoopId),
 }
 
 /// New tuning; absent fields keep their value.
@@ -273,6 +278,8 @@ pub struct Snapshot {
     pub commissioning: Commissioning,
     /// Simulator disturbances in force (simulated line only).
     pub disturbances: Option<Disturbances>,
+    /// The identification experiment running, if any.
+    pub excitation: Option<ExcitationStatus>,
     /// Loop timing.
     pub timing: Timing,
 }
@@ -467,6 +474,8 @@ struct Task {
     profiles: Arc<Mutex<[Option<Arc<Profile>>; 2]>>,
     /// Minimum-variance benchmark per loop; slots as `last_verdict`: 0 = inner, 1 = outer.
     performance: [PerformanceMonitor; 2],
+    /// The identification experiment running, if any.
+    excitation: Option<Experiment>,
     state_dirty: bool,
 }
 
@@ -519,6 +528,7 @@ pub fn spawn(
         lane_acc: [Vec::new(), Vec::new()],
         profiles: profiles.clone(),
         performance: [PERF_INNER, PERF_OUTER].map(|(w, min, order)| PerformanceMonitor::new(w, min, order)),
+        excitation: None,
         state_dirty: false,
     };
     if let Some(saved) = resume {
@@ -616,6 +626,7 @@ fn empty_snapshot() -> Snapshot {
         alarms: Vec::new(),
         commissioning: Commissioning { step: "step1", inner_identified: false, outer_identified: false },
         disturbances: None,
+        excitation: None,
         timing: Timing::default(),
     }
 }
@@ -760,6 +771,7 @@ impl Task {
             self.profile_event(&e, t_line);
             self.station.ingest(&e);
         }
+        self.drive_excitation();
         let (tick, cmd) = self.station.tick();
         self.line.command(cmd);
         let t = self.now_ms();
@@ -1043,7 +1055,12 @@ impl Task {
             PersistedLoop {
                 // In CAS the inner loop follows the outer plan: resume from that setpoint, so
                 // re-closing the cascade after a restart moves nothing.
-                sp: if id == LoopId::Inner && c.modes().inner == Mode::Cas { rep.working_sp } else { c.setpoint(id) },
+                // While an experiment runs, its base: an excited setpoint is never saved.
+                sp: match &self.excitation {
+                    Some(x) if x.lp() == id => x.status().base_sp,
+                    _ if id == LoopId::Inner && c.modes().inner == Mode::Cas => rep.working_sp,
+                    _ => c.setpoint(id),
+                },
                 out: rep.out,
                 man_target: c.manual_target(id),
                 tuning: cfg.tuning,
@@ -1172,6 +1189,7 @@ impl Task {
                 outer_identified: self.last_model_ms[0].is_some(),
             },
             disturbances: sim.map(|s| s.disturbances().clone()),
+            excitation: self.excitation.as_ref().map(|x| *x.status()),
             timing: self.timing.lock().map(|t| *t).unwrap_or_default(),
         }
     }
@@ -1221,6 +1239,9 @@ impl Task {
             Request::Setpoint(id, v) => {
                 let old = format!("{}", self.cascade().setpoint(*id));
                 let r = self.cascade_mut().set_setpoint(*id, *v).map_err(|e| CommandError::from_cascade(&e));
+                if r.is_ok() && self.excitation.as_ref().is_some_and(|x| x.lp() == *id) {
+                    self.end_excitation(End::SetpointChanged);
+                }
                 (format!("{id}.setpoint"), old, format!("{v}"), r)
             }
             Request::Output(id, v) => {
@@ -1337,6 +1358,100 @@ impl Task {
                 }
                 ("algorithm".into(), old.into(), name(*algorithm).into(), r)
             }
+            Request::Excite(id, req) => {
+                let new = format!(
+                    "±{} % for {} s, hold {}",
+                    req.amplitude_pct,
+                    req.duration_s,
+                    req.min_hold_s.map_or("default".to_string(), |h| format!("{h} s"))
+                );
+                let r = self.start_excitation(*id, req);
+                (format!("{id}.excitation"), "off".into(), new, r)
+            }
+            Request::StopExcitation(id) => {
+                let r = match &self.excitation {
+                    Some(x) if x.lp() == *id => {
+                        self.end_excitation(End::Stopped);
+                        Ok(())
+                    }
+                    _ => Err(CommandError::new(
+                        "wrong_state",
+                        format!("no excitation is running on the {id} loop"),
+                        Some("loop"),
+                    )),
+                };
+                (format!("{id}.excitation"), "on".into(), "off".into(), r)
+            }
         }
+    }
+
+    fn start_excitation(&mut self, id: LoopId, req: &ExcitationRequest) -> Result<(), CommandError> {
+        if let Some(x) = &self.excitation {
+            return Err(CommandError::new(
+                "wrong_state",
+                format!("an excitation is already running on the {} loop; stop it first", x.lp()),
+                Some("loop"),
+            ));
+        }
+        let c = self.cascade();
+        let mode = c.modes().get(id);
+        if mode != Mode::Auto {
+            return Err(CommandError::new(
+                "wrong_mode",
+                format!("the {id} loop must be in AUTO to excite its setpoint (it is {mode})"),
+                Some("mode"),
+            ));
+        }
+        let cfg = c.loop_config(id);
+        let loop_period_s = match id {
+            LoopId::Inner => c.inner_period_s(),
+            LoopId::Outer => c.inner_period_s() * c.samples_per_outer() as f64,
+        };
+        let base = c.setpoint(id);
+        let hold = req
+            .validate(id, base, (cfg.sp_min, cfg.sp_max), loop_period_s, c.inner_period_s())
+            .map_err(|e| CommandError::new("invalid", e.message, Some(e.field)))?;
+        self.excitation = Some(Experiment::new(id, mode, base, req, hold, self.now_ms()));
+        Ok(())
+    }
+
+    /// One tick of the experiment, before the controller runs: the excited setpoint, or its end.
+    fn drive_excitation(&mut self) {
+        let now = self.now_ms();
+        let Some(id) = self.excitation.as_ref().map(Experiment::lp) else { return };
+        let mode = self.cascade().modes().get(id);
+        let Some(x) = self.excitation.as_mut() else { return };
+        match x.step(now, mode) {
+            Ok(sp) => {
+                if let Err(e) = self.cascade_mut().set_setpoint(id, sp) {
+                    self.end_excitation(End::Refused(e.to_string()));
+                }
+            }
+            Err(end) => self.end_excitation(end),
+        }
+    }
+
+    /// Ends the experiment: back to its base setpoint (unless an operator set one), an event.
+    fn end_excitation(&mut self, why: End) {
+        let Some(x) = self.excitation.take() else { return };
+        let st = *x.status();
+        let mut back = String::new();
+        if why.restores() {
+            back = match self.cascade_mut().set_setpoint(st.lp, st.base_sp) {
+                Ok(()) => format!("; setpoint back to {}", st.base_sp),
+                Err(e) => format!("; setpoint not restored to {} ({e})", st.base_sp),
+            };
+        }
+        let t = self.now_ms();
+        let took_s = (t - st.started_ms) as f64 / 1000.0;
+        self.record_event(EventRecord::system(
+            t,
+            "control",
+            format!(
+                "excitation on the {} loop ended: {why} after {took_s:.0} s, {} switches{back}",
+                st.lp, st.switches
+            ),
+        ));
+        self.state_dirty = true;
     }
 }

@@ -682,6 +682,130 @@ async fn restart_resumes_modes_setpoints_and_models_without_a_bump() {
     t.stop().await;
 }
 
+async fn wait_until(t: &TestApp, what: &str, pred: impl Fn(&Value) -> bool) -> Value {
+    for _ in 0..20_000 {
+        let s = t.status().await;
+        if pred(&s) {
+            return s;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    panic!("timed out waiting for {what}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_excitation_identifies_the_inner_loop_ends_on_time_or_on_an_operator_and_is_never_saved_excited() {
+    let dir = temp_dir("excitation");
+    let t = spawn_app_with(test_config(&dir, 1000.0), dir.clone()).await;
+    let operator = t.add_user("otto", "operator").await;
+    use reqwest::Method as M;
+    let start = |a: f64, d: f64| json!({"amplitude_pct": a, "duration_s": d});
+    t.wait_line(60.0).await;
+    let (s, v) = t.call(&t.token, M::POST, "/api/v1/loops/inner/excitation", Some(start(1.0, 1800.0))).await;
+    assert_error(s, &v, StatusCode::CONFLICT, "mode");
+    assert!(v["error"]["message"].as_str().unwrap().contains("must be in AUTO"), "{v}");
+    assert_eq!(t.put("/api/v1/loops/inner/mode", json!({"mode": "AUTO"})).await.0, StatusCode::OK);
+    let (s, v) = t.put("/api/v1/loops/inner/identification", json!({"enabled": true, "reset": true})).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    let before = t.status().await;
+    let base = before["loops"]["inner"]["sp"].as_f64().unwrap();
+    for (body, field) in [
+        (start(0.0, 1800.0), "amplitude_pct"),
+        (start(10.0, 1800.0), "amplitude_pct"),
+        (start(1.0, 60.0), "duration_s"),
+        (json!({"amplitude_pct": 1.0, "duration_s": 1800.0, "min_hold_s": 5.0}), "min_hold_s"),
+        (json!({"amplitude_pct": 1.0, "duration_s": 1800.0, "hold": 5.0}), "hold"),
+        (json!({"duration_s": 1800.0}), "amplitude_pct"),
+    ] {
+        let (s, v) = t.call(&t.token, M::POST, "/api/v1/loops/inner/excitation", Some(body.clone())).await;
+        assert_error(s, &v, StatusCode::BAD_REQUEST, field);
+    }
+    let (s, v) = t.call(&t.token, M::POST, "/api/v1/loops/outer/excitation", Some(start(0.5, 3600.0))).await;
+    assert_error(s, &v, StatusCode::CONFLICT, "mode");
+    let (s, v) = t.call(&t.token, M::DELETE, "/api/v1/loops/inner/excitation", None).await;
+    assert_error(s, &v, StatusCode::CONFLICT, "loop");
+    for path in ["/api/v1/loops/inner/excitation"] {
+        let (s, _) = t.call(&operator, M::POST, path, Some(start(1.0, 1800.0))).await;
+        assert_eq!(s, StatusCode::FORBIDDEN);
+        let (s, _) = t.call(&operator, M::DELETE, path, None).await;
+        assert_eq!(s, StatusCode::FORBIDDEN);
+    }
+    assert!(t.status().await["excitation"].is_null(), "refusals started nothing");
+
+    // Step 1 of the commissioning with a PRBS of ±1 % for 30 min.
+    let (s, v) = t.call(&t.token, M::POST, "/api/v1/loops/inner/excitation", Some(start(1.0, 1800.0))).await;
+    assert_eq!(s, StatusCode::CREATED, "{v}");
+    assert_eq!(v["loop"], "inner");
+    assert_eq!(v["base_sp"], base);
+    assert_eq!(v["min_hold_s"], 45.0);
+    assert_eq!(v["ends_ms"].as_i64().unwrap() - v["started_ms"].as_i64().unwrap(), 1_800_000);
+    let (s, v) = t.call(&t.token, M::POST, "/api/v1/loops/outer/excitation", Some(start(0.5, 3600.0))).await;
+    assert_error(s, &v, StatusCode::CONFLICT, "loop");
+    t.event_where("operator", |e| e["action"] == "inner.excitation" && e["result"] == "ok").await;
+    t.wait_line(600.0).await;
+    let mid = t.status().await;
+    let sp = mid["loops"]["inner"]["sp"].as_f64().unwrap();
+    assert!((sp - base * 0.99).abs() < 1e-9 || (sp - base * 1.01).abs() < 1e-9, "excited setpoint {sp}");
+    assert!(mid["excitation"]["switches"].as_u64().unwrap() > 2, "{:#}", mid["excitation"]);
+    let done = wait_until(&t, "the excitation to end", |s| s["excitation"].is_null()).await;
+    assert_eq!(done["loops"]["inner"]["sp"], base, "setpoint back to its base");
+    t.event_where("control", |e| {
+        e["message"].as_str().unwrap_or("").starts_with("excitation on the inner loop ended: completed after 1800 s")
+    })
+    .await;
+    let m = &done["loops"]["inner"]["model"];
+    assert_eq!(m["source"], "identified", "{m:#}");
+    let gain = m["gain"].as_f64().unwrap();
+    // The line's gain: h ∝ 1/v, so −1 %/% at the nominal point.
+    assert!((-1.3..-0.7).contains(&gain), "identified gain {gain}");
+    let h = t.get("/api/v1/history?tags=inner.sp&max_points=10000").await;
+    let sps: Vec<f64> =
+        h["tags"]["inner.sp"]["points"].as_array().unwrap().iter().map(|p| p[1].as_f64().unwrap()).collect();
+    assert!(sps.iter().any(|&v| v < base * 0.995) && sps.iter().any(|&v| v > base * 1.005), "both levels logged");
+
+    // An operator's setpoint ends it and stays.
+    let (s, _) = t.call(&t.token, M::POST, "/api/v1/loops/inner/excitation", Some(start(1.0, 1800.0))).await;
+    assert_eq!(s, StatusCode::CREATED);
+    t.wait_line(100.0).await;
+    let (s, v) = t.call(&operator, M::PUT, "/api/v1/loops/inner/setpoint", Some(json!({"value": 1035.0}))).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    let s1 = t.status().await;
+    assert!(s1["excitation"].is_null());
+    assert_eq!(s1["loops"]["inner"]["sp"], 1035.0);
+    t.event_where("control", |e| e["message"].as_str().unwrap_or("").contains("an operator set the setpoint")).await;
+
+    // A stop request ends it, back to the base.
+    let (s, _) = t.call(&t.token, M::POST, "/api/v1/loops/inner/excitation", Some(start(2.0, 1800.0))).await;
+    assert_eq!(s, StatusCode::CREATED);
+    t.wait_line(100.0).await;
+    let (s, v) = t.call(&t.token, M::DELETE, "/api/v1/loops/inner/excitation", None).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    assert_eq!(v["sp"], 1035.0);
+
+    // A restart in the middle of one: the saved setpoint is the base, and it does not resume.
+    let (s, _) = t.call(&t.token, M::POST, "/api/v1/loops/inner/excitation", Some(start(2.0, 1800.0))).await;
+    assert_eq!(s, StatusCode::CREATED);
+    let excited = wait_until(&t, "an excited setpoint", |s| s["loops"]["inner"]["sp"] != 1035.0).await;
+    assert!(!excited["excitation"].is_null());
+    let dir = t.stop().await;
+    let t = spawn_app_with(test_config(&dir, 1000.0), dir.clone()).await;
+    t.wait_line(60.0).await;
+    let after = t.status().await;
+    assert!(after["excitation"].is_null());
+    assert_eq!(after["loops"]["inner"]["sp"], 1035.0);
+    assert_eq!(after["loops"]["inner"]["mode"], "AUTO");
+
+    // Leaving AUTO ends it, back to the base.
+    let (s, _) = t.call(&t.token, M::POST, "/api/v1/loops/inner/excitation", Some(start(2.0, 1800.0))).await;
+    assert_eq!(s, StatusCode::CREATED);
+    wait_until(&t, "an excited setpoint", |s| s["loops"]["inner"]["sp"] != 1035.0).await;
+    assert_eq!(t.put("/api/v1/loops/inner/mode", json!({"mode": "MAN"})).await.0, StatusCode::OK);
+    let s2 = wait_until(&t, "the excitation to end", |s| s["excitation"].is_null()).await;
+    assert_eq!(s2["loops"]["inner"]["sp"], 1035.0);
+    t.event_where("control", |e| e["message"].as_str().unwrap_or("").contains("the loop went to MAN")).await;
+    t.stop().await;
+}
+
 /// Largest step of the drum-speed command between consecutive samples over the last hour of line
 /// time (raw samples: 240 of them).
 async fn largest_speed_step(t: &TestApp) -> f64 {

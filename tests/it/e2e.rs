@@ -210,13 +210,23 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.click("#wiz-inner-id-reset").await;
     b.click_confirm("#wiz-inner-auto").await;
     b.wait("window.filmline.snap.loops.inner.mode === 'AUTO'", 20).await;
-    for sp in ["1050", "1030", "1050", "1030", "1040.4"] {
-        b.fill("#wiz-inner-sp", sp).await;
-        b.click("#wiz-inner-sp-set").await;
-        b.wait(&format!("Math.abs(window.filmline.snap.loops.inner.sp - {sp}) < 1e-6"), 10).await;
-        tokio::time::sleep(Duration::from_millis(300)).await;
-    }
+    b.fill("#wiz-inner-sp", "1040.4").await;
+    b.click("#wiz-inner-sp-set").await;
+    b.wait("Math.abs(window.filmline.snap.loops.inner.sp - 1040.4) < 1e-6", 10).await;
+    // The identification experiment: a PRBS of ±1 % on the thick-sheet setpoint for 20 min.
+    b.wait("document.querySelector('#wiz-inner-exc-a').value === '1'", 10).await;
+    b.fill("#wiz-inner-exc-min", "20").await;
+    b.click_confirm("#wiz-inner-exc-start").await;
+    b.wait("(window.filmline.snap.excitation || {}).loop === 'inner'", 20).await;
+    b.wait(
+        "document.querySelector('#wiz-inner-exc').textContent.startsWith('excitation running: ±1 % around 1040.4')",
+        10,
+    )
+    .await;
     b.wait("window.filmline.snap.commissioning.inner_identified", 90).await;
+    b.click("#wiz-inner-exc-stop").await;
+    b.wait("window.filmline.snap.excitation === null && window.filmline.snap.loops.inner.sp === 1040.4", 20).await;
+    b.wait("document.querySelector('#wiz-inner-exc').textContent === 'no excitation running'", 10).await;
     // Step 2: close the cascade, outer AUTO; the wizard reports done once the outer model is in.
     b.click_confirm("#wiz-cas").await;
     b.wait("window.filmline.snap.loops.inner.mode === 'CAS'", 20).await;

@@ -1,0 +1,267 @@
+//! An identification experiment on the live line: a PRBS on one loop's local setpoint
+//! ([`crate::control::excitation`]) for a set time, so its identifier sees an excitation
+//! independent of the noise.
+//!
+//! Commissioning step 1 excites the inner loop (AUTO, outer open), step 2 the outer loop (AUTO,
+//! inner in CAS). The experiment ends by itself when its time is up, and at once when the loop
+//! leaves the mode it started in (an operator or a shed), when an operator sets that loop's
+//! setpoint (the operator's value stays), or on a stop request; except after an operator's
+//! setpoint the local setpoint goes back to the value it had at the start. Only one experiment
+//! runs at a time. It is not resumed after a restart: the state saved meanwhile holds the base
+//! setpoint, never an excited one.
+
+use crate::control::excitation::Prbs;
+use crate::control::modes::{LoopId, Mode};
+use serde::Serialize;
+use std::fmt;
+
+/// Largest amplitude (± % of the setpoint).
+pub const MAX_AMPLITUDE_PCT: f64 = 5.0;
+/// Longest experiment (s of line time).
+pub const MAX_DURATION_S: f64 = 24.0 * 3600.0;
+/// Shortest hold of one level, in loop samples, when none is asked for: three for the inner
+/// loop, two for the outer (its samples are eight times longer), as the offline commissioning.
+pub const DEFAULT_HOLD_SAMPLES: [(LoopId, f64); 2] = [(LoopId::Inner, 3.0), (LoopId::Outer, 2.0)];
+
+/// What an engineer asks for.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ExcitationRequest {
+    /// Amplitude (± % of the setpoint at the start).
+    pub amplitude_pct: f64,
+    /// Length (s of line time).
+    pub duration_s: f64,
+    /// Shortest time at one level (s); `None`: [`DEFAULT_HOLD_SAMPLES`] loop samples.
+    pub min_hold_s: Option<f64>,
+}
+
+/// A refused request: the field and why.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ExcitationError {
+    /// `amplitude_pct`, `duration_s` or `min_hold_s`.
+    pub field: &'static str,
+    /// What is wrong.
+    pub message: String,
+}
+
+impl ExcitationRequest {
+    /// Checks the request against the loop's setpoint, its limits and sample time (`loop_period_s`)
+    /// and the control tick (`tick_s`); returns the hold in ticks.
+    pub fn validate(
+        &self,
+        lp: LoopId,
+        base_sp: f64,
+        sp_limits: (f64, f64),
+        loop_period_s: f64,
+        tick_s: f64,
+    ) -> Result<(f64, u32), ExcitationError> {
+        let err = |field, message: String| Err(ExcitationError { field, message });
+        let a = self.amplitude_pct;
+        if !a.is_finite() || a <= 0.0 || a > MAX_AMPLITUDE_PCT {
+            return err("amplitude_pct", format!("must be within (0, {MAX_AMPLITUDE_PCT}] %"));
+        }
+        let (lo, hi) = (base_sp * (1.0 - a / 100.0), base_sp * (1.0 + a / 100.0));
+        if lo < sp_limits.0 || hi > sp_limits.1 {
+            return err(
+                "amplitude_pct",
+                format!(
+                    "±{a} % around {base_sp} gives {lo:.2} … {hi:.2}, outside the setpoint limits {} … {}",
+                    sp_limits.0, sp_limits.1
+                ),
+            );
+        }
+        let default_hold = DEFAULT_HOLD_SAMPLES.iter().find(|(l, _)| *l == lp).map_or(1.0, |(_, n)| *n);
+        let hold_s = self.min_hold_s.unwrap_or(default_hold * loop_period_s);
+        if !hold_s.is_finite() || hold_s < loop_period_s {
+            return err("min_hold_s", format!("must be at least one sample of the {lp} loop ({loop_period_s} s)"));
+        }
+        let d = self.duration_s;
+        if !d.is_finite() || d > MAX_DURATION_S {
+            return err("duration_s", format!("must be finite and at most {MAX_DURATION_S} s"));
+        }
+        if d < 4.0 * hold_s {
+            return err(
+                "duration_s",
+                format!("must be at least four holds ({} s) to switch a few times", 4.0 * hold_s),
+            );
+        }
+        Ok((hold_s, (hold_s / tick_s).ceil() as u32))
+    }
+}
+
+/// A running experiment, as the snapshot shows it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct ExcitationStatus {
+    /// The loop excited.
+    #[serde(rename = "loop")]
+    pub lp: LoopId,
+    /// Amplitude (± %).
+    pub amplitude_pct: f64,
+    /// The local setpoint at the start, to which it returns.
+    pub base_sp: f64,
+    /// Shortest time at one level (s).
+    pub min_hold_s: f64,
+    /// Start (line time, ms).
+    pub started_ms: i64,
+    /// Planned end (line time, ms).
+    pub ends_ms: i64,
+    /// Level now (−1 or +1).
+    pub level: f64,
+    /// Level switches so far.
+    pub switches: u64,
+}
+
+/// Why an experiment ended.
+#[derive(Debug, Clone, PartialEq)]
+pub enum End {
+    /// Its time was up.
+    Completed,
+    /// A stop request.
+    Stopped,
+    /// The loop left the mode it started in.
+    ModeChanged(Mode),
+    /// An operator set the loop's setpoint.
+    SetpointChanged,
+    /// The cascade refused an excited setpoint.
+    Refused(String),
+}
+
+impl End {
+    /// Whether the setpoint goes back to its value at the start.
+    pub fn restores(&self) -> bool {
+        !matches!(self, End::SetpointChanged)
+    }
+}
+
+impl fmt::Display for End {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            End::Completed => f.write_str("completed"),
+            End::Stopped => f.write_str("stopped"),
+            End::ModeChanged(m) => write!(f, "the loop went to {m}"),
+            End::SetpointChanged => f.write_str("an operator set the setpoint"),
+            End::Refused(e) => write!(f, "setpoint refused ({e})"),
+        }
+    }
+}
+
+/// One experiment.
+#[derive(Debug, Clone)]
+pub struct Experiment {
+    status: ExcitationStatus,
+    mode: Mode,
+    prbs: Prbs,
+}
+
+impl Experiment {
+    /// Starts on `lp`, in `mode`, around `base_sp` at line time `now_ms`, holding each level at
+    /// least `hold_ticks` control ticks.
+    pub fn new(
+        lp: LoopId,
+        mode: Mode,
+        base_sp: f64,
+        req: &ExcitationRequest,
+        (hold_s, hold_ticks): (f64, u32),
+        now_ms: i64,
+    ) -> Self {
+        let seed = (now_ms as u64) ^ if lp == LoopId::Inner { 0x1111 } else { 0x2222 };
+        Self {
+            status: ExcitationStatus {
+                lp,
+                amplitude_pct: req.amplitude_pct,
+                base_sp,
+                min_hold_s: hold_s,
+                started_ms: now_ms,
+                ends_ms: now_ms + (req.duration_s * 1000.0).round() as i64,
+                level: 0.0,
+                switches: 0,
+            },
+            mode,
+            prbs: Prbs::new(seed, hold_ticks),
+        }
+    }
+
+    /// The setpoint for the tick at `now_ms` with the loop in `mode`, or why the experiment ends.
+    pub fn step(&mut self, now_ms: i64, mode: Mode) -> Result<f64, End> {
+        if mode != self.mode {
+            return Err(End::ModeChanged(mode));
+        }
+        if now_ms >= self.status.ends_ms {
+            return Err(End::Completed);
+        }
+        let level = self.prbs.next_level();
+        if self.status.level != 0.0 && level != self.status.level {
+            self.status.switches += 1;
+        }
+        self.status.level = level;
+        Ok(self.status.base_sp * (1.0 + self.status.amplitude_pct / 100.0 * level))
+    }
+
+    /// The loop excited.
+    pub fn lp(&self) -> LoopId {
+        self.status.lp
+    }
+
+    /// As the snapshot shows it.
+    pub fn status(&self) -> &ExcitationStatus {
+        &self.status
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn req(a: f64, d: f64, hold: Option<f64>) -> ExcitationRequest {
+        ExcitationRequest { amplitude_pct: a, duration_s: d, min_hold_s: hold }
+    }
+
+    #[test]
+    fn validation_names_the_field() {
+        let v = |r: ExcitationRequest| r.validate(LoopId::Inner, 1000.0, (800.0, 1300.0), 15.0, 15.0);
+        assert_eq!(v(req(1.0, 1800.0, None)), Ok((45.0, 3)));
+        assert_eq!(v(req(1.0, 1800.0, Some(50.0))), Ok((50.0, 4)));
+        for (r, field) in [
+            (req(0.0, 1800.0, None), "amplitude_pct"),
+            (req(f64::NAN, 1800.0, None), "amplitude_pct"),
+            (req(6.0, 1800.0, None), "amplitude_pct"),
+            (req(1.0, 1800.0, Some(10.0)), "min_hold_s"),
+            (req(1.0, 100.0, None), "duration_s"),
+            (req(1.0, f64::INFINITY, None), "duration_s"),
+            (req(1.0, 1e9, None), "duration_s"),
+        ] {
+            assert_eq!(v(r).unwrap_err().field, field, "{r:?}");
+        }
+        // Outside the setpoint limits.
+        let e = req(5.0, 1800.0, None).validate(LoopId::Inner, 1290.0, (800.0, 1300.0), 15.0, 15.0).unwrap_err();
+        assert_eq!(e.field, "amplitude_pct");
+        assert!(e.message.contains("outside the setpoint limits"), "{}", e.message);
+        // The outer loop's default hold is two of its samples, in control ticks.
+        assert_eq!(req(0.5, 3600.0, None).validate(LoopId::Outer, 85.0, (60.0, 110.0), 120.0, 15.0), Ok((240.0, 16)));
+    }
+
+    #[test]
+    fn moves_around_the_base_then_ends_on_time_or_on_a_mode_change() {
+        let r = req(1.0, 600.0, None);
+        let mut x = Experiment::new(LoopId::Inner, Mode::Auto, 1000.0, &r, (45.0, 3), 0);
+        let mut seen = Vec::new();
+        let mut t = 0;
+        let end = loop {
+            match x.step(t, Mode::Auto) {
+                Ok(sp) => seen.push(sp),
+                Err(e) => break e,
+            }
+            t += 15_000;
+        };
+        assert_eq!(end, End::Completed);
+        assert_eq!(seen.len(), 40, "600 s of 15 s ticks");
+        assert!(seen.iter().all(|&sp| sp == 990.0 || sp == 1010.0), "{seen:?}");
+        assert!(seen.contains(&990.0) && seen.contains(&1010.0));
+        let switches = seen.windows(2).filter(|w| w[0] != w[1]).count() as u64;
+        assert_eq!(x.status().switches, switches);
+        assert!(End::Completed.restores() && !End::SetpointChanged.restores());
+
+        let mut x = Experiment::new(LoopId::Inner, Mode::Auto, 1000.0, &r, (45.0, 3), 0);
+        assert!(x.step(0, Mode::Auto).is_ok());
+        assert_eq!(x.step(15_000, Mode::Man), Err(End::ModeChanged(Mode::Man)));
+    }
+}
