@@ -57,6 +57,10 @@ pub struct LineSimArgs {
     /// Drive watchdog: no valid DriveCmd for this long trips the drive (ms).
     #[arg(long, default_value_t = 500)]
     pub watchdog_ms: u64,
+    /// The nodes this process plays: any of drive, gauge1, gauge2 (the others may run as other
+    /// line-sim processes on the same bus).
+    #[arg(long, default_value = "drive,gauge1,gauge2")]
+    pub nodes: String,
 }
 
 /// `filmline user …`.
@@ -210,6 +214,7 @@ pub fn run_line_sim(args: &LineSimArgs) -> Result<(), ArgError> {
     if !(args.speedup >= 0.01 && args.speedup <= 10_000.0) {
         return Err(ArgError::new("--speedup", "must be within [0.01, 10000]"));
     }
+    let nodes = crate::plant::can_node::Nodes::parse(&args.nodes).map_err(|e| ArgError::new("--nodes", e))?;
     let (sim_cfg, noise) = match &args.scenario {
         Some(p) => {
             let base = parse_table(DEFAULT_TOML).map_err(|e| ArgError::new("config", e.to_string()))?;
@@ -223,10 +228,10 @@ pub fn run_line_sim(args: &LineSimArgs) -> Result<(), ArgError> {
     sim.set_disturbances(noise).map_err(|e| ArgError::new("--scenario", e.to_string()))?;
     runtime()?.block_on(async {
         let port = crate::can::bus::open(&args.can).await.map_err(|e| ArgError::new("--can", e.to_string()))?;
-        println!("filmline line-sim: drive and gauges on {} at speed-up {}", args.can, args.speedup);
+        println!("filmline line-sim: {} on {} at speed-up {}", args.nodes, args.can, args.speedup);
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         let watchdog = std::time::Duration::from_millis(args.watchdog_ms.clamp(50, 60_000));
-        let node = tokio::spawn(crate::plant::can_node::run(sim, port, args.speedup, watchdog, stop_rx));
+        let node = tokio::spawn(crate::plant::can_node::run_nodes(sim, port, nodes, args.speedup, watchdog, stop_rx));
         tokio::select! {
             _ = tokio::signal::ctrl_c() => {}
             _ = node => return Err(ArgError::new("--can", "the bus connection closed")),

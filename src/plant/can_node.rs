@@ -5,10 +5,15 @@
 //! when no valid `DriveCmd` came for 500 ms (configurable): it holds its speed,
 //! raises `Fault` with [`FAULT_WATCHDOG`], and recovers only on a new `Enable` edge (off → on).
 //! The gauges send every lane reading and every scan; all three nodes send heartbeats.
+//!
+//! A process may play any of the three nodes ([`Nodes`]), so the drive and the gauges can run
+//! (and fail) as separate processes, as on a real line. A process without the drive follows the
+//! drum speed it hears in `DriveStatus` ([`SimLine::follow_speed`]); its own simulator carries the
+//! sheet physics and disturbances, the drive process's only the drive.
 
 use super::disturbance::DriveFault;
 use super::sim::SimLine;
-use super::{LineCommand, LineEvent};
+use super::{GaugeId, LineCommand, LineEvent};
 use crate::can::bus::Port;
 use crate::can::codec::{CounterCheck, Message, Node, decode, encode};
 use std::time::Duration;
@@ -18,9 +23,62 @@ use tokio::time::Instant;
 /// Fault code of the drive watchdog.
 pub const FAULT_WATCHDOG: u8 = 2;
 
-/// Runs the simulated line on `port` at `speedup` until `stop` turns true; the drive watchdog
-/// trips after `watchdog` without a valid `DriveCmd` (500 ms on the bus of the message set).
-pub async fn run(mut sim: SimLine, mut port: Port, speedup: f64, watchdog: Duration, mut stop: watch::Receiver<bool>) {
+/// The nodes a `line-sim` process plays.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Nodes {
+    /// The cast-drum drive.
+    pub drive: bool,
+    /// Gauge 1 (thick sheet).
+    pub gauge1: bool,
+    /// Gauge 2 (thin film).
+    pub gauge2: bool,
+}
+
+impl Nodes {
+    /// The whole line.
+    pub const ALL: Nodes = Nodes { drive: true, gauge1: true, gauge2: true };
+
+    /// From a comma-separated list of `drive`, `gauge1`, `gauge2` (at least one).
+    pub fn parse(list: &str) -> Result<Nodes, String> {
+        let mut n = Nodes { drive: false, gauge1: false, gauge2: false };
+        for name in list.split(',').map(str::trim).filter(|s| !s.is_empty()) {
+            match name {
+                "drive" => n.drive = true,
+                "gauge1" => n.gauge1 = true,
+                "gauge2" => n.gauge2 = true,
+                other => return Err(format!("unknown node `{other}` (drive, gauge1, gauge2)")),
+            }
+        }
+        if n == (Nodes { drive: false, gauge1: false, gauge2: false }) {
+            return Err("name at least one node (drive, gauge1, gauge2)".into());
+        }
+        Ok(n)
+    }
+
+    fn plays_gauge(&self, g: GaugeId) -> bool {
+        match g {
+            GaugeId::Thick => self.gauge1,
+            GaugeId::Thin => self.gauge2,
+        }
+    }
+}
+
+/// Runs the whole simulated line on `port` at `speedup` until `stop` turns true; the drive
+/// watchdog trips after `watchdog` without a valid `DriveCmd` (500 ms on the bus of the message
+/// set).
+pub async fn run(sim: SimLine, port: Port, speedup: f64, watchdog: Duration, stop: watch::Receiver<bool>) {
+    run_nodes(sim, port, Nodes::ALL, speedup, watchdog, stop).await;
+}
+
+/// Runs the `nodes` of the simulated line on `port`, as [`run`].
+pub async fn run_nodes(
+    mut sim: SimLine,
+    mut port: Port,
+    nodes: Nodes,
+    speedup: f64,
+    watchdog: Duration,
+    mut stop: watch::Receiver<bool>,
+) {
     let step = sim.config().step_s();
     let batch = Duration::from_millis(10);
     let mut tick = tokio::time::interval(batch);
@@ -44,10 +102,15 @@ pub async fn run(mut sim: SimLine, mut port: Port, speedup: f64, watchdog: Durat
         let now = Instant::now();
         // Commands.
         while let Ok(f) = port.rx.try_recv() {
-            // Only DriveCmd concerns the drive; a broken one is counted and ignored.
+            // Only DriveCmd concerns the drive; a broken one is counted and ignored. Without the
+            // drive, only its DriveStatus matters: the drum speed the sheet is cast at.
             let (c, enable, speed_setpoint_m_per_min) = match decode(&f) {
-                Ok(Message::DriveCmd { counter: c, enable, speed_setpoint_m_per_min }) => {
+                Ok(Message::DriveCmd { counter: c, enable, speed_setpoint_m_per_min }) if nodes.drive => {
                     (c, enable, speed_setpoint_m_per_min)
+                }
+                Ok(Message::DriveStatus { actual_speed_m_per_min, .. }) if !nodes.drive => {
+                    sim.follow_speed(actual_speed_m_per_min);
+                    continue;
                 }
                 Ok(_) => continue,
                 Err(crate::can::CodecError::BadCrc { .. }) => {
@@ -80,7 +143,7 @@ pub async fn run(mut sim: SimLine, mut port: Port, speedup: f64, watchdog: Durat
             }
         }
         // Watchdog.
-        if !tripped && last_cmd.is_some_and(|t| now.duration_since(t) > watchdog) {
+        if nodes.drive && !tripped && last_cmd.is_some_and(|t| now.duration_since(t) > watchdog) {
             tripped = true;
             enable_prev = true; // a new edge is needed: off first
             let mut d = sim.disturbances().clone();
@@ -96,6 +159,7 @@ pub async fn run(mut sim: SimLine, mut port: Port, speedup: f64, watchdog: Durat
         }
         for e in events.drain(..) {
             let m = match e {
+                LineEvent::Lane { gauge, .. } | LineEvent::Scan { gauge, .. } if !nodes.plays_gauge(gauge) => continue,
                 LineEvent::Lane { gauge, scan_id, lane, lanes, thickness_um, valid } => {
                     Message::Lane { gauge, scan_id, lane, lanes, thickness_um: thickness_um.max(0.0), valid }
                 }
@@ -110,7 +174,7 @@ pub async fn run(mut sim: SimLine, mut port: Port, speedup: f64, watchdog: Durat
                 }
             }
         }
-        if now >= next_status {
+        if nodes.drive && now >= next_status {
             // On a fixed 50 ms schedule (not "50 ms after the last tick").
             next_status += Duration::from_millis(50);
             if next_status < now {
@@ -134,7 +198,8 @@ pub async fn run(mut sim: SimLine, mut port: Port, speedup: f64, watchdog: Durat
             if next_hb < now {
                 next_hb = now + Duration::from_millis(500);
             }
-            for node in [Node::Drive, Node::Gauge1, Node::Gauge2] {
+            let played = [(Node::Drive, nodes.drive), (Node::Gauge1, nodes.gauge1), (Node::Gauge2, nodes.gauge2)];
+            for node in played.into_iter().filter_map(|(n, on)| on.then_some(n)) {
                 if let Ok(f) = encode(&Message::Heartbeat { node, state: 1 }) {
                     let _ = port.tx.send(f).await;
                 }

@@ -398,6 +398,15 @@ impl SimLine {
         }
     }
 
+    /// Follows a drive that runs elsewhere: the drum is at `m_per_min` now (as a gauge node
+    /// that hears `DriveStatus` on the bus sees it). A non-finite speed is ignored.
+    pub fn follow_speed(&mut self, m_per_min: f64) {
+        if m_per_min.is_finite() {
+            let v = m_per_min.clamp(self.cfg.speed_min_m_per_min, self.cfg.speed_max_m_per_min);
+            self.drive = Drive { setpoint: v, ramp: v, speed: v, enabled: true };
+        }
+    }
+
     fn throughput_factor(&self) -> f64 {
         let surge = if self.dist.surge_amplitude_pct > 0.0 {
             self.dist.surge_amplitude_pct * (std::f64::consts::TAU * self.time_s() / self.dist.surge_period_s).sin()

@@ -4,6 +4,7 @@
 use crate::api::{ADMIN_PW, TestApp, temp_dir, test_config};
 use filmline::app::Application;
 use filmline::can::socketcand::{self, HubStats};
+use filmline::plant::can_node::Nodes;
 use reqwest::StatusCode;
 use serde_json::json;
 use std::sync::Arc;
@@ -26,6 +27,11 @@ async fn start_hub_at(addr: &str) -> (String, Arc<HubStats>, watch::Sender<bool>
 
 /// The line of `scenarios/nominal.toml` (its simulator settings, seed and noise) as CAN nodes.
 async fn start_line(url: &str, speedup: f64) -> (watch::Sender<bool>, tokio::task::JoinHandle<()>) {
+    start_nodes(url, speedup, Nodes::ALL).await
+}
+
+/// Some of the line's nodes, as one `line-sim` process would play them.
+async fn start_nodes(url: &str, speedup: f64, nodes: Nodes) -> (watch::Sender<bool>, tokio::task::JoinHandle<()>) {
     let base = filmline::config::parse_table(filmline::config::DEFAULT_TOML).unwrap();
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/nominal.toml");
     let s = filmline::scenario::Scenario::load(&path, &base).unwrap();
@@ -34,7 +40,7 @@ async fn start_line(url: &str, speedup: f64) -> (watch::Sender<bool>, tokio::tas
     let port = filmline::can::bus::open(url).await.unwrap();
     let (tx, rx) = watch::channel(false);
     // Generous timeouts: the whole suite shares two cores with a browser.
-    (tx, tokio::spawn(filmline::plant::can_node::run(sim, port, speedup, Duration::from_secs(3), rx)))
+    (tx, tokio::spawn(filmline::plant::can_node::run_nodes(sim, port, nodes, speedup, Duration::from_secs(3), rx)))
 }
 
 /// A mode request, pressed again (up to five times) when refused: a scan delayed on a loaded
@@ -152,6 +158,64 @@ async fn commissioning_over_can_holds_the_thin_film_and_a_dead_drive_sheds_the_l
     let s = t.status().await;
     assert_eq!(s["loops"]["inner"]["mode"], "MAN");
     assert_eq!(s["loops"]["outer"]["mode"], "MAN");
+    t.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn drive_and_gauges_as_separate_nodes_a_dead_gauge_node_sheds_the_loops_and_the_drive_holds() {
+    let speedup = 150.0;
+    let (addr, _hub, _hub_stop) = start_hub().await;
+    let url = format!("socketcand://{addr}/vcan0");
+    let (_drive_stop, _drive) = start_nodes(&url, speedup, Nodes { drive: true, gauge1: false, gauge2: false }).await;
+    let gauges = Nodes { drive: false, gauge1: true, gauge2: true };
+    let (gauge_stop, gauge_task) = start_nodes(&url, speedup, gauges).await;
+    let t = start_hmi(&url, speedup).await;
+    t.wait_line(150.0).await;
+    let s = t.status().await;
+    assert!(s["line"]["ready"].as_bool().unwrap(), "{}", s["line"]);
+    assert_eq!(s["loops"]["inner"]["pv_quality"], "good", "{}", s["loops"]["inner"]);
+    let (st, v) = put_mode(&t, "inner", "AUTO").await;
+    assert_eq!(st, StatusCode::OK, "{v}");
+    // The gauge node casts at the speed the drive node reports: a thicker sheet asked for slows
+    // the drum, and gauge 1 then measures it.
+    t.put("/api/v1/loops/inner/setpoint", json!({"value": 1061.2})).await;
+    t.wait_line(600.0).await;
+    let s = t.status().await;
+    let (pv, v) = (s["loops"]["inner"]["pv"].as_f64().unwrap(), s["line"]["speed_m_per_min"].as_f64().unwrap());
+    assert!((pv - 1061.2).abs() < 1061.2 * 0.01, "thick sheet {pv} µm");
+    assert!((v - 30.0 * 1040.4 / 1061.2).abs() < 0.3, "drum at {v} m/min for a 2 % thicker sheet");
+
+    // The gauge node dies; the drive node goes on. The HMI holds the output, then sheds.
+    let _ = gauge_stop.send(true);
+    let _ = gauge_task.await;
+    let mut shed = None;
+    for _ in 0..400 {
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        let s = t.status().await;
+        if s["loops"]["inner"]["mode"] == "MAN" {
+            shed = Some(s);
+            break;
+        }
+    }
+    let s = shed.expect("inner loop not shed within 8 s of gauge 1 going silent (heartbeat timeout 4 s)");
+    assert!(s["line"]["ready"].as_bool().unwrap(), "the drive is still there: {}", s["line"]);
+    assert!(s["alarms"].as_array().unwrap().iter().any(|a| a["id"] == "thick_gauge"), "{}", s["alarms"]);
+    assert!(!s["alarms"].as_array().unwrap().iter().any(|a| a["id"] == "drive_fault"), "{}", s["alarms"]);
+    let held = s["line"]["speed_m_per_min"].as_f64().unwrap();
+    assert!((held - v).abs() < 0.2, "no move without a measurement: {v} → {held} m/min");
+    t.event_where("mode", |e| e["message"].as_str().unwrap_or("").contains("→ Man")).await;
+    // A new gauge node: measured again, and nothing resumes by itself.
+    let (_g2, _g2_task) = start_nodes(&url, speedup, gauges).await;
+    let mut good = false;
+    for _ in 0..400 {
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        if t.status().await["loops"]["inner"]["pv_quality"] == "good" {
+            good = true;
+            break;
+        }
+    }
+    assert!(good, "gauge 1 not measured again");
+    assert_eq!(t.status().await["loops"]["inner"]["mode"], "MAN");
     t.stop().await;
 }
 

@@ -56,6 +56,11 @@ fn bad_arguments_name_the_argument_and_exit_2() {
         (vec!["assess", "--csv", "/dev/null", "--delay", "0"], "--delay"),
         (vec!["assess", "--csv", "/dev/null", "--delay", "3", "--order", "99"], "--order"),
         (
+            vec!["line-sim", "--can", "socketcand://127.0.0.1:1/can0", "--nodes", "drive,extruder"],
+            "--nodes: unknown node",
+        ),
+        (vec!["line-sim", "--can", "socketcand://127.0.0.1:1/can0", "--nodes", ","], "--nodes: name at least one"),
+        (
             vec!["assess", "--csv", "/dev/null", "--delay", "3", "--setpoint", "inf"],
             "--setpoint: must be a finite number",
         ),
