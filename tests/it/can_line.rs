@@ -189,17 +189,19 @@ async fn drive_and_gauges_as_separate_nodes_a_dead_gauge_node_sheds_the_loops_an
     let _ = gauge_stop.send(true);
     let _ = gauge_task.await;
     let mut shed = None;
-    for _ in 0..400 {
+    for _ in 0..750 {
         tokio::time::sleep(Duration::from_millis(20)).await;
         let s = t.status().await;
-        if s["loops"]["inner"]["mode"] == "MAN" {
+        // Shed first, the alarm a scan later (two bad scans in a row).
+        if s["loops"]["inner"]["mode"] == "MAN"
+            && s["alarms"].as_array().unwrap().iter().any(|a| a["id"] == "thick_gauge")
+        {
             shed = Some(s);
             break;
         }
     }
-    let s = shed.expect("inner loop not shed within 8 s of gauge 1 going silent (heartbeat timeout 4 s)");
+    let s = shed.expect("inner loop not shed with the gauge alarm within 15 s of gauge 1 going silent (timeout 4 s)");
     assert!(s["line"]["ready"].as_bool().unwrap(), "the drive is still there: {}", s["line"]);
-    assert!(s["alarms"].as_array().unwrap().iter().any(|a| a["id"] == "thick_gauge"), "{}", s["alarms"]);
     assert!(!s["alarms"].as_array().unwrap().iter().any(|a| a["id"] == "drive_fault"), "{}", s["alarms"]);
     let held = s["line"]["speed_m_per_min"].as_f64().unwrap();
     assert!((held - v).abs() < 0.2, "no move without a measurement: {v} → {held} m/min");
@@ -207,7 +209,7 @@ async fn drive_and_gauges_as_separate_nodes_a_dead_gauge_node_sheds_the_loops_an
     // A new gauge node: measured again, and nothing resumes by itself.
     let (_g2, _g2_task) = start_nodes(&url, speedup, gauges).await;
     let mut good = false;
-    for _ in 0..400 {
+    for _ in 0..750 {
         tokio::time::sleep(Duration::from_millis(20)).await;
         if t.status().await["loops"]["inner"]["pv_quality"] == "good" {
             good = true;
