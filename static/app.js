@@ -657,14 +657,14 @@ wizardAction("#wiz-outer-id-reset", "#wiz-2-msg", () => api("PUT", "/api/v1/loop
 wizardAction("#wiz-outer-sp-set", "#wiz-2-msg", () => wizardSetpoint("outer", "#wiz-outer-sp"));
 
 // The identification experiment: a PRBS on the loop's setpoint (POST / DELETE …/excitation).
-const EXC_DEFAULT = { inner: { a: 1, min: 30 }, outer: { a: 0.5, min: 60 } };
+const EXC_DEFAULT = { inner: { a: 1, minutes: 30 }, outer: { a: 0.5, minutes: 60 } };
 
 function renderExcitation(id, s) {
   const x = s.excitation;
-  const a = $(`#wiz-${id}-exc-a`), m = $(`#wiz-${id}-exc-min`);
+  const a = $(`#wiz-${id}-exc-a`), m = $(`#wiz-${id}-exc-minutes`);
   // Defaults in empty fields (after a reconnect too), never over what is being typed.
   if (a.value === "" && document.activeElement !== a) a.value = EXC_DEFAULT[id].a;
-  if (m.value === "" && document.activeElement !== m) m.value = EXC_DEFAULT[id].min;
+  if (m.value === "" && document.activeElement !== m) m.value = EXC_DEFAULT[id].minutes;
   const el = $(`#wiz-${id}-exc`);
   if (x && x.loop === id) {
     const left = Math.max(0, (x.ends_ms - s.t_ms) / 60000);
@@ -678,7 +678,7 @@ function renderExcitation(id, s) {
 async function startExcitation(id) {
   const l = S.snap.loops[id];
   const amplitude_pct = numberFrom($(`#wiz-${id}-exc-a`), "the amplitude");
-  const minutes = numberFrom($(`#wiz-${id}-exc-min`), "the duration");
+  const minutes = numberFrom($(`#wiz-${id}-exc-minutes`), "the duration");
   const text = `${id} setpoint: PRBS ±${amplitude_pct} % around ${l.sp} µm for ${minutes} min ` +
     `(the setpoint returns to ${l.sp} µm at the end)`;
   if (!(await confirmChange(text))) return;
@@ -762,9 +762,11 @@ function renderAlgorithm(s) {
 
 $("#algo-switch").addEventListener("click", async () => {
   $("#algo-msg").textContent = "";
+  // From the server's state now, not the last render: someone else may have switched.
+  await refreshStatus();
   const from = S.snap.algorithm, to = otherAlgorithm(from);
   const text = `Controller of both loops: ${ALGO_NAME[from]} → ${ALGO_NAME[to]}` +
-    (to === "pi" ? " (identification will be frozen)" : " (on the models last identified)");
+    (to === "pi" ? " (identification will be frozen; a running excitation ends)" : " (on the models last identified; identification runs again as before the PI)");
   if (!(await confirmChange(text))) return;
   try { await api("PUT", "/api/v1/algorithm", { algorithm: to }); await refreshStatus(); }
   catch (e) { $("#algo-msg").textContent = e.message; }

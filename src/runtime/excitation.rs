@@ -3,12 +3,19 @@
 //! independent of the noise.
 //!
 //! Commissioning step 1 excites the inner loop (AUTO, outer open), step 2 the outer loop (AUTO,
-//! inner in CAS). The experiment ends by itself when its time is up, and at once when the loop
-//! leaves the mode it started in (an operator or a shed), when an operator sets that loop's
-//! setpoint (the operator's value stays), or on a stop request; except after an operator's
-//! setpoint the local setpoint goes back to the value it had at the start. Only one experiment
-//! runs at a time. It is not resumed after a restart: the state saved meanwhile holds the base
-//! setpoint, never an excited one.
+//! inner in CAS). The sequence advances once per sample *of the loop excited* (every inner
+//! tick, or after each outer sample), so the outer loop sees a PRBS at its own rate, not a
+//! square wave. An experiment needs the loop's identification running. It ends by itself when
+//! its time is up, and at once when the loop is about to leave the mode it started in (an
+//! operator, or a shed seen at the next tick), when its identification is frozen (also by a
+//! switch to PI), when an operator sets that loop's setpoint (the operator's value stays), on a
+//! stop request, or when the control task stops; except after an operator's setpoint the local
+//! setpoint goes back to the value it had at the start. Only one experiment runs at a time. It
+//! is not resumed after a restart: the state saved meanwhile holds the base setpoint, never an
+//! excited one.
+//!
+//! A running experiment is a planned deviation: the deviation alarms judge its loop against the
+//! base setpoint, and both loops with the limit widened by the amplitude.
 
 use crate::control::excitation::Prbs;
 use crate::control::modes::{LoopId, Mode};
@@ -35,7 +42,8 @@ pub struct ExcitationRequest {
 }
 
 /// A refused request: the field and why.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{field}: {message}")]
 pub struct ExcitationError {
     /// `amplitude_pct`, `duration_s` or `min_hold_s`.
     pub field: &'static str,
@@ -44,16 +52,15 @@ pub struct ExcitationError {
 }
 
 impl ExcitationRequest {
-    /// Checks the request against the loop's setpoint, its limits and sample time (`loop_period_s`)
-    /// and the control tick (`tick_s`); returns the hold in ticks.
+    /// Checks the request against the loop's setpoint, its limits and sample time
+    /// (`loop_period_s`); returns the hold in loop samples (the asked one rounded up).
     pub fn validate(
         &self,
         lp: LoopId,
         base_sp: f64,
         sp_limits: (f64, f64),
         loop_period_s: f64,
-        tick_s: f64,
-    ) -> Result<(f64, u32), ExcitationError> {
+    ) -> Result<u32, ExcitationError> {
         let err = |field, message: String| Err(ExcitationError { field, message });
         let a = self.amplitude_pct;
         if !a.is_finite() || a <= 0.0 || a > MAX_AMPLITUDE_PCT {
@@ -84,7 +91,7 @@ impl ExcitationRequest {
                 format!("must be at least four holds ({} s) to switch a few times", 4.0 * hold_s),
             );
         }
-        Ok((hold_s, (hold_s / tick_s).ceil() as u32))
+        Ok((hold_s / loop_period_s - 1e-9).ceil().max(1.0) as u32)
     }
 }
 
@@ -98,7 +105,7 @@ pub struct ExcitationStatus {
     pub amplitude_pct: f64,
     /// The local setpoint at the start, to which it returns.
     pub base_sp: f64,
-    /// Shortest time at one level (s).
+    /// Shortest time at one level (s): whole samples of the loop.
     pub min_hold_s: f64,
     /// Start (line time, ms).
     pub started_ms: i64,
@@ -121,6 +128,10 @@ pub enum End {
     ModeChanged(Mode),
     /// An operator set the loop's setpoint.
     SetpointChanged,
+    /// The loop's identification was frozen (also by a switch to PI).
+    IdentificationOff,
+    /// The control task stopped.
+    Shutdown,
     /// The cascade refused an excited setpoint.
     Refused(String),
 }
@@ -139,6 +150,8 @@ impl fmt::Display for End {
             End::Stopped => f.write_str("stopped"),
             End::ModeChanged(m) => write!(f, "the loop went to {m}"),
             End::SetpointChanged => f.write_str("an operator set the setpoint"),
+            End::IdentificationOff => f.write_str("identification was frozen"),
+            End::Shutdown => f.write_str("the control task stopped"),
             End::Refused(e) => write!(f, "setpoint refused ({e})"),
         }
     }
@@ -154,46 +167,66 @@ pub struct Experiment {
 
 impl Experiment {
     /// Starts on `lp`, in `mode`, around `base_sp` at line time `now_ms`, holding each level at
-    /// least `hold_ticks` control ticks.
+    /// least `hold_samples` samples of the loop (`loop_period_s` each); the first level is
+    /// drawn at once, so [`Experiment::setpoint`] is the excited setpoint from the start.
     pub fn new(
         lp: LoopId,
         mode: Mode,
         base_sp: f64,
         req: &ExcitationRequest,
-        (hold_s, hold_ticks): (f64, u32),
+        (hold_samples, loop_period_s): (u32, f64),
         now_ms: i64,
     ) -> Self {
         let seed = (now_ms as u64) ^ if lp == LoopId::Inner { 0x1111 } else { 0x2222 };
+        let mut prbs = Prbs::new(seed, hold_samples);
+        let level = prbs.next_level();
         Self {
             status: ExcitationStatus {
                 lp,
                 amplitude_pct: req.amplitude_pct,
                 base_sp,
-                min_hold_s: hold_s,
+                min_hold_s: f64::from(prbs.min_hold()) * loop_period_s,
                 started_ms: now_ms,
                 ends_ms: now_ms + (req.duration_s * 1000.0).round() as i64,
-                level: 0.0,
+                level,
                 switches: 0,
             },
             mode,
-            prbs: Prbs::new(seed, hold_ticks),
+            prbs,
         }
     }
 
-    /// The setpoint for the tick at `now_ms` with the loop in `mode`, or why the experiment ends.
-    pub fn step(&mut self, now_ms: i64, mode: Mode) -> Result<f64, End> {
+    /// The excited setpoint now.
+    pub fn setpoint(&self) -> f64 {
+        self.status.base_sp * (1.0 + self.status.amplitude_pct / 100.0 * self.status.level)
+    }
+
+    /// The setpoint for the tick at `now_ms` with the loop in `mode` and its identification
+    /// `identifying`, advancing the sequence when `new_sample` (a sample of the loop has been
+    /// taken since the last advance); or why the experiment ends.
+    pub fn step(&mut self, now_ms: i64, mode: Mode, identifying: bool, new_sample: bool) -> Result<f64, End> {
         if mode != self.mode {
             return Err(End::ModeChanged(mode));
+        }
+        if !identifying {
+            return Err(End::IdentificationOff);
         }
         if now_ms >= self.status.ends_ms {
             return Err(End::Completed);
         }
-        let level = self.prbs.next_level();
-        if self.status.level != 0.0 && level != self.status.level {
-            self.status.switches += 1;
+        if new_sample {
+            let level = self.prbs.next_level();
+            if level != self.status.level {
+                self.status.switches += 1;
+            }
+            self.status.level = level;
         }
-        self.status.level = level;
-        Ok(self.status.base_sp * (1.0 + self.status.amplitude_pct / 100.0 * level))
+        Ok(self.setpoint())
+    }
+
+    /// The mode the experiment runs in.
+    pub fn mode(&self) -> Mode {
+        self.mode
     }
 
     /// The loop excited.
@@ -217,9 +250,10 @@ mod tests {
 
     #[test]
     fn validation_names_the_field() {
-        let v = |r: ExcitationRequest| r.validate(LoopId::Inner, 1000.0, (800.0, 1300.0), 15.0, 15.0);
-        assert_eq!(v(req(1.0, 1800.0, None)), Ok((45.0, 3)));
-        assert_eq!(v(req(1.0, 1800.0, Some(50.0))), Ok((50.0, 4)));
+        let v = |r: ExcitationRequest| r.validate(LoopId::Inner, 1000.0, (800.0, 1300.0), 15.0);
+        assert_eq!(v(req(1.0, 1800.0, None)), Ok(3));
+        assert_eq!(v(req(1.0, 1800.0, Some(45.0))), Ok(3));
+        assert_eq!(v(req(1.0, 1800.0, Some(50.0))), Ok(4), "rounded up to whole samples");
         for (r, field) in [
             (req(0.0, 1800.0, None), "amplitude_pct"),
             (req(f64::NAN, 1800.0, None), "amplitude_pct"),
@@ -232,36 +266,72 @@ mod tests {
             assert_eq!(v(r).unwrap_err().field, field, "{r:?}");
         }
         // Outside the setpoint limits.
-        let e = req(5.0, 1800.0, None).validate(LoopId::Inner, 1290.0, (800.0, 1300.0), 15.0, 15.0).unwrap_err();
+        let e = req(5.0, 1800.0, None).validate(LoopId::Inner, 1290.0, (800.0, 1300.0), 15.0).unwrap_err();
         assert_eq!(e.field, "amplitude_pct");
         assert!(e.message.contains("outside the setpoint limits"), "{}", e.message);
-        // The outer loop's default hold is two of its samples, in control ticks.
-        assert_eq!(req(0.5, 3600.0, None).validate(LoopId::Outer, 85.0, (60.0, 110.0), 120.0, 15.0), Ok((240.0, 16)));
+        // The outer loop's default hold is two of its samples.
+        assert_eq!(req(0.5, 3600.0, None).validate(LoopId::Outer, 85.0, (60.0, 110.0), 120.0), Ok(2));
     }
 
     #[test]
     fn moves_around_the_base_then_ends_on_time_or_on_a_mode_change() {
         let r = req(1.0, 600.0, None);
-        let mut x = Experiment::new(LoopId::Inner, Mode::Auto, 1000.0, &r, (45.0, 3), 0);
-        let mut seen = Vec::new();
+        let mut x = Experiment::new(LoopId::Inner, Mode::Auto, 1000.0, &r, (3, 15.0), 0);
+        assert_eq!(x.status().min_hold_s, 45.0);
+        assert!(x.setpoint() == 990.0 || x.setpoint() == 1010.0, "excited from the start");
+        let mut seen = vec![x.setpoint()];
         let mut t = 0;
         let end = loop {
-            match x.step(t, Mode::Auto) {
+            match x.step(t, Mode::Auto, true, true) {
                 Ok(sp) => seen.push(sp),
                 Err(e) => break e,
             }
             t += 15_000;
         };
         assert_eq!(end, End::Completed);
-        assert_eq!(seen.len(), 40, "600 s of 15 s ticks");
+        assert_eq!(seen.len(), 41, "the start and 600 s of 15 s ticks");
         assert!(seen.iter().all(|&sp| sp == 990.0 || sp == 1010.0), "{seen:?}");
         assert!(seen.contains(&990.0) && seen.contains(&1010.0));
         let switches = seen.windows(2).filter(|w| w[0] != w[1]).count() as u64;
         assert_eq!(x.status().switches, switches);
         assert!(End::Completed.restores() && !End::SetpointChanged.restores());
 
-        let mut x = Experiment::new(LoopId::Inner, Mode::Auto, 1000.0, &r, (45.0, 3), 0);
-        assert!(x.step(0, Mode::Auto).is_ok());
-        assert_eq!(x.step(15_000, Mode::Man), Err(End::ModeChanged(Mode::Man)));
+        let mut x = Experiment::new(LoopId::Inner, Mode::Auto, 1000.0, &r, (3, 15.0), 0);
+        assert!(x.step(0, Mode::Auto, true, true).is_ok());
+        assert_eq!(x.step(15_000, Mode::Man, true, true), Err(End::ModeChanged(Mode::Man)));
+        assert_eq!(x.step(15_000, Mode::Auto, false, true), Err(End::IdentificationOff));
+    }
+
+    #[test]
+    fn advances_only_on_a_sample_of_the_loop() {
+        // The outer loop: one advance per 8 ticks; the level never changes in between, and each
+        // level lasts at least two outer samples.
+        let r = req(0.5, 7200.0, None);
+        let mut x = Experiment::new(LoopId::Outer, Mode::Auto, 85.0, &r, (2, 120.0), 0);
+        assert_eq!(x.status().min_hold_s, 240.0);
+        let mut per_sample = vec![x.setpoint()];
+        for k in 0..480i64 {
+            let sp = x.step(k * 15_000, Mode::Auto, true, k % 8 == 7).unwrap();
+            if k % 8 == 7 {
+                per_sample.push(sp);
+            } else {
+                assert_eq!(sp, *per_sample.last().unwrap(), "tick {k}");
+            }
+        }
+        let mut run = 1;
+        let mut runs = Vec::new();
+        for w in per_sample.windows(2) {
+            if w[0] == w[1] {
+                run += 1;
+            } else {
+                runs.push(run);
+                run = 1;
+            }
+        }
+        assert!(runs.len() > 5, "{per_sample:?}");
+        assert!(runs.iter().skip(1).all(|&n| n >= 2), "{runs:?}");
+        // Not a square wave: the levels last different numbers of samples.
+        assert!(runs.iter().skip(1).any(|&n| n > 2), "{runs:?}");
+        assert_eq!(x.status().switches as usize, runs.len());
     }
 }

@@ -3,9 +3,10 @@
 //!
 //! A loop sample counts when the loop is closed (AUTO or CAS) and its measurement is good; its
 //! deviation is `100 · (PV − working SP) / working SP`. The benchmark assumes regulation, so the
-//! window starts again when the loop's mode changes, its *local* setpoint is changed (an operator
-//! action or a grade change) or the cascade switches between GPC and PI; a cascade setpoint moving under the outer plan is part of normal
-//! operation and stays in. A bad or stale sample is skipped, not zero-filled; after more than
+//! window starts again when the loop's mode changes, its *local* setpoint is changed (an
+//! operator action or a grade change) or the cascade switches between GPC and PI; a cascade
+//! setpoint moving under the outer plan is part of normal operation and stays in. A bad or stale
+//! sample is skipped, not zero-filled; after more than
 //! [`MAX_GAP`] skipped in a row the window starts again, since the fit assumes equally spaced
 //! samples. The window,
 //! the buffers and the estimate are preallocated: no allocation per sample. The window is not

@@ -351,6 +351,10 @@ pub struct PersistedState {
     /// Alarms not in the normal state (unacknowledged ones must survive a restart).
     #[serde(default)]
     pub alarms: Vec<super::alarms::SavedAlarm>,
+    /// On PI: whether each loop (`[outer, inner]`) identified before the switch, so that back on
+    /// GPC it does again.
+    #[serde(default)]
+    pub identification_before_pi: Option<[bool; 2]>,
 }
 
 /// One loop's persisted state.
@@ -476,6 +480,8 @@ struct Task {
     performance: [PerformanceMonitor; 2],
     /// The identification experiment running, if any.
     excitation: Option<Experiment>,
+    /// Identification of `[outer, inner]` when the cascade switched to PI (which froze it).
+    ident_before_pi: Option<[bool; 2]>,
     state_dirty: bool,
 }
 
@@ -529,6 +535,7 @@ pub fn spawn(
         profiles: profiles.clone(),
         performance: [PERF_INNER, PERF_OUTER].map(|(w, min, order)| PerformanceMonitor::new(w, min, order)),
         excitation: None,
+        ident_before_pi: resume.and_then(|s| s.identification_before_pi),
         state_dirty: false,
     };
     if let Some(saved) = resume {
@@ -688,6 +695,7 @@ impl Task {
                 },
             }
         }
+        self.end_excitation(End::Shutdown);
         self.persist();
         self.record_event(EventRecord::system(self.now_ms(), "system", "control task stopped"));
     }
@@ -733,6 +741,7 @@ impl Task {
             self.step(0);
             self.update_timing(jitter_ms, u64::from(!on_scan), work.elapsed().as_secs_f64() * 1000.0);
         }
+        self.end_excitation(End::Shutdown);
         self.persist();
         self.record_event(EventRecord::system(self.now_ms(), "system", "control task stopped"));
     }
@@ -925,22 +934,41 @@ impl Task {
 
     fn evaluate_alarms(&mut self, tick: &super::Tick, r: &crate::control::cascade::CascadeReport) {
         let t = self.now_ms();
-        let dev = |pv: Option<f64>, sp: f64| pv.map(|v| 100.0 * (v - sp) / sp);
-        let thin_active = self.thin_dev.update(dev(tick.thin.value(), r.outer.sp));
-        let thick_active = self.thick_dev.update(dev(tick.thick.value(), r.inner.working_sp));
+        // An experiment is a planned deviation: its loop is judged against the base setpoint and
+        // both loops with the limit widened by its amplitude.
+        let (widen, base) = match &self.excitation {
+            Some(x) => (x.status().amplitude_pct, Some((x.lp(), x.status().base_sp))),
+            None => (0.0, None),
+        };
+        let reference = |id: LoopId, sp: f64| match base {
+            Some((lp, b)) if lp == id => b,
+            _ => sp,
+        };
+        let (thin_ref, thick_ref) =
+            (reference(LoopId::Outer, r.outer.sp), reference(LoopId::Inner, r.inner.working_sp));
+        let dev = |pv: Option<f64>, sp: f64| {
+            pv.map(|v| {
+                let d = 100.0 * (v - sp) / sp;
+                d.signum() * (d.abs() - widen).max(0.0)
+            })
+        };
+        let thin_active = self.thin_dev.update(dev(tick.thin.value(), thin_ref));
+        let thick_active = self.thick_dev.update(dev(tick.thick.value(), thick_ref));
+        let limit =
+            if widen > 0.0 { format!("{} % (an excitation of ±{widen} % runs)", 1.0 + widen) } else { "1 %".into() };
         let mut changes = Vec::new();
         let thin_pv = tick.thin.value().unwrap_or(f64::NAN);
         let thick_pv = tick.thick.value().unwrap_or(f64::NAN);
         changes.push(self.alarms.set(
             "thin_deviation",
             thin_active,
-            || format!("thin film {thin_pv:.2} µm off setpoint {:.2} µm by more than 1 %", r.outer.sp),
+            || format!("thin film {thin_pv:.2} µm off setpoint {thin_ref:.2} µm by more than {limit}"),
             t,
         ));
         changes.push(self.alarms.set(
             "thick_deviation",
             thick_active,
-            || format!("thick sheet {thick_pv:.1} µm off setpoint {:.1} µm by more than 1 %", r.inner.working_sp),
+            || format!("thick sheet {thick_pv:.1} µm off setpoint {thick_ref:.1} µm by more than {limit}"),
             t,
         ));
         for (k, (id, gauge, v)) in
@@ -1085,6 +1113,7 @@ impl Task {
             inner: lp(LoopId::Inner),
             identified_ms: self.last_model_ms,
             alarms: self.alarms.saved(),
+            identification_before_pi: self.ident_before_pi,
         };
         match serde_json::to_string(&state) {
             Ok(json) => self.send_history(Record::State { t_ms: self.now_ms(), json }),
@@ -1230,6 +1259,16 @@ impl Task {
         match req {
             Request::Mode(id, mode) => {
                 let old = format!("{:?}", self.cascade().modes().get(*id)).to_uppercase();
+                // An experiment ends *before* its loop changes mode, while the base setpoint can
+                // still be restored (in CAS the local setpoint would be refused, and the transition
+                // would carry the excited value into the cascade).
+                if let Some(x) = &self.excitation {
+                    let (lp, was) = (x.lp(), x.mode());
+                    let mut trial = self.cascade().clone();
+                    if trial.set_mode(*id, *mode).is_ok() && trial.modes().get(lp) != was {
+                        self.end_excitation(End::ModeChanged(trial.modes().get(lp)));
+                    }
+                }
                 let r = self.cascade_mut().set_mode(*id, *mode).map(|_| ()).map_err(|e| CommandError::from_cascade(&e));
                 if r.is_ok() {
                     self.resume = None;
@@ -1345,30 +1384,62 @@ impl Task {
                     Algorithm::Pi => "pi",
                 };
                 let old = name(self.cascade().algorithm());
+                let changed = old != name(*algorithm);
+                let flags_now = [LoopId::Outer, LoopId::Inner].map(|id| self.cascade().loop_config(id).identification);
                 // Both loops or neither: a PI that cannot be tuned from one loop's model (or a GPC
                 // refusing a model) leaves the running algorithm untouched.
                 let mut trial = self.cascade().clone();
-                let r = trial.set_algorithm(*algorithm).map_err(|e| CommandError::from_cascade(&e));
-                if r.is_ok() && old != name(*algorithm) {
+                let mut r = trial.set_algorithm(*algorithm).map_err(|e| CommandError::from_cascade(&e));
+                let mut new = name(*algorithm).to_string();
+                let on_off = |on: bool| if on { "on" } else { "off" };
+                if r.is_ok() && changed {
+                    match algorithm {
+                        Algorithm::Pi => new = "pi (identification frozen on both loops)".into(),
+                        Algorithm::Gpc => {
+                            // The PI froze identification: back on GPC it runs as it did before
+                            // (after a restart on PI: as configured).
+                            let flags = self.ident_before_pi.unwrap_or([
+                                self.cfg.cascade.outer.identification,
+                                self.cfg.cascade.inner.identification,
+                            ]);
+                            for (id, on) in [(LoopId::Outer, flags[0]), (LoopId::Inner, flags[1])] {
+                                if r.is_ok() {
+                                    r = trial
+                                        .set_identification(id, Some(on), None, false)
+                                        .map_err(|e| CommandError::from_cascade(&e));
+                                }
+                            }
+                            new =
+                                format!("gpc (identification: outer {}, inner {})", on_off(flags[0]), on_off(flags[1]));
+                        }
+                    }
+                }
+                if r.is_ok() && changed {
                     *self.cascade_mut() = trial;
+                    self.ident_before_pi = (*algorithm == Algorithm::Pi).then_some(flags_now);
                     // A benchmark window must not mix two controllers.
                     for m in &mut self.performance {
                         m.restart();
                     }
                 }
-                ("algorithm".into(), old.into(), name(*algorithm).into(), r)
+                ("algorithm".into(), old.into(), new, r)
             }
             Request::Excite(id, req) => {
-                let new = format!(
-                    "±{} % for {} s, hold {}",
-                    req.amplitude_pct,
-                    req.duration_s,
-                    req.min_hold_s.map_or("default".to_string(), |h| format!("{h} s"))
-                );
+                let old = self.excitation_text();
                 let r = self.start_excitation(*id, req);
-                (format!("{id}.excitation"), "off".into(), new, r)
+                let new = match &r {
+                    Ok(()) => self.excitation_text(),
+                    Err(_) => format!(
+                        "±{} % for {} s, hold {}",
+                        req.amplitude_pct,
+                        req.duration_s,
+                        req.min_hold_s.map_or("default".to_string(), |h| format!("{h} s"))
+                    ),
+                };
+                (format!("{id}.excitation"), old, new, r)
             }
             Request::StopExcitation(id) => {
+                let old = self.excitation_text();
                 let r = match &self.excitation {
                     Some(x) if x.lp() == *id => {
                         self.end_excitation(End::Stopped);
@@ -1380,7 +1451,25 @@ impl Task {
                         Some("loop"),
                     )),
                 };
-                (format!("{id}.excitation"), "on".into(), "off".into(), r)
+                (format!("{id}.excitation"), old, "off".into(), r)
+            }
+        }
+    }
+
+    /// The experiment running, for the audit trail.
+    fn excitation_text(&self) -> String {
+        match &self.excitation {
+            None => "off".into(),
+            Some(x) => {
+                let st = x.status();
+                format!(
+                    "{}: ±{} % around {} for {} s, hold {} s",
+                    st.lp,
+                    st.amplitude_pct,
+                    st.base_sp,
+                    (st.ends_ms - st.started_ms) as f64 / 1000.0,
+                    st.min_hold_s
+                )
             }
         }
     }
@@ -1403,15 +1492,27 @@ impl Task {
             ));
         }
         let cfg = c.loop_config(id);
+        if !cfg.identification {
+            return Err(CommandError::new(
+                "wrong_state",
+                format!(
+                    "identification is frozen on the {id} loop; an excitation is for identifying: turn it on first"
+                ),
+                Some("identification"),
+            ));
+        }
         let loop_period_s = match id {
             LoopId::Inner => c.inner_period_s(),
             LoopId::Outer => c.inner_period_s() * c.samples_per_outer() as f64,
         };
         let base = c.setpoint(id);
         let hold = req
-            .validate(id, base, (cfg.sp_min, cfg.sp_max), loop_period_s, c.inner_period_s())
+            .validate(id, base, (cfg.sp_min, cfg.sp_max), loop_period_s)
             .map_err(|e| CommandError::new("invalid", e.message, Some(e.field)))?;
-        self.excitation = Some(Experiment::new(id, mode, base, req, hold, self.now_ms()));
+        let x = Experiment::new(id, mode, base, req, (hold, loop_period_s), self.now_ms());
+        // The first level at once: the answer shows the experiment as it runs.
+        self.cascade_mut().set_setpoint(id, x.setpoint()).map_err(|e| CommandError::from_cascade(&e))?;
+        self.excitation = Some(x);
         Ok(())
     }
 
@@ -1419,9 +1520,14 @@ impl Task {
     fn drive_excitation(&mut self) {
         let now = self.now_ms();
         let Some(id) = self.excitation.as_ref().map(Experiment::lp) else { return };
-        let mode = self.cascade().modes().get(id);
+        let c = self.cascade();
+        let mode = c.modes().get(id);
+        let identifying = c.loop_config(id).identification;
+        // One advance per sample of the loop excited: every tick for the inner loop, after each
+        // outer sample for the outer one (the last step ran it).
+        let new_sample = id == LoopId::Inner || c.report().outer.ran;
         let Some(x) = self.excitation.as_mut() else { return };
-        match x.step(now, mode) {
+        match x.step(now, mode, identifying, new_sample) {
             Ok(sp) => {
                 if let Err(e) = self.cascade_mut().set_setpoint(id, sp) {
                     self.end_excitation(End::Refused(e.to_string()));

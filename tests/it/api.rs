@@ -180,7 +180,7 @@ async fn two_step_commissioning_over_rest_then_history_events_and_kpis() {
     assert_eq!(m["source"], "identified", "{m}");
     let g = m["gain"].as_f64().unwrap();
     assert!((g + 1.0).abs() < 0.25, "inner gain {g}");
-    // Step 2: inner CAS, outer AUTO, outer identification, a few setpoint moves.
+    // Step 2: inner CAS, outer AUTO, outer identification under a PRBS of ±0.5 % on its setpoint.
     t.call(
         &t.token,
         reqwest::Method::PUT,
@@ -192,12 +192,41 @@ async fn two_step_commissioning_over_rest_then_history_events_and_kpis() {
     assert_eq!(st, StatusCode::OK, "{v}");
     let (st, v) = t.put("/api/v1/loops/outer/mode", json!({"mode": "AUTO"})).await;
     assert_eq!(st, StatusCode::OK, "{v}");
-    for k in 0..10 {
-        let sp = if k % 2 == 0 { 85.4 } else { 84.6 };
-        t.put("/api/v1/loops/outer/setpoint", json!({"value": sp})).await;
-        t.wait_line(480.0).await;
+    let (st, v) = t
+        .call(
+            &t.token,
+            reqwest::Method::POST,
+            "/api/v1/loops/outer/excitation",
+            Some(json!({"amplitude_pct": 0.5, "duration_s": 4800.0})),
+        )
+        .await;
+    assert_eq!(st, StatusCode::CREATED, "{v}");
+    assert_eq!(v["min_hold_s"], 240.0, "two outer samples");
+    let mut s = t.status().await;
+    while !s["excitation"].is_null() {
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        s = t.status().await;
     }
-    t.put("/api/v1/loops/outer/setpoint", json!({"value": 85.0})).await;
+    assert_eq!(s["loops"]["outer"]["sp"], 85.0, "back to the base");
+    // The outer setpoint moved only between outer samples (every 8 inner samples), holding each
+    // level at least two of them: a PRBS at the outer loop's own rate.
+    // The last hour (raw samples): 57 min of the experiment and the base after it.
+    let h = t.get("/api/v1/history?tags=outer.sp&max_points=10000").await;
+    let sps: Vec<f64> =
+        h["tags"]["outer.sp"]["points"].as_array().unwrap().iter().map(|p| p[1].as_f64().unwrap()).collect();
+    let mut runs = vec![1usize];
+    for w in sps.windows(2) {
+        if w[0] == w[1] {
+            *runs.last_mut().unwrap() += 1;
+        } else {
+            runs.push(1);
+        }
+    }
+    // Runs: the levels (the first cut by the window, the last by the end), then the base.
+    assert!(sps.len() > 200 && runs.len() > 6, "{} samples, runs {runs:?}", sps.len());
+    let levels = &runs[1..runs.len() - 2];
+    assert!(levels.iter().all(|&n| n >= 16 && n % 8 == 0), "{runs:?}");
+    assert!(levels.iter().any(|&n| n > 16), "random lengths, not a square wave: {runs:?}");
     t.wait_line(1800.0).await;
     let s = t.status().await;
     assert_eq!(s["commissioning"]["step"], "done", "{}", s["commissioning"]);
@@ -709,6 +738,7 @@ async fn an_excitation_identifies_the_inner_loop_ends_on_time_or_on_an_operator_
     assert_eq!(s, StatusCode::OK, "{v}");
     let before = t.status().await;
     let base = before["loops"]["inner"]["sp"].as_f64().unwrap();
+    let configured = before["loops"]["inner"]["model"].clone();
     for (body, field) in [
         (start(0.0, 1800.0), "amplitude_pct"),
         (start(10.0, 1800.0), "amplitude_pct"),
@@ -730,7 +760,14 @@ async fn an_excitation_identifies_the_inner_loop_ends_on_time_or_on_an_operator_
         let (s, _) = t.call(&operator, M::DELETE, path, None).await;
         assert_eq!(s, StatusCode::FORBIDDEN);
     }
-    assert!(t.status().await["excitation"].is_null(), "refusals started nothing");
+    // Frozen identification: nothing to excite for.
+    t.put("/api/v1/loops/inner/identification", json!({"enabled": false})).await;
+    let (s, v) = t.call(&t.token, M::POST, "/api/v1/loops/inner/excitation", Some(start(1.0, 1800.0))).await;
+    assert_error(s, &v, StatusCode::CONFLICT, "identification");
+    t.put("/api/v1/loops/inner/identification", json!({"enabled": true})).await;
+    let now = t.status().await;
+    assert!(now["excitation"].is_null(), "refusals started nothing");
+    assert_eq!(now["loops"]["inner"]["sp"], base);
 
     // Step 1 of the commissioning with a PRBS of ±1 % for 30 min.
     let (s, v) = t.call(&t.token, M::POST, "/api/v1/loops/inner/excitation", Some(start(1.0, 1800.0))).await;
@@ -739,6 +776,10 @@ async fn an_excitation_identifies_the_inner_loop_ends_on_time_or_on_an_operator_
     assert_eq!(v["base_sp"], base);
     assert_eq!(v["min_hold_s"], 45.0);
     assert_eq!(v["ends_ms"].as_i64().unwrap() - v["started_ms"].as_i64().unwrap(), 1_800_000);
+    // Excited from the answer on.
+    let level = v["level"].as_f64().unwrap();
+    assert!(level == 1.0 || level == -1.0, "{v}");
+    assert_eq!(t.status().await["loops"]["inner"]["sp"], base * (1.0 + 0.01 * level));
     let (s, v) = t.call(&t.token, M::POST, "/api/v1/loops/outer/excitation", Some(start(0.5, 3600.0))).await;
     assert_error(s, &v, StatusCode::CONFLICT, "loop");
     t.event_where("operator", |e| e["action"] == "inner.excitation" && e["result"] == "ok").await;
@@ -755,9 +796,10 @@ async fn an_excitation_identifies_the_inner_loop_ends_on_time_or_on_an_operator_
     .await;
     let m = &done["loops"]["inner"]["model"];
     assert_eq!(m["source"], "identified", "{m:#}");
+    assert_ne!(m["b"], configured["b"]);
     let gain = m["gain"].as_f64().unwrap();
-    // The line's gain: h ∝ 1/v, so −1 %/% at the nominal point.
-    assert!((-1.3..-0.7).contains(&gain), "identified gain {gain}");
+    // The line's gain: h ∝ 1/v, so −1 %/% at the nominal point (the configured model says −0.8).
+    assert!((-1.15..-0.85).contains(&gain), "identified gain {gain}, configured {}", configured["gain"]);
     let h = t.get("/api/v1/history?tags=inner.sp&max_points=10000").await;
     let sps: Vec<f64> =
         h["tags"]["inner.sp"]["points"].as_array().unwrap().iter().map(|p| p[1].as_f64().unwrap()).collect();
@@ -781,6 +823,34 @@ async fn an_excitation_identifies_the_inner_loop_ends_on_time_or_on_an_operator_
     let (s, v) = t.call(&t.token, M::DELETE, "/api/v1/loops/inner/excitation", None).await;
     assert_eq!(s, StatusCode::OK, "{v}");
     assert_eq!(v["sp"], 1035.0);
+    t.event_where("operator", |e| {
+        e["action"] == "inner.excitation"
+            && e["new"] == "off"
+            && e["old"].as_str().unwrap_or("").starts_with("inner: ±2 % around 1035 for 1800 s, hold 45 s")
+    })
+    .await;
+
+    // Closing the cascade ends it first, so the cascade takes over the base, not an excited value.
+    let (s, _) = t.call(&t.token, M::POST, "/api/v1/loops/inner/excitation", Some(start(2.0, 1800.0))).await;
+    assert_eq!(s, StatusCode::CREATED);
+    assert_ne!(t.status().await["loops"]["inner"]["sp"], 1035.0);
+    let (s, v) = t.put("/api/v1/loops/inner/mode", json!({"mode": "CAS"})).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    assert!(t.status().await["excitation"].is_null());
+    t.wait_line(30.0).await; // the working setpoint is the last tick's
+    let cas = t.status().await;
+    assert_eq!(cas["loops"]["inner"]["working_sp"], 1035.0, "{:#}", cas["loops"]["inner"]);
+    t.event_where("control", |e| e["message"].as_str().unwrap_or("").contains("the loop went to CAS")).await;
+    assert_eq!(t.put("/api/v1/loops/inner/mode", json!({"mode": "AUTO"})).await.0, StatusCode::OK);
+
+    // A switch to the PI backup freezes identification, which ends it.
+    let (s, _) = t.call(&t.token, M::POST, "/api/v1/loops/inner/excitation", Some(start(2.0, 1800.0))).await;
+    assert_eq!(s, StatusCode::CREATED);
+    assert_eq!(t.put("/api/v1/algorithm", json!({"algorithm": "pi"})).await.0, StatusCode::OK);
+    let pi = wait_until(&t, "the excitation to end", |s| s["excitation"].is_null()).await;
+    assert_eq!(pi["loops"]["inner"]["sp"], 1035.0);
+    t.event_where("control", |e| e["message"].as_str().unwrap_or("").contains("identification was frozen")).await;
+    assert_eq!(t.put("/api/v1/algorithm", json!({"algorithm": "gpc"})).await.0, StatusCode::OK);
 
     // A restart in the middle of one: the saved setpoint is the base, and it does not resume.
     let (s, _) = t.call(&t.token, M::POST, "/api/v1/loops/inner/excitation", Some(start(2.0, 1800.0))).await;
@@ -843,7 +913,10 @@ async fn switching_to_the_pi_backup_and_back_is_bumpless_audited_and_survives_a_
         assert_eq!(l["performance"]["collected"], 0, "{lp}");
         assert!(l["performance"]["benchmark"].is_null());
     }
-    t.event_where("operator", |e| e["action"] == "algorithm" && e["old"] == "gpc" && e["new"] == "pi").await;
+    t.event_where("operator", |e| {
+        e["action"] == "algorithm" && e["old"] == "gpc" && e["new"] == "pi (identification frozen on both loops)"
+    })
+    .await;
     t.wait_line(1200.0).await;
     let after = t.status().await;
     assert_eq!(after["algorithm"], "pi");
@@ -870,13 +943,21 @@ async fn switching_to_the_pi_backup_and_back_is_bumpless_audited_and_survives_a_
     assert_eq!(s, StatusCode::OK, "{v}");
     assert_eq!(v["algorithm"], "gpc");
     assert_eq!(v["loops"]["inner"]["model"]["a"], before["loops"]["inner"]["model"]["a"]);
+    // Identification runs again as before the PI froze it (remembered across the restart).
+    for lp in ["inner", "outer"] {
+        assert_eq!(before["loops"][lp]["model"]["identification"], true);
+        assert_eq!(v["loops"][lp]["model"]["identification"], true, "{lp}");
+    }
     t.wait_line(1200.0).await;
     let back = t.status().await;
     let thin = back["line"]["thin_true_um"].as_f64().unwrap();
     assert!((thin - 85.0).abs() < 0.85, "thin film {thin} back on GPC");
     let step = largest_speed_step(&t).await;
     assert!(step < 0.1, "speed step {step} m/min after switching back");
-    t.event_where("operator", |e| e["action"] == "algorithm" && e["old"] == "pi" && e["new"] == "gpc").await;
+    t.event_where("operator", |e| {
+        e["action"] == "algorithm" && e["old"] == "pi" && e["new"] == "gpc (identification: outer on, inner on)"
+    })
+    .await;
     t.stop().await;
 }
 

@@ -215,7 +215,7 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.wait("Math.abs(window.filmline.snap.loops.inner.sp - 1040.4) < 1e-6", 10).await;
     // The identification experiment: a PRBS of ±1 % on the thick-sheet setpoint for 20 min.
     b.wait("document.querySelector('#wiz-inner-exc-a').value === '1'", 10).await;
-    b.fill("#wiz-inner-exc-min", "20").await;
+    b.fill("#wiz-inner-exc-minutes", "20").await;
     b.click_confirm("#wiz-inner-exc-start").await;
     b.wait("(window.filmline.snap.excitation || {}).loop === 'inner'", 20).await;
     b.wait(
