@@ -789,6 +789,12 @@ async fn an_excitation_identifies_the_inner_loop_ends_on_time_or_on_an_operator_
     assert!((sp - base * 0.99).abs() < 1e-9 || (sp - base * 1.01).abs() < 1e-9, "excited setpoint {sp}");
     assert!(mid["excitation"]["switches"].as_u64().unwrap() > 2, "{:#}", mid["excitation"]);
     let done = wait_until(&t, "the excitation to end", |s| s["excitation"].is_null()).await;
+    // A planned deviation: the thick-sheet deviation alarm stayed quiet all through.
+    let alarms = t.get("/api/v1/events?kind=alarm&limit=10000").await;
+    assert!(
+        !alarms.as_array().unwrap().iter().any(|e| e["message"].as_str().unwrap_or("").contains("thick_deviation")),
+        "{alarms:#}"
+    );
     assert_eq!(done["loops"]["inner"]["sp"], base, "setpoint back to its base");
     t.event_where("control", |e| {
         e["message"].as_str().unwrap_or("").starts_with("excitation on the inner loop ended: completed after 1800 s")
