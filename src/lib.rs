@@ -25,6 +25,7 @@ pub mod config;
 pub mod control;
 pub mod history;
 pub mod plant;
+pub mod report;
 pub mod rng;
 pub mod runner;
 pub mod runtime;

@@ -125,7 +125,7 @@ function setConnected(on, note) {
   // Every control is blocked while disconnected; inputs are cleared so nothing typed now is
   // sent later.
   for (const el of $$("main button, main input, main select, #alarm-table button")) {
-    if (el.closest("#tab-trends") || ["ev-kind", "ev-refresh", "tun-loop", "wiz-inner-tune", "wiz-outer-tune"].includes(el.id)) continue;
+    if (el.closest("#tab-trends") || el.closest("#tab-report") || ["ev-kind", "ev-refresh", "tun-loop", "wiz-inner-tune", "wiz-outer-tune"].includes(el.id)) continue;
     el.disabled = !on;
     if (!on && el.tagName === "INPUT") el.value = "";
   }
@@ -819,6 +819,37 @@ function drawProfile(gauge) {
     : "latest scan: no valid lane";
 }
 
+// ---------------------------------------------------------------- production report
+
+async function loadReport() {
+  $("#rep-msg").textContent = "";
+  if (!S.snap) return;
+  const span = Number($("#rep-period").value) * 1000;
+  const to = S.snap.t_ms + 1;
+  const q = `from=${encodeURIComponent(new Date(to - span).toISOString())}&to=${encodeURIComponent(new Date(to).toISOString())}`;
+  let r;
+  try { r = await api("GET", `/api/v1/report?${q}`); } catch (e) { $("#rep-msg").textContent = e.message; return; }
+  S.report = r;
+  const row = (name, f) => `<tr><td>${name}</td><td>${f(r.thin)}</td><td>${f(r.thick)}</td></tr>`;
+  $("#rep-table tbody").innerHTML = [
+    row("within ±1 %", (k) => `${fmt(100 * k.within_1pct, 2)} %`),
+    row("2σ", (k) => `${fmt(k.two_sigma_pct, 3)} %`),
+    row("mean error", (k) => `${fmt(k.mean_err_pct, 3)} %`),
+    row("worst deviation", (k) => `${fmt(k.max_dev_pct, 2)} %`),
+    row("IAE", (k) => `${fmt(k.iae, 0)} µm·s`),
+    row("samples counted (good measurement)", (k) => `${k.samples}`),
+  ].join("");
+  const pct = (x) => `${fmt(100 * x, 1)} %`;
+  const m = r.modes;
+  const kinds = Object.entries(r.events.by_kind).map(([k, n]) => `${k} ${n}`).join(", ") || "none";
+  $("#rep-other").textContent =
+    `${iso(Date.parse(r.from))} … ${iso(Date.parse(r.to))} · ${r.samples} control samples\n` +
+    `cascade closed ${pct(r.cascade_closed)} · inner MAN ${pct(m.inner.MAN)} AUTO ${pct(m.inner.AUTO)} CAS ${pct(m.inner.CAS)} · outer MAN ${pct(m.outer.MAN)} AUTO ${pct(m.outer.AUTO)}\n` +
+    `drum-speed travel ${fmt(r.speed_travel_m_per_min, 2)} m/min · events: ${kinds} · refused requests ${r.events.rejected}`;
+}
+$("#rep-period").addEventListener("change", loadReport);
+$("#rep-refresh").addEventListener("click", loadReport);
+
 // ---------------------------------------------------------------- tabs
 
 for (const b of $$(".tab")) {
@@ -830,6 +861,7 @@ for (const b of $$(".tab")) {
     if (S.tab === "profile") { drawProfile("thick"); drawProfile("thin"); }
     if (S.tab === "alarms") loadEvents();
     if (S.tab === "tuning") loadTuningForm();
+    if (S.tab === "report") loadReport();
   });
 }
 

@@ -1,4 +1,4 @@
-//! Trends (`/history`, `/history.csv`) and the event log (`/events`).
+//! Trends (`/history`, `/history.csv`), the event log (`/events`) and the production report (`/report`).
 
 use super::auth::User;
 use super::error::ApiError;
@@ -10,7 +10,7 @@ use axum::extract::rejection::QueryRejection;
 use axum::extract::{Query, State};
 use axum::http::header;
 use axum::response::{IntoResponse, Response};
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 
 /// `GET /history` query.
@@ -48,17 +48,29 @@ fn resolve(ctx: &ApiContext, q: &HistoryQuery) -> Result<Resolved, ApiError> {
     if tags.is_empty() {
         return Err(ApiError::invalid("tags", "name at least one tag"));
     }
-    let now = ctx.runtime.snapshot.borrow().t_ms;
-    let to_ms = q.to.as_deref().map(|s| parse_rfc3339("to", s)).transpose()?.unwrap_or(now + 1);
-    let from_ms = q.from.as_deref().map(|s| parse_rfc3339("from", s)).transpose()?.unwrap_or(to_ms - 3_600_000);
-    if to_ms <= from_ms {
-        return Err(ApiError::invalid("to", "must be after `from`"));
-    }
+    let (from_ms, to_ms) = period(ctx, q.from.as_deref(), q.to.as_deref(), 3_600_000)?;
     let max_points = q.max_points.unwrap_or(500);
     if !(1..=10_000).contains(&max_points) {
         return Err(ApiError::invalid("max_points", "must be within 1 … 10000"));
     }
     Ok(Resolved { tags, from_ms, to_ms, max_points })
+}
+
+/// `[from, to)` of a query: `to` defaults to now (line time), `from` to `default_span_ms`
+/// before `to`; `to` must come after `from`.
+fn period(
+    ctx: &ApiContext,
+    from: Option<&str>,
+    to: Option<&str>,
+    default_span_ms: i64,
+) -> Result<(i64, i64), ApiError> {
+    let now = ctx.runtime.snapshot.borrow().t_ms;
+    let to_ms = to.map(|s| parse_rfc3339("to", s)).transpose()?.unwrap_or(now + 1);
+    let from_ms = from.map(|s| parse_rfc3339("from", s)).transpose()?.unwrap_or(to_ms - default_span_ms);
+    if to_ms <= from_ms {
+        return Err(ApiError::invalid("to", "must be after `from`"));
+    }
+    Ok((from_ms, to_ms))
 }
 
 fn query_error(e: history::HistoryError) -> ApiError {
@@ -177,4 +189,73 @@ pub async fn events(
         })
         .collect();
     Ok(Json(rows).into_response())
+}
+
+/// `GET /api/v1/report` query.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ReportQuery {
+    /// RFC 3339; default eight hours (a shift) before `to`.
+    pub from: Option<String>,
+    /// RFC 3339; default now (line time).
+    pub to: Option<String>,
+}
+
+/// Longest report period: raw samples are scanned, a week is about 40 000 per tag.
+pub const REPORT_MAX_SPAN_MS: i64 = 7 * 24 * 3_600_000;
+
+/// Events of a report period.
+#[derive(Debug, Serialize)]
+pub struct EventCounts {
+    /// Per kind (`operator`, `mode`, `alarm`, …).
+    pub by_kind: BTreeMap<String, i64>,
+    /// Operator requests refused (out of range, wrong mode, wrong role …).
+    pub rejected: i64,
+}
+
+/// `GET /api/v1/report` body.
+#[derive(Debug, Serialize)]
+pub struct ReportDto {
+    /// Start (RFC 3339).
+    pub from: String,
+    /// End (RFC 3339).
+    pub to: String,
+    /// The KPIs.
+    #[serde(flatten)]
+    pub report: crate::report::Report,
+    /// Events in the period.
+    pub events: EventCounts,
+}
+
+/// `GET /api/v1/report?from=…&to=…`: the production report of a period (default the last 8 h).
+pub async fn report(
+    State(ctx): State<ApiContext>,
+    _u: User,
+    q: Result<Query<ReportQuery>, QueryRejection>,
+) -> Result<Response, ApiError> {
+    let Query(q) = q?;
+    let (from_ms, to_ms) = period(&ctx, q.from.as_deref(), q.to.as_deref(), 8 * 3_600_000)?;
+    if to_ms - from_ms > REPORT_MAX_SPAN_MS {
+        return Err(ApiError::invalid("from", "a report covers at most 7 days before `to`"));
+    }
+    let mut series: Vec<Vec<(i64, f64)>> = Vec::with_capacity(7);
+    for tag in ["outer.pv", "outer.sp", "inner.pv", "inner.sp", "outer.mode", "inner.mode", "inner.out"] {
+        series.push(queries::samples(&ctx.db, tag, from_ms, to_ms).await.map_err(query_error)?);
+    }
+    let report = crate::report::build(&crate::report::ReportInput {
+        thin_pv: &series[0],
+        thin_sp: &series[1],
+        thick_pv: &series[2],
+        thick_sp: &series[3],
+        outer_mode: &series[4],
+        inner_mode: &series[5],
+        speed_cmd: &series[6],
+        period_s: ctx.cfg.cascade.inner_period_s,
+    });
+    let mut events = EventCounts { by_kind: BTreeMap::new(), rejected: 0 };
+    for (kind, n, rejected) in queries::event_counts(&ctx.db, from_ms, to_ms).await.map_err(query_error)? {
+        events.rejected += rejected;
+        events.by_kind.insert(kind, n);
+    }
+    Ok(Json(ReportDto { from: rfc3339(from_ms), to: rfc3339(to_ms), report, events }).into_response())
 }

@@ -84,6 +84,30 @@ pub async fn trend(
     Ok((source, out))
 }
 
+/// Raw samples of `tag` in `[from_ms, to_ms)`, in time order.
+pub async fn samples(db: &Db, tag: &str, from_ms: i64, to_ms: i64) -> Result<Vec<(i64, f64)>, HistoryError> {
+    let rows = sqlx::query("SELECT t_ms, value FROM samples WHERE tag = ?1 AND t_ms >= ?2 AND t_ms < ?3 ORDER BY t_ms")
+        .bind(tag)
+        .bind(from_ms)
+        .bind(to_ms)
+        .fetch_all(&db.reader)
+        .await?;
+    rows.into_iter().map(|r| Ok((r.try_get(0)?, r.try_get(1)?))).collect()
+}
+
+/// Events in `[from_ms, to_ms)` per kind: `(kind, count, of which rejected)`, by kind.
+pub async fn event_counts(db: &Db, from_ms: i64, to_ms: i64) -> Result<Vec<(String, i64, i64)>, HistoryError> {
+    let rows = sqlx::query(
+        "SELECT kind, count(*), coalesce(sum(result LIKE 'rejected%'), 0) FROM events \
+         WHERE t_ms >= ?1 AND t_ms < ?2 GROUP BY kind ORDER BY kind",
+    )
+    .bind(from_ms)
+    .bind(to_ms)
+    .fetch_all(&db.reader)
+    .await?;
+    rows.into_iter().map(|r| Ok((r.try_get(0)?, r.try_get(1)?, r.try_get(2)?))).collect()
+}
+
 /// Events at or after `since_ms`, optionally of one kind, at most `limit`: the oldest first,
 /// or with `newest_first` the newest `limit`, newest first.
 pub async fn events(

@@ -66,6 +66,18 @@ impl KpiAcc {
     /// The indicators so far, with the minimum-variance benchmark for a loop whose moves act
     /// `mv_delay` samples later.
     pub fn finish(&self, mv_delay: usize) -> LoopKpi {
+        LoopKpi {
+            mv: assess::harris(&self.series_pct, mv_delay, MV_AR_ORDER).ok().map(|a| MvBenchmark {
+                two_sigma_pct: 2.0 * a.mv_sigma,
+                harris: a.harris,
+                delay: mv_delay,
+            }),
+            ..self.stats()
+        }
+    }
+
+    /// The indicators so far without the benchmark (samples that are not one regulation run).
+    pub fn stats(&self) -> LoopKpi {
         let s = &self.series_pct;
         let n = s.len().max(1) as f64;
         let mean = s.iter().sum::<f64>() / n;
@@ -77,11 +89,7 @@ impl KpiAcc {
             max_dev_pct: s.iter().fold(0.0, |m: f64, e| m.max(e.abs())),
             mean_err_pct: mean,
             samples: s.len() as u64,
-            mv: assess::harris(s, mv_delay, MV_AR_ORDER).ok().map(|a| MvBenchmark {
-                two_sigma_pct: 2.0 * a.mv_sigma,
-                harris: a.harris,
-                delay: mv_delay,
-            }),
+            mv: None,
         }
     }
 }

@@ -882,6 +882,81 @@ async fn an_excitation_identifies_the_inner_loop_ends_on_time_or_on_an_operator_
     t.stop().await;
 }
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_production_report_of_a_period_uses_the_logged_samples() {
+    let t = spawn_app(2000.0).await;
+    t.wait_line(60.0).await;
+    assert_eq!(t.put("/api/v1/loops/inner/mode", json!({"mode": "AUTO"})).await.0, StatusCode::OK);
+    t.wait_line(1800.0).await;
+    // A 2 % thicker sheet: the thick sheet is off its new setpoint until the loop has moved the drum.
+    assert_eq!(t.put("/api/v1/loops/inner/setpoint", json!({"value": 1061.2})).await.0, StatusCode::OK);
+    let (s, _) = t.put("/api/v1/loops/inner/setpoint", json!({"value": 5000.0})).await;
+    assert_eq!(s, StatusCode::BAD_REQUEST);
+    t.wait_line(1800.0).await;
+    // From before the start to a minute ago (so the historian has every sample of it): the run's
+    // 3660 s of line time less that minute.
+    let now = t.status().await["t_ms"].as_i64().unwrap();
+    let (from, to) = (filmline::api::rfc3339(now - 2 * 3_600_000), filmline::api::rfc3339(now - 60_000));
+    let q = format!("from={}&to={}", urlencode(&from), urlencode(&to));
+    let r = t.get(&format!("/api/v1/report?{q}")).await;
+    assert_eq!(r["from"], from.as_str());
+    let n = r["samples"].as_u64().unwrap();
+    assert!((230..=280).contains(&n), "{n} samples in about 3600 s of 15 s ticks: {r:#}");
+    let inner = &r["modes"]["inner"];
+    let total = inner["MAN"].as_f64().unwrap() + inner["AUTO"].as_f64().unwrap() + inner["CAS"].as_f64().unwrap();
+    assert!((total - 1.0).abs() < 1e-9 && inner["AUTO"].as_f64().unwrap() > 0.8, "{inner}");
+    assert_eq!(r["modes"]["outer"]["MAN"], 1.0);
+    assert_eq!(r["cascade_closed"], 0.0);
+    let thick = &r["thick"];
+    let within = thick["within_1pct"].as_f64().unwrap();
+    assert!(within > 0.9 && within < 1.0, "the setpoint step shows: {thick}");
+    assert!(thick["samples"].as_u64().unwrap() as f64 >= 0.95 * n as f64, "{thick}");
+    assert!(thick["mv"].is_null(), "no benchmark over a period");
+    assert!(r["thin"]["samples"].as_u64().unwrap() > 0);
+    assert!(r["speed_travel_m_per_min"].as_f64().unwrap() > 0.55, "{r:#}");
+    assert!(r["events"]["by_kind"]["operator"].as_i64().unwrap() >= 2, "{:#}", r["events"]);
+    assert!(r["events"]["rejected"].as_i64().unwrap() >= 1, "{:#}", r["events"]);
+    // The same numbers as the logged samples give.
+    let h = t.get(&format!("/api/v1/history?tags=inner.pv,inner.sp&max_points=10000&{q}")).await;
+    let col = |tag: &str| -> Vec<(i64, f64)> {
+        h["tags"][tag]["points"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|p| (p[0].as_i64().unwrap(), p[1].as_f64().unwrap()))
+            .collect()
+    };
+    let (pv, sp) = (col("inner.pv"), col("inner.sp"));
+    let hm = t.get(&format!("/api/v1/history?tags=inner.mode&max_points=10000&{q}")).await;
+    let modes: Vec<f64> =
+        hm["tags"]["inner.mode"]["points"].as_array().unwrap().iter().map(|p| p[1].as_f64().unwrap()).collect();
+    assert_eq!(modes.len() as u64, n);
+    let auto = modes.iter().filter(|&&m| m == 1.0).count() as f64 / modes.len() as f64;
+    assert!((auto - inner["AUTO"].as_f64().unwrap()).abs() < 1e-12);
+    let devs: Vec<f64> =
+        pv.iter().filter_map(|(t, v)| sp.iter().find(|(ts, _)| ts == t).map(|(_, s)| 100.0 * (v - s) / s)).collect();
+    assert_eq!(devs.len() as u64, thick["samples"].as_u64().unwrap());
+    let mean = devs.iter().sum::<f64>() / devs.len() as f64;
+    assert!((mean - thick["mean_err_pct"].as_f64().unwrap()).abs() < 1e-9, "{mean} vs {thick}");
+    let inside = devs.iter().filter(|d| d.abs() <= 1.0).count() as f64 / devs.len() as f64;
+    assert!((inside - within).abs() < 1e-12);
+    // The default period is the last 8 h (a shift), here the whole run.
+    let r = t.get("/api/v1/report").await;
+    assert!(r["samples"].as_u64().unwrap() > n);
+    use reqwest::Method as M;
+    for (path, field) in [
+        (format!("/api/v1/report?from={}&to={}", urlencode(&to), urlencode(&from)), "to"),
+        (format!("/api/v1/report?from=1970-01-01T00:00:00Z&to={}", urlencode(&to)), "from"),
+        ("/api/v1/report?from=yesterday".to_string(), "from"),
+    ] {
+        let (s, v) = t.call(&t.token, M::GET, &path, None).await;
+        assert_error(s, &v, StatusCode::BAD_REQUEST, field);
+    }
+    let (s, v) = t.call(&t.token, M::GET, "/api/v1/report?shift=1", None).await;
+    assert_eq!(s, StatusCode::BAD_REQUEST, "{v}");
+    t.stop().await;
+}
+
 /// Largest step of the drum-speed command between consecutive samples over the last hour of line
 /// time (raw samples: 240 of them).
 async fn largest_speed_step(t: &TestApp) -> f64 {

@@ -317,6 +317,13 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
         "viewer sees no mode buttons"
     );
 
+    // The production report, as a viewer: the historian's KPIs of the last shift.
+    b.click(".tab[data-tab=report]").await;
+    b.wait("(window.filmline.report || {}).samples > 100", 20).await;
+    b.wait("document.querySelector('#rep-table tbody').textContent.includes('within ±1 %')", 10).await;
+    b.wait("document.querySelector('#rep-other').textContent.includes('cascade closed')", 10).await;
+    b.screenshot("report").await;
+
     // A tablet in portrait: nothing wider than the screen.
     b.call(
         "Emulation.setDeviceMetricsOverride",

@@ -1,0 +1,185 @@
+//! The production report of a period: the offline runner's KPIs ([`crate::runner::kpi`])
+//! computed on what the historian logged, so a shift on the real line is judged by the same
+//! numbers as a simulated run. Pure: the caller fetches the series.
+//!
+//! Differences from a simulated run, by necessity: the deviations are those of the *measured*
+//! scan means (the true thickness is not known on a real line), only good measurements count, and
+//! every sample counts whatever the loop's mode, since the film made in MAN is sold too; the
+//! mode shares say how much of the period ran closed-loop. No minimum-variance benchmark: the
+//! samples of a period with mode changes and gaps are not one regulation run (the live one is in
+//! each loop's `performance`).
+
+use crate::runner::BAND_PCT;
+use crate::runner::kpi::{KpiAcc, LoopKpi};
+use serde::Serialize;
+
+/// One tag's samples in time order: `(t_ms, value)`.
+pub type Series = [(i64, f64)];
+
+/// The logged series of a period.
+#[derive(Debug, Clone, Copy)]
+pub struct ReportInput<'a> {
+    /// Thin film measured (`outer.pv`, µm).
+    pub thin_pv: &'a Series,
+    /// Thin-film setpoint (`outer.sp`, µm).
+    pub thin_sp: &'a Series,
+    /// Thick sheet measured (`inner.pv`, µm).
+    pub thick_pv: &'a Series,
+    /// Thick-sheet setpoint followed (`inner.sp`, µm).
+    pub thick_sp: &'a Series,
+    /// Outer mode (`outer.mode`: 0 MAN, 1 AUTO).
+    pub outer_mode: &'a Series,
+    /// Inner mode (`inner.mode`: 0 MAN, 1 AUTO, 2 CAS).
+    pub inner_mode: &'a Series,
+    /// Drum-speed command (`inner.out`, m/min).
+    pub speed_cmd: &'a Series,
+    /// Inner sample period (s): the weight of one sample in the IAE.
+    pub period_s: f64,
+}
+
+/// Share (0…1) of the logged samples in each mode.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+#[serde(rename_all = "UPPERCASE")]
+pub struct ModeShares {
+    /// Manual.
+    pub man: f64,
+    /// Automatic on the local setpoint.
+    pub auto: f64,
+    /// Cascade.
+    pub cas: f64,
+}
+
+/// Both loops' mode shares.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+pub struct Modes {
+    /// Outer loop.
+    pub outer: ModeShares,
+    /// Inner loop.
+    pub inner: ModeShares,
+}
+
+/// The KPIs of a period.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Report {
+    /// Control samples logged in the period.
+    pub samples: usize,
+    /// Thin film against its setpoint.
+    pub thin: LoopKpi,
+    /// Thick sheet against the setpoint it followed.
+    pub thick: LoopKpi,
+    /// Mode shares.
+    pub modes: Modes,
+    /// Share of the samples with the cascade closed (outer AUTO, inner CAS).
+    pub cascade_closed: f64,
+    /// Total drum-speed travel, Σ|Δ command| (m/min).
+    pub speed_travel_m_per_min: f64,
+}
+
+/// Deviation KPIs of `pv` against the `sp` logged at the same sample times.
+fn kpi(pv: &Series, sp: &Series, period_s: f64) -> LoopKpi {
+    let mut acc = KpiAcc::with_capacity(pv.len());
+    let mut j = 0;
+    for &(t, v) in pv {
+        while j < sp.len() && sp[j].0 < t {
+            j += 1;
+        }
+        if let Some(&(ts, s)) = sp.get(j) {
+            if ts == t && s.is_finite() && s != 0.0 && v.is_finite() {
+                acc.push(v, s, period_s, BAND_PCT);
+            }
+        }
+    }
+    acc.stats()
+}
+
+fn shares(modes: &Series) -> ModeShares {
+    let n = modes.len();
+    if n == 0 {
+        return ModeShares::default();
+    }
+    let count = |m: f64| modes.iter().filter(|(_, v)| *v == m).count() as f64 / n as f64;
+    ModeShares { man: count(0.0), auto: count(1.0), cas: count(2.0) }
+}
+
+/// The report of the logged series.
+pub fn build(input: &ReportInput<'_>) -> Report {
+    let closed = {
+        let (o, i) = (input.outer_mode, input.inner_mode);
+        let mut j = 0;
+        let mut n = 0usize;
+        for &(t, m) in i {
+            while j < o.len() && o[j].0 < t {
+                j += 1;
+            }
+            if m == 2.0 && o.get(j).is_some_and(|&(to, mo)| to == t && mo == 1.0) {
+                n += 1;
+            }
+        }
+        if i.is_empty() { 0.0 } else { n as f64 / i.len() as f64 }
+    };
+    Report {
+        samples: input.inner_mode.len(),
+        thin: kpi(input.thin_pv, input.thin_sp, input.period_s),
+        thick: kpi(input.thick_pv, input.thick_sp, input.period_s),
+        modes: Modes { outer: shares(input.outer_mode), inner: shares(input.inner_mode) },
+        cascade_closed: closed,
+        speed_travel_m_per_min: input.speed_cmd.windows(2).map(|w| (w[1].1 - w[0].1).abs()).sum(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn joins_by_sample_time_and_counts_modes() {
+        // Four samples; the thin film is missing at t = 30 s (a bad scan) and 1.06 % high at 45 s.
+        let t = |k: i64| k * 15_000;
+        let thin_pv = [(t(0), 85.0), (t(1), 85.0), (t(3), 85.9)];
+        let thin_sp = [(t(0), 85.0), (t(1), 85.0), (t(2), 85.0), (t(3), 85.0)];
+        let thick_pv = [(t(0), 1040.0), (t(1), 1050.4), (t(2), 1040.0), (t(3), 1040.0)];
+        let thick_sp = [(t(0), 1040.0), (t(1), 1040.0), (t(2), 1040.0), (t(3), 1040.0)];
+        let outer_mode = [(t(0), 0.0), (t(1), 1.0), (t(2), 1.0), (t(3), 1.0)];
+        let inner_mode = [(t(0), 1.0), (t(1), 2.0), (t(2), 2.0), (t(3), 2.0)];
+        let speed = [(t(0), 30.0), (t(1), 30.5), (t(2), 30.0), (t(3), 30.0)];
+        let r = build(&ReportInput {
+            thin_pv: &thin_pv,
+            thin_sp: &thin_sp,
+            thick_pv: &thick_pv,
+            thick_sp: &thick_sp,
+            outer_mode: &outer_mode,
+            inner_mode: &inner_mode,
+            speed_cmd: &speed,
+            period_s: 15.0,
+        });
+        assert_eq!(r.samples, 4);
+        assert_eq!(r.thin.samples, 3);
+        assert!((r.thin.within_1pct - 2.0 / 3.0).abs() < 1e-12, "{:?}", r.thin);
+        assert!((r.thin.max_dev_pct - 0.9 / 0.85).abs() < 1e-9);
+        assert!((r.thin.iae - 0.9 * 15.0).abs() < 1e-9);
+        assert_eq!(r.thick.samples, 4);
+        assert!((r.thick.within_1pct - 0.75).abs() < 1e-12);
+        assert_eq!(r.modes.outer, ModeShares { man: 0.25, auto: 0.75, cas: 0.0 });
+        assert_eq!(r.modes.inner, ModeShares { man: 0.0, auto: 0.25, cas: 0.75 });
+        assert!((r.cascade_closed - 0.75).abs() < 1e-12);
+        assert!((r.speed_travel_m_per_min - 1.0).abs() < 1e-12);
+        assert!(r.thin.mv.is_none());
+    }
+
+    #[test]
+    fn an_empty_period_is_all_zero() {
+        let e: [(i64, f64); 0] = [];
+        let r = build(&ReportInput {
+            thin_pv: &e,
+            thin_sp: &e,
+            thick_pv: &e,
+            thick_sp: &e,
+            outer_mode: &e,
+            inner_mode: &e,
+            speed_cmd: &e,
+            period_s: 15.0,
+        });
+        assert_eq!((r.samples, r.thin.samples, r.cascade_closed), (0, 0, 0.0));
+        assert_eq!(r.thin.within_1pct, 0.0);
+    }
+}
