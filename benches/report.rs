@@ -13,7 +13,7 @@ use std::time::Instant;
 const PERIOD_MS: i64 = 15_000;
 const DAY_MS: i64 = 86_400_000;
 const REPORT_TAGS: [&str; 7] =
-    ["outer.pv", "outer.sp", "inner.pv", "inner.sp", "outer.mode", "inner.mode", "inner.out"];
+    ["thin.scan", "outer.sp", "inner.pv", "inner.sp", "outer.mode", "inner.mode", "inner.out"];
 
 fn main() {
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().expect("runtime");
@@ -34,7 +34,7 @@ fn main() {
                 .iter()
                 .map(|(tag, _)| {
                     let v = match *tag {
-                        "outer.pv" => 85.0 + 0.3 * wobble,
+                        "outer.pv" | "thin.scan" => 85.0 + 0.3 * wobble,
                         "outer.sp" => 85.0,
                         "inner.pv" => 1040.4 + 4.0 * wobble,
                         "inner.sp" | "outer.out" => 1040.4,
@@ -62,10 +62,7 @@ fn main() {
             let mut n = 0;
             for _ in 0..10 {
                 let t = Instant::now();
-                let mut series = Vec::with_capacity(REPORT_TAGS.len());
-                for tag in REPORT_TAGS {
-                    series.push(queries::samples(&db, tag, to - span, to).await.expect("query"));
-                }
+                let series = queries::samples(&db, &REPORT_TAGS, to - span, to).await.expect("query");
                 let r = build(&ReportInput {
                     thin_pv: &series[0],
                     thin_sp: &series[1],

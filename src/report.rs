@@ -3,7 +3,8 @@
 //! numbers as a simulated run. Pure: the caller fetches the series.
 //!
 //! Differences from a simulated run, by necessity: the deviations are those of the *measured*
-//! scan means (the true thickness is not known on a real line), only good measurements count, and
+//! scan means (the true thickness is not known on a real line; the thin film's are gauge 2's
+//! scans, `thin.scan`, not the outer loop's 8-scan window means), only good measurements count, and
 //! every sample counts whatever the loop's mode, since the film made in MAN is sold too; the
 //! mode shares say how much of the period ran closed-loop. No minimum-variance benchmark: the
 //! samples of a period with mode changes and gaps are not one regulation run (the live one is in
@@ -19,7 +20,7 @@ pub type Series = [(i64, f64)];
 /// The logged series of a period.
 #[derive(Debug, Clone, Copy)]
 pub struct ReportInput<'a> {
-    /// Thin film measured (`outer.pv`, µm).
+    /// Thin film measured, gauge 2's scan means (`thin.scan`, µm).
     pub thin_pv: &'a Series,
     /// Thin-film setpoint (`outer.sp`, µm).
     pub thin_sp: &'a Series,
@@ -71,7 +72,8 @@ pub struct Report {
     pub modes: Modes,
     /// Share of the samples with the cascade closed (outer AUTO, inner CAS).
     pub cascade_closed: f64,
-    /// Total drum-speed travel, Σ|Δ command| (m/min).
+    /// Total drum-speed travel, Σ|Δ command| between consecutive samples (m/min; not across a
+    /// gap of more than two samples, such as a restart).
     pub speed_travel_m_per_min: f64,
 }
 
@@ -123,7 +125,12 @@ pub fn build(input: &ReportInput<'_>) -> Report {
         thick: kpi(input.thick_pv, input.thick_sp, input.period_s),
         modes: Modes { outer: shares(input.outer_mode), inner: shares(input.inner_mode) },
         cascade_closed: closed,
-        speed_travel_m_per_min: input.speed_cmd.windows(2).map(|w| (w[1].1 - w[0].1).abs()).sum(),
+        speed_travel_m_per_min: input
+            .speed_cmd
+            .windows(2)
+            .filter(|w| (w[1].0 - w[0].0) as f64 <= 2.0 * input.period_s * 1000.0)
+            .map(|w| (w[1].1 - w[0].1).abs())
+            .sum(),
     }
 }
 
@@ -141,7 +148,8 @@ mod tests {
         let thick_sp = [(t(0), 1040.0), (t(1), 1040.0), (t(2), 1040.0), (t(3), 1040.0)];
         let outer_mode = [(t(0), 0.0), (t(1), 1.0), (t(2), 1.0), (t(3), 1.0)];
         let inner_mode = [(t(0), 1.0), (t(1), 2.0), (t(2), 2.0), (t(3), 2.0)];
-        let speed = [(t(0), 30.0), (t(1), 30.5), (t(2), 30.0), (t(3), 30.0)];
+        // A restart gap after t(3): the jump across it is no travel.
+        let speed = [(t(0), 30.0), (t(1), 30.5), (t(2), 30.0), (t(3), 30.0), (t(40), 33.0)];
         let r = build(&ReportInput {
             thin_pv: &thin_pv,
             thin_sp: &thin_sp,

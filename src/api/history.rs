@@ -201,15 +201,17 @@ pub struct ReportQuery {
     pub to: Option<String>,
 }
 
-/// Longest report period: raw samples are scanned, a week is about 40 000 per tag.
-pub const REPORT_MAX_SPAN_MS: i64 = 7 * 24 * 3_600_000;
+/// Most control samples a report reads per tag (7 days at the shipped 15 s): raw samples are
+/// read (BENCHMARKS.md: 0.25 s for a week).
+pub const REPORT_MAX_SAMPLES: i64 = 40_320;
 
 /// Events of a report period.
 #[derive(Debug, Serialize)]
 pub struct EventCounts {
     /// Per kind (`operator`, `mode`, `alarm`, …).
     pub by_kind: BTreeMap<String, i64>,
-    /// Operator requests refused (out of range, wrong mode, wrong role …).
+    /// Operator requests refused (out of range, wrong mode, wrong role …; failed logins are
+    /// under `auth`).
     pub rejected: i64,
 }
 
@@ -220,6 +222,11 @@ pub struct ReportDto {
     pub from: String,
     /// End (RFC 3339).
     pub to: String,
+    /// The first and last control sample found in the period (RFC 3339; `null` when none): a
+    /// period reaching past the raw-sample retention or the start of the history is shorter.
+    pub first_sample: Option<String>,
+    /// See `first_sample`.
+    pub last_sample: Option<String>,
     /// The KPIs.
     #[serde(flatten)]
     pub report: crate::report::Report,
@@ -235,13 +242,19 @@ pub async fn report(
 ) -> Result<Response, ApiError> {
     let Query(q) = q?;
     let (from_ms, to_ms) = period(&ctx, q.from.as_deref(), q.to.as_deref(), 8 * 3_600_000)?;
-    if to_ms - from_ms > REPORT_MAX_SPAN_MS {
-        return Err(ApiError::invalid("from", "a report covers at most 7 days before `to`"));
+    let period_ms = ctx.cfg.cascade.inner_period_s * 1000.0;
+    let max_span_ms = (REPORT_MAX_SAMPLES as f64 * period_ms) as i64;
+    if to_ms - from_ms > max_span_ms {
+        return Err(ApiError::invalid(
+            "from",
+            format!(
+                "a report covers at most {REPORT_MAX_SAMPLES} control samples ({} h) before `to`",
+                max_span_ms / 3_600_000
+            ),
+        ));
     }
-    let mut series: Vec<Vec<(i64, f64)>> = Vec::with_capacity(7);
-    for tag in ["outer.pv", "outer.sp", "inner.pv", "inner.sp", "outer.mode", "inner.mode", "inner.out"] {
-        series.push(queries::samples(&ctx.db, tag, from_ms, to_ms).await.map_err(query_error)?);
-    }
+    let tags = ["thin.scan", "outer.sp", "inner.pv", "inner.sp", "outer.mode", "inner.mode", "inner.out"];
+    let series = queries::samples(&ctx.db, &tags, from_ms, to_ms).await.map_err(query_error)?;
     let report = crate::report::build(&crate::report::ReportInput {
         thin_pv: &series[0],
         thin_sp: &series[1],
@@ -254,8 +267,19 @@ pub async fn report(
     });
     let mut events = EventCounts { by_kind: BTreeMap::new(), rejected: 0 };
     for (kind, n, rejected) in queries::event_counts(&ctx.db, from_ms, to_ms).await.map_err(query_error)? {
-        events.rejected += rejected;
+        if kind == "operator" {
+            events.rejected = rejected;
+        }
         events.by_kind.insert(kind, n);
     }
-    Ok(Json(ReportDto { from: rfc3339(from_ms), to: rfc3339(to_ms), report, events }).into_response())
+    let modes = &series[5];
+    Ok(Json(ReportDto {
+        from: rfc3339(from_ms),
+        to: rfc3339(to_ms),
+        first_sample: modes.first().map(|s| rfc3339(s.0)),
+        last_sample: modes.last().map(|s| rfc3339(s.0)),
+        report,
+        events,
+    })
+    .into_response())
 }

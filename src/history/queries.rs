@@ -84,15 +84,25 @@ pub async fn trend(
     Ok((source, out))
 }
 
-/// Raw samples of `tag` in `[from_ms, to_ms)`, in time order.
-pub async fn samples(db: &Db, tag: &str, from_ms: i64, to_ms: i64) -> Result<Vec<(i64, f64)>, HistoryError> {
-    let rows = sqlx::query("SELECT t_ms, value FROM samples WHERE tag = ?1 AND t_ms >= ?2 AND t_ms < ?3 ORDER BY t_ms")
-        .bind(tag)
-        .bind(from_ms)
-        .bind(to_ms)
-        .fetch_all(&db.reader)
-        .await?;
-    rows.into_iter().map(|r| Ok((r.try_get(0)?, r.try_get(1)?))).collect()
+/// Raw samples of each of `tags` in `[from_ms, to_ms)`, in time order, read in one transaction
+/// so that they are one snapshot (a batch the writer commits meanwhile is in all or none).
+pub async fn samples(db: &Db, tags: &[&str], from_ms: i64, to_ms: i64) -> Result<Vec<Vec<(i64, f64)>>, HistoryError> {
+    let mut tx = db.reader.begin().await?;
+    let mut out = Vec::with_capacity(tags.len());
+    for tag in tags {
+        let rows =
+            sqlx::query("SELECT t_ms, value FROM samples WHERE tag = ?1 AND t_ms >= ?2 AND t_ms < ?3 ORDER BY t_ms")
+                .bind(tag)
+                .bind(from_ms)
+                .bind(to_ms)
+                .fetch_all(&mut *tx)
+                .await?;
+        out.push(
+            rows.into_iter().map(|r| Ok((r.try_get(0)?, r.try_get(1)?))).collect::<Result<Vec<_>, HistoryError>>()?,
+        );
+    }
+    tx.rollback().await?;
+    Ok(out)
 }
 
 /// Events in `[from_ms, to_ms)` per kind: `(kind, count, of which rejected)`, by kind.

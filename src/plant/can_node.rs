@@ -8,8 +8,10 @@
 //!
 //! A process may play any of the three nodes ([`Nodes`]), so the drive and the gauges can run
 //! (and fail) as separate processes, as on a real line. A process without the drive follows the
-//! drum speed it hears in `DriveStatus` ([`SimLine::follow_speed`]); its own simulator carries the
-//! sheet physics and disturbances, the drive process's only the drive.
+//! drum speed it hears in `DriveStatus` ([`SimLine::follow_speed`], counter checked); its own
+//! simulator carries the sheet physics and disturbances, the drive process's only the drive.
+//! Before the first `DriveStatus` it casts at the configured initial speed; when the drive goes
+//! silent it keeps the last speed heard (the HMI sees the drive lost and sheds anyway).
 
 use super::disturbance::DriveFault;
 use super::sim::SimLine;
@@ -86,6 +88,7 @@ pub async fn run_nodes(
     let mut owed = 0.0_f64; // simulator steps due
     let mut events = Vec::with_capacity(256);
     let mut counter = CounterCheck::new(3);
+    let mut status_check = CounterCheck::new(3);
     let mut last_cmd: Option<Instant> = None;
     let mut enable_prev = true;
     // Until the first valid DriveCmd the drive is not ready and holds its speed.
@@ -108,8 +111,13 @@ pub async fn run_nodes(
                 Ok(Message::DriveCmd { counter: c, enable, speed_setpoint_m_per_min }) if nodes.drive => {
                     (c, enable, speed_setpoint_m_per_min)
                 }
-                Ok(Message::DriveStatus { actual_speed_m_per_min, .. }) if !nodes.drive => {
-                    sim.follow_speed(actual_speed_m_per_min);
+                Ok(Message::DriveStatus { counter: c, actual_speed_m_per_min, .. }) if !nodes.drive => {
+                    // Checked as the HMI checks it: a repeated or skipped counter is counted, not used.
+                    if status_check.check(c).is_err() {
+                        port.stats.counter_errors.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    } else {
+                        sim.follow_speed(actual_speed_m_per_min);
+                    }
                     continue;
                 }
                 Ok(_) => continue,

@@ -78,20 +78,28 @@ impl ExcitationRequest {
         }
         let default_hold = DEFAULT_HOLD_SAMPLES.iter().find(|(l, _)| *l == lp).map_or(1.0, |(_, n)| *n);
         let hold_s = self.min_hold_s.unwrap_or(default_hold * loop_period_s);
-        if !hold_s.is_finite() || hold_s < loop_period_s {
-            return err("min_hold_s", format!("must be at least one sample of the {lp} loop ({loop_period_s} s)"));
+        if !hold_s.is_finite() || hold_s < loop_period_s || hold_s > MAX_DURATION_S {
+            return err(
+                "min_hold_s",
+                format!("must be at least one sample of the {lp} loop ({loop_period_s} s) and finite"),
+            );
         }
+        let samples = (hold_s / loop_period_s - 1e-9).ceil().max(1.0) as u32;
+        let hold_used_s = f64::from(samples) * loop_period_s;
         let d = self.duration_s;
         if !d.is_finite() || d > MAX_DURATION_S {
             return err("duration_s", format!("must be finite and at most {MAX_DURATION_S} s"));
         }
-        if d < 4.0 * hold_s {
+        if d < 4.0 * hold_used_s {
             return err(
                 "duration_s",
-                format!("must be at least four holds ({} s) to switch a few times", 4.0 * hold_s),
+                format!(
+                    "must be at least four holds of {hold_used_s} s ({} s) to switch a few times",
+                    4.0 * hold_used_s
+                ),
             );
         }
-        Ok((hold_s / loop_period_s - 1e-9).ceil().max(1.0) as u32)
+        Ok(samples)
     }
 }
 
@@ -163,12 +171,14 @@ pub struct Experiment {
     status: ExcitationStatus,
     mode: Mode,
     prbs: Prbs,
+    /// No sample of the loop has used the first level yet.
+    fresh: bool,
 }
 
 impl Experiment {
     /// Starts on `lp`, in `mode`, around `base_sp` at line time `now_ms`, holding each level at
-    /// least `hold_samples` samples of the loop (`loop_period_s` each); the first level is
-    /// drawn at once, so [`Experiment::setpoint`] is the excited setpoint from the start.
+    /// least `hold_samples` samples of the loop (`loop_period_s` each). It starts at the +1
+    /// level, so [`Experiment::setpoint`] is the excited setpoint from the start.
     pub fn new(
         lp: LoopId,
         mode: Mode,
@@ -178,8 +188,7 @@ impl Experiment {
         now_ms: i64,
     ) -> Self {
         let seed = (now_ms as u64) ^ if lp == LoopId::Inner { 0x1111 } else { 0x2222 };
-        let mut prbs = Prbs::new(seed, hold_samples);
-        let level = prbs.next_level();
+        let prbs = Prbs::new(seed, hold_samples);
         Self {
             status: ExcitationStatus {
                 lp,
@@ -188,11 +197,12 @@ impl Experiment {
                 min_hold_s: f64::from(prbs.min_hold()) * loop_period_s,
                 started_ms: now_ms,
                 ends_ms: now_ms + (req.duration_s * 1000.0).round() as i64,
-                level,
+                level: 1.0,
                 switches: 0,
             },
             mode,
             prbs,
+            fresh: true,
         }
     }
 
@@ -202,8 +212,9 @@ impl Experiment {
     }
 
     /// The setpoint for the tick at `now_ms` with the loop in `mode` and its identification
-    /// `identifying`, advancing the sequence when `new_sample` (a sample of the loop has been
-    /// taken since the last advance); or why the experiment ends.
+    /// `identifying`, advancing the sequence when `new_sample` (the loop took a sample in the
+    /// last step; never at the first tick, whose last step ran before the start); or why the
+    /// experiment ends.
     pub fn step(&mut self, now_ms: i64, mode: Mode, identifying: bool, new_sample: bool) -> Result<f64, End> {
         if mode != self.mode {
             return Err(End::ModeChanged(mode));
@@ -213,6 +224,9 @@ impl Experiment {
         }
         if now_ms >= self.status.ends_ms {
             return Err(End::Completed);
+        }
+        if std::mem::take(&mut self.fresh) {
+            return Ok(self.setpoint());
         }
         if new_sample {
             let level = self.prbs.next_level();
@@ -278,7 +292,7 @@ mod tests {
         let r = req(1.0, 600.0, None);
         let mut x = Experiment::new(LoopId::Inner, Mode::Auto, 1000.0, &r, (3, 15.0), 0);
         assert_eq!(x.status().min_hold_s, 45.0);
-        assert!(x.setpoint() == 990.0 || x.setpoint() == 1010.0, "excited from the start");
+        assert_eq!(x.setpoint(), 1010.0, "excited from the start, at +1");
         let mut seen = vec![x.setpoint()];
         let mut t = 0;
         let end = loop {
@@ -291,6 +305,9 @@ mod tests {
         assert_eq!(end, End::Completed);
         assert_eq!(seen.len(), 41, "the start and 600 s of 15 s ticks");
         assert!(seen.iter().all(|&sp| sp == 990.0 || sp == 1010.0), "{seen:?}");
+        // The first level lasts its hold too: the start, the first tick (no sample yet) and
+        // three samples.
+        assert!(seen[..5].iter().all(|&sp| sp == 1010.0), "{seen:?}");
         assert!(seen.contains(&990.0) && seen.contains(&1010.0));
         let switches = seen.windows(2).filter(|w| w[0] != w[1]).count() as u64;
         assert_eq!(x.status().switches, switches);
@@ -332,6 +349,9 @@ mod tests {
         assert!(runs.iter().skip(1).all(|&n| n >= 2), "{runs:?}");
         // Not a square wave: the levels last different numbers of samples.
         assert!(runs.iter().skip(1).any(|&n| n > 2), "{runs:?}");
+        // The first level is used by two outer samples at least: the first tick does not
+        // advance, the outer samples before ticks 7 and 15 both see +1 (holds 1 and 2).
+        assert!(runs[0] >= 2, "{runs:?}");
         assert_eq!(x.status().switches as usize, runs.len());
     }
 }

@@ -482,6 +482,9 @@ struct Task {
     excitation: Option<Experiment>,
     /// Identification of `[outer, inner]` when the cascade switched to PI (which froze it).
     ident_before_pi: Option<[bool; 2]>,
+    /// After an experiment: its amplitude, still allowed by the deviation alarms until the loop
+    /// has settled (line time, ms).
+    settling: Option<(f64, i64)>,
     state_dirty: bool,
 }
 
@@ -536,6 +539,7 @@ pub fn spawn(
         performance: [PERF_INNER, PERF_OUTER].map(|(w, min, order)| PerformanceMonitor::new(w, min, order)),
         excitation: None,
         ident_before_pi: resume.and_then(|s| s.identification_before_pi),
+        settling: None,
         state_dirty: false,
     };
     if let Some(saved) = resume {
@@ -783,6 +787,14 @@ impl Task {
         self.drive_excitation();
         let (tick, cmd) = self.station.tick();
         self.line.command(cmd);
+        // A shed in this tick ends the experiment now, not at the next tick (an operator could
+        // put the loop back to AUTO in between).
+        if let Some(x) = &self.excitation {
+            let now_mode = self.cascade().modes().get(x.lp());
+            if now_mode != x.mode() {
+                self.end_excitation(End::ModeChanged(now_mode));
+            }
+        }
         let t = self.now_ms();
         for (k, v) in [tick.thick, tick.thin].into_iter().enumerate() {
             if let Verdict::Good(_) = v {
@@ -834,6 +846,9 @@ impl Task {
         let mut values: Vec<(&'static str, f64)> = Vec::with_capacity(crate::history::TAGS.len());
         if let Some(v) = r.outer.pv.filter(|_| r.outer.pv_good) {
             values.push(("outer.pv", v));
+        }
+        if let Some(v) = tick.thin.value() {
+            values.push(("thin.scan", v));
         }
         values.push(("outer.sp", r.outer.sp));
         values.push(("outer.out", r.outer.out));
@@ -936,9 +951,10 @@ impl Task {
         let t = self.now_ms();
         // An experiment is a planned deviation: its loop is judged against the base setpoint and
         // both loops with the limit widened by its amplitude.
-        let (widen, base) = match &self.excitation {
-            Some(x) => (x.status().amplitude_pct, Some((x.lp(), x.status().base_sp))),
-            None => (0.0, None),
+        let (widen, base) = match (&self.excitation, self.settling) {
+            (Some(x), _) => (x.status().amplitude_pct, Some((x.lp(), x.status().base_sp))),
+            (None, Some((a, until))) if t < until => (a, None),
+            _ => (0.0, None),
         };
         let reference = |id: LoopId, sp: f64| match base {
             Some((lp, b)) if lp == id => b,
@@ -1267,6 +1283,8 @@ impl Task {
                     let mut trial = self.cascade().clone();
                     if trial.set_mode(*id, *mode).is_ok() && trial.modes().get(lp) != was {
                         self.end_excitation(End::ModeChanged(trial.modes().get(lp)));
+                    } else if self.cascade().modes().get(lp) != was {
+                        self.end_excitation(End::ModeChanged(self.cascade().modes().get(lp)));
                     }
                 }
                 let r = self.cascade_mut().set_mode(*id, *mode).map(|_| ()).map_err(|e| CommandError::from_cascade(&e));
@@ -1341,6 +1359,14 @@ impl Task {
                     .map_err(|e| CommandError::from_cascade(&e));
                 if r.is_ok() {
                     *self.cascade_mut() = trial;
+                    // Asked for while on PI: what the loop does back on GPC.
+                    if let (Some(on), Algorithm::Pi) = (enabled, self.cascade().algorithm()) {
+                        let flags = self.ident_before_pi.get_or_insert([
+                            self.cfg.cascade.outer.identification,
+                            self.cfg.cascade.inner.identification,
+                        ]);
+                        flags[usize::from(*lp == LoopId::Inner)] = *on;
+                    }
                 }
                 (format!("{lp}.identification"), old, new, r)
             }
@@ -1501,10 +1527,7 @@ impl Task {
                 Some("identification"),
             ));
         }
-        let loop_period_s = match id {
-            LoopId::Inner => c.inner_period_s(),
-            LoopId::Outer => c.inner_period_s() * c.samples_per_outer() as f64,
-        };
+        let loop_period_s = self.loop_period_s(id);
         let base = c.setpoint(id);
         let hold = req
             .validate(id, base, (cfg.sp_min, cfg.sp_max), loop_period_s)
@@ -1514,6 +1537,15 @@ impl Task {
         self.cascade_mut().set_setpoint(id, x.setpoint()).map_err(|e| CommandError::from_cascade(&e))?;
         self.excitation = Some(x);
         Ok(())
+    }
+
+    /// A loop's sample time (s).
+    fn loop_period_s(&self, id: LoopId) -> f64 {
+        let c = self.cascade();
+        match id {
+            LoopId::Inner => c.inner_period_s(),
+            LoopId::Outer => c.inner_period_s() * c.samples_per_outer() as f64,
+        }
     }
 
     /// One tick of the experiment, before the controller runs: the excited setpoint, or its end.
@@ -1550,6 +1582,11 @@ impl Task {
         }
         let t = self.now_ms();
         let took_s = (t - st.started_ms) as f64 / 1000.0;
+        // The loop needs its dead time and horizon to follow the last step back to the base.
+        let c = self.cascade();
+        let settle_samples = (c.gpc(st.lp).model().delay() + c.loop_config(st.lp).tuning.n2) as f64;
+        let settle_ms = (settle_samples * self.loop_period_s(st.lp) * 1000.0) as i64;
+        self.settling = Some((st.amplitude_pct, t + settle_ms));
         self.record_event(EventRecord::system(
             t,
             "control",

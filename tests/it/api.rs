@@ -789,7 +789,9 @@ async fn an_excitation_identifies_the_inner_loop_ends_on_time_or_on_an_operator_
     assert!((sp - base * 0.99).abs() < 1e-9 || (sp - base * 1.01).abs() < 1e-9, "excited setpoint {sp}");
     assert!(mid["excitation"]["switches"].as_u64().unwrap() > 2, "{:#}", mid["excitation"]);
     let done = wait_until(&t, "the excitation to end", |s| s["excitation"].is_null()).await;
-    // A planned deviation: the thick-sheet deviation alarm stayed quiet all through.
+    // A planned deviation: the thick-sheet deviation alarm stayed quiet all through, and while
+    // the loop came back to the base after it.
+    t.wait_line(150.0).await;
     let alarms = t.get("/api/v1/events?kind=alarm&limit=10000").await;
     assert!(
         !alarms.as_array().unwrap().iter().any(|e| e["message"].as_str().unwrap_or("").contains("thick_deviation")),
@@ -900,6 +902,8 @@ async fn the_production_report_of_a_period_uses_the_logged_samples() {
     let q = format!("from={}&to={}", urlencode(&from), urlencode(&to));
     let r = t.get(&format!("/api/v1/report?{q}")).await;
     assert_eq!(r["from"], from.as_str());
+    // The period reaches back before the history: the samples found say so.
+    assert!(r["first_sample"].as_str().unwrap() > from.as_str() && r["last_sample"].as_str().unwrap() < to.as_str());
     let n = r["samples"].as_u64().unwrap();
     assert!((230..=280).contains(&n), "{n} samples in about 3600 s of 15 s ticks: {r:#}");
     let inner = &r["modes"]["inner"];
@@ -940,6 +944,9 @@ async fn the_production_report_of_a_period_uses_the_logged_samples() {
     assert!((mean - thick["mean_err_pct"].as_f64().unwrap()).abs() < 1e-9, "{mean} vs {thick}");
     let inside = devs.iter().filter(|d| d.abs() <= 1.0).count() as f64 / devs.len() as f64;
     assert!((inside - within).abs() < 1e-12);
+    let early = filmline::api::rfc3339(now - 3 * 3_600_000);
+    let none = t.get(&format!("/api/v1/report?from={}&to={}", urlencode(&early), urlencode(&from))).await;
+    assert_eq!((none["samples"].as_u64(), none["first_sample"].is_null()), (Some(0), true), "{none:#}");
     // The default period is the last 8 h (a shift), here the whole run.
     let r = t.get("/api/v1/report").await;
     assert!(r["samples"].as_u64().unwrap() > n);
@@ -976,6 +983,8 @@ async fn switching_to_the_pi_backup_and_back_is_bumpless_audited_and_survives_a_
         assert_eq!(t.put(&format!("/api/v1/loops/{lp}/mode"), json!({"mode": mode})).await.0, StatusCode::OK);
     }
     t.wait_line(1800.0).await;
+    // The engineer froze the outer model before the switch: back on GPC it stays frozen.
+    assert_eq!(t.put("/api/v1/loops/outer/identification", json!({"enabled": false})).await.0, StatusCode::OK);
     let before = t.status().await;
     assert_eq!(before["algorithm"], "gpc");
     assert!(before["loops"]["inner"]["performance"]["collected"].as_u64().unwrap() > 0, "{before:#}");
@@ -1019,16 +1028,19 @@ async fn switching_to_the_pi_backup_and_back_is_bumpless_audited_and_survives_a_
         assert_eq!(restarted["loops"][lp]["mode"], after["loops"][lp]["mode"], "{lp}");
     }
 
+    // On PI the engineer decides the inner model shall stay frozen too, back on GPC.
+    assert_eq!(t.put("/api/v1/loops/inner/identification", json!({"enabled": false})).await.0, StatusCode::OK);
     // And back to GPC, on the models the identifiers last accepted.
     let (s, v) = t.put("/api/v1/algorithm", json!({"algorithm": "gpc"})).await;
     assert_eq!(s, StatusCode::OK, "{v}");
     assert_eq!(v["algorithm"], "gpc");
     assert_eq!(v["loops"]["inner"]["model"]["a"], before["loops"]["inner"]["model"]["a"]);
-    // Identification runs again as before the PI froze it (remembered across the restart).
-    for lp in ["inner", "outer"] {
-        assert_eq!(before["loops"][lp]["model"]["identification"], true);
-        assert_eq!(v["loops"][lp]["model"]["identification"], true, "{lp}");
-    }
+    // Identification as before the PI froze it (outer off: remembered across the restart, where
+    // the configuration says on), with the change asked for on PI (inner off).
+    assert_eq!(before["loops"]["inner"]["model"]["identification"], true);
+    assert_eq!(before["loops"]["outer"]["model"]["identification"], false);
+    assert_eq!(v["loops"]["outer"]["model"]["identification"], false);
+    assert_eq!(v["loops"]["inner"]["model"]["identification"], false);
     t.wait_line(1200.0).await;
     let back = t.status().await;
     let thin = back["line"]["thin_true_um"].as_f64().unwrap();
@@ -1036,7 +1048,7 @@ async fn switching_to_the_pi_backup_and_back_is_bumpless_audited_and_survives_a_
     let step = largest_speed_step(&t).await;
     assert!(step < 0.1, "speed step {step} m/min after switching back");
     t.event_where("operator", |e| {
-        e["action"] == "algorithm" && e["old"] == "pi" && e["new"] == "gpc (identification: outer on, inner on)"
+        e["action"] == "algorithm" && e["old"] == "pi" && e["new"] == "gpc (identification: outer off, inner off)"
     })
     .await;
     t.stop().await;
