@@ -381,9 +381,10 @@ function renderAlarms(s) {
   const active = s.alarms;
   banner.hidden = active.length === 0;
   banner.innerHTML = active.map((a) => `${alarmHtml(a)} ${a.state.replace("_", " ")}: ${escapeHtml(a.message)}`).join("<br>");
-  const key = JSON.stringify(active) + S.connected;
+  const key = JSON.stringify(active) + JSON.stringify(s.shelved) + S.connected;
   if (key === S.alarmsKey) return;
   S.alarmsKey = key;
+  renderShelved(s);
   const tb = $("#alarm-table tbody");
   tb.innerHTML = active.map((a) => `<tr>
       <td>${alarmHtml(a)}</td><td>${a.id}</td><td>${a.state.replace("_", " ")}</td><td>${escapeHtml(a.message)}</td>
@@ -398,6 +399,42 @@ function renderAlarms(s) {
     });
   }
 }
+
+function renderShelved(s) {
+  const sel = $("#shelve-id");
+  const keep = sel.value;
+  sel.innerHTML = s.alarms.map((a) => `<option value="${a.id}">${a.id}</option>`).join("") || `<option value="">(no alarm)</option>`;
+  if (s.alarms.some((a) => a.id === keep)) sel.value = keep;
+  const m = $("#shelve-minutes");
+  if (m.value === "" && document.activeElement !== m) m.value = 60;
+  const tb = $("#shelved-table tbody");
+  tb.innerHTML = s.shelved.map((x) => `<tr>
+      <td>${escapeHtml(x.id)}</td><td>${escapeHtml(x.by)}</td><td>${iso(x.until_ms)}</td><td>${escapeHtml(x.reason)}</td>
+      <td>${roleAtLeast("operator") ? `<button class="small unshelve" data-id="${escapeHtml(x.id)}" ${S.connected ? "" : "disabled"}>Unshelve</button>` : ""}</td>
+    </tr>`).join("") || `<tr><td colspan="5" class="muted">none</td></tr>`;
+  for (const b of tb.querySelectorAll("button.unshelve")) {
+    b.addEventListener("click", async () => {
+      $("#alarm-msg").textContent = "";
+      try { await api("POST", `/api/v1/alarms/${b.dataset.id}/unshelve`); await refreshStatus(); }
+      catch (e) { $("#alarm-msg").textContent = e.message; }
+    });
+  }
+}
+
+$("#shelve-btn").addEventListener("click", async () => {
+  $("#alarm-msg").textContent = "";
+  const id = $("#shelve-id").value;
+  if (!id) { $("#alarm-msg").textContent = "no alarm to shelve"; return; }
+  let minutes;
+  try { minutes = numberFrom($("#shelve-minutes"), "the minutes"); } catch (e) { $("#alarm-msg").textContent = e.message; return; }
+  const reason = $("#shelve-reason").value;
+  if (!(await confirmChange(`Shelve ${id} for ${minutes} min: ${reason}`))) return;
+  try {
+    await api("POST", `/api/v1/alarms/${id}/shelve`, { minutes, reason });
+    $("#shelve-reason").value = "";
+    await refreshStatus();
+  } catch (e) { $("#alarm-msg").textContent = e.message; }
+});
 
 function escapeHtml(t) {
   return String(t ?? "").replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" }[c]));

@@ -48,6 +48,8 @@ pub struct StatusDto<'a> {
     pub loops: LoopsDto<'a>,
     /// Alarms not in the normal state.
     pub alarms: &'a [crate::runtime::alarms::Alarm],
+    /// Shelved alarms.
+    pub shelved: &'a [crate::runtime::alarms::Shelved],
     /// Commissioning progress.
     pub commissioning: &'a crate::runtime::task::Commissioning,
     /// Simulator disturbances (simulated line only).
@@ -95,6 +97,7 @@ fn status_of(s: &Snapshot) -> Response {
         line: &s.line,
         loops: LoopsDto { outer: &s.outer, inner: &s.inner },
         alarms: &s.alarms,
+        shelved: &s.shelved,
         commissioning: &s.commissioning,
         disturbances: &s.disturbances,
         excitation: s.excitation,
@@ -445,6 +448,47 @@ pub async fn ack_alarm(
 ) -> Result<Response, ApiError> {
     let s = ctx.runtime.request(&user.name, Request::AckAlarm(id)).await?;
     Ok(Json(&s.alarms).into_response())
+}
+
+/// `POST /api/v1/alarms/{id}/shelve` body.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ShelveBody {
+    /// How long (min, at most a shift: 480).
+    pub minutes: f64,
+    /// Why (for the audit trail and whoever comes next).
+    pub reason: String,
+}
+
+/// The alarm table after a shelving change.
+#[derive(Debug, Serialize)]
+pub struct AlarmsDto<'a> {
+    /// Alarms not in the normal state.
+    pub alarms: &'a [crate::runtime::alarms::Alarm],
+    /// Shelved alarms.
+    pub shelved: &'a [crate::runtime::alarms::Shelved],
+}
+
+/// `POST /api/v1/alarms/{id}/shelve`.
+pub async fn shelve_alarm(
+    State(ctx): State<ApiContext>,
+    Operator(user): Operator,
+    Path(id): Path<String>,
+    body: ApiJson<ShelveBody>,
+) -> Result<Response, ApiError> {
+    let b = body.0;
+    let s = ctx.runtime.request(&user.name, Request::Shelve { id, minutes: b.minutes, reason: b.reason }).await?;
+    Ok(Json(AlarmsDto { alarms: &s.alarms, shelved: &s.shelved }).into_response())
+}
+
+/// `POST /api/v1/alarms/{id}/unshelve`.
+pub async fn unshelve_alarm(
+    State(ctx): State<ApiContext>,
+    Operator(user): Operator,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let s = ctx.runtime.request(&user.name, Request::Unshelve(id)).await?;
+    Ok(Json(AlarmsDto { alarms: &s.alarms, shelved: &s.shelved }).into_response())
 }
 
 /// `GET /api/v1/sim/disturbances`.

@@ -125,6 +125,8 @@ pub const ROUTES: &[(&str, &str, &str, &str)] = &[
     ("GET", "/api/v1/profile", "viewer", "Latest cross-direction profile of each gauge"),
     ("POST", "/api/v1/line/drive-reset", "operator", "Enable edge to a tripped drive (CAN line)"),
     ("POST", "/api/v1/alarms/{id}/ack", "operator", "Acknowledge an alarm"),
+    ("POST", "/api/v1/alarms/{id}/shelve", "operator", "Shelve an alarm for at most a shift, saying why"),
+    ("POST", "/api/v1/alarms/{id}/unshelve", "operator", "Unshelve an alarm"),
     ("POST", "/api/v1/auth/login", "none", "Log in: token, role, expiry and a session cookie"),
     ("POST", "/api/v1/auth/logout", "viewer", "End the session"),
     ("GET", "/api/v1/auth/me", "viewer", "Who am I"),
@@ -159,6 +161,8 @@ pub fn router(ctx: ApiContext) -> Router {
         .route("/profile", get(loops::profile))
         .route("/line/drive-reset", post(loops::drive_reset))
         .route("/alarms/{id}/ack", post(loops::ack_alarm))
+        .route("/alarms/{id}/shelve", post(loops::shelve_alarm))
+        .route("/alarms/{id}/unshelve", post(loops::unshelve_alarm))
         .route("/auth/login", post(auth::login))
         .route("/auth/logout", post(auth::logout))
         .route("/auth/me", get(auth::me))

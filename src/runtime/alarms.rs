@@ -3,6 +3,12 @@
 //! *cleared-unacked* (return to normal, unacknowledged) until acknowledged. Acked and cleared
 //! alarms disappear. Conditions with a deadband and a delay (thickness deviation) are debounced
 //! by [`Debounce`] before they reach [`Alarms::set`].
+//!
+//! **Shelving** (ISA-18.2 §11): an operator may shelve an alarm, for a stated reason and at most a
+//! shift ([`MAX_SHELVE_MIN`]), e.g. a gauge alarm during its calibration. A shelved alarm leaves the
+//! list (nothing to acknowledge) and its condition raises nothing; when the time is up or it is
+//! unshelved, a condition still present raises it again, unacknowledged. Shelves are part of the
+//! persisted state, so a restart does not unshelve early nor forget one.
 
 use serde::{Deserialize, Serialize};
 
@@ -89,6 +95,45 @@ pub struct AlarmChange {
     pub message: String,
 }
 
+/// Longest shelving (min): one shift.
+pub const MAX_SHELVE_MIN: f64 = 480.0;
+/// Longest reason for a shelving (characters).
+pub const MAX_REASON_CHARS: usize = 200;
+
+/// A shelved alarm.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Shelved {
+    /// Alarm id.
+    pub id: String,
+    /// Who shelved it.
+    pub by: String,
+    /// Why.
+    pub reason: String,
+    /// Since (ms, line time).
+    pub since_ms: i64,
+    /// Until (ms, line time).
+    pub until_ms: i64,
+}
+
+/// Shelving failed: nothing changed.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum ShelveError {
+    /// No such alarm id.
+    #[error("unknown alarm `{0}`")]
+    Unknown(String),
+    /// A bad value.
+    #[error("{field}: {message}")]
+    Invalid {
+        /// `minutes` or `reason`.
+        field: &'static str,
+        /// What is wrong.
+        message: String,
+    },
+    /// Unshelving an alarm that is not shelved.
+    #[error("alarm `{0}` is not shelved")]
+    NotShelved(String),
+}
+
 /// Acknowledging failed.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum AckError {
@@ -104,6 +149,7 @@ pub enum AckError {
 #[derive(Debug, Clone, Default)]
 pub struct Alarms {
     list: Vec<Alarm>,
+    shelved: Vec<Shelved>,
 }
 
 impl Alarms {
@@ -149,7 +195,71 @@ impl Alarms {
         unknown
     }
 
-    /// Sets the condition of `id`; returns the state change, if any.
+    /// Shelved alarms.
+    pub fn shelved(&self) -> &[Shelved] {
+        &self.shelved
+    }
+
+    /// Restores saved shelves, dropping those of unknown alarms.
+    pub fn restore_shelved(&mut self, saved: &[Shelved]) {
+        self.shelved = saved.iter().filter(|s| ALARMS.iter().any(|(k, _)| *k == s.id)).cloned().collect();
+    }
+
+    /// Shelves `id` for `minutes` (a shelved one: its time and reason are replaced); returns the
+    /// change when it leaves the list.
+    pub fn shelve(
+        &mut self,
+        id: &str,
+        by: &str,
+        reason: &str,
+        minutes: f64,
+        t_ms: i64,
+    ) -> Result<Option<AlarmChange>, ShelveError> {
+        let Some(&(known, _)) = ALARMS.iter().find(|(k, _)| *k == id) else {
+            return Err(ShelveError::Unknown(id.to_string()));
+        };
+        if !minutes.is_finite() || minutes <= 0.0 || minutes > MAX_SHELVE_MIN {
+            let message = format!("must be within (0, {MAX_SHELVE_MIN}] (at most a shift)");
+            return Err(ShelveError::Invalid { field: "minutes", message });
+        }
+        let reason = reason.trim();
+        if reason.is_empty() || reason.chars().count() > MAX_REASON_CHARS {
+            let message = format!("say why, in at most {MAX_REASON_CHARS} characters");
+            return Err(ShelveError::Invalid { field: "reason", message });
+        }
+        let shelf = Shelved {
+            id: known.to_string(),
+            by: by.to_string(),
+            reason: reason.to_string(),
+            since_ms: t_ms,
+            until_ms: t_ms + (minutes * 60_000.0).round() as i64,
+        };
+        self.shelved.retain(|s| s.id != known);
+        self.shelved.push(shelf);
+        Ok(self.list.iter().position(|a| a.id == known).map(|i| {
+            self.list.remove(i);
+            AlarmChange { id: known, state: None, message: format!("shelved for {minutes} min: {reason}") }
+        }))
+    }
+
+    /// Unshelves `id`: a condition still present raises it again at the next evaluation.
+    pub fn unshelve(&mut self, id: &str) -> Result<Shelved, ShelveError> {
+        if !ALARMS.iter().any(|(k, _)| *k == id) {
+            return Err(ShelveError::Unknown(id.to_string()));
+        }
+        let i = self.shelved.iter().position(|s| s.id == id).ok_or_else(|| ShelveError::NotShelved(id.to_string()))?;
+        Ok(self.shelved.remove(i))
+    }
+
+    /// Unshelves those whose time is up at `t_ms`; returns them.
+    pub fn expire(&mut self, t_ms: i64) -> Vec<Shelved> {
+        let (done, keep) = std::mem::take(&mut self.shelved).into_iter().partition(|s| s.until_ms <= t_ms);
+        self.shelved = keep;
+        done
+    }
+
+    /// Sets the condition of `id`; returns the state change, if any. A shelved alarm raises
+    /// nothing.
     pub fn set(
         &mut self,
         id: &'static str,
@@ -157,6 +267,9 @@ impl Alarms {
         message: impl FnOnce() -> String,
         t_ms: i64,
     ) -> Option<AlarmChange> {
+        if self.shelved.iter().any(|s| s.id == id) {
+            return None;
+        }
         let pos = self.list.iter().position(|a| a.id == id);
         match (pos, active) {
             (None, true) => {

@@ -10,7 +10,7 @@
 //! back (`MissedTickBehavior::Skip`): several control moves in a row would be a bump. The clock
 //! is tokio's, so a test can run the task on paused time and step it precisely.
 
-use super::alarms::{AlarmChange, Alarms, Debounce};
+use super::alarms::{AlarmChange, Alarms, Debounce, ShelveError, Shelved};
 use super::excitation::{End, ExcitationRequest, ExcitationStatus, Experiment};
 use super::measurement::Verdict;
 use super::performance::{PerformanceMonitor, PerformanceStatus};
@@ -64,6 +64,17 @@ pub enum Request {
     Excite(LoopId, ExcitationRequest),
     /// Stop the loop's experiment; its setpoint returns to the value at the start.
     StopExcitation(LoopId),
+    /// Shelve an alarm for `minutes`, saying why.
+    Shelve {
+        /// Alarm id.
+        id: String,
+        /// How long.
+        minutes: f64,
+        /// Why.
+        reason: String,
+    },
+    /// Unshelve an alarm.
+    Unshelve(String),
 }
 
 /// New tuning; absent fields keep their value.
@@ -274,6 +285,8 @@ pub struct Snapshot {
     pub inner: LoopSnapshot,
     /// Alarms not in the normal state.
     pub alarms: Vec<super::alarms::Alarm>,
+    /// Shelved alarms.
+    pub shelved: Vec<Shelved>,
     /// Commissioning progress.
     pub commissioning: Commissioning,
     /// Simulator disturbances in force (simulated line only).
@@ -355,6 +368,9 @@ pub struct PersistedState {
     /// GPC it does again.
     #[serde(default)]
     pub identification_before_pi: Option<[bool; 2]>,
+    /// Shelved alarms (a restart must neither unshelve early nor forget one).
+    #[serde(default)]
+    pub shelved: Vec<Shelved>,
 }
 
 /// One loop's persisted state.
@@ -543,6 +559,7 @@ pub fn spawn(
         state_dirty: false,
     };
     if let Some(saved) = resume {
+        task.alarms.restore_shelved(&saved.shelved);
         for id in task.alarms.restore(&saved.alarms) {
             task.record_event(EventRecord::system(
                 task.now_ms(),
@@ -635,6 +652,7 @@ fn empty_snapshot() -> Snapshot {
         outer: lp.clone(),
         inner: lp,
         alarms: Vec::new(),
+        shelved: Vec::new(),
         commissioning: Commissioning { step: "step1", inner_identified: false, outer_identified: false },
         disturbances: None,
         excitation: None,
@@ -949,6 +967,11 @@ impl Task {
 
     fn evaluate_alarms(&mut self, tick: &super::Tick, r: &crate::control::cascade::CascadeReport) {
         let t = self.now_ms();
+        for s in self.alarms.expire(t) {
+            let text = format!("{}: unshelved, time up (shelved by {}: {})", s.id, s.by, s.reason);
+            self.record_event(EventRecord::system(t, "alarm", text));
+            self.state_dirty = true;
+        }
         // An experiment is a planned deviation: its loop is judged against the base setpoint and
         // both loops with the limit widened by its amplitude.
         let (widen, base) = match (&self.excitation, self.settling) {
@@ -1130,6 +1153,7 @@ impl Task {
             identified_ms: self.last_model_ms,
             alarms: self.alarms.saved(),
             identification_before_pi: self.ident_before_pi,
+            shelved: self.alarms.shelved().to_vec(),
         };
         match serde_json::to_string(&state) {
             Ok(json) => self.send_history(Record::State { t_ms: self.now_ms(), json }),
@@ -1228,6 +1252,7 @@ impl Task {
             outer,
             inner,
             alarms: self.alarms.list().to_vec(),
+            shelved: self.alarms.shelved().to_vec(),
             commissioning: Commissioning {
                 step,
                 inner_identified: self.last_model_ms[1].is_some(),
@@ -1241,7 +1266,7 @@ impl Task {
 
     fn handle(&mut self, cmd: Command) {
         let t = self.now_ms();
-        let (action, old, new, result) = self.apply(&cmd.request);
+        let (action, old, new, result) = self.apply(&cmd.user, &cmd.request);
         let result_text = match &result {
             Ok(()) => "ok".to_string(),
             Err(e) => format!("rejected: {e}"),
@@ -1270,7 +1295,7 @@ impl Task {
     }
 
     /// Applies a request: `(action, old, new, result)` for the audit trail.
-    fn apply(&mut self, req: &Request) -> (String, String, String, Result<(), CommandError>) {
+    fn apply(&mut self, user: &str, req: &Request) -> (String, String, String, Result<(), CommandError>) {
         let t = self.now_ms();
         match req {
             Request::Mode(id, mode) => {
@@ -1404,6 +1429,25 @@ impl Task {
                 };
                 (format!("alarm.{id}.ack"), old, "acked".into(), res)
             }
+            Request::Shelve { id, minutes, reason } => {
+                let old = self.shelf_text(id);
+                let r = match self.alarms.shelve(id, user, reason, *minutes, t) {
+                    Ok(change) => {
+                        if let Some(c) = change {
+                            self.publish_alarm(Some(c));
+                        }
+                        self.state_dirty = true;
+                        Ok(())
+                    }
+                    Err(e) => Err(shelve_error(e)),
+                };
+                (format!("alarm.{id}.shelve"), old, format!("shelved for {minutes} min: {}", reason.trim()), r)
+            }
+            Request::Unshelve(id) => {
+                let old = self.shelf_text(id);
+                let r = self.alarms.unshelve(id).map(|_| self.state_dirty = true).map_err(shelve_error);
+                (format!("alarm.{id}.unshelve"), old, "not shelved".into(), r)
+            }
             Request::Algorithm(algorithm) => {
                 let name = |a: Algorithm| match a {
                     Algorithm::Gpc => "gpc",
@@ -1479,6 +1523,17 @@ impl Task {
                 };
                 (format!("{id}.excitation"), old, "off".into(), r)
             }
+        }
+    }
+
+    /// An alarm's shelf, for the audit trail.
+    fn shelf_text(&self, id: &str) -> String {
+        match self.alarms.shelved().iter().find(|s| s.id == id) {
+            Some(s) => {
+                let left_min = (s.until_ms - self.now_ms()) as f64 / 60_000.0;
+                format!("shelved by {} for {left_min:.1} more min: {}", s.by, s.reason)
+            }
+            None => "not shelved".into(),
         }
     }
 
@@ -1596,5 +1651,13 @@ impl Task {
             ),
         ));
         self.state_dirty = true;
+    }
+}
+
+fn shelve_error(e: ShelveError) -> CommandError {
+    match e {
+        ShelveError::Unknown(_) => CommandError::new("not_found", e.to_string(), Some("id")),
+        ShelveError::Invalid { field, message } => CommandError::new("invalid", message, Some(field)),
+        ShelveError::NotShelved(_) => CommandError::new("wrong_state", e.to_string(), Some("id")),
     }
 }

@@ -1,6 +1,6 @@
 //! The ISA-18.2 alarm states and the debounced thresholds.
 
-use filmline::runtime::alarms::{AckError, AlarmState, Alarms, Debounce};
+use filmline::runtime::alarms::{AckError, AlarmState, Alarms, Debounce, ShelveError};
 
 #[test]
 fn raise_ack_clear_and_return_to_normal_unacked() {
@@ -69,4 +69,50 @@ fn a_saved_table_is_restored_without_unknown_or_repeated_ids() {
     // Restored active, its condition gone at the first evaluation: cleared, still to be acked.
     let change = b.set("drive_fault", false, String::new, 4_000).expect("a state change");
     assert_eq!(change.state, Some(AlarmState::ClearedUnacked));
+}
+
+#[test]
+fn a_shelved_alarm_raises_nothing_until_its_time_is_up() {
+    let mut a = Alarms::default();
+    let msg = || "gauge 1 scans not usable".to_string();
+    a.set("thick_gauge", true, msg, 0);
+    // Shelved: out of the list, nothing to acknowledge, the condition raises nothing.
+    let c = a.shelve("thick_gauge", "otto", "  gauge 1 calibration  ", 30.0, 1_000).unwrap().unwrap();
+    assert_eq!((c.id, c.state), ("thick_gauge", None));
+    assert!(a.list().is_empty());
+    assert_eq!(a.shelved()[0].reason, "gauge 1 calibration");
+    assert_eq!(a.shelved()[0].until_ms, 1_000 + 30 * 60_000);
+    assert!(a.set("thick_gauge", true, msg, 2_000).is_none());
+    assert!(a.ack("thick_gauge", 2_000).is_err());
+    // Other alarms are not affected.
+    assert!(a.set("drive_fault", true, || "trip".into(), 2_000).is_some());
+    // Not yet; then the time is up and a condition still present raises it again, unacked.
+    assert!(a.expire(1_000 + 30 * 60_000 - 1).is_empty());
+    assert_eq!(a.expire(1_000 + 30 * 60_000).len(), 1);
+    assert_eq!(a.set("thick_gauge", true, msg, 1_801_000).unwrap().state, Some(AlarmState::ActiveUnacked));
+    // Shelving a normal alarm ahead (no change to announce); unshelving at once.
+    assert!(a.shelve("thin_gauge", "otto", "gauge 2 head service", 480.0, 0).unwrap().is_none());
+    assert_eq!(a.unshelve("thin_gauge").unwrap().by, "otto");
+    assert_eq!(a.unshelve("thin_gauge"), Err(ShelveError::NotShelved("thin_gauge".into())));
+    // Refused, naming the field; nothing changes.
+    let before = a.shelved().to_vec();
+    for (minutes, reason, field) in
+        [(0.0, "x", "minutes"), (481.0, "x", "minutes"), (f64::NAN, "x", "minutes"), (10.0, "  ", "reason")]
+    {
+        match a.shelve("drive_fault", "otto", reason, minutes, 0) {
+            Err(ShelveError::Invalid { field: f, .. }) => assert_eq!(f, field),
+            other => panic!("{minutes} {reason:?}: {other:?}"),
+        }
+    }
+    assert_eq!(a.shelve("warp_core", "otto", "x", 10.0, 0), Err(ShelveError::Unknown("warp_core".into())));
+    assert_eq!(a.shelved(), &before[..]);
+    assert!(a.list().iter().any(|x| x.id == "drive_fault"));
+    // A saved shelf of an unknown alarm is not restored.
+    let mut saved = a.shelved().to_vec();
+    a.shelve("drive_fault", "otto", "drive maintenance", 60.0, 0).unwrap();
+    saved.push(a.shelved()[0].clone());
+    saved.push(filmline::runtime::alarms::Shelved { id: "warp_core".into(), ..saved[0].clone() });
+    let mut b = Alarms::default();
+    b.restore_shelved(&saved);
+    assert_eq!(b.shelved().len(), 1);
 }

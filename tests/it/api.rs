@@ -1231,6 +1231,88 @@ async fn an_alarm_is_raised_acknowledged_and_cleared_through_the_api() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_alarm_shelved_for_a_calibration_stays_quiet_survives_a_restart_and_returns_when_due() {
+    use reqwest::Method as M;
+    let dir = temp_dir("shelve");
+    let t = spawn_app_with(test_config(&dir, 500.0), dir.clone()).await;
+    let viewer = t.add_user("vera", "viewer").await;
+    t.wait_line(150.0).await;
+    let (s, _) = t.put("/api/v1/sim/disturbances", json!({"thin_gauge": {"kind": "off_sheet"}})).await;
+    assert_eq!(s, StatusCode::OK);
+    t.wait_line(60.0).await;
+    assert!(t.get("/api/v1/alarms").await.as_array().unwrap().iter().any(|a| a["id"] == "thin_gauge"));
+    // Refused, naming the field; nothing shelved.
+    for (path, body, status, field) in [
+        ("/api/v1/alarms/thin_gauge/shelve", json!({"minutes": 0, "reason": "x"}), StatusCode::BAD_REQUEST, "minutes"),
+        (
+            "/api/v1/alarms/thin_gauge/shelve",
+            json!({"minutes": 600, "reason": "x"}),
+            StatusCode::BAD_REQUEST,
+            "minutes",
+        ),
+        ("/api/v1/alarms/thin_gauge/shelve", json!({"minutes": 30, "reason": " "}), StatusCode::BAD_REQUEST, "reason"),
+        ("/api/v1/alarms/thin_gauge/shelve", json!({"minutes": 30}), StatusCode::BAD_REQUEST, "reason"),
+        ("/api/v1/alarms/warp_core/shelve", json!({"minutes": 30, "reason": "x"}), StatusCode::NOT_FOUND, "id"),
+        ("/api/v1/alarms/thin_gauge/unshelve", json!(null), StatusCode::CONFLICT, "id"),
+    ] {
+        let body = (!body.is_null()).then_some(body);
+        let (s, v) = t.call(&t.token, M::POST, path, body).await;
+        assert_error(s, &v, status, field);
+    }
+    let (s, _) =
+        t.call(&viewer, M::POST, "/api/v1/alarms/thin_gauge/shelve", Some(json!({"minutes": 30, "reason": "x"}))).await;
+    assert_eq!(s, StatusCode::FORBIDDEN);
+    assert_eq!(t.status().await["shelved"], json!([]));
+
+    // Shelved for 30 min: gone from the list and the banner, nothing to acknowledge.
+    let (s, v) = t
+        .call(
+            &t.token,
+            M::POST,
+            "/api/v1/alarms/thin_gauge/shelve",
+            Some(json!({"minutes": 30, "reason": "gauge 2 calibration"})),
+        )
+        .await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    assert!(!v["alarms"].as_array().unwrap().iter().any(|a| a["id"] == "thin_gauge"), "{v}");
+    assert_eq!(v["shelved"][0]["id"], "thin_gauge");
+    assert_eq!(v["shelved"][0]["by"], "admin");
+    t.event_where("operator", |e| e["action"] == "alarm.thin_gauge.shelve" && e["result"] == "ok").await;
+    t.wait_line(300.0).await;
+    let s1 = t.status().await;
+    assert!(!s1["alarms"].as_array().unwrap().iter().any(|a| a["id"] == "thin_gauge"), "still shelved");
+    assert_eq!(s1["loops"]["outer"]["pv_quality"], "bad", "the condition is still there");
+    // A restart keeps the shelf (the simulator's disturbances are not kept: off the sheet again).
+    let dir = t.stop().await;
+    let t = spawn_app_with(test_config(&dir, 500.0), dir.clone()).await;
+    let (s, _) = t.put("/api/v1/sim/disturbances", json!({"thin_gauge": {"kind": "off_sheet"}})).await;
+    assert_eq!(s, StatusCode::OK);
+    t.wait_line(150.0).await;
+    let s2 = t.status().await;
+    assert_eq!(s2["shelved"][0]["id"], "thin_gauge", "{:#}", s2["shelved"]);
+    assert!(!s2["alarms"].as_array().unwrap().iter().any(|a| a["id"] == "thin_gauge"));
+    // Time up: back, unacknowledged, as the gauge is still off the sheet.
+    let back = wait_until(&t, "the shelf to expire", |s| {
+        s["alarms"].as_array().unwrap().iter().any(|a| a["id"] == "thin_gauge" && a["state"] == "active_unacked")
+    })
+    .await;
+    assert_eq!(back["shelved"], json!([]));
+    let until = s2["shelved"][0]["until_ms"].as_i64().unwrap();
+    assert!(back["t_ms"].as_i64().unwrap() >= until, "not before its time");
+    t.event_where("alarm", |e| e["message"].as_str().unwrap_or("").starts_with("thin_gauge: unshelved, time up")).await;
+    // Shelved again and unshelved by hand: back at once.
+    let (s, _) = t
+        .call(&t.token, M::POST, "/api/v1/alarms/thin_gauge/shelve", Some(json!({"minutes": 480, "reason": "x"})))
+        .await;
+    assert_eq!(s, StatusCode::OK);
+    let (s, v) = t.call(&t.token, M::POST, "/api/v1/alarms/thin_gauge/unshelve", None).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    wait_until(&t, "the alarm to return", |s| s["alarms"].as_array().unwrap().iter().any(|a| a["id"] == "thin_gauge"))
+        .await;
+    t.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_kiosk_reads_status_only_and_sessions_expire() {
     let dir = temp_dir("kiosk");
     let mut cfg = test_config(&dir, 100.0);

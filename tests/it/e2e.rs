@@ -306,6 +306,17 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.wait("document.querySelector('#alarm-table button.ack[data-id=thin_gauge]')", 30).await;
     b.click("#alarm-table button.ack[data-id=thin_gauge]").await;
     b.wait("window.filmline.snap.alarms.some(a => a.id === 'thin_gauge' && a.state === 'active_acked')", 20).await;
+    // Shelved for a calibration, with a reason; then unshelved by hand.
+    b.wait("[...document.querySelectorAll('#shelve-id option')].some(o => o.value === 'thin_gauge')", 10).await;
+    b.eval("(() => { const e = document.querySelector('#shelve-id'); e.value = 'thin_gauge'; })()").await;
+    b.fill("#shelve-reason", "gauge 2 calibration").await;
+    b.click_confirm("#shelve-btn").await;
+    b.wait("window.filmline.snap.shelved.some(x => x.id === 'thin_gauge' && x.by === 'otto')", 20).await;
+    b.wait("document.querySelector('#shelved-table tbody').textContent.includes('gauge 2 calibration')", 10).await;
+    b.wait("!window.filmline.snap.alarms.some(a => a.id === 'thin_gauge')", 10).await;
+    b.click("#shelved-table button.unshelve[data-id=thin_gauge]").await;
+    b.wait("window.filmline.snap.shelved.length === 0", 20).await;
+    b.wait("window.filmline.snap.alarms.some(a => a.id === 'thin_gauge')", 30).await;
     b.login(&base_of(&t), "vera", "vera-password-1").await;
     b.click(".tab[data-tab=alarms]").await;
     assert_eq!(b.eval("document.querySelectorAll('#alarm-table button.ack').length").await, json!(0));
