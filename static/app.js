@@ -379,8 +379,9 @@ function alarmHtml(a) {
 function renderAlarms(s) {
   const banner = $("#alarm-banner");
   const active = s.alarms;
-  banner.hidden = active.length === 0;
-  banner.innerHTML = active.map((a) => `${alarmHtml(a)} ${a.state.replace("_", " ")}: ${escapeHtml(a.message)}`).join("<br>");
+  banner.hidden = active.length === 0 && s.shelved.length === 0;
+  const shelvedNote = s.shelved.length ? [`<span class="muted">shelved: ${s.shelved.map((x) => escapeHtml(x.id)).join(", ")}</span>`] : [];
+  banner.innerHTML = active.map((a) => `${alarmHtml(a)} ${a.state.replace("_", " ")}: ${escapeHtml(a.message)}`).concat(shelvedNote).join("<br>");
   const key = JSON.stringify(active) + JSON.stringify(s.shelved) + S.connected;
   if (key === S.alarmsKey) return;
   S.alarmsKey = key;

@@ -6,9 +6,10 @@
 //!
 //! **Shelving** (ISA-18.2 §11): an operator may shelve an alarm, for a stated reason and at most a
 //! shift ([`MAX_SHELVE_MIN`]), e.g. a gauge alarm during its calibration. A shelved alarm leaves the
-//! list (nothing to acknowledge) and its condition raises nothing; when the time is up or it is
-//! unshelved, a condition still present raises it again, unacknowledged. Shelves are part of the
-//! persisted state, so a restart does not unshelve early nor forget one.
+//! list (nothing to acknowledge) and its condition raises nothing, though it is followed; when the
+//! time is up or it is unshelved, a condition still present raises it again at once,
+//! unacknowledged. A cleared alarm cannot be shelved (it waits for its acknowledgement). Shelves
+//! are part of the persisted state, so a restart does not unshelve early nor forget one.
 
 use serde::{Deserialize, Serialize};
 
@@ -89,10 +90,12 @@ pub struct SavedAlarm {
 pub struct AlarmChange {
     /// Alarm id.
     pub id: &'static str,
-    /// New state (`None`: back to normal).
+    /// New state (`None`: back to normal, or shelved when `shelved`).
     pub state: Option<AlarmState>,
     /// Its text.
     pub message: String,
+    /// The alarm left the list because it was shelved, not because it returned to normal.
+    pub shelved: bool,
 }
 
 /// Longest shelving (min): one shift.
@@ -113,6 +116,13 @@ pub struct Shelved {
     pub since_ms: i64,
     /// Until (ms, line time).
     pub until_ms: i64,
+    /// The alarm's condition as last reported while shelved (some conditions, such as a model
+    /// rejection, are reported only when they change): it decides whether the alarm returns.
+    #[serde(default)]
+    pub condition: bool,
+    /// Its text while the condition holds.
+    #[serde(default)]
+    pub message: String,
 }
 
 /// Shelving failed: nothing changed.
@@ -132,6 +142,9 @@ pub enum ShelveError {
     /// Unshelving an alarm that is not shelved.
     #[error("alarm `{0}` is not shelved")]
     NotShelved(String),
+    /// A cleared alarm waits for its acknowledgement, not for a shelf.
+    #[error("alarm `{0}` has cleared: acknowledge it instead")]
+    Cleared(String),
 }
 
 /// Acknowledging failed.
@@ -143,6 +156,9 @@ pub enum AckError {
     /// The alarm is in the normal state or already acknowledged.
     #[error("alarm `{0}` has nothing to acknowledge")]
     NothingToAck(String),
+    /// The alarm is shelved.
+    #[error("alarm `{0}` is shelved: unshelve it first")]
+    Shelved(String),
 }
 
 /// The alarm table.
@@ -200,13 +216,25 @@ impl Alarms {
         &self.shelved
     }
 
-    /// Restores saved shelves, dropping those of unknown alarms.
+    /// Restores saved shelves, dropping those of unknown alarms and repeated ids, bounding each
+    /// to a shift from its start and taking shelved ids off the alarm list. Call it after
+    /// [`Alarms::restore`].
     pub fn restore_shelved(&mut self, saved: &[Shelved]) {
-        self.shelved = saved.iter().filter(|s| ALARMS.iter().any(|(k, _)| *k == s.id)).cloned().collect();
+        self.shelved.clear();
+        for s in saved {
+            if ALARMS.iter().any(|(k, _)| *k == s.id) && !self.shelved.iter().any(|x| x.id == s.id) {
+                let mut s = s.clone();
+                s.until_ms = s.until_ms.min(s.since_ms + (MAX_SHELVE_MIN * 60_000.0) as i64);
+                self.shelved.push(s);
+            }
+        }
+        let shelved = &self.shelved;
+        self.list.retain(|a| !shelved.iter().any(|s| s.id == a.id));
     }
 
-    /// Shelves `id` for `minutes` (a shelved one: its time and reason are replaced); returns the
-    /// change when it leaves the list.
+    /// Shelves `id` for `minutes` (a shelved one: its time and reason are replaced, each shelving
+    /// is one audited decision of at most a shift); returns the change when it leaves the list.
+    /// A cleared alarm is refused: it waits for an acknowledgement.
     pub fn shelve(
         &mut self,
         id: &str,
@@ -227,35 +255,67 @@ impl Alarms {
             let message = format!("say why, in at most {MAX_REASON_CHARS} characters");
             return Err(ShelveError::Invalid { field: "reason", message });
         }
-        let shelf = Shelved {
+        let pos = self.list.iter().position(|a| a.id == known);
+        if pos.is_some_and(|i| self.list[i].state == AlarmState::ClearedUnacked) {
+            return Err(ShelveError::Cleared(known.to_string()));
+        }
+        // The condition now: active if listed (the list holds it), else as already shelved.
+        let previous = self.shelved.iter().position(|s| s.id == known).map(|i| self.shelved.remove(i));
+        let (condition, message) = match (pos, previous) {
+            (Some(i), _) => (true, self.list[i].message.clone()),
+            (None, Some(p)) => (p.condition, p.message),
+            (None, None) => (false, String::new()),
+        };
+        self.shelved.push(Shelved {
             id: known.to_string(),
             by: by.to_string(),
             reason: reason.to_string(),
             since_ms: t_ms,
             until_ms: t_ms + (minutes * 60_000.0).round() as i64,
-        };
-        self.shelved.retain(|s| s.id != known);
-        self.shelved.push(shelf);
-        Ok(self.list.iter().position(|a| a.id == known).map(|i| {
+            condition,
+            message,
+        });
+        Ok(pos.map(|i| {
             self.list.remove(i);
-            AlarmChange { id: known, state: None, message: format!("shelved for {minutes} min: {reason}") }
+            AlarmChange {
+                id: known,
+                state: None,
+                message: format!("shelved for {minutes} min: {reason}"),
+                shelved: true,
+            }
         }))
     }
 
-    /// Unshelves `id`: a condition still present raises it again at the next evaluation.
-    pub fn unshelve(&mut self, id: &str) -> Result<Shelved, ShelveError> {
+    /// Unshelves `id`; a condition still present raises it again at once, unacknowledged.
+    pub fn unshelve(&mut self, id: &str, t_ms: i64) -> Result<(Shelved, Option<AlarmChange>), ShelveError> {
         if !ALARMS.iter().any(|(k, _)| *k == id) {
             return Err(ShelveError::Unknown(id.to_string()));
         }
         let i = self.shelved.iter().position(|s| s.id == id).ok_or_else(|| ShelveError::NotShelved(id.to_string()))?;
-        Ok(self.shelved.remove(i))
+        let s = self.shelved.remove(i);
+        let change = self.returned(&s, t_ms);
+        Ok((s, change))
     }
 
-    /// Unshelves those whose time is up at `t_ms`; returns them.
-    pub fn expire(&mut self, t_ms: i64) -> Vec<Shelved> {
-        let (done, keep) = std::mem::take(&mut self.shelved).into_iter().partition(|s| s.until_ms <= t_ms);
+    /// Unshelves those whose time is up at `t_ms`; returns them, each with the alarm it raises
+    /// again if its condition is still present.
+    pub fn expire(&mut self, t_ms: i64) -> Vec<(Shelved, Option<AlarmChange>)> {
+        let (done, keep): (Vec<Shelved>, Vec<Shelved>) =
+            std::mem::take(&mut self.shelved).into_iter().partition(|s| s.until_ms <= t_ms);
         self.shelved = keep;
-        done
+        done.into_iter()
+            .map(|s| {
+                let change = self.returned(&s, t_ms);
+                (s, change)
+            })
+            .collect()
+    }
+
+    /// An unshelved alarm whose condition still holds: raised again, unacknowledged.
+    fn returned(&mut self, s: &Shelved, t_ms: i64) -> Option<AlarmChange> {
+        let &(id, _) = ALARMS.iter().find(|(k, _)| *k == s.id)?;
+        let message = s.message.clone();
+        s.condition.then(|| self.set(id, true, || message, t_ms)).flatten()
     }
 
     /// Sets the condition of `id`; returns the state change, if any. A shelved alarm raises
@@ -267,7 +327,11 @@ impl Alarms {
         message: impl FnOnce() -> String,
         t_ms: i64,
     ) -> Option<AlarmChange> {
-        if self.shelved.iter().any(|s| s.id == id) {
+        if let Some(s) = self.shelved.iter_mut().find(|s| s.id == id) {
+            s.condition = active;
+            if active {
+                s.message = message();
+            }
             return None;
         }
         let pos = self.list.iter().position(|a| a.id == id);
@@ -283,7 +347,7 @@ impl Alarms {
                     raised_ms: t_ms,
                     changed_ms: t_ms,
                 });
-                Some(AlarmChange { id, state: Some(AlarmState::ActiveUnacked), message })
+                Some(AlarmChange { id, state: Some(AlarmState::ActiveUnacked), message, shelved: false })
             }
             (None, false) => None,
             (Some(i), true) => {
@@ -292,7 +356,7 @@ impl Alarms {
                     a.state = AlarmState::ActiveUnacked;
                     a.message = message();
                     a.changed_ms = t_ms;
-                    return Some(AlarmChange { id, state: Some(a.state), message: a.message.clone() });
+                    return Some(AlarmChange { id, state: Some(a.state), message: a.message.clone(), shelved: false });
                 }
                 None
             }
@@ -302,11 +366,11 @@ impl Alarms {
                     AlarmState::ActiveUnacked => {
                         a.state = AlarmState::ClearedUnacked;
                         a.changed_ms = t_ms;
-                        Some(AlarmChange { id, state: Some(a.state), message: a.message.clone() })
+                        Some(AlarmChange { id, state: Some(a.state), message: a.message.clone(), shelved: false })
                     }
                     AlarmState::ActiveAcked => {
                         let a = self.list.remove(i);
-                        Some(AlarmChange { id, state: None, message: a.message })
+                        Some(AlarmChange { id, state: None, message: a.message, shelved: false })
                     }
                     AlarmState::ClearedUnacked => None,
                 }
@@ -319,6 +383,9 @@ impl Alarms {
         if !ALARMS.iter().any(|(k, _)| *k == id) {
             return Err(AckError::Unknown(id.to_string()));
         }
+        if self.shelved.iter().any(|s| s.id == id) {
+            return Err(AckError::Shelved(id.to_string()));
+        }
         let Some(i) = self.list.iter().position(|a| a.id == id) else {
             return Err(AckError::NothingToAck(id.to_string()));
         };
@@ -327,11 +394,11 @@ impl Alarms {
             AlarmState::ActiveUnacked => {
                 a.state = AlarmState::ActiveAcked;
                 a.changed_ms = t_ms;
-                Ok(AlarmChange { id: a.id, state: Some(a.state), message: a.message.clone() })
+                Ok(AlarmChange { id: a.id, state: Some(a.state), message: a.message.clone(), shelved: false })
             }
             AlarmState::ClearedUnacked => {
                 let a = self.list.remove(i);
-                Ok(AlarmChange { id: a.id, state: None, message: a.message })
+                Ok(AlarmChange { id: a.id, state: None, message: a.message, shelved: false })
             }
             AlarmState::ActiveAcked => Err(AckError::NothingToAck(id.to_string())),
         }

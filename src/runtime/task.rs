@@ -559,7 +559,6 @@ pub fn spawn(
         state_dirty: false,
     };
     if let Some(saved) = resume {
-        task.alarms.restore_shelved(&saved.shelved);
         for id in task.alarms.restore(&saved.alarms) {
             task.record_event(EventRecord::system(
                 task.now_ms(),
@@ -567,6 +566,7 @@ pub fn spawn(
                 format!("{id}: saved alarm not restored (unknown to this version)"),
             ));
         }
+        task.alarms.restore_shelved(&saved.shelved);
         // The conditions behind restored alarms start where they were, so an active alarm is
         // cleared by its own debounce, not by the restart (and an acknowledged one stays so).
         let active: Vec<&'static str> = task
@@ -967,9 +967,10 @@ impl Task {
 
     fn evaluate_alarms(&mut self, tick: &super::Tick, r: &crate::control::cascade::CascadeReport) {
         let t = self.now_ms();
-        for s in self.alarms.expire(t) {
+        for (s, change) in self.alarms.expire(t) {
             let text = format!("{}: unshelved, time up (shelved by {}: {})", s.id, s.by, s.reason);
             self.record_event(EventRecord::system(t, "alarm", text));
+            self.publish_alarm(change);
             self.state_dirty = true;
         }
         // An experiment is a planned deviation: its loop is judged against the base setpoint and
@@ -1086,7 +1087,11 @@ impl Task {
     fn publish_alarm(&mut self, change: Option<AlarmChange>) {
         let Some(c) = change else { return };
         let t = self.now_ms();
-        let state = c.state.map_or("normal".to_string(), |s| format!("{s:?}"));
+        let state = match c.state {
+            Some(s) => format!("{s:?}"),
+            None if c.shelved => "shelved".to_string(),
+            None => "normal".to_string(),
+        };
         self.record_event(EventRecord::system(t, "alarm", format!("{}: {} ({})", c.id, state, c.message)));
         let _ = self.live.send(Broadcast::Alarm(Arc::new(c)));
         self.state_dirty = true;
@@ -1441,11 +1446,20 @@ impl Task {
                     }
                     Err(e) => Err(shelve_error(e)),
                 };
-                (format!("alarm.{id}.shelve"), old, format!("shelved for {minutes} min: {}", reason.trim()), r)
+                // The reason as asked, cut to the longest allowed (a refused one may be any size).
+                let reason: String = reason.trim().chars().take(super::alarms::MAX_REASON_CHARS).collect();
+                (format!("alarm.{id}.shelve"), old, format!("shelved for {minutes} min: {reason}"), r)
             }
             Request::Unshelve(id) => {
                 let old = self.shelf_text(id);
-                let r = self.alarms.unshelve(id).map(|_| self.state_dirty = true).map_err(shelve_error);
+                let r = match self.alarms.unshelve(id, t) {
+                    Ok((_, change)) => {
+                        self.publish_alarm(change);
+                        self.state_dirty = true;
+                        Ok(())
+                    }
+                    Err(e) => Err(shelve_error(e)),
+                };
                 (format!("alarm.{id}.unshelve"), old, "not shelved".into(), r)
             }
             Request::Algorithm(algorithm) => {
@@ -1658,6 +1672,8 @@ fn shelve_error(e: ShelveError) -> CommandError {
     match e {
         ShelveError::Unknown(_) => CommandError::new("not_found", e.to_string(), Some("id")),
         ShelveError::Invalid { field, message } => CommandError::new("invalid", message, Some(field)),
-        ShelveError::NotShelved(_) => CommandError::new("wrong_state", e.to_string(), Some("id")),
+        ShelveError::NotShelved(_) | ShelveError::Cleared(_) => {
+            CommandError::new("wrong_state", e.to_string(), Some("id"))
+        }
     }
 }

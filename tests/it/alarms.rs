@@ -78,22 +78,42 @@ fn a_shelved_alarm_raises_nothing_until_its_time_is_up() {
     a.set("thick_gauge", true, msg, 0);
     // Shelved: out of the list, nothing to acknowledge, the condition raises nothing.
     let c = a.shelve("thick_gauge", "otto", "  gauge 1 calibration  ", 30.0, 1_000).unwrap().unwrap();
-    assert_eq!((c.id, c.state), ("thick_gauge", None));
+    assert_eq!((c.id, c.state, c.shelved), ("thick_gauge", None, true));
     assert!(a.list().is_empty());
     assert_eq!(a.shelved()[0].reason, "gauge 1 calibration");
     assert_eq!(a.shelved()[0].until_ms, 1_000 + 30 * 60_000);
     assert!(a.set("thick_gauge", true, msg, 2_000).is_none());
-    assert!(a.ack("thick_gauge", 2_000).is_err());
+    assert_eq!(a.ack("thick_gauge", 2_000), Err(AckError::Shelved("thick_gauge".into())));
     // Other alarms are not affected.
     assert!(a.set("drive_fault", true, || "trip".into(), 2_000).is_some());
     // Not yet; then the time is up and a condition still present raises it again, unacked.
     assert!(a.expire(1_000 + 30 * 60_000 - 1).is_empty());
-    assert_eq!(a.expire(1_000 + 30 * 60_000).len(), 1);
-    assert_eq!(a.set("thick_gauge", true, msg, 1_801_000).unwrap().state, Some(AlarmState::ActiveUnacked));
+    let done = a.expire(1_000 + 30 * 60_000);
+    assert_eq!(done.len(), 1);
+    // Still present: back at once, unacknowledged, with the latest text.
+    let back = done[0].1.as_ref().expect("raised again");
+    assert_eq!((back.id, back.state), ("thick_gauge", Some(AlarmState::ActiveUnacked)));
+    assert_eq!(a.list().iter().find(|x| x.id == "thick_gauge").unwrap().state, AlarmState::ActiveUnacked);
+    // A condition reported only when it changes (a model rejection) is not lost by a shelf:
+    // shelved while active, nothing reported meanwhile, unshelved: back.
+    a.set("inner_model", true, || "estimate rejected".into(), 0);
+    a.shelve("inner_model", "erin", "re-identifying", 10.0, 0).unwrap();
+    let (_, back) = a.unshelve("inner_model", 5).unwrap();
+    assert_eq!(back.unwrap().state, Some(AlarmState::ActiveUnacked));
+    // Cleared while shelved: not back.
+    a.ack("inner_model", 6).unwrap();
+    a.shelve("inner_model", "erin", "re-identifying", 10.0, 7).unwrap();
+    assert!(a.set("inner_model", false, String::new, 8).is_none());
+    assert!(a.unshelve("inner_model", 9).unwrap().1.is_none());
+    assert!(!a.list().iter().any(|x| x.id == "inner_model"));
+    // A cleared alarm waits for its acknowledgement, not for a shelf.
+    a.set("outer_model", true, || "rejected".into(), 0);
+    a.set("outer_model", false, String::new, 1);
+    assert_eq!(a.shelve("outer_model", "erin", "x", 10.0, 2), Err(ShelveError::Cleared("outer_model".into())));
     // Shelving a normal alarm ahead (no change to announce); unshelving at once.
     assert!(a.shelve("thin_gauge", "otto", "gauge 2 head service", 480.0, 0).unwrap().is_none());
-    assert_eq!(a.unshelve("thin_gauge").unwrap().by, "otto");
-    assert_eq!(a.unshelve("thin_gauge"), Err(ShelveError::NotShelved("thin_gauge".into())));
+    assert_eq!(a.unshelve("thin_gauge", 1).unwrap().0.by, "otto");
+    assert_eq!(a.unshelve("thin_gauge", 1), Err(ShelveError::NotShelved("thin_gauge".into())));
     // Refused, naming the field; nothing changes.
     let before = a.shelved().to_vec();
     for (minutes, reason, field) in
@@ -107,12 +127,19 @@ fn a_shelved_alarm_raises_nothing_until_its_time_is_up() {
     assert_eq!(a.shelve("warp_core", "otto", "x", 10.0, 0), Err(ShelveError::Unknown("warp_core".into())));
     assert_eq!(a.shelved(), &before[..]);
     assert!(a.list().iter().any(|x| x.id == "drive_fault"));
-    // A saved shelf of an unknown alarm is not restored.
-    let mut saved = a.shelved().to_vec();
+    // Restored: unknown ids and repeats dropped, bounded to a shift, taken off the list.
     a.shelve("drive_fault", "otto", "drive maintenance", 60.0, 0).unwrap();
-    saved.push(a.shelved()[0].clone());
-    saved.push(filmline::runtime::alarms::Shelved { id: "warp_core".into(), ..saved[0].clone() });
+    let mut saved = a.shelved().to_vec();
+    let shelf = saved.iter().find(|s| s.id == "drive_fault").unwrap().clone();
+    saved.push(filmline::runtime::alarms::Shelved { until_ms: 1, ..shelf.clone() });
+    saved.push(filmline::runtime::alarms::Shelved { id: "warp_core".into(), ..shelf.clone() });
+    saved.push(filmline::runtime::alarms::Shelved { id: "history".into(), until_ms: i64::MAX, ..shelf });
     let mut b = Alarms::default();
+    b.set("history", true, || "database down".into(), 0);
     b.restore_shelved(&saved);
-    assert_eq!(b.shelved().len(), 1);
+    let ids: Vec<&str> = b.shelved().iter().map(|s| s.id.as_str()).collect();
+    assert_eq!(ids, ["drive_fault", "history"]);
+    assert_eq!(b.shelved()[0].until_ms, 60 * 60_000, "the first copy");
+    assert_eq!(b.shelved()[1].until_ms, 480 * 60_000, "at most a shift");
+    assert!(b.list().is_empty(), "a shelved id is not listed");
 }
