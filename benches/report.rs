@@ -7,13 +7,11 @@
 //! BENCHMARKS.md by hand with the date.
 
 use filmline::history::{Db, Record, TAGS, queries, writer};
-use filmline::report::{ReportInput, build};
+use filmline::report::{ReportInput, SERIES_TAGS, build};
 use std::time::Instant;
 
 const PERIOD_MS: i64 = 15_000;
 const DAY_MS: i64 = 86_400_000;
-const REPORT_TAGS: [&str; 7] =
-    ["thin.scan", "outer.sp", "inner.pv", "inner.sp", "outer.mode", "inner.mode", "inner.out"];
 
 fn main() {
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().expect("runtime");
@@ -62,17 +60,8 @@ fn main() {
             let mut n = 0;
             for _ in 0..10 {
                 let t = Instant::now();
-                let series = queries::samples(&db, &REPORT_TAGS, to - span, to).await.expect("query");
-                let r = build(&ReportInput {
-                    thin_pv: &series[0],
-                    thin_sp: &series[1],
-                    thick_pv: &series[2],
-                    thick_sp: &series[3],
-                    outer_mode: &series[4],
-                    inner_mode: &series[5],
-                    speed_cmd: &series[6],
-                    period_s: 15.0,
-                });
+                let series = queries::samples(&db, &SERIES_TAGS, to - span, to).await.expect("query");
+                let r = build(&ReportInput::from_series(&series, 15.0));
                 times.push(t.elapsed().as_secs_f64() * 1000.0);
                 n = r.samples;
                 assert_eq!(r.thin.samples as usize, n, "every sample joined");

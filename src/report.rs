@@ -17,6 +17,10 @@ use serde::Serialize;
 /// One tag's samples in time order: `(t_ms, value)`.
 pub type Series = [(i64, f64)];
 
+/// The history tags a report reads, in the order of [`ReportInput::from_series`].
+pub const SERIES_TAGS: [&str; 7] =
+    ["thin.scan", "outer.sp", "inner.pv", "inner.sp", "outer.mode", "inner.mode", "inner.out"];
+
 /// The logged series of a period.
 #[derive(Debug, Clone, Copy)]
 pub struct ReportInput<'a> {
@@ -36,6 +40,23 @@ pub struct ReportInput<'a> {
     pub speed_cmd: &'a Series,
     /// Inner sample period (s): the weight of one sample in the IAE.
     pub period_s: f64,
+}
+
+impl<'a> ReportInput<'a> {
+    /// The series of [`SERIES_TAGS`], in that order (a missing one counts as empty).
+    pub fn from_series(series: &'a [Vec<(i64, f64)>], period_s: f64) -> Self {
+        let s = |k: usize| series.get(k).map_or(&[][..], Vec::as_slice);
+        Self {
+            thin_pv: s(0),
+            thin_sp: s(1),
+            thick_pv: s(2),
+            thick_sp: s(3),
+            outer_mode: s(4),
+            inner_mode: s(5),
+            speed_cmd: s(6),
+            period_s,
+        }
+    }
 }
 
 /// Share (0…1) of the logged samples in each mode.

@@ -253,18 +253,9 @@ pub async fn report(
             ),
         ));
     }
-    let tags = ["thin.scan", "outer.sp", "inner.pv", "inner.sp", "outer.mode", "inner.mode", "inner.out"];
-    let series = queries::samples(&ctx.db, &tags, from_ms, to_ms).await.map_err(query_error)?;
-    let report = crate::report::build(&crate::report::ReportInput {
-        thin_pv: &series[0],
-        thin_sp: &series[1],
-        thick_pv: &series[2],
-        thick_sp: &series[3],
-        outer_mode: &series[4],
-        inner_mode: &series[5],
-        speed_cmd: &series[6],
-        period_s: ctx.cfg.cascade.inner_period_s,
-    });
+    let series = queries::samples(&ctx.db, &crate::report::SERIES_TAGS, from_ms, to_ms).await.map_err(query_error)?;
+    let input = crate::report::ReportInput::from_series(&series, ctx.cfg.cascade.inner_period_s);
+    let report = crate::report::build(&input);
     let mut events = EventCounts { by_kind: BTreeMap::new(), rejected: 0 };
     for (kind, n, rejected) in queries::event_counts(&ctx.db, from_ms, to_ms).await.map_err(query_error)? {
         if kind == "operator" {
@@ -272,7 +263,7 @@ pub async fn report(
         }
         events.by_kind.insert(kind, n);
     }
-    let modes = &series[5];
+    let modes = input.inner_mode;
     Ok(Json(ReportDto {
         from: rfc3339(from_ms),
         to: rfc3339(to_ms),
