@@ -465,7 +465,8 @@ $("#ev-refresh").addEventListener("click", loadEvents);
 // ---------------------------------------------------------------- trends
 
 const TREND_TAGS = {
-  outer: ["outer.pv", "outer.sp", "outer.out"],
+  // The outer loop's PV is its window mean (8 scans); each scan of gauge 2 is shown too.
+  outer: ["outer.pv", "outer.sp", "outer.out", "thin.scan"],
   inner: ["inner.pv", "inner.sp", "inner.out"],
   perf: ["inner.harris", "outer.harris"],
 };
@@ -492,7 +493,7 @@ function chartSeries(id) {
       { label: id === "outer" ? "thin film µm" : "thick sheet µm", stroke: "#1a1a1a", width: 1.5, scale: "y" },
       { label: "setpoint", stroke: "#555", dash: [6, 4], width: 1, scale: "y" },
       { label: id === "outer" ? "output µm" : "speed m/min", stroke: "#2a5db0", width: 1, scale: "out" },
-    ],
+    ].concat(id === "outer" ? [{ label: "thin film per scan µm", stroke: "#999", width: 1, scale: "y" }] : []),
     axes: [{}, { scale: "y" }, { scale: "out", side: 1, grid: { show: false } }],
   };
 }

@@ -261,6 +261,8 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     // Trends from the historian.
     b.click(".tab[data-tab=trends]").await;
     b.wait("window.filmline.trend.data.outer && window.filmline.trend.data.outer[0].length > 10", 20).await;
+    // Gauge 2's scans beside the outer loop's window mean.
+    b.wait("window.filmline.trend.data.outer[4].some((v) => v !== null && v > 80 && v < 90)", 20).await;
     // The inner loop's performance is trended once its window has filled.
     b.wait("(window.filmline.trend.data.perf || [[], []])[1].some((v) => v !== null && v > 0 && v <= 1)", 20).await;
     b.screenshot("trends").await;
