@@ -98,18 +98,23 @@ pub struct Report {
     pub speed_travel_m_per_min: f64,
 }
 
+/// The values of `a` and `b` logged at the same sample times (a merge join: both in time order).
+fn pairs<'a>(a: &'a Series, b: &'a Series) -> impl Iterator<Item = (f64, f64)> + 'a {
+    let mut j = 0;
+    a.iter().filter_map(move |&(t, va)| {
+        while j < b.len() && b[j].0 < t {
+            j += 1;
+        }
+        b.get(j).filter(|&&(tb, _)| tb == t).map(|&(_, vb)| (va, vb))
+    })
+}
+
 /// Deviation KPIs of `pv` against the `sp` logged at the same sample times.
 fn kpi(pv: &Series, sp: &Series, period_s: f64) -> LoopKpi {
     let mut acc = KpiAcc::with_capacity(pv.len());
-    let mut j = 0;
-    for &(t, v) in pv {
-        while j < sp.len() && sp[j].0 < t {
-            j += 1;
-        }
-        if let Some(&(ts, s)) = sp.get(j) {
-            if ts == t && s.is_finite() && s != 0.0 && v.is_finite() {
-                acc.push(v, s, period_s, BAND_PCT);
-            }
+    for (v, s) in pairs(pv, sp) {
+        if s.is_finite() && s != 0.0 && v.is_finite() {
+            acc.push(v, s, period_s, BAND_PCT);
         }
     }
     acc.stats()
@@ -127,18 +132,9 @@ fn shares(modes: &Series) -> ModeShares {
 /// The report of the logged series.
 pub fn build(input: &ReportInput<'_>) -> Report {
     let closed = {
-        let (o, i) = (input.outer_mode, input.inner_mode);
-        let mut j = 0;
-        let mut n = 0usize;
-        for &(t, m) in i {
-            while j < o.len() && o[j].0 < t {
-                j += 1;
-            }
-            if m == 2.0 && o.get(j).is_some_and(|&(to, mo)| to == t && mo == 1.0) {
-                n += 1;
-            }
-        }
-        if i.is_empty() { 0.0 } else { n as f64 / i.len() as f64 }
+        let n =
+            pairs(input.inner_mode, input.outer_mode).filter(|&(inner, outer)| inner == 2.0 && outer == 1.0).count();
+        if input.inner_mode.is_empty() { 0.0 } else { n as f64 / input.inner_mode.len() as f64 }
     };
     Report {
         samples: input.inner_mode.len(),

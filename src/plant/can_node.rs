@@ -51,7 +51,7 @@ impl Nodes {
                 other => return Err(format!("unknown node `{other}` (drive, gauge1, gauge2)")),
             }
         }
-        if n == (Nodes { drive: false, gauge1: false, gauge2: false }) {
+        if !(n.drive || n.gauge1 || n.gauge2) {
             return Err("name at least one node (drive, gauge1, gauge2)".into());
         }
         Ok(n)

@@ -300,6 +300,10 @@ impl Alarms {
     /// Unshelves those whose time is up at `t_ms`; returns them, each with the alarm it raises
     /// again if its condition is still present.
     pub fn expire(&mut self, t_ms: i64) -> Vec<(Shelved, Option<AlarmChange>)> {
+        // Every tick: nothing due (the usual case) allocates nothing.
+        if !self.shelved.iter().any(|s| s.until_ms <= t_ms) {
+            return Vec::new();
+        }
         let (done, keep): (Vec<Shelved>, Vec<Shelved>) =
             std::mem::take(&mut self.shelved).into_iter().partition(|s| s.until_ms <= t_ms);
         self.shelved = keep;

@@ -28,7 +28,12 @@ pub const MAX_AMPLITUDE_PCT: f64 = 5.0;
 pub const MAX_DURATION_S: f64 = 24.0 * 3600.0;
 /// Shortest hold of one level, in loop samples, when none is asked for: three for the inner
 /// loop, two for the outer (its samples are eight times longer), as the offline commissioning.
-pub const DEFAULT_HOLD_SAMPLES: [(LoopId, f64); 2] = [(LoopId::Inner, 3.0), (LoopId::Outer, 2.0)];
+pub fn default_hold_samples(lp: LoopId) -> f64 {
+    match lp {
+        LoopId::Inner => 3.0,
+        LoopId::Outer => 2.0,
+    }
+}
 
 /// What an engineer asks for.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -37,7 +42,7 @@ pub struct ExcitationRequest {
     pub amplitude_pct: f64,
     /// Length (s of line time).
     pub duration_s: f64,
-    /// Shortest time at one level (s); `None`: [`DEFAULT_HOLD_SAMPLES`] loop samples.
+    /// Shortest time at one level (s); `None`: [`default_hold_samples`] loop samples.
     pub min_hold_s: Option<f64>,
 }
 
@@ -76,8 +81,7 @@ impl ExcitationRequest {
                 ),
             );
         }
-        let default_hold = DEFAULT_HOLD_SAMPLES.iter().find(|(l, _)| *l == lp).map_or(1.0, |(_, n)| *n);
-        let hold_s = self.min_hold_s.unwrap_or(default_hold * loop_period_s);
+        let hold_s = self.min_hold_s.unwrap_or(default_hold_samples(lp) * loop_period_s);
         if !hold_s.is_finite() || hold_s < loop_period_s || hold_s > MAX_DURATION_S {
             return err(
                 "min_hold_s",

@@ -130,12 +130,9 @@ impl PerformanceMonitor {
         PerformanceStatus { benchmark: self.last, collected: self.window.len(), needed: self.min_samples }
     }
 
-    /// Starts the window again (the controller changed: its samples are not comparable).
-    pub fn restart(&mut self) {
-        self.reset();
-    }
-
-    fn reset(&mut self) {
+    /// Starts the window again (also from outside: the controller changed, its samples are not
+    /// comparable).
+    pub fn reset(&mut self) {
         self.window.clear();
         self.gap = 0;
         self.last = None;

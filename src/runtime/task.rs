@@ -994,21 +994,23 @@ impl Task {
         };
         let thin_active = self.thin_dev.update(dev(tick.thin.value(), thin_ref));
         let thick_active = self.thick_dev.update(dev(tick.thick.value(), thick_ref));
-        let limit =
-            if widen > 0.0 { format!("{} % (an excitation of ±{widen} % runs)", 1.0 + widen) } else { "1 %".into() };
+        // Only formatted when an alarm is raised.
+        let limit = || {
+            if widen > 0.0 { format!("{} % (an excitation of ±{widen} % runs)", 1.0 + widen) } else { "1 %".into() }
+        };
         let mut changes = Vec::new();
         let thin_pv = tick.thin.value().unwrap_or(f64::NAN);
         let thick_pv = tick.thick.value().unwrap_or(f64::NAN);
         changes.push(self.alarms.set(
             "thin_deviation",
             thin_active,
-            || format!("thin film {thin_pv:.2} µm off setpoint {thin_ref:.2} µm by more than {limit}"),
+            || format!("thin film {thin_pv:.2} µm off setpoint {thin_ref:.2} µm by more than {}", limit()),
             t,
         ));
         changes.push(self.alarms.set(
             "thick_deviation",
             thick_active,
-            || format!("thick sheet {thick_pv:.1} µm off setpoint {thick_ref:.1} µm by more than {limit}"),
+            || format!("thick sheet {thick_pv:.1} µm off setpoint {thick_ref:.1} µm by more than {}", limit()),
             t,
         ));
         for (k, (id, gauge, v)) in
@@ -1308,13 +1310,14 @@ impl Task {
                 // An experiment ends *before* its loop changes mode, while the base setpoint can
                 // still be restored (in CAS the local setpoint would be refused, and the transition
                 // would carry the excited value into the cascade).
+                // The mode table's answer, without applying it.
                 if let Some(x) = &self.excitation {
-                    let (lp, was) = (x.lp(), x.mode());
-                    let mut trial = self.cascade().clone();
-                    if trial.set_mode(*id, *mode).is_ok() && trial.modes().get(lp) != was {
-                        self.end_excitation(End::ModeChanged(trial.modes().get(lp)));
-                    } else if self.cascade().modes().get(lp) != was {
-                        self.end_excitation(End::ModeChanged(self.cascade().modes().get(lp)));
+                    let c = self.cascade();
+                    if let Ok(t) = c.modes().request(*id, *mode, &c.conditions()) {
+                        let to = t.to.get(x.lp());
+                        if to != x.mode() {
+                            self.end_excitation(End::ModeChanged(to));
+                        }
                     }
                 }
                 let r = self.cascade_mut().set_mode(*id, *mode).map(|_| ()).map_err(|e| CommandError::from_cascade(&e));
@@ -1503,7 +1506,7 @@ impl Task {
                     self.ident_before_pi = (*algorithm == Algorithm::Pi).then_some(flags_now);
                     // A benchmark window must not mix two controllers.
                     for m in &mut self.performance {
-                        m.restart();
+                        m.reset();
                     }
                 }
                 ("algorithm".into(), old.into(), new, r)

@@ -9,6 +9,9 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 pub const ADMIN_PW: &str = "admin-password-1";
+/// How long a test waits for a state the line reaches in seconds of real time at its speed-up
+/// (generous: the suite shares two cores with a browser).
+pub const LONG_WAIT: Duration = Duration::from_secs(200);
 
 pub struct TestApp {
     pub app: Option<Application>,
@@ -121,6 +124,18 @@ impl TestApp {
         assert_eq!(s, StatusCode::CREATED, "{v}");
         self.login(name, &pw).await
     }
+    /// The status once it matches `pred`, polled every 10 ms for at most `within`.
+    pub async fn status_until(&self, what: &str, within: Duration, pred: impl Fn(&Value) -> bool) -> Value {
+        let t0 = std::time::Instant::now();
+        loop {
+            let s = self.status().await;
+            if pred(&s) {
+                return s;
+            }
+            assert!(t0.elapsed() < within, "{what}: not within {within:?}");
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+    }
     /// Events of `kind` once one matches `pred` (the writer stores them asynchronously).
     pub async fn event_where(&self, kind: &str, pred: impl Fn(&Value) -> bool) -> Value {
         let mut last = Value::Null;
@@ -202,11 +217,7 @@ async fn two_step_commissioning_over_rest_then_history_events_and_kpis() {
         .await;
     assert_eq!(st, StatusCode::CREATED, "{v}");
     assert_eq!(v["min_hold_s"], 240.0, "two outer samples");
-    let mut s = t.status().await;
-    while !s["excitation"].is_null() {
-        tokio::time::sleep(Duration::from_millis(20)).await;
-        s = t.status().await;
-    }
+    let s = t.status_until("the excitation to end", LONG_WAIT, |s| s["excitation"].is_null()).await;
     assert_eq!(s["loops"]["outer"]["sp"], 85.0, "back to the base");
     // The outer setpoint moved only between outer samples (every 8 inner samples), holding each
     // level at least two of them: a PRBS at the outer loop's own rate.
@@ -711,17 +722,6 @@ async fn restart_resumes_modes_setpoints_and_models_without_a_bump() {
     t.stop().await;
 }
 
-async fn wait_until(t: &TestApp, what: &str, pred: impl Fn(&Value) -> bool) -> Value {
-    for _ in 0..20_000 {
-        let s = t.status().await;
-        if pred(&s) {
-            return s;
-        }
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
-    panic!("timed out waiting for {what}");
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_excitation_identifies_the_inner_loop_ends_on_time_or_on_an_operator_and_is_never_saved_excited() {
     let dir = temp_dir("excitation");
@@ -788,7 +788,7 @@ async fn an_excitation_identifies_the_inner_loop_ends_on_time_or_on_an_operator_
     let sp = mid["loops"]["inner"]["sp"].as_f64().unwrap();
     assert!((sp - base * 0.99).abs() < 1e-9 || (sp - base * 1.01).abs() < 1e-9, "excited setpoint {sp}");
     assert!(mid["excitation"]["switches"].as_u64().unwrap() > 2, "{:#}", mid["excitation"]);
-    let done = wait_until(&t, "the excitation to end", |s| s["excitation"].is_null()).await;
+    let done = t.status_until("the excitation to end", LONG_WAIT, |s| s["excitation"].is_null()).await;
     // A planned deviation: the thick-sheet deviation alarm stayed quiet all through, and while
     // the loop came back to the base after it.
     t.wait_line(150.0).await;
@@ -855,7 +855,7 @@ async fn an_excitation_identifies_the_inner_loop_ends_on_time_or_on_an_operator_
     let (s, _) = t.call(&t.token, M::POST, "/api/v1/loops/inner/excitation", Some(start(2.0, 1800.0))).await;
     assert_eq!(s, StatusCode::CREATED);
     assert_eq!(t.put("/api/v1/algorithm", json!({"algorithm": "pi"})).await.0, StatusCode::OK);
-    let pi = wait_until(&t, "the excitation to end", |s| s["excitation"].is_null()).await;
+    let pi = t.status_until("the excitation to end", LONG_WAIT, |s| s["excitation"].is_null()).await;
     assert_eq!(pi["loops"]["inner"]["sp"], 1035.0);
     t.event_where("control", |e| e["message"].as_str().unwrap_or("").contains("identification was frozen")).await;
     assert_eq!(t.put("/api/v1/algorithm", json!({"algorithm": "gpc"})).await.0, StatusCode::OK);
@@ -863,7 +863,7 @@ async fn an_excitation_identifies_the_inner_loop_ends_on_time_or_on_an_operator_
     // A restart in the middle of one: the saved setpoint is the base, and it does not resume.
     let (s, _) = t.call(&t.token, M::POST, "/api/v1/loops/inner/excitation", Some(start(2.0, 1800.0))).await;
     assert_eq!(s, StatusCode::CREATED);
-    let excited = wait_until(&t, "an excited setpoint", |s| s["loops"]["inner"]["sp"] != 1035.0).await;
+    let excited = t.status_until("an excited setpoint", LONG_WAIT, |s| s["loops"]["inner"]["sp"] != 1035.0).await;
     assert!(!excited["excitation"].is_null());
     let dir = t.stop().await;
     let t = spawn_app_with(test_config(&dir, 1000.0), dir.clone()).await;
@@ -876,9 +876,9 @@ async fn an_excitation_identifies_the_inner_loop_ends_on_time_or_on_an_operator_
     // Leaving AUTO ends it, back to the base.
     let (s, _) = t.call(&t.token, M::POST, "/api/v1/loops/inner/excitation", Some(start(2.0, 1800.0))).await;
     assert_eq!(s, StatusCode::CREATED);
-    wait_until(&t, "an excited setpoint", |s| s["loops"]["inner"]["sp"] != 1035.0).await;
+    t.status_until("an excited setpoint", LONG_WAIT, |s| s["loops"]["inner"]["sp"] != 1035.0).await;
     assert_eq!(t.put("/api/v1/loops/inner/mode", json!({"mode": "MAN"})).await.0, StatusCode::OK);
-    let s2 = wait_until(&t, "the excitation to end", |s| s["excitation"].is_null()).await;
+    let s2 = t.status_until("the excitation to end", LONG_WAIT, |s| s["excitation"].is_null()).await;
     assert_eq!(s2["loops"]["inner"]["sp"], 1035.0);
     t.event_where("control", |e| e["message"].as_str().unwrap_or("").contains("the loop went to MAN")).await;
     t.stop().await;
@@ -1292,10 +1292,11 @@ async fn an_alarm_shelved_for_a_calibration_stays_quiet_survives_a_restart_and_r
     assert_eq!(s2["shelved"][0]["id"], "thin_gauge", "{:#}", s2["shelved"]);
     assert!(!s2["alarms"].as_array().unwrap().iter().any(|a| a["id"] == "thin_gauge"));
     // Time up: back, unacknowledged, as the gauge is still off the sheet.
-    let back = wait_until(&t, "the shelf to expire", |s| {
-        s["alarms"].as_array().unwrap().iter().any(|a| a["id"] == "thin_gauge" && a["state"] == "active_unacked")
-    })
-    .await;
+    let back = t
+        .status_until("the shelf to expire", LONG_WAIT, |s| {
+            s["alarms"].as_array().unwrap().iter().any(|a| a["id"] == "thin_gauge" && a["state"] == "active_unacked")
+        })
+        .await;
     assert_eq!(back["shelved"], json!([]));
     let until = s2["shelved"][0]["until_ms"].as_i64().unwrap();
     assert!(back["t_ms"].as_i64().unwrap() >= until, "not before its time");
@@ -1307,8 +1308,10 @@ async fn an_alarm_shelved_for_a_calibration_stays_quiet_survives_a_restart_and_r
     assert_eq!(s, StatusCode::OK);
     let (s, v) = t.call(&t.token, M::POST, "/api/v1/alarms/thin_gauge/unshelve", None).await;
     assert_eq!(s, StatusCode::OK, "{v}");
-    wait_until(&t, "the alarm to return", |s| s["alarms"].as_array().unwrap().iter().any(|a| a["id"] == "thin_gauge"))
-        .await;
+    t.status_until("the alarm to return", LONG_WAIT, |s| {
+        s["alarms"].as_array().unwrap().iter().any(|a| a["id"] == "thin_gauge")
+    })
+    .await;
     t.stop().await;
 }
 

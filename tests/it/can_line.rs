@@ -188,19 +188,17 @@ async fn drive_and_gauges_as_separate_nodes_a_dead_gauge_node_sheds_the_loops_an
     // The gauge node dies; the drive node goes on. The HMI holds the output, then sheds.
     let _ = gauge_stop.send(true);
     let _ = gauge_task.await;
-    let mut shed = None;
-    for _ in 0..750 {
-        tokio::time::sleep(Duration::from_millis(20)).await;
-        let s = t.status().await;
-        // Shed first, the alarm a scan later (two bad scans in a row).
-        if s["loops"]["inner"]["mode"] == "MAN"
-            && s["alarms"].as_array().unwrap().iter().any(|a| a["id"] == "thick_gauge")
-        {
-            shed = Some(s);
-            break;
-        }
-    }
-    let s = shed.expect("inner loop not shed with the gauge alarm within 15 s of gauge 1 going silent (timeout 4 s)");
+    // Shed first, the alarm a scan later (two bad scans in a row).
+    let s = t
+        .status_until(
+            "inner loop shed with the gauge alarm after gauge 1 went silent (timeout 4 s)",
+            Duration::from_secs(15),
+            |s| {
+                s["loops"]["inner"]["mode"] == "MAN"
+                    && s["alarms"].as_array().unwrap().iter().any(|a| a["id"] == "thick_gauge")
+            },
+        )
+        .await;
     assert!(s["line"]["ready"].as_bool().unwrap(), "the drive is still there: {}", s["line"]);
     assert!(!s["alarms"].as_array().unwrap().iter().any(|a| a["id"] == "drive_fault"), "{}", s["alarms"]);
     let held = s["line"]["speed_m_per_min"].as_f64().unwrap();
@@ -208,15 +206,8 @@ async fn drive_and_gauges_as_separate_nodes_a_dead_gauge_node_sheds_the_loops_an
     t.event_where("mode", |e| e["message"].as_str().unwrap_or("").contains("→ Man")).await;
     // A new gauge node: measured again, and nothing resumes by itself.
     let (_g2, _g2_task) = start_nodes(&url, speedup, gauges).await;
-    let mut good = false;
-    for _ in 0..750 {
-        tokio::time::sleep(Duration::from_millis(20)).await;
-        if t.status().await["loops"]["inner"]["pv_quality"] == "good" {
-            good = true;
-            break;
-        }
-    }
-    assert!(good, "gauge 1 not measured again");
+    t.status_until("gauge 1 measured again", Duration::from_secs(15), |s| s["loops"]["inner"]["pv_quality"] == "good")
+        .await;
     assert_eq!(t.status().await["loops"]["inner"]["mode"], "MAN");
     t.stop().await;
 }
