@@ -116,6 +116,7 @@ function setConnected(on, note) {
     const d = $("#confirm");
     if (d.open) d.close("cancel");
     S.tuningLoaded = false;
+    S.modelLoaded = false;
   }
   S.connected = on;
   document.body.classList.toggle("disconnected", !on);
@@ -206,6 +207,7 @@ function render() {
   renderAlarms(s);
   renderWizard(s);
   renderAlgorithm(s);
+  renderModelNow(s);
   if (!S.tuningLoaded) loadTuningForm();
 }
 
@@ -738,16 +740,20 @@ $("#wiz-outer-tune").addEventListener("click", () => openTuning("outer"));
 
 // ---------------------------------------------------------------- tuning
 
-function loadTuningForm() {
-  if (!S.snap) return;
-  const l = S.snap.loops[$("#tun-loop").value];
-  $("#tun-n1").value = l.tuning.n1; $("#tun-n2").value = l.tuning.n2; $("#tun-nu").value = l.tuning.nu;
-  $("#tun-lambda").value = l.tuning.lambda; $("#tun-out-min").value = l.out_min; $("#tun-out-max").value = l.out_max;
-  $("#tun-rate").value = l.out_rate_max;
+/// Fills the tuning form from `t` (the server's answer to a change), or from the snapshot.
+function loadTuningForm(t) {
+  if (!t) {
+    if (!S.snap) return;
+    const l = S.snap.loops[$("#tun-loop").value];
+    t = { ...l.tuning, out_min: l.out_min, out_max: l.out_max, out_rate_max: l.out_rate_max };
+  }
+  $("#tun-n1").value = t.n1; $("#tun-n2").value = t.n2; $("#tun-nu").value = t.nu;
+  $("#tun-lambda").value = t.lambda; $("#tun-out-min").value = t.out_min; $("#tun-out-max").value = t.out_max;
+  $("#tun-rate").value = t.out_rate_max;
   S.tuningLoaded = true;
 }
-$("#tun-loop").addEventListener("change", loadTuningForm);
-$("#tun-reload").addEventListener("click", loadTuningForm);
+$("#tun-loop").addEventListener("change", () => loadTuningForm());
+$("#tun-reload").addEventListener("click", () => loadTuningForm());
 
 function tuningForm() {
   const n = (sel, what) => numberFrom($(sel), what);
@@ -778,8 +784,73 @@ $("#tun-apply").addEventListener("click", async () => {
   try { t = tuningForm(); } catch (e) { $("#tun-msg").textContent = e.message; return; }
   const text = `${id} tuning: N1 ${l.tuning.n1}→${t.n1}, N2 ${l.tuning.n2}→${t.n2}, Nu ${l.tuning.nu}→${t.nu}, λ ${l.tuning.lambda}→${t.lambda}, out [${l.out_min}, ${l.out_max}]→[${t.out_min}, ${t.out_max}], rate ${l.out_rate_max}→${t.out_rate_max}`;
   if (!(await confirmChange(text))) return;
-  try { await api("PUT", `/api/v1/loops/${id}/tuning`, t); await refreshStatus(); loadTuningForm(); }
+  // The form shows the server's answer: a status refresh already in flight may predate the change.
+  try { loadTuningForm(await api("PUT", `/api/v1/loops/${id}/tuning`, t)); await refreshStatus(); }
   catch (e) { $("#tun-msg").textContent = e.message; }
+});
+
+// ---------------------------------------------------------------- model (load one identified offline)
+
+/// Fills the model form from `m` (the server's answer to a load), or from the snapshot.
+function loadModelForm(m) {
+  if (!m) {
+    if (!S.snap) return;
+    m = S.snap.loops[$("#tun-loop").value].model;
+  }
+  $("#mdl-a").value = m.a.join(", "); $("#mdl-b").value = m.b.join(", "); $("#mdl-d").value = m.delay;
+  S.modelLoaded = true;
+}
+$("#tun-loop").addEventListener("change", () => loadModelForm());
+$("#mdl-reload").addEventListener("click", () => loadModelForm());
+
+function renderModelNow(s) {
+  const m = s.loops[$("#tun-loop").value].model;
+  $("#mdl-now").textContent = `in use: ${modelText(m)}`;
+  if (!S.modelLoaded) loadModelForm();
+}
+
+/// A comma- or space-separated list of numbers; refuses anything else, naming the polynomial.
+function coefficients(input, what) {
+  const parts = input.value.split(/[\s,;]+/).filter((p) => p !== "");
+  if (!parts.length) throw new Error(`enter the coefficients of ${what}`);
+  return parts.map((p) => {
+    const v = Number(p);
+    if (!Number.isFinite(v)) throw new Error(`${what}: "${p}" is not a number`);
+    return v;
+  });
+}
+
+$("#mdl-preview").addEventListener("click", async () => {
+  $("#mdl-msg").textContent = "";
+  const l = S.snap.loops[$("#tun-loop").value];
+  try {
+    const a = coefficients($("#mdl-a"), "A"), b = coefficients($("#mdl-b"), "B");
+    const n2 = Math.max(l.tuning.n2, l.model.delay + 20);
+    const [now, next] = await Promise.all([
+      api("POST", "/api/v1/design", { a: l.model.a, b: l.model.b, delay: l.model.delay, n1: 1, n2, nu: 1, lambda: 1, samples: 2 }),
+      api("POST", "/api/v1/design", { a, b, delay: l.model.delay, n1: 1, n2, nu: 1, lambda: 1, samples: 2 }),
+    ]);
+    const g0 = [0, ...now.step_response], g1 = [0, ...next.step_response];
+    const el = $("#mdl-chart");
+    if (S.mdlChart) S.mdlChart.destroy();
+    S.mdlChart = new uPlot({ width: Math.max(300, el.clientWidth || 800), height: 240, scales: { x: { time: false } },
+      series: [{ label: "sample" }, { label: "in use (%/%)", stroke: "#777", dash: [6, 4] }, { label: "entered (%/%)", stroke: "#1a1a1a", width: 1.5 }] },
+      [g1.map((_, k) => k), g0, g1], el);
+  } catch (e) { $("#mdl-msg").textContent = e.message; }
+});
+
+$("#mdl-load").addEventListener("click", async () => {
+  $("#mdl-msg").textContent = "";
+  const id = $("#tun-loop").value;
+  await refreshStatus();
+  const m = S.snap.loops[id].model;
+  let a, b;
+  try { a = coefficients($("#mdl-a"), "A"); b = coefficients($("#mdl-b"), "B"); } catch (e) { $("#mdl-msg").textContent = e.message; return; }
+  const text = `${id} model: A [${m.a.map((v) => fmt(v, 4)).join(", ")}] → [${a.join(", ")}], B [${m.b.map((v) => fmt(v, 4)).join(", ")}] → [${b.join(", ")}]` +
+    (S.snap.algorithm === "pi" ? " (the PI backup is re-tuned from it)" : "");
+  if (!(await confirmChange(text))) return;
+  try { loadModelForm(await api("PUT", `/api/v1/loops/${id}/model`, { a, b })); await refreshStatus(); }
+  catch (e) { $("#mdl-msg").textContent = e.message; }
 });
 
 // ---------------------------------------------------------------- controller (GPC / PI backup)

@@ -4,12 +4,13 @@
 use super::auth::{Engineer, Operator, Reader, User};
 use super::error::ApiError;
 use super::{ApiContext, ApiJson};
+use crate::control::cascade::ModelSpec;
 use crate::control::design::design as gpc_design;
 use crate::control::modes::{LoopId, Mode};
 use crate::control::{Carima, Constraints, GpcTuning};
 use crate::plant::disturbance::Disturbances;
 use crate::runtime::excitation::ExcitationRequest;
-use crate::runtime::task::{LoopSnapshot, Request, Snapshot, TuningRequest};
+use crate::runtime::task::{LoopSnapshot, ModelSnapshot, Request, Snapshot, TuningRequest};
 use axum::Json;
 use axum::extract::{Path, State};
 use axum::http::StatusCode;
@@ -315,13 +316,45 @@ pub async fn get_model(
     Path(name): Path<String>,
 ) -> Result<Response, ApiError> {
     let id = loop_id(&name)?;
-    let s = snapshot(&ctx);
-    let m = &pick(&s, id).model;
+    model_json(&pick(&snapshot(&ctx), id).model)
+}
+
+/// A loop's model as `GET …/model` answers it (with `last_update` in RFC 3339).
+fn model_json(m: &ModelSnapshot) -> Result<Response, ApiError> {
     let mut v = serde_json::to_value(m).map_err(ApiError::internal)?;
     if let Some(t) = m.last_update_ms {
         v["last_update"] = serde_json::Value::String(super::rfc3339(t));
     }
     Ok(Json(v).into_response())
+}
+
+/// `PUT /api/v1/loops/{loop}/model` body: a model in the units `GET …/model` shows (percent of
+/// the loop's nominal point), so a model read earlier can be put back as it was.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelBody {
+    /// `[1, a1 … a_na]`.
+    pub a: Vec<f64>,
+    /// `[b0 … b_{nb−1}]`.
+    pub b: Vec<f64>,
+    /// Dead time in loop samples; absent: the loop's.
+    #[serde(default)]
+    pub delay: Option<usize>,
+}
+
+/// `PUT /api/v1/loops/{loop}/model`: the loop's GPC (and identifier) take the given model.
+pub async fn put_model(
+    State(ctx): State<ApiContext>,
+    Engineer(user): Engineer,
+    Path(name): Path<String>,
+    body: ApiJson<ModelBody>,
+) -> Result<Response, ApiError> {
+    let id = loop_id(&name)?;
+    let b = body.0;
+    let delay = b.delay.unwrap_or_else(|| pick(&snapshot(&ctx), id).model.delay);
+    let spec = ModelSpec { a: b.a, b: b.b, delay };
+    let s = ctx.runtime.request(&user.name, Request::LoadModel(id, spec)).await?;
+    model_json(&pick(&s, id).model)
 }
 
 /// `PUT /api/v1/loops/{loop}/identification` body.
@@ -355,7 +388,7 @@ pub async fn put_identification(
             Request::Identification { lp: id, enabled: b.enabled, beta_min: b.beta_min, reset: b.reset },
         )
         .await?;
-    Ok(Json(&pick(&s, id).model).into_response())
+    model_json(&pick(&s, id).model)
 }
 
 /// `POST /api/v1/design` body: the `filmline design` arguments.

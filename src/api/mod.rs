@@ -102,6 +102,7 @@ pub const ROUTES: &[(&str, &str, &str, &str)] = &[
     ("GET", "/api/v1/loops/{loop}/tuning", "viewer", "N1, N2, Nu, λ and the output limits"),
     ("PUT", "/api/v1/loops/{loop}/tuning", "engineer", "Change tuning and output limits"),
     ("GET", "/api/v1/loops/{loop}/model", "viewer", "A, B, d, source, last update, checks"),
+    ("PUT", "/api/v1/loops/{loop}/model", "engineer", "Load a model (A, B, d as GET shows it) into the GPC"),
     ("PUT", "/api/v1/loops/{loop}/identification", "engineer", "Run or freeze RLS, β_min, covariance reset"),
     (
         "POST",
@@ -148,7 +149,7 @@ pub fn router(ctx: ApiContext) -> Router {
         .route("/loops/{loop}/setpoint", put(loops::put_setpoint))
         .route("/loops/{loop}/output", put(loops::put_output))
         .route("/loops/{loop}/tuning", get(loops::get_tuning).put(loops::put_tuning))
-        .route("/loops/{loop}/model", get(loops::get_model))
+        .route("/loops/{loop}/model", get(loops::get_model).put(loops::put_model))
         .route("/loops/{loop}/identification", put(loops::put_identification))
         .route("/loops/{loop}/excitation", post(loops::post_excitation).delete(loops::delete_excitation))
         .route("/algorithm", put(loops::put_algorithm))

@@ -838,6 +838,46 @@ impl Cascade {
         Ok(())
     }
 
+    /// Hands a loop a given model (`A = [1, a1 …]`, `B`, delay as in [`ModelSpec`], normalised
+    /// units), one identified offline or saved earlier: the GPC uses it from the next sample,
+    /// and the identifier takes it as its estimate and accepted model (so identification, if it
+    /// runs, moves on from it; covariance kept). The orders and delay must be the loop's, and
+    /// the model must pass the loop's checks. On PI the PI is re-tuned from it by SIMC (a tuning
+    /// change is bumpless in its velocity form). Validated first; on error nothing changes.
+    pub fn load_model(&mut self, id: LoopId, spec: &ModelSpec) -> Result<(), CascadeError> {
+        let algorithm = self.algorithm;
+        let lp = self.lp_mut(id);
+        let delay = lp.gpc.model().delay();
+        if spec.delay != delay {
+            return Err(ControlError::invalid(
+                "delay",
+                format!("the loop's delay is {delay} samples; another delay needs a configuration change"),
+            )
+            .into());
+        }
+        let Some((&first, a_tail)) = spec.a.split_first() else {
+            return Err(ControlError::invalid("a", "needs [1, a1 …]").into());
+        };
+        if first != 1.0 {
+            return Err(ControlError::invalid("a", "must start with 1 (A = [1, a1 …])").into());
+        }
+        let mut ident = lp.ident.clone();
+        ident.set_estimate(a_tail, &spec.b)?;
+        let mut gpc = lp.gpc.clone();
+        gpc.update_coefficients(ident.good_a(), ident.good_b())?;
+        let pi = match algorithm {
+            Algorithm::Pi => Some(simc(&fopdt(gpc.model(), lp.period_s)?, lp.cfg.pi_tau_c_s)?),
+            Algorithm::Gpc => None,
+        };
+        if let Some(t) = pi {
+            lp.pi.set_tuning(t)?;
+        }
+        lp.ident = ident;
+        lp.gpc = gpc;
+        lp.report.model_gain = lp.gpc.model().steady_state_gain();
+        Ok(())
+    }
+
     /// One loop's part of the last report.
     pub fn loop_report(&self, id: LoopId) -> &LoopReport {
         match id {

@@ -471,6 +471,36 @@ impl<L: ForgettingLaw> Identifier<L> {
         }
         Ok(())
     }
+    /// Replaces the estimate by a given model `A = [1, a_tail…]`, `B = b` (one identified offline,
+    /// or saved earlier), which must have this identifier's orders and pass its [`ModelChecks`];
+    /// it becomes the accepted model at once. The covariance is kept: how fast the estimate moves
+    /// on from it is the identifier's as before. Returns the model's gain; on error nothing
+    /// changes.
+    pub fn set_estimate(&mut self, a_tail: &[f64], b: &[f64]) -> Result<f64, ControlError> {
+        let (na, nb) = (self.cfg.na, self.cfg.nb);
+        if a_tail.len() != na {
+            return Err(ControlError::invalid("a", format!("needs 1 + na = {} coefficients [1, a1 …]", na + 1)));
+        }
+        if b.len() != nb {
+            return Err(ControlError::invalid("b", format!("needs nb = {nb} coefficients [b0 …]")));
+        }
+        if a_tail.iter().any(|v| !v.is_finite()) {
+            return Err(ControlError::invalid("a", "coefficients must be finite"));
+        }
+        if b.iter().any(|v| !v.is_finite()) {
+            return Err(ControlError::invalid("b", "coefficients must be finite"));
+        }
+        let gain = self.checks.check(a_tail, b).map_err(|r| {
+            let field = if matches!(r, Rejection::Unstable) { "a" } else { "b" };
+            ControlError::invalid(field, format!("refused by the loop's model checks: {r}"))
+        })?;
+        self.theta.as_mut_slice()[..na].copy_from_slice(a_tail);
+        self.theta.as_mut_slice()[na..].copy_from_slice(b);
+        self.good_a[..na].copy_from_slice(a_tail);
+        self.good_b[..nb].copy_from_slice(b);
+        self.good_gain = Some(gain);
+        Ok(gain)
+    }
     /// `a1 … a_na` of the last accepted model.
     pub fn good_a(&self) -> &[f64] {
         &self.good_a[..self.cfg.na]

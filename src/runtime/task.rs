@@ -75,6 +75,8 @@ pub enum Request {
     },
     /// Unshelve an alarm.
     Unshelve(String),
+    /// Hand a loop a given model (see [`Cascade::load_model`]).
+    LoadModel(LoopId, ModelSpec),
 }
 
 /// New tuning; absent fields keep their value.
@@ -206,9 +208,10 @@ pub struct ModelSnapshot {
     pub delay: usize,
     /// Steady-state gain (%/%).
     pub gain: Option<f64>,
-    /// `configured` until the identifier has accepted an estimate, then `identified`.
+    /// `configured` until the identifier has accepted an estimate (`identified`) or an engineer
+    /// has loaded one (`loaded`); the later of the two.
     pub source: &'static str,
-    /// When an estimate was last accepted (ms).
+    /// When an estimate was last accepted or loaded (ms).
     pub last_update_ms: Option<i64>,
     /// Identification running.
     pub identification: bool,
@@ -371,6 +374,9 @@ pub struct PersistedState {
     /// Shelved alarms (a restart must neither unshelve early nor forget one).
     #[serde(default)]
     pub shelved: Vec<Shelved>,
+    /// When an engineer last loaded each loop's model (`[outer, inner]`, ms).
+    #[serde(default)]
+    pub loaded_ms: [Option<i64>; 2],
 }
 
 /// One loop's persisted state.
@@ -486,6 +492,8 @@ struct Task {
     resume: Option<ModeState>,
     last_pv_ms: [Option<i64>; 2],
     last_model_ms: [Option<i64>; 2],
+    /// When an engineer last loaded each loop's model; slots as `last_model_ms`.
+    loaded_ms: [Option<i64>; 2],
     last_verdict: [Option<Verdict>; 2],
     bad_scans: [u32; 2],
     /// Lane sums and counts of the scan in progress, per gauge.
@@ -548,6 +556,7 @@ pub fn spawn(
         resume: resume.map(|s| s.modes),
         last_pv_ms: [None; 2],
         last_model_ms: resume.map_or([None; 2], |s| s.identified_ms),
+        loaded_ms: resume.map_or([None; 2], |s| s.loaded_ms),
         last_verdict: [None; 2],
         bad_scans: [0; 2],
         lane_acc: [Vec::new(), Vec::new()],
@@ -1161,6 +1170,7 @@ impl Task {
             alarms: self.alarms.saved(),
             identification_before_pi: self.ident_before_pi,
             shelved: self.alarms.shelved().to_vec(),
+            loaded_ms: self.loaded_ms,
         };
         match serde_json::to_string(&state) {
             Ok(json) => self.send_history(Record::State { t_ms: self.now_ms(), json }),
@@ -1180,6 +1190,8 @@ impl Task {
             };
             let ident = c.identifier(id);
             let m = c.gpc(id).model();
+            // Model slots: 0 = outer, 1 = inner.
+            let slot = usize::from(id == LoopId::Inner);
             let (quality, rejection) = match self.last_verdict[k] {
                 None => (Quality::None, None),
                 Some(Verdict::Good(_)) => (Quality::Good, None),
@@ -1210,12 +1222,12 @@ impl Task {
                     b: m.b().to_vec(),
                     delay: m.delay(),
                     gain: m.steady_state_gain(),
-                    source: if self.last_model_ms[if id == LoopId::Outer { 0 } else { 1 }].is_some() {
-                        "identified"
-                    } else {
-                        "configured"
+                    source: match (self.last_model_ms[slot], self.loaded_ms[slot]) {
+                        (None, _) => "configured",
+                        (Some(t), Some(l)) if l >= t => "loaded",
+                        (Some(_), _) => "identified",
                     },
-                    last_update_ms: self.last_model_ms[if id == LoopId::Outer { 0 } else { 1 }],
+                    last_update_ms: self.last_model_ms[slot],
                     identification: cfg.identification,
                     beta_min: cfg.rls.beta_min,
                     beta: last.beta,
@@ -1452,6 +1464,23 @@ impl Task {
                 // The reason as asked, cut to the longest allowed (a refused one may be any size).
                 let reason: String = reason.trim().chars().take(super::alarms::MAX_REASON_CHARS).collect();
                 (format!("alarm.{id}.shelve"), old, format!("shelved for {minutes} min: {reason}"), r)
+            }
+            Request::LoadModel(id, spec) => {
+                let text = |a: &[f64], b: &[f64], d: usize| format!("A={a:?} B={b:?} d={d}");
+                let m = self.cascade().gpc(*id).model();
+                let old = text(m.a(), m.b(), m.delay());
+                let mut new = text(&spec.a, &spec.b, spec.delay);
+                let r = self.cascade_mut().load_model(*id, spec).map_err(|e| CommandError::from_cascade(&e));
+                if r.is_ok() {
+                    let slot = usize::from(*id == LoopId::Inner);
+                    self.last_model_ms[slot] = Some(t);
+                    self.loaded_ms[slot] = Some(t);
+                    if self.cascade().algorithm() == Algorithm::Pi {
+                        let p = self.cascade().pi(*id).tuning();
+                        new.push_str(&format!(" (PI re-tuned: kc={:.4} ti_s={:.1})", p.kc, p.ti_s));
+                    }
+                }
+                (format!("{id}.model"), old, new, r)
             }
             Request::Unshelve(id) => {
                 let old = self.shelf_text(id);

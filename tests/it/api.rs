@@ -319,6 +319,14 @@ async fn every_write_route_refuses_bad_input_naming_the_field_and_changes_nothin
         (M::PUT, "/api/v1/loops/inner/tuning", json!({"n2": 4, "out_min": 50.0}), StatusCode::BAD_REQUEST, "out_max"),
         (M::PUT, "/api/v1/loops/inner/tuning", json!({"lambda": -1.0}), StatusCode::BAD_REQUEST, "lambda"),
         (M::PUT, "/api/v1/loops/inner/identification", json!({"beta_min": 2.0}), StatusCode::BAD_REQUEST, "beta_min"),
+        (M::PUT, "/api/v1/loops/inner/model", json!({"a": [1.0, -0.2], "b": [-0.4]}), StatusCode::BAD_REQUEST, "a"),
+        (
+            M::PUT,
+            "/api/v1/loops/inner/model",
+            json!({"a": [1.0, -0.2, 0.0], "b": [0.4, 0.24, 0.0]}),
+            StatusCode::BAD_REQUEST,
+            "b",
+        ),
         (M::PUT, "/api/v1/algorithm", json!({"algorithm": "mpc"}), StatusCode::BAD_REQUEST, "algorithm"),
         (M::PUT, "/api/v1/algorithm", json!({}), StatusCode::BAD_REQUEST, "algorithm"),
         (
@@ -385,7 +393,9 @@ async fn every_write_route_refuses_bad_input_naming_the_field_and_changes_nothin
         for k in ["mode", "sp", "tuning", "out_min", "out_max", "out_rate_max"] {
             assert_eq!(before["loops"][lp][k], after["loops"][lp][k], "{lp}.{k}");
         }
-        assert_eq!(before["loops"][lp]["model"]["beta_min"], after["loops"][lp]["model"]["beta_min"]);
+        for k in ["beta_min", "a", "b", "source"] {
+            assert_eq!(before["loops"][lp]["model"][k], after["loops"][lp]["model"][k], "{lp}.model.{k}");
+        }
     }
     assert_eq!(before["disturbances"], after["disturbances"]);
     assert_eq!(before["algorithm"], after["algorithm"]);
@@ -436,6 +446,8 @@ async fn roles_are_enforced_on_every_route() {
         (M::GET, "/api/v1/profile", json!(null), 0),
         (M::PUT, "/api/v1/loops/inner/tuning", json!({"lambda": 0.5}), 2),
         (M::PUT, "/api/v1/loops/inner/identification", json!({"enabled": true}), 2),
+        // The configured model (the loops are in MAN: nothing identified yet).
+        (M::PUT, "/api/v1/loops/inner/model", json!({"a": [1.0, -0.2, 0.0], "b": [-0.4, -0.24, 0.0]}), 2),
         (M::PUT, "/api/v1/algorithm", json!({"algorithm": "gpc"}), 2),
         (M::GET, "/api/v1/sim/disturbances", json!(null), 2),
         (M::PUT, "/api/v1/sim/disturbances", json!({}), 2),
@@ -948,8 +960,10 @@ async fn the_production_report_of_a_period_uses_the_logged_samples() {
     let none = t.get(&format!("/api/v1/report?from={}&to={}", urlencode(&early), urlencode(&from))).await;
     assert_eq!((none["samples"].as_u64(), none["first_sample"].is_null()), (Some(0), true), "{none:#}");
     // The default period is the last 8 h (a shift), here the whole run.
-    let r = t.get("/api/v1/report").await;
-    assert!(r["samples"].as_u64().unwrap() > n);
+    // (The samples after `to` may still be in the writer's buffer: the first sample says it.)
+    let all = t.get("/api/v1/report").await;
+    assert!(all["samples"].as_u64().unwrap() >= n, "{all:#}");
+    assert_eq!(all["first_sample"], r["first_sample"]);
     use reqwest::Method as M;
     for (path, field) in [
         (format!("/api/v1/report?from={}&to={}", urlencode(&to), urlencode(&from)), "to"),
@@ -992,6 +1006,8 @@ async fn switching_to_the_pi_backup_and_back_is_bumpless_audited_and_survives_a_
     let (s, v) = t.put("/api/v1/algorithm", json!({"algorithm": "pi"})).await;
     assert_eq!(s, StatusCode::OK, "{v}");
     assert_eq!(v["algorithm"], "pi");
+    // The models at the switch (the inner one may have moved on since `before`).
+    let at_switch = v.clone();
     for lp in ["inner", "outer"] {
         let l = &v["loops"][lp];
         // SIMC from the model in use: the sign of the process gain, a positive integral time.
@@ -1034,7 +1050,7 @@ async fn switching_to_the_pi_backup_and_back_is_bumpless_audited_and_survives_a_
     let (s, v) = t.put("/api/v1/algorithm", json!({"algorithm": "gpc"})).await;
     assert_eq!(s, StatusCode::OK, "{v}");
     assert_eq!(v["algorithm"], "gpc");
-    assert_eq!(v["loops"]["inner"]["model"]["a"], before["loops"]["inner"]["model"]["a"]);
+    assert_eq!(v["loops"]["inner"]["model"]["a"], at_switch["loops"]["inner"]["model"]["a"]);
     // Identification as before the PI froze it (outer off: remembered across the restart, where
     // the configuration says on), with the change asked for on PI (inner off).
     assert_eq!(before["loops"]["inner"]["model"]["identification"], true);
@@ -1340,5 +1356,58 @@ async fn a_kiosk_reads_status_only_and_sessions_expire() {
     tokio::time::sleep(Duration::from_millis(1700)).await;
     let (s, _) = t.call(&t.token, reqwest::Method::GET, "/api/v1/auth/me", None).await;
     assert_eq!(s, StatusCode::UNAUTHORIZED, "expired session");
+    t.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_engineer_loads_a_model_that_is_checked_audited_and_kept_across_a_restart() {
+    let dir = temp_dir("model");
+    let t = spawn_app_with(test_config(&dir, 200.0), dir.clone()).await;
+    t.wait_line(30.0).await;
+    assert_eq!(t.put("/api/v1/loops/inner/identification", json!({"enabled": false})).await.0, StatusCode::OK);
+    let before = t.get("/api/v1/loops/inner/model").await;
+    assert_eq!(before["source"], "configured", "{before}");
+    let a = before["a"].clone();
+    let scaled: Vec<f64> = before["b"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap() * 1.25).collect();
+    let d = before["delay"].as_u64().unwrap();
+    for (body, field) in [
+        (json!({"a": a, "b": scaled, "delay": d + 1}), "delay"),
+        (json!({"a": [2.0, -0.2, 0.0], "b": scaled}), "a"),
+        (json!({"a": a}), "b"),
+        (json!({"a": a, "b": scaled, "gain": -1.0}), "gain"),
+        (json!({"a": a, "b": [-40.0, 0.0, 0.0]}), "b"),
+    ] {
+        let (s, v) = t.put("/api/v1/loops/inner/model", body.clone()).await;
+        assert_error(s, &v, StatusCode::BAD_REQUEST, field);
+        let now = t.get("/api/v1/loops/inner/model").await;
+        assert_eq!((&now["a"], &now["b"]), (&before["a"], &before["b"]), "{body} changed the model");
+    }
+    let operator = t.add_user("olga", "operator").await;
+    let (s, _) =
+        t.call(&operator, reqwest::Method::PUT, "/api/v1/loops/inner/model", Some(json!({"a": a, "b": scaled}))).await;
+    assert_eq!(s, StatusCode::FORBIDDEN);
+
+    let (s, v) = t.put("/api/v1/loops/inner/model", json!({"a": a, "b": scaled})).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    assert_eq!(v["b"], json!(scaled));
+    assert_eq!(v["source"], "loaded");
+    assert!(v["last_update"].is_string(), "{v}");
+    let gain = |m: &Value| m["gain"].as_f64().unwrap();
+    assert!((gain(&v) - 1.25 * gain(&before)).abs() < 1e-9, "{v}");
+    assert_eq!(t.status().await["loops"]["inner"]["model"]["b"], json!(scaled));
+    t.event_where("operator", |e| {
+        e["action"] == "inner.model"
+            && e["result"] == "ok"
+            && e["old"].as_str().is_some_and(|o| o.starts_with("A=[1.0, -0.2"))
+            && e["new"].as_str().is_some_and(|n| n.contains(&format!("{:?}", scaled[0])))
+    })
+    .await;
+    t.wait_line(120.0).await;
+    assert_eq!(t.get("/api/v1/loops/inner/model").await["b"], json!(scaled), "frozen: kept as loaded");
+
+    let dir = t.stop().await;
+    let t = spawn_app_with(test_config(&dir, 200.0), dir.clone()).await;
+    let m = t.get("/api/v1/loops/inner/model").await;
+    assert_eq!((&m["b"], &m["source"]), (&json!(scaled), &json!("loaded")), "{m}");
     t.stop().await;
 }

@@ -3,8 +3,9 @@
 
 use crate::helpers::{LinearLine, SPEED, THICK_UM, THIN_UM, test_config};
 use approx::assert_abs_diff_eq;
-use filmline::control::cascade::{Algorithm, Cascade, CascadeError, CascadeEvent, Saturation};
+use filmline::control::cascade::{Algorithm, Cascade, CascadeError, CascadeEvent, ModelSpec, Saturation};
 use filmline::control::modes::{LoopId, Mode, ModeError};
+use filmline::control::pid::{fopdt, simc};
 
 fn run(line: &mut LinearLine, c: &mut Cascade, n: usize) {
     for _ in 0..n {
@@ -270,4 +271,70 @@ fn outer_loop_records_the_setpoint_the_inner_loop_followed() {
     // The new plan starts from what was applied (plan[0] of the last plan) within one rate limit.
     let first = c.plan()[0];
     assert!((first - followed).abs() <= c.loop_config(LoopId::Outer).out_rate_max + 1e-9, "{first} vs {followed}");
+}
+
+/// A model the inner loop of `test_config` accepts (na = 2, nb = 3, d = 2, gain −1).
+fn inner_model(gain: f64) -> ModelSpec {
+    ModelSpec { a: vec![1.0, -0.6, 0.05], b: vec![0.2 * gain, 0.15 * gain, 0.1 * gain], delay: 2 }
+}
+
+#[test]
+fn a_loaded_model_is_checked_first_then_used_by_the_gpc_and_the_identifier() {
+    let (mut line, mut c) = commissioned(Algorithm::Gpc);
+    run(&mut line, &mut c, 16);
+    let model_before = c.gpc(LoopId::Inner).model().clone();
+    let theta_before = c.identifier(LoopId::Inner).theta().to_vec();
+    let with = |f: &dyn Fn(&mut ModelSpec)| {
+        let mut m = inner_model(-1.0);
+        f(&mut m);
+        m
+    };
+    let bad = [
+        (with(&|m| m.a = vec![1.0, -0.5]), "a"),
+        (with(&|m| m.a[0] = 0.5), "a"),
+        (with(&|m| m.a = vec![1.0, -2.2, 1.21]), "a"),
+        (with(&|m| m.a[1] = f64::NAN), "a"),
+        (with(&|m| m.b = vec![-0.5]), "b"),
+        (with(&|m| m.b[2] = f64::INFINITY), "b"),
+        (inner_model(1.0), "b"),
+        (inner_model(-9.0), "b"),
+        (with(&|m| m.delay = 3), "delay"),
+    ];
+    for (spec, field) in bad {
+        let e = c.load_model(LoopId::Inner, &spec).unwrap_err();
+        assert_eq!(e.field(), Some(field), "{spec:?}: {e}");
+        assert_eq!(c.gpc(LoopId::Inner).model(), &model_before, "{spec:?} changed the model");
+        assert_eq!(c.identifier(LoopId::Inner).theta(), &theta_before[..], "{spec:?} changed the estimate");
+    }
+    let good = inner_model(-1.0);
+    c.load_model(LoopId::Inner, &good).unwrap();
+    let m = c.gpc(LoopId::Inner).model();
+    assert_eq!((m.a(), m.b(), m.delay()), (&good.a[..], &good.b[..], 2));
+    let ident = c.identifier(LoopId::Inner);
+    assert_eq!(ident.good_a(), &good.a[1..]);
+    assert_eq!(ident.good_b(), &good.b[..]);
+    assert_eq!(&ident.theta()[..2], &good.a[1..]);
+    assert_abs_diff_eq!(ident.good_gain().unwrap(), -1.0, epsilon = 1e-12);
+    // Frozen, the loop keeps it while it runs.
+    c.set_identification(LoopId::Inner, Some(false), None, false).unwrap();
+    run(&mut line, &mut c, 24);
+    assert_eq!(c.gpc(LoopId::Inner).model().b(), &good.b[..]);
+}
+
+#[test]
+fn a_model_loaded_on_pi_retunes_the_pi_by_simc() {
+    let (mut line, mut c) = commissioned(Algorithm::Pi);
+    run(&mut line, &mut c, 16);
+    let before = *c.pi(LoopId::Inner).tuning();
+    let spec = inner_model(-2.0);
+    c.load_model(LoopId::Inner, &spec).unwrap();
+    let model = spec.to_model().unwrap();
+    let want = simc(&fopdt(&model, c.inner_period_s()).unwrap(), None).unwrap();
+    assert_eq!(*c.pi(LoopId::Inner).tuning(), want);
+    assert_ne!(want, before, "a model of twice the gain must change the PI");
+    // On GPC the PI is left alone.
+    let (_, mut g) = commissioned(Algorithm::Gpc);
+    let pi_before = *g.pi(LoopId::Inner).tuning();
+    g.load_model(LoopId::Inner, &spec).unwrap();
+    assert_eq!(*g.pi(LoopId::Inner).tuning(), pi_before);
 }

@@ -279,6 +279,34 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.click_confirm("#algo-switch").await;
     b.wait("window.filmline.snap.algorithm === 'gpc'", 20).await;
 
+    // Load a model by hand: refused in the browser when not a number, by the server when it
+    // fails the loop's checks (a positive gain), then loaded with identification frozen.
+    b.click(".tab[data-tab=wizard]").await;
+    b.click("#wiz-inner-id-off").await;
+    b.wait("window.filmline.snap.loops.inner.model.identification === false", 10).await;
+    b.click(".tab[data-tab=tuning]").await;
+    b.wait("document.querySelector('#mdl-a').value.startsWith('1')", 10).await;
+    b.fill("#mdl-b", "-0.3, x, 0").await;
+    b.click("#mdl-load").await;
+    b.wait("document.querySelector('#mdl-msg').textContent === 'B: \"x\" is not a number'", 10).await;
+    b.fill("#mdl-a", "1, -0.5, 0.06").await;
+    b.fill("#mdl-b", "0.3, 0.2, 0.1").await;
+    b.click_confirm("#mdl-load").await;
+    b.wait("document.querySelector('#mdl-msg').textContent.includes('wrong sign')", 10).await;
+    b.fill("#mdl-b", "-0.3, -0.2, -0.1").await;
+    b.click("#mdl-preview").await;
+    b.wait("document.querySelector('#mdl-chart canvas') !== null", 10).await;
+    b.click_confirm("#mdl-load").await;
+    b.wait(
+        "(() => { const m = window.filmline.snap.loops.inner.model; return m.source === 'loaded' && m.b.join() === '-0.3,-0.2,-0.1' && m.a.join() === '1,-0.5,0.06'; })()",
+        10,
+    )
+    .await;
+    b.wait("document.querySelector('#mdl-now').textContent.includes('loaded')", 10).await;
+    // The form shows what the server took, not an older snapshot.
+    assert_eq!(b.eval("document.querySelector('#mdl-b').value").await, json!("-0.3, -0.2, -0.1"));
+    b.screenshot("model-load").await;
+
     // The server goes away: disconnected, controls blocked; it comes back: fresh snapshot.
     let addr = t.base.trim_start_matches("http://").to_string();
     b.click(".tab[data-tab=overview]").await;
