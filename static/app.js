@@ -86,6 +86,7 @@ $("#login-form").addEventListener("submit", async (ev) => {
 
 $("#logout-btn").addEventListener("click", async () => {
   try { await api("POST", "/api/v1/auth/logout"); } catch (_) { /* the session may be gone already */ }
+  if ($("#pw-dialog").open) $("#pw-dialog").close();
   S.me = null;
   S.snap = null;
   S.events = [];
@@ -960,6 +961,62 @@ async function loadReport() {
 $("#rep-period").addEventListener("change", loadReport);
 $("#rep-refresh").addEventListener("click", loadReport);
 
+// ---------------------------------------------------------------- users (admin) and one's own password
+
+/// An API error with the field it names, as the server said it.
+const errorText = (e) => (e.field ? `${e.field}: ${e.message}` : e.message);
+
+async function loadUsers(msg = "") {
+  $("#user-msg").textContent = msg;
+  try {
+    const users = await api("GET", "/api/v1/users");
+    $("#users-table tbody").innerHTML = users.map((u) => {
+      const del = u.name === S.me.username
+        ? '<span class="muted">you</span>'
+        : `<button type="button" class="small" data-del="${escapeHtml(u.name)}">Delete…</button>`;
+      return `<tr><td>${escapeHtml(u.name)}</td><td>${escapeHtml(u.role)}</td><td>${escapeHtml(u.created)}</td><td>${u.sessions}</td><td>${del}</td></tr>`;
+    }).join("");
+  } catch (e) { $("#user-msg").textContent = errorText(e); }
+}
+
+$("#users-table").addEventListener("click", async (ev) => {
+  const name = ev.target.dataset && ev.target.dataset.del;
+  if (!name) return;
+  if (!(await confirmChange(`Delete user ${name}? Their sessions end at once.`))) return;
+  let msg = "";
+  try { await api("DELETE", `/api/v1/users/${encodeURIComponent(name)}`); } catch (e) { msg = errorText(e); }
+  await loadUsers(msg);
+});
+
+$("#user-save").addEventListener("click", async () => {
+  $("#user-msg").textContent = "";
+  const name = $("#user-name").value.trim(), role = $("#user-role").value, password = $("#user-pass").value;
+  if (!(await confirmChange(`Save user ${name} as ${role}? If ${name} exists, it gets this role and password and its sessions end.`))) return;
+  try {
+    await api("POST", "/api/v1/users", { name, role, password });
+    $("#user-name").value = ""; $("#user-pass").value = "";
+    await loadUsers();
+  } catch (e) { $("#user-msg").textContent = errorText(e); }
+});
+
+$("#pw-btn").addEventListener("click", () => {
+  for (const id of ["#pw-current", "#pw-new", "#pw-repeat"]) $(id).value = "";
+  $("#pw-msg").textContent = ""; $("#pw-done").textContent = "";
+  $("#pw-dialog").showModal();
+});
+$("#pw-cancel").addEventListener("click", () => $("#pw-dialog").close());
+$("#pw-form").addEventListener("submit", async (ev) => {
+  ev.preventDefault();
+  $("#pw-msg").textContent = ""; $("#pw-done").textContent = "";
+  const current = $("#pw-current").value, next = $("#pw-new").value;
+  if (next !== $("#pw-repeat").value) { $("#pw-msg").textContent = "the two new passwords differ"; return; }
+  try {
+    await api("PUT", "/api/v1/auth/password", { current, new: next });
+    for (const id of ["#pw-current", "#pw-new", "#pw-repeat"]) $(id).value = "";
+    $("#pw-done").textContent = "password changed; your other sessions have ended";
+  } catch (e) { $("#pw-msg").textContent = errorText(e); }
+});
+
 // ---------------------------------------------------------------- tabs
 
 for (const b of $$(".tab")) {
@@ -972,6 +1029,7 @@ for (const b of $$(".tab")) {
     if (S.tab === "alarms") loadEvents();
     if (S.tab === "tuning") loadTuningForm();
     if (S.tab === "report") loadReport();
+    if (S.tab === "users") loadUsers();
   });
 }
 

@@ -425,7 +425,143 @@ pub async fn add_user(
         .await
         .map_err(ApiError::internal)?
         .map_err(ApiError::internal)?;
-    queries::put_user(&ctx.db, &name, r.as_str(), &hash, super::now_ms()).await.map_err(ApiError::internal)?;
+    if !queries::put_user(&ctx.db, &name, r.as_str(), &hash, super::now_ms()).await.map_err(ApiError::internal)? {
+        audit(
+            &ctx,
+            &user.name,
+            "user.add",
+            "rejected: last admin",
+            format!("{} tried to make {name}, the last admin, {}", user.name, r.as_str()),
+        );
+        return Err(last_admin("role", &name));
+    }
     audit(&ctx, &user.name, "user.add", "ok", format!("{} added {name} as {}", user.name, r.as_str()));
     Ok((StatusCode::CREATED, Json(serde_json::json!({"name": name, "role": r}))).into_response())
+}
+
+fn last_admin(field: &str, name: &str) -> ApiError {
+    ApiError::new(StatusCode::CONFLICT, "last_admin", format!("{name} is the last admin; make another admin first"))
+        .with_field(field)
+}
+
+/// One user in `GET /api/v1/users`.
+#[derive(Debug, Serialize)]
+pub struct UserDto {
+    /// Name.
+    pub name: String,
+    /// Role.
+    pub role: String,
+    /// RFC 3339.
+    pub created: String,
+    /// Live sessions.
+    pub sessions: i64,
+}
+
+/// `GET /api/v1/users` (admin): every user with their role and live sessions.
+pub async fn list_users(State(ctx): State<ApiContext>, _admin: Admin) -> Result<Json<Vec<UserDto>>, ApiError> {
+    let users = queries::users(&ctx.db, super::now_ms()).await.map_err(ApiError::internal)?;
+    Ok(Json(
+        users
+            .into_iter()
+            .map(|u| UserDto {
+                name: u.name,
+                role: u.role,
+                created: super::rfc3339(u.created_ms),
+                sessions: u.sessions,
+            })
+            .collect(),
+    ))
+}
+
+/// `DELETE /api/v1/users/{name}` (admin): removes a user and ends their sessions. Not oneself,
+/// not the last admin.
+pub async fn delete_user(
+    State(ctx): State<ApiContext>,
+    Admin(user): Admin,
+    axum::extract::Path(name): axum::extract::Path<String>,
+) -> Result<Response, ApiError> {
+    let refuse = |result: &str, e: ApiError| {
+        audit(&ctx, &user.name, "user.delete", result, format!("{} tried to delete {name}: {}", user.name, e.message));
+        Err(e)
+    };
+    if name == user.name {
+        return refuse(
+            "rejected: self",
+            ApiError::new(StatusCode::CONFLICT, "self", "you cannot delete your own account").with_field("name"),
+        );
+    }
+    match queries::delete_user(&ctx.db, &name).await.map_err(ApiError::internal)? {
+        queries::Deleted::Yes => {
+            audit(&ctx, &user.name, "user.delete", "ok", format!("{} deleted {name}", user.name));
+            Ok(StatusCode::NO_CONTENT.into_response())
+        }
+        queries::Deleted::NotFound => {
+            refuse("rejected: unknown", ApiError::not_found("name", format!("no user `{name}`")))
+        }
+        queries::Deleted::LastAdmin => refuse("rejected: last admin", last_admin("name", &name)),
+    }
+}
+
+/// `PUT /api/v1/auth/password` body.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NewPassword {
+    /// The password now.
+    pub current: String,
+    /// The new one.
+    pub new: String,
+}
+
+/// `PUT /api/v1/auth/password` (any user): changes one's own password, given the current one
+/// (throttled like a login). Every other session of the user ends; this one goes on.
+pub async fn change_password(
+    State(ctx): State<ApiContext>,
+    user: User,
+    body: super::ApiJson<NewPassword>,
+) -> Result<Response, ApiError> {
+    let NewPassword { current, new } = body.0;
+    check_new_user(&user.name, &new).map_err(|e| e.with_field("new"))?;
+    if new == current {
+        return Err(ApiError::invalid("new", "the new password must differ from the current one"));
+    }
+    if !ctx.auth.try_attempt(&user.name, ctx.cfg.server.login_failures_per_minute as usize) {
+        audit(
+            &ctx,
+            &user.name,
+            "password",
+            "rejected: rate limited",
+            format!("password change for {} throttled", user.name),
+        );
+        return Err(ApiError::new(
+            StatusCode::TOO_MANY_REQUESTS,
+            "rate_limited",
+            "too many wrong passwords; wait a minute",
+        ));
+    }
+    let _permit = ctx.auth.verify.acquire().await.map_err(ApiError::internal)?;
+    let phc = queries::user(&ctx.db, &user.name).await.map_err(ApiError::internal)?.map(|r| r.hash);
+    let ok = match phc {
+        Some(phc) => tokio::task::spawn_blocking(move || verify_password(&current, &phc)).await.unwrap_or(false),
+        None => false,
+    };
+    if !ok {
+        audit(
+            &ctx,
+            &user.name,
+            "password",
+            "rejected: wrong password",
+            format!("{}: wrong current password", user.name),
+        );
+        return Err(ApiError::invalid("current", "wrong password"));
+    }
+    ctx.auth.succeeded(&user.name);
+    let hash = tokio::task::spawn_blocking(move || hash_password(&new))
+        .await
+        .map_err(ApiError::internal)?
+        .map_err(ApiError::internal)?;
+    if !queries::set_password(&ctx.db, &user.name, &hash, &user.token_hash).await.map_err(ApiError::internal)? {
+        return Err(ApiError::unauthorized());
+    }
+    audit(&ctx, &user.name, "password", "ok", format!("{} changed their password (other sessions ended)", user.name));
+    Ok(StatusCode::NO_CONTENT.into_response())
 }

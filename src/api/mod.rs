@@ -15,7 +15,7 @@ use crate::history::{Db, Record};
 use crate::runtime::task::{RuntimeHandle, Timing};
 use auth::AuthState;
 use axum::extract::{FromRequest, Request};
-use axum::routing::{get, post, put};
+use axum::routing::{delete, get, post, put};
 use axum::{Json, Router};
 use error::ApiError;
 use serde::de::DeserializeOwned;
@@ -131,7 +131,10 @@ pub const ROUTES: &[(&str, &str, &str, &str)] = &[
     ("POST", "/api/v1/auth/login", "none", "Log in: token, role, expiry and a session cookie"),
     ("POST", "/api/v1/auth/logout", "viewer", "End the session"),
     ("GET", "/api/v1/auth/me", "viewer", "Who am I"),
+    ("PUT", "/api/v1/auth/password", "viewer", "Change one's own password (other sessions end)"),
+    ("GET", "/api/v1/users", "admin", "Every user: role, created, live sessions"),
     ("POST", "/api/v1/users", "admin", "Create or replace a user"),
+    ("DELETE", "/api/v1/users/{name}", "admin", "Delete a user and end their sessions"),
     ("GET", "/api/v1/sim/disturbances", "engineer", "Simulator disturbances in force"),
     ("PUT", "/api/v1/sim/disturbances", "engineer", "Inject simulator disturbances"),
     ("GET", "/api/v1/ws", "viewer", "WebSocket: snapshot, then sample / event / alarm messages"),
@@ -167,7 +170,9 @@ pub fn router(ctx: ApiContext) -> Router {
         .route("/auth/login", post(auth::login))
         .route("/auth/logout", post(auth::logout))
         .route("/auth/me", get(auth::me))
-        .route("/users", post(auth::add_user))
+        .route("/users", get(auth::list_users).post(auth::add_user))
+        .route("/users/{name}", delete(auth::delete_user))
+        .route("/auth/password", put(auth::change_password))
         .route("/sim/disturbances", get(loops::get_disturbances).put(loops::put_disturbances))
         .route("/ws", get(ws::upgrade))
         .route("/openapi.json", get(meta::openapi))

@@ -183,10 +183,13 @@ pub fn run_user(args: &UserArgs) -> Result<(), ArgError> {
     runtime()?.block_on(async {
         let db =
             Db::open(std::path::Path::new(&cfg.server.db)).await.map_err(|e| ArgError::new("--db", e.to_string()))?;
-        queries::put_user(&db, name, r.as_str(), &hash, crate::api::now_ms())
+        let saved = queries::put_user(&db, name, r.as_str(), &hash, crate::api::now_ms())
             .await
             .map_err(|e| ArgError::new("--db", e.to_string()))?;
         db.close().await;
+        if !saved {
+            return Err(ArgError::new("--role", format!("{name} is the last admin; make another admin first")));
+        }
         println!("user {name} ({}) saved in {}", r.as_str(), cfg.server.db);
         Ok(())
     })

@@ -188,21 +188,118 @@ pub struct UserRow {
     pub hash: String,
 }
 
-/// Inserts or replaces a user.
-pub async fn put_user(db: &Db, name: &str, role: &str, hash: &str, now_ms: i64) -> Result<(), HistoryError> {
-    sqlx::query(
-        "INSERT INTO users (name, role, hash, created_ms) VALUES (?, ?, ?, ?) \
-         ON CONFLICT (name) DO UPDATE SET role = excluded.role, hash = excluded.hash",
-    )
+/// SQL: there is an admin other than the user `?1`.
+const ANOTHER_ADMIN: &str = "EXISTS (SELECT 1 FROM users WHERE role = 'admin' AND name != ?1)";
+
+/// Inserts or replaces a user, ending their sessions (a new password or role). Refused
+/// (`Ok(false)`, nothing changed) when it would take the admin role from the last admin.
+pub async fn put_user(db: &Db, name: &str, role: &str, hash: &str, now_ms: i64) -> Result<bool, HistoryError> {
+    let mut tx = db.writer.begin().await?;
+    // One statement decides, so two admins demoting each other cannot both succeed.
+    let done = sqlx::query(&format!(
+        "INSERT INTO users (name, role, hash, created_ms) VALUES (?1, ?2, ?3, ?4) \
+         ON CONFLICT (name) DO UPDATE SET role = excluded.role, hash = excluded.hash \
+         WHERE excluded.role = 'admin' OR users.role != 'admin' OR {ANOTHER_ADMIN}"
+    ))
     .bind(name)
     .bind(role)
     .bind(hash)
     .bind(now_ms)
-    .execute(&db.writer)
+    .execute(&mut *tx)
+    .await?
+    .rows_affected()
+        == 1;
+    if done {
+        sqlx::query("DELETE FROM sessions WHERE user = ?").bind(name).execute(&mut *tx).await?;
+    }
+    tx.commit().await?;
+    Ok(done)
+}
+
+/// What [`delete_user`] did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Deleted {
+    /// The user and their sessions are gone.
+    Yes,
+    /// No such user.
+    NotFound,
+    /// Refused: the last admin.
+    LastAdmin,
+}
+
+/// Deletes a user and their sessions, unless it is the last admin.
+pub async fn delete_user(db: &Db, name: &str) -> Result<Deleted, HistoryError> {
+    let mut tx = db.writer.begin().await?;
+    let exists: Option<String> =
+        sqlx::query_scalar("SELECT role FROM users WHERE name = ?").bind(name).fetch_optional(&mut *tx).await?;
+    if exists.is_none() {
+        return Ok(Deleted::NotFound);
+    }
+    let n = sqlx::query(&format!("DELETE FROM users WHERE name = ?1 AND (role != 'admin' OR {ANOTHER_ADMIN})"))
+        .bind(name)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+    if n == 0 {
+        return Ok(Deleted::LastAdmin);
+    }
+    sqlx::query("DELETE FROM sessions WHERE user = ?").bind(name).execute(&mut *tx).await?;
+    tx.commit().await?;
+    Ok(Deleted::Yes)
+}
+
+/// Replaces a user's password hash and ends their sessions except the one `keep` (the
+/// session that asked). `false` when there is no such user.
+pub async fn set_password(db: &Db, name: &str, hash: &str, keep: &str) -> Result<bool, HistoryError> {
+    let mut tx = db.writer.begin().await?;
+    let n = sqlx::query("UPDATE users SET hash = ? WHERE name = ?")
+        .bind(hash)
+        .bind(name)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+    sqlx::query("DELETE FROM sessions WHERE user = ? AND token_hash != ?")
+        .bind(name)
+        .bind(keep)
+        .execute(&mut *tx)
+        .await?;
+    tx.commit().await?;
+    Ok(n == 1)
+}
+
+/// A user as an admin sees them.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct UserInfo {
+    /// Name.
+    pub name: String,
+    /// Role name.
+    pub role: String,
+    /// Created (ms).
+    pub created_ms: i64,
+    /// Live sessions.
+    pub sessions: i64,
+}
+
+/// Every user, by name, with their live sessions at `now_ms`.
+pub async fn users(db: &Db, now_ms: i64) -> Result<Vec<UserInfo>, HistoryError> {
+    let rows = sqlx::query(
+        "SELECT u.name, u.role, u.created_ms, \
+         (SELECT count(*) FROM sessions s WHERE s.user = u.name AND s.expires_ms > ?) \
+         FROM users u ORDER BY u.name",
+    )
+    .bind(now_ms)
+    .fetch_all(&db.reader)
     .await?;
-    // A new password or role ends the user's sessions.
-    sqlx::query("DELETE FROM sessions WHERE user = ?").bind(name).execute(&db.writer).await?;
-    Ok(())
+    rows.iter()
+        .map(|r| {
+            Ok(UserInfo {
+                name: r.try_get(0)?,
+                role: r.try_get(1)?,
+                created_ms: r.try_get(2)?,
+                sessions: r.try_get(3)?,
+            })
+        })
+        .collect()
 }
 
 /// A user by name.

@@ -452,6 +452,7 @@ async fn roles_are_enforced_on_every_route() {
         (M::GET, "/api/v1/sim/disturbances", json!(null), 2),
         (M::PUT, "/api/v1/sim/disturbances", json!({}), 2),
         (M::POST, "/api/v1/users", json!({"name": "zed", "role": "viewer", "password": "zed-password-1"}), 3),
+        (M::GET, "/api/v1/users", json!(null), 3),
     ];
     let tokens = [&viewer, &operator, &engineer, &t.token];
     for (m, path, body, least) in &routes {
@@ -1114,11 +1115,13 @@ async fn openapi_lists_every_route_and_each_answers_metrics_are_prometheus_text(
     let doc: Value = reqwest::get(t.url("/api/v1/openapi.json")).await.unwrap().json().await.unwrap();
     for (method, path, _, _) in filmline::api::ROUTES {
         assert!(doc["paths"][path][method.to_lowercase()].is_object(), "{method} {path} not documented");
-        let concrete = path.replace("{loop}", "inner").replace("{id}", "thin_deviation");
+        let concrete = path.replace("{loop}", "inner").replace("{id}", "thin_deviation").replace("{name}", "nobody");
         let m = reqwest::Method::from_bytes(method.as_bytes()).unwrap();
         let (s, v) = t.call(&t.token, m, &concrete, None).await;
         assert!(
-            s != StatusCode::NOT_FOUND && s != StatusCode::METHOD_NOT_ALLOWED || v["error"]["field"] == "id",
+            s != StatusCode::NOT_FOUND && s != StatusCode::METHOD_NOT_ALLOWED
+                || v["error"]["field"] == "id"
+                || v["error"]["field"] == "name",
             "{method} {path}: {s} {v}"
         );
     }
@@ -1409,5 +1412,74 @@ async fn an_engineer_loads_a_model_that_is_checked_audited_and_kept_across_a_res
     let t = spawn_app_with(test_config(&dir, 200.0), dir.clone()).await;
     let m = t.get("/api/v1/loops/inner/model").await;
     assert_eq!((&m["b"], &m["source"]), (&json!(scaled), &json!("loaded")), "{m}");
+    t.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn admins_list_and_delete_users_keep_an_admin_and_anyone_changes_their_own_password() {
+    use reqwest::Method as M;
+    let t = spawn_app(200.0).await;
+    let vera = t.add_user("vera", "viewer").await;
+    let erin = t.add_user("erin", "engineer").await;
+    let users = t.get("/api/v1/users").await;
+    let names: Vec<&str> = users.as_array().unwrap().iter().map(|u| u["name"].as_str().unwrap()).collect();
+    assert_eq!(names, ["admin", "erin", "vera"], "{users}");
+    assert_eq!(users[2]["role"], "viewer");
+    assert_eq!(users[2]["sessions"], 1);
+    assert!(users[2]["created"].as_str().unwrap().ends_with('Z'), "{users}");
+    assert_eq!(t.call(&erin, M::GET, "/api/v1/users", None).await.0, StatusCode::FORBIDDEN);
+
+    // Vera changes her password from one of two sessions: that one goes on, the other ends.
+    let vera2 = t.login("vera", "vera-password-1").await;
+    let pw = |current: &str, new: &str| json!({"current": current, "new": new});
+    for (body, field) in [
+        (pw("wrong-password-1", "vera-new-password"), "current"),
+        (pw("vera-password-1", "short"), "new"),
+        (pw("vera-password-1", "vera-password-1"), "new"),
+        (json!({"current": "vera-password-1", "new": "vera-new-password", "confirm": "x"}), "confirm"),
+    ] {
+        let (s, v) = t.call(&vera, M::PUT, "/api/v1/auth/password", Some(body)).await;
+        assert_error(s, &v, StatusCode::BAD_REQUEST, field);
+    }
+    assert_eq!(t.call(&vera2, M::GET, "/api/v1/auth/me", None).await.0, StatusCode::OK, "refusals change nothing");
+    let (s, v) = t.call(&vera, M::PUT, "/api/v1/auth/password", Some(pw("vera-password-1", "vera-new-password"))).await;
+    assert_eq!(s, StatusCode::NO_CONTENT, "{v}");
+    assert_eq!(t.call(&vera, M::GET, "/api/v1/auth/me", None).await.0, StatusCode::OK);
+    assert_eq!(t.call(&vera2, M::GET, "/api/v1/auth/me", None).await.0, StatusCode::UNAUTHORIZED);
+    let login = |p: &str| json!({"username": "vera", "password": p});
+    let (s, _) = t.call("-", M::POST, "/api/v1/auth/login", Some(login("vera-password-1"))).await;
+    assert_eq!(s, StatusCode::UNAUTHORIZED, "the old password is gone");
+    t.login("vera", "vera-new-password").await;
+    t.event_where("auth", |e| e["action"] == "password" && e["user"] == "vera" && e["result"] == "ok").await;
+
+    // Deleting: not oneself, not an unknown name, not as an engineer; then it ends the sessions.
+    let (s, v) = t.call(&t.token, M::DELETE, "/api/v1/users/admin", None).await;
+    assert_error(s, &v, StatusCode::CONFLICT, "name");
+    let (s, v) = t.call(&t.token, M::DELETE, "/api/v1/users/nobody", None).await;
+    assert_error(s, &v, StatusCode::NOT_FOUND, "name");
+    assert_eq!(t.call(&erin, M::DELETE, "/api/v1/users/vera", None).await.0, StatusCode::FORBIDDEN);
+    assert_eq!(t.call(&t.token, M::DELETE, "/api/v1/users/erin", None).await.0, StatusCode::NO_CONTENT);
+    assert_eq!(t.call(&erin, M::GET, "/api/v1/status", None).await.0, StatusCode::UNAUTHORIZED);
+    let (s, _) = t
+        .call("-", M::POST, "/api/v1/auth/login", Some(json!({"username": "erin", "password": "erin-password-1"})))
+        .await;
+    assert_eq!(s, StatusCode::UNAUTHORIZED);
+    t.event_where("auth", |e| e["action"] == "user.delete" && e["result"] == "ok").await;
+
+    // There is always an admin: the last one cannot be demoted or deleted.
+    let add = |name: &str, role: &str| json!({"name": name, "role": role, "password": format!("{name}-password-1")});
+    let (s, v) = t.call(&t.token, M::POST, "/api/v1/users", Some(add("admin", "viewer"))).await;
+    assert_error(s, &v, StatusCode::CONFLICT, "role");
+    assert_eq!(t.get("/api/v1/auth/me").await["role"], "admin", "refused, and the session lives on");
+    let ada = t.add_user("ada", "admin").await;
+    assert_eq!(t.call(&ada, M::DELETE, "/api/v1/users/admin", None).await.0, StatusCode::NO_CONTENT);
+    let (s, v) = t.call(&ada, M::POST, "/api/v1/users", Some(add("ada", "operator"))).await;
+    assert_error(s, &v, StatusCode::CONFLICT, "role");
+    let users = t.call(&ada, M::GET, "/api/v1/users", None).await.1;
+    assert_eq!(
+        users,
+        json!([{"name": "ada", "role": "admin", "created": users[0]["created"], "sessions": 1},
+        {"name": "vera", "role": "viewer", "created": users[1]["created"], "sessions": 2}])
+    );
     t.stop().await;
 }

@@ -307,6 +307,21 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     assert_eq!(b.eval("document.querySelector('#mdl-b').value").await, json!("-0.3, -0.2, -0.1"));
     b.screenshot("model-load").await;
 
+    // Users, as admin: add one, see it listed, delete it; oneself cannot be deleted.
+    b.click(".tab[data-tab=users]").await;
+    b.wait("document.querySelector('#users-table tbody').textContent.includes('vera')", 10).await;
+    assert_eq!(b.eval("document.querySelector('#users-table button[data-del=admin]')").await, Value::Null);
+    b.fill("#user-name", "pat").await;
+    b.fill("#user-pass", "short").await;
+    b.click_confirm("#user-save").await;
+    b.wait("document.querySelector('#user-msg').textContent === 'password: 10–256 characters'", 10).await;
+    b.fill("#user-pass", "pat-password-1").await;
+    b.click_confirm("#user-save").await;
+    b.wait("document.querySelector('#users-table button[data-del=pat]') !== null", 10).await;
+    b.screenshot("users").await;
+    b.click_confirm("#users-table button[data-del=pat]").await;
+    b.wait("!document.querySelector('#users-table tbody').textContent.includes('pat')", 10).await;
+
     // The server goes away: disconnected, controls blocked; it comes back: fresh snapshot.
     let addr = t.base.trim_start_matches("http://").to_string();
     b.click(".tab[data-tab=overview]").await;
@@ -364,6 +379,22 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.wait("document.querySelector('#rep-table tbody').textContent.includes('within ±1 %')", 10).await;
     b.wait("document.querySelector('#rep-other').textContent.includes('cascade closed')", 10).await;
     b.screenshot("report").await;
+
+    // A viewer has no Users tab, but changes their own password.
+    assert_eq!(b.eval("document.querySelector('.tab[data-tab=users]').hidden").await, json!(true));
+    b.click("#pw-btn").await;
+    b.fill("#pw-current", "not-my-password").await;
+    b.fill("#pw-new", "vera-new-password").await;
+    b.fill("#pw-repeat", "vera-new-password").await;
+    b.click("#pw-ok").await;
+    b.wait("document.querySelector('#pw-msg').textContent === 'current: wrong password'", 10).await;
+    b.fill("#pw-current", "vera-password-1").await;
+    b.fill("#pw-new", "vera-new-password").await;
+    b.fill("#pw-repeat", "vera-new-password").await;
+    b.click("#pw-ok").await;
+    b.wait("document.querySelector('#pw-done').textContent.startsWith('password changed')", 10).await;
+    b.click("#pw-cancel").await;
+    b.login(&base_of(&t), "vera", "vera-new-password").await;
 
     // A tablet in portrait: nothing wider than the screen.
     b.call(
