@@ -66,6 +66,10 @@ async function boot() {
 }
 
 function showLogin() {
+  // Nothing of the last user's stays for the next one.
+  if ($("#pw-dialog").open) $("#pw-dialog").close();
+  $("#users-table tbody").innerHTML = "";
+  $("#user-msg").textContent = "";
   $("#app-view").hidden = true;
   $("#login-view").hidden = false;
   $("#login-user").focus();
@@ -86,7 +90,6 @@ $("#login-form").addEventListener("submit", async (ev) => {
 
 $("#logout-btn").addEventListener("click", async () => {
   try { await api("POST", "/api/v1/auth/logout"); } catch (_) { /* the session may be gone already */ }
-  if ($("#pw-dialog").open) $("#pw-dialog").close();
   S.me = null;
   S.snap = null;
   S.events = [];
@@ -102,6 +105,8 @@ function startApp() {
   $("#app-view").hidden = false;
   $("#who").textContent = `${S.me.username} (${S.me.role})`;
   for (const el of $$("[data-role]")) el.hidden = !roleAtLeast(el.dataset.role);
+  // A page the new user may not see (the last user's Users tab) gives way to the overview.
+  if ($(`.tab[data-tab=${S.tab}]`).hidden) showTab("overview");
   setConnected(false);
   connect();
   clearInterval(S.statusTimer);
@@ -634,15 +639,15 @@ function renderWizard(s) {
     check(o.mode === "MAN", "outer loop in MAN (cascade open)"),
     check(i.pv_quality === "good", "thick-sheet measurement good"),
     check(i.mode !== "MAN", "inner loop in AUTO"),
-    check(s.commissioning.inner_identified, "inner model identified"),
+    check(s.commissioning.inner_identified, "inner model identified (or loaded)"),
   ].join("");
   $("#wiz-2-pre").innerHTML = [
     check(i.mode !== "MAN" && i.pv_quality === "good", "inner loop in AUTO (or CAS) with a good measurement"),
-    check(s.commissioning.inner_identified, "inner model identified (step 1)"),
+    check(s.commissioning.inner_identified, "inner model identified (step 1, or loaded)"),
     check(o.pv_quality === "good", "thin-film measurement good"),
     check(i.mode === "CAS", "cascade closed (inner CAS)"),
     check(o.mode === "AUTO", "outer loop in AUTO"),
-    check(s.commissioning.outer_identified, "outer model identified"),
+    check(s.commissioning.outer_identified, "outer model identified (or loaded)"),
   ].join("");
   $("#wiz-inner-model").textContent = modelText(i.model);
   $("#wiz-outer-model").textContent = modelText(o.model);
@@ -823,6 +828,7 @@ function coefficients(input, what) {
 
 $("#mdl-preview").addEventListener("click", async () => {
   $("#mdl-msg").textContent = "";
+  if (!S.snap) { $("#mdl-msg").textContent = "no status yet; try again"; return; }
   const l = S.snap.loops[$("#tun-loop").value];
   try {
     const a = coefficients($("#mdl-a"), "A"), b = coefficients($("#mdl-b"), "B");
@@ -844,11 +850,13 @@ $("#mdl-load").addEventListener("click", async () => {
   $("#mdl-msg").textContent = "";
   const id = $("#tun-loop").value;
   await refreshStatus();
+  if (!S.snap) { $("#mdl-msg").textContent = "no status yet; try again"; return; }
   const m = S.snap.loops[id].model;
   let a, b;
   try { a = coefficients($("#mdl-a"), "A"); b = coefficients($("#mdl-b"), "B"); } catch (e) { $("#mdl-msg").textContent = e.message; return; }
   const text = `${id} model: A [${m.a.map((v) => fmt(v, 4)).join(", ")}] → [${a.join(", ")}], B [${m.b.map((v) => fmt(v, 4)).join(", ")}] → [${b.join(", ")}]` +
-    (S.snap.algorithm === "pi" ? " (the PI backup is re-tuned from it)" : "");
+    (S.snap.algorithm === "pi" ? " (the PI backup is re-tuned from it)" : "") +
+    (m.identification ? ". Identification is running: it moves on from this model (freeze it to keep the model as loaded)." : "");
   if (!(await confirmChange(text))) return;
   try { loadModelForm(await api("PUT", `/api/v1/loops/${id}/model`, { a, b })); await refreshStatus(); }
   catch (e) { $("#mdl-msg").textContent = e.message; }
@@ -973,7 +981,7 @@ async function loadUsers(msg = "") {
     $("#users-table tbody").innerHTML = users.map((u) => {
       const del = u.name === S.me.username
         ? '<span class="muted">you</span>'
-        : `<button type="button" class="small" data-del="${escapeHtml(u.name)}">Delete…</button>`;
+        : `<button type="button" class="small" data-del="${escapeHtml(u.name)}"${S.connected ? "" : " disabled"}>Delete…</button>`;
       return `<tr><td>${escapeHtml(u.name)}</td><td>${escapeHtml(u.role)}</td><td>${escapeHtml(u.created)}</td><td>${u.sessions}</td><td>${del}</td></tr>`;
     }).join("");
   } catch (e) { $("#user-msg").textContent = errorText(e); }
@@ -1019,19 +1027,18 @@ $("#pw-form").addEventListener("submit", async (ev) => {
 
 // ---------------------------------------------------------------- tabs
 
-for (const b of $$(".tab")) {
-  b.addEventListener("click", () => {
-    S.tab = b.dataset.tab;
-    for (const x of $$(".tab")) x.classList.toggle("active", x === b);
-    for (const p of $$(".tab-page")) p.hidden = p.id !== `tab-${S.tab}`;
-    if (S.tab === "trends") loadTrends();
-    if (S.tab === "profile") { drawProfile("thick"); drawProfile("thin"); }
-    if (S.tab === "alarms") loadEvents();
-    if (S.tab === "tuning") loadTuningForm();
-    if (S.tab === "report") loadReport();
-    if (S.tab === "users") loadUsers();
-  });
+function showTab(name) {
+  S.tab = name;
+  for (const x of $$(".tab")) x.classList.toggle("active", x.dataset.tab === name);
+  for (const p of $$(".tab-page")) p.hidden = p.id !== `tab-${name}`;
+  if (name === "trends") loadTrends();
+  if (name === "profile") { drawProfile("thick"); drawProfile("thin"); }
+  if (name === "alarms") loadEvents();
+  if (name === "tuning") loadTuningForm();
+  if (name === "report") loadReport();
+  if (name === "users") loadUsers();
 }
+for (const b of $$(".tab")) b.addEventListener("click", () => showTab(b.dataset.tab));
 
 window.filmline = S; // for tests and curious engineers
 boot();

@@ -520,6 +520,9 @@ pub async fn change_password(
     body: super::ApiJson<NewPassword>,
 ) -> Result<Response, ApiError> {
     let NewPassword { current, new } = body.0;
+    if current.len() > 256 {
+        return Err(ApiError::invalid("current", "wrong password"));
+    }
     check_new_user(&user.name, &new).map_err(|e| e.with_field("new"))?;
     if new == current {
         return Err(ApiError::invalid("new", "the new password must differ from the current one"));
@@ -540,11 +543,11 @@ pub async fn change_password(
     }
     let _permit = ctx.auth.verify.acquire().await.map_err(ApiError::internal)?;
     let phc = queries::user(&ctx.db, &user.name).await.map_err(ApiError::internal)?.map(|r| r.hash);
-    let ok = match phc {
+    let ok = match phc.clone() {
         Some(phc) => tokio::task::spawn_blocking(move || verify_password(&current, &phc)).await.unwrap_or(false),
         None => false,
     };
-    if !ok {
+    let (true, Some(old)) = (ok, phc) else {
         audit(
             &ctx,
             &user.name,
@@ -553,14 +556,28 @@ pub async fn change_password(
             format!("{}: wrong current password", user.name),
         );
         return Err(ApiError::invalid("current", "wrong password"));
-    }
+    };
     ctx.auth.succeeded(&user.name);
     let hash = tokio::task::spawn_blocking(move || hash_password(&new))
         .await
         .map_err(ApiError::internal)?
         .map_err(ApiError::internal)?;
-    if !queries::set_password(&ctx.db, &user.name, &hash, &user.token_hash).await.map_err(ApiError::internal)? {
-        return Err(ApiError::unauthorized());
+    // Only over the hash just checked and while this session lives: an admin's reset in the
+    // meantime wins.
+    if !queries::set_password(&ctx.db, &user.name, &old, &hash, &user.token_hash).await.map_err(ApiError::internal)? {
+        audit(
+            &ctx,
+            &user.name,
+            "password",
+            "rejected: changed meanwhile",
+            format!("{}: account changed meanwhile", user.name),
+        );
+        return Err(ApiError::new(
+            StatusCode::CONFLICT,
+            "changed",
+            "the account was changed meanwhile (a reset, or this session ended); log in again",
+        )
+        .with_field("current"));
     }
     audit(&ctx, &user.name, "password", "ok", format!("{} changed their password (other sessions ended)", user.name));
     Ok(StatusCode::NO_CONTENT.into_response())

@@ -329,7 +329,7 @@ fn model_json(m: &ModelSnapshot) -> Result<Response, ApiError> {
 }
 
 /// `PUT /api/v1/loops/{loop}/model` body: a model in the units `GET …/model` shows (percent of
-/// the loop's nominal point), so a model read earlier can be put back as it was.
+/// the loop's nominal point), so the `a`, `b`, `delay` of a model read earlier can be put back.
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ModelBody {

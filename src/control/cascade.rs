@@ -875,6 +875,8 @@ impl Cascade {
         lp.ident = ident;
         lp.gpc = gpc;
         lp.report.model_gain = lp.gpc.model().steady_state_gain();
+        // A rejection before the load says nothing of this model; the next one is reported.
+        lp.rejected_run = false;
         Ok(())
     }
 

@@ -499,6 +499,7 @@ impl<L: ForgettingLaw> Identifier<L> {
         self.good_a[..na].copy_from_slice(a_tail);
         self.good_b[..nb].copy_from_slice(b);
         self.good_gain = Some(gain);
+        self.last_report.rejection = None;
         Ok(gain)
     }
     /// `a1 … a_na` of the last accepted model.

@@ -229,42 +229,51 @@ pub enum Deleted {
 
 /// Deletes a user and their sessions, unless it is the last admin.
 pub async fn delete_user(db: &Db, name: &str) -> Result<Deleted, HistoryError> {
+    // Each transaction here writes first: a deferred one that read first could not wait for
+    // the write lock (SQLITE_BUSY at once when another process writes).
     let mut tx = db.writer.begin().await?;
-    let exists: Option<String> =
-        sqlx::query_scalar("SELECT role FROM users WHERE name = ?").bind(name).fetch_optional(&mut *tx).await?;
-    if exists.is_none() {
-        return Ok(Deleted::NotFound);
-    }
     let n = sqlx::query(&format!("DELETE FROM users WHERE name = ?1 AND (role != 'admin' OR {ANOTHER_ADMIN})"))
         .bind(name)
         .execute(&mut *tx)
         .await?
         .rows_affected();
     if n == 0 {
-        return Ok(Deleted::LastAdmin);
+        let exists: Option<String> =
+            sqlx::query_scalar("SELECT role FROM users WHERE name = ?").bind(name).fetch_optional(&mut *tx).await?;
+        return Ok(if exists.is_some() { Deleted::LastAdmin } else { Deleted::NotFound });
     }
     sqlx::query("DELETE FROM sessions WHERE user = ?").bind(name).execute(&mut *tx).await?;
     tx.commit().await?;
     Ok(Deleted::Yes)
 }
 
-/// Replaces a user's password hash and ends their sessions except the one `keep` (the
-/// session that asked). `false` when there is no such user.
-pub async fn set_password(db: &Db, name: &str, hash: &str, keep: &str) -> Result<bool, HistoryError> {
+/// Replaces a user's password hash `old` (the one the current password was checked against)
+/// by `new` and ends their sessions except `keep` (the session that asked). Refused (`false`,
+/// nothing changed) when the hash is no longer `old` (an admin reset it meanwhile) or the
+/// session `keep` has ended.
+pub async fn set_password(db: &Db, name: &str, old: &str, new: &str, keep: &str) -> Result<bool, HistoryError> {
     let mut tx = db.writer.begin().await?;
-    let n = sqlx::query("UPDATE users SET hash = ? WHERE name = ?")
-        .bind(hash)
-        .bind(name)
-        .execute(&mut *tx)
-        .await?
-        .rows_affected();
+    let n = sqlx::query(
+        "UPDATE users SET hash = ?1 WHERE name = ?2 AND hash = ?3 \
+         AND EXISTS (SELECT 1 FROM sessions WHERE token_hash = ?4 AND user = ?2)",
+    )
+    .bind(new)
+    .bind(name)
+    .bind(old)
+    .bind(keep)
+    .execute(&mut *tx)
+    .await?
+    .rows_affected();
+    if n != 1 {
+        return Ok(false);
+    }
     sqlx::query("DELETE FROM sessions WHERE user = ? AND token_hash != ?")
         .bind(name)
         .bind(keep)
         .execute(&mut *tx)
         .await?;
     tx.commit().await?;
-    Ok(n == 1)
+    Ok(true)
 }
 
 /// A user as an admin sees them.

@@ -306,9 +306,10 @@ pub struct Commissioning {
     /// `step1` (outer open, tune the inner loop), `step2` (cascade closed, outer loop
     /// identifying) or `done`.
     pub step: &'static str,
-    /// Inner model accepted by its identifier at least once.
+    /// Inner model accepted by its identifier at least once, or loaded by an engineer (a model
+    /// from data, identified offline).
     pub inner_identified: bool,
-    /// Outer model accepted at least once.
+    /// Outer model accepted at least once, or loaded.
     pub outer_identified: bool,
 }
 
@@ -1470,7 +1471,16 @@ impl Task {
                 let m = self.cascade().gpc(*id).model();
                 let old = text(m.a(), m.b(), m.delay());
                 let mut new = text(&spec.a, &spec.b, spec.delay);
-                let r = self.cascade_mut().load_model(*id, spec).map_err(|e| CommandError::from_cascade(&e));
+                // An experiment identifies this loop now: the loaded model would be overwritten.
+                let r = if self.excitation.as_ref().is_some_and(|x| x.lp() == *id) {
+                    Err(CommandError::new(
+                        "wrong_state",
+                        "an identification experiment runs on this loop; stop it first",
+                        Some("loop"),
+                    ))
+                } else {
+                    self.cascade_mut().load_model(*id, spec).map_err(|e| CommandError::from_cascade(&e))
+                };
                 if r.is_ok() {
                     let slot = usize::from(*id == LoopId::Inner);
                     self.last_model_ms[slot] = Some(t);

@@ -782,6 +782,10 @@ async fn an_excitation_identifies_the_inner_loop_ends_on_time_or_on_an_operator_
     assert!(now["excitation"].is_null(), "refusals started nothing");
     assert_eq!(now["loops"]["inner"]["sp"], base);
 
+    // The design office's model put back by hand (the same as configured): then the experiment
+    // identifies the line's own, and the source says so.
+    let (s, v) = t.put("/api/v1/loops/inner/model", json!({"a": configured["a"], "b": configured["b"]})).await;
+    assert_eq!((s, &v["source"]), (StatusCode::OK, &json!("loaded")), "{v}");
     // Step 1 of the commissioning with a PRBS of ±1 % for 30 min.
     let (s, v) = t.call(&t.token, M::POST, "/api/v1/loops/inner/excitation", Some(start(1.0, 1800.0))).await;
     assert_eq!(s, StatusCode::CREATED, "{v}");
@@ -794,6 +798,9 @@ async fn an_excitation_identifies_the_inner_loop_ends_on_time_or_on_an_operator_
     assert!(level == 1.0 || level == -1.0, "{v}");
     assert_eq!(t.status().await["loops"]["inner"]["sp"], base * (1.0 + 0.01 * level));
     let (s, v) = t.call(&t.token, M::POST, "/api/v1/loops/outer/excitation", Some(start(0.5, 3600.0))).await;
+    assert_error(s, &v, StatusCode::CONFLICT, "loop");
+    // No model can be loaded into the loop the experiment identifies.
+    let (s, v) = t.put("/api/v1/loops/inner/model", json!({"a": configured["a"], "b": configured["b"]})).await;
     assert_error(s, &v, StatusCode::CONFLICT, "loop");
     t.event_where("operator", |e| e["action"] == "inner.excitation" && e["result"] == "ok").await;
     t.wait_line(600.0).await;

@@ -321,6 +321,18 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.screenshot("users").await;
     b.click_confirm("#users-table button[data-del=pat]").await;
     b.wait("!document.querySelector('#users-table tbody').textContent.includes('pat')", 10).await;
+    // Logged out on the Users tab, in the same page: the next user, an operator, sees none of it.
+    b.click("#logout-btn").await;
+    b.wait("!document.querySelector('#login-view').hidden", 10).await;
+    assert_eq!(b.eval("document.querySelector('#users-table tbody').children.length").await, json!(0));
+    b.fill("#login-user", operator).await;
+    b.fill("#login-pass", "otto-password-1").await;
+    b.click("#login-btn").await;
+    b.wait("document.querySelector('#conn').textContent === 'connected'", 20).await;
+    assert_eq!(
+        b.eval("[document.querySelector('#tab-users').hidden, document.querySelector('#tab-overview').hidden]").await,
+        json!([true, false])
+    );
 
     // The server goes away: disconnected, controls blocked; it comes back: fresh snapshot.
     let addr = t.base.trim_start_matches("http://").to_string();

@@ -53,3 +53,38 @@ async fn a_week_of_samples_downsamples_to_max_points_and_keeps_the_spike() {
     assert_eq!(db.health.dropped.load(std::sync::atomic::Ordering::Relaxed), 0);
     db.close().await;
 }
+
+#[tokio::test]
+async fn user_changes_keep_an_admin_and_a_password_change_loses_to_a_reset() {
+    let dir = crate::api::temp_dir("users-db");
+    let db = Db::open(&dir.join("h.db")).await.unwrap();
+    assert!(queries::put_user(&db, "root", "admin", "h-root", 1).await.unwrap());
+    assert!(queries::put_user(&db, "vera", "viewer", "h-vera-1", 1).await.unwrap());
+    // The last admin: neither demoted nor deleted; another admin makes both possible.
+    assert!(!queries::put_user(&db, "root", "viewer", "h-root-2", 2).await.unwrap());
+    assert_eq!(queries::user(&db, "root").await.unwrap().unwrap().hash, "h-root", "refused: nothing changed");
+    assert_eq!(queries::delete_user(&db, "root").await.unwrap(), queries::Deleted::LastAdmin);
+    assert_eq!(queries::delete_user(&db, "nobody").await.unwrap(), queries::Deleted::NotFound);
+    assert!(queries::put_user(&db, "ada", "admin", "h-ada", 3).await.unwrap());
+    assert!(queries::put_user(&db, "root", "engineer", "h-root-3", 4).await.unwrap());
+    assert_eq!(queries::delete_user(&db, "ada").await.unwrap(), queries::Deleted::LastAdmin);
+    assert_eq!(queries::delete_user(&db, "root").await.unwrap(), queries::Deleted::Yes);
+    assert!(queries::user(&db, "root").await.unwrap().is_none());
+
+    // Vera's password: only over the hash that was checked, only from a live session.
+    let far = i64::MAX / 2;
+    queries::put_session(&db, "s1", "vera", "viewer", far).await.unwrap();
+    queries::put_session(&db, "s2", "vera", "viewer", far).await.unwrap();
+    assert!(!queries::set_password(&db, "vera", "h-stale", "h-vera-2", "s1").await.unwrap(), "reset meanwhile");
+    assert!(!queries::set_password(&db, "vera", "h-vera-1", "h-vera-2", "s9").await.unwrap(), "session gone");
+    assert_eq!(queries::user(&db, "vera").await.unwrap().unwrap().hash, "h-vera-1");
+    assert!(queries::session(&db, "s2", 0).await.unwrap().is_some(), "refusals end no session");
+    assert!(queries::set_password(&db, "vera", "h-vera-1", "h-vera-2", "s1").await.unwrap());
+    assert_eq!(queries::user(&db, "vera").await.unwrap().unwrap().hash, "h-vera-2");
+    assert!(queries::session(&db, "s1", 0).await.unwrap().is_some(), "the asking session goes on");
+    assert!(queries::session(&db, "s2", 0).await.unwrap().is_none(), "the others end");
+    let users = queries::users(&db, 0).await.unwrap();
+    let rows: Vec<(&str, &str, i64)> = users.iter().map(|u| (u.name.as_str(), u.role.as_str(), u.sessions)).collect();
+    assert_eq!(rows, [("ada", "admin", 0), ("vera", "viewer", 1)]);
+    db.close().await;
+}
