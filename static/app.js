@@ -40,6 +40,9 @@ class ApiError extends Error {
   }
 }
 
+/// An API error with the field it names, as the server said it.
+const errorText = (e) => (e.field ? `${e.field}: ${e.message}` : e.message);
+
 async function api(method, path, body) {
   const opts = { method, credentials: "same-origin", headers: {} };
   if (body !== undefined) {
@@ -132,7 +135,8 @@ function setConnected(on, note) {
   // Every control is blocked while disconnected; inputs are cleared so nothing typed now is
   // sent later.
   for (const el of $$("main button, main input, main select, #alarm-table button")) {
-    if (el.closest("#tab-trends") || el.closest("#tab-report") || ["ev-kind", "ev-refresh", "tun-loop", "wiz-inner-tune", "wiz-outer-tune"].includes(el.id)) continue;
+    // Trends and the report only read (but a note is written).
+    if ((el.closest("#tab-trends") && !el.id.startsWith("note-")) || el.closest("#tab-report") || ["ev-kind", "ev-refresh", "tun-loop", "wiz-inner-tune", "wiz-outer-tune"].includes(el.id)) continue;
     el.disabled = !on;
     if (!on && el.tagName === "INPUT") el.value = "";
   }
@@ -163,7 +167,7 @@ function connect() {
     } else if (msg.type === "profile") {
       onProfile(msg);
     } else if (msg.type === "alarm" || msg.type === "event") {
-      if (msg.type === "event") { S.events.unshift(msg); S.events.length = Math.min(S.events.length, 500); renderEvents(); }
+      if (msg.type === "event") { S.events.unshift(msg); S.events.length = Math.min(S.events.length, 500); renderEvents(); onTrendEvent(msg); }
       refreshStatus();
     }
   };
@@ -514,6 +518,7 @@ function makeChart(id) {
     ...chartSeries(id),
     cursor: { drag: { x: true, y: false } },
     hooks: {
+      draw: [drawMarkers],
       setSelect: [(u) => {
         if (u.select.width < 5) return;
         const from = u.posToVal(u.select.left, "x") * 1000;
@@ -531,6 +536,76 @@ function makeChart(id) {
   return u;
 }
 
+/// The events the trends mark: notes, mode changes (an operator's or forced), and operators'
+/// changes that took effect.
+const markedEvent = (e) => e.kind === "note" || e.kind === "mode" || (e.kind === "operator" && e.result === "ok");
+/// A marker's line: notes solid, mode changes dashed, other changes dotted (never colour alone).
+const markerDash = (e) =>
+  e.kind === "note" ? [] : e.kind === "mode" || (e.action || "").endsWith(".mode") ? [6, 4] : [2, 3];
+
+function drawMarkers(u) {
+  const list = S.trend.events || [];
+  const { left, top, width, height } = u.bbox;
+  const ctx = u.ctx;
+  ctx.save();
+  ctx.lineWidth = devicePixelRatio || 1;
+  for (const e of list) {
+    const x = u.valToPos(e.t_ms / 1000, "x", true);
+    if (!(x >= left && x <= left + width)) continue;
+    ctx.strokeStyle = e.kind === "note" ? "#1a1a1a" : "#666";
+    ctx.setLineDash(markerDash(e).map((d) => d * (devicePixelRatio || 1)));
+    ctx.beginPath(); ctx.moveTo(x, top); ctx.lineTo(x, top + height); ctx.stroke();
+  }
+  ctx.restore();
+}
+
+function renderTrendEvents() {
+  const rows = (S.trend.events || []).slice().sort((a, b) => b.t_ms - a.t_ms).slice(0, 100);
+  $("#trend-events tbody").innerHTML = rows.map((e) => {
+    const what = e.kind === "operator" ? `${e.action}: ${e.old} → ${e.new}` : e.message;
+    return `<tr><td>${iso(e.t_ms)}</td><td>${escapeHtml(e.kind)}</td><td>${escapeHtml(e.user || "")}</td><td>${escapeHtml(what)}</td></tr>`;
+  }).join("");
+}
+
+async function loadTrendEvents(from, to, token) {
+  try {
+    const q = `since=${encodeURIComponent(iso(from))}&until=${encodeURIComponent(iso(to))}&kind=note,mode,operator&limit=1000&order=desc`;
+    const list = (await api("GET", `/api/v1/events?${q}`)).filter(markedEvent);
+    if (token !== S.trend.token) return;
+    S.trend.events = list;
+    renderTrendEvents();
+    for (const id of TREND_IDS) if (S.trend.charts[id]) S.trend.charts[id].redraw(false);
+  } catch (_) { /* the charts keep their markers */ }
+}
+
+/// A live event: marked on the trends when it is one they show.
+function onTrendEvent(e) {
+  if (!S.trend.live || !markedEvent(e)) return;
+  (S.trend.events = S.trend.events || []).push(e);
+  const [from] = trendRange();
+  S.trend.events = S.trend.events.filter((x) => x.t_ms >= from);
+  renderTrendEvents();
+}
+
+$("#note-add").addEventListener("click", async () => {
+  $("#note-msg").textContent = "";
+  const text = $("#note-text").value.trim();
+  if (!text) { $("#note-msg").textContent = "enter the note"; return; }
+  let ago = 0;
+  if ($("#note-ago").value.trim() !== "") {
+    try { ago = numberFrom($("#note-ago"), "minutes ago"); } catch (e) { $("#note-msg").textContent = e.message; return; }
+  }
+  if (!S.snap) { $("#note-msg").textContent = "no status yet; try again"; return; }
+  const body = { text };
+  if (ago > 0) body.at = iso(S.snap.t_ms - ago * 60000);
+  try {
+    await api("POST", "/api/v1/notes", body);
+    $("#note-text").value = ""; $("#note-ago").value = "0";
+    // A note about the past is not live: fetch the view's events again.
+    if (ago > 0 || !S.trend.live) loadTrends();
+  } catch (e) { $("#note-msg").textContent = errorText(e); }
+});
+
 function trendRange() {
   const now = S.snap ? S.snap.t_ms : Date.now();
   if (S.trend.live) return [now - S.trend.windowS * 1000, now + 1];
@@ -540,6 +615,7 @@ function trendRange() {
 async function loadTrends() {
   const token = (S.trend.token = (S.trend.token || 0) + 1);
   const [from, to] = trendRange();
+  loadTrendEvents(from, to, token);
   for (const id of TREND_IDS) {
     if (!S.trend.charts[id]) S.trend.charts[id] = makeChart(id);
     try {
@@ -965,14 +1041,15 @@ async function loadReport() {
     `${iso(Date.parse(r.from))} … ${iso(Date.parse(r.to))} · ${r.samples} control samples\n` +
     `cascade closed ${pct(r.cascade_closed)} · inner MAN ${pct(m.inner.MAN)} AUTO ${pct(m.inner.AUTO)} CAS ${pct(m.inner.CAS)} · outer MAN ${pct(m.outer.MAN)} AUTO ${pct(m.outer.AUTO)}\n` +
     `drum-speed travel ${fmt(r.speed_travel_m_per_min, 2)} m/min · events: ${kinds} · refused requests ${r.events.rejected}`;
+  $("#rep-notes tbody").innerHTML = r.notes.length
+    ? r.notes.map((n) => `<tr><td>${escapeHtml(n.time)}</td><td>${escapeHtml(n.user || "")}</td><td>${escapeHtml(n.text)}</td></tr>`).join("")
+    : '<tr><td colspan="3" class="muted">no notes in this period</td></tr>';
 }
 $("#rep-period").addEventListener("change", loadReport);
 $("#rep-refresh").addEventListener("click", loadReport);
 
 // ---------------------------------------------------------------- users (admin) and one's own password
 
-/// An API error with the field it names, as the server said it.
-const errorText = (e) => (e.field ? `${e.field}: ${e.message}` : e.message);
 
 async function loadUsers(msg = "") {
   $("#user-msg").textContent = msg;

@@ -1,6 +1,6 @@
 //! Trends (`/history`, `/history.csv`), the event log (`/events`) and the production report (`/report`).
 
-use super::auth::User;
+use super::auth::{Operator, User};
 use super::error::ApiError;
 use super::{ApiContext, parse_rfc3339, rfc3339};
 use crate::history::queries::{Point, Source};
@@ -146,7 +146,10 @@ pub async fn history_csv(
 pub struct EventsQuery {
     /// RFC 3339; default 24 h before now (line time).
     pub since: Option<String>,
-    /// `operator`, `mode`, `control`, `measurement`, `alarm`, `system`, `auth`.
+    /// RFC 3339, inclusive; default: no end.
+    pub until: Option<String>,
+    /// One kind or several, comma-separated: `operator`, `mode`, `control`, `measurement`,
+    /// `alarm`, `system`, `auth`, `note`.
     pub kind: Option<String>,
     /// At most this many (1 … 10 000, default 1000).
     pub limit: Option<u32>,
@@ -154,7 +157,7 @@ pub struct EventsQuery {
     pub order: Option<String>,
 }
 
-const KINDS: [&str; 7] = ["operator", "mode", "control", "measurement", "alarm", "system", "auth"];
+const KINDS: [&str; 8] = ["operator", "mode", "control", "measurement", "alarm", "system", "auth", "note"];
 
 /// `GET /api/v1/events?since=…&kind=…&limit=…`.
 pub async fn events(
@@ -165,10 +168,16 @@ pub async fn events(
     let Query(q) = q?;
     let now = ctx.runtime.snapshot.borrow().t_ms.max(super::now_ms());
     let since = q.since.as_deref().map(|s| parse_rfc3339("since", s)).transpose()?.unwrap_or(now - 86_400_000);
-    if let Some(k) = q.kind.as_deref() {
-        if !KINDS.contains(&k) {
-            return Err(ApiError::invalid("kind", format!("one of {}", KINDS.join(", "))));
-        }
+    let until = q.until.as_deref().map(|s| parse_rfc3339("until", s)).transpose()?.unwrap_or(i64::MAX);
+    if until < since {
+        return Err(ApiError::invalid("until", "must not be before `since`"));
+    }
+    let kinds: Vec<&str> = match q.kind.as_deref() {
+        None => Vec::new(),
+        Some(list) => list.split(',').map(str::trim).collect(),
+    };
+    if let Some(bad) = kinds.iter().find(|k| !KINDS.contains(k)) {
+        return Err(ApiError::invalid("kind", format!("`{bad}`: each kind one of {}", KINDS.join(", "))));
     }
     let limit = q.limit.unwrap_or(1000);
     if !(1..=10_000).contains(&limit) {
@@ -179,7 +188,8 @@ pub async fn events(
         Some("desc") => true,
         Some(_) => return Err(ApiError::invalid("order", "`asc` or `desc`")),
     };
-    let rows = queries::events(&ctx.db, since, q.kind.as_deref(), limit, newest_first).await.map_err(query_error)?;
+    let filter = queries::EventFilter { since_ms: since, until_ms: until, kinds: &kinds, limit, newest_first };
+    let rows = queries::events(&ctx.db, filter).await.map_err(query_error)?;
     let rows: Vec<serde_json::Value> = rows
         .into_iter()
         .map(|e| {
@@ -232,6 +242,24 @@ pub struct ReportDto {
     pub report: crate::report::Report,
     /// Events in the period.
     pub events: EventCounts,
+    /// The operators' notes of the period, oldest first (at most [`REPORT_MAX_NOTES`]).
+    pub notes: Vec<NoteDto>,
+}
+
+/// Notes a report lists.
+pub const REPORT_MAX_NOTES: u32 = 500;
+
+/// An operator's note.
+#[derive(Debug, Serialize)]
+pub struct NoteDto {
+    /// When it is about (RFC 3339).
+    pub time: String,
+    /// Line time (ms).
+    pub t_ms: i64,
+    /// Who wrote it.
+    pub user: Option<String>,
+    /// What it says.
+    pub text: String,
 }
 
 /// `GET /api/v1/report?from=…&to=…`: the production report of a period (default the last 8 h).
@@ -263,6 +291,19 @@ pub async fn report(
         }
         events.by_kind.insert(kind, n);
     }
+    let filter = queries::EventFilter {
+        since_ms: from_ms,
+        until_ms: to_ms,
+        kinds: &["note"],
+        limit: REPORT_MAX_NOTES,
+        newest_first: false,
+    };
+    let notes = queries::events(&ctx.db, filter)
+        .await
+        .map_err(query_error)?
+        .into_iter()
+        .map(|e| NoteDto { time: rfc3339(e.t_ms), t_ms: e.t_ms, user: e.user, text: e.message })
+        .collect();
     let modes = input.inner_mode;
     Ok(Json(ReportDto {
         from: rfc3339(from_ms),
@@ -271,6 +312,66 @@ pub async fn report(
         last_sample: modes.last().map(|s| rfc3339(s.0)),
         report,
         events,
+        notes,
     })
     .into_response())
+}
+
+/// `POST /api/v1/notes` body.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NoteBody {
+    /// What happened (1–500 characters).
+    pub text: String,
+    /// When (RFC 3339, within the last 7 days of line time); default now.
+    #[serde(default)]
+    pub at: Option<String>,
+}
+
+/// Longest note.
+pub const NOTE_MAX_CHARS: usize = 500;
+
+/// `POST /api/v1/notes` (operator): a note in the shift log, on the trends and in the report.
+pub async fn post_note(
+    State(ctx): State<ApiContext>,
+    Operator(user): Operator,
+    body: super::ApiJson<NoteBody>,
+) -> Result<Response, ApiError> {
+    let NoteBody { text, at } = body.0;
+    let text = text.trim().to_string();
+    if text.is_empty() || text.chars().count() > NOTE_MAX_CHARS {
+        return Err(ApiError::invalid("text", format!("1–{NOTE_MAX_CHARS} characters")));
+    }
+    if text.chars().any(|c| c.is_control() && c != '\n') {
+        return Err(ApiError::invalid("text", "no control characters but line breaks"));
+    }
+    let now = ctx.runtime.snapshot.borrow().t_ms;
+    let t_ms = match at.as_deref() {
+        None => now,
+        Some(s) => {
+            let t = parse_rfc3339("at", s)?;
+            if t > now || t < now - 7 * 86_400_000 {
+                return Err(ApiError::invalid("at", "must be within the last 7 days of line time, not later than now"));
+            }
+            t
+        }
+    };
+    let e = history::EventRecord {
+        id: 0,
+        t_ms,
+        kind: "note".into(),
+        user: Some(user.name.clone()),
+        action: Some("note".into()),
+        old: None,
+        new: None,
+        result: Some("ok".into()),
+        message: text.clone(),
+    };
+    // A note the historian cannot take is refused, never dropped silently.
+    ctx.history.try_send(history::Record::Event(e.clone())).map_err(|_| {
+        ApiError::new(axum::http::StatusCode::SERVICE_UNAVAILABLE, "unavailable", "the historian is busy; try again")
+    })?;
+    let _ = ctx.runtime.live.send(crate::runtime::task::Broadcast::Event(std::sync::Arc::new(e)));
+    let dto = NoteDto { time: rfc3339(t_ms), t_ms, user: Some(user.name), text };
+    Ok((axum::http::StatusCode::CREATED, Json(dto)).into_response())
 }

@@ -122,6 +122,7 @@ pub const ROUTES: &[(&str, &str, &str, &str)] = &[
     ("GET", "/api/v1/history.csv", "viewer", "The same as CSV"),
     ("GET", "/api/v1/events", "viewer", "Audit trail and system events"),
     ("GET", "/api/v1/report", "viewer", "Production report of a period: thickness KPIs, mode shares, events"),
+    ("POST", "/api/v1/notes", "operator", "A note in the shift log (on the trends and in the report)"),
     ("GET", "/api/v1/alarms", "viewer", "Alarms not in the normal state"),
     ("GET", "/api/v1/profile", "viewer", "Latest cross-direction profile of each gauge"),
     ("POST", "/api/v1/line/drive-reset", "operator", "Enable edge to a tripped drive (CAN line)"),
@@ -161,6 +162,7 @@ pub fn router(ctx: ApiContext) -> Router {
         .route("/history.csv", get(history::history_csv))
         .route("/events", get(history::events))
         .route("/report", get(history::report))
+        .route("/notes", post(history::post_note))
         .route("/alarms", get(loops::alarms))
         .route("/profile", get(loops::profile))
         .route("/line/drive-reset", post(loops::drive_reset))

@@ -118,23 +118,40 @@ pub async fn event_counts(db: &Db, from_ms: i64, to_ms: i64) -> Result<Vec<(Stri
     rows.into_iter().map(|r| Ok((r.try_get(0)?, r.try_get(1)?, r.try_get(2)?))).collect()
 }
 
-/// Events at or after `since_ms`, optionally of one kind, at most `limit`: the oldest first,
-/// or with `newest_first` the newest `limit`, newest first.
-pub async fn events(
-    db: &Db,
-    since_ms: i64,
-    kind: Option<&str>,
-    limit: u32,
-    newest_first: bool,
-) -> Result<Vec<EventRecord>, HistoryError> {
-    let sql = if newest_first {
+/// Which events [`events`] returns: `since_ms ≤ t ≤ until_ms`, of the given kinds (all when
+/// empty), at most `limit`: the oldest first, or with `newest_first` the newest `limit`, newest
+/// first.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EventFilter<'a> {
+    /// From (ms, inclusive).
+    pub since_ms: i64,
+    /// To (ms, inclusive).
+    pub until_ms: i64,
+    /// Kinds; empty: every kind.
+    pub kinds: &'a [&'a str],
+    /// Most rows.
+    pub limit: u32,
+    /// Newest first.
+    pub newest_first: bool,
+}
+
+/// Events as `filter` says.
+pub async fn events(db: &Db, filter: EventFilter<'_>) -> Result<Vec<EventRecord>, HistoryError> {
+    // The kinds as one comma-separated parameter: `,a,b,` contains `,kind,`.
+    let kinds = (!filter.kinds.is_empty()).then(|| format!(",{},", filter.kinds.join(",")));
+    let sql = format!(
         "SELECT id, t_ms, kind, user, action, old, new, result, message FROM events \
-         WHERE t_ms >= ?1 AND (?2 IS NULL OR kind = ?2) ORDER BY t_ms DESC, id DESC LIMIT ?3"
-    } else {
-        "SELECT id, t_ms, kind, user, action, old, new, result, message FROM events \
-         WHERE t_ms >= ?1 AND (?2 IS NULL OR kind = ?2) ORDER BY t_ms, id LIMIT ?3"
-    };
-    let rows = sqlx::query(sql).bind(since_ms).bind(kind).bind(i64::from(limit)).fetch_all(&db.reader).await?;
+         WHERE t_ms >= ?1 AND t_ms <= ?2 AND (?3 IS NULL OR instr(?3, ',' || kind || ',') > 0) \
+         ORDER BY {} LIMIT ?4",
+        if filter.newest_first { "t_ms DESC, id DESC" } else { "t_ms, id" }
+    );
+    let rows = sqlx::query(&sql)
+        .bind(filter.since_ms)
+        .bind(filter.until_ms)
+        .bind(kinds)
+        .bind(i64::from(filter.limit))
+        .fetch_all(&db.reader)
+        .await?;
     rows.into_iter()
         .map(|r| {
             Ok(EventRecord {

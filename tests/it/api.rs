@@ -1490,3 +1490,67 @@ async fn admins_list_and_delete_users_keep_an_admin_and_anyone_changes_their_own
     );
     t.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn operators_keep_a_shift_log_that_the_events_the_trends_and_the_report_show() {
+    use reqwest::Method as M;
+    let t = spawn_app(200.0).await;
+    let vera = t.add_user("vera", "viewer").await;
+    let otto = t.add_user("otto", "operator").await;
+    t.wait_line(1200.0).await;
+    let now = t.status().await["t_ms"].as_i64().unwrap();
+    let note = |body: Value| t.call(&otto, M::POST, "/api/v1/notes", Some(body));
+    let (s, _) = t.call(&vera, M::POST, "/api/v1/notes", Some(json!({"text": "hello"}))).await;
+    assert_eq!(s, StatusCode::FORBIDDEN);
+    let future = filmline::api::rfc3339(now + 3_600_000);
+    let ancient = filmline::api::rfc3339(now - 8 * 86_400_000);
+    for (body, field) in [
+        (json!({"text": "   "}), "text"),
+        (json!({"text": "x".repeat(501)}), "text"),
+        (json!({"text": "bell\u{7}"}), "text"),
+        (json!({"text": "ok", "at": "yesterday"}), "at"),
+        (json!({"text": "ok", "at": future}), "at"),
+        (json!({"text": "ok", "at": ancient}), "at"),
+        (json!({"text": "ok", "colour": "red"}), "colour"),
+    ] {
+        let (s, v) = note(body).await;
+        assert_error(s, &v, StatusCode::BAD_REQUEST, field);
+    }
+    let earlier = now - 600_000;
+    let (s, v) = note(json!({"text": "die bolts 12-14 adjusted", "at": filmline::api::rfc3339(earlier)})).await;
+    assert_eq!(s, StatusCode::CREATED, "{v}");
+    assert_eq!((v["t_ms"].as_i64(), &v["user"]), (Some(earlier), &json!("otto")));
+    let (s, v) = note(json!({"text": "  new resin lot 4711\nfrom silo B  "})).await;
+    assert_eq!(s, StatusCode::CREATED, "{v}");
+    assert_eq!(v["text"], "new resin lot 4711\nfrom silo B", "trimmed, line break kept");
+
+    // The events: of one kind or several, in a window.
+    let since = urlencode(&filmline::api::rfc3339(now - 3_600_000));
+    let notes = t.event_where("note", |e| e["message"].as_str().is_some_and(|m| m.starts_with("new resin"))).await;
+    assert_eq!(notes["user"], "otto");
+    let ev = t.get(&format!("/api/v1/events?kind=note&since={since}")).await;
+    let texts: Vec<&str> = ev.as_array().unwrap().iter().map(|e| e["message"].as_str().unwrap()).collect();
+    assert_eq!(texts, ["die bolts 12-14 adjusted", "new resin lot 4711\nfrom silo B"], "oldest first");
+    let until = urlencode(&filmline::api::rfc3339(now - 60_000));
+    let ev = t.get(&format!("/api/v1/events?kind=note,operator&since={since}&until={until}")).await;
+    assert!(ev.as_array().unwrap().iter().all(|e| e["t_ms"].as_i64().unwrap() <= now - 60_000), "{ev:#}");
+    assert!(ev.as_array().unwrap().iter().any(|e| e["message"] == "die bolts 12-14 adjusted"), "{ev:#}");
+    assert!(!ev.as_array().unwrap().iter().any(|e| e["kind"] == "auth"), "{ev:#}");
+    for (q, field) in
+        [("kind=note,gossip", "kind"), (&format!("since={since}&until=2000-01-01T00:00:00Z") as &str, "until")]
+    {
+        let (s, v) = t.call(&t.token, M::GET, &format!("/api/v1/events?{q}"), None).await;
+        assert_error(s, &v, StatusCode::BAD_REQUEST, field);
+    }
+    // The report of the period lists them, oldest first.
+    let r = t.get("/api/v1/report").await;
+    let listed: Vec<(&str, &str)> = r["notes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|n| (n["user"].as_str().unwrap(), n["text"].as_str().unwrap()))
+        .collect();
+    assert_eq!(listed, [("otto", "die bolts 12-14 adjusted"), ("otto", "new resin lot 4711\nfrom silo B")]);
+    assert_eq!(r["events"]["by_kind"]["note"], 2);
+    t.stop().await;
+}

@@ -265,6 +265,12 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.wait("window.filmline.trend.data.outer[4].some((v) => v !== null && v > 80 && v < 90)", 20).await;
     // The inner loop's performance is trended once its window has filled.
     b.wait("(window.filmline.trend.data.perf || [[], []])[1].some((v) => v !== null && v > 0 && v <= 1)", 20).await;
+    // The commissioning's mode changes are marked on the trends; a note joins them.
+    b.wait("(window.filmline.trend.events || []).some((e) => e.action === 'inner.mode' && e.new === 'CAS')", 20).await;
+    b.fill("#note-text", "die bolts 12-14 adjusted").await;
+    b.click("#note-add").await;
+    b.wait("document.querySelector('#trend-events tbody').textContent.includes('die bolts 12-14 adjusted')", 20).await;
+    b.wait("window.filmline.trend.events.some((e) => e.kind === 'note' && e.user === 'admin')", 10).await;
     b.screenshot("trends").await;
 
     // The PI backup from the Tuning page and back: confirmed, shown in the header and the table.
@@ -390,6 +396,7 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.wait("(window.filmline.report || {}).samples > 100", 20).await;
     b.wait("document.querySelector('#rep-table tbody').textContent.includes('within ±1 %')", 10).await;
     b.wait("document.querySelector('#rep-other').textContent.includes('cascade closed')", 10).await;
+    b.wait("document.querySelector('#rep-notes tbody').textContent.includes('die bolts 12-14 adjusted')", 10).await;
     b.screenshot("report").await;
 
     // A viewer has no Users tab, but changes their own password.
