@@ -938,6 +938,38 @@ $("#mdl-load").addEventListener("click", async () => {
   catch (e) { $("#mdl-msg").textContent = e.message; }
 });
 
+function predictionText(p) {
+  return p ? `predicts ${p.horizon} samples ahead with ${fmt(p.rms_pct, 3)} % RMS error (no change: ${fmt(p.hold_rms_pct, 3)} %, ${p.count} predictions)` : "no prediction could be checked";
+}
+
+$("#mdl-id-run").addEventListener("click", async () => {
+  $("#mdl-msg").textContent = ""; $("#mdl-id-result").textContent = "";
+  S.identified = null; $("#mdl-id-use").disabled = true;
+  if (!S.snap) { $("#mdl-msg").textContent = "no status yet; try again"; return; }
+  const id = $("#tun-loop").value;
+  const to = S.snap.t_ms + 1, span = Number($("#mdl-id-period").value) * 1000;
+  try {
+    const r = await api("POST", `/api/v1/loops/${id}/identify`, { from: iso(to - span), to: iso(to) });
+    const m = r.identified;
+    S.identified = { loop: id, a: m.a, b: m.b };
+    $("#mdl-id-use").disabled = !S.connected;
+    $("#mdl-id-result").textContent =
+      `${id} loop, ${r.measured} of ${r.samples} samples measured, ${r.updates} updates, β ${fmt(r.forgetting_factor, 3)}\n` +
+      `identified: A = [${m.a.map((x) => fmt(x, 4)).join(", ")}]  B = [${m.b.map((x) => fmt(x, 4)).join(", ")}]  gain ${fmt(m.gain, 3)}` +
+      (r.passed_checks ? " · passes the loop's checks" : ` · refused by the loop's checks: ${r.rejection}`) + `\n  ${predictionText(m.prediction)}\n` +
+      `in use:     gain ${fmt(r.in_use.gain, 3)}\n  ${predictionText(r.in_use.prediction)}`;
+  } catch (e) { $("#mdl-msg").textContent = errorText(e); }
+});
+
+$("#mdl-id-use").addEventListener("click", () => {
+  const m = S.identified;
+  if (!m) return;
+  $("#tun-loop").value = m.loop;
+  loadTuningForm();
+  $("#mdl-a").value = m.a.join(", "); $("#mdl-b").value = m.b.join(", ");
+  $("#mdl-d").value = S.snap.loops[m.loop].model.delay;
+});
+
 // ---------------------------------------------------------------- controller (GPC / PI backup)
 
 const ALGO_NAME = { gpc: "GPC", pi: "PI backup" };

@@ -1,4 +1,6 @@
-//! Trends (`/history`, `/history.csv`), the event log (`/events`) and the production report (`/report`).
+//! Trends (`/history`, `/history.csv`), the event log (`/events`), the shift log (`/notes`),
+//! the production report (`/report`) and a loop's identification from its history
+//! (`/loops/{loop}/identify`).
 
 use super::auth::{Operator, User};
 use super::error::ApiError;
@@ -374,4 +376,162 @@ pub async fn post_note(
     let _ = ctx.runtime.live.send(crate::runtime::task::Broadcast::Event(std::sync::Arc::new(e)));
     let dto = NoteDto { time: rfc3339(t_ms), t_ms, user: Some(user.name), text };
     Ok((axum::http::StatusCode::CREATED, Json(dto)).into_response())
+}
+
+/// `POST /api/v1/loops/{loop}/identify` body.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct IdentifyBody {
+    /// RFC 3339; default 1 h (inner) or 8 h (outer) before `to`.
+    #[serde(default)]
+    pub from: Option<String>,
+    /// RFC 3339; default now (line time).
+    #[serde(default)]
+    pub to: Option<String>,
+}
+
+/// Fewest loop samples with a measurement an identification from history needs.
+pub const IDENTIFY_MIN_SAMPLES: usize = 40;
+
+/// A model and how well it predicts the period.
+#[derive(Debug, Serialize)]
+pub struct ModelCheckDto {
+    /// `[1, a1 …]`.
+    pub a: Vec<f64>,
+    /// `[b0 …]`.
+    pub b: Vec<f64>,
+    /// Dead time (loop samples).
+    pub delay: usize,
+    /// Steady-state gain (%/%).
+    pub gain: Option<f64>,
+    /// Its prediction `N2` samples ahead over the period (`null` when none could be checked).
+    pub prediction: Option<PredictionDto>,
+}
+
+/// [`crate::control::batch::Prediction`] in percent of the nominal point.
+#[derive(Debug, Serialize)]
+pub struct PredictionDto {
+    /// Samples ahead (the loop's N2).
+    pub horizon: usize,
+    /// Predictions checked.
+    pub count: usize,
+    /// RMS prediction error (%).
+    pub rms_pct: f64,
+    /// RMS error of assuming nothing changes (%): a model worth having beats it.
+    pub hold_rms_pct: f64,
+}
+
+/// `POST /api/v1/loops/{loop}/identify` answer.
+#[derive(Debug, Serialize)]
+pub struct IdentifyDto {
+    /// `outer` or `inner`.
+    pub r#loop: &'static str,
+    /// Start (RFC 3339).
+    pub from: String,
+    /// End (RFC 3339).
+    pub to: String,
+    /// Loop samples in the period, and of those with a good measurement.
+    pub samples: usize,
+    /// See `samples`.
+    pub measured: usize,
+    /// What a fresh identifier (the loop's orders, delay and settings) found over the period.
+    pub identified: ModelCheckDto,
+    /// It passes the loop's model checks (it could be loaded).
+    pub passed_checks: bool,
+    /// Why not.
+    pub rejection: Option<String>,
+    /// Forgetting factor of its last update, and the updates made.
+    pub forgetting_factor: f64,
+    /// See `forgetting_factor`.
+    pub updates: u64,
+    /// The model the loop uses now, checked on the same period.
+    pub in_use: ModelCheckDto,
+}
+
+/// `POST /api/v1/loops/{loop}/identify` (engineer): identifies the loop's model from its logged
+/// history, as its online identifier would from scratch, and checks it and the model in use on
+/// that period. Changes nothing; `PUT …/model` loads the result.
+pub async fn identify(
+    State(ctx): State<ApiContext>,
+    _e: super::auth::Engineer,
+    axum::extract::Path(name): axum::extract::Path<String>,
+    body: super::ApiJson<IdentifyBody>,
+) -> Result<Response, ApiError> {
+    use crate::control::batch;
+    use crate::control::modes::LoopId;
+    let id = match name.as_str() {
+        "outer" => LoopId::Outer,
+        "inner" => LoopId::Inner,
+        _ => return Err(ApiError::not_found("loop", format!("no loop `{name}` (outer | inner)"))),
+    };
+    let c = &ctx.cfg.cascade;
+    let (lc, period_s, tags, default_h) = match id {
+        LoopId::Inner => (&c.inner, c.inner_period_s, ["inner.pv", "drive.applied"], 1),
+        LoopId::Outer => (&c.outer, c.outer_period_s, ["outer.pv", "outer.u"], 8),
+    };
+    let b = body.0;
+    let (from_ms, to_ms) = period(&ctx, b.from.as_deref(), b.to.as_deref(), default_h * 3_600_000)?;
+    let max_span_ms = (REPORT_MAX_SAMPLES as f64 * period_s * 1000.0) as i64;
+    if to_ms - from_ms > max_span_ms {
+        return Err(ApiError::invalid(
+            "from",
+            format!("at most {REPORT_MAX_SAMPLES} loop samples ({} h) before `to`", max_span_ms / 3_600_000),
+        ));
+    }
+    // The settings in force now (β_min may have been changed), the model in use.
+    let snap = ctx.runtime.snapshot.borrow().clone();
+    let live = match id {
+        LoopId::Inner => &snap.inner,
+        LoopId::Outer => &snap.outer,
+    };
+    let mut rls = lc.rls;
+    rls.beta_min = live.model.beta_min;
+    let checks = live.model.checks;
+    let horizon = live.tuning.n2;
+    let series = queries::samples(&ctx.db, &tags, from_ms, to_ms).await.map_err(query_error)?;
+    let (Some(y), Some(u)) = (series.first(), series.get(1)) else {
+        return Err(ApiError::internal("history read returned fewer series than asked"));
+    };
+    let s = lc.scaling;
+    let y: Vec<(i64, f64)> = y.iter().map(|&(t, v)| (t, s.pv_to_pct(v))).collect();
+    let u: Vec<(i64, f64)> = u.iter().map(|&(t, v)| (t, s.out_to_pct(v))).collect();
+    let data = batch::from_log(&y, &u, period_s * 1000.0);
+    let samples = data.iter().filter(|x| x.u_applied.is_finite()).count();
+    let measured = data.iter().filter(|x| x.y.is_some()).count();
+    if measured < IDENTIFY_MIN_SAMPLES {
+        return Err(ApiError::invalid(
+            "from",
+            format!(
+                "{measured} loop samples with a measurement in the period; identification needs at least {IDENTIFY_MIN_SAMPLES}"
+            ),
+        ));
+    }
+    let found = batch::identify(rls, checks, &data).map_err(|e| ApiError::internal(e.to_string()))?;
+    let check = |a: &[f64], b: &[f64], d: usize, gain: Option<f64>| ModelCheckDto {
+        prediction: crate::control::Carima::new(a, b, d)
+            .ok()
+            .and_then(|m| batch::predict(&m, &data, horizon))
+            .map(|p| PredictionDto { horizon: p.horizon, count: p.count, rms_pct: p.rms, hold_rms_pct: p.hold_rms }),
+        a: a.to_vec(),
+        b: b.to_vec(),
+        delay: d,
+        gain,
+    };
+    let identified = check(&found.a, &found.b, found.delay, found.gain);
+    let m = &live.model;
+    let in_use = check(&m.a, &m.b, m.delay, m.gain);
+    Ok(Json(IdentifyDto {
+        r#loop: if id == LoopId::Inner { "inner" } else { "outer" },
+        from: rfc3339(from_ms),
+        to: rfc3339(to_ms),
+        samples,
+        measured,
+        identified,
+        passed_checks: found.passed_checks,
+        rejection: found.rejection,
+        forgetting_factor: found.forgetting_factor,
+        updates: found.updates,
+        in_use,
+    })
+    .into_response())
 }

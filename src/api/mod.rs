@@ -103,6 +103,12 @@ pub const ROUTES: &[(&str, &str, &str, &str)] = &[
     ("PUT", "/api/v1/loops/{loop}/tuning", "engineer", "Change tuning and output limits"),
     ("GET", "/api/v1/loops/{loop}/model", "viewer", "A, B, d, source, last update, checks"),
     ("PUT", "/api/v1/loops/{loop}/model", "engineer", "Load a model (A, B, d as GET shows it) into the GPC"),
+    (
+        "POST",
+        "/api/v1/loops/{loop}/identify",
+        "engineer",
+        "Identify the loop's model from its history and check it and the model in use (changes nothing)",
+    ),
     ("PUT", "/api/v1/loops/{loop}/identification", "engineer", "Run or freeze RLS, β_min, covariance reset"),
     (
         "POST",
@@ -154,6 +160,7 @@ pub fn router(ctx: ApiContext) -> Router {
         .route("/loops/{loop}/output", put(loops::put_output))
         .route("/loops/{loop}/tuning", get(loops::get_tuning).put(loops::put_tuning))
         .route("/loops/{loop}/model", get(loops::get_model).put(loops::put_model))
+        .route("/loops/{loop}/identify", post(history::identify))
         .route("/loops/{loop}/identification", put(loops::put_identification))
         .route("/loops/{loop}/excitation", post(loops::post_excitation).delete(loops::delete_excitation))
         .route("/algorithm", put(loops::put_algorithm))

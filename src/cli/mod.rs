@@ -1,8 +1,9 @@
 //! Command-line interface: argument parsing and the engineers' offline tools. `main.rs` only
 //! calls [`run`].
 
+use crate::control::batch::{self, Sample};
 use crate::control::design::{Design, design};
-use crate::control::rls::{Fortescue, GainSign, Identifier, ModelChecks, RlsConfig};
+use crate::control::rls::{GainSign, ModelChecks, RlsConfig};
 use crate::control::{Carima, Constraints, ControlError, GpcTuning};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use serde::Serialize;
@@ -431,56 +432,28 @@ pub fn identify_output(args: &IdentifyArgs) -> Result<IdentifyOutput, ArgError> 
         pole_radius_max: 1.0,
         inverse_response_max: f64::INFINITY,
     };
-    let zeros = vec![0.0; cfg.n_params()];
-    let mut ident = Identifier::from_theta(cfg, checks, Fortescue { sigma0: cfg.sigma0 }, &zeros)
-        .map_err(ArgError::from_control)?;
+    // The settings before the file: a bad flag is named even when the file is bad too.
+    cfg.validate().map_err(ArgError::from_control)?;
+    checks.validate().map_err(ArgError::from_control)?;
     let (u, y) = read_uy_csv(&args.csv)?;
-    let mut beta = 1.0;
-    for t in 0..u.len() {
-        let u_prev = if t == 0 { u[0] } else { u[t - 1] };
-        let r = ident.update(Some(y[t]), u_prev, None);
-        if r.updated {
-            beta = r.beta;
-        }
-    }
-    let theta = ident.theta().to_vec();
-    let (a_tail, b) = theta.split_at(cfg.na);
-    // One-step residual of the final model on the incremental data.
-    let (na, d) = (cfg.na, cfg.delay);
-    let mut sq = 0.0;
-    let mut n = 0usize;
-    let start = (na + 1).max(d + cfg.nb);
-    for t in start..u.len() {
-        let dy = |k: usize| y[k] - y[k - 1];
-        let du = |k: usize| u[k] - u[k - 1];
-        let mut pred = 0.0;
-        for i in 1..=na {
-            pred -= a_tail[i - 1] * dy(t - i);
-        }
-        for (k, bk) in b.iter().enumerate() {
-            pred += bk * du(t - d - k);
-        }
-        let e = dy(t) - pred;
-        sq += e * e;
-        n += 1;
-    }
-    let residual_rms = if n > 0 { (sq / n as f64).sqrt() } else { 0.0 };
-    let check = checks.check(a_tail, b);
-    let mut a = vec![1.0];
-    a.extend_from_slice(a_tail);
-    let a1: f64 = a.iter().sum();
-    let gain = Some(b.iter().sum::<f64>() / a1).filter(|g| g.is_finite());
+    // Row t: y(t) and the input applied before it, u(t−1).
+    let series: Vec<Sample> =
+        (0..u.len()).map(|t| Sample { y: Some(y[t]), u_applied: if t == 0 { u[0] } else { u[t - 1] } }).collect();
+    let found = batch::identify(cfg, checks, &series).map_err(ArgError::from_control)?;
+    // One-step residual of the final model on the data.
+    let model = Carima::new(&found.a, &found.b, found.delay).map_err(ArgError::from_control)?;
+    let residual_rms = batch::predict(&model, &series, 1).map_or(0.0, |p| p.rms);
     Ok(IdentifyOutput {
-        a,
-        b: b.to_vec(),
-        delay: d,
-        forgetting_factor: beta,
+        a: found.a,
+        b: found.b,
+        delay: found.delay,
+        forgetting_factor: found.forgetting_factor,
         residual_rms,
-        gain,
-        passed_checks: check.is_ok(),
-        rejection: check.err().map(|r| r.to_string()),
-        samples: u.len(),
-        updates: ident.updates(),
+        gain: found.gain,
+        passed_checks: found.passed_checks,
+        rejection: found.rejection,
+        samples: found.samples,
+        updates: found.updates,
     })
 }
 

@@ -186,6 +186,10 @@ pub struct LoopReport {
     pub model_gain: Option<f64>,
     /// This loop computed this sample (always for inner; outer every `M` samples).
     pub ran: bool,
+    /// The input the loop's model and identifier recorded with this sample's measurement, the
+    /// input applied during the sample before (inner: the drum speed the line applied; outer:
+    /// the thick sheet delivered in the window on GPC, the setpoint followed on PI).
+    pub u_applied: f64,
 }
 
 /// Something the runtime should log.
@@ -316,6 +320,7 @@ impl Loop {
             ident: *ident.last_report(),
             model_gain: model.steady_state_gain(),
             ran: false,
+            u_applied: out,
         };
         Ok(Self {
             id,
@@ -349,6 +354,7 @@ impl Loop {
         events: &mut Vec<CascadeEvent>,
     ) {
         let pv = pv.filter(|v| v.is_finite());
+        self.report.u_applied = u_applied;
         let u_pct = self.s().out_to_pct(u_applied);
         match pv {
             Some(v) => {

@@ -25,6 +25,7 @@
 //! These conventions are checked against published vectors in `tests/it/control_vectors.rs`.
 
 pub mod assess;
+pub mod batch;
 pub mod cascade;
 pub mod design;
 pub mod excitation;

@@ -878,6 +878,9 @@ impl Task {
         if let Some(v) = tick.thin.value() {
             values.push(("thin.scan", v));
         }
+        if r.outer.ran {
+            values.push(("outer.u", r.outer.u_applied));
+        }
         values.push(("outer.sp", r.outer.sp));
         values.push(("outer.out", r.outer.out));
         if let Some(v) = tick.thick.value() {

@@ -167,6 +167,7 @@ fn assert_error(status: StatusCode, v: &Value, want_status: StatusCode, field: &
 async fn two_step_commissioning_over_rest_then_history_events_and_kpis() {
     let t = spawn_app(2000.0).await;
     let s = t.status().await;
+    let started = s["time"].as_str().unwrap().to_string();
     assert_eq!(s["loops"]["outer"]["mode"], "MAN");
     assert_eq!(s["units"]["thickness"], "µm");
     assert!(s["loops"]["inner"]["permitted_modes"].as_array().unwrap().contains(&json!("AUTO")));
@@ -291,6 +292,39 @@ async fn two_step_commissioning_over_rest_then_history_events_and_kpis() {
     assert_eq!(close["user"], "admin");
     assert_eq!(close["old"], "AUTO");
     assert_eq!(close["result"], "ok");
+
+    // Both models again from the history alone, as a fresh identifier finds them, and how they
+    // and the models in use predict the run N2 samples ahead.
+    use reqwest::Method as M;
+    let (s, v) = t.call(&t.token, M::POST, "/api/v1/loops/inner/identify", Some(json!({"from": started}))).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    assert_eq!(v["passed_checks"], true, "{v:#}");
+    let g = v["identified"]["gain"].as_f64().unwrap();
+    assert!((g + 1.0).abs() < 0.25, "inner gain from history {g}: {v:#}");
+    assert!(v["measured"].as_u64().unwrap() > 500, "{v:#}");
+    for m in [&v["identified"], &v["in_use"]] {
+        let p = &m["prediction"];
+        assert_eq!(p["horizon"], 4, "{p}");
+        assert!(p["rms_pct"].as_f64().unwrap() < p["hold_rms_pct"].as_f64().unwrap(), "beats no change: {v:#}");
+    }
+    let (s, v) = t.call(&t.token, M::POST, "/api/v1/loops/outer/identify", Some(json!({}))).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    assert_eq!(v["passed_checks"], true, "{v:#}");
+    let g = v["identified"]["gain"].as_f64().unwrap();
+    assert!((0.6..1.5).contains(&g), "outer gain from history {g}: {v:#}");
+    assert_eq!(v["identified"]["prediction"]["horizon"], 8, "{v:#}");
+    // Refused: a period without history, a span too long, a viewer, a loop that does not exist.
+    let (s, v) = t.call(&t.token, M::POST, "/api/v1/loops/inner/identify", Some(json!({"to": started}))).await;
+    assert_error(s, &v, StatusCode::BAD_REQUEST, "from");
+    let (s, v) =
+        t.call(&t.token, M::POST, "/api/v1/loops/inner/identify", Some(json!({"from": "2000-01-01T00:00:00Z"}))).await;
+    assert_error(s, &v, StatusCode::BAD_REQUEST, "from");
+    let (s, v) = t.call(&t.token, M::POST, "/api/v1/loops/inner/identify", Some(json!({"na": 3}))).await;
+    assert_error(s, &v, StatusCode::BAD_REQUEST, "na");
+    let (s, v) = t.call(&t.token, M::POST, "/api/v1/loops/middle/identify", Some(json!({}))).await;
+    assert_error(s, &v, StatusCode::NOT_FOUND, "loop");
+    let vera = t.add_user("vera", "viewer").await;
+    assert_eq!(t.call(&vera, M::POST, "/api/v1/loops/inner/identify", Some(json!({}))).await.0, StatusCode::FORBIDDEN);
     t.stop().await;
 }
 

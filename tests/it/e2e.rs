@@ -312,6 +312,15 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     // The form shows what the server took, not an older snapshot.
     assert_eq!(b.eval("document.querySelector('#mdl-b').value").await, json!("-0.3, -0.2, -0.1"));
     b.screenshot("model-load").await;
+    // Identified again from the history of the commissioning, then put into the form.
+    b.click("#mdl-id-run").await;
+    b.wait("document.querySelector('#mdl-id-result').textContent.includes('identified: A = [1.0000')", 20).await;
+    b.wait("document.querySelector('#mdl-id-result').textContent.includes('predicts 4 samples ahead')", 10).await;
+    b.click("#mdl-id-use").await;
+    assert_eq!(
+        b.eval("document.querySelector('#mdl-b').value === window.filmline.identified.b.join(', ')").await,
+        json!(true)
+    );
 
     // Users, as admin: add one, see it listed, delete it; oneself cannot be deleted.
     b.click(".tab[data-tab=users]").await;

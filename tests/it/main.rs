@@ -4,6 +4,7 @@
 mod alarms;
 mod alloc;
 mod api;
+mod batch;
 mod can_codec;
 mod can_interop;
 mod can_line;

@@ -1,0 +1,113 @@
+//! Identification and prediction checks on logged series (`control::batch`).
+
+use filmline::control::Carima;
+use filmline::control::batch::{Sample, from_log, identify, predict};
+use filmline::control::rls::{GainSign, ModelChecks, RlsConfig};
+
+/// `y(t) = 1.1 y(t−1) − 0.3 y(t−2) + 0.4 u(t−2) + 0.2 u(t−3)` (na = 2, nb = 2, d = 2, gain 3),
+/// PRBS-like input; `u_applied(t) = u(t−1)` as the online loop records it.
+fn plant_series(n: usize) -> (Carima, Vec<Sample>) {
+    let model = Carima::new(&[1.0, -1.1, 0.3], &[0.4, 0.2], 2).unwrap();
+    let mut seed = 99u64;
+    let mut u = vec![0.0; n];
+    for v in u.iter_mut().skip(1) {
+        seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        *v = if seed >> 63 == 0 { 1.0 } else { -1.0 };
+    }
+    let mut y = vec![0.0; n];
+    for t in 3..n {
+        y[t] = 1.1 * y[t - 1] - 0.3 * y[t - 2] + 0.4 * u[t - 2] + 0.2 * u[t - 3];
+    }
+    let series = (0..n).map(|t| Sample { y: Some(y[t]), u_applied: if t == 0 { 0.0 } else { u[t - 1] } }).collect();
+    (model, series)
+}
+
+fn cfg() -> (RlsConfig, ModelChecks) {
+    let rls = RlsConfig {
+        na: 2,
+        nb: 2,
+        delay: 2,
+        beta_min: 0.8,
+        sigma0: 0.05,
+        p0: 100.0,
+        trace_max: 1e4,
+        excitation_min: 0.0,
+        dead_zone: 0.0,
+    };
+    let checks = ModelChecks {
+        gain_sign: GainSign::Positive,
+        gain_min_abs: 0.1,
+        gain_max_abs: 10.0,
+        pole_radius_max: 0.99,
+        inverse_response_max: 0.1,
+    };
+    (rls, checks)
+}
+
+#[test]
+fn identify_recovers_the_plant_across_bad_scans_and_a_break() {
+    let (_, mut series) = plant_series(400);
+    let (rls, checks) = cfg();
+    let clean = identify(rls, checks, &series).unwrap();
+    // Bad scans and a gap in the log: skipped (no spurious step enters), and the estimate is
+    // the plant's as closely as without them.
+    for t in [50, 51, 120, 300] {
+        series[t].y = None;
+    }
+    series.insert(200, Sample { y: None, u_applied: f64::NAN });
+    let found = identify(rls, checks, &series).unwrap();
+    for (got, want) in found.a.iter().zip([1.0, -1.1, 0.3]).chain(found.b.iter().zip([0.4, 0.2])) {
+        assert!((got - want).abs() < 1e-3, "{found:?}");
+    }
+    for (got, want) in found.a.iter().zip(&clean.a).chain(found.b.iter().zip(&clean.b)) {
+        assert!((got - want).abs() < 1e-4, "{found:?} vs {clean:?}");
+    }
+    assert!(found.passed_checks, "{found:?}");
+    assert!((found.gain.unwrap() - 3.0).abs() < 1e-2);
+    assert_eq!(found.samples, 401);
+    // Orders the checks refuse (a negative gain expected).
+    let checks = ModelChecks { gain_sign: GainSign::Negative, ..checks };
+    let refused = identify(rls, checks, &series).unwrap();
+    assert!(!refused.passed_checks && refused.rejection.unwrap().contains("wrong sign"));
+}
+
+#[test]
+fn predict_scores_the_true_model_exactly_and_a_wrong_one_worse_than_no_change() {
+    let (model, series) = plant_series(300);
+    let p = predict(&model, &series, 4).unwrap();
+    assert!(p.rms < 1e-9, "{p:?}");
+    assert!(p.hold_rms > 0.5, "{p:?}");
+    assert_eq!(p.horizon, 4);
+    // A model of the wrong sign predicts worse than assuming nothing changes.
+    let wrong = Carima::new(&[1.0, -1.1, 0.3], &[-0.4, -0.2], 2).unwrap();
+    let q = predict(&wrong, &series, 4).unwrap();
+    assert!(q.rms > q.hold_rms, "{q:?}");
+    assert_eq!(q.count, p.count);
+    // No prediction spans a break or starts from a bad scan.
+    let mut broken = series.clone();
+    broken.insert(150, Sample { y: None, u_applied: f64::NAN });
+    let r = predict(&model, &broken, 4).unwrap();
+    assert!(r.rms < 1e-9 && r.count < p.count, "{r:?} vs {p:?}");
+    assert!(predict(&model, &series[..4], 4).is_none());
+    assert!(predict(&model, &series, 0).is_none());
+}
+
+#[test]
+fn a_log_becomes_one_sample_per_input_with_breaks_at_gaps() {
+    let u = [(0, 1.0), (15_000, 2.0), (30_000, 3.0), (90_000, 4.0), (105_000, 5.0)];
+    let y = [(0, 10.0), (30_000, 30.0), (31_000, 99.0), (105_000, 50.0)];
+    let s = from_log(&y, &u, 15_000.0);
+    let got: Vec<(Option<f64>, Option<f64>)> =
+        s.iter().map(|x| (x.y, Some(x.u_applied).filter(|v| v.is_finite()))).collect();
+    assert_eq!(
+        got,
+        [
+            (Some(10.0), Some(1.0)),
+            (None, Some(2.0)),
+            (Some(30.0), Some(3.0)),
+            (None, None),
+            (None, Some(4.0)),
+            (Some(50.0), Some(5.0)),
+        ]
+    );
+}
