@@ -108,8 +108,9 @@ function startApp() {
   $("#app-view").hidden = false;
   $("#who").textContent = `${S.me.username} (${S.me.role})`;
   for (const el of $$("[data-role]")) el.hidden = !roleAtLeast(el.dataset.role);
-  // A page the new user may not see (the last user's Users tab) gives way to the overview.
-  if ($(`.tab[data-tab=${S.tab}]`).hidden) showTab("overview");
+  // A page the new user may not see (the last user's Users tab) gives way to the overview;
+  // one they may is loaded afresh (the last user's lists were cleared at the logout).
+  showTab($(`.tab[data-tab=${S.tab}]`).hidden ? "overview" : S.tab);
   setConnected(false);
   connect();
   clearInterval(S.statusTimer);
@@ -129,6 +130,8 @@ function setConnected(on, note) {
   }
   S.connected = on;
   document.body.classList.toggle("disconnected", !on);
+  $("#pw-btn").disabled = !on;
+  if (!on && $("#pw-dialog").open) $("#pw-dialog").close();
   const c = $("#conn");
   c.classList.toggle("down", !on);
   c.textContent = on ? "connected" : (note || "disconnected");
@@ -562,17 +565,24 @@ function drawMarkers(u) {
 function renderTrendEvents() {
   const rows = (S.trend.events || []).slice().sort((a, b) => b.t_ms - a.t_ms).slice(0, 100);
   $("#trend-events tbody").innerHTML = rows.map((e) => {
-    const what = e.kind === "operator" ? `${e.action}: ${e.old} → ${e.new}` : e.message;
-    return `<tr><td>${iso(e.t_ms)}</td><td>${escapeHtml(e.kind)}</td><td>${escapeHtml(e.user || "")}</td><td>${escapeHtml(what)}</td></tr>`;
+    const what = e.kind === "operator" && e.old !== null && e.old !== undefined ? `${e.action}: ${e.old} → ${e.new}` : e.message;
+    return `<tr><td>${iso(e.t_ms)}</td><td>${escapeHtml(e.kind)}</td><td>${escapeHtml(e.user || "")}</td><td class="text">${escapeHtml(what)}</td></tr>`;
   }).join("");
 }
 
+/// Same event (one from the history, one live: the live one has no id yet).
+const sameEvent = (a, b) => a.t_ms === b.t_ms && a.kind === b.kind && a.message === b.message && a.user === b.user;
+
 async function loadTrendEvents(from, to, token) {
   try {
-    const q = `since=${encodeURIComponent(iso(from))}&until=${encodeURIComponent(iso(to))}&kind=note,mode,operator&limit=1000&order=desc`;
+    // Live: everything up to now (an event newer than the last status is not left out).
+    const until = S.trend.live ? "" : `&until=${encodeURIComponent(iso(to))}`;
+    const q = `since=${encodeURIComponent(iso(from))}${until}&kind=note,mode,operator&limit=1000&order=desc`;
     const list = (await api("GET", `/api/v1/events?${q}`)).filter(markedEvent);
     if (token !== S.trend.token) return;
-    S.trend.events = list;
+    // Live events that arrived meanwhile may not be written yet: kept.
+    const pending = (S.trend.events || []).filter((e) => !e.id && e.t_ms >= from && !list.some((x) => sameEvent(x, e)));
+    S.trend.events = list.concat(pending);
     renderTrendEvents();
     for (const id of TREND_IDS) if (S.trend.charts[id]) S.trend.charts[id].redraw(false);
   } catch (_) { /* the charts keep their markers */ }
@@ -582,8 +592,15 @@ async function loadTrendEvents(from, to, token) {
 function onTrendEvent(e) {
   if (!S.trend.live || !markedEvent(e)) return;
   (S.trend.events = S.trend.events || []).push(e);
+  pruneTrendEvents();
+}
+
+/// Live: events that have left the window leave the list.
+function pruneTrendEvents() {
   const [from] = trendRange();
-  S.trend.events = S.trend.events.filter((x) => x.t_ms >= from);
+  const list = S.trend.events || [];
+  if (!list.some((x) => x.t_ms < from)) return;
+  S.trend.events = list.filter((x) => x.t_ms >= from);
   renderTrendEvents();
 }
 
@@ -594,15 +611,22 @@ $("#note-add").addEventListener("click", async () => {
   let ago = 0;
   if ($("#note-ago").value.trim() !== "") {
     try { ago = numberFrom($("#note-ago"), "minutes ago"); } catch (e) { $("#note-msg").textContent = e.message; return; }
+    if (!(ago >= 0 && ago <= 10000)) { $("#note-msg").textContent = "minutes ago: 0 … 10000 (a week is 10080)"; return; }
   }
   if (!S.snap) { $("#note-msg").textContent = "no status yet; try again"; return; }
   const body = { text };
   if (ago > 0) body.at = iso(S.snap.t_ms - ago * 60000);
   try {
-    await api("POST", "/api/v1/notes", body);
+    const n = await api("POST", "/api/v1/notes", body);
     $("#note-text").value = ""; $("#note-ago").value = "0";
-    // A note about the past is not live: fetch the view's events again.
-    if (ago > 0 || !S.trend.live) loadTrends();
+    // Live, the note comes over the WebSocket; a view of the past shows it from the answer
+    // (the historian may not have written it yet).
+    const [from, to] = trendRange();
+    if (!S.trend.live && n.t_ms >= from && n.t_ms <= to) {
+      S.trend.events = (S.trend.events || []).concat([{ t_ms: n.t_ms, kind: "note", user: n.user, message: n.text }]);
+      renderTrendEvents();
+      for (const id of TREND_IDS) if (S.trend.charts[id]) S.trend.charts[id].redraw(false);
+    }
   } catch (e) { $("#note-msg").textContent = errorText(e); }
 });
 
@@ -662,6 +686,7 @@ function onSample(msg) {
   if (S.tab === "trends" && !S.trend.redraw) {
     S.trend.redraw = requestAnimationFrame(() => {
       S.trend.redraw = 0;
+      pruneTrendEvents();
       for (const id of TREND_IDS) if (S.trend.data[id] && S.trend.charts[id]) S.trend.charts[id].setData(S.trend.data[id]);
     });
   }
@@ -1074,7 +1099,8 @@ async function loadReport() {
     `cascade closed ${pct(r.cascade_closed)} · inner MAN ${pct(m.inner.MAN)} AUTO ${pct(m.inner.AUTO)} CAS ${pct(m.inner.CAS)} · outer MAN ${pct(m.outer.MAN)} AUTO ${pct(m.outer.AUTO)}\n` +
     `drum-speed travel ${fmt(r.speed_travel_m_per_min, 2)} m/min · events: ${kinds} · refused requests ${r.events.rejected}`;
   $("#rep-notes tbody").innerHTML = r.notes.length
-    ? r.notes.map((n) => `<tr><td>${escapeHtml(n.time)}</td><td>${escapeHtml(n.user || "")}</td><td>${escapeHtml(n.text)}</td></tr>`).join("")
+    ? r.notes.map((n) => `<tr><td>${escapeHtml(n.time)}</td><td>${escapeHtml(n.user || "")}</td><td class="text">${escapeHtml(n.text)}</td></tr>`).join("") +
+      (r.events.by_kind.note > r.notes.length ? `<tr><td colspan="3" class="muted">the first ${r.notes.length} of ${r.events.by_kind.note} notes</td></tr>` : "")
     : '<tr><td colspan="3" class="muted">no notes in this period</td></tr>';
 }
 $("#rep-period").addEventListener("change", loadReport);

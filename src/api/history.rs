@@ -169,8 +169,11 @@ pub async fn events(
 ) -> Result<Response, ApiError> {
     let Query(q) = q?;
     let now = ctx.runtime.snapshot.borrow().t_ms.max(super::now_ms());
-    let since = q.since.as_deref().map(|s| parse_rfc3339("since", s)).transpose()?.unwrap_or(now - 86_400_000);
-    let until = q.until.as_deref().map(|s| parse_rfc3339("until", s)).transpose()?.unwrap_or(i64::MAX);
+    let until = q.until.as_deref().map(|s| parse_rfc3339("until", s)).transpose()?;
+    // Without `since`: the 24 h before `until` (or before now).
+    let since =
+        q.since.as_deref().map(|s| parse_rfc3339("since", s)).transpose()?.unwrap_or(until.unwrap_or(now) - 86_400_000);
+    let until = until.unwrap_or(i64::MAX);
     if until < since {
         return Err(ApiError::invalid("until", "must not be before `since`"));
     }
@@ -178,6 +181,9 @@ pub async fn events(
         None => Vec::new(),
         Some(list) => list.split(',').map(str::trim).collect(),
     };
+    if kinds.iter().any(|k| k.is_empty()) {
+        return Err(ApiError::invalid("kind", format!("an empty kind; each one of {}", KINDS.join(", "))));
+    }
     if let Some(bad) = kinds.iter().find(|k| !KINDS.contains(k)) {
         return Err(ApiError::invalid("kind", format!("`{bad}`: each kind one of {}", KINDS.join(", "))));
     }
@@ -293,9 +299,10 @@ pub async fn report(
         }
         events.by_kind.insert(kind, n);
     }
+    // `[from, to)` as the rest of the report.
     let filter = queries::EventFilter {
         since_ms: from_ms,
-        until_ms: to_ms,
+        until_ms: to_ms - 1,
         kinds: &["note"],
         limit: REPORT_MAX_NOTES,
         newest_first: false,
@@ -340,7 +347,7 @@ pub async fn post_note(
     body: super::ApiJson<NoteBody>,
 ) -> Result<Response, ApiError> {
     let NoteBody { text, at } = body.0;
-    let text = text.trim().to_string();
+    let text = text.replace("\r\n", "\n").trim().to_string();
     if text.is_empty() || text.chars().count() > NOTE_MAX_CHARS {
         return Err(ApiError::invalid("text", format!("1–{NOTE_MAX_CHARS} characters")));
     }
@@ -348,16 +355,26 @@ pub async fn post_note(
         return Err(ApiError::invalid("text", "no control characters but line breaks"));
     }
     let now = ctx.runtime.snapshot.borrow().t_ms;
+    // The status is as old as the last tick: a client's "now" may be up to a period ahead.
+    let grace_ms = (ctx.cfg.cascade.inner_period_s * 1000.0) as i64;
     let t_ms = match at.as_deref() {
         None => now,
         Some(s) => {
             let t = parse_rfc3339("at", s)?;
-            if t > now || t < now - 7 * 86_400_000 {
+            if t > now + grace_ms || t < now - 7 * 86_400_000 {
                 return Err(ApiError::invalid("at", "must be within the last 7 days of line time, not later than now"));
             }
-            t
+            t.min(now)
         }
     };
+    // Notes share the historian's channel with the control samples: they may not crowd it.
+    if ctx.history.capacity() < ctx.history.max_capacity() / 4 {
+        return Err(ApiError::new(
+            axum::http::StatusCode::SERVICE_UNAVAILABLE,
+            "unavailable",
+            "the historian is busy; try again",
+        ));
+    }
     let e = history::EventRecord {
         id: 0,
         t_ms,
@@ -459,11 +476,7 @@ pub async fn identify(
 ) -> Result<Response, ApiError> {
     use crate::control::batch;
     use crate::control::modes::LoopId;
-    let id = match name.as_str() {
-        "outer" => LoopId::Outer,
-        "inner" => LoopId::Inner,
-        _ => return Err(ApiError::not_found("loop", format!("no loop `{name}` (outer | inner)"))),
-    };
+    let id = super::loops::loop_id(&name)?;
     let c = &ctx.cfg.cascade;
     let (lc, period_s, tags, default_h) = match id {
         LoopId::Inner => (&c.inner, c.inner_period_s, ["inner.pv", "drive.applied"], 1),

@@ -18,7 +18,8 @@ use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 
-fn loop_id(name: &str) -> Result<LoopId, ApiError> {
+/// The loop a path names (404 naming `loop` otherwise).
+pub(super) fn loop_id(name: &str) -> Result<LoopId, ApiError> {
     match name {
         "outer" => Ok(LoopId::Outer),
         "inner" => Ok(LoopId::Inner),

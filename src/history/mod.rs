@@ -115,7 +115,7 @@ pub struct Health {
     pub buffered: AtomicU64,
     /// The last write failed.
     pub failing: AtomicBool,
-    /// Time of the oldest buffered record (ms), 0 when none: the writer's lag.
+    /// Time of the oldest buffered control sample (ms), 0 when none: the writer's lag.
     pub oldest_buffered_ms: AtomicI64,
     /// Last error text.
     pub last_error: Mutex<String>,

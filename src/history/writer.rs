@@ -49,8 +49,7 @@ pub async fn run(db: Db, cfg: WriterConfig, mut rx: mpsc::Receiver<Record>, mut 
         while let Ok(r) = rx.try_recv() {
             push(&mut buf, r, &cfg, &db);
         }
-        health.buffered.store(buf.len() as u64, Ordering::Relaxed);
-        health.oldest_buffered_ms.store(buf.front().map_or(0, record_time), Ordering::Relaxed);
+        publish_depth(&buf, &health);
         if buf.is_empty() {
             if *shutdown.borrow() {
                 break;
@@ -62,6 +61,7 @@ pub async fn run(db: Db, cfg: WriterConfig, mut rx: mpsc::Receiver<Record>, mut 
         match write_batch(&db, buf.range(..n)).await {
             Ok(()) => {
                 buf.drain(..n);
+                publish_depth(&buf, &health);
                 health.written.fetch_add(n as u64, Ordering::Relaxed);
                 health.failing.store(false, Ordering::Relaxed);
                 backoff = Duration::from_millis(50);
@@ -94,6 +94,18 @@ pub async fn run(db: Db, cfg: WriterConfig, mut rx: mpsc::Receiver<Record>, mut 
         }
     }
     health.buffered.store(0, Ordering::Relaxed);
+}
+
+/// The buffer's depth and lag for the alarm and `/metrics`. The lag is the age of the oldest
+/// control sample not yet written: samples come every tick in time order, while an event may
+/// carry an earlier time of its own (an operator's note about something earlier).
+fn publish_depth(buf: &VecDeque<Record>, health: &super::Health) {
+    health.buffered.store(buf.len() as u64, Ordering::Relaxed);
+    let oldest = buf.iter().find_map(|r| match r {
+        Record::Samples { t_ms, .. } => Some(*t_ms),
+        _ => None,
+    });
+    health.oldest_buffered_ms.store(oldest.unwrap_or(0), Ordering::Relaxed);
 }
 
 fn record_time(r: &Record) -> i64 {

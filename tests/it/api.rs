@@ -1554,9 +1554,17 @@ async fn operators_keep_a_shift_log_that_the_events_the_trends_and_the_report_sh
     let (s, v) = note(json!({"text": "die bolts 12-14 adjusted", "at": filmline::api::rfc3339(earlier)})).await;
     assert_eq!(s, StatusCode::CREATED, "{v}");
     assert_eq!((v["t_ms"].as_i64(), &v["user"]), (Some(earlier), &json!("otto")));
-    let (s, v) = note(json!({"text": "  new resin lot 4711\nfrom silo B  "})).await;
+    let (s, v) = note(json!({"text": "  new resin lot 4711\r\nfrom silo B  "})).await;
     assert_eq!(s, StatusCode::CREATED, "{v}");
-    assert_eq!(v["text"], "new resin lot 4711\nfrom silo B", "trimmed, line break kept");
+    assert_eq!(v["text"], "new resin lot 4711\nfrom silo B", "trimmed, line break kept (CRLF as LF)");
+    // A note about two days ago is not a historian two days behind.
+    let (s, v) =
+        note(json!({"text": "found later: resin lot 4710 wet", "at": filmline::api::rfc3339(now - 2 * 86_400_000)}))
+            .await;
+    assert_eq!(s, StatusCode::CREATED, "{v}");
+    t.wait_line(120.0).await;
+    let st = t.status().await;
+    assert!(!st["alarms"].as_array().unwrap().iter().any(|a| a["id"] == "history"), "{:#}", st["alarms"]);
 
     // The events: of one kind or several, in a window.
     let since = urlencode(&filmline::api::rfc3339(now - 3_600_000));
@@ -1565,14 +1573,28 @@ async fn operators_keep_a_shift_log_that_the_events_the_trends_and_the_report_sh
     let ev = t.get(&format!("/api/v1/events?kind=note&since={since}")).await;
     let texts: Vec<&str> = ev.as_array().unwrap().iter().map(|e| e["message"].as_str().unwrap()).collect();
     assert_eq!(texts, ["die bolts 12-14 adjusted", "new resin lot 4711\nfrom silo B"], "oldest first");
+    // Several kinds: each of them.
+    let ev = t.get(&format!("/api/v1/events?kind=auth,note&since={since}&limit=10000")).await;
+    for kind in ["auth", "note"] {
+        assert!(ev.as_array().unwrap().iter().any(|e| e["kind"] == kind), "{kind} missing: {ev:#}");
+    }
+    assert!(ev.as_array().unwrap().iter().all(|e| e["kind"] == "auth" || e["kind"] == "note"), "{ev:#}");
+    // `until` alone: the day before it.
+    let two_days = urlencode(&filmline::api::rfc3339(now - 2 * 86_400_000 + 1));
+    let ev = t.get(&format!("/api/v1/events?kind=note&until={two_days}")).await;
+    let texts: Vec<&str> = ev.as_array().unwrap().iter().map(|e| e["message"].as_str().unwrap()).collect();
+    assert_eq!(texts, ["found later: resin lot 4710 wet"]);
     let until = urlencode(&filmline::api::rfc3339(now - 60_000));
     let ev = t.get(&format!("/api/v1/events?kind=note,operator&since={since}&until={until}")).await;
     assert!(ev.as_array().unwrap().iter().all(|e| e["t_ms"].as_i64().unwrap() <= now - 60_000), "{ev:#}");
     assert!(ev.as_array().unwrap().iter().any(|e| e["message"] == "die bolts 12-14 adjusted"), "{ev:#}");
     assert!(!ev.as_array().unwrap().iter().any(|e| e["kind"] == "auth"), "{ev:#}");
-    for (q, field) in
-        [("kind=note,gossip", "kind"), (&format!("since={since}&until=2000-01-01T00:00:00Z") as &str, "until")]
-    {
+    for (q, field) in [
+        ("kind=note,gossip", "kind"),
+        ("kind=", "kind"),
+        ("kind=note,", "kind"),
+        (&format!("since={since}&until=2000-01-01T00:00:00Z") as &str, "until"),
+    ] {
         let (s, v) = t.call(&t.token, M::GET, &format!("/api/v1/events?{q}"), None).await;
         assert_error(s, &v, StatusCode::BAD_REQUEST, field);
     }
@@ -1585,6 +1607,6 @@ async fn operators_keep_a_shift_log_that_the_events_the_trends_and_the_report_sh
         .map(|n| (n["user"].as_str().unwrap(), n["text"].as_str().unwrap()))
         .collect();
     assert_eq!(listed, [("otto", "die bolts 12-14 adjusted"), ("otto", "new resin lot 4711\nfrom silo B")]);
-    assert_eq!(r["events"]["by_kind"]["note"], 2);
+    assert_eq!(r["events"]["by_kind"]["note"], 2, "the note of two days ago is not in the last shift");
     t.stop().await;
 }
