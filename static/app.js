@@ -73,6 +73,7 @@ function showLogin() {
   if ($("#pw-dialog").open) $("#pw-dialog").close();
   $("#users-table tbody").innerHTML = "";
   $("#user-msg").textContent = "";
+  clearIdentified();
   $("#app-view").hidden = true;
   $("#login-view").hidden = false;
   $("#login-user").focus();
@@ -967,12 +968,20 @@ function predictionText(p) {
   return p ? `predicts ${p.horizon} samples ahead with ${fmt(p.rms_pct, 3)} % RMS error (no change: ${fmt(p.hold_rms_pct, 3)} %, ${p.count} predictions)` : "no prediction could be checked";
 }
 
+function clearIdentified() {
+  S.identified = null;
+  $("#mdl-id-result").textContent = "";
+  $("#mdl-id-use").disabled = true;
+}
+
 $("#mdl-id-run").addEventListener("click", async () => {
-  $("#mdl-msg").textContent = ""; $("#mdl-id-result").textContent = "";
-  S.identified = null; $("#mdl-id-use").disabled = true;
+  $("#mdl-msg").textContent = "";
+  clearIdentified();
   if (!S.snap) { $("#mdl-msg").textContent = "no status yet; try again"; return; }
   const id = $("#tun-loop").value;
   const to = S.snap.t_ms + 1, span = Number($("#mdl-id-period").value) * 1000;
+  // One run at a time: an older answer cannot overwrite a newer one.
+  $("#mdl-id-run").disabled = true;
   try {
     const r = await api("POST", `/api/v1/loops/${id}/identify`, { from: iso(to - span), to: iso(to) });
     const m = r.identified;
@@ -982,15 +991,16 @@ $("#mdl-id-run").addEventListener("click", async () => {
       `${id} loop, ${r.measured} of ${r.samples} samples measured, ${r.updates} updates, β ${fmt(r.forgetting_factor, 3)}\n` +
       `identified: A = [${m.a.map((x) => fmt(x, 4)).join(", ")}]  B = [${m.b.map((x) => fmt(x, 4)).join(", ")}]  gain ${fmt(m.gain, 3)}` +
       (r.passed_checks ? " · passes the loop's checks" : ` · refused by the loop's checks: ${r.rejection}`) + `\n  ${predictionText(m.prediction)}\n` +
-      `in use:     gain ${fmt(r.in_use.gain, 3)}\n  ${predictionText(r.in_use.prediction)}`;
+      `in use:     gain ${fmt(r.in_use.gain, 3)}\n  ${predictionText(r.in_use.prediction)}\n` +
+      "(the identified model is scored on the data it was fitted to)";
   } catch (e) { $("#mdl-msg").textContent = errorText(e); }
+  finally { $("#mdl-id-run").disabled = !S.connected; }
 });
 
 $("#mdl-id-use").addEventListener("click", () => {
   const m = S.identified;
-  if (!m) return;
-  $("#tun-loop").value = m.loop;
-  loadTuningForm();
+  if (!m || !S.snap) return;
+  if ($("#tun-loop").value !== m.loop) { $("#tun-loop").value = m.loop; loadTuningForm(); }
   $("#mdl-a").value = m.a.join(", "); $("#mdl-b").value = m.b.join(", ");
   $("#mdl-d").value = S.snap.loops[m.loop].model.delay;
 });

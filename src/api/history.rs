@@ -466,8 +466,10 @@ pub struct IdentifyDto {
 }
 
 /// `POST /api/v1/loops/{loop}/identify` (engineer): identifies the loop's model from its logged
-/// history, as its online identifier would from scratch, and checks it and the model in use on
-/// that period. Changes nothing; `PUT …/model` loads the result.
+/// history with a fresh identifier of the loop's settings, and checks it and the model in use on
+/// that period. Unlike online, samples in MAN or saturated count too (a step test in MAN is
+/// data), and the identified model is scored on the data it was fitted to (in-sample, which
+/// flatters it against the model in use). Changes nothing; `PUT …/model` loads the result.
 pub async fn identify(
     State(ctx): State<ApiContext>,
     _e: super::auth::Engineer,
@@ -484,11 +486,12 @@ pub async fn identify(
     };
     let b = body.0;
     let (from_ms, to_ms) = period(&ctx, b.from.as_deref(), b.to.as_deref(), default_h * 3_600_000)?;
-    let max_span_ms = (REPORT_MAX_SAMPLES as f64 * period_s * 1000.0) as i64;
+    // As a report: at most REPORT_MAX_SAMPLES control samples (7 d at 15 s) for either loop.
+    let max_span_ms = (REPORT_MAX_SAMPLES as f64 * c.inner_period_s * 1000.0) as i64;
     if to_ms - from_ms > max_span_ms {
         return Err(ApiError::invalid(
             "from",
-            format!("at most {REPORT_MAX_SAMPLES} loop samples ({} h) before `to`", max_span_ms / 3_600_000),
+            format!("at most {REPORT_MAX_SAMPLES} control samples ({} h) before `to`", max_span_ms / 3_600_000),
         ));
     }
     // The settings in force now (β_min may have been changed), the model in use.
@@ -508,6 +511,9 @@ pub async fn identify(
     let s = lc.scaling;
     let y: Vec<(i64, f64)> = y.iter().map(|&(t, v)| (t, s.pv_to_pct(v))).collect();
     let u: Vec<(i64, f64)> = u.iter().map(|&(t, v)| (t, s.out_to_pct(v))).collect();
+    if u.is_empty() {
+        return Err(ApiError::invalid("from", format!("no logged input (`{}`) in the period", tags[1])));
+    }
     let data = batch::from_log(&y, &u, period_s * 1000.0);
     let samples = data.iter().filter(|x| x.u_applied.is_finite()).count();
     let measured = data.iter().filter(|x| x.y.is_some()).count();

@@ -441,8 +441,11 @@ pub fn identify_output(args: &IdentifyArgs) -> Result<IdentifyOutput, ArgError> 
         (0..u.len()).map(|t| Sample { y: Some(y[t]), u_applied: if t == 0 { u[0] } else { u[t - 1] } }).collect();
     let found = batch::identify(cfg, checks, &series).map_err(ArgError::from_control)?;
     // One-step residual of the final model on the data.
-    let model = Carima::new(&found.a, &found.b, found.delay).map_err(ArgError::from_control)?;
-    let residual_rms = batch::predict(&model, &series, 1).map_or(0.0, |p| p.rms);
+    // (No residual when the estimate is no model at all, e.g. B all zero under a constant input.)
+    let residual_rms = Carima::new(&found.a, &found.b, found.delay)
+        .ok()
+        .and_then(|m| batch::predict(&m, &series, 1))
+        .map_or(0.0, |p| p.rms);
     Ok(IdentifyOutput {
         a: found.a,
         b: found.b,

@@ -28,9 +28,9 @@ pub struct Sample {
 
 /// A series from two logs of `(t_ms, value)` in normalised units, one sample per logged input
 /// (in time order): the input, and the measurement logged at the same time or `None`. Where
-/// consecutive inputs are more than 1.5 periods apart (the server was stopped, the drive
-/// silent) a break is put in: a sample with neither, so that no prediction and no identifier
-/// update spans the gap.
+/// consecutive inputs are more than 1.5 periods apart (the server was stopped, ticks were
+/// skipped) a break is put in: a sample with neither (`u_applied` NaN), so that no prediction
+/// and no identifier update spans the gap.
 pub fn from_log(y: &[(i64, f64)], u: &[(i64, f64)], period_ms: f64) -> Vec<Sample> {
     let mut out = Vec::with_capacity(u.len());
     let mut j = 0;
@@ -68,7 +68,7 @@ pub struct Identified {
     pub forgetting_factor: f64,
     /// Parameter updates made.
     pub updates: u64,
-    /// Samples read.
+    /// Samples read (breaks not counted).
     pub samples: usize,
 }
 
@@ -100,7 +100,7 @@ pub fn identify(cfg: RlsConfig, checks: ModelChecks, series: &[Sample]) -> Resul
         rejection: check.err().map(|r| r.to_string()),
         forgetting_factor: beta,
         updates: ident.updates(),
-        samples: series.len(),
+        samples: series.iter().filter(|s| s.u_applied.is_finite()).count(),
     })
 }
 
@@ -120,7 +120,7 @@ pub struct Prediction {
 
 /// Checks `model` on the series: from each `t` with its past measured, predicts `y(t+h)` with
 /// the inputs that were applied (as the GPC's free response plus forced response would with
-/// known moves). `None` when no prediction could be checked.
+/// known moves). No prediction spans a break. `None` when no prediction could be checked.
 ///
 /// ```text
 /// ŷ(t+j|t) = ŷ(t+j−1|t) + Δŷ(t+j|t),   Δŷ from the difference equation with Δy(t+i) → Δŷ(t+i|t)
@@ -140,11 +140,22 @@ pub fn predict(model: &Carima, series: &[Sample], horizon: usize) -> Option<Pred
         Some(series.get(i)?.u_applied - series.get(j)?.u_applied).filter(|x| x.is_finite())
     };
     let y = |k: usize| series.get(k).and_then(|s| s.y);
+    // breaks[k]: breaks among the first k samples, so a window [lo, hi] holds none when
+    // breaks[hi + 1] == breaks[lo].
+    let mut breaks = Vec::with_capacity(series.len() + 1);
+    breaks.push(0usize);
+    for s in series {
+        breaks.push(breaks[breaks.len() - 1] + usize::from(!s.u_applied.is_finite()));
+    }
     let (mut sq, mut sq_hold, mut count) = (0.0, 0.0, 0usize);
     let mut dy_hat = vec![0.0; horizon];
     'start: for t in na..series.len().saturating_sub(horizon) {
         // The measured past the prediction starts from.
         let (Some(y_t), Some(y_h)) = (y(t), y(t + horizon)) else { continue };
+        let lo = t.saturating_sub(na.max(d + nb));
+        if breaks[t + horizon + 1] != breaks[lo] {
+            continue;
+        }
         let mut dy_past = [0.0; MAX_NA];
         for (i, slot) in dy_past.iter_mut().enumerate().take(na) {
             match (y(t - i), t.checked_sub(i + 1).and_then(y)) {

@@ -7,7 +7,12 @@ use filmline::control::rls::{GainSign, ModelChecks, RlsConfig};
 /// `y(t) = 1.1 y(t−1) − 0.3 y(t−2) + 0.4 u(t−2) + 0.2 u(t−3)` (na = 2, nb = 2, d = 2, gain 3),
 /// PRBS-like input; `u_applied(t) = u(t−1)` as the online loop records it.
 fn plant_series(n: usize) -> (Carima, Vec<Sample>) {
-    let model = Carima::new(&[1.0, -1.1, 0.3], &[0.4, 0.2], 2).unwrap();
+    plant_series_d(n, 2)
+}
+
+/// The same plant with delay `d`.
+fn plant_series_d(n: usize, d: usize) -> (Carima, Vec<Sample>) {
+    let model = Carima::new(&[1.0, -1.1, 0.3], &[0.4, 0.2], d).unwrap();
     let mut seed = 99u64;
     let mut u = vec![0.0; n];
     for v in u.iter_mut().skip(1) {
@@ -15,8 +20,8 @@ fn plant_series(n: usize) -> (Carima, Vec<Sample>) {
         *v = if seed >> 63 == 0 { 1.0 } else { -1.0 };
     }
     let mut y = vec![0.0; n];
-    for t in 3..n {
-        y[t] = 1.1 * y[t - 1] - 0.3 * y[t - 2] + 0.4 * u[t - 2] + 0.2 * u[t - 3];
+    for t in (d + 1)..n {
+        y[t] = 1.1 * y[t - 1] - 0.3 * y[t - 2] + 0.4 * u[t - d] + 0.2 * u[t - d - 1];
     }
     let series = (0..n).map(|t| Sample { y: Some(y[t]), u_applied: if t == 0 { 0.0 } else { u[t - 1] } }).collect();
     (model, series)
@@ -64,7 +69,7 @@ fn identify_recovers_the_plant_across_bad_scans_and_a_break() {
     }
     assert!(found.passed_checks, "{found:?}");
     assert!((found.gain.unwrap() - 3.0).abs() < 1e-2);
-    assert_eq!(found.samples, 401);
+    assert_eq!(found.samples, 400, "the break is not a sample");
     // Orders the checks refuse (a negative gain expected).
     let checks = ModelChecks { gain_sign: GainSign::Negative, ..checks };
     let refused = identify(rls, checks, &series).unwrap();
@@ -89,6 +94,19 @@ fn predict_scores_the_true_model_exactly_and_a_wrong_one_worse_than_no_change() 
     let r = predict(&model, &broken, 4).unwrap();
     assert!(r.rms < 1e-9 && r.count < p.count, "{r:?} vs {p:?}");
     assert!(predict(&model, &series[..4], 4).is_none());
+    // With a delay of 3 (the shipped inner loop) and the level moved across the break: the
+    // first measurement after it is not predicted from before it.
+    let (model3, series3) = plant_series_d(300, 3);
+    let whole = predict(&model3, &series3, 4).unwrap();
+    assert!(whole.rms < 1e-9, "{whole:?}");
+    let mut restarted = series3.clone();
+    for s in &mut restarted[150..] {
+        s.y = s.y.map(|v| v + 20.0);
+        s.u_applied += 5.0;
+    }
+    restarted.insert(150, Sample { y: None, u_applied: f64::NAN });
+    let r = predict(&model3, &restarted, 4).unwrap();
+    assert!(r.rms < 1e-9 && r.count < whole.count, "{r:?}");
     assert!(predict(&model, &series, 0).is_none());
 }
 
