@@ -258,7 +258,7 @@ function renderFaceplate(id, s) {
   const set = (k, v, cls) => { const x = el.querySelector(`[data-k="${k}"]`); x.textContent = v; if (cls !== undefined) x.className = "v " + cls; };
   set("pv", `${fmt(l.pv, id === "outer" ? 3 : 1)} ${t.pv}`, qClass(l.pv_quality));
   set("quality", `${l.pv_quality}${l.pv_rejection ? " — " + l.pv_rejection : ""}${age !== null ? ` · ${fmt(age, 0)} s old` : ""}`, qClass(l.pv_quality));
-  set("sp", `${fmt(l.sp, 3)} (${l.sp_min} … ${l.sp_max})`);
+  set("sp", `${fmt(l.sp, 3)}${l.ramp ? ` → ${fmt(l.ramp.target, 3)} at ${fmt(l.ramp.rate_per_min, 3)} ${t.pv}/min` : ""} (${l.sp_min} … ${l.sp_max})`);
   set("wsp", fmt(l.working_sp, 3));
   set("out", `${fmt(l.out, 3)} ${t.out}${l.saturated !== "none" ? " — saturated " + l.saturated : ""}`, l.saturated !== "none" ? "sev-medium" : "");
   set("limits", `out ${fmt(l.out_min, 1)} … ${fmt(l.out_max, 1)}, rate ${fmt(l.out_rate_max, 2)}/sample`);
@@ -312,6 +312,7 @@ function buildFaceplate(el, id) {
     </div>
     <div class="row" data-k="sp-row">
       <label>new setpoint <input type="number" step="${t.spStep}" data-k="sp-in"></label>
+      <label title="blank: at once; GPC sees the setpoints ahead along a ramp">ramp <input type="number" class="short" min="0" step="any" data-k="ramp-in" placeholder="at once"> ${t.pv}/min</label>
       <button type="button" data-k="sp-set">Set SP</button>
     </div>
     <div class="row" data-k="out-row">
@@ -324,7 +325,7 @@ function buildFaceplate(el, id) {
     b.addEventListener("click", () => changeMode(id, b.dataset.mode, msg));
   }
   el.querySelector('[data-k="sp-set"]').addEventListener("click", () =>
-    changeValue(id, "setpoint", el.querySelector('[data-k="sp-in"]'), msg));
+    changeValue(id, "setpoint", el.querySelector('[data-k="sp-in"]'), msg, el.querySelector('[data-k="ramp-in"]')));
   el.querySelector('[data-k="out-set"]').addEventListener("click", () =>
     changeValue(id, "output", el.querySelector('[data-k="out-in"]'), msg));
 }
@@ -367,23 +368,30 @@ async function changeMode(id, mode, msgEl) {
 /// Sends a setpoint or manual output. Large steps (over 2 % of the value) ask for an
 /// "old → new" confirmation. Out-of-range values are sent as typed: the server's refusal is
 /// shown, never silently clamped here.
-async function sendValue(id, what, input) {
+/// Sends a setpoint or output; a setpoint with a rate in `rampInput` goes there along a ramp.
+async function sendValue(id, what, input, rampInput) {
   const v = numberFrom(input, what);
+  const ramp = rampInput && rampInput.value.trim() !== "" ? numberFrom(rampInput, "the ramp rate") : null;
+  if (ramp !== null && !(ramp > 0)) throw new Error("the ramp rate must be > 0 (blank: at once)");
   const l = S.snap.loops[id];
   const old = what === "setpoint" ? l.sp : l.out;
-  if (Math.abs(v - old) > 0.02 * Math.abs(old)) {
+  if (ramp !== null) {
+    const minutes = Math.abs(v - old) / ramp;
+    if (!(await confirmChange(`${id} ${what}: ${fmt(old, 3)} → ${fmt(v, 3)} at ${ramp}/min (${fmt(minutes, 1)} min)`))) return;
+  } else if (Math.abs(v - old) > 0.02 * Math.abs(old)) {
     if (!(await confirmChange(`${id} ${what}: ${fmt(old, 3)} → ${fmt(v, 3)}`))) return;
   }
   if (!S.connected) return;
-  await api("PUT", `/api/v1/loops/${id}/${what}`, { value: v });
+  await api("PUT", `/api/v1/loops/${id}/${what}`, ramp !== null ? { value: v, ramp_per_min: ramp } : { value: v });
   input.value = "";
+  if (rampInput) rampInput.value = "";
   await refreshStatus();
 }
 
-async function changeValue(id, what, input, msgEl) {
+async function changeValue(id, what, input, msgEl, rampInput) {
   if (!S.connected) return;
   msgEl.textContent = "";
-  try { await sendValue(id, what, input); } catch (e) { msgEl.textContent = e.message; }
+  try { await sendValue(id, what, input, rampInput); } catch (e) { msgEl.textContent = e.message; }
 }
 
 // ---------------------------------------------------------------- alarms & events

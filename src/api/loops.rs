@@ -159,15 +159,27 @@ pub async fn put_mode(
     ask(&ctx, &user, id, Request::Mode(id, body.0.mode)).await
 }
 
+/// `PUT /api/v1/loops/{loop}/setpoint` body.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SetpointBody {
+    /// The setpoint (µm).
+    pub value: f64,
+    /// Go there at this rate (µm per minute) instead of at once.
+    #[serde(default)]
+    pub ramp_per_min: Option<f64>,
+}
+
 /// `PUT /api/v1/loops/{loop}/setpoint`.
 pub async fn put_setpoint(
     State(ctx): State<ApiContext>,
     Operator(user): Operator,
     Path(name): Path<String>,
-    body: ApiJson<ValueBody>,
+    body: ApiJson<SetpointBody>,
 ) -> Result<Response, ApiError> {
     let id = loop_id(&name)?;
-    ask(&ctx, &user, id, Request::Setpoint(id, body.0.value)).await
+    let b = body.0;
+    ask(&ctx, &user, id, Request::Setpoint(id, b.value, b.ramp_per_min)).await
 }
 
 /// `PUT /api/v1/loops/{loop}/output`.

@@ -46,6 +46,18 @@ impl ModelSpec {
     }
 }
 
+/// A setpoint moving to `target` at `rate_per_min` (the loop's PV units per minute), one
+/// step each loop sample. GPC knows the setpoints ahead, `w(t+j)`, along the ramp (the
+/// paper's future reference), so it tracks a ramp without lag; PI follows `w(t)` only.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Ramp {
+    /// Where the setpoint goes.
+    pub target: f64,
+    /// How fast (PV units per minute, > 0).
+    pub rate_per_min: f64,
+}
+
 /// Which algorithm drives both loops.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -288,6 +300,7 @@ pub(super) struct Loop {
     pub(super) bad: u32,
     pub(super) rejected_run: bool,
     pub(super) report: LoopReport,
+    pub(super) ramp: Option<Ramp>,
 }
 
 pub(super) const EVENTS_CAP: usize = 16;
@@ -336,6 +349,7 @@ impl Loop {
             pv_good: false,
             bad: 0,
             rejected_run: false,
+            ramp: None,
             report,
         })
     }
@@ -407,6 +421,41 @@ impl Loop {
 
     /// Runs the algorithm on `reference` (normalised) from the applied output; returns the new
     /// output in engineering units and the GPC plan (normalised moves) in the report of the GPC.
+    /// The setpoint `j` loop samples on along the ramp (the setpoint itself without one).
+    pub(super) fn ramp_at(&self, j: usize) -> f64 {
+        match self.ramp {
+            None => self.sp,
+            Some(r) => {
+                let step = r.rate_per_min * self.period_s / 60.0 * j as f64;
+                let d = r.target - self.sp;
+                if d.abs() <= step { r.target } else { self.sp + step.copysign(d) }
+            }
+        }
+    }
+
+    /// One loop sample along the ramp; it ends at its target.
+    pub(super) fn advance_ramp(&mut self) {
+        if let Some(r) = self.ramp {
+            self.sp = self.ramp_at(1);
+            if self.sp == r.target {
+                self.ramp = None;
+            }
+        }
+    }
+
+    /// The reference for this sample: the setpoint, and along a ramp the setpoints ahead
+    /// (written into `buf`, no allocation: its capacity is `MAX_N2`).
+    pub(super) fn reference<'a>(&self, buf: &'a mut Vec<f64>) -> Reference<'a> {
+        let s = self.cfg.scaling;
+        buf.clear();
+        if self.ramp.is_some() {
+            for j in 1..=self.gpc.tuning().n2 {
+                buf.push(s.pv_to_pct(self.ramp_at(j)));
+            }
+        }
+        Reference { setpoint: s.pv_to_pct(self.sp), future: if buf.is_empty() { None } else { Some(buf) } }
+    }
+
     pub(super) fn compute(
         &mut self,
         algorithm: Algorithm,
@@ -510,6 +559,8 @@ pub struct Cascade {
     /// The last window's thick-sheet mean, held while gauge 1 has no good scans.
     last_thick_mean: Option<f64>,
     w2: Vec<f64>,
+    /// The outer loop's setpoints ahead along a ramp (capacity `MAX_N2`).
+    w1: Vec<f64>,
     tick: u64,
     report: CascadeReport,
 }
@@ -572,6 +623,7 @@ impl Cascade {
             window_thick_good: 0,
             last_thick_mean: None,
             w2: Vec::with_capacity(super::gpc::MAX_N2),
+            w1: Vec::with_capacity(super::gpc::MAX_N2),
             tick: 0,
             report,
         })
@@ -671,6 +723,8 @@ impl Cascade {
         if t.from.inner != t.to.inner {
             let wsp = self.plan_at(self.plan_age.saturating_sub(1));
             let inner = &mut self.inner;
+            // A mode change ends a ramp; the setpoint stays where it got to.
+            inner.ramp = None;
             if t.from.inner == Mode::Cas {
                 // Leaving CAS (to AUTO or MAN): the local setpoint takes over the cascade
                 // setpoint the loop was following, so nothing jumps now or at the next AUTO.
@@ -699,6 +753,7 @@ impl Cascade {
         }
         if t.from.outer != t.to.outer {
             let outer = &mut self.outer;
+            outer.ramp = None;
             match t.to.outer {
                 Mode::Man => outer.man_target = outer.out,
                 Mode::Auto => {
@@ -732,7 +787,35 @@ impl Cascade {
             .into());
         }
         lp.sp = value;
+        lp.ramp = None;
         Ok(())
+    }
+
+    /// Moves a loop's local setpoint to `target` at `rate_per_min` (PV units per minute), one
+    /// step per loop sample from the next one; GPC sees the setpoints ahead along the ramp. A
+    /// new setpoint or ramp replaces it; it ends when the loop's setpoint is taken over (inner
+    /// CAS, a setpoint tracking the measurement). Validated first; on error nothing changes.
+    pub fn set_setpoint_ramp(&mut self, id: LoopId, target: f64, rate_per_min: f64) -> Result<(), CascadeError> {
+        if !rate_per_min.is_finite() || rate_per_min <= 0.0 {
+            return Err(ControlError::invalid("ramp_per_min", "must be finite and > 0").into());
+        }
+        let sp = self.lp(id).sp;
+        self.set_setpoint(id, sp)?;
+        let lp = self.lp_mut(id);
+        if !target.is_finite() || target < lp.cfg.sp_min || target > lp.cfg.sp_max {
+            return Err(ControlError::invalid(
+                "value",
+                format!("setpoint must be within [{}, {}]", lp.cfg.sp_min, lp.cfg.sp_max),
+            )
+            .into());
+        }
+        lp.ramp = (target != sp).then_some(Ramp { target, rate_per_min });
+        Ok(())
+    }
+
+    /// A loop's setpoint ramp in progress.
+    pub fn ramp(&self, id: LoopId) -> Option<Ramp> {
+        self.lp(id).ramp
     }
 
     /// Sets a loop's manual output target (MAN only, within the output limits); the output
@@ -977,11 +1060,13 @@ impl Cascade {
 
         // ---- Inner setpoint and output.
         let inner_rate = self.inner.cfg.out_rate_max;
+        self.inner.advance_ramp();
         let (working_sp, tracking, out) = match self.modes.inner {
             Mode::Man => {
                 if self.inner.cfg.sp_tracks_pv {
                     if let Some(pv) = self.inner.pv {
                         self.inner.sp = pv.clamp(self.inner.cfg.sp_min, self.inner.cfg.sp_max);
+                        self.inner.ramp = None;
                     }
                 }
                 self.inner.report.solve = None;
@@ -993,15 +1078,17 @@ impl Cascade {
                 if self.inner.pv_good {
                     let n2 = self.inner.gpc.tuning().n2;
                     let s = self.inner.cfg.scaling;
-                    self.w2.clear();
-                    if cas {
+                    let reference = if cas {
+                        self.w2.clear();
                         for j in 1..=n2 {
                             let w = self.plan_at(self.plan_age + j);
                             self.w2.push(s.pv_to_pct(w));
                         }
-                    }
-                    let reference =
-                        Reference { setpoint: s.pv_to_pct(wsp), future: if cas { Some(&self.w2) } else { None } };
+                        Reference { setpoint: s.pv_to_pct(wsp), future: Some(&self.w2) }
+                    } else {
+                        // AUTO: the local setpoint, and along a ramp the setpoints ahead.
+                        self.inner.reference(&mut self.w2)
+                    };
                     let out = self.inner.compute(self.algorithm, &reference, u_app, MoveBlock::default(), 0.0);
                     (wsp, false, out)
                 } else {
@@ -1085,6 +1172,7 @@ impl Cascade {
         self.window_len = 0;
         self.window_thick_sum = 0.0;
         self.window_thick_good = 0;
+        self.outer.advance_ramp();
         // Anti-windup: the direction (in inner-setpoint terms) the saturated inner loop cannot
         // follow, from the expected sign of the inner gain.
         let inner_sign = match self.inner.cfg.checks.gain_sign {
@@ -1170,7 +1258,7 @@ impl Cascade {
         // Do not push further into a saturated inner loop.
         let block = MoveBlock { increase: blocked_dir > 0.0, decrease: blocked_dir < 0.0 };
         let s = self.outer.cfg.scaling;
-        let reference = Reference::constant(s.pv_to_pct(self.outer.sp));
+        let reference = self.outer.reference(&mut self.w1);
         let first = self.outer.compute(self.algorithm, &reference, u1_applied, block, pending_pct);
         self.plan.clear();
         match self.algorithm {

@@ -17,7 +17,7 @@ use super::performance::{PerformanceMonitor, PerformanceStatus};
 use super::{Controller, Station};
 use crate::config::Config;
 use crate::control::GpcTuning;
-use crate::control::cascade::{Algorithm, Cascade, CascadeError, CascadeEvent, ModelSpec, Saturation};
+use crate::control::cascade::{Algorithm, Cascade, CascadeError, CascadeEvent, ModelSpec, Ramp, Saturation};
 use crate::control::modes::{LoopId, Mode, ModeState};
 use crate::control::pid::PiTuning;
 use crate::history::{EventRecord, Health, Record};
@@ -34,8 +34,8 @@ use tokio::sync::{broadcast, mpsc, oneshot, watch};
 pub enum Request {
     /// `MAN`, `AUTO` or `CAS`.
     Mode(LoopId, Mode),
-    /// Local setpoint.
-    Setpoint(LoopId, f64),
+    /// Local setpoint: at once, or along a ramp of the given rate (PV units per minute).
+    Setpoint(LoopId, f64, Option<f64>),
     /// Manual output target (MAN only).
     Output(LoopId, f64),
     /// GPC tuning and output limits.
@@ -170,6 +170,8 @@ pub struct LoopSnapshot {
     pub pv_t_ms: Option<i64>,
     /// Local setpoint.
     pub sp: f64,
+    /// The ramp the local setpoint is on, if any.
+    pub ramp: Option<Ramp>,
     /// Setpoint followed now (inner in CAS: the outer plan).
     pub working_sp: f64,
     /// Output (outer: thick-sheet setpoint µm; inner: speed m/min).
@@ -611,6 +613,7 @@ fn empty_snapshot() -> Snapshot {
         pv_rejection: None,
         pv_t_ms: None,
         sp: 0.0,
+        ramp: None,
         working_sp: 0.0,
         out: 0.0,
         saturated: Saturation::None,
@@ -1211,6 +1214,7 @@ impl Task {
                 pv_rejection: rejection,
                 pv_t_ms: self.last_pv_ms[k],
                 sp: c.setpoint(id),
+                ramp: c.ramp(id),
                 working_sp: rep.working_sp,
                 out: rep.out,
                 saturated: rep.saturated,
@@ -1342,13 +1346,34 @@ impl Task {
                 }
                 (format!("{id}.mode"), old, format!("{mode:?}").to_uppercase(), r)
             }
-            Request::Setpoint(id, v) => {
-                let old = format!("{}", self.cascade().setpoint(*id));
-                let r = self.cascade_mut().set_setpoint(*id, *v).map_err(|e| CommandError::from_cascade(&e));
-                if r.is_ok() && self.excitation.as_ref().is_some_and(|x| x.lp() == *id) {
+            Request::Setpoint(id, v, ramp) => {
+                let old = match self.cascade().ramp(*id) {
+                    Some(r) => {
+                        format!("{} (ramp to {} at {}/min)", self.cascade().setpoint(*id), r.target, r.rate_per_min)
+                    }
+                    None => format!("{}", self.cascade().setpoint(*id)),
+                };
+                let experiment = self.excitation.as_ref().is_some_and(|x| x.lp() == *id);
+                let r = match ramp {
+                    None => self.cascade_mut().set_setpoint(*id, *v).map_err(|e| CommandError::from_cascade(&e)),
+                    // The experiment moves the setpoint each sample: a ramp waits for its end.
+                    Some(_) if experiment => Err(CommandError::new(
+                        "wrong_state",
+                        "an identification experiment runs on this loop; stop it first",
+                        Some("loop"),
+                    )),
+                    Some(rate) => {
+                        self.cascade_mut().set_setpoint_ramp(*id, *v, *rate).map_err(|e| CommandError::from_cascade(&e))
+                    }
+                };
+                if r.is_ok() && experiment {
                     self.end_excitation(End::SetpointChanged);
                 }
-                (format!("{id}.setpoint"), old, format!("{v}"), r)
+                let new = match ramp {
+                    Some(rate) => format!("{v} (ramp at {rate}/min)"),
+                    None => format!("{v}"),
+                };
+                (format!("{id}.setpoint"), old, new, r)
             }
             Request::Output(id, v) => {
                 let old = format!("{}", self.cascade().loop_report(*id).out);
@@ -1629,6 +1654,13 @@ impl Task {
                 "wrong_mode",
                 format!("the {id} loop must be in AUTO to excite its setpoint (it is {mode})"),
                 Some("mode"),
+            ));
+        }
+        if let Some(r) = c.ramp(id) {
+            return Err(CommandError::new(
+                "wrong_state",
+                format!("the {id} setpoint is on a ramp to {}; wait for it or set the setpoint", r.target),
+                Some("loop"),
             ));
         }
         let cfg = c.loop_config(id);

@@ -116,6 +116,24 @@ fn cascade_step_does_not_allocate() {
         }
     });
     assert_eq!(n, 0, "Cascade::step allocated {n} times");
+    // Along a setpoint ramp (the setpoints ahead go into a preallocated buffer), outer and inner.
+    c.set_setpoint_ramp(LoopId::Outer, 80.0, 0.05).unwrap();
+    let n = allocations_during(|| {
+        for _ in 0..200 {
+            line.step(&mut c);
+        }
+    });
+    assert!(c.ramp(LoopId::Outer).is_some(), "still on the ramp");
+    assert_eq!(n, 0, "Cascade::step along an outer ramp allocated {n} times");
+    c.set_mode(LoopId::Inner, Mode::Auto).unwrap();
+    c.set_setpoint_ramp(LoopId::Inner, 1100.0, 2.0).unwrap();
+    let n = allocations_during(|| {
+        for _ in 0..40 {
+            line.step(&mut c);
+        }
+    });
+    assert!(c.ramp(LoopId::Inner).is_some(), "still on the ramp");
+    assert_eq!(n, 0, "Cascade::step along an inner ramp allocated {n} times");
 }
 
 #[test]

@@ -347,6 +347,13 @@ async fn every_write_route_refuses_bad_input_naming_the_field_and_changes_nothin
         (M::PUT, "/api/v1/loops/inner/setpoint", json!({"value": 5000.0}), StatusCode::BAD_REQUEST, "value"),
         (M::PUT, "/api/v1/loops/inner/setpoint", json!({"value": "thick"}), StatusCode::BAD_REQUEST, "value"),
         (M::PUT, "/api/v1/loops/inner/setpoint", json!({}), StatusCode::BAD_REQUEST, "value"),
+        (
+            M::PUT,
+            "/api/v1/loops/inner/setpoint",
+            json!({"value": 1050.0, "ramp_per_min": -2.0}),
+            StatusCode::BAD_REQUEST,
+            "ramp_per_min",
+        ),
         (M::PUT, "/api/v1/loops/inner/output", json!({"value": 99.0}), StatusCode::BAD_REQUEST, "value"),
         (M::PUT, "/api/v1/loops/outer/output", json!({"value": 1000.0}), StatusCode::CONFLICT, "mode"),
         (M::PUT, "/api/v1/loops/inner/tuning", json!({"nu": 0}), StatusCode::BAD_REQUEST, "nu"),
@@ -1608,5 +1615,34 @@ async fn operators_keep_a_shift_log_that_the_events_the_trends_and_the_report_sh
         .collect();
     assert_eq!(listed, [("otto", "die bolts 12-14 adjusted"), ("otto", "new resin lot 4711\nfrom silo B")]);
     assert_eq!(r["events"]["by_kind"]["note"], 2, "the note of two days ago is not in the last shift");
+    t.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_setpoint_ramp_over_the_api_is_shown_audited_and_ends_at_its_target() {
+    let t = spawn_app(400.0).await;
+    t.wait_line(60.0).await;
+    assert_eq!(t.put("/api/v1/loops/inner/mode", json!({"mode": "AUTO"})).await.0, StatusCode::OK);
+    let (s, v) = t.put("/api/v1/loops/inner/setpoint", json!({"value": 1060.4, "ramp_per_min": 4.0})).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    assert_eq!(v["ramp"], json!({"target": 1060.4, "rate_per_min": 4.0}), "{v}");
+    // 1 µm per 15-s sample: on its way after a minute, there after five.
+    let mid = t
+        .status_until("the ramp under way", LONG_WAIT, |s| {
+            let sp = s["loops"]["inner"]["sp"].as_f64().unwrap();
+            sp > 1041.0 && sp < 1059.0
+        })
+        .await;
+    assert!(mid["loops"]["inner"]["ramp"].is_object(), "{}", mid["loops"]["inner"]);
+    let done = t.status_until("the ramp to end", LONG_WAIT, |s| s["loops"]["inner"]["ramp"].is_null()).await;
+    assert_eq!(done["loops"]["inner"]["sp"], 1060.4);
+    t.event_where("operator", |e| {
+        e["action"] == "inner.setpoint" && e["new"] == "1060.4 (ramp at 4/min)" && e["result"] == "ok"
+    })
+    .await;
+    // The thick sheet followed it.
+    t.wait_line(300.0).await;
+    let pv = t.status().await["loops"]["inner"]["pv"].as_f64().unwrap();
+    assert!((pv - 1060.4).abs() < 0.01 * 1060.4, "thick sheet {pv}");
     t.stop().await;
 }

@@ -338,3 +338,75 @@ fn a_model_loaded_on_pi_retunes_the_pi_by_simc() {
     g.load_model(LoopId::Inner, &spec).unwrap();
     assert_eq!(*g.pi(LoopId::Inner).tuning(), pi_before);
 }
+
+#[test]
+fn a_setpoint_ramp_moves_at_its_rate_ends_at_its_target_and_is_checked_first() {
+    let (mut line, mut c) = commissioned(Algorithm::Gpc);
+    // The cascade closed: the inner setpoint is the outer loop's.
+    let e = c.set_setpoint_ramp(LoopId::Inner, THICK_UM + 20.0, 8.0).unwrap_err();
+    assert!(matches!(e, CascadeError::WrongMode(_)), "{e:?}");
+    // The outer loop: 0.5 µm/min is 1 µm per 2-min outer sample.
+    for (target, rate, field) in
+        [(THIN_UM + 1.0, 0.0, "ramp_per_min"), (THIN_UM + 1.0, f64::NAN, "ramp_per_min"), (500.0, 0.5, "value")]
+    {
+        let e = c.set_setpoint_ramp(LoopId::Outer, target, rate).unwrap_err();
+        assert_eq!(e.field(), Some(field), "{e}");
+        assert_eq!((c.ramp(LoopId::Outer), c.setpoint(LoopId::Outer)), (None, THIN_UM), "nothing changed");
+    }
+    c.set_setpoint_ramp(LoopId::Outer, THIN_UM - 2.5, 0.5).unwrap();
+    let mut sps = Vec::new();
+    for _ in 0..4 {
+        step_until_outer_runs(&mut line, &mut c);
+        sps.push(c.setpoint(LoopId::Outer));
+    }
+    assert_eq!(sps, [THIN_UM - 1.0, THIN_UM - 2.0, THIN_UM - 2.5, THIN_UM - 2.5], "1 µm per outer sample, then held");
+    assert_eq!(c.ramp(LoopId::Outer), None, "ended at its target");
+    // A step or a mode change ends a ramp where it got to.
+    c.set_setpoint_ramp(LoopId::Outer, THIN_UM, 0.5).unwrap();
+    c.set_setpoint(LoopId::Outer, THIN_UM - 1.0).unwrap();
+    assert_eq!(c.ramp(LoopId::Outer), None);
+    c.set_setpoint_ramp(LoopId::Outer, THIN_UM + 1.0, 0.5).unwrap();
+    step_until_outer_runs(&mut line, &mut c);
+    assert!(c.ramp(LoopId::Outer).is_some());
+    c.set_mode(LoopId::Outer, Mode::Man).unwrap();
+    assert_eq!((c.ramp(LoopId::Outer), c.setpoint(LoopId::Outer)), (None, THIN_UM));
+}
+
+/// Sum of |thick − setpoint| (µm per sample) while the inner setpoint goes up 40 µm at
+/// 8 µm/min and for a while after, with the ramp given to the loop or stepped sample by sample.
+fn ramp_tracking_error(preview: bool, algorithm: Algorithm) -> f64 {
+    let mut line = LinearLine::new();
+    let mut cfg = test_config();
+    cfg.algorithm = algorithm;
+    cfg.inner.identification = false;
+    let mut c = Cascade::new(cfg, line.speed()).unwrap();
+    run(&mut line, &mut c, 16);
+    c.set_mode(LoopId::Inner, Mode::Auto).unwrap();
+    run(&mut line, &mut c, 16);
+    let target = THICK_UM + 40.0;
+    if preview {
+        c.set_setpoint_ramp(LoopId::Inner, target, 8.0).unwrap();
+    }
+    let mut err = 0.0;
+    for k in 0..40 {
+        if !preview {
+            // The same setpoints, one at a time (what a PI-style ramp generator hands a loop).
+            let sp = (THICK_UM + 2.0 * (k + 1) as f64).min(target);
+            c.set_setpoint(LoopId::Inner, sp).unwrap();
+        }
+        line.step(&mut c);
+        err += (line.thick_um() - c.setpoint(LoopId::Inner)).abs();
+    }
+    assert!((c.setpoint(LoopId::Inner) - target).abs() < 1e-9);
+    err
+}
+
+#[test]
+fn gpc_tracks_a_ramp_it_is_given_better_than_the_same_setpoints_stepped() {
+    // GPC knows w(t+1) … w(t+N2) along the ramp and moves ahead of it.
+    let (ahead, stepped) = (ramp_tracking_error(true, Algorithm::Gpc), ramp_tracking_error(false, Algorithm::Gpc));
+    assert!(ahead < 0.6 * stepped, "GPC: ramp {ahead:.1} µm vs stepped {stepped:.1} µm");
+    // PI acts on w(t) only: the same either way.
+    let (pi_ramp, pi_stepped) = (ramp_tracking_error(true, Algorithm::Pi), ramp_tracking_error(false, Algorithm::Pi));
+    assert!((pi_ramp - pi_stepped).abs() < 1e-6 * pi_stepped, "PI: {pi_ramp} vs {pi_stepped}");
+}
