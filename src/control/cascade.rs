@@ -770,22 +770,30 @@ impl Cascade {
         self.modes = t.to;
     }
 
-    /// Sets a loop's local setpoint (within its limits). The inner setpoint cannot be set while
-    /// the cascade provides it.
-    pub fn set_setpoint(&mut self, id: LoopId, value: f64) -> Result<(), CascadeError> {
+    /// Whether `value` may be a loop's local setpoint now (within its limits; not the inner one
+    /// while the cascade provides it).
+    fn check_setpoint(&self, id: LoopId, value: f64) -> Result<(), CascadeError> {
         if id == LoopId::Inner && self.modes.inner == Mode::Cas {
             return Err(CascadeError::WrongMode(
                 "the inner setpoint comes from the outer loop in CAS; set the outer setpoint",
             ));
         }
-        let lp = self.lp_mut(id);
-        if !value.is_finite() || value < lp.cfg.sp_min || value > lp.cfg.sp_max {
+        let cfg = &self.lp(id).cfg;
+        if !value.is_finite() || value < cfg.sp_min || value > cfg.sp_max {
             return Err(ControlError::invalid(
                 "value",
-                format!("setpoint must be within [{}, {}]", lp.cfg.sp_min, lp.cfg.sp_max),
+                format!("setpoint must be within [{}, {}]", cfg.sp_min, cfg.sp_max),
             )
             .into());
         }
+        Ok(())
+    }
+
+    /// Sets a loop's local setpoint (within its limits), ending a ramp. The inner setpoint cannot
+    /// be set while the cascade provides it.
+    pub fn set_setpoint(&mut self, id: LoopId, value: f64) -> Result<(), CascadeError> {
+        self.check_setpoint(id, value)?;
+        let lp = self.lp_mut(id);
         lp.sp = value;
         lp.ramp = None;
         Ok(())
@@ -793,23 +801,15 @@ impl Cascade {
 
     /// Moves a loop's local setpoint to `target` at `rate_per_min` (PV units per minute), one
     /// step per loop sample from the next one; GPC sees the setpoints ahead along the ramp. A
-    /// new setpoint or ramp replaces it; it ends when the loop's setpoint is taken over (inner
-    /// CAS, a setpoint tracking the measurement). Validated first; on error nothing changes.
+    /// new setpoint or ramp replaces it; a mode change of the loop ends it where it got to.
+    /// Validated first; on error nothing changes (a ramp in progress goes on).
     pub fn set_setpoint_ramp(&mut self, id: LoopId, target: f64, rate_per_min: f64) -> Result<(), CascadeError> {
         if !rate_per_min.is_finite() || rate_per_min <= 0.0 {
             return Err(ControlError::invalid("ramp_per_min", "must be finite and > 0").into());
         }
-        let sp = self.lp(id).sp;
-        self.set_setpoint(id, sp)?;
+        self.check_setpoint(id, target)?;
         let lp = self.lp_mut(id);
-        if !target.is_finite() || target < lp.cfg.sp_min || target > lp.cfg.sp_max {
-            return Err(ControlError::invalid(
-                "value",
-                format!("setpoint must be within [{}, {}]", lp.cfg.sp_min, lp.cfg.sp_max),
-            )
-            .into());
-        }
-        lp.ramp = (target != sp).then_some(Ramp { target, rate_per_min });
+        lp.ramp = (target != lp.sp).then_some(Ramp { target, rate_per_min });
         Ok(())
     }
 

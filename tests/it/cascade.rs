@@ -368,6 +368,10 @@ fn a_setpoint_ramp_moves_at_its_rate_ends_at_its_target_and_is_checked_first() {
     c.set_setpoint_ramp(LoopId::Outer, THIN_UM + 1.0, 0.5).unwrap();
     step_until_outer_runs(&mut line, &mut c);
     assert!(c.ramp(LoopId::Outer).is_some());
+    // A refused ramp leaves the one in progress going.
+    assert!(c.set_setpoint_ramp(LoopId::Outer, 500.0, 0.5).is_err());
+    assert!(c.set_setpoint_ramp(LoopId::Outer, THIN_UM, -1.0).is_err());
+    assert_eq!(c.ramp(LoopId::Outer).map(|r| r.target), Some(THIN_UM + 1.0));
     c.set_mode(LoopId::Outer, Mode::Man).unwrap();
     assert_eq!((c.ramp(LoopId::Outer), c.setpoint(LoopId::Outer)), (None, THIN_UM));
 }
