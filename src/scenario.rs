@@ -297,13 +297,17 @@ pub enum Action {
         /// How long it lasts.
         duration: Option<Seconds>,
     },
-    /// A setpoint change (grade change: `loop = "outer"`, `value = 75.0`).
+    /// A setpoint change (grade change: `loop = "outer"`, `value = 75.0`), at once or along a
+    /// ramp of `ramp_per_min` µm per minute.
     Setpoint {
         /// Loop.
         #[serde(rename = "loop")]
         lp: LoopName,
         /// New setpoint (µm).
         value: f64,
+        /// Go there at this rate (µm/min, > 0) instead of at once.
+        #[serde(default)]
+        ramp_per_min: Option<f64>,
     },
     /// An operator mode switch.
     Mode {
@@ -326,7 +330,10 @@ impl Action {
             Action::StretchStep { md_pct, td_pct } => format!("stretch step MD {md_pct:+}% TD {td_pct:+}%"),
             Action::GaugeFault { gauge, fault, .. } => format!("{gauge:?} gauge {fault:?}").to_lowercase(),
             Action::DriveFault { fault, .. } => format!("drive {fault:?}").to_lowercase(),
-            Action::Setpoint { lp, value } => format!("{lp:?} setpoint {value}").to_lowercase(),
+            Action::Setpoint { lp, value, ramp_per_min: None } => format!("{lp:?} setpoint {value}").to_lowercase(),
+            Action::Setpoint { lp, value, ramp_per_min: Some(r) } => {
+                format!("{lp:?} setpoint {value} at {r}/min").to_lowercase()
+            }
             Action::Mode { lp, mode } => format!("{lp:?} mode {mode:?}").to_lowercase(),
         }
     }
@@ -597,13 +604,16 @@ fn validate_action(a: &Action, cfg: &Config) -> Result<(), (&'static str, String
             })?;
             check_duration(duration)
         }
-        Action::Setpoint { lp, value } => {
+        Action::Setpoint { lp, value, ramp_per_min } => {
             let c = match lp {
                 LoopName::Outer => &cfg.cascade.outer,
                 LoopName::Inner => &cfg.cascade.inner,
             };
             if !(c.sp_min..=c.sp_max).contains(&value) {
                 return Err(("value", format!("must lie within [{}, {}]", c.sp_min, c.sp_max)));
+            }
+            if ramp_per_min.is_some_and(|r| !(r.is_finite() && r > 0.0)) {
+                return Err(("ramp_per_min", "must be finite and > 0 (leave it out for a step)".into()));
             }
             Ok(())
         }

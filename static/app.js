@@ -365,10 +365,9 @@ async function changeMode(id, mode, msgEl) {
   }
 }
 
-/// Sends a setpoint or manual output. Large steps (over 2 % of the value) ask for an
-/// "old → new" confirmation. Out-of-range values are sent as typed: the server's refusal is
-/// shown, never silently clamped here.
-/// Sends a setpoint or output; a setpoint with a rate in `rampInput` goes there along a ramp.
+/// Sends a setpoint or manual output; a setpoint with a rate in `rampInput` goes there along a
+/// ramp. A ramp, and a step over 2 % of the value, ask for an "old → new" confirmation.
+/// Out-of-range values are sent as typed: the server's refusal is shown, never clamped here.
 async function sendValue(id, what, input, rampInput) {
   const v = numberFrom(input, what);
   const ramp = rampInput && rampInput.value.trim() !== "" ? numberFrom(rampInput, "the ramp rate") : null;
@@ -377,7 +376,7 @@ async function sendValue(id, what, input, rampInput) {
   const old = what === "setpoint" ? l.sp : l.out;
   if (ramp !== null) {
     const minutes = Math.abs(v - old) / ramp;
-    if (!(await confirmChange(`${id} ${what}: ${fmt(old, 3)} → ${fmt(v, 3)} at ${ramp}/min (${fmt(minutes, 1)} min)`))) return;
+    if (!(await confirmChange(`${id} ${what}: ${fmt(old, 3)} → ${fmt(v, 3)} at ${ramp} ${LOOP_TEXT[id].pv}/min (${fmt(minutes, 1)} min)`))) return;
   } else if (Math.abs(v - old) > 0.02 * Math.abs(old)) {
     if (!(await confirmChange(`${id} ${what}: ${fmt(old, 3)} → ${fmt(v, 3)}`))) return;
   }

@@ -58,6 +58,9 @@ pub struct Ramp {
     pub rate_per_min: f64,
 }
 
+/// Longest setpoint ramp (minutes).
+pub const MAX_RAMP_MIN: f64 = 24.0 * 60.0;
+
 /// Which algorithm drives both loops.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -419,8 +422,6 @@ impl Loop {
         from + (target - from).clamp(-rate, rate)
     }
 
-    /// Runs the algorithm on `reference` (normalised) from the applied output; returns the new
-    /// output in engineering units and the GPC plan (normalised moves) in the report of the GPC.
     /// The setpoint `j` loop samples on along the ramp (the setpoint itself without one).
     pub(super) fn ramp_at(&self, j: usize) -> f64 {
         match self.ramp {
@@ -443,19 +444,35 @@ impl Loop {
         }
     }
 
-    /// The reference for this sample: the setpoint, and along a ramp the setpoints ahead
-    /// (written into `buf`, no allocation: its capacity is `MAX_N2`).
+    /// The reference for this sample: the setpoint, and along a ramp the setpoint one dead time
+    /// ahead, held (written into `buf`, no allocation: its capacity is `MAX_N2`):
+    ///
+    /// ```text
+    /// w(t+j) = ramp(min(j, d)),   j = 1 … N2
+    /// ```
+    ///
+    /// A move made now first shows `d` samples on, so it is aimed at where the ramp will be
+    /// then. The whole ramp ahead is not given: the prediction holds the input constant after
+    /// `Nu` moves, so setpoints further along a ramp cannot be followed and only pull the
+    /// constant-input compromise ahead of it. Measured on `scenarios/grade_ramp.toml` (paper
+    /// tuning, outer `d = 1`, `Nu = 2`, `N2 = 8`), thin IAE µm·s and the overshoot at the end of
+    /// the 0.5 µm/min ramp: the setpoint stepped each sample 4617 (no lead at all), the whole
+    /// ramp ahead 7336 (the film leads it by about half the horizon), `min(j, d + Nu − 1)` 1298
+    /// but 1.3 % overshoot, `min(j, d)` 2322 and 0.1 %.
     pub(super) fn reference<'a>(&self, buf: &'a mut Vec<f64>) -> Reference<'a> {
         let s = self.cfg.scaling;
         buf.clear();
         if self.ramp.is_some() {
+            let reach = self.gpc.model().delay().max(1);
             for j in 1..=self.gpc.tuning().n2 {
-                buf.push(s.pv_to_pct(self.ramp_at(j)));
+                buf.push(s.pv_to_pct(self.ramp_at(j.min(reach))));
             }
         }
         Reference { setpoint: s.pv_to_pct(self.sp), future: if buf.is_empty() { None } else { Some(buf) } }
     }
 
+    /// Runs the algorithm on `reference` (normalised) from the applied output; returns the new
+    /// output in engineering units and the GPC plan (normalised moves) in the report of the GPC.
     pub(super) fn compute(
         &mut self,
         algorithm: Algorithm,
@@ -800,15 +817,29 @@ impl Cascade {
     }
 
     /// Moves a loop's local setpoint to `target` at `rate_per_min` (PV units per minute), one
-    /// step per loop sample from the next one; GPC sees the setpoints ahead along the ramp. A
-    /// new setpoint or ramp replaces it; a mode change of the loop ends it where it got to.
-    /// Validated first; on error nothing changes (a ramp in progress goes on).
+    /// step per loop sample from the next one (the loop in AUTO; at most [`MAX_RAMP_MIN`]); GPC
+    /// aims at the setpoint one dead time ahead on it ([`Loop::reference`]). A new setpoint or
+    /// ramp replaces it; a mode change of the loop (a shed too) or a setpoint tracking the
+    /// measurement ends it where it got to. Validated first; on error nothing changes (a ramp in
+    /// progress goes on).
     pub fn set_setpoint_ramp(&mut self, id: LoopId, target: f64, rate_per_min: f64) -> Result<(), CascadeError> {
         if !rate_per_min.is_finite() || rate_per_min <= 0.0 {
             return Err(ControlError::invalid("ramp_per_min", "must be finite and > 0").into());
         }
+        if self.modes.get(id) != Mode::Auto {
+            return Err(CascadeError::WrongMode(
+                "a setpoint ramp needs the loop in AUTO (a mode change would end it at once)",
+            ));
+        }
         self.check_setpoint(id, target)?;
         let lp = self.lp_mut(id);
+        if (target - lp.sp).abs() / rate_per_min > MAX_RAMP_MIN {
+            return Err(ControlError::invalid(
+                "ramp_per_min",
+                format!("the ramp would take more than {} h", MAX_RAMP_MIN / 60.0),
+            )
+            .into());
+        }
         lp.ramp = (target != lp.sp).then_some(Ramp { target, rate_per_min });
         Ok(())
     }

@@ -8,7 +8,7 @@
 
 use super::ControlError;
 use super::cascade::{Algorithm, CascadeError, CascadeEvent, EVENTS_CAP, Loop, LoopConfig, LoopReport, Saturation};
-use super::gpc::{MoveBlock, Reference};
+use super::gpc::MoveBlock;
 use super::modes::{Conditions, LoopId, Mode, ModeError, ModeState};
 use super::rls::{IdentMode, SkipReason};
 use serde::{Deserialize, Serialize};
@@ -33,6 +33,8 @@ pub struct SingleLoop {
     lp: Loop,
     mode: Mode,
     events: Vec<CascadeEvent>,
+    /// The setpoints ahead along a ramp (capacity `MAX_N2`).
+    w: Vec<f64>,
 }
 
 impl SingleLoop {
@@ -45,7 +47,13 @@ impl SingleLoop {
             return Err(ControlError::invalid("initial_out", "the line's speed must be a finite number"));
         }
         let lp = Loop::new(LoopId::Inner, cfg.lp, cfg.period_s, initial_out)?;
-        Ok(Self { algorithm: cfg.algorithm, lp, mode: Mode::Man, events: Vec::with_capacity(EVENTS_CAP) })
+        Ok(Self {
+            algorithm: cfg.algorithm,
+            lp,
+            mode: Mode::Man,
+            events: Vec::with_capacity(EVENTS_CAP),
+            w: Vec::with_capacity(crate::control::gpc::MAX_N2),
+        })
     }
 
     /// Mode (`MAN` or `AUTO`).
@@ -80,6 +88,10 @@ impl SingleLoop {
             outer_ready: false,
         };
         let t = ModeState { outer: Mode::Man, inner: self.mode }.request(LoopId::Inner, mode, &c)?;
+        if t.to.inner != self.mode {
+            // As in the cascade: a mode change ends a ramp where it got to.
+            self.lp.ramp = None;
+        }
         if t.to.inner == Mode::Auto && self.mode != Mode::Auto {
             if self.lp.cfg.sp_tracks_pv {
                 if let Some(pv) = self.lp.pv {
@@ -106,6 +118,31 @@ impl SingleLoop {
             .into());
         }
         self.lp.sp = value;
+        self.lp.ramp = None;
+        Ok(())
+    }
+
+    /// Moves the setpoint to `target` at `rate_per_min` (µm per minute), one step per sample, as
+    /// [`crate::control::cascade::Cascade::set_setpoint_ramp`] does. On error nothing changes.
+    pub fn set_setpoint_ramp(&mut self, target: f64, rate_per_min: f64) -> Result<(), CascadeError> {
+        if !rate_per_min.is_finite() || rate_per_min <= 0.0 {
+            return Err(ControlError::invalid("ramp_per_min", "must be finite and > 0").into());
+        }
+        if self.mode != Mode::Auto {
+            return Err(CascadeError::WrongMode("a setpoint ramp needs the loop in AUTO"));
+        }
+        let c = &self.lp.cfg;
+        if !target.is_finite() || target < c.sp_min || target > c.sp_max {
+            return Err(ControlError::invalid(
+                "value",
+                format!("setpoint must be within [{}, {}]", c.sp_min, c.sp_max),
+            )
+            .into());
+        }
+        if (target - self.lp.sp).abs() / rate_per_min > super::cascade::MAX_RAMP_MIN {
+            return Err(ControlError::invalid("ramp_per_min", "the ramp would take more than 24 h").into());
+        }
+        self.lp.ramp = (target != self.lp.sp).then_some(super::cascade::Ramp { target, rate_per_min });
         Ok(())
     }
 
@@ -151,9 +188,10 @@ impl SingleLoop {
         };
         self.lp.observe(thin_um, u_app, inhibit, self.algorithm, &mut self.events);
         let rate = self.lp.cfg.out_rate_max;
+        self.lp.advance_ramp();
         let (out, tracking) = match self.mode {
             Mode::Auto if self.lp.pv_good => {
-                let reference = Reference::constant(self.lp.cfg.scaling.pv_to_pct(self.lp.sp));
+                let reference = self.lp.reference(&mut self.w);
                 (self.lp.compute(self.algorithm, &reference, u_app, MoveBlock::default(), 0.0), false)
             }
             Mode::Auto => {
@@ -177,6 +215,7 @@ impl SingleLoop {
                 if self.lp.cfg.sp_tracks_pv {
                     if let Some(pv) = self.lp.pv {
                         self.lp.sp = pv.clamp(self.lp.cfg.sp_min, self.lp.cfg.sp_max);
+                        self.lp.ramp = None;
                     }
                 }
                 (self.lp.ramp(u_app, self.lp.man_target, rate), false)

@@ -625,11 +625,19 @@ fn apply(
             d.drive = fault;
             target = Some((Clear::Drive, duration.map(|s| t + s.0)));
         }
-        Action::Setpoint { lp, value } => {
-            result = match st.controller_mut() {
-                Controller::Cascade(c) => c.set_setpoint(lp.into(), value).map_err(|e| e.to_string()),
-                Controller::Single(s) if lp == LoopName::Outer => s.set_setpoint(value).map_err(|e| e.to_string()),
-                Controller::Single(_) => Err("the single loop has no thick-sheet setpoint".into()),
+        Action::Setpoint { lp, value, ramp_per_min } => {
+            result = match (st.controller_mut(), ramp_per_min) {
+                (Controller::Cascade(c), None) => c.set_setpoint(lp.into(), value).map_err(|e| e.to_string()),
+                (Controller::Cascade(c), Some(r)) => {
+                    c.set_setpoint_ramp(lp.into(), value, r).map_err(|e| e.to_string())
+                }
+                (Controller::Single(s), None) if lp == LoopName::Outer => {
+                    s.set_setpoint(value).map_err(|e| e.to_string())
+                }
+                (Controller::Single(s), Some(r)) if lp == LoopName::Outer => {
+                    s.set_setpoint_ramp(value, r).map_err(|e| e.to_string())
+                }
+                (Controller::Single(_), _) => Err("the single loop has no thick-sheet setpoint".into()),
             };
         }
         Action::Mode { lp, mode } => {

@@ -512,6 +512,8 @@ struct Task {
     /// After an experiment: its amplitude, still allowed by the deviation alarms until the loop
     /// has settled (line time, ms).
     settling: Option<(f64, i64)>,
+    /// Each loop's setpoint ramp at the last tick (`[outer, inner]`): its end is an event.
+    last_ramp: [Option<Ramp>; 2],
     state_dirty: bool,
 }
 
@@ -568,6 +570,7 @@ pub fn spawn(
         excitation: None,
         ident_before_pi: resume.and_then(|s| s.identification_before_pi),
         settling: None,
+        last_ramp: [None; 2],
         state_dirty: false,
     };
     if let Some(saved) = resume {
@@ -848,6 +851,7 @@ impl Task {
             self.record_event(EventRecord::system(t, kind, c.to_string()));
         }
         self.try_resume();
+        self.note_ramp_ends(t);
         let r = self.cascade().report().clone();
         let delays = [LoopId::Inner, LoopId::Outer].map(|id| self.cascade().gpc(id).model().delay());
         for (k, lr) in [(0usize, &r.inner), (1, &r.outer)] {
@@ -1716,6 +1720,27 @@ impl Task {
     }
 
     /// Ends the experiment: back to its base setpoint (unless an operator set one), an event.
+    /// A setpoint ramp that reached its target, or ended on the way (a mode change, a new
+    /// setpoint), is logged: a grade move left half-way must not go unnoticed.
+    fn note_ramp_ends(&mut self, t: i64) {
+        for (k, id) in [(0, LoopId::Outer), (1, LoopId::Inner)] {
+            let now = self.cascade().ramp(id);
+            if let (Some(was), None) = (self.last_ramp[k], now) {
+                let sp = self.cascade().setpoint(id);
+                let text = if sp == was.target {
+                    format!("setpoint ramp on the {id} loop reached {}", was.target)
+                } else {
+                    format!(
+                        "setpoint ramp on the {id} loop to {} ended at {sp} (mode change or new setpoint)",
+                        was.target
+                    )
+                };
+                self.record_event(EventRecord::system(t, "control", text));
+            }
+            self.last_ramp[k] = now;
+        }
+    }
+
     fn end_excitation(&mut self, why: End) {
         let Some(x) = self.excitation.take() else { return };
         let st = *x.status();

@@ -1636,13 +1636,30 @@ async fn a_setpoint_ramp_over_the_api_is_shown_audited_and_ends_at_its_target() 
     assert!(mid["loops"]["inner"]["ramp"].is_object(), "{}", mid["loops"]["inner"]);
     let done = t.status_until("the ramp to end", LONG_WAIT, |s| s["loops"]["inner"]["ramp"].is_null()).await;
     assert_eq!(done["loops"]["inner"]["sp"], 1060.4);
+    t.event_where("control", |e| e["message"] == "setpoint ramp on the inner loop reached 1060.4").await;
+    // A ramp needs the loop in AUTO; one that would take more than a day is refused.
+    let (s, v) = t.put("/api/v1/loops/inner/setpoint", json!({"value": 1040.4, "ramp_per_min": 0.001})).await;
+    assert_error(s, &v, StatusCode::BAD_REQUEST, "ramp_per_min");
+    // Ended on the way by a mode change: logged where it got to.
+    let (s, v) = t.put("/api/v1/loops/inner/setpoint", json!({"value": 1040.4, "ramp_per_min": 2.0})).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    t.status_until("the ramp under way", LONG_WAIT, |s| s["loops"]["inner"]["sp"].as_f64().unwrap() < 1058.0).await;
+    assert_eq!(t.put("/api/v1/loops/inner/mode", json!({"mode": "MAN"})).await.0, StatusCode::OK);
+    t.event_where("control", |e| {
+        e["message"].as_str().is_some_and(|m| m.starts_with("setpoint ramp on the inner loop to 1040.4 ended at"))
+    })
+    .await;
+    let (s, v) = t.put("/api/v1/loops/inner/setpoint", json!({"value": 1050.0, "ramp_per_min": 2.0})).await;
+    assert_error(s, &v, StatusCode::CONFLICT, "mode");
+    assert_eq!(t.put("/api/v1/loops/inner/mode", json!({"mode": "AUTO"})).await.0, StatusCode::OK);
     t.event_where("operator", |e| {
         e["action"] == "inner.setpoint" && e["new"] == "1060.4 (ramp at 4/min)" && e["result"] == "ok"
     })
     .await;
-    // The thick sheet followed it.
+    // The thick sheet follows the setpoint.
     t.wait_line(300.0).await;
-    let pv = t.status().await["loops"]["inner"]["pv"].as_f64().unwrap();
-    assert!((pv - 1060.4).abs() < 0.01 * 1060.4, "thick sheet {pv}");
+    let st = t.status().await;
+    let (pv, sp) = (st["loops"]["inner"]["pv"].as_f64().unwrap(), st["loops"]["inner"]["sp"].as_f64().unwrap());
+    assert!((pv - sp).abs() < 0.01 * sp, "thick sheet {pv} against {sp}");
     t.stop().await;
 }

@@ -345,6 +345,9 @@ fn a_setpoint_ramp_moves_at_its_rate_ends_at_its_target_and_is_checked_first() {
     // The cascade closed: the inner setpoint is the outer loop's.
     let e = c.set_setpoint_ramp(LoopId::Inner, THICK_UM + 20.0, 8.0).unwrap_err();
     assert!(matches!(e, CascadeError::WrongMode(_)), "{e:?}");
+    // More than a day on the way.
+    let e = c.set_setpoint_ramp(LoopId::Outer, THIN_UM - 2.0, 0.001).unwrap_err();
+    assert_eq!(e.field(), Some("ramp_per_min"));
     // The outer loop: 0.5 µm/min is 1 µm per 2-min outer sample.
     for (target, rate, field) in
         [(THIN_UM + 1.0, 0.0, "ramp_per_min"), (THIN_UM + 1.0, f64::NAN, "ramp_per_min"), (500.0, 0.5, "value")]
@@ -374,6 +377,9 @@ fn a_setpoint_ramp_moves_at_its_rate_ends_at_its_target_and_is_checked_first() {
     assert_eq!(c.ramp(LoopId::Outer).map(|r| r.target), Some(THIN_UM + 1.0));
     c.set_mode(LoopId::Outer, Mode::Man).unwrap();
     assert_eq!((c.ramp(LoopId::Outer), c.setpoint(LoopId::Outer)), (None, THIN_UM));
+    // Not in MAN: nothing would follow it, and AUTO would end it.
+    let e = c.set_setpoint_ramp(LoopId::Outer, THIN_UM - 1.0, 0.5).unwrap_err();
+    assert!(matches!(e, CascadeError::WrongMode(_)), "{e:?}");
 }
 
 /// Sum of |thick − setpoint| (µm per sample) while the inner setpoint goes up 40 µm at
@@ -390,6 +396,17 @@ fn ramp_tracking_error(preview: bool, algorithm: Algorithm) -> f64 {
     let target = THICK_UM + 40.0;
     if preview {
         c.set_setpoint_ramp(LoopId::Inner, target, 8.0).unwrap();
+    }
+    if preview && algorithm == Algorithm::Gpc {
+        // The reference the GPC gets: the setpoint one dead time (d = 2) ahead, held.
+        let mut probe = c.clone();
+        line.clone().step(&mut probe);
+        let (sp, s) = (probe.setpoint(LoopId::Inner), probe.loop_config(LoopId::Inner).scaling);
+        let n1 = probe.loop_config(LoopId::Inner).tuning.n1;
+        let want: Vec<f64> = (n1..=probe.gpc(LoopId::Inner).tuning().n2)
+            .map(|j| s.pv_to_pct((sp + 2.0 * j.min(2) as f64).min(target)))
+            .collect();
+        assert_eq!(probe.gpc(LoopId::Inner).report().reference, want);
     }
     let mut err = 0.0;
     for k in 0..40 {

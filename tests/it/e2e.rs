@@ -262,7 +262,7 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.fill(".faceplate[data-loop=outer] [data-k=sp-in]", "85.2").await;
     b.fill(".faceplate[data-loop=outer] [data-k=ramp-in]", "0.01").await;
     b.click(".faceplate[data-loop=outer] [data-k=sp-set]").await;
-    b.wait("document.querySelector('#confirm').open && document.querySelector('#confirm-text').textContent.includes('at 0.01/min (20.0 min)')", 10).await;
+    b.wait("document.querySelector('#confirm').open && document.querySelector('#confirm-text').textContent.includes('at 0.01 µm/min (20.0 min)')", 10).await;
     b.click("#confirm-ok").await;
     b.wait("(window.filmline.snap.loops.outer.ramp || {}).target === 85.2", 10).await;
     b.wait("document.querySelector('.faceplate[data-loop=outer] [data-k=sp]').textContent.includes('→ 85.200 at 0.010 µm/min')", 10).await;

@@ -78,6 +78,7 @@ pub fn test_config() -> CascadeConfig {
 
 /// A linear line in percent deviations: thick% = inner plant(speed%), thin% = thick% delayed by
 /// 6 inner samples, plus optional additive disturbances.
+#[derive(Clone)]
 pub struct LinearLine {
     inner: Plant,
     transport: Vec<f64>,

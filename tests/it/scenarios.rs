@@ -146,6 +146,10 @@ fn impossible_values_are_refused_naming_the_key() {
         ("[[events]]\nat = \"1h\"\nkind = \"throughput_step\"\npct = 80.0\n", "events[0].pct"),
         ("[[events]]\nat = \"3h\"\nkind = \"throughput_step\"\npct = 1.0\n", "events[0].at"),
         ("[[events]]\nat = \"1h\"\nkind = \"setpoint\"\nloop = \"outer\"\nvalue = 500.0\n", "events[0].value"),
+        (
+            "[[events]]\nat = \"1h\"\nkind = \"setpoint\"\nloop = \"outer\"\nvalue = 80.0\nramp_per_min = 0.0\n",
+            "events[0].ramp_per_min",
+        ),
         ("[[events]]\nat = \"1h\"\nkind = \"mode\"\nloop = \"outer\"\nmode = \"CAS\"\n", "events[0].mode"),
         (
             "[[events]]\nat = \"1h\"\nkind = \"gauge_fault\"\ngauge = \"thick\"\nfault = { kind = \"spikes\", probability = 2.0, size_pct = 5.0 }\n",
