@@ -434,8 +434,13 @@ impl Loop {
         }
     }
 
-    /// One loop sample along the ramp; it ends at its target.
-    pub(super) fn advance_ramp(&mut self) {
+    /// One loop sample along the ramp; it ends at its target. `hold`: the ramp waits (the
+    /// measurement is bad or the loop cannot follow), so the setpoint never runs ahead of what
+    /// the line delivers, and the rest of the ramp follows once it can.
+    pub(super) fn advance_ramp(&mut self, hold: bool) {
+        if hold {
+            return;
+        }
         if let Some(r) = self.ramp {
             self.sp = self.ramp_at(1);
             if self.sp == r.target {
@@ -1091,7 +1096,9 @@ impl Cascade {
 
         // ---- Inner setpoint and output.
         let inner_rate = self.inner.cfg.out_rate_max;
-        self.inner.advance_ramp();
+        // Held while the last scan was bad or the drum could not follow (saturated, limited).
+        let hold = !self.inner.pv_good || self.inner.report.saturated != Saturation::None;
+        self.inner.advance_ramp(hold);
         let (working_sp, tracking, out) = match self.modes.inner {
             Mode::Man => {
                 if self.inner.cfg.sp_tracks_pv {
@@ -1203,7 +1210,11 @@ impl Cascade {
         self.window_len = 0;
         self.window_thick_sum = 0.0;
         self.window_thick_good = 0;
-        self.outer.advance_ramp();
+        // Held while the thin film was bad at the last outer sample or either loop saturated.
+        let hold = !self.outer.pv_good
+            || self.outer.report.saturated != Saturation::None
+            || self.inner.report.saturated != Saturation::None;
+        self.outer.advance_ramp(hold);
         // Anti-windup: the direction (in inner-setpoint terms) the saturated inner loop cannot
         // follow, from the expected sign of the inner gain.
         let inner_sign = match self.inner.cfg.checks.gain_sign {

@@ -188,7 +188,9 @@ impl SingleLoop {
         };
         self.lp.observe(thin_um, u_app, inhibit, self.algorithm, &mut self.events);
         let rate = self.lp.cfg.out_rate_max;
-        self.lp.advance_ramp();
+        // Held while the measurement is bad or the drum saturated, as in the cascade.
+        let hold = !self.lp.pv_good || self.lp.report.saturated != Saturation::None;
+        self.lp.advance_ramp(hold);
         let (out, tracking) = match self.mode {
             Mode::Auto if self.lp.pv_good => {
                 let reference = self.lp.reference(&mut self.w);

@@ -431,3 +431,27 @@ fn gpc_tracks_a_ramp_it_is_given_better_than_the_same_setpoints_stepped() {
     let (pi_ramp, pi_stepped) = (ramp_tracking_error(true, Algorithm::Pi), ramp_tracking_error(false, Algorithm::Pi));
     assert!((pi_ramp - pi_stepped).abs() < 1e-6 * pi_stepped, "PI: {pi_ramp} vs {pi_stepped}");
 }
+
+#[test]
+fn a_ramp_waits_while_the_drum_cannot_follow_and_goes_on_when_it_can() {
+    let mut line = LinearLine::new();
+    let mut cfg = test_config();
+    cfg.inner.identification = false;
+    let mut c = Cascade::new(cfg, line.speed()).unwrap();
+    run(&mut line, &mut c, 16);
+    c.set_mode(LoopId::Inner, Mode::Auto).unwrap();
+    run(&mut line, &mut c, 16);
+    // A thinner sheet needs a faster drum, which the line holds at its speed now.
+    line.speed_max = line.speed();
+    let target = THICK_UM - 20.0;
+    c.set_setpoint_ramp(LoopId::Inner, target, 8.0).unwrap();
+    run(&mut line, &mut c, 3);
+    let held = c.setpoint(LoopId::Inner);
+    assert!(c.report().inner.saturated != Saturation::None, "{:?}", c.report().inner);
+    run(&mut line, &mut c, 20);
+    assert_eq!(c.setpoint(LoopId::Inner), held, "the setpoint waits for the drum");
+    assert!(held > target + 10.0, "{held}");
+    line.speed_max = f64::INFINITY;
+    run(&mut line, &mut c, 40);
+    assert_eq!((c.setpoint(LoopId::Inner), c.ramp(LoopId::Inner)), (target, None), "then goes on to its target");
+}
