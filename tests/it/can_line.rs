@@ -59,11 +59,17 @@ async fn put_mode(t: &TestApp, lp: &str, mode: &str) -> (StatusCode, serde_json:
 }
 
 async fn start_hmi(url: &str, speedup: f64) -> TestApp {
+    start_hmi_with(url, speedup, 2000).await
+}
+
+/// The HMI on the CAN line, declaring the drive silent after `drive_timeout_ms` without a
+/// `DriveStatus`.
+async fn start_hmi_with(url: &str, speedup: f64, drive_timeout_ms: u64) -> TestApp {
     let dir = temp_dir("can-hmi");
     let mut cfg = test_config(&dir, speedup);
     cfg.server.line = "can".into();
     cfg.server.can = url.into();
-    cfg.server.can_drive_timeout_ms = 2000;
+    cfg.server.can_drive_timeout_ms = drive_timeout_ms;
     cfg.server.can_heartbeat_timeout_ms = 4000;
     crate::api::spawn_app_with(cfg, dir).await
 }
@@ -169,7 +175,9 @@ async fn drive_and_gauges_as_separate_nodes_a_dead_gauge_node_sheds_the_loops_an
     let (_drive_stop, _drive) = start_nodes(&url, speedup, Nodes { drive: true, gauge1: false, gauge2: false }).await;
     let gauges = Nodes { drive: false, gauge1: true, gauge2: true };
     let (gauge_stop, gauge_task) = start_nodes(&url, speedup, gauges).await;
-    let t = start_hmi(&url, speedup).await;
+    // This test is about the gauges: a drive timeout well above a stall of the loaded machine
+    // (the whole suite shares two cores with a browser), so a late DriveStatus is not a fault.
+    let t = start_hmi_with(&url, speedup, 8000).await;
     t.wait_line(150.0).await;
     let s = t.status().await;
     assert!(s["line"]["ready"].as_bool().unwrap(), "{}", s["line"]);
