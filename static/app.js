@@ -312,7 +312,7 @@ function buildFaceplate(el, id) {
     </div>
     <div class="row" data-k="sp-row">
       <label>new setpoint <input type="number" step="${t.spStep}" data-k="sp-in"></label>
-      <label title="blank: at once; GPC sees the setpoints ahead along a ramp">ramp <input type="number" class="short" min="0" step="any" data-k="ramp-in" placeholder="at once"> ${t.pv}/min</label>
+      <label title="blank: at once; along a ramp GPC aims at the setpoint one dead time ahead">ramp <input type="number" class="short" min="0" step="any" data-k="ramp-in" placeholder="at once"> ${t.pv}/min</label>
       <button type="button" data-k="sp-set">Set SP</button>
     </div>
     <div class="row" data-k="out-row">

@@ -47,8 +47,8 @@ impl ModelSpec {
 }
 
 /// A setpoint moving to `target` at `rate_per_min` (the loop's PV units per minute), one
-/// step each loop sample. GPC knows the setpoints ahead, `w(t+j)`, along the ramp (the
-/// paper's future reference), so it tracks a ramp without lag; PI follows `w(t)` only.
+/// step each loop sample. GPC is given the future reference `w(t+j)` along it, up to one dead
+/// time ahead ([`Loop::reference`]); PI follows `w(t)` only.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Ramp {
@@ -459,7 +459,9 @@ impl Loop {
     /// A move made now first shows `d` samples on, so it is aimed at where the ramp will be
     /// then. The whole ramp ahead is not given: the prediction holds the input constant after
     /// `Nu` moves, so setpoints further along a ramp cannot be followed and only pull the
-    /// constant-input compromise ahead of it. Measured on `scenarios/grade_ramp.toml` (paper
+    /// constant-input compromise ahead of it. (With `N1 > d`, as on the outer loop, every costed
+    /// prediction sees the same held value: a lead of one sample, which is what measured best.)
+    /// Tuned on one scenario, at 0.25 and 0.5 µm/min. Measured on `scenarios/grade_ramp.toml` (paper
     /// tuning, outer `d = 1`, `Nu = 2`, `N2 = 8`), thin IAE µm·s and the overshoot at the end of
     /// the 0.5 µm/min ramp: the setpoint stepped each sample 4617 (no lead at all), the whole
     /// ramp ahead 7336 (the film leads it by about half the horizon), `min(j, d + Nu − 1)` 1298
@@ -581,7 +583,7 @@ pub struct Cascade {
     /// The last window's thick-sheet mean, held while gauge 1 has no good scans.
     last_thick_mean: Option<f64>,
     w2: Vec<f64>,
-    /// The outer loop's setpoints ahead along a ramp (capacity `MAX_N2`).
+    /// The outer loop's future reference along a ramp (capacity `MAX_N2`).
     w1: Vec<f64>,
     tick: u64,
     report: CascadeReport,
@@ -1124,7 +1126,7 @@ impl Cascade {
                         }
                         Reference { setpoint: s.pv_to_pct(wsp), future: Some(&self.w2) }
                     } else {
-                        // AUTO: the local setpoint, and along a ramp the setpoints ahead.
+                        // AUTO: the local setpoint, and along a ramp the future reference.
                         self.inner.reference(&mut self.w2)
                     };
                     let out = self.inner.compute(self.algorithm, &reference, u_app, MoveBlock::default(), 0.0);

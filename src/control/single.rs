@@ -33,7 +33,7 @@ pub struct SingleLoop {
     lp: Loop,
     mode: Mode,
     events: Vec<CascadeEvent>,
-    /// The setpoints ahead along a ramp (capacity `MAX_N2`).
+    /// The future reference along a ramp (capacity `MAX_N2`).
     w: Vec<f64>,
 }
 
@@ -200,6 +200,7 @@ impl SingleLoop {
                 self.lp.report.solve = None;
                 if self.lp.bad > self.lp.cfg.max_bad_samples {
                     self.mode = Mode::Man;
+                    self.lp.ramp = None;
                     self.lp.man_target = u_app;
                     if self.events.len() < EVENTS_CAP {
                         self.events.push(CascadeEvent::ModeForced {

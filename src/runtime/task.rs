@@ -1320,6 +1320,7 @@ impl Task {
         if result.is_ok() {
             self.persist();
         }
+        self.note_ramp_ends(t);
         self.publish();
         let reply = result.map(|()| self.snapshot.borrow().clone());
         let _ = cmd.reply.send(reply);
@@ -1719,28 +1720,33 @@ impl Task {
         }
     }
 
-    /// Ends the experiment: back to its base setpoint (unless an operator set one), an event.
     /// A setpoint ramp that reached its target, or ended on the way (a mode change, a new
-    /// setpoint), is logged: a grade move left half-way must not go unnoticed.
+    /// setpoint or ramp), is logged: a grade move left half-way must not go unnoticed. Called
+    /// after every tick and every command, so each end is seen where it happened.
     fn note_ramp_ends(&mut self, t: i64) {
         for (k, id) in [(0, LoopId::Outer), (1, LoopId::Inner)] {
             let now = self.cascade().ramp(id);
-            if let (Some(was), None) = (self.last_ramp[k], now) {
-                let sp = self.cascade().setpoint(id);
-                let text = if sp == was.target {
-                    format!("setpoint ramp on the {id} loop reached {}", was.target)
-                } else {
-                    format!(
-                        "setpoint ramp on the {id} loop to {} ended at {sp} (mode change or new setpoint)",
-                        was.target
-                    )
-                };
+            let sp = self.cascade().setpoint(id);
+            let text = match (self.last_ramp[k], now) {
+                (Some(was), None) if sp == was.target => Some(format!("setpoint ramp on the {id} loop reached {sp}")),
+                (Some(was), None) => Some(format!(
+                    "setpoint ramp on the {id} loop to {} ended at {sp} (mode change or new setpoint)",
+                    was.target
+                )),
+                (Some(was), Some(new)) if was != new => Some(format!(
+                    "setpoint ramp on the {id} loop to {} replaced at {sp} by one to {}",
+                    was.target, new.target
+                )),
+                _ => None,
+            };
+            if let Some(text) = text {
                 self.record_event(EventRecord::system(t, "control", text));
             }
             self.last_ramp[k] = now;
         }
     }
 
+    /// Ends the experiment: back to its base setpoint (unless an operator set one), an event.
     fn end_excitation(&mut self, why: End) {
         let Some(x) = self.excitation.take() else { return };
         let st = *x.status();

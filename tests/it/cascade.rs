@@ -424,7 +424,7 @@ fn ramp_tracking_error(preview: bool, algorithm: Algorithm) -> f64 {
 
 #[test]
 fn gpc_tracks_a_ramp_it_is_given_better_than_the_same_setpoints_stepped() {
-    // GPC knows w(t+1) … w(t+N2) along the ramp and moves ahead of it.
+    // GPC is given the ramp one dead time ahead and moves ahead of it.
     let (ahead, stepped) = (ramp_tracking_error(true, Algorithm::Gpc), ramp_tracking_error(false, Algorithm::Gpc));
     assert!(ahead < 0.6 * stepped, "GPC: ramp {ahead:.1} µm vs stepped {stepped:.1} µm");
     // PI acts on w(t) only: the same either way.

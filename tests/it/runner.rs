@@ -92,7 +92,18 @@ fn acceptance_thresholds_on_shortened_runs() {
         let name = f.file_stem().unwrap().to_string_lossy().into_owned();
         let s = Scenario::load(&f, &base()).unwrap();
         let d = shortened(&s);
-        let cgpc = go(&s, ControllerKind::Cgpc, Some(d), false).report;
+        let run = go(&s, ControllerKind::Cgpc, Some(d), false);
+        // Every setpoint event of the library took effect (a refused one would be judged on
+        // nothing; a mode request may be refused, as gauge_faults' operator is while the gauge
+        // is still bad).
+        for l in run
+            .log
+            .iter()
+            .filter(|l| l.source == "scenario" && l.text.contains("setpoint") && l.text.contains("refused"))
+        {
+            failures.push(format!("{name}: {}", l.text));
+        }
+        let cgpc = run.report;
         let judged_by_recovery = ["fault", "grade", "saturation"].iter().any(|k| name.contains(k));
         if judged_by_recovery {
             // Every disturbance the line can recover from is recovered from, with no windup
@@ -239,5 +250,22 @@ fn the_thick_sheet_recovers_from_a_throughput_step_before_the_thin_film() {
         let (a, b) = (thick.recovery_s.expect("thick recovered"), thin.recovery_s.expect("thin recovered"));
         assert!(a > 0.0 && a < b, "{}: thick {a} s, thin {b} s", thick.event);
         assert!(thick.overshoot_pct < 1.0, "{thick:?}");
+    }
+}
+
+/// The grade ramp: each controller's thin-film setpoint goes down at 0.25 µm/min, in steps of
+/// its own loop's period, and nothing is refused.
+#[test]
+fn a_scenario_ramp_moves_each_controllers_setpoint_at_its_rate() {
+    let s = scenario("grade_ramp.toml");
+    for (kind, step_um) in [(ControllerKind::Cgpc, 0.5), (ControllerKind::Pi, 0.5), (ControllerKind::Gpc, 0.0625)] {
+        let out = go(&s, kind, Some(2.0 * 3600.0 + 1500.0), true);
+        assert!(!out.log.iter().any(|l| l.text.contains("refused")), "{kind:?}: {:?}", out.log);
+        let ramp: Vec<&filmline::runner::Row> = out.rows.iter().filter(|r| r.t_s >= 7200.0).collect();
+        let largest = ramp.windows(2).map(|w| (w[1].thin_sp_um - w[0].thin_sp_um).abs()).fold(0.0, f64::max);
+        assert!((largest - step_um).abs() < 1e-9, "{kind:?}: steps of {largest} µm");
+        // 20 min in: 5 µm down (within one step).
+        let at = ramp.iter().find(|r| r.t_s >= 7200.0 + 1200.0).unwrap();
+        assert!((at.thin_sp_um - 80.0).abs() <= step_um + 1e-9, "{kind:?}: {} at {} s", at.thin_sp_um, at.t_s);
     }
 }
