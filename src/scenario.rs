@@ -528,7 +528,8 @@ impl Scenario {
             })?;
             validate_action(&action, &config).map_err(|(f, m)| err(key(f), m))?;
             let commissioning_end = raw.commissioning.end_s();
-            if matches!(action, Action::Setpoint { .. } | Action::Mode { .. }) && at.0 < commissioning_end {
+            // At the very end too: the commissioning's last act sets both.
+            if matches!(action, Action::Setpoint { .. } | Action::Mode { .. }) && at.0 <= commissioning_end {
                 return Err(err(
                     key("at"),
                     format!(

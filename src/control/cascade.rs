@@ -833,12 +833,13 @@ impl Cascade {
         if !rate_per_min.is_finite() || rate_per_min <= 0.0 {
             return Err(ControlError::invalid("ramp_per_min", "must be finite and > 0").into());
         }
+        // The inner loop in CAS hears why first: its setpoint is the outer loop's.
+        self.check_setpoint(id, target)?;
         if self.modes.get(id) != Mode::Auto {
             return Err(CascadeError::WrongMode(
                 "a setpoint ramp needs the loop in AUTO (a mode change would end it at once)",
             ));
         }
-        self.check_setpoint(id, target)?;
         let lp = self.lp_mut(id);
         if (target - lp.sp).abs() / rate_per_min > MAX_RAMP_MIN {
             return Err(ControlError::invalid(

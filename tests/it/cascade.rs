@@ -344,7 +344,7 @@ fn a_setpoint_ramp_moves_at_its_rate_ends_at_its_target_and_is_checked_first() {
     let (mut line, mut c) = commissioned(Algorithm::Gpc);
     // The cascade closed: the inner setpoint is the outer loop's.
     let e = c.set_setpoint_ramp(LoopId::Inner, THICK_UM + 20.0, 8.0).unwrap_err();
-    assert!(matches!(e, CascadeError::WrongMode(_)), "{e:?}");
+    assert!(matches!(e, CascadeError::WrongMode(_)) && e.to_string().contains("set the outer setpoint"), "{e:?}");
     // More than a day on the way.
     let e = c.set_setpoint_ramp(LoopId::Outer, THIN_UM - 2.0, 0.001).unwrap_err();
     assert_eq!(e.field(), Some("ramp_per_min"));

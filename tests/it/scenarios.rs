@@ -212,6 +212,15 @@ fn scenario_rules_that_protect_the_run() {
     )
     .unwrap_err();
     assert_eq!(e.key, "events[0].at", "{e}");
+    // At its very end too (its last act sets the setpoints), and just after is fine.
+    let at = |t: &str| {
+        Scenario::from_toml(
+            &format!("{auto}[[events]]\nat = \"{t}\"\nkind = \"setpoint\"\nloop = \"outer\"\nvalue = 80.0\n"),
+            &base(),
+        )
+    };
+    assert_eq!(at("1h").unwrap_err().key, "events[0].at");
+    assert!(at("1h1min").is_ok());
     // A noise-free gauge would be judged frozen.
     let (key, _) = key_of("[noise]\nthin_gauge_um = 0.0\n");
     assert_eq!(key, "noise.thin_gauge_um");
