@@ -13,7 +13,7 @@ const S = {
   reconnectTimer: null,
   statusTimer: null,
   tab: "overview",
-  trend: { windowS: 3600, live: true, from: null, to: null, charts: {}, data: {} },
+  trend: { windowS: 3600, live: true, from: null, to: null, charts: {}, data: {}, events: [] },
   profiles: { thick: [], thin: [] },
   events: [],
   epoch: 0,            // +1 on every disconnect: a confirmation opened before one is void
@@ -38,6 +38,12 @@ class ApiError extends Error {
     this.code = e.code;
     this.field = e.field;
   }
+}
+
+/// Whether a status has arrived; if not, says so in `msgSel`.
+function haveSnap(msgSel) {
+  if (!S.snap) $(msgSel).textContent = "no status yet; try again";
+  return S.snap !== null;
 }
 
 /// An API error with the field it names, as the server said it.
@@ -400,14 +406,15 @@ function alarmHtml(a) {
 }
 
 function renderAlarms(s) {
-  const banner = $("#alarm-banner");
   const active = s.alarms;
-  banner.hidden = active.length === 0 && s.shelved.length === 0;
-  const shelvedNote = s.shelved.length ? [`<span class="muted">shelved: ${s.shelved.map((x) => escapeHtml(x.id)).join(", ")}</span>`] : [];
-  banner.innerHTML = active.map((a) => `${alarmHtml(a)} ${a.state.replace("_", " ")}: ${escapeHtml(a.message)}`).concat(shelvedNote).join("<br>");
+  // Everything below follows from the alarms, the shelves and the connection.
   const key = JSON.stringify(active) + JSON.stringify(s.shelved) + S.connected;
   if (key === S.alarmsKey) return;
   S.alarmsKey = key;
+  const banner = $("#alarm-banner");
+  banner.hidden = active.length === 0 && s.shelved.length === 0;
+  const shelvedNote = s.shelved.length ? [`<span class="muted">shelved: ${s.shelved.map((x) => escapeHtml(x.id)).join(", ")}</span>`] : [];
+  banner.innerHTML = active.map((a) => `${alarmHtml(a)} ${a.state.replace("_", " ")}: ${escapeHtml(a.message)}`).concat(shelvedNote).join("<br>");
   renderShelved(s);
   const tb = $("#alarm-table tbody");
   tb.innerHTML = active.map((a) => `<tr>
@@ -555,7 +562,7 @@ const markerDash = (e) =>
   e.kind === "note" ? [] : e.kind === "mode" || (e.action || "").endsWith(".mode") ? [6, 4] : [2, 3];
 
 function drawMarkers(u) {
-  const list = S.trend.events || [];
+  const list = S.trend.events;
   const { left, top, width, height } = u.bbox;
   const ctx = u.ctx;
   ctx.save();
@@ -570,8 +577,13 @@ function drawMarkers(u) {
   ctx.restore();
 }
 
+/// Redraws the trend charts (their markers) without new data.
+function redrawTrends() {
+  for (const id of TREND_IDS) if (S.trend.charts[id]) S.trend.charts[id].redraw(false);
+}
+
 function renderTrendEvents() {
-  const rows = (S.trend.events || []).slice().sort((a, b) => b.t_ms - a.t_ms).slice(0, 100);
+  const rows = S.trend.events.slice().sort((a, b) => b.t_ms - a.t_ms).slice(0, 100);
   $("#trend-events tbody").innerHTML = rows.map((e) => {
     const what = e.kind === "operator" && e.old !== null && e.old !== undefined ? `${e.action}: ${e.old} → ${e.new}` : e.message;
     return `<tr><td>${iso(e.t_ms)}</td><td>${escapeHtml(e.kind)}</td><td>${escapeHtml(e.user || "")}</td><td class="text">${escapeHtml(what)}</td></tr>`;
@@ -589,24 +601,24 @@ async function loadTrendEvents(from, to, token) {
     const list = (await api("GET", `/api/v1/events?${q}`)).filter(markedEvent);
     if (token !== S.trend.token) return;
     // Live events that arrived meanwhile may not be written yet: kept.
-    const pending = (S.trend.events || []).filter((e) => !e.id && e.t_ms >= from && !list.some((x) => sameEvent(x, e)));
+    const pending = S.trend.events.filter((e) => !e.id && e.t_ms >= from && !list.some((x) => sameEvent(x, e)));
     S.trend.events = list.concat(pending);
     renderTrendEvents();
-    for (const id of TREND_IDS) if (S.trend.charts[id]) S.trend.charts[id].redraw(false);
+    redrawTrends();
   } catch (_) { /* the charts keep their markers */ }
 }
 
 /// A live event: marked on the trends when it is one they show.
 function onTrendEvent(e) {
   if (!S.trend.live || !markedEvent(e)) return;
-  (S.trend.events = S.trend.events || []).push(e);
+  S.trend.events.push(e);
   pruneTrendEvents();
 }
 
 /// Live: events that have left the window leave the list.
 function pruneTrendEvents() {
   const [from] = trendRange();
-  const list = S.trend.events || [];
+  const list = S.trend.events;
   if (!list.some((x) => x.t_ms < from)) return;
   S.trend.events = list.filter((x) => x.t_ms >= from);
   renderTrendEvents();
@@ -621,7 +633,7 @@ $("#note-add").addEventListener("click", async () => {
     try { ago = numberFrom($("#note-ago"), "minutes ago"); } catch (e) { $("#note-msg").textContent = e.message; return; }
     if (!(ago >= 0 && ago <= 10000)) { $("#note-msg").textContent = "minutes ago: 0 … 10000 (a week is 10080)"; return; }
   }
-  if (!S.snap) { $("#note-msg").textContent = "no status yet; try again"; return; }
+  if (!haveSnap("#note-msg")) return;
   const body = { text };
   if (ago > 0) body.at = iso(S.snap.t_ms - ago * 60000);
   try {
@@ -631,9 +643,9 @@ $("#note-add").addEventListener("click", async () => {
     // (the historian may not have written it yet).
     const [from, to] = trendRange();
     if (!S.trend.live && n.t_ms >= from && n.t_ms <= to) {
-      S.trend.events = (S.trend.events || []).concat([{ t_ms: n.t_ms, kind: "note", user: n.user, message: n.text }]);
+      S.trend.events = S.trend.events.concat([{ t_ms: n.t_ms, kind: "note", user: n.user, message: n.text }]);
       renderTrendEvents();
-      for (const id of TREND_IDS) if (S.trend.charts[id]) S.trend.charts[id].redraw(false);
+      redrawTrends();
     }
   } catch (e) { $("#note-msg").textContent = errorText(e); }
 });
@@ -734,8 +746,11 @@ $("#trend-fwd").addEventListener("click", () => shiftTrend(1));
 
 function check(ok, text) { return `<li class="${ok ? "ok" : "no"}">${escapeHtml(text)}</li>`; }
 
+/// Polynomial coefficients as shown: four decimals, comma-separated.
+const coefList = (v) => v.map((x) => fmt(x, 4)).join(", ");
+
 function modelText(m) {
-  return `A = [${m.a.map((x) => fmt(x, 4)).join(", ")}]\nB = [${m.b.map((x) => fmt(x, 4)).join(", ")}]  d = ${m.delay}\n` +
+  return `A = [${coefList(m.a)}]\nB = [${coefList(m.b)}]  d = ${m.delay}\n` +
     `gain ${fmt(m.gain, 4)} · ${m.source}${m.last_update_ms ? " " + iso(m.last_update_ms) : ""} · updates ${m.updates} · β ${fmt(m.beta, 3)} (β_min ${m.beta_min})` +
     `${m.last_rejection ? "\nlast rejection: " + m.last_rejection : ""}\nRLS ${m.identification ? "running" : "frozen"}`;
 }
@@ -867,7 +882,7 @@ function loadTuningForm(t) {
   $("#tun-rate").value = t.out_rate_max;
   S.tuningLoaded = true;
 }
-$("#tun-loop").addEventListener("change", () => loadTuningForm());
+$("#tun-loop").addEventListener("change", () => { loadTuningForm(); loadModelForm(); });
 $("#tun-reload").addEventListener("click", () => loadTuningForm());
 
 function tuningForm() {
@@ -915,7 +930,6 @@ function loadModelForm(m) {
   $("#mdl-a").value = m.a.join(", "); $("#mdl-b").value = m.b.join(", "); $("#mdl-d").value = m.delay;
   S.modelLoaded = true;
 }
-$("#tun-loop").addEventListener("change", () => loadModelForm());
 $("#mdl-reload").addEventListener("click", () => loadModelForm());
 
 function renderModelNow(s) {
@@ -937,7 +951,7 @@ function coefficients(input, what) {
 
 $("#mdl-preview").addEventListener("click", async () => {
   $("#mdl-msg").textContent = "";
-  if (!S.snap) { $("#mdl-msg").textContent = "no status yet; try again"; return; }
+  if (!haveSnap("#mdl-msg")) return;
   const l = S.snap.loops[$("#tun-loop").value];
   try {
     const a = coefficients($("#mdl-a"), "A"), b = coefficients($("#mdl-b"), "B");
@@ -959,11 +973,11 @@ $("#mdl-load").addEventListener("click", async () => {
   $("#mdl-msg").textContent = "";
   const id = $("#tun-loop").value;
   await refreshStatus();
-  if (!S.snap) { $("#mdl-msg").textContent = "no status yet; try again"; return; }
+  if (!haveSnap("#mdl-msg")) return;
   const m = S.snap.loops[id].model;
   let a, b;
   try { a = coefficients($("#mdl-a"), "A"); b = coefficients($("#mdl-b"), "B"); } catch (e) { $("#mdl-msg").textContent = e.message; return; }
-  const text = `${id} model: A [${m.a.map((v) => fmt(v, 4)).join(", ")}] → [${a.join(", ")}], B [${m.b.map((v) => fmt(v, 4)).join(", ")}] → [${b.join(", ")}]` +
+  const text = `${id} model: A [${coefList(m.a)}] → [${a.join(", ")}], B [${coefList(m.b)}] → [${b.join(", ")}]` +
     (S.snap.algorithm === "pi" ? " (the PI backup is re-tuned from it)" : "") +
     (m.identification ? ". Identification is running: it moves on from this model (freeze it to keep the model as loaded)." : "");
   if (!(await confirmChange(text))) return;
@@ -984,7 +998,7 @@ function clearIdentified() {
 $("#mdl-id-run").addEventListener("click", async () => {
   $("#mdl-msg").textContent = "";
   clearIdentified();
-  if (!S.snap) { $("#mdl-msg").textContent = "no status yet; try again"; return; }
+  if (!haveSnap("#mdl-msg")) return;
   const id = $("#tun-loop").value;
   const to = S.snap.t_ms + 1, span = Number($("#mdl-id-period").value) * 1000;
   // One run at a time: an older answer cannot overwrite a newer one.
@@ -996,7 +1010,7 @@ $("#mdl-id-run").addEventListener("click", async () => {
     $("#mdl-id-use").disabled = !S.connected;
     $("#mdl-id-result").textContent =
       `${id} loop, ${r.measured} of ${r.samples} samples measured, ${r.updates} updates, β ${fmt(r.forgetting_factor, 3)}\n` +
-      `identified: A = [${m.a.map((x) => fmt(x, 4)).join(", ")}]  B = [${m.b.map((x) => fmt(x, 4)).join(", ")}]  gain ${fmt(m.gain, 3)}` +
+      `identified: A = [${coefList(m.a)}]  B = [${coefList(m.b)}]  gain ${fmt(m.gain, 3)}` +
       (r.passed_checks ? " · passes the loop's checks" : ` · refused by the loop's checks: ${r.rejection}`) + `\n  ${predictionText(m.prediction)}\n` +
       `in use:     gain ${fmt(r.in_use.gain, 3)}\n  ${predictionText(r.in_use.prediction)}\n` +
       "(the identified model is scored on the data it was fitted to)";
@@ -1008,8 +1022,7 @@ $("#mdl-id-use").addEventListener("click", () => {
   const m = S.identified;
   if (!m || !S.snap) return;
   if ($("#tun-loop").value !== m.loop) { $("#tun-loop").value = m.loop; loadTuningForm(); }
-  $("#mdl-a").value = m.a.join(", "); $("#mdl-b").value = m.b.join(", ");
-  $("#mdl-d").value = S.snap.loops[m.loop].model.delay;
+  loadModelForm({ a: m.a, b: m.b, delay: S.snap.loops[m.loop].model.delay });
 });
 
 // ---------------------------------------------------------------- controller (GPC / PI backup)
@@ -1095,7 +1108,7 @@ async function loadReport() {
   if (!S.snap) return;
   const span = Number($("#rep-period").value) * 1000;
   const to = S.snap.t_ms + 1;
-  const q = `from=${encodeURIComponent(new Date(to - span).toISOString())}&to=${encodeURIComponent(new Date(to).toISOString())}`;
+  const q = `from=${encodeURIComponent(iso(to - span))}&to=${encodeURIComponent(iso(to))}`;
   let r;
   try { r = await api("GET", `/api/v1/report?${q}`); } catch (e) { $("#rep-msg").textContent = e.message; return; }
   S.report = r;
@@ -1159,8 +1172,12 @@ $("#user-save").addEventListener("click", async () => {
   } catch (e) { $("#user-msg").textContent = errorText(e); }
 });
 
-$("#pw-btn").addEventListener("click", () => {
+function clearPasswordFields() {
   for (const id of ["#pw-current", "#pw-new", "#pw-repeat"]) $(id).value = "";
+}
+
+$("#pw-btn").addEventListener("click", () => {
+  clearPasswordFields();
   $("#pw-msg").textContent = ""; $("#pw-done").textContent = "";
   $("#pw-dialog").showModal();
 });
@@ -1172,7 +1189,7 @@ $("#pw-form").addEventListener("submit", async (ev) => {
   if (next !== $("#pw-repeat").value) { $("#pw-msg").textContent = "the two new passwords differ"; return; }
   try {
     await api("PUT", "/api/v1/auth/password", { current, new: next });
-    for (const id of ["#pw-current", "#pw-new", "#pw-repeat"]) $(id).value = "";
+    clearPasswordFields();
     $("#pw-done").textContent = "password changed; your other sessions have ended";
   } catch (e) { $("#pw-msg").textContent = errorText(e); }
 });

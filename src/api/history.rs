@@ -75,6 +75,29 @@ fn period(
     Ok((from_ms, to_ms))
 }
 
+/// [`period`], at most [`REPORT_MAX_SAMPLES`] control samples long (a report, an identification:
+/// `what`, for the message).
+fn bounded_period(
+    ctx: &ApiContext,
+    from: Option<&str>,
+    to: Option<&str>,
+    default_span_ms: i64,
+    what: &str,
+) -> Result<(i64, i64), ApiError> {
+    let (from_ms, to_ms) = period(ctx, from, to, default_span_ms)?;
+    let max_span_ms = (REPORT_MAX_SAMPLES as f64 * ctx.cfg.cascade.inner_period_s * 1000.0) as i64;
+    if to_ms - from_ms > max_span_ms {
+        return Err(ApiError::invalid(
+            "from",
+            format!(
+                "{what} covers at most {REPORT_MAX_SAMPLES} control samples ({} h) before `to`",
+                max_span_ms / 3_600_000
+            ),
+        ));
+    }
+    Ok((from_ms, to_ms))
+}
+
 fn query_error(e: history::HistoryError) -> ApiError {
     match e {
         history::HistoryError::Invalid { field, message } => ApiError::invalid(field, message),
@@ -277,18 +300,7 @@ pub async fn report(
     q: Result<Query<ReportQuery>, QueryRejection>,
 ) -> Result<Response, ApiError> {
     let Query(q) = q?;
-    let (from_ms, to_ms) = period(&ctx, q.from.as_deref(), q.to.as_deref(), 8 * 3_600_000)?;
-    let period_ms = ctx.cfg.cascade.inner_period_s * 1000.0;
-    let max_span_ms = (REPORT_MAX_SAMPLES as f64 * period_ms) as i64;
-    if to_ms - from_ms > max_span_ms {
-        return Err(ApiError::invalid(
-            "from",
-            format!(
-                "a report covers at most {REPORT_MAX_SAMPLES} control samples ({} h) before `to`",
-                max_span_ms / 3_600_000
-            ),
-        ));
-    }
+    let (from_ms, to_ms) = bounded_period(&ctx, q.from.as_deref(), q.to.as_deref(), 8 * 3_600_000, "a report")?;
     let series = queries::samples(&ctx.db, &crate::report::SERIES_TAGS, from_ms, to_ms).await.map_err(query_error)?;
     let input = crate::report::ReportInput::from_series(&series, ctx.cfg.cascade.inner_period_s);
     let report = crate::report::build(&input);
@@ -485,15 +497,9 @@ pub async fn identify(
         LoopId::Outer => (&c.outer, c.outer_period_s, ["outer.pv", "outer.u"], 8),
     };
     let b = body.0;
-    let (from_ms, to_ms) = period(&ctx, b.from.as_deref(), b.to.as_deref(), default_h * 3_600_000)?;
     // As a report: at most REPORT_MAX_SAMPLES control samples (7 d at 15 s) for either loop.
-    let max_span_ms = (REPORT_MAX_SAMPLES as f64 * c.inner_period_s * 1000.0) as i64;
-    if to_ms - from_ms > max_span_ms {
-        return Err(ApiError::invalid(
-            "from",
-            format!("at most {REPORT_MAX_SAMPLES} control samples ({} h) before `to`", max_span_ms / 3_600_000),
-        ));
-    }
+    let (from_ms, to_ms) =
+        bounded_period(&ctx, b.from.as_deref(), b.to.as_deref(), default_h * 3_600_000, "an identification")?;
     // The settings in force now (β_min may have been changed), the model in use.
     let snap = ctx.runtime.snapshot.borrow().clone();
     let live = match id {

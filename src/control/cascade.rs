@@ -61,6 +61,14 @@ pub struct Ramp {
 /// Longest setpoint ramp (minutes).
 pub const MAX_RAMP_MIN: f64 = 24.0 * 60.0;
 
+/// A ramp rate must be finite and positive.
+pub(super) fn check_ramp_rate(rate_per_min: f64) -> Result<(), ControlError> {
+    if !rate_per_min.is_finite() || rate_per_min <= 0.0 {
+        return Err(ControlError::invalid("ramp_per_min", "must be finite and > 0"));
+    }
+    Ok(())
+}
+
 /// Which algorithm drives both loops.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -420,6 +428,37 @@ impl Loop {
         // outside the range (limits changed) returns at the rate limit, never in one jump.
         let target = target.clamp(self.cfg.out_min, self.cfg.out_max);
         from + (target - from).clamp(-rate, rate)
+    }
+
+    /// Whether `value` lies within the loop's setpoint limits.
+    pub(super) fn check_sp(&self, value: f64) -> Result<(), ControlError> {
+        let c = &self.cfg;
+        if !value.is_finite() || value < c.sp_min || value > c.sp_max {
+            return Err(ControlError::invalid(
+                "value",
+                format!("setpoint must be within [{}, {}]", c.sp_min, c.sp_max),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Puts the setpoint on a ramp to `target` (already checked against the limits) at
+    /// `rate_per_min`, refusing one that would take longer than [`MAX_RAMP_MIN`]; none when the
+    /// setpoint is there already.
+    pub(super) fn start_ramp(&mut self, target: f64, rate_per_min: f64) -> Result<(), ControlError> {
+        if (target - self.sp).abs() / rate_per_min > MAX_RAMP_MIN {
+            return Err(ControlError::invalid(
+                "ramp_per_min",
+                format!("the ramp would take more than {} h", MAX_RAMP_MIN / 60.0),
+            ));
+        }
+        self.ramp = (target != self.sp).then_some(Ramp { target, rate_per_min });
+        Ok(())
+    }
+
+    /// A ramp waits while the last measurement was bad or the loop's output saturated.
+    pub(super) fn ramp_held(&self) -> bool {
+        !self.pv_good || self.report.saturated != Saturation::None
     }
 
     /// The setpoint `j` loop samples on along the ramp (the setpoint itself without one).
@@ -802,15 +841,7 @@ impl Cascade {
                 "the inner setpoint comes from the outer loop in CAS; set the outer setpoint",
             ));
         }
-        let cfg = &self.lp(id).cfg;
-        if !value.is_finite() || value < cfg.sp_min || value > cfg.sp_max {
-            return Err(ControlError::invalid(
-                "value",
-                format!("setpoint must be within [{}, {}]", cfg.sp_min, cfg.sp_max),
-            )
-            .into());
-        }
-        Ok(())
+        Ok(self.lp(id).check_sp(value)?)
     }
 
     /// Sets a loop's local setpoint (within its limits), ending a ramp. The inner setpoint cannot
@@ -830,9 +861,7 @@ impl Cascade {
     /// measurement ends it where it got to. Validated first; on error nothing changes (a ramp in
     /// progress goes on).
     pub fn set_setpoint_ramp(&mut self, id: LoopId, target: f64, rate_per_min: f64) -> Result<(), CascadeError> {
-        if !rate_per_min.is_finite() || rate_per_min <= 0.0 {
-            return Err(ControlError::invalid("ramp_per_min", "must be finite and > 0").into());
-        }
+        check_ramp_rate(rate_per_min)?;
         // The inner loop in CAS hears why first: its setpoint is the outer loop's.
         self.check_setpoint(id, target)?;
         if self.modes.get(id) != Mode::Auto {
@@ -840,16 +869,7 @@ impl Cascade {
                 "a setpoint ramp needs the loop in AUTO (a mode change would end it at once)",
             ));
         }
-        let lp = self.lp_mut(id);
-        if (target - lp.sp).abs() / rate_per_min > MAX_RAMP_MIN {
-            return Err(ControlError::invalid(
-                "ramp_per_min",
-                format!("the ramp would take more than {} h", MAX_RAMP_MIN / 60.0),
-            )
-            .into());
-        }
-        lp.ramp = (target != lp.sp).then_some(Ramp { target, rate_per_min });
-        Ok(())
+        Ok(self.lp_mut(id).start_ramp(target, rate_per_min)?)
     }
 
     /// A loop's setpoint ramp in progress.
@@ -1100,7 +1120,7 @@ impl Cascade {
         // ---- Inner setpoint and output.
         let inner_rate = self.inner.cfg.out_rate_max;
         // Held while the last scan was bad or the drum could not follow (saturated, limited).
-        let hold = !self.inner.pv_good || self.inner.report.saturated != Saturation::None;
+        let hold = self.inner.ramp_held();
         self.inner.advance_ramp(hold);
         let (working_sp, tracking, out) = match self.modes.inner {
             Mode::Man => {
@@ -1214,9 +1234,7 @@ impl Cascade {
         self.window_thick_sum = 0.0;
         self.window_thick_good = 0;
         // Held while the thin film was bad at the last outer sample or either loop saturated.
-        let hold = !self.outer.pv_good
-            || self.outer.report.saturated != Saturation::None
-            || self.inner.report.saturated != Saturation::None;
+        let hold = self.outer.ramp_held() || self.inner.report.saturated != Saturation::None;
         self.outer.advance_ramp(hold);
         // Anti-windup: the direction (in inner-setpoint terms) the saturated inner loop cannot
         // follow, from the expected sign of the inner gain.

@@ -7,7 +7,9 @@
 //! transport delay from the drum to gauge 2.
 
 use super::ControlError;
-use super::cascade::{Algorithm, CascadeError, CascadeEvent, EVENTS_CAP, Loop, LoopConfig, LoopReport, Saturation};
+use super::cascade::{
+    Algorithm, CascadeError, CascadeEvent, EVENTS_CAP, Loop, LoopConfig, LoopReport, Saturation, check_ramp_rate,
+};
 use super::gpc::MoveBlock;
 use super::modes::{Conditions, LoopId, Mode, ModeError, ModeState};
 use super::rls::{IdentMode, SkipReason};
@@ -109,14 +111,7 @@ impl SingleLoop {
 
     /// Sets the setpoint (within its limits).
     pub fn set_setpoint(&mut self, value: f64) -> Result<(), CascadeError> {
-        let c = &self.lp.cfg;
-        if !value.is_finite() || value < c.sp_min || value > c.sp_max {
-            return Err(ControlError::invalid(
-                "value",
-                format!("setpoint must be within [{}, {}]", c.sp_min, c.sp_max),
-            )
-            .into());
-        }
+        self.lp.check_sp(value)?;
         self.lp.sp = value;
         self.lp.ramp = None;
         Ok(())
@@ -125,25 +120,12 @@ impl SingleLoop {
     /// Moves the setpoint to `target` at `rate_per_min` (µm per minute), one step per sample, as
     /// [`crate::control::cascade::Cascade::set_setpoint_ramp`] does. On error nothing changes.
     pub fn set_setpoint_ramp(&mut self, target: f64, rate_per_min: f64) -> Result<(), CascadeError> {
-        if !rate_per_min.is_finite() || rate_per_min <= 0.0 {
-            return Err(ControlError::invalid("ramp_per_min", "must be finite and > 0").into());
-        }
+        check_ramp_rate(rate_per_min)?;
         if self.mode != Mode::Auto {
             return Err(CascadeError::WrongMode("a setpoint ramp needs the loop in AUTO"));
         }
-        let c = &self.lp.cfg;
-        if !target.is_finite() || target < c.sp_min || target > c.sp_max {
-            return Err(ControlError::invalid(
-                "value",
-                format!("setpoint must be within [{}, {}]", c.sp_min, c.sp_max),
-            )
-            .into());
-        }
-        if (target - self.lp.sp).abs() / rate_per_min > super::cascade::MAX_RAMP_MIN {
-            return Err(ControlError::invalid("ramp_per_min", "the ramp would take more than 24 h").into());
-        }
-        self.lp.ramp = (target != self.lp.sp).then_some(super::cascade::Ramp { target, rate_per_min });
-        Ok(())
+        self.lp.check_sp(target)?;
+        Ok(self.lp.start_ramp(target, rate_per_min)?)
     }
 
     /// Sets the manual output target (MAN only).
@@ -189,7 +171,7 @@ impl SingleLoop {
         self.lp.observe(thin_um, u_app, inhibit, self.algorithm, &mut self.events);
         let rate = self.lp.cfg.out_rate_max;
         // Held while the measurement is bad or the drum saturated, as in the cascade.
-        let hold = !self.lp.pv_good || self.lp.report.saturated != Saturation::None;
+        let hold = self.lp.ramp_held();
         self.lp.advance_ramp(hold);
         let (out, tracking) = match self.mode {
             Mode::Auto if self.lp.pv_good => {

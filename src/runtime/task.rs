@@ -1201,8 +1201,7 @@ impl Task {
             };
             let ident = c.identifier(id);
             let m = c.gpc(id).model();
-            // Model slots: 0 = outer, 1 = inner.
-            let slot = usize::from(id == LoopId::Inner);
+            let slot = slot(id);
             let (quality, rejection) = match self.last_verdict[k] {
                 None => (Quality::None, None),
                 Some(Verdict::Good(_)) => (Quality::Good, None),
@@ -1358,19 +1357,15 @@ impl Task {
                     }
                     None => format!("{}", self.cascade().setpoint(*id)),
                 };
-                let experiment = self.excitation.as_ref().is_some_and(|x| x.lp() == *id);
+                let experiment = self.no_experiment_on(*id);
                 let r = match ramp {
                     None => self.cascade_mut().set_setpoint(*id, *v).map_err(|e| CommandError::from_cascade(&e)),
                     // The experiment moves the setpoint each sample: a ramp waits for its end.
-                    Some(_) if experiment => Err(CommandError::new(
-                        "wrong_state",
-                        "an identification experiment runs on this loop; stop it first",
-                        Some("loop"),
-                    )),
-                    Some(rate) => {
+                    Some(rate) => experiment.clone().and_then(|()| {
                         self.cascade_mut().set_setpoint_ramp(*id, *v, *rate).map_err(|e| CommandError::from_cascade(&e))
-                    }
+                    }),
                 };
+                let experiment = experiment.is_err();
                 if r.is_ok() && experiment {
                     self.end_excitation(End::SetpointChanged);
                 }
@@ -1440,11 +1435,8 @@ impl Task {
                     *self.cascade_mut() = trial;
                     // Asked for while on PI: what the loop does back on GPC.
                     if let (Some(on), Algorithm::Pi) = (enabled, self.cascade().algorithm()) {
-                        let flags = self.ident_before_pi.get_or_insert([
-                            self.cfg.cascade.outer.identification,
-                            self.cfg.cascade.inner.identification,
-                        ]);
-                        flags[usize::from(*lp == LoopId::Inner)] = *on;
+                        let configured = self.configured_identification();
+                        self.ident_before_pi.get_or_insert(configured)[slot(*lp)] = *on;
                     }
                 }
                 (format!("{lp}.identification"), old, new, r)
@@ -1505,19 +1497,12 @@ impl Task {
                 let old = text(m.a(), m.b(), m.delay());
                 let mut new = text(&spec.a, &spec.b, spec.delay);
                 // An experiment identifies this loop now: the loaded model would be overwritten.
-                let r = if self.excitation.as_ref().is_some_and(|x| x.lp() == *id) {
-                    Err(CommandError::new(
-                        "wrong_state",
-                        "an identification experiment runs on this loop; stop it first",
-                        Some("loop"),
-                    ))
-                } else {
+                let r = self.no_experiment_on(*id).and_then(|()| {
                     self.cascade_mut().load_model(*id, spec).map_err(|e| CommandError::from_cascade(&e))
-                };
+                });
                 if r.is_ok() {
-                    let slot = usize::from(*id == LoopId::Inner);
-                    self.last_model_ms[slot] = Some(t);
-                    self.loaded_ms[slot] = Some(t);
+                    self.last_model_ms[slot(*id)] = Some(t);
+                    self.loaded_ms[slot(*id)] = Some(t);
                     if self.cascade().algorithm() == Algorithm::Pi {
                         let p = self.cascade().pi(*id).tuning();
                         new.push_str(&format!(" (PI re-tuned: kc={:.4} ti_s={:.1})", p.kc, p.ti_s));
@@ -1557,10 +1542,7 @@ impl Task {
                         Algorithm::Gpc => {
                             // The PI froze identification: back on GPC it runs as it did before
                             // (after a restart on PI: as configured).
-                            let flags = self.ident_before_pi.unwrap_or([
-                                self.cfg.cascade.outer.identification,
-                                self.cfg.cascade.inner.identification,
-                            ]);
+                            let flags = self.ident_before_pi.unwrap_or(self.configured_identification());
                             for (id, on) in [(LoopId::Outer, flags[0]), (LoopId::Inner, flags[1])] {
                                 if r.is_ok() {
                                     r = trial
@@ -1724,7 +1706,8 @@ impl Task {
     /// setpoint or ramp), is logged: a grade move left half-way must not go unnoticed. Called
     /// after every tick and every command, so each end is seen where it happened.
     fn note_ramp_ends(&mut self, t: i64) {
-        for (k, id) in [(0, LoopId::Outer), (1, LoopId::Inner)] {
+        for id in [LoopId::Outer, LoopId::Inner] {
+            let k = slot(id);
             let now = self.cascade().ramp(id);
             let sp = self.cascade().setpoint(id);
             let text = match (self.last_ramp[k], now) {
@@ -1744,6 +1727,23 @@ impl Task {
             }
             self.last_ramp[k] = now;
         }
+    }
+
+    /// Refuses (`wrong_state`, field `loop`) while an identification experiment runs on `id`.
+    fn no_experiment_on(&self, id: LoopId) -> Result<(), CommandError> {
+        match &self.excitation {
+            Some(x) if x.lp() == id => Err(CommandError::new(
+                "wrong_state",
+                "an identification experiment runs on this loop; stop it first",
+                Some("loop"),
+            )),
+            _ => Ok(()),
+        }
+    }
+
+    /// Identification of `[outer, inner]` as configured.
+    fn configured_identification(&self) -> [bool; 2] {
+        [self.cfg.cascade.outer.identification, self.cfg.cascade.inner.identification]
     }
 
     /// Ends the experiment: back to its base setpoint (unless an operator set one), an event.
@@ -1774,6 +1774,11 @@ impl Task {
         ));
         self.state_dirty = true;
     }
+}
+
+/// The index of a loop in the task's `[outer, inner]` arrays (models, ramps, identification).
+fn slot(id: LoopId) -> usize {
+    usize::from(id == LoopId::Inner)
 }
 
 fn shelve_error(e: ShelveError) -> CommandError {
