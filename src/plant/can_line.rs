@@ -58,6 +58,8 @@ pub struct CanLine {
     timeouts: CanTimeouts,
     counter: CounterCheck,
     last_drive: Option<Instant>,
+    /// When the line was opened: a drive never heard of is silent only a timeout after it.
+    started: Instant,
     last_hb: [Option<Instant>; 2],
     drive_lost: bool,
     gauge_lost: [bool; 2],
@@ -144,6 +146,7 @@ impl CanLine {
             timeouts,
             counter: CounterCheck::new(3),
             last_drive: None,
+            started,
             // Timed from the start: a gauge never heard of is lost too.
             last_hb: [Some(started); 2],
             drive_lost: false,
@@ -209,7 +212,9 @@ impl Line for CanLine {
                 _ => {}
             }
         }
-        let silent = self.last_drive.is_none_or(|t| now.duration_since(t) > self.timeouts.drive);
+        // Timed from the start, as the gauges: the first status may come a little after the first
+        // scan, and that is no fault.
+        let silent = now.duration_since(self.last_drive.unwrap_or(self.started)) > self.timeouts.drive;
         if silent {
             if !self.drive_lost && self.last_drive.is_some() {
                 self.stats.timeouts.fetch_add(1, Ordering::Relaxed);

@@ -59,17 +59,11 @@ async fn put_mode(t: &TestApp, lp: &str, mode: &str) -> (StatusCode, serde_json:
 }
 
 async fn start_hmi(url: &str, speedup: f64) -> TestApp {
-    start_hmi_with(url, speedup, 2000).await
-}
-
-/// The HMI on the CAN line, declaring the drive silent after `drive_timeout_ms` without a
-/// `DriveStatus`.
-async fn start_hmi_with(url: &str, speedup: f64, drive_timeout_ms: u64) -> TestApp {
     let dir = temp_dir("can-hmi");
     let mut cfg = test_config(&dir, speedup);
     cfg.server.line = "can".into();
     cfg.server.can = url.into();
-    cfg.server.can_drive_timeout_ms = drive_timeout_ms;
+    cfg.server.can_drive_timeout_ms = 2000;
     cfg.server.can_heartbeat_timeout_ms = 4000;
     crate::api::spawn_app_with(cfg, dir).await
 }
@@ -175,9 +169,7 @@ async fn drive_and_gauges_as_separate_nodes_a_dead_gauge_node_sheds_the_loops_an
     let (_drive_stop, _drive) = start_nodes(&url, speedup, Nodes { drive: true, gauge1: false, gauge2: false }).await;
     let gauges = Nodes { drive: false, gauge1: true, gauge2: true };
     let (gauge_stop, gauge_task) = start_nodes(&url, speedup, gauges).await;
-    // This test is about the gauges: a drive timeout well above a stall of the loaded machine
-    // (the whole suite shares two cores with a browser), so a late DriveStatus is not a fault.
-    let t = start_hmi_with(&url, speedup, 8000).await;
+    let t = start_hmi(&url, speedup).await;
     t.wait_line(150.0).await;
     let s = t.status().await;
     assert!(s["line"]["ready"].as_bool().unwrap(), "{}", s["line"]);
@@ -550,4 +542,30 @@ async fn the_hmi_raises_the_bus_alarm_and_reconnects_after_a_hub_restart() {
     let m = reqwest::get(t.url("/metrics")).await.unwrap().text().await.unwrap();
     assert!(m.contains("filmline_can_reconnects_total 1"), "{m}");
     t.stop().await;
+}
+
+/// A drive not heard from yet is given its timeout to speak, like a gauge: the first scan may
+/// come before the first `DriveStatus` (no spurious drive alarm at start-up); after the timeout
+/// it is reported silent.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_drive_never_heard_is_silent_only_after_its_timeout() {
+    use filmline::can::bus::{BusStats, Port};
+    use filmline::plant::can_line::{CanLine, CanTimeouts, FAULT_DRIVE_SILENT};
+    use filmline::plant::{Line, LineEvent};
+    let (_to_hmi, rx) = tokio::sync::mpsc::channel(16);
+    let (tx, _from_hmi) = tokio::sync::mpsc::channel(1024);
+    let port = Port { tx, rx, stats: Arc::new(BusStats::default()), task: tokio::spawn(async {}) };
+    let timeouts = CanTimeouts { drive: Duration::from_millis(400), heartbeat: Duration::from_millis(400) };
+    let mut line = CanLine::new(port, timeouts, 30.0);
+    let silent = |ev: &[LineEvent]| {
+        ev.iter()
+            .any(|e| matches!(e, LineEvent::Drive { ready: false, fault: Some(f), .. } if *f == FAULT_DRIVE_SILENT))
+    };
+    let mut ev = Vec::new();
+    line.advance(15.0, &mut ev);
+    assert!(!silent(&ev), "reported silent at once: {ev:?}");
+    tokio::time::sleep(Duration::from_millis(600)).await;
+    ev.clear();
+    line.advance(15.0, &mut ev);
+    assert!(silent(&ev), "not reported after its timeout: {ev:?}");
 }
