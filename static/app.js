@@ -612,16 +612,17 @@ async function loadTrendEvents(from, to, token) {
 function onTrendEvent(e) {
   if (!S.trend.live || !markedEvent(e)) return;
   S.trend.events.push(e);
-  pruneTrendEvents();
+  if (!pruneTrendEvents()) renderTrendEvents();
 }
 
-/// Live: events that have left the window leave the list.
+/// Live: events that have left the window leave the list (and the table); true if any did.
 function pruneTrendEvents() {
   const [from] = trendRange();
   const list = S.trend.events;
-  if (!list.some((x) => x.t_ms < from)) return;
+  if (!list.some((x) => x.t_ms < from)) return false;
   S.trend.events = list.filter((x) => x.t_ms >= from);
   renderTrendEvents();
+  return true;
 }
 
 $("#note-add").addEventListener("click", async () => {
