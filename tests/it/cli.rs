@@ -152,20 +152,9 @@ fn assess_gives_the_minimum_variance_benchmark_of_logged_data() {
     let path = dir.join("log.csv");
     std::fs::write(&path, text).unwrap();
     let p = path.to_str().unwrap();
-    let out = filmline(&[
-        "assess",
-        "--csv",
-        p,
-        "--column",
-        "pv",
-        "--sp-column",
-        "sp",
-        "--delay",
-        "3",
-        "--where",
-        "phase=run",
-        "--json",
-    ]);
+    let filtered =
+        ["assess", "--csv", p, "--column", "pv", "--sp-column", "sp", "--delay", "3", "--where", "phase=run"];
+    let out = filmline(&[&filtered[..], &["--json"]].concat());
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["samples"], 8000);
@@ -185,19 +174,7 @@ fn assess_gives_the_minimum_variance_benchmark_of_logged_data() {
     let out = filmline(&["assess", "--csv", p, "--column", "pv", "--delay", "3", "--where", "phase"]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("--where"));
     // The table form says it in words.
-    let out = filmline(&[
-        "assess",
-        "--csv",
-        p,
-        "--column",
-        "pv",
-        "--sp-column",
-        "sp",
-        "--delay",
-        "3",
-        "--where",
-        "phase=run",
-    ]);
+    let out = filmline(&filtered);
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(text.contains(&format!("Harris index {eta:.3}")) && text.contains("joined across 16 gap(s)"), "{text}");
     std::fs::remove_dir_all(&dir).ok();
