@@ -501,10 +501,10 @@ impl Loop {
     /// constant-input compromise ahead of it. (With `N1 > d`, as on the outer loop, every costed
     /// prediction sees the same held value: a lead of one sample, which is what measured best.)
     /// Tuned on one scenario, at 0.25 and 0.5 µm/min. Measured on `scenarios/grade_ramp.toml` (paper
-    /// tuning, outer `d = 1`, `Nu = 2`, `N2 = 8`), thin IAE µm·s and the overshoot at the end of
-    /// the 0.5 µm/min ramp: the setpoint stepped each sample 4617 (no lead at all), the whole
-    /// ramp ahead 7336 (the film leads it by about half the horizon), `min(j, d + Nu − 1)` 1298
-    /// but 1.3 % overshoot, `min(j, d)` 2322 and 0.1 %.
+    /// tuning, outer `d = 1`, `Nu = 2`, `N2 = 8`), thin IAE µm·s and the largest overshoot at the
+    /// end of a ramp: the setpoint stepped each sample 4669 (no lead at all), the whole ramp ahead
+    /// 7250 and 5.1 % (the film leads it by about half the horizon), `min(j, d + Nu − 1)` 1312
+    /// but 1.2 % overshoot, `min(j, d)` 2301 and 0.1 %.
     pub(super) fn reference<'a>(&self, buf: &'a mut Vec<f64>) -> Reference<'a> {
         let s = self.cfg.scaling;
         buf.clear();

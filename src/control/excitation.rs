@@ -15,9 +15,9 @@
 //! per sample, so it never dwells at one level long enough to look like a setpoint change, and
 //! its power is spread over the frequencies below about `1 / (2 · min_hold)` of the rate at which
 //! it is advanced. That rate must be the sampling rate of the loop identified: advanced faster
-//! and held for a whole number of the loop's samples, it degenerates towards a square wave (the
-//! HMI advances it once per loop sample; the offline runner's outer excitation is still advanced
-//! per inner sample). Seeded: the same seed gives the same sequence.
+//! and held for a whole number of the loop's samples, it degenerates towards a square wave. The
+//! HMI's experiments and the offline runner's commissioning both advance it once per sample of
+//! the loop excited. Seeded: the same seed gives the same sequence.
 
 use crate::rng::Rng;
 

@@ -216,6 +216,9 @@ struct Operator {
     thin_sp: f64,
     prbs_inner: Prbs,
     prbs_outer: Prbs,
+    /// The outer excitation's level, and whether no outer sample has used the first one yet.
+    outer_level: f64,
+    outer_fresh: bool,
     models: Option<IdentifiedModels>,
 }
 
@@ -298,7 +301,15 @@ impl Operator {
                         self.phase = Phase::Run;
                         note("commissioning complete".into());
                     } else if self.step2_started {
-                        let v = self.thin_sp * (1.0 + exc_out / 100.0 * self.prbs_outer.next_level());
+                        // As the HMI's experiment: +1 from the start, then one advance per outer
+                        // sample (the last step ran one), so the outer loop sees a PRBS at its own
+                        // rate rather than a square wave of inner ticks.
+                        if std::mem::take(&mut self.outer_fresh) {
+                            self.outer_level = 1.0;
+                        } else if c.report().outer.ran {
+                            self.outer_level = self.prbs_outer.next_level();
+                        }
+                        let v = self.thin_sp * (1.0 + exc_out / 100.0 * self.outer_level);
                         let _ = c.set_setpoint(LoopId::Outer, v);
                     }
                 }
@@ -374,7 +385,6 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
         )));
     }
     let total_ticks = (duration / period).floor() as u64;
-    let m = (cfg.cascade.outer_period_s / period).round() as u32;
     let mut op = Operator {
         kind,
         commissioning: scenario.commissioning.clone(),
@@ -384,7 +394,12 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
         thick_sp: cfg.cascade.inner.setpoint,
         thin_sp: cfg.cascade.outer.setpoint,
         prbs_inner: Prbs::new(scenario.seed ^ 0x1111, 3),
-        prbs_outer: Prbs::new(scenario.seed ^ 0x2222, if kind == ControllerKind::Gpc { 12 } else { 2 * m }),
+        // Shortest holds in samples of the loop excited, as the HMI's defaults
+        // (`runtime::excitation::default_hold_samples`): the cascade's outer loop is advanced once
+        // per outer sample, the single loop (thin film every inner tick) once per tick.
+        prbs_outer: Prbs::new(scenario.seed ^ 0x2222, if kind == ControllerKind::Gpc { 12 } else { 2 }),
+        outer_level: 1.0,
+        outer_fresh: true,
         models: None,
     };
     if let Controller::Single(s) = station.controller_mut() {

@@ -54,6 +54,14 @@ fn one_row_per_inner_sample_and_the_commissioning_steps_in_order() {
     let sps: Vec<f64> = step1.iter().map(|r| r.thick_sp_um).collect();
     let (lo, hi) = sps.iter().fold((f64::MAX, f64::MIN), |(a, b), &v| (a.min(v), b.max(v)));
     assert!(hi - lo > 15.0, "inner setpoint not excited: {lo}…{hi}");
+    // Step 2 excites the outer setpoint as the HMI's experiment does: a PRBS advanced once per
+    // outer sample (8 inner ticks), each level held at least two of them, for random lengths.
+    let step2: Vec<f64> = out.rows.iter().filter(|r| r.phase == Phase::Step2).map(|r| r.thin_sp_um).collect();
+    let switches: Vec<usize> = (1..step2.len()).filter(|&i| step2[i] != step2[i - 1]).collect();
+    let holds: Vec<usize> = switches.windows(2).map(|w| w[1] - w[0]).collect();
+    assert!(holds.len() >= 5, "outer setpoint hardly excited: {holds:?}");
+    assert!(holds.iter().all(|&n| n % 8 == 0 && n >= 16), "holds in ticks, whole outer samples ≥ 2: {holds:?}");
+    assert!(holds.iter().any(|&n| n != holds[0]), "a square wave, not a PRBS: {holds:?}");
     assert!(
         out.rows
             .iter()
