@@ -553,6 +553,14 @@ impl Scenario {
         })
     }
 
+    /// The same scenario with every random process drawn from `seed` instead (the simulator's
+    /// noise, disturbances and faults, and the commissioning's excitation): to see how much a
+    /// result owes to one draw.
+    pub fn reseed(&mut self, seed: u64) {
+        self.seed = seed;
+        self.config.sim.seed = seed;
+    }
+
     /// The disturbances in force at t = 0 (the noise processes).
     pub fn initial_disturbances(&self) -> Disturbances {
         Disturbances {

@@ -48,6 +48,9 @@ pub struct SimulateArgs {
     /// Print one JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
+    /// Seed of every random process instead of the scenario's.
+    #[arg(long)]
+    pub seed: Option<u64>,
     /// Configuration file instead of the shipped `config/default.toml`.
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -74,6 +77,9 @@ pub struct CompareArgs {
     /// Print JSON (an array of reports) instead of tables.
     #[arg(long)]
     pub json: bool,
+    /// Seed of every random process instead of each scenario's.
+    #[arg(long)]
+    pub seed: Option<u64>,
     /// Configuration file instead of the shipped `config/default.toml`.
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -100,12 +106,16 @@ fn base_config(path: Option<&Path>) -> Result<toml::Table, ArgError> {
     Ok(table)
 }
 
-/// Loads a scenario; errors name the file and the key.
-pub fn load_scenario(path: &Path, base: &toml::Table) -> Result<Scenario, ArgError> {
-    Scenario::load(path, base).map_err(|e| {
+/// Loads a scenario, reseeded with `seed` if one is given; errors name the file and the key.
+pub fn load_scenario(path: &Path, base: &toml::Table, seed: Option<u64>) -> Result<Scenario, ArgError> {
+    let mut s = Scenario::load(path, base).map_err(|e| {
         let key = if e.key.is_empty() { String::new() } else { format!("{}: ", e.key) };
         ArgError::new("--scenario", format!("{}: {key}{}", path.display(), e.message))
-    })
+    })?;
+    if let Some(seed) = seed {
+        s.reseed(seed);
+    }
+    Ok(s)
 }
 
 fn run_one(
@@ -123,7 +133,7 @@ fn run_one(
 /// Runs `filmline simulate`.
 pub fn run_simulate(args: &SimulateArgs) -> Result<(), ArgError> {
     let base = base_config(args.config.as_deref())?;
-    let s = load_scenario(&args.scenario, &base)?;
+    let s = load_scenario(&args.scenario, &base, args.seed)?;
     let out = run_one(&s, args.controller.into(), args.duration, args.out.is_some())?;
     if let Some(path) = &args.out {
         write_csv(path, &out.rows).map_err(|e| ArgError::new("--out", format!("{}: {e}", path.display())))?;
@@ -145,12 +155,15 @@ pub fn run_compare(args: &CompareArgs) -> Result<(), ArgError> {
         let files = scenario_files(&args.dir)?;
         let mut all = Vec::new();
         for f in &files {
-            let s = load_scenario(f, &base)?;
+            let s = load_scenario(f, &base, args.seed)?;
             let mut reports = Vec::new();
             for kind in ControllerKind::ALL {
                 reports.push(run_one(&s, kind, args.duration, false)?.report);
             }
-            let file = f.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            let mut file = f.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            if let Some(seed) = args.seed {
+                file = format!("{file} (seed {seed})");
+            }
             all.push((file, reports));
         }
         let res = if args.json {
@@ -164,7 +177,7 @@ pub fn run_compare(args: &CompareArgs) -> Result<(), ArgError> {
     let Some(path) = &args.scenario else {
         return Err(ArgError::new("--scenario", "required unless --all is given"));
     };
-    let s = load_scenario(path, &base)?;
+    let s = load_scenario(path, &base, args.seed)?;
     let mut outs = Vec::new();
     for kind in ControllerKind::ALL {
         outs.push(run_one(&s, kind, args.duration, args.plot.is_some())?);
@@ -251,9 +264,10 @@ fn fmt_recovery(r: Option<f64>) -> String {
 pub fn write_report(w: &mut impl Write, r: &RunReport) -> std::io::Result<()> {
     writeln!(
         w,
-        "{} — {} ({:.1} h simulated in {:.3} s)",
+        "{} — {} (seed {}, {:.1} h simulated in {:.3} s)",
         r.scenario,
         r.controller.label(),
+        r.seed,
         r.sim_s / 3600.0,
         r.wall_s
     )?;
@@ -307,7 +321,10 @@ pub fn write_report(w: &mut impl Write, r: &RunReport) -> std::io::Result<()> {
 }
 
 fn write_side_by_side(w: &mut impl Write, name: &str, rs: &[&RunReport]) -> std::io::Result<()> {
-    writeln!(w, "{name}")?;
+    match rs.first() {
+        Some(r) => writeln!(w, "{name} (seed {})", r.seed)?,
+        None => writeln!(w, "{name}")?,
+    }
     write!(w, "  {:<28}", "")?;
     for r in rs {
         write!(w, " {:>14}", r.controller.label())?;

@@ -221,7 +221,7 @@ pub fn run_line_sim(args: &LineSimArgs) -> Result<(), ArgError> {
     let (sim_cfg, noise) = match &args.scenario {
         Some(p) => {
             let base = parse_table(DEFAULT_TOML).map_err(|e| ArgError::new("config", e.to_string()))?;
-            let s = super::offline::load_scenario(p, &base)?;
+            let s = super::offline::load_scenario(p, &base, None)?;
             (s.config.sim.clone(), s.initial_disturbances())
         }
         None => (Config::shipped().map_err(|e| ArgError::new("config", e.to_string()))?.sim, Default::default()),

@@ -133,6 +133,8 @@ pub struct IdentifiedModels {
 pub struct RunReport {
     /// Scenario name.
     pub scenario: String,
+    /// Seed of every random process of the run (the scenario's, or `--seed`).
+    pub seed: u64,
     /// Controller.
     pub controller: ControllerKind,
     /// When the KPIs start (s): end of commissioning.
@@ -555,6 +557,7 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
     let [thin_recovery, thick_recovery] = recovery;
     let report = RunReport {
         scenario: scenario.name.clone(),
+        seed: scenario.seed,
         controller: kind,
         kpi_from_s: kpi_from,
         thin: thin_acc.finish(mv_delay),

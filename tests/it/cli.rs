@@ -251,6 +251,39 @@ fn simulate_is_deterministic_across_processes() {
 }
 
 #[test]
+fn seed_redraws_every_random_process_as_a_file_with_that_seed_would() {
+    let json = |scenario: &str, seed: Option<&str>| {
+        let mut args = vec!["simulate", "--scenario", scenario, "--duration", "3h", "--json"];
+        if let Some(s) = seed {
+            args.extend(["--seed", s]);
+        }
+        let out = filmline(&args);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let mut v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        v["wall_s"] = serde_json::Value::Null;
+        v
+    };
+    let shipped = scenario_path("throughput_walk.toml");
+    let text = std::fs::read_to_string(&shipped).unwrap();
+    assert!(text.lines().any(|l| l == "seed = 3"), "the test assumes the shipped seed 3");
+    let dir = tempdir();
+    let copy = dir.join("walk9.toml");
+    std::fs::write(&copy, text.replace("\nseed = 3\n", "\nseed = 9\n")).unwrap();
+    let (default, reseeded, file9) =
+        (json(&shipped, None), json(&shipped, Some("9")), json(copy.to_str().unwrap(), None));
+    assert_eq!(default["seed"], 3);
+    assert_eq!(reseeded["seed"], 9);
+    assert_eq!(reseeded, file9, "--seed 9 must be the file with seed = 9");
+    assert_ne!(default["thin"], reseeded["thin"], "another seed, another draw");
+    assert_ne!(default["models"], reseeded["models"], "the commissioning's excitation is redrawn too");
+    let out = filmline(&["compare", "--scenario", &shipped, "--duration", "3h", "--seed", "9"]);
+    assert!(String::from_utf8_lossy(&out.stdout).starts_with("throughput random walk (seed 9)"));
+    let out = filmline(&["simulate", "--scenario", &shipped, "--seed", "soon"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--seed"), "{}", String::from_utf8_lossy(&out.stderr));
+}
+
+#[test]
 fn bad_scenarios_and_arguments_are_named() {
     let dir = tempdir();
     let bad = dir.join("bad.toml");
