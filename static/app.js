@@ -990,6 +990,15 @@ function predictionText(p) {
   return p ? `predicts ${p.horizon} samples ahead with ${fmt(p.rms_pct, 3)} % RMS error (no change: ${fmt(p.hold_rms_pct, 3)} %, ${p.count} predictions)` : "no prediction could be checked";
 }
 
+// Both models on the last third of the period, which the identification did not see.
+function holdoutText(h) {
+  if (!h) return "too few samples to check on data not fitted to (needs 60 measured)";
+  return `on data not fitted to (the last ${h.measured} measured samples, from ${new Date(h.from).toLocaleString()}):\n` +
+    `identified before it: gain ${fmt(h.identified.gain, 3)}` + (h.passed_checks ? "" : " · refused by the loop's checks") +
+    `\n  ${predictionText(h.identified.prediction)}\n` +
+    `in use:\n  ${predictionText(h.in_use)}`;
+}
+
 function clearIdentified() {
   S.identified = null;
   $("#mdl-id-result").textContent = "";
@@ -1014,7 +1023,7 @@ $("#mdl-id-run").addEventListener("click", async () => {
       `identified: A = [${coefList(m.a)}]  B = [${coefList(m.b)}]  gain ${fmt(m.gain, 3)}` +
       (r.passed_checks ? " · passes the loop's checks" : ` · refused by the loop's checks: ${r.rejection}`) + `\n  ${predictionText(m.prediction)}\n` +
       `in use:     gain ${fmt(r.in_use.gain, 3)}\n  ${predictionText(r.in_use.prediction)}\n` +
-      "(the identified model is scored on the data it was fitted to)";
+      "(scored on the data it was fitted to, which flatters it)\n" + holdoutText(r.holdout);
   } catch (e) { $("#mdl-msg").textContent = errorText(e); }
   finally { $("#mdl-id-run").disabled = !S.connected; }
 });

@@ -475,13 +475,36 @@ pub struct IdentifyDto {
     pub updates: u64,
     /// The model the loop uses now, checked on the same period.
     pub in_use: ModelCheckDto,
+    /// Both checked on data the identification did not see: a model identified on the period
+    /// up to `holdout.from` (the first two thirds of its measured samples), and the model in use,
+    /// each scored on the rest. `null` when the period has too few measured samples to split
+    /// (fewer than 40 to fit or 20 to check).
+    pub holdout: Option<HoldoutDto>,
+}
+
+/// `holdout` of [`IdentifyDto`].
+#[derive(Debug, Serialize)]
+pub struct HoldoutDto {
+    /// Where the held-out part begins (RFC 3339).
+    pub from: String,
+    /// Loop samples held out, and of those with a good measurement.
+    pub samples: usize,
+    /// See `samples`.
+    pub measured: usize,
+    /// Identified before `from`, scored after it.
+    pub identified: ModelCheckDto,
+    /// It passes the loop's model checks.
+    pub passed_checks: bool,
+    /// The model in use, scored after `from` (`null` when no prediction could be checked).
+    pub in_use: Option<PredictionDto>,
 }
 
 /// `POST /api/v1/loops/{loop}/identify` (engineer): identifies the loop's model from its logged
 /// history with a fresh identifier of the loop's settings, and checks it and the model in use on
 /// that period. Unlike online, samples in MAN or saturated count too (a step test in MAN is
-/// data), and the identified model is scored on the data it was fitted to (in-sample, which
-/// flatters it against the model in use). Changes nothing; `PUT …/model` loads the result.
+/// data). The model from the whole period is scored on the data it was fitted to, which
+/// flatters it against the model in use; `holdout` compares the two on data the identification
+/// did not see. Changes nothing; `PUT …/model` loads the result.
 pub async fn identify(
     State(ctx): State<ApiContext>,
     _e: super::auth::Engineer,
@@ -532,19 +555,50 @@ pub async fn identify(
         ));
     }
     let found = batch::identify(rls, checks, &data).map_err(|e| ApiError::internal(e.to_string()))?;
-    let check = |a: &[f64], b: &[f64], d: usize, gain: Option<f64>| ModelCheckDto {
-        prediction: crate::control::Carima::new(a, b, d)
-            .ok()
-            .and_then(|m| batch::predict(&m, &data, horizon))
-            .map(|p| PredictionDto { horizon: p.horizon, count: p.count, rms_pct: p.rms, hold_rms_pct: p.hold_rms }),
-        a: a.to_vec(),
-        b: b.to_vec(),
-        delay: d,
-        gain,
+    let dto = |p: batch::Prediction| PredictionDto {
+        horizon: p.horizon,
+        count: p.count,
+        rms_pct: p.rms,
+        hold_rms_pct: p.hold_rms,
     };
-    let identified = check(&found.a, &found.b, found.delay, found.gain);
+    let score = |a: &[f64], b: &[f64], d: usize, on: &[batch::Sample]| {
+        crate::control::Carima::new(a, b, d).ok().and_then(|m| batch::predict(&m, on, horizon)).map(dto)
+    };
+    let identified = ModelCheckDto {
+        prediction: score(&found.a, &found.b, found.delay, &data),
+        a: found.a,
+        b: found.b,
+        delay: found.delay,
+        gain: found.gain,
+    };
     let m = &live.model;
-    let in_use = check(&m.a, &m.b, m.delay, m.gain);
+    let in_use = ModelCheckDto {
+        prediction: score(&m.a, &m.b, m.delay, &data),
+        a: m.a.clone(),
+        b: m.b.clone(),
+        delay: m.delay,
+        gain: m.gain,
+    };
+    let holdout =
+        batch::holdout(rls, checks, &data, horizon).map_err(|e| ApiError::internal(e.to_string()))?.map(|h| {
+            let (fit, rest) = data.split_at(h.split);
+            // One logged input per sample that is not a break: the split's time is the input's.
+            let at = u.get(fit.iter().filter(|x| x.u_applied.is_finite()).count()).map_or(to_ms, |&(t, _)| t);
+            HoldoutDto {
+                from: rfc3339(at),
+                samples: rest.iter().filter(|x| x.u_applied.is_finite()).count(),
+                measured: rest.iter().filter(|x| x.y.is_some()).count(),
+                identified: ModelCheckDto {
+                    prediction: h.prediction.map(dto),
+                    a: h.identified.a,
+                    b: h.identified.b,
+                    delay: h.identified.delay,
+                    gain: h.identified.gain,
+                },
+                passed_checks: h.identified.passed_checks,
+                in_use: score(&m.a, &m.b, m.delay, rest),
+            }
+        });
     Ok(Json(IdentifyDto {
         r#loop: if id == LoopId::Inner { "inner" } else { "outer" },
         from: rfc3339(from_ms),
@@ -557,6 +611,7 @@ pub async fn identify(
         forgetting_factor: found.forgetting_factor,
         updates: found.updates,
         in_use,
+        holdout,
     })
     .into_response())
 }

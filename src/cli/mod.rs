@@ -327,6 +327,12 @@ pub struct IdentifyOutput {
     pub forgetting_factor: f64,
     /// RMS of the one-step residual `Δy − φᵀθ` of the final model over the data.
     pub residual_rms: f64,
+    /// The same residual on the last third of the rows of a model identified on the first two
+    /// thirds only: how the model does on data it was not fitted to. `null` with fewer than 60
+    /// rows (or when no residual could be checked).
+    pub holdout_residual_rms: Option<f64>,
+    /// Rows in that last third.
+    pub holdout_rows: usize,
     /// Steady-state gain `B(1)/A(1)`, when finite.
     pub gain: Option<f64>,
     /// Whether the final model passed the checks.
@@ -446,7 +452,10 @@ pub fn identify_output(args: &IdentifyArgs) -> Result<IdentifyOutput, ArgError> 
         .ok()
         .and_then(|m| batch::predict(&m, &series, 1))
         .map_or(0.0, |p| p.rms);
+    let holdout = batch::holdout(cfg, checks, &series, 1).map_err(ArgError::from_control)?;
     Ok(IdentifyOutput {
+        holdout_residual_rms: holdout.as_ref().and_then(|h| h.prediction).map(|p| p.rms),
+        holdout_rows: holdout.map_or(0, |h| series.len() - h.split),
         a: found.a,
         b: found.b,
         delay: found.delay,

@@ -104,6 +104,57 @@ pub fn identify(cfg: RlsConfig, checks: ModelChecks, series: &[Sample]) -> Resul
     })
 }
 
+/// Share of a series' measured samples [`holdout`] keeps out of the fit: the last third.
+pub const HOLDOUT_FRACTION: f64 = 1.0 / 3.0;
+/// Fewest measured samples [`holdout`] fits on; it checks on at least half as many.
+pub const HOLDOUT_MIN_FIT: usize = 40;
+
+/// A model identified on the start of a series and checked on the rest, which it was not
+/// fitted to: what a model from the whole series cannot show (scored on its own data, it is
+/// flattered against any other).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Holdout {
+    /// Index of the first held-out sample: the fit reads `series[..split]`, the check
+    /// `series[split..]`.
+    pub split: usize,
+    /// What [`identify`] found on `series[..split]`.
+    pub identified: Identified,
+    /// Its prediction on `series[split..]` (`None` when none could be checked).
+    pub prediction: Option<Prediction>,
+}
+
+/// Where the held-out part begins: after the first `1 − HOLDOUT_FRACTION` of the measured
+/// samples. `None` when the fit would have fewer than [`HOLDOUT_MIN_FIT`] measured samples or
+/// the check fewer than half that.
+pub fn holdout_split(series: &[Sample]) -> Option<usize> {
+    let measured = series.iter().filter(|s| s.y.is_some()).count();
+    let fit = (measured as f64 * (1.0 - HOLDOUT_FRACTION)).ceil() as usize;
+    if fit < HOLDOUT_MIN_FIT || measured - fit < HOLDOUT_MIN_FIT.div_ceil(2) {
+        return None;
+    }
+    let mut seen = 0;
+    series.iter().position(|s| {
+        seen += usize::from(s.y.is_some());
+        seen > fit
+    })
+}
+
+/// Identifies on the series up to [`holdout_split`] and checks the model `horizon` samples
+/// ahead on the rest. `Ok(None)` when the series is too short to split.
+pub fn holdout(
+    cfg: RlsConfig,
+    checks: ModelChecks,
+    series: &[Sample],
+    horizon: usize,
+) -> Result<Option<Holdout>, ControlError> {
+    let Some(split) = holdout_split(series) else { return Ok(None) };
+    let identified = identify(cfg, checks, &series[..split])?;
+    let prediction = Carima::new(&identified.a, &identified.b, identified.delay)
+        .ok()
+        .and_then(|m| predict(&m, &series[split..], horizon));
+    Ok(Some(Holdout { split, identified, prediction }))
+}
+
 /// How well a model predicts a series `h` samples ahead.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Prediction {

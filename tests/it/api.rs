@@ -307,6 +307,19 @@ async fn two_step_commissioning_over_rest_then_history_events_and_kpis() {
         assert_eq!(p["horizon"], 4, "{p}");
         assert!(p["rms_pct"].as_f64().unwrap() < p["hold_rms_pct"].as_f64().unwrap(), "beats no change: {v:#}");
     }
+    // And on the last third, which the identification did not see: the model fitted before it
+    // and the model in use, on the same predictions.
+    let h = &v["holdout"];
+    let ms = |x: &Value| filmline::api::parse_rfc3339("t", x.as_str().unwrap()).unwrap();
+    assert!(ms(&v["from"]) < ms(&h["from"]) && ms(&h["from"]) < ms(&v["to"]), "{h:#}");
+    let (held, all) = (h["measured"].as_f64().unwrap(), v["measured"].as_f64().unwrap());
+    assert!((held / all - 1.0 / 3.0).abs() < 0.01, "{h:#}");
+    assert_eq!(h["passed_checks"], true, "{h:#}");
+    let (fit, now) = (&h["identified"]["prediction"], &h["in_use"]);
+    assert_eq!(fit["count"], now["count"], "{h:#}");
+    for p in [fit, now] {
+        assert!(p["rms_pct"].as_f64().unwrap() < p["hold_rms_pct"].as_f64().unwrap(), "beats no change: {h:#}");
+    }
     let (s, v) = t.call(&t.token, M::POST, "/api/v1/loops/outer/identify", Some(json!({}))).await;
     assert_eq!(s, StatusCode::OK, "{v}");
     assert_eq!(v["passed_checks"], true, "{v:#}");

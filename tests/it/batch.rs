@@ -1,7 +1,7 @@
 //! Identification and prediction checks on logged series (`control::batch`).
 
 use filmline::control::Carima;
-use filmline::control::batch::{Sample, from_log, identify, predict};
+use filmline::control::batch::{HOLDOUT_FRACTION, Sample, from_log, holdout, holdout_split, identify, predict};
 use filmline::control::rls::{GainSign, ModelChecks, RlsConfig};
 
 /// `y(t) = 1.1 y(t−1) − 0.3 y(t−2) + 0.4 u(t−2) + 0.2 u(t−3)` (na = 2, nb = 2, d = 2, gain 3),
@@ -128,4 +128,40 @@ fn a_log_becomes_one_sample_per_input_with_breaks_at_gaps() {
             (Some(50.0), Some(5.0)),
         ]
     );
+}
+
+#[test]
+fn holdout_fits_the_first_two_thirds_of_the_measured_samples_and_checks_the_rest() {
+    let (_, mut series) = plant_series(300);
+    for t in [10, 11, 12, 250] {
+        series[t].y = None;
+    }
+    let (rls, checks) = cfg();
+    let h = holdout(rls, checks, &series, 4).unwrap().unwrap();
+    let measured = |s: &[Sample]| s.iter().filter(|x| x.y.is_some()).count();
+    let want_fit = (296.0 * (1.0 - HOLDOUT_FRACTION)).ceil() as usize;
+    assert_eq!(measured(&series[..h.split]), want_fit);
+    assert_eq!(measured(&series[h.split..]), 296 - want_fit);
+    assert!(series[h.split].y.is_some(), "the check starts at a measured sample");
+    // The fit sees only the first part; the check is that model on the rest.
+    assert_eq!(h.identified, identify(rls, checks, &series[..h.split]).unwrap());
+    let m = Carima::new(&h.identified.a, &h.identified.b, h.identified.delay).unwrap();
+    assert_eq!(h.prediction, predict(&m, &series[h.split..], 4));
+    // The plant is the same throughout, so a model fitted on part of it predicts the rest.
+    let p = h.prediction.unwrap();
+    assert!(p.rms < 1e-3 && p.rms < 0.01 * p.hold_rms, "{p:?}");
+    // The plant's gain changed sign in the last third: the check shows the fit does not carry
+    // over.
+    let (_, mut changed) = plant_series(300);
+    let split = holdout_split(&changed).unwrap();
+    for s in &mut changed[split..] {
+        s.u_applied = -s.u_applied;
+    }
+    let h = holdout(rls, checks, &changed, 4).unwrap().unwrap();
+    let p = h.prediction.unwrap();
+    assert!(p.rms > p.hold_rms, "a sign flip the fit never saw: {p:?}");
+    // Too short to split: fewer than 40 measured to fit or 20 to check.
+    assert!(holdout(rls, checks, &series[..55], 4).unwrap().is_none());
+    assert!(holdout_split(&series[..70]).is_some());
+    assert!(holdout_split(&series[..58]).is_none());
 }

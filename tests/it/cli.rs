@@ -99,26 +99,29 @@ fn identify_recovers_a_model_from_csv() {
     let dir = std::env::temp_dir().join(format!("filmline-identify-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("run.csv");
-    let mut text = String::from("t,u,y\n");
-    for t in 0..u.len() {
-        text.push_str(&format!("{t},{},{}\n", u[t], y[t]));
-    }
-    std::fs::write(&path, text).unwrap();
-    let out = filmline(&[
-        "identify",
-        "--csv",
-        path.to_str().unwrap(),
-        "--na",
-        "2",
-        "--nb",
-        "2",
-        "--delay",
-        "1",
-        "--expect-gain",
-        "positive",
-    ]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let identify = |rows: usize| {
+        let mut text = String::from("t,u,y\n");
+        for t in 0..rows {
+            text.push_str(&format!("{t},{},{}\n", u[t], y[t]));
+        }
+        std::fs::write(&path, text).unwrap();
+        let out = filmline(&[
+            "identify",
+            "--csv",
+            path.to_str().unwrap(),
+            "--na",
+            "2",
+            "--nb",
+            "2",
+            "--delay",
+            "1",
+            "--expect-gain",
+            "positive",
+        ]);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        serde_json::from_slice::<serde_json::Value>(&out.stdout).unwrap()
+    };
+    let v = identify(u.len());
     let a: Vec<f64> = serde_json::from_value(v["a"].clone()).unwrap();
     let b: Vec<f64> = serde_json::from_value(v["b"].clone()).unwrap();
     for (got, want) in a.iter().zip([1.0, a1, a2]).chain(b.iter().zip([b0, b1])) {
@@ -126,6 +129,12 @@ fn identify_recovers_a_model_from_csv() {
     }
     assert_eq!(v["passed_checks"], true);
     assert!(v["residual_rms"].as_f64().unwrap() < 1e-6);
+    // Fitted on the first 267 rows, it predicts the last 133 as well.
+    assert_eq!(v["holdout_rows"], 133);
+    assert!(v["holdout_residual_rms"].as_f64().unwrap() < 1e-6, "{v}");
+    // Too few rows to hold a third out.
+    let short = identify(50);
+    assert!(short["holdout_residual_rms"].is_null() && short["holdout_rows"] == 0, "{short}");
     let ff = v["forgetting_factor"].as_f64().unwrap();
     assert!((0.8..=1.0).contains(&ff));
     std::fs::remove_dir_all(&dir).ok();

@@ -328,6 +328,10 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.click("#mdl-id-run").await;
     b.wait("document.querySelector('#mdl-id-result').textContent.includes('identified: A = [1.0000')", 20).await;
     b.wait("document.querySelector('#mdl-id-result').textContent.includes('predicts 4 samples ahead')", 10).await;
+    // The inner loop's commissioning gives hundreds of samples: both models are also checked on
+    // the last third, which the identification did not see.
+    b.wait("document.querySelector('#mdl-id-result').textContent.includes('on data not fitted to (the last')", 10)
+        .await;
     b.click("#mdl-id-use").await;
     assert_eq!(
         b.eval("document.querySelector('#mdl-b').value === window.filmline.identified.b.join(', ')").await,
