@@ -380,6 +380,10 @@ pub struct PersistedState {
     /// When an engineer last loaded each loop's model (`[outer, inner]`, ms).
     #[serde(default)]
     pub loaded_ms: [Option<i64>; 2],
+    /// Setpoint ramps under way (`[outer, inner]`): a grade move a restart interrupted goes on
+    /// from the saved setpoint once the modes are back.
+    #[serde(default)]
+    pub ramps: [Option<Ramp>; 2],
 }
 
 /// One loop's persisted state.
@@ -493,6 +497,8 @@ struct Task {
     line_s: f64,
     /// Modes to re-establish after a restart, once the measurements are good.
     resume: Option<ModeState>,
+    /// Setpoint ramps to resume with them (`[outer, inner]`).
+    resume_ramps: [Option<Ramp>; 2],
     last_pv_ms: [Option<i64>; 2],
     last_model_ms: [Option<i64>; 2],
     /// When an engineer last loaded each loop's model; slots as `last_model_ms`.
@@ -559,6 +565,7 @@ pub fn spawn(
         tick: 0,
         line_s: 0.0,
         resume: resume.map(|s| s.modes),
+        resume_ramps: resume.map_or([None; 2], |s| s.ramps),
         last_pv_ms: [None; 2],
         last_model_ms: resume.map_or([None; 2], |s| s.identified_ms),
         loaded_ms: resume.map_or([None; 2], |s| s.loaded_ms),
@@ -982,6 +989,23 @@ impl Task {
             )
         };
         self.record_event(EventRecord::system(t, "mode", text));
+        // A grade move under way goes on from the saved setpoint, at the rate confirmed; it
+        // needs its loop back in AUTO.
+        for id in [LoopId::Outer, LoopId::Inner] {
+            let Some(r) = self.resume_ramps[slot(id)].take() else { continue };
+            let from = self.cascade().setpoint(id);
+            let text = match self.cascade_mut().set_setpoint_ramp(id, r.target, r.rate_per_min) {
+                Ok(()) => format!(
+                    "setpoint ramp on the {id} loop to {} at {}/min resumed after restart from {from}",
+                    r.target, r.rate_per_min
+                ),
+                Err(e) => format!(
+                    "setpoint ramp on the {id} loop to {} not resumed after restart ({e}); the setpoint stays at {from}",
+                    r.target
+                ),
+            };
+            self.record_event(EventRecord::system(t, "control", text));
+        }
         self.state_dirty = true;
     }
 
@@ -1182,6 +1206,11 @@ impl Task {
             identification_before_pi: self.ident_before_pi,
             shelved: self.alarms.shelved().to_vec(),
             loaded_ms: self.loaded_ms,
+            ramps: if self.resume.is_some() {
+                self.resume_ramps
+            } else {
+                [LoopId::Outer, LoopId::Inner].map(|id| c.ramp(id))
+            },
         };
         match serde_json::to_string(&state) {
             Ok(json) => self.send_history(Record::State { t_ms: self.now_ms(), json }),
@@ -1345,8 +1374,10 @@ impl Task {
                     }
                 }
                 let r = self.cascade_mut().set_mode(*id, *mode).map(|_| ()).map_err(|e| CommandError::from_cascade(&e));
-                if r.is_ok() {
-                    self.resume = None;
+                if r.is_ok() && self.resume.take().is_some() {
+                    for lp in [LoopId::Outer, LoopId::Inner] {
+                        self.drop_resume_ramp(lp, "an operator changed a mode first");
+                    }
                 }
                 (format!("{id}.mode"), old, format!("{mode:?}").to_uppercase(), r)
             }
@@ -1368,6 +1399,9 @@ impl Task {
                 let experiment = experiment.is_err();
                 if r.is_ok() && experiment {
                     self.end_excitation(End::SetpointChanged);
+                }
+                if r.is_ok() {
+                    self.drop_resume_ramp(*id, "an operator set the setpoint first");
                 }
                 let new = match ramp {
                     Some(rate) => format!("{v} (ramp at {rate}/min)"),
@@ -1702,6 +1736,15 @@ impl Task {
         }
     }
 
+    /// Forgets the ramp a restart would have resumed on `id`, with an event saying why.
+    fn drop_resume_ramp(&mut self, id: LoopId, why: &str) {
+        if let Some(r) = self.resume_ramps[slot(id)].take() {
+            let text = format!("setpoint ramp on the {id} loop to {} not resumed after restart ({why})", r.target);
+            self.record_event(EventRecord::system(self.now_ms(), "control", text));
+            self.state_dirty = true;
+        }
+    }
+
     /// A setpoint ramp that reached its target, or ended on the way (a mode change, a new
     /// setpoint or ramp), is logged: a grade move left half-way must not go unnoticed. Called
     /// after every tick and every command, so each end is seen where it happened.
@@ -1724,6 +1767,8 @@ impl Task {
             };
             if let Some(text) = text {
                 self.record_event(EventRecord::system(t, "control", text));
+                // So that a restart does not resume a ramp that is over.
+                self.state_dirty = true;
             }
             self.last_ramp[k] = now;
         }

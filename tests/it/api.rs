@@ -1631,6 +1631,50 @@ async fn operators_keep_a_shift_log_that_the_events_the_trends_and_the_report_sh
     t.stop().await;
 }
 
+/// A grade move a restart interrupts goes on from the saved setpoint once the modes are back,
+/// unless an operator set that loop's setpoint (or a mode) first.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_setpoint_ramp_goes_on_after_a_restart_unless_an_operator_acted_first() {
+    let dir = temp_dir("ramp-restart");
+    let t = spawn_app_with(test_config(&dir, 1000.0), dir.clone()).await;
+    t.wait_line(60.0).await;
+    assert_eq!(t.put("/api/v1/loops/inner/mode", json!({"mode": "AUTO"})).await.0, StatusCode::OK);
+    let (s, v) = t.put("/api/v1/loops/inner/setpoint", json!({"value": 1075.0, "ramp_per_min": 0.25})).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    // 160 min of ramp (10 s here): under way after 8, far from its end.
+    t.status_until("the ramp under way", LONG_WAIT, |s| s["loops"]["inner"]["sp"].as_f64().unwrap() > 1037.0).await;
+    let dir = t.stop().await;
+    let t = spawn_app_with(test_config(&dir, 1000.0), dir.clone()).await;
+    let resumed = t
+        .event_where("control", |e| {
+            e["message"].as_str().is_some_and(|m| {
+                m.starts_with("setpoint ramp on the inner loop to 1075 at 0.25/min resumed after restart from")
+            })
+        })
+        .await;
+    let from: f64 = resumed["message"].as_str().unwrap().rsplit(' ').next().unwrap().parse().unwrap();
+    assert!(from > 1037.0 && from < 1075.0, "{resumed}");
+    let st = t.status_until("the modes back", LONG_WAIT, |s| s["loops"]["inner"]["mode"] == "AUTO").await;
+    assert_eq!(st["loops"]["inner"]["ramp"], json!({"target": 1075.0, "rate_per_min": 0.25}));
+    assert!(st["loops"]["inner"]["sp"].as_f64().unwrap() >= from, "{}", st["loops"]["inner"]);
+
+    // Restarted again on a slow line (the first scan takes 1.5 s): an operator's setpoint before
+    // the modes are back wins, and the ramp is reported as not resumed.
+    let dir = t.stop().await;
+    let t = spawn_app_with(test_config(&dir, 10.0), dir.clone()).await;
+    let (s, v) = t.put("/api/v1/loops/inner/setpoint", json!({"value": 1050.0})).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    t.event_where("control", |e| {
+        e["message"]
+            == "setpoint ramp on the inner loop to 1075 not resumed after restart (an operator set the setpoint first)"
+    })
+    .await;
+    let st = t.status_until("the modes back", LONG_WAIT, |s| s["loops"]["inner"]["mode"] == "AUTO").await;
+    assert!(st["loops"]["inner"]["ramp"].is_null(), "{}", st["loops"]["inner"]);
+    assert_eq!(st["loops"]["inner"]["sp"], 1050.0);
+    t.stop().await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_setpoint_ramp_over_the_api_is_shown_audited_and_ends_at_its_target() {
     let t = spawn_app(400.0).await;
