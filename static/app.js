@@ -222,6 +222,7 @@ function render() {
   $("#line-time").textContent = new Date(s.t_ms).toLocaleString();
   $("#algorithm").textContent = s.algorithm.toUpperCase();
   renderOverview(s);
+  renderGrade(s);
   renderFaceplate("outer", s);
   renderFaceplate("inner", s);
   renderAlarms(s);
@@ -1146,6 +1147,98 @@ async function loadReport() {
 $("#rep-period").addEventListener("change", loadReport);
 $("#rep-refresh").addEventListener("click", loadReport);
 
+// ---------------------------------------------------------------- product grades
+
+function gradeText(g) {
+  return `thin ${g.thin_um} µm, thick ${g.thick_um} µm, ${g.ramp_per_min ? `ramp ${g.ramp_per_min} µm/min` : "at once"}`;
+}
+
+function renderGrade(s) {
+  const g = s.grade;
+  $("#grade-now").textContent = g
+    ? `${g.name} (${gradeText(g)}), applied by ${g.by} at ${new Date(g.applied_ms).toLocaleString()}`
+    : "none (setpoints set by hand)";
+}
+
+async function loadGrades(msg = "") {
+  $("#grade-msg").textContent = msg;
+  try {
+    S.grades = await api("GET", "/api/v1/grades");
+  } catch (e) { $("#grade-msg").textContent = errorText(e); return; }
+  const sel = $("#grade-select"), was = sel.value;
+  sel.innerHTML = S.grades.map((g) => `<option>${escapeHtml(g.name)}</option>`).join("");
+  if (S.grades.some((g) => g.name === was)) sel.value = was;
+  $("#grade-apply").disabled = !S.connected || S.grades.length === 0;
+  const off = S.connected ? "" : " disabled";
+  $("#grades-table tbody").innerHTML = S.grades.map((g) =>
+    `<tr><td>${escapeHtml(g.name)}</td><td>${g.thin_um}</td><td>${g.thick_um}</td><td>${g.ramp_per_min ?? "step"}</td>` +
+    `<td>${escapeHtml(g.description)}</td><td>${escapeHtml(g.updated)} by ${escapeHtml(g.updated_by)}</td>` +
+    `<td><button type="button" class="small" data-edit="${escapeHtml(g.name)}"${off}>Edit</button> ` +
+    `<button type="button" class="small" data-del="${escapeHtml(g.name)}"${off}>Delete…</button></td></tr>`).join("");
+}
+
+/// What applying `g` will do, from the modes now (the server decides again at the apply).
+function gradeEffect(g, s) {
+  const o = s.loops.outer, i = s.loops.inner;
+  const outer = o.mode === "AUTO" && g.ramp_per_min
+    ? `thin film → ${g.thin_um} µm along a ramp at ${g.ramp_per_min} µm/min`
+    : `thin-film setpoint ${fmt(o.sp, 2)} → ${g.thin_um} µm at once`;
+  const inner = i.mode === "CAS"
+    ? "the thick sheet follows the outer loop (CAS)"
+    : i.mode === "AUTO" && g.ramp_per_min
+      ? `thick sheet → ${g.thick_um} µm along a ramp at ${fmt(g.ramp_per_min * g.thick_um / g.thin_um, 2)} µm/min`
+      : `thick-sheet setpoint ${fmt(i.sp, 1)} → ${g.thick_um} µm at once`;
+  return `${outer}; ${inner}`;
+}
+
+$("#grade-apply").addEventListener("click", async () => {
+  $("#grade-msg").textContent = "";
+  if (!haveSnap("#grade-msg")) return;
+  // From the server's state now: the modes decide what the grade does.
+  await refreshStatus();
+  const g = (S.grades || []).find((x) => x.name === $("#grade-select").value);
+  if (!g) { $("#grade-msg").textContent = "choose a grade"; return; }
+  const now = S.snap.grade ? S.snap.grade.name : "no grade";
+  if (!(await confirmChange(`Grade ${now} → ${g.name}: ${gradeEffect(g, S.snap)}`))) return;
+  try {
+    await api("POST", `/api/v1/grades/${encodeURIComponent(g.name)}/apply`);
+    await refreshStatus();
+  } catch (e) { $("#grade-msg").textContent = errorText(e); }
+});
+
+$("#grades-table").addEventListener("click", async (ev) => {
+  const d = ev.target.dataset || {};
+  if (d.edit) {
+    const g = S.grades.find((x) => x.name === d.edit);
+    if (!g) return;
+    $("#grade-name").value = g.name; $("#grade-thin").value = g.thin_um; $("#grade-thick").value = g.thick_um;
+    $("#grade-ramp").value = g.ramp_per_min ?? ""; $("#grade-desc").value = g.description;
+    return;
+  }
+  if (!d.del || !(await confirmChange(`Delete grade ${d.del}?`))) return;
+  let msg = "";
+  try { await api("DELETE", `/api/v1/grades/${encodeURIComponent(d.del)}`); } catch (e) { msg = errorText(e); }
+  await loadGrades(msg);
+});
+
+$("#grade-save").addEventListener("click", async () => {
+  $("#grade-msg").textContent = "";
+  const name = $("#grade-name").value.trim();
+  let body;
+  try {
+    body = { thin_um: numberFrom($("#grade-thin"), "the thin setpoint"), description: $("#grade-desc").value };
+    if ($("#grade-thick").value.trim() !== "") body.thick_um = numberFrom($("#grade-thick"), "the thick setpoint");
+    if ($("#grade-ramp").value.trim() !== "") body.ramp_per_min = numberFrom($("#grade-ramp"), "the ramp rate");
+  } catch (e) { $("#grade-msg").textContent = e.message; return; }
+  const exists = (S.grades || []).some((g) => g.name === name);
+  if (!(await confirmChange(`${exists ? "Replace" : "Save"} grade ${name}?`))) return;
+  try {
+    await api("PUT", `/api/v1/grades/${encodeURIComponent(name)}`, body);
+    for (const id of ["#grade-name", "#grade-thin", "#grade-thick", "#grade-ramp", "#grade-desc"]) $(id).value = "";
+    await loadGrades();
+  } catch (e) { $("#grade-msg").textContent = errorText(e); }
+});
+
 // ---------------------------------------------------------------- users (admin) and one's own password
 
 
@@ -1216,6 +1309,7 @@ function showTab(name) {
   if (name === "tuning") loadTuningForm();
   if (name === "report") loadReport();
   if (name === "users") loadUsers();
+  if (name === "overview") loadGrades();
 }
 for (const b of $$(".tab")) b.addEventListener("click", () => showTab(b.dataset.tab));
 

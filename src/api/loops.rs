@@ -58,6 +58,8 @@ pub struct StatusDto<'a> {
     pub disturbances: &'a Option<Disturbances>,
     /// The identification experiment running, if any.
     pub excitation: Option<crate::runtime::excitation::ExcitationStatus>,
+    /// The product grade in force (the last applied, until a setpoint is set by hand).
+    pub grade: &'a Option<crate::runtime::task::AppliedGrade>,
     /// Control-loop timing.
     pub timing: crate::runtime::task::Timing,
     /// Units of the values.
@@ -89,7 +91,7 @@ pub async fn status(State(ctx): State<ApiContext>, _r: Reader) -> Response {
     status_of(&snapshot(&ctx))
 }
 
-fn status_of(s: &Snapshot) -> Response {
+pub(crate) fn status_of(s: &Snapshot) -> Response {
     let dto = StatusDto {
         time: super::rfc3339(s.t_ms),
         t_ms: s.t_ms,
@@ -103,6 +105,7 @@ fn status_of(s: &Snapshot) -> Response {
         commissioning: &s.commissioning,
         disturbances: &s.disturbances,
         excitation: s.excitation,
+        grade: &s.grade,
         timing: s.timing,
         units: UNITS,
     };

@@ -4,6 +4,7 @@
 
 pub mod auth;
 pub mod error;
+pub mod grades;
 pub mod history;
 pub mod loops;
 pub mod meta;
@@ -142,6 +143,10 @@ pub const ROUTES: &[(&str, &str, &str, &str)] = &[
     ("GET", "/api/v1/users", "admin", "Every user: role, created, live sessions"),
     ("POST", "/api/v1/users", "admin", "Create or replace a user"),
     ("DELETE", "/api/v1/users/{name}", "admin", "Delete a user and end their sessions"),
+    ("GET", "/api/v1/grades", "viewer", "Product grades: thin and thick setpoints, ramp rate"),
+    ("PUT", "/api/v1/grades/{name}", "engineer", "Create or replace a grade"),
+    ("DELETE", "/api/v1/grades/{name}", "engineer", "Delete a grade"),
+    ("POST", "/api/v1/grades/{name}/apply", "operator", "Put a grade's setpoints into force (both loops or neither)"),
     ("GET", "/api/v1/sim/disturbances", "engineer", "Simulator disturbances in force"),
     ("PUT", "/api/v1/sim/disturbances", "engineer", "Inject simulator disturbances"),
     ("GET", "/api/v1/ws", "viewer", "WebSocket: snapshot, then sample / event / alarm messages"),
@@ -182,6 +187,9 @@ pub fn router(ctx: ApiContext) -> Router {
         .route("/users", get(auth::list_users).post(auth::add_user))
         .route("/users/{name}", delete(auth::delete_user))
         .route("/auth/password", put(auth::change_password))
+        .route("/grades", get(grades::list))
+        .route("/grades/{name}", put(grades::put).delete(grades::delete))
+        .route("/grades/{name}/apply", post(grades::apply))
         .route("/sim/disturbances", get(loops::get_disturbances).put(loops::put_disturbances))
         .route("/ws", get(ws::upgrade))
         .route("/openapi.json", get(meta::openapi))

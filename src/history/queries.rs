@@ -377,3 +377,83 @@ pub async fn delete_session(db: &Db, token_hash: &str) -> Result<(), HistoryErro
     sqlx::query("DELETE FROM sessions WHERE token_hash = ?").bind(token_hash).execute(&db.writer).await?;
     Ok(())
 }
+
+/// A product grade as stored (see `migrations/0002_grades.sql`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct GradeRow {
+    /// Name (the key).
+    pub name: String,
+    /// Thin-film setpoint (µm).
+    pub thin_um: f64,
+    /// Thick-sheet setpoint (µm).
+    pub thick_um: f64,
+    /// Thin-film ramp rate (µm/min); `None`: at once.
+    pub ramp_um_per_min: Option<f64>,
+    /// What it is.
+    pub description: String,
+    /// Who saved it last.
+    pub updated_by: String,
+    /// When (ms, line time).
+    pub updated_ms: i64,
+}
+
+fn grade_row(r: &sqlx::sqlite::SqliteRow) -> Result<GradeRow, HistoryError> {
+    Ok(GradeRow {
+        name: r.try_get(0)?,
+        thin_um: r.try_get(1)?,
+        thick_um: r.try_get(2)?,
+        ramp_um_per_min: r.try_get(3)?,
+        description: r.try_get(4)?,
+        updated_by: r.try_get(5)?,
+        updated_ms: r.try_get(6)?,
+    })
+}
+
+const GRADE_COLUMNS: &str = "name, thin_um, thick_um, ramp_um_per_min, description, updated_by, updated_ms";
+
+/// Every grade, by name.
+pub async fn grades(db: &Db) -> Result<Vec<GradeRow>, HistoryError> {
+    let rows = sqlx::query(&format!("SELECT {GRADE_COLUMNS} FROM grades ORDER BY name")).fetch_all(&db.reader).await?;
+    rows.iter().map(grade_row).collect()
+}
+
+/// A grade by name.
+pub async fn grade(db: &Db, name: &str) -> Result<Option<GradeRow>, HistoryError> {
+    let row = sqlx::query(&format!("SELECT {GRADE_COLUMNS} FROM grades WHERE name = ?"))
+        .bind(name)
+        .fetch_optional(&db.reader)
+        .await?;
+    row.as_ref().map(grade_row).transpose()
+}
+
+/// Inserts or replaces a grade; returns the one it replaced, if any (for the audit trail).
+pub async fn put_grade(db: &Db, g: &GradeRow) -> Result<Option<GradeRow>, HistoryError> {
+    let mut tx = db.writer.begin().await?;
+    // Written first (see `delete_user`): the old row is read back from the statement itself.
+    let old = sqlx::query(&format!("DELETE FROM grades WHERE name = ? RETURNING {GRADE_COLUMNS}"))
+        .bind(&g.name)
+        .fetch_optional(&mut *tx)
+        .await?;
+    let old = old.as_ref().map(grade_row).transpose()?;
+    sqlx::query(&format!("INSERT INTO grades ({GRADE_COLUMNS}) VALUES (?, ?, ?, ?, ?, ?, ?)"))
+        .bind(&g.name)
+        .bind(g.thin_um)
+        .bind(g.thick_um)
+        .bind(g.ramp_um_per_min)
+        .bind(&g.description)
+        .bind(&g.updated_by)
+        .bind(g.updated_ms)
+        .execute(&mut *tx)
+        .await?;
+    tx.commit().await?;
+    Ok(old)
+}
+
+/// Deletes a grade; returns it, or `None` when there was none.
+pub async fn delete_grade(db: &Db, name: &str) -> Result<Option<GradeRow>, HistoryError> {
+    let row = sqlx::query(&format!("DELETE FROM grades WHERE name = ? RETURNING {GRADE_COLUMNS}"))
+        .bind(name)
+        .fetch_optional(&db.writer)
+        .await?;
+    row.as_ref().map(grade_row).transpose()
+}

@@ -77,6 +77,45 @@ pub enum Request {
     Unshelve(String),
     /// Hand a loop a given model (see [`Cascade::load_model`]).
     LoadModel(LoopId, ModelSpec),
+    /// Put a product grade's setpoints into force (see [`GradeRequest`]).
+    Grade(GradeRequest),
+}
+
+/// A product grade to put into force: both loops' setpoints in one step, both or neither.
+///
+/// The outer loop takes `thin_um`: along a ramp at `ramp_per_min` when it is in AUTO and a
+/// rate is given, at once otherwise (in MAN it is the setpoint it will start from). The inner
+/// loop takes `thick_um` unless it is in CAS, where its setpoint is the outer loop's: in AUTO
+/// along a ramp at the same relative rate (`ramp_per_min · thick_um / thin_um`, so both reach
+/// their grade together), at once otherwise.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GradeRequest {
+    /// Grade name.
+    pub name: String,
+    /// Thin-film setpoint (µm).
+    pub thin_um: f64,
+    /// Thick-sheet setpoint (µm).
+    pub thick_um: f64,
+    /// Thin-film ramp rate (µm/min); `None`: at once.
+    pub ramp_per_min: Option<f64>,
+}
+
+/// The grade in force: the last one applied, until an operator sets a loop's setpoint by hand.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AppliedGrade {
+    /// Grade name.
+    pub name: String,
+    /// Its thin-film setpoint (µm).
+    pub thin_um: f64,
+    /// Its thick-sheet setpoint (µm).
+    pub thick_um: f64,
+    /// Its thin-film ramp rate (µm/min), if any.
+    pub ramp_per_min: Option<f64>,
+    /// When it was applied (line time, ms).
+    pub applied_ms: i64,
+    /// By whom.
+    pub by: String,
 }
 
 /// New tuning; absent fields keep their value.
@@ -298,6 +337,8 @@ pub struct Snapshot {
     pub disturbances: Option<Disturbances>,
     /// The identification experiment running, if any.
     pub excitation: Option<ExcitationStatus>,
+    /// The product grade in force, if any.
+    pub grade: Option<AppliedGrade>,
     /// Loop timing.
     pub timing: Timing,
 }
@@ -384,6 +425,9 @@ pub struct PersistedState {
     /// from the saved setpoint once the modes are back.
     #[serde(default)]
     pub ramps: [Option<Ramp>; 2],
+    /// The product grade in force.
+    #[serde(default)]
+    pub grade: Option<AppliedGrade>,
 }
 
 /// One loop's persisted state.
@@ -520,6 +564,8 @@ struct Task {
     settling: Option<(f64, i64)>,
     /// Each loop's setpoint ramp at the last tick (`[outer, inner]`): its end is an event.
     last_ramp: [Option<Ramp>; 2],
+    /// The product grade in force.
+    grade: Option<AppliedGrade>,
     state_dirty: bool,
 }
 
@@ -578,6 +624,7 @@ pub fn spawn(
         ident_before_pi: resume.and_then(|s| s.identification_before_pi),
         settling: None,
         last_ramp: [None; 2],
+        grade: resume.and_then(|s| s.grade.clone()),
         state_dirty: false,
     };
     if let Some(saved) = resume {
@@ -679,6 +726,7 @@ fn empty_snapshot() -> Snapshot {
         commissioning: Commissioning { step: "step1", inner_identified: false, outer_identified: false },
         disturbances: None,
         excitation: None,
+        grade: None,
         timing: Timing::default(),
     }
 }
@@ -1211,6 +1259,7 @@ impl Task {
             } else {
                 [LoopId::Outer, LoopId::Inner].map(|id| c.ramp(id))
             },
+            grade: self.grade.clone(),
         };
         match serde_json::to_string(&state) {
             Ok(json) => self.send_history(Record::State { t_ms: self.now_ms(), json }),
@@ -1319,6 +1368,7 @@ impl Task {
             },
             disturbances: sim.map(|s| s.disturbances().clone()),
             excitation: self.excitation.as_ref().map(|x| *x.status()),
+            grade: self.grade.clone(),
             timing: self.timing.lock().map(|t| *t).unwrap_or_default(),
         }
     }
@@ -1403,10 +1453,16 @@ impl Task {
                 if r.is_ok() {
                     self.drop_resume_ramp(*id, "an operator set the setpoint first");
                 }
-                let new = match ramp {
+                let mut new = match ramp {
                     Some(rate) => format!("{v} (ramp at {rate}/min)"),
                     None => format!("{v}"),
                 };
+                // A setpoint set by hand: the grade's setpoints are no longer what runs.
+                if r.is_ok() {
+                    if let Some(g) = self.grade.take() {
+                        new.push_str(&format!(" (grade {} no longer in force)", g.name));
+                    }
+                }
                 (format!("{id}.setpoint"), old, new, r)
             }
             Request::Output(id, v) => {
@@ -1543,6 +1599,33 @@ impl Task {
                     }
                 }
                 (format!("{id}.model"), old, new, r)
+            }
+            Request::Grade(g) => {
+                let old = match &self.grade {
+                    Some(was) => format!("grade {}", was.name),
+                    None => format!(
+                        "no grade (thin {}, thick {})",
+                        self.cascade().setpoint(LoopId::Outer),
+                        self.cascade().setpoint(LoopId::Inner)
+                    ),
+                };
+                let ramp = g.ramp_per_min.map_or("at once".to_string(), |r| format!("ramp {r}/min"));
+                let new = format!("grade {}: thin {} µm, thick {} µm, {ramp}", g.name, g.thin_um, g.thick_um);
+                let r = self.apply_grade(g);
+                if r.is_ok() {
+                    for id in [LoopId::Outer, LoopId::Inner] {
+                        self.drop_resume_ramp(id, "an operator applied a grade first");
+                    }
+                    self.grade = Some(AppliedGrade {
+                        name: g.name.clone(),
+                        thin_um: g.thin_um,
+                        thick_um: g.thick_um,
+                        ramp_per_min: g.ramp_per_min,
+                        applied_ms: t,
+                        by: user.to_string(),
+                    });
+                }
+                ("grade".into(), old, new, r)
             }
             Request::Unshelve(id) => {
                 let old = self.shelf_text(id);
@@ -1734,6 +1817,41 @@ impl Task {
             }
             Err(end) => self.end_excitation(end),
         }
+    }
+
+    /// Both loops' setpoints from a grade ([`GradeRequest`]), on a copy of the cascade kept only
+    /// if both took theirs. Refused while an experiment runs (it moves a setpoint each sample).
+    fn apply_grade(&mut self, g: &GradeRequest) -> Result<(), CommandError> {
+        if self.excitation.is_some() {
+            return Err(CommandError::new(
+                "wrong_state",
+                "an identification experiment runs; stop it before applying a grade",
+                Some("name"),
+            ));
+        }
+        let mut trial = self.cascade().clone();
+        let modes = trial.modes();
+        let named = |field: &'static str| {
+            move |e: CascadeError| {
+                let c = CommandError::from_cascade(&e);
+                CommandError::new(c.code, format!("{field}: {}", c.message), Some(field))
+            }
+        };
+        match (modes.outer, g.ramp_per_min) {
+            (Mode::Auto, Some(rate)) => trial.set_setpoint_ramp(LoopId::Outer, g.thin_um, rate),
+            _ => trial.set_setpoint(LoopId::Outer, g.thin_um),
+        }
+        .map_err(named("thin_um"))?;
+        match (modes.inner, g.ramp_per_min) {
+            (Mode::Cas, _) => Ok(()),
+            (Mode::Auto, Some(rate)) => {
+                trial.set_setpoint_ramp(LoopId::Inner, g.thick_um, rate * g.thick_um / g.thin_um)
+            }
+            _ => trial.set_setpoint(LoopId::Inner, g.thick_um),
+        }
+        .map_err(named("thick_um"))?;
+        *self.cascade_mut() = trial;
+        Ok(())
     }
 
     /// Forgets the ramp a restart would have resumed on `id`, with an event saying why.

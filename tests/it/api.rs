@@ -1720,3 +1720,114 @@ async fn a_setpoint_ramp_over_the_api_is_shown_audited_and_ends_at_its_target() 
     assert!((pv - sp).abs() < 0.01 * sp, "thick sheet {pv} against {sp}");
     t.stop().await;
 }
+
+/// Product grades: an engineer keeps the list (validated against the loops' limits, audited
+/// old → new), an operator applies one (both loops' setpoints in one step, along a ramp where
+/// the loop is in AUTO), the status shows it until a setpoint is set by hand, and it survives a
+/// restart.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn grades_are_kept_applied_in_one_step_shown_until_overridden_and_survive_a_restart() {
+    use reqwest::Method as M;
+    let dir = temp_dir("grades");
+    let t = spawn_app_with(test_config(&dir, 1000.0), dir.clone()).await;
+    let otto = t.add_user("otto", "operator").await;
+    let vera = t.add_user("vera", "viewer").await;
+    assert_eq!(t.get("/api/v1/grades").await, json!([]));
+    // Saved by an engineer; the thick sheet defaults to the nominal stretch (1040.4 / 85).
+    let app = &t;
+    let put = |name: &str, body: Value| {
+        let path = format!("/api/v1/grades/{name}");
+        async move { app.call(&app.token, M::PUT, &path, Some(body)).await }
+    };
+    let (s, v) = put("PET%2075", json!({"thin_um": 75.0, "ramp_per_min": 0.5, "description": "capacitor"})).await;
+    assert_eq!(s, StatusCode::CREATED, "{v}");
+    assert_eq!(
+        (v["name"].as_str(), v["thick_um"].as_f64(), v["updated_by"].as_str()),
+        (Some("PET 75"), Some(918.0), Some("admin"))
+    );
+    let (s, v) = put("PET%2075", json!({"thin_um": 75.0, "thick_um": 925.0, "ramp_per_min": 0.5})).await;
+    assert_eq!(s, StatusCode::OK, "replaced: {v}");
+    assert_eq!(put("PET-85", json!({"thin_um": 85.0, "thick_um": 1040.4})).await.0, StatusCode::CREATED);
+    // Refused, naming the field, changing nothing.
+    for (name, body, field) in [
+        ("PET-75", json!({"thin_um": 200.0}), "thin_um"),
+        ("PET-75", json!({"thin_um": 75.0, "thick_um": 5000.0}), "thick_um"),
+        ("PET-75", json!({"thin_um": 75.0, "ramp_per_min": -1.0}), "ramp_per_min"),
+        ("PET-75", json!({"thin_um": 75.0, "description": "x".repeat(201)}), "description"),
+        ("PET-75", json!({"thin_um": 75.0, "speed": 3.0}), "speed"),
+        ("PET-75", json!({}), "thin_um"),
+        ("%20PET", json!({"thin_um": 75.0}), "name"),
+        ("PET%3B75", json!({"thin_um": 75.0}), "name"),
+    ] {
+        let (s, v) = put(name, body).await;
+        assert_error(s, &v, StatusCode::BAD_REQUEST, field);
+    }
+    for token in [&otto, &vera] {
+        let (s, _) = t.call(token, M::PUT, "/api/v1/grades/PET-90", Some(json!({"thin_um": 90.0}))).await;
+        assert_eq!(s, StatusCode::FORBIDDEN);
+    }
+    let list = t.call(&vera, M::GET, "/api/v1/grades", None).await.1;
+    let names: Vec<&str> = list.as_array().unwrap().iter().map(|g| g["name"].as_str().unwrap()).collect();
+    assert_eq!(names, ["PET 75", "PET-85"]);
+    assert_eq!(list[0]["thick_um"], 925.0);
+    t.event_where("operator", |e| {
+        e["action"] == "grade.PET 75" && e["old"] == "thin 75 µm, thick 918 µm, ramp 0.5/min" && e["user"] == "admin"
+    })
+    .await;
+
+    // Applied by an operator with both loops open: both setpoints at once (no ramp in MAN).
+    t.wait_line(150.0).await;
+    let (s, v) = t.call(&otto, M::POST, "/api/v1/grades/PET%2075/apply", None).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    assert_eq!((v["loops"]["outer"]["sp"].as_f64(), v["loops"]["inner"]["sp"].as_f64()), (Some(75.0), Some(925.0)));
+    assert_eq!(v["grade"]["name"], "PET 75");
+    assert_eq!(v["grade"]["by"], "otto");
+    assert!(v["loops"]["outer"]["ramp"].is_null() && v["loops"]["inner"]["ramp"].is_null(), "{v}");
+    // Back to 85 µm, then the cascade closed and the ramped grade applied: the outer loop ramps,
+    // the inner one follows it in CAS.
+    assert_eq!(t.call(&otto, M::POST, "/api/v1/grades/PET-85/apply", None).await.0, StatusCode::OK);
+    for (lp, mode) in [("inner", "AUTO"), ("inner", "CAS"), ("outer", "AUTO")] {
+        let (s, v) = t.put(&format!("/api/v1/loops/{lp}/mode"), json!({"mode": mode})).await;
+        assert_eq!(s, StatusCode::OK, "{lp} {mode}: {v}");
+    }
+    let (s, v) = t.call(&otto, M::POST, "/api/v1/grades/PET%2075/apply", None).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    assert_eq!(v["loops"]["outer"]["ramp"], json!({"target": 75.0, "rate_per_min": 0.5}), "{v}");
+    assert!(v["loops"]["inner"]["ramp"].is_null());
+    t.event_where("operator", |e| {
+        e["action"] == "grade"
+            && e["old"] == "grade PET-85"
+            && e["new"] == "grade PET 75: thin 75 µm, thick 925 µm, ramp 0.5/min"
+    })
+    .await;
+    // It survives a restart (the ramp too).
+    let dir = t.stop().await;
+    let t = spawn_app_with(test_config(&dir, 1000.0), dir.clone()).await;
+    let st = t.status_until("the modes back", LONG_WAIT, |s| s["loops"]["outer"]["mode"] == "AUTO").await;
+    assert_eq!(st["grade"]["name"], "PET 75");
+    assert_eq!(st["loops"]["outer"]["ramp"]["target"], 75.0, "{}", st["loops"]["outer"]);
+    // A setpoint set by hand: the grade is no longer in force, and the audit says so.
+    assert_eq!(t.put("/api/v1/loops/outer/setpoint", json!({"value": 80.0})).await.0, StatusCode::OK);
+    assert!(t.status().await["grade"].is_null());
+    t.event_where("operator", |e| {
+        e["action"] == "outer.setpoint" && e["new"] == "80 (grade PET 75 no longer in force)"
+    })
+    .await;
+    // Not while an experiment moves a setpoint; not a grade that does not exist.
+    let exc = json!({"amplitude_pct": 0.5, "duration_s": 3600.0});
+    let (s, v) = t.call(&t.token, M::POST, "/api/v1/loops/outer/excitation", Some(exc)).await;
+    assert_eq!(s, StatusCode::CREATED, "{v}");
+    let (s, v) = t.call(&otto, M::POST, "/api/v1/grades/PET-85/apply", None).await;
+    assert_error(s, &v, StatusCode::CONFLICT, "name");
+    assert!(t.status().await["grade"].is_null(), "a refused grade changes nothing");
+    assert_eq!(t.call(&t.token, M::DELETE, "/api/v1/loops/outer/excitation", None).await.0, StatusCode::OK);
+    let (s, v) = t.call(&otto, M::POST, "/api/v1/grades/PET-90/apply", None).await;
+    assert_error(s, &v, StatusCode::NOT_FOUND, "name");
+    // Deleted by an engineer; the operator cannot.
+    assert_eq!(t.call(&otto, M::DELETE, "/api/v1/grades/PET-85", None).await.0, StatusCode::FORBIDDEN);
+    assert_eq!(t.call(&t.token, M::DELETE, "/api/v1/grades/PET-85", None).await.0, StatusCode::NO_CONTENT);
+    let (s, v) = t.call(&t.token, M::DELETE, "/api/v1/grades/PET-85", None).await;
+    assert_error(s, &v, StatusCode::NOT_FOUND, "name");
+    assert_eq!(t.get("/api/v1/grades").await.as_array().unwrap().len(), 1);
+    t.stop().await;
+}

@@ -269,6 +269,23 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.fill(".faceplate[data-loop=outer] [data-k=sp-in]", "85").await;
     b.click(".faceplate[data-loop=outer] [data-k=sp-set]").await;
     b.wait("window.filmline.snap.loops.outer.ramp === null && window.filmline.snap.loops.outer.sp === 85", 10).await;
+    // A product grade: saved by the engineer, applied with what it will do confirmed (the outer
+    // loop ramps, the inner follows in CAS), shown as in force until a setpoint is set by hand.
+    b.click("#grade-edit summary").await;
+    b.fill("#grade-name", "PET 85.2").await;
+    b.fill("#grade-thin", "85.2").await;
+    b.fill("#grade-ramp", "0.01").await;
+    b.click_confirm("#grade-save").await;
+    b.wait("document.querySelector('#grades-table').textContent.includes('PET 85.2')", 10).await;
+    assert_eq!(b.eval("document.querySelector('#grades-table').textContent.includes('1042.8')").await, json!(true));
+    b.click("#grade-apply").await;
+    b.wait("document.querySelector('#confirm').open && document.querySelector('#confirm-text').textContent.includes('thin film → 85.2 µm along a ramp at 0.01 µm/min; the thick sheet follows the outer loop (CAS)')", 10).await;
+    b.click("#confirm-ok").await;
+    b.wait("document.querySelector('#grade-now').textContent.startsWith('PET 85.2 (thin 85.2 µm')", 10).await;
+    b.wait("(window.filmline.snap.loops.outer.ramp || {}).target === 85.2", 10).await;
+    b.fill(".faceplate[data-loop=outer] [data-k=sp-in]", "85").await;
+    b.click(".faceplate[data-loop=outer] [data-k=sp-set]").await;
+    b.wait("document.querySelector('#grade-now').textContent === 'none (setpoints set by hand)'", 10).await;
 
     // Trends from the historian.
     b.click(".tab[data-tab=trends]").await;

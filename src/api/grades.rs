@@ -1,0 +1,209 @@
+//! Product grades (`/api/v1/grades`): named setpoints of a film grade, kept in the historian,
+//! that an operator puts into force in one audited step. The control task applies them
+//! ([`crate::runtime::task::GradeRequest`]: both loops or neither) and shows the grade in force.
+
+use super::auth::{Engineer, Operator, Reader};
+use super::error::ApiError;
+use super::{ApiContext, ApiJson};
+use crate::history::{self, EventRecord, Record, queries};
+use crate::runtime::task::{GradeRequest, Request};
+use axum::Json;
+use axum::extract::{Path, State};
+use axum::http::StatusCode;
+use axum::response::{IntoResponse, Response};
+use serde::{Deserialize, Serialize};
+
+/// Longest grade name (characters).
+pub const NAME_MAX: usize = 40;
+/// Longest description (characters).
+pub const DESCRIPTION_MAX: usize = 200;
+
+/// A grade as the API shows it.
+#[derive(Debug, Serialize)]
+pub struct GradeDto {
+    /// Name.
+    pub name: String,
+    /// Thin-film setpoint (µm).
+    pub thin_um: f64,
+    /// Thick-sheet setpoint (µm).
+    pub thick_um: f64,
+    /// Thin-film ramp rate (µm/min); `null`: at once.
+    pub ramp_per_min: Option<f64>,
+    /// What it is.
+    pub description: String,
+    /// Last saved (RFC 3339, line time).
+    pub updated: String,
+    /// By whom.
+    pub updated_by: String,
+}
+
+impl From<queries::GradeRow> for GradeDto {
+    fn from(g: queries::GradeRow) -> Self {
+        Self {
+            updated: super::rfc3339(g.updated_ms),
+            name: g.name,
+            thin_um: g.thin_um,
+            thick_um: g.thick_um,
+            ramp_per_min: g.ramp_um_per_min,
+            description: g.description,
+            updated_by: g.updated_by,
+        }
+    }
+}
+
+/// `PUT /api/v1/grades/{name}` body.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GradeBody {
+    /// Thin-film setpoint (µm), within the outer loop's setpoint limits.
+    pub thin_um: f64,
+    /// Thick-sheet setpoint (µm), within the inner loop's; default `thin_um` times the nominal
+    /// stretch (`cascade.outer.scaling`: `out_nominal / pv_nominal`), to 0.1 µm.
+    #[serde(default)]
+    pub thick_um: Option<f64>,
+    /// Thin-film ramp rate (µm/min, > 0); absent: at once.
+    #[serde(default)]
+    pub ramp_per_min: Option<f64>,
+    /// What it is (at most 200 characters).
+    #[serde(default)]
+    pub description: String,
+}
+
+/// A grade name: 1–40 letters, digits, spaces, `.`, `_`, `-` or `+`, not starting or ending
+/// with a space.
+pub fn check_name(name: &str) -> Result<(), ApiError> {
+    let n = name.chars().count();
+    let ok_chars = name.chars().all(|c| c.is_alphanumeric() || " ._-+".contains(c));
+    if n == 0 || n > NAME_MAX || !ok_chars || name.trim() != name {
+        return Err(ApiError::invalid(
+            "name",
+            format!("1–{NAME_MAX} letters, digits, spaces, '.', '_', '-' or '+', no leading or trailing space"),
+        ));
+    }
+    Ok(())
+}
+
+fn within(field: &str, v: f64, lo: f64, hi: f64) -> Result<(), ApiError> {
+    if !v.is_finite() || v < lo || v > hi {
+        return Err(ApiError::invalid(field, format!("must be within the loop's setpoint limits [{lo}, {hi}]")));
+    }
+    Ok(())
+}
+
+/// Validates a body against the loops' limits; the grade as it would be stored.
+fn grade_from(ctx: &ApiContext, name: &str, b: GradeBody, by: &str) -> Result<queries::GradeRow, ApiError> {
+    check_name(name)?;
+    let c = &ctx.cfg.cascade;
+    within("thin_um", b.thin_um, c.outer.sp_min, c.outer.sp_max)?;
+    let s = c.outer.scaling;
+    let thick_um = b.thick_um.unwrap_or_else(|| (b.thin_um * s.out_nominal / s.pv_nominal * 10.0).round() / 10.0);
+    within("thick_um", thick_um, c.inner.sp_min, c.inner.sp_max)?;
+    if let Some(r) = b.ramp_per_min {
+        if !r.is_finite() || r <= 0.0 {
+            return Err(ApiError::invalid("ramp_per_min", "must be finite and > 0 (leave it out for a step)"));
+        }
+    }
+    if b.description.chars().count() > DESCRIPTION_MAX {
+        return Err(ApiError::invalid("description", format!("at most {DESCRIPTION_MAX} characters")));
+    }
+    Ok(queries::GradeRow {
+        name: name.to_string(),
+        thin_um: b.thin_um,
+        thick_um,
+        ramp_um_per_min: b.ramp_per_min,
+        description: b.description,
+        updated_by: by.to_string(),
+        updated_ms: ctx.runtime.snapshot.borrow().t_ms,
+    })
+}
+
+fn text(g: &queries::GradeRow) -> String {
+    let ramp = g.ramp_um_per_min.map_or("at once".to_string(), |r| format!("ramp {r}/min"));
+    format!("thin {} µm, thick {} µm, {ramp}", g.thin_um, g.thick_um)
+}
+
+/// An engineer's change to the grade list, in the audit trail with old → new.
+fn audit(ctx: &ApiContext, user: &str, action: &str, old: String, new: String, message: String) {
+    let e = EventRecord {
+        id: 0,
+        t_ms: ctx.runtime.snapshot.borrow().t_ms,
+        kind: "operator".into(),
+        user: Some(user.to_string()),
+        action: Some(action.to_string()),
+        old: Some(old),
+        new: Some(new),
+        result: Some("ok".into()),
+        message,
+    };
+    let _ = ctx.runtime.live.send(crate::runtime::task::Broadcast::Event(std::sync::Arc::new(e.clone())));
+    if ctx.history.try_send(Record::Event(e)).is_err() {
+        ctx.db.health.count_dropped(1);
+    }
+}
+
+fn db_error(e: history::HistoryError) -> ApiError {
+    ApiError::internal(e)
+}
+
+/// `GET /api/v1/grades`: every grade, by name.
+pub async fn list(State(ctx): State<ApiContext>, _r: Reader) -> Result<Response, ApiError> {
+    let rows = queries::grades(&ctx.db).await.map_err(db_error)?;
+    Ok(Json(rows.into_iter().map(GradeDto::from).collect::<Vec<_>>()).into_response())
+}
+
+/// `PUT /api/v1/grades/{name}` (engineer): creates (201) or replaces (200) a grade.
+pub async fn put(
+    State(ctx): State<ApiContext>,
+    Engineer(user): Engineer,
+    Path(name): Path<String>,
+    body: ApiJson<GradeBody>,
+) -> Result<Response, ApiError> {
+    let g = grade_from(&ctx, &name, body.0, &user.name)?;
+    let old = queries::put_grade(&ctx.db, &g).await.map_err(db_error)?;
+    let (status, was) = match &old {
+        Some(o) => (StatusCode::OK, text(o)),
+        None => (StatusCode::CREATED, "none".to_string()),
+    };
+    let now = text(&g);
+    audit(
+        &ctx,
+        &user.name,
+        &format!("grade.{name}"),
+        was.clone(),
+        now.clone(),
+        format!("{} saved grade {name}: {was} → {now}", user.name),
+    );
+    Ok((status, Json(GradeDto::from(g))).into_response())
+}
+
+/// `DELETE /api/v1/grades/{name}` (engineer).
+pub async fn delete(
+    State(ctx): State<ApiContext>,
+    Engineer(user): Engineer,
+    Path(name): Path<String>,
+) -> Result<Response, ApiError> {
+    match queries::delete_grade(&ctx.db, &name).await.map_err(db_error)? {
+        Some(old) => {
+            let was = text(&old);
+            let message = format!("{} deleted grade {name} ({was})", user.name);
+            audit(&ctx, &user.name, &format!("grade.{name}"), was, "deleted".into(), message);
+            Ok(StatusCode::NO_CONTENT.into_response())
+        }
+        None => Err(ApiError::not_found("name", format!("no grade named {name}"))),
+    }
+}
+
+/// `POST /api/v1/grades/{name}/apply` (operator): puts the grade's setpoints into force
+/// ([`GradeRequest`]); answers with the status.
+pub async fn apply(
+    State(ctx): State<ApiContext>,
+    Operator(user): Operator,
+    Path(name): Path<String>,
+) -> Result<Response, ApiError> {
+    let Some(g) = queries::grade(&ctx.db, &name).await.map_err(db_error)? else {
+        return Err(ApiError::not_found("name", format!("no grade named {name}")));
+    };
+    let req = GradeRequest { name: g.name, thin_um: g.thin_um, thick_um: g.thick_um, ramp_per_min: g.ramp_um_per_min };
+    let s = ctx.runtime.request(&user.name, Request::Grade(req)).await?;
+    Ok(super::loops::status_of(&s))
+}
