@@ -103,7 +103,7 @@ impl Application {
         let latest = queries::latest_time(&db).await.map_err(db_err)?;
         let start_ms = latest.map_or(now, |t| (t + period_ms).max(now));
         let mut notes = Vec::new();
-        let state: Option<PersistedState> = match queries::load_state(&db).await.map_err(db_err)? {
+        let mut state: Option<PersistedState> = match queries::load_state(&db).await.map_err(db_err)? {
             Some((_, json)) => match serde_json::from_str(&json) {
                 Ok(s) => Some(s),
                 Err(e) => {
@@ -141,6 +141,12 @@ impl Application {
             Ok(c) => c,
             Err(e) => {
                 notes.push(format!("saved control state not usable ({e}); starting from the configuration"));
+                // The setpoints are the configuration's now: a saved ramp or grade would claim
+                // to go on from setpoints that are not there (alarms and modes still resume).
+                if let Some(s) = state.as_mut() {
+                    s.ramps = [None; 2];
+                    s.grade = None;
+                }
                 task::build_cascade(&cfg, None, cfg.sim.speed_initial_m_per_min).map_err(AppError::Other)?
             }
         };

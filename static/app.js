@@ -997,7 +997,7 @@ function holdoutText(h) {
   return `on data not fitted to (the last ${h.measured} measured samples, from ${new Date(h.from).toLocaleString()}):\n` +
     `identified before it: gain ${fmt(h.identified.gain, 3)}` + (h.passed_checks ? "" : " · refused by the loop's checks") +
     `\n  ${predictionText(h.identified.prediction)}\n` +
-    `in use:\n  ${predictionText(h.in_use)}`;
+    `in use:\n  ${predictionText(h.in_use_prediction)}`;
 }
 
 function clearIdentified() {

@@ -475,7 +475,7 @@ pub struct IdentifyDto {
     pub updates: u64,
     /// The model the loop uses now, checked on the same period.
     pub in_use: ModelCheckDto,
-    /// Both checked on data the identification did not see: a model identified on the period
+    /// Both checked on data this identification did not see: a model identified on the period
     /// up to `holdout.from` (the first two thirds of its measured samples), and the model in use,
     /// each scored on the rest. `null` when the period has too few measured samples to split
     /// (fewer than 40 to fit or 20 to check).
@@ -495,8 +495,10 @@ pub struct HoldoutDto {
     pub identified: ModelCheckDto,
     /// It passes the loop's model checks.
     pub passed_checks: bool,
-    /// The model in use, scored after `from` (`null` when no prediction could be checked).
-    pub in_use: Option<PredictionDto>,
+    /// The model in use (`in_use` above), scored after `from` (`null` when no prediction could
+    /// be checked). It may itself have been identified online on that part: the comparison is
+    /// then fair to it, not to the fit.
+    pub in_use_prediction: Option<PredictionDto>,
 }
 
 /// `POST /api/v1/loops/{loop}/identify` (engineer): identifies the loop's model from its logged
@@ -582,8 +584,10 @@ pub async fn identify(
     let holdout =
         batch::holdout(rls, checks, &data, horizon).map_err(|e| ApiError::internal(e.to_string()))?.map(|h| {
             let (fit, rest) = data.split_at(h.split);
-            // One logged input per sample that is not a break: the split's time is the input's.
-            let at = u.get(fit.iter().filter(|x| x.u_applied.is_finite()).count()).map_or(to_ms, |&(t, _)| t);
+            // One finite logged input per sample that is not a break (`batch::from_log`), and
+            // the check starts at a measured sample: the split's time is that input's.
+            let inputs = fit.iter().filter(|x| x.u_applied.is_finite()).count();
+            let at = u.iter().filter(|p| p.1.is_finite()).nth(inputs).map_or(to_ms, |&(t, _)| t);
             HoldoutDto {
                 from: rfc3339(at),
                 samples: rest.iter().filter(|x| x.u_applied.is_finite()).count(),
@@ -596,7 +600,7 @@ pub async fn identify(
                     gain: h.identified.gain,
                 },
                 passed_checks: h.identified.passed_checks,
-                in_use: score(&m.a, &m.b, m.delay, rest),
+                in_use_prediction: score(&m.a, &m.b, m.delay, rest),
             }
         });
     Ok(Json(IdentifyDto {

@@ -26,16 +26,18 @@ pub struct Sample {
     pub u_applied: f64,
 }
 
-/// A series from two logs of `(t_ms, value)` in normalised units, one sample per logged input
-/// (in time order): the input, and the measurement logged at the same time or `None`. Where
-/// consecutive inputs are more than 1.5 periods apart (the server was stopped, ticks were
-/// skipped) a break is put in: a sample with neither (`u_applied` NaN), so that no prediction
-/// and no identifier update spans the gap.
+/// A series from two logs of `(t_ms, value)` in normalised units, one sample per logged finite
+/// input (in time order): the input, and the measurement logged at the same time or `None`.
+/// Where consecutive inputs are more than 1.5 periods apart (the server was stopped, ticks were
+/// skipped, an input was not finite) a break is put in: a sample with neither (`u_applied`
+/// NaN), so that no prediction and no identifier update spans the gap. So a non-finite
+/// `u_applied` is always a break, and the samples that are not breaks are the finite inputs in
+/// order (the `k`-th is `u.iter().filter(finite)`'s `k`-th).
 pub fn from_log(y: &[(i64, f64)], u: &[(i64, f64)], period_ms: f64) -> Vec<Sample> {
     let mut out = Vec::with_capacity(u.len());
     let mut j = 0;
     let mut last_t: Option<i64> = None;
-    for &(t, u_applied) in u {
+    for &(t, u_applied) in u.iter().filter(|p| p.1.is_finite()) {
         if last_t.is_some_and(|lt| (t - lt) as f64 > 1.5 * period_ms) {
             out.push(Sample { y: None, u_applied: f64::NAN });
         }
@@ -104,9 +106,8 @@ pub fn identify(cfg: RlsConfig, checks: ModelChecks, series: &[Sample]) -> Resul
     })
 }
 
-/// Share of a series' measured samples [`holdout`] keeps out of the fit: the last third.
-pub const HOLDOUT_FRACTION: f64 = 1.0 / 3.0;
-/// Fewest measured samples [`holdout`] fits on; it checks on at least half as many.
+/// Fewest measured samples [`holdout`] fits on; it checks on at least half as many (so a
+/// series needs 60).
 pub const HOLDOUT_MIN_FIT: usize = 40;
 
 /// A model identified on the start of a series and checked on the rest, which it was not
@@ -123,12 +124,12 @@ pub struct Holdout {
     pub prediction: Option<Prediction>,
 }
 
-/// Where the held-out part begins: after the first `1 − HOLDOUT_FRACTION` of the measured
-/// samples. `None` when the fit would have fewer than [`HOLDOUT_MIN_FIT`] measured samples or
-/// the check fewer than half that.
+/// Where the held-out part begins: the last third of the measured samples (`measured / 3`,
+/// rounded down) are held out. `None` when the fit would have fewer than [`HOLDOUT_MIN_FIT`]
+/// measured samples or the check fewer than half that.
 pub fn holdout_split(series: &[Sample]) -> Option<usize> {
     let measured = series.iter().filter(|s| s.y.is_some()).count();
-    let fit = (measured as f64 * (1.0 - HOLDOUT_FRACTION)).ceil() as usize;
+    let fit = measured - measured / 3;
     if fit < HOLDOUT_MIN_FIT || measured - fit < HOLDOUT_MIN_FIT.div_ceil(2) {
         return None;
     }

@@ -574,7 +574,8 @@ const PERF_INNER: (usize, usize, usize) = (240, 120, 10);
 /// Outer-loop benchmark window: the last 2 h of outer samples, published after 1 h.
 const PERF_OUTER: (usize, usize, usize) = (60, 30, 5);
 
-/// Spawns the control task. `resume` carries the persisted state's modes to re-establish.
+/// Spawns the control task. `resume` carries the persisted state's modes and setpoint ramps to
+/// re-establish, its alarms, shelves and the grade in force.
 #[allow(clippy::too_many_arguments)]
 pub fn spawn(
     cfg: Config,
@@ -1007,7 +1008,8 @@ impl Task {
     }
 
     /// After a restart: once both measurements are good, re-establish the saved modes in the
-    /// order the mode table allows (inner AUTO → CAS, then outer AUTO), bumplessly.
+    /// order the mode table allows (inner AUTO → CAS, then outer AUTO), bumplessly, then the
+    /// setpoint ramps that were under way.
     fn try_resume(&mut self) {
         let Some(want) = self.resume else { return };
         let c = self.cascade().conditions();
@@ -1043,6 +1045,10 @@ impl Task {
             let Some(r) = self.resume_ramps[slot(id)].take() else { continue };
             let from = self.cascade().setpoint(id);
             let text = match self.cascade_mut().set_setpoint_ramp(id, r.target, r.rate_per_min) {
+                // (A setpoint that tracked the measurement into AUTO may be there already.)
+                Ok(()) if self.cascade().ramp(id).is_none() => {
+                    format!("setpoint ramp on the {id} loop to {} needs no resuming: the setpoint is there", r.target)
+                }
                 Ok(()) => format!(
                     "setpoint ramp on the {id} loop to {} at {}/min resumed after restart from {from}",
                     r.target, r.rate_per_min

@@ -315,7 +315,7 @@ async fn two_step_commissioning_over_rest_then_history_events_and_kpis() {
     let (held, all) = (h["measured"].as_f64().unwrap(), v["measured"].as_f64().unwrap());
     assert!((held / all - 1.0 / 3.0).abs() < 0.01, "{h:#}");
     assert_eq!(h["passed_checks"], true, "{h:#}");
-    let (fit, now) = (&h["identified"]["prediction"], &h["in_use"]);
+    let (fit, now) = (&h["identified"]["prediction"], &h["in_use_prediction"]);
     assert_eq!(fit["count"], now["count"], "{h:#}");
     for p in [fit, now] {
         assert!(p["rms_pct"].as_f64().unwrap() < p["hold_rms_pct"].as_f64().unwrap(), "beats no change: {h:#}");
@@ -1641,8 +1641,11 @@ async fn a_setpoint_ramp_goes_on_after_a_restart_unless_an_operator_acted_first(
     assert_eq!(t.put("/api/v1/loops/inner/mode", json!({"mode": "AUTO"})).await.0, StatusCode::OK);
     let (s, v) = t.put("/api/v1/loops/inner/setpoint", json!({"value": 1075.0, "ramp_per_min": 0.25})).await;
     assert_eq!(s, StatusCode::OK, "{v}");
-    // 160 min of ramp (10 s here): under way after 8, far from its end.
-    t.status_until("the ramp under way", LONG_WAIT, |s| s["loops"]["inner"]["sp"].as_f64().unwrap() > 1037.0).await;
+    let sp = |s: &Value| s["loops"]["inner"]["sp"].as_f64().unwrap();
+    let sp0 = v["sp"].as_f64().unwrap();
+    assert!(sp0 < 1045.0, "{v}");
+    // 3 µm on after 12 min of line time (under a second here), two hours (7 s) from its end.
+    let seen = sp(&t.status_until("the ramp under way", LONG_WAIT, |s| sp(s) >= sp0 + 3.0).await);
     let dir = t.stop().await;
     let t = spawn_app_with(test_config(&dir, 1000.0), dir.clone()).await;
     let resumed = t
@@ -1653,15 +1656,17 @@ async fn a_setpoint_ramp_goes_on_after_a_restart_unless_an_operator_acted_first(
         })
         .await;
     let from: f64 = resumed["message"].as_str().unwrap().rsplit(' ').next().unwrap().parse().unwrap();
-    assert!(from > 1037.0 && from < 1075.0, "{resumed}");
+    // Where the ramp had got to: the state is saved every outer sample, so at most one of them
+    // (0.5 µm) behind what was seen before the stop.
+    assert!(from >= seen - 0.5 - 1e-9 && from < 1075.0, "{resumed} (seen {seen})");
     let st = t.status_until("the modes back", LONG_WAIT, |s| s["loops"]["inner"]["mode"] == "AUTO").await;
     assert_eq!(st["loops"]["inner"]["ramp"], json!({"target": 1075.0, "rate_per_min": 0.25}));
-    assert!(st["loops"]["inner"]["sp"].as_f64().unwrap() >= from, "{}", st["loops"]["inner"]);
+    assert!(sp(&st) >= from, "{}", st["loops"]["inner"]);
 
-    // Restarted again on a slow line (the first scan takes 1.5 s): an operator's setpoint before
+    // Restarted again in real time (the first scan takes 15 s): an operator's setpoint before
     // the modes are back wins, and the ramp is reported as not resumed.
     let dir = t.stop().await;
-    let t = spawn_app_with(test_config(&dir, 10.0), dir.clone()).await;
+    let t = spawn_app_with(test_config(&dir, 1.0), dir.clone()).await;
     let (s, v) = t.put("/api/v1/loops/inner/setpoint", json!({"value": 1050.0})).await;
     assert_eq!(s, StatusCode::OK, "{v}");
     t.event_where("control", |e| {
@@ -1669,9 +1674,10 @@ async fn a_setpoint_ramp_goes_on_after_a_restart_unless_an_operator_acted_first(
             == "setpoint ramp on the inner loop to 1075 not resumed after restart (an operator set the setpoint first)"
     })
     .await;
-    let st = t.status_until("the modes back", LONG_WAIT, |s| s["loops"]["inner"]["mode"] == "AUTO").await;
+    let st = t.status().await;
+    assert_eq!(st["loops"]["inner"]["mode"], "MAN", "the modes are not back yet");
     assert!(st["loops"]["inner"]["ramp"].is_null(), "{}", st["loops"]["inner"]);
-    assert_eq!(st["loops"]["inner"]["sp"], 1050.0);
+    assert_eq!(sp(&st), 1050.0);
     t.stop().await;
 }
 

@@ -1,7 +1,7 @@
 //! Identification and prediction checks on logged series (`control::batch`).
 
 use filmline::control::Carima;
-use filmline::control::batch::{HOLDOUT_FRACTION, Sample, from_log, holdout, holdout_split, identify, predict};
+use filmline::control::batch::{Sample, from_log, holdout, holdout_split, identify, predict};
 use filmline::control::rls::{GainSign, ModelChecks, RlsConfig};
 
 /// `y(t) = 1.1 y(t−1) − 0.3 y(t−2) + 0.4 u(t−2) + 0.2 u(t−3)` (na = 2, nb = 2, d = 2, gain 3),
@@ -128,6 +128,11 @@ fn a_log_becomes_one_sample_per_input_with_breaks_at_gaps() {
             (Some(50.0), Some(5.0)),
         ]
     );
+    // A non-finite input is no sample: the gap it leaves is a break like any other.
+    let u = [(0, 1.0), (15_000, f64::NAN), (30_000, 3.0)];
+    let s = from_log(&[(30_000, 30.0)], &u, 15_000.0);
+    let got: Vec<(Option<f64>, bool)> = s.iter().map(|x| (x.y, x.u_applied.is_finite())).collect();
+    assert_eq!(got, [(None, true), (None, false), (Some(30.0), true)]);
 }
 
 #[test]
@@ -139,9 +144,9 @@ fn holdout_fits_the_first_two_thirds_of_the_measured_samples_and_checks_the_rest
     let (rls, checks) = cfg();
     let h = holdout(rls, checks, &series, 4).unwrap().unwrap();
     let measured = |s: &[Sample]| s.iter().filter(|x| x.y.is_some()).count();
-    let want_fit = (296.0 * (1.0 - HOLDOUT_FRACTION)).ceil() as usize;
-    assert_eq!(measured(&series[..h.split]), want_fit);
-    assert_eq!(measured(&series[h.split..]), 296 - want_fit);
+    // 296 measured: 98 held out, 198 fitted.
+    assert_eq!(measured(&series[..h.split]), 198);
+    assert_eq!(measured(&series[h.split..]), 98);
     assert!(series[h.split].y.is_some(), "the check starts at a measured sample");
     // The fit sees only the first part; the check is that model on the rest.
     assert_eq!(h.identified, identify(rls, checks, &series[..h.split]).unwrap());
@@ -160,8 +165,10 @@ fn holdout_fits_the_first_two_thirds_of_the_measured_samples_and_checks_the_rest
     let h = holdout(rls, checks, &changed, 4).unwrap().unwrap();
     let p = h.prediction.unwrap();
     assert!(p.rms > p.hold_rms, "a sign flip the fit never saw: {p:?}");
-    // Too short to split: fewer than 40 measured to fit or 20 to check.
-    assert!(holdout(rls, checks, &series[..55], 4).unwrap().is_none());
-    assert!(holdout_split(&series[..70]).is_some());
-    assert!(holdout_split(&series[..58]).is_none());
+    // Too short to split: fewer than 40 measured to fit or 20 to check. 60 is just enough.
+    let (_, clean) = plant_series(100);
+    assert_eq!(holdout_split(&clean[..60]), Some(40));
+    assert!(holdout_split(&clean[..59]).is_none());
+    assert!(holdout(rls, checks, &clean[..59], 4).unwrap().is_none());
+    assert!(holdout(rls, checks, &series[..55], 4).unwrap().is_none(), "52 measured");
 }

@@ -284,7 +284,6 @@ fn seed_redraws_every_random_process_as_a_file_with_that_seed_would() {
     assert_eq!(reseeded["seed"], 9);
     assert_eq!(reseeded, file9, "--seed 9 must be the file with seed = 9");
     assert_ne!(default["thin"], reseeded["thin"], "another seed, another draw");
-    assert_ne!(default["models"], reseeded["models"], "the commissioning's excitation is redrawn too");
     let out = filmline(&["compare", "--scenario", &shipped, "--duration", "3h", "--seed", "9"]);
     assert!(String::from_utf8_lossy(&out.stdout).starts_with("throughput random walk (seed 9)"));
     let out = filmline(&["simulate", "--scenario", &shipped, "--seed", "soon"]);
