@@ -79,6 +79,10 @@ function showLogin() {
   if ($("#pw-dialog").open) $("#pw-dialog").close();
   $("#users-table tbody").innerHTML = "";
   $("#user-msg").textContent = "";
+  S.grades = null;
+  $("#grades-table tbody").innerHTML = "";
+  $("#grade-select").innerHTML = "";
+  $("#grade-msg").textContent = "";
   clearIdentified();
   $("#app-view").hidden = true;
   $("#login-view").hidden = false;
@@ -169,6 +173,7 @@ function connect() {
         S.backoff = 1000;
         setConnected(true);
         loadTrends();
+        loadGrades();
         loadEvents();
         loadProfiles();
       });
@@ -177,7 +182,11 @@ function connect() {
     } else if (msg.type === "profile") {
       onProfile(msg);
     } else if (msg.type === "alarm" || msg.type === "event") {
-      if (msg.type === "event") { S.events.unshift(msg); S.events.length = Math.min(S.events.length, 500); renderEvents(); onTrendEvent(msg); }
+      if (msg.type === "event") {
+        S.events.unshift(msg); S.events.length = Math.min(S.events.length, 500); renderEvents(); onTrendEvent(msg);
+        // Someone saved or deleted a grade: the list (and the edited/deleted hint) follows.
+        if (typeof msg.action === "string" && msg.action.startsWith("grade.")) loadGrades();
+      }
       refreshStatus();
     }
   };
@@ -1155,9 +1164,17 @@ function gradeText(g) {
 
 function renderGrade(s) {
   const g = s.grade;
+  let note = "";
+  if (g && S.grades) {
+    // The list may have changed since it was applied: what runs is the applied copy.
+    const row = S.grades.find((x) => x.name === g.name);
+    if (!row) note = " · deleted from the list since";
+    else if (row.thin_um !== g.thin_um || row.thick_um !== g.thick_um || row.ramp_per_min !== g.ramp_per_min) note = " · edited since";
+  }
   $("#grade-now").textContent = g
-    ? `${g.name} (${gradeText(g)}), applied by ${g.by} at ${new Date(g.applied_ms).toLocaleString()}`
-    : "none (setpoints set by hand)";
+    ? `${g.name} (${gradeText(g)}), applied by ${g.by} at ${new Date(g.applied_ms).toLocaleString()}${note}`
+    : "none";
+  $("#grade-apply").disabled = !S.connected || !(S.grades && S.grades.length);
 }
 
 async function loadGrades(msg = "") {
@@ -1166,9 +1183,9 @@ async function loadGrades(msg = "") {
     S.grades = await api("GET", "/api/v1/grades");
   } catch (e) { $("#grade-msg").textContent = errorText(e); return; }
   const sel = $("#grade-select"), was = sel.value;
-  sel.innerHTML = S.grades.map((g) => `<option>${escapeHtml(g.name)}</option>`).join("");
+  sel.innerHTML = S.grades.map((g) => `<option value="${escapeHtml(g.name)}">${escapeHtml(g.name)}</option>`).join("");
   if (S.grades.some((g) => g.name === was)) sel.value = was;
-  $("#grade-apply").disabled = !S.connected || S.grades.length === 0;
+  if (S.snap) renderGrade(S.snap);
   const off = S.connected ? "" : " disabled";
   $("#grades-table tbody").innerHTML = S.grades.map((g) =>
     `<tr><td>${escapeHtml(g.name)}</td><td>${g.thin_um}</td><td>${g.thick_um}</td><td>${g.ramp_per_min ?? "step"}</td>` +
@@ -1182,7 +1199,9 @@ function gradeEffect(g, s) {
   const o = s.loops.outer, i = s.loops.inner;
   const outer = o.mode === "AUTO" && g.ramp_per_min
     ? `thin film → ${g.thin_um} µm along a ramp at ${g.ramp_per_min} µm/min`
-    : `thin-film setpoint ${fmt(o.sp, 2)} → ${g.thin_um} µm at once`;
+    : o.mode === "AUTO"
+      ? `thin-film setpoint ${fmt(o.sp, 2)} → ${g.thin_um} µm at once`
+      : `thin-film setpoint ${fmt(o.sp, 2)} → ${g.thin_um} µm, used when the outer loop goes to AUTO`;
   const inner = i.mode === "CAS"
     ? "the thick sheet follows the outer loop (CAS)"
     : i.mode === "AUTO" && g.ramp_per_min
@@ -1194,14 +1213,18 @@ function gradeEffect(g, s) {
 $("#grade-apply").addEventListener("click", async () => {
   $("#grade-msg").textContent = "";
   if (!haveSnap("#grade-msg")) return;
-  // From the server's state now: the modes decide what the grade does.
+  // From the server's state now: the grade as stored and the modes decide what it does (and
+  // the server refuses it if the grade is saved again before the apply).
+  const name = $("#grade-select").value;
   await refreshStatus();
-  const g = (S.grades || []).find((x) => x.name === $("#grade-select").value);
-  if (!g) { $("#grade-msg").textContent = "choose a grade"; return; }
+  await loadGrades();
+  const g = (S.grades || []).find((x) => x.name === name);
+  if (!g) { $("#grade-msg").textContent = `grade ${name} is no longer in the list`; return; }
   const now = S.snap.grade ? S.snap.grade.name : "no grade";
-  if (!(await confirmChange(`Grade ${now} → ${g.name}: ${gradeEffect(g, S.snap)}`))) return;
+  if (!(await confirmChange(`Grade ${now} → ${g.name} (${gradeText(g)}): ${gradeEffect(g, S.snap)}`))) return;
   try {
-    await api("POST", `/api/v1/grades/${encodeURIComponent(g.name)}/apply`);
+    const confirmed = { thin_um: g.thin_um, thick_um: g.thick_um, ramp_per_min: g.ramp_per_min };
+    await api("POST", `/api/v1/grades/${encodeURIComponent(g.name)}/apply`, { confirmed });
     await refreshStatus();
   } catch (e) { $("#grade-msg").textContent = errorText(e); }
 });
@@ -1230,8 +1253,13 @@ $("#grade-save").addEventListener("click", async () => {
     if ($("#grade-thick").value.trim() !== "") body.thick_um = numberFrom($("#grade-thick"), "the thick setpoint");
     if ($("#grade-ramp").value.trim() !== "") body.ramp_per_min = numberFrom($("#grade-ramp"), "the ramp rate");
   } catch (e) { $("#grade-msg").textContent = e.message; return; }
-  const exists = (S.grades || []).some((g) => g.name === name);
-  if (!(await confirmChange(`${exists ? "Replace" : "Save"} grade ${name}?`))) return;
+  if (name === "") { $("#grade-msg").textContent = "name: enter the grade's name"; return; }
+  await loadGrades();
+  const was = (S.grades || []).find((g) => g.name === name);
+  const thick = body.thick_um === undefined ? "thin × nominal stretch" : `${body.thick_um} µm`;
+  const ramp = body.ramp_per_min === undefined ? "at once" : `ramp ${body.ramp_per_min} µm/min`;
+  const what = `thin ${body.thin_um} µm, thick ${thick}, ${ramp}`;
+  if (!(await confirmChange(was ? `Replace grade ${name}: ${gradeText(was)} → ${what}?` : `Save grade ${name}: ${what}?`))) return;
   try {
     await api("PUT", `/api/v1/grades/${encodeURIComponent(name)}`, body);
     for (const id of ["#grade-name", "#grade-thin", "#grade-thick", "#grade-ramp", "#grade-desc"]) $(id).value = "";

@@ -13,8 +13,9 @@ use serde::Serialize;
 pub struct ApiError {
     /// HTTP status.
     pub status: StatusCode,
-    /// Machine-readable code: `invalid`, `wrong_mode`, `refused`, `not_found`, `unauthorized`,
-    /// `forbidden`, `csrf`, `rate_limited`, `not_simulated`, `unavailable`, `internal`.
+    /// Machine-readable code: `invalid`, `wrong_mode`, `refused`, `wrong_state`, `not_found`,
+    /// `unauthorized`, `forbidden`, `csrf`, `rate_limited`, `not_simulated`, `changed`,
+    /// `last_admin`, `self`, `unavailable`, `internal`.
     pub code: &'static str,
     /// Human-readable text.
     pub message: String,

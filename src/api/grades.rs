@@ -69,15 +69,25 @@ pub struct GradeBody {
     pub description: String,
 }
 
-/// A grade name: 1–40 letters, digits, spaces, `.`, `_`, `-` or `+`, not starting or ending
-/// with a space.
+/// A grade name: 1–40 ASCII letters, digits, single spaces, `.`, `_`, `-` or `+`, starting and
+/// ending with a letter or digit (so it reads the same in a URL, a list and an audit entry:
+/// no `..`, no look-alike letters, no runs of spaces a browser would collapse).
 pub fn check_name(name: &str) -> Result<(), ApiError> {
-    let n = name.chars().count();
-    let ok_chars = name.chars().all(|c| c.is_alphanumeric() || " ._-+".contains(c));
-    if n == 0 || n > NAME_MAX || !ok_chars || name.trim() != name {
+    let n = name.len();
+    let ok_chars = name.chars().all(|c| c.is_ascii_alphanumeric() || " ._-+".contains(c));
+    let ends = |c: Option<char>| c.is_some_and(|c| c.is_ascii_alphanumeric());
+    if n == 0
+        || n > NAME_MAX
+        || !ok_chars
+        || !ends(name.chars().next())
+        || !ends(name.chars().last())
+        || name.contains("  ")
+    {
         return Err(ApiError::invalid(
             "name",
-            format!("1–{NAME_MAX} letters, digits, spaces, '.', '_', '-' or '+', no leading or trailing space"),
+            format!(
+                "1–{NAME_MAX} ASCII letters, digits, single spaces, '.', '_', '-' or '+', beginning and ending with a letter or digit"
+            ),
         ));
     }
     Ok(())
@@ -96,7 +106,22 @@ fn grade_from(ctx: &ApiContext, name: &str, b: GradeBody, by: &str) -> Result<qu
     let c = &ctx.cfg.cascade;
     within("thin_um", b.thin_um, c.outer.sp_min, c.outer.sp_max)?;
     let s = c.outer.scaling;
-    let thick_um = b.thick_um.unwrap_or_else(|| (b.thin_um * s.out_nominal / s.pv_nominal * 10.0).round() / 10.0);
+    let thick_um = match b.thick_um {
+        Some(v) => v,
+        None => {
+            let v = (b.thin_um * s.out_nominal / s.pv_nominal * 10.0).round() / 10.0;
+            if v < c.inner.sp_min || v > c.inner.sp_max {
+                return Err(ApiError::invalid(
+                    "thick_um",
+                    format!(
+                        "not given, and thin × nominal stretch = {v} is outside the inner loop's setpoint limits [{}, {}]; give it",
+                        c.inner.sp_min, c.inner.sp_max
+                    ),
+                ));
+            }
+            v
+        }
+    };
     within("thick_um", thick_um, c.inner.sp_min, c.inner.sp_max)?;
     if let Some(r) = b.ramp_per_min {
         if !r.is_finite() || r <= 0.0 {
@@ -119,7 +144,8 @@ fn grade_from(ctx: &ApiContext, name: &str, b: GradeBody, by: &str) -> Result<qu
 
 fn text(g: &queries::GradeRow) -> String {
     let ramp = g.ramp_um_per_min.map_or("at once".to_string(), |r| format!("ramp {r}/min"));
-    format!("thin {} µm, thick {} µm, {ramp}", g.thin_um, g.thick_um)
+    let desc = if g.description.is_empty() { String::new() } else { format!(" ({:?})", g.description) };
+    format!("thin {} µm, thick {} µm, {ramp}{desc}", g.thin_um, g.thick_um)
 }
 
 /// An engineer's change to the grade list, in the audit trail with old → new.
@@ -193,16 +219,64 @@ pub async fn delete(
     }
 }
 
+/// `POST /api/v1/grades/{name}/apply` body.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ApplyBody {
+    /// The grade's values as the operator confirmed them: refused (409, `changed`) if the grade
+    /// stored now differs, so what was confirmed is what is applied. Absent: as stored now.
+    #[serde(default)]
+    pub confirmed: Option<Confirmed>,
+}
+
+/// `confirmed` of [`ApplyBody`].
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Confirmed {
+    /// Thin-film setpoint (µm).
+    pub thin_um: f64,
+    /// Thick-sheet setpoint (µm).
+    pub thick_um: f64,
+    /// Ramp rate (µm/min); absent or `null`: at once.
+    #[serde(default)]
+    pub ramp_per_min: Option<f64>,
+}
+
 /// `POST /api/v1/grades/{name}/apply` (operator): puts the grade's setpoints into force
 /// ([`GradeRequest`]); answers with the status.
 pub async fn apply(
     State(ctx): State<ApiContext>,
     Operator(user): Operator,
     Path(name): Path<String>,
+    body: ApiJson<ApplyBody>,
 ) -> Result<Response, ApiError> {
     let Some(g) = queries::grade(&ctx.db, &name).await.map_err(db_error)? else {
         return Err(ApiError::not_found("name", format!("no grade named {name}")));
     };
+    if let Some(c) = &body.0.confirmed {
+        let differs = if c.thin_um != g.thin_um {
+            Some("confirmed.thin_um")
+        } else if c.thick_um != g.thick_um {
+            Some("confirmed.thick_um")
+        } else if c.ramp_per_min != g.ramp_um_per_min {
+            Some("confirmed.ramp_per_min")
+        } else {
+            None
+        };
+        if let Some(field) = differs {
+            return Err(ApiError::new(
+                StatusCode::CONFLICT,
+                "changed",
+                format!(
+                    "grade {name} is now {} (saved by {} at {}); check it and apply again",
+                    text(&g),
+                    g.updated_by,
+                    super::rfc3339(g.updated_ms)
+                ),
+            )
+            .with_field(field));
+        }
+    }
     let req = GradeRequest { name: g.name, thin_um: g.thin_um, thick_um: g.thick_um, ramp_per_min: g.ramp_um_per_min };
     let s = ctx.runtime.request(&user.name, Request::Grade(req)).await?;
     Ok(super::loops::status_of(&s))

@@ -84,10 +84,12 @@ pub enum Request {
 /// A product grade to put into force: both loops' setpoints in one step, both or neither.
 ///
 /// The outer loop takes `thin_um`: along a ramp at `ramp_per_min` when it is in AUTO and a
-/// rate is given, at once otherwise (in MAN it is the setpoint it will start from). The inner
-/// loop takes `thick_um` unless it is in CAS, where its setpoint is the outer loop's: in AUTO
-/// along a ramp at the same relative rate (`ramp_per_min · thick_um / thin_um`, so both reach
-/// their grade together), at once otherwise.
+/// rate is given, at once otherwise (in MAN its local setpoint, used when it goes to AUTO unless
+/// `sp_tracks_pv` moves it first). The inner loop takes `thick_um` unless it is in CAS, where its
+/// setpoint is the outer loop's output: in AUTO (the outer loop then open) along a ramp at the
+/// grade's relative rate (`ramp_per_min · thick_um / thin_um`: the same percent per minute), at
+/// once otherwise. Refused while an experiment runs or the modes are still being restored after
+/// a restart.
 #[derive(Debug, Clone, PartialEq)]
 pub struct GradeRequest {
     /// Grade name.
@@ -100,9 +102,9 @@ pub struct GradeRequest {
     pub ramp_per_min: Option<f64>,
 }
 
-/// The grade in force: the last one applied, until an operator sets a loop's setpoint by hand.
+/// The grade in force: the last one applied, while the setpoints are still its own (see
+/// `Task::check_grade`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
 pub struct AppliedGrade {
     /// Grade name.
     pub name: String,
@@ -908,6 +910,7 @@ impl Task {
         }
         self.try_resume();
         self.note_ramp_ends(t);
+        self.check_grade(t);
         let r = self.cascade().report().clone();
         let delays = [LoopId::Inner, LoopId::Outer].map(|id| self.cascade().gpc(id).model().delay());
         for (k, lr) in [(0usize, &r.inner), (1, &r.outer)] {
@@ -1401,10 +1404,11 @@ impl Task {
             result: Some(result_text),
             message,
         });
-        if result.is_ok() {
+        self.note_ramp_ends(t);
+        self.check_grade(t);
+        if result.is_ok() || self.state_dirty {
             self.persist();
         }
-        self.note_ramp_ends(t);
         self.publish();
         let reply = result.map(|()| self.snapshot.borrow().clone());
         let _ = cmd.reply.send(reply);
@@ -1607,17 +1611,14 @@ impl Task {
                 (format!("{id}.model"), old, new, r)
             }
             Request::Grade(g) => {
+                let (thin, thick) = (self.cascade().setpoint(LoopId::Outer), self.cascade().setpoint(LoopId::Inner));
                 let old = match &self.grade {
-                    Some(was) => format!("grade {}", was.name),
-                    None => format!(
-                        "no grade (thin {}, thick {})",
-                        self.cascade().setpoint(LoopId::Outer),
-                        self.cascade().setpoint(LoopId::Inner)
-                    ),
+                    Some(was) => format!("grade {} (thin {thin}, thick {thick})", was.name),
+                    None => format!("no grade (thin {thin}, thick {thick})"),
                 };
                 let ramp = g.ramp_per_min.map_or("at once".to_string(), |r| format!("ramp {r}/min"));
-                let new = format!("grade {}: thin {} µm, thick {} µm, {ramp}", g.name, g.thin_um, g.thick_um);
-                let r = self.apply_grade(g);
+                let mut new = format!("grade {}: thin {} µm, thick {} µm, {ramp}", g.name, g.thin_um, g.thick_um);
+                let r = self.apply_grade(g).map(|did| new.push_str(&format!(" ({did})")));
                 if r.is_ok() {
                     for id in [LoopId::Outer, LoopId::Inner] {
                         self.drop_resume_ramp(id, "an operator applied a grade first");
@@ -1827,37 +1828,87 @@ impl Task {
 
     /// Both loops' setpoints from a grade ([`GradeRequest`]), on a copy of the cascade kept only
     /// if both took theirs. Refused while an experiment runs (it moves a setpoint each sample).
-    fn apply_grade(&mut self, g: &GradeRequest) -> Result<(), CommandError> {
+    /// Returns what each loop did, for the audit trail.
+    fn apply_grade(&mut self, g: &GradeRequest) -> Result<String, CommandError> {
+        let refuse = |why: &str| Err(CommandError::new("wrong_state", why, Some("name")));
         if self.excitation.is_some() {
-            return Err(CommandError::new(
-                "wrong_state",
-                "an identification experiment runs; stop it before applying a grade",
-                Some("name"),
-            ));
+            return refuse("an identification experiment runs; stop it before applying a grade");
+        }
+        if self.resume.is_some() {
+            return refuse(
+                "the modes are still being restored after the restart; apply the grade once they are back \
+                 (or set a mode first)",
+            );
         }
         let mut trial = self.cascade().clone();
         let modes = trial.modes();
+        // The cascade's `value` is the grade's setpoint of that loop; other fields (a ramp too
+        // long: `ramp_per_min`) are the grade's own.
         let named = |field: &'static str| {
             move |e: CascadeError| {
-                let c = CommandError::from_cascade(&e);
-                CommandError::new(c.code, format!("{field}: {}", c.message), Some(field))
+                let mut c = CommandError::from_cascade(&e);
+                if c.field.as_deref().is_none_or(|f| f == "value") {
+                    c.field = Some(field.to_string());
+                }
+                c.message = format!("{}: {}", if field == "thin_um" { "outer loop" } else { "inner loop" }, c.message);
+                c
             }
         };
-        match (modes.outer, g.ramp_per_min) {
-            (Mode::Auto, Some(rate)) => trial.set_setpoint_ramp(LoopId::Outer, g.thin_um, rate),
-            _ => trial.set_setpoint(LoopId::Outer, g.thin_um),
+        let outer = match (modes.outer, g.ramp_per_min) {
+            (Mode::Auto, Some(rate)) => {
+                trial.set_setpoint_ramp(LoopId::Outer, g.thin_um, rate).map(|()| format!("outer ramps at {rate}/min"))
+            }
+            (Mode::Auto, None) => trial.set_setpoint(LoopId::Outer, g.thin_um).map(|()| "outer at once".to_string()),
+            _ => trial.set_setpoint(LoopId::Outer, g.thin_um).map(|()| "outer setpoint for AUTO".to_string()),
         }
         .map_err(named("thin_um"))?;
-        match (modes.inner, g.ramp_per_min) {
-            (Mode::Cas, _) => Ok(()),
+        let inner = match (modes.inner, g.ramp_per_min) {
+            (Mode::Cas, _) => Ok("inner follows the outer loop (CAS)".to_string()),
             (Mode::Auto, Some(rate)) => {
-                trial.set_setpoint_ramp(LoopId::Inner, g.thick_um, rate * g.thick_um / g.thin_um)
+                let r = rate * g.thick_um / g.thin_um;
+                trial.set_setpoint_ramp(LoopId::Inner, g.thick_um, r).map(|()| format!("inner ramps at {r}/min"))
             }
-            _ => trial.set_setpoint(LoopId::Inner, g.thick_um),
+            _ => trial.set_setpoint(LoopId::Inner, g.thick_um).map(|()| "inner at once".to_string()),
         }
         .map_err(named("thick_um"))?;
         *self.cascade_mut() = trial;
-        Ok(())
+        Ok(format!("{outer}; {inner}"))
+    }
+
+    /// The grade stays in force only while each loop's setpoint is its own (or on its way there
+    /// along a ramp, or, for the outer loop excited, its base): a shed that ends a grade ramp
+    /// half-way, an opened cascade handing the inner loop the cascade's value, a setpoint
+    /// tracking the measurement, or a clamp at restart ends it, with an event saying where the
+    /// setpoints are. Called after every tick and every command.
+    fn check_grade(&mut self, t: i64) {
+        let Some(g) = &self.grade else { return };
+        let c = self.cascade();
+        let at = |id: LoopId, want: f64| {
+            let sp = match &self.excitation {
+                Some(x) if x.lp() == id => x.status().base_sp,
+                _ => c.setpoint(id),
+            };
+            let going = c.ramp(id).or(self.resume_ramps[slot(id)]).map(|r| r.target);
+            sp == want || going == Some(want)
+        };
+        let outer_ok = at(LoopId::Outer, g.thin_um);
+        // (Before a restart's modes are back, the inner loop's saved setpoint in CAS is the
+        // cascade's value.)
+        let cas = c.modes().inner == Mode::Cas || self.resume.is_some_and(|m| m.inner == Mode::Cas);
+        let inner_ok = cas || at(LoopId::Inner, g.thick_um);
+        if outer_ok && inner_ok {
+            return;
+        }
+        let text = format!(
+            "grade {} no longer in force: thin setpoint {}, thick setpoint {} ({})",
+            g.name,
+            c.setpoint(LoopId::Outer),
+            c.setpoint(LoopId::Inner),
+            if outer_ok { "the inner loop left it" } else { "the outer loop left it" }
+        );
+        self.grade = None;
+        self.state_dirty = true;
+        self.record_event(EventRecord::system(t, "control", text));
     }
 
     /// Forgets the ramp a restart would have resumed on `id`, with an event saying why.

@@ -1727,12 +1727,20 @@ async fn a_setpoint_ramp_over_the_api_is_shown_audited_and_ends_at_its_target() 
     t.stop().await;
 }
 
+async fn put_grade(t: &TestApp, name: &str, body: Value) -> (StatusCode, Value) {
+    t.call(&t.token, reqwest::Method::PUT, &format!("/api/v1/grades/{name}"), Some(body)).await
+}
+
+async fn apply_grade(t: &TestApp, token: &str, name: &str, body: Value) -> (StatusCode, Value) {
+    t.call(token, reqwest::Method::POST, &format!("/api/v1/grades/{name}/apply"), Some(body)).await
+}
+
 /// Product grades: an engineer keeps the list (validated against the loops' limits, audited
-/// old → new), an operator applies one (both loops' setpoints in one step, along a ramp where
-/// the loop is in AUTO), the status shows it until a setpoint is set by hand, and it survives a
-/// restart.
+/// old → new), an operator applies one (both loops' setpoints in one step or neither, along a
+/// ramp where the loop is in AUTO), the status shows it while the setpoints are its own, and it
+/// survives a restart.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn grades_are_kept_applied_in_one_step_shown_until_overridden_and_survive_a_restart() {
+async fn grades_are_kept_applied_whole_shown_while_in_force_and_survive_a_restart() {
     use reqwest::Method as M;
     let dir = temp_dir("grades");
     let t = spawn_app_with(test_config(&dir, 1000.0), dir.clone()).await;
@@ -1740,20 +1748,16 @@ async fn grades_are_kept_applied_in_one_step_shown_until_overridden_and_survive_
     let vera = t.add_user("vera", "viewer").await;
     assert_eq!(t.get("/api/v1/grades").await, json!([]));
     // Saved by an engineer; the thick sheet defaults to the nominal stretch (1040.4 / 85).
-    let app = &t;
-    let put = |name: &str, body: Value| {
-        let path = format!("/api/v1/grades/{name}");
-        async move { app.call(&app.token, M::PUT, &path, Some(body)).await }
-    };
-    let (s, v) = put("PET%2075", json!({"thin_um": 75.0, "ramp_per_min": 0.5, "description": "capacitor"})).await;
+    let (s, v) =
+        put_grade(&t, "PET%2075", json!({"thin_um": 75.0, "ramp_per_min": 0.05, "description": "capacitor"})).await;
     assert_eq!(s, StatusCode::CREATED, "{v}");
     assert_eq!(
         (v["name"].as_str(), v["thick_um"].as_f64(), v["updated_by"].as_str()),
         (Some("PET 75"), Some(918.0), Some("admin"))
     );
-    let (s, v) = put("PET%2075", json!({"thin_um": 75.0, "thick_um": 925.0, "ramp_per_min": 0.5})).await;
+    let (s, v) = put_grade(&t, "PET%2075", json!({"thin_um": 75.0, "thick_um": 925.0, "ramp_per_min": 0.05})).await;
     assert_eq!(s, StatusCode::OK, "replaced: {v}");
-    assert_eq!(put("PET-85", json!({"thin_um": 85.0, "thick_um": 1040.4})).await.0, StatusCode::CREATED);
+    assert_eq!(put_grade(&t, "PET-85", json!({"thin_um": 85.0, "thick_um": 1040.4})).await.0, StatusCode::CREATED);
     // Refused, naming the field, changing nothing.
     for (name, body, field) in [
         ("PET-75", json!({"thin_um": 200.0}), "thin_um"),
@@ -1764,8 +1768,11 @@ async fn grades_are_kept_applied_in_one_step_shown_until_overridden_and_survive_
         ("PET-75", json!({}), "thin_um"),
         ("%20PET", json!({"thin_um": 75.0}), "name"),
         ("PET%3B75", json!({"thin_um": 75.0}), "name"),
+        ("PET%20%2075", json!({"thin_um": 75.0}), "name"),
+        ("PET.", json!({"thin_um": 75.0}), "name"),
+        ("P%C3%89T", json!({"thin_um": 75.0}), "name"),
     ] {
-        let (s, v) = put(name, body).await;
+        let (s, v) = put_grade(&t, name, body).await;
         assert_error(s, &v, StatusCode::BAD_REQUEST, field);
     }
     for token in [&otto, &vera] {
@@ -1777,63 +1784,116 @@ async fn grades_are_kept_applied_in_one_step_shown_until_overridden_and_survive_
     assert_eq!(names, ["PET 75", "PET-85"]);
     assert_eq!(list[0]["thick_um"], 925.0);
     t.event_where("operator", |e| {
-        e["action"] == "grade.PET 75" && e["old"] == "thin 75 µm, thick 918 µm, ramp 0.5/min" && e["user"] == "admin"
+        e["action"] == "grade.PET 75"
+            && e["old"] == "thin 75 µm, thick 918 µm, ramp 0.05/min (\"capacitor\")"
+            && e["user"] == "admin"
     })
     .await;
+    let sp = |s: &Value, lp: &str| s["loops"][lp]["sp"].as_f64().unwrap();
 
-    // Applied by an operator with both loops open: both setpoints at once (no ramp in MAN).
+    // Both loops open: both setpoints at once (in MAN, the ones they will start from).
     t.wait_line(150.0).await;
-    let (s, v) = t.call(&otto, M::POST, "/api/v1/grades/PET%2075/apply", None).await;
+    assert_eq!(apply_grade(&t, &vera, "PET-85", json!({})).await.0, StatusCode::FORBIDDEN);
+    let (s, v) = apply_grade(&t, &otto, "PET%2075", json!({})).await;
     assert_eq!(s, StatusCode::OK, "{v}");
-    assert_eq!((v["loops"]["outer"]["sp"].as_f64(), v["loops"]["inner"]["sp"].as_f64()), (Some(75.0), Some(925.0)));
-    assert_eq!(v["grade"]["name"], "PET 75");
-    assert_eq!(v["grade"]["by"], "otto");
+    assert_eq!((sp(&v, "outer"), sp(&v, "inner")), (75.0, 925.0));
+    assert_eq!((v["grade"]["name"].as_str(), v["grade"]["by"].as_str()), (Some("PET 75"), Some("otto")));
     assert!(v["loops"]["outer"]["ramp"].is_null() && v["loops"]["inner"]["ramp"].is_null(), "{v}");
-    // Back to 85 µm, then the cascade closed and the ramped grade applied: the outer loop ramps,
-    // the inner one follows it in CAS.
-    assert_eq!(t.call(&otto, M::POST, "/api/v1/grades/PET-85/apply", None).await.0, StatusCode::OK);
-    for (lp, mode) in [("inner", "AUTO"), ("inner", "CAS"), ("outer", "AUTO")] {
+    t.event_where("operator", |e| {
+        e["action"] == "grade"
+            && e["new"]
+                == "grade PET 75: thin 75 µm, thick 925 µm, ramp 0.05/min (outer setpoint for AUTO; inner at once)"
+    })
+    .await;
+    // The inner loop in AUTO (outer open): it ramps at the grade's relative rate.
+    assert_eq!(t.put("/api/v1/loops/inner/mode", json!({"mode": "AUTO"})).await.0, StatusCode::OK);
+    assert_eq!(apply_grade(&t, &otto, "PET-85", json!({})).await.0, StatusCode::OK);
+    let (s, v) = apply_grade(&t, &otto, "PET%2075", json!({})).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    assert_eq!(v["loops"]["inner"]["ramp"], json!({"target": 925.0, "rate_per_min": 0.05 * 925.0 / 75.0}), "{v}");
+    // Both or neither: a grade whose inner ramp would take more than a day changes nothing,
+    // not even the outer setpoint that alone would have been fine.
+    assert_eq!(
+        put_grade(&t, "SLOW", json!({"thin_um": 80.0, "thick_um": 1250.0, "ramp_per_min": 0.005})).await.0,
+        StatusCode::CREATED
+    );
+    let (s, v) = apply_grade(&t, &otto, "SLOW", json!({})).await;
+    assert_error(s, &v, StatusCode::BAD_REQUEST, "ramp_per_min");
+    let st = t.status().await;
+    assert_eq!(sp(&st, "outer"), 75.0, "the outer setpoint moved without the inner one");
+    assert_eq!(st["loops"]["inner"]["ramp"]["target"], 925.0);
+    assert_eq!(st["grade"]["name"], "PET 75");
+    t.event_where("operator", |e| {
+        e["action"] == "grade" && e["result"].as_str().unwrap_or("").starts_with("rejected") && e["user"] == "otto"
+    })
+    .await;
+    // What was confirmed is what is applied: a grade saved again since is refused.
+    let seen = json!({"confirmed": {"thin_um": 85.0, "thick_um": 1040.0}});
+    let (s, v) = apply_grade(&t, &otto, "PET-85", seen).await;
+    assert_error(s, &v, StatusCode::CONFLICT, "confirmed.thick_um");
+    let seen = json!({"confirmed": {"thin_um": 85.0, "thick_um": 1040.4, "ramp_per_min": 0.5}});
+    let (s, v) = apply_grade(&t, &otto, "PET-85", seen).await;
+    assert_error(s, &v, StatusCode::CONFLICT, "confirmed.ramp_per_min");
+
+    // The cascade closed and the grade applied: the outer loop ramps, the inner follows in CAS.
+    let seen = json!({"confirmed": {"thin_um": 85.0, "thick_um": 1040.4, "ramp_per_min": null}});
+    assert_eq!(apply_grade(&t, &otto, "PET-85", seen).await.0, StatusCode::OK);
+    for (lp, mode) in [("inner", "CAS"), ("outer", "AUTO")] {
         let (s, v) = t.put(&format!("/api/v1/loops/{lp}/mode"), json!({"mode": mode})).await;
         assert_eq!(s, StatusCode::OK, "{lp} {mode}: {v}");
     }
-    let (s, v) = t.call(&otto, M::POST, "/api/v1/grades/PET%2075/apply", None).await;
+    assert_eq!(t.status().await["grade"]["name"], "PET-85", "closing the cascade keeps the grade");
+    let (s, v) = apply_grade(&t, &otto, "PET%2075", json!({})).await;
     assert_eq!(s, StatusCode::OK, "{v}");
-    assert_eq!(v["loops"]["outer"]["ramp"], json!({"target": 75.0, "rate_per_min": 0.5}), "{v}");
+    assert_eq!(v["loops"]["outer"]["ramp"], json!({"target": 75.0, "rate_per_min": 0.05}), "{v}");
     assert!(v["loops"]["inner"]["ramp"].is_null());
-    t.event_where("operator", |e| {
-        e["action"] == "grade"
-            && e["old"] == "grade PET-85"
-            && e["new"] == "grade PET 75: thin 75 µm, thick 925 µm, ramp 0.5/min"
-    })
-    .await;
-    // It survives a restart (the ramp too).
+    // 10 µm at 0.05 µm/min: 200 min of line time (12 s here); under way after 0.3 µm.
+    t.status_until("the grade ramp under way", LONG_WAIT, |s| sp(s, "outer") < 84.7).await;
+    // It survives a restart, the ramp too.
     let dir = t.stop().await;
     let t = spawn_app_with(test_config(&dir, 1000.0), dir.clone()).await;
     let st = t.status_until("the modes back", LONG_WAIT, |s| s["loops"]["outer"]["mode"] == "AUTO").await;
     assert_eq!(st["grade"]["name"], "PET 75");
     assert_eq!(st["loops"]["outer"]["ramp"]["target"], 75.0, "{}", st["loops"]["outer"]);
-    // A setpoint set by hand: the grade is no longer in force, and the audit says so.
-    assert_eq!(t.put("/api/v1/loops/outer/setpoint", json!({"value": 80.0})).await.0, StatusCode::OK);
+    // Opening the cascade ends the ramp half-way: the grade is no longer in force, and an event
+    // says where the setpoints are.
+    assert_eq!(t.put("/api/v1/loops/outer/mode", json!({"mode": "MAN"})).await.0, StatusCode::OK);
     assert!(t.status().await["grade"].is_null());
-    t.event_where("operator", |e| {
-        e["action"] == "outer.setpoint" && e["new"] == "80 (grade PET 75 no longer in force)"
+    t.event_where("control", |e| {
+        e["message"].as_str().is_some_and(|m| m.starts_with("grade PET 75 no longer in force: thin setpoint 8"))
     })
     .await;
-    // Not while an experiment moves a setpoint; not a grade that does not exist.
+    // A setpoint set by hand ends it too, and the audit says so.
+    let otto = t.login("otto", "otto-password-1").await;
+    assert_eq!(apply_grade(&t, &otto, "PET-85", json!({})).await.0, StatusCode::OK);
+    assert_eq!(t.put("/api/v1/loops/outer/setpoint", json!({"value": 84.0})).await.0, StatusCode::OK);
+    assert!(t.status().await["grade"].is_null());
+    t.event_where("operator", |e| {
+        e["action"] == "outer.setpoint" && e["new"] == "84 (grade PET-85 no longer in force)"
+    })
+    .await;
+    // An experiment keeps the grade (it moves the setpoint around the grade's own), and no grade
+    // is applied while it runs: the refusal changes nothing.
+    assert_eq!(t.put("/api/v1/loops/outer/mode", json!({"mode": "AUTO"})).await.0, StatusCode::OK);
+    assert_eq!(apply_grade(&t, &otto, "PET-85", json!({})).await.0, StatusCode::OK);
     let exc = json!({"amplitude_pct": 0.5, "duration_s": 3600.0});
     let (s, v) = t.call(&t.token, M::POST, "/api/v1/loops/outer/excitation", Some(exc)).await;
     assert_eq!(s, StatusCode::CREATED, "{v}");
-    let (s, v) = t.call(&otto, M::POST, "/api/v1/grades/PET-85/apply", None).await;
+    let (s, v) = apply_grade(&t, &otto, "PET%2075", json!({})).await;
     assert_error(s, &v, StatusCode::CONFLICT, "name");
-    assert!(t.status().await["grade"].is_null(), "a refused grade changes nothing");
+    let st = t.status().await;
+    assert_eq!(st["grade"]["name"], "PET-85");
+    assert_eq!(st["excitation"]["base_sp"], 85.0);
+    assert!(st["loops"]["outer"]["ramp"].is_null(), "{}", st["loops"]["outer"]);
     assert_eq!(t.call(&t.token, M::DELETE, "/api/v1/loops/outer/excitation", None).await.0, StatusCode::OK);
-    let (s, v) = t.call(&otto, M::POST, "/api/v1/grades/PET-90/apply", None).await;
+    assert_eq!(t.status().await["grade"]["name"], "PET-85");
+    let (s, v) = apply_grade(&t, &otto, "PET-90", json!({})).await;
     assert_error(s, &v, StatusCode::NOT_FOUND, "name");
     // Deleted by an engineer; the operator cannot.
     assert_eq!(t.call(&otto, M::DELETE, "/api/v1/grades/PET-85", None).await.0, StatusCode::FORBIDDEN);
     assert_eq!(t.call(&t.token, M::DELETE, "/api/v1/grades/PET-85", None).await.0, StatusCode::NO_CONTENT);
     let (s, v) = t.call(&t.token, M::DELETE, "/api/v1/grades/PET-85", None).await;
     assert_error(s, &v, StatusCode::NOT_FOUND, "name");
-    assert_eq!(t.get("/api/v1/grades").await.as_array().unwrap().len(), 1);
+    assert_eq!(t.get("/api/v1/grades").await.as_array().unwrap().len(), 2);
     t.stop().await;
 }

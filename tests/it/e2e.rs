@@ -283,9 +283,10 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.click("#confirm-ok").await;
     b.wait("document.querySelector('#grade-now').textContent.startsWith('PET 85.2 (thin 85.2 µm')", 10).await;
     b.wait("(window.filmline.snap.loops.outer.ramp || {}).target === 85.2", 10).await;
+    b.screenshot("grade").await;
     b.fill(".faceplate[data-loop=outer] [data-k=sp-in]", "85").await;
     b.click(".faceplate[data-loop=outer] [data-k=sp-set]").await;
-    b.wait("document.querySelector('#grade-now').textContent === 'none (setpoints set by hand)'", 10).await;
+    b.wait("document.querySelector('#grade-now').textContent === 'none'", 10).await;
 
     // Trends from the historian.
     b.click(".tab[data-tab=trends]").await;
