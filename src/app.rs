@@ -103,6 +103,7 @@ impl Application {
         let latest = queries::latest_time(&db).await.map_err(db_err)?;
         let start_ms = latest.map_or(now, |t| (t + period_ms).max(now));
         let mut notes = Vec::new();
+        let mut ended_grade = None;
         let mut state: Option<PersistedState> = match queries::load_state(&db).await.map_err(db_err)? {
             Some((_, json)) => match serde_json::from_str(&json) {
                 Ok(s) => Some(s),
@@ -145,7 +146,11 @@ impl Application {
                 // to go on from setpoints that are not there (alarms and modes still resume).
                 if let Some(s) = state.as_mut() {
                     s.ramps = [None; 2];
-                    s.grade = None;
+                    if let Some(g) = s.grade.take() {
+                        let why = "the saved control state was not usable at start-up".to_string();
+                        ended_grade =
+                            Some(task::grade_event(start_ms, task::GradeChange::Ended { name: &g.name }, why));
+                    }
                 }
                 task::build_cascade(&cfg, None, cfg.sim.speed_initial_m_per_min).map_err(AppError::Other)?
             }
@@ -164,6 +169,9 @@ impl Application {
         let writer = tokio::spawn(writer::run(db.clone(), wcfg, hist_rx, writer_rx));
         for n in notes {
             let _ = hist_tx.try_send(Record::Event(EventRecord::system(start_ms, "system", n)));
+        }
+        if let Some(e) = ended_grade {
+            let _ = hist_tx.try_send(Record::Event(e));
         }
         let settings = TaskSettings { speedup: cfg.server.speedup, start_ms };
         let (runtime, timing, control) = task::spawn(

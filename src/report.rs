@@ -43,6 +43,25 @@ pub struct ReportInput<'a> {
 }
 
 impl<'a> ReportInput<'a> {
+    /// The samples in `[from_ms, to_ms)` (each series is in time order: no copy).
+    pub fn between(&self, from_ms: i64, to_ms: i64) -> Self {
+        let cut = |s: &'a Series| {
+            let a = s.partition_point(|p| p.0 < from_ms);
+            let b = s.partition_point(|p| p.0 < to_ms).max(a);
+            &s[a..b]
+        };
+        Self {
+            thin_pv: cut(self.thin_pv),
+            thin_sp: cut(self.thin_sp),
+            thick_pv: cut(self.thick_pv),
+            thick_sp: cut(self.thick_sp),
+            outer_mode: cut(self.outer_mode),
+            inner_mode: cut(self.inner_mode),
+            speed_cmd: cut(self.speed_cmd),
+            period_s: self.period_s,
+        }
+    }
+
     /// The series of [`SERIES_TAGS`], in that order (a missing one counts as empty).
     pub fn from_series(series: &'a [Vec<(i64, f64)>], period_s: f64) -> Self {
         let s = |k: usize| series.get(k).map_or(&[][..], Vec::as_slice);
@@ -96,6 +115,56 @@ pub struct Report {
     /// Total drum-speed travel, Σ|Δ command| between consecutive samples (m/min; not across a
     /// gap of more than two samples, such as a restart).
     pub speed_travel_m_per_min: f64,
+}
+
+/// A stretch of a period with one product grade in force.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct GradeRun {
+    /// Grade name.
+    pub name: String,
+    /// Start (ms; the period's start if the grade was in force before it).
+    pub from_ms: i64,
+    /// End (ms; the period's end if it is still in force).
+    pub to_ms: i64,
+    /// Control samples logged in it.
+    pub samples: usize,
+    /// Thin film against its setpoint.
+    pub thin: LoopKpi,
+    /// Thick sheet against the setpoint it followed.
+    pub thick: LoopKpi,
+}
+
+/// The stretches of `[from_ms, to_ms)` with a grade in force, in time order: `before` is the
+/// grade in force at `from_ms` (from the last change before it), `changes` the changes in the
+/// period in time order (`Some(name)`: that grade came into force, `None`: it ended). Each
+/// stretch is judged by [`build`] on its own samples.
+pub fn grade_runs(
+    input: &ReportInput<'_>,
+    (from_ms, to_ms): (i64, i64),
+    before: Option<&str>,
+    changes: &[(i64, Option<String>)],
+) -> Vec<GradeRun> {
+    let mut runs = Vec::new();
+    let mut open: Option<(&str, i64)> = before.map(|n| (n, from_ms));
+    let mut close = |open: Option<(&str, i64)>, end: i64| {
+        if let Some((name, start)) = open.filter(|&(_, start)| end > start) {
+            let r = build(&input.between(start, end));
+            runs.push(GradeRun {
+                name: name.to_string(),
+                from_ms: start,
+                to_ms: end,
+                samples: r.samples,
+                thin: r.thin,
+                thick: r.thick,
+            });
+        }
+    };
+    for (t, change) in changes.iter().filter(|(t, _)| (from_ms..to_ms).contains(t)) {
+        close(open, *t);
+        open = change.as_deref().map(|n| (n, *t));
+    }
+    close(open, to_ms);
+    runs
 }
 
 /// The values of `a` and `b` logged at the same sample times (a merge join: both in time order).
@@ -189,6 +258,43 @@ mod tests {
         assert!((r.cascade_closed - 0.75).abs() < 1e-12);
         assert!((r.speed_travel_m_per_min - 1.0).abs() < 1e-12);
         assert!(r.thin.mv.is_none());
+    }
+
+    #[test]
+    fn a_period_splits_into_the_stretches_of_each_grade() {
+        // One sample a minute for an hour, the thin film 1.2 % high from minute 30.
+        let t = |m: i64| m * 60_000;
+        let thin_pv: Vec<(i64, f64)> = (0..60).map(|m| (t(m), if m < 30 { 85.0 } else { 86.0 })).collect();
+        let sp: Vec<(i64, f64)> = (0..60).map(|m| (t(m), 85.0)).collect();
+        let mode: Vec<(i64, f64)> = (0..60).map(|m| (t(m), 1.0)).collect();
+        let input = ReportInput {
+            thin_pv: &thin_pv,
+            thin_sp: &sp,
+            thick_pv: &thin_pv,
+            thick_sp: &sp,
+            outer_mode: &mode,
+            inner_mode: &mode,
+            speed_cmd: &mode,
+            period_s: 60.0,
+        };
+        assert_eq!(input.between(t(10), t(20)).inner_mode.len(), 10);
+        assert!(input.between(t(20), t(10)).thin_pv.is_empty());
+        // A in force before the period, B from minute 20, ended at 40, A again from 50 (and a
+        // change before the period that is not counted twice).
+        let changes = [
+            (t(-5), Some("A".to_string())),
+            (t(20), Some("B".to_string())),
+            (t(40), None),
+            (t(50), Some("A".to_string())),
+        ];
+        let runs = grade_runs(&input, (t(0), t(60)), Some("A"), &changes);
+        let got: Vec<(&str, i64, i64, usize)> =
+            runs.iter().map(|r| (r.name.as_str(), r.from_ms, r.to_ms, r.samples)).collect();
+        assert_eq!(got, [("A", t(0), t(20), 20), ("B", t(20), t(40), 20), ("A", t(50), t(60), 10)]);
+        // B straddles the step at minute 30: half its time outside ±1 %.
+        assert!((runs[1].thin.within_1pct - 0.5).abs() < 1e-12, "{:?}", runs[1].thin);
+        assert_eq!(runs[0].thin.within_1pct, 1.0);
+        assert!(grade_runs(&input, (t(0), t(60)), None, &[]).is_empty());
     }
 
     #[test]

@@ -182,7 +182,7 @@ pub struct EventsQuery {
     pub order: Option<String>,
 }
 
-const KINDS: [&str; 8] = ["operator", "mode", "control", "measurement", "alarm", "system", "auth", "note"];
+const KINDS: [&str; 9] = ["operator", "mode", "control", "measurement", "alarm", "system", "auth", "note", "grade"];
 
 /// `GET /api/v1/events?since=…&kind=…&limit=…`.
 pub async fn events(
@@ -275,7 +275,31 @@ pub struct ReportDto {
     pub events: EventCounts,
     /// The operators' notes of the period, oldest first (at most [`REPORT_MAX_NOTES`]).
     pub notes: Vec<NoteDto>,
+    /// The stretches with a product grade in force, in time order, each with its own KPIs.
+    pub grades: Vec<GradeRunDto>,
 }
+
+/// One stretch of `grades` in a report.
+#[derive(Debug, Serialize)]
+pub struct GradeRunDto {
+    /// Grade.
+    pub name: String,
+    /// Start (RFC 3339; the period's start if it was in force before).
+    pub from: String,
+    /// End (RFC 3339; the period's end if still in force).
+    pub to: String,
+    /// Hours.
+    pub hours: f64,
+    /// Control samples logged.
+    pub samples: usize,
+    /// Thin film against its setpoint.
+    pub thin: crate::runner::kpi::LoopKpi,
+    /// Thick sheet against the setpoint it followed.
+    pub thick: crate::runner::kpi::LoopKpi,
+}
+
+/// Grade changes a report reads.
+pub const REPORT_MAX_GRADE_CHANGES: u32 = 10_000;
 
 /// Notes a report lists.
 pub const REPORT_MAX_NOTES: u32 = 500;
@@ -325,6 +349,39 @@ pub async fn report(
         .into_iter()
         .map(|e| NoteDto { time: rfc3339(e.t_ms), t_ms: e.t_ms, user: e.user, text: e.message })
         .collect();
+    // The grade in force at the start (its last change before), then its changes in the period.
+    let grade_events = |since_ms, until_ms, limit, newest_first| queries::EventFilter {
+        since_ms,
+        until_ms,
+        kinds: &["grade"],
+        limit,
+        newest_first,
+    };
+    let change = |e: &history::EventRecord| match e.action.as_deref() {
+        Some("in_force") => e.new.clone(),
+        _ => None,
+    };
+    let before = queries::events(&ctx.db, grade_events(i64::MIN, from_ms - 1, 1, true)).await.map_err(query_error)?;
+    let before = before.first().and_then(change);
+    let changes: Vec<(i64, Option<String>)> =
+        queries::events(&ctx.db, grade_events(from_ms, to_ms - 1, REPORT_MAX_GRADE_CHANGES, false))
+            .await
+            .map_err(query_error)?
+            .iter()
+            .map(|e| (e.t_ms, change(e)))
+            .collect();
+    let grades = crate::report::grade_runs(&input, (from_ms, to_ms), before.as_deref(), &changes)
+        .into_iter()
+        .map(|r| GradeRunDto {
+            from: rfc3339(r.from_ms),
+            to: rfc3339(r.to_ms),
+            hours: (r.to_ms - r.from_ms) as f64 / 3_600_000.0,
+            name: r.name,
+            samples: r.samples,
+            thin: r.thin,
+            thick: r.thick,
+        })
+        .collect();
     let modes = input.inner_mode;
     Ok(Json(ReportDto {
         from: rfc3339(from_ms),
@@ -334,6 +391,7 @@ pub async fn report(
         report,
         events,
         notes,
+        grades,
     })
     .into_response())
 }

@@ -1468,9 +1468,9 @@ impl Task {
                     None => format!("{v}"),
                 };
                 // A setpoint set by hand: the grade's setpoints are no longer what runs.
-                if r.is_ok() {
-                    if let Some(g) = self.grade.take() {
-                        new.push_str(&format!(" (grade {} no longer in force)", g.name));
+                if r.is_ok() && self.grade.is_some() {
+                    if let Some(g) = self.end_grade(t, format!("the {id} setpoint set by hand to {v}")) {
+                        new.push_str(&format!(" (grade {g} no longer in force)"));
                     }
                 }
                 (format!("{id}.setpoint"), old, new, r)
@@ -1617,8 +1617,9 @@ impl Task {
                     None => format!("no grade (thin {thin}, thick {thick})"),
                 };
                 let ramp = g.ramp_per_min.map_or("at once".to_string(), |r| format!("ramp {r}/min"));
-                let mut new = format!("grade {}: thin {} µm, thick {} µm, {ramp}", g.name, g.thin_um, g.thick_um);
-                let r = self.apply_grade(g).map(|did| new.push_str(&format!(" ({did})")));
+                let mut detail = format!("thin {} µm, thick {} µm, {ramp}", g.thin_um, g.thick_um);
+                let r = self.apply_grade(g).map(|did| detail.push_str(&format!(" ({did})")));
+                let new = format!("grade {}: {detail}", g.name);
                 if r.is_ok() {
                     for id in [LoopId::Outer, LoopId::Inner] {
                         self.drop_resume_ramp(id, "an operator applied a grade first");
@@ -1631,6 +1632,8 @@ impl Task {
                         applied_ms: t,
                         by: user.to_string(),
                     });
+                    let by = GradeChange::InForce { name: &g.name, by: user };
+                    self.record_event(grade_event(t, by, format!("{detail}, applied by {user}")));
                 }
                 ("grade".into(), old, new, r)
             }
@@ -1899,16 +1902,21 @@ impl Task {
         if outer_ok && inner_ok {
             return;
         }
-        let text = format!(
-            "grade {} no longer in force: thin setpoint {}, thick setpoint {} ({})",
-            g.name,
+        let why = format!(
+            "thin setpoint {}, thick setpoint {} ({})",
             c.setpoint(LoopId::Outer),
             c.setpoint(LoopId::Inner),
             if outer_ok { "the inner loop left it" } else { "the outer loop left it" }
         );
-        self.grade = None;
+        self.end_grade(t, why);
+    }
+
+    /// Ends the grade in force, with its `grade` event; returns its name.
+    fn end_grade(&mut self, t: i64, why: String) -> Option<String> {
+        let g = self.grade.take()?;
         self.state_dirty = true;
-        self.record_event(EventRecord::system(t, "control", text));
+        self.record_event(grade_event(t, GradeChange::Ended { name: &g.name }, why));
+        Some(g.name)
     }
 
     /// Forgets the ramp a restart would have resumed on `id`, with an event saying why.
@@ -1993,6 +2001,47 @@ impl Task {
             ),
         ));
         self.state_dirty = true;
+    }
+}
+
+/// A change of the grade in force, as a `grade` event.
+#[derive(Debug, Clone, Copy)]
+pub enum GradeChange<'a> {
+    /// `name` came into force, applied by `by`.
+    InForce {
+        /// Grade.
+        name: &'a str,
+        /// Who applied it.
+        by: &'a str,
+    },
+    /// `name` is no longer in force.
+    Ended {
+        /// Grade.
+        name: &'a str,
+    },
+}
+
+/// The history's record of a grade change (kind `grade`; action `in_force` with the grade as
+/// `new`, or `ended` with it as `old`): the report splits a period by these.
+pub fn grade_event(t_ms: i64, change: GradeChange<'_>, detail: String) -> EventRecord {
+    let (action, user, old, new, message) = match change {
+        GradeChange::InForce { name, by } => {
+            ("in_force", Some(by.to_string()), None, Some(name.to_string()), format!("grade {name} in force: {detail}"))
+        }
+        GradeChange::Ended { name } => {
+            ("ended", None, Some(name.to_string()), None, format!("grade {name} no longer in force: {detail}"))
+        }
+    };
+    EventRecord {
+        id: 0,
+        t_ms,
+        kind: "grade".into(),
+        user,
+        action: Some(action.into()),
+        old,
+        new,
+        result: None,
+        message,
     }
 }
 

@@ -1859,7 +1859,7 @@ async fn grades_are_kept_applied_whole_shown_while_in_force_and_survive_a_restar
     // says where the setpoints are.
     assert_eq!(t.put("/api/v1/loops/outer/mode", json!({"mode": "MAN"})).await.0, StatusCode::OK);
     assert!(t.status().await["grade"].is_null());
-    t.event_where("control", |e| {
+    t.event_where("grade", |e| {
         e["message"].as_str().is_some_and(|m| m.starts_with("grade PET 75 no longer in force: thin setpoint 8"))
     })
     .await;
@@ -1895,5 +1895,72 @@ async fn grades_are_kept_applied_whole_shown_while_in_force_and_survive_a_restar
     let (s, v) = t.call(&t.token, M::DELETE, "/api/v1/grades/PET-85", None).await;
     assert_error(s, &v, StatusCode::NOT_FOUND, "name");
     assert_eq!(t.get("/api/v1/grades").await.as_array().unwrap().len(), 2);
+    t.stop().await;
+}
+
+/// The report splits its period by the grade in force: each stretch with its own KPIs, the
+/// grade of before the period counted from the period's start, none where no grade ran.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_report_gives_each_grade_run_of_the_period_its_own_kpis() {
+    let t = spawn_app(1000.0).await;
+    for (name, thin) in [("A-85", 85.0), ("B-86", 86.0)] {
+        let (s, v) = put_grade(&t, name, json!({"thin_um": thin})).await;
+        assert_eq!(s, StatusCode::CREATED, "{v}");
+    }
+    t.wait_line(60.0).await;
+    let (s, v) = apply_grade(&t, &t.token, "A-85", json!({})).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    let a_at = v["t_ms"].as_i64().unwrap();
+    t.wait_line(600.0).await;
+    let (s, v) = apply_grade(&t, &t.token, "B-86", json!({})).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    let b_at = v["t_ms"].as_i64().unwrap();
+    t.wait_line(600.0).await;
+    // By hand: B ends, with a `grade` event saying how.
+    assert_eq!(t.put("/api/v1/loops/outer/setpoint", json!({"value": 85.5})).await.0, StatusCode::OK);
+    let ended = t.event_where("grade", |e| e["action"] == "ended" && e["old"] == "B-86").await;
+    assert_eq!(ended["message"], "grade B-86 no longer in force: the outer setpoint set by hand to 85.5");
+    let started = t.event_where("grade", |e| e["action"] == "in_force" && e["new"] == "A-85").await;
+    assert_eq!((started["t_ms"].as_i64(), started["user"].as_str()), (Some(a_at), Some("admin")));
+    let end_at = ended["t_ms"].as_i64().unwrap();
+    t.wait_line(300.0).await;
+    // The report waits for the historian; a period from before A to after B.
+    let q = |from: i64, to: i64| {
+        format!(
+            "/api/v1/report?from={}&to={}",
+            urlencode(&filmline::api::rfc3339(from)),
+            urlencode(&filmline::api::rfc3339(to))
+        )
+    };
+    let to = end_at + 240_000;
+    let mut r = Value::Null;
+    for _ in 0..200 {
+        r = t.get(&q(a_at - 30_000, to)).await;
+        if r["last_sample"].as_str().is_some_and(|l| filmline::api::parse_rfc3339("t", l).unwrap() >= to - 15_000) {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let runs = r["grades"].as_array().unwrap();
+    let got: Vec<(&str, &str, &str)> = runs
+        .iter()
+        .map(|g| (g["name"].as_str().unwrap(), g["from"].as_str().unwrap(), g["to"].as_str().unwrap()))
+        .collect();
+    let iso = filmline::api::rfc3339;
+    assert_eq!(
+        got,
+        [("A-85", iso(a_at).as_str(), iso(b_at).as_str()), ("B-86", iso(b_at).as_str(), iso(end_at).as_str())]
+    );
+    for g in runs {
+        // At least the 10 min waited; one 15-s sample per tick in it (ticks a stall skipped
+        // have none).
+        let (n, minutes) = (g["samples"].as_f64().unwrap(), g["hours"].as_f64().unwrap() * 60.0);
+        assert!(minutes >= 10.0 && n >= 30.0 && n <= minutes * 4.0 + 1.0, "{g}");
+        assert!(g["thin"]["samples"].as_u64().unwrap() > 0, "{g}");
+    }
+    // A period starting inside A counts A from the period's start.
+    let r = t.get(&q(a_at + 120_000, b_at)).await;
+    assert_eq!(r["grades"][0]["from"], iso(a_at + 120_000));
+    assert_eq!(r["grades"].as_array().unwrap().len(), 1);
     t.stop().await;
 }

@@ -440,6 +440,8 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.wait("document.querySelector('#rep-table tbody').textContent.includes('within ±1 %')", 10).await;
     b.wait("document.querySelector('#rep-other').textContent.includes('cascade closed')", 10).await;
     b.wait("document.querySelector('#rep-notes tbody').textContent.includes('die bolts 12-14 adjusted')", 10).await;
+    // The grade applied earlier, ended by the setpoint set by hand, is a run of its own.
+    b.wait("document.querySelector('#rep-grades tbody').textContent.startsWith('PET 85.2')", 10).await;
     b.screenshot("report").await;
 
     // A viewer has no Users tab, but changes their own password.
