@@ -103,7 +103,8 @@ impl Application {
         let latest = queries::latest_time(&db).await.map_err(db_err)?;
         let start_ms = latest.map_or(now, |t| (t + period_ms).max(now));
         let mut notes = Vec::new();
-        let mut ended_grade = None;
+        // Why a grade in force before the restart would not be after it.
+        let mut grade_lost = "the saved control state has none";
         let mut state: Option<PersistedState> = match queries::load_state(&db).await.map_err(db_err)? {
             Some((_, json)) => match serde_json::from_str(&json) {
                 Ok(s) => Some(s),
@@ -111,6 +112,7 @@ impl Application {
                     notes.push(format!(
                         "saved control state ignored (unreadable: {e}); starting from the configuration"
                     ));
+                    grade_lost = "the saved control state was unreadable at start-up";
                     None
                 }
             },
@@ -146,11 +148,8 @@ impl Application {
                 // to go on from setpoints that are not there (alarms and modes still resume).
                 if let Some(s) = state.as_mut() {
                     s.ramps = [None; 2];
-                    if let Some(g) = s.grade.take() {
-                        let why = "the saved control state was not usable at start-up".to_string();
-                        ended_grade =
-                            Some(task::grade_event(start_ms, task::GradeChange::Ended { name: &g.name }, why));
-                    }
+                    s.grade = None;
+                    grade_lost = "the saved control state was not usable at start-up";
                 }
                 task::build_cascade(&cfg, None, cfg.sim.speed_initial_m_per_min).map_err(AppError::Other)?
             }
@@ -170,7 +169,10 @@ impl Application {
         for n in notes {
             let _ = hist_tx.try_send(Record::Event(EventRecord::system(start_ms, "system", n)));
         }
-        if let Some(e) = ended_grade {
+        // The history's grade timeline (the report's runs) agrees with the grade the task starts
+        // with, whatever became of the saved state.
+        let starting = state.as_ref().and_then(|s| s.grade.as_ref());
+        for e in grade_consistency(&db, start_ms, starting, grade_lost).await.map_err(db_err)? {
             let _ = hist_tx.try_send(Record::Event(e));
         }
         let settings = TaskSettings { speedup: cfg.server.speedup, start_ms };
@@ -303,4 +305,41 @@ async fn listen(bind: &str, send_buffer: u32) -> std::io::Result<tokio::net::Tcp
         }
     }
     Err(last.unwrap_or_else(|| std::io::Error::new(std::io::ErrorKind::AddrNotAvailable, "no address to bind")))
+}
+
+/// The `grade` events that make the history's last grade change agree with the grade the
+/// control task starts with (`starting`): an `ended` for a grade the history has in force but
+/// the task has not (`lost` says why), an `in_force` for one the history does not have.
+async fn grade_consistency(
+    db: &Db,
+    start_ms: i64,
+    starting: Option<&task::AppliedGrade>,
+    lost: &str,
+) -> Result<Vec<EventRecord>, crate::history::HistoryError> {
+    let filter = queries::EventFilter {
+        since_ms: i64::MIN,
+        until_ms: i64::MAX,
+        kinds: &["grade"],
+        limit: 1,
+        newest_first: true,
+    };
+    let last = queries::events(db, filter).await?;
+    let in_history = last.first().filter(|e| e.action.as_deref() == Some("in_force")).and_then(|e| e.new.clone());
+    let mut out = Vec::new();
+    match (&in_history, starting) {
+        (Some(h), Some(g)) if *h == g.name => {}
+        (Some(h), _) => {
+            let why = match starting {
+                Some(g) => format!("the saved control state has grade {} in force instead", g.name),
+                None => lost.to_string(),
+            };
+            out.push(task::grade_event(start_ms, task::GradeChange::Ended { name: h, by: None }, why));
+        }
+        (None, _) => {}
+    }
+    if let Some(g) = starting.filter(|g| in_history.as_deref() != Some(g.name.as_str())) {
+        let by = task::GradeChange::InForce { name: &g.name, by: &g.by };
+        out.push(task::grade_event(start_ms, by, "from the saved control state at start-up".to_string()));
+    }
+    Ok(out)
 }

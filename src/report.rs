@@ -295,6 +295,25 @@ mod tests {
         assert!((runs[1].thin.within_1pct - 0.5).abs() < 1e-12, "{:?}", runs[1].thin);
         assert_eq!(runs[0].thin.within_1pct, 1.0);
         assert!(grade_runs(&input, (t(0), t(60)), None, &[]).is_empty());
+        let spans = |before: Option<&str>, changes: &[(i64, Option<String>)]| -> Vec<(String, i64, i64)> {
+            grade_runs(&input, (t(0), t(60)), before, changes)
+                .into_iter()
+                .map(|r| (r.name, r.from_ms, r.to_ms))
+                .collect()
+        };
+        let s = |n: &str| Some(n.to_string());
+        let run = |n: &str, a: i64, b: i64| (n.to_string(), t(a), t(b));
+        // In force before, no change: the whole period.
+        assert_eq!(spans(Some("A"), &[]), [run("A", 0, 60)]);
+        // Ended then replaced at the same instant, or replaced directly: the same two runs.
+        assert_eq!(spans(Some("A"), &[(t(30), None), (t(30), s("B"))]), [run("A", 0, 30), run("B", 30, 60)]);
+        assert_eq!(spans(Some("A"), &[(t(30), s("B"))]), [run("A", 0, 30), run("B", 30, 60)]);
+        // Applied and ended at the same instant: no run; an end after an end changes nothing.
+        assert_eq!(spans(None, &[(t(10), s("B")), (t(10), None), (t(20), None)]), []);
+        // The same grade applied again: two runs of it.
+        assert_eq!(spans(None, &[(t(10), s("A")), (t(40), s("A"))]), [run("A", 10, 40), run("A", 40, 60)]);
+        // A change exactly at the period's start replaces the grade of before without a run of it.
+        assert_eq!(spans(Some("A"), &[(t(0), s("B"))]), [run("B", 0, 60)]);
     }
 
     #[test]

@@ -1148,9 +1148,11 @@ async function loadReport() {
     `${iso(Date.parse(r.from))} … ${iso(Date.parse(r.to))} · ${r.samples} control samples\n` +
     `cascade closed ${pct(r.cascade_closed)} · inner MAN ${pct(m.inner.MAN)} AUTO ${pct(m.inner.AUTO)} CAS ${pct(m.inner.CAS)} · outer MAN ${pct(m.outer.MAN)} AUTO ${pct(m.outer.AUTO)}\n` +
     `drum-speed travel ${fmt(r.speed_travel_m_per_min, 2)} m/min · events: ${kinds} · refused requests ${r.events.rejected}`;
+  // A loop without a good sample in the run has no KPI, not a 0 %.
+  const within = (k) => (k.samples ? `${fmt(100 * k.within_1pct, 2)} %` : "—");
   $("#rep-grades tbody").innerHTML = r.grades.length
-    ? r.grades.map((g) => `<tr><td>${escapeHtml(g.name)}</td><td>${escapeHtml(g.from)}</td><td>${escapeHtml(g.to)}</td><td>${fmt(g.hours, 2)}</td>` +
-        `<td>${fmt(100 * g.thin.within_1pct, 2)} %</td><td>${fmt(g.thin.two_sigma_pct, 3)} %</td><td>${fmt(100 * g.thick.within_1pct, 2)} %</td><td>${g.samples}</td></tr>`).join("")
+    ? r.grades.map((g) => `<tr><td>${escapeHtml(g.name)}</td><td>${iso(Date.parse(g.from))}</td><td>${iso(Date.parse(g.to))}</td><td>${fmt(g.hours, 2)}</td>` +
+        `<td>${within(g.thin)}</td><td>${g.thin.samples ? `${fmt(g.thin.two_sigma_pct, 3)} %` : "—"}</td><td>${within(g.thick)}</td><td>${g.samples}</td></tr>`).join("")
     : '<tr><td colspan="8" class="muted">no product grade was in force in this period</td></tr>';
   $("#rep-notes tbody").innerHTML = r.notes.length
     ? r.notes.map((n) => `<tr><td>${escapeHtml(n.time)}</td><td>${escapeHtml(n.user || "")}</td><td class="text">${escapeHtml(n.text)}</td></tr>`).join("") +

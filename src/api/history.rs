@@ -364,13 +364,21 @@ pub async fn report(
     let before = queries::events(&ctx.db, grade_events(i64::MIN, from_ms - 1, 1, true)).await.map_err(query_error)?;
     let before = before.first().and_then(change);
     let changes: Vec<(i64, Option<String>)> =
-        queries::events(&ctx.db, grade_events(from_ms, to_ms - 1, REPORT_MAX_GRADE_CHANGES, false))
+        queries::events(&ctx.db, grade_events(from_ms, to_ms - 1, REPORT_MAX_GRADE_CHANGES + 1, false))
             .await
             .map_err(query_error)?
             .iter()
             .map(|e| (e.t_ms, change(e)))
             .collect();
-    let grades = crate::report::grade_runs(&input, (from_ms, to_ms), before.as_deref(), &changes)
+    if changes.len() > REPORT_MAX_GRADE_CHANGES as usize {
+        return Err(ApiError::invalid(
+            "from",
+            format!("more than {REPORT_MAX_GRADE_CHANGES} grade changes in the period; ask for a shorter one"),
+        ));
+    }
+    // A run still in force ends now, not at a `to` in the future.
+    let now_ms = ctx.runtime.snapshot.borrow().t_ms + 1;
+    let grades = crate::report::grade_runs(&input, (from_ms, to_ms.min(now_ms)), before.as_deref(), &changes)
         .into_iter()
         .map(|r| GradeRunDto {
             from: rfc3339(r.from_ms),

@@ -128,7 +128,12 @@ pub const ROUTES: &[(&str, &str, &str, &str)] = &[
     ("GET", "/api/v1/history", "viewer", "Downsampled trends of tags"),
     ("GET", "/api/v1/history.csv", "viewer", "The same as CSV"),
     ("GET", "/api/v1/events", "viewer", "Audit trail and system events"),
-    ("GET", "/api/v1/report", "viewer", "Production report of a period: thickness KPIs, mode shares, events"),
+    (
+        "GET",
+        "/api/v1/report",
+        "viewer",
+        "Production report of a period: thickness KPIs, per grade too, mode shares, events",
+    ),
     ("POST", "/api/v1/notes", "operator", "A note in the shift log (on the trends and in the report)"),
     ("GET", "/api/v1/alarms", "viewer", "Alarms not in the normal state"),
     ("GET", "/api/v1/profile", "viewer", "Latest cross-direction profile of each gauge"),

@@ -138,10 +138,15 @@ pub struct EventFilter<'a> {
 /// Events as `filter` says.
 pub async fn events(db: &Db, filter: EventFilter<'_>) -> Result<Vec<EventRecord>, HistoryError> {
     // The kinds as one comma-separated parameter: `,a,b,` contains `,kind,`.
-    let kinds = (!filter.kinds.is_empty()).then(|| format!(",{},", filter.kinds.join(",")));
+    // One kind: `kind = ?`, so the (kind, t_ms) index serves it.
+    let (kinds, kind_clause) = match filter.kinds {
+        [] => (None, "?3 IS NULL"),
+        [one] => (Some(one.to_string()), "kind = ?3"),
+        many => (Some(format!(",{},", many.join(","))), "instr(?3, ',' || kind || ',') > 0"),
+    };
     let sql = format!(
         "SELECT id, t_ms, kind, user, action, old, new, result, message FROM events \
-         WHERE t_ms >= ?1 AND t_ms <= ?2 AND (?3 IS NULL OR instr(?3, ',' || kind || ',') > 0) \
+         WHERE t_ms >= ?1 AND t_ms <= ?2 AND {kind_clause} \
          ORDER BY {} LIMIT ?4",
         if filter.newest_first { "t_ms DESC, id DESC" } else { "t_ms, id" }
     );

@@ -1469,7 +1469,7 @@ impl Task {
                 };
                 // A setpoint set by hand: the grade's setpoints are no longer what runs.
                 if r.is_ok() && self.grade.is_some() {
-                    if let Some(g) = self.end_grade(t, format!("the {id} setpoint set by hand to {v}")) {
+                    if let Some(g) = self.end_grade(t, format!("the {id} setpoint set by hand to {v}"), Some(user)) {
                         new.push_str(&format!(" (grade {g} no longer in force)"));
                     }
                 }
@@ -1621,9 +1621,8 @@ impl Task {
                 let r = self.apply_grade(g).map(|did| detail.push_str(&format!(" ({did})")));
                 let new = format!("grade {}: {detail}", g.name);
                 if r.is_ok() {
-                    for id in [LoopId::Outer, LoopId::Inner] {
-                        self.drop_resume_ramp(id, "an operator applied a grade first");
-                    }
+                    // (No restart resume is pending: `apply_grade` refuses then.)
+                    self.end_grade(t, format!("replaced by grade {}", g.name), Some(user));
                     self.grade = Some(AppliedGrade {
                         name: g.name.clone(),
                         thin_um: g.thin_um,
@@ -1906,16 +1905,21 @@ impl Task {
             "thin setpoint {}, thick setpoint {} ({})",
             c.setpoint(LoopId::Outer),
             c.setpoint(LoopId::Inner),
-            if outer_ok { "the inner loop left it" } else { "the outer loop left it" }
+            match (outer_ok, inner_ok) {
+                (true, _) => "the inner loop left it",
+                (false, true) => "the outer loop left it",
+                (false, false) => "both loops left it",
+            }
         );
-        self.end_grade(t, why);
+        self.end_grade(t, why, None);
     }
 
-    /// Ends the grade in force, with its `grade` event; returns its name.
-    fn end_grade(&mut self, t: i64, why: String) -> Option<String> {
+    /// Ends the grade in force, with its `grade` event (`by` the operator who did); returns its
+    /// name.
+    fn end_grade(&mut self, t: i64, why: String, by: Option<&str>) -> Option<String> {
         let g = self.grade.take()?;
         self.state_dirty = true;
-        self.record_event(grade_event(t, GradeChange::Ended { name: &g.name }, why));
+        self.record_event(grade_event(t, GradeChange::Ended { name: &g.name, by }, why));
         Some(g.name)
     }
 
@@ -2018,6 +2022,8 @@ pub enum GradeChange<'a> {
     Ended {
         /// Grade.
         name: &'a str,
+        /// Who ended it, if an operator did.
+        by: Option<&'a str>,
     },
 }
 
@@ -2028,9 +2034,13 @@ pub fn grade_event(t_ms: i64, change: GradeChange<'_>, detail: String) -> EventR
         GradeChange::InForce { name, by } => {
             ("in_force", Some(by.to_string()), None, Some(name.to_string()), format!("grade {name} in force: {detail}"))
         }
-        GradeChange::Ended { name } => {
-            ("ended", None, Some(name.to_string()), None, format!("grade {name} no longer in force: {detail}"))
-        }
+        GradeChange::Ended { name, by } => (
+            "ended",
+            by.map(str::to_string),
+            Some(name.to_string()),
+            None,
+            format!("grade {name} no longer in force: {detail}"),
+        ),
     };
     EventRecord {
         id: 0,

@@ -440,7 +440,9 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.wait("document.querySelector('#rep-table tbody').textContent.includes('within ±1 %')", 10).await;
     b.wait("document.querySelector('#rep-other').textContent.includes('cascade closed')", 10).await;
     b.wait("document.querySelector('#rep-notes tbody').textContent.includes('die bolts 12-14 adjusted')", 10).await;
-    // The grade applied earlier, ended by the setpoint set by hand, is a run of its own.
+    // The grade applied earlier, ended by the setpoint set by hand, is a run of its own (in the
+    // last day: at this speed-up a shift may not reach back to it).
+    b.eval("(() => { const s = document.querySelector('#rep-period'); s.value = '86400'; s.dispatchEvent(new Event('change')); })()").await;
     b.wait("document.querySelector('#rep-grades tbody').textContent.startsWith('PET 85.2')", 10).await;
     b.screenshot("report").await;
 
