@@ -430,6 +430,10 @@ pub struct PersistedState {
     /// The product grade in force.
     #[serde(default)]
     pub grade: Option<AppliedGrade>,
+    /// After an experiment: the amplitude the deviation alarms still allow, and until when
+    /// (line time, ms), so a restart while the loop settles raises no false alarm.
+    #[serde(default)]
+    pub settling: Option<(f64, i64)>,
 }
 
 /// One loop's persisted state.
@@ -625,7 +629,7 @@ pub fn spawn(
         performance: [PERF_INNER, PERF_OUTER].map(|(w, min, order)| PerformanceMonitor::new(w, min, order)),
         excitation: None,
         ident_before_pi: resume.and_then(|s| s.identification_before_pi),
-        settling: None,
+        settling: resume.and_then(|s| s.settling),
         last_ramp: [None; 2],
         grade: resume.and_then(|s| s.grade.clone()),
         state_dirty: false,
@@ -1269,6 +1273,7 @@ impl Task {
                 [LoopId::Outer, LoopId::Inner].map(|id| c.ramp(id))
             },
             grade: self.grade.clone(),
+            settling: self.settling.filter(|&(_, until)| until > self.now_ms()),
         };
         match serde_json::to_string(&state) {
             Ok(json) => self.send_history(Record::State { t_ms: self.now_ms(), json }),

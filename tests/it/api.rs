@@ -2015,3 +2015,34 @@ async fn a_grade_lost_with_an_unreadable_saved_state_ends_at_the_restart() {
     assert_eq!(ev.as_array().unwrap().len(), 2, "one in_force, one ended: {ev:#}");
     t.stop().await;
 }
+
+/// The deviation alarms' allowance after an experiment (while the loop settles back) is part of
+/// the saved state: a restart in that window does not forget it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_alarm_allowance_after_an_experiment_is_saved_with_the_state() {
+    use reqwest::Method as M;
+    use sqlx::Connection;
+    let dir = temp_dir("settling");
+    // Slow enough that the stop comes well inside the 105-s window (5 s here).
+    let t = spawn_app_with(test_config(&dir, 20.0), dir.clone()).await;
+    t.wait_line(30.0).await;
+    assert_eq!(t.put("/api/v1/loops/inner/mode", json!({"mode": "AUTO"})).await.0, StatusCode::OK);
+    let exc = json!({"amplitude_pct": 1.5, "duration_s": 1800.0});
+    assert_eq!(t.call(&t.token, M::POST, "/api/v1/loops/inner/excitation", Some(exc)).await.0, StatusCode::CREATED);
+    t.wait_line(30.0).await;
+    assert_eq!(t.call(&t.token, M::DELETE, "/api/v1/loops/inner/excitation", None).await.0, StatusCode::OK);
+    let stopped = t.status().await["t_ms"].as_i64().unwrap();
+    let dir = t.stop().await;
+    let mut c = sqlx::SqliteConnection::connect_with(
+        &sqlx::sqlite::SqliteConnectOptions::new().filename(dir.join("filmline.db")),
+    )
+    .await
+    .unwrap();
+    let json: String = sqlx::query_scalar("SELECT json FROM control_state").fetch_one(&mut c).await.unwrap();
+    c.close().await.unwrap();
+    let state: Value = serde_json::from_str(&json).unwrap();
+    // Amplitude 1.5 %, until the inner loop's delay + N2 samples after the stop.
+    assert_eq!(state["settling"][0], 1.5, "{}", state["settling"]);
+    let until = state["settling"][1].as_i64().unwrap();
+    assert!(until > stopped && until <= stopped + (3 + 4 + 1) * 15_000, "{until} vs {stopped}");
+}
