@@ -1410,7 +1410,7 @@ impl Task {
             message,
         });
         self.note_ramp_ends(t);
-        self.check_grade(t);
+        self.check_grade(t + AFTER_TICK_MS);
         if result.is_ok() || self.state_dirty {
             self.persist();
         }
@@ -1474,7 +1474,9 @@ impl Task {
                 };
                 // A setpoint set by hand: the grade's setpoints are no longer what runs.
                 if r.is_ok() && self.grade.is_some() {
-                    if let Some(g) = self.end_grade(t, format!("the {id} setpoint set by hand to {v}"), Some(user)) {
+                    if let Some(g) =
+                        self.end_grade(t + AFTER_TICK_MS, format!("the {id} setpoint set by hand to {v}"), Some(user))
+                    {
                         new.push_str(&format!(" (grade {g} no longer in force)"));
                     }
                 }
@@ -1627,7 +1629,7 @@ impl Task {
                 let new = format!("grade {}: {detail}", g.name);
                 if r.is_ok() {
                     // (No restart resume is pending: `apply_grade` refuses then.)
-                    self.end_grade(t, format!("replaced by grade {}", g.name), Some(user));
+                    self.end_grade(t + AFTER_TICK_MS, format!("replaced by grade {}", g.name), Some(user));
                     self.grade = Some(AppliedGrade {
                         name: g.name.clone(),
                         thin_um: g.thin_um,
@@ -1637,7 +1639,7 @@ impl Task {
                         by: user.to_string(),
                     });
                     let by = GradeChange::InForce { name: &g.name, by: user };
-                    self.record_event(grade_event(t, by, format!("{detail}, applied by {user}")));
+                    self.record_event(grade_event(t + AFTER_TICK_MS, by, format!("{detail}, applied by {user}")));
                 }
                 ("grade".into(), old, new, r)
             }
@@ -2012,6 +2014,12 @@ impl Task {
         self.state_dirty = true;
     }
 }
+
+/// How much after its tick's time a command's grade change is stamped: a command comes after
+/// the sample its tick logged (line time moves per tick), so the report's runs, split at the
+/// change, count that sample with the grade before it. A change found in a tick is stamped at
+/// the tick: its sample already has the new setpoints.
+const AFTER_TICK_MS: i64 = 1;
 
 /// A change of the grade in force, as a `grade` event.
 #[derive(Debug, Clone, Copy)]

@@ -1930,10 +1930,12 @@ async fn the_report_gives_each_grade_run_of_the_period_its_own_kpis() {
     let replaced = t.event_where("grade", |e| e["action"] == "ended" && e["old"] == "A-85").await;
     assert_eq!(
         (replaced["t_ms"].as_i64(), replaced["message"].as_str()),
-        (Some(b_at), Some("grade A-85 no longer in force: replaced by grade B-86"))
+        (Some(b_at + 1), Some("grade A-85 no longer in force: replaced by grade B-86"))
     );
     assert_eq!(ended["user"], "admin", "ended by hand: by whom");
-    assert_eq!((started["t_ms"].as_i64(), started["user"].as_str()), (Some(a_at), Some("admin")));
+    // A command's grade change is stamped just after its tick's sample (which still had the grade
+    // before).
+    assert_eq!((started["t_ms"].as_i64(), started["user"].as_str()), (Some(a_at + 1), Some("admin")));
     let end_at = ended["t_ms"].as_i64().unwrap();
     t.wait_line(300.0).await;
     // The report waits for the historian; a period from before A to after B.
@@ -1961,10 +1963,8 @@ async fn the_report_gives_each_grade_run_of_the_period_its_own_kpis() {
         .map(|g| (g["name"].as_str().unwrap(), g["from"].as_str().unwrap(), g["to"].as_str().unwrap()))
         .collect();
     let iso = filmline::api::rfc3339;
-    assert_eq!(
-        got,
-        [("A-85", iso(a_at).as_str(), iso(b_at).as_str()), ("B-86", iso(b_at).as_str(), iso(end_at).as_str())]
-    );
+    let (a, b) = (iso(a_at + 1), iso(b_at + 1));
+    assert_eq!(got, [("A-85", a.as_str(), b.as_str()), ("B-86", b.as_str(), iso(end_at).as_str())]);
     for g in runs {
         // At least the 10 min waited; one 15-s sample per tick in it (ticks a stall skipped
         // have none).
