@@ -566,7 +566,10 @@ function makeChart(id) {
 
 /// The events the trends mark: notes, mode changes (an operator's or forced), and operators'
 /// changes that took effect.
-const markedEvent = (e) => e.kind === "note" || e.kind === "mode" || (e.kind === "operator" && e.result === "ok");
+// (A grade an operator applied or ended shows as their action; one the line ended, a shed
+// cutting its ramp short, as its own `grade` event.)
+const markedEvent = (e) => e.kind === "note" || e.kind === "mode" || (e.kind === "operator" && e.result === "ok") ||
+  (e.kind === "grade" && !e.user);
 /// A marker's line: notes solid, mode changes dashed, other changes dotted (never colour alone).
 const markerDash = (e) =>
   e.kind === "note" ? [] : e.kind === "mode" || (e.action || "").endsWith(".mode") ? [6, 4] : [2, 3];
@@ -607,7 +610,7 @@ async function loadTrendEvents(from, to, token) {
   try {
     // Live: everything up to now (an event newer than the last status is not left out).
     const until = S.trend.live ? "" : `&until=${encodeURIComponent(iso(to))}`;
-    const q = `since=${encodeURIComponent(iso(from))}${until}&kind=note,mode,operator&limit=1000&order=desc`;
+    const q = `since=${encodeURIComponent(iso(from))}${until}&kind=note,mode,operator,grade&limit=1000&order=desc`;
     const list = (await api("GET", `/api/v1/events?${q}`)).filter(markedEvent);
     if (token !== S.trend.token) return;
     // Live events that arrived meanwhile may not be written yet: kept.
