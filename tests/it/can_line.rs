@@ -17,12 +17,25 @@ async fn start_hub() -> (String, Arc<HubStats>, watch::Sender<bool>) {
 }
 
 async fn start_hub_at(addr: &str) -> (String, Arc<HubStats>, watch::Sender<bool>) {
-    let listener = tokio::net::TcpListener::bind(addr).await.unwrap();
+    let listener = bind(addr).await;
     let addr = listener.local_addr().unwrap().to_string();
     let stats = Arc::new(HubStats::default());
     let (tx, rx) = watch::channel(false);
     tokio::spawn(socketcand::hub(listener, stats.clone(), rx));
     (addr, stats, tx)
+}
+
+/// A listener on `addr`. The same address again after a hub stopped: its task may not have let
+/// go of the port yet, so a refused bind is retried for a while (the suite shares two cores).
+async fn bind(addr: &str) -> tokio::net::TcpListener {
+    for _ in 0..100 {
+        match tokio::net::TcpListener::bind(addr).await {
+            Ok(l) => return l,
+            Err(e) if e.kind() == std::io::ErrorKind::AddrInUse => tokio::time::sleep(Duration::from_millis(50)).await,
+            Err(e) => panic!("bind {addr}: {e}"),
+        }
+    }
+    panic!("{addr} still in use after 5 s");
 }
 
 /// The line of `scenarios/nominal.toml` (its simulator settings, seed and noise) as CAN nodes.
@@ -449,7 +462,7 @@ async fn a_restarted_hub_is_reconnected_and_nothing_stale_is_sent_after() {
     assert!(a.stats.counts().last_error.is_some_and(|e| e.contains("closed")), "{:?}", a.stats.counts());
     // A gateway that accepts but never answers the handshake: the port stays in its connect
     // attempt, and what is sent meanwhile is dropped and counted there, not queued for later.
-    let silent = tokio::net::TcpListener::bind(&addr).await.unwrap();
+    let silent = bind(&addr).await;
     let hold = tokio::spawn(async move {
         let mut held = Vec::new();
         while let Ok((sock, _)) = silent.accept().await {
