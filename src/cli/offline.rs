@@ -78,11 +78,43 @@ pub struct CompareArgs {
     #[arg(long)]
     pub json: bool,
     /// Seed of every random process instead of each scenario's.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "seeds")]
     pub seed: Option<u64>,
+    /// Run each scenario once per seed (`1-8`, or `1,4,9`; at most 100) and print the spread of
+    /// CGPC against the PI cascade instead of one draw.
+    #[arg(long, value_parser = parse_seeds, conflicts_with = "plot")]
+    pub seeds: Option<Seeds>,
     /// Configuration file instead of the shipped `config/default.toml`.
     #[arg(long)]
     pub config: Option<PathBuf>,
+}
+
+/// Seeds for a sweep.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Seeds(pub Vec<u64>);
+
+/// Most seeds in one sweep.
+pub const MAX_SEEDS: usize = 100;
+
+fn parse_seeds(s: &str) -> Result<Seeds, String> {
+    let num = |t: &str| t.trim().parse::<u64>().map_err(|_| format!("`{t}` is not a seed (a whole number ≥ 0)"));
+    let seeds: Vec<u64> = match s.split_once('-') {
+        Some((a, b)) => {
+            let (a, b) = (num(a)?, num(b)?);
+            if b < a {
+                return Err(format!("the range {a}-{b} is empty"));
+            }
+            if b - a >= MAX_SEEDS as u64 {
+                return Err(format!("at most {MAX_SEEDS} seeds"));
+            }
+            (a..=b).collect()
+        }
+        None => s.split(',').map(num).collect::<Result<_, _>>()?,
+    };
+    if seeds.len() > MAX_SEEDS {
+        return Err(format!("at most {MAX_SEEDS} seeds"));
+    }
+    Ok(Seeds(seeds))
 }
 
 fn parse_duration(s: &str) -> Result<Seconds, String> {
@@ -151,6 +183,33 @@ pub fn run_simulate(args: &SimulateArgs) -> Result<(), ArgError> {
 pub fn run_compare(args: &CompareArgs) -> Result<(), ArgError> {
     let base = base_config(args.config.as_deref())?;
     let mut stdout = std::io::stdout().lock();
+    if let Some(seeds) = &args.seeds {
+        let files = match &args.scenario {
+            Some(p) => vec![p.clone()],
+            None => scenario_files(&args.dir)?,
+        };
+        let mut sweeps = Vec::new();
+        for f in &files {
+            let mut runs = Vec::new();
+            for &seed in &seeds.0 {
+                let s = load_scenario(f, &base, Some(seed))?;
+                let mut reports = Vec::new();
+                for kind in ControllerKind::ALL {
+                    reports.push(run_one(&s, kind, args.duration, false)?.report);
+                }
+                runs.push(reports);
+            }
+            let file = f.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            sweeps.push((file, runs));
+        }
+        let res = if args.json {
+            let flat: Vec<&RunReport> = sweeps.iter().flat_map(|(_, r)| r.iter().flatten()).collect();
+            writeln!(stdout, "{}", serde_json::to_string(&flat).unwrap_or_default())
+        } else {
+            write_sweep(&mut stdout, &sweeps)
+        };
+        return res.map_err(|e| ArgError::new("stdout", e.to_string()));
+    }
     if args.all {
         let files = scenario_files(&args.dir)?;
         let mut all = Vec::new();
@@ -375,6 +434,41 @@ fn worst_of(recovery: &[Recovery]) -> String {
         .filter_map(|x| x.recovery_s)
         .fold(None, |m: Option<f64>, v| Some(m.map_or(v, |m| m.max(v))))
         .map_or("—".into(), |v| format!("{v:.0} s"))
+}
+
+/// The IAE ratio the film-forming acceptance asks CGPC to reach against the PI cascade.
+pub const IAE_RATIO_AIM: f64 = 0.7;
+
+/// The `--seeds` table (Markdown): per scenario, CGPC's thin IAE over the PI cascade's across
+/// the seeds, and how many of them reach [`IAE_RATIO_AIM`].
+pub fn write_sweep(w: &mut impl Write, sweeps: &[(String, Vec<Vec<RunReport>>)]) -> std::io::Result<()> {
+    writeln!(w, "| scenario | seeds | thin IAE CGPC/PI: min – max | mean | per seed | seeds ≤ {IAE_RATIO_AIM:.2} |")?;
+    writeln!(w, "|---|---|---|---|---|---|")?;
+    for (file, runs) in sweeps {
+        let ratios: Vec<(u64, f64)> = runs
+            .iter()
+            .filter_map(|rs| match (rs.first(), rs.get(1)) {
+                (Some(c), Some(p)) if p.thin.iae > 0.0 => Some((c.seed, c.thin.iae / p.thin.iae)),
+                _ => None,
+            })
+            .collect();
+        if ratios.is_empty() {
+            writeln!(w, "| {file} | {} | — | — | — | — |", runs.len())?;
+            continue;
+        }
+        let (lo, hi) = ratios.iter().fold((f64::MAX, f64::MIN), |(a, b), &(_, r)| (a.min(r), b.max(r)));
+        let mean = ratios.iter().map(|&(_, r)| r).sum::<f64>() / ratios.len() as f64;
+        let each: Vec<String> = ratios.iter().map(|(s, r)| format!("{s}: {r:.3}")).collect();
+        let met = ratios.iter().filter(|&&(_, r)| r <= IAE_RATIO_AIM).count();
+        writeln!(
+            w,
+            "| {file} | {} | {lo:.3} – {hi:.3} | {mean:.3} | {} | {met} of {} |",
+            runs.len(),
+            each.join(", "),
+            ratios.len()
+        )?;
+    }
+    Ok(())
 }
 
 /// The `--all` table (Markdown, so it pastes into the README).

@@ -286,6 +286,29 @@ fn seed_redraws_every_random_process_as_a_file_with_that_seed_would() {
     assert_ne!(default["thin"], reseeded["thin"], "another seed, another draw");
     let out = filmline(&["compare", "--scenario", &shipped, "--duration", "3h", "--seed", "9"]);
     assert!(String::from_utf8_lossy(&out.stdout).starts_with("throughput random walk (seed 9)"));
+    // A sweep: each seed's run is the one `--seed` gives, and the table sums them up.
+    let out = filmline(&["compare", "--scenario", &shipped, "--duration", "3h", "--seeds", "8-10", "--json"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let mut sweep: Vec<serde_json::Value> = serde_json::from_slice(&out.stdout).unwrap();
+    let seeds: Vec<u64> = sweep.iter().map(|r| r["seed"].as_u64().unwrap()).collect();
+    assert_eq!(seeds, [8, 8, 8, 9, 9, 9, 10, 10, 10], "three controllers per seed");
+    sweep[3]["wall_s"] = serde_json::Value::Null;
+    assert_eq!(sweep[3], reseeded, "the sweep's seed-9 CGPC run is `--seed 9`'s");
+    let out = filmline(&["compare", "--scenario", &shipped, "--duration", "3h", "--seeds", "8,9,10"]);
+    let table = String::from_utf8_lossy(&out.stdout);
+    let row =
+        table.lines().find(|l| l.starts_with("| throughput_walk.toml | 3 |")).unwrap_or_else(|| panic!("{table}"));
+    let ratio = |k: usize| sweep[k]["thin"]["iae"].as_f64().unwrap() / sweep[k + 1]["thin"]["iae"].as_f64().unwrap();
+    assert!(row.contains(&format!("9: {:.3}", ratio(3))), "{row}");
+    let met = [0, 3, 6].iter().filter(|&&k| ratio(k) <= 0.7).count();
+    assert!(row.ends_with(&format!("| {met} of 3 |")), "{row}");
+    for bad in ["3-1", "x", "0-100", "1,,2"] {
+        let out = filmline(&["compare", "--scenario", &shipped, "--seeds", bad]);
+        assert_eq!(out.status.code(), Some(2), "{bad}");
+        assert!(String::from_utf8_lossy(&out.stderr).contains("--seeds"), "{bad}");
+    }
+    let out = filmline(&["compare", "--scenario", &shipped, "--seeds", "1-2", "--seed", "3"]);
+    assert_eq!(out.status.code(), Some(2), "--seed and --seeds together");
     let out = filmline(&["simulate", "--scenario", &shipped, "--seed", "soon"]);
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("--seed"), "{}", String::from_utf8_lossy(&out.stderr));
