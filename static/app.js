@@ -1232,7 +1232,9 @@ $("#grade-apply").addEventListener("click", async () => {
   const now = S.snap.grade ? S.snap.grade.name : "no grade";
   if (!(await confirmChange(`Grade ${now} → ${g.name} (${gradeText(g)}): ${gradeEffect(g, S.snap)}`))) return;
   try {
-    const confirmed = { thin_um: g.thin_um, thick_um: g.thick_um, ramp_per_min: g.ramp_per_min };
+    // What was confirmed, and the modes it was worked out from.
+    const modes = { outer: S.snap.loops.outer.mode, inner: S.snap.loops.inner.mode };
+    const confirmed = { thin_um: g.thin_um, thick_um: g.thick_um, ramp_per_min: g.ramp_per_min, modes };
     await api("POST", `/api/v1/grades/${encodeURIComponent(g.name)}/apply`, { confirmed });
     await refreshStatus();
   } catch (e) { $("#grade-msg").textContent = errorText(e); }

@@ -100,7 +100,7 @@ impl From<CommandError> for ApiError {
     fn from(e: CommandError) -> Self {
         let status = match e.code {
             "invalid" => StatusCode::BAD_REQUEST,
-            "wrong_mode" | "refused" | "not_simulated" | "wrong_state" => StatusCode::CONFLICT,
+            "wrong_mode" | "refused" | "not_simulated" | "wrong_state" | "changed" => StatusCode::CONFLICT,
             "not_found" => StatusCode::NOT_FOUND,
             "unavailable" => StatusCode::SERVICE_UNAVAILABLE,
             _ => StatusCode::BAD_REQUEST,

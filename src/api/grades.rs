@@ -240,6 +240,10 @@ pub struct Confirmed {
     /// Ramp rate (µm/min); absent or `null`: at once.
     #[serde(default)]
     pub ramp_per_min: Option<f64>,
+    /// The loops' modes, `{"outer","inner"}`, as the operator saw them (what the grade does
+    /// depends on them); absent: whatever they are at the apply.
+    #[serde(default)]
+    pub modes: Option<crate::control::modes::ModeState>,
 }
 
 /// `POST /api/v1/grades/{name}/apply` (operator): puts the grade's setpoints into force
@@ -277,7 +281,13 @@ pub async fn apply(
             .with_field(field));
         }
     }
-    let req = GradeRequest { name: g.name, thin_um: g.thin_um, thick_um: g.thick_um, ramp_per_min: g.ramp_um_per_min };
+    let req = GradeRequest {
+        name: g.name,
+        thin_um: g.thin_um,
+        thick_um: g.thick_um,
+        ramp_per_min: g.ramp_um_per_min,
+        modes: body.0.confirmed.and_then(|c| c.modes),
+    };
     let s = ctx.runtime.request(&user.name, Request::Grade(req)).await?;
     Ok(super::loops::status_of(&s))
 }

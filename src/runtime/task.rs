@@ -100,6 +100,9 @@ pub struct GradeRequest {
     pub thick_um: f64,
     /// Thin-film ramp rate (µm/min); `None`: at once.
     pub ramp_per_min: Option<f64>,
+    /// The modes the operator saw when confirming what the grade would do (it depends on
+    /// them): refused if they are others at the apply. `None`: whatever they are.
+    pub modes: Option<ModeState>,
 }
 
 /// The grade in force: the last one applied, while the setpoints are still its own (see
@@ -1851,6 +1854,19 @@ impl Task {
         }
         let mut trial = self.cascade().clone();
         let modes = trial.modes();
+        if let Some(seen) = g.modes.filter(|&m| m != modes) {
+            let up = |m: Mode| format!("{m:?}").to_uppercase();
+            let text = |m: ModeState| format!("outer {}, inner {}", up(m.outer), up(m.inner));
+            return Err(CommandError::new(
+                "changed",
+                format!(
+                    "the modes changed since the confirmation ({} then, {} now); check and apply again",
+                    text(seen),
+                    text(modes)
+                ),
+                Some("confirmed.modes"),
+            ));
+        }
         // The cascade's `value` is the grade's setpoint of that loop; other fields (a ramp too
         // long: `ramp_per_min`) are the grade's own.
         let named = |field: &'static str| {

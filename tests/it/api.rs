@@ -1834,9 +1834,20 @@ async fn grades_are_kept_applied_whole_shown_while_in_force_and_survive_a_restar
     let seen = json!({"confirmed": {"thin_um": 85.0, "thick_um": 1040.4, "ramp_per_min": 0.5}});
     let (s, v) = apply_grade(&t, &otto, "PET-85", seen).await;
     assert_error(s, &v, StatusCode::CONFLICT, "confirmed.ramp_per_min");
+    // ... and what it does depends on the modes: confirmed with others than now, refused.
+    let seen = json!({"confirmed": {"thin_um": 85.0, "thick_um": 1040.4, "modes": {"outer": "MAN", "inner": "MAN"}}});
+    let (s, v) = apply_grade(&t, &otto, "PET-85", seen).await;
+    assert_error(s, &v, StatusCode::CONFLICT, "confirmed.modes");
+    assert!(
+        v["error"]["message"].as_str().unwrap().contains("(outer MAN, inner MAN then, outer MAN, inner AUTO now)"),
+        "{v}"
+    );
+    assert_eq!(t.status().await["grade"]["name"], "PET 75", "a refused grade changes nothing");
 
     // The cascade closed and the grade applied: the outer loop ramps, the inner follows in CAS.
-    let seen = json!({"confirmed": {"thin_um": 85.0, "thick_um": 1040.4, "ramp_per_min": null}});
+    let seen = json!({"confirmed": {
+        "thin_um": 85.0, "thick_um": 1040.4, "ramp_per_min": null, "modes": {"outer": "MAN", "inner": "AUTO"}
+    }});
     assert_eq!(apply_grade(&t, &otto, "PET-85", seen).await.0, StatusCode::OK);
     for (lp, mode) in [("inner", "CAS"), ("outer", "AUTO")] {
         let (s, v) = t.put(&format!("/api/v1/loops/{lp}/mode"), json!({"mode": mode})).await;
