@@ -84,12 +84,12 @@ pub enum Request {
 /// A product grade to put into force: both loops' setpoints in one step, both or neither.
 ///
 /// The outer loop takes `thin_um`: along a ramp at `ramp_per_min` when it is in AUTO and a
-/// rate is given, at once otherwise (in MAN its local setpoint, used when it goes to AUTO unless
-/// `sp_tracks_pv` moves it first). The inner loop takes `thick_um` unless it is in CAS, where its
-/// setpoint is the outer loop's output: in AUTO (the outer loop then open) along a ramp at the
-/// grade's relative rate (`ramp_per_min · thick_um / thin_um`: the same percent per minute), at
-/// once otherwise. Refused while an experiment runs or the modes are still being restored after
-/// a restart.
+/// rate is given, at once otherwise (in MAN its local setpoint, used when it goes to AUTO). The
+/// inner loop takes `thick_um` unless it is in CAS, where its setpoint is the outer loop's
+/// output: in AUTO (the outer loop then open) along a ramp at the grade's relative rate
+/// (`ramp_per_min · thick_um / thin_um`: the same percent per minute), at once otherwise.
+/// Refused while an experiment runs, the modes are still being restored after a restart, or a
+/// loop in MAN has `sp_tracks_pv` (its setpoint follows the measurement).
 #[derive(Debug, Clone, PartialEq)]
 pub struct GradeRequest {
     /// Grade name.
@@ -1854,6 +1854,19 @@ impl Task {
         }
         let mut trial = self.cascade().clone();
         let modes = trial.modes();
+        // A loop in MAN whose setpoint follows the measurement would lose the grade's at once.
+        for id in [LoopId::Outer, LoopId::Inner] {
+            if modes.get(id) == Mode::Man && trial.loop_config(id).sp_tracks_pv {
+                return Err(CommandError::new(
+                    "wrong_state",
+                    format!(
+                        "the {id} loop is in MAN with sp_tracks_pv: its setpoint follows the measurement and would not keep \
+                         the grade's; put it in AUTO first"
+                    ),
+                    Some("name"),
+                ));
+            }
+        }
         if let Some(seen) = g.modes.filter(|&m| m != modes) {
             let up = |m: Mode| format!("{m:?}").to_uppercase();
             let text = |m: ModeState| format!("outer {}, inner {}", up(m.outer), up(m.inner));

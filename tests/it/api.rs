@@ -2057,3 +2057,23 @@ async fn the_alarm_allowance_after_an_experiment_is_saved_with_the_state() {
     let until = state["settling"][1].as_i64().unwrap();
     assert!(until > stopped && until <= stopped + (3 + 4 + 1) * 15_000, "{until} vs {stopped}");
 }
+
+/// A loop in MAN whose setpoint follows the measurement (`sp_tracks_pv`) would drop a grade's
+/// setpoint at the next tick: the apply is refused up front, saying why, and changes nothing.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_grade_is_refused_while_a_loop_in_man_tracks_its_measurement() {
+    let dir = temp_dir("grade-tracks");
+    let mut cfg = test_config(&dir, 1000.0);
+    cfg.cascade.outer.sp_tracks_pv = true;
+    let t = spawn_app_with(cfg, dir).await;
+    assert_eq!(put_grade(&t, "A-80", json!({"thin_um": 80.0})).await.0, StatusCode::CREATED);
+    t.wait_line(60.0).await;
+    let (s, v) = apply_grade(&t, &t.token, "A-80", json!({})).await;
+    assert_error(s, &v, StatusCode::CONFLICT, "name");
+    assert!(v["error"]["message"].as_str().unwrap().starts_with("the outer loop is in MAN with sp_tracks_pv"), "{v}");
+    // (The outer setpoint itself moves with the measurement here, so it cannot be compared.)
+    let st = t.status().await;
+    assert!(st["grade"].is_null());
+    assert!(st["loops"]["outer"]["sp"].as_f64().unwrap() > 84.0, "not the grade's 80: {}", st["loops"]["outer"]);
+    t.stop().await;
+}
