@@ -309,6 +309,12 @@ pub(crate) fn audit_as(ctx: &ApiContext, kind: &str, user: &str, action: &str, r
         result: Some(result.to_string()),
         message,
     };
+    send_audit(ctx, e);
+}
+
+/// An audit record from `api/` to the historian; one the channel cannot take is counted as
+/// dropped (the request it records has been answered already).
+pub(crate) fn send_audit(ctx: &ApiContext, e: EventRecord) {
     if ctx.history.try_send(Record::Event(e)).is_err() {
         ctx.db.health.count_dropped(1);
     }

@@ -5,7 +5,7 @@
 use super::auth::{Engineer, Operator, Reader};
 use super::error::ApiError;
 use super::{ApiContext, ApiJson};
-use crate::history::{self, EventRecord, Record, queries};
+use crate::history::{self, EventRecord, queries};
 use crate::runtime::task::{GradeRequest, Request};
 use axum::Json;
 use axum::extract::{Path, State};
@@ -93,24 +93,26 @@ pub fn check_name(name: &str) -> Result<(), ApiError> {
     Ok(())
 }
 
-fn within(field: &str, v: f64, lo: f64, hi: f64) -> Result<(), ApiError> {
-    if !v.is_finite() || v < lo || v > hi {
-        return Err(ApiError::invalid(field, format!("must be within the loop's setpoint limits [{lo}, {hi}]")));
-    }
-    Ok(())
+/// The loop's own setpoint check ([`crate::control::cascade::LoopConfig::check_setpoint`]), the
+/// error naming the grade's `field`.
+fn within(field: &str, v: f64, lp: &crate::control::cascade::LoopConfig) -> Result<(), ApiError> {
+    lp.check_setpoint(v).map_err(|e| match e {
+        crate::control::ControlError::Invalid { message, .. } => ApiError::invalid(field, message),
+        other => ApiError::invalid(field, other.to_string()),
+    })
 }
 
 /// Validates a body against the loops' limits; the grade as it would be stored.
 fn grade_from(ctx: &ApiContext, name: &str, b: GradeBody, by: &str) -> Result<queries::GradeRow, ApiError> {
     check_name(name)?;
     let c = &ctx.cfg.cascade;
-    within("thin_um", b.thin_um, c.outer.sp_min, c.outer.sp_max)?;
+    within("thin_um", b.thin_um, &c.outer)?;
     let s = c.outer.scaling;
     let thick_um = match b.thick_um {
         Some(v) => v,
         None => {
             let v = (b.thin_um * s.out_nominal / s.pv_nominal * 10.0).round() / 10.0;
-            if v < c.inner.sp_min || v > c.inner.sp_max {
+            if c.inner.check_setpoint(v).is_err() {
                 return Err(ApiError::invalid(
                     "thick_um",
                     format!(
@@ -122,7 +124,7 @@ fn grade_from(ctx: &ApiContext, name: &str, b: GradeBody, by: &str) -> Result<qu
             v
         }
     };
-    within("thick_um", thick_um, c.inner.sp_min, c.inner.sp_max)?;
+    within("thick_um", thick_um, &c.inner)?;
     if let Some(r) = b.ramp_per_min {
         if !r.is_finite() || r <= 0.0 {
             return Err(ApiError::invalid("ramp_per_min", "must be finite and > 0 (leave it out for a step)"));
@@ -142,10 +144,20 @@ fn grade_from(ctx: &ApiContext, name: &str, b: GradeBody, by: &str) -> Result<qu
     })
 }
 
+/// The request the control task gets for a stored grade.
+fn request(g: &queries::GradeRow, modes: Option<crate::control::modes::ModeState>) -> GradeRequest {
+    GradeRequest {
+        name: g.name.clone(),
+        thin_um: g.thin_um,
+        thick_um: g.thick_um,
+        ramp_per_min: g.ramp_um_per_min,
+        modes,
+    }
+}
+
 fn text(g: &queries::GradeRow) -> String {
-    let ramp = g.ramp_um_per_min.map_or("at once".to_string(), |r| format!("ramp {r}/min"));
     let desc = if g.description.is_empty() { String::new() } else { format!(" ({:?})", g.description) };
-    format!("thin {} µm, thick {} µm, {ramp}{desc}", g.thin_um, g.thick_um)
+    format!("{}{desc}", request(g, None).setpoints_text())
 }
 
 /// An engineer's change to the grade list, in the audit trail with old → new.
@@ -162,9 +174,7 @@ fn audit(ctx: &ApiContext, user: &str, action: &str, old: String, new: String, m
         message,
     };
     let _ = ctx.runtime.live.send(crate::runtime::task::Broadcast::Event(std::sync::Arc::new(e.clone())));
-    if ctx.history.try_send(Record::Event(e)).is_err() {
-        ctx.db.health.count_dropped(1);
-    }
+    super::auth::send_audit(ctx, e);
 }
 
 fn db_error(e: history::HistoryError) -> ApiError {
@@ -281,13 +291,7 @@ pub async fn apply(
             .with_field(field));
         }
     }
-    let req = GradeRequest {
-        name: g.name,
-        thin_um: g.thin_um,
-        thick_um: g.thick_um,
-        ramp_per_min: g.ramp_um_per_min,
-        modes: body.0.confirmed.and_then(|c| c.modes),
-    };
+    let req = request(&g, body.0.confirmed.and_then(|c| c.modes));
     let s = ctx.runtime.request(&user.name, Request::Grade(req)).await?;
     Ok(super::loops::status_of(&s))
 }

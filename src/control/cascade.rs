@@ -122,6 +122,17 @@ impl LoopConfig {
     pub fn validate(&self, period_s: f64) -> Result<(), ControlError> {
         Loop::new(LoopId::Inner, self.clone(), period_s, self.out_min).map(|_| ())
     }
+
+    /// Whether `value` lies within the setpoint limits (field `value`).
+    pub fn check_setpoint(&self, value: f64) -> Result<(), ControlError> {
+        if !value.is_finite() || value < self.sp_min || value > self.sp_max {
+            return Err(ControlError::invalid(
+                "value",
+                format!("setpoint must be within [{}, {}]", self.sp_min, self.sp_max),
+            ));
+        }
+        Ok(())
+    }
 }
 
 /// Both loops.
@@ -432,14 +443,7 @@ impl Loop {
 
     /// Whether `value` lies within the loop's setpoint limits.
     pub(super) fn check_sp(&self, value: f64) -> Result<(), ControlError> {
-        let c = &self.cfg;
-        if !value.is_finite() || value < c.sp_min || value > c.sp_max {
-            return Err(ControlError::invalid(
-                "value",
-                format!("setpoint must be within [{}, {}]", c.sp_min, c.sp_max),
-            ));
-        }
-        Ok(())
+        self.cfg.check_setpoint(value)
     }
 
     /// Puts the setpoint on a ramp to `target` (already checked against the limits) at

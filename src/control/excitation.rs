@@ -53,6 +53,41 @@ impl Prbs {
     }
 }
 
+/// A [`Prbs`] as a loop's setpoint excitation uses it: at +1 from the start, then advanced once
+/// per sample of the loop excited (never on the first step, which no sample has used yet). The
+/// HMI's experiments and the offline runner's outer commissioning both step it so.
+#[derive(Debug, Clone)]
+pub struct SampledPrbs {
+    prbs: Prbs,
+    level: f64,
+    fresh: bool,
+}
+
+impl SampledPrbs {
+    /// From `seed`, each level held at least `min_hold` samples of the loop.
+    pub fn new(seed: u64, min_hold: u32) -> Self {
+        Self { prbs: Prbs::new(seed, min_hold), level: 1.0, fresh: true }
+    }
+
+    /// The level for this step; `new_sample`: the loop took a sample in the last step.
+    pub fn step(&mut self, new_sample: bool) -> f64 {
+        if !std::mem::take(&mut self.fresh) && new_sample {
+            self.level = self.prbs.next_level();
+        }
+        self.level
+    }
+
+    /// The level now.
+    pub fn level(&self) -> f64 {
+        self.level
+    }
+
+    /// Shortest hold (samples).
+    pub fn min_hold(&self) -> u32 {
+        self.prbs.min_hold()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -97,5 +132,19 @@ mod tests {
         assert_eq!(sa, sb);
         assert_ne!(sa, sc);
         assert_eq!(Prbs::new(1, 0).min_hold(), 1);
+    }
+
+    #[test]
+    fn sampled_starts_at_plus_one_and_advances_only_on_a_sample_after_the_first_step() {
+        let mut s = SampledPrbs::new(7, 1);
+        let mut p = Prbs::new(7, 1);
+        assert_eq!(s.step(true), 1.0, "the first step: no sample has used +1 yet");
+        let want: Vec<f64> = (0..50).map(|_| p.next_level()).collect();
+        let mut got = Vec::new();
+        for _ in 0..50 {
+            assert_eq!(s.step(false), s.level(), "no sample: no advance");
+            got.push(s.step(true));
+        }
+        assert_eq!(got, want);
     }
 }

@@ -13,7 +13,7 @@ pub mod plot;
 
 use crate::config::Config;
 use crate::control::cascade::{Algorithm, Cascade, CascadeError, CascadeEvent, ModelSpec};
-use crate::control::excitation::Prbs;
+use crate::control::excitation::{Prbs, SampledPrbs};
 use crate::control::modes::{LoopId, Mode};
 use crate::control::single::SingleLoop;
 use crate::plant::GaugeId;
@@ -217,10 +217,9 @@ struct Operator {
     thick_sp: f64,
     thin_sp: f64,
     prbs_inner: Prbs,
-    prbs_outer: Prbs,
-    /// The outer excitation's level, and whether no outer sample has used the first one yet.
-    outer_level: f64,
-    outer_fresh: bool,
+    /// The cascade's outer excitation (the single loop's is a plain `Prbs` advanced per tick).
+    prbs_outer: SampledPrbs,
+    prbs_single: Prbs,
     models: Option<IdentifiedModels>,
 }
 
@@ -303,15 +302,11 @@ impl Operator {
                         self.phase = Phase::Run;
                         note("commissioning complete".into());
                     } else if self.step2_started {
-                        // As the HMI's experiment: +1 from the start, then one advance per outer
-                        // sample (the last step ran one), so the outer loop sees a PRBS at its own
-                        // rate rather than a square wave of inner ticks.
-                        if std::mem::take(&mut self.outer_fresh) {
-                            self.outer_level = 1.0;
-                        } else if c.report().outer.ran {
-                            self.outer_level = self.prbs_outer.next_level();
-                        }
-                        let v = self.thin_sp * (1.0 + exc_out / 100.0 * self.outer_level);
+                        // As the HMI's experiment: one advance per outer sample (the last step ran
+                        // one), so the outer loop sees a PRBS at its own rate rather than a square
+                        // wave of inner ticks.
+                        let level = self.prbs_outer.step(c.report().outer.ran);
+                        let v = self.thin_sp * (1.0 + exc_out / 100.0 * level);
                         let _ = c.set_setpoint(LoopId::Outer, v);
                     }
                 }
@@ -338,7 +333,7 @@ impl Operator {
                     self.phase = Phase::Run;
                     note("commissioning complete".into());
                 } else {
-                    let v = self.thin_sp * (1.0 + exc_out / 100.0 * self.prbs_outer.next_level());
+                    let v = self.thin_sp * (1.0 + exc_out / 100.0 * self.prbs_single.next_level());
                     let _ = s.set_setpoint(v);
                 }
             }
@@ -397,11 +392,10 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
         thin_sp: cfg.cascade.outer.setpoint,
         prbs_inner: Prbs::new(scenario.seed ^ 0x1111, 3),
         // Shortest holds in samples of the loop excited, as the HMI's defaults
-        // (`runtime::excitation::default_hold_samples`): the cascade's outer loop is advanced once
+        // (`runtime::excitation::default_hold_samples`): the cascade's outer loop advanced once
         // per outer sample, the single loop (thin film every inner tick) once per tick.
-        prbs_outer: Prbs::new(scenario.seed ^ 0x2222, if kind == ControllerKind::Gpc { 12 } else { 2 }),
-        outer_level: 1.0,
-        outer_fresh: true,
+        prbs_outer: SampledPrbs::new(scenario.seed ^ 0x2222, 2),
+        prbs_single: Prbs::new(scenario.seed ^ 0x2222, 12),
         models: None,
     };
     if let Controller::Single(s) = station.controller_mut() {

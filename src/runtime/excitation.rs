@@ -17,7 +17,7 @@
 //! A running experiment is a planned deviation: the deviation alarms judge its loop against the
 //! base setpoint, and both loops with the limit widened by the amplitude.
 
-use crate::control::excitation::Prbs;
+use crate::control::excitation::SampledPrbs;
 use crate::control::modes::{LoopId, Mode};
 use serde::Serialize;
 use std::fmt;
@@ -174,9 +174,7 @@ impl fmt::Display for End {
 pub struct Experiment {
     status: ExcitationStatus,
     mode: Mode,
-    prbs: Prbs,
-    /// No sample of the loop has used the first level yet.
-    fresh: bool,
+    prbs: SampledPrbs,
 }
 
 impl Experiment {
@@ -192,7 +190,7 @@ impl Experiment {
         now_ms: i64,
     ) -> Self {
         let seed = (now_ms as u64) ^ if lp == LoopId::Inner { 0x1111 } else { 0x2222 };
-        let prbs = Prbs::new(seed, hold_samples);
+        let prbs = SampledPrbs::new(seed, hold_samples);
         Self {
             status: ExcitationStatus {
                 lp,
@@ -201,12 +199,11 @@ impl Experiment {
                 min_hold_s: f64::from(prbs.min_hold()) * loop_period_s,
                 started_ms: now_ms,
                 ends_ms: now_ms + (req.duration_s * 1000.0).round() as i64,
-                level: 1.0,
+                level: prbs.level(),
                 switches: 0,
             },
             mode,
             prbs,
-            fresh: true,
         }
     }
 
@@ -229,16 +226,11 @@ impl Experiment {
         if now_ms >= self.status.ends_ms {
             return Err(End::Completed);
         }
-        if std::mem::take(&mut self.fresh) {
-            return Ok(self.setpoint());
+        let level = self.prbs.step(new_sample);
+        if level != self.status.level {
+            self.status.switches += 1;
         }
-        if new_sample {
-            let level = self.prbs.next_level();
-            if level != self.status.level {
-                self.status.switches += 1;
-            }
-            self.status.level = level;
-        }
+        self.status.level = level;
         Ok(self.setpoint())
     }
 

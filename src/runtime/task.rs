@@ -105,6 +105,15 @@ pub struct GradeRequest {
     pub modes: Option<ModeState>,
 }
 
+impl GradeRequest {
+    /// `thin … µm, thick … µm, ramp …/min` (or `at once`): how the audit trail names a grade's
+    /// setpoints.
+    pub fn setpoints_text(&self) -> String {
+        let ramp = self.ramp_per_min.map_or("at once".to_string(), |r| format!("ramp {r}/min"));
+        format!("thin {} µm, thick {} µm, {ramp}", self.thin_um, self.thick_um)
+    }
+}
+
 /// The grade in force: the last one applied, while the setpoints are still its own (see
 /// `Task::check_grade`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -1464,22 +1473,18 @@ impl Task {
                         self.cascade_mut().set_setpoint_ramp(*id, *v, *rate).map_err(|e| CommandError::from_cascade(&e))
                     }),
                 };
-                let experiment = experiment.is_err();
-                if r.is_ok() && experiment {
-                    self.end_excitation(End::SetpointChanged);
-                }
-                if r.is_ok() {
-                    self.drop_resume_ramp(*id, "an operator set the setpoint first");
-                }
                 let mut new = match ramp {
                     Some(rate) => format!("{v} (ramp at {rate}/min)"),
                     None => format!("{v}"),
                 };
-                // A setpoint set by hand: the grade's setpoints are no longer what runs.
-                if r.is_ok() && self.grade.is_some() {
-                    if let Some(g) =
-                        self.end_grade(t + AFTER_TICK_MS, format!("the {id} setpoint set by hand to {v}"), Some(user))
-                    {
+                if r.is_ok() {
+                    if experiment.is_err() {
+                        self.end_excitation(End::SetpointChanged);
+                    }
+                    self.drop_resume_ramp(*id, "an operator set the setpoint first");
+                    // A setpoint set by hand: the grade's setpoints are no longer what runs.
+                    let why = format!("the {id} setpoint set by hand to {v}");
+                    if let Some(g) = self.end_grade(t + AFTER_TICK_MS, why, Some(user)) {
                         new.push_str(&format!(" (grade {g} no longer in force)"));
                     }
                 }
@@ -1626,8 +1631,7 @@ impl Task {
                     Some(was) => format!("grade {} (thin {thin}, thick {thick})", was.name),
                     None => format!("no grade (thin {thin}, thick {thick})"),
                 };
-                let ramp = g.ramp_per_min.map_or("at once".to_string(), |r| format!("ramp {r}/min"));
-                let mut detail = format!("thin {} µm, thick {} µm, {ramp}", g.thin_um, g.thick_um);
+                let mut detail = g.setpoints_text();
                 let r = self.apply_grade(g).map(|did| detail.push_str(&format!(" ({did})")));
                 let new = format!("grade {}: {detail}", g.name);
                 if r.is_ok() {
