@@ -29,9 +29,48 @@ pub enum Source {
     Rollup1h,
 }
 
+impl Source {
+    /// The table, and the width of one of its rows (ms; 0 for raw samples).
+    fn table(self) -> (&'static str, i64) {
+        match self {
+            Source::Raw => ("samples", 0),
+            Source::Rollup1m => ("samples_1m", 60_000),
+            Source::Rollup1h => ("samples_1h", 3_600_000),
+        }
+    }
+
+    fn coarser(self) -> Option<Source> {
+        match self {
+            Source::Raw => Some(Source::Rollup1m),
+            Source::Rollup1m => Some(Source::Rollup1h),
+            Source::Rollup1h => None,
+        }
+    }
+}
+
+/// The first time `tag` has a row in `source`'s table (a seek on its primary key).
+async fn first_row(db: &Db, source: Source, tag: &str) -> Result<Option<i64>, HistoryError> {
+    let sql = match source {
+        Source::Raw => "SELECT min(t_ms) FROM samples WHERE tag = ?",
+        Source::Rollup1m => "SELECT min(t_ms) FROM samples_1m WHERE tag = ?",
+        Source::Rollup1h => "SELECT min(t_ms) FROM samples_1h WHERE tag = ?",
+    };
+    Ok(sqlx::query_scalar(sql).bind(tag).fetch_one(&db.reader).await?)
+}
+
 /// Trend of one tag between `from_ms` and `to_ms` in at most `max_points` buckets (min/max kept
-/// per bucket, so no spike is lost to downsampling). The source table is the finest whose row
-/// count for the range stays within 20 × `max_points`, so a week of data never scans raw rows.
+/// per bucket, so no spike is lost to downsampling).
+///
+/// The source table is the finest whose row count for the range stays within 20 × `max_points`,
+/// so a week of data never scans raw rows, unless retention has already deleted the start of the
+/// range from it and a coarser table goes back further (raw samples go first, then the 1-min
+/// rollups): an old period is shown from the rollups rather than empty.
+///
+/// A rollup row covers `[t, t + width)`. The rows wholly inside the range are used, and the two
+/// partial ones at its ends are made up from the raw samples when those are still kept, so a
+/// point holds exactly the samples in `[from_ms, to_ms)`; past the raw retention the partial
+/// rows count whole (the first bucket may then hold up to a row's width of samples before
+/// `from_ms`, the last up to one after `to_ms`).
 pub async fn trend(
     db: &Db,
     tag: &str,
@@ -47,39 +86,78 @@ pub async fn trend(
         return Err(HistoryError::Invalid { field: "max_points", message: "must be ≥ 1".into() });
     }
     let span = to_ms - from_ms;
-    let bucket = (span + i64::from(max_points) - 1) / i64::from(max_points);
+    let bucket = ((span + i64::from(max_points) - 1) / i64::from(max_points)).max(1);
     let budget = 20 * i64::from(max_points);
-    let source = if span / sample_period_ms.max(1) <= budget {
+    let mut source = if span / sample_period_ms.max(1) <= budget {
         Source::Raw
     } else if span / 60_000 <= budget {
         Source::Rollup1m
     } else {
         Source::Rollup1h
     };
-    let sql = match source {
-        Source::Raw => {
+    let raw_first = first_row(db, Source::Raw, tag).await?;
+    let mut first = if source == Source::Raw { raw_first } else { first_row(db, source, tag).await? };
+    // Coarser while this table starts after `from_ms` and the coarser one holds a row of its
+    // width before the one this table starts in (a rollup row's start is its width aligned).
+    while let Some(coarser) = source.coarser() {
+        if first.is_some_and(|f| f <= from_ms) {
+            break;
+        }
+        let w = coarser.table().1;
+        let coarser_first = first_row(db, coarser, tag).await?;
+        let earlier = match (first, coarser_first) {
+            (_, None) => false,
+            (None, Some(_)) => true,
+            (Some(f), Some(c)) => c < f.div_euclid(w) * w,
+        };
+        if !earlier {
+            break;
+        }
+        source = coarser;
+        first = coarser_first;
+    }
+    let rows = if source == Source::Raw {
+        sqlx::query(
             "SELECT (t_ms - ?1) / ?2 AS b, avg(value), min(value), max(value) FROM samples \
-             WHERE tag = ?3 AND t_ms >= ?1 AND t_ms < ?4 GROUP BY b ORDER BY b"
-        }
-        Source::Rollup1m => {
-            "SELECT (t_ms - ?1) / ?2 AS b, sum(vsum) / sum(n), min(vmin), max(vmax) FROM samples_1m \
-             WHERE tag = ?3 AND t_ms >= ?1 AND t_ms < ?4 GROUP BY b ORDER BY b"
-        }
-        Source::Rollup1h => {
-            "SELECT (t_ms - ?1) / ?2 AS b, sum(vsum) / sum(n), min(vmin), max(vmax) FROM samples_1h \
-             WHERE tag = ?3 AND t_ms >= ?1 AND t_ms < ?4 GROUP BY b ORDER BY b"
-        }
+             WHERE tag = ?3 AND t_ms >= ?1 AND t_ms < ?4 GROUP BY b ORDER BY b",
+        )
+        .bind(from_ms)
+        .bind(bucket)
+        .bind(tag)
+        .bind(to_ms)
+        .fetch_all(&db.reader)
+        .await?
+    } else {
+        let (table, w) = source.table();
+        // The rollup rows used: [lo, hi). An end the raw samples cover is made up from them.
+        let raw_covers = |t: i64| raw_first.is_some_and(|f| f <= t);
+        let floor = |t: i64| t.div_euclid(w) * w;
+        let ceil = |t: i64| floor(t) + if t.rem_euclid(w) == 0 { 0 } else { w };
+        let lo = if raw_covers(from_ms) { ceil(from_ms) } else { floor(from_ms) };
+        let hi = if raw_covers(floor(to_ms)) { floor(to_ms) } else { ceil(to_ms) };
+        let sql = format!(
+            "SELECT b, sum(s) / sum(n), min(mn), max(mx) FROM ( \
+               SELECT max((t_ms - ?1) / ?2, 0) AS b, vsum AS s, n, vmin AS mn, vmax AS mx FROM {table} \
+                 WHERE tag = ?3 AND t_ms >= ?5 AND t_ms < ?6 \
+               UNION ALL \
+               SELECT (t_ms - ?1) / ?2 AS b, value, 1, value, value FROM samples \
+                 WHERE tag = ?3 AND t_ms >= ?1 AND t_ms < ?4 AND (t_ms < ?5 OR t_ms >= ?6) \
+             ) GROUP BY b ORDER BY b"
+        );
+        sqlx::query(&sql)
+            .bind(from_ms)
+            .bind(bucket)
+            .bind(tag)
+            .bind(to_ms)
+            .bind(lo)
+            .bind(hi)
+            .fetch_all(&db.reader)
+            .await?
     };
-    let rows = sqlx::query(sql).bind(from_ms).bind(bucket.max(1)).bind(tag).bind(to_ms).fetch_all(&db.reader).await?;
     let mut out = Vec::with_capacity(rows.len());
     for r in rows {
         let b: i64 = r.try_get(0)?;
-        out.push(Point {
-            t_ms: from_ms + b * bucket.max(1),
-            mean: r.try_get(1)?,
-            min: r.try_get(2)?,
-            max: r.try_get(3)?,
-        });
+        out.push(Point { t_ms: from_ms + b * bucket, mean: r.try_get(1)?, min: r.try_get(2)?, max: r.try_get(3)? });
     }
     Ok((source, out))
 }

@@ -56,6 +56,88 @@ async fn a_week_of_samples_downsamples_to_max_points_and_keeps_the_spike() {
     db.close().await;
 }
 
+/// Three days of samples (one per 15 s) of `outer.pv` through a writer with `cfg`; `value(k)` of
+/// sample `k`.
+async fn three_days(name: &str, cfg: WriterConfig, value: impl Fn(i64) -> f64) -> (Db, i64) {
+    let dir = crate::api::temp_dir(name);
+    let db = Db::open(&dir.join("h.db")).await.unwrap();
+    let (tx, rx) = mpsc::channel(1024);
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let writer = tokio::spawn(run(db.clone(), cfg, rx, stop_rx));
+    let t0: i64 = 1_800_000_000_000;
+    for k in 0..3 * 24 * 240 {
+        tx.send(Record::Samples { t_ms: t0 + k * 15_000, values: vec![("outer.pv", value(k))] }).await.unwrap();
+    }
+    drop(tx);
+    let _ = stop_tx.send(true);
+    writer.await.unwrap();
+    (db, t0)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn rollup_trends_count_exactly_the_samples_of_the_range() {
+    // 85 µm throughout but for spikes at 10:20 (90), 10:40 (95) and, past the range, 59:50 (99).
+    let at = |h: i64, m: i64| (h * 3_600_000 + m * 60_000) / 15_000;
+    let (db, t0) = three_days("hist-edges", WriterConfig::default(), |k| {
+        if k == at(10, 20) {
+            90.0
+        } else if k == at(10, 40) {
+            95.0
+        } else if k == at(59, 50) {
+            99.0
+        } else {
+            85.0
+        }
+    })
+    .await;
+    let t = |h: i64, m: i64| t0 + h * 3_600_000 + m * 60_000;
+    // 10:30 … 59:30 in 50 points: the 1-h rollups, their first and last hour only half in range.
+    let (source, pts) = queries::trend(&db, "outer.pv", t(10, 30), t(59, 30), 50, 15_000).await.unwrap();
+    assert_eq!(source, Source::Rollup1h);
+    assert_eq!(pts[0].t_ms, t(10, 30));
+    assert_eq!(pts[0].max, 95.0, "the spike at 10:40 is in the first point");
+    let top = pts.iter().map(|p| p.max).fold(f64::MIN, f64::max);
+    assert_eq!(top, 95.0, "nothing from before 10:30 (90 at 10:20) nor after 59:30 (99 at 59:50): {pts:?}");
+    assert!(pts.iter().all(|p| p.min == 85.0 && p.t_ms < t(59, 30)), "{pts:?}");
+    // The first bucket (58.8 min) holds the raw samples from 10:30 to 11:00 and the 11:00 row (a
+    // row goes to the bucket its start is in): 120 + 240 samples, one of them 95.
+    let want = (85.0 * 359.0 + 95.0) / 360.0;
+    assert!((pts[0].mean - want).abs() < 1e-9, "{} vs {want}", pts[0].mean);
+    // Within one hour row, on the 1-min rollups and raw samples.
+    let (source, pts) = queries::trend(&db, "outer.pv", t(10, 30), t(10, 50), 1, 15_000).await.unwrap();
+    assert_eq!((source, pts.len(), pts[0].max), (Source::Rollup1m, 1, 95.0));
+    db.close().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_range_past_the_raw_retention_is_served_by_the_rollups_that_still_hold_it() {
+    // Raw samples kept half a day, 1-min rollups a day, of three days: a spike on each day.
+    let cfg = WriterConfig { retention_raw_days: 0.5, retention_1m_days: 1.0, ..WriterConfig::default() };
+    let spikes = [6 * 240, 30 * 240, 54 * 240]; // 06:00 on days 1, 2 and 3 (h 6, 30 and 54)
+    let (db, t0) = three_days("hist-retention", cfg, |k| if spikes.contains(&k) { 95.0 } else { 85.0 }).await;
+    let h = |h: i64| t0 + h * 3_600_000;
+    assert!(queries::sample_count(&db, Some("outer.pv")).await.unwrap() < 13 * 240, "raw samples were pruned");
+    // 4 h at 500 points would be raw samples: on day 3 they are still there.
+    let (source, pts) = queries::trend(&db, "outer.pv", h(64), h(68), 500, 15_000).await.unwrap();
+    assert_eq!((source, pts.len()), (Source::Raw, 500));
+    // Day 3's morning only has 1-min rollups left, days 1 and 2 only 1-h ones: served by those,
+    // not empty.
+    let (source, pts) = queries::trend(&db, "outer.pv", h(52), h(56), 500, 15_000).await.unwrap();
+    assert_eq!(source, Source::Rollup1m);
+    assert_eq!((pts.len(), pts.iter().map(|p| p.max).fold(f64::MIN, f64::max)), (240, 95.0));
+    for day in [h(4), h(28)] {
+        let (source, pts) = queries::trend(&db, "outer.pv", day, day + 4 * 3_600_000, 500, 15_000).await.unwrap();
+        assert_eq!(source, Source::Rollup1h);
+        assert_eq!((pts.len(), pts.iter().map(|p| p.max).fold(f64::MIN, f64::max)), (4, 95.0));
+    }
+    // Straddling the raw retention's edge (between 59 and 60 h): the whole range from the 1-min
+    // rollups.
+    let (source, pts) = queries::trend(&db, "outer.pv", h(58), h(61), 500, 15_000).await.unwrap();
+    assert_eq!(source, Source::Rollup1m);
+    assert_eq!(pts.len(), 180);
+    db.close().await;
+}
+
 #[tokio::test]
 async fn user_changes_keep_an_admin_and_a_password_change_loses_to_a_reset() {
     let dir = crate::api::temp_dir("users-db");
