@@ -630,6 +630,8 @@ pub struct Cascade {
     w1: Vec<f64>,
     tick: u64,
     report: CascadeReport,
+    /// The drive can follow a command ([`Cascade::set_line_ready`]).
+    line_ready: bool,
 }
 
 impl Cascade {
@@ -693,6 +695,7 @@ impl Cascade {
             w1: Vec::with_capacity(super::gpc::MAX_N2),
             tick: 0,
             report,
+            line_ready: true,
         })
     }
 
@@ -758,7 +761,14 @@ impl Cascade {
             // Ready = holds an accepted model (the initial one must pass the checks at build).
             inner_ready: self.inner.ident.good_gain().is_some(),
             outer_ready: self.outer.ident.good_gain().is_some(),
+            line_ready: self.line_ready,
         }
+    }
+
+    /// Whether the drive can follow a command (from its status; ready until told otherwise):
+    /// no loop leaves MAN while it cannot.
+    pub fn set_line_ready(&mut self, ready: bool) {
+        self.line_ready = ready;
     }
 
     /// Modes `id` could be switched to now.

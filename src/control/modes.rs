@@ -70,6 +70,9 @@ pub struct Conditions {
     pub inner_ready: bool,
     /// The outer controller has a usable model / tuning.
     pub outer_ready: bool,
+    /// The cast-drum drive is ready to follow a speed command (a tripped drive would shed any
+    /// loop taken out of MAN at the next sample).
+    pub line_ready: bool,
 }
 
 /// Why a mode request was refused.
@@ -93,6 +96,9 @@ pub enum ModeError {
     /// Outer AUTO needs the cascade closed.
     #[error("outer AUTO needs the cascade closed (inner loop in CAS)")]
     OuterNeedsCascade,
+    /// The drive cannot follow a command.
+    #[error("the cast-drum drive is not ready (reset it first)")]
+    LineNotReady,
 }
 
 /// The modes of both loops.
@@ -146,6 +152,9 @@ impl ModeState {
                     if self.inner != Mode::Cas {
                         return Err(ModeError::OuterNeedsCascade);
                     }
+                    if !c.line_ready {
+                        return Err(ModeError::LineNotReady);
+                    }
                     if !c.outer_pv_good {
                         return Err(ModeError::BadMeasurement(LoopId::Outer));
                     }
@@ -158,6 +167,9 @@ impl ModeState {
             (LoopId::Inner, Mode::Man) => to.inner = Mode::Man,
             (LoopId::Inner, Mode::Auto) => {
                 if self.inner == Mode::Man {
+                    if !c.line_ready {
+                        return Err(ModeError::LineNotReady);
+                    }
                     if !c.inner_pv_good {
                         return Err(ModeError::BadMeasurement(LoopId::Inner));
                     }
@@ -208,7 +220,7 @@ mod tests {
     use Mode::*;
 
     const GOOD: Conditions =
-        Conditions { inner_pv_good: true, outer_pv_good: true, inner_ready: true, outer_ready: true };
+        Conditions { inner_pv_good: true, outer_pv_good: true, inner_ready: true, outer_ready: true, line_ready: true };
 
     fn st(outer: Mode, inner: Mode) -> ModeState {
         ModeState { outer, inner }
@@ -266,6 +278,12 @@ mod tests {
             st(Man, Cas).request(LoopId::Outer, Auto, &outer_not_ready),
             Err(ModeError::NotReady(LoopId::Outer))
         );
+        // A drive that cannot follow: nothing leaves MAN, nothing is forced out of its mode.
+        let tripped = Conditions { line_ready: false, ..GOOD };
+        assert_eq!(st(Man, Man).request(LoopId::Inner, Auto, &tripped), Err(ModeError::LineNotReady));
+        assert_eq!(st(Man, Cas).request(LoopId::Outer, Auto, &tripped), Err(ModeError::LineNotReady));
+        assert_eq!(st(Man, Man).permitted(LoopId::Inner, &tripped), vec![Man]);
+        assert_eq!(st(Man, Auto).permitted(LoopId::Inner, &tripped), vec![Man, Auto, Cas]);
         // Staying in a mode is never refused, whatever the conditions.
         let none = Conditions::default();
         assert!(st(Auto, Cas).request(LoopId::Outer, Auto, &none).is_ok());

@@ -37,6 +37,8 @@ pub struct SingleLoop {
     events: Vec<CascadeEvent>,
     /// The future reference along a ramp (capacity `MAX_N2`).
     w: Vec<f64>,
+    /// The drive can follow a command ([`SingleLoop::set_line_ready`]).
+    line_ready: bool,
 }
 
 impl SingleLoop {
@@ -55,6 +57,7 @@ impl SingleLoop {
             mode: Mode::Man,
             events: Vec::with_capacity(EVENTS_CAP),
             w: Vec::with_capacity(crate::control::gpc::MAX_N2),
+            line_ready: true,
         })
     }
 
@@ -78,7 +81,13 @@ impl SingleLoop {
         &self.lp.gpc
     }
 
-    /// Requests `MAN` or `AUTO`; `AUTO` needs a good measurement and an accepted model.
+    /// Whether the drive can follow a command (from its status; ready until told otherwise).
+    pub fn set_line_ready(&mut self, ready: bool) {
+        self.line_ready = ready;
+    }
+
+    /// Requests `MAN` or `AUTO`; `AUTO` needs a good measurement, an accepted model and a
+    /// drive that is ready.
     pub fn set_mode(&mut self, mode: Mode) -> Result<(), CascadeError> {
         if mode == Mode::Cas {
             return Err(ModeError::NoCasOnSingle.into());
@@ -88,6 +97,7 @@ impl SingleLoop {
             outer_pv_good: false,
             inner_ready: self.lp.ident.good_gain().is_some(),
             outer_ready: false,
+            line_ready: self.line_ready,
         };
         let t = ModeState { outer: Mode::Man, inner: self.mode }.request(LoopId::Inner, mode, &c)?;
         if t.to.inner != self.mode {

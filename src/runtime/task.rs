@@ -1029,9 +1029,21 @@ impl Task {
     /// After a restart: once both measurements are good, re-establish the saved modes in the
     /// order the mode table allows (inner AUTO → CAS, then outer AUTO), bumplessly, then the
     /// setpoint ramps that were under way.
+    ///
+    /// It waits for the drive's first status too. A drive that is not ready then (a CAN drive's
+    /// watchdog trips while the HMI is away; one never heard is reported not ready after its
+    /// timeout) would shed the loops again at once: the modes stay MAN, as after any trip, until
+    /// an operator resets the drive and switches.
     fn try_resume(&mut self) {
         let Some(want) = self.resume else { return };
+        if self.station.drive().is_none() {
+            return;
+        }
         let c = self.cascade().conditions();
+        if !c.line_ready {
+            self.drop_resume("the cast-drum drive is not ready");
+            return;
+        }
         if !c.inner_pv_good || (want.outer == Mode::Auto && !c.outer_pv_good) {
             return;
         }
@@ -1451,10 +1463,8 @@ impl Task {
                     }
                 }
                 let r = self.cascade_mut().set_mode(*id, *mode).map(|_| ()).map_err(|e| CommandError::from_cascade(&e));
-                if r.is_ok() && self.resume.take().is_some() {
-                    for lp in [LoopId::Outer, LoopId::Inner] {
-                        self.drop_resume_ramp(lp, "an operator changed a mode first");
-                    }
+                if r.is_ok() {
+                    self.drop_resume("an operator changed a mode first");
                 }
                 (format!("{id}.mode"), old, format!("{mode:?}").to_uppercase(), r)
             }
@@ -1493,6 +1503,10 @@ impl Task {
             Request::Output(id, v) => {
                 let old = format!("{}", self.cascade().loop_report(*id).out);
                 let r = self.cascade_mut().set_output(*id, *v).map_err(|e| CommandError::from_cascade(&e));
+                if r.is_ok() {
+                    // The operator has taken the output by hand: the saved modes would override it.
+                    self.drop_resume(&format!("an operator set the {id} output first"));
+                }
                 (format!("{id}.output"), old, format!("{v}"), r)
             }
             Request::Tuning(id, tr) => {
@@ -1961,6 +1975,18 @@ impl Task {
         self.state_dirty = true;
         self.record_event(grade_event(t, GradeChange::Ended { name: &g.name, by }, why));
         Some(g.name)
+    }
+
+    /// Forgets the modes (and ramps) a restart would have resumed, with an event saying why.
+    fn drop_resume(&mut self, why: &str) {
+        let Some(want) = self.resume.take() else { return };
+        let text =
+            format!("saved modes (outer {}, inner {}) not resumed after restart ({why})", want.outer, want.inner);
+        self.record_event(EventRecord::system(self.now_ms(), "mode", text));
+        self.state_dirty = true;
+        for lp in [LoopId::Outer, LoopId::Inner] {
+            self.drop_resume_ramp(lp, why);
+        }
     }
 
     /// Forgets the ramp a restart would have resumed on `id`, with an event saying why.

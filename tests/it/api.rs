@@ -789,6 +789,37 @@ async fn restart_resumes_modes_setpoints_and_models_without_a_bump() {
     t.stop().await;
 }
 
+/// Until the saved modes are back (the outer loop waits for a measured thin film), an operator
+/// who takes the drum speed by hand keeps it: the saved modes are not put back over it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_manual_output_before_the_modes_are_back_keeps_them_in_man() {
+    let dir = temp_dir("restart-output");
+    let t = spawn_app_with(test_config(&dir, 1000.0), dir.clone()).await;
+    t.wait_line(150.0).await;
+    for (lp, mode) in [("inner", "AUTO"), ("inner", "CAS"), ("outer", "AUTO")] {
+        let (s, v) = t.put(&format!("/api/v1/loops/{lp}/mode"), json!({ "mode": mode })).await;
+        assert_eq!(s, StatusCode::OK, "{v}");
+    }
+    t.wait_line(60.0).await;
+    let dir = t.stop().await;
+    // Slower, so the first outer window (2 min of line) takes a few seconds.
+    let t = spawn_app_with(test_config(&dir, 40.0), dir.clone()).await;
+    let (s, v) = t.put("/api/v1/loops/inner/output", json!({"value": 31.0})).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    let e = t
+        .event_where("mode", |e| {
+            e["message"]
+                == "saved modes (outer AUTO, inner CAS) not resumed after restart (an operator set the inner output first)"
+        })
+        .await;
+    assert!(e["user"].is_null(), "{e}");
+    t.wait_line(150.0).await;
+    let st = t.status().await;
+    assert_eq!((&st["loops"]["outer"]["mode"], &st["loops"]["inner"]["mode"]), (&json!("MAN"), &json!("MAN")));
+    assert_eq!(st["loops"]["inner"]["out"], 31.0, "{}", st["loops"]["inner"]);
+    t.stop().await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_excitation_identifies_the_inner_loop_ends_on_time_or_on_an_operator_and_is_never_saved_excited() {
     let dir = temp_dir("excitation");

@@ -582,3 +582,56 @@ async fn a_drive_never_heard_is_silent_only_after_its_timeout() {
     line.advance(15.0, &mut ev);
     assert!(silent(&ev), "not reported after its timeout: {ev:?}");
 }
+
+/// A restart of the HMI on a CAN line: the drive's watchdog trips while the HMI is away, so the
+/// saved modes are not put back (the next sample would shed them) and no loop leaves MAN until
+/// an operator has reset the drive.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_restart_while_the_drive_tripped_resumes_nothing_until_it_is_reset() {
+    let speedup = 150.0;
+    let (addr, _hub, _hub_stop) = start_hub().await;
+    let url = format!("socketcand://{addr}/vcan0");
+    let (_line_stop, _line_task) = start_line(&url, speedup).await;
+    let t = start_hmi(&url, speedup).await;
+    t.wait_line(60.0).await;
+    let (st, v) = put_mode(&t, "inner", "AUTO").await;
+    assert_eq!(st, StatusCode::OK, "{v}");
+    t.wait_line(60.0).await;
+    let dir = t.stop().await;
+    // Longer than the node's watchdog (3 s): it trips.
+    tokio::time::sleep(Duration::from_millis(4000)).await;
+    let mut cfg = test_config(&dir, speedup);
+    cfg.server.line = "can".into();
+    cfg.server.can = url.clone();
+    cfg.server.can_drive_timeout_ms = 2000;
+    cfg.server.can_heartbeat_timeout_ms = 4000;
+    let t = crate::api::spawn_app_with(cfg, dir).await;
+    let e = t
+        .event_where("mode", |e| {
+            e["message"]
+                == "saved modes (outer MAN, inner AUTO) not resumed after restart (the cast-drum drive is not ready)"
+        })
+        .await;
+    assert_eq!(e["kind"], "mode");
+    let s = t.status().await;
+    assert_eq!(s["loops"]["inner"]["mode"], "MAN", "{}", s["loops"]["inner"]);
+    assert_eq!(s["loops"]["inner"]["permitted_modes"], json!(["MAN"]), "nothing offered but MAN: {}", s["line"]);
+    let (st, v) = t.put("/api/v1/loops/inner/mode", json!({"mode": "AUTO"})).await;
+    assert_eq!(st, StatusCode::CONFLICT, "{v}");
+    assert!(v["error"]["message"].as_str().unwrap().contains("drive is not ready"), "{v}");
+    // Reset by an operator: the drive is ready again and AUTO is accepted.
+    let (st, v) = t.call(&t.token, reqwest::Method::POST, "/api/v1/line/drive-reset", Some(json!({}))).await;
+    assert_eq!(st, StatusCode::OK, "{v}");
+    let mut ready = false;
+    for _ in 0..100 {
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        if t.status().await["line"]["ready"] == true {
+            ready = true;
+            break;
+        }
+    }
+    assert!(ready, "drive not ready after the reset");
+    let (st, v) = put_mode(&t, "inner", "AUTO").await;
+    assert_eq!(st, StatusCode::OK, "{v}");
+    t.stop().await;
+}
