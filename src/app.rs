@@ -143,15 +143,25 @@ impl Application {
         let cascade = match task::build_cascade(&cfg, state.as_ref(), speed0) {
             Ok(c) => c,
             Err(e) => {
-                notes.push(format!("saved control state not usable ({e}); starting from the configuration"));
-                // The setpoints are the configuration's now: a saved ramp or grade would claim
-                // to go on from setpoints that are not there (alarms and modes still resume).
+                notes.push(format!(
+                    "saved control state not usable ({e}); starting from the configuration, in MAN at the drum's speed"
+                ));
+                // The setpoints, models and tuning are the configuration's now: of the saved
+                // state only the alarms and shelves still hold. Its modes would close the loops
+                // on values nobody chose, a ramp or grade claim to go on from setpoints that are
+                // not there, and its model times describe models not in use.
                 if let Some(s) = state.as_mut() {
+                    s.modes = crate::control::modes::ModeState::default();
                     s.ramps = [None; 2];
                     s.grade = None;
+                    s.identified_ms = [None; 2];
+                    s.loaded_ms = [None; 2];
+                    s.identification_before_pi = None;
+                    s.settling = None;
                     grade_lost = "the saved control state was not usable at start-up";
                 }
-                task::build_cascade(&cfg, None, cfg.sim.speed_initial_m_per_min).map_err(AppError::Other)?
+                // At the speed the line starts at, so the drum does not move by itself.
+                task::build_cascade(&cfg, None, speed0).map_err(AppError::Other)?
             }
         };
 

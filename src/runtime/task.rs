@@ -534,6 +534,11 @@ pub fn build_cascade(cfg: &Config, state: Option<&PersistedState>, speed: f64) -
             // An estimate that no longer fits the configuration is dropped, not fatal.
             let _ = c.restore_identifier(id, &ps.theta, &ps.p);
         }
+        // A drum speed an operator set in MAN is still the target (the drum ramps on to it from
+        // where it is), unless it is outside the limits now.
+        if s.modes.inner == Mode::Man {
+            let _ = c.set_output(LoopId::Inner, s.inner.man_target);
+        }
     }
     Ok(c)
 }
@@ -629,7 +634,8 @@ pub fn spawn(
         events: Vec::with_capacity(512),
         tick: 0,
         line_s: 0.0,
-        resume: resume.map(|s| s.modes),
+        // Both in MAN: nothing to re-establish.
+        resume: resume.map(|s| s.modes).filter(|m| *m != ModeState::default()),
         resume_ramps: resume.map_or([None; 2], |s| s.ramps),
         last_pv_ms: [None; 2],
         last_model_ms: resume.map_or([None; 2], |s| s.identified_ms),

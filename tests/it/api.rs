@@ -789,6 +789,64 @@ async fn restart_resumes_modes_setpoints_and_models_without_a_bump() {
     t.stop().await;
 }
 
+/// A saved state the configuration no longer admits (here: the outer output limits outside the
+/// narrowed thick-sheet setpoint range) is not used: the loops stay in MAN at the drum's speed,
+/// nothing closes by itself, and the models are reported as configured ones.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_unusable_saved_state_starts_in_man_where_the_drum_is() {
+    let dir = temp_dir("restart-unusable");
+    let t = spawn_app_with(test_config(&dir, 1000.0), dir.clone()).await;
+    t.wait_line(150.0).await;
+    for (lp, mode) in [("inner", "AUTO"), ("inner", "CAS"), ("outer", "AUTO")] {
+        let (s, v) = t.put(&format!("/api/v1/loops/{lp}/mode"), json!({ "mode": mode })).await;
+        assert_eq!(s, StatusCode::OK, "{v}");
+    }
+    assert_eq!(t.put("/api/v1/loops/outer/setpoint", json!({"value": 80.0})).await.0, StatusCode::OK);
+    t.wait_line(1200.0).await;
+    let v0 = t.status().await["line"]["speed_m_per_min"].as_f64().unwrap();
+    let dir = t.stop().await;
+    let mut cfg = test_config(&dir, 1000.0);
+    cfg.cascade.inner.sp_min = 900.0;
+    cfg.cascade.outer.out_min = 900.0;
+    let t = spawn_app_with(cfg, dir.clone()).await;
+    t.event_where("system", |e| e["message"].as_str().unwrap_or("").starts_with("saved control state not usable"))
+        .await;
+    t.wait_line(600.0).await;
+    let s = t.status().await;
+    assert_eq!((&s["loops"]["outer"]["mode"], &s["loops"]["inner"]["mode"]), (&json!("MAN"), &json!("MAN")));
+    let v1 = s["line"]["speed_m_per_min"].as_f64().unwrap();
+    assert!((v1 - v0).abs() < 0.05, "the drum moved by itself: {v0} → {v1}");
+    assert_eq!(s["loops"]["outer"]["sp"], 85.0, "the configuration's setpoint");
+    for lp in ["outer", "inner"] {
+        assert_eq!(s["loops"][lp]["model"]["source"], "configured", "{}", s["loops"][lp]["model"]);
+    }
+    assert_eq!(s["commissioning"]["step"], "step1", "{}", s["commissioning"]);
+    let modes = t.get("/api/v1/events?kind=mode").await;
+    assert!(
+        !modes.as_array().unwrap().iter().any(|e| e["message"].as_str().unwrap_or("").contains("after restart")),
+        "{modes:#}"
+    );
+    t.stop().await;
+}
+
+/// A drum speed set by hand in MAN is still the target after a restart.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_manual_drum_speed_is_still_the_target_after_a_restart() {
+    let dir = temp_dir("restart-man");
+    let t = spawn_app_with(test_config(&dir, 1000.0), dir.clone()).await;
+    t.wait_line(30.0).await;
+    assert_eq!(t.put("/api/v1/loops/inner/output", json!({"value": 36.0})).await.0, StatusCode::OK);
+    t.wait_line(30.0).await;
+    let dir = t.stop().await;
+    let t = spawn_app_with(test_config(&dir, 1000.0), dir.clone()).await;
+    // 0.6 m/min per sample from about 31: there within 10 samples.
+    t.wait_line(300.0).await;
+    let s = t.status().await;
+    assert_eq!(s["loops"]["inner"]["out"], 36.0, "{}", s["loops"]["inner"]);
+    assert!((s["line"]["speed_m_per_min"].as_f64().unwrap() - 36.0).abs() < 0.1, "{}", s["line"]);
+    t.stop().await;
+}
+
 /// Until the saved modes are back (the outer loop waits for a measured thin film), an operator
 /// who takes the drum speed by hand keeps it: the saved modes are not put back over it.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
