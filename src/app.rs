@@ -75,27 +75,17 @@ impl Application {
     /// [`Application::build`] with the first admin's password given (tests).
     pub async fn build_with(cfg: Config, admin_password: Option<String>) -> Result<Self, AppError> {
         cfg.validate()?;
+        // The port first: a start that cannot serve (the port taken, by a running server too)
+        // must fail before it creates the first admin (whose generated password would be
+        // printed only on success), commands a drive or spawns a task.
+        let listener = listen(&cfg.server.bind, cfg.server.socket_send_buffer_bytes)
+            .await
+            .map_err(|source| AppError::Bind { addr: cfg.server.bind.clone(), source })?;
+        let addr = listener.local_addr().map_err(|source| AppError::Bind { addr: cfg.server.bind.clone(), source })?;
         let db_path = PathBuf::from(&cfg.server.db);
         let db_err = |source| AppError::Db { path: cfg.server.db.clone(), source };
         let db = Db::open(&db_path).await.map_err(db_err)?;
         let now = api::now_ms();
-
-        // First start: an admin, never a default password.
-        let mut generated_admin_password = None;
-        if queries::user_count(&db).await.map_err(db_err)? == 0 {
-            let password = match admin_password {
-                Some(p) => p,
-                None => {
-                    let p = auth::new_token()[..20].to_string();
-                    generated_admin_password = Some(p.clone());
-                    p
-                }
-            };
-            auth::check_new_user("admin", &password)
-                .map_err(|e| AppError::Other(format!("FILMLINE_ADMIN_PASSWORD: {}", e.message)))?;
-            let hash = auth::hash_password(&password).map_err(AppError::Other)?;
-            queries::put_user(&db, "admin", "admin", &hash, now).await.map_err(db_err)?;
-        }
 
         // Resume: line time continues after the newest stored record; the state carries the
         // modes, setpoints, tuning and models.
@@ -165,6 +155,30 @@ impl Application {
             }
         };
 
+        // The history's grade timeline (the report's runs) agrees with the grade the task starts
+        // with, whatever became of the saved state.
+        let starting = state.as_ref().and_then(|s| s.grade.as_ref());
+        let grade_events = grade_consistency(&db, start_ms, starting, grade_lost).await.map_err(db_err)?;
+        let dummy_hash = auth::hash_password("not a password of anyone").map_err(AppError::Other)?;
+
+        // First start: an admin, never a default password. Last of what can fail, so a failed
+        // start leaves none behind whose generated password nobody saw.
+        let mut generated_admin_password = None;
+        if queries::user_count(&db).await.map_err(db_err)? == 0 {
+            let password = match admin_password {
+                Some(p) => p,
+                None => {
+                    let p = auth::new_token()[..20].to_string();
+                    generated_admin_password = Some(p.clone());
+                    p
+                }
+            };
+            auth::check_new_user("admin", &password)
+                .map_err(|e| AppError::Other(format!("FILMLINE_ADMIN_PASSWORD: {}", e.message)))?;
+            let hash = auth::hash_password(&password).map_err(AppError::Other)?;
+            queries::put_user(&db, "admin", "admin", &hash, now).await.map_err(db_err)?;
+        }
+
         let (stop_server, server_rx) = watch::channel(false);
         let (stop_control, control_rx) = watch::channel(false);
         let (stop_writer, writer_rx) = watch::channel(false);
@@ -179,10 +193,7 @@ impl Application {
         for n in notes {
             let _ = hist_tx.try_send(Record::Event(EventRecord::system(start_ms, "system", n)));
         }
-        // The history's grade timeline (the report's runs) agrees with the grade the task starts
-        // with, whatever became of the saved state.
-        let starting = state.as_ref().and_then(|s| s.grade.as_ref());
-        for e in grade_consistency(&db, start_ms, starting, grade_lost).await.map_err(db_err)? {
+        for e in grade_events {
             let _ = hist_tx.try_send(Record::Event(e));
         }
         let settings = TaskSettings { speedup: cfg.server.speedup, start_ms };
@@ -197,7 +208,6 @@ impl Application {
             control_rx,
         );
 
-        let dummy_hash = auth::hash_password("not a password of anyone").map_err(AppError::Other)?;
         let ctx = ApiContext {
             runtime: runtime.clone(),
             db: db.clone(),
@@ -214,10 +224,6 @@ impl Application {
         } else {
             api::router(ctx).fallback_service(tower_http::services::ServeDir::new(&cfg.server.static_dir))
         };
-        let listener = listen(&cfg.server.bind, cfg.server.socket_send_buffer_bytes)
-            .await
-            .map_err(|source| AppError::Bind { addr: cfg.server.bind.clone(), source })?;
-        let addr = listener.local_addr().map_err(|source| AppError::Bind { addr: cfg.server.bind.clone(), source })?;
         let mut stop = server_rx;
         let server = tokio::spawn(async move {
             axum::serve(listener, app)

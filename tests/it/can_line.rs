@@ -266,8 +266,30 @@ async fn the_hmi_refuses_a_bus_it_cannot_reach_naming_the_key() {
     let e = Application::build_with(cfg.clone(), Some(ADMIN_PW.into())).await.unwrap_err();
     assert!(e.to_string().starts_with("server.can:"), "{e}");
     cfg.server.can = "can0".into();
-    let e = Application::build_with(cfg, Some(ADMIN_PW.into())).await.unwrap_err();
+    let e = Application::build_with(cfg.clone(), Some(ADMIN_PW.into())).await.unwrap_err();
     assert!(e.to_string().contains("server.can"), "{e}");
+    // A failed first start creates no admin: the next start generates (and prints) a password.
+    let db = filmline::history::Db::open(std::path::Path::new(&cfg.server.db)).await.unwrap();
+    assert_eq!(filmline::history::queries::user_count(&db).await.unwrap(), 0);
+    db.close().await;
+}
+
+/// A start on a port already taken (a server running there) fails before anything else: no
+/// database, no admin, no frame on the bus.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_start_on_a_taken_port_fails_before_creating_an_admin_or_commanding_the_drive() {
+    let (addr, hub, _hub_stop) = start_hub().await;
+    let taken = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let dir = temp_dir("taken-port");
+    let mut cfg = test_config(&dir, 10.0);
+    cfg.server.bind = taken.local_addr().unwrap().to_string();
+    cfg.server.line = "can".into();
+    cfg.server.can = format!("socketcand://{addr}/vcan0");
+    let e = Application::build_with(cfg.clone(), None).await.unwrap_err();
+    assert!(e.to_string().contains(&cfg.server.bind), "{e}");
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    assert_eq!(hub.frames.load(std::sync::atomic::Ordering::Relaxed), 0, "a frame reached the bus");
+    assert!(!std::path::Path::new(&cfg.server.db).exists(), "the database was created");
 }
 
 /// SocketCAN needs AF_CAN and a CAN interface (`vcan0`, e.g. `ip link add dev vcan0 type vcan`):
