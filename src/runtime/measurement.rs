@@ -4,7 +4,9 @@
 //! of the newest scan since the previous tick, or [`Verdict::Stale`] when none came. A scan is
 //! rejected when the gauge flags it (status, too few valid readings, no mean), when it is outside
 //! the plausible range, when it repeats the previous scan bit for bit (a frozen gauge: real scans
-//! always differ in their noise), or when it jumps from the last accepted value by more than
+//! always differ in their noise; judged on the scan's readings as well as its mean where the line
+//! reports them, since a mean sent rounded, as over CAN to 0.1 µm, repeats by chance in one scan in
+//! ten while 64 readings never do), or when it jumps from the last accepted value by more than
 //! `jump_max_pct`. A jump that persists, `jump_confirm_scans` scans in a row that agree with each
 //! other within `confirm_band_pct`, is a real change and accepted, so a genuine step (or the line
 //! coming back after an outage) can never lock the loop out. A rejected or stale scan reaches the
@@ -159,6 +161,10 @@ pub struct GaugeChannel {
     checks: ScanChecks,
     last_accepted: Option<f64>,
     last_raw: Option<f64>,
+    /// Digest of the readings of the scan under way, and of the last complete scan's (`None`:
+    /// it had no readings reported).
+    readings: Option<u64>,
+    last_readings: Option<u64>,
     confirm: Option<(f64, u32)>,
     newest: Option<Verdict>,
     bad_run: u32,
@@ -174,6 +180,8 @@ impl GaugeChannel {
             checks,
             last_accepted: None,
             last_raw: None,
+            readings: None,
+            last_readings: None,
             confirm: None,
             newest: None,
             bad_run: 0,
@@ -182,10 +190,28 @@ impl GaugeChannel {
         }
     }
 
+    /// One reading of the scan under way (folded into a digest: only whether a whole scan's
+    /// readings repeat is kept).
+    pub fn on_reading(&mut self, lane: u16, thickness_um: f64, valid: bool) {
+        // FNV-1a over the reading's lane, value and flag, in the order they come.
+        let mut h = self.readings.unwrap_or(0xcbf2_9ce4_8422_2325);
+        for x in [u64::from(lane), thickness_um.to_bits(), u64::from(valid)] {
+            h = (h ^ x).wrapping_mul(0x0000_0100_0000_01b3);
+        }
+        self.readings = Some(h);
+    }
+
     /// Judges a completed scan (`readings`: the number of readings a full scan takes).
     pub fn on_scan(&mut self, mean_um: Option<f64>, valid: u16, readings: u16, status: ScanStatus) {
         self.scans += 1;
-        let v = self.judge(mean_um, valid, readings, status);
+        let digest = self.readings.take();
+        let same_readings = match (digest, self.last_readings) {
+            (Some(a), Some(b)) => a == b,
+            // Without readings on both, the mean alone decides.
+            _ => true,
+        };
+        self.last_readings = digest;
+        let v = self.judge(mean_um, valid, readings, status, same_readings);
         if let Verdict::Good(x) = v {
             self.last_accepted = Some(x);
         } else {
@@ -194,7 +220,14 @@ impl GaugeChannel {
         self.newest = Some(v);
     }
 
-    fn judge(&mut self, mean_um: Option<f64>, valid: u16, readings: u16, status: ScanStatus) -> Verdict {
+    fn judge(
+        &mut self,
+        mean_um: Option<f64>,
+        valid: u16,
+        readings: u16,
+        status: ScanStatus,
+        same_readings: bool,
+    ) -> Verdict {
         let c = self.checks;
         if status != ScanStatus::Ok {
             return Verdict::Rejected(Rejection::Status(status));
@@ -205,7 +238,7 @@ impl GaugeChannel {
         let Some(m) = mean_um.filter(|m| m.is_finite()) else {
             return Verdict::Rejected(Rejection::NoMean);
         };
-        let frozen = self.last_raw.is_some_and(|p| p.to_bits() == m.to_bits());
+        let frozen = same_readings && self.last_raw.is_some_and(|p| p.to_bits() == m.to_bits());
         self.last_raw = Some(m);
         if frozen {
             return Verdict::Rejected(Rejection::Frozen);

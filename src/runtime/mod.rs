@@ -106,7 +106,13 @@ impl Station {
     /// Takes one line event.
     pub fn ingest(&mut self, e: &LineEvent) {
         match *e {
-            LineEvent::Lane { gauge, lanes, .. } => self.readings_per_scan[gauge as usize] = lanes.saturating_mul(2),
+            LineEvent::Lane { gauge, lane, lanes, thickness_um, valid, .. } => {
+                self.readings_per_scan[gauge as usize] = lanes.saturating_mul(2);
+                match gauge {
+                    GaugeId::Thick => self.thick.on_reading(lane, thickness_um, valid),
+                    GaugeId::Thin => self.thin.on_reading(lane, thickness_um, valid),
+                }
+            }
             LineEvent::Scan { gauge, mean_um, valid_lanes, status, .. } => {
                 let readings = self.readings_per_scan[gauge as usize].max(1);
                 let ch = match gauge {

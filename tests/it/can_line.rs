@@ -144,6 +144,13 @@ async fn commissioning_over_can_holds_the_thin_film_and_a_dead_drive_sheds_the_l
     let m = reqwest::get(t.url("/metrics")).await.unwrap().text().await.unwrap();
     assert!(m.contains("filmline_can_frames_total{kind=\"rx\"}"), "{m}");
     assert!(hub.frames.load(std::sync::atomic::Ordering::Relaxed) > 1000);
+    // Scan means go over the bus rounded (0.1 µm on gauge 1) and repeat by chance; their
+    // readings never do, so no scan was taken for a frozen gauge.
+    let quality = t.get("/api/v1/events?kind=measurement&limit=10000").await;
+    assert!(
+        !quality.as_array().unwrap().iter().any(|e| e["message"].as_str().unwrap_or("").contains("frozen")),
+        "{quality:#}"
+    );
 
     // The drive node dies: within the timeout the HMI reports it, sheds to MAN, raises the alarm.
     let _ = line_stop.send(true);

@@ -225,9 +225,31 @@ fn scan_checks_reject_flags_frozen_values_and_spikes_and_accept_a_confirmed_step
             assert_eq!(v, Verdict::Good(1104.0));
         }
     }
-    // Quality changes are reported once per run.
+    // Quality changes are reported once per run (a rejection run starts here, and ends below).
+    let scan = |ch: &mut GaugeChannel, mean: f64, readings: &[f64]| {
+        for (lane, r) in readings.iter().enumerate() {
+            ch.on_reading(lane as u16, *r, true);
+        }
+        ch.on_scan(Some(mean), 64, 64, ScanStatus::Ok);
+    };
+    // A mean sent rounded repeats by chance: with readings that differ it is no frozen gauge …
+    scan(&mut ch, 1104.1, &[1103.9, 1104.3]);
+    assert_eq!(take(&mut ch), Verdict::Good(1104.1));
+    scan(&mut ch, 1104.1, &[1104.2, 1104.0]);
+    assert_eq!(take(&mut ch), Verdict::Good(1104.1));
+    // … while the same readings and mean again are.
+    scan(&mut ch, 1104.1, &[1104.2, 1104.0]);
+    assert_eq!(take(&mut ch), Verdict::Rejected(Rejection::Frozen));
+    // The same readings in another order (or another lane) are another scan.
+    scan(&mut ch, 1104.1, &[1104.0, 1104.2]);
+    assert_eq!(take(&mut ch), Verdict::Good(1104.1));
+    // A scan without readings after one with: the mean decides.
+    ch.on_scan(Some(1104.1), 64, 64, ScanStatus::Ok);
+    assert_eq!(take(&mut ch), Verdict::Rejected(Rejection::Frozen));
+    ch.on_scan(Some(1104.2), 64, 64, ScanStatus::Ok);
+    assert_eq!(take(&mut ch), Verdict::Good(1104.2));
     let rejected = ev.iter().filter(|e| matches!(e, QualityEvent::Rejected { .. })).count();
     let recovered = ev.iter().filter(|e| matches!(e, QualityEvent::Recovered { .. })).count();
-    assert_eq!((rejected, recovered), (3, 3), "{ev:?}");
-    assert_eq!(ch.counts(), (10, 7));
+    assert_eq!((rejected, recovered), (5, 5), "{ev:?}");
+    assert_eq!(ch.counts(), (16, 9));
 }
