@@ -783,8 +783,10 @@ impl Cascade {
         Ok(t)
     }
 
-    /// Sheds both loops to MAN (line failure); returns the transition.
+    /// Sheds both loops to MAN (line failure); returns the transition. The report's events are
+    /// then the shed's alone (the last step's were handed on with it; the next step clears them).
     pub fn shed(&mut self, reason: &'static str) -> Transition {
+        self.report.events.clear();
         let t = self.modes.shed();
         self.apply_transition(&t);
         for (id, from, to) in [(LoopId::Outer, t.from.outer, t.to.outer), (LoopId::Inner, t.from.inner, t.to.inner)] {

@@ -259,6 +259,34 @@ fn lost_thin_film_sheds_the_outer_loop_only() {
 }
 
 #[test]
+fn a_shed_reports_its_own_mode_changes_only() {
+    let (mut line, mut c) = commissioned(Algorithm::Gpc);
+    run(&mut line, &mut c, 8);
+    // The thin film lost until the outer loop is shed: that step's events say so.
+    loop {
+        let thick = line.thick_um();
+        line.step_with(&mut c, Some(thick), None);
+        if c.modes().outer == Mode::Man {
+            break;
+        }
+    }
+    let forced = |c: &Cascade| -> Vec<LoopId> {
+        c.report()
+            .events
+            .iter()
+            .filter_map(|e| match e {
+                CascadeEvent::ModeForced { loop_id, .. } => Some(*loop_id),
+                _ => None,
+            })
+            .collect()
+    };
+    assert_eq!(forced(&c), [LoopId::Outer]);
+    // The drive trips before the next step: the shed reports the inner loop, not the outer again.
+    c.shed("cast-drum drive not ready");
+    assert_eq!(forced(&c), [LoopId::Inner]);
+}
+
+#[test]
 fn outer_loop_records_the_setpoint_the_inner_loop_followed() {
     let (mut line, mut c) = commissioned(Algorithm::Gpc);
     c.set_setpoint(LoopId::Outer, 80.0).unwrap();
