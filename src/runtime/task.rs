@@ -1557,15 +1557,20 @@ impl Task {
             Request::Identification { lp, enabled, beta_min, reset } => {
                 let cfg = self.cascade().loop_config(*lp).clone();
                 let old = format!("enabled={} beta_min={}", cfg.identification, cfg.rls.beta_min);
+                // On PI identification stays frozen (the PI was tuned from the model at the
+                // switch, and an estimate would reach no controller): `enabled` is what the loop
+                // does back on GPC.
+                let on_pi = self.cascade().algorithm() == Algorithm::Pi;
                 let new = format!(
-                    "enabled={} beta_min={} reset={reset}",
+                    "enabled={}{} beta_min={} reset={reset}",
                     enabled.unwrap_or(cfg.identification),
+                    if on_pi && enabled.is_some() { " (back on GPC)" } else { "" },
                     beta_min.unwrap_or(cfg.rls.beta_min)
                 );
                 let mut trial = self.cascade().clone();
-                let r = trial
-                    .set_identification(*lp, *enabled, *beta_min, *reset)
-                    .map_err(|e| CommandError::from_cascade(&e));
+                let now = if on_pi { None } else { *enabled };
+                let r =
+                    trial.set_identification(*lp, now, *beta_min, *reset).map_err(|e| CommandError::from_cascade(&e));
                 if r.is_ok() {
                     *self.cascade_mut() = trial;
                     // Asked for while on PI: what the loop does back on GPC.

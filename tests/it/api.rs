@@ -1197,6 +1197,21 @@ async fn switching_to_the_pi_backup_and_back_is_bumpless_audited_and_survives_a_
 
     // On PI the engineer decides the inner model shall stay frozen too, back on GPC.
     assert_eq!(t.put("/api/v1/loops/inner/identification", json!({"enabled": false})).await.0, StatusCode::OK);
+    // Identification asked for on PI does not run there (an estimate would reach no controller):
+    // it is what the loop does back on GPC. (Asked off again below.)
+    assert_eq!(t.put("/api/v1/loops/outer/identification", json!({"enabled": true})).await.0, StatusCode::OK);
+    t.wait_line(300.0).await;
+    let on_pi = t.status().await;
+    assert_eq!(on_pi["loops"]["outer"]["model"]["identification"], false, "{}", on_pi["loops"]["outer"]["model"]);
+    assert_eq!(
+        on_pi["loops"]["outer"]["model"]["last_update_ms"],
+        restarted["loops"]["outer"]["model"]["last_update_ms"]
+    );
+    t.event_where("operator", |e| {
+        e["action"] == "outer.identification" && e["new"].as_str().unwrap_or("").contains("enabled=true (back on GPC)")
+    })
+    .await;
+    assert_eq!(t.put("/api/v1/loops/outer/identification", json!({"enabled": false})).await.0, StatusCode::OK);
     // And back to GPC, on the models the identifiers last accepted.
     let (s, v) = t.put("/api/v1/algorithm", json!({"algorithm": "gpc"})).await;
     assert_eq!(s, StatusCode::OK, "{v}");
