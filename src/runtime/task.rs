@@ -1164,8 +1164,11 @@ impl Task {
             };
             changes.push(self.alarms.set(id, active, || text, t));
         }
-        for (id, lr) in [("inner_model", &r.inner), ("outer_model", &r.outer)] {
-            if lr.ran && (lr.ident.updated || lr.ident.rejection.is_some()) {
+        for (id, lid, lr) in [("inner_model", LoopId::Inner, &r.inner), ("outer_model", LoopId::Outer, &r.outer)] {
+            if !self.cascade().loop_config(lid).identification {
+                // Frozen (by an engineer, or on PI): no estimate is judged, so none is wrong.
+                changes.push(self.alarms.set(id, false, String::new, t));
+            } else if lr.ran && (lr.ident.updated || lr.ident.rejection.is_some() || lr.ident.covariance_guard) {
                 // Rejected estimates and a covariance that ran into its bound (RLS diverging).
                 let active = lr.ident.rejection.is_some() || lr.ident.covariance_guard;
                 let text = match lr.ident.rejection {

@@ -829,6 +829,51 @@ async fn an_unusable_saved_state_starts_in_man_where_the_drum_is() {
     t.stop().await;
 }
 
+/// The inner model's alarm: raised while the identifier's estimates fail the loop's checks (here
+/// its gain beyond a bound set below the plant's), and its condition gone once identification
+/// is frozen, so it clears and an acknowledgement ends it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_model_alarm_clears_when_identification_is_frozen() {
+    let dir = temp_dir("model-alarm");
+    let mut cfg = test_config(&dir, 1000.0);
+    // The starting model (gain −0.8) passes; the plant's (about −1) does not.
+    cfg.cascade.inner.checks.gain_max_abs = 0.9;
+    let t = spawn_app_with(cfg, dir).await;
+    t.wait_line(60.0).await;
+    assert_eq!(t.put("/api/v1/loops/inner/mode", json!({"mode": "AUTO"})).await.0, StatusCode::OK);
+    let (s, v) = t
+        .call(
+            &t.token,
+            reqwest::Method::POST,
+            "/api/v1/loops/inner/excitation",
+            Some(json!({"amplitude_pct": 1.0, "duration_s": 3600.0})),
+        )
+        .await;
+    assert_eq!(s, StatusCode::CREATED, "{v}");
+    let alarm =
+        |s: &serde_json::Value| s["alarms"].as_array().unwrap().iter().find(|a| a["id"] == "inner_model").cloned();
+    let mut raised = None;
+    for _ in 0..60 {
+        t.wait_line(60.0).await;
+        if let Some(a) = alarm(&t.status().await) {
+            raised = Some(a);
+            break;
+        }
+    }
+    let raised = raised.expect("no inner_model alarm while the estimates fail the gain check");
+    assert!(raised["message"].as_str().unwrap().contains("rejected"), "{raised}");
+    let (s, v) = t.put("/api/v1/loops/inner/identification", json!({"enabled": false})).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    t.wait_line(30.0).await;
+    let a = alarm(&t.status().await).expect("an unacknowledged alarm stays listed");
+    assert_eq!(a["state"], "cleared_unacked", "{a}");
+    let (s, v) = t.call(&t.token, reqwest::Method::POST, "/api/v1/alarms/inner_model/ack", None).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    t.wait_line(30.0).await;
+    assert!(alarm(&t.status().await).is_none());
+    t.stop().await;
+}
+
 /// A drum speed set by hand in MAN is still the target after a restart.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_manual_drum_speed_is_still_the_target_after_a_restart() {
