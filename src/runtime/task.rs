@@ -804,7 +804,7 @@ impl Task {
                         ((gap - period.as_secs_f64() * (skipped + 1) as f64).abs()) * 1000.0
                     });
                     last = Some(now);
-                    self.step(skipped);
+                    self.step(self.cfg.cascade.inner_period_s * (1 + skipped) as f64, skipped);
                     self.update_timing(jitter_ms, skipped, work.elapsed().as_secs_f64() * 1000.0);
                 }
                 cmd = commands.recv() => match cmd {
@@ -856,7 +856,10 @@ impl Task {
             let gap = now.duration_since(last).as_secs_f64();
             let jitter_ms = (gap - period.as_secs_f64()).abs() * 1000.0;
             last = now;
-            self.step(0);
+            // Line time is the clock's, whatever the gauge's pace: a missed scan or a scan period
+            // a little off the configured one must not make every timestamp drift. (The gauge
+            // paces the loop: a late scan is the gauge's alarm, not the loop's.)
+            self.step(gap * self.settings.speedup, 0);
             self.update_timing(jitter_ms, u64::from(!on_scan), work.elapsed().as_secs_f64() * 1000.0);
         }
         self.end_excitation(End::Shutdown);
@@ -885,11 +888,10 @@ impl Task {
         }
     }
 
-    /// One control tick. After `skipped` missed periods the line still advances by all of them
-    /// (line time keeps up with the clock) but the controller moves once: missed ticks are
-    /// never replayed back to back.
-    fn step(&mut self, skipped: u64) {
-        let dt = self.cfg.cascade.inner_period_s * (1 + skipped) as f64;
+    /// One control tick, `dt` (s) of line time after the last. After `skipped` missed periods
+    /// the line still advances by all of them (line time keeps up with the clock) but the
+    /// controller moves once: missed ticks are never replayed back to back.
+    fn step(&mut self, dt: f64, skipped: u64) {
         self.line.advance(dt, &mut self.events);
         self.line_s += dt;
         self.tick += 1;

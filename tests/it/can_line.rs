@@ -224,6 +224,14 @@ async fn drive_and_gauges_as_separate_nodes_a_dead_gauge_node_sheds_the_loops_an
     let held = s["line"]["speed_m_per_min"].as_f64().unwrap();
     assert!((held - v).abs() < 0.2, "no move without a measurement: {v} → {held} m/min");
     t.event_where("mode", |e| e["message"].as_str().unwrap_or("").contains("→ Man")).await;
+    // Without gauge 1 the loop ticks every second period; line time still keeps the clock's pace
+    // (150 line-s a wall-second here), within a tick either side.
+    let (t0, w0) = (t.status().await["t_ms"].as_i64().unwrap(), std::time::Instant::now());
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let (t1, w1) = (t.status().await["t_ms"].as_i64().unwrap(), std::time::Instant::now());
+    let want = w1.duration_since(w0).as_secs_f64() * speedup * 1000.0;
+    let got = (t1 - t0) as f64;
+    assert!((got - want).abs() <= 2.0 * 30_000.0, "line time {got} ms over {want} ms of the clock");
     // A new gauge node: measured again, and nothing resumes by itself.
     let (_g2, _g2_task) = start_nodes(&url, speedup, gauges).await;
     t.status_until("gauge 1 measured again", Duration::from_secs(15), |s| s["loops"]["inner"]["pv_quality"] == "good")
