@@ -17,7 +17,10 @@ const S = {
   profiles: { thick: [], thin: [] },
   events: [],
   epoch: 0,            // +1 on every disconnect: a confirmation opened before one is void
-  statusBusy: false,
+  statusPromise: null, // the status fetch in flight
+  statusNext: null,    // the one queued after it
+  lastSampleAt: 0,     // performance.now() of the last sample (or snapshot): the freshness watchdog
+  wsNote: null,        // why the socket is being closed, for the banner
   alarmsKey: "",
 };
 
@@ -125,7 +128,21 @@ function startApp() {
   setConnected(false);
   connect();
   clearInterval(S.statusTimer);
-  S.statusTimer = setInterval(() => { if (S.connected) refreshStatus(); }, 1000);
+  S.statusTimer = setInterval(() => {
+    if (!S.connected) return;
+    // A connection that stays open but brings nothing (half-open TCP after a network change, a
+    // control task that stopped) is lost all the same: no sample for three periods (or 5 s).
+    const period = S.snap && S.snap.timing ? S.snap.timing.period_s * 1000 : 15000;
+    const quiet = performance.now() - S.lastSampleAt;
+    if (quiet > Math.max(3 * period, 5000) && S.ws) {
+      const ws = S.ws;
+      S.wsNote = `no data from the server for ${Math.round(quiet / 1000)} s`;
+      ws.close();
+      if (ws.onclose) ws.onclose();
+      return;
+    }
+    if (!S.statusPromise) refreshStatus();
+  }, 1000);
 }
 
 // ---------------------------------------------------------------- connection
@@ -166,10 +183,19 @@ function connect() {
     try { msg = JSON.parse(m.data); } catch (_) { return; }
     if (msg.type === "snapshot") {
       // A fresh snapshot before the controls come back, and only if this socket is still the
-      // live one.
+      // live one. If the status cannot be had, the connection starts over (with back-off)
+      // rather than staying half up.
       S.snap = null;
+      S.lastSampleAt = performance.now();
       refreshStatus().then((ok) => {
-        if (!ok || S.ws !== ws || ws.readyState !== WebSocket.OPEN) return;
+        if (S.ws !== ws) return;
+        if (!ok) {
+          S.wsNote = "the status could not be read";
+          ws.close();
+          if (ws.onclose) ws.onclose();
+          return;
+        }
+        if (ws.readyState !== WebSocket.OPEN) return;
         S.backoff = 1000;
         setConnected(true);
         loadTrends();
@@ -178,6 +204,7 @@ function connect() {
         loadProfiles();
       });
     } else if (msg.type === "sample") {
+      S.lastSampleAt = performance.now();
       onSample(msg);
     } else if (msg.type === "profile") {
       onProfile(msg);
@@ -191,10 +218,15 @@ function connect() {
     }
   };
   ws.onclose = () => {
+    // Once per socket (a close called here and the browser's close event after it).
+    ws.onclose = null;
+    if (S.ws !== ws) return;
     S.ws = null;
     const wait = S.backoff;
     S.backoff = Math.min(S.backoff * 2, 10000);
-    setConnected(false, `disconnected — reconnecting in ${Math.round(wait / 1000)} s`);
+    const why = S.wsNote ? ` (${S.wsNote})` : "";
+    S.wsNote = null;
+    setConnected(false, `disconnected${why} — reconnecting in ${Math.round(wait / 1000)} s`);
     clearTimeout(S.reconnectTimer);
     S.reconnectTimer = setTimeout(async () => {
       // After a server restart the session may be gone: back to the login.
@@ -206,21 +238,37 @@ function connect() {
   };
 }
 
-/// Fetches the status; returns whether it succeeded. Older answers never replace newer ones.
-async function refreshStatus() {
-  if (S.statusBusy) return S.snap !== null;
-  S.statusBusy = true;
-  try {
-    const s = await api("GET", "/api/v1/status");
-    if (!S.snap || s.tick >= S.snap.tick || s.t_ms < S.snap.t_ms) S.snap = s;
-    render();
-    return true;
-  } catch (e) {
-    if (e.status === 401) showLogin();
-    return false;
-  } finally {
-    S.statusBusy = false;
+/// Fetches the status; resolves to whether it succeeded. The answer is never older than the
+/// call: with a fetch in flight (begun before whatever the caller just did) one more follows
+/// it, shared by every call made meanwhile. Older answers never replace newer ones.
+function refreshStatus() {
+  if (S.statusNext) return S.statusNext;
+  if (S.statusPromise) {
+    S.statusNext = S.statusPromise.then(() => {
+      S.statusNext = null;
+      return fetchStatus();
+    });
+    return S.statusNext;
   }
+  return fetchStatus();
+}
+
+function fetchStatus() {
+  const p = (async () => {
+    try {
+      const s = await api("GET", "/api/v1/status");
+      if (!S.snap || s.tick >= S.snap.tick || s.t_ms < S.snap.t_ms) S.snap = s;
+      render();
+      return true;
+    } catch (e) {
+      if (e.status === 401) showLogin();
+      return false;
+    } finally {
+      if (S.statusPromise === p) S.statusPromise = null;
+    }
+  })();
+  S.statusPromise = p;
+  return p;
 }
 
 // ---------------------------------------------------------------- rendering
@@ -485,9 +533,15 @@ async function loadEvents() {
   const kind = $("#ev-kind").value;
   try {
     const rows = await api("GET", `/api/v1/events?limit=300&order=desc${kind ? "&kind=" + kind : ""}&since=${encodeURIComponent(iso((S.snap ? S.snap.t_ms : Date.now()) - 7 * 86400e3))}`);
-    S.events = rows;
+    // Live events that arrived meanwhile may not be written yet: kept.
+    const pending = S.events.filter((e) => !e.id && !rows.some((x) => sameEvent(x, e)) && (!kind || e.kind === kind));
+    S.events = pending.concat(rows);
+    $("#ev-msg").textContent = "";
     renderEvents();
-  } catch (_) { /* shown as empty */ }
+  } catch (e) {
+    // Not left looking current: the list is what it was, and says it could not be refreshed.
+    $("#ev-msg").textContent = `the events could not be loaded: ${e.message}`;
+  }
 }
 
 function renderEvents() {
@@ -674,6 +728,7 @@ async function loadTrends() {
   const token = (S.trend.token = (S.trend.token || 0) + 1);
   const [from, to] = trendRange();
   loadTrendEvents(from, to, token);
+  const failed = [];
   for (const id of TREND_IDS) {
     if (!S.trend.charts[id]) S.trend.charts[id] = makeChart(id);
     try {
@@ -692,8 +747,16 @@ async function loadTrends() {
       const data = [ts.map((t) => t / 1000), ...tags.map((_, k) => ts.map((t) => times.get(t)[k]))];
       S.trend.data[id] = data;
       S.trend.charts[id].setData(data);
-    } catch (_) { /* the chart keeps what it had */ }
+    } catch (e) {
+      if (token !== S.trend.token) return;
+      // Emptied rather than left showing another window's data (live samples are not added to
+      // it either), and said so.
+      S.trend.data[id] = null;
+      S.trend.charts[id].setData([[], ...TREND_TAGS[id].map(() => [])]);
+      failed.push(`${id}: ${e.message}`);
+    }
   }
+  $("#trend-msg").textContent = failed.length ? `trend not loaded (${failed.join("; ")}); ◀ ▶ or live to try again` : "";
 }
 
 function onSample(msg) {
@@ -986,7 +1049,7 @@ $("#mdl-preview").addEventListener("click", async () => {
 $("#mdl-load").addEventListener("click", async () => {
   $("#mdl-msg").textContent = "";
   const id = $("#tun-loop").value;
-  await refreshStatus();
+  if (!(await refreshStatus())) { $("#mdl-msg").textContent = "the status could not be read; try again"; return; }
   if (!haveSnap("#mdl-msg")) return;
   const m = S.snap.loops[id].model;
   let a, b;
@@ -1068,7 +1131,7 @@ function renderAlgorithm(s) {
 $("#algo-switch").addEventListener("click", async () => {
   $("#algo-msg").textContent = "";
   // From the server's state now, not the last render: someone else may have switched.
-  await refreshStatus();
+  if (!(await refreshStatus()) || !S.snap) { $("#algo-msg").textContent = "the status could not be read; try again"; return; }
   const from = S.snap.algorithm, to = otherAlgorithm(from);
   const text = `Controller of both loops: ${ALGO_NAME[from]} → ${ALGO_NAME[to]}` +
     (to === "pi" ? " (identification will be frozen; a running excitation ends)" : " (on the models last identified; identification runs again as before the PI)");
@@ -1135,14 +1198,16 @@ async function loadReport() {
   let r;
   try { r = await api("GET", `/api/v1/report?${q}`); } catch (e) { $("#rep-msg").textContent = e.message; return; }
   S.report = r;
-  const row = (name, f) => `<tr><td>${name}</td><td>${f(r.thin)}</td><td>${f(r.thick)}</td></tr>`;
+  // A sheet with no good sample in the period has no KPIs (not perfect ones).
+  const row = (name, f) =>
+    `<tr><td>${name}</td><td>${r.thin.samples ? f(r.thin) : "—"}</td><td>${r.thick.samples ? f(r.thick) : "—"}</td></tr>`;
   $("#rep-table tbody").innerHTML = [
     row("within ±1 %", (k) => `${fmt(100 * k.within_1pct, 2)} %`),
     row("2σ", (k) => `${fmt(k.two_sigma_pct, 3)} %`),
     row("mean error", (k) => `${fmt(k.mean_err_pct, 3)} %`),
     row("worst deviation", (k) => `${fmt(k.max_dev_pct, 2)} %`),
     row("IAE", (k) => `${fmt(k.iae, 0)} µm·s`),
-    row("samples counted (good measurement)", (k) => `${k.samples}`),
+    `<tr><td>samples counted (good measurement)</td><td>${r.thin.samples}</td><td>${r.thick.samples}</td></tr>`,
   ].join("");
   const pct = (x) => `${fmt(100 * x, 1)} %`;
   const m = r.modes;
@@ -1225,7 +1290,7 @@ $("#grade-apply").addEventListener("click", async () => {
   // From the server's state now: the grade as stored and the modes decide what it does (and
   // the server refuses it if the grade is saved again before the apply).
   const name = $("#grade-select").value;
-  await refreshStatus();
+  if (!(await refreshStatus()) || !S.snap) { $("#grade-msg").textContent = "the status could not be read; try again"; return; }
   await loadGrades();
   const g = (S.grades || []).find((x) => x.name === name);
   if (!g) { $("#grade-msg").textContent = `grade ${name} is no longer in the list`; return; }

@@ -403,6 +403,14 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     let t = spawn_app_with(cfg2, dir).await;
     b.wait("document.querySelector('#conn').textContent === 'connected'", 40).await;
     b.wait("window.filmline.snap.loops.outer.mode === 'AUTO'", 30).await;
+    // A connection that stays open but brings no samples (half-open TCP, a stopped control
+    // task) counts as lost: here the page stops hearing its socket.
+    b.eval("window.filmline.ws.onmessage = () => {}").await;
+    b.wait("document.querySelector('#conn').textContent.startsWith('disconnected (no data from the server for')", 10)
+        .await;
+    b.wait("document.querySelector('#conn').textContent === 'connected'", 40).await;
+    // A fresh status after the controls came back: an operator's action reads the server's state now.
+    b.wait("!window.filmline.statusPromise && !window.filmline.statusNext", 10).await;
 
     // An alarm: acknowledged by an operator; a viewer sees no ack and the server refuses one.
     let (s, v) = t.put("/api/v1/sim/disturbances", json!({"thin_gauge": {"kind": "off_sheet"}})).await;
