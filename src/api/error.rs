@@ -132,18 +132,52 @@ impl From<JsonRejection> for ApiError {
     fn from(r: JsonRejection) -> Self {
         let text = r.body_text();
         let status = r.status();
-        let field = json_field(&text).unwrap_or_else(|| "body".into());
+        let field = if status == StatusCode::UNSUPPORTED_MEDIA_TYPE {
+            // "Expected request with `Content-Type: application/json`": the header is at fault.
+            "content-type".into()
+        } else {
+            json_field(&text).unwrap_or_else(|| "body".into())
+        };
         let code = if status == StatusCode::PAYLOAD_TOO_LARGE { "too_large" } else { "invalid" };
         let status = if status == StatusCode::PAYLOAD_TOO_LARGE { status } else { StatusCode::BAD_REQUEST };
         Self { status, code, message: text, field: Some(field), audited: false }
     }
 }
 
+/// The parameter a query-string error is about: serde's path after the prefix
+/// (`Failed to deserialize query string: max_points: invalid digit …` → `max_points`), else the
+/// name in backticks (``missing field `tags` ``).
+fn query_field(text: &str) -> Option<String> {
+    let rest = text.split_once("query string: ").map_or(text, |(_, r)| r);
+    if let Some((name, _)) = rest.split_once(": ") {
+        if !name.is_empty() && name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_') {
+            return Some(name.to_string());
+        }
+    }
+    field_of(rest)
+}
+
 impl From<QueryRejection> for ApiError {
     fn from(r: QueryRejection) -> Self {
         let text = r.body_text();
-        Self::invalid(&field_of(&text).unwrap_or_else(|| "query".into()), text)
+        Self::invalid(&query_field(&text).unwrap_or_else(|| "query".into()), text)
     }
+}
+
+/// A plain-text 4xx from the framework itself (a wrong method, a path that does not decode, a
+/// WebSocket request without its upgrade headers) as the API's error body.
+pub(super) fn from_framework(status: StatusCode, text: &str) -> ApiError {
+    let text = text.trim();
+    let (code, field, message) = if status == StatusCode::METHOD_NOT_ALLOWED {
+        ("method_not_allowed", "method", "this route does not take that method (see GET /api/v1/openapi.json)".into())
+    } else if text.to_ascii_lowercase().contains("upgrade") || text.contains("WebSocket") {
+        ("invalid", "upgrade", text.to_string())
+    } else if text.starts_with("Invalid URL") || text.contains("path") {
+        ("invalid", "path", text.to_string())
+    } else {
+        ("invalid", "request", if text.is_empty() { status.to_string() } else { text.to_string() })
+    };
+    ApiError::new(status, code, message).with_field(field)
 }
 
 impl From<PathRejection> for ApiError {

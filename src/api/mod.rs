@@ -236,6 +236,14 @@ async fn observe(
             ApiError::new(status, "too_large", format!("request body over {} bytes", ctx.cfg.server.body_limit_bytes))
                 .with_field("body")
                 .into_response();
+    } else if status.is_client_error() && !is_json && path.starts_with("/api/") {
+        // The framework's own refusals are plain text: every API failure has the one body.
+        let text = axum::body::to_bytes(std::mem::take(resp.body_mut()), 4096).await.unwrap_or_default();
+        let mut wrapped = error::from_framework(status, &String::from_utf8_lossy(&text)).into_response();
+        if let Some(allow) = resp.headers().get(axum::http::header::ALLOW) {
+            wrapped.headers_mut().insert(axum::http::header::ALLOW, allow.clone());
+        }
+        resp = wrapped;
     }
     let write = !matches!(method, axum::http::Method::GET | axum::http::Method::HEAD);
     let own_audit = path.starts_with("/api/v1/auth/");

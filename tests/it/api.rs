@@ -163,6 +163,42 @@ fn assert_error(status: StatusCode, v: &Value, want_status: StatusCode, field: &
     assert_eq!(v["error"]["field"], field, "{v}");
 }
 
+/// The framework's own refusals (a wrong method, a path that does not decode, a WebSocket
+/// request without the upgrade, a query parameter of the wrong type, a body without its content
+/// type) come with the API's one error body, naming what is wrong.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_refusal_has_the_error_body_and_names_its_field() {
+    use reqwest::Method as M;
+    let t = spawn_app(10.0).await;
+    let (s, v) = t.call(&t.token, M::POST, "/api/v1/status", None).await;
+    assert_error(s, &v, StatusCode::METHOD_NOT_ALLOWED, "method");
+    assert_eq!(v["error"]["code"], "method_not_allowed");
+    let (s, v) = t.call(&t.token, M::GET, "/api/v1/loops/%FF", None).await;
+    assert_error(s, &v, StatusCode::BAD_REQUEST, "path");
+    let (s, v) = t.call(&t.token, M::GET, "/api/v1/ws", None).await;
+    assert!(s.is_client_error(), "{s} {v}");
+    assert_eq!(v["error"]["field"], "upgrade", "{v}");
+    for (q, field) in [
+        ("/api/v1/history?tags=outer.pv&max_points=abc", "max_points"),
+        ("/api/v1/events?limit=-1", "limit"),
+        ("/api/v1/history?tags=outer.pv&from=yesterday", "from"),
+    ] {
+        let (s, v) = t.call(&t.token, M::GET, q, None).await;
+        assert_error(s, &v, StatusCode::BAD_REQUEST, field);
+    }
+    let r = reqwest::Client::new()
+        .put(t.url("/api/v1/loops/inner/setpoint"))
+        .bearer_auth(&t.token)
+        .body("{\"value\": 1040}")
+        .send()
+        .await
+        .unwrap();
+    let s = r.status();
+    let v: Value = r.json().await.unwrap();
+    assert_error(s, &v, StatusCode::BAD_REQUEST, "content-type");
+    t.stop().await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn two_step_commissioning_over_rest_then_history_events_and_kpis() {
     let t = spawn_app(2000.0).await;
