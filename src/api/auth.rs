@@ -98,14 +98,29 @@ impl User {
 pub struct AuthState {
     attempts: Mutex<HashMap<String, Vec<Instant>>>,
     verify: tokio::sync::Semaphore,
+    /// Audit rows written for refusals nobody is accountable for: the minute's start, the rows
+    /// written in it, and those not written since the last one that was.
+    unattributed: Mutex<(Option<Instant>, u32, u64)>,
 }
+
+/// Audit rows a minute for refusals without a session and failed logins; the rest are counted
+/// (in the next row written and in `/metrics`).
+pub const UNATTRIBUTED_PER_MIN: u32 = 30;
+
+/// Names tracked by the login throttle at once; beyond, every new name is throttled (a flood of
+/// made-up names cannot grow the table, nor the time each login spends on it).
+const THROTTLE_NAMES_MAX: usize = 10_000;
 
 /// Concurrent argon2 verifications.
 pub const VERIFY_PARALLEL: usize = 2;
 
 impl Default for AuthState {
     fn default() -> Self {
-        Self { attempts: Mutex::new(HashMap::new()), verify: tokio::sync::Semaphore::new(VERIFY_PARALLEL) }
+        Self {
+            attempts: Mutex::new(HashMap::new()),
+            verify: tokio::sync::Semaphore::new(VERIFY_PARALLEL),
+            unattributed: Mutex::new((None, 0, 0)),
+        }
     }
 }
 
@@ -117,6 +132,9 @@ impl AuthState {
             v.retain(|t| t.elapsed().as_secs_f64() < 60.0);
             !v.is_empty()
         });
+        if m.len() >= THROTTLE_NAMES_MAX && !m.contains_key(name) {
+            return false;
+        }
         let v = m.entry(name.to_string()).or_default();
         if v.len() >= limit {
             return false;
@@ -124,6 +142,27 @@ impl AuthState {
         v.push(Instant::now());
         true
     }
+    /// Whether a row for a refusal nobody is accountable for may be written now: `Some(n)`
+    /// with the `n` not written before it, or `None` (counted) past [`UNATTRIBUTED_PER_MIN`].
+    pub(crate) fn admit_unattributed(&self) -> Option<u64> {
+        self.admit_unattributed_at(Instant::now())
+    }
+
+    fn admit_unattributed_at(&self, now: Instant) -> Option<u64> {
+        let mut w = self.unattributed.lock().unwrap_or_else(|p| p.into_inner());
+        let (start, written, skipped) = &mut *w;
+        if start.is_none_or(|s| now.saturating_duration_since(s).as_secs_f64() >= 60.0) {
+            *start = Some(now);
+            *written = 0;
+        }
+        if *written >= UNATTRIBUTED_PER_MIN {
+            *skipped += 1;
+            return None;
+        }
+        *written += 1;
+        Some(std::mem::take(skipped))
+    }
+
     fn succeeded(&self, name: &str) {
         let mut m = self.attempts.lock().unwrap_or_else(|p| p.into_inner());
         m.remove(name);
@@ -324,19 +363,63 @@ fn audit(ctx: &ApiContext, user: &str, action: &str, result: &str, message: Stri
     audit_as(ctx, "auth", user, action, result, message)
 }
 
+/// An audit row for a refusal nobody is accountable for (no session; a failed login), at most
+/// [`UNATTRIBUTED_PER_MIN`] a minute: the rest are counted, in `/metrics` and in the next row
+/// written, never lost without a trace.
+pub(crate) fn audit_unattributed(
+    ctx: &ApiContext,
+    kind: &str,
+    user: &str,
+    action: &str,
+    result: &str,
+    message: String,
+) {
+    match ctx.auth.admit_unattributed() {
+        Some(0) => audit_as(ctx, kind, user, action, result, message),
+        Some(n) => audit_as(
+            ctx,
+            kind,
+            user,
+            action,
+            result,
+            format!("{message} ({n} more such refusals before this one were counted, not logged one by one)"),
+        ),
+        None => {
+            ctx.metrics.audit_suppressed.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        }
+    }
+}
+
 /// `POST /api/v1/auth/login`.
 pub async fn login(State(ctx): State<ApiContext>, body: super::ApiJson<Login>) -> Result<Response, ApiError> {
     let Login { username, password } = body.0;
     if username.len() > 64 || password.len() > 256 {
-        return Err(ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "wrong user name or password"));
+        let shown: String = username.chars().take(64).collect();
+        audit_unattributed(
+            &ctx,
+            "auth",
+            &shown,
+            "login",
+            "rejected: too long",
+            format!("login with an over-long name or password ({shown}…)"),
+        );
+        return Err(ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "wrong user name or password").audited());
     }
     if !ctx.auth.try_attempt(&username, ctx.cfg.server.login_failures_per_minute as usize) {
-        audit(&ctx, &username, "login", "rejected: rate limited", format!("login for {username} throttled"));
+        audit_unattributed(
+            &ctx,
+            "auth",
+            &username,
+            "login",
+            "rejected: rate limited",
+            format!("login for {username} throttled"),
+        );
         return Err(ApiError::new(
             StatusCode::TOO_MANY_REQUESTS,
             "rate_limited",
             "too many failed logins; wait a minute",
-        ));
+        )
+        .audited());
     }
     let _permit = ctx.auth.verify.acquire().await.map_err(ApiError::internal)?;
     let row = queries::user(&ctx.db, &username).await.map_err(ApiError::internal)?;
@@ -345,8 +428,15 @@ pub async fn login(State(ctx): State<ApiContext>, body: super::ApiJson<Login>) -
     let pw = password.clone();
     let ok = tokio::task::spawn_blocking(move || verify_password(&pw, &phc)).await.unwrap_or(false);
     let Some(row) = row.filter(|_| ok) else {
-        audit(&ctx, &username, "login", "rejected: bad credentials", format!("failed login for {username}"));
-        return Err(ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "wrong user name or password"));
+        audit_unattributed(
+            &ctx,
+            "auth",
+            &username,
+            "login",
+            "rejected: bad credentials",
+            format!("failed login for {username}"),
+        );
+        return Err(ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "wrong user name or password").audited());
     };
     ctx.auth.succeeded(&username);
     let token = new_token();
@@ -424,7 +514,7 @@ pub async fn add_user(
             "rejected: bad role",
             format!("{} tried to add {name} as {role}", user.name),
         );
-        return Err(ApiError::invalid("role", "one of viewer, operator, engineer, admin"));
+        return Err(ApiError::invalid("role", "one of viewer, operator, engineer, admin").audited());
     };
     check_new_user(&name, &password)?;
     let hash = tokio::task::spawn_blocking(move || hash_password(&password))
@@ -439,7 +529,7 @@ pub async fn add_user(
             "rejected: last admin",
             format!("{} tried to make {name}, the last admin, {}", user.name, r.as_str()),
         );
-        return Err(last_admin("role", &name));
+        return Err(last_admin("role", &name).audited());
     }
     audit(&ctx, &user.name, "user.add", "ok", format!("{} added {name} as {}", user.name, r.as_str()));
     Ok((StatusCode::CREATED, Json(serde_json::json!({"name": name, "role": r}))).into_response())
@@ -488,7 +578,7 @@ pub async fn delete_user(
 ) -> Result<Response, ApiError> {
     let refuse = |result: &str, e: ApiError| {
         audit(&ctx, &user.name, "user.delete", result, format!("{} tried to delete {name}: {}", user.name, e.message));
-        Err(e)
+        Err(e.audited())
     };
     if name == user.name {
         return refuse(
@@ -545,7 +635,8 @@ pub async fn change_password(
             StatusCode::TOO_MANY_REQUESTS,
             "rate_limited",
             "too many wrong passwords; wait a minute",
-        ));
+        )
+        .audited());
     }
     let _permit = ctx.auth.verify.acquire().await.map_err(ApiError::internal)?;
     let phc = queries::user(&ctx.db, &user.name).await.map_err(ApiError::internal)?.map(|r| r.hash);
@@ -561,7 +652,7 @@ pub async fn change_password(
             "rejected: wrong password",
             format!("{}: wrong current password", user.name),
         );
-        return Err(ApiError::invalid("current", "wrong password"));
+        return Err(ApiError::invalid("current", "wrong password").audited());
     };
     ctx.auth.succeeded(&user.name);
     let hash = tokio::task::spawn_blocking(move || hash_password(&new))
@@ -583,8 +674,40 @@ pub async fn change_password(
             "changed",
             "the account was changed meanwhile (a reset, or this session ended); log in again",
         )
-        .with_field("current"));
+        .with_field("current")
+        .audited());
     }
     audit(&ctx, &user.name, "password", "ok", format!("{} changed their password (other sessions ended)", user.name));
     Ok(StatusCode::NO_CONTENT.into_response())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::time::Duration;
+
+    #[test]
+    fn unattributed_rows_are_rate_limited_and_the_rest_counted_in_the_next() {
+        let a = AuthState::default();
+        let t0 = Instant::now();
+        for _ in 0..UNATTRIBUTED_PER_MIN {
+            assert_eq!(a.admit_unattributed_at(t0), Some(0));
+        }
+        for k in 0..5 {
+            assert_eq!(a.admit_unattributed_at(t0 + Duration::from_secs(k * 10)), None);
+        }
+        // The next minute: the first row says how many were not written.
+        assert_eq!(a.admit_unattributed_at(t0 + Duration::from_secs(61)), Some(5));
+        assert_eq!(a.admit_unattributed_at(t0 + Duration::from_secs(62)), Some(0));
+    }
+
+    #[test]
+    fn the_login_throttle_tracks_a_bounded_number_of_names() {
+        let a = AuthState::default();
+        for k in 0..THROTTLE_NAMES_MAX {
+            assert!(a.try_attempt(&format!("user{k}"), 5));
+        }
+        assert!(!a.try_attempt("one-more", 5), "a new name past the bound is throttled");
+        assert!(a.try_attempt("user7", 5), "a name already tracked goes on as before");
+    }
 }

@@ -79,6 +79,13 @@ impl ApiError {
         Self::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", "internal error")
     }
     /// Names the field.
+    /// Marks the rejection as already in the audit trail (the handler wrote it).
+    pub fn audited(mut self) -> Self {
+        self.audited = true;
+        self
+    }
+
+    /// With the field named.
     pub fn with_field(mut self, field: &str) -> Self {
         self.field = Some(field.into());
         self

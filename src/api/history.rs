@@ -445,8 +445,12 @@ pub async fn post_note(
             t.min(now)
         }
     };
-    // Notes share the historian's channel with the control samples: they may not crowd it.
-    if ctx.history.capacity() < ctx.history.max_capacity() / 4 {
+    // Notes share the historian's channel and buffer with the control samples: they may not
+    // crowd either (the buffer fills while the database is unavailable).
+    let buffered = ctx.db.health.buffered.load(std::sync::atomic::Ordering::Relaxed);
+    if ctx.history.capacity() < ctx.history.max_capacity() / 4
+        || buffered > ctx.cfg.history.buffer_records as u64 / 4 * 3
+    {
         return Err(ApiError::new(
             axum::http::StatusCode::SERVICE_UNAVAILABLE,
             "unavailable",

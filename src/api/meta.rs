@@ -105,6 +105,12 @@ pub async fn metrics(State(ctx): State<ApiContext>) -> Response {
         "WebSocket resynchronisations after lagging",
         m.ws_resyncs.load(Ordering::Relaxed),
     );
+    x.metric(
+        "filmline_audit_suppressed_total",
+        "counter",
+        "Refusals without a session (and failed logins) beyond the audit trail's rate, counted only",
+        m.audit_suppressed.load(Ordering::Relaxed),
+    );
     let requests =
         ["2xx", "4xx", "5xx"].iter().enumerate().map(|(i, class)| (*class, m.requests[i].load(Ordering::Relaxed)));
     x.labelled("filmline_http_requests_total", "counter", "HTTP requests answered, by status class", "class", requests);

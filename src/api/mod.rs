@@ -35,6 +35,9 @@ pub struct Metrics {
     pub ws_dropped: AtomicU64,
     /// WebSocket resynchronisations after a lag.
     pub ws_resyncs: AtomicU64,
+    /// Refusals nobody is accountable for (no session, failed logins) counted but not written
+    /// one by one ([`auth::AuthState::admit_unattributed`]).
+    pub audit_suppressed: AtomicU64,
 }
 
 /// What every handler gets.
@@ -246,17 +249,29 @@ async fn observe(
         resp = wrapped;
     }
     let write = !matches!(method, axum::http::Method::GET | axum::http::Method::HEAD);
-    let own_audit = path.starts_with("/api/v1/auth/");
-    if write && status.is_client_error() && !own_audit && resp.extensions().get::<error::Audited>().is_none() {
-        let user = auth::user_name(&ctx, &headers).await.unwrap_or_else(|| "anonymous".into());
-        auth::audit_as(
-            &ctx,
-            "operator",
-            &user,
-            &format!("{method} {path}"),
-            &format!("rejected: {}", status.as_u16()),
-            format!("{user}: {method} {path} refused ({status})"),
-        );
+    if write && status.is_client_error() && resp.extensions().get::<error::Audited>().is_none() {
+        let action = format!("{method} {path}");
+        let result = format!("rejected: {}", status.as_u16());
+        match auth::user_name(&ctx, &headers).await {
+            Some(user) => auth::audit_as(
+                &ctx,
+                "operator",
+                &user,
+                &action,
+                &result,
+                format!("{user}: {method} {path} refused ({status})"),
+            ),
+            // Nobody to hold to account: rate-limited, so a flood of them cannot grow the trail
+            // without bound or crowd the historian (the count of the rest is kept).
+            None => auth::audit_unattributed(
+                &ctx,
+                "operator",
+                "anonymous",
+                &action,
+                &result,
+                format!("anonymous: {method} {path} refused ({status})"),
+            ),
+        }
     }
     resp
 }

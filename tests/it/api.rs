@@ -163,6 +163,49 @@ fn assert_error(status: StatusCode, v: &Value, want_status: StatusCode, field: &
     assert_eq!(v["error"]["field"], field, "{v}");
 }
 
+/// Refusals nobody is accountable for are audited up to a rate (a flood of them cannot grow the
+/// trail without bound), the rest counted in `/metrics`; a refusal a handler audited itself is
+/// in the trail once.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn anonymous_refusals_are_audited_up_to_a_rate_and_each_refusal_once() {
+    use reqwest::Method as M;
+    let t = spawn_app(10.0).await;
+    let c = reqwest::Client::new();
+    for _ in 0..100 {
+        let r = c.put(t.url("/api/v1/loops/inner/mode")).json(&json!({"mode": "AUTO"})).send().await.unwrap();
+        assert_eq!(r.status(), StatusCode::UNAUTHORIZED);
+    }
+    let long = "x".repeat(100);
+    let r = c.post(t.url("/api/v1/auth/login")).json(&json!({"username": long, "password": "p"})).send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::UNAUTHORIZED);
+    // An admin's refused request, audited by its handler: one row, not two.
+    let (s, v) = t
+        .call(
+            &t.token,
+            M::POST,
+            "/api/v1/users",
+            Some(json!({"name": "kim", "role": "king", "password": "kim-password-1"})),
+        )
+        .await;
+    assert_error(s, &v, StatusCode::BAD_REQUEST, "role");
+    t.event_where("auth", |e| e["action"] == "user.add" && e["result"] == "rejected: bad role").await;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let ev = t.get("/api/v1/events?limit=10000").await;
+    let ev = ev.as_array().unwrap();
+    let anonymous = ev.iter().filter(|e| e["user"] == "anonymous").count();
+    assert_eq!(anonymous, filmline::api::auth::UNATTRIBUTED_PER_MIN as usize, "rows for 100 anonymous refusals");
+    let users = ev.iter().filter(|e| e["action"] == "user.add" || e["action"] == "POST /api/v1/users").count();
+    assert_eq!(users, 1, "{ev:#?}");
+    let m = reqwest::get(t.url("/metrics")).await.unwrap().text().await.unwrap();
+    let suppressed: u64 = m
+        .lines()
+        .find_map(|l| l.strip_prefix("filmline_audit_suppressed_total "))
+        .and_then(|v| v.trim().parse().ok())
+        .unwrap_or_else(|| panic!("{m}"));
+    assert_eq!(suppressed, 101 - u64::from(filmline::api::auth::UNATTRIBUTED_PER_MIN));
+    t.stop().await;
+}
+
 /// The framework's own refusals (a wrong method, a path that does not decode, a WebSocket
 /// request without the upgrade, a query parameter of the wrong type, a body without its content
 /// type) come with the API's one error body, naming what is wrong.
