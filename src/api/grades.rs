@@ -2,7 +2,7 @@
 //! that an operator puts into force in one audited step. The control task applies them
 //! ([`crate::runtime::task::GradeRequest`]: both loops or neither) and shows the grade in force.
 
-use super::auth::{Engineer, Operator, Reader};
+use super::auth::{Engineer, Operator, User};
 use super::error::ApiError;
 use super::{ApiContext, ApiJson};
 use crate::history::{self, EventRecord, queries};
@@ -182,7 +182,7 @@ fn db_error(e: history::HistoryError) -> ApiError {
 }
 
 /// `GET /api/v1/grades`: every grade, by name.
-pub async fn list(State(ctx): State<ApiContext>, _r: Reader) -> Result<Response, ApiError> {
+pub async fn list(State(ctx): State<ApiContext>, _u: User) -> Result<Response, ApiError> {
     let rows = queries::grades(&ctx.db).await.map_err(db_error)?;
     Ok(Json(rows.into_iter().map(GradeDto::from).collect::<Vec<_>>()).into_response())
 }

@@ -238,7 +238,7 @@ fn tuning_of(l: &LoopSnapshot) -> TuningDto {
 /// `GET /api/v1/loops/{loop}/tuning`.
 pub async fn get_tuning(
     State(ctx): State<ApiContext>,
-    _u: User,
+    _r: Reader,
     Path(name): Path<String>,
 ) -> Result<Response, ApiError> {
     let id = loop_id(&name)?;
@@ -328,7 +328,7 @@ pub async fn put_tuning(
 /// `GET /api/v1/loops/{loop}/model`.
 pub async fn get_model(
     State(ctx): State<ApiContext>,
-    _u: User,
+    _r: Reader,
     Path(name): Path<String>,
 ) -> Result<Response, ApiError> {
     let id = loop_id(&name)?;

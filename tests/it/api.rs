@@ -1637,7 +1637,13 @@ async fn a_kiosk_reads_status_only_and_sessions_expire() {
         ("/api/v1/alarms", StatusCode::OK),
         ("/api/v1/events", StatusCode::UNAUTHORIZED),
         ("/api/v1/history?tags=outer.pv", StatusCode::UNAUTHORIZED),
-        ("/api/v1/loops/outer/model", StatusCode::UNAUTHORIZED),
+        // What the status shows anyway, and the live CD profile.
+        ("/api/v1/loops/outer/model", StatusCode::OK),
+        ("/api/v1/loops/inner/tuning", StatusCode::OK),
+        ("/api/v1/profile", StatusCode::OK),
+        // The product grades are not live state.
+        ("/api/v1/grades", StatusCode::UNAUTHORIZED),
+        ("/api/v1/report", StatusCode::UNAUTHORIZED),
     ] {
         assert_eq!(anon.get(t.url(path)).send().await.unwrap().status(), want, "{path}");
     }
