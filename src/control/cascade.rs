@@ -632,6 +632,10 @@ pub struct Cascade {
     report: CascadeReport,
     /// The drive can follow a command ([`Cascade::set_line_ready`]).
     line_ready: bool,
+    /// Until an operator sets the drum speed or the inner loop changes mode, MAN holds the
+    /// speed the drive reports (`u_app`) rather than ramping to a start value: starting the
+    /// HMI on a running line moves nothing.
+    man_holds_drive: bool,
 }
 
 impl Cascade {
@@ -696,6 +700,7 @@ impl Cascade {
             tick: 0,
             report,
             line_ready: true,
+            man_holds_drive: true,
         })
     }
 
@@ -766,9 +771,14 @@ impl Cascade {
     }
 
     /// Whether the drive can follow a command (from its status; ready until told otherwise):
-    /// no loop leaves MAN while it cannot.
-    pub fn set_line_ready(&mut self, ready: bool) {
+    /// no loop leaves MAN while it cannot. `faulted`: it tripped (rather than waiting for its
+    /// first enable), and the manual output then holds the last command, not a drum coasting
+    /// down.
+    pub fn set_line_ready(&mut self, ready: bool, faulted: bool) {
         self.line_ready = ready;
+        if faulted {
+            self.man_holds_drive = false;
+        }
     }
 
     /// Modes `id` could be switched to now.
@@ -783,10 +793,10 @@ impl Cascade {
         Ok(t)
     }
 
-    /// Sheds both loops to MAN (line failure); returns the transition. The report's events are
-    /// then the shed's alone (the last step's were handed on with it; the next step clears them).
+    /// Sheds both loops to MAN (line failure); returns the transition. Its events are appended
+    /// to the report's (between steps those are still the last step's: take the new ones from
+    /// the length before the call).
     pub fn shed(&mut self, reason: &'static str) -> Transition {
-        self.report.events.clear();
         let t = self.modes.shed();
         self.apply_transition(&t);
         for (id, from, to) in [(LoopId::Outer, t.from.outer, t.to.outer), (LoopId::Inner, t.from.inner, t.to.inner)] {
@@ -800,6 +810,7 @@ impl Cascade {
     fn apply_transition(&mut self, t: &Transition) {
         // Inner.
         if t.from.inner != t.to.inner {
+            self.man_holds_drive = false;
             let wsp = self.plan_at(self.plan_age.saturating_sub(1));
             let inner = &mut self.inner;
             // A mode change ends a ramp; the setpoint stays where it got to.
@@ -913,6 +924,9 @@ impl Cascade {
             .into());
         }
         lp.man_target = value;
+        if id == LoopId::Inner {
+            self.man_holds_drive = false;
+        }
         Ok(())
     }
 
@@ -1147,6 +1161,9 @@ impl Cascade {
                     }
                 }
                 self.inner.report.solve = None;
+                if self.man_holds_drive {
+                    self.inner.man_target = u_app.clamp(self.inner.cfg.out_min, self.inner.cfg.out_max);
+                }
                 (self.inner.sp, false, self.inner.ramp(u_app, self.inner.man_target, inner_rate))
             }
             mode => {

@@ -36,7 +36,9 @@ impl Default for CanTimeouts {
 
 #[derive(Debug, Clone, Copy)]
 struct Cmd {
-    speed: f64,
+    /// The speed to command: none before the controller has said or the drive has been heard
+    /// (then the speed it reports, so opening the line commands no change).
+    speed: Option<f64>,
     enable: bool,
     /// When the control task last ran (`advance`): the sender stops commanding a drive whose
     /// controller has stopped, so the drive's own watchdog trips.
@@ -78,11 +80,11 @@ impl Drop for CanLine {
 }
 
 impl CanLine {
-    /// A line on `port`; the drive is commanded to `initial_speed` until the controller says
-    /// otherwise.
+    /// A line on `port`. Until the controller commands a speed, the drive is commanded the speed
+    /// it reports itself (nothing before its first `DriveStatus`), so opening the line never
+    /// steps a running drum; `initial_speed` is the speed reported while the drive is silent.
     pub fn new(port: Port, timeouts: CanTimeouts, initial_speed: f64) -> Self {
-        let cmd =
-            Arc::new(Mutex::new(Cmd { speed: initial_speed, enable: true, alive: Instant::now(), generation: 0 }));
+        let cmd = Arc::new(Mutex::new(Cmd { speed: None, enable: true, alive: Instant::now(), generation: 0 }));
         let (tx, stats) = (port.tx.clone(), port.stats.clone());
         let stats_out = stats.clone();
         let c = cmd.clone();
@@ -99,6 +101,10 @@ impl CanLine {
                     // No control task behind the commands: say nothing, the drive's watchdog acts.
                     continue;
                 }
+                let Some(speed) = speed else {
+                    // Neither commanded nor heard yet: no speed to hold.
+                    continue;
+                };
                 // Within the signal's range (0 … 16 777.215 m/min); never silently skipped.
                 let speed = speed.clamp(0.0, 16_777.0);
                 let frame = encode(&Message::DriveCmd { counter, enable, speed_setpoint_m_per_min: speed });
@@ -128,9 +134,19 @@ impl CanLine {
         let (scan_tx, scans) = tokio::sync::watch::channel(0u64);
         let mut port_rx = port.rx;
         let st = stats_out.clone();
+        let held = cmd.clone();
         let forwarder = tokio::spawn(async move {
             while let Some(f) = port_rx.recv().await {
                 let scan = f.id == 0x311;
+                if f.id == 0x180 {
+                    if let Ok(Message::DriveStatus { actual_speed_m_per_min, .. }) = decode(&f) {
+                        // Before the controller's first command: hold the drum where it is.
+                        let mut c = held.lock().unwrap_or_else(|p| p.into_inner());
+                        if c.speed.is_none() && actual_speed_m_per_min.is_finite() {
+                            c.speed = Some(actual_speed_m_per_min);
+                        }
+                    }
+                }
                 if fwd_tx.try_send(f).is_err() {
                     st.dropped.fetch_add(1, Ordering::Relaxed);
                 }
@@ -252,7 +268,7 @@ impl Line for CanLine {
     fn command(&mut self, cmd: LineCommand) {
         let mut c = self.cmd.lock().unwrap_or_else(|p| p.into_inner());
         match cmd {
-            LineCommand::Speed { m_per_min } if m_per_min.is_finite() => c.speed = m_per_min,
+            LineCommand::Speed { m_per_min } if m_per_min.is_finite() => c.speed = Some(m_per_min),
             LineCommand::Speed { .. } => {}
             LineCommand::Enable { on } => {
                 c.enable = on;

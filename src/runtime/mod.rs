@@ -124,7 +124,7 @@ impl Station {
             LineEvent::Drive { actual_m_per_min, applied_setpoint_m_per_min, ready, fault } => {
                 self.drive = Some(DriveStatus { actual_m_per_min, applied_setpoint_m_per_min, ready, fault });
                 match &mut self.controller {
-                    Controller::Cascade(c) => c.set_line_ready(ready),
+                    Controller::Cascade(c) => c.set_line_ready(ready, fault.is_some()),
                     Controller::Single(s) => s.set_line_ready(ready),
                 }
             }
@@ -147,12 +147,14 @@ impl Station {
             Controller::Cascade(c) => {
                 let applied = drive.map_or(c.report().speed_cmd, |d| d.applied_setpoint_m_per_min);
                 let mut shed = Vec::new();
+                // The report still holds the last step's events: only the shed's are new.
+                let before = c.report().events.len();
                 if !ready && (c.modes().inner != Mode::Man || c.modes().outer != Mode::Man) {
                     c.shed("cast-drum drive not ready");
-                    shed.extend_from_slice(&c.report().events);
+                    shed.extend_from_slice(&c.report().events[before..]);
                 } else if faulted(thick) && (c.modes().inner != Mode::Man || c.modes().outer != Mode::Man) {
                     c.shed("gauge 1 faulted");
-                    shed.extend_from_slice(&c.report().events);
+                    shed.extend_from_slice(&c.report().events[before..]);
                 } else if faulted(thin) && c.modes().outer != Mode::Man {
                     let from = c.modes().outer;
                     if c.set_mode(crate::control::modes::LoopId::Outer, Mode::Man).is_ok() {

@@ -566,6 +566,9 @@ struct Task {
     resume: Option<ModeState>,
     /// Setpoint ramps to resume with them (`[outer, inner]`).
     resume_ramps: [Option<Ramp>; 2],
+    /// Ticks in a row the drive has reported itself not ready without a fault (waiting for its
+    /// first command or enable, as a drive node just started does).
+    drive_waiting: u32,
     last_pv_ms: [Option<i64>; 2],
     last_model_ms: [Option<i64>; 2],
     /// When an engineer last loaded each loop's model; slots as `last_model_ms`.
@@ -637,6 +640,7 @@ pub fn spawn(
         // Both in MAN: nothing to re-establish.
         resume: resume.map(|s| s.modes).filter(|m| *m != ModeState::default()),
         resume_ramps: resume.map_or([None; 2], |s| s.ramps),
+        drive_waiting: 0,
         last_pv_ms: [None; 2],
         last_model_ms: resume.map_or([None; 2], |s| s.identified_ms),
         loaded_ms: resume.map_or([None; 2], |s| s.loaded_ms),
@@ -932,6 +936,8 @@ impl Task {
             };
             self.record_event(EventRecord::system(t, kind, c.to_string()));
         }
+        let waiting = self.station.drive().is_some_and(|d| !d.ready && d.fault.is_none());
+        self.drive_waiting = if waiting { self.drive_waiting.saturating_add(1) } else { 0 };
         self.try_resume();
         self.note_ramp_ends(t);
         self.check_grade(t);
@@ -1049,7 +1055,11 @@ impl Task {
         }
         let c = self.cascade().conditions();
         if !c.line_ready {
-            self.drop_resume("the cast-drum drive is not ready");
+            // A drive just started waits for its first command (ready a moment later); one that
+            // has tripped, gone silent, or stays not ready for a minute is a drive to reset.
+            if self.drive_waiting == 0 || self.drive_waiting > DRIVE_WAIT_TICKS {
+                self.drop_resume("the cast-drum drive is not ready");
+            }
             return;
         }
         if !c.inner_pv_good || (want.outer == Mode::Auto && !c.outer_pv_good) {
@@ -1181,7 +1191,9 @@ impl Task {
             }
         }
         let drive = self.station.drive();
-        let drive_bad = drive.is_some_and(|d| !d.ready);
+        // A fault at once; a drive merely not ready yet (a node just started, waiting for its
+        // first command) only if it stays so as long as a restart waits for it.
+        let drive_bad = drive.is_some_and(|d| d.fault.is_some()) || self.drive_waiting > DRIVE_WAIT_TICKS;
         changes.push(self.alarms.set(
             "drive_fault",
             drive_bad,
@@ -2095,6 +2107,10 @@ impl Task {
 /// change, count that sample with the grade before it. A change found in a tick is stamped at
 /// the tick: its sample already has the new setpoints.
 const AFTER_TICK_MS: i64 = 1;
+
+/// Ticks (one a scan) a restart waits for a drive that reports itself not ready without a fault
+/// before it gives up resuming the saved modes, and before such a drive is an alarm.
+const DRIVE_WAIT_TICKS: u32 = 4;
 
 /// A change of the grade in force, as a `grade` event.
 #[derive(Debug, Clone, Copy)]

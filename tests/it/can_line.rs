@@ -672,3 +672,97 @@ async fn a_restart_while_the_drive_tripped_resumes_nothing_until_it_is_reset() {
     assert_eq!(st, StatusCode::OK, "{v}");
     t.stop().await;
 }
+
+/// Opening the line commands no speed change: no `DriveCmd` before the drive is heard, then the
+/// speed it reports, until the controller commands one.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn opening_the_line_commands_the_speed_the_drive_reports() {
+    use filmline::can::bus::{BusStats, Port};
+    use filmline::can::{Message, decode, encode};
+    use filmline::plant::can_line::{CanLine, CanTimeouts};
+    use filmline::plant::{Line, LineCommand};
+    let (to_hmi, rx) = tokio::sync::mpsc::channel(16);
+    let (tx, mut from_hmi) = tokio::sync::mpsc::channel(1024);
+    let port = Port { tx, rx, stats: Arc::new(BusStats::default()), task: tokio::spawn(async {}) };
+    let mut line = CanLine::new(port, CanTimeouts::default(), 30.0);
+    let commands = |from: &mut tokio::sync::mpsc::Receiver<filmline::can::Frame>| {
+        let mut speeds = Vec::new();
+        while let Ok(f) = from.try_recv() {
+            if let Ok(Message::DriveCmd { speed_setpoint_m_per_min, .. }) = decode(&f) {
+                speeds.push(speed_setpoint_m_per_min);
+            }
+        }
+        speeds
+    };
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    assert_eq!(commands(&mut from_hmi), Vec::<f64>::new(), "a command before the drive was heard");
+    let status =
+        Message::DriveStatus { counter: 0, ready: true, fault: false, actual_speed_m_per_min: 41.5, fault_code: 0 };
+    to_hmi.send(encode(&status).unwrap()).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let held = commands(&mut from_hmi);
+    assert!(!held.is_empty() && held.iter().all(|v| (v - 41.5).abs() < 0.01), "{held:?}");
+    line.command(LineCommand::Speed { m_per_min: 40.9 });
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let after = commands(&mut from_hmi);
+    assert!(after.last().is_some_and(|v| (v - 40.9).abs() < 0.01), "{after:?}");
+}
+
+/// The line and the HMI started again together, with a drive that reports itself not ready (no
+/// fault) for a while after the HMI's first command, as one starting up may: the restart waits
+/// for it and puts the saved modes back, with no drive alarm for the wait.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_cold_start_waits_for_a_drive_that_is_starting_and_resumes() {
+    use filmline::can::{Message, encode};
+    let speedup = 10.0;
+    let (addr, _hub, _hub_stop) = start_hub().await;
+    let url = format!("socketcand://{addr}/vcan0");
+    let (line_stop, line_task) = start_line(&url, speedup).await;
+    let t = start_hmi(&url, speedup).await;
+    t.wait_line(30.0).await;
+    let (st, v) = put_mode(&t, "inner", "AUTO").await;
+    assert_eq!(st, StatusCode::OK, "{v}");
+    t.wait_line(15.0).await;
+    let dir = t.stop().await;
+    let _ = line_stop.send(true);
+    let _ = line_task.await;
+    // The gauges as a node, and a drive that is ready 2.5 s (two scans here) after the first
+    // command it hears.
+    let gauges = Nodes { drive: false, gauge1: true, gauge2: true };
+    let (_gauge_stop, _gauge_task) = start_nodes(&url, speedup, gauges).await;
+    let mut drive = filmline::can::bus::open(&url).await.unwrap();
+    let drive_task = tokio::spawn(async move {
+        let mut first_cmd: Option<std::time::Instant> = None;
+        let mut counter = 0u8;
+        loop {
+            let ready = first_cmd.is_some_and(|t| t.elapsed() > Duration::from_millis(2500));
+            let m = Message::DriveStatus { counter, ready, fault: false, actual_speed_m_per_min: 30.0, fault_code: 0 };
+            counter = (counter + 1) % 16;
+            if drive.tx.send(encode(&m).unwrap()).await.is_err() {
+                break;
+            }
+            while let Ok(f) = drive.rx.try_recv() {
+                if f.id == 0x200 {
+                    first_cmd.get_or_insert_with(std::time::Instant::now);
+                }
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    });
+    let mut cfg = test_config(&dir, speedup);
+    cfg.server.line = "can".into();
+    cfg.server.can = url.clone();
+    cfg.server.can_drive_timeout_ms = 2000;
+    cfg.server.can_heartbeat_timeout_ms = 4000;
+    let t = crate::api::spawn_app_with(cfg, dir).await;
+    t.event_where("mode", |e| e["message"].as_str().unwrap_or("").starts_with("resumed after restart")).await;
+    let s = t.status().await;
+    assert_eq!(s["loops"]["inner"]["mode"], "AUTO", "{}", s["loops"]["inner"]);
+    let alarms = s["alarms"].as_array().unwrap();
+    assert!(
+        !alarms.iter().any(|a| a["id"] == "drive_fault"),
+        "a drive alarm for a drive that was starting: {alarms:?}"
+    );
+    t.stop().await;
+    drive_task.abort();
+}

@@ -259,20 +259,62 @@ fn lost_thin_film_sheds_the_outer_loop_only() {
 }
 
 #[test]
+fn man_holds_the_speed_the_drive_reports_until_an_operator_sets_one() {
+    use filmline::control::cascade::CascadeInput;
+    // Built for 30 m/min, the drum runs at 33 (an HMI started on a running line): MAN holds 33.
+    let mut c = Cascade::new(test_config(), SPEED).unwrap();
+    let step = |c: &mut Cascade, applied: f64| {
+        c.step(CascadeInput { thick_um: Some(THICK_UM), thin_um: Some(THIN_UM), speed_applied: applied }).speed_cmd
+    };
+    for _ in 0..5 {
+        assert_abs_diff_eq!(step(&mut c, 33.0), 33.0, epsilon = 1e-12);
+    }
+    // The operator's speed is the target from then on: the drum ramps to it at the rate limit.
+    c.set_output(LoopId::Inner, 34.0).unwrap();
+    let rate = c.loop_config(LoopId::Inner).out_rate_max;
+    assert_abs_diff_eq!(step(&mut c, 33.0), 33.0 + rate, epsilon = 1e-12);
+    assert_abs_diff_eq!(step(&mut c, 33.0 + rate), 34.0, epsilon = 1e-12);
+    assert_abs_diff_eq!(step(&mut c, 34.0), 34.0, epsilon = 1e-12);
+    // A tripped drive coasting down is not followed: the target stays the speed it ran at (the
+    // command ramps back to it from what the drive reports, as after any trip).
+    let mut c = Cascade::new(test_config(), SPEED).unwrap();
+    assert_abs_diff_eq!(step(&mut c, 31.0), 31.0, epsilon = 1e-12);
+    c.set_line_ready(false, true);
+    assert_abs_diff_eq!(step(&mut c, 25.0), 25.0 + rate, epsilon = 1e-12);
+    assert_abs_diff_eq!(step(&mut c, 20.0), 20.0 + rate, epsilon = 1e-12);
+    assert_eq!(c.manual_target(LoopId::Inner), 31.0);
+    // A drive waiting for its first enable is no trip: MAN goes on holding what it reports.
+    let mut c = Cascade::new(test_config(), SPEED).unwrap();
+    c.set_line_ready(false, false);
+    assert_abs_diff_eq!(step(&mut c, 32.0), 32.0, epsilon = 1e-12);
+    c.set_line_ready(true, false);
+    assert_abs_diff_eq!(step(&mut c, 32.5), 32.5, epsilon = 1e-12);
+}
+
+#[test]
 fn a_shed_reports_its_own_mode_changes_only() {
+    use filmline::plant::{GaugeId, LineEvent, ScanStatus};
+    use filmline::runtime::measurement::ScanChecks;
+    use filmline::runtime::{Controller, Station};
     let (mut line, mut c) = commissioned(Algorithm::Gpc);
     run(&mut line, &mut c, 8);
-    // The thin film lost until the outer loop is shed: that step's events say so.
-    loop {
-        let thick = line.thick_um();
-        line.step_with(&mut c, Some(thick), None);
-        if c.modes().outer == Mode::Man {
-            break;
-        }
-    }
-    let forced = |c: &Cascade| -> Vec<LoopId> {
-        c.report()
-            .events
+    let mut st =
+        Station::new(Controller::Cascade(Box::new(c)), ScanChecks::around(THICK_UM), ScanChecks::around(THIN_UM));
+    let scan = |gauge, mean: Option<f64>| LineEvent::Scan {
+        gauge,
+        scan_id: 0,
+        mean_um: mean,
+        valid_lanes: 64,
+        status: if mean.is_some() { ScanStatus::Ok } else { ScanStatus::Fault },
+    };
+    let drive = |ready: bool| LineEvent::Drive {
+        actual_m_per_min: SPEED,
+        applied_setpoint_m_per_min: SPEED,
+        ready,
+        fault: (!ready).then_some(1),
+    };
+    let forced = |t: &filmline::runtime::Tick| -> Vec<LoopId> {
+        t.control
             .iter()
             .filter_map(|e| match e {
                 CascadeEvent::ModeForced { loop_id, .. } => Some(*loop_id),
@@ -280,10 +322,24 @@ fn a_shed_reports_its_own_mode_changes_only() {
             })
             .collect()
     };
-    assert_eq!(forced(&c), [LoopId::Outer]);
-    // The drive trips before the next step: the shed reports the inner loop, not the outer again.
-    c.shed("cast-drum drive not ready");
-    assert_eq!(forced(&c), [LoopId::Inner]);
+    // Gauge 2 silent: the outer loop holds, then is shed in a step, and that tick says so.
+    st.ingest(&drive(true));
+    let mut k = 0;
+    loop {
+        k += 1;
+        assert!(k < 1000, "the outer loop was never shed");
+        st.ingest(&scan(GaugeId::Thick, Some(THICK_UM + 0.01 * (k % 2) as f64)));
+        let (t, _) = st.tick();
+        if !forced(&t).is_empty() {
+            assert_eq!(forced(&t), [LoopId::Outer]);
+            break;
+        }
+    }
+    // The drive trips the next tick: the inner loop's shed is reported, not the outer's again.
+    st.ingest(&drive(false));
+    st.ingest(&scan(GaugeId::Thick, Some(THICK_UM + 0.1)));
+    let (t, _) = st.tick();
+    assert_eq!(forced(&t), [LoopId::Inner]);
 }
 
 #[test]
