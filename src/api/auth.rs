@@ -107,8 +107,7 @@ pub struct AuthState {
 /// (in the next row written and in `/metrics`).
 pub const UNATTRIBUTED_PER_MIN: u32 = 30;
 
-/// Names tracked by the login throttle at once; beyond, every new name is throttled (a flood of
-/// made-up names cannot grow the table, nor the time each login spends on it).
+/// Names tracked by the login throttle at once (see [`AuthState::failed`]).
 const THROTTLE_NAMES_MAX: usize = 10_000;
 
 /// Concurrent argon2 verifications.
@@ -125,22 +124,39 @@ impl Default for AuthState {
 }
 
 impl AuthState {
-    /// Records an attempt unless `limit` attempts were made in the last minute.
-    fn try_attempt(&self, name: &str, limit: usize) -> bool {
+    /// Whether `name` has had `limit` failed attempts in the last minute. Checked while holding
+    /// a verification permit, and a failure recorded before it is released, so concurrent
+    /// attempts cannot get past the limit.
+    fn throttled(&self, name: &str, limit: usize) -> bool {
         let mut m = self.attempts.lock().unwrap_or_else(|p| p.into_inner());
-        m.retain(|_, v| {
-            v.retain(|t| t.elapsed().as_secs_f64() < 60.0);
-            !v.is_empty()
-        });
-        if m.len() >= THROTTLE_NAMES_MAX && !m.contains_key(name) {
+        let Some(v) = m.get_mut(name) else { return false };
+        v.retain(|t| t.elapsed().as_secs_f64() < 60.0);
+        if v.is_empty() {
+            m.remove(name);
             return false;
         }
-        let v = m.entry(name.to_string()).or_default();
-        if v.len() >= limit {
-            return false;
+        v.len() >= limit
+    }
+
+    /// Records a failed attempt of `name` (after a password check: at most as fast as argon2
+    /// allows). At most [`THROTTLE_NAMES_MAX`] names are kept: past that a new one takes the
+    /// place of the name whose last failure is the oldest, so made-up names cannot grow the table
+    /// and a name under attack keeps its recent failures.
+    fn failed(&self, name: &str) {
+        let mut m = self.attempts.lock().unwrap_or_else(|p| p.into_inner());
+        if !m.contains_key(name) && m.len() >= THROTTLE_NAMES_MAX {
+            m.retain(|_, v| {
+                v.retain(|t| t.elapsed().as_secs_f64() < 60.0);
+                !v.is_empty()
+            });
+            if m.len() >= THROTTLE_NAMES_MAX {
+                let oldest = m.iter().min_by_key(|(_, v)| v.last().copied()).map(|(k, _)| k.clone());
+                if let Some(k) = oldest {
+                    m.remove(&k);
+                }
+            }
         }
-        v.push(Instant::now());
-        true
+        m.entry(name.to_string()).or_default().push(Instant::now());
     }
     /// Whether a row for a refusal nobody is accountable for may be written now: `Some(n)`
     /// with the `n` not written before it, or `None` (counted) past [`UNATTRIBUTED_PER_MIN`].
@@ -405,7 +421,8 @@ pub async fn login(State(ctx): State<ApiContext>, body: super::ApiJson<Login>) -
         );
         return Err(ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "wrong user name or password").audited());
     }
-    if !ctx.auth.try_attempt(&username, ctx.cfg.server.login_failures_per_minute as usize) {
+    let _permit = ctx.auth.verify.acquire().await.map_err(ApiError::internal)?;
+    if ctx.auth.throttled(&username, ctx.cfg.server.login_failures_per_minute as usize) {
         audit_unattributed(
             &ctx,
             "auth",
@@ -421,21 +438,21 @@ pub async fn login(State(ctx): State<ApiContext>, body: super::ApiJson<Login>) -
         )
         .audited());
     }
-    let _permit = ctx.auth.verify.acquire().await.map_err(ApiError::internal)?;
     let row = queries::user(&ctx.db, &username).await.map_err(ApiError::internal)?;
     // Verify even for unknown users, so timing does not tell which names exist.
     let phc = row.as_ref().map(|r| r.hash.clone()).unwrap_or_else(|| ctx.dummy_hash.clone());
     let pw = password.clone();
     let ok = tokio::task::spawn_blocking(move || verify_password(&pw, &phc)).await.unwrap_or(false);
+    let exists = row.is_some();
     let Some(row) = row.filter(|_| ok) else {
-        audit_unattributed(
-            &ctx,
-            "auth",
-            &username,
-            "login",
-            "rejected: bad credentials",
-            format!("failed login for {username}"),
-        );
+        ctx.auth.failed(&username);
+        let message = format!("failed login for {username}");
+        if exists {
+            // An account that exists: each attempt on it is in the trail (argon2 bounds the rate).
+            audit(&ctx, &username, "login", "rejected: bad credentials", message);
+        } else {
+            audit_unattributed(&ctx, "auth", &username, "login", "rejected: bad credentials", message);
+        }
         return Err(ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "wrong user name or password").audited());
     };
     ctx.auth.succeeded(&username);
@@ -623,7 +640,8 @@ pub async fn change_password(
     if new == current {
         return Err(ApiError::invalid("new", "the new password must differ from the current one"));
     }
-    if !ctx.auth.try_attempt(&user.name, ctx.cfg.server.login_failures_per_minute as usize) {
+    let _permit = ctx.auth.verify.acquire().await.map_err(ApiError::internal)?;
+    if ctx.auth.throttled(&user.name, ctx.cfg.server.login_failures_per_minute as usize) {
         audit(
             &ctx,
             &user.name,
@@ -638,13 +656,13 @@ pub async fn change_password(
         )
         .audited());
     }
-    let _permit = ctx.auth.verify.acquire().await.map_err(ApiError::internal)?;
     let phc = queries::user(&ctx.db, &user.name).await.map_err(ApiError::internal)?.map(|r| r.hash);
     let ok = match phc.clone() {
         Some(phc) => tokio::task::spawn_blocking(move || verify_password(&current, &phc)).await.unwrap_or(false),
         None => false,
     };
     let (true, Some(old)) = (ok, phc) else {
+        ctx.auth.failed(&user.name);
         audit(
             &ctx,
             &user.name,
@@ -702,12 +720,28 @@ mod tests {
     }
 
     #[test]
-    fn the_login_throttle_tracks_a_bounded_number_of_names() {
+    fn the_login_throttle_counts_failures_of_a_bounded_number_of_names() {
         let a = AuthState::default();
-        for k in 0..THROTTLE_NAMES_MAX {
-            assert!(a.try_attempt(&format!("user{k}"), 5));
+        for _ in 0..5 {
+            assert!(!a.throttled("admin", 5));
+            a.failed("admin");
         }
-        assert!(!a.try_attempt("one-more", 5), "a new name past the bound is throttled");
-        assert!(a.try_attempt("user7", 5), "a name already tracked goes on as before");
+        assert!(a.throttled("admin", 5), "five failures in a minute");
+        a.succeeded("admin");
+        assert!(!a.throttled("admin", 5));
+        // Under attack, then a flood of made-up names: the table stays bounded, a new name is
+        // never refused for it, and the name under attack keeps its failures.
+        for _ in 0..5 {
+            a.failed("admin");
+        }
+        for k in 0..THROTTLE_NAMES_MAX + 10 {
+            a.failed(&format!("made-up-{k}"));
+            if k % 1000 == 0 {
+                a.failed("admin");
+            }
+        }
+        assert!(a.attempts.lock().unwrap().len() <= THROTTLE_NAMES_MAX);
+        assert!(!a.throttled("someone-new", 5));
+        assert!(a.throttled("admin", 5));
     }
 }
