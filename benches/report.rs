@@ -3,8 +3,9 @@
 //! Fills a temporary historian with 7 days of line time: a control sample every 15 s
 //! (40 320 of them) of every tag, as the control task logs them, through the history writer. Then
 //! times what `GET /api/v1/report` does for the last 8 h, 24 h and 7 d: the seven raw-series
-//! queries and `report::build` (not the JSON), 10 runs each. Prints one table; the figures go to
-//! BENCHMARKS.md by hand with the date.
+//! queries and `report::build` (not the JSON), 10 runs each; then the dashboard's trend query
+//! (`queries::trend`, one chart's four tags at 800 points) over 1 h, 24 h and 7 d. Prints two
+//! tables; the figures go to BENCHMARKS.md by hand with the date.
 
 use filmline::history::{Db, Record, TAGS, queries, writer};
 use filmline::report::{ReportInput, SERIES_TAGS, build};
@@ -68,6 +69,32 @@ fn main() {
             }
             times.sort_by(f64::total_cmp);
             println!("| {name} | {n} | {:.1} ms | {:.1} ms |", times[times.len() / 2], times[times.len() - 1]);
+        }
+        // The dashboard's trends: one chart's four tags at 800 points, ends not on a rollup row's
+        // boundary (so the partial rows at both ends come from the raw samples).
+        println!();
+        println!("| trend window (4 tags, 800 points) | source | median | max |");
+        println!("|---|---|---|---|");
+        for (name, span) in [("1 h", DAY_MS / 24), ("24 h", DAY_MS), ("7 d", 7 * DAY_MS - 3_600_000)] {
+            let (from, end) = (to - span - 90_500, to - 90_500);
+            let mut times = Vec::new();
+            let mut source = None;
+            for _ in 0..10 {
+                let t = Instant::now();
+                for tag in ["outer.pv", "outer.sp", "outer.out", "thin.scan"] {
+                    let (s, pts) = queries::trend(&db, tag, from, end, 800, PERIOD_MS).await.expect("trend");
+                    assert!(!pts.is_empty() && pts.len() <= 800);
+                    source = Some(s);
+                }
+                times.push(t.elapsed().as_secs_f64() * 1000.0);
+            }
+            times.sort_by(f64::total_cmp);
+            println!(
+                "| {name} | {:?} | {:.1} ms | {:.1} ms |",
+                source.expect("ran"),
+                times[times.len() / 2],
+                times[times.len() - 1]
+            );
         }
         db.close().await;
         let _ = std::fs::remove_dir_all(&dir);

@@ -62,7 +62,8 @@ async fn first_row(db: &Db, source: Source, tag: &str) -> Result<Option<i64>, Hi
 /// per bucket, so no spike is lost to downsampling).
 ///
 /// The source table is the finest whose row count for the range stays within 20 × `max_points`,
-/// so a week of data never scans raw rows, unless retention has already deleted the start of the
+/// so a week of data never scans its raw rows (only those of the two partial rollup rows at its
+/// ends, below), unless retention has already deleted the start of the
 /// range from it and a coarser table goes back further (raw samples go first, then the 1-min
 /// rollups): an old period is shown from the rollups rather than empty.
 ///
@@ -135,13 +136,20 @@ pub async fn trend(
         let ceil = |t: i64| floor(t) + if t.rem_euclid(w) == 0 { 0 } else { w };
         let lo = if raw_covers(from_ms) { ceil(from_ms) } else { floor(from_ms) };
         let hi = if raw_covers(floor(to_ms)) { floor(to_ms) } else { ceil(to_ms) };
+        // Both ends inside one rollup row: no row is whole, all of it from the raw samples.
+        let (lo, hi) = if lo < hi { (lo, hi) } else { (to_ms, to_ms) };
+        // The raw samples before the first whole row and from the end of the last: two bounded
+        // seeks on the primary key, never a scan of the whole range.
         let sql = format!(
             "SELECT b, sum(s) / sum(n), min(mn), max(mx) FROM ( \
                SELECT max((t_ms - ?1) / ?2, 0) AS b, vsum AS s, n, vmin AS mn, vmax AS mx FROM {table} \
                  WHERE tag = ?3 AND t_ms >= ?5 AND t_ms < ?6 \
                UNION ALL \
                SELECT (t_ms - ?1) / ?2 AS b, value, 1, value, value FROM samples \
-                 WHERE tag = ?3 AND t_ms >= ?1 AND t_ms < ?4 AND (t_ms < ?5 OR t_ms >= ?6) \
+                 WHERE tag = ?3 AND t_ms >= ?1 AND t_ms < ?7 \
+               UNION ALL \
+               SELECT (t_ms - ?1) / ?2 AS b, value, 1, value, value FROM samples \
+                 WHERE tag = ?3 AND t_ms >= ?8 AND t_ms < ?4 \
              ) GROUP BY b ORDER BY b"
         );
         sqlx::query(&sql)
@@ -151,6 +159,8 @@ pub async fn trend(
             .bind(to_ms)
             .bind(lo)
             .bind(hi)
+            .bind(lo.min(to_ms))
+            .bind(hi.max(from_ms))
             .fetch_all(&db.reader)
             .await?
     };
