@@ -196,7 +196,6 @@ function connect() {
           return;
         }
         if (ws.readyState !== WebSocket.OPEN) return;
-        S.backoff = 1000;
         setConnected(true);
         loadTrends();
         loadGrades();
@@ -205,6 +204,9 @@ function connect() {
       });
     } else if (msg.type === "sample") {
       S.lastSampleAt = performance.now();
+      // The back-off starts again only once data flows (a server whose control task stopped
+      // answers the status but sends no sample: its reconnects back off).
+      S.backoff = 1000;
       onSample(msg);
     } else if (msg.type === "profile") {
       onProfile(msg);

@@ -409,8 +409,23 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.wait("document.querySelector('#conn').textContent.startsWith('disconnected (no data from the server for')", 10)
         .await;
     b.wait("document.querySelector('#conn').textContent === 'connected'", 40).await;
-    // A fresh status after the controls came back: an operator's action reads the server's state now.
-    b.wait("!window.filmline.statusPromise && !window.filmline.statusNext", 10).await;
+    // A refresh asked for while one is in flight answers with a status fetched after the ask
+    // (confirmations are worked out from the server's state now, not an older answer).
+    let fresh = b
+        .eval(
+            "(async () => {
+                const starts = []; const orig = window.fetch;
+                window.fetch = (u, o) => { if (String(u).includes('/api/v1/status')) starts.push(performance.now()); return orig(u, o); };
+                try {
+                    refreshStatus();
+                    const asked = performance.now();
+                    const ok = await refreshStatus();
+                    return ok && starts.some((t) => t >= asked);
+                } finally { window.fetch = orig; }
+            })()",
+        )
+        .await;
+    assert_eq!(fresh, json!(true), "a refresh answered from a fetch begun before it was asked for");
 
     // An alarm: acknowledged by an operator; a viewer sees no ack and the server refuses one.
     let (s, v) = t.put("/api/v1/sim/disturbances", json!({"thin_gauge": {"kind": "off_sheet"}})).await;
