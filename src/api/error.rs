@@ -78,7 +78,6 @@ impl ApiError {
         eprintln!("internal error: {e}");
         Self::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", "internal error")
     }
-    /// Names the field.
     /// Marks the rejection as already in the audit trail (the handler wrote it).
     pub fn audited(mut self) -> Self {
         self.audited = true;
@@ -175,14 +174,19 @@ impl From<QueryRejection> for ApiError {
 /// WebSocket request without its upgrade headers) as the API's error body.
 pub(super) fn from_framework(status: StatusCode, text: &str) -> ApiError {
     let text = text.trim();
+    let said = || if text.is_empty() { status.to_string() } else { text.to_string() };
     let (code, field, message) = if status == StatusCode::METHOD_NOT_ALLOWED {
         ("method_not_allowed", "method", "this route does not take that method (see GET /api/v1/openapi.json)".into())
+    } else if status == StatusCode::NOT_FOUND {
+        ("not_found", "path", "no such API route".into())
     } else if text.to_ascii_lowercase().contains("upgrade") || text.contains("WebSocket") {
-        ("invalid", "upgrade", text.to_string())
-    } else if text.starts_with("Invalid URL") || text.contains("path") {
-        ("invalid", "path", text.to_string())
+        ("invalid", "upgrade", said())
+    } else if text.starts_with("Invalid URL") {
+        ("invalid", "path", said())
+    } else if status == StatusCode::UNSUPPORTED_MEDIA_TYPE {
+        ("invalid", "content-type", said())
     } else {
-        ("invalid", "request", if text.is_empty() { status.to_string() } else { text.to_string() })
+        ("invalid", "request", said())
     };
     ApiError::new(status, code, message).with_field(field)
 }

@@ -1573,15 +1573,20 @@ impl Task {
             }
             Request::Identification { lp, enabled, beta_min, reset } => {
                 let cfg = self.cascade().loop_config(*lp).clone();
-                let old = format!("enabled={} beta_min={}", cfg.identification, cfg.rls.beta_min);
                 // On PI identification stays frozen (the PI was tuned from the model at the
                 // switch, and an estimate would reach no controller): `enabled` is what the loop
-                // does back on GPC.
+                // does back on GPC, and old → new says that.
                 let on_pi = self.cascade().algorithm() == Algorithm::Pi;
+                let (was, back) = if on_pi {
+                    let before = self.ident_before_pi.unwrap_or_else(|| self.configured_identification());
+                    (before[slot(*lp)], " (back on GPC)")
+                } else {
+                    (cfg.identification, "")
+                };
+                let old = format!("enabled={was}{back} beta_min={}", cfg.rls.beta_min);
                 let new = format!(
-                    "enabled={}{} beta_min={} reset={reset}",
-                    enabled.unwrap_or(cfg.identification),
-                    if on_pi && enabled.is_some() { " (back on GPC)" } else { "" },
+                    "enabled={}{back} beta_min={} reset={reset}",
+                    enabled.unwrap_or(was),
                     beta_min.unwrap_or(cfg.rls.beta_min)
                 );
                 let mut trial = self.cascade().clone();

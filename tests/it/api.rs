@@ -218,6 +218,11 @@ async fn every_refusal_has_the_error_body_and_names_its_field() {
     assert_eq!(v["error"]["code"], "method_not_allowed");
     let (s, v) = t.call(&t.token, M::GET, "/api/v1/loops/%FF", None).await;
     assert_error(s, &v, StatusCode::BAD_REQUEST, "path");
+    for path in ["/api/v1/no/such/route", "/api/v2/status"] {
+        let (s, v) = t.call(&t.token, M::GET, path, None).await;
+        assert_error(s, &v, StatusCode::NOT_FOUND, "path");
+        assert_eq!(v["error"]["code"], "not_found", "{path}: {v}");
+    }
     let (s, v) = t.call(&t.token, M::GET, "/api/v1/ws", None).await;
     assert!(s.is_client_error(), "{s} {v}");
     assert_eq!(v["error"]["field"], "upgrade", "{v}");
@@ -1332,7 +1337,9 @@ async fn switching_to_the_pi_backup_and_back_is_bumpless_audited_and_survives_a_
         restarted["loops"]["outer"]["model"]["last_update_ms"]
     );
     t.event_where("operator", |e| {
-        e["action"] == "outer.identification" && e["new"].as_str().unwrap_or("").contains("enabled=true (back on GPC)")
+        e["action"] == "outer.identification"
+            && e["old"].as_str().unwrap_or("").starts_with("enabled=false (back on GPC)")
+            && e["new"].as_str().unwrap_or("").starts_with("enabled=true (back on GPC)")
     })
     .await;
     assert_eq!(t.put("/api/v1/loops/outer/identification", json!({"enabled": false})).await.0, StatusCode::OK);
