@@ -72,7 +72,11 @@ async fn put_mode(t: &TestApp, lp: &str, mode: &str) -> (StatusCode, serde_json:
 }
 
 async fn start_hmi(url: &str, speedup: f64) -> TestApp {
-    let dir = temp_dir("can-hmi");
+    start_hmi_in(temp_dir("can-hmi"), url, speedup).await
+}
+
+/// The HMI on the CAN line at `url`, its database in `dir` (a restart: the one it ran in).
+async fn start_hmi_in(dir: std::path::PathBuf, url: &str, speedup: f64) -> TestApp {
     let mut cfg = test_config(&dir, speedup);
     cfg.server.line = "can".into();
     cfg.server.can = url.into();
@@ -637,12 +641,7 @@ async fn a_restart_while_the_drive_tripped_resumes_nothing_until_it_is_reset() {
     let dir = t.stop().await;
     // Longer than the node's watchdog (3 s): it trips.
     tokio::time::sleep(Duration::from_millis(4000)).await;
-    let mut cfg = test_config(&dir, speedup);
-    cfg.server.line = "can".into();
-    cfg.server.can = url.clone();
-    cfg.server.can_drive_timeout_ms = 2000;
-    cfg.server.can_heartbeat_timeout_ms = 4000;
-    let t = crate::api::spawn_app_with(cfg, dir).await;
+    let t = start_hmi_in(dir, &url, speedup).await;
     let e = t
         .event_where("mode", |e| {
             e["message"]
@@ -749,12 +748,7 @@ async fn a_cold_start_waits_for_a_drive_that_is_starting_and_resumes() {
             tokio::time::sleep(Duration::from_millis(50)).await;
         }
     });
-    let mut cfg = test_config(&dir, speedup);
-    cfg.server.line = "can".into();
-    cfg.server.can = url.clone();
-    cfg.server.can_drive_timeout_ms = 2000;
-    cfg.server.can_heartbeat_timeout_ms = 4000;
-    let t = crate::api::spawn_app_with(cfg, dir).await;
+    let t = start_hmi_in(dir, &url, speedup).await;
     t.event_where("mode", |e| e["message"].as_str().unwrap_or("").starts_with("resumed after restart")).await;
     let s = t.status().await;
     assert_eq!(s["loops"]["inner"]["mode"], "AUTO", "{}", s["loops"]["inner"]);
