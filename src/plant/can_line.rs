@@ -48,7 +48,8 @@ struct Cmd {
     generation: u64,
 }
 
-/// The sender goes quiet when the control task has not advanced the line for this long.
+/// The sender goes quiet when the control task has not shown itself alive (a tick, or its
+/// keep-alive several times a second) for this long.
 const CONTROLLER_SILENT: Duration = Duration::from_secs(2);
 
 /// The CAN-connected line.
@@ -302,6 +303,10 @@ impl Line for CanLine {
 
     fn scan_signal(&self) -> Option<tokio::sync::watch::Receiver<u64>> {
         Some(self.scans.clone())
+    }
+
+    fn keepalive(&mut self) {
+        self.cmd.lock().unwrap_or_else(|p| p.into_inner()).alive = Instant::now();
     }
 
     fn bus_stats(&self) -> Option<crate::can::bus::BusCounts> {

@@ -124,6 +124,10 @@ pub trait Line: Send + 'static {
     fn scan_signal(&self) -> Option<tokio::sync::watch::Receiver<u64>> {
         None
     }
+    /// Called by the control task several times a second between ticks: it is alive. A line
+    /// whose commands go out on their own clock (CAN's `DriveCmd` every 50 ms) stops sending
+    /// them when this stops, so the drive's watchdog acts on a hung controller.
+    fn keepalive(&mut self) {}
 }
 
 impl Line for sim::SimLine {

@@ -834,11 +834,19 @@ impl Task {
     ) {
         let grace = (period / 20).min(Duration::from_millis(20));
         let mut last = tokio::time::Instant::now();
+        // Between scans (15 s apart in real time) the line is told the task is alive, or its
+        // command sender would fall silent and the drive's watchdog trip.
+        let mut keepalive = tokio::time::interval(Duration::from_millis(250));
+        keepalive.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
         loop {
             let deadline = last + 2 * period;
             let on_scan = tokio::select! {
                 biased;
                 _ = shutdown.changed() => break,
+                _ = keepalive.tick() => {
+                    self.line.keepalive();
+                    continue;
+                }
                 r = scans.changed() => {
                     if r.is_err() { break; }
                     true

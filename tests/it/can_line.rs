@@ -760,3 +760,28 @@ async fn a_cold_start_waits_for_a_drive_that_is_starting_and_resumes() {
     t.stop().await;
     drive_task.abort();
 }
+
+/// Scans come seconds apart in real time (here 3.75 s, speed-up 4): between them the HMI still
+/// commands the drive every 50 ms, so a drive watchdog shorter than a scan (1 s) never trips.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_drive_is_commanded_between_scans_seconds_apart() {
+    let speedup = 4.0;
+    let (addr, _hub, _hub_stop) = start_hub().await;
+    let url = format!("socketcand://{addr}/vcan0");
+    let base = filmline::config::parse_table(filmline::config::DEFAULT_TOML).unwrap();
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/nominal.toml");
+    let s = filmline::scenario::Scenario::load(&path, &base).unwrap();
+    let sim = filmline::plant::sim::SimLine::new(s.config.sim.clone()).unwrap();
+    let port = filmline::can::bus::open(&url).await.unwrap();
+    let (_stop, rx) = watch::channel(false);
+    let watchdog = Duration::from_secs(1);
+    let _node = tokio::spawn(filmline::plant::can_node::run_nodes(sim, port, Nodes::ALL, speedup, watchdog, rx));
+    let t = start_hmi(&url, speedup).await;
+    // Three scan periods.
+    tokio::time::sleep(Duration::from_millis(11_500)).await;
+    let s = t.status().await;
+    assert!(s["line"]["ready"].as_bool().unwrap(), "{}", s["line"]);
+    let alarms = s["alarms"].as_array().unwrap();
+    assert!(!alarms.iter().any(|a| a["id"] == "drive_fault"), "the drive tripped between scans: {alarms:?}");
+    t.stop().await;
+}
