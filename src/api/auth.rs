@@ -124,27 +124,21 @@ impl Default for AuthState {
 }
 
 impl AuthState {
-    /// Whether `name` has had `limit` failed attempts in the last minute. Checked while holding
-    /// a verification permit, and a failure recorded before it is released, so concurrent
-    /// attempts cannot get past the limit.
-    fn throttled(&self, name: &str, limit: usize) -> bool {
+    /// Records an attempt of `name` unless `limit` were made in the last minute (a success
+    /// removes them: what is counted is failures). Check and record are one step under the
+    /// lock, so concurrent attempts cannot get past the limit; called holding a verification
+    /// permit, so attempts come no faster than argon2 allows. At most [`THROTTLE_NAMES_MAX`]
+    /// names are kept: past that a new one takes the place of the name whose last attempt is the
+    /// oldest, so made-up names cannot grow the table nor lock anyone out, and a name under
+    /// attack keeps its recent attempts.
+    fn try_attempt(&self, name: &str, limit: usize) -> bool {
         let mut m = self.attempts.lock().unwrap_or_else(|p| p.into_inner());
-        let Some(v) = m.get_mut(name) else { return false };
-        v.retain(|t| t.elapsed().as_secs_f64() < 60.0);
-        if v.is_empty() {
-            m.remove(name);
-            return false;
-        }
-        v.len() >= limit
-    }
-
-    /// Records a failed attempt of `name` (after a password check: at most as fast as argon2
-    /// allows). At most [`THROTTLE_NAMES_MAX`] names are kept: past that a new one takes the
-    /// place of the name whose last failure is the oldest, so made-up names cannot grow the table
-    /// and a name under attack keeps its recent failures.
-    fn failed(&self, name: &str) {
-        let mut m = self.attempts.lock().unwrap_or_else(|p| p.into_inner());
-        if !m.contains_key(name) && m.len() >= THROTTLE_NAMES_MAX {
+        if let Some(v) = m.get_mut(name) {
+            v.retain(|t| t.elapsed().as_secs_f64() < 60.0);
+            if v.len() >= limit {
+                return false;
+            }
+        } else if m.len() >= THROTTLE_NAMES_MAX {
             m.retain(|_, v| {
                 v.retain(|t| t.elapsed().as_secs_f64() < 60.0);
                 !v.is_empty()
@@ -157,7 +151,9 @@ impl AuthState {
             }
         }
         m.entry(name.to_string()).or_default().push(Instant::now());
+        true
     }
+
     /// Whether a row for a refusal nobody is accountable for may be written now: `Some(n)`
     /// with the `n` not written before it, or `None` (counted) past [`UNATTRIBUTED_PER_MIN`].
     pub(crate) fn admit_unattributed(&self) -> Option<u64> {
@@ -422,7 +418,7 @@ pub async fn login(State(ctx): State<ApiContext>, body: super::ApiJson<Login>) -
         return Err(ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "wrong user name or password").audited());
     }
     let _permit = ctx.auth.verify.acquire().await.map_err(ApiError::internal)?;
-    if ctx.auth.throttled(&username, ctx.cfg.server.login_failures_per_minute as usize) {
+    if !ctx.auth.try_attempt(&username, ctx.cfg.server.login_failures_per_minute as usize) {
         audit_unattributed(
             &ctx,
             "auth",
@@ -445,7 +441,6 @@ pub async fn login(State(ctx): State<ApiContext>, body: super::ApiJson<Login>) -
     let ok = tokio::task::spawn_blocking(move || verify_password(&pw, &phc)).await.unwrap_or(false);
     let exists = row.is_some();
     let Some(row) = row.filter(|_| ok) else {
-        ctx.auth.failed(&username);
         let message = format!("failed login for {username}");
         if exists {
             // An account that exists: each attempt on it is in the trail (argon2 bounds the rate).
@@ -641,7 +636,7 @@ pub async fn change_password(
         return Err(ApiError::invalid("new", "the new password must differ from the current one"));
     }
     let _permit = ctx.auth.verify.acquire().await.map_err(ApiError::internal)?;
-    if ctx.auth.throttled(&user.name, ctx.cfg.server.login_failures_per_minute as usize) {
+    if !ctx.auth.try_attempt(&user.name, ctx.cfg.server.login_failures_per_minute as usize) {
         audit(
             &ctx,
             &user.name,
@@ -662,7 +657,6 @@ pub async fn change_password(
         None => false,
     };
     let (true, Some(old)) = (ok, phc) else {
-        ctx.auth.failed(&user.name);
         audit(
             &ctx,
             &user.name,
@@ -723,25 +717,26 @@ mod tests {
     fn the_login_throttle_counts_failures_of_a_bounded_number_of_names() {
         let a = AuthState::default();
         for _ in 0..5 {
-            assert!(!a.throttled("admin", 5));
-            a.failed("admin");
+            assert!(a.try_attempt("admin", 5));
         }
-        assert!(a.throttled("admin", 5), "five failures in a minute");
+        assert!(!a.try_attempt("admin", 5), "five attempts in a minute, none succeeded");
         a.succeeded("admin");
-        assert!(!a.throttled("admin", 5));
-        // Under attack, then a flood of made-up names: the table stays bounded, a new name is
-        // never refused for it, and the name under attack keeps its failures.
-        for _ in 0..5 {
-            a.failed("admin");
+        assert!(a.try_attempt("admin", 5));
+        // Under attack, and made-up names besides: the name under attack keeps its attempts.
+        for _ in 0..4 {
+            assert!(a.try_attempt("admin", 5));
         }
-        for k in 0..THROTTLE_NAMES_MAX + 10 {
-            a.failed(&format!("made-up-{k}"));
-            if k % 1000 == 0 {
-                a.failed("admin");
-            }
+        for k in 0..THROTTLE_NAMES_MAX - 1 {
+            assert!(a.try_attempt(&format!("made-up-{k}"), 5));
+        }
+        assert!(!a.try_attempt("admin", 5), "the name under attack is still throttled");
+        // More names than the table holds (more than argon2 lets through in the minute the
+        // attempts count): it stays bounded and a new name is never refused for it, the oldest
+        // giving way.
+        for k in 0..20 {
+            assert!(a.try_attempt(&format!("more-{k}"), 5));
         }
         assert!(a.attempts.lock().unwrap().len() <= THROTTLE_NAMES_MAX);
-        assert!(!a.throttled("someone-new", 5));
-        assert!(a.throttled("admin", 5));
+        assert!(a.try_attempt("someone-new", 5));
     }
 }
