@@ -204,6 +204,12 @@ pub fn router(ctx: ApiContext) -> Router {
         .fallback(|| async { ApiError::not_found("path", "no such API route") });
     Router::new()
         .nest("/api/v1", api)
+        // Anything else under /api/ (another version, a typo) is the API's 404, inside the
+        // middleware, whichever static files serve the rest.
+        .route(
+            "/api/{*rest}",
+            axum::routing::any(|| async { ApiError::not_found("path", "no such API route (this server has /api/v1)") }),
+        )
         .route("/metrics", get(meta::metrics))
         .layer(tower_http::limit::RequestBodyLimitLayer::new(limit))
         .layer(axum::middleware::from_fn_with_state(ctx.clone(), observe))

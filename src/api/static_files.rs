@@ -42,10 +42,6 @@ pub async fn serve(uri: Uri) -> Response {
             h.insert(header::X_CONTENT_TYPE_OPTIONS, HeaderValue::from_static("nosniff"));
             r
         }
-        // Outside /api/v1 but under /api/ (another version, a typo): the API's error body.
-        None if path.starts_with("/api/") => {
-            super::ApiError::not_found("path", "no such API route (this server has /api/v1)").into_response()
-        }
         None => (StatusCode::NOT_FOUND, "not found").into_response(),
     }
 }

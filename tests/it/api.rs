@@ -223,6 +223,17 @@ async fn every_refusal_has_the_error_body_and_names_its_field() {
         assert_error(s, &v, StatusCode::NOT_FOUND, "path");
         assert_eq!(v["error"]["code"], "not_found", "{path}: {v}");
     }
+    // The same with the dashboard served from a directory.
+    let dir = temp_dir("static-dir");
+    let mut cfg = test_config(&dir, 10.0);
+    cfg.server.static_dir = concat!(env!("CARGO_MANIFEST_DIR"), "/static").into();
+    let t2 = spawn_app_with(cfg, dir).await;
+    for m in [M::GET, M::POST] {
+        let (s, v) = t2.call(&t2.token, m, "/api/v2/status", None).await;
+        assert_error(s, &v, StatusCode::NOT_FOUND, "path");
+    }
+    assert!(reqwest::get(t2.url("/app.js")).await.unwrap().status().is_success());
+    t2.stop().await;
     let (s, v) = t.call(&t.token, M::GET, "/api/v1/ws", None).await;
     assert!(s.is_client_error(), "{s} {v}");
     assert_eq!(v["error"]["field"], "upgrade", "{v}");
