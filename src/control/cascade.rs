@@ -632,10 +632,23 @@ pub struct Cascade {
     report: CascadeReport,
     /// The drive can follow a command ([`Cascade::set_line_ready`]).
     line_ready: bool,
-    /// Until an operator sets the drum speed or the inner loop changes mode, MAN holds the
-    /// speed the drive reports (`u_app`) rather than ramping to a start value: starting the
-    /// HMI on a running line moves nothing.
-    man_holds_drive: bool,
+    /// A drive status has come ([`Cascade::set_line_ready`]).
+    drive_heard: bool,
+    /// Where the inner loop's manual target comes from.
+    man_source: ManSource,
+}
+
+/// Where the inner loop's manual target (the drum speed MAN ramps to) comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum ManSource {
+    /// Not yet known: MAN commands the speed the drive reports, so starting the HMI on a
+    /// running line moves nothing, until the drive first reports itself ready at a speed within
+    /// the output limits, which is then taken once as the target.
+    Pending,
+    /// Taken from the drive at start-up.
+    Drive,
+    /// Set by an operator, or the output when the loop entered MAN.
+    Chosen,
 }
 
 impl Cascade {
@@ -676,7 +689,8 @@ impl Cascade {
             speed_cmd: inner.out,
             outer: outer.report,
             inner: inner.report,
-            events: Vec::with_capacity(EVENTS_CAP),
+            // Room for a shed's two mode changes beyond the cap (they are never dropped).
+            events: Vec::with_capacity(EVENTS_CAP + 2),
         };
         let mut plan = Vec::with_capacity(super::gpc::MAX_NU + 1);
         plan.push(inner_sp);
@@ -700,7 +714,8 @@ impl Cascade {
             tick: 0,
             report,
             line_ready: true,
-            man_holds_drive: true,
+            drive_heard: false,
+            man_source: ManSource::Pending,
         })
     }
 
@@ -770,15 +785,18 @@ impl Cascade {
         }
     }
 
-    /// Whether the drive can follow a command (from its status; ready until told otherwise):
-    /// no loop leaves MAN while it cannot. `faulted`: it tripped (rather than waiting for its
-    /// first enable), and the manual output then holds the last command, not a drum coasting
-    /// down.
-    pub fn set_line_ready(&mut self, ready: bool, faulted: bool) {
+    /// The drive's status: whether it can follow a command (ready until told otherwise). No
+    /// loop leaves MAN while it cannot.
+    pub fn set_line_ready(&mut self, ready: bool) {
         self.line_ready = ready;
-        if faulted {
-            self.man_holds_drive = false;
-        }
+        self.drive_heard = true;
+    }
+
+    /// Whether the inner loop's manual target was chosen (by an operator, or as the output
+    /// when the loop entered MAN), rather than taken from the drive at start-up or not yet
+    /// known: only a chosen one is worth restoring after a restart.
+    pub fn manual_target_chosen(&self) -> bool {
+        self.man_source == ManSource::Chosen
     }
 
     /// Modes `id` could be switched to now.
@@ -800,7 +818,8 @@ impl Cascade {
         let t = self.modes.shed();
         self.apply_transition(&t);
         for (id, from, to) in [(LoopId::Outer, t.from.outer, t.to.outer), (LoopId::Inner, t.from.inner, t.to.inner)] {
-            if from != to && self.report.events.len() < EVENTS_CAP {
+            // Beyond the cap: a forced mode change is never lost (at most two a shed).
+            if from != to {
                 self.report.events.push(CascadeEvent::ModeForced { loop_id: id, from, to, reason });
             }
         }
@@ -810,7 +829,7 @@ impl Cascade {
     fn apply_transition(&mut self, t: &Transition) {
         // Inner.
         if t.from.inner != t.to.inner {
-            self.man_holds_drive = false;
+            self.man_source = ManSource::Chosen;
             let wsp = self.plan_at(self.plan_age.saturating_sub(1));
             let inner = &mut self.inner;
             // A mode change ends a ramp; the setpoint stays where it got to.
@@ -925,7 +944,7 @@ impl Cascade {
         }
         lp.man_target = value;
         if id == LoopId::Inner {
-            self.man_holds_drive = false;
+            self.man_source = ManSource::Chosen;
         }
         Ok(())
     }
@@ -1161,10 +1180,18 @@ impl Cascade {
                     }
                 }
                 self.inner.report.solve = None;
-                if self.man_holds_drive {
-                    self.inner.man_target = u_app.clamp(self.inner.cfg.out_min, self.inner.cfg.out_max);
+                let within = (self.inner.cfg.out_min..=self.inner.cfg.out_max).contains(&u_app);
+                if self.man_source == ManSource::Pending && self.drive_heard && self.line_ready && within {
+                    self.inner.man_target = u_app;
+                    self.man_source = ManSource::Drive;
                 }
-                (self.inner.sp, false, self.inner.ramp(u_app, self.inner.man_target, inner_rate))
+                let out = match self.man_source {
+                    // The speed the drive reports, as it is (out of limits too: nothing moves
+                    // before an operator says where to).
+                    ManSource::Pending => u_app,
+                    _ => self.inner.ramp(u_app, self.inner.man_target, inner_rate),
+                };
+                (self.inner.sp, false, out)
             }
             mode => {
                 let cas = mode == Mode::Cas;

@@ -36,9 +36,12 @@ impl Default for CanTimeouts {
 
 #[derive(Debug, Clone, Copy)]
 struct Cmd {
-    /// The speed to command: none before the controller has said or the drive has been heard
-    /// (then the speed it reports, so opening the line commands no change).
+    /// The speed to command: none before the drive has been heard, then the speed it first
+    /// reports (so opening the line commands no change) until the controller says otherwise.
     speed: Option<f64>,
+    /// A `DriveStatus` has come: before it the controller's speed commands are not sent (it
+    /// knows no better than its start value).
+    heard: bool,
     enable: bool,
     /// When the control task last ran (`advance`): the sender stops commanding a drive whose
     /// controller has stopped, so the drive's own watchdog trips.
@@ -81,11 +84,13 @@ impl Drop for CanLine {
 }
 
 impl CanLine {
-    /// A line on `port`. Until the controller commands a speed, the drive is commanded the speed
-    /// it reports itself (nothing before its first `DriveStatus`), so opening the line never
-    /// steps a running drum; `initial_speed` is the speed reported while the drive is silent.
+    /// A line on `port`. Nothing is commanded before the drive's first `DriveStatus` (the
+    /// controller's commands before it are dropped), then the speed it reports until the
+    /// controller commands another, so opening the line never steps a running drum;
+    /// `initial_speed` is the speed reported while the drive is silent.
     pub fn new(port: Port, timeouts: CanTimeouts, initial_speed: f64) -> Self {
-        let cmd = Arc::new(Mutex::new(Cmd { speed: None, enable: true, alive: Instant::now(), generation: 0 }));
+        let cmd =
+            Arc::new(Mutex::new(Cmd { speed: None, heard: false, enable: true, alive: Instant::now(), generation: 0 }));
         let (tx, stats) = (port.tx.clone(), port.stats.clone());
         let stats_out = stats.clone();
         let c = cmd.clone();
@@ -143,7 +148,8 @@ impl CanLine {
                     if let Ok(Message::DriveStatus { actual_speed_m_per_min, .. }) = decode(&f) {
                         // Before the controller's first command: hold the drum where it is.
                         let mut c = held.lock().unwrap_or_else(|p| p.into_inner());
-                        if c.speed.is_none() && actual_speed_m_per_min.is_finite() {
+                        if !c.heard && actual_speed_m_per_min.is_finite() {
+                            c.heard = true;
                             c.speed = Some(actual_speed_m_per_min);
                         }
                     }
@@ -269,7 +275,7 @@ impl Line for CanLine {
     fn command(&mut self, cmd: LineCommand) {
         let mut c = self.cmd.lock().unwrap_or_else(|p| p.into_inner());
         match cmd {
-            LineCommand::Speed { m_per_min } if m_per_min.is_finite() => c.speed = Some(m_per_min),
+            LineCommand::Speed { m_per_min } if m_per_min.is_finite() && c.heard => c.speed = Some(m_per_min),
             LineCommand::Speed { .. } => {}
             LineCommand::Enable { on } => {
                 c.enable = on;

@@ -124,7 +124,7 @@ impl Station {
             LineEvent::Drive { actual_m_per_min, applied_setpoint_m_per_min, ready, fault } => {
                 self.drive = Some(DriveStatus { actual_m_per_min, applied_setpoint_m_per_min, ready, fault });
                 match &mut self.controller {
-                    Controller::Cascade(c) => c.set_line_ready(ready, fault.is_some()),
+                    Controller::Cascade(c) => c.set_line_ready(ready),
                     Controller::Single(s) => s.set_line_ready(ready),
                 }
             }

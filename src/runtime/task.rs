@@ -446,6 +446,15 @@ pub struct PersistedState {
     /// (line time, ms), so a restart while the loop settles raises no false alarm.
     #[serde(default)]
     pub settling: Option<(f64, i64)>,
+    /// Whether the inner loop's manual target was chosen (an operator's speed, or the output
+    /// when it entered MAN) rather than taken from the drive at start-up: only a chosen one is
+    /// restored (older states: yes).
+    #[serde(default = "yes")]
+    pub inner_man_chosen: bool,
+}
+
+fn yes() -> bool {
+    true
 }
 
 /// One loop's persisted state.
@@ -535,8 +544,9 @@ pub fn build_cascade(cfg: &Config, state: Option<&PersistedState>, speed: f64) -
             let _ = c.restore_identifier(id, &ps.theta, &ps.p);
         }
         // A drum speed an operator set in MAN is still the target (the drum ramps on to it from
-        // where it is), unless it is outside the limits now.
-        if s.modes.inner == Mode::Man {
+        // where it is), unless it is outside the limits now; one only taken from the drive is
+        // taken again from where the drive is now.
+        if s.modes.inner == Mode::Man && s.inner_man_chosen {
             let _ = c.set_output(LoopId::Inner, s.inner.man_target);
         }
     }
@@ -569,6 +579,9 @@ struct Task {
     /// Ticks in a row the drive has reported itself not ready without a fault (waiting for its
     /// first command or enable, as a drive node just started does).
     drive_waiting: u32,
+    /// The drive has reported itself ready since the start: from then on not ready is alarmed
+    /// at once, fault or not.
+    drive_seen_ready: bool,
     last_pv_ms: [Option<i64>; 2],
     last_model_ms: [Option<i64>; 2],
     /// When an engineer last loaded each loop's model; slots as `last_model_ms`.
@@ -641,6 +654,7 @@ pub fn spawn(
         resume: resume.map(|s| s.modes).filter(|m| *m != ModeState::default()),
         resume_ramps: resume.map_or([None; 2], |s| s.ramps),
         drive_waiting: 0,
+        drive_seen_ready: false,
         last_pv_ms: [None; 2],
         last_model_ms: resume.map_or([None; 2], |s| s.identified_ms),
         loaded_ms: resume.map_or([None; 2], |s| s.loaded_ms),
@@ -945,6 +959,7 @@ impl Task {
             self.record_event(EventRecord::system(t, kind, c.to_string()));
         }
         let waiting = self.station.drive().is_some_and(|d| !d.ready && d.fault.is_none());
+        self.drive_seen_ready |= self.station.drive().is_some_and(|d| d.ready);
         self.drive_waiting = if waiting { self.drive_waiting.saturating_add(1) } else { 0 };
         self.try_resume();
         self.note_ramp_ends(t);
@@ -1199,9 +1214,11 @@ impl Task {
             }
         }
         let drive = self.station.drive();
-        // A fault at once; a drive merely not ready yet (a node just started, waiting for its
-        // first command) only if it stays so as long as a restart waits for it.
-        let drive_bad = drive.is_some_and(|d| d.fault.is_some()) || self.drive_waiting > DRIVE_WAIT_TICKS;
+        // A fault at once, and not ready at once once the drive has been ready; a drive not
+        // ready yet since the start (a node just started, waiting for its first command) only
+        // if it stays so as long as a restart waits for it.
+        let drive_bad = drive.is_some_and(|d| d.fault.is_some() || (!d.ready && self.drive_seen_ready))
+            || self.drive_waiting > DRIVE_WAIT_TICKS;
         changes.push(self.alarms.set(
             "drive_fault",
             drive_bad,
@@ -1329,6 +1346,7 @@ impl Task {
             },
             grade: self.grade.clone(),
             settling: self.settling.filter(|&(_, until)| until > self.now_ms()),
+            inner_man_chosen: c.manual_target_chosen(),
         };
         match serde_json::to_string(&state) {
             Ok(json) => self.send_history(Record::State { t_ms: self.now_ms(), json }),

@@ -672,8 +672,8 @@ async fn a_restart_while_the_drive_tripped_resumes_nothing_until_it_is_reset() {
     t.stop().await;
 }
 
-/// Opening the line commands no speed change: no `DriveCmd` before the drive is heard, then the
-/// speed it reports, until the controller commands one.
+/// Opening the line commands no speed change: no `DriveCmd` before the drive is heard (the
+/// controller's commands dropped), then the speed it reports, until the controller commands one.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn opening_the_line_commands_the_speed_the_drive_reports() {
     use filmline::can::bus::{BusStats, Port};
@@ -693,6 +693,8 @@ async fn opening_the_line_commands_the_speed_the_drive_reports() {
         }
         speeds
     };
+    // The controller knows no better than its start value yet: dropped, nothing sent.
+    line.command(LineCommand::Speed { m_per_min: 30.0 });
     tokio::time::sleep(Duration::from_millis(200)).await;
     assert_eq!(commands(&mut from_hmi), Vec::<f64>::new(), "a command before the drive was heard");
     let status =
@@ -730,11 +732,14 @@ async fn a_cold_start_waits_for_a_drive_that_is_starting_and_resumes() {
     let gauges = Nodes { drive: false, gauge1: true, gauge2: true };
     let (_gauge_stop, _gauge_task) = start_nodes(&url, speedup, gauges).await;
     let mut drive = filmline::can::bus::open(&url).await.unwrap();
+    let stopped = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let stop_it = stopped.clone();
     let drive_task = tokio::spawn(async move {
         let mut first_cmd: Option<std::time::Instant> = None;
         let mut counter = 0u8;
         loop {
-            let ready = first_cmd.is_some_and(|t| t.elapsed() > Duration::from_millis(2500));
+            let ready = first_cmd.is_some_and(|t| t.elapsed() > Duration::from_millis(2500))
+                && !stop_it.load(std::sync::atomic::Ordering::Relaxed);
             let m = Message::DriveStatus { counter, ready, fault: false, actual_speed_m_per_min: 30.0, fault_code: 0 };
             counter = (counter + 1) % 16;
             if drive.tx.send(encode(&m).unwrap()).await.is_err() {
@@ -757,6 +762,13 @@ async fn a_cold_start_waits_for_a_drive_that_is_starting_and_resumes() {
         !alarms.iter().any(|a| a["id"] == "drive_fault"),
         "a drive alarm for a drive that was starting: {alarms:?}"
     );
+    // Once it has been ready, a drive that stops being so (an interlock, no fault bit) is alarmed
+    // at once, and the loop shed.
+    stopped.store(true, std::sync::atomic::Ordering::Relaxed);
+    t.status_until("drive alarm within two scans of the drive dropping ready", Duration::from_secs(4), |s| {
+        s["alarms"].as_array().unwrap().iter().any(|a| a["id"] == "drive_fault") && s["loops"]["inner"]["mode"] == "MAN"
+    })
+    .await;
     t.stop().await;
     drive_task.abort();
 }

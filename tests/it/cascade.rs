@@ -259,36 +259,41 @@ fn lost_thin_film_sheds_the_outer_loop_only() {
 }
 
 #[test]
-fn man_holds_the_speed_the_drive_reports_until_an_operator_sets_one() {
+fn man_takes_the_drive_speed_once_at_start_up_and_an_operator_speed_after() {
     use filmline::control::cascade::CascadeInput;
-    // Built for 30 m/min, the drum runs at 33 (an HMI started on a running line): MAN holds 33.
-    let mut c = Cascade::new(test_config(), SPEED).unwrap();
     let step = |c: &mut Cascade, applied: f64| {
         c.step(CascadeInput { thick_um: Some(THICK_UM), thin_um: Some(THIN_UM), speed_applied: applied }).speed_cmd
     };
-    for _ in 0..5 {
-        assert_abs_diff_eq!(step(&mut c, 33.0), 33.0, epsilon = 1e-12);
-    }
-    // The operator's speed is the target from then on: the drum ramps to it at the rate limit.
+    let rate = test_config().inner.out_rate_max;
+    // Built for 30 m/min, the drum runs at 33 (an HMI started on a running line). Before the
+    // drive is heard MAN commands what is applied, taking nothing as its target.
+    let mut c = Cascade::new(test_config(), SPEED).unwrap();
+    assert_abs_diff_eq!(step(&mut c, 33.0), 33.0, epsilon = 1e-12);
+    assert!(!c.manual_target_chosen());
+    // Heard ready at 33: taken once as the target. A drive then running a little slow (or one
+    // glitched status) is brought back, not followed.
+    c.set_line_ready(true);
+    assert_abs_diff_eq!(step(&mut c, 33.0), 33.0, epsilon = 1e-12);
+    assert_eq!(c.manual_target(LoopId::Inner), 33.0);
+    assert_abs_diff_eq!(step(&mut c, 32.8), 33.0, epsilon = 1e-12);
+    assert_abs_diff_eq!(step(&mut c, 5.0), 5.0 + rate, epsilon = 1e-12);
+    assert_eq!(c.manual_target(LoopId::Inner), 33.0);
+    assert!(!c.manual_target_chosen(), "taken from the drive, not chosen");
+    // The operator's speed is the target from then on, chosen.
     c.set_output(LoopId::Inner, 34.0).unwrap();
-    let rate = c.loop_config(LoopId::Inner).out_rate_max;
+    assert!(c.manual_target_chosen());
     assert_abs_diff_eq!(step(&mut c, 33.0), 33.0 + rate, epsilon = 1e-12);
     assert_abs_diff_eq!(step(&mut c, 33.0 + rate), 34.0, epsilon = 1e-12);
-    assert_abs_diff_eq!(step(&mut c, 34.0), 34.0, epsilon = 1e-12);
-    // A tripped drive coasting down is not followed: the target stays the speed it ran at (the
-    // command ramps back to it from what the drive reports, as after any trip).
+    // A drum standing still, its drive waiting to be enabled, then ready at a speed outside the
+    // output limits: nothing moves and nothing is taken until an operator says where to.
     let mut c = Cascade::new(test_config(), SPEED).unwrap();
-    assert_abs_diff_eq!(step(&mut c, 31.0), 31.0, epsilon = 1e-12);
-    c.set_line_ready(false, true);
-    assert_abs_diff_eq!(step(&mut c, 25.0), 25.0 + rate, epsilon = 1e-12);
-    assert_abs_diff_eq!(step(&mut c, 20.0), 20.0 + rate, epsilon = 1e-12);
-    assert_eq!(c.manual_target(LoopId::Inner), 31.0);
-    // A drive waiting for its first enable is no trip: MAN goes on holding what it reports.
-    let mut c = Cascade::new(test_config(), SPEED).unwrap();
-    c.set_line_ready(false, false);
-    assert_abs_diff_eq!(step(&mut c, 32.0), 32.0, epsilon = 1e-12);
-    c.set_line_ready(true, false);
-    assert_abs_diff_eq!(step(&mut c, 32.5), 32.5, epsilon = 1e-12);
+    c.set_line_ready(false);
+    assert_eq!(step(&mut c, 0.0), 0.0);
+    c.set_line_ready(true);
+    assert_eq!(step(&mut c, 0.0), 0.0);
+    assert_eq!(step(&mut c, 0.0), 0.0);
+    c.set_output(LoopId::Inner, 20.0).unwrap();
+    assert_abs_diff_eq!(step(&mut c, 0.0), rate, epsilon = 1e-12);
 }
 
 #[test]
