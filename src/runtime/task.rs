@@ -576,6 +576,9 @@ struct Task {
     resume: Option<ModeState>,
     /// Setpoint ramps to resume with them (`[outer, inner]`).
     resume_ramps: [Option<Ramp>; 2],
+    /// The outer loop's manual target to resume with them (outer MAN over a closed cascade: the
+    /// thick-sheet setpoint an operator is moving it to).
+    resume_outer_man: Option<f64>,
     /// Ticks in a row the drive has reported itself not ready without a fault (waiting for its
     /// first command or enable, as a drive node just started does).
     drive_waiting: u32,
@@ -653,6 +656,9 @@ pub fn spawn(
         // Both in MAN: nothing to re-establish.
         resume: resume.map(|s| s.modes).filter(|m| *m != ModeState::default()),
         resume_ramps: resume.map_or([None; 2], |s| s.ramps),
+        resume_outer_man: resume
+            .filter(|s| s.modes.outer == Mode::Man && s.modes.inner == Mode::Cas)
+            .map(|s| s.outer.man_target),
         drive_waiting: 0,
         drive_seen_ready: false,
         last_pv_ms: [None; 2],
@@ -1089,6 +1095,7 @@ impl Task {
             return;
         }
         let t = self.now_ms();
+        let outer_man = self.resume_outer_man.take();
         let cascade = self.cascade_mut();
         let mut ok = true;
         if want.inner != Mode::Man {
@@ -1099,6 +1106,11 @@ impl Task {
         }
         if want.outer == Mode::Auto {
             ok &= cascade.set_mode(LoopId::Outer, Mode::Auto).is_ok();
+        }
+        // Outer MAN over the closed cascade: its target is what it was moving to (none if it
+        // is outside the limits now; the setpoint then stays where it is).
+        if let Some(target) = outer_man {
+            let _ = cascade.set_output(LoopId::Outer, target);
         }
         let got = cascade.modes();
         self.resume = None;
@@ -2039,6 +2051,7 @@ impl Task {
     /// Forgets the modes (and ramps) a restart would have resumed, with an event saying why.
     fn drop_resume(&mut self, why: &str) {
         let Some(want) = self.resume.take() else { return };
+        self.resume_outer_man = None;
         let text =
             format!("saved modes (outer {}, inner {}) not resumed after restart ({why})", want.outer, want.inner);
         self.record_event(EventRecord::system(self.now_ms(), "mode", text));

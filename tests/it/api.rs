@@ -969,6 +969,31 @@ async fn a_model_alarm_clears_when_identification_is_frozen() {
     t.stop().await;
 }
 
+/// Outer MAN over a closed cascade, its output (the thick-sheet setpoint) on the way to an
+/// operator's target: after a restart it goes on there.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_outer_manual_target_is_still_the_target_after_a_restart() {
+    let dir = temp_dir("restart-outer-man");
+    let t = spawn_app_with(test_config(&dir, 1000.0), dir.clone()).await;
+    t.wait_line(30.0).await;
+    for (lp, mode) in [("inner", "AUTO"), ("inner", "CAS")] {
+        let (s, v) = t.put(&format!("/api/v1/loops/{lp}/mode"), json!({ "mode": mode })).await;
+        assert_eq!(s, StatusCode::OK, "{v}");
+    }
+    // 30 µm an outer sample: 150 µm take five of them (10 min); stopped after the first.
+    let (s, v) = t.put("/api/v1/loops/outer/output", json!({"value": 1190.0})).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    t.wait_line(130.0).await;
+    let dir = t.stop().await;
+    let t = spawn_app_with(test_config(&dir, 1000.0), dir.clone()).await;
+    t.event_where("mode", |e| e["message"].as_str().unwrap_or("").starts_with("resumed after restart")).await;
+    t.wait_line(900.0).await;
+    let s = t.status().await;
+    assert_eq!((&s["loops"]["outer"]["mode"], &s["loops"]["inner"]["mode"]), (&json!("MAN"), &json!("CAS")));
+    assert_eq!(s["loops"]["outer"]["out"], 1190.0, "{}", s["loops"]["outer"]);
+    t.stop().await;
+}
+
 /// A drum speed set by hand in MAN is still the target after a restart.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_manual_drum_speed_is_still_the_target_after_a_restart() {
