@@ -107,7 +107,7 @@ pub struct AuthState {
 /// (in the next row written and in `/metrics`).
 pub const UNATTRIBUTED_PER_MIN: u32 = 30;
 
-/// Names tracked by the login throttle at once (see [`AuthState::failed`]).
+/// Names tracked by the login throttle at once (see `AuthState::try_attempt`).
 const THROTTLE_NAMES_MAX: usize = 10_000;
 
 /// Concurrent argon2 verifications.

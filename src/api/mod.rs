@@ -200,20 +200,24 @@ pub fn router(ctx: ApiContext) -> Router {
         .route("/grades/{name}/apply", post(grades::apply))
         .route("/sim/disturbances", get(loops::get_disturbances).put(loops::put_disturbances))
         .route("/ws", get(ws::upgrade))
-        .route("/openapi.json", get(meta::openapi))
-        .fallback(|| async { ApiError::not_found("path", "no such API route") });
+        .route("/openapi.json", get(meta::openapi));
     Router::new()
         .nest("/api/v1", api)
-        // Anything else under /api/ (another version, a typo) is the API's 404, inside the
-        // middleware, whichever static files serve the rest.
-        .route(
-            "/api/{*rest}",
-            axum::routing::any(|| async { ApiError::not_found("path", "no such API route (this server has /api/v1)") }),
-        )
+        // Anything else under /api/ (another version, a typo, an unknown /api/v1 path) is the
+        // API's 404, inside the middleware, whichever static files serve the rest.
+        .route("/api", axum::routing::any(no_route))
+        .route("/api/", axum::routing::any(no_route))
+        .route("/api/{*rest}", axum::routing::any(no_route))
         .route("/metrics", get(meta::metrics))
         .layer(tower_http::limit::RequestBodyLimitLayer::new(limit))
         .layer(axum::middleware::from_fn_with_state(ctx.clone(), observe))
         .with_state(ctx)
+}
+
+/// Any path under `/api/` that is no route (the nested `/api/v1` router's unknown paths come here
+/// too).
+async fn no_route() -> ApiError {
+    ApiError::not_found("path", "no such API route (the routes are in GET /api/v1/openapi.json)")
 }
 
 /// Counts every response, gives the body-limit 413 the API's error body, and writes refused

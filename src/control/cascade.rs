@@ -689,8 +689,9 @@ impl Cascade {
             speed_cmd: inner.out,
             outer: outer.report,
             inner: inner.report,
-            // Room for a shed's two mode changes beyond the cap (they are never dropped).
-            events: Vec::with_capacity(EVENTS_CAP + 2),
+            // Room for the forced mode changes beyond the cap (they are never dropped): the outer
+            // loop's own, and a shed's two.
+            events: Vec::with_capacity(EVENTS_CAP + 3),
         };
         let mut plan = Vec::with_capacity(super::gpc::MAX_NU + 1);
         plan.push(inner_sp);
@@ -790,6 +791,13 @@ impl Cascade {
     pub fn set_line_ready(&mut self, ready: bool) {
         self.line_ready = ready;
         self.drive_heard = true;
+    }
+
+    /// The drive went silent (a power cycle, a cut cable): what it does when it is heard again
+    /// is unknown, so MAN takes its target afresh from it then, as at start-up, rather than
+    /// driving it back to the speed it had.
+    pub fn drive_lost(&mut self) {
+        self.man_source = ManSource::Pending;
     }
 
     /// Whether the inner loop's manual target was chosen (by an operator, or as the output
@@ -1366,14 +1374,13 @@ impl Cascade {
                 let t = self.modes;
                 if let Ok(tr) = t.request(LoopId::Outer, Mode::Man, &self.conditions()) {
                     self.apply_transition(&tr);
-                    if self.report.events.len() < EVENTS_CAP {
-                        self.report.events.push(CascadeEvent::ModeForced {
-                            loop_id: LoopId::Outer,
-                            from: Mode::Auto,
-                            to: Mode::Man,
-                            reason: "thin-film measurement lost",
-                        });
-                    }
+                    // Beyond the cap: a forced mode change is never lost.
+                    self.report.events.push(CascadeEvent::ModeForced {
+                        loop_id: LoopId::Outer,
+                        from: Mode::Auto,
+                        to: Mode::Man,
+                        reason: "thin-film measurement lost",
+                    });
                 }
             }
             return;

@@ -55,7 +55,7 @@ impl SingleLoop {
             algorithm: cfg.algorithm,
             lp,
             mode: Mode::Man,
-            events: Vec::with_capacity(EVENTS_CAP),
+            events: Vec::with_capacity(EVENTS_CAP + 1),
             w: Vec::with_capacity(crate::control::gpc::MAX_N2),
             line_ready: true,
         })
@@ -194,14 +194,13 @@ impl SingleLoop {
                     self.mode = Mode::Man;
                     self.lp.ramp = None;
                     self.lp.man_target = u_app;
-                    if self.events.len() < EVENTS_CAP {
-                        self.events.push(CascadeEvent::ModeForced {
-                            loop_id: LoopId::Inner,
-                            from: Mode::Auto,
-                            to: Mode::Man,
-                            reason: "thin-film measurement lost",
-                        });
-                    }
+                    // Beyond the cap: a forced mode change is never lost.
+                    self.events.push(CascadeEvent::ModeForced {
+                        loop_id: LoopId::Inner,
+                        from: Mode::Auto,
+                        to: Mode::Man,
+                        reason: "thin-film measurement lost",
+                    });
                 }
                 (self.lp.ramp(u_app, u_app, rate), true)
             }

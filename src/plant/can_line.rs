@@ -43,8 +43,8 @@ struct Cmd {
     /// knows no better than its start value).
     heard: bool,
     enable: bool,
-    /// When the control task last ran (`advance`): the sender stops commanding a drive whose
-    /// controller has stopped, so the drive's own watchdog trips.
+    /// When the control task last showed itself alive (`advance`, `Line::keepalive`): the sender
+    /// stops commanding a drive whose controller has stopped, so the drive's own watchdog trips.
     alive: Instant,
     /// Incremented by every reset; a reset's delayed "on" applies only if no newer reset or
     /// explicit Enable came since.
@@ -146,7 +146,7 @@ impl CanLine {
                 let scan = f.id == 0x311;
                 if f.id == 0x180 {
                     if let Ok(Message::DriveStatus { actual_speed_m_per_min, .. }) = decode(&f) {
-                        // Before the controller's first command: hold the drum where it is.
+                        // Before the drive has been heard (again): hold the drum where it is.
                         let mut c = held.lock().unwrap_or_else(|p| p.into_inner());
                         if !c.heard && actual_speed_m_per_min.is_finite() {
                             c.heard = true;
@@ -243,6 +243,12 @@ impl Line for CanLine {
                 self.stats.timeouts.fetch_add(1, Ordering::Relaxed);
                 // A restarted drive starts its counter anew.
                 self.counter = CounterCheck::new(3);
+                // Nothing more is commanded to a drive gone silent (its watchdog acts; one that
+                // comes back, say after a power cycle, is not started by a stale command): it is
+                // heard afresh first, at the speed it then reports.
+                let mut c = self.cmd.lock().unwrap_or_else(|p| p.into_inner());
+                c.heard = false;
+                c.speed = None;
             }
             self.drive_lost = self.last_drive.is_some() || self.drive_lost;
             out.push(LineEvent::Drive {
@@ -275,7 +281,14 @@ impl Line for CanLine {
     fn command(&mut self, cmd: LineCommand) {
         let mut c = self.cmd.lock().unwrap_or_else(|p| p.into_inner());
         match cmd {
-            LineCommand::Speed { m_per_min } if m_per_min.is_finite() && c.heard => c.speed = Some(m_per_min),
+            // Only once the control task itself has taken a status (`advance`), so its command is
+            // worked out from the drive's speed, not its start value (the forwarder may have
+            // heard the drive a moment before).
+            LineCommand::Speed { m_per_min }
+                if m_per_min.is_finite() && c.heard && self.last_drive.is_some() && !self.drive_lost =>
+            {
+                c.speed = Some(m_per_min)
+            }
             LineCommand::Speed { .. } => {}
             LineCommand::Enable { on } => {
                 c.enable = on;

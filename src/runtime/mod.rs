@@ -124,7 +124,12 @@ impl Station {
             LineEvent::Drive { actual_m_per_min, applied_setpoint_m_per_min, ready, fault } => {
                 self.drive = Some(DriveStatus { actual_m_per_min, applied_setpoint_m_per_min, ready, fault });
                 match &mut self.controller {
-                    Controller::Cascade(c) => c.set_line_ready(ready),
+                    Controller::Cascade(c) => {
+                        c.set_line_ready(ready);
+                        if fault == Some(crate::plant::can_line::FAULT_DRIVE_SILENT) {
+                            c.drive_lost();
+                        }
+                    }
                     Controller::Single(s) => s.set_line_ready(ready),
                 }
             }

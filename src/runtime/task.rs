@@ -448,13 +448,10 @@ pub struct PersistedState {
     pub settling: Option<(f64, i64)>,
     /// Whether the inner loop's manual target was chosen (an operator's speed, or the output
     /// when it entered MAN) rather than taken from the drive at start-up: only a chosen one is
-    /// restored (older states: yes).
-    #[serde(default = "yes")]
+    /// restored.
+    /// Older states: no (their MAN target may have been copied from the drive every tick).
+    #[serde(default)]
     pub inner_man_chosen: bool,
-}
-
-fn yes() -> bool {
-    true
 }
 
 /// One loop's persisted state.
@@ -1085,8 +1082,9 @@ impl Task {
         let c = self.cascade().conditions();
         if !c.line_ready {
             // A drive just started waits for its first command (ready a moment later); one that
-            // has tripped, gone silent, or stays not ready for a minute is a drive to reset.
-            if self.drive_waiting == 0 || self.drive_waiting > DRIVE_WAIT_TICKS {
+            // has tripped, gone silent, stays not ready for a minute, or was ready and is no
+            // longer, is a drive to reset.
+            if self.drive_waiting == 0 || self.drive_waiting > DRIVE_WAIT_TICKS || self.drive_seen_ready {
                 self.drop_resume("the cast-drum drive is not ready");
             }
             return;

@@ -218,10 +218,11 @@ async fn every_refusal_has_the_error_body_and_names_its_field() {
     assert_eq!(v["error"]["code"], "method_not_allowed");
     let (s, v) = t.call(&t.token, M::GET, "/api/v1/loops/%FF", None).await;
     assert_error(s, &v, StatusCode::BAD_REQUEST, "path");
-    for path in ["/api/v1/no/such/route", "/api/v2/status"] {
+    for path in ["/api/v1/no/such/route", "/api/v2/status", "/api/", "/api"] {
         let (s, v) = t.call(&t.token, M::GET, path, None).await;
         assert_error(s, &v, StatusCode::NOT_FOUND, "path");
         assert_eq!(v["error"]["code"], "not_found", "{path}: {v}");
+        assert!(v["error"]["message"].as_str().unwrap().starts_with("no such API route"), "{v}");
     }
     // The same with the dashboard served from a directory.
     let dir = temp_dir("static-dir");

@@ -703,6 +703,9 @@ async fn opening_the_line_commands_the_speed_the_drive_reports() {
     tokio::time::sleep(Duration::from_millis(200)).await;
     let held = commands(&mut from_hmi);
     assert!(!held.is_empty() && held.iter().all(|v| (v - 41.5).abs() < 0.01), "{held:?}");
+    // Once the control task has taken the drive's status, its commands go out.
+    let mut ev = Vec::new();
+    line.advance(15.0, &mut ev);
     line.command(LineCommand::Speed { m_per_min: 40.9 });
     tokio::time::sleep(Duration::from_millis(200)).await;
     let after = commands(&mut from_hmi);
@@ -796,4 +799,56 @@ async fn the_drive_is_commanded_between_scans_seconds_apart() {
     let alarms = s["alarms"].as_array().unwrap();
     assert!(!alarms.iter().any(|a| a["id"] == "drive_fault"), "the drive tripped between scans: {alarms:?}");
     t.stop().await;
+}
+
+/// A drive heard, then silent past its timeout: nothing more is commanded to it (its watchdog
+/// acts, and one that comes back is not started by a stale command) until it is heard again,
+/// at the speed it then reports.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn nothing_is_commanded_to_a_drive_gone_silent_until_it_is_heard_again() {
+    use filmline::can::bus::{BusStats, Port};
+    use filmline::can::{Message, decode, encode};
+    use filmline::plant::can_line::{CanLine, CanTimeouts};
+    use filmline::plant::{Line, LineCommand};
+    let (to_hmi, rx) = tokio::sync::mpsc::channel(16);
+    let (tx, mut from_hmi) = tokio::sync::mpsc::channel(1024);
+    let port = Port { tx, rx, stats: Arc::new(BusStats::default()), task: tokio::spawn(async {}) };
+    let timeouts = CanTimeouts { drive: Duration::from_millis(300), heartbeat: Duration::from_secs(60) };
+    let mut line = CanLine::new(port, timeouts, 30.0);
+    let mut counter = 0u8;
+    let mut status = |speed: f64| {
+        let m =
+            Message::DriveStatus { counter, ready: true, fault: false, actual_speed_m_per_min: speed, fault_code: 0 };
+        counter = (counter + 1) % 16;
+        encode(&m).unwrap()
+    };
+    let commands = |from: &mut tokio::sync::mpsc::Receiver<filmline::can::Frame>| {
+        let mut speeds = Vec::new();
+        while let Ok(f) = from.try_recv() {
+            if let Ok(Message::DriveCmd { speed_setpoint_m_per_min, .. }) = decode(&f) {
+                speeds.push(speed_setpoint_m_per_min);
+            }
+        }
+        speeds
+    };
+    let mut ev = Vec::new();
+    to_hmi.send(status(33.0)).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    line.advance(15.0, &mut ev);
+    line.command(LineCommand::Speed { m_per_min: 34.0 });
+    tokio::time::sleep(Duration::from_millis(150)).await;
+    assert!(commands(&mut from_hmi).last().is_some_and(|v| (v - 34.0).abs() < 0.01));
+    // Silent past the timeout: reported so, and from then on nothing is sent, commands dropped.
+    tokio::time::sleep(Duration::from_millis(400)).await;
+    line.advance(15.0, &mut ev);
+    line.command(LineCommand::Speed { m_per_min: 34.0 });
+    let _ = commands(&mut from_hmi);
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    line.keepalive();
+    assert_eq!(commands(&mut from_hmi), Vec::<f64>::new(), "commands to a silent drive");
+    // Heard again, standing still: commanded what it reports, not the 34 it had.
+    to_hmi.send(status(0.0)).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let back = commands(&mut from_hmi);
+    assert!(!back.is_empty() && back.iter().all(|v| v.abs() < 0.01), "{back:?}");
 }

@@ -271,7 +271,8 @@ fn man_takes_the_drive_speed_once_at_start_up_and_an_operator_speed_after() {
     assert_abs_diff_eq!(step(&mut c, 33.0), 33.0, epsilon = 1e-12);
     assert!(!c.manual_target_chosen());
     // Heard ready at 33: taken once as the target. A drive then running a little slow (or one
-    // glitched status) is brought back, not followed.
+    // glitched status) does not move the target: the command ramps back to it from what the
+    // drive reports.
     c.set_line_ready(true);
     assert_abs_diff_eq!(step(&mut c, 33.0), 33.0, epsilon = 1e-12);
     assert_eq!(c.manual_target(LoopId::Inner), 33.0);
@@ -284,6 +285,14 @@ fn man_takes_the_drive_speed_once_at_start_up_and_an_operator_speed_after() {
     assert!(c.manual_target_chosen());
     assert_abs_diff_eq!(step(&mut c, 33.0), 33.0 + rate, epsilon = 1e-12);
     assert_abs_diff_eq!(step(&mut c, 33.0 + rate), 34.0, epsilon = 1e-12);
+    // The drive goes silent (a power cycle) and comes back stopped: it is not driven back to
+    // 34 by itself; the target is taken afresh, and a stopped drum is below the limits.
+    c.drive_lost();
+    c.set_line_ready(false);
+    assert_eq!(step(&mut c, 0.0), 0.0);
+    c.set_line_ready(true);
+    assert_eq!(step(&mut c, 0.0), 0.0);
+    assert!(!c.manual_target_chosen());
     // A drum standing still, its drive waiting to be enabled, then ready at a speed outside the
     // output limits: nothing moves and nothing is taken until an operator says where to.
     let mut c = Cascade::new(test_config(), SPEED).unwrap();
