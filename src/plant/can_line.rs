@@ -49,6 +49,13 @@ struct Cmd {
     /// Incremented by every reset; a reset's delayed "on" applies only if no newer reset or
     /// explicit Enable came since.
     generation: u64,
+    /// When the last `DriveStatus` arrived (the forwarder stamps it as it comes, whenever the
+    /// control task next runs).
+    last_status: Option<Instant>,
+    /// Times the sender found the drive silent past its timeout (it then stops commanding it
+    /// and waits to hear it afresh); the control task reports each one as a silence, even if
+    /// the drive is back by its next tick.
+    losses: u64,
 }
 
 /// The sender goes quiet when the control task has not shown itself alive (a tick, or its
@@ -66,6 +73,8 @@ pub struct CanLine {
     last_drive: Option<Instant>,
     /// When the line was opened: a drive never heard of is silent only a timeout after it.
     started: Instant,
+    /// The sender's count of silences reported so far.
+    seen_losses: u64,
     last_hb: [Option<Instant>; 2],
     drive_lost: bool,
     gauge_lost: [bool; 2],
@@ -89,8 +98,16 @@ impl CanLine {
     /// controller commands another, so opening the line never steps a running drum;
     /// `initial_speed` is the speed reported while the drive is silent.
     pub fn new(port: Port, timeouts: CanTimeouts, initial_speed: f64) -> Self {
-        let cmd =
-            Arc::new(Mutex::new(Cmd { speed: None, heard: false, enable: true, alive: Instant::now(), generation: 0 }));
+        let cmd = Arc::new(Mutex::new(Cmd {
+            speed: None,
+            heard: false,
+            enable: true,
+            alive: Instant::now(),
+            generation: 0,
+            last_status: None,
+            losses: 0,
+        }));
+        let drive_timeout = timeouts.drive;
         let (tx, stats) = (port.tx.clone(), port.stats.clone());
         let stats_out = stats.clone();
         let c = cmd.clone();
@@ -102,7 +119,19 @@ impl CanLine {
             let mut n = 0u64;
             loop {
                 tick.tick().await;
-                let Cmd { speed, enable, alive, .. } = *c.lock().unwrap_or_else(|p| p.into_inner());
+                let Cmd { speed, enable, alive, .. } = {
+                    let mut c = c.lock().unwrap_or_else(|p| p.into_inner());
+                    // A drive silent past its timeout gets no more commands (its watchdog acts;
+                    // one that comes back, say after a power cycle, is not started by a stale
+                    // command): it is heard afresh first, at the speed it then reports. Judged
+                    // here, every 50 ms, not at the control task's next tick a scan later.
+                    if c.heard && c.last_status.is_some_and(|t| t.elapsed() > drive_timeout) {
+                        c.heard = false;
+                        c.speed = None;
+                        c.losses += 1;
+                    }
+                    *c
+                };
                 if alive.elapsed() > CONTROLLER_SILENT {
                     // No control task behind the commands: say nothing, the drive's watchdog acts.
                     continue;
@@ -148,6 +177,7 @@ impl CanLine {
                     if let Ok(Message::DriveStatus { actual_speed_m_per_min, .. }) = decode(&f) {
                         // Before the drive has been heard (again): hold the drum where it is.
                         let mut c = held.lock().unwrap_or_else(|p| p.into_inner());
+                        c.last_status = Some(Instant::now());
                         if !c.heard && actual_speed_m_per_min.is_finite() {
                             c.heard = true;
                             c.speed = Some(actual_speed_m_per_min);
@@ -170,6 +200,7 @@ impl CanLine {
             counter: CounterCheck::new(3),
             last_drive: None,
             started,
+            seen_losses: 0,
             // Timed from the start: a gauge never heard of is lost too.
             last_hb: [Some(started); 2],
             drive_lost: false,
@@ -190,7 +221,23 @@ impl CanLine {
 impl Line for CanLine {
     fn advance(&mut self, _dt_s: f64, out: &mut Vec<LineEvent>) {
         let now = Instant::now();
-        self.cmd.lock().unwrap_or_else(|p| p.into_inner()).alive = now;
+        let (losses, last_status) = {
+            let mut c = self.cmd.lock().unwrap_or_else(|p| p.into_inner());
+            c.alive = now;
+            (c.losses, c.last_status)
+        };
+        // A silence the sender saw since the last tick is reported first, before the statuses
+        // of a drive that may be back already: the controller then takes its speed afresh.
+        if losses != self.seen_losses {
+            self.seen_losses = losses;
+            self.stats.timeouts.fetch_add(1, Ordering::Relaxed);
+            out.push(LineEvent::Drive {
+                actual_m_per_min: self.last_speed,
+                applied_setpoint_m_per_min: self.last_speed,
+                ready: false,
+                fault: Some(FAULT_DRIVE_SILENT),
+            });
+        }
         while let Ok(f) = self.rx.try_recv() {
             let m = match decode(&f) {
                 Ok(m) => m,
@@ -237,18 +284,13 @@ impl Line for CanLine {
         }
         // Timed from the start, as the gauges: the first status may come a little after the first
         // scan, and that is no fault.
-        let silent = now.duration_since(self.last_drive.unwrap_or(self.started)) > self.timeouts.drive;
+        // Silence by when the last status arrived, not when this tick took it off the queue.
+        let heard_at = last_status.filter(|_| self.last_drive.is_some());
+        let silent = now.duration_since(heard_at.unwrap_or(self.started)) > self.timeouts.drive;
         if silent {
             if !self.drive_lost && self.last_drive.is_some() {
-                self.stats.timeouts.fetch_add(1, Ordering::Relaxed);
                 // A restarted drive starts its counter anew.
                 self.counter = CounterCheck::new(3);
-                // Nothing more is commanded to a drive gone silent (its watchdog acts; one that
-                // comes back, say after a power cycle, is not started by a stale command): it is
-                // heard afresh first, at the speed it then reports.
-                let mut c = self.cmd.lock().unwrap_or_else(|p| p.into_inner());
-                c.heard = false;
-                c.speed = None;
             }
             self.drive_lost = self.last_drive.is_some() || self.drive_lost;
             out.push(LineEvent::Drive {

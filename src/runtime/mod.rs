@@ -66,6 +66,10 @@ pub struct Station {
     thin: GaugeChannel,
     drive: Option<DriveStatus>,
     readings_per_scan: [u16; 2],
+    /// The drive went silent since the last tick (the controller is told at the tick, after any
+    /// shed, so the shed's own MAN target does not undo it).
+    lost_pending: bool,
+    silent: bool,
 }
 
 impl Station {
@@ -77,6 +81,8 @@ impl Station {
             thin: GaugeChannel::new(GaugeId::Thin, thin),
             drive: None,
             readings_per_scan: [0; 2],
+            lost_pending: false,
+            silent: false,
         }
     }
 
@@ -123,13 +129,11 @@ impl Station {
             }
             LineEvent::Drive { actual_m_per_min, applied_setpoint_m_per_min, ready, fault } => {
                 self.drive = Some(DriveStatus { actual_m_per_min, applied_setpoint_m_per_min, ready, fault });
+                let silent = fault == Some(crate::plant::can_line::FAULT_DRIVE_SILENT);
+                self.lost_pending |= silent && !self.silent;
+                self.silent = silent;
                 match &mut self.controller {
-                    Controller::Cascade(c) => {
-                        c.set_line_ready(ready);
-                        if fault == Some(crate::plant::can_line::FAULT_DRIVE_SILENT) {
-                            c.drive_lost();
-                        }
-                    }
+                    Controller::Cascade(c) => c.set_line_ready(ready),
                     Controller::Single(s) => s.set_line_ready(ready),
                 }
             }
@@ -145,6 +149,9 @@ impl Station {
         let thin = self.thin.take(&mut quality);
         let drive = self.drive;
         let ready = drive.is_none_or(|d| d.ready);
+        // A drive gone silent since the last tick sheds the loops even if it is back by now
+        // (power-cycled, it is not the drive the controllers were driving).
+        let lost = std::mem::take(&mut self.lost_pending);
         // A gauge that reports itself faulted (or a CAN gauge gone silent) takes its loops to
         // MAN at once, rather than after the measurement-hold timeout.
         let faulted = |v: Verdict| matches!(v, Verdict::Rejected(Rejection::Status(ScanStatus::Fault)));
@@ -154,8 +161,8 @@ impl Station {
                 let mut shed = Vec::new();
                 // The report still holds the last step's events: only the shed's are new.
                 let before = c.report().events.len();
-                if !ready && (c.modes().inner != Mode::Man || c.modes().outer != Mode::Man) {
-                    c.shed("cast-drum drive not ready");
+                if (!ready || lost) && (c.modes().inner != Mode::Man || c.modes().outer != Mode::Man) {
+                    c.shed(if ready { "cast-drum drive was silent" } else { "cast-drum drive not ready" });
                     shed.extend_from_slice(&c.report().events[before..]);
                 } else if faulted(thick) && (c.modes().inner != Mode::Man || c.modes().outer != Mode::Man) {
                     c.shed("gauge 1 faulted");
@@ -170,6 +177,11 @@ impl Station {
                             reason: "gauge 2 faulted",
                         });
                     }
+                }
+                // After the shed: its MAN target is the speed the drive had, which a drive
+                // heard again after a silence must not be driven back to.
+                if lost {
+                    c.drive_lost();
                 }
                 let r = c.step(CascadeInput { thick_um: thick.value(), thin_um: thin.value(), speed_applied: applied });
                 shed.extend_from_slice(&r.events);

@@ -1107,9 +1107,8 @@ impl Task {
         }
         // Outer MAN over the closed cascade: its target is what it was moving to (none if it
         // is outside the limits now; the setpoint then stays where it is).
-        if let Some(target) = outer_man {
-            let _ = cascade.set_output(LoopId::Outer, target);
-        }
+        let outer_refused =
+            outer_man.and_then(|target| cascade.set_output(LoopId::Outer, target).err().map(|e| (target, e)));
         let got = cascade.modes();
         self.resume = None;
         let text = if ok {
@@ -1121,6 +1120,10 @@ impl Task {
             )
         };
         self.record_event(EventRecord::system(t, "mode", text));
+        if let Some((target, e)) = outer_refused {
+            let text = format!("outer manual target {target} not restored after restart ({e})");
+            self.record_event(EventRecord::system(t, "control", text));
+        }
         // A grade move under way goes on from the saved setpoint, at the rate confirmed; it
         // needs its loop back in AUTO.
         for id in [LoopId::Outer, LoopId::Inner] {
@@ -1323,7 +1326,11 @@ impl Task {
                     _ => c.setpoint(id),
                 },
                 out: rep.out,
-                man_target: c.manual_target(id),
+                // Until the modes are back, the outer target still to be restored with them.
+                man_target: match self.resume_outer_man {
+                    Some(t) if id == LoopId::Outer => t,
+                    _ => c.manual_target(id),
+                },
                 tuning: cfg.tuning,
                 out_min: cfg.out_min,
                 out_max: cfg.out_max,

@@ -700,7 +700,11 @@ async fn opening_the_line_commands_the_speed_the_drive_reports() {
     let status =
         Message::DriveStatus { counter: 0, ready: true, fault: false, actual_speed_m_per_min: 41.5, fault_code: 0 };
     to_hmi.send(encode(&status).unwrap()).await.unwrap();
-    tokio::time::sleep(Duration::from_millis(200)).await;
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    // Heard by the line, not yet by the control task: its command (from its start value) is
+    // still dropped.
+    line.command(LineCommand::Speed { m_per_min: 30.0 });
+    tokio::time::sleep(Duration::from_millis(100)).await;
     let held = commands(&mut from_hmi);
     assert!(!held.is_empty() && held.iter().all(|v| (v - 41.5).abs() < 0.01), "{held:?}");
     // Once the control task has taken the drive's status, its commands go out.
@@ -838,17 +842,33 @@ async fn nothing_is_commanded_to_a_drive_gone_silent_until_it_is_heard_again() {
     line.command(LineCommand::Speed { m_per_min: 34.0 });
     tokio::time::sleep(Duration::from_millis(150)).await;
     assert!(commands(&mut from_hmi).last().is_some_and(|v| (v - 34.0).abs() < 0.01));
-    // Silent past the timeout: reported so, and from then on nothing is sent, commands dropped.
-    tokio::time::sleep(Duration::from_millis(400)).await;
-    line.advance(15.0, &mut ev);
-    line.command(LineCommand::Speed { m_per_min: 34.0 });
+    // Silent past the timeout, with no tick in between (a scan lasts 15 s in real time): the
+    // sender stops by itself.
+    tokio::time::sleep(Duration::from_millis(450)).await;
+    line.keepalive();
     let _ = commands(&mut from_hmi);
     tokio::time::sleep(Duration::from_millis(300)).await;
     line.keepalive();
     assert_eq!(commands(&mut from_hmi), Vec::<f64>::new(), "commands to a silent drive");
-    // Heard again, standing still: commanded what it reports, not the 34 it had.
+    // Heard again, standing still, still before the next tick: commanded what it reports, not
+    // the 34 it had.
     to_hmi.send(status(0.0)).await.unwrap();
     tokio::time::sleep(Duration::from_millis(200)).await;
     let back = commands(&mut from_hmi);
     assert!(!back.is_empty() && back.iter().all(|v| v.abs() < 0.01), "{back:?}");
+    // The next tick learns of the silence first, then of the drive as it is now.
+    ev.clear();
+    line.advance(15.0, &mut ev);
+    let drive: Vec<(bool, Option<u8>)> = ev
+        .iter()
+        .filter_map(|e| match e {
+            filmline::plant::LineEvent::Drive { ready, fault, .. } => Some((*ready, *fault)),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(drive, [(false, Some(filmline::plant::can_line::FAULT_DRIVE_SILENT)), (true, None)]);
+    // A command the task works out from that goes out again.
+    line.command(LineCommand::Speed { m_per_min: 0.6 });
+    tokio::time::sleep(Duration::from_millis(150)).await;
+    assert!(commands(&mut from_hmi).last().is_some_and(|v| (v - 0.6).abs() < 0.01));
 }

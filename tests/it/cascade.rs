@@ -306,6 +306,47 @@ fn man_takes_the_drive_speed_once_at_start_up_and_an_operator_speed_after() {
 }
 
 #[test]
+fn a_drive_power_cycled_between_ticks_sheds_the_loops_and_is_not_driven_back() {
+    use filmline::plant::can_line::FAULT_DRIVE_SILENT;
+    use filmline::plant::{GaugeId, LineEvent, ScanStatus};
+    use filmline::runtime::measurement::ScanChecks;
+    use filmline::runtime::{Controller, Station};
+    let (mut line, mut c) = commissioned(Algorithm::Gpc);
+    run(&mut line, &mut c, 8);
+    let mut st =
+        Station::new(Controller::Cascade(Box::new(c)), ScanChecks::around(THICK_UM), ScanChecks::around(THIN_UM));
+    let drive = |ready: bool, speed: f64, fault: Option<u8>| LineEvent::Drive {
+        actual_m_per_min: speed,
+        applied_setpoint_m_per_min: speed,
+        ready,
+        fault,
+    };
+    let thick = |k: usize| LineEvent::Scan {
+        gauge: GaugeId::Thick,
+        scan_id: 0,
+        mean_um: Some(THICK_UM + 0.01 * (k % 2) as f64),
+        valid_lanes: 64,
+        status: ScanStatus::Ok,
+    };
+    st.ingest(&drive(true, SPEED, None));
+    st.ingest(&thick(0));
+    let (t, _) = st.tick();
+    assert!(t.control.is_empty(), "{:?}", t.control);
+    // Between two ticks the drive fell silent and came back stopped, ready (its first command).
+    st.ingest(&drive(false, SPEED, Some(FAULT_DRIVE_SILENT)));
+    st.ingest(&drive(true, 0.0, None));
+    st.ingest(&thick(1));
+    let (t, cmd) = st.tick();
+    let forced = t.control.iter().filter(|e| matches!(e, CascadeEvent::ModeForced { .. })).count();
+    assert_eq!(forced, 2, "both loops shed: {:?}", t.control);
+    assert_eq!(cmd, filmline::plant::LineCommand::Speed { m_per_min: 0.0 }, "driven back to {SPEED}?");
+    st.ingest(&drive(true, 0.0, None));
+    st.ingest(&thick(2));
+    let (_, cmd) = st.tick();
+    assert_eq!(cmd, filmline::plant::LineCommand::Speed { m_per_min: 0.0 });
+}
+
+#[test]
 fn a_shed_reports_its_own_mode_changes_only() {
     use filmline::plant::{GaugeId, LineEvent, ScanStatus};
     use filmline::runtime::measurement::ScanChecks;
