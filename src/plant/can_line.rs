@@ -69,7 +69,6 @@ pub struct CanLine {
     stats: Arc<BusStats>,
     cmd: Arc<Mutex<Cmd>>,
     timeouts: CanTimeouts,
-    counter: CounterCheck,
     last_drive: Option<Instant>,
     /// When the line was opened: a drive never heard of is silent only a timeout after it.
     started: Instant,
@@ -171,13 +170,42 @@ impl CanLine {
         let st = stats_out.clone();
         let held = cmd.clone();
         let forwarder = tokio::spawn(async move {
+            // The drive's counter is checked here, as the frames come: only a status that keeps
+            // its continuity shows the drive alive, so a drive resending one frame is silent.
+            // At the start and after a gap longer than the timeout (a restarted drive counts
+            // from 0) the check starts afresh, and the drive counts as heard from the second of
+            // two statuses in sequence: a lone repeated frame never confirms it.
+            let mut counter = CounterCheck::new(3);
+            let mut last_ok: Option<Instant> = None;
+            let (mut confirmed, mut primed) = (false, false);
             while let Some(f) = port_rx.recv().await {
                 let scan = f.id == 0x311;
                 if f.id == 0x180 {
-                    if let Ok(Message::DriveStatus { actual_speed_m_per_min, .. }) = decode(&f) {
-                        // Before the drive has been heard (again): hold the drum where it is.
+                    if let Ok(Message::DriveStatus { counter: n, actual_speed_m_per_min, .. }) = decode(&f) {
+                        let now = Instant::now();
+                        if confirmed && last_ok.is_some_and(|t| now.duration_since(t) > drive_timeout) {
+                            (confirmed, primed) = (false, false);
+                            counter = CounterCheck::new(3);
+                        }
+                        match counter.check(n) {
+                            Err(_) => {
+                                st.counter_errors.fetch_add(1, Ordering::Relaxed);
+                                if !confirmed {
+                                    primed = false;
+                                    counter = CounterCheck::new(3);
+                                }
+                                continue;
+                            }
+                            Ok(()) if !confirmed && !primed => {
+                                primed = true;
+                                continue;
+                            }
+                            Ok(()) => confirmed = true,
+                        }
+                        last_ok = Some(now);
                         let mut c = held.lock().unwrap_or_else(|p| p.into_inner());
-                        c.last_status = Some(Instant::now());
+                        c.last_status = Some(now);
+                        // Heard (again): hold the drum where it is until the controller says.
                         if !c.heard && actual_speed_m_per_min.is_finite() {
                             c.heard = true;
                             c.speed = Some(actual_speed_m_per_min);
@@ -197,7 +225,6 @@ impl CanLine {
             stats: stats_out.clone(),
             cmd,
             timeouts,
-            counter: CounterCheck::new(3),
             last_drive: None,
             started,
             seen_losses: 0,
@@ -221,16 +248,16 @@ impl CanLine {
 impl Line for CanLine {
     fn advance(&mut self, _dt_s: f64, out: &mut Vec<LineEvent>) {
         let now = Instant::now();
-        let (losses, last_status) = {
+        let losses = {
             let mut c = self.cmd.lock().unwrap_or_else(|p| p.into_inner());
             c.alive = now;
-            (c.losses, c.last_status)
+            c.losses
         };
         // A silence the sender saw since the last tick is reported first, before the statuses
         // of a drive that may be back already: the controller then takes its speed afresh.
         if losses != self.seen_losses {
+            self.stats.timeouts.fetch_add(losses - self.seen_losses, Ordering::Relaxed);
             self.seen_losses = losses;
-            self.stats.timeouts.fetch_add(1, Ordering::Relaxed);
             out.push(LineEvent::Drive {
                 actual_m_per_min: self.last_speed,
                 applied_setpoint_m_per_min: self.last_speed,
@@ -251,11 +278,8 @@ impl Line for CanLine {
                 }
             };
             match m {
-                Message::DriveStatus { counter, ready, fault, actual_speed_m_per_min, fault_code } => {
-                    if self.counter.check(counter).is_err() {
-                        self.stats.counter_errors.fetch_add(1, Ordering::Relaxed);
-                        continue;
-                    }
+                // Its counter was checked as it came (the forwarder).
+                Message::DriveStatus { ready, fault, actual_speed_m_per_min, fault_code, .. } => {
                     self.last_drive = Some(now);
                     self.drive_lost = false;
                     self.last_speed = actual_speed_m_per_min;
@@ -284,14 +308,12 @@ impl Line for CanLine {
         }
         // Timed from the start, as the gauges: the first status may come a little after the first
         // scan, and that is no fault.
-        // Silence by when the last status arrived, not when this tick took it off the queue.
-        let heard_at = last_status.filter(|_| self.last_drive.is_some());
-        let silent = now.duration_since(heard_at.unwrap_or(self.started)) > self.timeouts.drive;
+        // Silence as the sender judges it (every 50 ms, from when statuses arrive), read after the
+        // queue is drained; a drive never heard is silent a timeout after the start.
+        let heard = self.cmd.lock().unwrap_or_else(|p| p.into_inner()).heard;
+        let silent =
+            if self.last_drive.is_some() { !heard } else { now.duration_since(self.started) > self.timeouts.drive };
         if silent {
-            if !self.drive_lost && self.last_drive.is_some() {
-                // A restarted drive starts its counter anew.
-                self.counter = CounterCheck::new(3);
-            }
             self.drive_lost = self.last_drive.is_some() || self.drive_lost;
             out.push(LineEvent::Drive {
                 actual_m_per_min: self.last_speed,

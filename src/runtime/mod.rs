@@ -56,6 +56,9 @@ pub struct Tick {
     pub quality: Vec<QualityEvent>,
     /// Controller events (mode forced, measurement held, model rejected, …).
     pub control: Vec<CascadeEvent>,
+    /// The drive went silent since the last tick (it may be back already): the loops were shed
+    /// and the manual drum speed is taken afresh from the drive.
+    pub drive_lost: bool,
 }
 
 /// The runtime's synchronous core: conditions measurements and steps the controller.
@@ -206,7 +209,7 @@ impl Station {
                 (out, events)
             }
         };
-        let tick = Tick { thick, thin, speed_cmd, drive, quality, control };
+        let tick = Tick { thick, thin, speed_cmd, drive, quality, control, drive_lost: lost };
         (tick, LineCommand::Speed { m_per_min: speed_cmd })
     }
 }

@@ -961,6 +961,13 @@ impl Task {
             };
             self.record_event(EventRecord::system(t, kind, c.to_string()));
         }
+        if tick.drive_lost {
+            // Whatever the drive is doing now, it is not the drive the loops were driving.
+            self.drop_resume("the cast-drum drive was silent");
+            let text = "cast-drum drive was silent: the manual drum speed is taken afresh from the drive";
+            self.record_event(EventRecord::system(t, "control", text));
+            self.state_dirty = true;
+        }
         let waiting = self.station.drive().is_some_and(|d| !d.ready && d.fault.is_none());
         self.drive_seen_ready |= self.station.drive().is_some_and(|d| d.ready);
         self.drive_waiting = if waiting { self.drive_waiting.saturating_add(1) } else { 0 };
@@ -1231,7 +1238,8 @@ impl Task {
         // ready yet since the start (a node just started, waiting for its first command) only
         // if it stays so as long as a restart waits for it.
         let drive_bad = drive.is_some_and(|d| d.fault.is_some() || (!d.ready && self.drive_seen_ready))
-            || self.drive_waiting > DRIVE_WAIT_TICKS;
+            || self.drive_waiting > DRIVE_WAIT_TICKS
+            || tick.drive_lost;
         changes.push(self.alarms.set(
             "drive_fault",
             drive_bad,

@@ -697,9 +697,12 @@ async fn opening_the_line_commands_the_speed_the_drive_reports() {
     line.command(LineCommand::Speed { m_per_min: 30.0 });
     tokio::time::sleep(Duration::from_millis(200)).await;
     assert_eq!(commands(&mut from_hmi), Vec::<f64>::new(), "a command before the drive was heard");
-    let status =
-        Message::DriveStatus { counter: 0, ready: true, fault: false, actual_speed_m_per_min: 41.5, fault_code: 0 };
-    to_hmi.send(encode(&status).unwrap()).await.unwrap();
+    // Two statuses in sequence: a drive is heard from the second.
+    for counter in [0, 1] {
+        let status =
+            Message::DriveStatus { counter, ready: true, fault: false, actual_speed_m_per_min: 41.5, fault_code: 0 };
+        to_hmi.send(encode(&status).unwrap()).await.unwrap();
+    }
     tokio::time::sleep(Duration::from_millis(100)).await;
     // Heard by the line, not yet by the control task: its command (from its start value) is
     // still dropped.
@@ -837,6 +840,7 @@ async fn nothing_is_commanded_to_a_drive_gone_silent_until_it_is_heard_again() {
     };
     let mut ev = Vec::new();
     to_hmi.send(status(33.0)).await.unwrap();
+    to_hmi.send(status(33.0)).await.unwrap();
     tokio::time::sleep(Duration::from_millis(100)).await;
     line.advance(15.0, &mut ev);
     line.command(LineCommand::Speed { m_per_min: 34.0 });
@@ -852,6 +856,7 @@ async fn nothing_is_commanded_to_a_drive_gone_silent_until_it_is_heard_again() {
     assert_eq!(commands(&mut from_hmi), Vec::<f64>::new(), "commands to a silent drive");
     // Heard again, standing still, still before the next tick: commanded what it reports, not
     // the 34 it had.
+    to_hmi.send(status(0.0)).await.unwrap();
     to_hmi.send(status(0.0)).await.unwrap();
     tokio::time::sleep(Duration::from_millis(200)).await;
     let back = commands(&mut from_hmi);
@@ -871,4 +876,51 @@ async fn nothing_is_commanded_to_a_drive_gone_silent_until_it_is_heard_again() {
     line.command(LineCommand::Speed { m_per_min: 0.6 });
     tokio::time::sleep(Duration::from_millis(150)).await;
     assert!(commands(&mut from_hmi).last().is_some_and(|v| (v - 0.6).abs() < 0.01));
+}
+
+/// A drive whose controller froze and resends one frame (its counter never moves) is silent:
+/// only statuses that keep the counter's continuity show it alive.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_drive_resending_one_frame_is_judged_silent() {
+    use filmline::can::bus::{BusStats, Port};
+    use filmline::can::{Message, decode, encode};
+    use filmline::plant::can_line::{CanLine, CanTimeouts, FAULT_DRIVE_SILENT};
+    use filmline::plant::{Line, LineEvent};
+    let (to_hmi, rx) = tokio::sync::mpsc::channel(64);
+    let (tx, mut from_hmi) = tokio::sync::mpsc::channel(1024);
+    let stats = Arc::new(BusStats::default());
+    let port = Port { tx, rx, stats: stats.clone(), task: tokio::spawn(async {}) };
+    let timeouts = CanTimeouts { drive: Duration::from_millis(300), heartbeat: Duration::from_secs(60) };
+    let mut line = CanLine::new(port, timeouts, 30.0);
+    let frame = |counter: u8| {
+        let m =
+            Message::DriveStatus { counter, ready: true, fault: false, actual_speed_m_per_min: 33.0, fault_code: 0 };
+        encode(&m).unwrap()
+    };
+    for k in 0..4 {
+        to_hmi.send(frame(k)).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let mut ev = Vec::new();
+    line.advance(15.0, &mut ev);
+    // Frozen: the same frame, counter 3, every 50 ms for 0.6 s.
+    for _ in 0..12 {
+        to_hmi.send(frame(3)).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        line.keepalive();
+    }
+    while from_hmi.try_recv().is_ok() {}
+    tokio::time::sleep(Duration::from_millis(150)).await;
+    let sent = std::iter::from_fn(|| from_hmi.try_recv().ok())
+        .filter(|f| matches!(decode(f), Ok(Message::DriveCmd { .. })))
+        .count();
+    assert_eq!(sent, 0, "still commanding a frozen drive");
+    ev.clear();
+    line.advance(15.0, &mut ev);
+    assert!(
+        ev.iter()
+            .any(|e| matches!(e, LineEvent::Drive { ready: false, fault: Some(f), .. } if *f == FAULT_DRIVE_SILENT)),
+        "{ev:?}"
+    );
+    assert!(stats.counts().counter_errors >= 6, "{:?}", stats.counts());
 }
