@@ -39,8 +39,9 @@ struct Cmd {
     /// The speed to command: none before the drive has been heard, then the speed it first
     /// reports (so opening the line commands no change) until the controller says otherwise.
     speed: Option<f64>,
-    /// A `DriveStatus` has come: before it the controller's speed commands are not sent (it
-    /// knows no better than its start value).
+    /// The drive is heard (two statuses in sequence, since the start or the last silence):
+    /// before that the controller's speed commands are not sent (it knows no better than its
+    /// start value).
     heard: bool,
     enable: bool,
     /// When the control task last showed itself alive (`advance`, `Line::keepalive`): the sender
@@ -49,8 +50,8 @@ struct Cmd {
     /// Incremented by every reset; a reset's delayed "on" applies only if no newer reset or
     /// explicit Enable came since.
     generation: u64,
-    /// When the last `DriveStatus` arrived (the forwarder stamps it as it comes, whenever the
-    /// control task next runs).
+    /// When the last accepted `DriveStatus` arrived (the forwarder stamps it as it comes,
+    /// whenever the control task next runs).
     last_status: Option<Instant>,
     /// Times the sender found the drive silent past its timeout (it then stops commanding it
     /// and waits to hear it afresh); the control task reports each one as a silence, even if
@@ -92,8 +93,8 @@ impl Drop for CanLine {
 }
 
 impl CanLine {
-    /// A line on `port`. Nothing is commanded before the drive's first `DriveStatus` (the
-    /// controller's commands before it are dropped), then the speed it reports until the
+    /// A line on `port`. Nothing is commanded before the drive is heard (two `DriveStatus` in
+    /// sequence; the controller's commands before are dropped), then the speed it reports until the
     /// controller commands another, so opening the line never steps a running drum;
     /// `initial_speed` is the speed reported while the drive is silent.
     pub fn new(port: Port, timeouts: CanTimeouts, initial_speed: f64) -> Self {
@@ -177,43 +178,52 @@ impl CanLine {
             // two statuses in sequence: a lone repeated frame never confirms it.
             let mut counter = CounterCheck::new(3);
             let mut last_ok: Option<Instant> = None;
-            let (mut confirmed, mut primed) = (false, false);
+            // Confirmed, or primed (one status in sequence, and when).
+            let (mut confirmed, mut primed) = (false, None::<Instant>);
             while let Some(f) = port_rx.recv().await {
                 let scan = f.id == 0x311;
+                let mut accepted = None;
                 if f.id == 0x180 {
                     if let Ok(Message::DriveStatus { counter: n, actual_speed_m_per_min, .. }) = decode(&f) {
                         let now = Instant::now();
-                        if confirmed && last_ok.is_some_and(|t| now.duration_since(t) > drive_timeout) {
-                            (confirmed, primed) = (false, false);
+                        let stale = |t: Option<Instant>| t.is_some_and(|t| now.duration_since(t) > drive_timeout);
+                        if (confirmed && stale(last_ok)) || stale(primed) {
+                            (confirmed, primed) = (false, None);
                             counter = CounterCheck::new(3);
                         }
                         match counter.check(n) {
                             Err(_) => {
                                 st.counter_errors.fetch_add(1, Ordering::Relaxed);
                                 if !confirmed {
-                                    primed = false;
+                                    primed = None;
                                     counter = CounterCheck::new(3);
                                 }
                                 continue;
                             }
-                            Ok(()) if !confirmed && !primed => {
-                                primed = true;
+                            Ok(()) if !confirmed && primed.is_none() => {
+                                primed = Some(now);
                                 continue;
                             }
                             Ok(()) => confirmed = true,
                         }
                         last_ok = Some(now);
-                        let mut c = held.lock().unwrap_or_else(|p| p.into_inner());
-                        c.last_status = Some(now);
-                        // Heard (again): hold the drum where it is until the controller says.
-                        if !c.heard && actual_speed_m_per_min.is_finite() {
-                            c.heard = true;
-                            c.speed = Some(actual_speed_m_per_min);
-                        }
+                        accepted = Some((now, actual_speed_m_per_min));
                     }
                 }
-                if fwd_tx.try_send(f).is_err() {
+                // Queued before the drive counts as heard: the control task never sees it
+                // heard without the status that made it so.
+                let queued = fwd_tx.try_send(f).is_ok();
+                if !queued {
                     st.dropped.fetch_add(1, Ordering::Relaxed);
+                }
+                if let Some((now, speed)) = accepted {
+                    let mut c = held.lock().unwrap_or_else(|p| p.into_inner());
+                    c.last_status = Some(now);
+                    // Heard (again): hold the drum where it is until the controller says.
+                    if !c.heard && queued && speed.is_finite() {
+                        c.heard = true;
+                        c.speed = Some(speed);
+                    }
                 }
                 if scan {
                     scan_tx.send_modify(|n| *n += 1);
@@ -248,10 +258,11 @@ impl CanLine {
 impl Line for CanLine {
     fn advance(&mut self, _dt_s: f64, out: &mut Vec<LineEvent>) {
         let now = Instant::now();
-        let losses = {
+        // One snapshot before the queue is drained: a drive heard now has its status queued.
+        let (losses, heard) = {
             let mut c = self.cmd.lock().unwrap_or_else(|p| p.into_inner());
             c.alive = now;
-            c.losses
+            (c.losses, c.heard)
         };
         // A silence the sender saw since the last tick is reported first, before the statuses
         // of a drive that may be back already: the controller then takes its speed afresh.
@@ -308,9 +319,9 @@ impl Line for CanLine {
         }
         // Timed from the start, as the gauges: the first status may come a little after the first
         // scan, and that is no fault.
-        // Silence as the sender judges it (every 50 ms, from when statuses arrive), read after the
-        // queue is drained; a drive never heard is silent a timeout after the start.
-        let heard = self.cmd.lock().unwrap_or_else(|p| p.into_inner()).heard;
+        // Silence as the sender judges it (every 50 ms, from when statuses arrive), from the
+        // snapshot (a status drained from before a silence cannot end it); a drive never heard
+        // is silent a timeout after the start.
         let silent =
             if self.last_drive.is_some() { !heard } else { now.duration_since(self.started) > self.timeouts.drive };
         if silent {

@@ -73,6 +73,8 @@ pub struct Station {
     /// shed, so the shed's own MAN target does not undo it).
     lost_pending: bool,
     silent: bool,
+    /// A drive status other than silence has come (a drive never heard is not "lost").
+    heard_once: bool,
 }
 
 impl Station {
@@ -86,6 +88,7 @@ impl Station {
             readings_per_scan: [0; 2],
             lost_pending: false,
             silent: false,
+            heard_once: false,
         }
     }
 
@@ -133,8 +136,9 @@ impl Station {
             LineEvent::Drive { actual_m_per_min, applied_setpoint_m_per_min, ready, fault } => {
                 self.drive = Some(DriveStatus { actual_m_per_min, applied_setpoint_m_per_min, ready, fault });
                 let silent = fault == Some(crate::plant::can_line::FAULT_DRIVE_SILENT);
-                self.lost_pending |= silent && !self.silent;
+                self.lost_pending |= silent && !self.silent && self.heard_once;
                 self.silent = silent;
+                self.heard_once |= !silent;
                 match &mut self.controller {
                     Controller::Cascade(c) => c.set_line_ready(ready),
                     Controller::Single(s) => s.set_line_ready(ready),

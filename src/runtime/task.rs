@@ -1243,7 +1243,12 @@ impl Task {
         changes.push(self.alarms.set(
             "drive_fault",
             drive_bad,
-            || format!("cast-drum drive not ready (fault {:?}); loops shed to MAN", drive.and_then(|d| d.fault)),
+            || match drive {
+                Some(d) if d.ready => {
+                    "cast-drum drive was silent; loops shed to MAN, its speed taken afresh".to_string()
+                }
+                _ => format!("cast-drum drive not ready (fault {:?}); loops shed to MAN", drive.and_then(|d| d.fault)),
+            },
             t,
         ));
         let bus = self.line.bus_stats();

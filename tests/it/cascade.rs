@@ -344,6 +344,16 @@ fn a_drive_power_cycled_between_ticks_sheds_the_loops_and_is_not_driven_back() {
     st.ingest(&thick(2));
     let (_, cmd) = st.tick();
     assert_eq!(cmd, filmline::plant::LineCommand::Speed { m_per_min: 0.0 });
+    // A drive not heard yet when its timeout runs out is not one that was lost.
+    let c = Cascade::new(test_config(), SPEED).unwrap();
+    let mut st =
+        Station::new(Controller::Cascade(Box::new(c)), ScanChecks::around(THICK_UM), ScanChecks::around(THIN_UM));
+    st.ingest(&drive(false, SPEED, Some(FAULT_DRIVE_SILENT)));
+    let (t, _) = st.tick();
+    assert!(!t.drive_lost);
+    st.ingest(&drive(true, SPEED, None));
+    let (t, _) = st.tick();
+    assert!(!t.drive_lost);
 }
 
 #[test]
