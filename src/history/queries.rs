@@ -50,12 +50,8 @@ impl Source {
 
 /// The first time `tag` has a row in `source`'s table (a seek on its primary key).
 async fn first_row(db: &Db, source: Source, tag: &str) -> Result<Option<i64>, HistoryError> {
-    let sql = match source {
-        Source::Raw => "SELECT min(t_ms) FROM samples WHERE tag = ?",
-        Source::Rollup1m => "SELECT min(t_ms) FROM samples_1m WHERE tag = ?",
-        Source::Rollup1h => "SELECT min(t_ms) FROM samples_1h WHERE tag = ?",
-    };
-    Ok(sqlx::query_scalar(sql).bind(tag).fetch_one(&db.reader).await?)
+    let sql = format!("SELECT min(t_ms) FROM {} WHERE tag = ?", source.table().0);
+    Ok(sqlx::query_scalar(&sql).bind(tag).fetch_one(&db.reader).await?)
 }
 
 /// Trend of one tag between `from_ms` and `to_ms` in at most `max_points` buckets (min/max kept

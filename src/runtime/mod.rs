@@ -75,6 +75,12 @@ pub struct Station {
     silent: bool,
     /// A drive status other than silence has come (a drive never heard is not "lost").
     heard_once: bool,
+    /// Ticks in a row the drive has reported itself not ready without a fault (waiting for its
+    /// first command or enable, as a drive node just started does).
+    drive_waiting: u32,
+    /// The drive has reported itself ready since the start: from then on not ready is alarmed
+    /// at once, fault or not.
+    drive_seen_ready: bool,
 }
 
 impl Station {
@@ -89,6 +95,8 @@ impl Station {
             lost_pending: false,
             silent: false,
             heard_once: false,
+            drive_waiting: 0,
+            drive_seen_ready: false,
         }
     }
 
@@ -113,6 +121,17 @@ impl Station {
     /// The drive's last reported state.
     pub fn drive(&self) -> Option<DriveStatus> {
         self.drive
+    }
+
+    /// Ticks in a row, this one included, that the drive has reported itself not ready without
+    /// a fault.
+    pub fn drive_waiting(&self) -> u32 {
+        self.drive_waiting
+    }
+
+    /// Whether the drive has reported itself ready at any tick since the start.
+    pub fn drive_seen_ready(&self) -> bool {
+        self.drive_seen_ready
     }
 
     /// Takes one line event.
@@ -156,6 +175,9 @@ impl Station {
         let thin = self.thin.take(&mut quality);
         let drive = self.drive;
         let ready = drive.is_none_or(|d| d.ready);
+        let waiting = drive.is_some_and(|d| !d.ready && d.fault.is_none());
+        self.drive_waiting = if waiting { self.drive_waiting.saturating_add(1) } else { 0 };
+        self.drive_seen_ready |= drive.is_some_and(|d| d.ready);
         // A drive gone silent since the last tick sheds the loops even if it is back by now
         // (power-cycled, it is not the drive the controllers were driving).
         let lost = std::mem::take(&mut self.lost_pending);

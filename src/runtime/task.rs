@@ -576,12 +576,6 @@ struct Task {
     /// The outer loop's manual target to resume with them (outer MAN over a closed cascade: the
     /// thick-sheet setpoint an operator is moving it to).
     resume_outer_man: Option<f64>,
-    /// Ticks in a row the drive has reported itself not ready without a fault (waiting for its
-    /// first command or enable, as a drive node just started does).
-    drive_waiting: u32,
-    /// The drive has reported itself ready since the start: from then on not ready is alarmed
-    /// at once, fault or not.
-    drive_seen_ready: bool,
     last_pv_ms: [Option<i64>; 2],
     last_model_ms: [Option<i64>; 2],
     /// When an engineer last loaded each loop's model; slots as `last_model_ms`.
@@ -656,8 +650,6 @@ pub fn spawn(
         resume_outer_man: resume
             .filter(|s| s.modes.outer == Mode::Man && s.modes.inner == Mode::Cas)
             .map(|s| s.outer.man_target),
-        drive_waiting: 0,
-        drive_seen_ready: false,
         last_pv_ms: [None; 2],
         last_model_ms: resume.map_or([None; 2], |s| s.identified_ms),
         loaded_ms: resume.map_or([None; 2], |s| s.loaded_ms),
@@ -968,9 +960,6 @@ impl Task {
             self.record_event(EventRecord::system(t, "control", text));
             self.state_dirty = true;
         }
-        let waiting = self.station.drive().is_some_and(|d| !d.ready && d.fault.is_none());
-        self.drive_seen_ready |= self.station.drive().is_some_and(|d| d.ready);
-        self.drive_waiting = if waiting { self.drive_waiting.saturating_add(1) } else { 0 };
         self.try_resume();
         self.note_ramp_ends(t);
         self.check_grade(t);
@@ -1091,7 +1080,8 @@ impl Task {
             // A drive just started waits for its first command (ready a moment later); one that
             // has tripped, gone silent, stays not ready for a minute, or was ready and is no
             // longer, is a drive to reset.
-            if self.drive_waiting == 0 || self.drive_waiting > DRIVE_WAIT_TICKS || self.drive_seen_ready {
+            let waiting = self.station.drive_waiting();
+            if waiting == 0 || waiting > DRIVE_WAIT_TICKS || self.station.drive_seen_ready() {
                 self.drop_resume("the cast-drum drive is not ready");
             }
             return;
@@ -1237,8 +1227,8 @@ impl Task {
         // A fault at once, and not ready at once once the drive has been ready; a drive not
         // ready yet since the start (a node just started, waiting for its first command) only
         // if it stays so as long as a restart waits for it.
-        let drive_bad = drive.is_some_and(|d| d.fault.is_some() || (!d.ready && self.drive_seen_ready))
-            || self.drive_waiting > DRIVE_WAIT_TICKS
+        let drive_bad = drive.is_some_and(|d| d.fault.is_some() || (!d.ready && self.station.drive_seen_ready()))
+            || self.station.drive_waiting() > DRIVE_WAIT_TICKS
             || tick.drive_lost;
         changes.push(self.alarms.set(
             "drive_fault",

@@ -85,6 +85,50 @@ async fn start_hmi_in(dir: std::path::PathBuf, url: &str, speedup: f64) -> TestA
     crate::api::spawn_app_with(cfg, dir).await
 }
 
+/// A `CanLine` on an in-memory port: frames sent on `to_hmi` reach the line, what it sends
+/// arrives on `from_hmi`.
+struct Wired {
+    line: filmline::plant::can_line::CanLine,
+    to_hmi: tokio::sync::mpsc::Sender<filmline::can::Frame>,
+    from_hmi: tokio::sync::mpsc::Receiver<filmline::can::Frame>,
+    stats: Arc<filmline::can::bus::BusStats>,
+}
+
+fn wired(drive_ms: u64, heartbeat_ms: u64) -> Wired {
+    use filmline::can::bus::{BusStats, Port};
+    use filmline::plant::can_line::{CanLine, CanTimeouts};
+    let (to_hmi, rx) = tokio::sync::mpsc::channel(1024);
+    let (tx, from_hmi) = tokio::sync::mpsc::channel(1024);
+    let stats = Arc::new(BusStats::default());
+    let port = Port { tx, rx, stats: stats.clone(), task: tokio::spawn(async {}) };
+    let timeouts =
+        CanTimeouts { drive: Duration::from_millis(drive_ms), heartbeat: Duration::from_millis(heartbeat_ms) };
+    Wired { line: CanLine::new(port, timeouts, 30.0), to_hmi, from_hmi, stats }
+}
+
+/// A ready `DriveStatus` at `speed` (m/min).
+fn drive_status(counter: u8, speed: f64) -> filmline::can::Frame {
+    let m = filmline::can::Message::DriveStatus {
+        counter,
+        ready: true,
+        fault: false,
+        actual_speed_m_per_min: speed,
+        fault_code: 0,
+    };
+    filmline::can::encode(&m).unwrap()
+}
+
+/// The speeds of the `DriveCmd` frames sent since the last call.
+fn drive_commands(from: &mut tokio::sync::mpsc::Receiver<filmline::can::Frame>) -> Vec<f64> {
+    let mut speeds = Vec::new();
+    while let Ok(f) = from.try_recv() {
+        if let Ok(filmline::can::Message::DriveCmd { speed_setpoint_m_per_min, .. }) = filmline::can::decode(&f) {
+            speeds.push(speed_setpoint_m_per_min);
+        }
+    }
+    speeds
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn commissioning_over_can_holds_the_thin_film_and_a_dead_drive_sheds_the_loops() {
     // Real-time coupled over sockets: keep the speed-up moderate so a loaded CI machine still
@@ -603,14 +647,9 @@ async fn the_hmi_raises_the_bus_alarm_and_reconnects_after_a_hub_restart() {
 /// it is reported silent.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_drive_never_heard_is_silent_only_after_its_timeout() {
-    use filmline::can::bus::{BusStats, Port};
-    use filmline::plant::can_line::{CanLine, CanTimeouts, FAULT_DRIVE_SILENT};
+    use filmline::plant::can_line::FAULT_DRIVE_SILENT;
     use filmline::plant::{Line, LineEvent};
-    let (_to_hmi, rx) = tokio::sync::mpsc::channel(16);
-    let (tx, _from_hmi) = tokio::sync::mpsc::channel(1024);
-    let port = Port { tx, rx, stats: Arc::new(BusStats::default()), task: tokio::spawn(async {}) };
-    let timeouts = CanTimeouts { drive: Duration::from_millis(400), heartbeat: Duration::from_millis(400) };
-    let mut line = CanLine::new(port, timeouts, 30.0);
+    let Wired { mut line, to_hmi: _to_hmi, from_hmi: _from_hmi, .. } = wired(400, 400);
     let silent = |ev: &[LineEvent]| {
         ev.iter()
             .any(|e| matches!(e, LineEvent::Drive { ready: false, fault: Some(f), .. } if *f == FAULT_DRIVE_SILENT))
@@ -676,32 +715,16 @@ async fn a_restart_while_the_drive_tripped_resumes_nothing_until_it_is_reset() {
 /// controller's commands dropped), then the speed it reports, until the controller commands one.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn opening_the_line_commands_the_speed_the_drive_reports() {
-    use filmline::can::bus::{BusStats, Port};
-    use filmline::can::{Message, decode, encode};
-    use filmline::plant::can_line::{CanLine, CanTimeouts};
     use filmline::plant::{Line, LineCommand};
-    let (to_hmi, rx) = tokio::sync::mpsc::channel(16);
-    let (tx, mut from_hmi) = tokio::sync::mpsc::channel(1024);
-    let port = Port { tx, rx, stats: Arc::new(BusStats::default()), task: tokio::spawn(async {}) };
-    let mut line = CanLine::new(port, CanTimeouts::default(), 30.0);
-    let commands = |from: &mut tokio::sync::mpsc::Receiver<filmline::can::Frame>| {
-        let mut speeds = Vec::new();
-        while let Ok(f) = from.try_recv() {
-            if let Ok(Message::DriveCmd { speed_setpoint_m_per_min, .. }) = decode(&f) {
-                speeds.push(speed_setpoint_m_per_min);
-            }
-        }
-        speeds
-    };
+    let Wired { mut line, to_hmi, mut from_hmi, .. } = wired(500, 1500);
+    let commands = drive_commands;
     // The controller knows no better than its start value yet: dropped, nothing sent.
     line.command(LineCommand::Speed { m_per_min: 30.0 });
     tokio::time::sleep(Duration::from_millis(200)).await;
     assert_eq!(commands(&mut from_hmi), Vec::<f64>::new(), "a command before the drive was heard");
     // Two statuses in sequence: a drive is heard from the second.
     for counter in [0, 1] {
-        let status =
-            Message::DriveStatus { counter, ready: true, fault: false, actual_speed_m_per_min: 41.5, fault_code: 0 };
-        to_hmi.send(encode(&status).unwrap()).await.unwrap();
+        to_hmi.send(drive_status(counter, 41.5)).await.unwrap();
     }
     tokio::time::sleep(Duration::from_millis(100)).await;
     // Heard by the line, not yet by the control task: its command (from its start value) is
@@ -813,31 +836,15 @@ async fn the_drive_is_commanded_between_scans_seconds_apart() {
 /// at the speed it then reports.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn nothing_is_commanded_to_a_drive_gone_silent_until_it_is_heard_again() {
-    use filmline::can::bus::{BusStats, Port};
-    use filmline::can::{Message, decode, encode};
-    use filmline::plant::can_line::{CanLine, CanTimeouts};
     use filmline::plant::{Line, LineCommand};
-    let (to_hmi, rx) = tokio::sync::mpsc::channel(16);
-    let (tx, mut from_hmi) = tokio::sync::mpsc::channel(1024);
-    let port = Port { tx, rx, stats: Arc::new(BusStats::default()), task: tokio::spawn(async {}) };
-    let timeouts = CanTimeouts { drive: Duration::from_millis(300), heartbeat: Duration::from_secs(60) };
-    let mut line = CanLine::new(port, timeouts, 30.0);
+    let Wired { mut line, to_hmi, mut from_hmi, .. } = wired(300, 60_000);
     let mut counter = 0u8;
     let mut status = |speed: f64| {
-        let m =
-            Message::DriveStatus { counter, ready: true, fault: false, actual_speed_m_per_min: speed, fault_code: 0 };
+        let f = drive_status(counter, speed);
         counter = (counter + 1) % 16;
-        encode(&m).unwrap()
+        f
     };
-    let commands = |from: &mut tokio::sync::mpsc::Receiver<filmline::can::Frame>| {
-        let mut speeds = Vec::new();
-        while let Ok(f) = from.try_recv() {
-            if let Ok(Message::DriveCmd { speed_setpoint_m_per_min, .. }) = decode(&f) {
-                speeds.push(speed_setpoint_m_per_min);
-            }
-        }
-        speeds
-    };
+    let commands = drive_commands;
     let mut ev = Vec::new();
     to_hmi.send(status(33.0)).await.unwrap();
     to_hmi.send(status(33.0)).await.unwrap();
@@ -882,21 +889,10 @@ async fn nothing_is_commanded_to_a_drive_gone_silent_until_it_is_heard_again() {
 /// only statuses that keep the counter's continuity show it alive.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_drive_resending_one_frame_is_judged_silent() {
-    use filmline::can::bus::{BusStats, Port};
-    use filmline::can::{Message, decode, encode};
-    use filmline::plant::can_line::{CanLine, CanTimeouts, FAULT_DRIVE_SILENT};
+    use filmline::plant::can_line::FAULT_DRIVE_SILENT;
     use filmline::plant::{Line, LineEvent};
-    let (to_hmi, rx) = tokio::sync::mpsc::channel(64);
-    let (tx, mut from_hmi) = tokio::sync::mpsc::channel(1024);
-    let stats = Arc::new(BusStats::default());
-    let port = Port { tx, rx, stats: stats.clone(), task: tokio::spawn(async {}) };
-    let timeouts = CanTimeouts { drive: Duration::from_millis(300), heartbeat: Duration::from_secs(60) };
-    let mut line = CanLine::new(port, timeouts, 30.0);
-    let frame = |counter: u8| {
-        let m =
-            Message::DriveStatus { counter, ready: true, fault: false, actual_speed_m_per_min: 33.0, fault_code: 0 };
-        encode(&m).unwrap()
-    };
+    let Wired { mut line, to_hmi, mut from_hmi, stats } = wired(300, 60_000);
+    let frame = |counter: u8| drive_status(counter, 33.0);
     for k in 0..4 {
         to_hmi.send(frame(k)).await.unwrap();
         tokio::time::sleep(Duration::from_millis(50)).await;
@@ -911,9 +907,7 @@ async fn a_drive_resending_one_frame_is_judged_silent() {
     }
     while from_hmi.try_recv().is_ok() {}
     tokio::time::sleep(Duration::from_millis(150)).await;
-    let sent = std::iter::from_fn(|| from_hmi.try_recv().ok())
-        .filter(|f| matches!(decode(f), Ok(Message::DriveCmd { .. })))
-        .count();
+    let sent = drive_commands(&mut from_hmi).len();
     assert_eq!(sent, 0, "still commanding a frozen drive");
     ev.clear();
     line.advance(15.0, &mut ev);
