@@ -338,6 +338,7 @@ async fn grade_consistency(
         kinds: &["grade"],
         limit: 1,
         newest_first: true,
+        after: None,
     };
     let last = queries::events(db, filter).await?;
     let in_history = last.first().filter(|e| e.action.as_deref() == Some("in_force")).and_then(|e| e.new.clone());

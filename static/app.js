@@ -16,6 +16,10 @@ const S = {
   trend: { windowS: 3600, live: true, from: null, to: null, charts: {}, data: {}, events: [] },
   profiles: { thick: [], thin: [] },
   events: [],
+  evPage: 300,         // events per page of the event list
+  // How many events the list shows: one page, and one more per "Older events".
+  evShown: 300,
+  evSince: 0,          // where the first page of the event list starts (ms)
   epoch: 0,            // +1 on every disconnect: a confirmation opened before one is void
   statusPromise: null, // the status fetch in flight
   statusNext: null,    // the one queued after it
@@ -212,7 +216,7 @@ function connect() {
       onProfile(msg);
     } else if (msg.type === "alarm" || msg.type === "event") {
       if (msg.type === "event") {
-        S.events.unshift(msg); S.events.length = Math.min(S.events.length, 500); renderEvents(); onTrendEvent(msg);
+        S.events.unshift(msg); S.events.length = Math.min(S.events.length, S.evShown + 200); renderEvents(); onTrendEvent(msg);
         // Someone saved or deleted a grade: the list (and the edited/deleted hint) follows.
         if (typeof msg.action === "string" && msg.action.startsWith("grade.")) loadGrades();
       }
@@ -534,11 +538,15 @@ function escapeHtml(t) {
 async function loadEvents() {
   const kind = $("#ev-kind").value;
   try {
-    const rows = await api("GET", `/api/v1/events?limit=300&order=desc${kind ? "&kind=" + kind : ""}&since=${encodeURIComponent(iso((S.snap ? S.snap.t_ms : Date.now()) - 7 * 86400e3))}`);
+    const since = (S.snap ? S.snap.t_ms : Date.now()) - 7 * 86400e3;
+    const rows = await api("GET", `/api/v1/events?limit=${S.evPage}&order=desc${kind ? "&kind=" + kind : ""}&since=${encodeURIComponent(iso(since))}`);
     // Live events that arrived meanwhile may not be written yet: kept.
     const pending = S.events.filter((e) => !e.id && !rows.some((x) => sameEvent(x, e)) && (!kind || e.kind === kind));
     S.events = pending.concat(rows);
+    S.evShown = S.evPage;
+    S.evSince = since;
     $("#ev-msg").textContent = "";
+    $("#ev-end").textContent = "";
     renderEvents();
   } catch (e) {
     // Not left looking current: the list is what it was, and says it could not be refreshed.
@@ -546,9 +554,31 @@ async function loadEvents() {
   }
 }
 
+/// The page before the oldest event listed, older than the first page's seven days too: the
+/// server goes on after that event by (time, id), so events sharing a millisecond are not
+/// skipped or listed twice.
+async function loadOlderEvents() {
+  const kind = $("#ev-kind").value;
+  const stored = S.events.filter((e) => e.id && (!kind || e.kind === kind));
+  const last = stored[stored.length - 1];
+  try {
+    // None listed: the events before the first page's seven days.
+    const q = last ? `&after=${last.id}` : `&since=${encodeURIComponent(iso(0))}&until=${encodeURIComponent(iso(S.evSince - 1))}`;
+    const rows = await api("GET", `/api/v1/events?limit=${S.evPage}&order=desc${kind ? "&kind=" + kind : ""}${q}`);
+    const known = new Set(stored.map((e) => e.id));
+    S.events = S.events.concat(rows.filter((e) => !known.has(e.id)));
+    S.evShown = S.events.filter((e) => !kind || e.kind === kind).length;
+    $("#ev-msg").textContent = "";
+    $("#ev-end").textContent = rows.length < S.evPage ? "no older events" : "";
+    renderEvents();
+  } catch (e) {
+    $("#ev-msg").textContent = `the older events could not be loaded: ${e.message}`;
+  }
+}
+
 function renderEvents() {
   const kind = $("#ev-kind").value;
-  const rows = S.events.filter((e) => !kind || e.kind === kind).slice(0, 300);
+  const rows = S.events.filter((e) => !kind || e.kind === kind).slice(0, S.evShown);
   $("#ev-table tbody").innerHTML = rows.map((e) => `<tr>
       <td>${iso(e.t_ms)}</td><td>${escapeHtml(e.kind)}</td><td>${escapeHtml(e.user || "")}</td><td>${escapeHtml(e.action || "")}</td>
       <td>${e.old !== null && e.old !== undefined ? escapeHtml(e.old) + " → " + escapeHtml(e.new) : ""}</td>
@@ -557,6 +587,7 @@ function renderEvents() {
 
 $("#ev-kind").addEventListener("change", loadEvents);
 $("#ev-refresh").addEventListener("click", loadEvents);
+$("#ev-older").addEventListener("click", loadOlderEvents);
 
 // ---------------------------------------------------------------- trends
 

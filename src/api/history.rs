@@ -169,10 +169,13 @@ pub async fn history_csv(
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EventsQuery {
-    /// RFC 3339; default 24 h before now (line time).
+    /// RFC 3339; default 24 h before now (line time), or no start with `after`.
     pub since: Option<String>,
     /// RFC 3339, inclusive; default: no end.
     pub until: Option<String>,
+    /// An event's `id`: only the events after it in the chosen order (the next page, with the
+    /// last event of the previous one).
+    pub after: Option<i64>,
     /// One kind or several, comma-separated: `operator`, `mode`, `control`, `measurement`,
     /// `alarm`, `system`, `auth`, `note`.
     pub kind: Option<String>,
@@ -193,9 +196,18 @@ pub async fn events(
     let Query(q) = q?;
     let now = ctx.runtime.snapshot.borrow().t_ms.max(super::now_ms());
     let until = q.until.as_deref().map(|s| parse_rfc3339("until", s)).transpose()?;
-    // Without `since`: the 24 h before `until` (or before now).
-    let since =
-        q.since.as_deref().map(|s| parse_rfc3339("since", s)).transpose()?.unwrap_or(until.unwrap_or(now) - 86_400_000);
+    // The cursor: the event to go on after, by `(t_ms, id)`.
+    let after = match q.after {
+        None => None,
+        Some(id) => match queries::event_time(&ctx.db, id).await.map_err(query_error)? {
+            Some(t_ms) => Some((t_ms, id)),
+            None => return Err(ApiError::invalid("after", format!("no event has id {id}"))),
+        },
+    };
+    // Without `since`: the 24 h before `until` (or before now); none with a cursor, which is
+    // where the previous page ended.
+    let default_since = if after.is_some() { i64::MIN } else { until.unwrap_or(now) - 86_400_000 };
+    let since = q.since.as_deref().map(|s| parse_rfc3339("since", s)).transpose()?.unwrap_or(default_since);
     let until = until.unwrap_or(i64::MAX);
     if until < since {
         return Err(ApiError::invalid("until", "must not be before `since`"));
@@ -219,7 +231,7 @@ pub async fn events(
         Some("desc") => true,
         Some(_) => return Err(ApiError::invalid("order", "`asc` or `desc`")),
     };
-    let filter = queries::EventFilter { since_ms: since, until_ms: until, kinds: &kinds, limit, newest_first };
+    let filter = queries::EventFilter { since_ms: since, until_ms: until, kinds: &kinds, limit, newest_first, after };
     let rows = queries::events(&ctx.db, filter).await.map_err(query_error)?;
     let rows: Vec<serde_json::Value> = rows
         .into_iter()
@@ -342,6 +354,7 @@ pub async fn report(
         kinds: &["note"],
         limit: REPORT_MAX_NOTES,
         newest_first: false,
+        after: None,
     };
     let notes = queries::events(&ctx.db, filter)
         .await
@@ -356,6 +369,7 @@ pub async fn report(
         kinds: &["grade"],
         limit,
         newest_first,
+        after: None,
     };
     let change = |e: &history::EventRecord| match e.action.as_deref() {
         Some("in_force") => e.new.clone(),

@@ -204,7 +204,9 @@ pub async fn event_counts(db: &Db, from_ms: i64, to_ms: i64) -> Result<Vec<(Stri
 
 /// Which events [`events`] returns: `since_ms ≤ t ≤ until_ms`, of the given kinds (all when
 /// empty), at most `limit`: the oldest first, or with `newest_first` the newest `limit`, newest
-/// first.
+/// first. With `after`, only those that come after that event in the chosen order: events are
+/// ordered by `(t_ms, id)`, so a client paging with the last event it got as `after` sees each
+/// event once, even when many share a millisecond.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EventFilter<'a> {
     /// From (ms, inclusive).
@@ -217,6 +219,13 @@ pub struct EventFilter<'a> {
     pub limit: u32,
     /// Newest first.
     pub newest_first: bool,
+    /// The `(t_ms, id)` of the event to continue after (a page's last event).
+    pub after: Option<(i64, i64)>,
+}
+
+/// The time of event `id`, if there is one.
+pub async fn event_time(db: &Db, id: i64) -> Result<Option<i64>, HistoryError> {
+    Ok(sqlx::query_scalar("SELECT t_ms FROM events WHERE id = ?1").bind(id).fetch_optional(&db.reader).await?)
 }
 
 /// Events as `filter` says.
@@ -228,9 +237,15 @@ pub async fn events(db: &Db, filter: EventFilter<'_>) -> Result<Vec<EventRecord>
         [one] => (Some(one.to_string()), "kind = ?3"),
         many => (Some(format!(",{},", many.join(","))), "instr(?3, ',' || kind || ',') > 0"),
     };
+    // `(t_ms, id)` is the key of the time index (the id is the rowid), so the cursor is a seek.
+    let after_clause = match (filter.after, filter.newest_first) {
+        (None, _) => "?5 IS NULL AND ?6 IS NULL",
+        (Some(_), false) => "(t_ms, id) > (?5, ?6)",
+        (Some(_), true) => "(t_ms, id) < (?5, ?6)",
+    };
     let sql = format!(
         "SELECT id, t_ms, kind, user, action, old, new, result, message FROM events \
-         WHERE t_ms >= ?1 AND t_ms <= ?2 AND {kind_clause} \
+         WHERE t_ms >= ?1 AND t_ms <= ?2 AND {kind_clause} AND {after_clause} \
          ORDER BY {} LIMIT ?4",
         if filter.newest_first { "t_ms DESC, id DESC" } else { "t_ms, id" }
     );
@@ -239,6 +254,8 @@ pub async fn events(db: &Db, filter: EventFilter<'_>) -> Result<Vec<EventRecord>
         .bind(filter.until_ms)
         .bind(kinds)
         .bind(i64::from(filter.limit))
+        .bind(filter.after.map(|a| a.0))
+        .bind(filter.after.map(|a| a.1))
         .fetch_all(&db.reader)
         .await?;
     rows.into_iter()

@@ -1906,6 +1906,38 @@ async fn operators_keep_a_shift_log_that_the_events_the_trends_and_the_report_sh
         .collect();
     assert_eq!(listed, [("otto", "die bolts 12-14 adjusted"), ("otto", "new resin lot 4711\nfrom silo B")]);
     assert_eq!(r["events"]["by_kind"]["note"], 2, "the note of two days ago is not in the last shift");
+
+    // Paging with `after`: events that share a millisecond are each seen once, in both orders.
+    let same = filmline::api::rfc3339(now - 300_000);
+    for text in ["page a", "page b", "page c"] {
+        assert_eq!(note(json!({"text": text, "at": same})).await.0, StatusCode::CREATED);
+    }
+    t.event_where("note", |e| e["message"] == "page c").await;
+    for order in ["asc", "desc"] {
+        let mut seen = Vec::new();
+        let mut q = format!("kind=note&since={since}&limit=1&order={order}");
+        loop {
+            let page = t.get(&format!("/api/v1/events?{q}")).await;
+            let Some(e) = page.as_array().unwrap().first() else { break };
+            assert_eq!(page.as_array().unwrap().len(), 1, "{page:#}");
+            seen.push(e["message"].as_str().unwrap().to_string());
+            // With a cursor, `since` defaults to no start: oldest first, the cursor is where the
+            // page starts; newest first, `since` still ends the list (before the note of two
+            // days ago).
+            let since = if order == "desc" { format!("&since={since}") } else { String::new() };
+            q = format!("kind=note&limit=1&order={order}&after={}{since}", e["id"]);
+        }
+        let mut want =
+            vec!["die bolts 12-14 adjusted", "page a", "page b", "page c", "new resin lot 4711\nfrom silo B"];
+        if order == "desc" {
+            want.reverse();
+        }
+        assert_eq!(seen, want, "{order}");
+    }
+    for q in ["after=999999999", "after=first"] {
+        let (s, v) = t.call(&t.token, M::GET, &format!("/api/v1/events?{q}"), None).await;
+        assert_error(s, &v, StatusCode::BAD_REQUEST, "after");
+    }
     t.stop().await;
 }
 

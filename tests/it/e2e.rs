@@ -456,6 +456,18 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
         json!(0),
         "viewer sees no mode buttons"
     );
+    // The event list pages back from its oldest event by (time, id): pages of two here.
+    b.eval("(() => { window.filmline.evPage = 2; const s = document.querySelector('#ev-kind'); s.value = 'operator'; s.dispatchEvent(new Event('change')); })()").await;
+    b.wait("document.querySelectorAll('#ev-table tbody tr').length === 2", 10).await;
+    b.click("#ev-older").await;
+    b.wait("document.querySelectorAll('#ev-table tbody tr').length === 4", 10).await;
+    let listed = b.eval("window.filmline.events.filter((e) => e.kind === 'operator' && e.id).map((e) => e.id)").await;
+    let listed: Vec<i64> = listed.as_array().unwrap().iter().map(|v| v.as_i64().unwrap()).collect();
+    assert!(listed.len() >= 4, "{listed:?}");
+    let next = t.get(&format!("/api/v1/events?kind=operator&order=desc&limit=2&after={}", listed[1])).await;
+    let next: Vec<i64> = next.as_array().unwrap().iter().map(|e| e["id"].as_i64().unwrap()).collect();
+    assert_eq!(next, listed[2..4], "the second page goes on after the first one's last event");
+    b.eval("(() => { window.filmline.evPage = 300; const s = document.querySelector('#ev-kind'); s.value = ''; s.dispatchEvent(new Event('change')); })()").await;
 
     // The production report, as a viewer: the historian's KPIs of the last shift.
     b.click(".tab[data-tab=report]").await;

@@ -46,8 +46,14 @@ async fn a_week_of_samples_downsamples_to_max_points_and_keeps_the_spike() {
     assert_eq!(source, Source::Rollup1m);
     assert!(pts.len() <= 100);
     assert!(queries::trend(&db, "outer.pv", t0, t0, 10, 15_000).await.is_err());
-    let filter =
-        queries::EventFilter { since_ms: t0, until_ms: i64::MAX, kinds: &["system"], limit: 10, newest_first: true };
+    let filter = queries::EventFilter {
+        since_ms: t0,
+        until_ms: i64::MAX,
+        kinds: &["system"],
+        limit: 10,
+        newest_first: true,
+        after: None,
+    };
     let ev = queries::events(&db, filter).await.unwrap();
     assert_eq!(ev.len(), 1);
     assert_eq!(ev[0].message, "hello");
