@@ -35,7 +35,11 @@
 //! ```
 //!
 //! Times are measured from the start of the run. Unknown keys and impossible values are rejected
-//! with the key's path (`events[2].pct: …`).
+//! with the key's path (`events[2].pct: …`). The commissioning's steps are whole inner samples
+//! (`cascade.inner_period_s`), the run lasts longer than the commissioning plus one sample, and
+//! no event comes after the run's last sample; the seed is the top-level `seed` only (not
+//! `config.sim.seed`). What a run still cannot do as asked (an event the controller refuses, a
+//! ramp faster than the simulator's fastest) is reported in the run's `warnings`.
 
 use crate::config::{Config, ConfigError, de_error, join_key, merge, parse_table};
 use crate::control::modes::{LoopId, Mode};
@@ -420,6 +424,14 @@ impl Scenario {
         if !(raw.duration.0 >= 60.0) {
             return Err(err("duration", "must be at least one minute"));
         }
+        // The simulator's seed is the scenario's (`--seed` and `compare --seeds` replace it): one
+        // in `[config.sim]` would be overwritten without a word.
+        if raw.config.get("sim").and_then(toml::Value::as_table).is_some_and(|t| t.contains_key("seed")) {
+            return Err(err(
+                "config.sim.seed",
+                "the scenario's top-level `seed` seeds the simulator: set that instead",
+            ));
+        }
         let mut cfg_table = base.clone();
         merge(&mut cfg_table, &raw.config);
         let mut config = Config::from_table(cfg_table).map_err(|e| err(join_key("config", &e.key), e.message))?;
@@ -470,7 +482,17 @@ impl Scenario {
             return Err(err("initial.thick_sp_um", format!("must lie within [{}, {}]", c.sp_min, c.sp_max)));
         }
         config.cascade.inner.setpoint = thick_sp;
+        let period = config.cascade.inner_period_s;
         if let Commissioning::Auto { step1, step2, inner_excitation_pct, outer_excitation_pct } = &raw.commissioning {
+            // Each step ends on a sample, so the events just after it come after it.
+            for (k, v) in [("step1", step1.0), ("step2", step2.0)] {
+                if ((v / period).round() * period - v).abs() > 1e-9 * v {
+                    return Err(err(
+                        format!("commissioning.{k}"),
+                        format!("must be a whole number of inner samples ({period} s)"),
+                    ));
+                }
+            }
             let samples = config.cascade.outer_period_s;
             if step1.0 < 10.0 * samples {
                 return Err(err(
@@ -486,6 +508,15 @@ impl Scenario {
             }
             if step1.0 + step2.0 >= raw.duration.0 {
                 return Err(err("commissioning.step2", "commissioning must end before the run does"));
+            }
+            if !(raw.duration.0 > step1.0 + step2.0 + period) {
+                return Err(err(
+                    "duration",
+                    format!(
+                        "must be longer than the commissioning ({} s) plus one sample ({period} s)",
+                        step1.0 + step2.0
+                    ),
+                ));
             }
             for (k, v) in
                 [("inner_excitation_pct", *inner_excitation_pct), ("outer_excitation_pct", *outer_excitation_pct)]
@@ -521,6 +552,11 @@ impl Scenario {
             let at: Seconds = at.try_into().map_err(|e: toml::de::Error| err(key("at"), de_error(&e).message))?;
             if at.0 > raw.duration.0 {
                 return Err(err(key("at"), "after the end of the run"));
+            }
+            // The run ends on its last whole sample: an event after it would never happen.
+            let last_sample = (raw.duration.0 / period).floor() * period;
+            if at.0 > last_sample + 1e-9 {
+                return Err(err(key("at"), format!("after the run's last sample ({last_sample} s)")));
             }
             let action: Action = toml::Value::Table(t).try_into().map_err(|e: toml::de::Error| {
                 let d = de_error(&e);

@@ -156,10 +156,16 @@ fn run_one(
     duration: Option<Seconds>,
     keep_rows: bool,
 ) -> Result<RunOutput, ArgError> {
-    runner::run(s, kind, RunOptions { duration_s: duration.map(|d| d.0), keep_rows }).map_err(|e| match e {
-        runner::RunError::Duration(m) => ArgError::new("--duration", m),
-        runner::RunError::Setup(m) => ArgError::new("--scenario", m),
-    })
+    let out =
+        runner::run(s, kind, RunOptions { duration_s: duration.map(|d| d.0), keep_rows }).map_err(|e| match e {
+            runner::RunError::Duration(m) => ArgError::new("--duration", m),
+            runner::RunError::Setup(m) => ArgError::new("--scenario", m),
+        })?;
+    // What the run did not do as asked is never only in the JSON: the table does not show it.
+    for w in &out.report.warnings {
+        eprintln!("warning: {} ({}, seed {}) at {:.0} s: {}", s.name, kind.label(), s.seed, w.t_s, w.text);
+    }
+    Ok(out)
 }
 
 /// Runs `filmline simulate`.
@@ -315,8 +321,12 @@ pub fn write_csv(path: &Path, rows: &[Row]) -> Result<(), String> {
     w.flush().map_err(|e| e.to_string())
 }
 
-fn fmt_recovery(r: Option<f64>) -> String {
-    r.map_or("not recovered".into(), |s| format!("{s:.0} s"))
+fn fmt_recovery(r: &Recovery) -> String {
+    match (r.recovery_s, r.judged) {
+        (Some(s), _) => format!("{s:.0} s"),
+        (None, true) => "not recovered".into(),
+        (None, false) => "too soon to judge".into(),
+    }
 }
 
 /// Prints one run's KPIs.
@@ -370,7 +380,7 @@ pub fn write_report(w: &mut impl Write, r: &RunReport) -> std::io::Result<()> {
                 "  {name:<9} at {:>6.0} s  {:<40} recovery {:>14}  worst {:.2} %  overshoot {:.2} %",
                 rec.at_s,
                 rec.event,
-                fmt_recovery(rec.recovery_s),
+                fmt_recovery(rec),
                 rec.max_dev_pct,
                 rec.overshoot_pct
             )?;
@@ -426,7 +436,8 @@ fn worst_recovery(r: &RunReport) -> String {
 }
 
 fn worst_of(recovery: &[Recovery]) -> String {
-    if recovery.iter().any(|x| x.recovery_s.is_none()) {
+    // An event the run ended (or the next one came) too soon to judge is not a failed one.
+    if recovery.iter().any(|x| x.judged && x.recovery_s.is_none()) {
         return "not recovered".into();
     }
     recovery

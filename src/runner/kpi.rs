@@ -103,8 +103,14 @@ pub struct Recovery {
     pub at_s: f64,
     /// Time until the thin film was back within the band and stayed there for the hold time
     /// (s, the first time it did); 0 when it never left; `None` when it had not recovered by the
-    /// next event or the end. Events at the same instant share one entry.
+    /// next event or the end, or when that came too soon to judge (see `judged`). Events at the
+    /// same instant share one entry.
     pub recovery_s: Option<f64>,
+    /// The window until the next event or the end was long enough to see the event at the gauge
+    /// and hold (its transport delay plus the hold time), or the film left the band in it: a
+    /// film that stayed in the band for a shorter window is not "recovered in 0 s", it was
+    /// never seen to be disturbed.
+    pub judged: bool,
     /// Worst deviation until the next event (% of setpoint).
     pub max_dev_pct: f64,
     /// Swing past the setpoint against the first deviation (% of setpoint): windup shows here.
@@ -124,6 +130,8 @@ pub struct RecoveryTracker {
 struct Open {
     event: String,
     at_s: f64,
+    /// How long the event takes to reach the gauge (s).
+    reach_s: f64,
     in_band_since: Option<f64>,
     /// Start of the first in-band stretch that lasted the hold time after leaving the band.
     recovered_at: Option<f64>,
@@ -140,11 +148,13 @@ impl RecoveryTracker {
         Self { band_pct, hold_s, current: None, done: Vec::new() }
     }
 
-    /// A new event at `t_s` closes the previous one; events at the same instant share a window.
-    pub fn event(&mut self, label: String, t_s: f64) {
+    /// A new event at `t_s`, seen at the gauge `reach_s` later (its transport delay), closes the
+    /// previous one; events at the same instant share a window (and the longer reach).
+    pub fn event(&mut self, label: String, t_s: f64, reach_s: f64) {
         if let Some(o) = self.current.as_mut() {
             if (o.at_s - t_s).abs() < 1e-6 {
                 o.event = format!("{} + {label}", o.event);
+                o.reach_s = o.reach_s.max(reach_s);
                 return;
             }
         }
@@ -152,6 +162,7 @@ impl RecoveryTracker {
         self.current = Some(Open {
             event: label,
             at_s: t_s,
+            reach_s,
             in_band_since: Some(t_s),
             recovered_at: None,
             left: false,
@@ -189,11 +200,17 @@ impl RecoveryTracker {
 
     fn close(&mut self) {
         if let Some(o) = self.current.take() {
-            let recovery_s = if o.left { o.recovered_at.map(|since| since - o.at_s) } else { Some(0.0) };
+            let judged = o.left || o.last_t - o.at_s >= o.reach_s + self.hold_s - 1e-9;
+            let recovery_s = match (o.left, judged) {
+                (true, _) => o.recovered_at.map(|since| since - o.at_s),
+                (false, true) => Some(0.0),
+                (false, false) => None,
+            };
             self.done.push(Recovery {
                 event: o.event,
                 at_s: o.at_s,
                 recovery_s,
+                judged,
                 max_dev_pct: o.max_dev,
                 overshoot_pct: o.overshoot,
             });

@@ -117,6 +117,19 @@ pub struct LogEntry {
     pub source: &'static str,
     /// What.
     pub text: String,
+    /// The run did not do what the scenario asked: an event refused or cut short, the PI tuning
+    /// failed, the commissioning unfinished, the scenario's modes kept from the automatic
+    /// start. Each is in [`RunReport::warnings`] too.
+    pub warning: bool,
+}
+
+impl LogEntry {
+    fn info(t_s: f64, source: &'static str, text: String) -> Self {
+        Self { t_s, source, text, warning: false }
+    }
+    fn warning(t_s: f64, source: &'static str, text: String) -> Self {
+        Self { t_s, source, text, warning: true }
+    }
 }
 
 /// Models in use at the end of commissioning (normalised units).
@@ -162,9 +175,13 @@ pub struct RunReport {
     pub modes_forced: u64,
     /// Models at the end of commissioning (auto), or at the end of the run (configured).
     pub models: IdentifiedModels,
+    /// What the run did not do as the scenario asked (the log's warnings): a result is only
+    /// what its scenario says when this is empty.
+    pub warnings: Vec<LogEntry>,
     /// Simulated time (s).
     pub sim_s: f64,
-    /// Wall-clock time of the run (s).
+    /// Wall-clock time of the run (s): the one figure that differs between two runs of one
+    /// scenario and seed.
     pub wall_s: f64,
 }
 
@@ -214,6 +231,9 @@ struct Operator {
     phase: Phase,
     started: bool,
     step2_started: bool,
+    /// A scenario mode event came before the automatic start had closed the loops: the
+    /// scenario's modes stand, the automatic start stops.
+    scenario_modes: bool,
     thick_sp: f64,
     thin_sp: f64,
     prbs_inner: Prbs,
@@ -224,13 +244,22 @@ struct Operator {
 }
 
 impl Operator {
+    /// The automatic start has closed the loops: the cascade (inner CAS, outer AUTO), or the
+    /// single loop in AUTO.
+    fn closed(&self) -> bool {
+        self.started && (self.kind == ControllerKind::Gpc || self.step2_started)
+    }
+
     fn before_tick(&mut self, t: f64, ticks: u64, st: &mut Station, log: &mut Vec<LogEntry>) {
         if ticks == 0 {
             return; // the first sample only measures
         }
+        // Line time is a count of simulator steps: a tick meant to land on a commissioning
+        // boundary (a whole number of samples, `Scenario::from_toml`) may come out a rounding
+        // error short of it.
         let (step1_end, end) = match self.commissioning {
             Commissioning::Configured => (0.0, 0.0),
-            Commissioning::Auto { step1, step2, .. } => (step1.0, step1.0 + step2.0),
+            Commissioning::Auto { step1, step2, .. } => (step1.0 - 1e-6, step1.0 + step2.0 - 1e-6),
         };
         let (exc_in, exc_out) = match self.commissioning {
             Commissioning::Configured => (0.0, 0.0),
@@ -238,13 +267,15 @@ impl Operator {
                 (inner_excitation_pct, outer_excitation_pct)
             }
         };
-        let mut note = |text: String| log.push(LogEntry { t_s: t, source: "commissioning", text });
+        let mut note = |warning: bool, text: String| {
+            log.push(LogEntry { t_s: t, source: "commissioning", text, warning });
+        };
         match st.controller_mut() {
             Controller::Cascade(c) => {
-                if !self.started {
+                if !self.started && !self.scenario_modes {
                     if self.kind == ControllerKind::Pi && self.commissioning == Commissioning::Configured {
                         if let Err(e) = c.set_algorithm(Algorithm::Pi) {
-                            note(format!("PI tuning failed: {e}"));
+                            note(true, format!("PI tuning failed: {e}"));
                         }
                     }
                     if self.phase == Phase::Step1 {
@@ -253,9 +284,9 @@ impl Operator {
                     match c.set_mode(LoopId::Inner, Mode::Auto) {
                         Ok(_) => {
                             self.started = true;
-                            note("inner loop AUTO".into());
+                            note(false, "inner loop AUTO".into());
                         }
-                        Err(e) => note(format!("inner AUTO refused: {e}")),
+                        Err(e) => note(false, format!("inner AUTO refused: {e}")),
                     }
                 }
                 if !self.started {
@@ -269,7 +300,7 @@ impl Operator {
                     let v = self.thick_sp * (1.0 + exc_in / 100.0 * self.prbs_inner.next_level());
                     let _ = c.set_setpoint(LoopId::Inner, v);
                 }
-                if self.phase != Phase::Step1 && !self.step2_started {
+                if self.phase != Phase::Step1 && !self.step2_started && !self.scenario_modes {
                     if matches!(self.commissioning, Commissioning::Auto { .. }) {
                         let _ = c.set_identification(LoopId::Outer, Some(true), None, true);
                     }
@@ -277,9 +308,9 @@ impl Operator {
                     match r {
                         Ok(_) => {
                             self.step2_started = true;
-                            note("cascade closed: inner CAS, outer AUTO".into());
+                            note(false, "cascade closed: inner CAS, outer AUTO".into());
                         }
-                        Err(e) => note(format!("closing the cascade refused: {e}")),
+                        Err(e) => note(false, format!("closing the cascade refused: {e}")),
                     }
                 }
                 if self.phase == Phase::Step2 {
@@ -291,16 +322,19 @@ impl Operator {
                         });
                         if self.kind == ControllerKind::Pi && c.algorithm() != Algorithm::Pi {
                             match c.set_algorithm(Algorithm::Pi) {
-                                Ok(()) => note(format!(
-                                    "PI cascade SIMC-tuned from the identified models: inner {:?}, outer {:?}",
-                                    c.pi(LoopId::Inner).tuning(),
-                                    c.pi(LoopId::Outer).tuning()
-                                )),
-                                Err(e) => note(format!("PI tuning failed, GPC kept: {e}")),
+                                Ok(()) => note(
+                                    false,
+                                    format!(
+                                        "PI cascade SIMC-tuned from the identified models: inner {:?}, outer {:?}",
+                                        c.pi(LoopId::Inner).tuning(),
+                                        c.pi(LoopId::Outer).tuning()
+                                    ),
+                                ),
+                                Err(e) => note(true, format!("PI tuning failed, GPC kept: {e}")),
                             }
                         }
                         self.phase = Phase::Run;
-                        note("commissioning complete".into());
+                        note(false, "commissioning complete".into());
                     } else if self.step2_started {
                         // As the HMI's experiment: one advance per outer sample (the last step ran
                         // one), so the outer loop sees a PRBS at its own rate rather than a square
@@ -312,16 +346,16 @@ impl Operator {
                 }
             }
             Controller::Single(s) => {
-                if !self.started {
+                if !self.started && !self.scenario_modes {
                     if self.phase != Phase::Run {
                         let _ = s.set_identification(Some(true), true);
                     }
                     match s.set_mode(Mode::Auto) {
                         Ok(()) => {
                             self.started = true;
-                            note("single loop AUTO".into());
+                            note(false, "single loop AUTO".into());
                         }
-                        Err(e) => note(format!("single loop AUTO refused: {e}")),
+                        Err(e) => note(false, format!("single loop AUTO refused: {e}")),
                     }
                 }
                 if !self.started || self.phase == Phase::Run {
@@ -331,7 +365,7 @@ impl Operator {
                     let _ = s.set_setpoint(self.thin_sp);
                     self.models = Some(IdentifiedModels { inner: spec(s.gpc().model()), outer: None });
                     self.phase = Phase::Run;
-                    note("commissioning complete".into());
+                    note(false, "commissioning complete".into());
                 } else {
                     let v = self.thin_sp * (1.0 + exc_out / 100.0 * self.prbs_single.next_level());
                     let _ = s.set_setpoint(v);
@@ -388,6 +422,7 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
         phase: if matches!(scenario.commissioning, Commissioning::Configured) { Phase::Run } else { Phase::Step1 },
         started: false,
         step2_started: false,
+        scenario_modes: false,
         thick_sp: cfg.cascade.inner.setpoint,
         thin_sp: cfg.cascade.outer.setpoint,
         prbs_inner: Prbs::new(scenario.seed ^ 0x1111, 3),
@@ -427,10 +462,20 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
             while let Some(e) = events.next_if(|e| e.at.0 <= now) {
                 let ts = sim.time_s();
                 let judged = apply(&e.action, &mut sim, &mut station, &mut clears, ts, &mut log);
+                if matches!(e.action, Action::Mode { .. }) && !op.scenario_modes && !op.closed() {
+                    op.scenario_modes = true;
+                    log.push(LogEntry::warning(
+                        ts,
+                        "commissioning",
+                        "the scenario sets a mode before the loops were closed: they are not closed automatically"
+                            .into(),
+                    ));
+                }
                 if judged && e.at.0 >= kpi_from {
                     let label = e.action.label();
-                    recovery[1].event(label.clone(), e.at.0);
-                    recovery[0].event(label, e.at.0);
+                    let reach = reach_s(&sim, period);
+                    recovery[1].event(label.clone(), e.at.0, reach[1]);
+                    recovery[0].event(label, e.at.0, reach[0]);
                 }
             }
             clears.retain(|(at, c)| {
@@ -452,16 +497,14 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
                     };
                     match sim.set_disturbances(d) {
                         Ok(()) => {
-                            log.push(LogEntry { t_s: *at, source: "scenario", text: label.into() });
+                            log.push(LogEntry::info(*at, "scenario", label.into()));
                             if *at >= kpi_from {
-                                for r in &mut recovery {
-                                    r.event(label.into(), *at);
+                                for (r, reach) in recovery.iter_mut().zip(reach_s(&sim, period)) {
+                                    r.event(label.into(), *at, reach);
                                 }
                             }
                         }
-                        Err(e) => {
-                            log.push(LogEntry { t_s: *at, source: "scenario", text: format!("{label}: refused: {e}") })
-                        }
+                        Err(e) => log.push(LogEntry::warning(*at, "scenario", format!("{label}: refused: {e}"))),
                     }
                     false
                 } else {
@@ -474,14 +517,14 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
         let (tk, cmd) = station.tick();
         sim.command(cmd);
         for q in &tk.quality {
-            log.push(LogEntry { t_s: t, source: "measurement", text: q.to_string() });
+            log.push(LogEntry::info(t, "measurement", q.to_string()));
         }
         for c in &tk.control {
             if matches!(c, CascadeEvent::ModeForced { .. }) {
                 forced += 1;
             }
             if !matches!(c, CascadeEvent::MeasurementHeld { .. } | CascadeEvent::MeasurementRecovered { .. }) {
-                log.push(LogEntry { t_s: t, source: "control", text: c.to_string() });
+                log.push(LogEntry::info(t, "control", c.to_string()));
             }
         }
         let n = spt as f64;
@@ -548,6 +591,10 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
     // judged with the drum → gauge-1 delay.
     let mv_delay = models.inner.delay;
     let thick_delay = if models.outer.is_some() { models.inner.delay } else { cfg.cascade.inner.model.delay };
+    if op.phase != Phase::Run {
+        log.push(LogEntry::warning(sim.time_s(), "commissioning", "the commissioning did not complete".into()));
+    }
+    let warnings = log.iter().filter(|l| l.warning).cloned().collect();
     let [thin_recovery, thick_recovery] = recovery;
     let report = RunReport {
         scenario: scenario.name.clone(),
@@ -567,10 +614,21 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
         },
         modes_forced: forced,
         models,
+        warnings,
         sim_s: sim.time_s(),
         wall_s: wall.elapsed().as_secs_f64(),
     };
     Ok(RunOutput { report, rows, log })
+}
+
+/// How long a change at the drum takes to be seen, at the speed now (s): plug flow to gauge 2
+/// (thin film) and to gauge 1 (thick sheet), plus one scan. An upper bound for every event (a
+/// stretch step starts nearer gauge 2, a setpoint change is seen at once).
+fn reach_s(sim: &SimLine, scan_s: f64) -> [f64; 2] {
+    let c = sim.config();
+    let v = sim.speed().max(1e-6) / 60.0;
+    let thin = c.stretch_m / v + (c.gauge2_m - c.stretch_m) / (v * c.md_ratio);
+    [thin + scan_s, c.gauge1_m / v + scan_s]
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -611,6 +669,17 @@ fn apply(
             // From where the throughput is now, so an interrupted ramp still takes `over`; never
             // faster than the simulator's fastest ramp.
             let rate = (pct - sim.throughput_offset_pct()).abs() / (over.0 / 60.0);
+            if rate > MAX_RAMP_PCT_PER_MIN {
+                log.push(LogEntry::warning(
+                    t,
+                    "scenario",
+                    format!(
+                        "{}: faster than the simulator's fastest ramp ({MAX_RAMP_PCT_PER_MIN} %/min): it takes {:.1} s",
+                        a.label(),
+                        60.0 * (pct - sim.throughput_offset_pct()).abs() / MAX_RAMP_PCT_PER_MIN
+                    ),
+                ));
+            }
             d.throughput_ramp_pct_per_min = rate.clamp(1e-9, MAX_RAMP_PCT_PER_MIN);
             d.throughput_pct = pct;
         }
@@ -675,10 +744,9 @@ fn apply(
             clears.push((at, which));
         }
     }
-    let text = match &result {
-        Ok(()) => a.label(),
-        Err(e) => format!("{} refused: {e}", a.label()),
-    };
-    log.push(LogEntry { t_s: t, source: "scenario", text });
+    log.push(match &result {
+        Ok(()) => LogEntry::info(t, "scenario", a.label()),
+        Err(e) => LogEntry::warning(t, "scenario", format!("{} refused: {e}", a.label())),
+    });
     result.is_ok() && a.is_disturbance()
 }

@@ -101,14 +101,10 @@ fn acceptance_thresholds_on_shortened_runs() {
         let s = Scenario::load(&f, &base()).unwrap();
         let d = shortened(&s);
         let run = go(&s, ControllerKind::Cgpc, Some(d), false);
-        // Every setpoint event of the library took effect (a refused one would be judged on
-        // nothing; a mode request may be refused, as gauge_faults' operator is while the gauge
-        // is still bad).
-        for l in run
-            .log
-            .iter()
-            .filter(|l| l.source == "scenario" && l.text.contains("setpoint") && l.text.contains("refused"))
-        {
+        // Every event of the library took effect as asked (a refused setpoint would be judged on
+        // nothing); only a mode request may be refused, as gauge_faults' operator is while the
+        // gauge is still bad.
+        for l in run.report.warnings.iter().filter(|l| !(l.source == "scenario" && l.text.contains(" mode "))) {
             failures.push(format!("{name}: {}", l.text));
         }
         let cgpc = run.report;
@@ -119,7 +115,9 @@ fn acceptance_thresholds_on_shortened_runs() {
             // those events are judged at the moment the fault clears.
             for r in &cgpc.recovery {
                 let blocked = name.contains("saturation") && !r.event.contains("cleared") && !r.event.contains("+0%");
-                if !blocked && !r.recovery_s.is_some_and(|t| t <= 1200.0) {
+                // An event the next one follows too soon to judge (a gauge fault cleared after
+                // minutes) is judged with that next one.
+                if !blocked && r.judged && !r.recovery_s.is_some_and(|t| t <= 1200.0) {
                     failures.push(format!("{name}: {} at {} s recovered in {:?}", r.event, r.at_s, r.recovery_s));
                 }
                 if r.overshoot_pct > 1.0 {
@@ -276,4 +274,92 @@ fn a_scenario_ramp_moves_each_controllers_setpoint_at_its_rate() {
         let at = ramp.iter().find(|r| r.t_s >= 7200.0 + 1200.0).unwrap();
         assert!((at.thin_sp_um - 80.0).abs() <= step_um + 1e-9, "{kind:?}: {} at {} s", at.thin_sp_um, at.t_s);
     }
+}
+
+/// A scenario that runs is a scenario that did what it says: a setpoint event just after the
+/// commissioning is applied (not overwritten by the commissioning's last act), and the events
+/// a run refuses or cannot do as asked are in its `warnings`.
+#[test]
+fn a_run_does_what_its_scenario_says_or_warns() {
+    let auto = r#"
+name = "just after"
+duration = "3h"
+seed = 4
+[commissioning]
+mode = "auto"
+step1 = "30min"
+step2 = "30min"
+[[events]]
+at = "3615s"
+kind = "setpoint"
+loop = "outer"
+value = 75.0
+"#;
+    let s = Scenario::from_toml(auto, &base()).unwrap();
+    let out = go(&s, ControllerKind::Cgpc, Some(4200.0), true);
+    let after: Vec<f64> = out.rows.iter().filter(|r| r.t_s > 3630.0).map(|r| r.thin_sp_um).collect();
+    assert!(!after.is_empty() && after.iter().all(|&v| v == 75.0), "{after:?}");
+    assert!(out.report.warnings.is_empty(), "{:?}", out.report.warnings);
+
+    // The inner loop is in CAS: its setpoint is the outer loop's, the event is refused.
+    let refused = r#"
+name = "refused"
+duration = "1h"
+seed = 4
+[commissioning]
+mode = "configured"
+[[events]]
+at = "30min"
+kind = "setpoint"
+loop = "inner"
+value = 1000.0
+[[events]]
+at = "40min"
+kind = "throughput_ramp"
+pct = -20.0
+over = "1s"
+"#;
+    let s = Scenario::from_toml(refused, &base()).unwrap();
+    let r = go(&s, ControllerKind::Cgpc, None, false).report;
+    let texts: Vec<&str> = r.warnings.iter().map(|w| w.text.as_str()).collect();
+    assert_eq!(texts.len(), 2, "{texts:?}");
+    assert!(texts[0].starts_with("inner setpoint 1000 refused"), "{texts:?}");
+    assert!(texts[1].contains("fastest ramp (100 %/min): it takes 12.0 s"), "{texts:?}");
+    assert!(r.warnings.iter().all(|w| w.warning));
+
+    // An operator's MAN before the automatic start closed the loops stands.
+    let man = r#"
+name = "early MAN"
+duration = "1h"
+seed = 4
+[commissioning]
+mode = "configured"
+[[events]]
+at = "10s"
+kind = "mode"
+loop = "outer"
+mode = "MAN"
+"#;
+    let s = Scenario::from_toml(man, &base()).unwrap();
+    let out = go(&s, ControllerKind::Cgpc, None, true);
+    assert!(out.rows.iter().all(|r| r.outer_mode == Mode::Man), "the automatic start closed the outer loop");
+    assert_eq!(out.report.warnings.len(), 1, "{:?}", out.report.warnings);
+    assert!(out.report.warnings[0].text.contains("not closed automatically"));
+}
+
+/// An event after the run's last sample, or a run no longer than the commissioning plus one
+/// sample, is refused when the scenario loads, naming the key.
+#[test]
+fn a_scenario_whose_run_cannot_reach_an_event_is_refused() {
+    let with = |extra: &str, duration: &str| {
+        let text = format!(
+            "name = \"t\"\nduration = \"{duration}\"\nseed = 1\n[commissioning]\nmode = \"auto\"\nstep1 = \"20min\"\nstep2 = \"20min\"\n{extra}"
+        );
+        Scenario::from_toml(&text, &base()).map(|_| ()).map_err(|e| e.key)
+    };
+    let late = "[[events]]\nat = \"3605s\"\nkind = \"throughput_step\"\npct = 1.0\n";
+    assert_eq!(with(late, "3610s"), Err("events[0].at".into()), "the last sample is at 3600 s");
+    assert_eq!(with(late, "3620s"), Ok(()));
+    assert_eq!(with("", "2410s"), Err("duration".into()), "commissioning 2400 s + one 15 s sample");
+    assert_eq!(with("", "2415.5s"), Ok(()));
 }

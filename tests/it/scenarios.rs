@@ -240,29 +240,49 @@ fn scenario_rules_that_protect_the_run() {
 }
 
 #[test]
+fn commissioning_steps_are_whole_samples_and_the_seed_is_the_scenarios() {
+    let auto = |step2: &str| format!("[commissioning]\nmode = \"auto\"\nstep1 = \"20min\"\nstep2 = \"{step2}\"\n");
+    let text = |extra: &str| format!("name = \"t\"\nduration = \"2h\"\nseed = 3\n{extra}");
+    let e = Scenario::from_toml(&text(&auto("1207s")), &base()).unwrap_err();
+    assert_eq!(e.key, "commissioning.step2", "{}", e.message);
+    assert!(e.message.contains("whole number of inner samples (15 s)"), "{}", e.message);
+    assert!(Scenario::from_toml(&text(&auto("1215s")), &base()).is_ok());
+    let (key, msg) = key_of("[config.sim]\nseed = 99\n");
+    assert_eq!(key, "config.sim.seed", "{msg}");
+}
+
+#[test]
 fn recovery_is_the_first_time_the_film_is_back_and_stays() {
     use filmline::runner::kpi::RecoveryTracker;
     let mut r = RecoveryTracker::new(1.0, 60.0);
-    r.event("a".into(), 0.0);
-    r.event("b".into(), 0.0); // same instant: one window
+    r.event("a".into(), 0.0, 10.0);
+    r.event("b".into(), 0.0, 10.0); // same instant: one window
     for (t, e) in
         [(15.0, 3.0), (30.0, 0.5), (45.0, 0.2), (60.0, 0.1), (75.0, 0.0), (90.0, 0.3), (105.0, 2.0), (120.0, 0.0)]
     {
         r.sample(t, e);
     }
-    r.event("c".into(), 200.0);
-    for t in [215.0, 230.0] {
+    r.event("c".into(), 200.0, 15.0);
+    for t in [215.0, 230.0, 245.0, 260.0, 275.0] {
         r.sample(t, 0.1);
     }
-    r.event("d".into(), 300.0);
+    r.event("d".into(), 300.0, 15.0);
     r.sample(315.0, -2.0);
+    // In the band, but the next event comes before it could be seen at the gauge and held.
+    r.event("e".into(), 400.0, 30.0);
+    for t in [415.0, 430.0, 445.0, 460.0, 475.0] {
+        r.sample(t, 0.1);
+    }
+    r.event("f".into(), 490.0, 30.0);
     let out = r.finish();
-    assert_eq!(out.len(), 3);
+    assert_eq!(out.len(), 5);
     assert_eq!(out[0].event, "a + b");
     assert_eq!(out[0].recovery_s, Some(30.0), "latched at the first stretch that held 60 s");
     assert_eq!(out[0].max_dev_pct, 3.0);
-    assert_eq!(out[1].recovery_s, Some(0.0), "never left the band");
-    assert_eq!(out[2].recovery_s, None);
+    assert_eq!((out[1].recovery_s, out[1].judged), (Some(0.0), true), "never left the band in 75 s ≥ 15 + 60");
+    assert_eq!((out[2].recovery_s, out[2].judged), (None, true), "left the band and never came back");
+    assert_eq!((out[3].recovery_s, out[3].judged), (None, false), "75 s < 30 s to the gauge + 60 s hold");
+    assert_eq!((out[4].recovery_s, out[4].judged), (None, false), "no sample after it");
 }
 
 #[test]
