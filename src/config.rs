@@ -175,6 +175,23 @@ impl Config {
         for (name, c) in [("thick", self.gauges.thick), ("thin", self.gauges.thin)] {
             c.validate().map_err(|(f, m)| ConfigError::new(format!("gauges.{name}.{f}"), m))?;
         }
+        // The line at its starting point is one the gauges can read: a simulator whose sheet
+        // falls outside a gauge's plausible range has every scan rejected, and the loops would
+        // sit in MAN without a word.
+        let sim = &self.sim;
+        let thick_um = sim.cast_thickness_um(sim.throughput_kg_per_h, sim.speed_initial_m_per_min);
+        let thin_um = thick_um / (sim.md_ratio * sim.td_ratio);
+        for (name, h, c) in [("thick", thick_um, self.gauges.thick), ("thin", thin_um, self.gauges.thin)] {
+            if !(c.range_min_um..=c.range_max_um).contains(&h) {
+                return Err(ConfigError::new(
+                    "sim.speed_initial_m_per_min",
+                    format!(
+                        "the simulated line starts at {h:.1} µm {name}, outside gauges.{name}'s plausible range [{}, {}] µm (throughput, width, density, speed and stretch ratios do not fit the gauges)",
+                        c.range_min_um, c.range_max_um
+                    ),
+                ));
+            }
+        }
         Cascade::new(self.cascade.clone(), self.sim.speed_initial_m_per_min)
             .map_err(|e| control_error("cascade", &e, &self.cascade))?;
         for (key, v) in [("sim.noise_thick_um", self.sim.noise_thick_um), ("sim.noise_thin_um", self.sim.noise_thin_um)]

@@ -148,6 +148,11 @@ impl SimConfig {
                 return err(f, "must be finite and ≥ 0");
             }
         }
+        for (f, v) in [("md_ratio", self.md_ratio), ("td_ratio", self.td_ratio)] {
+            if !(v >= 1.0) {
+                return err(f, "must be ≥ 1: a stretcher stretches the sheet");
+            }
+        }
         if !(self.speed_max_m_per_min > self.speed_min_m_per_min) || !self.speed_max_m_per_min.is_finite() {
             return err("speed_max_m_per_min", "must be finite and above speed_min_m_per_min");
         }
@@ -536,9 +541,17 @@ impl SimLine {
         }
         let sigma = self.dist.throughput_walk_pct_per_sqrt_h;
         if sigma > 0.0 {
+            // Ornstein–Uhlenbeck with τ, exact over the step whatever τ:
+            // w ← w·e^(−dt/τ) + σ·√(τ/7200 · (1 − e^(−2dt/τ)))·N, σ in %/√h, so the stationary
+            // spread is σ·√(τ/7200) (→ σ·√(dt/3600) per step for dt ≪ τ); τ = 0: a plain walk.
             let tau = self.dist.throughput_walk_tau_s;
-            let revert = if tau > 0.0 { -self.walk_pct * dt / tau } else { 0.0 };
-            let w = self.walk_pct + revert + sigma * (dt / 3600.0).sqrt() * self.process_rng.normal();
+            let n = self.process_rng.normal();
+            let w = if tau > 0.0 {
+                let a = (-dt / tau).exp();
+                self.walk_pct * a + sigma * (tau / 7200.0 * (1.0 - a * a)).sqrt() * n
+            } else {
+                self.walk_pct + sigma * (dt / 3600.0).sqrt() * n
+            };
             self.walk_pct = w.clamp(-MAX_OFFSET_PCT, MAX_OFFSET_PCT);
         } else if self.walk_pct != 0.0 {
             // Walk switched off: the throughput stays where the walk left it, as a real one would

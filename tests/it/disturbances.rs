@@ -103,6 +103,26 @@ fn the_random_walk_is_seeded_and_mean_reverting() {
     assert!(var.sqrt() > 0.25 && var.sqrt() < 1.2, "σ = {}", var.sqrt());
 }
 
+/// A time constant shorter than the simulator's step (0.23 s) is a fast, small wobble, not an
+/// explosion (an explicit Euler update flips sign and grows once dt > 2τ).
+#[test]
+fn a_random_walk_faster_than_the_step_stays_at_its_stationary_spread() {
+    let mut line = SimLine::new(SimConfig { seed: 5, ..quiet() }).unwrap();
+    set(&mut line, |d| {
+        d.throughput_walk_pct_per_sqrt_h = 20.0;
+        d.throughput_walk_tau_s = 0.05;
+    });
+    let mut q = Vec::new();
+    for _ in 0..20_000 {
+        advance(&mut line, 1);
+        q.push(line.throughput_kg_per_h() / 30.0 - 100.0);
+    }
+    // Stationary σ: 20 · √(0.05 / 7200) ≈ 0.053 %.
+    let sd = (q.iter().map(|v| v * v).sum::<f64>() / q.len() as f64).sqrt();
+    assert!(sd > 0.04 && sd < 0.065, "σ = {sd}");
+    assert!(q.iter().all(|v| v.abs() < 0.5), "worst {}", q.iter().fold(0.0_f64, |m, v| m.max(v.abs())));
+}
+
 #[test]
 fn gauge_faults_show_on_the_gauge_only() {
     let mut line = SimLine::new(SimConfig::default()).unwrap();

@@ -165,6 +165,9 @@ fn impossible_values_are_refused_naming_the_key() {
         ("[noise]\nthick_gauge_um = -1.0\n", "noise.thick_gauge_um"),
         ("[noise]\nsurge_amplitude_pct = 1.0\n", "noise.surge_period_s"),
         ("[config.sim]\nmd_ratio = -3.4\n", "config.sim.md_ratio"),
+        // A "stretcher" that thickens, and a line whose sheet no gauge range holds.
+        ("[config.sim]\nmd_ratio = 0.2\n", "config.sim.md_ratio"),
+        ("[config.sim]\nthroughput_kg_per_h = 30.0\n", "config.sim.speed_initial_m_per_min"),
         ("[config.cascade.inner]\nout_max = 10.0\n", "config.cascade.inner.out_max"),
         ("[config.cascade.outer.tuning]\nnu = 0\n", "config.cascade.outer.nu"),
         ("[config.gauges.thin]\njump_max_pct = 0.0\n", "config.gauges.thin.jump_max_pct"),
