@@ -380,11 +380,15 @@ impl Loop {
         &self.cfg.scaling
     }
 
-    /// Records a sample into controller and identifier histories.
+    /// Records a sample into controller and identifier histories. `u_known`: `u_applied` is
+    /// what the line did; otherwise (a stand-in: the last command, a held thick-sheet mean) the
+    /// controller history still takes it, but the identifier sees a break, so neither the
+    /// stand-in's zero move nor the lumped move after it is learnt as the plant's.
     pub(super) fn observe(
         &mut self,
         pv: Option<f64>,
         u_applied: f64,
+        u_known: bool,
         inhibit: Option<SkipReason>,
         algorithm: Algorithm,
         events: &mut Vec<CascadeEvent>,
@@ -414,7 +418,7 @@ impl Loop {
             let _ = self.gpc.observe(self.s().pv_to_pct(held), u_pct);
         }
         let y_pct = pv.map(|v| self.s().pv_to_pct(v));
-        let r = *self.ident.update(y_pct, u_pct, inhibit);
+        let r = *self.ident.update(y_pct, if u_known { u_pct } else { f64::NAN }, inhibit);
         self.report.ident = r;
         if r.accepted {
             self.rejected_run = false;
@@ -1158,7 +1162,8 @@ impl Cascade {
             _ if self.inner.report.saturated != Saturation::None => Some(SkipReason::Saturated),
             _ => None,
         };
-        self.inner.observe(input.thick_um, u_app, inner_inhibit, self.algorithm, &mut self.report.events);
+        let u_known = input.speed_applied.is_finite();
+        self.inner.observe(input.thick_um, u_app, u_known, inner_inhibit, self.algorithm, &mut self.report.events);
 
         // ---- Outer: window of M thin-film scans (and the thick sheet under gauge 1 meanwhile).
         if let (true, Some(v)) = (self.inner.pv_good, self.inner.pv) {
@@ -1337,28 +1342,26 @@ impl Cascade {
             (_, Saturation::None, Saturation::None) => None,
             _ => Some(SkipReason::Saturated),
         };
-        // The outer GPC's model input is the thick sheet actually delivered (the window mean at
+        // The outer model's input is the thick sheet actually delivered (the window mean at
         // gauge 1), not the setpoint: a thick-sheet transient the inner loop is already removing
         // is then predicted to pass through the thin film and is not corrected a second time.
         // The inner loop's remaining error is a known step of the input now (`pending`): it will
         // bring the thick sheet to the setpoint in force. PI has no predictor to tell it this and
-        // keeps the setpoint as its input.
+        // acts from the setpoint (`u1_applied`), but the GPC history and the identifier take the
+        // thick sheet under PI too, so a switch back to GPC finds no false step in them.
         // Without good thick-sheet scans in the window the last mean is held (switching to the
-        // setpoint would put a false step into the history) and identification skips the sample.
+        // setpoint would put a false step into the history) and the identifier sees a break.
         if thick_mean.is_some() {
             self.last_thick_mean = thick_mean;
         }
-        let u1_hist = match (self.algorithm, thick_mean.or(self.last_thick_mean)) {
-            (Algorithm::Gpc, Some(m)) => m,
-            _ => u1_applied,
-        };
+        let u1_hist = thick_mean.or(self.last_thick_mean).unwrap_or(u1_applied);
         let inhibit = match inhibit {
-            None if self.algorithm == Algorithm::Gpc && thick_mean.is_none() => Some(SkipReason::BadData),
+            None if thick_mean.is_none() => Some(SkipReason::BadData),
             other => other,
         };
         let so = self.outer.cfg.scaling;
         let pending_pct = so.out_to_pct(u1_applied) - so.out_to_pct(u1_hist);
-        self.outer.observe(mean, u1_hist, inhibit, self.algorithm, &mut self.report.events);
+        self.outer.observe(mean, u1_hist, thick_mean.is_some(), inhibit, self.algorithm, &mut self.report.events);
         self.outer.report.ran = true;
         if self.modes.outer != Mode::Auto || self.modes.inner != Mode::Cas {
             self.outer.report.solve = None;

@@ -178,7 +178,8 @@ impl SingleLoop {
             _ if self.lp.report.saturated != Saturation::None => Some(SkipReason::Saturated),
             _ => None,
         };
-        self.lp.observe(thin_um, u_app, inhibit, self.algorithm, &mut self.events);
+        let u_known = speed_applied.is_finite();
+        self.lp.observe(thin_um, u_app, u_known, inhibit, self.algorithm, &mut self.events);
         let rate = self.lp.cfg.out_rate_max;
         // Held while the measurement is bad or the drum saturated, as in the cascade.
         let hold = self.lp.ramp_held();

@@ -604,3 +604,68 @@ fn a_ramp_waits_while_the_drum_cannot_follow_and_goes_on_when_it_can() {
     run(&mut line, &mut c, 40);
     assert_eq!((c.setpoint(LoopId::Inner), c.ramp(LoopId::Inner)), (target, None), "then goes on to its target");
 }
+
+/// A window with too few good thick-sheet scans holds the outer model's input at the last mean.
+/// The identifier must see that as a break, not learn the held zero move (and then two windows'
+/// change lumped into one) as the plant's: after it, it warms up again.
+#[test]
+fn a_held_thick_mean_is_a_break_for_the_outer_identifier() {
+    use filmline::control::rls::SkipReason;
+    let (mut line, mut c) = commissioned(Algorithm::Gpc);
+    c.set_setpoint(LoopId::Outer, 84.0).unwrap();
+    for _ in 0..6 {
+        step_until_outer_runs(&mut line, &mut c);
+    }
+    // Five of the window's eight thick-sheet scans are bad (at most two in a row, so
+    // the inner loop holds rather than sheds): no thick mean.
+    for k in 0..8 {
+        let thick = if k % 2 == 0 || k == 7 { None } else { Some(line.thick_um()) };
+        let thin = Some(line.thin_um());
+        line.step_with(&mut c, thick, thin);
+    }
+    assert!(c.report().outer.ran);
+    assert_eq!(c.modes().outer, Mode::Auto);
+    assert_eq!(c.report().outer.ident.skipped, Some(SkipReason::BadData));
+    step_until_outer_runs(&mut line, &mut c);
+    assert_eq!(c.report().outer.ident.skipped, Some(SkipReason::WarmUp), "{:?}", c.report().outer.ident);
+}
+
+/// A drive that gives no read-back: the inner loop goes on from its last command, but the
+/// identifier does not take that command as what the drum did.
+#[test]
+fn a_missing_speed_read_back_is_a_break_for_the_inner_identifier() {
+    use filmline::control::cascade::CascadeInput;
+    use filmline::control::rls::SkipReason;
+    let (mut line, mut c) = commissioned(Algorithm::Gpc);
+    run(&mut line, &mut c, 40);
+    let r = c.step(CascadeInput {
+        thick_um: Some(line.thick_um()),
+        thin_um: Some(line.thin_um()),
+        speed_applied: f64::NAN,
+    });
+    assert_eq!(r.inner.ident.skipped, Some(SkipReason::BadData));
+    line.step(&mut c);
+    assert_eq!(c.report().inner.ident.skipped, Some(SkipReason::WarmUp));
+}
+
+/// Under PI the outer loop acts from its setpoint, but the GPC history and the identifier take
+/// the thick sheet delivered, as under GPC: a switch back to GPC finds no false step.
+#[test]
+fn under_pi_the_outer_history_takes_the_thick_sheet_delivered() {
+    let (mut line, mut c) = commissioned(Algorithm::Gpc);
+    run(&mut line, &mut c, 8 * 10);
+    c.set_algorithm(Algorithm::Pi).unwrap();
+    step_until_outer_runs(&mut line, &mut c);
+    // A thick-sheet disturbance the inner loop is still removing: delivered ≠ followed.
+    line.thick_disturbance_pct = 2.0;
+    let mut scans = Vec::new();
+    for _ in 0..8 {
+        scans.push(line.thick_um());
+        line.step(&mut c);
+    }
+    assert!(c.report().outer.ran);
+    let mean = scans.iter().sum::<f64>() / scans.len() as f64;
+    let followed = c.report().inner.working_sp;
+    assert!((mean - followed).abs() > 1.0, "the test needs a tracking error: {mean} vs {followed}");
+    assert_abs_diff_eq!(c.report().outer.u_applied, mean, epsilon = 1e-9);
+}
