@@ -170,7 +170,8 @@ pub enum SolveStatus {
     Unconstrained,
     /// The QP was solved with at least one constraint active.
     Constrained,
-    /// The QP failed (should not happen); a feasible move towards the limits was used.
+    /// The QP failed (should not happen): the unconstrained moves were used, made feasible one
+    /// at a time ([`clip_moves`]), so the output still heads for the optimum.
     Fallback,
 }
 
@@ -562,28 +563,12 @@ impl Gpc {
     /// Sets up and solves the QP; leaves the moves in `x`.
     fn solve_constrained(&mut self, u_prev: f64, dlo: f64, dhi: f64) -> (SolveStatus, usize, usize) {
         let nu = self.tuning.nu;
-        let c = self.constraints;
         self.qp.clear();
-        // Amplitude bounds, narrowed to what is reachable under the rate limit so the problem is
-        // always feasible: when u(t−1) lies outside [u_min, u_max] the plan returns as fast as
-        // the rate limit allows.
-        let mut u = u_prev;
+        let (lo, hi) = reachable_bands(self.constraints, u_prev, dlo, dhi, nu);
+        // Feasible start: greedy moves into the bands.
+        clip_moves(u_prev, &[0.0; MAX_NU][..nu], &lo[..nu], &hi[..nu], dlo, dhi, &mut self.x[..nu]);
         for i in 0..nu {
-            let steps = (i + 1) as f64;
-            let (reach_lo, reach_hi) = (u_prev + steps * dlo, u_prev + steps * dhi);
-            let (mut lo, mut hi) = (c.u_min.max(reach_lo), c.u_max.min(reach_hi));
-            if lo > hi {
-                if c.u_max < reach_lo {
-                    (lo, hi) = (reach_lo, reach_lo);
-                } else {
-                    (lo, hi) = (reach_hi, reach_hi);
-                }
-            }
-            // Feasible start: greedy move into the band.
-            let target = u.clamp(lo, hi);
-            let step = (target - u).clamp(dlo, dhi);
-            u += step;
-            self.x[i] = step;
+            let (lo, hi) = (lo[i], hi[i]);
             if dhi.is_finite() {
                 let _ = self.qp.push(dhi, |r| r[i] = 1.0);
             }
@@ -600,19 +585,103 @@ impl Gpc {
         for i in 0..nu {
             self.neg_rhs[i] = -self.rhs[i];
         }
-        let fallback = {
-            let mut f = [0.0_f64; MAX_NU];
-            f[..nu].copy_from_slice(&self.x[..nu]);
-            f
-        };
         let d = &self.design;
         match self.qp.solve(&d.h[..nu * nu], &d.l[..nu * nu], &self.neg_rhs[..nu], &mut self.x[..nu]) {
             Ok(info) if info.active == 0 => (SolveStatus::Unconstrained, 0, info.iterations),
             Ok(info) => (SolveStatus::Constrained, info.active, info.iterations),
             Err(_) => {
-                self.x[..nu].copy_from_slice(&fallback[..nu]);
+                // The unconstrained optimum H⁻¹·rhs, made feasible move by move.
+                let mut unconstrained = [0.0_f64; MAX_NU];
+                unconstrained[..nu].copy_from_slice(&self.rhs[..nu]);
+                cholesky_solve(&d.l[..nu * nu], nu, &mut unconstrained[..nu]);
+                clip_moves(u_prev, &unconstrained[..nu], &lo[..nu], &hi[..nu], dlo, dhi, &mut self.x[..nu]);
                 (SolveStatus::Fallback, 0, 0)
             }
         }
+    }
+}
+
+/// The amplitude band of each planned input u(t+i), i = 0 … nu−1, narrowed to what the rate
+/// limits `[dlo, dhi]` reach from `u_prev` in i+1 moves, so the QP is always feasible: when
+/// u(t−1) lies outside `[u_min, u_max]` the band is the point the plan reaches returning as fast
+/// as the rate limit allows.
+fn reachable_bands(c: Constraints, u_prev: f64, dlo: f64, dhi: f64, nu: usize) -> ([f64; MAX_NU], [f64; MAX_NU]) {
+    let (mut lo, mut hi) = ([0.0; MAX_NU], [0.0; MAX_NU]);
+    for i in 0..nu {
+        let steps = (i + 1) as f64;
+        let (reach_lo, reach_hi) = (u_prev + steps * dlo, u_prev + steps * dhi);
+        (lo[i], hi[i]) = (c.u_min.max(reach_lo), c.u_max.min(reach_hi));
+        if lo[i] > hi[i] {
+            let point = if c.u_max < reach_lo { reach_lo } else { reach_hi };
+            (lo[i], hi[i]) = (point, point);
+        }
+    }
+    (lo, hi)
+}
+
+/// Moves `want` (Δu per sample from `u_prev`) made feasible one at a time: the input each move
+/// aims at is clipped into its band `[lo[i], hi[i]]` ([`reachable_bands`]), then the move into
+/// the rate limits `[dlo, dhi]`. From anywhere in band i−1, band i lies within one rate step, so
+/// every move and every input meets the QP's constraints; moves that already do are kept as
+/// they are. `want` all zero gives the greedy start (each input moved just into its band).
+pub fn clip_moves(u_prev: f64, want: &[f64], lo: &[f64], hi: &[f64], dlo: f64, dhi: f64, out: &mut [f64]) {
+    let mut u = u_prev;
+    for i in 0..want.len() {
+        let target = (u + want[i]).clamp(lo[i], hi[i]);
+        let step = (target - u).clamp(dlo, dhi);
+        u += step;
+        out[i] = step;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    proptest! {
+        /// Whatever the moves asked for, the clipped plan meets every constraint of the QP, and
+        /// a plan that already did is left alone.
+        #[test]
+        fn clipped_moves_are_feasible_and_feasible_moves_are_kept(
+            u_prev in -20.0..20.0_f64,
+            u_min in -10.0..0.0_f64,
+            width in 0.1..20.0_f64,
+            du_max in 0.05..5.0_f64,
+            want in proptest::collection::vec(-30.0..30.0_f64, 1..=MAX_NU),
+        ) {
+            let c = Constraints { u_min, u_max: u_min + width, du_max };
+            let nu = want.len();
+            let (lo, hi) = reachable_bands(c, u_prev, -du_max, du_max, nu);
+            let mut out = [0.0; MAX_NU];
+            clip_moves(u_prev, &want, &lo[..nu], &hi[..nu], -du_max, du_max, &mut out[..nu]);
+            let (mut u, mut u_want, mut feasible) = (u_prev, u_prev, true);
+            for i in 0..nu {
+                prop_assert!(out[i].abs() <= du_max + 1e-12, "move {i}: {}", out[i]);
+                u += out[i];
+                prop_assert!(u >= lo[i] - 1e-9 && u <= hi[i] + 1e-9, "input {i}: {u} outside [{}, {}]", lo[i], hi[i]);
+                u_want += want[i];
+                feasible &= want[i].abs() <= du_max && u_want >= lo[i] && u_want <= hi[i];
+            }
+            if feasible {
+                for i in 0..nu {
+                    prop_assert!((out[i] - want[i]).abs() < 1e-9, "feasible move {i} changed");
+                }
+            }
+        }
+    }
+
+    /// The fallback heads for the optimum: with the input inside its limits a greedy start is
+    /// no move at all, the clipped optimum moves at the rate limit towards it.
+    #[test]
+    fn the_clipped_optimum_moves_where_the_greedy_start_does_not() {
+        let c = Constraints { u_min: -10.0, u_max: 10.0, du_max: 0.5 };
+        let (lo, hi) = reachable_bands(c, 0.0, -0.5, 0.5, 2);
+        let mut greedy = [1.0; 2];
+        clip_moves(0.0, &[0.0, 0.0], &lo[..2], &hi[..2], -0.5, 0.5, &mut greedy);
+        assert_eq!(greedy, [0.0, 0.0]);
+        let mut plan = [0.0; 2];
+        clip_moves(0.0, &[3.0, 1.0], &lo[..2], &hi[..2], -0.5, 0.5, &mut plan);
+        assert_eq!(plan, [0.5, 0.5]);
     }
 }
