@@ -175,14 +175,14 @@ impl Config {
         for (name, c) in [("thick", self.gauges.thick), ("thin", self.gauges.thin)] {
             c.validate().map_err(|(f, m)| ConfigError::new(format!("gauges.{name}.{f}"), m))?;
         }
-        // The line at its starting point is one the gauges can read: a simulator whose sheet
-        // falls outside a gauge's plausible range has every scan rejected, and the loops would
-        // sit in MAN without a word.
+        // The simulated line at its starting point is one the gauges can read: a simulator whose
+        // sheet falls outside a gauge's plausible range has every scan rejected, and the loops
+        // would sit in MAN without a word. (A CAN line uses none of these figures.)
         let sim = &self.sim;
         let thick_um = sim.cast_thickness_um(sim.throughput_kg_per_h, sim.speed_initial_m_per_min);
         let thin_um = thick_um / (sim.md_ratio * sim.td_ratio);
         for (name, h, c) in [("thick", thick_um, self.gauges.thick), ("thin", thin_um, self.gauges.thin)] {
-            if !(c.range_min_um..=c.range_max_um).contains(&h) {
+            if sv.line == "sim" && !(c.range_min_um..=c.range_max_um).contains(&h) {
                 return Err(ConfigError::new(
                     "sim.speed_initial_m_per_min",
                     format!(

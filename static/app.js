@@ -20,6 +20,8 @@ const S = {
   // How many events the list shows: one page, and one more per "Older events".
   evShown: 300,
   evSince: 0,          // where the first page of the event list starts (ms)
+  evGen: 0,            // bumped by each first-page load: an older page asked before it is dropped
+  evOlderBusy: false,  // an older page is on its way
   epoch: 0,            // +1 on every disconnect: a confirmation opened before one is void
   statusPromise: null, // the status fetch in flight
   statusNext: null,    // the one queued after it
@@ -537,6 +539,7 @@ function escapeHtml(t) {
 
 async function loadEvents() {
   const kind = $("#ev-kind").value;
+  S.evGen += 1;
   try {
     const since = (S.snap ? S.snap.t_ms : Date.now()) - 7 * 86400e3;
     const rows = await api("GET", `/api/v1/events?limit=${S.evPage}&order=desc${kind ? "&kind=" + kind : ""}&since=${encodeURIComponent(iso(since))}`);
@@ -558,14 +561,20 @@ async function loadEvents() {
 /// server goes on after that event by (time, id), so events sharing a millisecond are not
 /// skipped or listed twice.
 async function loadOlderEvents() {
+  if (S.evOlderBusy) return; // a second click would ask for the same page again
   const kind = $("#ev-kind").value;
+  const gen = S.evGen;
   const stored = S.events.filter((e) => e.id && (!kind || e.kind === kind));
   const last = stored[stored.length - 1];
+  S.evOlderBusy = true;
   try {
     // None listed: the events before the first page's seven days.
     const q = last ? `&after=${last.id}` : `&since=${encodeURIComponent(iso(0))}&until=${encodeURIComponent(iso(S.evSince - 1))}`;
     const rows = await api("GET", `/api/v1/events?limit=${S.evPage}&order=desc${kind ? "&kind=" + kind : ""}${q}`);
-    const known = new Set(stored.map((e) => e.id));
+    // The list was loaded afresh (refresh, another kind) meanwhile: this page belongs to the
+    // old one, and appending it would leave a gap.
+    if (gen !== S.evGen || kind !== $("#ev-kind").value) return;
+    const known = new Set(S.events.filter((e) => e.id).map((e) => e.id));
     S.events = S.events.concat(rows.filter((e) => !known.has(e.id)));
     S.evShown = S.events.filter((e) => !kind || e.kind === kind).length;
     $("#ev-msg").textContent = "";
@@ -573,6 +582,8 @@ async function loadOlderEvents() {
     renderEvents();
   } catch (e) {
     $("#ev-msg").textContent = `the older events could not be loaded: ${e.message}`;
+  } finally {
+    S.evOlderBusy = false;
   }
 }
 

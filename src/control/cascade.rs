@@ -222,7 +222,8 @@ pub struct LoopReport {
     pub ran: bool,
     /// The input the loop's model and identifier recorded with this sample's measurement, the
     /// input applied during the sample before (inner: the drum speed the line applied; outer:
-    /// the thick sheet delivered in the window on GPC, the setpoint followed on PI).
+    /// the thick sheet delivered in the window, on GPC and PI alike; the last such mean while a
+    /// window has too few good gauge-1 scans, the setpoint followed before there was one).
     pub u_applied: f64,
 }
 

@@ -172,10 +172,7 @@ impl Db {
 /// Tag names of the sample history (`GET /history?tags=…`).
 pub const TAGS: [(&str, &str); 16] = [
     ("outer.pv", "thin film as the outer loop uses it: the mean of its last window of scans (µm)"),
-    (
-        "outer.u",
-        "outer loop's model input at each outer sample: thick sheet delivered (GPC), setpoint followed (PI) (µm)",
-    ),
+    ("outer.u", "outer loop's model input at each outer sample: thick sheet delivered in the window (µm)"),
     ("thin.scan", "thin film, gauge 2's latest good scan mean (µm)"),
     ("outer.sp", "thin-film setpoint (µm)"),
     ("outer.out", "outer output: thick-sheet setpoint asked for (µm)"),

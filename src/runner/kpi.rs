@@ -107,9 +107,9 @@ pub struct Recovery {
     /// same instant share one entry.
     pub recovery_s: Option<f64>,
     /// The window until the next event or the end was long enough to see the event at the gauge
-    /// and hold (its transport delay plus the hold time), or the film left the band in it: a
-    /// film that stayed in the band for a shorter window is not "recovered in 0 s", it was
-    /// never seen to be disturbed.
+    /// and hold (its transport delay plus the hold time), or the film was seen to recover in it:
+    /// a film that stayed in the band for a shorter window is not "recovered in 0 s", nor one
+    /// still out of it "not recovered"; neither was seen to the end.
     pub judged: bool,
     /// Worst deviation until the next event (% of setpoint).
     pub max_dev_pct: f64,
@@ -200,7 +200,10 @@ impl RecoveryTracker {
 
     fn close(&mut self) {
         if let Some(o) = self.current.take() {
-            let judged = o.left || o.last_t - o.at_s >= o.reach_s + self.hold_s - 1e-9;
+            // Recovered (or never left) is only known once the window covered the reach and the
+            // hold; a recovery seen within it counts whatever the window.
+            let long_enough = o.last_t - o.at_s >= o.reach_s + self.hold_s - 1e-9;
+            let judged = o.recovered_at.is_some() || long_enough;
             let recovery_s = match (o.left, judged) {
                 (true, _) => o.recovered_at.map(|since| since - o.at_s),
                 (false, true) => Some(0.0),

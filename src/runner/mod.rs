@@ -231,9 +231,11 @@ struct Operator {
     phase: Phase,
     started: bool,
     step2_started: bool,
-    /// A scenario mode event came before the automatic start had closed the loops: the
-    /// scenario's modes stand, the automatic start stops.
+    /// A scenario mode event changed a mode before the automatic start had closed the loops:
+    /// the scenario's modes stand, the automatic start stops.
     scenario_modes: bool,
+    /// The PI cascade of a configured run has been selected (or its tuning failed, warned).
+    pi_tried: bool,
     thick_sp: f64,
     thin_sp: f64,
     prbs_inner: Prbs,
@@ -272,12 +274,15 @@ impl Operator {
         };
         match st.controller_mut() {
             Controller::Cascade(c) => {
-                if !self.started && !self.scenario_modes {
-                    if self.kind == ControllerKind::Pi && self.commissioning == Commissioning::Configured {
-                        if let Err(e) = c.set_algorithm(Algorithm::Pi) {
-                            note(true, format!("PI tuning failed: {e}"));
-                        }
+                // Whatever the modes: a run labelled PI runs PI, or says why not.
+                if self.kind == ControllerKind::Pi && self.commissioning == Commissioning::Configured && !self.pi_tried
+                {
+                    self.pi_tried = true;
+                    if let Err(e) = c.set_algorithm(Algorithm::Pi) {
+                        note(true, format!("PI tuning failed, GPC kept: {e}"));
                     }
+                }
+                if !self.started && !self.scenario_modes {
                     if self.phase == Phase::Step1 {
                         let _ = c.set_identification(LoopId::Inner, Some(true), None, true);
                     }
@@ -423,6 +428,7 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
         started: false,
         step2_started: false,
         scenario_modes: false,
+        pi_tried: false,
         thick_sp: cfg.cascade.inner.setpoint,
         thin_sp: cfg.cascade.outer.setpoint,
         prbs_inner: Prbs::new(scenario.seed ^ 0x1111, 3),
@@ -461,8 +467,16 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
             let now = sim.time_s() + 1e-9;
             while let Some(e) = events.next_if(|e| e.at.0 <= now) {
                 let ts = sim.time_s();
-                let judged = apply(&e.action, &mut sim, &mut station, &mut clears, ts, &mut log);
-                if matches!(e.action, Action::Mode { .. }) && !op.scenario_modes && !op.closed() {
+                let modes_before = modes_of(&station);
+                let (accepted, judged) = apply(&e.action, &mut sim, &mut station, &mut clears, ts, &mut log);
+                // A mode event the controller accepted that changed a mode, or asked for MAN (an
+                // operator holding a loop open), takes the modes from the automatic start; a
+                // refused one or a no-op (the single loop's inner AUTO) does not.
+                let takes_modes = match e.action {
+                    Action::Mode { mode, .. } => accepted && (mode == Mode::Man || modes_of(&station) != modes_before),
+                    _ => false,
+                };
+                if takes_modes && !op.scenario_modes && !op.closed() {
                     op.scenario_modes = true;
                     log.push(LogEntry::warning(
                         ts,
@@ -473,7 +487,7 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
                 }
                 if judged && e.at.0 >= kpi_from {
                     let label = e.action.label();
-                    let reach = reach_s(&sim, period);
+                    let reach = reach_s(&sim, period, cfg.cascade.outer_period_s);
                     recovery[1].event(label.clone(), e.at.0, reach[1]);
                     recovery[0].event(label, e.at.0, reach[0]);
                 }
@@ -499,7 +513,9 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
                         Ok(()) => {
                             log.push(LogEntry::info(*at, "scenario", label.into()));
                             if *at >= kpi_from {
-                                for (r, reach) in recovery.iter_mut().zip(reach_s(&sim, period)) {
+                                for (r, reach) in
+                                    recovery.iter_mut().zip(reach_s(&sim, period, cfg.cascade.outer_period_s))
+                                {
                                     r.event(label.into(), *at, reach);
                                 }
                             }
@@ -593,6 +609,15 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
     let thick_delay = if models.outer.is_some() { models.inner.delay } else { cfg.cascade.inner.model.delay };
     if op.phase != Phase::Run {
         log.push(LogEntry::warning(sim.time_s(), "commissioning", "the commissioning did not complete".into()));
+    } else if !op.closed() && !op.scenario_modes {
+        let text = "the automatic start never closed the loops (see the log's refusals)".into();
+        log.push(LogEntry::warning(sim.time_s(), "commissioning", text));
+    }
+    let last_sample = total_ticks as f64 * period;
+    let unreached = scenario.events.iter().filter(|e| e.at.0 > last_sample + 1e-9).count();
+    if unreached > 0 {
+        let text = format!("{unreached} scenario event(s) after the run's last sample ({last_sample} s) not run");
+        log.push(LogEntry::warning(last_sample, "scenario", text));
     }
     let warnings = log.iter().filter(|l| l.warning).cloned().collect();
     let [thin_recovery, thick_recovery] = recovery;
@@ -621,14 +646,24 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
     Ok(RunOutput { report, rows, log })
 }
 
-/// How long a change at the drum takes to be seen, at the speed now (s): plug flow to gauge 2
-/// (thin film) and to gauge 1 (thick sheet), plus one scan. An upper bound for every event (a
-/// stretch step starts nearer gauge 2, a setpoint change is seen at once).
-fn reach_s(sim: &SimLine, scan_s: f64) -> [f64; 2] {
+/// The modes in force: (outer, inner) of a cascade, the single loop's as outer.
+fn modes_of(st: &Station) -> (Mode, Mode) {
+    match st.controller() {
+        Controller::Cascade(c) => (c.modes().outer, c.modes().inner),
+        Controller::Single(s) => (s.mode(), Mode::Man),
+    }
+}
+
+/// How long an event takes to be seen, at the speed now (s): [thin film, thick sheet]. The thin
+/// film: plug flow from the drum to gauge 2 plus one scan. The thick sheet: that, then the outer
+/// window (`outer_s`), then plug flow to gauge 1 and a scan, since an event downstream of gauge 1
+/// (a stretch step) reaches the thick sheet only through the outer loop. An upper bound for
+/// every event (a stretch step starts nearer gauge 2, a setpoint change is seen at once).
+fn reach_s(sim: &SimLine, scan_s: f64, outer_s: f64) -> [f64; 2] {
     let c = sim.config();
     let v = sim.speed().max(1e-6) / 60.0;
-    let thin = c.stretch_m / v + (c.gauge2_m - c.stretch_m) / (v * c.md_ratio);
-    [thin + scan_s, c.gauge1_m / v + scan_s]
+    let thin = c.stretch_m / v + (c.gauge2_m - c.stretch_m) / (v * c.md_ratio) + scan_s;
+    [thin, thin + outer_s + c.gauge1_m / v + scan_s]
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -646,8 +681,8 @@ impl Clear {
 /// Fastest throughput ramp the simulator accepts (% per minute).
 const MAX_RAMP_PCT_PER_MIN: f64 = 100.0;
 
-/// Applies a scenario event; returns whether its recovery is judged (applied disturbances and
-/// setpoint changes). A fault with a duration queues its clearing; a new fault on the same
+/// Applies a scenario event; returns whether it was accepted and whether its recovery is judged
+/// (applied disturbances and setpoint changes). A fault with a duration queues its clearing; a new fault on the same
 /// target replaces the pending clearing of the previous one.
 fn apply(
     a: &Action,
@@ -656,7 +691,7 @@ fn apply(
     clears: &mut Vec<(f64, Clear)>,
     t: f64,
     log: &mut Vec<LogEntry>,
-) -> bool {
+) -> (bool, bool) {
     let mut d = sim.disturbances().clone();
     let mut result: Result<(), String> = Ok(());
     let mut target: Option<(Clear, Option<f64>)> = None;
@@ -748,5 +783,5 @@ fn apply(
         Ok(()) => LogEntry::info(t, "scenario", a.label()),
         Err(e) => LogEntry::warning(t, "scenario", format!("{} refused: {e}", a.label())),
     });
-    result.is_ok() && a.is_disturbance()
+    (result.is_ok(), result.is_ok() && a.is_disturbance())
 }

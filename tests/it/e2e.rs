@@ -467,6 +467,15 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     let next = t.get(&format!("/api/v1/events?kind=operator&order=desc&limit=2&after={}", listed[1])).await;
     let next: Vec<i64> = next.as_array().unwrap().iter().map(|e| e["id"].as_i64().unwrap()).collect();
     assert_eq!(next, listed[2..4], "the second page goes on after the first one's last event");
+    // A double click asks for one page, not the same page twice.
+    b.eval("(() => { const e = document.querySelector('#ev-older'); e.click(); e.click(); })()").await;
+    b.wait("document.querySelectorAll('#ev-table tbody tr').length === 6", 10).await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let ids = b.eval("window.filmline.events.filter((e) => e.kind === 'operator' && e.id).map((e) => e.id)").await;
+    let ids: Vec<i64> = ids.as_array().unwrap().iter().map(|v| v.as_i64().unwrap()).collect();
+    let mut unique = ids.clone();
+    unique.dedup();
+    assert_eq!((ids.len(), unique.len()), (6, 6), "{ids:?}");
     b.eval("(() => { window.filmline.evPage = 300; const s = document.querySelector('#ev-kind'); s.value = ''; s.dispatchEvent(new Event('change')); })()").await;
 
     // The production report, as a viewer: the historian's KPIs of the last shift.

@@ -102,9 +102,8 @@ fn acceptance_thresholds_on_shortened_runs() {
         let d = shortened(&s);
         let run = go(&s, ControllerKind::Cgpc, Some(d), false);
         // Every event of the library took effect as asked (a refused setpoint would be judged on
-        // nothing); only a mode request may be refused, as gauge_faults' operator is while the
-        // gauge is still bad.
-        for l in run.report.warnings.iter().filter(|l| !(l.source == "scenario" && l.text.contains(" mode "))) {
+        // nothing, a refused mode leave a loop open for hours).
+        for l in &run.report.warnings {
             failures.push(format!("{name}: {}", l.text));
         }
         let cgpc = run.report;
@@ -281,10 +280,14 @@ fn a_scenario_ramp_moves_each_controllers_setpoint_at_its_rate() {
 /// a run refuses or cannot do as asked are in its `warnings`.
 #[test]
 fn a_run_does_what_its_scenario_says_or_warns() {
+    // 100 lanes: a simulator step of 0.075 s, which line time (a count of steps) does not hit
+    // the commissioning's end with exactly.
     let auto = r#"
 name = "just after"
 duration = "3h"
 seed = 4
+[config.sim]
+lanes = 100
 [commissioning]
 mode = "auto"
 step1 = "30min"
@@ -345,6 +348,17 @@ mode = "MAN"
     assert!(out.rows.iter().all(|r| r.outer_mode == Mode::Man), "the automatic start closed the outer loop");
     assert_eq!(out.report.warnings.len(), 1, "{:?}", out.report.warnings);
     assert!(out.report.warnings[0].text.contains("not closed automatically"));
+
+    // An inner AUTO early on: whatever it does, the PI run is PI (not the CGPC run again) and
+    // the single loop, for which it means nothing, still closes.
+    let early_auto = man.replace("loop = \"outer\"\nmode = \"MAN\"", "loop = \"inner\"\nmode = \"AUTO\"");
+    assert!(early_auto.contains("mode = \"AUTO\""));
+    let s = Scenario::from_toml(&early_auto, &base()).unwrap();
+    let runs: Vec<RunOutput> = ControllerKind::ALL.into_iter().map(|k| go(&s, k, None, true)).collect();
+    assert_ne!(runs[0].report.thick.iae, runs[1].report.thick.iae, "the PI cascade ran as CGPC");
+    for out in &runs {
+        assert_eq!(out.rows.last().unwrap().outer_mode, Mode::Auto, "{:?}", out.report.warnings);
+    }
 }
 
 /// An event after the run's last sample, or a run no longer than the commissioning plus one

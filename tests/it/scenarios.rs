@@ -270,7 +270,9 @@ fn recovery_is_the_first_time_the_film_is_back_and_stays() {
         r.sample(t, 0.1);
     }
     r.event("d".into(), 300.0, 15.0);
-    r.sample(315.0, -2.0);
+    for t in [315.0, 330.0, 345.0, 360.0, 375.0, 390.0] {
+        r.sample(t, -2.0);
+    }
     // In the band, but the next event comes before it could be seen at the gauge and held.
     r.event("e".into(), 400.0, 30.0);
     for t in [415.0, 430.0, 445.0, 460.0, 475.0] {
