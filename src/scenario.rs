@@ -101,10 +101,12 @@ impl<'de> Deserialize<'de> for Seconds {
         enum Raw {
             Num(f64),
             Text(String),
+            Other(toml::Value),
         }
         match Raw::deserialize(d)? {
             Raw::Num(v) => Seconds::checked(v),
             Raw::Text(t) => Seconds::parse(&t),
+            Raw::Other(v) => Err(format!("`{v}` is not a duration (e.g. \"90s\", \"15min\", \"2h\", or seconds)")),
         }
         .map_err(serde::de::Error::custom)
     }
@@ -558,9 +560,16 @@ impl Scenario {
             if at.0 > last_sample + 1e-9 {
                 return Err(err(key("at"), format!("after the run's last sample ({last_sample} s)")));
             }
-            let action: Action = toml::Value::Table(t).try_into().map_err(|e: toml::de::Error| {
+            let action: Action = toml::Value::Table(t.clone()).try_into().map_err(|e: toml::de::Error| {
                 let d = de_error(&e);
-                err(join_key(&format!("events[{k}]"), &d.key), d.message)
+                // An internally tagged event loses the path inside it (`fault.x`): found again
+                // from the table and the message.
+                let inner = if d.key.is_empty() || d.message.starts_with("unknown field") {
+                    locate(&t, &d.message).unwrap_or(d.key)
+                } else {
+                    d.key
+                };
+                err(join_key(&format!("events[{k}]"), &inner), d.message)
             })?;
             validate_action(&action, &config).map_err(|(f, m)| err(key(f), m))?;
             let commissioning_end = raw.commissioning.end_s();
@@ -607,6 +616,45 @@ impl Scenario {
             ..Disturbances::default()
         }
     }
+}
+
+/// The key inside an event table that a deserialisation `message` is about: an unknown field
+/// (at any depth), a table whose `kind = "…"` the message names, a value the message quotes
+/// (`-5min`), or a key it quotes (`size_pct`). `None` when nothing matches.
+fn locate(t: &toml::Table, message: &str) -> Option<String> {
+    fn leaves<'a>(prefix: &str, t: &'a toml::Table, out: &mut Vec<(String, &'a str, &'a toml::Value)>) {
+        for (k, v) in t {
+            let path = join_key(prefix, k);
+            if let toml::Value::Table(sub) = v {
+                leaves(&path, sub, out);
+            }
+            out.push((path, k.as_str(), v));
+        }
+    }
+    let mut all = Vec::new();
+    leaves("", t, &mut all);
+    let quoted = |open: &str, close: char| {
+        message.split(open).skip(1).filter_map(|r| r.split(close).next()).map(str::to_string).collect::<Vec<_>>()
+    };
+    if let Some(name) = message.strip_prefix("unknown field `").and_then(|r| r.split('`').next()) {
+        return all.iter().find(|(_, k, _)| *k == name).map(|(p, _, _)| p.clone());
+    }
+    if let Some(kind) = message.strip_prefix("kind = \"").and_then(|r| r.split('"').next()) {
+        let path = all.iter().find(|(_, k, v)| *k == "kind" && v.as_str() == Some(kind)).map(|(p, _, _)| p)?;
+        return Some(path.rsplit_once('.').map_or(String::new(), |(parent, _)| parent.to_string()));
+    }
+    for token in quoted("`", '`') {
+        let hit = all.iter().find(|(_, _, v)| match v {
+            toml::Value::String(s) => *s == token,
+            toml::Value::Table(_) => false,
+            other => other.to_string() == token,
+        });
+        if let Some((p, _, _)) = hit {
+            return Some(p.clone());
+        }
+    }
+    // A key the message names (`size_pct` applies only to …).
+    quoted("`", '`').iter().find_map(|token| all.iter().find(|(_, k, _)| k == token).map(|(p, _, _)| p.clone()))
 }
 
 /// Checks an event's values; the error names the key inside the event.

@@ -125,14 +125,17 @@ fn unknown_keys_are_refused_naming_the_key() {
     assert!(msg.contains("surge_pct"), "{msg}");
     let fault =
         |f: &str| key_of(&format!("[[events]]\nat = \"1h\"\nkind = \"gauge_fault\"\ngauge = \"thin\"\nfault = {f}\n"));
-    for (f, word) in [
-        ("{ kind = \"frozen\", size_pct = 3.0 }", "size_pct"),
-        ("{ kind = \"frozen\", colour = 3.0 }", "colour"),
-        ("{ kind = \"spikes\", probability = 0.1 }", "size_pct"),
-        ("{ kind = \"melted\" }", "melted"),
+    // The key inside the fault table, though the event is internally tagged.
+    for (f, word, want) in [
+        ("{ kind = \"frozen\", size_pct = 3.0 }", "size_pct", "events[0].fault.size_pct"),
+        ("{ kind = \"frozen\", colour = 3.0 }", "colour", "events[0].fault.colour"),
+        ("{ kind = \"spikes\", probability = 0.1 }", "size_pct", "events[0].fault"),
+        ("{ kind = \"melted\" }", "melted", "events[0].fault.kind"),
+        ("{ kind = \"frozen\" }\nduration = \"-5min\"", "-5min", "events[0].duration"),
+        ("{ kind = \"frozen\" }\nduration = true", "not a duration", "events[0].duration"),
     ] {
         let (key, msg) = fault(f);
-        assert!(key.starts_with("events[0]"), "{f}: {key}");
+        assert_eq!(key, want, "{f}: {msg}");
         assert!(msg.contains(word), "{f}: {msg}");
     }
     let (_, msg) =
