@@ -191,8 +191,16 @@ impl ActiveSetQp {
                     self.p[r] = -self.v[r];
                 }
             }
+            // With n independent constraints in the working set the only step on it is none:
+            // `p` is zero but for round-off, which grows with the conditioning of H and S (small λ,
+            // long horizons) and must not be taken for a direction. Otherwise the step is judged
+            // against the scale of x and of the unconstrained step H⁻¹g it was computed from.
+            if q == n {
+                self.p[..n].fill(0.0);
+            }
             let pnorm = self.p.iter().fold(0.0_f64, |a, v| a.max(v.abs()));
-            if pnorm <= 1e-12 * xscale {
+            let vnorm = self.v.iter().fold(0.0_f64, |a, v| a.max(v.abs()));
+            if pnorm <= 1e-12 * (xscale + vnorm) {
                 // Stationary on the working set: check the multipliers.
                 let mut worst = None;
                 let mut worst_mu = -1e-12;
@@ -219,9 +227,11 @@ impl ActiveSetQp {
                     let ap = self.row_dot(i, &self.p);
                     // Relative test: a row in the span of the working set has aᵢᵀp = 0 up to
                     // round-off, and must not block (adding it would make the working set
-                    // linearly dependent).
+                    // linearly dependent). The round-off scales with the step and with the
+                    // unconstrained step H⁻¹g that `p` was computed from (large for small λ).
                     let anorm = self.a[i * n..(i + 1) * n].iter().fold(0.0_f64, |m, v| m.max(v.abs()));
-                    if ap > 1e-10 * anorm * pnorm.max(f64::MIN_POSITIVE) && ap > 1e-14 {
+                    let round_off = anorm * (1e-8 * pnorm + 1e-13 * vnorm);
+                    if ap > round_off && ap > 1e-14 {
                         let slack = (self.b[i] - self.row_dot(i, x)).max(0.0);
                         let ai = slack / ap;
                         if ai < alpha {

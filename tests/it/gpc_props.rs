@@ -144,3 +144,35 @@ fn output_outside_limits_returns_at_the_rate_limit() {
     assert_abs_diff_eq!(r.planned_du[0], -0.25, epsilon = 1e-9);
     assert_abs_diff_eq!(r.u, 1.75, epsilon = 1e-9);
 }
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(256))]
+
+    /// Ill-conditioned set-ups (slow plant, long horizon, several moves, almost no move
+    /// weighting) with the limits binding: the QP still solves, it never falls back.
+    #[test]
+    fn an_ill_conditioned_constrained_qp_still_solves(
+        p1 in 0.85f64..0.97,
+        p2 in 0.0f64..0.5,
+        b in prop::collection::vec(0.05f64..0.3, 1..4),
+        nu in 2usize..=5,
+        h in 25usize..40,
+        lambda in 0.0f64..1e-2,
+        du_max in 0.005f64..0.05,
+        w in 1.0f64..5.0,
+    ) {
+        use filmline::control::gpc::SolveStatus;
+        let model = Carima::new(&[1.0, -(p1 + p2), p1 * p2], &b, 1).unwrap();
+        let tuning = GpcTuning { n1: 1, n2: 1 + h, nu, lambda, alpha: 0.0 };
+        let c = Constraints { u_min: -0.5, u_max: 0.5, du_max };
+        let mut gpc = Gpc::new(model.clone(), tuning, c).unwrap();
+        let mut plant = Plant::new(&model);
+        let mut u_prev = 0.0;
+        for k in 0..120 {
+            let r = gpc.step(plant.output(), u_prev, &Reference::constant(if k < 60 { w } else { -w }), MoveBlock::default()).unwrap();
+            prop_assert_ne!(r.status, SolveStatus::Fallback, "sample {}", k);
+            u_prev = r.u;
+            plant.apply(r.u);
+        }
+    }
+}
