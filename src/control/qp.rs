@@ -227,10 +227,12 @@ impl ActiveSetQp {
                     let ap = self.row_dot(i, &self.p);
                     // Relative test: a row in the span of the working set has aᵢᵀp = 0 up to
                     // round-off, and must not block (adding it would make the working set
-                    // linearly dependent). The round-off scales with the step and with the
-                    // unconstrained step H⁻¹g that `p` was computed from (large for small λ).
+                    // linearly dependent). The round-off scales with the step and with H⁻¹g,
+                    // which `p` was computed from (large for small λ); a row outside the span
+                    // skipped under this line can be crossed by at most that round-off, far
+                    // below FEAS_TOL at GPC sizes (the property tests assert the bounds).
                     let anorm = self.a[i * n..(i + 1) * n].iter().fold(0.0_f64, |m, v| m.max(v.abs()));
-                    let round_off = anorm * (1e-8 * pnorm + 1e-13 * vnorm);
+                    let round_off = anorm * (1e-10 * pnorm + 1e-13 * vnorm);
                     if ap > round_off && ap > 1e-14 {
                         let slack = (self.b[i] - self.row_dot(i, x)).max(0.0);
                         let ai = slack / ap;
@@ -244,6 +246,8 @@ impl ActiveSetQp {
                     x[r] += alpha * self.p[r];
                 }
                 if let Some(i) = blocking {
+                    // Not reached while a full working set takes no step; kept so that the
+                    // working set can never outgrow its buffers.
                     if self.working.len() == n {
                         return Err(QpError::Degenerate);
                     }

@@ -149,7 +149,8 @@ proptest! {
     #![proptest_config(ProptestConfig::with_cases(256))]
 
     /// Ill-conditioned set-ups (slow plant, long horizon, several moves, almost no move
-    /// weighting) with the limits binding: the QP still solves, it never falls back.
+    /// weighting) with the limits binding: the QP still solves, it never falls back, and its
+    /// plan meets every bound.
     #[test]
     fn an_ill_conditioned_constrained_qp_still_solves(
         p1 in 0.85f64..0.97,
@@ -171,6 +172,13 @@ proptest! {
         for k in 0..120 {
             let r = gpc.step(plant.output(), u_prev, &Reference::constant(if k < 60 { w } else { -w }), MoveBlock::default()).unwrap();
             prop_assert_ne!(r.status, SolveStatus::Fallback, "sample {}", k);
+            // And what it returns meets every bound (FEAS_TOL = 1e-9).
+            let mut u = u_prev;
+            for du in &r.planned_du {
+                prop_assert!(du.abs() <= du_max + 1e-9, "sample {}: |Δu| = {} > {}", k, du.abs(), du_max);
+                u += du;
+                prop_assert!(u.abs() <= 0.5 + 1e-9, "sample {}: u = {} outside ±0.5", k, u);
+            }
             u_prev = r.u;
             plant.apply(r.u);
         }
