@@ -619,8 +619,9 @@ impl Scenario {
 }
 
 /// The key inside an event table that a deserialisation `message` is about: an unknown field
-/// (at any depth), a table whose `kind = "…"` the message names, a value the message quotes
-/// (`-5min`), or a key it quotes (`size_pct`). `None` when nothing matches.
+/// (at any depth; the table whose other keys the message expects), a table whose `kind = "…"`
+/// the message names, a value the message quotes (`-5min`), or a key it quotes (`size_pct`).
+/// `None` (the event itself) for a missing field, or when nothing or more than one key matches.
 fn locate(t: &toml::Table, message: &str) -> Option<String> {
     fn leaves<'a>(prefix: &str, t: &'a toml::Table, out: &mut Vec<(String, &'a str, &'a toml::Value)>) {
         for (k, v) in t {
@@ -631,30 +632,47 @@ fn locate(t: &toml::Table, message: &str) -> Option<String> {
             out.push((path, k.as_str(), v));
         }
     }
+    let parent = |path: &str| path.rsplit_once('.').map_or(String::new(), |(p, _)| p.to_string());
     let mut all = Vec::new();
     leaves("", t, &mut all);
-    let quoted = |open: &str, close: char| {
-        message.split(open).skip(1).filter_map(|r| r.split(close).next()).map(str::to_string).collect::<Vec<_>>()
-    };
-    if let Some(name) = message.strip_prefix("unknown field `").and_then(|r| r.split('`').next()) {
-        return all.iter().find(|(_, k, _)| *k == name).map(|(p, _, _)| p.clone());
+    // The text between each pair of backticks.
+    let quoted: Vec<&str> = message.split('`').skip(1).step_by(2).collect();
+    // Only an unambiguous match names a key: two keys holding the quoted value name neither.
+    let only = |hits: Vec<&String>| if hits.len() == 1 { Some(hits[0].clone()) } else { None };
+    if message.starts_with("missing field") {
+        return None; // the message names the field; the event is the place
+    }
+    if let Some(name) = quoted.first().filter(|_| message.starts_with("unknown field")) {
+        // The table whose other keys (the tag aside) are all among those the message expects.
+        let fits = |path: &String| {
+            let up = parent(path);
+            all.iter()
+                .filter(|(p, k, _)| parent(p) == up && p != path && *k != "kind")
+                .all(|(_, k, _)| quoted.contains(k))
+        };
+        let named: Vec<&String> = all.iter().filter(|(_, k, _)| k == name).map(|(p, _, _)| p).collect();
+        return only(named.iter().copied().filter(|p| fits(p)).collect()).or_else(|| only(named));
     }
     if let Some(kind) = message.strip_prefix("kind = \"").and_then(|r| r.split('"').next()) {
-        let path = all.iter().find(|(_, k, v)| *k == "kind" && v.as_str() == Some(kind)).map(|(p, _, _)| p)?;
-        return Some(path.rsplit_once('.').map_or(String::new(), |(parent, _)| parent.to_string()));
+        let paths = all.iter().filter(|(_, k, v)| *k == "kind" && v.as_str() == Some(kind)).map(|(p, _, _)| p);
+        return only(paths.collect()).map(|p| parent(&p));
     }
-    for token in quoted("`", '`') {
-        let hit = all.iter().find(|(_, _, v)| match v {
-            toml::Value::String(s) => *s == token,
-            toml::Value::Table(_) => false,
-            other => other.to_string() == token,
-        });
-        if let Some((p, _, _)) = hit {
-            return Some(p.clone());
+    for token in &quoted {
+        let hits = all
+            .iter()
+            .filter(|(_, _, v)| match v {
+                toml::Value::String(s) => s == token,
+                toml::Value::Table(_) => false,
+                other => other.to_string() == *token,
+            })
+            .map(|(p, _, _)| p)
+            .collect::<Vec<_>>();
+        if !hits.is_empty() {
+            return only(hits);
         }
     }
     // A key the message names (`size_pct` applies only to …).
-    quoted("`", '`').iter().find_map(|token| all.iter().find(|(_, k, _)| k == token).map(|(p, _, _)| p.clone()))
+    quoted.iter().find_map(|token| only(all.iter().filter(|(_, k, _)| k == token).map(|(p, _, _)| p).collect()))
 }
 
 /// Checks an event's values; the error names the key inside the event.

@@ -138,6 +138,19 @@ fn unknown_keys_are_refused_naming_the_key() {
         assert_eq!(key, want, "{f}: {msg}");
         assert!(msg.contains(word), "{f}: {msg}");
     }
+    // No wrong key where the message does not tell: a missing field is the event's, a key of
+    // the fault's name at the event's level is the event's, a value two keys hold is neither's.
+    for (extra, want) in [
+        ("[[events]]\nat = \"1h\"\nkind = \"mode\"\nloop = \"outer\"\n", "events[0]"),
+        (
+            "[[events]]\nat = \"1h\"\nkind = \"gauge_fault\"\ngauge = \"thin\"\nfault = { kind = \"spikes\", probability = 0.1, size_pct = 2.0 }\nsize_pct = 3.0\n",
+            "events[0].size_pct",
+        ),
+        ("[[events]]\nat = \"1h\"\nkind = \"mode\"\nloop = \"outer\"\nmode = \"outer\"\n", "events[0]"),
+    ] {
+        let (key, msg) = key_of(extra);
+        assert_eq!(key, want, "{extra}: {msg}");
+    }
     let (_, msg) =
         key_of("[[events]]\nat = \"1h\"\nkind = \"drive_fault\"\nfault = { kind = \"trip\", max_m_per_min = 3.0 }\n");
     assert!(msg.contains("max_m_per_min"), "{msg}");
