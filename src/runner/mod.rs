@@ -231,8 +231,9 @@ struct Operator {
     phase: Phase,
     started: bool,
     step2_started: bool,
-    /// A scenario mode event changed a mode before the automatic start had closed the loops:
-    /// the scenario's modes stand, the automatic start stops.
+    /// A scenario mode event the controller accepted, changing a mode or asking for MAN, came
+    /// before the automatic start had closed the loops: the scenario's modes stand, the
+    /// automatic start stops.
     scenario_modes: bool,
     /// The PI cascade of a configured run has been selected (or its tuning failed, warned).
     pi_tried: bool,
