@@ -830,7 +830,12 @@ async fn slow_and_stuck_websocket_clients_are_resynced_or_dropped_never_waited_f
             samples += 1;
         }
     }
-    assert_eq!(metric(&metrics().await, "filmline_loop_overruns_total"), 0);
+    // A loop that waited on a client would stall for the 2 s send timeout: at 2000× (a 7.5 ms
+    // period) that skips about 260 ticks. A debug build sharing two cores with the rest of the
+    // suite may be late by a tick or two on its own (seen once in CI), which is not what this
+    // test is about.
+    let overruns = metric(&metrics().await, "filmline_loop_overruns_total");
+    assert!(overruns < 20, "{overruns} ticks skipped: the loop waited on a client");
     t.stop().await;
 }
 
