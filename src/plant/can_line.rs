@@ -16,9 +16,6 @@ use std::time::Duration;
 use tokio::sync::mpsc;
 use tokio::time::Instant;
 
-/// Fault code reported while the drive's status is missing.
-pub const FAULT_DRIVE_SILENT: u8 = 0xFE;
-
 /// Timeouts of the CAN line (real time).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CanTimeouts {
@@ -273,7 +270,8 @@ impl Line for CanLine {
                 actual_m_per_min: self.last_speed,
                 applied_setpoint_m_per_min: self.last_speed,
                 ready: false,
-                fault: Some(FAULT_DRIVE_SILENT),
+                fault: None,
+                silent: true,
             });
         }
         while let Ok(f) = self.rx.try_recv() {
@@ -299,6 +297,7 @@ impl Line for CanLine {
                         applied_setpoint_m_per_min: actual_speed_m_per_min,
                         ready: ready && !fault,
                         fault: fault.then_some(fault_code),
+                        silent: false,
                     });
                 }
                 Message::Lane { gauge, scan_id, lane, lanes, thickness_um, valid } => {
@@ -330,7 +329,8 @@ impl Line for CanLine {
                 actual_m_per_min: self.last_speed,
                 applied_setpoint_m_per_min: self.last_speed,
                 ready: false,
-                fault: Some(FAULT_DRIVE_SILENT),
+                fault: None,
+                silent: true,
             });
         }
         for (k, g) in [GaugeId::Thick, GaugeId::Thin].into_iter().enumerate() {

@@ -75,6 +75,11 @@ pub enum LineEvent {
         ready: bool,
         /// Fault code, when faulted.
         fault: Option<u8>,
+        /// No status from the drive within its timeout (a line with its own drive link, CAN):
+        /// then `ready` is false, `fault` is none and the speeds repeat the last known one. A
+        /// flag, not a fault code, so no code the drive itself may report is taken for silence.
+        #[serde(default)]
+        silent: bool,
     },
 }
 

@@ -506,6 +506,7 @@ impl SimLine {
             applied_setpoint_m_per_min: self.drive.ramp,
             ready: self.drive.enabled && !tripped,
             fault: tripped.then_some(DRIVE_TRIP_CODE),
+            silent: false,
         });
     }
 

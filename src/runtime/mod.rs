@@ -39,6 +39,8 @@ pub struct DriveStatus {
     pub ready: bool,
     /// Fault code.
     pub fault: Option<u8>,
+    /// No status within the drive's timeout (`LineEvent::Drive::silent`).
+    pub silent: bool,
 }
 
 /// What one control tick did.
@@ -152,9 +154,8 @@ impl Station {
                 };
                 ch.on_scan(mean_um, valid_lanes, readings, status);
             }
-            LineEvent::Drive { actual_m_per_min, applied_setpoint_m_per_min, ready, fault } => {
-                self.drive = Some(DriveStatus { actual_m_per_min, applied_setpoint_m_per_min, ready, fault });
-                let silent = fault == Some(crate::plant::can_line::FAULT_DRIVE_SILENT);
+            LineEvent::Drive { actual_m_per_min, applied_setpoint_m_per_min, ready, fault, silent } => {
+                self.drive = Some(DriveStatus { actual_m_per_min, applied_setpoint_m_per_min, ready, fault, silent });
                 self.lost_pending |= silent && !self.silent && self.heard_once;
                 self.silent = silent;
                 self.heard_once |= !silent;
@@ -175,7 +176,7 @@ impl Station {
         let thin = self.thin.take(&mut quality);
         let drive = self.drive;
         let ready = drive.is_none_or(|d| d.ready);
-        let waiting = drive.is_some_and(|d| !d.ready && d.fault.is_none());
+        let waiting = drive.is_some_and(|d| !d.ready && d.fault.is_none() && !d.silent);
         self.drive_waiting = if waiting { self.drive_waiting.saturating_add(1) } else { 0 };
         self.drive_seen_ready |= drive.is_some_and(|d| d.ready);
         // A drive gone silent since the last tick sheds the loops even if it is back by now

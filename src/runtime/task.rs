@@ -295,6 +295,8 @@ pub struct LineSnapshot {
     pub ready: bool,
     /// Drive fault code.
     pub fault: Option<u8>,
+    /// No status from the drive within its timeout (CAN).
+    pub silent: bool,
     /// Simulator: throughput now (kg/h).
     pub throughput_kg_per_h: Option<f64>,
     /// Simulator: true thin film under gauge 2 (µm).
@@ -752,6 +754,7 @@ fn empty_snapshot() -> Snapshot {
             applied_m_per_min: None,
             ready: false,
             fault: None,
+            silent: false,
             throughput_kg_per_h: None,
             thin_true_um: None,
             stretch_ratios: None,
@@ -1227,7 +1230,8 @@ impl Task {
         // A fault at once, and not ready at once once the drive has been ready; a drive not
         // ready yet since the start (a node just started, waiting for its first command) only
         // if it stays so as long as a restart waits for it.
-        let drive_bad = drive.is_some_and(|d| d.fault.is_some() || (!d.ready && self.station.drive_seen_ready()))
+        let drive_bad = drive
+            .is_some_and(|d| d.fault.is_some() || d.silent || (!d.ready && self.station.drive_seen_ready()))
             || self.station.drive_waiting() > DRIVE_WAIT_TICKS
             || tick.drive_lost;
         changes.push(self.alarms.set(
@@ -1236,6 +1240,9 @@ impl Task {
             || match drive {
                 Some(d) if d.ready => {
                     "cast-drum drive was silent; loops shed to MAN, its speed taken afresh".to_string()
+                }
+                Some(d) if d.silent => {
+                    "cast-drum drive silent (no status within its timeout); loops shed to MAN".into()
                 }
                 _ => format!("cast-drum drive not ready (fault {:?}); loops shed to MAN", drive.and_then(|d| d.fault)),
             },
@@ -1456,6 +1463,7 @@ impl Task {
                 applied_m_per_min: drive.map(|d| d.applied_setpoint_m_per_min),
                 ready: drive.is_some_and(|d| d.ready),
                 fault: drive.and_then(|d| d.fault),
+                silent: drive.is_some_and(|d| d.silent),
                 throughput_kg_per_h: sim.map(|s| s.throughput_kg_per_h()),
                 thin_true_um: sim.map(|s| s.thin_at_gauge_um()),
                 bus: self.line.bus_stats(),

@@ -443,7 +443,7 @@ async fn a_silent_node_is_reported_and_bad_frames_are_only_counted() {
     tokio::time::sleep(Duration::from_millis(400)).await;
     ev.clear();
     line.advance(15.0, &mut ev);
-    assert!(ev.iter().any(|e| matches!(e, LineEvent::Drive { ready: false, fault: Some(0xFE), .. })), "{ev:?}");
+    assert!(ev.iter().any(|e| matches!(e, LineEvent::Drive { ready: false, silent: true, .. })), "{ev:?}");
     assert!(line.bus_stats().unwrap().timeouts >= 2);
     // All the while the HMI kept commanding the drive, every 50 ms with a rolling counter.
     let mut counters = Vec::new();
@@ -647,13 +647,9 @@ async fn the_hmi_raises_the_bus_alarm_and_reconnects_after_a_hub_restart() {
 /// it is reported silent.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_drive_never_heard_is_silent_only_after_its_timeout() {
-    use filmline::plant::can_line::FAULT_DRIVE_SILENT;
     use filmline::plant::{Line, LineEvent};
     let Wired { mut line, to_hmi: _to_hmi, from_hmi: _from_hmi, .. } = wired(400, 400);
-    let silent = |ev: &[LineEvent]| {
-        ev.iter()
-            .any(|e| matches!(e, LineEvent::Drive { ready: false, fault: Some(f), .. } if *f == FAULT_DRIVE_SILENT))
-    };
+    let silent = |ev: &[LineEvent]| ev.iter().any(|e| matches!(e, LineEvent::Drive { ready: false, silent: true, .. }));
     let mut ev = Vec::new();
     line.advance(15.0, &mut ev);
     assert!(!silent(&ev), "reported silent at once: {ev:?}");
@@ -871,14 +867,14 @@ async fn nothing_is_commanded_to_a_drive_gone_silent_until_it_is_heard_again() {
     // The next tick learns of the silence first, then of the drive as it is now.
     ev.clear();
     line.advance(15.0, &mut ev);
-    let drive: Vec<(bool, Option<u8>)> = ev
+    let drive: Vec<(bool, bool)> = ev
         .iter()
         .filter_map(|e| match e {
-            filmline::plant::LineEvent::Drive { ready, fault, .. } => Some((*ready, *fault)),
+            filmline::plant::LineEvent::Drive { ready, silent, .. } => Some((*ready, *silent)),
             _ => None,
         })
         .collect();
-    assert_eq!(drive, [(false, Some(filmline::plant::can_line::FAULT_DRIVE_SILENT)), (true, None)]);
+    assert_eq!(drive, [(false, true), (true, false)], "the silence first, then the drive back");
     // A command the task works out from that goes out again.
     line.command(LineCommand::Speed { m_per_min: 0.6 });
     tokio::time::sleep(Duration::from_millis(150)).await;
@@ -889,7 +885,6 @@ async fn nothing_is_commanded_to_a_drive_gone_silent_until_it_is_heard_again() {
 /// only statuses that keep the counter's continuity show it alive.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_drive_resending_one_frame_is_judged_silent() {
-    use filmline::plant::can_line::FAULT_DRIVE_SILENT;
     use filmline::plant::{Line, LineEvent};
     let Wired { mut line, to_hmi, mut from_hmi, stats } = wired(300, 60_000);
     let frame = |counter: u8| drive_status(counter, 33.0);
@@ -911,10 +906,6 @@ async fn a_drive_resending_one_frame_is_judged_silent() {
     assert_eq!(sent, 0, "still commanding a frozen drive");
     ev.clear();
     line.advance(15.0, &mut ev);
-    assert!(
-        ev.iter()
-            .any(|e| matches!(e, LineEvent::Drive { ready: false, fault: Some(f), .. } if *f == FAULT_DRIVE_SILENT)),
-        "{ev:?}"
-    );
+    assert!(ev.iter().any(|e| matches!(e, LineEvent::Drive { ready: false, silent: true, .. })), "{ev:?}");
     assert!(stats.counts().counter_errors >= 6, "{:?}", stats.counts());
 }

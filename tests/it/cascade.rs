@@ -307,7 +307,6 @@ fn man_takes_the_drive_speed_once_at_start_up_and_an_operator_speed_after() {
 
 #[test]
 fn a_drive_power_cycled_between_ticks_sheds_the_loops_and_is_not_driven_back() {
-    use filmline::plant::can_line::FAULT_DRIVE_SILENT;
     use filmline::plant::{GaugeId, LineEvent, ScanStatus};
     use filmline::runtime::measurement::ScanChecks;
     use filmline::runtime::{Controller, Station};
@@ -320,6 +319,14 @@ fn a_drive_power_cycled_between_ticks_sheds_the_loops_and_is_not_driven_back() {
         applied_setpoint_m_per_min: speed,
         ready,
         fault,
+        silent: false,
+    };
+    let silent = || LineEvent::Drive {
+        actual_m_per_min: SPEED,
+        applied_setpoint_m_per_min: SPEED,
+        ready: false,
+        fault: None,
+        silent: true,
     };
     let thick = |k: usize| LineEvent::Scan {
         gauge: GaugeId::Thick,
@@ -333,7 +340,7 @@ fn a_drive_power_cycled_between_ticks_sheds_the_loops_and_is_not_driven_back() {
     let (t, _) = st.tick();
     assert!(t.control.is_empty(), "{:?}", t.control);
     // Between two ticks the drive fell silent and came back stopped, ready (its first command).
-    st.ingest(&drive(false, SPEED, Some(FAULT_DRIVE_SILENT)));
+    st.ingest(&silent());
     st.ingest(&drive(true, 0.0, None));
     st.ingest(&thick(1));
     let (t, cmd) = st.tick();
@@ -348,12 +355,16 @@ fn a_drive_power_cycled_between_ticks_sheds_the_loops_and_is_not_driven_back() {
     let c = Cascade::new(test_config(), SPEED).unwrap();
     let mut st =
         Station::new(Controller::Cascade(Box::new(c)), ScanChecks::around(THICK_UM), ScanChecks::around(THIN_UM));
-    st.ingest(&drive(false, SPEED, Some(FAULT_DRIVE_SILENT)));
+    st.ingest(&silent());
     let (t, _) = st.tick();
     assert!(!t.drive_lost);
     st.ingest(&drive(true, SPEED, None));
     let (t, _) = st.tick();
     assert!(!t.drive_lost);
+    // A drive fault whose code is 254 (the silence's code once) is a fault, not a silence.
+    st.ingest(&drive(false, SPEED, Some(0xFE)));
+    let (t, _) = st.tick();
+    assert!(!t.drive_lost, "a reported fault taken for a lost drive");
 }
 
 #[test]
@@ -377,6 +388,7 @@ fn a_shed_reports_its_own_mode_changes_only() {
         applied_setpoint_m_per_min: SPEED,
         ready,
         fault: (!ready).then_some(1),
+        silent: false,
     };
     let forced = |t: &filmline::runtime::Tick| -> Vec<LoopId> {
         t.control
