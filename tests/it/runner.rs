@@ -280,8 +280,9 @@ fn a_scenario_ramp_moves_each_controllers_setpoint_at_its_rate() {
 /// a run refuses or cannot do as asked are in its `warnings`.
 #[test]
 fn a_run_does_what_its_scenario_says_or_warns() {
-    // 100 lanes: a simulator step of 0.075 s, which line time (a count of steps) does not hit
-    // the commissioning's end with exactly.
+    // 100 lanes: a simulator step that is not a binary fraction. Line time (a count of steps)
+    // lands on the commissioning's end here without the runner's 1e-6 tolerance too, so this
+    // checks the event after commissioning, not that tolerance (which is defensive).
     let auto = r#"
 name = "just after"
 duration = "3h"
