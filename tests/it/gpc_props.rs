@@ -150,8 +150,9 @@ proptest! {
 
     /// Ill-conditioned set-ups (slow plant, long horizon, two or three moves, almost no move
     /// weighting) with the limits binding: the QP still solves, it never falls back, and its
-    /// plan meets every bound. (With four or five moves a solve can still fall back, about one
-    /// set-up in a thousand: a rate-limit band edge makes an amplitude row the sum of rate rows.)
+    /// plan meets every bound. (With four or five moves a solve can still fall back in rare
+    /// set-ups, one in the first 218 of a CI run: a rate-limit band edge makes an amplitude row
+    /// the sum of rate rows.)
     #[test]
     fn an_ill_conditioned_constrained_qp_still_solves(
         p1 in 0.85f64..0.97,
