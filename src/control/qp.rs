@@ -144,6 +144,7 @@ impl ActiveSetQp {
         self.in_working[..self.m].fill(false);
         let max_iter = 4 * (self.m + n) + 10;
         let xscale = 1.0 + x.iter().fold(0.0_f64, |a, v| a.max(v.abs()));
+        let mut at_minimiser = false;
         for iter in 1..=max_iter {
             // g = H x + f, v = H⁻¹ g
             for r in 0..n {
@@ -191,11 +192,13 @@ impl ActiveSetQp {
                     self.p[r] = -self.v[r];
                 }
             }
-            // With n independent constraints in the working set the only step on it is none:
-            // `p` is zero but for round-off, which grows with the conditioning of H and S (small λ,
-            // long horizons) and must not be taken for a direction. Otherwise the step is judged
-            // against the scale of x and of the unconstrained step H⁻¹g it was computed from.
-            if q == n {
+            // Two cases where the step on the working set is none, and `p` is zero but for
+            // round-off, which grows with the conditioning of H and S (small λ, long horizons)
+            // and must not be taken for a direction: n independent constraints in the working
+            // set, and an x that is the working set's minimiser already because the last step was
+            // taken in full (no constraint blocked it). Otherwise the step is judged against the
+            // scale of x and of the unconstrained step H⁻¹g it was computed from.
+            if q == n || at_minimiser {
                 self.p[..n].fill(0.0);
             }
             let pnorm = self.p.iter().fold(0.0_f64, |a, v| a.max(v.abs()));
@@ -215,6 +218,7 @@ impl ActiveSetQp {
                     Some(c) => {
                         let idx = self.working.remove(c);
                         self.in_working[idx] = false;
+                        at_minimiser = false;
                     }
                 }
             } else {
@@ -245,6 +249,7 @@ impl ActiveSetQp {
                 for r in 0..n {
                     x[r] += alpha * self.p[r];
                 }
+                at_minimiser = blocking.is_none();
                 if let Some(i) = blocking {
                     // Not reached while a full working set takes no step; kept so that the
                     // working set can never outgrow its buffers.

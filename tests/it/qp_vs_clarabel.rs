@@ -69,3 +69,112 @@ proptest! {
         prop_assert!(qp.max_violation(&x) <= 1e-9);
     }
 }
+
+/// ½xᵀHx + fᵀx.
+fn objective(n: usize, h: &[f64], f: &[f64], x: &[f64]) -> f64 {
+    let quad: f64 = (0..n).map(|r| (0..n).map(|c| x[r] * h[r * n + c] * x[c]).sum::<f64>()).sum();
+    0.5 * quad + (0..n).map(|r| f[r] * x[r]).sum::<f64>()
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(300))]
+
+    /// GPC's own ill-conditioned Hessians, H = GᵀG + λI from the step response of a slow plant
+    /// over a long horizon with almost no move weighting (condition numbers up to ~10⁸), under
+    /// rate and amplitude rows: the active-set plan is feasible and as good as Clarabel's.
+    #[test]
+    fn matches_clarabel_when_ill_conditioned(
+        n in 2usize..=5,
+        p1 in 0.85f64..0.97,
+        p2 in 0.0f64..0.5,
+        b0 in 0.05f64..0.3,
+        b1 in 0.0f64..0.3,
+        horizon in 25usize..40,
+        lambda in 0.0f64..1e-2,
+        f in prop::collection::vec(-300.0f64..300.0, 5),
+        du_max in 0.005f64..0.05,
+        u_prev in -0.5f64..0.5,
+    ) {
+        // Step response s_k of (b0 + b1 z⁻¹) z⁻¹ / ((1 − p1 z⁻¹)(1 − p2 z⁻¹)), G[i][j] = s_{i−j}.
+        let (a1, a2) = (p1 + p2, -p1 * p2);
+        let mut y = vec![0.0_f64; horizon + 2];
+        for k in 1..horizon + 2 {
+            let ym2 = if k >= 2 { y[k - 2] } else { 0.0 };
+            let u1 = if k >= 2 { b1 } else { 0.0 };
+            y[k] = a1 * y[k - 1] + a2 * ym2 + b0 + u1;
+        }
+        let s = &y[1..];
+        let mut h = vec![0.0; n * n];
+        for r in 0..n {
+            for c in 0..n {
+                let gg: f64 = (r.max(c)..horizon).map(|i| s[i - r] * s[i - c]).sum();
+                h[r * n + c] = gg + if r == c { lambda } else { 0.0 };
+            }
+        }
+        let mut l = h.clone();
+        if cholesky_in_place(&mut l, n).is_err() {
+            return Ok(()); // numerically singular: GPC's design refuses such a model
+        }
+        let mut rows = Vec::new();
+        let mut b = Vec::new();
+        for i in 0..n {
+            let mut r = vec![0.0; n]; r[i] = 1.0; rows.push(r); b.push(du_max);
+            let mut r = vec![0.0; n]; r[i] = -1.0; rows.push(r); b.push(du_max);
+            let r: Vec<f64> = (0..n).map(|k| if k <= i { 1.0 } else { 0.0 }).collect(); rows.push(r); b.push(0.5 - u_prev);
+            let r: Vec<f64> = (0..n).map(|k| if k <= i { -1.0 } else { 0.0 }).collect(); rows.push(r); b.push(u_prev + 0.5);
+        }
+        let mut qp = ActiveSetQp::new(n, rows.len());
+        for (r, bi) in rows.iter().zip(&b) {
+            qp.push(*bi, |dst| dst.copy_from_slice(r)).unwrap();
+        }
+        let mut x = vec![0.0; n]; // feasible: |u_prev| ≤ 0.5
+        let info = qp.solve(&h, &l, &f[..n], &mut x);
+        prop_assert!(info.is_ok(), "{info:?}");
+        prop_assert!(qp.max_violation(&x) <= 1e-9, "violation {}", qp.max_violation(&x));
+        let want = clarabel_solve(n, &h, &f[..n], &rows, &b);
+        let (ours, theirs) = (objective(n, &h, &f[..n], &x), objective(n, &h, &f[..n], &want));
+        prop_assert!(ours <= theirs + 1e-7 * (1.0 + theirs.abs()), "objective {ours} vs clarabel {theirs}: {x:?} vs {want:?}");
+    }
+}
+
+/// A QP that a GPC property run set up (five moves, λ = 0, only the rate rows) and on which the
+/// solver used to cycle to its iteration limit: after a full step the round-off left in the next
+/// step (~1e-12, cond H ≈ 3·10⁶) was taken for a direction, again and again.
+#[test]
+fn a_full_step_ends_at_the_working_sets_minimiser() {
+    #[rustfmt::skip]
+    let h = [
+        4805.606309684327, 4675.503945207954, 4539.820774662322, 4398.933897538873, 4253.3096749417655,
+        4675.503945207954, 4553.473228740186, 4425.7346567532595, 4292.537053601792, 4154.26379222444,
+        4539.820774662322, 4425.7346567532595, 4306.045571799822, 4180.769264570546, 4050.160774052582,
+        4398.933897538873, 4292.537053601792, 4180.769264570546, 4063.5179412621637, 3940.804981233094,
+        4253.3096749417655, 4154.26379222444, 4050.160774052582, 3940.804981233094, 3826.089912340256,
+    ];
+    let f = [-237.76585583019676, -231.3278500909913, -224.60964899728344, -217.63299775166763, -210.42207620766277];
+    let du_max = 0.04656670881082881;
+    let n = 5;
+    let mut rows = Vec::new();
+    for i in 0..n {
+        for sign in [1.0, -1.0] {
+            let mut r = vec![0.0; n];
+            r[i] = sign;
+            rows.push(r);
+        }
+    }
+    let b = vec![du_max; rows.len()];
+    let mut qp = ActiveSetQp::new(n, rows.len());
+    for (r, bi) in rows.iter().zip(&b) {
+        qp.push(*bi, |dst| dst.copy_from_slice(r)).unwrap();
+    }
+    let mut l = h.to_vec();
+    cholesky_in_place(&mut l, n).unwrap();
+    let mut x = vec![0.0; n];
+    let info = qp.solve(&h, &l, &f, &mut x).expect("solves");
+    // The optimum has one bound active: Δu(t+1) at the rate limit.
+    assert_eq!(info.active, 1);
+    assert!(qp.is_active(2), "Δu(t+1) ≤ du_max active");
+    let want = clarabel_solve(n, &h, &f, &rows, &b);
+    for (a, w) in x.iter().zip(&want) {
+        assert!((a - w).abs() < 1e-6, "active set {x:?} vs clarabel {want:?}");
+    }
+}
