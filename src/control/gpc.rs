@@ -568,18 +568,21 @@ impl Gpc {
         // Feasible start: greedy moves into the bands.
         clip_moves(u_prev, &[0.0; MAX_NU][..nu], &lo[..nu], &hi[..nu], dlo, dhi, &mut self.x[..nu]);
         for i in 0..nu {
-            let (lo, hi) = (lo[i], hi[i]);
             if dhi.is_finite() {
                 let _ = self.qp.push(dhi, |r| r[i] = 1.0);
             }
             if dlo.is_finite() {
                 let _ = self.qp.push(-dlo, |r| r[i] = -1.0);
             }
-            if hi.is_finite() {
-                let _ = self.qp.push(hi - u_prev, |r| r[..=i].fill(1.0));
+            // An amplitude row whose edge is what the rate limit reaches in i+1 moves is the sum
+            // of the rate rows 0..=i: it adds nothing, and with those rows active it makes the
+            // working set dependent. Only an edge set by u_min/u_max is a constraint of its own.
+            let steps = (i + 1) as f64;
+            if hi[i].is_finite() && hi[i] < u_prev + steps * dhi {
+                let _ = self.qp.push(hi[i] - u_prev, |r| r[..=i].fill(1.0));
             }
-            if lo.is_finite() {
-                let _ = self.qp.push(u_prev - lo, |r| r[..=i].fill(-1.0));
+            if lo[i].is_finite() && lo[i] > u_prev + steps * dlo {
+                let _ = self.qp.push(u_prev - lo[i], |r| r[..=i].fill(-1.0));
             }
         }
         for i in 0..nu {

@@ -146,19 +146,17 @@ fn output_outside_limits_returns_at_the_rate_limit() {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(256))]
+    #![proptest_config(ProptestConfig::with_cases(1000))]
 
-    /// Ill-conditioned set-ups (slow plant, long horizon, two or three moves, almost no move
+    /// Ill-conditioned set-ups (slow plant, long horizon, two to five moves, almost no move
     /// weighting) with the limits binding: the QP still solves, it never falls back, and its
-    /// plan meets every bound. (With four or five moves a solve can still fall back in rare
-    /// set-ups, one in the first 218 of a CI run: a rate-limit band edge makes an amplitude row
-    /// the sum of rate rows.)
+    /// plan meets every bound.
     #[test]
     fn an_ill_conditioned_constrained_qp_still_solves(
         p1 in 0.85f64..0.97,
         p2 in 0.0f64..0.5,
         b in prop::collection::vec(0.05f64..0.3, 1..4),
-        nu in 2usize..=3,
+        nu in 2usize..=5,
         h in 25usize..40,
         lambda in 0.0f64..1e-2,
         du_max in 0.005f64..0.05,
