@@ -1320,7 +1320,9 @@ function gradeEffect(g, s) {
     : o.mode === "AUTO"
       ? `thin-film setpoint ${fmt(o.sp, 2)} → ${g.thin_um} µm at once`
       : `thin-film setpoint ${fmt(o.sp, 2)} → ${g.thin_um} µm, used when the outer loop goes to AUTO`;
-  const inner = i.mode === "CAS"
+  const inner = i.mode === "CAS" && o.mode === "MAN"
+    ? `outer output (the thick-sheet setpoint, CAS) ${fmt(o.out, 1)} → ${g.thick_um} µm at its rate limit`
+    : i.mode === "CAS"
     ? "the thick sheet follows the outer loop (CAS)"
     : i.mode === "AUTO" && g.ramp_per_min
       ? `thick sheet → ${g.thick_um} µm along a ramp at ${fmt(g.ramp_per_min * g.thick_um / g.thin_um, 2)} µm/min`

@@ -1580,11 +1580,20 @@ impl Task {
             Request::Output(id, v) => {
                 let old = format!("{}", self.cascade().loop_report(*id).out);
                 let r = self.cascade_mut().set_output(*id, *v).map_err(|e| CommandError::from_cascade(&e));
+                let mut new = format!("{v}");
                 if r.is_ok() {
                     // The operator has taken the output by hand: the saved modes would override it.
                     self.drop_resume(&format!("an operator set the {id} output first"));
+                    // The outer output (MAN over CAS) is the thick-sheet setpoint: set by hand,
+                    // it is no longer the grade's.
+                    if *id == LoopId::Outer {
+                        let why = format!("the outer output (the thick-sheet setpoint) set by hand to {v}");
+                        if let Some(g) = self.end_grade(t + AFTER_TICK_MS, why, Some(user)) {
+                            new.push_str(&format!(" (grade {g} no longer in force)"));
+                        }
+                    }
                 }
-                (format!("{id}.output"), old, format!("{v}"), r)
+                (format!("{id}.output"), old, new, r)
             }
             Request::Tuning(id, tr) => {
                 let cfg = self.cascade().loop_config(*id).clone();
@@ -2006,6 +2015,11 @@ impl Task {
         }
         .map_err(named("thin_um"))?;
         let inner = match (modes.inner, g.ramp_per_min) {
+            // The outer loop in MAN over CAS: its output is the thick-sheet setpoint, and what
+            // would hold the old product's thick sheet is its manual target.
+            (Mode::Cas, _) if modes.outer == Mode::Man => trial
+                .set_output(LoopId::Outer, g.thick_um)
+                .map(|()| "inner follows the outer output (CAS), set to the grade's thick sheet".to_string()),
             (Mode::Cas, _) => Ok("inner follows the outer loop (CAS)".to_string()),
             (Mode::Auto, Some(rate)) => {
                 let r = rate * g.thick_um / g.thin_um;

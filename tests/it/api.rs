@@ -2230,6 +2230,53 @@ async fn grades_are_kept_applied_whole_shown_while_in_force_and_survive_a_restar
     t.stop().await;
 }
 
+/// With the outer loop in MAN over an inner loop in CAS, the thick-sheet setpoint is the outer
+/// loop's output: a grade applied then takes it to the grade's thick sheet (it would otherwise go
+/// on making the old product while showing the new one), and that output set by hand ends it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_grade_applied_over_an_open_outer_loop_in_cas_moves_the_thick_sheet() {
+    let t = spawn_app(1000.0).await;
+    assert_eq!(put_grade(&t, "PET-75", json!({"thin_um": 75.0, "thick_um": 925.0})).await.0, StatusCode::CREATED);
+    t.wait_line(150.0).await;
+    for mode in ["AUTO", "CAS"] {
+        let (s, v) = t.put("/api/v1/loops/inner/mode", json!({"mode": mode})).await;
+        assert_eq!(s, StatusCode::OK, "inner {mode}: {v}");
+    }
+    let (s, v) = apply_grade(&t, &t.token, "PET-75", json!({})).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    assert_eq!(v["loops"]["outer"]["sp"], 75.0);
+    t.event_where("operator", |e| {
+        e["action"] == "grade"
+            && e["new"].as_str().is_some_and(|n| {
+                n.ends_with(
+                    "(outer setpoint for AUTO; inner follows the outer output (CAS), set to the grade's thick sheet)",
+                )
+            })
+    })
+    .await;
+    // The outer output, and so the inner loop's working setpoint, goes to 925 at its rate limit.
+    let st = t
+        .status_until("the thick-sheet setpoint at the grade's", LONG_WAIT, |s| {
+            s["loops"]["inner"]["working_sp"].as_f64().is_some_and(|w| (w - 925.0).abs() < 1e-9)
+        })
+        .await;
+    assert_eq!((st["grade"]["name"].as_str(), st["loops"]["inner"]["mode"].as_str()), (Some("PET-75"), Some("CAS")));
+    // That output set by hand ends the grade, and the audit says so.
+    assert_eq!(t.put("/api/v1/loops/outer/output", json!({"value": 1000.0})).await.0, StatusCode::OK);
+    assert!(t.status().await["grade"].is_null());
+    t.event_where("operator", |e| {
+        e["action"] == "outer.output" && e["new"] == "1000 (grade PET-75 no longer in force)"
+    })
+    .await;
+    t.event_where("grade", |e| {
+        e["message"]
+            .as_str()
+            .is_some_and(|m| m.contains("the outer output (the thick-sheet setpoint) set by hand to 1000"))
+    })
+    .await;
+    t.stop().await;
+}
+
 /// The report splits its period by the grade in force: each stretch with its own KPIs, the
 /// grade of before the period counted from the period's start, none where no grade ran.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
