@@ -7,7 +7,7 @@
 //! tick, or after each outer sample), so the outer loop sees a PRBS at its own rate, not a
 //! square wave. An experiment needs the loop's identification running. It ends by itself when
 //! its time is up, and at once when the loop is about to leave the mode it started in (an
-//! operator, or a shed seen at the next tick), when its identification is frozen (also by a
+//! operator, or a shed, in the tick of the shed), when its identification is frozen (also by a
 //! switch to PI), when an operator sets that loop's setpoint (the operator's value stays), on a
 //! stop request, or when the control task stops; except after an operator's setpoint the local
 //! setpoint goes back to the value it had at the start. Only one experiment runs at a time. It
@@ -85,7 +85,9 @@ impl ExcitationRequest {
         if !hold_s.is_finite() || hold_s < loop_period_s || hold_s > MAX_DURATION_S {
             return err(
                 "min_hold_s",
-                format!("must be at least one sample of the {lp} loop ({loop_period_s} s) and finite"),
+                format!(
+                    "must be at least one sample of the {lp} loop ({loop_period_s} s) and at most {MAX_DURATION_S} s"
+                ),
             );
         }
         let samples = (hold_s / loop_period_s - 1e-9).ceil().max(1.0) as u32;

@@ -3,12 +3,13 @@
 //!
 //! A loop sample counts when the loop is closed (AUTO or CAS) and its measurement is good; its
 //! deviation is `100 · (PV − working SP) / working SP`. The benchmark assumes regulation, so the
-//! window starts again when the loop's mode changes, its *local* setpoint is changed (an
-//! operator action or a grade change) or the cascade switches between GPC and PI; a cascade
-//! setpoint moving under the outer plan is part of normal operation and stays in. A bad or stale
-//! sample is skipped, not zero-filled; after more than
-//! [`MAX_GAP`] skipped in a row the window starts again, since the fit assumes equally spaced
-//! samples. The window,
+//! window starts again when the loop's mode changes (even between two of its samples: MAN and
+//! back within one outer period), its *local* setpoint is changed (an operator action or a grade
+//! change) or the cascade switches between GPC and PI; a cascade setpoint moving under the outer
+//! plan is part of normal operation and stays in. A bad or stale sample is skipped, not
+//! zero-filled, and so is one the control task never ran (a stall: [`PerformanceMonitor::missed`]);
+//! after more than [`MAX_GAP`] skipped in a row the window starts again, since the fit assumes
+//! equally spaced samples. The window,
 //! the buffers and the estimate are preallocated: no allocation per sample. The window is not
 //! persisted: after a restart it fills again.
 
@@ -125,6 +126,17 @@ impl PerformanceMonitor {
             });
     }
 
+    /// `n` loop samples that never ran (the control task fell behind its clock): counted as
+    /// skipped ones, so more than [`MAX_GAP`] in a row withdraw the benchmark and start the
+    /// window again.
+    pub fn missed(&mut self, n: u64) {
+        self.gap = self.gap.saturating_add(u32::try_from(n).unwrap_or(u32::MAX));
+        if self.gap > MAX_GAP {
+            self.window.clear();
+            self.last = None;
+        }
+    }
+
     /// The benchmark with the window's progress.
     pub fn status(&self) -> PerformanceStatus {
         PerformanceStatus { benchmark: self.last, collected: self.window.len(), needed: self.min_samples }
@@ -221,5 +233,25 @@ mod tests {
         assert!(m.status().benchmark.is_none(), "a long gap withdraws it at once");
         m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(61)), 2);
         assert_eq!(m.status().collected, 1);
+    }
+
+    #[test]
+    fn samples_never_run_count_as_skipped() {
+        let mut m = PerformanceMonitor::new(100, 50, 5);
+        for k in 0..60 {
+            m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(k)), 2);
+        }
+        m.missed(1);
+        m.sample(Mode::Auto, 100.0, 100.0, None, 2);
+        assert!(m.status().benchmark.is_some(), "two skipped in all: kept");
+        m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(60)), 2);
+        assert_eq!(m.status().collected, 61);
+        m.missed(u64::from(MAX_GAP) + 1);
+        assert!(m.status().benchmark.is_none(), "withdrawn at once");
+        assert_eq!(m.status().collected, 0);
+        m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(61)), 2);
+        assert_eq!(m.status().collected, 1);
+        m.missed(u64::MAX);
+        assert_eq!(m.status().collected, 0, "no overflow");
     }
 }

@@ -590,6 +590,10 @@ struct Task {
     profiles: Arc<Mutex<[Option<Arc<Profile>>; 2]>>,
     /// Minimum-variance benchmark per loop; slots as `last_verdict`: 0 = inner, 1 = outer.
     performance: [PerformanceMonitor; 2],
+    /// The modes the benchmark windows last saw (after each tick and each command): a change
+    /// in between two samples of a loop, a MAN-and-back between outer samples, restarts its
+    /// window too.
+    perf_modes: ModeState,
     /// The identification experiment running, if any.
     excitation: Option<Experiment>,
     /// Identification of `[outer, inner]` when the cascade switched to PI (which froze it).
@@ -660,6 +664,7 @@ pub fn spawn(
         lane_acc: [Vec::new(), Vec::new()],
         profiles: profiles.clone(),
         performance: [PERF_INNER, PERF_OUTER].map(|(w, min, order)| PerformanceMonitor::new(w, min, order)),
+        perf_modes: ModeState::default(),
         excitation: None,
         ident_before_pi: resume.and_then(|s| s.identification_before_pi),
         settling: resume.and_then(|s| s.settling),
@@ -927,6 +932,15 @@ impl Task {
         self.drive_excitation();
         let (tick, cmd) = self.station.tick();
         self.line.command(cmd);
+        self.note_modes_for_benchmarks();
+        if skipped > 0 {
+            // The line moved on `skipped` inner periods that no loop sample saw; the outer loop's
+            // next interval is stretched by as many inner periods (one missed sample per M or
+            // part of it).
+            let m = self.cascade().samples_per_outer().max(1) as u64;
+            self.performance[0].missed(skipped);
+            self.performance[1].missed(skipped.div_ceil(m));
+        }
         // A shed in this tick ends the experiment now, not at the next tick (an operator could
         // put the loop back to AUTO in between).
         if let Some(x) = &self.excitation {
@@ -1512,6 +1526,7 @@ impl Task {
         });
         self.note_ramp_ends(t);
         self.check_grade(t + AFTER_TICK_MS);
+        self.note_modes_for_benchmarks();
         if result.is_ok() || self.state_dirty {
             self.persist();
         }
@@ -2067,6 +2082,18 @@ impl Task {
             }
         );
         self.end_grade(t, why, None);
+    }
+
+    /// Restarts a loop's benchmark window when its mode changed since the last look (a shed in
+    /// this tick, an operator's request), even if the loop had no sample in between.
+    fn note_modes_for_benchmarks(&mut self) {
+        let now = self.cascade().modes();
+        for (k, id) in [(0usize, LoopId::Inner), (1, LoopId::Outer)] {
+            if now.get(id) != self.perf_modes.get(id) {
+                self.performance[k].reset();
+            }
+        }
+        self.perf_modes = now;
     }
 
     /// Ends the grade in force, with its `grade` event (`by` the operator who did); returns its

@@ -1517,6 +1517,66 @@ async fn a_late_tick_is_skipped_and_counted_never_replayed() {
     assert_eq!(outs.len(), 5);
 }
 
+/// The benchmark windows assume equally spaced samples of a loop in regulation: a stall the
+/// loops did not see, or a mode change between two samples of a loop (MAN and back within one
+/// outer period), starts the window again (control task alone, paused time).
+#[tokio::test(start_paused = true)]
+async fn a_stall_or_a_mode_round_trip_between_samples_restarts_the_benchmark_window() {
+    use filmline::control::modes::LoopId;
+    use filmline::control::modes::Mode;
+    use filmline::history::Health;
+    use filmline::runtime::task::{Request, Snapshot, TaskSettings, build_cascade, spawn};
+    use std::sync::Arc;
+    let cfg = Config::shipped().unwrap();
+    let line = Box::new(filmline::plant::sim::SimLine::new(cfg.sim.clone()).unwrap());
+    let cascade = build_cascade(&cfg, None, 30.0).unwrap();
+    let (hist_tx, mut hist_rx) = tokio::sync::mpsc::channel(1_000_000);
+    let (_stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let health = std::sync::Arc::new(Health::default());
+    let settings = TaskSettings { speedup: 1.0, start_ms: 0 };
+    let (rt, _timing, _join) = spawn(cfg, settings, line, cascade, None, hist_tx, health, stop_rx);
+    tokio::spawn(async move { while hist_rx.recv().await.is_some() {} });
+    let mut snap = rt.snapshot.clone();
+    // One tick at a time until `done` holds (at most `max` ticks).
+    async fn ticks_until(
+        snap: &mut tokio::sync::watch::Receiver<Arc<Snapshot>>,
+        what: &str,
+        max: usize,
+        done: impl Fn(&Snapshot) -> bool,
+    ) -> Arc<Snapshot> {
+        for _ in 0..max {
+            tokio::time::sleep(Duration::from_secs(15)).await;
+            snap.changed().await.unwrap();
+            let s = snap.borrow().clone();
+            if done(&s) {
+                return s;
+            }
+        }
+        panic!("{what}: not within {max} ticks");
+    }
+    ticks_until(&mut snap, "inner AUTO permitted", 200, |s| s.inner.permitted_modes.contains(&Mode::Auto)).await;
+    rt.request("test", Request::Mode(LoopId::Inner, Mode::Auto)).await.unwrap();
+    let s = ticks_until(&mut snap, "inner samples", 50, |s| s.inner.performance.collected >= 5).await;
+    assert!(s.inner.performance.collected >= 5);
+    // A stall of five periods: one tick, whose sample starts the window again.
+    tokio::time::advance(Duration::from_secs(75)).await;
+    snap.changed().await.unwrap();
+    assert_eq!(snap.borrow().inner.performance.collected, 1, "a stall the loop did not see stays in the window");
+
+    // The cascade closed, the outer loop in AUTO with samples in its window.
+    rt.request("test", Request::Mode(LoopId::Inner, Mode::Cas)).await.unwrap();
+    ticks_until(&mut snap, "outer AUTO permitted", 400, |s| s.outer.permitted_modes.contains(&Mode::Auto)).await;
+    rt.request("test", Request::Mode(LoopId::Outer, Mode::Auto)).await.unwrap();
+    ticks_until(&mut snap, "outer samples", 100, |s| s.outer.performance.collected >= 2).await;
+    // MAN and back with no tick in between: the outer loop had no sample in MAN, but it did not
+    // regulate either.
+    rt.request("test", Request::Mode(LoopId::Outer, Mode::Man)).await.unwrap();
+    let back = rt.request("test", Request::Mode(LoopId::Outer, Mode::Auto)).await.unwrap();
+    assert_eq!(back.outer.performance.collected, 0, "the round trip left the window as it was");
+    let s = ticks_until(&mut snap, "the next outer sample", 9, |s| s.outer.performance.collected > 0).await;
+    assert_eq!(s.outer.performance.collected, 1);
+}
+
 /// ISA-18.2: an alarm nobody acknowledged is still there after a restart, with its times.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_unacknowledged_alarm_survives_a_restart() {
