@@ -190,11 +190,13 @@ impl Application {
             retention_1m_days: cfg.history.retention_1m_days,
         };
         let writer = tokio::spawn(writer::run(db.clone(), wcfg, hist_rx, writer_rx));
-        for n in notes {
-            let _ = hist_tx.try_send(Record::Event(EventRecord::system(start_ms, "system", n)));
-        }
-        for e in grade_events {
-            let _ = hist_tx.try_send(Record::Event(e));
+        // Before the control task starts, so these may wait for room; a writer gone already
+        // loses them counted.
+        let startup = notes.into_iter().map(|n| EventRecord::system(start_ms, "system", n)).chain(grade_events);
+        for e in startup {
+            if hist_tx.send(Record::Event(e)).await.is_err() {
+                db.health.count_dropped(1);
+            }
         }
         let settings = TaskSettings { speedup: cfg.server.speedup, start_ms };
         let (runtime, timing, control) = task::spawn(

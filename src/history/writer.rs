@@ -1,7 +1,12 @@
 //! The writer task: drains the bounded channel into a bounded buffer and writes it in batches.
 //! When a write fails the batch stays in the buffer and is retried with back-off; new records
 //! keep queueing; if the buffer is full the oldest samples give way (events and state are kept
-//! while any sample can be dropped instead), and every lost record is counted.
+//! while any sample can be dropped instead: with none buffered an incoming sample is the one
+//! dropped, an incoming event takes the oldest event's place), and every lost record is counted.
+//!
+//! A sample is stored once per `(tag, t_ms)`: a second one for a time already stored (two
+//! servers on one file, say) is not written, and counted as dropped, so the rollups count each
+//! raw row exactly once.
 
 use super::{Db, EventRecord, HistoryError, ROWS_PER_INSERT, Record};
 use sqlx::SqliteConnection;
@@ -121,10 +126,15 @@ fn push(buf: &mut VecDeque<Record>, r: Record, cfg: &WriterConfig, db: &Db) {
         buf.retain(|x| !matches!(x, Record::State { .. }));
     }
     if buf.len() >= cfg.buffer_records {
-        let victim = buf.iter().position(|x| matches!(x, Record::Samples { .. })).unwrap_or(0);
         // Counted in records, as the control loop counts what it could not queue.
-        let _ = buf.remove(victim);
         db.health.count_dropped(1);
+        let victim = match buf.iter().position(|x| matches!(x, Record::Samples { .. })) {
+            Some(i) => i,
+            None if matches!(r, Record::Samples { .. }) => return,
+            // Events only (and the state, which is never the one to go).
+            None => buf.iter().position(|x| !matches!(x, Record::State { .. })).unwrap_or(0),
+        };
+        let _ = buf.remove(victim);
     }
     buf.push_back(r);
 }
@@ -140,20 +150,30 @@ async fn write_batch<'a>(db: &Db, batch: impl Iterator<Item = &'a Record> + Clon
     if has_events {
         let _ = sqlx::query("PRAGMA synchronous = NORMAL").execute(&mut *conn).await;
     }
-    result
+    let duplicates = result?;
+    if duplicates > 0 {
+        db.health.count_dropped(duplicates);
+        if let Ok(mut s) = db.health.last_error.lock() {
+            *s = format!("{duplicates} samples for a (tag, time) stored already: the first kept");
+        }
+    }
+    Ok(())
 }
 
 /// One `BEGIN IMMEDIATE` … `COMMIT`; on any failure the connection is rolled back, so the one
-/// writer connection is never left inside a transaction.
+/// writer connection is never left inside a transaction. Answers the samples not written
+/// because their `(tag, t_ms)` was stored already.
 async fn transaction<'a>(
     conn: &mut SqliteConnection,
     batch: impl Iterator<Item = &'a Record>,
-) -> Result<(), HistoryError> {
+) -> Result<u64, HistoryError> {
     // A write transaction takes the write lock up front: a deferred one that reads first would
     // get SQLITE_BUSY without waiting.
     sqlx::query("BEGIN IMMEDIATE").execute(&mut *conn).await?;
     let result = match write_rows(conn, batch).await {
-        Ok(()) => sqlx::query("COMMIT").execute(&mut *conn).await.map(|_| ()).map_err(HistoryError::from),
+        Ok(duplicates) => {
+            sqlx::query("COMMIT").execute(&mut *conn).await.map(|_| duplicates).map_err(HistoryError::from)
+        }
         Err(e) => Err(e),
     };
     if result.is_err() {
@@ -165,7 +185,7 @@ async fn transaction<'a>(
 async fn write_rows<'a>(
     conn: &mut SqliteConnection,
     batch: impl Iterator<Item = &'a Record>,
-) -> Result<(), HistoryError> {
+) -> Result<u64, HistoryError> {
     let mut samples: Vec<(&'static str, i64, f64)> = Vec::new();
     let mut events: Vec<&EventRecord> = Vec::new();
     let mut state: Option<(i64, &str)> = None;
@@ -178,16 +198,23 @@ async fn write_rows<'a>(
             Record::State { t_ms, json } => state = Some((*t_ms, json)),
         }
     }
+    let mut duplicates = 0;
     for chunk in samples.chunks(ROWS_PER_INSERT) {
-        let mut qb = sqlx::QueryBuilder::new("INSERT OR REPLACE INTO samples (tag, t_ms, value) ");
+        let mut qb = sqlx::QueryBuilder::new("INSERT INTO samples (tag, t_ms, value) ");
         qb.push_values(chunk, |mut b, (tag, t, v)| {
             b.push_bind(*tag).push_bind(*t).push_bind(*v);
         });
-        qb.build().execute(&mut *conn).await?;
+        // Only the rows inserted go into the rollups.
+        qb.push(" ON CONFLICT (tag, t_ms) DO NOTHING RETURNING tag, t_ms, value");
+        let inserted: Vec<(String, i64, f64)> = qb.build_query_as().fetch_all(&mut *conn).await?;
+        duplicates += (chunk.len() - inserted.len()) as u64;
+        if inserted.is_empty() {
+            continue;
+        }
         for (table, bucket) in [("samples_1m", 60_000_i64), ("samples_1h", 3_600_000)] {
             let mut qb = sqlx::QueryBuilder::new(format!("INSERT INTO {table} (tag, t_ms, n, vmin, vmax, vsum) "));
-            qb.push_values(chunk, |mut b, (tag, t, v)| {
-                b.push_bind(*tag)
+            qb.push_values(&inserted, |mut b, (tag, t, v)| {
+                b.push_bind(tag.as_str())
                     .push_bind(t.div_euclid(bucket) * bucket)
                     .push_bind(1_i64)
                     .push_bind(*v)
@@ -223,13 +250,86 @@ async fn write_rows<'a>(
             .execute(&mut *conn)
             .await?;
     }
-    Ok(())
+    Ok(duplicates)
 }
+
+/// Tags ever stored: the hourly rollups keep every one (and are small), so a tag no longer
+/// logged is pruned too.
+const RETENTION_TAGS: &str = "SELECT DISTINCT tag FROM samples_1h";
+/// Per tag, so each delete is a range of the `(tag, t_ms)` key, not a scan of the table.
+const RETENTION_RAW: &str = "DELETE FROM samples WHERE tag = ?1 AND t_ms < ?2";
+const RETENTION_1M: &str = "DELETE FROM samples_1m WHERE tag = ?1 AND t_ms < ?2";
 
 async fn retention(db: &Db, cfg: &WriterConfig, now_ms: i64) -> Result<(), HistoryError> {
     let raw = now_ms - (cfg.retention_raw_days * 86_400_000.0) as i64;
     let m1 = now_ms - (cfg.retention_1m_days * 86_400_000.0) as i64;
-    sqlx::query("DELETE FROM samples WHERE t_ms < ?").bind(raw).execute(&db.writer).await?;
-    sqlx::query("DELETE FROM samples_1m WHERE t_ms < ?").bind(m1).execute(&db.writer).await?;
+    let tags: Vec<String> = sqlx::query_scalar(RETENTION_TAGS).fetch_all(&db.writer).await?;
+    for tag in &tags {
+        sqlx::query(RETENTION_RAW).bind(tag).bind(raw).execute(&db.writer).await?;
+        sqlx::query(RETENTION_1M).bind(tag).bind(m1).execute(&db.writer).await?;
+    }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    async fn temp_db(name: &str) -> (Db, std::path::PathBuf) {
+        let dir = std::env::temp_dir().join(format!("filmline-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        (Db::open(&dir.join("h.sqlite")).await.unwrap(), dir)
+    }
+
+    /// A full buffer with no sample in it: an incoming sample is the one dropped, an incoming
+    /// event takes the oldest event's place, and the state is never the one to go.
+    #[tokio::test]
+    async fn a_full_buffer_of_events_keeps_the_state_and_drops_a_sample_first() {
+        let (db, dir) = temp_db("writer-evict").await;
+        let cfg = WriterConfig { buffer_records: 3, ..WriterConfig::default() };
+        let mut buf = VecDeque::new();
+        let event = |t: i64| Record::Event(EventRecord::system(t, "system", "e"));
+        push(&mut buf, Record::State { t_ms: 0, json: "{}".into() }, &cfg, &db);
+        push(&mut buf, event(1), &cfg, &db);
+        push(&mut buf, event(2), &cfg, &db);
+        push(&mut buf, Record::Samples { t_ms: 3, values: vec![("thin.pv", 85.0)] }, &cfg, &db);
+        let times: Vec<i64> = buf.iter().map(record_time).collect();
+        assert_eq!(times, [0, 1, 2], "the sample went, not the state");
+        push(&mut buf, event(4), &cfg, &db);
+        assert!(matches!(buf[0], Record::State { .. }), "the state kept");
+        assert_eq!(buf.iter().map(record_time).collect::<Vec<_>>(), [0, 2, 4], "the oldest event went");
+        // A sample in the buffer gives way before any event.
+        let mut buf = VecDeque::new();
+        push(&mut buf, event(1), &cfg, &db);
+        push(&mut buf, Record::Samples { t_ms: 2, values: vec![("thin.pv", 85.0)] }, &cfg, &db);
+        push(&mut buf, event(3), &cfg, &db);
+        push(&mut buf, event(4), &cfg, &db);
+        assert_eq!(buf.iter().map(record_time).collect::<Vec<_>>(), [1, 3, 4]);
+        assert_eq!(db.health.dropped.load(Ordering::Relaxed), 3, "every loss counted");
+        db.close().await;
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// Each retention statement is a search on the primary key, not a scan of the table.
+    #[tokio::test]
+    async fn retention_uses_the_key_not_a_table_scan() {
+        let (db, dir) = temp_db("retention-plan").await;
+        for (sql, table) in [(RETENTION_RAW, "samples"), (RETENTION_1M, "samples_1m")] {
+            let plan: Vec<(i64, i64, i64, String)> = sqlx::query_as(&format!("EXPLAIN QUERY PLAN {sql}"))
+                .bind("thin.pv")
+                .bind(0_i64)
+                .fetch_all(&db.writer)
+                .await
+                .unwrap();
+            let text: Vec<&str> = plan.iter().map(|r| r.3.as_str()).collect();
+            assert!(
+                text.iter().any(|d| d.starts_with(&format!("SEARCH {table} USING PRIMARY KEY"))),
+                "{sql}: {text:?}"
+            );
+            assert!(!text.iter().any(|d| d.starts_with("SCAN")), "{sql}: {text:?}");
+        }
+        db.close().await;
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

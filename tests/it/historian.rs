@@ -115,6 +115,38 @@ async fn rollup_trends_count_exactly_the_samples_of_the_range() {
     db.close().await;
 }
 
+/// A second sample for a `(tag, t_ms)` stored already (two servers on one file, say) is not
+/// written and is counted as dropped: the raw table and its rollups agree.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_sample_stored_twice_is_counted_once_in_the_rollups_and_its_loss_counted() {
+    let dir = crate::api::temp_dir("hist-dup");
+    let db = Db::open(&dir.join("h.db")).await.unwrap();
+    let (tx, rx) = mpsc::channel(1024);
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let writer = tokio::spawn(run(db.clone(), WriterConfig::default(), rx, stop_rx));
+    let t0: i64 = 1_800_000_000_000;
+    for k in 0..40 {
+        tx.send(Record::Samples { t_ms: t0 + k * 15_000, values: vec![("outer.pv", 85.0)] }).await.unwrap();
+    }
+    // The same times again, in the same batch or a later one.
+    for k in [0, 39] {
+        tx.send(Record::Samples { t_ms: t0 + k * 15_000, values: vec![("outer.pv", 90.0)] }).await.unwrap();
+    }
+    drop(tx);
+    let _ = stop_tx.send(true);
+    writer.await.unwrap();
+    assert_eq!(queries::sample_count(&db, Some("outer.pv")).await.unwrap(), 40);
+    let (source, raw) = queries::trend(&db, "outer.pv", t0, t0 + 600_000, 1000, 15_000).await.unwrap();
+    assert_eq!(source, Source::Raw);
+    assert!(raw.iter().all(|p| p.max == 85.0), "the first kept: {raw:?}");
+    // Ten minutes in one point: the 1-min rollups, which must hold the same 40 samples.
+    let (source, pts) = queries::trend(&db, "outer.pv", t0, t0 + 600_000, 1, 15_000).await.unwrap();
+    assert_eq!(source, Source::Rollup1m);
+    assert_eq!((pts[0].min, pts[0].max, pts[0].mean), (85.0, 85.0, 85.0), "{pts:?}");
+    assert_eq!(db.health.dropped.load(std::sync::atomic::Ordering::Relaxed), 2);
+    db.close().await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_range_past_the_raw_retention_is_served_by_the_rollups_that_still_hold_it() {
     // Raw samples kept half a day, 1-min rollups a day, of three days: a spike on each day.
