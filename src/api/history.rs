@@ -176,6 +176,10 @@ pub struct EventsQuery {
     /// An event's `id`: only the events after it in the chosen order (the next page, with the
     /// last event of the previous one).
     pub after: Option<i64>,
+    /// An event's `id` (or 0): the events logged after it, in the order they were logged, whatever
+    /// time they carry (a client following the log: a note about something earlier, logged
+    /// later, is not behind its cursor).
+    pub after_id: Option<i64>,
     /// One kind or several, comma-separated: `operator`, `mode`, `control`, `measurement`,
     /// `alarm`, `system`, `auth`, `note`.
     pub kind: Option<String>,
@@ -204,9 +208,21 @@ pub async fn events(
             None => return Err(ApiError::invalid("after", format!("no event has id {id}"))),
         },
     };
+    if let Some(id) = q.after_id {
+        if id < 0 {
+            return Err(ApiError::invalid("after_id", "must be an event's id, or 0 for the first"));
+        }
+        if q.after.is_some() {
+            return Err(ApiError::invalid("after_id", "one cursor at a time: `after` or `after_id`"));
+        }
+        if q.order.as_deref() == Some("desc") {
+            return Err(ApiError::invalid("order", "`after_id` follows the log in the order it was written (`asc`)"));
+        }
+    }
     // Without `since`: the 24 h before `until` (or before now); none with a cursor, which is
     // where the previous page ended.
-    let default_since = if after.is_some() { i64::MIN } else { until.unwrap_or(now) - 86_400_000 };
+    let cursor = after.is_some() || q.after_id.is_some();
+    let default_since = if cursor { i64::MIN } else { until.unwrap_or(now) - 86_400_000 };
     let since = q.since.as_deref().map(|s| parse_rfc3339("since", s)).transpose()?.unwrap_or(default_since);
     let until = until.unwrap_or(i64::MAX);
     if until < since {
@@ -231,7 +247,15 @@ pub async fn events(
         Some("desc") => true,
         Some(_) => return Err(ApiError::invalid("order", "`asc` or `desc`")),
     };
-    let filter = queries::EventFilter { since_ms: since, until_ms: until, kinds: &kinds, limit, newest_first, after };
+    let filter = queries::EventFilter {
+        since_ms: since,
+        until_ms: until,
+        kinds: &kinds,
+        limit,
+        newest_first,
+        after,
+        after_id: q.after_id,
+    };
     let rows = queries::events(&ctx.db, filter).await.map_err(query_error)?;
     let rows: Vec<serde_json::Value> = rows
         .into_iter()
@@ -355,6 +379,7 @@ pub async fn report(
         limit: REPORT_MAX_NOTES,
         newest_first: false,
         after: None,
+        after_id: None,
     };
     let notes = queries::events(&ctx.db, filter)
         .await
@@ -370,6 +395,7 @@ pub async fn report(
         limit,
         newest_first,
         after: None,
+        after_id: None,
     };
     let change = |e: &history::EventRecord| match e.action.as_deref() {
         Some("in_force") => e.new.clone(),

@@ -206,7 +206,10 @@ pub async fn event_counts(db: &Db, from_ms: i64, to_ms: i64) -> Result<Vec<(Stri
 /// empty), at most `limit`: the oldest first, or with `newest_first` the newest `limit`, newest
 /// first. With `after`, only those that come after that event in the chosen order: events are
 /// ordered by `(t_ms, id)`, so a client paging with the last event it got as `after` sees each
-/// event once, even when many share a millisecond.
+/// event once, even when many share a millisecond (of those stored when it paged: one stored
+/// later with an earlier time lands behind its cursor). With `after_id`, those stored after that
+/// event, ordered by `id`: the order they were written in (one writer), so a client following the
+/// log as it grows sees each event once, whatever time it carries.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EventFilter<'a> {
     /// From (ms, inclusive).
@@ -221,6 +224,9 @@ pub struct EventFilter<'a> {
     pub newest_first: bool,
     /// The `(t_ms, id)` of the event to continue after (a page's last event).
     pub after: Option<(i64, i64)>,
+    /// The `id` of the event to continue after in the order events were stored (oldest first
+    /// only; not with `after`).
+    pub after_id: Option<i64>,
 }
 
 /// The time of event `id`, if there is one.
@@ -243,11 +249,16 @@ pub async fn events(db: &Db, filter: EventFilter<'_>) -> Result<Vec<EventRecord>
         (Some(_), false) => "(t_ms, id) > (?5, ?6)",
         (Some(_), true) => "(t_ms, id) < (?5, ?6)",
     };
+    // By `id` (the rowid), the order of storing.
+    let (id_clause, order) = match (filter.after_id, filter.newest_first) {
+        (Some(_), _) => ("id > ?7", "id"),
+        (None, true) => ("?7 IS NULL", "t_ms DESC, id DESC"),
+        (None, false) => ("?7 IS NULL", "t_ms, id"),
+    };
     let sql = format!(
         "SELECT id, t_ms, kind, user, action, old, new, result, message FROM events \
-         WHERE t_ms >= ?1 AND t_ms <= ?2 AND {kind_clause} AND {after_clause} \
-         ORDER BY {} LIMIT ?4",
-        if filter.newest_first { "t_ms DESC, id DESC" } else { "t_ms, id" }
+         WHERE t_ms >= ?1 AND t_ms <= ?2 AND {kind_clause} AND {after_clause} AND {id_clause} \
+         ORDER BY {order} LIMIT ?4"
     );
     let rows = sqlx::query(&sql)
         .bind(filter.since_ms)
@@ -256,6 +267,7 @@ pub async fn events(db: &Db, filter: EventFilter<'_>) -> Result<Vec<EventRecord>
         .bind(i64::from(filter.limit))
         .bind(filter.after.map(|a| a.0))
         .bind(filter.after.map(|a| a.1))
+        .bind(filter.after_id)
         .fetch_all(&db.reader)
         .await?;
     rows.into_iter()

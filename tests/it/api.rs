@@ -2003,6 +2003,41 @@ async fn operators_keep_a_shift_log_that_the_events_the_trends_and_the_report_sh
         let (s, v) = t.call(&t.token, M::GET, &format!("/api/v1/events?{q}"), None).await;
         assert_error(s, &v, StatusCode::BAD_REQUEST, "after");
     }
+    // Following the log as it grows: `after_id` goes by the order of storing, so a note about
+    // something earlier, written later, is not behind the cursor (as it is behind a time cursor).
+    let log = t.get("/api/v1/events?kind=note&after_id=0").await;
+    let texts: Vec<&str> = log.as_array().unwrap().iter().map(|e| e["message"].as_str().unwrap()).collect();
+    assert_eq!(
+        texts,
+        [
+            "die bolts 12-14 adjusted",
+            "new resin lot 4711\nfrom silo B",
+            "found later: resin lot 4710 wet",
+            "page a",
+            "page b",
+            "page c"
+        ],
+        "in the order written, whatever their times"
+    );
+    let last = log.as_array().unwrap().last().unwrap()["id"].as_i64().unwrap();
+    let newest_by_time = t.get("/api/v1/events?kind=note&order=desc&limit=1").await[0]["id"].as_i64().unwrap();
+    let earlier = filmline::api::rfc3339(now - 600_000);
+    assert_eq!(note(json!({"text": "late entry", "at": earlier})).await.0, StatusCode::CREATED);
+    t.event_where("note", |e| e["message"] == "late entry").await;
+    let next = t.get(&format!("/api/v1/events?kind=note&after_id={last}")).await;
+    assert_eq!(next.as_array().unwrap().len(), 1, "{next:#}");
+    assert_eq!(next[0]["message"], "late entry");
+    let by_time = t.get(&format!("/api/v1/events?kind=note&after={newest_by_time}")).await;
+    assert!(by_time.as_array().unwrap().is_empty(), "behind a time cursor: {by_time:#}");
+    for (q, field) in [
+        ("after_id=-1", "after_id"),
+        (&format!("after_id={last}&after={last}") as &str, "after_id"),
+        ("after_id=0&order=desc", "order"),
+        ("after_id=x", "after_id"),
+    ] {
+        let (s, v) = t.call(&t.token, M::GET, &format!("/api/v1/events?{q}"), None).await;
+        assert_error(s, &v, StatusCode::BAD_REQUEST, field);
+    }
     t.stop().await;
 }
 
