@@ -227,11 +227,13 @@ mod tests {
     #[test]
     fn joins_by_sample_time_and_counts_modes() {
         // Four samples; the thin film is missing at t = 30 s (a bad scan) and 1.06 % high at 45 s.
+        // The thick sheet is 1.05 % high at 15 s and exactly 1 % low (on the band's edge, in it)
+        // at 30 s.
         let t = |k: i64| k * 15_000;
         let thin_pv = [(t(0), 85.0), (t(1), 85.0), (t(3), 85.9)];
         let thin_sp = [(t(0), 85.0), (t(1), 85.0), (t(2), 85.0), (t(3), 85.0)];
-        let thick_pv = [(t(0), 1040.0), (t(1), 1050.4), (t(2), 1040.0), (t(3), 1040.0)];
-        let thick_sp = [(t(0), 1040.0), (t(1), 1040.0), (t(2), 1040.0), (t(3), 1040.0)];
+        let thick_pv = [(t(0), 1000.0), (t(1), 1010.5), (t(2), 990.0), (t(3), 1000.0)];
+        let thick_sp = [(t(0), 1000.0), (t(1), 1000.0), (t(2), 1000.0), (t(3), 1000.0)];
         let outer_mode = [(t(0), 0.0), (t(1), 1.0), (t(2), 1.0), (t(3), 1.0)];
         let inner_mode = [(t(0), 1.0), (t(1), 2.0), (t(2), 2.0), (t(3), 2.0)];
         // A restart gap after t(3): the jump across it is no travel.
@@ -253,6 +255,11 @@ mod tests {
         assert!((r.thin.iae - 0.9 * 15.0).abs() < 1e-9);
         assert_eq!(r.thick.samples, 4);
         assert!((r.thick.within_1pct - 0.75).abs() < 1e-12);
+        // Deviations 0, +1.05, −1, 0 %: mean 0.0125 %, 2σ over the samples (population).
+        assert!((r.thick.mean_err_pct - 0.0125).abs() < 1e-12, "{:?}", r.thick);
+        let var = (1.05_f64.powi(2) + 1.0) / 4.0 - 0.0125_f64.powi(2);
+        assert!((r.thick.two_sigma_pct - 2.0 * var.sqrt()).abs() < 1e-12, "{:?}", r.thick);
+        assert!((r.thick.max_dev_pct - 1.05).abs() < 1e-12);
         assert_eq!(r.modes.outer, ModeShares { man: 0.25, auto: 0.75, cas: 0.0 });
         assert_eq!(r.modes.inner, ModeShares { man: 0.0, auto: 0.25, cas: 0.75 });
         assert!((r.cascade_closed - 0.75).abs() < 1e-12);

@@ -413,7 +413,10 @@ pub async fn report(
     if changes.len() > REPORT_MAX_GRADE_CHANGES as usize {
         return Err(ApiError::invalid(
             "from",
-            format!("more than {REPORT_MAX_GRADE_CHANGES} grade changes in the period; ask for a shorter one"),
+            format!(
+                "more than {REPORT_MAX_GRADE_CHANGES} grade events (a grade coming into force or ending) in the \
+                 period; ask for a shorter one"
+            ),
         ));
     }
     // A run still in force ends now, not at a `to` in the future.

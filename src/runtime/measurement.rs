@@ -7,9 +7,12 @@
 //! always differ in their noise; judged on the scan's readings as well as its mean where the line
 //! reports them, since a mean sent rounded, as over CAN to 0.1 µm, repeats by chance in one scan in
 //! ten while 64 readings never do), or when it jumps from the last accepted value by more than
-//! `jump_max_pct`. A jump that persists, `jump_confirm_scans` scans in a row that agree with each
-//! other within `confirm_band_pct`, is a real change and accepted, so a genuine step (or the line
-//! coming back after an outage) can never lock the loop out. A rejected or stale scan reaches the
+//! `jump_max_pct`. A jump that persists, `jump_confirm_scans` judged scans in a row that agree
+//! with each other within `confirm_band_pct`, is a real change and accepted, so a genuine step (or
+//! the line coming back after an outage) can never lock the loop out. (A scan rejected before its
+//! level is judged, by the gauge's flags, too few readings, frozen or out of range, neither counts
+//! towards the run nor breaks it: an edge scan off the sheet in the middle of a real step does
+//! not restart its confirmation.) A rejected or stale scan reaches the
 //! controllers as `None`: they hold their output and say so.
 
 use crate::plant::{GaugeId, ScanStatus};
@@ -27,7 +30,8 @@ pub struct ScanChecks {
     pub min_valid_fraction: f64,
     /// Largest accepted change from the last accepted scan (% of it).
     pub jump_max_pct: f64,
-    /// Consecutive agreeing scans that confirm a jump as real.
+    /// Consecutive agreeing scans that confirm a jump as real (scans rejected for another
+    /// reason in between are passed over).
     pub jump_confirm_scans: u32,
     /// How closely confirming scans must agree with each other (%).
     pub confirm_band_pct: f64,

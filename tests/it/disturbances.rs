@@ -214,6 +214,31 @@ fn channel() -> GaugeChannel {
     GaugeChannel::new(GaugeId::Thick, ScanChecks::around(1000.0))
 }
 
+/// A jump is confirmed by judged scans in a row: one rejected before its level is judged (off
+/// the sheet) is passed over, one back at the old level restarts the count.
+#[test]
+fn a_scan_off_the_sheet_in_a_step_neither_confirms_nor_breaks_it() {
+    let mut ch = channel();
+    let mut ev = Vec::new();
+    let mut take = |ch: &mut GaugeChannel| ch.take(&mut ev);
+    ch.on_scan(Some(1000.0), 64, 64, ScanStatus::Ok);
+    assert_eq!(take(&mut ch), Verdict::Good(1000.0));
+    for (mean, status, want) in [
+        (1105.0, ScanStatus::Ok, Verdict::Rejected(Rejection::Jump)),
+        (1106.0, ScanStatus::Ok, Verdict::Rejected(Rejection::Jump)),
+        (0.0, ScanStatus::OffSheet, Verdict::Rejected(Rejection::Status(ScanStatus::OffSheet))),
+        (1000.5, ScanStatus::Ok, Verdict::Good(1000.5)),
+        (1105.0, ScanStatus::Ok, Verdict::Rejected(Rejection::Jump)),
+        (1106.0, ScanStatus::Ok, Verdict::Rejected(Rejection::Jump)),
+        (0.0, ScanStatus::OffSheet, Verdict::Rejected(Rejection::Status(ScanStatus::OffSheet))),
+        (1104.0, ScanStatus::Ok, Verdict::Good(1104.0)),
+        (1000.0, ScanStatus::Ok, Verdict::Rejected(Rejection::Jump)),
+    ] {
+        ch.on_scan((status == ScanStatus::Ok).then_some(mean), 64, 64, status);
+        assert_eq!(take(&mut ch), want, "{mean} {status:?}");
+    }
+}
+
 #[test]
 fn scan_checks_reject_flags_frozen_values_and_spikes_and_accept_a_confirmed_step() {
     let mut ch = channel();
