@@ -454,7 +454,7 @@ pub async fn login(State(ctx): State<ApiContext>, body: super::ApiJson<Login>) -
     let token = new_token();
     let now = super::now_ms();
     let expires_ms = now + (ctx.cfg.server.session_hours * 3_600_000.0) as i64;
-    queries::put_session(&ctx.db, &token_hash(&token), &row.name, &row.role, expires_ms)
+    queries::put_session(&ctx.db, &token_hash(&token), &row.name, &row.role, expires_ms, now)
         .await
         .map_err(ApiError::internal)?;
     audit(&ctx, &row.name, "login", "ok", format!("{} logged in ({})", row.name, row.role));

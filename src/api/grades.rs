@@ -133,6 +133,10 @@ fn grade_from(ctx: &ApiContext, name: &str, b: GradeBody, by: &str) -> Result<qu
     if b.description.chars().count() > DESCRIPTION_MAX {
         return Err(ApiError::invalid("description", format!("at most {DESCRIPTION_MAX} characters")));
     }
+    // One line in the grade table and the audit trail.
+    if b.description.chars().any(char::is_control) {
+        return Err(ApiError::invalid("description", "one line, no control characters"));
+    }
     Ok(queries::GradeRow {
         name: name.to_string(),
         thin_um: b.thin_um,

@@ -465,14 +465,20 @@ pub async fn put_session(
     user: &str,
     role: &str,
     expires_ms: i64,
+    now_ms: i64,
 ) -> Result<(), HistoryError> {
+    let mut tx = db.writer.begin().await?;
+    // Sessions expired by now go with each login, so the table holds the live ones (and those
+    // since the last login), not every login ever.
+    sqlx::query("DELETE FROM sessions WHERE expires_ms <= ?").bind(now_ms).execute(&mut *tx).await?;
     sqlx::query("INSERT INTO sessions (token_hash, user, role, expires_ms) VALUES (?, ?, ?, ?)")
         .bind(token_hash)
         .bind(user)
         .bind(role)
         .bind(expires_ms)
-        .execute(&db.writer)
+        .execute(&mut *tx)
         .await?;
+    tx.commit().await?;
     Ok(())
 }
 

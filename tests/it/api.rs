@@ -2174,6 +2174,8 @@ async fn grades_are_kept_applied_whole_shown_while_in_force_and_survive_a_restar
         ("PET-75", json!({"thin_um": 75.0, "thick_um": 5000.0}), "thick_um"),
         ("PET-75", json!({"thin_um": 75.0, "ramp_per_min": -1.0}), "ramp_per_min"),
         ("PET-75", json!({"thin_um": 75.0, "description": "x".repeat(201)}), "description"),
+        ("PET-75", json!({"thin_um": 75.0, "description": "two\nlines"}), "description"),
+        ("PET-75", json!({"thin_um": 75.0, "description": "bell\u{7}"}), "description"),
         ("PET-75", json!({"thin_um": 75.0, "speed": 3.0}), "speed"),
         ("PET-75", json!({}), "thin_um"),
         ("%20PET", json!({"thin_um": 75.0}), "name"),

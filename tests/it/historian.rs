@@ -196,8 +196,15 @@ async fn user_changes_keep_an_admin_and_a_password_change_loses_to_a_reset() {
 
     // Vera's password: only over the hash that was checked, only from a live session.
     let far = i64::MAX / 2;
-    queries::put_session(&db, "s1", "vera", "viewer", far).await.unwrap();
-    queries::put_session(&db, "s2", "vera", "viewer", far).await.unwrap();
+    // An expired session goes with the next login.
+    queries::put_session(&db, "s0", "vera", "viewer", 1_000, 0).await.unwrap();
+    queries::put_session(&db, "s1", "vera", "viewer", far, 1_000).await.unwrap();
+    let stored: i64 = sqlx::query_scalar("SELECT count(*) FROM sessions WHERE token_hash = 's0'")
+        .fetch_one(&db.reader)
+        .await
+        .unwrap();
+    assert_eq!(stored, 0, "the expired session is deleted");
+    queries::put_session(&db, "s2", "vera", "viewer", far, 1_000).await.unwrap();
     assert!(!queries::set_password(&db, "vera", "h-stale", "h-vera-2", "s1").await.unwrap(), "reset meanwhile");
     assert!(!queries::set_password(&db, "vera", "h-vera-1", "h-vera-2", "s9").await.unwrap(), "session gone");
     assert_eq!(queries::user(&db, "vera").await.unwrap().unwrap().hash, "h-vera-1");
