@@ -2327,6 +2327,39 @@ async fn grades_are_kept_applied_whole_shown_while_in_force_and_survive_a_restar
     t.stop().await;
 }
 
+/// A shed ends an experiment in the tick of the shed, and its setpoint goes back to the base:
+/// the excited value is never handed to the operator who takes over in MAN.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_drive_trip_during_an_experiment_ends_it_with_the_setpoint_back_at_its_base() {
+    use reqwest::Method as M;
+    let t = spawn_app(1000.0).await;
+    t.wait_line(60.0).await;
+    assert_eq!(t.put("/api/v1/loops/inner/mode", json!({"mode": "AUTO"})).await.0, StatusCode::OK);
+    let (s, v) = t.put("/api/v1/loops/inner/identification", json!({"enabled": true, "reset": true})).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    let base = t.status().await["loops"]["inner"]["sp"].as_f64().unwrap();
+    let body = json!({"amplitude_pct": 1.0, "duration_s": 3600.0});
+    let (s, v) = t.call(&t.token, M::POST, "/api/v1/loops/inner/excitation", Some(body)).await;
+    assert_eq!(s, StatusCode::CREATED, "{v}");
+    t.status_until("the setpoint excited", LONG_WAIT, |s| {
+        s["loops"]["inner"]["sp"].as_f64().is_some_and(|sp| (sp - base).abs() > 1.0)
+    })
+    .await;
+    let (s, v) = t.put("/api/v1/sim/disturbances", json!({"drive": {"kind": "trip"}})).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    let st = t.status_until("the experiment ended", LONG_WAIT, |s| s["excitation"].is_null()).await;
+    assert_eq!(st["loops"]["inner"]["mode"], "MAN", "{}", st["loops"]["inner"]);
+    assert_eq!(st["loops"]["inner"]["sp"].as_f64(), Some(base), "the excited setpoint was handed on");
+    t.event_where("control", |e| {
+        e["message"].as_str().is_some_and(|m| {
+            m.starts_with("excitation on the inner loop ended: the loop went to MAN")
+                && m.ends_with(&format!("setpoint back to {base}"))
+        })
+    })
+    .await;
+    t.stop().await;
+}
+
 /// With the outer loop in MAN over an inner loop in CAS, the thick-sheet setpoint is the outer
 /// loop's output: a grade applied then takes it to the grade's thick sheet (it would otherwise go
 /// on making the old product while showing the new one), and that output set by hand ends it.
