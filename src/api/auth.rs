@@ -266,8 +266,7 @@ pub async fn authenticate(ctx: &ApiContext, parts: &Parts) -> Result<Option<User
     };
     let now = super::now_ms();
     let hash = token_hash(&token);
-    let Some((name, role, expires_ms)) = queries::session(&ctx.db, &hash, now).await.map_err(ApiError::internal)?
-    else {
+    let Some((name, role, expires_ms)) = queries::session(&ctx.db, &hash, now).await.map_err(ApiError::history)? else {
         return Ok(None);
     };
     let role = Role::parse(&role).unwrap_or(Role::Viewer);
@@ -434,7 +433,7 @@ pub async fn login(State(ctx): State<ApiContext>, body: super::ApiJson<Login>) -
         )
         .audited());
     }
-    let row = queries::user(&ctx.db, &username).await.map_err(ApiError::internal)?;
+    let row = queries::user(&ctx.db, &username).await.map_err(ApiError::history)?;
     // Verify even for unknown users, so timing does not tell which names exist.
     let phc = row.as_ref().map(|r| r.hash.clone()).unwrap_or_else(|| ctx.dummy_hash.clone());
     let pw = password.clone();
@@ -456,7 +455,7 @@ pub async fn login(State(ctx): State<ApiContext>, body: super::ApiJson<Login>) -
     let expires_ms = now + (ctx.cfg.server.session_hours * 3_600_000.0) as i64;
     queries::put_session(&ctx.db, &token_hash(&token), &row.name, &row.role, expires_ms, now)
         .await
-        .map_err(ApiError::internal)?;
+        .map_err(ApiError::history)?;
     audit(&ctx, &row.name, "login", "ok", format!("{} logged in ({})", row.name, row.role));
     let role = Role::parse(&row.role).unwrap_or(Role::Viewer);
     let max_age = (ctx.cfg.server.session_hours * 3600.0) as i64;
@@ -472,7 +471,7 @@ pub async fn login(State(ctx): State<ApiContext>, body: super::ApiJson<Login>) -
 /// `POST /api/v1/auth/logout`.
 pub async fn logout(State(ctx): State<ApiContext>, user: User, headers: HeaderMap) -> Result<Response, ApiError> {
     if let Some(t) = bearer_token(&headers).or_else(|| cookie_token(&headers)) {
-        queries::delete_session(&ctx.db, &token_hash(&t)).await.map_err(ApiError::internal)?;
+        queries::delete_session(&ctx.db, &token_hash(&t)).await.map_err(ApiError::history)?;
     }
     audit(&ctx, &user.name, "logout", "ok", format!("{} logged out", user.name));
     let mut resp = StatusCode::NO_CONTENT.into_response();
@@ -533,7 +532,7 @@ pub async fn add_user(
         .await
         .map_err(ApiError::internal)?
         .map_err(ApiError::internal)?;
-    if !queries::put_user(&ctx.db, &name, r.as_str(), &hash, super::now_ms()).await.map_err(ApiError::internal)? {
+    if !queries::put_user(&ctx.db, &name, r.as_str(), &hash, super::now_ms()).await.map_err(ApiError::history)? {
         audit(
             &ctx,
             &user.name,
@@ -567,7 +566,7 @@ pub struct UserDto {
 
 /// `GET /api/v1/users` (admin): every user with their role and live sessions.
 pub async fn list_users(State(ctx): State<ApiContext>, _admin: Admin) -> Result<Json<Vec<UserDto>>, ApiError> {
-    let users = queries::users(&ctx.db, super::now_ms()).await.map_err(ApiError::internal)?;
+    let users = queries::users(&ctx.db, super::now_ms()).await.map_err(ApiError::history)?;
     Ok(Json(
         users
             .into_iter()
@@ -598,7 +597,7 @@ pub async fn delete_user(
             ApiError::new(StatusCode::CONFLICT, "self", "you cannot delete your own account").with_field("name"),
         );
     }
-    match queries::delete_user(&ctx.db, &name).await.map_err(ApiError::internal)? {
+    match queries::delete_user(&ctx.db, &name).await.map_err(ApiError::history)? {
         queries::Deleted::Yes => {
             audit(&ctx, &user.name, "user.delete", "ok", format!("{} deleted {name}", user.name));
             Ok(StatusCode::NO_CONTENT.into_response())
@@ -651,7 +650,7 @@ pub async fn change_password(
         )
         .audited());
     }
-    let phc = queries::user(&ctx.db, &user.name).await.map_err(ApiError::internal)?.map(|r| r.hash);
+    let phc = queries::user(&ctx.db, &user.name).await.map_err(ApiError::history)?.map(|r| r.hash);
     let ok = match phc.clone() {
         Some(phc) => tokio::task::spawn_blocking(move || verify_password(&current, &phc)).await.unwrap_or(false),
         None => false,
@@ -673,7 +672,7 @@ pub async fn change_password(
         .map_err(ApiError::internal)?;
     // Only over the hash just checked and while this session lives: an admin's reset in the
     // meantime wins.
-    if !queries::set_password(&ctx.db, &user.name, &old, &hash, &user.token_hash).await.map_err(ApiError::internal)? {
+    if !queries::set_password(&ctx.db, &user.name, &old, &hash, &user.token_hash).await.map_err(ApiError::history)? {
         audit(
             &ctx,
             &user.name,

@@ -78,6 +78,19 @@ impl ApiError {
         eprintln!("internal error: {e}");
         Self::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", "internal error")
     }
+    /// A historian error: a bad query argument names its field (400), a busy database is 503
+    /// (try again), anything else internal.
+    pub fn history(e: crate::history::HistoryError) -> Self {
+        match e {
+            crate::history::HistoryError::Invalid { field, message } => Self::invalid(field, message),
+            e if e.is_busy() => {
+                eprintln!("database busy: {e}");
+                Self::new(StatusCode::SERVICE_UNAVAILABLE, "unavailable", "the database is busy; try again")
+            }
+            e => Self::internal(e),
+        }
+    }
+
     /// Marks the rejection as already in the audit trail (the handler wrote it).
     pub fn audited(mut self) -> Self {
         self.audited = true;

@@ -182,7 +182,7 @@ fn audit(ctx: &ApiContext, user: &str, action: &str, old: String, new: String, m
 }
 
 fn db_error(e: history::HistoryError) -> ApiError {
-    ApiError::internal(e)
+    ApiError::history(e)
 }
 
 /// `GET /api/v1/grades`: every grade, by name.
@@ -199,6 +199,8 @@ pub async fn put(
     body: ApiJson<GradeBody>,
 ) -> Result<Response, ApiError> {
     let g = grade_from(&ctx, &name, body.0, &user.name)?;
+    // The change is audited after it is stored: refused while the audit row could not be queued.
+    super::history::historian_has_room(&ctx)?;
     let old = queries::put_grade(&ctx.db, &g).await.map_err(db_error)?;
     let (status, was) = match &old {
         Some(o) => (StatusCode::OK, text(o)),
@@ -222,6 +224,7 @@ pub async fn delete(
     Engineer(user): Engineer,
     Path(name): Path<String>,
 ) -> Result<Response, ApiError> {
+    super::history::historian_has_room(&ctx)?;
     match queries::delete_grade(&ctx.db, &name).await.map_err(db_error)? {
         Some(old) => {
             let was = text(&old);

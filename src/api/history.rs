@@ -99,10 +99,7 @@ fn bounded_period(
 }
 
 fn query_error(e: history::HistoryError) -> ApiError {
-    match e {
-        history::HistoryError::Invalid { field, message } => ApiError::invalid(field, message),
-        other => ApiError::internal(other),
-    }
+    ApiError::history(e)
 }
 
 /// The trend of every requested tag, in request order.
@@ -488,18 +485,7 @@ pub async fn post_note(
             t.min(now)
         }
     };
-    // Notes share the historian's channel and buffer with the control samples: they may not
-    // crowd either (the buffer fills while the database is unavailable).
-    let buffered = ctx.db.health.buffered.load(std::sync::atomic::Ordering::Relaxed);
-    if ctx.history.capacity() < ctx.history.max_capacity() / 4
-        || buffered > ctx.cfg.history.buffer_records as u64 / 4 * 3
-    {
-        return Err(ApiError::new(
-            axum::http::StatusCode::SERVICE_UNAVAILABLE,
-            "unavailable",
-            "the historian is busy; try again",
-        ));
-    }
+    historian_has_room(&ctx)?;
     let e = history::EventRecord {
         id: 0,
         t_ms,
@@ -518,6 +504,23 @@ pub async fn post_note(
     let _ = ctx.runtime.live.send(crate::runtime::task::Broadcast::Event(std::sync::Arc::new(e)));
     let dto = NoteDto { time: rfc3339(t_ms), t_ms, user: Some(user.name), text };
     Ok((axum::http::StatusCode::CREATED, Json(dto)).into_response())
+}
+
+/// Refuses (503) a request whose record would crowd the historian: its channel and buffer are
+/// shared with the control samples, and the buffer fills while the database is unavailable. A
+/// note, or a change whose audit row must not be lost (the grade list), asks first.
+pub(crate) fn historian_has_room(ctx: &ApiContext) -> Result<(), ApiError> {
+    let buffered = ctx.db.health.buffered.load(std::sync::atomic::Ordering::Relaxed);
+    if ctx.history.capacity() < ctx.history.max_capacity() / 4
+        || buffered > ctx.cfg.history.buffer_records as u64 / 4 * 3
+    {
+        return Err(ApiError::new(
+            axum::http::StatusCode::SERVICE_UNAVAILABLE,
+            "unavailable",
+            "the historian is busy; try again",
+        ));
+    }
+    Ok(())
 }
 
 /// `POST /api/v1/loops/{loop}/identify` body.

@@ -43,6 +43,21 @@ pub enum HistoryError {
     },
 }
 
+impl HistoryError {
+    /// Whether the database was busy (another process holding its lock, a backup say) or no
+    /// connection was free in time: worth trying again, not an internal fault.
+    pub fn is_busy(&self) -> bool {
+        match self {
+            // SQLITE_BUSY (5) or SQLITE_LOCKED (6), in the extended code's low byte.
+            HistoryError::Db(sqlx::Error::Database(e)) => {
+                e.code().and_then(|c| c.parse::<i32>().ok()).is_some_and(|c| matches!(c & 0xff, 5 | 6))
+            }
+            HistoryError::Db(sqlx::Error::PoolTimedOut) => true,
+            _ => false,
+        }
+    }
+}
+
 /// Something to store.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Record {

@@ -1447,6 +1447,74 @@ async fn a_database_outage_loses_no_samples_and_raises_an_alarm() {
     t.stop().await;
 }
 
+/// While the database is locked a change to the grade list is refused as busy (503, try again),
+/// and while the historian's buffer is nearly full a note or such a change is refused before
+/// the database is asked, rather than stored with its audit row dropped; either way nothing
+/// changes, and once the database is back they go through.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_busy_historian_refuses_notes_and_grade_changes_whose_audit_it_could_not_take() {
+    use reqwest::Method as M;
+    let dir = temp_dir("busy-historian");
+    let mut cfg = test_config(&dir, 2000.0);
+    cfg.history.buffer_records = 1000;
+    let t = spawn_app_with(cfg, dir.clone()).await;
+    assert_eq!(put_grade(&t, "A-80", json!({"thin_um": 80.0})).await.0, StatusCode::CREATED);
+    t.wait_line(30.0).await;
+    let db_path = PathBuf::from(test_config(&t.dir, 1.0).server.db);
+    use sqlx::Connection;
+    let mut blocker =
+        sqlx::SqliteConnection::connect_with(&sqlx::sqlite::SqliteConnectOptions::new().filename(&db_path))
+            .await
+            .unwrap();
+    sqlx::query("BEGIN EXCLUSIVE").execute(&mut blocker).await.unwrap();
+    let busy = |(s, v): (StatusCode, Value)| {
+        assert_eq!((s, v["error"]["code"].as_str()), (StatusCode::SERVICE_UNAVAILABLE, Some("unavailable")), "{v}");
+    };
+    // The database locked: a change waits its busy timeout, then is refused as worth a retry
+    // (not an internal error).
+    busy(put_grade(&t, "C-70", json!({"thin_um": 70.0})).await);
+    let depth = |m: &str| -> u64 {
+        let line = m.lines().find(|l| l.starts_with("filmline_history_queue_depth ")).unwrap();
+        line.rsplit(' ').next().unwrap().parse::<f64>().unwrap() as u64
+    };
+    let deadline = std::time::Instant::now() + LONG_WAIT;
+    loop {
+        let m = reqwest::get(t.url("/metrics")).await.unwrap().text().await.unwrap();
+        if depth(&m) > 760 {
+            break;
+        }
+        assert!(std::time::Instant::now() < deadline, "the buffer did not fill: {}", depth(&m));
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    // Nearly full: refused before the database is asked.
+    busy(put_grade(&t, "B-90", json!({"thin_um": 90.0})).await);
+    busy(t.call(&t.token, M::DELETE, "/api/v1/grades/A-80", None).await);
+    busy(t.call(&t.token, M::POST, "/api/v1/notes", Some(json!({"text": "hello"}))).await);
+    sqlx::query("ROLLBACK").execute(&mut blocker).await.unwrap();
+    drop(blocker);
+    let names: Vec<String> = t
+        .get("/api/v1/grades")
+        .await
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|g| g["name"].as_str().unwrap().to_string())
+        .collect();
+    assert_eq!(names, ["A-80"], "refused: nothing changed");
+    let deadline = std::time::Instant::now() + LONG_WAIT;
+    loop {
+        let (s, _) = put_grade(&t, "B-90", json!({"thin_um": 90.0})).await;
+        if s == StatusCode::CREATED {
+            break;
+        }
+        assert_eq!(s, StatusCode::SERVICE_UNAVAILABLE);
+        assert!(std::time::Instant::now() < deadline, "still refused after the database came back");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    t.event_where("operator", |e| e["action"] == "grade.B-90").await;
+    t.stop().await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn openapi_lists_every_route_and_each_answers_metrics_are_prometheus_text() {
     let t = spawn_app(200.0).await;
