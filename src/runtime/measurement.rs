@@ -165,8 +165,8 @@ pub struct GaugeChannel {
     checks: ScanChecks,
     last_accepted: Option<f64>,
     last_raw: Option<f64>,
-    /// Digest of the readings of the scan under way, and of the last complete scan's (`None`:
-    /// it had no readings reported).
+    /// Digest of the readings of the scan under way, and of the last scan judged as far as the
+    /// frozen check (`None`: it had no readings reported).
     readings: Option<u64>,
     last_readings: Option<u64>,
     confirm: Option<(f64, u32)>,
@@ -209,13 +209,7 @@ impl GaugeChannel {
     pub fn on_scan(&mut self, mean_um: Option<f64>, valid: u16, readings: u16, status: ScanStatus) {
         self.scans += 1;
         let digest = self.readings.take();
-        let same_readings = match (digest, self.last_readings) {
-            (Some(a), Some(b)) => a == b,
-            // Without readings on both, the mean alone decides.
-            _ => true,
-        };
-        self.last_readings = digest;
-        let v = self.judge(mean_um, valid, readings, status, same_readings);
+        let v = self.judge(mean_um, valid, readings, status, digest);
         if let Verdict::Good(x) = v {
             self.last_accepted = Some(x);
         } else {
@@ -230,7 +224,7 @@ impl GaugeChannel {
         valid: u16,
         readings: u16,
         status: ScanStatus,
-        same_readings: bool,
+        digest: Option<u64>,
     ) -> Verdict {
         let c = self.checks;
         if status != ScanStatus::Ok {
@@ -242,8 +236,16 @@ impl GaugeChannel {
         let Some(m) = mean_um.filter(|m| m.is_finite()) else {
             return Verdict::Rejected(Rejection::NoMean);
         };
+        // Against the last scan judged this far (its mean and its readings), not one the gauge
+        // flagged in between (a fault scan carries no readings).
+        let same_readings = match (digest, self.last_readings) {
+            (Some(a), Some(b)) => a == b,
+            // Without readings on both, the mean alone decides.
+            _ => true,
+        };
         let frozen = same_readings && self.last_raw.is_some_and(|p| p.to_bits() == m.to_bits());
         self.last_raw = Some(m);
+        self.last_readings = digest;
         if frozen {
             return Verdict::Rejected(Rejection::Frozen);
         }

@@ -288,6 +288,16 @@ fn scan_checks_reject_flags_frozen_values_and_spikes_and_accept_a_confirmed_step
     // The same readings in another order (or another lane) are another scan.
     scan(&mut ch, 1104.1, &[1104.0, 1104.2]);
     assert_eq!(take(&mut ch), Verdict::Good(1104.1));
+    // A fault scan in between (no readings, no mean) is not what the next one is compared with:
+    // the same rounded mean with other readings is still a live gauge.
+    scan(&mut ch, 1104.3, &[1104.2, 1104.4]);
+    assert_eq!(take(&mut ch), Verdict::Good(1104.3));
+    ch.on_scan(None, 0, 64, ScanStatus::Fault);
+    assert_eq!(take(&mut ch), Verdict::Rejected(Rejection::Status(ScanStatus::Fault)));
+    scan(&mut ch, 1104.3, &[1104.1, 1104.5]);
+    assert_eq!(take(&mut ch), Verdict::Good(1104.3));
+    scan(&mut ch, 1104.1, &[1104.0, 1104.2]);
+    assert_eq!(take(&mut ch), Verdict::Good(1104.1));
     // A scan without readings after one with: the mean decides.
     ch.on_scan(Some(1104.1), 64, 64, ScanStatus::Ok);
     assert_eq!(take(&mut ch), Verdict::Rejected(Rejection::Frozen));
@@ -295,6 +305,6 @@ fn scan_checks_reject_flags_frozen_values_and_spikes_and_accept_a_confirmed_step
     assert_eq!(take(&mut ch), Verdict::Good(1104.2));
     let rejected = ev.iter().filter(|e| matches!(e, QualityEvent::Rejected { .. })).count();
     let recovered = ev.iter().filter(|e| matches!(e, QualityEvent::Recovered { .. })).count();
-    assert_eq!((rejected, recovered), (5, 5), "{ev:?}");
-    assert_eq!(ch.counts(), (16, 9));
+    assert_eq!((rejected, recovered), (6, 6), "{ev:?}");
+    assert_eq!(ch.counts(), (20, 10));
 }
