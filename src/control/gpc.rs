@@ -576,12 +576,13 @@ impl Gpc {
             }
             // An amplitude row whose edge is what the rate limit reaches in i+1 moves is the sum
             // of the rate rows 0..=i: it adds nothing, and with those rows active it makes the
-            // working set dependent. Only an edge set by u_min/u_max is a constraint of its own.
+            // working set dependent. Only an edge set by u_min/u_max is a constraint of its own;
+            // one within BAND_EDGE_TOL of the rate limit's reach (a ramp's round-off) is not.
             let steps = (i + 1) as f64;
-            if hi[i].is_finite() && hi[i] < u_prev + steps * dhi {
+            if hi[i].is_finite() && hi[i] < u_prev + steps * dhi - BAND_EDGE_TOL {
                 let _ = self.qp.push(hi[i] - u_prev, |r| r[..=i].fill(1.0));
             }
-            if lo[i].is_finite() && lo[i] > u_prev + steps * dlo {
+            if lo[i].is_finite() && lo[i] > u_prev + steps * dlo + BAND_EDGE_TOL {
                 let _ = self.qp.push(u_prev - lo[i], |r| r[..=i].fill(-1.0));
             }
         }
@@ -603,6 +604,10 @@ impl Gpc {
         }
     }
 }
+
+/// How close to what the rate limit reaches an amplitude band edge counts as that reach: the
+/// rate rows then hold u(t+i) to the edge within this, well inside [`FEAS_TOL`].
+const BAND_EDGE_TOL: f64 = 0.25 * FEAS_TOL;
 
 /// The amplitude band of each planned input u(t+i), i = 0 … nu−1, narrowed to what the rate
 /// limits `[dlo, dhi]` reach from `u_prev` in i+1 moves, so the QP is always feasible: when
@@ -676,6 +681,22 @@ mod tests {
 
     /// The fallback heads for the optimum: with the input inside its limits a greedy start is
     /// no move at all, the clipped optimum moves at the rate limit towards it.
+    #[test]
+    fn an_amplitude_edge_the_rate_limit_reaches_adds_no_row_even_off_by_round_off() {
+        // The shipped inner loop ramping at its rate limit: u(t−1) = 38.80000000000004 after
+        // 0.6 steps from 20.2, so two moves reach 40.00000000000004, one ulp past u_max = 40.
+        let m = Carima::new(&[1.0, -0.8], &[0.4], 1).unwrap();
+        let c = Constraints { u_min: 10.0, u_max: 40.0, du_max: 0.6 };
+        let mut gpc = Gpc::new(m, GpcTuning { n1: 1, n2: 4, nu: 2, lambda: 0.5, alpha: 0.0 }, c).unwrap();
+        let u_prev = 38.80000000000004;
+        assert!(u_prev + 2.0 * 0.6 > 40.0);
+        let _ = gpc.solve_constrained(u_prev, -0.6, 0.6);
+        assert_eq!(gpc.qp.len(), 4, "rate rows only");
+        // Where u_max is nearer than the rate limit's reach (u(t+1): 40.2), its row is there.
+        let _ = gpc.solve_constrained(39.0, -0.6, 0.6);
+        assert_eq!(gpc.qp.len(), 5, "rate rows and u(t+1) ≤ 40");
+    }
+
     #[test]
     fn the_clipped_optimum_moves_where_the_greedy_start_does_not() {
         let c = Constraints { u_min: -10.0, u_max: 10.0, du_max: 0.5 };

@@ -154,7 +154,7 @@ async fn write_batch<'a>(db: &Db, batch: impl Iterator<Item = &'a Record> + Clon
     if duplicates > 0 {
         db.health.count_dropped(duplicates);
         if let Ok(mut s) = db.health.last_error.lock() {
-            *s = format!("{duplicates} samples for a (tag, time) stored already: the first kept");
+            *s = format!("{duplicates} sample records for a time stored already: the values stored first kept");
         }
     }
     Ok(())
@@ -198,7 +198,7 @@ async fn write_rows<'a>(
             Record::State { t_ms, json } => state = Some((*t_ms, json)),
         }
     }
-    let mut duplicates = 0;
+    let mut dup_times = std::collections::BTreeSet::new();
     for chunk in samples.chunks(ROWS_PER_INSERT) {
         let mut qb = sqlx::QueryBuilder::new("INSERT INTO samples (tag, t_ms, value) ");
         qb.push_values(chunk, |mut b, (tag, t, v)| {
@@ -207,7 +207,21 @@ async fn write_rows<'a>(
         // Only the rows inserted go into the rollups.
         qb.push(" ON CONFLICT (tag, t_ms) DO NOTHING RETURNING tag, t_ms, value");
         let inserted: Vec<(String, i64, f64)> = qb.build_query_as().fetch_all(&mut *conn).await?;
-        duplicates += (chunk.len() - inserted.len()) as u64;
+        if inserted.len() < chunk.len() {
+            // Counted in records, as every other loss: one per sample time with a value not
+            // written (one record holds every tag of its tick; a key twice in one statement
+            // keeps the first).
+            let mut left: std::collections::HashMap<(&str, i64), usize> = std::collections::HashMap::new();
+            for (tag, t, _) in chunk {
+                *left.entry((*tag, *t)).or_default() += 1;
+            }
+            for (tag, t, _) in &inserted {
+                if let Some(n) = left.get_mut(&(tag.as_str(), *t)) {
+                    *n = n.saturating_sub(1);
+                }
+            }
+            dup_times.extend(left.iter().filter(|(_, n)| **n > 0).map(|((_, t), _)| *t));
+        }
         if inserted.is_empty() {
             continue;
         }
@@ -250,7 +264,7 @@ async fn write_rows<'a>(
             .execute(&mut *conn)
             .await?;
     }
-    Ok(duplicates)
+    Ok(dup_times.len() as u64)
 }
 
 /// Tags ever stored: the hourly rollups keep every one (and are small), so a tag no longer

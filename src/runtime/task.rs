@@ -594,6 +594,8 @@ struct Task {
     /// in between two samples of a loop, a MAN-and-back between outer samples, restarts its
     /// window too.
     perf_modes: ModeState,
+    /// Inner periods skipped (stalls) since the outer loop's last sample.
+    outer_skipped: u64,
     /// The identification experiment running, if any.
     excitation: Option<Experiment>,
     /// Identification of `[outer, inner]` when the cascade switched to PI (which froze it).
@@ -665,6 +667,7 @@ pub fn spawn(
         profiles: profiles.clone(),
         performance: [PERF_INNER, PERF_OUTER].map(|(w, min, order)| PerformanceMonitor::new(w, min, order)),
         perf_modes: ModeState::default(),
+        outer_skipped: 0,
         excitation: None,
         ident_before_pi: resume.and_then(|s| s.identification_before_pi),
         settling: resume.and_then(|s| s.settling),
@@ -933,13 +936,11 @@ impl Task {
         let (tick, cmd) = self.station.tick();
         self.line.command(cmd);
         self.note_modes_for_benchmarks();
+        // The line moved on `skipped` inner periods that no loop sample saw; the outer loop's
+        // interval to its next sample is stretched by all those since its last one.
         if skipped > 0 {
-            // The line moved on `skipped` inner periods that no loop sample saw; the outer loop's
-            // next interval is stretched by as many inner periods (one missed sample per M or
-            // part of it).
-            let m = self.cascade().samples_per_outer().max(1) as u64;
             self.performance[0].missed(skipped);
-            self.performance[1].missed(skipped.div_ceil(m));
+            self.outer_skipped = self.outer_skipped.saturating_add(skipped);
         }
         // A shed in this tick ends the experiment now, not at the next tick (an operator could
         // put the loop back to AUTO in between).
@@ -982,6 +983,12 @@ impl Task {
         self.check_grade(t);
         let r = self.cascade().report().clone();
         let delays = [LoopId::Inner, LoopId::Outer].map(|id| self.cascade().gpc(id).model().delay());
+        if r.outer.ran && self.outer_skipped > 0 {
+            // One missed outer sample per M inner periods skipped, or part of M.
+            let m = self.cascade().samples_per_outer().max(1) as u64;
+            self.performance[1].missed(self.outer_skipped.div_ceil(m));
+            self.outer_skipped = 0;
+        }
         for (k, lr) in [(0usize, &r.inner), (1, &r.outer)] {
             if lr.ran {
                 self.performance[k].sample(lr.mode, lr.sp, lr.working_sp, lr.pv.filter(|_| lr.pv_good), delays[k]);
@@ -2032,9 +2039,20 @@ impl Task {
         let inner = match (modes.inner, g.ramp_per_min) {
             // The outer loop in MAN over CAS: its output is the thick-sheet setpoint, and what
             // would hold the old product's thick sheet is its manual target.
-            (Mode::Cas, _) if modes.outer == Mode::Man => trial
-                .set_output(LoopId::Outer, g.thick_um)
-                .map(|()| "inner follows the outer output (CAS), set to the grade's thick sheet".to_string()),
+            (Mode::Cas, _) if modes.outer == Mode::Man => {
+                return trial
+                    .set_output(LoopId::Outer, g.thick_um)
+                    .map_err(|e| {
+                        let mut c = CommandError::from_cascade(&e);
+                        c.field = Some("thick_um".to_string());
+                        c.message = format!("outer output (the thick-sheet setpoint over CAS): {}", c.message);
+                        c
+                    })
+                    .map(|()| {
+                        *self.cascade_mut() = trial;
+                        format!("{outer}; inner follows the outer output (CAS), set to the grade's thick sheet")
+                    });
+            }
             (Mode::Cas, _) => Ok("inner follows the outer loop (CAS)".to_string()),
             (Mode::Auto, Some(rate)) => {
                 let r = rate * g.thick_um / g.thin_um;

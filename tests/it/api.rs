@@ -2244,6 +2244,7 @@ async fn grades_are_kept_applied_whole_shown_while_in_force_and_survive_a_restar
         ("PET-75", json!({"thin_um": 75.0, "description": "x".repeat(201)}), "description"),
         ("PET-75", json!({"thin_um": 75.0, "description": "two\nlines"}), "description"),
         ("PET-75", json!({"thin_um": 75.0, "description": "bell\u{7}"}), "description"),
+        ("PET-75", json!({"thin_um": 75.0, "description": "line\u{2028}separator"}), "description"),
         ("PET-75", json!({"thin_um": 75.0, "speed": 3.0}), "speed"),
         ("PET-75", json!({}), "thin_um"),
         ("%20PET", json!({"thin_um": 75.0}), "name"),
@@ -2440,6 +2441,17 @@ async fn a_grade_applied_over_an_open_outer_loop_in_cas_moves_the_thick_sheet() 
         let (s, v) = t.put("/api/v1/loops/inner/mode", json!({"mode": mode})).await;
         assert_eq!(s, StatusCode::OK, "inner {mode}: {v}");
     }
+    // A thick sheet the inner loop could take but not the outer output (850 … 1250): refused,
+    // naming the grade's field and saying which limit.
+    assert_eq!(put_grade(&t, "THICK-820", json!({"thin_um": 70.0, "thick_um": 820.0})).await.0, StatusCode::CREATED);
+    let (s, v) = apply_grade(&t, &t.token, "THICK-820", json!({})).await;
+    assert_error(s, &v, StatusCode::BAD_REQUEST, "thick_um");
+    assert!(
+        v["error"]["message"].as_str().unwrap().starts_with("outer output (the thick-sheet setpoint over CAS)"),
+        "{v}"
+    );
+    let st = t.status().await;
+    assert!(st["grade"].is_null() && st["loops"]["outer"]["sp"] != 70.0, "refused: nothing changed");
     let (s, v) = apply_grade(&t, &t.token, "PET-75", json!({})).await;
     assert_eq!(s, StatusCode::OK, "{v}");
     assert_eq!(v["loops"]["outer"]["sp"], 75.0);

@@ -133,10 +133,15 @@ async fn a_sample_stored_twice_is_counted_once_in_the_rollups_and_its_loss_count
     for k in [0, 39] {
         tx.send(Record::Samples { t_ms: t0 + k * 15_000, values: vec![("outer.pv", 90.0)] }).await.unwrap();
     }
+    // A record of two tags twice: one record lost, not two values.
+    for _ in 0..2 {
+        let values = vec![("outer.pv", 85.0), ("inner.out", 30.0)];
+        tx.send(Record::Samples { t_ms: t0 + 40 * 15_000, values }).await.unwrap();
+    }
     drop(tx);
     let _ = stop_tx.send(true);
     writer.await.unwrap();
-    assert_eq!(queries::sample_count(&db, Some("outer.pv")).await.unwrap(), 40);
+    assert_eq!(queries::sample_count(&db, Some("outer.pv")).await.unwrap(), 41);
     let (source, raw) = queries::trend(&db, "outer.pv", t0, t0 + 600_000, 1000, 15_000).await.unwrap();
     assert_eq!(source, Source::Raw);
     assert!(raw.iter().all(|p| p.max == 85.0), "the first kept: {raw:?}");
@@ -144,7 +149,7 @@ async fn a_sample_stored_twice_is_counted_once_in_the_rollups_and_its_loss_count
     let (source, pts) = queries::trend(&db, "outer.pv", t0, t0 + 600_000, 1, 15_000).await.unwrap();
     assert_eq!(source, Source::Rollup1m);
     assert_eq!((pts[0].min, pts[0].max, pts[0].mean), (85.0, 85.0, 85.0), "{pts:?}");
-    assert_eq!(db.health.dropped.load(std::sync::atomic::Ordering::Relaxed), 2);
+    assert_eq!(db.health.dropped.load(std::sync::atomic::Ordering::Relaxed), 3, "in records");
     db.close().await;
 }
 

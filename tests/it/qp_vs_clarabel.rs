@@ -81,7 +81,8 @@ proptest! {
 
     /// GPC's own ill-conditioned Hessians, H = GᵀG + λI from the step response of a slow plant
     /// over a long horizon with almost no move weighting (condition numbers up to ~10⁸), under
-    /// rate and amplitude rows: the active-set plan is feasible and as good as Clarabel's.
+    /// rate and amplitude rows: the active-set plan is feasible and as good as Clarabel's (its
+    /// objective within 1e-9 relative: a bound met to ~1e-11 moves it by about that much here).
     #[test]
     fn matches_clarabel_when_ill_conditioned(
         n in 2usize..=5,
@@ -133,7 +134,7 @@ proptest! {
         prop_assert!(qp.max_violation(&x) <= 1e-9, "violation {}", qp.max_violation(&x));
         let want = clarabel_solve(n, &h, &f[..n], &rows, &b);
         let (ours, theirs) = (objective(n, &h, &f[..n], &x), objective(n, &h, &f[..n], &want));
-        prop_assert!(ours <= theirs + 1e-7 * (1.0 + theirs.abs()), "objective {ours} vs clarabel {theirs}: {x:?} vs {want:?}");
+        prop_assert!(ours <= theirs + 1e-9 * (1.0 + theirs.abs()), "objective {ours} vs clarabel {theirs}: {x:?} vs {want:?}");
     }
 }
 
