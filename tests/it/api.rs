@@ -1546,20 +1546,36 @@ async fn openapi_lists_every_route_and_each_answers_metrics_are_prometheus_text(
     t.stop().await;
 }
 
-/// The control task alone on paused time: one tick per period; after a stall the missed ticks
-/// are skipped and counted, line time keeps up, and the controller moves once.
-#[tokio::test(start_paused = true)]
-async fn a_late_tick_is_skipped_and_counted_never_replayed() {
-    use filmline::history::Health;
+/// The control task alone on the simulated line (speedup 1, line time from 0), without server
+/// or historian: its handle, its timing, the history channel's receiving end (of `capacity`),
+/// and what keeps it running (the stop sender, its join handle: bind them, for a dropped stop
+/// sender stops the task).
+struct TaskAlone {
+    rt: filmline::runtime::task::RuntimeHandle,
+    timing: std::sync::Arc<std::sync::Mutex<filmline::runtime::task::Timing>>,
+    hist_rx: tokio::sync::mpsc::Receiver<filmline::history::Record>,
+    _stop: tokio::sync::watch::Sender<bool>,
+    _join: tokio::task::JoinHandle<()>,
+}
+
+fn spawn_task_alone(capacity: usize) -> TaskAlone {
     use filmline::runtime::task::{TaskSettings, build_cascade, spawn};
     let cfg = Config::shipped().unwrap();
     let line = Box::new(filmline::plant::sim::SimLine::new(cfg.sim.clone()).unwrap());
     let cascade = build_cascade(&cfg, None, 30.0).unwrap();
-    let (hist_tx, mut hist_rx) = tokio::sync::mpsc::channel(100_000);
-    let (_stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let health = std::sync::Arc::new(Health::default());
+    let (hist_tx, hist_rx) = tokio::sync::mpsc::channel(capacity);
+    let (stop, stop_rx) = tokio::sync::watch::channel(false);
+    let health = std::sync::Arc::new(filmline::history::Health::default());
     let settings = TaskSettings { speedup: 1.0, start_ms: 0 };
-    let (rt, timing, _join) = spawn(cfg, settings, line, cascade, None, hist_tx, health, stop_rx);
+    let (rt, timing, join) = spawn(cfg, settings, line, cascade, None, hist_tx, health, stop_rx);
+    TaskAlone { rt, timing, hist_rx, _stop: stop, _join: join }
+}
+
+/// The control task alone on paused time: one tick per period; after a stall the missed ticks
+/// are skipped and counted, line time keeps up, and the controller moves once.
+#[tokio::test(start_paused = true)]
+async fn a_late_tick_is_skipped_and_counted_never_replayed() {
+    let TaskAlone { rt, timing, mut hist_rx, _stop, _join } = spawn_task_alone(100_000);
     let mut snap = rt.snapshot.clone();
     for k in 1..=4u64 {
         tokio::time::sleep(Duration::from_secs(15)).await;
@@ -1590,19 +1606,10 @@ async fn a_late_tick_is_skipped_and_counted_never_replayed() {
 /// outer period), starts the window again (control task alone, paused time).
 #[tokio::test(start_paused = true)]
 async fn a_stall_or_a_mode_round_trip_between_samples_restarts_the_benchmark_window() {
-    use filmline::control::modes::LoopId;
-    use filmline::control::modes::Mode;
-    use filmline::history::Health;
-    use filmline::runtime::task::{Request, Snapshot, TaskSettings, build_cascade, spawn};
+    use filmline::control::modes::{LoopId, Mode};
+    use filmline::runtime::task::{Request, Snapshot};
     use std::sync::Arc;
-    let cfg = Config::shipped().unwrap();
-    let line = Box::new(filmline::plant::sim::SimLine::new(cfg.sim.clone()).unwrap());
-    let cascade = build_cascade(&cfg, None, 30.0).unwrap();
-    let (hist_tx, mut hist_rx) = tokio::sync::mpsc::channel(1_000_000);
-    let (_stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let health = std::sync::Arc::new(Health::default());
-    let settings = TaskSettings { speedup: 1.0, start_ms: 0 };
-    let (rt, _timing, _join) = spawn(cfg, settings, line, cascade, None, hist_tx, health, stop_rx);
+    let TaskAlone { rt, mut hist_rx, _stop, _join, .. } = spawn_task_alone(1_000_000);
     tokio::spawn(async move { while hist_rx.recv().await.is_some() {} });
     let mut snap = rt.snapshot.clone();
     // One tick at a time until `done` holds (at most `max` ticks).
