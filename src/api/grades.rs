@@ -5,7 +5,7 @@
 use super::auth::{Engineer, Operator, User};
 use super::error::ApiError;
 use super::{ApiContext, ApiJson};
-use crate::history::{self, EventRecord, queries};
+use crate::history::{EventRecord, queries};
 use crate::runtime::task::{GradeRequest, Request};
 use axum::Json;
 use axum::extract::{Path, State};
@@ -181,13 +181,9 @@ fn audit(ctx: &ApiContext, user: &str, action: &str, old: String, new: String, m
     super::auth::send_audit(ctx, e);
 }
 
-fn db_error(e: history::HistoryError) -> ApiError {
-    ApiError::history(e)
-}
-
 /// `GET /api/v1/grades`: every grade, by name.
 pub async fn list(State(ctx): State<ApiContext>, _u: User) -> Result<Response, ApiError> {
-    let rows = queries::grades(&ctx.db).await.map_err(db_error)?;
+    let rows = queries::grades(&ctx.db).await.map_err(ApiError::history)?;
     Ok(Json(rows.into_iter().map(GradeDto::from).collect::<Vec<_>>()).into_response())
 }
 
@@ -201,7 +197,7 @@ pub async fn put(
     let g = grade_from(&ctx, &name, body.0, &user.name)?;
     // The change is audited after it is stored: refused while the audit row could not be queued.
     super::history::historian_has_room(&ctx)?;
-    let old = queries::put_grade(&ctx.db, &g).await.map_err(db_error)?;
+    let old = queries::put_grade(&ctx.db, &g).await.map_err(ApiError::history)?;
     let (status, was) = match &old {
         Some(o) => (StatusCode::OK, text(o)),
         None => (StatusCode::CREATED, "none".to_string()),
@@ -225,7 +221,7 @@ pub async fn delete(
     Path(name): Path<String>,
 ) -> Result<Response, ApiError> {
     super::history::historian_has_room(&ctx)?;
-    match queries::delete_grade(&ctx.db, &name).await.map_err(db_error)? {
+    match queries::delete_grade(&ctx.db, &name).await.map_err(ApiError::history)? {
         Some(old) => {
             let was = text(&old);
             let message = format!("{} deleted grade {name} ({was})", user.name);
@@ -271,7 +267,7 @@ pub async fn apply(
     Path(name): Path<String>,
     body: ApiJson<ApplyBody>,
 ) -> Result<Response, ApiError> {
-    let Some(g) = queries::grade(&ctx.db, &name).await.map_err(db_error)? else {
+    let Some(g) = queries::grade(&ctx.db, &name).await.map_err(ApiError::history)? else {
         return Err(ApiError::not_found("name", format!("no grade named {name}")));
     };
     if let Some(c) = &body.0.confirmed {

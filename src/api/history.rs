@@ -98,17 +98,14 @@ fn bounded_period(
     Ok((from_ms, to_ms))
 }
 
-fn query_error(e: history::HistoryError) -> ApiError {
-    ApiError::history(e)
-}
-
 /// The trend of every requested tag, in request order.
 async fn trends(ctx: &ApiContext, r: &Resolved) -> Result<Vec<(&'static str, Source, Vec<Point>)>, ApiError> {
     let period_ms = (ctx.cfg.cascade.inner_period_s * 1000.0) as i64;
     let mut out = Vec::with_capacity(r.tags.len());
     for tag in &r.tags {
-        let (source, points) =
-            queries::trend(&ctx.db, tag, r.from_ms, r.to_ms, r.max_points, period_ms).await.map_err(query_error)?;
+        let (source, points) = queries::trend(&ctx.db, tag, r.from_ms, r.to_ms, r.max_points, period_ms)
+            .await
+            .map_err(ApiError::history)?;
         out.push((*tag, source, points));
     }
     Ok(out)
@@ -200,7 +197,7 @@ pub async fn events(
     // The cursor: the event to go on after, by `(t_ms, id)`.
     let after = match q.after {
         None => None,
-        Some(id) => match queries::event_time(&ctx.db, id).await.map_err(query_error)? {
+        Some(id) => match queries::event_time(&ctx.db, id).await.map_err(ApiError::history)? {
             Some(t_ms) => Some((t_ms, id)),
             None => return Err(ApiError::invalid("after", format!("no event has id {id}"))),
         },
@@ -253,7 +250,7 @@ pub async fn events(
         after,
         after_id: q.after_id,
     };
-    let rows = queries::events(&ctx.db, filter).await.map_err(query_error)?;
+    let rows = queries::events(&ctx.db, filter).await.map_err(ApiError::history)?;
     let rows: Vec<serde_json::Value> = rows
         .into_iter()
         .map(|e| {
@@ -358,11 +355,12 @@ pub async fn report(
 ) -> Result<Response, ApiError> {
     let Query(q) = q?;
     let (from_ms, to_ms) = bounded_period(&ctx, q.from.as_deref(), q.to.as_deref(), 8 * 3_600_000, "a report")?;
-    let series = queries::samples(&ctx.db, &crate::report::SERIES_TAGS, from_ms, to_ms).await.map_err(query_error)?;
+    let series =
+        queries::samples(&ctx.db, &crate::report::SERIES_TAGS, from_ms, to_ms).await.map_err(ApiError::history)?;
     let input = crate::report::ReportInput::from_series(&series, ctx.cfg.cascade.inner_period_s);
     let report = crate::report::build(&input);
     let mut events = EventCounts { by_kind: BTreeMap::new(), rejected: 0 };
-    for (kind, n, rejected) in queries::event_counts(&ctx.db, from_ms, to_ms).await.map_err(query_error)? {
+    for (kind, n, rejected) in queries::event_counts(&ctx.db, from_ms, to_ms).await.map_err(ApiError::history)? {
         if kind == "operator" {
             events.rejected = rejected;
         }
@@ -380,7 +378,7 @@ pub async fn report(
     };
     let notes = queries::events(&ctx.db, filter)
         .await
-        .map_err(query_error)?
+        .map_err(ApiError::history)?
         .into_iter()
         .map(|e| NoteDto { time: rfc3339(e.t_ms), t_ms: e.t_ms, user: e.user, text: e.message })
         .collect();
@@ -398,12 +396,13 @@ pub async fn report(
         Some("in_force") => e.new.clone(),
         _ => None,
     };
-    let before = queries::events(&ctx.db, grade_events(i64::MIN, from_ms - 1, 1, true)).await.map_err(query_error)?;
+    let before =
+        queries::events(&ctx.db, grade_events(i64::MIN, from_ms - 1, 1, true)).await.map_err(ApiError::history)?;
     let before = before.first().and_then(change);
     let changes: Vec<(i64, Option<String>)> =
         queries::events(&ctx.db, grade_events(from_ms, to_ms - 1, REPORT_MAX_GRADE_CHANGES + 1, false))
             .await
-            .map_err(query_error)?
+            .map_err(ApiError::history)?
             .iter()
             .map(|e| (e.t_ms, change(e)))
             .collect();
@@ -651,7 +650,7 @@ pub async fn identify(
     rls.beta_min = live.model.beta_min;
     let checks = live.model.checks;
     let horizon = live.tuning.n2;
-    let series = queries::samples(&ctx.db, &tags, from_ms, to_ms).await.map_err(query_error)?;
+    let series = queries::samples(&ctx.db, &tags, from_ms, to_ms).await.map_err(ApiError::history)?;
     let (Some(y), Some(u)) = (series.first(), series.get(1)) else {
         return Err(ApiError::internal("history read returned fewer series than asked"));
     };

@@ -2018,13 +2018,13 @@ impl Task {
         }
         // The cascade's `value` is the grade's setpoint of that loop; other fields (a ramp too
         // long: `ramp_per_min`) are the grade's own.
-        let named = |field: &'static str| {
+        let named = |field: &'static str, what: &'static str| {
             move |e: CascadeError| {
                 let mut c = CommandError::from_cascade(&e);
                 if c.field.as_deref().is_none_or(|f| f == "value") {
                     c.field = Some(field.to_string());
                 }
-                c.message = format!("{}: {}", if field == "thin_um" { "outer loop" } else { "inner loop" }, c.message);
+                c.message = format!("{what}: {}", c.message);
                 c
             }
         };
@@ -2035,24 +2035,15 @@ impl Task {
             (Mode::Auto, None) => trial.set_setpoint(LoopId::Outer, g.thin_um).map(|()| "outer at once".to_string()),
             _ => trial.set_setpoint(LoopId::Outer, g.thin_um).map(|()| "outer setpoint for AUTO".to_string()),
         }
-        .map_err(named("thin_um"))?;
+        .map_err(named("thin_um", "outer loop"))?;
+        // The outer loop in MAN over CAS: its output is the thick-sheet setpoint, and what would
+        // hold the old product's thick sheet is its manual target.
+        let over_cas = modes.inner == Mode::Cas && modes.outer == Mode::Man;
+        let thick_what = if over_cas { "outer output (the thick-sheet setpoint over CAS)" } else { "inner loop" };
         let inner = match (modes.inner, g.ramp_per_min) {
-            // The outer loop in MAN over CAS: its output is the thick-sheet setpoint, and what
-            // would hold the old product's thick sheet is its manual target.
-            (Mode::Cas, _) if modes.outer == Mode::Man => {
-                return trial
-                    .set_output(LoopId::Outer, g.thick_um)
-                    .map_err(|e| {
-                        let mut c = CommandError::from_cascade(&e);
-                        c.field = Some("thick_um".to_string());
-                        c.message = format!("outer output (the thick-sheet setpoint over CAS): {}", c.message);
-                        c
-                    })
-                    .map(|()| {
-                        *self.cascade_mut() = trial;
-                        format!("{outer}; inner follows the outer output (CAS), set to the grade's thick sheet")
-                    });
-            }
+            (Mode::Cas, _) if over_cas => trial
+                .set_output(LoopId::Outer, g.thick_um)
+                .map(|()| "inner follows the outer output (CAS), set to the grade's thick sheet".to_string()),
             (Mode::Cas, _) => Ok("inner follows the outer loop (CAS)".to_string()),
             (Mode::Auto, Some(rate)) => {
                 let r = rate * g.thick_um / g.thin_um;
@@ -2060,7 +2051,7 @@ impl Task {
             }
             _ => trial.set_setpoint(LoopId::Inner, g.thick_um).map(|()| "inner at once".to_string()),
         }
-        .map_err(named("thick_um"))?;
+        .map_err(named("thick_um", thick_what))?;
         *self.cascade_mut() = trial;
         Ok(format!("{outer}; {inner}"))
     }

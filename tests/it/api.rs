@@ -57,6 +57,18 @@ pub async fn spawn_app(speedup: f64) -> TestApp {
 }
 
 impl TestApp {
+    /// Another connection to the database file, holding its write lock (as a backup tool or a
+    /// stuck reader might) until the caller rolls back or drops it.
+    pub async fn lock_database(&self) -> sqlx::SqliteConnection {
+        use sqlx::Connection;
+        let path = PathBuf::from(test_config(&self.dir, 1.0).server.db);
+        let mut c = sqlx::SqliteConnection::connect_with(&sqlx::sqlite::SqliteConnectOptions::new().filename(&path))
+            .await
+            .unwrap();
+        sqlx::query("BEGIN EXCLUSIVE").execute(&mut c).await.unwrap();
+        c
+    }
+
     pub fn url(&self, path: &str) -> String {
         format!("{}{path}", self.base)
     }
@@ -1413,14 +1425,8 @@ async fn switching_to_the_pi_backup_and_back_is_bumpless_audited_and_survives_a_
 async fn a_database_outage_loses_no_samples_and_raises_an_alarm() {
     let t = spawn_app(100.0).await;
     t.wait_line(60.0).await;
-    // Another process holds the write lock for a while (as a backup tool or a stuck reader might).
-    let db_path = PathBuf::from(test_config(&t.dir, 1.0).server.db);
-    use sqlx::Connection;
-    let mut blocker =
-        sqlx::SqliteConnection::connect_with(&sqlx::sqlite::SqliteConnectOptions::new().filename(&db_path))
-            .await
-            .unwrap();
-    sqlx::query("BEGIN EXCLUSIVE").execute(&mut blocker).await.unwrap();
+    // Another process holds the write lock for a while.
+    let mut blocker = t.lock_database().await;
     let t_lock = t.status().await["t_ms"].as_i64().unwrap();
     tokio::time::sleep(Duration::from_secs(8)).await;
     let during = t.status().await;
@@ -1460,13 +1466,7 @@ async fn a_busy_historian_refuses_notes_and_grade_changes_whose_audit_it_could_n
     let t = spawn_app_with(cfg, dir.clone()).await;
     assert_eq!(put_grade(&t, "A-80", json!({"thin_um": 80.0})).await.0, StatusCode::CREATED);
     t.wait_line(30.0).await;
-    let db_path = PathBuf::from(test_config(&t.dir, 1.0).server.db);
-    use sqlx::Connection;
-    let mut blocker =
-        sqlx::SqliteConnection::connect_with(&sqlx::sqlite::SqliteConnectOptions::new().filename(&db_path))
-            .await
-            .unwrap();
-    sqlx::query("BEGIN EXCLUSIVE").execute(&mut blocker).await.unwrap();
+    let mut blocker = t.lock_database().await;
     let busy = |(s, v): (StatusCode, Value)| {
         assert_eq!((s, v["error"]["code"].as_str()), (StatusCode::SERVICE_UNAVAILABLE, Some("unavailable")), "{v}");
     };

@@ -26,6 +26,36 @@ fn clarabel_solve(n: usize, h: &[f64], f: &[f64], rows: &[Vec<f64>], b: &[f64]) 
     s.solution.x.clone()
 }
 
+/// GPC-shaped rows for `n` moves, per move i: `Δu_i ≤ du_max`, `−Δu_i ≤ du_max` and, with
+/// `amplitude = (up, down)`, `Σ_{k≤i} Δu_k ≤ up`, `−Σ_{k≤i} Δu_k ≤ down`.
+fn gpc_rows(n: usize, du_max: f64, amplitude: Option<(f64, f64)>) -> (Vec<Vec<f64>>, Vec<f64>) {
+    let (mut rows, mut b) = (Vec::new(), Vec::new());
+    for i in 0..n {
+        for sign in [1.0, -1.0] {
+            let mut r = vec![0.0; n];
+            r[i] = sign;
+            rows.push(r);
+            b.push(du_max);
+        }
+        if let Some((up, down)) = amplitude {
+            for (sign, rhs) in [(1.0, up), (-1.0, down)] {
+                rows.push((0..n).map(|k| if k <= i { sign } else { 0.0 }).collect());
+                b.push(rhs);
+            }
+        }
+    }
+    (rows, b)
+}
+
+/// A solver holding `rows`ᵀx ≤ `b`.
+fn stored(n: usize, rows: &[Vec<f64>], b: &[f64]) -> ActiveSetQp {
+    let mut qp = ActiveSetQp::new(n, rows.len());
+    for (r, bi) in rows.iter().zip(b) {
+        qp.push(*bi, |dst| dst.copy_from_slice(r)).unwrap();
+    }
+    qp
+}
+
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(200))]
 
@@ -45,19 +75,8 @@ proptest! {
                 h[r * n + c] = (0..5).map(|k| seed_m[k * 5 + r] * seed_m[k * 5 + c]).sum::<f64>() + if r == c { 0.1 } else { 0.0 };
             }
         }
-        let hi = u_max + 1.0;
-        let mut rows = Vec::new();
-        let mut b = Vec::new();
-        for i in 0..n {
-            let mut r = vec![0.0; n]; r[i] = 1.0; rows.push(r); b.push(du_max);
-            let mut r = vec![0.0; n]; r[i] = -1.0; rows.push(r); b.push(du_max);
-            let r: Vec<f64> = (0..n).map(|k| if k <= i { 1.0 } else { 0.0 }).collect(); rows.push(r); b.push(hi - u_prev);
-            let r: Vec<f64> = (0..n).map(|k| if k <= i { -1.0 } else { 0.0 }).collect(); rows.push(r); b.push(u_prev + 2.0);
-        }
-        let mut qp = ActiveSetQp::new(n, rows.len());
-        for (r, bi) in rows.iter().zip(&b) {
-            qp.push(*bi, |dst| dst.copy_from_slice(r)).unwrap();
-        }
+        let (rows, b) = gpc_rows(n, du_max, Some((u_max + 1.0 - u_prev, u_prev + 2.0)));
+        let mut qp = stored(n, &rows, &b);
         let mut l = h.clone();
         cholesky_in_place(&mut l, n).unwrap();
         let mut x = vec![0.0; n]; // feasible: u_prev ∈ [−1, 1] ⊂ [−2, u_max + 1]
@@ -116,18 +135,8 @@ proptest! {
         if cholesky_in_place(&mut l, n).is_err() {
             return Ok(()); // numerically singular: GPC's design refuses such a model
         }
-        let mut rows = Vec::new();
-        let mut b = Vec::new();
-        for i in 0..n {
-            let mut r = vec![0.0; n]; r[i] = 1.0; rows.push(r); b.push(du_max);
-            let mut r = vec![0.0; n]; r[i] = -1.0; rows.push(r); b.push(du_max);
-            let r: Vec<f64> = (0..n).map(|k| if k <= i { 1.0 } else { 0.0 }).collect(); rows.push(r); b.push(0.5 - u_prev);
-            let r: Vec<f64> = (0..n).map(|k| if k <= i { -1.0 } else { 0.0 }).collect(); rows.push(r); b.push(u_prev + 0.5);
-        }
-        let mut qp = ActiveSetQp::new(n, rows.len());
-        for (r, bi) in rows.iter().zip(&b) {
-            qp.push(*bi, |dst| dst.copy_from_slice(r)).unwrap();
-        }
+        let (rows, b) = gpc_rows(n, du_max, Some((0.5 - u_prev, u_prev + 0.5)));
+        let mut qp = stored(n, &rows, &b);
         let mut x = vec![0.0; n]; // feasible: |u_prev| ≤ 0.5
         let info = qp.solve(&h, &l, &f[..n], &mut x);
         prop_assert!(info.is_ok(), "{info:?}");
@@ -154,19 +163,8 @@ fn a_full_step_ends_at_the_working_sets_minimiser() {
     let f = [-237.76585583019676, -231.3278500909913, -224.60964899728344, -217.63299775166763, -210.42207620766277];
     let du_max = 0.04656670881082881;
     let n = 5;
-    let mut rows = Vec::new();
-    for i in 0..n {
-        for sign in [1.0, -1.0] {
-            let mut r = vec![0.0; n];
-            r[i] = sign;
-            rows.push(r);
-        }
-    }
-    let b = vec![du_max; rows.len()];
-    let mut qp = ActiveSetQp::new(n, rows.len());
-    for (r, bi) in rows.iter().zip(&b) {
-        qp.push(*bi, |dst| dst.copy_from_slice(r)).unwrap();
-    }
+    let (rows, b) = gpc_rows(n, du_max, None);
+    let mut qp = stored(n, &rows, &b);
     let mut l = h.to_vec();
     cholesky_in_place(&mut l, n).unwrap();
     let mut x = vec![0.0; n];
