@@ -188,6 +188,7 @@ impl Application {
             batch_records: 2000,
             retention_raw_days: cfg.history.retention_raw_days,
             retention_1m_days: cfg.history.retention_1m_days,
+            stop_grace: std::time::Duration::from_secs_f64(cfg.history.stop_grace_s),
         };
         let writer = tokio::spawn(writer::run(db.clone(), wcfg, hist_rx, writer_rx));
         // Before the control task starts, so these may wait for room; a writer gone already

@@ -65,6 +65,9 @@ pub struct HistoryConfig {
     pub retention_raw_days: f64,
     /// One-minute rollup retention (days).
     pub retention_1m_days: f64,
+    /// How long a stopping server keeps retrying an unavailable database before it gives up on
+    /// the history it still holds, counted as lost (s).
+    pub stop_grace_s: f64,
 }
 
 /// Everything configurable.
@@ -170,6 +173,9 @@ impl Config {
                 "history.retention_1m_days",
                 "retention must be > 0 and the 1-min rollups kept at least as long as the raw samples",
             ));
+        }
+        if !(h.stop_grace_s >= 0.0 && h.stop_grace_s <= 600.0) {
+            return Err(ConfigError::new("history.stop_grace_s", "must be within [0, 600]"));
         }
         self.sim.validate().map_err(|e| ConfigError::new(format!("sim.{}", e.field), e.message))?;
         for (name, c) in [("thick", self.gauges.thick), ("thin", self.gauges.thin)] {

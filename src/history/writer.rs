@@ -4,6 +4,10 @@
 //! while any sample can be dropped instead: with none buffered an incoming sample is the one
 //! dropped, an incoming event takes the oldest event's place), and every lost record is counted.
 //!
+//! Asked to stop, it writes what it holds; while the database stays unavailable it retries for
+//! at most [`WriterConfig::stop_grace`] (an attempt under way then finishes: one busy timeout
+//! more at worst), then gives up and counts what it held as lost.
+//!
 //! A sample is stored once per `(tag, t_ms)`: a second one for a time already stored (two
 //! servers on one file, say) is not written, and counted as dropped, so the rollups count each
 //! raw row exactly once.
@@ -26,29 +30,38 @@ pub struct WriterConfig {
     pub retention_raw_days: f64,
     /// One-minute rollups older than this are deleted (days).
     pub retention_1m_days: f64,
+    /// How long, once asked to stop, the writer keeps retrying an unavailable database.
+    pub stop_grace: Duration,
 }
 
 impl Default for WriterConfig {
     fn default() -> Self {
-        Self { buffer_records: 200_000, batch_records: 2_000, retention_raw_days: 30.0, retention_1m_days: 365.0 }
+        Self {
+            buffer_records: 200_000,
+            batch_records: 2_000,
+            retention_raw_days: 30.0,
+            retention_1m_days: 365.0,
+            stop_grace: Duration::from_secs(10),
+        }
     }
 }
 
-/// Runs until `shutdown` turns true and the channel is drained (or the last flush fails).
-pub async fn run(db: Db, cfg: WriterConfig, mut rx: mpsc::Receiver<Record>, mut shutdown: watch::Receiver<bool>) {
+/// Runs until `shutdown` turns true (or its sender is dropped) and the channel is drained, or
+/// the database stays unavailable for [`WriterConfig::stop_grace`] after that.
+pub async fn run(db: Db, cfg: WriterConfig, mut rx: mpsc::Receiver<Record>, shutdown: watch::Receiver<bool>) {
     let mut buf: VecDeque<Record> = VecDeque::new();
     let mut backoff = Duration::from_millis(50);
     let mut last_retention_ms: Option<i64> = None;
+    let mut stop = Stop { rx: shutdown, gone: false, give_up_at: None, grace: cfg.stop_grace };
     let health = db.health.clone();
     loop {
-        let stopping = *shutdown.borrow();
-        if buf.is_empty() && !stopping {
+        if buf.is_empty() && !stop.asked() {
             tokio::select! {
                 r = rx.recv() => match r {
                     Some(r) => push(&mut buf, r, &cfg, &db),
                     None => break,
                 },
-                _ = shutdown.changed() => {}
+                _ = stop.changed() => {}
             }
         }
         while let Ok(r) = rx.try_recv() {
@@ -56,7 +69,7 @@ pub async fn run(db: Db, cfg: WriterConfig, mut rx: mpsc::Receiver<Record>, mut 
         }
         publish_depth(&buf, &health);
         if buf.is_empty() {
-            if *shutdown.borrow() {
+            if stop.asked() {
                 break;
             }
             continue;
@@ -85,20 +98,56 @@ pub async fn run(db: Db, cfg: WriterConfig, mut rx: mpsc::Receiver<Record>, mut 
                 if let Ok(mut s) = health.last_error.lock() {
                     *s = e.to_string();
                 }
-                if *shutdown.borrow() && backoff > Duration::from_secs(2) {
-                    // Stopping and the database does not come back: give up, counting the loss.
-                    health.count_dropped(buf.len() as u64);
-                    break;
+                let now = tokio::time::Instant::now();
+                let mut wake = now + backoff;
+                if stop.asked() {
+                    let deadline = stop.give_up_at.unwrap_or(now);
+                    if now >= deadline {
+                        // Stopping and the database did not come back: give up, counting the loss.
+                        health.count_dropped(buf.len() as u64);
+                        break;
+                    }
+                    wake = wake.min(deadline);
                 }
                 tokio::select! {
-                    _ = tokio::time::sleep(backoff) => {}
-                    _ = shutdown.changed() => {}
+                    _ = tokio::time::sleep_until(wake) => {}
+                    _ = stop.changed() => {}
                 }
                 backoff = (backoff * 2).min(Duration::from_secs(5));
             }
         }
     }
     health.buffered.store(0, Ordering::Relaxed);
+}
+
+/// The stop request as the writer sees it: asked once the flag turns true or its sender is gone
+/// (an owner dropped without stopping), with the time to give up from the moment first seen.
+struct Stop {
+    rx: watch::Receiver<bool>,
+    gone: bool,
+    give_up_at: Option<tokio::time::Instant>,
+    grace: Duration,
+}
+
+impl Stop {
+    fn asked(&mut self) -> bool {
+        let asked = self.gone || *self.rx.borrow();
+        if asked && self.give_up_at.is_none() {
+            self.give_up_at = Some(tokio::time::Instant::now() + self.grace);
+        }
+        asked
+    }
+
+    /// Resolves on a change of the flag; never again once the sender is gone (a closed channel
+    /// would otherwise wake every wait at once).
+    async fn changed(&mut self) {
+        if self.gone {
+            return std::future::pending().await;
+        }
+        if self.rx.changed().await.is_err() {
+            self.gone = true;
+        }
+    }
 }
 
 /// The buffer's depth and lag for the alarm and `/metrics`. The lag is the age of the oldest
@@ -321,6 +370,90 @@ mod tests {
         push(&mut buf, event(4), &cfg, &db);
         assert_eq!(buf.iter().map(record_time).collect::<Vec<_>>(), [1, 3, 4]);
         assert_eq!(db.health.dropped.load(Ordering::Relaxed), 3, "every loss counted");
+        db.close().await;
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// Makes every write of the one writer connection fail at once (SQLITE_READONLY) or work
+    /// again.
+    async fn set_read_only(db: &Db, on: bool) {
+        let mut conn = db.writer.acquire().await.unwrap();
+        sqlx::query(if on { "PRAGMA query_only = 1" } else { "PRAGMA query_only = 0" })
+            .execute(&mut *conn)
+            .await
+            .unwrap();
+    }
+
+    fn sample(t_ms: i64) -> Record {
+        Record::Samples { t_ms, values: vec![("thin.pv", 85.0)] }
+    }
+
+    async fn stored_samples(db: &Db) -> i64 {
+        sqlx::query_scalar("SELECT COUNT(*) FROM samples").fetch_one(&db.reader).await.unwrap()
+    }
+
+    /// An outage that began long before the stop (the back-off grown to seconds) and ends
+    /// within the grace loses nothing: the grace counts from the stop, not from the back-off.
+    #[tokio::test]
+    async fn a_stop_waits_out_an_outage_that_ends_within_the_grace() {
+        let (db, dir) = temp_db("writer-grace-recover").await;
+        set_read_only(&db, true).await;
+        let cfg = WriterConfig { stop_grace: Duration::from_secs(1), ..WriterConfig::default() };
+        let (tx, rx) = mpsc::channel(16);
+        let (stop, stop_rx) = watch::channel(false);
+        let writer = tokio::spawn(run(db.clone(), cfg, rx, stop_rx));
+        tx.send(sample(1_000)).await.unwrap();
+        // Six failures: the back-off is 3.2 s now.
+        tokio::time::sleep(Duration::from_millis(3_500)).await;
+        assert!(db.health.failing.load(Ordering::Relaxed));
+        stop.send(true).unwrap();
+        // The stop wakes a retry, which fails; the database comes back before the grace ends.
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        set_read_only(&db, false).await;
+        tokio::time::timeout(Duration::from_secs(5), writer).await.expect("the writer stops").unwrap();
+        assert_eq!(db.health.dropped.load(Ordering::Relaxed), 0, "nothing lost");
+        assert_eq!(stored_samples(&db).await, 1);
+        db.close().await;
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// An outage that outlasts the grace: the writer stops once the grace is over and counts
+    /// every record it still held as lost.
+    #[tokio::test]
+    async fn a_stop_gives_up_after_the_grace_and_counts_the_loss() {
+        let (db, dir) = temp_db("writer-grace-give-up").await;
+        set_read_only(&db, true).await;
+        let cfg = WriterConfig { stop_grace: Duration::from_millis(500), ..WriterConfig::default() };
+        let (tx, rx) = mpsc::channel(16);
+        let (stop, stop_rx) = watch::channel(false);
+        let writer = tokio::spawn(run(db.clone(), cfg, rx, stop_rx));
+        tx.send(sample(1_000)).await.unwrap();
+        tx.send(Record::Event(EventRecord::system(1_000, "system", "e"))).await.unwrap();
+        let asked = std::time::Instant::now();
+        stop.send(true).unwrap();
+        tokio::time::timeout(Duration::from_secs(3), writer).await.expect("the writer gives up in time").unwrap();
+        assert!(asked.elapsed() >= Duration::from_millis(500), "it retried for the whole grace");
+        assert_eq!(db.health.dropped.load(Ordering::Relaxed), 2, "the loss counted");
+        assert_eq!(db.health.buffered.load(Ordering::Relaxed), 0);
+        set_read_only(&db, false).await;
+        assert_eq!(stored_samples(&db).await, 0);
+        db.close().await;
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// An owner dropped without stopping stops the writer too (once it has written what it
+    /// held) instead of leaving it to spin on a closed channel.
+    #[tokio::test]
+    async fn a_dropped_stop_sender_stops_the_writer() {
+        let (db, dir) = temp_db("writer-stop-dropped").await;
+        let (tx, rx) = mpsc::channel(16);
+        let (stop, stop_rx) = watch::channel(false);
+        let writer = tokio::spawn(run(db.clone(), WriterConfig::default(), rx, stop_rx));
+        tx.send(sample(1_000)).await.unwrap();
+        drop(stop);
+        tokio::time::timeout(Duration::from_secs(3), writer).await.expect("the writer stops").unwrap();
+        assert_eq!(stored_samples(&db).await, 1, "what it held was written first");
+        drop(tx);
         db.close().await;
         let _ = std::fs::remove_dir_all(&dir);
     }
