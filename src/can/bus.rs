@@ -19,7 +19,8 @@ pub struct BusStats {
     pub rx_frames: AtomicU64,
     /// Frames sent.
     pub tx_frames: AtomicU64,
-    /// Frames with an unknown identifier or a wrong length.
+    /// Frames not used: an unknown or extended identifier, a wrong length, CAN FD; and frames
+    /// of ours that could not be encoded (a value outside its signal's range).
     pub bad_frames: AtomicU64,
     /// Frames with a bad CRC.
     pub crc_errors: AtomicU64,
@@ -44,7 +45,7 @@ pub struct BusCounts {
     pub rx_frames: u64,
     /// Frames sent.
     pub tx_frames: u64,
-    /// Unknown id or wrong length.
+    /// Not used (unknown or extended id, wrong length, CAN FD) or not encodable.
     pub bad_frames: u64,
     /// Bad CRC.
     pub crc_errors: u64,

@@ -30,8 +30,8 @@ pub enum ProtocolError {
     /// The peer refused (`< error … >`) or closed.
     #[error("peer: {0}")]
     Peer(String),
-    /// A well-formed frame this bus does not use (an extended 29-bit identifier): counted by
-    /// the caller, the connection goes on.
+    /// A well-formed frame this bus does not use (an extended 29-bit identifier, a CAN FD
+    /// frame): counted by the caller, the connection goes on.
     #[error("foreign frame: {0}")]
     Foreign(String),
 }
@@ -108,9 +108,58 @@ impl Reader {
     }
 }
 
+/// A frame as socketcand carries it: a standard (11-bit) or extended (29-bit) identifier.
+/// Only the hub handles extended frames (it relays them); filmline's own messages are standard.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct WireFrame {
+    /// Identifier.
+    pub id: u32,
+    /// Whether the identifier is extended.
+    pub extended: bool,
+    /// Data length, 0 … 8.
+    pub len: u8,
+    /// Data; bytes past `len` are zero.
+    pub data: [u8; 8],
+}
+
+impl WireFrame {
+    /// The data bytes in use.
+    pub fn bytes(&self) -> &[u8] {
+        &self.data[..usize::from(self.len.min(8))]
+    }
+
+    /// The identifier as socketcand writes it: three hex digits for a standard one, eight for
+    /// an extended one (the length is what tells them apart, as socketcand and python-can read
+    /// it: extended `00000311` is not standard `311`).
+    fn id_text(&self) -> String {
+        if self.extended { format!("{:08X}", self.id) } else { format!("{:03X}", self.id) }
+    }
+
+    /// The frame for this bus; an extended one is another bus user's.
+    pub fn standard(self) -> Result<Frame, ProtocolError> {
+        if self.extended {
+            return Err(ProtocolError::Foreign(format!("extended identifier {:08X}", self.id)));
+        }
+        // Standard identifiers are at most 0x7FF (`parse_id`).
+        Ok(Frame { id: self.id as u16, len: self.len, data: self.data })
+    }
+}
+
+impl From<&Frame> for WireFrame {
+    fn from(f: &Frame) -> Self {
+        Self { id: u32::from(f.id), extended: false, len: f.len, data: f.data }
+    }
+}
+
+/// `< error TEXT >`, with any `<` or `>` of the text (a quoted byte of the peer's, say)
+/// replaced, so the element stays one element.
+pub fn error_element(text: &str) -> String {
+    format!("< error {} >", text.replace(['<', '>'], "'"))
+}
+
 /// `< send ID LEN B0 … >` of a frame.
 pub fn send_element(f: &Frame) -> String {
-    let mut s = format!("< send {:X} {}", f.id, f.len);
+    let mut s = format!("< send {} {}", WireFrame::from(f).id_text(), f.len);
     for b in f.bytes() {
         s.push_str(&format!(" {b:02X}"));
     }
@@ -119,28 +168,33 @@ pub fn send_element(f: &Frame) -> String {
 }
 
 /// `< frame ID SECS.USECS HEX >` of a frame.
-pub fn frame_element(f: &Frame, t: std::time::Duration) -> String {
+pub fn frame_element(f: &WireFrame, t: std::time::Duration) -> String {
     let hex: String = f.bytes().iter().map(|b| format!("{b:02X}")).collect();
-    format!("< frame {:X} {}.{:06} {hex} >", f.id, t.as_secs(), t.subsec_micros())
+    format!("< frame {} {}.{:06} {hex} >", f.id_text(), t.as_secs(), t.subsec_micros())
 }
 
-fn parse_id(s: &str) -> Result<u16, ProtocolError> {
+/// An identifier and whether it is extended: eight hex digits are (socketcand's own rule), as
+/// is a value past 0x7FF written shorter.
+fn parse_id(s: &str) -> Result<(u32, bool), ProtocolError> {
     let id = u32::from_str_radix(s, 16).map_err(|_| ProtocolError::Garbage(format!("bad id {s:?}")))?;
-    if id > 0x1FFF_FFFF {
+    if id > 0x1FFF_FFFF || s.len() > 8 {
         return Err(ProtocolError::Garbage(format!("bad id {s:?}")));
     }
-    if id > 0x7FF {
-        return Err(ProtocolError::Foreign(format!("extended identifier {s}")));
-    }
-    Ok(id as u16)
+    Ok((id, s.len() == 8 || id > 0x7FF))
 }
 
-/// Parses the words of a `send` element.
+/// Parses the words of a `send` element (a standard frame; an extended one is
+/// [`ProtocolError::Foreign`]).
 pub fn parse_send(w: &[String]) -> Result<Frame, ProtocolError> {
+    parse_send_wire(w)?.standard()
+}
+
+/// Parses the words of a `send` element, standard or extended.
+pub fn parse_send_wire(w: &[String]) -> Result<WireFrame, ProtocolError> {
     if w.len() < 3 || w[0] != "send" {
         return Err(ProtocolError::Garbage(format!("not a send element: {}", w.join(" "))));
     }
-    let id = parse_id(&w[1])?;
+    let (id, extended) = parse_id(&w[1])?;
     let len: u8 = w[2].parse().map_err(|_| ProtocolError::Garbage(format!("bad length {:?}", w[2])))?;
     if len > 8 || w.len() != 3 + usize::from(len) {
         return Err(ProtocolError::Garbage(format!("length {len} does not match the data")));
@@ -149,10 +203,11 @@ pub fn parse_send(w: &[String]) -> Result<Frame, ProtocolError> {
     for (k, b) in w[3..].iter().enumerate() {
         data[k] = u8::from_str_radix(b, 16).map_err(|_| ProtocolError::Garbage(format!("bad byte {b:?}")))?;
     }
-    Ok(Frame { id, len, data })
+    Ok(WireFrame { id, extended, len, data })
 }
 
-/// Parses the words of a `frame` element.
+/// Parses the words of a `frame` element (a standard frame; an extended one is
+/// [`ProtocolError::Foreign`]).
 pub fn parse_frame(w: &[String]) -> Result<Frame, ProtocolError> {
     if w.len() < 3 || w[0] != "frame" {
         return Err(ProtocolError::Garbage(format!("not a frame element: {}", w.join(" "))));
@@ -166,8 +221,8 @@ pub fn parse_frame(w: &[String]) -> Result<Frame, ProtocolError> {
         let digit = |c: u8| (c as char).to_digit(16).ok_or_else(|| ProtocolError::Garbage("bad frame data".into()));
         data[k] = (digit(pair[0])? * 16 + digit(pair[1])?) as u8;
     }
-    let id = parse_id(&w[1])?;
-    Ok(Frame { id, len: (hex.len() / 2) as u8, data })
+    let (id, extended) = parse_id(&w[1])?;
+    WireFrame { id, extended, len: (hex.len() / 2) as u8, data }.standard()
 }
 
 /// filmline as a client of a socketcand server (a gateway or [`hub`]).
@@ -229,6 +284,10 @@ pub async fn recv(rd: &mut Reader) -> Result<Option<Frame>, ProtocolError> {
             None => return Ok(None),
             Some(w) if w.first().map(String::as_str) == Some("frame") => return parse_frame(&w).map(Some),
             Some(w) if w.first().map(String::as_str) == Some("error") => return Err(ProtocolError::Peer(w.join(" "))),
+            // A gateway on a CAN FD bus: another bus user's frame, counted by the caller.
+            Some(w) if w.first().map(String::as_str) == Some("fdframe") => {
+                return Err(ProtocolError::Foreign("a CAN FD frame".into()));
+            }
             Some(_) => {} // `< ok >` and others carry nothing for us
         }
     }
@@ -245,10 +304,11 @@ pub struct HubStats {
     pub protocol_errors: AtomicU64,
 }
 
-/// A virtual CAN bus on `listener`: every frame a client sends reaches every other client.
+/// A virtual CAN bus on `listener`: every frame a client sends (standard or extended) reaches
+/// every other client.
 /// Runs until `stop` turns true.
 pub async fn hub(listener: TcpListener, stats: Arc<HubStats>, mut stop: watch::Receiver<bool>) {
-    let (bus, _) = broadcast::channel::<(u64, Frame)>(8192);
+    let (bus, _) = broadcast::channel::<(u64, WireFrame)>(8192);
     let t0 = std::time::Instant::now();
     let mut next_id = 0u64;
     loop {
@@ -274,7 +334,7 @@ pub async fn hub(listener: TcpListener, stats: Arc<HubStats>, mut stop: watch::R
 async fn hub_client(
     me: u64,
     sock: TcpStream,
-    bus: broadcast::Sender<(u64, Frame)>,
+    bus: broadcast::Sender<(u64, WireFrame)>,
     stats: &HubStats,
     t0: std::time::Instant,
     mut stop: watch::Receiver<bool>,
@@ -318,13 +378,14 @@ async fn hub_client(
             el = rd.next() => match el {
                 Ok(None) => return Ok(()),
                 Ok(Some(w)) => match w.first().map(String::as_str) {
-                    Some("send") => match parse_send(&w) {
+                    // Extended frames too: the hub is a bus, not a filter.
+                    Some("send") => match parse_send_wire(&w) {
                         Ok(f) => {
                             stats.frames.fetch_add(1, Ordering::Relaxed);
                             let _ = bus.send((me, f));
                         }
                         Err(e) => {
-                            let _ = wr.write_all(format!("< error {e} >").as_bytes()).await;
+                            let _ = wr.write_all(error_element(&e.to_string()).as_bytes()).await;
                             return Err(e);
                         }
                     },
@@ -335,7 +396,7 @@ async fn hub_client(
                     }
                 },
                 Err(e) => {
-                    let _ = wr.write_all(format!("< error {e} >").as_bytes()).await;
+                    let _ = wr.write_all(error_element(&e.to_string()).as_bytes()).await;
                     return Err(e);
                 }
             },

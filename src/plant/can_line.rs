@@ -54,6 +54,10 @@ struct Cmd {
     /// and waits to hear it afresh); the control task reports each one as a silence, even if
     /// the drive is back by its next tick.
     losses: u64,
+    /// When gauge 1's and gauge 2's last heartbeat arrived (the forwarder stamps them as they
+    /// come, as `last_status`: a tick a scan later would see a dead gauge's last heartbeats as
+    /// fresh). From the start: a gauge never heard of is lost too.
+    gauge_heartbeat: [Instant; 2],
 }
 
 /// The sender goes quiet when the control task has not shown itself alive (a tick, or its
@@ -72,7 +76,6 @@ pub struct CanLine {
     started: Instant,
     /// The sender's count of silences reported so far.
     seen_losses: u64,
-    last_hb: [Option<Instant>; 2],
     drive_lost: bool,
     gauge_lost: [bool; 2],
     last_speed: f64,
@@ -95,6 +98,7 @@ impl CanLine {
     /// controller commands another, so opening the line never steps a running drum;
     /// `initial_speed` is the speed reported while the drive is silent.
     pub fn new(port: Port, timeouts: CanTimeouts, initial_speed: f64) -> Self {
+        let started = Instant::now();
         let cmd = Arc::new(Mutex::new(Cmd {
             speed: None,
             heard: false,
@@ -103,12 +107,14 @@ impl CanLine {
             generation: 0,
             last_status: None,
             losses: 0,
+            gauge_heartbeat: [started; 2],
         }));
         let drive_timeout = timeouts.drive;
         let (tx, stats) = (port.tx.clone(), port.stats.clone());
         let stats_out = stats.clone();
         let c = cmd.clone();
-        // DriveCmd every 50 ms, the HMI heartbeat every 500 ms.
+        // DriveCmd every 50 ms once there is a speed to hold, the HMI heartbeat every 500 ms
+        // while the control task is alive (heard drive or not: the gauges listen for it too).
         let sender = tokio::spawn(async move {
             let mut tick = tokio::time::interval(Duration::from_millis(50));
             tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
@@ -133,6 +139,19 @@ impl CanLine {
                     // No control task behind the commands: say nothing, the drive's watchdog acts.
                     continue;
                 }
+                if n % 10 == 0 {
+                    match encode(&Message::Heartbeat { node: Node::Hmi, state: 1 }) {
+                        Ok(f) => {
+                            if tx.send(f).await.is_err() {
+                                break;
+                            }
+                        }
+                        Err(_) => {
+                            stats.bad_frames.fetch_add(1, Ordering::Relaxed);
+                        }
+                    }
+                }
+                n += 1;
                 let Some(speed) = speed else {
                     // Neither commanded nor heard yet: no speed to hold.
                     continue;
@@ -151,15 +170,8 @@ impl CanLine {
                         stats.bad_frames.fetch_add(1, Ordering::Relaxed);
                     }
                 }
-                if n % 10 == 0 {
-                    if let Ok(f) = encode(&Message::Heartbeat { node: Node::Hmi, state: 1 }) {
-                        let _ = tx.send(f).await;
-                    }
-                }
-                n += 1;
             }
         });
-        let started = Instant::now();
         // Frames pass through a forwarder that signals every completed gauge-1 scan, which the
         // runtime ticks on.
         let (fwd_tx, rx) = mpsc::channel(65_536);
@@ -178,8 +190,14 @@ impl CanLine {
             // Confirmed, or primed (one status in sequence, and when).
             let (mut confirmed, mut primed) = (false, None::<Instant>);
             while let Some(f) = port_rx.recv().await {
-                let scan = f.id == 0x311;
                 let mut accepted = None;
+                if let Some(k) = [0x703, 0x704].iter().position(|id| *id == f.id) {
+                    if let Ok(Message::Heartbeat { .. }) = decode(&f) {
+                        held.lock().unwrap_or_else(|p| p.into_inner()).gauge_heartbeat[k] = Instant::now();
+                    }
+                }
+                // A completed gauge-1 scan the control task will find: decoded, and queued.
+                let scan = f.id == 0x311 && decode(&f).is_ok();
                 if f.id == 0x180 {
                     if let Ok(Message::DriveStatus { counter: n, actual_speed_m_per_min, .. }) = decode(&f) {
                         let now = Instant::now();
@@ -222,7 +240,7 @@ impl CanLine {
                         c.speed = Some(speed);
                     }
                 }
-                if scan {
+                if scan && queued {
                     scan_tx.send_modify(|n| *n += 1);
                 }
             }
@@ -235,8 +253,6 @@ impl CanLine {
             last_drive: None,
             started,
             seen_losses: 0,
-            // Timed from the start: a gauge never heard of is lost too.
-            last_hb: [Some(started); 2],
             drive_lost: false,
             gauge_lost: [false; 2],
             last_speed: initial_speed,
@@ -310,9 +326,8 @@ impl Line for CanLine {
                     valid_lanes,
                     status,
                 }),
-                Message::Heartbeat { node: Node::Gauge1, .. } => self.last_hb[0] = Some(now),
-                Message::Heartbeat { node: Node::Gauge2, .. } => self.last_hb[1] = Some(now),
-                // Our own DriveCmd echoed by a gateway, other heartbeats: nothing to do.
+                // Heartbeats were stamped as they came (the forwarder); our own DriveCmd echoed
+                // by a gateway: nothing to do.
                 _ => {}
             }
         }
@@ -321,8 +336,17 @@ impl Line for CanLine {
         // Silence as the sender judges it (every 50 ms, from when statuses arrive), from the
         // snapshot (a status drained from before a silence cannot end it); a drive never heard
         // is silent a timeout after the start.
-        let silent =
-            if self.last_drive.is_some() { !heard } else { now.duration_since(self.started) > self.timeouts.drive };
+        // A drive heard again while the queue was drained is not silent: its confirming status
+        // was queued before it counted as heard, so it is drained now or at the next tick.
+        let (heard_now, gauge_heartbeat) = {
+            let c = self.cmd.lock().unwrap_or_else(|p| p.into_inner());
+            (c.heard, c.gauge_heartbeat)
+        };
+        let silent = if self.last_drive.is_some() {
+            !(heard || heard_now)
+        } else {
+            now.duration_since(self.started) > self.timeouts.drive
+        };
         if silent {
             self.drive_lost = self.last_drive.is_some() || self.drive_lost;
             out.push(LineEvent::Drive {
@@ -334,7 +358,7 @@ impl Line for CanLine {
             });
         }
         for (k, g) in [GaugeId::Thick, GaugeId::Thin].into_iter().enumerate() {
-            let lost = self.last_hb[k].is_some_and(|t| now.duration_since(t) > self.timeouts.heartbeat);
+            let lost = now.saturating_duration_since(gauge_heartbeat[k]) > self.timeouts.heartbeat;
             if lost && !self.gauge_lost[k] {
                 self.stats.timeouts.fetch_add(1, Ordering::Relaxed);
             }

@@ -176,10 +176,10 @@ pub async fn run_nodes(
                 }
                 LineEvent::Drive { .. } => continue,
             };
-            if let Ok(f) = encode(&m) {
-                if port.tx.send(f).await.is_err() {
-                    return;
-                }
+            // A value outside its signal's range cannot be sent: counted, as a bad frame.
+            let Some(f) = encoded(&m, &port) else { continue };
+            if port.tx.send(f).await.is_err() {
+                return;
             }
         }
         if nodes.drive && now >= next_status {
@@ -197,7 +197,7 @@ pub async fn run_nodes(
                 fault_code: if fault { FAULT_WATCHDOG } else { 0 },
             };
             status_counter = (status_counter + 1) & 0x0F;
-            if let Ok(f) = encode(&m) {
+            if let Some(f) = encoded(&m, &port) {
                 let _ = port.tx.send(f).await;
             }
         }
@@ -208,10 +208,20 @@ pub async fn run_nodes(
             }
             let played = [(Node::Drive, nodes.drive), (Node::Gauge1, nodes.gauge1), (Node::Gauge2, nodes.gauge2)];
             for node in played.into_iter().filter_map(|(n, on)| on.then_some(n)) {
-                if let Ok(f) = encode(&Message::Heartbeat { node, state: 1 }) {
+                if let Some(f) = encoded(&Message::Heartbeat { node, state: 1 }, &port) {
                     let _ = port.tx.send(f).await;
                 }
             }
         }
     }
+}
+
+/// The frame of `m`, or none, counted in the port's bad frames (a value outside its signal's
+/// range, say a thin-film lane past 655.35 µm).
+fn encoded(m: &Message, port: &Port) -> Option<crate::can::Frame> {
+    let f = encode(m).ok();
+    if f.is_none() {
+        port.stats.bad_frames.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    }
+    f
 }

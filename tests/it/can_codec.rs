@@ -151,3 +151,29 @@ fn the_codec_matches_the_dbc() {
     all.sort();
     assert_eq!(seen, all, "every codec message is in the DBC");
 }
+
+/// socketcand tells a standard identifier from an extended one by its length, as socketcand
+/// and python-can read it: eight digits are extended whatever the value (`00000311` is not
+/// the gauge-1 scan), and filmline writes standard ones with three.
+#[test]
+fn socketcand_identifiers_are_standard_or_extended_by_their_length() {
+    use filmline::can::socketcand::{
+        ProtocolError, error_element, frame_element, parse_frame, parse_send, send_element,
+    };
+    let words = |s: &str| s.split_whitespace().map(str::to_string).collect::<Vec<_>>();
+    let f = parse_frame(&words("frame 311 1.000000 0102")).unwrap();
+    assert_eq!((f.id, f.len, f.bytes()), (0x311, 2, &[1u8, 2][..]));
+    assert!(matches!(parse_frame(&words("frame 00000311 1.000000 0102")), Err(ProtocolError::Foreign(_))));
+    assert!(matches!(parse_send(&words("send 00000703 1 01")), Err(ProtocolError::Foreign(_))));
+    assert!(matches!(parse_frame(&words("frame 1ABCDEF 1.000000 01")), Err(ProtocolError::Foreign(_))));
+    assert!(matches!(parse_frame(&words("frame 000000311 1.000000 01")), Err(ProtocolError::Garbage(_))));
+    assert_eq!(parse_send(&words("send 5 1 AA")).unwrap().id, 5);
+    let low = Frame { id: 0x05, len: 1, data: [0xAA, 0, 0, 0, 0, 0, 0, 0] };
+    assert_eq!(send_element(&low), "< send 005 1 AA >");
+    let wire = filmline::can::socketcand::WireFrame::from(&low);
+    assert_eq!(frame_element(&wire, std::time::Duration::from_millis(1500)), "< frame 005 1.500000 AA >");
+    let ext = filmline::can::socketcand::WireFrame { id: 0x311, extended: true, ..wire };
+    assert_eq!(frame_element(&ext, std::time::Duration::ZERO), "< frame 00000311 0.000000 AA >");
+    // An error's text never breaks the element it is sent in.
+    assert_eq!(error_element("expected '<', got 'G'"), "< error expected ''', got 'G' >");
+}

@@ -320,6 +320,76 @@ async fn garbage_on_a_socketcand_connection_closes_it_and_the_hub_goes_on() {
     assert_eq!(got, f);
 }
 
+/// A raw socketcand client of the hub, past the handshake.
+async fn raw_client(addr: &str) -> tokio::net::TcpStream {
+    let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
+    let mut buf = [0u8; 64];
+    let n = s.read(&mut buf).await.unwrap();
+    assert_eq!(&buf[..n], b"< hi >");
+    s.write_all(b"< open can0 >").await.unwrap();
+    let n = s.read(&mut buf).await.unwrap();
+    assert_eq!(&buf[..n], b"< ok >");
+    s.write_all(b"< rawmode >").await.unwrap();
+    let n = s.read(&mut buf).await.unwrap();
+    assert_eq!(&buf[..n], b"< ok >");
+    s
+}
+
+/// The hub is a bus, not a filter: an extended frame reaches the other clients as extended
+/// (eight digits), a standard one with three, and the HMI's port counts the extended one as
+/// another bus user's instead of taking `00000311` for the gauge-1 scan.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_hub_relays_extended_frames_as_extended_and_the_hmi_leaves_them_alone() {
+    let (addr, _stats, _stop) = start_hub().await;
+    let mut a = raw_client(&addr).await;
+    let mut c = raw_client(&addr).await;
+    let mut port = filmline::can::bus::open(&format!("socketcand://{addr}/can0")).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(150)).await;
+    a.write_all(b"< send 00000311 8 00 00 00 00 00 00 00 00 >< send 5 1 AA >").await.unwrap();
+    let mut text = String::new();
+    let mut buf = [0u8; 256];
+    while text.matches("< frame").count() < 2 {
+        let n = tokio::time::timeout(Duration::from_secs(2), c.read(&mut buf)).await.unwrap().unwrap();
+        assert!(n > 0, "hub closed: {text}");
+        text.push_str(std::str::from_utf8(&buf[..n]).unwrap());
+    }
+    assert!(text.contains("< frame 00000311 ") && text.contains(" 0000000000000000 >"), "{text}");
+    assert!(text.contains("< frame 005 ") && text.ends_with(" AA >"), "{text}");
+    let got = tokio::time::timeout(Duration::from_secs(2), port.rx.recv()).await.unwrap().unwrap();
+    assert_eq!((got.id, got.bytes()), (0x005, &[0xAA_u8][..]), "only the standard frame reaches the HMI");
+    let counts = port.stats.counts();
+    assert_eq!((counts.rx_frames, counts.bad_frames), (2, 1), "{counts:?}");
+}
+
+/// A gateway's extended and CAN FD frames are counted, not acted on, and the connection goes
+/// on: the frame after them arrives.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_gateways_extended_and_fd_frames_are_counted_and_the_connection_goes_on() {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let gateway = tokio::spawn(async move {
+        let (mut s, _) = listener.accept().await.unwrap();
+        s.write_all(b"< hi >").await.unwrap();
+        let mut buf = [0u8; 256];
+        for answer in [&b"< ok >"[..], b"< ok >"] {
+            let _ = s.read(&mut buf).await.unwrap();
+            s.write_all(answer).await.unwrap();
+        }
+        s.write_all(
+            b"< frame 00000311 1.000000 0000000000000000 >< fdframe 123 1.000000 0 AABB >< frame 005 1.000000 AA >",
+        )
+        .await
+        .unwrap();
+        tokio::time::sleep(Duration::from_secs(5)).await;
+    });
+    let mut port = filmline::can::bus::open(&format!("socketcand://{addr}/can0")).await.unwrap();
+    let got = tokio::time::timeout(Duration::from_secs(2), port.rx.recv()).await.unwrap().unwrap();
+    assert_eq!((got.id, got.bytes()), (0x005, &[0xAA_u8][..]));
+    let counts = port.stats.counts();
+    assert_eq!((counts.rx_frames, counts.bad_frames, counts.disconnected), (3, 2, false), "{counts:?}");
+    gateway.abort();
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_hmi_refuses_a_bus_it_cannot_reach_naming_the_key() {
     let dir = temp_dir("can-bad");
@@ -454,6 +524,73 @@ async fn a_silent_node_is_reported_and_bad_frames_are_only_counted() {
     }
     assert!(counters.len() >= 10, "{counters:?}");
     assert!(counters.windows(2).all(|w| (w[0] + 1) % 16 == w[1]), "{counters:?}");
+}
+
+/// A gauge is judged by when its heartbeats arrived, not when the control task reads them (a
+/// scan later): heartbeats queued before the gauge died do not keep it alive.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_gauges_heartbeats_count_from_their_arrival_not_from_the_next_tick() {
+    use filmline::can::codec::Node;
+    use filmline::plant::{Line, LineEvent, ScanStatus};
+    let mut w = wired(300, 300);
+    for node in [Node::Gauge1, Node::Gauge2] {
+        w.to_hmi
+            .send(filmline::can::encode(&filmline::can::Message::Heartbeat { node, state: 1 }).unwrap())
+            .await
+            .unwrap();
+    }
+    // Both gauges die; the next tick comes well past the heartbeat timeout.
+    tokio::time::sleep(Duration::from_millis(450)).await;
+    let mut ev = Vec::new();
+    w.line.advance(15.0, &mut ev);
+    let faulty = ev.iter().filter(|e| matches!(e, LineEvent::Scan { status: ScanStatus::Fault, .. })).count();
+    assert_eq!(faulty, 2, "{ev:?}");
+}
+
+/// The HMI's heartbeat goes out while the control task runs, drive heard or not (the gauges
+/// listen for it too); no `DriveCmd` before the drive is heard.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_hmi_heartbeat_goes_out_before_any_drive_is_heard() {
+    use filmline::can::codec::Node;
+    use filmline::plant::Line;
+    let mut w = wired(300, 300);
+    for _ in 0..8 {
+        w.line.keepalive();
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let mut heartbeats = 0;
+    while let Ok(f) = w.from_hmi.try_recv() {
+        match filmline::can::decode(&f) {
+            Ok(filmline::can::Message::Heartbeat { node: Node::Hmi, .. }) => heartbeats += 1,
+            other => panic!("nothing else before the drive is heard: {other:?}"),
+        }
+    }
+    assert!(heartbeats >= 1, "one every 500 ms");
+}
+
+/// Only a scan frame that decodes (and was queued for the control task) ticks the runtime: a
+/// 0x311 of the wrong length is counted as bad, not a scan.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn only_a_decodable_scan_frame_ticks_the_runtime() {
+    use filmline::plant::{GaugeId, Line, ScanStatus};
+    let mut w = wired(300, 300);
+    let scans = w.line.scan_signal().unwrap();
+    w.to_hmi.send(filmline::can::Frame { id: 0x311, len: 4, data: [0; 8] }).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    assert_eq!(*scans.borrow(), 0, "a broken frame is no scan");
+    let scan = filmline::can::Message::Scan {
+        gauge: GaugeId::Thick,
+        scan_id: 1,
+        mean_um: 1000.0,
+        valid_lanes: 32,
+        status: ScanStatus::Ok,
+    };
+    w.to_hmi.send(filmline::can::encode(&scan).unwrap()).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    assert_eq!(*scans.borrow(), 1);
+    let mut ev = Vec::new();
+    w.line.advance(15.0, &mut ev);
+    assert_eq!(w.stats.counts().bad_frames, 1);
 }
 
 /// The simulated drive: not ready before the first command, watchdog trip after 500 ms of
