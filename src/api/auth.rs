@@ -204,7 +204,7 @@ pub fn check_new_user(name: &str, password: &str) -> Result<(), ApiError> {
         return Err(ApiError::invalid("name", "1–64 characters of letters, digits, '.', '_' or '-'"));
     }
     if password.chars().count() < 10 || password.len() > 256 {
-        return Err(ApiError::invalid("password", "10–256 characters"));
+        return Err(ApiError::invalid("password", "at least 10 characters and at most 256 bytes (UTF-8)"));
     }
     Ok(())
 }
@@ -453,9 +453,15 @@ pub async fn login(State(ctx): State<ApiContext>, body: super::ApiJson<Login>) -
     let token = new_token();
     let now = super::now_ms();
     let expires_ms = now + (ctx.cfg.server.session_hours * 3_600_000.0) as i64;
-    queries::put_session(&ctx.db, &token_hash(&token), &row.name, &row.role, expires_ms, now)
+    let stored = queries::put_session(&ctx.db, &token_hash(&token), &row.name, &row.hash, expires_ms, now)
         .await
         .map_err(ApiError::history)?;
+    if !stored {
+        // The account changed (a reset, a new role, deleted) while the password was checked:
+        // what was verified is no longer this account's, so no session comes of it.
+        audit(&ctx, &username, "login", "rejected: account changed", format!("login for {username} refused"));
+        return Err(ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "wrong user name or password").audited());
+    }
     audit(&ctx, &row.name, "login", "ok", format!("{} logged in ({})", row.name, row.role));
     let role = Role::parse(&row.role).unwrap_or(Role::Viewer);
     let max_age = (ctx.cfg.server.session_hours * 3600.0) as i64;

@@ -15,7 +15,7 @@ pub struct ApiError {
     pub status: StatusCode,
     /// Machine-readable code: `invalid`, `wrong_mode`, `refused`, `wrong_state`, `not_found`,
     /// `unauthorized`, `forbidden`, `csrf`, `rate_limited`, `not_simulated`, `changed`,
-    /// `last_admin`, `self`, `unavailable`, `internal`.
+    /// `last_admin`, `self`, `too_large`, `method_not_allowed`, `unavailable`, `internal`.
     pub code: &'static str,
     /// Human-readable text.
     pub message: String,

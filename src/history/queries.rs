@@ -458,28 +458,34 @@ pub async fn user_count(db: &Db) -> Result<i64, HistoryError> {
     Ok(sqlx::query_scalar("SELECT count(*) FROM users").fetch_one(&db.writer).await?)
 }
 
-/// Stores a session.
+/// Stores a session for `user` only if their stored hash is still `verified_hash`, the one the
+/// login checked: an admin's reset, role change or deletion meanwhile wins (`Ok(false)`,
+/// nothing stored). The session takes the role stored with that hash.
 pub async fn put_session(
     db: &Db,
     token_hash: &str,
     user: &str,
-    role: &str,
+    verified_hash: &str,
     expires_ms: i64,
     now_ms: i64,
-) -> Result<(), HistoryError> {
+) -> Result<bool, HistoryError> {
     let mut tx = db.writer.begin().await?;
     // Sessions expired by now go with each login, so the table holds the live ones (and those
     // since the last login), not every login ever.
     sqlx::query("DELETE FROM sessions WHERE expires_ms <= ?").bind(now_ms).execute(&mut *tx).await?;
-    sqlx::query("INSERT INTO sessions (token_hash, user, role, expires_ms) VALUES (?, ?, ?, ?)")
-        .bind(token_hash)
-        .bind(user)
-        .bind(role)
-        .bind(expires_ms)
-        .execute(&mut *tx)
-        .await?;
+    let n = sqlx::query(
+        "INSERT INTO sessions (token_hash, user, role, expires_ms) \
+         SELECT ?1, name, role, ?2 FROM users WHERE name = ?3 AND hash = ?4",
+    )
+    .bind(token_hash)
+    .bind(expires_ms)
+    .bind(user)
+    .bind(verified_hash)
+    .execute(&mut *tx)
+    .await?
+    .rows_affected();
     tx.commit().await?;
-    Ok(())
+    Ok(n == 1)
 }
 
 /// A live session: `(user, role, expires_ms)`.

@@ -630,7 +630,7 @@ async fn roles_are_enforced_on_every_route() {
             }
         }
     }
-    // Alarm ack is an operator action (nothing to ack → 400, but not 403).
+    // Alarm ack is an operator action (nothing to ack → 409, but not 403).
     let (s, _) = t.call(&viewer, M::POST, "/api/v1/alarms/thin_deviation/ack", None).await;
     assert_eq!(s, StatusCode::FORBIDDEN);
     let (s, _) = t.call(&operator, M::POST, "/api/v1/alarms/thin_deviation/ack", None).await;

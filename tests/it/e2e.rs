@@ -363,7 +363,12 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.fill("#user-name", "pat").await;
     b.fill("#user-pass", "short").await;
     b.click_confirm("#user-save").await;
-    b.wait("document.querySelector('#user-msg').textContent === 'password: 10–256 characters'", 10).await;
+    b.wait(
+        "document.querySelector('#user-msg').textContent === \
+         'password: at least 10 characters and at most 256 bytes (UTF-8)'",
+        10,
+    )
+    .await;
     b.fill("#user-pass", "pat-password-1").await;
     b.click_confirm("#user-save").await;
     b.wait("document.querySelector('#users-table button[data-del=pat]') !== null", 10).await;

@@ -202,14 +202,18 @@ async fn user_changes_keep_an_admin_and_a_password_change_loses_to_a_reset() {
     // Vera's password: only over the hash that was checked, only from a live session.
     let far = i64::MAX / 2;
     // An expired session goes with the next login.
-    queries::put_session(&db, "s0", "vera", "viewer", 1_000, 0).await.unwrap();
-    queries::put_session(&db, "s1", "vera", "viewer", far, 1_000).await.unwrap();
+    assert!(queries::put_session(&db, "s0", "vera", "h-vera-1", 1_000, 0).await.unwrap());
+    // A login that checked a hash replaced meanwhile (an admin's reset) gets no session.
+    assert!(!queries::put_session(&db, "s-stale", "vera", "h-vera-0", far, 1_000).await.unwrap());
+    assert!(!queries::put_session(&db, "s-gone", "nobody", "h", far, 1_000).await.unwrap(), "no such user");
+    assert!(queries::put_session(&db, "s1", "vera", "h-vera-1", far, 1_000).await.unwrap());
     let stored: i64 = sqlx::query_scalar("SELECT count(*) FROM sessions WHERE token_hash = 's0'")
         .fetch_one(&db.reader)
         .await
         .unwrap();
     assert_eq!(stored, 0, "the expired session is deleted");
-    queries::put_session(&db, "s2", "vera", "viewer", far, 1_000).await.unwrap();
+    assert!(queries::session(&db, "s-stale", 0).await.unwrap().is_none());
+    assert!(queries::put_session(&db, "s2", "vera", "h-vera-1", far, 1_000).await.unwrap());
     assert!(!queries::set_password(&db, "vera", "h-stale", "h-vera-2", "s1").await.unwrap(), "reset meanwhile");
     assert!(!queries::set_password(&db, "vera", "h-vera-1", "h-vera-2", "s9").await.unwrap(), "session gone");
     assert_eq!(queries::user(&db, "vera").await.unwrap().unwrap().hash, "h-vera-1");
