@@ -25,6 +25,28 @@ pub enum AlarmState {
     ClearedUnacked,
 }
 
+impl AlarmState {
+    /// The state's name as the API writes it; `None` is the normal state.
+    pub fn name(state: Option<Self>) -> &'static str {
+        match state {
+            Some(Self::ActiveUnacked) => "active_unacked",
+            Some(Self::ActiveAcked) => "active_acked",
+            Some(Self::ClearedUnacked) => "cleared_unacked",
+            None => "normal",
+        }
+    }
+}
+
+/// The text of a deviation alarm: `what` at `pv_um` off `sp_um` by more than `limit`. Without
+/// a usable scan now it says so rather than showing a value (a shelved alarm takes its text
+/// every tick its condition holds, and returns with the last one).
+pub fn deviation_text(what: &str, pv_um: Option<f64>, sp_um: f64, decimals: usize, limit: &str) -> String {
+    match pv_um {
+        Some(v) => format!("{what} {v:.decimals$} µm off setpoint {sp_um:.decimals$} µm by more than {limit}"),
+        None => format!("{what} off setpoint {sp_um:.decimals$} µm by more than {limit} (no usable scan now)"),
+    }
+}
+
 /// How urgent.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
@@ -61,7 +83,9 @@ pub struct Alarm {
     pub severity: Severity,
     /// State.
     pub state: AlarmState,
-    /// What the condition is (last text while active).
+    /// What the condition is: its text when raised (or raised again from cleared-unacked, or
+    /// back from a shelf: the last text while shelved). Not refreshed while it stays active,
+    /// so a steady condition formats nothing.
     pub message: String,
     /// When it was raised (ms since the Unix epoch, line time).
     pub raised_ms: i64,

@@ -10,7 +10,7 @@
 //! back (`MissedTickBehavior::Skip`): several control moves in a row would be a bump. The clock
 //! is tokio's, so a test can run the task on paused time and step it precisely.
 
-use super::alarms::{AlarmChange, Alarms, Debounce, ShelveError, Shelved};
+use super::alarms::{AlarmChange, AlarmState, Alarms, Debounce, ShelveError, Shelved};
 use super::excitation::{End, ExcitationRequest, ExcitationStatus, Experiment};
 use super::measurement::Verdict;
 use super::performance::{PerformanceMonitor, PerformanceStatus};
@@ -685,14 +685,12 @@ pub fn spawn(
         }
         task.alarms.restore_shelved(&saved.shelved);
         // The conditions behind restored alarms start where they were, so an active alarm is
-        // cleared by its own debounce, not by the restart (and an acknowledged one stays so).
-        let active: Vec<&'static str> = task
-            .alarms
-            .list()
-            .iter()
-            .filter(|a| a.state != super::alarms::AlarmState::ClearedUnacked)
-            .map(|a| a.id)
-            .collect();
+        // cleared by its own debounce, not by the restart (and an acknowledged one stays so);
+        // so do those of shelved alarms whose condition held, which then return at once when
+        // their shelf ends.
+        let listed = task.alarms.list().iter().filter(|a| a.state != AlarmState::ClearedUnacked).map(|a| a.id);
+        let shelved = task.alarms.shelved().iter().filter(|s| s.condition).map(|s| s.id.as_str());
+        let active: Vec<&str> = listed.chain(shelved).collect();
         task.thin_dev.seed(active.contains(&"thin_deviation"));
         task.thick_dev.seed(active.contains(&"thick_deviation"));
         for (k, id) in [(0, "thick_gauge"), (1, "thin_gauge")] {
@@ -1203,18 +1201,17 @@ impl Task {
             if widen > 0.0 { format!("{} % (an excitation of ±{widen} % runs)", 1.0 + widen) } else { "1 %".into() }
         };
         let mut changes = Vec::new();
-        let thin_pv = tick.thin.value().unwrap_or(f64::NAN);
-        let thick_pv = tick.thick.value().unwrap_or(f64::NAN);
+        let (thin_pv, thick_pv) = (tick.thin.value(), tick.thick.value());
         changes.push(self.alarms.set(
             "thin_deviation",
             thin_active,
-            || format!("thin film {thin_pv:.2} µm off setpoint {thin_ref:.2} µm by more than {}", limit()),
+            || super::alarms::deviation_text("thin film", thin_pv, thin_ref, 2, &limit()),
             t,
         ));
         changes.push(self.alarms.set(
             "thick_deviation",
             thick_active,
-            || format!("thick sheet {thick_pv:.1} µm off setpoint {thick_ref:.1} µm by more than {}", limit()),
+            || super::alarms::deviation_text("thick sheet", thick_pv, thick_ref, 1, &limit()),
             t,
         ));
         for (k, (id, gauge, v)) in
@@ -1310,11 +1307,8 @@ impl Task {
     fn publish_alarm(&mut self, change: Option<AlarmChange>) {
         let Some(c) = change else { return };
         let t = self.now_ms();
-        let state = match c.state {
-            Some(s) => format!("{s:?}"),
-            None if c.shelved => "shelved".to_string(),
-            None => "normal".to_string(),
-        };
+        // The state as the API names it.
+        let state = if c.shelved && c.state.is_none() { "shelved" } else { AlarmState::name(c.state) };
         self.record_event(EventRecord::system(t, "alarm", format!("{}: {} ({})", c.id, state, c.message)));
         let _ = self.live.send(Broadcast::Alarm(Arc::new(c)));
         self.state_dirty = true;
@@ -1709,18 +1703,20 @@ impl Task {
                 ("drive.reset".into(), if ready { "ready" } else { "not ready" }.into(), "enable edge".into(), Ok(()))
             }
             Request::AckAlarm(id) => {
-                let r = self.alarms.ack(id, t);
-                let (old, res) = match r {
+                let before = self.alarms.list().iter().find(|a| a.id == id.as_str()).map(|a| a.state);
+                let (new, res) = match self.alarms.ack(id, t) {
                     Ok(change) => {
-                        let _ = self.live.send(Broadcast::Alarm(Arc::new(change)));
-                        ("unacked".to_string(), Ok(()))
+                        let new = AlarmState::name(change.state).to_string();
+                        // In the alarm journal too: acknowledging a cleared alarm ends it.
+                        self.publish_alarm(Some(change));
+                        (new, Ok(()))
                     }
                     Err(e @ super::alarms::AckError::Unknown(_)) => {
                         (String::new(), Err(CommandError::new("not_found", e.to_string(), Some("id"))))
                     }
                     Err(e) => (String::new(), Err(CommandError::new("wrong_state", e.to_string(), Some("id")))),
                 };
-                (format!("alarm.{id}.ack"), old, "acked".into(), res)
+                (format!("alarm.{id}.ack"), AlarmState::name(before).into(), new, res)
             }
             Request::Shelve { id, minutes, reason } => {
                 let old = self.shelf_text(id);

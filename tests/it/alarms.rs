@@ -143,3 +143,23 @@ fn a_shelved_alarm_raises_nothing_until_its_time_is_up() {
     assert_eq!(b.shelved()[1].until_ms, 480 * 60_000, "at most a shift");
     assert!(b.list().is_empty(), "a shelved id is not listed");
 }
+
+/// A deviation alarm shelved while the gauge's scans are not usable returns with a text that
+/// says so, not a value of NaN; with a value it shows it and the setpoint.
+#[test]
+fn a_deviation_alarm_without_a_usable_scan_says_so_instead_of_nan() {
+    use filmline::runtime::alarms::deviation_text;
+    assert_eq!(
+        deviation_text("thin film", Some(86.2345), 85.0, 2, "1 %"),
+        "thin film 86.23 µm off setpoint 85.00 µm by more than 1 %"
+    );
+    let mut a = Alarms::default();
+    a.set("thin_deviation", true, || deviation_text("thin film", Some(86.5), 85.0, 2, "1 %"), 0);
+    a.shelve("thin_deviation", "otto", "gauge 2 service", 10.0, 1).unwrap();
+    // Gauge 2 off the sheet: the condition holds (debounced), no value.
+    assert!(a.set("thin_deviation", true, || deviation_text("thin film", None, 85.0, 2, "1 %"), 2).is_none());
+    let (_, back) = a.unshelve("thin_deviation", 3).unwrap();
+    let back = back.expect("still present: back");
+    assert!(!back.message.contains("NaN"), "{}", back.message);
+    assert_eq!(back.message, "thin film off setpoint 85.00 µm by more than 1 % (no usable scan now)");
+}

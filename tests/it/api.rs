@@ -1696,6 +1696,34 @@ async fn an_unacknowledged_alarm_survives_a_restart() {
     t.stop().await;
 }
 
+/// A shelved alarm whose condition held when the server stopped still holds after the restart:
+/// unshelved during the first ticks (before a debounce from scratch could have confirmed it),
+/// it is back at once.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_shelved_alarm_whose_condition_held_returns_at_once_after_a_restart() {
+    use reqwest::Method as M;
+    let dir = temp_dir("shelf-restart");
+    let t = spawn_app_with(test_config(&dir, 500.0), dir.clone()).await;
+    // The thin film (85 µm, loops in MAN) 3.5 % off a setpoint of 88 µm.
+    assert_eq!(t.put("/api/v1/loops/outer/setpoint", json!({"value": 88.0})).await.0, StatusCode::OK);
+    t.wait_line(240.0).await;
+    let dev = |v: &Value| v.as_array().unwrap().iter().find(|a| a["id"] == "thin_deviation").cloned();
+    assert!(dev(&t.get("/api/v1/alarms").await).is_some(), "thin_deviation raised");
+    let body = json!({"minutes": 60, "reason": "gauge 2 check"});
+    let (s, v) = t.call(&t.token, M::POST, "/api/v1/alarms/thin_deviation/shelve", Some(body)).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    t.wait_line(30.0).await;
+    let dir = t.stop().await;
+    // Slow enough to unshelve after the first tick and before a fourth.
+    let t = spawn_app_with(test_config(&dir, 10.0), dir.clone()).await;
+    t.wait_line(16.0).await;
+    let (s, v) = t.call(&t.token, M::POST, "/api/v1/alarms/thin_deviation/unshelve", None).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    let back = dev(&v["alarms"]).expect("back at once");
+    assert_eq!(back["state"], "active_unacked", "{v}");
+    t.stop().await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_alarm_is_raised_acknowledged_and_cleared_through_the_api() {
     let t = spawn_app(500.0).await;
@@ -1712,7 +1740,9 @@ async fn an_alarm_is_raised_acknowledged_and_cleared_through_the_api() {
     let (s, v) = t.call(&t.token, reqwest::Method::POST, "/api/v1/alarms/thin_gauge/ack", None).await;
     assert_eq!(s, StatusCode::OK, "{v}");
     assert_eq!(v.as_array().unwrap().iter().find(|a| a["id"] == "thin_gauge").unwrap()["state"], "active_acked");
-    t.event_where("operator", |e| e["action"] == "alarm.thin_gauge.ack" && e["result"] == "ok").await;
+    let ack = t.event_where("operator", |e| e["action"] == "alarm.thin_gauge.ack" && e["result"] == "ok").await;
+    assert_eq!((&ack["old"], &ack["new"]), (&json!("active_unacked"), &json!("active_acked")), "{ack}");
+    t.event_where("alarm", |e| e["message"].as_str().unwrap_or("").starts_with("thin_gauge: active_acked")).await;
     // Cleared after the ack: gone.
     t.put("/api/v1/sim/disturbances", json!({})).await;
     t.wait_line(60.0).await;
