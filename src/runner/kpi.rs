@@ -226,3 +226,55 @@ impl RecoveryTracker {
         self.done
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The statistics of a short series worked out by hand: the deviations are
+    /// 0, +1, −1, +0.5 µm on 85 µm, i.e. 0, +1.176, −1.176, +0.588 %.
+    #[test]
+    fn the_statistics_of_a_known_series() {
+        let mut k = KpiAcc::default();
+        for pv in [85.0, 86.0, 84.0, 85.5] {
+            k.push(pv, 85.0, 15.0, 1.0);
+        }
+        let s = k.stats();
+        let e: Vec<f64> = [0.0, 1.0, -1.0, 0.5].iter().map(|d| 100.0 * d / 85.0).collect();
+        let mean = e.iter().sum::<f64>() / 4.0;
+        // Two-pass population variance, independent of the accumulator's formula.
+        let sigma = (e.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / 4.0).sqrt();
+        assert_eq!(s.samples, 4);
+        assert_eq!(s.within_1pct, 0.5, "0 and +0.588 % are inside ±1 %");
+        assert!((s.iae - 15.0 * 2.5).abs() < 1e-12, "∫|e| dt = 15 s · (0 + 1 + 1 + 0.5) µm");
+        assert!((s.max_dev_pct - 100.0 / 85.0).abs() < 1e-12);
+        assert!((s.mean_err_pct - 0.5 * 100.0 / 85.0 / 4.0).abs() < 1e-12);
+        assert!((s.two_sigma_pct - 2.0 * sigma).abs() < 1e-12, "{} vs {}", s.two_sigma_pct, 2.0 * sigma);
+        // Nothing counted: zeros, not NaN.
+        let empty = KpiAcc::default().stats();
+        assert_eq!((empty.samples, empty.within_1pct, empty.two_sigma_pct, empty.iae), (0, 0.0, 0.0, 0.0));
+        assert_eq!((empty.max_dev_pct, empty.mean_err_pct), (0.0, 0.0));
+    }
+
+    /// Recovery: out of the band from 45 s to 90 s after an event at 0, back from 105 s and held
+    /// 60 s: recovered in 105 s, the overshoot the swing past the setpoint; an event too close
+    /// to the end to see is not judged.
+    #[test]
+    fn recovery_times_of_a_known_trace() {
+        let mut r = RecoveryTracker::new(1.0, 60.0);
+        r.event("step".into(), 0.0, 30.0);
+        let trace = [0.2, 0.5, 0.9, 1.5, 2.0, 1.2, 1.1, -0.4, -0.6, 0.1, 0.0, 0.2, 0.1, 0.0];
+        for (k, e) in trace.iter().enumerate() {
+            r.sample(15.0 * k as f64, *e);
+        }
+        r.event("late".into(), 15.0 * trace.len() as f64, 30.0);
+        r.sample(15.0 * trace.len() as f64 + 15.0, 0.0);
+        let done = r.finish();
+        assert_eq!(done.len(), 2);
+        assert_eq!(done[0].recovery_s, Some(105.0), "{:?}", done[0]);
+        assert!(done[0].judged);
+        assert_eq!(done[0].max_dev_pct, 2.0);
+        assert_eq!(done[0].overshoot_pct, 0.6, "first out above, then 0.6 % below");
+        assert_eq!((done[1].recovery_s, done[1].judged), (None, false), "15 s of a 90 s window seen");
+    }
+}
