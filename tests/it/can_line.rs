@@ -361,6 +361,44 @@ async fn the_hub_relays_extended_frames_as_extended_and_the_hmi_leaves_them_alon
     assert_eq!((counts.rx_frames, counts.bad_frames), (2, 1), "{counts:?}");
 }
 
+/// The element reader takes elements split across reads and several in one read, and refuses
+/// an element that never ends (over its length limit) and one cut off by the peer.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_socketcand_reader_reassembles_elements_and_refuses_broken_ones() {
+    async fn pair() -> (tokio::net::TcpStream, socketcand::Reader) {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        let (client, server) = tokio::join!(tokio::net::TcpStream::connect(addr), listener.accept());
+        let (rd, _wr) = server.unwrap().0.into_split();
+        (client.unwrap(), socketcand::Reader::new(rd))
+    }
+    let words = |w: Option<Vec<String>>| w.map(|w| w.join(" "));
+    let (mut peer, mut rd) = pair().await;
+    peer.write_all(b"  < frame 3").await.unwrap();
+    peer.flush().await.unwrap();
+    tokio::time::sleep(Duration::from_millis(30)).await;
+    peer.write_all(b"11 1.000000 AA >< ok >\n< echo >").await.unwrap();
+    assert_eq!(words(rd.next().await.unwrap()).as_deref(), Some("frame 311 1.000000 AA"));
+    assert_eq!(words(rd.next().await.unwrap()).as_deref(), Some("ok"));
+    assert_eq!(words(rd.next().await.unwrap()).as_deref(), Some("echo"));
+    drop(peer);
+    assert_eq!(rd.next().await.unwrap(), None, "a clean end");
+    // Cut off inside an element.
+    let (mut peer, mut rd) = pair().await;
+    peer.write_all(b"< frame 311 1.0").await.unwrap();
+    drop(peer);
+    assert!(matches!(rd.next().await, Err(socketcand::ProtocolError::Garbage(m)) if m.contains("truncated")));
+    // An element that never closes.
+    let (mut peer, mut rd) = pair().await;
+    let long = format!("< frame {}", "A".repeat(100_000));
+    let writer = tokio::spawn(async move {
+        let _ = peer.write_all(long.as_bytes()).await;
+        peer
+    });
+    assert!(matches!(rd.next().await, Err(socketcand::ProtocolError::Garbage(m)) if m.contains("too long")));
+    drop(writer.await);
+}
+
 /// A gateway's extended and CAN FD frames are counted, not acted on, and the connection goes
 /// on: the frame after them arrives.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
