@@ -70,7 +70,11 @@ fn period(
     let to_ms = to.map(|s| parse_rfc3339("to", s)).transpose()?.unwrap_or(now + 1);
     let from_ms = from.map(|s| parse_rfc3339("from", s)).transpose()?.unwrap_or(to_ms - default_span_ms);
     if to_ms <= from_ms {
-        return Err(ApiError::invalid("to", "must be after `from`"));
+        // The field the client sent: a `from` past now when `to` was left to its default.
+        return Err(match to {
+            Some(_) => ApiError::invalid("to", "must be after `from`"),
+            None => ApiError::invalid("from", "must be before now (line time), the default `to`"),
+        });
     }
     Ok((from_ms, to_ms))
 }
@@ -175,7 +179,7 @@ pub struct EventsQuery {
     /// later, is not behind its cursor).
     pub after_id: Option<i64>,
     /// One kind or several, comma-separated: `operator`, `mode`, `control`, `measurement`,
-    /// `alarm`, `system`, `auth`, `note`.
+    /// `alarm`, `system`, `auth`, `note`, `grade`.
     pub kind: Option<String>,
     /// At most this many (1 … 10 000, default 1000).
     pub limit: Option<u32>,
@@ -192,7 +196,8 @@ pub async fn events(
     q: Result<Query<EventsQuery>, QueryRejection>,
 ) -> Result<Response, ApiError> {
     let Query(q) = q?;
-    let now = ctx.runtime.snapshot.borrow().t_ms.max(super::now_ms());
+    // Line time, as every event's: with a speed-up below 1 it runs behind the wall clock.
+    let now = ctx.runtime.snapshot.borrow().t_ms;
     let until = q.until.as_deref().map(|s| parse_rfc3339("until", s)).transpose()?;
     // The cursor: the event to go on after, by `(t_ms, id)`.
     let after = match q.after {

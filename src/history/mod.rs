@@ -86,7 +86,7 @@ pub struct EventRecord {
     pub id: i64,
     /// Time (ms since the Unix epoch).
     pub t_ms: i64,
-    /// `operator`, `mode`, `control`, `measurement`, `alarm`, `system`, `auth`.
+    /// `operator`, `mode`, `control`, `measurement`, `alarm`, `system`, `auth`, `note`, `grade`.
     pub kind: String,
     /// Who (operator actions).
     pub user: Option<String>,

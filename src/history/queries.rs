@@ -7,7 +7,8 @@ use sqlx::Row;
 /// One trend point: bucket start and the mean, min and max of the samples in it.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Point {
-    /// Bucket start (ms since the Unix epoch).
+    /// Bucket start (ms since the Unix epoch); the range's start for the first bucket of one
+    /// that begins inside a rollup row.
     pub t_ms: i64,
     /// Mean.
     pub mean: f64,
@@ -68,6 +69,10 @@ async fn first_row(db: &Db, source: Source, tag: &str) -> Result<Option<i64>, Hi
 /// point holds exactly the samples in `[from_ms, to_ms)`; past the raw retention the partial
 /// rows count whole (the first bucket may then hold up to a row's width of samples before
 /// `from_ms`, the last up to one after `to_ms`).
+///
+/// From the rollups, buckets are whole rows on the rollup's grid (their width a multiple of the
+/// row's): a row's samples are all in the bucket stamped with its time, never in one that began
+/// up to a bucket earlier.
 pub async fn trend(
     db: &Db,
     tag: &str,
@@ -83,7 +88,7 @@ pub async fn trend(
         return Err(HistoryError::Invalid { field: "max_points", message: "must be ≥ 1".into() });
     }
     let span = to_ms - from_ms;
-    let bucket = ((span + i64::from(max_points) - 1) / i64::from(max_points)).max(1);
+    let per_point = |span: i64| ((span + i64::from(max_points) - 1) / i64::from(max_points)).max(1);
     let budget = 20 * i64::from(max_points);
     let mut source = if span / sample_period_ms.max(1) <= budget {
         Source::Raw
@@ -113,6 +118,17 @@ pub async fn trend(
         source = coarser;
         first = coarser_first;
     }
+    // Buckets from `origin`, `bucket` wide. On a rollup, on its grid from the row `from_ms` is
+    // in, whole rows each, as many as fit in `max_points` over `[origin, to_ms)` (everything
+    // counted starts before `to_ms`).
+    let (origin, bucket) = match source.table().1 {
+        0 => (from_ms, per_point(span)),
+        w => {
+            let origin = from_ms.div_euclid(w) * w;
+            let n = per_point(to_ms - origin);
+            (origin, (n + w - 1) / w * w)
+        }
+    };
     let rows = if source == Source::Raw {
         sqlx::query(
             "SELECT (t_ms - ?1) / ?2 AS b, avg(value), min(value), max(value) FROM samples \
@@ -138,13 +154,13 @@ pub async fn trend(
         // seeks on the primary key, never a scan of the whole range.
         let sql = format!(
             "SELECT b, sum(s) / sum(n), min(mn), max(mx) FROM ( \
-               SELECT max((t_ms - ?1) / ?2, 0) AS b, vsum AS s, n, vmin AS mn, vmax AS mx FROM {table} \
+               SELECT (t_ms - ?9) / ?2 AS b, vsum AS s, n, vmin AS mn, vmax AS mx FROM {table} \
                  WHERE tag = ?3 AND t_ms >= ?5 AND t_ms < ?6 \
                UNION ALL \
-               SELECT (t_ms - ?1) / ?2 AS b, value, 1, value, value FROM samples \
+               SELECT (t_ms - ?9) / ?2 AS b, value, 1, value, value FROM samples \
                  WHERE tag = ?3 AND t_ms >= ?1 AND t_ms < ?7 \
                UNION ALL \
-               SELECT (t_ms - ?1) / ?2 AS b, value, 1, value, value FROM samples \
+               SELECT (t_ms - ?9) / ?2 AS b, value, 1, value, value FROM samples \
                  WHERE tag = ?3 AND t_ms >= ?8 AND t_ms < ?4 \
              ) GROUP BY b ORDER BY b"
         );
@@ -157,13 +173,15 @@ pub async fn trend(
             .bind(hi)
             .bind(lo.min(to_ms))
             .bind(hi.max(from_ms))
+            .bind(origin)
             .fetch_all(&db.reader)
             .await?
     };
     let mut out = Vec::with_capacity(rows.len());
     for r in rows {
         let b: i64 = r.try_get(0)?;
-        out.push(Point { t_ms: from_ms + b * bucket, mean: r.try_get(1)?, min: r.try_get(2)?, max: r.try_get(3)? });
+        let t_ms = (origin + b * bucket).max(from_ms);
+        out.push(Point { t_ms, mean: r.try_get(1)?, min: r.try_get(2)?, max: r.try_get(3)? });
     }
     Ok((source, out))
 }
@@ -234,35 +252,57 @@ pub async fn event_time(db: &Db, id: i64) -> Result<Option<i64>, HistoryError> {
     Ok(sqlx::query_scalar("SELECT t_ms FROM events WHERE id = ?1").bind(id).fetch_optional(&db.reader).await?)
 }
 
-/// Events as `filter` says.
-pub async fn events(db: &Db, filter: EventFilter<'_>) -> Result<Vec<EventRecord>, HistoryError> {
-    // The kinds as one comma-separated parameter: `,a,b,` contains `,kind,`.
-    // One kind: `kind = ?`, so the (kind, t_ms) index serves it.
+/// The statement of [`events`] for `filter`, and its kinds parameter (`?3`).
+fn events_sql(filter: &EventFilter<'_>) -> (String, Option<String>) {
+    // The kinds as one comma-separated parameter: `,a,b,` contains `,kind,`. One kind:
+    // `kind = ?`, so the (kind, t_ms) index serves it, except in storing order (`after_id`):
+    // there the rowid is the index to follow, and `+kind` keeps the planner off the kind index
+    // (which would sort every event of the kind on each poll).
     let (kinds, kind_clause) = match filter.kinds {
         [] => (None, "?3 IS NULL"),
+        [one] if filter.after_id.is_some() => (Some(one.to_string()), "+kind = ?3"),
         [one] => (Some(one.to_string()), "kind = ?3"),
         many => (Some(format!(",{},", many.join(","))), "instr(?3, ',' || kind || ',') > 0"),
     };
-    // `(t_ms, id)` is the key of the time index (the id is the rowid), so the cursor is a seek.
+    // `(t_ms, id)` is the key of the time index (the id is the rowid); the range starts at the
+    // cursor's time (`events` narrows `?1` or `?2` to it), so the cursor is a seek.
     let after_clause = match (filter.after, filter.newest_first) {
         (None, _) => "?5 IS NULL AND ?6 IS NULL",
         (Some(_), false) => "(t_ms, id) > (?5, ?6)",
         (Some(_), true) => "(t_ms, id) < (?5, ?6)",
     };
-    // By `id` (the rowid), the order of storing.
-    let (id_clause, order) = match (filter.after_id, filter.newest_first) {
-        (Some(_), _) => ("id > ?7", "id"),
-        (None, true) => ("?7 IS NULL", "t_ms DESC, id DESC"),
-        (None, false) => ("?7 IS NULL", "t_ms, id"),
+    // By `id` (the rowid), the order of storing: a seek on the rowid, the time range only
+    // filtering (`+t_ms`: not the time index, whose order would need a sort).
+    let (time_clause, id_clause, order) = match (filter.after_id, filter.newest_first) {
+        (Some(_), _) => ("+t_ms >= ?1 AND +t_ms <= ?2", "id > ?7", "id"),
+        (None, true) => ("t_ms >= ?1 AND t_ms <= ?2", "?7 IS NULL", "t_ms DESC, id DESC"),
+        (None, false) => ("t_ms >= ?1 AND t_ms <= ?2", "?7 IS NULL", "t_ms, id"),
     };
     let sql = format!(
         "SELECT id, t_ms, kind, user, action, old, new, result, message FROM events \
-         WHERE t_ms >= ?1 AND t_ms <= ?2 AND {kind_clause} AND {after_clause} AND {id_clause} \
+         WHERE {time_clause} AND {kind_clause} AND {after_clause} AND {id_clause} \
          ORDER BY {order} LIMIT ?4"
     );
+    (sql, kinds)
+}
+
+/// The time range of [`events`]: `filter`'s, starting (oldest first) or ending (newest first)
+/// at the cursor's time, so the index seeks to the cursor instead of reading what lies before.
+fn events_range(filter: &EventFilter<'_>) -> (i64, i64) {
+    match (filter.after, filter.newest_first) {
+        (Some((t, _)), false) => (filter.since_ms.max(t), filter.until_ms),
+        (Some((t, _)), true) => (filter.since_ms, filter.until_ms.min(t)),
+        (None, _) => (filter.since_ms, filter.until_ms),
+    }
+}
+
+/// Events as `filter` says.
+pub async fn events(db: &Db, filter: EventFilter<'_>) -> Result<Vec<EventRecord>, HistoryError> {
+    let (sql, kinds) = events_sql(&filter);
+    let (since_ms, until_ms) = events_range(&filter);
     let rows = sqlx::query(&sql)
-        .bind(filter.since_ms)
-        .bind(filter.until_ms)
+        .bind(since_ms)
+        .bind(until_ms)
         .bind(kinds)
         .bind(i64::from(filter.limit))
         .bind(filter.after.map(|a| a.0))
@@ -586,4 +626,63 @@ pub async fn delete_grade(db: &Db, name: &str) -> Result<Option<GradeRow>, Histo
         .fetch_optional(&db.writer)
         .await?;
     row.as_ref().map(grade_row).transpose()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn filter<'a>(kinds: &'a [&'a str]) -> EventFilter<'a> {
+        EventFilter {
+            since_ms: i64::MIN,
+            until_ms: i64::MAX,
+            kinds,
+            limit: 100,
+            newest_first: false,
+            after: None,
+            after_id: None,
+        }
+    }
+
+    /// A page after a cursor reads from the cursor's time on (oldest first) or up to it (newest
+    /// first): the time index seeks there instead of reading every event before it.
+    #[test]
+    fn a_cursor_bounds_the_time_range_at_its_time() {
+        let f = EventFilter { after: Some((5_000, 7)), ..filter(&[]) };
+        assert_eq!(events_range(&f), (5_000, i64::MAX));
+        assert_eq!(events_range(&EventFilter { newest_first: true, ..f }), (i64::MIN, 5_000));
+        // A range of the caller's own that is narrower stays.
+        assert_eq!(events_range(&EventFilter { since_ms: 9_000, ..f }), (9_000, i64::MAX));
+        assert_eq!(events_range(&filter(&[])), (i64::MIN, i64::MAX));
+    }
+
+    /// Following the log in storing order (`after_id`) of one kind seeks on the rowid, not the
+    /// kind index with every event of the kind sorted on each poll.
+    #[tokio::test]
+    async fn following_one_kind_in_storing_order_seeks_on_the_rowid() {
+        let dir = std::env::temp_dir().join(format!("filmline-events-plan-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let db = Db::open(&dir.join("h.sqlite")).await.unwrap();
+        for kinds in [&["note"][..], &[], &["note", "alarm"]] {
+            let f = EventFilter { after_id: Some(10), ..filter(kinds) };
+            let (sql, k) = events_sql(&f);
+            let (since, until) = events_range(&f);
+            let plan: Vec<(i64, i64, i64, String)> = sqlx::query_as(&format!("EXPLAIN QUERY PLAN {sql}"))
+                .bind(since)
+                .bind(until)
+                .bind(k)
+                .bind(100_i64)
+                .bind(None::<i64>)
+                .bind(None::<i64>)
+                .bind(10_i64)
+                .fetch_all(&db.reader)
+                .await
+                .unwrap();
+            let text: Vec<&str> = plan.iter().map(|r| r.3.as_str()).collect();
+            assert!(text.iter().any(|d| d.contains("USING INTEGER PRIMARY KEY (rowid>?)")), "{kinds:?}: {text:?}");
+            assert!(!text.iter().any(|d| d.contains("TEMP B-TREE")), "{kinds:?}: {text:?}");
+        }
+        db.close().await;
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

@@ -1303,6 +1303,9 @@ async fn the_production_report_of_a_period_uses_the_logged_samples() {
         (format!("/api/v1/report?from={}&to={}", urlencode(&to), urlencode(&from)), "to"),
         (format!("/api/v1/report?from=1970-01-01T00:00:00Z&to={}", urlencode(&to)), "from"),
         ("/api/v1/report?from=yesterday".to_string(), "from"),
+        // Past now with `to` left to its default (now): the field sent is the one at fault.
+        ("/api/v1/report?from=2999-01-01T00:00:00Z".to_string(), "from"),
+        ("/api/v1/history?tags=outer.pv&from=2999-01-01T00:00:00Z".to_string(), "from"),
     ] {
         let (s, v) = t.call(&t.token, M::GET, &path, None).await;
         assert_error(s, &v, StatusCode::BAD_REQUEST, field);

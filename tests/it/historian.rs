@@ -32,7 +32,9 @@ async fn a_week_of_samples_downsamples_to_max_points_and_keeps_the_spike() {
     let to = t0 + n as i64 * 15_000;
     let (source, pts) = queries::trend(&db, "outer.pv", t0, to, 500, 15_000).await.unwrap();
     assert_eq!(source, Source::Rollup1h);
-    assert!(pts.len() <= 500 && pts.len() >= 150, "{}", pts.len());
+    // Buckets of whole hour rows (20.2 min asked for): each point is its hour's, stamped with it.
+    assert_eq!(pts.len(), 168);
+    assert!(pts.iter().enumerate().all(|(k, p)| p.t_ms == t0 + k as i64 * 3_600_000), "{:?}", &pts[..3]);
     let top = pts.iter().map(|p| p.max).fold(f64::MIN, f64::max);
     assert_eq!(top, 95.0, "the spike survives downsampling as a bucket max");
     let mean = pts.iter().map(|p| p.mean).sum::<f64>() / pts.len() as f64;
@@ -106,10 +108,13 @@ async fn rollup_trends_count_exactly_the_samples_of_the_range() {
     let top = pts.iter().map(|p| p.max).fold(f64::MIN, f64::max);
     assert_eq!(top, 95.0, "nothing from before 10:30 (90 at 10:20) nor after 59:30 (99 at 59:50): {pts:?}");
     assert!(pts.iter().all(|p| p.min == 85.0 && p.t_ms < t(59, 30)), "{pts:?}");
-    // The first bucket (58.8 min) holds the raw samples from 10:30 to 11:00 and the 11:00 row (a
-    // row goes to the bucket its start is in): 120 + 240 samples, one of them 95.
-    let want = (85.0 * 359.0 + 95.0) / 360.0;
+    // Buckets are whole hours on the rollup grid (59.4 min asked for, from 10:00): the first
+    // holds the raw samples from 10:30 to 11:00 (120, one of them 95), each other one hour row
+    // stamped with its own time, the last the raw samples from 59:00 to 59:30.
+    assert_eq!(pts.len(), 50);
+    let want = (85.0 * 119.0 + 95.0) / 120.0;
     assert!((pts[0].mean - want).abs() < 1e-9, "{} vs {want}", pts[0].mean);
+    assert!(pts[1..].iter().enumerate().all(|(k, p)| p.t_ms == t(11 + k as i64, 0)), "{pts:?}");
     // Within one hour row, on the 1-min rollups and raw samples.
     let (source, pts) = queries::trend(&db, "outer.pv", t(10, 30), t(10, 50), 1, 15_000).await.unwrap();
     assert_eq!((source, pts.len(), pts[0].max), (Source::Rollup1m, 1, 95.0));
