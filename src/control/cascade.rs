@@ -680,10 +680,8 @@ impl Cascade {
             ));
         }
         if cfg.outer.out_min < cfg.inner.sp_min || cfg.outer.out_max > cfg.inner.sp_max {
-            return Err(ControlError::invalid(
-                "outer.out_min",
-                "outer output limits must lie within the inner setpoint limits",
-            ));
+            let field = if cfg.outer.out_min < cfg.inner.sp_min { "outer.out_min" } else { "outer.out_max" };
+            return Err(ControlError::invalid(field, "outer output limits must lie within the inner setpoint limits"));
         }
         let inner_sp = cfg.inner.setpoint;
         let outer_period_s = cfg.outer_period_s;
@@ -788,6 +786,7 @@ impl Cascade {
             inner_ready: self.inner.ident.good_gain().is_some(),
             outer_ready: self.outer.ident.good_gain().is_some(),
             line_ready: self.line_ready,
+            cascade_sp_in_range: (self.outer.cfg.out_min..=self.outer.cfg.out_max).contains(&self.inner.sp),
         }
     }
 
@@ -920,9 +919,9 @@ impl Cascade {
     /// measurement ends it where it got to. Validated first; on error nothing changes (a ramp in
     /// progress goes on).
     pub fn set_setpoint_ramp(&mut self, id: LoopId, target: f64, rate_per_min: f64) -> Result<(), CascadeError> {
-        check_ramp_rate(rate_per_min)?;
         // The inner loop in CAS hears why first: its setpoint is the outer loop's.
         self.check_setpoint(id, target)?;
+        check_ramp_rate(rate_per_min)?;
         if self.modes.get(id) != Mode::Auto {
             return Err(CascadeError::WrongMode(
                 "a setpoint ramp needs the loop in AUTO (a mode change would end it at once)",
@@ -996,11 +995,11 @@ impl Cascade {
         cfg.out_rate_max = out_rate_max;
         validate_limits(&cfg)?;
         if id == LoopId::Outer && (out_min < self.inner.cfg.sp_min || out_max > self.inner.cfg.sp_max) {
-            return Err(ControlError::invalid(
-                "out_min",
-                "outer output limits must lie within the inner setpoint limits",
-            )
-            .into());
+            // The bound that is out, as sent.
+            let field = if out_min < self.inner.cfg.sp_min { "out_min" } else { "out_max" };
+            return Err(
+                ControlError::invalid(field, "outer output limits must lie within the inner setpoint limits").into()
+            );
         }
         let c = constraints_pct(&cfg);
         let lp = self.lp_mut(id);
@@ -1397,10 +1396,15 @@ impl Cascade {
         self.plan.clear();
         match self.algorithm {
             Algorithm::Gpc => {
+                // The GPC's moves keep the limits, and bring an output left outside them (limits
+                // narrowed past it) back at the rate limit: the clamp only guards against
+                // rounding, widened to the applied value so it never makes that return a jump.
+                let lo = self.outer.cfg.out_min.min(u1_applied);
+                let hi = self.outer.cfg.out_max.max(u1_applied);
                 let mut u = s.out_to_pct(u1_applied);
                 for du in &self.outer.gpc.report().planned_du {
                     u += du;
-                    self.plan.push(s.out_from_pct(u).clamp(self.outer.cfg.out_min, self.outer.cfg.out_max));
+                    self.plan.push(s.out_from_pct(u).clamp(lo, hi));
                 }
             }
             Algorithm::Pi => self.plan.push(first),

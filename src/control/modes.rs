@@ -73,6 +73,9 @@ pub struct Conditions {
     /// The cast-drum drive is ready to follow a speed command (a tripped drive would shed any
     /// loop taken out of MAN at the next sample).
     pub line_ready: bool,
+    /// The inner setpoint lies within the outer loop's output limits, so closing the cascade
+    /// moves nothing (outside them, the outer loop would pull it in without an operator).
+    pub cascade_sp_in_range: bool,
 }
 
 /// Why a mode request was refused.
@@ -93,6 +96,12 @@ pub enum ModeError {
     /// A single loop has no cascade to follow.
     #[error("a single loop has no CAS mode")]
     NoCasOnSingle,
+    /// The inner setpoint is outside the outer output limits: the outer loop could not hold it.
+    #[error(
+        "closing the cascade needs the thick-sheet setpoint within the outer loop's output limits \
+         (it could not hold it there): move the setpoint inside them, or widen them, first"
+    )]
+    CascadeSetpointOutside,
     /// Outer AUTO needs the cascade closed.
     #[error("outer AUTO needs the cascade closed (inner loop in CAS)")]
     OuterNeedsCascade,
@@ -187,6 +196,9 @@ impl ModeState {
                     if !c.inner_pv_good {
                         return Err(ModeError::BadMeasurement(LoopId::Inner));
                     }
+                    if !c.cascade_sp_in_range {
+                        return Err(ModeError::CascadeSetpointOutside);
+                    }
                 }
                 to.inner = Mode::Cas;
             }
@@ -219,8 +231,14 @@ mod tests {
     use super::*;
     use Mode::*;
 
-    const GOOD: Conditions =
-        Conditions { inner_pv_good: true, outer_pv_good: true, inner_ready: true, outer_ready: true, line_ready: true };
+    const GOOD: Conditions = Conditions {
+        inner_pv_good: true,
+        outer_pv_good: true,
+        inner_ready: true,
+        outer_ready: true,
+        line_ready: true,
+        cascade_sp_in_range: true,
+    };
 
     fn st(outer: Mode, inner: Mode) -> ModeState {
         ModeState { outer, inner }
@@ -266,6 +284,10 @@ mod tests {
             st(Man, Auto).request(LoopId::Inner, Cas, &bad_inner),
             Err(ModeError::BadMeasurement(LoopId::Inner))
         );
+        let outside = Conditions { cascade_sp_in_range: false, ..GOOD };
+        assert_eq!(st(Man, Auto).request(LoopId::Inner, Cas, &outside), Err(ModeError::CascadeSetpointOutside));
+        assert_eq!(st(Auto, Cas).request(LoopId::Inner, Cas, &outside).map(|t| t.to), Ok(st(Auto, Cas)), "in CAS");
+        assert!(!st(Man, Auto).permitted(LoopId::Inner, &outside).contains(&Cas));
         let not_ready = Conditions { inner_ready: false, ..GOOD };
         assert_eq!(st(Man, Man).request(LoopId::Inner, Auto, &not_ready), Err(ModeError::NotReady(LoopId::Inner)));
         let bad_outer = Conditions { outer_pv_good: false, ..GOOD };

@@ -98,6 +98,7 @@ impl SingleLoop {
             inner_ready: self.lp.ident.good_gain().is_some(),
             outer_ready: false,
             line_ready: self.line_ready,
+            cascade_sp_in_range: false,
         };
         let t = ModeState { outer: Mode::Man, inner: self.mode }.request(LoopId::Inner, mode, &c)?;
         if t.to.inner != self.mode {

@@ -1569,7 +1569,19 @@ impl Task {
                     None => format!("{}", self.cascade().setpoint(*id)),
                 };
                 let experiment = self.no_experiment_on(*id);
+                // A setpoint that follows the measurement in MAN would be replaced at once (the
+                // inner loop) or on going to AUTO (the outer): refused, not accepted and lost.
+                let c = self.cascade();
+                let tracks = c.modes().get(*id) == Mode::Man && c.loop_config(*id).sp_tracks_pv;
                 let r = match ramp {
+                    _ if tracks => Err(CommandError::new(
+                        "wrong_mode",
+                        format!(
+                            "the {id} loop is in MAN with sp_tracks_pv: its setpoint follows the measurement; put \
+                             it in AUTO to set one"
+                        ),
+                        Some("mode"),
+                    )),
                     None => self.cascade_mut().set_setpoint(*id, *v).map_err(|e| CommandError::from_cascade(&e)),
                     // The experiment moves the setpoint each sample: a ramp waits for its end.
                     Some(rate) => experiment.clone().and_then(|()| {

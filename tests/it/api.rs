@@ -2687,5 +2687,10 @@ async fn a_grade_is_refused_while_a_loop_in_man_tracks_its_measurement() {
     let st = t.status().await;
     assert!(st["grade"].is_null());
     assert!(st["loops"]["outer"]["sp"].as_f64().unwrap() > 84.0, "not the grade's 80: {}", st["loops"]["outer"]);
+    // A setpoint by hand likewise: refused, not accepted and then lost.
+    let (s, v) = t.put("/api/v1/loops/outer/setpoint", json!({"value": 80.0})).await;
+    assert_error(s, &v, StatusCode::CONFLICT, "mode");
+    assert!(v["error"]["message"].as_str().unwrap().contains("sp_tracks_pv"), "{v}");
+    t.event_where("operator", |e| e["action"] == "outer.setpoint" && e["result"] != "ok").await;
     t.stop().await;
 }

@@ -78,6 +78,28 @@ fn closing_the_cascade_is_refused_without_inner_auto_or_good_measurement() {
     assert_eq!(c.set_mode(LoopId::Outer, Mode::Auto), Err(CascadeError::Mode(ModeError::OuterNeedsCascade)));
 }
 
+/// Closing the cascade moves nothing, so it is refused while the thick-sheet setpoint is outside
+/// the outer loop's output limits (the outer loop would pull it in by itself); inside, it is
+/// bumpless.
+#[test]
+fn closing_the_cascade_is_refused_while_the_setpoint_is_outside_the_outer_limits() {
+    let mut line = LinearLine::new();
+    let mut c = Cascade::new(test_config(), line.speed()).unwrap();
+    run(&mut line, &mut c, 16);
+    c.set_mode(LoopId::Inner, Mode::Auto).unwrap();
+    c.set_setpoint(LoopId::Inner, 820.0).unwrap();
+    run(&mut line, &mut c, 4);
+    assert!(!c.permitted_modes(LoopId::Inner).contains(&Mode::Cas));
+    let e = c.set_mode(LoopId::Inner, Mode::Cas).unwrap_err();
+    assert!(matches!(e, CascadeError::Mode(ModeError::CascadeSetpointOutside)), "{e:?}");
+    assert_eq!((c.modes().inner, e.field()), (Mode::Auto, Some("mode")));
+    c.set_setpoint(LoopId::Inner, 900.0).unwrap();
+    run(&mut line, &mut c, 4);
+    c.set_mode(LoopId::Inner, Mode::Cas).unwrap();
+    run(&mut line, &mut c, 8);
+    assert_abs_diff_eq!(c.report().inner.working_sp, 900.0, epsilon = 1e-9);
+}
+
 #[test]
 fn outer_loop_runs_every_m_samples_on_the_mean_of_the_window() {
     let mut line = LinearLine::new();
@@ -180,6 +202,37 @@ fn limits_hold_in_man_and_bad_writes_change_nothing() {
     assert!(c.set_setpoint(LoopId::Inner, 2000.0).is_err());
     assert_eq!(c.loop_config(LoopId::Inner), &before);
     assert_eq!(c.report().inner.sp, THICK_UM);
+}
+
+/// Outer limits narrowed past the output it holds: it comes back at the rate limit, never in one
+/// jump, with GPC as with PI; and a limit outside the inner setpoint range is refused naming
+/// the bound that is out.
+#[test]
+fn an_output_left_outside_narrowed_limits_returns_at_the_rate_limit() {
+    for algorithm in [Algorithm::Gpc, Algorithm::Pi] {
+        let (mut line, mut c) = commissioned(algorithm);
+        run(&mut line, &mut c, 40);
+        let cfg = c.loop_config(LoopId::Outer).clone();
+        let held = c.report().outer.out;
+        let e = c.set_limits(LoopId::Outer, cfg.out_min, 5_000.0, cfg.out_rate_max).unwrap_err();
+        assert_eq!(e.field(), Some("out_max"), "{e:?}");
+        let narrowed = held + 2.5 * cfg.out_rate_max;
+        assert!(narrowed < cfg.out_max);
+        c.set_limits(LoopId::Outer, narrowed, cfg.out_max, cfg.out_rate_max).unwrap();
+        let mut prev = held;
+        for _ in 0..4 {
+            step_until_outer_runs(&mut line, &mut c);
+            let out = c.report().outer.out;
+            assert!(out - prev <= cfg.out_rate_max + 1e-9, "{algorithm:?}: {prev} -> {out}");
+            let mut last = prev;
+            for p in c.plan() {
+                assert!((p - last).abs() <= cfg.out_rate_max + 1e-9, "{algorithm:?}: plan {:?}", c.plan());
+                last = *p;
+            }
+            prev = out;
+        }
+        assert!(prev >= narrowed - 1e-9, "{algorithm:?}: back inside after three samples: {prev}");
+    }
 }
 
 #[test]
