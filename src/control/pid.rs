@@ -49,9 +49,12 @@ pub struct Fopdt {
     pub theta_s: f64,
 }
 
-/// Fits a FOPDT to `model` sampled every `period_s`: `k = B(1)/A(1)`; `θ = (d − ½) T` (the pure
-/// delay less one sample, plus half a sample for the zero-order hold); `τ = t63 − θ`, where `t63`
-/// is when the step response first reaches 63.2 % of `k` (at least `T/2`).
+/// Fits a FOPDT to `model` sampled every `period_s`: `k = B(1)/A(1)`; `τ = t63 − (d − 1) T`, where
+/// `t63` is when the step response first reaches 63.2 % of `k` and `(d − 1) T` the plant's own
+/// dead time (the model's delay less the sample every sampled plant has; at least `T/2`); and
+/// `θ = (d − ½) T`, that dead time plus half a sample for the zero-order hold (SIMC's rule for a
+/// sampled loop). A first-order model `y(k) = a y(k−1) + b u(k−d)` gives back its own
+/// `τ = −T / ln a`.
 pub fn fopdt(model: &Carima, period_s: f64) -> Result<Fopdt, ControlError> {
     if !period_s.is_finite() || period_s <= 0.0 {
         return Err(ControlError::invalid("period_s", "must be finite and > 0"));
@@ -78,8 +81,10 @@ pub fn fopdt(model: &Carima, period_s: f64) -> Result<Fopdt, ControlError> {
         prev = v;
     }
     let t63 = t63.ok_or_else(|| ControlError::invalid("model", "step response too slow to fit"))?;
-    let theta_s = (model.delay() as f64 - 0.5) * period_s;
-    let tau_s = (t63 - theta_s).max(0.5 * period_s);
+    // The half sample of the hold is dead time the loop sees, not a part of the plant's lag.
+    let plant_delay_s = (model.delay() as f64 - 1.0) * period_s;
+    let theta_s = plant_delay_s + 0.5 * period_s;
+    let tau_s = (t63 - plant_delay_s).max(0.5 * period_s);
     Ok(Fopdt { gain, tau_s, theta_s })
 }
 
@@ -188,9 +193,11 @@ mod tests {
         let f = fopdt(&m, 15.0).expect("fit");
         assert_relative_eq!(f.gain, 2.0, epsilon = 1e-12);
         assert_relative_eq!(f.theta_s, 37.5, epsilon = 1e-12);
-        // t63: continuous τ = 67.2 s after the 30 s pure delay; sampled: within a sample.
+        // The lag's own τ = −T / ln 0.8 = 67.2 s, found after the 30 s pure delay (the hold's
+        // half sample is dead time, not lag): t63 interpolated between samples 4 and 5 of the
+        // lag (67.6 s), so within half a second.
         let tau_cont = -15.0 / 0.8_f64.ln();
-        assert!((f.tau_s - (tau_cont + 30.0 - 37.5)).abs() < 15.0, "τ = {}", f.tau_s);
+        assert!((f.tau_s - tau_cont).abs() < 0.5, "τ = {} vs {tau_cont}", f.tau_s);
         let t = simc(&f, None).expect("simc");
         assert_relative_eq!(t.kc, f.tau_s / (2.0 * 2.0 * f.theta_s), epsilon = 1e-12);
         assert_relative_eq!(t.ti_s, f.tau_s.min(8.0 * f.theta_s), epsilon = 1e-12);
