@@ -37,6 +37,7 @@ const $ = (sel) => document.querySelector(sel);
 const $$ = (sel) => Array.from(document.querySelectorAll(sel));
 const fmt = (v, d = 2) => (v === null || v === undefined || Number.isNaN(v) ? "—" : Number(v).toFixed(d));
 const roleAtLeast = (r) => S.me && ROLES.indexOf(S.me.role) >= ROLES.indexOf(r);
+/// Every time the dashboard shows is UTC (RFC 3339, as the API's), the trend axes too.
 const iso = (ms) => new Date(ms).toISOString();
 
 class ApiError extends Error {
@@ -111,8 +112,9 @@ $("#login-form").addEventListener("submit", async (ev) => {
   }
 });
 
-$("#logout-btn").addEventListener("click", async () => {
-  try { await api("POST", "/api/v1/auth/logout"); } catch (_) { /* the session may be gone already */ }
+/// The session is over (a logout, or the server answered 401: a password changed elsewhere, the
+/// user replaced or deleted): everything that polls or listens stops, once, and the login shows.
+function signedOut() {
   S.me = null;
   S.snap = null;
   S.events = [];
@@ -121,6 +123,11 @@ $("#logout-btn").addEventListener("click", async () => {
   clearTimeout(S.reconnectTimer);
   setConnected(false);
   showLogin();
+}
+
+$("#logout-btn").addEventListener("click", async () => {
+  try { await api("POST", "/api/v1/auth/logout"); } catch (_) { /* the session may be gone already */ }
+  signedOut();
 });
 
 function startApp() {
@@ -218,7 +225,12 @@ function connect() {
       onProfile(msg);
     } else if (msg.type === "alarm" || msg.type === "event") {
       if (msg.type === "event") {
-        S.events.unshift(msg); S.events.length = Math.min(S.events.length, S.evShown + 200); renderEvents(); onTrendEvent(msg);
+        // The list holds the kind it is filtered on only, so its cap counts rows it shows.
+        const kind = $("#ev-kind").value;
+        if (!kind || msg.kind === kind) {
+          S.events.unshift(msg); S.events.length = Math.min(S.events.length, S.evShown + 200); renderEvents();
+        }
+        onTrendEvent(msg);
         // Someone saved or deleted a grade: the list (and the edited/deleted hint) follows.
         if (typeof msg.action === "string" && msg.action.startsWith("grade.")) loadGrades();
       }
@@ -239,7 +251,7 @@ function connect() {
     S.reconnectTimer = setTimeout(async () => {
       // After a server restart the session may be gone: back to the login.
       try { S.me = await api("GET", "/api/v1/auth/me"); } catch (e) {
-        if (e.status === 401) { showLogin(); return; }
+        if (e.status === 401) { signedOut(); return; }
       }
       connect();
     }, wait);
@@ -269,7 +281,7 @@ function fetchStatus() {
       render();
       return true;
     } catch (e) {
-      if (e.status === 401) showLogin();
+      if (e.status === 401 && S.me) signedOut();
       return false;
     } finally {
       if (S.statusPromise === p) S.statusPromise = null;
@@ -284,7 +296,7 @@ function fetchStatus() {
 function render() {
   const s = S.snap;
   if (!s) return;
-  $("#line-time").textContent = new Date(s.t_ms).toLocaleString();
+  $("#line-time").textContent = iso(s.t_ms);
   $("#algorithm").textContent = s.algorithm.toUpperCase();
   renderOverview(s);
   renderGrade(s);
@@ -414,11 +426,14 @@ function confirmChange(text) {
   });
 }
 
+/// A plain decimal number (`-12`, `0.5`, `1e-3`): `Number()` alone also takes `0x4B`, `0b1`.
+const DECIMAL = /^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$/;
+
 /// Reads a number from an input; refuses blanks and non-numbers with a message.
 function numberFrom(input, what) {
   const t = input.value.trim();
   if (t === "") throw new Error(`enter ${what}`);
-  const v = Number(t);
+  const v = DECIMAL.test(t) ? Number(t) : NaN;
   if (!Number.isFinite(v)) throw new Error(`${what}: "${t}" is not a number`);
   return v;
 }
@@ -500,8 +515,10 @@ function renderAlarms(s) {
 function renderShelved(s) {
   const sel = $("#shelve-id");
   const keep = sel.value;
-  sel.innerHTML = s.alarms.map((a) => `<option value="${a.id}">${a.id}</option>`).join("") || `<option value="">(no alarm)</option>`;
-  if (s.alarms.some((a) => a.id === keep)) sel.value = keep;
+  // Active alarms only: a cleared one is acknowledged, not shelved (the server refuses it).
+  const active = s.alarms.filter((a) => a.state !== "cleared_unacked");
+  sel.innerHTML = active.map((a) => `<option value="${a.id}">${a.id}</option>`).join("") || `<option value="">(no active alarm)</option>`;
+  if (active.some((a) => a.id === keep)) sel.value = keep;
   const m = $("#shelve-minutes");
   if (m.value === "" && document.activeElement !== m) m.value = 60;
   const tb = $("#shelved-table tbody");
@@ -643,6 +660,8 @@ function makeChart(id) {
     height: 240,
     ...chartSeries(id),
     cursor: { drag: { x: true, y: false } },
+    // UTC, as every time in the tables and the API: a marker and its row say the same time.
+    tzDate: (ts) => uPlot.tzDate(new Date(ts * 1e3), "Etc/UTC"),
     hooks: {
       draw: [drawMarkers],
       setSelect: [(u) => {
@@ -716,7 +735,14 @@ async function loadTrendEvents(from, to, token) {
     S.trend.events = list.concat(pending);
     renderTrendEvents();
     redrawTrends();
-  } catch (_) { /* the charts keep their markers */ }
+  } catch (e) {
+    if (token !== S.trend.token) return;
+    // Emptied, not left showing another window's events, and said so in the table.
+    S.trend.events = [];
+    redrawTrends();
+    $("#trend-events tbody").innerHTML =
+      `<tr><td colspan="4" class="text">events not loaded (${escapeHtml(e.message)}); ◀ ▶ or live to try again</td></tr>`;
+  }
 }
 
 /// A live event: marked on the trends when it is one they show.
@@ -902,6 +928,10 @@ function renderWizard(s) {
   for (const id of ["inner", "outer"]) renderExcitation(id, s);
   $("#wiz-inner-sp").placeholder = `${i.sp_min} … ${i.sp_max} (now ${fmt(i.sp, 1)})`;
   $("#wiz-outer-sp").placeholder = `${o.sp_min} … ${o.sp_max} (now ${fmt(o.sp, 2)})`;
+  // The mode buttons as the faceplates': only for a mode permitted now, not the one in force.
+  for (const [sel, l, m] of [["#wiz-inner-auto", i, "AUTO"], ["#wiz-cas", i, "CAS"], ["#wiz-outer-auto", o, "AUTO"]]) {
+    $(sel).disabled = !S.connected || l.mode === m || !l.permitted_modes.includes(m);
+  }
   const key = i.model.a.join() + i.model.b.join();
   if (key !== S.stepKey && S.connected) { S.stepKey = key; drawStepResponse(i); }
 }
@@ -940,12 +970,12 @@ wizardAction("#wiz-inner-sp-set", "#wiz-1-msg", () => wizardSetpoint("inner", "#
 wizardAction("#wiz-inner-auto", "#wiz-1-msg", () => wizardMode("inner", "AUTO"));
 wizardAction("#wiz-inner-id-on", "#wiz-1-msg", () => api("PUT", "/api/v1/loops/inner/identification", { enabled: true }));
 wizardAction("#wiz-inner-id-off", "#wiz-1-msg", () => api("PUT", "/api/v1/loops/inner/identification", { enabled: false }));
-wizardAction("#wiz-inner-id-reset", "#wiz-1-msg", () => api("PUT", "/api/v1/loops/inner/identification", { reset: true }));
+wizardAction("#wiz-inner-id-reset", "#wiz-1-msg", () => resetIdentification("inner"));
 wizardAction("#wiz-cas", "#wiz-2-msg", () => wizardMode("inner", "CAS"));
 wizardAction("#wiz-outer-auto", "#wiz-2-msg", () => wizardMode("outer", "AUTO"));
 wizardAction("#wiz-outer-id-on", "#wiz-2-msg", () => api("PUT", "/api/v1/loops/outer/identification", { enabled: true }));
 wizardAction("#wiz-outer-id-off", "#wiz-2-msg", () => api("PUT", "/api/v1/loops/outer/identification", { enabled: false }));
-wizardAction("#wiz-outer-id-reset", "#wiz-2-msg", () => api("PUT", "/api/v1/loops/outer/identification", { reset: true }));
+wizardAction("#wiz-outer-id-reset", "#wiz-2-msg", () => resetIdentification("outer"));
 wizardAction("#wiz-outer-sp-set", "#wiz-2-msg", () => wizardSetpoint("outer", "#wiz-outer-sp"));
 
 // The identification experiment: a PRBS on the loop's setpoint (POST / DELETE …/excitation).
@@ -978,9 +1008,26 @@ async function startExcitation(id) {
 }
 
 wizardAction("#wiz-inner-exc-start", "#wiz-1-msg", () => startExcitation("inner"));
-wizardAction("#wiz-inner-exc-stop", "#wiz-1-msg", () => api("DELETE", "/api/v1/loops/inner/excitation"));
+/// Stops the experiment, confirming where the setpoint goes back to (a step of up to 5 %).
+async function stopExcitation(id) {
+  const x = S.snap.excitation;
+  const now = S.snap.loops[id].sp;
+  const text = x && x.loop === id
+    ? `stop the ${id} excitation: setpoint ${now} → ${x.base_sp} µm (its base)`
+    : `stop the ${id} excitation`;
+  if (!(await confirmChange(text))) return;
+  await api("DELETE", `/api/v1/loops/${id}/excitation`);
+}
+
+/// Resets the identifier's covariance: the estimate adapts fast again, from where it is.
+async function resetIdentification(id) {
+  if (!(await confirmChange(`${id} loop identification: covariance reset (the estimate adapts fast again)`))) return;
+  await api("PUT", `/api/v1/loops/${id}/identification`, { reset: true });
+}
+
+wizardAction("#wiz-inner-exc-stop", "#wiz-1-msg", () => stopExcitation("inner"));
 wizardAction("#wiz-outer-exc-start", "#wiz-2-msg", () => startExcitation("outer"));
-wizardAction("#wiz-outer-exc-stop", "#wiz-2-msg", () => api("DELETE", "/api/v1/loops/outer/excitation"));
+wizardAction("#wiz-outer-exc-stop", "#wiz-2-msg", () => stopExcitation("outer"));
 
 function openTuning(id) {
   $("#tun-loop").value = id;
@@ -994,7 +1041,8 @@ $("#wiz-outer-tune").addEventListener("click", () => openTuning("outer"));
 /// Fills the tuning form from `t` (the server's answer to a change), or from the snapshot.
 function loadTuningForm(t) {
   if (!t) {
-    if (!S.snap) return;
+    // Not from a snapshot kept over a disconnect: the fresh one fills it on reconnecting.
+    if (!S.snap || !S.connected) return;
     const l = S.snap.loops[$("#tun-loop").value];
     t = { ...l.tuning, out_min: l.out_min, out_max: l.out_max, out_rate_max: l.out_rate_max };
   }
@@ -1045,7 +1093,7 @@ $("#tun-apply").addEventListener("click", async () => {
 /// Fills the model form from `m` (the server's answer to a load), or from the snapshot.
 function loadModelForm(m) {
   if (!m) {
-    if (!S.snap) return;
+    if (!S.snap || !S.connected) return;
     m = S.snap.loops[$("#tun-loop").value].model;
   }
   $("#mdl-a").value = m.a.join(", "); $("#mdl-b").value = m.b.join(", "); $("#mdl-d").value = m.delay;
@@ -1064,7 +1112,7 @@ function coefficients(input, what) {
   const parts = input.value.split(/[\s,;]+/).filter((p) => p !== "");
   if (!parts.length) throw new Error(`enter the coefficients of ${what}`);
   return parts.map((p) => {
-    const v = Number(p);
+    const v = DECIMAL.test(p) ? Number(p) : NaN;
     if (!Number.isFinite(v)) throw new Error(`${what}: "${p}" is not a number`);
     return v;
   });
@@ -1113,7 +1161,7 @@ function predictionText(p) {
 // Both models on the last third of the period, which the identification did not see.
 function holdoutText(h) {
   if (!h) return "too few samples to check on data not fitted to (needs 60 measured)";
-  return `on data not fitted to (the last ${h.measured} measured samples, from ${new Date(h.from).toLocaleString()}):\n` +
+  return `on data not fitted to (the last ${h.measured} measured samples, from ${iso(h.from)}):\n` +
     `identified before it: gain ${fmt(h.identified.gain, 3)}` + (h.passed_checks ? "" : " · refused by the loop's checks") +
     `\n  ${predictionText(h.identified.prediction)}\n` +
     `in use:\n  ${predictionText(h.in_use_prediction)}`;
@@ -1290,7 +1338,7 @@ function renderGrade(s) {
     else if (row.thin_um !== g.thin_um || row.thick_um !== g.thick_um || row.ramp_per_min !== g.ramp_per_min) note = " · edited since";
   }
   $("#grade-now").textContent = g
-    ? `${g.name} (${gradeText(g)}), applied by ${g.by} at ${new Date(g.applied_ms).toLocaleString()}${note}`
+    ? `${g.name} (${gradeText(g)}), applied by ${g.by} at ${iso(g.applied_ms)}${note}`
     : "none";
   $("#grade-apply").disabled = !S.connected || !(S.grades && S.grades.length);
 }
@@ -1341,10 +1389,12 @@ $("#grade-apply").addEventListener("click", async () => {
   const g = (S.grades || []).find((x) => x.name === name);
   if (!g) { $("#grade-msg").textContent = `grade ${name} is no longer in the list`; return; }
   const now = S.snap.grade ? S.snap.grade.name : "no grade";
+  // The modes the dialog's text is worked out from, taken with it: the status goes on
+  // updating while the dialog is open, and a mode changed meanwhile must refuse the apply.
+  const modes = { outer: S.snap.loops.outer.mode, inner: S.snap.loops.inner.mode };
   if (!(await confirmChange(`Grade ${now} → ${g.name} (${gradeText(g)}): ${gradeEffect(g, S.snap)}`))) return;
   try {
     // What was confirmed, and the modes it was worked out from.
-    const modes = { outer: S.snap.loops.outer.mode, inner: S.snap.loops.inner.mode };
     const confirmed = { thin_um: g.thin_um, thick_um: g.thick_um, ramp_per_min: g.ramp_per_min, modes };
     await api("POST", `/api/v1/grades/${encodeURIComponent(g.name)}/apply`, { confirmed });
     await refreshStatus();

@@ -402,7 +402,11 @@ pub(crate) fn audit_unattributed(
 }
 
 /// `POST /api/v1/auth/login`.
-pub async fn login(State(ctx): State<ApiContext>, body: super::ApiJson<Login>) -> Result<Response, ApiError> {
+pub async fn login(
+    State(ctx): State<ApiContext>,
+    headers: HeaderMap,
+    body: super::ApiJson<Login>,
+) -> Result<Response, ApiError> {
     let Login { username, password } = body.0;
     if username.len() > 64 || password.len() > 256 {
         let shown: String = username.chars().take(64).collect();
@@ -465,7 +469,13 @@ pub async fn login(State(ctx): State<ApiContext>, body: super::ApiJson<Login>) -
     audit(&ctx, &row.name, "login", "ok", format!("{} logged in ({})", row.name, row.role));
     let role = Role::parse(&row.role).unwrap_or(Role::Viewer);
     let max_age = (ctx.cfg.server.session_hours * 3600.0) as i64;
-    let cookie = format!("{COOKIE}={token}; HttpOnly; SameSite=Strict; Path=/; Max-Age={max_age}");
+    // Behind a TLS proxy (it says so in `X-Forwarded-Proto`) the cookie is sent over HTTPS only.
+    let https = headers
+        .get("x-forwarded-proto")
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|p| p.trim().eq_ignore_ascii_case("https"));
+    let secure = if https { "; Secure" } else { "" };
+    let cookie = format!("{COOKIE}={token}; HttpOnly; SameSite=Strict; Path=/; Max-Age={max_age}{secure}");
     let reply = LoginReply { token, role, expires_at: super::rfc3339(expires_ms) };
     let mut resp = Json(reply).into_response();
     if let Ok(v) = HeaderValue::from_str(&cookie) {

@@ -670,6 +670,16 @@ async fn browser_sessions_csrf_login_flood_and_logout() {
         .unwrap();
     let cookie = r.headers()["set-cookie"].to_str().unwrap().to_string();
     assert!(cookie.contains("HttpOnly") && cookie.contains("SameSite=Strict"), "{cookie}");
+    assert!(!cookie.contains("Secure"), "plain HTTP: {cookie}");
+    // Behind a TLS proxy: HTTPS only.
+    let behind_tls = reqwest::Client::new()
+        .post(t.url("/api/v1/auth/login"))
+        .header("x-forwarded-proto", "https")
+        .json(&json!({"username": "admin", "password": ADMIN_PW}))
+        .send()
+        .await
+        .unwrap();
+    assert!(behind_tls.headers()["set-cookie"].to_str().unwrap().ends_with("; Secure"));
     let r = t.client.get(t.url("/api/v1/auth/me")).send().await.unwrap();
     assert_eq!(r.status(), StatusCode::OK);
     // A cookie-authenticated write from another origin is refused; from the page's own, taken.

@@ -207,9 +207,17 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     // Step 1 in the wizard: identification on and reset, inner AUTO, setpoint moves.
     b.click(".tab[data-tab=wizard]").await;
     b.click("#wiz-inner-id-on").await;
-    b.click("#wiz-inner-id-reset").await;
+    b.click_confirm("#wiz-inner-id-reset").await;
+    b.wait("!document.querySelector('#wiz-inner-auto').disabled", 10).await;
     b.click_confirm("#wiz-inner-auto").await;
     b.wait("window.filmline.snap.loops.inner.mode === 'AUTO'", 20).await;
+    // The wizard offers only the modes permitted now, as the faceplates do: not outer AUTO
+    // with the cascade open, nor inner AUTO again.
+    b.wait(
+        "document.querySelector('#wiz-outer-auto').disabled && document.querySelector('#wiz-inner-auto').disabled",
+        10,
+    )
+    .await;
     b.fill("#wiz-inner-sp", "1040.4").await;
     b.click("#wiz-inner-sp-set").await;
     b.wait("Math.abs(window.filmline.snap.loops.inner.sp - 1040.4) < 1e-6", 10).await;
@@ -224,13 +232,15 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     )
     .await;
     b.wait("window.filmline.snap.commissioning.inner_identified", 90).await;
-    b.click("#wiz-inner-exc-stop").await;
+    b.click_confirm("#wiz-inner-exc-stop").await;
     b.wait("window.filmline.snap.excitation === null && window.filmline.snap.loops.inner.sp === 1040.4", 20).await;
     b.wait("document.querySelector('#wiz-inner-exc').textContent === 'no excitation running'", 10).await;
     // Step 2: close the cascade, outer AUTO; the wizard reports done once the outer model is in.
+    b.wait("!document.querySelector('#wiz-cas').disabled", 10).await;
     b.click_confirm("#wiz-cas").await;
     b.wait("window.filmline.snap.loops.inner.mode === 'CAS'", 20).await;
     b.click("#wiz-outer-id-on").await;
+    b.wait("!document.querySelector('#wiz-outer-auto').disabled", 20).await;
     b.click_confirm("#wiz-outer-auto").await;
     b.wait("window.filmline.snap.loops.outer.mode === 'AUTO'", 20).await;
     for sp in ["85.4", "84.6", "85.0"] {
