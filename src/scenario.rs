@@ -481,7 +481,18 @@ impl Scenario {
         });
         let c = &config.cascade.inner;
         if !(c.sp_min..=c.sp_max).contains(&thick_sp) {
-            return Err(err("initial.thick_sp_um", format!("must lie within [{}, {}]", c.sp_min, c.sp_max)));
+            // The key written: a thick setpoint derived from the thin one names the thin one.
+            return Err(match (i.thick_sp_um, i.thin_sp_um) {
+                (None, Some(thin)) => err(
+                    "initial.thin_sp_um",
+                    format!(
+                        "gives a thick-sheet setpoint of {:.1} µm ({thin} µm × the stretch ratios {stretch:.2}), \
+                         outside the inner loop's [{}, {}]",
+                        thick_sp, c.sp_min, c.sp_max
+                    ),
+                ),
+                _ => err("initial.thick_sp_um", format!("must lie within [{}, {}]", c.sp_min, c.sp_max)),
+            });
         }
         config.cascade.inner.setpoint = thick_sp;
         let period = config.cascade.inner_period_s;
@@ -525,6 +536,24 @@ impl Scenario {
             {
                 if !(v > 0.0 && v <= 10.0) {
                     return Err(err(format!("commissioning.{k}"), "must be within (0, 10]"));
+                }
+            }
+            // The excitation's levels are setpoints the loops must take: inside their limits, or
+            // the runner's requests would be refused and the identification get no excitation.
+            let (inner, outer) = (&config.cascade.inner, &config.cascade.outer);
+            for (k, pct, sp, lo, hi) in [
+                ("inner_excitation_pct", *inner_excitation_pct, thick_sp, inner.sp_min, inner.sp_max),
+                ("outer_excitation_pct", *outer_excitation_pct, outer.setpoint, outer.sp_min, outer.sp_max),
+            ] {
+                let (down, up) = (sp * (1.0 - pct / 100.0), sp * (1.0 + pct / 100.0));
+                if down < lo || up > hi {
+                    return Err(err(
+                        format!("commissioning.{k}"),
+                        format!(
+                            "±{pct} % around the setpoint {sp} takes it to {down:.2} … {up:.2}, outside the loop's \
+                             setpoint limits [{lo}, {hi}]"
+                        ),
+                    ));
                 }
             }
         }
@@ -656,6 +685,13 @@ fn locate(t: &toml::Table, message: &str) -> Option<String> {
     if let Some(kind) = message.strip_prefix("kind = \"").and_then(|r| r.split('"').next()) {
         let paths = all.iter().filter(|(_, k, v)| *k == "kind" && v.as_str() == Some(kind)).map(|(p, _, _)| p);
         return only(paths.collect()).map(|p| parent(&p));
+    }
+    // serde quotes a string it did not expect in double quotes (`invalid type: string "75"`).
+    if let Some(text) = message.strip_prefix("invalid type: string \"").and_then(|r| r.split('"').next()) {
+        let hits: Vec<&String> = all.iter().filter(|(_, _, v)| v.as_str() == Some(text)).map(|(p, _, _)| p).collect();
+        if !hits.is_empty() {
+            return only(hits);
+        }
     }
     for token in &quoted {
         let hits = all

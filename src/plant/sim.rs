@@ -447,7 +447,9 @@ impl SimLine {
         let (a, b) = (self.rec(lo), self.rec(hi));
         let (ka, kb) = (key(a), key(b));
         let w = if ka > kb { (target - kb) / (ka - kb) } else { 0.0 };
-        // The thickness of a slice is that of the step it was cast in (no interpolation of h).
+        // A slice has one step's thickness (no interpolation of h): that of the record nearest
+        // its position, so a step change reaches a gauge up to half a simulation step (≈ 0.2 s)
+        // from where the step it was cast in would put it; the delay tests allow one step.
         let r = if w >= 0.5 { a } else { b };
         (r.cast_um, r.stretch, b.len_m + w * (a.len_m - b.len_m))
     }
@@ -588,7 +590,8 @@ impl SimLine {
         let noise = g.noise_um * self.rng.normal();
         let value = (md_um * self.profile[usize::from(lane)] + noise) * g.spike;
         let (reading, valid) = match fault {
-            GaugeFault::Frozen => (g.last[g.pos], true),
+            // The last scan's readings again; before any scan there are none to repeat.
+            GaugeFault::Frozen => (g.last[g.pos], g.last_mean.is_some()),
             GaugeFault::OffSheet => (0.0, false),
             _ => (value, true),
         };

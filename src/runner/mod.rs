@@ -231,6 +231,9 @@ struct Operator {
     phase: Phase,
     started: bool,
     step2_started: bool,
+    /// The loops were shed to MAN (a fault) during the commissioning after the automatic start
+    /// had closed them: warned once.
+    shed_warned: bool,
     /// A scenario mode event the controller accepted, changing a mode or asking for MAN, came
     /// before the automatic start had closed the loops: the scenario's modes stand, the
     /// automatic start stops.
@@ -297,6 +300,25 @@ impl Operator {
                 }
                 if !self.started {
                     return;
+                }
+                // A fault during the commissioning sheds the loops, and nothing closes them again
+                // (the scenario's own mode events come after it): said, not left silent.
+                let m = c.modes();
+                let open = match self.phase {
+                    Phase::Step1 => m.inner == Mode::Man,
+                    Phase::Step2 => self.step2_started && (m.inner != Mode::Cas || m.outer != Mode::Auto),
+                    Phase::Run => false,
+                };
+                if open && !self.shed_warned && !self.scenario_modes {
+                    self.shed_warned = true;
+                    note(
+                        true,
+                        format!(
+                            "commissioning interrupted: the loops were shed (outer {:?}, inner {:?}) and are not closed \
+                             again; what is identified from here is from open loops, and the run goes on in those modes",
+                            m.outer, m.inner
+                        ),
+                    );
                 }
                 if self.phase == Phase::Step1 && t >= step1_end {
                     let _ = c.set_setpoint(LoopId::Inner, self.thick_sp);
@@ -367,6 +389,15 @@ impl Operator {
                 if !self.started || self.phase == Phase::Run {
                     return;
                 }
+                if s.mode() == Mode::Man && !self.shed_warned && !self.scenario_modes {
+                    self.shed_warned = true;
+                    note(
+                        true,
+                        "commissioning interrupted: the single loop was shed to MAN and is not put back in AUTO; \
+                         what is identified from here is from an open loop"
+                            .into(),
+                    );
+                }
                 if t >= end {
                     let _ = s.set_setpoint(self.thin_sp);
                     self.models = Some(IdentifiedModels { inner: spec(s.gpc().model()), outer: None });
@@ -428,6 +459,7 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
         phase: if matches!(scenario.commissioning, Commissioning::Configured) { Phase::Run } else { Phase::Step1 },
         started: false,
         step2_started: false,
+        shed_warned: false,
         scenario_modes: false,
         pi_tried: false,
         thick_sp: cfg.cascade.inner.setpoint,

@@ -135,6 +135,19 @@ fn gauge_faults_show_on_the_gauge_only() {
     let frozen = scans(&ev, GaugeId::Thick);
     assert_eq!(frozen[0].0.unwrap().to_bits(), good[1].0.unwrap().to_bits());
     assert_eq!(frozen[1].0, frozen[0].0);
+    // Frozen from the start: no scan to repeat, so no reading counts as valid (not 0 µm).
+    let mut fresh = SimLine::new(SimConfig::default()).unwrap();
+    set(&mut fresh, |d| d.thick_gauge = GaugeFault::Frozen);
+    let ev = advance(&mut fresh, 64 * 2);
+    let lanes: Vec<bool> = ev
+        .iter()
+        .filter_map(|e| match e {
+            LineEvent::Lane { gauge: GaugeId::Thick, valid, .. } => Some(*valid),
+            _ => None,
+        })
+        .collect();
+    assert!(!lanes.is_empty() && lanes.iter().all(|v| !v), "{lanes:?}");
+    assert!(scans(&ev, GaugeId::Thick).iter().all(|s| s.0.is_none() && s.1 == 0), "{:?}", scans(&ev, GaugeId::Thick));
     // Dropout: silence.
     set(&mut line, |d| d.thick_gauge = GaugeFault::Dropout);
     let ev = advance(&mut line, 64 * 2);

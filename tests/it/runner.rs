@@ -364,6 +364,36 @@ mode = "MAN"
 
 /// An event after the run's last sample, or a run no longer than the commissioning plus one
 /// sample, is refused when the scenario loads, naming the key.
+/// A drive trip during the automatic commissioning sheds the loops, and nothing closes them
+/// again (mode events belong after it): the run says so instead of going on as if commissioned.
+#[test]
+fn a_fault_that_sheds_the_loops_during_commissioning_is_warned() {
+    let text = r#"
+name = "trip while commissioning"
+duration = "2h"
+seed = 4
+[commissioning]
+mode = "auto"
+step1 = "30min"
+step2 = "30min"
+[[events]]
+at = "45min"
+kind = "drive_fault"
+fault = { kind = "trip" }
+duration = "1min"
+"#;
+    let s = Scenario::from_toml(text, &base()).unwrap();
+    for kind in [ControllerKind::Cgpc, ControllerKind::Gpc] {
+        let r = go(&s, kind, None, false).report;
+        let texts: Vec<&str> = r.warnings.iter().map(|w| w.text.as_str()).collect();
+        assert!(texts.iter().any(|t| t.starts_with("commissioning interrupted")), "{kind:?}: {texts:?}");
+    }
+    // Without the fault: no such warning.
+    let clean = Scenario::from_toml(&text[..text.find("[[events]]").unwrap()], &base()).unwrap();
+    let r = go(&clean, ControllerKind::Cgpc, None, false).report;
+    assert!(r.warnings.is_empty(), "{:?}", r.warnings);
+}
+
 #[test]
 fn a_scenario_whose_run_cannot_reach_an_event_is_refused() {
     let with = |extra: &str, duration: &str| {

@@ -177,6 +177,10 @@ fn impossible_values_are_refused_naming_the_key() {
         ),
         ("[[events]]\nat = \"1h\"\nkind = \"surging\"\namplitude_pct = 1.0\nperiod_s = 0.0\n", "events[0].period_s"),
         ("[initial]\nthin_sp_um = 300.0\n", "initial.thin_sp_um"),
+        // A thin setpoint inside its own range whose derived thick one is not: the key written.
+        ("[initial]\nthin_sp_um = 62.0\n", "initial.thin_sp_um"),
+        // A string where a number belongs, inside an event.
+        ("[[events]]\nat = \"1h\"\nkind = \"setpoint\"\nloop = \"outer\"\nvalue = \"75\"\n", "events[0].value"),
         ("[initial]\nspeed_m_per_min = 99.0\n", "initial.speed_m_per_min"),
         ("[noise]\nthick_gauge_um = -1.0\n", "noise.thick_gauge_um"),
         ("[noise]\nsurge_amplitude_pct = 1.0\n", "noise.surge_period_s"),
@@ -208,6 +212,16 @@ fn impossible_values_are_refused_naming_the_key() {
     assert_eq!(e.key, "duration");
     let (key, _) = key_of("[config.sim]\nlanes = \"many\"\n");
     assert_eq!(key, "config.sim.lanes");
+    // The commissioning's excitation would take the setpoint past its limit: refused, not run
+    // with its levels refused.
+    let e = Scenario::from_toml(
+        "name = \"t\"\nduration = \"4h\"\nseed = 1\n[initial]\nthick_sp_um = 1290.0\n\
+         [commissioning]\nmode = \"auto\"\nstep1 = \"30min\"\nstep2 = \"30min\"\n",
+        &base(),
+    )
+    .unwrap_err();
+    assert_eq!(e.key, "commissioning.inner_excitation_pct", "{e}");
+    assert!(e.message.contains("1302.90"), "{e}");
 }
 
 #[test]
