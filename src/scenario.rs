@@ -120,7 +120,8 @@ pub struct Initial {
     pub speed_m_per_min: Option<f64>,
     /// Thin-film setpoint (µm).
     pub thin_sp_um: Option<f64>,
-    /// Thick-sheet setpoint (µm); default: the thin setpoint times the stretch ratios.
+    /// Thick-sheet setpoint (µm); default: `thin_sp_um` times the stretch ratios when that is
+    /// given, else the configured inner setpoint.
     pub thick_sp_um: Option<f64>,
 }
 
@@ -496,6 +497,9 @@ impl Scenario {
         }
         config.cascade.inner.setpoint = thick_sp;
         let period = config.cascade.inner_period_s;
+        if raw.commissioning == Commissioning::Configured && !(raw.duration.0 > period) {
+            return Err(err("duration", format!("must be longer than one inner sample ({period} s)")));
+        }
         if let Commissioning::Auto { step1, step2, inner_excitation_pct, outer_excitation_pct } = &raw.commissioning {
             // Each step ends on a sample, so the events just after it come after it.
             for (k, v) in [("step1", step1.0), ("step2", step2.0)] {

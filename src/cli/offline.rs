@@ -158,7 +158,10 @@ fn run_one(
 ) -> Result<RunOutput, ArgError> {
     let out =
         runner::run(s, kind, RunOptions { duration_s: duration.map(|d| d.0), keep_rows }).map_err(|e| match e {
-            runner::RunError::Duration(m) => ArgError::new("--duration", m),
+            // The scenario's own duration when no `--duration` was given: the file is at fault.
+            runner::RunError::Duration(m) => {
+                ArgError::new(if duration.is_some() { "--duration" } else { "--scenario" }, m)
+            }
             runner::RunError::Setup(m) => ArgError::new("--scenario", m),
         })?;
     // What the run did not do as asked is never only in the JSON: the table does not show it.

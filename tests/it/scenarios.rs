@@ -222,6 +222,14 @@ fn impossible_values_are_refused_naming_the_key() {
     .unwrap_err();
     assert_eq!(e.key, "commissioning.inner_excitation_pct", "{e}");
     assert!(e.message.contains("1302.90"), "{e}");
+    // A run of one sample (60 s samples, a 60 s run) has nothing to run.
+    let e = Scenario::from_toml(
+        "name = \"t\"\nduration = \"60s\"\nseed = 1\n[commissioning]\nmode = \"configured\"\n\
+         [config.cascade]\ninner_period_s = 60.0\nouter_period_s = 480.0\n[config.single]\nperiod_s = 60.0\n",
+        &base(),
+    )
+    .unwrap_err();
+    assert_eq!(e.key, "duration", "{e}");
 }
 
 #[test]
