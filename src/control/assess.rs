@@ -114,6 +114,13 @@ pub fn harris(error: &[f64], delay: usize, order: usize) -> Result<Assessment, C
         // the fit then finds that predictor and σ²_a ≈ 0, as it should.
         r_mat[i * p + i] += RIDGE * trace / p as f64;
     }
+    // The equations scaled to a unit mean diagonal (the coefficients do not change): the
+    // factorisation's pivot floor is absolute below a diagonal of 1, so a series of small
+    // amplitude would otherwise look singular where the same one larger does not.
+    let norm = p as f64 / trace;
+    for v in r_mat[..p * p].iter_mut().chain(phi[..p].iter_mut()) {
+        *v *= norm;
+    }
     if cholesky_in_place(&mut r_mat[..p * p], p).is_err() {
         return Err(ControlError::invalid("error", "the AR normal equations are singular"));
     }
@@ -216,6 +223,12 @@ mod tests {
         for order in [4, 5, 10, 24] {
             let a = harris(&e, 3, order).expect("fit");
             assert!(a.harris < 0.01, "AR({order}): η {}", a.harris);
+            // At any amplitude: the fit does not depend on the units.
+            for scale in [1e-3, 1e-4, 1e3] {
+                let small: Vec<f64> = e.iter().map(|v| v * scale).collect();
+                let b = harris(&small, 3, order).unwrap_or_else(|err| panic!("AR({order}) × {scale}: {err}"));
+                assert!((b.harris - a.harris).abs() < 1e-6, "AR({order}) × {scale}: η {} vs {}", b.harris, a.harris);
+            }
         }
         // All zeros: nothing to gain.
         assert_eq!(harris(&[0.0; 50], 2, 3).expect("zeros").harris, 1.0);

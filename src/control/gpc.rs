@@ -236,6 +236,19 @@ impl Design {
     fn build(&mut self, model: &Carima, t: &GpcTuning) -> Result<(), ControlError> {
         let (ny, nu) = (t.ny(), t.nu);
         model.step_response(&mut self.g[..t.n2]);
+        // The move now must show within the horizon (`g_k ≠ 0` for some `N1 ≤ k ≤ N2`): else
+        // the first column of G is zero, so is K, and the loop would never act (N2 < d).
+        if self.g[t.n1 - 1..t.n2].iter().all(|g| *g == 0.0) {
+            return Err(ControlError::invalid(
+                "n2",
+                format!(
+                    "N2 = {} does not reach past the model's delay (d = {}): no move now would show in the \
+                     prediction, and the controller would never act",
+                    t.n2,
+                    model.delay()
+                ),
+            ));
+        }
         for j in 0..ny {
             for i in 0..nu {
                 // G[j][i] = g_{N1+j−i}, zero when the index is below 1.

@@ -54,8 +54,9 @@ pub enum ControlError {
         /// What is wrong with it.
         message: String,
     },
-    /// `GᵀG + λI` is singular for this model and tuning (e.g. `λ = 0` and `N1 < d`).
-    #[error("GᵀG + λI is singular for this model and tuning (raise λ or N1 ≥ d)")]
+    /// `GᵀG + λI` is singular for this model and tuning: with `λ = 0`, `G` lacks full column
+    /// rank unless `N2 ≥ d + Nu − 1` (each later move must show within the horizon too).
+    #[error("GᵀG + λI is singular for this model and tuning (raise λ, or make N2 ≥ d + Nu − 1)")]
     Singular,
 }
 

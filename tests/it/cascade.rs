@@ -200,6 +200,11 @@ fn limits_hold_in_man_and_bad_writes_change_nothing() {
     assert!(c.set_limits(LoopId::Inner, 30.0, 25.0, 0.5).is_err());
     assert!(c.set_setpoint(LoopId::Inner, f64::NAN).is_err());
     assert!(c.set_setpoint(LoopId::Inner, 2000.0).is_err());
+    // A horizon that ends before the model's delay (d = 2 here): no move would ever show in the
+    // prediction, so the loop would never act. Refused naming n2.
+    let short = filmline::control::GpcTuning { n1: 1, n2: 1, nu: 1, lambda: 0.5, ..before.tuning };
+    let e = c.set_tuning(LoopId::Inner, short).unwrap_err();
+    assert_eq!(e.field(), Some("n2"), "{e:?}");
     assert_eq!(c.loop_config(LoopId::Inner), &before);
     assert_eq!(c.report().inner.sp, THICK_UM);
 }

@@ -111,8 +111,12 @@ fn invalid_tunings_are_errors_naming_the_field() {
         (GpcTuning { n1: 1, n2: 4, nu: 1, lambda: -0.1, alpha: 0.0 }, "lambda"),
         (GpcTuning { n1: 1, n2: 4, nu: 1, lambda: f64::NAN, alpha: 0.0 }, "lambda"),
         (GpcTuning { n1: 1, n2: 4, nu: 1, lambda: 0.1, alpha: 1.0 }, "alpha"),
-        // λ = 0 with N1 = N2 = 1 < d: G = 0, GᵀG + λI singular.
-        (GpcTuning { n1: 1, n2: 1, nu: 1, lambda: 0.0, alpha: 0.0 }, "lambda"),
+        // N2 = 1 < d: no move shows in the prediction (G = 0), whatever λ: the loop would
+        // never act.
+        (GpcTuning { n1: 1, n2: 1, nu: 1, lambda: 0.0, alpha: 0.0 }, "n2"),
+        (GpcTuning { n1: 1, n2: 1, nu: 1, lambda: 0.5, alpha: 0.0 }, "n2"),
+        // λ = 0 and N2 = 2 < d + Nu − 1 = 3: the second move never shows, GᵀG singular.
+        (GpcTuning { n1: 1, n2: 2, nu: 2, lambda: 0.0, alpha: 0.0 }, "lambda"),
     ];
     for (t, field) in cases {
         let e = Gpc::new(m.clone(), t, Constraints::NONE).unwrap_err();
