@@ -130,8 +130,13 @@ impl Application {
             }
         };
         let speed0 = state.as_ref().map_or(cfg.sim.speed_initial_m_per_min, |s| s.speed_m_per_min);
-        let cascade = match task::build_cascade(&cfg, state.as_ref(), speed0) {
-            Ok(c) => c,
+        // What the restore narrowed is said only if the saved state is the one used.
+        let mut restored = Vec::new();
+        let cascade = match task::build_cascade(&cfg, state.as_ref(), speed0, &mut restored) {
+            Ok(c) => {
+                notes.extend(restored);
+                c
+            }
             Err(e) => {
                 notes.push(format!(
                     "saved control state not usable ({e}); starting from the configuration, in MAN at the drum's speed"
@@ -151,7 +156,7 @@ impl Application {
                     grade_lost = "the saved control state was not usable at start-up";
                 }
                 // At the speed the line starts at, so the drum does not move by itself.
-                task::build_cascade(&cfg, None, speed0).map_err(AppError::Other)?
+                task::build_cascade(&cfg, None, speed0, &mut notes).map_err(AppError::Other)?
             }
         };
 

@@ -520,20 +520,51 @@ impl RuntimeHandle {
     }
 }
 
-/// Builds the cascade from the configuration and, when given, a persisted state.
-pub fn build_cascade(cfg: &Config, state: Option<&PersistedState>, speed: f64) -> Result<Cascade, String> {
+/// A loop's output limits in the configuration, `(out_min, out_max, out_rate_max)`: the
+/// envelope the API and a restart keep its limits in.
+fn limits_envelope(cfg: &Config, id: LoopId) -> (f64, f64, f64) {
+    let lc = match id {
+        LoopId::Outer => &cfg.cascade.outer,
+        LoopId::Inner => &cfg.cascade.inner,
+    };
+    (lc.out_min, lc.out_max, lc.out_rate_max)
+}
+
+/// Builds the cascade from the configuration and, when given, a persisted state. Saved output
+/// limits and setpoints are kept within the configuration's (a limit narrowed in the file since
+/// the state was saved wins); each one changed so is said in `notes`.
+pub fn build_cascade(
+    cfg: &Config,
+    state: Option<&PersistedState>,
+    speed: f64,
+    notes: &mut Vec<String>,
+) -> Result<Cascade, String> {
     let mut cc = cfg.cascade.clone();
     if let Some(s) = state {
         cc.algorithm = s.algorithm;
-        for (lc, ps) in [(&mut cc.outer, &s.outer), (&mut cc.inner, &s.inner)] {
+        for (name, lc, ps) in [("outer", &mut cc.outer, &s.outer), ("inner", &mut cc.inner, &s.inner)] {
             lc.model = ps.model.clone();
             lc.tuning = ps.tuning;
-            lc.out_min = ps.out_min;
-            lc.out_max = ps.out_max;
-            lc.out_rate_max = ps.out_rate_max;
+            let (lo, hi, rate) =
+                (ps.out_min.max(lc.out_min), ps.out_max.min(lc.out_max), ps.out_rate_max.min(lc.out_rate_max));
+            if (lo, hi, rate) != (ps.out_min, ps.out_max, ps.out_rate_max) {
+                notes.push(format!(
+                    "{name} output limits saved as [{}, {}] (rate {}) kept within the configuration's [{}, {}] \
+                     (rate {}): now [{lo}, {hi}] (rate {rate})",
+                    ps.out_min, ps.out_max, ps.out_rate_max, lc.out_min, lc.out_max, lc.out_rate_max
+                ));
+            }
+            (lc.out_min, lc.out_max, lc.out_rate_max) = (lo, hi, rate);
             lc.identification = ps.identification;
             lc.rls.beta_min = ps.beta_min;
-            lc.setpoint = ps.sp.clamp(lc.sp_min, lc.sp_max);
+            let sp = ps.sp.clamp(lc.sp_min, lc.sp_max);
+            if sp != ps.sp {
+                notes.push(format!(
+                    "{name} setpoint saved as {} is outside the configured [{}, {}]: {sp}",
+                    ps.sp, lc.sp_min, lc.sp_max
+                ));
+            }
+            lc.setpoint = sp;
         }
     }
     let mut c = Cascade::new(cc, speed).map_err(|e| e.to_string())?;
@@ -1651,12 +1682,33 @@ impl Task {
                     "N1={} N2={} Nu={} λ={} out=[{lo}, {hi}] rate={rate}",
                     tuning.n1, tuning.n2, tuning.nu, tuning.lambda
                 );
+                // The configuration's limits are the plant's: the API narrows within them (a
+                // restart keeps saved limits within them too, `build_cascade`).
+                let envelope = limits_envelope(&self.cfg, *id);
+                let outside =
+                    [("out_min", lo < envelope.0), ("out_max", hi > envelope.1), ("out_rate_max", rate > envelope.2)]
+                        .into_iter()
+                        .find(|(_, out)| *out)
+                        .map(|(field, _)| {
+                            CommandError::new(
+                                "invalid",
+                                format!(
+                                    "outside the configured limits of the {id} loop ([{}, {}], rate ≤ {}; the \
+                                 configuration file's cascade.{id}.out_*): narrow within them",
+                                    envelope.0, envelope.1, envelope.2
+                                ),
+                                Some(field),
+                            )
+                        });
                 // Both or neither: try on a copy first so a bad limit leaves the tuning untouched.
                 let mut trial = self.cascade().clone();
-                let r = trial
-                    .set_tuning(*id, tuning)
-                    .and_then(|()| trial.set_limits(*id, lo, hi, rate))
-                    .map_err(|e| CommandError::from_cascade(&e));
+                let r = match outside {
+                    Some(e) => Err(e),
+                    None => trial
+                        .set_tuning(*id, tuning)
+                        .and_then(|()| trial.set_limits(*id, lo, hi, rate))
+                        .map_err(|e| CommandError::from_cascade(&e)),
+                };
                 if r.is_ok() {
                     *self.cascade_mut() = trial;
                 }

@@ -928,9 +928,10 @@ async fn an_unusable_saved_state_starts_in_man_where_the_drum_is() {
     t.wait_line(1200.0).await;
     let v0 = t.status().await["line"]["speed_m_per_min"].as_f64().unwrap();
     let dir = t.stop().await;
+    // Outer limits in the file now that the saved ones do not overlap: no limits within both.
     let mut cfg = test_config(&dir, 1000.0);
-    cfg.cascade.inner.sp_min = 900.0;
-    cfg.cascade.outer.out_min = 900.0;
+    cfg.cascade.outer.out_min = 1260.0;
+    cfg.cascade.outer.out_max = 1290.0;
     let t = spawn_app_with(cfg, dir.clone()).await;
     t.event_where("system", |e| e["message"].as_str().unwrap_or("").starts_with("saved control state not usable"))
         .await;
@@ -949,6 +950,30 @@ async fn an_unusable_saved_state_starts_in_man_where_the_drum_is() {
         !modes.as_array().unwrap().iter().any(|e| e["message"].as_str().unwrap_or("").contains("after restart")),
         "{modes:#}"
     );
+    t.stop().await;
+}
+
+/// The configuration's output limits bound the loops': the API narrows within them, and limits
+/// saved before the file was narrowed come back within the file's, said in a start-up event.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_configured_output_limits_bound_the_api_and_a_restart() {
+    let dir = temp_dir("limits-envelope");
+    let t = spawn_app_with(test_config(&dir, 1000.0), dir.clone()).await;
+    let cfg = test_config(&dir, 1000.0).cascade.inner;
+    let (s, v) = t.put("/api/v1/loops/inner/tuning", json!({"out_max": cfg.out_max + 5.0})).await;
+    assert_error(s, &v, StatusCode::BAD_REQUEST, "out_max");
+    let (s, v) = t.put("/api/v1/loops/inner/tuning", json!({"out_rate_max": cfg.out_rate_max * 2.0})).await;
+    assert_error(s, &v, StatusCode::BAD_REQUEST, "out_rate_max");
+    let (s, v) = t.put("/api/v1/loops/inner/tuning", json!({"out_max": cfg.out_max - 1.0})).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    t.wait_line(60.0).await;
+    let dir = t.stop().await;
+    // The drive's limit lowered in the file since: it wins over the saved limit.
+    let mut narrowed = test_config(&dir, 1000.0);
+    narrowed.cascade.inner.out_max = cfg.out_max - 3.0;
+    let t = spawn_app_with(narrowed, dir.clone()).await;
+    assert_eq!(t.status().await["loops"]["inner"]["out_max"].as_f64(), Some(cfg.out_max - 3.0));
+    t.event_where("system", |e| e["message"].as_str().unwrap_or("").starts_with("inner output limits saved as")).await;
     t.stop().await;
 }
 
@@ -1575,7 +1600,7 @@ fn spawn_task_alone(capacity: usize) -> TaskAlone {
     use filmline::runtime::task::{TaskSettings, build_cascade, spawn};
     let cfg = Config::shipped().unwrap();
     let line = Box::new(filmline::plant::sim::SimLine::new(cfg.sim.clone()).unwrap());
-    let cascade = build_cascade(&cfg, None, 30.0).unwrap();
+    let cascade = build_cascade(&cfg, None, 30.0, &mut Vec::new()).unwrap();
     let (hist_tx, hist_rx) = tokio::sync::mpsc::channel(capacity);
     let (stop, stop_rx) = tokio::sync::watch::channel(false);
     let health = std::sync::Arc::new(filmline::history::Health::default());
