@@ -80,9 +80,13 @@ pub struct Station {
     /// Ticks in a row the drive has reported itself not ready without a fault (waiting for its
     /// first command or enable, as a drive node just started does).
     drive_waiting: u32,
-    /// The drive has reported itself ready since the start: from then on not ready is alarmed
-    /// at once, fault or not.
+    /// The drive has reported itself ready since the start (at a tick or between two): from
+    /// then on not ready is alarmed at once, fault or not.
     drive_seen_ready: bool,
+    /// A not-ready status (a fault first) reported since the last tick: a drive that dropped
+    /// out and came back between two ticks (statuses come every 50 ms over CAN, ticks every
+    /// scan) is judged on it, as a silence is on `lost_pending`.
+    dropout: Option<DriveStatus>,
 }
 
 impl Station {
@@ -99,6 +103,7 @@ impl Station {
             heard_once: false,
             drive_waiting: 0,
             drive_seen_ready: false,
+            dropout: None,
         }
     }
 
@@ -131,7 +136,7 @@ impl Station {
         self.drive_waiting
     }
 
-    /// Whether the drive has reported itself ready at any tick since the start.
+    /// Whether the drive has reported itself ready at any time since the start.
     pub fn drive_seen_ready(&self) -> bool {
         self.drive_seen_ready
     }
@@ -155,7 +160,13 @@ impl Station {
                 ch.on_scan(mean_um, valid_lanes, readings, status);
             }
             LineEvent::Drive { actual_m_per_min, applied_setpoint_m_per_min, ready, fault, silent } => {
-                self.drive = Some(DriveStatus { actual_m_per_min, applied_setpoint_m_per_min, ready, fault, silent });
+                let status = DriveStatus { actual_m_per_min, applied_setpoint_m_per_min, ready, fault, silent };
+                self.drive = Some(status);
+                // Ready at any moment counts, also between ticks: a drop after it is alarmed at once.
+                self.drive_seen_ready |= ready && !silent;
+                if !ready && !silent && self.dropout.is_none_or(|d| d.fault.is_none() && fault.is_some()) {
+                    self.dropout = Some(status);
+                }
                 self.lost_pending |= silent && !self.silent && self.heard_once;
                 self.silent = silent;
                 self.heard_once |= !silent;
@@ -174,11 +185,19 @@ impl Station {
         let mut quality = Vec::new();
         let thick = self.thick.take(&mut quality);
         let thin = self.thin.take(&mut quality);
-        let drive = self.drive;
+        // The drive as this tick judges it: the last status, but not ready (with its fault) if
+        // it reported so at any time since the last tick; the speeds are the last status's.
+        let dropout = self.dropout.take();
+        let drive = match (self.drive, dropout) {
+            (Some(last), Some(d)) if last.ready => {
+                Some(DriveStatus { ready: false, fault: d.fault, silent: false, ..last })
+            }
+            (last, _) => last,
+        };
         let ready = drive.is_none_or(|d| d.ready);
         let waiting = drive.is_some_and(|d| !d.ready && d.fault.is_none() && !d.silent);
         self.drive_waiting = if waiting { self.drive_waiting.saturating_add(1) } else { 0 };
-        self.drive_seen_ready |= drive.is_some_and(|d| d.ready);
+
         // A drive gone silent since the last tick sheds the loops even if it is back by now
         // (power-cycled, it is not the drive the controllers were driving).
         let lost = std::mem::take(&mut self.lost_pending);

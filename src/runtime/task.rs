@@ -1586,11 +1586,24 @@ impl Task {
                         }
                     }
                 }
-                let r = self.cascade_mut().set_mode(*id, *mode).map(|_| ()).map_err(|e| CommandError::from_cascade(&e));
-                if r.is_ok() {
+                let r = self.cascade_mut().set_mode(*id, *mode).map_err(|e| CommandError::from_cascade(&e));
+                let mut new = format!("{mode:?}").to_uppercase();
+                if let Ok(tr) = &r {
                     self.drop_resume("an operator changed a mode first");
+                    // The other loop moved too (the cascade opened under an outer AUTO): in the
+                    // audit row and as a mode event, as a shed's forced changes are.
+                    if tr.outer_forced_man {
+                        new = format!("{new} (outer loop forced AUTO → MAN)");
+                        let forced = CascadeEvent::ModeForced {
+                            loop_id: LoopId::Outer,
+                            from: tr.from.outer,
+                            to: tr.to.outer,
+                            reason: "the cascade opened",
+                        };
+                        self.record_event(EventRecord::system(t, "mode", forced.to_string()));
+                    }
                 }
-                (format!("{id}.mode"), old, format!("{mode:?}").to_uppercase(), r)
+                (format!("{id}.mode"), old, new, r.map(|_| ()))
             }
             Request::Setpoint(id, v, ramp) => {
                 let old = match self.cascade().ramp(*id) {

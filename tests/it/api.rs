@@ -953,6 +953,25 @@ async fn an_unusable_saved_state_starts_in_man_where_the_drum_is() {
     t.stop().await;
 }
 
+/// Opening the cascade under an outer AUTO forces the outer loop to MAN: the operator's audit row
+/// and a mode event say so, not only the inner loop's change.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_mode_request_that_moves_the_other_loop_says_so() {
+    let t = spawn_app(1000.0).await;
+    t.wait_line(150.0).await;
+    for (lp, mode) in [("inner", "AUTO"), ("inner", "CAS"), ("outer", "AUTO")] {
+        let (s, v) = t.put(&format!("/api/v1/loops/{lp}/mode"), json!({ "mode": mode })).await;
+        assert_eq!(s, StatusCode::OK, "{v}");
+    }
+    let (s, v) = t.put("/api/v1/loops/inner/mode", json!({"mode": "AUTO"})).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    assert_eq!(t.status().await["loops"]["outer"]["mode"], "MAN");
+    let row = t.event_where("operator", |e| e["action"] == "inner.mode" && e["old"] == "CAS").await;
+    assert_eq!(row["new"], "AUTO (outer loop forced AUTO → MAN)", "{row}");
+    t.event_where("mode", |e| e["message"] == "outer loop Auto → Man: the cascade opened").await;
+    t.stop().await;
+}
+
 /// The configuration's output limits bound the loops': the API narrows within them, and limits
 /// saved before the file was narrowed come back within the file's, said in a start-up event.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

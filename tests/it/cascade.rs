@@ -425,6 +425,53 @@ fn a_drive_power_cycled_between_ticks_sheds_the_loops_and_is_not_driven_back() {
     assert!(!t.drive_lost, "a reported fault taken for a lost drive");
 }
 
+/// A drive that reported a fault (or not ready) and came back ready between two ticks sheds the
+/// loops at the next tick, and the tick reports it not ready with the fault (the alarm's
+/// source), at the speed it reports now.
+#[test]
+fn a_drive_fault_between_ticks_is_seen_at_the_next_one() {
+    use filmline::plant::{GaugeId, LineEvent, ScanStatus};
+    use filmline::runtime::measurement::ScanChecks;
+    use filmline::runtime::{Controller, Station};
+    let (mut line, mut c) = commissioned(Algorithm::Gpc);
+    run(&mut line, &mut c, 8);
+    let mut st =
+        Station::new(Controller::Cascade(Box::new(c)), ScanChecks::around(THICK_UM), ScanChecks::around(THIN_UM));
+    let drive = |ready: bool, speed: f64, fault: Option<u8>| LineEvent::Drive {
+        actual_m_per_min: speed,
+        applied_setpoint_m_per_min: speed,
+        ready,
+        fault,
+        silent: false,
+    };
+    let thick = |k: usize| LineEvent::Scan {
+        gauge: GaugeId::Thick,
+        scan_id: 0,
+        mean_um: Some(THICK_UM + 0.01 * (k % 2) as f64),
+        valid_lanes: 64,
+        status: ScanStatus::Ok,
+    };
+    st.ingest(&drive(true, SPEED, None));
+    st.ingest(&thick(0));
+    let (t, _) = st.tick();
+    assert!(t.control.is_empty(), "{:?}", t.control);
+    // Not ready, a fault, then ready again, all before the next tick.
+    st.ingest(&drive(false, SPEED, None));
+    st.ingest(&drive(false, SPEED, Some(7)));
+    st.ingest(&drive(true, SPEED - 0.5, None));
+    st.ingest(&thick(1));
+    let (t, _) = st.tick();
+    let forced = t.control.iter().filter(|e| matches!(e, CascadeEvent::ModeForced { .. })).count();
+    assert_eq!(forced, 2, "both loops shed: {:?}", t.control);
+    let d = t.drive.expect("drive status");
+    assert_eq!((d.ready, d.fault, d.actual_m_per_min), (false, Some(7), SPEED - 0.5));
+    // The next tick, with the drive ready since: ready again (the operator re-engages).
+    st.ingest(&drive(true, SPEED - 0.5, None));
+    st.ingest(&thick(2));
+    let (t, _) = st.tick();
+    assert!(t.drive.is_some_and(|d| d.ready), "{:?}", t.drive);
+}
+
 #[test]
 fn a_shed_reports_its_own_mode_changes_only() {
     use filmline::plant::{GaugeId, LineEvent, ScanStatus};
