@@ -1,12 +1,14 @@
 //! The control task: owns the line and the [`Station`], runs one control tick per inner period
 //! of line time, applies operator commands as they arrive, publishes a [`Snapshot`] (`watch`)
 //! and [`Broadcast`] messages, and `try_send`s history [`Record`]s. It never awaits HTTP or SQL:
-//! its only awaits are its own timer, the command channel and the shutdown signal.
+//! it awaits only its own timer (on a CAN line, the gauge's scan signal and a keep-alive tick
+//! instead), the command channel and the shutdown signal.
 //!
 //! **Time.** Line time advances one inner period per tick. At `speedup = N` a tick is due every
 //! `period / N` of real time (a demo or test runs an hour of line in seconds with the same
 //! control behaviour). Timestamps are line time: `start_ms` plus the simulated seconds, so at
-//! `N = 1` they are wall-clock time. A late tick is skipped and counted, never replayed back to
+//! `N = 1` they run with the wall clock (from the wall clock at start, or just after the saved
+//! state's time if that is later, as after a faster run). A late tick is skipped and counted, never replayed back to
 //! back (`MissedTickBehavior::Skip`): several control moves in a row would be a bump. The clock
 //! is tokio's, so a test can run the task on paused time and step it precisely.
 
@@ -166,7 +168,8 @@ pub struct Command {
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error("{message}")]
 pub struct CommandError {
-    /// `invalid` (a value), `wrong_mode`, `refused` (mode request), `not_found`, `not_simulated`.
+    /// `invalid` (a value), `wrong_mode`, `refused` (mode request), `wrong_state`, `changed`,
+    /// `not_found`, `not_simulated`, `unavailable`.
     pub code: &'static str,
     /// What is wrong.
     pub message: String,
@@ -1140,6 +1143,13 @@ impl Task {
             return;
         }
         if !c.inner_pv_good || (want.outer == Mode::Auto && !c.outer_pv_good) {
+            // Not for ever: loops that close by themselves hours after a restart, when a gauge
+            // is back from maintenance, would surprise whoever is at the line then.
+            if self.tick > RESUME_WAIT_TICKS {
+                self.drop_resume(&format!(
+                    "the measurements were not good within {RESUME_WAIT_TICKS} scans of the start"
+                ));
+            }
             return;
         }
         let t = self.now_ms();
@@ -1319,7 +1329,8 @@ impl Task {
             0 => 0,
             oldest => t - oldest,
         };
-        let behind = failing || lag_ms > 60_000 * self.settings.speedup.max(1.0) as i64;
+        // A minute of real time behind (line time runs `speedup` times faster).
+        let behind = failing || lag_ms as f64 > 60_000.0 * self.settings.speedup.max(1.0);
         let dropped = self.health.dropped.load(Ordering::Relaxed);
         changes.push(self.alarms.set(
             "history",
@@ -1422,7 +1433,14 @@ impl Task {
             inner_man_chosen: c.manual_target_chosen(),
         };
         match serde_json::to_string(&state) {
-            Ok(json) => self.send_history(Record::State { t_ms: self.now_ms(), json }),
+            Ok(json) => {
+                // A state the writer's channel could not take is counted, and saved again at the
+                // next tick rather than at the next change.
+                if self.history.try_send(Record::State { t_ms: self.now_ms(), json }).is_err() {
+                    self.health.count_dropped(1);
+                    self.state_dirty = true;
+                }
+            }
             Err(e) => self.record_event(EventRecord::system(self.now_ms(), "system", format!("state not saved: {e}"))),
         }
     }
@@ -2294,6 +2312,10 @@ const AFTER_TICK_MS: i64 = 1;
 /// Ticks (one a scan) a restart waits for a drive that reports itself not ready without a fault
 /// before it gives up resuming the saved modes, and before such a drive is an alarm.
 const DRIVE_WAIT_TICKS: u32 = 4;
+
+/// Ticks (one a scan) a restart waits for the measurements its saved modes need (10 min at
+/// 15 s) before it gives up resuming them.
+const RESUME_WAIT_TICKS: u64 = 40;
 
 /// A change of the grade in force, as a `grade` event.
 #[derive(Debug, Clone, Copy)]

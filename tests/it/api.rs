@@ -1658,6 +1658,69 @@ async fn a_late_tick_is_skipped_and_counted_never_replayed() {
     assert_eq!(outs.len(), 5);
 }
 
+/// A restart whose saved modes need a measurement that does not come back (gauge 1 off the
+/// sheet) waits for it 40 scans, then gives up, saying so: loops never close by themselves
+/// hours later (control task alone, paused time).
+#[tokio::test(start_paused = true)]
+async fn a_resume_waits_for_the_measurements_forty_scans_not_for_ever() {
+    use filmline::control::modes::{LoopId, Mode};
+    use filmline::history::Record;
+    use filmline::runtime::task::{PersistedState, Request, TaskSettings, build_cascade, spawn};
+    // A state saved with the inner loop in AUTO.
+    let TaskAlone { rt, mut hist_rx, _stop, _join, .. } = spawn_task_alone(1_000_000);
+    let mut snap = rt.snapshot.clone();
+    for _ in 0..200 {
+        tokio::time::sleep(Duration::from_secs(15)).await;
+        snap.changed().await.unwrap();
+        if snap.borrow().inner.permitted_modes.contains(&Mode::Auto) {
+            break;
+        }
+    }
+    rt.request("test", Request::Mode(LoopId::Inner, Mode::Auto)).await.unwrap();
+    let mut saved = None;
+    while let Ok(r) = hist_rx.try_recv() {
+        if let Record::State { json, .. } = r {
+            saved = Some(json);
+        }
+    }
+    let state: PersistedState = serde_json::from_str(&saved.expect("a saved state")).unwrap();
+    assert_eq!(state.modes.inner, Mode::Auto);
+    // Restarted with gauge 1 off the sheet.
+    let cfg = Config::shipped().unwrap();
+    let mut line = filmline::plant::sim::SimLine::new(cfg.sim.clone()).unwrap();
+    let mut d = line.disturbances().clone();
+    d.thick_gauge = filmline::plant::disturbance::GaugeFault::OffSheet;
+    line.set_disturbances(d).unwrap();
+    let cascade = build_cascade(&cfg, Some(&state), 30.0, &mut Vec::new()).unwrap();
+    let (hist_tx, mut hist_rx) = tokio::sync::mpsc::channel(1_000_000);
+    let (_stop2, stop_rx) = tokio::sync::watch::channel(false);
+    let health = std::sync::Arc::new(filmline::history::Health::default());
+    let settings = TaskSettings { speedup: 1.0, start_ms: 0 };
+    let (rt, _timing, _join2) = spawn(cfg, settings, Box::new(line), cascade, Some(&state), hist_tx, health, stop_rx);
+    let mut snap = rt.snapshot.clone();
+    let given_up = |rx: &mut tokio::sync::mpsc::Receiver<Record>| {
+        let mut found = false;
+        while let Ok(r) = rx.try_recv() {
+            if let Record::Event(e) = r {
+                found |=
+                    e.kind == "mode" && e.message.contains("not resumed after restart (the measurements were not good");
+            }
+        }
+        found
+    };
+    for _ in 0..39 {
+        tokio::time::sleep(Duration::from_secs(15)).await;
+        snap.changed().await.unwrap();
+    }
+    assert!(!given_up(&mut hist_rx), "waited 40 scans");
+    for _ in 0..3 {
+        tokio::time::sleep(Duration::from_secs(15)).await;
+        snap.changed().await.unwrap();
+    }
+    assert!(given_up(&mut hist_rx), "gave up, and said so");
+    assert_eq!(snap.borrow().inner.mode, Mode::Man);
+}
+
 /// The benchmark windows assume equally spaced samples of a loop in regulation: a stall the
 /// loops did not see, or a mode change between two samples of a loop (MAN and back within one
 /// outer period), starts the window again (control task alone, paused time).
