@@ -66,8 +66,14 @@ pub struct HistoryConfig {
     /// One-minute rollup retention (days).
     pub retention_1m_days: f64,
     /// How long a stopping server keeps retrying an unavailable database before it gives up on
-    /// the history it still holds, counted as lost (s).
+    /// the history it still holds, counted as lost (s). Optional (10 s): a configuration file
+    /// written before the key existed still loads.
+    #[serde(default = "default_stop_grace_s")]
     pub stop_grace_s: f64,
+}
+
+fn default_stop_grace_s() -> f64 {
+    10.0
 }
 
 /// Everything configurable.

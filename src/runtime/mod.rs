@@ -83,9 +83,10 @@ pub struct Station {
     /// The drive has reported itself ready since the start (at a tick or between two): from
     /// then on not ready is alarmed at once, fault or not.
     drive_seen_ready: bool,
-    /// A not-ready status (a fault first) reported since the last tick: a drive that dropped
-    /// out and came back between two ticks (statuses come every 50 ms over CAN, ticks every
-    /// scan) is judged on it, as a silence is on `lost_pending`.
+    /// A not-ready status (a fault first) reported since the last tick, by a drive that had
+    /// been ready or with a fault: a drive that dropped out and came back between two ticks
+    /// (statuses come every 50 ms over CAN, ticks every scan) is judged on it, as a silence is
+    /// on `lost_pending`: shed, alarmed, a pending resume dropped.
     dropout: Option<DriveStatus>,
 }
 
@@ -164,7 +165,10 @@ impl Station {
                 self.drive = Some(status);
                 // Ready at any moment counts, also between ticks: a drop after it is alarmed at once.
                 self.drive_seen_ready |= ready && !silent;
-                if !ready && !silent && self.dropout.is_none_or(|d| d.fault.is_none() && fault.is_some()) {
+                // A drop once it has been ready, or a fault; not a drive still starting up (not
+                // ready, no fault, never ready yet), which the restart waits for.
+                let dropped = !ready && !silent && (fault.is_some() || self.drive_seen_ready);
+                if dropped && self.dropout.is_none_or(|d| d.fault.is_none() && fault.is_some()) {
                     self.dropout = Some(status);
                 }
                 self.lost_pending |= silent && !self.silent && self.heard_once;

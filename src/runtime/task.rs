@@ -1010,7 +1010,7 @@ impl Task {
             self.record_event(EventRecord::system(t, "control", text));
             self.state_dirty = true;
         }
-        self.try_resume();
+        self.try_resume(tick.drive.is_none_or(|d| d.ready));
         self.note_ramp_ends(t);
         self.check_grade(t);
         let r = self.cascade().report().clone();
@@ -1126,13 +1126,14 @@ impl Task {
     /// watchdog trips while the HMI is away; one never heard is reported not ready after its
     /// timeout) would shed the loops again at once: the modes stay MAN, as after any trip, until
     /// an operator resets the drive and switches.
-    fn try_resume(&mut self) {
+    fn try_resume(&mut self, ready_this_tick: bool) {
         let Some(want) = self.resume else { return };
         if self.station.drive().is_none() {
             return;
         }
         let c = self.cascade().conditions();
-        if !c.line_ready {
+        // Not ready now, or at any time since the last tick (a fault that cleared meanwhile).
+        if !c.line_ready || !ready_this_tick {
             // A drive just started waits for its first command (ready a moment later); one that
             // has tripped, gone silent, stays not ready for a minute, or was ready and is no
             // longer, is a drive to reset.
@@ -1147,7 +1148,7 @@ impl Task {
             // is back from maintenance, would surprise whoever is at the line then.
             if self.tick > RESUME_WAIT_TICKS {
                 self.drop_resume(&format!(
-                    "the measurements were not good within {RESUME_WAIT_TICKS} scans of the start"
+                    "the measurements were not good within {RESUME_WAIT_TICKS} control ticks of the start"
                 ));
             }
             return;
@@ -1285,7 +1286,9 @@ impl Task {
                 changes.push(self.alarms.set(id, active, || text, t));
             }
         }
-        let drive = self.station.drive();
+        // As this tick judged it: a fault or not-ready reported since the last tick counts even
+        // if the drive is back by now (`Station::tick`).
+        let drive = tick.drive;
         // A fault at once, and not ready at once once the drive has been ready; a drive not
         // ready yet since the start (a node just started, waiting for its first command) only
         // if it stays so as long as a restart waits for it.
@@ -2313,8 +2316,9 @@ const AFTER_TICK_MS: i64 = 1;
 /// before it gives up resuming the saved modes, and before such a drive is an alarm.
 const DRIVE_WAIT_TICKS: u32 = 4;
 
-/// Ticks (one a scan) a restart waits for the measurements its saved modes need (10 min at
-/// 15 s) before it gives up resuming them.
+/// Control ticks a restart waits for the measurements its saved modes need before it gives up
+/// resuming them: 10 min at 15 s (on a CAN line whose gauge 1 is silent the task ticks every
+/// two periods, so 20 min).
 const RESUME_WAIT_TICKS: u64 = 40;
 
 /// A change of the grade in force, as a `grade` event.

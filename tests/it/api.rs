@@ -1659,7 +1659,7 @@ async fn a_late_tick_is_skipped_and_counted_never_replayed() {
 }
 
 /// A restart whose saved modes need a measurement that does not come back (gauge 1 off the
-/// sheet) waits for it 40 scans, then gives up, saying so: loops never close by themselves
+/// sheet) waits for it 40 ticks, then gives up, saying so: loops never close by themselves
 /// hours later (control task alone, paused time).
 #[tokio::test(start_paused = true)]
 async fn a_resume_waits_for_the_measurements_forty_scans_not_for_ever() {

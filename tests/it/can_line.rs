@@ -977,6 +977,57 @@ async fn a_cold_start_waits_for_a_drive_that_is_starting_and_resumes() {
     drive_task.abort();
 }
 
+/// A drive that reports a fault for a moment and is ready again before the next tick (statuses
+/// every 50 ms, ticks every scan): the loops are shed and the drive alarm is raised all the same.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_drive_fault_shorter_than_a_scan_is_alarmed_and_sheds() {
+    use filmline::can::{Message, encode};
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let speedup = 5.0; // a tick every 3 s
+    let (addr, _hub, _hub_stop) = start_hub().await;
+    let url = format!("socketcand://{addr}/vcan0");
+    let gauges = Nodes { drive: false, gauge1: true, gauge2: true };
+    let (_gauge_stop, _gauge_task) = start_nodes(&url, speedup, gauges).await;
+    let mut drive = filmline::can::bus::open(&url).await.unwrap();
+    let faulted = Arc::new(AtomicBool::new(false));
+    let fault_now = faulted.clone();
+    let drive_task = tokio::spawn(async move {
+        let mut counter = 0u8;
+        loop {
+            let fault = fault_now.load(Ordering::Relaxed);
+            let m = Message::DriveStatus {
+                counter,
+                ready: !fault,
+                fault,
+                actual_speed_m_per_min: 30.0,
+                fault_code: if fault { 7 } else { 0 },
+            };
+            counter = (counter + 1) % 16;
+            if drive.tx.send(encode(&m).unwrap()).await.is_err() {
+                break;
+            }
+            while drive.rx.try_recv().is_ok() {}
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    });
+    let t = start_hmi(&url, speedup).await;
+    t.wait_line(30.0).await;
+    let (st, v) = put_mode(&t, "inner", "AUTO").await;
+    assert_eq!(st, StatusCode::OK, "{v}");
+    // Just after a tick: the fault lasts 400 ms of the 3 s to the next one.
+    let t0 = t.status().await["tick"].as_u64().unwrap();
+    t.status_until("the next tick", Duration::from_secs(10), |s| s["tick"].as_u64().unwrap() > t0).await;
+    faulted.store(true, Ordering::Relaxed);
+    tokio::time::sleep(Duration::from_millis(400)).await;
+    faulted.store(false, Ordering::Relaxed);
+    t.status_until("drive alarm and a shed after a fault between ticks", Duration::from_secs(10), |s| {
+        s["alarms"].as_array().unwrap().iter().any(|a| a["id"] == "drive_fault") && s["loops"]["inner"]["mode"] == "MAN"
+    })
+    .await;
+    t.stop().await;
+    drive_task.abort();
+}
+
 /// Scans come seconds apart in real time (here 3.75 s, speed-up 4): between them the HMI still
 /// commands the drive every 50 ms, so a drive watchdog shorter than a scan (1 s) never trips.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

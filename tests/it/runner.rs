@@ -362,8 +362,6 @@ mode = "MAN"
     }
 }
 
-/// An event after the run's last sample, or a run no longer than the commissioning plus one
-/// sample, is refused when the scenario loads, naming the key.
 /// A drive trip during the automatic commissioning sheds the loops, and nothing closes them
 /// again (mode events belong after it): the run says so instead of going on as if commissioned.
 #[test]
@@ -394,6 +392,8 @@ duration = "1min"
     assert!(r.warnings.is_empty(), "{:?}", r.warnings);
 }
 
+/// An event after the run's last sample, or a run no longer than the commissioning plus one
+/// sample, is refused when the scenario loads, naming the key.
 #[test]
 fn a_scenario_whose_run_cannot_reach_an_event_is_refused() {
     let with = |extra: &str, duration: &str| {

@@ -241,6 +241,10 @@ fn a_broken_configuration_file_names_the_key() {
     assert_eq!(Config::from_toml(&text).unwrap_err().key, "cascade.outer_period_s");
     let e = Config::from_toml("[sim\n").unwrap_err();
     assert!(e.message.contains("line 1"), "{e}");
+    // A file written before `history.stop_grace_s` existed still loads, with its default.
+    let older: String = DEFAULT_TOML.lines().filter(|l| !l.starts_with("stop_grace_s")).collect::<Vec<_>>().join("\n");
+    assert_ne!(older, DEFAULT_TOML.trim_end());
+    assert_eq!(Config::from_toml(&older).unwrap().history.stop_grace_s, 10.0);
 }
 
 #[test]
