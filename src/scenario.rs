@@ -437,6 +437,11 @@ impl Scenario {
         }
         let mut cfg_table = base.clone();
         merge(&mut cfg_table, &raw.config);
+        // A scenario runs on the simulator whatever line the base configuration serves: its
+        // checks of the simulated line apply (a `--config` for a CAN line would skip them).
+        if let Some(toml::Value::Table(server)) = cfg_table.get_mut("server") {
+            server.insert("line".into(), toml::Value::String("sim".into()));
+        }
         let mut config = Config::from_table(cfg_table).map_err(|e| err(join_key("config", &e.key), e.message))?;
         config.sim.seed = raw.seed;
         let i = &raw.initial;

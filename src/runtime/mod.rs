@@ -201,7 +201,6 @@ impl Station {
         let ready = drive.is_none_or(|d| d.ready);
         let waiting = drive.is_some_and(|d| !d.ready && d.fault.is_none() && !d.silent);
         self.drive_waiting = if waiting { self.drive_waiting.saturating_add(1) } else { 0 };
-
         // A drive gone silent since the last tick sheds the loops even if it is back by now
         // (power-cycled, it is not the drive the controllers were driving).
         let lost = std::mem::take(&mut self.lost_pending);

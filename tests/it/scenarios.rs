@@ -197,6 +197,15 @@ fn impossible_values_are_refused_naming_the_key() {
         assert_eq!(key, want, "{extra} → {key}: {msg}");
         assert!(!msg.is_empty());
     }
+    // A base configuration for a CAN line (`--config`) does not turn off the simulator's
+    // checks: a scenario always runs on the simulator.
+    let mut can_base = base();
+    let server = can_base.get_mut("server").and_then(toml::Value::as_table_mut).unwrap();
+    server.insert("line".into(), toml::Value::String("can".into()));
+    server.insert("can".into(), toml::Value::String("socketcand://127.0.0.1:29536/can0".into()));
+    let e =
+        Scenario::from_toml(&format!("{MINIMAL}[config.sim]\nthroughput_kg_per_h = 30.0\n"), &can_base).unwrap_err();
+    assert_eq!(e.key, "config.sim.speed_initial_m_per_min", "{e}");
     let e = Scenario::from_toml(
         "name = \"t\"\nduration = \"2h\"\nseed = 1\n[commissioning]\nmode = \"auto\"\nstep1 = \"5min\"\nstep2 = \"1h\"\n",
         &base(),
