@@ -48,8 +48,9 @@ pub struct SimulateArgs {
     /// Print one JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
-    /// Seed of every random process instead of the scenario's.
-    #[arg(long)]
+    /// Seed of every random process instead of the scenario's (at most 2⁶³ − 1, as a scenario
+    /// file's `seed` can hold, so any run can be written back into one).
+    #[arg(long, value_parser = parse_seed)]
     pub seed: Option<u64>,
     /// Configuration file instead of the shipped `config/default.toml`.
     #[arg(long)]
@@ -77,8 +78,8 @@ pub struct CompareArgs {
     /// Print JSON (an array of reports) instead of tables.
     #[arg(long)]
     pub json: bool,
-    /// Seed of every random process instead of each scenario's.
-    #[arg(long, conflicts_with = "seeds")]
+    /// Seed of every random process instead of each scenario's (at most 2⁶³ − 1).
+    #[arg(long, conflicts_with = "seeds", value_parser = parse_seed)]
     pub seed: Option<u64>,
     /// Run each scenario once per seed (`1-8`, or `1,4,9`; at most 100) and print the spread of
     /// CGPC against the PI cascade instead of one draw.
@@ -96,8 +97,17 @@ pub struct Seeds(pub Vec<u64>);
 /// Most seeds in one sweep.
 pub const MAX_SEEDS: usize = 100;
 
+/// A seed: a whole number a scenario file's `seed` (a TOML integer, at most 2⁶³ − 1) can hold.
+fn parse_seed(t: &str) -> Result<u64, String> {
+    t.trim()
+        .parse::<u64>()
+        .ok()
+        .filter(|v| i64::try_from(*v).is_ok())
+        .ok_or_else(|| format!("`{t}` is not a seed (a whole number from 0 to {})", i64::MAX))
+}
+
 fn parse_seeds(s: &str) -> Result<Seeds, String> {
-    let num = |t: &str| t.trim().parse::<u64>().map_err(|_| format!("`{t}` is not a seed (a whole number ≥ 0)"));
+    let num = parse_seed;
     let seeds: Vec<u64> = match s.split_once('-') {
         Some((a, b)) => {
             let (a, b) = (num(a)?, num(b)?);

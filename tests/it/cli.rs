@@ -328,6 +328,13 @@ fn bad_scenarios_and_arguments_are_named() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("--duration"));
     let out = filmline(&["simulate", "--scenario", &scenario_path("nominal.toml"), "--controller", "mpc"]);
     assert_eq!(out.status.code(), Some(2));
+    // A seed no scenario file could hold (TOML integers stop at 2⁶³ − 1).
+    let out = filmline(&["simulate", "--scenario", &scenario_path("nominal.toml"), "--seed", "18446744073709551615"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--seed"), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = filmline(&["compare", "--all", "--seeds", "9223372036854775807-9223372036854775808"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--seeds"), "{}", String::from_utf8_lossy(&out.stderr));
     let out = filmline(&["simulate", "--scenario", "/nonexistent.toml"]);
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent.toml"));
