@@ -435,6 +435,10 @@ impl Scenario {
                 "the scenario's top-level `seed` seeds the simulator: set that instead",
             ));
         }
+        let own_line = raw.config.get("server").and_then(|s| s.get("line")).and_then(toml::Value::as_str);
+        if own_line.is_some_and(|l| l != "sim") {
+            return Err(err("config.server.line", "a scenario runs on the simulated line: \"sim\" only"));
+        }
         let mut cfg_table = base.clone();
         merge(&mut cfg_table, &raw.config);
         // A scenario runs on the simulator whatever line the base configuration serves: its

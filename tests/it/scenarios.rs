@@ -206,6 +206,9 @@ fn impossible_values_are_refused_naming_the_key() {
     let e =
         Scenario::from_toml(&format!("{MINIMAL}[config.sim]\nthroughput_kg_per_h = 30.0\n"), &can_base).unwrap_err();
     assert_eq!(e.key, "config.sim.speed_initial_m_per_min", "{e}");
+    // A scenario's own line is the simulator's: another one is refused, not overridden.
+    let (key, _) = key_of("[config.server]\nline = \"can\"\n");
+    assert_eq!(key, "config.server.line");
     let e = Scenario::from_toml(
         "name = \"t\"\nduration = \"2h\"\nseed = 1\n[commissioning]\nmode = \"auto\"\nstep1 = \"5min\"\nstep2 = \"1h\"\n",
         &base(),
