@@ -384,6 +384,16 @@ mod tests {
             .unwrap();
     }
 
+    /// The writer on `db`: its record channel, its stop flag and its task.
+    fn spawn_writer(
+        db: &Db,
+        cfg: WriterConfig,
+    ) -> (mpsc::Sender<Record>, watch::Sender<bool>, tokio::task::JoinHandle<()>) {
+        let (tx, rx) = mpsc::channel(16);
+        let (stop, stop_rx) = watch::channel(false);
+        (tx, stop, tokio::spawn(run(db.clone(), cfg, rx, stop_rx)))
+    }
+
     fn sample(t_ms: i64) -> Record {
         Record::Samples { t_ms, values: vec![("thin.pv", 85.0)] }
     }
@@ -399,9 +409,7 @@ mod tests {
         let (db, dir) = temp_db("writer-grace-recover").await;
         set_read_only(&db, true).await;
         let cfg = WriterConfig { stop_grace: Duration::from_secs(1), ..WriterConfig::default() };
-        let (tx, rx) = mpsc::channel(16);
-        let (stop, stop_rx) = watch::channel(false);
-        let writer = tokio::spawn(run(db.clone(), cfg, rx, stop_rx));
+        let (tx, stop, writer) = spawn_writer(&db, cfg);
         tx.send(sample(1_000)).await.unwrap();
         // Six failures: the back-off is 3.2 s now.
         tokio::time::sleep(Duration::from_millis(3_500)).await;
@@ -424,9 +432,7 @@ mod tests {
         let (db, dir) = temp_db("writer-grace-give-up").await;
         set_read_only(&db, true).await;
         let cfg = WriterConfig { stop_grace: Duration::from_millis(500), ..WriterConfig::default() };
-        let (tx, rx) = mpsc::channel(16);
-        let (stop, stop_rx) = watch::channel(false);
-        let writer = tokio::spawn(run(db.clone(), cfg, rx, stop_rx));
+        let (tx, stop, writer) = spawn_writer(&db, cfg);
         tx.send(sample(1_000)).await.unwrap();
         tx.send(Record::Event(EventRecord::system(1_000, "system", "e"))).await.unwrap();
         let asked = std::time::Instant::now();
@@ -446,9 +452,7 @@ mod tests {
     #[tokio::test]
     async fn a_dropped_stop_sender_stops_the_writer() {
         let (db, dir) = temp_db("writer-stop-dropped").await;
-        let (tx, rx) = mpsc::channel(16);
-        let (stop, stop_rx) = watch::channel(false);
-        let writer = tokio::spawn(run(db.clone(), WriterConfig::default(), rx, stop_rx));
+        let (tx, stop, writer) = spawn_writer(&db, WriterConfig::default());
         tx.send(sample(1_000)).await.unwrap();
         drop(stop);
         tokio::time::timeout(Duration::from_secs(3), writer).await.expect("the writer stops").unwrap();

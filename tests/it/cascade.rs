@@ -363,22 +363,44 @@ fn man_takes_the_drive_speed_once_at_start_up_and_an_operator_speed_after() {
     assert_abs_diff_eq!(step(&mut c, 0.0), rate, epsilon = 1e-12);
 }
 
-#[test]
-fn a_drive_power_cycled_between_ticks_sheds_the_loops_and_is_not_driven_back() {
-    use filmline::plant::{GaugeId, LineEvent, ScanStatus};
+/// A station around the commissioned GPC cascade (8 samples on), its scan checks at the nominal
+/// thicknesses.
+fn commissioned_station() -> filmline::runtime::Station {
     use filmline::runtime::measurement::ScanChecks;
     use filmline::runtime::{Controller, Station};
     let (mut line, mut c) = commissioned(Algorithm::Gpc);
     run(&mut line, &mut c, 8);
-    let mut st =
-        Station::new(Controller::Cascade(Box::new(c)), ScanChecks::around(THICK_UM), ScanChecks::around(THIN_UM));
-    let drive = |ready: bool, speed: f64, fault: Option<u8>| LineEvent::Drive {
+    Station::new(Controller::Cascade(Box::new(c)), ScanChecks::around(THICK_UM), ScanChecks::around(THIN_UM))
+}
+
+/// A drive status that is heard (not a silence), reporting `speed` as actual and applied.
+fn drive_event(ready: bool, speed: f64, fault: Option<u8>) -> filmline::plant::LineEvent {
+    filmline::plant::LineEvent::Drive {
         actual_m_per_min: speed,
         applied_setpoint_m_per_min: speed,
         ready,
         fault,
         silent: false,
-    };
+    }
+}
+
+/// Gauge 1's scan `k`: the nominal thick sheet, alternating by 0.01 µm (so no two are equal).
+fn thick_scan(k: usize) -> filmline::plant::LineEvent {
+    filmline::plant::LineEvent::Scan {
+        gauge: filmline::plant::GaugeId::Thick,
+        scan_id: 0,
+        mean_um: Some(THICK_UM + 0.01 * (k % 2) as f64),
+        valid_lanes: 64,
+        status: filmline::plant::ScanStatus::Ok,
+    }
+}
+
+#[test]
+fn a_drive_power_cycled_between_ticks_sheds_the_loops_and_is_not_driven_back() {
+    use filmline::plant::LineEvent;
+    use filmline::runtime::measurement::ScanChecks;
+    use filmline::runtime::{Controller, Station};
+    let mut st = commissioned_station();
     let silent = || LineEvent::Drive {
         actual_m_per_min: SPEED,
         applied_setpoint_m_per_min: SPEED,
@@ -386,27 +408,20 @@ fn a_drive_power_cycled_between_ticks_sheds_the_loops_and_is_not_driven_back() {
         fault: None,
         silent: true,
     };
-    let thick = |k: usize| LineEvent::Scan {
-        gauge: GaugeId::Thick,
-        scan_id: 0,
-        mean_um: Some(THICK_UM + 0.01 * (k % 2) as f64),
-        valid_lanes: 64,
-        status: ScanStatus::Ok,
-    };
-    st.ingest(&drive(true, SPEED, None));
-    st.ingest(&thick(0));
+    st.ingest(&drive_event(true, SPEED, None));
+    st.ingest(&thick_scan(0));
     let (t, _) = st.tick();
     assert!(t.control.is_empty(), "{:?}", t.control);
     // Between two ticks the drive fell silent and came back stopped, ready (its first command).
     st.ingest(&silent());
-    st.ingest(&drive(true, 0.0, None));
-    st.ingest(&thick(1));
+    st.ingest(&drive_event(true, 0.0, None));
+    st.ingest(&thick_scan(1));
     let (t, cmd) = st.tick();
     let forced = t.control.iter().filter(|e| matches!(e, CascadeEvent::ModeForced { .. })).count();
     assert_eq!(forced, 2, "both loops shed: {:?}", t.control);
     assert_eq!(cmd, filmline::plant::LineCommand::Speed { m_per_min: 0.0 }, "driven back to {SPEED}?");
-    st.ingest(&drive(true, 0.0, None));
-    st.ingest(&thick(2));
+    st.ingest(&drive_event(true, 0.0, None));
+    st.ingest(&thick_scan(2));
     let (_, cmd) = st.tick();
     assert_eq!(cmd, filmline::plant::LineCommand::Speed { m_per_min: 0.0 });
     // A drive not heard yet when its timeout runs out is not one that was lost.
@@ -416,11 +431,11 @@ fn a_drive_power_cycled_between_ticks_sheds_the_loops_and_is_not_driven_back() {
     st.ingest(&silent());
     let (t, _) = st.tick();
     assert!(!t.drive_lost);
-    st.ingest(&drive(true, SPEED, None));
+    st.ingest(&drive_event(true, SPEED, None));
     let (t, _) = st.tick();
     assert!(!t.drive_lost);
     // A drive fault whose code is 254 (the silence's code once) is a fault, not a silence.
-    st.ingest(&drive(false, SPEED, Some(0xFE)));
+    st.ingest(&drive_event(false, SPEED, Some(0xFE)));
     let (t, _) = st.tick();
     assert!(!t.drive_lost, "a reported fault taken for a lost drive");
 }
@@ -430,44 +445,24 @@ fn a_drive_power_cycled_between_ticks_sheds_the_loops_and_is_not_driven_back() {
 /// source), at the speed it reports now.
 #[test]
 fn a_drive_fault_between_ticks_is_seen_at_the_next_one() {
-    use filmline::plant::{GaugeId, LineEvent, ScanStatus};
-    use filmline::runtime::measurement::ScanChecks;
-    use filmline::runtime::{Controller, Station};
-    let (mut line, mut c) = commissioned(Algorithm::Gpc);
-    run(&mut line, &mut c, 8);
-    let mut st =
-        Station::new(Controller::Cascade(Box::new(c)), ScanChecks::around(THICK_UM), ScanChecks::around(THIN_UM));
-    let drive = |ready: bool, speed: f64, fault: Option<u8>| LineEvent::Drive {
-        actual_m_per_min: speed,
-        applied_setpoint_m_per_min: speed,
-        ready,
-        fault,
-        silent: false,
-    };
-    let thick = |k: usize| LineEvent::Scan {
-        gauge: GaugeId::Thick,
-        scan_id: 0,
-        mean_um: Some(THICK_UM + 0.01 * (k % 2) as f64),
-        valid_lanes: 64,
-        status: ScanStatus::Ok,
-    };
-    st.ingest(&drive(true, SPEED, None));
-    st.ingest(&thick(0));
+    let mut st = commissioned_station();
+    st.ingest(&drive_event(true, SPEED, None));
+    st.ingest(&thick_scan(0));
     let (t, _) = st.tick();
     assert!(t.control.is_empty(), "{:?}", t.control);
     // Not ready, a fault, then ready again, all before the next tick.
-    st.ingest(&drive(false, SPEED, None));
-    st.ingest(&drive(false, SPEED, Some(7)));
-    st.ingest(&drive(true, SPEED - 0.5, None));
-    st.ingest(&thick(1));
+    st.ingest(&drive_event(false, SPEED, None));
+    st.ingest(&drive_event(false, SPEED, Some(7)));
+    st.ingest(&drive_event(true, SPEED - 0.5, None));
+    st.ingest(&thick_scan(1));
     let (t, _) = st.tick();
     let forced = t.control.iter().filter(|e| matches!(e, CascadeEvent::ModeForced { .. })).count();
     assert_eq!(forced, 2, "both loops shed: {:?}", t.control);
     let d = t.drive.expect("drive status");
     assert_eq!((d.ready, d.fault, d.actual_m_per_min), (false, Some(7), SPEED - 0.5));
     // The next tick, with the drive ready since: ready again (the operator re-engages).
-    st.ingest(&drive(true, SPEED - 0.5, None));
-    st.ingest(&thick(2));
+    st.ingest(&drive_event(true, SPEED - 0.5, None));
+    st.ingest(&thick_scan(2));
     let (t, _) = st.tick();
     assert!(t.drive.is_some_and(|d| d.ready), "{:?}", t.drive);
 }
