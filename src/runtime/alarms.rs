@@ -472,3 +472,19 @@ impl Debounce {
         self.active
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::AlarmState;
+
+    /// `AlarmState::name` is written by hand for the journal; it must stay the name serde puts
+    /// in the API, or a journal row and the snapshot would call one state two things.
+    #[test]
+    fn state_names_match_the_serde_names() {
+        for state in [AlarmState::ActiveUnacked, AlarmState::ActiveAcked, AlarmState::ClearedUnacked] {
+            let serde_name = serde_json::to_value(state).expect("a unit variant serialises");
+            assert_eq!(serde_name, serde_json::Value::from(AlarmState::name(Some(state))), "{state:?}");
+        }
+        assert_eq!(AlarmState::name(None), "normal");
+    }
+}

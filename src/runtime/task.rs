@@ -890,6 +890,7 @@ impl Task {
         // command sender would fall silent and the drive's watchdog trip.
         let mut keepalive = tokio::time::interval(Duration::from_millis(250));
         keepalive.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+        let mut seen_scans = *scans.borrow_and_update();
         loop {
             let deadline = last + 2 * period;
             let on_scan = tokio::select! {
@@ -917,14 +918,19 @@ impl Task {
             }
             let now = tokio::time::Instant::now();
             let work = Instant::now();
+            // Scans the loop was too late to tick on (it was busy or stalled while more than one
+            // came): skipped ticks, as on the timer's path. A scan that does not come is the
+            // gauge's alarm, not the loop's: the tick on the deadline skipped nothing.
+            let n = *scans.borrow_and_update();
+            let skipped = n.wrapping_sub(seen_scans).saturating_sub(1);
+            seen_scans = n;
             let gap = now.duration_since(last).as_secs_f64();
-            let jitter_ms = (gap - period.as_secs_f64()).abs() * 1000.0;
+            let jitter_ms = (gap - period.as_secs_f64() * (skipped + 1) as f64).abs() * 1000.0;
             last = now;
             // Line time is the clock's, whatever the gauge's pace: a missed scan or a scan period
-            // a little off the configured one must not make every timestamp drift. (The gauge
-            // paces the loop: a late scan is the gauge's alarm, not the loop's.)
-            self.step(gap * self.settings.speedup, 0);
-            self.update_timing(jitter_ms, u64::from(!on_scan), work.elapsed().as_secs_f64() * 1000.0);
+            // a little off the configured one must not make every timestamp drift.
+            self.step(gap * self.settings.speedup, skipped);
+            self.update_timing(jitter_ms, skipped, work.elapsed().as_secs_f64() * 1000.0);
         }
         self.end_excitation(End::Shutdown);
         self.persist();

@@ -1658,6 +1658,70 @@ async fn a_late_tick_is_skipped_and_counted_never_replayed() {
     assert_eq!(outs.len(), 5);
 }
 
+/// A line with its own clock: the simulator, ticked on scans the test signals.
+struct ScanPaced {
+    sim: filmline::plant::sim::SimLine,
+    scans: tokio::sync::watch::Receiver<u64>,
+}
+
+impl filmline::plant::Line for ScanPaced {
+    fn advance(&mut self, dt_s: f64, out: &mut Vec<filmline::plant::LineEvent>) {
+        filmline::plant::Line::advance(&mut self.sim, dt_s, out);
+    }
+    fn command(&mut self, cmd: filmline::plant::LineCommand) {
+        filmline::plant::Line::command(&mut self.sim, cmd);
+    }
+    fn kind(&self) -> &'static str {
+        "sim"
+    }
+    fn scan_signal(&self) -> Option<tokio::sync::watch::Receiver<u64>> {
+        Some(self.scans.clone())
+    }
+}
+
+/// On a line that paces the loop with its scans, scans that came while the loop could not tick
+/// are skipped ticks (counted, alarmed, as on the timer's path); a scan that does not come is
+/// not: the tick on the deadline skipped nothing.
+#[tokio::test(start_paused = true)]
+async fn on_a_scan_paced_line_scans_missed_by_the_loop_are_overruns_and_a_silent_gauge_is_not() {
+    use filmline::runtime::alarms::AlarmState;
+    use filmline::runtime::task::{TaskSettings, build_cascade, spawn};
+    let cfg = Config::shipped().unwrap();
+    let (scan_tx, scans) = tokio::sync::watch::channel(0u64);
+    let line = Box::new(ScanPaced { sim: filmline::plant::sim::SimLine::new(cfg.sim.clone()).unwrap(), scans });
+    let cascade = build_cascade(&cfg, None, 30.0, &mut Vec::new()).unwrap();
+    let (hist_tx, _hist_rx) = tokio::sync::mpsc::channel(100_000);
+    let (_stop, stop_rx) = tokio::sync::watch::channel(false);
+    let health = std::sync::Arc::new(filmline::history::Health::default());
+    let settings = TaskSettings { speedup: 1.0, start_ms: 0 };
+    let (rt, timing, _join) = spawn(cfg, settings, line, cascade, None, hist_tx, health, stop_rx);
+    let mut snap = rt.snapshot.clone();
+    let overrun_alarm =
+        |s: &filmline::runtime::task::Snapshot| s.alarms.iter().find(|a| a.id == "loop_overrun").map(|a| a.state);
+    tokio::time::sleep(Duration::from_secs(15)).await;
+    scan_tx.send_modify(|n| *n += 1);
+    snap.changed().await.unwrap();
+    assert_eq!(snap.borrow().tick, 1);
+    assert_eq!(timing.lock().unwrap().overruns, 0);
+    // Three scans before the loop ticked: it ticks once, two were skipped.
+    tokio::time::sleep(Duration::from_secs(15)).await;
+    scan_tx.send_modify(|n| *n += 3);
+    snap.changed().await.unwrap();
+    assert_eq!(snap.borrow().tick, 2);
+    assert_eq!(timing.lock().unwrap().overruns, 2);
+    assert_eq!(overrun_alarm(&snap.borrow()), Some(AlarmState::ActiveUnacked));
+    // The gauge falls silent: the loop ticks on its deadline, and no tick was skipped.
+    snap.changed().await.unwrap();
+    assert_eq!(snap.borrow().tick, 3);
+    assert_eq!(timing.lock().unwrap().overruns, 2, "a silent gauge counted as a loop overrun");
+    assert_eq!(
+        overrun_alarm(&snap.borrow()),
+        Some(AlarmState::ClearedUnacked),
+        "the overrun is over: {:?}",
+        snap.borrow().alarms
+    );
+}
+
 /// A restart whose saved modes need a measurement that does not come back (gauge 1 off the
 /// sheet) waits for it 40 ticks, then gives up, saying so: loops never close by themselves
 /// hours later (control task alone, paused time).
