@@ -1,12 +1,13 @@
 //! Disturbances and faults of the simulated line: what a scenario (or, later, an engineer over the
 //! API) can inject. [`Disturbances`] is the complete current setting; the simulator evolves the
 //! ramp and the random walk and draws the spikes from its own seeded generators; surging is a
-//! sine of the simulated time.
+//! sine whose phase starts at 0 when surging comes on (no step at its onset).
 
 use serde::{Deserialize, Serialize};
 
 /// A gauge fault mode. Written `{ kind = "spikes", probability = 0.1, size_pct = 10.0 }`; a key
-/// that does not belong to the kind is refused.
+/// that does not belong to the kind is refused. A fault acts on whole scans: set or cleared
+/// while a scan is under way, it takes effect from the gauge's next scan.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case", try_from = "RawGaugeFault")]
 pub enum GaugeFault {
@@ -35,14 +36,16 @@ pub enum DriveFault {
     /// Healthy.
     #[default]
     None,
-    /// Tripped: not ready, ignores setpoints and holds its speed until the fault clears.
+    /// Tripped: not ready, ignores setpoints and holds its speed (mid-ramp too) until the fault
+    /// clears; then it ramps from there to the setpoint.
     Trip,
     /// The drive's ramp is slowed to `m_per_min_per_s` (rate-limit saturation).
     RateLimit {
         /// Ramp rate while the fault lasts.
         m_per_min_per_s: f64,
     },
-    /// The drive accepts no setpoint above `max_m_per_min` (speed-limit saturation).
+    /// The drive accepts no setpoint above `max_m_per_min` (speed-limit saturation); one below
+    /// the drum's minimum speed holds it at that minimum.
     SpeedLimit {
         /// Highest accepted setpoint.
         max_m_per_min: f64,

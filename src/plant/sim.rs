@@ -64,7 +64,9 @@ pub struct SimConfig {
     pub scan_period_s: f64,
     /// Lanes across the web (≥ 32).
     pub lanes: u16,
-    /// Edge-bead height at the outermost lanes (% of thickness).
+    /// Edge-bead height (% of thickness) at the web's very edge, before the profile is scaled
+    /// to mean 1: the bead decays e-fold every 1.5 lanes inwards, so the outermost lane (half a
+    /// lane in) reads about 0.72 of it, and its width is in lanes, not metres.
     pub cd_edge_bead_pct: f64,
     /// Die-lip "smile": centre-to-edge bow (% of thickness).
     pub cd_smile_pct: f64,
@@ -245,6 +247,9 @@ struct Gauge {
     noise_um: f64,
     /// Multiplier of this scan's readings (a spike scan ≠ 1).
     spike: f64,
+    /// The fault of the scan in progress, taken at its first reading: a fault set or cleared
+    /// mid-scan acts from the next scan, so no scan mixes live and replayed (or unsent) readings.
+    fault: GaugeFault,
     /// The last complete scan's readings and mean, replayed by a frozen gauge.
     last: Vec<f64>,
     last_mean: Option<f64>,
@@ -263,6 +268,7 @@ impl Gauge {
             valid: 0,
             noise_um,
             spike: 1.0,
+            fault: GaugeFault::None,
             last: vec![0.0; n],
             last_mean: None,
             current: vec![0.0; n],
@@ -300,6 +306,9 @@ pub struct SimLine {
     throughput_now_pct: f64,
     /// Random-walk state (%).
     walk_pct: f64,
+    /// Surging's phase (rad): from 0 when surging comes on, so it starts without a step, and
+    /// carried through a change of period.
+    surge_phase: f64,
     hist: Vec<Record>,
     head: usize,
     count: usize,
@@ -334,6 +343,7 @@ impl SimLine {
             dist: Disturbances::default(),
             throughput_now_pct: 0.0,
             walk_pct: 0.0,
+            surge_phase: 0.0,
             head: cap - 1,
             count: cap,
             hist,
@@ -381,12 +391,6 @@ impl SimLine {
     /// their state: a ramp continues from where the throughput is now.
     pub fn set_disturbances(&mut self, d: Disturbances) -> Result<(), DisturbanceError> {
         d.validate()?;
-        if !matches!(d.thick_gauge, GaugeFault::Spikes { .. }) {
-            self.g1.spike = 1.0;
-        }
-        if !matches!(d.thin_gauge, GaugeFault::Spikes { .. }) {
-            self.g2.spike = 1.0;
-        }
         self.dist = d;
         Ok(())
     }
@@ -414,7 +418,7 @@ impl SimLine {
 
     fn throughput_factor(&self) -> f64 {
         let surge = if self.dist.surge_amplitude_pct > 0.0 {
-            self.dist.surge_amplitude_pct * (std::f64::consts::TAU * self.time_s() / self.dist.surge_period_s).sin()
+            self.dist.surge_amplitude_pct * self.surge_phase.sin()
         } else {
             0.0
         };
@@ -516,15 +520,19 @@ impl SimLine {
     /// rate limit; the speed follows it with a first-order lag.
     fn step_drive(&mut self, dt: f64) {
         let d = &mut self.drive;
+        if self.dist.drive == DriveFault::Trip || !d.enabled {
+            // Held where it is, mid-ramp too; once running again it ramps from there.
+            d.ramp = d.speed;
+            return;
+        }
         let (mut target, mut rate) = (d.setpoint, self.cfg.drive_rate_m_per_min_per_s);
         match self.dist.drive {
-            DriveFault::None => {}
-            DriveFault::Trip => target = d.ramp,
+            DriveFault::None | DriveFault::Trip => {}
             DriveFault::RateLimit { m_per_min_per_s } => rate = rate.min(m_per_min_per_s),
-            DriveFault::SpeedLimit { max_m_per_min } => target = target.min(max_m_per_min),
-        }
-        if !d.enabled {
-            target = d.ramp;
+            // Never below the drum's own minimum, which the speed cannot go under either.
+            DriveFault::SpeedLimit { max_m_per_min } => {
+                target = target.min(max_m_per_min).max(self.cfg.speed_min_m_per_min)
+            }
         }
         let max = rate * dt;
         d.ramp += (target - d.ramp).clamp(-max, max);
@@ -533,8 +541,13 @@ impl SimLine {
             (d.speed + lag * (d.ramp - d.speed)).clamp(self.cfg.speed_min_m_per_min, self.cfg.speed_max_m_per_min);
     }
 
-    /// Throughput ramp and random walk.
+    /// Throughput ramp, random walk and surging's phase.
     fn step_processes(&mut self, dt: f64) {
+        self.surge_phase = if self.dist.surge_amplitude_pct > 0.0 {
+            (self.surge_phase + std::f64::consts::TAU * dt / self.dist.surge_period_s) % std::f64::consts::TAU
+        } else {
+            0.0
+        };
         let target = self.dist.throughput_pct;
         if self.dist.throughput_ramp_pct_per_min > 0.0 {
             let max = self.dist.throughput_ramp_pct_per_min / 60.0 * dt;
@@ -576,6 +589,10 @@ impl SimLine {
     fn read(&mut self, g: &mut Gauge, md_um: f64, fault: GaugeFault, out: &mut Vec<LineEvent>) {
         let lanes = self.cfg.lanes;
         let lane = Self::lane_of(lanes, g.pos);
+        if g.pos == 0 {
+            g.fault = fault;
+        }
+        let fault = g.fault;
         if g.pos == 0 {
             g.spike = match fault {
                 GaugeFault::Spikes { probability, size_pct } if self.fault_rng.uniform() < probability => {

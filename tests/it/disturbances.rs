@@ -129,12 +129,28 @@ fn gauge_faults_show_on_the_gauge_only() {
     let ev = advance(&mut line, 64 * 2);
     let good = scans(&ev, GaugeId::Thick);
     assert_eq!(good.len(), 2);
-    // Frozen: the last scan again, bit for bit.
+    // Frozen: the last scan again, bit for bit, readings and mean.
     set(&mut line, |d| d.thick_gauge = GaugeFault::Frozen);
-    let ev = advance(&mut line, 64 * 2);
-    let frozen = scans(&ev, GaugeId::Thick);
+    let ev_frozen = advance(&mut line, 64 * 2);
+    let frozen = scans(&ev_frozen, GaugeId::Thick);
+    assert_eq!(frozen.len(), 2);
     assert_eq!(frozen[0].0.unwrap().to_bits(), good[1].0.unwrap().to_bits());
     assert_eq!(frozen[1].0, frozen[0].0);
+    let readings = |ev: &[LineEvent]| -> Vec<(u16, u64, bool)> {
+        ev.iter()
+            .filter_map(|e| match *e {
+                LineEvent::Lane { gauge: GaugeId::Thick, lane, thickness_um, valid, .. } => {
+                    Some((lane, thickness_um.to_bits(), valid))
+                }
+                _ => None,
+            })
+            .collect()
+    };
+    let (live, replayed) = (readings(&ev), readings(&ev_frozen));
+    let last_live = &live[64..];
+    assert_eq!(last_live.len(), 64);
+    assert_eq!(&replayed[..64], last_live);
+    assert_eq!(&replayed[64..], last_live);
     // Frozen from the start: no scan to repeat, so no reading counts as valid (not 0 µm).
     let mut fresh = SimLine::new(SimConfig::default()).unwrap();
     set(&mut fresh, |d| d.thick_gauge = GaugeFault::Frozen);
@@ -163,6 +179,7 @@ fn gauge_faults_show_on_the_gauge_only() {
     // Spikes: whole scans offset by ±size.
     set(&mut line, |d| d.thick_gauge = GaugeFault::Spikes { probability: 1.0, size_pct: 20.0 });
     let ev = advance(&mut line, 64 * 4);
+    assert_eq!(scans(&ev, GaugeId::Thick).len(), 4);
     for (m, _, _) in scans(&ev, GaugeId::Thick) {
         let r = m.unwrap() / line.thick_at_gauge_um();
         assert!((r - 1.2).abs() < 0.01 || (r - 0.8).abs() < 0.01, "{r}");
@@ -197,6 +214,114 @@ fn drive_faults_trip_slow_and_cap_the_drum() {
     advance(&mut line, 64 * 4);
     assert_abs_diff_eq!(line.applied_setpoint(), 31.0, epsilon = 1e-9);
     assert!(line.speed() <= 31.0 + 1e-9);
+}
+
+/// A trip (or a disabled drive) holds the drum where it is, also mid-ramp; once running again it
+/// ramps from there. A speed cap below the drum's minimum holds it at the minimum, and the drive
+/// reports the setpoint it follows, not one it cannot have.
+#[test]
+fn a_drive_tripped_or_disabled_mid_ramp_holds_its_speed_and_a_cap_below_the_minimum_is_the_minimum() {
+    for stop in ["trip", "disable"] {
+        let mut line = SimLine::new(quiet()).unwrap();
+        line.command(LineCommand::Speed { m_per_min: 40.0 });
+        advance(&mut line, 12);
+        assert!(line.speed() > 30.5 && line.speed() < 39.0, "mid-ramp: {}", line.speed());
+        match stop {
+            "trip" => set(&mut line, |d| d.drive = DriveFault::Trip),
+            _ => line.command(LineCommand::Enable { on: false }),
+        }
+        let held = line.speed();
+        advance(&mut line, 64);
+        assert_eq!(line.speed(), held, "{stop}: the drum moved while stopped");
+        assert_eq!(line.applied_setpoint(), held, "{stop}");
+        match stop {
+            "trip" => set(&mut line, |d| d.drive = DriveFault::None),
+            _ => line.command(LineCommand::Enable { on: true }),
+        }
+        advance(&mut line, 1);
+        let rate = line.config().drive_rate_m_per_min_per_s * line.config().step_s();
+        assert_abs_diff_eq!(line.applied_setpoint(), held + rate, epsilon = 1e-9);
+        advance(&mut line, 64 * 8);
+        assert_abs_diff_eq!(line.speed(), 40.0, epsilon = 1e-6);
+    }
+    let mut line = SimLine::new(quiet()).unwrap();
+    let min = line.config().speed_min_m_per_min;
+    set(&mut line, |d| d.drive = DriveFault::SpeedLimit { max_m_per_min: min / 2.0 });
+    advance(&mut line, 64 * 20);
+    assert_abs_diff_eq!(line.applied_setpoint(), min, epsilon = 1e-9);
+    assert_abs_diff_eq!(line.speed(), min, epsilon = 1e-6);
+}
+
+/// Surging comes on without a step whenever it starts, and a change of its period keeps the
+/// throughput continuous.
+#[test]
+fn surging_starts_from_zero_phase_and_a_new_period_is_continuous() {
+    let mut line = SimLine::new(quiet()).unwrap();
+    // A quarter period in: a sine of the line's time would start at its crest.
+    advance(&mut line, 384);
+    let q0 = line.throughput_kg_per_h();
+    set(&mut line, |d| {
+        d.surge_amplitude_pct = 1.5;
+        d.surge_period_s = 360.0;
+    });
+    advance(&mut line, 1);
+    let q1 = line.throughput_kg_per_h();
+    assert!((q1 - q0).abs() < 1.0, "surging came on with a step of {} kg/h", q1 - q0);
+    assert!(q1 > q0, "it rises first: {q0} → {q1}");
+    advance(&mut line, 200);
+    let q2 = line.throughput_kg_per_h();
+    set(&mut line, |d| d.surge_period_s = 600.0);
+    advance(&mut line, 1);
+    assert!(
+        (line.throughput_kg_per_h() - q2).abs() < 1.0,
+        "a new period stepped: {q2} → {}",
+        line.throughput_kg_per_h()
+    );
+}
+
+/// Feeds one gauge's events to its channel as the runtime does; the verdict of each scan.
+fn judge(ch: &mut GaugeChannel, ev: &[LineEvent], g: GaugeId) -> Vec<Verdict> {
+    let mut out = Vec::new();
+    let mut quality = Vec::new();
+    for e in ev {
+        match *e {
+            LineEvent::Lane { gauge, lane, thickness_um, valid, .. } if gauge == g => {
+                ch.on_reading(lane, thickness_um, valid)
+            }
+            LineEvent::Scan { gauge, mean_um, valid_lanes, status, .. } if gauge == g => {
+                ch.on_scan(mean_um, valid_lanes, 64, status);
+                out.push(ch.take(&mut quality));
+            }
+            _ => {}
+        }
+    }
+    out
+}
+
+/// A gauge fault set or cleared mid-scan acts from the next scan: a scan is all live or all
+/// replayed, so a gauge frozen part-way is caught at its first replayed scan, and a dropout
+/// that ends part-way delivers no scan built on readings that were never sent.
+#[test]
+fn a_gauge_fault_set_or_cleared_mid_scan_acts_from_the_next_scan() {
+    let mut line = SimLine::new(SimConfig::default()).unwrap();
+    let mut ch = GaugeChannel::new(GaugeId::Thick, ScanChecks::around(1040.4));
+    let v = judge(&mut ch, &advance(&mut line, 64 + 10), GaugeId::Thick);
+    assert!(matches!(v[..], [Verdict::Good(_)]), "{v:?}");
+    set(&mut line, |d| d.thick_gauge = GaugeFault::Frozen);
+    // The scan under way finishes live; the next one is the last again and rejected at once.
+    let v = judge(&mut ch, &advance(&mut line, 54 + 64), GaugeId::Thick);
+    assert!(matches!(v[..], [Verdict::Good(_), Verdict::Rejected(Rejection::Frozen)]), "{v:?}");
+
+    let mut line = SimLine::new(SimConfig::default()).unwrap();
+    advance(&mut line, 64);
+    set(&mut line, |d| d.thick_gauge = GaugeFault::Dropout);
+    advance(&mut line, 64 + 20);
+    set(&mut line, |d| d.thick_gauge = GaugeFault::None);
+    let ev = advance(&mut line, 44 + 64);
+    let lanes = ev.iter().filter(|e| matches!(e, LineEvent::Lane { gauge: GaugeId::Thick, .. })).count();
+    let s = scans(&ev, GaugeId::Thick);
+    assert_eq!((lanes, s.len()), (64, 1), "only the next whole scan: {s:?}");
+    assert_eq!(s[0].1, 64);
 }
 
 #[test]

@@ -32,18 +32,26 @@ fn steady_state_matches_the_mass_balance() {
 
 /// Time from a throughput step at the drum until the gauge sees it.
 fn delay_s(speed: f64, gauge: GaugeId) -> f64 {
+    let step = Disturbances { throughput_pct: 10.0, ..Disturbances::default() };
+    delay_after(speed, Disturbances::default(), step, gauge)
+}
+
+/// Time from a change `base` → `change` (settled on `base` first) until the gauge sees it.
+fn delay_after(speed: f64, base: Disturbances, change: Disturbances, gauge: GaugeId) -> f64 {
     let cfg = SimConfig { speed_initial_m_per_min: speed, ..quiet() };
     let mut line = SimLine::new(cfg).unwrap();
+    line.set_disturbances(base).unwrap();
     let mut ev = Vec::new();
-    for _ in 0..100 {
+    for _ in 0..64 * 20 {
         line.advance(&mut ev);
     }
     let before = match gauge {
         GaugeId::Thick => line.thick_at_gauge_um(),
         GaugeId::Thin => line.thin_at_gauge_um(),
     };
-    line.set_disturbances(Disturbances { throughput_pct: 10.0, ..Disturbances::default() }).unwrap();
-    // The first slice cast with the new throughput is the one recorded at the end of the next step.
+    line.set_disturbances(change).unwrap();
+    // The first slice cast (or stretched) with the change is the one recorded at the end of the
+    // next step.
     let t0 = line.time_s() + line.config().step_s();
     loop {
         line.advance(&mut ev);
@@ -71,6 +79,24 @@ fn transport_delay_is_distance_over_speed() {
     }
 }
 
+/// A change of the MD ratio speeds up all the film after the stretcher at once: the first slice
+/// stretched anew reaches gauge 2 at the new speed, and so does sheet cast after it.
+#[test]
+fn a_stretch_ratio_change_moves_the_film_after_the_stretcher_at_its_new_speed() {
+    let step = quiet().step_s();
+    let stretched = Disturbances { md_stretch_pct: 10.0, ..Disturbances::default() };
+    for speed in [20.0, 30.0] {
+        let (v, md) = (speed / 60.0, 3.4 * 1.1);
+        let d = delay_after(speed, Disturbances::default(), stretched.clone(), GaugeId::Thin);
+        let want = 140.0 / (v * md);
+        assert!((d - want).abs() <= step + 1e-9, "stretch change at {speed} m/min: {d} s vs {want} s");
+        let thicker = Disturbances { throughput_pct: 10.0, ..stretched.clone() };
+        let d = delay_after(speed, stretched.clone(), thicker, GaugeId::Thin);
+        let want = 25.0 / v + 140.0 / (v * md);
+        assert!((d - want).abs() <= step + 1e-9, "throughput step at {speed} m/min: {d} s vs {want} s");
+    }
+}
+
 #[test]
 fn a_speed_change_conserves_mass() {
     let cfg = SimConfig { drive_rate_m_per_min_per_s: 0.5, ..quiet() };
@@ -81,7 +107,10 @@ fn a_speed_change_conserves_mass() {
     let h_before = line.thick_at_gauge_um() * 1e-6;
     line.command(LineCommand::Speed { m_per_min: 36.0 });
     let mut passed_kg = 0.0;
-    let n = 20_000;
+    // Long enough to settle (the ramp takes 12 s, the sheet 25 s to gauge 1), short enough that
+    // the mass in the 15 m before the gauge (≈ 4 kg less after the change) stands out: a delay
+    // that did not follow the speed would be off by most of a kilogram.
+    let n = 1_500;
     for _ in 0..n {
         line.advance(&mut ev);
         passed_kg += rho_w * line.thick_at_gauge_um() * 1e-6 * (line.speed() / 60.0) * dt;
@@ -91,7 +120,7 @@ fn a_speed_change_conserves_mass() {
     // Mass cast = mass past gauge 1 + growth of the mass between drum and gauge 1.
     let in_segment_change = rho_w * 15.0 * (h_after - h_before);
     let err = (cast_kg - (passed_kg + in_segment_change)).abs();
-    assert!(err < 1e-3 * cast_kg, "mass balance off by {err} kg of {cast_kg} kg");
+    assert!(err < 0.05, "mass balance off by {err} kg of {cast_kg} kg");
     assert_abs_diff_eq!(line.speed(), 36.0, epsilon = 1e-6);
     assert_abs_diff_eq!(h_after / h_before, 30.0 / 36.0, epsilon = 1e-9);
 }
