@@ -356,6 +356,11 @@ pub fn write_report(w: &mut impl Write, r: &RunReport) -> std::io::Result<()> {
     writeln!(w, "KPIs from t = {:.0} s (end of commissioning):", r.kpi_from_s)?;
     writeln!(w, "  {:<10} {:>10} {:>9} {:>12} {:>9} {:>9}", "", "within±1%", "2σ %", "IAE µm·s", "max %", "mean %")?;
     for (name, k) in [("thin film", &r.thin), ("thick", &r.thick)] {
+        if k.samples == 0 {
+            // Nothing measured is not a perfect film.
+            writeln!(w, "  {name:<10} {:>10} {:>9} {:>12} {:>9} {:>9}  (no samples)", "—", "—", "—", "—", "—")?;
+            continue;
+        }
         writeln!(
             w,
             "  {:<10} {:>9.2}% {:>9.3} {:>12.0} {:>9.3} {:>9.3}",
@@ -414,16 +419,16 @@ fn write_side_by_side(w: &mut impl Write, name: &str, rs: &[&RunReport]) -> std:
     writeln!(w)?;
     type Cell = fn(&RunReport) -> String;
     let rows: [(&str, Cell); 15] = [
-        ("thin within ±1 %", |r| format!("{:.2} %", 100.0 * r.thin.within_1pct)),
-        ("thin 2σ %", |r| format!("{:.3}", r.thin.two_sigma_pct)),
+        ("thin within ±1 %", |r| kpi_cell(&r.thin, |k| format!("{:.2} %", 100.0 * k.within_1pct))),
+        ("thin 2σ %", |r| kpi_cell(&r.thin, |k| format!("{:.3}", k.two_sigma_pct))),
         ("thin 2σ at MV bound %", |r| mv_cell(&r.thin, |m| format!("{:.3}", m.two_sigma_pct))),
         ("thin Harris index", |r| mv_cell(&r.thin, |m| format!("{:.2}", m.harris))),
-        ("thin IAE µm·s", |r| format!("{:.0}", r.thin.iae)),
-        ("thin worst %", |r| format!("{:.3}", r.thin.max_dev_pct)),
-        ("thin mean error %", |r| format!("{:.3}", r.thin.mean_err_pct)),
-        ("thick within ±1 %", |r| format!("{:.2} %", 100.0 * r.thick.within_1pct)),
-        ("thick 2σ %", |r| format!("{:.3}", r.thick.two_sigma_pct)),
-        ("thick IAE µm·s", |r| format!("{:.0}", r.thick.iae)),
+        ("thin IAE µm·s", |r| kpi_cell(&r.thin, |k| format!("{:.0}", k.iae))),
+        ("thin worst %", |r| kpi_cell(&r.thin, |k| format!("{:.3}", k.max_dev_pct))),
+        ("thin mean error %", |r| kpi_cell(&r.thin, |k| format!("{:.3}", k.mean_err_pct))),
+        ("thick within ±1 %", |r| kpi_cell(&r.thick, |k| format!("{:.2} %", 100.0 * k.within_1pct))),
+        ("thick 2σ %", |r| kpi_cell(&r.thick, |k| format!("{:.3}", k.two_sigma_pct))),
+        ("thick IAE µm·s", |r| kpi_cell(&r.thick, |k| format!("{:.0}", k.iae))),
         ("thick Harris index", |r| mv_cell(&r.thick, |m| format!("{:.2}", m.harris))),
         ("speed travel m/min", |r| format!("{:.2}", r.actuator_travel_m_per_min)),
         ("worst recovery", |r| worst_recovery(r)),
@@ -438,6 +443,16 @@ fn write_side_by_side(w: &mut impl Write, name: &str, rs: &[&RunReport]) -> std:
         writeln!(w)?;
     }
     Ok(())
+}
+
+/// A KPI of a window with samples; "—" for one without (not a perfect 0).
+fn kpi_cell(k: &LoopKpi, f: fn(&LoopKpi) -> String) -> String {
+    if k.samples == 0 { "—".into() } else { f(k) }
+}
+
+/// CGPC's thin IAE over the PI cascade's, when both windows have samples and PI's IAE is > 0.
+fn iae_ratio(c: &RunReport, p: &RunReport) -> Option<f64> {
+    (c.thin.samples > 0 && p.thin.samples > 0 && p.thin.iae > 0.0).then(|| c.thin.iae / p.thin.iae)
 }
 
 fn mv_cell(k: &LoopKpi, f: fn(&MvBenchmark) -> String) -> String {
@@ -472,7 +487,7 @@ pub fn write_sweep(w: &mut impl Write, sweeps: &[(String, Vec<Vec<RunReport>>)])
         let ratios: Vec<(u64, f64)> = runs
             .iter()
             .filter_map(|rs| match (rs.first(), rs.get(1)) {
-                (Some(c), Some(p)) if p.thin.iae > 0.0 => Some((c.seed, c.thin.iae / p.thin.iae)),
+                (Some(c), Some(p)) => iae_ratio(c, p).map(|r| (c.seed, r)),
                 _ => None,
             })
             .collect();
@@ -503,10 +518,12 @@ pub fn write_summary(w: &mut impl Write, all: &[(String, Vec<RunReport>)]) -> st
     )?;
     writeln!(w, "|---|---|---|---|---|---|---|")?;
     for (file, rs) in all {
-        let within: Vec<String> = rs.iter().map(|r| format!("{:.2}", 100.0 * r.thin.within_1pct)).collect();
-        let iae: Vec<String> = rs.iter().map(|r| format!("{:.0}", r.thin.iae)).collect();
+        let within: Vec<String> =
+            rs.iter().map(|r| kpi_cell(&r.thin, |k| format!("{:.2}", 100.0 * k.within_1pct))).collect();
+        let iae: Vec<String> = rs.iter().map(|r| kpi_cell(&r.thin, |k| format!("{:.0}", k.iae))).collect();
+        // Three decimals: the aim is 0.7, and 0.704 must not read as met.
         let ratio = match (rs.first(), rs.get(1)) {
-            (Some(c), Some(p)) if p.thin.iae > 0.0 => format!("{:.2}", c.thin.iae / p.thin.iae),
+            (Some(c), Some(p)) => iae_ratio(c, p).map_or("—".into(), |r| format!("{r:.3}")),
             _ => "—".into(),
         };
         let (rec, over) = rs.first().map_or(("—".into(), 0.0), |c| {

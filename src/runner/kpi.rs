@@ -113,7 +113,10 @@ pub struct Recovery {
     pub judged: bool,
     /// Worst deviation until the next event (% of setpoint).
     pub max_dev_pct: f64,
-    /// Swing past the setpoint against the first deviation (% of setpoint): windup shows here.
+    /// Swing past the setpoint against the first deviation (% of setpoint) while the film
+    /// recovers: until one transport delay (`reach_s` of the event) and the hold time after it
+    /// came back into the band for good, so windup shows here and a later, unrelated swing
+    /// (surging's other half-wave, drift) does not.
     pub overshoot_pct: f64,
 }
 
@@ -182,7 +185,10 @@ impl RecoveryTracker {
         if o.first_sign == 0.0 && e_pct.abs() > band {
             o.first_sign = e_pct.signum();
         }
-        if o.first_sign != 0.0 {
+        // A move the controller makes as the film comes back shows a transport delay later;
+        // past that and the hold, the recovery is over.
+        let settled = o.recovered_at.is_some_and(|r| t_s > r + self.hold_s + o.reach_s + 1e-9);
+        if o.first_sign != 0.0 && !settled {
             o.overshoot = o.overshoot.max(-o.first_sign * e_pct);
         }
         if e_pct.abs() > band {
@@ -203,7 +209,10 @@ impl RecoveryTracker {
             // Recovered (or never left) is only known once the window covered the reach and the
             // hold; a recovery seen within it counts whatever the window.
             let long_enough = o.last_t - o.at_s >= o.reach_s + self.hold_s - 1e-9;
-            let judged = o.recovered_at.is_some() || long_enough;
+            // Back in the band but not yet for the hold time when the window closed: not seen
+            // to the end either.
+            let holding = o.left && o.in_band_since.is_some_and(|since| o.last_t - since < self.hold_s - 1e-9);
+            let judged = o.recovered_at.is_some() || (long_enough && !holding);
             let recovery_s = match (o.left, judged) {
                 (true, _) => o.recovered_at.map(|since| since - o.at_s),
                 (false, true) => Some(0.0),
@@ -276,5 +285,39 @@ mod tests {
         assert_eq!(done[0].max_dev_pct, 2.0);
         assert_eq!(done[0].overshoot_pct, 0.6, "first out above, then 0.6 % below");
         assert_eq!((done[1].recovery_s, done[1].judged), (None, false), "15 s of a 90 s window seen");
+    }
+
+    /// The overshoot is the swing while the film recovers (up to reach + hold after it is back
+    /// for good), not a swing an hour later.
+    #[test]
+    fn the_overshoot_ends_with_the_recovery() {
+        let mut r = RecoveryTracker::new(1.0, 60.0);
+        r.event("step".into(), 0.0, 30.0);
+        for (k, e) in [1.5, 0.3, -0.4, 0.1, 0.0, 0.1, 0.0, 0.0].iter().enumerate() {
+            r.sample(15.0 * (k + 1) as f64, *e);
+        }
+        r.sample(3600.0, -0.8);
+        let done = r.finish();
+        assert_eq!(done[0].recovery_s, Some(30.0));
+        assert_eq!(done[0].overshoot_pct, 0.4, "{:?}", done[0]);
+    }
+
+    /// Back in the band, but not yet for the hold time, when the next event comes: too soon to
+    /// judge, not "not recovered". Still out of the band after a window long enough: not
+    /// recovered.
+    #[test]
+    fn a_recovery_the_next_event_cuts_short_is_not_judged() {
+        let mut r = RecoveryTracker::new(1.0, 60.0);
+        r.event("a".into(), 0.0, 30.0);
+        for (t, e) in [(15.0, 0.2), (30.0, 1.5), (45.0, 1.4), (60.0, 0.5), (75.0, 0.3), (90.0, 0.2)] {
+            r.sample(t, e);
+        }
+        r.event("b".into(), 105.0, 30.0);
+        for k in 0..8 {
+            r.sample(105.0 + 15.0 * k as f64, 1.5);
+        }
+        let done = r.finish();
+        assert_eq!((done[0].recovery_s, done[0].judged), (None, false), "{:?}", done[0]);
+        assert_eq!((done[1].recovery_s, done[1].judged), (None, true), "{:?}", done[1]);
     }
 }

@@ -150,7 +150,8 @@ pub struct RunReport {
     pub seed: u64,
     /// Controller.
     pub controller: ControllerKind,
-    /// When the KPIs start (s): end of commissioning.
+    /// When the KPIs start (s): the end of commissioning, later if the commissioning could not
+    /// start on time (its modes refused) and ended late.
     pub kpi_from_s: f64,
     /// Thin-film KPIs. Their minimum-variance benchmark takes the delay of the inner (or the
     /// single loop's) model: for a cascade that is the drum → gauge 1 delay, the shortest path
@@ -247,6 +248,14 @@ struct Operator {
     prbs_outer: SampledPrbs,
     prbs_single: Prbs,
     models: Option<IdentifiedModels>,
+    /// The first tick that may act, and when the automatic start closed the first loop: a
+    /// start later than that shortens step 1 (or the single loop's identification).
+    first_tick_s: Option<f64>,
+    started_s: Option<f64>,
+    /// When step 2 closed the cascade.
+    step2_started_s: Option<f64>,
+    /// When the commissioning ended (the KPIs start).
+    run_s: Option<f64>,
 }
 
 impl Operator {
@@ -256,10 +265,29 @@ impl Operator {
         self.started && (self.kind == ControllerKind::Gpc || self.step2_started)
     }
 
+    /// A commissioning step, `planned_s` long, that ends now (`t`) having run closed since
+    /// `from_s` only (its loops' modes were refused at first): warned, with what it got, for
+    /// the model is identified from less.
+    fn shortened(&self, what: &str, from_s: Option<f64>, planned_s: f64, t: f64) -> Option<String> {
+        let planned = planned_s;
+        let got = from_s.map_or(0.0, |f| t - f);
+        // One sample's slack: a step ends on the tick at its boundary.
+        let sample = self.first_tick_s.unwrap_or(0.0).max(1e-6);
+        (got < planned - 0.5 * sample).then(|| {
+            format!(
+                "commissioning shortened: {what} ran closed for {:.1} min of the {:.1} it would have (its modes \
+                 were refused at first; see the log): its model is identified from that much closed-loop data",
+                got / 60.0,
+                planned / 60.0
+            )
+        })
+    }
+
     fn before_tick(&mut self, t: f64, ticks: u64, st: &mut Station, log: &mut Vec<LogEntry>) {
         if ticks == 0 {
             return; // the first sample only measures
         }
+        let first_tick = *self.first_tick_s.get_or_insert(t);
         // Line time is a count of simulator steps: a tick meant to land on a commissioning
         // boundary (a whole number of samples, `Scenario::from_toml`) may come out a rounding
         // error short of it.
@@ -293,6 +321,7 @@ impl Operator {
                     match c.set_mode(LoopId::Inner, Mode::Auto) {
                         Ok(_) => {
                             self.started = true;
+                            self.started_s = Some(t);
                             note(false, "inner loop AUTO".into());
                         }
                         Err(e) => note(false, format!("inner AUTO refused: {e}")),
@@ -322,6 +351,10 @@ impl Operator {
                 }
                 if self.phase == Phase::Step1 && t >= step1_end {
                     let _ = c.set_setpoint(LoopId::Inner, self.thick_sp);
+                    let planned = step1_end - first_tick;
+                    if let Some(w) = self.shortened("step 1 (the inner loop)", self.started_s, planned, t) {
+                        note(true, w);
+                    }
                     self.phase = Phase::Step2;
                 }
                 if self.phase == Phase::Step1 {
@@ -336,6 +369,7 @@ impl Operator {
                     match r {
                         Ok(_) => {
                             self.step2_started = true;
+                            self.step2_started_s = Some(t);
                             note(false, "cascade closed: inner CAS, outer AUTO".into());
                         }
                         Err(e) => note(false, format!("closing the cascade refused: {e}")),
@@ -343,6 +377,11 @@ impl Operator {
                 }
                 if self.phase == Phase::Step2 {
                     if t >= end {
+                        let planned = end - step1_end;
+                        if let Some(w) = self.shortened("step 2 (the outer loop)", self.step2_started_s, planned, t) {
+                            note(true, w);
+                        }
+                        self.run_s = Some(t);
                         let _ = c.set_setpoint(LoopId::Outer, self.thin_sp);
                         self.models = Some(IdentifiedModels {
                             inner: spec(c.gpc(LoopId::Inner).model()),
@@ -381,6 +420,7 @@ impl Operator {
                     match s.set_mode(Mode::Auto) {
                         Ok(()) => {
                             self.started = true;
+                            self.started_s = Some(t);
                             note(false, "single loop AUTO".into());
                         }
                         Err(e) => note(false, format!("single loop AUTO refused: {e}")),
@@ -399,6 +439,11 @@ impl Operator {
                     );
                 }
                 if t >= end {
+                    let planned = end - first_tick;
+                    if let Some(w) = self.shortened("the single loop's identification", self.started_s, planned, t) {
+                        note(true, w);
+                    }
+                    self.run_s = Some(t);
                     let _ = s.set_setpoint(self.thin_sp);
                     self.models = Some(IdentifiedModels { inner: spec(s.gpc().model()), outer: None });
                     self.phase = Phase::Run;
@@ -471,6 +516,10 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
         prbs_outer: SampledPrbs::new(scenario.seed ^ 0x2222, 2),
         prbs_single: Prbs::new(scenario.seed ^ 0x2222, 12),
         models: None,
+        first_tick_s: None,
+        started_s: None,
+        step2_started_s: None,
+        run_s: None,
     };
     if let Controller::Single(s) = station.controller_mut() {
         let _ = s.set_setpoint(op.thin_sp);
@@ -658,7 +707,7 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
         scenario: scenario.name.clone(),
         seed: scenario.seed,
         controller: kind,
-        kpi_from_s: kpi_from,
+        kpi_from_s: op.run_s.map_or(kpi_from, |r| r.max(kpi_from)),
         thin: thin_acc.finish(mv_delay),
         thick: thick_acc.finish(thick_delay),
         recovery: thin_recovery.finish(),

@@ -377,6 +377,45 @@ fn compare_all_runs_a_library_into_one_table() {
     assert_eq!(out.status.code(), Some(2));
 }
 
+/// A run whose KPI window is empty (the drive tripped for good before the commissioning could
+/// start) shows no numbers for it, not a perfect film; the summary's IAE ratio has three
+/// decimals, so a ratio just above the 0.7 aim cannot print as 0.70.
+#[test]
+fn an_empty_kpi_window_shows_no_numbers_and_the_iae_ratio_has_three_decimals() {
+    let dir = tempdir();
+    let text = r#"
+name = "tripped for good"
+duration = "2h"
+seed = 3
+[commissioning]
+mode = "auto"
+step1 = "30min"
+step2 = "30min"
+[[events]]
+at = "0s"
+kind = "drive_fault"
+fault = { kind = "trip" }
+"#;
+    let tripped = dir.join("tripped.toml");
+    std::fs::write(&tripped, text).unwrap();
+    let out = filmline(&["simulate", "--scenario", tripped.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let report = String::from_utf8_lossy(&out.stdout);
+    let rows: Vec<&str> =
+        report.lines().filter(|l| l.starts_with("  thin film ") || l.starts_with("  thick ")).collect();
+    assert!(rows.len() >= 2 && rows[..2].iter().all(|l| l.contains("(no samples)") && !l.contains('%')), "{report}");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("did not complete"));
+    std::fs::copy(scenario_path("nominal.toml"), dir.join("nominal.toml")).unwrap();
+    let out = filmline(&["compare", "--all", "--dir", dir.to_str().unwrap(), "--duration", "2h"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let table = String::from_utf8_lossy(&out.stdout);
+    let row = |f: &str| table.lines().find(|l| l.starts_with(&format!("| {f} "))).unwrap().to_string();
+    let cells = |f: &str| row(f).split(" | ").map(str::to_string).collect::<Vec<_>>();
+    assert_eq!(cells("tripped.toml")[1..4], ["— / — / —", "— / — / —", "—"], "{table}");
+    let ratio = &cells("nominal.toml")[3];
+    assert!(ratio.len() == 5 && ratio.parse::<f64>().is_ok(), "{ratio:?} in {table}");
+}
+
 fn tempdir() -> std::path::PathBuf {
     use std::sync::atomic::{AtomicU32, Ordering};
     static N: AtomicU32 = AtomicU32::new(0);

@@ -392,6 +392,51 @@ duration = "1min"
     assert!(r.warnings.is_empty(), "{:?}", r.warnings);
 }
 
+/// A fault from the start that refuses the loops' modes delays the automatic commissioning: the
+/// steps it shortens (a drive trip: both steps pass before the drive is back) are warned,
+/// and the KPIs start when the commissioning really ended, not when it was planned to.
+#[test]
+fn a_commissioning_the_line_delays_is_warned_and_the_kpis_start_when_it_ended() {
+    let text = |fault: &str, lasting: &str| {
+        format!(
+            r#"
+name = "a fault at the start"
+duration = "3h"
+seed = 4
+[commissioning]
+mode = "auto"
+step1 = "30min"
+step2 = "30min"
+[[events]]
+at = "0s"
+{fault}
+duration = "{lasting}"
+"#
+        )
+    };
+    let shortened = |r: &filmline::runner::RunReport| -> Vec<String> {
+        r.warnings.iter().filter(|w| w.text.starts_with("commissioning shortened")).map(|w| w.text.clone()).collect()
+    };
+    let s =
+        Scenario::from_toml(&text("kind = \"drive_fault\"\nfault = { kind = \"trip\" }", "70min"), &base()).unwrap();
+    for kind in [ControllerKind::Cgpc, ControllerKind::Gpc] {
+        let out = go(&s, kind, None, true);
+        let first_run = out.rows.iter().find(|r| r.phase == Phase::Run).unwrap().t_s;
+        assert!(first_run > 4200.0 - 1e-6, "{kind:?}: commissioning ended at {first_run} s");
+        assert!((out.report.kpi_from_s - first_run).abs() < 1e-6, "{kind:?}: {}", out.report.kpi_from_s);
+        let w = shortened(&out.report);
+        let want = if kind == ControllerKind::Gpc { 1 } else { 2 };
+        assert_eq!(w.len(), want, "{kind:?}: {:?}", out.report.warnings);
+    }
+    // Gauge 2 off the sheet through step 2: step 1 runs in full, the cascade closes late.
+    let off_sheet = "kind = \"gauge_fault\"\ngauge = \"thin\"\nfault = { kind = \"off_sheet\" }";
+    let s = Scenario::from_toml(&text(off_sheet, "45min"), &base()).unwrap();
+    let r = go(&s, ControllerKind::Cgpc, None, false).report;
+    let w = shortened(&r);
+    assert!(w.len() == 1 && w[0].contains("step 2"), "{:?}", r.warnings);
+    assert_eq!(r.kpi_from_s, 3600.0);
+}
+
 /// An event after the run's last sample, or a run no longer than the commissioning plus one
 /// sample, is refused when the scenario loads, naming the key.
 #[test]
