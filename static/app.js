@@ -26,6 +26,11 @@ const S = {
   statusPromise: null, // the status fetch in flight
   statusNext: null,    // the one queued after it
   lastSampleAt: 0,     // performance.now() of the last sample (or snapshot): the freshness watchdog
+  lastSampleT: null,   // line time (t_ms) of the newest sample (or snapshot) on this socket
+  statusAskedAt: null, // performance.now() of the oldest status fetch not yet answered: the other watchdog
+  statusLagMs: 0,      // how far (line ms) the last status was behind the newest sample when it was asked
+  busy: new Set(),     // buttons whose request is in flight: they stay disabled, a reconnect too
+  acking: new Set(),   // alarms whose acknowledgement is in flight (their rows are redrawn meanwhile)
   wsNote: null,        // why the socket is being closed, for the banner
   alarmsKey: "",
 };
@@ -59,14 +64,64 @@ function haveSnap(msgSel) {
 /// An API error with the field it names, as the server said it.
 const errorText = (e) => (e.field ? `${e.field}: ${e.message}` : e.message);
 
-async function api(method, path, body) {
-  const opts = { method, credentials: "same-origin", headers: {} };
+/// Shows an error in `msgEl` with the field it names, and marks the input at fault
+/// aria-invalid: the one a check in the page refused (`e.input`), or the one `fields` maps the
+/// server's field to (API name → input). `clearInvalid` takes the marks off at the next submit.
+function showError(msgEl, e, fields = {}) {
+  msgEl.textContent = errorText(e);
+  const input = e.input || (e.field && Object.hasOwn(fields, e.field) ? fields[e.field] : null);
+  if (input) input.setAttribute("aria-invalid", "true");
+}
+
+function clearInvalid(fields) {
+  for (const el of Object.values(fields)) if (el) el.removeAttribute("aria-invalid");
+}
+
+/// An error about one input of the page's own (a blank, not a number).
+function inputError(input, message) {
+  const e = new Error(message);
+  e.input = input;
+  return e;
+}
+
+/// Runs `fn` (a request) with `btn` disabled, so a second click cannot send it twice; the
+/// button comes back after it, unless the connection is down (for those a drop blocks).
+async function whileBusy(btn, fn) {
+  S.busy.add(btn);
+  btn.disabled = true;
+  try {
+    return await fn();
+  } finally {
+    S.busy.delete(btn);
+    btn.disabled = btn.closest("main") ? !S.connected : false;
+  }
+}
+
+/// How long a request may take before the page gives up on it (ms): the status is polled every
+/// second, and one that does not come within 5 s counts as lost (the watchdog in startApp).
+const STATUS_TIMEOUT_MS = 5000;
+const API_TIMEOUT_MS = 15000;
+
+async function api(method, path, body, timeoutMs = API_TIMEOUT_MS) {
+  const ctl = new AbortController();
+  const timer = setTimeout(() => ctl.abort(), timeoutMs);
+  const opts = { method, credentials: "same-origin", headers: {}, signal: ctl.signal };
   if (body !== undefined) {
     opts.headers["content-type"] = "application/json";
     opts.body = JSON.stringify(body);
   }
-  const r = await fetch(path, opts);
-  const text = await r.text();
+  let r, text;
+  try {
+    r = await fetch(path, opts);
+    text = await r.text();
+  } catch (e) {
+    if (!ctl.signal.aborted) throw e;
+    // A request that changes something may still have been carried out.
+    throw new Error(`no answer from the server within ${timeoutMs / 1000} s` +
+      (method === "GET" ? "" : " (it may still have been carried out: check before trying again)"));
+  } finally {
+    clearTimeout(timer);
+  }
   let data = null;
   try { data = text ? JSON.parse(text) : null; } catch (_) { data = text; }
   if (!r.ok) throw new ApiError(r.status, data);
@@ -93,6 +148,7 @@ function showLogin() {
   $("#grades-table tbody").innerHTML = "";
   $("#grade-select").innerHTML = "";
   $("#grade-msg").textContent = "";
+  $("#ov-drive-msg").textContent = "";
   clearIdentified();
   $("#app-view").hidden = true;
   $("#login-view").hidden = false;
@@ -102,13 +158,15 @@ function showLogin() {
 $("#login-form").addEventListener("submit", async (ev) => {
   ev.preventDefault();
   $("#login-error").textContent = "";
+  const fields = { username: $("#login-user"), password: $("#login-pass") };
+  clearInvalid(fields);
   try {
     await api("POST", "/api/v1/auth/login", { username: $("#login-user").value, password: $("#login-pass").value });
     $("#login-pass").value = "";
     S.me = await api("GET", "/api/v1/auth/me");
     startApp();
   } catch (e) {
-    $("#login-error").textContent = e.message;
+    showError($("#login-error"), e, fields);
   }
 });
 
@@ -145,11 +203,23 @@ function startApp() {
     if (!S.connected) return;
     // A connection that stays open but brings nothing (half-open TCP after a network change, a
     // control task that stopped) is lost all the same: no sample for three periods (or 5 s).
+    // So is one whose status (the faceplates, modes and alarms) cannot be read: a status asked
+    // for and not had within 5 s (failing or hung), or one that was already three periods
+    // (or 5 s) behind the samples when it was asked for. Periods and lags in real time.
     const period = S.snap && S.snap.timing ? S.snap.timing.period_s * 1000 : 15000;
-    const quiet = performance.now() - S.lastSampleAt;
-    if (quiet > Math.max(3 * period, 5000) && S.ws) {
+    const limit = Math.max(3 * period, 5000);
+    const speedup = S.snap && S.snap.speedup > 0 ? S.snap.speedup : 1;
+    const now = performance.now();
+    const quiet = now - S.lastSampleAt;
+    const unread = S.statusAskedAt === null ? 0 : now - S.statusAskedAt;
+    const lag = S.statusLagMs / speedup;
+    const why = quiet > limit ? `no data from the server for ${Math.round(quiet / 1000)} s`
+      : unread > STATUS_TIMEOUT_MS ? `no status from the server for ${Math.round(unread / 1000)} s`
+      : lag > limit ? `the status is ${Math.round(lag / 1000)} s behind the live data`
+      : null;
+    if (why && S.ws) {
       const ws = S.ws;
-      S.wsNote = `no data from the server for ${Math.round(quiet / 1000)} s`;
+      S.wsNote = why;
       ws.close();
       if (ws.onclose) ws.onclose();
       return;
@@ -181,9 +251,14 @@ function setConnected(on, note) {
   for (const el of $$("main button, main input, main select, #alarm-table button")) {
     // Trends and the report only read (but a note is written).
     if ((el.closest("#tab-trends") && !el.id.startsWith("note-")) || el.closest("#tab-report") || ["ev-kind", "ev-refresh", "tun-loop", "wiz-inner-tune", "wiz-outer-tune"].includes(el.id)) continue;
-    el.disabled = !on;
-    if (!on && el.tagName === "INPUT") el.value = "";
+    // A button whose request is still in flight stays off (an identification over a reconnect);
+    // "Put into the form" has nothing to put before an identification answered.
+    el.disabled = !on || S.busy.has(el) || (el.id === "mdl-id-use" && !S.identified);
+    if (!on && el.tagName === "INPUT") { el.value = ""; el.removeAttribute("aria-invalid"); }
   }
+  // The alarm rows are drawn afresh (an ack in flight keeps its button off).
+  S.alarmsKey = "";
+  renderDriveReset();
   if (on) render();
 }
 
@@ -191,6 +266,9 @@ function connect() {
   if (S.ws) { S.ws.onclose = null; try { S.ws.close(); } catch (_) {} }
   const ws = new WebSocket(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/api/v1/ws`);
   S.ws = ws;
+  // Line time of another server (one restarted) says nothing about this one's status.
+  S.lastSampleT = null;
+  S.statusLagMs = 0;
   ws.onmessage = (m) => {
     let msg;
     try { msg = JSON.parse(m.data); } catch (_) { return; }
@@ -200,6 +278,7 @@ function connect() {
       // rather than staying half up.
       S.snap = null;
       S.lastSampleAt = performance.now();
+      S.lastSampleT = msg.t_ms;
       refreshStatus().then((ok) => {
         if (S.ws !== ws) return;
         if (!ok) {
@@ -217,6 +296,7 @@ function connect() {
       });
     } else if (msg.type === "sample") {
       S.lastSampleAt = performance.now();
+      S.lastSampleT = msg.t_ms;
       // The back-off starts again only once data flows (a server whose control task stopped
       // answers the status but sends no sample: its reconnects back off).
       S.backoff = 1000;
@@ -274,9 +354,15 @@ function refreshStatus() {
 }
 
 function fetchStatus() {
+  // What the status must have caught up with: the newest sample already here (it is sent before
+  // the status is published, and samples come by another way, so the two are compared as asked).
+  const ws = S.ws, sampleT = S.lastSampleT;
+  if (S.statusAskedAt === null) S.statusAskedAt = performance.now();
   const p = (async () => {
     try {
-      const s = await api("GET", "/api/v1/status");
+      const s = await api("GET", "/api/v1/status", undefined, STATUS_TIMEOUT_MS);
+      S.statusAskedAt = null;
+      if (S.ws === ws) S.statusLagMs = sampleT === null ? 0 : Math.max(0, sampleT - s.t_ms);
       if (!S.snap || s.tick >= S.snap.tick || s.t_ms < S.snap.t_ms) S.snap = s;
       render();
       return true;
@@ -319,6 +405,7 @@ function renderOverview(s) {
   $("#ov-applied").textContent = fmt(l.applied_m_per_min, 2);
   $("#ov-drive").textContent = l.ready ? "drive ready" : `drive NOT READY${l.silent ? " (silent: no status)" : l.fault ? " (fault " + l.fault + ")" : ""}`;
   $("#ov-drive").className = l.ready ? "muted" : "alarm sev-high";
+  renderDriveReset();
   const thick = $("#ov-thick"); thick.textContent = fmt(i.pv, 1); thick.className = qClass(i.pv_quality);
   const thin = $("#ov-thin"); thin.textContent = fmt(o.pv, 2); thin.className = qClass(o.pv_quality);
   $("#ov-thick-sp").textContent = fmt(i.working_sp, 1);
@@ -328,9 +415,42 @@ function renderOverview(s) {
   $("#ov-q").textContent = fmt(l.throughput_kg_per_h, 0);
 }
 
+/// "Reset drive…": for an operator, while connected, when the drive reports itself not ready
+/// (tripped, faulted or silent); off while its request is in flight.
+function renderDriveReset() {
+  const b = $("#ov-drive-reset");
+  const l = S.snap && S.snap.line;
+  b.hidden = !(S.connected && l && !l.ready && roleAtLeast("operator"));
+  b.disabled = !S.connected || S.busy.has(b);
+}
+
+/// The drive's state as the indicator says it.
+const driveState = (l) => (l.silent ? "silent: no status" : l.fault ? `fault ${l.fault}` : "not ready");
+
+$("#ov-drive-reset").addEventListener("click", async () => {
+  const b = $("#ov-drive-reset"), msg = $("#ov-drive-msg");
+  msg.textContent = "";
+  if (!S.connected || S.busy.has(b)) return;
+  // From the drive's state now: it may have come back by itself.
+  if (!(await refreshStatus()) || !S.snap) { msg.textContent = "the status could not be read; try again"; return; }
+  const l = S.snap.line;
+  if (l.ready) { msg.textContent = "the drive is ready: nothing to reset"; return; }
+  if (!(await confirmChange(`Reset the cast-drum drive (${driveState(l)}): an Enable edge to the drive. ` +
+    "The loops stay in MAN until an operator switches them back.")) || !S.connected) return;
+  let sent = false;
+  await whileBusy(b, async () => {
+    // The edge takes Enable away for a moment: not sent to a drive that has come back meanwhile.
+    if (!(await refreshStatus()) || !S.snap) { msg.textContent = "the status could not be read; try again"; return; }
+    if (S.snap.line.ready) { msg.textContent = "the drive reported ready meanwhile: not reset"; return; }
+    try { await api("POST", "/api/v1/line/drive-reset"); sent = true; } catch (e) { showError(msg, e); }
+  });
+  renderDriveReset();
+  if (sent) await refreshStatus();
+});
+
 const LOOP_TEXT = {
-  outer: { title: "Outer loop · thin film", pv: "µm", out: "µm (thick-sheet SP)", spStep: 0.01 },
-  inner: { title: "Inner loop · thick sheet", pv: "µm", out: "m/min (drum speed)", spStep: 0.1 },
+  outer: { title: "Outer loop · thin film", pv: "µm", out: "µm (thick-sheet SP)", outUnit: "µm", spStep: 0.01 },
+  inner: { title: "Inner loop · thick sheet", pv: "µm", out: "m/min (drum speed)", outUnit: "m/min", spStep: 0.1 },
 };
 
 function renderFaceplate(id, s) {
@@ -342,10 +462,10 @@ function renderFaceplate(id, s) {
   const set = (k, v, cls) => { const x = el.querySelector(`[data-k="${k}"]`); x.textContent = v; if (cls !== undefined) x.className = "v " + cls; };
   set("pv", `${fmt(l.pv, id === "outer" ? 3 : 1)} ${t.pv}`, qClass(l.pv_quality));
   set("quality", `${l.pv_quality}${l.pv_rejection ? " — " + l.pv_rejection : ""}${age !== null ? ` · ${fmt(age, 0)} s old` : ""}`, qClass(l.pv_quality));
-  set("sp", `${fmt(l.sp, 3)}${l.ramp ? ` → ${fmt(l.ramp.target, 3)} at ${fmt(l.ramp.rate_per_min, 3)} ${t.pv}/min` : ""} (${l.sp_min} … ${l.sp_max})`);
-  set("wsp", fmt(l.working_sp, 3));
+  set("sp", `${fmt(l.sp, 3)} ${t.pv}${l.ramp ? ` → ${fmt(l.ramp.target, 3)} at ${fmt(l.ramp.rate_per_min, 3)} ${t.pv}/min` : ""} (${l.sp_min} … ${l.sp_max} ${t.pv})`);
+  set("wsp", `${fmt(l.working_sp, 3)} ${t.pv}`);
   set("out", `${fmt(l.out, 3)} ${t.out}${l.saturated !== "none" ? " — saturated " + l.saturated : ""}`, l.saturated !== "none" ? "sev-medium" : "");
-  set("limits", `out ${fmt(l.out_min, 1)} … ${fmt(l.out_max, 1)}, rate ${fmt(l.out_rate_max, 2)}/sample`);
+  set("limits", `out ${fmt(l.out_min, 1)} … ${fmt(l.out_max, 1)} ${t.outUnit}, rate ${fmt(l.out_rate_max, 2)} ${t.outUnit}/sample`);
   set("model", `gain ${fmt(l.model.gain, 3)} · ${l.model.source} · ${l.model.identification ? "RLS on" : "RLS frozen"}`);
   set("perf", perfText(l));
   el.querySelector('[data-k="mode"]').textContent = l.mode;
@@ -395,12 +515,12 @@ function buildFaceplate(el, id) {
       <button type="button" data-mode="CAS">CAS</button>
     </div>
     <div class="row" data-k="sp-row">
-      <label>new setpoint <input type="number" step="${t.spStep}" data-k="sp-in"></label>
+      <label>new setpoint <input type="number" step="${t.spStep}" data-k="sp-in"> ${t.pv}</label>
       <label title="blank: at once; along a ramp GPC aims at the setpoint one dead time ahead">ramp <input type="number" class="short" min="0" step="any" data-k="ramp-in" placeholder="at once"> ${t.pv}/min</label>
       <button type="button" data-k="sp-set">Set SP</button>
     </div>
     <div class="row" data-k="out-row">
-      <label>manual output <input type="number" step="any" data-k="out-in"></label>
+      <label>manual output <input type="number" step="any" data-k="out-in"> ${t.outUnit}</label>
       <button type="button" data-k="out-set">Set output</button>
     </div>
     <p class="error" data-k="msg" role="alert"></p>`;
@@ -408,15 +528,19 @@ function buildFaceplate(el, id) {
   for (const b of el.querySelectorAll("button[data-mode]")) {
     b.addEventListener("click", () => changeMode(id, b.dataset.mode, msg));
   }
-  el.querySelector('[data-k="sp-set"]').addEventListener("click", () =>
-    changeValue(id, "setpoint", el.querySelector('[data-k="sp-in"]'), msg, el.querySelector('[data-k="ramp-in"]')));
-  el.querySelector('[data-k="out-set"]').addEventListener("click", () =>
-    changeValue(id, "output", el.querySelector('[data-k="out-in"]'), msg));
+  const spSet = el.querySelector('[data-k="sp-set"]'), outSet = el.querySelector('[data-k="out-set"]');
+  spSet.addEventListener("click", () =>
+    changeValue(id, "setpoint", el.querySelector('[data-k="sp-in"]'), msg, el.querySelector('[data-k="ramp-in"]'), spSet));
+  outSet.addEventListener("click", () =>
+    changeValue(id, "output", el.querySelector('[data-k="out-in"]'), msg, null, outSet));
 }
 
 /// Asks "old → new"; true only if confirmed and the connection did not drop meanwhile.
 function confirmChange(text) {
   const epoch = S.epoch;
+  // One question at a time: a second (a double click on a button that reads the status first)
+  // is answered no, not left to replace the one open.
+  if ($("#confirm").open) return Promise.resolve(false);
   return new Promise((resolve) => {
     const d = $("#confirm");
     $("#confirm-text").textContent = text;
@@ -429,55 +553,90 @@ function confirmChange(text) {
 /// A plain decimal number (`-12`, `0.5`, `1e-3`): `Number()` alone also takes `0x4B`, `0b1`.
 const DECIMAL = /^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$/;
 
-/// Reads a number from an input; refuses blanks and non-numbers with a message.
+/// Reads a number from an input; refuses blanks and non-numbers with a message. A number field
+/// holding text the browser cannot read has the value "" (`validity.badInput`): refused as not a
+/// number, never taken for a blank.
 function numberFrom(input, what) {
+  if (input.validity && input.validity.badInput) throw inputError(input, `${what}: not a number`);
   const t = input.value.trim();
-  if (t === "") throw new Error(`enter ${what}`);
+  if (t === "") throw inputError(input, `enter ${what}`);
   const v = DECIMAL.test(t) ? Number(t) : NaN;
-  if (!Number.isFinite(v)) throw new Error(`${what}: "${t}" is not a number`);
+  if (!Number.isFinite(v)) throw inputError(input, `${what}: "${t}" is not a number`);
   return v;
+}
+
+/// Whether an optional number field holds something (a number, or text that is not one).
+const filledIn = (input) => (input.validity && input.validity.badInput) || input.value.trim() !== "";
+
+/// A mode change as the confirmation says it, with what the server changes with it
+/// (control/modes.rs, runtime/task.rs): the inner loop leaving CAS while the outer loop is in
+/// AUTO forces the outer loop to MAN (`outer_forced_man`). Nothing else moves the other loop:
+/// outer AUTO needs the cascade closed already, outer MAN leaves the inner loop as it is. A loop
+/// whose mode changes ends its setpoint ramp where it got to, and its excitation (setpoint back
+/// to the base).
+function modeText(id, mode, s) {
+  const o = s.loops.outer, i = s.loops.inner;
+  const parts = [`${id} loop mode: ${s.loops[id].mode} → ${mode}`];
+  const outerForced = id === "inner" && mode !== "CAS" && o.mode === "AUTO";
+  if (outerForced) parts.push("outer loop AUTO → MAN too (the cascade opens)");
+  const moved = { inner: id === "inner" && i.mode !== mode, outer: (id === "outer" && o.mode !== mode) || outerForced };
+  for (const lp of ["outer", "inner"]) {
+    const l = s.loops[lp];
+    if (moved[lp] && l.ramp) parts.push(`the ${lp} setpoint ramp to ${fmt(l.ramp.target, 3)} µm stops where it got to`);
+  }
+  const x = s.excitation;
+  if (x && moved[x.loop]) parts.push(`the ${x.loop} excitation ends (setpoint back to ${x.base_sp} µm)`);
+  return parts.join("; ");
 }
 
 async function changeMode(id, mode, msgEl) {
   if (!S.connected) return;
-  const old = S.snap.loops[id].mode;
   msgEl.textContent = "";
-  if (!(await confirmChange(`${id} loop mode: ${old} → ${mode}`))) return;
+  // From the modes now: what else changes depends on the other loop's.
+  if (!(await refreshStatus()) || !S.snap) { msgEl.textContent = "the status could not be read; try again"; return; }
+  if (!(await confirmChange(modeText(id, mode, S.snap)))) return;
   if (!S.connected) return;
   try {
     await api("PUT", `/api/v1/loops/${id}/mode`, { mode });
     await refreshStatus();
   } catch (e) {
-    msgEl.textContent = e.message;
+    showError(msgEl, e);
   }
 }
 
 /// Sends a setpoint or manual output; a setpoint with a rate in `rampInput` goes there along a
 /// ramp. A ramp, and a step over 2 % of the value, ask for an "old → new" confirmation.
 /// Out-of-range values are sent as typed: the server's refusal is shown, never clamped here.
+/// True if the server took it (the caller refreshes the status).
 async function sendValue(id, what, input, rampInput) {
   const v = numberFrom(input, what);
-  const ramp = rampInput && rampInput.value.trim() !== "" ? numberFrom(rampInput, "the ramp rate") : null;
-  if (ramp !== null && !(ramp > 0)) throw new Error("the ramp rate must be > 0 (blank: at once)");
+  const ramp = rampInput && filledIn(rampInput) ? numberFrom(rampInput, "the ramp rate") : null;
+  if (ramp !== null && !(ramp > 0)) throw inputError(rampInput, "the ramp rate must be > 0 (blank: at once)");
   const l = S.snap.loops[id];
   const old = what === "setpoint" ? l.sp : l.out;
+  const unit = what === "setpoint" ? LOOP_TEXT[id].pv : LOOP_TEXT[id].outUnit;
   if (ramp !== null) {
     const minutes = Math.abs(v - old) / ramp;
-    if (!(await confirmChange(`${id} ${what}: ${fmt(old, 3)} → ${fmt(v, 3)} at ${ramp} ${LOOP_TEXT[id].pv}/min (${fmt(minutes, 1)} min)`))) return;
+    if (!(await confirmChange(`${id} ${what}: ${fmt(old, 3)} ${unit} → ${fmt(v, 3)} ${unit} at ${ramp} ${LOOP_TEXT[id].pv}/min (${fmt(minutes, 1)} min)`))) return false;
   } else if (Math.abs(v - old) > 0.02 * Math.abs(old)) {
-    if (!(await confirmChange(`${id} ${what}: ${fmt(old, 3)} → ${fmt(v, 3)}`))) return;
+    if (!(await confirmChange(`${id} ${what}: ${fmt(old, 3)} ${unit} → ${fmt(v, 3)} ${unit}`))) return false;
   }
-  if (!S.connected) return;
+  if (!S.connected) return false;
   await api("PUT", `/api/v1/loops/${id}/${what}`, ramp !== null ? { value: v, ramp_per_min: ramp } : { value: v });
   input.value = "";
   if (rampInput) rampInput.value = "";
-  await refreshStatus();
+  return true;
 }
 
-async function changeValue(id, what, input, msgEl, rampInput) {
-  if (!S.connected) return;
+/// A faceplate's "Set SP" / "Set output": `btn` stays off until the server answered.
+async function changeValue(id, what, input, msgEl, rampInput, btn) {
+  if (!S.connected || S.busy.has(btn)) return;
   msgEl.textContent = "";
-  try { await sendValue(id, what, input, rampInput); } catch (e) { msgEl.textContent = e.message; }
+  const fields = { value: input, ramp_per_min: rampInput };
+  clearInvalid(fields);
+  let sent = false;
+  try { sent = await whileBusy(btn, () => sendValue(id, what, input, rampInput)); } catch (e) { showError(msgEl, e, fields); }
+  if (sent) await refreshStatus();
 }
 
 // ---------------------------------------------------------------- alarms & events
@@ -489,7 +648,7 @@ function alarmHtml(a) {
 function renderAlarms(s) {
   const active = s.alarms;
   // Everything below follows from the alarms, the shelves and the connection.
-  const key = JSON.stringify(active) + JSON.stringify(s.shelved) + S.connected;
+  const key = JSON.stringify(active) + JSON.stringify(s.shelved) + S.connected + [...S.acking].join();
   if (key === S.alarmsKey) return;
   S.alarmsKey = key;
   const banner = $("#alarm-banner");
@@ -501,13 +660,25 @@ function renderAlarms(s) {
   tb.innerHTML = active.map((a) => `<tr>
       <td>${alarmHtml(a)}</td><td>${a.id}</td><td>${a.state.replace("_", " ")}</td><td>${escapeHtml(a.message)}</td>
       <td>${iso(a.raised_ms)}</td>
-      <td>${roleAtLeast("operator") && a.state !== "active_acked" ? `<button class="small ack" data-id="${a.id}" ${S.connected ? "" : "disabled"}>Ack</button>` : ""}</td>
+      <td>${roleAtLeast("operator") && a.state !== "active_acked" ? `<button class="small ack" data-id="${a.id}" ${S.connected && !S.acking.has(a.id) ? "" : "disabled"}>Ack</button>` : ""}</td>
     </tr>`).join("") || `<tr><td colspan="6" class="muted">no alarms</td></tr>`;
   for (const b of tb.querySelectorAll("button.ack")) {
     b.addEventListener("click", async () => {
+      const id = b.dataset.id;
+      if (S.acking.has(id)) return;
       $("#alarm-msg").textContent = "";
-      try { await api("POST", `/api/v1/alarms/${b.dataset.id}/ack`); await refreshStatus(); }
-      catch (e) { $("#alarm-msg").textContent = e.message; }
+      // Off until the server answered, in the rows drawn meanwhile too.
+      S.acking.add(id);
+      b.disabled = true;
+      let done = false;
+      try { await api("POST", `/api/v1/alarms/${id}/ack`); done = true; }
+      catch (e) { showError($("#alarm-msg"), e); }
+      finally {
+        S.acking.delete(id);
+        b.disabled = !S.connected;
+        if (S.snap) renderAlarms(S.snap);
+      }
+      if (done) await refreshStatus();
     });
   }
 }
@@ -530,24 +701,26 @@ function renderShelved(s) {
     b.addEventListener("click", async () => {
       $("#alarm-msg").textContent = "";
       try { await api("POST", `/api/v1/alarms/${b.dataset.id}/unshelve`); await refreshStatus(); }
-      catch (e) { $("#alarm-msg").textContent = e.message; }
+      catch (e) { showError($("#alarm-msg"), e); }
     });
   }
 }
 
 $("#shelve-btn").addEventListener("click", async () => {
   $("#alarm-msg").textContent = "";
+  const fields = { id: $("#shelve-id"), minutes: $("#shelve-minutes"), reason: $("#shelve-reason") };
+  clearInvalid(fields);
   const id = $("#shelve-id").value;
   if (!id) { $("#alarm-msg").textContent = "no alarm to shelve"; return; }
   let minutes;
-  try { minutes = numberFrom($("#shelve-minutes"), "the minutes"); } catch (e) { $("#alarm-msg").textContent = e.message; return; }
+  try { minutes = numberFrom($("#shelve-minutes"), "the minutes"); } catch (e) { showError($("#alarm-msg"), e); return; }
   const reason = $("#shelve-reason").value;
   if (!(await confirmChange(`Shelve ${id} for ${minutes} min: ${reason}`))) return;
   try {
     await api("POST", `/api/v1/alarms/${id}/shelve`, { minutes, reason });
     $("#shelve-reason").value = "";
     await refreshStatus();
-  } catch (e) { $("#alarm-msg").textContent = e.message; }
+  } catch (e) { showError($("#alarm-msg"), e, fields); }
 });
 
 function escapeHtml(t) {
@@ -570,7 +743,7 @@ async function loadEvents() {
     renderEvents();
   } catch (e) {
     // Not left looking current: the list is what it was, and says it could not be refreshed.
-    $("#ev-msg").textContent = `the events could not be loaded: ${e.message}`;
+    $("#ev-msg").textContent = `the events could not be loaded: ${errorText(e)}`;
   }
 }
 
@@ -598,7 +771,7 @@ async function loadOlderEvents() {
     $("#ev-end").textContent = rows.length < S.evPage ? "no older events" : "";
     renderEvents();
   } catch (e) {
-    $("#ev-msg").textContent = `the older events could not be loaded: ${e.message}`;
+    $("#ev-msg").textContent = `the older events could not be loaded: ${errorText(e)}`;
   } finally {
     S.evOlderBusy = false;
   }
@@ -741,7 +914,7 @@ async function loadTrendEvents(from, to, token) {
     S.trend.events = [];
     redrawTrends();
     $("#trend-events tbody").innerHTML =
-      `<tr><td colspan="4" class="text">events not loaded (${escapeHtml(e.message)}); ◀ ▶ or live to try again</td></tr>`;
+      `<tr><td colspan="4" class="text">events not loaded (${escapeHtml(errorText(e))}); ◀ ▶ or live to try again</td></tr>`;
   }
 }
 
@@ -763,29 +936,36 @@ function pruneTrendEvents() {
 }
 
 $("#note-add").addEventListener("click", async () => {
-  $("#note-msg").textContent = "";
+  const btn = $("#note-add"), msg = $("#note-msg");
+  if (S.busy.has(btn)) return;
+  msg.textContent = "";
+  const fields = { text: $("#note-text"), at: $("#note-ago") };
+  clearInvalid(fields);
   const text = $("#note-text").value.trim();
-  if (!text) { $("#note-msg").textContent = "enter the note"; return; }
+  if (!text) { showError(msg, inputError($("#note-text"), "enter the note")); return; }
   let ago = 0;
-  if ($("#note-ago").value.trim() !== "") {
-    try { ago = numberFrom($("#note-ago"), "minutes ago"); } catch (e) { $("#note-msg").textContent = e.message; return; }
-    if (!(ago >= 0 && ago <= 10000)) { $("#note-msg").textContent = "minutes ago: 0 … 10000 (a week is 10080)"; return; }
+  // Blank is now; text that is not a number is refused (the field's value is "" then too).
+  if (filledIn($("#note-ago"))) {
+    try { ago = numberFrom($("#note-ago"), "minutes ago"); } catch (e) { showError(msg, e); return; }
+    if (!(ago >= 0 && ago <= 10000)) { showError(msg, inputError($("#note-ago"), "minutes ago: 0 … 10000 (a week is 10080)")); return; }
   }
   if (!haveSnap("#note-msg")) return;
   const body = { text };
   if (ago > 0) body.at = iso(S.snap.t_ms - ago * 60000);
-  try {
-    const n = await api("POST", "/api/v1/notes", body);
-    $("#note-text").value = ""; $("#note-ago").value = "0";
-    // Live, the note comes over the WebSocket; a view of the past shows it from the answer
-    // (the historian may not have written it yet).
-    const [from, to] = trendRange();
-    if (!S.trend.live && n.t_ms >= from && n.t_ms <= to) {
-      S.trend.events = S.trend.events.concat([{ t_ms: n.t_ms, kind: "note", user: n.user, message: n.text }]);
-      renderTrendEvents();
-      redrawTrends();
-    }
-  } catch (e) { $("#note-msg").textContent = errorText(e); }
+  await whileBusy(btn, async () => {
+    try {
+      const n = await api("POST", "/api/v1/notes", body);
+      $("#note-text").value = ""; $("#note-ago").value = "0";
+      // Live, the note comes over the WebSocket; a view of the past shows it from the answer
+      // (the historian may not have written it yet).
+      const [from, to] = trendRange();
+      if (!S.trend.live && n.t_ms >= from && n.t_ms <= to) {
+        S.trend.events = S.trend.events.concat([{ t_ms: n.t_ms, kind: "note", user: n.user, message: n.text }]);
+        renderTrendEvents();
+        redrawTrends();
+      }
+    } catch (e) { showError(msg, e, fields); }
+  });
 });
 
 function trendRange() {
@@ -823,7 +1003,7 @@ async function loadTrends() {
       // it either), and said so.
       S.trend.data[id] = null;
       S.trend.charts[id].setData([[], ...TREND_TAGS[id].map(() => [])]);
-      failed.push(`${id}: ${e.message}`);
+      failed.push(`${id}: ${errorText(e)}`);
     }
   }
   $("#trend-msg").textContent = failed.length ? `trend not loaded (${failed.join("; ")}); ◀ ▶ or live to try again` : "";
@@ -948,17 +1128,20 @@ async function drawStepResponse(l) {
   } catch (_) { /* the model text still shows */ }
 }
 
-function wizardAction(btn, msgSel, fn) {
+/// `fields`: the step's inputs by the API's field names, marked when an error names one.
+function wizardAction(btn, msgSel, fn, fields = {}) {
   $(btn).addEventListener("click", async () => {
     $(msgSel).textContent = "";
+    clearInvalid(fields);
     if (!S.connected) return;
-    try { await fn(); await refreshStatus(); } catch (e) { $(msgSel).textContent = e.message; }
+    try { await fn(); await refreshStatus(); } catch (e) { showError($(msgSel), e, fields); }
   });
 }
 
 async function wizardMode(id, mode) {
-  const old = S.snap.loops[id].mode;
-  if (!(await confirmChange(`${id} loop mode: ${old} → ${mode}`))) return;
+  // From the modes now: what else changes depends on the other loop's.
+  if (!(await refreshStatus()) || !S.snap) throw new Error("the status could not be read; try again");
+  if (!(await confirmChange(modeText(id, mode, S.snap)))) return;
   await api("PUT", `/api/v1/loops/${id}/mode`, { mode });
 }
 
@@ -966,7 +1149,7 @@ async function wizardSetpoint(id, sel) {
   await sendValue(id, "setpoint", $(sel));
 }
 
-wizardAction("#wiz-inner-sp-set", "#wiz-1-msg", () => wizardSetpoint("inner", "#wiz-inner-sp"));
+wizardAction("#wiz-inner-sp-set", "#wiz-1-msg", () => wizardSetpoint("inner", "#wiz-inner-sp"), { value: $("#wiz-inner-sp") });
 wizardAction("#wiz-inner-auto", "#wiz-1-msg", () => wizardMode("inner", "AUTO"));
 wizardAction("#wiz-inner-id-on", "#wiz-1-msg", () => api("PUT", "/api/v1/loops/inner/identification", { enabled: true }));
 wizardAction("#wiz-inner-id-off", "#wiz-1-msg", () => api("PUT", "/api/v1/loops/inner/identification", { enabled: false }));
@@ -976,7 +1159,7 @@ wizardAction("#wiz-outer-auto", "#wiz-2-msg", () => wizardMode("outer", "AUTO"))
 wizardAction("#wiz-outer-id-on", "#wiz-2-msg", () => api("PUT", "/api/v1/loops/outer/identification", { enabled: true }));
 wizardAction("#wiz-outer-id-off", "#wiz-2-msg", () => api("PUT", "/api/v1/loops/outer/identification", { enabled: false }));
 wizardAction("#wiz-outer-id-reset", "#wiz-2-msg", () => resetIdentification("outer"));
-wizardAction("#wiz-outer-sp-set", "#wiz-2-msg", () => wizardSetpoint("outer", "#wiz-outer-sp"));
+wizardAction("#wiz-outer-sp-set", "#wiz-2-msg", () => wizardSetpoint("outer", "#wiz-outer-sp"), { value: $("#wiz-outer-sp") });
 
 // The identification experiment: a PRBS on the loop's setpoint (POST / DELETE …/excitation).
 const EXC_DEFAULT = { inner: { a: 1, minutes: 30 }, outer: { a: 0.5, minutes: 60 } };
@@ -1007,7 +1190,9 @@ async function startExcitation(id) {
   await api("POST", `/api/v1/loops/${id}/excitation`, { amplitude_pct, duration_s: minutes * 60 });
 }
 
-wizardAction("#wiz-inner-exc-start", "#wiz-1-msg", () => startExcitation("inner"));
+/// The excitation's inputs by the API's field names.
+const excFields = (id) => ({ amplitude_pct: $(`#wiz-${id}-exc-a`), duration_s: $(`#wiz-${id}-exc-minutes`) });
+wizardAction("#wiz-inner-exc-start", "#wiz-1-msg", () => startExcitation("inner"), excFields("inner"));
 /// Stops the experiment, confirming where the setpoint goes back to (a step of up to 5 %).
 async function stopExcitation(id) {
   const x = S.snap.excitation;
@@ -1026,7 +1211,7 @@ async function resetIdentification(id) {
 }
 
 wizardAction("#wiz-inner-exc-stop", "#wiz-1-msg", () => stopExcitation("inner"));
-wizardAction("#wiz-outer-exc-start", "#wiz-2-msg", () => startExcitation("outer"));
+wizardAction("#wiz-outer-exc-start", "#wiz-2-msg", () => startExcitation("outer"), excFields("outer"));
 wizardAction("#wiz-outer-exc-stop", "#wiz-2-msg", () => stopExcitation("outer"));
 
 function openTuning(id) {
@@ -1054,6 +1239,13 @@ function loadTuningForm(t) {
 $("#tun-loop").addEventListener("change", () => { loadTuningForm(); loadModelForm(); });
 $("#tun-reload").addEventListener("click", () => loadTuningForm());
 
+/// The tuning form's inputs by the API's field names (the controller's own names for the
+/// limits too).
+function tuningFields() {
+  return { n1: $("#tun-n1"), n2: $("#tun-n2"), nu: $("#tun-nu"), lambda: $("#tun-lambda"), out_min: $("#tun-out-min"), out_max: $("#tun-out-max"),
+    out_rate_max: $("#tun-rate"), u_min: $("#tun-out-min"), u_max: $("#tun-out-max"), du_max: $("#tun-rate") };
+}
+
 function tuningForm() {
   const n = (sel, what) => numberFrom($(sel), what);
   return { n1: n("#tun-n1", "N1"), n2: n("#tun-n2", "N2"), nu: n("#tun-nu", "Nu"), lambda: n("#tun-lambda", "λ"), out_min: n("#tun-out-min", "output min"), out_max: n("#tun-out-max", "output max"), out_rate_max: n("#tun-rate", "rate limit") };
@@ -1061,6 +1253,8 @@ function tuningForm() {
 
 $("#tun-preview").addEventListener("click", async () => {
   $("#tun-msg").textContent = "";
+  const fields = tuningFields();
+  clearInvalid(fields);
   const l = S.snap.loops[$("#tun-loop").value];
   try {
     const t = tuningForm();
@@ -1072,20 +1266,23 @@ $("#tun-preview").addEventListener("click", async () => {
     S.tunChart = new uPlot({ width: Math.max(300, el.clientWidth || 800), height: 260, scales: { x: { time: false }, u: {} },
       series: [{ label: "sample" }, { label: "setpoint", stroke: "#555", dash: [6, 4] }, { label: "predicted PV (%)", stroke: "#1a1a1a", width: 1.5 }, { label: "input (%)", stroke: "#2a5db0", scale: "u" }],
       axes: [{}, {}, { scale: "u", side: 1, grid: { show: false } }] }, data, el);
-  } catch (e) { $("#tun-msg").textContent = e.message; }
+  } catch (e) { showError($("#tun-msg"), e, fields); }
 });
 
 $("#tun-apply").addEventListener("click", async () => {
   $("#tun-msg").textContent = "";
   const id = $("#tun-loop").value;
   const l = S.snap.loops[id];
+  const fields = tuningFields();
+  clearInvalid(fields);
   let t;
-  try { t = tuningForm(); } catch (e) { $("#tun-msg").textContent = e.message; return; }
-  const text = `${id} tuning: N1 ${l.tuning.n1}→${t.n1}, N2 ${l.tuning.n2}→${t.n2}, Nu ${l.tuning.nu}→${t.nu}, λ ${l.tuning.lambda}→${t.lambda}, out [${l.out_min}, ${l.out_max}]→[${t.out_min}, ${t.out_max}], rate ${l.out_rate_max}→${t.out_rate_max}`;
+  try { t = tuningForm(); } catch (e) { showError($("#tun-msg"), e); return; }
+  const u = LOOP_TEXT[id].outUnit;
+  const text = `${id} tuning: N1 ${l.tuning.n1}→${t.n1}, N2 ${l.tuning.n2}→${t.n2}, Nu ${l.tuning.nu}→${t.nu}, λ ${l.tuning.lambda}→${t.lambda}, out [${l.out_min}, ${l.out_max}]→[${t.out_min}, ${t.out_max}] ${u}, rate ${l.out_rate_max}→${t.out_rate_max} ${u}/sample`;
   if (!(await confirmChange(text))) return;
   // The form shows the server's answer: a status refresh already in flight may predate the change.
   try { loadTuningForm(await api("PUT", `/api/v1/loops/${id}/tuning`, t)); await refreshStatus(); }
-  catch (e) { $("#tun-msg").textContent = e.message; }
+  catch (e) { showError($("#tun-msg"), e, fields); }
 });
 
 // ---------------------------------------------------------------- model (load one identified offline)
@@ -1110,16 +1307,21 @@ function renderModelNow(s) {
 /// A comma- or space-separated list of numbers; refuses anything else, naming the polynomial.
 function coefficients(input, what) {
   const parts = input.value.split(/[\s,;]+/).filter((p) => p !== "");
-  if (!parts.length) throw new Error(`enter the coefficients of ${what}`);
+  if (!parts.length) throw inputError(input, `enter the coefficients of ${what}`);
   return parts.map((p) => {
     const v = DECIMAL.test(p) ? Number(p) : NaN;
-    if (!Number.isFinite(v)) throw new Error(`${what}: "${p}" is not a number`);
+    if (!Number.isFinite(v)) throw inputError(input, `${what}: "${p}" is not a number`);
     return v;
   });
 }
 
+/// The model form's inputs by the API's field names.
+const modelFields = () => ({ a: $("#mdl-a"), b: $("#mdl-b"), delay: $("#mdl-d") });
+
 $("#mdl-preview").addEventListener("click", async () => {
   $("#mdl-msg").textContent = "";
+  const fields = modelFields();
+  clearInvalid(fields);
   if (!haveSnap("#mdl-msg")) return;
   const l = S.snap.loops[$("#tun-loop").value];
   try {
@@ -1135,23 +1337,25 @@ $("#mdl-preview").addEventListener("click", async () => {
     S.mdlChart = new uPlot({ width: Math.max(300, el.clientWidth || 800), height: 240, scales: { x: { time: false } },
       series: [{ label: "sample" }, { label: "in use (%/%)", stroke: "#777", dash: [6, 4] }, { label: "entered (%/%)", stroke: "#1a1a1a", width: 1.5 }] },
       [g1.map((_, k) => k), g0, g1], el);
-  } catch (e) { $("#mdl-msg").textContent = e.message; }
+  } catch (e) { showError($("#mdl-msg"), e, fields); }
 });
 
 $("#mdl-load").addEventListener("click", async () => {
   $("#mdl-msg").textContent = "";
+  const fields = modelFields();
+  clearInvalid(fields);
   const id = $("#tun-loop").value;
   if (!(await refreshStatus())) { $("#mdl-msg").textContent = "the status could not be read; try again"; return; }
   if (!haveSnap("#mdl-msg")) return;
   const m = S.snap.loops[id].model;
   let a, b;
-  try { a = coefficients($("#mdl-a"), "A"); b = coefficients($("#mdl-b"), "B"); } catch (e) { $("#mdl-msg").textContent = e.message; return; }
+  try { a = coefficients($("#mdl-a"), "A"); b = coefficients($("#mdl-b"), "B"); } catch (e) { showError($("#mdl-msg"), e); return; }
   const text = `${id} model: A [${coefList(m.a)}] → [${a.join(", ")}], B [${coefList(m.b)}] → [${b.join(", ")}]` +
     (S.snap.algorithm === "pi" ? " (the PI backup is re-tuned from it)" : "") +
     (m.identification ? ". Identification is running: it moves on from this model (freeze it to keep the model as loaded)." : "");
   if (!(await confirmChange(text))) return;
   try { loadModelForm(await api("PUT", `/api/v1/loops/${id}/model`, { a, b })); await refreshStatus(); }
-  catch (e) { $("#mdl-msg").textContent = e.message; }
+  catch (e) { showError($("#mdl-msg"), e, fields); }
 });
 
 function predictionText(p) {
@@ -1174,26 +1378,31 @@ function clearIdentified() {
 }
 
 $("#mdl-id-run").addEventListener("click", async () => {
+  const btn = $("#mdl-id-run");
+  if (S.busy.has(btn)) return;
   $("#mdl-msg").textContent = "";
+  const fields = { from: $("#mdl-id-period"), to: $("#mdl-id-period") };
+  clearInvalid(fields);
   clearIdentified();
   if (!haveSnap("#mdl-msg")) return;
   const id = $("#tun-loop").value;
   const to = S.snap.t_ms + 1, span = Number($("#mdl-id-period").value) * 1000;
-  // One run at a time: an older answer cannot overwrite a newer one.
-  $("#mdl-id-run").disabled = true;
-  try {
-    const r = await api("POST", `/api/v1/loops/${id}/identify`, { from: iso(to - span), to: iso(to) });
-    const m = r.identified;
-    S.identified = { loop: id, a: m.a, b: m.b };
-    $("#mdl-id-use").disabled = !S.connected;
-    $("#mdl-id-result").textContent =
-      `${id} loop, ${r.measured} of ${r.samples} samples measured, ${r.updates} updates, β ${fmt(r.forgetting_factor, 3)}\n` +
-      `identified: A = [${coefList(m.a)}]  B = [${coefList(m.b)}]  gain ${fmt(m.gain, 3)}` +
-      (r.passed_checks ? " · passes the loop's checks" : ` · refused by the loop's checks: ${r.rejection}`) + `\n  ${predictionText(m.prediction)}\n` +
-      `in use:     gain ${fmt(r.in_use.gain, 3)}\n  ${predictionText(r.in_use.prediction)}\n` +
-      "(scored on the data it was fitted to, which flatters it)\n" + holdoutText(r.holdout);
-  } catch (e) { $("#mdl-msg").textContent = errorText(e); }
-  finally { $("#mdl-id-run").disabled = !S.connected; }
+  // One run at a time: an older answer cannot overwrite a newer one (off over a reconnect too).
+  await whileBusy(btn, async () => {
+    try {
+      // Up to a week of history: given longer than other requests.
+      const r = await api("POST", `/api/v1/loops/${id}/identify`, { from: iso(to - span), to: iso(to) }, 2 * API_TIMEOUT_MS);
+      const m = r.identified;
+      S.identified = { loop: id, a: m.a, b: m.b };
+      $("#mdl-id-use").disabled = !S.connected;
+      $("#mdl-id-result").textContent =
+        `${id} loop, ${r.measured} of ${r.samples} samples measured, ${r.updates} updates, β ${fmt(r.forgetting_factor, 3)}\n` +
+        `identified: A = [${coefList(m.a)}]  B = [${coefList(m.b)}]  gain ${fmt(m.gain, 3)}` +
+        (r.passed_checks ? " · passes the loop's checks" : ` · refused by the loop's checks: ${r.rejection}`) + `\n  ${predictionText(m.prediction)}\n` +
+        `in use:     gain ${fmt(r.in_use.gain, 3)}\n  ${predictionText(r.in_use.prediction)}\n` +
+        "(scored on the data it was fitted to, which flatters it)\n" + holdoutText(r.holdout);
+    } catch (e) { showError($("#mdl-msg"), e, fields); }
+  });
 });
 
 $("#mdl-id-use").addEventListener("click", () => {
@@ -1229,7 +1438,7 @@ $("#algo-switch").addEventListener("click", async () => {
     (to === "pi" ? " (identification will be frozen; a running excitation ends)" : " (on the models last identified; identification runs again as before the PI)");
   if (!(await confirmChange(text))) return;
   try { await api("PUT", "/api/v1/algorithm", { algorithm: to }); await refreshStatus(); }
-  catch (e) { $("#algo-msg").textContent = e.message; }
+  catch (e) { showError($("#algo-msg"), e); }
 });
 
 // ---------------------------------------------------------------- CD profile
@@ -1288,7 +1497,8 @@ async function loadReport() {
   const to = S.snap.t_ms + 1;
   const q = `from=${encodeURIComponent(iso(to - span))}&to=${encodeURIComponent(iso(to))}`;
   let r;
-  try { r = await api("GET", `/api/v1/report?${q}`); } catch (e) { $("#rep-msg").textContent = e.message; return; }
+  // Up to a week of history: given longer than other requests.
+  try { r = await api("GET", `/api/v1/report?${q}`, undefined, 2 * API_TIMEOUT_MS); } catch (e) { $("#rep-msg").textContent = errorText(e); return; }
   S.report = r;
   // A sheet with no good sample in the period has no KPIs (not perfect ones).
   const row = (name, f) =>
@@ -1380,6 +1590,8 @@ function gradeEffect(g, s) {
 
 $("#grade-apply").addEventListener("click", async () => {
   $("#grade-msg").textContent = "";
+  const fields = { name: $("#grade-select") };
+  clearInvalid(fields);
   if (!haveSnap("#grade-msg")) return;
   // From the server's state now: the grade as stored and the modes decide what it does (and
   // the server refuses it if the grade is saved again before the apply).
@@ -1398,7 +1610,7 @@ $("#grade-apply").addEventListener("click", async () => {
     const confirmed = { thin_um: g.thin_um, thick_um: g.thick_um, ramp_per_min: g.ramp_per_min, modes };
     await api("POST", `/api/v1/grades/${encodeURIComponent(g.name)}/apply`, { confirmed });
     await refreshStatus();
-  } catch (e) { $("#grade-msg").textContent = errorText(e); }
+  } catch (e) { showError($("#grade-msg"), e, fields); }
 });
 
 $("#grades-table").addEventListener("click", async (ev) => {
@@ -1418,14 +1630,16 @@ $("#grades-table").addEventListener("click", async (ev) => {
 
 $("#grade-save").addEventListener("click", async () => {
   $("#grade-msg").textContent = "";
+  const fields = { name: $("#grade-name"), thin_um: $("#grade-thin"), thick_um: $("#grade-thick"), ramp_per_min: $("#grade-ramp"), description: $("#grade-desc") };
+  clearInvalid(fields);
   const name = $("#grade-name").value.trim();
   let body;
   try {
     body = { thin_um: numberFrom($("#grade-thin"), "the thin setpoint"), description: $("#grade-desc").value };
     if ($("#grade-thick").value.trim() !== "") body.thick_um = numberFrom($("#grade-thick"), "the thick setpoint");
     if ($("#grade-ramp").value.trim() !== "") body.ramp_per_min = numberFrom($("#grade-ramp"), "the ramp rate");
-  } catch (e) { $("#grade-msg").textContent = e.message; return; }
-  if (name === "") { $("#grade-msg").textContent = "name: enter the grade's name"; return; }
+  } catch (e) { showError($("#grade-msg"), e); return; }
+  if (name === "") { showError($("#grade-msg"), inputError($("#grade-name"), "name: enter the grade's name")); return; }
   await loadGrades();
   const was = (S.grades || []).find((g) => g.name === name);
   const thick = body.thick_um === undefined ? "thin × nominal stretch" : `${body.thick_um} µm`;
@@ -1436,7 +1650,7 @@ $("#grade-save").addEventListener("click", async () => {
     await api("PUT", `/api/v1/grades/${encodeURIComponent(name)}`, body);
     for (const id of ["#grade-name", "#grade-thin", "#grade-thick", "#grade-ramp", "#grade-desc"]) $(id).value = "";
     await loadGrades();
-  } catch (e) { $("#grade-msg").textContent = errorText(e); }
+  } catch (e) { showError($("#grade-msg"), e, fields); }
 });
 
 // ---------------------------------------------------------------- users (admin) and one's own password
@@ -1466,17 +1680,19 @@ $("#users-table").addEventListener("click", async (ev) => {
 
 $("#user-save").addEventListener("click", async () => {
   $("#user-msg").textContent = "";
+  const fields = { name: $("#user-name"), role: $("#user-role"), password: $("#user-pass") };
+  clearInvalid(fields);
   const name = $("#user-name").value.trim(), role = $("#user-role").value, password = $("#user-pass").value;
   if (!(await confirmChange(`Save user ${name} as ${role}? If ${name} exists, it gets this role and password and its sessions end.`))) return;
   try {
     await api("POST", "/api/v1/users", { name, role, password });
     $("#user-name").value = ""; $("#user-pass").value = "";
     await loadUsers();
-  } catch (e) { $("#user-msg").textContent = errorText(e); }
+  } catch (e) { showError($("#user-msg"), e, fields); }
 });
 
 function clearPasswordFields() {
-  for (const id of ["#pw-current", "#pw-new", "#pw-repeat"]) $(id).value = "";
+  for (const id of ["#pw-current", "#pw-new", "#pw-repeat"]) { $(id).value = ""; $(id).removeAttribute("aria-invalid"); }
 }
 
 $("#pw-btn").addEventListener("click", () => {
@@ -1487,14 +1703,22 @@ $("#pw-btn").addEventListener("click", () => {
 $("#pw-cancel").addEventListener("click", () => $("#pw-dialog").close());
 $("#pw-form").addEventListener("submit", async (ev) => {
   ev.preventDefault();
+  const btn = $("#pw-ok");
+  // Enter in a field submits too: not a second time while the first is on its way.
+  if (S.busy.has(btn)) return;
   $("#pw-msg").textContent = ""; $("#pw-done").textContent = "";
+  const fields = { current: $("#pw-current"), new: $("#pw-new") };
+  clearInvalid(fields);
+  $("#pw-repeat").removeAttribute("aria-invalid");
   const current = $("#pw-current").value, next = $("#pw-new").value;
-  if (next !== $("#pw-repeat").value) { $("#pw-msg").textContent = "the two new passwords differ"; return; }
-  try {
-    await api("PUT", "/api/v1/auth/password", { current, new: next });
-    clearPasswordFields();
-    $("#pw-done").textContent = "password changed; your other sessions have ended";
-  } catch (e) { $("#pw-msg").textContent = errorText(e); }
+  if (next !== $("#pw-repeat").value) { showError($("#pw-msg"), inputError($("#pw-repeat"), "the two new passwords differ")); return; }
+  await whileBusy(btn, async () => {
+    try {
+      await api("PUT", "/api/v1/auth/password", { current, new: next });
+      clearPasswordFields();
+      $("#pw-done").textContent = "password changed; your other sessions have ended";
+    } catch (e) { showError($("#pw-msg"), e, fields); }
+  });
 });
 
 // ---------------------------------------------------------------- tabs

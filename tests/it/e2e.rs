@@ -251,6 +251,18 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     }
     b.wait("document.querySelector('#wiz-step').textContent === 'commissioned'", 120).await;
     b.screenshot("wizard").await;
+    // Opening the cascade from the inner faceplate says the outer loop goes to MAN with it;
+    // cancelled, nothing changes.
+    b.click(".tab[data-tab=overview]").await;
+    b.click(".faceplate[data-loop=inner] button[data-mode=MAN]").await;
+    b.wait("document.querySelector('#confirm').open", 10).await;
+    let asked = b.text("#confirm-text").await;
+    assert!(asked.contains("inner loop mode: CAS → MAN") && asked.contains("outer loop AUTO → MAN too"), "{asked}");
+    b.click("#confirm button[value=cancel]").await;
+    b.wait("!document.querySelector('#confirm').open", 10).await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let modes = b.eval("[window.filmline.snap.loops.outer.mode, window.filmline.snap.loops.inner.mode]").await;
+    assert_eq!(modes, json!(["AUTO", "CAS"]), "a cancelled mode change was sent");
 
     // Values move; a bad setpoint is refused with the server's message.
     b.click(".tab[data-tab=overview]").await;
@@ -424,6 +436,23 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.wait("document.querySelector('#conn').textContent.startsWith('disconnected (no data from the server for')", 10)
         .await;
     b.wait("document.querySelector('#conn').textContent === 'connected'", 40).await;
+    // So does one whose samples come but whose status hangs (the faceplates would show a frozen
+    // status as live): the status fetch times out and the page says so.
+    b.eval(
+        "(() => { const orig = window.fetch; window.fetchOrig = orig;
+            window.fetch = (u, o) => String(u).includes('/api/v1/status')
+                ? new Promise((_, rej) => o.signal.addEventListener('abort', () => rej(new DOMException('aborted', 'AbortError'))))
+                : orig(u, o); })()",
+    )
+    .await;
+    b.wait("document.querySelector('#conn').textContent.startsWith('disconnected (no status from the server for')", 20)
+        .await;
+    assert_eq!(
+        b.eval("document.querySelector('.faceplate[data-loop=outer] button[data-mode=MAN]').disabled").await,
+        json!(true)
+    );
+    b.eval("window.fetch = window.fetchOrig").await;
+    b.wait("document.querySelector('#conn').textContent === 'connected'", 40).await;
     // A refresh asked for while one is in flight answers with a status fetched after the ask
     // (confirmations are worked out from the server's state now, not an older answer).
     let fresh = b
@@ -461,6 +490,22 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.click("#shelved-table button.unshelve[data-id=thin_gauge]").await;
     b.wait("window.filmline.snap.shelved.length === 0", 20).await;
     b.wait("window.filmline.snap.alarms.some(a => a.id === 'thin_gauge')", 30).await;
+    // A tripped drive: the overview offers its reset (confirmed), and it reaches the line.
+    b.click(".tab[data-tab=overview]").await;
+    assert_eq!(
+        b.eval("document.querySelector('#ov-drive-reset').hidden").await,
+        json!(true),
+        "offered to a ready drive"
+    );
+    let (s, v) = t.put("/api/v1/sim/disturbances", json!({"drive": {"kind": "trip"}})).await;
+    assert!(s.is_success(), "{v}");
+    b.wait("!document.querySelector('#ov-drive-reset').hidden", 20).await;
+    b.click_confirm("#ov-drive-reset").await;
+    t.event_where("operator", |e| e["action"] == "drive.reset" && e["user"] == "otto").await;
+    let (s, v) = t.put("/api/v1/sim/disturbances", json!({"drive": {"kind": "none"}})).await;
+    assert!(s.is_success(), "{v}");
+    b.wait("document.querySelector('#ov-drive-reset').hidden", 20).await;
+    assert_eq!(b.text("#ov-drive-msg").await, "");
     b.login(&base_of(&t), "vera", "vera-password-1").await;
     b.click(".tab[data-tab=alarms]").await;
     assert_eq!(b.eval("document.querySelectorAll('#alarm-table button.ack').length").await, json!(0));
