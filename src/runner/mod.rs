@@ -82,8 +82,12 @@ pub struct Row {
     pub outer_mode: Mode,
     /// Inner loop mode (`MAN` for the single loop, which has none).
     pub inner_mode: Mode,
-    /// Thin-film scan mean the controller used (µm), empty when held.
+    /// Gauge 2's scan mean this sample, as judged usable (µm; empty when not): the single
+    /// loop's PV.
     pub thin_pv_um: Option<f64>,
+    /// The outer loop's PV, on the samples it ran (every outer period): the mean of the scans
+    /// of its window (µm); empty between, when unusable, and for the single loop.
+    pub outer_pv_um: Option<f64>,
     /// True thin film under gauge 2, averaged over the sample (µm).
     pub thin_true_um: f64,
     /// Thin-film setpoint (µm).
@@ -158,7 +162,9 @@ pub struct RunReport {
     /// from any drum move to any gauge, so the bound is a lower bound for every controller
     /// acting on the drum (stretch disturbances, seen only at gauge 2, make it optimistic).
     pub thin: LoopKpi,
-    /// Thick-sheet KPIs.
+    /// Thick-sheet KPIs, against the inner loop's working setpoint; for the single loop, which
+    /// has none, against the thick sheet that gives its thin setpoint at the stretch in force
+    /// (thin SP × r_MD × r_TD, stretch disturbances included).
     pub thick: LoopKpi,
     /// Recovery of the thin film after each scenario event in the KPI window.
     pub recovery: Vec<Recovery>,
@@ -524,7 +530,6 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
     if let Controller::Single(s) = station.controller_mut() {
         let _ = s.set_setpoint(op.thin_sp);
     }
-    let stretch_nominal = cfg.sim.md_ratio * cfg.sim.td_ratio;
     let mut log = Vec::new();
     let mut rows = Vec::with_capacity(if opts.keep_rows { total_ticks as usize } else { 0 });
     let mut events = scenario.events.iter().filter(|e| e.at.0 <= duration).peekable();
@@ -638,7 +643,12 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
             Controller::Single(s) => {
                 let r = s.report();
                 let held = r.mode != Mode::Man && !r.pv_good;
-                (r.mode, Mode::Man, r.sp, None, r.sp * stretch_nominal, held, (r.model_gain, None))
+                // No thick setpoint of its own: the thick sheet that gives its thin setpoint at
+                // the stretch in force now.
+                let (c, d) = (sim.config(), sim.disturbances());
+                let stretch =
+                    c.md_ratio * (1.0 + d.md_stretch_pct / 100.0) * c.td_ratio * (1.0 + d.td_stretch_pct / 100.0);
+                (r.mode, Mode::Man, r.sp, None, r.sp * stretch, held, (r.model_gain, None))
             }
         };
         if any_held {
@@ -663,6 +673,13 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
                 outer_mode,
                 inner_mode,
                 thin_pv_um: tk.thin.value(),
+                outer_pv_um: match station.controller() {
+                    Controller::Cascade(c) => {
+                        let o = &c.report().outer;
+                        o.pv.filter(|_| o.ran && o.pv_good)
+                    }
+                    Controller::Single(_) => None,
+                },
                 thin_true_um: thin_true,
                 thin_sp_um: thin_sp,
                 outer_out_um: outer_out,

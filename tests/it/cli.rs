@@ -235,7 +235,13 @@ fn simulate_prints_the_documented_json_and_writes_the_csv() {
     ] {
         assert!(header.split(',').any(|c| c == col), "no {col} in {header}");
     }
-    assert_eq!(lines.count(), 7200 / 15);
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    assert_eq!(rows.len(), 7200 / 15);
+    // The outer loop's PV is on the samples it ran, one in eight (2 min of 15 s scans).
+    let col = header.split(',').position(|c| c == "outer_pv_um").expect("an outer_pv_um column");
+    let ran: Vec<usize> = (0..rows.len()).filter(|&k| !rows[k][col].is_empty()).collect();
+    assert!(ran.len() > 10 && ran.len() <= rows.len() / 8 + 1, "{} outer samples", ran.len());
+    assert!(ran.windows(2).all(|w| (w[1] - w[0]) % 8 == 0), "{ran:?}");
 }
 
 #[test]
