@@ -1006,6 +1006,9 @@ impl Cascade {
         lp.gpc.set_constraints(c)?;
         lp.pi.set_constraints(c)?;
         lp.cfg = cfg;
+        // A manual target outside the new limits would be held hidden at the limit and taken up
+        // again by a later widening, with no operator asking: it is the limit from now on.
+        lp.man_target = lp.man_target.clamp(out_min, out_max);
         Ok(())
     }
 
@@ -1105,6 +1108,14 @@ impl Cascade {
     /// The manual output target of a loop.
     pub fn manual_target(&self, id: LoopId) -> f64 {
         self.lp(id).man_target
+    }
+
+    /// Where a loop's output is going in MAN (at its rate limit): `None` in AUTO or CAS, and for
+    /// the inner loop before the drive's speed is known (MAN then commands the speed the drive
+    /// reports).
+    pub fn manual_output_target(&self, id: LoopId) -> Option<f64> {
+        let pending = id == LoopId::Inner && self.man_source == ManSource::Pending;
+        (self.modes.get(id) == Mode::Man && !pending).then(|| self.lp(id).man_target)
     }
 
     /// Re-tunes a loop's PI by SIMC from the model its GPC uses now.

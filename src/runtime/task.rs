@@ -232,6 +232,10 @@ pub struct LoopSnapshot {
     pub working_sp: f64,
     /// Output (outer: thick-sheet setpoint µm; inner: speed m/min).
     pub out: f64,
+    /// In MAN, where the output is going at its rate limit (`PUT …/output` sets it; narrowed
+    /// output limits clamp it); null in AUTO or CAS, and for the inner loop before the drive's
+    /// speed is known.
+    pub manual_target: Option<f64>,
     /// Output saturation.
     pub saturated: Saturation,
     /// Setpoint limits.
@@ -753,6 +757,7 @@ fn empty_snapshot() -> Snapshot {
         ramp: None,
         working_sp: 0.0,
         out: 0.0,
+        manual_target: None,
         saturated: Saturation::None,
         sp_min: 0.0,
         sp_max: 0.0,
@@ -1485,6 +1490,7 @@ impl Task {
                 ramp: c.ramp(id),
                 working_sp: rep.working_sp,
                 out: rep.out,
+                manual_target: c.manual_output_target(id),
                 saturated: rep.saturated,
                 sp_min: cfg.sp_min,
                 sp_max: cfg.sp_max,
@@ -1604,16 +1610,27 @@ impl Task {
                 // still be restored (in CAS the local setpoint would be refused, and the transition
                 // would carry the excited value into the cascade).
                 // The mode table's answer, without applying it.
-                if let Some(x) = &self.excitation {
+                let ends = self.excitation.as_ref().and_then(|x| {
                     let c = self.cascade();
-                    if let Ok(t) = c.modes().request(*id, *mode, &c.conditions()) {
-                        let to = t.to.get(x.lp());
-                        if to != x.mode() {
-                            self.end_excitation(End::ModeChanged(to));
-                        }
+                    let to = c.modes().request(*id, *mode, &c.conditions()).ok()?.to.get(x.lp());
+                    (to != x.mode()).then_some((to, x.lp(), x.status().base_sp))
+                });
+                let mut refused = None;
+                if let Some((to, lp, base_sp)) = ends {
+                    // Tried first on a copy with the base setpoint back (as the end restores it):
+                    // a change refused then (the base outside what CAS needs) leaves the
+                    // experiment running rather than ending it for nothing.
+                    let mut trial = self.cascade().clone();
+                    let _ = trial.set_setpoint(lp, base_sp);
+                    match trial.set_mode(*id, *mode) {
+                        Ok(_) => self.end_excitation(End::ModeChanged(to)),
+                        Err(e) => refused = Some(CommandError::from_cascade(&e)),
                     }
                 }
-                let r = self.cascade_mut().set_mode(*id, *mode).map_err(|e| CommandError::from_cascade(&e));
+                let r = match refused {
+                    Some(e) => Err(e),
+                    None => self.cascade_mut().set_mode(*id, *mode).map_err(|e| CommandError::from_cascade(&e)),
+                };
                 let mut new = format!("{mode:?}").to_uppercase();
                 if let Ok(tr) = &r {
                     self.drop_resume("an operator changed a mode first");
@@ -1628,6 +1645,18 @@ impl Task {
                             reason: "the cascade opened",
                         };
                         self.record_event(EventRecord::system(t, "mode", forced.to_string()));
+                    }
+                    // The cascade closed under an outer loop in MAN: the thick-sheet setpoint is
+                    // now the outer output, taken over from where the inner setpoint was (a grade
+                    // ramp cut half-way leaves it there). Not the grade's: the grade ends.
+                    let c = self.cascade();
+                    let handed = c.manual_target(LoopId::Outer);
+                    let over_cas = tr.to.inner == Mode::Cas && tr.to.outer == Mode::Man && tr.from.inner != Mode::Cas;
+                    if over_cas && self.grade.as_ref().is_some_and(|g| g.thick_um != handed) {
+                        let why = format!("the cascade closed with the thick-sheet setpoint at {handed}");
+                        if let Some(g) = self.end_grade(t + AFTER_TICK_MS, why, Some(user)) {
+                            new.push_str(&format!(" (grade {g} no longer in force)"));
+                        }
                     }
                 }
                 (format!("{id}.mode"), old, new, r.map(|_| ()))
@@ -1744,13 +1773,34 @@ impl Task {
                 let mut trial = self.cascade().clone();
                 let r = match outside {
                     Some(e) => Err(e),
-                    None => trial
-                        .set_tuning(*id, tuning)
-                        .and_then(|()| trial.set_limits(*id, lo, hi, rate))
-                        .map_err(|e| CommandError::from_cascade(&e)),
+                    None => {
+                        trial.set_tuning(*id, tuning).and_then(|()| trial.set_limits(*id, lo, hi, rate)).map_err(|e| {
+                            let mut c = CommandError::from_cascade(&e);
+                            // Limits in the wrong order are named by the bound the request moved.
+                            if c.field.as_deref() == Some("out_max") && lo >= hi && tr.out_max.is_none() {
+                                c.field = Some("out_min".into());
+                            }
+                            c
+                        })
+                    }
                 };
+                let mut new = new;
                 if r.is_ok() {
+                    let before = self.cascade().manual_target(*id);
                     *self.cascade_mut() = trial;
+                    let after = self.cascade().manual_target(*id);
+                    if after != before && self.cascade().manual_output_target(*id).is_some() {
+                        new.push_str(&format!("; manual output target {before} clamped to {after}"));
+                        // Over CAS the outer output is the thick-sheet setpoint: no longer the grade's.
+                        let m = self.cascade().modes();
+                        let off_grade = self.grade.as_ref().is_some_and(|g| g.thick_um != after);
+                        if *id == LoopId::Outer && m.inner == Mode::Cas && m.outer == Mode::Man && off_grade {
+                            let why = format!("the outer output (the thick-sheet setpoint) clamped to {after}");
+                            if let Some(g) = self.end_grade(t + AFTER_TICK_MS, why, Some(user)) {
+                                new.push_str(&format!(" (grade {g} no longer in force)"));
+                            }
+                        }
+                    }
                 }
                 (format!("{id}.tuning"), old, new, r)
             }
@@ -1858,7 +1908,7 @@ impl Task {
                 (format!("{id}.model"), old, new, r)
             }
             Request::Grade(g) => {
-                let (thin, thick) = (self.cascade().setpoint(LoopId::Outer), self.cascade().setpoint(LoopId::Inner));
+                let (thin, thick) = (self.cascade().setpoint(LoopId::Outer), self.thick_sp_now());
                 let old = match &self.grade {
                     Some(was) => format!("grade {} (thin {thin}, thick {thick})", was.name),
                     None => format!("no grade (thin {thin}, thick {thick})"),
@@ -2183,7 +2233,7 @@ impl Task {
         let why = format!(
             "thin setpoint {}, thick setpoint {} ({})",
             c.setpoint(LoopId::Outer),
-            c.setpoint(LoopId::Inner),
+            self.thick_sp_now(),
             match (outer_ok, inner_ok) {
                 (true, _) => "the inner loop left it",
                 (false, true) => "the outer loop left it",
@@ -2191,6 +2241,13 @@ impl Task {
             }
         );
         self.end_grade(t, why, None);
+    }
+
+    /// The thick-sheet setpoint followed now: in CAS the outer loop's (the local setpoint is
+    /// left where the cascade closed), otherwise the inner loop's own.
+    fn thick_sp_now(&self) -> f64 {
+        let c = self.cascade();
+        if c.modes().inner == Mode::Cas { c.report().inner.working_sp } else { c.setpoint(LoopId::Inner) }
     }
 
     /// Restarts a loop's benchmark window when its mode changed since the last look (a shed in

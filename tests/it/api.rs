@@ -478,7 +478,15 @@ async fn every_write_route_refuses_bad_input_naming_the_field_and_changes_nothin
         (M::PUT, "/api/v1/loops/inner/output", json!({"value": 99.0}), StatusCode::BAD_REQUEST, "value"),
         (M::PUT, "/api/v1/loops/outer/output", json!({"value": 1000.0}), StatusCode::CONFLICT, "mode"),
         (M::PUT, "/api/v1/loops/inner/tuning", json!({"nu": 0}), StatusCode::BAD_REQUEST, "nu"),
-        (M::PUT, "/api/v1/loops/inner/tuning", json!({"n2": 4, "out_min": 50.0}), StatusCode::BAD_REQUEST, "out_max"),
+        // Both or neither (N2 6 is not applied), and the bound sent is the one named.
+        (M::PUT, "/api/v1/loops/inner/tuning", json!({"n2": 6, "out_min": 50.0}), StatusCode::BAD_REQUEST, "out_min"),
+        (
+            M::PUT,
+            "/api/v1/loops/inner/tuning",
+            json!({"out_min": 30.0, "out_max": 25.0}),
+            StatusCode::BAD_REQUEST,
+            "out_max",
+        ),
         (M::PUT, "/api/v1/loops/inner/tuning", json!({"lambda": -1.0}), StatusCode::BAD_REQUEST, "lambda"),
         (M::PUT, "/api/v1/loops/inner/identification", json!({"beta_min": 2.0}), StatusCode::BAD_REQUEST, "beta_min"),
         (M::PUT, "/api/v1/loops/inner/model", json!({"a": [1.0, -0.2], "b": [-0.4]}), StatusCode::BAD_REQUEST, "a"),
@@ -552,7 +560,7 @@ async fn every_write_route_refuses_bad_input_naming_the_field_and_changes_nothin
     // Nothing changed.
     let after = t.status().await;
     for lp in ["outer", "inner"] {
-        for k in ["mode", "sp", "tuning", "out_min", "out_max", "out_rate_max"] {
+        for k in ["mode", "sp", "ramp", "manual_target", "tuning", "out_min", "out_max", "out_rate_max"] {
             assert_eq!(before["loops"][lp][k], after["loops"][lp][k], "{lp}.{k}");
         }
         for k in ["beta_min", "a", "b", "source"] {
@@ -561,6 +569,7 @@ async fn every_write_route_refuses_bad_input_naming_the_field_and_changes_nothin
     }
     assert_eq!(before["disturbances"], after["disturbances"]);
     assert_eq!(before["algorithm"], after["algorithm"]);
+    assert_eq!((&before["grade"], &before["excitation"]), (&after["grade"], &after["excitation"]));
     // Rejections are audited too.
     t.event_where("operator", |e| {
         e["action"] == "inner.setpoint" && e["result"].as_str().unwrap_or("").starts_with("rejected")
@@ -2692,6 +2701,10 @@ async fn a_grade_applied_over_an_open_outer_loop_in_cas_moves_the_thick_sheet() 
         })
         .await;
     assert_eq!((st["grade"]["name"].as_str(), st["loops"]["inner"]["mode"].as_str()), (Some("PET-75"), Some("CAS")));
+    // Applied again: the audit's "before" is the thick sheet the inner loop follows (CAS), not
+    // its local setpoint left where the cascade closed.
+    assert_eq!(apply_grade(&t, &t.token, "PET-75", json!({})).await.0, StatusCode::OK);
+    t.event_where("operator", |e| e["action"] == "grade" && e["old"] == "grade PET-75 (thin 75, thick 925)").await;
     // That output set by hand ends the grade, and the audit says so.
     assert_eq!(t.put("/api/v1/loops/outer/output", json!({"value": 1000.0})).await.0, StatusCode::OK);
     assert!(t.status().await["grade"].is_null());
@@ -2705,6 +2718,100 @@ async fn a_grade_applied_over_an_open_outer_loop_in_cas_moves_the_thick_sheet() 
             .is_some_and(|m| m.contains("the outer output (the thick-sheet setpoint) set by hand to 1000"))
     })
     .await;
+    t.stop().await;
+}
+
+/// Closing the cascade under an outer loop in MAN while the grade's inner ramp is half-way
+/// hands the half-way thick sheet to the outer output: not the grade's, so the grade ends.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn closing_the_cascade_on_a_grade_ramp_half_way_ends_the_grade() {
+    let t = spawn_app(1000.0).await;
+    let grade = json!({"thin_um": 75.0, "thick_um": 925.0, "ramp_per_min": 0.2});
+    assert_eq!(put_grade(&t, "PET-75", grade).await.0, StatusCode::CREATED);
+    t.wait_line(150.0).await;
+    assert_eq!(t.put("/api/v1/loops/inner/mode", json!({"mode": "AUTO"})).await.0, StatusCode::OK);
+    let (s, v) = apply_grade(&t, &t.token, "PET-75", json!({})).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    t.status_until("the inner ramp under way", LONG_WAIT, |s| s["loops"]["inner"]["sp"].as_f64().unwrap() < 1035.0)
+        .await;
+    assert_eq!(t.status().await["grade"]["name"], "PET-75");
+    let (s, v) = t.put("/api/v1/loops/inner/mode", json!({"mode": "CAS"})).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    let st = t.status().await;
+    assert!(st["grade"].is_null(), "still in force at {}", st["loops"]["outer"]["manual_target"]);
+    let handed = st["loops"]["outer"]["manual_target"].as_f64().unwrap();
+    assert!(handed > 925.0 && handed < 1035.0, "{handed}");
+    t.event_where("grade", |e| {
+        e["message"].as_str().is_some_and(|m| m.contains("the cascade closed with the thick-sheet setpoint at"))
+    })
+    .await;
+    t.event_where("operator", |e| {
+        e["action"] == "inner.mode"
+            && e["new"].as_str().is_some_and(|n| n.ends_with("(grade PET-75 no longer in force)"))
+    })
+    .await;
+    t.stop().await;
+}
+
+/// A mode change that ends an experiment is tried with the base setpoint back first: refused
+/// then (closing the cascade on a base outside the outer output limits), it leaves the
+/// experiment running and says nothing of a change that did not happen.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_mode_change_refused_at_the_base_setpoint_leaves_the_experiment_running() {
+    let t = spawn_app(1000.0).await;
+    t.wait_line(60.0).await;
+    assert_eq!(t.put("/api/v1/loops/inner/mode", json!({"mode": "AUTO"})).await.0, StatusCode::OK);
+    let body = json!({"amplitude_pct": 1.0, "duration_s": 3600.0, "min_hold_s": 600.0});
+    let (s, x) = t.call(&t.token, reqwest::Method::POST, "/api/v1/loops/inner/excitation", Some(body)).await;
+    assert_eq!(s, StatusCode::CREATED, "{x}");
+    // Outer output limits that take the excited setpoint but not the base.
+    let limits = if x["level"] == 1.0 { json!({"out_min": 1045.0}) } else { json!({"out_max": 1035.0}) };
+    let (s, v) = t.put("/api/v1/loops/outer/tuning", limits).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    let (s, v) = t.put("/api/v1/loops/inner/mode", json!({"mode": "CAS"})).await;
+    assert_error(s, &v, StatusCode::CONFLICT, "mode");
+    let st = t.status().await;
+    assert_eq!(st["loops"]["inner"]["mode"], "AUTO");
+    assert_eq!(st["excitation"]["started_ms"], x["started_ms"], "the experiment was ended: {}", st["excitation"]);
+    let ev = t.get("/api/v1/events?kind=control&limit=10000").await;
+    let ended = ev
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|e| e["message"].as_str().unwrap_or("").contains("excitation on the inner loop ended"));
+    assert!(!ended, "{ev:#}");
+    t.stop().await;
+}
+
+/// Output limits narrowed below a loop's manual target clamp the target (said in the audit and
+/// shown in the status); widening them again moves nothing by itself.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn narrowed_output_limits_clamp_the_manual_target_and_widening_does_not_bring_it_back() {
+    let t = spawn_app(1000.0).await;
+    t.wait_line(150.0).await;
+    assert_eq!(t.put("/api/v1/loops/inner/output", json!({"value": 38.0})).await.0, StatusCode::OK);
+    assert_eq!(t.status().await["loops"]["inner"]["manual_target"], 38.0);
+    t.status_until("the drum at 38 m/min", LONG_WAIT, |s| {
+        (s["loops"]["inner"]["out"].as_f64().unwrap() - 38.0).abs() < 1e-9
+    })
+    .await;
+    let (s, v) = t.put("/api/v1/loops/inner/tuning", json!({"out_max": 35.0})).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    assert_eq!(t.status().await["loops"]["inner"]["manual_target"], 35.0);
+    t.event_where("operator", |e| {
+        e["action"] == "inner.tuning"
+            && e["new"].as_str().is_some_and(|n| n.ends_with("; manual output target 38 clamped to 35"))
+    })
+    .await;
+    let (s, v) = t.put("/api/v1/loops/inner/tuning", json!({"out_max": 40.0})).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    let t0 = t.status().await["t_ms"].as_i64().unwrap();
+    let st = t.status_until("150 s of line time", LONG_WAIT, |s| s["t_ms"].as_i64().unwrap() > t0 + 150_000).await;
+    assert_eq!(st["loops"]["inner"]["manual_target"], 35.0);
+    assert_eq!(st["loops"]["inner"]["out"], 35.0, "the drum went back to the old target by itself");
+    // In AUTO there is no manual target.
+    assert_eq!(t.put("/api/v1/loops/inner/mode", json!({"mode": "AUTO"})).await.0, StatusCode::OK);
+    assert!(t.status().await["loops"]["inner"]["manual_target"].is_null());
     t.stop().await;
 }
 
