@@ -464,7 +464,10 @@ function renderFaceplate(id, s) {
   set("quality", `${l.pv_quality}${l.pv_rejection ? " — " + l.pv_rejection : ""}${age !== null ? ` · ${fmt(age, 0)} s old` : ""}`, qClass(l.pv_quality));
   set("sp", `${fmt(l.sp, 3)} ${t.pv}${l.ramp ? ` → ${fmt(l.ramp.target, 3)} at ${fmt(l.ramp.rate_per_min, 3)} ${t.pv}/min` : ""} (${l.sp_min} … ${l.sp_max} ${t.pv})`);
   set("wsp", `${fmt(l.working_sp, 3)} ${t.pv}`);
-  set("out", `${fmt(l.out, 3)} ${t.out}${l.saturated !== "none" ? " — saturated " + l.saturated : ""}`, l.saturated !== "none" ? "sev-medium" : "");
+  // In MAN the output moves to its target at the rate limit: where it is going, while it is.
+  const going = l.manual_target !== null && l.manual_target !== undefined && Math.abs(l.manual_target - l.out) > 1e-9
+    ? ` → ${fmt(l.manual_target, 3)} (manual target)` : "";
+  set("out", `${fmt(l.out, 3)} ${t.out}${going}${l.saturated !== "none" ? " — saturated " + l.saturated : ""}`, l.saturated !== "none" ? "sev-medium" : "");
   set("limits", `out ${fmt(l.out_min, 1)} … ${fmt(l.out_max, 1)} ${t.outUnit}, rate ${fmt(l.out_rate_max, 2)} ${t.outUnit}/sample`);
   set("model", `gain ${fmt(l.model.gain, 3)} · ${l.model.source} · ${l.model.identification ? "RLS on" : "RLS frozen"}`);
   set("perf", perfText(l));
