@@ -24,7 +24,16 @@ pub fn draw(path: &Path, title: &str, series: &[(&str, &[Row])]) -> Result<(), S
         let values =
             series.iter().flat_map(|(_, rows)| rows.iter().map(pv).chain(rows.iter().filter_map(|r| sp.map(|f| f(r)))));
         let (lo, hi) = values.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(v), b.max(v)));
-        let (lo, hi) = if lo.is_finite() && hi > lo { (lo, hi) } else { (0.0, 1.0) };
+        let (lo, hi) = match (lo.is_finite() && hi.is_finite(), hi > lo) {
+            (true, true) => (lo, hi),
+            // A constant series (a drum held at one speed): a narrow band around its value, not
+            // a 0 … 1 axis it is drawn off.
+            (true, false) => {
+                let d = (1e-3 * lo.abs()).max(1e-6);
+                (lo - d, hi + d)
+            }
+            (false, _) => (0.0, 1.0),
+        };
         let pad = 0.05 * (hi - lo);
         let mut chart = ChartBuilder::on(panel)
             .margin(10)
@@ -60,4 +69,48 @@ pub fn draw(path: &Path, title: &str, series: &[(&str, &[Row])]) -> Result<(), S
             .map_err(|e| e.to_string())?;
     }
     root.present().map_err(|e| e.to_string())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::control::modes::Mode;
+    use crate::runner::Phase;
+
+    /// Constant series are drawn on an axis around their value (before: 0 … 1, off the chart).
+    #[test]
+    fn a_constant_series_gets_an_axis_around_its_value() {
+        let row = |k: usize| Row {
+            t_s: 15.0 * k as f64,
+            phase: Phase::Run,
+            outer_mode: Mode::Man,
+            inner_mode: Mode::Man,
+            thin_pv_um: Some(85.0),
+            outer_pv_um: None,
+            thin_true_um: 85.0,
+            thin_sp_um: 85.0,
+            outer_out_um: Some(1040.0),
+            thick_pv_um: Some(1040.0),
+            thick_true_um: 1040.0,
+            thick_sp_um: 1040.0,
+            speed_cmd_m_per_min: 30.0,
+            speed_actual_m_per_min: 30.0,
+            drive_ready: true,
+            inner_gain: None,
+            outer_gain: None,
+        };
+        let rows: Vec<Row> = (0..20).map(row).collect();
+        let path = std::env::temp_dir().join(format!("filmline-plot-{}.svg", std::process::id()));
+        draw(&path, "flat", &[("CGPC", &rows)]).unwrap();
+        let svg = std::fs::read_to_string(&path).unwrap();
+        let _ = std::fs::remove_file(&path);
+        let labels: Vec<&str> = svg
+            .split("<text")
+            .skip(1)
+            .filter_map(|t| t.split_once('>').and_then(|(_, rest)| rest.split_once("</text>")).map(|(l, _)| l.trim()))
+            .collect();
+        for value in ["85.0", "1040.0", "30.0"] {
+            assert!(labels.contains(&value), "no {value} tick label in {labels:?}");
+        }
+    }
 }
