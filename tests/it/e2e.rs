@@ -128,7 +128,14 @@ impl Browser {
             }
             tokio::time::sleep(Duration::from_millis(100)).await;
         }
-        panic!("timed out waiting for {expr}");
+        // What the page says, for a failure that is not the test's expectation.
+        let page = self
+            .eval(
+                "JSON.stringify({conn: (document.querySelector('#conn') || {}).textContent,
+                    errors: [...document.querySelectorAll('.error')].map((e) => e.textContent).filter(Boolean)})",
+            )
+            .await;
+        panic!("timed out waiting for {expr}; the page: {page}");
     }
     async fn goto(&mut self, url: &str) {
         self.call("Page.navigate", json!({"url": url})).await;
@@ -202,7 +209,7 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.wait("document.querySelector('#ov-thin').textContent !== '—'", 20).await;
     b.screenshot("overview").await;
     let t1 = b.eval("window.filmline.snap.t_ms").await.as_i64().unwrap();
-    let pv1 = b.text(".faceplate[data-loop=inner] [data-k=pv]").await;
+    let pv1_t = b.eval("window.filmline.snap.loops.inner.pv_t_ms").await.as_i64().unwrap();
 
     // Step 1 in the wizard: identification on and reset, inner AUTO, setpoint moves.
     b.click(".tab[data-tab=wizard]").await;
@@ -267,8 +274,15 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     // Values move; a bad setpoint is refused with the server's message.
     b.click(".tab[data-tab=overview]").await;
     b.wait(&format!("window.filmline.snap.t_ms > {t1}"), 10).await;
-    let pv2 = b.text(".faceplate[data-loop=inner] [data-k=pv]").await;
-    assert_ne!(pv1, pv2, "faceplate PV did not change over the commissioning");
+    // The faceplate shows a measurement taken since (its value may round to the same 0.1 µm).
+    b.wait(&format!("window.filmline.snap.loops.inner.pv_t_ms > {pv1_t}"), 10).await;
+    let shown = b
+        .eval(
+            "(() => { const pv = window.filmline.snap.loops.inner.pv;
+                return document.querySelector('.faceplate[data-loop=inner] [data-k=pv]').textContent === `${pv.toFixed(1)} µm`; })()",
+        )
+        .await;
+    assert_eq!(shown, json!(true), "the faceplate PV is not the status's");
     // The inner faceplate shows its minimum-variance benchmark once the window holds enough samples.
     b.wait("window.filmline.snap.loops.inner.performance.benchmark !== null", 30).await;
     b.wait("document.querySelector('.faceplate[data-loop=inner] [data-k=perf]').textContent.startsWith('Harris ')", 10)
