@@ -475,6 +475,9 @@ function renderFaceplate(id, s) {
   for (const b of el.querySelectorAll("button[data-mode]")) {
     const m = b.dataset.mode;
     b.classList.toggle("active-mode", m === l.mode);
+    // The mode in force, said to a screen reader too (not by the border alone), and which loop.
+    b.setAttribute("aria-pressed", String(m === l.mode));
+    b.setAttribute("aria-label", `${id} loop ${m}`);
     b.disabled = !S.connected || m === l.mode || !l.permitted_modes.includes(m);
     b.hidden = !roleAtLeast("operator") || (id === "outer" && m === "CAS");
   }
@@ -663,7 +666,7 @@ function renderAlarms(s) {
   tb.innerHTML = active.map((a) => `<tr>
       <td>${alarmHtml(a)}</td><td>${a.id}</td><td>${a.state.replace("_", " ")}</td><td>${escapeHtml(a.message)}</td>
       <td>${iso(a.raised_ms)}</td>
-      <td>${roleAtLeast("operator") && a.state !== "active_acked" ? `<button class="small ack" data-id="${a.id}" ${S.connected && !S.acking.has(a.id) ? "" : "disabled"}>Ack</button>` : ""}</td>
+      <td>${roleAtLeast("operator") && a.state !== "active_acked" ? `<button class="small ack" data-id="${a.id}" aria-label="Acknowledge ${a.id}" ${S.connected && !S.acking.has(a.id) ? "" : "disabled"}>Ack</button>` : ""}</td>
     </tr>`).join("") || `<tr><td colspan="6" class="muted">no alarms</td></tr>`;
   for (const b of tb.querySelectorAll("button.ack")) {
     b.addEventListener("click", async () => {
@@ -1728,7 +1731,10 @@ $("#pw-form").addEventListener("submit", async (ev) => {
 
 function showTab(name) {
   S.tab = name;
-  for (const x of $$(".tab")) x.classList.toggle("active", x.dataset.tab === name);
+  for (const x of $$(".tab")) {
+    x.classList.toggle("active", x.dataset.tab === name);
+    x.setAttribute("aria-selected", String(x.dataset.tab === name));
+  }
   for (const p of $$(".tab-page")) p.hidden = p.id !== `tab-${name}`;
   if (name === "trends") loadTrends();
   if (name === "profile") { drawProfile("thick"); drawProfile("thin"); }

@@ -261,6 +261,16 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     // Opening the cascade from the inner faceplate says the outer loop goes to MAN with it;
     // cancelled, nothing changes.
     b.click(".tab[data-tab=overview]").await;
+    // The tab shown and the mode in force are said to assistive technology, not by style alone.
+    let aria = b
+        .eval(
+            "[document.querySelector('.tab[data-tab=overview]').getAttribute('aria-selected'),
+              document.querySelector('.tab[data-tab=wizard]').getAttribute('aria-selected'),
+              [...document.querySelectorAll('.faceplate[data-loop=inner] button[data-mode]')]
+                .map((b) => b.dataset.mode + ':' + b.getAttribute('aria-pressed')).join(' ')]",
+        )
+        .await;
+    assert_eq!(aria, json!(["true", "false", "MAN:false AUTO:false CAS:true"]));
     b.click(".faceplate[data-loop=inner] button[data-mode=MAN]").await;
     b.wait("document.querySelector('#confirm').open", 10).await;
     let asked = b.text("#confirm-text").await;
