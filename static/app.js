@@ -31,6 +31,7 @@ const S = {
   statusLagMs: 0,      // how far (line ms) the last status was behind the newest sample when it was asked
   busy: new Set(),     // buttons whose request is in flight: they stay disabled, a reconnect too
   acking: new Set(),   // alarms whose acknowledgement is in flight (their rows are redrawn meanwhile)
+  confirmPending: null, // the confirmation question being asked: {resolve, epoch}
   wsNote: null,        // why the socket is being closed, for the banner
   alarmsKey: "",
 };
@@ -236,6 +237,7 @@ function setConnected(on, note) {
     // A confirmation opened before the drop is cancelled; nothing typed is kept.
     const d = $("#confirm");
     if (d.open) d.close("cancel");
+    settleConfirm(false);
     S.tuningLoaded = false;
     S.modelLoaded = false;
   }
@@ -433,6 +435,7 @@ $("#ov-drive-reset").addEventListener("click", async () => {
   if (!S.connected || S.busy.has(b)) return;
   // From the drive's state now: it may have come back by itself.
   if (!(await refreshStatus()) || !S.snap) { msg.textContent = "the status could not be read; try again"; return; }
+  if (!S.connected) { msg.textContent = LOST; return; }
   const l = S.snap.line;
   if (l.ready) { msg.textContent = "the drive is ready: nothing to reset"; return; }
   if (!(await confirmChange(`Reset the cast-drum drive (${driveState(l)}): an Enable edge to the drive. ` +
@@ -542,19 +545,39 @@ function buildFaceplate(el, id) {
 }
 
 /// Asks "old → new"; true only if confirmed and the connection did not drop meanwhile.
+///
+/// The answer is settled the moment it is given (the form's submit, Escape, a drop), not on
+/// the dialog's `close` event, which comes a frame later: a question asked in between would
+/// otherwise take that event, and its answer, for its own, and the first would never settle.
 function confirmChange(text) {
-  const epoch = S.epoch;
+  const d = $("#confirm");
   // One question at a time: a second (a double click on a button that reads the status first)
-  // is answered no, not left to replace the one open.
-  if ($("#confirm").open) return Promise.resolve(false);
+  // is answered no, not left to replace the one open. Nothing is asked while disconnected.
+  if (d.open || !S.connected) return Promise.resolve(false);
+  settleConfirm(false);
   return new Promise((resolve) => {
-    const d = $("#confirm");
+    S.confirmPending = { resolve, epoch: S.epoch };
     $("#confirm-text").textContent = text;
     d.returnValue = "";
-    d.onclose = () => resolve(d.returnValue === "ok" && S.connected && S.epoch === epoch);
     d.showModal();
   });
 }
+
+/// A request given up because the connection dropped while the page read the status for it.
+const LOST = "connection lost: nothing sent";
+
+/// Answers the question pending, if any (a later call finds none).
+function settleConfirm(ok) {
+  const p = S.confirmPending;
+  S.confirmPending = null;
+  if (p) p.resolve(ok && S.connected && S.epoch === p.epoch);
+}
+
+$("#confirm form").addEventListener("submit", (ev) => settleConfirm(!!ev.submitter && ev.submitter.value === "ok"));
+$("#confirm").addEventListener("cancel", () => settleConfirm(false));
+// Any other way the dialog closes; a close event of an earlier question, arriving while the
+// next one is open, is not this one's answer.
+$("#confirm").addEventListener("close", () => { if (!$("#confirm").open) settleConfirm(false); });
 
 /// A plain decimal number (`-12`, `0.5`, `1e-3`): `Number()` alone also takes `0x4B`, `0b1`.
 const DECIMAL = /^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$/;
@@ -592,6 +615,12 @@ function modeText(id, mode, s) {
   }
   const x = s.excitation;
   if (x && moved[x.loop]) parts.push(`the ${x.loop} excitation ends (setpoint back to ${x.base_sp} µm)`);
+  // Closing the cascade under an outer loop in MAN hands the thick-sheet setpoint, as it is, to
+  // the outer output: a grade whose thick sheet is another ends (runtime/task.rs).
+  const handed = x && x.loop === "inner" ? x.base_sp : i.sp;
+  if (id === "inner" && mode === "CAS" && i.mode !== "CAS" && o.mode === "MAN" && s.grade && s.grade.thick_um !== handed) {
+    parts.push(`grade ${s.grade.name} ends: the thick sheet is handed over at ${fmt(handed, 1)} µm, not its ${fmt(s.grade.thick_um, 1)} µm`);
+  }
   return parts.join("; ");
 }
 
@@ -600,6 +629,7 @@ async function changeMode(id, mode, msgEl) {
   msgEl.textContent = "";
   // From the modes now: what else changes depends on the other loop's.
   if (!(await refreshStatus()) || !S.snap) { msgEl.textContent = "the status could not be read; try again"; return; }
+  if (!S.connected) { msgEl.textContent = LOST; return; }
   if (!(await confirmChange(modeText(id, mode, S.snap)))) return;
   if (!S.connected) return;
   try {
@@ -1147,6 +1177,7 @@ function wizardAction(btn, msgSel, fn, fields = {}) {
 async function wizardMode(id, mode) {
   // From the modes now: what else changes depends on the other loop's.
   if (!(await refreshStatus()) || !S.snap) throw new Error("the status could not be read; try again");
+  if (!S.connected) throw new Error(LOST);
   if (!(await confirmChange(modeText(id, mode, S.snap)))) return;
   await api("PUT", `/api/v1/loops/${id}/mode`, { mode });
 }

@@ -494,6 +494,22 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
         )
         .await;
     assert_eq!(fresh, json!(true), "a refresh answered from a fetch begun before it was asked for");
+    // A question asked right after another was answered (before the dialog's close event, which
+    // comes a frame later) gets its own answer, and the first keeps its own.
+    let answers = b
+        .eval(
+            "(async () => {
+                const hung = (p) => Promise.race([p, new Promise((r) => setTimeout(() => r('hung'), 3000))]);
+                const first = confirmChange('first');
+                document.querySelector('#confirm-ok').click();
+                const second = confirmChange('second');
+                const open = document.querySelector('#confirm').open;
+                document.querySelector('#confirm button[value=cancel]').click();
+                return [await hung(first), open, await hung(second)];
+            })()",
+        )
+        .await;
+    assert_eq!(answers, json!([true, true, false]));
 
     // An alarm: acknowledged by an operator; a viewer sees no ack and the server refuses one.
     let (s, v) = t.put("/api/v1/sim/disturbances", json!({"thin_gauge": {"kind": "off_sheet"}})).await;
@@ -514,7 +530,8 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.click("#shelved-table button.unshelve[data-id=thin_gauge]").await;
     b.wait("window.filmline.snap.shelved.length === 0", 20).await;
     b.wait("window.filmline.snap.alarms.some(a => a.id === 'thin_gauge')", 30).await;
-    // A tripped drive: the overview offers its reset (confirmed), and it reaches the line.
+    // A tripped drive: the overview offers its reset (confirmed); the simulated trip clears on
+    // it, as a real drive's does once its cause is gone.
     b.click(".tab[data-tab=overview]").await;
     assert_eq!(
         b.eval("document.querySelector('#ov-drive-reset').hidden").await,
@@ -526,9 +543,8 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.wait("!document.querySelector('#ov-drive-reset').hidden", 20).await;
     b.click_confirm("#ov-drive-reset").await;
     t.event_where("operator", |e| e["action"] == "drive.reset" && e["user"] == "otto").await;
-    let (s, v) = t.put("/api/v1/sim/disturbances", json!({"drive": {"kind": "none"}})).await;
-    assert!(s.is_success(), "{v}");
-    b.wait("document.querySelector('#ov-drive-reset').hidden", 20).await;
+    b.wait("document.querySelector('#ov-drive-reset').hidden && window.filmline.snap.line.ready", 20).await;
+    assert_eq!(t.status().await["disturbances"]["drive"]["kind"], "none");
     assert_eq!(b.text("#ov-drive-msg").await, "");
     b.login(&base_of(&t), "vera", "vera-password-1").await;
     b.click(".tab[data-tab=alarms]").await;
