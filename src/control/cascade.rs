@@ -1110,12 +1110,16 @@ impl Cascade {
         self.lp(id).man_target
     }
 
-    /// Where a loop's output is going in MAN (at its rate limit): `None` in AUTO or CAS, and for
-    /// the inner loop before the drive's speed is known (MAN then commands the speed the drive
-    /// reports).
+    /// Where a loop's output is going in MAN (at its rate limit): `None` in AUTO or CAS, for the
+    /// inner loop before the drive's speed is known (MAN then commands the speed the drive
+    /// reports), and for the outer loop while the cascade is open (its output then tracks the
+    /// inner setpoint, whatever is set).
     pub fn manual_output_target(&self, id: LoopId) -> Option<f64> {
-        let pending = id == LoopId::Inner && self.man_source == ManSource::Pending;
-        (self.modes.get(id) == Mode::Man && !pending).then(|| self.lp(id).man_target)
+        let held = match id {
+            LoopId::Inner => self.man_source != ManSource::Pending,
+            LoopId::Outer => self.modes.inner == Mode::Cas,
+        };
+        (self.modes.get(id) == Mode::Man && held).then(|| self.lp(id).man_target)
     }
 
     /// Re-tunes a loop's PI by SIMC from the model its GPC uses now.

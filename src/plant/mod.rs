@@ -148,6 +148,9 @@ impl Line for sim::SimLine {
     fn kind(&self) -> &'static str {
         "sim"
     }
+    fn reset_drive(&mut self) {
+        sim::SimLine::reset_drive(self);
+    }
     fn as_sim_mut(&mut self) -> Option<&mut sim::SimLine> {
         Some(self)
     }

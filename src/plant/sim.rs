@@ -407,6 +407,15 @@ impl SimLine {
         }
     }
 
+    /// An operator's drive reset (an `Enable` edge): a trip clears, as a real drive's does once
+    /// its cause is gone, and the drive is enabled; it then ramps from where it held.
+    pub fn reset_drive(&mut self) {
+        if self.dist.drive == DriveFault::Trip {
+            self.dist.drive = DriveFault::None;
+        }
+        self.drive.enabled = true;
+    }
+
     /// Follows a drive that runs elsewhere: the drum is at `m_per_min` now (as a gauge node
     /// that hears `DriveStatus` on the bus sees it). A non-finite speed is ignored.
     pub fn follow_speed(&mut self, m_per_min: f64) {

@@ -109,14 +109,15 @@ pub struct Recovery {
     /// The window until the next event or the end was long enough to see the event at the gauge
     /// and hold (its transport delay plus the hold time), or the film was seen to recover in it:
     /// a film that stayed in the band for a shorter window is not "recovered in 0 s", nor one
-    /// still out of it "not recovered"; neither was seen to the end.
+    /// still out of it "not recovered"; neither was seen to the end. Nor is a film back in the
+    /// band, within that time, but not yet for the hold time when the window closed.
     pub judged: bool,
     /// Worst deviation until the next event (% of setpoint).
     pub max_dev_pct: f64,
     /// Swing past the setpoint against the first deviation (% of setpoint) while the film
     /// recovers: until one transport delay (`reach_s` of the event) and the hold time after it
-    /// came back into the band for good, so windup shows here and a later, unrelated swing
-    /// (surging's other half-wave, drift) does not.
+    /// first came back into the band and held there for the hold time, so windup shows here and
+    /// a later, unrelated swing (surging's other half-wave, drift) does not.
     pub overshoot_pct: f64,
 }
 
@@ -209,9 +210,13 @@ impl RecoveryTracker {
             // Recovered (or never left) is only known once the window covered the reach and the
             // hold; a recovery seen within it counts whatever the window.
             let long_enough = o.last_t - o.at_s >= o.reach_s + self.hold_s - 1e-9;
-            // Back in the band but not yet for the hold time when the window closed: not seen
-            // to the end either.
-            let holding = o.left && o.in_band_since.is_some_and(|since| o.last_t - since < self.hold_s - 1e-9);
+            // Back in the band, within the time the event takes to reach the gauge and hold, but
+            // not yet for the hold time when the window closed: not seen to the end either. A
+            // film that came back later than that is judged: not recovered in its time.
+            let holding = o.left
+                && o.in_band_since.is_some_and(|since| {
+                    o.last_t - since < self.hold_s - 1e-9 && since - o.at_s < o.reach_s + self.hold_s
+                });
             let judged = o.recovered_at.is_some() || (long_enough && !holding);
             let recovery_s = match (o.left, judged) {
                 (true, _) => o.recovered_at.map(|since| since - o.at_s),
@@ -303,8 +308,8 @@ mod tests {
     }
 
     /// Back in the band, but not yet for the hold time, when the next event comes: too soon to
-    /// judge, not "not recovered". Still out of the band after a window long enough: not
-    /// recovered.
+    /// judge, not "not recovered". Still out of the band after a window long enough, or back only
+    /// after the reach and the hold: not recovered.
     #[test]
     fn a_recovery_the_next_event_cuts_short_is_not_judged() {
         let mut r = RecoveryTracker::new(1.0, 60.0);
@@ -316,8 +321,15 @@ mod tests {
         for k in 0..8 {
             r.sample(105.0 + 15.0 * k as f64, 1.5);
         }
+        // Back only after the reach and the hold (105 s after the event), cut short: judged.
+        r.event("c".into(), 300.0, 30.0);
+        for (t, e) in [(315.0, 1.5), (330.0, 1.5), (360.0, 1.5), (390.0, 1.5), (405.0, 0.2), (420.0, 0.2)] {
+            r.sample(t, e);
+        }
+        r.event("d".into(), 435.0, 30.0);
         let done = r.finish();
         assert_eq!((done[0].recovery_s, done[0].judged), (None, false), "{:?}", done[0]);
         assert_eq!((done[1].recovery_s, done[1].judged), (None, true), "{:?}", done[1]);
+        assert_eq!((done[2].recovery_s, done[2].judged), (None, true), "{:?}", done[2]);
     }
 }

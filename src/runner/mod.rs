@@ -254,6 +254,8 @@ struct Operator {
     prbs_outer: SampledPrbs,
     prbs_single: Prbs,
     models: Option<IdentifiedModels>,
+    /// The inner sample period (s).
+    period_s: f64,
     /// The first tick that may act, and when the automatic start closed the first loop: a
     /// start later than that shortens step 1 (or the single loop's identification).
     first_tick_s: Option<f64>,
@@ -278,8 +280,7 @@ impl Operator {
         let planned = planned_s;
         let got = from_s.map_or(0.0, |f| t - f);
         // One sample's slack: a step ends on the tick at its boundary.
-        let sample = self.first_tick_s.unwrap_or(0.0).max(1e-6);
-        (got < planned - 0.5 * sample).then(|| {
+        (got < planned - 0.5 * self.period_s).then(|| {
             format!(
                 "commissioning shortened: {what} ran closed for {:.1} min of the {:.1} it would have (its modes \
                  were refused at first; see the log): its model is identified from that much closed-loop data",
@@ -383,8 +384,11 @@ impl Operator {
                 }
                 if self.phase == Phase::Step2 {
                     if t >= end {
+                        // A cascade left open by the scenario's own modes, or by a shed already
+                        // warned, is not a step 2 refused at first.
                         let planned = end - step1_end;
-                        if let Some(w) = self.shortened("step 2 (the outer loop)", self.step2_started_s, planned, t) {
+                        let shortened = self.shortened("step 2 (the outer loop)", self.step2_started_s, planned, t);
+                        if let Some(w) = shortened.filter(|_| !self.scenario_modes && !self.shed_warned) {
                             note(true, w);
                         }
                         self.run_s = Some(t);
@@ -522,6 +526,7 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
         prbs_outer: SampledPrbs::new(scenario.seed ^ 0x2222, 2),
         prbs_single: Prbs::new(scenario.seed ^ 0x2222, 12),
         models: None,
+        period_s: period,
         first_tick_s: None,
         started_s: None,
         step2_started_s: None,

@@ -866,7 +866,7 @@ impl Task {
                     });
                     last = Some(now);
                     self.step(self.cfg.cascade.inner_period_s * (1 + skipped) as f64, skipped);
-                    self.update_timing(jitter_ms, skipped, work.elapsed().as_secs_f64() * 1000.0);
+                    self.update_timing(Some(jitter_ms), skipped, work.elapsed().as_secs_f64() * 1000.0);
                 }
                 cmd = commands.recv() => match cmd {
                     Some(cmd) => self.handle(cmd),
@@ -935,30 +935,38 @@ impl Task {
             // Line time is the clock's, whatever the gauge's pace: a missed scan or a scan period
             // a little off the configured one must not make every timestamp drift.
             self.step(gap * self.settings.speedup, skipped);
-            self.update_timing(jitter_ms, skipped, work.elapsed().as_secs_f64() * 1000.0);
+            // A tick on the deadline is a scan that did not come: the gauge's lateness, not
+            // the loop's jitter.
+            self.update_timing(on_scan.then_some(jitter_ms), skipped, work.elapsed().as_secs_f64() * 1000.0);
         }
         self.end_excitation(End::Shutdown);
         self.persist();
         self.record_event(EventRecord::system(self.now_ms(), "system", "control task stopped"));
     }
 
-    fn update_timing(&mut self, jitter_ms: f64, skipped: u64, work_ms: f64) {
-        if self.jitters.len() == 1000 {
-            self.jitters.pop_front();
+    /// Records a tick's timing; `jitter_ms` `None`: the tick says nothing of the loop's jitter.
+    fn update_timing(&mut self, jitter_ms: Option<f64>, skipped: u64, work_ms: f64) {
+        if let Some(j) = jitter_ms {
+            if self.jitters.len() == 1000 {
+                self.jitters.pop_front();
+            }
+            self.jitters.push_back(j);
         }
-        self.jitters.push_back(jitter_ms);
-        // The 99th percentile by selection (O(n)) in a reused buffer.
+        // The 99th percentile by selection (O(n)) in a reused buffer (none before a first jitter).
         let buf = &mut self.jitter_scratch;
         buf.clear();
         buf.extend(self.jitters.iter().copied());
-        let k = ((buf.len() as f64 * 0.99).ceil() as usize).saturating_sub(1).min(buf.len() - 1);
-        let p99 = *buf.select_nth_unstable_by(k, f64::total_cmp).1;
+        let n = buf.len();
+        let k = ((n as f64 * 0.99).ceil() as usize).saturating_sub(1).min(n.saturating_sub(1));
+        let p99 = (n > 0).then(|| *buf.select_nth_unstable_by(k, f64::total_cmp).1);
         if let Ok(mut t) = self.timing.lock() {
             t.ticks = self.tick;
             t.overruns += skipped;
-            t.jitter_last_ms = jitter_ms;
-            t.jitter_max_ms = t.jitter_max_ms.max(jitter_ms);
-            t.jitter_p99_ms = p99;
+            if let (Some(j), Some(p99)) = (jitter_ms, p99) {
+                t.jitter_last_ms = j;
+                t.jitter_max_ms = t.jitter_max_ms.max(j);
+                t.jitter_p99_ms = p99;
+            }
             t.work_last_ms = work_ms;
         }
     }
@@ -1609,22 +1617,26 @@ impl Task {
                 // An experiment ends *before* its loop changes mode, while the base setpoint can
                 // still be restored (in CAS the local setpoint would be refused, and the transition
                 // would carry the excited value into the cascade).
-                // The mode table's answer, without applying it.
-                let ends = self.excitation.as_ref().and_then(|x| {
-                    let c = self.cascade();
-                    let to = c.modes().request(*id, *mode, &c.conditions()).ok()?.to.get(x.lp());
-                    (to != x.mode()).then_some((to, x.lp(), x.status().base_sp))
-                });
+                // Tried first on a copy with the base setpoint back (as the end of the
+                // experiment restores it): accepted there and moving the excited loop, the
+                // experiment ends and the change is made; refused there while it would move that
+                // loop, it is refused and the experiment goes on, not ended for nothing.
                 let mut refused = None;
-                if let Some((to, lp, base_sp)) = ends {
-                    // Tried first on a copy with the base setpoint back (as the end restores it):
-                    // a change refused then (the base outside what CAS needs) leaves the
-                    // experiment running rather than ending it for nothing.
+                if let Some(x) = &self.excitation {
+                    let (lp, base_sp, x_mode) = (x.lp(), x.status().base_sp, x.mode());
                     let mut trial = self.cascade().clone();
                     let _ = trial.set_setpoint(lp, base_sp);
                     match trial.set_mode(*id, *mode) {
-                        Ok(_) => self.end_excitation(End::ModeChanged(to)),
-                        Err(e) => refused = Some(CommandError::from_cascade(&e)),
+                        Ok(tr) if tr.to.get(lp) != x_mode => self.end_excitation(End::ModeChanged(tr.to.get(lp))),
+                        Ok(_) => {}
+                        Err(e) => {
+                            let c = self.cascade();
+                            let moves =
+                                c.modes().request(*id, *mode, &c.conditions()).is_ok_and(|t| t.to.get(lp) != x_mode);
+                            if moves {
+                                refused = Some(CommandError::from_cascade(&e));
+                            }
+                        }
                     }
                 }
                 let r = match refused {

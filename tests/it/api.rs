@@ -1690,7 +1690,7 @@ impl filmline::plant::Line for ScanPaced {
 
 /// On a line that paces the loop with its scans, scans that came while the loop could not tick
 /// are skipped ticks (counted, alarmed, as on the timer's path); a scan that does not come is
-/// not: the tick on the deadline skipped nothing.
+/// not: the tick on the deadline skipped nothing and is no jitter of the loop's.
 #[tokio::test(start_paused = true)]
 async fn on_a_scan_paced_line_scans_missed_by_the_loop_are_overruns_and_a_silent_gauge_is_not() {
     use filmline::runtime::alarms::AlarmState;
@@ -1712,17 +1712,22 @@ async fn on_a_scan_paced_line_scans_missed_by_the_loop_are_overruns_and_a_silent
     snap.changed().await.unwrap();
     assert_eq!(snap.borrow().tick, 1);
     assert_eq!(timing.lock().unwrap().overruns, 0);
-    // Three scans before the loop ticked: it ticks once, two were skipped.
-    tokio::time::sleep(Duration::from_secs(15)).await;
-    scan_tx.send_modify(|n| *n += 3);
+    // Two scans before the loop ticked (it was stalled for most of two periods, not quite the
+    // 30 s after which it ticks without one): it ticks once, one was skipped.
+    tokio::time::sleep(Duration::from_millis(29_900)).await;
+    scan_tx.send_modify(|n| *n += 2);
     snap.changed().await.unwrap();
     assert_eq!(snap.borrow().tick, 2);
-    assert_eq!(timing.lock().unwrap().overruns, 2);
+    assert_eq!(timing.lock().unwrap().overruns, 1);
     assert_eq!(overrun_alarm(&snap.borrow()), Some(AlarmState::ActiveUnacked));
     // The gauge falls silent: the loop ticks on its deadline, and no tick was skipped.
     snap.changed().await.unwrap();
     assert_eq!(snap.borrow().tick, 3);
-    assert_eq!(timing.lock().unwrap().overruns, 2, "a silent gauge counted as a loop overrun");
+    assert_eq!(timing.lock().unwrap().overruns, 1, "a silent gauge counted as a loop overrun");
+    // Nor is it the loop's jitter (the ticks on scans came on time: 15 s, then 29.9 s for two,
+    // with the grace after each scan).
+    let jitter_max_ms = timing.lock().unwrap().jitter_max_ms;
+    assert!(jitter_max_ms < 200.0, "jitter {jitter_max_ms} ms");
     assert_eq!(
         overrun_alarm(&snap.borrow()),
         Some(AlarmState::ClearedUnacked),
@@ -2755,10 +2760,13 @@ async fn closing_the_cascade_on_a_grade_ramp_half_way_ends_the_grade() {
 
 /// A mode change that ends an experiment is tried with the base setpoint back first: refused
 /// then (closing the cascade on a base outside the outer output limits), it leaves the
-/// experiment running and says nothing of a change that did not happen.
+/// experiment running and says nothing of a change that did not happen; accepted then (the
+/// excited setpoint outside, the base inside), it is made.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_mode_change_refused_at_the_base_setpoint_leaves_the_experiment_running() {
-    let t = spawn_app(1000.0).await;
+    // 100×: the PRBS holds its level 600 line-s, 6 s of the test, so the requests below meet the
+    // level the experiment started at.
+    let t = spawn_app(100.0).await;
     t.wait_line(60.0).await;
     assert_eq!(t.put("/api/v1/loops/inner/mode", json!({"mode": "AUTO"})).await.0, StatusCode::OK);
     let body = json!({"amplitude_pct": 1.0, "duration_s": 3600.0, "min_hold_s": 600.0});
@@ -2780,6 +2788,20 @@ async fn a_mode_change_refused_at_the_base_setpoint_leaves_the_experiment_runnin
         .iter()
         .any(|e| e["message"].as_str().unwrap_or("").contains("excitation on the inner loop ended"));
     assert!(!ended, "{ev:#}");
+    assert_eq!(t.status().await["excitation"]["level"], x["level"], "the level switched: the test saw another state");
+    // The other way round: the setpoint excited outside the outer limits, the base inside. The
+    // change is tried at the base, and made: the experiment ends and the cascade closes.
+    let outside = if x["level"] == 1.0 {
+        json!({"out_min": 850.0, "out_max": 1045.0})
+    } else {
+        json!({"out_min": 1035.0, "out_max": 1250.0})
+    };
+    let (s, v) = t.put("/api/v1/loops/outer/tuning", outside).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    let (s, v) = t.put("/api/v1/loops/inner/mode", json!({"mode": "CAS"})).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    let st = t.status().await;
+    assert!(st["excitation"].is_null() && st["loops"]["inner"]["mode"] == "CAS", "{}", st["excitation"]);
     t.stop().await;
 }
 

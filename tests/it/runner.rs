@@ -435,6 +435,13 @@ duration = "{lasting}"
     let w = shortened(&r);
     assert!(w.len() == 1 && w[0].contains("step 2"), "{:?}", r.warnings);
     assert_eq!(r.kpi_from_s, 3600.0);
+    // A trip during step 1 sheds the loops once they were closed: warned as interrupted, not
+    // also as a step 2 refused at first.
+    let trip = "kind = \"drive_fault\"\nfault = { kind = \"trip\" }";
+    let s = Scenario::from_toml(&text(trip, "1min").replace("at = \"0s\"", "at = \"10min\""), &base()).unwrap();
+    let r = go(&s, ControllerKind::Cgpc, None, false).report;
+    assert!(r.warnings.iter().any(|w| w.text.starts_with("commissioning interrupted")), "{:?}", r.warnings);
+    assert!(shortened(&r).is_empty(), "{:?}", r.warnings);
 }
 
 /// An event after the run's last sample, or a run no longer than the commissioning plus one
