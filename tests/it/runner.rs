@@ -362,25 +362,22 @@ mode = "MAN"
     }
 }
 
+/// A scenario with the automatic commissioning (30 + 30 min, seed 4) and one event (its TOML
+/// lines).
+fn auto_commissioned(name: &str, duration: &str, event: &str) -> String {
+    format!(
+        "name = \"{name}\"\nduration = \"{duration}\"\nseed = 4\n[commissioning]\nmode = \"auto\"\nstep1 = \"30min\"\n\
+         step2 = \"30min\"\n[[events]]\n{event}\n"
+    )
+}
+
 /// A drive trip during the automatic commissioning sheds the loops, and nothing closes them
 /// again (mode events belong after it): the run says so instead of going on as if commissioned.
 #[test]
 fn a_fault_that_sheds_the_loops_during_commissioning_is_warned() {
-    let text = r#"
-name = "trip while commissioning"
-duration = "2h"
-seed = 4
-[commissioning]
-mode = "auto"
-step1 = "30min"
-step2 = "30min"
-[[events]]
-at = "45min"
-kind = "drive_fault"
-fault = { kind = "trip" }
-duration = "1min"
-"#;
-    let s = Scenario::from_toml(text, &base()).unwrap();
+    let trip = "at = \"45min\"\nkind = \"drive_fault\"\nfault = { kind = \"trip\" }\nduration = \"1min\"";
+    let text = auto_commissioned("trip while commissioning", "2h", trip);
+    let s = Scenario::from_toml(&text, &base()).unwrap();
     for kind in [ControllerKind::Cgpc, ControllerKind::Gpc] {
         let r = go(&s, kind, None, false).report;
         let texts: Vec<&str> = r.warnings.iter().map(|w| w.text.as_str()).collect();
@@ -398,21 +395,7 @@ duration = "1min"
 #[test]
 fn a_commissioning_the_line_delays_is_warned_and_the_kpis_start_when_it_ended() {
     let text = |fault: &str, lasting: &str| {
-        format!(
-            r#"
-name = "a fault at the start"
-duration = "3h"
-seed = 4
-[commissioning]
-mode = "auto"
-step1 = "30min"
-step2 = "30min"
-[[events]]
-at = "0s"
-{fault}
-duration = "{lasting}"
-"#
-        )
+        auto_commissioned("a fault at the start", "3h", &format!("at = \"0s\"\n{fault}\nduration = \"{lasting}\""))
     };
     let shortened = |r: &filmline::runner::RunReport| -> Vec<String> {
         r.warnings.iter().filter(|w| w.text.starts_with("commissioning shortened")).map(|w| w.text.clone()).collect()
