@@ -56,6 +56,8 @@ pub struct Application {
     /// Stops the writer (after the control task: it drains what both sent).
     stop_writer: watch::Sender<bool>,
     server: JoinHandle<std::io::Result<()>>,
+    /// How long [`Application::stop`] lets open connections finish.
+    drain: std::time::Duration,
     control: JoinHandle<()>,
     writer: JoinHandle<()>,
     db: Db,
@@ -166,10 +168,18 @@ impl Application {
         let grade_events = grade_consistency(&db, start_ms, starting, grade_lost).await.map_err(db_err)?;
         let dummy_hash = auth::hash_password("not a password of anyone").map_err(AppError::Other)?;
 
-        // First start: an admin, never a default password. Last of what can fail, so a failed
-        // start leaves none behind whose generated password nobody saw.
+        // First start (or a database whose users were added by `filmline user add`, none an
+        // admin): an admin, never a default password. Last of what can fail, so a failed start
+        // leaves none behind whose generated password nobody saw.
         let mut generated_admin_password = None;
-        if queries::user_count(&db).await.map_err(db_err)? == 0 {
+        if queries::admin_count(&db).await.map_err(db_err)? == 0 {
+            if let Some(u) = queries::user(&db, "admin").await.map_err(db_err)? {
+                return Err(AppError::Other(format!(
+                    "{}: no admin account, and the name admin is taken by a user with role {}: add an admin with \
+                     `filmline user add NAME --role admin`",
+                    cfg.server.db, u.role
+                )));
+            }
             let password = match admin_password {
                 Some(p) => p,
                 None => {
@@ -246,6 +256,7 @@ impl Application {
             stop_control,
             stop_writer,
             server,
+            drain: std::time::Duration::from_secs_f64(cfg.server.shutdown_drain_s),
             control,
             writer,
             db,
@@ -270,39 +281,123 @@ impl Application {
     }
 
     /// Stops gracefully: the server stops accepting and finishes requests, the control task
-    /// persists its state, the writer drains, the database closes.
-    pub async fn stop(self) {
+    /// persists its state, the writer drains, the database closes. Says what became of the
+    /// history and of each task.
+    pub async fn stop(self) -> StopReport {
         // In order: no new requests (in-flight ones finish, WebSocket clients close), then the
         // control task (it persists its state), then the writer, which drains everything both
         // sent before it exits.
+        let mut failed = Vec::new();
         let _ = self.stop_server.send(true);
-        let _ = self.server.await;
+        // Bounded: a connection that never completes a request (half sent, a link gone
+        // half-open) would hold the graceful drain, and everything after it, for ever.
+        let mut server = self.server;
+        match tokio::time::timeout(self.drain, &mut server).await {
+            Ok(Ok(Ok(()))) => {}
+            Ok(_) => failed.push("HTTP server"),
+            Err(_) => {
+                eprintln!("filmline: connections still open after {:?} closed", self.drain);
+                server.abort();
+                let _ = server.await;
+            }
+        }
         let _ = self.stop_control.send(true);
-        let _ = self.control.await;
+        if self.control.await.is_err() {
+            failed.push("control task");
+        }
         let _ = self.stop_writer.send(true);
-        let _ = self.writer.await;
+        if self.writer.await.is_err() {
+            failed.push("historian");
+        }
+        let h = &self.db.health;
+        let report = StopReport {
+            written: h.written.load(std::sync::atomic::Ordering::Relaxed),
+            lost: h.dropped.load(std::sync::atomic::Ordering::Relaxed),
+            failed,
+            unexpected: None,
+        };
         self.db.close().await;
+        report
     }
 
-    /// Serves until Ctrl-C or SIGTERM, then stops gracefully.
-    pub async fn run_until_signal(self) {
+    /// Serves until Ctrl-C or SIGTERM, or until a task ends by itself (a panic, a lost scan
+    /// signal), then stops gracefully.
+    pub async fn run_until_signal(self) -> StopReport {
         let ctrl_c = async {
             let _ = tokio::signal::ctrl_c().await;
         };
         #[cfg(unix)]
         let term = async {
-            if let Ok(mut s) = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-                s.recv().await;
+            match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+                Ok(mut s) => {
+                    s.recv().await;
+                }
+                // Without the handler, Ctrl-C (and a kill) still stop it; not a stop at once.
+                Err(_) => std::future::pending::<()>().await,
             }
         };
         #[cfg(not(unix))]
         let term = std::future::pending::<()>();
-        tokio::select! {
-            _ = ctrl_c => {}
-            _ = term => {}
+        tokio::pin!(ctrl_c, term);
+        let mut watch = tokio::time::interval(std::time::Duration::from_secs(1));
+        let unexpected = loop {
+            tokio::select! {
+                _ = &mut ctrl_c => break None,
+                _ = &mut term => break None,
+                _ = watch.tick() => {
+                    // A task that ended by itself: a server left serving a frozen snapshot (or
+                    // losing its history) is worse than one that stops and says why.
+                    let ended = [
+                        (self.control.is_finished(), "the control task"),
+                        (self.writer.is_finished(), "the historian"),
+                        (self.server.is_finished(), "the HTTP server"),
+                    ];
+                    if let Some((_, what)) = ended.into_iter().find(|(done, _)| *done) {
+                        break Some(what);
+                    }
+                }
+            }
+        };
+        match unexpected {
+            Some(what) => eprintln!("filmline: {what} ended by itself: stopping"),
+            None => eprintln!("filmline: stopping"),
         }
-        eprintln!("filmline: stopping");
-        self.stop().await;
+        let mut report = self.stop().await;
+        report.unexpected = unexpected;
+        report
+    }
+}
+
+/// What a stop left behind.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct StopReport {
+    /// History records written since the start.
+    pub written: u64,
+    /// History records lost (a full channel, a full buffer, a database given up on at stop).
+    pub lost: u64,
+    /// Tasks that panicked (or, the server, failed).
+    pub failed: Vec<&'static str>,
+    /// The task whose end stopped the server, if it was not a signal.
+    pub unexpected: Option<&'static str>,
+}
+
+impl StopReport {
+    /// Nothing lost, nothing failed, stopped on request.
+    pub fn clean(&self) -> bool {
+        self.lost == 0 && self.failed.is_empty() && self.unexpected.is_none()
+    }
+}
+
+impl std::fmt::Display for StopReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{} history records written, {} lost", self.written, self.lost)?;
+        if !self.failed.is_empty() {
+            write!(f, "; failed: {}", self.failed.join(", "))?;
+        }
+        if let Some(w) = self.unexpected {
+            write!(f, "; stopped because {w} ended by itself")?;
+        }
+        Ok(())
     }
 }
 

@@ -53,6 +53,15 @@ pub struct ServerConfig {
     /// Kernel send buffer of each connection (bytes; `0`: the kernel's autotuning). Bounds the
     /// memory a client that stopped reading holds, and how long it takes to notice it.
     pub socket_send_buffer_bytes: u32,
+    /// How long a stopping server lets open connections finish before it closes them (s): a
+    /// client that sent half a request, or a link gone half-open, must not hold the control
+    /// task's last save and the historian's drain for ever. Optional (5 s).
+    #[serde(default = "default_drain_s")]
+    pub shutdown_drain_s: f64,
+}
+
+fn default_drain_s() -> f64 {
+    5.0
 }
 
 /// `[history]`: the historian.
@@ -174,10 +183,16 @@ impl Config {
         if !(1000..=10_000_000).contains(&h.buffer_records) {
             return Err(ConfigError::new("history.buffer_records", "must be within [1000, 10000000]"));
         }
-        if !(h.retention_raw_days > 0.0 && h.retention_1m_days >= h.retention_raw_days) {
+        if !(sv.shutdown_drain_s > 0.0 && sv.shutdown_drain_s <= 300.0) {
+            return Err(ConfigError::new("server.shutdown_drain_s", "must be within (0, 300]"));
+        }
+        if !(h.retention_raw_days > 0.0 && h.retention_raw_days.is_finite()) {
+            return Err(ConfigError::new("history.retention_raw_days", "must be finite and > 0"));
+        }
+        if !(h.retention_1m_days >= h.retention_raw_days && h.retention_1m_days.is_finite()) {
             return Err(ConfigError::new(
                 "history.retention_1m_days",
-                "retention must be > 0 and the 1-min rollups kept at least as long as the raw samples",
+                "must be finite, and the 1-min rollups kept at least as long as the raw samples",
             ));
         }
         if !(h.stop_grace_s >= 0.0 && h.stop_grace_s <= 600.0) {

@@ -155,7 +155,12 @@ pub fn run_serve(args: &ServeArgs) -> Result<(), ArgError> {
         if let Some(p) = &app.generated_admin_password {
             println!("filmline: created user `admin` with password {p} (shown once; set FILMLINE_ADMIN_PASSWORD to choose it)");
         }
-        app.run_until_signal().await;
+        let report = app.run_until_signal().await;
+        if report.clean() {
+            println!("filmline: stopped ({report})");
+        } else {
+            eprintln!("filmline: stopped, not cleanly: {report}");
+        }
         Ok(())
     })
 }

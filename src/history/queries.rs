@@ -498,6 +498,11 @@ pub async fn user_count(db: &Db) -> Result<i64, HistoryError> {
     Ok(sqlx::query_scalar("SELECT count(*) FROM users").fetch_one(&db.writer).await?)
 }
 
+/// Number of admins.
+pub async fn admin_count(db: &Db) -> Result<i64, HistoryError> {
+    Ok(sqlx::query_scalar("SELECT count(*) FROM users WHERE role = 'admin'").fetch_one(&db.writer).await?)
+}
+
 /// Stores a session for `user` only if their stored hash is still `verified_hash`, the one the
 /// login checked: an admin's reset, role change or deletion meanwhile wins (`Ok(false)`,
 /// nothing stored). The session takes the role stored with that hash.

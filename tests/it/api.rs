@@ -1612,6 +1612,55 @@ async fn openapi_lists_every_route_and_each_answers_metrics_are_prometheus_text(
     t.stop().await;
 }
 
+/// A client that sent half a request does not hold the shutdown: after
+/// `server.shutdown_drain_s` its connection is closed, and the control task still stops as it
+/// should (its last event is in the history); the stop says what became of the history.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_half_sent_request_does_not_hold_the_shutdown() {
+    use tokio::io::AsyncWriteExt;
+    let dir = temp_dir("drain");
+    let mut cfg = test_config(&dir, 100.0);
+    cfg.server.shutdown_drain_s = 0.5;
+    let mut t = spawn_app_with(cfg, dir.clone()).await;
+    t.wait_line(30.0).await;
+    let mut half = tokio::net::TcpStream::connect(t.base.trim_start_matches("http://")).await.unwrap();
+    half.write_all(b"GET /api/v1/status HTTP/1.1\r\n").await.unwrap();
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    let app = t.app.take().unwrap();
+    let report =
+        tokio::time::timeout(Duration::from_secs(20), app.stop()).await.expect("the stop hung on half a request");
+    assert!(report.clean() && report.written > 0, "{report}");
+    drop(half);
+    let t = spawn_app_with(test_config(&dir, 100.0), dir).await;
+    t.event_where("system", |e| e["message"] == "control task stopped").await;
+    t.stop().await;
+}
+
+/// Users added with `filmline user add` before the first start, none an admin: the start still
+/// creates the admin (or says why it cannot), so the users can be managed.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_database_with_users_but_no_admin_gets_one_at_the_start() {
+    use filmline::history::{Db, queries};
+    let dir = temp_dir("no-admin");
+    let cfg = test_config(&dir, 100.0);
+    let db = Db::open(std::path::Path::new(&cfg.server.db)).await.unwrap();
+    let hash = filmline::api::auth::hash_password("olga-password-1").unwrap();
+    queries::put_user(&db, "olga", "operator", &hash, 0).await.unwrap();
+    db.close().await;
+    let app = Application::build_with(cfg.clone(), None).await.unwrap();
+    assert!(app.generated_admin_password.is_some());
+    assert_eq!(queries::admin_count(app.db()).await.unwrap(), 1);
+    app.stop().await;
+    // The name taken by someone who is not an admin: refused, naming the way out.
+    let dir = temp_dir("no-admin-named");
+    let cfg = test_config(&dir, 100.0);
+    let db = Db::open(std::path::Path::new(&cfg.server.db)).await.unwrap();
+    queries::put_user(&db, "admin", "viewer", &hash, 0).await.unwrap();
+    db.close().await;
+    let e = Application::build_with(cfg, None).await.expect_err("started without an admin");
+    assert!(e.to_string().contains("filmline user add NAME --role admin"), "{e}");
+}
+
 /// The control task alone on the simulated line (speedup 1, line time from 0), without server
 /// or historian: its handle, its timing, the history channel's receiving end (of `capacity`),
 /// and what keeps it running (the stop sender, its join handle: bind them, for a dropped stop

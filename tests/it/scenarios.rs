@@ -257,6 +257,18 @@ fn a_broken_configuration_file_names_the_key() {
     let older: String = DEFAULT_TOML.lines().filter(|l| !l.starts_with("stop_grace_s")).collect::<Vec<_>>().join("\n");
     assert_ne!(older, DEFAULT_TOML.trim_end());
     assert_eq!(Config::from_toml(&older).unwrap().history.stop_grace_s, 10.0);
+    // So does one without `server.shutdown_drain_s`.
+    let older: String =
+        DEFAULT_TOML.lines().filter(|l| !l.starts_with("shutdown_drain_s")).collect::<Vec<_>>().join("\n");
+    assert_ne!(older, DEFAULT_TOML.trim_end());
+    assert_eq!(Config::from_toml(&older).unwrap().server.shutdown_drain_s, 5.0);
+    // Each retention key is named for its own fault.
+    let text = DEFAULT_TOML.replace("retention_raw_days = 30.0", "retention_raw_days = 0.0");
+    assert_eq!(Config::from_toml(&text).unwrap_err().key, "history.retention_raw_days");
+    let text = DEFAULT_TOML.replace("retention_1m_days = 365.0", "retention_1m_days = 10.0");
+    assert_eq!(Config::from_toml(&text).unwrap_err().key, "history.retention_1m_days");
+    let text = DEFAULT_TOML.replace("shutdown_drain_s = 5.0", "shutdown_drain_s = 0.0");
+    assert_eq!(Config::from_toml(&text).unwrap_err().key, "server.shutdown_drain_s");
 }
 
 #[test]
