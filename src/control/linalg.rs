@@ -22,7 +22,9 @@ const PIVOT_EPS: f64 = 1e-12;
 /// A pivot that is non-finite or below `PIVOT_EPS · max|a_ii|` is reported as an error.
 pub fn cholesky_in_place(a: &mut [f64], n: usize) -> Result<(), NotPositiveDefinite> {
     debug_assert!(a.len() >= n * n);
-    let scale = (0..n).map(|i| a[i * n + i].abs()).fold(0.0_f64, f64::max).max(1.0);
+    // Relative to the matrix's own scale only: a design in engineering units (a gain of 1e-7)
+    // is as well posed as the same one in percent.
+    let scale = (0..n).map(|i| a[i * n + i].abs()).fold(0.0_f64, f64::max);
     for j in 0..n {
         let mut d = a[j * n + j];
         for k in 0..j {

@@ -188,3 +188,17 @@ proptest! {
         }
     }
 }
+
+/// The design does not depend on the model's units: a gain of 1e-7 (an engineering-unit model
+/// in `filmline design`) is not "singular", and its moves are the unit model's, scaled.
+#[test]
+fn a_small_gain_model_is_designed_as_the_unit_one_scaled() {
+    let t = GpcTuning { n1: 1, n2: 3, nu: 1, lambda: 0.0, alpha: 0.0 };
+    let unit = Carima::new(&[1.0, -0.8], &[1.0], 1).unwrap();
+    let small = Carima::new(&[1.0, -0.8], &[1e-7], 1).unwrap();
+    let mut a = Gpc::new(unit, t, Constraints::NONE).unwrap();
+    let mut b = Gpc::new(small, t, Constraints::NONE).expect("a positive 1e-14 Hessian refused as singular");
+    let du_a = a.step(0.0, 0.0, &Reference::constant(1.0), MoveBlock::default()).unwrap().du;
+    let du_b = b.step(0.0, 0.0, &Reference::constant(1e-7), MoveBlock::default()).unwrap().du;
+    assert!((du_a - du_b).abs() <= 1e-9 * du_a.abs(), "{du_a} vs {du_b}");
+}
