@@ -1,10 +1,12 @@
 //! `Application::build`: everything `filmline serve` starts, in one place, so tests spawn the
 //! same server on port 0 with a temporary database (`spawn_app` in `tests/it/api.rs`).
 //!
-//! Start-up: open the database (migrations), create the first admin when there are no users,
-//! load the persisted control state, start the history writer and the control task, bind, serve.
-//! Shutdown ([`Application::stop`]): stop accepting, let the control task persist its state,
-//! let the writer drain, close the database. Every task is tracked and awaited.
+//! Start-up: open the database (migrations), create the first admin when there is none, load the
+//! persisted control state, start the history writer and the control task, bind, serve.
+//! Shutdown ([`Application::stop`]): stop accepting (waiting at most `server.shutdown_drain_s`
+//! for open connections), let the control task persist its state, let the writer drain, close
+//! the database. The server, control and writer tasks are tracked and awaited; a connection's
+//! own task is not waited for past the drain.
 
 use crate::api::{self, ApiContext, Metrics, auth};
 use crate::config::Config;
@@ -173,13 +175,6 @@ impl Application {
         // leaves none behind whose generated password nobody saw.
         let mut generated_admin_password = None;
         if queries::admin_count(&db).await.map_err(db_err)? == 0 {
-            if let Some(u) = queries::user(&db, "admin").await.map_err(db_err)? {
-                return Err(AppError::Other(format!(
-                    "{}: no admin account, and the name admin is taken by a user with role {}: add an admin with \
-                     `filmline user add NAME --role admin`",
-                    cfg.server.db, u.role
-                )));
-            }
             let password = match admin_password {
                 Some(p) => p,
                 None => {
@@ -191,7 +186,22 @@ impl Application {
             auth::check_new_user("admin", &password)
                 .map_err(|e| AppError::Other(format!("FILMLINE_ADMIN_PASSWORD: {}", e.message)))?;
             let hash = auth::hash_password(&password).map_err(AppError::Other)?;
-            queries::put_user(&db, "admin", "admin", &hash, now).await.map_err(db_err)?;
+            // One statement: a user added (or another server's admin created) meanwhile is
+            // never overwritten.
+            if !queries::create_first_admin(&db, &hash, now).await.map_err(db_err)? {
+                generated_admin_password = None;
+                if queries::admin_count(&db).await.map_err(db_err)? == 0 {
+                    // The name is taken by someone who is not an admin: the line still runs, and
+                    // says how to get an admin.
+                    let role = queries::user(&db, "admin").await.map_err(db_err)?.map_or_else(String::new, |u| u.role);
+                    let text = format!(
+                        "no admin account, and the name admin is taken by a user with role {role}: add an admin \
+                         with `filmline user add NAME --role admin`"
+                    );
+                    eprintln!("filmline: warning: {text}");
+                    notes.push(text);
+                }
+            }
         }
 
         let (stop_server, server_rx) = watch::channel(false);
@@ -296,7 +306,9 @@ impl Application {
             Ok(Ok(Ok(()))) => {}
             Ok(_) => failed.push("HTTP server"),
             Err(_) => {
-                eprintln!("filmline: connections still open after {:?} closed", self.drain);
+                // The accept loop goes; a connection's own task may linger until the process
+                // exits, but nothing waits for it any more.
+                eprintln!("filmline: stopped waiting for connections still open after {:?}", self.drain);
                 server.abort();
                 let _ = server.await;
             }
@@ -324,7 +336,10 @@ impl Application {
     /// signal), then stops gracefully.
     pub async fn run_until_signal(self) -> StopReport {
         let ctrl_c = async {
-            let _ = tokio::signal::ctrl_c().await;
+            if tokio::signal::ctrl_c().await.is_err() {
+                eprintln!("filmline: Ctrl-C cannot be caught here: stop with SIGTERM");
+                std::future::pending::<()>().await;
+            }
         };
         #[cfg(unix)]
         let term = async {
@@ -332,8 +347,11 @@ impl Application {
                 Ok(mut s) => {
                     s.recv().await;
                 }
-                // Without the handler, Ctrl-C (and a kill) still stop it; not a stop at once.
-                Err(_) => std::future::pending::<()>().await,
+                // Without the handler, Ctrl-C still stops it; not a stop at once.
+                Err(_) => {
+                    eprintln!("filmline: SIGTERM cannot be caught here: stop with Ctrl-C");
+                    std::future::pending::<()>().await
+                }
             }
         };
         #[cfg(not(unix))]

@@ -53,9 +53,9 @@ pub struct ServerConfig {
     /// Kernel send buffer of each connection (bytes; `0`: the kernel's autotuning). Bounds the
     /// memory a client that stopped reading holds, and how long it takes to notice it.
     pub socket_send_buffer_bytes: u32,
-    /// How long a stopping server lets open connections finish before it closes them (s): a
-    /// client that sent half a request, or a link gone half-open, must not hold the control
-    /// task's last save and the historian's drain for ever. Optional (5 s).
+    /// How long a stopping server lets open connections finish before it stops waiting for
+    /// them (s): a client that sent half a request, or a link gone half-open, must not hold the
+    /// control task's last save and the historian's drain for ever. Optional (5 s).
     #[serde(default = "default_drain_s")]
     pub shutdown_drain_s: f64,
 }
@@ -186,13 +186,14 @@ impl Config {
         if !(sv.shutdown_drain_s > 0.0 && sv.shutdown_drain_s <= 300.0) {
             return Err(ConfigError::new("server.shutdown_drain_s", "must be within (0, 300]"));
         }
-        if !(h.retention_raw_days > 0.0 && h.retention_raw_days.is_finite()) {
-            return Err(ConfigError::new("history.retention_raw_days", "must be finite and > 0"));
+        // (`inf`: kept for ever.)
+        if !(h.retention_raw_days > 0.0) {
+            return Err(ConfigError::new("history.retention_raw_days", "must be > 0"));
         }
-        if !(h.retention_1m_days >= h.retention_raw_days && h.retention_1m_days.is_finite()) {
+        if !(h.retention_1m_days >= h.retention_raw_days) {
             return Err(ConfigError::new(
                 "history.retention_1m_days",
-                "must be finite, and the 1-min rollups kept at least as long as the raw samples",
+                "the 1-min rollups must be kept at least as long as the raw samples",
             ));
         }
         if !(h.stop_grace_s >= 0.0 && h.stop_grace_s <= 600.0) {

@@ -1390,6 +1390,7 @@ $("#mdl-load").addEventListener("click", async () => {
   const text = `${id} model: A [${coefList(m.a)}] → [${a.join(", ")}], B [${coefList(m.b)}] → [${b.join(", ")}]` +
     (S.snap.algorithm === "pi" ? " (the PI backup is re-tuned from it)" : "") +
     (m.identification ? ". Identification is running: it moves on from this model (freeze it to keep the model as loaded)." : "");
+  if (!S.connected) { $("#mdl-msg").textContent = LOST; return; }
   if (!(await confirmChange(text))) return;
   try { loadModelForm(await api("PUT", `/api/v1/loops/${id}/model`, { a, b })); await refreshStatus(); }
   catch (e) { showError($("#mdl-msg"), e, fields); }
@@ -1473,6 +1474,7 @@ $("#algo-switch").addEventListener("click", async () => {
   const from = S.snap.algorithm, to = otherAlgorithm(from);
   const text = `Controller of both loops: ${ALGO_NAME[from]} → ${ALGO_NAME[to]}` +
     (to === "pi" ? " (identification will be frozen; a running excitation ends)" : " (on the models last identified; identification runs again as before the PI)");
+  if (!S.connected) { $("#algo-msg").textContent = LOST; return; }
   if (!(await confirmChange(text))) return;
   try { await api("PUT", "/api/v1/algorithm", { algorithm: to }); await refreshStatus(); }
   catch (e) { showError($("#algo-msg"), e); }
@@ -1641,6 +1643,7 @@ $("#grade-apply").addEventListener("click", async () => {
   // The modes the dialog's text is worked out from, taken with it: the status goes on
   // updating while the dialog is open, and a mode changed meanwhile must refuse the apply.
   const modes = { outer: S.snap.loops.outer.mode, inner: S.snap.loops.inner.mode };
+  if (!S.connected) { $("#grade-msg").textContent = LOST; return; }
   if (!(await confirmChange(`Grade ${now} → ${g.name} (${gradeText(g)}): ${gradeEffect(g, S.snap)}`))) return;
   try {
     // What was confirmed, and the modes it was worked out from.
@@ -1682,6 +1685,7 @@ $("#grade-save").addEventListener("click", async () => {
   const thick = body.thick_um === undefined ? "thin × nominal stretch" : `${body.thick_um} µm`;
   const ramp = body.ramp_per_min === undefined ? "at once" : `ramp ${body.ramp_per_min} µm/min`;
   const what = `thin ${body.thin_um} µm, thick ${thick}, ${ramp}`;
+  if (!S.connected) { $("#grade-msg").textContent = LOST; return; }
   if (!(await confirmChange(was ? `Replace grade ${name}: ${gradeText(was)} → ${what}?` : `Save grade ${name}: ${what}?`))) return;
   try {
     await api("PUT", `/api/v1/grades/${encodeURIComponent(name)}`, body);

@@ -158,8 +158,11 @@ pub fn run_serve(args: &ServeArgs) -> Result<(), ArgError> {
         let report = app.run_until_signal().await;
         if report.clean() {
             println!("filmline: stopped ({report})");
+        } else if report.unexpected.is_some() || !report.failed.is_empty() {
+            // Non-zero, so a supervisor restarts a server whose task died.
+            return Err(ArgError::new("serve", format!("stopped, not cleanly: {report}")));
         } else {
-            eprintln!("filmline: stopped, not cleanly: {report}");
+            eprintln!("filmline: stopped, history lost: {report}");
         }
         Ok(())
     })

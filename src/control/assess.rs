@@ -114,9 +114,8 @@ pub fn harris(error: &[f64], delay: usize, order: usize) -> Result<Assessment, C
         // the fit then finds that predictor and σ²_a ≈ 0, as it should.
         r_mat[i * p + i] += RIDGE * trace / p as f64;
     }
-    // The equations scaled to a unit mean diagonal (the coefficients do not change): the
-    // factorisation's pivot floor is absolute below a diagonal of 1, so a series of small
-    // amplitude would otherwise look singular where the same one larger does not.
+    // The equations scaled to a unit mean diagonal (the coefficients do not change), so the
+    // fit's conditioning, not the series' amplitude, decides what counts as singular.
     let norm = p as f64 / trace;
     for v in r_mat[..p * p].iter_mut().chain(phi[..p].iter_mut()) {
         *v *= norm;

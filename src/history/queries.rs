@@ -498,6 +498,22 @@ pub async fn user_count(db: &Db) -> Result<i64, HistoryError> {
     Ok(sqlx::query_scalar("SELECT count(*) FROM users").fetch_one(&db.writer).await?)
 }
 
+/// Creates the user `admin` with role admin, in one statement, only if there is no admin and
+/// no user of that name: `true` if it did. (A `filmline user add` or another server between a
+/// caller's look and this cannot be overwritten.)
+pub async fn create_first_admin(db: &Db, hash: &str, now_ms: i64) -> Result<bool, HistoryError> {
+    let n = sqlx::query(
+        "INSERT INTO users (name, role, hash, created_ms) SELECT 'admin', 'admin', ?1, ?2 \
+         WHERE NOT EXISTS (SELECT 1 FROM users WHERE role = 'admin') ON CONFLICT (name) DO NOTHING",
+    )
+    .bind(hash)
+    .bind(now_ms)
+    .execute(&db.writer)
+    .await?
+    .rows_affected();
+    Ok(n == 1)
+}
+
 /// Number of admins.
 pub async fn admin_count(db: &Db) -> Result<i64, HistoryError> {
     Ok(sqlx::query_scalar("SELECT count(*) FROM users WHERE role = 'admin'").fetch_one(&db.writer).await?)

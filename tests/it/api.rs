@@ -1637,7 +1637,8 @@ async fn a_half_sent_request_does_not_hold_the_shutdown() {
 }
 
 /// Users added with `filmline user add` before the first start, none an admin: the start still
-/// creates the admin (or says why it cannot), so the users can be managed.
+/// creates the admin (or, the name taken, overwrites nobody and says how to get one), so the
+/// users can be managed.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_database_with_users_but_no_admin_gets_one_at_the_start() {
     use filmline::history::{Db, queries};
@@ -1651,14 +1652,25 @@ async fn a_database_with_users_but_no_admin_gets_one_at_the_start() {
     assert!(app.generated_admin_password.is_some());
     assert_eq!(queries::admin_count(app.db()).await.unwrap(), 1);
     app.stop().await;
-    // The name taken by someone who is not an admin: refused, naming the way out.
+    // The name taken by someone who is not an admin: the line still runs, the viewer is not
+    // overwritten, and the start says how to get an admin.
     let dir = temp_dir("no-admin-named");
     let cfg = test_config(&dir, 100.0);
     let db = Db::open(std::path::Path::new(&cfg.server.db)).await.unwrap();
     queries::put_user(&db, "admin", "viewer", &hash, 0).await.unwrap();
     db.close().await;
-    let e = Application::build_with(cfg, None).await.expect_err("started without an admin");
-    assert!(e.to_string().contains("filmline user add NAME --role admin"), "{e}");
+    let app = Application::build_with(cfg, None).await.unwrap();
+    assert!(app.generated_admin_password.is_none());
+    assert_eq!(queries::user(app.db(), "admin").await.unwrap().unwrap().role, "viewer");
+    let base = format!("http://{}", app.addr());
+    let client = reqwest::Client::builder().cookie_store(true).build().unwrap();
+    let mut t = TestApp { app: Some(app), base, client, dir, token: String::new() };
+    t.token = t.login("admin", "olga-password-1").await;
+    t.event_where("system", |e| {
+        e["message"].as_str().is_some_and(|m| m.contains("add an admin with `filmline user add NAME --role admin`"))
+    })
+    .await;
+    t.stop().await;
 }
 
 /// The control task alone on the simulated line (speedup 1, line time from 0), without server
@@ -2847,6 +2859,7 @@ async fn a_mode_change_refused_at_the_base_setpoint_leaves_the_experiment_runnin
     };
     let (s, v) = t.put("/api/v1/loops/outer/tuning", outside).await;
     assert_eq!(s, StatusCode::OK, "{v}");
+    assert_eq!(t.status().await["excitation"]["level"], x["level"], "the level switched: the test saw another state");
     let (s, v) = t.put("/api/v1/loops/inner/mode", json!({"mode": "CAS"})).await;
     assert_eq!(s, StatusCode::OK, "{v}");
     let st = t.status().await;
