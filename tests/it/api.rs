@@ -1295,7 +1295,10 @@ async fn an_excitation_identifies_the_inner_loop_ends_on_time_or_on_an_operator_
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_production_report_of_a_period_uses_the_logged_samples() {
-    let t = spawn_app(2000.0).await;
+    // 500×: a tick every 30 ms, which a debug build sharing two cores with the suite keeps up
+    // with (at 2000×, 7.5 ms, it skipped a sixth of the ticks once, and the count below is of
+    // the samples logged).
+    let t = spawn_app(500.0).await;
     t.wait_line(60.0).await;
     assert_eq!(t.put("/api/v1/loops/inner/mode", json!({"mode": "AUTO"})).await.0, StatusCode::OK);
     t.wait_line(1800.0).await;
