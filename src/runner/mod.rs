@@ -236,8 +236,6 @@ struct Operator {
     kind: ControllerKind,
     commissioning: Commissioning,
     phase: Phase,
-    started: bool,
-    step2_started: bool,
     /// The loops were shed to MAN (a fault) during the commissioning after the automatic start
     /// had closed them: warned once.
     shed_warned: bool,
@@ -256,11 +254,11 @@ struct Operator {
     models: Option<IdentifiedModels>,
     /// The inner sample period (s).
     period_s: f64,
-    /// The first tick that may act, and when the automatic start closed the first loop: a
-    /// start later than that shortens step 1 (or the single loop's identification).
+    /// The first tick that may act, and when the automatic start closed the first loop (`None`:
+    /// not yet): a start later than that shortens step 1 (or the single loop's identification).
     first_tick_s: Option<f64>,
     started_s: Option<f64>,
-    /// When step 2 closed the cascade.
+    /// When step 2 closed the cascade (`None`: not yet).
     step2_started_s: Option<f64>,
     /// When the commissioning ended (the KPIs start).
     run_s: Option<f64>,
@@ -270,7 +268,7 @@ impl Operator {
     /// The automatic start has closed the loops: the cascade (inner CAS, outer AUTO), or the
     /// single loop in AUTO.
     fn closed(&self) -> bool {
-        self.started && (self.kind == ControllerKind::Gpc || self.step2_started)
+        self.started_s.is_some() && (self.kind == ControllerKind::Gpc || self.step2_started_s.is_some())
     }
 
     /// A commissioning step, `planned_s` long, that ends now (`t`) having run closed since
@@ -321,20 +319,19 @@ impl Operator {
                         note(true, format!("PI tuning failed, GPC kept: {e}"));
                     }
                 }
-                if !self.started && !self.scenario_modes {
+                if self.started_s.is_none() && !self.scenario_modes {
                     if self.phase == Phase::Step1 {
                         let _ = c.set_identification(LoopId::Inner, Some(true), None, true);
                     }
                     match c.set_mode(LoopId::Inner, Mode::Auto) {
                         Ok(_) => {
-                            self.started = true;
                             self.started_s = Some(t);
                             note(false, "inner loop AUTO".into());
                         }
                         Err(e) => note(false, format!("inner AUTO refused: {e}")),
                     }
                 }
-                if !self.started {
+                if self.started_s.is_none() {
                     return;
                 }
                 // A fault during the commissioning sheds the loops, and nothing closes them again
@@ -342,7 +339,7 @@ impl Operator {
                 let m = c.modes();
                 let open = match self.phase {
                     Phase::Step1 => m.inner == Mode::Man,
-                    Phase::Step2 => self.step2_started && (m.inner != Mode::Cas || m.outer != Mode::Auto),
+                    Phase::Step2 => self.step2_started_s.is_some() && (m.inner != Mode::Cas || m.outer != Mode::Auto),
                     Phase::Run => false,
                 };
                 if open && !self.shed_warned && !self.scenario_modes {
@@ -368,14 +365,13 @@ impl Operator {
                     let v = self.thick_sp * (1.0 + exc_in / 100.0 * self.prbs_inner.next_level());
                     let _ = c.set_setpoint(LoopId::Inner, v);
                 }
-                if self.phase != Phase::Step1 && !self.step2_started && !self.scenario_modes {
+                if self.phase != Phase::Step1 && self.step2_started_s.is_none() && !self.scenario_modes {
                     if matches!(self.commissioning, Commissioning::Auto { .. }) {
                         let _ = c.set_identification(LoopId::Outer, Some(true), None, true);
                     }
                     let r = c.set_mode(LoopId::Inner, Mode::Cas).and_then(|_| c.set_mode(LoopId::Outer, Mode::Auto));
                     match r {
                         Ok(_) => {
-                            self.step2_started = true;
                             self.step2_started_s = Some(t);
                             note(false, "cascade closed: inner CAS, outer AUTO".into());
                         }
@@ -412,7 +408,7 @@ impl Operator {
                         }
                         self.phase = Phase::Run;
                         note(false, "commissioning complete".into());
-                    } else if self.step2_started {
+                    } else if self.step2_started_s.is_some() {
                         // As the HMI's experiment: one advance per outer sample (the last step ran
                         // one), so the outer loop sees a PRBS at its own rate rather than a square
                         // wave of inner ticks.
@@ -423,20 +419,19 @@ impl Operator {
                 }
             }
             Controller::Single(s) => {
-                if !self.started && !self.scenario_modes {
+                if self.started_s.is_none() && !self.scenario_modes {
                     if self.phase != Phase::Run {
                         let _ = s.set_identification(Some(true), true);
                     }
                     match s.set_mode(Mode::Auto) {
                         Ok(()) => {
-                            self.started = true;
                             self.started_s = Some(t);
                             note(false, "single loop AUTO".into());
                         }
                         Err(e) => note(false, format!("single loop AUTO refused: {e}")),
                     }
                 }
-                if !self.started || self.phase == Phase::Run {
+                if self.started_s.is_none() || self.phase == Phase::Run {
                     return;
                 }
                 if s.mode() == Mode::Man && !self.shed_warned && !self.scenario_modes {
@@ -512,8 +507,6 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
         kind,
         commissioning: scenario.commissioning.clone(),
         phase: if matches!(scenario.commissioning, Commissioning::Configured) { Phase::Run } else { Phase::Step1 },
-        started: false,
-        step2_started: false,
         shed_warned: false,
         scenario_modes: false,
         pi_tried: false,

@@ -1411,7 +1411,7 @@ impl Task {
                 // While an experiment runs, its base: an excited setpoint is never saved.
                 sp: match &self.excitation {
                     Some(x) if x.lp() == id => x.status().base_sp,
-                    _ if id == LoopId::Inner && c.modes().inner == Mode::Cas => rep.working_sp,
+                    _ if id == LoopId::Inner => self.thick_sp_now(),
                     _ => c.setpoint(id),
                 },
                 out: rep.out,
@@ -1666,9 +1666,7 @@ impl Task {
                     let over_cas = tr.to.inner == Mode::Cas && tr.to.outer == Mode::Man && tr.from.inner != Mode::Cas;
                     if over_cas && self.grade.as_ref().is_some_and(|g| g.thick_um != handed) {
                         let why = format!("the cascade closed with the thick-sheet setpoint at {handed}");
-                        if let Some(g) = self.end_grade(t + AFTER_TICK_MS, why, Some(user)) {
-                            new.push_str(&format!(" (grade {g} no longer in force)"));
-                        }
+                        self.end_grade_by_operator(t, why, user, &mut new);
                     }
                 }
                 (format!("{id}.mode"), old, new, r.map(|_| ()))
@@ -1711,9 +1709,7 @@ impl Task {
                     self.drop_resume_ramp(*id, "an operator set the setpoint first");
                     // A setpoint set by hand: the grade's setpoints are no longer what runs.
                     let why = format!("the {id} setpoint set by hand to {v}");
-                    if let Some(g) = self.end_grade(t + AFTER_TICK_MS, why, Some(user)) {
-                        new.push_str(&format!(" (grade {g} no longer in force)"));
-                    }
+                    self.end_grade_by_operator(t, why, user, &mut new);
                 }
                 (format!("{id}.setpoint"), old, new, r)
             }
@@ -1728,9 +1724,7 @@ impl Task {
                     // it is no longer the grade's.
                     if *id == LoopId::Outer {
                         let why = format!("the outer output (the thick-sheet setpoint) set by hand to {v}");
-                        if let Some(g) = self.end_grade(t + AFTER_TICK_MS, why, Some(user)) {
-                            new.push_str(&format!(" (grade {g} no longer in force)"));
-                        }
+                        self.end_grade_by_operator(t, why, user, &mut new);
                     }
                 }
                 (format!("{id}.output"), old, new, r)
@@ -1808,9 +1802,7 @@ impl Task {
                         let off_grade = self.grade.as_ref().is_some_and(|g| g.thick_um != after);
                         if *id == LoopId::Outer && m.inner == Mode::Cas && m.outer == Mode::Man && off_grade {
                             let why = format!("the outer output (the thick-sheet setpoint) clamped to {after}");
-                            if let Some(g) = self.end_grade(t + AFTER_TICK_MS, why, Some(user)) {
-                                new.push_str(&format!(" (grade {g} no longer in force)"));
-                            }
+                            self.end_grade_by_operator(t, why, user, &mut new);
                         }
                     }
                 }
@@ -2272,6 +2264,14 @@ impl Task {
             }
         }
         self.perf_modes = now;
+    }
+
+    /// Ends the grade in force because of an operator's request (stamped just after the tick),
+    /// and says so in the request's audit text `new`.
+    fn end_grade_by_operator(&mut self, t: i64, why: String, user: &str, new: &mut String) {
+        if let Some(g) = self.end_grade(t + AFTER_TICK_MS, why, Some(user)) {
+            new.push_str(&format!(" (grade {g} no longer in force)"));
+        }
     }
 
     /// Ends the grade in force, with its `grade` event (`by` the operator who did); returns its

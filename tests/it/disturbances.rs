@@ -30,6 +30,18 @@ fn scans(ev: &[LineEvent], g: GaugeId) -> Vec<(Option<f64>, u16, ScanStatus)> {
         .collect()
 }
 
+/// Gauge 1's lane readings: lane, value (bits), valid.
+fn thick_readings(ev: &[LineEvent]) -> Vec<(u16, u64, bool)> {
+    ev.iter()
+        .filter_map(|e| match *e {
+            LineEvent::Lane { gauge: GaugeId::Thick, lane, thickness_um, valid, .. } => {
+                Some((lane, thickness_um.to_bits(), valid))
+            }
+            _ => None,
+        })
+        .collect()
+}
+
 fn set(line: &mut SimLine, f: impl FnOnce(&mut Disturbances)) {
     let mut d = line.disturbances().clone();
     f(&mut d);
@@ -136,17 +148,7 @@ fn gauge_faults_show_on_the_gauge_only() {
     assert_eq!(frozen.len(), 2);
     assert_eq!(frozen[0].0.unwrap().to_bits(), good[1].0.unwrap().to_bits());
     assert_eq!(frozen[1].0, frozen[0].0);
-    let readings = |ev: &[LineEvent]| -> Vec<(u16, u64, bool)> {
-        ev.iter()
-            .filter_map(|e| match *e {
-                LineEvent::Lane { gauge: GaugeId::Thick, lane, thickness_um, valid, .. } => {
-                    Some((lane, thickness_um.to_bits(), valid))
-                }
-                _ => None,
-            })
-            .collect()
-    };
-    let (live, replayed) = (readings(&ev), readings(&ev_frozen));
+    let (live, replayed) = (thick_readings(&ev), thick_readings(&ev_frozen));
     let last_live = &live[64..];
     assert_eq!(last_live.len(), 64);
     assert_eq!(&replayed[..64], last_live);
@@ -155,13 +157,7 @@ fn gauge_faults_show_on_the_gauge_only() {
     let mut fresh = SimLine::new(SimConfig::default()).unwrap();
     set(&mut fresh, |d| d.thick_gauge = GaugeFault::Frozen);
     let ev = advance(&mut fresh, 64 * 2);
-    let lanes: Vec<bool> = ev
-        .iter()
-        .filter_map(|e| match e {
-            LineEvent::Lane { gauge: GaugeId::Thick, valid, .. } => Some(*valid),
-            _ => None,
-        })
-        .collect();
+    let lanes: Vec<bool> = thick_readings(&ev).into_iter().map(|(_, _, valid)| valid).collect();
     assert!(!lanes.is_empty() && lanes.iter().all(|v| !v), "{lanes:?}");
     assert!(scans(&ev, GaugeId::Thick).iter().all(|s| s.0.is_none() && s.1 == 0), "{:?}", scans(&ev, GaugeId::Thick));
     // Dropout: silence.
@@ -318,7 +314,7 @@ fn a_gauge_fault_set_or_cleared_mid_scan_acts_from_the_next_scan() {
     advance(&mut line, 64 + 20);
     set(&mut line, |d| d.thick_gauge = GaugeFault::None);
     let ev = advance(&mut line, 44 + 64);
-    let lanes = ev.iter().filter(|e| matches!(e, LineEvent::Lane { gauge: GaugeId::Thick, .. })).count();
+    let lanes = thick_readings(&ev).len();
     let s = scans(&ev, GaugeId::Thick);
     assert_eq!((lanes, s.len()), (64, 1), "only the next whole scan: {s:?}");
     assert_eq!(s[0].1, 64);
