@@ -59,7 +59,7 @@ impl Loop {
             let _ = self.gpc.update_coefficients(self.ident.good_a(), self.ident.good_b());
         }
         let _ = self.gpc.observe(y, self.u);
-        let w = if (self.k / 20) % 2 == 0 { 1.0 } else { -1.0 };
+        let w = if (self.k / 20).is_multiple_of(2) { 1.0 } else { -1.0 };
         let u = self.gpc.compute(&Reference::constant(w), MoveBlock::default()).u;
         self.plant.apply(u);
         self.u = u;

@@ -116,14 +116,12 @@ fn main() {
                 while Instant::now() < deadline {
                     match tokio::time::timeout(Duration::from_secs(2), ws.next()).await {
                         Ok(Some(Ok(m))) => {
-                            if let Ok(text) = m.to_text() {
-                                if let Ok(v) = serde_json::from_str::<serde_json::Value>(text) {
-                                    if v["type"] == "sample" {
-                                        if let Some(s) = v["server_ms"].as_f64() {
-                                            lat.push(now_ms() - s);
-                                        }
-                                    }
-                                }
+                            if let Ok(text) = m.to_text()
+                                && let Ok(v) = serde_json::from_str::<serde_json::Value>(text)
+                                && v["type"] == "sample"
+                                && let Some(s) = v["server_ms"].as_f64()
+                            {
+                                lat.push(now_ms() - s);
                             }
                         }
                         _ => break,

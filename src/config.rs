@@ -337,10 +337,10 @@ pub fn de_error(e: &toml::de::Error) -> ConfigError {
         .find_map(|l| l.trim().strip_prefix("in `").and_then(|r| r.strip_suffix('`')))
         .unwrap_or("")
         .to_string();
-    if let Some(rest) = message.strip_prefix("unknown field `") {
-        if let Some(name) = rest.split('`').next() {
-            key = if key.is_empty() { name.to_string() } else { format!("{key}.{name}") };
-        }
+    if let Some(rest) = message.strip_prefix("unknown field `")
+        && let Some(name) = rest.split('`').next()
+    {
+        key = if key.is_empty() { name.to_string() } else { format!("{key}.{name}") };
     }
     ConfigError::new(key, message)
 }

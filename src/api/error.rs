@@ -139,10 +139,11 @@ fn field_of(message: &str) -> Option<String> {
 /// in backticks (``missing field `value` ``).
 fn json_field(text: &str) -> Option<String> {
     let rest = text.split_once("target type: ").map_or(text, |(_, r)| r);
-    if let Some((path, _)) = rest.split_once(": ") {
-        if !path.is_empty() && path.chars().all(|c| c.is_ascii_alphanumeric() || "_.[]".contains(c)) {
-            return Some(path.to_string());
-        }
+    if let Some((path, _)) = rest.split_once(": ")
+        && !path.is_empty()
+        && path.chars().all(|c| c.is_ascii_alphanumeric() || "_.[]".contains(c))
+    {
+        return Some(path.to_string());
     }
     field_of(rest)
 }
@@ -168,10 +169,11 @@ impl From<JsonRejection> for ApiError {
 /// name in backticks (``missing field `tags` ``).
 fn query_field(text: &str) -> Option<String> {
     let rest = text.split_once("query string: ").map_or(text, |(_, r)| r);
-    if let Some((name, _)) = rest.split_once(": ") {
-        if !name.is_empty() && name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_') {
-            return Some(name.to_string());
-        }
+    if let Some((name, _)) = rest.split_once(": ")
+        && !name.is_empty()
+        && name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_')
+    {
+        return Some(name.to_string());
     }
     field_of(rest)
 }

@@ -125,10 +125,10 @@ fn grade_from(ctx: &ApiContext, name: &str, b: GradeBody, by: &str) -> Result<qu
         }
     };
     within("thick_um", thick_um, &c.inner)?;
-    if let Some(r) = b.ramp_per_min {
-        if !r.is_finite() || r <= 0.0 {
-            return Err(ApiError::invalid("ramp_per_min", "must be finite and > 0 (leave it out for a step)"));
-        }
+    if let Some(r) = b.ramp_per_min
+        && (!r.is_finite() || r <= 0.0)
+    {
+        return Err(ApiError::invalid("ramp_per_min", "must be finite and > 0 (leave it out for a step)"));
     }
     if b.description.chars().count() > DESCRIPTION_MAX {
         return Err(ApiError::invalid("description", format!("at most {DESCRIPTION_MAX} characters")));

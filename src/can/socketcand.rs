@@ -213,7 +213,7 @@ pub fn parse_frame(w: &[String]) -> Result<Frame, ProtocolError> {
         return Err(ProtocolError::Garbage(format!("not a frame element: {}", w.join(" "))));
     }
     let hex = w.get(3).map(String::as_str).unwrap_or("").as_bytes();
-    if hex.len() % 2 != 0 || hex.len() > 16 {
+    if !hex.len().is_multiple_of(2) || hex.len() > 16 {
         return Err(ProtocolError::Garbage("bad frame data".into()));
     }
     let mut data = [0u8; 8];
@@ -320,11 +320,10 @@ pub async fn hub(listener: TcpListener, stats: Arc<HubStats>, mut stop: watch::R
                 stats.clients.fetch_add(1, Ordering::Relaxed);
                 let (id, bus, stats, stop) = (next_id, bus.clone(), stats.clone(), stop.clone());
                 tokio::spawn(async move {
-                    if let Err(e) = hub_client(id, sock, bus, &stats, t0, stop).await {
-                        if matches!(e, ProtocolError::Garbage(_) | ProtocolError::Peer(_)) {
+                    if let Err(e) = hub_client(id, sock, bus, &stats, t0, stop).await
+                        && matches!(e, ProtocolError::Garbage(_) | ProtocolError::Peer(_)) {
                             stats.protocol_errors.fetch_add(1, Ordering::Relaxed);
                         }
-                    }
                 });
             }
         }

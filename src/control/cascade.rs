@@ -854,10 +854,11 @@ impl Cascade {
             match t.to.inner {
                 Mode::Man => inner.man_target = inner.out,
                 Mode::Auto => {
-                    if t.from.inner != Mode::Cas && inner.cfg.sp_tracks_pv {
-                        if let Some(pv) = inner.pv {
-                            inner.sp = pv.clamp(inner.cfg.sp_min, inner.cfg.sp_max);
-                        }
+                    if t.from.inner != Mode::Cas
+                        && inner.cfg.sp_tracks_pv
+                        && let Some(pv) = inner.pv
+                    {
+                        inner.sp = pv.clamp(inner.cfg.sp_min, inner.cfg.sp_max);
                     }
                     inner.pi.reset();
                 }
@@ -878,10 +879,10 @@ impl Cascade {
             match t.to.outer {
                 Mode::Man => outer.man_target = outer.out,
                 Mode::Auto => {
-                    if outer.cfg.sp_tracks_pv {
-                        if let Some(pv) = outer.pv {
-                            outer.sp = pv.clamp(outer.cfg.sp_min, outer.cfg.sp_max);
-                        }
+                    if outer.cfg.sp_tracks_pv
+                        && let Some(pv) = outer.pv
+                    {
+                        outer.sp = pv.clamp(outer.cfg.sp_min, outer.cfg.sp_max);
                     }
                     outer.pi.reset();
                 }
@@ -1201,11 +1202,11 @@ impl Cascade {
         self.inner.advance_ramp(hold);
         let (working_sp, tracking, out) = match self.modes.inner {
             Mode::Man => {
-                if self.inner.cfg.sp_tracks_pv {
-                    if let Some(pv) = self.inner.pv {
-                        self.inner.sp = pv.clamp(self.inner.cfg.sp_min, self.inner.cfg.sp_max);
-                        self.inner.ramp = None;
-                    }
+                if self.inner.cfg.sp_tracks_pv
+                    && let Some(pv) = self.inner.pv
+                {
+                    self.inner.sp = pv.clamp(self.inner.cfg.sp_min, self.inner.cfg.sp_max);
+                    self.inner.ramp = None;
                 }
                 self.inner.report.solve = None;
                 let within = (self.inner.cfg.out_min..=self.inner.cfg.out_max).contains(&u_app);
@@ -1347,10 +1348,10 @@ impl Cascade {
             Mode::Cas => self.plan_at(self.plan_age.saturating_sub(1)),
             _ => self.inner.sp,
         };
-        if let (Mode::Cas, Some(pv)) = (self.modes.inner, self.inner.pv) {
-            if (blocked_dir < 0.0 && u1_applied < pv) || (blocked_dir > 0.0 && u1_applied > pv) {
-                u1_applied = pv.clamp(self.outer.cfg.out_min, self.outer.cfg.out_max);
-            }
+        if let (Mode::Cas, Some(pv)) = (self.modes.inner, self.inner.pv)
+            && ((blocked_dir < 0.0 && u1_applied < pv) || (blocked_dir > 0.0 && u1_applied > pv))
+        {
+            u1_applied = pv.clamp(self.outer.cfg.out_min, self.outer.cfg.out_max);
         }
         let inhibit = match (self.modes.outer, self.inner.report.saturated, self.outer.report.saturated) {
             (Mode::Man, _, _) => Some(SkipReason::Manual),

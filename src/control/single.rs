@@ -106,10 +106,10 @@ impl SingleLoop {
             self.lp.ramp = None;
         }
         if t.to.inner == Mode::Auto && self.mode != Mode::Auto {
-            if self.lp.cfg.sp_tracks_pv {
-                if let Some(pv) = self.lp.pv {
-                    self.lp.sp = pv.clamp(self.lp.cfg.sp_min, self.lp.cfg.sp_max);
-                }
+            if self.lp.cfg.sp_tracks_pv
+                && let Some(pv) = self.lp.pv
+            {
+                self.lp.sp = pv.clamp(self.lp.cfg.sp_min, self.lp.cfg.sp_max);
             }
             self.lp.pi.reset();
         }
@@ -208,11 +208,11 @@ impl SingleLoop {
             }
             _ => {
                 self.lp.report.solve = None;
-                if self.lp.cfg.sp_tracks_pv {
-                    if let Some(pv) = self.lp.pv {
-                        self.lp.sp = pv.clamp(self.lp.cfg.sp_min, self.lp.cfg.sp_max);
-                        self.lp.ramp = None;
-                    }
+                if self.lp.cfg.sp_tracks_pv
+                    && let Some(pv) = self.lp.pv
+                {
+                    self.lp.sp = pv.clamp(self.lp.cfg.sp_min, self.lp.cfg.sp_max);
+                    self.lp.ramp = None;
                 }
                 (self.lp.ramp(u_app, self.lp.man_target, rate), false)
             }

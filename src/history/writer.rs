@@ -86,10 +86,10 @@ pub async fn run(db: Db, cfg: WriterConfig, mut rx: mpsc::Receiver<Record>, shut
                 // Retention once per hour of line time, measured on what was just written.
                 if last_retention_ms.is_none_or(|last| newest.saturating_sub(last) > 3_600_000) {
                     last_retention_ms = Some(newest);
-                    if let Err(e) = retention(&db, &cfg, newest).await {
-                        if let Ok(mut s) = health.last_error.lock() {
-                            *s = format!("retention: {e}");
-                        }
+                    if let Err(e) = retention(&db, &cfg, newest).await
+                        && let Ok(mut s) = health.last_error.lock()
+                    {
+                        *s = format!("retention: {e}");
                     }
                 }
             }

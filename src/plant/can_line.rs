@@ -139,7 +139,7 @@ impl CanLine {
                     // No control task behind the commands: say nothing, the drive's watchdog acts.
                     continue;
                 }
-                if n % 10 == 0 {
+                if n.is_multiple_of(10) {
                     match encode(&Message::Heartbeat { node: Node::Hmi, state: 1 }) {
                         Ok(f) => {
                             if tx.send(f).await.is_err() {
@@ -191,39 +191,39 @@ impl CanLine {
             let (mut confirmed, mut primed) = (false, None::<Instant>);
             while let Some(f) = port_rx.recv().await {
                 let mut accepted = None;
-                if let Some(k) = [0x703, 0x704].iter().position(|id| *id == f.id) {
-                    if let Ok(Message::Heartbeat { .. }) = decode(&f) {
-                        held.lock().unwrap_or_else(|p| p.into_inner()).gauge_heartbeat[k] = Instant::now();
-                    }
+                if let Some(k) = [0x703, 0x704].iter().position(|id| *id == f.id)
+                    && let Ok(Message::Heartbeat { .. }) = decode(&f)
+                {
+                    held.lock().unwrap_or_else(|p| p.into_inner()).gauge_heartbeat[k] = Instant::now();
                 }
                 // A completed gauge-1 scan the control task will find: decoded, and queued.
                 let scan = f.id == 0x311 && decode(&f).is_ok();
-                if f.id == 0x180 {
-                    if let Ok(Message::DriveStatus { counter: n, actual_speed_m_per_min, .. }) = decode(&f) {
-                        let now = Instant::now();
-                        let stale = |t: Option<Instant>| t.is_some_and(|t| now.duration_since(t) > drive_timeout);
-                        if (confirmed && stale(last_ok)) || stale(primed) {
-                            (confirmed, primed) = (false, None);
-                            counter = CounterCheck::new(3);
-                        }
-                        match counter.check(n) {
-                            Err(_) => {
-                                st.counter_errors.fetch_add(1, Ordering::Relaxed);
-                                if !confirmed {
-                                    primed = None;
-                                    counter = CounterCheck::new(3);
-                                }
-                                continue;
-                            }
-                            Ok(()) if !confirmed && primed.is_none() => {
-                                primed = Some(now);
-                                continue;
-                            }
-                            Ok(()) => confirmed = true,
-                        }
-                        last_ok = Some(now);
-                        accepted = Some((now, actual_speed_m_per_min));
+                if f.id == 0x180
+                    && let Ok(Message::DriveStatus { counter: n, actual_speed_m_per_min, .. }) = decode(&f)
+                {
+                    let now = Instant::now();
+                    let stale = |t: Option<Instant>| t.is_some_and(|t| now.duration_since(t) > drive_timeout);
+                    if (confirmed && stale(last_ok)) || stale(primed) {
+                        (confirmed, primed) = (false, None);
+                        counter = CounterCheck::new(3);
                     }
+                    match counter.check(n) {
+                        Err(_) => {
+                            st.counter_errors.fetch_add(1, Ordering::Relaxed);
+                            if !confirmed {
+                                primed = None;
+                                counter = CounterCheck::new(3);
+                            }
+                            continue;
+                        }
+                        Ok(()) if !confirmed && primed.is_none() => {
+                            primed = Some(now);
+                            continue;
+                        }
+                        Ok(()) => confirmed = true,
+                    }
+                    last_ok = Some(now);
+                    accepted = Some((now, actual_speed_m_per_min));
                 }
                 // Queued before the drive counts as heard: the control task never sees it
                 // heard without the status that made it so.

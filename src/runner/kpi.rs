@@ -155,12 +155,12 @@ impl RecoveryTracker {
     /// A new event at `t_s`, seen at the gauge `reach_s` later (its transport delay), closes the
     /// previous one; events at the same instant share a window (and the longer reach).
     pub fn event(&mut self, label: String, t_s: f64, reach_s: f64) {
-        if let Some(o) = self.current.as_mut() {
-            if (o.at_s - t_s).abs() < 1e-6 {
-                o.event = format!("{} + {label}", o.event);
-                o.reach_s = o.reach_s.max(reach_s);
-                return;
-            }
+        if let Some(o) = self.current.as_mut()
+            && (o.at_s - t_s).abs() < 1e-6
+        {
+            o.event = format!("{} + {label}", o.event);
+            o.reach_s = o.reach_s.max(reach_s);
+            return;
         }
         self.close();
         self.current = Some(Open {
@@ -198,10 +198,10 @@ impl RecoveryTracker {
         } else if o.in_band_since.is_none() {
             o.in_band_since = Some(t_s);
         }
-        if let (true, None, Some(since)) = (o.left, o.recovered_at, o.in_band_since) {
-            if t_s - since >= self.hold_s {
-                o.recovered_at = Some(since);
-            }
+        if let (true, None, Some(since)) = (o.left, o.recovered_at, o.in_band_since)
+            && t_s - since >= self.hold_s
+        {
+            o.recovered_at = Some(since);
         }
     }
 
