@@ -1,8 +1,9 @@
 //! `Application::build`: everything `filmline serve` starts, in one place, so tests spawn the
 //! same server on port 0 with a temporary database (`spawn_app` in `tests/it/api.rs`).
 //!
-//! Start-up: open the database (migrations), create the first admin when there is none, load the
-//! persisted control state, start the history writer and the control task, bind, serve.
+//! Start-up: bind, take the database's lock file (one server per database), open the database
+//! (migrations), load the persisted control state, create the first admin when there is none,
+//! start the history writer and the control task, serve.
 //! Shutdown ([`Application::stop`]): stop accepting (waiting at most `server.shutdown_drain_s`
 //! for open connections), let the control task persist its state, let the writer drain, close
 //! the database. The server, control and writer tasks are tracked and awaited; a connection's
@@ -34,6 +35,17 @@ pub enum AppError {
         /// Why.
         source: crate::history::HistoryError,
     },
+    /// Another server holds the database (its lock file).
+    #[error(
+        "server.db {path}: in use by another filmline server (it holds {lock}); stop it, or give this one \
+         another server.db"
+    )]
+    InUse {
+        /// Database file.
+        path: String,
+        /// Its lock file.
+        lock: String,
+    },
     /// Binding the address.
     #[error("server.bind {addr}: {source}")]
     Bind {
@@ -60,6 +72,8 @@ pub struct Application {
     server: JoinHandle<std::io::Result<()>>,
     /// How long [`Application::stop`] lets open connections finish.
     drain: std::time::Duration,
+    /// Held (locked) until the database is closed: one server per database.
+    lock: std::fs::File,
     control: JoinHandle<()>,
     writer: JoinHandle<()>,
     db: Db,
@@ -88,6 +102,10 @@ impl Application {
         let addr = listener.local_addr().map_err(|source| AppError::Bind { addr: cfg.server.bind.clone(), source })?;
         let db_path = PathBuf::from(&cfg.server.db);
         let db_err = |source| AppError::Db { path: cfg.server.db.clone(), source };
+        // Before the database is touched: two servers on one file would each run a control task
+        // on its setpoints, interleave their histories and overwrite each other's saved state
+        // (and, on a CAN line, command one drive).
+        let lock = lock_database(&db_path)?;
         let db = Db::open(&db_path).await.map_err(db_err)?;
         let now = api::now_ms();
 
@@ -267,6 +285,7 @@ impl Application {
             stop_writer,
             server,
             drain: std::time::Duration::from_secs_f64(cfg.server.shutdown_drain_s),
+            lock,
             control,
             writer,
             db,
@@ -329,6 +348,8 @@ impl Application {
             unexpected: None,
         };
         self.db.close().await;
+        // Released only now: the next server may open the file.
+        drop(self.lock);
         report
     }
 
@@ -424,6 +445,29 @@ impl std::fmt::Display for StopReport {
 /// listening socket, which accepted connections inherit (Linux doubles the value for its own
 /// bookkeeping), instead of letting each grow to the autotuning maximum: a WebSocket client that
 /// stops reading then holds at most that much, and its send times out (and it is dropped) soon.
+/// Takes `<db>.lock` (created next to the database, kept): an advisory lock the operating system
+/// releases when the process ends, so a crashed server leaves nothing to clean up. A separate
+/// file, not the database: SQLite's own locks are on that, and on some file systems `flock` and
+/// SQLite's `fcntl` locks are one mechanism.
+fn lock_database(db: &std::path::Path) -> Result<std::fs::File, AppError> {
+    let mut name = db.as_os_str().to_owned();
+    name.push(".lock");
+    let lock_path = PathBuf::from(name);
+    let show = |p: &std::path::Path| p.display().to_string();
+    let other = |e: std::io::Error| {
+        AppError::Other(format!("server.db {}: cannot take the lock file {}: {e}", show(db), show(&lock_path)))
+    };
+    if let Some(dir) = lock_path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(other)?;
+    }
+    let file = std::fs::OpenOptions::new().create(true).truncate(false).write(true).open(&lock_path).map_err(other)?;
+    match file.try_lock() {
+        Ok(()) => Ok(file),
+        Err(std::fs::TryLockError::WouldBlock) => Err(AppError::InUse { path: show(db), lock: show(&lock_path) }),
+        Err(std::fs::TryLockError::Error(e)) => Err(other(e)),
+    }
+}
+
 async fn listen(bind: &str, send_buffer: u32) -> std::io::Result<tokio::net::TcpListener> {
     let mut last = None;
     for addr in tokio::net::lookup_host(bind).await? {

@@ -3069,3 +3069,20 @@ async fn a_grade_is_refused_while_a_loop_in_man_tracks_its_measurement() {
     t.event_where("operator", |e| e["action"] == "outer.setpoint" && e["result"] != "ok").await;
     t.stop().await;
 }
+
+/// One server per database: a second start on a file in use fails naming `server.db`, the first
+/// goes on serving, and the file is free again once the first server has stopped.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_second_server_on_the_same_database_is_refused_until_the_first_stops() {
+    let dir = temp_dir("db-in-use");
+    let cfg = test_config(&dir, 100.0);
+    let t = spawn_app_with(cfg.clone(), dir.clone()).await;
+    let e = Application::build_with(cfg.clone(), Some(ADMIN_PW.into())).await.expect_err("a second server started");
+    let text = e.to_string();
+    assert!(text.starts_with(&format!("server.db {}: in use by another filmline server", cfg.server.db)), "{text}");
+    t.wait_line(60.0).await; // the first still runs
+    t.stop().await;
+    let t2 = spawn_app_with(cfg, dir).await;
+    t2.wait_line(30.0).await;
+    t2.stop().await;
+}
