@@ -6,8 +6,8 @@
 //! start the history writer and the control task, serve.
 //! Shutdown ([`Application::stop`]): stop accepting (waiting at most `server.shutdown_drain_s`
 //! for open connections), let the control task persist its state, let the writer drain, close
-//! the database. The server, control and writer tasks are tracked and awaited; a connection's
-//! own task is not waited for past the drain.
+//! the database. The server, control and writer tasks are tracked and awaited; a connection
+//! still open after the drain is cut ([`api::listener`]), so its task ends too.
 
 use crate::api::{self, ApiContext, Metrics, auth};
 use crate::config::Config;
@@ -72,6 +72,8 @@ pub struct Application {
     server: JoinHandle<std::io::Result<()>>,
     /// How long [`Application::stop`] lets open connections finish.
     drain: std::time::Duration,
+    /// Closes the connections still open after the drain.
+    cutter: api::listener::Cutter,
     /// Held (locked) until the database is closed: one server per database.
     lock: std::fs::File,
     control: JoinHandle<()>,
@@ -270,6 +272,7 @@ impl Application {
         } else {
             api::router(ctx).fallback_service(tower_http::services::ServeDir::new(&cfg.server.static_dir))
         };
+        let (listener, cutter) = api::listener::CuttableListener::new(listener);
         let mut stop = server_rx;
         let server = tokio::spawn(async move {
             axum::serve(listener, app)
@@ -285,6 +288,7 @@ impl Application {
             stop_writer,
             server,
             drain: std::time::Duration::from_secs_f64(cfg.server.shutdown_drain_s),
+            cutter,
             lock,
             control,
             writer,
@@ -319,18 +323,27 @@ impl Application {
         let mut failed = Vec::new();
         let _ = self.stop_server.send(true);
         // Bounded: a connection that never completes a request (half sent, a link gone
-        // half-open) would hold the graceful drain, and everything after it, for ever.
+        // half-open) would hold the graceful drain, and everything after it, for ever. After the
+        // drain such connections are cut: their next read fails, hyper drops them, and the
+        // server's wait for them ends.
         let mut server = self.server;
-        match tokio::time::timeout(self.drain, &mut server).await {
-            Ok(Ok(Ok(()))) => {}
-            Ok(_) => failed.push("HTTP server"),
+        let served = match tokio::time::timeout(self.drain, &mut server).await {
+            Ok(r) => Some(r),
             Err(_) => {
-                // The accept loop goes; a connection's own task may linger until the process
-                // exits, but nothing waits for it any more.
-                eprintln!("filmline: stopped waiting for connections still open after {:?}", self.drain);
-                server.abort();
-                let _ = server.await;
+                eprintln!("filmline: closing connections still open after {:?}", self.drain);
+                self.cutter.cut();
+                match tokio::time::timeout(std::time::Duration::from_secs(2), &mut server).await {
+                    Ok(r) => Some(r),
+                    Err(_) => {
+                        server.abort();
+                        let _ = server.await;
+                        None
+                    }
+                }
             }
+        };
+        if !matches!(served, Some(Ok(Ok(()))) | None) {
+            failed.push("HTTP server");
         }
         let _ = self.stop_control.send(true);
         if self.control.await.is_err() {

@@ -53,8 +53,8 @@ pub struct ServerConfig {
     /// Kernel send buffer of each connection (bytes; `0`: the kernel's autotuning). Bounds the
     /// memory a client that stopped reading holds, and how long it takes to notice it.
     pub socket_send_buffer_bytes: u32,
-    /// How long a stopping server lets open connections finish before it stops waiting for
-    /// them (s): a client that sent half a request, or a link gone half-open, must not hold the
+    /// How long a stopping server lets open connections finish before it closes them (s): a
+    /// client that sent half a request, or a link gone half-open, must not hold the
     /// control task's last save and the historian's drain for ever. Optional (5 s).
     #[serde(default = "default_drain_s")]
     pub shutdown_drain_s: f64,

@@ -6,6 +6,7 @@ pub mod auth;
 pub mod error;
 pub mod grades;
 pub mod history;
+pub mod listener;
 pub mod loops;
 pub mod meta;
 pub mod static_files;

@@ -1616,11 +1616,12 @@ async fn openapi_lists_every_route_and_each_answers_metrics_are_prometheus_text(
 }
 
 /// A client that sent half a request does not hold the shutdown: after
-/// `server.shutdown_drain_s` its connection is closed, and the control task still stops as it
-/// should (its last event is in the history); the stop says what became of the history.
+/// `server.shutdown_drain_s` its connection is closed (the client reads the end of it), and the
+/// control task still stops as it should (its last event is in the history); the stop says what
+/// became of the history.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_half_sent_request_does_not_hold_the_shutdown() {
-    use tokio::io::AsyncWriteExt;
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
     let dir = temp_dir("drain");
     let mut cfg = test_config(&dir, 100.0);
     cfg.server.shutdown_drain_s = 0.5;
@@ -1633,6 +1634,9 @@ async fn a_half_sent_request_does_not_hold_the_shutdown() {
     let report =
         tokio::time::timeout(Duration::from_secs(20), app.stop()).await.expect("the stop hung on half a request");
     assert!(report.clean() && report.written > 0, "{report}");
+    let mut buf = [0u8; 256];
+    let closed = tokio::time::timeout(Duration::from_secs(5), half.read(&mut buf)).await;
+    assert!(matches!(closed, Ok(Ok(0)) | Ok(Err(_))), "the half-sent connection is still open: {closed:?}");
     drop(half);
     let t = spawn_app_with(test_config(&dir, 100.0), dir).await;
     t.event_where("system", |e| e["message"] == "control task stopped").await;

@@ -1,0 +1,138 @@
+//! The TCP listener `axum::serve` runs on, with connections that can be cut.
+//!
+//! axum's graceful shutdown waits for every open connection to finish its request. One that
+//! never does (a client stopped half-way through a request line, a link gone half-open) would
+//! hold the stop for ever, so [`crate::app::Application::stop`] waits at most
+//! `server.shutdown_drain_s` and then [`Cutter::cut`]s: every connection accepted here fails its
+//! next read or write with `ConnectionAborted`, hyper drops it, its task ends and its socket is
+//! closed. Before the cut a connection costs one pending watch future per read or write.
+
+use axum::serve::Listener;
+use std::future::Future;
+use std::io;
+use std::pin::Pin;
+use std::task::{Context, Poll};
+use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
+use tokio::net::{TcpListener, TcpStream};
+use tokio::sync::watch;
+
+/// Cuts every connection of its [`CuttableListener`].
+#[derive(Debug)]
+pub struct Cutter(watch::Sender<bool>);
+
+impl Cutter {
+    /// Every connection's next read or write fails; the listener's later ones too.
+    pub fn cut(&self) {
+        let _ = self.0.send(true);
+    }
+}
+
+/// A [`TcpListener`] whose connections a [`Cutter`] can close.
+#[derive(Debug)]
+pub struct CuttableListener {
+    inner: TcpListener,
+    cut: watch::Receiver<bool>,
+}
+
+impl CuttableListener {
+    /// Wraps `inner`; the [`Cutter`] closes what it accepts.
+    pub fn new(inner: TcpListener) -> (Self, Cutter) {
+        let (tx, rx) = watch::channel(false);
+        (Self { inner, cut: rx }, Cutter(tx))
+    }
+}
+
+impl Listener for CuttableListener {
+    type Io = CuttableStream;
+    type Addr = std::net::SocketAddr;
+
+    async fn accept(&mut self) -> (Self::Io, Self::Addr) {
+        // axum's own accept loop (it retries, with a pause, on errors such as too many files).
+        let (io, addr) = Listener::accept(&mut self.inner).await;
+        let mut cut = self.cut.clone();
+        let cut = Box::pin(async move {
+            // A cutter dropped without cutting (the application dropped, not stopped) cuts
+            // nothing.
+            if cut.wait_for(|c| *c).await.is_err() {
+                std::future::pending::<()>().await;
+            }
+        });
+        (CuttableStream { io, cut, is_cut: false }, addr)
+    }
+
+    fn local_addr(&self) -> io::Result<Self::Addr> {
+        self.inner.local_addr()
+    }
+}
+
+/// An accepted connection: a [`TcpStream`] until it is cut.
+pub struct CuttableStream {
+    io: TcpStream,
+    cut: Pin<Box<dyn Future<Output = ()> + Send>>,
+    is_cut: bool,
+}
+
+impl std::fmt::Debug for CuttableStream {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("CuttableStream").field("io", &self.io).field("is_cut", &self.is_cut).finish()
+    }
+}
+
+impl CuttableStream {
+    /// Whether the cut has come (it also registers the task to be woken when it does).
+    fn check(&mut self, cx: &mut Context<'_>) -> io::Result<()> {
+        if !self.is_cut && self.cut.as_mut().poll(cx).is_ready() {
+            self.is_cut = true;
+        }
+        if self.is_cut {
+            Err(io::Error::new(io::ErrorKind::ConnectionAborted, "the server stopped waiting for this connection"))
+        } else {
+            Ok(())
+        }
+    }
+}
+
+impl AsyncRead for CuttableStream {
+    fn poll_read(self: Pin<&mut Self>, cx: &mut Context<'_>, buf: &mut ReadBuf<'_>) -> Poll<io::Result<()>> {
+        let this = self.get_mut();
+        this.check(cx)?;
+        Pin::new(&mut this.io).poll_read(cx, buf)
+    }
+}
+
+impl AsyncWrite for CuttableStream {
+    fn poll_write(self: Pin<&mut Self>, cx: &mut Context<'_>, buf: &[u8]) -> Poll<io::Result<usize>> {
+        let this = self.get_mut();
+        this.check(cx)?;
+        Pin::new(&mut this.io).poll_write(cx, buf)
+    }
+
+    fn poll_flush(self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
+        let this = self.get_mut();
+        this.check(cx)?;
+        Pin::new(&mut this.io).poll_flush(cx)
+    }
+
+    fn poll_shutdown(self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
+        let this = self.get_mut();
+        if this.check(cx).is_err() {
+            // Nothing more is sent on a cut connection; dropping it closes the socket.
+            return Poll::Ready(Ok(()));
+        }
+        Pin::new(&mut this.io).poll_shutdown(cx)
+    }
+
+    fn poll_write_vectored(
+        self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+        bufs: &[io::IoSlice<'_>],
+    ) -> Poll<io::Result<usize>> {
+        let this = self.get_mut();
+        this.check(cx)?;
+        Pin::new(&mut this.io).poll_write_vectored(cx, bufs)
+    }
+
+    fn is_write_vectored(&self) -> bool {
+        self.io.is_write_vectored()
+    }
+}
