@@ -95,6 +95,16 @@ impl Application {
     /// [`Application::build`] with the first admin's password given (tests).
     pub async fn build_with(cfg: Config, admin_password: Option<String>) -> Result<Self, AppError> {
         cfg.validate()?;
+        // Not in `validate` (which reads no files): a dashboard directory without its page would
+        // answer every browser with 404 while the API looked healthy.
+        let dir = &cfg.server.static_dir;
+        if !dir.is_empty() && !std::path::Path::new(dir).join("index.html").is_file() {
+            return Err(crate::config::ConfigError::new(
+                "server.static_dir",
+                format!("{dir} has no index.html (\"\" serves the dashboard compiled into the binary)"),
+            )
+            .into());
+        }
         // The port first: a start that cannot serve (the port taken, by a running server too)
         // must fail before it creates the first admin (whose generated password would be
         // printed only on success), commands a drive or spawns a task.

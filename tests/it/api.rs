@@ -247,6 +247,13 @@ async fn every_refusal_has_the_error_body_and_names_its_field() {
     }
     assert!(reqwest::get(t2.url("/app.js")).await.unwrap().status().is_success());
     t2.stop().await;
+    // A directory without the dashboard's page is refused at the start, naming the key.
+    let dir = temp_dir("static-dir-empty");
+    let mut cfg = test_config(&dir, 10.0);
+    cfg.server.static_dir = dir.to_string_lossy().into_owned();
+    let e = Application::build_with(cfg, Some(ADMIN_PW.into())).await.expect_err("started without index.html");
+    assert!(e.to_string().starts_with("server.static_dir: "), "{e}");
+    assert!(e.to_string().contains("has no index.html"), "{e}");
     let (s, v) = t.call(&t.token, M::GET, "/api/v1/ws", None).await;
     assert!(s.is_client_error(), "{s} {v}");
     assert_eq!(v["error"]["field"], "upgrade", "{v}");
