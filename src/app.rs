@@ -379,33 +379,12 @@ impl Application {
     /// Serves until Ctrl-C or SIGTERM, or until a task ends by itself (a panic, a lost scan
     /// signal), then stops gracefully.
     pub async fn run_until_signal(self) -> StopReport {
-        let ctrl_c = async {
-            if tokio::signal::ctrl_c().await.is_err() {
-                eprintln!("filmline: Ctrl-C cannot be caught here: stop with SIGTERM");
-                std::future::pending::<()>().await;
-            }
-        };
-        #[cfg(unix)]
-        let term = async {
-            match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-                Ok(mut s) => {
-                    s.recv().await;
-                }
-                // Without the handler, Ctrl-C still stops it; not a stop at once.
-                Err(_) => {
-                    eprintln!("filmline: SIGTERM cannot be caught here: stop with Ctrl-C");
-                    std::future::pending::<()>().await
-                }
-            }
-        };
-        #[cfg(not(unix))]
-        let term = std::future::pending::<()>();
-        tokio::pin!(ctrl_c, term);
+        let signal = stop_signal();
+        tokio::pin!(signal);
         let mut watch = tokio::time::interval(std::time::Duration::from_secs(1));
         let unexpected = loop {
             tokio::select! {
-                _ = &mut ctrl_c => break None,
-                _ = &mut term => break None,
+                _ = &mut signal => break None,
                 _ = watch.tick() => {
                     // A task that ended by itself: a server left serving a frozen snapshot (or
                     // losing its history) is worse than one that stops and says why.
@@ -468,6 +447,36 @@ impl std::fmt::Display for StopReport {
 /// listening socket, which accepted connections inherit (Linux doubles the value for its own
 /// bookkeeping), instead of letting each grow to the autotuning maximum: a WebSocket client that
 /// stops reading then holds at most that much, and its send times out (and it is dropped) soon.
+/// Resolves on Ctrl-C or SIGTERM (`filmline serve`, `can-hub`, `line-sim`: a supervisor's stop
+/// is as graceful as an operator's). A signal that cannot be caught here is said, and waited
+/// for no more: the other still stops.
+pub async fn stop_signal() {
+    let ctrl_c = async {
+        if tokio::signal::ctrl_c().await.is_err() {
+            eprintln!("filmline: Ctrl-C cannot be caught here: stop with SIGTERM");
+            std::future::pending::<()>().await;
+        }
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => {
+                eprintln!("filmline: SIGTERM cannot be caught here: stop with Ctrl-C");
+                std::future::pending::<()>().await
+            }
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {}
+        _ = term => {}
+    }
+}
+
 /// Takes `<db>.lock` (created next to the database, kept): an advisory lock the operating system
 /// releases when the process ends, so a crashed server leaves nothing to clean up. A separate
 /// file, not the database: SQLite's own locks are on that, and on some file systems `flock` and

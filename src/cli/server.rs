@@ -213,7 +213,7 @@ pub fn run_hub(args: &HubArgs) -> Result<(), ArgError> {
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         let stats = std::sync::Arc::new(crate::can::socketcand::HubStats::default());
         let hub = tokio::spawn(crate::can::socketcand::hub(listener, stats, stop_rx));
-        let _ = tokio::signal::ctrl_c().await;
+        crate::app::stop_signal().await;
         let _ = stop_tx.send(true);
         let _ = hub.await;
         Ok(())
@@ -242,12 +242,14 @@ pub fn run_line_sim(args: &LineSimArgs) -> Result<(), ArgError> {
         println!("filmline line-sim: {} on {} at speed-up {}", args.nodes, args.can, args.speedup);
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         let watchdog = std::time::Duration::from_millis(args.watchdog_ms.clamp(50, 60_000));
-        let node = tokio::spawn(crate::plant::can_node::run_nodes(sim, port, nodes, args.speedup, watchdog, stop_rx));
+        let mut node =
+            tokio::spawn(crate::plant::can_node::run_nodes(sim, port, nodes, args.speedup, watchdog, stop_rx));
         tokio::select! {
-            _ = tokio::signal::ctrl_c() => {}
-            _ = node => return Err(ArgError::new("--can", "the bus connection closed")),
+            _ = crate::app::stop_signal() => {}
+            _ = &mut node => return Err(ArgError::new("--can", "the bus connection closed")),
         }
         let _ = stop_tx.send(true);
+        let _ = node.await;
         Ok(())
     })
 }

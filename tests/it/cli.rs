@@ -543,14 +543,19 @@ fn user_add_creates_a_user_who_can_log_in() {
 }
 
 /// `filmline can-hub`, `filmline line-sim` and `filmline serve --line can` as three processes
-/// on one bus: the HMI sees a ready drive and good gauges.
+/// on one bus: the HMI sees a ready drive and good gauges; SIGTERM (a supervisor's stop) stops
+/// each one gracefully, exit status 0.
 #[test]
 fn can_hub_line_sim_and_serve_as_processes() {
     use std::io::BufRead;
     let exe = env!("CARGO_BIN_EXE_filmline");
-    let first_line = |child: &mut std::process::Child| {
+    // Kept open to the end: a process writing to a closed pipe as it stops would fail.
+    let mut outputs = Vec::new();
+    let mut first_line = |child: &mut std::process::Child| {
         let mut line = String::new();
-        std::io::BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
+        let mut out = std::io::BufReader::new(child.stdout.take().unwrap());
+        out.read_line(&mut line).unwrap();
+        outputs.push(out);
         line
     };
     let mut hub = Command::new(exe)
@@ -597,9 +602,27 @@ fn can_hub_line_sim_and_serve_as_processes() {
         let r = c.post(format!("{base}/api/v1/line/drive-reset")).bearer_auth(&tok).send().await.unwrap();
         (s, r.status())
     });
-    for mut p in [hmi, sim, hub] {
-        let _ = p.kill();
-        let _ = p.wait();
+    let mut stopped = Vec::new();
+    for (name, mut p) in [("serve", hmi), ("line-sim", sim), ("can-hub", hub)] {
+        let term = Command::new("kill").args(["-TERM", &p.id().to_string()]).status().unwrap();
+        assert!(term.success());
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(20);
+        let status = loop {
+            if let Some(st) = p.try_wait().unwrap() {
+                break Some(st);
+            }
+            if std::time::Instant::now() > deadline {
+                let _ = p.kill();
+                let _ = p.wait();
+                break None;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        };
+        stopped.push((name, status));
+    }
+    drop(outputs);
+    for (name, status) in stopped {
+        assert!(status.is_some_and(|s| s.success()), "{name} on SIGTERM: {status:?}");
     }
     let (s, reset) = result;
     assert_eq!(s["line"]["kind"], "can");
