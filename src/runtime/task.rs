@@ -896,6 +896,9 @@ impl Task {
         let mut keepalive = tokio::time::interval(Duration::from_millis(250));
         keepalive.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
         let mut seen_scans = *scans.borrow_and_update();
+        // Whether the last tick was on a scan: the gap from the task's start, or from a tick on
+        // the deadline, to a scan is the gauge's phase, not the loop's jitter.
+        let mut last_on_scan = false;
         loop {
             let deadline = last + 2 * period;
             let on_scan = tokio::select! {
@@ -936,8 +939,10 @@ impl Task {
             // a little off the configured one must not make every timestamp drift.
             self.step(gap * self.settings.speedup, skipped);
             // A tick on the deadline is a scan that did not come: the gauge's lateness, not
-            // the loop's jitter.
-            self.update_timing(on_scan.then_some(jitter_ms), skipped, work.elapsed().as_secs_f64() * 1000.0);
+            // the loop's jitter; jitter is between two ticks on scans.
+            let measured = on_scan && last_on_scan;
+            last_on_scan = on_scan;
+            self.update_timing(measured.then_some(jitter_ms), skipped, work.elapsed().as_secs_f64() * 1000.0);
         }
         self.end_excitation(End::Shutdown);
         self.persist();

@@ -1809,6 +1809,20 @@ async fn on_a_scan_paced_line_scans_missed_by_the_loop_are_overruns_and_a_silent
         "the overrun is over: {:?}",
         snap.borrow().alarms
     );
+    // The gauge comes back at a phase of its own, 7 s after the deadline's tick: that gap is
+    // not the loop's jitter either; the next scan's, on time, is measured again.
+    tokio::time::sleep(Duration::from_secs(7)).await;
+    scan_tx.send_modify(|n| *n += 1);
+    snap.changed().await.unwrap();
+    assert_eq!(snap.borrow().tick, 4);
+    let jitter_max_ms = timing.lock().unwrap().jitter_max_ms;
+    assert!(jitter_max_ms < 200.0, "the gauge's phase taken for jitter: {jitter_max_ms} ms");
+    tokio::time::sleep(Duration::from_millis(14_900)).await;
+    scan_tx.send_modify(|n| *n += 1);
+    snap.changed().await.unwrap();
+    assert_eq!(snap.borrow().tick, 5);
+    let t = *timing.lock().unwrap();
+    assert!(t.jitter_last_ms > 50.0 && t.jitter_last_ms < 200.0, "{t:?}");
 }
 
 /// A restart whose saved modes need a measurement that does not come back (gauge 1 off the
