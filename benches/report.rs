@@ -96,6 +96,19 @@ fn main() {
                 times[times.len() - 1]
             );
         }
+        // What a restart asks first: the newest stored time (line time resumes after it).
+        let mut times = Vec::new();
+        for _ in 0..10 {
+            let t = Instant::now();
+            let latest = queries::latest_time(&db).await.expect("latest");
+            times.push(t.elapsed().as_secs_f64() * 1000.0);
+            assert_eq!(latest, Some(to - PERIOD_MS));
+        }
+        times.sort_by(f64::total_cmp);
+        println!();
+        println!("| start-up: newest stored time ({rows} samples) | median | max |");
+        println!("|---|---|---|");
+        println!("| `queries::latest_time` | {:.2} ms | {:.2} ms |", times[times.len() / 2], times[times.len() - 1]);
         db.close().await;
         let _ = std::fs::remove_dir_all(&dir);
     });

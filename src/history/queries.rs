@@ -341,14 +341,20 @@ pub async fn load_state(db: &Db) -> Result<Option<(i64, String)>, HistoryError> 
     row.map(|r| Ok((r.try_get(0)?, r.try_get(1)?))).transpose()
 }
 
+/// SQL of [`latest_time`]. `samples` is keyed (tag, t_ms), so a plain `max(t_ms)` reads every
+/// row (a month of raw samples: millions). The tags are walked by skip-scan instead (the next
+/// tag: one seek) and each tag's newest time is one seek: a few dozen seeks for any history,
+/// whatever tags it holds.
+const LATEST_TIME: &str = "WITH RECURSIVE tags(tag) AS ( \
+        SELECT min(tag) FROM samples \
+        UNION ALL SELECT (SELECT min(tag) FROM samples WHERE tag > tags.tag) FROM tags WHERE tag IS NOT NULL) \
+    SELECT max(t) FROM ( \
+        SELECT (SELECT max(t_ms) FROM samples WHERE samples.tag = tags.tag) AS t FROM tags WHERE tag IS NOT NULL \
+        UNION ALL SELECT max(t_ms) FROM events UNION ALL SELECT max(t_ms) FROM control_state)";
+
 /// The newest time stored anywhere (ms), to continue line time after a restart.
 pub async fn latest_time(db: &Db) -> Result<Option<i64>, HistoryError> {
-    let t: Option<i64> = sqlx::query_scalar(
-        "SELECT max(t) FROM (SELECT max(t_ms) AS t FROM samples UNION ALL SELECT max(t_ms) FROM events \
-         UNION ALL SELECT max(t_ms) FROM control_state)",
-    )
-    .fetch_one(&db.writer)
-    .await?;
+    let t: Option<i64> = sqlx::query_scalar(LATEST_TIME).fetch_one(&db.writer).await?;
     Ok(t)
 }
 
@@ -703,6 +709,31 @@ mod tests {
             assert!(text.iter().any(|d| d.contains("USING INTEGER PRIMARY KEY (rowid>?)")), "{kinds:?}: {text:?}");
             assert!(!text.iter().any(|d| d.contains("TEMP B-TREE")), "{kinds:?}: {text:?}");
         }
+        db.close().await;
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// The newest time over samples (any tag, whichever is newest), events and the saved state.
+    /// (Its speed, seeks instead of a scan, is in `cargo bench --bench report`: SQLite's plan says
+    /// SEARCH for the scan too.)
+    #[tokio::test]
+    async fn latest_time_is_the_newest_of_any_tag_event_or_state() {
+        let dir = std::env::temp_dir().join(format!("filmline-latest-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let db = Db::open(&dir.join("h.sqlite")).await.unwrap();
+        assert_eq!(latest_time(&db).await.unwrap(), None);
+        let exec = |sql: &'static str| {
+            let w = db.writer.clone();
+            async move { sqlx::query(sql).execute(&w).await.unwrap() }
+        };
+        exec("INSERT INTO samples VALUES ('a', 1000, 1), ('a', 5000, 1), ('m', 7000, 1), ('z', 2000, 1)").await;
+        assert_eq!(latest_time(&db).await.unwrap(), Some(7000));
+        exec("INSERT INTO samples VALUES ('z', 9000, 1)").await;
+        assert_eq!(latest_time(&db).await.unwrap(), Some(9000));
+        exec("INSERT INTO events (t_ms, kind, message) VALUES (12000, 'system', 'x')").await;
+        assert_eq!(latest_time(&db).await.unwrap(), Some(12000));
+        exec("INSERT INTO control_state VALUES (1, 15000, '{}')").await;
+        assert_eq!(latest_time(&db).await.unwrap(), Some(15000));
         db.close().await;
         let _ = std::fs::remove_dir_all(&dir);
     }
