@@ -406,7 +406,7 @@ function renderOverview(s) {
   $("#ov-speed").textContent = fmt(l.speed_m_per_min, 2);
   $("#ov-applied").textContent = fmt(l.applied_m_per_min, 2);
   $("#ov-drive").textContent = l.ready ? "drive ready" : `drive NOT READY${l.silent ? " (silent: no status)" : l.fault ? " (fault " + l.fault + ")" : ""}`;
-  $("#ov-drive").className = l.ready ? "muted" : "alarm sev-high";
+  $("#ov-drive").className = l.ready ? "muted live" : "alarm sev-high live";
   renderDriveReset();
   const thick = $("#ov-thick"); thick.textContent = fmt(i.pv, 1); thick.className = qClass(i.pv_quality);
   const thin = $("#ov-thin"); thin.textContent = fmt(o.pv, 2); thin.className = qClass(o.pv_quality);

@@ -449,6 +449,16 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
         b.eval("document.querySelector('.faceplate[data-loop=outer] button[data-mode=MAN]').disabled").await,
         json!(true)
     );
+    // Every value the server sent is marked as last known, not shown as live.
+    let unmarked = b
+        .eval(
+            "['#ov-speed', '#ov-applied', '#ov-drive', '#ov-thick', '#ov-thick-sp', '#ov-stretch', '#ov-q', '#ov-thin',
+              '#ov-thin-sp', '#line-time', '#algorithm', '#grade-now', '.faceplate[data-loop=outer] [data-k=pv]',
+              '.faceplate[data-loop=inner] [data-k=sp]', '#wiz-1-pre li', '#wiz-2-pre li']
+                .filter((q) => { const e = document.querySelector(q); return !e || getComputedStyle(e, '::after').content !== '\" ?\"'; })",
+        )
+        .await;
+    assert_eq!(unmarked, json!([]), "shown as live while disconnected");
     let mut cfg2 = cfg.clone();
     cfg2.server.bind = addr;
     let t = spawn_app_with(cfg2, dir).await;
