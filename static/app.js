@@ -174,6 +174,10 @@ $("#login-form").addEventListener("submit", async (ev) => {
 /// The session is over (a logout, or the server answered 401: a password changed elsewhere, the
 /// user replaced or deleted): everything that polls or listens stops, once, and the login shows.
 function signedOut() {
+  // A session that ran out (`server.session_hours`) says so at the login: not a fault.
+  const ended = S.me && Date.parse(S.me.expires_at) <= Date.now() + 5000;
+  if (ended) $("#login-error").textContent = `Your session ended at ${new Date(Date.parse(S.me.expires_at)).toLocaleTimeString()}: log in again.`;
+  clearInterval(S.sessionTimer);
   S.me = null;
   S.snap = null;
   S.events = [];
@@ -182,6 +186,19 @@ function signedOut() {
   clearTimeout(S.reconnectTimer);
   setConnected(false);
   showLogin();
+}
+
+/// The last quarter hour of a session is announced in the header (sessions are not extended: a
+/// fresh login is), so an operator is not logged out mid-shift unwarned. By the browser's clock.
+function renderSession() {
+  const el = $("#session-warn");
+  const left = S.me ? Date.parse(S.me.expires_at) - Date.now() : Infinity;
+  el.hidden = !(left <= 15 * 60000);
+  if (!el.hidden) {
+    el.textContent = left > 0
+      ? `session ends in ${Math.max(1, Math.ceil(left / 60000))} min: log out and in again to go on`
+      : "session ended: log in again";
+  }
 }
 
 $("#logout-btn").addEventListener("click", async () => {
@@ -199,6 +216,9 @@ function startApp() {
   showTab($(`.tab[data-tab=${S.tab}]`).hidden ? "overview" : S.tab);
   setConnected(false);
   connect();
+  renderSession();
+  clearInterval(S.sessionTimer);
+  S.sessionTimer = setInterval(renderSession, 30000);
   clearInterval(S.statusTimer);
   S.statusTimer = setInterval(() => {
     if (!S.connected) return;

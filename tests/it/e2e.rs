@@ -628,6 +628,21 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     assert!(w <= 769.0, "page {w} px wide on a 768 px tablet");
     b.screenshot("tablet-overview").await;
 
+    // The last quarter hour of a session is announced; a session that ran out says so at the
+    // login (here the page's copy of the session is moved on, as the clock would).
+    assert_eq!(b.eval("document.querySelector('#session-warn').hidden").await, json!(true));
+    b.eval("window.filmline.me.expires_at = new Date(Date.now() + 10 * 60000 - 1000).toISOString(); renderSession()")
+        .await;
+    assert_eq!(
+        b.eval("[document.querySelector('#session-warn').hidden, document.querySelector('#session-warn').textContent]")
+            .await,
+        json!([false, "session ends in 10 min: log out and in again to go on"])
+    );
+    b.eval("window.filmline.me.expires_at = new Date(Date.now() - 1000).toISOString(); signedOut()").await;
+    b.wait("!document.querySelector('#login-view').hidden", 10).await;
+    let said = b.eval("document.querySelector('#login-error').textContent").await;
+    assert!(said.as_str().is_some_and(|t| t.starts_with("Your session ended at ")), "{said}");
+
     assert!(b.errors.is_empty(), "console errors: {:#?}", b.errors);
     let _ = b.child.kill().await;
     t.stop().await;
