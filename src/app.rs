@@ -74,8 +74,10 @@ pub struct Application {
     drain: std::time::Duration,
     /// Closes the connections still open after the drain.
     cutter: api::listener::Cutter,
-    /// Held (locked) until the database is closed: one server per database.
-    lock: std::fs::File,
+    /// Held (locked) until the database is closed: one server per database. The writer holds it
+    /// too, so an application dropped without [`Application::stop`] keeps it until its tasks
+    /// are done with the database.
+    lock: Arc<std::fs::File>,
     control: JoinHandle<()>,
     writer: JoinHandle<()>,
     db: Db,
@@ -117,7 +119,7 @@ impl Application {
         // Before the database is touched: two servers on one file would each run a control task
         // on its setpoints, interleave their histories and overwrite each other's saved state
         // (and, on a CAN line, command one drive).
-        let lock = lock_database(&db_path)?;
+        let lock = Arc::new(lock_database(&db_path)?);
         let db = Db::open(&db_path).await.map_err(db_err)?;
         let now = api::now_ms();
 
@@ -238,6 +240,7 @@ impl Application {
         let (stop_control, control_rx) = watch::channel(false);
         let (stop_writer, writer_rx) = watch::channel(false);
         let (hist_tx, hist_rx) = mpsc::channel::<Record>(8192);
+        let db_for_writer = db.clone();
         let wcfg = writer::WriterConfig {
             buffer_records: cfg.history.buffer_records,
             batch_records: 2000,
@@ -245,7 +248,11 @@ impl Application {
             retention_1m_days: cfg.history.retention_1m_days,
             stop_grace: std::time::Duration::from_secs_f64(cfg.history.stop_grace_s),
         };
-        let writer = tokio::spawn(writer::run(db.clone(), wcfg, hist_rx, writer_rx));
+        let writer_lock = lock.clone();
+        let writer = tokio::spawn(async move {
+            let _held = writer_lock;
+            writer::run(db_for_writer, wcfg, hist_rx, writer_rx).await
+        });
         // Before the control task starts, so these may wait for room; a writer gone already
         // loses them counted.
         let startup = notes.into_iter().map(|n| EventRecord::system(start_ms, "system", n)).chain(grade_events);
@@ -442,11 +449,6 @@ impl std::fmt::Display for StopReport {
     }
 }
 
-/// Binds the HTTP listener to the first address of `bind` that accepts, as
-/// `TcpListener::bind` would. A non-zero `send_buffer` fixes the kernel send buffer of the
-/// listening socket, which accepted connections inherit (Linux doubles the value for its own
-/// bookkeeping), instead of letting each grow to the autotuning maximum: a WebSocket client that
-/// stops reading then holds at most that much, and its send times out (and it is dropped) soon.
 /// Resolves on Ctrl-C or SIGTERM (`filmline serve`, `can-hub`, `line-sim`: a supervisor's stop
 /// is as graceful as an operator's). A signal that cannot be caught here is said, and waited
 /// for no more: the other still stops.
@@ -482,24 +484,42 @@ pub async fn stop_signal() {
 /// file, not the database: SQLite's own locks are on that, and on some file systems `flock` and
 /// SQLite's `fcntl` locks are one mechanism.
 fn lock_database(db: &std::path::Path) -> Result<std::fs::File, AppError> {
-    let mut name = db.as_os_str().to_owned();
+    let show = |p: &std::path::Path| p.display().to_string();
+    let other = |what: &str, e: std::io::Error| {
+        AppError::Other(format!("server.db {}: cannot take its lock file ({what}): {e}", show(db)))
+    };
+    let dir = db.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(std::path::Path::new("."));
+    std::fs::create_dir_all(dir).map_err(|e| other("creating its directory", e))?;
+    let Some(file_name) = db.file_name() else {
+        return Err(AppError::Other(format!("server.db {}: must name a file", show(db))));
+    };
+    // One lock file for every name of the database: `data/x.db`, `./data/../data/x.db`, a
+    // symbolic link to it or to its directory.
+    let target = match std::fs::canonicalize(db) {
+        Ok(p) => p,
+        Err(_) => std::fs::canonicalize(dir).map_err(|e| other("resolving its directory", e))?.join(file_name),
+    };
+    let mut name = target.into_os_string();
     name.push(".lock");
     let lock_path = PathBuf::from(name);
-    let show = |p: &std::path::Path| p.display().to_string();
-    let other = |e: std::io::Error| {
-        AppError::Other(format!("server.db {}: cannot take the lock file {}: {e}", show(db), show(&lock_path)))
-    };
-    if let Some(dir) = lock_path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(other)?;
-    }
-    let file = std::fs::OpenOptions::new().create(true).truncate(false).write(true).open(&lock_path).map_err(other)?;
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&lock_path)
+        .map_err(|e| other(&show(&lock_path), e))?;
     match file.try_lock() {
         Ok(()) => Ok(file),
         Err(std::fs::TryLockError::WouldBlock) => Err(AppError::InUse { path: show(db), lock: show(&lock_path) }),
-        Err(std::fs::TryLockError::Error(e)) => Err(other(e)),
+        Err(std::fs::TryLockError::Error(e)) => Err(other(&show(&lock_path), e)),
     }
 }
 
+/// Binds the HTTP listener to the first address of `bind` that accepts, as
+/// `TcpListener::bind` would. A non-zero `send_buffer` fixes the kernel send buffer of the
+/// listening socket, which accepted connections inherit (Linux doubles the value for its own
+/// bookkeeping), instead of letting each grow to the autotuning maximum: a WebSocket client that
+/// stops reading then holds at most that much, and its send times out (and it is dropped) soon.
 async fn listen(bind: &str, send_buffer: u32) -> std::io::Result<tokio::net::TcpListener> {
     let mut last = None;
     for addr in tokio::net::lookup_host(bind).await? {

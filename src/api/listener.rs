@@ -5,25 +5,33 @@
 //! hold the stop for ever, so [`crate::app::Application::stop`] waits at most
 //! `server.shutdown_drain_s` and then [`Cutter::cut`]s: every connection accepted here fails its
 //! next read or write with `ConnectionAborted`, hyper drops it, its task ends and its socket is
-//! closed. Before the cut a connection costs one pending watch future per read or write.
+//! closed. Before the cut a read or write costs one atomic load and a waker comparison: the
+//! cut's future is polled (which takes the watch's lock) only when the task polling is another.
 
 use axum::serve::Listener;
 use std::future::Future;
 use std::io;
 use std::pin::Pin;
-use std::task::{Context, Poll};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::task::{Context, Poll, Waker};
 use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
 use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::watch;
 
 /// Cuts every connection of its [`CuttableListener`].
 #[derive(Debug)]
-pub struct Cutter(watch::Sender<bool>);
+pub struct Cutter {
+    flag: Arc<AtomicBool>,
+    wake: watch::Sender<bool>,
+}
 
 impl Cutter {
     /// Every connection's next read or write fails; the listener's later ones too.
     pub fn cut(&self) {
-        let _ = self.0.send(true);
+        // The flag first: a connection woken by the send sees it.
+        self.flag.store(true, Ordering::SeqCst);
+        let _ = self.wake.send(true);
     }
 }
 
@@ -31,6 +39,7 @@ impl Cutter {
 #[derive(Debug)]
 pub struct CuttableListener {
     inner: TcpListener,
+    flag: Arc<AtomicBool>,
     cut: watch::Receiver<bool>,
 }
 
@@ -38,7 +47,8 @@ impl CuttableListener {
     /// Wraps `inner`; the [`Cutter`] closes what it accepts.
     pub fn new(inner: TcpListener) -> (Self, Cutter) {
         let (tx, rx) = watch::channel(false);
-        (Self { inner, cut: rx }, Cutter(tx))
+        let flag = Arc::new(AtomicBool::new(false));
+        (Self { inner, flag: flag.clone(), cut: rx }, Cutter { flag, wake: tx })
     }
 }
 
@@ -57,7 +67,7 @@ impl Listener for CuttableListener {
                 std::future::pending::<()>().await;
             }
         });
-        (CuttableStream { io, cut, is_cut: false }, addr)
+        (CuttableStream { io, flag: self.flag.clone(), cut, registered: None }, addr)
     }
 
     fn local_addr(&self) -> io::Result<Self::Addr> {
@@ -68,23 +78,30 @@ impl Listener for CuttableListener {
 /// An accepted connection: a [`TcpStream`] until it is cut.
 pub struct CuttableStream {
     io: TcpStream,
+    flag: Arc<AtomicBool>,
+    /// Wakes the task that polled it last when the cut comes.
     cut: Pin<Box<dyn Future<Output = ()> + Send>>,
-    is_cut: bool,
+    /// That task's waker.
+    registered: Option<Waker>,
 }
 
 impl std::fmt::Debug for CuttableStream {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("CuttableStream").field("io", &self.io).field("is_cut", &self.is_cut).finish()
+        f.debug_struct("CuttableStream").field("io", &self.io).field("cut", &self.flag.load(Ordering::Relaxed)).finish()
     }
 }
 
 impl CuttableStream {
-    /// Whether the cut has come (it also registers the task to be woken when it does).
+    /// Whether the cut has come; if not, the task polling now is woken when it does.
     fn check(&mut self, cx: &mut Context<'_>) -> io::Result<()> {
-        if !self.is_cut && self.cut.as_mut().poll(cx).is_ready() {
-            self.is_cut = true;
+        let registered = self.registered.as_ref().is_some_and(|w| w.will_wake(cx.waker()));
+        if !self.flag.load(Ordering::SeqCst) && !registered {
+            // Another task (a WebSocket upgrade moves the stream) or the first poll: register.
+            if self.cut.as_mut().poll(cx).is_pending() {
+                self.registered = Some(cx.waker().clone());
+            }
         }
-        if self.is_cut {
+        if self.flag.load(Ordering::SeqCst) {
             Err(io::Error::new(io::ErrorKind::ConnectionAborted, "the server stopped waiting for this connection"))
         } else {
             Ok(())

@@ -321,9 +321,10 @@ pub async fn hub(listener: TcpListener, stats: Arc<HubStats>, mut stop: watch::R
                 let (id, bus, stats, stop) = (next_id, bus.clone(), stats.clone(), stop.clone());
                 tokio::spawn(async move {
                     if let Err(e) = hub_client(id, sock, bus, &stats, t0, stop).await
-                        && matches!(e, ProtocolError::Garbage(_) | ProtocolError::Peer(_)) {
-                            stats.protocol_errors.fetch_add(1, Ordering::Relaxed);
-                        }
+                        && matches!(e, ProtocolError::Garbage(_) | ProtocolError::Peer(_))
+                    {
+                        stats.protocol_errors.fetch_add(1, Ordering::Relaxed);
+                    }
                 });
             }
         }

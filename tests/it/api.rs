@@ -1799,8 +1799,8 @@ async fn on_a_scan_paced_line_scans_missed_by_the_loop_are_overruns_and_a_silent
     snap.changed().await.unwrap();
     assert_eq!(snap.borrow().tick, 3);
     assert_eq!(timing.lock().unwrap().overruns, 1, "a silent gauge counted as a loop overrun");
-    // Nor is it the loop's jitter (the ticks on scans came on time: 15 s, then 29.9 s for two,
-    // with the grace after each scan).
+    // Nor is it the loop's jitter (the second tick on a scan came 29.9 s after the first, for
+    // two periods; the first, 15 s after the start, is not measured).
     let jitter_max_ms = timing.lock().unwrap().jitter_max_ms;
     assert!(jitter_max_ms < 200.0, "jitter {jitter_max_ms} ms");
     assert_eq!(
@@ -1817,12 +1817,12 @@ async fn on_a_scan_paced_line_scans_missed_by_the_loop_are_overruns_and_a_silent
     assert_eq!(snap.borrow().tick, 4);
     let jitter_max_ms = timing.lock().unwrap().jitter_max_ms;
     assert!(jitter_max_ms < 200.0, "the gauge's phase taken for jitter: {jitter_max_ms} ms");
-    tokio::time::sleep(Duration::from_millis(14_900)).await;
+    tokio::time::sleep(Duration::from_millis(14_700)).await;
     scan_tx.send_modify(|n| *n += 1);
     snap.changed().await.unwrap();
     assert_eq!(snap.borrow().tick, 5);
     let t = *timing.lock().unwrap();
-    assert!(t.jitter_last_ms > 50.0 && t.jitter_last_ms < 200.0, "{t:?}");
+    assert!(t.jitter_last_ms > 250.0 && t.jitter_last_ms < 350.0, "{t:?}");
 }
 
 /// A restart whose saved modes need a measurement that does not come back (gauge 1 off the
@@ -3105,6 +3105,13 @@ async fn a_second_server_on_the_same_database_is_refused_until_the_first_stops()
     let e = Application::build_with(cfg.clone(), Some(ADMIN_PW.into())).await.expect_err("a second server started");
     let text = e.to_string();
     assert!(text.starts_with(&format!("server.db {}: in use by another filmline server", cfg.server.db)), "{text}");
+    // Under another name too: through a symbolic link to its directory.
+    let link = temp_dir("db-in-use-link").join("d");
+    std::os::unix::fs::symlink(&dir, &link).unwrap();
+    let mut aliased = cfg.clone();
+    aliased.server.db = link.join("filmline.db").to_string_lossy().into_owned();
+    let e = Application::build_with(aliased, Some(ADMIN_PW.into())).await.expect_err("started under an alias");
+    assert!(e.to_string().contains("in use by another filmline server"), "{e}");
     t.wait_line(60.0).await; // the first still runs
     t.stop().await;
     let t2 = spawn_app_with(cfg, dir).await;
