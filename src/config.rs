@@ -271,8 +271,13 @@ impl Config {
 /// Applies `FILMLINE_<SECTION>__<KEY>=value` overrides from `vars` (the environment) to a
 /// configuration table: `FILMLINE_SERVER__SPEEDUP=60` sets `server.speedup`. A value is read as
 /// a TOML literal when it parses as one (numbers, booleans, quoted strings), else as a string.
-/// Unknown keys are caught by the validation that follows, naming the key.
-pub fn apply_env(table: &mut toml::Table, vars: impl IntoIterator<Item = (String, String)>) -> Result<(), ConfigError> {
+/// Unknown keys are caught by the validation that follows, naming the key. Answers which keys
+/// were set, and by which variable: `("server.speedup", "FILMLINE_SERVER__SPEEDUP")`.
+pub fn apply_env(
+    table: &mut toml::Table,
+    vars: impl IntoIterator<Item = (String, String)>,
+) -> Result<Vec<(String, String)>, ConfigError> {
+    let mut applied = Vec::new();
     for (name, value) in vars {
         let Some(path) = name.strip_prefix("FILMLINE_") else { continue };
         if !path.contains("__") {
@@ -298,8 +303,9 @@ pub fn apply_env(table: &mut toml::Table, vars: impl IntoIterator<Item = (String
         if let Some(last) = keys.last() {
             t.insert(last.clone(), parsed);
         }
+        applied.push((keys.join("."), name));
     }
-    Ok(())
+    Ok(applied)
 }
 
 /// Parses TOML text into a table; syntax errors carry line and column.

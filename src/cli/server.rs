@@ -102,8 +102,9 @@ pub fn load_config(
         }
         None => DEFAULT_TOML.to_string(),
     };
-    let mut table = parse_table(&text).map_err(|e| ArgError::new("--config", e.to_string()))?;
-    apply_env(&mut table, env).map_err(|e| ArgError::new("environment", e.to_string()))?;
+    let config_arg = if path.is_some() { "--config" } else { "config" };
+    let mut table = parse_table(&text).map_err(|e| ArgError::new(config_arg, e.to_string()))?;
+    let from_env = apply_env(&mut table, env).map_err(|e| ArgError::new("environment", e.to_string()))?;
     let server = table.entry("server").or_insert_with(|| toml::Value::Table(toml::Table::new()));
     if let toml::Value::Table(t) = server {
         for (k, v) in flags {
@@ -111,15 +112,15 @@ pub fn load_config(
         }
     }
     Config::from_table(table).map_err(|e| {
-        let arg = match e.key.as_str() {
-            "server.bind" => "--bind",
-            "server.db" => "--db",
-            "server.speedup" => "--speedup",
-            "server.line" => "--line",
-            "server.can" => "--can",
-            _ => "config",
-        };
-        ArgError::new(arg, e.to_string())
+        // Named by where the value came from: the flag given, else the variable that set it,
+        // else the file.
+        let flag = flags
+            .iter()
+            .find(|(k, _)| e.key.strip_prefix("server.") == Some(*k))
+            .map(|(k, _)| format!("--{}", k.replace('_', "-")));
+        let var = from_env.iter().rev().find(|(key, _)| *key == e.key).map(|(_, name)| name.clone());
+        let arg = flag.or(var).unwrap_or_else(|| config_arg.to_string());
+        ArgError::new(&arg, e.to_string())
     })
 }
 

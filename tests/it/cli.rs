@@ -444,14 +444,20 @@ fn serve_refuses_bad_settings_and_survives_kill_9() {
         .output()
         .unwrap();
     assert_eq!(out.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("server.bind"));
+    // Named by the variable that set it, not by a flag nobody typed.
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(err.starts_with("error: FILMLINE_SERVER__BIND: server.bind: "), "{err}");
+    let out = filmline(&["serve", "--bind", "not-an-address"]);
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(err.starts_with("error: --bind: server.bind: "), "{err}");
     let out = Command::new(env!("CARGO_BIN_EXE_filmline"))
         .args(["serve"])
         .env("FILMLINE_SERVER__COLOUR", "red")
         .output()
         .unwrap();
     assert_eq!(out.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("colour"));
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(err.starts_with("error: FILMLINE_SERVER__COLOUR: ") && err.contains("colour"), "{err}");
 
     let dir = tempdir();
     let db = dir.join("f.db");
