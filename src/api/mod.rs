@@ -141,7 +141,7 @@ pub const ROUTES: &[(&str, &str, &str, &str)] = &[
     ("POST", "/api/v1/notes", "operator", "A note in the shift log (on the trends and in the report)"),
     ("GET", "/api/v1/alarms", "viewer", "Alarms not in the normal state"),
     ("GET", "/api/v1/profile", "viewer", "Latest cross-direction profile of each gauge"),
-    ("POST", "/api/v1/line/drive-reset", "operator", "Enable edge to a tripped drive (CAN line)"),
+    ("POST", "/api/v1/line/drive-reset", "operator", "Enable edge to a tripped drive (the simulator: clears a trip)"),
     ("POST", "/api/v1/alarms/{id}/ack", "operator", "Acknowledge an alarm"),
     ("POST", "/api/v1/alarms/{id}/shelve", "operator", "Shelve an alarm for at most a shift, saying why"),
     ("POST", "/api/v1/alarms/{id}/unshelve", "operator", "Unshelve an alarm"),

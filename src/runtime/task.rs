@@ -1861,9 +1861,14 @@ impl Task {
                 ("sim.disturbances".into(), old, new, r)
             }
             Request::DriveReset => {
+                // On the simulator the reset also changes a disturbance setting: said here, as a
+                // `sim.disturbances` request would say it.
+                let trip = crate::plant::disturbance::DriveFault::Trip;
+                let clears = self.line.as_sim().is_some_and(|s| s.disturbances().drive == trip);
                 self.line.reset_drive();
                 let ready = self.station.drive().is_some_and(|d| d.ready);
-                ("drive.reset".into(), if ready { "ready" } else { "not ready" }.into(), "enable edge".into(), Ok(()))
+                let new = if clears { "enable edge; the simulated trip cleared (drive: none)" } else { "enable edge" };
+                ("drive.reset".into(), if ready { "ready" } else { "not ready" }.into(), new.into(), Ok(()))
             }
             Request::AckAlarm(id) => {
                 let before = self.alarms.list().iter().find(|a| a.id == id.as_str()).map(|a| a.state);

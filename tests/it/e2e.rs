@@ -552,7 +552,13 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     assert!(s.is_success(), "{v}");
     b.wait("!document.querySelector('#ov-drive-reset').hidden", 20).await;
     b.click_confirm("#ov-drive-reset").await;
-    t.event_where("operator", |e| e["action"] == "drive.reset" && e["user"] == "otto").await;
+    // Its audit row says the disturbance setting changed with it.
+    t.event_where("operator", |e| {
+        e["action"] == "drive.reset"
+            && e["user"] == "otto"
+            && e["new"] == "enable edge; the simulated trip cleared (drive: none)"
+    })
+    .await;
     b.wait("document.querySelector('#ov-drive-reset').hidden && window.filmline.snap.line.ready", 20).await;
     assert_eq!(t.status().await["disturbances"]["drive"]["kind"], "none");
     assert_eq!(b.text("#ov-drive-msg").await, "");
