@@ -1030,6 +1030,30 @@ function trendRange() {
   return [S.trend.from, S.trend.to];
 }
 
+/// The tags' `[t_ms, value]` points on one time axis for uPlot (seconds; bucket starts coincide
+/// per query). A time one tag has and another not is a gap in that one (a bad measurement is not
+/// logged). A stretch with nothing logged at all (the server or the line down) is a gap in every
+/// line, not a straight line across it: wherever consecutive times are more than three usual
+/// spacings apart (the median spacing, at least one loop period), a row of nulls goes in.
+function mergeTrend(series, periodMs) {
+  const times = new Map();
+  series.forEach((points, k) => {
+    for (const p of points) {
+      if (!times.has(p[0])) times.set(p[0], series.map(() => null));
+      times.get(p[0])[k] = p[1];
+    }
+  });
+  const ts = Array.from(times.keys()).sort((a, b) => a - b);
+  const steps = ts.slice(1).map((t, i) => t - ts[i]).sort((a, b) => a - b);
+  const usual = Math.max(steps.length ? steps[steps.length >> 1] : 0, periodMs);
+  const rows = [];
+  ts.forEach((t, i) => {
+    if (i > 0 && t - ts[i - 1] > 3 * usual) rows.push([ts[i - 1] + usual, series.map(() => null)]);
+    rows.push([t, times.get(t)]);
+  });
+  return [rows.map((r) => r[0] / 1000), ...series.map((_, k) => rows.map((r) => r[1][k]))];
+}
+
 async function loadTrends() {
   const token = (S.trend.token = (S.trend.token || 0) + 1);
   const [from, to] = trendRange();
@@ -1040,17 +1064,10 @@ async function loadTrends() {
     try {
       const tags = TREND_TAGS[id];
       const h = await api("GET", `/api/v1/history?tags=${tags.join(",")}&from=${encodeURIComponent(iso(from))}&to=${encodeURIComponent(iso(to))}&max_points=800`);
-      // Merge the tags onto one time axis (bucket starts coincide per query).
-      const times = new Map();
-      tags.forEach((tag, k) => {
-        for (const p of h.tags[tag].points) {
-          if (!times.has(p[0])) times.set(p[0], tags.map(() => null));
-          times.get(p[0])[k] = p[1];
-        }
-      });
       if (token !== S.trend.token) return; // a newer zoom or pan is on its way
-      const ts = Array.from(times.keys()).sort((a, b) => a - b);
-      const data = [ts.map((t) => t / 1000), ...tags.map((_, k) => ts.map((t) => times.get(t)[k]))];
+      // The loop period in line time (the history's clock).
+      const period = S.snap && S.snap.timing && S.snap.speedup > 0 ? S.snap.timing.period_s * S.snap.speedup * 1000 : 15000;
+      const data = mergeTrend(tags.map((tag) => h.tags[tag].points), period);
       S.trend.data[id] = data;
       S.trend.charts[id].setData(data);
     } catch (e) {

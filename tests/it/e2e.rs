@@ -348,6 +348,15 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.wait("document.querySelector('#trend-events tbody').textContent.includes('die bolts 12-14 adjusted')", 20).await;
     b.wait("window.filmline.trend.events.some((e) => e.kind === 'note' && e.user === 'admin')", 10).await;
     b.screenshot("trends").await;
+    // An outage (nothing logged for 10 min) is a gap in every line, not a line across it; a
+    // value one tag lacks is a gap in that one only; no gap is made of a regular spacing.
+    let merged = b
+        .eval(
+            "mergeTrend([[[0, 1], [15000, 2], [30000, 3], [630000, 4], [645000, 5]],
+                         [[0, 7], [30000, 8], [630000, 9], [645000, 10]]], 15000)",
+        )
+        .await;
+    assert_eq!(merged, json!([[0, 15, 30, 45, 630, 645], [1, 2, 3, null, 4, 5], [7, null, 8, null, 9, 10]]));
 
     // The PI backup from the Tuning page and back: confirmed, shown in the header and the table.
     b.click(".tab[data-tab=tuning]").await;
