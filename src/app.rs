@@ -490,15 +490,13 @@ fn lock_database(db: &std::path::Path) -> Result<std::fs::File, AppError> {
     };
     let dir = db.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(std::path::Path::new("."));
     std::fs::create_dir_all(dir).map_err(|e| other("creating its directory", e))?;
-    let Some(file_name) = db.file_name() else {
+    if db.file_name().is_none() {
         return Err(AppError::Other(format!("server.db {}: must name a file", show(db))));
-    };
-    // One lock file for every name of the database: `data/x.db`, `./data/../data/x.db`, a
-    // symbolic link to it or to its directory.
-    let target = match std::fs::canonicalize(db) {
-        Ok(p) => p,
-        Err(_) => std::fs::canonicalize(dir).map_err(|e| other("resolving its directory", e))?.join(file_name),
-    };
+    }
+    // One lock file for every name of the database: a symbolic link to the file (one whose
+    // target SQLite is yet to create too) locks the file it names. (Names through a linked
+    // directory are one file to the kernel already; hard links are not caught.)
+    let target = resolve_file(db).map_err(|e| other("resolving its path", e))?;
     let mut name = target.into_os_string();
     name.push(".lock");
     let lock_path = PathBuf::from(name);
@@ -513,6 +511,31 @@ fn lock_database(db: &std::path::Path) -> Result<std::fs::File, AppError> {
         Err(std::fs::TryLockError::WouldBlock) => Err(AppError::InUse { path: show(db), lock: show(&lock_path) }),
         Err(std::fs::TryLockError::Error(e)) => Err(other(&show(&lock_path), e)),
     }
+}
+
+/// The file `path` names, symbolic links followed, whether or not it exists yet: the canonical
+/// path of an existing file, else of its directory joined with its name.
+fn resolve_file(path: &std::path::Path) -> std::io::Result<PathBuf> {
+    let mut p = path.to_path_buf();
+    for _ in 0..40 {
+        match std::fs::symlink_metadata(&p) {
+            Ok(m) if m.file_type().is_symlink() => {
+                let to = std::fs::read_link(&p)?;
+                p = match p.parent() {
+                    Some(dir) if to.is_relative() => dir.join(to),
+                    _ => to,
+                };
+            }
+            Ok(_) => return std::fs::canonicalize(&p),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                let dir = p.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(std::path::Path::new("."));
+                let name = p.file_name().ok_or_else(|| std::io::Error::other("does not name a file"))?;
+                return Ok(std::fs::canonicalize(dir)?.join(name));
+            }
+            Err(e) => return Err(e),
+        }
+    }
+    Err(std::io::Error::other("too many levels of symbolic links"))
 }
 
 /// Binds the HTTP listener to the first address of `bind` that accepts, as

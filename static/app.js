@@ -176,7 +176,7 @@ $("#login-form").addEventListener("submit", async (ev) => {
 function signedOut() {
   // A session that ran out (`server.session_hours`) says so at the login: not a fault.
   const ended = S.me && Date.parse(S.me.expires_at) <= Date.now() + 5000;
-  if (ended) $("#login-error").textContent = `Your session ended at ${new Date(Date.parse(S.me.expires_at)).toLocaleTimeString()}: log in again.`;
+  if (ended) $("#login-error").textContent = `Your session ended at ${iso(Date.parse(S.me.expires_at)).slice(11, 19)} UTC: log in again.`;
   clearInterval(S.sessionTimer);
   S.me = null;
   S.snap = null;
@@ -190,8 +190,19 @@ function signedOut() {
 
 /// The last quarter hour of a session is announced in the header (sessions are not extended: a
 /// fresh login is), so an operator is not logged out mid-shift unwarned. By the browser's clock.
-function renderSession() {
+async function renderSession() {
   const el = $("#session-warn");
+  // Near the end, asked afresh: a login in another tab replaced this tab's session too.
+  const me = S.me;
+  if (me && !el.hidden && S.connected) {
+    try {
+      const fresh = await api("GET", "/api/v1/auth/me");
+      if (S.me !== me) return; // signed out (or in) meanwhile
+      S.me = fresh;
+    } catch (e) {
+      if (e.status === 401 && S.me === me) { signedOut(); return; }
+    }
+  }
   const left = S.me ? Date.parse(S.me.expires_at) - Date.now() : Infinity;
   el.hidden = !(left <= 15 * 60000);
   if (!el.hidden) {

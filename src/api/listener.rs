@@ -5,7 +5,7 @@
 //! hold the stop for ever, so [`crate::app::Application::stop`] waits at most
 //! `server.shutdown_drain_s` and then [`Cutter::cut`]s: every connection accepted here fails its
 //! next read or write with `ConnectionAborted`, hyper drops it, its task ends and its socket is
-//! closed. Before the cut a read or write costs one atomic load and a waker comparison: the
+//! closed. Before the cut a read or write costs two atomic loads and a waker comparison: the
 //! cut's future is polled (which takes the watch's lock) only when the task polling is another.
 
 use axum::serve::Listener;

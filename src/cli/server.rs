@@ -114,11 +114,18 @@ pub fn load_config(
     Config::from_table(table).map_err(|e| {
         // Named by where the value came from: the flag given, else the variable that set it,
         // else the file.
+        // A key, or a table holding it (a variable may set an inline table; a missing field is
+        // named by its table).
+        let related = |key: &str| {
+            key == e.key
+                || e.key.strip_prefix(key).is_some_and(|r| r.starts_with('.'))
+                || key.strip_prefix(e.key.as_str()).is_some_and(|r| r.starts_with('.'))
+        };
         let flag = flags
             .iter()
-            .find(|(k, _)| e.key.strip_prefix("server.") == Some(*k))
+            .find(|(k, _)| related(&format!("server.{k}")))
             .map(|(k, _)| format!("--{}", k.replace('_', "-")));
-        let var = from_env.iter().rev().find(|(key, _)| *key == e.key).map(|(_, name)| name.clone());
+        let var = from_env.iter().rev().find(|(key, _)| related(key)).map(|(_, name)| name.clone());
         let arg = flag.or(var).unwrap_or_else(|| config_arg.to_string());
         ArgError::new(&arg, e.to_string())
     })

@@ -3105,15 +3105,28 @@ async fn a_second_server_on_the_same_database_is_refused_until_the_first_stops()
     let e = Application::build_with(cfg.clone(), Some(ADMIN_PW.into())).await.expect_err("a second server started");
     let text = e.to_string();
     assert!(text.starts_with(&format!("server.db {}: in use by another filmline server", cfg.server.db)), "{text}");
-    // Under another name too: through a symbolic link to its directory.
-    let link = temp_dir("db-in-use-link").join("d");
-    std::os::unix::fs::symlink(&dir, &link).unwrap();
+    // Under another name too: a symbolic link to the file.
+    let alias = temp_dir("db-in-use-link").join("alias.db");
+    std::os::unix::fs::symlink(dir.join("filmline.db"), &alias).unwrap();
     let mut aliased = cfg.clone();
-    aliased.server.db = link.join("filmline.db").to_string_lossy().into_owned();
+    aliased.server.db = alias.to_string_lossy().into_owned();
     let e = Application::build_with(aliased, Some(ADMIN_PW.into())).await.expect_err("started under an alias");
     assert!(e.to_string().contains("in use by another filmline server"), "{e}");
     t.wait_line(60.0).await; // the first still runs
     t.stop().await;
+    // A link made before its target exists (SQLite creates the target): the server on the link
+    // and one on the target's own name share the lock.
+    let fresh = temp_dir("db-in-use-dangling");
+    let dangling = fresh.join("link.db");
+    std::os::unix::fs::symlink(fresh.join("real.db"), &dangling).unwrap();
+    let mut on_link = test_config(&fresh, 100.0);
+    on_link.server.db = dangling.to_string_lossy().into_owned();
+    let first = spawn_app_with(on_link, fresh.clone()).await;
+    let mut on_target = test_config(&fresh, 100.0);
+    on_target.server.db = fresh.join("real.db").to_string_lossy().into_owned();
+    let e = Application::build_with(on_target, Some(ADMIN_PW.into())).await.expect_err("two servers on one file");
+    assert!(e.to_string().contains("in use by another filmline server"), "{e}");
+    first.stop().await;
     let t2 = spawn_app_with(cfg, dir).await;
     t2.wait_line(30.0).await;
     t2.stop().await;

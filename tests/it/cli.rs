@@ -458,6 +458,14 @@ fn serve_refuses_bad_settings_and_survives_kill_9() {
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr).into_owned();
     assert!(err.starts_with("error: FILMLINE_SERVER__COLOUR: ") && err.contains("colour"), "{err}");
+    // A variable that sets a table is named for what is wrong inside it.
+    let out = Command::new(env!("CARGO_BIN_EXE_filmline"))
+        .args(["serve"])
+        .env("FILMLINE_CASCADE__INNER__RLS", "{ na = 2 }")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(err.starts_with("error: FILMLINE_CASCADE__INNER__RLS: cascade.inner.rls"), "{err}");
 
     let dir = tempdir();
     let db = dir.join("f.db");

@@ -653,10 +653,19 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
             .await,
         json!([false, "session ends in 10 min: log out and in again to go on"])
     );
+    // While it shows, the session is asked afresh (a login in another tab replaces it): this one
+    // has hours left, so the warning goes.
+    b.eval("renderSession()").await;
+    b.wait("document.querySelector('#session-warn').hidden", 10).await;
+    b.eval("window.filmline.me.expires_at = new Date(Date.now() + 10 * 60000 - 1000).toISOString(); renderSession()")
+        .await;
     b.eval("window.filmline.me.expires_at = new Date(Date.now() - 1000).toISOString(); signedOut()").await;
     b.wait("!document.querySelector('#login-view').hidden", 10).await;
     let said = b.eval("document.querySelector('#login-error').textContent").await;
-    assert!(said.as_str().is_some_and(|t| t.starts_with("Your session ended at ")), "{said}");
+    assert!(
+        said.as_str().is_some_and(|t| t.starts_with("Your session ended at ") && t.ends_with(" UTC: log in again.")),
+        "{said}"
+    );
 
     assert!(b.errors.is_empty(), "console errors: {:#?}", b.errors);
     let _ = b.child.kill().await;
