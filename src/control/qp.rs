@@ -130,6 +130,33 @@ impl ActiveSetQp {
         self.a[i * self.n..(i + 1) * self.n].iter().zip(x).map(|(a, x)| a * x).sum()
     }
 
+    /// Puts `x` back on the working set's constraints. The steps leave it off them by round-off
+    /// that grows with the conditioning of `H` (up to ~1e-10 at λ → 0 over long horizons), and a
+    /// bound missed on the inside by that much costs its multiplier times as much objective. The
+    /// least-norm correction `δ = −A_Wᵀ (A_W A_Wᵀ)⁻¹ r`, `r = A_W x − b_W`: `A_W A_Wᵀ` does not
+    /// involve `H` and is well conditioned for GPC's rows (the working set is independent).
+    fn polish(&mut self, x: &mut [f64]) {
+        let (n, q) = (self.n, self.working.len());
+        if q == 0 {
+            return;
+        }
+        for r in 0..q {
+            let wr = self.working[r];
+            for c in 0..q {
+                let wc = self.working[c];
+                self.s[r * q + c] = (0..n).map(|k| self.a[wr * n + k] * self.a[wc * n + k]).sum();
+            }
+            self.v[r] = self.row_dot(wr, x) - self.b[wr];
+        }
+        if cholesky_in_place(&mut self.s[..q * q], q).is_err() {
+            return;
+        }
+        cholesky_solve(&self.s[..q * q], q, &mut self.v[..q]);
+        for k in 0..n {
+            x[k] -= (0..q).map(|c| self.a[self.working[c] * n + k] * self.v[c]).sum::<f64>();
+        }
+    }
+
     /// Solves the QP for `H` (row-major), its Cholesky factor `l` (from
     /// [`cholesky_in_place`](super::linalg::cholesky_in_place)) and `f`. `x` holds a feasible
     /// start on entry and the minimiser on return.
@@ -214,7 +241,10 @@ impl ActiveSetQp {
                     }
                 }
                 match worst {
-                    None => return Ok(QpInfo { iterations: iter, active: q }),
+                    None => {
+                        self.polish(x);
+                        return Ok(QpInfo { iterations: iter, active: q });
+                    }
                     Some(c) => {
                         let idx = self.working.remove(c);
                         self.in_working[idx] = false;
