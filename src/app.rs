@@ -96,6 +96,25 @@ impl Application {
 
     /// [`Application::build`] with the first admin's password given (tests).
     pub async fn build_with(cfg: Config, admin_password: Option<String>) -> Result<Self, AppError> {
+        Self::build_on(cfg, admin_password, None).await
+    }
+
+    /// [`Application::build_with`] on a line of the caller's instead of the one `server.line`
+    /// configures: another plant interface behind the [`Line`] trait, or a test's. The status
+    /// reports its [`Line::kind`]; it starts at whatever speed it reports.
+    pub async fn build_with_line(
+        cfg: Config,
+        admin_password: Option<String>,
+        line: Box<dyn Line>,
+    ) -> Result<Self, AppError> {
+        Self::build_on(cfg, admin_password, Some(line)).await
+    }
+
+    async fn build_on(
+        cfg: Config,
+        admin_password: Option<String>,
+        given: Option<Box<dyn Line>>,
+    ) -> Result<Self, AppError> {
         cfg.validate()?;
         // Not in `validate` (which reads no files): a dashboard directory without its page would
         // answer every browser with 404 while the API looked healthy.
@@ -144,8 +163,9 @@ impl Application {
             },
             None => None,
         };
-        let line: Box<dyn Line> = match cfg.server.line.as_str() {
-            "sim" => {
+        let line: Box<dyn Line> = match (given, cfg.server.line.as_str()) {
+            (Some(line), _) => line,
+            (None, "sim") => {
                 let mut sc = cfg.sim.clone();
                 if let Some(s) = &state {
                     sc.speed_initial_m_per_min =
@@ -153,7 +173,7 @@ impl Application {
                 }
                 Box::new(SimLine::new(sc).map_err(|e| AppError::Other(format!("sim.{e}")))?)
             }
-            _ => {
+            (None, _) => {
                 let port = crate::can::bus::open(&cfg.server.can)
                     .await
                     .map_err(|e| AppError::Other(format!("server.can: {e}")))?;

@@ -3131,3 +3131,60 @@ async fn a_second_server_on_the_same_database_is_refused_until_the_first_stops()
     t2.wait_line(30.0).await;
     t2.stop().await;
 }
+
+/// A line whose driver crashes after a few ticks (here: panics in `advance`).
+struct CrashingLine {
+    sim: filmline::plant::sim::SimLine,
+    ticks_left: u32,
+}
+
+impl filmline::plant::Line for CrashingLine {
+    fn advance(&mut self, dt_s: f64, out: &mut Vec<filmline::plant::LineEvent>) {
+        if self.ticks_left == 0 {
+            panic!("the line's driver crashed (test)");
+        }
+        self.ticks_left -= 1;
+        filmline::plant::Line::advance(&mut self.sim, dt_s, out);
+    }
+    fn command(&mut self, cmd: filmline::plant::LineCommand) {
+        filmline::plant::Line::command(&mut self.sim, cmd);
+    }
+    fn kind(&self) -> &'static str {
+        "test"
+    }
+}
+
+/// A control task that dies does not leave the server serving a frozen snapshot: the server
+/// stops by itself, says which task ended, and the report is not clean (so `filmline serve`
+/// exits non-zero and a supervisor restarts it). The line is the caller's (`build_with_line`),
+/// whose kind the status reports.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_control_task_that_dies_stops_the_server_saying_so() {
+    let dir = temp_dir("task-dies");
+    let cfg = test_config(&dir, 100.0);
+    let line = CrashingLine { sim: filmline::plant::sim::SimLine::new(cfg.sim.clone()).unwrap(), ticks_left: 20 };
+    let app = Application::build_with_line(cfg, Some(ADMIN_PW.into()), Box::new(line)).await.unwrap();
+    let base = format!("http://{}", app.addr());
+    let client = reqwest::Client::new();
+    let login: Value = client
+        .post(format!("{base}/api/v1/auth/login"))
+        .json(&json!({"username": "admin", "password": ADMIN_PW}))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let token = login["token"].as_str().unwrap().to_string();
+    let status: Value =
+        client.get(format!("{base}/api/v1/status")).bearer_auth(&token).send().await.unwrap().json().await.unwrap();
+    assert_eq!(status["line"]["kind"], "test", "{status}");
+    let report = tokio::time::timeout(Duration::from_secs(60), app.run_until_signal())
+        .await
+        .expect("the server went on after its control task died");
+    assert_eq!(report.unexpected, Some("the control task"), "{report}");
+    assert!(report.failed.contains(&"control task"), "{report}");
+    assert!(!report.clean());
+    // Nothing serves any more.
+    assert!(reqwest::get(format!("{base}/api/v1/status")).await.is_err());
+}
