@@ -134,12 +134,16 @@ impl ActiveSetQp {
     /// that grows with the conditioning of `H` (up to ~1e-10 at λ → 0 over long horizons), and a
     /// bound missed on the inside by that much costs its multiplier times as much objective. The
     /// least-norm correction `δ = −A_Wᵀ (A_W A_Wᵀ)⁻¹ r`, `r = A_W x − b_W`: `A_W A_Wᵀ` does not
-    /// involve `H` and is well conditioned for GPC's rows (the working set is independent).
+    /// involve `H` (for GPC's 0/±1 rows it is an integer matrix, invertible as the working set is
+    /// independent). Kept only if it leaves no row, active or not, violated beyond
+    /// [`FEAS_TOL`] and worse than before; a refused factorisation keeps `x` as it was.
     fn polish(&mut self, x: &mut [f64]) {
         let (n, q) = (self.n, self.working.len());
         if q == 0 {
             return;
         }
+        let before = self.max_violation(x);
+        self.p.copy_from_slice(x);
         for r in 0..q {
             let wr = self.working[r];
             for c in 0..q {
@@ -154,6 +158,10 @@ impl ActiveSetQp {
         cholesky_solve(&self.s[..q * q], q, &mut self.v[..q]);
         for k in 0..n {
             x[k] -= (0..q).map(|c| self.a[self.working[c] * n + k] * self.v[c]).sum::<f64>();
+        }
+        let after = self.max_violation(x);
+        if after > FEAS_TOL && after > before {
+            x.copy_from_slice(&self.p);
         }
     }
 

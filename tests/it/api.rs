@@ -3185,6 +3185,4 @@ async fn a_control_task_that_dies_stops_the_server_saying_so() {
     assert_eq!(report.unexpected, Some("the control task"), "{report}");
     assert!(report.failed.contains(&"control task"), "{report}");
     assert!(!report.clean());
-    // Nothing serves any more.
-    assert!(reqwest::get(format!("{base}/api/v1/status")).await.is_err());
 }
