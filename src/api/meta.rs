@@ -138,6 +138,12 @@ pub async fn metrics(State(ctx): State<ApiContext>) -> Response {
         x.metric("filmline_can_timeouts_total", "counter", "Drive status or heartbeat timeouts", b.timeouts);
         x.metric("filmline_can_disconnected", "gauge", "1 while the bus connection is down", u8::from(b.disconnected));
         x.metric("filmline_can_reconnects_total", "counter", "Reconnections after a lost bus connection", b.reconnects);
+        x.metric(
+            "filmline_can_foreign_drive_commands_total",
+            "counter",
+            "DriveCmd frames heard that this HMI did not send (another controller on the bus)",
+            b.foreign_drive_cmds,
+        );
     }
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], x.text).into_response()
 }

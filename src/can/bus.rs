@@ -36,7 +36,15 @@ pub struct BusStats {
     pub reconnects: AtomicU64,
     /// Why the connection was last lost, or why the last reconnection failed.
     pub last_error: std::sync::Mutex<Option<String>>,
+    /// `DriveCmd` frames heard that this HMI did not send: another controller on the bus.
+    pub foreign_drive_cmds: AtomicU64,
+    /// When the last of those was heard.
+    pub foreign_last: std::sync::Mutex<Option<std::time::Instant>>,
 }
+
+/// How long one foreign `DriveCmd` keeps [`BusCounts::drive_commanded_elsewhere`] set (a
+/// controller commands every 50–100 ms, so one that stops is gone within this).
+pub const FOREIGN_HOLD: Duration = Duration::from_secs(2);
 
 /// A snapshot of [`BusStats`].
 #[derive(Debug, Clone, PartialEq, Eq, Serialize)]
@@ -61,6 +69,10 @@ pub struct BusCounts {
     pub reconnects: u64,
     /// Why the connection was last lost, or the last failed reconnection.
     pub last_error: Option<String>,
+    /// `DriveCmd` frames heard that this HMI did not send.
+    pub foreign_drive_cmds: u64,
+    /// One of those within [`FOREIGN_HOLD`]: another controller commands the drive.
+    pub drive_commanded_elsewhere: bool,
 }
 
 impl BusStats {
@@ -78,6 +90,13 @@ impl BusStats {
             disconnected: g(&self.disconnected) != 0,
             reconnects: g(&self.reconnects),
             last_error: self.last_error.lock().ok().and_then(|e| e.clone()),
+            foreign_drive_cmds: g(&self.foreign_drive_cmds),
+            drive_commanded_elsewhere: self
+                .foreign_last
+                .lock()
+                .ok()
+                .and_then(|t| *t)
+                .is_some_and(|t| t.elapsed() < FOREIGN_HOLD),
         }
     }
 

@@ -64,6 +64,31 @@ struct Cmd {
 /// keep-alive several times a second) for this long.
 const CONTROLLER_SILENT: Duration = Duration::from_secs(2);
 
+/// How long a `DriveCmd` of ours is remembered, to tell it echoed by a gateway from another
+/// controller's (ours repeat their bytes every 16 frames, 0.8 s, when the speed holds).
+const ECHO_WINDOW: Duration = Duration::from_secs(2);
+
+/// The `DriveCmd` payloads sent in the last [`ECHO_WINDOW`] (at most 64: one per 50 ms).
+#[derive(Debug, Default)]
+struct Sent {
+    frames: std::collections::VecDeque<(Instant, [u8; 8])>,
+}
+
+impl Sent {
+    fn record(&mut self, data: [u8; 8]) {
+        let now = Instant::now();
+        while self.frames.front().is_some_and(|(t, _)| now.duration_since(*t) > ECHO_WINDOW) || self.frames.len() >= 64
+        {
+            self.frames.pop_front();
+        }
+        self.frames.push_back((now, data));
+    }
+
+    fn ours(&self, data: &[u8; 8]) -> bool {
+        self.frames.iter().any(|(t, d)| d == data && t.elapsed() <= ECHO_WINDOW)
+    }
+}
+
 /// The CAN-connected line.
 #[derive(Debug)]
 pub struct CanLine {
@@ -113,6 +138,8 @@ impl CanLine {
         let (tx, stats) = (port.tx.clone(), port.stats.clone());
         let stats_out = stats.clone();
         let c = cmd.clone();
+        let sent = Arc::new(Mutex::new(Sent::default()));
+        let sent_by_us = sent.clone();
         // DriveCmd every 50 ms once there is a speed to hold, the HMI heartbeat every 500 ms
         // while the control task is alive (heard drive or not: the gauges listen for it too).
         let sender = tokio::spawn(async move {
@@ -162,6 +189,8 @@ impl CanLine {
                 counter = (counter + 1) & 0x0F;
                 match frame {
                     Ok(f) => {
+                        // Remembered before it can come back echoed.
+                        sent_by_us.lock().unwrap_or_else(|p| p.into_inner()).record(f.data);
                         if tx.send(f).await.is_err() {
                             break;
                         }
@@ -195,6 +224,14 @@ impl CanLine {
                     && let Ok(Message::Heartbeat { .. }) = decode(&f)
                 {
                     held.lock().unwrap_or_else(|p| p.into_inner()).gauge_heartbeat[k] = Instant::now();
+                }
+                // A DriveCmd is ours echoed (a gateway may), or another controller's: two
+                // masters on one drive, which the runtime alarms.
+                if f.id == 0x200 && !sent.lock().unwrap_or_else(|p| p.into_inner()).ours(&f.data) {
+                    st.foreign_drive_cmds.fetch_add(1, Ordering::Relaxed);
+                    if let Ok(mut t) = st.foreign_last.lock() {
+                        *t = Some(std::time::Instant::now());
+                    }
                 }
                 // A completed gauge-1 scan the control task will find: decoded, and queued.
                 let scan = f.id == 0x311 && decode(&f).is_ok();

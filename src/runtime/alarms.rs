@@ -60,7 +60,7 @@ pub enum Severity {
 }
 
 /// Every alarm the runtime knows, with its id (stable, used in the API) and severity.
-pub const ALARMS: [(&str, Severity); 11] = [
+pub const ALARMS: [(&str, Severity); 12] = [
     ("thin_deviation", Severity::High),
     ("thick_deviation", Severity::Medium),
     ("thick_gauge", Severity::High),
@@ -69,6 +69,7 @@ pub const ALARMS: [(&str, Severity); 11] = [
     ("outer_model", Severity::Medium),
     ("drive_fault", Severity::High),
     ("can_bus", Severity::High),
+    ("drive_commanded_elsewhere", Severity::High),
     ("output_saturated", Severity::Medium),
     ("history", Severity::Medium),
     ("loop_overrun", Severity::Low),

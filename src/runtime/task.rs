@@ -1344,6 +1344,20 @@ impl Task {
             },
             t,
         ));
+        // Not shed: the loops cannot take the drive back from the other sender, and MAN would
+        // command the same drive all the same. Whoever finds that controller decides.
+        changes.push(self.alarms.set(
+            "drive_commanded_elsewhere",
+            bus.as_ref().is_some_and(|b| b.drive_commanded_elsewhere),
+            || {
+                let n = bus.as_ref().map_or(0, |b| b.foreign_drive_cmds);
+                format!(
+                    "another controller sends DriveCmd on the CAN bus ({n} frames so far): the drive may not follow \
+                     this HMI"
+                )
+            },
+            t,
+        ));
         let sat = r.inner.saturated != Saturation::None && r.inner.mode != Mode::Man;
         changes.push(self.alarms.set(
             "output_saturated",

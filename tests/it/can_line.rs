@@ -1135,3 +1135,87 @@ async fn a_drive_resending_one_frame_is_judged_silent() {
     assert!(ev.iter().any(|e| matches!(e, LineEvent::Drive { ready: false, silent: true, .. })), "{ev:?}");
     assert!(stats.counts().counter_errors >= 6, "{:?}", stats.counts());
 }
+
+/// Two controllers on one drive: a `DriveCmd` this HMI did not send is counted and flags the
+/// bus (the runtime alarms it), while its own commands echoed back by a gateway are not.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_drive_command_from_another_controller_is_told_from_our_own_echoed() {
+    use filmline::plant::Line;
+    let Wired { mut line, to_hmi, mut from_hmi, stats } = wired(5000, 5000);
+    for counter in [0, 1] {
+        to_hmi.send(drive_status(counter, 41.5)).await.unwrap();
+    }
+    // A gateway echoing everything we send, for a second (more than one turn of the counter).
+    let mut echoed = 0;
+    let until = tokio::time::Instant::now() + Duration::from_millis(1000);
+    while tokio::time::Instant::now() < until {
+        line.advance(0.0, &mut Vec::new()); // the control task is alive
+        while let Ok(f) = from_hmi.try_recv() {
+            if f.id == 0x200 {
+                to_hmi.send(f).await.unwrap();
+                echoed += 1;
+            }
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    assert!(echoed >= 10, "only {echoed} commands sent");
+    let c = stats.counts();
+    assert_eq!((c.foreign_drive_cmds, c.drive_commanded_elsewhere), (0, false), "our own echo taken for another's");
+    // Another controller's command (its own counter and speed).
+    let foreign = filmline::can::Message::DriveCmd { counter: 3, enable: true, speed_setpoint_m_per_min: 12.5 };
+    to_hmi.send(filmline::can::encode(&foreign).unwrap()).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    let c = stats.counts();
+    assert_eq!((c.foreign_drive_cmds, c.drive_commanded_elsewhere), (1, true));
+    // It stops: the flag goes after its hold, the count stays.
+    tokio::time::sleep(filmline::can::bus::FOREIGN_HOLD).await;
+    let c = stats.counts();
+    assert_eq!((c.foreign_drive_cmds, c.drive_commanded_elsewhere), (1, false));
+}
+
+/// Over a real hub: another controller commanding the drive raises the high alarm
+/// `drive_commanded_elsewhere`, counted in `line.bus` and `/metrics`; it clears once that
+/// controller is quiet.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn another_controller_on_the_bus_is_alarmed() {
+    let speedup = 100.0;
+    let (addr, _hub, _hub_stop) = start_hub().await;
+    let url = format!("socketcand://{addr}/vcan0");
+    let (_line_stop, _line_task) = start_line(&url, speedup).await;
+    let t = start_hmi(&url, speedup).await;
+    t.wait_line(60.0).await;
+    let alarm = |s: &serde_json::Value| {
+        s["alarms"].as_array().unwrap().iter().find(|a| a["id"] == "drive_commanded_elsewhere").cloned()
+    };
+    assert!(alarm(&t.status().await).is_none());
+    let other = filmline::can::bus::open(&url).await.unwrap();
+    let mut raised = None;
+    for k in 0..100u8 {
+        let m = filmline::can::Message::DriveCmd { counter: k & 0x0F, enable: true, speed_setpoint_m_per_min: 25.0 };
+        other.tx.send(filmline::can::encode(&m).unwrap()).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        let s = t.status().await;
+        if let Some(a) = alarm(&s) {
+            raised = Some((a, s["line"]["bus"]["foreign_drive_cmds"].as_u64().unwrap()));
+            break;
+        }
+    }
+    let (a, n) = raised.expect("no alarm while another controller sent DriveCmd for 5 s");
+    assert_eq!((a["severity"].as_str(), a["state"].as_str()), (Some("high"), Some("active_unacked")), "{a}");
+    assert!(a["message"].as_str().unwrap().starts_with("another controller sends DriveCmd"), "{a}");
+    assert!(n >= 1);
+    let metrics = reqwest::get(t.url("/metrics")).await.unwrap().text().await.unwrap();
+    assert!(metrics.lines().any(|l| l.starts_with("filmline_can_foreign_drive_commands_total ")), "{metrics}");
+    // Quiet again: cleared (unacknowledged) within the hold and a few ticks.
+    let mut cleared = false;
+    for _ in 0..100 {
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        if alarm(&t.status().await).is_some_and(|a| a["state"] == "cleared_unacked") {
+            cleared = true;
+            break;
+        }
+    }
+    assert!(cleared, "still active 10 s after the other controller stopped");
+    t.stop().await;
+}
