@@ -636,6 +636,9 @@ struct Task {
     outer_skipped: u64,
     /// The identification experiment running, if any.
     excitation: Option<Experiment>,
+    /// Foreign `DriveCmd` frames counted at the last tick: more since is another controller
+    /// heard between ticks (a tick can be a scan, 15 s, apart; the bus's own flag lasts 2 s).
+    foreign_seen: u64,
     /// Identification of `[outer, inner]` when the cascade switched to PI (which froze it).
     ident_before_pi: Option<[bool; 2]>,
     /// After an experiment: its amplitude, still allowed by the deviation alarms until the loop
@@ -707,6 +710,7 @@ pub fn spawn(
         perf_modes: ModeState::default(),
         outer_skipped: 0,
         excitation: None,
+        foreign_seen: 0,
         ident_before_pi: resume.and_then(|s| s.identification_before_pi),
         settling: resume.and_then(|s| s.settling),
         last_ramp: [None; 2],
@@ -1346,15 +1350,16 @@ impl Task {
         ));
         // Not shed: the loops cannot take the drive back from the other sender, and MAN would
         // command the same drive all the same. Whoever finds that controller decides.
+        let foreign =
+            bus.as_ref().is_some_and(|b| b.drive_commanded_elsewhere || b.foreign_drive_cmds > self.foreign_seen);
+        self.foreign_seen = bus.as_ref().map_or(self.foreign_seen, |b| b.foreign_drive_cmds);
         changes.push(self.alarms.set(
             "drive_commanded_elsewhere",
-            bus.as_ref().is_some_and(|b| b.drive_commanded_elsewhere),
+            foreign,
             || {
-                let n = bus.as_ref().map_or(0, |b| b.foreign_drive_cmds);
-                format!(
-                    "another controller sends DriveCmd on the CAN bus ({n} frames so far): the drive may not follow \
-                     this HMI"
-                )
+                "another controller sends DriveCmd on the CAN bus (counted in line.bus.foreign_drive_cmds): the \
+                 drive may not follow this HMI"
+                    .to_string()
             },
             t,
         ));

@@ -1825,6 +1825,64 @@ async fn on_a_scan_paced_line_scans_missed_by_the_loop_are_overruns_and_a_silent
     assert!(t.jitter_last_ms > 250.0 && t.jitter_last_ms < 350.0, "{t:?}");
 }
 
+/// A line whose bus reports foreign `DriveCmd` frames as the test says, never within the bus's
+/// own 2-s flag: a burst that fell between two control ticks.
+struct ForeignBurst {
+    sim: filmline::plant::sim::SimLine,
+    foreign: std::sync::Arc<std::sync::atomic::AtomicU64>,
+}
+
+impl filmline::plant::Line for ForeignBurst {
+    fn advance(&mut self, dt_s: f64, out: &mut Vec<filmline::plant::LineEvent>) {
+        filmline::plant::Line::advance(&mut self.sim, dt_s, out);
+    }
+    fn command(&mut self, cmd: filmline::plant::LineCommand) {
+        filmline::plant::Line::command(&mut self.sim, cmd);
+    }
+    fn kind(&self) -> &'static str {
+        "sim"
+    }
+    fn bus_stats(&self) -> Option<filmline::can::bus::BusCounts> {
+        let mut c = filmline::can::bus::BusStats::default().counts();
+        c.foreign_drive_cmds = self.foreign.load(std::sync::atomic::Ordering::Relaxed);
+        Some(c)
+    }
+}
+
+/// Another controller heard between two ticks (15 s apart, its frames older than the bus's
+/// 2-s flag) is alarmed at the next tick all the same, and the alarm clears at the tick after.
+#[tokio::test(start_paused = true)]
+async fn a_foreign_drive_command_between_ticks_is_alarmed_at_the_next() {
+    use filmline::runtime::alarms::AlarmState;
+    use filmline::runtime::task::{TaskSettings, build_cascade, spawn};
+    let cfg = Config::shipped().unwrap();
+    let foreign = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let line = Box::new(ForeignBurst {
+        sim: filmline::plant::sim::SimLine::new(cfg.sim.clone()).unwrap(),
+        foreign: foreign.clone(),
+    });
+    let cascade = build_cascade(&cfg, None, 30.0, &mut Vec::new()).unwrap();
+    let (hist_tx, _hist_rx) = tokio::sync::mpsc::channel(100_000);
+    let (_stop, stop_rx) = tokio::sync::watch::channel(false);
+    let health = std::sync::Arc::new(filmline::history::Health::default());
+    let settings = TaskSettings { speedup: 1.0, start_ms: 0 };
+    let (rt, _timing, _join) = spawn(cfg, settings, line, cascade, None, hist_tx, health, stop_rx);
+    let mut snap = rt.snapshot.clone();
+    let state = |s: &filmline::runtime::task::Snapshot| {
+        s.alarms.iter().find(|a| a.id == "drive_commanded_elsewhere").map(|a| a.state)
+    };
+    tokio::time::sleep(Duration::from_secs(15)).await;
+    snap.changed().await.unwrap();
+    assert_eq!(state(&snap.borrow()), None);
+    foreign.store(3, std::sync::atomic::Ordering::Relaxed);
+    tokio::time::sleep(Duration::from_secs(15)).await;
+    snap.changed().await.unwrap();
+    assert_eq!(state(&snap.borrow()), Some(AlarmState::ActiveUnacked));
+    tokio::time::sleep(Duration::from_secs(15)).await;
+    snap.changed().await.unwrap();
+    assert_eq!(state(&snap.borrow()), Some(AlarmState::ClearedUnacked));
+}
+
 /// A restart whose saved modes need a measurement that does not come back (gauge 1 off the
 /// sheet) waits for it 40 ticks, then gives up, saying so: loops never close by themselves
 /// hours later (control task alone, paused time).
