@@ -372,6 +372,9 @@ impl Application {
                 match tokio::time::timeout(std::time::Duration::from_secs(2), &mut server).await {
                     Ok(r) => Some(r),
                     Err(_) => {
+                        eprintln!(
+                            "filmline: connections still open 2 s after they were cut; the HTTP server is aborted"
+                        );
                         server.abort();
                         let _ = server.await;
                         None
