@@ -113,9 +113,8 @@ pub fn load_config(
     }
     Config::from_table(table).map_err(|e| {
         // Named by where the value came from: the flag given, else the variable that set it,
-        // else the file.
-        // A key, or a table holding it (a variable may set an inline table; a missing field is
-        // named by its table).
+        // else the file. A source is related to the key, or to a table holding it (a variable
+        // may set an inline table; a missing field is named by its table).
         let related = |key: &str| {
             key == e.key
                 || e.key.strip_prefix(key).is_some_and(|r| r.starts_with('.'))

@@ -226,8 +226,12 @@ impl CanLine {
                     held.lock().unwrap_or_else(|p| p.into_inner()).gauge_heartbeat[k] = Instant::now();
                 }
                 // A DriveCmd is ours echoed (a gateway may), or another controller's: two
-                // masters on one drive, which the runtime alarms.
-                if f.id == 0x200 && !sent.lock().unwrap_or_else(|p| p.into_inner()).ours(&f.data) {
+                // masters on one drive, which the runtime alarms. Only a valid one: a corrupted
+                // echo of ours is a CRC error (counted where it is decoded), not a controller.
+                if f.id == 0x200
+                    && !sent.lock().unwrap_or_else(|p| p.into_inner()).ours(&f.data)
+                    && matches!(decode(&f), Ok(Message::DriveCmd { .. }))
+                {
                     st.foreign_drive_cmds.fetch_add(1, Ordering::Relaxed);
                     if let Ok(mut t) = st.foreign_last.lock() {
                         *t = Some(std::time::Instant::now());

@@ -1162,6 +1162,17 @@ async fn a_drive_command_from_another_controller_is_told_from_our_own_echoed() {
     assert!(echoed >= 10, "only {echoed} commands sent");
     let c = stats.counts();
     assert_eq!((c.foreign_drive_cmds, c.drive_commanded_elsewhere), (0, false), "our own echo taken for another's");
+    // A corrupted frame on the command's id is a CRC error, not a controller.
+    let mut bad = filmline::can::encode(&filmline::can::Message::DriveCmd {
+        counter: 2,
+        enable: true,
+        speed_setpoint_m_per_min: 12.5,
+    })
+    .unwrap();
+    bad.data[0] ^= 0xFF;
+    to_hmi.send(bad).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    assert_eq!(stats.counts().foreign_drive_cmds, 0, "a corrupted frame taken for a controller");
     // Another controller's command (its own counter and speed).
     let foreign = filmline::can::Message::DriveCmd { counter: 3, enable: true, speed_setpoint_m_per_min: 12.5 };
     to_hmi.send(filmline::can::encode(&foreign).unwrap()).await.unwrap();
