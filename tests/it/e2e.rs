@@ -303,6 +303,9 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.click_confirm(".faceplate[data-loop=outer] [data-k=sp-set]").await;
     b.wait("document.querySelector('.faceplate[data-loop=outer] [data-k=msg]').textContent.includes('setpoint must be within')", 10).await;
     assert_eq!(b.eval("window.filmline.snap.loops.outer.sp").await.as_f64(), Some(85.0));
+    // The field the server named is marked for assistive technology too, until the next send.
+    let invalid = "document.querySelector('.faceplate[data-loop=outer] [data-k=sp-in]').getAttribute('aria-invalid')";
+    assert_eq!(b.eval(invalid).await, json!("true"));
     // A grade move along a ramp: confirmed with its duration, shown on the faceplate, then ended
     // by a setpoint at once.
     b.fill(".faceplate[data-loop=outer] [data-k=sp-in]", "85.2").await;
@@ -315,6 +318,7 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.fill(".faceplate[data-loop=outer] [data-k=sp-in]", "85").await;
     b.click(".faceplate[data-loop=outer] [data-k=sp-set]").await;
     b.wait("window.filmline.snap.loops.outer.ramp === null && window.filmline.snap.loops.outer.sp === 85", 10).await;
+    assert_eq!(b.eval(invalid).await, json!(null), "still marked invalid after a setpoint was taken");
     // A product grade: saved by the engineer, applied with what it will do confirmed (the outer
     // loop ramps, the inner follows in CAS), shown as in force until a setpoint is set by hand.
     b.click("#grade-edit summary").await;
