@@ -5,7 +5,7 @@
 //! hold the stop for ever, so [`crate::app::Application::stop`] waits at most
 //! `server.shutdown_drain_s` and then [`Cutter::cut`]s: every connection accepted here fails its
 //! next read or write with `ConnectionAborted`, hyper drops it, its task ends and its socket is
-//! closed. Before the cut a read or write costs two atomic loads and a waker comparison: the
+//! closed. Before the cut a read or write costs an atomic load and a waker comparison: the
 //! cut's future is polled (which takes the watch's lock) only when the task polling is another.
 
 use axum::serve::Listener;
@@ -92,20 +92,22 @@ impl std::fmt::Debug for CuttableStream {
 }
 
 impl CuttableStream {
-    /// Whether the cut has come; if not, the task polling now is woken when it does.
+    /// Whether the cut has come; if not, the task polling now is woken when it does. The cut's
+    /// future is ready only once the flag is set, so it is never polled after it was ready.
     fn check(&mut self, cx: &mut Context<'_>) -> io::Result<()> {
-        let registered = self.registered.as_ref().is_some_and(|w| w.will_wake(cx.waker()));
-        if !self.flag.load(Ordering::SeqCst) && !registered {
-            // Another task (a WebSocket upgrade moves the stream) or the first poll: register.
-            if self.cut.as_mut().poll(cx).is_pending() {
-                self.registered = Some(cx.waker().clone());
-            }
-        }
+        let cut =
+            || Err(io::Error::new(io::ErrorKind::ConnectionAborted, "the server stopped waiting for this connection"));
         if self.flag.load(Ordering::SeqCst) {
-            Err(io::Error::new(io::ErrorKind::ConnectionAborted, "the server stopped waiting for this connection"))
-        } else {
-            Ok(())
+            return cut();
         }
+        // Another task (a WebSocket upgrade moves the stream) or the first poll: register.
+        if !self.registered.as_ref().is_some_and(|w| w.will_wake(cx.waker())) {
+            if self.cut.as_mut().poll(cx).is_ready() {
+                return cut();
+            }
+            self.registered = Some(cx.waker().clone());
+        }
+        Ok(())
     }
 }
 

@@ -142,7 +142,6 @@ impl ActiveSetQp {
         if q == 0 {
             return;
         }
-        let before = self.max_violation(x);
         self.p.copy_from_slice(x);
         for r in 0..q {
             let wr = self.working[r];
@@ -159,8 +158,10 @@ impl ActiveSetQp {
         for k in 0..n {
             x[k] -= (0..q).map(|c| self.a[self.working[c] * n + k] * self.v[c]).sum::<f64>();
         }
+        // The answer before the polish (`p`) is read only when the polished one is out of
+        // tolerance: the common path checks the rows once.
         let after = self.max_violation(x);
-        if after > FEAS_TOL && after > before {
+        if after > FEAS_TOL && after > self.max_violation(&self.p) {
             x.copy_from_slice(&self.p);
         }
     }

@@ -1700,9 +1700,14 @@ struct TaskAlone {
 }
 
 fn spawn_task_alone(capacity: usize) -> TaskAlone {
+    let cfg = Config::shipped().unwrap();
+    spawn_task_on(Box::new(filmline::plant::sim::SimLine::new(cfg.sim.clone()).unwrap()), capacity)
+}
+
+/// The control task alone (shipped configuration, line time from 0, speed-up 1) on `line`.
+fn spawn_task_on(line: Box<dyn filmline::plant::Line>, capacity: usize) -> TaskAlone {
     use filmline::runtime::task::{TaskSettings, build_cascade, spawn};
     let cfg = Config::shipped().unwrap();
-    let line = Box::new(filmline::plant::sim::SimLine::new(cfg.sim.clone()).unwrap());
     let cascade = build_cascade(&cfg, None, 30.0, &mut Vec::new()).unwrap();
     let (hist_tx, hist_rx) = tokio::sync::mpsc::channel(capacity);
     let (stop, stop_rx) = tokio::sync::watch::channel(false);
@@ -1742,24 +1747,49 @@ async fn a_late_tick_is_skipped_and_counted_never_replayed() {
     assert_eq!(outs.len(), 5);
 }
 
-/// A line with its own clock: the simulator, ticked on scans the test signals.
-struct ScanPaced {
+/// The simulator behind the `Line` trait with what a test changes: a clock of its own (ticked
+/// on scans the test signals), a bus that reports foreign `DriveCmd` frames as the test says
+/// (never within the bus's own 2-s flag: a burst between two ticks), a driver that crashes
+/// (panics in `advance`) after some ticks, its kind.
+struct TestLine {
     sim: filmline::plant::sim::SimLine,
-    scans: tokio::sync::watch::Receiver<u64>,
+    kind: &'static str,
+    scans: Option<tokio::sync::watch::Receiver<u64>>,
+    foreign: Option<std::sync::Arc<std::sync::atomic::AtomicU64>>,
+    ticks_left: Option<u32>,
 }
 
-impl filmline::plant::Line for ScanPaced {
+impl TestLine {
+    fn new(cfg: &Config) -> Self {
+        let sim = filmline::plant::sim::SimLine::new(cfg.sim.clone()).unwrap();
+        Self { sim, kind: "sim", scans: None, foreign: None, ticks_left: None }
+    }
+}
+
+impl filmline::plant::Line for TestLine {
     fn advance(&mut self, dt_s: f64, out: &mut Vec<filmline::plant::LineEvent>) {
+        if let Some(n) = &mut self.ticks_left {
+            if *n == 0 {
+                panic!("the line's driver crashed (test)");
+            }
+            *n -= 1;
+        }
         filmline::plant::Line::advance(&mut self.sim, dt_s, out);
     }
     fn command(&mut self, cmd: filmline::plant::LineCommand) {
         filmline::plant::Line::command(&mut self.sim, cmd);
     }
     fn kind(&self) -> &'static str {
-        "sim"
+        self.kind
     }
     fn scan_signal(&self) -> Option<tokio::sync::watch::Receiver<u64>> {
-        Some(self.scans.clone())
+        self.scans.clone()
+    }
+    fn bus_stats(&self) -> Option<filmline::can::bus::BusCounts> {
+        let foreign = self.foreign.as_ref()?;
+        let mut c = filmline::can::bus::BusStats::default().counts();
+        c.foreign_drive_cmds = foreign.load(std::sync::atomic::Ordering::Relaxed);
+        Some(c)
     }
 }
 
@@ -1769,16 +1799,10 @@ impl filmline::plant::Line for ScanPaced {
 #[tokio::test(start_paused = true)]
 async fn on_a_scan_paced_line_scans_missed_by_the_loop_are_overruns_and_a_silent_gauge_is_not() {
     use filmline::runtime::alarms::AlarmState;
-    use filmline::runtime::task::{TaskSettings, build_cascade, spawn};
     let cfg = Config::shipped().unwrap();
     let (scan_tx, scans) = tokio::sync::watch::channel(0u64);
-    let line = Box::new(ScanPaced { sim: filmline::plant::sim::SimLine::new(cfg.sim.clone()).unwrap(), scans });
-    let cascade = build_cascade(&cfg, None, 30.0, &mut Vec::new()).unwrap();
-    let (hist_tx, _hist_rx) = tokio::sync::mpsc::channel(100_000);
-    let (_stop, stop_rx) = tokio::sync::watch::channel(false);
-    let health = std::sync::Arc::new(filmline::history::Health::default());
-    let settings = TaskSettings { speedup: 1.0, start_ms: 0 };
-    let (rt, timing, _join) = spawn(cfg, settings, line, cascade, None, hist_tx, health, stop_rx);
+    let line = Box::new(TestLine { scans: Some(scans), ..TestLine::new(&cfg) });
+    let TaskAlone { rt, timing, hist_rx: _hist_rx, _stop, _join } = spawn_task_on(line, 100_000);
     let mut snap = rt.snapshot.clone();
     let overrun_alarm =
         |s: &filmline::runtime::task::Snapshot| s.alarms.iter().find(|a| a.id == "loop_overrun").map(|a| a.state);
@@ -1825,48 +1849,15 @@ async fn on_a_scan_paced_line_scans_missed_by_the_loop_are_overruns_and_a_silent
     assert!(t.jitter_last_ms > 250.0 && t.jitter_last_ms < 350.0, "{t:?}");
 }
 
-/// A line whose bus reports foreign `DriveCmd` frames as the test says, never within the bus's
-/// own 2-s flag: a burst that fell between two control ticks.
-struct ForeignBurst {
-    sim: filmline::plant::sim::SimLine,
-    foreign: std::sync::Arc<std::sync::atomic::AtomicU64>,
-}
-
-impl filmline::plant::Line for ForeignBurst {
-    fn advance(&mut self, dt_s: f64, out: &mut Vec<filmline::plant::LineEvent>) {
-        filmline::plant::Line::advance(&mut self.sim, dt_s, out);
-    }
-    fn command(&mut self, cmd: filmline::plant::LineCommand) {
-        filmline::plant::Line::command(&mut self.sim, cmd);
-    }
-    fn kind(&self) -> &'static str {
-        "sim"
-    }
-    fn bus_stats(&self) -> Option<filmline::can::bus::BusCounts> {
-        let mut c = filmline::can::bus::BusStats::default().counts();
-        c.foreign_drive_cmds = self.foreign.load(std::sync::atomic::Ordering::Relaxed);
-        Some(c)
-    }
-}
-
 /// Another controller heard between two ticks (15 s apart, its frames older than the bus's
 /// 2-s flag) is alarmed at the next tick all the same, and the alarm clears at the tick after.
 #[tokio::test(start_paused = true)]
 async fn a_foreign_drive_command_between_ticks_is_alarmed_at_the_next() {
     use filmline::runtime::alarms::AlarmState;
-    use filmline::runtime::task::{TaskSettings, build_cascade, spawn};
     let cfg = Config::shipped().unwrap();
     let foreign = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
-    let line = Box::new(ForeignBurst {
-        sim: filmline::plant::sim::SimLine::new(cfg.sim.clone()).unwrap(),
-        foreign: foreign.clone(),
-    });
-    let cascade = build_cascade(&cfg, None, 30.0, &mut Vec::new()).unwrap();
-    let (hist_tx, _hist_rx) = tokio::sync::mpsc::channel(100_000);
-    let (_stop, stop_rx) = tokio::sync::watch::channel(false);
-    let health = std::sync::Arc::new(filmline::history::Health::default());
-    let settings = TaskSettings { speedup: 1.0, start_ms: 0 };
-    let (rt, _timing, _join) = spawn(cfg, settings, line, cascade, None, hist_tx, health, stop_rx);
+    let line = Box::new(TestLine { foreign: Some(foreign.clone()), ..TestLine::new(&cfg) });
+    let TaskAlone { rt, hist_rx: _hist_rx, _stop, _join, .. } = spawn_task_on(line, 100_000);
     let mut snap = rt.snapshot.clone();
     let state = |s: &filmline::runtime::task::Snapshot| {
         s.alarms.iter().find(|a| a.id == "drive_commanded_elsewhere").map(|a| a.state)
@@ -3190,28 +3181,6 @@ async fn a_second_server_on_the_same_database_is_refused_until_the_first_stops()
     t2.stop().await;
 }
 
-/// A line whose driver crashes after a few ticks (here: panics in `advance`).
-struct CrashingLine {
-    sim: filmline::plant::sim::SimLine,
-    ticks_left: u32,
-}
-
-impl filmline::plant::Line for CrashingLine {
-    fn advance(&mut self, dt_s: f64, out: &mut Vec<filmline::plant::LineEvent>) {
-        if self.ticks_left == 0 {
-            panic!("the line's driver crashed (test)");
-        }
-        self.ticks_left -= 1;
-        filmline::plant::Line::advance(&mut self.sim, dt_s, out);
-    }
-    fn command(&mut self, cmd: filmline::plant::LineCommand) {
-        filmline::plant::Line::command(&mut self.sim, cmd);
-    }
-    fn kind(&self) -> &'static str {
-        "test"
-    }
-}
-
 /// A control task that dies does not leave the server serving a frozen snapshot: the server
 /// stops by itself, says which task ended, and the report is not clean (so `filmline serve`
 /// exits non-zero and a supervisor restarts it). The line is the caller's (`build_with_line`),
@@ -3220,20 +3189,11 @@ impl filmline::plant::Line for CrashingLine {
 async fn a_control_task_that_dies_stops_the_server_saying_so() {
     let dir = temp_dir("task-dies");
     let cfg = test_config(&dir, 100.0);
-    let line = CrashingLine { sim: filmline::plant::sim::SimLine::new(cfg.sim.clone()).unwrap(), ticks_left: 20 };
+    let line = TestLine { kind: "test", ticks_left: Some(20), ..TestLine::new(&cfg) };
     let app = Application::build_with_line(cfg, Some(ADMIN_PW.into()), Box::new(line)).await.unwrap();
     let base = format!("http://{}", app.addr());
     let client = reqwest::Client::new();
-    let login: Value = client
-        .post(format!("{base}/api/v1/auth/login"))
-        .json(&json!({"username": "admin", "password": ADMIN_PW}))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
-    let token = login["token"].as_str().unwrap().to_string();
+    let token = crate::cli::login(&client, &base, "admin", ADMIN_PW).await;
     let status: Value =
         client.get(format!("{base}/api/v1/status")).bearer_auth(&token).send().await.unwrap().json().await.unwrap();
     assert_eq!(status["line"]["kind"], "test", "{status}");

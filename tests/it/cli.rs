@@ -647,7 +647,7 @@ fn can_hub_line_sim_and_serve_as_processes() {
 }
 
 /// Logs in over HTTP; the bearer token.
-async fn login(c: &reqwest::Client, base: &str, user: &str, pw: &str) -> String {
+pub async fn login(c: &reqwest::Client, base: &str, user: &str, pw: &str) -> String {
     let v: serde_json::Value = c
         .post(format!("{base}/api/v1/auth/login"))
         .json(&serde_json::json!({"username": user, "password": pw}))
