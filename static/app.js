@@ -131,9 +131,17 @@ async function api(method, path, body, timeoutMs = API_TIMEOUT_MS) {
 
 // ---------------------------------------------------------------- login
 
+/// Who is logged in, and until when: `ends_ms` is the end on this browser's clock, counted from
+/// the seconds the server says are left (a browser whose clock is off still warns on time).
+async function fetchMe() {
+  const me = await api("GET", "/api/v1/auth/me");
+  me.ends_ms = Date.now() + me.expires_in_s * 1000;
+  return me;
+}
+
 async function boot() {
   try {
-    S.me = await api("GET", "/api/v1/auth/me");
+    S.me = await fetchMe();
     startApp();
   } catch (_) {
     showLogin();
@@ -164,7 +172,7 @@ $("#login-form").addEventListener("submit", async (ev) => {
   try {
     await api("POST", "/api/v1/auth/login", { username: $("#login-user").value, password: $("#login-pass").value });
     $("#login-pass").value = "";
-    S.me = await api("GET", "/api/v1/auth/me");
+    S.me = await fetchMe();
     startApp();
   } catch (e) {
     showError($("#login-error"), e, fields);
@@ -175,7 +183,7 @@ $("#login-form").addEventListener("submit", async (ev) => {
 /// user replaced or deleted): everything that polls or listens stops, once, and the login shows.
 function signedOut() {
   // A session that ran out (`server.session_hours`) says so at the login: not a fault.
-  const ended = S.me && Date.parse(S.me.expires_at) <= Date.now() + 5000;
+  const ended = S.me && S.me.ends_ms <= Date.now() + 5000;
   if (ended) $("#login-error").textContent = `Your session ended at ${iso(Date.parse(S.me.expires_at)).slice(11, 19)} UTC: log in again.`;
   clearInterval(S.sessionTimer);
   S.me = null;
@@ -189,21 +197,22 @@ function signedOut() {
 }
 
 /// The last quarter hour of a session is announced in the header (sessions are not extended: a
-/// fresh login is), so an operator is not logged out mid-shift unwarned. By the browser's clock.
+/// fresh login is), so an operator is not logged out mid-shift unwarned. Counted on the browser's
+/// clock from what the server said was left, so a clock that is off does not matter.
 async function renderSession() {
   const el = $("#session-warn");
   // Near the end, asked afresh: a login in another tab replaced this tab's session too.
   const me = S.me;
   if (me && !el.hidden && S.connected) {
     try {
-      const fresh = await api("GET", "/api/v1/auth/me");
+      const fresh = await fetchMe();
       if (S.me !== me) return; // signed out (or in) meanwhile
       S.me = fresh;
     } catch (e) {
       if (e.status === 401 && S.me === me) { signedOut(); return; }
     }
   }
-  const left = S.me ? Date.parse(S.me.expires_at) - Date.now() : Infinity;
+  const left = S.me ? S.me.ends_ms - Date.now() : Infinity;
   el.hidden = !(left <= 15 * 60000);
   if (!el.hidden) {
     el.textContent = left > 0
@@ -363,7 +372,7 @@ function connect() {
     clearTimeout(S.reconnectTimer);
     S.reconnectTimer = setTimeout(async () => {
       // After a server restart the session may be gone: back to the login.
-      try { S.me = await api("GET", "/api/v1/auth/me"); } catch (e) {
+      try { S.me = await fetchMe(); } catch (e) {
         if (e.status === 401) { signedOut(); return; }
       }
       connect();

@@ -344,6 +344,14 @@ pub struct LoginReply {
     pub role: Role,
     /// RFC 3339.
     pub expires_at: String,
+    /// Seconds left by the server's clock: a client counts down from it on its own clock, so a
+    /// client whose clock is off still warns at the right time.
+    pub expires_in_s: f64,
+}
+
+/// Seconds from `now_ms` to `expires_ms` (never negative).
+fn seconds_left(expires_ms: i64, now_ms: i64) -> f64 {
+    (expires_ms - now_ms).max(0) as f64 / 1000.0
 }
 
 pub(crate) fn audit_as(ctx: &ApiContext, kind: &str, user: &str, action: &str, result: &str, message: String) {
@@ -476,7 +484,8 @@ pub async fn login(
         .is_some_and(|p| p.trim().eq_ignore_ascii_case("https"));
     let secure = if https { "; Secure" } else { "" };
     let cookie = format!("{COOKIE}={token}; HttpOnly; SameSite=Strict; Path=/; Max-Age={max_age}{secure}");
-    let reply = LoginReply { token, role, expires_at: super::rfc3339(expires_ms) };
+    let reply =
+        LoginReply { token, role, expires_at: super::rfc3339(expires_ms), expires_in_s: seconds_left(expires_ms, now) };
     let mut resp = Json(reply).into_response();
     if let Ok(v) = HeaderValue::from_str(&cookie) {
         resp.headers_mut().insert(header::SET_COOKIE, v);
@@ -507,11 +516,18 @@ pub struct Me {
     pub role: Role,
     /// RFC 3339.
     pub expires_at: String,
+    /// Seconds left by the server's clock (see [`LoginReply::expires_in_s`]).
+    pub expires_in_s: f64,
 }
 
 /// `GET /api/v1/auth/me`.
 pub async fn me(user: User) -> Json<Me> {
-    Json(Me { username: user.name, role: user.role, expires_at: super::rfc3339(user.expires_ms) })
+    Json(Me {
+        username: user.name,
+        role: user.role,
+        expires_at: super::rfc3339(user.expires_ms),
+        expires_in_s: seconds_left(user.expires_ms, super::now_ms()),
+    })
 }
 
 /// `POST /api/v1/users` body.

@@ -2199,8 +2199,11 @@ async fn a_kiosk_reads_status_only_and_sessions_expire() {
     }
     let r = anon.put(t.url("/api/v1/loops/inner/setpoint")).json(&json!({"value": 1040.4})).send().await.unwrap();
     assert_eq!(r.status(), StatusCode::UNAUTHORIZED, "writes always need a login");
-    let (s, _) = t.call(&t.token, reqwest::Method::GET, "/api/v1/auth/me", None).await;
+    let (s, me) = t.call(&t.token, reqwest::Method::GET, "/api/v1/auth/me", None).await;
     assert_eq!(s, StatusCode::OK);
+    // What is left, by the server's clock (a client counts down from it on its own).
+    let left = me["expires_in_s"].as_f64().unwrap();
+    assert!(left > 0.0 && left <= 1.5, "{me}");
     tokio::time::sleep(Duration::from_millis(1700)).await;
     let (s, _) = t.call(&t.token, reqwest::Method::GET, "/api/v1/auth/me", None).await;
     assert_eq!(s, StatusCode::UNAUTHORIZED, "expired session");

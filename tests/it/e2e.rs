@@ -650,8 +650,7 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     // The last quarter hour of a session is announced; a session that ran out says so at the
     // login (here the page's copy of the session is moved on, as the clock would).
     assert_eq!(b.eval("document.querySelector('#session-warn').hidden").await, json!(true));
-    b.eval("window.filmline.me.expires_at = new Date(Date.now() + 10 * 60000 - 1000).toISOString(); renderSession()")
-        .await;
+    b.eval("window.filmline.me.ends_ms = Date.now() + 10 * 60000 - 1000; renderSession()").await;
     assert_eq!(
         b.eval("[document.querySelector('#session-warn').hidden, document.querySelector('#session-warn').textContent]")
             .await,
@@ -661,9 +660,21 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     // has hours left, so the warning goes.
     b.eval("renderSession()").await;
     b.wait("document.querySelector('#session-warn').hidden", 10).await;
-    b.eval("window.filmline.me.expires_at = new Date(Date.now() + 10 * 60000 - 1000).toISOString(); renderSession()")
+    // A browser clock that runs ahead by all but ten minutes of the session: the countdown is on
+    // the seconds the server says are left, so there is no warning (by the browser's own clock
+    // against `expires_at`, there would be).
+    let skewed = b
+        .eval(
+            "(async () => { const real = Date.now; \
+             Date.now = () => real() + Date.parse(window.filmline.me.expires_at) - real() - 10 * 60000; \
+             try { window.filmline.me = await fetchMe(); await renderSession(); \
+                   return document.querySelector('#session-warn').hidden; } \
+             finally { Date.now = real; } })()",
+        )
         .await;
-    b.eval("window.filmline.me.expires_at = new Date(Date.now() - 1000).toISOString(); signedOut()").await;
+    assert_eq!(skewed, json!(true), "a fast browser clock warned of the session's end");
+    b.eval("window.filmline.me.ends_ms = Date.now() + 10 * 60000 - 1000; renderSession()").await;
+    b.eval("window.filmline.me.ends_ms = Date.now() - 1000; signedOut()").await;
     b.wait("!document.querySelector('#login-view').hidden", 10).await;
     let said = b.eval("document.querySelector('#login-error').textContent").await;
     assert!(
