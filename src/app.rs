@@ -603,6 +603,7 @@ async fn grade_consistency(
         newest_first: true,
         after: None,
         after_id: None,
+        rejected: None,
     };
     let last = queries::events(db, filter).await?;
     let in_history = last.first().filter(|e| e.action.as_deref() == Some("in_force")).and_then(|e| e.new.clone());

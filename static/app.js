@@ -976,7 +976,7 @@ async function loadTrendEvents(from, to, token) {
   try {
     // Live: everything up to now (an event newer than the last status is not left out).
     const until = S.trend.live ? "" : `&until=${encodeURIComponent(iso(to))}`;
-    const q = `since=${encodeURIComponent(iso(from))}${until}&kind=note,mode,operator,grade&limit=1000&order=desc`;
+    const q = `since=${encodeURIComponent(iso(from))}${until}&kind=note,mode,operator,grade&result=ok&limit=1000&order=desc`;
     const list = (await api("GET", `/api/v1/events?${q}`)).filter(markedEvent);
     if (token !== S.trend.token) return;
     // Live events that arrived meanwhile may not be written yet: kept.

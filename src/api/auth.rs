@@ -200,11 +200,27 @@ pub fn verify_password(password: &str, phc: &str) -> bool {
 
 /// Checks a new user name and password.
 pub fn check_new_user(name: &str, password: &str) -> Result<(), ApiError> {
-    if name.is_empty() || name.len() > 64 || !name.chars().all(|c| c.is_ascii_alphanumeric() || "._-".contains(c)) {
-        return Err(ApiError::invalid("name", "1–64 characters of letters, digits, '.', '_' or '-'"));
+    check_user_name(name)?;
+    check_password(password, "password")
+}
+
+/// A new user's name: 1–64 ASCII letters, digits, `.`, `_` or `-`, beginning with a letter or
+/// digit (so `.` and `..`, which a browser or proxy folds out of `/users/{name}`, are not names).
+fn check_user_name(name: &str) -> Result<(), ApiError> {
+    let first_ok = name.chars().next().is_some_and(|c| c.is_ascii_alphanumeric());
+    if !first_ok || name.len() > 64 || !name.chars().all(|c| c.is_ascii_alphanumeric() || "._-".contains(c)) {
+        return Err(ApiError::invalid(
+            "name",
+            "1–64 characters of letters, digits, '.', '_' or '-', beginning with a letter or digit",
+        ));
     }
+    Ok(())
+}
+
+/// A new password (`field`: where the request carries it).
+fn check_password(password: &str, field: &str) -> Result<(), ApiError> {
     if password.chars().count() < 10 || password.len() > 256 {
-        return Err(ApiError::invalid("password", "at least 10 characters and at most 256 bytes (UTF-8)"));
+        return Err(ApiError::invalid(field, "at least 10 characters and at most 256 bytes (UTF-8)"));
     }
     Ok(())
 }
@@ -662,7 +678,8 @@ pub async fn change_password(
     if current.len() > 256 {
         return Err(ApiError::invalid("current", "wrong password"));
     }
-    check_new_user(&user.name, &new).map_err(|e| e.with_field("new"))?;
+    // The password only: the name is the account's (older rules may have allowed it).
+    check_password(&new, "new")?;
     if new == current {
         return Err(ApiError::invalid("new", "the new password must differ from the current one"));
     }

@@ -185,6 +185,8 @@ pub struct EventsQuery {
     pub limit: Option<u32>,
     /// `asc` (oldest first, default) or `desc` (the newest `limit`, newest first).
     pub order: Option<String>,
+    /// `ok`: no refusals (a `result` beginning `rejected`); `rejected`: only them; default both.
+    pub result: Option<String>,
 }
 
 const KINDS: [&str; 9] = ["operator", "mode", "control", "measurement", "alarm", "system", "auth", "note", "grade"];
@@ -246,6 +248,12 @@ pub async fn events(
         Some("desc") => true,
         Some(_) => return Err(ApiError::invalid("order", "`asc` or `desc`")),
     };
+    let rejected = match q.result.as_deref() {
+        None => None,
+        Some("ok") => Some(false),
+        Some("rejected") => Some(true),
+        Some(_) => return Err(ApiError::invalid("result", "`ok` (no refusals) or `rejected` (only them)")),
+    };
     let filter = queries::EventFilter {
         since_ms: since,
         until_ms: until,
@@ -254,6 +262,7 @@ pub async fn events(
         newest_first,
         after,
         after_id: q.after_id,
+        rejected,
     };
     let rows = queries::events(&ctx.db, filter).await.map_err(ApiError::history)?;
     let rows: Vec<serde_json::Value> = rows
@@ -380,6 +389,7 @@ pub async fn report(
         newest_first: false,
         after: None,
         after_id: None,
+        rejected: None,
     };
     let notes = queries::events(&ctx.db, filter)
         .await
@@ -396,6 +406,7 @@ pub async fn report(
         newest_first,
         after: None,
         after_id: None,
+        rejected: None,
     };
     let change = |e: &history::EventRecord| match e.action.as_deref() {
         Some("in_force") => e.new.clone(),

@@ -38,6 +38,12 @@ fn snapshot_msg(s: &Snapshot, resync: bool) -> String {
     v.to_string()
 }
 
+/// Whether a live client's session is over at `now_ms`: the database found no session
+/// (`Ok(false)`), or its expiry passed. A failed lookup (`Err`) is not an end.
+fn session_ended<E>(found: Result<bool, E>, now_ms: i64, expires_ms: i64) -> bool {
+    matches!(found, Ok(false)) || now_ms >= expires_ms
+}
+
 async fn send(socket: &mut WebSocket, text: String) -> bool {
     matches!(tokio::time::timeout(SEND_TIMEOUT, socket.send(Message::Text(text.into()))).await, Ok(Ok(())))
 }
@@ -56,8 +62,13 @@ async fn client(ctx: ApiContext, mut socket: WebSocket, user: User) {
             _ = stop.changed() => break,
             _ = recheck.tick() => {
                 // The session may have ended (logout, expiry, user changed) since the upgrade.
-                let live = matches!(queries::session(&ctx.db, &user.token_hash, super::now_ms()).await, Ok(Some(_)));
-                if !live || super::now_ms() >= expiry {
+                // Only the database's "no such session" ends it: a busy database (a pool
+                // exhausted by long reports) does not drop every dashboard; the expiry holds.
+                let found = queries::session(&ctx.db, &user.token_hash, super::now_ms()).await;
+                if let Err(e) = &found {
+                    eprintln!("websocket: session recheck failed, kept until the next one: {e}");
+                }
+                if session_ended(found.as_ref().map(Option::is_some), super::now_ms(), expiry) {
                     break;
                 }
             }
@@ -103,4 +114,18 @@ async fn client(ctx: ApiContext, mut socket: WebSocket, user: User) {
         }
     }
     ctx.metrics.ws_clients.fetch_sub(1, Ordering::Relaxed);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::session_ended;
+
+    #[test]
+    fn only_a_missing_session_or_its_expiry_ends_a_live_client() {
+        assert!(!session_ended::<()>(Ok(true), 10, 20));
+        assert!(session_ended::<()>(Ok(false), 10, 20), "logged out, replaced, user removed");
+        assert!(!session_ended(Err("database busy"), 10, 20), "a busy database drops nobody");
+        assert!(session_ended(Err("database busy"), 20, 20), "but the expiry holds");
+        assert!(session_ended::<()>(Ok(true), 21, 20));
+    }
 }

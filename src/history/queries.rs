@@ -245,6 +245,9 @@ pub struct EventFilter<'a> {
     /// The `id` of the event to continue after in the order events were stored (oldest first
     /// only; not with `after`).
     pub after_id: Option<i64>,
+    /// `Some(true)`: only refusals (a `result` beginning `rejected`); `Some(false)`: none of
+    /// them; `None`: both.
+    pub rejected: Option<bool>,
 }
 
 /// The time of event `id`, if there is one.
@@ -281,6 +284,7 @@ fn events_sql(filter: &EventFilter<'_>) -> (String, Option<String>) {
     let sql = format!(
         "SELECT id, t_ms, kind, user, action, old, new, result, message FROM events \
          WHERE {time_clause} AND {kind_clause} AND {after_clause} AND {id_clause} \
+           AND (?8 IS NULL OR (coalesce(result, '') LIKE 'rejected%') = ?8) \
          ORDER BY {order} LIMIT ?4"
     );
     (sql, kinds)
@@ -308,6 +312,7 @@ pub async fn events(db: &Db, filter: EventFilter<'_>) -> Result<Vec<EventRecord>
         .bind(filter.after.map(|a| a.0))
         .bind(filter.after.map(|a| a.1))
         .bind(filter.after_id)
+        .bind(filter.rejected)
         .fetch_all(&db.reader)
         .await?;
     rows.into_iter()
@@ -668,6 +673,7 @@ mod tests {
             newest_first: false,
             after: None,
             after_id: None,
+            rejected: None,
         }
     }
 

@@ -536,6 +536,28 @@ async fn every_write_route_refuses_bad_input_naming_the_field_and_changes_nothin
             StatusCode::BAD_REQUEST,
             "name",
         ),
+        // Not names: `/users/..` would be folded into `/` by a browser (and could not be removed).
+        (
+            M::POST,
+            "/api/v1/users",
+            json!({"name": "..", "role": "admin", "password": "long-enough-1"}),
+            StatusCode::BAD_REQUEST,
+            "name",
+        ),
+        (
+            M::POST,
+            "/api/v1/users",
+            json!({"name": ".", "role": "viewer", "password": "long-enough-1"}),
+            StatusCode::BAD_REQUEST,
+            "name",
+        ),
+        (
+            M::POST,
+            "/api/v1/users",
+            json!({"name": "-x", "role": "viewer", "password": "long-enough-1"}),
+            StatusCode::BAD_REQUEST,
+            "name",
+        ),
         (
             M::POST,
             "/api/v1/users",
@@ -2482,6 +2504,39 @@ async fn operators_keep_a_shift_log_that_the_events_the_trends_and_the_report_sh
         let (s, v) = t.call(&t.token, M::GET, &format!("/api/v1/events?{q}"), None).await;
         assert_error(s, &v, StatusCode::BAD_REQUEST, field);
     }
+    t.stop().await;
+}
+
+/// The trail can be read without its refusals (what the trends mark: changes that happened), or
+/// as only them (an audit of what was refused), so a flood of refused requests cannot push the
+/// changes out of a limited page.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn events_can_leave_out_or_pick_the_refusals() {
+    let dir = temp_dir("events-result");
+    let t = spawn_app_with(test_config(&dir, 100.0), dir).await;
+    t.wait_line(30.0).await;
+    assert_eq!(t.put("/api/v1/loops/inner/setpoint", json!({"value": 1040.0})).await.0, StatusCode::OK);
+    for _ in 0..5 {
+        let (s, _) = t.put("/api/v1/loops/inner/setpoint", json!({"value": 1.0e9})).await;
+        assert_eq!(s, StatusCode::BAD_REQUEST);
+    }
+    t.event_where("operator", |e| e["result"].as_str().is_some_and(|r| r.starts_with("rejected"))).await;
+    t.event_where("operator", |e| e["result"] == "ok").await;
+    let refused = |e: &Value| e["result"].as_str().is_some_and(|r| r.starts_with("rejected"));
+    let all = t.get("/api/v1/events?kind=operator").await;
+    let all = all.as_array().unwrap();
+    assert!(all.iter().filter(|e| refused(e)).count() >= 5, "{all:#?}");
+    // The newest page of two: without the refusals, the change is on it.
+    let ok = t.get("/api/v1/events?kind=operator&result=ok&order=desc&limit=2").await;
+    let ok = ok.as_array().unwrap();
+    assert!(!ok.is_empty() && ok.iter().all(|e| !refused(e)), "{ok:#?}");
+    assert!(ok.iter().any(|e| e["action"] == "inner.setpoint" && e["result"] == "ok"), "{ok:#?}");
+    let only = t.get("/api/v1/events?kind=operator&result=rejected").await;
+    let only = only.as_array().unwrap();
+    assert_eq!(only.len(), all.iter().filter(|e| refused(e)).count(), "{only:#?}");
+    assert!(only.iter().all(refused));
+    let (s, v) = t.call(&t.token, reqwest::Method::GET, "/api/v1/events?result=refused", None).await;
+    assert_error(s, &v, StatusCode::BAD_REQUEST, "result");
     t.stop().await;
 }
 

@@ -56,6 +56,7 @@ async fn a_week_of_samples_downsamples_to_max_points_and_keeps_the_spike() {
         newest_first: true,
         after: None,
         after_id: None,
+        rejected: None,
     };
     let ev = queries::events(&db, filter).await.unwrap();
     assert_eq!(ev.len(), 1);
