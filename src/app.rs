@@ -182,7 +182,10 @@ impl Application {
                     heartbeat: std::time::Duration::from_millis(cfg.server.can_heartbeat_timeout_ms),
                 };
                 let speed = state.as_ref().map_or(cfg.sim.speed_initial_m_per_min, |s| s.speed_m_per_min);
-                Box::new(crate::plant::can_line::CanLine::new(port, timeouts, speed))
+                Box::new(
+                    crate::plant::can_line::CanLine::new(port, timeouts, speed)
+                        .with_speed_band(cfg.server.can_speed_band_m_per_min),
+                )
             }
         };
         let speed0 = state.as_ref().map_or(cfg.sim.speed_initial_m_per_min, |s| s.speed_m_per_min);

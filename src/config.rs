@@ -38,6 +38,10 @@ pub struct ServerConfig {
     pub can_drive_timeout_ms: u64,
     /// Gauge heartbeat timeout (ms).
     pub can_heartbeat_timeout_ms: u64,
+    /// The drum's measured speed (what `DriveStatus` reports) within this of the command counts
+    /// as following it; further off, the drive is at a limit of its own (m/min).
+    #[serde(default = "default_speed_band")]
+    pub can_speed_band_m_per_min: f64,
     /// Line time per real time.
     pub speedup: f64,
     /// Directory to serve the dashboard from; empty: the copy compiled into the binary.
@@ -79,6 +83,10 @@ pub struct HistoryConfig {
     /// written before the key existed still loads.
     #[serde(default = "default_stop_grace_s")]
     pub stop_grace_s: f64,
+}
+
+fn default_speed_band() -> f64 {
+    crate::plant::can_line::DEFAULT_SPEED_BAND_M_PER_MIN
 }
 
 fn default_stop_grace_s() -> f64 {
@@ -160,6 +168,9 @@ impl Config {
         }
         if !(50..=60_000).contains(&sv.can_heartbeat_timeout_ms) {
             return Err(ConfigError::new("server.can_heartbeat_timeout_ms", "must be within [50, 60000]"));
+        }
+        if !(sv.can_speed_band_m_per_min > 0.0 && sv.can_speed_band_m_per_min <= 10.0) {
+            return Err(ConfigError::new("server.can_speed_band_m_per_min", "must be within (0, 10]"));
         }
         if !(sv.speedup >= 0.01 && sv.speedup <= 10_000.0) {
             return Err(ConfigError::new("server.speedup", "must be within [0.01, 10000]"));

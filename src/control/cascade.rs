@@ -305,6 +305,25 @@ pub struct CascadeInput {
     pub thin_um: Option<f64>,
     /// Cast-drum speed setpoint the line applied last sample (m/min, read back).
     pub speed_applied: f64,
+    /// What `speed_applied` is: it decides how far from the command it may be before the drive
+    /// counts as not following (saturated).
+    pub read_back: SpeedReadBack,
+}
+
+/// What a line reads back as the speed it applied.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub enum SpeedReadBack {
+    /// The setpoint the drive follows after its own limits (its ramp generator's output, as the
+    /// simulator reports it): equal to the command unless the drive limited it.
+    #[default]
+    Setpoint,
+    /// The drum's measured speed (a drive that reports no setpoint, as over CAN): it lags the
+    /// command and carries measurement noise, so it counts as following within
+    /// `band_m_per_min` of it; only a drive further off (at its own limit) is saturated.
+    Actual {
+        /// m/min.
+        band_m_per_min: f64,
+    },
 }
 
 #[derive(Debug, Clone)]
@@ -556,9 +575,13 @@ impl Loop {
 
     /// Saturation seen in the read-back: the drive did not follow the last command (its own
     /// speed or rate limit), so the loop is saturated on that side even inside its configured
-    /// output limits.
-    pub(super) fn drive_limited(&self, u_applied: f64) -> Saturation {
-        let tol = 1e-4 * (1.0 + self.cfg.out_max.abs().max(self.cfg.out_min.abs()));
+    /// output limits. A measured speed counts as following within its band.
+    pub(super) fn drive_limited(&self, u_applied: f64, read_back: SpeedReadBack) -> Saturation {
+        let exact = 1e-4 * (1.0 + self.cfg.out_max.abs().max(self.cfg.out_min.abs()));
+        let tol = match read_back {
+            SpeedReadBack::Setpoint => exact,
+            SpeedReadBack::Actual { band_m_per_min } => band_m_per_min.max(exact),
+        };
         if u_applied < self.out - tol {
             Saturation::High
         } else if u_applied > self.out + tol {
@@ -1170,7 +1193,7 @@ impl Cascade {
         self.tick += 1;
         self.outer.report.ran = false;
         let u_app = if input.speed_applied.is_finite() { input.speed_applied } else { self.inner.out };
-        let drive_limited = self.inner.drive_limited(u_app);
+        let drive_limited = self.inner.drive_limited(u_app, input.read_back);
 
         // ---- Inner: record.
         let inner_inhibit = match self.modes.inner {

@@ -8,7 +8,8 @@
 
 use super::ControlError;
 use super::cascade::{
-    Algorithm, CascadeError, CascadeEvent, EVENTS_CAP, Loop, LoopConfig, LoopReport, Saturation, check_ramp_rate,
+    Algorithm, CascadeError, CascadeEvent, EVENTS_CAP, Loop, LoopConfig, LoopReport, Saturation, SpeedReadBack,
+    check_ramp_rate,
 };
 use super::gpc::MoveBlock;
 use super::modes::{Conditions, LoopId, Mode, ModeError, ModeState};
@@ -169,11 +170,11 @@ impl SingleLoop {
     }
 
     /// One sample: the thin-film scan mean (`None` when stale or bad) and the speed the drive
-    /// applied. Returns the speed to command.
-    pub fn step(&mut self, thin_um: Option<f64>, speed_applied: f64) -> f64 {
+    /// applied (`read_back`: what that speed is). Returns the speed to command.
+    pub fn step(&mut self, thin_um: Option<f64>, speed_applied: f64, read_back: SpeedReadBack) -> f64 {
         self.events.clear();
         let u_app = if speed_applied.is_finite() { speed_applied } else { self.lp.out };
-        let drive_limited = self.lp.drive_limited(u_app);
+        let drive_limited = self.lp.drive_limited(u_app, read_back);
         let inhibit = match self.mode {
             Mode::Man => Some(SkipReason::Manual),
             _ if self.lp.report.saturated != Saturation::None => Some(SkipReason::Saturated),

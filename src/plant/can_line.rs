@@ -16,6 +16,10 @@ use std::time::Duration;
 use tokio::sync::mpsc;
 use tokio::time::Instant;
 
+/// The default of `server.can_speed_band_m_per_min` (m/min): a drum drive's lag a scan after a
+/// move of the inner loop's largest step, and its speed measurement's noise, stay inside it.
+pub const DEFAULT_SPEED_BAND_M_PER_MIN: f64 = 0.1;
+
 /// Timeouts of the CAN line (real time).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CanTimeouts {
@@ -104,6 +108,8 @@ pub struct CanLine {
     drive_lost: bool,
     gauge_lost: [bool; 2],
     last_speed: f64,
+    /// The measured speed within this of the command counts as following it (m/min).
+    speed_band_m_per_min: f64,
     sender: tokio::task::JoinHandle<()>,
     forwarder: tokio::task::JoinHandle<()>,
     scans: tokio::sync::watch::Receiver<u64>,
@@ -297,10 +303,18 @@ impl CanLine {
             drive_lost: false,
             gauge_lost: [false; 2],
             last_speed: initial_speed,
+            speed_band_m_per_min: DEFAULT_SPEED_BAND_M_PER_MIN,
             sender,
             forwarder,
             scans,
         }
+    }
+
+    /// With the band within which the drum's measured speed counts as following the command
+    /// (`server.can_speed_band_m_per_min`; default [`DEFAULT_SPEED_BAND_M_PER_MIN`]).
+    pub fn with_speed_band(mut self, band_m_per_min: f64) -> Self {
+        self.speed_band_m_per_min = band_m_per_min;
+        self
     }
 
     /// Bus statistics.
@@ -439,6 +453,11 @@ impl Line for CanLine {
 
     fn kind(&self) -> &'static str {
         "can"
+    }
+
+    /// `DriveStatus` carries the drum's measured speed, not the drive's setpoint.
+    fn speed_read_back(&self) -> crate::control::cascade::SpeedReadBack {
+        crate::control::cascade::SpeedReadBack::Actual { band_m_per_min: self.speed_band_m_per_min }
     }
 
     fn reset_drive(&mut self) {

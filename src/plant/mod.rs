@@ -129,6 +129,11 @@ pub trait Line: Send + 'static {
     fn scan_signal(&self) -> Option<tokio::sync::watch::Receiver<u64>> {
         None
     }
+    /// What this line reads back as the applied speed (the simulator: the drive's setpoint
+    /// after its limits).
+    fn speed_read_back(&self) -> crate::control::cascade::SpeedReadBack {
+        crate::control::cascade::SpeedReadBack::Setpoint
+    }
     /// Called by the control task several times a second between ticks: it is alive. A line
     /// whose commands go out on their own clock (CAN's `DriveCmd` every 50 ms) stops sending
     /// them when this stops, so the drive's watchdog acts on a hung controller.

@@ -88,6 +88,8 @@ pub struct Station {
     /// (statuses come every 50 ms over CAN, ticks every scan) is judged on it, as a silence is
     /// on `lost_pending`: shed, alarmed, a pending resume dropped.
     dropout: Option<DriveStatus>,
+    /// What the line reads back as the applied speed.
+    read_back: crate::control::cascade::SpeedReadBack,
 }
 
 impl Station {
@@ -105,7 +107,14 @@ impl Station {
             drive_waiting: 0,
             drive_seen_ready: false,
             dropout: None,
+            read_back: crate::control::cascade::SpeedReadBack::Setpoint,
         }
+    }
+
+    /// With the line's kind of speed read-back ([`crate::plant::Line::speed_read_back`]).
+    pub fn with_read_back(mut self, read_back: crate::control::cascade::SpeedReadBack) -> Self {
+        self.read_back = read_back;
+        self
     }
 
     /// The controller.
@@ -235,7 +244,12 @@ impl Station {
                 if lost {
                     c.drive_lost();
                 }
-                let r = c.step(CascadeInput { thick_um: thick.value(), thin_um: thin.value(), speed_applied: applied });
+                let r = c.step(CascadeInput {
+                    thick_um: thick.value(),
+                    thin_um: thin.value(),
+                    speed_applied: applied,
+                    read_back: self.read_back,
+                });
                 shed.extend_from_slice(&r.events);
                 (r.speed_cmd, shed)
             }
@@ -253,7 +267,7 @@ impl Station {
                         });
                     }
                 }
-                let out = s.step(thin.value(), applied);
+                let out = s.step(thin.value(), applied, self.read_back);
                 events.extend_from_slice(s.events());
                 (out, events)
             }

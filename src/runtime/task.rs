@@ -672,7 +672,8 @@ pub fn spawn(
     let (cmd_tx, cmd_rx) = mpsc::channel(64);
     let profiles: Arc<Mutex<[Option<Arc<Profile>>; 2]>> = Arc::new(Mutex::new([None, None]));
     let (live, _) = broadcast::channel(1024);
-    let station = Station::new(Controller::Cascade(Box::new(cascade)), cfg.gauges.thick, cfg.gauges.thin);
+    let station = Station::new(Controller::Cascade(Box::new(cascade)), cfg.gauges.thick, cfg.gauges.thin)
+        .with_read_back(line.speed_read_back());
     let timing =
         Arc::new(Mutex::new(Timing { period_s: cfg.cascade.inner_period_s / settings.speedup, ..Timing::default() }));
     let mut task = Task {

@@ -106,6 +106,17 @@ fn wired(drive_ms: u64, heartbeat_ms: u64) -> Wired {
     Wired { line: CanLine::new(port, timeouts, 30.0), to_hmi, from_hmi, stats }
 }
 
+/// `DriveStatus` carries the drum's measured speed: the cascade judges it within the band.
+#[tokio::test]
+async fn the_can_line_reads_back_a_measured_speed_within_its_band() {
+    use filmline::control::cascade::SpeedReadBack;
+    use filmline::plant::Line;
+    let w = wired(500, 1500);
+    assert_eq!(w.line.speed_read_back(), SpeedReadBack::Actual { band_m_per_min: 0.1 });
+    let line = w.line.with_speed_band(0.25);
+    assert_eq!(line.speed_read_back(), SpeedReadBack::Actual { band_m_per_min: 0.25 });
+}
+
 /// A ready `DriveStatus` at `speed` (m/min).
 fn drive_status(counter: u8, speed: f64) -> filmline::can::Frame {
     let m = filmline::can::Message::DriveStatus {

@@ -3,7 +3,9 @@
 
 use crate::helpers::{LinearLine, SPEED, THICK_UM, THIN_UM, test_config};
 use approx::assert_abs_diff_eq;
-use filmline::control::cascade::{Algorithm, Cascade, CascadeError, CascadeEvent, ModelSpec, Saturation};
+use filmline::control::cascade::{
+    Algorithm, Cascade, CascadeError, CascadeEvent, ModelSpec, Saturation, SpeedReadBack,
+};
 use filmline::control::modes::{LoopId, Mode, ModeError};
 use filmline::control::pid::{fopdt, simc};
 
@@ -304,6 +306,45 @@ fn leaving_cas_keeps_the_cascade_setpoint_and_sp_can_track_pv() {
     assert!((line.speed() - speed).abs() < 1e-6, "no bump with SP = PV");
 }
 
+/// A line that reads back the drum's measured speed (CAN's `DriveStatus`) rather than the
+/// drive's setpoint: a speed a little off the command (the drive's lag a scan on, measurement
+/// noise) is following it, within the band; a drive stuck at a limit of its own is saturated.
+#[test]
+fn a_measured_speed_follows_within_its_band_and_a_stuck_drive_is_saturated() {
+    let (mut line, mut c) = commissioned(Algorithm::Gpc);
+    run(&mut line, &mut c, 16);
+    let band = 0.1;
+    // 0.03 m/min off: a setpoint read back so far off means the drive limited the command …
+    line.read_back_offset = -0.03;
+    line.step(&mut c);
+    assert_eq!(c.report().inner.saturated, Saturation::High, "a setpoint 0.03 below the command");
+    // … a measured speed so far off is a drum still getting there (or noise).
+    line.read_back = SpeedReadBack::Actual { band_m_per_min: band };
+    for k in 0..24 {
+        line.read_back_offset = if k % 2 == 0 { -0.03 } else { 0.03 };
+        line.step(&mut c);
+        assert_eq!(c.report().inner.saturated, Saturation::None, "sample {k}");
+        // (The first sample's identifier still holds for the saturation before it.)
+        if k > 0 {
+            let skipped = c.report().inner.ident.skipped;
+            assert_ne!(skipped, Some(filmline::control::rls::SkipReason::Saturated), "sample {k}");
+        }
+    }
+    // A drive at its own speed limit: the command runs away from the measured speed, which is
+    // saturated once it is more than the band off (and the ramp, identifier and outer loop hold).
+    line.read_back_offset = 0.0;
+    line.speed_max = line.speed();
+    line.thick_disturbance_pct = 3.0; // a thicker sheet: the drum should go faster, and cannot
+    let mut saturated = false;
+    for _ in 0..16 {
+        line.step(&mut c);
+        let off = c.report().speed_cmd - line.speed();
+        saturated |= c.report().inner.saturated == Saturation::High;
+        assert!(saturated || off <= band + 0.6, "not saturated {off} m/min above the measured speed");
+    }
+    assert!(saturated, "a drive stuck at its limit was never saturated");
+}
+
 #[test]
 fn lost_thin_film_sheds_the_outer_loop_only() {
     let (mut line, mut c) = commissioned(Algorithm::Gpc);
@@ -320,7 +361,13 @@ fn lost_thin_film_sheds_the_outer_loop_only() {
 fn man_takes_the_drive_speed_once_at_start_up_and_an_operator_speed_after() {
     use filmline::control::cascade::CascadeInput;
     let step = |c: &mut Cascade, applied: f64| {
-        c.step(CascadeInput { thick_um: Some(THICK_UM), thin_um: Some(THIN_UM), speed_applied: applied }).speed_cmd
+        c.step(CascadeInput {
+            thick_um: Some(THICK_UM),
+            thin_um: Some(THIN_UM),
+            speed_applied: applied,
+            read_back: SpeedReadBack::Setpoint,
+        })
+        .speed_cmd
     };
     let rate = test_config().inner.out_rate_max;
     // Built for 30 m/min, the drum runs at 33 (an HMI started on a running line). Before the
@@ -754,6 +801,7 @@ fn a_missing_speed_read_back_is_a_break_for_the_inner_identifier() {
         thick_um: Some(line.thick_um()),
         thin_um: Some(line.thin_um()),
         speed_applied: f64::NAN,
+        read_back: SpeedReadBack::Setpoint,
     });
     assert_eq!(r.inner.ident.skipped, Some(SkipReason::BadData));
     line.step(&mut c);

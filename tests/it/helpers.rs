@@ -1,7 +1,9 @@
 //! Shared test fixtures: a cascade configuration close to the paper's and a linear line.
 
 use filmline::control::Scaling;
-use filmline::control::cascade::{Algorithm, Cascade, CascadeConfig, CascadeInput, LoopConfig, ModelSpec};
+use filmline::control::cascade::{
+    Algorithm, Cascade, CascadeConfig, CascadeInput, LoopConfig, ModelSpec, SpeedReadBack,
+};
 use filmline::control::design::Plant;
 use filmline::control::rls::{GainSign, ModelChecks, RlsConfig};
 use filmline::control::{Carima, GpcTuning};
@@ -86,6 +88,10 @@ pub struct LinearLine {
     pub thick_disturbance_pct: f64,
     pub thin_disturbance_pct: f64,
     pub speed_max: f64,
+    /// What the line reads back, and how far the read-back is from the speed applied (a
+    /// measured speed that lags it, or is noisy).
+    pub read_back: SpeedReadBack,
+    pub read_back_offset: f64,
 }
 
 impl LinearLine {
@@ -98,6 +104,8 @@ impl LinearLine {
             thick_disturbance_pct: 0.0,
             thin_disturbance_pct: 0.0,
             speed_max: f64::INFINITY,
+            read_back: SpeedReadBack::Setpoint,
+            read_back_offset: 0.0,
         }
     }
     pub fn speed(&self) -> f64 {
@@ -115,7 +123,12 @@ impl LinearLine {
         self.step_with(c, Some(thick), Some(thin))
     }
     pub fn step_with(&mut self, c: &mut Cascade, thick: Option<f64>, thin: Option<f64>) -> (f64, f64) {
-        let r = c.step(CascadeInput { thick_um: thick, thin_um: thin, speed_applied: self.speed_applied });
+        let r = c.step(CascadeInput {
+            thick_um: thick,
+            thin_um: thin,
+            speed_applied: self.speed_applied + self.read_back_offset,
+            read_back: self.read_back,
+        });
         let cmd = r.speed_cmd.min(self.speed_max);
         self.speed_applied = cmd;
         let th_pct = self.inner.output() + self.thick_disturbance_pct;
