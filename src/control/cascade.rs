@@ -1099,10 +1099,16 @@ impl Cascade {
         }
         let mut ident = lp.ident.clone();
         ident.set_estimate(a_tail, &spec.b)?;
+        // What the tuning in use cannot make a controller of is the model's fault here (the
+        // request has no tuning in it): named `b`, with the reason.
+        let unusable =
+            |e: ControlError| ControlError::invalid("b", format!("the loop's tuning cannot use this model: {e}"));
         let mut gpc = lp.gpc.clone();
-        gpc.update_coefficients(ident.good_a(), ident.good_b())?;
+        gpc.update_coefficients(ident.good_a(), ident.good_b()).map_err(unusable)?;
         let pi = match algorithm {
-            Algorithm::Pi => Some(simc(&fopdt(gpc.model(), lp.period_s)?, lp.cfg.pi_tau_c_s)?),
+            Algorithm::Pi => {
+                Some(fopdt(gpc.model(), lp.period_s).and_then(|m| simc(&m, lp.cfg.pi_tau_c_s)).map_err(unusable)?)
+            }
             Algorithm::Gpc => None,
         };
         if let Some(t) = pi {

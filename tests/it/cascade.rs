@@ -614,6 +614,18 @@ fn a_loaded_model_is_checked_first_then_used_by_the_gpc_and_the_identifier() {
         assert_eq!(c.gpc(LoopId::Inner).model(), &model_before, "{spec:?} changed the model");
         assert_eq!(c.identifier(LoopId::Inner).theta(), &theta_before[..], "{spec:?} changed the estimate");
     }
+    // A model the tuning in use cannot make a controller of (λ = 0, and a leading zero in B
+    // that leaves the second move unseen within N2): the request has only the model in it, so
+    // the model is named, with the reason.
+    let tuning = *c.gpc(LoopId::Inner).tuning();
+    // N2 = d + Nu − 1: just enough for this loop's models.
+    let tight = filmline::control::GpcTuning { lambda: 0.0, n1: 1, n2: 3, nu: 2, ..tuning };
+    c.set_tuning(LoopId::Inner, tight).unwrap();
+    let e = c.load_model(LoopId::Inner, &with(&|m| m.b = vec![0.0, -0.4, -0.4])).unwrap_err();
+    assert_eq!(e.field(), Some("b"), "{e}");
+    assert!(e.to_string().contains("tuning cannot use this model"), "{e}");
+    assert_eq!(c.identifier(LoopId::Inner).theta(), &theta_before[..]);
+    c.set_tuning(LoopId::Inner, tuning).unwrap();
     let good = inner_model(-1.0);
     c.load_model(LoopId::Inner, &good).unwrap();
     let m = c.gpc(LoopId::Inner).model();
