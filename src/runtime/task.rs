@@ -639,6 +639,8 @@ struct Task {
     /// Foreign `DriveCmd` frames counted at the last tick: more since is another controller
     /// heard between ticks (a tick can be a scan, 15 s, apart; the bus's own flag lasts 2 s).
     foreign_seen: u64,
+    /// `Health::dropped` at the last tick: a growth raises the history alarm.
+    history_lost_seen: u64,
     /// Identification of `[outer, inner]` when the cascade switched to PI (which froze it).
     ident_before_pi: Option<[bool; 2]>,
     /// After an experiment: its amplitude, still allowed by the deviation alarms until the loop
@@ -712,6 +714,7 @@ pub fn spawn(
         outer_skipped: 0,
         excitation: None,
         foreign_seen: 0,
+        history_lost_seen: 0,
         ident_before_pi: resume.and_then(|s| s.identification_before_pi),
         settling: resume.and_then(|s| s.settling),
         last_ramp: [None; 2],
@@ -1378,13 +1381,22 @@ impl Task {
         };
         // A minute of real time behind (line time runs `speedup` times faster).
         let behind = failing || lag_ms as f64 > 60_000.0 * self.settings.speedup.max(1.0);
+        // Records lost since the last tick (a full channel to the writer, an overflowing
+        // buffer): raised then, even with the writer keeping up again, so no loss goes unseen
+        // (the alarm stays until acknowledged).
         let dropped = self.health.dropped.load(Ordering::Relaxed);
+        let losing = dropped > self.history_lost_seen;
+        self.history_lost_seen = dropped;
         changes.push(self.alarms.set(
             "history",
-            behind,
+            behind || losing,
             || {
-                let err = self.health.last_error.lock().map(|s| s.clone()).unwrap_or_default();
-                format!("history writer behind or failing ({err}); buffering, {dropped} records lost so far")
+                if behind {
+                    let err = self.health.last_error.lock().map(|s| s.clone()).unwrap_or_default();
+                    format!("history writer behind or failing ({err}); buffering, {dropped} records lost so far")
+                } else {
+                    format!("history records lost: the writer could not take them in time ({dropped} so far)")
+                }
             },
             t,
         ));
@@ -1732,9 +1744,16 @@ impl Task {
                         self.end_excitation(End::SetpointChanged);
                     }
                     self.drop_resume_ramp(*id, "an operator set the setpoint first");
-                    // A setpoint set by hand: the grade's setpoints are no longer what runs.
-                    let why = format!("the {id} setpoint set by hand to {v}");
-                    self.end_grade_by_operator(t, why, user, &mut new);
+                    // A setpoint set by hand: the grade's setpoints are no longer what runs
+                    // (unless it is the grade's own for this loop).
+                    let own = self.grade.as_ref().map(|g| match id {
+                        LoopId::Outer => g.thin_um,
+                        LoopId::Inner => g.thick_um,
+                    });
+                    if own != Some(*v) {
+                        let why = format!("the {id} setpoint set by hand to {v}");
+                        self.end_grade_by_operator(t, why, user, &mut new);
+                    }
                 }
                 (format!("{id}.setpoint"), old, new, r)
             }

@@ -1739,6 +1739,29 @@ fn spawn_task_on(line: Box<dyn filmline::plant::Line>, capacity: usize) -> TaskA
     TaskAlone { rt, timing, hist_rx, _stop: stop, _join: join }
 }
 
+/// Records the control task could not hand to the history writer (its channel full) raise the
+/// history alarm at the tick that finds them lost, though the writer is neither failing nor
+/// behind: a loss never goes unseen. Nobody reads the channel here; after the first ticks fill
+/// it, every tick loses its samples.
+#[tokio::test(start_paused = true)]
+async fn records_lost_to_a_full_history_channel_raise_the_history_alarm() {
+    let TaskAlone { rt, hist_rx, _stop, _join, .. } = spawn_task_alone(4);
+    let mut snap = rt.snapshot.clone();
+    let mut raised = None;
+    for _ in 0..20 {
+        tokio::time::sleep(Duration::from_secs(15)).await;
+        snap.changed().await.unwrap();
+        let s = snap.borrow().clone();
+        if let Some(a) = s.alarms.iter().find(|a| a.id == "history") {
+            raised = Some((s.tick, a.message.clone()));
+            break;
+        }
+    }
+    let (tick, message) = raised.expect("records were lost and no history alarm was raised");
+    assert!(message.starts_with("history records lost"), "{message}");
+    assert_eq!(hist_rx.len(), 4, "the channel was full at tick {tick}");
+}
+
 /// The control task alone on paused time: one tick per period; after a stall the missed ticks
 /// are skipped and counted, line time keeps up, and the controller moves once.
 #[tokio::test(start_paused = true)]
@@ -2795,6 +2818,9 @@ async fn grades_are_kept_applied_whole_shown_while_in_force_and_survive_a_restar
     // A setpoint set by hand ends it too, and the audit says so.
     let otto = t.login("otto", "otto-password-1").await;
     assert_eq!(apply_grade(&t, &otto, "PET-85", json!({})).await.0, StatusCode::OK);
+    // (The grade's own setpoint, set again, is still the grade's.)
+    assert_eq!(t.put("/api/v1/loops/outer/setpoint", json!({"value": 85.0})).await.0, StatusCode::OK);
+    assert_eq!(t.status().await["grade"]["name"], "PET-85", "its own setpoint ended the grade");
     assert_eq!(t.put("/api/v1/loops/outer/setpoint", json!({"value": 84.0})).await.0, StatusCode::OK);
     assert!(t.status().await["grade"].is_null());
     t.event_where("operator", |e| {
