@@ -22,6 +22,7 @@ const S = {
   evSince: 0,          // where the first page of the event list starts (ms)
   evGen: 0,            // bumped by each first-page load: an older page asked before it is dropped
   evOlderBusy: false,  // an older page is on its way
+  repToken: 0,         // bumped by each report load: an answer for a period chosen before is dropped
   epoch: 0,            // +1 on every disconnect: a confirmation opened before one is void
   statusPromise: null, // the status fetch in flight
   statusNext: null,    // the one queued after it
@@ -221,6 +222,27 @@ async function renderSession() {
   }
 }
 
+/// A login in another tab replaces this tab's session too (the cookie is shared), so its
+/// requests then act as that user. Every 30 s the page asks who it is and follows: header, role
+/// panels, and a word on why in the header.
+async function checkWho() {
+  const me = S.me;
+  if (!me || !S.connected) return;
+  let fresh;
+  try {
+    fresh = await fetchMe();
+  } catch (e) {
+    if (e.status === 401 && S.me === me) signedOut();
+    return;
+  }
+  if (S.me !== me || (fresh.username === me.username && fresh.role === me.role)) return;
+  S.me = fresh;
+  startApp();
+  const el = $("#session-warn");
+  el.hidden = false;
+  el.textContent = `now signed in as ${fresh.username} (${fresh.role}): a login in another tab replaced this session`;
+}
+
 $("#logout-btn").addEventListener("click", async () => {
   try { await api("POST", "/api/v1/auth/logout"); } catch (_) { /* the session may be gone already */ }
   signedOut();
@@ -238,7 +260,7 @@ function startApp() {
   connect();
   renderSession();
   clearInterval(S.sessionTimer);
-  S.sessionTimer = setInterval(renderSession, 30000);
+  S.sessionTimer = setInterval(() => { renderSession(); checkWho(); }, 30000);
   clearInterval(S.statusTimer);
   S.statusTimer = setInterval(() => {
     if (!S.connected) return;
@@ -317,8 +339,10 @@ function connect() {
     if (msg.type === "snapshot") {
       // A fresh snapshot before the controls come back, and only if this socket is still the
       // live one. If the status cannot be had, the connection starts over (with back-off)
-      // rather than staying half up.
-      S.snap = null;
+      // rather than staying half up. A resync on a live socket (it lagged behind the samples)
+      // keeps the status it has until the fresh one, so the controls stay usable; a new socket
+      // (after a drop, perhaps to a restarted server) starts afresh.
+      if (!S.connected) S.snap = null;
       S.lastSampleAt = performance.now();
       S.lastSampleT = msg.t_ms;
       refreshStatus().then((ok) => {
@@ -805,10 +829,12 @@ function escapeHtml(t) {
 
 async function loadEvents() {
   const kind = $("#ev-kind").value;
-  S.evGen += 1;
+  const gen = (S.evGen += 1);
   try {
     const since = (S.snap ? S.snap.t_ms : Date.now()) - 7 * 86400e3;
     const rows = await api("GET", `/api/v1/events?limit=${S.evPage}&order=desc${kind ? "&kind=" + kind : ""}&since=${encodeURIComponent(iso(since))}`);
+    // A newer load (another kind chosen meanwhile) is on its way: this answer is not the list.
+    if (gen !== S.evGen) return;
     // Live events that arrived meanwhile may not be written yet: kept.
     const pending = S.events.filter((e) => !e.id && !rows.some((x) => sameEvent(x, e)) && (!kind || e.kind === kind));
     S.events = pending.concat(rows);
@@ -818,6 +844,7 @@ async function loadEvents() {
     $("#ev-end").textContent = "";
     renderEvents();
   } catch (e) {
+    if (gen !== S.evGen) return;
     // Not left looking current: the list is what it was, and says it could not be refreshed.
     $("#ev-msg").textContent = `the events could not be loaded: ${errorText(e)}`;
   }
@@ -1132,12 +1159,29 @@ function onSample(msg) {
   }
 }
 
-// The CSV is of what is shown now: the charts' visible range.
-$("#trend-csv").addEventListener("click", () => {
+// The CSV is of what is shown now: the charts' visible range. Fetched by the page, so a refusal
+// (a session that ended, a busy historian) is said here rather than saved as the file.
+$("#trend-csv").addEventListener("click", async (ev) => {
+  ev.preventDefault();
   const u = S.trend.charts.outer;
   const [from, to] = u && Number.isFinite(u.scales.x.min) ? [u.scales.x.min * 1000, u.scales.x.max * 1000] : trendRange();
   const tags = TREND_IDS.flatMap((id) => TREND_TAGS[id]).join(",");
-  $("#trend-csv").href = `/api/v1/history.csv?tags=${tags}&from=${encodeURIComponent(iso(from))}&to=${encodeURIComponent(iso(to + 1))}&max_points=800`;
+  const path = `/api/v1/history.csv?tags=${tags}&from=${encodeURIComponent(iso(from))}&to=${encodeURIComponent(iso(to + 1))}&max_points=800`;
+  const msg = $("#trend-msg");
+  msg.textContent = "";
+  try {
+    const text = await api("GET", path, undefined, 2 * API_TIMEOUT_MS);
+    const a = document.createElement("a");
+    a.href = URL.createObjectURL(new Blob([text], { type: "text/csv" }));
+    a.download = "filmline-trend.csv";
+    document.body.append(a);
+    a.click();
+    a.remove();
+    setTimeout(() => URL.revokeObjectURL(a.href), 60000);
+  } catch (e) {
+    if (e.status === 401) { signedOut(); return; }
+    msg.textContent = `the CSV could not be had: ${errorText(e)}`;
+  }
 });
 
 $("#trend-window").addEventListener("change", (e) => {
@@ -1592,9 +1636,20 @@ async function loadReport() {
   const span = Number($("#rep-period").value) * 1000;
   const to = S.snap.t_ms + 1;
   const q = `from=${encodeURIComponent(iso(to - span))}&to=${encodeURIComponent(iso(to))}`;
+  // Each load has its token: a slower answer for a period chosen before does not replace it.
+  const token = (S.repToken += 1);
   let r;
   // Up to a week of history: given longer than other requests.
-  try { r = await api("GET", `/api/v1/report?${q}`, undefined, 2 * API_TIMEOUT_MS); } catch (e) { $("#rep-msg").textContent = errorText(e); return; }
+  try { r = await api("GET", `/api/v1/report?${q}`, undefined, 2 * API_TIMEOUT_MS); } catch (e) {
+    if (token !== S.repToken) return;
+    // Not left looking like this period's report: emptied, and said why.
+    S.report = null;
+    for (const id of ["#rep-table", "#rep-grades", "#rep-notes"]) $(`${id} tbody`).innerHTML = "";
+    $("#rep-other").textContent = "";
+    $("#rep-msg").textContent = errorText(e);
+    return;
+  }
+  if (token !== S.repToken) return;
   S.report = r;
   // A sheet with no good sample in the period has no KPIs (not perfect ones).
   const row = (name, f) =>

@@ -210,6 +210,15 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.screenshot("overview").await;
     let t1 = b.eval("window.filmline.snap.t_ms").await.as_i64().unwrap();
     let pv1_t = b.eval("window.filmline.snap.loops.inner.pv_t_ms").await.as_i64().unwrap();
+    // A resync on the live socket (the server sends a snapshot to a client that lagged) keeps
+    // the status the page has until the fresh one: a control used meanwhile finds it.
+    let kept = b
+        .eval(
+            "window.filmline.ws.onmessage({data: JSON.stringify({type: 'snapshot', t_ms: window.filmline.snap.t_ms})}); \
+             window.filmline.snap !== null && window.filmline.connected",
+        )
+        .await;
+    assert_eq!(kept, json!(true), "a resync left the page without a status");
 
     // Step 1 in the wizard: identification on and reset, inner AUTO, setpoint moves.
     b.click(".tab[data-tab=wizard]").await;
@@ -352,6 +361,26 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.wait("document.querySelector('#trend-events tbody').textContent.includes('die bolts 12-14 adjusted')", 20).await;
     b.wait("window.filmline.trend.events.some((e) => e.kind === 'note' && e.user === 'admin')", 10).await;
     b.screenshot("trends").await;
+    // The CSV of what is shown is fetched by the page and saved (here the file's contents are
+    // caught on their way to the download); a refusal is said on the page, not saved as the file.
+    b.eval(
+        "(() => { const real = URL.createObjectURL; window.csvSaved = null; \
+           URL.createObjectURL = (blob) => { blob.text().then((t) => { window.csvSaved = t; }); return real(blob); }; })()",
+    )
+    .await;
+    b.click("#trend-csv").await;
+    b.wait("(window.csvSaved || '').startsWith('tag,t,t_ms,mean,min,max\\nouter.pv,')", 10).await;
+    b.eval(
+        "(() => { const real = window.fetch; \
+           window.fetch = (url, o) => String(url).includes('history.csv') \
+             ? Promise.resolve(new Response(JSON.stringify({error: {code: 'unavailable', message: 'the historian is busy; try again', field: null}}), {status: 503, headers: {'content-type': 'application/json'}})) \
+             : real(url, o); \
+           window.restoreFetch = () => { window.fetch = real; }; })()",
+    )
+    .await;
+    b.click("#trend-csv").await;
+    b.wait("document.querySelector('#trend-msg').textContent === 'the CSV could not be had: the historian is busy; try again'", 10).await;
+    b.eval("window.restoreFetch()").await;
     // An outage (nothing logged for 10 min) is a gap in every line, not a line across it; a
     // value one tag lacks is a gap in that one only; no gap is made of a regular spacing.
     let merged = b
@@ -605,7 +634,23 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     let mut unique = ids.clone();
     unique.dedup();
     assert_eq!((ids.len(), unique.len()), (6, 6), "{ids:?}");
-    b.eval("(() => { window.filmline.evPage = 300; const s = document.querySelector('#ev-kind'); s.value = ''; s.dispatchEvent(new Event('change')); })()").await;
+    // Kinds chosen in quick succession: the answer for the one chosen first (notes, held here)
+    // comes last and does not replace the list of the one chosen after it (every kind).
+    b.eval(
+        "(() => { window.filmline.evPage = 300; const real = window.fetch; let held = true; \
+           window.fetch = (url, o) => { \
+             if (held && String(url).includes('/api/v1/events') && String(url).includes('kind=note')) { held = false; \
+               return new Promise((r) => setTimeout(r, 1500)).then(() => real(url, o)); } \
+             return real(url, o); }; \
+           const s = document.querySelector('#ev-kind'); \
+           s.value = 'note'; s.dispatchEvent(new Event('change')); \
+           s.value = ''; s.dispatchEvent(new Event('change')); \
+           setTimeout(() => { window.fetch = real; }, 3000); })()",
+    )
+    .await;
+    tokio::time::sleep(Duration::from_millis(2500)).await;
+    let kinds = b.eval("[...new Set(window.filmline.events.map((e) => e.kind))].length").await;
+    assert!(kinds.as_u64().unwrap() > 1, "the list of every kind was replaced by the notes: {kinds}");
 
     // The production report, as a viewer: the historian's KPIs of the last shift.
     b.click(".tab[data-tab=report]").await;
@@ -618,6 +663,24 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.eval("(() => { const s = document.querySelector('#rep-period'); s.value = '86400'; s.dispatchEvent(new Event('change')); })()").await;
     b.wait("document.querySelector('#rep-grades tbody').textContent.startsWith('PET 85.2')", 10).await;
     b.screenshot("report").await;
+    // Periods chosen in quick succession: the answer for the one chosen first comes last (held
+    // here), and does not replace the one chosen after it.
+    b.eval(
+        "(() => { const real = window.fetch; let held = true; \
+           window.fetch = (url, o) => { \
+             if (held && String(url).includes('/api/v1/report')) { held = false; \
+               return new Promise((r) => setTimeout(r, 1500)).then(() => real(url, o)); } \
+             return real(url, o); }; \
+           const s = document.querySelector('#rep-period'); \
+           s.value = '604800'; s.dispatchEvent(new Event('change')); \
+           s.value = '28800'; s.dispatchEvent(new Event('change')); \
+           setTimeout(() => { window.fetch = real; }, 3000); })()",
+    )
+    .await;
+    tokio::time::sleep(Duration::from_millis(2500)).await;
+    let span_h =
+        b.eval("(Date.parse(window.filmline.report.to) - Date.parse(window.filmline.report.from)) / 3.6e6").await;
+    assert_eq!(span_h, json!(8), "the report shown is not the period chosen last");
 
     // A viewer has no Users tab, but changes their own password.
     assert_eq!(b.eval("document.querySelector('.tab[data-tab=users]').hidden").await, json!(true));
@@ -634,6 +697,23 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.wait("document.querySelector('#pw-done').textContent.startsWith('password changed')", 10).await;
     b.click("#pw-cancel").await;
     b.login(&base_of(&t), "vera", "vera-new-password").await;
+
+    // A login in another tab (here from the page itself: the cookie is shared) replaces this
+    // tab's session, so its requests act as that user: at its next check the page follows (the
+    // header, the role's tabs) and says why.
+    assert_eq!(b.eval("document.querySelector('.tab[data-tab=users]').hidden").await, json!(true));
+    let login = format!(
+        "fetch('/api/v1/auth/login', {{method: 'POST', headers: {{'Content-Type': 'application/json'}}, \
+         body: JSON.stringify({{username: 'admin', password: '{ADMIN_PW}'}})}}).then((r) => r.status)"
+    );
+    assert_eq!(b.eval(&login).await, json!(200));
+    b.eval("checkWho()").await;
+    b.wait("document.querySelector('#who').textContent === 'admin (admin)'", 10).await;
+    assert_eq!(b.eval("document.querySelector('.tab[data-tab=users]').hidden").await, json!(false));
+    let said = b.eval("document.querySelector('#session-warn').textContent").await;
+    assert_eq!(said, json!("now signed in as admin (admin): a login in another tab replaced this session"));
+    b.eval("renderSession()").await;
+    b.wait("document.querySelector('#session-warn').hidden", 10).await;
 
     // A tablet in portrait: nothing wider than the screen.
     b.call(
