@@ -223,7 +223,12 @@ impl Station {
                 // The report still holds the last step's events: only the shed's are new.
                 let before = c.report().events.len();
                 if (!ready || lost) && (c.modes().inner != Mode::Man || c.modes().outer != Mode::Man) {
-                    c.shed(if ready { "cast-drum drive was silent" } else { "cast-drum drive not ready" });
+                    // Said as the drive alarm says it: silent now, silent and back, not ready.
+                    c.shed(match drive {
+                        Some(d) if d.silent => "cast-drum drive silent",
+                        _ if ready => "cast-drum drive was silent",
+                        _ => "cast-drum drive not ready",
+                    });
                     shed.extend_from_slice(&c.report().events[before..]);
                 } else if faulted(thick) && (c.modes().inner != Mode::Man || c.modes().outer != Mode::Man) {
                     c.shed("gauge 1 faulted");

@@ -542,12 +542,12 @@ fn limits_envelope(cfg: &Config, id: LoopId) -> (f64, f64, f64) {
 /// the state was saved wins); each one changed so is said in `notes`.
 pub fn build_cascade(
     cfg: &Config,
-    state: Option<&PersistedState>,
+    state: Option<&mut PersistedState>,
     speed: f64,
     notes: &mut Vec<String>,
 ) -> Result<Cascade, String> {
     let mut cc = cfg.cascade.clone();
-    if let Some(s) = state {
+    if let Some(s) = state.as_deref() {
         cc.algorithm = s.algorithm;
         for (name, lc, ps) in [("outer", &mut cc.outer, &s.outer), ("inner", &mut cc.inner, &s.inner)] {
             lc.model = ps.model.clone();
@@ -576,9 +576,17 @@ pub fn build_cascade(
     }
     let mut c = Cascade::new(cc, speed).map_err(|e| e.to_string())?;
     if let Some(s) = state {
-        for (id, ps) in [(LoopId::Outer, &s.outer), (LoopId::Inner, &s.inner)] {
-            // An estimate that no longer fits the configuration is dropped, not fatal.
-            let _ = c.restore_identifier(id, &ps.theta, &ps.p);
+        for (k, id) in [LoopId::Outer, LoopId::Inner].into_iter().enumerate() {
+            let ps = if id == LoopId::Outer { &s.outer } else { &s.inner };
+            // An estimate that no longer fits the configuration is dropped, not fatal: said,
+            // and its model times go with it (they describe a model no longer in use).
+            if let Err(e) = c.restore_identifier(id, &ps.theta, &ps.p) {
+                notes.push(format!(
+                    "{id} model estimate saved at the last stop not restored ({e}): the configured model is used"
+                ));
+                s.identified_ms[k] = None;
+                s.loaded_ms[k] = None;
+            }
         }
         // A drum speed an operator set in MAN is still the target (the drum ramps on to it from
         // where it is), unless it is outside the limits now; one only taken from the drive is
@@ -1488,7 +1496,13 @@ impl Task {
                 [LoopId::Outer, LoopId::Inner].map(|id| c.ramp(id))
             },
             grade: self.grade.clone(),
-            settling: self.settling.filter(|&(_, until)| until > self.now_ms()),
+            // While an experiment runs, the settling its end would bring, reckoned from its
+            // planned end: a restart before then (a crash mid-experiment) comes back at the base
+            // setpoint with the loop still at an excited level, and is not alarmed for it.
+            settling: match &self.excitation {
+                Some(x) => Some((x.status().amplitude_pct, x.status().ends_ms + self.settle_ms(x.lp()))),
+                None => self.settling.filter(|&(_, until)| until > self.now_ms()),
+            },
             inner_man_chosen: c.manual_target_chosen(),
         };
         match serde_json::to_string(&state) {
@@ -2147,6 +2161,14 @@ impl Task {
         Ok(())
     }
 
+    /// How long a loop takes to follow an experiment's last step back to its base (ms of line
+    /// time): its dead time and horizon.
+    fn settle_ms(&self, id: LoopId) -> i64 {
+        let c = self.cascade();
+        let settle_samples = (c.gpc(id).model().delay() + c.loop_config(id).tuning.n2) as f64;
+        (settle_samples * self.loop_period_s(id) * 1000.0) as i64
+    }
+
     /// A loop's sample time (s).
     fn loop_period_s(&self, id: LoopId) -> f64 {
         let c = self.cascade();
@@ -2413,11 +2435,7 @@ impl Task {
         }
         let t = self.now_ms();
         let took_s = (t - st.started_ms) as f64 / 1000.0;
-        // The loop needs its dead time and horizon to follow the last step back to the base.
-        let c = self.cascade();
-        let settle_samples = (c.gpc(st.lp).model().delay() + c.loop_config(st.lp).tuning.n2) as f64;
-        let settle_ms = (settle_samples * self.loop_period_s(st.lp) * 1000.0) as i64;
-        self.settling = Some((st.amplitude_pct, t + settle_ms));
+        self.settling = Some((st.amplitude_pct, t + self.settle_ms(st.lp)));
         self.record_event(EventRecord::system(
             t,
             "control",

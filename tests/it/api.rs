@@ -1944,7 +1944,7 @@ async fn a_resume_waits_for_the_measurements_forty_scans_not_for_ever() {
             saved = Some(json);
         }
     }
-    let state: PersistedState = serde_json::from_str(&saved.expect("a saved state")).unwrap();
+    let mut state: PersistedState = serde_json::from_str(&saved.expect("a saved state")).unwrap();
     assert_eq!(state.modes.inner, Mode::Auto);
     // Restarted with gauge 1 off the sheet.
     let cfg = Config::shipped().unwrap();
@@ -1952,7 +1952,7 @@ async fn a_resume_waits_for_the_measurements_forty_scans_not_for_ever() {
     let mut d = line.disturbances().clone();
     d.thick_gauge = filmline::plant::disturbance::GaugeFault::OffSheet;
     line.set_disturbances(d).unwrap();
-    let cascade = build_cascade(&cfg, Some(&state), 30.0, &mut Vec::new()).unwrap();
+    let cascade = build_cascade(&cfg, Some(&mut state), 30.0, &mut Vec::new()).unwrap();
     let (hist_tx, mut hist_rx) = tokio::sync::mpsc::channel(1_000_000);
     let (_stop2, stop_rx) = tokio::sync::watch::channel(false);
     let health = std::sync::Arc::new(filmline::history::Health::default());
@@ -3173,7 +3173,9 @@ async fn a_grade_lost_with_an_unreadable_saved_state_ends_at_the_restart() {
 }
 
 /// The deviation alarms' allowance after an experiment (while the loop settles back) is part of
-/// the saved state: a restart in that window does not forget it.
+/// the saved state: a restart in that window does not forget it. While the experiment runs, the
+/// state saved already holds it, to its planned end and the settling after: a crash
+/// mid-experiment comes back at the base setpoint with the loop still excited, unalarmed.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_alarm_allowance_after_an_experiment_is_saved_with_the_state() {
     use reqwest::Method as M;
@@ -3185,7 +3187,18 @@ async fn the_alarm_allowance_after_an_experiment_is_saved_with_the_state() {
     assert_eq!(t.put("/api/v1/loops/inner/mode", json!({"mode": "AUTO"})).await.0, StatusCode::OK);
     let exc = json!({"amplitude_pct": 1.5, "duration_s": 1800.0});
     assert_eq!(t.call(&t.token, M::POST, "/api/v1/loops/inner/excitation", Some(exc)).await.0, StatusCode::CREATED);
+    let ends = t.status().await["excitation"]["ends_ms"].as_i64().unwrap();
     t.wait_line(30.0).await;
+    let running = {
+        let opts = sqlx::sqlite::SqliteConnectOptions::new().filename(dir.join("filmline.db")).read_only(true);
+        let mut c = sqlx::SqliteConnection::connect_with(&opts).await.unwrap();
+        let json: String = sqlx::query_scalar("SELECT json FROM control_state").fetch_one(&mut c).await.unwrap();
+        c.close().await.unwrap();
+        serde_json::from_str::<Value>(&json).unwrap()
+    };
+    assert_eq!(running["settling"][0], 1.5, "saved while it runs: {}", running["settling"]);
+    let until = running["settling"][1].as_i64().unwrap();
+    assert!(until > ends && until <= ends + (3 + 4 + 1) * 15_000, "{until} vs the planned end {ends}");
     assert_eq!(t.call(&t.token, M::DELETE, "/api/v1/loops/inner/excitation", None).await.0, StatusCode::OK);
     let stopped = t.status().await["t_ms"].as_i64().unwrap();
     let dir = t.stop().await;
@@ -3201,6 +3214,37 @@ async fn the_alarm_allowance_after_an_experiment_is_saved_with_the_state() {
     assert_eq!(state["settling"][0], 1.5, "{}", state["settling"]);
     let until = state["settling"][1].as_i64().unwrap();
     assert!(until > stopped && until <= stopped + (3 + 4 + 1) * 15_000, "{until} vs {stopped}");
+}
+
+/// A saved estimate that cannot be restored (here its covariance spoilt) is dropped at the
+/// restart, said in the event log, and its loop no longer counts as identified: the model in
+/// use is the configuration's, not the one the saved model time describes.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_saved_estimate_that_cannot_be_restored_is_said_and_no_longer_counts_as_identified() {
+    use sqlx::Connection;
+    let dir = temp_dir("bad-estimate");
+    let t = spawn_app_with(test_config(&dir, 1000.0), dir.clone()).await;
+    t.wait_line(30.0).await;
+    let dir = t.stop().await;
+    let opts = sqlx::sqlite::SqliteConnectOptions::new().filename(dir.join("filmline.db"));
+    let mut c = sqlx::SqliteConnection::connect_with(&opts).await.unwrap();
+    let json: String = sqlx::query_scalar("SELECT json FROM control_state").fetch_one(&mut c).await.unwrap();
+    let mut state: Value = serde_json::from_str(&json).unwrap();
+    state["inner"]["p"][0] = json!(0.0);
+    state["identified_ms"] = json!([null, 1_000]);
+    sqlx::query("UPDATE control_state SET json = ?1").bind(state.to_string()).execute(&mut c).await.unwrap();
+    c.close().await.unwrap();
+    let t = spawn_app_with(test_config(&dir, 1000.0), dir.clone()).await;
+    let e = t
+        .event_where("system", |e| {
+            e["message"]
+                .as_str()
+                .is_some_and(|m| m.starts_with("inner model estimate saved at the last stop not restored"))
+        })
+        .await;
+    assert!(e["message"].as_str().unwrap().contains("covariance"), "{e}");
+    assert_eq!(t.status().await["commissioning"]["inner_identified"], json!(false));
+    t.stop().await;
 }
 
 /// A loop in MAN whose setpoint follows the measurement (`sp_tracks_pv`) would drop a grade's

@@ -466,11 +466,27 @@ fn a_drive_power_cycled_between_ticks_sheds_the_loops_and_is_not_driven_back() {
     let (t, cmd) = st.tick();
     let forced = t.control.iter().filter(|e| matches!(e, CascadeEvent::ModeForced { .. })).count();
     assert_eq!(forced, 2, "both loops shed: {:?}", t.control);
+    let said = |t: &filmline::runtime::Tick| {
+        t.control.iter().find_map(|e| match e {
+            CascadeEvent::ModeForced { reason, .. } => Some(*reason),
+            _ => None,
+        })
+    };
+    assert_eq!(said(&t), Some("cast-drum drive was silent"));
     assert_eq!(cmd, filmline::plant::LineCommand::Speed { m_per_min: 0.0 }, "driven back to {SPEED}?");
     st.ingest(&drive_event(true, 0.0, None));
     st.ingest(&thick_scan(2));
     let (_, cmd) = st.tick();
     assert_eq!(cmd, filmline::plant::LineCommand::Speed { m_per_min: 0.0 });
+    // Still silent at the tick: the shed says so (as the drive alarm does), not "not ready".
+    let mut st = commissioned_station();
+    st.ingest(&drive_event(true, SPEED, None));
+    st.ingest(&thick_scan(0));
+    st.tick();
+    st.ingest(&silent());
+    st.ingest(&thick_scan(1));
+    let (t, _) = st.tick();
+    assert_eq!(said(&t), Some("cast-drum drive silent"), "{:?}", t.control);
     // A drive not heard yet when its timeout runs out is not one that was lost.
     let c = Cascade::new(test_config(), SPEED).unwrap();
     let mut st =
