@@ -105,14 +105,10 @@ fn bounded_period(
 /// The trend of every requested tag, in request order.
 async fn trends(ctx: &ApiContext, r: &Resolved) -> Result<Vec<(&'static str, Source, Vec<Point>)>, ApiError> {
     let period_ms = (ctx.cfg.cascade.inner_period_s * 1000.0) as i64;
-    let mut out = Vec::with_capacity(r.tags.len());
-    for tag in &r.tags {
-        let (source, points) = queries::trend(&ctx.db, tag, r.from_ms, r.to_ms, r.max_points, period_ms)
-            .await
-            .map_err(ApiError::history)?;
-        out.push((*tag, source, points));
-    }
-    Ok(out)
+    let all = queries::trends(&ctx.db, &r.tags, r.from_ms, r.to_ms, r.max_points, period_ms)
+        .await
+        .map_err(ApiError::history)?;
+    Ok(r.tags.iter().zip(all).map(|(tag, (source, points))| (*tag, source, points)).collect())
 }
 
 async fn fetch(ctx: &ApiContext, r: &Resolved) -> Result<BTreeMap<&'static str, serde_json::Value>, ApiError> {

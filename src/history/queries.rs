@@ -18,8 +18,8 @@ pub struct Point {
     pub max: f64,
 }
 
-/// Which table served a trend query.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+/// Which table served a trend query (ordered from the finest to the coarsest).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Source {
     /// Raw samples.
@@ -81,6 +81,42 @@ pub async fn trend(
     max_points: u32,
     sample_period_ms: i64,
 ) -> Result<(Source, Vec<Point>), HistoryError> {
+    let (source, raw_first) = trend_source(db, tag, from_ms, to_ms, max_points, sample_period_ms).await?;
+    Ok((source, trend_in(db, tag, source, raw_first, from_ms, to_ms, max_points).await?))
+}
+
+/// [`trend`] of each of `tags`, all from one table: the coarsest any of them needs, so their
+/// points share bucket times (a chart of several tags lines them up; one tag kept raw and
+/// another from the rollups, near the raw retention's edge, would not).
+pub async fn trends(
+    db: &Db,
+    tags: &[&str],
+    from_ms: i64,
+    to_ms: i64,
+    max_points: u32,
+    sample_period_ms: i64,
+) -> Result<Vec<(Source, Vec<Point>)>, HistoryError> {
+    let mut chosen = Vec::with_capacity(tags.len());
+    for tag in tags {
+        chosen.push(trend_source(db, tag, from_ms, to_ms, max_points, sample_period_ms).await?);
+    }
+    let source = chosen.iter().map(|(s, _)| *s).max().unwrap_or(Source::Raw);
+    let mut out = Vec::with_capacity(tags.len());
+    for (tag, (_, raw_first)) in tags.iter().zip(chosen) {
+        out.push((source, trend_in(db, tag, source, raw_first, from_ms, to_ms, max_points).await?));
+    }
+    Ok(out)
+}
+
+/// The table [`trend`] reads `tag` from, and the first time it has a raw sample.
+async fn trend_source(
+    db: &Db,
+    tag: &str,
+    from_ms: i64,
+    to_ms: i64,
+    max_points: u32,
+    sample_period_ms: i64,
+) -> Result<(Source, Option<i64>), HistoryError> {
     if to_ms <= from_ms {
         return Err(HistoryError::Invalid { field: "to", message: "must be after `from`".into() });
     }
@@ -88,7 +124,6 @@ pub async fn trend(
         return Err(HistoryError::Invalid { field: "max_points", message: "must be ≥ 1".into() });
     }
     let span = to_ms - from_ms;
-    let per_point = |span: i64| ((span + i64::from(max_points) - 1) / i64::from(max_points)).max(1);
     let budget = 20 * i64::from(max_points);
     let mut source = if span / sample_period_ms.max(1) <= budget {
         Source::Raw
@@ -118,6 +153,21 @@ pub async fn trend(
         source = coarser;
         first = coarser_first;
     }
+    Ok((source, raw_first))
+}
+
+/// The points of `tag` in `[from_ms, to_ms)` from `source` (`raw_first`: its first raw sample).
+async fn trend_in(
+    db: &Db,
+    tag: &str,
+    source: Source,
+    raw_first: Option<i64>,
+    from_ms: i64,
+    to_ms: i64,
+    max_points: u32,
+) -> Result<Vec<Point>, HistoryError> {
+    let span = to_ms - from_ms;
+    let per_point = |span: i64| ((span + i64::from(max_points) - 1) / i64::from(max_points)).max(1);
     // Buckets from `origin`, `bucket` wide. On a rollup, on its grid from the row `from_ms` is
     // in, whole rows each, as many as fit in `max_points` over `[origin, to_ms)` (everything
     // counted starts before `to_ms`).
@@ -183,7 +233,7 @@ pub async fn trend(
         let t_ms = (origin + b * bucket).max(from_ms);
         out.push(Point { t_ms, mean: r.try_get(1)?, min: r.try_get(2)?, max: r.try_get(3)? });
     }
-    Ok((source, out))
+    Ok(out)
 }
 
 /// Raw samples of each of `tags` in `[from_ms, to_ms)`, in time order, read in one transaction

@@ -188,6 +188,44 @@ async fn a_range_past_the_raw_retention_is_served_by_the_rollups_that_still_hold
     db.close().await;
 }
 
+/// Tags asked for together come from one table, so their points share bucket times: near the
+/// raw retention's edge one tag (logged for days) would come from the 1-min rollups and another
+/// (logged only since) from the raw samples, on a different grid.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn tags_asked_for_together_share_one_table_and_bucket_times() {
+    let cfg = WriterConfig { retention_raw_days: 0.5, retention_1m_days: 1.0, ..WriterConfig::default() };
+    let dir = crate::api::temp_dir("hist-together");
+    let db = Db::open(&dir.join("h.db")).await.unwrap();
+    let (tx, rx) = mpsc::channel(1024);
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let writer = tokio::spawn(run(db.clone(), cfg, rx, stop_rx));
+    let t0: i64 = 1_800_000_000_000;
+    let since = 60 * 240 + 120; // inner.pv from 60:30 on
+    for k in 0..3 * 24 * 240 {
+        let mut values = vec![("outer.pv", 85.0)];
+        if k >= since {
+            values.push(("inner.pv", 1040.0));
+        }
+        tx.send(Record::Samples { t_ms: t0 + k * 15_000, values }).await.unwrap();
+    }
+    drop(tx);
+    let _ = stop_tx.send(true);
+    writer.await.unwrap();
+    let h = |h: i64| t0 + h * 3_600_000;
+    // Alone, each comes from its own table …
+    let (outer, _) = queries::trend(&db, "outer.pv", h(58), h(61), 500, 15_000).await.unwrap();
+    let (inner, _) = queries::trend(&db, "inner.pv", h(58), h(61), 500, 15_000).await.unwrap();
+    assert_eq!((outer, inner), (Source::Rollup1m, Source::Raw));
+    // … together, from the coarser, on one grid.
+    let both = queries::trends(&db, &["outer.pv", "inner.pv"], h(58), h(61), 500, 15_000).await.unwrap();
+    assert_eq!((both[0].0, both[1].0), (Source::Rollup1m, Source::Rollup1m));
+    let times: Vec<i64> = both[0].1.iter().map(|p| p.t_ms).collect();
+    assert!(!both[1].1.is_empty());
+    assert!(both[1].1.iter().all(|p| times.contains(&p.t_ms)), "inner.pv off outer.pv's grid");
+    assert_eq!(both[1].1.len(), 30, "inner.pv's half hour, one point a minute");
+    db.close().await;
+}
+
 #[tokio::test]
 async fn user_changes_keep_an_admin_and_a_password_change_loses_to_a_reset() {
     let dir = crate::api::temp_dir("users-db");
