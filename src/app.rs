@@ -191,7 +191,7 @@ impl Application {
         let speed0 = state.as_ref().map_or(cfg.sim.speed_initial_m_per_min, |s| s.speed_m_per_min);
         // What the restore narrowed is said only if the saved state is the one used.
         let mut restored = Vec::new();
-        let cascade = match task::build_cascade(&cfg, state.as_mut(), speed0, &mut restored) {
+        let cascade = match task::build_cascade(&cfg, state.as_ref(), speed0, &mut restored) {
             Ok(c) => {
                 notes.extend(restored);
                 c

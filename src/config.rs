@@ -210,6 +210,18 @@ impl Config {
         if !(h.stop_grace_s >= 0.0 && h.stop_grace_s <= 600.0) {
             return Err(ConfigError::new("history.stop_grace_s", "must be within [0, 600]"));
         }
+        // On a measured-speed read-back the command is the speed read back plus this sample's
+        // move, so the gap to a stuck drive is one move at most: a band of a whole move or more
+        // would never see one.
+        let rate = self.cascade.inner.out_rate_max;
+        if sv.can_speed_band_m_per_min >= rate {
+            return Err(ConfigError::new(
+                "server.can_speed_band_m_per_min",
+                format!(
+                    "must be below cascade.inner.out_rate_max ({rate} m/min, the largest move in a sample), or a drive at a limit of its own would never be seen"
+                ),
+            ));
+        }
         self.sim.validate().map_err(|e| ConfigError::new(format!("sim.{}", e.field), e.message))?;
         for (name, c) in [("thick", self.gauges.thick), ("thin", self.gauges.thin)] {
             c.validate().map_err(|(f, m)| ConfigError::new(format!("gauges.{name}.{f}"), m))?;

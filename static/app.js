@@ -23,6 +23,8 @@ const S = {
   evGen: 0,            // bumped by each first-page load: an older page asked before it is dropped
   evOlderBusy: false,  // an older page is on its way
   repToken: 0,         // bumped by each report load: an answer for a period chosen before is dropped
+  shown: null,         // the user and role the page shows ({username, role}), set by startApp
+  whoNote: null,       // {text, until}: the header's word on a login in another tab
   epoch: 0,            // +1 on every disconnect: a confirmation opened before one is void
   statusPromise: null, // the status fetch in flight
   statusNext: null,    // the one queued after it
@@ -188,6 +190,8 @@ function signedOut() {
   if (ended) $("#login-error").textContent = `Your session ended at ${iso(Date.parse(S.me.expires_at)).slice(11, 19)} UTC: log in again.`;
   clearInterval(S.sessionTimer);
   S.me = null;
+  S.shown = null;
+  S.whoNote = null;
   S.snap = null;
   S.events = [];
   if (S.ws) { S.ws.onclose = null; S.ws.close(); S.ws = null; }
@@ -208,23 +212,41 @@ async function renderSession() {
     try {
       const fresh = await fetchMe();
       if (S.me !== me) return; // signed out (or in) meanwhile
-      S.me = fresh;
+      if (follow(fresh)) return;
     } catch (e) {
       if (e.status === 401 && S.me === me) { signedOut(); return; }
     }
   }
   const left = S.me ? S.me.ends_ms - Date.now() : Infinity;
-  el.hidden = !(left <= 15 * 60000);
-  if (!el.hidden) {
+  const note = S.whoNote && S.whoNote.until > Date.now() ? S.whoNote.text : "";
+  el.hidden = !(left <= 15 * 60000) && !note;
+  if (left <= 15 * 60000) {
     el.textContent = left > 0
       ? `session ends in ${Math.max(1, Math.ceil(left / 60000))} min: log out and in again to go on`
       : "session ended: log in again";
+  } else if (note) {
+    el.textContent = note;
   }
 }
 
-/// A login in another tab replaces this tab's session too (the cookie is shared), so its
-/// requests then act as that user. Every 30 s the page asks who it is and follows: header, role
-/// panels, and a word on why in the header.
+/// `fresh` (an answer of `/auth/me`) is who the page's requests now act as. A login in another
+/// tab replaces this tab's session too (the cookie is shared): a user or role other than the one
+/// the page shows is followed (header, role panels) and said in the header for five minutes.
+/// Returns whether the page started afresh for it.
+function follow(fresh) {
+  S.me = fresh;
+  const shown = S.shown;
+  if (!shown || (fresh.username === shown.username && fresh.role === shown.role)) return false;
+  S.whoNote = {
+    text: `now signed in as ${fresh.username} (${fresh.role}): a login in another tab replaced this session`,
+    until: Date.now() + 5 * 60000,
+  };
+  startApp();
+  return true;
+}
+
+/// Every 30 s the page asks who it is, so a login in another tab is followed ([`follow`]) even
+/// when no session warning shows.
 async function checkWho() {
   const me = S.me;
   if (!me || !S.connected) return;
@@ -235,12 +257,8 @@ async function checkWho() {
     if (e.status === 401 && S.me === me) signedOut();
     return;
   }
-  if (S.me !== me || (fresh.username === me.username && fresh.role === me.role)) return;
-  S.me = fresh;
-  startApp();
-  const el = $("#session-warn");
-  el.hidden = false;
-  el.textContent = `now signed in as ${fresh.username} (${fresh.role}): a login in another tab replaced this session`;
+  // The page's copy of the session is replaced only for another user (`follow`).
+  if (S.me === me && S.shown && (fresh.username !== S.shown.username || fresh.role !== S.shown.role)) follow(fresh);
 }
 
 $("#logout-btn").addEventListener("click", async () => {
@@ -249,6 +267,7 @@ $("#logout-btn").addEventListener("click", async () => {
 });
 
 function startApp() {
+  S.shown = { username: S.me.username, role: S.me.role };
   $("#login-view").hidden = true;
   $("#app-view").hidden = false;
   $("#who").textContent = `${S.me.username} (${S.me.role})`;
@@ -396,7 +415,9 @@ function connect() {
     clearTimeout(S.reconnectTimer);
     S.reconnectTimer = setTimeout(async () => {
       // After a server restart the session may be gone: back to the login.
-      try { S.me = await fetchMe(); } catch (e) {
+      try {
+        if (follow(await fetchMe())) return; // started afresh (and connected) for another user
+      } catch (e) {
         if (e.status === 401) { signedOut(); return; }
       }
       connect();
@@ -1167,7 +1188,8 @@ $("#trend-csv").addEventListener("click", async (ev) => {
   const [from, to] = u && Number.isFinite(u.scales.x.min) ? [u.scales.x.min * 1000, u.scales.x.max * 1000] : trendRange();
   const tags = TREND_IDS.flatMap((id) => TREND_TAGS[id]).join(",");
   const path = `/api/v1/history.csv?tags=${tags}&from=${encodeURIComponent(iso(from))}&to=${encodeURIComponent(iso(to + 1))}&max_points=800`;
-  const msg = $("#trend-msg");
+  // Its own message: the trends' (a load that failed) stays as it is.
+  const msg = $("#trend-csv-msg");
   msg.textContent = "";
   try {
     const text = await api("GET", path, undefined, 2 * API_TIMEOUT_MS);

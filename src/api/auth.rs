@@ -200,15 +200,22 @@ pub fn verify_password(password: &str, phc: &str) -> bool {
 
 /// Checks a new user name and password.
 pub fn check_new_user(name: &str, password: &str) -> Result<(), ApiError> {
-    check_user_name(name)?;
+    check_user(name, password, false)
+}
+
+/// Checks a user name and password for a create-or-replace; `existing`: the name is an account's
+/// already, which keeps it (even one an older rule allowed, such as `_svc`).
+pub fn check_user(name: &str, password: &str, existing: bool) -> Result<(), ApiError> {
+    check_user_name(name, existing)?;
     check_password(password, "password")
 }
 
-/// A new user's name: 1–64 ASCII letters, digits, `.`, `_` or `-`, beginning with a letter or
+/// A user's name: 1–64 ASCII letters, digits, `.`, `_` or `-`; a new one begins with a letter or
 /// digit (so `.` and `..`, which a browser or proxy folds out of `/users/{name}`, are not names).
-fn check_user_name(name: &str) -> Result<(), ApiError> {
-    let first_ok = name.chars().next().is_some_and(|c| c.is_ascii_alphanumeric());
-    if !first_ok || name.len() > 64 || !name.chars().all(|c| c.is_ascii_alphanumeric() || "._-".contains(c)) {
+fn check_user_name(name: &str, existing: bool) -> Result<(), ApiError> {
+    let first_ok = existing || name.chars().next().is_some_and(|c| c.is_ascii_alphanumeric());
+    let chars_ok = !name.is_empty() && name.chars().all(|c| c.is_ascii_alphanumeric() || "._-".contains(c));
+    if !first_ok || name.len() > 64 || !chars_ok {
         return Err(ApiError::invalid(
             "name",
             "1–64 characters of letters, digits, '.', '_' or '-', beginning with a letter or digit",
@@ -575,7 +582,8 @@ pub async fn add_user(
         );
         return Err(ApiError::invalid("role", "one of viewer, operator, engineer, admin").audited());
     };
-    check_new_user(&name, &password)?;
+    let existing = queries::user(&ctx.db, &name).await.map_err(ApiError::history)?.is_some();
+    check_user(&name, &password, existing)?;
     let hash = tokio::task::spawn_blocking(move || hash_password(&password))
         .await
         .map_err(ApiError::internal)?

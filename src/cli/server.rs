@@ -1,7 +1,7 @@
 //! `filmline serve` and `filmline user add`.
 
 use super::ArgError;
-use crate::api::auth::{Role, check_new_user, hash_password};
+use crate::api::auth::{Role, check_user, hash_password};
 use crate::app::Application;
 use crate::config::{Config, DEFAULT_TOML, apply_env, parse_table};
 use crate::history::{Db, queries};
@@ -193,11 +193,21 @@ pub fn run_user(args: &UserArgs) -> Result<(), ArgError> {
             line.trim_end_matches(['\r', '\n']).to_string()
         }
     };
-    check_new_user(name, &password).map_err(|e| ArgError::new(e.field.as_deref().unwrap_or("name"), e.message))?;
-    let hash = hash_password(&password).map_err(|e| ArgError::new("password", e))?;
     runtime()?.block_on(async {
         let db =
             Db::open(std::path::Path::new(&cfg.server.db)).await.map_err(|e| ArgError::new("--db", e.to_string()))?;
+        // An existing account keeps its name, even one an older rule allowed.
+        let existing = queries::user(&db, name).await.map_err(|e| ArgError::new("--db", e.to_string()))?.is_some();
+        let checked = check_user(name, &password, existing)
+            .map_err(|e| ArgError::new(e.field.as_deref().unwrap_or("name"), e.message))
+            .and_then(|()| hash_password(&password).map_err(|e| ArgError::new("password", e)));
+        let hash = match checked {
+            Ok(h) => h,
+            Err(e) => {
+                db.close().await;
+                return Err(e);
+            }
+        };
         let saved = queries::put_user(&db, name, r.as_str(), &hash, crate::api::now_ms())
             .await
             .map_err(|e| ArgError::new("--db", e.to_string()))?;

@@ -1106,9 +1106,9 @@ impl Cascade {
         let mut gpc = lp.gpc.clone();
         gpc.update_coefficients(ident.good_a(), ident.good_b()).map_err(unusable)?;
         let pi = match algorithm {
-            Algorithm::Pi => {
-                Some(fopdt(gpc.model(), lp.period_s).and_then(|m| simc(&m, lp.cfg.pi_tau_c_s)).map_err(unusable)?)
-            }
+            // The FOPDT fit is of the model; SIMC's own refusals are of the configuration
+            // (`pi_tau_c_s`) and keep their field.
+            Algorithm::Pi => Some(simc(&fopdt(gpc.model(), lp.period_s).map_err(unusable)?, lp.cfg.pi_tau_c_s)?),
             Algorithm::Gpc => None,
         };
         if let Some(t) = pi {

@@ -63,6 +63,16 @@ pub struct Tick {
     pub drive_lost: bool,
 }
 
+/// Why the loops are shed for the drive, said as the drive alarm says it: silent now, silent
+/// since the last tick and back, or not ready.
+fn shed_reason(drive: Option<DriveStatus>, ready: bool) -> &'static str {
+    match drive {
+        Some(d) if d.silent => "cast-drum drive silent",
+        _ if ready => "cast-drum drive was silent",
+        _ => "cast-drum drive not ready",
+    }
+}
+
 /// The runtime's synchronous core: conditions measurements and steps the controller.
 #[derive(Debug, Clone)]
 pub struct Station {
@@ -223,12 +233,7 @@ impl Station {
                 // The report still holds the last step's events: only the shed's are new.
                 let before = c.report().events.len();
                 if (!ready || lost) && (c.modes().inner != Mode::Man || c.modes().outer != Mode::Man) {
-                    // Said as the drive alarm says it: silent now, silent and back, not ready.
-                    c.shed(match drive {
-                        Some(d) if d.silent => "cast-drum drive silent",
-                        _ if ready => "cast-drum drive was silent",
-                        _ => "cast-drum drive not ready",
-                    });
+                    c.shed(shed_reason(drive, ready));
                     shed.extend_from_slice(&c.report().events[before..]);
                 } else if faulted(thick) && (c.modes().inner != Mode::Man || c.modes().outer != Mode::Man) {
                     c.shed("gauge 1 faulted");
@@ -268,7 +273,7 @@ impl Station {
                             loop_id: crate::control::modes::LoopId::Inner,
                             from,
                             to: Mode::Man,
-                            reason: "cast-drum drive not ready",
+                            reason: shed_reason(drive, ready),
                         });
                     }
                 }

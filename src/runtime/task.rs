@@ -542,12 +542,12 @@ fn limits_envelope(cfg: &Config, id: LoopId) -> (f64, f64, f64) {
 /// the state was saved wins); each one changed so is said in `notes`.
 pub fn build_cascade(
     cfg: &Config,
-    state: Option<&mut PersistedState>,
+    state: Option<&PersistedState>,
     speed: f64,
     notes: &mut Vec<String>,
 ) -> Result<Cascade, String> {
     let mut cc = cfg.cascade.clone();
-    if let Some(s) = state.as_deref() {
+    if let Some(s) = state {
         cc.algorithm = s.algorithm;
         for (name, lc, ps) in [("outer", &mut cc.outer, &s.outer), ("inner", &mut cc.inner, &s.inner)] {
             lc.model = ps.model.clone();
@@ -576,16 +576,15 @@ pub fn build_cascade(
     }
     let mut c = Cascade::new(cc, speed).map_err(|e| e.to_string())?;
     if let Some(s) = state {
-        for (k, id) in [LoopId::Outer, LoopId::Inner].into_iter().enumerate() {
-            let ps = if id == LoopId::Outer { &s.outer } else { &s.inner };
-            // An estimate that no longer fits the configuration is dropped, not fatal: said,
-            // and its model times go with it (they describe a model no longer in use).
+        for (id, ps) in [(LoopId::Outer, &s.outer), (LoopId::Inner, &s.inner)] {
+            // An estimate that no longer fits the configuration is dropped, not fatal, and
+            // said. The model in use is the saved one all the same (above): only the
+            // identifier starts again from it, with a fresh covariance.
             if let Err(e) = c.restore_identifier(id, &ps.theta, &ps.p) {
                 notes.push(format!(
-                    "{id} model estimate saved at the last stop not restored ({e}): the configured model is used"
+                    "{id} identifier's saved estimate not restored ({e}): identification starts again from the \
+                     saved model, with a fresh covariance"
                 ));
-                s.identified_ms[k] = None;
-                s.loaded_ms[k] = None;
             }
         }
         // A drum speed an operator set in MAN is still the target (the drum ramps on to it from
@@ -649,6 +648,8 @@ struct Task {
     foreign_seen: u64,
     /// `Health::dropped` at the last tick: a growth raises the history alarm.
     history_lost_seen: u64,
+    /// Ticks the history alarm still holds for the last loss.
+    history_loss_hold: u32,
     /// Identification of `[outer, inner]` when the cascade switched to PI (which froze it).
     ident_before_pi: Option<[bool; 2]>,
     /// After an experiment: its amplitude, still allowed by the deviation alarms until the loop
@@ -666,6 +667,20 @@ const PERF_INNER: (usize, usize, usize) = (240, 120, 10);
 /// Outer-loop benchmark window: the last 2 h of outer samples, published after 1 h.
 const PERF_OUTER: (usize, usize, usize) = (60, 30, 5);
 
+/// Ticks the history alarm holds after the last lost record (a minute at the scan period).
+const HISTORY_LOSS_HOLD_TICKS: u32 = 4;
+
+/// How long loop `id` of `c` takes to follow a step back to its base (ms of line time): its
+/// dead time and horizon.
+fn settle_ms(c: &Cascade, id: LoopId) -> i64 {
+    let period_s = match id {
+        LoopId::Inner => c.inner_period_s(),
+        LoopId::Outer => c.inner_period_s() * c.samples_per_outer() as f64,
+    };
+    let settle_samples = (c.gpc(id).model().delay() + c.loop_config(id).tuning.n2) as f64;
+    (settle_samples * period_s * 1000.0) as i64
+}
+
 /// Spawns the control task. `resume` carries the persisted state's modes and setpoint ramps to
 /// re-establish, its alarms, shelves and the grade in force.
 #[allow(clippy::too_many_arguments)]
@@ -682,6 +697,7 @@ pub fn spawn(
     let (cmd_tx, cmd_rx) = mpsc::channel(64);
     let profiles: Arc<Mutex<[Option<Arc<Profile>>; 2]>> = Arc::new(Mutex::new([None, None]));
     let (live, _) = broadcast::channel(1024);
+    let settle_max_ms = settle_ms(&cascade, LoopId::Outer).max(settle_ms(&cascade, LoopId::Inner));
     let station = Station::new(Controller::Cascade(Box::new(cascade)), cfg.gauges.thick, cfg.gauges.thin)
         .with_read_back(line.speed_read_back());
     let timing =
@@ -723,8 +739,11 @@ pub fn spawn(
         excitation: None,
         foreign_seen: 0,
         history_lost_seen: 0,
+        history_loss_hold: 0,
         ident_before_pi: resume.and_then(|s| s.identification_before_pi),
-        settling: resume.and_then(|s| s.settling),
+        // An allowance saved mid-experiment runs to the experiment's planned end; after a
+        // restart nothing excites the loop any more, so it lasts at most the settling from now.
+        settling: resume.and_then(|s| s.settling).map(|(a, until)| (a, until.min(settings.start_ms + settle_max_ms))),
         last_ramp: [None; 2],
         grade: resume.and_then(|s| s.grade.clone()),
         state_dirty: false,
@@ -1279,8 +1298,11 @@ impl Task {
         let thin_active = self.thin_dev.update(dev(tick.thin.value(), thin_ref));
         let thick_active = self.thick_dev.update(dev(tick.thick.value(), thick_ref));
         // Only formatted when an alarm is raised.
-        let limit = || {
-            if widen > 0.0 { format!("{} % (an excitation of ±{widen} % runs)", 1.0 + widen) } else { "1 %".into() }
+        let running = self.excitation.is_some();
+        let limit = || match (widen > 0.0, running) {
+            (true, true) => format!("{} % (an excitation of ±{widen} % runs)", 1.0 + widen),
+            (true, false) => format!("{} % (settling after an excitation of ±{widen} %)", 1.0 + widen),
+            (false, _) => "1 %".into(),
         };
         let mut changes = Vec::new();
         let (thin_pv, thick_pv) = (tick.thin.value(), tick.thick.value());
@@ -1390,20 +1412,28 @@ impl Task {
         // A minute of real time behind (line time runs `speedup` times faster).
         let behind = failing || lag_ms as f64 > 60_000.0 * self.settings.speedup.max(1.0);
         // Records lost since the last tick (a full channel to the writer, an overflowing
-        // buffer): raised then, even with the writer keeping up again, so no loss goes unseen
-        // (the alarm stays until acknowledged).
+        // buffer, a duplicate sample): raised then, even with the writer keeping up again, so no
+        // loss goes unseen (the alarm stays until acknowledged), and held for a few ticks after
+        // the last, so intermittent losses do not raise and clear it every tick.
         let dropped = self.health.dropped.load(Ordering::Relaxed);
-        let losing = dropped > self.history_lost_seen;
+        if dropped > self.history_lost_seen {
+            self.history_loss_hold = HISTORY_LOSS_HOLD_TICKS;
+        } else {
+            self.history_loss_hold = self.history_loss_hold.saturating_sub(1);
+        }
         self.history_lost_seen = dropped;
+        let losing = self.history_loss_hold > 0;
         changes.push(self.alarms.set(
             "history",
             behind || losing,
             || {
+                let err = self.health.last_error.lock().map(|s| s.clone()).unwrap_or_default();
                 if behind {
-                    let err = self.health.last_error.lock().map(|s| s.clone()).unwrap_or_default();
                     format!("history writer behind or failing ({err}); buffering, {dropped} records lost so far")
+                } else if err.is_empty() {
+                    format!("history records lost ({dropped} so far)")
                 } else {
-                    format!("history records lost: the writer could not take them in time ({dropped} so far)")
+                    format!("history records lost ({dropped} so far; the writer's last error: {err})")
                 }
             },
             t,
@@ -2164,9 +2194,7 @@ impl Task {
     /// How long a loop takes to follow an experiment's last step back to its base (ms of line
     /// time): its dead time and horizon.
     fn settle_ms(&self, id: LoopId) -> i64 {
-        let c = self.cascade();
-        let settle_samples = (c.gpc(id).model().delay() + c.loop_config(id).tuning.n2) as f64;
-        (settle_samples * self.loop_period_s(id) * 1000.0) as i64
+        settle_ms(self.cascade(), id)
     }
 
     /// A loop's sample time (s).

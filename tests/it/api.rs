@@ -1760,6 +1760,25 @@ async fn records_lost_to_a_full_history_channel_raise_the_history_alarm() {
     let (tick, message) = raised.expect("records were lost and no history alarm was raised");
     assert!(message.starts_with("history records lost"), "{message}");
     assert_eq!(hist_rx.len(), 4, "the channel was full at tick {tick}");
+    // The channel read again: no more losses. The alarm holds for a few ticks after the last
+    // (no raise and clear each tick when losses come and go), then clears, unacknowledged.
+    let mut hist_rx = hist_rx;
+    let drain = tokio::spawn(async move { while hist_rx.recv().await.is_some() {} });
+    let state = |s: &filmline::runtime::task::Snapshot| s.alarms.iter().find(|a| a.id == "history").map(|a| a.state);
+    let mut active_ticks = 0;
+    for _ in 0..10 {
+        tokio::time::sleep(Duration::from_secs(15)).await;
+        snap.changed().await.unwrap();
+        match state(&snap.borrow()) {
+            Some(filmline::runtime::alarms::AlarmState::ActiveUnacked) => active_ticks += 1,
+            other => {
+                assert_eq!(other, Some(filmline::runtime::alarms::AlarmState::ClearedUnacked));
+                break;
+            }
+        }
+    }
+    assert!((3..=5).contains(&active_ticks), "held {active_ticks} ticks after the last loss");
+    drain.abort();
 }
 
 /// The control task alone on paused time: one tick per period; after a stall the missed ticks
@@ -1944,7 +1963,7 @@ async fn a_resume_waits_for_the_measurements_forty_scans_not_for_ever() {
             saved = Some(json);
         }
     }
-    let mut state: PersistedState = serde_json::from_str(&saved.expect("a saved state")).unwrap();
+    let state: PersistedState = serde_json::from_str(&saved.expect("a saved state")).unwrap();
     assert_eq!(state.modes.inner, Mode::Auto);
     // Restarted with gauge 1 off the sheet.
     let cfg = Config::shipped().unwrap();
@@ -1952,7 +1971,7 @@ async fn a_resume_waits_for_the_measurements_forty_scans_not_for_ever() {
     let mut d = line.disturbances().clone();
     d.thick_gauge = filmline::plant::disturbance::GaugeFault::OffSheet;
     line.set_disturbances(d).unwrap();
-    let cascade = build_cascade(&cfg, Some(&mut state), 30.0, &mut Vec::new()).unwrap();
+    let cascade = build_cascade(&cfg, Some(&state), 30.0, &mut Vec::new()).unwrap();
     let (hist_tx, mut hist_rx) = tokio::sync::mpsc::channel(1_000_000);
     let (_stop2, stop_rx) = tokio::sync::watch::channel(false);
     let health = std::sync::Arc::new(filmline::history::Health::default());
@@ -3214,13 +3233,58 @@ async fn the_alarm_allowance_after_an_experiment_is_saved_with_the_state() {
     assert_eq!(state["settling"][0], 1.5, "{}", state["settling"]);
     let until = state["settling"][1].as_i64().unwrap();
     assert!(until > stopped && until <= stopped + (3 + 4 + 1) * 15_000, "{until} vs {stopped}");
+    // A crash mid-experiment: the restart finds the state saved while it ran. Nothing excites
+    // the loop after it, so the allowance lasts the settling from the restart, not to the
+    // experiment's planned end half an hour on.
+    let mut c = sqlx::SqliteConnection::connect_with(
+        &sqlx::sqlite::SqliteConnectOptions::new().filename(dir.join("filmline.db")),
+    )
+    .await
+    .unwrap();
+    sqlx::query("UPDATE control_state SET json = ?1").bind(running.to_string()).execute(&mut c).await.unwrap();
+    c.close().await.unwrap();
+    let t = spawn_app_with(test_config(&dir, 20.0), dir.clone()).await;
+    let restarted = t.status().await["t_ms"].as_i64().unwrap();
+    let dir = t.stop().await;
+    let mut c = sqlx::SqliteConnection::connect_with(
+        &sqlx::sqlite::SqliteConnectOptions::new().filename(dir.join("filmline.db")),
+    )
+    .await
+    .unwrap();
+    let json: String = sqlx::query_scalar("SELECT json FROM control_state").fetch_one(&mut c).await.unwrap();
+    c.close().await.unwrap();
+    let after: Value = serde_json::from_str(&json).unwrap();
+    let until = after["settling"][1].as_i64().unwrap();
+    assert!(until > restarted && until < ends, "{until}: restarted {restarted}, the experiment's planned end {ends}");
+}
+
+/// An account whose name an older rule allowed (`_svc`: no letter or digit first) can still be
+/// replaced (a new password, another role); a new name must begin with a letter or digit.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_account_keeps_a_name_an_older_rule_allowed() {
+    use reqwest::Method as M;
+    let dir = temp_dir("old-name");
+    let t = spawn_app_with(test_config(&dir, 100.0), dir.clone()).await;
+    let dir = t.stop().await;
+    let db = filmline::history::Db::open(&dir.join("filmline.db")).await.unwrap();
+    assert!(filmline::history::queries::put_user(&db, "_svc", "viewer", "not-a-hash", 1).await.unwrap());
+    db.close().await;
+    let t = spawn_app_with(test_config(&dir, 100.0), dir.clone()).await;
+    let body = |name: &str| json!({"name": name, "role": "operator", "password": "svc-password-12"});
+    let (s, v) = t.call(&t.token, M::POST, "/api/v1/users", Some(body("_svc"))).await;
+    assert!(s.is_success(), "{s} {v}");
+    let svc = t.login("_svc", "svc-password-12").await;
+    assert_eq!(t.call(&svc, M::GET, "/api/v1/auth/me", None).await.1["role"], "operator");
+    let (s, v) = t.call(&t.token, M::POST, "/api/v1/users", Some(body("_svc2"))).await;
+    assert_error(s, &v, StatusCode::BAD_REQUEST, "name");
+    t.stop().await;
 }
 
 /// A saved estimate that cannot be restored (here its covariance spoilt) is dropped at the
-/// restart, said in the event log, and its loop no longer counts as identified: the model in
-/// use is the configuration's, not the one the saved model time describes.
+/// restart and said in the event log. The model in use is still the saved one (only the
+/// identifier starts again from it), so the loop still counts as identified.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_saved_estimate_that_cannot_be_restored_is_said_and_no_longer_counts_as_identified() {
+async fn a_saved_estimate_that_cannot_be_restored_is_said() {
     use sqlx::Connection;
     let dir = temp_dir("bad-estimate");
     let t = spawn_app_with(test_config(&dir, 1000.0), dir.clone()).await;
@@ -3237,13 +3301,12 @@ async fn a_saved_estimate_that_cannot_be_restored_is_said_and_no_longer_counts_a
     let t = spawn_app_with(test_config(&dir, 1000.0), dir.clone()).await;
     let e = t
         .event_where("system", |e| {
-            e["message"]
-                .as_str()
-                .is_some_and(|m| m.starts_with("inner model estimate saved at the last stop not restored"))
+            e["message"].as_str().is_some_and(|m| m.starts_with("inner identifier's saved estimate not restored"))
         })
         .await;
-    assert!(e["message"].as_str().unwrap().contains("covariance"), "{e}");
-    assert_eq!(t.status().await["commissioning"]["inner_identified"], json!(false));
+    assert!(e["message"].as_str().unwrap().contains("diagonal must be positive"), "{e}");
+    let st = t.status().await;
+    assert_eq!(st["commissioning"]["inner_identified"], json!(true), "{}", st["commissioning"]);
     t.stop().await;
 }
 

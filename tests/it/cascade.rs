@@ -335,14 +335,16 @@ fn a_measured_speed_follows_within_its_band_and_a_stuck_drive_is_saturated() {
     line.read_back_offset = 0.0;
     line.speed_max = line.speed();
     line.thick_disturbance_pct = 3.0; // a thicker sheet: the drum should go faster, and cannot
-    let mut saturated = false;
-    for _ in 0..16 {
+    let mut saturated_at = None;
+    for k in 0..16 {
         line.step(&mut c);
-        let off = c.report().speed_cmd - line.speed();
-        saturated |= c.report().inner.saturated == Saturation::High;
-        assert!(saturated || off <= band + 0.6, "not saturated {off} m/min above the measured speed");
+        if c.report().inner.saturated == Saturation::High {
+            saturated_at = Some(k);
+            break;
+        }
     }
-    assert!(saturated, "a drive stuck at its limit was never saturated");
+    // (At the next sample: the first move the drive cannot make is more than the band.)
+    assert!(saturated_at.is_some_and(|k| k <= 2), "a drive stuck at its limit saturated at {saturated_at:?}");
 }
 
 #[test]

@@ -379,7 +379,7 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     )
     .await;
     b.click("#trend-csv").await;
-    b.wait("document.querySelector('#trend-msg').textContent === 'the CSV could not be had: the historian is busy; try again'", 10).await;
+    b.wait("document.querySelector('#trend-csv-msg').textContent === 'the CSV could not be had: the historian is busy; try again'", 10).await;
     b.eval("window.restoreFetch()").await;
     // An outage (nothing logged for 10 min) is a gap in every line, not a line across it; a
     // value one tag lacks is a gap in that one only; no gap is made of a regular spacing.
@@ -634,23 +634,19 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     let mut unique = ids.clone();
     unique.dedup();
     assert_eq!((ids.len(), unique.len()), (6, 6), "{ids:?}");
-    // Kinds chosen in quick succession: the answer for the one chosen first (notes, held here)
-    // comes last and does not replace the list of the one chosen after it (every kind).
-    b.eval(
-        "(() => { window.filmline.evPage = 300; const real = window.fetch; let held = true; \
-           window.fetch = (url, o) => { \
-             if (held && String(url).includes('/api/v1/events') && String(url).includes('kind=note')) { held = false; \
-               return new Promise((r) => setTimeout(r, 1500)).then(() => real(url, o)); } \
-             return real(url, o); }; \
+    // Kinds chosen in quick succession: the answer for the one chosen first (notes, held until
+    // the other is shown) comes last and does not replace the list of the one chosen after it.
+    let many_kinds = "new Set(window.filmline.events.map((e) => e.kind)).size > 1";
+    b.eval(&format!(
+        "(() => {{ window.filmline.evPage = 300; window.heldDone = false; {HOLD} \
+           holdFirst('kind=note&since', () => {many_kinds}); \
            const s = document.querySelector('#ev-kind'); \
            s.value = 'note'; s.dispatchEvent(new Event('change')); \
-           s.value = ''; s.dispatchEvent(new Event('change')); \
-           setTimeout(() => { window.fetch = real; }, 3000); })()",
-    )
+           s.value = ''; s.dispatchEvent(new Event('change')); }})()"
+    ))
     .await;
-    tokio::time::sleep(Duration::from_millis(2500)).await;
-    let kinds = b.eval("[...new Set(window.filmline.events.map((e) => e.kind))].length").await;
-    assert!(kinds.as_u64().unwrap() > 1, "the list of every kind was replaced by the notes: {kinds}");
+    b.wait("window.heldDone", 20).await;
+    assert_eq!(b.eval(many_kinds).await, json!(true), "the list of every kind was replaced by the notes");
 
     // The production report, as a viewer: the historian's KPIs of the last shift.
     b.click(".tab[data-tab=report]").await;
@@ -664,23 +660,18 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.wait("document.querySelector('#rep-grades tbody').textContent.startsWith('PET 85.2')", 10).await;
     b.screenshot("report").await;
     // Periods chosen in quick succession: the answer for the one chosen first comes last (held
-    // here), and does not replace the one chosen after it.
-    b.eval(
-        "(() => { const real = window.fetch; let held = true; \
-           window.fetch = (url, o) => { \
-             if (held && String(url).includes('/api/v1/report')) { held = false; \
-               return new Promise((r) => setTimeout(r, 1500)).then(() => real(url, o)); } \
-             return real(url, o); }; \
+    // until the other is shown), and does not replace it.
+    let span_h = "(Date.parse(window.filmline.report.to) - Date.parse(window.filmline.report.from)) / 3.6e6";
+    b.eval(&format!(
+        "(() => {{ window.heldDone = false; {HOLD} \
+           holdFirst('/api/v1/report', () => window.filmline.report && {span_h} === 8); \
            const s = document.querySelector('#rep-period'); \
            s.value = '604800'; s.dispatchEvent(new Event('change')); \
-           s.value = '28800'; s.dispatchEvent(new Event('change')); \
-           setTimeout(() => { window.fetch = real; }, 3000); })()",
-    )
+           s.value = '28800'; s.dispatchEvent(new Event('change')); }})()"
+    ))
     .await;
-    tokio::time::sleep(Duration::from_millis(2500)).await;
-    let span_h =
-        b.eval("(Date.parse(window.filmline.report.to) - Date.parse(window.filmline.report.from)) / 3.6e6").await;
-    assert_eq!(span_h, json!(8), "the report shown is not the period chosen last");
+    b.wait("window.heldDone", 30).await;
+    assert_eq!(b.eval(span_h).await, json!(8), "the report shown is not the period chosen last");
 
     // A viewer has no Users tab, but changes their own password.
     assert_eq!(b.eval("document.querySelector('.tab[data-tab=users]').hidden").await, json!(true));
@@ -712,7 +703,18 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     assert_eq!(b.eval("document.querySelector('.tab[data-tab=users]').hidden").await, json!(false));
     let said = b.eval("document.querySelector('#session-warn').textContent").await;
     assert_eq!(said, json!("now signed in as admin (admin): a login in another tab replaced this session"));
+    // The word on it goes after five minutes (here the page's copy is moved on).
+    b.eval("window.filmline.whoNote.until = 0; renderSession()").await;
+    b.wait("document.querySelector('#session-warn').hidden", 10).await;
+    // Also in a session's last quarter hour, whose warning asks who it is afresh itself.
+    b.eval("window.filmline.me.ends_ms = Date.now() + 10 * 60000 - 1000; renderSession()").await;
+    b.wait("!document.querySelector('#session-warn').hidden", 10).await;
+    let login = login.replace("username: 'admin'", "username: 'otto'").replace(ADMIN_PW, "otto-password-1");
+    assert_eq!(b.eval(&login).await, json!(200));
     b.eval("renderSession()").await;
+    b.wait("document.querySelector('#who').textContent === 'otto (operator)'", 10).await;
+    assert_eq!(b.eval("document.querySelector('.tab[data-tab=users]').hidden").await, json!(true));
+    b.eval("window.filmline.whoNote.until = 0; renderSession()").await;
     b.wait("document.querySelector('#session-warn').hidden", 10).await;
 
     // A tablet in portrait: nothing wider than the screen.
@@ -766,6 +768,20 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     let _ = b.child.kill().await;
     t.stop().await;
 }
+
+/// Page code for the late-answer checks: `holdFirst(part, released)` holds the first request
+/// whose URL contains `part` until `released()` is true (the newer load has been shown), lets
+/// it through, and sets `window.heldDone` once the page has handled its answer (the body is read
+/// first, so the page's own handling is microtasks, all done before the flag's timer).
+const HOLD: &str = "window.holdFirst = (part, released) => { const real = window.fetch; let held = true; \
+    window.fetch = (url, o) => { \
+      if (!held || !String(url).includes(part)) return real(url, o); \
+      held = false; window.fetch = real; \
+      const gate = new Promise((go) => { const t0 = Date.now(); \
+        const iv = setInterval(() => { if (released() || Date.now() - t0 > 15000) { clearInterval(iv); go(); } }, 50); }); \
+      return gate.then(() => real(url, o)).then((r) => r.text().then((text) => { \
+        setTimeout(() => { window.heldDone = true; }, 0); \
+        return new Response(text, { status: r.status, headers: r.headers }); })); }; };";
 
 fn base_of(t: &crate::api::TestApp) -> String {
     t.base.clone()

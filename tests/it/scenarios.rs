@@ -267,8 +267,11 @@ fn a_broken_configuration_file_names_the_key() {
         DEFAULT_TOML.lines().filter(|l| !l.starts_with("can_speed_band_m_per_min")).collect::<Vec<_>>().join("\n");
     assert_ne!(older, DEFAULT_TOML.trim_end());
     assert_eq!(Config::from_toml(&older).unwrap().server.can_speed_band_m_per_min, 0.1);
-    let text = DEFAULT_TOML.replace("can_speed_band_m_per_min = 0.1", "can_speed_band_m_per_min = 0.0");
-    assert_eq!(Config::from_toml(&text).unwrap_err().key, "server.can_speed_band_m_per_min");
+    for band in ["0.0", "0.6"] {
+        let text =
+            DEFAULT_TOML.replace("can_speed_band_m_per_min = 0.1", &format!("can_speed_band_m_per_min = {band}"));
+        assert_eq!(Config::from_toml(&text).unwrap_err().key, "server.can_speed_band_m_per_min", "{band}");
+    }
     // Each retention key is named for its own fault.
     let text = DEFAULT_TOML.replace("retention_raw_days = 30.0", "retention_raw_days = 0.0");
     assert_eq!(Config::from_toml(&text).unwrap_err().key, "history.retention_raw_days");
