@@ -181,13 +181,48 @@ fn run_one(
     Ok(out)
 }
 
+/// An output file written whole or not at all. `<path>.part` is created before the run, so a
+/// path that cannot be written is refused before a long run rather than after it; it is filled,
+/// then renamed over `path`. On any error (or if the run fails) it is removed, and a file
+/// already at `path` is left as it was, never truncated.
+struct Output {
+    path: PathBuf,
+    part: PathBuf,
+    flag: &'static str,
+}
+
+impl Output {
+    fn prepare(path: &Path, flag: &'static str) -> Result<Self, ArgError> {
+        let mut part = path.as_os_str().to_owned();
+        part.push(".part");
+        let part = PathBuf::from(part);
+        std::fs::File::create(&part).map_err(|e| ArgError::new(flag, format!("{}: {e}", path.display())))?;
+        Ok(Self { path: path.to_path_buf(), part, flag })
+    }
+
+    /// Writes the file with `write` (given the path to write to), then puts it in place.
+    fn finish(self, write: impl FnOnce(&Path) -> Result<(), String>) -> Result<(), ArgError> {
+        write(&self.part)
+            .and_then(|()| std::fs::rename(&self.part, &self.path).map_err(|e| e.to_string()))
+            .map_err(|e| ArgError::new(self.flag, format!("{}: {e}", self.path.display())))
+    }
+}
+
+impl Drop for Output {
+    fn drop(&mut self) {
+        // Gone already once it was put in place.
+        let _ = std::fs::remove_file(&self.part);
+    }
+}
+
 /// Runs `filmline simulate`.
 pub fn run_simulate(args: &SimulateArgs) -> Result<(), ArgError> {
     let base = base_config(args.config.as_deref())?;
     let s = load_scenario(&args.scenario, &base, args.seed)?;
+    let csv = args.out.as_deref().map(|p| Output::prepare(p, "--out")).transpose()?;
     let out = run_one(&s, args.controller.into(), args.duration, args.out.is_some())?;
-    if let Some(path) = &args.out {
-        write_csv(path, &out.rows).map_err(|e| ArgError::new("--out", format!("{}: {e}", path.display())))?;
+    if let Some(csv) = csv {
+        csv.finish(|p| write_csv(p, &out.rows))?;
     }
     let mut stdout = std::io::stdout().lock();
     let res = if args.json {
@@ -256,23 +291,25 @@ pub fn run_compare(args: &CompareArgs) -> Result<(), ArgError> {
         return Err(ArgError::new("--scenario", "required unless --all is given"));
     };
     let s = load_scenario(path, &base, args.seed)?;
+    let plot = args.plot.as_deref().map(|p| Output::prepare(p, "--plot")).transpose()?;
     let mut outs = Vec::new();
     for kind in ControllerKind::ALL {
         outs.push(run_one(&s, kind, args.duration, args.plot.is_some())?);
     }
-    if let Some(p) = &args.plot {
-        let series: Vec<(&str, &[Row])> =
-            outs.iter().map(|o| (o.report.controller.label(), o.rows.as_slice())).collect();
-        runner::plot::draw(p, &s.name, &series)
-            .map_err(|e| ArgError::new("--plot", format!("{}: {e}", p.display())))?;
-    }
+    // The table first: a plot that fails does not take the runs' figures with it.
     let reports: Vec<&RunReport> = outs.iter().map(|o| &o.report).collect();
     let res = if args.json {
         writeln!(stdout, "{}", serde_json::to_string(&reports).unwrap_or_default())
     } else {
         write_side_by_side(&mut stdout, &s.name, &reports)
     };
-    res.map_err(|e| ArgError::new("stdout", e.to_string()))
+    res.map_err(|e| ArgError::new("stdout", e.to_string()))?;
+    if let Some(plot) = plot {
+        let series: Vec<(&str, &[Row])> =
+            outs.iter().map(|o| (o.report.controller.label(), o.rows.as_slice())).collect();
+        plot.finish(|p| runner::plot::draw(p, &s.name, &series))?;
+    }
+    Ok(())
 }
 
 /// The `*.toml` files of a directory, sorted.
@@ -541,4 +578,41 @@ pub fn write_summary(w: &mut impl Write, all: &[(String, Vec<RunReport>)]) -> st
         )?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Output;
+
+    /// A file already at the path is replaced only by a whole new one: a run that fails (the
+    /// output dropped unfinished) or a write that fails leaves it as it was, and no `.part`.
+    #[test]
+    fn an_output_is_written_whole_or_not_at_all() {
+        let dir = std::env::temp_dir().join(format!("filmline-output-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("run.csv");
+        let part = dir.join("run.csv.part");
+        std::fs::write(&path, "keep").unwrap();
+        drop(Output::prepare(&path, "--out").unwrap());
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), "keep", "a failed run");
+        assert!(!part.exists());
+        let failed = Output::prepare(&path, "--out").unwrap().finish(|p| {
+            std::fs::write(p, "half").unwrap();
+            Err("disk full".into())
+        });
+        let e = failed.unwrap_err();
+        assert!(e.to_string().contains("--out") && e.to_string().contains("disk full"), "{e}");
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), "keep", "a failed write");
+        assert!(!part.exists());
+        Output::prepare(&path, "--out")
+            .unwrap()
+            .finish(|p| std::fs::write(p, "new").map_err(|e| e.to_string()))
+            .unwrap();
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), "new");
+        assert!(!part.exists());
+        // A directory that is not there: refused at once, naming the flag.
+        let e = Output::prepare(&dir.join("missing/run.csv"), "--out").err().unwrap();
+        assert!(e.to_string().contains("--out"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

@@ -242,6 +242,9 @@ pub fn run_line_sim(args: &LineSimArgs) -> Result<(), ArgError> {
     if !(args.speedup >= 0.01 && args.speedup <= 10_000.0) {
         return Err(ArgError::new("--speedup", "must be within [0.01, 10000]"));
     }
+    if !(50..=60_000).contains(&args.watchdog_ms) {
+        return Err(ArgError::new("--watchdog-ms", "must be within [50, 60000]"));
+    }
     let nodes = crate::plant::can_node::Nodes::parse(&args.nodes).map_err(|e| ArgError::new("--nodes", e))?;
     let (sim_cfg, noise) = match &args.scenario {
         Some(p) => {
@@ -258,7 +261,7 @@ pub fn run_line_sim(args: &LineSimArgs) -> Result<(), ArgError> {
         let port = crate::can::bus::open(&args.can).await.map_err(|e| ArgError::new("--can", e.to_string()))?;
         println!("filmline line-sim: {} on {} at speed-up {}", args.nodes, args.can, args.speedup);
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-        let watchdog = std::time::Duration::from_millis(args.watchdog_ms.clamp(50, 60_000));
+        let watchdog = std::time::Duration::from_millis(args.watchdog_ms);
         let mut node =
             tokio::spawn(crate::plant::can_node::run_nodes(sim, port, nodes, args.speedup, watchdog, stop_rx));
         tokio::select! {

@@ -219,6 +219,7 @@ fn simulate_prints_the_documented_json_and_writes_the_csv() {
     assert_eq!(v["sim_s"].as_f64().unwrap(), 7200.0);
     assert!(v["wall_s"].as_f64().unwrap() > 0.0);
     assert_eq!(v["controller"], "cgpc");
+    assert!(!dir.join("run.csv.part").exists(), "written in place, the part file gone");
     let text = std::fs::read_to_string(&csv).unwrap();
     let mut lines = text.lines();
     let header = lines.next().unwrap();
@@ -364,6 +365,7 @@ fn compare_prints_all_three_controllers_and_draws_the_plot() {
     for col in ["CGPC", "PI cascade", "single GPC", "thin within ±1 %", "thin IAE"] {
         assert!(text.contains(col), "{col} missing:\n{text}");
     }
+    assert!(!dir.join("trend.svg.part").exists());
     let svg = std::fs::read_to_string(&svg).unwrap();
     assert!(svg.starts_with("<svg") && (svg.contains("<polyline") || svg.contains("<path")), "not a plot");
     assert!(svg.contains("PI cascade"));
@@ -429,6 +431,18 @@ fn tempdir() -> std::path::PathBuf {
         std::env::temp_dir().join(format!("filmline-cli-{}-{}", std::process::id(), N.fetch_add(1, Ordering::Relaxed)));
     std::fs::create_dir_all(&d).unwrap();
     d
+}
+
+/// `line-sim` refuses a watchdog time it would not run with (it was clamped without a word),
+/// before it touches the bus.
+#[test]
+fn line_sim_refuses_a_watchdog_out_of_range_naming_the_flag() {
+    for ms in ["0", "600000"] {
+        let out = filmline(&["line-sim", "--can", "socketcand://127.0.0.1:1/x", "--watchdog-ms", ms]);
+        assert_eq!(out.status.code(), Some(2), "{ms}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("--watchdog-ms") && err.contains("[50, 60000]"), "{ms}: {err}");
+    }
 }
 
 /// `filmline serve` as a process: an invalid setting stops start-up naming the key; after
