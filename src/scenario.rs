@@ -268,9 +268,10 @@ pub enum Action {
     ThroughputWalk {
         /// σ of the change over an hour (%); 0 switches it off.
         pct_per_sqrt_h: f64,
-        /// Mean reversion (s).
+        /// Mean reversion (s; 0: a pure random walk); left out, the one in force stays
+        /// (`[noise] throughput_walk_tau_s`, or an earlier event's).
         #[serde(default)]
-        tau_s: f64,
+        tau_s: Option<f64>,
     },
     /// Sets extruder surging.
     Surging {
@@ -740,7 +741,7 @@ fn validate_action(a: &Action, cfg: &Config) -> Result<(), (&'static str, String
         }
         Action::ThroughputWalk { pct_per_sqrt_h, tau_s } => probe(Disturbances {
             throughput_walk_pct_per_sqrt_h: pct_per_sqrt_h,
-            throughput_walk_tau_s: tau_s,
+            throughput_walk_tau_s: tau_s.unwrap_or(0.0),
             ..Default::default()
         })
         .map_err(|(f, m)| (if f == "throughput_walk_tau_s" { "tau_s" } else { "pct_per_sqrt_h" }, m)),
@@ -762,6 +763,32 @@ fn validate_action(a: &Action, cfg: &Config) -> Result<(), (&'static str, String
             probe(Disturbances { drive: fault, ..Default::default() }).map_err(|(f, m)| {
                 (if f.ends_with("max_m_per_min") { "fault.max_m_per_min" } else { "fault.m_per_min_per_s" }, m)
             })?;
+            // A limit the drive never reaches, or one the simulator would raise to its minimum
+            // speed, is not the saturation the scenario claims to test.
+            let sim = &cfg.sim;
+            match fault {
+                DriveFault::SpeedLimit { max_m_per_min }
+                    if !(max_m_per_min > sim.speed_min_m_per_min && max_m_per_min < sim.speed_max_m_per_min) =>
+                {
+                    return Err((
+                        "fault.max_m_per_min",
+                        format!(
+                            "must lie between the drum's own limits, sim.speed_min_m_per_min ({}) and sim.speed_max_m_per_min ({}), to limit anything",
+                            sim.speed_min_m_per_min, sim.speed_max_m_per_min
+                        ),
+                    ));
+                }
+                DriveFault::RateLimit { m_per_min_per_s } if m_per_min_per_s >= sim.drive_rate_m_per_min_per_s => {
+                    return Err((
+                        "fault.m_per_min_per_s",
+                        format!(
+                            "must be below the drive's own rate, sim.drive_rate_m_per_min_per_s ({}), to limit anything",
+                            sim.drive_rate_m_per_min_per_s
+                        ),
+                    ));
+                }
+                _ => {}
+            }
             check_duration(duration)
         }
         Action::Setpoint { lp, value, ramp_per_min } => {

@@ -817,7 +817,9 @@ fn apply(
         }
         Action::ThroughputWalk { pct_per_sqrt_h, tau_s } => {
             d.throughput_walk_pct_per_sqrt_h = pct_per_sqrt_h;
-            d.throughput_walk_tau_s = tau_s;
+            if let Some(tau_s) = tau_s {
+                d.throughput_walk_tau_s = tau_s;
+            }
         }
         Action::Surging { amplitude_pct, period_s } => {
             d.surge_amplitude_pct = amplitude_pct;
@@ -881,4 +883,45 @@ fn apply(
         Err(e) => LogEntry::warning(t, "scenario", format!("{} refused: {e}", a.label())),
     });
     (result.is_ok(), result.is_ok() && a.is_disturbance())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A `throughput_walk` event without `tau_s` changes the walk's size only: the mean
+    /// reversion in force (from `[noise]`) stays; `tau_s = 0` is a pure random walk.
+    #[test]
+    fn a_walk_event_without_tau_keeps_the_reversion_in_force() {
+        let cfg = crate::config::Config::shipped().unwrap();
+        let mut sim = SimLine::new(cfg.sim.clone()).unwrap();
+        let mut d = sim.disturbances().clone();
+        (d.throughput_walk_pct_per_sqrt_h, d.throughput_walk_tau_s) = (0.2, 3600.0);
+        sim.set_disturbances(d).unwrap();
+        let cascade =
+            crate::control::cascade::Cascade::new(cfg.cascade.clone(), cfg.sim.speed_initial_m_per_min).unwrap();
+        let mut st = Station::new(Controller::Cascade(Box::new(cascade)), cfg.gauges.thick, cfg.gauges.thin);
+        let (mut clears, mut log) = (Vec::new(), Vec::new());
+        let walk = |sim: &SimLine| {
+            (sim.disturbances().throughput_walk_pct_per_sqrt_h, sim.disturbances().throughput_walk_tau_s)
+        };
+        apply(
+            &Action::ThroughputWalk { pct_per_sqrt_h: 1.0, tau_s: None },
+            &mut sim,
+            &mut st,
+            &mut clears,
+            0.0,
+            &mut log,
+        );
+        assert_eq!(walk(&sim), (1.0, 3600.0));
+        apply(
+            &Action::ThroughputWalk { pct_per_sqrt_h: 1.0, tau_s: Some(0.0) },
+            &mut sim,
+            &mut st,
+            &mut clears,
+            0.0,
+            &mut log,
+        );
+        assert_eq!(walk(&sim), (1.0, 0.0));
+    }
 }

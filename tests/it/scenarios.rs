@@ -175,6 +175,20 @@ fn impossible_values_are_refused_naming_the_key() {
             "[[events]]\nat = \"1h\"\nkind = \"drive_fault\"\nfault = { kind = \"rate_limit\", m_per_min_per_s = 0.0 }\n",
             "events[0].fault.m_per_min_per_s",
         ),
+        // Drive faults that would limit nothing: above the drum's own top speed (60), below its
+        // minimum (10, which the simulator would raise it to), faster than the drive's own rate.
+        (
+            "[[events]]\nat = \"1h\"\nkind = \"drive_fault\"\nfault = { kind = \"speed_limit\", max_m_per_min = 80.0 }\n",
+            "events[0].fault.max_m_per_min",
+        ),
+        (
+            "[[events]]\nat = \"1h\"\nkind = \"drive_fault\"\nfault = { kind = \"speed_limit\", max_m_per_min = 5.0 }\n",
+            "events[0].fault.max_m_per_min",
+        ),
+        (
+            "[[events]]\nat = \"1h\"\nkind = \"drive_fault\"\nfault = { kind = \"rate_limit\", m_per_min_per_s = 5.0 }\n",
+            "events[0].fault.m_per_min_per_s",
+        ),
         ("[[events]]\nat = \"1h\"\nkind = \"surging\"\namplitude_pct = 1.0\nperiod_s = 0.0\n", "events[0].period_s"),
         ("[initial]\nthin_sp_um = 300.0\n", "initial.thin_sp_um"),
         // A thin setpoint inside its own range whose derived thick one is not: the key written.
