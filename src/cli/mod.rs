@@ -343,6 +343,9 @@ pub struct IdentifyOutput {
     pub samples: usize,
     /// Parameter updates made.
     pub updates: u64,
+    /// Gaps in `t` (a step over 1.5 × its median: rows missing) where the fit restarted its
+    /// regressor rather than take the rows either side as consecutive samples.
+    pub breaks: usize,
 }
 
 /// Runs `filmline identify` and prints JSON.
@@ -396,22 +399,68 @@ fn finite_cell(rec: &csv::StringRecord, row: usize, idx: usize, name: &str) -> R
     })
 }
 
-/// Reads the CSV's `u` and `y` columns.
-pub fn read_uy_csv(path: &std::path::Path) -> Result<(Vec<f64>, Vec<f64>), ArgError> {
+/// The columns `identify` reads: `u`, `y`, and `t` if the file has one.
+#[derive(Debug, Clone, PartialEq)]
+pub struct UyColumns {
+    /// Input applied at each row.
+    pub u: Vec<f64>,
+    /// Measurement at each row.
+    pub y: Vec<f64>,
+    /// Each row's time (any unit), strictly increasing.
+    pub t: Option<Vec<f64>>,
+}
+
+/// The CSV's `u` and `y` columns, and its `t` column if it has one (each row's time, in any
+/// unit, strictly increasing: the error names the row).
+pub fn read_uy_csv(path: &std::path::Path) -> Result<UyColumns, ArgError> {
     let mut input = CsvInput::open(path)?;
     let (Ok(iu), Ok(iy)) = (input.column("u", "--csv"), input.column("y", "--csv")) else {
         return Err(ArgError::new("--csv", "header must name columns `u` and `y`"));
     };
-    let (mut u, mut y) = (Vec::new(), Vec::new());
+    let it = input.column("t", "--csv").ok();
+    let (mut u, mut y, mut t) = (Vec::new(), Vec::new(), Vec::new());
     for row in input.rows() {
         let (i, rec) = row?;
         u.push(finite_cell(&rec, i, iu, "u")?);
         y.push(finite_cell(&rec, i, iy, "y")?);
+        if let Some(it) = it {
+            let ti = finite_cell(&rec, i, it, "t")?;
+            if t.last().is_some_and(|&prev| ti <= prev) {
+                return Err(ArgError::new("--csv", format!("row {}: `t` {ti} is not after the row before's", i + 2)));
+            }
+            t.push(ti);
+        }
     }
     if u.len() < 2 {
         return Err(ArgError::new("--csv", "needs at least two data rows"));
     }
-    Ok((u, y))
+    Ok(UyColumns { u, y, t: it.map(|_| t) })
+}
+
+/// The series `identify` fits: row k is `y(k)` and the input before it, `u(k−1)`. Where `t`
+/// jumps by more than 1.5 × its median step (rows missing), a break goes in, so the rows either
+/// side are not taken as consecutive samples; returns the series and the number of breaks.
+fn identify_series(u: &[f64], y: &[f64], t: Option<&[f64]>) -> (Vec<Sample>, usize) {
+    let median = t.map(|t| {
+        let mut steps: Vec<f64> = t.windows(2).map(|w| w[1] - w[0]).collect();
+        steps.sort_by(f64::total_cmp);
+        steps.get(steps.len() / 2).copied().unwrap_or(0.0)
+    });
+    let gap_after = |k: usize| match (t, median) {
+        (Some(t), Some(m)) => t[k + 1] - t[k] > 1.5 * m,
+        _ => false,
+    };
+    let mut series = Vec::with_capacity(u.len());
+    let mut breaks = 0;
+    for k in 0..u.len() {
+        if k > 0 && gap_after(k - 1) {
+            series.push(Sample { y: None, u_applied: f64::NAN });
+            breaks += 1;
+        }
+        let u_applied = if k == 0 || series.last().is_some_and(|s| s.u_applied.is_nan()) { u[k] } else { u[k - 1] };
+        series.push(Sample { y: Some(y[k]), u_applied });
+    }
+    (series, breaks)
 }
 
 /// The `identify` computation from CLI arguments.
@@ -441,10 +490,8 @@ pub fn identify_output(args: &IdentifyArgs) -> Result<IdentifyOutput, ArgError> 
     // The settings before the file: a bad flag is named even when the file is bad too.
     cfg.validate().map_err(ArgError::from_control)?;
     checks.validate().map_err(ArgError::from_control)?;
-    let (u, y) = read_uy_csv(&args.csv)?;
-    // Row t: y(t) and the input applied before it, u(t−1).
-    let series: Vec<Sample> =
-        (0..u.len()).map(|t| Sample { y: Some(y[t]), u_applied: if t == 0 { u[0] } else { u[t - 1] } }).collect();
+    let UyColumns { u, y, t } = read_uy_csv(&args.csv)?;
+    let (series, breaks) = identify_series(&u, &y, t.as_deref());
     let found = batch::identify(cfg, checks, &series).map_err(ArgError::from_control)?;
     // One-step residual of the final model on the data.
     // (No residual when the estimate is no model at all, e.g. B all zero under a constant input.)
@@ -466,6 +513,7 @@ pub fn identify_output(args: &IdentifyArgs) -> Result<IdentifyOutput, ArgError> 
         rejection: found.rejection,
         samples: found.samples,
         updates: found.updates,
+        breaks,
     })
 }
 

@@ -137,6 +137,38 @@ fn identify_recovers_a_model_from_csv() {
     assert!(short["holdout_residual_rms"].is_null() && short["holdout_rows"] == 0, "{short}");
     let ff = v["forgetting_factor"].as_f64().unwrap();
     assert!((0.8..=1.0).contains(&ff));
+    assert_eq!(v["breaks"], 0);
+    // Rows 200 … 219 missing (`t` jumps): the fit restarts there rather than take rows 199 and
+    // 220 as consecutive, so the model still explains every row it used exactly.
+    let args = ["identify", "--csv", path.to_str().unwrap(), "--na", "2", "--nb", "2", "--delay", "1"];
+    let mut text = String::from(
+        "t,u,y
+",
+    );
+    for t in (0..u.len()).filter(|t| !(200..220).contains(t)) {
+        text.push_str(&format!(
+            "{t},{},{}
+",
+            u[t], y[t]
+        ));
+    }
+    std::fs::write(&path, &text).unwrap();
+    let out = filmline(&args);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let gap: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!((gap["breaks"].as_u64(), gap["samples"].as_u64()), (Some(1), Some(380)), "{gap}");
+    assert!(gap["residual_rms"].as_f64().unwrap() < 1e-6, "joined across the gap: {gap}");
+    // Without `t` the same rows are taken as consecutive: the jump shows in the residual.
+    let no_t: String = text.lines().map(|l| l.split_once(',').unwrap().1.to_string() + "\n").collect();
+    std::fs::write(&path, no_t).unwrap();
+    let joined: serde_json::Value = serde_json::from_slice(&filmline(&args).stdout).unwrap();
+    assert!(joined["residual_rms"].as_f64().unwrap() > 1e-3, "{joined}");
+    // Times out of order are refused, naming the row.
+    std::fs::write(&path, "t,u,y\n0,1,0\n1,1,0.5\n1,-1,0.9\n").unwrap();
+    let out = filmline(&args);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--csv") && err.contains("row 4"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
 
