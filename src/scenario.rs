@@ -66,7 +66,8 @@ impl Seconds {
         if let Ok(v) = t.parse::<f64>() {
             return Self::checked(v);
         }
-        let (mut total, mut rest) = (0.0, t);
+        // Units largest first, each at most once (`1h30min`, not `30min1h` or `5s5s`).
+        let (mut total, mut rest, mut last_scale) = (0.0, t, f64::INFINITY);
         while !rest.is_empty() {
             let num_len = rest.find(|c: char| !(c.is_ascii_digit() || c == '.')).unwrap_or(rest.len());
             if num_len == 0 {
@@ -83,6 +84,10 @@ impl Seconds {
                 "d" => 86400.0,
                 _ => return Err(format!("`{text}`: unknown unit `{unit}` (use s, min, h or d)")),
             };
+            if scale >= last_scale {
+                return Err(format!("`{text}`: each unit once, largest first (e.g. 1h30min)"));
+            }
+            last_scale = scale;
             total += n * scale;
             rest = &rest[unit_len..];
         }
@@ -414,7 +419,8 @@ fn err(key: impl Into<String>, message: impl Into<String>) -> ScenarioError {
 impl Scenario {
     /// Reads and validates a scenario file against `base` (usually the shipped configuration).
     pub fn load(path: &Path, base: &toml::Table) -> Result<Self, ScenarioError> {
-        let text = std::fs::read_to_string(path).map_err(|e| err("", format!("{}: {e}", path.display())))?;
+        // The caller names the file (`--scenario: FILE: …`): the error alone here.
+        let text = std::fs::read_to_string(path).map_err(|e| err("", e.to_string()))?;
         Self::from_toml(&text, base)
     }
 

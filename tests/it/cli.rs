@@ -53,6 +53,8 @@ fn bad_arguments_name_the_argument_and_exit_2() {
         (vec!["design", "--a", "1,-0.8", "--b", "0.4", "--n2", "3", "--lambda", "abc"], "--lambda"),
         (vec!["design", "--frobnicate"], "--frobnicate"),
         (vec!["assess", "--csv", "/nonexistent.csv", "--delay", "3"], "--csv"),
+        // The file named once.
+        (vec!["simulate", "--scenario", "/nonexistent.toml"], "--scenario: /nonexistent.toml: No such file"),
         (vec!["assess", "--csv", "/dev/null", "--delay", "0"], "--delay"),
         (vec!["assess", "--csv", "/dev/null", "--delay", "3", "--order", "99"], "--order"),
         (

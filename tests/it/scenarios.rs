@@ -75,7 +75,9 @@ fn durations_parse_in_every_documented_form() {
     {
         assert_eq!(Seconds::parse(text).unwrap().0, s, "{text}");
     }
-    for bad in ["", "h", "5 parsecs", "-3h", "1e400"] {
+    assert_eq!(Seconds::parse("1d2h3min4s").unwrap().0, 93_784.0);
+    // Each unit once, largest first: a repeated or reordered one is more likely a typo.
+    for bad in ["", "h", "5 parsecs", "-3h", "1e400", "5s5s", "30min1h", "1h1h"] {
         assert!(Seconds::parse(bad).is_err(), "{bad} accepted");
     }
 }
