@@ -427,7 +427,7 @@ pub fn write_report(w: &mut impl Write, r: &RunReport) -> std::io::Result<()> {
     )?;
     writeln!(
         w,
-        "  held samples {}, rejected scans thick {} / thin {}, modes forced {}",
+        "  whole run, commissioning included: held samples {}, rejected scans thick {} / thin {}, modes forced {}",
         r.held_samples, r.rejected_scans.thick, r.rejected_scans.thin, r.modes_forced
     )?;
     for (name, list) in [("thin film", &r.recovery), ("thick", &r.thick_recovery)] {

@@ -174,11 +174,12 @@ pub struct RunReport {
     pub actuator_travel_m_per_min: f64,
     /// Total travel of the thick-sheet setpoint in the KPI window (µm).
     pub thick_sp_travel_um: f64,
-    /// Samples in which a loop held its output on a stale or rejected scan.
+    /// Samples in which a loop held its output on a stale or rejected scan (the whole run,
+    /// commissioning included).
     pub held_samples: u64,
-    /// Scans rejected, per gauge.
+    /// Scans rejected, per gauge (the whole run).
     pub rejected_scans: RejectedScans,
-    /// Modes forced by the controller (measurement lost, drive fault).
+    /// Modes forced by the controller (measurement lost, drive fault; the whole run).
     pub modes_forced: u64,
     /// Models at the end of commissioning (auto), or at the end of the run (configured).
     pub models: IdentifiedModels,
