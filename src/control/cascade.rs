@@ -341,6 +341,8 @@ pub(super) struct Loop {
     pub(super) pv_good: bool,
     pub(super) bad: u32,
     pub(super) rejected_run: bool,
+    /// The last accepted estimate could not be made a controller of (reported once a run).
+    pub(super) unusable_run: bool,
     pub(super) report: LoopReport,
     pub(super) ramp: Option<Ramp>,
 }
@@ -391,6 +393,7 @@ impl Loop {
             pv_good: false,
             bad: 0,
             rejected_run: false,
+            unusable_run: false,
             ramp: None,
             report,
         })
@@ -442,11 +445,14 @@ impl Loop {
         self.report.ident = r;
         if r.accepted {
             self.rejected_run = false;
-            if algorithm == Algorithm::Gpc
-                && self.gpc.update_coefficients(self.ident.good_a(), self.ident.good_b()).is_err()
-                && events.len() < EVENTS_CAP
-            {
-                events.push(CascadeEvent::ModelUnusable { loop_id: self.id });
+            // Reported once a run, as a rejection is: an estimate that stays unusable (λ = 0
+            // and a B whose lead coefficient is nil) would say so every sample.
+            if algorithm == Algorithm::Gpc {
+                let usable = self.gpc.update_coefficients(self.ident.good_a(), self.ident.good_b()).is_ok();
+                if !usable && !self.unusable_run && events.len() < EVENTS_CAP {
+                    events.push(CascadeEvent::ModelUnusable { loop_id: self.id });
+                }
+                self.unusable_run = !usable;
             }
         } else if let Some(rejection) = r.rejection {
             if !self.rejected_run && events.len() < EVENTS_CAP {
@@ -1119,6 +1125,7 @@ impl Cascade {
         lp.report.model_gain = lp.gpc.model().steady_state_gain();
         // A rejection before the load says nothing of this model; the next one is reported.
         lp.rejected_run = false;
+        lp.unusable_run = false;
         Ok(())
     }
 

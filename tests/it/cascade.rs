@@ -347,6 +347,34 @@ fn a_measured_speed_follows_within_its_band_and_a_stuck_drive_is_saturated() {
     assert!(saturated_at.is_some_and(|k| k <= 2), "a drive stuck at its limit saturated at {saturated_at:?}");
 }
 
+/// An accepted estimate the GPC cannot use keeps the model in use, and is said once a run, not
+/// at every sample: here λ = 0 with N2 just long enough, and a model and identifier that assume
+/// one sample of dead time on a plant with two, so B's lead coefficient is identified as nil
+/// (noise-free data, the setpoint stepping).
+#[test]
+fn an_unusable_estimate_is_reported_once_not_every_sample() {
+    let mut cfg = test_config();
+    cfg.inner.model = ModelSpec { a: vec![1.0, -0.5, 0.0], b: vec![-0.5, 0.0, 0.0], delay: 1 };
+    cfg.inner.rls.delay = 1;
+    cfg.inner.tuning = filmline::control::GpcTuning { n1: 1, n2: 2, nu: 2, lambda: 0.0, alpha: 0.0 };
+    let mut line = LinearLine::new();
+    let mut c = Cascade::new(cfg, line.speed()).unwrap();
+    run(&mut line, &mut c, 16);
+    c.set_mode(LoopId::Inner, Mode::Auto).unwrap();
+    let mut unusable = 0;
+    for k in 0..300 {
+        if k % 10 == 0 {
+            let sp = THICK_UM * if (k / 10) % 2 == 0 { 1.01 } else { 0.99 };
+            c.set_setpoint(LoopId::Inner, sp).unwrap();
+        }
+        line.step(&mut c);
+        unusable += c.report().events.iter().filter(|e| matches!(e, CascadeEvent::ModelUnusable { .. })).count();
+    }
+    // (Every accepted sample from about the 80th on, without the once-a-run rule.)
+    assert_eq!(unusable, 1, "reported {unusable} times");
+    assert!(c.identifier(LoopId::Inner).theta()[2].abs() < 1e-3, "B's lead not identified as nil");
+}
+
 #[test]
 fn lost_thin_film_sheds_the_outer_loop_only() {
     let (mut line, mut c) = commissioned(Algorithm::Gpc);
