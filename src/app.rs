@@ -163,30 +163,23 @@ impl Application {
             },
             None => None,
         };
-        let line: Box<dyn Line> = match (given, cfg.server.line.as_str()) {
-            (Some(line), _) => line,
+        // A CAN line's bus is opened here (one that cannot be reached fails the start), but the
+        // line on it, whose sender commands the drive within a status of hearing it, is made
+        // only once nothing else can fail (below): a start that fails leaves no drive enabled
+        // and then dropped to trip its watchdog.
+        let line: Result<Box<dyn Line>, crate::can::bus::Port> = match (given, cfg.server.line.as_str()) {
+            (Some(line), _) => Ok(line),
             (None, "sim") => {
                 let mut sc = cfg.sim.clone();
                 if let Some(s) = &state {
                     sc.speed_initial_m_per_min =
                         s.speed_m_per_min.clamp(sc.speed_min_m_per_min, sc.speed_max_m_per_min);
                 }
-                Box::new(SimLine::new(sc).map_err(|e| AppError::Other(format!("sim.{e}")))?)
+                Ok(Box::new(SimLine::new(sc).map_err(|e| AppError::Other(format!("sim.{e}")))?))
             }
-            (None, _) => {
-                let port = crate::can::bus::open(&cfg.server.can)
-                    .await
-                    .map_err(|e| AppError::Other(format!("server.can: {e}")))?;
-                let timeouts = crate::plant::can_line::CanTimeouts {
-                    drive: std::time::Duration::from_millis(cfg.server.can_drive_timeout_ms),
-                    heartbeat: std::time::Duration::from_millis(cfg.server.can_heartbeat_timeout_ms),
-                };
-                let speed = state.as_ref().map_or(cfg.sim.speed_initial_m_per_min, |s| s.speed_m_per_min);
-                Box::new(
-                    crate::plant::can_line::CanLine::new(port, timeouts, speed)
-                        .with_speed_band(cfg.server.can_speed_band_m_per_min),
-                )
-            }
+            (None, _) => Err(crate::can::bus::open(&cfg.server.can)
+                .await
+                .map_err(|e| AppError::Other(format!("server.can: {e}")))?),
         };
         let speed0 = state.as_ref().map_or(cfg.sim.speed_initial_m_per_min, |s| s.speed_m_per_min);
         // What the restore narrowed is said only if the saved state is the one used.
@@ -259,6 +252,20 @@ impl Application {
             }
         }
 
+        // Nothing fails after this: the CAN line may command the drive.
+        let line: Box<dyn Line> = match line {
+            Ok(line) => line,
+            Err(port) => {
+                let timeouts = crate::plant::can_line::CanTimeouts {
+                    drive: std::time::Duration::from_millis(cfg.server.can_drive_timeout_ms),
+                    heartbeat: std::time::Duration::from_millis(cfg.server.can_heartbeat_timeout_ms),
+                };
+                Box::new(
+                    crate::plant::can_line::CanLine::new(port, timeouts, speed0)
+                        .with_speed_band(cfg.server.can_speed_band_m_per_min),
+                )
+            }
+        };
         let (stop_server, server_rx) = watch::channel(false);
         let (stop_control, control_rx) = watch::channel(false);
         let (stop_writer, writer_rx) = watch::channel(false);

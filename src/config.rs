@@ -163,11 +163,19 @@ impl Config {
         if sv.line == "can" && sv.can.strip_prefix("socketcan:").is_none_or(|i| i.is_empty()) {
             crate::can::bus::parse_url(&sv.can).map_err(|e| ConfigError::new("server.can", e.to_string()))?;
         }
-        if !(50..=60_000).contains(&sv.can_drive_timeout_ms) {
-            return Err(ConfigError::new("server.can_drive_timeout_ms", "must be within [50, 60000]"));
+        // At least a few of the message's periods (DriveStatus every 50 ms, gauge heartbeats
+        // every 500 ms): shorter, normal jitter would be taken for a node gone silent.
+        if !(150..=60_000).contains(&sv.can_drive_timeout_ms) {
+            return Err(ConfigError::new(
+                "server.can_drive_timeout_ms",
+                "must be within [150, 60000] (DriveStatus comes every 50 ms)",
+            ));
         }
-        if !(50..=60_000).contains(&sv.can_heartbeat_timeout_ms) {
-            return Err(ConfigError::new("server.can_heartbeat_timeout_ms", "must be within [50, 60000]"));
+        if !(1_000..=60_000).contains(&sv.can_heartbeat_timeout_ms) {
+            return Err(ConfigError::new(
+                "server.can_heartbeat_timeout_ms",
+                "must be within [1000, 60000] (gauge heartbeats come every 500 ms)",
+            ));
         }
         if !(sv.can_speed_band_m_per_min > 0.0 && sv.can_speed_band_m_per_min <= 10.0) {
             return Err(ConfigError::new("server.can_speed_band_m_per_min", "must be within (0, 10]"));

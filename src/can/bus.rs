@@ -163,7 +163,8 @@ pub trait Transport: Send + Sync + 'static {
 
     /// Connects, then keeps the connection: when it drops, the port reports `disconnected`,
     /// discards (and counts as dropped) what is sent meanwhile, and reconnects with back-off
-    /// ([`RECONNECT_MIN`] doubling up to [`RECONNECT_MAX`]). The first connection must succeed,
+    /// ([`RECONNECT_MIN`] doubling up to [`RECONNECT_MAX`], going on doubling across links that
+    /// die as soon as they are up, afresh after one that lasted). The first connection must succeed,
     /// so a wrong address fails at start-up instead of looking like a lost bus.
     fn open(self) -> impl std::future::Future<Output = Result<Port, BusError>> + Send
     where
@@ -322,6 +323,10 @@ fn supervise<T: Transport>(transport: T, first: Link) -> Port {
     let st = stats.clone();
     let task = tokio::spawn(async move {
         let mut link = first;
+        // The back-off goes on growing across a link that dies as soon as it is up (a gateway
+        // that accepts, then closes or answers an error): it starts afresh only after a link
+        // that lasted.
+        let (mut up_since, mut last_wait) = (tokio::time::Instant::now(), Duration::ZERO);
         loop {
             let why = match pump(&mut link, &mut to_bus, &from_bus, &st).await {
                 Ended::Closed => break,
@@ -330,7 +335,9 @@ fn supervise<T: Transport>(transport: T, first: Link) -> Port {
             drop(link);
             st.set_last_error(why); // first, so whoever sees `disconnected` also sees why
             st.disconnected.store(1, Ordering::Relaxed);
-            let mut wait = RECONNECT_MIN;
+            let lasted = up_since.elapsed() >= 2 * RECONNECT_MAX;
+            let mut wait =
+                if lasted || last_wait.is_zero() { RECONNECT_MIN } else { (last_wait * 2).min(RECONNECT_MAX) };
             link = loop {
                 if discarding(tokio::time::sleep(wait), &mut to_bus, &st).await.is_none() {
                     return;
@@ -346,6 +353,7 @@ fn supervise<T: Transport>(transport: T, first: Link) -> Port {
             };
             st.disconnected.store(0, Ordering::Relaxed);
             st.reconnects.fetch_add(1, Ordering::Relaxed);
+            (up_since, last_wait) = (tokio::time::Instant::now(), wait);
         }
         st.disconnected.store(1, Ordering::Relaxed);
     });

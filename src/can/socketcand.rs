@@ -315,7 +315,16 @@ pub async fn hub(listener: TcpListener, stats: Arc<HubStats>, mut stop: watch::R
         tokio::select! {
             _ = stop.changed() => break,
             accepted = listener.accept() => {
-                let Ok((sock, _)) = accepted else { continue };
+                let (sock, _) = match accepted {
+                    Ok(a) => a,
+                    Err(e) => {
+                        // Out of file descriptors, say: accept fails at once each time, so
+                        // wait a little rather than spin, and say why.
+                        eprintln!("can-hub: accept failed: {e}; retrying in 100 ms");
+                        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+                        continue;
+                    }
+                };
                 next_id += 1;
                 stats.clients.fetch_add(1, Ordering::Relaxed);
                 let (id, bus, stats, stop) = (next_id, bus.clone(), stats.clone(), stop.clone());

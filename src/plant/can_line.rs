@@ -250,7 +250,9 @@ impl CanLine {
                 {
                     let now = Instant::now();
                     let stale = |t: Option<Instant>| t.is_some_and(|t| now.duration_since(t) > drive_timeout);
-                    if (confirmed && stale(last_ok)) || stale(primed) {
+                    // Heard afresh after a silence; or primed and never confirmed in time (a
+                    // confirmed drive's priming is long past, and says nothing).
+                    if (confirmed && stale(last_ok)) || (!confirmed && stale(primed)) {
                         (confirmed, primed) = (false, None);
                         counter = CounterCheck::new(3);
                     }

@@ -650,6 +650,8 @@ struct Task {
     history_lost_seen: u64,
     /// Ticks the history alarm still holds for the last loss.
     history_loss_hold: u32,
+    /// The bus's reconnects at the last tick: more since is an outage between two ticks.
+    reconnects_seen: u64,
     /// Identification of `[outer, inner]` when the cascade switched to PI (which froze it).
     ident_before_pi: Option<[bool; 2]>,
     /// After an experiment: its amplitude, still allowed by the deviation alarms until the loop
@@ -740,6 +742,7 @@ pub fn spawn(
         foreign_seen: 0,
         history_lost_seen: 0,
         history_loss_hold: 0,
+        reconnects_seen: 0,
         ident_before_pi: resume.and_then(|s| s.identification_before_pi),
         // An allowance saved mid-experiment runs to the experiment's planned end; after a
         // restart nothing excites the loop any more, so it lasts at most the settling from now.
@@ -1373,12 +1376,23 @@ impl Task {
             t,
         ));
         let bus = self.line.bus_stats();
+        // Down now, or lost and back since the last tick (ticks follow scans over CAN, 15 s
+        // apart: a gateway restarted in between is still said, and stays until acknowledged).
+        let down = bus.as_ref().is_some_and(|b| b.disconnected);
+        let bounced = bus.as_ref().is_some_and(|b| b.reconnects > self.reconnects_seen);
+        self.reconnects_seen = bus.as_ref().map_or(self.reconnects_seen, |b| b.reconnects);
         changes.push(self.alarms.set(
             "can_bus",
-            bus.as_ref().is_some_and(|b| b.disconnected),
+            down || bounced,
             || {
                 let why = bus.as_ref().and_then(|b| b.last_error.clone()).map_or(String::new(), |w| format!(" ({w})"));
-                format!("CAN bus connection lost{why}; reconnecting (drive and gauges unreachable)")
+                if down {
+                    format!("CAN bus connection lost{why}; reconnecting (drive and gauges unreachable)")
+                } else {
+                    format!(
+                        "CAN bus connection was lost{why} and is back (drive and gauges were unreachable meanwhile)"
+                    )
+                }
             },
             t,
         ));

@@ -1820,13 +1820,14 @@ struct TestLine {
     kind: &'static str,
     scans: Option<tokio::sync::watch::Receiver<u64>>,
     foreign: Option<std::sync::Arc<std::sync::atomic::AtomicU64>>,
+    reconnects: Option<std::sync::Arc<std::sync::atomic::AtomicU64>>,
     ticks_left: Option<u32>,
 }
 
 impl TestLine {
     fn new(cfg: &Config) -> Self {
         let sim = filmline::plant::sim::SimLine::new(cfg.sim.clone()).unwrap();
-        Self { sim, kind: "sim", scans: None, foreign: None, ticks_left: None }
+        Self { sim, kind: "sim", scans: None, foreign: None, reconnects: None, ticks_left: None }
     }
 }
 
@@ -1850,9 +1851,15 @@ impl filmline::plant::Line for TestLine {
         self.scans.clone()
     }
     fn bus_stats(&self) -> Option<filmline::can::bus::BusCounts> {
-        let foreign = self.foreign.as_ref()?;
+        if self.foreign.is_none() && self.reconnects.is_none() {
+            return None;
+        }
+        let load = |a: &Option<std::sync::Arc<std::sync::atomic::AtomicU64>>| {
+            a.as_ref().map_or(0, |a| a.load(std::sync::atomic::Ordering::Relaxed))
+        };
         let mut c = filmline::can::bus::BusStats::default().counts();
-        c.foreign_drive_cmds = foreign.load(std::sync::atomic::Ordering::Relaxed);
+        c.foreign_drive_cmds = load(&self.foreign);
+        c.reconnects = load(&self.reconnects);
         Some(c)
     }
 }
@@ -1936,6 +1943,33 @@ async fn a_foreign_drive_command_between_ticks_is_alarmed_at_the_next() {
     tokio::time::sleep(Duration::from_secs(15)).await;
     snap.changed().await.unwrap();
     assert_eq!(state(&snap.borrow()), Some(AlarmState::ClearedUnacked));
+}
+
+/// A bus lost and back between two ticks (a gateway restarted within one scan: the bus is up
+/// again at the tick) is alarmed at the next tick all the same, saying so, and clears after.
+#[tokio::test(start_paused = true)]
+async fn a_bus_outage_between_ticks_is_alarmed_at_the_next() {
+    use filmline::runtime::alarms::AlarmState;
+    let cfg = Config::shipped().unwrap();
+    let reconnects = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let line = Box::new(TestLine { reconnects: Some(reconnects.clone()), ..TestLine::new(&cfg) });
+    let TaskAlone { rt, hist_rx: _hist_rx, _stop, _join, .. } = spawn_task_on(line, 100_000);
+    let mut snap = rt.snapshot.clone();
+    let alarm = |s: &filmline::runtime::task::Snapshot| {
+        s.alarms.iter().find(|a| a.id == "can_bus").map(|a| (a.state, a.message.clone()))
+    };
+    tokio::time::sleep(Duration::from_secs(15)).await;
+    snap.changed().await.unwrap();
+    assert_eq!(alarm(&snap.borrow()), None);
+    reconnects.store(1, std::sync::atomic::Ordering::Relaxed);
+    tokio::time::sleep(Duration::from_secs(15)).await;
+    snap.changed().await.unwrap();
+    let (state, message) = alarm(&snap.borrow()).expect("no can_bus alarm for the outage");
+    assert_eq!(state, AlarmState::ActiveUnacked);
+    assert!(message.starts_with("CAN bus connection was lost") && message.contains("is back"), "{message}");
+    tokio::time::sleep(Duration::from_secs(15)).await;
+    snap.changed().await.unwrap();
+    assert_eq!(alarm(&snap.borrow()).map(|a| a.0), Some(AlarmState::ClearedUnacked));
 }
 
 /// A restart whose saved modes need a measurement that does not come back (gauge 1 off the

@@ -410,6 +410,38 @@ async fn the_socketcand_reader_reassembles_elements_and_refuses_broken_ones() {
     drop(writer.await);
 }
 
+/// A gateway that accepts the session and closes it at once (or answers an error) is not
+/// reconnected ten times a second for ever: the back-off goes on doubling across such links.
+/// Waits doubling from 0.1 s allow at most four reconnects in 3 s (0.1 + 0.2 + 0.4 + 0.8 s,
+/// the next wait 1.6 s); starting afresh at 0.1 s each time, there were about thirty.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_gateway_that_closes_each_session_at_once_is_reconnected_with_a_growing_back_off() {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let sessions = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    let counted = sessions.clone();
+    let gateway = tokio::spawn(async move {
+        loop {
+            let (mut s, _) = listener.accept().await.unwrap();
+            counted.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            tokio::spawn(async move {
+                s.write_all(b"< hi >").await.unwrap();
+                let mut buf = [0u8; 256];
+                for answer in [&b"< ok >"[..], b"< ok >"] {
+                    let _ = s.read(&mut buf).await.unwrap();
+                    s.write_all(answer).await.unwrap();
+                }
+                // Session up; closed at once.
+            });
+        }
+    });
+    let port = filmline::can::bus::open(&format!("socketcand://{addr}/can0")).await.unwrap();
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let n = sessions.load(std::sync::atomic::Ordering::Relaxed);
+    assert!((3..=6).contains(&n), "{n} sessions in 3 s: {:?}", port.stats.counts());
+    gateway.abort();
+}
+
 /// A gateway's extended and CAN FD frames are counted, not acted on, and the connection goes
 /// on: the frame after them arrives.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -1116,6 +1148,29 @@ async fn nothing_is_commanded_to_a_drive_gone_silent_until_it_is_heard_again() {
     line.command(LineCommand::Speed { m_per_min: 0.6 });
     tokio::time::sleep(Duration::from_millis(150)).await;
     assert!(commands(&mut from_hmi).last().is_some_and(|v| (v - 0.6).abs() < 0.01));
+}
+
+/// A healthy drive (a status every 50 ms, counter in sequence) has every status after the first
+/// (which primes the counter check) reach the runtime, however short the timeout: none is taken
+/// for a drive heard afresh. (The priming time was never cleared once the drive was confirmed,
+/// so 500 ms on one status was dropped to prime again, and with a timeout under about 100 ms
+/// the sender judged a healthy drive silent.)
+#[tokio::test(start_paused = true)]
+async fn every_status_of_a_healthy_drive_after_the_first_reaches_the_runtime() {
+    use filmline::plant::{Line, LineEvent};
+    let Wired { mut line, to_hmi, from_hmi: _from_hmi, stats } = wired(90, 60_000);
+    for k in 0..40u8 {
+        to_hmi.send(drive_status(k % 16, 33.0)).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        line.keepalive();
+    }
+    let mut ev = Vec::new();
+    line.advance(15.0, &mut ev);
+    let drive: Vec<bool> =
+        ev.iter().filter_map(|e| if let LineEvent::Drive { silent, .. } = e { Some(*silent) } else { None }).collect();
+    assert_eq!(drive.len(), 39, "{:?}", stats.counts());
+    assert!(drive.iter().all(|silent| !silent), "a healthy drive judged silent: {ev:?}");
+    assert_eq!((stats.counts().timeouts, stats.counts().counter_errors), (0, 0), "{:?}", stats.counts());
 }
 
 /// A drive whose controller froze and resends one frame (its counter never moves) is silent:

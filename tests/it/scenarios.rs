@@ -283,6 +283,15 @@ fn a_broken_configuration_file_names_the_key() {
         DEFAULT_TOML.lines().filter(|l| !l.starts_with("can_speed_band_m_per_min")).collect::<Vec<_>>().join("\n");
     assert_ne!(older, DEFAULT_TOML.trim_end());
     assert_eq!(Config::from_toml(&older).unwrap().server.can_speed_band_m_per_min, 0.1);
+    // CAN timeouts shorter than a few of their messages' periods.
+    for (key, line) in [
+        ("server.can_drive_timeout_ms", ("can_drive_timeout_ms = 500", "can_drive_timeout_ms = 100")),
+        ("server.can_heartbeat_timeout_ms", ("can_heartbeat_timeout_ms = 1500", "can_heartbeat_timeout_ms = 600")),
+    ] {
+        let text = DEFAULT_TOML.replace(line.0, line.1);
+        assert_ne!(text, DEFAULT_TOML);
+        assert_eq!(Config::from_toml(&text).unwrap_err().key, key);
+    }
     for band in ["0.0", "0.6"] {
         let text =
             DEFAULT_TOML.replace("can_speed_band_m_per_min = 0.1", &format!("can_speed_band_m_per_min = {band}"));
