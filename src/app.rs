@@ -255,7 +255,10 @@ impl Application {
         // Nothing fails after this: the CAN line may command the drive.
         let line: Box<dyn Line> = match line {
             Ok(line) => line,
-            Err(port) => {
+            Err(mut port) => {
+                // What came while the start-up read the database is old: the line hears the
+                // drive and the gauges afresh, not a burst of stale statuses stamped now.
+                while port.rx.try_recv().is_ok() {}
                 let timeouts = crate::plant::can_line::CanTimeouts {
                     drive: std::time::Duration::from_millis(cfg.server.can_drive_timeout_ms),
                     heartbeat: std::time::Duration::from_millis(cfg.server.can_heartbeat_timeout_ms),

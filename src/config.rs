@@ -163,18 +163,22 @@ impl Config {
         if sv.line == "can" && sv.can.strip_prefix("socketcan:").is_none_or(|i| i.is_empty()) {
             crate::can::bus::parse_url(&sv.can).map_err(|e| ConfigError::new("server.can", e.to_string()))?;
         }
-        // At least a few of the message's periods (DriveStatus every 50 ms, gauge heartbeats
-        // every 500 ms): shorter, normal jitter would be taken for a node gone silent.
-        if !(150..=60_000).contains(&sv.can_drive_timeout_ms) {
+        // On a CAN line, at least a few of the message's periods (DriveStatus every 50 ms, gauge
+        // heartbeats every 500 ms): shorter, normal jitter would be taken for a node gone
+        // silent. (Another line does not use them: only the old sanity range holds there, so a
+        // simulated line's file that loaded before still loads.)
+        let can = sv.line == "can";
+        let (drive_min, heartbeat_min) = if can { (150, 1_000) } else { (50, 50) };
+        if !(drive_min..=60_000).contains(&sv.can_drive_timeout_ms) {
             return Err(ConfigError::new(
                 "server.can_drive_timeout_ms",
-                "must be within [150, 60000] (DriveStatus comes every 50 ms)",
+                format!("must be within [{drive_min}, 60000] (DriveStatus comes every 50 ms)"),
             ));
         }
-        if !(1_000..=60_000).contains(&sv.can_heartbeat_timeout_ms) {
+        if !(heartbeat_min..=60_000).contains(&sv.can_heartbeat_timeout_ms) {
             return Err(ConfigError::new(
                 "server.can_heartbeat_timeout_ms",
-                "must be within [1000, 60000] (gauge heartbeats come every 500 ms)",
+                format!("must be within [{heartbeat_min}, 60000] (gauge heartbeats come every 500 ms)"),
             ));
         }
         if !(sv.can_speed_band_m_per_min > 0.0 && sv.can_speed_band_m_per_min <= 10.0) {
@@ -222,7 +226,7 @@ impl Config {
         // move, so the gap to a stuck drive is one move at most: a band of a whole move or more
         // would never see one.
         let rate = self.cascade.inner.out_rate_max;
-        if sv.can_speed_band_m_per_min >= rate {
+        if sv.line == "can" && sv.can_speed_band_m_per_min >= rate {
             return Err(ConfigError::new(
                 "server.can_speed_band_m_per_min",
                 format!(

@@ -406,12 +406,13 @@ pub struct UyColumns {
     pub u: Vec<f64>,
     /// Measurement at each row.
     pub y: Vec<f64>,
-    /// Each row's time (any unit), strictly increasing.
+    /// Each row's time (a number in any unit, or an RFC 3339 time as seconds), strictly
+    /// increasing.
     pub t: Option<Vec<f64>>,
 }
 
-/// The CSV's `u` and `y` columns, and its `t` column if it has one (each row's time, in any
-/// unit, strictly increasing: the error names the row).
+/// The CSV's `u` and `y` columns, and its `t` column if it has one (each row's time: a number
+/// in any unit, or an RFC 3339 time; strictly increasing: the error names the row).
 pub fn read_uy_csv(path: &std::path::Path) -> Result<UyColumns, ArgError> {
     let mut input = CsvInput::open(path)?;
     let (Ok(iu), Ok(iy)) = (input.column("u", "--csv"), input.column("y", "--csv")) else {
@@ -424,7 +425,20 @@ pub fn read_uy_csv(path: &std::path::Path) -> Result<UyColumns, ArgError> {
         u.push(finite_cell(&rec, i, iu, "u")?);
         y.push(finite_cell(&rec, i, iy, "y")?);
         if let Some(it) = it {
-            let ti = finite_cell(&rec, i, it, "t")?;
+            // Seconds (any unit, as numbers), or RFC 3339 times as the historian's CSV has them.
+            let cell = rec.get(it).unwrap_or("");
+            let rfc3339 = time::OffsetDateTime::parse(cell, &time::format_description::well_known::Rfc3339)
+                .ok()
+                .map(|t| t.unix_timestamp_nanos() as f64 / 1e9);
+            let ti = match rfc3339 {
+                Some(ti) => ti,
+                None => finite_cell(&rec, i, it, "t").map_err(|_| {
+                    ArgError::new(
+                        "--csv",
+                        format!("row {}: column `t` is neither a number nor an RFC 3339 time: {cell:?}", i + 2),
+                    )
+                })?,
+            };
             if t.last().is_some_and(|&prev| ti <= prev) {
                 return Err(ArgError::new("--csv", format!("row {}: `t` {ti} is not after the row before's", i + 2)));
             }

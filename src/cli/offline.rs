@@ -181,10 +181,10 @@ fn run_one(
     Ok(out)
 }
 
-/// An output file written whole or not at all. `<path>.part` is created before the run, so a
-/// path that cannot be written is refused before a long run rather than after it; it is filled,
-/// then renamed over `path`. On any error (or if the run fails) it is removed, and a file
-/// already at `path` is left as it was, never truncated.
+/// An output file written whole or not at all. `<path>.part-<pid>` is created before the run,
+/// so a path that cannot be written (a missing directory, a directory) is refused before a long
+/// run rather than after it; it is filled, then renamed over `path`. On any error (or if the
+/// run fails) it is removed, and a file already at `path` is left as it was, never truncated.
 struct Output {
     path: PathBuf,
     part: PathBuf,
@@ -193,11 +193,22 @@ struct Output {
 
 impl Output {
     fn prepare(path: &Path, flag: &'static str) -> Result<Self, ArgError> {
+        let fail = |m: String| ArgError::new(flag, format!("{}: {m}", path.display()));
+        // A link is written through, as a plain open would: the file it points at is replaced.
+        let path = match std::fs::symlink_metadata(path) {
+            Ok(m) if m.file_type().is_symlink() => std::fs::canonicalize(path).map_err(|e| fail(e.to_string()))?,
+            _ => path.to_path_buf(),
+        };
+        if path.is_dir() || path.file_name().is_none() {
+            return Err(fail("a directory, not a file".into()));
+        }
+        // Next to it (so the rename stays on one file system), under a name of this process's
+        // own, created anew: a file of the user's that happens to be called so is never touched.
         let mut part = path.as_os_str().to_owned();
-        part.push(".part");
+        part.push(format!(".part-{}", std::process::id()));
         let part = PathBuf::from(part);
-        std::fs::File::create(&part).map_err(|e| ArgError::new(flag, format!("{}: {e}", path.display())))?;
-        Ok(Self { path: path.to_path_buf(), part, flag })
+        std::fs::OpenOptions::new().write(true).create_new(true).open(&part).map_err(|e| fail(e.to_string()))?;
+        Ok(Self { path, part, flag })
     }
 
     /// Writes the file with `write` (given the path to write to), then puts it in place.
@@ -221,16 +232,18 @@ pub fn run_simulate(args: &SimulateArgs) -> Result<(), ArgError> {
     let s = load_scenario(&args.scenario, &base, args.seed)?;
     let csv = args.out.as_deref().map(|p| Output::prepare(p, "--out")).transpose()?;
     let out = run_one(&s, args.controller.into(), args.duration, args.out.is_some())?;
-    if let Some(csv) = csv {
-        csv.finish(|p| write_csv(p, &out.rows))?;
-    }
+    // The KPIs first: a CSV that cannot be written does not take a long run's figures with it.
     let mut stdout = std::io::stdout().lock();
     let res = if args.json {
         writeln!(stdout, "{}", serde_json::to_string(&out.report).unwrap_or_default())
     } else {
         write_report(&mut stdout, &out.report)
     };
-    res.map_err(|e| ArgError::new("stdout", e.to_string()))
+    res.map_err(|e| ArgError::new("stdout", e.to_string()))?;
+    if let Some(csv) = csv {
+        csv.finish(|p| write_csv(p, &out.rows))?;
+    }
+    Ok(())
 }
 
 /// Runs `filmline compare`.
@@ -591,7 +604,9 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("filmline-output-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("run.csv");
-        let part = dir.join("run.csv.part");
+        let part = dir.join(format!("run.csv.part-{}", std::process::id()));
+        // A file of the user's named like a part file is not touched.
+        std::fs::write(dir.join("run.csv.part"), "mine").unwrap();
         std::fs::write(&path, "keep").unwrap();
         drop(Output::prepare(&path, "--out").unwrap());
         assert_eq!(std::fs::read_to_string(&path).unwrap(), "keep", "a failed run");
@@ -610,9 +625,24 @@ mod tests {
             .unwrap();
         assert_eq!(std::fs::read_to_string(&path).unwrap(), "new");
         assert!(!part.exists());
-        // A directory that is not there: refused at once, naming the flag.
+        assert_eq!(std::fs::read_to_string(dir.join("run.csv.part")).unwrap(), "mine");
+        // A directory that is not there, or one that is: refused at once, naming the flag.
         let e = Output::prepare(&dir.join("missing/run.csv"), "--out").err().unwrap();
         assert!(e.to_string().contains("--out"), "{e}");
+        let e = Output::prepare(&dir, "--out").err().unwrap();
+        assert!(e.to_string().contains("a directory"), "{e}");
+        // Through a link to the file it points at.
+        #[cfg(unix)]
+        {
+            let link = dir.join("link.csv");
+            std::os::unix::fs::symlink(&path, &link).unwrap();
+            Output::prepare(&link, "--out")
+                .unwrap()
+                .finish(|p| std::fs::write(p, "via").map_err(|e| e.to_string()))
+                .unwrap();
+            assert_eq!(std::fs::read_to_string(&path).unwrap(), "via");
+            assert!(std::fs::symlink_metadata(&link).unwrap().file_type().is_symlink(), "the link replaced");
+        }
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -584,9 +584,11 @@ impl Loop {
     /// output limits. A measured speed counts as following within its band.
     pub(super) fn drive_limited(&self, u_applied: f64, read_back: SpeedReadBack) -> Saturation {
         let exact = 1e-4 * (1.0 + self.cfg.out_max.abs().max(self.cfg.out_min.abs()));
+        // The band at most half the largest move in force (its limits may have been narrowed
+        // since the line was configured): the gap to a stuck drive is one move at most.
         let tol = match read_back {
             SpeedReadBack::Setpoint => exact,
-            SpeedReadBack::Actual { band_m_per_min } => band_m_per_min.max(exact),
+            SpeedReadBack::Actual { band_m_per_min } => band_m_per_min.min(0.5 * self.cfg.out_rate_max).max(exact),
         };
         if u_applied < self.out - tol {
             Saturation::High

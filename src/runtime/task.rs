@@ -652,6 +652,8 @@ struct Task {
     history_loss_hold: u32,
     /// The bus's reconnects at the last tick: more since is an outage between two ticks.
     reconnects_seen: u64,
+    /// The bus was down at the last tick.
+    bus_down_seen: bool,
     /// Identification of `[outer, inner]` when the cascade switched to PI (which froze it).
     ident_before_pi: Option<[bool; 2]>,
     /// After an experiment: its amplitude, still allowed by the deviation alarms until the loop
@@ -743,6 +745,7 @@ pub fn spawn(
         history_lost_seen: 0,
         history_loss_hold: 0,
         reconnects_seen: 0,
+        bus_down_seen: false,
         ident_before_pi: resume.and_then(|s| s.identification_before_pi),
         // An allowance saved mid-experiment runs to the experiment's planned end; after a
         // restart nothing excites the loop any more, so it lasts at most the settling from now.
@@ -1379,8 +1382,10 @@ impl Task {
         // Down now, or lost and back since the last tick (ticks follow scans over CAN, 15 s
         // apart: a gateway restarted in between is still said, and stays until acknowledged).
         let down = bus.as_ref().is_some_and(|b| b.disconnected);
-        let bounced = bus.as_ref().is_some_and(|b| b.reconnects > self.reconnects_seen);
+        // (A reconnect ending an outage the last tick saw is no outage of its own.)
+        let bounced = !self.bus_down_seen && bus.as_ref().is_some_and(|b| b.reconnects > self.reconnects_seen);
         self.reconnects_seen = bus.as_ref().map_or(self.reconnects_seen, |b| b.reconnects);
+        self.bus_down_seen = down;
         changes.push(self.alarms.set(
             "can_bus",
             down || bounced,

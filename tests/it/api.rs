@@ -1821,13 +1821,14 @@ struct TestLine {
     scans: Option<tokio::sync::watch::Receiver<u64>>,
     foreign: Option<std::sync::Arc<std::sync::atomic::AtomicU64>>,
     reconnects: Option<std::sync::Arc<std::sync::atomic::AtomicU64>>,
+    bus_down: Option<std::sync::Arc<std::sync::atomic::AtomicBool>>,
     ticks_left: Option<u32>,
 }
 
 impl TestLine {
     fn new(cfg: &Config) -> Self {
         let sim = filmline::plant::sim::SimLine::new(cfg.sim.clone()).unwrap();
-        Self { sim, kind: "sim", scans: None, foreign: None, reconnects: None, ticks_left: None }
+        Self { sim, kind: "sim", scans: None, foreign: None, reconnects: None, bus_down: None, ticks_left: None }
     }
 }
 
@@ -1860,6 +1861,7 @@ impl filmline::plant::Line for TestLine {
         let mut c = filmline::can::bus::BusStats::default().counts();
         c.foreign_drive_cmds = load(&self.foreign);
         c.reconnects = load(&self.reconnects);
+        c.disconnected = self.bus_down.as_ref().is_some_and(|d| d.load(std::sync::atomic::Ordering::Relaxed));
         Some(c)
     }
 }
@@ -1952,7 +1954,12 @@ async fn a_bus_outage_between_ticks_is_alarmed_at_the_next() {
     use filmline::runtime::alarms::AlarmState;
     let cfg = Config::shipped().unwrap();
     let reconnects = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
-    let line = Box::new(TestLine { reconnects: Some(reconnects.clone()), ..TestLine::new(&cfg) });
+    let down = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let line = Box::new(TestLine {
+        reconnects: Some(reconnects.clone()),
+        bus_down: Some(down.clone()),
+        ..TestLine::new(&cfg)
+    });
     let TaskAlone { rt, hist_rx: _hist_rx, _stop, _join, .. } = spawn_task_on(line, 100_000);
     let mut snap = rt.snapshot.clone();
     let alarm = |s: &filmline::runtime::task::Snapshot| {
@@ -1970,6 +1977,17 @@ async fn a_bus_outage_between_ticks_is_alarmed_at_the_next() {
     tokio::time::sleep(Duration::from_secs(15)).await;
     snap.changed().await.unwrap();
     assert_eq!(alarm(&snap.borrow()).map(|a| a.0), Some(AlarmState::ClearedUnacked));
+    // An outage a tick saw, whose reconnect comes before the next: that is its end, not
+    // another outage, and the alarm clears at once.
+    down.store(true, std::sync::atomic::Ordering::Relaxed);
+    tokio::time::sleep(Duration::from_secs(15)).await;
+    snap.changed().await.unwrap();
+    assert_eq!(alarm(&snap.borrow()).map(|a| a.0), Some(AlarmState::ActiveUnacked));
+    down.store(false, std::sync::atomic::Ordering::Relaxed);
+    reconnects.store(2, std::sync::atomic::Ordering::Relaxed);
+    tokio::time::sleep(Duration::from_secs(15)).await;
+    snap.changed().await.unwrap();
+    assert_eq!(alarm(&snap.borrow()).map(|a| a.0), Some(AlarmState::ClearedUnacked), "held a tick for its own end");
 }
 
 /// A restart whose saved modes need a measurement that does not come back (gauge 1 off the

@@ -330,6 +330,16 @@ fn a_measured_speed_follows_within_its_band_and_a_stuck_drive_is_saturated() {
             assert_ne!(skipped, Some(filmline::control::rls::SkipReason::Saturated), "sample {k}");
         }
     }
+    // Moves narrowed since (an engineer's limits, 0.04 m/min a sample): the band shrinks to half
+    // a move, so 0.03 off is now a drive that did not follow.
+    let (lo, hi) = (c.loop_config(LoopId::Inner).out_min, c.loop_config(LoopId::Inner).out_max);
+    c.set_limits(LoopId::Inner, lo, hi, 0.04).unwrap();
+    line.read_back_offset = -0.03;
+    line.step(&mut c);
+    assert_eq!(c.report().inner.saturated, Saturation::High, "0.03 off with moves of 0.04 at most");
+    c.set_limits(LoopId::Inner, lo, hi, 0.6).unwrap();
+    line.read_back_offset = 0.0;
+    run(&mut line, &mut c, 4);
     // A drive at its own speed limit: the command runs away from the measured speed, which is
     // saturated once it is more than the band off (and the ramp, identifier and outer loop hold).
     line.read_back_offset = 0.0;

@@ -165,6 +165,15 @@ fn identify_recovers_a_model_from_csv() {
     std::fs::write(&path, no_t).unwrap();
     let joined: serde_json::Value = serde_json::from_slice(&filmline(&args).stdout).unwrap();
     assert!(joined["residual_rms"].as_f64().unwrap() > 1e-3, "{joined}");
+    // RFC 3339 times (as the historian's CSV has them) are times too.
+    let mut text = String::from("t,u,y\n");
+    for t in (0..u.len()).filter(|t| !(200..220).contains(t)) {
+        let at = filmline::api::rfc3339(1_800_000_000_000 + 15_000 * t as i64);
+        text.push_str(&format!("{at},{},{}\n", u[t], y[t]));
+    }
+    std::fs::write(&path, &text).unwrap();
+    let timed: serde_json::Value = serde_json::from_slice(&filmline(&args).stdout).unwrap();
+    assert_eq!((timed["breaks"].as_u64(), timed["a"].clone()), (Some(1), gap["a"].clone()), "{timed}");
     // Times out of order are refused, naming the row.
     std::fs::write(&path, "t,u,y\n0,1,0\n1,1,0.5\n1,-1,0.9\n").unwrap();
     let out = filmline(&args);
@@ -253,7 +262,11 @@ fn simulate_prints_the_documented_json_and_writes_the_csv() {
     assert_eq!(v["sim_s"].as_f64().unwrap(), 7200.0);
     assert!(v["wall_s"].as_f64().unwrap() > 0.0);
     assert_eq!(v["controller"], "cgpc");
-    assert!(!dir.join("run.csv.part").exists(), "written in place, the part file gone");
+    let parts = std::fs::read_dir(&dir)
+        .unwrap()
+        .filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().contains(".part"))
+        .count();
+    assert_eq!(parts, 0, "written in place, the part file gone");
     let text = std::fs::read_to_string(&csv).unwrap();
     let mut lines = text.lines();
     let header = lines.next().unwrap();
@@ -399,7 +412,11 @@ fn compare_prints_all_three_controllers_and_draws_the_plot() {
     for col in ["CGPC", "PI cascade", "single GPC", "thin within ±1 %", "thin IAE"] {
         assert!(text.contains(col), "{col} missing:\n{text}");
     }
-    assert!(!dir.join("trend.svg.part").exists());
+    let parts = std::fs::read_dir(&dir)
+        .unwrap()
+        .filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().contains(".part"))
+        .count();
+    assert_eq!(parts, 0);
     let svg = std::fs::read_to_string(&svg).unwrap();
     assert!(svg.starts_with("<svg") && (svg.contains("<polyline") || svg.contains("<path")), "not a plot");
     assert!(svg.contains("PI cascade"));

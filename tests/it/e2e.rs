@@ -703,7 +703,9 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     assert_eq!(b.eval("document.querySelector('.tab[data-tab=users]').hidden").await, json!(false));
     let said = b.eval("document.querySelector('#session-warn').textContent").await;
     assert_eq!(said, json!("now signed in as admin (admin): a login in another tab replaced this session"));
-    // The word on it goes after five minutes (here the page's copy is moved on).
+    // The word on it goes after five minutes (here the page's copy is moved on). (Following
+    // the login started the page afresh: connected again first.)
+    b.wait("window.filmline.connected", 20).await;
     b.eval("window.filmline.whoNote.until = 0; renderSession()").await;
     b.wait("document.querySelector('#session-warn').hidden", 10).await;
     // Also in a session's last quarter hour, whose warning asks who it is afresh itself.
@@ -714,6 +716,7 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.eval("renderSession()").await;
     b.wait("document.querySelector('#who').textContent === 'otto (operator)'", 10).await;
     assert_eq!(b.eval("document.querySelector('.tab[data-tab=users]').hidden").await, json!(true));
+    b.wait("window.filmline.connected", 20).await;
     b.eval("window.filmline.whoNote.until = 0; renderSession()").await;
     b.wait("document.querySelector('#session-warn').hidden", 10).await;
 
@@ -770,18 +773,19 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
 }
 
 /// Page code for the late-answer checks: `holdFirst(part, released)` holds the first request
-/// whose URL contains `part` until `released()` is true (the newer load has been shown), lets
-/// it through, and sets `window.heldDone` once the page has handled its answer (the body is read
-/// first, so the page's own handling is microtasks, all done before the flag's timer).
+/// whose URL contains `part` until `released()` is true (the newer load has been shown; 5 s at
+/// most, well inside the page's own request timeout), lets it through, and sets
+/// `window.heldDone` half a second after its answer, or its failure, reached the page (which
+/// handles it at once: the body is read already).
 const HOLD: &str = "window.holdFirst = (part, released) => { const real = window.fetch; let held = true; \
     window.fetch = (url, o) => { \
       if (!held || !String(url).includes(part)) return real(url, o); \
       held = false; window.fetch = real; \
       const gate = new Promise((go) => { const t0 = Date.now(); \
-        const iv = setInterval(() => { if (released() || Date.now() - t0 > 15000) { clearInterval(iv); go(); } }, 50); }); \
-      return gate.then(() => real(url, o)).then((r) => r.text().then((text) => { \
-        setTimeout(() => { window.heldDone = true; }, 0); \
-        return new Response(text, { status: r.status, headers: r.headers }); })); }; };";
+        const iv = setInterval(() => { if (released() || Date.now() - t0 > 5000) { clearInterval(iv); go(); } }, 50); }); \
+      return gate.then(() => real(url, o)).then((r) => r.text().then((text) => \
+        new Response(text, { status: r.status, headers: r.headers }))) \
+        .finally(() => setTimeout(() => { window.heldDone = true; }, 500)); }; };";
 
 fn base_of(t: &crate::api::TestApp) -> String {
     t.base.clone()

@@ -283,20 +283,22 @@ fn a_broken_configuration_file_names_the_key() {
         DEFAULT_TOML.lines().filter(|l| !l.starts_with("can_speed_band_m_per_min")).collect::<Vec<_>>().join("\n");
     assert_ne!(older, DEFAULT_TOML.trim_end());
     assert_eq!(Config::from_toml(&older).unwrap().server.can_speed_band_m_per_min, 0.1);
-    // CAN timeouts shorter than a few of their messages' periods.
-    for (key, line) in [
-        ("server.can_drive_timeout_ms", ("can_drive_timeout_ms = 500", "can_drive_timeout_ms = 100")),
-        ("server.can_heartbeat_timeout_ms", ("can_heartbeat_timeout_ms = 1500", "can_heartbeat_timeout_ms = 600")),
+    // On a CAN line: timeouts shorter than a few of their messages' periods, and a speed band
+    // a whole move wide. A simulated line does not use them: what loaded before still loads.
+    let on_can = DEFAULT_TOML.replace("line = \"sim\"", "line = \"can\"");
+    assert_ne!(on_can, DEFAULT_TOML);
+    Config::from_toml(&on_can).unwrap();
+    for (key, old, new) in [
+        ("server.can_drive_timeout_ms", "can_drive_timeout_ms = 500", "can_drive_timeout_ms = 100"),
+        ("server.can_heartbeat_timeout_ms", "can_heartbeat_timeout_ms = 1500", "can_heartbeat_timeout_ms = 600"),
+        ("server.can_speed_band_m_per_min", "can_speed_band_m_per_min = 0.1", "can_speed_band_m_per_min = 0.6"),
     ] {
-        let text = DEFAULT_TOML.replace(line.0, line.1);
-        assert_ne!(text, DEFAULT_TOML);
-        assert_eq!(Config::from_toml(&text).unwrap_err().key, key);
+        assert_ne!(on_can.replace(old, new), on_can);
+        assert_eq!(Config::from_toml(&on_can.replace(old, new)).unwrap_err().key, key, "{new}");
+        Config::from_toml(&DEFAULT_TOML.replace(old, new)).unwrap_or_else(|e| panic!("{new} on the sim line: {e}"));
     }
-    for band in ["0.0", "0.6"] {
-        let text =
-            DEFAULT_TOML.replace("can_speed_band_m_per_min = 0.1", &format!("can_speed_band_m_per_min = {band}"));
-        assert_eq!(Config::from_toml(&text).unwrap_err().key, "server.can_speed_band_m_per_min", "{band}");
-    }
+    let text = DEFAULT_TOML.replace("can_speed_band_m_per_min = 0.1", "can_speed_band_m_per_min = 0.0");
+    assert_eq!(Config::from_toml(&text).unwrap_err().key, "server.can_speed_band_m_per_min");
     // Each retention key is named for its own fault.
     let text = DEFAULT_TOML.replace("retention_raw_days = 30.0", "retention_raw_days = 0.0");
     assert_eq!(Config::from_toml(&text).unwrap_err().key, "history.retention_raw_days");
