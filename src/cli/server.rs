@@ -193,21 +193,26 @@ pub fn run_user(args: &UserArgs) -> Result<(), ArgError> {
             line.trim_end_matches(['\r', '\n']).to_string()
         }
     };
+    let refused = |e: crate::api::error::ApiError| ArgError::new(e.field.as_deref().unwrap_or("name"), e.message);
+    // Checked before the database is opened (which would create it): everything but the rule
+    // that only a new name must follow, and that one too when there is no database yet.
+    check_user(name, &password, true).map_err(refused)?;
+    let new_rule = check_user(name, &password, false);
+    let db_path = std::path::Path::new(&cfg.server.db);
+    if !db_path.exists() {
+        new_rule.clone().map_err(refused)?;
+    }
+    let hash = hash_password(&password).map_err(|e| ArgError::new("password", e))?;
     runtime()?.block_on(async {
-        let db =
-            Db::open(std::path::Path::new(&cfg.server.db)).await.map_err(|e| ArgError::new("--db", e.to_string()))?;
+        let db = Db::open(db_path).await.map_err(|e| ArgError::new("--db", e.to_string()))?;
         // An existing account keeps its name, even one an older rule allowed.
-        let existing = queries::user(&db, name).await.map_err(|e| ArgError::new("--db", e.to_string()))?.is_some();
-        let checked = check_user(name, &password, existing)
-            .map_err(|e| ArgError::new(e.field.as_deref().unwrap_or("name"), e.message))
-            .and_then(|()| hash_password(&password).map_err(|e| ArgError::new("password", e)));
-        let hash = match checked {
-            Ok(h) => h,
-            Err(e) => {
+        if let Err(e) = new_rule {
+            let existing = queries::user(&db, name).await.map_err(|e| ArgError::new("--db", e.to_string()));
+            if !matches!(existing, Ok(Some(_))) {
                 db.close().await;
-                return Err(e);
+                return Err(existing.err().unwrap_or_else(|| refused(e)));
             }
-        };
+        }
         let saved = queries::put_user(&db, name, r.as_str(), &hash, crate::api::now_ms())
             .await
             .map_err(|e| ArgError::new("--db", e.to_string()))?;

@@ -610,9 +610,35 @@ fn user_add_creates_a_user_who_can_log_in() {
         .unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("password"));
+    // A new name that does not begin with a letter or digit: refused, in a database that
+    // exists and in one that does not (which is not created by the refusal).
+    let nowhere = dir.join("none.db");
+    for path in [&db, &nowhere] {
+        let out = Command::new(env!("CARGO_BIN_EXE_filmline"))
+            .args(["user", "add", "_svc", "--role", "viewer", "--db", path.to_str().unwrap()])
+            .env("FILMLINE_USER_PASSWORD", "svc-password-12")
+            .output()
+            .unwrap();
+        assert_eq!(out.status.code(), Some(2), "{}", path.display());
+        assert!(String::from_utf8_lossy(&out.stderr).contains("name: "), "{}", String::from_utf8_lossy(&out.stderr));
+    }
+    assert!(!nowhere.exists(), "a refused user add created a database");
+    // An account an older rule allowed keeps its name: replaced (a new role) all the same.
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
     rt.block_on(async {
         let db = filmline::history::Db::open(&db).await.unwrap();
+        assert!(filmline::history::queries::put_user(&db, "_svc", "viewer", "not-a-hash", 1).await.unwrap());
+        db.close().await;
+    });
+    let out = Command::new(env!("CARGO_BIN_EXE_filmline"))
+        .args(["user", "add", "_svc", "--role", "operator", "--db", db.to_str().unwrap()])
+        .env("FILMLINE_USER_PASSWORD", "svc-password-12")
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    rt.block_on(async {
+        let db = filmline::history::Db::open(&db).await.unwrap();
+        assert_eq!(filmline::history::queries::user(&db, "_svc").await.unwrap().unwrap().role, "operator");
         let u = filmline::history::queries::user(&db, "olga").await.unwrap().unwrap();
         assert_eq!(u.role, "operator");
         assert!(u.hash.starts_with("$argon2id$v=19$m=19456,t=2,p=1$"), "{}", u.hash);
