@@ -427,9 +427,7 @@ pub fn read_uy_csv(path: &std::path::Path) -> Result<UyColumns, ArgError> {
         if let Some(it) = it {
             // Seconds (any unit, as numbers), or RFC 3339 times as the historian's CSV has them.
             let cell = rec.get(it).unwrap_or("");
-            let rfc3339 = time::OffsetDateTime::parse(cell, &time::format_description::well_known::Rfc3339)
-                .ok()
-                .map(|t| t.unix_timestamp_nanos() as f64 / 1e9);
+            let rfc3339 = crate::api::parse_rfc3339("t", cell).ok().map(|ms| ms as f64 / 1000.0);
             let ti = match rfc3339 {
                 Some(ti) => ti,
                 None => finite_cell(&rec, i, it, "t").map_err(|_| {

@@ -671,18 +671,30 @@ const PERF_INNER: (usize, usize, usize) = (240, 120, 10);
 /// Outer-loop benchmark window: the last 2 h of outer samples, published after 1 h.
 const PERF_OUTER: (usize, usize, usize) = (60, 30, 5);
 
+/// Whether a count grew since it was `seen` (which becomes `now`): what happened between two
+/// ticks, however briefly.
+fn grew(seen: &mut u64, now: u64) -> bool {
+    let grew = now > *seen;
+    *seen = now;
+    grew
+}
+
 /// Ticks the history alarm holds after the last lost record (a minute at the scan period).
 const HISTORY_LOSS_HOLD_TICKS: u32 = 4;
 
 /// How long loop `id` of `c` takes to follow a step back to its base (ms of line time): its
 /// dead time and horizon.
 fn settle_ms(c: &Cascade, id: LoopId) -> i64 {
-    let period_s = match id {
+    let settle_samples = (c.gpc(id).model().delay() + c.loop_config(id).tuning.n2) as f64;
+    (settle_samples * loop_period_s(c, id) * 1000.0) as i64
+}
+
+/// Loop `id`'s sample time in `c` (s).
+fn loop_period_s(c: &Cascade, id: LoopId) -> f64 {
+    match id {
         LoopId::Inner => c.inner_period_s(),
         LoopId::Outer => c.inner_period_s() * c.samples_per_outer() as f64,
-    };
-    let settle_samples = (c.gpc(id).model().delay() + c.loop_config(id).tuning.n2) as f64;
-    (settle_samples * period_s * 1000.0) as i64
+    }
 }
 
 /// Spawns the control task. `resume` carries the persisted state's modes and setpoint ramps to
@@ -1383,8 +1395,8 @@ impl Task {
         // apart: a gateway restarted in between is still said, and stays until acknowledged).
         let down = bus.as_ref().is_some_and(|b| b.disconnected);
         // (A reconnect ending an outage the last tick saw is no outage of its own.)
-        let bounced = !self.bus_down_seen && bus.as_ref().is_some_and(|b| b.reconnects > self.reconnects_seen);
-        self.reconnects_seen = bus.as_ref().map_or(self.reconnects_seen, |b| b.reconnects);
+        let reconnected = bus.as_ref().is_some_and(|b| grew(&mut self.reconnects_seen, b.reconnects));
+        let bounced = !self.bus_down_seen && reconnected;
         self.bus_down_seen = down;
         changes.push(self.alarms.set(
             "can_bus",
@@ -1403,9 +1415,9 @@ impl Task {
         ));
         // Not shed: the loops cannot take the drive back from the other sender, and MAN would
         // command the same drive all the same. Whoever finds that controller decides.
-        let foreign =
-            bus.as_ref().is_some_and(|b| b.drive_commanded_elsewhere || b.foreign_drive_cmds > self.foreign_seen);
-        self.foreign_seen = bus.as_ref().map_or(self.foreign_seen, |b| b.foreign_drive_cmds);
+        let foreign = bus
+            .as_ref()
+            .is_some_and(|b| grew(&mut self.foreign_seen, b.foreign_drive_cmds) | b.drive_commanded_elsewhere);
         changes.push(self.alarms.set(
             "drive_commanded_elsewhere",
             foreign,
@@ -1435,12 +1447,11 @@ impl Task {
         // loss goes unseen (the alarm stays until acknowledged), and held for a few ticks after
         // the last, so intermittent losses do not raise and clear it every tick.
         let dropped = self.health.dropped.load(Ordering::Relaxed);
-        if dropped > self.history_lost_seen {
+        if grew(&mut self.history_lost_seen, dropped) {
             self.history_loss_hold = HISTORY_LOSS_HOLD_TICKS;
         } else {
             self.history_loss_hold = self.history_loss_hold.saturating_sub(1);
         }
-        self.history_lost_seen = dropped;
         let losing = self.history_loss_hold > 0;
         changes.push(self.alarms.set(
             "history",
@@ -2218,11 +2229,7 @@ impl Task {
 
     /// A loop's sample time (s).
     fn loop_period_s(&self, id: LoopId) -> f64 {
-        let c = self.cascade();
-        match id {
-            LoopId::Inner => c.inner_period_s(),
-            LoopId::Outer => c.inner_period_s() * c.samples_per_outer() as f64,
-        }
+        loop_period_s(self.cascade(), id)
     }
 
     /// One tick of the experiment, before the controller runs: the excited setpoint, or its end.

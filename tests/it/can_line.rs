@@ -410,6 +410,17 @@ async fn the_socketcand_reader_reassembles_elements_and_refuses_broken_ones() {
     drop(writer.await);
 }
 
+/// A socketcand gateway's side of the session set-up: `< hi >`, then `< ok >` to the client's
+/// open and to its rawmode.
+async fn gateway_handshake(s: &mut tokio::net::TcpStream) {
+    s.write_all(b"< hi >").await.unwrap();
+    let mut buf = [0u8; 256];
+    for _ in 0..2 {
+        let _ = s.read(&mut buf).await.unwrap();
+        s.write_all(b"< ok >").await.unwrap();
+    }
+}
+
 /// A gateway that accepts the session and closes it at once (or answers an error) is not
 /// reconnected ten times a second for ever: the back-off goes on doubling across such links.
 /// Waits doubling from 0.1 s allow at most four reconnects in 3 s (0.1 + 0.2 + 0.4 + 0.8 s,
@@ -425,12 +436,7 @@ async fn a_gateway_that_closes_each_session_at_once_is_reconnected_with_a_growin
             let (mut s, _) = listener.accept().await.unwrap();
             counted.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
             tokio::spawn(async move {
-                s.write_all(b"< hi >").await.unwrap();
-                let mut buf = [0u8; 256];
-                for answer in [&b"< ok >"[..], b"< ok >"] {
-                    let _ = s.read(&mut buf).await.unwrap();
-                    s.write_all(answer).await.unwrap();
-                }
+                gateway_handshake(&mut s).await;
                 // Session up; closed at once.
             });
         }
@@ -450,12 +456,7 @@ async fn a_gateways_extended_and_fd_frames_are_counted_and_the_connection_goes_o
     let addr = listener.local_addr().unwrap();
     let gateway = tokio::spawn(async move {
         let (mut s, _) = listener.accept().await.unwrap();
-        s.write_all(b"< hi >").await.unwrap();
-        let mut buf = [0u8; 256];
-        for answer in [&b"< ok >"[..], b"< ok >"] {
-            let _ = s.read(&mut buf).await.unwrap();
-            s.write_all(answer).await.unwrap();
-        }
+        gateway_handshake(&mut s).await;
         s.write_all(
             b"< frame 00000311 1.000000 0000000000000000 >< fdframe 123 1.000000 0 AABB >< frame 005 1.000000 AA >",
         )

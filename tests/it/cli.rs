@@ -586,39 +586,32 @@ fn serve_refuses_bad_settings_and_survives_kill_9() {
     child.wait().unwrap();
 }
 
+/// `filmline user add NAME --role ROLE --db DB`, the password from the environment.
+fn user_add(name: &str, role: &str, db: &std::path::Path, password: &str) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_filmline"))
+        .args(["user", "add", name, "--role", role, "--db", db.to_str().unwrap()])
+        .env("FILMLINE_USER_PASSWORD", password)
+        .output()
+        .unwrap()
+}
+
 #[test]
 fn user_add_creates_a_user_who_can_log_in() {
     let dir = tempdir();
     let db = dir.join("u.db");
-    let out = Command::new(env!("CARGO_BIN_EXE_filmline"))
-        .args(["user", "add", "olga", "--role", "operator", "--db", db.to_str().unwrap()])
-        .env("FILMLINE_USER_PASSWORD", "olga-password-1")
-        .output()
-        .unwrap();
+    let out = user_add("olga", "operator", &db, "olga-password-1");
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let out = Command::new(env!("CARGO_BIN_EXE_filmline"))
-        .args(["user", "add", "olga", "--role", "pilot", "--db", db.to_str().unwrap()])
-        .env("FILMLINE_USER_PASSWORD", "olga-password-1")
-        .output()
-        .unwrap();
+    let out = user_add("olga", "pilot", &db, "olga-password-1");
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("--role"));
-    let out = Command::new(env!("CARGO_BIN_EXE_filmline"))
-        .args(["user", "add", "olga", "--role", "viewer", "--db", db.to_str().unwrap()])
-        .env("FILMLINE_USER_PASSWORD", "short")
-        .output()
-        .unwrap();
+    let out = user_add("olga", "viewer", &db, "short");
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("password"));
     // A new name that does not begin with a letter or digit: refused, in a database that
     // exists and in one that does not (which is not created by the refusal).
     let nowhere = dir.join("none.db");
     for path in [&db, &nowhere] {
-        let out = Command::new(env!("CARGO_BIN_EXE_filmline"))
-            .args(["user", "add", "_svc", "--role", "viewer", "--db", path.to_str().unwrap()])
-            .env("FILMLINE_USER_PASSWORD", "svc-password-12")
-            .output()
-            .unwrap();
+        let out = user_add("_svc", "viewer", path, "svc-password-12");
         assert_eq!(out.status.code(), Some(2), "{}", path.display());
         assert!(String::from_utf8_lossy(&out.stderr).contains("name: "), "{}", String::from_utf8_lossy(&out.stderr));
     }
@@ -630,11 +623,7 @@ fn user_add_creates_a_user_who_can_log_in() {
         assert!(filmline::history::queries::put_user(&db, "_svc", "viewer", "not-a-hash", 1).await.unwrap());
         db.close().await;
     });
-    let out = Command::new(env!("CARGO_BIN_EXE_filmline"))
-        .args(["user", "add", "_svc", "--role", "operator", "--db", db.to_str().unwrap()])
-        .env("FILMLINE_USER_PASSWORD", "svc-password-12")
-        .output()
-        .unwrap();
+    let out = user_add("_svc", "operator", &db, "svc-password-12");
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     rt.block_on(async {
         let db = filmline::history::Db::open(&db).await.unwrap();
