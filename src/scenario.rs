@@ -3,7 +3,7 @@
 //! ```toml
 //! name = "throughput step"                  # required
 //! description = "−3 % melt throughput at 2 h"
-//! duration = "6h"                           # "30s", "90min", "2h30min", "1d", or seconds
+//! duration = "6h"                           # "90s", "90min", "2h30min", "1d", or seconds (≥ 60 s)
 //! seed = 7                                  # every random process derives from it
 //!
 //! [initial]                                 # optional; defaults from the configuration
@@ -35,11 +35,12 @@
 //! ```
 //!
 //! Times are measured from the start of the run. Unknown keys and impossible values are rejected
-//! with the key's path (`events[2].pct: …`). The commissioning's steps are whole inner samples
+//! with the key's path (`events[2].pct: …`; events are counted from 0 in the order of the file). The commissioning's steps are whole inner samples
 //! (`cascade.inner_period_s`), the run lasts longer than the commissioning plus one sample, and
 //! no event comes after the run's last sample; the seed is the top-level `seed` only (not
 //! `config.sim.seed`). What a run still cannot do as asked (an event the controller refuses, a
-//! ramp faster than the simulator's fastest) is reported in the run's `warnings`.
+//! ramp faster than the simulator's fastest, a setpoint event while a commissioning the line
+//! delayed still runs: applied when it ends) is reported in the run's `warnings`.
 
 use crate::config::{Config, ConfigError, de_error, join_key, merge, parse_table};
 use crate::control::modes::{LoopId, Mode};

@@ -20,7 +20,7 @@ use crate::plant::GaugeId;
 use crate::plant::disturbance::{DriveFault, GaugeFault};
 use crate::plant::sim::SimLine;
 use crate::runtime::{Controller, Station};
-use crate::scenario::{Action, Commissioning, LoopName, Scenario};
+use crate::scenario::{Action, Commissioning, Event, LoopName, Scenario};
 use kpi::{KpiAcc, LoopKpi, Recovery, RecoveryTracker};
 use serde::{Deserialize, Serialize};
 
@@ -533,6 +533,10 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
     let mut rows = Vec::with_capacity(if opts.keep_rows { total_ticks as usize } else { 0 });
     let mut events = scenario.events.iter().filter(|e| e.at.0 <= duration).peekable();
     let mut clears: Vec<(f64, Clear)> = Vec::new();
+    // Setpoint events that came while the commissioning was still running, and judged events
+    // after its planned end while it still was: settled when it ends.
+    let mut deferred: Vec<&Event> = Vec::new();
+    let mut pending: Vec<(String, f64, [f64; 2])> = Vec::new();
     let samples = (duration / period).ceil() as usize;
     let (mut thin_acc, mut thick_acc) = (KpiAcc::with_capacity(samples), KpiAcc::with_capacity(samples));
     // Recovery of the thin film and of the thick sheet (each against its own setpoint).
@@ -553,6 +557,20 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
             let now = sim.time_s() + 1e-9;
             while let Some(e) = events.next_if(|e| e.at.0 <= now) {
                 let ts = sim.time_s();
+                // A commissioning the line delayed past its planned end would set the setpoint
+                // back at its own end: the change waits for it, said, rather than being lost.
+                if matches!(e.action, Action::Setpoint { .. }) && op.phase != Phase::Run {
+                    log.push(LogEntry::warning(
+                        ts,
+                        "scenario",
+                        format!(
+                            "{}: the commissioning has not ended yet (the line delayed it): applied when it ends",
+                            e.action.label()
+                        ),
+                    ));
+                    deferred.push(e);
+                    continue;
+                }
                 let modes_before = modes_of(&station);
                 let (accepted, judged) = apply(&e.action, &mut sim, &mut station, &mut clears, ts, &mut log);
                 // A mode event the controller accepted that changed a mode, or asked for MAN (an
@@ -572,10 +590,8 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
                     ));
                 }
                 if judged && e.at.0 >= kpi_from {
-                    let label = e.action.label();
                     let reach = reach_s(&sim, period, cfg.cascade.outer_period_s);
-                    recovery[1].event(label.clone(), e.at.0, reach[1]);
-                    recovery[0].event(label, e.at.0, reach[0]);
+                    judge(&mut recovery, &mut pending, op.phase, e.action.label(), e.at.0, reach);
                 }
             }
             clears.retain(|(at, c)| {
@@ -599,11 +615,8 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
                         Ok(()) => {
                             log.push(LogEntry::info(*at, "scenario", label.into()));
                             if *at >= kpi_from {
-                                for (r, reach) in
-                                    recovery.iter_mut().zip(reach_s(&sim, period, cfg.cascade.outer_period_s))
-                                {
-                                    r.event(label.into(), *at, reach);
-                                }
+                                let reach = reach_s(&sim, period, cfg.cascade.outer_period_s);
+                                judge(&mut recovery, &mut pending, op.phase, label.into(), *at, reach);
                             }
                         }
                         Err(e) => log.push(LogEntry::warning(*at, "scenario", format!("{label}: refused: {e}"))),
@@ -616,6 +629,26 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
         }
         let t = sim.time_s();
         op.before_tick(t, tick, &mut station, &mut log);
+        if op.phase == Phase::Run {
+            // Events during a commissioning the line delayed are not judged (the KPIs start
+            // when it ends), but those of this last sample are, as they are at the planned end.
+            for (label, at, reach) in pending.drain(..) {
+                if at > t - period + 1e-6 {
+                    for (r, reach) in recovery.iter_mut().zip(reach) {
+                        r.event(label.clone(), at, reach);
+                    }
+                }
+            }
+            for e in deferred.drain(..) {
+                let (_, judged) = apply(&e.action, &mut sim, &mut station, &mut clears, t, &mut log);
+                if judged {
+                    let reach = reach_s(&sim, period, cfg.cascade.outer_period_s);
+                    for (r, reach) in recovery.iter_mut().zip(reach) {
+                        r.event(e.action.label(), t, reach);
+                    }
+                }
+            }
+        }
         let (tk, cmd) = station.tick();
         sim.command(cmd);
         for q in &tk.quality {
@@ -653,7 +686,7 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
         if any_held {
             held += 1;
         }
-        let in_kpi = t > kpi_from + 1e-9 && op.phase == Phase::Run;
+        let in_kpi = op.phase == Phase::Run && t > op.run_s.unwrap_or(kpi_from) + 1e-9;
         if in_kpi {
             thin_acc.push(thin_true, thin_sp, period, BAND_PCT);
             thick_acc.push(thick_true, thick_sp, period, BAND_PCT);
@@ -749,6 +782,25 @@ fn modes_of(st: &Station) -> (Mode, Mode) {
     match st.controller() {
         Controller::Cascade(c) => (c.modes().outer, c.modes().inner),
         Controller::Single(s) => (s.mode(), Mode::Man),
+    }
+}
+
+/// Judges an event's recovery (thin film, thick sheet), or keeps it in `pending` while the
+/// commissioning still runs.
+fn judge(
+    recovery: &mut [RecoveryTracker; 2],
+    pending: &mut Vec<(String, f64, [f64; 2])>,
+    phase: Phase,
+    label: String,
+    at: f64,
+    reach: [f64; 2],
+) {
+    if phase == Phase::Run {
+        for (r, reach) in recovery.iter_mut().zip(reach) {
+            r.event(label.clone(), at, reach);
+        }
+    } else {
+        pending.push((label, at, reach));
     }
 }
 

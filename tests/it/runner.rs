@@ -427,6 +427,38 @@ fn a_commissioning_the_line_delays_is_warned_and_the_kpis_start_when_it_ended() 
     assert!(shortened(&r).is_empty(), "{:?}", r.warnings);
 }
 
+/// A setpoint event after the planned end of a commissioning the line delayed is applied when
+/// the commissioning ends (which sets the setpoint itself), said, not lost; events during the
+/// delay are not judged, and the KPIs start after the sample the commissioning ended on.
+#[test]
+fn a_setpoint_during_a_delayed_commissioning_is_applied_when_it_ends() {
+    let events = "at = \"0s\"\nkind = \"drive_fault\"\nfault = { kind = \"trip\" }\nduration = \"70min\"\n\
+                  [[events]]\nat = \"3700s\"\nkind = \"setpoint\"\nloop = \"outer\"\nvalue = 75.0\n\
+                  [[events]]\nat = \"3800s\"\nkind = \"throughput_step\"\npct = 1.0";
+    let s = Scenario::from_toml(&auto_commissioned("late", "3h", events), &base()).unwrap();
+    for kind in [ControllerKind::Cgpc, ControllerKind::Gpc] {
+        let out = go(&s, kind, None, true);
+        let r = &out.report;
+        assert!(r.kpi_from_s > 4200.0 - 1e-6, "{kind:?}: {}", r.kpi_from_s);
+        let texts: Vec<&str> = r.warnings.iter().map(|w| w.text.as_str()).collect();
+        assert!(
+            texts.iter().any(|t| t.starts_with("outer setpoint 75") && t.contains("applied when it ends")),
+            "{kind:?}: {texts:?}"
+        );
+        let last = out.rows.last().unwrap();
+        assert_eq!(last.thin_sp_um, 75.0, "{kind:?}: the grade change was lost");
+        let run: Vec<_> = out.rows.iter().filter(|row| row.phase == Phase::Run).collect();
+        assert!(run.iter().all(|row| row.thin_sp_um == 75.0), "{kind:?}: {:?}", run[0]);
+        let events: Vec<(&str, f64)> = r.recovery.iter().map(|e| (e.event.as_str(), e.at_s)).collect();
+        // The trip's clearing came in the sample the commissioning ended on: judged, as at the
+        // planned end; the throughput step during the delay is not.
+        assert!(events.contains(&("outer setpoint 75", r.kpi_from_s)), "{kind:?}: {events:?}");
+        assert!(events.iter().all(|(_, at)| *at > r.kpi_from_s - 15.0), "{kind:?}: {events:?}");
+        let after = out.rows.iter().filter(|row| row.t_s > r.kpi_from_s + 1e-9).count() as u64;
+        assert_eq!(r.thin.samples, after, "{kind:?}: KPI samples");
+    }
+}
+
 /// An event after the run's last sample, or a run no longer than the commissioning plus one
 /// sample, is refused when the scenario loads, naming the key.
 #[test]
