@@ -125,6 +125,18 @@ fn grade_from(ctx: &ApiContext, name: &str, b: GradeBody, by: &str) -> Result<qu
         }
     };
     within("thick_um", thick_um, &c.inner)?;
+    // In the closed cascade the thick-sheet setpoint is the outer loop's output: a grade whose
+    // thick sheet lies outside its limits could be made only with the cascade open.
+    if !(c.outer.out_min..=c.outer.out_max).contains(&thick_um) {
+        let given = if b.thick_um.is_some() { String::new() } else { " (thin × nominal stretch; not given)".into() };
+        return Err(ApiError::invalid(
+            "thick_um",
+            format!(
+                "{thick_um}{given} is outside the outer loop's output limits [{}, {}], the thick-sheet setpoints the cascade can ask for",
+                c.outer.out_min, c.outer.out_max
+            ),
+        ));
+    }
     if let Some(r) = b.ramp_per_min
         && (!r.is_finite() || r <= 0.0)
     {

@@ -2315,6 +2315,19 @@ impl Task {
             _ => trial.set_setpoint(LoopId::Outer, g.thin_um).map(|()| "outer setpoint for AUTO".to_string()),
         }
         .map_err(named("thin_um", "outer loop"))?;
+        // With the cascade closed the outer loop makes the thick sheet, within its output limits
+        // as now in force (an engineer may have narrowed them since the grade was saved).
+        let limits = trial.loop_config(LoopId::Outer);
+        if modes.inner == Mode::Cas && !(limits.out_min..=limits.out_max).contains(&g.thick_um) {
+            return Err(CommandError::new(
+                "invalid",
+                format!(
+                    "the grade's thick sheet {} is outside the outer loop's output limits in force [{}, {}]",
+                    g.thick_um, limits.out_min, limits.out_max
+                ),
+                Some("thick_um"),
+            ));
+        }
         // The outer loop in MAN over CAS: its output is the thick-sheet setpoint, and what would
         // hold the old product's thick sheet is its manual target.
         let over_cas = modes.inner == Mode::Cas && modes.outer == Mode::Man;

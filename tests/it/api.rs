@@ -2765,6 +2765,11 @@ async fn grades_are_kept_applied_whole_shown_while_in_force_and_survive_a_restar
     for (name, body, field) in [
         ("PET-75", json!({"thin_um": 200.0}), "thin_um"),
         ("PET-75", json!({"thin_um": 75.0, "thick_um": 5000.0}), "thick_um"),
+        // Inside the inner loop's setpoint limits [800, 1300], outside the outer loop's output
+        // limits [850, 1250]: the closed cascade could not make it (68 × 12.24 = 832.3).
+        ("PET-75", json!({"thin_um": 75.0, "thick_um": 820.0}), "thick_um"),
+        ("PET-68", json!({"thin_um": 68.0}), "thick_um"),
+        ("PET-105", json!({"thin_um": 105.0}), "thick_um"),
         ("PET-75", json!({"thin_um": 75.0, "ramp_per_min": -1.0}), "ramp_per_min"),
         ("PET-75", json!({"thin_um": 75.0, "description": "x".repeat(201)}), "description"),
         ("PET-75", json!({"thin_um": 75.0, "description": "two\nlines"}), "description"),
@@ -2860,6 +2865,14 @@ async fn grades_are_kept_applied_whole_shown_while_in_force_and_survive_a_restar
         assert_eq!(s, StatusCode::OK, "{lp} {mode}: {v}");
     }
     assert_eq!(t.status().await["grade"]["name"], "PET-85", "closing the cascade keeps the grade");
+    // The outer loop's output limits narrowed since PET 75 was saved: the cascade could not make
+    // its thick sheet (925 µm), so applying it is refused and changes nothing.
+    assert_eq!(t.put("/api/v1/loops/outer/tuning", json!({"out_min": 930.0})).await.0, StatusCode::OK);
+    let (s, v) = apply_grade(&t, &otto, "PET%2075", json!({})).await;
+    assert_error(s, &v, StatusCode::BAD_REQUEST, "thick_um");
+    let st = t.status().await;
+    assert_eq!((st["grade"]["name"].as_str(), sp(&st, "outer")), (Some("PET-85"), 85.0), "a refused grade changed it");
+    assert_eq!(t.put("/api/v1/loops/outer/tuning", json!({"out_min": 850.0})).await.0, StatusCode::OK);
     let (s, v) = apply_grade(&t, &otto, "PET%2075", json!({})).await;
     assert_eq!(s, StatusCode::OK, "{v}");
     assert_eq!(v["loops"]["outer"]["ramp"], json!({"target": 75.0, "rate_per_min": 0.02}), "{v}");
