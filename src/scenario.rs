@@ -65,7 +65,7 @@ impl Seconds {
             return Err("empty duration".into());
         }
         if let Ok(v) = t.parse::<f64>() {
-            return Self::checked(v);
+            return Self::checked(v, text);
         }
         // Units largest first, each at most once (`1h30min`, not `30min1h` or `5s5s`).
         let (mut total, mut rest, mut last_scale) = (0.0, t, f64::INFINITY);
@@ -92,11 +92,16 @@ impl Seconds {
             total += n * scale;
             rest = &rest[unit_len..];
         }
-        Self::checked(total)
+        Self::checked(total, text)
     }
 
-    fn checked(v: f64) -> Result<Self, String> {
-        if v.is_finite() && v >= 0.0 { Ok(Self(v)) } else { Err("a duration must be finite and ≥ 0".into()) }
+    /// `v` as a duration; the error quotes `shown`, as written, so the loader can find its key.
+    fn checked(v: f64, shown: &str) -> Result<Self, String> {
+        if v.is_finite() && v >= 0.0 {
+            Ok(Self(v))
+        } else {
+            Err(format!("`{shown}`: a duration must be finite and ≥ 0"))
+        }
     }
 }
 
@@ -110,7 +115,7 @@ impl<'de> Deserialize<'de> for Seconds {
             Other(toml::Value),
         }
         match Raw::deserialize(d)? {
-            Raw::Num(v) => Seconds::checked(v),
+            Raw::Num(v) => Seconds::checked(v, &v.to_string()),
             Raw::Text(t) => Seconds::parse(&t),
             Raw::Other(v) => Err(format!("`{v}` is not a duration (e.g. \"90s\", \"15min\", \"2h\", or seconds)")),
         }
@@ -482,6 +487,7 @@ impl Scenario {
                 return Err(err("initial.thin_sp_um", format!("must lie within [{}, {}]", c.sp_min, c.sp_max)));
             }
             config.cascade.outer.setpoint = sp;
+            reachable_thin(sp, &config).map_err(|(_, m)| err("initial.thin_sp_um", m))?;
             let c = &config.single.lp;
             if !(c.sp_min..=c.sp_max).contains(&sp) {
                 return Err(err(
@@ -720,6 +726,9 @@ fn locate(t: &toml::Table, message: &str) -> Option<String> {
             .filter(|(_, _, v)| match v {
                 toml::Value::String(s) => s == token,
                 toml::Value::Table(_) => false,
+                // A number quoted as Rust prints it (`-300` for TOML's `-300.0`, `NaN`).
+                toml::Value::Integer(i) => token.parse::<f64>().is_ok_and(|x| x == *i as f64),
+                toml::Value::Float(f) => token.parse::<f64>().is_ok_and(|x| x == *f || (x.is_nan() && f.is_nan())),
                 other => other.to_string() == *token,
             })
             .map(|(p, _, _)| p)
@@ -764,6 +773,15 @@ fn validate_action(a: &Action, cfg: &Config) -> Result<(), (&'static str, String
             probe(Disturbances { thick_gauge: fault, ..Default::default() }).map_err(|(f, m)| {
                 (if f.ends_with("probability") { "fault.probability" } else { "fault.size_pct" }, m)
             })?;
+            match fault {
+                GaugeFault::Spikes { probability, .. } if !(probability > 0.0) => {
+                    return Err(("fault.probability", "must be > 0: spikes that never come are no fault".into()));
+                }
+                GaugeFault::None if duration.is_some() => {
+                    return Err(("duration", "a `none` fault ends the gauge's fault now: it has no duration".into()));
+                }
+                _ => {}
+            }
             check_duration(duration)
         }
         Action::DriveFault { fault, duration } => {
@@ -784,6 +802,23 @@ fn validate_action(a: &Action, cfg: &Config) -> Result<(), (&'static str, String
                             sim.speed_min_m_per_min, sim.speed_max_m_per_min
                         ),
                     ));
+                }
+                // Every controller commands at most its `out_max`: a limit at or above the highest
+                // would never be reached.
+                DriveFault::SpeedLimit { max_m_per_min }
+                    if max_m_per_min >= cfg.cascade.inner.out_max.max(cfg.single.lp.out_max) =>
+                {
+                    return Err((
+                        "fault.max_m_per_min",
+                        format!(
+                            "must be below the highest speed a controller commands, cascade.inner.out_max ({}) / \
+                             single.loop.out_max ({}), to limit anything",
+                            cfg.cascade.inner.out_max, cfg.single.lp.out_max
+                        ),
+                    ));
+                }
+                DriveFault::None if duration.is_some() => {
+                    return Err(("duration", "a `none` fault ends the drive's fault now: it has no duration".into()));
                 }
                 DriveFault::RateLimit { m_per_min_per_s } if m_per_min_per_s >= sim.drive_rate_m_per_min_per_s => {
                     return Err((
@@ -806,6 +841,13 @@ fn validate_action(a: &Action, cfg: &Config) -> Result<(), (&'static str, String
             if !(c.sp_min..=c.sp_max).contains(&value) {
                 return Err(("value", format!("must lie within [{}, {}]", c.sp_min, c.sp_max)));
             }
+            if lp == LoopName::Outer {
+                reachable_thin(value, cfg)?;
+                let s = &cfg.single.lp;
+                if !(s.sp_min..=s.sp_max).contains(&value) {
+                    return Err(("value", format!("must lie within single.loop [{}, {}]", s.sp_min, s.sp_max)));
+                }
+            }
             if ramp_per_min.is_some_and(|r| !(r.is_finite() && r > 0.0)) {
                 return Err(("ramp_per_min", "must be finite and > 0 (leave it out for a step)".into()));
             }
@@ -818,6 +860,25 @@ fn validate_action(a: &Action, cfg: &Config) -> Result<(), (&'static str, String
             Ok(())
         }
     }
+}
+
+/// A thin-film setpoint the closed cascade can make: the thick sheet it needs at the nominal
+/// stretch lies within the outer loop's output limits (the thick-sheet setpoints it can ask for).
+fn reachable_thin(thin_um: f64, cfg: &Config) -> Result<(), (&'static str, String)> {
+    let stretch = cfg.sim.md_ratio * cfg.sim.td_ratio;
+    let thick = thin_um * stretch;
+    let o = &cfg.cascade.outer;
+    if (o.out_min..=o.out_max).contains(&thick) {
+        return Ok(());
+    }
+    Err((
+        "value",
+        format!(
+            "needs a thick sheet of {thick:.1} µm ({thin_um} µm × the stretch ratios {stretch:.2}), outside the outer \
+             loop's output limits [{}, {}] (cascade.outer.out_min/out_max): the cascade could not make it",
+            o.out_min, o.out_max
+        ),
+    ))
 }
 
 fn check_duration(d: Option<Seconds>) -> Result<(), (&'static str, String)> {

@@ -176,7 +176,9 @@ impl SimConfig {
         if self.history_steps() > MAX_HISTORY_STEPS {
             return err(
                 "speed_min_m_per_min",
-                "too low for this scan rate: the transport history to gauge 2 would exceed 4 million steps",
+                "too low for these distances and this scan rate: the transport history to gauge 2 (stretch_m, then \
+                 gauge2_m, at this speed, one step per lane reading: scan_period_s / lanes) would exceed 4 million \
+                 steps; raise it, or shorten gauge2_m / stretch_m",
             );
         }
         Ok(())

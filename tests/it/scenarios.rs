@@ -191,6 +191,45 @@ fn impossible_values_are_refused_naming_the_key() {
             "[[events]]\nat = \"1h\"\nkind = \"drive_fault\"\nfault = { kind = \"rate_limit\", m_per_min_per_s = 5.0 }\n",
             "events[0].fault.m_per_min_per_s",
         ),
+        // ... or at or above the fastest any controller commands (out_max 40).
+        (
+            "[[events]]\nat = \"1h\"\nkind = \"drive_fault\"\nfault = { kind = \"speed_limit\", max_m_per_min = 50.0 }\n",
+            "events[0].fault.max_m_per_min",
+        ),
+        // Spikes that never come; a `none` fault (which ends one) given a duration.
+        (
+            "[[events]]\nat = \"1h\"\nkind = \"gauge_fault\"\ngauge = \"thick\"\nfault = { kind = \"spikes\", probability = 0.0, size_pct = 5.0 }\n",
+            "events[0].fault.probability",
+        ),
+        (
+            "[[events]]\nat = \"1h\"\nkind = \"gauge_fault\"\ngauge = \"thin\"\nfault = { kind = \"none\" }\nduration = \"5min\"\n",
+            "events[0].duration",
+        ),
+        (
+            "[[events]]\nat = \"1h\"\nkind = \"drive_fault\"\nfault = { kind = \"none\" }\nduration = \"5min\"\n",
+            "events[0].duration",
+        ),
+        // Setpoints the closed cascade cannot make: thin × 12.24 outside the outer loop's output
+        // limits [850, 1250] µm, though inside its own setpoint limits.
+        ("[[events]]\nat = \"1h\"\nkind = \"setpoint\"\nloop = \"outer\"\nvalue = 105.0\n", "events[0].value"),
+        ("[[events]]\nat = \"1h\"\nkind = \"setpoint\"\nloop = \"outer\"\nvalue = 68.0\n", "events[0].value"),
+        ("[initial]\nthin_sp_um = 68.0\n", "initial.thin_sp_um"),
+        // An impossible duration inside an event names its key, however it is written.
+        ("[[events]]\nat = \"1h\"\nkind = \"throughput_ramp\"\npct = 1.0\nover = -60\n", "events[0].over"),
+        ("[[events]]\nat = \"1h\"\nkind = \"throughput_ramp\"\npct = 1.0\nover = -60.0\n", "events[0].over"),
+        ("[[events]]\nat = \"1h\"\nkind = \"throughput_ramp\"\npct = 1.0\nover = nan\n", "events[0].over"),
+        (
+            "[[events]]\nat = \"1h\"\nkind = \"gauge_fault\"\ngauge = \"thin\"\nfault = { kind = \"dropout\" }\nduration = -300\n",
+            "events[0].duration",
+        ),
+        (
+            "[[events]]\nat = \"1h\"\nkind = \"gauge_fault\"\ngauge = \"thin\"\nfault = { kind = \"dropout\" }\nduration = \"-300\"\n",
+            "events[0].duration",
+        ),
+        (
+            "[[events]]\nat = \"1h\"\nkind = \"gauge_fault\"\ngauge = \"thin\"\nfault = { kind = \"dropout\" }\nduration = \"1e400\"\n",
+            "events[0].duration",
+        ),
         ("[[events]]\nat = \"1h\"\nkind = \"surging\"\namplitude_pct = 1.0\nperiod_s = 0.0\n", "events[0].period_s"),
         ("[initial]\nthin_sp_um = 300.0\n", "initial.thin_sp_um"),
         // A thin setpoint inside its own range whose derived thick one is not: the key written.
