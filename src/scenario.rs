@@ -640,6 +640,7 @@ impl Scenario {
             }
             events.push(Event { at, action });
         }
+        check_fault_overlaps(&events)?;
         events.sort_by(|a, b| a.at.0.total_cmp(&b.at.0));
         Ok(Self {
             name: raw.name,
@@ -860,6 +861,47 @@ fn validate_action(a: &Action, cfg: &Config) -> Result<(), (&'static str, String
             Ok(())
         }
     }
+}
+
+/// Faults on one target (a gauge, the drive) overlap only when the later one is the same fault
+/// (it sets a new end) or `none` (it ends the first): the simulator holds one fault per target,
+/// so a different one would end a timed fault early without a word. `events` in file order.
+fn check_fault_overlaps(events: &[Event]) -> Result<(), ScenarioError> {
+    #[derive(PartialEq)]
+    enum Fault {
+        Gauge(GaugeFault),
+        Drive(DriveFault),
+    }
+    let fault_of = |a: &Action| match *a {
+        Action::GaugeFault { gauge, fault, duration } => Some((gauge as usize, Fault::Gauge(fault), duration)),
+        Action::DriveFault { fault, duration } => Some((2, Fault::Drive(fault), duration)),
+        _ => None,
+    };
+    let mut order: Vec<usize> = (0..events.len()).collect();
+    order.sort_by(|&a, &b| events[a].at.0.total_cmp(&events[b].at.0));
+    // Per target: the timed fault running, its event and its end.
+    let mut running: [Option<(usize, f64)>; 3] = [None, None, None];
+    for k in order {
+        let Some((slot, fault, duration)) = fault_of(&events[k].action) else { continue };
+        let at = events[k].at.0;
+        if let Some((j, until)) = running[slot]
+            && at < until - 1e-9
+            && fault != Fault::Gauge(GaugeFault::None)
+            && fault != Fault::Drive(DriveFault::None)
+            && fault_of(&events[j].action).is_some_and(|(_, f, _)| f != fault)
+        {
+            let what = ["thick gauge", "thin gauge", "drive"][slot];
+            return Err(err(
+                format!("events[{k}].at"),
+                format!(
+                    "the {what}'s fault of events[{j}] runs until {until} s: a different fault on the {what} before then \
+                     would end it early (one fault per {what}); end it with a `none` fault first, or start this one after"
+                ),
+            ));
+        }
+        running[slot] = duration.map(|d| (k, at + d.0));
+    }
+    Ok(())
 }
 
 /// A thin-film setpoint the closed cascade can make: the thick sheet it needs at the nominal

@@ -445,3 +445,63 @@ fn a_socket_send_buffer_out_of_range_is_refused_naming_the_key() {
         assert_eq!(with(bad).unwrap_err().key, "server.socket_send_buffer_bytes", "{bad}");
     }
 }
+
+/// A different fault on a target while a timed one runs there would end it early (the simulator
+/// holds one per gauge and one for the drive): refused, naming the later event. The same fault
+/// again (a new end), a `none` fault (ending it), or one on another target are accepted.
+#[test]
+fn overlapping_faults_on_one_target_are_refused_unless_they_extend_or_end_it() {
+    let fault = |at: &str, target: &str, fault: &str, duration: &str| {
+        format!("[[events]]\nat = \"{at}\"\n{target}\nfault = {{ {fault} }}\n{duration}\n")
+    };
+    let drive = "kind = \"drive_fault\"";
+    let thin = "kind = \"gauge_fault\"\ngauge = \"thin\"";
+    let thick = "kind = \"gauge_fault\"\ngauge = \"thick\"";
+    let limit = "kind = \"speed_limit\", max_m_per_min = 31.0";
+    let rate = "kind = \"rate_limit\", m_per_min_per_s = 0.01";
+    let cases = [
+        // Written out of order: the later event in time is named, by its place in the file.
+        (
+            fault("70min", drive, rate, "duration = \"5min\"") + &fault("1h", drive, limit, "duration = \"40min\""),
+            Some("events[0].at"),
+        ),
+        (
+            fault("30min", thin, "kind = \"off_sheet\"", "duration = \"20min\"")
+                + &fault("35min", thin, "kind = \"frozen\"", "duration = \"2min\""),
+            Some("events[1].at"),
+        ),
+        (
+            fault("30min", thin, "kind = \"off_sheet\"", "duration = \"20min\"")
+                + &fault("35min", thin, "kind = \"off_sheet\"", "duration = \"2min\""),
+            None,
+        ),
+        (
+            fault("30min", thin, "kind = \"off_sheet\"", "duration = \"20min\"")
+                + &fault("35min", thin, "kind = \"none\"", ""),
+            None,
+        ),
+        (
+            fault("30min", thin, "kind = \"off_sheet\"", "duration = \"20min\"")
+                + &fault("35min", thick, "kind = \"frozen\"", "duration = \"2min\""),
+            None,
+        ),
+        (
+            fault("30min", thin, "kind = \"off_sheet\"", "duration = \"20min\"")
+                + &fault("50min", thin, "kind = \"frozen\"", "duration = \"2min\""),
+            None,
+        ),
+        // A fault without a duration runs until another replaces it.
+        (
+            fault("30min", thin, "kind = \"off_sheet\"", "")
+                + &fault("35min", thin, "kind = \"frozen\"", "duration = \"2min\""),
+            None,
+        ),
+    ];
+    for (extra, want) in cases {
+        let got = load(&extra).map(|_| ()).map_err(|e| (e.key, e.message));
+        match want {
+            Some(key) => assert_eq!(got.as_ref().map_err(|e| e.0.as_str()), Err(key), "{extra}: {got:?}"),
+            None => assert!(got.is_ok(), "{extra}: {got:?}"),
+        }
+    }
+}
