@@ -459,7 +459,13 @@ impl Scenario {
         if let Some(toml::Value::Table(server)) = cfg_table.get_mut("server") {
             server.insert("line".into(), toml::Value::String("sim".into()));
         }
-        let mut config = Config::from_table(cfg_table).map_err(|e| err(join_key("config", &e.key), e.message))?;
+        // Checked once the scenario's own `[initial]` and `[noise]` values are in: the defaults
+        // they replace must not be judged against the scenario's limits (a higher speed_min
+        // with the initial speed above it).
+        let mut config: Config = toml::Value::Table(cfg_table).try_into().map_err(|e: toml::de::Error| {
+            let e = de_error(&e);
+            err(join_key("config", &e.key), e.message)
+        })?;
         config.sim.seed = raw.seed;
         let i = &raw.initial;
         if let Some(v) = i.speed_m_per_min {
@@ -472,12 +478,6 @@ impl Scenario {
         if let Some(v) = n.thin_gauge_um {
             config.sim.noise_thin_um = v;
         }
-        config.validate().map_err(|e| match e.key.as_str() {
-            "sim.speed_initial_m_per_min" => err("initial.speed_m_per_min", e.message),
-            "sim.noise_thick_um" => err("noise.thick_gauge_um", e.message),
-            "sim.noise_thin_um" => err("noise.thin_gauge_um", e.message),
-            k => err(join_key("config", k), e.message),
-        })?;
         if !(raw.duration.0 <= MAX_DURATION_S) {
             return Err(err("duration", format!("must be at most {MAX_DURATION_S} s (31 days)")));
         }
@@ -519,6 +519,18 @@ impl Scenario {
             });
         }
         config.cascade.inner.setpoint = thick_sp;
+        // A value the scenario gave is named by its own key.
+        config.validate().map_err(|e| match e.key.as_str() {
+            "sim.speed_initial_m_per_min" if i.speed_m_per_min.is_some() => err("initial.speed_m_per_min", e.message),
+            "sim.noise_thick_um" if n.thick_gauge_um.is_some() => err("noise.thick_gauge_um", e.message),
+            "sim.noise_thin_um" if n.thin_gauge_um.is_some() => err("noise.thin_gauge_um", e.message),
+            "cascade.outer.setpoint" | "single.loop.setpoint" if i.thin_sp_um.is_some() => {
+                err("initial.thin_sp_um", e.message)
+            }
+            "cascade.inner.setpoint" if i.thick_sp_um.is_some() => err("initial.thick_sp_um", e.message),
+            "cascade.inner.setpoint" if i.thin_sp_um.is_some() => err("initial.thin_sp_um", e.message),
+            k => err(join_key("config", k), e.message),
+        })?;
         let period = config.cascade.inner_period_s;
         if raw.commissioning == Commissioning::Configured && !(raw.duration.0 > period) {
             return Err(err("duration", format!("must be longer than one inner sample ({period} s)")));

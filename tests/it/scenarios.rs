@@ -505,3 +505,21 @@ fn overlapping_faults_on_one_target_are_refused_unless_they_extend_or_end_it() {
         }
     }
 }
+
+/// The scenario's `[initial]` values replace the configured ones before the configuration is
+/// judged: limits the scenario moves past a default are not held against that default.
+#[test]
+fn initial_values_are_judged_in_place_of_the_defaults_they_replace() {
+    let s = load("[config.sim]\nspeed_min_m_per_min = 32.0\n[initial]\nspeed_m_per_min = 35.0\n").unwrap();
+    assert_eq!(s.config.sim.speed_initial_m_per_min, 35.0);
+    let s = load(
+        "[config.cascade.outer]\nsp_min = 90.0\n[config.single.loop]\nsp_min = 90.0\n[initial]\nthin_sp_um = 95.0\n",
+    )
+    .unwrap();
+    assert_eq!((s.config.cascade.outer.setpoint, s.config.single.lp.setpoint), (95.0, 95.0));
+    // ... while a value of the scenario's that breaks a limit is still named by its own key.
+    let (key, msg) = key_of("[config.sim]\nspeed_min_m_per_min = 32.0\n[initial]\nspeed_m_per_min = 31.0\n");
+    assert_eq!(key, "initial.speed_m_per_min", "{msg}");
+    let (key, msg) = key_of("[config.sim]\nspeed_min_m_per_min = 32.0\n");
+    assert_eq!(key, "config.sim.speed_initial_m_per_min", "the default breaks it: {msg}");
+}
