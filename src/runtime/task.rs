@@ -682,11 +682,19 @@ fn grew(seen: &mut u64, now: u64) -> bool {
 /// Ticks the history alarm holds after the last lost record (a minute at the scan period).
 const HISTORY_LOSS_HOLD_TICKS: u32 = 4;
 
-/// How long loop `id` of `c` takes to follow a step back to its base (ms of line time): its
-/// dead time and horizon.
+/// How long the film takes to settle after a step of loop `id` of `c` back to its base (ms of
+/// line time): the loop's dead time and horizon; after an inner step the thin film follows the
+/// thick sheet to gauge 2, so the outer loop's dead time and one outer sample are added (the
+/// deviation alarms of both loops are widened until then).
 fn settle_ms(c: &Cascade, id: LoopId) -> i64 {
-    let settle_samples = (c.gpc(id).model().delay() + c.loop_config(id).tuning.n2) as f64;
-    (settle_samples * loop_period_s(c, id) * 1000.0) as i64
+    let own = |id: LoopId| (c.gpc(id).model().delay() + c.loop_config(id).tuning.n2) as f64 * loop_period_s(c, id);
+    let s = match id {
+        LoopId::Outer => own(LoopId::Outer),
+        LoopId::Inner => {
+            own(LoopId::Inner) + (c.gpc(LoopId::Outer).model().delay() + 1) as f64 * loop_period_s(c, LoopId::Outer)
+        }
+    };
+    (s * 1000.0) as i64
 }
 
 /// Loop `id`'s sample time in `c` (s).

@@ -2982,17 +2982,25 @@ async fn a_grade_applied_over_an_open_outer_loop_in_cas_moves_the_thick_sheet() 
         let (s, v) = t.put("/api/v1/loops/inner/mode", json!({"mode": mode})).await;
         assert_eq!(s, StatusCode::OK, "inner {mode}: {v}");
     }
-    // A thick sheet the inner loop could take but not the outer output (850 … 1250): refused,
+    // A thick sheet the inner loop could take but not the outer output (850 … 1250): refused at
+    // the save; one the output limits, narrowed since, no longer allow: refused at the apply,
     // naming the grade's field and saying which limit.
-    assert_eq!(put_grade(&t, "THICK-820", json!({"thin_um": 70.0, "thick_um": 820.0})).await.0, StatusCode::CREATED);
-    let (s, v) = apply_grade(&t, &t.token, "THICK-820", json!({})).await;
+    let (s, v) = put_grade(&t, "THICK-820", json!({"thin_um": 70.0, "thick_um": 820.0})).await;
+    assert_error(s, &v, StatusCode::BAD_REQUEST, "thick_um");
+    assert_eq!(put_grade(&t, "THICK-900", json!({"thin_um": 73.0, "thick_um": 900.0})).await.0, StatusCode::CREATED);
+    assert_eq!(t.put("/api/v1/loops/outer/tuning", json!({"out_min": 950.0})).await.0, StatusCode::OK);
+    let (s, v) = apply_grade(&t, &t.token, "THICK-900", json!({})).await;
     assert_error(s, &v, StatusCode::BAD_REQUEST, "thick_um");
     assert!(
-        v["error"]["message"].as_str().unwrap().starts_with("outer output (the thick-sheet setpoint over CAS)"),
+        v["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("thick sheet 900 is outside the outer loop's output limits in force [950, 1250]"),
         "{v}"
     );
     let st = t.status().await;
-    assert!(st["grade"].is_null() && st["loops"]["outer"]["sp"] != 70.0, "refused: nothing changed");
+    assert!(st["grade"].is_null() && st["loops"]["outer"]["sp"] != 73.0, "refused: nothing changed");
+    assert_eq!(t.put("/api/v1/loops/outer/tuning", json!({"out_min": 850.0})).await.0, StatusCode::OK);
     let (s, v) = apply_grade(&t, &t.token, "PET-75", json!({})).await;
     assert_eq!(s, StatusCode::OK, "{v}");
     assert_eq!(v["loops"]["outer"]["sp"], 75.0);
@@ -3265,7 +3273,7 @@ async fn the_alarm_allowance_after_an_experiment_is_saved_with_the_state() {
     use reqwest::Method as M;
     use sqlx::Connection;
     let dir = temp_dir("settling");
-    // Slow enough that the stop comes well inside the 105-s window (5 s here).
+    // Slow enough that the stop comes well inside the 345-s settling (17 s here).
     let t = spawn_app_with(test_config(&dir, 20.0), dir.clone()).await;
     t.wait_line(30.0).await;
     assert_eq!(t.put("/api/v1/loops/inner/mode", json!({"mode": "AUTO"})).await.0, StatusCode::OK);
@@ -3282,7 +3290,10 @@ async fn the_alarm_allowance_after_an_experiment_is_saved_with_the_state() {
     };
     assert_eq!(running["settling"][0], 1.5, "saved while it runs: {}", running["settling"]);
     let until = running["settling"][1].as_i64().unwrap();
-    assert!(until > ends && until <= ends + (3 + 4 + 1) * 15_000, "{until} vs the planned end {ends}");
+    // The inner loop's delay + N2 samples, then the thin film's way to gauge 2: the outer loop's
+    // delay and one outer sample.
+    let settle = (3 + 4) * 15_000 + (1 + 1) * 120_000;
+    assert!(until >= ends + settle && until <= ends + settle + 15_000, "{until} vs the planned end {ends}");
     assert_eq!(t.call(&t.token, M::DELETE, "/api/v1/loops/inner/excitation", None).await.0, StatusCode::OK);
     let stopped = t.status().await["t_ms"].as_i64().unwrap();
     let dir = t.stop().await;
@@ -3294,10 +3305,10 @@ async fn the_alarm_allowance_after_an_experiment_is_saved_with_the_state() {
     let json: String = sqlx::query_scalar("SELECT json FROM control_state").fetch_one(&mut c).await.unwrap();
     c.close().await.unwrap();
     let state: Value = serde_json::from_str(&json).unwrap();
-    // Amplitude 1.5 %, until the inner loop's delay + N2 samples after the stop.
+    // Amplitude 1.5 %, until the film has settled after the stop.
     assert_eq!(state["settling"][0], 1.5, "{}", state["settling"]);
     let until = state["settling"][1].as_i64().unwrap();
-    assert!(until > stopped && until <= stopped + (3 + 4 + 1) * 15_000, "{until} vs {stopped}");
+    assert!(until > stopped + settle - 15_000 && until <= stopped + settle + 15_000, "{until} vs {stopped}");
     // A crash mid-experiment: the restart finds the state saved while it ran. Nothing excites
     // the loop after it, so the allowance lasts the settling from the restart, not to the
     // experiment's planned end half an hour on.
