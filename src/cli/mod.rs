@@ -613,10 +613,11 @@ pub fn assess_output(args: &AssessArgs) -> Result<AssessOutput, ArgError> {
         (None, None) => mean_pv,
     };
     let e: Vec<f64> = pv.iter().enumerate().map(|(k, v)| v - sp_at(k)).collect();
-    let a = crate::control::assess::harris(&e, args.delay, args.order).map_err(|err| match err.field() {
-        Some("error") => ArgError::new("--csv", err.to_string()),
-        Some(f) => ArgError::new(&format!("--{f}"), err.to_string()),
-        None => ArgError::new("--csv", err.to_string()),
+    let a = crate::control::assess::harris(&e, args.delay, args.order).map_err(|err| match err {
+        crate::control::ControlError::Invalid { field, message } if field != "error" => {
+            ArgError::new(&format!("--{field}"), message)
+        }
+        other => ArgError::new("--csv", other.to_string()),
     })?;
     let two_sigma = 2.0 * a.sigma();
     let mean_sp = (0..pv.len()).map(sp_at).sum::<f64>() / pv.len() as f64;

@@ -82,6 +82,11 @@ pub fn harris(error: &[f64], delay: usize, order: usize) -> Result<Assessment, C
     if error.iter().any(|v| !v.is_finite()) {
         return Err(ControlError::invalid("error", "contains a non-finite value"));
     }
+    // The bound sums the first `delay` impulse-response terms: a delay of the series' length
+    // or more says nothing (and would loop that long).
+    if delay > n / 2 {
+        return Err(ControlError::invalid("delay", format!("must be at most half the {n} samples ({})", n / 2)));
+    }
     let p = order;
     let mean = error.iter().sum::<f64>() / n as f64;
     let ms = error.iter().map(|v| v * v).sum::<f64>() / n as f64;

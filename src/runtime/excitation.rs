@@ -82,11 +82,13 @@ impl ExcitationRequest {
             );
         }
         let hold_s = self.min_hold_s.unwrap_or(default_hold_samples(lp) * loop_period_s);
-        if !hold_s.is_finite() || hold_s < loop_period_s || hold_s > MAX_DURATION_S {
+        // Four holds fit in the longest experiment.
+        let hold_max_s = MAX_DURATION_S / 4.0;
+        if !hold_s.is_finite() || hold_s < loop_period_s || hold_s > hold_max_s {
             return err(
                 "min_hold_s",
                 format!(
-                    "must be at least one sample of the {lp} loop ({loop_period_s} s) and at most {MAX_DURATION_S} s"
+                    "must be at least one sample of the {lp} loop ({loop_period_s} s) and at most {hold_max_s} s (a quarter of the longest experiment)"
                 ),
             );
         }
@@ -274,6 +276,8 @@ mod tests {
             (req(1.0, 100.0, None), "duration_s"),
             (req(1.0, f64::INFINITY, None), "duration_s"),
             (req(1.0, 1e9, None), "duration_s"),
+            // A hold four of which no experiment could hold.
+            (req(1.0, 86_400.0, Some(30_000.0)), "min_hold_s"),
         ] {
             assert_eq!(v(r).unwrap_err().field, field, "{r:?}");
         }
