@@ -1851,6 +1851,11 @@ impl Task {
                     if *id == LoopId::Outer {
                         let why = format!("the outer output (the thick-sheet setpoint) set by hand to {v}");
                         self.end_grade_by_operator(t, why, user, &mut new);
+                        // Over CAS it steps the inner loop's setpoint: not regulation, for the
+                        // inner benchmark, any more than a setpoint of its own.
+                        if self.cascade().modes().inner == Mode::Cas {
+                            self.performance[0].reset();
+                        }
                     }
                 }
                 (format!("{id}.output"), old, new, r)
@@ -2353,6 +2358,10 @@ impl Task {
         }
         .map_err(named("thick_um", thick_what))?;
         *self.cascade_mut() = trial;
+        if over_cas {
+            // The inner loop's setpoint stepped through the outer output (see `Request::Output`).
+            self.performance[0].reset();
+        }
         Ok(format!("{outer}; {inner}"))
     }
 

@@ -2970,6 +2970,33 @@ async fn a_drive_trip_during_an_experiment_ends_it_with_the_setpoint_back_at_its
     t.stop().await;
 }
 
+/// With the outer loop in MAN over an inner loop in CAS the outer output is the inner loop's
+/// setpoint: set by hand or by a grade, it steps that setpoint, and the inner loop's benchmark
+/// window starts again, as for a setpoint of its own.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_inner_benchmark_starts_again_when_the_outer_output_steps_its_setpoint() {
+    let t = spawn_app(1000.0).await;
+    assert_eq!(put_grade(&t, "PET-80", json!({"thin_um": 80.0, "thick_um": 980.0})).await.0, StatusCode::CREATED);
+    t.wait_line(30.0).await;
+    for mode in ["AUTO", "CAS"] {
+        assert_eq!(t.put("/api/v1/loops/inner/mode", json!({"mode": mode})).await.0, StatusCode::OK);
+    }
+    let collected = |s: &Value| s["loops"]["inner"]["performance"]["collected"].as_u64().unwrap();
+    let before = t.status_until("inner samples collected", LONG_WAIT, |s| collected(s) >= 5).await;
+    let (s, v) = t.put("/api/v1/loops/outer/output", json!({"value": 1100.0})).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    // (The answer is the outer loop's: the window holds at most the ticks since, not the ones
+    // before as well.)
+    let after = t.status().await;
+    let ticks = after["tick"].as_u64().unwrap() - before["tick"].as_u64().unwrap();
+    assert!(collected(&after) <= ticks, "{} after {ticks} ticks", after["loops"]["inner"]["performance"]);
+    t.status_until("inner samples collected", LONG_WAIT, |s| collected(s) >= 5).await;
+    let (s, v) = apply_grade(&t, &t.token, "PET-80", json!({})).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    assert_eq!(collected(&v), 0, "{}", v["loops"]["inner"]["performance"]);
+    t.stop().await;
+}
+
 /// With the outer loop in MAN over an inner loop in CAS, the thick-sheet setpoint is the outer
 /// loop's output: a grade applied then takes it to the grade's thick sheet (it would otherwise go
 /// on making the old product while showing the new one), and that output set by hand ends it.
