@@ -1,10 +1,11 @@
 //! Per-step cost of the control core with the paper's inner-loop tuning
 //! (N1 = 1, N2 = 4, Nu = 2, λ = 0.5; na = 2, nb = 3; β_min = 0.8).
 //!
-//! * `adaptive_inner_step`: RLS update + rebuild of G/H/K from the new estimate + unconstrained
-//!   solve, i.e. everything the inner loop does per 15 s scan.
+//! * `adaptive_inner_step`: RLS update + rebuild of G/H/K from the new estimate (whenever it is
+//!   accepted) + unconstrained solve: the RLS/GPC part of an inner sample (the scan checks and
+//!   the Harris refit are not in it; the refit is timed below).
 //! * `constrained_inner_step`: the same loop with rate limits tight enough that the QP is active
-//!   on every step.
+//!   in most steps (at least half of 100 steps before timing, asserted).
 //! * `harris_inner_window`: the minimum-variance benchmark the runtime refits on every inner
 //!   sample (AR(10) on the last 240 deviations, delay 3 as the shipped inner model).
 //!

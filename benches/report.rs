@@ -4,8 +4,9 @@
 //! (40 320 of them) of every tag, as the control task logs them, through the history writer. Then
 //! times what `GET /api/v1/report` does for the last 8 h, 24 h and 7 d: the seven raw-series
 //! queries and `report::build` (not the JSON), 10 runs each; then the dashboard's trend query
-//! (`queries::trend`, one chart's four tags at 800 points) over 1 h, 24 h and 7 d. Prints two
-//! tables; the figures go to BENCHMARKS.md by hand with the date.
+//! (`queries::trend`, one chart's four tags at 800 points) over 1 h, 24 h and 7 d less an hour;
+//! then the start-up's `queries::latest_time`. Prints three tables; the figures go to
+//! BENCHMARKS.md by hand with the date.
 
 use filmline::history::{Db, Record, TAGS, queries, writer};
 use filmline::report::{ReportInput, SERIES_TAGS, build};

@@ -32,7 +32,7 @@ pub struct ServerConfig {
     pub db: String,
     /// `sim` or `can`.
     pub line: String,
-    /// Bus URL for the CAN line (`socketcand://HOST:PORT/BUS`).
+    /// Bus URL for the CAN line: `socketcand://HOST:PORT/BUS` or `socketcan:IFACE`.
     pub can: String,
     /// Drive status timeout (ms).
     pub can_drive_timeout_ms: u64,

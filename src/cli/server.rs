@@ -28,7 +28,7 @@ pub struct ServeArgs {
     /// `sim` or `can` (server.line).
     #[arg(long)]
     pub line: Option<String>,
-    /// Bus for `--line can`: socketcand://HOST:PORT/BUS (server.can).
+    /// Bus for `--line can`: socketcand://HOST:PORT/BUS or socketcan:IFACE (server.can).
     #[arg(long)]
     pub can: Option<String>,
 }
@@ -45,7 +45,7 @@ pub struct HubArgs {
 #[derive(Debug, Args)]
 #[command(allow_negative_numbers = true)]
 pub struct LineSimArgs {
-    /// Bus: socketcand://HOST:PORT/BUS.
+    /// Bus: socketcand://HOST:PORT/BUS or socketcan:IFACE.
     #[arg(long)]
     pub can: String,
     /// Scenario whose simulator settings and noise processes to use (its timed events are not played).
