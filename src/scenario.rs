@@ -481,6 +481,33 @@ impl Scenario {
         if !(raw.duration.0 <= MAX_DURATION_S) {
             return Err(err("duration", format!("must be at most {MAX_DURATION_S} s (31 days)")));
         }
+        // What the `[initial]` checks below rely on (the simulator's ratios, the loops' limits),
+        // judged first: a broken limit is named by its own key, not blamed on an initial value.
+        config.sim.validate().map_err(|e| match e.field {
+            "speed_initial_m_per_min" if i.speed_m_per_min.is_some() => err("initial.speed_m_per_min", e.message),
+            "noise_thick_um" if n.thick_gauge_um.is_some() => err("noise.thick_gauge_um", e.message),
+            "noise_thin_um" if n.thin_gauge_um.is_some() => err("noise.thin_gauge_um", e.message),
+            f => err(format!("config.sim.{f}"), e.message),
+        })?;
+        for (name, lp) in [
+            ("cascade.outer", &config.cascade.outer),
+            ("cascade.inner", &config.cascade.inner),
+            ("single.loop", &config.single.lp),
+        ] {
+            for (lo_key, lo, hi_key, hi) in
+                [("out_min", lp.out_min, "out_max", lp.out_max), ("sp_min", lp.sp_min, "sp_max", lp.sp_max)]
+            {
+                if !lo.is_finite() {
+                    return Err(err(format!("config.{name}.{lo_key}"), "must be finite"));
+                }
+                if !(hi.is_finite() && hi > lo) {
+                    return Err(err(
+                        format!("config.{name}.{hi_key}"),
+                        format!("must be finite and greater than {lo_key}"),
+                    ));
+                }
+            }
+        }
         if let Some(sp) = i.thin_sp_um {
             let c = &config.cascade.outer;
             if !(c.sp_min..=c.sp_max).contains(&sp) {
@@ -515,8 +542,33 @@ impl Scenario {
                         thick_sp, c.sp_min, c.sp_max
                     ),
                 ),
-                _ => err("initial.thick_sp_um", format!("must lie within [{}, {}]", c.sp_min, c.sp_max)),
+                (Some(_), _) => err("initial.thick_sp_um", format!("must lie within [{}, {}]", c.sp_min, c.sp_max)),
+                (None, None) => {
+                    err("config.cascade.inner.setpoint", format!("must lie within [{}, {}]", c.sp_min, c.sp_max))
+                }
             });
+        }
+        // Every run closes the cascade (or tries to): the thin setpoint it starts on, and the
+        // thick one the cascade closes from, lie within the outer loop's output limits.
+        if i.thin_sp_um.is_none() {
+            reachable_thin(config.cascade.outer.setpoint, &config)
+                .map_err(|(_, m)| err("config.cascade.outer.setpoint", m))?;
+        }
+        let o = &config.cascade.outer;
+        if !(o.out_min..=o.out_max).contains(&thick_sp) {
+            let key = match (i.thick_sp_um, i.thin_sp_um) {
+                (Some(_), _) => "initial.thick_sp_um",
+                (None, Some(_)) => "initial.thin_sp_um",
+                (None, None) => "config.cascade.inner.setpoint",
+            };
+            return Err(err(
+                key,
+                format!(
+                    "a thick-sheet setpoint of {thick_sp:.1} µm is outside the outer loop's output limits [{}, {}]: \
+                     the cascade would not close on it",
+                    o.out_min, o.out_max
+                ),
+            ));
         }
         config.cascade.inner.setpoint = thick_sp;
         // A value the scenario gave is named by its own key.
@@ -594,6 +646,13 @@ impl Scenario {
                         ),
                     ));
                 }
+            }
+            // Step 2's levels are thin setpoints the closed cascade must make.
+            let sp = outer.setpoint;
+            for level in [sp * (1.0 - outer_excitation_pct / 100.0), sp * (1.0 + outer_excitation_pct / 100.0)] {
+                reachable_thin(level, &config).map_err(|(_, m)| {
+                    err("commissioning.outer_excitation_pct", format!("its level {level:.2} µm {m}"))
+                })?;
             }
         }
         let d = Disturbances {
@@ -739,15 +798,25 @@ fn locate(t: &toml::Table, message: &str) -> Option<String> {
             .filter(|(_, _, v)| match v {
                 toml::Value::String(s) => s == token,
                 toml::Value::Table(_) => false,
-                // A number quoted as Rust prints it (`-300` for TOML's `-300.0`, `NaN`).
-                toml::Value::Integer(i) => token.parse::<f64>().is_ok_and(|x| x == *i as f64),
-                toml::Value::Float(f) => token.parse::<f64>().is_ok_and(|x| x == *f || (x.is_nan() && f.is_nan())),
                 other => other.to_string() == *token,
             })
             .map(|(p, _, _)| p)
             .collect::<Vec<_>>();
         if !hits.is_empty() {
             return only(hits);
+        }
+        // Then a number quoted as Rust prints it (`-300` for TOML's `-300.0`, `NaN`).
+        let by_value = all
+            .iter()
+            .filter(|(_, _, v)| match v {
+                toml::Value::Integer(i) => token.parse::<f64>().is_ok_and(|x| x == *i as f64),
+                toml::Value::Float(f) => token.parse::<f64>().is_ok_and(|x| x == *f || (x.is_nan() && f.is_nan())),
+                _ => false,
+            })
+            .map(|(p, _, _)| p)
+            .collect::<Vec<_>>();
+        if !by_value.is_empty() {
+            return only(by_value);
         }
     }
     // A key the message names (`size_pct` applies only to …).

@@ -64,7 +64,8 @@ impl Assessment {
 
 /// Estimates the minimum-variance benchmark of `error` (one value per loop sample) for a loop
 /// whose moves first act `delay ≥ 1` samples later, with an AR model of `order` (1 …
-/// [`MAX_AR_ORDER`]). Needs at least `MIN_SAMPLES_PER_COEF · order` finite samples.
+/// [`MAX_AR_ORDER`]). Needs at least `MIN_SAMPLES_PER_COEF · order` finite samples, and a
+/// delay of at most half of them.
 pub fn harris(error: &[f64], delay: usize, order: usize) -> Result<Assessment, ControlError> {
     if order == 0 || order > MAX_AR_ORDER {
         return Err(ControlError::invalid("order", format!("must be 1 … {MAX_AR_ORDER}")));
@@ -82,8 +83,8 @@ pub fn harris(error: &[f64], delay: usize, order: usize) -> Result<Assessment, C
     if error.iter().any(|v| !v.is_finite()) {
         return Err(ControlError::invalid("error", "contains a non-finite value"));
     }
-    // The bound sums the first `delay` impulse-response terms: a delay of the series' length
-    // or more says nothing (and would loop that long).
+    // The bound sums the first `delay` impulse-response terms: a delay of half the series or
+    // more says nothing (and a huge one would loop that long).
     if delay > n / 2 {
         return Err(ControlError::invalid("delay", format!("must be at most half the {n} samples ({})", n / 2)));
     }

@@ -744,6 +744,13 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
         let text = "the automatic start never closed the loops (see the log's refusals)".into();
         log.push(LogEntry::warning(sim.time_s(), "commissioning", text));
     }
+    if !deferred.is_empty() {
+        let text = format!(
+            "{} setpoint event(s) waiting for the end of the commissioning never applied: it did not end",
+            deferred.len()
+        );
+        log.push(LogEntry::warning(sim.time_s(), "scenario", text));
+    }
     let last_sample = total_ticks as f64 * period;
     let unreached = scenario.events.iter().filter(|e| e.at.0 > last_sample + 1e-9).count();
     if unreached > 0 {

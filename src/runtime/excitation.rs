@@ -82,9 +82,10 @@ impl ExcitationRequest {
             );
         }
         let hold_s = self.min_hold_s.unwrap_or(default_hold_samples(lp) * loop_period_s);
-        // Four holds fit in the longest experiment.
+        // Four holds, rounded up to whole samples, fit in the longest experiment.
         let hold_max_s = MAX_DURATION_S / 4.0;
-        if !hold_s.is_finite() || hold_s < loop_period_s || hold_s > hold_max_s {
+        let rounded_s = (hold_s / loop_period_s - 1e-9).ceil() * loop_period_s;
+        if !hold_s.is_finite() || hold_s < loop_period_s || rounded_s > hold_max_s {
             return err(
                 "min_hold_s",
                 format!(
@@ -281,6 +282,9 @@ mod tests {
         ] {
             assert_eq!(v(r).unwrap_err().field, field, "{r:?}");
         }
+        // ... also once rounded up to whole samples (105 s: 21 600 s becomes 21 630 s).
+        let e = req(1.0, 86_400.0, Some(21_600.0)).validate(LoopId::Inner, 1000.0, (800.0, 1300.0), 105.0);
+        assert_eq!(e.unwrap_err().field, "min_hold_s");
         // Outside the setpoint limits.
         let e = req(5.0, 1800.0, None).validate(LoopId::Inner, 1290.0, (800.0, 1300.0), 15.0).unwrap_err();
         assert_eq!(e.field, "amplitude_pct");

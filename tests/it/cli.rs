@@ -225,7 +225,7 @@ fn assess_gives_the_minimum_variance_benchmark_of_logged_data() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("--column: no column `thickness`"));
     let out = filmline(&["assess", "--csv", p, "--column", "pv", "--delay", "3", "--where", "phase"]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("--where"));
-    // A delay as long as the series says nothing (and would have looped that long).
+    // A delay over half the series says nothing (and a huge one would have looped that long).
     for delay in ["4009", "1000000000000"] {
         let out = filmline(&["assess", "--csv", p, "--column", "pv", "--delay", delay]);
         assert_eq!(out.status.code(), Some(2), "--delay {delay}");

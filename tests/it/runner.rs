@@ -459,6 +459,29 @@ fn a_setpoint_during_a_delayed_commissioning_is_applied_when_it_ends() {
     }
 }
 
+/// A disturbance at the very end of an on-time commissioning is judged (the KPIs start on the
+/// next sample); a setpoint event kept waiting by a commissioning that never ends is said.
+#[test]
+fn an_event_at_the_end_of_the_commissioning_is_judged_and_a_setpoint_never_applied_is_said() {
+    let step = "at = \"60min\"\nkind = \"throughput_step\"\npct = 2.0";
+    let s = Scenario::from_toml(&auto_commissioned("at the end", "3h", step), &base()).unwrap();
+    let r = go(&s, ControllerKind::Cgpc, None, false).report;
+    assert_eq!(r.kpi_from_s, 3600.0);
+    assert!(r.recovery.iter().any(|e| e.event == "throughput step +2%" && e.at_s == 3600.0), "{:?}", r.recovery);
+    // A trip that never clears: the commissioning never ends, the grade change waits for ever.
+    let events = "at = \"0s\"\nkind = \"drive_fault\"\nfault = { kind = \"trip\" }\n\
+                  [[events]]\nat = \"70min\"\nkind = \"setpoint\"\nloop = \"outer\"\nvalue = 75.0";
+    let s = Scenario::from_toml(&auto_commissioned("never", "3h", events), &base()).unwrap();
+    let r = go(&s, ControllerKind::Cgpc, None, false).report;
+    let texts: Vec<&str> = r.warnings.iter().map(|w| w.text.as_str()).collect();
+    assert!(
+        texts
+            .iter()
+            .any(|t| t.starts_with("1 setpoint event(s) waiting") && t.ends_with("never applied: it did not end")),
+        "{texts:?}"
+    );
+}
+
 /// An event after the run's last sample, or a run no longer than the commissioning plus one
 /// sample, is refused when the scenario loads, naming the key.
 #[test]

@@ -232,8 +232,22 @@ fn impossible_values_are_refused_naming_the_key() {
         ),
         ("[[events]]\nat = \"1h\"\nkind = \"surging\"\namplitude_pct = 1.0\nperiod_s = 0.0\n", "events[0].period_s"),
         ("[initial]\nthin_sp_um = 300.0\n", "initial.thin_sp_um"),
-        // A thin setpoint inside its own range whose derived thick one is not: the key written.
+        // A thin setpoint inside its own range whose thick one (× 12.24) the cascade cannot make:
+        // the key written.
         ("[initial]\nthin_sp_um = 62.0\n", "initial.thin_sp_um"),
+        ("[initial]\nthick_sp_um = 820.0\n", "initial.thick_sp_um"),
+        // A limit or ratio of the configuration is named by its own key, not blamed on an
+        // initial value that depends on it.
+        ("[config.cascade.inner]\nsetpoint = 1400.0\n", "config.cascade.inner.setpoint"),
+        ("[config.cascade.outer]\nsp_max = 50.0\n[initial]\nthin_sp_um = 75.0\n", "config.cascade.outer.sp_max"),
+        ("[config.sim]\nmd_ratio = 0.2\n[initial]\nthin_sp_um = 75.0\n", "config.sim.md_ratio"),
+        // Output limits moved so that the configured thin setpoint (85 µm: 1040 µm) is out of reach.
+        ("[config.cascade.outer]\nout_min = 1100.0\n", "config.cascade.outer.setpoint"),
+        // A number where a name belongs, next to another key holding the same value.
+        (
+            "[[events]]\nat = \"1h\"\nkind = \"gauge_fault\"\ngauge = 1\nfault = { kind = \"spikes\", probability = 0.5, size_pct = 1.0 }\n",
+            "events[0].gauge",
+        ),
         // A string where a number belongs, inside an event.
         ("[[events]]\nat = \"1h\"\nkind = \"setpoint\"\nloop = \"outer\"\nvalue = \"75\"\n", "events[0].value"),
         ("[initial]\nspeed_m_per_min = 99.0\n", "initial.speed_m_per_min"),
@@ -270,6 +284,14 @@ fn impossible_values_are_refused_naming_the_key() {
     )
     .unwrap_err();
     assert_eq!(e.key, "commissioning.step1", "{e}");
+    // Step 2's excitation takes the thin setpoint where the cascade cannot follow: 69.6 µm − 0.5 %
+    // needs 847.6 µm of thick sheet, below the outer output's 850.
+    let e = Scenario::from_toml(
+        "name = \"t\"\nduration = \"2h\"\nseed = 1\n[initial]\nthin_sp_um = 69.6\n[commissioning]\nmode = \"auto\"\nstep1 = \"30min\"\nstep2 = \"30min\"\n",
+        &base(),
+    )
+    .unwrap_err();
+    assert_eq!(e.key, "commissioning.outer_excitation_pct", "{e}");
     let e = Scenario::from_toml(
         "name = \"t\"\nduration = \"soon\"\nseed = 1\n[commissioning]\nmode = \"configured\"\n",
         &base(),
@@ -282,13 +304,14 @@ fn impossible_values_are_refused_naming_the_key() {
     // The commissioning's excitation would take the setpoint past its limit: refused, not run
     // with its levels refused.
     let e = Scenario::from_toml(
-        "name = \"t\"\nduration = \"4h\"\nseed = 1\n[initial]\nthick_sp_um = 1290.0\n\
-         [commissioning]\nmode = \"auto\"\nstep1 = \"30min\"\nstep2 = \"30min\"\n",
+        "name = \"t\"\nduration = \"4h\"\nseed = 1\n[initial]\nthick_sp_um = 1250.0\n\
+         [commissioning]\nmode = \"auto\"\nstep1 = \"30min\"\nstep2 = \"30min\"\n\
+         [config.cascade.inner]\nsp_max = 1255.0\n",
         &base(),
     )
     .unwrap_err();
     assert_eq!(e.key, "commissioning.inner_excitation_pct", "{e}");
-    assert!(e.message.contains("1302.90"), "{e}");
+    assert!(e.message.contains("1262.50"), "{e}");
     // A run of one sample (60 s samples, a 60 s run) has nothing to run.
     let e = Scenario::from_toml(
         "name = \"t\"\nduration = \"60s\"\nseed = 1\n[commissioning]\nmode = \"configured\"\n\
