@@ -1071,7 +1071,7 @@ $("#note-add").addEventListener("click", async () => {
   // Blank is now; text that is not a number is refused (the field's value is "" then too).
   if (filledIn($("#note-ago"))) {
     try { ago = numberFrom($("#note-ago"), "minutes ago"); } catch (e) { showError(msg, e); return; }
-    if (!(ago >= 0 && ago <= 10000)) { showError(msg, inputError($("#note-ago"), "minutes ago: 0 … 10000 (a week is 10080)")); return; }
+    if (!(ago >= 0 && ago <= 10080)) { showError(msg, inputError($("#note-ago"), "minutes ago: 0 … 10080 (a week)")); return; }
   }
   if (!haveSnap("#note-msg")) return;
   const body = { text };
@@ -1246,9 +1246,9 @@ function renderWizard(s) {
   const names = { step1: "step 1 — tune the inner loop", step2: "step 2 — cascade closed, outer loop identifying", done: "commissioned" };
   $("#wiz-step").textContent = names[s.commissioning.step] || s.commissioning.step;
   $("#wiz-1-pre").innerHTML = [
-    check(o.mode === "MAN", "outer loop in MAN (cascade open)"),
+    check(o.mode === "MAN" && i.mode !== "CAS", "outer loop in MAN (cascade open)"),
     check(i.pv_quality === "good", "thick-sheet measurement good"),
-    check(i.mode !== "MAN", "inner loop in AUTO"),
+    check(i.mode === "AUTO", "inner loop in AUTO"),
     check(s.commissioning.inner_identified, "inner model identified (or loaded)"),
   ].join("");
   $("#wiz-2-pre").innerHTML = [
@@ -1289,11 +1289,14 @@ async function drawStepResponse(l) {
 
 /// `fields`: the step's inputs by the API's field names, marked when an error names one.
 function wizardAction(btn, msgSel, fn, fields = {}) {
-  $(btn).addEventListener("click", async () => {
+  const el = $(btn);
+  el.addEventListener("click", async () => {
+    // One request per step: a second click while the first is answered sends nothing.
+    if (S.busy.has(el)) return;
     $(msgSel).textContent = "";
     clearInvalid(fields);
     if (!S.connected) return;
-    try { await fn(); await refreshStatus(); } catch (e) { showError($(msgSel), e, fields); }
+    try { await whileBusy(el, fn); await refreshStatus(); } catch (e) { showError($(msgSel), e, fields); }
   });
 }
 
@@ -1375,7 +1378,8 @@ wizardAction("#wiz-outer-exc-start", "#wiz-2-msg", () => startExcitation("outer"
 wizardAction("#wiz-outer-exc-stop", "#wiz-2-msg", () => stopExcitation("outer"));
 
 function openTuning(id) {
-  $("#tun-loop").value = id;
+  // Both forms for the loop chosen, as when it is picked in the selector.
+  if ($("#tun-loop").value !== id) { $("#tun-loop").value = id; loadTuningForm(); loadModelForm(); }
   $('.tab[data-tab="tuning"]').click();
 }
 $("#wiz-inner-tune").addEventListener("click", () => openTuning("inner"));
@@ -1908,7 +1912,9 @@ function showTab(name) {
   if (name === "trends") loadTrends();
   if (name === "profile") { drawProfile("thick"); drawProfile("thin"); }
   if (name === "alarms") loadEvents();
-  if (name === "tuning") loadTuningForm();
+  // (Filled once; after that an edit not yet applied survives a look at another tab: "Reload
+  // current" fills it again.)
+  if (name === "tuning" && !S.tuningLoaded) loadTuningForm();
   if (name === "report") loadReport();
   if (name === "users") loadUsers();
   if (name === "overview") loadGrades();

@@ -103,8 +103,9 @@ impl ExcitationRequest {
             return err(
                 "duration_s",
                 format!(
-                    "must be at least four holds of {hold_used_s} s ({} s) to switch a few times",
-                    4.0 * hold_used_s
+                    "must be at least four holds of {hold_used_s} s ({} s, {} min) to switch a few times",
+                    4.0 * hold_used_s,
+                    4.0 * hold_used_s / 60.0
                 ),
             );
         }

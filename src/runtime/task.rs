@@ -2213,6 +2213,15 @@ impl Task {
             ));
         }
         let cfg = c.loop_config(id);
+        // On the PI backup identification stays frozen whatever is asked (an "on" is kept for
+        // the return to GPC): turning it on would not help.
+        if c.algorithm() == Algorithm::Pi {
+            return Err(CommandError::new(
+                "wrong_state",
+                "the loops run on the PI backup, which keeps identification frozen: switch to GPC to identify",
+                Some("algorithm"),
+            ));
+        }
         if !cfg.identification {
             return Err(CommandError::new(
                 "wrong_state",

@@ -1494,6 +1494,11 @@ async fn switching_to_the_pi_backup_and_back_is_bumpless_audited_and_survives_a_
             && e["new"].as_str().unwrap_or("").starts_with("enabled=true (back on GPC)")
     })
     .await;
+    // Nor does an experiment, which says why (identification "on" would not help on PI).
+    let exc = json!({"amplitude_pct": 0.5, "duration_s": 3600.0});
+    let (s, v) = t.call(&t.token, reqwest::Method::POST, "/api/v1/loops/outer/excitation", Some(exc)).await;
+    assert_error(s, &v, StatusCode::CONFLICT, "algorithm");
+    assert!(v["error"]["message"].as_str().unwrap().contains("switch to GPC to identify"), "{v}");
     assert_eq!(t.put("/api/v1/loops/outer/identification", json!({"enabled": false})).await.0, StatusCode::OK);
     // And back to GPC, on the models the identifiers last accepted.
     let (s, v) = t.put("/api/v1/algorithm", json!({"algorithm": "gpc"})).await;

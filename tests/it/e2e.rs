@@ -443,6 +443,37 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
         b.eval("document.querySelector('#mdl-b').value === window.filmline.identified.b.join(', ')").await,
         json!(true)
     );
+    // "Tune the outer loop…" in the wizard fills both forms for the outer loop, the model's too;
+    // an edit not yet applied survives a look at another tab, until "Reload current".
+    b.click(".tab[data-tab=wizard]").await;
+    b.click("#wiz-outer-tune").await;
+    b.wait(
+        "!document.querySelector('#tab-tuning').hidden && document.querySelector('#tun-loop').value === 'outer'",
+        10,
+    )
+    .await;
+    assert_eq!(
+        b.eval(
+            "(() => { const m = window.filmline.snap.loops.outer.model;
+                return document.querySelector('#mdl-a').value === m.a.join(', ')
+                    && document.querySelector('#mdl-d').value === String(m.delay); })()"
+        )
+        .await,
+        json!(true),
+        "the model form is the outer loop's"
+    );
+    b.fill("#tun-lambda", "0.8").await;
+    b.click(".tab[data-tab=trends]").await;
+    b.click(".tab[data-tab=tuning]").await;
+    assert_eq!(b.eval("document.querySelector('#tun-lambda').value").await, json!("0.8"));
+    b.click("#tun-reload").await;
+    assert_eq!(
+        b.eval(
+            "document.querySelector('#tun-lambda').value === String(window.filmline.snap.loops.outer.tuning.lambda)"
+        )
+        .await,
+        json!(true)
+    );
 
     // Users, as admin: add one, see it listed, delete it; oneself cannot be deleted.
     b.click(".tab[data-tab=users]").await;
