@@ -1068,8 +1068,12 @@ impl Task {
             }
         }
         let t = self.now_ms();
+        // The outer loop's PV is its window mean, taken each outer sample: its time is that
+        // sample's, not the latest scan's.
+        let outer = self.cascade().report().outer;
         for (k, v) in [tick.thick, tick.thin].into_iter().enumerate() {
-            if let Verdict::Good(_) = v {
+            let good = if k == 1 { outer.ran && outer.pv_good } else { matches!(v, Verdict::Good(_)) };
+            if good {
                 self.last_pv_ms[k] = Some(t);
             }
             self.last_verdict[k] = Some(v);
@@ -1604,6 +1608,17 @@ impl Task {
                 Some(Verdict::Good(_)) => (Quality::Good, None),
                 Some(Verdict::Rejected(super::measurement::Rejection::Stale)) => (Quality::Stale, None),
                 Some(Verdict::Rejected(x)) => (Quality::Bad, Some(x.to_string())),
+            };
+            // The outer loop shows its window mean: good only while the loop itself counts it
+            // so (the last outer sample's window held enough good scans), which is also what
+            // its modes go by, not as soon as gauge 2's latest scan is.
+            let (quality, rejection) = match (id, quality) {
+                (LoopId::Outer, Quality::Good) if !rep.pv_good && rep.pv.is_none() => (Quality::None, None),
+                (LoopId::Outer, Quality::Good) if !rep.pv_good => (
+                    Quality::Bad,
+                    Some("gauge 2 measures again; the outer window is judged at the next outer sample".to_string()),
+                ),
+                _ => (quality, rejection),
             };
             let last = ident.last_report();
             LoopSnapshot {

@@ -2181,6 +2181,44 @@ async fn a_shelved_alarm_whose_condition_held_returns_at_once_after_a_restart() 
     t.stop().await;
 }
 
+/// The outer loop's PV is its 8-scan window mean: its quality and time are the loop's own (good
+/// from the first outer sample whose window holds enough good scans; the time of that sample),
+/// not gauge 2's latest scan's, which would call a value good and fresh that the loop, and its
+/// permitted modes, do not yet.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_outer_pv_quality_and_time_are_the_outer_loops_own() {
+    let t = spawn_app(100.0).await;
+    t.wait_line(300.0).await;
+    let outer = |s: &Value| s["loops"]["outer"].clone();
+    let (s, v) = t.put("/api/v1/sim/disturbances", json!({"thin_gauge": {"kind": "off_sheet"}})).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    t.status_until("the outer window bad", LONG_WAIT, |s| outer(s)["pv_quality"] == "bad").await;
+    t.wait_line(300.0).await;
+    let (s, v) = t.put("/api/v1/sim/disturbances", json!({"thin_gauge": {"kind": "none"}})).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    let (mut waiting, mut times) = (false, std::collections::BTreeSet::new());
+    for _ in 0..2000 {
+        let o = outer(&t.status().await);
+        if o["pv_quality"] == "bad"
+            && o["pv_rejection"].as_str().is_some_and(|r| r.starts_with("gauge 2 measures again"))
+        {
+            waiting = true;
+        }
+        if o["pv_quality"] == "good" {
+            times.insert(o["pv_t_ms"].as_i64().unwrap());
+            if times.len() >= 3 {
+                break;
+            }
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert!(waiting, "gauge 2 good again before the outer window was: never shown as such");
+    let times: Vec<i64> = times.into_iter().collect();
+    assert!(times.len() >= 3, "{times:?}");
+    assert!(times.windows(2).all(|w| (w[1] - w[0]) % 120_000 == 0), "outer samples are 2 min apart: {times:?}");
+    t.stop().await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_alarm_is_raised_acknowledged_and_cleared_through_the_api() {
     let t = spawn_app(500.0).await;
