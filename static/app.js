@@ -700,6 +700,11 @@ function modeText(id, mode, s) {
   }
   const x = s.excitation;
   if (x && moved[x.loop]) parts.push(`the ${x.loop} excitation ends (setpoint back to ${x.base_sp} µm)`);
+  // A grade's ramp cut short leaves a setpoint that is not the grade's: the grade ends.
+  const g = s.grade;
+  if (g && ["outer", "inner"].some((lp) => moved[lp] && s.loops[lp].ramp && s.loops[lp].ramp.target === gradeValue(g, lp))) {
+    parts.push(`grade ${g.name} ends (its ramp is cut short)`);
+  }
   // Closing the cascade under an outer loop in MAN hands the thick-sheet setpoint, as it is, to
   // the outer output: a grade whose thick sheet is another ends (runtime/task.rs).
   const handed = x && x.loop === "inner" ? x.base_sp : i.sp;
@@ -725,8 +730,29 @@ async function changeMode(id, mode, msgEl) {
   }
 }
 
+/// The grade's setpoint of loop `lp`.
+function gradeValue(g, lp) { return lp === "outer" ? g.thin_um : g.thick_um; }
+
+/// What else a setpoint or output set by hand ends (runtime/task.rs): an experiment on the loop,
+/// and the grade in force when the value is not the grade's (the outer output, the thick-sheet
+/// setpoint over CAS, always; an inner setpoint in CAS is not the one followed).
+function valueEnds(id, what, v, s) {
+  const parts = [];
+  const x = s.excitation;
+  if (what === "setpoint" && x && x.loop === id) parts.push(`the ${id} excitation ends (your setpoint stays)`);
+  const g = s.grade;
+  const followed = what === "setpoint" && !(id === "inner" && s.loops.inner.mode === "CAS");
+  if (g && followed && v !== gradeValue(g, id)) {
+    parts.push(`grade ${g.name} ends (not its ${id === "outer" ? "thin" : "thick"} setpoint ${gradeValue(g, id)} µm)`);
+  } else if (g && what === "output" && id === "outer") {
+    parts.push(`grade ${g.name} ends (the thick-sheet setpoint set by hand)`);
+  }
+  return parts;
+}
+
 /// Sends a setpoint or manual output; a setpoint with a rate in `rampInput` goes there along a
-/// ramp. A ramp, and a step over 2 % of the value, ask for an "old → new" confirmation.
+/// ramp. A ramp, a step over 2 % of the value, and one that ends an experiment or the grade in
+/// force ask for an "old → new" confirmation saying so.
 /// Out-of-range values are sent as typed: the server's refusal is shown, never clamped here.
 /// True if the server took it (the caller refreshes the status).
 async function sendValue(id, what, input, rampInput) {
@@ -736,11 +762,12 @@ async function sendValue(id, what, input, rampInput) {
   const l = S.snap.loops[id];
   const old = what === "setpoint" ? l.sp : l.out;
   const unit = what === "setpoint" ? LOOP_TEXT[id].pv : LOOP_TEXT[id].outUnit;
+  const ends = valueEnds(id, what, v, S.snap).map((p) => `; ${p}`).join("");
   if (ramp !== null) {
     const minutes = Math.abs(v - old) / ramp;
-    if (!(await confirmChange(`${id} ${what}: ${fmt(old, 3)} ${unit} → ${fmt(v, 3)} ${unit} at ${ramp} ${LOOP_TEXT[id].pv}/min (${fmt(minutes, 1)} min)`))) return false;
-  } else if (Math.abs(v - old) > 0.02 * Math.abs(old)) {
-    if (!(await confirmChange(`${id} ${what}: ${fmt(old, 3)} ${unit} → ${fmt(v, 3)} ${unit}`))) return false;
+    if (!(await confirmChange(`${id} ${what}: ${fmt(old, 3)} ${unit} → ${fmt(v, 3)} ${unit} at ${ramp} ${LOOP_TEXT[id].pv}/min (${fmt(minutes, 1)} min)${ends}`))) return false;
+  } else if (Math.abs(v - old) > 0.02 * Math.abs(old) || ends) {
+    if (!(await confirmChange(`${id} ${what}: ${fmt(old, 3)} ${unit} → ${fmt(v, 3)} ${unit}${ends}`))) return false;
   }
   if (!S.connected) return false;
   await api("PUT", `/api/v1/loops/${id}/${what}`, ramp !== null ? { value: v, ramp_per_min: ramp } : { value: v });

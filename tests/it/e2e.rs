@@ -343,8 +343,15 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.wait("document.querySelector('#grade-now').textContent.startsWith('PET 85.2 (thin 85.2 µm')", 10).await;
     b.wait("(window.filmline.snap.loops.outer.ramp || {}).target === 85.2", 10).await;
     b.screenshot("grade").await;
+    // A small step, but one that ends the grade: confirmed, saying so.
     b.fill(".faceplate[data-loop=outer] [data-k=sp-in]", "85").await;
     b.click(".faceplate[data-loop=outer] [data-k=sp-set]").await;
+    b.wait(
+        "document.querySelector('#confirm').open && document.querySelector('#confirm-text').textContent.endsWith('; grade PET 85.2 ends (not its thin setpoint 85.2 µm)')",
+        10,
+    )
+    .await;
+    b.click("#confirm-ok").await;
     b.wait("document.querySelector('#grade-now').textContent === 'none'", 10).await;
 
     // Trends from the historian.
@@ -454,8 +461,11 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     .await;
     assert_eq!(
         b.eval(
+            // (Its coefficients move on while the outer model identifies: its orders and delay,
+            // unlike the inner loop's, do not.)
             "(() => { const m = window.filmline.snap.loops.outer.model;
-                return document.querySelector('#mdl-a').value === m.a.join(', ')
+                return document.querySelector('#mdl-b').value.split(',').length === m.b.length
+                    && m.b.length !== window.filmline.snap.loops.inner.model.b.length
                     && document.querySelector('#mdl-d').value === String(m.delay); })()"
         )
         .await,
