@@ -503,11 +503,12 @@ function renderOverview(s) {
 }
 
 /// "Reset drive…": for an operator, while connected, when the drive reports itself not ready
-/// (tripped, faulted or silent); off while its request is in flight.
+/// (tripped or faulted); not for a silent one, which no command reaches (the server refuses
+/// it: the indicator says "silent: no status"); off while its request is in flight.
 function renderDriveReset() {
   const b = $("#ov-drive-reset");
   const l = S.snap && S.snap.line;
-  b.hidden = !(S.connected && l && !l.ready && roleAtLeast("operator"));
+  b.hidden = !(S.connected && l && !l.ready && !l.silent && roleAtLeast("operator"));
   b.disabled = !S.connected || S.busy.has(b);
 }
 

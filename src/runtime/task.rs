@@ -2002,6 +2002,17 @@ impl Task {
                 ("sim.disturbances".into(), old, new, r)
             }
             Request::DriveReset => {
+                // Nothing is sent to a drive silent past its timeout: its Enable edge would be
+                // lost, and the reset reported as done.
+                if self.station.drive().is_some_and(|d| d.silent) {
+                    let e = CommandError::new(
+                        "wrong_state",
+                        "the drive sends no status (silent past its timeout), so no command reaches it: check its \
+                         power and the bus; reset it once it is heard again",
+                        Some("drive"),
+                    );
+                    return ("drive.reset".into(), "silent".into(), "enable edge".into(), Err(e));
+                }
                 // On the simulator the reset also changes a disturbance setting: said here, as a
                 // `sim.disturbances` request would say it.
                 let trip = crate::plant::disturbance::DriveFault::Trip;

@@ -1,7 +1,7 @@
 //! The line over CAN: `can-hub` + the simulated line as CAN nodes + the HMI on `--line can`,
 //! all in this process on loopback sockets, at high speed-up.
 
-use crate::api::{ADMIN_PW, TestApp, temp_dir, test_config};
+use crate::api::{ADMIN_PW, LONG_WAIT, TestApp, temp_dir, test_config};
 use filmline::app::Application;
 use filmline::can::socketcand::{self, HubStats};
 use filmline::plant::can_node::Nodes;
@@ -231,6 +231,12 @@ async fn commissioning_over_can_holds_the_thin_film_and_a_dead_drive_sheds_the_l
     // The node carried the gauges too: whichever the HMI noticed first (a lost measurement or
     // the silent drive), the loops were shed with an event.
     t.event_where("mode", |e| e["message"].as_str().unwrap_or("").contains("→ Man")).await;
+    // A reset cannot reach a drive that sends nothing (no command goes to it): refused, saying so.
+    t.status_until("the drive silent", LONG_WAIT, |s| s["line"]["silent"] == true).await;
+    let (st, v) = t.call(&t.token, reqwest::Method::POST, "/api/v1/line/drive-reset", Some(json!({}))).await;
+    assert_eq!(st, StatusCode::CONFLICT, "{v}");
+    assert_eq!(v["error"]["field"], "drive", "{v}");
+    assert!(v["error"]["message"].as_str().unwrap().contains("sends no status"), "{v}");
     // The bus comes back (a new line node): nothing resumes until an operator says so.
     let (_line_stop2, _line_task2) = start_line(&url, speedup).await;
     tokio::time::sleep(Duration::from_millis(800)).await;
