@@ -947,7 +947,8 @@ $("#ev-older").addEventListener("click", loadOlderEvents);
 const TREND_TAGS = {
   // The outer loop's PV is its window mean (8 scans); each scan of gauge 2 is shown too.
   outer: ["outer.pv", "outer.sp", "outer.out", "thin.scan"],
-  inner: ["inner.pv", "inner.sp", "inner.out"],
+  // The drum's measured speed beside the command: during a trip or a saturation what it did.
+  inner: ["inner.pv", "inner.sp", "inner.out", "drive.speed"],
   perf: ["inner.harris", "outer.harris"],
 };
 const TREND_IDS = Object.keys(TREND_TAGS);
@@ -973,7 +974,9 @@ function chartSeries(id) {
       { label: id === "outer" ? "thin film µm" : "thick sheet µm", stroke: "#1a1a1a", width: 1.5, scale: "y" },
       { label: "setpoint", stroke: "#555", dash: [6, 4], width: 1, scale: "y" },
       { label: id === "outer" ? "output µm" : "speed m/min", stroke: "#2a5db0", width: 1, scale: "out" },
-    ].concat(id === "outer" ? [{ label: "thin film per scan µm", stroke: "#999", width: 1, scale: "y" }] : []),
+    ].concat(id === "outer"
+      ? [{ label: "thin film per scan µm", stroke: "#999", width: 1, scale: "y" }]
+      : [{ label: "actual speed m/min", stroke: "#8fb0e0", dash: [2, 3], width: 1, scale: "out" }]),
     axes: [{}, { scale: "y" }, { scale: "out", side: 1, grid: { show: false } }],
   };
 }

@@ -359,6 +359,8 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.wait("window.filmline.trend.data.outer && window.filmline.trend.data.outer[0].length > 10", 20).await;
     // Gauge 2's scans beside the outer loop's window mean.
     b.wait("window.filmline.trend.data.outer[4].some((v) => v !== null && v > 80 && v < 90)", 20).await;
+    // The drum's measured speed beside its command.
+    b.wait("(window.filmline.trend.data.inner || [])[4] && window.filmline.trend.data.inner[4].some((v) => v !== null && v > 20 && v < 40)", 20).await;
     // The inner loop's performance is trended once its window has filled.
     b.wait("(window.filmline.trend.data.perf || [[], []])[1].some((v) => v !== null && v > 0 && v <= 1)", 20).await;
     // The commissioning's mode changes are marked on the trends; a note joins them.
