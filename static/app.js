@@ -331,7 +331,7 @@ function setConnected(on, note) {
   c.textContent = on ? "connected" : (note || "disconnected");
   // Every control is blocked while disconnected; inputs are cleared so nothing typed now is
   // sent later.
-  for (const el of $$("main button, main input, main select, #alarm-table button")) {
+  for (const el of $$("main button, main input, main select, #alarm-table button, #alarm-banner button")) {
     // Trends and the report only read (but a note is written).
     if ((el.closest("#tab-trends") && !el.id.startsWith("note-")) || el.closest("#tab-report") || ["ev-kind", "ev-refresh", "tun-loop", "wiz-inner-tune", "wiz-outer-tune"].includes(el.id)) continue;
     // A button whose request is still in flight stays off (an identification over a reconnect);
@@ -797,31 +797,38 @@ function alarmHtml(a) {
 function renderAlarms(s) {
   const active = s.alarms;
   // Everything below follows from the alarms, the shelves and the connection.
-  const key = JSON.stringify(active) + JSON.stringify(s.shelved) + S.connected + [...S.acking].join();
+  const key = JSON.stringify(active) + JSON.stringify(s.shelved) + S.connected + [...S.acking].join() + (S.bannerError || "");
   if (key === S.alarmsKey) return;
   S.alarmsKey = key;
   const banner = $("#alarm-banner");
   banner.hidden = active.length === 0 && s.shelved.length === 0;
+  // An operator acknowledges from the banner on any tab, or from the alarm table.
+  const ack = (a) => roleAtLeast("operator") && a.state !== "active_acked"
+    ? `<button class="small ack" data-id="${a.id}" aria-label="Acknowledge ${a.id}" ${S.connected && !S.acking.has(a.id) ? "" : "disabled"}>Ack</button>`
+    : "";
   const shelvedNote = s.shelved.length ? [`<span class="muted">shelved: ${s.shelved.map((x) => escapeHtml(x.id)).join(", ")}</span>`] : [];
-  banner.innerHTML = active.map((a) => `${alarmHtml(a)} ${a.state.replace("_", " ")}: ${escapeHtml(a.message)}`).concat(shelvedNote).join("<br>");
+  banner.innerHTML = active.map((a) => `${alarmHtml(a)} ${a.state.replace("_", " ")}: ${escapeHtml(a.message)} ${ack(a)}`)
+    .concat(shelvedNote, S.bannerError ? [`<span id="alarm-banner-msg" class="error">${escapeHtml(S.bannerError)}</span>`] : []).join("<br>");
   renderShelved(s);
   const tb = $("#alarm-table tbody");
   tb.innerHTML = active.map((a) => `<tr>
       <td>${alarmHtml(a)}</td><td>${a.id}</td><td>${a.state.replace("_", " ")}</td><td>${escapeHtml(a.message)}</td>
       <td>${iso(a.raised_ms)}</td>
-      <td>${roleAtLeast("operator") && a.state !== "active_acked" ? `<button class="small ack" data-id="${a.id}" aria-label="Acknowledge ${a.id}" ${S.connected && !S.acking.has(a.id) ? "" : "disabled"}>Ack</button>` : ""}</td>
+      <td>${ack(a)}</td>
     </tr>`).join("") || `<tr><td colspan="6" class="muted">no alarms</td></tr>`;
-  for (const b of tb.querySelectorAll("button.ack")) {
+  for (const b of [...tb.querySelectorAll("button.ack"), ...banner.querySelectorAll("button.ack")]) {
+    const inBanner = !!b.closest("#alarm-banner");
     b.addEventListener("click", async () => {
       const id = b.dataset.id;
       if (S.acking.has(id)) return;
       $("#alarm-msg").textContent = "";
+      S.bannerError = "";
       // Off until the server answered, in the rows drawn meanwhile too.
       S.acking.add(id);
       b.disabled = true;
       let done = false;
       try { await api("POST", `/api/v1/alarms/${id}/ack`); done = true; }
-      catch (e) { showError($("#alarm-msg"), e); }
+      catch (e) { if (inBanner) S.bannerError = errorText(e); else showError($("#alarm-msg"), e); }
       finally {
         S.acking.delete(id);
         b.disabled = !S.connected;

@@ -625,6 +625,12 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.click("#shelved-table button.unshelve[data-id=thin_gauge]").await;
     b.wait("window.filmline.snap.shelved.length === 0", 20).await;
     b.wait("window.filmline.snap.alarms.some(a => a.id === 'thin_gauge')", 30).await;
+    // Raised again, unacknowledged: acknowledged from the banner, on another tab.
+    b.click(".tab[data-tab=overview]").await;
+    b.wait("document.querySelector('#alarm-banner button.ack[data-id=thin_gauge]')", 30).await;
+    b.click("#alarm-banner button.ack[data-id=thin_gauge]").await;
+    b.wait("window.filmline.snap.alarms.some(a => a.id === 'thin_gauge' && a.state === 'active_acked')", 20).await;
+    b.wait("!document.querySelector('#alarm-banner button.ack[data-id=thin_gauge]')", 10).await;
     // A tripped drive: the overview offers its reset (confirmed); the simulated trip clears on
     // it, as a real drive's does once its cause is gone.
     b.click(".tab[data-tab=overview]").await;
@@ -650,6 +656,7 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.login(&base_of(&t), "vera", "vera-password-1").await;
     b.click(".tab[data-tab=alarms]").await;
     assert_eq!(b.eval("document.querySelectorAll('#alarm-table button.ack').length").await, json!(0));
+    assert_eq!(b.eval("document.querySelectorAll('#alarm-banner button.ack').length").await, json!(0));
     let status = b.eval("fetch('/api/v1/alarms/thin_deviation/ack', {method: 'POST', credentials: 'same-origin'}).then(r => r.status)").await;
     assert_eq!(status, json!(403));
     assert_eq!(
