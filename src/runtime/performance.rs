@@ -6,7 +6,8 @@
 //! window starts again when the loop's mode changes (even between two of its samples: MAN and
 //! back within one outer period), its *local* setpoint is changed (an operator action or a grade
 //! change; for the inner loop in CAS under an outer loop in MAN, the outer output set by hand or
-//! by a grade, which is its setpoint then) or the cascade switches between GPC and PI; a cascade setpoint moving under the outer
+//! by a grade, which is its setpoint then, and every sample while that output moves to its
+//! target) or the cascade switches between GPC and PI; a cascade setpoint moving under the outer
 //! plan is part of normal operation and stays in. A bad or stale sample is skipped, not
 //! zero-filled, and so is one the control task never ran (a stall: [`PerformanceMonitor::missed`]);
 //! after more than [`MAX_GAP`] skipped in a row the window starts again, since the fit assumes

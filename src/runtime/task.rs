@@ -1110,6 +1110,14 @@ impl Task {
             self.performance[1].missed(self.outer_skipped.div_ceil(m));
             self.outer_skipped = 0;
         }
+        // Over CAS under an outer loop in MAN the outer output is the inner setpoint: while it
+        // moves to the operator's target (at the outer rate limit, or clamped by narrowed
+        // limits) the inner loop follows a setpoint change, not regulation.
+        let moving =
+            self.cascade().manual_output_target(LoopId::Outer).is_some_and(|to| (r.outer.out - to).abs() > 1e-9);
+        if moving {
+            self.performance[0].reset();
+        }
         for (k, lr) in [(0usize, &r.inner), (1, &r.outer)] {
             if lr.ran {
                 self.performance[k].sample(lr.mode, lr.sp, lr.working_sp, lr.pv.filter(|_| lr.pv_good), delays[k]);

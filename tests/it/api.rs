@@ -3033,6 +3033,20 @@ async fn the_inner_benchmark_starts_again_when_the_outer_output_steps_its_setpoi
     let after = t.status().await;
     let ticks = after["tick"].as_u64().unwrap() - before["tick"].as_u64().unwrap();
     assert!(collected(&after) <= ticks, "{} after {ticks} ticks", after["loops"]["inner"]["performance"]);
+    // ... and while the output moves there (30 µm per outer sample: 16 inner samples) it
+    // starts again at every sample: the setpoint change is not regulation.
+    let mut seen_moving = 0;
+    loop {
+        let s = t.status().await;
+        let o = &s["loops"]["outer"];
+        if o["out"] == o["manual_target"] {
+            break;
+        }
+        seen_moving += 1;
+        assert!(collected(&s) <= 1, "{} while the output moves: {o}", s["loops"]["inner"]["performance"]);
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    assert!(seen_moving > 0, "never seen moving");
     t.status_until("inner samples collected", LONG_WAIT, |s| collected(s) >= 5).await;
     let (s, v) = apply_grade(&t, &t.token, "PET-80", json!({})).await;
     assert_eq!(s, StatusCode::OK, "{v}");
