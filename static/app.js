@@ -1694,12 +1694,35 @@ function drawProfile(gauge) {
 
 // ---------------------------------------------------------------- production report
 
+/// An empty report: none shown for a period that has none.
+function clearReport() {
+  S.report = null;
+  for (const id of ["#rep-table", "#rep-grades", "#rep-notes"]) $(`${id} tbody`).innerHTML = "";
+  $("#rep-other").textContent = "";
+}
+
 async function loadReport() {
   $("#rep-msg").textContent = "";
   if (!S.snap) return;
-  const span = Number($("#rep-period").value) * 1000;
-  const to = S.snap.t_ms + 1;
-  const q = `from=${encodeURIComponent(iso(to - span))}&to=${encodeURIComponent(iso(to))}`;
+  // A period of the operator's (RFC 3339, UTC: a shift, one grade's run), or the last so long.
+  const own = $("#rep-period").value === "period";
+  $("#rep-span").hidden = !own;
+  let q;
+  if (own) {
+    const [from, to] = [$("#rep-from"), $("#rep-to")];
+    for (const el of [from, to]) el.removeAttribute("aria-invalid");
+    const blank = [from, to].find((el) => !el.value.trim());
+    if (blank) {
+      S.repToken += 1; clearReport();
+      showError($("#rep-msg"), inputError(blank, `${blank === from ? "from" : "to"}: a time such as 2026-12-21T06:00:00Z (UTC)`));
+      return;
+    }
+    q = `from=${encodeURIComponent(from.value.trim())}&to=${encodeURIComponent(to.value.trim())}`;
+  } else {
+    const span = Number($("#rep-period").value) * 1000;
+    const to = S.snap.t_ms + 1;
+    q = `from=${encodeURIComponent(iso(to - span))}&to=${encodeURIComponent(iso(to))}`;
+  }
   // Each load has its token: a slower answer for a period chosen before does not replace it.
   const token = (S.repToken += 1);
   let r;
@@ -1707,10 +1730,8 @@ async function loadReport() {
   try { r = await api("GET", `/api/v1/report?${q}`, undefined, 2 * API_TIMEOUT_MS); } catch (e) {
     if (token !== S.repToken) return;
     // Not left looking like this period's report: emptied, and said why.
-    S.report = null;
-    for (const id of ["#rep-table", "#rep-grades", "#rep-notes"]) $(`${id} tbody`).innerHTML = "";
-    $("#rep-other").textContent = "";
-    $("#rep-msg").textContent = errorText(e);
+    clearReport();
+    showError($("#rep-msg"), e, { from: $("#rep-from"), to: $("#rep-to") });
     return;
   }
   if (token !== S.repToken) return;
@@ -1737,14 +1758,30 @@ async function loadReport() {
   const within = (k) => (k.samples ? `${fmt(100 * k.within_1pct, 2)} %` : "—");
   $("#rep-grades tbody").innerHTML = r.grades.length
     ? r.grades.map((g) => `<tr><td>${escapeHtml(g.name)}</td><td>${iso(Date.parse(g.from))}</td><td>${iso(Date.parse(g.to))}</td><td>${fmt(g.hours, 2)}</td>` +
-        `<td>${within(g.thin)}</td><td>${g.thin.samples ? `${fmt(g.thin.two_sigma_pct, 3)} %` : "—"}</td><td>${within(g.thick)}</td><td>${g.samples}</td></tr>`).join("")
-    : '<tr><td colspan="8" class="muted">no product grade was in force in this period</td></tr>';
+        `<td>${within(g.thin)}</td><td>${g.thin.samples ? `${fmt(g.thin.two_sigma_pct, 3)} %` : "—"}</td><td>${within(g.thick)}</td><td>${g.samples}</td>` +
+        `<td><button type="button" class="small" data-from="${escapeHtml(g.from)}" data-to="${escapeHtml(g.to)}">Report this run</button></td></tr>`).join("")
+    : '<tr><td colspan="9" class="muted">no product grade was in force in this period</td></tr>';
+  // A grade's run as the report's period.
+  for (const b of $$("#rep-grades button[data-from]")) {
+    b.addEventListener("click", () => {
+      $("#rep-period").value = "period";
+      $("#rep-from").value = b.dataset.from; $("#rep-to").value = b.dataset.to;
+      loadReport();
+    });
+  }
   $("#rep-notes tbody").innerHTML = r.notes.length
     ? r.notes.map((n) => `<tr><td>${escapeHtml(n.time)}</td><td>${escapeHtml(n.user || "")}</td><td class="text">${escapeHtml(n.text)}</td></tr>`).join("") +
       (r.events.by_kind.note > r.notes.length ? `<tr><td colspan="3" class="muted">the first ${r.notes.length} of ${r.events.by_kind.note} notes</td></tr>` : "")
     : '<tr><td colspan="3" class="muted">no notes in this period</td></tr>';
 }
-$("#rep-period").addEventListener("change", loadReport);
+$("#rep-period").addEventListener("change", () => {
+  // A period of one's own starts as the last shift, to be edited.
+  if ($("#rep-period").value === "period" && S.snap && !$("#rep-from").value && !$("#rep-to").value) {
+    $("#rep-from").value = iso(S.snap.t_ms - 8 * 3600 * 1000); $("#rep-to").value = iso(S.snap.t_ms);
+  }
+  loadReport();
+});
+for (const el of [$("#rep-from"), $("#rep-to")]) el.addEventListener("keydown", (ev) => { if (ev.key === "Enter") loadReport(); });
 $("#rep-refresh").addEventListener("click", loadReport);
 
 // ---------------------------------------------------------------- product grades

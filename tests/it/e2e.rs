@@ -709,6 +709,25 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.eval("(() => { const s = document.querySelector('#rep-period'); s.value = '86400'; s.dispatchEvent(new Event('change')); })()").await;
     b.wait("document.querySelector('#rep-grades tbody').textContent.startsWith('PET 85.2')", 10).await;
     b.screenshot("report").await;
+    // That grade's run as the period: the report of exactly it.
+    let run = b.eval("(() => { const g = window.filmline.report.grades.find((g) => g.name === 'PET 85.2'); return [g.from, g.to]; })()").await;
+    b.click("#rep-grades button[data-from]").await;
+    b.wait(
+        &format!(
+            "document.querySelector('#rep-period').value === 'period' && !document.querySelector('#rep-span').hidden \
+             && window.filmline.report.from === {from} && window.filmline.report.to === {to}",
+            from = run[0],
+            to = run[1]
+        ),
+        10,
+    )
+    .await;
+    // A period of one's own that the server cannot read: refused naming the field, nothing shown.
+    b.fill("#rep-from", "yesterday").await;
+    b.click("#rep-refresh").await;
+    b.wait("document.querySelector('#rep-msg').textContent.startsWith('from: ')", 10).await;
+    assert_eq!(b.eval("document.querySelector('#rep-from').getAttribute('aria-invalid')").await, json!("true"));
+    assert_eq!(b.eval("document.querySelector('#rep-table tbody').children.length").await, json!(0));
     // Periods chosen in quick succession: the answer for the one chosen first comes last (held
     // until the other is shown), and does not replace it.
     let span_h = "(Date.parse(window.filmline.report.to) - Date.parse(window.filmline.report.from)) / 3.6e6";
