@@ -701,17 +701,24 @@ function modeText(id, mode, s) {
   }
   const x = s.excitation;
   if (x && moved[x.loop]) parts.push(`the ${x.loop} excitation ends (setpoint back to ${x.base_sp} µm)`);
-  // A grade's ramp cut short leaves a setpoint that is not the grade's: the grade ends.
   const g = s.grade;
-  if (g && ["outer", "inner"].some((lp) => moved[lp] && s.loops[lp].ramp && s.loops[lp].ramp.target === gradeValue(g, lp))) {
-    parts.push(`grade ${g.name} ends (its ramp is cut short)`);
+  let gradeEnds = null;
+  // Opening the cascade leaves the inner loop on the thick sheet it was following: a grade
+  // whose thick sheet is another ends (runtime/task.rs, check_grade).
+  if (g && id === "inner" && i.mode === "CAS" && mode !== "CAS" && i.working_sp !== g.thick_um) {
+    gradeEnds = `grade ${g.name} ends (the thick sheet stays at ${fmt(i.working_sp, 1)} µm, not its ${fmt(g.thick_um, 1)} µm)`;
+  }
+  // A grade's ramp cut short leaves a setpoint that is not the grade's: the grade ends.
+  if (!gradeEnds && g && ["outer", "inner"].some((lp) => moved[lp] && s.loops[lp].ramp && s.loops[lp].ramp.target === gradeValue(g, lp))) {
+    gradeEnds = `grade ${g.name} ends (its ramp is cut short)`;
   }
   // Closing the cascade under an outer loop in MAN hands the thick-sheet setpoint, as it is, to
   // the outer output: a grade whose thick sheet is another ends (runtime/task.rs).
   const handed = x && x.loop === "inner" ? x.base_sp : i.sp;
   if (id === "inner" && mode === "CAS" && i.mode !== "CAS" && o.mode === "MAN" && s.grade && s.grade.thick_um !== handed) {
-    parts.push(`grade ${s.grade.name} ends: the thick sheet is handed over at ${fmt(handed, 1)} µm, not its ${fmt(s.grade.thick_um, 1)} µm`);
+    gradeEnds = `grade ${s.grade.name} ends: the thick sheet is handed over at ${fmt(handed, 1)} µm, not its ${fmt(s.grade.thick_um, 1)} µm`;
   }
+  if (gradeEnds) parts.push(gradeEnds);
   return parts.join("; ");
 }
 
@@ -737,9 +744,11 @@ function gradeValue(g, lp) { return lp === "outer" ? g.thin_um : g.thick_um; }
 /// What else a setpoint or output set by hand ends (runtime/task.rs): an experiment on the loop,
 /// and the grade in force when the value is not the grade's (the outer output, the thick-sheet
 /// setpoint over CAS, always; an inner setpoint in CAS is not the one followed).
-function valueEnds(id, what, v, s) {
+function valueEnds(id, what, v, s, ramp) {
   const parts = [];
   const x = s.excitation;
+  // A ramp on an excited loop is refused (the refusal says why): it ends nothing.
+  if (ramp !== null && x && x.loop === id) return parts;
   if (what === "setpoint" && x && x.loop === id) parts.push(`the ${id} excitation ends (your setpoint stays)`);
   const g = s.grade;
   const followed = what === "setpoint" && !(id === "inner" && s.loops.inner.mode === "CAS");
@@ -763,7 +772,7 @@ async function sendValue(id, what, input, rampInput) {
   const l = S.snap.loops[id];
   const old = what === "setpoint" ? l.sp : l.out;
   const unit = what === "setpoint" ? LOOP_TEXT[id].pv : LOOP_TEXT[id].outUnit;
-  const ends = valueEnds(id, what, v, S.snap).map((p) => `; ${p}`).join("");
+  const ends = valueEnds(id, what, v, S.snap, ramp).map((p) => `; ${p}`).join("");
   if (ramp !== null) {
     const minutes = Math.abs(v - old) / ramp;
     if (!(await confirmChange(`${id} ${what}: ${fmt(old, 3)} ${unit} → ${fmt(v, 3)} ${unit} at ${ramp} ${LOOP_TEXT[id].pv}/min (${fmt(minutes, 1)} min)${ends}`))) return false;
@@ -797,7 +806,9 @@ function alarmHtml(a) {
 function renderAlarms(s) {
   const active = s.alarms;
   // Everything below follows from the alarms, the shelves and the connection.
-  const key = JSON.stringify(active) + JSON.stringify(s.shelved) + S.connected + [...S.acking].join() + (S.bannerError || "");
+  // A refused Ack from the banner is said while that alarm still waits for one.
+  if (S.bannerError && !active.some((a) => a.id === S.bannerError.id && a.state !== "active_acked")) S.bannerError = null;
+  const key = JSON.stringify(active) + JSON.stringify(s.shelved) + S.connected + [...S.acking].join() + JSON.stringify(S.bannerError);
   if (key === S.alarmsKey) return;
   S.alarmsKey = key;
   const banner = $("#alarm-banner");
@@ -808,7 +819,7 @@ function renderAlarms(s) {
     : "";
   const shelvedNote = s.shelved.length ? [`<span class="muted">shelved: ${s.shelved.map((x) => escapeHtml(x.id)).join(", ")}</span>`] : [];
   banner.innerHTML = active.map((a) => `${alarmHtml(a)} ${a.state.replace("_", " ")}: ${escapeHtml(a.message)} ${ack(a)}`)
-    .concat(shelvedNote, S.bannerError ? [`<span id="alarm-banner-msg" class="error">${escapeHtml(S.bannerError)}</span>`] : []).join("<br>");
+    .concat(shelvedNote, S.bannerError ? [`<span id="alarm-banner-msg" class="error">${escapeHtml(S.bannerError.text)}</span>`] : []).join("<br>");
   renderShelved(s);
   const tb = $("#alarm-table tbody");
   tb.innerHTML = active.map((a) => `<tr>
@@ -822,13 +833,13 @@ function renderAlarms(s) {
       const id = b.dataset.id;
       if (S.acking.has(id)) return;
       $("#alarm-msg").textContent = "";
-      S.bannerError = "";
+      S.bannerError = null;
       // Off until the server answered, in the rows drawn meanwhile too.
       S.acking.add(id);
       b.disabled = true;
       let done = false;
       try { await api("POST", `/api/v1/alarms/${id}/ack`); done = true; }
-      catch (e) { if (inBanner) S.bannerError = errorText(e); else showError($("#alarm-msg"), e); }
+      catch (e) { if (inBanner) S.bannerError = { id, text: errorText(e) }; else showError($("#alarm-msg"), e); }
       finally {
         S.acking.delete(id);
         b.disabled = !S.connected;
@@ -1109,7 +1120,7 @@ $("#note-add").addEventListener("click", async () => {
   // Blank is now; text that is not a number is refused (the field's value is "" then too).
   if (filledIn($("#note-ago"))) {
     try { ago = numberFrom($("#note-ago"), "minutes ago"); } catch (e) { showError(msg, e); return; }
-    if (!(ago >= 0 && ago <= 10080)) { showError(msg, inputError($("#note-ago"), "minutes ago: 0 … 10080 (a week)")); return; }
+    if (!(ago >= 0 && ago < 10080)) { showError(msg, inputError($("#note-ago"), "minutes ago: 0 … 10079 (within the last week)")); return; }
   }
   if (!haveSnap("#note-msg")) return;
   const body = { text };
@@ -1307,7 +1318,7 @@ function renderWizard(s) {
   $("#wiz-outer-sp").placeholder = `${o.sp_min} … ${o.sp_max} (now ${fmt(o.sp, 2)})`;
   // The mode buttons as the faceplates': only for a mode permitted now, not the one in force.
   for (const [sel, l, m] of [["#wiz-inner-auto", i, "AUTO"], ["#wiz-cas", i, "CAS"], ["#wiz-outer-auto", o, "AUTO"]]) {
-    $(sel).disabled = !S.connected || l.mode === m || !l.permitted_modes.includes(m);
+    $(sel).disabled = !S.connected || S.busy.has($(sel)) || l.mode === m || !l.permitted_modes.includes(m);
   }
   const key = i.model.a.join() + i.model.b.join();
   if (key !== S.stepKey && S.connected) { S.stepKey = key; drawStepResponse(i); }
@@ -1437,7 +1448,10 @@ function loadTuningForm(t) {
   $("#tun-lambda").value = t.lambda; $("#tun-out-min").value = t.out_min; $("#tun-out-max").value = t.out_max;
   $("#tun-rate").value = t.out_rate_max;
   S.tuningLoaded = true;
+  S.tuningEdited = false;
 }
+// An edit not yet applied is kept (a visit to another tab does not refill the form over it).
+for (const el of $$("#tab-tuning input[id^=tun-]")) el.addEventListener("input", () => { S.tuningEdited = true; });
 $("#tun-loop").addEventListener("change", () => { loadTuningForm(); loadModelForm(); });
 $("#tun-reload").addEventListener("click", () => loadTuningForm());
 
@@ -1707,10 +1721,10 @@ async function loadReport() {
   // A period of the operator's (RFC 3339, UTC: a shift, one grade's run), or the last so long.
   const own = $("#rep-period").value === "period";
   $("#rep-span").hidden = !own;
+  const [from, to] = [$("#rep-from"), $("#rep-to")];
+  for (const el of [from, to]) el.removeAttribute("aria-invalid");
   let q;
   if (own) {
-    const [from, to] = [$("#rep-from"), $("#rep-to")];
-    for (const el of [from, to]) el.removeAttribute("aria-invalid");
     const blank = [from, to].find((el) => !el.value.trim());
     if (blank) {
       S.repToken += 1; clearReport();
@@ -1720,8 +1734,8 @@ async function loadReport() {
     q = `from=${encodeURIComponent(from.value.trim())}&to=${encodeURIComponent(to.value.trim())}`;
   } else {
     const span = Number($("#rep-period").value) * 1000;
-    const to = S.snap.t_ms + 1;
-    q = `from=${encodeURIComponent(iso(to - span))}&to=${encodeURIComponent(iso(to))}`;
+    const end = S.snap.t_ms + 1;
+    q = `from=${encodeURIComponent(iso(end - span))}&to=${encodeURIComponent(iso(end))}`;
   }
   // Each load has its token: a slower answer for a period chosen before does not replace it.
   const token = (S.repToken += 1);
@@ -1731,7 +1745,7 @@ async function loadReport() {
     if (token !== S.repToken) return;
     // Not left looking like this period's report: emptied, and said why.
     clearReport();
-    showError($("#rep-msg"), e, { from: $("#rep-from"), to: $("#rep-to") });
+    showError($("#rep-msg"), e, own ? { from, to } : {});
     return;
   }
   if (token !== S.repToken) return;
@@ -1805,8 +1819,10 @@ function renderGrade(s) {
   $("#grade-apply").disabled = !S.connected || !(S.grades && S.grades.length);
 }
 
-async function loadGrades(msg = "") {
-  $("#grade-msg").textContent = msg;
+/// Reloads the grade list; `msg`, when given, replaces the grades' message (a reload because
+/// someone saved a grade, or a visit to the tab, leaves an error the operator is reading).
+async function loadGrades(msg) {
+  if (msg !== undefined) $("#grade-msg").textContent = msg;
   try {
     S.grades = await api("GET", "/api/v1/grades");
   } catch (e) { $("#grade-msg").textContent = errorText(e); return; }
@@ -1987,9 +2003,9 @@ function showTab(name) {
   if (name === "trends") loadTrends();
   if (name === "profile") { drawProfile("thick"); drawProfile("thin"); }
   if (name === "alarms") loadEvents();
-  // (Filled once; after that an edit not yet applied survives a look at another tab: "Reload
-  // current" fills it again.)
-  if (name === "tuning" && !S.tuningLoaded) loadTuningForm();
+  // Refilled with the tuning in force (another engineer's change too), but not over an edit not
+  // yet applied, which survives a look at another tab: "Reload current" fills it again.
+  if (name === "tuning" && !S.tuningEdited) loadTuningForm();
   if (name === "report") loadReport();
   if (name === "users") loadUsers();
   if (name === "overview") loadGrades();

@@ -1159,7 +1159,9 @@ impl Task {
         }
         values.push(("inner.sp", r.inner.working_sp));
         values.push(("inner.out", r.inner.out));
-        if let Some(d) = drive {
+        // A silent drive's figures are the last ones heard, not measurements: not logged (the
+        // trend shows the gap, and identification from the history breaks there).
+        if let Some(d) = drive.filter(|d| !d.silent) {
             values.push(("drive.speed", d.actual_m_per_min));
             values.push(("drive.applied", d.applied_setpoint_m_per_min));
         }

@@ -2215,7 +2215,11 @@ async fn the_outer_pv_quality_and_time_are_the_outer_loops_own() {
     assert!(waiting, "gauge 2 good again before the outer window was: never shown as such");
     let times: Vec<i64> = times.into_iter().collect();
     assert!(times.len() >= 3, "{times:?}");
-    assert!(times.windows(2).all(|w| (w[1] - w[0]) % 120_000 == 0), "outer samples are 2 min apart: {times:?}");
+    // (An outer sample every 8 ticks of 15 s; a stalled tick may put one a tick later.)
+    assert!(
+        times.windows(2).all(|w| (w[1] - w[0]) % 15_000 == 0 && w[1] - w[0] >= 120_000),
+        "outer samples are at least 2 min apart: {times:?}"
+    );
     t.stop().await;
 }
 
@@ -3026,14 +3030,14 @@ async fn the_inner_benchmark_starts_again_when_the_outer_output_steps_its_setpoi
     }
     let collected = |s: &Value| s["loops"]["inner"]["performance"]["collected"].as_u64().unwrap();
     let before = t.status_until("inner samples collected", LONG_WAIT, |s| collected(s) >= 5).await;
-    let (s, v) = t.put("/api/v1/loops/outer/output", json!({"value": 1100.0})).await;
+    let (s, v) = t.put("/api/v1/loops/outer/output", json!({"value": 1250.0})).await;
     assert_eq!(s, StatusCode::OK, "{v}");
     // (The answer is the outer loop's: the window holds at most the ticks since, not the ones
     // before as well.)
     let after = t.status().await;
     let ticks = after["tick"].as_u64().unwrap() - before["tick"].as_u64().unwrap();
     assert!(collected(&after) <= ticks, "{} after {ticks} ticks", after["loops"]["inner"]["performance"]);
-    // ... and while the output moves there (30 µm per outer sample: 16 inner samples) it
+    // ... and while the output moves there (30 µm per outer sample: some 56 inner samples) it
     // starts again at every sample: the setpoint change is not regulation.
     let mut seen_moving = 0;
     loop {

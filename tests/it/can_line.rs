@@ -232,11 +232,27 @@ async fn commissioning_over_can_holds_the_thin_film_and_a_dead_drive_sheds_the_l
     // the silent drive), the loops were shed with an event.
     t.event_where("mode", |e| e["message"].as_str().unwrap_or("").contains("→ Man")).await;
     // A reset cannot reach a drive that sends nothing (no command goes to it): refused, saying so.
-    t.status_until("the drive silent", LONG_WAIT, |s| s["line"]["silent"] == true).await;
+    let silent = t.status_until("the drive silent", LONG_WAIT, |s| s["line"]["silent"] == true).await;
     let (st, v) = t.call(&t.token, reqwest::Method::POST, "/api/v1/line/drive-reset", Some(json!({}))).await;
     assert_eq!(st, StatusCode::CONFLICT, "{v}");
     assert_eq!(v["error"]["field"], "drive", "{v}");
     assert!(v["error"]["message"].as_str().unwrap().contains("sends no status"), "{v}");
+    // Nor is its last speed heard logged as if measured: the history has a gap there, while the
+    // command goes on being logged.
+    let since = silent["time"].as_str().unwrap().to_string();
+    let path = format!("/api/v1/history?tags=drive.speed,drive.applied,inner.out&from={since}&max_points=10000");
+    let mut h = t.get(&path).await;
+    for _ in 0..200 {
+        if h["tags"]["inner.out"]["points"].as_array().is_some_and(|p| p.len() >= 2) {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        h = t.get(&path).await;
+    }
+    assert!(h["tags"]["inner.out"]["points"].as_array().unwrap().len() >= 2, "{h}");
+    for tag in ["drive.speed", "drive.applied"] {
+        assert_eq!(h["tags"][tag]["points"], json!([]), "{tag} logged while the drive was silent: {h}");
+    }
     // The bus comes back (a new line node): nothing resumes until an operator says so.
     let (_line_stop2, _line_task2) = start_line(&url, speedup).await;
     tokio::time::sleep(Duration::from_millis(800)).await;

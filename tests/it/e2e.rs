@@ -353,6 +353,19 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     .await;
     b.click("#confirm-ok").await;
     b.wait("document.querySelector('#grade-now').textContent === 'none'", 10).await;
+    // A refused save keeps its message while the list reloads because someone else saved one.
+    b.fill("#grade-name", "PET 200").await;
+    b.fill("#grade-thin", "200").await;
+    b.click_confirm("#grade-save").await;
+    b.wait("document.querySelector('#grade-msg').textContent.startsWith('thin_um: ')", 10).await;
+    let (s, v) = t.put("/api/v1/grades/PET-80", json!({"thin_um": 80.0})).await;
+    assert!(s.is_success(), "{v}");
+    b.wait("document.querySelector('#grades-table').textContent.includes('PET-80')", 10).await;
+    assert_eq!(
+        b.eval("document.querySelector('#grade-msg').textContent.startsWith('thin_um: ')").await,
+        json!(true),
+        "the error was wiped by the reload"
+    );
 
     // Trends from the historian.
     b.click(".tab[data-tab=trends]").await;
