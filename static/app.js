@@ -569,7 +569,14 @@ function renderFaceplate(id, s) {
     b.setAttribute("aria-label", `${id} loop ${m}`);
     b.disabled = !S.connected || m === l.mode || !l.permitted_modes.includes(m);
     b.hidden = !roleAtLeast("operator") || (id === "outer" && m === "CAS");
+    const refused = (l.refused_modes || []).find((r) => r.mode === m);
+    b.title = refused && m !== l.mode ? `${m} not available: ${refused.reason}` : "";
   }
+  // Why a mode is not offered, said rather than left to a greyed-out button.
+  const why = (l.refused_modes || []).filter((r) => r.mode !== l.mode).map((r) => `${r.mode}: ${r.reason}`);
+  const whyEl = el.querySelector('[data-k="why"]');
+  whyEl.textContent = why.join(" · ");
+  whyEl.hidden = !roleAtLeast("operator") || why.length === 0;
   const spIn = el.querySelector('[data-k="sp-in"]');
   spIn.placeholder = `${l.sp_min} … ${l.sp_max}`;
   spIn.min = l.sp_min; spIn.max = l.sp_max;
@@ -609,6 +616,7 @@ function buildFaceplate(el, id) {
       <button type="button" data-mode="AUTO">AUTO</button>
       <button type="button" data-mode="CAS">CAS</button>
     </div>
+    <p class="muted small" data-k="why" hidden></p>
     <div class="row" data-k="sp-row">
       <label>new setpoint <input type="number" step="${t.spStep}" data-k="sp-in"> ${t.pv}</label>
       <label title="blank: at once; along a ramp GPC aims at the setpoint one dead time ahead">ramp <input type="number" class="short" min="0" step="any" data-k="ramp-in" placeholder="at once"> ${t.pv}/min</label>

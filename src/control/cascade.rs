@@ -847,6 +847,12 @@ impl Cascade {
         self.modes.permitted(id, &self.conditions())
     }
 
+    /// The modes loop `id` may not be switched to now, each with why (what a request would
+    /// answer).
+    pub fn refused_modes(&self, id: LoopId) -> Vec<(Mode, ModeError)> {
+        self.modes.refused(id, &self.conditions())
+    }
+
     /// Requests a mode; on success applies the bumpless initialisation of the new mode.
     pub fn set_mode(&mut self, id: LoopId, mode: Mode) -> Result<Transition, CascadeError> {
         let t = self.modes.request(id, mode, &self.conditions())?;

@@ -224,6 +224,15 @@ impl ModeState {
         };
         all.iter().copied().filter(|m| self.request(id, *m, c).is_ok()).collect()
     }
+
+    /// The modes loop `id` could have but may not be switched to now, each with why.
+    pub fn refused(&self, id: LoopId, c: &Conditions) -> Vec<(Mode, ModeError)> {
+        let all: &[Mode] = match id {
+            LoopId::Outer => &[Mode::Man, Mode::Auto],
+            LoopId::Inner => &[Mode::Man, Mode::Auto, Mode::Cas],
+        };
+        all.iter().filter_map(|&m| self.request(id, m, c).err().map(|e| (m, e))).collect()
+    }
 }
 
 #[cfg(test)]
@@ -331,5 +340,9 @@ mod tests {
         assert_eq!(st(Man, Auto).permitted(LoopId::Inner, &GOOD), vec![Man, Auto, Cas]);
         assert_eq!(st(Man, Auto).permitted(LoopId::Outer, &GOOD), vec![Man]);
         assert_eq!(st(Man, Cas).permitted(LoopId::Outer, &GOOD), vec![Man, Auto]);
+        // The others, each with the refusal a request would get.
+        assert_eq!(st(Man, Man).refused(LoopId::Inner, &GOOD), vec![(Cas, ModeError::CascadeNeedsInnerAuto)]);
+        assert_eq!(st(Man, Auto).refused(LoopId::Outer, &GOOD), vec![(Auto, ModeError::OuterNeedsCascade)]);
+        assert_eq!(st(Man, Cas).refused(LoopId::Outer, &GOOD), vec![]);
     }
 }

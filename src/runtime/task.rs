@@ -209,6 +209,15 @@ pub enum Quality {
     None,
 }
 
+/// A mode a loop may not be switched to now.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RefusedMode {
+    /// The mode.
+    pub mode: Mode,
+    /// Why the loop may not be switched to it now.
+    pub reason: String,
+}
+
 /// One loop as the HMI sees it.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct LoopSnapshot {
@@ -216,6 +225,8 @@ pub struct LoopSnapshot {
     pub mode: Mode,
     /// Modes it may be switched to now.
     pub permitted_modes: Vec<Mode>,
+    /// The others, each with why not (what a request would answer).
+    pub refused_modes: Vec<RefusedMode>,
     /// Last good measurement (µm).
     pub pv: Option<f64>,
     /// Quality of the measurement now.
@@ -810,6 +821,7 @@ fn empty_snapshot() -> Snapshot {
     let lp = LoopSnapshot {
         mode: Mode::Man,
         permitted_modes: Vec::new(),
+        refused_modes: Vec::new(),
         pv: None,
         pv_quality: Quality::None,
         pv_rejection: None,
@@ -1634,6 +1646,11 @@ impl Task {
             LoopSnapshot {
                 mode: c.modes().get(id),
                 permitted_modes: c.permitted_modes(id),
+                refused_modes: c
+                    .refused_modes(id)
+                    .into_iter()
+                    .map(|(mode, e)| RefusedMode { mode, reason: e.to_string() })
+                    .collect(),
                 pv: rep.pv,
                 pv_quality: quality,
                 pv_rejection: rejection,

@@ -286,6 +286,15 @@ async fn two_step_commissioning_over_rest_then_history_events_and_kpis() {
     assert_eq!(s["loops"]["outer"]["mode"], "MAN");
     assert_eq!(s["units"]["thickness"], "µm");
     assert!(s["loops"]["inner"]["permitted_modes"].as_array().unwrap().contains(&json!("AUTO")));
+    // What is not permitted says why, as a request would answer.
+    assert_eq!(
+        s["loops"]["outer"]["refused_modes"],
+        json!([{"mode": "AUTO", "reason": "outer AUTO needs the cascade closed (inner loop in CAS)"}])
+    );
+    assert_eq!(
+        s["loops"]["inner"]["refused_modes"],
+        json!([{"mode": "CAS", "reason": "closing the cascade needs the inner loop in AUTO first"}])
+    );
     // Step 1: outer MAN, inner AUTO, RLS on and reset, small setpoint steps to excite it.
     let (st, v) = t
         .call(

@@ -928,6 +928,11 @@ async fn a_restart_while_the_drive_tripped_resumes_nothing_until_it_is_reset() {
     let s = t.status().await;
     assert_eq!(s["loops"]["inner"]["mode"], "MAN", "{}", s["loops"]["inner"]);
     assert_eq!(s["loops"]["inner"]["permitted_modes"], json!(["MAN"]), "nothing offered but MAN: {}", s["line"]);
+    let why = s["loops"]["inner"]["refused_modes"].as_array().unwrap();
+    assert!(
+        why.iter().any(|r| r["mode"] == "AUTO" && r["reason"] == "the cast-drum drive is not ready (reset it first)"),
+        "{why:?}"
+    );
     let (st, v) = t.put("/api/v1/loops/inner/mode", json!({"mode": "AUTO"})).await;
     assert_eq!(st, StatusCode::CONFLICT, "{v}");
     assert!(v["error"]["message"].as_str().unwrap().contains("drive is not ready"), "{v}");

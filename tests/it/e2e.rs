@@ -219,6 +219,17 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
         )
         .await;
     assert_eq!(kept, json!(true), "a resync left the page without a status");
+    // A mode not offered says why on the faceplate, not only by a greyed-out button.
+    let why = "outer AUTO needs the cascade closed (inner loop in CAS)";
+    b.wait(
+        &format!("document.querySelector('.faceplate[data-loop=outer] [data-k=why]').textContent === 'AUTO: {why}'"),
+        10,
+    )
+    .await;
+    assert_eq!(
+        b.eval("document.querySelector('.faceplate[data-loop=outer] button[data-mode=AUTO]').title").await,
+        json!(format!("AUTO not available: {why}"))
+    );
 
     // Step 1 in the wizard: identification on and reset, inner AUTO, setpoint moves.
     b.click(".tab[data-tab=wizard]").await;
