@@ -482,37 +482,21 @@ fn overlapping_faults_on_one_target_are_refused_unless_they_extend_or_end_it() {
     let thick = "kind = \"gauge_fault\"\ngauge = \"thick\"";
     let limit = "kind = \"speed_limit\", max_m_per_min = 31.0";
     let rate = "kind = \"rate_limit\", m_per_min_per_s = 0.01";
+    // A timed fault on gauge 2, from 30 to 50 min, then another event on a gauge.
+    let off_then = |at: &str, target: &str, f: &str, duration: &str| {
+        fault("30min", thin, "kind = \"off_sheet\"", "duration = \"20min\"") + &fault(at, target, f, duration)
+    };
     let cases = [
         // Written out of order: the later event in time is named, by its place in the file.
         (
             fault("70min", drive, rate, "duration = \"5min\"") + &fault("1h", drive, limit, "duration = \"40min\""),
             Some("events[0].at"),
         ),
-        (
-            fault("30min", thin, "kind = \"off_sheet\"", "duration = \"20min\"")
-                + &fault("35min", thin, "kind = \"frozen\"", "duration = \"2min\""),
-            Some("events[1].at"),
-        ),
-        (
-            fault("30min", thin, "kind = \"off_sheet\"", "duration = \"20min\"")
-                + &fault("35min", thin, "kind = \"off_sheet\"", "duration = \"2min\""),
-            None,
-        ),
-        (
-            fault("30min", thin, "kind = \"off_sheet\"", "duration = \"20min\"")
-                + &fault("35min", thin, "kind = \"none\"", ""),
-            None,
-        ),
-        (
-            fault("30min", thin, "kind = \"off_sheet\"", "duration = \"20min\"")
-                + &fault("35min", thick, "kind = \"frozen\"", "duration = \"2min\""),
-            None,
-        ),
-        (
-            fault("30min", thin, "kind = \"off_sheet\"", "duration = \"20min\"")
-                + &fault("50min", thin, "kind = \"frozen\"", "duration = \"2min\""),
-            None,
-        ),
+        (off_then("35min", thin, "kind = \"frozen\"", "duration = \"2min\""), Some("events[1].at")),
+        (off_then("35min", thin, "kind = \"off_sheet\"", "duration = \"2min\""), None),
+        (off_then("35min", thin, "kind = \"none\"", ""), None),
+        (off_then("35min", thick, "kind = \"frozen\"", "duration = \"2min\""), None),
+        (off_then("50min", thin, "kind = \"frozen\"", "duration = \"2min\""), None),
         // A fault without a duration runs until another replaces it.
         (
             fault("30min", thin, "kind = \"off_sheet\"", "")
