@@ -218,20 +218,20 @@ impl ModeState {
 
     /// The modes `id` could be switched to now (its current mode included).
     pub fn permitted(&self, id: LoopId, c: &Conditions) -> Vec<Mode> {
-        let all: &[Mode] = match id {
-            LoopId::Outer => &[Mode::Man, Mode::Auto],
-            LoopId::Inner => &[Mode::Man, Mode::Auto, Mode::Cas],
-        };
-        all.iter().copied().filter(|m| self.request(id, *m, c).is_ok()).collect()
+        modes_of(id).iter().copied().filter(|m| self.request(id, *m, c).is_ok()).collect()
     }
 
     /// The modes loop `id` could have but may not be switched to now, each with why.
     pub fn refused(&self, id: LoopId, c: &Conditions) -> Vec<(Mode, ModeError)> {
-        let all: &[Mode] = match id {
-            LoopId::Outer => &[Mode::Man, Mode::Auto],
-            LoopId::Inner => &[Mode::Man, Mode::Auto, Mode::Cas],
-        };
-        all.iter().filter_map(|&m| self.request(id, m, c).err().map(|e| (m, e))).collect()
+        modes_of(id).iter().filter_map(|&m| self.request(id, m, c).err().map(|e| (m, e))).collect()
+    }
+}
+
+/// The modes loop `id` has (the outer loop no CAS).
+fn modes_of(id: LoopId) -> &'static [Mode] {
+    match id {
+        LoopId::Outer => &[Mode::Man, Mode::Auto],
+        LoopId::Inner => &[Mode::Man, Mode::Auto, Mode::Cas],
     }
 }
 

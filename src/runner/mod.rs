@@ -632,20 +632,16 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
         if op.phase == Phase::Run {
             // Events during a commissioning the line delayed are not judged (the KPIs start
             // when it ends), but those of this last sample are, as they are at the planned end.
-            for (label, at, reach) in pending.drain(..) {
+            for (label, at, reach) in std::mem::take(&mut pending) {
                 if at > t - period + 1e-6 {
-                    for (r, reach) in recovery.iter_mut().zip(reach) {
-                        r.event(label.clone(), at, reach);
-                    }
+                    judge(&mut recovery, &mut pending, op.phase, label, at, reach);
                 }
             }
             for e in deferred.drain(..) {
                 let (_, judged) = apply(&e.action, &mut sim, &mut station, &mut clears, t, &mut log);
                 if judged {
                     let reach = reach_s(&sim, period, cfg.cascade.outer_period_s);
-                    for (r, reach) in recovery.iter_mut().zip(reach) {
-                        r.event(e.action.label(), t, reach);
-                    }
+                    judge(&mut recovery, &mut pending, op.phase, e.action.label(), t, reach);
                 }
             }
         }

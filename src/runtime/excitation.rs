@@ -84,8 +84,10 @@ impl ExcitationRequest {
         let hold_s = self.min_hold_s.unwrap_or(default_hold_samples(lp) * loop_period_s);
         // Four holds, rounded up to whole samples, fit in the longest experiment.
         let hold_max_s = MAX_DURATION_S / 4.0;
-        let rounded_s = (hold_s / loop_period_s - 1e-9).ceil() * loop_period_s;
-        if !hold_s.is_finite() || hold_s < loop_period_s || rounded_s > hold_max_s {
+        // (A non-finite or huge hold saturates the count, and is refused below.)
+        let samples = (hold_s / loop_period_s - 1e-9).ceil().max(1.0) as u32;
+        let hold_used_s = f64::from(samples) * loop_period_s;
+        if !hold_s.is_finite() || hold_s < loop_period_s || hold_used_s > hold_max_s {
             return err(
                 "min_hold_s",
                 format!(
@@ -93,8 +95,6 @@ impl ExcitationRequest {
                 ),
             );
         }
-        let samples = (hold_s / loop_period_s - 1e-9).ceil().max(1.0) as u32;
-        let hold_used_s = f64::from(samples) * loop_period_s;
         let d = self.duration_s;
         if !d.is_finite() || d > MAX_DURATION_S {
             return err("duration_s", format!("must be finite and at most {MAX_DURATION_S} s"));
