@@ -2824,8 +2824,9 @@ async fn grades_are_kept_applied_whole_shown_while_in_force_and_survive_a_restar
         // Inside the inner loop's setpoint limits [800, 1300], outside the outer loop's output
         // limits [850, 1250]: the closed cascade could not make it (68 × 12.24 = 832.3).
         ("PET-75", json!({"thin_um": 75.0, "thick_um": 820.0}), "thick_um"),
-        ("PET-68", json!({"thin_um": 68.0}), "thick_um"),
-        ("PET-105", json!({"thin_um": 105.0}), "thick_um"),
+        // Outside the outer loop's setpoint limits [70, 102], the thin films the cascade can make.
+        ("PET-68", json!({"thin_um": 68.0}), "thin_um"),
+        ("PET-105", json!({"thin_um": 105.0}), "thin_um"),
         ("PET-75", json!({"thin_um": 75.0, "ramp_per_min": -1.0}), "ramp_per_min"),
         ("PET-75", json!({"thin_um": 75.0, "description": "x".repeat(201)}), "description"),
         ("PET-75", json!({"thin_um": 75.0, "description": "two\nlines"}), "description"),
@@ -3065,6 +3066,24 @@ async fn the_inner_benchmark_starts_again_when_the_outer_output_steps_its_setpoi
     assert_eq!(s, StatusCode::OK, "{v}");
     assert_eq!(collected(&v), 0, "{}", v["loops"]["inner"]["performance"]);
     t.stop().await;
+}
+
+/// A site whose outer setpoint limits are wider than its output limits allow (the shipped ones
+/// are not): a grade without a thick sheet, whose thin film × the nominal stretch the cascade
+/// cannot make, is refused naming `thick_um` and saying the value was not given.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_grade_whose_nominal_thick_sheet_the_cascade_cannot_make_is_refused() {
+    let dir = temp_dir("api");
+    let mut cfg = test_config(&dir, 1.0);
+    (cfg.cascade.outer.sp_min, cfg.cascade.outer.sp_max) = (60.0, 110.0);
+    let t = spawn_app_with(cfg, dir).await;
+    for thin in [68.0, 105.0] {
+        let (s, v) = put_grade(&t, "WIDE", json!({"thin_um": thin})).await;
+        assert_error(s, &v, StatusCode::BAD_REQUEST, "thick_um");
+        let m = v["error"]["message"].as_str().unwrap();
+        assert!(m.contains("(thin × nominal stretch; not given) is outside the outer loop's output limits"), "{m}");
+    }
+    assert_eq!(put_grade(&t, "WIDE", json!({"thin_um": 68.0, "thick_um": 850.0})).await.0, StatusCode::CREATED);
 }
 
 /// With the outer loop in MAN over an inner loop in CAS, the thick-sheet setpoint is the outer

@@ -48,6 +48,17 @@ fn the_shipped_configuration_is_valid() {
     assert_eq!((c.cascade.inner.rls.na, c.cascade.inner.rls.nb), (2, 3));
     assert_eq!((c.cascade.outer.rls.na, c.cascade.outer.rls.nb), (2, 4));
     assert_eq!(c.cascade.inner.rls.beta_min, 0.8);
+    // Every thin setpoint the outer loop accepts is one the cascade can make: at the nominal
+    // stretch (the simulator's and the outer scaling's) its thick sheet lies inside the outer
+    // output limits, and the single-loop baseline accepts the same range.
+    let o = &c.cascade.outer;
+    let scaled = o.scaling.out_nominal / o.scaling.pv_nominal;
+    for stretch in [c.sim.md_ratio * c.sim.td_ratio, scaled] {
+        for sp in [o.sp_min, o.sp_max] {
+            assert!((o.out_min..=o.out_max).contains(&(sp * stretch)), "{sp} µm × {stretch} outside the outer output");
+        }
+    }
+    assert_eq!((c.single.lp.sp_min, c.single.lp.sp_max), (o.sp_min, o.sp_max));
 }
 
 #[test]
@@ -284,10 +295,10 @@ fn impossible_values_are_refused_naming_the_key() {
     )
     .unwrap_err();
     assert_eq!(e.key, "commissioning.step1", "{e}");
-    // Step 2's excitation takes the thin setpoint where the cascade cannot follow: 69.6 µm − 0.5 %
-    // needs 847.6 µm of thick sheet, below the outer output's 850.
+    // Step 2's excitation takes the thin setpoint where the cascade cannot follow: 102 µm + 0.5 %
+    // needs 1254.7 µm of thick sheet, above the outer output's 1250.
     let e = Scenario::from_toml(
-        "name = \"t\"\nduration = \"2h\"\nseed = 1\n[initial]\nthin_sp_um = 69.6\n[commissioning]\nmode = \"auto\"\nstep1 = \"30min\"\nstep2 = \"30min\"\n",
+        "name = \"t\"\nduration = \"2h\"\nseed = 1\n[initial]\nthin_sp_um = 102.0\n[commissioning]\nmode = \"auto\"\nstep1 = \"30min\"\nstep2 = \"30min\"\n",
         &base(),
     )
     .unwrap_err();
