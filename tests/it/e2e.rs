@@ -262,10 +262,22 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.click_confirm("#wiz-inner-exc-stop").await;
     b.wait("window.filmline.snap.excitation === null && window.filmline.snap.loops.inner.sp === 1040.4", 20).await;
     b.wait("document.querySelector('#wiz-inner-exc').textContent === 'no excitation running'", 10).await;
+    // Step 1's checklist holds: cascade open, measurement good, inner AUTO, model identified.
+    let step1 = "[...document.querySelectorAll('#wiz-1-pre li')].map((l) => l.className).join(' ')";
+    b.wait(&format!("{step1} === 'ok ok ok ok'"), 10).await;
     // Step 2: close the cascade, outer AUTO; the wizard reports done once the outer model is in.
     b.wait("!document.querySelector('#wiz-cas').disabled", 10).await;
-    b.click_confirm("#wiz-cas").await;
+    // While its confirmation is open the step's button stays disabled through the snapshots that
+    // come meanwhile (each redraws the wizard), so it cannot be sent twice.
+    b.click("#wiz-cas").await;
+    b.wait("document.querySelector('#confirm').open", 10).await;
+    let t_asked = b.eval("window.filmline.snap.t_ms").await.as_f64().unwrap();
+    b.wait(&format!("window.filmline.snap.t_ms > {t_asked}"), 10).await;
+    assert_eq!(b.eval("document.querySelector('#wiz-cas').disabled").await, json!(true), "re-enabled while asked");
+    b.click("#confirm-ok").await;
     b.wait("window.filmline.snap.loops.inner.mode === 'CAS'", 20).await;
+    // With the cascade closed Step 1's conditions no longer hold (it is not tuning the inner loop).
+    b.wait(&format!("{step1} === 'no ok no ok'"), 10).await;
     b.click("#wiz-outer-id-on").await;
     b.wait("!document.querySelector('#wiz-outer-auto').disabled", 20).await;
     b.click_confirm("#wiz-outer-auto").await;
