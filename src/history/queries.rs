@@ -2,7 +2,7 @@
 
 use super::{Db, EventRecord, HistoryError};
 use serde::Serialize;
-use sqlx::Row;
+use sqlx::{Row, SqliteConnection};
 
 /// One trend point: bucket start and the mean, min and max of the samples in it.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -50,9 +50,9 @@ impl Source {
 }
 
 /// The first time `tag` has a row in `source`'s table (a seek on its primary key).
-async fn first_row(db: &Db, source: Source, tag: &str) -> Result<Option<i64>, HistoryError> {
+async fn first_row(conn: &mut SqliteConnection, source: Source, tag: &str) -> Result<Option<i64>, HistoryError> {
     let sql = format!("SELECT min(t_ms) FROM {} WHERE tag = ?", source.table().0);
-    Ok(sqlx::query_scalar(&sql).bind(tag).fetch_one(&db.reader).await?)
+    Ok(sqlx::query_scalar(&sql).bind(tag).fetch_one(&mut *conn).await?)
 }
 
 /// Trend of one tag between `from_ms` and `to_ms` in at most `max_points` buckets (min/max kept
@@ -65,10 +65,14 @@ async fn first_row(db: &Db, source: Source, tag: &str) -> Result<Option<i64>, Hi
 /// rollups): an old period is shown from the rollups rather than empty.
 ///
 /// A rollup row covers `[t, t + width)`. The rows wholly inside the range are used, and the two
-/// partial ones at its ends are made up from the raw samples when those are still kept, so a
-/// point holds exactly the samples in `[from_ms, to_ms)`; past the raw retention the partial
-/// rows count whole (the first bucket may then hold up to a row's width of samples before
-/// `from_ms`, the last up to one after `to_ms`).
+/// partial ones at its ends are made up from the raw samples when the raw table still holds
+/// every sample of that row (as many as the row counts), so a point holds exactly the samples
+/// in `[from_ms, to_ms)`; a partial row whose raw samples retention has begun to delete counts
+/// whole (the first bucket may then hold up to a row's width of samples before `from_ms`, the
+/// last up to one after `to_ms`).
+///
+/// Read in one transaction: retention or a batch committed meanwhile does not change the table
+/// chosen under the query, nor one tag of [`trends`] against another.
 ///
 /// From the rollups, buckets are whole rows on the rollup's grid (their width a multiple of the
 /// row's): a row's samples are all in the bucket stamped with its time, never in one that began
@@ -81,8 +85,11 @@ pub async fn trend(
     max_points: u32,
     sample_period_ms: i64,
 ) -> Result<(Source, Vec<Point>), HistoryError> {
-    let (source, raw_first) = trend_source(db, tag, from_ms, to_ms, max_points, sample_period_ms).await?;
-    Ok((source, trend_in(db, tag, source, raw_first, from_ms, to_ms, max_points).await?))
+    let mut tx = db.reader.begin().await?;
+    let source = trend_source(&mut tx, tag, from_ms, to_ms, max_points, sample_period_ms).await?;
+    let points = trend_in(&mut tx, tag, source, from_ms, to_ms, max_points).await?;
+    tx.rollback().await?;
+    Ok((source, points))
 }
 
 /// [`trend`] of each of `tags`, all from one table: the coarsest any of them needs, so their
@@ -96,27 +103,30 @@ pub async fn trends(
     max_points: u32,
     sample_period_ms: i64,
 ) -> Result<Vec<(Source, Vec<Point>)>, HistoryError> {
-    let mut chosen = Vec::with_capacity(tags.len());
+    let mut tx = db.reader.begin().await?;
+    let mut source = Source::Raw;
     for tag in tags {
-        chosen.push(trend_source(db, tag, from_ms, to_ms, max_points, sample_period_ms).await?);
+        source = source.max(trend_source(&mut tx, tag, from_ms, to_ms, max_points, sample_period_ms).await?);
     }
-    let source = chosen.iter().map(|(s, _)| *s).max().unwrap_or(Source::Raw);
     let mut out = Vec::with_capacity(tags.len());
-    for (tag, (_, raw_first)) in tags.iter().zip(chosen) {
-        out.push((source, trend_in(db, tag, source, raw_first, from_ms, to_ms, max_points).await?));
+    for tag in tags {
+        out.push((source, trend_in(&mut tx, tag, source, from_ms, to_ms, max_points).await?));
     }
+    tx.rollback().await?;
     Ok(out)
 }
 
-/// The table [`trend`] reads `tag` from, and the first time it has a raw sample.
+/// The table [`trend`] reads `tag` from: the finest within the budget, or, when that one starts
+/// after `from_ms` (retention deleted the range's start from it), the finest coarser one that
+/// starts there, or else the one that reaches back furthest.
 async fn trend_source(
-    db: &Db,
+    conn: &mut SqliteConnection,
     tag: &str,
     from_ms: i64,
     to_ms: i64,
     max_points: u32,
     sample_period_ms: i64,
-) -> Result<(Source, Option<i64>), HistoryError> {
+) -> Result<Source, HistoryError> {
     if to_ms <= from_ms {
         return Err(HistoryError::Invalid { field: "to", message: "must be after `from`".into() });
     }
@@ -132,36 +142,55 @@ async fn trend_source(
     } else {
         Source::Rollup1h
     };
-    let raw_first = first_row(db, Source::Raw, tag).await?;
-    let mut first = if source == Source::Raw { raw_first } else { first_row(db, source, tag).await? };
-    // Coarser while this table starts after `from_ms` and the coarser one holds a row of its
-    // width before the one this table starts in (a rollup row's start is its width aligned).
-    while let Some(coarser) = source.coarser() {
+    // The chosen table and its first row; every coarser table is looked at while the chosen one
+    // does not reach `from_ms` (the 1-min rollups may be cut where the raw samples are, the
+    // 1-h ones reach further), and taken when it holds a row of its width before the one the
+    // chosen table starts in (a rollup row's start is its width aligned).
+    let mut first = first_row(conn, source, tag).await?;
+    let mut next = source.coarser();
+    while let Some(coarser) = next {
         if first.is_some_and(|f| f <= from_ms) {
             break;
         }
         let w = coarser.table().1;
-        let coarser_first = first_row(db, coarser, tag).await?;
+        let coarser_first = first_row(conn, coarser, tag).await?;
         let earlier = match (first, coarser_first) {
             (_, None) => false,
             (None, Some(_)) => true,
             (Some(f), Some(c)) => c < f.div_euclid(w) * w,
         };
-        if !earlier {
-            break;
+        if earlier {
+            source = coarser;
+            first = coarser_first;
         }
-        source = coarser;
-        first = coarser_first;
+        next = coarser.coarser();
     }
-    Ok((source, raw_first))
+    Ok(source)
 }
 
-/// The points of `tag` in `[from_ms, to_ms)` from `source` (`raw_first`: its first raw sample).
+/// Whether the raw table holds every sample of `tag`'s row `[row_ms, row_ms + w)` of `table`
+/// (none deleted by retention): as many raw samples as the row counts. Two bounded seeks.
+async fn raw_holds_row(
+    conn: &mut SqliteConnection,
+    table: &str,
+    tag: &str,
+    row_ms: i64,
+    w: i64,
+) -> Result<bool, HistoryError> {
+    let sql = format!(
+        "SELECT (SELECT count(*) FROM samples WHERE tag = ?1 AND t_ms >= ?2 AND t_ms < ?3), \
+                (SELECT coalesce(sum(n), 0) FROM {table} WHERE tag = ?1 AND t_ms = ?2)"
+    );
+    let (raw, rolled): (i64, i64) =
+        sqlx::query_as(&sql).bind(tag).bind(row_ms).bind(row_ms + w).fetch_one(&mut *conn).await?;
+    Ok(raw >= rolled)
+}
+
+/// The points of `tag` in `[from_ms, to_ms)` from `source`.
 async fn trend_in(
-    db: &Db,
+    conn: &mut SqliteConnection,
     tag: &str,
     source: Source,
-    raw_first: Option<i64>,
     from_ms: i64,
     to_ms: i64,
     max_points: u32,
@@ -188,16 +217,24 @@ async fn trend_in(
         .bind(bucket)
         .bind(tag)
         .bind(to_ms)
-        .fetch_all(&db.reader)
+        .fetch_all(&mut *conn)
         .await?
     } else {
         let (table, w) = source.table();
-        // The rollup rows used: [lo, hi). An end the raw samples cover is made up from them.
-        let raw_covers = |t: i64| raw_first.is_some_and(|f| f <= t);
+        // The rollup rows used: [lo, hi). A partial row at an end whose samples the raw table
+        // still holds all of is made up from them.
         let floor = |t: i64| t.div_euclid(w) * w;
         let ceil = |t: i64| floor(t) + if t.rem_euclid(w) == 0 { 0 } else { w };
-        let lo = if raw_covers(from_ms) { ceil(from_ms) } else { floor(from_ms) };
-        let hi = if raw_covers(floor(to_ms)) { floor(to_ms) } else { ceil(to_ms) };
+        let lo = if from_ms == floor(from_ms) || raw_holds_row(conn, table, tag, floor(from_ms), w).await? {
+            ceil(from_ms)
+        } else {
+            floor(from_ms)
+        };
+        let hi = if to_ms == floor(to_ms) || raw_holds_row(conn, table, tag, floor(to_ms), w).await? {
+            floor(to_ms)
+        } else {
+            ceil(to_ms)
+        };
         // Both ends inside one rollup row: no row is whole, all of it from the raw samples.
         let (lo, hi) = if lo < hi { (lo, hi) } else { (to_ms, to_ms) };
         // The raw samples before the first whole row and from the end of the last: two bounded
@@ -224,7 +261,7 @@ async fn trend_in(
             .bind(lo.min(to_ms))
             .bind(hi.max(from_ms))
             .bind(origin)
-            .fetch_all(&db.reader)
+            .fetch_all(&mut *conn)
             .await?
     };
     let mut out = Vec::with_capacity(rows.len());

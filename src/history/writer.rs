@@ -10,7 +10,8 @@
 //!
 //! A sample is stored once per `(tag, t_ms)`: a second one for a time already stored (two
 //! servers on one file, say) is not written, and counted as dropped, so the rollups count each
-//! raw row exactly once.
+//! raw row exactly once. A value that is not a number is not stored either (the column
+//! refuses NULL, which SQLite makes of NaN), and counted the same way.
 
 use super::{Db, EventRecord, HistoryError, ROWS_PER_INSERT, Record};
 use sqlx::SqliteConnection;
@@ -64,6 +65,11 @@ pub async fn run(db: Db, cfg: WriterConfig, mut rx: mpsc::Receiver<Record>, shut
                 _ = stop.changed() => {}
             }
         }
+        if stop.asked() {
+            // Nothing sent from now on is taken in (a sender's `try_send` fails, and it counts
+            // the record), so what is drained below is all that was accepted.
+            rx.close();
+        }
         while let Ok(r) = rx.try_recv() {
             push(&mut buf, r, &cfg, &db);
         }
@@ -77,10 +83,11 @@ pub async fn run(db: Db, cfg: WriterConfig, mut rx: mpsc::Receiver<Record>, shut
         let n = buf.len().min(cfg.batch_records);
         let newest = buf.range(..n).map(record_time).max().unwrap_or(0);
         match write_batch(&db, buf.range(..n)).await {
-            Ok(()) => {
+            Ok(not_stored) => {
                 buf.drain(..n);
                 publish_depth(&buf, &health);
-                health.written.fetch_add(n as u64, Ordering::Relaxed);
+                // Counted once: a record not stored whole is in `dropped`, not here.
+                health.written.fetch_add((n as u64).saturating_sub(not_stored), Ordering::Relaxed);
                 health.failing.store(false, Ordering::Relaxed);
                 backoff = Duration::from_millis(50);
                 // Retention once per hour of line time, measured on what was just written.
@@ -188,7 +195,9 @@ fn push(buf: &mut VecDeque<Record>, r: Record, cfg: &WriterConfig, db: &Db) {
     buf.push_back(r);
 }
 
-async fn write_batch<'a>(db: &Db, batch: impl Iterator<Item = &'a Record> + Clone) -> Result<(), HistoryError> {
+/// Answers the sample records not stored whole (counted as dropped, with the reason in
+/// `last_error`).
+async fn write_batch<'a>(db: &Db, batch: impl Iterator<Item = &'a Record> + Clone) -> Result<u64, HistoryError> {
     let mut conn = db.writer.acquire().await?;
     let has_events = batch.clone().any(|r| matches!(r, Record::Event(_)));
     if has_events {
@@ -199,30 +208,53 @@ async fn write_batch<'a>(db: &Db, batch: impl Iterator<Item = &'a Record> + Clon
     if has_events {
         let _ = sqlx::query("PRAGMA synchronous = NORMAL").execute(&mut *conn).await;
     }
-    let duplicates = result?;
-    if duplicates > 0 {
-        db.health.count_dropped(duplicates);
+    let lost = result?;
+    let not_stored = lost.duplicate_times.union(&lost.not_finite_times).count() as u64;
+    if not_stored > 0 {
+        db.health.count_dropped(not_stored);
+        let mut why = Vec::new();
+        if !lost.duplicate_times.is_empty() {
+            why.push(format!(
+                "{} sample records for a time stored already: the values stored first kept",
+                lost.duplicate_times.len()
+            ));
+        }
+        if let Some(tag) = lost.not_finite_tag {
+            why.push(format!(
+                "{} sample records with a value that is not a number (first {tag}): not stored",
+                lost.not_finite_times.len()
+            ));
+        }
         if let Ok(mut s) = db.health.last_error.lock() {
-            *s = format!("{duplicates} sample records for a time stored already: the values stored first kept");
+            *s = why.join("; ");
         }
     }
-    Ok(())
+    Ok(not_stored)
+}
+
+/// The sample values of a batch not stored, by the time of their record.
+#[derive(Debug, Default)]
+struct NotStored {
+    /// A value for a `(tag, t_ms)` stored already.
+    duplicate_times: std::collections::BTreeSet<i64>,
+    /// A NaN or infinite value (SQLite would store NULL; the column refuses it).
+    not_finite_times: std::collections::BTreeSet<i64>,
+    /// The tag of the first of those.
+    not_finite_tag: Option<&'static str>,
 }
 
 /// One `BEGIN IMMEDIATE` … `COMMIT`; on any failure the connection is rolled back, so the one
-/// writer connection is never left inside a transaction. Answers the samples not written
-/// because their `(tag, t_ms)` was stored already.
+/// writer connection is never left inside a transaction. Answers the sample values not
+/// written.
 async fn transaction<'a>(
     conn: &mut SqliteConnection,
     batch: impl Iterator<Item = &'a Record>,
-) -> Result<u64, HistoryError> {
+) -> Result<NotStored, HistoryError> {
     // A write transaction takes the write lock up front: a deferred one that reads first would
     // get SQLITE_BUSY without waiting.
     sqlx::query("BEGIN IMMEDIATE").execute(&mut *conn).await?;
     let result = match write_rows(conn, batch).await {
-        Ok(duplicates) => {
-            sqlx::query("COMMIT").execute(&mut *conn).await.map(|_| duplicates).map_err(HistoryError::from)
-        }
+        Ok(lost) => sqlx::query("COMMIT").execute(&mut *conn).await.map(|_| lost).map_err(HistoryError::from),
         Err(e) => Err(e),
     };
     if result.is_err() {
@@ -234,20 +266,27 @@ async fn transaction<'a>(
 async fn write_rows<'a>(
     conn: &mut SqliteConnection,
     batch: impl Iterator<Item = &'a Record>,
-) -> Result<u64, HistoryError> {
+) -> Result<NotStored, HistoryError> {
     let mut samples: Vec<(&'static str, i64, f64)> = Vec::new();
     let mut events: Vec<&EventRecord> = Vec::new();
     let mut state: Option<(i64, &str)> = None;
+    let mut lost = NotStored::default();
     for r in batch {
         match r {
             Record::Samples { t_ms, values } => {
-                samples.extend(values.iter().filter(|(_, v)| v.is_finite()).map(|(tag, v)| (*tag, *t_ms, *v)))
+                for &(tag, v) in values.iter() {
+                    if v.is_finite() {
+                        samples.push((tag, *t_ms, v));
+                    } else {
+                        lost.not_finite_times.insert(*t_ms);
+                        lost.not_finite_tag.get_or_insert(tag);
+                    }
+                }
             }
             Record::Event(e) => events.push(e),
             Record::State { t_ms, json } => state = Some((*t_ms, json)),
         }
     }
-    let mut dup_times = std::collections::BTreeSet::new();
     for chunk in samples.chunks(ROWS_PER_INSERT) {
         let mut qb = sqlx::QueryBuilder::new("INSERT INTO samples (tag, t_ms, value) ");
         qb.push_values(chunk, |mut b, (tag, t, v)| {
@@ -269,7 +308,7 @@ async fn write_rows<'a>(
                     *n = n.saturating_sub(1);
                 }
             }
-            dup_times.extend(left.iter().filter(|(_, n)| **n > 0).map(|((_, t), _)| *t));
+            lost.duplicate_times.extend(left.iter().filter(|(_, n)| **n > 0).map(|((_, t), _)| *t));
         }
         if inserted.is_empty() {
             continue;
@@ -313,7 +352,7 @@ async fn write_rows<'a>(
             .execute(&mut *conn)
             .await?;
     }
-    Ok(dup_times.len() as u64)
+    Ok(lost)
 }
 
 /// Tags ever stored: the hourly rollups keep every one (and are small), so a tag no longer
@@ -437,6 +476,10 @@ mod tests {
         tx.send(Record::Event(EventRecord::system(1_000, "system", "e"))).await.unwrap();
         let asked = std::time::Instant::now();
         stop.send(true).unwrap();
+        // Once stopping, the writer takes nothing more in: a record sent now is refused to its
+        // sender (who counts it), not taken into a channel nobody drains again.
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        assert!(tx.try_send(sample(2_000)).is_err(), "taken in while giving up");
         tokio::time::timeout(Duration::from_secs(3), writer).await.expect("the writer gives up in time").unwrap();
         assert!(asked.elapsed() >= Duration::from_millis(500), "it retried for the whole grace");
         assert_eq!(db.health.dropped.load(Ordering::Relaxed), 2, "the loss counted");

@@ -144,10 +144,15 @@ async fn a_sample_stored_twice_is_counted_once_in_the_rollups_and_its_loss_count
         let values = vec![("outer.pv", 85.0), ("inner.out", 30.0)];
         tx.send(Record::Samples { t_ms: t0 + 40 * 15_000, values }).await.unwrap();
     }
+    // A value that is not a number cannot be stored (SQLite would make it NULL): its record is
+    // counted as lost too, the others of the record stored.
+    let values = vec![("outer.pv", f64::NAN), ("inner.out", 31.0)];
+    tx.send(Record::Samples { t_ms: t0 + 41 * 15_000, values }).await.unwrap();
     drop(tx);
     let _ = stop_tx.send(true);
     writer.await.unwrap();
     assert_eq!(queries::sample_count(&db, Some("outer.pv")).await.unwrap(), 41);
+    assert_eq!(queries::sample_count(&db, Some("inner.out")).await.unwrap(), 2);
     let (source, raw) = queries::trend(&db, "outer.pv", t0, t0 + 600_000, 1000, 15_000).await.unwrap();
     assert_eq!(source, Source::Raw);
     assert!(raw.iter().all(|p| p.max == 85.0), "the first kept: {raw:?}");
@@ -155,7 +160,12 @@ async fn a_sample_stored_twice_is_counted_once_in_the_rollups_and_its_loss_count
     let (source, pts) = queries::trend(&db, "outer.pv", t0, t0 + 600_000, 1, 15_000).await.unwrap();
     assert_eq!(source, Source::Rollup1m);
     assert_eq!((pts[0].min, pts[0].max, pts[0].mean), (85.0, 85.0, 85.0), "{pts:?}");
-    assert_eq!(db.health.dropped.load(std::sync::atomic::Ordering::Relaxed), 3, "in records");
+    use std::sync::atomic::Ordering::Relaxed;
+    assert_eq!(db.health.dropped.load(Relaxed), 4, "in records");
+    // Each record counted once: 45 sent, 41 stored whole, 4 lost.
+    assert_eq!(db.health.written.load(Relaxed), 41);
+    let why = db.health.last_error.lock().unwrap().clone();
+    assert!(why.contains("not a number (first outer.pv)"), "{why}");
     db.close().await;
 }
 
@@ -185,6 +195,61 @@ async fn a_range_past_the_raw_retention_is_served_by_the_rollups_that_still_hold
     let (source, pts) = queries::trend(&db, "outer.pv", h(58), h(61), 500, 15_000).await.unwrap();
     assert_eq!(source, Source::Rollup1m);
     assert_eq!(pts.len(), 180);
+    db.close().await;
+}
+
+/// A tag that began inside a rollup row (a fresh install, a benchmark once its window fills):
+/// the raw table holds every sample of that row, so a range ending inside it is made up from
+/// the raw samples and holds none after its end, as the raw answer does.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_tag_that_began_inside_a_rollup_row_counts_only_the_samples_of_the_range() {
+    let dir = crate::api::temp_dir("hist-late-start");
+    let db = Db::open(&dir.join("h.db")).await.unwrap();
+    let (tx, rx) = mpsc::channel(16);
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let writer = tokio::spawn(run(db.clone(), WriterConfig::default(), rx, stop_rx));
+    let t0: i64 = 1_800_000_000_000; // a whole minute and hour
+    for (dt, v) in [(15_000, 85.0), (45_000, 99.0)] {
+        tx.send(Record::Samples { t_ms: t0 + dt, values: vec![("outer.pv", v)] }).await.unwrap();
+    }
+    drop(tx);
+    let _ = stop_tx.send(true);
+    writer.await.unwrap();
+    let (from, to) = (t0 - 560_000, t0 + 40_000);
+    let (source, raw) = queries::trend(&db, "outer.pv", from, to, 2, 15_000).await.unwrap();
+    assert_eq!(source, Source::Raw);
+    assert_eq!(raw.iter().map(|p| p.max).fold(f64::MIN, f64::max), 85.0);
+    let (source, pts) = queries::trend(&db, "outer.pv", from, to, 1, 15_000).await.unwrap();
+    assert_eq!(source, Source::Rollup1m);
+    assert_eq!(pts.iter().map(|p| (p.mean, p.max)).collect::<Vec<_>>(), [(85.0, 85.0)], "{pts:?}");
+    // A range ending before the tag's first sample has no point, from any table.
+    for max_points in [1, 500] {
+        let (_, pts) = queries::trend(&db, "outer.pv", t0 - 3_600_000, t0 + 10_000, max_points, 15_000).await.unwrap();
+        assert!(pts.is_empty(), "{max_points}: {pts:?}");
+    }
+    db.close().await;
+}
+
+/// The 1-min rollups kept no longer than the raw samples (which the configuration allows), or
+/// a tag whose raw samples and 1-min rollups are all gone: an old range still comes from the
+/// 1-h rollups, not empty because the next table was no better than the raw one.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_old_range_is_served_by_the_hourly_rollups_past_both_finer_tables() {
+    let cfg = WriterConfig { retention_raw_days: 0.5, retention_1m_days: 0.5, ..WriterConfig::default() };
+    let (db, t0) = three_days("hist-equal-retention", cfg, |k| if k == 6 * 240 { 95.0 } else { 85.0 }).await;
+    let h = |h: i64| t0 + h * 3_600_000;
+    let served = |(source, pts): (Source, Vec<queries::Point>)| {
+        (source, pts.len(), pts.iter().map(|p| p.max).fold(f64::MIN, f64::max))
+    };
+    let got = queries::trend(&db, "outer.pv", h(4), h(8), 500, 15_000).await.unwrap();
+    assert_eq!(served(got), (Source::Rollup1h, 4, 95.0));
+    let mut conn = db.writer.acquire().await.unwrap();
+    for table in ["samples", "samples_1m"] {
+        sqlx::query(&format!("DELETE FROM {table}")).execute(&mut *conn).await.unwrap();
+    }
+    drop(conn);
+    let got = queries::trend(&db, "outer.pv", h(4), h(8), 500, 15_000).await.unwrap();
+    assert_eq!(served(got), (Source::Rollup1h, 4, 95.0));
     db.close().await;
 }
 
