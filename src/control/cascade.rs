@@ -911,6 +911,16 @@ impl Cascade {
             }
         }
         if t.from.outer != t.to.outer {
+            if t.to.outer == Mode::Man && t.to.inner == Mode::Cas {
+                // Over CAS the plan's later values are moves the outer loop had not confirmed
+                // (the next outer sample would have replanned): what is held is the value the
+                // inner loop was following, also when the switch comes just before that sample.
+                let followed = self.plan_at(self.plan_age.saturating_sub(1));
+                self.plan.clear();
+                self.plan.push(followed);
+                self.plan_age = 0;
+                self.outer.out = followed;
+            }
             let outer = &mut self.outer;
             outer.ramp = None;
             match t.to.outer {
@@ -1366,9 +1376,6 @@ impl Cascade {
         self.window_len = 0;
         self.window_thick_sum = 0.0;
         self.window_thick_good = 0;
-        // Held while the thin film was bad at the last outer sample or either loop saturated.
-        let hold = self.outer.ramp_held() || self.inner.report.saturated != Saturation::None;
-        self.outer.advance_ramp(hold);
         // Anti-windup: the direction (in inner-setpoint terms) the saturated inner loop cannot
         // follow, from the expected sign of the inner gain.
         let inner_sign = match self.inner.cfg.checks.gain_sign {
@@ -1423,17 +1430,24 @@ impl Cascade {
         let pending_pct = so.out_to_pct(u1_applied) - so.out_to_pct(u1_hist);
         self.outer.observe(mean, u1_hist, thick_mean.is_some(), inhibit, self.algorithm, &mut self.report.events);
         self.outer.report.ran = true;
+        // Over CAS the inner loop holds its output on a bad thick-sheet scan (as it does when
+        // saturated): it does not follow a new setpoint now, so the outer loop does not give one.
+        let inner_held = self.modes.inner == Mode::Cas && !self.inner.pv_good;
+        // The setpoint ramp waits while the thin-film window just taken is bad or either loop
+        // cannot follow (saturated, or the inner loop holding).
+        let hold = self.outer.ramp_held() || self.inner.report.saturated != Saturation::None || inner_held;
+        self.outer.advance_ramp(hold);
         if self.modes.outer != Mode::Auto || self.modes.inner != Mode::Cas {
             self.outer.report.solve = None;
             return;
         }
-        if !self.outer.pv_good {
+        if !self.outer.pv_good || inner_held {
             self.outer.report.solve = None;
             self.plan.clear();
             self.plan.push(u1_applied);
             self.plan_age = 0;
             self.outer.out = u1_applied;
-            if self.outer.bad > self.outer.cfg.max_bad_samples {
+            if !self.outer.pv_good && self.outer.bad > self.outer.cfg.max_bad_samples {
                 let t = self.modes;
                 if let Ok(tr) = t.request(LoopId::Outer, Mode::Man, &self.conditions()) {
                     self.apply_transition(&tr);

@@ -151,6 +151,60 @@ fn inner_reference_is_the_outer_plan_held_onto_the_inner_grid() {
     }
 }
 
+/// The outer loop put in MAN at any point of its plan (an operator, or gauge 2 shedding it) holds
+/// the thick-sheet setpoint the inner loop was following: not the next planned value, which the
+/// outer loop had not confirmed, even when the switch comes just before an outer sample.
+#[test]
+fn outer_man_holds_the_value_followed_at_every_age_of_the_plan() {
+    let m = commissioned(Algorithm::Gpc).1.samples_per_outer();
+    for age in 0..m {
+        let (mut line, mut c) = commissioned(Algorithm::Gpc);
+        c.set_setpoint(LoopId::Outer, 80.0).unwrap();
+        step_until_outer_runs(&mut line, &mut c);
+        let plan = c.plan().to_vec();
+        assert!((plan[0] - plan[1]).abs() > 1e-6, "plan {plan:?}");
+        run(&mut line, &mut c, age);
+        c.set_mode(LoopId::Outer, Mode::Man).unwrap();
+        assert_abs_diff_eq!(c.manual_output_target(LoopId::Outer).unwrap(), plan[0], epsilon = 1e-9);
+        for _ in 0..2 * m {
+            line.step(&mut c);
+            let r = c.report();
+            assert_abs_diff_eq!(r.inner.working_sp, plan[0], epsilon = 1e-9);
+            assert_abs_diff_eq!(r.outer.out, plan[0], epsilon = 1e-9);
+        }
+    }
+}
+
+/// Over CAS the inner loop holds the drum on a bad thick-sheet scan; an outer sample meanwhile
+/// neither advances the outer setpoint ramp nor plans a new thick-sheet setpoint (which the inner
+/// loop would meet as a step when gauge 1 comes back), on GPC and PI.
+#[test]
+fn the_outer_loop_holds_while_the_inner_loop_holds_on_a_bad_scan() {
+    for algorithm in [Algorithm::Gpc, Algorithm::Pi] {
+        let (mut line, mut c) = commissioned(algorithm);
+        run(&mut line, &mut c, 40);
+        step_until_outer_runs(&mut line, &mut c);
+        c.set_setpoint_ramp(LoopId::Outer, 80.0, 1.0).unwrap();
+        let m = c.samples_per_outer();
+        run(&mut line, &mut c, m - 2);
+        let (sp0, w0) = (c.setpoint(LoopId::Outer), c.report().inner.working_sp);
+        // Three bad thick-sheet scans (fewer than the shed's 4), the second an outer sample.
+        let mut outer_ran = false;
+        for _ in 0..3 {
+            let thin = line.thin_um();
+            line.step_with(&mut c, None, Some(thin));
+            assert!(c.report().inner.tracking, "{algorithm:?}: the drum is held");
+            outer_ran |= c.report().outer.ran;
+        }
+        assert!(outer_ran, "{algorithm:?}: an outer sample came meanwhile");
+        assert_eq!(c.setpoint(LoopId::Outer), sp0, "{algorithm:?}: the ramp waited");
+        assert_abs_diff_eq!(c.report().inner.working_sp, w0, epsilon = 1e-9);
+        // Gauge 1 back: the ramp goes on at the next outer sample.
+        run(&mut line, &mut c, m);
+        assert!(c.setpoint(LoopId::Outer) < sp0, "{algorithm:?}: the ramp went on");
+    }
+}
+
 #[test]
 fn saturated_inner_loop_does_not_wind_up_the_outer_loop() {
     let (mut line, mut c) = commissioned(Algorithm::Gpc);
