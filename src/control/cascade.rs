@@ -202,7 +202,7 @@ pub struct LoopReport {
     pub bad_samples: u32,
     /// Local setpoint.
     pub sp: f64,
-    /// Setpoint actually followed now (inner in CAS: the cascade setpoint).
+    /// Setpoint followed at this sample (inner in CAS: the cascade setpoint).
     pub working_sp: f64,
     /// Output commanded.
     pub out: f64,
@@ -795,6 +795,18 @@ impl Cascade {
         &self.plan
     }
 
+    /// The setpoint the loop follows now: the local one, or for the inner loop in CAS the plan's
+    /// value it followed last (the one it keeps on leaving CAS; right after closing, the local
+    /// setpoint it closed at). Unlike the last sample's [`LoopReport::working_sp`] it includes a
+    /// command since that sample.
+    pub fn working_setpoint(&self, id: LoopId) -> f64 {
+        if id == LoopId::Inner && self.modes.inner == Mode::Cas {
+            self.plan_at(self.plan_age.saturating_sub(1))
+        } else {
+            self.lp(id).sp
+        }
+    }
+
     fn lp(&self, id: LoopId) -> &Loop {
         match id {
             LoopId::Outer => &self.outer,
@@ -879,7 +891,7 @@ impl Cascade {
         // Inner.
         if t.from.inner != t.to.inner {
             self.man_source = ManSource::Chosen;
-            let wsp = self.plan_at(self.plan_age.saturating_sub(1));
+            let wsp = self.working_setpoint(LoopId::Inner);
             let inner = &mut self.inner;
             // A mode change ends a ramp; the setpoint stays where it got to.
             inner.ramp = None;

@@ -1657,7 +1657,7 @@ impl Task {
                 pv_t_ms: self.last_pv_ms[k],
                 sp: c.setpoint(id),
                 ramp: c.ramp(id),
-                working_sp: rep.working_sp,
+                working_sp: c.working_setpoint(id),
                 out: rep.out,
                 manual_target: c.manual_output_target(id),
                 saturated: rep.saturated,
@@ -2467,8 +2467,7 @@ impl Task {
     /// The thick-sheet setpoint followed now: in CAS the outer loop's (the local setpoint is
     /// left where the cascade closed), otherwise the inner loop's own.
     fn thick_sp_now(&self) -> f64 {
-        let c = self.cascade();
-        if c.modes().inner == Mode::Cas { c.report().inner.working_sp } else { c.setpoint(LoopId::Inner) }
+        self.cascade().working_setpoint(LoopId::Inner)
     }
 
     /// Restarts a loop's benchmark window when its mode changed since the last look (a shed in

@@ -2004,6 +2004,39 @@ async fn a_bus_outage_between_ticks_is_alarmed_at_the_next() {
     assert_eq!(alarm(&snap.borrow()).map(|a| a.0), Some(AlarmState::ClearedUnacked), "held a tick for its own end");
 }
 
+/// Closing the cascade just after a setpoint change, before the next tick: the answer and the
+/// state saved say the thick sheet it closed at (not the last sample's setpoint), so a restart
+/// before that tick re-closes it there instead of going back and forth (task alone, paused time).
+#[tokio::test(start_paused = true)]
+async fn a_cascade_closed_between_ticks_answers_and_saves_the_setpoint_it_closed_at() {
+    use filmline::control::modes::{LoopId, Mode};
+    use filmline::history::Record;
+    use filmline::runtime::task::{PersistedState, Request};
+    let TaskAlone { rt, mut hist_rx, _stop, _join, .. } = spawn_task_alone(1_000_000);
+    let mut snap = rt.snapshot.clone();
+    for _ in 0..200 {
+        tokio::time::sleep(Duration::from_secs(15)).await;
+        snap.changed().await.unwrap();
+        if snap.borrow().inner.permitted_modes.contains(&Mode::Auto) {
+            break;
+        }
+    }
+    rt.request("test", Request::Mode(LoopId::Inner, Mode::Auto)).await.unwrap();
+    tokio::time::sleep(Duration::from_secs(15)).await;
+    snap.changed().await.unwrap();
+    rt.request("test", Request::Setpoint(LoopId::Inner, 1000.0, None)).await.unwrap();
+    let s = rt.request("test", Request::Mode(LoopId::Inner, Mode::Cas)).await.unwrap();
+    assert_eq!((s.inner.mode, s.inner.working_sp), (Mode::Cas, 1000.0));
+    let mut saved = None;
+    while let Ok(r) = hist_rx.try_recv() {
+        if let Record::State { json, .. } = r {
+            saved = Some(json);
+        }
+    }
+    let state: PersistedState = serde_json::from_str(&saved.expect("a saved state")).unwrap();
+    assert_eq!((state.modes.inner, state.inner.sp), (Mode::Cas, 1000.0));
+}
+
 /// A restart whose saved modes need a measurement that does not come back (gauge 1 off the
 /// sheet) waits for it 40 ticks, then gives up, saying so: loops never close by themselves
 /// hours later (control task alone, paused time).
