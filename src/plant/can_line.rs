@@ -69,10 +69,13 @@ struct Cmd {
 const CONTROLLER_SILENT: Duration = Duration::from_secs(2);
 
 /// How long a `DriveCmd` of ours is remembered, to tell it echoed by a gateway from another
-/// controller's (ours repeat their bytes every 16 frames, 0.8 s, when the speed holds).
-const ECHO_WINDOW: Duration = Duration::from_secs(2);
+/// controller's: long enough for a gateway's echo, short of the 0.8 s (16 frames) after which
+/// ours repeat their bytes when the speed holds, so another controller sending the same speed
+/// is not hidden by our older frames.
+const ECHO_WINDOW: Duration = Duration::from_millis(500);
 
-/// The `DriveCmd` payloads sent in the last [`ECHO_WINDOW`] (at most 64: one per 50 ms).
+/// The `DriveCmd` payloads sent in the last [`ECHO_WINDOW`] and not yet echoed (at most 16:
+/// one per 50 ms).
 #[derive(Debug, Default)]
 struct Sent {
     frames: std::collections::VecDeque<(Instant, [u8; 8])>,
@@ -81,15 +84,23 @@ struct Sent {
 impl Sent {
     fn record(&mut self, data: [u8; 8]) {
         let now = Instant::now();
-        while self.frames.front().is_some_and(|(t, _)| now.duration_since(*t) > ECHO_WINDOW) || self.frames.len() >= 64
+        while self.frames.front().is_some_and(|(t, _)| now.duration_since(*t) > ECHO_WINDOW) || self.frames.len() >= 16
         {
             self.frames.pop_front();
         }
         self.frames.push_back((now, data));
     }
 
-    fn ours(&self, data: &[u8; 8]) -> bool {
-        self.frames.iter().any(|(t, d)| d == data && t.elapsed() <= ECHO_WINDOW)
+    /// A frame of ours echoed: it matches one sent within the window, which then matches no
+    /// other (a gateway echoes a frame once; a second copy is another controller's).
+    fn ours(&mut self, data: &[u8; 8]) -> bool {
+        match self.frames.iter().position(|(t, d)| d == data && t.elapsed() <= ECHO_WINDOW) {
+            Some(i) => {
+                self.frames.remove(i);
+                true
+            }
+            None => false,
+        }
     }
 }
 

@@ -1277,6 +1277,23 @@ async fn a_drive_command_from_another_controller_is_told_from_our_own_echoed() {
     tokio::time::sleep(filmline::can::bus::FOREIGN_HOLD).await;
     let c = stats.counts();
     assert_eq!((c.foreign_drive_cmds, c.drive_commanded_elsewhere), (1, false));
+    // Another controller sending exactly what we send (the speed the drive holds, its counter
+    // in step with ours): each of our frames comes back twice, our echo and its copy. An echo
+    // matches one frame of ours once, so the second is another controller's.
+    let until = tokio::time::Instant::now() + Duration::from_millis(300);
+    while tokio::time::Instant::now() < until {
+        line.advance(0.0, &mut Vec::new());
+        while let Ok(f) = from_hmi.try_recv() {
+            if f.id == 0x200 {
+                to_hmi.send(f.clone()).await.unwrap();
+                to_hmi.send(f).await.unwrap();
+            }
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    let c = stats.counts();
+    assert!(c.foreign_drive_cmds >= 3 && c.drive_commanded_elsewhere, "identical commands not seen: {c:?}");
 }
 
 /// Over a real hub: another controller commanding the drive raises the high alarm
