@@ -24,7 +24,7 @@ pub struct BusStats {
     pub bad_frames: AtomicU64,
     /// Frames with a bad CRC.
     pub crc_errors: AtomicU64,
-    /// Frames with a repeated or skipped counter.
+    /// Frames with a repeated or skipped counter, and gauge scans repeated (their scan id again).
     pub counter_errors: AtomicU64,
     /// Timeouts (drive status or a heartbeat missing).
     pub timeouts: AtomicU64,

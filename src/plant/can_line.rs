@@ -68,6 +68,10 @@ struct Cmd {
 /// keep-alive several times a second) for this long.
 const CONTROLLER_SILENT: Duration = Duration::from_secs(2);
 
+/// A gauge's scan with the id of its last one, within this, is that scan repeated (a gauge
+/// scans every 15 s; its ids wrap after 256 scans).
+const SCAN_REPEAT: Duration = Duration::from_secs(5);
+
 /// How long a `DriveCmd` of ours is remembered, to tell it echoed by a gateway from another
 /// controller's: long enough for a gateway's echo, short of the 0.8 s (16 frames) after which
 /// ours repeat their bytes when the speed holds, so another controller sending the same speed
@@ -235,6 +239,8 @@ impl CanLine {
             let mut last_ok: Option<Instant> = None;
             // Confirmed, or primed (one status in sequence, and when).
             let (mut confirmed, mut primed) = (false, None::<Instant>);
+            // Each gauge's last scan: its id and when it came.
+            let mut last_scan: [Option<(u8, Instant)>; 2] = [None; 2];
             while let Some(f) = port_rx.recv().await {
                 let mut accepted = None;
                 if let Some(k) = [0x703, 0x704].iter().position(|id| *id == f.id)
@@ -253,6 +259,19 @@ impl CanLine {
                     if let Ok(mut t) = st.foreign_last.lock() {
                         *t = Some(std::time::Instant::now());
                     }
+                }
+                // A scan frame repeated (received twice, or a gauge resending after a reset): the
+                // scan id of that gauge's last scan again, soon after it. Dropped and counted as a
+                // counter error, so it neither ticks the control task twice nor arrives as a
+                // second scan with the first one's mean (which the runtime would judge frozen).
+                if let Ok(Message::Scan { gauge, scan_id, .. }) = decode(&f) {
+                    let now = Instant::now();
+                    let last = &mut last_scan[gauge as usize];
+                    if last.is_some_and(|(id, t)| id == scan_id && now.duration_since(t) < SCAN_REPEAT) {
+                        st.counter_errors.fetch_add(1, Ordering::Relaxed);
+                        continue;
+                    }
+                    *last = Some((scan_id, now));
                 }
                 // A completed gauge-1 scan the control task will find: decoded, and queued.
                 let scan = f.id == 0x311 && decode(&f).is_ok();

@@ -673,7 +673,8 @@ async fn the_hmi_heartbeat_goes_out_before_any_drive_is_heard() {
 }
 
 /// Only a scan frame that decodes (and was queued for the control task) ticks the runtime: a
-/// 0x311 of the wrong length is counted as bad, not a scan.
+/// 0x311 of the wrong length is counted as bad, not a scan, and a scan frame received twice
+/// ticks it once.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn only_a_decodable_scan_frame_ticks_the_runtime() {
     use filmline::plant::{GaugeId, Line, ScanStatus};
@@ -692,9 +693,26 @@ async fn only_a_decodable_scan_frame_ticks_the_runtime() {
     w.to_hmi.send(filmline::can::encode(&scan).unwrap()).await.unwrap();
     tokio::time::sleep(Duration::from_millis(100)).await;
     assert_eq!(*scans.borrow(), 1);
+    // The same scan frame again (received twice): no second tick, no second scan, counted.
+    w.to_hmi.send(filmline::can::encode(&scan).unwrap()).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    assert_eq!(*scans.borrow(), 1, "a repeated scan ticked the runtime");
     let mut ev = Vec::new();
     w.line.advance(15.0, &mut ev);
-    assert_eq!(w.stats.counts().bad_frames, 1);
+    let scans_seen = ev.iter().filter(|e| matches!(e, filmline::plant::LineEvent::Scan { scan_id: 1, .. })).count();
+    assert_eq!(scans_seen, 1, "{ev:?}");
+    assert_eq!((w.stats.counts().bad_frames, w.stats.counts().counter_errors), (1, 1));
+    // The next scan (its own id) ticks it.
+    let next = filmline::can::Message::Scan {
+        gauge: GaugeId::Thick,
+        scan_id: 2,
+        mean_um: 1000.0,
+        valid_lanes: 32,
+        status: ScanStatus::Ok,
+    };
+    w.to_hmi.send(filmline::can::encode(&next).unwrap()).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    assert_eq!(*scans.borrow(), 2);
 }
 
 /// The simulated drive: not ready before the first command, watchdog trip after 500 ms of
