@@ -1303,7 +1303,7 @@ async fn a_drive_command_from_another_controller_is_told_from_our_own_echoed() {
         line.advance(0.0, &mut Vec::new());
         while let Ok(f) = from_hmi.try_recv() {
             if f.id == 0x200 {
-                to_hmi.send(f.clone()).await.unwrap();
+                to_hmi.send(f).await.unwrap();
                 to_hmi.send(f).await.unwrap();
             }
         }
