@@ -19,8 +19,9 @@ pub struct BusStats {
     pub rx_frames: AtomicU64,
     /// Frames sent.
     pub tx_frames: AtomicU64,
-    /// Frames not used: an unknown or extended identifier, a wrong length, CAN FD; and frames
-    /// of ours that could not be encoded (a value outside its signal's range).
+    /// Frames not used: an unknown or extended identifier, a wrong length, CAN FD, a socketcand
+    /// frame element whose identifier or data do not parse; and frames of ours that could not
+    /// be encoded (a value outside its signal's range).
     pub bad_frames: AtomicU64,
     /// Frames with a bad CRC.
     pub crc_errors: AtomicU64,
@@ -247,8 +248,9 @@ async fn pump(
                 },
                 got = socketcand::recv(rd) => match got {
                     Ok(Some(f)) => deliver(f),
-                    // A frame of another bus user (extended id): counted, not acted on.
-                    Err(socketcand::ProtocolError::Foreign(_)) => {
+                    // A frame of another bus user (extended id), or one whose element does not
+                    // parse (the stream still in step): counted, not acted on.
+                    Err(socketcand::ProtocolError::Foreign(_) | socketcand::ProtocolError::BadFrame(_)) => {
                         st.rx_frames.fetch_add(1, Ordering::Relaxed);
                         st.bad_frames.fetch_add(1, Ordering::Relaxed);
                     }

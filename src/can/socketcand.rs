@@ -34,6 +34,10 @@ pub enum ProtocolError {
     /// frame): counted by the caller, the connection goes on.
     #[error("foreign frame: {0}")]
     Foreign(String),
+    /// A `frame` element, complete (`< … >`, so the stream is still in step), whose identifier
+    /// or data do not parse: counted by the caller as a bad frame, the connection goes on.
+    #[error("bad frame element: {0}")]
+    BadFrame(String),
 }
 
 /// Reads `< … >` elements from a byte stream.
@@ -282,7 +286,12 @@ pub async fn recv(rd: &mut Reader) -> Result<Option<Frame>, ProtocolError> {
     loop {
         match rd.next().await? {
             None => return Ok(None),
-            Some(w) if w.first().map(String::as_str) == Some("frame") => return parse_frame(&w).map(Some),
+            Some(w) if w.first().map(String::as_str) == Some("frame") => {
+                return parse_frame(&w).map(Some).map_err(|e| match e {
+                    ProtocolError::Garbage(why) => ProtocolError::BadFrame(format!("{why}: < {} >", w.join(" "))),
+                    other => other,
+                });
+            }
             Some(w) if w.first().map(String::as_str) == Some("error") => return Err(ProtocolError::Peer(w.join(" "))),
             // A gateway on a CAN FD bus: another bus user's frame, counted by the caller.
             Some(w) if w.first().map(String::as_str) == Some("fdframe") => {

@@ -470,8 +470,10 @@ async fn a_gateway_that_closes_each_session_at_once_is_reconnected_with_a_growin
     gateway.abort();
 }
 
-/// A gateway's extended and CAN FD frames are counted, not acted on, and the connection goes
-/// on: the frame after them arrives.
+/// A gateway's extended and CAN FD frames, and complete frame elements whose data or identifier
+/// do not parse, are counted, not acted on, and the connection goes on: the frame after them
+/// arrives (dropping the link would lose the frames behind them and, retried, starve the drive's
+/// watchdog).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_gateways_extended_and_fd_frames_are_counted_and_the_connection_goes_on() {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
@@ -480,7 +482,8 @@ async fn a_gateways_extended_and_fd_frames_are_counted_and_the_connection_goes_o
         let (mut s, _) = listener.accept().await.unwrap();
         gateway_handshake(&mut s).await;
         s.write_all(
-            b"< frame 00000311 1.000000 0000000000000000 >< fdframe 123 1.000000 0 AABB >< frame 005 1.000000 AA >",
+            b"< frame 00000311 1.000000 0000000000000000 >< fdframe 123 1.000000 0 AABB >< frame 311 1.000000 0G >\
+              < frame 31X 1.000000 00 >< frame 311 1.000000 000000000000000000 >< frame 005 1.000000 AA >",
         )
         .await
         .unwrap();
@@ -490,7 +493,7 @@ async fn a_gateways_extended_and_fd_frames_are_counted_and_the_connection_goes_o
     let got = tokio::time::timeout(Duration::from_secs(2), port.rx.recv()).await.unwrap().unwrap();
     assert_eq!((got.id, got.bytes()), (0x005, &[0xAA_u8][..]));
     let counts = port.stats.counts();
-    assert_eq!((counts.rx_frames, counts.bad_frames, counts.disconnected), (3, 2, false), "{counts:?}");
+    assert_eq!((counts.rx_frames, counts.bad_frames, counts.disconnected), (6, 5, false), "{counts:?}");
     gateway.abort();
 }
 
