@@ -91,6 +91,8 @@ pub async fn run_nodes(
     let mut status_check = CounterCheck::new(3);
     let mut last_cmd: Option<Instant> = None;
     let mut enable_prev = true;
+    // The last accepted command's Enable: a disabled drive holds its speed and is not ready.
+    let mut enabled = false;
     // Until the first valid DriveCmd the drive is not ready and holds its speed.
     let mut tripped = false;
     let mut waiting = true;
@@ -135,6 +137,7 @@ pub async fn run_nodes(
                 continue;
             }
             last_cmd = Some(now);
+            enabled = enable;
             if waiting && enable {
                 waiting = false;
             }
@@ -191,7 +194,7 @@ pub async fn run_nodes(
             let fault = tripped;
             let m = Message::DriveStatus {
                 counter: status_counter,
-                ready: !fault && !waiting,
+                ready: !fault && !waiting && enabled,
                 fault,
                 actual_speed_m_per_min: sim.speed(),
                 fault_code: if fault { FAULT_WATCHDOG } else { 0 },

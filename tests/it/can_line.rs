@@ -768,6 +768,18 @@ async fn the_drive_watchdog_trips_on_silence_and_needs_an_enable_edge() {
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     assert_eq!(status(&mut me, 150).await, (true, false, 0));
+    // Commanded with Enable off: it holds and is not ready (as the simulated line says), and is
+    // ready again once enabled.
+    for _ in 0..6 {
+        me.tx.send(send(false)).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert_eq!(status(&mut me, 100).await, (false, false, 0), "a disabled drive reported ready");
+    for _ in 0..4 {
+        me.tx.send(send(true)).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert_eq!(status(&mut me, 150).await, (true, false, 0));
 }
 
 /// A restarted hub (or gateway) is reconnected to: while it is gone the port says
