@@ -168,6 +168,18 @@ impl Config {
         // silent. (Another line does not use them: only the old sanity range holds there, so a
         // simulated line's file that loaded before still loads.)
         let can = sv.line == "can";
+        // The drum speeds a DriveCmd carries: an output limit outside them would be clamped on
+        // the wire to a speed nobody asked for (below 0: a standstill).
+        let speed_max = crate::can::codec::speed_setpoint_max_m_per_min();
+        let inner = &self.cascade.inner;
+        for (key, v) in [("out_min", inner.out_min), ("out_max", inner.out_max)] {
+            if can && !(0.0..=speed_max).contains(&v) {
+                return Err(ConfigError::new(
+                    format!("cascade.inner.{key}"),
+                    format!("must be within [0, {speed_max}] m/min on a CAN line (DriveCmd's speed setpoint)"),
+                ));
+            }
+        }
         let (drive_min, heartbeat_min) = if can { (150, 1_000) } else { (50, 50) };
         if !(drive_min..=60_000).contains(&sv.can_drive_timeout_ms) {
             return Err(ConfigError::new(

@@ -39,6 +39,24 @@ pub struct Signal {
     pub factor: f64,
 }
 
+impl Signal {
+    /// The largest physical value it carries (unsigned: the smallest is 0).
+    pub fn max(&self) -> f64 {
+        ((1u64 << self.len) - 1) as f64 * self.factor
+    }
+}
+
+/// The `DriveCmd` speed setpoint's largest value (m/min): the drum speeds a CAN line can command
+/// are `0 ..= this`.
+pub fn speed_setpoint_max_m_per_min() -> f64 {
+    MESSAGES
+        .iter()
+        .filter(|m| m.id == 0x200)
+        .flat_map(|m| m.signals)
+        .find(|s| s.name == "SpeedSetpoint")
+        .map_or(0.0, Signal::max)
+}
+
 /// One message of the set.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MessageSpec {

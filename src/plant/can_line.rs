@@ -204,8 +204,9 @@ impl CanLine {
                     // Neither commanded nor heard yet: no speed to hold.
                     continue;
                 };
-                // Within the signal's range (0 … 16 777.215 m/min); never silently skipped.
-                let speed = speed.clamp(0.0, 16_777.0);
+                // Within the signal's range (0 … 16 777.215 m/min), which the configuration
+                // keeps the inner loop's output limits inside; never silently skipped.
+                let speed = speed.clamp(0.0, crate::can::codec::speed_setpoint_max_m_per_min());
                 let frame = encode(&Message::DriveCmd { counter, enable, speed_setpoint_m_per_min: speed });
                 counter = (counter + 1) & 0x0F;
                 match frame {

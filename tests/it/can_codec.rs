@@ -37,6 +37,10 @@ fn every_message_round_trips_at_its_limits_with_nearest_rounding() {
         Err(CodecError::OutOfRange { signal: "SpeedSetpoint", .. })
     ));
     assert!(encode(&Message::DriveCmd { counter: 0, enable: false, speed_setpoint_m_per_min: -0.001 }).is_err());
+    // The range the configuration judges a CAN line's output limits by is the signal's.
+    let max = filmline::can::codec::speed_setpoint_max_m_per_min();
+    assert!((max - 16_777.215).abs() < 1e-9, "{max}");
+    encode(&Message::DriveCmd { counter: 0, enable: true, speed_setpoint_m_per_min: max }).unwrap();
     assert!(encode(&Message::DriveCmd { counter: 16, enable: false, speed_setpoint_m_per_min: 1.0 }).is_err());
     // Drive status.
     let m = Message::DriveStatus {

@@ -370,6 +370,18 @@ fn a_broken_configuration_file_names_the_key() {
         assert_eq!(Config::from_toml(&on_can.replace(old, new)).unwrap_err().key, key, "{new}");
         Config::from_toml(&DEFAULT_TOML.replace(old, new)).unwrap_or_else(|e| panic!("{new} on the sim line: {e}"));
     }
+    // On a CAN line the inner loop's output limits are speeds a DriveCmd carries (0 …
+    // 16 777.215 m/min): beyond them the wire would clamp to a speed nobody asked for.
+    let inner_out = "out_min = 20.0\nout_max = 40.0\nout_rate_max = 0.6          #";
+    for (key, new) in [
+        ("cascade.inner.out_min", "out_min = -5.0\nout_max = 40.0\nout_rate_max = 0.6          #"),
+        ("cascade.inner.out_max", "out_min = 20.0\nout_max = 17000.0\nout_rate_max = 0.6          #"),
+    ] {
+        assert_ne!(on_can.replace(inner_out, new), on_can);
+        let e = Config::from_toml(&on_can.replace(inner_out, new)).unwrap_err();
+        assert_eq!(e.key, key, "{e}");
+        assert!(e.message.contains("16777.215"), "{e}");
+    }
     let text = DEFAULT_TOML.replace("can_speed_band_m_per_min = 0.1", "can_speed_band_m_per_min = 0.0");
     assert_eq!(Config::from_toml(&text).unwrap_err().key, "server.can_speed_band_m_per_min");
     // Each retention key is named for its own fault.
