@@ -132,6 +132,11 @@ pub async fn run_nodes(
                     continue;
                 }
             };
+            // After a silence the watchdog acts on, the commands are a new sender's (an HMI
+            // restarted): its counter starts afresh, as the HMI's check of the drive does.
+            if last_cmd.is_some_and(|t| now.duration_since(t) > watchdog) {
+                counter = CounterCheck::new(3);
+            }
             if counter.check(c).is_err() {
                 port.stats.counter_errors.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                 continue;

@@ -728,6 +728,7 @@ async fn the_drive_watchdog_trips_on_silence_and_needs_an_enable_edge() {
     let cfg = filmline::config::Config::shipped().unwrap();
     let sim = filmline::plant::sim::SimLine::new(cfg.sim).unwrap();
     let port = filmline::can::bus::open(&url).await.unwrap();
+    let node_stats = port.stats.clone();
     let (_node_stop, rx) = watch::channel(false);
     tokio::spawn(filmline::plant::can_node::run(sim, port, 10.0, Duration::from_millis(500), rx));
     let mut me = filmline::can::bus::open(&url).await.unwrap();
@@ -756,12 +757,18 @@ async fn the_drive_watchdog_trips_on_silence_and_needs_an_enable_edge() {
     assert_eq!(status(&mut me, 150).await, (true, false, 0));
     // Silence: the watchdog trips.
     assert_eq!(status(&mut me, 900).await, (false, true, filmline::plant::can_node::FAULT_WATCHDOG));
-    // Commands again, Enable still on: no edge, still tripped.
+    // Commands again, from a sender whose counter starts elsewhere (an HMI restarted): after
+    // the silence the drive takes them as a new sequence, not as counter errors. Enable still
+    // on: no edge, still tripped.
+    for _ in 0..6 {
+        let _ = send(true);
+    }
     for _ in 0..4 {
         me.tx.send(send(true)).await.unwrap();
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     assert!(status(&mut me, 150).await.1, "an Enable edge is needed");
+    assert_eq!(node_stats.counts().counter_errors, 0, "a new sender's first command refused");
     // Off, then on: recovered.
     for enable in [false, false, true, true, true] {
         me.tx.send(send(enable)).await.unwrap();
