@@ -29,7 +29,8 @@ pub struct BusStats {
     pub counter_errors: AtomicU64,
     /// Timeouts (drive status or a heartbeat missing).
     pub timeouts: AtomicU64,
-    /// Frames dropped: received while the receiver was behind, or sent while disconnected.
+    /// Frames dropped: received while the receiver was behind, sent while disconnected, or
+    /// refused by a full SocketCAN transmit queue.
     pub dropped: AtomicU64,
     /// The connection failed (then 1 until reconnected).
     pub disconnected: AtomicU64,
@@ -271,6 +272,10 @@ async fn pump(
                             };
                             match tokio::time::timeout(WRITE_TIMEOUT, sock.write_frame(frame)).await {
                                 Ok(Ok(())) => { st.tx_frames.fetch_add(1, Ordering::Relaxed); }
+                                // The interface's queue full (a busy bus, or no node to ack):
+                                // this frame is lost, counted; the socket and what it has
+                                // received are kept.
+                                Ok(Err(e)) if queue_full(&e) => { st.dropped.fetch_add(1, Ordering::Relaxed); }
                                 Ok(Err(e)) => return lost(format!("send failed: {e}")),
                                 Err(_) => return lost(format!("send blocked for {} ms", WRITE_TIMEOUT.as_millis())),
                             }
@@ -295,6 +300,14 @@ async fn pump(
             }
         }
     }
+}
+
+/// A SocketCAN write refused because the interface's transmit queue is full (`ENOBUFS`):
+/// transient, unlike an interface gone down.
+fn queue_full(e: &std::io::Error) -> bool {
+    /// `ENOBUFS` on Linux, where SocketCAN exists.
+    const ENOBUFS: i32 = 105;
+    cfg!(target_os = "linux") && e.raw_os_error() == Some(ENOBUFS)
 }
 
 /// Runs `fut` while discarding (and counting as dropped) every frame handed to the port: with
@@ -406,4 +419,18 @@ pub async fn open(url: &str) -> Result<Port, BusError> {
     }
     let (addr, bus) = parse_url(url)?;
     Socketcand { addr, bus }.open().await
+}
+
+#[cfg(test)]
+mod tests {
+    /// Only a full transmit queue is passed over; an interface gone down (`ENETDOWN`) or any
+    /// other error still drops the link and reconnects.
+    #[test]
+    fn only_a_full_transmit_queue_is_transient() {
+        assert!(super::queue_full(&std::io::Error::from_raw_os_error(105)));
+        for errno in [100, 6, 19] {
+            assert!(!super::queue_full(&std::io::Error::from_raw_os_error(errno)), "{errno}");
+        }
+        assert!(!super::queue_full(&std::io::Error::other("closed")));
+    }
 }
