@@ -1868,6 +1868,11 @@ impl Task {
                         self.end_excitation(End::SetpointChanged);
                     }
                     self.drop_resume_ramp(*id, "an operator set the setpoint first");
+                    if *id == LoopId::Inner {
+                        // The thick sheet set by hand: the saved outer target (over CAS) would
+                        // take it back at the resume.
+                        self.drop_resume_outer_man("an operator set the inner setpoint first");
+                    }
                     // A setpoint set by hand: the grade's setpoints are no longer what runs
                     // (unless it is the grade's own for this loop).
                     let own = self.grade.as_ref().map(|g| match id {
@@ -2509,6 +2514,15 @@ impl Task {
         self.state_dirty = true;
         for lp in [LoopId::Outer, LoopId::Inner] {
             self.drop_resume_ramp(lp, why);
+        }
+    }
+
+    /// Forgets the outer manual target a restart would have restored, with an event saying why.
+    fn drop_resume_outer_man(&mut self, why: &str) {
+        if let Some(target) = self.resume_outer_man.take() {
+            let text = format!("outer manual target {target} not restored after restart ({why})");
+            self.record_event(EventRecord::system(self.now_ms(), "control", text));
+            self.state_dirty = true;
         }
     }
 

@@ -1110,6 +1110,26 @@ async fn an_outer_manual_target_is_still_the_target_after_a_restart() {
     let s = t.status().await;
     assert_eq!((&s["loops"]["outer"]["mode"], &s["loops"]["inner"]["mode"]), (&json!("MAN"), &json!("CAS")));
     assert_eq!(s["loops"]["outer"]["out"], 1190.0, "{}", s["loops"]["outer"]);
+    // Restarted again, slower: an operator who sets the thick sheet before the modes are back
+    // has the last word, and the cascade closes there instead of walking back to the saved
+    // target.
+    let dir = t.stop().await;
+    let t = spawn_app_with(test_config(&dir, 40.0), dir.clone()).await;
+    let (s, v) = t.put("/api/v1/loops/inner/setpoint", json!({"value": 1000.0})).await;
+    assert_eq!((s, &v["mode"]), (StatusCode::OK, &json!("MAN")), "{v}");
+    t.event_where("control", |e| {
+        e["message"] == "outer manual target 1190 not restored after restart (an operator set the inner setpoint first)"
+    })
+    .await;
+    t.event_where("mode", |e| e["message"].as_str().unwrap_or("").starts_with("resumed after restart")).await;
+    // Two outer samples (60 µm at the outer rate limit, had it gone back to 1190).
+    t.wait_line(240.0).await;
+    let s = t.status().await;
+    assert_eq!(s["loops"]["inner"]["mode"], "CAS");
+    assert_eq!(
+        (s["loops"]["outer"]["out"].as_f64(), s["loops"]["inner"]["working_sp"].as_f64()),
+        (Some(1000.0), Some(1000.0))
+    );
     t.stop().await;
 }
 
