@@ -135,12 +135,15 @@ fn field_of(message: &str) -> Option<String> {
     Some(message[start..start + len].to_string())
 }
 
-/// The field of a JSON body error: serde's path (`mode: unknown variant …`), else the name
-/// in backticks (``missing field `value` ``).
+/// The field of a JSON body error: serde's path (`mode: unknown variant …`, after axum's
+/// "… into the target type: " for a wrong value, or "… as JSON: " for a syntax error inside a
+/// field, such as a number too large for a double), else the name in backticks
+/// (``missing field `value` ``).
 fn json_field(text: &str) -> Option<String> {
-    let rest = text.split_once("target type: ").map_or(text, |(_, r)| r);
+    let rest = ["target type: ", "as JSON: "].iter().find_map(|p| text.split_once(p)).map_or(text, |(_, r)| r);
     if let Some((path, _)) = rest.split_once(": ")
         && !path.is_empty()
+        && path != "."
         && path.chars().all(|c| c.is_ascii_alphanumeric() || "_.[]".contains(c))
     {
         return Some(path.to_string());

@@ -275,6 +275,28 @@ async fn every_refusal_has_the_error_body_and_names_its_field() {
     let s = r.status();
     let v: Value = r.json().await.unwrap();
     assert_error(s, &v, StatusCode::BAD_REQUEST, "content-type");
+    // A number JSON cannot hold (1e400), or a broken escape, is a syntax error to the parser but
+    // still one field's: named as a wrong type or value would be. One not inside any field is
+    // the body's.
+    for (path, body, field) in [
+        ("/api/v1/loops/inner/setpoint", r#"{"value": 1e400}"#, "value"),
+        ("/api/v1/loops/inner/setpoint", r#"{"value": 1040, "ramp_per_min": -1e999}"#, "ramp_per_min"),
+        ("/api/v1/loops/inner/setpoint", r#"{"value": "\ud800"}"#, "value"),
+        ("/api/v1/loops/inner/setpoint", r#"{"value": 1040"#, "body"),
+        ("/api/v1/loops/inner/setpoint", r#"nonsense"#, "body"),
+    ] {
+        let r = reqwest::Client::new()
+            .put(t.url(path))
+            .bearer_auth(&t.token)
+            .header("content-type", "application/json")
+            .body(body)
+            .send()
+            .await
+            .unwrap();
+        let s = r.status();
+        let v: Value = r.json().await.unwrap();
+        assert_error(s, &v, StatusCode::BAD_REQUEST, field);
+    }
     t.stop().await;
 }
 
