@@ -25,6 +25,9 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use tokio::sync::mpsc;
 
+/// The longest part of a request's path an audit row quotes (characters).
+const PATH_SHOWN_CHARS: usize = 200;
+
 /// Counters for `/metrics`.
 #[derive(Debug, Default)]
 pub struct Metrics {
@@ -261,6 +264,8 @@ async fn observe(
     }
     let write = !matches!(method, axum::http::Method::GET | axum::http::Method::HEAD);
     if write && status.is_client_error() && resp.extensions().get::<error::Audited>().is_none() {
+        // The path as asked, cut: a refused one may be tens of kilobytes long.
+        let path = crate::history::clip(&path, PATH_SHOWN_CHARS);
         let action = format!("{method} {path}");
         let result = format!("rejected: {}", status.as_u16());
         match auth::user_name(&ctx, &headers).await {

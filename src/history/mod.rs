@@ -79,6 +79,15 @@ pub enum Record {
     },
 }
 
+/// `text` cut to `max_chars` characters (with `…` when cut): for a request's own words (a path,
+/// an id) quoted in an event, which a refused request may send at any length.
+pub fn clip(text: &str, max_chars: usize) -> std::borrow::Cow<'_, str> {
+    match text.char_indices().nth(max_chars) {
+        None => std::borrow::Cow::Borrowed(text),
+        Some((at, _)) => std::borrow::Cow::Owned(format!("{}…", &text[..at])),
+    }
+}
+
 /// An event row.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct EventRecord {

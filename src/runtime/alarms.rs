@@ -59,6 +59,9 @@ pub enum Severity {
     Low,
 }
 
+/// The longest part of an unknown alarm id an error or an audit row quotes (characters).
+pub const ID_SHOWN_CHARS: usize = 64;
+
 /// Every alarm the runtime knows, with its id (stable, used in the API) and severity.
 pub const ALARMS: [(&str, Severity); 12] = [
     ("thin_deviation", Severity::High),
@@ -269,7 +272,7 @@ impl Alarms {
         t_ms: i64,
     ) -> Result<Option<AlarmChange>, ShelveError> {
         let Some(&(known, _)) = ALARMS.iter().find(|(k, _)| *k == id) else {
-            return Err(ShelveError::Unknown(id.to_string()));
+            return Err(ShelveError::Unknown(crate::history::clip(id, ID_SHOWN_CHARS).into_owned()));
         };
         if !minutes.is_finite() || minutes <= 0.0 || minutes > MAX_SHELVE_MIN {
             let message = format!("must be within (0, {MAX_SHELVE_MIN}] (at most a shift)");
@@ -278,6 +281,11 @@ impl Alarms {
         let reason = reason.trim();
         if reason.is_empty() || reason.chars().count() > MAX_REASON_CHARS {
             let message = format!("say why, in at most {MAX_REASON_CHARS} characters");
+            return Err(ShelveError::Invalid { field: "reason", message });
+        }
+        // One line in the alarm list and the audit trail, as a note or a grade's description.
+        if reason.chars().any(|c| c.is_control() || c == '\u{2028}' || c == '\u{2029}') {
+            let message = "one line, no control characters".to_string();
             return Err(ShelveError::Invalid { field: "reason", message });
         }
         let pos = self.list.iter().position(|a| a.id == known);
@@ -314,7 +322,7 @@ impl Alarms {
     /// Unshelves `id`; a condition still present raises it again at once, unacknowledged.
     pub fn unshelve(&mut self, id: &str, t_ms: i64) -> Result<(Shelved, Option<AlarmChange>), ShelveError> {
         if !ALARMS.iter().any(|(k, _)| *k == id) {
-            return Err(ShelveError::Unknown(id.to_string()));
+            return Err(ShelveError::Unknown(crate::history::clip(id, ID_SHOWN_CHARS).into_owned()));
         }
         let i = self.shelved.iter().position(|s| s.id == id).ok_or_else(|| ShelveError::NotShelved(id.to_string()))?;
         let s = self.shelved.remove(i);
@@ -410,7 +418,7 @@ impl Alarms {
     /// Acknowledges `id`.
     pub fn ack(&mut self, id: &str, t_ms: i64) -> Result<AlarmChange, AckError> {
         if !ALARMS.iter().any(|(k, _)| *k == id) {
-            return Err(AckError::Unknown(id.to_string()));
+            return Err(AckError::Unknown(crate::history::clip(id, ID_SHOWN_CHARS).into_owned()));
         }
         if self.shelved.iter().any(|s| s.id == id) {
             return Err(AckError::Shelved(id.to_string()));

@@ -2068,7 +2068,12 @@ impl Task {
                     }
                     Err(e) => (String::new(), Err(CommandError::new("wrong_state", e.to_string(), Some("id")))),
                 };
-                (format!("alarm.{id}.ack"), AlarmState::name(before).into(), new, res)
+                (
+                    format!("alarm.{}.ack", crate::history::clip(id, super::alarms::ID_SHOWN_CHARS)),
+                    AlarmState::name(before).into(),
+                    new,
+                    res,
+                )
             }
             Request::Shelve { id, minutes, reason } => {
                 let old = self.shelf_text(id);
@@ -2084,7 +2089,12 @@ impl Task {
                 };
                 // The reason as asked, cut to the longest allowed (a refused one may be any size).
                 let reason: String = reason.trim().chars().take(super::alarms::MAX_REASON_CHARS).collect();
-                (format!("alarm.{id}.shelve"), old, format!("shelved for {minutes} min: {reason}"), r)
+                (
+                    format!("alarm.{}.shelve", crate::history::clip(id, super::alarms::ID_SHOWN_CHARS)),
+                    old,
+                    format!("shelved for {minutes} min: {reason}"),
+                    r,
+                )
             }
             Request::LoadModel(id, spec) => {
                 let text = |a: &[f64], b: &[f64], d: usize| format!("A={a:?} B={b:?} d={d}");
@@ -2140,7 +2150,12 @@ impl Task {
                     }
                     Err(e) => Err(shelve_error(e)),
                 };
-                (format!("alarm.{id}.unshelve"), old, "not shelved".into(), r)
+                (
+                    format!("alarm.{}.unshelve", crate::history::clip(id, super::alarms::ID_SHOWN_CHARS)),
+                    old,
+                    "not shelved".into(),
+                    r,
+                )
             }
             Request::Algorithm(algorithm) => {
                 let name = |a: Algorithm| match a {

@@ -2359,10 +2359,38 @@ async fn an_alarm_shelved_for_a_calibration_stays_quiet_survives_a_restart_and_r
         ("/api/v1/alarms/thin_gauge/shelve", json!({"minutes": 30}), StatusCode::BAD_REQUEST, "reason"),
         ("/api/v1/alarms/warp_core/shelve", json!({"minutes": 30, "reason": "x"}), StatusCode::NOT_FOUND, "id"),
         ("/api/v1/alarms/thin_gauge/unshelve", json!(null), StatusCode::CONFLICT, "id"),
+        // One line in the alarm list and the audit trail.
+        (
+            "/api/v1/alarms/thin_gauge/shelve",
+            json!({"minutes": 30, "reason": "cal\u{1b}[2J"}),
+            StatusCode::BAD_REQUEST,
+            "reason",
+        ),
+        (
+            "/api/v1/alarms/thin_gauge/shelve",
+            json!({"minutes": 30, "reason": "cal\nline 2"}),
+            StatusCode::BAD_REQUEST,
+            "reason",
+        ),
     ] {
         let body = (!body.is_null()).then_some(body);
         let (s, v) = t.call(&t.token, M::POST, path, body).await;
         assert_error(s, &v, status, field);
+    }
+    // A refused request quotes its own words (an alarm id, a path) in the audit trail cut to a
+    // few hundred characters, however long they were.
+    let long = "x".repeat(20_000);
+    let (s, v) = t.call(&t.token, M::POST, &format!("/api/v1/alarms/{long}/ack"), None).await;
+    assert_error(s, &v, StatusCode::NOT_FOUND, "id");
+    assert!(v["error"]["message"].as_str().unwrap().len() < 200, "{}", &v["error"]["message"].as_str().unwrap()[..200]);
+    let (s, v) = t.call(&t.token, M::PUT, &format!("/api/v1/{long}"), Some(json!({}))).await;
+    assert_error(s, &v, StatusCode::NOT_FOUND, "path");
+    let refused =
+        t.event_where("operator", |e| e["action"].as_str().is_some_and(|a| a.starts_with("PUT /api/v1/xxx"))).await;
+    let acked = t.event_where("operator", |e| e["action"].as_str().is_some_and(|a| a.starts_with("alarm.xxx"))).await;
+    for e in [refused, acked] {
+        let sizes = [&e["action"], &e["message"]].map(|v| v.as_str().unwrap_or("").chars().count());
+        assert!(sizes.iter().all(|&n| n < 500), "{sizes:?}");
     }
     let (s, _) =
         t.call(&viewer, M::POST, "/api/v1/alarms/thin_gauge/shelve", Some(json!({"minutes": 30, "reason": "x"}))).await;
