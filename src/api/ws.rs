@@ -18,6 +18,10 @@ use tokio::sync::broadcast::error::RecvError;
 
 const SEND_TIMEOUT: Duration = Duration::from_secs(2);
 
+/// The largest message (and frame) a client may send: clients only listen, so a ping or a close
+/// is all that comes; a larger one (which would be buffered whole) closes the connection.
+const CLIENT_MESSAGE_MAX: usize = 4096;
+
 /// Upgrades after checking the login and the `Origin`.
 pub async fn upgrade(
     State(ctx): State<ApiContext>,
@@ -28,7 +32,10 @@ pub async fn upgrade(
     if !same_origin(&headers) {
         return Err(ApiError::new(StatusCode::FORBIDDEN, "csrf", "WebSocket from another origin refused"));
     }
-    Ok(ws.on_upgrade(move |socket| client(ctx, socket, user)))
+    Ok(ws
+        .max_message_size(CLIENT_MESSAGE_MAX)
+        .max_frame_size(CLIENT_MESSAGE_MAX)
+        .on_upgrade(move |socket| client(ctx, socket, user)))
 }
 
 fn snapshot_msg(s: &Snapshot, resync: bool) -> String {

@@ -835,6 +835,21 @@ async fn websocket_gets_a_snapshot_then_samples() {
         }
     }
     assert_eq!(samples, 3);
+    // Clients only listen: a message of more than a few kilobytes (buffered whole, it would let
+    // a viewer fill the server's memory) closes the connection.
+    use futures_util::SinkExt;
+    let big = tokio_tungstenite::tungstenite::Message::text("x".repeat(1 << 20));
+    let _ = ws.send(big).await;
+    let closed = tokio::time::timeout(Duration::from_secs(5), async {
+        loop {
+            match ws.next().await {
+                None | Some(Err(_)) | Some(Ok(tokio_tungstenite::tungstenite::Message::Close(_))) => return true,
+                Some(Ok(_)) => {}
+            }
+        }
+    })
+    .await;
+    assert_eq!(closed, Ok(true), "a 1 MiB message was taken");
     // Without a login, or from another origin, no upgrade.
     let req = url.clone().into_client_request().unwrap();
     assert!(tokio_tungstenite::connect_async(req).await.is_err());
