@@ -1964,6 +1964,25 @@ impl Task {
                             if c.field.as_deref() == Some("out_max") && lo >= hi && tr.out_max.is_none() {
                                 c.field = Some("out_min".into());
                             }
+                            // So are horizons out of order (N1 ≤ N2, Nu ≤ N2 − N1 + 1): one
+                            // the request did not send is named by one of the others it did.
+                            let sent = |f: &str| match f {
+                                "n1" => tr.n1.is_some(),
+                                "n2" => tr.n2.is_some(),
+                                "nu" => tr.nu.is_some(),
+                                _ => true,
+                            };
+                            let related: &[&str] = match c.field.as_deref() {
+                                Some("n2") => &["n2", "n1"],
+                                Some("nu") => &["nu", "n2", "n1"],
+                                _ => &[],
+                            };
+                            if let Some(f) = related.first().filter(|f| !sent(f))
+                                && let Some(moved) = related.iter().find(|f| sent(f))
+                            {
+                                debug_assert_ne!(f, moved);
+                                c.field = Some((*moved).to_string());
+                            }
                             c
                         })
                     }

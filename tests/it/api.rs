@@ -516,6 +516,11 @@ async fn every_write_route_refuses_bad_input_naming_the_field_and_changes_nothin
         (M::PUT, "/api/v1/loops/inner/output", json!({"value": 99.0}), StatusCode::BAD_REQUEST, "value"),
         (M::PUT, "/api/v1/loops/outer/output", json!({"value": 1000.0}), StatusCode::CONFLICT, "mode"),
         (M::PUT, "/api/v1/loops/inner/tuning", json!({"nu": 0}), StatusCode::BAD_REQUEST, "nu"),
+        // Horizons out of order are named by the one the request moved (inner N2 is 4, Nu 2).
+        (M::PUT, "/api/v1/loops/inner/tuning", json!({"n1": 5}), StatusCode::BAD_REQUEST, "n1"),
+        (M::PUT, "/api/v1/loops/inner/tuning", json!({"n2": 1}), StatusCode::BAD_REQUEST, "n2"),
+        (M::PUT, "/api/v1/loops/inner/tuning", json!({"n1": 4}), StatusCode::BAD_REQUEST, "n1"),
+        (M::PUT, "/api/v1/loops/inner/tuning", json!({"n1": 2, "n2": 3, "nu": 3}), StatusCode::BAD_REQUEST, "nu"),
         // Both or neither (N2 6 is not applied), and the bound sent is the one named.
         (M::PUT, "/api/v1/loops/inner/tuning", json!({"n2": 6, "out_min": 50.0}), StatusCode::BAD_REQUEST, "out_min"),
         (
