@@ -20,7 +20,9 @@
 //! `η` near 1: the loop is as good as any linear controller can be with this delay; near 0:
 //! most of its variance could be removed. Both are estimated from routine closed-loop data,
 //! without a model of the disturbance: an AR(`p`) model `e(t) = Σ φ_k e(t−k) + a(t)` is fitted
-//! to the mean-removed error by least squares, `σ²_a` is its residual mean square, and the `ψ`
+//! to the mean-removed error by least squares, `σ²_a` is its residual variance (the residual sum
+//! of squares over the `n − p` equations, divided by the `n − 2p` degrees of freedom the `p`
+//! coefficients leave), and the `ψ`
 //! are its impulse response, `ψ_i = Σ_{k=1}^{min(i,p)} φ_k ψ_{i−k}`. `E[e²]` is the mean square
 //! of the error itself, so a steady offset counts against the loop.
 //!
@@ -140,7 +142,10 @@ pub fn harris(error: &[f64], delay: usize, order: usize) -> Result<Assessment, C
         let a = error[t] - mean - pred;
         rss += a * a;
     }
-    let sigma2_a = rss / (n - p) as f64;
+    // Residual variance with the degrees of freedom the fit used taken off: `n − p` equations,
+    // `p` coefficients fitted to them (`n ≥ 5p`, so at least `3p` are left). Divided by the
+    // equations alone, it is low by `(n − 2p)/(n − p)`: 25 % at the shortest series accepted.
+    let sigma2_a = rss / (n - 2 * p) as f64;
 
     // Impulse response ψ of 1 / (1 − Σ φ_k q⁻ᵏ), only the first `delay` terms are needed;
     // ψ_i depends on at most the last `p` of them, kept in a ring.
@@ -182,6 +187,17 @@ mod tests {
             let a = harris(&e, d, 10).expect("fit");
             assert!(a.harris > 0.98, "d {d}: η {}", a.harris);
         }
+    }
+
+    /// On the shortest series accepted (5 samples per coefficient) the bound is not biased low:
+    /// white noise, at the bound by definition, scores about 1 in the median over seeds (the
+    /// residual mean square over the equations alone gave 0.75).
+    #[test]
+    fn a_short_series_is_not_biased_below_the_bound() {
+        let mut etas: Vec<f64> = (0..201).map(|seed| harris(&noise(100, seed), 1, 20).expect("fit").harris).collect();
+        etas.sort_by(f64::total_cmp);
+        let median = etas[etas.len() / 2];
+        assert!(median > 0.9, "median η {median}");
     }
 
     #[test]
