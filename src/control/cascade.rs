@@ -282,7 +282,7 @@ impl std::fmt::Display for CascadeEvent {
 }
 
 /// What [`Cascade::step`] computed.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, PartialEq, Serialize)]
 pub struct CascadeReport {
     /// Inner samples since start.
     pub tick: u64,
@@ -294,6 +294,19 @@ pub struct CascadeReport {
     pub inner: LoopReport,
     /// Events of this sample.
     pub events: Vec<CascadeEvent>,
+}
+
+/// Its events' capacity kept (the step fills them without allocating, in a copy too).
+impl Clone for CascadeReport {
+    fn clone(&self) -> Self {
+        Self {
+            tick: self.tick,
+            speed_cmd: self.speed_cmd,
+            outer: self.outer,
+            inner: self.inner,
+            events: super::clone_reserved(&self.events, self.events.capacity()),
+        }
+    }
 }
 
 /// Measurements for one inner sample.
@@ -650,7 +663,7 @@ pub struct Cascade {
     outer: Loop,
     inner: Loop,
     /// Outer plan `u1(s), u1(s+1), …` in engineering units (µm), constant after the last entry.
-    plan: Vec<f64>,
+    plan: super::Reserved<f64>,
     /// Inner samples since the plan was made.
     plan_age: usize,
     window_sum: f64,
@@ -661,9 +674,9 @@ pub struct Cascade {
     window_thick_good: usize,
     /// The last window's thick-sheet mean, held while gauge 1 has no good scans.
     last_thick_mean: Option<f64>,
-    w2: Vec<f64>,
+    w2: super::Reserved<f64>,
     /// The outer loop's future reference along a ramp (capacity `MAX_N2`).
-    w1: Vec<f64>,
+    w1: super::Reserved<f64>,
     tick: u64,
     report: CascadeReport,
     /// The drive can follow a command ([`Cascade::set_line_ready`]).
@@ -727,7 +740,7 @@ impl Cascade {
             // loop's own, and a shed's two.
             events: Vec::with_capacity(EVENTS_CAP + 3),
         };
-        let mut plan = Vec::with_capacity(super::gpc::MAX_NU + 1);
+        let mut plan = super::Reserved::with_capacity(super::gpc::MAX_NU + 1);
         plan.push(inner_sp);
         Ok(Self {
             inner_period_s: cfg.inner_period_s,
@@ -744,8 +757,8 @@ impl Cascade {
             window_thick_sum: 0.0,
             window_thick_good: 0,
             last_thick_mean: None,
-            w2: Vec::with_capacity(super::gpc::MAX_N2),
-            w1: Vec::with_capacity(super::gpc::MAX_N2),
+            w2: super::Reserved::with_capacity(super::gpc::MAX_N2),
+            w1: super::Reserved::with_capacity(super::gpc::MAX_N2),
             tick: 0,
             report,
             line_ready: true,

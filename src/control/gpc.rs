@@ -175,8 +175,9 @@ pub enum SolveStatus {
     Fallback,
 }
 
-/// What one controller step computed, for trending and diagnosis.
-#[derive(Debug, Clone, PartialEq)]
+/// What one controller step computed, for trending and diagnosis. Its clone keeps the
+/// vectors' capacity (the step refills them without allocating, in a copy too).
+#[derive(Debug, PartialEq)]
 pub struct GpcReport {
     /// `u(t)` to apply.
     pub u: f64,
@@ -196,6 +197,23 @@ pub struct GpcReport {
     pub active_constraints: usize,
     /// Active-set iterations (0 when unconstrained).
     pub qp_iterations: usize,
+}
+
+impl Clone for GpcReport {
+    fn clone(&self) -> Self {
+        use super::clone_reserved;
+        Self {
+            u: self.u,
+            du: self.du,
+            planned_du: clone_reserved(&self.planned_du, self.planned_du.capacity()),
+            predicted: clone_reserved(&self.predicted, self.predicted.capacity()),
+            free: clone_reserved(&self.free, self.free.capacity()),
+            reference: clone_reserved(&self.reference, self.reference.capacity()),
+            status: self.status,
+            active_constraints: self.active_constraints,
+            qp_iterations: self.qp_iterations,
+        }
+    }
 }
 
 /// Past filtered outputs and applied moves, newest first. Sized for the largest model orders so

@@ -118,3 +118,43 @@ impl Scaling {
         v * self.out_nominal / 100.0
     }
 }
+
+/// A `Vec` whose clone keeps the capacity reserved for it. The hot step fills such buffers up
+/// to that capacity without allocating; a derived clone of a `Vec` has only its length, so a
+/// controller copied (a trial the runtime keeps, a model loaded into a copy) would allocate at
+/// its next steps.
+#[derive(Debug, Default, PartialEq)]
+pub struct Reserved<T>(Vec<T>);
+
+impl<T> Reserved<T> {
+    /// Empty, with room for `capacity` elements.
+    pub fn with_capacity(capacity: usize) -> Self {
+        Self(Vec::with_capacity(capacity))
+    }
+}
+
+/// `v` cloned with its capacity (for the `Vec` fields of a public report).
+pub(crate) fn clone_reserved<T: Clone>(v: &[T], capacity: usize) -> Vec<T> {
+    let mut c = Vec::with_capacity(capacity.max(v.len()));
+    c.extend_from_slice(v);
+    c
+}
+
+impl<T: Clone> Clone for Reserved<T> {
+    fn clone(&self) -> Self {
+        Self(clone_reserved(&self.0, self.0.capacity()))
+    }
+}
+
+impl<T> std::ops::Deref for Reserved<T> {
+    type Target = Vec<T>;
+    fn deref(&self) -> &Vec<T> {
+        &self.0
+    }
+}
+
+impl<T> std::ops::DerefMut for Reserved<T> {
+    fn deref_mut(&mut self) -> &mut Vec<T> {
+        &mut self.0
+    }
+}

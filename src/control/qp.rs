@@ -48,7 +48,7 @@ pub struct ActiveSetQp {
     /// Constraint rows, row-major, `m_cap × n`.
     a: Vec<f64>,
     b: Vec<f64>,
-    working: Vec<usize>,
+    working: super::Reserved<usize>,
     in_working: Vec<bool>,
     g: Vec<f64>,
     v: Vec<f64>,
@@ -70,7 +70,7 @@ impl ActiveSetQp {
             m: 0,
             a: vec![0.0; m_cap * n],
             b: vec![0.0; m_cap],
-            working: Vec::with_capacity(n),
+            working: super::Reserved::with_capacity(n),
             in_working: vec![false; m_cap],
             g: vec![0.0; n],
             v: vec![0.0; n],

@@ -35,9 +35,9 @@ pub struct SingleLoop {
     algorithm: Algorithm,
     lp: Loop,
     mode: Mode,
-    events: Vec<CascadeEvent>,
+    events: super::Reserved<CascadeEvent>,
     /// The future reference along a ramp (capacity `MAX_N2`).
-    w: Vec<f64>,
+    w: super::Reserved<f64>,
     /// The drive can follow a command ([`SingleLoop::set_line_ready`]).
     line_ready: bool,
 }
@@ -56,8 +56,8 @@ impl SingleLoop {
             algorithm: cfg.algorithm,
             lp,
             mode: Mode::Man,
-            events: Vec::with_capacity(EVENTS_CAP + 1),
-            w: Vec::with_capacity(crate::control::gpc::MAX_N2),
+            events: super::Reserved::with_capacity(EVENTS_CAP + 1),
+            w: super::Reserved::with_capacity(crate::control::gpc::MAX_N2),
             line_ready: true,
         })
     }

@@ -68,37 +68,54 @@ fn adaptive_and_constrained_gpc_steps_do_not_allocate() {
         pole_radius_max: 1.0,
         inverse_response_max: f64::INFINITY,
     };
-    let mut ident = Identifier::new(cfg, checks, &model).unwrap();
     let c = Constraints { u_min: -3.0, u_max: 3.0, du_max: 0.05 };
-    let mut gpc = Gpc::new(model.clone(), GpcTuning::PAPER_INNER, c).unwrap();
-    let mut plant =
-        filmline::control::design::Plant::new(&Carima::new(&[1.0, -1.1, 0.3], &[-0.06, -0.05, -0.04], 2).unwrap());
-    let mut u = 0.0;
-    let mut constrained = 0;
-    let n = allocations_during(|| {
-        for k in 0..400u32 {
-            let y = plant.output();
-            if ident.update(Some(y), u, None).accepted {
-                let _ = gpc.update_coefficients(ident.good_a(), ident.good_b());
-            }
-            gpc.observe(y, u).unwrap();
-            let w = if (k / 25) % 2 == 0 { 1.0 } else { -1.0 };
-            let r = gpc.compute(&Reference::constant(w), MoveBlock::default());
-            if r.active_constraints > 0 {
-                constrained += 1;
-            }
-            u = r.u;
-            plant.apply(u);
+    // The controller as built, and a copy of it (as the runtime keeps a trial copy after a
+    // command): a derived clone of a buffer has only its length, not the room reserved for it.
+    for copy in [false, true] {
+        let mut ident = Identifier::new(cfg, checks, &model).unwrap();
+        let mut gpc = Gpc::new(model.clone(), GpcTuning::PAPER_INNER, c).unwrap();
+        if copy {
+            (ident, gpc) = (ident.clone(), gpc.clone());
         }
-    });
-    assert!(constrained > 20, "the QP path must be exercised ({constrained} constrained steps)");
-    assert_eq!(n, 0, "the per-step path allocated {n} times");
+        let mut plant =
+            filmline::control::design::Plant::new(&Carima::new(&[1.0, -1.1, 0.3], &[-0.06, -0.05, -0.04], 2).unwrap());
+        let mut u = 0.0;
+        let mut constrained = 0;
+        let n = allocations_during(|| {
+            for k in 0..400u32 {
+                let y = plant.output();
+                if ident.update(Some(y), u, None).accepted {
+                    let _ = gpc.update_coefficients(ident.good_a(), ident.good_b());
+                }
+                gpc.observe(y, u).unwrap();
+                let w = if (k / 25) % 2 == 0 { 1.0 } else { -1.0 };
+                let r = gpc.compute(&Reference::constant(w), MoveBlock::default());
+                if r.active_constraints > 0 {
+                    constrained += 1;
+                }
+                u = r.u;
+                plant.apply(u);
+            }
+        });
+        assert!(constrained > 20, "the QP path must be exercised ({constrained} constrained steps)");
+        assert_eq!(n, 0, "the per-step path allocated {n} times (copy: {copy})");
+    }
 }
 
 #[test]
 fn cascade_step_does_not_allocate() {
+    for copy in [false, true] {
+        cascade_steps_without_allocating(copy);
+    }
+}
+
+/// The cascade as built, or a copy of it (as the runtime keeps its trial copy after a command).
+fn cascade_steps_without_allocating(copy: bool) {
     let mut line = LinearLine::new();
     let mut c = Cascade::new(test_config(), line.speed()).unwrap();
+    if copy {
+        c = c.clone();
+    }
     // Bring it to closed cascade first (mode changes may allocate: they are commands).
     for _ in 0..16 {
         line.step(&mut c);
