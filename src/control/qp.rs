@@ -14,7 +14,7 @@
 //! All buffers are sized at construction; [`ActiveSetQp::solve`] does not allocate. The tests
 //! check it against the interior-point solver Clarabel.
 
-use super::linalg::{cholesky_in_place, cholesky_solve};
+use super::linalg::{cholesky_in_place, cholesky_solve, lu_solve_in_place};
 
 /// Why a QP could not be solved.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
@@ -56,6 +56,9 @@ pub struct ActiveSetQp {
     s: Vec<f64>,
     mu: Vec<f64>,
     p: Vec<f64>,
+    /// The KKT system of a working set, `(n + q)²` of `(2n)²` (see [`ActiveSetQp::kkt_step`]).
+    kkt: Vec<f64>,
+    kkt_rhs: Vec<f64>,
 }
 
 /// Feasibility tolerance on `a_iᵀx ≤ b_i` (absolute, in the problem's units).
@@ -78,7 +81,62 @@ impl ActiveSetQp {
             s: vec![0.0; n * n],
             mu: vec![0.0; n],
             p: vec![0.0; n],
+            kkt: vec![0.0; 4 * n * n],
+            kkt_rhs: vec![0.0; 2 * n],
         }
+    }
+
+    /// Whether the step `p` keeps the working set's constraints: `|a_Wᵀ p|` within round-off of
+    /// `|p|` (the rows are the problem's own, of order 1). A step that is none but for
+    /// round-off (against `xscale` and `H⁻¹g`, as the stationarity test judges it) is not
+    /// judged: it is not taken.
+    fn stays_on_working_set(&self, q: usize, xscale: f64) -> bool {
+        let n = self.n;
+        let pnorm = self.p[..n].iter().fold(0.0_f64, |m, v| m.max(v.abs()));
+        let vnorm = self.v[..n].iter().fold(0.0_f64, |m, v| m.max(v.abs()));
+        if pnorm <= 1e-12 * (xscale + vnorm) {
+            return true;
+        }
+        self.working[..q].iter().all(|&w| {
+            let row = &self.a[w * n..(w + 1) * n];
+            let anorm = row.iter().fold(0.0_f64, |m, v| m.max(v.abs()));
+            self.row_dot_p(w).abs() <= 1e-12 * anorm * pnorm * n as f64
+        })
+    }
+
+    fn row_dot_p(&self, i: usize) -> f64 {
+        let n = self.n;
+        (0..n).map(|k| self.a[i * n + k] * self.p[k]).sum()
+    }
+
+    /// The step `p` and multipliers `μ` on a working set of `q < n` rows from the KKT system
+    ///
+    /// ```text
+    /// [ H    A_Wᵀ ] [ p ]   [ −g ]
+    /// [ A_W   0   ] [ μ ] = [  0 ]
+    /// ```
+    ///
+    /// by LU with partial pivoting: for when `S = A_W H⁻¹ A_Wᵀ` is too ill-conditioned to
+    /// factorise (it has `H`'s conditioning; this system's constraint rows are well scaled).
+    fn kkt_step(&mut self, h: &[f64], q: usize) -> Result<(), super::linalg::Singular> {
+        let n = self.n;
+        let m = n + q;
+        let k = &mut self.kkt[..m * m];
+        k.fill(0.0);
+        for r in 0..n {
+            k[r * m..r * m + n].copy_from_slice(&h[r * n..(r + 1) * n]);
+            for c in 0..q {
+                let a = self.a[self.working[c] * n + r];
+                k[r * m + n + c] = a;
+                k[(n + c) * m + r] = a;
+            }
+            self.kkt_rhs[r] = -self.g[r];
+        }
+        self.kkt_rhs[n..m].fill(0.0);
+        lu_solve_in_place(k, m, &mut self.kkt_rhs[..m])?;
+        self.p[..n].copy_from_slice(&self.kkt_rhs[..n]);
+        self.mu[..q].copy_from_slice(&self.kkt_rhs[n..m]);
+        Ok(())
     }
 
     /// Number of variables.
@@ -189,7 +247,22 @@ impl ActiveSetQp {
             self.v.copy_from_slice(&self.g);
             cholesky_solve(l, n, &mut self.v);
             let q = self.working.len();
-            if q > 0 {
+            if q == n {
+                // As many independent constraints as variables: x is their vertex, the step is
+                // none, and the multipliers solve A_Wᵀ μ = −g directly. Through S = A_W H⁻¹ A_Wᵀ
+                // (below) they would carry H's conditioning, which small λ and long horizons
+                // make too poor to factorise; A_W's rows are the problem's own, well scaled.
+                for r in 0..n {
+                    for c in 0..n {
+                        self.s[r * n + c] = self.a[self.working[c] * n + r];
+                    }
+                    self.mu[r] = -self.g[r];
+                }
+                if lu_solve_in_place(&mut self.s[..n * n], n, &mut self.mu[..n]).is_err() {
+                    return Err(QpError::Degenerate);
+                }
+                self.p[..n].fill(0.0);
+            } else if q > 0 {
                 // z_c = H⁻¹ a_{W[c]} stored as column c of an n × q block (row-major n × n).
                 for c in 0..q {
                     let wi = self.working[c];
@@ -215,13 +288,21 @@ impl ActiveSetQp {
                         self.s[c * q + r] = avg;
                     }
                 }
-                if cholesky_in_place(&mut self.s[..q * q], q).is_err() {
-                    return Err(QpError::Degenerate);
+                let via_s = cholesky_in_place(&mut self.s[..q * q], q).is_ok();
+                if via_s {
+                    cholesky_solve(&self.s[..q * q], q, &mut self.mu[..q]);
+                    for r in 0..n {
+                        let zmu: f64 = (0..q).map(|c| self.z[r * n + c] * self.mu[c]).sum();
+                        self.p[r] = -(self.v[r] + zmu);
+                    }
                 }
-                cholesky_solve(&self.s[..q * q], q, &mut self.mu[..q]);
-                for r in 0..n {
-                    let zmu: f64 = (0..q).map(|c| self.z[r * n + c] * self.mu[c]).sum();
-                    self.p[r] = -(self.v[r] + zmu);
+                // S carries H's conditioning (small λ, long horizons): when it cannot be
+                // factorised, or the step it gave leaves the working set (A_W p ≠ 0 beyond
+                // round-off, so a constraint dependent on the working set could block it), the
+                // step and the multipliers come from the KKT system itself, which does not
+                // invert H.
+                if (!via_s || !self.stays_on_working_set(q, xscale)) && self.kkt_step(h, q).is_err() {
+                    return Err(QpError::Degenerate);
                 }
             } else {
                 for r in 0..n {

@@ -189,6 +189,68 @@ proptest! {
     }
 }
 
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(64))]
+
+    /// The same with six to ten moves and λ below 1e-4, where the working set fills and the
+    /// Schur complement A_W H⁻¹ A_Wᵀ has H's conditioning: still no fallback, every bound met.
+    #[test]
+    fn many_moves_with_almost_no_move_weighting_still_solve(
+        p1 in 0.85f64..0.97,
+        p2 in 0.0f64..0.5,
+        b in prop::collection::vec(0.05f64..0.3, 1..4),
+        nu in 6usize..=10,
+        h in 25usize..40,
+        lambda in 0.0f64..1e-4,
+        du_max in 0.005f64..0.05,
+        w in 1.0f64..5.0,
+    ) {
+        use filmline::control::gpc::SolveStatus;
+        let model = Carima::new(&[1.0, -(p1 + p2), p1 * p2], &b, 1).unwrap();
+        let tuning = GpcTuning { n1: 1, n2: 1 + h, nu, lambda, alpha: 0.0 };
+        let c = Constraints { u_min: -0.5, u_max: 0.5, du_max };
+        let mut gpc = Gpc::new(model.clone(), tuning, c).unwrap();
+        let mut plant = Plant::new(&model);
+        let mut u_prev = 0.0;
+        for k in 0..120 {
+            let r = gpc.step(plant.output(), u_prev, &Reference::constant(if k < 60 { w } else { -w }), MoveBlock::default()).unwrap();
+            prop_assert_ne!(r.status, SolveStatus::Fallback, "sample {}", k);
+            let mut u = u_prev;
+            for du in &r.planned_du {
+                prop_assert!(du.abs() <= du_max + 1e-9, "sample {}: |Δu| = {} > {}", k, du.abs(), du_max);
+                u += du;
+                prop_assert!(u.abs() <= 0.5 + 1e-9, "sample {}: u = {} outside ±0.5", k, u);
+            }
+            u_prev = r.u;
+            plant.apply(r.u);
+        }
+    }
+}
+
+/// Up to ten moves with almost no move weighting (λ = 1e-4, N2 = 36): when the working set
+/// fills (as many active bounds as moves), the multipliers are still found and the QP does not
+/// fall back. (Found by a review's port: the vertex's multipliers were solved through
+/// A H⁻¹ Aᵀ, whose conditioning is H's.)
+#[test]
+fn a_full_working_set_with_almost_no_move_weighting_still_solves() {
+    use filmline::control::gpc::SolveStatus;
+    let model = Carima::new(&[1.0, -1.3391, 0.36816], &[0.10053, 0.13657], 1).unwrap();
+    let c = Constraints { u_min: -0.5, u_max: 0.5, du_max: 0.020739 };
+    for nu in [8, 9, 10] {
+        let tuning = GpcTuning { n1: 1, n2: 36, nu, lambda: 1e-4, alpha: 0.0 };
+        let mut gpc = Gpc::new(model.clone(), tuning, c).unwrap();
+        let mut plant = Plant::new(&model);
+        let mut u_prev = 0.0;
+        for k in 0..120 {
+            let w = if k < 60 { 3.3656 } else { -3.3656 };
+            let r = gpc.step(plant.output(), u_prev, &Reference::constant(w), MoveBlock::default()).unwrap();
+            assert_ne!(r.status, SolveStatus::Fallback, "Nu {nu}, sample {k}");
+            u_prev = r.u;
+            plant.apply(r.u);
+        }
+    }
+}
+
 /// The design does not depend on the model's units: a gain of 1e-7 (an engineering-unit model
 /// in `filmline design`) is not "singular", and its moves are the unit model's, scaled.
 #[test]
