@@ -86,10 +86,11 @@ impl ActiveSetQp {
         }
     }
 
-    /// Whether the step `p` keeps the working set's constraints: `|a_Wᵀ p|` within round-off of
-    /// `|p|` (the rows are the problem's own, of order 1). A step that is none but for
-    /// round-off (against `xscale` and `H⁻¹g`, as the stationarity test judges it) is not
-    /// judged: it is not taken.
+    /// Whether the step `p` keeps the working set's constraints: each `|a_Wᵀ p|` within the
+    /// round-off the blocking test allows a row (`|a| (1e-10 |p| + 1e-13 |H⁻¹g|)`), over `n`,
+    /// so that no row dependent on the working set (a combination of its rows) can block the
+    /// step. A step that is none but for round-off (against `xscale` and `H⁻¹g`, as the
+    /// stationarity test judges it) is not judged: it is not taken.
     fn stays_on_working_set(&self, q: usize, xscale: f64) -> bool {
         let n = self.n;
         let pnorm = self.p[..n].iter().fold(0.0_f64, |m, v| m.max(v.abs()));
@@ -100,7 +101,7 @@ impl ActiveSetQp {
         self.working[..q].iter().all(|&w| {
             let row = &self.a[w * n..(w + 1) * n];
             let anorm = row.iter().fold(0.0_f64, |m, v| m.max(v.abs()));
-            self.row_dot_p(w).abs() <= 1e-12 * anorm * pnorm * n as f64
+            self.row_dot_p(w).abs() <= anorm * (1e-10 * pnorm + 1e-13 * vnorm) / n as f64
         })
     }
 
