@@ -268,7 +268,32 @@ pub struct Confirmed {
     /// The loops' modes, `{"outer","inner"}`, as the operator saw them (what the grade does
     /// depends on them); absent: whatever they are at the apply.
     #[serde(default)]
-    pub modes: Option<crate::control::modes::ModeState>,
+    pub modes: Option<ConfirmedModes>,
+}
+
+/// `confirmed.modes` of [`ApplyBody`]: a pair the loops can be in.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ConfirmedModes {
+    /// `MAN` or `AUTO`.
+    pub outer: crate::control::modes::Mode,
+    /// `MAN`, `AUTO` or `CAS`.
+    pub inner: crate::control::modes::Mode,
+}
+
+impl ConfirmedModes {
+    /// The pair as the control core has it, refused naming the field when no loops could be in
+    /// it (what was seen cannot be that).
+    fn checked(&self) -> Result<crate::control::modes::ModeState, ApiError> {
+        use crate::control::modes::{Mode, ModeState};
+        match (self.outer, self.inner) {
+            (Mode::Cas, _) => Err(ApiError::invalid("confirmed.modes.outer", "the outer loop is MAN or AUTO")),
+            (Mode::Auto, inner) if inner != Mode::Cas => {
+                Err(ApiError::invalid("confirmed.modes.outer", "outer AUTO is only with the inner loop in CAS"))
+            }
+            (outer, inner) => Ok(ModeState { outer, inner }),
+        }
+    }
 }
 
 /// `POST /api/v1/grades/{name}/apply` (operator): puts the grade's setpoints into force
@@ -279,6 +304,7 @@ pub async fn apply(
     Path(name): Path<String>,
     body: ApiJson<ApplyBody>,
 ) -> Result<Response, ApiError> {
+    let modes = body.0.confirmed.as_ref().and_then(|c| c.modes.as_ref()).map(ConfirmedModes::checked).transpose()?;
     let Some(g) = queries::grade(&ctx.db, &name).await.map_err(ApiError::history)? else {
         return Err(ApiError::not_found("name", format!("no grade named {name}")));
     };
@@ -306,7 +332,7 @@ pub async fn apply(
             .with_field(field));
         }
     }
-    let req = request(&g, body.0.confirmed.and_then(|c| c.modes));
+    let req = request(&g, modes);
     let s = ctx.runtime.request(&user.name, Request::Grade(req)).await?;
     Ok(super::loops::status_of(&s))
 }

@@ -3029,6 +3029,16 @@ async fn grades_are_kept_applied_whole_shown_while_in_force_and_survive_a_restar
     let seen = json!({"confirmed": {"thin_um": 85.0, "thick_um": 1040.4, "modes": {"outer": "MAN", "inner": "MAN"}}});
     let (s, v) = apply_grade(&t, &otto, "PET-85", seen).await;
     assert_error(s, &v, StatusCode::CONFLICT, "confirmed.modes");
+    // Modes no loops could be in, or a key that is not one, are bad input, not a change.
+    for (modes, field) in [
+        (json!({"outer": "CAS", "inner": "MAN"}), "confirmed.modes.outer"),
+        (json!({"outer": "AUTO", "inner": "AUTO"}), "confirmed.modes.outer"),
+        (json!({"outer": "AUTO", "inner": "CAS", "outr": "MAN"}), "confirmed.modes.outr"),
+    ] {
+        let seen = json!({"confirmed": {"thin_um": 85.0, "thick_um": 1040.4, "modes": modes}});
+        let (s, v) = apply_grade(&t, &t.token, "PET-85", seen).await;
+        assert_error(s, &v, StatusCode::BAD_REQUEST, field);
+    }
     assert!(
         v["error"]["message"].as_str().unwrap().contains("(outer MAN, inner MAN then, outer MAN, inner AUTO now)"),
         "{v}"
