@@ -28,6 +28,10 @@ use tokio::sync::mpsc;
 /// The longest part of a request's path an audit row quotes (characters).
 const PATH_SHOWN_CHARS: usize = 200;
 
+/// The longest part of a request's method an audit row quotes (characters; the standard ones
+/// have at most 7).
+const METHOD_SHOWN_CHARS: usize = 16;
+
 /// Counters for `/metrics`.
 #[derive(Debug, Default)]
 pub struct Metrics {
@@ -264,8 +268,10 @@ async fn observe(
     }
     let write = !matches!(method, axum::http::Method::GET | axum::http::Method::HEAD);
     if write && status.is_client_error() && resp.extensions().get::<error::Audited>().is_none() {
-        // The path as asked, cut: a refused one may be tens of kilobytes long.
-        let path = crate::history::clip(&path, PATH_SHOWN_CHARS);
+        // The method and path as asked, cut and escaped: a refused one may be tens of kilobytes
+        // long (an extension method too) and hold any character.
+        let path = crate::history::quote(&path, PATH_SHOWN_CHARS);
+        let method = crate::history::quote(method.as_str(), METHOD_SHOWN_CHARS);
         let action = format!("{method} {path}");
         let result = format!("rejected: {}", status.as_u16());
         match auth::user_name(&ctx, &headers).await {

@@ -79,13 +79,28 @@ pub enum Record {
     },
 }
 
-/// `text` cut to `max_chars` characters (with `…` when cut): for a request's own words (a path,
-/// an id) quoted in an event, which a refused request may send at any length.
-pub fn clip(text: &str, max_chars: usize) -> std::borrow::Cow<'_, str> {
-    match text.char_indices().nth(max_chars) {
-        None => std::borrow::Cow::Borrowed(text),
-        Some((at, _)) => std::borrow::Cow::Owned(format!("{}…", &text[..at])),
+/// `text` as an event quotes a request's own words (a path, a method, an id, a refused reason),
+/// which a refused request may send at any length and with any characters: cut to `max_chars`
+/// characters (with `…` when cut), control characters and line separators escaped (`\n`,
+/// `\u{1b}`), so a row stays one line of bounded size.
+pub fn quote(text: &str, max_chars: usize) -> std::borrow::Cow<'_, str> {
+    let unsafe_char = |c: char| c.is_control() || c == '\u{2028}' || c == '\u{2029}';
+    if !text.chars().any(unsafe_char) && text.char_indices().nth(max_chars).is_none() {
+        return std::borrow::Cow::Borrowed(text);
     }
+    let mut out = String::new();
+    for (k, c) in text.chars().enumerate() {
+        if k == max_chars {
+            out.push('…');
+            break;
+        }
+        if unsafe_char(c) {
+            out.extend(c.escape_default());
+        } else {
+            out.push(c);
+        }
+    }
+    std::borrow::Cow::Owned(out)
 }
 
 /// An event row.

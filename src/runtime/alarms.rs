@@ -272,7 +272,7 @@ impl Alarms {
         t_ms: i64,
     ) -> Result<Option<AlarmChange>, ShelveError> {
         let Some(&(known, _)) = ALARMS.iter().find(|(k, _)| *k == id) else {
-            return Err(ShelveError::Unknown(crate::history::clip(id, ID_SHOWN_CHARS).into_owned()));
+            return Err(ShelveError::Unknown(crate::history::quote(id, ID_SHOWN_CHARS).into_owned()));
         };
         if !minutes.is_finite() || minutes <= 0.0 || minutes > MAX_SHELVE_MIN {
             let message = format!("must be within (0, {MAX_SHELVE_MIN}] (at most a shift)");
@@ -322,7 +322,7 @@ impl Alarms {
     /// Unshelves `id`; a condition still present raises it again at once, unacknowledged.
     pub fn unshelve(&mut self, id: &str, t_ms: i64) -> Result<(Shelved, Option<AlarmChange>), ShelveError> {
         if !ALARMS.iter().any(|(k, _)| *k == id) {
-            return Err(ShelveError::Unknown(crate::history::clip(id, ID_SHOWN_CHARS).into_owned()));
+            return Err(ShelveError::Unknown(crate::history::quote(id, ID_SHOWN_CHARS).into_owned()));
         }
         let i = self.shelved.iter().position(|s| s.id == id).ok_or_else(|| ShelveError::NotShelved(id.to_string()))?;
         let s = self.shelved.remove(i);
@@ -418,7 +418,7 @@ impl Alarms {
     /// Acknowledges `id`.
     pub fn ack(&mut self, id: &str, t_ms: i64) -> Result<AlarmChange, AckError> {
         if !ALARMS.iter().any(|(k, _)| *k == id) {
-            return Err(AckError::Unknown(crate::history::clip(id, ID_SHOWN_CHARS).into_owned()));
+            return Err(AckError::Unknown(crate::history::quote(id, ID_SHOWN_CHARS).into_owned()));
         }
         if self.shelved.iter().any(|s| s.id == id) {
             return Err(AckError::Shelved(id.to_string()));

@@ -153,6 +153,13 @@ pub struct TuningRequest {
     pub out_rate_max: Option<f64>,
 }
 
+/// The loops' reports of one tick, as the task judges them after it.
+#[derive(Debug, Clone, Copy)]
+struct TickLoops {
+    inner: crate::control::cascade::LoopReport,
+    outer: crate::control::cascade::LoopReport,
+}
+
 /// A command with who asked and where the answer goes.
 #[derive(Debug)]
 pub struct Command {
@@ -1114,7 +1121,12 @@ impl Task {
         self.try_resume(tick.drive.is_none_or(|d| d.ready));
         self.note_ramp_ends(t);
         self.check_grade(t);
-        let r = self.cascade().report().clone();
+        // The two loops' reports (copies): the report's events were handled, and cloning them
+        // would allocate their reserved room every tick.
+        let r = {
+            let rep = self.cascade().report();
+            TickLoops { inner: rep.inner, outer: rep.outer }
+        };
         let delays = [LoopId::Inner, LoopId::Outer].map(|id| self.cascade().gpc(id).model().delay());
         if r.outer.ran && self.outer_skipped > 0 {
             // One missed outer sample per M inner periods skipped, or part of M.
@@ -1320,7 +1332,7 @@ impl Task {
         self.state_dirty = true;
     }
 
-    fn evaluate_alarms(&mut self, tick: &super::Tick, r: &crate::control::cascade::CascadeReport) {
+    fn evaluate_alarms(&mut self, tick: &super::Tick, r: &TickLoops) {
         let t = self.now_ms();
         for (s, change) in self.alarms.expire(t) {
             let text = format!("{}: unshelved, time up (shelved by {}: {})", s.id, s.by, s.reason);
@@ -2088,7 +2100,7 @@ impl Task {
                     Err(e) => (String::new(), Err(CommandError::new("wrong_state", e.to_string(), Some("id")))),
                 };
                 (
-                    format!("alarm.{}.ack", crate::history::clip(id, super::alarms::ID_SHOWN_CHARS)),
+                    format!("alarm.{}.ack", crate::history::quote(id, super::alarms::ID_SHOWN_CHARS)),
                     AlarmState::name(before).into(),
                     new,
                     res,
@@ -2107,9 +2119,9 @@ impl Task {
                     Err(e) => Err(shelve_error(e)),
                 };
                 // The reason as asked, cut to the longest allowed (a refused one may be any size).
-                let reason: String = reason.trim().chars().take(super::alarms::MAX_REASON_CHARS).collect();
+                let reason = crate::history::quote(reason.trim(), super::alarms::MAX_REASON_CHARS);
                 (
-                    format!("alarm.{}.shelve", crate::history::clip(id, super::alarms::ID_SHOWN_CHARS)),
+                    format!("alarm.{}.shelve", crate::history::quote(id, super::alarms::ID_SHOWN_CHARS)),
                     old,
                     format!("shelved for {minutes} min: {reason}"),
                     r,
@@ -2170,7 +2182,7 @@ impl Task {
                     Err(e) => Err(shelve_error(e)),
                 };
                 (
-                    format!("alarm.{}.unshelve", crate::history::clip(id, super::alarms::ID_SHOWN_CHARS)),
+                    format!("alarm.{}.unshelve", crate::history::quote(id, super::alarms::ID_SHOWN_CHARS)),
                     old,
                     "not shelved".into(),
                     r,

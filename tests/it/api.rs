@@ -2408,9 +2408,20 @@ async fn an_alarm_shelved_for_a_calibration_stays_quiet_survives_a_restart_and_r
     let refused =
         t.event_where("operator", |e| e["action"].as_str().is_some_and(|a| a.starts_with("PUT /api/v1/xxx"))).await;
     let acked = t.event_where("operator", |e| e["action"].as_str().is_some_and(|a| a.starts_with("alarm.xxx"))).await;
-    for e in [refused, acked] {
-        let sizes = [&e["action"], &e["message"]].map(|v| v.as_str().unwrap_or("").chars().count());
-        assert!(sizes.iter().all(|&n| n < 500), "{sizes:?}");
+    // An extension method of any length is the request's own word too.
+    let method = M::from_bytes(&[b'A'; 5_000]).unwrap();
+    let (s, _) = t.call(&t.token, method, "/api/v1/alarms", None).await;
+    assert!(s.is_client_error(), "{s}");
+    let odd = t.event_where("operator", |e| e["action"].as_str().is_some_and(|a| a.starts_with("AAAA"))).await;
+    // A refused reason is quoted on one line, its control characters escaped.
+    let reason = t
+        .event_where("operator", |e| {
+            e["action"] == "alarm.thin_gauge.shelve" && e["new"].as_str().is_some_and(|n| n.contains("cal\\u{1b}[2J"))
+        })
+        .await;
+    for e in [refused, acked, odd, reason] {
+        let texts = [&e["action"], &e["new"], &e["message"]].map(|v| v.as_str().unwrap_or("").to_string());
+        assert!(texts.iter().all(|x| x.chars().count() < 500 && !x.chars().any(char::is_control)), "{texts:?}");
     }
     let (s, _) =
         t.call(&viewer, M::POST, "/api/v1/alarms/thin_gauge/shelve", Some(json!({"minutes": 30, "reason": "x"}))).await;
