@@ -2076,6 +2076,16 @@ impl Task {
                     );
                     return ("drive.reset".into(), "silent".into(), "enable edge".into(), Err(e));
                 }
+                // A ready drive has nothing to reset, and the edge (Enable off, then on) would take
+                // it out of operation for a moment: the loops would be shed for a dropout.
+                if self.station.drive().is_some_and(|d| d.ready && d.fault.is_none()) {
+                    let e = CommandError::new(
+                        "wrong_state",
+                        "the drive is ready: nothing to reset (the Enable edge would drop it out for a moment)",
+                        Some("drive"),
+                    );
+                    return ("drive.reset".into(), "ready".into(), "enable edge".into(), Err(e));
+                }
                 // On the simulator the reset also changes a disturbance setting: said here, as a
                 // `sim.disturbances` request would say it.
                 let trip = crate::plant::disturbance::DriveFault::Trip;

@@ -678,7 +678,6 @@ async fn roles_are_enforced_on_every_route() {
         (M::PUT, "/api/v1/loops/inner/setpoint", json!({"value": 1040.4}), 1),
         (M::PUT, "/api/v1/loops/inner/output", json!({"value": 30.0}), 1),
         (M::PUT, "/api/v1/loops/inner/mode", json!({"mode": "MAN"}), 1),
-        (M::POST, "/api/v1/line/drive-reset", json!(null), 1),
         (M::GET, "/api/v1/profile", json!(null), 0),
         (M::PUT, "/api/v1/loops/inner/tuning", json!({"lambda": 0.5}), 2),
         (M::PUT, "/api/v1/loops/inner/identification", json!({"enabled": true}), 2),
@@ -709,6 +708,11 @@ async fn roles_are_enforced_on_every_route() {
     assert_eq!(s, StatusCode::FORBIDDEN);
     let (s, _) = t.call(&operator, M::POST, "/api/v1/alarms/thin_deviation/ack", None).await;
     assert_eq!(s, StatusCode::CONFLICT, "nothing to acknowledge");
+    // So is a drive reset (the drive is ready here: nothing to reset, 409, but not 403).
+    let (s, _) = t.call(&viewer, M::POST, "/api/v1/line/drive-reset", None).await;
+    assert_eq!(s, StatusCode::FORBIDDEN);
+    let (s, v) = t.call(&operator, M::POST, "/api/v1/line/drive-reset", None).await;
+    assert_error(s, &v, StatusCode::CONFLICT, "drive");
     // A refusal by role is in the audit trail with the user.
     t.event_where("operator", |e| e["user"] == "vera" && e["result"] == "rejected: 403").await;
     // A viewer sending a malformed body is refused for the role, not the body.

@@ -699,7 +699,8 @@ fn can_hub_line_sim_and_serve_as_processes() {
                 break;
             }
         }
-        // An operator can send the drive an enable edge (audited).
+        // The drive is ready: its reset (an enable edge) is refused, nothing to reset, through
+        // the separate processes as in one.
         let r = c.post(format!("{base}/api/v1/line/drive-reset")).bearer_auth(&tok).send().await.unwrap();
         (s, r.status())
     });
@@ -730,7 +731,7 @@ fn can_hub_line_sim_and_serve_as_processes() {
     assert_eq!(s["line"]["ready"], true, "{}", s["line"]);
     assert_eq!(s["loops"]["outer"]["pv_quality"], "good", "{}", s["loops"]["outer"]);
     assert!((s["loops"]["inner"]["pv"].as_f64().unwrap() - 1040.4).abs() < 10.0);
-    assert!(reset.is_success());
+    assert_eq!(reset.as_u16(), 409);
 }
 
 /// Logs in over HTTP; the bearer token.
