@@ -809,9 +809,11 @@ impl Cascade {
     }
 
     /// The setpoint the loop follows now: the local one, or for the inner loop in CAS the plan's
-    /// value it followed last (the one it keeps on leaving CAS; right after closing, the local
-    /// setpoint it closed at). Unlike the last sample's [`LoopReport::working_sp`] it includes a
-    /// command since that sample.
+    /// value at its age (the one it keeps on leaving CAS): the value followed last, right after
+    /// closing the local setpoint it closed at, and along the outer loop's manual ramp (MAN over
+    /// CAS) the one the outer output has moved to for the next sample, at most a rate step
+    /// ahead. Unlike the last sample's [`LoopReport::working_sp`] it includes a command since
+    /// that sample.
     pub fn working_setpoint(&self, id: LoopId) -> f64 {
         if id == LoopId::Inner && self.modes.inner == Mode::Cas {
             self.plan_at(self.plan_age.saturating_sub(1))
@@ -1455,9 +1457,12 @@ impl Cascade {
         let pending_pct = so.out_to_pct(u1_applied) - so.out_to_pct(u1_hist);
         self.outer.observe(mean, u1_hist, thick_mean.is_some(), inhibit, self.algorithm, &mut self.report.events);
         self.outer.report.ran = true;
-        // Over CAS the inner loop holds its output on a bad thick-sheet scan (as it does when
-        // saturated): it does not follow a new setpoint now, so the outer loop does not give one.
-        let inner_held = self.modes.inner == Mode::Cas && !self.inner.pv_good;
+        // Over CAS the inner loop holds its output on bad thick-sheet scans (as it does when
+        // saturated): while it has held for more than this sample, it does not follow a new
+        // setpoint, so the outer loop does not give one. One bad scan (a spike) is not a hold:
+        // the inner loop follows the plan again at the next sample, and skipping the outer
+        // sample for it would cost a whole outer period.
+        let inner_held = self.modes.inner == Mode::Cas && !self.inner.pv_good && self.inner.bad > 1;
         // The setpoint ramp waits while the thin-film window just taken is bad or either loop
         // cannot follow (saturated, or the inner loop holding).
         let hold = self.outer.ramp_held() || self.inner.report.saturated != Saturation::None || inner_held;

@@ -202,6 +202,14 @@ fn the_outer_loop_holds_while_the_inner_loop_holds_on_a_bad_scan() {
         // Gauge 1 back: the ramp goes on at the next outer sample.
         run(&mut line, &mut c, m);
         assert!(c.setpoint(LoopId::Outer) < sp0, "{algorithm:?}: the ramp went on");
+        // One bad scan (a spike) just at an outer sample is no hold: the outer loop runs.
+        step_until_outer_runs(&mut line, &mut c);
+        run(&mut line, &mut c, m - 1);
+        let sp1 = c.setpoint(LoopId::Outer);
+        let thin = line.thin_um();
+        line.step_with(&mut c, None, Some(thin));
+        assert!(c.report().outer.ran && c.report().inner.tracking, "{algorithm:?}");
+        assert!(c.setpoint(LoopId::Outer) < sp1, "{algorithm:?}: one bad scan held the ramp");
     }
 }
 
