@@ -236,19 +236,48 @@ fn a_full_working_set_with_almost_no_move_weighting_still_solves() {
     use filmline::control::gpc::SolveStatus;
     let model = Carima::new(&[1.0, -1.3391, 0.36816], &[0.10053, 0.13657], 1).unwrap();
     let c = Constraints { u_min: -0.5, u_max: 0.5, du_max: 0.020739 };
+    use crate::qp_vs_clarabel::{clarabel_solve, gpc_rows, objective};
+    // The step response, for the QP each step solves: min ½ xᵀHx + fᵀx, H = GᵀG + λI,
+    // f = −Gᵀ(W − P), under the rate and amplitude rows.
+    let (n2, lambda) = (36, 1e-4);
+    let mut g = vec![0.0; n2];
+    model.step_response(&mut g);
+    let mut checked = 0;
     for nu in [8, 9, 10] {
-        let tuning = GpcTuning { n1: 1, n2: 36, nu, lambda: 1e-4, alpha: 0.0 };
+        let tuning = GpcTuning { n1: 1, n2, nu, lambda, alpha: 0.0 };
         let mut gpc = Gpc::new(model.clone(), tuning, c).unwrap();
         let mut plant = Plant::new(&model);
         let mut u_prev = 0.0;
+        let gm = |j: usize, i: usize| if j >= i { g[j - i] } else { 0.0 }; // G[j][i] = g_{1+j−i}
+        let mut h = vec![0.0; nu * nu];
+        for r in 0..nu {
+            for col in 0..nu {
+                h[r * nu + col] =
+                    (0..n2).map(|j| gm(j, r) * gm(j, col)).sum::<f64>() + if r == col { lambda } else { 0.0 };
+            }
+        }
         for k in 0..120 {
             let w = if k < 60 { 3.3656 } else { -3.3656 };
             let r = gpc.step(plant.output(), u_prev, &Reference::constant(w), MoveBlock::default()).unwrap();
             assert_ne!(r.status, SolveStatus::Fallback, "Nu {nu}, sample {k}");
+            if r.status == SolveStatus::Constrained {
+                // As good as Clarabel's plan on the same problem.
+                let e: Vec<f64> = (0..n2).map(|j| r.reference[j] - r.free[j]).collect();
+                let f: Vec<f64> = (0..nu).map(|i| -(0..n2).map(|j| gm(j, i) * e[j]).sum::<f64>()).collect();
+                let (rows, b) = gpc_rows(nu, c.du_max, Some((c.u_max - u_prev, u_prev - c.u_min)));
+                let want = clarabel_solve(nu, &h, &f, &rows, &b);
+                let (ours, theirs) = (objective(nu, &h, &f, &r.planned_du), objective(nu, &h, &f, &want));
+                assert!(
+                    ours <= theirs + 1e-7 * (1.0 + theirs.abs()),
+                    "Nu {nu}, sample {k}: {ours} vs clarabel {theirs}"
+                );
+                checked += 1;
+            }
             u_prev = r.u;
             plant.apply(r.u);
         }
     }
+    assert!(checked > 100, "only {checked} constrained steps compared");
 }
 
 /// The design does not depend on the model's units: a gain of 1e-7 (an engineering-unit model

@@ -7,7 +7,7 @@ use filmline::control::linalg::cholesky_in_place;
 use filmline::control::qp::ActiveSetQp;
 use proptest::prelude::*;
 
-fn clarabel_solve(n: usize, h: &[f64], f: &[f64], rows: &[Vec<f64>], b: &[f64]) -> Vec<f64> {
+pub(crate) fn clarabel_solve(n: usize, h: &[f64], f: &[f64], rows: &[Vec<f64>], b: &[f64]) -> Vec<f64> {
     // Clarabel takes the upper triangle of P.
     let p: Vec<Vec<f64>> = (0..n).map(|r| (0..n).map(|c| if c >= r { h[r * n + c] } else { 0.0 }).collect()).collect();
     let p = CscMatrix::from(&p);
@@ -28,7 +28,7 @@ fn clarabel_solve(n: usize, h: &[f64], f: &[f64], rows: &[Vec<f64>], b: &[f64]) 
 
 /// GPC-shaped rows for `n` moves, per move i: `Δu_i ≤ du_max`, `−Δu_i ≤ du_max` and, with
 /// `amplitude = (up, down)`, `Σ_{k≤i} Δu_k ≤ up`, `−Σ_{k≤i} Δu_k ≤ down`.
-fn gpc_rows(n: usize, du_max: f64, amplitude: Option<(f64, f64)>) -> (Vec<Vec<f64>>, Vec<f64>) {
+pub(crate) fn gpc_rows(n: usize, du_max: f64, amplitude: Option<(f64, f64)>) -> (Vec<Vec<f64>>, Vec<f64>) {
     let (mut rows, mut b) = (Vec::new(), Vec::new());
     for i in 0..n {
         for sign in [1.0, -1.0] {
@@ -90,7 +90,7 @@ proptest! {
 }
 
 /// ½xᵀHx + fᵀx.
-fn objective(n: usize, h: &[f64], f: &[f64], x: &[f64]) -> f64 {
+pub(crate) fn objective(n: usize, h: &[f64], f: &[f64], x: &[f64]) -> f64 {
     let quad: f64 = (0..n).map(|r| (0..n).map(|c| x[r] * h[r * n + c] * x[c]).sum::<f64>()).sum();
     0.5 * quad + (0..n).map(|r| f[r] * x[r]).sum::<f64>()
 }
@@ -112,6 +112,58 @@ proptest! {
         horizon in 25usize..40,
         lambda in 0.0f64..1e-2,
         f in prop::collection::vec(-300.0f64..300.0, 5),
+        du_max in 0.005f64..0.05,
+        u_prev in -0.5f64..0.5,
+    ) {
+        // Step response s_k of (b0 + b1 z⁻¹) z⁻¹ / ((1 − p1 z⁻¹)(1 − p2 z⁻¹)), G[i][j] = s_{i−j}.
+        let (a1, a2) = (p1 + p2, -p1 * p2);
+        let mut y = vec![0.0_f64; horizon + 2];
+        for k in 1..horizon + 2 {
+            let ym2 = if k >= 2 { y[k - 2] } else { 0.0 };
+            let u1 = if k >= 2 { b1 } else { 0.0 };
+            y[k] = a1 * y[k - 1] + a2 * ym2 + b0 + u1;
+        }
+        let s = &y[1..];
+        let mut h = vec![0.0; n * n];
+        for r in 0..n {
+            for c in 0..n {
+                let gg: f64 = (r.max(c)..horizon).map(|i| s[i - r] * s[i - c]).sum();
+                h[r * n + c] = gg + if r == c { lambda } else { 0.0 };
+            }
+        }
+        let mut l = h.clone();
+        if cholesky_in_place(&mut l, n).is_err() {
+            return Ok(()); // numerically singular: GPC's design refuses such a model
+        }
+        let (rows, b) = gpc_rows(n, du_max, Some((0.5 - u_prev, u_prev + 0.5)));
+        let mut qp = stored(n, &rows, &b);
+        let mut x = vec![0.0; n]; // feasible: |u_prev| ≤ 0.5
+        let info = qp.solve(&h, &l, &f[..n], &mut x);
+        prop_assert!(info.is_ok(), "{info:?}");
+        prop_assert!(qp.max_violation(&x) <= 1e-9, "violation {}", qp.max_violation(&x));
+        let want = clarabel_solve(n, &h, &f[..n], &rows, &b);
+        let (ours, theirs) = (objective(n, &h, &f[..n], &x), objective(n, &h, &f[..n], &want));
+        prop_assert!(ours <= theirs + 1e-9 * (1.0 + theirs.abs()), "objective {ours} vs clarabel {theirs}: {x:?} vs {want:?}");
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(200))]
+
+    /// The same with six to ten moves and λ below 1e-4, where the working set fills and its
+    /// multipliers come from A_Wᵀ μ = −g (H's conditioning kept out of them): still feasible and
+    /// as good as Clarabel's. (The KKT step is checked against Clarabel on GPC's own closed-loop
+    /// problems, in `gpc_props`.)
+    #[test]
+    fn matches_clarabel_with_many_moves_and_almost_no_move_weighting(
+        n in 6usize..=10,
+        p1 in 0.85f64..0.97,
+        p2 in 0.0f64..0.5,
+        b0 in 0.05f64..0.3,
+        b1 in 0.0f64..0.3,
+        horizon in 25usize..40,
+        lambda in 0.0f64..1e-4,
+        f in prop::collection::vec(-300.0f64..300.0, 10),
         du_max in 0.005f64..0.05,
         u_prev in -0.5f64..0.5,
     ) {
