@@ -2070,16 +2070,12 @@ async fn a_bus_outage_between_ticks_is_alarmed_at_the_next() {
     assert_eq!(alarm(&snap.borrow()).map(|a| a.0), Some(AlarmState::ClearedUnacked), "held a tick for its own end");
 }
 
-/// Closing the cascade just after a setpoint change, before the next tick: the answer and the
-/// state saved say the thick sheet it closed at (not the last sample's setpoint), so a restart
-/// before that tick re-closes it there instead of going back and forth (task alone, paused time).
-#[tokio::test(start_paused = true)]
-async fn a_cascade_closed_between_ticks_answers_and_saves_the_setpoint_it_closed_at() {
+/// Ticks (paused time) until the inner loop may go to AUTO, then puts it there.
+async fn inner_auto_once_permitted(
+    rt: &filmline::runtime::task::RuntimeHandle,
+    snap: &mut tokio::sync::watch::Receiver<std::sync::Arc<filmline::runtime::task::Snapshot>>,
+) {
     use filmline::control::modes::{LoopId, Mode};
-    use filmline::history::Record;
-    use filmline::runtime::task::{PersistedState, Request};
-    let TaskAlone { rt, mut hist_rx, _stop, _join, .. } = spawn_task_alone(1_000_000);
-    let mut snap = rt.snapshot.clone();
     for _ in 0..200 {
         tokio::time::sleep(Duration::from_secs(15)).await;
         snap.changed().await.unwrap();
@@ -2087,19 +2083,38 @@ async fn a_cascade_closed_between_ticks_answers_and_saves_the_setpoint_it_closed
             break;
         }
     }
-    rt.request("test", Request::Mode(LoopId::Inner, Mode::Auto)).await.unwrap();
+    rt.request("test", filmline::runtime::task::Request::Mode(LoopId::Inner, Mode::Auto)).await.unwrap();
+}
+
+/// The last control state the task handed to the history writer so far.
+fn last_saved_state(
+    hist_rx: &mut tokio::sync::mpsc::Receiver<filmline::history::Record>,
+) -> filmline::runtime::task::PersistedState {
+    let mut saved = None;
+    while let Ok(r) = hist_rx.try_recv() {
+        if let filmline::history::Record::State { json, .. } = r {
+            saved = Some(json);
+        }
+    }
+    serde_json::from_str(&saved.expect("a saved state")).unwrap()
+}
+
+/// Closing the cascade just after a setpoint change, before the next tick: the answer and the
+/// state saved say the thick sheet it closed at (not the last sample's setpoint), so a restart
+/// before that tick re-closes it there instead of going back and forth (task alone, paused time).
+#[tokio::test(start_paused = true)]
+async fn a_cascade_closed_between_ticks_answers_and_saves_the_setpoint_it_closed_at() {
+    use filmline::control::modes::{LoopId, Mode};
+    use filmline::runtime::task::Request;
+    let TaskAlone { rt, mut hist_rx, _stop, _join, .. } = spawn_task_alone(1_000_000);
+    let mut snap = rt.snapshot.clone();
+    inner_auto_once_permitted(&rt, &mut snap).await;
     tokio::time::sleep(Duration::from_secs(15)).await;
     snap.changed().await.unwrap();
     rt.request("test", Request::Setpoint(LoopId::Inner, 1000.0, None)).await.unwrap();
     let s = rt.request("test", Request::Mode(LoopId::Inner, Mode::Cas)).await.unwrap();
     assert_eq!((s.inner.mode, s.inner.working_sp), (Mode::Cas, 1000.0));
-    let mut saved = None;
-    while let Ok(r) = hist_rx.try_recv() {
-        if let Record::State { json, .. } = r {
-            saved = Some(json);
-        }
-    }
-    let state: PersistedState = serde_json::from_str(&saved.expect("a saved state")).unwrap();
+    let state = last_saved_state(&mut hist_rx);
     assert_eq!((state.modes.inner, state.inner.sp), (Mode::Cas, 1000.0));
 }
 
@@ -2108,27 +2123,14 @@ async fn a_cascade_closed_between_ticks_answers_and_saves_the_setpoint_it_closed
 /// hours later (control task alone, paused time).
 #[tokio::test(start_paused = true)]
 async fn a_resume_waits_for_the_measurements_forty_scans_not_for_ever() {
-    use filmline::control::modes::{LoopId, Mode};
+    use filmline::control::modes::Mode;
     use filmline::history::Record;
-    use filmline::runtime::task::{PersistedState, Request, TaskSettings, build_cascade, spawn};
+    use filmline::runtime::task::{TaskSettings, build_cascade, spawn};
     // A state saved with the inner loop in AUTO.
     let TaskAlone { rt, mut hist_rx, _stop, _join, .. } = spawn_task_alone(1_000_000);
     let mut snap = rt.snapshot.clone();
-    for _ in 0..200 {
-        tokio::time::sleep(Duration::from_secs(15)).await;
-        snap.changed().await.unwrap();
-        if snap.borrow().inner.permitted_modes.contains(&Mode::Auto) {
-            break;
-        }
-    }
-    rt.request("test", Request::Mode(LoopId::Inner, Mode::Auto)).await.unwrap();
-    let mut saved = None;
-    while let Ok(r) = hist_rx.try_recv() {
-        if let Record::State { json, .. } = r {
-            saved = Some(json);
-        }
-    }
-    let state: PersistedState = serde_json::from_str(&saved.expect("a saved state")).unwrap();
+    inner_auto_once_permitted(&rt, &mut snap).await;
+    let state = last_saved_state(&mut hist_rx);
     assert_eq!(state.modes.inner, Mode::Auto);
     // Restarted with gauge 1 off the sheet.
     let cfg = Config::shipped().unwrap();

@@ -149,6 +149,41 @@ fn output_outside_limits_returns_at_the_rate_limit() {
     assert_abs_diff_eq!(r.u, 1.75, epsilon = 1e-9);
 }
 
+/// A slow plant (poles p1, p2, numerator `b`) under GPC with `nu` moves over `1 + h` samples
+/// and move weighting `lambda`, limits ±0.5 and `du_max`, its setpoint stepped from `w` to `−w`:
+/// no step falls back, and every plan meets every bound (FEAS_TOL = 1e-9).
+fn closed_loop_never_falls_back(
+    (p1, p2, b): (f64, f64, &[f64]),
+    nu: usize,
+    h: usize,
+    lambda: f64,
+    du_max: f64,
+    w: f64,
+) -> Result<(), TestCaseError> {
+    use filmline::control::gpc::SolveStatus;
+    let model = Carima::new(&[1.0, -(p1 + p2), p1 * p2], b, 1).unwrap();
+    let tuning = GpcTuning { n1: 1, n2: 1 + h, nu, lambda, alpha: 0.0 };
+    let c = Constraints { u_min: -0.5, u_max: 0.5, du_max };
+    let mut gpc = Gpc::new(model.clone(), tuning, c).unwrap();
+    let mut plant = Plant::new(&model);
+    let mut u_prev = 0.0;
+    for k in 0..120 {
+        let r = gpc
+            .step(plant.output(), u_prev, &Reference::constant(if k < 60 { w } else { -w }), MoveBlock::default())
+            .unwrap();
+        prop_assert_ne!(r.status, SolveStatus::Fallback, "sample {}", k);
+        let mut u = u_prev;
+        for du in &r.planned_du {
+            prop_assert!(du.abs() <= du_max + 1e-9, "sample {}: |Δu| = {} > {}", k, du.abs(), du_max);
+            u += du;
+            prop_assert!(u.abs() <= 0.5 + 1e-9, "sample {}: u = {} outside ±0.5", k, u);
+        }
+        u_prev = r.u;
+        plant.apply(r.u);
+    }
+    Ok(())
+}
+
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(1000))]
 
@@ -166,26 +201,7 @@ proptest! {
         du_max in 0.005f64..0.05,
         w in 1.0f64..5.0,
     ) {
-        use filmline::control::gpc::SolveStatus;
-        let model = Carima::new(&[1.0, -(p1 + p2), p1 * p2], &b, 1).unwrap();
-        let tuning = GpcTuning { n1: 1, n2: 1 + h, nu, lambda, alpha: 0.0 };
-        let c = Constraints { u_min: -0.5, u_max: 0.5, du_max };
-        let mut gpc = Gpc::new(model.clone(), tuning, c).unwrap();
-        let mut plant = Plant::new(&model);
-        let mut u_prev = 0.0;
-        for k in 0..120 {
-            let r = gpc.step(plant.output(), u_prev, &Reference::constant(if k < 60 { w } else { -w }), MoveBlock::default()).unwrap();
-            prop_assert_ne!(r.status, SolveStatus::Fallback, "sample {}", k);
-            // And what it returns meets every bound (FEAS_TOL = 1e-9).
-            let mut u = u_prev;
-            for du in &r.planned_du {
-                prop_assert!(du.abs() <= du_max + 1e-9, "sample {}: |Δu| = {} > {}", k, du.abs(), du_max);
-                u += du;
-                prop_assert!(u.abs() <= 0.5 + 1e-9, "sample {}: u = {} outside ±0.5", k, u);
-            }
-            u_prev = r.u;
-            plant.apply(r.u);
-        }
+        closed_loop_never_falls_back((p1, p2, &b), nu, h, lambda, du_max, w)?;
     }
 }
 
@@ -205,25 +221,7 @@ proptest! {
         du_max in 0.005f64..0.05,
         w in 1.0f64..5.0,
     ) {
-        use filmline::control::gpc::SolveStatus;
-        let model = Carima::new(&[1.0, -(p1 + p2), p1 * p2], &b, 1).unwrap();
-        let tuning = GpcTuning { n1: 1, n2: 1 + h, nu, lambda, alpha: 0.0 };
-        let c = Constraints { u_min: -0.5, u_max: 0.5, du_max };
-        let mut gpc = Gpc::new(model.clone(), tuning, c).unwrap();
-        let mut plant = Plant::new(&model);
-        let mut u_prev = 0.0;
-        for k in 0..120 {
-            let r = gpc.step(plant.output(), u_prev, &Reference::constant(if k < 60 { w } else { -w }), MoveBlock::default()).unwrap();
-            prop_assert_ne!(r.status, SolveStatus::Fallback, "sample {}", k);
-            let mut u = u_prev;
-            for du in &r.planned_du {
-                prop_assert!(du.abs() <= du_max + 1e-9, "sample {}: |Δu| = {} > {}", k, du.abs(), du_max);
-                u += du;
-                prop_assert!(u.abs() <= 0.5 + 1e-9, "sample {}: u = {} outside ±0.5", k, u);
-            }
-            u_prev = r.u;
-            plant.apply(r.u);
-        }
+        closed_loop_never_falls_back((p1, p2, &b), nu, h, lambda, du_max, w)?;
     }
 }
 

@@ -95,6 +95,53 @@ pub(crate) fn objective(n: usize, h: &[f64], f: &[f64], x: &[f64]) -> f64 {
     0.5 * quad + (0..n).map(|r| f[r] * x[r]).sum::<f64>()
 }
 
+/// One of GPC's own QPs, H = GᵀG + λI from the step response s_k of
+/// (b0 + b1 z⁻¹) z⁻¹ / ((1 − p1 z⁻¹)(1 − p2 z⁻¹)) over `horizon` (G[i][j] = s_{i−j}), under the
+/// rate and amplitude rows of `n` moves from `u_prev` in ±0.5: solved, feasible to 1e-9, and its
+/// objective within 1e-9 relative of Clarabel's.
+fn gpc_shaped_case_matches_clarabel(
+    n: usize,
+    (p1, p2, b0, b1): (f64, f64, f64, f64),
+    horizon: usize,
+    lambda: f64,
+    f: &[f64],
+    du_max: f64,
+    u_prev: f64,
+) -> Result<(), TestCaseError> {
+    let (a1, a2) = (p1 + p2, -p1 * p2);
+    let mut y = vec![0.0_f64; horizon + 2];
+    for k in 1..horizon + 2 {
+        let ym2 = if k >= 2 { y[k - 2] } else { 0.0 };
+        let u1 = if k >= 2 { b1 } else { 0.0 };
+        y[k] = a1 * y[k - 1] + a2 * ym2 + b0 + u1;
+    }
+    let s = &y[1..];
+    let mut h = vec![0.0; n * n];
+    for r in 0..n {
+        for c in 0..n {
+            let gg: f64 = (r.max(c)..horizon).map(|i| s[i - r] * s[i - c]).sum();
+            h[r * n + c] = gg + if r == c { lambda } else { 0.0 };
+        }
+    }
+    let mut l = h.clone();
+    if cholesky_in_place(&mut l, n).is_err() {
+        return Ok(()); // numerically singular: GPC's design refuses such a model
+    }
+    let (rows, b) = gpc_rows(n, du_max, Some((0.5 - u_prev, u_prev + 0.5)));
+    let mut qp = stored(n, &rows, &b);
+    let mut x = vec![0.0; n]; // feasible: |u_prev| ≤ 0.5
+    let info = qp.solve(&h, &l, &f[..n], &mut x);
+    prop_assert!(info.is_ok(), "{info:?}");
+    prop_assert!(qp.max_violation(&x) <= 1e-9, "violation {}", qp.max_violation(&x));
+    let want = clarabel_solve(n, &h, &f[..n], &rows, &b);
+    let (ours, theirs) = (objective(n, &h, &f[..n], &x), objective(n, &h, &f[..n], &want));
+    prop_assert!(
+        ours <= theirs + 1e-9 * (1.0 + theirs.abs()),
+        "objective {ours} vs clarabel {theirs}: {x:?} vs {want:?}"
+    );
+    Ok(())
+}
+
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(300))]
 
@@ -115,35 +162,7 @@ proptest! {
         du_max in 0.005f64..0.05,
         u_prev in -0.5f64..0.5,
     ) {
-        // Step response s_k of (b0 + b1 z⁻¹) z⁻¹ / ((1 − p1 z⁻¹)(1 − p2 z⁻¹)), G[i][j] = s_{i−j}.
-        let (a1, a2) = (p1 + p2, -p1 * p2);
-        let mut y = vec![0.0_f64; horizon + 2];
-        for k in 1..horizon + 2 {
-            let ym2 = if k >= 2 { y[k - 2] } else { 0.0 };
-            let u1 = if k >= 2 { b1 } else { 0.0 };
-            y[k] = a1 * y[k - 1] + a2 * ym2 + b0 + u1;
-        }
-        let s = &y[1..];
-        let mut h = vec![0.0; n * n];
-        for r in 0..n {
-            for c in 0..n {
-                let gg: f64 = (r.max(c)..horizon).map(|i| s[i - r] * s[i - c]).sum();
-                h[r * n + c] = gg + if r == c { lambda } else { 0.0 };
-            }
-        }
-        let mut l = h.clone();
-        if cholesky_in_place(&mut l, n).is_err() {
-            return Ok(()); // numerically singular: GPC's design refuses such a model
-        }
-        let (rows, b) = gpc_rows(n, du_max, Some((0.5 - u_prev, u_prev + 0.5)));
-        let mut qp = stored(n, &rows, &b);
-        let mut x = vec![0.0; n]; // feasible: |u_prev| ≤ 0.5
-        let info = qp.solve(&h, &l, &f[..n], &mut x);
-        prop_assert!(info.is_ok(), "{info:?}");
-        prop_assert!(qp.max_violation(&x) <= 1e-9, "violation {}", qp.max_violation(&x));
-        let want = clarabel_solve(n, &h, &f[..n], &rows, &b);
-        let (ours, theirs) = (objective(n, &h, &f[..n], &x), objective(n, &h, &f[..n], &want));
-        prop_assert!(ours <= theirs + 1e-9 * (1.0 + theirs.abs()), "objective {ours} vs clarabel {theirs}: {x:?} vs {want:?}");
+        gpc_shaped_case_matches_clarabel(n, (p1, p2, b0, b1), horizon, lambda, &f, du_max, u_prev)?;
     }
 }
 
@@ -167,35 +186,7 @@ proptest! {
         du_max in 0.005f64..0.05,
         u_prev in -0.5f64..0.5,
     ) {
-        // Step response s_k of (b0 + b1 z⁻¹) z⁻¹ / ((1 − p1 z⁻¹)(1 − p2 z⁻¹)), G[i][j] = s_{i−j}.
-        let (a1, a2) = (p1 + p2, -p1 * p2);
-        let mut y = vec![0.0_f64; horizon + 2];
-        for k in 1..horizon + 2 {
-            let ym2 = if k >= 2 { y[k - 2] } else { 0.0 };
-            let u1 = if k >= 2 { b1 } else { 0.0 };
-            y[k] = a1 * y[k - 1] + a2 * ym2 + b0 + u1;
-        }
-        let s = &y[1..];
-        let mut h = vec![0.0; n * n];
-        for r in 0..n {
-            for c in 0..n {
-                let gg: f64 = (r.max(c)..horizon).map(|i| s[i - r] * s[i - c]).sum();
-                h[r * n + c] = gg + if r == c { lambda } else { 0.0 };
-            }
-        }
-        let mut l = h.clone();
-        if cholesky_in_place(&mut l, n).is_err() {
-            return Ok(()); // numerically singular: GPC's design refuses such a model
-        }
-        let (rows, b) = gpc_rows(n, du_max, Some((0.5 - u_prev, u_prev + 0.5)));
-        let mut qp = stored(n, &rows, &b);
-        let mut x = vec![0.0; n]; // feasible: |u_prev| ≤ 0.5
-        let info = qp.solve(&h, &l, &f[..n], &mut x);
-        prop_assert!(info.is_ok(), "{info:?}");
-        prop_assert!(qp.max_violation(&x) <= 1e-9, "violation {}", qp.max_violation(&x));
-        let want = clarabel_solve(n, &h, &f[..n], &rows, &b);
-        let (ours, theirs) = (objective(n, &h, &f[..n], &x), objective(n, &h, &f[..n], &want));
-        prop_assert!(ours <= theirs + 1e-9 * (1.0 + theirs.abs()), "objective {ours} vs clarabel {theirs}: {x:?} vs {want:?}");
+        gpc_shaped_case_matches_clarabel(n, (p1, p2, b0, b1), horizon, lambda, &f, du_max, u_prev)?;
     }
 }
 
