@@ -167,7 +167,11 @@ fn finish(ms: f64, mv: f64, mean: f64, n: usize) -> Assessment {
     // rounding or a short-series bias).
     let mv = mv.clamp(0.0, (ms - mean * mean).max(0.0));
     let harris = if ms > 0.0 { (mv / ms).clamp(0.0, 1.0) } else { 1.0 };
-    Assessment { rms: ms.sqrt(), mean, mv_sigma: mv.sqrt(), harris, samples: n }
+    let mut a = Assessment { rms: ms.sqrt(), mean, mv_sigma: mv.sqrt(), harris, samples: n };
+    // Clipped to the spread as `sigma()` computes it (from `rms`, which rounds once more than
+    // `ms`): a loop at the bound reports the two equal, not the bound a bit above.
+    a.mv_sigma = a.mv_sigma.min(a.sigma());
+    a
 }
 
 #[cfg(test)]
@@ -198,6 +202,17 @@ mod tests {
         etas.sort_by(f64::total_cmp);
         let median = etas[etas.len() / 2];
         assert!(median > 0.9, "median η {median}");
+    }
+
+    /// The bound never exceeds the loop's own spread, to the last bit: a loop at the bound (η
+    /// clipped to 1) reports `mv_sigma == sigma()`, not one rounding above it.
+    #[test]
+    fn the_bound_is_never_above_the_spread_it_is_clipped_to() {
+        for seed in 0..2000 {
+            let e: Vec<f64> = noise(100, seed).iter().map(|v| 0.37 * v + 0.01).collect();
+            let a = harris(&e, 1, 20).expect("fit");
+            assert!(a.mv_sigma <= a.sigma(), "seed {seed}: {} > {}", a.mv_sigma, a.sigma());
+        }
     }
 
     #[test]
