@@ -146,7 +146,7 @@ fn grade_from(ctx: &ApiContext, name: &str, b: GradeBody, by: &str) -> Result<qu
         return Err(ApiError::invalid("description", format!("at most {DESCRIPTION_MAX} characters")));
     }
     // One line in the grade table and the audit trail.
-    if b.description.chars().any(|c| c.is_control() || c == '\u{2028}' || c == '\u{2029}') {
+    if b.description.chars().any(crate::history::breaks_a_line) {
         return Err(ApiError::invalid("description", "one line, no control characters"));
     }
     Ok(queries::GradeRow {

@@ -304,7 +304,7 @@ impl Clone for CascadeReport {
             speed_cmd: self.speed_cmd,
             outer: self.outer,
             inner: self.inner,
-            events: super::clone_reserved(&self.events, self.events.capacity()),
+            events: super::clone_reserved(&self.events),
         }
     }
 }

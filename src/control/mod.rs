@@ -134,15 +134,15 @@ impl<T> Reserved<T> {
 }
 
 /// `v` cloned with its capacity (for the `Vec` fields of a public report).
-pub(crate) fn clone_reserved<T: Clone>(v: &[T], capacity: usize) -> Vec<T> {
-    let mut c = Vec::with_capacity(capacity.max(v.len()));
+pub(crate) fn clone_reserved<T: Clone>(v: &Vec<T>) -> Vec<T> {
+    let mut c = Vec::with_capacity(v.capacity());
     c.extend_from_slice(v);
     c
 }
 
 impl<T: Clone> Clone for Reserved<T> {
     fn clone(&self) -> Self {
-        Self(clone_reserved(&self.0, self.0.capacity()))
+        Self(clone_reserved(&self.0))
     }
 }
 

@@ -101,13 +101,8 @@ impl ActiveSetQp {
         self.working[..q].iter().all(|&w| {
             let row = &self.a[w * n..(w + 1) * n];
             let anorm = row.iter().fold(0.0_f64, |m, v| m.max(v.abs()));
-            self.row_dot_p(w).abs() <= anorm * (1e-10 * pnorm + 1e-13 * vnorm) / n as f64
+            self.row_dot(w, &self.p).abs() <= anorm * (1e-10 * pnorm + 1e-13 * vnorm) / n as f64
         })
-    }
-
-    fn row_dot_p(&self, i: usize) -> f64 {
-        let n = self.n;
-        (0..n).map(|k| self.a[i * n + k] * self.p[k]).sum()
     }
 
     /// The step `p` and multipliers `μ` on a working set of `q < n` rows from the KKT system

@@ -79,13 +79,19 @@ pub enum Record {
     },
 }
 
+/// A character that would break an event's one line: a control character or a Unicode line or
+/// paragraph separator. Texts stored as they are (a grade's description, a shelve reason) are
+/// refused with one; quoted ones ([`quote`]) have them escaped.
+pub fn breaks_a_line(c: char) -> bool {
+    c.is_control() || c == '\u{2028}' || c == '\u{2029}'
+}
+
 /// `text` as an event quotes a request's own words (a path, a method, an id, a refused reason),
 /// which a refused request may send at any length and with any characters: cut to `max_chars`
 /// characters (with `…` when cut), control characters and line separators escaped (`\n`,
 /// `\u{1b}`), so a row stays one line of bounded size.
 pub fn quote(text: &str, max_chars: usize) -> std::borrow::Cow<'_, str> {
-    let unsafe_char = |c: char| c.is_control() || c == '\u{2028}' || c == '\u{2029}';
-    if !text.chars().any(unsafe_char) && text.char_indices().nth(max_chars).is_none() {
+    if text.chars().all(|c| !breaks_a_line(c)) && text.char_indices().nth(max_chars).is_none() {
         return std::borrow::Cow::Borrowed(text);
     }
     let mut out = String::new();
@@ -94,7 +100,7 @@ pub fn quote(text: &str, max_chars: usize) -> std::borrow::Cow<'_, str> {
             out.push('…');
             break;
         }
-        if unsafe_char(c) {
+        if breaks_a_line(c) {
             out.extend(c.escape_default());
         } else {
             out.push(c);

@@ -244,8 +244,10 @@ impl CanLine {
             let mut last_scan: [Option<(u8, Instant)>; 2] = [None; 2];
             while let Some(f) = port_rx.recv().await {
                 let mut accepted = None;
+                // Decoded once; each check below takes what it needs of it.
+                let msg = decode(&f).ok();
                 if let Some(k) = [0x703, 0x704].iter().position(|id| *id == f.id)
-                    && let Ok(Message::Heartbeat { .. }) = decode(&f)
+                    && let Some(Message::Heartbeat { .. }) = msg
                 {
                     held.lock().unwrap_or_else(|p| p.into_inner()).gauge_heartbeat[k] = Instant::now();
                 }
@@ -254,7 +256,7 @@ impl CanLine {
                 // echo of ours is a CRC error (counted where it is decoded), not a controller.
                 if f.id == 0x200
                     && !sent.lock().unwrap_or_else(|p| p.into_inner()).ours(&f.data)
-                    && matches!(decode(&f), Ok(Message::DriveCmd { .. }))
+                    && matches!(msg, Some(Message::DriveCmd { .. }))
                 {
                     st.foreign_drive_cmds.fetch_add(1, Ordering::Relaxed);
                     if let Ok(mut t) = st.foreign_last.lock() {
@@ -265,7 +267,7 @@ impl CanLine {
                 // scan id of that gauge's last scan again, soon after it. Dropped and counted as a
                 // counter error, so it neither ticks the control task twice nor arrives as a
                 // second scan with the first one's mean (which the runtime would judge frozen).
-                if let Ok(Message::Scan { gauge, scan_id, .. }) = decode(&f) {
+                if let Some(Message::Scan { gauge, scan_id, .. }) = msg {
                     let now = Instant::now();
                     let last = &mut last_scan[gauge as usize];
                     if last.is_some_and(|(id, t)| id == scan_id && now.duration_since(t) < SCAN_REPEAT) {
@@ -275,9 +277,9 @@ impl CanLine {
                     *last = Some((scan_id, now));
                 }
                 // A completed gauge-1 scan the control task will find: decoded, and queued.
-                let scan = f.id == 0x311 && decode(&f).is_ok();
+                let scan = f.id == 0x311 && msg.is_some();
                 if f.id == 0x180
-                    && let Ok(Message::DriveStatus { counter: n, actual_speed_m_per_min, .. }) = decode(&f)
+                    && let Some(Message::DriveStatus { counter: n, actual_speed_m_per_min, .. }) = msg
                 {
                     let now = Instant::now();
                     let stale = |t: Option<Instant>| t.is_some_and(|t| now.duration_since(t) > drive_timeout);

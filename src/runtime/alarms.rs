@@ -284,7 +284,7 @@ impl Alarms {
             return Err(ShelveError::Invalid { field: "reason", message });
         }
         // One line in the alarm list and the audit trail, as a note or a grade's description.
-        if reason.chars().any(|c| c.is_control() || c == '\u{2028}' || c == '\u{2029}') {
+        if reason.chars().any(crate::history::breaks_a_line) {
             let message = "one line, no control characters".to_string();
             return Err(ShelveError::Invalid { field: "reason", message });
         }

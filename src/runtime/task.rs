@@ -1562,7 +1562,7 @@ impl Task {
                 // While an experiment runs, its base: an excited setpoint is never saved.
                 sp: match &self.excitation {
                     Some(x) if x.lp() == id => x.status().base_sp,
-                    _ if id == LoopId::Inner => self.thick_sp_now(),
+                    _ if id == LoopId::Inner => self.cascade().working_setpoint(LoopId::Inner),
                     _ => c.setpoint(id),
                 },
                 out: rep.out,
@@ -1989,10 +1989,9 @@ impl Task {
                                 Some("nu") => &["nu", "n2", "n1"],
                                 _ => &[],
                             };
-                            if let Some(f) = related.first().filter(|f| !sent(f))
+                            if related.first().is_some_and(|f| !sent(f))
                                 && let Some(moved) = related.iter().find(|f| sent(f))
                             {
-                                debug_assert_ne!(f, moved);
                                 c.field = Some((*moved).to_string());
                             }
                             c
@@ -2157,7 +2156,8 @@ impl Task {
                 (format!("{id}.model"), old, new, r)
             }
             Request::Grade(g) => {
-                let (thin, thick) = (self.cascade().setpoint(LoopId::Outer), self.thick_sp_now());
+                let (thin, thick) =
+                    (self.cascade().setpoint(LoopId::Outer), self.cascade().working_setpoint(LoopId::Inner));
                 let old = match &self.grade {
                     Some(was) => format!("grade {} (thin {thin}, thick {thick})", was.name),
                     None => format!("no grade (thin {thin}, thick {thick})"),
@@ -2515,7 +2515,7 @@ impl Task {
         let why = format!(
             "thin setpoint {}, thick setpoint {} ({})",
             c.setpoint(LoopId::Outer),
-            self.thick_sp_now(),
+            self.cascade().working_setpoint(LoopId::Inner),
             match (outer_ok, inner_ok) {
                 (true, _) => "the inner loop left it",
                 (false, true) => "the outer loop left it",
@@ -2523,12 +2523,6 @@ impl Task {
             }
         );
         self.end_grade(t, why, None);
-    }
-
-    /// The thick-sheet setpoint followed now: in CAS the outer loop's (the local setpoint is
-    /// left where the cascade closed), otherwise the inner loop's own.
-    fn thick_sp_now(&self) -> f64 {
-        self.cascade().working_setpoint(LoopId::Inner)
     }
 
     /// Restarts a loop's benchmark window when its mode changed since the last look (a shed in
