@@ -62,10 +62,18 @@ pub struct ServerConfig {
     /// control task's last save and the historian's drain for ever. Optional (5 s).
     #[serde(default = "default_drain_s")]
     pub shutdown_drain_s: f64,
+    /// WebSocket clients connected at once; one more is refused (503) until one closes. Each
+    /// holds a broadcast receiver and may be sent a whole snapshot at any time. Optional (64).
+    #[serde(default = "default_ws_max_clients")]
+    pub ws_max_clients: u32,
 }
 
 fn default_drain_s() -> f64 {
     5.0
+}
+
+fn default_ws_max_clients() -> u32 {
+    64
 }
 
 /// `[history]`: the historian.
@@ -220,6 +228,9 @@ impl Config {
         }
         if !(sv.shutdown_drain_s > 0.0 && sv.shutdown_drain_s <= 300.0) {
             return Err(ConfigError::new("server.shutdown_drain_s", "must be within (0, 300]"));
+        }
+        if !(1..=10_000).contains(&sv.ws_max_clients) {
+            return Err(ConfigError::new("server.ws_max_clients", "must be within [1, 10000]"));
         }
         // (`inf`: kept for ever.)
         if !(h.retention_raw_days > 0.0) {

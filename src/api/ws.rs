@@ -2,16 +2,18 @@
 //! `alarm` messages as they happen. Each client has its own broadcast receiver: a client that
 //! falls behind gets a fresh snapshot (`"resync": true`) instead of the messages it missed, and a
 //! client that cannot take a message within 2 s is dropped; neither slows the loop or the others.
+//! At most `server.ws_max_clients` are connected at once: one more is refused with 503.
 
-use super::ApiContext;
 use super::auth::{User, same_origin};
 use super::error::ApiError;
+use super::{ApiContext, Metrics};
 use crate::history::queries;
 use crate::runtime::task::{Broadcast, Snapshot};
 use axum::extract::State;
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
 use axum::http::{HeaderMap, StatusCode};
 use axum::response::Response;
+use std::sync::Arc;
 use std::sync::atomic::Ordering;
 use std::time::Duration;
 use tokio::sync::broadcast::error::RecvError;
@@ -32,10 +34,41 @@ pub async fn upgrade(
     if !same_origin(&headers) {
         return Err(ApiError::new(StatusCode::FORBIDDEN, "csrf", "WebSocket from another origin refused"));
     }
+    let max = ctx.cfg.server.ws_max_clients;
+    let Some(slot) = Slot::take(&ctx.metrics, u64::from(max)) else {
+        return Err(ApiError::new(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "unavailable",
+            format!(
+                "{max} WebSocket clients are connected, the most server.ws_max_clients allows; try again once one has closed"
+            ),
+        ));
+    };
     Ok(ws
         .max_message_size(CLIENT_MESSAGE_MAX)
         .max_frame_size(CLIENT_MESSAGE_MAX)
-        .on_upgrade(move |socket| client(ctx, socket, user)))
+        .on_upgrade(move |socket| client(ctx, socket, user, slot)))
+}
+
+/// A connected client's place among `server.ws_max_clients` (the `ws_clients` gauge): taken
+/// before the upgrade, so clients arriving together cannot pass the limit between them; given
+/// back when dropped, whether the connection ended or the upgrade never completed.
+struct Slot(Arc<Metrics>);
+
+impl Slot {
+    fn take(metrics: &Arc<Metrics>, max: u64) -> Option<Self> {
+        metrics
+            .ws_clients
+            .fetch_update(Ordering::Relaxed, Ordering::Relaxed, |n| (n < max).then_some(n + 1))
+            .ok()
+            .map(|_| Self(metrics.clone()))
+    }
+}
+
+impl Drop for Slot {
+    fn drop(&mut self) {
+        self.0.ws_clients.fetch_sub(1, Ordering::Relaxed);
+    }
 }
 
 fn snapshot_msg(s: &Snapshot, resync: bool) -> String {
@@ -55,8 +88,7 @@ async fn send(socket: &mut WebSocket, text: String) -> bool {
     matches!(tokio::time::timeout(SEND_TIMEOUT, socket.send(Message::Text(text.into()))).await, Ok(Ok(())))
 }
 
-async fn client(ctx: ApiContext, mut socket: WebSocket, user: User) {
-    ctx.metrics.ws_clients.fetch_add(1, Ordering::Relaxed);
+async fn client(ctx: ApiContext, mut socket: WebSocket, user: User, _slot: Slot) {
     let mut rx = ctx.runtime.live.subscribe();
     let first = snapshot_msg(&ctx.runtime.snapshot.borrow().clone(), false);
     let mut ok = send(&mut socket, first).await;
@@ -120,12 +152,27 @@ async fn client(ctx: ApiContext, mut socket: WebSocket, user: User) {
             }
         }
     }
-    ctx.metrics.ws_clients.fetch_sub(1, Ordering::Relaxed);
 }
 
 #[cfg(test)]
 mod tests {
-    use super::session_ended;
+    use super::{Metrics, Slot, session_ended};
+    use std::sync::Arc;
+    use std::sync::atomic::Ordering;
+
+    #[test]
+    fn a_slot_is_refused_at_the_limit_and_given_back_when_dropped() {
+        let m = Arc::new(Metrics::default());
+        let a = Slot::take(&m, 2).expect("first");
+        let b = Slot::take(&m, 2).expect("second");
+        assert!(Slot::take(&m, 2).is_none(), "a third past a limit of two");
+        assert_eq!(m.ws_clients.load(Ordering::Relaxed), 2, "a refusal takes nothing");
+        drop(a);
+        assert_eq!(m.ws_clients.load(Ordering::Relaxed), 1);
+        let _c = Slot::take(&m, 2).expect("the place given back is taken again");
+        drop(b);
+        assert_eq!(m.ws_clients.load(Ordering::Relaxed), 1);
+    }
 
     #[test]
     fn only_a_missing_session_or_its_expiry_ends_a_live_client() {

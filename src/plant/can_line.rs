@@ -48,9 +48,9 @@ struct Cmd {
     /// When the control task last showed itself alive (`advance`, `Line::keepalive`): the sender
     /// stops commanding a drive whose controller has stopped, so the drive's own watchdog trips.
     alive: Instant,
-    /// Incremented by every reset; a reset's delayed "on" applies only if no newer reset or
-    /// explicit Enable came since.
-    generation: u64,
+    /// A reset's "on", due at this instant: the sender applies it on its first tick after it
+    /// (no task of its own to track). A newer reset moves it; an explicit Enable clears it.
+    reenable_at: Option<Instant>,
     /// When the last accepted `DriveStatus` arrived (the forwarder stamps it as it comes,
     /// whenever the control task next runs).
     last_status: Option<Instant>,
@@ -150,7 +150,7 @@ impl CanLine {
             heard: false,
             enable: true,
             alive: Instant::now(),
-            generation: 0,
+            reenable_at: None,
             last_status: None,
             losses: 0,
             gauge_heartbeat: [started; 2],
@@ -172,6 +172,10 @@ impl CanLine {
                 tick.tick().await;
                 let Cmd { speed, enable, alive, .. } = {
                     let mut c = c.lock().unwrap_or_else(|p| p.into_inner());
+                    if c.reenable_at.is_some_and(|t| Instant::now() >= t) {
+                        c.enable = true;
+                        c.reenable_at = None;
+                    }
                     // A drive silent past its timeout gets no more commands (its watchdog acts;
                     // one that comes back, say after a power cycle, is not started by a stale
                     // command): it is heard afresh first, at the speed it then reports. Judged
@@ -481,7 +485,7 @@ impl Line for CanLine {
             LineCommand::Speed { .. } => {}
             LineCommand::Enable { on } => {
                 c.enable = on;
-                c.generation += 1;
+                c.reenable_at = None;
             }
         }
     }
@@ -496,22 +500,11 @@ impl Line for CanLine {
     }
 
     fn reset_drive(&mut self) {
-        // Off for three DriveCmd periods, then on: the drive sees the edge. A newer reset or an
-        // explicit Enable meanwhile wins.
-        let generation = {
-            let mut c = self.cmd.lock().unwrap_or_else(|p| p.into_inner());
-            c.enable = false;
-            c.generation += 1;
-            c.generation
-        };
-        let c = self.cmd.clone();
-        tokio::spawn(async move {
-            tokio::time::sleep(Duration::from_millis(150)).await;
-            let mut c = c.lock().unwrap_or_else(|p| p.into_inner());
-            if c.generation == generation {
-                c.enable = true;
-            }
-        });
+        // Off for three DriveCmd periods, then on (the sender applies it): the drive sees the
+        // edge. A newer reset restarts the off time; an explicit Enable meanwhile wins.
+        let mut c = self.cmd.lock().unwrap_or_else(|p| p.into_inner());
+        c.enable = false;
+        c.reenable_at = Some(Instant::now() + Duration::from_millis(150));
     }
 
     fn scan_signal(&self) -> Option<tokio::sync::watch::Receiver<u64>> {

@@ -869,6 +869,60 @@ async fn websocket_gets_a_snapshot_then_samples() {
     t.stop().await;
 }
 
+/// `server.ws_max_clients` clients at once: one more is refused with the API's 503 body and
+/// takes nothing; once one closes, its place is free again.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn websocket_clients_past_the_limit_are_refused_until_one_closes() {
+    use futures_util::StreamExt;
+    use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+    let dir = temp_dir("ws-limit");
+    let mut cfg = test_config(&dir, 100.0);
+    cfg.server.ws_max_clients = 2;
+    let t = spawn_app_with(cfg, dir).await;
+    let url = t.base.replace("http://", "ws://") + "/api/v1/ws";
+    let request = || {
+        let mut req = url.clone().into_client_request().unwrap();
+        req.headers_mut().insert("authorization", format!("Bearer {}", t.token).parse().unwrap());
+        req
+    };
+    let (mut a, _) = tokio_tungstenite::connect_async(request()).await.unwrap();
+    let (_b, _) = tokio_tungstenite::connect_async(request()).await.unwrap();
+    let refused = |e: tokio_tungstenite::tungstenite::Error| match e {
+        tokio_tungstenite::tungstenite::Error::Http(r) => {
+            let body: Value = serde_json::from_slice(r.body().as_deref().unwrap_or_default()).unwrap();
+            (r.status().as_u16(), body)
+        }
+        other => panic!("not an HTTP refusal: {other}"),
+    };
+    for _ in 0..3 {
+        let (status, body) = refused(tokio_tungstenite::connect_async(request()).await.unwrap_err());
+        assert_eq!(status, 503, "{body}");
+        assert_eq!(body["error"]["code"], "unavailable", "{body}");
+        assert!(body["error"]["message"].as_str().unwrap().contains("server.ws_max_clients"), "{body}");
+    }
+    let m = reqwest::get(t.url("/metrics")).await.unwrap().text().await.unwrap();
+    assert!(m.lines().any(|l| l == "filmline_ws_clients 2"), "refusals counted as clients:\n{m}");
+    // The first closes: its place is given back, and a new client gets its snapshot.
+    a.close(None).await.unwrap();
+    let mut c = None;
+    for _ in 0..100 {
+        match tokio_tungstenite::connect_async(request()).await {
+            Ok((ws, _)) => {
+                c = Some(ws);
+                break;
+            }
+            Err(e) => {
+                assert_eq!(refused(e).0, 503);
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+        }
+    }
+    let mut c = c.expect("the closed client's place was never given back");
+    let first: Value = serde_json::from_str(c.next().await.unwrap().unwrap().to_text().unwrap()).unwrap();
+    assert_eq!(first["type"], "snapshot");
+    t.stop().await;
+}
+
 /// A WebSocket client that reads too slowly is resynchronised with a fresh snapshot, one that
 /// stops reading is dropped after the send timeout; meanwhile the loop runs on time and a
 /// normal client keeps getting every sample.

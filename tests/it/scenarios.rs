@@ -391,6 +391,14 @@ fn a_broken_configuration_file_names_the_key() {
     assert_eq!(Config::from_toml(&text).unwrap_err().key, "history.retention_1m_days");
     let text = DEFAULT_TOML.replace("shutdown_drain_s = 5.0", "shutdown_drain_s = 0.0");
     assert_eq!(Config::from_toml(&text).unwrap_err().key, "server.shutdown_drain_s");
+    // No WebSocket client at all is no dashboard; a file without the key takes 64.
+    let text = DEFAULT_TOML.replace("ws_max_clients = 64", "ws_max_clients = 0");
+    assert_ne!(text, DEFAULT_TOML);
+    assert_eq!(Config::from_toml(&text).unwrap_err().key, "server.ws_max_clients");
+    let older: String =
+        DEFAULT_TOML.lines().filter(|l| !l.starts_with("ws_max_clients")).collect::<Vec<_>>().join("\n");
+    assert_ne!(older, DEFAULT_TOML.trim_end());
+    assert_eq!(Config::from_toml(&older).unwrap().server.ws_max_clients, 64);
 }
 
 #[test]
