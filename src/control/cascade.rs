@@ -822,6 +822,18 @@ impl Cascade {
         }
     }
 
+    /// The loop's output now: the inner loop's last speed command (m/min); the outer loop's
+    /// value for the inner setpoint (µm), which tracks that setpoint while the inner loop is not
+    /// in CAS and is the value held or ramped over CAS. Unlike the last sample's
+    /// [`LoopReport::out`] it includes a command since that sample (a changed inner setpoint,
+    /// the cascade closed, outer MAN over CAS).
+    pub fn output(&self, id: LoopId) -> f64 {
+        match id {
+            LoopId::Outer if self.modes.inner != Mode::Cas => self.inner.sp,
+            _ => self.lp(id).out,
+        }
+    }
+
     fn lp(&self, id: LoopId) -> &Loop {
         match id {
             LoopId::Outer => &self.outer,

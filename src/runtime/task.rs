@@ -1670,7 +1670,7 @@ impl Task {
                 sp: c.setpoint(id),
                 ramp: c.ramp(id),
                 working_sp: c.working_setpoint(id),
-                out: rep.out,
+                out: c.output(id),
                 manual_target: c.manual_output_target(id),
                 saturated: rep.saturated,
                 sp_min: cfg.sp_min,

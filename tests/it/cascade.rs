@@ -959,3 +959,28 @@ fn under_pi_the_outer_history_takes_the_thick_sheet_delivered() {
     assert!((mean - followed).abs() > 1.0, "the test needs a tracking error: {mean} vs {followed}");
     assert_abs_diff_eq!(c.report().outer.u_applied, mean, epsilon = 1e-9);
 }
+
+/// What the faceplates show between samples: a command since the last sample is in the working
+/// setpoint and the output at once, not a tick later.
+#[test]
+fn setpoint_and_output_now_include_a_command_since_the_last_sample() {
+    let mut line = LinearLine::new();
+    let mut c = Cascade::new(test_config(), line.speed()).unwrap();
+    run(&mut line, &mut c, 16);
+    c.set_mode(LoopId::Inner, Mode::Auto).unwrap();
+    run(&mut line, &mut c, 4);
+    let before = c.report().outer.out;
+    // The outer output tracks the inner setpoint while the cascade is open.
+    c.set_setpoint(LoopId::Inner, before + 20.0).unwrap();
+    assert_abs_diff_eq!(c.report().outer.out, before, epsilon = 1e-9);
+    assert_abs_diff_eq!(c.output(LoopId::Outer), before + 20.0, epsilon = 1e-9);
+    assert_abs_diff_eq!(c.working_setpoint(LoopId::Inner), before + 20.0, epsilon = 1e-9);
+    // Closed before the next sample: the inner loop follows, and the outer output is, that value.
+    c.set_mode(LoopId::Inner, Mode::Cas).unwrap();
+    assert_abs_diff_eq!(c.output(LoopId::Outer), before + 20.0, epsilon = 1e-9);
+    assert_abs_diff_eq!(c.working_setpoint(LoopId::Inner), before + 20.0, epsilon = 1e-9);
+    run(&mut line, &mut c, 1);
+    assert_abs_diff_eq!(c.report().outer.out, before + 20.0, epsilon = 1e-9);
+    assert_abs_diff_eq!(c.output(LoopId::Outer), c.report().outer.out, epsilon = 1e-9);
+    assert_abs_diff_eq!(c.output(LoopId::Inner), c.report().inner.out, epsilon = 1e-9);
+}
