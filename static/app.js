@@ -234,9 +234,10 @@ async function renderSession() {
 /// the page shows is followed (header, role panels) and said in the header for five minutes.
 /// Returns whether the page started afresh for it.
 function follow(fresh) {
-  S.me = fresh;
   const shown = S.shown;
-  if (!shown || (fresh.username === shown.username && fresh.role === shown.role)) return false;
+  if (!shown) return false; // signed out meanwhile: an answer asked for before is no session
+  S.me = fresh;
+  if (fresh.username === shown.username && fresh.role === shown.role) return false;
   S.whoNote = {
     text: `now signed in as ${fresh.username} (${fresh.role}): a login in another tab replaced this session`,
     until: Date.now() + 5 * 60000,
@@ -261,10 +262,20 @@ async function checkWho() {
   if (S.me === me && S.shown && (fresh.username !== S.shown.username || fresh.role !== S.shown.role)) follow(fresh);
 }
 
-$("#logout-btn").addEventListener("click", async () => {
-  try { await api("POST", "/api/v1/auth/logout"); } catch (_) { /* the session may be gone already */ }
+$("#logout-btn").addEventListener("click", () => whileBusy($("#logout-btn"), async () => {
+  try {
+    await api("POST", "/api/v1/auth/logout");
+  } catch (e) {
+    // Only the server's answer clears the (HttpOnly) cookie: unless the session is gone already
+    // (401), it may still be valid, and the login screen would hide a session a reload resumes.
+    if (e.status !== 401) {
+      S.whoNote = { text: `log out failed (${errorText(e)}): still signed in`, until: Date.now() + 60000 };
+      renderSession();
+      return;
+    }
+  }
   signedOut();
-});
+}));
 
 function startApp() {
   S.shown = { username: S.me.username, role: S.me.role };
@@ -415,9 +426,13 @@ function connect() {
     clearTimeout(S.reconnectTimer);
     S.reconnectTimer = setTimeout(async () => {
       // After a server restart the session may be gone: back to the login.
+      const me = S.me;
       try {
-        if (follow(await fetchMe())) return; // started afresh (and connected) for another user
+        const fresh = await fetchMe();
+        if (S.me !== me) return; // signed out (or in) while asking
+        if (follow(fresh)) return; // started afresh (and connected) for another user
       } catch (e) {
+        if (S.me !== me) return;
         if (e.status === 401) { signedOut(); return; }
       }
       connect();
@@ -585,6 +600,14 @@ function renderFaceplate(id, s) {
   const manual = l.mode === "MAN" && !(id === "outer" && s.loops.inner.mode !== "CAS");
   el.querySelector('[data-k="out-row"]').hidden = !manual || !roleAtLeast("operator");
   el.querySelector('[data-k="sp-row"]').hidden = !roleAtLeast("operator") || (id === "inner" && s.loops.inner.mode === "CAS");
+  // A ramp is taken in AUTO only, and not while the loop's experiment moves its setpoint (the
+  // server refuses both): offered only then, and a rate typed meanwhile is not sent.
+  const rampOffered = l.mode === "AUTO" && !(s.excitation && s.excitation.loop === id);
+  const rampLabel = el.querySelector('[data-k="ramp-label"]');
+  if (rampLabel.hidden !== !rampOffered) {
+    rampLabel.hidden = !rampOffered;
+    if (!rampOffered) el.querySelector('[data-k="ramp-in"]').value = "";
+  }
 }
 
 /** The loop's minimum-variance benchmark, or how far its window has got. */
@@ -619,7 +642,7 @@ function buildFaceplate(el, id) {
     <p class="muted small" data-k="why" hidden></p>
     <div class="row" data-k="sp-row">
       <label>new setpoint <input type="number" step="${t.spStep}" data-k="sp-in"> ${t.pv}</label>
-      <label title="blank: at once; along a ramp GPC aims at the setpoint one dead time ahead">ramp <input type="number" class="short" min="0" step="any" data-k="ramp-in" placeholder="at once"> ${t.pv}/min</label>
+      <label data-k="ramp-label" title="blank: at once; along a ramp GPC aims at the setpoint one dead time ahead">ramp <input type="number" class="short" min="0" step="any" data-k="ramp-in" placeholder="at once"> ${t.pv}/min</label>
       <button type="button" data-k="sp-set">Set SP</button>
     </div>
     <div class="row" data-k="out-row">
@@ -775,7 +798,8 @@ function valueEnds(id, what, v, s, ramp) {
 /// True if the server took it (the caller refreshes the status).
 async function sendValue(id, what, input, rampInput) {
   const v = numberFrom(input, what);
-  const ramp = rampInput && filledIn(rampInput) ? numberFrom(rampInput, "the ramp rate") : null;
+  const ramp = rampInput && !rampInput.closest("label").hidden && filledIn(rampInput)
+    ? numberFrom(rampInput, "the ramp rate") : null;
   if (ramp !== null && !(ramp > 0)) throw inputError(rampInput, "the ramp rate must be > 0 (blank: at once)");
   const l = S.snap.loops[id];
   const old = what === "setpoint" ? l.sp : l.out;
@@ -1372,12 +1396,12 @@ async function wizardSetpoint(id, sel) {
 wizardAction("#wiz-inner-sp-set", "#wiz-1-msg", () => wizardSetpoint("inner", "#wiz-inner-sp"), { value: $("#wiz-inner-sp") });
 wizardAction("#wiz-inner-auto", "#wiz-1-msg", () => wizardMode("inner", "AUTO"));
 wizardAction("#wiz-inner-id-on", "#wiz-1-msg", () => api("PUT", "/api/v1/loops/inner/identification", { enabled: true }));
-wizardAction("#wiz-inner-id-off", "#wiz-1-msg", () => api("PUT", "/api/v1/loops/inner/identification", { enabled: false }));
+wizardAction("#wiz-inner-id-off", "#wiz-1-msg", () => identificationOff("inner"));
 wizardAction("#wiz-inner-id-reset", "#wiz-1-msg", () => resetIdentification("inner"));
 wizardAction("#wiz-cas", "#wiz-2-msg", () => wizardMode("inner", "CAS"));
 wizardAction("#wiz-outer-auto", "#wiz-2-msg", () => wizardMode("outer", "AUTO"));
 wizardAction("#wiz-outer-id-on", "#wiz-2-msg", () => api("PUT", "/api/v1/loops/outer/identification", { enabled: true }));
-wizardAction("#wiz-outer-id-off", "#wiz-2-msg", () => api("PUT", "/api/v1/loops/outer/identification", { enabled: false }));
+wizardAction("#wiz-outer-id-off", "#wiz-2-msg", () => identificationOff("outer"));
 wizardAction("#wiz-outer-id-reset", "#wiz-2-msg", () => resetIdentification("outer"));
 wizardAction("#wiz-outer-sp-set", "#wiz-2-msg", () => wizardSetpoint("outer", "#wiz-outer-sp"), { value: $("#wiz-outer-sp") });
 
@@ -1404,8 +1428,9 @@ async function startExcitation(id) {
   const l = S.snap.loops[id];
   const amplitude_pct = numberFrom($(`#wiz-${id}-exc-a`), "the amplitude");
   const minutes = numberFrom($(`#wiz-${id}-exc-minutes`), "the duration");
-  const text = `${id} setpoint: PRBS ±${amplitude_pct} % around ${l.sp} µm for ${minutes} min ` +
-    `(the setpoint returns to ${l.sp} µm at the end)`;
+  const sp = fmt(l.sp, id === "inner" ? 1 : 2);
+  const text = `${id} setpoint: PRBS ±${amplitude_pct} % around ${sp} µm for ${minutes} min ` +
+    `(the setpoint returns to ${sp} µm at the end)`;
   if (!(await confirmChange(text))) return;
   await api("POST", `/api/v1/loops/${id}/excitation`, { amplitude_pct, duration_s: minutes * 60 });
 }
@@ -1416,12 +1441,25 @@ wizardAction("#wiz-inner-exc-start", "#wiz-1-msg", () => startExcitation("inner"
 /// Stops the experiment, confirming where the setpoint goes back to (a step of up to 5 %).
 async function stopExcitation(id) {
   const x = S.snap.excitation;
-  const now = S.snap.loops[id].sp;
+  const d = id === "inner" ? 1 : 2;
   const text = x && x.loop === id
-    ? `stop the ${id} excitation: setpoint ${now} → ${x.base_sp} µm (its base)`
+    ? `stop the ${id} excitation: setpoint ${fmt(S.snap.loops[id].sp, d)} → ${fmt(x.base_sp, d)} µm (its base)`
     : `stop the ${id} excitation`;
   if (!(await confirmChange(text))) return;
   await api("DELETE", `/api/v1/loops/${id}/excitation`);
+}
+
+/// Freezes the loop's identification. Asked first only while the loop's experiment runs: the
+/// server ends it then, and its setpoint steps back to the base (as "Stop" would).
+async function identificationOff(id) {
+  const x = S.snap && S.snap.excitation;
+  if (x && x.loop === id) {
+    const d = id === "inner" ? 1 : 2;
+    const text = `${id} loop identification off: the running excitation ends, ` +
+      `setpoint ${fmt(S.snap.loops[id].sp, d)} → ${fmt(x.base_sp, d)} µm (its base)`;
+    if (!(await confirmChange(text))) return;
+  }
+  await api("PUT", `/api/v1/loops/${id}/identification`, { enabled: false });
 }
 
 /// Resets the identifier's covariance: the estimate adapts fast again, from where it is.
@@ -1528,8 +1566,12 @@ function renderModelNow(s) {
   if (!S.modelLoaded) loadModelForm();
 }
 
-/// A comma- or space-separated list of numbers; refuses anything else, naming the polynomial.
+/// A list of numbers separated by spaces, ", " or ";"; refuses anything else (a decimal comma
+/// too), naming the polynomial.
 function coefficients(input, what) {
+  // "0,2" is a decimal comma as often as two coefficients: refused, never guessed.
+  const comma = input.value.match(/[0-9.]*[0-9],[0-9]+/);
+  if (comma) throw inputError(input, `${what}: "${comma[0]}": write decimals with a point, and separate coefficients with a space or ", "`);
   const parts = input.value.split(/[\s,;]+/).filter((p) => p !== "");
   if (!parts.length) throw inputError(input, `enter the coefficients of ${what}`);
   return parts.map((p) => {

@@ -230,6 +230,11 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
         b.eval("document.querySelector('.faceplate[data-loop=outer] button[data-mode=AUTO]').title").await,
         json!(format!("AUTO not available: {why}"))
     );
+    // A ramp is taken in AUTO only: in MAN the faceplate offers the setpoint at once, no rate.
+    let ramp_offered = |lp: &str| {
+        format!("!document.querySelector('.faceplate[data-loop={lp}] [data-k=ramp-in]').closest('label').hidden")
+    };
+    assert_eq!(b.eval(&ramp_offered("outer")).await, json!(false), "a ramp offered in MAN");
 
     // Step 1 in the wizard: identification on and reset, inner AUTO, setpoint moves.
     b.click(".tab[data-tab=wizard]").await;
@@ -238,6 +243,7 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.wait("!document.querySelector('#wiz-inner-auto').disabled", 10).await;
     b.click_confirm("#wiz-inner-auto").await;
     b.wait("window.filmline.snap.loops.inner.mode === 'AUTO'", 20).await;
+    b.wait(&ramp_offered("inner"), 10).await;
     // The wizard offers only the modes permitted now, as the faceplates do: not outer AUTO
     // with the cascade open, nor inner AUTO again.
     b.wait(
@@ -253,12 +259,30 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.fill("#wiz-inner-exc-minutes", "20").await;
     b.click_confirm("#wiz-inner-exc-start").await;
     b.wait("(window.filmline.snap.excitation || {}).loop === 'inner'", 20).await;
+    // Nor while the experiment moves the setpoint.
+    b.wait(&format!("!({})", ramp_offered("inner")), 10).await;
     b.wait(
         "document.querySelector('#wiz-inner-exc').textContent.startsWith('excitation running: ±1 % around 1040.4')",
         10,
     )
     .await;
     b.wait("window.filmline.snap.commissioning.inner_identified", 90).await;
+    // Freezing identification would end the experiment (and step the setpoint back): asked
+    // first, and nothing is sent when cancelled.
+    b.click("#wiz-inner-id-off").await;
+    b.wait("document.querySelector('#confirm').open", 10).await;
+    let asked = b.text("#confirm-text").await;
+    assert!(asked.starts_with("inner loop identification off: the running excitation ends, setpoint "), "{asked}");
+    assert!(asked.ends_with(" → 1040.4 µm (its base)"), "{asked}");
+    b.click("#confirm button[value=cancel]").await;
+    b.wait("!document.querySelector('#confirm').open", 10).await;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    assert_eq!(
+        b.eval("[(window.filmline.snap.excitation || {}).loop, window.filmline.snap.loops.inner.model.identification]")
+            .await,
+        json!(["inner", true]),
+        "a cancelled identification-off was sent"
+    );
     b.click_confirm("#wiz-inner-exc-stop").await;
     b.wait("window.filmline.snap.excitation === null && window.filmline.snap.loops.inner.sp === 1040.4", 20).await;
     b.wait("document.querySelector('#wiz-inner-exc').textContent === 'no excitation running'", 10).await;
@@ -458,6 +482,15 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.fill("#mdl-b", "-0.3, x, 0").await;
     b.click("#mdl-load").await;
     b.wait("document.querySelector('#mdl-msg').textContent === 'B: \"x\" is not a number'", 10).await;
+    // A decimal comma is refused, not read as two coefficients ("0,2" → 0 and 2).
+    b.fill("#mdl-b", "-0.3 -0,2 -0.1").await;
+    b.click("#mdl-load").await;
+    b.wait(
+        "document.querySelector('#mdl-msg').textContent === \
+         'B: \"0,2\": write decimals with a point, and separate coefficients with a space or \", \"'",
+        10,
+    )
+    .await;
     b.fill("#mdl-a", "1, -0.5, 0.06").await;
     b.fill("#mdl-b", "0.3, 0.2, 0.1").await;
     b.click_confirm("#mdl-load").await;
@@ -542,6 +575,28 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.screenshot("users").await;
     b.click_confirm("#users-table button[data-del=pat]").await;
     b.wait("!document.querySelector('#users-table tbody').textContent.includes('pat')", 10).await;
+    // A logout the server does not answer (busy) leaves the session valid (only the server
+    // clears its cookie): the page says so and stays, rather than show a login a reload skips.
+    b.eval(
+        "(() => { const orig = window.fetch; window.fetchBeforeLogout = orig;
+            window.fetch = (u, o) => String(u).includes('/api/v1/auth/logout')
+                ? Promise.resolve(new Response(JSON.stringify({error: {code: 'unavailable', message: 'the database is busy; try again', field: null}}),
+                    {status: 503, headers: {'content-type': 'application/json'}}))
+                : orig(u, o); })()",
+    )
+    .await;
+    b.click("#logout-btn").await;
+    b.wait(
+        "document.querySelector('#session-warn').textContent === 'log out failed (the database is busy; try again): still signed in'",
+        10,
+    )
+    .await;
+    assert_eq!(
+        b.eval("[document.querySelector('#app-view').hidden, window.filmline.me !== null]").await,
+        json!([false, true])
+    );
+    b.eval("window.fetch = window.fetchBeforeLogout").await;
+    b.wait("!document.querySelector('#logout-btn').disabled", 10).await;
     // Logged out on the Users tab, in the same page: the next user, an operator, sees none of it.
     b.click("#logout-btn").await;
     b.wait("!document.querySelector('#login-view').hidden", 10).await;
