@@ -1415,13 +1415,31 @@ function renderExcitation(id, s) {
   if (a.value === "" && document.activeElement !== a) a.value = EXC_DEFAULT[id].a;
   if (m.value === "" && document.activeElement !== m) m.value = EXC_DEFAULT[id].minutes;
   const el = $(`#wiz-${id}-exc`);
+  const why = excitationRefused(id, s);
   if (x && x.loop === id) {
     const left = Math.max(0, (x.ends_ms - s.t_ms) / 60000);
     el.textContent = `excitation running: ±${x.amplitude_pct} % around ${fmt(x.base_sp, id === "inner" ? 1 : 2)} µm, ` +
       `level ${x.level > 0 ? "+" : "−"}, ${x.switches} switches, ${fmt(left, 1)} min left`;
   } else {
-    el.textContent = x ? `excitation running on the ${x.loop} loop` : "no excitation running";
+    el.textContent = x ? `excitation running on the ${x.loop} loop` : `no excitation running${why ? ` (to start one: ${why})` : ""}`;
   }
+  // Offered only where the server would take it, saying why not (as the mode buttons do).
+  const start = $(`#wiz-${id}-exc-start`), stop = $(`#wiz-${id}-exc-stop`);
+  start.disabled = !S.connected || S.busy.has(start) || why !== null;
+  start.title = why || "";
+  stop.disabled = !S.connected || S.busy.has(stop) || !(x && x.loop === id);
+}
+
+/// Why the server would refuse an experiment on loop `id` now (its `start_excitation` checks, in
+/// its order), or null.
+function excitationRefused(id, s) {
+  const l = s.loops[id];
+  if (s.excitation) return null; // said by the running one's text
+  if (l.mode !== "AUTO") return `the ${id} loop must be in AUTO`;
+  if (l.ramp) return `wait for the setpoint ramp to ${fmt(l.ramp.target, 3)} µm`;
+  if (s.algorithm === "pi") return "switch to GPC (the PI backup keeps identification frozen)";
+  if (!l.model.identification) return "turn identification on";
+  return null;
 }
 
 async function startExcitation(id) {

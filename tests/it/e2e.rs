@@ -235,6 +235,15 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
         format!("!document.querySelector('.faceplate[data-loop={lp}] [data-k=ramp-in]').closest('label').hidden")
     };
     assert_eq!(b.eval(&ramp_offered("outer")).await, json!(false), "a ramp offered in MAN");
+    // Nor is an experiment on a loop in MAN, and it says why; there is none to stop.
+    assert_eq!(
+        b.eval(
+            "[document.querySelector('#wiz-inner-exc-start').disabled, document.querySelector('#wiz-inner-exc-stop').disabled,
+              document.querySelector('#wiz-inner-exc').textContent]"
+        )
+        .await,
+        json!([true, true, "no excitation running (to start one: the inner loop must be in AUTO)"])
+    );
 
     // Step 1 in the wizard: identification on and reset, inner AUTO, setpoint moves.
     b.click(".tab[data-tab=wizard]").await;
