@@ -28,7 +28,7 @@
 //! [config]                                  # overrides of config/default.toml, same keys
 //! sim.drive_lag_s = 3.0
 //!
-//! [[events]]                                # timed events, any order
+//! [[events]]                                # timed events, any order (at one time: file order)
 //! at = "2h"
 //! kind = "throughput_step"                  # see [`Action`] for every kind and its keys
 //! pct = -3.0
@@ -222,7 +222,8 @@ impl Commissioning {
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Noise {
-    /// Throughput random walk (σ of its change over an hour, %).
+    /// Throughput random walk's diffusion (%/√h: with τ = 0 the σ of its change over an hour;
+    /// with τ > 0 a stationary spread of σ·√(τ / 7200 s)).
     #[serde(default)]
     pub throughput_walk_pct_per_sqrt_h: f64,
     /// Mean reversion of the walk (s); 0 = pure random walk.
@@ -277,7 +278,8 @@ pub enum Action {
     },
     /// Sets the throughput random walk.
     ThroughputWalk {
-        /// σ of the change over an hour (%); 0 switches it off.
+        /// Diffusion (%/√h, as `[noise] throughput_walk_pct_per_sqrt_h`); 0 switches it off,
+        /// the throughput staying where the walk left it.
         pct_per_sqrt_h: f64,
         /// Mean reversion (s; 0: a pure random walk); left out, the one in force stays
         /// (`[noise] throughput_walk_tau_s`, or an earlier event's).
@@ -286,7 +288,8 @@ pub enum Action {
     },
     /// Sets extruder surging.
     Surging {
-        /// Amplitude (%); 0 switches it off.
+        /// Amplitude (%); 0 switches it off. A change (off too) takes over at the surge's next
+        /// zero crossing, so it is no step.
         amplitude_pct: f64,
         /// Period (s).
         period_s: f64,
@@ -447,6 +450,16 @@ impl Scenario {
                 "config.sim.seed",
                 "the scenario's top-level `seed` seeds the simulator: set that instead",
             ));
+        }
+        // The runner's `--controller` picks the algorithm of every run (compare runs all three):
+        // one set here would be overridden without a word.
+        for section in ["cascade", "single"] {
+            if raw.config.get(section).and_then(toml::Value::as_table).is_some_and(|t| t.contains_key("algorithm")) {
+                return Err(err(
+                    if section == "cascade" { "config.cascade.algorithm" } else { "config.single.algorithm" },
+                    "the runner's --controller (cgpc, pi, gpc) chooses the algorithm of each run",
+                ));
+            }
         }
         let own_line = raw.config.get("server").and_then(|s| s.get("line")).and_then(toml::Value::as_str);
         if own_line.is_some_and(|l| l != "sim") {

@@ -150,13 +150,15 @@ pub struct Disturbances {
     pub throughput_pct: f64,
     /// Rate at which the offset moves to its target (% per minute); 0 = a step.
     pub throughput_ramp_pct_per_min: f64,
-    /// Throughput random walk: standard deviation of its change over one hour (%).
+    /// Throughput random walk's diffusion (%/√h): with `throughput_walk_tau_s` 0 the standard
+    /// deviation of its change over one hour; with τ > 0 it reverts, and its stationary spread
+    /// is σ·√(τ / 7200 s) (2 %/√h at τ = 1200 s: 0.82 %, an hour's change 1.13 %).
     pub throughput_walk_pct_per_sqrt_h: f64,
     /// Mean-reversion time of the walk (s), an Ornstein–Uhlenbeck process; 0 = pure random walk.
     pub throughput_walk_tau_s: f64,
     /// Periodic extruder surging: amplitude (% of throughput).
     pub surge_amplitude_pct: f64,
-    /// Surging period (s).
+    /// Surging period (s): at least 1 s; 0 only while surging is off (a period not given).
     pub surge_period_s: f64,
     /// MD stretch-ratio offset (%).
     pub md_stretch_pct: f64,
@@ -197,8 +199,12 @@ impl Disturbances {
                 return Err(DisturbanceError { field: f, message: format!("must be within [{lo}, {hi}]") });
             }
         }
-        if self.surge_amplitude_pct > 0.0 && !(self.surge_period_s >= 1.0 && self.surge_period_s.is_finite()) {
+        let period_ok = self.surge_period_s >= 1.0 && self.surge_period_s.is_finite();
+        if self.surge_amplitude_pct > 0.0 && !period_ok {
             return err("surge_period_s", "must be finite and ≥ 1 s when surging is on");
+        }
+        if !period_ok && self.surge_period_s != 0.0 {
+            return err("surge_period_s", "must be finite and ≥ 1 s (or 0 while surging is off)");
         }
         for (prefix, g) in [("thick_gauge", self.thick_gauge), ("thin_gauge", self.thin_gauge)] {
             if let GaugeFault::Spikes { probability, size_pct } = g {

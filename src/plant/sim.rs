@@ -177,8 +177,8 @@ impl SimConfig {
             return err(
                 "speed_min_m_per_min",
                 "too low for these distances and this scan rate: the transport history to gauge 2 (stretch_m, then \
-                 gauge2_m, at this speed, one step per lane reading: scan_period_s / lanes) would exceed 4 million \
-                 steps; raise it, or shorten gauge2_m / stretch_m",
+                 gauge2_m, at this speed, one step per lane reading: scan_period_s / (2 · lanes), the head going across and back) would exceed 4 \
+                 million steps; raise it, or shorten gauge2_m / stretch_m",
             );
         }
         Ok(())
@@ -311,6 +311,9 @@ pub struct SimLine {
     /// Surging's phase (rad): from 0 when surging comes on, so it starts without a step, and
     /// carried through a change of period.
     surge_phase: f64,
+    /// Surging's amplitude (%) and period (s) in force: a new amplitude (off too) takes over at
+    /// the surge's next zero crossing, so neither a change nor switching it off is a step.
+    surge: (f64, f64),
     hist: Vec<Record>,
     head: usize,
     count: usize,
@@ -346,6 +349,7 @@ impl SimLine {
             throughput_now_pct: 0.0,
             walk_pct: 0.0,
             surge_phase: 0.0,
+            surge: (0.0, 0.0),
             head: cap - 1,
             count: cap,
             hist,
@@ -391,8 +395,20 @@ impl SimLine {
 
     /// Replaces the disturbance setting (validated; on error nothing changes). Processes keep
     /// their state: a ramp continues from where the throughput is now.
-    pub fn set_disturbances(&mut self, d: Disturbances) -> Result<(), DisturbanceError> {
+    pub fn set_disturbances(&mut self, mut d: Disturbances) -> Result<(), DisturbanceError> {
         d.validate()?;
+        if d.throughput_walk_pct_per_sqrt_h == 0.0 && self.walk_pct != 0.0 {
+            // The walk switched off: the throughput stays where the walk left it, as a real one
+            // would (within the offset range a step may set), and a ramp in progress goes on
+            // from there. A throughput target set by the same change is its own: a step is
+            // absolute (scenario events at one instant apply in file order, each its own change).
+            let w = self.walk_pct;
+            self.throughput_now_pct = (self.throughput_now_pct + w).clamp(-MAX_OFFSET_PCT, MAX_OFFSET_PCT);
+            if d.throughput_pct == self.dist.throughput_pct {
+                d.throughput_pct = (d.throughput_pct + w).clamp(-MAX_OFFSET_PCT, MAX_OFFSET_PCT);
+            }
+            self.walk_pct = 0.0;
+        }
         self.dist = d;
         Ok(())
     }
@@ -428,11 +444,7 @@ impl SimLine {
     }
 
     fn throughput_factor(&self) -> f64 {
-        let surge = if self.dist.surge_amplitude_pct > 0.0 {
-            self.dist.surge_amplitude_pct * self.surge_phase.sin()
-        } else {
-            0.0
-        };
+        let surge = self.surge.0 * self.surge_phase.sin();
         // Never below 5 % of nominal, however far a pure random walk wanders.
         (1.0 + (self.throughput_now_pct + self.walk_pct + surge) / 100.0).max(0.05)
     }
@@ -552,13 +564,32 @@ impl SimLine {
             (d.speed + lag * (d.ramp - d.speed)).clamp(self.cfg.speed_min_m_per_min, self.cfg.speed_max_m_per_min);
     }
 
-    /// Throughput ramp, random walk and surging's phase.
+    /// Surging's phase and amplitude, then the throughput ramp and random walk.
     fn step_processes(&mut self, dt: f64) {
-        self.surge_phase = if self.dist.surge_amplitude_pct > 0.0 {
-            (self.surge_phase + std::f64::consts::TAU * dt / self.dist.surge_period_s) % std::f64::consts::TAU
-        } else {
-            0.0
-        };
+        use std::f64::consts::{PI, TAU};
+        let wanted = self.dist.surge_amplitude_pct;
+        if self.surge.0 == 0.0 {
+            // Off: comes on at phase 0, at once.
+            self.surge = (wanted, self.dist.surge_period_s);
+            self.surge_phase = 0.0;
+        } else if wanted > 0.0 {
+            // A new period carries the phase on (no step); the amplitude waits for a crossing.
+            self.surge.1 = self.dist.surge_period_s;
+        }
+        if self.surge.0 > 0.0 {
+            let before = self.surge_phase;
+            let after = before + TAU * dt / self.surge.1;
+            // Through a zero of sin (π or 2π): a new amplitude takes over here; off ends here.
+            if wanted != self.surge.0 && (after / PI).floor() != (before / PI).floor() {
+                self.surge.0 = wanted;
+            }
+            self.surge_phase = if self.surge.0 > 0.0 { after % TAU } else { 0.0 };
+        }
+        self.step_throughput(dt);
+    }
+
+    /// Throughput ramp and random walk.
+    fn step_throughput(&mut self, dt: f64) {
         let target = self.dist.throughput_pct;
         if self.dist.throughput_ramp_pct_per_min > 0.0 {
             let max = self.dist.throughput_ramp_pct_per_min / 60.0 * dt;
@@ -580,13 +611,6 @@ impl SimLine {
                 self.walk_pct + sigma * (dt / 3600.0).sqrt() * n
             };
             self.walk_pct = w.clamp(-MAX_OFFSET_PCT, MAX_OFFSET_PCT);
-        } else if self.walk_pct != 0.0 {
-            // Walk switched off: the throughput stays where the walk left it, as a real one would
-            // (within the offset range a step may set).
-            self.throughput_now_pct = (self.throughput_now_pct + self.walk_pct).clamp(-MAX_OFFSET_PCT, MAX_OFFSET_PCT);
-            self.dist.throughput_pct =
-                (self.dist.throughput_pct + self.walk_pct).clamp(-MAX_OFFSET_PCT, MAX_OFFSET_PCT);
-            self.walk_pct = 0.0;
         }
     }
 

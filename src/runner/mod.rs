@@ -172,7 +172,8 @@ pub struct RunReport {
     pub thick_recovery: Vec<Recovery>,
     /// Total drum-speed travel Σ|Δv| in the KPI window (m/min).
     pub actuator_travel_m_per_min: f64,
-    /// Total travel of the thick-sheet setpoint in the KPI window (µm).
+    /// Total travel of the thick-sheet setpoint in the KPI window (µm); for the single loop,
+    /// which has none, its thin-film setpoint's moves at the stretch in force.
     pub thick_sp_travel_um: f64,
     /// Samples in which a loop held its output on a stale or rejected scan (the whole run,
     /// commissioning included).
@@ -482,8 +483,14 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
                 Cascade::new(cc, speed0).map_err(|e| RunError::Setup(format!("cascade: {e}")))?,
             ))
         }
+        // The single loop is GPC whatever a configuration file's `single.algorithm` says: the
+        // column it fills is the traditional single GPC loop.
         ControllerKind::Gpc => Controller::Single(Box::new(
-            SingleLoop::new(cfg.single.clone(), speed0).map_err(|e| RunError::Setup(format!("single: {e}")))?,
+            SingleLoop::new(
+                crate::control::single::SingleLoopConfig { algorithm: Algorithm::Gpc, ..cfg.single.clone() },
+                speed0,
+            )
+            .map_err(|e| RunError::Setup(format!("single: {e}")))?,
         )),
     };
     let mut station = Station::new(controller, cfg.gauges.thick, cfg.gauges.thin);
@@ -543,7 +550,8 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
     let mut recovery =
         [RecoveryTracker::new(BAND_PCT, RECOVERY_HOLD_S), RecoveryTracker::new(BAND_PCT, RECOVERY_HOLD_S)];
     let (mut travel, mut sp_travel, mut held, mut forced) = (0.0, 0.0, 0u64, 0u64);
-    let mut prev: Option<(f64, f64)> = None;
+    // The last sample's speed command, thick-sheet and thin-film setpoints.
+    let mut prev: Option<(f64, f64, f64)> = None;
     let mut line_events = Vec::with_capacity(8);
     for tick in 0..total_ticks {
         let (mut thin_sum, mut thick_sum) = (0.0, 0.0);
@@ -688,11 +696,16 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
             thick_acc.push(thick_true, thick_sp, period, BAND_PCT);
             recovery[0].sample(t, 100.0 * (thin_true - thin_sp) / thin_sp);
             recovery[1].sample(t, 100.0 * (thick_true - thick_sp) / thick_sp);
-            if let Some((pv, psp)) = prev {
+            if let Some((pv, psp, pthin)) = prev {
                 travel += (tk.speed_cmd - pv).abs();
-                sp_travel += (thick_sp - psp).abs();
+                sp_travel += match outer_out {
+                    Some(_) => (thick_sp - psp).abs(),
+                    // The single loop has no thick setpoint: its own setpoint's moves at the
+                    // stretch in force, not the stretch's (a stretch step moves no setpoint).
+                    None => (thin_sp - pthin).abs() * thick_sp / thin_sp,
+                };
             }
-            prev = Some((tk.speed_cmd, thick_sp));
+            prev = Some((tk.speed_cmd, thick_sp, thin_sp));
         }
         if opts.keep_rows {
             rows.push(Row {

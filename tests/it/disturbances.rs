@@ -442,3 +442,72 @@ fn scan_checks_reject_flags_frozen_values_and_spikes_and_accept_a_confirmed_step
     assert_eq!((rejected, recovered), (6, 6), "{ev:?}");
     assert_eq!(ch.counts(), (20, 10));
 }
+
+/// The walk switched off leaves the throughput where the walk took it, with no step; a step set
+/// by a later change (scenario events at one instant apply in file order) is absolute.
+#[test]
+fn switching_the_walk_off_keeps_the_throughput_and_a_later_step_is_absolute() {
+    let walked = || {
+        let mut line = SimLine::new(SimConfig { seed: 3, ..quiet() }).unwrap();
+        set(&mut line, |d| {
+            d.throughput_walk_pct_per_sqrt_h = 2.0;
+            d.throughput_walk_tau_s = 1200.0;
+        });
+        advance(&mut line, 16_000);
+        line
+    };
+    let mut line = walked();
+    let q = line.throughput_kg_per_h();
+    assert!((q - 3000.0).abs() > 3.0, "the test needs the walk away from nominal: {q}");
+    set(&mut line, |d| d.throughput_walk_pct_per_sqrt_h = 0.0);
+    advance(&mut line, 1);
+    assert_abs_diff_eq!(line.throughput_kg_per_h(), q, epsilon = 0.5);
+    advance(&mut line, 1000);
+    assert_abs_diff_eq!(line.throughput_kg_per_h(), q, epsilon = 0.5);
+    // Walk off, then a step to 0 %: nominal throughput, whatever the walk had reached.
+    let mut line = walked();
+    set(&mut line, |d| d.throughput_walk_pct_per_sqrt_h = 0.0);
+    set(&mut line, |d| d.throughput_pct = 0.0);
+    advance(&mut line, 1);
+    assert_abs_diff_eq!(line.throughput_kg_per_h(), 3000.0, epsilon = 1e-9);
+    // Both in one change: the target given is the one taken.
+    let mut line = walked();
+    set(&mut line, |d| {
+        d.throughput_walk_pct_per_sqrt_h = 0.0;
+        d.throughput_pct = -2.0;
+    });
+    advance(&mut line, 1);
+    assert_abs_diff_eq!(line.throughput_kg_per_h(), 3000.0 * 0.98, epsilon = 1e-9);
+}
+
+/// Surging switched off (or changed) ends at its next zero crossing: no step in the throughput.
+#[test]
+fn switching_surging_off_is_no_step() {
+    let mut line = SimLine::new(quiet()).unwrap();
+    set(&mut line, |d| {
+        d.surge_amplitude_pct = 1.5;
+        d.surge_period_s = 360.0;
+    });
+    let step_s = line.config().step_s();
+    // A quarter period in: the surge at its crest (+1.5 %).
+    advance(&mut line, (90.0 / step_s).round() as usize);
+    let mut q = vec![line.throughput_kg_per_h()];
+    assert!(q[0] > 3000.0 * 1.0149, "{}", q[0]);
+    set(&mut line, |d| d.surge_amplitude_pct = 0.0);
+    q.push(line.throughput_kg_per_h());
+    for _ in 0..(200.0 / step_s) as usize {
+        advance(&mut line, 1);
+        q.push(line.throughput_kg_per_h());
+    }
+    let worst = q.windows(2).map(|w| (w[1] - w[0]).abs()).fold(0.0, f64::max);
+    // One step of the sine at its steepest: 1.5 % · 2π · dt / 360 s ≈ 0.006 % (0.18 kg/h).
+    assert!(worst < 0.25, "a step of {worst} kg/h");
+    // Off from the crossing at half a period (90 s on): nominal, and it stays there.
+    assert_abs_diff_eq!(*q.last().unwrap(), 3000.0, epsilon = 1e-9);
+    assert_abs_diff_eq!(q[(100.0 / step_s) as usize], 3000.0, epsilon = 1e-9);
+    assert!(q[(80.0 / step_s) as usize] > 3000.0, "ended before its crossing");
+    // A period given while surging is off must still be one.
+    let mut d = line.disturbances().clone();
+    d.surge_period_s = -5.0;
+    assert_eq!(line.set_disturbances(d).unwrap_err().field, "surge_period_s");
+}

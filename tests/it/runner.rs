@@ -39,6 +39,49 @@ fn same_seed_same_output_other_seed_other_output() {
     assert_ne!(a.rows, c.rows);
 }
 
+/// Each run's algorithm is the runner's `--controller`: a base configuration's (the server's
+/// start-up choice of the PI backup, say) changes nothing.
+#[test]
+fn the_controller_kind_alone_chooses_the_algorithm() {
+    use filmline::control::cascade::Algorithm;
+    let s = scenario("nominal.toml");
+    let mut pi_configured = s.clone();
+    pi_configured.config.cascade.algorithm = Algorithm::Pi;
+    pi_configured.config.single.algorithm = Algorithm::Pi;
+    for kind in [ControllerKind::Cgpc, ControllerKind::Gpc] {
+        let (a, b) = (go(&s, kind, Some(2.0 * 3600.0), true), go(&pi_configured, kind, Some(2.0 * 3600.0), true));
+        assert!(a.rows == b.rows, "{kind:?}: the configured algorithm changed the run");
+    }
+}
+
+/// The single loop has no thick setpoint: a stretch step (which changes the thick sheet its
+/// thin setpoint needs) is no setpoint travel; a grade change is, at the stretch in force.
+#[test]
+fn the_single_loops_setpoint_travel_is_its_own_setpoints() {
+    let s = scenario("stretch_step.toml");
+    let out = go(&s, ControllerKind::Gpc, Some(5.0 * 3600.0), false);
+    assert_eq!(out.report.thick_sp_travel_um, 0.0);
+    let g = scenario("grade_change.toml");
+    let out = go(&g, ControllerKind::Gpc, None, false);
+    let moved: f64 = g
+        .events
+        .iter()
+        .filter(|e| e.at.0 >= out.report.kpi_from_s)
+        .filter_map(|e| match e.action {
+            filmline::scenario::Action::Setpoint { value, .. } => Some(value),
+            _ => None,
+        })
+        .fold((85.0, 0.0), |(last, sum): (f64, f64), v| (v, sum + (v - last).abs()))
+        .1;
+    assert!(moved > 0.0, "the test needs a grade change");
+    // At the nominal stretch (12.24), give or take the run's stretch noise.
+    assert!(
+        (out.report.thick_sp_travel_um - moved * 12.24).abs() < 0.01 * moved * 12.24,
+        "{}",
+        out.report.thick_sp_travel_um
+    );
+}
+
 #[test]
 fn one_row_per_inner_sample_and_the_commissioning_steps_in_order() {
     let s = scenario("nominal.toml");

@@ -264,6 +264,12 @@ fn impossible_values_are_refused_naming_the_key() {
         ("[initial]\nspeed_m_per_min = 99.0\n", "initial.speed_m_per_min"),
         ("[noise]\nthick_gauge_um = -1.0\n", "noise.thick_gauge_um"),
         ("[noise]\nsurge_amplitude_pct = 1.0\n", "noise.surge_period_s"),
+        // Surging off does not make any period possible.
+        ("[[events]]\nat = \"1h\"\nkind = \"surging\"\namplitude_pct = 0.0\nperiod_s = -5.0\n", "events[0].period_s"),
+        ("[noise]\nsurge_period_s = -5.0\n", "noise.surge_period_s"),
+        // The runner's --controller picks each run's algorithm: not a scenario's to set.
+        ("[config.cascade]\nalgorithm = \"pi\"\n", "config.cascade.algorithm"),
+        ("[config.single]\nalgorithm = \"pi\"\n", "config.single.algorithm"),
         ("[config.sim]\nmd_ratio = -3.4\n", "config.sim.md_ratio"),
         // A "stretcher" that thickens, and a line whose sheet no gauge range holds.
         ("[config.sim]\nmd_ratio = 0.2\n", "config.sim.md_ratio"),
