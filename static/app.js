@@ -34,6 +34,7 @@ const S = {
   statusLagMs: 0,      // how far (line ms) the last status was behind the newest sample when it was asked
   busy: new Set(),     // buttons whose request is in flight: they stay disabled, a reconnect too
   acking: new Set(),   // alarms whose acknowledgement is in flight (their rows are redrawn meanwhile)
+  modeBusy: new Set(), // loops whose mode change is being asked or sent: their mode buttons stay off
   confirmPending: null, // the confirmation question being asked: {resolve, epoch}
   wsNote: null,        // why the socket is being closed, for the banner
   alarmsKey: "",
@@ -582,7 +583,7 @@ function renderFaceplate(id, s) {
     // The mode in force, said to a screen reader too (not by the border alone), and which loop.
     b.setAttribute("aria-pressed", String(m === l.mode));
     b.setAttribute("aria-label", `${id} loop ${m}`);
-    b.disabled = !S.connected || m === l.mode || !l.permitted_modes.includes(m);
+    b.disabled = !S.connected || S.modeBusy.has(id) || m === l.mode || !l.permitted_modes.includes(m);
     b.hidden = !roleAtLeast("operator") || (id === "outer" && m === "CAS");
     const refused = (l.refused_modes || []).find((r) => r.mode === m);
     b.title = refused && m !== l.mode ? `${m} not available: ${refused.reason}` : "";
@@ -754,18 +755,25 @@ function modeText(id, mode, s) {
 }
 
 async function changeMode(id, mode, msgEl) {
-  if (!S.connected) return;
+  if (!S.connected || S.modeBusy.has(id)) return;
   msgEl.textContent = "";
-  // From the modes now: what else changes depends on the other loop's.
-  if (!(await refreshStatus()) || !S.snap) { msgEl.textContent = "the status could not be read; try again"; return; }
-  if (!S.connected) { msgEl.textContent = LOST; return; }
-  if (!(await confirmChange(modeText(id, mode, S.snap)))) return;
-  if (!S.connected) return;
+  // One change of a loop's mode at a time: its buttons stay off until this one is answered
+  // (the status redraws them meanwhile), so a second cannot be confirmed and sent behind it.
+  S.modeBusy.add(id);
+  if (S.snap) render();
   try {
+    // From the modes now: what else changes depends on the other loop's.
+    if (!(await refreshStatus()) || !S.snap) { msgEl.textContent = "the status could not be read; try again"; return; }
+    if (!S.connected) { msgEl.textContent = LOST; return; }
+    if (!(await confirmChange(modeText(id, mode, S.snap)))) return;
+    if (!S.connected) return;
     await api("PUT", `/api/v1/loops/${id}/mode`, { mode });
     await refreshStatus();
   } catch (e) {
     showError(msgEl, e);
+  } finally {
+    S.modeBusy.delete(id);
+    if (S.snap) render();
   }
 }
 
@@ -914,6 +922,8 @@ $("#shelve-btn").addEventListener("click", async () => {
   let minutes;
   try { minutes = numberFrom($("#shelve-minutes"), "the minutes"); } catch (e) { showError($("#alarm-msg"), e); return; }
   const reason = $("#shelve-reason").value;
+  // The server wants a reason (the audit trail's): asked for before the confirmation.
+  if (reason.trim() === "") { showError($("#alarm-msg"), inputError($("#shelve-reason"), "reason: say why the alarm is shelved")); return; }
   if (!(await confirmChange(`Shelve ${id} for ${minutes} min: ${reason}`))) return;
   try {
     await api("POST", `/api/v1/alarms/${id}/shelve`, { minutes, reason });
@@ -1884,7 +1894,10 @@ function renderGrade(s) {
   $("#grade-now").textContent = g
     ? `${g.name} (${gradeText(g)}), applied by ${g.by} at ${iso(g.applied_ms)}${note}`
     : "none";
-  $("#grade-apply").disabled = !S.connected || !(S.grades && S.grades.length);
+  // Refused by the server while an experiment moves a setpoint: said, not confirmed and refused.
+  const apply = $("#grade-apply");
+  apply.disabled = !S.connected || S.busy.has(apply) || !(S.grades && S.grades.length) || s.excitation !== null;
+  apply.title = s.excitation ? `the ${s.excitation.loop} loop's identification experiment runs: stop it before applying a grade` : "";
 }
 
 /// Reloads the grade list; `msg`, when given, replaces the grades' message (a reload because
@@ -1924,7 +1937,9 @@ function gradeEffect(g, s) {
   return `${outer}; ${inner}`;
 }
 
-$("#grade-apply").addEventListener("click", async () => {
+$("#grade-apply").addEventListener("click", () => { if (!S.busy.has($("#grade-apply"))) whileBusy($("#grade-apply"), applyGrade); });
+
+async function applyGrade() {
   $("#grade-msg").textContent = "";
   const fields = { name: $("#grade-select") };
   clearInvalid(fields);
@@ -1948,7 +1963,7 @@ $("#grade-apply").addEventListener("click", async () => {
     await api("POST", `/api/v1/grades/${encodeURIComponent(g.name)}/apply`, { confirmed });
     await refreshStatus();
   } catch (e) { showError($("#grade-msg"), e, fields); }
-});
+}
 
 $("#grades-table").addEventListener("click", async (ev) => {
   const d = ev.target.dataset || {};

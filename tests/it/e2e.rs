@@ -340,8 +340,14 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.wait("document.querySelector('#confirm').open", 10).await;
     let asked = b.text("#confirm-text").await;
     assert!(asked.contains("inner loop mode: CAS → MAN") && asked.contains("outer loop AUTO → MAN too"), "{asked}");
+    // While it is asked (and sent) the loop's mode buttons stay off through the redraws.
+    let t_asked = b.eval("window.filmline.snap.t_ms").await.as_f64().unwrap();
+    b.wait(&format!("window.filmline.snap.t_ms > {t_asked}"), 10).await;
+    let inner_man = "document.querySelector('.faceplate[data-loop=inner] button[data-mode=MAN]').disabled";
+    assert_eq!(b.eval(inner_man).await, json!(true), "a second mode change could be asked behind the first");
     b.click("#confirm button[value=cancel]").await;
     b.wait("!document.querySelector('#confirm').open", 10).await;
+    b.wait(&format!("!{inner_man}"), 10).await;
     tokio::time::sleep(Duration::from_millis(500)).await;
     let modes = b.eval("[window.filmline.snap.loops.outer.mode, window.filmline.snap.loops.inner.mode]").await;
     assert_eq!(modes, json!(["AUTO", "CAS"]), "a cancelled mode change was sent");
@@ -397,6 +403,16 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.wait("document.querySelector('#confirm').open && document.querySelector('#confirm-text').textContent.includes('thin film → 85.2 µm along a ramp at 0.01 µm/min; the thick sheet follows the outer loop (CAS)')", 10).await;
     b.click("#confirm-ok").await;
     b.wait("document.querySelector('#grade-now').textContent.startsWith('PET 85.2 (thin 85.2 µm')", 10).await;
+    // While an experiment runs the server refuses a grade: Apply is off and says why.
+    let apply = "[document.querySelector('#grade-apply').disabled, document.querySelector('#grade-apply').title]";
+    b.wait(&format!("!{apply}[0]"), 10).await;
+    b.eval("renderGrade({...window.filmline.snap, excitation: {loop: 'inner'}})").await;
+    assert_eq!(
+        b.eval(apply).await,
+        json!([true, "the inner loop's identification experiment runs: stop it before applying a grade"])
+    );
+    b.eval("renderGrade(window.filmline.snap)").await;
+    assert_eq!(b.eval(apply).await, json!([false, ""]));
     b.wait("(window.filmline.snap.loops.outer.ramp || {}).target === 85.2", 10).await;
     b.screenshot("grade").await;
     // A small step, but one that ends the grade: confirmed, saying so.
@@ -717,6 +733,11 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     // Shelved for a calibration, with a reason; then unshelved by hand.
     b.wait("[...document.querySelectorAll('#shelve-id option')].some(o => o.value === 'thin_gauge')", 10).await;
     b.eval("(() => { const e = document.querySelector('#shelve-id'); e.value = 'thin_gauge'; })()").await;
+    // Without a reason (the server's audit wants one) it is asked for, not confirmed first.
+    b.fill("#shelve-reason", " ").await;
+    b.click("#shelve-btn").await;
+    b.wait("document.querySelector('#alarm-msg').textContent === 'reason: say why the alarm is shelved'", 10).await;
+    assert_eq!(b.eval("document.querySelector('#confirm').open").await, json!(false));
     b.fill("#shelve-reason", "gauge 2 calibration").await;
     b.click_confirm("#shelve-btn").await;
     b.wait("window.filmline.snap.shelved.some(x => x.id === 'thin_gauge' && x.by === 'otto')", 20).await;
