@@ -97,7 +97,10 @@ impl ExcitationRequest {
         }
         let d = self.duration_s;
         if !d.is_finite() || d > MAX_DURATION_S {
-            return err("duration_s", format!("must be finite and at most {MAX_DURATION_S} s"));
+            return err(
+                "duration_s",
+                format!("must be finite and at most {MAX_DURATION_S} s ({} min)", MAX_DURATION_S / 60.0),
+            );
         }
         if d < 4.0 * hold_used_s {
             return err(

@@ -1310,6 +1310,10 @@ async fn an_excitation_identifies_the_inner_loop_ends_on_time_or_on_an_operator_
         let (s, v) = t.call(&t.token, M::POST, "/api/v1/loops/inner/excitation", Some(body.clone())).await;
         assert_error(s, &v, StatusCode::BAD_REQUEST, field);
     }
+    // The dashboard takes the length in minutes: the limit is said in both.
+    let (s, v) = t.call(&t.token, M::POST, "/api/v1/loops/inner/excitation", Some(start(1.0, 1e6))).await;
+    assert_error(s, &v, StatusCode::BAD_REQUEST, "duration_s");
+    assert_eq!(v["error"]["message"], "must be finite and at most 86400 s (1440 min)", "{v}");
     let (s, v) = t.call(&t.token, M::POST, "/api/v1/loops/outer/excitation", Some(start(0.5, 3600.0))).await;
     assert_error(s, &v, StatusCode::CONFLICT, "mode");
     let (s, v) = t.call(&t.token, M::DELETE, "/api/v1/loops/inner/excitation", None).await;
