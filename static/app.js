@@ -1793,6 +1793,14 @@ function clearReport() {
   $("#rep-other").textContent = "";
 }
 
+$("#rep-print").addEventListener("click", () => window.print());
+// What a printed page says of itself: when, by whom, at which line time (the period is in the
+// report's own lines).
+window.addEventListener("beforeprint", () => {
+  $("#rep-printed").textContent = `filmline production report · printed ${iso(Date.now())} by ` +
+    `${S.me ? S.me.username : "—"} · line time ${S.snap ? iso(S.snap.t_ms) : "—"}`;
+});
+
 async function loadReport() {
   $("#rep-msg").textContent = "";
   if (!S.snap) return;

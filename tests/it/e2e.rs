@@ -830,6 +830,28 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.eval("(() => { const s = document.querySelector('#rep-period'); s.value = '86400'; s.dispatchEvent(new Event('change')); })()").await;
     b.wait("document.querySelector('#rep-grades tbody').textContent.startsWith('PET 85.2')", 10).await;
     b.screenshot("report").await;
+    // Printed: the report on its own (no header, tabs or controls), saying when and by whom.
+    b.eval("window.dispatchEvent(new Event('beforeprint'))").await;
+    b.call("Emulation.setEmulatedMedia", json!({"media": "print"})).await;
+    let printed = b
+        .eval(
+            "[...['header.top', 'nav.tabs', '#rep-refresh', '#rep-period', '#rep-printed', '#rep-table']
+                .map((q) => getComputedStyle(document.querySelector(q)).display),
+              document.querySelector('#rep-printed').textContent]",
+        )
+        .await;
+    b.call("Emulation.setEmulatedMedia", json!({"media": ""})).await;
+    let shown = printed.as_array().unwrap();
+    assert_eq!(
+        &shown[..6],
+        &[json!("none"), json!("none"), json!("none"), json!("none"), json!("block"), json!("table")]
+    );
+    let line = shown[6].as_str().unwrap();
+    assert!(
+        line.starts_with("filmline production report · printed 20") && line.contains(" by vera · line time 20"),
+        "{line}"
+    );
+    assert_eq!(b.eval("getComputedStyle(document.querySelector('#rep-printed')).display").await, json!("none"));
     // That grade's run as the period: the report of exactly it.
     let run = b.eval("(() => { const g = window.filmline.report.grades.find((g) => g.name === 'PET 85.2'); return [g.from, g.to]; })()").await;
     b.click("#rep-grades button[data-from]").await;
