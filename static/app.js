@@ -615,6 +615,7 @@ function renderFaceplate(id, s) {
 function perfText(l) {
   const p = l.performance;
   if (l.mode === "MAN") return "— (loop open)";
+  if (!p.benchmark && p.unavailable) return `no benchmark: ${p.unavailable}`;
   if (!p.benchmark) return `collecting ${p.collected}/${p.needed} samples`;
   const b = p.benchmark;
   return `Harris ${fmt(b.harris, 2)} · 2σ ${fmt(b.two_sigma_pct, 3)} % (bound ${fmt(b.mv_two_sigma_pct, 3)} %) · ${b.samples} samples`;

@@ -189,17 +189,54 @@ pub enum AckError {
     Shelved(String),
 }
 
+/// A gauge's alarm from its scans' verdicts: on after two rejected in a row (a single spike is
+/// rejected quietly), off after two usable in a row (one usable scan between rejected ones does
+/// not clear it: a gauge rejecting two scans in three would raise and clear it every 45 s).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ScanRun {
+    bad: u32,
+    good: u32,
+    on: bool,
+}
+
+impl ScanRun {
+    /// Scans in a row that raise (rejected) or clear (usable) the alarm.
+    pub const IN_A_ROW: u32 = 2;
+
+    /// A run restored after a restart with the alarm `on` (its debounce is not replayed).
+    pub fn seeded(on: bool) -> Self {
+        Self { bad: 0, good: 0, on }
+    }
+
+    /// Takes the next scan's verdict; returns whether the alarm is on.
+    pub fn judge(&mut self, rejected: bool) -> bool {
+        (self.bad, self.good) = if rejected { (self.bad + 1, 0) } else { (0, self.good + 1) };
+        self.on = if self.on { self.good < Self::IN_A_ROW } else { self.bad >= Self::IN_A_ROW };
+        self.on
+    }
+}
+
 /// The alarm table.
 #[derive(Debug, Clone, Default)]
 pub struct Alarms {
     list: Vec<Alarm>,
     shelved: Vec<Shelved>,
+    /// A shelved alarm's condition changed since [`Alarms::take_shelf_changed`]: the persisted
+    /// shelf is out of date (a restart would not raise it at the shelf's end). Its message
+    /// alone (a deviation's value) does not count: saved with the next save.
+    shelf_changed: bool,
 }
 
 impl Alarms {
     /// Alarms not in the normal state, in the order they were raised.
     pub fn list(&self) -> &[Alarm] {
         &self.list
+    }
+
+    /// Whether a shelved alarm's condition changed since the last call (then the persisted
+    /// state is saved again).
+    pub fn take_shelf_changed(&mut self) -> bool {
+        std::mem::take(&mut self.shelf_changed)
     }
 
     /// The table as saved in the persisted state.
@@ -365,6 +402,9 @@ impl Alarms {
         t_ms: i64,
     ) -> Option<AlarmChange> {
         if let Some(s) = self.shelved.iter_mut().find(|s| s.id == id) {
+            if s.condition != active {
+                self.shelf_changed = true;
+            }
             s.condition = active;
             if active {
                 s.message = message();

@@ -47,6 +47,9 @@ pub struct PerformanceStatus {
     pub collected: usize,
     /// Samples needed before the first benchmark of a window.
     pub needed: usize,
+    /// Why a window holding `needed` samples gives no benchmark (the model's delay longer than
+    /// half the window, or deviations no AR model fits); `None` otherwise.
+    pub unavailable: Option<&'static str>,
 }
 
 /// Rolling benchmark of one loop.
@@ -60,6 +63,7 @@ pub struct PerformanceMonitor {
     mode: Option<Mode>,
     gap: u32,
     last: Option<PerformanceSnapshot>,
+    unavailable: Option<&'static str>,
 }
 
 /// Skipped samples in a row after which the window starts again.
@@ -82,6 +86,7 @@ impl PerformanceMonitor {
             mode: None,
             gap: 0,
             last: None,
+            unavailable: None,
         }
     }
 
@@ -102,6 +107,7 @@ impl PerformanceMonitor {
                 // Not current any more: withdrawn now, not at the next good sample.
                 self.window.clear();
                 self.last = None;
+                self.unavailable = None;
             }
             return;
         };
@@ -117,15 +123,30 @@ impl PerformanceMonitor {
             return;
         }
         // Rotated in place into one slice (no copy, no allocation).
-        self.last =
-            assess::harris(self.window.make_contiguous(), delay, self.order).ok().map(|a| PerformanceSnapshot {
-                harris: a.harris,
-                two_sigma_pct: 2.0 * a.sigma(),
-                mean_pct: a.mean,
-                mv_two_sigma_pct: 2.0 * a.mv_sigma,
-                samples: a.samples,
-                delay,
-            });
+        let n = self.window.len();
+        match assess::harris(self.window.make_contiguous(), delay, self.order) {
+            Ok(a) => {
+                self.unavailable = None;
+                self.last = Some(PerformanceSnapshot {
+                    harris: a.harris,
+                    two_sigma_pct: 2.0 * a.sigma(),
+                    mean_pct: a.mean,
+                    mv_two_sigma_pct: 2.0 * a.mv_sigma,
+                    samples: a.samples,
+                    delay,
+                });
+            }
+            Err(_) => {
+                self.last = None;
+                // Said, not left collecting for ever: a delay the window can never hold (a
+                // mistyped model, say), or deviations with nothing to fit.
+                self.unavailable = Some(if delay > n / 2 {
+                    "the model's delay is more than half the benchmark window"
+                } else {
+                    "the deviations give no AR fit (constant, or too regular)"
+                });
+            }
+        }
     }
 
     /// `n` loop samples that never ran (the control task fell behind its clock): counted as
@@ -136,12 +157,18 @@ impl PerformanceMonitor {
         if self.gap > MAX_GAP {
             self.window.clear();
             self.last = None;
+            self.unavailable = None;
         }
     }
 
     /// The benchmark with the window's progress.
     pub fn status(&self) -> PerformanceStatus {
-        PerformanceStatus { benchmark: self.last, collected: self.window.len(), needed: self.min_samples }
+        PerformanceStatus {
+            benchmark: self.last,
+            collected: self.window.len(),
+            needed: self.min_samples,
+            unavailable: self.unavailable,
+        }
     }
 
     /// Starts the window again (also from outside: the controller changed, its samples are not
@@ -150,6 +177,7 @@ impl PerformanceMonitor {
         self.window.clear();
         self.gap = 0;
         self.last = None;
+        self.unavailable = None;
     }
 }
 
@@ -167,6 +195,22 @@ mod tests {
             };
         }
         SERIES.with(|s| s[k % s.len()])
+    }
+
+    /// A delay the window can never hold (the outer window holds 60 samples, a model may say
+    /// 64) is said, not left collecting for ever.
+    #[test]
+    fn a_delay_longer_than_half_the_window_is_said() {
+        let mut m = PerformanceMonitor::new(60, 30, 5);
+        for k in 0..100 {
+            m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(k)), 40);
+        }
+        let st = m.status();
+        assert_eq!((st.benchmark, st.collected), (None, 60));
+        assert_eq!(st.unavailable, Some("the model's delay is more than half the benchmark window"));
+        m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(100)), 3);
+        assert!(m.status().benchmark.is_some());
+        assert_eq!(m.status().unavailable, None);
     }
 
     #[test]

@@ -12,7 +12,7 @@
 //! back (`MissedTickBehavior::Skip`): several control moves in a row would be a bump. The clock
 //! is tokio's, so a test can run the task on paused time and step it precisely.
 
-use super::alarms::{AlarmChange, AlarmState, Alarms, Debounce, ShelveError, Shelved};
+use super::alarms::{AlarmChange, AlarmState, Alarms, Debounce, ScanRun, ShelveError, Shelved};
 use super::excitation::{End, ExcitationRequest, ExcitationStatus, Experiment};
 use super::measurement::Verdict;
 use super::performance::{PerformanceMonitor, PerformanceStatus};
@@ -646,7 +646,8 @@ struct Task {
     /// When an engineer last loaded each loop's model; slots as `last_model_ms`.
     loaded_ms: [Option<i64>; 2],
     last_verdict: [Option<Verdict>; 2],
-    bad_scans: [u32; 2],
+    /// Each gauge's alarm from its scans' verdicts ([`ScanRun`]).
+    gauge_runs: [ScanRun; 2],
     /// Lane sums and counts of the scan in progress, per gauge.
     lane_acc: [Vec<(f64, u32)>; 2],
     /// The latest complete profile per gauge.
@@ -772,7 +773,7 @@ pub fn spawn(
         last_model_ms: resume.map_or([None; 2], |s| s.identified_ms),
         loaded_ms: resume.map_or([None; 2], |s| s.loaded_ms),
         last_verdict: [None; 2],
-        bad_scans: [0; 2],
+        gauge_runs: [ScanRun::default(); 2],
         lane_acc: [Vec::new(), Vec::new()],
         profiles: profiles.clone(),
         performance: [PERF_INNER, PERF_OUTER].map(|(w, min, order)| PerformanceMonitor::new(w, min, order)),
@@ -812,7 +813,7 @@ pub fn spawn(
         task.thick_dev.seed(active.contains(&"thick_deviation"));
         for (k, id) in [(0, "thick_gauge"), (1, "thin_gauge")] {
             if active.contains(&id) {
-                task.bad_scans[k] = 2;
+                task.gauge_runs[k] = ScanRun::seeded(true);
             }
         }
     }
@@ -866,7 +867,7 @@ fn empty_snapshot() -> Snapshot {
                 inverse_response_max: 0.0,
             },
         },
-        performance: PerformanceStatus { benchmark: None, collected: 0, needed: 0 },
+        performance: PerformanceStatus { benchmark: None, collected: 0, needed: 0, unavailable: None },
     };
     Snapshot {
         t_ms: 0,
@@ -1387,14 +1388,11 @@ impl Task {
                 .into_iter()
                 .enumerate()
         {
-            // Two bad scans in a row: a single spike is rejected quietly.
-            self.bad_scans[k] = if matches!(v, Verdict::Rejected(_)) { self.bad_scans[k] + 1 } else { 0 };
-            let active = self.bad_scans[k] >= 2;
+            let active = self.gauge_runs[k].judge(matches!(v, Verdict::Rejected(_)));
+            let n = if gauge == GaugeId::Thick { 1 } else { 2 };
             let text = match v {
-                Verdict::Rejected(reason) => {
-                    format!("gauge {} scans not usable: {reason}", if gauge == GaugeId::Thick { 1 } else { 2 })
-                }
-                Verdict::Good(_) => String::new(),
+                Verdict::Rejected(reason) => format!("gauge {n} scans not usable: {reason}"),
+                Verdict::Good(_) => format!("gauge {n} scans not usable (the last one was; two in a row clear it)"),
             };
             changes.push(self.alarms.set(id, active, || text, t));
         }
@@ -1516,6 +1514,9 @@ impl Task {
         ));
         for c in changes.into_iter().flatten() {
             self.publish_alarm(Some(c));
+        }
+        if self.alarms.take_shelf_changed() {
+            self.state_dirty = true;
         }
     }
 
@@ -2002,6 +2003,10 @@ impl Task {
                 if r.is_ok() {
                     let before = self.cascade().manual_target(*id);
                     *self.cascade_mut() = trial;
+                    // Another controller from now: the benchmark judges the new tuning alone.
+                    if new != old {
+                        self.performance[perf_index(*id)].reset();
+                    }
                     let after = self.cascade().manual_target(*id);
                     if after != before && self.cascade().manual_output_target(*id).is_some() {
                         new.push_str(&format!("; manual output target {before} clamped to {after}"));
@@ -2045,6 +2050,7 @@ impl Task {
                         let configured = self.configured_identification();
                         self.ident_before_pi.get_or_insert(configured)[slot(*lp)] = *on;
                     }
+                    self.end_excitation_unless_identifying();
                 }
                 (format!("{lp}.identification"), old, new, r)
             }
@@ -2148,6 +2154,9 @@ impl Task {
                 if r.is_ok() {
                     self.last_model_ms[slot(*id)] = Some(t);
                     self.loaded_ms[slot(*id)] = Some(t);
+                    // The controller is designed (GPC) or tuned (PI) afresh from it: the benchmark
+                    // window starts with it, as at a change of algorithm.
+                    self.performance[perf_index(*id)].reset();
                     if self.cascade().algorithm() == Algorithm::Pi {
                         let p = self.cascade().pi(*id).tuning();
                         new.push_str(&format!(" (PI re-tuned: kc={:.4} ti_s={:.1})", p.kc, p.ti_s));
@@ -2238,6 +2247,9 @@ impl Task {
                     for m in &mut self.performance {
                         m.reset();
                     }
+                    // The PI keeps identification frozen: an experiment ends now, not at the
+                    // next tick (a switch back before it would have kept it running).
+                    self.end_excitation_unless_identifying();
                 }
                 ("algorithm".into(), old.into(), new, r)
             }
@@ -2632,6 +2644,16 @@ impl Task {
     }
 
     /// Ends the experiment: back to its base setpoint (unless an operator set one), an event.
+    /// Ends the experiment at once if its loop no longer identifies (identification frozen, or
+    /// the PI backup switched in): its answer already shows the setpoint back at its base.
+    fn end_excitation_unless_identifying(&mut self) {
+        if let Some(id) = self.excitation.as_ref().map(Experiment::lp)
+            && !self.cascade().loop_config(id).identification
+        {
+            self.end_excitation(End::IdentificationOff);
+        }
+    }
+
     fn end_excitation(&mut self, why: End) {
         let Some(x) = self.excitation.take() else { return };
         let st = *x.status();
@@ -2722,6 +2744,11 @@ pub fn grade_event(t_ms: i64, change: GradeChange<'_>, detail: String) -> EventR
 /// The index of a loop in the task's `[outer, inner]` arrays (models, ramps, identification).
 fn slot(id: LoopId) -> usize {
     usize::from(id == LoopId::Inner)
+}
+
+/// A loop's index in `performance` (and the verdict slots): 0 inner (thick), 1 outer (thin).
+fn perf_index(id: LoopId) -> usize {
+    usize::from(id == LoopId::Outer)
 }
 
 fn shelve_error(e: ShelveError) -> CommandError {

@@ -163,3 +163,37 @@ fn a_deviation_alarm_without_a_usable_scan_says_so_instead_of_nan() {
     assert!(!back.message.contains("NaN"), "{}", back.message);
     assert_eq!(back.message, "thin film off setpoint 85.00 µm by more than 1 % (no usable scan now)");
 }
+
+/// A gauge's alarm: two rejected scans in a row raise it, two usable in a row clear it; one of
+/// either between the other kind changes nothing (no raise and clear every 45 s).
+#[test]
+fn a_gauge_alarm_needs_two_scans_in_a_row_to_raise_and_to_clear() {
+    use filmline::runtime::alarms::ScanRun;
+    let mut g = ScanRun::default();
+    let seen: Vec<bool> = [true, false, true, true, false, true, true, false, true, false, false, true]
+        .iter()
+        .map(|&rejected| g.judge(rejected))
+        .collect();
+    assert_eq!(seen, [false, false, false, true, true, true, true, true, true, true, false, false]);
+    // Restored on after a restart: the first usable scan does not clear it.
+    let mut g = ScanRun::seeded(true);
+    assert!(g.judge(false));
+    assert!(!g.judge(false));
+}
+
+/// A shelved alarm whose condition changes marks the saved state out of date (a restart would
+/// otherwise not raise it at the shelf's end); its message alone does not.
+#[test]
+fn a_shelved_condition_that_changes_is_saved() {
+    let mut a = Alarms::default();
+    a.set("inner_model", true, || "estimate rejected".into(), 0);
+    a.shelve("inner_model", "erin", "re-identifying", 10.0, 0).unwrap();
+    assert!(!a.take_shelf_changed());
+    a.set("inner_model", true, || "another rejection".into(), 1);
+    assert!(!a.take_shelf_changed(), "the message alone");
+    a.set("inner_model", false, String::new, 2);
+    assert!(a.take_shelf_changed());
+    assert!(!a.take_shelf_changed(), "taken once");
+    a.set("inner_model", true, || "rejected again".into(), 3);
+    assert!(a.take_shelf_changed());
+}

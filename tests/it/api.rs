@@ -1426,10 +1426,21 @@ async fn an_excitation_identifies_the_inner_loop_ends_on_time_or_on_an_operator_
     let (s, _) = t.call(&t.token, M::POST, "/api/v1/loops/inner/excitation", Some(start(2.0, 1800.0))).await;
     assert_eq!(s, StatusCode::CREATED);
     assert_eq!(t.put("/api/v1/algorithm", json!({"algorithm": "pi"})).await.0, StatusCode::OK);
-    let pi = t.status_until("the excitation to end", LONG_WAIT, |s| s["excitation"].is_null()).await;
+    // At once, not at the next tick (a switch back before it would have kept it running).
+    let pi = t.status().await;
+    assert!(pi["excitation"].is_null(), "{}", pi["excitation"]);
     assert_eq!(pi["loops"]["inner"]["sp"], 1035.0);
     t.event_where("control", |e| e["message"].as_str().unwrap_or("").contains("identification was frozen")).await;
     assert_eq!(t.put("/api/v1/algorithm", json!({"algorithm": "gpc"})).await.0, StatusCode::OK);
+    // So does freezing identification.
+    let (s, _) = t.call(&t.token, M::POST, "/api/v1/loops/inner/excitation", Some(start(2.0, 1800.0))).await;
+    assert_eq!(s, StatusCode::CREATED);
+    let (s, v) = t.put("/api/v1/loops/inner/identification", json!({"enabled": false})).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    let frozen = t.status().await;
+    assert!(frozen["excitation"].is_null(), "{}", frozen["excitation"]);
+    assert_eq!(frozen["loops"]["inner"]["sp"], 1035.0);
+    assert_eq!(t.put("/api/v1/loops/inner/identification", json!({"enabled": true})).await.0, StatusCode::OK);
 
     // A restart in the middle of one: the saved setpoint is the base, and it does not resume.
     let (s, _) = t.call(&t.token, M::POST, "/api/v1/loops/inner/excitation", Some(start(2.0, 1800.0))).await;
@@ -1617,6 +1628,31 @@ async fn switching_to_the_pi_backup_and_back_is_bumpless_audited_and_survives_a_
     t.wait_line(300.0).await;
     let on_pi = t.status().await;
     assert_eq!(on_pi["loops"]["outer"]["model"]["identification"], false, "{}", on_pi["loops"]["outer"]["model"]);
+    // A model loaded re-tunes the PI; new tuning is another controller too: that loop's
+    // benchmark window starts again, the other's goes on.
+    assert!(on_pi["loops"]["inner"]["performance"]["collected"].as_u64().unwrap() > 0, "{on_pi:#}");
+    assert!(on_pi["loops"]["outer"]["performance"]["collected"].as_u64().unwrap() > 0, "{on_pi:#}");
+    // (The line runs on meanwhile: at most one sample a tick since the request.)
+    let collected = |s: &Value, lp: &str| s["loops"][lp]["performance"]["collected"].as_u64().unwrap();
+    let tick = |s: &Value| s["tick"].as_u64().unwrap();
+    let m = &on_pi["loops"]["inner"]["model"];
+    let asked = tick(&t.status().await);
+    let (s, v) = t.put("/api/v1/loops/inner/model", json!({"a": m["a"], "b": m["b"], "delay": m["delay"]})).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    let loaded = t.status().await;
+    assert!(collected(&loaded, "inner") <= tick(&loaded) - asked, "{:#}", loaded["loops"]["inner"]["performance"]);
+    assert!(collected(&loaded, "outer") > 0, "{loaded:#}");
+    let lambda = loaded["loops"]["outer"]["tuning"]["lambda"].as_f64().unwrap();
+    let asked = tick(&t.status().await);
+    assert_eq!(t.put("/api/v1/loops/outer/tuning", json!({"lambda": lambda + 0.1})).await.0, StatusCode::OK);
+    let tuned = t.status().await;
+    // (The outer loop samples once every eight ticks.)
+    assert!(
+        collected(&tuned, "outer") <= (tick(&tuned) - asked).div_ceil(8),
+        "{:#}",
+        tuned["loops"]["outer"]["performance"]
+    );
+    assert_eq!(t.put("/api/v1/loops/outer/tuning", json!({"lambda": lambda})).await.0, StatusCode::OK);
     assert_eq!(
         on_pi["loops"]["outer"]["model"]["last_update_ms"],
         restarted["loops"]["outer"]["model"]["last_update_ms"]
