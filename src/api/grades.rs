@@ -305,6 +305,9 @@ pub async fn apply(
     body: ApiJson<ApplyBody>,
 ) -> Result<Response, ApiError> {
     let modes = body.0.confirmed.as_ref().and_then(|c| c.modes.as_ref()).map(ConfirmedModes::checked).transpose()?;
+    // The report's grade runs are made of the grade events this queues: refused while the
+    // historian could not take them (a lost one would mislabel or drop a run).
+    super::history::historian_has_room(&ctx)?;
     let Some(g) = queries::grade(&ctx.db, &name).await.map_err(ApiError::history)? else {
         return Err(ApiError::not_found("name", format!("no grade named {name}")));
     };

@@ -1726,7 +1726,8 @@ async fn a_database_outage_loses_no_samples_and_raises_an_alarm() {
 }
 
 /// While the database is locked a change to the grade list is refused as busy (503, try again),
-/// and while the historian's buffer is nearly full a note or such a change is refused before
+/// and while the historian's buffer is nearly full a note, such a change or a grade applied is
+/// refused before
 /// the database is asked, rather than stored with its audit row dropped; either way nothing
 /// changes, and once the database is back they go through.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -1762,6 +1763,9 @@ async fn a_busy_historian_refuses_notes_and_grade_changes_whose_audit_it_could_n
     busy(put_grade(&t, "B-90", json!({"thin_um": 90.0})).await);
     busy(t.call(&t.token, M::DELETE, "/api/v1/grades/A-80", None).await);
     busy(t.call(&t.token, M::POST, "/api/v1/notes", Some(json!({"text": "hello"}))).await);
+    // Applying a grade too: the report's grade runs are made of the events it queues.
+    busy(t.call(&t.token, M::POST, "/api/v1/grades/A-80/apply", Some(json!({}))).await);
+    assert!(t.status().await["grade"].is_null());
     sqlx::query("ROLLBACK").execute(&mut blocker).await.unwrap();
     drop(blocker);
     let names: Vec<String> = t
