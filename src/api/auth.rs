@@ -239,6 +239,13 @@ pub fn new_token() -> String {
     b.iter().map(|x| format!("{x:02x}")).collect()
 }
 
+/// A name no account has, as the audit trail (which any viewer reads) shows it: a password
+/// typed into the name field must not appear there. A short hash tells repeated attempts with
+/// one name apart from many names, without the text.
+fn unknown_name(name: &str) -> String {
+    format!("unknown name #{}", &token_hash(name)[..8])
+}
+
 fn token_hash(token: &str) -> String {
     Sha256::digest(token.as_bytes()).iter().map(|x| format!("{x:02x}")).collect()
 }
@@ -401,6 +408,22 @@ pub(crate) fn send_audit(ctx: &ApiContext, e: EventRecord) {
     }
 }
 
+/// An accepted change of the user list, old → new, in the audit trail (kind `auth`).
+fn audit_change(ctx: &ApiContext, user: &str, action: &str, old: String, new: String, message: String) {
+    let e = EventRecord {
+        id: 0,
+        t_ms: ctx.runtime.snapshot.borrow().t_ms,
+        kind: "auth".into(),
+        user: Some(user.to_string()),
+        action: Some(action.to_string()),
+        old: Some(old),
+        new: Some(new),
+        result: Some("ok".into()),
+        message,
+    };
+    send_audit(ctx, e);
+}
+
 fn audit(ctx: &ApiContext, user: &str, action: &str, result: &str, message: String) {
     audit_as(ctx, "auth", user, action, result, message)
 }
@@ -440,14 +463,14 @@ pub async fn login(
 ) -> Result<Response, ApiError> {
     let Login { username, password } = body.0;
     if username.len() > 64 || password.len() > 256 {
-        let shown: String = username.chars().take(64).collect();
+        let shown = unknown_name(&username);
         audit_unattributed(
             &ctx,
             "auth",
             &shown,
             "login",
             "rejected: too long",
-            format!("login with an over-long name or password ({shown}…)"),
+            format!("login with an over-long name or password ({shown})"),
         );
         return Err(ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "wrong user name or password").audited());
     }
@@ -475,12 +498,14 @@ pub async fn login(
     let ok = tokio::task::spawn_blocking(move || verify_password(&pw, &phc)).await.unwrap_or(false);
     let exists = row.is_some();
     let Some(row) = row.filter(|_| ok) else {
-        let message = format!("failed login for {username}");
         if exists {
             // An account that exists: each attempt on it is in the trail (argon2 bounds the rate).
+            let message = format!("failed login for {username}");
             audit(&ctx, &username, "login", "rejected: bad credentials", message);
         } else {
-            audit_unattributed(&ctx, "auth", &username, "login", "rejected: bad credentials", message);
+            let shown = unknown_name(&username);
+            let message = format!("failed login for {shown}");
+            audit_unattributed(&ctx, "auth", &shown, "login", "rejected: bad credentials", message);
         }
         return Err(ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "wrong user name or password").audited());
     };
@@ -582,8 +607,8 @@ pub async fn add_user(
         );
         return Err(ApiError::invalid("role", "one of viewer, operator, engineer, admin").audited());
     };
-    let existing = queries::user(&ctx.db, &name).await.map_err(ApiError::history)?.is_some();
-    check_user(&name, &password, existing)?;
+    let before = queries::user(&ctx.db, &name).await.map_err(ApiError::history)?.map(|u| u.role);
+    check_user(&name, &password, before.is_some())?;
     let hash = tokio::task::spawn_blocking(move || hash_password(&password))
         .await
         .map_err(ApiError::internal)?
@@ -598,7 +623,16 @@ pub async fn add_user(
         );
         return Err(last_admin("role", &name).audited());
     }
-    audit(&ctx, &user.name, "user.add", "ok", format!("{} added {name} as {}", user.name, r.as_str()));
+    // Old → new in the audit trail: a replaced user's role before, and that its password and
+    // sessions went with it.
+    let (old, message) = match &before {
+        Some(was) => (
+            was.clone(),
+            format!("{} replaced {name}: role {was} → {}, a new password, sessions ended", user.name, r.as_str()),
+        ),
+        None => ("none".to_string(), format!("{} added {name} as {}", user.name, r.as_str())),
+    };
+    audit_change(&ctx, &user.name, "user.add", old, r.as_str().to_string(), message);
     Ok((StatusCode::CREATED, Json(serde_json::json!({"name": name, "role": r}))).into_response())
 }
 
@@ -653,9 +687,13 @@ pub async fn delete_user(
             ApiError::new(StatusCode::CONFLICT, "self", "you cannot delete your own account").with_field("name"),
         );
     }
+    // The role it had, for the audit trail's old → new.
+    let was = queries::user(&ctx.db, &name).await.map_err(ApiError::history)?.map(|u| u.role);
     match queries::delete_user(&ctx.db, &name).await.map_err(ApiError::history)? {
         queries::Deleted::Yes => {
-            audit(&ctx, &user.name, "user.delete", "ok", format!("{} deleted {name}", user.name));
+            let was = was.unwrap_or_else(|| "unknown".into());
+            let message = format!("{} deleted {name} ({was})", user.name);
+            audit_change(&ctx, &user.name, "user.delete", was, "deleted".into(), message);
             Ok(StatusCode::NO_CONTENT.into_response())
         }
         queries::Deleted::NotFound => {

@@ -284,10 +284,12 @@ async fn observe(
                 format!("{user}: {method} {path} refused ({status})"),
             ),
             // Nobody to hold to account: rate-limited, so a flood of them cannot grow the trail
-            // without bound or crowd the historian (the count of the rest is kept).
+            // without bound or crowd the historian (the count of the rest is kept). Kind `auth`:
+            // a request without a session is an access attempt, not an operator's request (the
+            // report counts those refused).
             None => auth::audit_unattributed(
                 &ctx,
-                "operator",
+                "auth",
                 "anonymous",
                 &action,
                 &result,

@@ -183,13 +183,21 @@ async fn anonymous_refusals_are_audited_up_to_a_rate_and_each_refusal_once() {
     use reqwest::Method as M;
     let t = spawn_app(10.0).await;
     let c = reqwest::Client::new();
-    for _ in 0..100 {
+    // A password typed into the name field: the trail (any viewer's to read) never shows it,
+    // but a short hash of it, the same for the same name.
+    for _ in 0..2 {
+        let body = json!({"username": "S3cretPass!", "password": "x"});
+        let r = c.post(t.url("/api/v1/auth/login")).json(&body).send().await.unwrap();
+        assert_eq!(r.status(), StatusCode::UNAUTHORIZED);
+    }
+    for _ in 0..98 {
         let r = c.put(t.url("/api/v1/loops/inner/mode")).json(&json!({"mode": "AUTO"})).send().await.unwrap();
         assert_eq!(r.status(), StatusCode::UNAUTHORIZED);
     }
     let long = "x".repeat(100);
     let r = c.post(t.url("/api/v1/auth/login")).json(&json!({"username": long, "password": "p"})).send().await.unwrap();
     assert_eq!(r.status(), StatusCode::UNAUTHORIZED);
+
     // An admin's refused request, audited by its handler: one row, not two.
     let (s, v) = t
         .call(
@@ -204,8 +212,19 @@ async fn anonymous_refusals_are_audited_up_to_a_rate_and_each_refusal_once() {
     tokio::time::sleep(Duration::from_millis(300)).await;
     let ev = t.get("/api/v1/events?limit=10000").await;
     let ev = ev.as_array().unwrap();
-    let anonymous = ev.iter().filter(|e| e["user"] == "anonymous").count();
+    let unattributed =
+        |e: &&Value| e["user"] == "anonymous" || e["user"].as_str().is_some_and(|u| u.starts_with("unknown name #"));
+    let anonymous = ev.iter().filter(unattributed).count();
     assert_eq!(anonymous, filmline::api::auth::UNATTRIBUTED_PER_MIN as usize, "rows for 100 anonymous refusals");
+    let text = serde_json::to_string(&ev).unwrap();
+    assert!(!text.contains("S3cretPass!") && !text.contains(&long), "a name no account has is in the trail");
+    let typed: Vec<&Value> = ev.iter().filter(|e| e["result"] == "rejected: bad credentials").collect();
+    assert_eq!(typed.len(), 2, "{typed:#?}");
+    assert!(typed[0]["user"].as_str().unwrap().starts_with("unknown name #") && typed[0]["user"] == typed[1]["user"]);
+    assert_eq!(typed[0]["message"], format!("failed login for {}", typed[0]["user"].as_str().unwrap()));
+    // Access attempts, not operators' requests: the report counts no refused operator request.
+    assert!(ev.iter().filter(|e| e["user"] == "anonymous").all(|e| e["kind"] == "auth"), "{ev:#?}");
+    assert_eq!(t.get("/api/v1/report").await["events"]["rejected"], 0);
     let users = ev.iter().filter(|e| e["action"] == "user.add" || e["action"] == "POST /api/v1/users").count();
     assert_eq!(users, 1, "{ev:#?}");
     let m = reqwest::get(t.url("/metrics")).await.unwrap().text().await.unwrap();
@@ -2722,7 +2741,10 @@ async fn admins_list_and_delete_users_keep_an_admin_and_anyone_changes_their_own
         .call("-", M::POST, "/api/v1/auth/login", Some(json!({"username": "erin", "password": "erin-password-1"})))
         .await;
     assert_eq!(s, StatusCode::UNAUTHORIZED);
-    t.event_where("auth", |e| e["action"] == "user.delete" && e["result"] == "ok").await;
+    t.event_where("auth", |e| {
+        e["action"] == "user.delete" && e["result"] == "ok" && e["old"] == "engineer" && e["new"] == "deleted"
+    })
+    .await;
 
     // There is always an admin: the last one cannot be demoted or deleted.
     let add = |name: &str, role: &str| json!({"name": name, "role": role, "password": format!("{name}-password-1")});
@@ -2730,6 +2752,7 @@ async fn admins_list_and_delete_users_keep_an_admin_and_anyone_changes_their_own
     assert_error(s, &v, StatusCode::CONFLICT, "role");
     assert_eq!(t.get("/api/v1/auth/me").await["role"], "admin", "refused, and the session lives on");
     let ada = t.add_user("ada", "admin").await;
+    t.event_where("auth", |e| e["action"] == "user.add" && e["old"] == "none" && e["new"] == "admin").await;
     assert_eq!(t.call(&ada, M::DELETE, "/api/v1/users/admin", None).await.0, StatusCode::NO_CONTENT);
     let (s, v) = t.call(&ada, M::POST, "/api/v1/users", Some(add("ada", "operator"))).await;
     assert_error(s, &v, StatusCode::CONFLICT, "role");
@@ -2739,6 +2762,23 @@ async fn admins_list_and_delete_users_keep_an_admin_and_anyone_changes_their_own
         json!([{"name": "ada", "role": "admin", "created": users[0]["created"], "sessions": 1},
         {"name": "vera", "role": "viewer", "created": users[1]["created"], "sessions": 2}])
     );
+    // Replacing a user says what it was (a promotion here), not just what it is now.
+    let (s, v) = t.call(&ada, M::POST, "/api/v1/users", Some(add("vera", "operator"))).await;
+    assert_eq!(s, StatusCode::CREATED, "{v}");
+    // (Read as ada: the first admin is gone.)
+    let mut replaced = None;
+    for _ in 0..100 {
+        let (_, ev) = t.call(&ada, M::GET, "/api/v1/events?kind=auth&limit=100", None).await;
+        replaced = ev.as_array().and_then(|ev| {
+            ev.iter().find(|e| e["action"] == "user.add" && e["old"] == "viewer" && e["new"] == "operator").cloned()
+        });
+        if replaced.is_some() {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let replaced = replaced.expect("the replacement was not audited old → new");
+    assert_eq!(replaced["message"], "ada replaced vera: role viewer → operator, a new password, sessions ended");
     t.stop().await;
 }
 
