@@ -20,6 +20,7 @@ const S = {
   // How many events the list shows: one page, and one more per "Older events".
   evShown: 300,
   evSince: 0,          // where the first page of the event list starts (ms)
+  evKind: null,        // the kind the list was loaded for
   evGen: 0,            // bumped by each first-page load: an older page asked before it is dropped
   evOlderBusy: false,  // an older page is on its way
   repToken: 0,         // bumped by each report load: an answer for a period chosen before is dropped
@@ -388,7 +389,7 @@ function connect() {
         setConnected(true);
         loadTrends();
         loadGrades();
-        loadEvents();
+        loadEvents(true);
         loadProfiles();
       });
     } else if (msg.type === "sample") {
@@ -937,8 +938,11 @@ function escapeHtml(t) {
   return String(t ?? "").replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" }[c]));
 }
 
-async function loadEvents() {
+/// The first page of the event list, afresh. `keepOlder` (a resync of the live socket): the
+/// older pages the operator had loaded stay below it, not dropped unasked.
+async function loadEvents(keepOlder = false) {
   const kind = $("#ev-kind").value;
+  const shownKind = S.evKind;
   const gen = (S.evGen += 1);
   try {
     const since = (S.snap ? S.snap.t_ms : Date.now()) - 7 * 86400e3;
@@ -947,9 +951,15 @@ async function loadEvents() {
     if (gen !== S.evGen) return;
     // Live events that arrived meanwhile may not be written yet: kept.
     const pending = S.events.filter((e) => !e.id && !rows.some((x) => sameEvent(x, e)) && (!kind || e.kind === kind));
-    S.events = pending.concat(rows);
-    S.evShown = S.evPage;
+    // Stored events listed before that come after this page, in its order (time, then id).
+    const last = rows[rows.length - 1];
+    const older = keepOlder === true && kind === shownKind && last && rows.length === S.evPage
+      ? S.events.filter((e) => e.id && (!kind || e.kind === kind) && (e.t_ms < last.t_ms || (e.t_ms === last.t_ms && e.id < last.id)))
+      : [];
+    S.events = pending.concat(rows, older);
+    S.evShown = S.evPage + older.length;
     S.evSince = since;
+    S.evKind = kind;
     $("#ev-msg").textContent = "";
     $("#ev-end").textContent = "";
     renderEvents();

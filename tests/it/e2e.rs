@@ -805,6 +805,16 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     let mut unique = ids.clone();
     unique.dedup();
     assert_eq!((ids.len(), unique.len()), (6, 6), "{ids:?}");
+    // A resync of the live socket reloads the first page and keeps the older ones loaded.
+    b.eval(
+        "window.filmline.ws.onmessage({data: JSON.stringify({type: 'snapshot', resync: true, t_ms: window.filmline.snap.t_ms})})",
+    )
+    .await;
+    tokio::time::sleep(Duration::from_millis(1000)).await;
+    b.wait("document.querySelectorAll('#ev-table tbody tr').length >= 6", 10).await;
+    let kept = b.eval("window.filmline.events.filter((e) => e.kind === 'operator' && e.id).map((e) => e.id)").await;
+    let kept: Vec<i64> = kept.as_array().unwrap().iter().map(|v| v.as_i64().unwrap()).collect();
+    assert!(ids.iter().all(|id| kept.contains(id)), "older pages dropped by a resync: {ids:?} → {kept:?}");
     // Kinds chosen in quick succession: the answer for the one chosen first (notes, held until
     // the other is shown) comes last and does not replace the list of the one chosen after it.
     let many_kinds = "new Set(window.filmline.events.map((e) => e.kind)).size > 1";
