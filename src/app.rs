@@ -412,6 +412,7 @@ impl Application {
             lost: h.dropped.load(std::sync::atomic::Ordering::Relaxed),
             failed,
             unexpected: None,
+            cut_short: false,
         };
         self.db.close().await;
         // Released only now: the next server may open the file.
@@ -420,14 +421,20 @@ impl Application {
     }
 
     /// Serves until Ctrl-C or SIGTERM, or until a task ends by itself (a panic, a lost scan
-    /// signal), then stops gracefully.
+    /// signal), then stops gracefully. The signals are caught from this call on; `filmline
+    /// serve` catches them before it says it is serving ([`Application::run_until_stopped`]).
     pub async fn run_until_signal(self) -> StopReport {
-        let signal = stop_signal();
-        tokio::pin!(signal);
+        self.run_until_stopped(StopSignals::new()).await
+    }
+
+    /// [`Application::run_until_signal`] on signals caught since `signals` was made. A second
+    /// signal while the stop waits (connections draining, an unavailable database retried)
+    /// cuts it short: the report says so, with the history not yet written counted lost.
+    pub async fn run_until_stopped(self, mut signals: StopSignals) -> StopReport {
         let mut watch = tokio::time::interval(std::time::Duration::from_secs(1));
         let unexpected = loop {
             tokio::select! {
-                _ = &mut signal => break None,
+                _ = signals.recv() => break None,
                 _ = watch.tick() => {
                     // A task that ended by itself: a server left serving a frozen snapshot (or
                     // losing its history) is worse than one that stops and says why.
@@ -443,10 +450,27 @@ impl Application {
             }
         };
         match unexpected {
-            Some(what) => eprintln!("filmline: {what} ended by itself: stopping"),
-            None => eprintln!("filmline: stopping"),
+            Some(what) => eprintln!("filmline: {what} ended by itself: stopping (a second Ctrl-C or SIGTERM: at once)"),
+            None => eprintln!("filmline: stopping (a second Ctrl-C or SIGTERM: at once)"),
         }
-        let mut report = self.stop().await;
+        let health = self.db.health.clone();
+        let stopping = self.stop();
+        tokio::pin!(stopping);
+        let mut report = tokio::select! {
+            r = &mut stopping => r,
+            _ = signals.recv() => {
+                eprintln!("filmline: a second stop signal: not waiting for the stop to finish");
+                let load = |a: &std::sync::atomic::AtomicU64| a.load(std::sync::atomic::Ordering::Relaxed);
+                StopReport {
+                    written: load(&health.written),
+                    // Whatever the writer still held is not written now.
+                    lost: load(&health.dropped) + load(&health.buffered),
+                    failed: Vec::new(),
+                    unexpected: None,
+                    cut_short: true,
+                }
+            }
+        };
         report.unexpected = unexpected;
         report
     }
@@ -463,12 +487,14 @@ pub struct StopReport {
     pub failed: Vec<&'static str>,
     /// The task whose end stopped the server, if it was not a signal.
     pub unexpected: Option<&'static str>,
+    /// A second signal cut the stop short (the process ends without waiting for it).
+    pub cut_short: bool,
 }
 
 impl StopReport {
     /// Nothing lost, nothing failed, stopped on request.
     pub fn clean(&self) -> bool {
-        self.lost == 0 && self.failed.is_empty() && self.unexpected.is_none()
+        self.lost == 0 && self.failed.is_empty() && self.unexpected.is_none() && !self.cut_short
     }
 }
 
@@ -481,37 +507,73 @@ impl std::fmt::Display for StopReport {
         if let Some(w) = self.unexpected {
             write!(f, "; stopped because {w} ended by itself")?;
         }
+        if self.cut_short {
+            write!(f, "; cut short by a second stop signal")?;
+        }
         Ok(())
     }
 }
 
-/// Resolves on Ctrl-C or SIGTERM (`filmline serve`, `can-hub`, `line-sim`: a supervisor's stop
-/// is as graceful as an operator's). A signal that cannot be caught here is said, and waited
-/// for no more: the other still stops.
-pub async fn stop_signal() {
-    let ctrl_c = async {
+/// Ctrl-C and SIGTERM (`filmline serve`, `can-hub`, `line-sim`: a supervisor's stop is as
+/// graceful as an operator's), caught from [`StopSignals::new`] on: made before a program says
+/// it runs, so a supervisor that signals as soon as it reads that line does not meet the
+/// default action (the process killed, nothing saved). A signal that cannot be caught here is
+/// said, and waited for no more: the other still stops.
+#[derive(Debug)]
+pub struct StopSignals {
+    #[cfg(unix)]
+    int: Option<tokio::signal::unix::Signal>,
+    #[cfg(unix)]
+    term: Option<tokio::signal::unix::Signal>,
+}
+
+impl StopSignals {
+    /// Catches both signals from now on (needs a tokio runtime).
+    pub fn new() -> Self {
+        #[cfg(unix)]
+        {
+            use tokio::signal::unix::{SignalKind, signal};
+            let int = signal(SignalKind::interrupt())
+                .map_err(|e| eprintln!("filmline: Ctrl-C cannot be caught here ({e}): stop with SIGTERM"))
+                .ok();
+            let term = signal(SignalKind::terminate())
+                .map_err(|e| eprintln!("filmline: SIGTERM cannot be caught here ({e}): stop with Ctrl-C"))
+                .ok();
+            Self { int, term }
+        }
+        #[cfg(not(unix))]
+        Self {}
+    }
+
+    /// The next Ctrl-C or SIGTERM since the last.
+    pub async fn recv(&mut self) {
+        #[cfg(unix)]
+        {
+            async fn next(s: &mut Option<tokio::signal::unix::Signal>) {
+                match s {
+                    Some(s) => {
+                        s.recv().await;
+                    }
+                    None => std::future::pending::<()>().await,
+                }
+            }
+            let Self { int, term } = self;
+            tokio::select! {
+                _ = next(int) => {}
+                _ = next(term) => {}
+            }
+        }
+        #[cfg(not(unix))]
         if tokio::signal::ctrl_c().await.is_err() {
-            eprintln!("filmline: Ctrl-C cannot be caught here: stop with SIGTERM");
+            eprintln!("filmline: Ctrl-C cannot be caught here");
             std::future::pending::<()>().await;
         }
-    };
-    #[cfg(unix)]
-    let term = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
-            }
-            Err(_) => {
-                eprintln!("filmline: SIGTERM cannot be caught here: stop with Ctrl-C");
-                std::future::pending::<()>().await
-            }
-        }
-    };
-    #[cfg(not(unix))]
-    let term = std::future::pending::<()>();
-    tokio::select! {
-        _ = ctrl_c => {}
-        _ = term => {}
+    }
+}
+
+impl Default for StopSignals {
+    fn default() -> Self {
+        Self::new()
     }
 }
 

@@ -326,11 +326,16 @@ impl Config {
     }
 }
 
+/// The `FILMLINE_*` variables that are not configuration keys: the first admin's and `user
+/// add`'s passwords, and the test suite's switches.
+pub const NOT_CONFIG_VARS: [&str; 5] = ["ADMIN_PASSWORD", "USER_PASSWORD", "E2E", "INTEROP", "SOCKETCAN_IFACE"];
+
 /// Applies `FILMLINE_<SECTION>__<KEY>=value` overrides from `vars` (the environment) to a
 /// configuration table: `FILMLINE_SERVER__SPEEDUP=60` sets `server.speedup`. A value is read as
 /// a TOML literal when it parses as one (numbers, booleans, quoted strings), else as a string.
 /// Unknown keys are caught by the validation that follows, naming the key. Answers which keys
-/// were set, and by which variable: `("server.speedup", "FILMLINE_SERVER__SPEEDUP")`.
+/// were set, and by which variable: `("server.speedup", "FILMLINE_SERVER__SPEEDUP")`. An error
+/// is named by the variable.
 pub fn apply_env(
     table: &mut toml::Table,
     vars: impl IntoIterator<Item = (String, String)>,
@@ -339,7 +344,19 @@ pub fn apply_env(
     for (name, value) in vars {
         let Some(path) = name.strip_prefix("FILMLINE_") else { continue };
         if !path.contains("__") {
-            continue; // FILMLINE_ADMIN_PASSWORD and friends are not configuration keys
+            // FILMLINE_ADMIN_PASSWORD and friends are not configuration keys; any other is a
+            // key mistyped (one underscore for two), which would be ignored without a word.
+            if NOT_CONFIG_VARS.contains(&path) {
+                continue;
+            }
+            return Err(ConfigError::new(
+                name.clone(),
+                format!(
+                    "not a configuration variable (FILMLINE_<SECTION>__<KEY>, two underscores between, e.g. \
+                     FILMLINE_SERVER__SPEEDUP) nor one of FILMLINE_{}",
+                    NOT_CONFIG_VARS.join(", FILMLINE_")
+                ),
+            ));
         }
         let keys: Vec<String> = path.split("__").map(|k| k.to_ascii_lowercase()).collect();
         if keys.iter().any(|k| k.is_empty()) {
@@ -355,7 +372,9 @@ pub fn apply_env(
             let entry = t.entry(k.clone()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
             t = match entry {
                 toml::Value::Table(inner) => inner,
-                _ => return Err(ConfigError::new(keys.join("."), format!("{name}: `{k}` is not a section"))),
+                _ => {
+                    return Err(ConfigError::new(name.clone(), format!("`{k}` of {} is not a section", keys.join("."))));
+                }
             };
         }
         if let Some(last) = keys.last() {

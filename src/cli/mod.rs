@@ -50,17 +50,17 @@ pub enum Command {
 #[derive(Debug, Args)]
 #[command(allow_negative_numbers = true)]
 pub struct DesignArgs {
-    /// A polynomial `1,a1,…,a_na`.
-    #[arg(long, value_delimiter = ',', allow_hyphen_values = true, required = true)]
+    /// A polynomial `1,a1,…,a_na` (once: a second `--a` is refused, not appended).
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true, required = true, action = clap::ArgAction::Set)]
     pub a: Vec<f64>,
     /// B polynomial `b0,…,b_{nb-1}`.
-    #[arg(long, value_delimiter = ',', allow_hyphen_values = true, required = true)]
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true, required = true, action = clap::ArgAction::Set)]
     pub b: Vec<f64>,
     /// Dead time d ≥ 1 (samples).
     #[arg(long, default_value_t = 1)]
     pub delay: usize,
     /// T-filter polynomial `1,t1,…` (default 1).
-    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true, action = clap::ArgAction::Set)]
     pub t: Option<Vec<f64>>,
     /// Minimum costing horizon N1.
     #[arg(long, default_value_t = 1)]

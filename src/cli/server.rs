@@ -104,7 +104,7 @@ pub fn load_config(
     };
     let config_arg = if path.is_some() { "--config" } else { "config" };
     let mut table = parse_table(&text).map_err(|e| ArgError::new(config_arg, e.to_string()))?;
-    let from_env = apply_env(&mut table, env).map_err(|e| ArgError::new("environment", e.to_string()))?;
+    let from_env = apply_env(&mut table, env).map_err(|e| ArgError::new(&e.key, e.message))?;
     let server = table.entry("server").or_insert_with(|| toml::Value::Table(toml::Table::new()));
     if let toml::Value::Table(t) = server {
         for (k, v) in flags {
@@ -114,12 +114,9 @@ pub fn load_config(
     Config::from_table(table).map_err(|e| {
         // Named by where the value came from: the flag given, else the variable that set it,
         // else the file. A source is related to the key, or to a table holding it (a variable
-        // may set an inline table; a missing field is named by its table).
-        let related = |key: &str| {
-            key == e.key
-                || e.key.strip_prefix(key).is_some_and(|r| r.starts_with('.'))
-                || key.strip_prefix(e.key.as_str()).is_some_and(|r| r.starts_with('.'))
-        };
+        // may set an inline table). A key under the one at fault is not: a field missing from
+        // `[server]` is the file's, not `--bind`'s.
+        let related = |key: &str| key == e.key || e.key.strip_prefix(key).is_some_and(|r| r.starts_with('.'));
         let flag = flags
             .iter()
             .find(|(k, _)| related(&format!("server.{k}")))
@@ -128,6 +125,27 @@ pub fn load_config(
         let arg = flag.or(var).unwrap_or_else(|| config_arg.to_string());
         ArgError::new(&arg, e.to_string())
     })
+}
+
+/// A line on stdout that cannot fail the program: a closed pipe (`filmline serve | tee log`,
+/// `tee` stopped first) would make `println!` panic, and the stop that went well exit 101.
+fn say(line: &str) {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    let _ = writeln!(out, "{line}").and_then(|()| out.flush());
+}
+
+/// The `FILMLINE_*` variables of the environment. One that is not Unicode is refused by name;
+/// the rest of the environment is not this program's to judge (`std::env::vars` would panic on
+/// any variable that is not Unicode).
+fn filmline_env() -> Result<Vec<(String, String)>, ArgError> {
+    let mut vars = Vec::new();
+    for (k, v) in std::env::vars_os() {
+        let Some(name) = k.to_str().filter(|n| n.starts_with("FILMLINE_")) else { continue };
+        let value = v.into_string().map_err(|_| ArgError::new(name, "is not valid UTF-8"))?;
+        vars.push((name.to_string(), value));
+    }
+    Ok(vars)
 }
 
 fn runtime() -> Result<tokio::runtime::Runtime, ArgError> {
@@ -155,17 +173,27 @@ pub fn run_serve(args: &ServeArgs) -> Result<(), ArgError> {
     if let Some(c) = &args.can {
         flags.push(("can", toml::Value::String(c.clone())));
     }
-    let cfg = load_config(args.config.as_deref(), std::env::vars(), &flags)?;
+    let cfg = load_config(args.config.as_deref(), filmline_env()?, &flags)?;
     runtime()?.block_on(async move {
+        // Caught before the line saying it serves: a supervisor may signal as soon as it reads it.
+        let signals = crate::app::StopSignals::new();
         let app = Application::build(cfg.clone()).await.map_err(|e| ArgError::new("serve", e.to_string()))?;
-        println!("filmline: serving http://{} ({} line, speed-up {}, history {})", app.addr(), cfg.server.line, cfg.server.speedup, cfg.server.db);
+        say(&format!(
+            "filmline: serving http://{} ({} line, speed-up {}, history {})",
+            app.addr(),
+            cfg.server.line,
+            cfg.server.speedup,
+            cfg.server.db
+        ));
         if let Some(p) = &app.generated_admin_password {
-            println!("filmline: created user `admin` with password {p} (shown once; set FILMLINE_ADMIN_PASSWORD to choose it)");
+            say(&format!(
+                "filmline: created user `admin` with password {p} (shown once; set FILMLINE_ADMIN_PASSWORD to choose it)"
+            ));
         }
-        let report = app.run_until_signal().await;
+        let report = app.run_until_stopped(signals).await;
         if report.clean() {
-            println!("filmline: stopped ({report})");
-        } else if report.unexpected.is_some() || !report.failed.is_empty() {
+            say(&format!("filmline: stopped ({report})"));
+        } else if report.unexpected.is_some() || !report.failed.is_empty() || report.cut_short {
             // Non-zero, so a supervisor restarts a server whose task died.
             return Err(ArgError::new("serve", format!("stopped, not cleanly: {report}")));
         } else {
@@ -183,7 +211,7 @@ pub fn run_user(args: &UserArgs) -> Result<(), ArgError> {
     if let Some(d) = db {
         flags.push(("db", toml::Value::String(d.clone())));
     }
-    let cfg = load_config(config.as_deref(), std::env::vars(), &flags)?;
+    let cfg = load_config(config.as_deref(), filmline_env()?, &flags)?;
     let password = match std::env::var("FILMLINE_USER_PASSWORD") {
         Ok(p) => p,
         Err(_) => {
@@ -220,7 +248,7 @@ pub fn run_user(args: &UserArgs) -> Result<(), ArgError> {
         if !saved {
             return Err(ArgError::new("--role", format!("{name} is the last admin; make another admin first")));
         }
-        println!("user {name} ({}) saved in {}", r.as_str(), cfg.server.db);
+        say(&format!("user {name} ({}) saved in {}", r.as_str(), cfg.server.db));
         Ok(())
     })
 }
@@ -231,11 +259,12 @@ pub fn run_hub(args: &HubArgs) -> Result<(), ArgError> {
         let listener =
             tokio::net::TcpListener::bind(&args.listen).await.map_err(|e| ArgError::new("--listen", e.to_string()))?;
         let addr = listener.local_addr().map_err(|e| ArgError::new("--listen", e.to_string()))?;
-        println!("filmline can-hub: socketcand on {addr} (bus name: any)");
+        let mut signals = crate::app::StopSignals::new();
+        say(&format!("filmline can-hub: socketcand on {addr} (bus name: any)"));
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         let stats = std::sync::Arc::new(crate::can::socketcand::HubStats::default());
         let hub = tokio::spawn(crate::can::socketcand::hub(listener, stats, stop_rx));
-        crate::app::stop_signal().await;
+        signals.recv().await;
         let _ = stop_tx.send(true);
         let _ = hub.await;
         Ok(())
@@ -264,13 +293,14 @@ pub fn run_line_sim(args: &LineSimArgs) -> Result<(), ArgError> {
     sim.set_disturbances(noise).map_err(|e| ArgError::new("--scenario", e.to_string()))?;
     runtime()?.block_on(async {
         let port = crate::can::bus::open(&args.can).await.map_err(|e| ArgError::new("--can", e.to_string()))?;
-        println!("filmline line-sim: {} on {} at speed-up {}", args.nodes, args.can, args.speedup);
+        let mut signals = crate::app::StopSignals::new();
+        say(&format!("filmline line-sim: {} on {} at speed-up {}", args.nodes, args.can, args.speedup));
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         let watchdog = std::time::Duration::from_millis(args.watchdog_ms);
         let mut node =
             tokio::spawn(crate::plant::can_node::run_nodes(sim, port, nodes, args.speedup, watchdog, stop_rx));
         tokio::select! {
-            _ = crate::app::stop_signal() => {}
+            _ = signals.recv() => {}
             _ = &mut node => return Err(ArgError::new("--can", "the bus connection closed")),
         }
         let _ = stop_tx.send(true);

@@ -114,9 +114,11 @@ impl Constraints {
 
     /// Checks the bounds; the error names the bad field.
     pub fn validate(&self) -> Result<(), ControlError> {
-        if self.u_min.is_nan() || self.u_max.is_nan() || self.u_min == f64::INFINITY || self.u_max == f64::NEG_INFINITY
-        {
+        if self.u_min.is_nan() || self.u_min == f64::INFINITY {
             return Err(ControlError::invalid("u_min", "output limits must be numbers"));
+        }
+        if self.u_max.is_nan() || self.u_max == f64::NEG_INFINITY {
+            return Err(ControlError::invalid("u_max", "output limits must be numbers"));
         }
         if self.u_min >= self.u_max {
             return Err(ControlError::invalid("u_max", "u_max must be greater than u_min"));

@@ -35,6 +35,16 @@ fn design_json_has_the_documented_fields() {
     assert!((v["gain"][0].as_f64().unwrap() - 0.133391).abs() < 1e-6);
     assert!((v["closed_loop"]["y"][1].as_f64().unwrap() - 0.226566).abs() < 1e-6);
     assert_eq!(v["closed_loop"]["u"].as_array().unwrap().len(), 5);
+    // A polynomial given twice is refused, not joined into one ([1, -0.8, 1, -0.5]).
+    let out = filmline(&["design", "--a", "1,-0.8", "--a", "1,-0.5", "--b", "0.4", "--n2", "3", "--lambda", "1"]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(err.contains("--a"), "{err}");
+    // A bad upper limit is named as such.
+    let out = filmline(&["design", "--a", "1,-0.8", "--b", "0.4", "--n2", "3", "--lambda", "1", "--u-max", "NaN"]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(err.starts_with("error: --u-max: "), "{err}");
 }
 
 #[test]
@@ -530,6 +540,42 @@ fn serve_refuses_bad_settings_and_survives_kill_9() {
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr).into_owned();
     assert!(err.starts_with("error: FILMLINE_SERVER__COLOUR: ") && err.contains("colour"), "{err}");
+    // A key mistyped with one underscore would be ignored without a word: refused by name.
+    let out = Command::new(env!("CARGO_BIN_EXE_filmline"))
+        .args(["serve", "--bind", "not-an-address"])
+        .env("FILMLINE_SERVER_SPEEDUP", "60")
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(err.starts_with("error: FILMLINE_SERVER_SPEEDUP: not a configuration variable"), "{err}");
+    // Another program's variable that is not Unicode is not ours to judge (no panic).
+    #[cfg(unix)]
+    {
+        use std::os::unix::ffi::OsStrExt;
+        let out = Command::new(env!("CARGO_BIN_EXE_filmline"))
+            .args(["serve", "--bind", "not-an-address"])
+            .env("JUNK", std::ffi::OsStr::from_bytes(b"\xff"))
+            .output()
+            .unwrap();
+        assert_eq!(out.status.code(), Some(2), "{}", String::from_utf8_lossy(&out.stderr));
+        assert!(String::from_utf8_lossy(&out.stderr).starts_with("error: --bind: "));
+    }
+    // A field missing from the file is the file's, not blamed on a flag under the same table.
+    let dir = std::env::temp_dir().join(format!("filmline-cfg-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("missing.toml");
+    let text: String = filmline::config::DEFAULT_TOML
+        .lines()
+        .filter(|l| !l.starts_with("session_hours"))
+        .map(|l| format!("{l}\n"))
+        .collect();
+    std::fs::write(&file, text).unwrap();
+    let out = filmline(&["serve", "--config", file.to_str().unwrap(), "--bind", "127.0.0.1:0"]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(err.starts_with("error: --config: ") && err.contains("session_hours"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
     // A variable that sets a table is named for what is wrong inside it.
     let out = Command::new(env!("CARGO_BIN_EXE_filmline"))
         .args(["serve"])
@@ -650,7 +696,8 @@ fn user_add_creates_a_user_who_can_log_in() {
 fn can_hub_line_sim_and_serve_as_processes() {
     use std::io::BufRead;
     let exe = env!("CARGO_BIN_EXE_filmline");
-    // Kept open to the end: a process writing to a closed pipe as it stops would fail.
+    // Closed before the stop: a program writing its last line to a closed pipe (`| tee log`
+    // with `tee` gone first) must still stop cleanly.
     let mut outputs = Vec::new();
     let mut first_line = |child: &mut std::process::Child| {
         let mut line = String::new();
@@ -704,6 +751,7 @@ fn can_hub_line_sim_and_serve_as_processes() {
         let r = c.post(format!("{base}/api/v1/line/drive-reset")).bearer_auth(&tok).send().await.unwrap();
         (s, r.status())
     });
+    drop(outputs);
     let mut stopped = Vec::new();
     for (name, mut p) in [("serve", hmi), ("line-sim", sim), ("can-hub", hub)] {
         let term = Command::new("kill").args(["-TERM", &p.id().to_string()]).status().unwrap();
@@ -722,7 +770,6 @@ fn can_hub_line_sim_and_serve_as_processes() {
         };
         stopped.push((name, status));
     }
-    drop(outputs);
     for (name, status) in stopped {
         assert!(status.is_some_and(|s| s.success()), "{name} on SIGTERM: {status:?}");
     }
@@ -746,4 +793,56 @@ pub async fn login(c: &reqwest::Client, base: &str, user: &str, pw: &str) -> Str
         .await
         .unwrap();
     v["token"].as_str().unwrap().to_string()
+}
+
+/// A stop that waits (here for a database another process holds locked, retried up to
+/// `history.stop_grace_s`) is cut short by a second SIGTERM: at once, not cleanly (exit status
+/// non-zero, saying so).
+#[test]
+fn a_second_sigterm_cuts_a_waiting_stop_short() {
+    use std::io::BufRead;
+    let dir = tempdir();
+    let db = dir.join("held.db");
+    let mut serve = Command::new(env!("CARGO_BIN_EXE_filmline"))
+        .args(["serve", "--bind", "127.0.0.1:0", "--speedup", "200", "--db", db.to_str().unwrap()])
+        .env("FILMLINE_ADMIN_PASSWORD", "second-signal-pw1")
+        .env("FILMLINE_HISTORY__STOP_GRACE_S", "600")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    std::io::BufReader::new(serve.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    assert!(line.contains("serving"), "{line}");
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    let mut held = rt.block_on(async {
+        use sqlx::Connection;
+        let mut c = sqlx::SqliteConnection::connect_with(&sqlx::sqlite::SqliteConnectOptions::new().filename(&db))
+            .await
+            .unwrap();
+        sqlx::query("BEGIN EXCLUSIVE").execute(&mut c).await.unwrap();
+        // Samples come in meanwhile, held by the writer.
+        tokio::time::sleep(std::time::Duration::from_millis(500)).await;
+        c
+    });
+    let pid = serve.id().to_string();
+    let term = || assert!(Command::new("kill").args(["-TERM", &pid]).status().unwrap().success());
+    term();
+    std::thread::sleep(std::time::Duration::from_millis(1500));
+    assert!(serve.try_wait().unwrap().is_none(), "the stop did not wait for the database");
+    term();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+    let status = loop {
+        if let Some(st) = serve.try_wait().unwrap() {
+            break st;
+        }
+        assert!(std::time::Instant::now() < deadline, "a second SIGTERM did not cut the stop short");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    };
+    let mut err = String::new();
+    std::io::Read::read_to_string(&mut serve.stderr.take().unwrap(), &mut err).unwrap();
+    assert_eq!(status.code(), Some(2), "{err}");
+    assert!(err.contains("cut short by a second stop signal"), "{err}");
+    rt.block_on(async { sqlx::query("ROLLBACK").execute(&mut held).await.unwrap() });
+    let _ = std::fs::remove_dir_all(&dir);
 }
