@@ -476,13 +476,16 @@ pub async fn login(
     }
     let _permit = ctx.auth.verify.acquire().await.map_err(ApiError::internal)?;
     if !ctx.auth.try_attempt(&username, ctx.cfg.server.login_failures_per_minute as usize) {
+        // An account's name as it is (an attack on it is worth seeing); any other as a hash.
+        let known = queries::user(&ctx.db, &username).await.ok().flatten().is_some();
+        let shown = if known { username.clone() } else { unknown_name(&username) };
         audit_unattributed(
             &ctx,
             "auth",
-            &username,
+            &shown,
             "login",
             "rejected: rate limited",
-            format!("login for {username} throttled"),
+            format!("login for {shown} throttled"),
         );
         return Err(ApiError::new(
             StatusCode::TOO_MANY_REQUESTS,

@@ -185,12 +185,14 @@ async fn anonymous_refusals_are_audited_up_to_a_rate_and_each_refusal_once() {
     let c = reqwest::Client::new();
     // A password typed into the name field: the trail (any viewer's to read) never shows it,
     // but a short hash of it, the same for the same name.
-    for _ in 0..2 {
+    // The sixth is throttled: not shown either.
+    for k in 0..6 {
         let body = json!({"username": "S3cretPass!", "password": "x"});
         let r = c.post(t.url("/api/v1/auth/login")).json(&body).send().await.unwrap();
-        assert_eq!(r.status(), StatusCode::UNAUTHORIZED);
+        let expected = if k < 5 { StatusCode::UNAUTHORIZED } else { StatusCode::TOO_MANY_REQUESTS };
+        assert_eq!(r.status(), expected);
     }
-    for _ in 0..98 {
+    for _ in 0..94 {
         let r = c.put(t.url("/api/v1/loops/inner/mode")).json(&json!({"mode": "AUTO"})).send().await.unwrap();
         assert_eq!(r.status(), StatusCode::UNAUTHORIZED);
     }
@@ -218,10 +220,19 @@ async fn anonymous_refusals_are_audited_up_to_a_rate_and_each_refusal_once() {
     assert_eq!(anonymous, filmline::api::auth::UNATTRIBUTED_PER_MIN as usize, "rows for 100 anonymous refusals");
     let text = serde_json::to_string(&ev).unwrap();
     assert!(!text.contains("S3cretPass!") && !text.contains(&long), "a name no account has is in the trail");
-    let typed: Vec<&Value> = ev.iter().filter(|e| e["result"] == "rejected: bad credentials").collect();
-    assert_eq!(typed.len(), 2, "{typed:#?}");
-    assert!(typed[0]["user"].as_str().unwrap().starts_with("unknown name #") && typed[0]["user"] == typed[1]["user"]);
-    assert_eq!(typed[0]["message"], format!("failed login for {}", typed[0]["user"].as_str().unwrap()));
+    let refused_login = |e: &&Value| {
+        e["action"] == "login"
+            && e["result"].as_str().is_some_and(|r| r.starts_with("rejected") && r != "rejected: too long")
+    };
+    let typed: Vec<&Value> = ev.iter().filter(refused_login).collect();
+    assert_eq!(typed.len(), 6, "{typed:#?}");
+    assert!(typed[0]["user"].as_str().unwrap().starts_with("unknown name #"));
+    assert!(typed.iter().all(|e| e["user"] == typed[0]["user"]), "{typed:#?}");
+    assert_eq!(typed.iter().filter(|e| e["result"] == "rejected: rate limited").count(), 1);
+    assert_eq!(
+        typed[0]["message"].as_str().unwrap(),
+        format!("failed login for {}", typed[0]["user"].as_str().unwrap())
+    );
     // Access attempts, not operators' requests: the report counts no refused operator request.
     assert!(ev.iter().filter(|e| e["user"] == "anonymous").all(|e| e["kind"] == "auth"), "{ev:#?}");
     assert_eq!(t.get("/api/v1/report").await["events"]["rejected"], 0);
