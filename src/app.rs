@@ -515,10 +515,11 @@ impl std::fmt::Display for StopReport {
 }
 
 /// Ctrl-C and SIGTERM (`filmline serve`, `can-hub`, `line-sim`: a supervisor's stop is as
-/// graceful as an operator's), caught from [`StopSignals::new`] on: made before a program says
-/// it runs, so a supervisor that signals as soon as it reads that line does not meet the
-/// default action (the process killed, nothing saved). A signal that cannot be caught here is
-/// said, and waited for no more: the other still stops.
+/// graceful as an operator's), caught from [`StopSignals::new`] on (on unix; elsewhere Ctrl-C
+/// from the first wait): made before a program says it runs, so a supervisor that signals as
+/// soon as it reads that line does not meet the default action (the process killed, nothing
+/// saved). A signal that cannot be caught here is said, and waited for no more: the other
+/// still stops.
 #[derive(Debug)]
 pub struct StopSignals {
     #[cfg(unix)]

@@ -62,8 +62,9 @@ pub struct ServerConfig {
     /// control task's last save and the historian's drain for ever. Optional (5 s).
     #[serde(default = "default_drain_s")]
     pub shutdown_drain_s: f64,
-    /// WebSocket clients connected at once; one more is refused (503) until one closes. Each
-    /// holds a broadcast receiver and may be sent a whole snapshot at any time. Optional (64).
+    /// WebSocket clients connected at once, a quarter of them (at least one) per user; one more
+    /// is refused (503) until one closes. Each holds a broadcast receiver and may be sent a
+    /// whole snapshot at any time. Optional (64).
     #[serde(default = "default_ws_max_clients")]
     pub ws_max_clients: u32,
 }
@@ -373,7 +374,10 @@ pub fn apply_env(
             t = match entry {
                 toml::Value::Table(inner) => inner,
                 _ => {
-                    return Err(ConfigError::new(name.clone(), format!("`{k}` of {} is not a section", keys.join("."))));
+                    return Err(ConfigError::new(
+                        name.clone(),
+                        format!("`{k}` of {} is not a section", keys.join(".")),
+                    ));
                 }
             };
         }

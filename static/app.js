@@ -25,6 +25,7 @@ const S = {
   evOlderBusy: false,  // an older page is on its way
   repToken: 0,         // bumped by each report load: an answer for a period chosen before is dropped
   shown: null,         // the user and role the page shows ({username, role}), set by startApp
+  signin: 0,           // +1 at every start of the app and every sign-out: an answer asked for before is void
   whoNote: null,       // {text, until}: the header's word on a login in another tab
   epoch: 0,            // +1 on every disconnect: a confirmation opened before one is void
   statusPromise: null, // the status fetch in flight
@@ -191,6 +192,7 @@ function signedOut() {
   const ended = S.me && S.me.ends_ms <= Date.now() + 5000;
   if (ended) $("#login-error").textContent = `Your session ended at ${iso(Date.parse(S.me.expires_at)).slice(11, 19)} UTC: log in again.`;
   clearInterval(S.sessionTimer);
+  S.signin += 1;
   S.me = null;
   S.shown = null;
   S.whoNote = null;
@@ -280,6 +282,7 @@ $("#logout-btn").addEventListener("click", () => whileBusy($("#logout-btn"), asy
 }));
 
 function startApp() {
+  S.signin += 1;
   S.shown = { username: S.me.username, role: S.me.role };
   $("#login-view").hidden = true;
   $("#app-view").hidden = false;
@@ -428,13 +431,14 @@ function connect() {
     clearTimeout(S.reconnectTimer);
     S.reconnectTimer = setTimeout(async () => {
       // After a server restart the session may be gone: back to the login.
-      const me = S.me;
+      // Not the session object (a same-user refresh replaces it): a sign-out or a start since.
+      const signin = S.signin;
       try {
         const fresh = await fetchMe();
-        if (S.me !== me) return; // signed out (or in) while asking
+        if (S.signin !== signin) return; // signed out (or in afresh) while asking
         if (follow(fresh)) return; // started afresh (and connected) for another user
       } catch (e) {
-        if (S.me !== me) return;
+        if (S.signin !== signin) return;
         if (e.status === 401) { signedOut(); return; }
       }
       connect();
@@ -762,8 +766,8 @@ async function changeMode(id, mode, msgEl) {
   // One change of a loop's mode at a time: its buttons stay off until this one is answered
   // (the status redraws them meanwhile), so a second cannot be confirmed and sent behind it.
   S.modeBusy.add(id);
-  if (S.snap) render();
   try {
+    if (S.snap) render();
     // From the modes now: what else changes depends on the other loop's.
     if (!(await refreshStatus()) || !S.snap) { msgEl.textContent = "the status could not be read; try again"; return; }
     if (!S.connected) { msgEl.textContent = LOST; return; }
@@ -952,8 +956,12 @@ async function loadEvents(keepOlder = false) {
     // Live events that arrived meanwhile may not be written yet: kept.
     const pending = S.events.filter((e) => !e.id && !rows.some((x) => sameEvent(x, e)) && (!kind || e.kind === kind));
     // Stored events listed before that come after this page, in its order (time, then id).
+    // Only where the fresh page meets them (an event of it already listed): after an outage
+    // with more events than a page, keeping them would hide the hole between.
     const last = rows[rows.length - 1];
-    const older = keepOlder === true && kind === shownKind && last && rows.length === S.evPage
+    const listed = new Set(S.events.filter((e) => e.id).map((e) => e.id));
+    const meets = rows.some((r) => listed.has(r.id));
+    const older = keepOlder === true && kind === shownKind && last && rows.length === S.evPage && meets
       ? S.events.filter((e) => e.id && (!kind || e.kind === kind) && (e.t_ms < last.t_ms || (e.t_ms === last.t_ms && e.id < last.id)))
       : [];
     S.events = pending.concat(rows, older);
@@ -1403,11 +1411,19 @@ function wizardAction(btn, msgSel, fn, fields = {}) {
 }
 
 async function wizardMode(id, mode) {
-  // From the modes now: what else changes depends on the other loop's.
-  if (!(await refreshStatus()) || !S.snap) throw new Error("the status could not be read; try again");
-  if (!S.connected) throw new Error(LOST);
-  if (!(await confirmChange(modeText(id, mode, S.snap)))) return;
-  await api("PUT", `/api/v1/loops/${id}/mode`, { mode });
+  // The faceplates' guard too: one mode change of a loop at a time, from either place.
+  if (S.modeBusy.has(id)) return;
+  S.modeBusy.add(id);
+  try {
+    // From the modes now: what else changes depends on the other loop's.
+    if (!(await refreshStatus()) || !S.snap) throw new Error("the status could not be read; try again");
+    if (!S.connected) throw new Error(LOST);
+    if (!(await confirmChange(modeText(id, mode, S.snap)))) return;
+    await api("PUT", `/api/v1/loops/${id}/mode`, { mode });
+  } finally {
+    S.modeBusy.delete(id);
+    if (S.snap) render();
+  }
 }
 
 async function wizardSetpoint(id, sel) {
@@ -1442,7 +1458,7 @@ function renderExcitation(id, s) {
     el.textContent = `excitation running: ±${x.amplitude_pct} % around ${fmt(x.base_sp, id === "inner" ? 1 : 2)} µm, ` +
       `level ${x.level > 0 ? "+" : "−"}, ${x.switches} switches, ${fmt(left, 1)} min left`;
   } else {
-    el.textContent = x ? `excitation running on the ${x.loop} loop` : `no excitation running${why ? ` (to start one: ${why})` : ""}`;
+    el.textContent = x ? `excitation running on the ${x.loop} loop (${why})` : `no excitation running${why ? ` (to start one: ${why})` : ""}`;
   }
   // Offered only where the server would take it, saying why not (as the mode buttons do).
   const start = $(`#wiz-${id}-exc-start`), stop = $(`#wiz-${id}-exc-stop`);
@@ -1455,7 +1471,7 @@ function renderExcitation(id, s) {
 /// its order), or null.
 function excitationRefused(id, s) {
   const l = s.loops[id];
-  if (s.excitation) return null; // said by the running one's text
+  if (s.excitation) return `stop the ${s.excitation.loop} loop's experiment first`;
   if (l.mode !== "AUTO") return `the ${id} loop must be in AUTO`;
   if (l.ramp) return `wait for the setpoint ramp to ${fmt(l.ramp.target, 3)} µm`;
   if (s.algorithm === "pi") return "switch to GPC (the PI backup keeps identification frozen)";
@@ -1609,7 +1625,8 @@ function renderModelNow(s) {
 /// too), naming the polynomial.
 function coefficients(input, what) {
   // "0,2" is a decimal comma as often as two coefficients: refused, never guessed.
-  const comma = input.value.match(/[0-9.]*[0-9],[0-9]+/);
+  // (Not "0.3,0.2" or "1,-0.8": a point in either number, or a sign, says it is a list.)
+  const comma = input.value.match(/(?<![0-9.])[0-9]+,[0-9]+(?![0-9.])/);
   if (comma) throw inputError(input, `${what}: "${comma[0]}": write decimals with a point, and separate coefficients with a space or ", "`);
   const parts = input.value.split(/[\s,;]+/).filter((p) => p !== "");
   if (!parts.length) throw inputError(input, `enter the coefficients of ${what}`);

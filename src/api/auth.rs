@@ -101,6 +101,9 @@ pub struct AuthState {
     /// Audit rows written for refusals nobody is accountable for: the minute's start, the rows
     /// written in it, and those not written since the last one that was.
     unattributed: Mutex<(Option<Instant>, u32, u64)>,
+    /// A random key of this process for [`unknown_name`]'s hash: without it a viewer could
+    /// test candidate passwords against a name shown hashed.
+    name_key: [u8; 32],
 }
 
 /// Audit rows a minute for refusals without a session and failed logins; the rest are counted
@@ -119,6 +122,11 @@ impl Default for AuthState {
             attempts: Mutex::new(HashMap::new()),
             verify: tokio::sync::Semaphore::new(VERIFY_PARALLEL),
             unattributed: Mutex::new((None, 0, 0)),
+            name_key: {
+                let mut k = [0u8; 32];
+                OsRng.fill_bytes(&mut k);
+                k
+            },
         }
     }
 }
@@ -240,10 +248,15 @@ pub fn new_token() -> String {
 }
 
 /// A name no account has, as the audit trail (which any viewer reads) shows it: a password
-/// typed into the name field must not appear there. A short hash tells repeated attempts with
-/// one name apart from many names, without the text.
-fn unknown_name(name: &str) -> String {
-    format!("unknown name #{}", &token_hash(name)[..8])
+/// typed into the name field must not appear there. A short keyed hash (the key is this
+/// process's, random) tells repeated attempts with one name apart from many names, without the
+/// text and without a way to test guesses against it.
+fn unknown_name(auth: &AuthState, name: &str) -> String {
+    let mut h = Sha256::new();
+    h.update(auth.name_key);
+    h.update(name.as_bytes());
+    let d = h.finalize();
+    format!("unknown name #{}", d[..4].iter().map(|x| format!("{x:02x}")).collect::<String>())
 }
 
 fn token_hash(token: &str) -> String {
@@ -463,7 +476,9 @@ pub async fn login(
 ) -> Result<Response, ApiError> {
     let Login { username, password } = body.0;
     if username.len() > 64 || password.len() > 256 {
-        let shown = unknown_name(&username);
+        // An account's name as it is (only a password too long); any other hashed.
+        let known = username.len() <= 64 && queries::user(&ctx.db, &username).await.ok().flatten().is_some();
+        let shown = if known { username.clone() } else { unknown_name(&ctx.auth, &username) };
         audit_unattributed(
             &ctx,
             "auth",
@@ -478,7 +493,7 @@ pub async fn login(
     if !ctx.auth.try_attempt(&username, ctx.cfg.server.login_failures_per_minute as usize) {
         // An account's name as it is (an attack on it is worth seeing); any other as a hash.
         let known = queries::user(&ctx.db, &username).await.ok().flatten().is_some();
-        let shown = if known { username.clone() } else { unknown_name(&username) };
+        let shown = if known { username.clone() } else { unknown_name(&ctx.auth, &username) };
         audit_unattributed(
             &ctx,
             "auth",
@@ -506,7 +521,7 @@ pub async fn login(
             let message = format!("failed login for {username}");
             audit(&ctx, &username, "login", "rejected: bad credentials", message);
         } else {
-            let shown = unknown_name(&username);
+            let shown = unknown_name(&ctx.auth, &username);
             let message = format!("failed login for {shown}");
             audit_unattributed(&ctx, "auth", &shown, "login", "rejected: bad credentials", message);
         }

@@ -39,6 +39,8 @@ pub struct Metrics {
     pub requests: [AtomicU64; 3],
     /// WebSocket clients connected now.
     pub ws_clients: AtomicU64,
+    /// WebSocket clients connected now, per user name ([`ws`]'s per-user share).
+    pub ws_per_user: std::sync::Mutex<std::collections::HashMap<String, u64>>,
     /// WebSocket clients dropped for being too slow.
     pub ws_dropped: AtomicU64,
     /// WebSocket resynchronisations after a lag.

@@ -34,40 +34,71 @@ pub async fn upgrade(
     if !same_origin(&headers) {
         return Err(ApiError::new(StatusCode::FORBIDDEN, "csrf", "WebSocket from another origin refused"));
     }
-    let max = ctx.cfg.server.ws_max_clients;
-    let Some(slot) = Slot::take(&ctx.metrics, u64::from(max)) else {
-        return Err(ApiError::new(
-            StatusCode::SERVICE_UNAVAILABLE,
-            "unavailable",
-            format!(
+    let max = u64::from(ctx.cfg.server.ws_max_clients);
+    let slot = Slot::take(&ctx.metrics, &user.name, max).map_err(|full| {
+        let message = match full {
+            Full::All => format!(
                 "{max} WebSocket clients are connected, the most server.ws_max_clients allows; try again once one has closed"
             ),
-        ));
-    };
+            Full::User(n) => format!(
+                "{} holds {n} WebSocket connections, the most one user may (a quarter of server.ws_max_clients): close one",
+                user.name
+            ),
+        };
+        ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "unavailable", message)
+    })?;
     Ok(ws
         .max_message_size(CLIENT_MESSAGE_MAX)
         .max_frame_size(CLIENT_MESSAGE_MAX)
         .on_upgrade(move |socket| client(ctx, socket, user, slot)))
 }
 
-/// A connected client's place among `server.ws_max_clients` (the `ws_clients` gauge): taken
-/// before the upgrade, so clients arriving together cannot pass the limit between them; given
-/// back when dropped, whether the connection ended or the upgrade never completed.
-struct Slot(Arc<Metrics>);
+/// A connected client's place among `server.ws_max_clients` (the `ws_clients` gauge), and
+/// among its user's share of them (a quarter, at least one: one account's scripts or tabs cannot
+/// take every place and keep the operators' dashboards out): taken before the upgrade, so
+/// clients arriving together cannot pass the limits between them; given back when dropped,
+/// whether the connection ended or the upgrade never completed.
+struct Slot {
+    metrics: Arc<Metrics>,
+    user: String,
+}
+
+/// Why no place was given.
+#[derive(Debug, PartialEq, Eq)]
+enum Full {
+    /// Every place is taken.
+    All,
+    /// The user holds this many, their share.
+    User(u64),
+}
 
 impl Slot {
-    fn take(metrics: &Arc<Metrics>, max: u64) -> Option<Self> {
+    fn take(metrics: &Arc<Metrics>, user: &str, max: u64) -> Result<Self, Full> {
+        let share = (max / 4).max(1);
+        let mut per_user = metrics.ws_per_user.lock().unwrap_or_else(|p| p.into_inner());
+        let held = per_user.get(user).copied().unwrap_or(0);
+        if held >= share {
+            return Err(Full::User(held));
+        }
         metrics
             .ws_clients
             .fetch_update(Ordering::Relaxed, Ordering::Relaxed, |n| (n < max).then_some(n + 1))
-            .ok()
-            .map(|_| Self(metrics.clone()))
+            .map_err(|_| Full::All)?;
+        per_user.insert(user.to_string(), held + 1);
+        Ok(Self { metrics: metrics.clone(), user: user.to_string() })
     }
 }
 
 impl Drop for Slot {
     fn drop(&mut self) {
-        self.0.ws_clients.fetch_sub(1, Ordering::Relaxed);
+        let mut per_user = self.metrics.ws_per_user.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(n) = per_user.get_mut(&self.user) {
+            *n -= 1;
+            if *n == 0 {
+                per_user.remove(&self.user);
+            }
+        }
+        self.metrics.ws_clients.fetch_sub(1, Ordering::Relaxed);
     }
 }
 
@@ -156,22 +187,30 @@ async fn client(ctx: ApiContext, mut socket: WebSocket, user: User, _slot: Slot)
 
 #[cfg(test)]
 mod tests {
-    use super::{Metrics, Slot, session_ended};
+    use super::{Full, Metrics, Slot, session_ended};
     use std::sync::Arc;
     use std::sync::atomic::Ordering;
 
     #[test]
-    fn a_slot_is_refused_at_the_limit_and_given_back_when_dropped() {
+    fn a_slot_is_refused_at_the_limits_and_given_back_when_dropped() {
         let m = Arc::new(Metrics::default());
-        let a = Slot::take(&m, 2).expect("first");
-        let b = Slot::take(&m, 2).expect("second");
-        assert!(Slot::take(&m, 2).is_none(), "a third past a limit of two");
-        assert_eq!(m.ws_clients.load(Ordering::Relaxed), 2, "a refusal takes nothing");
+        // A limit of 8: a user's share is 2.
+        let a = Slot::take(&m, "otto", 8).expect("first");
+        let b = Slot::take(&m, "otto", 8).expect("second");
+        assert_eq!(Slot::take(&m, "otto", 8).err(), Some(Full::User(2)), "a third of one user");
+        let others: Vec<Slot> = ["vera", "vera", "erin", "erin", "ada", "ada"]
+            .iter()
+            .map(|u| Slot::take(&m, u, 8).expect("another user's"))
+            .collect();
+        assert_eq!(Slot::take(&m, "kim", 8).err(), Some(Full::All), "past the limit of eight");
+        assert_eq!(m.ws_clients.load(Ordering::Relaxed), 8, "a refusal takes nothing");
         drop(a);
-        assert_eq!(m.ws_clients.load(Ordering::Relaxed), 1);
-        let _c = Slot::take(&m, 2).expect("the place given back is taken again");
+        assert_eq!(m.ws_clients.load(Ordering::Relaxed), 7);
+        let _c = Slot::take(&m, "otto", 8).expect("the place given back is taken again");
         drop(b);
+        drop(others);
         assert_eq!(m.ws_clients.load(Ordering::Relaxed), 1);
+        assert_eq!(m.ws_per_user.lock().unwrap().len(), 1, "users without a connection are forgotten");
     }
 
     #[test]

@@ -158,7 +158,7 @@ pub struct Disturbances {
     pub throughput_walk_tau_s: f64,
     /// Periodic extruder surging: amplitude (% of throughput).
     pub surge_amplitude_pct: f64,
-    /// Surging period (s): at least 1 s; 0 only while surging is off (a period not given).
+    /// Surging period (s): 1 … 3600 s; 0 only while surging is off (a period not given).
     pub surge_period_s: f64,
     /// MD stretch-ratio offset (%).
     pub md_stretch_pct: f64,
@@ -199,12 +199,14 @@ impl Disturbances {
                 return Err(DisturbanceError { field: f, message: format!("must be within [{lo}, {hi}]") });
             }
         }
-        let period_ok = self.surge_period_s >= 1.0 && self.surge_period_s.is_finite();
+        // At most an hour: extruder surging is seconds to minutes, and a change of it waits for
+        // the next zero crossing (at most half a period).
+        let period_ok = (1.0..=3600.0).contains(&self.surge_period_s);
         if self.surge_amplitude_pct > 0.0 && !period_ok {
-            return err("surge_period_s", "must be finite and ≥ 1 s when surging is on");
+            return err("surge_period_s", "must be within [1, 3600] s when surging is on");
         }
         if !period_ok && self.surge_period_s != 0.0 {
-            return err("surge_period_s", "must be finite and ≥ 1 s (or 0 while surging is off)");
+            return err("surge_period_s", "must be within [1, 3600] s (or 0 while surging is off)");
         }
         for (prefix, g) in [("thick_gauge", self.thick_gauge), ("thin_gauge", self.thin_gauge)] {
             if let GaugeFault::Spikes { probability, size_pct } = g {

@@ -572,8 +572,9 @@ impl SimLine {
             // Off: comes on at phase 0, at once.
             self.surge = (wanted, self.dist.surge_period_s);
             self.surge_phase = 0.0;
-        } else if wanted > 0.0 {
-            // A new period carries the phase on (no step); the amplitude waits for a crossing.
+        } else if self.dist.surge_period_s >= 1.0 {
+            // A new period carries the phase on (no step); the amplitude waits for a crossing
+            // (a period given with the amplitude 0 sets how soon).
             self.surge.1 = self.dist.surge_period_s;
         }
         if self.surge.0 > 0.0 {

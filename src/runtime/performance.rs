@@ -48,7 +48,7 @@ pub struct PerformanceStatus {
     /// Samples needed before the first benchmark of a window.
     pub needed: usize,
     /// Why a window holding `needed` samples gives no benchmark (the model's delay longer than
-    /// half the window, or deviations no AR model fits); `None` otherwise.
+    /// half the full window, or deviations no AR model fits); `None` otherwise.
     pub unavailable: Option<&'static str>,
 }
 
@@ -138,13 +138,16 @@ impl PerformanceMonitor {
             }
             Err(_) => {
                 self.last = None;
-                // Said, not left collecting for ever: a delay the window can never hold (a
-                // mistyped model, say), or deviations with nothing to fit.
-                self.unavailable = Some(if delay > n / 2 {
-                    "the model's delay is more than half the benchmark window"
+                // Said, not left collecting for ever: a delay even the full window cannot hold
+                // (a mistyped model, say), or deviations with nothing to fit. A delay only the
+                // window so far is too short for is collecting, as before the first benchmark.
+                self.unavailable = if delay > self.capacity / 2 {
+                    Some("the model's delay is more than half the benchmark window")
+                } else if delay > n / 2 {
+                    None
                 } else {
-                    "the deviations give no AR fit (constant, or too regular)"
-                });
+                    Some("the deviations give no AR fit (the normal equations are singular)")
+                };
             }
         }
     }
@@ -211,6 +214,16 @@ mod tests {
         m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(100)), 3);
         assert!(m.status().benchmark.is_some());
         assert_eq!(m.status().unavailable, None);
+        // A delay the full window can hold but the window so far cannot: still collecting.
+        let mut m = PerformanceMonitor::new(60, 30, 5);
+        for k in 0..40 {
+            m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(k)), 25);
+        }
+        assert_eq!((m.status().benchmark, m.status().unavailable), (None, None));
+        for k in 40..60 {
+            m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(k)), 25);
+        }
+        assert!(m.status().benchmark.is_some(), "{:?}", m.status());
     }
 
     #[test]

@@ -648,6 +648,8 @@ struct Task {
     last_verdict: [Option<Verdict>; 2],
     /// Each gauge's alarm from its scans' verdicts ([`ScanRun`]).
     gauge_runs: [ScanRun; 2],
+    /// Each gauge's last rejection, as its alarm says it.
+    gauge_text: [String; 2],
     /// Lane sums and counts of the scan in progress, per gauge.
     lane_acc: [Vec<(f64, u32)>; 2],
     /// The latest complete profile per gauge.
@@ -774,6 +776,7 @@ pub fn spawn(
         loaded_ms: resume.map_or([None; 2], |s| s.loaded_ms),
         last_verdict: [None; 2],
         gauge_runs: [ScanRun::default(); 2],
+        gauge_text: ["gauge 1 scans not usable".into(), "gauge 2 scans not usable".into()],
         lane_acc: [Vec::new(), Vec::new()],
         profiles: profiles.clone(),
         performance: [PERF_INNER, PERF_OUTER].map(|(w, min, order)| PerformanceMonitor::new(w, min, order)),
@@ -1390,10 +1393,12 @@ impl Task {
         {
             let active = self.gauge_runs[k].judge(matches!(v, Verdict::Rejected(_)));
             let n = if gauge == GaugeId::Thick { 1 } else { 2 };
-            let text = match v {
-                Verdict::Rejected(reason) => format!("gauge {n} scans not usable: {reason}"),
-                Verdict::Good(_) => format!("gauge {n} scans not usable (the last one was; two in a row clear it)"),
-            };
+            // The last rejection's reason stays the alarm's text while one usable scan has not
+            // cleared it (a shelf ending then shows why it was raised).
+            if let Verdict::Rejected(reason) = v {
+                self.gauge_text[k] = format!("gauge {n} scans not usable: {reason}");
+            }
+            let text = self.gauge_text[k].clone();
             changes.push(self.alarms.set(id, active, || text, t));
         }
         for (id, lid, lr) in [("inner_model", LoopId::Inner, &r.inner), ("outer_model", LoopId::Outer, &r.outer)] {
@@ -2004,7 +2009,10 @@ impl Task {
                     let before = self.cascade().manual_target(*id);
                     *self.cascade_mut() = trial;
                     // Another controller from now: the benchmark judges the new tuning alone.
-                    if new != old {
+                    // On the PI backup only the limits reach the running controller.
+                    let limits_changed = (lo, hi, rate) != (cfg.out_min, cfg.out_max, cfg.out_rate_max);
+                    let gpc_changed = tuning != cfg.tuning && self.cascade().algorithm() == Algorithm::Gpc;
+                    if limits_changed || gpc_changed {
                         self.performance[perf_index(*id)].reset();
                     }
                     let after = self.cascade().manual_target(*id);
@@ -2643,7 +2651,6 @@ impl Task {
         [self.cfg.cascade.outer.identification, self.cfg.cascade.inner.identification]
     }
 
-    /// Ends the experiment: back to its base setpoint (unless an operator set one), an event.
     /// Ends the experiment at once if its loop no longer identifies (identification frozen, or
     /// the PI backup switched in): its answer already shows the setpoint back at its base.
     fn end_excitation_unless_identifying(&mut self) {
@@ -2654,6 +2661,7 @@ impl Task {
         }
     }
 
+    /// Ends the experiment: back to its base setpoint (unless an operator set one), an event.
     fn end_excitation(&mut self, why: End) {
         let Some(x) = self.excitation.take() else { return };
         let st = *x.status();

@@ -899,24 +899,27 @@ async fn websocket_gets_a_snapshot_then_samples() {
     t.stop().await;
 }
 
-/// `server.ws_max_clients` clients at once: one more is refused with the API's 503 body and
-/// takes nothing; once one closes, its place is free again.
+/// `server.ws_max_clients` clients at once, a quarter of them (at least one) per user: one more
+/// is refused with the API's 503 body and takes nothing; once one closes, its place is free
+/// again.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn websocket_clients_past_the_limit_are_refused_until_one_closes() {
+async fn websocket_clients_past_the_limits_are_refused_until_one_closes() {
     use futures_util::StreamExt;
     use tokio_tungstenite::tungstenite::client::IntoClientRequest;
     let dir = temp_dir("ws-limit");
     let mut cfg = test_config(&dir, 100.0);
-    cfg.server.ws_max_clients = 2;
+    cfg.server.ws_max_clients = 4; // one per user
     let t = spawn_app_with(cfg, dir).await;
+    let mut tokens = vec![t.token.clone()];
+    for (name, role) in [("vera", "viewer"), ("otto", "operator"), ("erin", "engineer"), ("olga", "viewer")] {
+        tokens.push(t.add_user(name, role).await);
+    }
     let url = t.base.replace("http://", "ws://") + "/api/v1/ws";
-    let request = || {
+    let request = |token: &str| {
         let mut req = url.clone().into_client_request().unwrap();
-        req.headers_mut().insert("authorization", format!("Bearer {}", t.token).parse().unwrap());
+        req.headers_mut().insert("authorization", format!("Bearer {token}").parse().unwrap());
         req
     };
-    let (mut a, _) = tokio_tungstenite::connect_async(request()).await.unwrap();
-    let (_b, _) = tokio_tungstenite::connect_async(request()).await.unwrap();
     let refused = |e: tokio_tungstenite::tungstenite::Error| match e {
         tokio_tungstenite::tungstenite::Error::Http(r) => {
             let body: Value = serde_json::from_slice(r.body().as_deref().unwrap_or_default()).unwrap();
@@ -924,19 +927,28 @@ async fn websocket_clients_past_the_limit_are_refused_until_one_closes() {
         }
         other => panic!("not an HTTP refusal: {other}"),
     };
-    for _ in 0..3 {
-        let (status, body) = refused(tokio_tungstenite::connect_async(request()).await.unwrap_err());
+    let (mut a, _) = tokio_tungstenite::connect_async(request(&tokens[0])).await.unwrap();
+    // The admin's share is taken: a second of theirs is refused, another user's is not.
+    let (status, body) = refused(tokio_tungstenite::connect_async(request(&tokens[0])).await.unwrap_err());
+    assert_eq!((status, &body["error"]["code"]), (503, &json!("unavailable")), "{body}");
+    assert!(body["error"]["message"].as_str().unwrap().starts_with("admin holds 1 WebSocket connections"), "{body}");
+    let mut others = Vec::new();
+    for tok in &tokens[1..4] {
+        others.push(tokio_tungstenite::connect_async(request(tok)).await.unwrap().0);
+    }
+    // All four places taken: a fifth user is refused by the overall limit.
+    for _ in 0..2 {
+        let (status, body) = refused(tokio_tungstenite::connect_async(request(&tokens[4])).await.unwrap_err());
         assert_eq!(status, 503, "{body}");
-        assert_eq!(body["error"]["code"], "unavailable", "{body}");
-        assert!(body["error"]["message"].as_str().unwrap().contains("server.ws_max_clients"), "{body}");
+        assert!(body["error"]["message"].as_str().unwrap().contains("server.ws_max_clients allows"), "{body}");
     }
     let m = reqwest::get(t.url("/metrics")).await.unwrap().text().await.unwrap();
-    assert!(m.lines().any(|l| l == "filmline_ws_clients 2"), "refusals counted as clients:\n{m}");
+    assert!(m.lines().any(|l| l == "filmline_ws_clients 4"), "refusals counted as clients:\n{m}");
     // The first closes: its place is given back, and a new client gets its snapshot.
     a.close(None).await.unwrap();
     let mut c = None;
     for _ in 0..100 {
-        match tokio_tungstenite::connect_async(request()).await {
+        match tokio_tungstenite::connect_async(request(&tokens[4])).await {
             Ok((ws, _)) => {
                 c = Some(ws);
                 break;
@@ -950,6 +962,7 @@ async fn websocket_clients_past_the_limit_are_refused_until_one_closes() {
     let mut c = c.expect("the closed client's place was never given back");
     let first: Value = serde_json::from_str(c.next().await.unwrap().unwrap().to_text().unwrap()).unwrap();
     assert_eq!(first["type"], "snapshot");
+    drop(others);
     t.stop().await;
 }
 
@@ -1672,9 +1685,15 @@ async fn switching_to_the_pi_backup_and_back_is_bumpless_audited_and_survives_a_
     let loaded = t.status().await;
     assert!(collected(&loaded, "inner") <= tick(&loaded) - asked, "{:#}", loaded["loops"]["inner"]["performance"]);
     assert!(collected(&loaded, "outer") > 0, "{loaded:#}");
+    // On PI a GPC weight reaches no running controller: the window goes on; an output limit
+    // does reach it.
     let lambda = loaded["loops"]["outer"]["tuning"]["lambda"].as_f64().unwrap();
-    let asked = tick(&t.status().await);
+    let kept = collected(&t.status().await, "outer");
     assert_eq!(t.put("/api/v1/loops/outer/tuning", json!({"lambda": lambda + 0.1})).await.0, StatusCode::OK);
+    assert!(collected(&t.status().await, "outer") >= kept, "a GPC weight restarted the PI's window");
+    let rate = loaded["loops"]["outer"]["out_rate_max"].as_f64().unwrap();
+    let asked = tick(&t.status().await);
+    assert_eq!(t.put("/api/v1/loops/outer/tuning", json!({"out_rate_max": rate * 0.9})).await.0, StatusCode::OK);
     let tuned = t.status().await;
     // (The outer loop samples once every eight ticks.)
     assert!(
@@ -1682,7 +1701,8 @@ async fn switching_to_the_pi_backup_and_back_is_bumpless_audited_and_survives_a_
         "{:#}",
         tuned["loops"]["outer"]["performance"]
     );
-    assert_eq!(t.put("/api/v1/loops/outer/tuning", json!({"lambda": lambda})).await.0, StatusCode::OK);
+    let (s, v) = t.put("/api/v1/loops/outer/tuning", json!({"lambda": lambda, "out_rate_max": rate})).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
     assert_eq!(
         on_pi["loops"]["outer"]["model"]["last_update_ms"],
         restarted["loops"]["outer"]["model"]["last_update_ms"]

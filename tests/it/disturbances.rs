@@ -506,8 +506,24 @@ fn switching_surging_off_is_no_step() {
     assert_abs_diff_eq!(*q.last().unwrap(), 3000.0, epsilon = 1e-9);
     assert_abs_diff_eq!(q[(100.0 / step_s) as usize], 3000.0, epsilon = 1e-9);
     assert!(q[(80.0 / step_s) as usize] > 3000.0, "ended before its crossing");
-    // A period given while surging is off must still be one.
-    let mut d = line.disturbances().clone();
-    d.surge_period_s = -5.0;
-    assert_eq!(line.set_disturbances(d).unwrap_err().field, "surge_period_s");
+    // A period given while surging is off must still be one, and at most an hour (a change
+    // waits for the next crossing, at most half a period).
+    for p in [-5.0, 7200.0] {
+        let mut d = line.disturbances().clone();
+        d.surge_period_s = p;
+        assert_eq!(line.set_disturbances(d).unwrap_err().field, "surge_period_s", "{p}");
+    }
+    // Switched off with a shorter period: it ends within half of that one.
+    let mut line = SimLine::new(quiet()).unwrap();
+    set(&mut line, |d| {
+        d.surge_amplitude_pct = 1.5;
+        d.surge_period_s = 3600.0;
+    });
+    advance(&mut line, (60.0 / step_s).round() as usize);
+    set(&mut line, |d| {
+        d.surge_amplitude_pct = 0.0;
+        d.surge_period_s = 60.0;
+    });
+    advance(&mut line, (31.0 / step_s).round() as usize);
+    assert_abs_diff_eq!(line.throughput_kg_per_h(), 3000.0, epsilon = 1e-9);
 }

@@ -270,6 +270,15 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.wait("(window.filmline.snap.excitation || {}).loop === 'inner'", 20).await;
     // Nor while the experiment moves the setpoint.
     b.wait(&format!("!({})", ramp_offered("inner")), 10).await;
+    // Nor a second experiment, on either loop.
+    assert_eq!(
+        b.eval(
+            "[document.querySelector('#wiz-inner-exc-start').disabled, document.querySelector('#wiz-outer-exc-start').disabled,
+              document.querySelector('#wiz-outer-exc').textContent]"
+        )
+        .await,
+        json!([true, true, "excitation running on the inner loop (stop the inner loop's experiment first)"])
+    );
     b.wait(
         "document.querySelector('#wiz-inner-exc').textContent.startsWith('excitation running: ±1 % around 1040.4')",
         10,
