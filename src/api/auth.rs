@@ -421,20 +421,32 @@ pub(crate) fn send_audit(ctx: &ApiContext, e: EventRecord) {
     }
 }
 
-/// An accepted change of the user list, old → new, in the audit trail (kind `auth`).
-fn audit_change(ctx: &ApiContext, user: &str, action: &str, old: String, new: String, message: String) {
-    let e = EventRecord {
+/// An accepted change, old → new, as an audit row of `kind` at line time now.
+pub(crate) fn change_record(
+    ctx: &ApiContext,
+    kind: &str,
+    user: &str,
+    action: &str,
+    old: String,
+    new: String,
+    message: String,
+) -> EventRecord {
+    EventRecord {
         id: 0,
         t_ms: ctx.runtime.snapshot.borrow().t_ms,
-        kind: "auth".into(),
+        kind: kind.into(),
         user: Some(user.to_string()),
         action: Some(action.to_string()),
         old: Some(old),
         new: Some(new),
         result: Some("ok".into()),
         message,
-    };
-    send_audit(ctx, e);
+    }
+}
+
+/// An accepted change of the user list, old → new, in the audit trail (kind `auth`).
+fn audit_change(ctx: &ApiContext, user: &str, action: &str, old: String, new: String, message: String) {
+    send_audit(ctx, change_record(ctx, "auth", user, action, old, new, message));
 }
 
 fn audit(ctx: &ApiContext, user: &str, action: &str, result: &str, message: String) {

@@ -5,7 +5,7 @@
 use super::auth::{Engineer, Operator, User};
 use super::error::ApiError;
 use super::{ApiContext, ApiJson};
-use crate::history::{EventRecord, queries};
+use crate::history::queries;
 use crate::runtime::task::{GradeRequest, Request};
 use axum::Json;
 use axum::extract::{Path, State};
@@ -178,17 +178,7 @@ fn text(g: &queries::GradeRow) -> String {
 
 /// An engineer's change to the grade list, in the audit trail with old → new.
 fn audit(ctx: &ApiContext, user: &str, action: &str, old: String, new: String, message: String) {
-    let e = EventRecord {
-        id: 0,
-        t_ms: ctx.runtime.snapshot.borrow().t_ms,
-        kind: "operator".into(),
-        user: Some(user.to_string()),
-        action: Some(action.to_string()),
-        old: Some(old),
-        new: Some(new),
-        result: Some("ok".into()),
-        message,
-    };
+    let e = super::auth::change_record(ctx, "operator", user, action, old, new, message);
     let _ = ctx.runtime.live.send(crate::runtime::task::Broadcast::Event(std::sync::Arc::new(e.clone())));
     super::auth::send_audit(ctx, e);
 }
