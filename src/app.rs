@@ -126,6 +126,14 @@ impl Application {
             )
             .into());
         }
+        // A first start's admin password that will be refused is refused before the database
+        // file is made: a failed first start leaves no empty database behind.
+        if let Some(p) = &admin_password
+            && !std::path::Path::new(&cfg.server.db).exists()
+        {
+            auth::check_new_user("admin", p)
+                .map_err(|e| AppError::Other(format!("FILMLINE_ADMIN_PASSWORD: {}", e.message)))?;
+        }
         // The port first: a start that cannot serve (the port taken, by a running server too)
         // must fail before it creates the first admin (whose generated password would be
         // printed only on success), commands a drive or spawns a task.

@@ -66,8 +66,8 @@ pub struct CompareArgs {
     /// Run every `*.toml` in `--dir` and print one summary table.
     #[arg(long)]
     pub all: bool,
-    /// Scenario library for `--all`.
-    #[arg(long, default_value = "scenarios")]
+    /// Scenario library for `--all` (not with `--scenario`).
+    #[arg(long, default_value = "scenarios", conflicts_with = "scenario")]
     pub dir: PathBuf,
     /// Draw the trends of the three controllers into this SVG (single scenario only).
     #[arg(long, conflicts_with = "all")]

@@ -174,6 +174,13 @@ pub fn run_serve(args: &ServeArgs) -> Result<(), ArgError> {
         flags.push(("can", toml::Value::String(c.clone())));
     }
     let cfg = load_config(args.config.as_deref(), filmline_env()?, &flags)?;
+    // The bus of a CAN line: given for a simulated one it would be taken and never used.
+    if args.can.is_some() && cfg.server.line != "can" {
+        return Err(ArgError::new(
+            "--can",
+            format!("the line is {:?}: --can is the bus of --line can", cfg.server.line),
+        ));
+    }
     runtime()?.block_on(async move {
         // Caught before the line saying it serves: a supervisor may signal as soon as it reads it.
         let signals = crate::app::StopSignals::new();

@@ -357,6 +357,10 @@ fn seed_redraws_every_random_process_as_a_file_with_that_seed_would() {
     assert_ne!(default["thin"], reseeded["thin"], "another seed, another draw");
     let out = filmline(&["compare", "--scenario", &shipped, "--duration", "3h", "--seed", "9"]);
     assert!(String::from_utf8_lossy(&out.stdout).starts_with("throughput random walk (seed 9)"));
+    // `--dir` is the library of `--all`: with one scenario it would be ignored, so it is refused.
+    let out = filmline(&["compare", "--scenario", &shipped, "--dir", "elsewhere"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--dir"), "{}", String::from_utf8_lossy(&out.stderr));
     // A sweep: each seed's run is the one `--seed` gives, and the table sums them up.
     let out = filmline(&["compare", "--scenario", &shipped, "--duration", "3h", "--seeds", "8-10", "--json"]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
@@ -561,6 +565,26 @@ fn serve_refuses_bad_settings_and_survives_kill_9() {
         assert_eq!(out.status.code(), Some(2), "{}", String::from_utf8_lossy(&out.stderr));
         assert!(String::from_utf8_lossy(&out.stderr).starts_with("error: --bind: "));
     }
+    // The bus of a CAN line given for a simulated one: refused, not taken and ignored.
+    // (On a port held here: a server that took the flag would fail to bind, not serve on.)
+    let held = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let bind = held.local_addr().unwrap().to_string();
+    let out = filmline(&["serve", "--can", "socketcand://127.0.0.1:1/can0", "--bind", &bind]);
+    drop(held);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(err.starts_with("error: --can: the line is \"sim\""), "{err}");
+    // A first start whose admin password will be refused leaves no empty database behind.
+    let fresh = tempdir().join("first.db");
+    let out = Command::new(env!("CARGO_BIN_EXE_filmline"))
+        .args(["serve", "--bind", "127.0.0.1:0", "--db", fresh.to_str().unwrap()])
+        .env("FILMLINE_ADMIN_PASSWORD", "short")
+        .output()
+        .unwrap();
+    assert_ne!(out.status.code(), Some(0));
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(err.contains("FILMLINE_ADMIN_PASSWORD"), "{err}");
+    assert!(!fresh.exists(), "a database was made for a start that failed");
     // A field missing from the file is the file's, not blamed on a flag under the same table.
     let dir = std::env::temp_dir().join(format!("filmline-cfg-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
