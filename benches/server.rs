@@ -82,8 +82,9 @@ fn main() {
         cfg.server.bind = "127.0.0.1:0".into();
         cfg.server.db = dir.join("bench.db").to_string_lossy().into_owned();
         cfg.server.speedup = 100.0;
-        // 200 clients below: past the shipped limit of 64 at once.
-        cfg.server.ws_max_clients = 256;
+        // 200 clients below, all the admin's: past the shipped limit of 64 at once and the
+        // quarter of the places one user may hold.
+        cfg.server.ws_max_clients = 800;
         let app = Application::build_with(cfg, Some("bench-password-1".into())).await.expect("server");
         let base = format!("http://{}", app.addr());
         let login: serde_json::Value = reqwest::Client::new()
