@@ -559,9 +559,12 @@ $("#ov-drive-reset").addEventListener("click", async () => {
 });
 
 const LOOP_TEXT = {
-  outer: { title: "Outer loop · thin film", pv: "µm", out: "µm (thick-sheet SP)", outUnit: "µm", spStep: 0.01 },
-  inner: { title: "Inner loop · thick sheet", pv: "µm", out: "m/min (drum speed)", outUnit: "m/min", spStep: 0.1 },
+  outer: { title: "Outer loop · thin film", pv: "µm", out: "µm (thick-sheet SP)", outUnit: "µm", spStep: 0.01, spDigits: 2 },
+  inner: { title: "Inner loop · thick sheet", pv: "µm", out: "m/min (drum speed)", outUnit: "m/min", spStep: 0.1, spDigits: 1 },
 };
+
+/// A loop's setpoint as the wizard's texts show it (µm, to its entry step).
+const fmtSp = (id, v) => fmt(v, LOOP_TEXT[id].spDigits);
 
 function renderFaceplate(id, s) {
   const l = s.loops[id];
@@ -1455,7 +1458,7 @@ function renderExcitation(id, s) {
   const why = excitationRefused(id, s);
   if (x && x.loop === id) {
     const left = Math.max(0, (x.ends_ms - s.t_ms) / 60000);
-    el.textContent = `excitation running: ±${x.amplitude_pct} % around ${fmt(x.base_sp, id === "inner" ? 1 : 2)} µm, ` +
+    el.textContent = `excitation running: ±${x.amplitude_pct} % around ${fmtSp(id, x.base_sp)} µm, ` +
       `level ${x.level > 0 ? "+" : "−"}, ${x.switches} switches, ${fmt(left, 1)} min left`;
   } else {
     el.textContent = x ? `excitation running on the ${x.loop} loop (${why})` : `no excitation running${why ? ` (to start one: ${why})` : ""}`;
@@ -1483,7 +1486,7 @@ async function startExcitation(id) {
   const l = S.snap.loops[id];
   const amplitude_pct = numberFrom($(`#wiz-${id}-exc-a`), "the amplitude");
   const minutes = numberFrom($(`#wiz-${id}-exc-minutes`), "the duration");
-  const sp = fmt(l.sp, id === "inner" ? 1 : 2);
+  const sp = fmtSp(id, l.sp);
   const text = `${id} setpoint: PRBS ±${amplitude_pct} % around ${sp} µm for ${minutes} min ` +
     `(the setpoint returns to ${sp} µm at the end)`;
   if (!(await confirmChange(text))) return;
@@ -1493,13 +1496,13 @@ async function startExcitation(id) {
 /// The excitation's inputs by the API's field names.
 const excFields = (id) => ({ amplitude_pct: $(`#wiz-${id}-exc-a`), duration_s: $(`#wiz-${id}-exc-minutes`) });
 wizardAction("#wiz-inner-exc-start", "#wiz-1-msg", () => startExcitation("inner"), excFields("inner"));
+/// Where an experiment's end takes loop `id`'s setpoint: "setpoint now → base µm (its base)".
+const backToBase = (id, x) => `setpoint ${fmtSp(id, S.snap.loops[id].sp)} → ${fmtSp(id, x.base_sp)} µm (its base)`;
+
 /// Stops the experiment, confirming where the setpoint goes back to (a step of up to 5 %).
 async function stopExcitation(id) {
   const x = S.snap.excitation;
-  const d = id === "inner" ? 1 : 2;
-  const text = x && x.loop === id
-    ? `stop the ${id} excitation: setpoint ${fmt(S.snap.loops[id].sp, d)} → ${fmt(x.base_sp, d)} µm (its base)`
-    : `stop the ${id} excitation`;
+  const text = x && x.loop === id ? `stop the ${id} excitation: ${backToBase(id, x)}` : `stop the ${id} excitation`;
   if (!(await confirmChange(text))) return;
   await api("DELETE", `/api/v1/loops/${id}/excitation`);
 }
@@ -1509,9 +1512,7 @@ async function stopExcitation(id) {
 async function identificationOff(id) {
   const x = S.snap && S.snap.excitation;
   if (x && x.loop === id) {
-    const d = id === "inner" ? 1 : 2;
-    const text = `${id} loop identification off: the running excitation ends, ` +
-      `setpoint ${fmt(S.snap.loops[id].sp, d)} → ${fmt(x.base_sp, d)} µm (its base)`;
+    const text = `${id} loop identification off: the running excitation ends, ${backToBase(id, x)}`;
     if (!(await confirmChange(text))) return;
   }
   await api("PUT", `/api/v1/loops/${id}/identification`, { enabled: false });

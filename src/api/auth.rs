@@ -421,6 +421,15 @@ pub(crate) fn send_audit(ctx: &ApiContext, e: EventRecord) {
     }
 }
 
+/// A refused login's name as the trail shows it: an account's as it is (an attack on it is
+/// worth seeing), any other as [`unknown_name`].
+async fn shown_name(ctx: &ApiContext, name: &str) -> String {
+    match queries::user(&ctx.db, name).await {
+        Ok(Some(_)) => name.to_string(),
+        _ => unknown_name(&ctx.auth, name),
+    }
+}
+
 /// An accepted change, old → new, as an audit row of `kind` at line time now.
 pub(crate) fn change_record(
     ctx: &ApiContext,
@@ -488,9 +497,9 @@ pub async fn login(
 ) -> Result<Response, ApiError> {
     let Login { username, password } = body.0;
     if username.len() > 64 || password.len() > 256 {
-        // An account's name as it is (only a password too long); any other hashed.
-        let known = username.len() <= 64 && queries::user(&ctx.db, &username).await.ok().flatten().is_some();
-        let shown = if known { username.clone() } else { unknown_name(&ctx.auth, &username) };
+        // (Only a password too long can be an account's.)
+        let shown =
+            if username.len() <= 64 { shown_name(&ctx, &username).await } else { unknown_name(&ctx.auth, &username) };
         audit_unattributed(
             &ctx,
             "auth",
@@ -503,9 +512,7 @@ pub async fn login(
     }
     let _permit = ctx.auth.verify.acquire().await.map_err(ApiError::internal)?;
     if !ctx.auth.try_attempt(&username, ctx.cfg.server.login_failures_per_minute as usize) {
-        // An account's name as it is (an attack on it is worth seeing); any other as a hash.
-        let known = queries::user(&ctx.db, &username).await.ok().flatten().is_some();
-        let shown = if known { username.clone() } else { unknown_name(&ctx.auth, &username) };
+        let shown = shown_name(&ctx, &username).await;
         audit_unattributed(
             &ctx,
             "auth",

@@ -105,9 +105,7 @@ impl PerformanceMonitor {
             self.gap += 1;
             if self.gap > MAX_GAP {
                 // Not current any more: withdrawn now, not at the next good sample.
-                self.window.clear();
-                self.last = None;
-                self.unavailable = None;
+                self.withdraw();
             }
             return;
         };
@@ -158,9 +156,7 @@ impl PerformanceMonitor {
     pub fn missed(&mut self, n: u64) {
         self.gap = self.gap.saturating_add(u32::try_from(n).unwrap_or(u32::MAX));
         if self.gap > MAX_GAP {
-            self.window.clear();
-            self.last = None;
-            self.unavailable = None;
+            self.withdraw();
         }
     }
 
@@ -177,8 +173,13 @@ impl PerformanceMonitor {
     /// Starts the window again (also from outside: the controller changed, its samples are not
     /// comparable).
     pub fn reset(&mut self) {
-        self.window.clear();
+        self.withdraw();
         self.gap = 0;
+    }
+
+    /// Empties the window and withdraws what it published (the gap count stays).
+    fn withdraw(&mut self) {
+        self.window.clear();
         self.last = None;
         self.unavailable = None;
     }

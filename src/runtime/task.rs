@@ -1398,8 +1398,9 @@ impl Task {
             if let Verdict::Rejected(reason) = v {
                 self.gauge_text[k] = format!("gauge {n} scans not usable: {reason}");
             }
-            let text = self.gauge_text[k].clone();
-            changes.push(self.alarms.set(id, active, || text, t));
+            // Cloned only where the alarm takes it (raised, or shelved): not every tick.
+            let text = &self.gauge_text[k];
+            changes.push(self.alarms.set(id, active, || text.clone(), t));
         }
         for (id, lid, lr) in [("inner_model", LoopId::Inner, &r.inner), ("outer_model", LoopId::Outer, &r.outer)] {
             if !self.cascade().loop_config(lid).identification {
@@ -2549,9 +2550,9 @@ impl Task {
     /// this tick, an operator's request), even if the loop had no sample in between.
     fn note_modes_for_benchmarks(&mut self) {
         let now = self.cascade().modes();
-        for (k, id) in [(0usize, LoopId::Inner), (1, LoopId::Outer)] {
+        for id in [LoopId::Inner, LoopId::Outer] {
             if now.get(id) != self.perf_modes.get(id) {
-                self.performance[k].reset();
+                self.performance[perf_index(id)].reset();
             }
         }
         self.perf_modes = now;
