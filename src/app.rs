@@ -1,9 +1,10 @@
 //! `Application::build`: everything `filmline serve` starts, in one place, so tests spawn the
 //! same server on port 0 with a temporary database (`spawn_app` in `tests/it/api.rs`).
 //!
-//! Start-up: bind, take the database's lock file (one server per database), open the database
-//! (migrations), load the persisted control state, create the first admin when there is none,
-//! start the history writer and the control task, serve.
+//! Start-up: bind, take the database's lock file (one server per database), open a CAN line's
+//! bus, open the database (migrations), load the persisted control state, create the first admin
+//! when there is none, start the history writer and the control task, serve. A start that fails
+//! once the database is open closes it, and removes it if the start made it.
 //! Shutdown ([`Application::stop`]): stop accepting (waiting at most `server.shutdown_drain_s`
 //! for open connections), let the control task persist its state, let the writer drain, close
 //! the database. The server, control and writer tasks are tracked and awaited; a connection
@@ -126,14 +127,6 @@ impl Application {
             )
             .into());
         }
-        // A first start's admin password that will be refused is refused before the database
-        // file is made: a failed first start leaves no empty database behind.
-        if let Some(p) = &admin_password
-            && !std::path::Path::new(&cfg.server.db).exists()
-        {
-            auth::check_new_user("admin", p)
-                .map_err(|e| AppError::Other(format!("FILMLINE_ADMIN_PASSWORD: {}", e.message)))?;
-        }
         // The port first: a start that cannot serve (the port taken, by a running server too)
         // must fail before it creates the first admin (whose generated password would be
         // printed only on success), commands a drive or spawns a task.
@@ -147,118 +140,35 @@ impl Application {
         // on its setpoints, interleave their histories and overwrite each other's saved state
         // (and, on a CAN line, command one drive).
         let lock = Arc::new(lock_database(&db_path)?);
+        // A CAN line's bus before the database: one that cannot be reached fails the start
+        // before the database is touched. The line on it, whose sender commands the drive within
+        // a status of hearing it, is made only once nothing else can fail (below): a start that
+        // fails leaves no drive enabled and then dropped to trip its watchdog.
+        let port = match (&given, cfg.server.line.as_str()) {
+            (None, line) if line != "sim" => Some(
+                crate::can::bus::open(&cfg.server.can)
+                    .await
+                    .map_err(|e| AppError::Other(format!("server.can: {e}")))?,
+            ),
+            _ => None,
+        };
+        // Under the lock: whether this start makes the database.
+        let made_here = !db_path.exists();
         let db = Db::open(&db_path).await.map_err(db_err)?;
-        let now = api::now_ms();
-
-        // Resume: line time continues after the newest stored record; the state carries the
-        // modes, setpoints, tuning and models.
-        let period_ms = (cfg.cascade.inner_period_s * 1000.0) as i64;
-        let latest = queries::latest_time(&db).await.map_err(db_err)?;
-        let start_ms = latest.map_or(now, |t| (t + period_ms).max(now));
-        let mut notes = Vec::new();
-        // Why a grade in force before the restart would not be after it.
-        let mut grade_lost = "the saved control state has none";
-        let mut state: Option<PersistedState> = match queries::load_state(&db).await.map_err(db_err)? {
-            Some((_, json)) => match serde_json::from_str(&json) {
-                Ok(s) => Some(s),
+        let Prepared { start_ms, state, cascade, line, speed0, startup, dummy_hash, generated_admin_password } =
+            match Self::prepare(&cfg, &db, admin_password, given, port).await {
+                Ok(p) => p,
                 Err(e) => {
-                    notes.push(format!(
-                        "saved control state ignored (unreadable: {e}); starting from the configuration"
-                    ));
-                    grade_lost = "the saved control state was unreadable at start-up";
-                    None
-                }
-            },
-            None => None,
-        };
-        // A CAN line's bus is opened here (one that cannot be reached fails the start), but the
-        // line on it, whose sender commands the drive within a status of hearing it, is made
-        // only once nothing else can fail (below): a start that fails leaves no drive enabled
-        // and then dropped to trip its watchdog.
-        let line: Result<Box<dyn Line>, crate::can::bus::Port> = match (given, cfg.server.line.as_str()) {
-            (Some(line), _) => Ok(line),
-            (None, "sim") => {
-                let mut sc = cfg.sim.clone();
-                if let Some(s) = &state {
-                    sc.speed_initial_m_per_min =
-                        s.speed_m_per_min.clamp(sc.speed_min_m_per_min, sc.speed_max_m_per_min);
-                }
-                Ok(Box::new(SimLine::new(sc).map_err(|e| AppError::Other(format!("sim.{e}")))?))
-            }
-            (None, _) => Err(crate::can::bus::open(&cfg.server.can)
-                .await
-                .map_err(|e| AppError::Other(format!("server.can: {e}")))?),
-        };
-        let speed0 = state.as_ref().map_or(cfg.sim.speed_initial_m_per_min, |s| s.speed_m_per_min);
-        // What the restore narrowed is said only if the saved state is the one used.
-        let mut restored = Vec::new();
-        let cascade = match task::build_cascade(&cfg, state.as_ref(), speed0, &mut restored) {
-            Ok(c) => {
-                notes.extend(restored);
-                c
-            }
-            Err(e) => {
-                notes.push(format!(
-                    "saved control state not usable ({e}); starting from the configuration, in MAN at the drum's speed"
-                ));
-                // The setpoints, models and tuning are the configuration's now: of the saved
-                // state only the alarms and shelves still hold. Its modes would close the loops
-                // on values nobody chose, a ramp or grade claim to go on from setpoints that are
-                // not there, and its model times describe models not in use.
-                if let Some(s) = state.as_mut() {
-                    s.modes = crate::control::modes::ModeState::default();
-                    s.ramps = [None; 2];
-                    s.grade = None;
-                    s.identified_ms = [None; 2];
-                    s.loaded_ms = [None; 2];
-                    s.identification_before_pi = None;
-                    s.settling = None;
-                    grade_lost = "the saved control state was not usable at start-up";
-                }
-                // At the speed the line starts at, so the drum does not move by itself.
-                task::build_cascade(&cfg, None, speed0, &mut notes).map_err(AppError::Other)?
-            }
-        };
-
-        // The history's grade timeline (the report's runs) agrees with the grade the task starts
-        // with, whatever became of the saved state.
-        let starting = state.as_ref().and_then(|s| s.grade.as_ref());
-        let grade_events = grade_consistency(&db, start_ms, starting, grade_lost).await.map_err(db_err)?;
-        let dummy_hash = auth::hash_password("not a password of anyone").map_err(AppError::Other)?;
-
-        // First start (or a database whose users were added by `filmline user add`, none an
-        // admin): an admin, never a default password. Last of what can fail, so a failed start
-        // leaves none behind whose generated password nobody saw.
-        let mut generated_admin_password = None;
-        if queries::admin_count(&db).await.map_err(db_err)? == 0 {
-            let password = match admin_password {
-                Some(p) => p,
-                None => {
-                    let p = auth::new_token()[..20].to_string();
-                    generated_admin_password = Some(p.clone());
-                    p
+                    // A first start that fails takes back the database it made (but not the lock
+                    // file, which another start may have open already): the next start is a first
+                    // start again, not one on an empty database that says nothing of why.
+                    db.close().await;
+                    if made_here {
+                        remove_new_database(&db_path);
+                    }
+                    return Err(e);
                 }
             };
-            auth::check_new_user("admin", &password)
-                .map_err(|e| AppError::Other(format!("FILMLINE_ADMIN_PASSWORD: {}", e.message)))?;
-            let hash = auth::hash_password(&password).map_err(AppError::Other)?;
-            // One statement: a user added (or another server's admin created) meanwhile is
-            // never overwritten.
-            if !queries::create_first_admin(&db, &hash, now).await.map_err(db_err)? {
-                generated_admin_password = None;
-                if queries::admin_count(&db).await.map_err(db_err)? == 0 {
-                    // The name is taken by someone who is not an admin: the line still runs, and
-                    // says how to get an admin.
-                    let role = queries::user(&db, "admin").await.map_err(db_err)?.map_or_else(String::new, |u| u.role);
-                    let text = format!(
-                        "no admin account, and the name admin is taken by a user with role {role}: add an admin \
-                         with `filmline user add NAME --role admin`"
-                    );
-                    eprintln!("filmline: warning: {text}");
-                    notes.push(text);
-                }
-            }
-        }
 
         // Nothing fails after this: the CAN line may command the drive.
         let line: Box<dyn Line> = match line {
@@ -296,7 +206,6 @@ impl Application {
         });
         // Before the control task starts, so these may wait for room; a writer gone already
         // loses them counted.
-        let startup = notes.into_iter().map(|n| EventRecord::system(start_ms, "system", n)).chain(grade_events);
         for e in startup {
             if hist_tx.send(Record::Event(e)).await.is_err() {
                 db.health.count_dropped(1);
@@ -354,6 +263,130 @@ impl Application {
             runtime,
             generated_admin_password,
         })
+    }
+
+    /// What [`Application::build_on`] reads and decides once the database is open: every step
+    /// of a start that can still fail, none with an effect outside the database (the CAN line
+    /// is not made yet, so no drive is commanded).
+    async fn prepare(
+        cfg: &Config,
+        db: &Db,
+        admin_password: Option<String>,
+        given: Option<Box<dyn Line>>,
+        port: Option<crate::can::bus::Port>,
+    ) -> Result<Prepared, AppError> {
+        let db_err = |source| AppError::Db { path: cfg.server.db.clone(), source };
+        let now = api::now_ms();
+
+        // Resume: line time continues after the newest stored record; the state carries the
+        // modes, setpoints, tuning and models.
+        let period_ms = (cfg.cascade.inner_period_s * 1000.0) as i64;
+        let latest = queries::latest_time(db).await.map_err(db_err)?;
+        let start_ms = latest.map_or(now, |t| (t + period_ms).max(now));
+        let mut notes = Vec::new();
+        // Why a grade in force before the restart would not be after it.
+        let mut grade_lost = "the saved control state has none";
+        let mut state: Option<PersistedState> = match queries::load_state(db).await.map_err(db_err)? {
+            Some((_, json)) => match serde_json::from_str(&json) {
+                Ok(s) => Some(s),
+                Err(e) => {
+                    notes.push(format!(
+                        "saved control state ignored (unreadable: {e}); starting from the configuration"
+                    ));
+                    grade_lost = "the saved control state was unreadable at start-up";
+                    None
+                }
+            },
+            None => None,
+        };
+        // The line: the caller's, the simulator, or (made only once nothing else can fail, in
+        // `build_on`) the CAN line on the bus opened already.
+        let line: Result<Box<dyn Line>, crate::can::bus::Port> = match (given, port) {
+            (Some(line), _) => Ok(line),
+            (None, Some(port)) => Err(port),
+            (None, None) => {
+                let mut sc = cfg.sim.clone();
+                if let Some(s) = &state {
+                    sc.speed_initial_m_per_min =
+                        s.speed_m_per_min.clamp(sc.speed_min_m_per_min, sc.speed_max_m_per_min);
+                }
+                Ok(Box::new(SimLine::new(sc).map_err(|e| AppError::Other(format!("sim.{e}")))?))
+            }
+        };
+        let speed0 = state.as_ref().map_or(cfg.sim.speed_initial_m_per_min, |s| s.speed_m_per_min);
+        // What the restore narrowed is said only if the saved state is the one used.
+        let mut restored = Vec::new();
+        let cascade = match task::build_cascade(cfg, state.as_ref(), speed0, &mut restored) {
+            Ok(c) => {
+                notes.extend(restored);
+                c
+            }
+            Err(e) => {
+                notes.push(format!(
+                    "saved control state not usable ({e}); starting from the configuration, in MAN at the drum's speed"
+                ));
+                // The setpoints, models and tuning are the configuration's now: of the saved
+                // state only the alarms and shelves still hold. Its modes would close the loops
+                // on values nobody chose, a ramp or grade claim to go on from setpoints that are
+                // not there, and its model times describe models not in use.
+                if let Some(s) = state.as_mut() {
+                    s.modes = crate::control::modes::ModeState::default();
+                    s.ramps = [None; 2];
+                    s.grade = None;
+                    s.identified_ms = [None; 2];
+                    s.loaded_ms = [None; 2];
+                    s.identification_before_pi = None;
+                    s.settling = None;
+                    grade_lost = "the saved control state was not usable at start-up";
+                }
+                // At the speed the line starts at, so the drum does not move by itself.
+                task::build_cascade(cfg, None, speed0, &mut notes).map_err(AppError::Other)?
+            }
+        };
+
+        // The history's grade timeline (the report's runs) agrees with the grade the task starts
+        // with, whatever became of the saved state.
+        let starting = state.as_ref().and_then(|s| s.grade.as_ref());
+        let grade_events = grade_consistency(db, start_ms, starting, grade_lost).await.map_err(db_err)?;
+        let dummy_hash = auth::hash_password("not a password of anyone").map_err(AppError::Other)?;
+
+        // First start (or a database whose users were added by `filmline user add`, none an
+        // admin): an admin, never a default password. Last of what can fail, so a failed start
+        // leaves none behind whose generated password nobody saw.
+        let mut generated_admin_password = None;
+        if queries::admin_count(db).await.map_err(db_err)? == 0 {
+            let password = match admin_password {
+                Some(p) => p,
+                None => {
+                    let p = auth::new_token()[..20].to_string();
+                    generated_admin_password = Some(p.clone());
+                    p
+                }
+            };
+            auth::check_new_user("admin", &password)
+                .map_err(|e| AppError::Other(format!("FILMLINE_ADMIN_PASSWORD: {}", e.message)))?;
+            let hash = auth::hash_password(&password).map_err(AppError::Other)?;
+            // One statement: a user added (or another server's admin created) meanwhile is
+            // never overwritten.
+            if !queries::create_first_admin(db, &hash, now).await.map_err(db_err)? {
+                generated_admin_password = None;
+                if queries::admin_count(db).await.map_err(db_err)? == 0 {
+                    // The name is taken by someone who is not an admin: the line still runs, and
+                    // says how to get an admin.
+                    let role = queries::user(db, "admin").await.map_err(db_err)?.map_or_else(String::new, |u| u.role);
+                    let text = format!(
+                        "no admin account, and the name admin is taken by a user with role {role}: add an admin \
+                         with `filmline user add NAME --role admin`"
+                    );
+                    eprintln!("filmline: warning: {text}");
+                    notes.push(text);
+                }
+            }
+        }
+
+        let startup =
+            notes.into_iter().map(|n| EventRecord::system(start_ms, "system", n)).chain(grade_events).collect();
+        Ok(Prepared { start_ms, state, cascade, line, speed0, startup, dummy_hash, generated_admin_password })
     }
 
     /// The bound address (port 0 resolved).
@@ -583,6 +616,42 @@ impl StopSignals {
 impl Default for StopSignals {
     fn default() -> Self {
         Self::new()
+    }
+}
+
+/// What a start has decided before it spawns anything ([`Application::prepare`]).
+struct Prepared {
+    /// Line time of the first sample.
+    start_ms: i64,
+    /// The saved control state, as far as it is used.
+    state: Option<PersistedState>,
+    cascade: crate::control::cascade::Cascade,
+    /// The line, or the CAN bus to make it on once nothing can fail.
+    line: Result<Box<dyn Line>, crate::can::bus::Port>,
+    /// The speed the line starts at (m/min).
+    speed0: f64,
+    /// Events of the start: its notes and the grade timeline's repair.
+    startup: Vec<EventRecord>,
+    dummy_hash: String,
+    generated_admin_password: Option<String>,
+}
+
+/// Removes the database file a failed first start made, with SQLite's files beside it (the
+/// file the name resolves to: a symbolic link stays). What cannot be removed is said, not
+/// hidden: the next start would find it.
+fn remove_new_database(db: &std::path::Path) {
+    let Ok(target) = resolve_file(db) else { return };
+    for suffix in ["", "-wal", "-shm", "-journal"] {
+        let mut name = target.clone().into_os_string();
+        name.push(suffix);
+        match std::fs::remove_file(&name) {
+            Ok(()) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => eprintln!(
+                "filmline: warning: the start failed, but {} it made could not be removed: {e}",
+                std::path::Path::new(&name).display()
+            ),
+        }
     }
 }
 

@@ -508,9 +508,19 @@ async fn the_hmi_refuses_a_bus_it_cannot_reach_naming_the_key() {
     cfg.server.can = "can0".into();
     let e = Application::build_with(cfg.clone(), Some(ADMIN_PW.into())).await.unwrap_err();
     assert!(e.to_string().contains("server.can"), "{e}");
-    // A failed first start creates no admin: the next start generates (and prints) a password.
+    // A failed first start makes no database (so no admin): the next start is a first start,
+    // which generates (and prints) a password.
+    assert!(!std::path::Path::new(&cfg.server.db).exists(), "a failed first start made a database");
+    // On a database that exists, a bus that cannot be reached changes nothing in it.
+    let mut on_sim = cfg.clone();
+    on_sim.server.line = "sim".into();
+    let app = Application::build_with(on_sim, Some(ADMIN_PW.into())).await.unwrap();
+    let _ = app.stop().await;
+    cfg.server.can = "socketcand://127.0.0.1:1/can0".into();
+    let e = Application::build_with(cfg.clone(), Some(ADMIN_PW.into())).await.unwrap_err();
+    assert!(e.to_string().starts_with("server.can:"), "{e}");
     let db = filmline::history::Db::open(std::path::Path::new(&cfg.server.db)).await.unwrap();
-    assert_eq!(filmline::history::queries::user_count(&db).await.unwrap(), 0);
+    assert_eq!(filmline::history::queries::user_count(&db).await.unwrap(), 1);
     db.close().await;
 }
 

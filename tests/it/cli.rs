@@ -585,6 +585,25 @@ fn serve_refuses_bad_settings_and_survives_kill_9() {
     let err = String::from_utf8_lossy(&out.stderr).into_owned();
     assert!(err.contains("FILMLINE_ADMIN_PASSWORD"), "{err}");
     assert!(!fresh.exists(), "a database was made for a start that failed");
+    // One that exists (its only user no admin, so the start makes one and refuses the password)
+    // is kept, with its user.
+    let out = user_add("olga", "operator", &fresh, "olga-password-1");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = Command::new(env!("CARGO_BIN_EXE_filmline"))
+        .args(["serve", "--bind", "127.0.0.1:0", "--db", fresh.to_str().unwrap()])
+        .env("FILMLINE_ADMIN_PASSWORD", "short")
+        .output()
+        .unwrap();
+    assert_ne!(out.status.code(), Some(0));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("FILMLINE_ADMIN_PASSWORD"));
+    assert!(fresh.exists(), "a failed start removed a database it did not make");
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    rt.block_on(async {
+        let db = filmline::history::Db::open(&fresh).await.unwrap();
+        let olga = filmline::history::queries::user(&db, "olga").await.unwrap();
+        assert_eq!(olga.map(|u| u.role).as_deref(), Some("operator"));
+        db.close().await;
+    });
     // A field missing from the file is the file's, not blamed on a flag under the same table.
     let dir = std::env::temp_dir().join(format!("filmline-cfg-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
