@@ -1246,9 +1246,7 @@ async function loadTrends() {
       const tags = TREND_TAGS[id];
       const h = await api("GET", `/api/v1/history?tags=${tags.join(",")}&from=${encodeURIComponent(iso(from))}&to=${encodeURIComponent(iso(to))}&max_points=800`);
       if (token !== S.trend.token) return; // a newer zoom or pan is on its way
-      // The loop period in line time (the history's clock).
-      const period = S.snap && S.snap.timing && S.snap.speedup > 0 ? S.snap.timing.period_s * S.snap.speedup * 1000 : 15000;
-      const data = mergeTrend(tags.map((tag) => h.tags[tag].points), period);
+      const data = mergeTrend(tags.map((tag) => h.tags[tag].points), linePeriodMs());
       S.trend.data[id] = data;
       S.trend.charts[id].setData(data);
     } catch (e) {
@@ -1768,20 +1766,38 @@ $("#algo-switch").addEventListener("click", async () => {
 
 // ---------------------------------------------------------------- CD profile
 
+/// The latest scan of each gauge (on a new connection): what came while disconnected is not
+/// to be had again, so the waterfall marks the gap (addProfile).
 async function loadProfiles() {
   try {
     const p = await api("GET", "/api/v1/profile");
-    for (const g of ["thick", "thin"]) {
-      if (p[g] && !S.profiles[g].length) { S.profiles[g].push(p[g]); if (S.tab === "profile") drawProfile(g); }
-    }
+    for (const g of ["thick", "thin"]) if (p[g]) addProfile({ ...p[g], gauge: g }, true);
   } catch (_) { /* live profiles still arrive */ }
 }
 
-function onProfile(msg) {
+function onProfile(msg) { addProfile(msg, false); }
+
+/// Puts a scan on top of its gauge's waterfall. Scans more than one and a half loop periods
+/// apart in line time (missed while disconnected, or a gauge that sent none), or one before the
+/// last shown (another server's line time), get a gap row between them, so the waterfall never
+/// shows scans apart in time as neighbours. A `fetched` scan the live socket has brought
+/// already, or newer ones, is dropped.
+function addProfile(msg, fetched) {
   const list = S.profiles[msg.gauge];
+  if (!list) return;
+  const last = list[0];
+  if (last && (msg.t_ms === last.t_ms || (fetched && msg.t_ms < last.t_ms))) return;
+  if (last && (msg.t_ms - last.t_ms > 1.5 * linePeriodMs() || msg.t_ms < last.t_ms)) {
+    list.unshift({ gap: true, t_ms: last.t_ms, until_ms: msg.t_ms });
+  }
   list.unshift(msg);
-  if (list.length > 120) list.pop();
+  list.length = Math.min(list.length, 120);
   if (S.tab === "profile") drawProfile(msg.gauge);
+}
+
+/// The loop period in line time (ms): the history's clock.
+function linePeriodMs() {
+  return S.snap && S.snap.timing && S.snap.speedup > 0 ? S.snap.timing.period_s * S.snap.speedup * 1000 : 15000;
 }
 
 function drawProfile(gauge) {
@@ -1794,12 +1810,17 @@ function drawProfile(gauge) {
   const ctx = cv.getContext("2d");
   const img = ctx.createImageData(lanes, 120);
   for (let r = 0; r < rows; r++) {
+    if (list[r].gap) {
+      // Scans not received: a red row, unlike any thickness.
+      for (let c = 0; c < lanes; c++) img.data.set([190, 40, 40, 255], 4 * (r * lanes + c));
+      continue;
+    }
     const p = list[r].lanes_um;
     const vals = p.filter((v) => v !== null);
     const mean = vals.reduce((a, b) => a + b, 0) / Math.max(1, vals.length);
     for (let c = 0; c < lanes; c++) {
       const i = 4 * (r * lanes + c);
-      if (p[c] === null) { img.data[i] = img.data[i + 1] = img.data[i + 2] = 128; img.data[i + 3] = 255; continue; }
+      if (p[c] == null) { img.data[i] = img.data[i + 1] = img.data[i + 2] = 128; img.data[i + 3] = 255; continue; }
       const dev = Math.max(-1, Math.min(1, (p[c] - mean) / mean / 0.05));
       // Neutral grey at the mean; thicker towards dark, thinner towards light.
       const g = Math.round(170 - 110 * dev);
@@ -1808,9 +1829,10 @@ function drawProfile(gauge) {
   }
   ctx.putImageData(img, 0, 0);
   const p = list[0].lanes_um.filter((v) => v !== null);
-  $(`#cd-${gauge}-last`).textContent = p.length
+  const gaps = list.slice(0, rows).filter((x) => x.gap).length;
+  $(`#cd-${gauge}-last`).textContent = (p.length
     ? `latest scan ${iso(list[0].t_ms)}: min ${fmt(Math.min(...p), 2)} · max ${fmt(Math.max(...p), 2)} µm over ${lanes} lanes`
-    : "latest scan: no valid lane";
+    : "latest scan: no valid lane") + (gaps ? ` · ${gaps} gap${gaps > 1 ? "s" : ""} (scans not received)` : "");
 }
 
 // ---------------------------------------------------------------- production report

@@ -676,10 +676,31 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.wait("window.filmline.snap.loops.outer.mode === 'AUTO'", 30).await;
     // A connection that stays open but brings no samples (half-open TCP, a stopped control
     // task) counts as lost: here the page stops hearing its socket.
-    b.eval("window.filmline.ws.onmessage = () => {}").await;
+    // (The newest CD scan of each gauge until then is noted in the same turn.)
+    b.eval(
+        "window.lastScan = { thick: window.filmline.profiles.thick[0].t_ms, thin: window.filmline.profiles.thin[0].t_ms };
+         window.filmline.ws.onmessage = () => {}",
+    )
+    .await;
     b.wait("document.querySelector('#conn').textContent.startsWith('disconnected (no data from the server for')", 10)
         .await;
     b.wait("document.querySelector('#conn').textContent === 'connected'", 40).await;
+    // The scans the line made meanwhile are not to be had again: the CD waterfall shows a gap
+    // row after the last one heard, not the next scan as its neighbour.
+    b.wait(
+        "['thick', 'thin'].every((g) => window.filmline.profiles[g].some((p) =>
+            p.gap && p.t_ms === window.lastScan[g] && p.until_ms - p.t_ms > 100000))",
+        20,
+    )
+    .await;
+    let shown = b
+        .eval(
+            "(() => { document.querySelector('.tab[data-tab=profile]').click();
+                return document.querySelector('#cd-thick-last').textContent; })()",
+        )
+        .await;
+    assert!(shown.as_str().is_some_and(|t| t.contains("(scans not received)")), "{shown}");
+    b.click(".tab[data-tab=overview]").await;
     // So does one whose samples come but whose status hangs (the faceplates would show a frozen
     // status as live): the status fetch times out and the page says so.
     b.eval(
