@@ -145,6 +145,21 @@ fn base_config(path: Option<&Path>) -> Result<toml::Table, ArgError> {
     let table = parse_table(&text).map_err(|e| ArgError::new("--config", e.to_string()))?;
     // Check the file on its own, so its errors are not blamed on a scenario.
     crate::config::Config::from_table(table.clone()).map_err(|e| ArgError::new("--config", e.to_string()))?;
+    // A file shared with `serve` may choose another algorithm; here `--controller` chooses each
+    // run's (compare runs all three), so the choice is said to be unused rather than dropped
+    // without a word.
+    if let Some(p) = path {
+        for section in ["cascade", "single"] {
+            let chosen = table.get(section).and_then(|t| t.get("algorithm")).and_then(toml::Value::as_str);
+            if let Some(a) = chosen.filter(|a| *a != "gpc") {
+                eprintln!(
+                    "note: --config {}: {section}.algorithm = {a:?} is not used here: the runner's --controller \
+                     (cgpc, pi, gpc) chooses the algorithm of each run",
+                    p.display()
+                );
+            }
+        }
+    }
     Ok(table)
 }
 

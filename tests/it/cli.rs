@@ -889,3 +889,34 @@ fn a_second_sigterm_cuts_a_waiting_stop_short() {
     rt.block_on(async { sqlx::query("ROLLBACK").execute(&mut held).await.unwrap() });
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A `--config` file shared with `serve` may choose PI; the runner's `--controller` chooses each
+/// run's algorithm, and says that the file's choice is not used rather than dropping it unsaid.
+#[test]
+fn a_config_files_algorithm_is_said_to_be_unused_by_the_runner() {
+    let dir = tempdir();
+    let scenario = concat!(env!("CARGO_MANIFEST_DIR"), "/scenarios/nominal.toml");
+    let run = |text: String| {
+        let file = dir.join("algo.toml");
+        std::fs::write(&file, text).unwrap();
+        let out = filmline(&[
+            "simulate",
+            "--scenario",
+            scenario,
+            "--duration",
+            "2h",
+            "--json",
+            "--config",
+            file.to_str().unwrap(),
+        ]);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    let pi = filmline::config::DEFAULT_TOML.replacen("algorithm = \"gpc\"", "algorithm = \"pi\"", 1);
+    let err = run(pi);
+    assert!(err.contains("cascade.algorithm = \"pi\" is not used here"), "{err}");
+    assert!(!err.contains("single.algorithm"), "{err}");
+    // The shipped choice (the runner's own start) is no news.
+    let err = run(filmline::config::DEFAULT_TOML.to_string());
+    assert!(!err.contains("algorithm"), "{err}");
+}
