@@ -2,10 +2,12 @@
 //! status, gauge lanes and scans) and whose commands go out as cyclic `DriveCmd` frames.
 //!
 //! Nothing from a bad frame is acted on: the codec refuses unknown ids, wrong lengths and bad
-//! CRCs, a broken `DriveStatus` counter is counted and the frame dropped. When `DriveStatus`
-//! stops for longer than its timeout the drive is reported not ready (the runtime sheds every
-//! loop to MAN and raises the drive alarm); a gauge whose heartbeat stops delivers no scans,
-//! so its loop holds and then sheds. Nothing resumes by itself when the bus returns.
+//! CRCs, a broken `DriveStatus` counter is counted and the frame dropped, and only what the
+//! control task acts on is queued for it (other traffic cannot crowd out a scan or a drive
+//! fault). When `DriveStatus` stops for longer than its timeout the drive is reported not
+//! ready (the runtime sheds every loop to MAN and raises the drive alarm); a gauge whose
+//! heartbeat stops is reported faulted at every tick (a `Fault` scan), so its loops shed at once
+//! and the gauge alarm is raised. Nothing resumes by itself when the bus returns.
 
 use super::{GaugeId, Line, LineCommand, LineEvent};
 use crate::can::bus::{BusStats, Port};
@@ -68,6 +70,9 @@ struct Cmd {
 /// keep-alive several times a second) for this long.
 const CONTROLLER_SILENT: Duration = Duration::from_secs(2);
 
+/// The widest scan a gauge's lanes may describe (the simulator's gauges have 32 … 1024).
+pub const MAX_LANES: u16 = 1024;
+
 /// A gauge's scan with the id of its last one, within this, is that scan repeated (a gauge
 /// scans every 15 s; its ids wrap after 256 scans).
 const SCAN_REPEAT: Duration = Duration::from_secs(5);
@@ -111,7 +116,9 @@ impl Sent {
 /// The CAN-connected line.
 #[derive(Debug)]
 pub struct CanLine {
-    rx: mpsc::Receiver<crate::can::Frame>,
+    /// What the control task acts on, decoded and checked by the forwarder: accepted drive
+    /// statuses, gauge lanes and scans.
+    rx: mpsc::Receiver<Message>,
     stats: Arc<BusStats>,
     cmd: Arc<Mutex<Cmd>>,
     timeouts: CanTimeouts,
@@ -162,7 +169,8 @@ impl CanLine {
         let sent = Arc::new(Mutex::new(Sent::default()));
         let sent_by_us = sent.clone();
         // DriveCmd every 50 ms once there is a speed to hold, the HMI heartbeat every 500 ms
-        // while the control task is alive (heard drive or not: the gauges listen for it too).
+        // while the control task is alive (heard drive or not: for a bus monitor, and any node
+        // that watches the HMI).
         let sender = tokio::spawn(async move {
             let mut tick = tokio::time::interval(Duration::from_millis(50));
             tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
@@ -227,9 +235,12 @@ impl CanLine {
                 }
             }
         });
-        // Frames pass through a forwarder that signals every completed gauge-1 scan, which the
-        // runtime ticks on.
-        let (fwd_tx, rx) = mpsc::channel(65_536);
+        // Frames pass through a forwarder that decodes them once and queues only what the control
+        // task acts on (accepted drive statuses, lanes, scans), so other traffic on the bus
+        // (unknown ids, our echoes, heartbeats, bad frames), however much of it, never fills the
+        // queue ahead of a scan or a drive fault. It signals every completed gauge-1 scan, which
+        // the runtime ticks on.
+        let (fwd_tx, rx) = mpsc::channel::<Message>(65_536);
         let (scan_tx, scans) = tokio::sync::watch::channel(0u64);
         let mut port_rx = port.rx;
         let st = stats_out.clone();
@@ -248,30 +259,50 @@ impl CanLine {
             let mut last_scan: [Option<(u8, Instant)>; 2] = [None; 2];
             while let Some(f) = port_rx.recv().await {
                 let mut accepted = None;
-                // Decoded once; each check below takes what it needs of it.
-                let msg = decode(&f).ok();
-                if let Some(k) = [0x703, 0x704].iter().position(|id| *id == f.id)
-                    && let Some(Message::Heartbeat { .. }) = msg
-                {
-                    held.lock().unwrap_or_else(|p| p.into_inner()).gauge_heartbeat[k] = Instant::now();
-                }
-                // A DriveCmd is ours echoed (a gateway may), or another controller's: two
-                // masters on one drive, which the runtime alarms. Only a valid one: a corrupted
-                // echo of ours is a CRC error (counted where it is decoded), not a controller.
-                if f.id == 0x200
-                    && !sent.lock().unwrap_or_else(|p| p.into_inner()).ours(&f.data)
-                    && matches!(msg, Some(Message::DriveCmd { .. }))
-                {
-                    st.foreign_drive_cmds.fetch_add(1, Ordering::Relaxed);
-                    if let Ok(mut t) = st.foreign_last.lock() {
-                        *t = Some(std::time::Instant::now());
+                // Decoded once, here: nothing from a bad frame is queued.
+                let msg = match decode(&f) {
+                    Ok(m) => m,
+                    Err(CodecError::BadCrc { .. }) => {
+                        st.crc_errors.fetch_add(1, Ordering::Relaxed);
+                        continue;
                     }
+                    Err(_) => {
+                        st.bad_frames.fetch_add(1, Ordering::Relaxed);
+                        continue;
+                    }
+                };
+                match msg {
+                    Message::Heartbeat { .. } => {
+                        if let Some(k) = [0x703, 0x704].iter().position(|id| *id == f.id) {
+                            held.lock().unwrap_or_else(|p| p.into_inner()).gauge_heartbeat[k] = Instant::now();
+                        }
+                        continue;
+                    }
+                    // Ours echoed (a gateway may), or another controller's: two masters on one
+                    // drive, which the runtime alarms. (A corrupted echo of ours is a CRC error,
+                    // counted above, not a controller.)
+                    Message::DriveCmd { .. } => {
+                        if !sent.lock().unwrap_or_else(|p| p.into_inner()).ours(&f.data) {
+                            st.foreign_drive_cmds.fetch_add(1, Ordering::Relaxed);
+                            if let Ok(mut t) = st.foreign_last.lock() {
+                                *t = Some(std::time::Instant::now());
+                            }
+                        }
+                        continue;
+                    }
+                    // A lane of a scan wider than any gauge's, or past its own scan's width: a
+                    // bad frame (a profile of 65 535 lanes would be made per frame otherwise).
+                    Message::Lane { lane, lanes, .. } if lanes == 0 || lanes > MAX_LANES || lane >= lanes => {
+                        st.bad_frames.fetch_add(1, Ordering::Relaxed);
+                        continue;
+                    }
+                    _ => {}
                 }
                 // A scan frame repeated (received twice, or a gauge resending after a reset): the
                 // scan id of that gauge's last scan again, soon after it. Dropped and counted as a
                 // counter error, so it neither ticks the control task twice nor arrives as a
                 // second scan with the first one's mean (which the runtime would judge frozen).
-                if let Some(Message::Scan { gauge, scan_id, .. }) = msg {
+                if let Message::Scan { gauge, scan_id, .. } = msg {
                     let now = Instant::now();
                     let last = &mut last_scan[gauge as usize];
                     if last.is_some_and(|(id, t)| id == scan_id && now.duration_since(t) < SCAN_REPEAT) {
@@ -281,10 +312,8 @@ impl CanLine {
                     *last = Some((scan_id, now));
                 }
                 // A completed gauge-1 scan the control task will find: decoded, and queued.
-                let scan = f.id == 0x311 && msg.is_some();
-                if f.id == 0x180
-                    && let Some(Message::DriveStatus { counter: n, actual_speed_m_per_min, .. }) = msg
-                {
+                let scan = matches!(msg, Message::Scan { gauge: GaugeId::Thick, .. });
+                if let Message::DriveStatus { counter: n, actual_speed_m_per_min, .. } = msg {
                     let now = Instant::now();
                     let stale = |t: Option<Instant>| t.is_some_and(|t| now.duration_since(t) > drive_timeout);
                     // Heard afresh after a silence; or primed and never confirmed in time (a
@@ -312,16 +341,18 @@ impl CanLine {
                     accepted = Some((now, actual_speed_m_per_min));
                 }
                 // Queued before the drive counts as heard: the control task never sees it
-                // heard without the status that made it so.
-                let queued = fwd_tx.try_send(f).is_ok();
+                // heard without the status that made it so. A status that could not be queued
+                // (the control task that long behind) does not show the drive alive either: the
+                // sender finds it silent, as the control task would.
+                let queued = fwd_tx.try_send(msg).is_ok();
                 if !queued {
                     st.dropped.fetch_add(1, Ordering::Relaxed);
                 }
-                if let Some((now, speed)) = accepted {
+                if let Some((now, speed)) = accepted.filter(|_| queued) {
                     let mut c = held.lock().unwrap_or_else(|p| p.into_inner());
                     c.last_status = Some(now);
                     // Heard (again): hold the drum where it is until the controller says.
-                    if !c.heard && queued && speed.is_finite() {
+                    if !c.heard && speed.is_finite() {
                         c.heard = true;
                         c.speed = Some(speed);
                     }
@@ -384,18 +415,7 @@ impl Line for CanLine {
                 silent: true,
             });
         }
-        while let Ok(f) = self.rx.try_recv() {
-            let m = match decode(&f) {
-                Ok(m) => m,
-                Err(CodecError::BadCrc { .. }) => {
-                    self.stats.crc_errors.fetch_add(1, Ordering::Relaxed);
-                    continue;
-                }
-                Err(_) => {
-                    self.stats.bad_frames.fetch_add(1, Ordering::Relaxed);
-                    continue;
-                }
-            };
+        while let Ok(m) = self.rx.try_recv() {
             match m {
                 // Its counter was checked as it came (the forwarder).
                 Message::DriveStatus { ready, fault, actual_speed_m_per_min, fault_code, .. } => {
@@ -420,9 +440,8 @@ impl Line for CanLine {
                     valid_lanes,
                     status,
                 }),
-                // Heartbeats were stamped as they came (the forwarder); our own DriveCmd echoed
-                // by a gateway: nothing to do.
-                _ => {}
+                // Heartbeats and DriveCmds are the forwarder's; it queues none.
+                Message::Heartbeat { .. } | Message::DriveCmd { .. } => {}
             }
         }
         // Timed from the start, as the gauges: the first status may come a little after the first
@@ -458,7 +477,7 @@ impl Line for CanLine {
             }
             self.gauge_lost[k] = lost;
             if lost {
-                // A silent gauge is a faulty measurement: its loop holds, then sheds, and the
+                // A silent gauge is a faulted measurement: its loops shed at once, and the
                 // gauge alarm is raised.
                 out.push(LineEvent::Scan {
                     gauge: g,

@@ -728,6 +728,42 @@ async fn only_a_decodable_scan_frame_ticks_the_runtime() {
     assert_eq!(*scans.borrow(), 2);
 }
 
+/// Traffic the control task does not act on (another node's ids, heartbeats), however much of
+/// it comes between two ticks, is not queued for it: it cannot crowd out a gauge-1 scan or a
+/// drive fault. A lane of a scan wider than any gauge's (or past its scan's width) is a bad frame.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_flood_of_other_traffic_crowds_out_no_scan_or_drive_fault() {
+    use filmline::can::{Message, encode};
+    use filmline::plant::{GaugeId, Line, LineEvent, ScanStatus};
+    let mut w = wired(500, 60_000);
+    let scans = w.line.scan_signal().unwrap();
+    w.to_hmi.send(drive_status(0, 30.0)).await.unwrap();
+    w.to_hmi.send(drive_status(1, 30.0)).await.unwrap();
+    // More than the queue holds (65 536), of an id no message has, between two ticks.
+    for _ in 0..70_000 {
+        w.to_hmi.send(filmline::can::Frame { id: 0x7F0, len: 0, data: [0; 8] }).await.unwrap();
+    }
+    for (lane, lanes) in [(0, 65_535), (40, 32), (0, 0)] {
+        let m = Message::Lane { gauge: GaugeId::Thick, scan_id: 1, lane, lanes, thickness_um: 1000.0, valid: true };
+        w.to_hmi.send(encode(&m).unwrap()).await.unwrap();
+    }
+    let fault =
+        Message::DriveStatus { counter: 2, ready: false, fault: true, actual_speed_m_per_min: 30.0, fault_code: 7 };
+    w.to_hmi.send(encode(&fault).unwrap()).await.unwrap();
+    let scan =
+        Message::Scan { gauge: GaugeId::Thick, scan_id: 1, mean_um: 1000.0, valid_lanes: 32, status: ScanStatus::Ok };
+    w.to_hmi.send(encode(&scan).unwrap()).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    assert_eq!(*scans.borrow(), 1, "the scan was crowded out: {:?}", w.stats.counts());
+    let mut ev = Vec::new();
+    w.line.advance(15.0, &mut ev);
+    assert!(ev.iter().any(|e| matches!(e, LineEvent::Drive { fault: Some(7), ready: false, .. })), "{ev:?}");
+    assert!(ev.iter().any(|e| matches!(e, LineEvent::Scan { scan_id: 1, .. })), "{ev:?}");
+    assert!(!ev.iter().any(|e| matches!(e, LineEvent::Lane { .. })), "a lane past its scan's width: {ev:?}");
+    let c = w.stats.counts();
+    assert_eq!((c.dropped, c.bad_frames), (0, 70_003), "{c:?}");
+}
+
 /// The simulated drive: not ready before the first command, watchdog trip after 500 ms of
 /// silence (speed held, Fault with its code), recovery only on a new Enable edge.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
