@@ -14,7 +14,11 @@
 //!   the outer loop may not move its output further in the direction the inner loop cannot follow.
 //! * Bumpless transfer: outputs start from the current applied value; while the cascade is open
 //!   the outer output tracks the inner setpoint, so closing it moves nothing; `MAN → AUTO` can set
-//!   `SP := PV`. Output limits and rate limits hold in every mode, MAN included.
+//!   `SP := PV`. Output limits and rate limits hold in every mode, MAN included, with two
+//!   exceptions: MAN before an operator or a ready drive has given a target commands the speed
+//!   the drive reports, as it is (nothing moves before someone says where to), and the outer
+//!   loop's external reset may move the cascade setpoint faster than its rate limit (towards
+//!   what the inner loop achieves; the drum itself never moves faster than its own).
 //!
 //! [`Cascade::step`] is the per-sample entry point; commands are plain methods returning
 //! `Result`, refused with a reason and without side effects when not allowed.
@@ -1233,22 +1237,27 @@ impl Cascade {
             return Ok(());
         }
         match algorithm {
+            // Both loops' new controllers are made first and put in place only once both are:
+            // a refused switch changes neither loop.
             Algorithm::Pi => {
-                let mut tunings = [PiTuning { kc: 0.0, ti_s: 1.0 }; 2];
-                for (k, lp) in [&self.outer, &self.inner].into_iter().enumerate() {
-                    tunings[k] = simc(&fopdt(lp.gpc.model(), lp.period_s)?, lp.cfg.pi_tau_c_s)?;
+                let mut pis = [self.outer.pi.clone(), self.inner.pi.clone()];
+                for (pi, lp) in pis.iter_mut().zip([&self.outer, &self.inner]) {
+                    pi.set_tuning(simc(&fopdt(lp.gpc.model(), lp.period_s)?, lp.cfg.pi_tau_c_s)?)?;
+                    pi.reset();
                 }
-                for (lp, t) in [&mut self.outer, &mut self.inner].into_iter().zip(tunings) {
-                    lp.pi.set_tuning(t)?;
-                    lp.pi.reset();
+                for (lp, pi) in [&mut self.outer, &mut self.inner].into_iter().zip(pis) {
+                    lp.pi = pi;
                     lp.ident.set_mode(IdentMode::Freeze);
                     lp.cfg.identification = false;
                 }
             }
             Algorithm::Gpc => {
-                for lp in [&mut self.outer, &mut self.inner] {
-                    let (a, b) = (lp.ident.good_a().to_vec(), lp.ident.good_b().to_vec());
-                    lp.gpc.update_coefficients(&a, &b)?;
+                let mut gpcs = [self.outer.gpc.clone(), self.inner.gpc.clone()];
+                for (gpc, lp) in gpcs.iter_mut().zip([&self.outer, &self.inner]) {
+                    gpc.update_coefficients(lp.ident.good_a(), lp.ident.good_b())?;
+                }
+                for (lp, gpc) in [&mut self.outer, &mut self.inner].into_iter().zip(gpcs) {
+                    lp.gpc = gpc;
                 }
             }
         }

@@ -183,7 +183,8 @@ pub enum SolveStatus {
 pub struct GpcReport {
     /// `u(t)` to apply.
     pub u: f64,
-    /// `Δu(t) = u(t) − u(t−1)`.
+    /// The optimised move `Δu*(t)`: `u(t) − u(t−1)`, less the step already pending at `t`
+    /// ([`Gpc::compute_with_pending`]; none in [`Gpc::compute`]).
     pub du: f64,
     /// Planned moves `Δu(t) … Δu(t+Nu−1)`.
     pub planned_du: Vec<f64>,
@@ -712,8 +713,6 @@ mod tests {
         }
     }
 
-    /// The fallback heads for the optimum: with the input inside its limits a greedy start is
-    /// no move at all, the clipped optimum moves at the rate limit towards it.
     #[test]
     fn an_amplitude_edge_the_rate_limit_reaches_adds_no_row_even_off_by_round_off() {
         // The shipped inner loop ramping at its rate limit: u(t−1) = 38.80000000000004 after
@@ -730,6 +729,8 @@ mod tests {
         assert_eq!(gpc.qp.len(), 5, "rate rows and u(t+1) ≤ 40");
     }
 
+    /// The fallback heads for the optimum: with the input inside its limits a greedy start is
+    /// no move at all, the clipped optimum moves at the rate limit towards it.
     #[test]
     fn the_clipped_optimum_moves_where_the_greedy_start_does_not() {
         let c = Constraints { u_min: -10.0, u_max: 10.0, du_max: 0.5 };

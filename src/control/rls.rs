@@ -14,8 +14,9 @@
 //!
 //! The default law is Fortescue, Kershenbaum & Ydstie's constant-information rule
 //! `β = 1 − ε² / (Σ0 (1 + s))` ([`Fortescue`]); any [`ForgettingLaw`] can be swapped in.
-//! Safeguards: `P` is symmetrised each update and its trace bounded (scaled back to
-//! `trace_max`); updates are skipped when the data carry no information (`‖φ‖∞` below
+//! Safeguards: `P` is symmetrised each update and its trace bounded (a diagonal element over
+//! `trace_max / (na + nb)` is brought to it by `P ← D P D`, so the forgetting of the
+//! coordinates the data excite is kept); updates are skipped when the data carry no information (`‖φ‖∞` below
 //! `excitation_min`), when `|ε| ≤ dead_zone`, when the caller inhibits them (loop in MAN, output
 //! saturated, bad measurement) and until the regressor is filled with valid data; a non-finite
 //! result restores the previous `θ` and resets `P ← P0`.
@@ -449,7 +450,8 @@ impl<L: ForgettingLaw> Identifier<L> {
     pub fn covariance(&self) -> &DMatrix<f64> {
         &self.p
     }
-    /// Restores a persisted estimate and covariance (validated: sizes, finiteness, symmetry).
+    /// Restores a persisted estimate and covariance (validated: sizes, finiteness, a positive
+    /// definite covariance, used symmetrised).
     pub fn restore(&mut self, theta: &[f64], p: &[f64]) -> Result<(), ControlError> {
         let n = self.cfg.n_params();
         if theta.len() != n || p.len() != n * n {
@@ -459,11 +461,14 @@ impl<L: ForgettingLaw> Identifier<L> {
             return Err(ControlError::invalid("theta", "estimate is not finite"));
         }
         let pm = DMatrix::from_column_slice(n, n, p);
-        if (0..n).any(|i| pm[(i, i)] <= 0.0) {
-            return Err(ControlError::invalid("covariance", "diagonal must be positive"));
+        let sym = (&pm + pm.transpose()) * 0.5;
+        // Positive definite, not only a positive diagonal: an indefinite P makes β + φᵀPφ
+        // negative for some φ, and the update moves θ away from the data.
+        if sym.clone().cholesky().is_none() {
+            return Err(ControlError::invalid("covariance", "must be positive definite"));
         }
         self.theta.copy_from_slice(theta);
-        self.p.copy_from(&((&pm + pm.transpose()) * 0.5));
+        self.p.copy_from(&sym);
         if let Ok(gain) = self.checks.check(&theta[..self.cfg.na], &theta[self.cfg.na..]) {
             self.good_a[..self.cfg.na].copy_from_slice(&theta[..self.cfg.na]);
             self.good_b[..self.cfg.nb].copy_from_slice(&theta[self.cfg.na..]);
@@ -631,7 +636,23 @@ impl<L: ForgettingLaw> Identifier<L> {
             report.trace = self.p.trace();
             return report;
         } else if trace > self.cfg.trace_max {
-            self.p.scale_mut(self.cfg.trace_max / trace);
+            // Per coordinate, not all of P: a diagonal element over trace_max / n is brought to
+            // it by the congruence P ← D P D (D diagonal, d_i = √(cap / P_ii) ≤ 1), which keeps
+            // P positive definite and leaves the coordinates the data excite, and their
+            // forgetting, alone. (Scaling all of P back by trace_max / trace, sample after
+            // sample while a barely excited coordinate grew, cancelled the 1/β everywhere.)
+            let cap = self.cfg.trace_max / n as f64;
+            let mut d = [1.0; MAX_NA + MAX_NB];
+            for (i, di) in d.iter_mut().enumerate().take(n) {
+                if self.p[(i, i)] > cap {
+                    *di = (cap / self.p[(i, i)]).sqrt();
+                }
+            }
+            for c in 0..n {
+                for r in 0..n {
+                    self.p[(r, c)] *= d[r] * d[c];
+                }
+            }
             report.covariance_guard = true;
         }
         self.updates += 1;

@@ -3815,7 +3815,7 @@ async fn a_saved_estimate_that_cannot_be_restored_is_said() {
             e["message"].as_str().is_some_and(|m| m.starts_with("inner identifier's saved estimate not restored"))
         })
         .await;
-    assert!(e["message"].as_str().unwrap().contains("diagonal must be positive"), "{e}");
+    assert!(e["message"].as_str().unwrap().contains("covariance: must be positive definite"), "{e}");
     let st = t.status().await;
     assert_eq!(st["commissioning"]["inner_identified"], json!(true), "{}", st["commissioning"]);
     t.stop().await;

@@ -237,3 +237,72 @@ fn another_forgetting_law_can_be_swapped_in() {
     }
     assert!((id.theta()[0] + 0.7).abs() < 1e-6 && (id.theta()[1] - 0.2).abs() < 1e-6, "{:?}", id.theta());
 }
+
+/// The trace bound does not undo forgetting where the data do excite: with one regressor barely
+/// excited (a steady closed loop's Δu), its covariance grows to the bound, and the estimate of a
+/// well-excited parameter still tracks a jump at β's pace. (A bound that scaled all of `P` back
+/// every sample cancelled the 1/β in every direction: the excited parameter's gain fell off as
+/// without forgetting, still far from the jump after 200 samples.)
+#[test]
+fn the_trace_bound_keeps_forgetting_where_the_data_excite() {
+    use filmline::control::rls::ConstantForgetting;
+    let c = RlsConfig {
+        na: 1,
+        nb: 1,
+        delay: 1,
+        beta_min: 0.8,
+        sigma0: 1.0,
+        p0: 10.0,
+        trace_max: 1000.0,
+        excitation_min: 0.0,
+        dead_zone: 0.0,
+    };
+    let mut id = Identifier::from_theta(c, ANY, ConstantForgetting(0.95), &[0.0, 0.0]).unwrap();
+    let mut rng = filmline::rng::Rng::new(7);
+    let (mut y, mut u, mut dy_prev, mut du_prev) = (0.0, 0.0, 0.0, 0.0);
+    let mut step = |id: &mut Identifier<ConstantForgetting>, a1: f64| {
+        // Δy(t) + a1 Δy(t−1) = 0.5 Δu(t−1) + e(t); the input barely moves.
+        let dy = -a1 * dy_prev + 0.5 * du_prev + rng.normal();
+        y += dy;
+        dy_prev = dy;
+        let r = *id.update(Some(y), u, None);
+        let du = 1e-3 * rng.normal();
+        u += du;
+        du_prev = du;
+        r
+    };
+    let mut bounded = 0;
+    for _ in 0..20_000 {
+        bounded += usize::from(step(&mut id, -0.5).covariance_guard);
+    }
+    assert!(bounded > 1000, "the bound was reached {bounded} times: the case does not test it");
+    assert!((id.theta()[0] + 0.5).abs() < 0.3, "{:?}", id.theta());
+    assert!(id.covariance().trace() <= 1000.0 * (1.0 + 1e-12));
+    // With β = 0.95 (a memory of about 20 samples) the estimate is noisy: its mean over the
+    // samples 60 … 300 after the jump is judged.
+    let mut sum = 0.0;
+    for k in 0..300 {
+        step(&mut id, 0.3);
+        if k >= 60 {
+            sum += id.theta()[0];
+        }
+    }
+    let mean = sum / 240.0;
+    assert!((mean - 0.3).abs() < 0.15, "a1 at {mean} on average after the jump to 0.3");
+}
+
+/// A saved covariance is restored only if it is positive definite: a positive diagonal is not
+/// enough (P = [[1, 2], [2, 1]] makes β + φᵀPφ negative for φ = [1, −1], and the update would
+/// move θ away from the data).
+#[test]
+fn restore_refuses_an_indefinite_covariance() {
+    use filmline::control::rls::ConstantForgetting;
+    let c = cfg(1, 1, 1, 0.8);
+    let mut id = Identifier::from_theta(c, ANY, ConstantForgetting(0.9), &[0.0, 0.0]).unwrap();
+    let before = id.covariance().clone();
+    let e = id.restore(&[0.1, 0.2], &[1.0, 2.0, 2.0, 1.0]).unwrap_err();
+    assert!(e.to_string().starts_with("covariance:"), "{e}");
+    assert_eq!((id.theta(), id.covariance()), (&[0.0, 0.0][..], &before), "a refused restore changed the identifier");
+    id.restore(&[0.1, 0.2], &[2.0, 1.0, 1.0, 2.0]).unwrap();
+    assert_eq!(id.theta(), &[0.1, 0.2]);
+}
