@@ -82,6 +82,9 @@ pub struct Application {
     control: JoinHandle<()>,
     writer: JoinHandle<()>,
     db: Db,
+    /// A sender of the history channel, never used to send: what is still queued in it when a
+    /// stop is cut short is counted lost. (The writer ends on its stop flag, not on the senders.)
+    history_queue: mpsc::Sender<Record>,
     runtime: RuntimeHandle,
     /// The generated admin password, when this start created the admin user without
     /// `FILMLINE_ADMIN_PASSWORD` (printed once by `filmline serve`).
@@ -222,6 +225,7 @@ impl Application {
             db.health.clone(),
             control_rx,
         );
+        let history_queue = hist_tx.clone();
 
         let ctx = ApiContext {
             runtime: runtime.clone(),
@@ -260,6 +264,7 @@ impl Application {
             control,
             writer,
             db,
+            history_queue,
             runtime,
             generated_admin_password,
         })
@@ -495,6 +500,7 @@ impl Application {
             None => eprintln!("filmline: stopping (a second Ctrl-C or SIGTERM: at once)"),
         }
         let health = self.db.health.clone();
+        let queue = self.history_queue.clone();
         let stopping = self.stop();
         tokio::pin!(stopping);
         let mut report = tokio::select! {
@@ -504,8 +510,11 @@ impl Application {
                 let load = |a: &std::sync::atomic::AtomicU64| a.load(std::sync::atomic::Ordering::Relaxed);
                 StopReport {
                     written: load(&health.written),
-                    // Whatever the writer still held is not written now.
-                    lost: load(&health.dropped) + load(&health.buffered),
+                    // Whatever the writer still held, or had not yet taken from its channel, is
+                    // not written now.
+                    lost: load(&health.dropped)
+                        + load(&health.buffered)
+                        + (queue.max_capacity() - queue.capacity()) as u64,
                     failed: Vec::new(),
                     unexpected: None,
                     cut_short: true,

@@ -703,6 +703,10 @@ fn grew(seen: &mut u64, now: u64) -> bool {
 /// Ticks the history alarm holds after the last lost record (a minute at the scan period).
 const HISTORY_LOSS_HOLD_TICKS: u32 = 4;
 
+/// How long a stopping control task waits for room in the history channel for each of its last
+/// records ([`Task::finish`]).
+const FINAL_SEND: Duration = Duration::from_secs(1);
+
 /// How long the film takes to settle after a step of loop `id` of `c` back to its base (ms of
 /// line time): the loop's dead time and horizon; after an inner step the thin film follows the
 /// thick sheet to gauge 2, so the outer loop's dead time and one outer sample are added (the
@@ -958,9 +962,7 @@ impl Task {
                 },
             }
         }
-        self.end_excitation(End::Shutdown);
-        self.persist();
-        self.record_event(EventRecord::system(self.now_ms(), "system", "control task stopped"));
+        self.finish().await;
     }
 
     /// The loop for a line with its own clock: a tick follows each gauge-1 scan (after a short
@@ -1028,9 +1030,7 @@ impl Task {
             last_on_scan = on_scan;
             self.update_timing(measured.then_some(jitter_ms), skipped, work.elapsed().as_secs_f64() * 1000.0);
         }
-        self.end_excitation(End::Shutdown);
-        self.persist();
-        self.record_event(EventRecord::system(self.now_ms(), "system", "control task stopped"));
+        self.finish().await;
     }
 
     /// Records a tick's timing; `jitter_ms` `None`: the tick says nothing of the loop's jitter.
@@ -1554,6 +1554,35 @@ impl Task {
 
     fn persist(&mut self) {
         self.state_dirty = false;
+        // A state the writer's channel could not take is counted, and saved again at the next
+        // tick rather than at the next change.
+        if let Some(r) = self.state_record()
+            && self.history.try_send(r).is_err()
+        {
+            self.health.count_dropped(1);
+            self.state_dirty = true;
+        }
+    }
+
+    /// The last records of a control task whose loop has ended: its saved state and its
+    /// "stopped" event. With no next tick to save the state again, the channel is waited for
+    /// (the writer still runs), for at most [`FINAL_SEND`]: a writer stuck on a locked database
+    /// would hold the stop otherwise. What it cannot take is counted lost.
+    async fn finish(&mut self) {
+        self.end_excitation(End::Shutdown);
+        self.state_dirty = false;
+        let stopped = EventRecord::system(self.now_ms(), "system", "control task stopped");
+        let _ = self.live.send(Broadcast::Event(Arc::new(stopped.clone())));
+        for r in self.state_record().into_iter().chain([Record::Event(stopped)]) {
+            if !matches!(tokio::time::timeout(FINAL_SEND, self.history.send(r)).await, Ok(Ok(()))) {
+                self.health.count_dropped(1);
+            }
+        }
+    }
+
+    /// The saved state as a history record (`None`, with an event saying why, if it cannot be
+    /// written as JSON).
+    fn state_record(&mut self) -> Option<Record> {
         let c = self.cascade();
         let lp = |id: LoopId| {
             let cfg = c.loop_config(id);
@@ -1619,15 +1648,11 @@ impl Task {
             inner_man_chosen: c.manual_target_chosen(),
         };
         match serde_json::to_string(&state) {
-            Ok(json) => {
-                // A state the writer's channel could not take is counted, and saved again at the
-                // next tick rather than at the next change.
-                if self.history.try_send(Record::State { t_ms: self.now_ms(), json }).is_err() {
-                    self.health.count_dropped(1);
-                    self.state_dirty = true;
-                }
+            Ok(json) => Some(Record::State { t_ms: self.now_ms(), json }),
+            Err(e) => {
+                self.record_event(EventRecord::system(self.now_ms(), "system", format!("state not saved: {e}")));
+                None
             }
-            Err(e) => self.record_event(EventRecord::system(self.now_ms(), "system", format!("state not saved: {e}"))),
         }
     }
 

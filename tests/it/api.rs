@@ -2009,6 +2009,50 @@ async fn records_lost_to_a_full_history_channel_raise_the_history_alarm() {
     drain.abort();
 }
 
+/// The state a stopping control task saves last is not lost to a full history channel (there is
+/// no next tick to save it again): the task waits for room, a little, as the writer drains.
+#[tokio::test(start_paused = true)]
+async fn the_last_saved_state_waits_for_room_in_a_full_history_channel() {
+    use filmline::control::modes::LoopId;
+    use filmline::runtime::task::Request;
+    let TaskAlone { rt, mut hist_rx, _stop, _join, .. } = spawn_task_alone(4);
+    let mut snap = rt.snapshot.clone();
+    for _ in 0..3 {
+        tokio::time::sleep(Duration::from_secs(15)).await;
+        snap.changed().await.unwrap();
+    }
+    assert_eq!(hist_rx.len(), 4, "the channel is not full");
+    rt.request("test", Request::Setpoint(LoopId::Inner, 1010.0, None)).await.unwrap();
+    _stop.send(true).unwrap();
+    // The task stops while the channel is still full; it is read only after a moment.
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    let mut last_state = None;
+    let mut stopped = false;
+    while let Some(r) = hist_rx.recv().await {
+        match r {
+            filmline::history::Record::State { json, .. } => last_state = Some(json),
+            filmline::history::Record::Event(e) => stopped |= e.message == "control task stopped",
+            _ => {}
+        }
+    }
+    let state: Value = serde_json::from_str(&last_state.expect("no state saved")).unwrap();
+    assert_eq!(state["inner"]["sp"], json!(1010.0), "the last state saved is not the one the task stopped with");
+    assert!(stopped, "the task's last event was lost");
+    // Nobody reading (a writer stuck on a locked database): the stop waits a moment for each
+    // last record, then ends all the same.
+    let TaskAlone { rt, hist_rx, _stop, _join, .. } = spawn_task_alone(4);
+    let mut snap = rt.snapshot.clone();
+    for _ in 0..3 {
+        tokio::time::sleep(Duration::from_secs(15)).await;
+        snap.changed().await.unwrap();
+    }
+    _stop.send(true).unwrap();
+    let t0 = tokio::time::Instant::now();
+    tokio::time::timeout(Duration::from_secs(5), _join).await.expect("the stop waited for ever").unwrap();
+    assert!(t0.elapsed() >= Duration::from_secs(2), "it did not wait for room: {:?}", t0.elapsed());
+    drop(hist_rx);
+}
+
 /// The control task alone on paused time: one tick per period; after a stall the missed ticks
 /// are skipped and counted, line time keeps up, and the controller moves once.
 #[tokio::test(start_paused = true)]

@@ -864,8 +864,9 @@ fn a_second_sigterm_cuts_a_waiting_stop_short() {
             .await
             .unwrap();
         sqlx::query("BEGIN EXCLUSIVE").execute(&mut c).await.unwrap();
-        // Samples come in meanwhile, held by the writer.
-        tokio::time::sleep(std::time::Duration::from_millis(500)).await;
+        // Samples come in meanwhile (about 13 ticks a second), held by the writer or waiting in
+        // its channel while it waits for the database.
+        tokio::time::sleep(std::time::Duration::from_millis(2000)).await;
         c
     });
     let pid = serve.id().to_string();
@@ -886,6 +887,15 @@ fn a_second_sigterm_cuts_a_waiting_stop_short() {
     std::io::Read::read_to_string(&mut serve.stderr.take().unwrap(), &mut err).unwrap();
     assert_eq!(status.code(), Some(2), "{err}");
     assert!(err.contains("cut short by a second stop signal"), "{err}");
+    // What was not written is counted lost: the writer's buffer and its channel (a record a
+    // tick; the writer took only what had come before its batch got stuck on the lock).
+    let lost: u64 = err
+        .split(" history records written, ")
+        .nth(1)
+        .and_then(|r| r.split(" lost").next())
+        .and_then(|n| n.trim().parse().ok())
+        .unwrap_or_else(|| panic!("no loss count: {err}"));
+    assert!(lost >= 15, "{lost} lost after 2 s of ticks at 200×: {err}");
     rt.block_on(async { sqlx::query("ROLLBACK").execute(&mut held).await.unwrap() });
     let _ = std::fs::remove_dir_all(&dir);
 }
