@@ -58,8 +58,9 @@ fn resolve(ctx: &ApiContext, q: &HistoryQuery) -> Result<Resolved, ApiError> {
     Ok(Resolved { tags, from_ms, to_ms, max_points })
 }
 
-/// `[from, to)` of a query: `to` defaults to now (line time), `from` to `default_span_ms`
-/// before `to`; `to` must come after `from`.
+/// `[from, to)` of a query: `to` defaults to now (line time; just after the last tick, so what a
+/// command changed since, stamped [`AFTER_TICK_MS`](crate::runtime::task::AFTER_TICK_MS) after
+/// it, is in), `from` to `default_span_ms` before `to`; `to` must come after `from`.
 fn period(
     ctx: &ApiContext,
     from: Option<&str>,
@@ -67,7 +68,8 @@ fn period(
     default_span_ms: i64,
 ) -> Result<(i64, i64), ApiError> {
     let now = ctx.runtime.snapshot.borrow().t_ms;
-    let to_ms = to.map(|s| parse_rfc3339("to", s)).transpose()?.unwrap_or(now + 1);
+    let to_ms =
+        to.map(|s| parse_rfc3339("to", s)).transpose()?.unwrap_or(now + crate::runtime::task::AFTER_TICK_MS + 1);
     let from_ms = from.map(|s| parse_rfc3339("from", s)).transpose()?.unwrap_or(to_ms - default_span_ms);
     if to_ms <= from_ms {
         // The field the client sent: a `from` past now when `to` was left to its default.
@@ -163,7 +165,8 @@ pub async fn history_csv(
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EventsQuery {
-    /// RFC 3339; default 24 h before now (line time), or no start with `after`.
+    /// RFC 3339; default 24 h before `until` (or before now, line time), or no start with a
+    /// cursor (`after`, `after_id`).
     pub since: Option<String>,
     /// RFC 3339, inclusive; default: no end.
     pub until: Option<String>,
@@ -427,8 +430,9 @@ pub async fn report(
             ),
         ));
     }
-    // A run still in force ends now, not at a `to` in the future.
-    let now_ms = ctx.runtime.snapshot.borrow().t_ms + 1;
+    // A run still in force ends now, not at a `to` in the future (now as the default `to`: a
+    // grade applied since the last tick is in force, from just after it).
+    let now_ms = ctx.runtime.snapshot.borrow().t_ms + crate::runtime::task::AFTER_TICK_MS + 1;
     let grades = crate::report::grade_runs(&input, (from_ms, to_ms.min(now_ms)), before.as_deref(), &changes)
         .into_iter()
         .map(|r| GradeRunDto {

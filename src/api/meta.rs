@@ -83,7 +83,7 @@ pub async fn metrics(State(ctx): State<ApiContext>) -> Response {
     x.metric(
         "filmline_history_dropped_total",
         "counter",
-        "Records lost (queue full or buffer overflow)",
+        "Records lost (queue full, buffer overflow, duplicate or non-numeric sample, given up at stop)",
         h.dropped.load(Ordering::Relaxed),
     );
     x.metric(

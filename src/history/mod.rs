@@ -154,7 +154,9 @@ impl EventRecord {
 pub struct Health {
     /// Records written since start.
     pub written: AtomicU64,
-    /// Records lost: the control loop found the channel full, or the buffer overflowed.
+    /// Records lost: a sender found the channel full (or closed), the buffer overflowed, a
+    /// sample was a duplicate of a stored `(tag, t_ms)` or not a number, or the buffer was given
+    /// up on at stop.
     pub dropped: AtomicU64,
     /// Records waiting in the writer's buffer.
     pub buffered: AtomicU64,

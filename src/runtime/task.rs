@@ -2717,7 +2717,7 @@ impl Task {
 /// the sample its tick logged (line time moves per tick), so the report's runs, split at the
 /// change, count that sample with the grade before it. A change found in a tick is stamped at
 /// the tick: its sample already has the new setpoints.
-const AFTER_TICK_MS: i64 = 1;
+pub const AFTER_TICK_MS: i64 = 1;
 
 /// Ticks (one a scan) a restart waits for a drive that reports itself not ready without a fault
 /// before it gives up resuming the saved modes, and before such a drive is an alarm.

@@ -3706,6 +3706,33 @@ async fn the_report_gives_each_grade_run_of_the_period_its_own_kpis() {
     t.stop().await;
 }
 
+/// The report of "now" (its default `to`) has a grade applied since the last tick: the change is
+/// stamped just after the tick's time, which is still "now" until the next tick.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_default_report_has_a_grade_applied_since_the_last_tick() {
+    // A tick every 3 s.
+    let t = spawn_app(5.0).await;
+    assert_eq!(put_grade(&t, "A-85", json!({"thin_um": 85.0})).await.0, StatusCode::CREATED);
+    let t0 = t.status().await["t_ms"].as_i64().unwrap();
+    while t.status().await["t_ms"].as_i64().unwrap() == t0 {
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let (s, v) = apply_grade(&t, &t.token, "A-85", json!({})).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    let at = v["t_ms"].as_i64().unwrap();
+    let mut runs = Value::Null;
+    for _ in 0..50 {
+        runs = t.get("/api/v1/report").await["grades"].clone();
+        if runs.as_array().is_some_and(|r| r.last().is_some_and(|g| g["name"] == "A-85")) {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert_eq!(t.status().await["t_ms"].as_i64(), Some(at), "a tick came meanwhile: the case does not test it");
+    assert_eq!(runs.as_array().and_then(|r| r.last()).map(|g| g["name"].clone()), Some(json!("A-85")), "{runs}");
+    t.stop().await;
+}
+
 /// A grade the history has in force but the restarted task has not (its saved state was
 /// unreadable) ends at the restart, so no report stretches it on.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
