@@ -15,7 +15,7 @@ use tokio::net::tcp::{OwnedReadHalf, OwnedWriteHalf};
 use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::{broadcast, watch};
 
-/// Longest element accepted (bytes): a frame element is under 60.
+/// Longest element accepted (bytes, `<` to `>`): a frame element is under 60.
 const MAX_ELEMENT: usize = 256;
 
 /// A protocol or connection failure.
@@ -74,6 +74,10 @@ impl Reader {
                     return Err(ProtocolError::Garbage(format!("expected '<', got {:?}", self.buf[self.pos] as char)));
                 }
                 if let Some(end) = self.buf[self.pos..].iter().position(|&b| b == b'>') {
+                    // However it came (in one read or many).
+                    if end + 1 > MAX_ELEMENT {
+                        return Err(ProtocolError::Garbage("element too long".into()));
+                    }
                     let inner = &self.buf[self.pos + 1..self.pos + end];
                     if !inner.is_ascii() {
                         return Err(ProtocolError::Garbage("not ASCII".into()));
@@ -315,14 +319,18 @@ pub struct HubStats {
 
 /// A virtual CAN bus on `listener`: every frame a client sends (standard or extended) reaches
 /// every other client.
-/// Runs until `stop` turns true.
+/// Runs until `stop` turns true; then every client's task ends too (each sees the stop, and no
+/// write of theirs waits longer than [`WRITE_TIMEOUT`]), and is awaited.
 pub async fn hub(listener: TcpListener, stats: Arc<HubStats>, mut stop: watch::Receiver<bool>) {
     let (bus, _) = broadcast::channel::<(u64, WireFrame)>(8192);
     let t0 = std::time::Instant::now();
     let mut next_id = 0u64;
+    let mut clients = tokio::task::JoinSet::new();
     loop {
         tokio::select! {
             _ = stop.changed() => break,
+            // Ended clients are reaped as they end.
+            Some(_) = clients.join_next(), if !clients.is_empty() => {}
             accepted = listener.accept() => {
                 let (sock, _) = match accepted {
                     Ok(a) => a,
@@ -337,7 +345,7 @@ pub async fn hub(listener: TcpListener, stats: Arc<HubStats>, mut stop: watch::R
                 next_id += 1;
                 stats.clients.fetch_add(1, Ordering::Relaxed);
                 let (id, bus, stats, stop) = (next_id, bus.clone(), stats.clone(), stop.clone());
-                tokio::spawn(async move {
+                clients.spawn(async move {
                     if let Err(e) = hub_client(id, sock, bus, &stats, t0, stop).await
                         && matches!(e, ProtocolError::Garbage(_) | ProtocolError::Peer(_))
                     {
@@ -346,6 +354,24 @@ pub async fn hub(listener: TcpListener, stats: Arc<HubStats>, mut stop: watch::R
                 });
             }
         }
+    }
+    // Bounded all the same: a client's task that has not ended a little after its last write
+    // could have is cut.
+    let all = async { while clients.join_next().await.is_some() {} };
+    if tokio::time::timeout(WRITE_TIMEOUT * 2, all).await.is_err() {
+        clients.shutdown().await;
+    }
+}
+
+/// The longest a hub client's write may wait: a client that does not read (its socket buffers
+/// full) is dropped after it, not waited for.
+pub const WRITE_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(2);
+
+/// Writes `bytes` to a hub client, within [`WRITE_TIMEOUT`].
+async fn write_to(wr: &mut tokio::net::tcp::OwnedWriteHalf, bytes: &[u8]) -> Result<(), ProtocolError> {
+    match tokio::time::timeout(WRITE_TIMEOUT, wr.write_all(bytes)).await {
+        Ok(r) => Ok(r?),
+        Err(_) => Err(ProtocolError::Peer("client too slow".into())),
     }
 }
 
@@ -360,7 +386,7 @@ async fn hub_client(
     sock.set_nodelay(true)?;
     let (rd, mut wr) = sock.into_split();
     let mut rd = Reader::new(rd);
-    wr.write_all(b"< hi >").await?;
+    write_to(&mut wr, b"< hi >").await?;
     // A client that does not finish the handshake within 5 s is dropped.
     let open = match tokio::time::timeout(std::time::Duration::from_secs(5), rd.expect("open")).await {
         Ok(r) => r,
@@ -369,24 +395,24 @@ async fn hub_client(
     let open = match open {
         Ok(o) => o,
         Err(e) => {
-            let _ = wr.write_all(b"< error expected open >").await;
+            let _ = write_to(&mut wr, b"< error expected open >").await;
             return Err(e);
         }
     };
     if open.len() != 2 {
-        let _ = wr.write_all(b"< error open needs a bus name >").await;
+        let _ = write_to(&mut wr, b"< error open needs a bus name >").await;
         return Err(ProtocolError::Garbage("open without a bus name".into()));
     }
-    wr.write_all(b"< ok >").await?;
+    write_to(&mut wr, b"< ok >").await?;
     match tokio::time::timeout(std::time::Duration::from_secs(5), rd.expect("rawmode")).await {
         Ok(Ok(_)) => {}
         Ok(Err(e)) => {
-            let _ = wr.write_all(b"< error expected rawmode >").await;
+            let _ = write_to(&mut wr, b"< error expected rawmode >").await;
             return Err(e);
         }
         Err(_) => return Err(ProtocolError::Peer("handshake timeout".into())),
     }
-    wr.write_all(b"< ok >").await?;
+    write_to(&mut wr, b"< ok >").await?;
     // python-can's client wants each `< ok >` to arrive alone: pause before the first frame.
     tokio::time::sleep(std::time::Duration::from_millis(50)).await;
     let mut rx = bus.subscribe();
@@ -403,29 +429,25 @@ async fn hub_client(
                             let _ = bus.send((me, f));
                         }
                         Err(e) => {
-                            let _ = wr.write_all(error_element(&e.to_string()).as_bytes()).await;
+                            let _ = write_to(&mut wr, error_element(&e.to_string()).as_bytes()).await;
                             return Err(e);
                         }
                     },
-                    Some("echo") => wr.write_all(b"< echo >").await?,
+                    Some("echo") => write_to(&mut wr, b"< echo >").await?,
                     _ => {
-                        let _ = wr.write_all(b"< error unknown command >").await;
+                        let _ = write_to(&mut wr, b"< error unknown command >").await;
                         return Err(ProtocolError::Garbage(format!("unknown command < {} >", w.join(" "))));
                     }
                 },
                 Err(e) => {
-                    let _ = wr.write_all(error_element(&e.to_string()).as_bytes()).await;
+                    let _ = write_to(&mut wr, error_element(&e.to_string()).as_bytes()).await;
                     return Err(e);
                 }
             },
             got = rx.recv() => match got {
                 // A client that cannot take a frame within 2 s is dropped, not waited for.
                 Ok((from, f)) if from != me => {
-                    let el = frame_element(&f, t0.elapsed());
-                    match tokio::time::timeout(std::time::Duration::from_secs(2), wr.write_all(el.as_bytes())).await {
-                        Ok(r) => r?,
-                        Err(_) => return Err(ProtocolError::Peer("client too slow".into())),
-                    }
+                    write_to(&mut wr, frame_element(&f, t0.elapsed()).as_bytes()).await?;
                 }
                 Ok(_) => {}
                 // A client that cannot keep up loses frames, as on a real bus under overload.

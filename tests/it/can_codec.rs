@@ -120,6 +120,8 @@ fn the_codec_matches_the_dbc() {
     let dbc = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/filmline.dbc")).unwrap();
     let mut current: Option<(u16, String, u8)> = None;
     let mut seen = Vec::new();
+    // (message id, signal name) of every DBC signal: the codec has none the DBC lacks.
+    let mut signals = Vec::new();
     for line in dbc.lines() {
         let l = line.trim();
         if let Some(rest) = l.strip_prefix("BO_ ") {
@@ -135,6 +137,7 @@ fn the_codec_matches_the_dbc() {
             let (id, _, _) = current.as_ref().unwrap();
             let spec = MESSAGES.iter().find(|m| m.id == *id).unwrap();
             let name = rest.split_whitespace().next().unwrap();
+            signals.push((*id, name.to_string()));
             let layout = rest.split(':').nth(1).unwrap().trim();
             let (bits, rest) = layout.split_once('@').unwrap();
             let (start, len) = bits.split_once('|').unwrap();
@@ -154,6 +157,16 @@ fn the_codec_matches_the_dbc() {
     let mut all: Vec<u16> = MESSAGES.iter().map(|m| m.id).collect();
     all.sort();
     assert_eq!(seen, all, "every codec message is in the DBC");
+    for m in MESSAGES {
+        for sg in m.signals {
+            assert!(
+                signals.iter().any(|(id, name)| *id == m.id && name == sg.name),
+                "{}.{} is in the codec but not in the DBC",
+                m.name,
+                sg.name
+            );
+        }
+    }
 }
 
 /// socketcand tells a standard identifier from an extended one by its length, as socketcand

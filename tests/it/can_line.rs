@@ -368,6 +368,52 @@ async fn raw_client(addr: &str) -> tokio::net::TcpStream {
     s
 }
 
+/// A client that keeps asking for `< echo >` but never reads is dropped once the hub's reply
+/// cannot be written for [`socketcand::WRITE_TIMEOUT`], like one too slow for frames: it is not
+/// served for ever by a task blocked in a write (which would not see the hub stop either).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_hub_drops_a_client_that_asks_but_never_reads() {
+    let (addr, _stats, _stop) = start_hub().await;
+    let s = raw_client(&addr).await;
+    let (_rd, mut wr) = s.into_split();
+    let sent = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let counted = sent.clone();
+    let writer = tokio::spawn(async move {
+        let chunk = b"< echo >".repeat(65_536);
+        while wr.write_all(&chunk).await.is_ok() {
+            counted.fetch_add(chunk.len() as u64, std::sync::atomic::Ordering::Relaxed);
+        }
+    });
+    // Both directions fill (the replies are not read), then the hub's write times out and it
+    // lets go: the client's writes fail.
+    let ended = tokio::time::timeout(Duration::from_secs(30), writer).await;
+    assert!(
+        ended.is_ok(),
+        "still connected after {} bytes of echo requests",
+        sent.load(std::sync::atomic::Ordering::Relaxed)
+    );
+}
+
+/// An element longer than the protocol allows (256 bytes) is refused however it arrives: here
+/// whole, in one write, which is read in one piece.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_hub_refuses_an_overlong_element_that_arrives_whole() {
+    let (addr, stats, _stop) = start_hub().await;
+    let mut s = raw_client(&addr).await;
+    s.write_all(format!("< echo {} >", "A".repeat(2000)).as_bytes()).await.unwrap();
+    let mut got = Vec::new();
+    tokio::time::timeout(Duration::from_secs(5), s.read_to_end(&mut got)).await.unwrap().unwrap();
+    assert_eq!(String::from_utf8_lossy(&got), "< error protocol: element too long >");
+    // Counted as the client's task ends, just after it let go of the socket.
+    for _ in 0..100 {
+        if stats.protocol_errors.load(std::sync::atomic::Ordering::Relaxed) == 1 {
+            return;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    panic!("the refusal was not counted as a protocol error");
+}
+
 /// The hub is a bus, not a filter: an extended frame reaches the other clients as extended
 /// (eight digits), a standard one with three, and the HMI's port counts the extended one as
 /// another bus user's instead of taking `00000311` for the gauge-1 scan.
