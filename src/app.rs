@@ -157,17 +157,35 @@ impl Application {
         };
         // Under the lock: whether this start makes the database.
         let made_here = !db_path.exists();
-        let db = Db::open(&db_path).await.map_err(db_err)?;
+        let db = match Db::open(&db_path).await {
+            Ok(db) => db,
+            Err(e) => {
+                // Made, perhaps, and then not migrated (a full disk, say).
+                if made_here {
+                    remove_new_database(&db_path);
+                }
+                return Err(db_err(e));
+            }
+        };
         let Prepared { start_ms, state, cascade, line, speed0, startup, dummy_hash, generated_admin_password } =
             match Self::prepare(&cfg, &db, admin_password, given, port).await {
                 Ok(p) => p,
                 Err(e) => {
                     // A first start that fails takes back the database it made (but not the lock
                     // file, which another start may have open already): the next start is a first
-                    // start again, not one on an empty database that says nothing of why.
+                    // start again, not one on an empty database that says nothing of why. Unless
+                    // it holds users: `filmline user add`, which takes no lock, may have written
+                    // to it meanwhile (this start's own admin is its last step).
+                    let users = queries::user_count(&db).await;
                     db.close().await;
-                    if made_here {
-                        remove_new_database(&db_path);
+                    match users {
+                        Ok(0) if made_here => remove_new_database(&db_path),
+                        Err(_) if made_here => eprintln!(
+                            "filmline: warning: the start failed, and the database it made ({}) is kept: it could \
+                             not be read to see whether anyone wrote to it meanwhile",
+                            db_path.display()
+                        ),
+                        _ => {}
                     }
                     return Err(e);
                 }

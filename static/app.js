@@ -15,6 +15,8 @@ const S = {
   tab: "overview",
   trend: { windowS: 3600, live: true, from: null, to: null, charts: {}, data: {}, events: [] },
   profiles: { thick: [], thin: [] },
+  // Per gauge: a (re)synchronised socket may have missed scans; the next one added says.
+  profileResync: { thick: false, thin: false },
   events: [],
   evPage: 300,         // events per page of the event list
   // How many events the list shows: one page, and one more per "Older events".
@@ -378,6 +380,7 @@ function connect() {
       // keeps the status it has until the fresh one, so the controls stay usable; a new socket
       // (after a drop, perhaps to a restarted server) starts afresh.
       if (!S.connected) S.snap = null;
+      S.profileResync = { thick: true, thin: true };
       S.lastSampleAt = performance.now();
       S.lastSampleT = msg.t_ms;
       refreshStatus().then((ok) => {
@@ -1777,19 +1780,22 @@ async function loadProfiles() {
 
 function onProfile(msg) { addProfile(msg, false); }
 
-/// Puts a scan on top of its gauge's waterfall. Scans more than one and a half loop periods
-/// apart in line time (missed while disconnected, or a gauge that sent none), or one before the
-/// last shown (another server's line time), get a gap row between them, so the waterfall never
-/// shows scans apart in time as neighbours. A `fetched` scan the live socket has brought
-/// already, or newer ones, is dropped.
+/// Puts a scan on top of its gauge's waterfall. The first after the socket was (re)synchronised,
+/// more than one and a half loop periods after the last shown (scans missed while disconnected
+/// or lagging), or any before it (another server's line time), gets a gap row between them, so
+/// the waterfall never shows scans apart in time as neighbours. (Scans of one tick share its
+/// time, and a stalled tick's come together after a jump: all were received.) A `fetched` scan
+/// the live socket has brought already, or newer ones, is dropped.
 function addProfile(msg, fetched) {
   const list = S.profiles[msg.gauge];
   if (!list) return;
   const last = list[0];
-  if (last && (msg.t_ms === last.t_ms || (fetched && msg.t_ms < last.t_ms))) return;
-  if (last && (msg.t_ms - last.t_ms > 1.5 * linePeriodMs() || msg.t_ms < last.t_ms)) {
+  if (last && fetched && msg.t_ms <= last.t_ms) return;
+  const missed = S.profileResync[msg.gauge] && last && msg.t_ms - last.t_ms > 1.5 * linePeriodMs();
+  if (last && (missed || msg.t_ms < last.t_ms)) {
     list.unshift({ gap: true, t_ms: last.t_ms, until_ms: msg.t_ms });
   }
+  S.profileResync[msg.gauge] = false;
   list.unshift(msg);
   list.length = Math.min(list.length, 120);
   if (S.tab === "profile") drawProfile(msg.gauge);

@@ -319,8 +319,9 @@ pub struct HubStats {
 
 /// A virtual CAN bus on `listener`: every frame a client sends (standard or extended) reaches
 /// every other client.
-/// Runs until `stop` turns true; then every client's task ends too (each sees the stop, and no
-/// write of theirs waits longer than [`WRITE_TIMEOUT`]), and is awaited.
+/// Runs until `stop` turns true; then every client's task ends too (each serving one sees the
+/// stop, and no write of theirs waits longer than [`WRITE_TIMEOUT`]; one still in its handshake
+/// is cut after twice that), and is awaited.
 pub async fn hub(listener: TcpListener, stats: Arc<HubStats>, mut stop: watch::Receiver<bool>) {
     let (bus, _) = broadcast::channel::<(u64, WireFrame)>(8192);
     let t0 = std::time::Instant::now();

@@ -3710,8 +3710,8 @@ async fn the_report_gives_each_grade_run_of_the_period_its_own_kpis() {
 /// stamped just after the tick's time, which is still "now" until the next tick.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_default_report_has_a_grade_applied_since_the_last_tick() {
-    // A tick every 3 s.
-    let t = spawn_app(5.0).await;
+    // A tick every 7.5 s: the apply and the report's polls fit between two.
+    let t = spawn_app(2.0).await;
     assert_eq!(put_grade(&t, "A-85", json!({"thin_um": 85.0})).await.0, StatusCode::CREATED);
     let t0 = t.status().await["t_ms"].as_i64().unwrap();
     while t.status().await["t_ms"].as_i64().unwrap() == t0 {

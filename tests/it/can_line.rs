@@ -781,7 +781,9 @@ async fn only_a_decodable_scan_frame_ticks_the_runtime() {
 async fn a_flood_of_other_traffic_crowds_out_no_scan_or_drive_fault() {
     use filmline::can::{Message, encode};
     use filmline::plant::{GaugeId, Line, LineEvent, ScanStatus};
-    let mut w = wired(500, 60_000);
+    // A drive timeout longer than the flood takes to send on a loaded machine: the fault is
+    // judged in sequence, not after a silence.
+    let mut w = wired(60_000, 60_000);
     let scans = w.line.scan_signal().unwrap();
     w.to_hmi.send(drive_status(0, 30.0)).await.unwrap();
     w.to_hmi.send(drive_status(1, 30.0)).await.unwrap();

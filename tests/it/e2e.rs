@@ -701,6 +701,20 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
         .await;
     assert!(shown.as_str().is_some_and(|t| t.contains("(scans not received)")), "{shown}");
     b.click(".tab[data-tab=overview]").await;
+    // Scans of one tick share its time: all are kept, newest on top, with no gap between; the
+    // fetched latest scan the socket brought already is not added again. (Taken out after.)
+    let kept = b
+        .eval(
+            "(() => { const L = window.filmline.profiles.thick, T = L[0].t_ms;
+                addProfile({ gauge: 'thick', t_ms: T, lanes_um: [1] }, false);
+                addProfile({ gauge: 'thick', t_ms: T, lanes_um: [2] }, false);
+                addProfile({ gauge: 'thick', t_ms: T, lanes_um: [9] }, true);
+                const got = [L[0].lanes_um[0], L[1].lanes_um[0], L.slice(0, 3).some((p) => p.gap)];
+                L.splice(0, 2);
+                return got; })()",
+        )
+        .await;
+    assert_eq!(kept, json!([2, 1, false]));
     // So does one whose samples come but whose status hangs (the faceplates would show a frozen
     // status as live): the status fetch times out and the page says so.
     b.eval(
