@@ -514,8 +514,11 @@ function renderOverview(s) {
   const l = s.line, o = s.loops.outer, i = s.loops.inner;
   $("#ov-speed").textContent = fmt(l.speed_m_per_min, 2);
   $("#ov-applied").textContent = fmt(l.applied_m_per_min, 2);
-  $("#ov-drive").textContent = l.ready ? "drive ready" : `drive NOT READY${l.silent ? " (silent: no status)" : l.fault ? " (fault " + l.fault + ")" : ""}`;
-  $("#ov-drive").className = l.ready ? "muted live" : "alarm sev-high live";
+  // No status taken in yet (the first control tick is still to come): not known, not an alarm.
+  const unheard = !l.ready && !l.silent && l.speed_m_per_min === null;
+  $("#ov-drive").textContent = l.ready ? "drive ready" : unheard ? "drive: no status yet"
+    : `drive NOT READY${l.silent ? " (silent: no status)" : l.fault ? " (fault " + l.fault + ")" : ""}`;
+  $("#ov-drive").className = l.ready || unheard ? "muted live" : "alarm sev-high live";
   renderDriveReset();
   const thick = $("#ov-thick"); thick.textContent = fmt(i.pv, 1); thick.className = qClass(i.pv_quality);
   const thin = $("#ov-thin"); thin.textContent = fmt(o.pv, 2); thin.className = qClass(o.pv_quality);
@@ -532,7 +535,8 @@ function renderOverview(s) {
 function renderDriveReset() {
   const b = $("#ov-drive-reset");
   const l = S.snap && S.snap.line;
-  b.hidden = !(S.connected && l && !l.ready && !l.silent && roleAtLeast("operator"));
+  // Not for a drive not heard yet: the server refuses that (it may be running, ready).
+  b.hidden = !(S.connected && l && !l.ready && !l.silent && l.speed_m_per_min !== null && roleAtLeast("operator"));
   b.disabled = !S.connected || S.busy.has(b);
 }
 

@@ -168,6 +168,9 @@ async fn client(ctx: ApiContext, mut socket: WebSocket, user: User, _slot: Slot)
                     }
                     Err(RecvError::Lagged(_)) => {
                         ctx.metrics.ws_resyncs.fetch_add(1, Ordering::Relaxed);
+                        // From the live end: the receiver would go on with the oldest messages
+                        // still held, older than the fresh snapshot (and lag again).
+                        rx = rx.resubscribe();
                         snapshot_msg(&ctx.runtime.snapshot.borrow().clone(), true)
                     }
                     Err(RecvError::Closed) => break,

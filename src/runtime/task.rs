@@ -2104,6 +2104,17 @@ impl Task {
                 ("sim.disturbances".into(), old, new, r)
             }
             Request::DriveReset => {
+                // Nor to a drive the control task has not heard yet (its first tick, on a CAN
+                // line the first scan, is still to come): it may be running, ready.
+                if self.station.drive().is_none() {
+                    let e = CommandError::new(
+                        "wrong_state",
+                        "no status of the drive has been taken in yet (the first control tick is still to come): \
+                         wait for it, then reset the drive if it is not ready",
+                        Some("drive"),
+                    );
+                    return ("drive.reset".into(), "not heard yet".into(), "enable edge".into(), Err(e));
+                }
                 // Nothing is sent to a drive silent past its timeout: its Enable edge would be
                 // lost, and the reset reported as done.
                 if self.station.drive().is_some_and(|d| d.silent) {

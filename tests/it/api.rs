@@ -1018,6 +1018,19 @@ async fn slow_and_stuck_websocket_clients_are_resynced_or_dropped_never_waited_f
         let v: Value = serde_json::from_str(m.to_text().unwrap()).unwrap();
         if v["type"] == "snapshot" && v["resync"] == true {
             assert!(v["outer"]["mode"].is_string(), "{v}");
+            // What follows it is newer, not the backlog it replaces.
+            let at = v["t_ms"].as_i64().unwrap();
+            loop {
+                let m = tokio::time::timeout(Duration::from_secs(5), slow.next()).await.unwrap().unwrap().unwrap();
+                let n: Value = serde_json::from_str(m.to_text().unwrap()).unwrap();
+                if n["type"] == "sample" {
+                    assert!(
+                        n["t_ms"].as_i64().unwrap() >= at,
+                        "a sample older than the resync snapshot: {n} after {at}"
+                    );
+                    break;
+                }
+            }
             saw = true;
             break;
         }
@@ -3703,6 +3716,20 @@ async fn the_report_gives_each_grade_run_of_the_period_its_own_kpis() {
     let r = t.get(&q(a_at + 120_000, b_at)).await;
     assert_eq!(r["grades"][0]["from"], iso(a_at + 120_000));
     assert_eq!(r["grades"].as_array().unwrap().len(), 1);
+    t.stop().await;
+}
+
+/// A drive reset before the control task has taken in any status of the drive (its first tick,
+/// on a CAN line the first scan, still to come) is refused: the drive may be running and ready,
+/// and the Enable edge would drop it out.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_drive_reset_before_the_drive_is_heard_is_refused() {
+    // The first tick 15 s after the start.
+    let t = spawn_app(1.0).await;
+    let (s, v) = t.call(&t.token, reqwest::Method::POST, "/api/v1/line/drive-reset", None).await;
+    assert_error(s, &v, StatusCode::CONFLICT, "drive");
+    assert!(v["error"]["message"].as_str().unwrap().contains("no status of the drive"), "{v}");
+    assert_eq!(t.status().await["tick"], json!(0), "a tick came meanwhile: the case does not test it");
     t.stop().await;
 }
 
