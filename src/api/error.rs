@@ -137,15 +137,22 @@ fn field_of(message: &str) -> Option<String> {
 
 /// The field of a JSON body error: serde's path (`mode: unknown variant …`, after axum's
 /// "… into the target type: " for a wrong value, or "… as JSON: " for a syntax error inside a
-/// field, such as a number too large for a double), else the name in backticks
-/// (``missing field `value` ``).
+/// field, such as a number too large for a double; a key missing in a nested object as
+/// `object.key`), else the name in backticks (``missing field `value` ``).
 fn json_field(text: &str) -> Option<String> {
     let rest = ["target type: ", "as JSON: "].iter().find_map(|p| text.split_once(p)).map_or(text, |(_, r)| r);
-    if let Some((path, _)) = rest.split_once(": ")
+    if let Some((path, message)) = rest.split_once(": ")
         && !path.is_empty()
         && path != "."
         && path.chars().all(|c| c.is_ascii_alphanumeric() || "_.[]".contains(c))
     {
+        // A key missing from a nested object is reported at the object: the key is named, as
+        // at the top level. (An unknown key's path is the key's already.)
+        if message.starts_with("missing field `")
+            && let Some(key) = field_of(message)
+        {
+            return Some(format!("{path}.{key}"));
+        }
         return Some(path.to_string());
     }
     field_of(rest)

@@ -641,12 +641,11 @@ pub struct HoldoutDto {
 pub async fn identify(
     State(ctx): State<ApiContext>,
     _e: super::auth::Engineer,
-    axum::extract::Path(name): axum::extract::Path<String>,
+    super::loops::LoopPath(id): super::loops::LoopPath,
     body: super::ApiJson<IdentifyBody>,
 ) -> Result<Response, ApiError> {
     use crate::control::batch;
     use crate::control::modes::LoopId;
-    let id = super::loops::loop_id(&name)?;
     let c = &ctx.cfg.cascade;
     let (lc, period_s, tags, default_h) = match id {
         LoopId::Inner => (&c.inner, c.inner_period_s, ["inner.pv", "drive.applied"], 1),

@@ -12,8 +12,9 @@ use crate::plant::disturbance::Disturbances;
 use crate::runtime::excitation::ExcitationRequest;
 use crate::runtime::task::{LoopSnapshot, ModelSnapshot, Request, Snapshot, TuningRequest};
 use axum::Json;
-use axum::extract::{Path, State};
+use axum::extract::{FromRequestParts, Path, State};
 use axum::http::StatusCode;
+use axum::http::request::Parts;
 use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
@@ -24,6 +25,21 @@ pub(super) fn loop_id(name: &str) -> Result<LoopId, ApiError> {
         "outer" => Ok(LoopId::Outer),
         "inner" => Ok(LoopId::Inner),
         _ => Err(ApiError::not_found("loop", format!("no loop `{name}` (outer | inner)"))),
+    }
+}
+
+/// The loop a path's `{loop}` names, taken with the path, before the body is read: a request to
+/// a loop that does not exist is 404 `loop` whatever its body says.
+#[derive(Debug, Clone, Copy)]
+pub struct LoopPath(pub LoopId);
+
+impl<S: Send + Sync> FromRequestParts<S> for LoopPath {
+    type Rejection = ApiError;
+    async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, ApiError> {
+        let Path(name) = Path::<String>::from_request_parts(parts, state)
+            .await
+            .map_err(|e| ApiError::not_found("loop", e.body_text()))?;
+        loop_id(&name).map(LoopPath)
     }
 }
 
@@ -120,12 +136,7 @@ fn pick(s: &Snapshot, id: LoopId) -> &LoopSnapshot {
 }
 
 /// `GET /api/v1/loops/{loop}`.
-pub async fn get_loop(
-    State(ctx): State<ApiContext>,
-    _r: Reader,
-    Path(name): Path<String>,
-) -> Result<Response, ApiError> {
-    let id = loop_id(&name)?;
+pub async fn get_loop(State(ctx): State<ApiContext>, _r: Reader, LoopPath(id): LoopPath) -> Result<Response, ApiError> {
     let s = snapshot(&ctx);
     Ok(Json(pick(&s, id)).into_response())
 }
@@ -155,10 +166,9 @@ async fn ask(ctx: &ApiContext, user: &User, id: LoopId, req: Request) -> Result<
 pub async fn put_mode(
     State(ctx): State<ApiContext>,
     Operator(user): Operator,
-    Path(name): Path<String>,
+    LoopPath(id): LoopPath,
     body: ApiJson<ModeBody>,
 ) -> Result<Response, ApiError> {
-    let id = loop_id(&name)?;
     ask(&ctx, &user, id, Request::Mode(id, body.0.mode)).await
 }
 
@@ -177,10 +187,9 @@ pub struct SetpointBody {
 pub async fn put_setpoint(
     State(ctx): State<ApiContext>,
     Operator(user): Operator,
-    Path(name): Path<String>,
+    LoopPath(id): LoopPath,
     body: ApiJson<SetpointBody>,
 ) -> Result<Response, ApiError> {
-    let id = loop_id(&name)?;
     let b = body.0;
     ask(&ctx, &user, id, Request::Setpoint(id, b.value, b.ramp_per_min)).await
 }
@@ -189,10 +198,9 @@ pub async fn put_setpoint(
 pub async fn put_output(
     State(ctx): State<ApiContext>,
     Operator(user): Operator,
-    Path(name): Path<String>,
+    LoopPath(id): LoopPath,
     body: ApiJson<ValueBody>,
 ) -> Result<Response, ApiError> {
-    let id = loop_id(&name)?;
     ask(&ctx, &user, id, Request::Output(id, body.0.value)).await
 }
 
@@ -239,9 +247,8 @@ fn tuning_of(l: &LoopSnapshot) -> TuningDto {
 pub async fn get_tuning(
     State(ctx): State<ApiContext>,
     _r: Reader,
-    Path(name): Path<String>,
+    LoopPath(id): LoopPath,
 ) -> Result<Response, ApiError> {
-    let id = loop_id(&name)?;
     let s = snapshot(&ctx);
     Ok(Json(tuning_of(pick(&s, id))).into_response())
 }
@@ -283,10 +290,9 @@ pub struct ExcitationBody {
 pub async fn post_excitation(
     State(ctx): State<ApiContext>,
     Engineer(user): Engineer,
-    Path(name): Path<String>,
+    LoopPath(id): LoopPath,
     body: ApiJson<ExcitationBody>,
 ) -> Result<Response, ApiError> {
-    let id = loop_id(&name)?;
     let b = body.0;
     let req = ExcitationRequest { amplitude_pct: b.amplitude_pct, duration_s: b.duration_s, min_hold_s: b.min_hold_s };
     let s = ctx.runtime.request(&user.name, Request::Excite(id, req)).await?;
@@ -297,9 +303,8 @@ pub async fn post_excitation(
 pub async fn delete_excitation(
     State(ctx): State<ApiContext>,
     Engineer(user): Engineer,
-    Path(name): Path<String>,
+    LoopPath(id): LoopPath,
 ) -> Result<Response, ApiError> {
-    let id = loop_id(&name)?;
     ask(&ctx, &user, id, Request::StopExcitation(id)).await
 }
 
@@ -307,10 +312,9 @@ pub async fn delete_excitation(
 pub async fn put_tuning(
     State(ctx): State<ApiContext>,
     Engineer(user): Engineer,
-    Path(name): Path<String>,
+    LoopPath(id): LoopPath,
     body: ApiJson<TuningDto>,
 ) -> Result<Response, ApiError> {
-    let id = loop_id(&name)?;
     let b = body.0;
     let req = TuningRequest {
         n1: b.n1,
@@ -329,9 +333,8 @@ pub async fn put_tuning(
 pub async fn get_model(
     State(ctx): State<ApiContext>,
     _r: Reader,
-    Path(name): Path<String>,
+    LoopPath(id): LoopPath,
 ) -> Result<Response, ApiError> {
-    let id = loop_id(&name)?;
     model_json(&pick(&snapshot(&ctx), id).model)
 }
 
@@ -362,10 +365,9 @@ pub struct ModelBody {
 pub async fn put_model(
     State(ctx): State<ApiContext>,
     Engineer(user): Engineer,
-    Path(name): Path<String>,
+    LoopPath(id): LoopPath,
     body: ApiJson<ModelBody>,
 ) -> Result<Response, ApiError> {
-    let id = loop_id(&name)?;
     let b = body.0;
     let delay = b.delay.unwrap_or_else(|| pick(&snapshot(&ctx), id).model.delay);
     let spec = ModelSpec { a: b.a, b: b.b, delay };
@@ -392,10 +394,9 @@ pub struct IdentBody {
 pub async fn put_identification(
     State(ctx): State<ApiContext>,
     Engineer(user): Engineer,
-    Path(name): Path<String>,
+    LoopPath(id): LoopPath,
     body: ApiJson<IdentBody>,
 ) -> Result<Response, ApiError> {
-    let id = loop_id(&name)?;
     let b = body.0;
     let s = ctx
         .runtime

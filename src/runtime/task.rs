@@ -2188,7 +2188,11 @@ impl Task {
                 )
             }
             Request::LoadModel(id, spec) => {
-                let text = |a: &[f64], b: &[f64], d: usize| format!("A={a:?} B={b:?} d={d}");
+                // Cut as any request's text: a model that fits the orders is shorter (at most 17
+                // coefficients), a refused one may be any size.
+                let text = |a: &[f64], b: &[f64], d: usize| {
+                    crate::history::quote(&format!("A={a:?} B={b:?} d={d}"), 1000).into_owned()
+                };
                 let m = self.cascade().gpc(*id).model();
                 let old = text(m.a(), m.b(), m.delay());
                 let mut new = text(&spec.a, &spec.b, spec.delay);

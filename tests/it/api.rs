@@ -570,6 +570,16 @@ async fn every_write_route_refuses_bad_input_naming_the_field_and_changes_nothin
             StatusCode::BAD_REQUEST,
             "b",
         ),
+        // A loop that does not exist, whatever the body: the path first.
+        (M::PUT, "/api/v1/loops/middle/mode", json!({"mode": "TURBO"}), StatusCode::NOT_FOUND, "loop"),
+        // A key missing in a nested object: named with the object.
+        (
+            M::POST,
+            "/api/v1/grades/none/apply",
+            json!({"confirmed": {"thin_um": 75.0}}),
+            StatusCode::BAD_REQUEST,
+            "confirmed.thick_um",
+        ),
         (M::PUT, "/api/v1/algorithm", json!({"algorithm": "mpc"}), StatusCode::BAD_REQUEST, "algorithm"),
         (M::PUT, "/api/v1/algorithm", json!({}), StatusCode::BAD_REQUEST, "algorithm"),
         (
@@ -3716,6 +3726,22 @@ async fn the_report_gives_each_grade_run_of_the_period_its_own_kpis() {
     let r = t.get(&q(a_at + 120_000, b_at)).await;
     assert_eq!(r["grades"][0]["from"], iso(a_at + 120_000));
     assert_eq!(r["grades"].as_array().unwrap().len(), 1);
+    t.stop().await;
+}
+
+/// A refused model of any size is audited with its text cut, as any request's: one big body does
+/// not become a row of its size.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_refused_huge_model_is_audited_cut() {
+    let t = spawn_app(100.0).await;
+    let mut a = vec![1.0];
+    a.extend(std::iter::repeat_n(0.123_456_789, 5000));
+    let (s, v) = t.put("/api/v1/loops/inner/model", json!({"a": a, "b": [-0.4]})).await;
+    assert_error(s, &v, StatusCode::BAD_REQUEST, "a");
+    let e = t.event_where("operator", |e| e["action"] == "inner.model" && e["result"] != "ok").await;
+    let (new, message) = (e["new"].as_str().unwrap(), e["message"].as_str().unwrap());
+    assert!(new.chars().count() <= 1001 && new.ends_with('…'), "{} characters", new.len());
+    assert!(message.len() < 4000, "a message of {} bytes", message.len());
     t.stop().await;
 }
 
