@@ -864,6 +864,17 @@ impl Cascade {
         }
     }
 
+    /// The conditions mode requests would be judged on with loop `id`'s local setpoint at `sp`,
+    /// as [`Cascade::set_setpoint`] would leave it (unchanged where it would refuse it): what a
+    /// mode change during an experiment is judged on, with its base setpoint back.
+    pub fn conditions_with_setpoint(&self, id: LoopId, sp: f64) -> Conditions {
+        let mut c = self.conditions();
+        if id == LoopId::Inner && self.check_setpoint(id, sp).is_ok() {
+            c.cascade_sp_in_range = (self.outer.cfg.out_min..=self.outer.cfg.out_max).contains(&sp);
+        }
+        c
+    }
+
     /// The drive's status: whether it can follow a command (ready until told otherwise). No
     /// loop leaves MAN while it cannot.
     pub fn set_line_ready(&mut self, ready: bool) {

@@ -228,7 +228,7 @@ impl ModeState {
 }
 
 /// The modes loop `id` has (the outer loop no CAS).
-fn modes_of(id: LoopId) -> &'static [Mode] {
+pub fn modes_of(id: LoopId) -> &'static [Mode] {
     match id {
         LoopId::Outer => &[Mode::Man, Mode::Auto],
         LoopId::Inner => &[Mode::Man, Mode::Auto, Mode::Cas],

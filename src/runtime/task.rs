@@ -1552,6 +1552,24 @@ impl Task {
         self.snapshot.send_replace(s);
     }
 
+    /// How a request for `mode` on loop `id` is answered now (`Request::Mode`, and the
+    /// snapshot's permitted and refused modes, so they agree). While an experiment runs, a
+    /// change that would move its loop is judged with its base setpoint back (as its end
+    /// restores it): accepted there, it ends the experiment (`Ok(Some(mode its loop goes to))`);
+    /// refused there, it is refused and the experiment goes on. Any other change is judged as
+    /// things are (`Ok(None)`: accepted, nothing ended).
+    fn judge_mode(&self, id: LoopId, mode: Mode) -> Result<Option<Mode>, crate::control::modes::ModeError> {
+        let c = self.cascade();
+        let now = || c.modes().request(id, mode, &c.conditions()).map(|_| None);
+        let Some(x) = &self.excitation else { return now() };
+        let (lp, x_mode) = (x.lp(), x.mode());
+        match c.modes().request(id, mode, &c.conditions_with_setpoint(lp, x.status().base_sp)) {
+            Ok(tr) if tr.to.get(lp) != x_mode => Ok(Some(tr.to.get(lp))),
+            Err(e) if c.modes().request(id, mode, &c.conditions()).is_ok_and(|t| t.to.get(lp) != x_mode) => Err(e),
+            _ => now(),
+        }
+    }
+
     fn persist(&mut self) {
         self.state_dirty = false;
         // A state the writer's channel could not take is counted, and saved again at the next
@@ -1689,11 +1707,16 @@ impl Task {
             let last = ident.last_report();
             LoopSnapshot {
                 mode: c.modes().get(id),
-                permitted_modes: c.permitted_modes(id),
-                refused_modes: c
-                    .refused_modes(id)
-                    .into_iter()
-                    .map(|(mode, e)| RefusedMode { mode, reason: e.to_string() })
+                permitted_modes: crate::control::modes::modes_of(id)
+                    .iter()
+                    .copied()
+                    .filter(|&m| self.judge_mode(id, m).is_ok())
+                    .collect(),
+                refused_modes: crate::control::modes::modes_of(id)
+                    .iter()
+                    .filter_map(|&m| {
+                        self.judge_mode(id, m).err().map(|e| RefusedMode { mode: m, reason: e.to_string() })
+                    })
                     .collect(),
                 pv: rep.pv,
                 pv_quality: quality,
@@ -1826,27 +1849,15 @@ impl Task {
                 // experiment restores it): accepted there and moving the excited loop, the
                 // experiment ends and the change is made; refused there while it would move that
                 // loop, it is refused and the experiment goes on, not ended for nothing.
-                let mut refused = None;
-                if let Some(x) = &self.excitation {
-                    let (lp, base_sp, x_mode) = (x.lp(), x.status().base_sp, x.mode());
-                    let mut trial = self.cascade().clone();
-                    let _ = trial.set_setpoint(lp, base_sp);
-                    match trial.set_mode(*id, *mode) {
-                        Ok(tr) if tr.to.get(lp) != x_mode => self.end_excitation(End::ModeChanged(tr.to.get(lp))),
-                        Ok(_) => {}
-                        Err(e) => {
-                            let c = self.cascade();
-                            let moves =
-                                c.modes().request(*id, *mode, &c.conditions()).is_ok_and(|t| t.to.get(lp) != x_mode);
-                            if moves {
-                                refused = Some(CommandError::from_cascade(&e));
-                            }
+                // (`judge_mode`, which the snapshot's permitted and refused modes come from too.)
+                let r = match self.judge_mode(*id, *mode) {
+                    Err(e) => Err(CommandError::from_cascade(&e.into())),
+                    Ok(ends) => {
+                        if let Some(to) = ends {
+                            self.end_excitation(End::ModeChanged(to));
                         }
+                        self.cascade_mut().set_mode(*id, *mode).map_err(|e| CommandError::from_cascade(&e))
                     }
-                }
-                let r = match refused {
-                    Some(e) => Err(e),
-                    None => self.cascade_mut().set_mode(*id, *mode).map_err(|e| CommandError::from_cascade(&e)),
                 };
                 let mut new = format!("{mode:?}").to_uppercase();
                 if let Ok(tr) = &r {

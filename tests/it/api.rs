@@ -3592,6 +3592,15 @@ async fn a_mode_change_refused_at_the_base_setpoint_leaves_the_experiment_runnin
     let limits = if x["level"] == 1.0 { json!({"out_min": 1045.0}) } else { json!({"out_max": 1035.0}) };
     let (s, v) = t.put("/api/v1/loops/outer/tuning", limits).await;
     assert_eq!(s, StatusCode::OK, "{v}");
+    // The status says what the request answers: CAS refused, with why.
+    let cas = |st: &Value| {
+        let inner = &st["loops"]["inner"];
+        let permitted = inner["permitted_modes"].as_array().unwrap().contains(&json!("CAS"));
+        let refused = inner["refused_modes"].as_array().unwrap().iter().any(|r| r["mode"] == "CAS");
+        assert_ne!(permitted, refused, "{inner}");
+        permitted
+    };
+    assert!(!cas(&t.status().await), "CAS shown as permitted, but a request is refused");
     let (s, v) = t.put("/api/v1/loops/inner/mode", json!({"mode": "CAS"})).await;
     assert_error(s, &v, StatusCode::CONFLICT, "mode");
     let st = t.status().await;
@@ -3615,6 +3624,7 @@ async fn a_mode_change_refused_at_the_base_setpoint_leaves_the_experiment_runnin
     let (s, v) = t.put("/api/v1/loops/outer/tuning", outside).await;
     assert_eq!(s, StatusCode::OK, "{v}");
     assert_eq!(t.status().await["excitation"]["level"], x["level"], "the level switched: the test saw another state");
+    assert!(cas(&t.status().await), "CAS shown as refused, but a request is accepted");
     let (s, v) = t.put("/api/v1/loops/inner/mode", json!({"mode": "CAS"})).await;
     assert_eq!(s, StatusCode::OK, "{v}");
     let st = t.status().await;
