@@ -589,7 +589,8 @@ function renderFaceplate(id, s) {
     ? ` → ${fmt(l.manual_target, 3)} (manual target)` : "";
   set("out", `${fmt(l.out, 3)} ${t.out}${going}${l.saturated !== "none" ? " — saturated " + l.saturated : ""}`, l.saturated !== "none" ? "sev-medium" : "");
   set("limits", `out ${fmt(l.out_min, 1)} … ${fmt(l.out_max, 1)} ${t.outUnit}, rate ${fmt(l.out_rate_max, 2)} ${t.outUnit}/sample`);
-  set("model", `gain ${fmt(l.model.gain, 3)} · ${l.model.source} · ${l.model.identification ? "RLS on" : "RLS frozen"}`);
+  set("model", `gain ${fmt(l.model.gain, 3)} · ${l.model.source} · ${l.model.identification ? "RLS on" : "RLS frozen"}` +
+    (l.model.identification_on_gpc === true ? " (on again back on GPC)" : ""));
   set("perf", perfText(l));
   el.querySelector('[data-k="mode"]').textContent = l.mode;
   for (const b of el.querySelectorAll("button[data-mode]")) {
@@ -1356,7 +1357,8 @@ const coefList = (v) => v.map((x) => fmt(x, 4)).join(", ");
 function modelText(m) {
   return `A = [${coefList(m.a)}]\nB = [${coefList(m.b)}]  d = ${m.delay}\n` +
     `gain ${fmt(m.gain, 4)} · ${m.source}${m.last_update_ms ? " " + iso(m.last_update_ms) : ""} · updates ${m.updates} · β ${fmt(m.beta, 3)} (β_min ${m.beta_min})` +
-    `${m.last_rejection ? "\nlast rejection: " + m.last_rejection : ""}\nRLS ${m.identification ? "running" : "frozen"}`;
+    `${m.last_rejection ? "\nlast rejection: " + m.last_rejection : ""}\nRLS ${m.identification ? "running" : "frozen"}` +
+    (m.identification_on_gpc == null ? "" : ` (back on GPC: ${m.identification_on_gpc ? "running" : "frozen"})`);
 }
 
 function renderWizard(s) {

@@ -295,6 +295,10 @@ pub struct ModelSnapshot {
     pub last_update_ms: Option<i64>,
     /// Identification running.
     pub identification: bool,
+    /// On the PI backup (which keeps identification frozen): whether the loop identifies again
+    /// back on GPC (as before the switch, or as set since with `PUT …/identification`); null on
+    /// GPC.
+    pub identification_on_gpc: Option<bool>,
     /// `β_min`.
     pub beta_min: f64,
     /// Forgetting factor of the last update.
@@ -862,6 +866,7 @@ fn empty_snapshot() -> Snapshot {
             source: "configured",
             last_update_ms: None,
             identification: false,
+            identification_on_gpc: None,
             beta_min: 0.0,
             beta: 1.0,
             updates: 0,
@@ -1747,6 +1752,8 @@ impl Task {
                     },
                     last_update_ms: self.last_model_ms[slot],
                     identification: cfg.identification,
+                    identification_on_gpc: (c.algorithm() == Algorithm::Pi)
+                        .then(|| self.ident_before_pi.unwrap_or_else(|| self.configured_identification())[slot]),
                     beta_min: cfg.rls.beta_min,
                     beta: last.beta,
                     updates: ident.updates(),

@@ -1694,6 +1694,9 @@ async fn switching_to_the_pi_backup_and_back_is_bumpless_audited_and_survives_a_
     t.wait_line(300.0).await;
     let on_pi = t.status().await;
     assert_eq!(on_pi["loops"]["outer"]["model"]["identification"], false, "{}", on_pi["loops"]["outer"]["model"]);
+    // What it does back on GPC is shown: on for the outer loop now, off for the inner.
+    assert_eq!(on_pi["loops"]["outer"]["model"]["identification_on_gpc"], true);
+    assert_eq!(on_pi["loops"]["inner"]["model"]["identification_on_gpc"], false);
     // A model loaded re-tunes the PI; new tuning is another controller too: that loop's
     // benchmark window starts again, the other's goes on.
     assert!(on_pi["loops"]["inner"]["performance"]["collected"].as_u64().unwrap() > 0, "{on_pi:#}");
@@ -1753,6 +1756,7 @@ async fn switching_to_the_pi_backup_and_back_is_bumpless_audited_and_survives_a_
     assert_eq!(before["loops"]["outer"]["model"]["identification"], false);
     assert_eq!(v["loops"]["outer"]["model"]["identification"], false);
     assert_eq!(v["loops"]["inner"]["model"]["identification"], false);
+    assert!(v["loops"]["outer"]["model"]["identification_on_gpc"].is_null(), "only on PI");
     t.wait_line(1200.0).await;
     let back = t.status().await;
     let thin = back["line"]["thin_true_um"].as_f64().unwrap();
