@@ -1786,23 +1786,27 @@ async function loadProfiles() {
 
 function onProfile(msg) { addProfile(msg, false); }
 
-/// Puts a scan on top of its gauge's waterfall. The first after the socket was (re)synchronised,
-/// more than one and a half loop periods after the last shown (scans missed while disconnected
-/// or lagging), or any before it (another server's line time), gets a gap row between them, so
-/// the waterfall never shows scans apart in time as neighbours. (Scans of one tick share its
-/// time, and a stalled tick's come together after a jump: all were received.) A `fetched` scan
-/// the live socket has brought already, or newer ones, is dropped.
+/// Puts a scan on top of its gauge's waterfall. One more than one and a half loop periods after
+/// the last shown, where scans were missed (the first after the socket was (re)synchronised, or
+/// a gauge that sent none while samples kept coming), or any before it (another server's line
+/// time), gets a gap row between them, so the waterfall never shows scans apart in time as
+/// neighbours. (Scans of one tick share its time, and a stalled tick's come together after a
+/// jump, with no sample between: all were received.) A `fetched` scan the live socket has
+/// brought already, or newer ones, is dropped; a live one replaces the fetched copy of itself.
 function addProfile(msg, fetched) {
   const list = S.profiles[msg.gauge];
   if (!list) return;
+  if (!fetched && list[0] && list[0].fetched && list[0].t_ms === msg.t_ms) list.shift();
   const last = list[0];
   if (last && fetched && msg.t_ms <= last.t_ms) return;
-  const missed = S.profileResync[msg.gauge] && last && msg.t_ms - last.t_ms > 1.5 * linePeriodMs();
+  const period = linePeriodMs();
+  const missed = last && msg.t_ms - last.t_ms > 1.5 * period &&
+    (S.profileResync[msg.gauge] || (S.lastSampleT !== null && S.lastSampleT > last.t_ms + 0.5 * period));
   if (last && (missed || msg.t_ms < last.t_ms)) {
     list.unshift({ gap: true, t_ms: last.t_ms, until_ms: msg.t_ms });
   }
   S.profileResync[msg.gauge] = false;
-  list.unshift(msg);
+  list.unshift(fetched ? { ...msg, fetched: true } : msg);
   list.length = Math.min(list.length, 120);
   if (S.tab === "profile") drawProfile(msg.gauge);
 }

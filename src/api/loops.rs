@@ -36,9 +36,8 @@ pub struct LoopPath(pub LoopId);
 impl<S: Send + Sync> FromRequestParts<S> for LoopPath {
     type Rejection = ApiError;
     async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, ApiError> {
-        let Path(name) = Path::<String>::from_request_parts(parts, state)
-            .await
-            .map_err(|e| ApiError::not_found("loop", e.body_text()))?;
+        // A path that does not decode (not UTF-8) is the path's fault, as on every route.
+        let Path(name) = Path::<String>::from_request_parts(parts, state).await.map_err(ApiError::from)?;
         loop_id(&name).map(LoopPath)
     }
 }

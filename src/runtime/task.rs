@@ -2122,13 +2122,15 @@ impl Task {
                 ("sim.disturbances".into(), old, new, r)
             }
             Request::DriveReset => {
-                // Nor to a drive the control task has not heard yet (its first tick, on a CAN
-                // line the first scan, is still to come): it may be running, ready.
+                // Nor to a drive the control task has not heard yet (its first tick is still to
+                // come; on a CAN line, the drive's first status or its timeout): it may be
+                // running, ready.
                 if self.station.drive().is_none() {
                     let e = CommandError::new(
                         "wrong_state",
-                        "no status of the drive has been taken in yet (the first control tick is still to come): \
-                         wait for it, then reset the drive if it is not ready",
+                        "no status of the drive has been taken in yet (none since the start: the first control \
+                         tick is still to come, or on a CAN line the drive is not heard yet): wait for it, then \
+                         reset the drive if it is not ready",
                         Some("drive"),
                     );
                     return ("drive.reset".into(), "not heard yet".into(), "enable edge".into(), Err(e));

@@ -702,19 +702,27 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     assert!(shown.as_str().is_some_and(|t| t.contains("(scans not received)")), "{shown}");
     b.click(".tab[data-tab=overview]").await;
     // Scans of one tick share its time: all are kept, newest on top, with no gap between; the
-    // fetched latest scan the socket brought already is not added again. (Taken out after.)
+    // fetched latest scan the socket brought already is not added again, and one the socket
+    // brings after it replaces it. A gauge that sent no scan while samples kept coming leaves a
+    // gap; a stalled tick's scans (no sample between) do not. (All taken out after.)
     let kept = b
         .eval(
-            "(() => { const L = window.filmline.profiles.thick, T = L[0].t_ms;
-                addProfile({ gauge: 'thick', t_ms: T, lanes_um: [1] }, false);
-                addProfile({ gauge: 'thick', t_ms: T, lanes_um: [2] }, false);
-                addProfile({ gauge: 'thick', t_ms: T, lanes_um: [9] }, true);
-                const got = [L[0].lanes_um[0], L[1].lanes_um[0], L.slice(0, 3).some((p) => p.gap)];
-                L.splice(0, 2);
+            "(() => { const F = window.filmline, L = F.profiles.thick, T = L[0].t_ms, P = linePeriodMs();
+                const add = (t, v, fetched) => addProfile({ gauge: 'thick', t_ms: t, lanes_um: [v] }, fetched);
+                const got = [];
+                add(T, 1, false); add(T, 2, false); add(T, 9, true);
+                got.push(L[0].lanes_um[0], L[1].lanes_um[0], L.slice(0, 3).some((p) => p.gap));
+                add(T + 1, 5, true); add(T + 1, 6, false);
+                got.push(L[0].lanes_um[0], L.filter((p) => p.t_ms === T + 1).length);
+                F.lastSampleT = T + 5 * P; add(T + 10 * P, 7, false);
+                got.push(L[0].lanes_um[0], L[1].gap === true);
+                F.lastSampleT = T + 10 * P; add(T + 20 * P, 8, false);
+                got.push(L[0].lanes_um[0], L[1].gap === true);
+                L.splice(0, 6);
                 return got; })()",
         )
         .await;
-    assert_eq!(kept, json!([2, 1, false]));
+    assert_eq!(kept, json!([2, 1, false, 6, 1, 7, true, 8, false]));
     // So does one whose samples come but whose status hangs (the faceplates would show a frozen
     // status as live): the status fetch times out and the page says so.
     b.eval(
