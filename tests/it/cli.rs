@@ -576,26 +576,23 @@ fn serve_refuses_bad_settings_and_survives_kill_9() {
     assert!(err.starts_with("error: --can: the line is \"sim\""), "{err}");
     // A first start whose admin password will be refused leaves no empty database behind.
     let fresh = tempdir().join("first.db");
-    let out = Command::new(env!("CARGO_BIN_EXE_filmline"))
-        .args(["serve", "--bind", "127.0.0.1:0", "--db", fresh.to_str().unwrap()])
-        .env("FILMLINE_ADMIN_PASSWORD", "short")
-        .output()
-        .unwrap();
-    assert_ne!(out.status.code(), Some(0));
-    let err = String::from_utf8_lossy(&out.stderr).into_owned();
-    assert!(err.contains("FILMLINE_ADMIN_PASSWORD"), "{err}");
+    let weak_start = || {
+        let out = Command::new(env!("CARGO_BIN_EXE_filmline"))
+            .args(["serve", "--bind", "127.0.0.1:0", "--db", fresh.to_str().unwrap()])
+            .env("FILMLINE_ADMIN_PASSWORD", "short")
+            .output()
+            .unwrap();
+        assert_ne!(out.status.code(), Some(0));
+        let err = String::from_utf8_lossy(&out.stderr).into_owned();
+        assert!(err.contains("FILMLINE_ADMIN_PASSWORD"), "{err}");
+    };
+    weak_start();
     assert!(!fresh.exists(), "a database was made for a start that failed");
     // One that exists (its only user no admin, so the start makes one and refuses the password)
     // is kept, with its user.
     let out = user_add("olga", "operator", &fresh, "olga-password-1");
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let out = Command::new(env!("CARGO_BIN_EXE_filmline"))
-        .args(["serve", "--bind", "127.0.0.1:0", "--db", fresh.to_str().unwrap()])
-        .env("FILMLINE_ADMIN_PASSWORD", "short")
-        .output()
-        .unwrap();
-    assert_ne!(out.status.code(), Some(0));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("FILMLINE_ADMIN_PASSWORD"));
+    weak_start();
     assert!(fresh.exists(), "a failed start removed a database it did not make");
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
     rt.block_on(async {
