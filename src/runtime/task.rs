@@ -2123,14 +2123,14 @@ impl Task {
             }
             Request::DriveReset => {
                 // Nor to a drive the control task has not heard yet (its first tick is still to
-                // come; on a CAN line, the drive's first status or its timeout): it may be
-                // running, ready.
+                // come; on a CAN line, the first tick after the drive's first status or its
+                // timeout): it may be running, ready.
                 if self.station.drive().is_none() {
                     let e = CommandError::new(
                         "wrong_state",
                         "no status of the drive has been taken in yet (none since the start: the first control \
-                         tick is still to come, or on a CAN line the drive is not heard yet): wait for it, then \
-                         reset the drive if it is not ready",
+                         tick is still to come; on a CAN line, the first after the drive is heard or its timeout \
+                         passes): wait for it, then reset the drive if it is not ready",
                         Some("drive"),
                     );
                     return ("drive.reset".into(), "not heard yet".into(), "enable edge".into(), Err(e));
