@@ -256,11 +256,12 @@ impl Application {
             metrics: Arc::new(Metrics::default()),
             shutdown: server_rx.clone(),
         };
-        let app = if cfg.server.static_dir.is_empty() {
-            api::router(ctx).fallback(api::static_files::serve)
+        let dashboard = if cfg.server.static_dir.is_empty() {
+            api::Dashboard::Embedded
         } else {
-            api::router(ctx).fallback_service(tower_http::services::ServeDir::new(&cfg.server.static_dir))
+            api::Dashboard::Dir(cfg.server.static_dir.clone())
         };
+        let app = api::router(ctx, dashboard);
         let (listener, cutter) = api::listener::CuttableListener::new(listener);
         let mut stop = server_rx;
         let server = tokio::spawn(async move {

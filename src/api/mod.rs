@@ -172,8 +172,17 @@ pub const ROUTES: &[(&str, &str, &str, &str)] = &[
     ("GET", "/metrics", "none", "Prometheus metrics"),
 ];
 
-/// The API router.
-pub fn router(ctx: ApiContext) -> Router {
+/// Where the dashboard's files come from.
+#[derive(Debug, Clone)]
+pub enum Dashboard {
+    /// The files compiled into the binary.
+    Embedded,
+    /// A directory (`server.static_dir`).
+    Dir(String),
+}
+
+/// The API router, with the dashboard's files for every path that is not the API's.
+pub fn router(ctx: ApiContext, dashboard: Dashboard) -> Router {
     let limit = ctx.cfg.server.body_limit_bytes;
     let api = Router::new()
         .route("/status", get(loops::status))
@@ -211,14 +220,20 @@ pub fn router(ctx: ApiContext) -> Router {
         .route("/sim/disturbances", get(loops::get_disturbances).put(loops::put_disturbances))
         .route("/ws", get(ws::upgrade))
         .route("/openapi.json", get(meta::openapi));
-    Router::new()
+    let routes = Router::new()
         .nest("/api/v1", api)
         // Anything else under /api/ (another version, a typo, an unknown /api/v1 path) is the
         // API's 404, inside the middleware, whichever static files serve the rest.
         .route("/api", axum::routing::any(no_route))
         .route("/api/", axum::routing::any(no_route))
         .route("/api/{*rest}", axum::routing::any(no_route))
-        .route("/metrics", get(meta::metrics))
+        .route("/metrics", get(meta::metrics));
+    // The fallback before the layers, so the dashboard's answers pass the middleware too.
+    let routes = match dashboard {
+        Dashboard::Embedded => routes.fallback(static_files::serve),
+        Dashboard::Dir(dir) => routes.fallback_service(static_files::dir(&dir)),
+    };
+    routes
         .layer(tower_http::limit::RequestBodyLimitLayer::new(limit))
         .layer(axum::middleware::from_fn_with_state(ctx.clone(), observe))
         .with_state(ctx)

@@ -248,6 +248,51 @@ async fn anonymous_refusals_are_audited_up_to_a_rate_and_each_refusal_once() {
     t.stop().await;
 }
 
+/// The dashboard's files, embedded or from `server.static_dir`, carry the same headers, answer
+/// only GET and HEAD, and pass the API's middleware: counted in `/metrics`, a refused write
+/// audited.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_dashboard_files_are_read_only_counted_and_carry_their_headers() {
+    let requests_4xx = |m: &str| -> u64 {
+        m.lines()
+            .find_map(|l| l.strip_prefix("filmline_http_requests_total{class=\"4xx\"} "))
+            .and_then(|v| v.trim().parse().ok())
+            .unwrap_or_else(|| panic!("{m}"))
+    };
+    let embedded = spawn_app(10.0).await;
+    let dir = temp_dir("static-dir-headers");
+    let mut cfg = test_config(&dir, 10.0);
+    cfg.server.static_dir = concat!(env!("CARGO_MANIFEST_DIR"), "/static").into();
+    let from_dir = spawn_app_with(cfg, dir).await;
+    let c = reqwest::Client::new();
+    for t in [&embedded, &from_dir] {
+        for (path, ctype) in [("/", "text/html"), ("/app.js", "text/javascript"), ("/app.css", "text/css")] {
+            let r = c.get(t.url(path)).send().await.unwrap();
+            assert_eq!(r.status(), StatusCode::OK, "{path}");
+            let h = r.headers();
+            let header = |name: &str| h.get(name).and_then(|v| v.to_str().ok()).unwrap_or_default().to_string();
+            assert!(header("content-type").starts_with(ctype), "{path}: {h:?}");
+            assert_eq!(header("content-security-policy"), filmline::api::static_files::CSP, "{path}");
+            assert_eq!(header("x-content-type-options"), "nosniff", "{path}");
+            assert_eq!(header("cache-control"), "no-cache", "{path}");
+        }
+        let r = c.head(t.url("/app.js")).send().await.unwrap();
+        assert_eq!(r.status(), StatusCode::OK);
+        let before = requests_4xx(&c.get(t.url("/metrics")).send().await.unwrap().text().await.unwrap());
+        assert_eq!(c.get(t.url("/favicon.ico")).send().await.unwrap().status(), StatusCode::NOT_FOUND);
+        for (method, path) in [(reqwest::Method::POST, "/"), (reqwest::Method::DELETE, "/app.js")] {
+            let r = c.request(method.clone(), t.url(path)).send().await.unwrap();
+            assert_eq!(r.status(), StatusCode::METHOD_NOT_ALLOWED, "{method} {path}");
+            assert_eq!(r.headers()["allow"], "GET, HEAD", "{method} {path}");
+        }
+        let after = requests_4xx(&c.get(t.url("/metrics")).send().await.unwrap().text().await.unwrap());
+        assert_eq!(after - before, 3, "the 404 and the two 405s counted");
+        t.event_where("auth", |e| e["action"] == "DELETE /app.js" && e["result"] == "rejected: 405").await;
+    }
+    embedded.stop().await;
+    from_dir.stop().await;
+}
+
 /// The framework's own refusals (a wrong method, a path that does not decode, a WebSocket
 /// request without the upgrade, a query parameter of the wrong type, a body without its content
 /// type) come with the API's one error body, naming what is wrong.
