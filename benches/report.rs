@@ -63,7 +63,7 @@ fn main() {
             for _ in 0..10 {
                 let t = Instant::now();
                 let series = queries::samples(&db, &SERIES_TAGS, to - span, to).await.expect("query");
-                let r = build(&ReportInput::from_series(&series, 15.0));
+                let r = build(&ReportInput::from_series(&series, &[], 15.0));
                 times.push(t.elapsed().as_secs_f64() * 1000.0);
                 n = r.samples;
                 assert_eq!(r.thin.samples as usize, n, "every sample joined");

@@ -38,6 +38,9 @@ pub struct ReportInput<'a> {
     pub inner_mode: &'a Series,
     /// Drum-speed command (`inner.out`, m/min).
     pub speed_cmd: &'a Series,
+    /// The control task's starts (ms, time order): the series break there, and a jump of the
+    /// command across one is no drum travel (see [`crate::history::STARTED`]).
+    pub starts: &'a [i64],
     /// Inner sample period (s): the weight of one sample in the IAE.
     pub period_s: f64,
 }
@@ -58,12 +61,14 @@ impl<'a> ReportInput<'a> {
             outer_mode: cut(self.outer_mode),
             inner_mode: cut(self.inner_mode),
             speed_cmd: cut(self.speed_cmd),
+            starts: self.starts,
             period_s: self.period_s,
         }
     }
 
-    /// The series of [`SERIES_TAGS`], in that order (a missing one counts as empty).
-    pub fn from_series(series: &'a [Vec<(i64, f64)>], period_s: f64) -> Self {
+    /// The series of [`SERIES_TAGS`], in that order (a missing one counts as empty), and the
+    /// control task's starts.
+    pub fn from_series(series: &'a [Vec<(i64, f64)>], starts: &'a [i64], period_s: f64) -> Self {
         let s = |k: usize| series.get(k).map_or(&[][..], Vec::as_slice);
         Self {
             thin_pv: s(0),
@@ -73,6 +78,7 @@ impl<'a> ReportInput<'a> {
             outer_mode: s(4),
             inner_mode: s(5),
             speed_cmd: s(6),
+            starts,
             period_s,
         }
     }
@@ -112,8 +118,9 @@ pub struct Report {
     pub modes: Modes,
     /// Share of the samples with the cascade closed (outer AUTO, inner CAS).
     pub cascade_closed: f64,
-    /// Total drum-speed travel, Σ|Δ command| between consecutive samples (m/min; not across a
-    /// gap of more than two samples, such as a restart).
+    /// Total drum-speed travel, Σ|Δ command| between consecutive samples (m/min), however far
+    /// apart (scans missed: the drum still moved), but not across a start of the control task
+    /// (a restart: the jump is not a move it made).
     pub speed_travel_m_per_min: f64,
 }
 
@@ -167,6 +174,12 @@ pub fn grade_runs(
     runs
 }
 
+/// A start in `(from_ms, to_ms]` (`starts` in time order).
+fn restarted_between(starts: &[i64], from_ms: i64, to_ms: i64) -> bool {
+    let i = starts.partition_point(|&t| t <= from_ms);
+    starts.get(i).is_some_and(|&t| t <= to_ms)
+}
+
 /// The values of `a` and `b` logged at the same sample times (a merge join: both in time order).
 fn pairs<'a>(a: &'a Series, b: &'a Series) -> impl Iterator<Item = (f64, f64)> + 'a {
     let mut j = 0;
@@ -214,7 +227,7 @@ pub fn build(input: &ReportInput<'_>) -> Report {
         speed_travel_m_per_min: input
             .speed_cmd
             .windows(2)
-            .filter(|w| (w[1].0 - w[0].0) as f64 <= 2.0 * input.period_s * 1000.0)
+            .filter(|w| !restarted_between(input.starts, w[0].0, w[1].0))
             .map(|w| (w[1].1 - w[0].1).abs())
             .sum(),
     }
@@ -236,8 +249,19 @@ mod tests {
         let thick_sp = [(t(0), 1000.0), (t(1), 1000.0), (t(2), 1000.0), (t(3), 1000.0)];
         let outer_mode = [(t(0), 0.0), (t(1), 1.0), (t(2), 1.0), (t(3), 1.0)];
         let inner_mode = [(t(0), 1.0), (t(1), 2.0), (t(2), 2.0), (t(3), 2.0)];
-        // A restart gap after t(3): the jump across it is no travel.
-        let speed = [(t(0), 30.0), (t(1), 30.5), (t(2), 30.0), (t(3), 30.0), (t(40), 33.0)];
+        // A restart at t(40) (its first sample at that very time): the jump across it is no
+        // travel. Scans missed before t(43) and t(50) (gauge 1 silent: the task ticks every two
+        // periods, late), the moves across those gaps are.
+        let speed = [
+            (t(0), 30.0),
+            (t(1), 30.5),
+            (t(2), 30.0),
+            (t(3), 30.0),
+            (t(40), 33.0),
+            (t(43) + 120, 33.25),
+            (t(50), 33.0),
+        ];
+        let starts = [t(-10), t(40), t(60)];
         let r = build(&ReportInput {
             thin_pv: &thin_pv,
             thin_sp: &thin_sp,
@@ -246,6 +270,7 @@ mod tests {
             outer_mode: &outer_mode,
             inner_mode: &inner_mode,
             speed_cmd: &speed,
+            starts: &starts,
             period_s: 15.0,
         });
         assert_eq!(r.samples, 4);
@@ -263,7 +288,13 @@ mod tests {
         assert_eq!(r.modes.outer, ModeShares { man: 0.25, auto: 0.75, cas: 0.0 });
         assert_eq!(r.modes.inner, ModeShares { man: 0.0, auto: 0.25, cas: 0.75 });
         assert!((r.cascade_closed - 0.75).abs() < 1e-12);
-        assert!((r.speed_travel_m_per_min - 1.0).abs() < 1e-12);
+        assert!((r.speed_travel_m_per_min - 1.5).abs() < 1e-12, "{}", r.speed_travel_m_per_min);
+        // A start between two samples (not at the second) breaks the series as well.
+        let starts = [t(20)];
+        let r = build(&ReportInput { speed_cmd: &speed, starts: &starts, ..ReportInput::from_series(&[], &[], 15.0) });
+        assert!((r.speed_travel_m_per_min - 1.5).abs() < 1e-12, "{}", r.speed_travel_m_per_min);
+        let r = build(&ReportInput { speed_cmd: &speed, ..ReportInput::from_series(&[], &[], 15.0) });
+        assert!((r.speed_travel_m_per_min - 4.5).abs() < 1e-12, "no start: {}", r.speed_travel_m_per_min);
         assert!(r.thin.mv.is_none());
     }
 
@@ -282,6 +313,7 @@ mod tests {
             outer_mode: &mode,
             inner_mode: &mode,
             speed_cmd: &mode,
+            starts: &[],
             period_s: 60.0,
         };
         assert_eq!(input.between(t(10), t(20)).inner_mode.len(), 10);
@@ -334,6 +366,7 @@ mod tests {
             outer_mode: &e,
             inner_mode: &e,
             speed_cmd: &e,
+            starts: &[],
             period_s: 15.0,
         });
         assert_eq!((r.samples, r.thin.samples, r.cascade_closed), (0, 0, 0.0));

@@ -370,7 +370,8 @@ pub async fn report(
     let (from_ms, to_ms) = bounded_period(&ctx, q.from.as_deref(), q.to.as_deref(), 8 * 3_600_000, "a report")?;
     let series =
         queries::samples(&ctx.db, &crate::report::SERIES_TAGS, from_ms, to_ms).await.map_err(ApiError::history)?;
-    let input = crate::report::ReportInput::from_series(&series, ctx.cfg.cascade.inner_period_s);
+    let starts = queries::starts(&ctx.db, from_ms, to_ms).await.map_err(ApiError::history)?;
+    let input = crate::report::ReportInput::from_series(&series, &starts, ctx.cfg.cascade.inner_period_s);
     let report = crate::report::build(&input);
     let mut events = EventCounts { by_kind: BTreeMap::new(), rejected: 0 };
     for (kind, n, rejected) in queries::event_counts(&ctx.db, from_ms, to_ms).await.map_err(ApiError::history)? {

@@ -132,7 +132,16 @@ pub struct EventRecord {
     pub message: String,
 }
 
+/// The message of the `system` event the control task logs as it starts: where the logged series
+/// break (a restart), found again by [`queries::starts`].
+pub const STARTED: &str = "control task started";
+
 impl EventRecord {
+    /// The event of the control task's start at `t_ms`.
+    pub fn started(t_ms: i64) -> Self {
+        Self::system(t_ms, "system", STARTED)
+    }
+
     /// A system event.
     pub fn system(t_ms: i64, kind: &str, message: impl Into<String>) -> Self {
         Self {

@@ -307,6 +307,20 @@ pub async fn event_counts(db: &Db, from_ms: i64, to_ms: i64) -> Result<Vec<(Stri
     rows.into_iter().map(|r| Ok((r.try_get(0)?, r.try_get(1)?, r.try_get(2)?))).collect()
 }
 
+/// When the control task started (its [`super::STARTED`] events) in `[from_ms, to_ms)`, oldest
+/// first.
+pub async fn starts(db: &Db, from_ms: i64, to_ms: i64) -> Result<Vec<i64>, HistoryError> {
+    let rows = sqlx::query(
+        "SELECT t_ms FROM events WHERE kind = 'system' AND message = ?3 AND t_ms >= ?1 AND t_ms < ?2 ORDER BY t_ms",
+    )
+    .bind(from_ms)
+    .bind(to_ms)
+    .bind(super::STARTED)
+    .fetch_all(&db.reader)
+    .await?;
+    rows.into_iter().map(|r| Ok(r.try_get(0)?)).collect()
+}
+
 /// Which events [`events`] returns: `since_ms ≤ t ≤ until_ms`, of the given kinds (all when
 /// empty), at most `limit`: the oldest first, or with `newest_first` the newest `limit`, newest
 /// first. With `after`, only those that come after that event in the chosen order: events are
@@ -802,6 +816,34 @@ mod tests {
             assert!(text.iter().any(|d| d.contains("USING INTEGER PRIMARY KEY (rowid>?)")), "{kinds:?}: {text:?}");
             assert!(!text.iter().any(|d| d.contains("TEMP B-TREE")), "{kinds:?}: {text:?}");
         }
+        db.close().await;
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// The control task's starts are found by their event, in the range asked, and nothing else.
+    #[tokio::test]
+    async fn starts_are_the_started_events_of_the_range() {
+        let dir = std::env::temp_dir().join(format!("filmline-starts-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let db = Db::open(&dir.join("h.sqlite")).await.unwrap();
+        for (t, kind, message) in [
+            (3000, "system", super::super::STARTED),
+            (1000, "system", super::super::STARTED),
+            (2000, "system", "control task stopped"),
+            (2500, "note", super::super::STARTED),
+            (9000, "system", super::super::STARTED),
+        ] {
+            sqlx::query("INSERT INTO events (t_ms, kind, message) VALUES (?1, ?2, ?3)")
+                .bind(t)
+                .bind(kind)
+                .bind(message)
+                .execute(&db.writer)
+                .await
+                .unwrap();
+        }
+        assert_eq!(starts(&db, 0, 9000).await.unwrap(), [1000, 3000]);
+        assert_eq!(starts(&db, 1001, 10_000).await.unwrap(), [3000, 9000]);
+        assert_eq!(EventRecord::started(5).message, super::super::STARTED);
         db.close().await;
         let _ = std::fs::remove_dir_all(&dir);
     }

@@ -935,7 +935,7 @@ impl Task {
         interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
         // tokio's clock, so tests on paused time see the same gaps the loop would in real time.
         let mut last: Option<tokio::time::Instant> = None;
-        self.record_event(EventRecord::system(self.now_ms(), "system", "control task started"));
+        self.record_event(EventRecord::started(self.now_ms()));
         if let Some(scans) = self.line.scan_signal() {
             self.run_on_scans(scans, period, commands, shutdown).await;
             return;
