@@ -37,13 +37,14 @@ impl Prbs {
         Self { rng: Rng::new(seed), level: 1.0, hold: 0, min_hold: min_hold.max(1) }
     }
 
-    /// The level for the next sample.
+    /// The level for the next sample: +1 on the first call, and no switch before the level of
+    /// the last calls has been given `min_hold` times.
     pub fn next_level(&mut self) -> f64 {
-        self.hold += 1;
         if self.hold >= self.min_hold && self.rng.uniform() < 0.5 {
             self.level = -self.level;
             self.hold = 0;
         }
+        self.hold += 1;
         self.level
     }
 
@@ -71,7 +72,7 @@ impl SampledPrbs {
 
     /// The level for this step; `new_sample`: the loop took a sample in the last step.
     pub fn step(&mut self, new_sample: bool) -> f64 {
-        if !std::mem::take(&mut self.fresh) && new_sample {
+        if std::mem::take(&mut self.fresh) || new_sample {
             self.level = self.prbs.next_level();
         }
         self.level
@@ -114,10 +115,11 @@ mod tests {
             assert!(s.iter().all(|&v| v == 1.0 || v == -1.0));
             let mean = s.iter().sum::<f64>() / s.len() as f64;
             assert!(mean.abs() < 0.1, "hold {min_hold}: mean {mean}");
-            // Every completed level (not the first, which started before the sequence) lasts at
-            // least min_hold samples, and on average min_hold + 1 (geometric tail, p = ½).
+            // It starts at +1, and every completed level, the first too, lasts at least
+            // min_hold samples, and on average min_hold + 1 (geometric tail, p = ½).
+            assert_eq!(s[0], 1.0);
             let r = runs(&s);
-            assert!(r.iter().skip(1).all(|&n| n >= min_hold as usize), "hold {min_hold}: {:?}", &r[..10]);
+            assert!(r.iter().all(|&n| n >= min_hold as usize), "hold {min_hold}: {:?}", &r[..10]);
             let avg = r.iter().skip(1).sum::<usize>() as f64 / (r.len() - 1) as f64;
             assert!((avg - (min_hold as f64 + 1.0)).abs() < 0.2 * (min_hold as f64 + 1.0), "hold {min_hold}: {avg}");
         }
@@ -138,13 +140,19 @@ mod tests {
     fn sampled_starts_at_plus_one_and_advances_only_on_a_sample_after_the_first_step() {
         let mut s = SampledPrbs::new(7, 1);
         let mut p = Prbs::new(7, 1);
-        assert_eq!(s.step(true), 1.0, "the first step: no sample has used +1 yet");
-        let want: Vec<f64> = (0..50).map(|_| p.next_level()).collect();
-        let mut got = Vec::new();
+        // The first step is the sequence's first level (+1), whether a sample came or not.
+        let want: Vec<f64> = (0..51).map(|_| p.next_level()).collect();
+        let mut got = vec![s.step(true)];
+        assert_eq!(got[0], 1.0);
         for _ in 0..50 {
-            assert_eq!(s.step(false), s.level(), "no sample: no advance");
+            let level = s.level();
+            s.step(false);
+            assert_eq!(s.level(), level, "no sample: no advance");
             got.push(s.step(true));
         }
         assert_eq!(got, want);
+        let mut fresh = SampledPrbs::new(7, 1);
+        assert_eq!(fresh.step(false), 1.0);
+        assert_eq!(fresh.step(true), want[1], "the step after the first takes the second level");
     }
 }
