@@ -1591,6 +1591,7 @@ $("#tun-preview").addEventListener("click", async () => {
     S.tunChart = new uPlot({ width: Math.max(300, el.clientWidth || 800), height: 260, scales: { x: { time: false }, u: {} },
       series: [{ label: "sample" }, { label: "setpoint", stroke: "#555", dash: [6, 4] }, { label: "predicted PV (%)", stroke: "#1a1a1a", width: 1.5 }, { label: "input (%)", stroke: "#2a5db0", scale: "u" }],
       axes: [{}, {}, { scale: "u", side: 1, grid: { show: false } }] }, data, el);
+    if (d.closed_loop.diverged_at != null) $("#tun-msg").textContent = `the closed loop diverges: the preview stops at sample ${d.closed_loop.diverged_at}`;
   } catch (e) { showError($("#tun-msg"), e, fields); }
 });
 

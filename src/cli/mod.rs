@@ -2,7 +2,7 @@
 //! calls [`run`].
 
 use crate::control::batch::{self, Sample};
-use crate::control::design::{Design, design};
+use crate::control::design::{DIVERGED, Design, design};
 use crate::control::rls::{GainSign, ModelChecks, RlsConfig};
 use crate::control::{Carima, Constraints, ControlError, GpcTuning};
 use clap::{Args, Parser, Subcommand, ValueEnum};
@@ -310,6 +310,9 @@ fn write_design_table(w: &mut impl Write, d: &Design) -> std::io::Result<()> {
     writeln!(w, "  {:>4} {:>12} {:>12}", "t", "y", "u")?;
     for (t, (y, u)) in d.closed_loop.y.iter().zip(&d.closed_loop.u).enumerate() {
         writeln!(w, "  {t:>4} {y:>12.6} {u:>12.6}")?;
+    }
+    if let Some(t) = d.closed_loop.diverged_at {
+        writeln!(w, "  the closed loop diverges: |y| passed {:e} at t = {t}, the simulation stopped", DIVERGED)?;
     }
     Ok(())
 }

@@ -9,6 +9,10 @@ use serde::Serialize;
 /// Largest closed-loop simulation length accepted.
 pub const MAX_SAMPLES: usize = 10_000;
 
+/// Largest simulated output: past it the closed loop is taken as diverging (an unstable model
+/// the constraints keep GPC from stabilising) and the simulation stops.
+pub const DIVERGED: f64 = 1e12;
+
 /// Closed-loop trajectories: `y[t]` the measurement at `t`, `u[t]` the input applied at `t`.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct ClosedLoop {
@@ -16,6 +20,9 @@ pub struct ClosedLoop {
     pub y: Vec<f64>,
     /// Input.
     pub u: Vec<f64>,
+    /// The sample at which `|y|` passed [`DIVERGED`]: the loop diverges, and `y` and `u` end
+    /// before it. `None`: all the samples asked for were simulated.
+    pub diverged_at: Option<usize>,
 }
 
 /// Result of [`design`].
@@ -51,15 +58,20 @@ pub fn design(
     let (mut y, mut u) = (Vec::with_capacity(samples), Vec::with_capacity(samples));
     let mut u_prev = 0.0;
     let reference = Reference::constant(1.0);
-    for _ in 0..samples {
+    let mut diverged_at = None;
+    for t in 0..samples {
         let yt = plant.output();
+        if !(yt.abs() <= DIVERGED) {
+            diverged_at = Some(t);
+            break;
+        }
         let ut = gpc.step(yt, u_prev, &reference, MoveBlock::default())?.u;
         plant.apply(ut);
         y.push(yt);
         u.push(ut);
         u_prev = ut;
     }
-    Ok(Design { step_response, g_matrix, gain, closed_loop: ClosedLoop { y, u } })
+    Ok(Design { step_response, g_matrix, gain, closed_loop: ClosedLoop { y, u, diverged_at } })
 }
 
 /// The model used as a noise-free plant, from rest.

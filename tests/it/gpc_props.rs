@@ -291,3 +291,22 @@ fn a_small_gain_model_is_designed_as_the_unit_one_scaled() {
     let du_b = b.step(0.0, 0.0, &Reference::constant(1e-7), MoveBlock::default()).unwrap().du;
     assert!((du_a - du_b).abs() <= 1e-9 * du_a.abs(), "{du_a} vs {du_b}");
 }
+
+/// An unstable model the constraints keep GPC from stabilising: the preview stops where the
+/// output diverges and says so, instead of failing on a measurement that is not a number.
+#[test]
+fn a_diverging_preview_stops_and_says_where() {
+    let model = Carima::new(&[1.0, -3.0], &[1.0], 1).unwrap();
+    let tuning = GpcTuning { n1: 1, n2: 4, nu: 1, lambda: 0.5, alpha: 0.0 };
+    let c = Constraints { u_min: -0.1, u_max: 0.1, du_max: f64::INFINITY };
+    let d = design(&model, tuning, c, 1000).expect("a diverging loop is a result, not an error");
+    let at = d.closed_loop.diverged_at.expect("diverged");
+    assert!(at > 10 && at < 1000, "{at}");
+    assert_eq!((d.closed_loop.y.len(), d.closed_loop.u.len()), (at, at));
+    assert!(d.closed_loop.y.iter().all(|y| y.abs() <= filmline::control::design::DIVERGED));
+    assert_eq!(serde_json::to_value(&d).unwrap()["closed_loop"]["diverged_at"], at);
+    // Unconstrained, GPC stabilises it: every sample, nothing diverged.
+    let d = design(&model, tuning, Constraints::NONE, 200).unwrap();
+    assert_eq!((d.closed_loop.diverged_at, d.closed_loop.y.len()), (None, 200));
+    assert_eq!(serde_json::to_value(&d).unwrap()["closed_loop"]["diverged_at"], serde_json::Value::Null);
+}
