@@ -85,7 +85,7 @@ impl Carima {
     }
 
     /// Overwrites `a1 … a_na` and `b0 … b_{nb−1}` in place (same orders, no allocation).
-    /// The caller is responsible for having checked the values (see `rls::ModelCheck`).
+    /// The caller is responsible for having checked the values (see `rls::ModelChecks`).
     pub fn set_coefficients(&mut self, a_tail: &[f64], b: &[f64]) -> Result<(), ControlError> {
         if a_tail.len() != self.na() || b.len() != self.nb() {
             return Err(ControlError::invalid("model", "coefficient count differs from the model orders"));
