@@ -315,6 +315,23 @@ pub struct HubStats {
     pub frames: AtomicU64,
     /// Connections closed for protocol errors.
     pub protocol_errors: AtomicU64,
+    /// Frames lost to clients that could not keep up (the bus's backlog passed them by, as on a
+    /// real bus under overload): counted, and the first loss of each client said on stderr.
+    pub lagged_frames: AtomicU64,
+}
+
+impl HubStats {
+    /// One line on what the hub did, for its log at the stop.
+    pub fn summary(&self) -> String {
+        let g = |a: &AtomicU64| a.load(Ordering::Relaxed);
+        format!(
+            "{} clients, {} frames relayed, {} frames lost to clients too slow for them, {} connections closed for protocol errors",
+            g(&self.clients),
+            g(&self.frames),
+            g(&self.lagged_frames),
+            g(&self.protocol_errors)
+        )
+    }
 }
 
 /// A virtual CAN bus on `listener`: every frame a client sends (standard or extended) reaches
@@ -417,6 +434,7 @@ async fn hub_client(
     // python-can's client wants each `< ok >` to arrive alone: pause before the first frame.
     tokio::time::sleep(std::time::Duration::from_millis(50)).await;
     let mut rx = bus.subscribe();
+    let mut lagged = false;
     loop {
         tokio::select! {
             _ = stop.changed() => return Ok(()),
@@ -451,8 +469,14 @@ async fn hub_client(
                     write_to(&mut wr, frame_element(&f, t0.elapsed()).as_bytes()).await?;
                 }
                 Ok(_) => {}
-                // A client that cannot keep up loses frames, as on a real bus under overload.
-                Err(broadcast::error::RecvError::Lagged(_)) => {}
+                // A client that cannot keep up loses frames, as on a real bus under overload:
+                // counted, and said once per client.
+                Err(broadcast::error::RecvError::Lagged(n)) => {
+                    stats.lagged_frames.fetch_add(n, Ordering::Relaxed);
+                    if !std::mem::replace(&mut lagged, true) {
+                        eprintln!("can-hub: client #{me} fell behind the bus and lost {n} frames (later losses are counted)");
+                    }
+                }
                 Err(broadcast::error::RecvError::Closed) => return Ok(()),
             },
         }

@@ -270,10 +270,11 @@ pub fn run_hub(args: &HubArgs) -> Result<(), ArgError> {
         say(&format!("filmline can-hub: socketcand on {addr} (bus name: any)"));
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         let stats = std::sync::Arc::new(crate::can::socketcand::HubStats::default());
-        let hub = tokio::spawn(crate::can::socketcand::hub(listener, stats, stop_rx));
+        let hub = tokio::spawn(crate::can::socketcand::hub(listener, stats.clone(), stop_rx));
         signals.recv().await;
         let _ = stop_tx.send(true);
         let _ = hub.await;
+        say(&format!("filmline can-hub: stopped; {}", stats.summary()));
         Ok(())
     })
 }

@@ -353,6 +353,49 @@ async fn garbage_on_a_socketcand_connection_closes_it_and_the_hub_goes_on() {
     assert_eq!(got, f);
 }
 
+/// A client that falls behind the bus loses frames, as on a real bus under overload, and the
+/// hub counts them: nothing is lost without a number.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn frames_a_slow_client_misses_are_counted() {
+    use std::sync::atomic::Ordering;
+    let (addr, stats, _stop) = start_hub().await;
+    // The slow one reads 1 KB (some 25 frames) every 10 ms: the hub's task serving it waits in
+    // its writes, never for long (not the write timeout that would drop it), while the flood's
+    // frames pass it by once the socket buffers are full and the bus's backlog (8192) is too.
+    let (mut rd, _wr) = raw_client(&addr).await.into_split();
+    let slow = tokio::spawn(async move {
+        let mut buf = [0u8; 1024];
+        loop {
+            match rd.read(&mut buf).await {
+                Ok(0) | Err(_) => break,
+                Ok(_) => tokio::time::sleep(Duration::from_millis(10)).await,
+            }
+        }
+    });
+    let mut fast = raw_client(&addr).await;
+    let frame = b"< send 123 8 11 22 33 44 55 66 77 88 >";
+    let burst: Vec<u8> = frame.iter().copied().cycle().take(frame.len() * 1000).collect();
+    let flood = async {
+        for _ in 0..300 {
+            fast.write_all(&burst).await.unwrap();
+        }
+    };
+    tokio::time::timeout(Duration::from_secs(30), flood).await.expect("the hub takes the flood");
+    let relayed = || stats.frames.load(Ordering::Relaxed);
+    for _ in 0..100 {
+        if relayed() == 300_000 {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert_eq!(relayed(), 300_000, "every frame sent reached the bus");
+    let lagged = stats.lagged_frames.load(Ordering::Relaxed);
+    assert!(lagged > 0, "the slow client lost none of the frames");
+    assert!(!slow.is_finished(), "the slow client was dropped, not served on behind the bus");
+    assert!(stats.summary().contains(&format!("{lagged} frames lost to clients too slow")), "{}", stats.summary());
+    slow.abort();
+}
+
 /// A raw socketcand client of the hub, past the handshake.
 async fn raw_client(addr: &str) -> tokio::net::TcpStream {
     let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
