@@ -313,10 +313,12 @@ pub struct HubStats {
     pub clients: AtomicU64,
     /// Frames relayed.
     pub frames: AtomicU64,
-    /// Connections closed for protocol errors.
+    /// Connections closed for a protocol error, a handshake timeout or a client too slow to take
+    /// a frame within [`WRITE_TIMEOUT`].
     pub protocol_errors: AtomicU64,
-    /// Frames lost to clients that could not keep up (the bus's backlog passed them by, as on a
-    /// real bus under overload): counted, and the first loss of each client said on stderr.
+    /// Frames of the bus that passed clients by because they could not keep up (as on a real bus
+    /// under overload; a client's own frames among them, which it would have skipped): counted,
+    /// and each client's first loss said on stderr.
     pub lagged_frames: AtomicU64,
 }
 
@@ -325,7 +327,8 @@ impl HubStats {
     pub fn summary(&self) -> String {
         let g = |a: &AtomicU64| a.load(Ordering::Relaxed);
         format!(
-            "{} clients, {} frames relayed, {} frames lost to clients too slow for them, {} connections closed for protocol errors",
+            "{} clients, {} frames relayed, {} bus frames passed slow clients by, {} connections closed \
+             (protocol errors, handshake timeouts, clients too slow to take a frame)",
             g(&self.clients),
             g(&self.frames),
             g(&self.lagged_frames),

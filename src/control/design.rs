@@ -9,7 +9,7 @@ use serde::Serialize;
 /// Largest closed-loop simulation length accepted.
 pub const MAX_SAMPLES: usize = 10_000;
 
-/// Largest simulated output: past it the closed loop is taken as diverging (an unstable model
+/// Largest simulated output or input: past it the closed loop is taken as diverging (an unstable model
 /// the constraints keep GPC from stabilising) and the simulation stops.
 pub const DIVERGED: f64 = 1e12;
 
@@ -20,8 +20,8 @@ pub struct ClosedLoop {
     pub y: Vec<f64>,
     /// Input.
     pub u: Vec<f64>,
-    /// The sample at which `|y|` passed [`DIVERGED`]: the loop diverges, and `y` and `u` end
-    /// before it. `None`: all the samples asked for were simulated.
+    /// The sample at which `|y|` or `|u|` passed [`DIVERGED`]: the loop diverges, and `y` and
+    /// `u` end before it. `None`: all the samples asked for were simulated.
     pub diverged_at: Option<usize>,
 }
 
@@ -66,6 +66,10 @@ pub fn design(
             break;
         }
         let ut = gpc.step(yt, u_prev, &reference, MoveBlock::default())?.u;
+        if !(ut.abs() <= DIVERGED) {
+            diverged_at = Some(t);
+            break;
+        }
         plant.apply(ut);
         y.push(yt);
         u.push(ut);

@@ -54,9 +54,10 @@ impl Prbs {
     }
 }
 
-/// A [`Prbs`] as a loop's setpoint excitation uses it: at +1 from the start, then advanced once
-/// per sample of the loop excited (never on the first step, which no sample has used yet). The
-/// HMI's experiments and the offline runner's outer commissioning both step it so.
+/// A [`Prbs`] as a loop's setpoint excitation uses it: its first level (+1) on the first step,
+/// then advanced once per sample of the loop excited (the first step's level is held until a
+/// sample has used it). The HMI's experiments and the offline runner's outer commissioning both
+/// step it so.
 #[derive(Debug, Clone)]
 pub struct SampledPrbs {
     prbs: Prbs,

@@ -49,20 +49,20 @@ pub struct Fopdt {
     pub theta_s: f64,
 }
 
-/// The share of the steady-state gain below which a step response has not begun (the samples
-/// before it count as dead time).
+/// The share of `B(1)` below which a leading B coefficient is taken as zero: dead time the model
+/// carries in B.
 pub const DEAD_SHARE: f64 = 0.05;
 
 /// Fits a FOPDT to `model` sampled every `period_s`: `k = B(1)/A(1)`; `τ = t63 − θp` (at least
-/// `T/2`), where `t63` is when the step response `g` first reaches 63.2 % of `k`, and `θp` the
+/// `T/2`), where `t63` is when the step response first reaches 63.2 % of `k`, and `θp` the
 /// plant's own dead time; `θ = θp + T/2`, that dead time plus half a sample for the zero-order
-/// hold (SIMC's rule for a sampled loop). `θp = n T`, `n` the samples before `g` first reaches
-/// [`DEAD_SHARE`] of `k`: the model's delay less the sample every sampled plant has, `(d − 1) T`,
-/// and any delay the model carries in leading B coefficients near zero (an identifier whose
-/// fixed delay is shorter than the plant's learns the rest as `b0 ≈ 0`). Counted as lag, that
-/// delay would make the PI several times too aggressive. A first-order model
-/// `y(k) = a y(k−1) + b u(k−d)` gives back its own `τ = −T / ln a` and `θp = (d − 1) T`, and
-/// `b = [0, 0, b]` with delay `d − 2` the same fit.
+/// hold (SIMC's rule for a sampled loop). `θp = (d − 1 + n) T`: the model's delay less the
+/// sample every sampled plant has, and the `n` leading B coefficients below [`DEAD_SHARE`] of
+/// `B(1)` (at least one coefficient is kept). An identifier whose fixed delay is shorter than the
+/// plant's learns the rest as `b0 ≈ 0`; counted as lag, that delay would make the PI several
+/// times too aggressive. A first-order model `y(k) = a y(k−1) + b u(k−d)`, however slow, gives
+/// back its own `τ = −T / ln a` and `θp = (d − 1) T`, and `b = [0, 0, b]` with delay `d − 2`
+/// the same fit.
 pub fn fopdt(model: &Carima, period_s: f64) -> Result<Fopdt, ControlError> {
     if !period_s.is_finite() || period_s <= 0.0 {
         return Err(ControlError::invalid("period_s", "must be finite and > 0"));
@@ -89,10 +89,10 @@ pub fn fopdt(model: &Carima, period_s: f64) -> Result<Fopdt, ControlError> {
         prev = v;
     }
     let t63 = t63.ok_or_else(|| ControlError::invalid("model", "step response too slow to fit"))?;
-    // `g[n]` is the response at (n + 1) T: the plant shows nothing up to n T. (At least d − 1,
-    // as g is 0 before sample d; t63 was found, so a sample above the share exists.)
-    let dead_samples = g.iter().position(|gk| gk * gain.signum() >= DEAD_SHARE * gain.abs()).unwrap_or(0);
-    let plant_delay_s = dead_samples as f64 * period_s;
+    let b = model.b();
+    let b_sum: f64 = b.iter().sum();
+    let zeros = b.iter().take(b.len().saturating_sub(1)).take_while(|bi| bi.abs() < DEAD_SHARE * b_sum.abs()).count();
+    let plant_delay_s = (model.delay() as f64 - 1.0 + zeros as f64) * period_s;
     // The half sample of the hold is dead time the loop sees, not a part of the plant's lag.
     let theta_s = plant_delay_s + 0.5 * period_s;
     let tau_s = (t63 - plant_delay_s).max(0.5 * period_s);
@@ -226,12 +226,15 @@ mod tests {
         assert_relative_eq!(in_b.tau_s, in_delay.tau_s, epsilon = 1e-9);
         let (a, b) = (simc(&in_delay, None).expect("simc"), simc(&in_b, None).expect("simc"));
         assert_relative_eq!(a.kc, b.kc, epsilon = 1e-9);
-        // Near zero: b0 1 % of the gain is a sample of dead time too, and the response a sample
-        // later (20 % of the gain at once) is not.
+        // Near zero: b0 1 % of B(1) is a sample of dead time too, and b1 is not.
         let near = fopdt(&Carima::new(&[1.0, -0.8], &[0.004, 0.396], 2).expect("model"), 15.0).expect("fit");
         assert_relative_eq!(near.theta_s, 37.5, epsilon = 1e-12);
         let first = fopdt(&Carima::new(&[1.0, -0.8], &[0.4], 1).expect("model"), 15.0).expect("fit");
         assert_relative_eq!(first.theta_s, 7.5, epsilon = 1e-12);
+        // A slow lag's first sample is a small share of its gain, but no dead time: its own τ.
+        let slow = fopdt(&Carima::new(&[1.0, -0.98], &[0.02], 1).expect("model"), 15.0).expect("fit");
+        assert_relative_eq!(slow.theta_s, 7.5, epsilon = 1e-12);
+        assert!((slow.tau_s + 15.0 / 0.98_f64.ln()).abs() < 8.0, "τ = {}", slow.tau_s);
     }
 
     #[test]

@@ -359,16 +359,21 @@ async fn garbage_on_a_socketcand_connection_closes_it_and_the_hub_goes_on() {
 async fn frames_a_slow_client_misses_are_counted() {
     use std::sync::atomic::Ordering;
     let (addr, stats, _stop) = start_hub().await;
-    // The slow one reads 1 KB (some 25 frames) every 10 ms: the hub's task serving it waits in
-    // its writes, never for long (not the write timeout that would drop it), while the flood's
-    // frames pass it by once the socket buffers are full and the bus's backlog (8192) is too.
-    let (mut rd, _wr) = raw_client(&addr).await.into_split();
+    // The slow one, with a small receive buffer, reads nothing for 0.8 s, then all it can: the
+    // hub's task serving it waits in a write meanwhile (not the write timeout that would drop
+    // it), while the flood passes it by once the socket buffers and the bus's backlog (8192
+    // frames) are full.
+    let sock = tokio::net::TcpSocket::new_v4().unwrap();
+    sock.set_recv_buffer_size(4096).unwrap();
+    let mut s = sock.connect(addr.parse().unwrap()).await.unwrap();
+    handshake(&mut s).await;
+    let (mut rd, _wr) = s.into_split();
     let slow = tokio::spawn(async move {
-        let mut buf = [0u8; 1024];
-        loop {
-            match rd.read(&mut buf).await {
-                Ok(0) | Err(_) => break,
-                Ok(_) => tokio::time::sleep(Duration::from_millis(10)).await,
+        tokio::time::sleep(Duration::from_millis(800)).await;
+        let mut buf = vec![0u8; 1 << 16];
+        while let Ok(n) = rd.read(&mut buf).await {
+            if n == 0 {
+                break;
             }
         }
     });
@@ -389,16 +394,35 @@ async fn frames_a_slow_client_misses_are_counted() {
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     assert_eq!(relayed(), 300_000, "every frame sent reached the bus");
-    let lagged = stats.lagged_frames.load(Ordering::Relaxed);
-    assert!(lagged > 0, "the slow client lost none of the frames");
-    assert!(!slow.is_finished(), "the slow client was dropped, not served on behind the bus");
-    assert!(stats.summary().contains(&format!("{lagged} frames lost to clients too slow")), "{}", stats.summary());
+    // Counted when the slow client's task next reads the bus, after the write it may be in.
+    let lagged = || stats.lagged_frames.load(Ordering::Relaxed);
+    for _ in 0..100 {
+        if lagged() > 8192 {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    // More than a backlog's worth: the slow client's (the flooding client's own task, busy
+    // reading, may pass a few of its own frames by too).
+    assert!(lagged() > 8192, "the slow client lost {} frames", lagged());
+    assert_eq!(stats.protocol_errors.load(Ordering::Relaxed), 0, "the slow client was dropped, not served on");
     slow.abort();
+    // The summary says it (the count taken once the client is gone and the count stands).
+    drop(fast);
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let n = lagged();
+    assert!(stats.summary().contains(&format!("{n} bus frames passed slow clients by")), "{}", stats.summary());
 }
 
 /// A raw socketcand client of the hub, past the handshake.
 async fn raw_client(addr: &str) -> tokio::net::TcpStream {
     let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
+    handshake(&mut s).await;
+    s
+}
+
+/// A socketcand client's side of the hub's handshake.
+async fn handshake(s: &mut tokio::net::TcpStream) {
     let mut buf = [0u8; 64];
     let n = s.read(&mut buf).await.unwrap();
     assert_eq!(&buf[..n], b"< hi >");
@@ -408,7 +432,6 @@ async fn raw_client(addr: &str) -> tokio::net::TcpStream {
     s.write_all(b"< rawmode >").await.unwrap();
     let n = s.read(&mut buf).await.unwrap();
     assert_eq!(&buf[..n], b"< ok >");
-    s
 }
 
 /// A client that keeps asking for `< echo >` but never reads is dropped once the hub's reply
