@@ -8,12 +8,15 @@
 //! change; for the inner loop in CAS under an outer loop in MAN, the outer output set by hand or
 //! by a grade, which is its setpoint then, and every sample while that output moves to its
 //! target) or the cascade switches between GPC and PI; a cascade setpoint moving under the outer
-//! plan is part of normal operation and stays in. A bad or stale sample is skipped, not
+//! plan is part of normal operation and stays in. A window started again by such a change
+//! collects only after the loop has settled: its delay plus its prediction horizon `N2` (the
+//! `settle` of [`PerformanceMonitor::sample`]), so the step response it follows, predictable and
+//! no part of regulation, is not taken for noise. A bad or stale sample is skipped, not
 //! zero-filled, and so is one the control task never ran (a stall: [`PerformanceMonitor::missed`]);
-//! after more than [`MAX_GAP`] skipped in a row the window starts again, since the fit assumes
-//! equally spaced samples. The window,
-//! the buffers and the estimate are preallocated: no allocation per sample. The window is not
-//! persisted: after a restart it fills again.
+//! after more than [`MAX_GAP`] skipped in a row, or more than [`MAX_SPLICED_SHARE`] of the
+//! window's length skipped between the samples it holds, the window starts again, since the fit
+//! assumes equally spaced samples. The window, the buffers and the estimate are preallocated: no
+//! allocation per sample. The window is not persisted: after a restart it fills again.
 
 use crate::control::assess::{self, MAX_AR_ORDER};
 use crate::control::modes::Mode;
@@ -34,7 +37,9 @@ pub struct PerformanceSnapshot {
     pub mv_two_sigma_pct: f64,
     /// Loop samples in the window.
     pub samples: usize,
-    /// Loop delay assumed (samples): the model's.
+    /// Loop delay assumed (samples): from the loop's move to its measurement (the inner model's;
+    /// for the outer loop its model's, thick sheet at gauge 1 → thin film, plus the inner loop's
+    /// in outer samples, rounded up).
     pub delay: usize,
 }
 
@@ -59,15 +64,27 @@ pub struct PerformanceMonitor {
     capacity: usize,
     min_samples: usize,
     order: usize,
+    /// Samples skipped just before each sample of the window, and their sum.
+    gaps: VecDeque<u32>,
+    spliced: u64,
     local_sp: Option<f64>,
     mode: Option<Mode>,
     gap: u32,
+    /// A change asked the window to start again after the loop settles (from outside: `reset`).
+    settle_pending: bool,
+    /// Samples still to pass before the window collects.
+    settling: usize,
     last: Option<PerformanceSnapshot>,
     unavailable: Option<&'static str>,
 }
 
 /// Skipped samples in a row after which the window starts again.
 pub const MAX_GAP: u32 = 2;
+
+/// The share of the window's length that may be skipped between the samples it holds (short
+/// gaps spliced over); past it the window starts again: a series sampled at a rate of its own is
+/// not the loop's.
+pub const MAX_SPLICED_SHARE: f64 = 0.1;
 
 impl PerformanceMonitor {
     /// A monitor over the last `capacity` loop samples, publishing once it holds `min_samples`
@@ -82,24 +99,36 @@ impl PerformanceMonitor {
             capacity,
             min_samples,
             order,
+            gaps: VecDeque::with_capacity(capacity),
+            spliced: 0,
             local_sp: None,
             mode: None,
             gap: 0,
+            settle_pending: false,
+            settling: 0,
             last: None,
             unavailable: None,
         }
     }
 
-    /// One loop sample. `pv` is `None` when the measurement was not good.
-    pub fn sample(&mut self, mode: Mode, local_sp: f64, working_sp: f64, pv: Option<f64>, delay: usize) {
+    /// One loop sample. `pv` is `None` when the measurement was not good; `settle` is how many
+    /// samples a window started again by a change waits before it collects (the loop's delay
+    /// plus its `N2`).
+    pub fn sample(&mut self, mode: Mode, local_sp: f64, working_sp: f64, pv: Option<f64>, delay: usize, settle: usize) {
         let changed = self.local_sp.is_some_and(|s| s != local_sp) || self.mode.is_some_and(|m| m != mode);
         self.local_sp = Some(local_sp);
         self.mode = Some(mode);
-        if mode == Mode::Man || changed {
-            self.reset();
+        if mode == Mode::Man || changed || self.settle_pending {
+            self.restart();
+            self.settle_pending = false;
             if mode == Mode::Man {
                 return;
             }
+            self.settling = settle;
+        }
+        if self.settling > 0 {
+            self.settling -= 1;
+            return;
         }
         let Some(pv) = pv.filter(|v| v.is_finite() && working_sp.is_finite() && working_sp != 0.0) else {
             self.gap += 1;
@@ -110,18 +139,36 @@ impl PerformanceMonitor {
             return;
         };
         if self.gap > MAX_GAP {
-            self.reset();
+            self.restart();
         }
-        self.gap = 0;
         if self.window.len() == self.capacity {
             self.window.pop_front();
+            self.spliced -= u64::from(self.gaps.pop_front().unwrap_or(0));
         }
         self.window.push_back(100.0 * (pv - working_sp) / working_sp);
+        // The gap before the window's first sample is outside it.
+        let gap = if self.window.len() == 1 { 0 } else { self.gap };
+        self.gaps.push_back(gap);
+        self.spliced += u64::from(gap);
+        self.gap = 0;
+        if self.spliced as f64 > MAX_SPLICED_SHARE * self.capacity as f64 {
+            self.restart();
+            return;
+        }
         if self.window.len() < self.min_samples {
             return;
         }
-        // Rotated in place into one slice (no copy, no allocation).
         let n = self.window.len();
+        // Said without a fit (whose refusal would allocate its message every sample): a delay
+        // even the full window cannot hold (a mistyped model, say), or one only the window so
+        // far is too short for, collecting as before the first benchmark.
+        if delay > self.capacity / 2 || delay > n / 2 {
+            self.last = None;
+            self.unavailable =
+                (delay > self.capacity / 2).then_some("the model's delay is more than half the benchmark window");
+            return;
+        }
+        // Rotated in place into one slice (no copy, no allocation).
         match assess::harris(self.window.make_contiguous(), delay, self.order) {
             Ok(a) => {
                 self.unavailable = None;
@@ -135,17 +182,9 @@ impl PerformanceMonitor {
                 });
             }
             Err(_) => {
+                // Said, not left collecting for ever: deviations with nothing to fit.
                 self.last = None;
-                // Said, not left collecting for ever: a delay even the full window cannot hold
-                // (a mistyped model, say), or deviations with nothing to fit. A delay only the
-                // window so far is too short for is collecting, as before the first benchmark.
-                self.unavailable = if delay > self.capacity / 2 {
-                    Some("the model's delay is more than half the benchmark window")
-                } else if delay > n / 2 {
-                    None
-                } else {
-                    Some("the deviations give no AR fit (the normal equations are singular)")
-                };
+                self.unavailable = Some("the deviations give no AR fit (the normal equations are singular)");
             }
         }
     }
@@ -170,16 +209,26 @@ impl PerformanceMonitor {
         }
     }
 
-    /// Starts the window again (also from outside: the controller changed, its samples are not
-    /// comparable).
+    /// Starts the window again, from outside (the controller changed, or a setpoint stepped
+    /// through the outer output: its samples are not comparable), collecting once the loop has
+    /// settled after the change.
     pub fn reset(&mut self) {
+        self.restart();
+        self.settle_pending = true;
+    }
+
+    /// Starts the window again now.
+    fn restart(&mut self) {
         self.withdraw();
         self.gap = 0;
+        self.settling = 0;
     }
 
     /// Empties the window and withdraws what it published (the gap count stays).
     fn withdraw(&mut self) {
         self.window.clear();
+        self.gaps.clear();
+        self.spliced = 0;
         self.last = None;
         self.unavailable = None;
     }
@@ -207,22 +256,22 @@ mod tests {
     fn a_delay_longer_than_half_the_window_is_said() {
         let mut m = PerformanceMonitor::new(60, 30, 5);
         for k in 0..100 {
-            m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(k)), 40);
+            m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(k)), 40, 0);
         }
         let st = m.status();
         assert_eq!((st.benchmark, st.collected), (None, 60));
         assert_eq!(st.unavailable, Some("the model's delay is more than half the benchmark window"));
-        m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(100)), 3);
+        m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(100)), 3, 0);
         assert!(m.status().benchmark.is_some());
         assert_eq!(m.status().unavailable, None);
         // A delay the full window can hold but the window so far cannot: still collecting.
         let mut m = PerformanceMonitor::new(60, 30, 5);
         for k in 0..40 {
-            m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(k)), 25);
+            m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(k)), 25, 0);
         }
         assert_eq!((m.status().benchmark, m.status().unavailable), (None, None));
         for k in 40..60 {
-            m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(k)), 25);
+            m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(k)), 25, 0);
         }
         assert!(m.status().benchmark.is_some(), "{:?}", m.status());
     }
@@ -231,10 +280,10 @@ mod tests {
     fn publishes_once_the_window_is_long_enough_and_only_while_closed() {
         let mut m = PerformanceMonitor::new(240, 120, 10);
         for k in 0..119 {
-            m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(k)), 3);
+            m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(k)), 3, 0);
         }
         assert!(m.status().benchmark.is_none());
-        m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(119)), 3);
+        m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(119)), 3, 0);
         let s = m.status().benchmark.expect("published");
         assert_eq!(s.samples, 120);
         assert!((0.0..=1.0).contains(&s.harris));
@@ -242,28 +291,85 @@ mod tests {
         // An AR(1) error is partly predictable: well inside (0, 1).
         assert!(s.harris > 0.2 && s.harris < 0.9, "{s:?}");
         // A bad sample is skipped, not counted; a longer gap starts the window again.
-        m.sample(Mode::Auto, 100.0, 100.0, None, 3);
+        m.sample(Mode::Auto, 100.0, 100.0, None, 3, 0);
         assert_eq!(m.status().collected, 120);
-        m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(120)), 3);
+        m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(120)), 3, 0);
         assert_eq!(m.status().collected, 121);
         // The window is bounded.
         for k in 0..500 {
-            m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(k)), 3);
+            m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(k)), 3, 0);
         }
         assert_eq!(m.status().benchmark.expect("published").samples, 240);
         // Opening the loop, changing its mode or its setpoint starts again.
-        m.sample(Mode::Man, 100.0, 100.0, Some(100.0), 3);
+        m.sample(Mode::Man, 100.0, 100.0, Some(100.0), 3, 0);
         assert!(m.status().benchmark.is_none());
         assert_eq!(m.status().collected, 0);
         for k in 0..130 {
-            m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(k)), 3);
+            m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(k)), 3, 0);
         }
         assert!(m.status().benchmark.is_some());
-        m.sample(Mode::Auto, 95.0, 95.0, Some(95.2), 3);
+        m.sample(Mode::Auto, 95.0, 95.0, Some(95.2), 3, 0);
         assert!(m.status().benchmark.is_none());
         assert_eq!(m.status().collected, 1);
-        m.sample(Mode::Cas, 95.0, 95.0, Some(95.2), 3);
+        m.sample(Mode::Cas, 95.0, 95.0, Some(95.2), 3, 0);
         assert_eq!(m.status().collected, 1, "a mode change restarts the window");
+    }
+
+    /// A window started again by a change collects once the loop has settled after it, not
+    /// from the step response on; one started again by a long gap at once.
+    #[test]
+    fn a_restarted_window_waits_for_the_loop_to_settle() {
+        let mut m = PerformanceMonitor::new(100, 50, 5);
+        let settle = 6;
+        for k in 0..60 {
+            m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(k)), 2, settle);
+        }
+        assert_eq!(m.status().collected, 60, "no change, no settling");
+        let collected_after = |m: &mut PerformanceMonitor, sp: f64, mode: Mode, n: usize| -> Vec<usize> {
+            (0..n)
+                .map(|k| {
+                    m.sample(mode, sp, sp, Some(sp + wiggle(k) - 100.0), 2, settle);
+                    m.status().collected
+                })
+                .collect()
+        };
+        // A setpoint step: the step's sample and five more pass, then it collects.
+        assert_eq!(collected_after(&mut m, 95.0, Mode::Auto, 8), [0, 0, 0, 0, 0, 0, 1, 2]);
+        // A mode change, and a reset from outside (a tuning changed), the same.
+        assert_eq!(collected_after(&mut m, 95.0, Mode::Cas, 8), [0, 0, 0, 0, 0, 0, 1, 2]);
+        m.reset();
+        assert_eq!(collected_after(&mut m, 95.0, Mode::Cas, 8), [0, 0, 0, 0, 0, 0, 1, 2]);
+        // A bad sample while settling counts towards it; a long gap starts again at once.
+        m.sample(Mode::Cas, 96.0, 96.0, None, 2, settle);
+        assert_eq!(collected_after(&mut m, 96.0, Mode::Cas, 6), [0, 0, 0, 0, 0, 1]);
+        for _ in 0..=MAX_GAP {
+            m.sample(Mode::Cas, 96.0, 96.0, None, 2, settle);
+        }
+        assert_eq!(collected_after(&mut m, 96.0, Mode::Cas, 2), [1, 2]);
+    }
+
+    /// Short gaps are spliced over, but not so many that the window is a series sampled at a
+    /// rate of its own: a gauge rejecting two scans of every three never gives a benchmark.
+    #[test]
+    fn a_window_spliced_over_too_many_gaps_starts_again() {
+        let mut m = PerformanceMonitor::new(100, 50, 5);
+        let mut most = 0;
+        for k in 0..300 {
+            let pv = (k % 3 == 0).then(|| wiggle(k));
+            m.sample(Mode::Auto, 100.0, 100.0, pv, 2, 0);
+            most = most.max(m.status().collected);
+            assert!(m.status().benchmark.is_none(), "sample {k}: {:?}", m.status());
+        }
+        // 2 skipped before each good sample: past 10 (a tenth of the window) at the sixth.
+        assert_eq!(most, 6);
+        // One bad scan in twenty is spliced over for good.
+        let mut m = PerformanceMonitor::new(100, 50, 5);
+        for k in 0..400 {
+            let pv = (k % 20 != 7).then(|| wiggle(k));
+            m.sample(Mode::Auto, 100.0, 100.0, pv, 2, 0);
+        }
+        assert_eq!(m.status().collected, 100);
+        assert!(m.status().benchmark.is_some());
     }
 
     #[test]
@@ -271,7 +377,7 @@ mod tests {
         let mut m = PerformanceMonitor::new(100, 50, 5);
         for k in 0..80 {
             let working = 100.0 + 0.01 * k as f64;
-            m.sample(Mode::Auto, 100.0, working, Some(working + wiggle(k) - 100.0), 2);
+            m.sample(Mode::Auto, 100.0, working, Some(working + wiggle(k) - 100.0), 2, 0);
         }
         assert_eq!(m.status().collected, 80);
         assert!(m.status().benchmark.is_some());
@@ -281,17 +387,17 @@ mod tests {
     fn a_long_gap_restarts_the_window() {
         let mut m = PerformanceMonitor::new(100, 50, 5);
         for k in 0..60 {
-            m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(k)), 2);
+            m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(k)), 2, 0);
         }
         for _ in 0..MAX_GAP {
-            m.sample(Mode::Auto, 100.0, 100.0, None, 2);
+            m.sample(Mode::Auto, 100.0, 100.0, None, 2, 0);
         }
         assert_eq!(m.status().collected, 60, "skipped samples are not counted");
         assert!(m.status().benchmark.is_some(), "a short gap keeps the benchmark");
-        m.sample(Mode::Auto, 100.0, 100.0, None, 2);
+        m.sample(Mode::Auto, 100.0, 100.0, None, 2, 0);
         assert_eq!(m.status().collected, 0);
         assert!(m.status().benchmark.is_none(), "a long gap withdraws it at once");
-        m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(61)), 2);
+        m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(61)), 2, 0);
         assert_eq!(m.status().collected, 1);
     }
 
@@ -299,17 +405,17 @@ mod tests {
     fn samples_never_run_count_as_skipped() {
         let mut m = PerformanceMonitor::new(100, 50, 5);
         for k in 0..60 {
-            m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(k)), 2);
+            m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(k)), 2, 0);
         }
         m.missed(1);
-        m.sample(Mode::Auto, 100.0, 100.0, None, 2);
+        m.sample(Mode::Auto, 100.0, 100.0, None, 2, 0);
         assert!(m.status().benchmark.is_some(), "two skipped in all: kept");
-        m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(60)), 2);
+        m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(60)), 2, 0);
         assert_eq!(m.status().collected, 61);
         m.missed(u64::from(MAX_GAP) + 1);
         assert!(m.status().benchmark.is_none(), "withdrawn at once");
         assert_eq!(m.status().collected, 0);
-        m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(61)), 2);
+        m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(61)), 2, 0);
         assert_eq!(m.status().collected, 1);
         m.missed(u64::MAX);
         assert_eq!(m.status().collected, 0, "no overflow");

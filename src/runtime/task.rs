@@ -1136,7 +1136,15 @@ impl Task {
             let rep = self.cascade().report();
             TickLoops { inner: rep.inner, outer: rep.outer }
         };
-        let delays = [LoopId::Inner, LoopId::Outer].map(|id| self.cascade().gpc(id).model().delay());
+        // From each loop's move to its measurement: the outer move reaches gauge 1 through the
+        // inner loop (its delay, in outer samples rounded up), then gauge 2 by the outer model's.
+        let (inner_delay, outer_model_delay) =
+            (self.cascade().gpc(LoopId::Inner).model().delay(), self.cascade().gpc(LoopId::Outer).model().delay());
+        let per_outer = self.cascade().samples_per_outer().max(1);
+        let delays = [inner_delay, outer_model_delay + inner_delay.div_ceil(per_outer)];
+        // A window started again waits out the delay and the prediction horizon.
+        let settle = [LoopId::Inner, LoopId::Outer].map(|id| self.cascade().gpc(id).tuning().n2);
+        let settle = [delays[0] + settle[0], delays[1] + settle[1]];
         if r.outer.ran && self.outer_skipped > 0 {
             // One missed outer sample per M inner periods skipped, or part of M.
             let m = self.cascade().samples_per_outer().max(1) as u64;
@@ -1153,7 +1161,8 @@ impl Task {
         }
         for (k, lr) in [(0usize, &r.inner), (1, &r.outer)] {
             if lr.ran {
-                self.performance[k].sample(lr.mode, lr.sp, lr.working_sp, lr.pv.filter(|_| lr.pv_good), delays[k]);
+                let pv = lr.pv.filter(|_| lr.pv_good);
+                self.performance[k].sample(lr.mode, lr.sp, lr.working_sp, pv, delays[k], settle[k]);
             }
         }
         for (k, lr) in [(0usize, &r.outer), (1, &r.inner)] {

@@ -169,14 +169,27 @@ fn the_performance_monitor_does_not_allocate_per_sample() {
     let pv = |k: usize| series[k];
     // Fill the window first (the deque and scratch are preallocated, but fill them anyway).
     for k in 0..300 {
-        m.sample(Mode::Auto, 1040.0, 1040.0, Some(pv(k)), 3);
+        m.sample(Mode::Auto, 1040.0, 1040.0, Some(pv(k)), 3, 0);
     }
     let b = m.status().benchmark.expect("published");
     assert!(b.harris > 0.05 && b.harris < 0.95, "a real fit, not a degenerate one: {b:?}");
     let n = allocations_during(|| {
         for k in 300..600 {
-            m.sample(Mode::Auto, 1040.0, 1040.0, Some(pv(k)), 3);
+            m.sample(Mode::Auto, 1040.0, 1040.0, Some(pv(k)), 3, 0);
         }
     });
     assert_eq!(n, 0, "{n} allocations in 300 monitored samples (each refits the AR model)");
+    // Nor while a delay longer than the window can hold is said, or one longer than the window
+    // so far waited for, nor while it settles after a setpoint step, nor over spliced gaps.
+    let n = allocations_during(|| {
+        for k in 0..300 {
+            m.sample(Mode::Auto, 1040.0, 1040.0, Some(pv(k)), 200, 0);
+        }
+        for k in 0..300 {
+            let pv = (k % 3 != 1).then(|| pv(k));
+            m.sample(Mode::Auto, 1041.0 + (k / 100) as f64, 1041.0, pv, 100, 12);
+        }
+    });
+    assert_eq!(m.status().unavailable, None);
+    assert_eq!(n, 0, "{n} allocations while no benchmark could be fitted");
 }

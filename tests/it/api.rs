@@ -476,7 +476,8 @@ async fn two_step_commissioning_over_rest_then_history_events_and_kpis() {
     let perf = &s["loops"]["outer"]["performance"];
     assert!(perf["benchmark"].is_null(), "{perf}");
     let (got, needed) = (perf["collected"].as_u64().unwrap(), perf["needed"].as_u64().unwrap());
-    assert!(got >= 12 && got < needed, "{perf}");
+    // (After the setpoint change the window waited for the loop to settle: 10 outer samples.)
+    assert!(got >= 4 && got < needed, "{perf}");
     let m = reqwest::get(t.url("/metrics")).await.unwrap().text().await.unwrap();
     let line = m.lines().find(|l| l.starts_with("filmline_loop_harris_index{loop=\"inner\"} ")).expect("inner index");
     let v: f64 = line.rsplit(' ').next().unwrap().parse().unwrap();
@@ -1736,7 +1737,9 @@ async fn switching_to_the_pi_backup_and_back_is_bumpless_audited_and_survives_a_
     // Identification asked for on PI does not run there (an estimate would reach no controller):
     // it is what the loop does back on GPC. (Asked off again below.)
     assert_eq!(t.put("/api/v1/loops/outer/identification", json!({"enabled": true})).await.0, StatusCode::OK);
-    t.wait_line(300.0).await;
+    // (Long enough for the outer window, restarted with the modes resumed, to settle: its delay
+    // and N2, 10 outer samples, 1200 s.)
+    t.wait_line(1300.0).await;
     let on_pi = t.status().await;
     assert_eq!(on_pi["loops"]["outer"]["model"]["identification"], false, "{}", on_pi["loops"]["outer"]["model"]);
     // What it does back on GPC is shown: on for the outer loop now, off for the inner.
@@ -2479,8 +2482,11 @@ async fn a_stall_or_a_mode_round_trip_between_samples_restarts_the_benchmark_win
     rt.request("test", Request::Mode(LoopId::Outer, Mode::Man)).await.unwrap();
     let back = rt.request("test", Request::Mode(LoopId::Outer, Mode::Auto)).await.unwrap();
     assert_eq!(back.outer.performance.collected, 0, "the round trip left the window as it was");
-    let s = ticks_until(&mut snap, "the next outer sample", 9, |s| s.outer.performance.collected > 0).await;
-    assert_eq!(s.outer.performance.collected, 1);
+    // It collects again once the loop has settled: its delay (2 outer samples: the inner loop's
+    // 3 inner ones, then the outer model's 1) plus N2 (8), eight ticks each.
+    let settled = ticks_until(&mut snap, "the settled outer sample", 100, |s| s.outer.performance.collected > 0).await;
+    assert_eq!(settled.outer.performance.collected, 1);
+    assert!(settled.tick >= back.tick + 8 * 10, "collected after {} ticks", settled.tick - back.tick);
 }
 
 /// ISA-18.2: an alarm nobody acknowledged is still there after a restart, with its times.
