@@ -167,6 +167,7 @@ function showLogin() {
   $("#grade-msg").textContent = "";
   $("#ov-drive-msg").textContent = "";
   clearIdentified();
+  clearReport();
   $("#app-view").hidden = true;
   $("#login-view").hidden = false;
   $("#login-user").focus();
@@ -397,6 +398,8 @@ function connect() {
         loadGrades();
         loadEvents(true);
         loadProfiles();
+        // The report tab shown at a sign-in asked before any status (and so loaded nothing).
+        if (S.tab === "report" && !S.report) loadReport();
       });
     } else if (msg.type === "sample") {
       S.lastSampleAt = performance.now();
@@ -641,7 +644,7 @@ function buildFaceplate(el, id) {
   const t = LOOP_TEXT[id];
   el.dataset.built = "1";
   el.innerHTML = `
-    <h3><span>${t.title}</span><span>mode <strong data-k="mode">—</strong></span></h3>
+    <h3><span>${t.title}</span><span>mode <strong class="live" data-k="mode">—</strong></span></h3>
     <div class="fp-grid">
       <span>PV</span><span class="v" data-k="pv">—</span>
       <span>quality</span><span class="v" data-k="quality">—</span>
@@ -907,6 +910,9 @@ function renderAlarms(s) {
   }
 }
 
+/// Alarms whose unshelve request is in flight.
+const UNSHELVING = new Set();
+
 function renderShelved(s) {
   const sel = $("#shelve-id");
   const keep = sel.value;
@@ -915,17 +921,24 @@ function renderShelved(s) {
   sel.innerHTML = active.map((a) => `<option value="${a.id}">${a.id}</option>`).join("") || `<option value="">(no active alarm)</option>`;
   if (active.some((a) => a.id === keep)) sel.value = keep;
   const m = $("#shelve-minutes");
-  if (m.value === "" && document.activeElement !== m) m.value = 60;
+  // (A field holding what the browser cannot read as a number also reads "": kept, to be refused.)
+  if (m.value === "" && !m.validity.badInput && document.activeElement !== m) m.value = 60;
   const tb = $("#shelved-table tbody");
   tb.innerHTML = s.shelved.map((x) => `<tr>
       <td>${escapeHtml(x.id)}</td><td>${escapeHtml(x.by)}</td><td>${iso(x.until_ms)}</td><td>${escapeHtml(x.reason)}</td>
-      <td>${roleAtLeast("operator") ? `<button class="small unshelve" data-id="${escapeHtml(x.id)}" ${S.connected ? "" : "disabled"}>Unshelve</button>` : ""}</td>
+      <td>${roleAtLeast("operator") ? `<button class="small unshelve" data-id="${escapeHtml(x.id)}" ${S.connected && !UNSHELVING.has(x.id) ? "" : "disabled"}>Unshelve</button>` : ""}</td>
     </tr>`).join("") || `<tr><td colspan="5" class="muted">none</td></tr>`;
   for (const b of tb.querySelectorAll("button.unshelve")) {
     b.addEventListener("click", async () => {
       $("#alarm-msg").textContent = "";
-      try { await api("POST", `/api/v1/alarms/${b.dataset.id}/unshelve`); await refreshStatus(); }
+      // Once: the table is drawn again with each status, the button with it, until the answer.
+      const id = b.dataset.id;
+      if (UNSHELVING.has(id)) return;
+      UNSHELVING.add(id);
+      b.disabled = true;
+      try { await api("POST", `/api/v1/alarms/${id}/unshelve`); await refreshStatus(); }
       catch (e) { showError($("#alarm-msg"), e); }
+      finally { UNSHELVING.delete(id); }
     });
   }
 }
@@ -1459,8 +1472,9 @@ function renderExcitation(id, s) {
   const x = s.excitation;
   const a = $(`#wiz-${id}-exc-a`), m = $(`#wiz-${id}-exc-minutes`);
   // Defaults in empty fields (after a reconnect too), never over what is being typed.
-  if (a.value === "" && document.activeElement !== a) a.value = EXC_DEFAULT[id].a;
-  if (m.value === "" && document.activeElement !== m) m.value = EXC_DEFAULT[id].minutes;
+  // (A field holding what the browser cannot read as a number reads "" too: kept, to be refused.)
+  if (a.value === "" && !a.validity.badInput && document.activeElement !== a) a.value = EXC_DEFAULT[id].a;
+  if (m.value === "" && !m.validity.badInput && document.activeElement !== m) m.value = EXC_DEFAULT[id].minutes;
   const el = $(`#wiz-${id}-exc`);
   const why = excitationRefused(id, s);
   if (x && x.loop === id) {

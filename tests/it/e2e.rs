@@ -946,6 +946,18 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     .await;
     b.wait("window.heldDone", 30).await;
     assert_eq!(b.eval(span_h).await, json!(8), "the report shown is not the period chosen last");
+    // Signed out and in again on the report tab, without a reload: nothing of the last session's
+    // report stays, and the tab loads afresh once the status is in.
+    b.eval("window.oldReport = window.filmline.report").await;
+    b.click("#logout-btn").await;
+    b.wait("!document.querySelector('#login-view').hidden", 10).await;
+    assert_eq!(b.eval("document.querySelector('#rep-table tbody').children.length").await, json!(0));
+    b.fill("#login-user", "vera").await;
+    b.fill("#login-pass", "vera-password-1").await;
+    b.click("#login-btn").await;
+    b.wait("!document.querySelector('#app-view').hidden", 20).await;
+    b.wait("window.filmline.report && window.filmline.report !== window.oldReport", 20).await;
+    b.wait("document.querySelector('#rep-table tbody').children.length > 0", 10).await;
 
     // A viewer has no Users tab, but changes their own password.
     assert_eq!(b.eval("document.querySelector('.tab[data-tab=users]').hidden").await, json!(true));
