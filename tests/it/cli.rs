@@ -664,14 +664,18 @@ fn serve_refuses_bad_settings_and_survives_kill_9() {
         let c = reqwest::Client::new();
         let tok = login(&c, &base, "admin", "kill-nine-password").await;
         let mut s = serde_json::Value::Null;
-        for _ in 0..100 {
+        // (Up to 15 s: the resume waits for good scans again, and the suite shares two cores.)
+        for _ in 0..300 {
             tokio::time::sleep(std::time::Duration::from_millis(50)).await;
             s = c.get(format!("{base}/api/v1/status")).bearer_auth(&tok).send().await.unwrap().json().await.unwrap();
             if s["loops"]["outer"]["mode"] == "AUTO" {
                 break;
             }
         }
-        assert_eq!(s["loops"]["outer"]["mode"], "AUTO", "{}", s["loops"]);
+        if s["loops"]["outer"]["mode"] != "AUTO" {
+            let _ = child.kill();
+        }
+        assert_eq!(s["loops"]["outer"]["mode"], "AUTO", "{}", s);
         assert_eq!(s["loops"]["inner"]["mode"], "CAS");
         assert_eq!(s["loops"]["outer"]["sp"], 86.0);
     });
