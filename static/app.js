@@ -26,6 +26,7 @@ const S = {
   evGen: 0,            // bumped by each first-page load: an older page asked before it is dropped
   evOlderBusy: false,  // an older page is on its way
   repToken: 0,         // bumped by each report load: an answer for a period chosen before is dropped
+  repAsked: false,     // a report was asked for since the sign-in (the tab shown first loads one then)
   shown: null,         // the user and role the page shows ({username, role}), set by startApp
   signin: 0,           // +1 at every start of the app and every sign-out: an answer asked for before is void
   whoNote: null,       // {text, until}: the header's word on a login in another tab
@@ -168,6 +169,7 @@ function showLogin() {
   $("#ov-drive-msg").textContent = "";
   clearIdentified();
   clearReport();
+  S.repAsked = false;
   $("#app-view").hidden = true;
   $("#login-view").hidden = false;
   $("#login-user").focus();
@@ -399,7 +401,7 @@ function connect() {
         loadEvents(true);
         loadProfiles();
         // The report tab shown at a sign-in asked before any status (and so loaded nothing).
-        if (S.tab === "report" && !S.report) loadReport();
+        if (S.tab === "report" && !S.repAsked) loadReport();
       });
     } else if (msg.type === "sample") {
       S.lastSampleAt = performance.now();
@@ -635,6 +637,7 @@ function perfText(l) {
   const p = l.performance;
   if (l.mode === "MAN") return "— (loop open)";
   if (!p.benchmark && p.unavailable) return `no benchmark: ${p.unavailable}`;
+  if (!p.benchmark && p.settling > 0) return `settling after a change: collecting in ${p.settling} samples`;
   if (!p.benchmark) return `collecting ${p.collected}/${p.needed} samples`;
   const b = p.benchmark;
   return `Harris ${fmt(b.harris, 2)} · 2σ ${fmt(b.two_sigma_pct, 3)} % (bound ${fmt(b.mv_two_sigma_pct, 3)} %) · ${b.samples} samples`;
@@ -1870,6 +1873,8 @@ function drawProfile(gauge) {
 
 /// An empty report: none shown for a period that has none.
 function clearReport() {
+  // An answer still on its way is for what was asked before: dropped.
+  S.repToken += 1;
   S.report = null;
   for (const id of ["#rep-table", "#rep-grades", "#rep-notes"]) $(`${id} tbody`).innerHTML = "";
   $("#rep-other").textContent = "";
@@ -1886,6 +1891,7 @@ window.addEventListener("beforeprint", () => {
 async function loadReport() {
   $("#rep-msg").textContent = "";
   if (!S.snap) return;
+  S.repAsked = true;
   // A period of the operator's (RFC 3339, UTC: a shift, one grade's run), or the last so long.
   const own = $("#rep-period").value === "period";
   $("#rep-span").hidden = !own;
@@ -1895,7 +1901,7 @@ async function loadReport() {
   if (own) {
     const blank = [from, to].find((el) => !el.value.trim());
     if (blank) {
-      S.repToken += 1; clearReport();
+      clearReport();
       showError($("#rep-msg"), inputError(blank, `${blank === from ? "from" : "to"}: a time such as 2026-12-21T06:00:00Z (UTC)`));
       return;
     }

@@ -52,7 +52,9 @@ pub struct PerformanceStatus {
     pub collected: usize,
     /// Samples needed before the first benchmark of a window.
     pub needed: usize,
-    /// Why a window holding `needed` samples gives no benchmark (the model's delay longer than
+    /// Loop samples still to pass, after a change, before the window collects (0: collecting).
+    pub settling: usize,
+    /// Why a window holding `needed` samples gives no benchmark (the loop's delay longer than
     /// half the full window, or deviations no AR model fits); `None` otherwise.
     pub unavailable: Option<&'static str>,
 }
@@ -131,7 +133,7 @@ impl PerformanceMonitor {
             return;
         }
         let Some(pv) = pv.filter(|v| v.is_finite() && working_sp.is_finite() && working_sp != 0.0) else {
-            self.gap += 1;
+            self.gap = self.gap.saturating_add(1);
             if self.gap > MAX_GAP {
                 // Not current any more: withdrawn now, not at the next good sample.
                 self.withdraw();
@@ -144,6 +146,10 @@ impl PerformanceMonitor {
         if self.window.len() == self.capacity {
             self.window.pop_front();
             self.spliced -= u64::from(self.gaps.pop_front().unwrap_or(0));
+            // The gap before the new first sample is outside the window now.
+            if let Some(g) = self.gaps.front_mut() {
+                self.spliced -= u64::from(std::mem::take(g));
+            }
         }
         self.window.push_back(100.0 * (pv - working_sp) / working_sp);
         // The gap before the window's first sample is outside it.
@@ -164,8 +170,8 @@ impl PerformanceMonitor {
         // far is too short for, collecting as before the first benchmark.
         if delay > self.capacity / 2 || delay > n / 2 {
             self.last = None;
-            self.unavailable =
-                (delay > self.capacity / 2).then_some("the model's delay is more than half the benchmark window");
+            self.unavailable = (delay > self.capacity / 2)
+                .then_some("the loop's delay (its model's, the outer loop's through the inner loop too) is more than half the benchmark window");
             return;
         }
         // Rotated in place into one slice (no copy, no allocation).
@@ -205,6 +211,7 @@ impl PerformanceMonitor {
             benchmark: self.last,
             collected: self.window.len(),
             needed: self.min_samples,
+            settling: self.settling,
             unavailable: self.unavailable,
         }
     }
@@ -260,7 +267,7 @@ mod tests {
         }
         let st = m.status();
         assert_eq!((st.benchmark, st.collected), (None, 60));
-        assert_eq!(st.unavailable, Some("the model's delay is more than half the benchmark window"));
+        assert!(st.unavailable.is_some_and(|u| u.ends_with("is more than half the benchmark window")), "{st:?}");
         m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(100)), 3, 0);
         assert!(m.status().benchmark.is_some());
         assert_eq!(m.status().unavailable, None);
@@ -370,6 +377,26 @@ mod tests {
         }
         assert_eq!(m.status().collected, 100);
         assert!(m.status().benchmark.is_some());
+        // Only the gaps between the samples held count: one the window has rolled past does not.
+        let mut m = PerformanceMonitor::new(20, 5, 1);
+        let good = |m: &mut PerformanceMonitor, k: usize| m.sample(Mode::Auto, 100.0, 100.0, Some(wiggle(k)), 1, 0);
+        let bad = |m: &mut PerformanceMonitor| m.sample(Mode::Auto, 100.0, 100.0, None, 1, 0);
+        good(&mut m, 0);
+        bad(&mut m);
+        bad(&mut m);
+        for k in 1..20 {
+            good(&mut m, k);
+        }
+        assert_eq!(m.status().collected, 20, "two skipped: the budget of 20 (a tenth)");
+        // The next sample pushes out the first: the gap of two is before the first one now,
+        // outside the window, and one more skipped fits.
+        bad(&mut m);
+        good(&mut m, 20);
+        assert_eq!(m.status().collected, 20, "a gap the window rolled past counted: {:?}", m.status());
+        bad(&mut m);
+        bad(&mut m);
+        good(&mut m, 21);
+        assert_eq!(m.status().collected, 0, "three skipped between the samples held, over a tenth of 20");
     }
 
     #[test]

@@ -666,6 +666,9 @@ struct Task {
     perf_modes: ModeState,
     /// Inner periods skipped (stalls) since the outer loop's last sample.
     outer_skipped: u64,
+    /// The outer output (MAN over CAS) was moving to its target at the last tick: the inner
+    /// working setpoint follows it a tick later.
+    outer_out_moving: bool,
     /// The identification experiment running, if any.
     excitation: Option<Experiment>,
     /// Foreign `DriveCmd` frames counted at the last tick: more since is another controller
@@ -790,6 +793,7 @@ pub fn spawn(
         performance: [PERF_INNER, PERF_OUTER].map(|(w, min, order)| PerformanceMonitor::new(w, min, order)),
         perf_modes: ModeState::default(),
         outer_skipped: 0,
+        outer_out_moving: false,
         excitation: None,
         foreign_seen: 0,
         history_lost_seen: 0,
@@ -879,7 +883,7 @@ fn empty_snapshot() -> Snapshot {
                 inverse_response_max: 0.0,
             },
         },
-        performance: PerformanceStatus { benchmark: None, collected: 0, needed: 0, unavailable: None },
+        performance: PerformanceStatus { benchmark: None, collected: 0, needed: 0, settling: 0, unavailable: None },
     };
     Snapshot {
         t_ms: 0,
@@ -1154,9 +1158,12 @@ impl Task {
         // Over CAS under an outer loop in MAN the outer output is the inner setpoint: while it
         // moves to the operator's target (at the outer rate limit, or clamped by narrowed
         // limits) the inner loop follows a setpoint change, not regulation.
+        // (The inner loop takes the outer output of the tick before: the tick after the last
+        // move too.)
         let moving =
             self.cascade().manual_output_target(LoopId::Outer).is_some_and(|to| (r.outer.out - to).abs() > 1e-9);
-        if moving {
+        let was_moving = std::mem::replace(&mut self.outer_out_moving, moving);
+        if moving || was_moving {
             self.performance[0].reset();
         }
         for (k, lr) in [(0usize, &r.inner), (1, &r.outer)] {

@@ -2489,6 +2489,55 @@ async fn a_stall_or_a_mode_round_trip_between_samples_restarts_the_benchmark_win
     assert!(settled.tick >= back.tick + 8 * 10, "collected after {} ticks", settled.tick - back.tick);
 }
 
+/// Over CAS under an outer loop in MAN, the outer output set by hand moves the inner working
+/// setpoint a tick after it moves itself: the inner benchmark window collects only once the
+/// inner loop has settled after the last of those steps (its delay plus N2), not a tick early.
+#[tokio::test(start_paused = true)]
+async fn the_inner_window_settles_after_the_last_step_of_the_outer_output() {
+    use filmline::control::modes::{LoopId, Mode};
+    use filmline::runtime::task::Request;
+    let TaskAlone { rt, mut hist_rx, _stop, _join, .. } = spawn_task_alone(1_000_000);
+    tokio::spawn(async move { while hist_rx.recv().await.is_some() {} });
+    let mut snap = rt.snapshot.clone();
+    async fn next(
+        snap: &mut tokio::sync::watch::Receiver<std::sync::Arc<filmline::runtime::task::Snapshot>>,
+    ) -> std::sync::Arc<filmline::runtime::task::Snapshot> {
+        tokio::time::sleep(Duration::from_secs(15)).await;
+        snap.changed().await.unwrap();
+        snap.borrow().clone()
+    }
+    let mut s = next(&mut snap).await;
+    for _ in 0..200 {
+        if s.inner.permitted_modes.contains(&Mode::Auto) {
+            break;
+        }
+        s = next(&mut snap).await;
+    }
+    rt.request("test", Request::Mode(LoopId::Inner, Mode::Auto)).await.unwrap();
+    rt.request("test", Request::Mode(LoopId::Inner, Mode::Cas)).await.unwrap();
+    // Settled in CAS first, then the thick sheet asked 50 µm thinner by hand (two outer samples
+    // at the rate limit of 30).
+    for _ in 0..40 {
+        s = next(&mut snap).await;
+    }
+    assert_eq!((s.inner.mode, s.outer.mode), (Mode::Cas, Mode::Man));
+    let settle = s.inner.model.delay + s.inner.tuning.n2;
+    rt.request("test", Request::Output(LoopId::Outer, s.outer.out - 50.0)).await.unwrap();
+    let mut seen = Vec::new();
+    for _ in 0..60 {
+        let s = next(&mut snap).await;
+        seen.push((s.tick, s.inner.working_sp, s.inner.performance.collected));
+    }
+    let last_step = seen.windows(2).rfind(|w| w[1].1 != w[0].1).map(|w| w[1].0).expect("the setpoint moved");
+    let first = seen.iter().find(|x| x.2 > 0).map(|x| x.0).expect("collecting again");
+    // The last step's sample and the settle - 1 after it pass first.
+    assert!(
+        first >= last_step + settle as u64,
+        "collected at tick {first}, {} after the last step at {last_step} (settle {settle}): {seen:?}",
+        first - last_step
+    );
+}
+
 /// ISA-18.2: an alarm nobody acknowledged is still there after a restart, with its times.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_unacknowledged_alarm_survives_a_restart() {
