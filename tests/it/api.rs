@@ -455,8 +455,10 @@ async fn two_step_commissioning_over_rest_then_history_events_and_kpis() {
             runs.push(1);
         }
     }
-    // Runs: the levels (the first cut by the window, the last by the end), then the base.
-    assert!(sps.len() > 200 && runs.len() > 6, "{} samples, runs {runs:?}", sps.len());
+    // Runs: the levels (the first cut by the window, the last by the end), then the base. (The
+    // experiment's seed is its start's line time: some 10 levels in the hour, fewer than 3 whole
+    // ones in about 1 draw of 10^5; fewer than 5, asked before, in about 1 of 1000.)
+    assert!(sps.len() > 200 && runs.len() > 4, "{} samples, runs {runs:?}", sps.len());
     let levels = &runs[1..runs.len() - 2];
     assert!(levels.iter().all(|&n| n >= 16 && n % 8 == 0), "{runs:?}");
     assert!(levels.iter().any(|&n| n > 16), "random lengths, not a square wave: {runs:?}");
