@@ -958,11 +958,14 @@ $("#shelve-btn").addEventListener("click", async () => {
   // The server wants a reason (the audit trail's): asked for before the confirmation.
   if (reason.trim() === "") { showError($("#alarm-msg"), inputError($("#shelve-reason"), "reason: say why the alarm is shelved")); return; }
   if (!(await confirmChange(`Shelve ${id} for ${minutes} min: ${reason}`))) return;
-  try {
-    await api("POST", `/api/v1/alarms/${id}/shelve`, { minutes, reason });
-    $("#shelve-reason").value = "";
-    await refreshStatus();
-  } catch (e) { showError($("#alarm-msg"), e, fields); }
+  // Locked while the request runs: a second click is not a second shelve.
+  await whileBusy($("#shelve-btn"), async () => {
+    try {
+      await api("POST", `/api/v1/alarms/${id}/shelve`, { minutes, reason });
+      $("#shelve-reason").value = "";
+      await refreshStatus();
+    } catch (e) { showError($("#alarm-msg"), e, fields); }
+  });
 });
 
 function escapeHtml(t) {
@@ -1624,8 +1627,10 @@ $("#tun-apply").addEventListener("click", async () => {
   const text = `${id} tuning: N1 ${l.tuning.n1}→${t.n1}, N2 ${l.tuning.n2}→${t.n2}, Nu ${l.tuning.nu}→${t.nu}, λ ${l.tuning.lambda}→${t.lambda}, out [${l.out_min}, ${l.out_max}]→[${t.out_min}, ${t.out_max}] ${u}, rate ${l.out_rate_max}→${t.out_rate_max} ${u}/sample`;
   if (!(await confirmChange(text))) return;
   // The form shows the server's answer: a status refresh already in flight may predate the change.
-  try { loadTuningForm(await api("PUT", `/api/v1/loops/${id}/tuning`, t)); await refreshStatus(); }
-  catch (e) { showError($("#tun-msg"), e, fields); }
+  await whileBusy($("#tun-apply"), async () => {
+    try { loadTuningForm(await api("PUT", `/api/v1/loops/${id}/tuning`, t)); await refreshStatus(); }
+    catch (e) { showError($("#tun-msg"), e, fields); }
+  });
 });
 
 // ---------------------------------------------------------------- model (load one identified offline)
@@ -1703,8 +1708,10 @@ $("#mdl-load").addEventListener("click", async () => {
     (m.identification ? ". Identification is running: it moves on from this model (freeze it to keep the model as loaded)." : "");
   if (!S.connected) { $("#mdl-msg").textContent = LOST; return; }
   if (!(await confirmChange(text))) return;
-  try { loadModelForm(await api("PUT", `/api/v1/loops/${id}/model`, { a, b })); await refreshStatus(); }
-  catch (e) { showError($("#mdl-msg"), e, fields); }
+  await whileBusy($("#mdl-load"), async () => {
+    try { loadModelForm(await api("PUT", `/api/v1/loops/${id}/model`, { a, b })); await refreshStatus(); }
+    catch (e) { showError($("#mdl-msg"), e, fields); }
+  });
 });
 
 function predictionText(p) {
@@ -1787,8 +1794,10 @@ $("#algo-switch").addEventListener("click", async () => {
     (to === "pi" ? " (identification will be frozen; a running excitation ends)" : " (on the models last identified; identification runs again as before the PI)");
   if (!S.connected) { $("#algo-msg").textContent = LOST; return; }
   if (!(await confirmChange(text))) return;
-  try { await api("PUT", "/api/v1/algorithm", { algorithm: to }); await refreshStatus(); }
-  catch (e) { showError($("#algo-msg"), e); }
+  await whileBusy($("#algo-switch"), async () => {
+    try { await api("PUT", "/api/v1/algorithm", { algorithm: to }); await refreshStatus(); }
+    catch (e) { showError($("#algo-msg"), e); }
+  });
 });
 
 // ---------------------------------------------------------------- CD profile
