@@ -2437,34 +2437,42 @@ async fn a_resume_waits_for_the_measurements_forty_scans_not_for_ever() {
     assert_eq!(snap.borrow().inner.mode, Mode::Man);
 }
 
+/// The snapshot of the next tick of a control task alone on paused time (15 s of it).
+async fn next_tick(snap: &mut TaskSnapshots) -> std::sync::Arc<filmline::runtime::task::Snapshot> {
+    tokio::time::sleep(Duration::from_secs(15)).await;
+    snap.changed().await.unwrap();
+    snap.borrow().clone()
+}
+
+/// One tick at a time until `done` holds (at most `max` ticks).
+async fn ticks_until(
+    snap: &mut TaskSnapshots,
+    what: &str,
+    max: usize,
+    done: impl Fn(&filmline::runtime::task::Snapshot) -> bool,
+) -> std::sync::Arc<filmline::runtime::task::Snapshot> {
+    for _ in 0..max {
+        let s = next_tick(snap).await;
+        if done(&s) {
+            return s;
+        }
+    }
+    panic!("{what}: not within {max} ticks");
+}
+
+/// A control task's published snapshots.
+type TaskSnapshots = tokio::sync::watch::Receiver<std::sync::Arc<filmline::runtime::task::Snapshot>>;
+
 /// The benchmark windows assume equally spaced samples of a loop in regulation: a stall the
 /// loops did not see, or a mode change between two samples of a loop (MAN and back within one
 /// outer period), starts the window again (control task alone, paused time).
 #[tokio::test(start_paused = true)]
 async fn a_stall_or_a_mode_round_trip_between_samples_restarts_the_benchmark_window() {
     use filmline::control::modes::{LoopId, Mode};
-    use filmline::runtime::task::{Request, Snapshot};
-    use std::sync::Arc;
+    use filmline::runtime::task::Request;
     let TaskAlone { rt, mut hist_rx, _stop, _join, .. } = spawn_task_alone(1_000_000);
     tokio::spawn(async move { while hist_rx.recv().await.is_some() {} });
     let mut snap = rt.snapshot.clone();
-    // One tick at a time until `done` holds (at most `max` ticks).
-    async fn ticks_until(
-        snap: &mut tokio::sync::watch::Receiver<Arc<Snapshot>>,
-        what: &str,
-        max: usize,
-        done: impl Fn(&Snapshot) -> bool,
-    ) -> Arc<Snapshot> {
-        for _ in 0..max {
-            tokio::time::sleep(Duration::from_secs(15)).await;
-            snap.changed().await.unwrap();
-            let s = snap.borrow().clone();
-            if done(&s) {
-                return s;
-            }
-        }
-        panic!("{what}: not within {max} ticks");
-    }
     ticks_until(&mut snap, "inner AUTO permitted", 200, |s| s.inner.permitted_modes.contains(&Mode::Auto)).await;
     rt.request("test", Request::Mode(LoopId::Inner, Mode::Auto)).await.unwrap();
     let s = ticks_until(&mut snap, "inner samples", 50, |s| s.inner.performance.collected >= 5).await;
@@ -2501,33 +2509,21 @@ async fn the_inner_window_settles_after_the_last_step_of_the_outer_output() {
     let TaskAlone { rt, mut hist_rx, _stop, _join, .. } = spawn_task_alone(1_000_000);
     tokio::spawn(async move { while hist_rx.recv().await.is_some() {} });
     let mut snap = rt.snapshot.clone();
-    async fn next(
-        snap: &mut tokio::sync::watch::Receiver<std::sync::Arc<filmline::runtime::task::Snapshot>>,
-    ) -> std::sync::Arc<filmline::runtime::task::Snapshot> {
-        tokio::time::sleep(Duration::from_secs(15)).await;
-        snap.changed().await.unwrap();
-        snap.borrow().clone()
-    }
-    let mut s = next(&mut snap).await;
-    for _ in 0..200 {
-        if s.inner.permitted_modes.contains(&Mode::Auto) {
-            break;
-        }
-        s = next(&mut snap).await;
-    }
+    ticks_until(&mut snap, "inner AUTO permitted", 200, |s| s.inner.permitted_modes.contains(&Mode::Auto)).await;
     rt.request("test", Request::Mode(LoopId::Inner, Mode::Auto)).await.unwrap();
     rt.request("test", Request::Mode(LoopId::Inner, Mode::Cas)).await.unwrap();
     // Settled in CAS first, then the thick sheet asked 50 µm thinner by hand (two outer samples
     // at the rate limit of 30).
-    for _ in 0..40 {
-        s = next(&mut snap).await;
+    let mut s = next_tick(&mut snap).await;
+    for _ in 1..40 {
+        s = next_tick(&mut snap).await;
     }
     assert_eq!((s.inner.mode, s.outer.mode), (Mode::Cas, Mode::Man));
     let settle = s.inner.model.delay + s.inner.tuning.n2;
     rt.request("test", Request::Output(LoopId::Outer, s.outer.out - 50.0)).await.unwrap();
     let mut seen = Vec::new();
     for _ in 0..60 {
-        let s = next(&mut snap).await;
+        let s = next_tick(&mut snap).await;
         seen.push((s.tick, s.inner.working_sp, s.inner.performance.collected));
     }
     let last_step = seen.windows(2).rfind(|w| w[1].1 != w[0].1).map(|w| w[1].0).expect("the setpoint moved");
