@@ -58,6 +58,13 @@ fn resolve(ctx: &ApiContext, q: &HistoryQuery) -> Result<Resolved, ApiError> {
     Ok(Resolved { tags, from_ms, to_ms, max_points })
 }
 
+/// The end of "now" for a period (line time): just after the last tick, so what a command
+/// changed since, stamped [`AFTER_TICK_MS`](crate::runtime::task::AFTER_TICK_MS) after it (a
+/// grade applied, say), is in.
+fn now_end_ms(ctx: &ApiContext) -> i64 {
+    ctx.runtime.snapshot.borrow().t_ms + crate::runtime::task::AFTER_TICK_MS + 1
+}
+
 /// `[from, to)` of a query: `to` defaults to now (line time; just after the last tick, so what a
 /// command changed since, stamped [`AFTER_TICK_MS`](crate::runtime::task::AFTER_TICK_MS) after
 /// it, is in), `from` to `default_span_ms` before `to`; `to` must come after `from`.
@@ -67,9 +74,7 @@ fn period(
     to: Option<&str>,
     default_span_ms: i64,
 ) -> Result<(i64, i64), ApiError> {
-    let now = ctx.runtime.snapshot.borrow().t_ms;
-    let to_ms =
-        to.map(|s| parse_rfc3339("to", s)).transpose()?.unwrap_or(now + crate::runtime::task::AFTER_TICK_MS + 1);
+    let to_ms = to.map(|s| parse_rfc3339("to", s)).transpose()?.unwrap_or(now_end_ms(ctx));
     let from_ms = from.map(|s| parse_rfc3339("from", s)).transpose()?.unwrap_or(to_ms - default_span_ms);
     if to_ms <= from_ms {
         // The field the client sent: a `from` past now when `to` was left to its default.
@@ -431,9 +436,8 @@ pub async fn report(
             ),
         ));
     }
-    // A run still in force ends now, not at a `to` in the future (now as the default `to`: a
-    // grade applied since the last tick is in force, from just after it).
-    let now_ms = ctx.runtime.snapshot.borrow().t_ms + crate::runtime::task::AFTER_TICK_MS + 1;
+    // A run still in force ends now, not at a `to` in the future.
+    let now_ms = now_end_ms(&ctx);
     let grades = crate::report::grade_runs(&input, (from_ms, to_ms.min(now_ms)), before.as_deref(), &changes)
         .into_iter()
         .map(|r| GradeRunDto {

@@ -860,8 +860,14 @@ impl Cascade {
             inner_ready: self.inner.ident.good_gain().is_some(),
             outer_ready: self.outer.ident.good_gain().is_some(),
             line_ready: self.line_ready,
-            cascade_sp_in_range: (self.outer.cfg.out_min..=self.outer.cfg.out_max).contains(&self.inner.sp),
+            cascade_sp_in_range: self.cascade_sp_in_range(self.inner.sp),
         }
+    }
+
+    /// Whether an inner local setpoint `sp` lies within the outer output's limits (a cascade
+    /// closed there would start inside them).
+    fn cascade_sp_in_range(&self, sp: f64) -> bool {
+        (self.outer.cfg.out_min..=self.outer.cfg.out_max).contains(&sp)
     }
 
     /// The conditions mode requests would be judged on with loop `id`'s local setpoint at `sp`,
@@ -870,7 +876,7 @@ impl Cascade {
     pub fn conditions_with_setpoint(&self, id: LoopId, sp: f64) -> Conditions {
         let mut c = self.conditions();
         if id == LoopId::Inner && self.check_setpoint(id, sp).is_ok() {
-            c.cascade_sp_in_range = (self.outer.cfg.out_min..=self.outer.cfg.out_max).contains(&sp);
+            c.cascade_sp_in_range = self.cascade_sp_in_range(sp);
         }
         c
     }

@@ -167,8 +167,8 @@ impl SimConfig {
         if !(self.gauge2_m > self.stretch_m) || !self.gauge2_m.is_finite() {
             return err("gauge2_m", "gauge 2 must lie beyond the MD stretcher");
         }
-        if self.lanes < 32 || self.lanes > 1024 {
-            return err("lanes", "must be in 32..=1024");
+        if self.lanes < 32 || self.lanes > crate::plant::can_line::MAX_LANES {
+            return err("lanes", &format!("must be in 32..={}", crate::plant::can_line::MAX_LANES));
         }
         if !(1.0..=600.0).contains(&self.scan_period_s) {
             return err("scan_period_s", "must be within [1, 600] s");

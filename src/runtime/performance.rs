@@ -145,7 +145,8 @@ impl PerformanceMonitor {
         }
         if self.window.len() == self.capacity {
             self.window.pop_front();
-            self.spliced -= u64::from(self.gaps.pop_front().unwrap_or(0));
+            // (The first sample's gap is always 0: outside the window.)
+            self.gaps.pop_front();
             // The gap before the new first sample is outside the window now.
             if let Some(g) = self.gaps.front_mut() {
                 self.spliced -= u64::from(std::mem::take(g));

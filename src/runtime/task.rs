@@ -1151,8 +1151,7 @@ impl Task {
         let settle = [delays[0] + settle[0], delays[1] + settle[1]];
         if r.outer.ran && self.outer_skipped > 0 {
             // One missed outer sample per M inner periods skipped, or part of M.
-            let m = self.cascade().samples_per_outer().max(1) as u64;
-            self.performance[1].missed(self.outer_skipped.div_ceil(m));
+            self.performance[1].missed(self.outer_skipped.div_ceil(per_outer as u64));
             self.outer_skipped = 0;
         }
         // Over CAS under an outer loop in MAN the outer output is the inner setpoint: while it
@@ -1581,14 +1580,19 @@ impl Task {
     /// things are (`Ok(None)`: accepted, nothing ended).
     fn judge_mode(&self, id: LoopId, mode: Mode) -> Result<Option<Mode>, crate::control::modes::ModeError> {
         let c = self.cascade();
-        let now = || c.modes().request(id, mode, &c.conditions()).map(|_| None);
-        let Some(x) = &self.excitation else { return now() };
+        let now = c.modes().request(id, mode, &c.conditions());
+        let Some(x) = &self.excitation else { return now.map(|_| None) };
         let (lp, x_mode) = (x.lp(), x.mode());
         match c.modes().request(id, mode, &c.conditions_with_setpoint(lp, x.status().base_sp)) {
             Ok(tr) if tr.to.get(lp) != x_mode => Ok(Some(tr.to.get(lp))),
-            Err(e) if c.modes().request(id, mode, &c.conditions()).is_ok_and(|t| t.to.get(lp) != x_mode) => Err(e),
-            _ => now(),
+            Err(e) if now.as_ref().is_ok_and(|t| t.to.get(lp) != x_mode) => Err(e),
+            _ => now.map(|_| None),
         }
+    }
+
+    /// What each loop (by slot) identifies on GPC: as before the switch to PI, or as configured.
+    fn identification_on_gpc(&self) -> [bool; 2] {
+        self.ident_before_pi.unwrap_or_else(|| self.configured_identification())
     }
 
     fn persist(&mut self) {
@@ -1726,19 +1730,18 @@ impl Task {
                 _ => (quality, rejection),
             };
             let last = ident.last_report();
+            // Each mode judged once, as a request would be: permitted, or refused with why.
+            let (mut permitted_modes, mut refused_modes) = (Vec::new(), Vec::new());
+            for &m in crate::control::modes::modes_of(id) {
+                match self.judge_mode(id, m) {
+                    Ok(_) => permitted_modes.push(m),
+                    Err(e) => refused_modes.push(RefusedMode { mode: m, reason: e.to_string() }),
+                }
+            }
             LoopSnapshot {
                 mode: c.modes().get(id),
-                permitted_modes: crate::control::modes::modes_of(id)
-                    .iter()
-                    .copied()
-                    .filter(|&m| self.judge_mode(id, m).is_ok())
-                    .collect(),
-                refused_modes: crate::control::modes::modes_of(id)
-                    .iter()
-                    .filter_map(|&m| {
-                        self.judge_mode(id, m).err().map(|e| RefusedMode { mode: m, reason: e.to_string() })
-                    })
-                    .collect(),
+                permitted_modes,
+                refused_modes,
                 pv: rep.pv,
                 pv_quality: quality,
                 pv_rejection: rejection,
@@ -1768,8 +1771,7 @@ impl Task {
                     },
                     last_update_ms: self.last_model_ms[slot],
                     identification: cfg.identification,
-                    identification_on_gpc: (c.algorithm() == Algorithm::Pi)
-                        .then(|| self.ident_before_pi.unwrap_or_else(|| self.configured_identification())[slot]),
+                    identification_on_gpc: (c.algorithm() == Algorithm::Pi).then(|| self.identification_on_gpc()[slot]),
                     beta_min: cfg.rls.beta_min,
                     beta: last.beta,
                     updates: ident.updates(),
@@ -2096,7 +2098,7 @@ impl Task {
                 // does back on GPC, and old → new says that.
                 let on_pi = self.cascade().algorithm() == Algorithm::Pi;
                 let (was, back) = if on_pi {
-                    let before = self.ident_before_pi.unwrap_or_else(|| self.configured_identification());
+                    let before = self.identification_on_gpc();
                     (before[slot(*lp)], " (back on GPC)")
                 } else {
                     (cfg.identification, "")
@@ -2312,7 +2314,7 @@ impl Task {
                         Algorithm::Gpc => {
                             // The PI froze identification: back on GPC it runs as it did before
                             // (after a restart on PI: as configured).
-                            let flags = self.ident_before_pi.unwrap_or(self.configured_identification());
+                            let flags = self.identification_on_gpc();
                             for (id, on) in [(LoopId::Outer, flags[0]), (LoopId::Inner, flags[1])] {
                                 if r.is_ok() {
                                     r = trial
