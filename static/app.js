@@ -43,6 +43,14 @@ const S = {
   confirmPending: null, // the confirmation question being asked: {resolve, epoch}
   wsNote: null,        // why the socket is being closed, for the banner
   alarmsKey: "",
+  gradesToken: 0,      // bumped by each grade-list request; `gradesShown`: the newest one shown
+  gradesShown: 0,
+  usersToken: 0,       // bumped by each user-list load: an older answer is not shown over it
+  deleting: new Set(), // "grade:<name>" / "user:<name>" whose Delete is in flight
+  stepKey: null,       // the inner model the commissioning step response was drawn for
+  stepDrawnAt: -Infinity, // performance.now() of its last draw; `stepTimer`: the redraw waiting
+  stepTimer: null,
+  stepToken: 0,        // bumped by each draw: an older answer is not drawn over a newer one
 };
 
 // Any CSP violation shows up as a console error (the browser tests fail on those).
@@ -54,6 +62,12 @@ const fmt = (v, d = 2) => (v === null || v === undefined || Number.isNaN(v) ? "�
 const roleAtLeast = (r) => S.me && ROLES.indexOf(S.me.role) >= ROLES.indexOf(r);
 /// Every time the dashboard shows is UTC (RFC 3339, as the API's), the trend axes too.
 const iso = (ms) => new Date(ms).toISOString();
+
+/// The answer to a request asked before a sign-out or a start afresh (another user now): it
+/// belongs to a session that is over, so nothing of it is shown ([`api`] throws this instead).
+class Superseded extends Error {
+  constructor() { super("asked in a session that has ended"); }
+}
 
 class ApiError extends Error {
   constructor(status, body) {
@@ -73,11 +87,14 @@ function haveSnap(msgSel) {
 
 /// An API error with the field it names, as the server said it.
 const errorText = (e) => (e.field ? `${e.field}: ${e.message}` : e.message);
+/// An answer of an earlier session (see [`Superseded`]): its caller shows nothing.
+const voided = (e) => e instanceof Superseded;
 
 /// Shows an error in `msgEl` with the field it names, and marks the input at fault
 /// aria-invalid: the one a check in the page refused (`e.input`), or the one `fields` maps the
 /// server's field to (API name → input). `clearInvalid` takes the marks off at the next submit.
 function showError(msgEl, e, fields = {}) {
+  if (voided(e)) return;
   msgEl.textContent = errorText(e);
   const input = e.input || (e.field && Object.hasOwn(fields, e.field) ? fields[e.field] : null);
   if (input) input.setAttribute("aria-invalid", "true");
@@ -113,6 +130,9 @@ const STATUS_TIMEOUT_MS = 5000;
 const API_TIMEOUT_MS = 15000;
 
 async function api(method, path, body, timeoutMs = API_TIMEOUT_MS) {
+  // An answer that comes after a sign-out (or a start afresh for another user) is not the
+  // next user's: neither its result nor its error reaches the page.
+  const signin = S.signin;
   const ctl = new AbortController();
   const timer = setTimeout(() => ctl.abort(), timeoutMs);
   const opts = { method, credentials: "same-origin", headers: {}, signal: ctl.signal };
@@ -125,6 +145,7 @@ async function api(method, path, body, timeoutMs = API_TIMEOUT_MS) {
     r = await fetch(path, opts);
     text = await r.text();
   } catch (e) {
+    if (S.signin !== signin) throw new Superseded();
     if (!ctl.signal.aborted) throw e;
     // A request that changes something may still have been carried out.
     throw new Error(`no answer from the server within ${timeoutMs / 1000} s` +
@@ -132,6 +153,7 @@ async function api(method, path, body, timeoutMs = API_TIMEOUT_MS) {
   } finally {
     clearTimeout(timer);
   }
+  if (S.signin !== signin) throw new Superseded();
   let data = null;
   try { data = text ? JSON.parse(text) : null; } catch (_) { data = text; }
   if (!r.ok) throw new ApiError(r.status, data);
@@ -277,6 +299,7 @@ $("#logout-btn").addEventListener("click", () => whileBusy($("#logout-btn"), asy
   } catch (e) {
     // Only the server's answer clears the (HttpOnly) cookie: unless the session is gone already
     // (401), it may still be valid, and the login screen would hide a session a reload resumes.
+    if (voided(e)) return; // the page started afresh for another user meanwhile
     if (e.status !== 401) {
       S.whoNote = { text: `log out failed (${errorText(e)}): still signed in`, until: Date.now() + 60000 };
       renderSession();
@@ -416,9 +439,7 @@ function connect() {
       if (msg.type === "event") {
         // The list holds the kind it is filtered on only, so its cap counts rows it shows.
         const kind = $("#ev-kind").value;
-        if (!kind || msg.kind === kind) {
-          S.events.unshift(msg); S.events.length = Math.min(S.events.length, S.evShown + 200); renderEvents();
-        }
+        if (!kind || msg.kind === kind) addLiveEvent(msg);
         onTrendEvent(msg);
         // Someone saved or deleted a grade: the list (and the edited/deleted hint) follows.
         if (typeof msg.action === "string" && msg.action.startsWith("grade.")) loadGrades();
@@ -902,7 +923,7 @@ function renderAlarms(s) {
       b.disabled = true;
       let done = false;
       try { await api("POST", `/api/v1/alarms/${id}/ack`); done = true; }
-      catch (e) { if (inBanner) S.bannerError = { id, text: errorText(e) }; else showError($("#alarm-msg"), e); }
+      catch (e) { if (inBanner && !voided(e)) S.bannerError = { id, text: errorText(e) }; else showError($("#alarm-msg"), e); }
       finally {
         S.acking.delete(id);
         b.disabled = !S.connected;
@@ -983,18 +1004,26 @@ async function loadEvents(keepOlder = false) {
     const rows = await api("GET", `/api/v1/events?limit=${S.evPage}&order=desc${kind ? "&kind=" + kind : ""}&since=${encodeURIComponent(iso(since))}`);
     // A newer load (another kind chosen meanwhile) is on its way: this answer is not the list.
     if (gen !== S.evGen) return;
-    // Live events that arrived meanwhile may not be written yet: kept.
-    const pending = S.events.filter((e) => !e.id && !rows.some((x) => sameEvent(x, e)) && (!kind || e.kind === kind));
+    const last = rows[rows.length - 1];
+    const full = rows.length === S.evPage;
     // Stored events listed before that come after this page, in its order (time, then id).
     // Only where the fresh page meets them (an event of it already listed): after an outage
     // with more events than a page, keeping them would hide the hole between.
-    const last = rows[rows.length - 1];
     const listed = new Set(S.events.filter((e) => e.id).map((e) => e.id));
     const meets = rows.some((r) => listed.has(r.id));
-    const older = keepOlder === true && kind === shownKind && last && rows.length === S.evPage && meets
+    const older = keepOlder === true && kind === shownKind && full && meets
       ? S.events.filter((e) => e.id && (!kind || e.kind === kind) && (e.t_ms < last.t_ms || (e.t_ms === last.t_ms && e.id < last.id)))
       : [];
-    S.events = pending.concat(rows, older);
+    const list = rows.concat(older);
+    // Live events that arrived meanwhile may not be written yet: kept, in their place by time;
+    // but not one older than all that is listed of a full page, whose stored copy comes with
+    // an older page.
+    const oldest = list[list.length - 1];
+    const pending = S.events.filter((e) => !e.id && !rows.some((x) => sameEvent(x, e)) && (!kind || e.kind === kind) &&
+      (!full || e.t_ms >= oldest.t_ms));
+    // (Oldest first, so that live events of one millisecond keep their order.)
+    for (const e of pending.reverse()) list.splice(timeIndex(list, e), 0, e);
+    S.events = list;
     S.evShown = S.evPage + older.length;
     S.evSince = since;
     S.evKind = kind;
@@ -1002,7 +1031,7 @@ async function loadEvents(keepOlder = false) {
     $("#ev-end").textContent = "";
     renderEvents();
   } catch (e) {
-    if (gen !== S.evGen) return;
+    if (gen !== S.evGen || voided(e)) return;
     // Not left looking current: the list is what it was, and says it could not be refreshed.
     $("#ev-msg").textContent = `the events could not be loaded: ${errorText(e)}`;
   }
@@ -1032,10 +1061,28 @@ async function loadOlderEvents() {
     $("#ev-end").textContent = rows.length < S.evPage ? "no older events" : "";
     renderEvents();
   } catch (e) {
-    $("#ev-msg").textContent = `the older events could not be loaded: ${errorText(e)}`;
+    if (!voided(e)) $("#ev-msg").textContent = `the older events could not be loaded: ${errorText(e)}`;
   } finally {
     S.evOlderBusy = false;
   }
+}
+
+/// Where `e` goes in a list newest first (time, then id): before the first event no newer. A
+/// live event (no id yet) is the newest of its millisecond.
+function timeIndex(list, e) {
+  const i = list.findIndex((x) => x.t_ms <= e.t_ms);
+  return i < 0 ? list.length : i;
+}
+
+/// A live event, in its place by time: a note dated back goes among the events of then, not at
+/// the top. One older than every event loaded, with more before them to be had, is left to the
+/// page it belongs to ("Older events" brings it), not put after the last one loaded.
+function addLiveEvent(e) {
+  const at = timeIndex(S.events, e);
+  if (at === S.events.length && S.events.length >= S.evShown) return;
+  S.events.splice(at, 0, e);
+  S.events.length = Math.min(S.events.length, S.evShown + 200);
+  renderEvents();
 }
 
 function renderEvents() {
@@ -1173,7 +1220,7 @@ async function loadTrendEvents(from, to, token) {
     renderTrendEvents();
     redrawTrends();
   } catch (e) {
-    if (token !== S.trend.token) return;
+    if (token !== S.trend.token || voided(e)) return;
     // Emptied, not left showing another window's events, and said so in the table.
     S.trend.events = [];
     redrawTrends();
@@ -1277,7 +1324,7 @@ async function loadTrends() {
       S.trend.data[id] = data;
       S.trend.charts[id].setData(data);
     } catch (e) {
-      if (token !== S.trend.token) return;
+      if (token !== S.trend.token || voided(e)) return;
       // Emptied rather than left showing another window's data (live samples are not added to
       // it either), and said so.
       S.trend.data[id] = null;
@@ -1340,7 +1387,7 @@ $("#trend-csv").addEventListener("click", async (ev) => {
     setTimeout(() => URL.revokeObjectURL(a.href), 60000);
   } catch (e) {
     if (e.status === 401) { signedOut(); return; }
-    msg.textContent = `the CSV could not be had: ${errorText(e)}`;
+    if (!voided(e)) msg.textContent = `the CSV could not be had: ${errorText(e)}`;
   }
 });
 
@@ -1410,13 +1457,36 @@ function renderWizard(s) {
   for (const [sel, l, m] of [["#wiz-inner-auto", i, "AUTO"], ["#wiz-cas", i, "CAS"], ["#wiz-outer-auto", o, "AUTO"]]) {
     $(sel).disabled = !S.connected || S.busy.has($(sel)) || l.mode === m || !l.permitted_modes.includes(m);
   }
+  stepResponseDue();
+}
+
+/// How often the step response may be redrawn while identification moves the model (ms): the
+/// status comes every second, and at a simulator's speed-up the model moves between any two.
+const STEP_REDRAW_MS = 5000;
+
+/// The inner model's step response (a `POST /design`), on the commissioning tab only: drawn
+/// when the tab is shown, then as the model moves, at most every [`STEP_REDRAW_MS`] (the last
+/// model is drawn when that time is up).
+function stepResponseDue() {
+  if (!S.snap || !S.connected || S.tab !== "wizard") return;
+  const i = S.snap.loops.inner;
   const key = i.model.a.join() + i.model.b.join();
-  if (key !== S.stepKey && S.connected) { S.stepKey = key; drawStepResponse(i); }
+  if (key === S.stepKey) return;
+  const wait = S.stepDrawnAt + STEP_REDRAW_MS - performance.now();
+  if (wait > 0) {
+    if (!S.stepTimer) S.stepTimer = setTimeout(() => { S.stepTimer = null; stepResponseDue(); }, wait);
+    return;
+  }
+  S.stepKey = key;
+  S.stepDrawnAt = performance.now();
+  drawStepResponse(i);
 }
 
 async function drawStepResponse(l) {
+  const token = (S.stepToken += 1);
   try {
     const d = await api("POST", "/api/v1/design", { a: l.model.a, b: l.model.b, delay: l.model.delay, n1: l.tuning.n1, n2: Math.max(l.tuning.n2, l.model.delay + 12), nu: 1, lambda: l.tuning.lambda, samples: 2 });
+    if (token !== S.stepToken) return; // a newer model's is on its way
     const g = d.step_response;
     const data = [g.map((_, k) => k + 1), g];
     const el = $("#wiz-inner-step");
@@ -2009,19 +2079,55 @@ function renderGrade(s) {
 /// someone saved a grade, or a visit to the tab, leaves an error the operator is reading).
 async function loadGrades(msg) {
   if (msg !== undefined) $("#grade-msg").textContent = msg;
+  // The error of a load older than the list shown is not news.
+  try { await freshGrades(); } catch (e) { if (!e.stale) showError($("#grade-msg"), e); }
+}
+
+/// The grade list as the server has it now (what a save or an apply is confirmed on), shown too
+/// unless the answer to a load asked after it has been: two quick saves leave the newer list.
+async function freshGrades() {
+  const token = (S.gradesToken += 1);
+  let grades;
   try {
-    S.grades = await api("GET", "/api/v1/grades");
-  } catch (e) { $("#grade-msg").textContent = errorText(e); return; }
+    grades = await api("GET", "/api/v1/grades");
+  } catch (e) {
+    e.stale = token < S.gradesShown;
+    throw e;
+  }
+  if (token > S.gradesShown) {
+    S.gradesShown = token;
+    S.grades = grades;
+    renderGradeList();
+  }
+  return grades;
+}
+
+/// The grade select and the engineers' table, from `S.grades`; a Delete in flight stays off.
+function renderGradeList() {
   const sel = $("#grade-select"), was = sel.value;
   sel.innerHTML = S.grades.map((g) => `<option value="${escapeHtml(g.name)}">${escapeHtml(g.name)}</option>`).join("");
   if (S.grades.some((g) => g.name === was)) sel.value = was;
   if (S.snap) renderGrade(S.snap);
-  const off = S.connected ? "" : " disabled";
+  const off = (name) => (S.connected && !S.deleting.has(`grade:${name}`) ? "" : " disabled");
   $("#grades-table tbody").innerHTML = S.grades.map((g) =>
     `<tr><td>${escapeHtml(g.name)}</td><td>${g.thin_um}</td><td>${g.thick_um}</td><td>${g.ramp_per_min ?? "step"}</td>` +
     `<td>${escapeHtml(g.description)}</td><td>${escapeHtml(g.updated)} by ${escapeHtml(g.updated_by)}</td>` +
-    `<td><button type="button" class="small" data-edit="${escapeHtml(g.name)}"${off}>Edit</button> ` +
-    `<button type="button" class="small" data-del="${escapeHtml(g.name)}"${off}>Delete…</button></td></tr>`).join("");
+    `<td><button type="button" class="small" data-edit="${escapeHtml(g.name)}"${S.connected ? "" : " disabled"}>Edit</button> ` +
+    `<button type="button" class="small" data-del="${escapeHtml(g.name)}"${off(g.name)}>Delete…</button></td></tr>`).join("");
+}
+
+/// Deletes what a table's Delete… button names, once: the button stays off while the request
+/// runs, in the rows redrawn meanwhile too (`S.deleting`), and a second click sends nothing.
+async function deleteOnce(btn, key, question, path, reload) {
+  if (S.deleting.has(key)) return;
+  if (!(await confirmChange(question))) return;
+  if (S.deleting.has(key)) return; // (a second dialog confirmed while the first was sent)
+  S.deleting.add(key);
+  btn.disabled = true;
+  let msg = "";
+  try { await api("DELETE", path); } catch (e) { if (voided(e)) return; msg = errorText(e); }
+  finally { S.deleting.delete(key); }
+  await reload(msg);
 }
 
 /// What applying `g` will do, from the modes now (the server decides again at the apply).
@@ -2053,8 +2159,9 @@ async function applyGrade() {
   // the server refuses it if the grade is saved again before the apply).
   const name = $("#grade-select").value;
   if (!(await refreshStatus()) || !S.snap) { $("#grade-msg").textContent = "the status could not be read; try again"; return; }
-  await loadGrades();
-  const g = (S.grades || []).find((x) => x.name === name);
+  let list;
+  try { list = await freshGrades(); } catch (e) { showError($("#grade-msg"), e); return; }
+  const g = list.find((x) => x.name === name);
   if (!g) { $("#grade-msg").textContent = `grade ${name} is no longer in the list`; return; }
   const now = S.snap.grade ? S.snap.grade.name : "no grade";
   // The modes the dialog's text is worked out from, taken with it: the status goes on
@@ -2079,13 +2186,14 @@ $("#grades-table").addEventListener("click", async (ev) => {
     $("#grade-ramp").value = g.ramp_per_min ?? ""; $("#grade-desc").value = g.description;
     return;
   }
-  if (!d.del || !(await confirmChange(`Delete grade ${d.del}?`))) return;
-  let msg = "";
-  try { await api("DELETE", `/api/v1/grades/${encodeURIComponent(d.del)}`); } catch (e) { msg = errorText(e); }
-  await loadGrades(msg);
+  if (d.del) await deleteOnce(ev.target, `grade:${d.del}`, `Delete grade ${d.del}?`, `/api/v1/grades/${encodeURIComponent(d.del)}`, loadGrades);
 });
 
-$("#grade-save").addEventListener("click", async () => {
+// Locked from the click to the answer (the list is read and the save confirmed in between): a
+// double click is one save.
+$("#grade-save").addEventListener("click", () => { if (!S.busy.has($("#grade-save"))) whileBusy($("#grade-save"), saveGrade); });
+
+async function saveGrade() {
   $("#grade-msg").textContent = "";
   const fields = { name: $("#grade-name"), thin_um: $("#grade-thin"), thick_um: $("#grade-thick"), ramp_per_min: $("#grade-ramp"), description: $("#grade-desc") };
   clearInvalid(fields);
@@ -2097,8 +2205,9 @@ $("#grade-save").addEventListener("click", async () => {
     if ($("#grade-ramp").value.trim() !== "") body.ramp_per_min = numberFrom($("#grade-ramp"), "the ramp rate");
   } catch (e) { showError($("#grade-msg"), e); return; }
   if (name === "") { showError($("#grade-msg"), inputError($("#grade-name"), "name: enter the grade's name")); return; }
-  await loadGrades();
-  const was = (S.grades || []).find((g) => g.name === name);
+  let list;
+  try { list = await freshGrades(); } catch (e) { showError($("#grade-msg"), e); return; }
+  const was = list.find((g) => g.name === name);
   const thick = body.thick_um === undefined ? "thin × nominal stretch" : `${body.thick_um} µm`;
   const ramp = body.ramp_per_min === undefined ? "at once" : `ramp ${body.ramp_per_min} µm/min`;
   const what = `thin ${body.thin_um} µm, thick ${thick}, ${ramp}`;
@@ -2109,34 +2218,37 @@ $("#grade-save").addEventListener("click", async () => {
     for (const id of ["#grade-name", "#grade-thin", "#grade-thick", "#grade-ramp", "#grade-desc"]) $(id).value = "";
     await loadGrades();
   } catch (e) { showError($("#grade-msg"), e, fields); }
-});
+}
 
 // ---------------------------------------------------------------- users (admin) and one's own password
 
 
+/// Reloads the user list (an answer asked before a newer one's is not shown over it).
 async function loadUsers(msg = "") {
+  const token = (S.usersToken += 1);
   $("#user-msg").textContent = msg;
   try {
     const users = await api("GET", "/api/v1/users");
+    if (token !== S.usersToken) return;
     $("#users-table tbody").innerHTML = users.map((u) => {
+      const off = S.connected && !S.deleting.has(`user:${u.name}`) ? "" : " disabled";
       const del = u.name === S.me.username
         ? '<span class="muted">you</span>'
-        : `<button type="button" class="small" data-del="${escapeHtml(u.name)}"${S.connected ? "" : " disabled"}>Delete…</button>`;
+        : `<button type="button" class="small" data-del="${escapeHtml(u.name)}"${off}>Delete…</button>`;
       return `<tr><td>${escapeHtml(u.name)}</td><td>${escapeHtml(u.role)}</td><td>${escapeHtml(u.created)}</td><td>${u.sessions}</td><td>${del}</td></tr>`;
     }).join("");
-  } catch (e) { $("#user-msg").textContent = errorText(e); }
+  } catch (e) { if (token === S.usersToken && !voided(e)) $("#user-msg").textContent = errorText(e); }
 }
 
 $("#users-table").addEventListener("click", async (ev) => {
   const name = ev.target.dataset && ev.target.dataset.del;
   if (!name) return;
-  if (!(await confirmChange(`Delete user ${name}? Their sessions end at once.`))) return;
-  let msg = "";
-  try { await api("DELETE", `/api/v1/users/${encodeURIComponent(name)}`); } catch (e) { msg = errorText(e); }
-  await loadUsers(msg);
+  await deleteOnce(ev.target, `user:${name}`, `Delete user ${name}? Their sessions end at once.`, `/api/v1/users/${encodeURIComponent(name)}`, loadUsers);
 });
 
-$("#user-save").addEventListener("click", async () => {
+$("#user-save").addEventListener("click", () => { if (!S.busy.has($("#user-save"))) whileBusy($("#user-save"), saveUser); });
+
+async function saveUser() {
   $("#user-msg").textContent = "";
   const fields = { name: $("#user-name"), role: $("#user-role"), password: $("#user-pass") };
   clearInvalid(fields);
@@ -2147,7 +2259,7 @@ $("#user-save").addEventListener("click", async () => {
     $("#user-name").value = ""; $("#user-pass").value = "";
     await loadUsers();
   } catch (e) { showError($("#user-msg"), e, fields); }
-});
+}
 
 function clearPasswordFields() {
   for (const id of ["#pw-current", "#pw-new", "#pw-repeat"]) { $(id).value = ""; $(id).removeAttribute("aria-invalid"); }
@@ -2195,6 +2307,7 @@ function showTab(name) {
   // yet applied, which survives a look at another tab: "Reload current" fills it again.
   if (name === "tuning" && !S.tuningEdited) loadTuningForm();
   if (name === "report") loadReport();
+  if (name === "wizard") stepResponseDue();
   if (name === "users") loadUsers();
   if (name === "overview") loadGrades();
 }

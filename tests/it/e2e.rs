@@ -307,6 +307,22 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     // Step 1's checklist holds: cascade open, measurement good, inner AUTO, model identified.
     let step1 = "[...document.querySelectorAll('#wiz-1-pre li')].map((l) => l.className).join(' ')";
     b.wait(&format!("{step1} === 'ok ok ok ok'"), 10).await;
+    // The inner model's step response is drawn on this tab only, and while identification moves
+    // the model (at this speed-up between any two statuses, which come every second) at most
+    // every 5 s: not one `POST /design` per status.
+    b.eval(
+        "(() => { window.designCalls = 0; const real = window.fetch; \
+           window.fetch = (u, o) => { if (String(u).endsWith('/api/v1/design')) window.designCalls += 1; return real(u, o); }; })()",
+    )
+    .await;
+    tokio::time::sleep(Duration::from_millis(6000)).await;
+    let on_tab = b.eval("[window.filmline.stepChart !== undefined, window.designCalls]").await;
+    assert!(on_tab[0] == json!(true) && on_tab[1].as_i64().unwrap() <= 2, "{on_tab}");
+    b.click(".tab[data-tab=overview]").await;
+    b.eval("window.designCalls = 0").await;
+    tokio::time::sleep(Duration::from_millis(3000)).await;
+    assert_eq!(b.eval("window.designCalls").await, json!(0), "the step response asked for off its tab");
+    b.click(".tab[data-tab=wizard]").await;
     // Step 2: close the cascade, outer AUTO; the wizard reports done once the outer model is in.
     b.wait("!document.querySelector('#wiz-cas').disabled", 10).await;
     // While its confirmation is open the step's button stays disabled through the snapshots that
@@ -447,6 +463,17 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
         json!(true),
         "the error was wiped by the reload"
     );
+    // Two loads of the list in quick succession: the answer to the first, held until the second
+    // (after another save) is shown, comes last and does not put the older list back.
+    let pet80 = "((window.filmline.grades || []).find((g) => g.name === 'PET-80') || {}).thin_um";
+    b.eval(&format!(
+        "(() => {{ window.heldDone = false; {HOLD_ANSWER} holdAnswer('/api/v1/grades', () => {pet80} === 80.5); loadGrades(); }})()"
+    ))
+    .await;
+    let (s, v) = t.put("/api/v1/grades/PET-80", json!({"thin_um": 80.5})).await;
+    assert!(s.is_success(), "{v}");
+    b.wait("window.heldDone", 20).await;
+    assert_eq!(b.eval(pet80).await, json!(80.5), "an older grade list replaced the newer one");
 
     // Trends from the historian.
     b.click(".tab[data-tab=trends]").await;
@@ -463,6 +490,18 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.click("#note-add").await;
     b.wait("document.querySelector('#trend-events tbody').textContent.includes('die bolts 12-14 adjusted')", 20).await;
     b.wait("window.filmline.trend.events.some((e) => e.kind === 'note' && e.user === 'admin')", 10).await;
+    // A note dated back two hours takes its place by time in the event list, not the top.
+    b.fill("#note-text", "gauge 2 head cleaned").await;
+    b.fill("#note-ago", "120").await;
+    b.click("#note-add").await;
+    b.wait("document.querySelector('#note-text').value === ''", 10).await;
+    b.wait("window.filmline.events.some((e) => e.message === 'gauge 2 head cleaned') || window.filmline.events.length >= window.filmline.evShown", 10)
+        .await;
+    assert_eq!(
+        b.eval("window.filmline.events.every((e, k, a) => k === 0 || a[k - 1].t_ms >= e.t_ms)").await,
+        json!(true),
+        "the event list is out of time order"
+    );
     b.screenshot("trends").await;
     // The CSV of what is shown is fetched by the page and saved (here the file's contents are
     // caught on their way to the download); a refusal is said on the page, not saved as the file.
@@ -631,6 +670,14 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     );
     b.eval("window.fetch = window.fetchBeforeLogout").await;
     b.wait("!document.querySelector('#logout-btn').disabled", 10).await;
+    // An identification asked for just before the logout, its answer read after the next user
+    // signed in (held until then): nothing of it is shown to them.
+    b.eval(&format!(
+        "(() => {{ window.heldDone = false; {HOLD_ANSWER} \
+           holdAnswer('/identify', () => (window.filmline.shown || {{}}).username === 'otto' && window.filmline.connected); \
+           document.querySelector('#mdl-id-run').click(); }})()"
+    ))
+    .await;
     // Logged out on the Users tab, in the same page: the next user, an operator, sees none of it.
     b.click("#logout-btn").await;
     b.wait("!document.querySelector('#login-view').hidden", 10).await;
@@ -642,6 +689,16 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     assert_eq!(
         b.eval("[document.querySelector('#tab-users').hidden, document.querySelector('#tab-overview').hidden]").await,
         json!([true, false])
+    );
+    b.wait("window.heldDone", 20).await;
+    assert_eq!(
+        b.eval(
+            "[document.querySelector('#mdl-id-result').textContent, document.querySelector('#mdl-msg').textContent,
+              window.filmline.identified, document.querySelector('#mdl-id-run').disabled]"
+        )
+        .await,
+        json!(["", "", null, false]),
+        "the last session's identification shown to the next user"
     );
 
     // The server goes away: disconnected, controls blocked; it comes back: fresh snapshot.
@@ -836,6 +893,17 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
         b.eval("document.querySelectorAll('.faceplate button[data-mode]:not([hidden])').length").await,
         json!(0),
         "viewer sees no mode buttons"
+    );
+    // Nor the labels of inputs hidden from the role.
+    assert_eq!(
+        b.eval(
+            "[...document.querySelectorAll('label')].filter((l) => { const c = l.querySelector('input, select');
+                return c && !l.closest('[hidden][data-role]') && c.closest('[hidden][data-role]'); })
+              .map((l) => l.textContent.trim())"
+        )
+        .await,
+        json!([]),
+        "a viewer sees labels of inputs hidden from them"
     );
     // The event list pages back from its oldest event by (time, id): pages of two here.
     b.eval("(() => { window.filmline.evPage = 2; const s = document.querySelector('#ev-kind'); s.value = 'operator'; s.dispatchEvent(new Event('change')); })()").await;
@@ -1071,6 +1139,17 @@ const HOLD: &str = "window.holdFirst = (part, released) => { const real = window
         const iv = setInterval(() => { if (released() || Date.now() - t0 > 5000) { clearInterval(iv); go(); } }, 50); }); \
       return gate.then(() => real(url, o)).then((r) => r.text().then((text) => \
         new Response(text, { status: r.status, headers: r.headers }))) \
+        .finally(() => setTimeout(() => { window.heldDone = true; }, 500)); }; };";
+
+/// Page code as [`HOLD`], but the first request whose URL contains `part` goes at once and its
+/// answer is held: `holdAnswer(part, released)` (an answer to a request of then, read later).
+const HOLD_ANSWER: &str = "window.holdAnswer = (part, released) => { const real = window.fetch; let held = true; \
+    window.fetch = (url, o) => { \
+      if (!held || !String(url).includes(part)) return real(url, o); \
+      held = false; window.fetch = real; \
+      return real(url, o).then((r) => r.text().then((text) => new Promise((go) => { const t0 = Date.now(); \
+        const iv = setInterval(() => { if (released() || Date.now() - t0 > 5000) { clearInterval(iv); \
+          go(new Response(text, { status: r.status, headers: r.headers })); } }, 50); }))) \
         .finally(() => setTimeout(() => { window.heldDone = true; }, 500)); }; };";
 
 fn base_of(t: &crate::api::TestApp) -> String {
