@@ -455,6 +455,8 @@ pub fn read_uy_csv(path: &std::path::Path) -> Result<UyColumns, ArgError> {
 /// The series `identify` fits: row k is `y(k)` and the input before it, `u(k−1)`. Where `t`
 /// jumps by more than 1.5 × its median step (rows missing), a break goes in, so the rows either
 /// side are not taken as consecutive samples; returns the series and the number of breaks.
+/// The first row's input before it, and that of the first row after a break, is not in the file:
+/// NaN (unknown), so no move `Δu` is made up there (0, had `u(k)` stood in for it).
 fn identify_series(u: &[f64], y: &[f64], t: Option<&[f64]>) -> (Vec<Sample>, usize) {
     let median = t.map(|t| {
         let mut steps: Vec<f64> = t.windows(2).map(|w| w[1] - w[0]).collect();
@@ -472,7 +474,7 @@ fn identify_series(u: &[f64], y: &[f64], t: Option<&[f64]>) -> (Vec<Sample>, usi
             series.push(Sample { y: None, u_applied: f64::NAN });
             breaks += 1;
         }
-        let u_applied = if k == 0 || series.last().is_some_and(|s| s.u_applied.is_nan()) { u[k] } else { u[k - 1] };
+        let u_applied = if k == 0 || series.last().is_some_and(|s| s.y.is_none()) { f64::NAN } else { u[k - 1] };
         series.push(Sample { y: Some(y[k]), u_applied });
     }
     (series, breaks)
@@ -526,7 +528,7 @@ pub fn identify_output(args: &IdentifyArgs) -> Result<IdentifyOutput, ArgError> 
         gain: found.gain,
         passed_checks: found.passed_checks,
         rejection: found.rejection,
-        samples: found.samples,
+        samples: u.len(),
         updates: found.updates,
         breaks,
     })

@@ -193,6 +193,41 @@ fn identify_recovers_a_model_from_csv() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// The input before a CSV's first row is not in it: `identify` makes up no move there. With a
+/// delay of two samples the first prediction reaches back to that move; had `u(0)` stood in for
+/// `u(−1)` (a move of 0), it would be off by `b0 · (u(0) − u(−1))`.
+#[test]
+fn identify_makes_up_no_input_before_the_first_row() {
+    // y(t) = 0.6 y(t−1) + 0.5 u(t−2), run from before the file starts; u(−1) = −u(0).
+    let mut seed = 99u64;
+    let n = 300;
+    let mut u = vec![0.0; n + 20];
+    for v in u.iter_mut() {
+        seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        *v = if seed >> 63 == 0 { 1.0 } else { -1.0 };
+    }
+    u[19] = -u[20];
+    let mut y = vec![0.0; u.len()];
+    for t in 2..u.len() {
+        y[t] = 0.6 * y[t - 1] + 0.5 * u[t - 2];
+    }
+    let dir = tempdir();
+    let path = dir.join("run.csv");
+    let mut text = String::from("u,y\n");
+    for t in 20..u.len() {
+        text.push_str(&format!("{},{}\n", u[t], y[t]));
+    }
+    std::fs::write(&path, text).unwrap();
+    let out = filmline(&["identify", "--csv", path.to_str().unwrap(), "--na", "1", "--nb", "1", "--delay", "2"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(v["residual_rms"].as_f64().unwrap() < 1e-6, "a move made up before the first row: {v}");
+    assert_eq!(v["samples"], n, "{v}");
+    let (a, b) = (v["a"][1].as_f64().unwrap(), v["b"][0].as_f64().unwrap());
+    assert!((a + 0.6).abs() < 1e-6 && (b - 0.5).abs() < 1e-6, "{v}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 /// `assess` on logged data: an AR(1) deviation around a setpoint column, with rows of another
 /// phase and rows without a measurement that must be left out, gives the analytic index.
 #[test]
