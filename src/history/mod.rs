@@ -4,7 +4,8 @@
 //!   [`writer`] task, which batches records into `BEGIN IMMEDIATE` transactions; audit and event
 //!   rows are committed with `synchronous = FULL` so they survive a power cut. Multi-row inserts
 //!   stay far below SQLite's 32 766 bound-parameter limit ([`ROWS_PER_INSERT`]).
-//! * A **read pool** for queries; reads never block the writer (WAL).
+//! * A **read pool** for queries; reads never block the writer (WAL). Sessions and logins
+//!   have a small pool of their own, so authentication never waits behind bulk reads.
 //! * The control loop only ever `try_send`s [`Record`]s to the writer's bounded channel; the
 //!   writer keeps a bounded buffer, so a database outage (locked, read-only, disk full) loses
 //!   nothing the buffer covers, and what overflows is counted ([`Health`]).
@@ -191,6 +192,9 @@ pub struct Db {
     pub writer: SqlitePool,
     /// Connections for queries.
     pub reader: SqlitePool,
+    /// Connections for the session and login lookups only: every request's authentication,
+    /// never queued behind trends, reports or identifications holding every `reader`.
+    pub auth: SqlitePool,
     /// Writer health.
     pub health: Arc<Health>,
 }
@@ -214,12 +218,15 @@ impl Db {
             .busy_timeout(Duration::from_secs(5));
         let writer = SqlitePoolOptions::new().max_connections(1).min_connections(1).connect_with(base.clone()).await?;
         sqlx::migrate!("./migrations").run(&writer).await?;
-        let reader = SqlitePoolOptions::new().max_connections(4).connect_with(base.read_only(true)).await?;
-        Ok(Self { writer, reader, health: Arc::new(Health::default()) })
+        let read_only = base.read_only(true);
+        let reader = SqlitePoolOptions::new().max_connections(4).connect_with(read_only.clone()).await?;
+        let auth = SqlitePoolOptions::new().max_connections(2).connect_with(read_only).await?;
+        Ok(Self { writer, reader, auth, health: Arc::new(Health::default()) })
     }
 
-    /// Closes both pools (waits for connections to be returned).
+    /// Closes the pools (waits for connections to be returned).
     pub async fn close(&self) {
+        self.auth.close().await;
         self.reader.close().await;
         self.writer.close().await;
     }

@@ -601,7 +601,7 @@ pub async fn users(db: &Db, now_ms: i64) -> Result<Vec<UserInfo>, HistoryError> 
 /// A user by name.
 pub async fn user(db: &Db, name: &str) -> Result<Option<UserRow>, HistoryError> {
     let row =
-        sqlx::query("SELECT name, role, hash FROM users WHERE name = ?").bind(name).fetch_optional(&db.reader).await?;
+        sqlx::query("SELECT name, role, hash FROM users WHERE name = ?").bind(name).fetch_optional(&db.auth).await?;
     row.map(|r| Ok(UserRow { name: r.try_get(0)?, role: r.try_get(1)?, hash: r.try_get(2)? })).transpose()
 }
 
@@ -670,7 +670,7 @@ pub async fn session(db: &Db, token_hash: &str, now_ms: i64) -> Result<Option<(S
     )
     .bind(token_hash)
     .bind(now_ms)
-    .fetch_optional(&db.reader)
+    .fetch_optional(&db.auth)
     .await?;
     row.map(|r| Ok((r.try_get(0)?, r.try_get(1)?, r.try_get(2)?))).transpose()
 }
@@ -869,6 +869,34 @@ mod tests {
         assert_eq!(latest_time(&db).await.unwrap(), Some(12000));
         exec("INSERT INTO control_state VALUES (1, 15000, '{}')").await;
         assert_eq!(latest_time(&db).await.unwrap(), Some(15000));
+        db.close().await;
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// Bulk reads holding every connection of the read pool (four long trends or reports) do
+    /// not hold up authentication: session lookups have connections of their own.
+    #[tokio::test]
+    async fn a_session_lookup_does_not_wait_for_the_read_pool() {
+        let dir = std::env::temp_dir().join(format!("filmline-auth-pool-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let db = Db::open(&dir.join("h.sqlite")).await.unwrap();
+        assert!(put_user(&db, "otto", "operator", "h", 0).await.unwrap());
+        assert!(put_session(&db, "tok", "otto", "h", 10_000, 0).await.unwrap());
+        let mut held = Vec::new();
+        for _ in 0..db.reader.options().get_max_connections() {
+            held.push(db.reader.acquire().await.unwrap());
+        }
+        let found = tokio::time::timeout(std::time::Duration::from_secs(5), session(&db, "tok", 1)).await;
+        assert_eq!(
+            found.expect("the session lookup waited for the read pool").unwrap(),
+            Some(("otto".into(), "operator".into(), 10_000))
+        );
+        let found = tokio::time::timeout(std::time::Duration::from_secs(5), user(&db, "otto")).await;
+        assert_eq!(
+            found.expect("the login lookup waited for the read pool").unwrap().map(|u| u.role),
+            Some("operator".into())
+        );
+        drop(held);
         db.close().await;
         let _ = std::fs::remove_dir_all(&dir);
     }

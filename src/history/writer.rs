@@ -90,13 +90,21 @@ pub async fn run(db: Db, cfg: WriterConfig, mut rx: mpsc::Receiver<Record>, shut
                 health.written.fetch_add((n as u64).saturating_sub(not_stored), Ordering::Relaxed);
                 health.failing.store(false, Ordering::Relaxed);
                 backoff = Duration::from_millis(50);
-                // Retention once per hour of line time, measured on what was just written.
+                // Retention once per hour of line time, measured on what was just written (a
+                // pass that failed is tried again after the next batch).
                 if last_retention_ms.is_none_or(|last| newest.saturating_sub(last) > 3_600_000) {
-                    last_retention_ms = Some(newest);
-                    if let Err(e) = retention(&db, &cfg, newest).await
-                        && let Ok(mut s) = health.last_error.lock()
-                    {
-                        *s = format!("retention: {e}");
+                    match retention(&db, &cfg, newest).await {
+                        Ok(trimmed) => {
+                            last_retention_ms = Some(newest);
+                            if let Some(text) = trimmed.note(&cfg) {
+                                push(&mut buf, Record::Event(EventRecord::system(newest, "system", text)), &cfg, &db);
+                            }
+                        }
+                        Err(e) => {
+                            if let Ok(mut s) = health.last_error.lock() {
+                                *s = format!("retention: {e}");
+                            }
+                        }
                     }
                 }
             }
@@ -357,20 +365,83 @@ async fn write_rows<'a>(
 
 /// Tags ever stored: the hourly rollups keep every one (and are small), so a tag no longer
 /// logged is pruned too.
-const RETENTION_TAGS: &str = "SELECT DISTINCT tag FROM samples_1h";
+/// Every tag (each raw and one-minute row has its hourly rollup), one key seek per tag: the
+/// hourly table is never trimmed, and `DISTINCT` would read all of it every line hour.
+const RETENTION_TAGS: &str = "WITH RECURSIVE tags(tag) AS ( \
+        SELECT min(tag) FROM samples_1h \
+        UNION ALL SELECT (SELECT min(tag) FROM samples_1h WHERE tag > tags.tag) FROM tags WHERE tag IS NOT NULL) \
+    SELECT tag FROM tags WHERE tag IS NOT NULL";
+const RETENTION_RAW_OLDEST: &str = "SELECT min(t_ms) FROM samples WHERE tag = ?1";
+const RETENTION_1M_OLDEST: &str = "SELECT min(t_ms) FROM samples_1m WHERE tag = ?1";
 /// Per tag, so each delete is a range of the `(tag, t_ms)` key, not a scan of the table.
 const RETENTION_RAW: &str = "DELETE FROM samples WHERE tag = ?1 AND t_ms < ?2";
 const RETENTION_1M: &str = "DELETE FROM samples_1m WHERE tag = ?1 AND t_ms < ?2";
 
-async fn retention(db: &Db, cfg: &WriterConfig, now_ms: i64) -> Result<(), HistoryError> {
+/// A retention pass that deletes more than this span of history at once (ms), where a pass each
+/// line hour trims about an hour, says so in a system event: line time jumped ahead (a wall
+/// clock set wrong at a start: line time resumes at it) or the server was stopped that long.
+pub const RETENTION_NOTE_SPAN_MS: i64 = 86_400_000;
+
+/// What a retention pass deleted: per table the rows and the span from the oldest of them to
+/// the cut-off (ms).
+#[derive(Debug, Default, Clone, Copy, PartialEq)]
+struct Trimmed {
+    raw: u64,
+    raw_span_ms: i64,
+    m1: u64,
+    m1_span_ms: i64,
+}
+
+impl Trimmed {
+    /// The event text for a pass that deleted more than [`RETENTION_NOTE_SPAN_MS`] of a table.
+    fn note(&self, cfg: &WriterConfig) -> Option<String> {
+        let days = |ms: i64| ms as f64 / 86_400_000.0;
+        let mut parts = Vec::new();
+        if self.raw > 0 && self.raw_span_ms > RETENTION_NOTE_SPAN_MS {
+            parts.push(format!(
+                "{} raw samples reaching back {:.1} days before the {} days raw samples are kept",
+                self.raw,
+                days(self.raw_span_ms),
+                cfg.retention_raw_days
+            ));
+        }
+        if self.m1 > 0 && self.m1_span_ms > RETENTION_NOTE_SPAN_MS {
+            parts.push(format!(
+                "{} one-minute rollups reaching back {:.1} days before the {} days they are kept",
+                self.m1,
+                days(self.m1_span_ms),
+                cfg.retention_1m_days
+            ));
+        }
+        (!parts.is_empty()).then(|| {
+            format!(
+                "retention deleted {} at once: line time jumped ahead (a wall clock set wrong at a start?) or the \
+                 server was stopped that long",
+                parts.join(", and ")
+            )
+        })
+    }
+}
+
+async fn retention(db: &Db, cfg: &WriterConfig, now_ms: i64) -> Result<Trimmed, HistoryError> {
     let raw = now_ms - (cfg.retention_raw_days * 86_400_000.0) as i64;
     let m1 = now_ms - (cfg.retention_1m_days * 86_400_000.0) as i64;
     let tags: Vec<String> = sqlx::query_scalar(RETENTION_TAGS).fetch_all(&db.writer).await?;
+    let mut t = Trimmed::default();
     for tag in &tags {
-        sqlx::query(RETENTION_RAW).bind(tag).bind(raw).execute(&db.writer).await?;
-        sqlx::query(RETENTION_1M).bind(tag).bind(m1).execute(&db.writer).await?;
+        for (oldest_sql, delete, cut, rows, span) in [
+            (RETENTION_RAW_OLDEST, RETENTION_RAW, raw, &mut t.raw, &mut t.raw_span_ms),
+            (RETENTION_1M_OLDEST, RETENTION_1M, m1, &mut t.m1, &mut t.m1_span_ms),
+        ] {
+            let oldest: Option<i64> = sqlx::query_scalar(oldest_sql).bind(tag).fetch_one(&db.writer).await?;
+            let n = sqlx::query(delete).bind(tag).bind(cut).execute(&db.writer).await?.rows_affected();
+            if n > 0 {
+                *rows += n;
+                *span = (*span).max(oldest.map_or(0, |o| cut.saturating_sub(o)));
+            }
+        }
     }
-    Ok(())
+    Ok(t)
 }
 
 #[cfg(test)]
@@ -509,7 +580,16 @@ mod tests {
     #[tokio::test]
     async fn retention_uses_the_key_not_a_table_scan() {
         let (db, dir) = temp_db("retention-plan").await;
-        for (sql, table) in [(RETENTION_RAW, "samples"), (RETENTION_1M, "samples_1m")] {
+        let plan: Vec<(i64, i64, i64, String)> =
+            sqlx::query_as(&format!("EXPLAIN QUERY PLAN {RETENTION_TAGS}")).fetch_all(&db.writer).await.unwrap();
+        let text: Vec<&str> = plan.iter().map(|r| r.3.as_str()).collect();
+        assert!(!text.iter().any(|d| d.starts_with("SCAN samples_1h")), "{text:?}");
+        for (sql, table) in [
+            (RETENTION_RAW, "samples"),
+            (RETENTION_1M, "samples_1m"),
+            (RETENTION_RAW_OLDEST, "samples"),
+            (RETENTION_1M_OLDEST, "samples_1m"),
+        ] {
             let plan: Vec<(i64, i64, i64, String)> = sqlx::query_as(&format!("EXPLAIN QUERY PLAN {sql}"))
                 .bind("thin.pv")
                 .bind(0_i64)
@@ -523,6 +603,55 @@ mod tests {
             );
             assert!(!text.iter().any(|d| d.starts_with("SCAN")), "{sql}: {text:?}");
         }
+        db.close().await;
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// Retention trims about an hour each line hour, and says nothing of it; a pass that deletes
+    /// days at once (line time jumped ahead) says what it deleted in a system event.
+    #[tokio::test]
+    async fn a_retention_pass_that_deletes_days_at_once_says_so() {
+        let (db, dir) = temp_db("retention-note").await;
+        let cfg = WriterConfig { retention_raw_days: 1.0, ..WriterConfig::default() };
+        let (tx, stop, writer) = spawn_writer(&db, cfg);
+        let hour = 3_600_000;
+        let t0 = 1_800_000_000_000;
+        for h in 0..=30 {
+            tx.send(sample(t0 + h * hour)).await.unwrap();
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+        let events = || async {
+            let rows: Vec<String> = sqlx::query_scalar("SELECT message FROM events WHERE kind = 'system'")
+                .fetch_all(&db.reader)
+                .await
+                .unwrap();
+            rows
+        };
+        // Written and trimmed (a pass after each batch more than an hour on).
+        let mut waited = 0;
+        while stored_samples(&db).await != 25 && waited < 500 {
+            tokio::time::sleep(Duration::from_millis(10)).await;
+            waited += 1;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        assert_eq!(stored_samples(&db).await, 25, "a day kept, the hours before it trimmed");
+        assert_eq!(events().await, Vec::<String>::new(), "routine trimming is not an event");
+        // Ten days later (a clock set wrong): the day kept is deleted at once, and said.
+        tx.send(sample(t0 + 30 * hour + 10 * 24 * hour)).await.unwrap();
+        let mut waited = 0;
+        while events().await.is_empty() && waited < 500 {
+            tokio::time::sleep(Duration::from_millis(10)).await;
+            waited += 1;
+        }
+        assert_eq!(stored_samples(&db).await, 1);
+        let said = events().await;
+        assert_eq!(said.len(), 1, "{said:?}");
+        assert!(
+            said[0].starts_with("retention deleted 25 raw samples reaching back 10.0 days before the 1 days"),
+            "{said:?}"
+        );
+        stop.send(true).unwrap();
+        tokio::time::timeout(Duration::from_secs(3), writer).await.expect("the writer stops").unwrap();
         db.close().await;
         let _ = std::fs::remove_dir_all(&dir);
     }

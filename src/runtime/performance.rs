@@ -59,6 +59,17 @@ pub struct PerformanceStatus {
     pub unavailable: Option<&'static str>,
 }
 
+/// The outer loop's delay for its benchmark (outer samples): from its move to the first window
+/// mean of gauge 2 that can show it. The move reaches gauge 1 through the inner loop (its delay
+/// `inner_delay`, inner samples, in outer samples rounded up: the thick sheet delivered in the
+/// window after the move has changed only in part), then gauge 2 by the outer model's delay
+/// (thick sheet delivered in a window → thin film). The simulated line shows it
+/// (`tests/it/runner.rs`: with the shipped 3 inner samples, 8 per outer, and an outer model
+/// delay of 1 the first window mean to move is the second after the move).
+pub fn outer_delay(outer_model_delay: usize, inner_delay: usize, samples_per_outer: usize) -> usize {
+    outer_model_delay + inner_delay.div_ceil(samples_per_outer.max(1))
+}
+
 /// Rolling benchmark of one loop.
 #[derive(Debug, Clone)]
 pub struct PerformanceMonitor {

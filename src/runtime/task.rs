@@ -1140,12 +1140,11 @@ impl Task {
             let rep = self.cascade().report();
             TickLoops { inner: rep.inner, outer: rep.outer }
         };
-        // From each loop's move to its measurement: the outer move reaches gauge 1 through the
-        // inner loop (its delay, in outer samples rounded up), then gauge 2 by the outer model's.
+        // From each loop's move to its measurement (the outer move goes through the inner loop).
         let (inner_delay, outer_model_delay) =
             (self.cascade().gpc(LoopId::Inner).model().delay(), self.cascade().gpc(LoopId::Outer).model().delay());
         let per_outer = self.cascade().samples_per_outer().max(1);
-        let delays = [inner_delay, outer_model_delay + inner_delay.div_ceil(per_outer)];
+        let delays = [inner_delay, super::performance::outer_delay(outer_model_delay, inner_delay, per_outer)];
         // A window started again waits out the delay and the prediction horizon.
         let settle = [LoopId::Inner, LoopId::Outer].map(|id| self.cascade().gpc(id).tuning().n2);
         let settle = [delays[0] + settle[0], delays[1] + settle[1]];

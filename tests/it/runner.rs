@@ -541,3 +541,28 @@ fn a_scenario_whose_run_cannot_reach_an_event_is_refused() {
     assert_eq!(with("", "2410s"), Err("duration".into()), "commissioning 2400 s + one 15 s sample");
     assert_eq!(with("", "2415.5s"), Ok(()));
 }
+
+/// The outer loop's benchmark delay is the line's: a step of the thick-sheet setpoint at an
+/// outer sample (what an outer move does) first shows in the `outer_delay`-th window mean of
+/// gauge 2 after it, not before. (With gauge noise near zero, and the outer loop open.)
+#[test]
+fn the_outer_benchmark_delay_is_the_delay_the_line_shows() {
+    let text = "name = \"delay probe\"\nduration = \"70min\"\nseed = 1\n[commissioning]\nmode = \"configured\"\n\
+        [noise]\nthick_gauge_um = 0.001\nthin_gauge_um = 0.0001\n\
+        [[events]]\nat = \"30min\"\nkind = \"mode\"\nloop = \"outer\"\nmode = \"MAN\"\n\
+        [[events]]\nat = \"31min\"\nkind = \"mode\"\nloop = \"inner\"\nmode = \"AUTO\"\n\
+        [[events]]\nat = \"60min\"\nkind = \"setpoint\"\nloop = \"inner\"\nvalue = 1050.0\n";
+    let s = Scenario::from_toml(text, &base()).unwrap();
+    let c = &s.config.cascade;
+    let per_outer = (c.outer_period_s / c.inner_period_s).round() as usize;
+    let want = filmline::runtime::performance::outer_delay(c.outer.model.delay, c.inner.model.delay, per_outer);
+    let out = go(&s, ControllerKind::Cgpc, None, true);
+    // The outer samples from the step on (it falls on one: 3600 s is a multiple of 120 s).
+    let outer: Vec<(f64, f64)> =
+        out.rows.iter().filter(|r| r.t_s >= 3600.0).filter_map(|r| r.outer_pv_um.map(|v| (r.t_s, v))).collect();
+    assert_eq!(outer[0].0, 3600.0, "the step is not at an outer sample: {:?}", &outer[..3]);
+    let before = outer[0].1;
+    let first = outer.iter().position(|&(_, v)| (v - before).abs() > 0.05).expect("the thin film never moved");
+    assert_eq!(first, want, "first window mean to move: {:?}", &outer[..first + 1]);
+    assert_eq!(want, 2, "the shipped configuration's delays changed: check the test still probes the point");
+}
