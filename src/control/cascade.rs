@@ -433,7 +433,8 @@ impl Loop {
         algorithm: Algorithm,
         events: &mut Vec<CascadeEvent>,
     ) {
-        let pv = pv.filter(|v| v.is_finite());
+        // A value so large its percent overflows is no measurement either.
+        let pv = pv.filter(|v| v.is_finite() && self.s().pv_to_pct(*v).is_finite());
         self.report.u_applied = u_applied;
         let u_pct = self.s().out_to_pct(u_applied);
         match pv {
@@ -481,6 +482,13 @@ impl Loop {
     }
 
     /// Moves the output toward `target` within the rate and amplitude limits.
+    /// Holds the output at `value` in MAN, within the output limits: an output left outside them
+    /// (limits narrowed) goes to the limit, and a target kept outside would be taken up again,
+    /// unasked, by a later widening.
+    pub(super) fn hold_at(&mut self, value: f64) {
+        self.man_target = value.clamp(self.cfg.out_min, self.cfg.out_max);
+    }
+
     pub(super) fn ramp(&self, from: f64, target: f64, rate: f64) -> f64 {
         // Limit the target to the output range first, then the move to the rate: an output left
         // outside the range (limits changed) returns at the rate limit, never in one jump.
@@ -949,7 +957,7 @@ impl Cascade {
                 inner.sp = wsp.clamp(inner.cfg.sp_min, inner.cfg.sp_max);
             }
             match t.to.inner {
-                Mode::Man => inner.man_target = inner.out,
+                Mode::Man => inner.hold_at(inner.out),
                 Mode::Auto => {
                     if t.from.inner != Mode::Cas
                         && inner.cfg.sp_tracks_pv
@@ -965,7 +973,7 @@ impl Cascade {
                     self.plan.push(inner.sp);
                     self.plan_age = 0;
                     self.outer.out = inner.sp;
-                    self.outer.man_target = inner.sp;
+                    self.outer.hold_at(inner.sp);
                     inner.pi.reset();
                 }
             }
@@ -984,7 +992,7 @@ impl Cascade {
             let outer = &mut self.outer;
             outer.ramp = None;
             match t.to.outer {
-                Mode::Man => outer.man_target = outer.out,
+                Mode::Man => outer.hold_at(outer.out),
                 Mode::Auto => {
                     if outer.cfg.sp_tracks_pv
                         && let Some(pv) = outer.pv
@@ -1116,7 +1124,8 @@ impl Cascade {
         lp.cfg = cfg;
         // A manual target outside the new limits would be held hidden at the limit and taken up
         // again by a later widening, with no operator asking: it is the limit from now on.
-        lp.man_target = lp.man_target.clamp(out_min, out_max);
+        let target = lp.man_target;
+        lp.hold_at(target);
         Ok(())
     }
 
@@ -1371,14 +1380,14 @@ impl Cascade {
         };
         self.inner.out = out;
         if self.modes.inner == Mode::Man && tracking {
-            self.inner.man_target = out;
+            self.inner.hold_at(out);
         }
         self.plan_age += 1;
 
         // Outer output tracking and manual ramp between outer samples.
         if self.modes.inner != Mode::Cas {
             self.outer.out = self.inner.sp;
-            self.outer.man_target = self.inner.sp;
+            self.outer.hold_at(self.inner.sp);
         } else if self.modes.outer == Mode::Man {
             let rate = self.outer.cfg.out_rate_max / self.m as f64;
             let next = self.outer.ramp(self.plan_at(self.plan_age.saturating_sub(1)), self.outer.man_target, rate);

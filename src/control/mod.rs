@@ -91,13 +91,14 @@ impl Scaling {
     /// No scaling: the controller sees engineering units.
     pub const IDENTITY: Self = Self { pv_nominal: 100.0, out_nominal: 100.0 };
 
-    /// Checks that both nominals are finite and non-zero.
+    /// Checks that both nominals are finite and positive: a nominal thickness or speed (a
+    /// negative one would turn the normalised directions the anti-windup judges by).
     pub fn validate(&self) -> Result<(), ControlError> {
-        if !self.pv_nominal.is_finite() || self.pv_nominal == 0.0 {
-            return Err(ControlError::invalid("pv_nominal", "must be finite and non-zero"));
+        if !(self.pv_nominal.is_finite() && self.pv_nominal > 0.0) {
+            return Err(ControlError::invalid("pv_nominal", "must be finite and > 0"));
         }
-        if !self.out_nominal.is_finite() || self.out_nominal == 0.0 {
-            return Err(ControlError::invalid("out_nominal", "must be finite and non-zero"));
+        if !(self.out_nominal.is_finite() && self.out_nominal > 0.0) {
+            return Err(ControlError::invalid("out_nominal", "must be finite and > 0"));
         }
         Ok(())
     }

@@ -180,6 +180,11 @@ impl Pi {
         let p_term = self.tuning.kc * (e - e_prev);
         let i_term = self.tuning.kc * self.period_s / self.tuning.ti_s * e;
         let raw = p_term + i_term;
+        if !raw.is_finite() {
+            // (A caller's measurement beyond what the arithmetic holds: no move, not a NaN one.)
+            self.e_prev = None;
+            return PiReport { u: u_applied, du: 0.0, p_term, i_term, limited: true };
+        }
         let c = self.constraints;
         let dlo = if block.decrease { 0.0 } else { -c.du_max };
         let dhi = if block.increase { 0.0 } else { c.du_max };

@@ -115,7 +115,8 @@ impl SingleLoop {
             self.lp.pi.reset();
         }
         if t.to.inner == Mode::Man {
-            self.lp.man_target = self.lp.out;
+            let out = self.lp.out;
+            self.lp.hold_at(out);
         }
         self.mode = t.to.inner;
         Ok(())
@@ -196,7 +197,7 @@ impl SingleLoop {
                 if self.lp.bad > self.lp.cfg.max_bad_samples {
                     self.mode = Mode::Man;
                     self.lp.ramp = None;
-                    self.lp.man_target = u_app;
+                    self.lp.hold_at(u_app);
                     // Beyond the cap: a forced mode change is never lost.
                     self.events.push(CascadeEvent::ModeForced {
                         loop_id: LoopId::Inner,

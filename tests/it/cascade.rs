@@ -242,6 +242,64 @@ fn saturated_inner_loop_does_not_wind_up_the_outer_loop() {
     assert!(left.is_some_and(|k| k <= 16 + 8), "left saturation after {left:?} samples");
 }
 
+/// Limits narrowed under the output, then MAN: the output goes to the limit and the manual
+/// target is the limit, so a later widening moves nothing no one asked for (inner loop, and the
+/// outer loop over CAS).
+#[test]
+fn a_manual_target_is_never_left_outside_the_output_limits() {
+    let (mut line, mut c) = commissioned(Algorithm::Gpc);
+    run(&mut line, &mut c, 80);
+    // Inner: AUTO, the drum's upper limit 3 m/min below its speed; MAN two samples on.
+    c.set_mode(LoopId::Outer, Mode::Man).unwrap();
+    c.set_mode(LoopId::Inner, Mode::Auto).unwrap();
+    let cfg = c.loop_config(LoopId::Inner).clone();
+    let speed = line.speed();
+    c.set_limits(LoopId::Inner, cfg.out_min, speed - 3.0, cfg.out_rate_max).unwrap();
+    run(&mut line, &mut c, 2);
+    assert!(c.report().inner.out > speed - 3.0, "already at the limit: the test needs it on the way");
+    c.set_mode(LoopId::Inner, Mode::Man).unwrap();
+    assert_eq!(c.manual_target(LoopId::Inner), speed - 3.0);
+    run(&mut line, &mut c, 20);
+    assert_abs_diff_eq!(line.speed(), speed - 3.0, epsilon = 1e-9);
+    c.set_limits(LoopId::Inner, cfg.out_min, cfg.out_max, cfg.out_rate_max).unwrap();
+    run(&mut line, &mut c, 20);
+    assert_abs_diff_eq!(line.speed(), speed - 3.0, epsilon = 1e-9);
+    // Outer over CAS, in AUTO: its upper limit narrowed below its output, which returns at its
+    // rate limit; MAN on the way.
+    c.set_mode(LoopId::Inner, Mode::Auto).unwrap();
+    c.set_mode(LoopId::Inner, Mode::Cas).unwrap();
+    c.set_mode(LoopId::Outer, Mode::Auto).unwrap();
+    run(&mut line, &mut c, 8 * 4);
+    let ocfg = c.loop_config(LoopId::Outer).clone();
+    let sp = c.report().outer.out;
+    c.set_limits(LoopId::Outer, ocfg.out_min, sp - 5.0, 0.5).unwrap();
+    run(&mut line, &mut c, 8);
+    assert!(c.report().outer.out > sp - 5.0, "already at the limit: the test needs it on the way");
+    c.set_mode(LoopId::Outer, Mode::Man).unwrap();
+    assert_eq!(c.manual_target(LoopId::Outer), sp - 5.0);
+    run(&mut line, &mut c, 8 * 20);
+    assert_abs_diff_eq!(c.report().outer.out, sp - 5.0, epsilon = 1e-9);
+    c.set_limits(LoopId::Outer, ocfg.out_min, ocfg.out_max, ocfg.out_rate_max).unwrap();
+    run(&mut line, &mut c, 8 * 10);
+    assert_abs_diff_eq!(c.report().outer.out, sp - 5.0, epsilon = 1e-9);
+}
+
+/// A thick-sheet value finite in µm but beyond what percent of the nominal can hold is a bad
+/// scan, not a measurement: on PI too the drum command stays finite and holds.
+#[test]
+fn a_measurement_whose_percent_overflows_is_a_bad_scan() {
+    let (mut line, mut c) = commissioned(Algorithm::Pi);
+    run(&mut line, &mut c, 8);
+    let held = c.report().speed_cmd;
+    for _ in 0..2 {
+        let thin = line.thin_um();
+        line.step_with(&mut c, Some(1e307), Some(thin));
+        let r = c.report();
+        assert!(r.speed_cmd.is_finite() && !r.inner.pv_good, "{:?} {}", r.speed_cmd, r.inner.pv_good);
+    }
+    assert_abs_diff_eq!(c.report().speed_cmd, held, epsilon = 0.5);
+}
+
 #[test]
 fn limits_hold_in_man_and_bad_writes_change_nothing() {
     let mut line = LinearLine::new();

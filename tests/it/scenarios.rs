@@ -390,6 +390,15 @@ fn a_broken_configuration_file_names_the_key() {
     }
     let text = DEFAULT_TOML.replace("can_speed_band_m_per_min = 0.1", "can_speed_band_m_per_min = 0.0");
     assert_eq!(Config::from_toml(&text).unwrap_err().key, "server.can_speed_band_m_per_min");
+    // A nominal point is a positive thickness or speed (a negative one would turn the directions
+    // the anti-windup judges by).
+    let text = DEFAULT_TOML.replace(
+        "scaling = { pv_nominal = 1040.4, out_nominal = 30.0 }",
+        "scaling = { pv_nominal = 1040.4, out_nominal = -30.0 }",
+    );
+    assert_ne!(text, DEFAULT_TOML);
+    let e = Config::from_toml(&text).unwrap_err();
+    assert!(e.key.ends_with("out_nominal") && e.message.contains("> 0"), "{e}");
     // Each retention key is named for its own fault.
     let text = DEFAULT_TOML.replace("retention_raw_days = 30.0", "retention_raw_days = 0.0");
     assert_eq!(Config::from_toml(&text).unwrap_err().key, "history.retention_raw_days");
