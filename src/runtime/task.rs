@@ -345,13 +345,15 @@ pub struct Timing {
     pub ticks: u64,
     /// Ticks skipped because the loop was late (never replayed).
     pub overruns: u64,
-    /// Last |actual − nominal| interval (ms).
+    /// How far the last tick was off its schedule (ms): on the timer's path how late after its
+    /// grid point it fired; on a scan-paced line |interval − nominal| between ticks on scans.
     pub jitter_last_ms: f64,
     /// Largest jitter seen (ms).
     pub jitter_max_ms: f64,
     /// 99th percentile of the last 1000 jitters (ms).
     pub jitter_p99_ms: f64,
-    /// Time the last tick's work took (ms).
+    /// Time the last finished tick's work took (ms; a tick's own snapshot, published before its
+    /// end, shows the one before's).
     pub work_last_ms: f64,
 }
 
@@ -737,6 +739,35 @@ fn loop_period_s(c: &Cascade, id: LoopId) -> f64 {
     }
 }
 
+/// The most line time (s) one tick runs a simulated line over after a stall.
+pub const MAX_SIM_CATCH_UP_S: f64 = 600.0;
+
+/// The periods a tick of the timer's path advances line time by (≥ 1), and how late it came
+/// (ms of real time): from the last grid point reached (`grid`, moved on) to the latest one at
+/// or before `now`, in whole periods, so line time keeps to the clock's grid however late each
+/// tick fires (counted from the previous tick's firing instead, a tick a little late before a
+/// stall lost a period for good). The first tick starts the grid at its deadline `due`. `None`:
+/// that grid point is reached already (a tick fired again at once, behind): nothing to do.
+fn grid_periods(
+    grid: &mut Option<tokio::time::Instant>,
+    due: tokio::time::Instant,
+    now: tokio::time::Instant,
+    period: Duration,
+) -> Option<(u64, f64)> {
+    let late_ms = |from: tokio::time::Instant| now.saturating_duration_since(from).as_secs_f64() * 1000.0;
+    let Some(last) = *grid else {
+        *grid = Some(due);
+        return Some((1, late_ms(due)));
+    };
+    let n = now.saturating_duration_since(last).as_nanos() / period.as_nanos().max(1);
+    if n == 0 {
+        return None;
+    }
+    let reached = last + Duration::from_nanos(u64::try_from(period.as_nanos().saturating_mul(n)).unwrap_or(u64::MAX));
+    *grid = Some(reached);
+    Some((u64::try_from(n).unwrap_or(u64::MAX), late_ms(reached)))
+}
+
 /// Spawns the control task. `resume` carries the persisted state's modes and setpoint ramps to
 /// re-establish, its alarms, shelves and the grade in force.
 #[allow(clippy::too_many_arguments)]
@@ -937,8 +968,9 @@ impl Task {
         let period = Duration::from_secs_f64(self.cfg.cascade.inner_period_s / self.settings.speedup);
         let mut interval = tokio::time::interval_at(tokio::time::Instant::now() + period, period);
         interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+        // The last grid point (a tick's deadline, `start + k · period`) line time has reached, on
         // tokio's clock, so tests on paused time see the same gaps the loop would in real time.
-        let mut last: Option<tokio::time::Instant> = None;
+        let mut grid: Option<tokio::time::Instant> = None;
         self.record_event(EventRecord::started(self.now_ms()));
         if let Some(scans) = self.line.scan_signal() {
             self.run_on_scans(scans, period, commands, shutdown).await;
@@ -949,21 +981,17 @@ impl Task {
                 // The tick first: a stream of commands must not delay control.
                 biased;
                 _ = shutdown.changed() => break,
-                _ = interval.tick() => {
+                due = interval.tick() => {
                     let now = tokio::time::Instant::now();
                     let work = Instant::now();
-                    // Whole periods missed (Skip fires a late tick once, at most a period late).
-                    let skipped = last.map_or(0, |l| {
-                        let gap = now.duration_since(l).as_secs_f64() / period.as_secs_f64();
-                        (gap - 1.0).floor().max(0.0) as u64
-                    });
-                    let jitter_ms = last.map_or(0.0, |l| {
-                        let gap = now.duration_since(l).as_secs_f64();
-                        ((gap - period.as_secs_f64() * (skipped + 1) as f64).abs()) * 1000.0
-                    });
-                    last = Some(now);
-                    self.step(self.cfg.cascade.inner_period_s * (1 + skipped) as f64, skipped);
-                    self.update_timing(Some(jitter_ms), skipped, work.elapsed().as_secs_f64() * 1000.0);
+                    let Some((periods, jitter_ms)) = grid_periods(&mut grid, due, now, period) else {
+                        // A tick for a grid point line time has passed already (a catch-up tick).
+                        continue;
+                    };
+                    let skipped = periods - 1;
+                    self.note_tick_timing(Some(jitter_ms), skipped);
+                    self.step(self.cfg.cascade.inner_period_s * periods as f64, skipped);
+                    self.note_work(work.elapsed().as_secs_f64() * 1000.0);
                 }
                 cmd = commands.recv() => match cmd {
                     Some(cmd) => self.handle(cmd),
@@ -1032,18 +1060,20 @@ impl Task {
             last = now;
             // Line time is the clock's, whatever the gauge's pace: a missed scan or a scan period
             // a little off the configured one must not make every timestamp drift.
-            self.step(gap * self.settings.speedup, skipped);
             // A tick on the deadline is a scan that did not come: the gauge's lateness, not
             // the loop's jitter; jitter is between two ticks on scans.
             let measured = on_scan && last_on_scan;
             last_on_scan = on_scan;
-            self.update_timing(measured.then_some(jitter_ms), skipped, work.elapsed().as_secs_f64() * 1000.0);
+            self.note_tick_timing(measured.then_some(jitter_ms), skipped);
+            self.step(gap * self.settings.speedup, skipped);
+            self.note_work(work.elapsed().as_secs_f64() * 1000.0);
         }
         self.finish().await;
     }
 
-    /// Records a tick's timing; `jitter_ms` `None`: the tick says nothing of the loop's jitter.
-    fn update_timing(&mut self, jitter_ms: Option<f64>, skipped: u64, work_ms: f64) {
+    /// Records the timing of the tick about to run (so its snapshot counts it); `jitter_ms`
+    /// `None`: the tick says nothing of the loop's jitter.
+    fn note_tick_timing(&mut self, jitter_ms: Option<f64>, skipped: u64) {
         if let Some(j) = jitter_ms {
             if self.jitters.len() == 1000 {
                 self.jitters.pop_front();
@@ -1058,13 +1088,20 @@ impl Task {
         let k = ((n as f64 * 0.99).ceil() as usize).saturating_sub(1).min(n.saturating_sub(1));
         let p99 = (n > 0).then(|| *buf.select_nth_unstable_by(k, f64::total_cmp).1);
         if let Ok(mut t) = self.timing.lock() {
-            t.ticks = self.tick;
+            t.ticks = self.tick + 1;
             t.overruns += skipped;
             if let (Some(j), Some(p99)) = (jitter_ms, p99) {
                 t.jitter_last_ms = j;
                 t.jitter_max_ms = t.jitter_max_ms.max(j);
                 t.jitter_p99_ms = p99;
             }
+        }
+    }
+
+    /// Records how long a tick's work took (its own snapshot was published before the end of it:
+    /// it shows the tick before's).
+    fn note_work(&mut self, work_ms: f64) {
+        if let Ok(mut t) = self.timing.lock() {
             t.work_last_ms = work_ms;
         }
     }
@@ -1073,10 +1110,22 @@ impl Task {
     /// the line still advances by all of them (line time keeps up with the clock) but the
     /// controller moves once: missed ticks are never replayed back to back.
     fn step(&mut self, dt: f64, skipped: u64) {
-        self.line.advance(dt, &mut self.events);
+        // A simulated line is run over a stall of at most MAX_SIM_CATCH_UP_S (the rest it stands
+        // still, and says so): a process paused for an hour at a speed-up of 100 would otherwise
+        // be simulated in this one tick, every step and scan of it held in memory.
+        let simulated = if self.line.as_sim_mut().is_some() { dt.min(MAX_SIM_CATCH_UP_S) } else { dt };
+        self.line.advance(simulated, &mut self.events);
         self.line_s += dt;
         self.tick += 1;
         let t_line = self.now_ms();
+        if simulated < dt {
+            let text = format!(
+                "the control task was stalled for {:.0} s of line time (the process paused or the machine \
+                 suspended): the simulated line ran the last {MAX_SIM_CATCH_UP_S:.0} s of it and stood still before",
+                dt
+            );
+            self.record_event(EventRecord::system(t_line, "system", text));
+        }
         for e in std::mem::take(&mut self.events) {
             self.profile_event(&e, t_line);
             self.station.ingest(&e);
@@ -1966,17 +2015,20 @@ impl Task {
                 (format!("{id}.setpoint"), old, new, r)
             }
             Request::Output(id, v) => {
-                let old = format!("{}", self.cascade().loop_report(*id).out);
+                // What the snapshot shows (a command since the last tick included).
+                let old = format!("{}", self.cascade().output(*id));
                 let r = self.cascade_mut().set_output(*id, *v).map_err(|e| CommandError::from_cascade(&e));
                 let mut new = format!("{v}");
                 if r.is_ok() {
                     // The operator has taken the output by hand: the saved modes would override it.
                     self.drop_resume(&format!("an operator set the {id} output first"));
                     // The outer output (MAN over CAS) is the thick-sheet setpoint: set by hand,
-                    // it is no longer the grade's.
+                    // it is no longer the grade's (unless it is the grade's own).
                     if *id == LoopId::Outer {
-                        let why = format!("the outer output (the thick-sheet setpoint) set by hand to {v}");
-                        self.end_grade_by_operator(t, why, user, &mut new);
+                        if self.grade.as_ref().is_some_and(|g| g.thick_um != *v) {
+                            let why = format!("the outer output (the thick-sheet setpoint) set by hand to {v}");
+                            self.end_grade_by_operator(t, why, user, &mut new);
+                        }
                         // Over CAS it steps the inner loop's setpoint: not regulation, for the
                         // inner benchmark, any more than a setpoint of its own.
                         if self.cascade().modes().inner == Mode::Cas {
@@ -2844,5 +2896,32 @@ fn shelve_error(e: ShelveError) -> CommandError {
         ShelveError::NotShelved(_) | ShelveError::Cleared(_) => {
             CommandError::new("wrong_state", e.to_string(), Some("id"))
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A tick a little late, then a stall that ends just past a grid point, a little less late:
+    /// line time reaches that grid point (counted from the late tick's firing it would be one
+    /// period short, for good); a catch-up tick at once after it does nothing.
+    #[test]
+    fn line_time_keeps_to_the_grid_however_late_the_ticks_fire() {
+        let t0 = tokio::time::Instant::now();
+        let p = Duration::from_millis(15);
+        let ms = |m: u64| t0 + Duration::from_millis(m);
+        let mut grid = None;
+        assert_eq!(grid_periods(&mut grid, ms(15), ms(15), p), Some((1, 0.0)));
+        let (n, late) = grid_periods(&mut grid, ms(30), ms(31), p).unwrap();
+        assert_eq!(n, 1);
+        assert!((late - 1.0).abs() < 1e-9, "{late}");
+        // Stalled until 0.5 ms past the deadline three periods on (45 and 60 missed).
+        let (n, late) = grid_periods(&mut grid, ms(45), t0 + Duration::from_micros(75_500), p).unwrap();
+        assert_eq!(n, 3, "line time must reach 75 ms");
+        assert!((late - 0.5).abs() < 1e-9, "{late}");
+        assert_eq!(grid, Some(ms(75)));
+        assert_eq!(grid_periods(&mut grid, ms(75), t0 + Duration::from_micros(75_600), p), None);
+        assert_eq!(grid_periods(&mut grid, ms(90), ms(90), p), Some((1, 0.0)));
     }
 }

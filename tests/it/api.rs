@@ -2149,6 +2149,8 @@ async fn a_late_tick_is_skipped_and_counted_never_replayed() {
     assert_eq!(s.tick, 5, "one tick, not a burst of ten");
     assert_eq!(s.t_ms, 14 * 15_000, "line time kept up");
     assert_eq!(timing.lock().unwrap().overruns, 9);
+    // The tick's own snapshot counts it and its skips.
+    assert_eq!((s.timing.ticks, s.timing.overruns), (5, 9));
     assert!(s.alarms.iter().any(|a| a.id == "loop_overrun"));
     // The controller made one move, at most its rate limit.
     let mut outs = Vec::new();
@@ -2158,6 +2160,29 @@ async fn a_late_tick_is_skipped_and_counted_never_replayed() {
         }
     }
     assert_eq!(outs.len(), 5);
+}
+
+/// A stall of an hour (a paused process): line time jumps the whole hour, but the simulated
+/// line is run over its last ten minutes only, and an event says so.
+#[tokio::test(start_paused = true)]
+async fn a_long_stall_runs_the_simulated_line_over_its_last_minutes_and_says_so() {
+    let TaskAlone { rt, mut hist_rx, _stop, _join, .. } = spawn_task_alone(100_000);
+    let mut snap = rt.snapshot.clone();
+    let s = next_tick(&mut snap).await;
+    assert_eq!(s.t_ms, 15_000);
+    tokio::time::advance(Duration::from_secs(3600)).await;
+    snap.changed().await.unwrap();
+    assert_eq!(snap.borrow().t_ms, 15_000 + 3600 * 1000, "line time kept up");
+    let mut said = Vec::new();
+    while let Ok(r) = hist_rx.try_recv() {
+        if let filmline::history::Record::Event(e) = r
+            && e.message.starts_with("the control task was stalled")
+        {
+            said.push(e.message);
+        }
+    }
+    assert_eq!(said.len(), 1, "{said:?}");
+    assert!(said[0].contains("3600 s of line time") && said[0].contains("the last 600 s"), "{said:?}");
 }
 
 /// The simulator behind the `Line` trait with what a test changes: a clock of its own (ticked
@@ -3628,7 +3653,11 @@ async fn a_grade_applied_over_an_open_outer_loop_in_cas_moves_the_thick_sheet() 
     // its local setpoint left where the cascade closed.
     assert_eq!(apply_grade(&t, &t.token, "PET-75", json!({})).await.0, StatusCode::OK);
     t.event_where("operator", |e| e["action"] == "grade" && e["old"] == "grade PET-75 (thin 75, thick 925)").await;
-    // That output set by hand ends the grade, and the audit says so.
+    // The output set by hand to the grade's own thick sheet leaves the grade in force (as a
+    // setpoint set to the grade's does); another value ends it, and the audit says so.
+    assert_eq!(t.put("/api/v1/loops/outer/output", json!({"value": 925.0})).await.0, StatusCode::OK);
+    t.event_where("operator", |e| e["action"] == "outer.output" && e["new"] == "925").await;
+    assert_eq!(t.status().await["grade"]["name"], "PET-75");
     assert_eq!(t.put("/api/v1/loops/outer/output", json!({"value": 1000.0})).await.0, StatusCode::OK);
     assert!(t.status().await["grade"].is_null());
     t.event_where("operator", |e| {
