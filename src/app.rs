@@ -265,7 +265,7 @@ impl Application {
         let (listener, cutter) = api::listener::CuttableListener::new(listener);
         let mut stop = server_rx;
         let server = tokio::spawn(async move {
-            axum::serve(listener, app)
+            axum::serve(listener, app.into_make_service_with_connect_info::<api::auth::PeerAddr>())
                 .with_graceful_shutdown(async move {
                     let _ = stop.wait_for(|s| *s).await;
                 })

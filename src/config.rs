@@ -50,7 +50,8 @@ pub struct ServerConfig {
     pub allow_anonymous_status: bool,
     /// Session lifetime (h).
     pub session_hours: f64,
-    /// Failed logins per user name and minute before 429.
+    /// Failed logins per user name, client address and minute before 429 (ten times as many
+    /// from all addresses).
     pub login_failures_per_minute: u32,
     /// Largest request body (bytes).
     pub body_limit_bytes: usize,

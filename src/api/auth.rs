@@ -91,12 +91,14 @@ impl User {
     }
 }
 
-/// Login throttling: attempts per user name in the last minute (an attempt counts from the
-/// moment it starts, so parallel guesses cannot slip past the check), and at most
-/// [`VERIFY_PARALLEL`] password verifications at once (each takes 19 MiB).
+/// Login throttling: attempts per user name from one client address, and per user name from
+/// all of them ([`THROTTLE_ANY_CLIENT`] times as many), in the last minute (an attempt counts
+/// from the moment it starts, so parallel guesses cannot slip past the check), and at most
+/// [`VERIFY_PARALLEL`] password verifications at once (each takes 19 MiB). Per client, so one
+/// machine guessing (or a script gone wrong) does not lock the account's owner out elsewhere.
 #[derive(Debug)]
 pub struct AuthState {
-    attempts: Mutex<HashMap<String, Vec<Instant>>>,
+    attempts: Mutex<HashMap<ThrottleKey, Vec<Instant>>>,
     verify: tokio::sync::Semaphore,
     /// Audit rows written for refusals nobody is accountable for: the minute's start, the rows
     /// written in it, and those not written since the last one that was.
@@ -112,6 +114,43 @@ pub const UNATTRIBUTED_PER_MIN: u32 = 30;
 
 /// Names tracked by the login throttle at once (see `AuthState::try_attempt`).
 const THROTTLE_NAMES_MAX: usize = 10_000;
+
+/// A name's failed attempts from all clients together may be this many times the limit of one
+/// client's: guessing spread over many machines is slowed too.
+pub const THROTTLE_ANY_CLIENT: usize = 10;
+
+/// What the throttle counts under: a name from one client address (`None`: the server does not
+/// know it), or a name from any.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+enum ThrottleKey {
+    Client(Option<std::net::IpAddr>, String),
+    Any(String),
+}
+
+/// The client's address of a connection (the socket's peer: behind a proxy, the proxy's), as
+/// `axum::serve` hands it over for the login throttle.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PeerAddr(pub std::net::SocketAddr);
+
+impl axum::extract::connect_info::Connected<axum::serve::IncomingStream<'_, super::listener::CuttableListener>>
+    for PeerAddr
+{
+    fn connect_info(stream: axum::serve::IncomingStream<'_, super::listener::CuttableListener>) -> Self {
+        PeerAddr(*stream.remote_addr())
+    }
+}
+
+/// The client address of a request, when the server was started with it (not in a router
+/// called without a connection).
+#[derive(Debug, Clone, Copy)]
+pub struct Peer(pub Option<std::net::IpAddr>);
+
+impl<S: Send + Sync> axum::extract::FromRequestParts<S> for Peer {
+    type Rejection = std::convert::Infallible;
+    async fn from_request_parts(parts: &mut axum::http::request::Parts, _: &S) -> Result<Self, Self::Rejection> {
+        Ok(Peer(parts.extensions.get::<axum::extract::ConnectInfo<PeerAddr>>().map(|c| c.0.0.ip())))
+    }
+}
 
 /// Concurrent argon2 verifications.
 pub const VERIFY_PARALLEL: usize = 2;
@@ -132,33 +171,43 @@ impl Default for AuthState {
 }
 
 impl AuthState {
-    /// Records an attempt of `name` unless `limit` were made in the last minute (a success
-    /// removes them: what is counted is failures). Check and record are one step under the
-    /// lock, so concurrent attempts cannot get past the limit; called holding a verification
-    /// permit, so attempts come no faster than argon2 allows. At most [`THROTTLE_NAMES_MAX`]
-    /// names are kept: past that a new one takes the place of the name whose last attempt is the
-    /// oldest, so made-up names cannot grow the table nor lock anyone out, and a name under
-    /// attack keeps its recent attempts.
-    fn try_attempt(&self, name: &str, limit: usize) -> bool {
+    /// Records an attempt of `name` from `peer` unless `limit` were made from there in the last
+    /// minute, or `limit` × [`THROTTLE_ANY_CLIENT`] from anywhere (a success removes them: what
+    /// is counted is failures). Check and record are one step under the lock, so concurrent
+    /// attempts cannot get past the limit; called holding a verification permit, so attempts
+    /// come no faster than argon2 allows. At most [`THROTTLE_NAMES_MAX`] keys are kept: past that
+    /// a new one takes the place of the key whose last attempt is the oldest, so made-up names
+    /// cannot grow the table nor lock anyone out, and a name under attack keeps its recent
+    /// attempts.
+    fn try_attempt(&self, name: &str, peer: Option<std::net::IpAddr>, limit: usize) -> bool {
         let mut m = self.attempts.lock().unwrap_or_else(|p| p.into_inner());
-        if let Some(v) = m.get_mut(name) {
-            v.retain(|t| t.elapsed().as_secs_f64() < 60.0);
-            if v.len() >= limit {
-                return false;
-            }
-        } else if m.len() >= THROTTLE_NAMES_MAX {
-            m.retain(|_, v| {
+        let keys = [
+            (ThrottleKey::Client(peer, name.to_string()), limit),
+            (ThrottleKey::Any(name.to_string()), limit.saturating_mul(THROTTLE_ANY_CLIENT)),
+        ];
+        for (key, limit) in &keys {
+            if let Some(v) = m.get_mut(key) {
                 v.retain(|t| t.elapsed().as_secs_f64() < 60.0);
-                !v.is_empty()
-            });
-            if m.len() >= THROTTLE_NAMES_MAX {
-                let oldest = m.iter().min_by_key(|(_, v)| v.last().copied()).map(|(k, _)| k.clone());
-                if let Some(k) = oldest {
-                    m.remove(&k);
+                if v.len() >= *limit {
+                    return false;
                 }
             }
         }
-        m.entry(name.to_string()).or_default().push(Instant::now());
+        for (key, _) in keys {
+            if !m.contains_key(&key) && m.len() >= THROTTLE_NAMES_MAX {
+                m.retain(|_, v| {
+                    v.retain(|t| t.elapsed().as_secs_f64() < 60.0);
+                    !v.is_empty()
+                });
+                if m.len() >= THROTTLE_NAMES_MAX {
+                    let oldest = m.iter().min_by_key(|(_, v)| v.last().copied()).map(|(k, _)| k.clone());
+                    if let Some(k) = oldest {
+                        m.remove(&k);
+                    }
+                }
+            }
+            m.entry(key).or_default().push(Instant::now());
+        }
         true
     }
 
@@ -183,9 +232,10 @@ impl AuthState {
         Some(std::mem::take(skipped))
     }
 
-    fn succeeded(&self, name: &str) {
+    fn succeeded(&self, name: &str, peer: Option<std::net::IpAddr>) {
         let mut m = self.attempts.lock().unwrap_or_else(|p| p.into_inner());
-        m.remove(name);
+        m.remove(&ThrottleKey::Client(peer, name.to_string()));
+        m.remove(&ThrottleKey::Any(name.to_string()));
     }
 }
 
@@ -492,6 +542,7 @@ pub(crate) fn audit_unattributed(
 /// `POST /api/v1/auth/login`.
 pub async fn login(
     State(ctx): State<ApiContext>,
+    peer: Peer,
     headers: HeaderMap,
     body: super::ApiJson<Login>,
 ) -> Result<Response, ApiError> {
@@ -511,7 +562,7 @@ pub async fn login(
         return Err(ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "wrong user name or password").audited());
     }
     let _permit = ctx.auth.verify.acquire().await.map_err(ApiError::internal)?;
-    if !ctx.auth.try_attempt(&username, ctx.cfg.server.login_failures_per_minute as usize) {
+    if !ctx.auth.try_attempt(&username, peer.0, ctx.cfg.server.login_failures_per_minute as usize) {
         let shown = shown_name(&ctx, &username).await;
         audit_unattributed(
             &ctx,
@@ -546,7 +597,7 @@ pub async fn login(
         }
         return Err(ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "wrong user name or password").audited());
     };
-    ctx.auth.succeeded(&username);
+    ctx.auth.succeeded(&username, peer.0);
     let token = new_token();
     let now = super::now_ms();
     let expires_ms = now + (ctx.cfg.server.session_hours * 3_600_000.0) as i64;
@@ -754,6 +805,7 @@ pub struct NewPassword {
 /// (throttled like a login). Every other session of the user ends; this one goes on.
 pub async fn change_password(
     State(ctx): State<ApiContext>,
+    peer: Peer,
     user: User,
     body: super::ApiJson<NewPassword>,
 ) -> Result<Response, ApiError> {
@@ -767,7 +819,7 @@ pub async fn change_password(
         return Err(ApiError::invalid("new", "the new password must differ from the current one"));
     }
     let _permit = ctx.auth.verify.acquire().await.map_err(ApiError::internal)?;
-    if !ctx.auth.try_attempt(&user.name, ctx.cfg.server.login_failures_per_minute as usize) {
+    if !ctx.auth.try_attempt(&user.name, peer.0, ctx.cfg.server.login_failures_per_minute as usize) {
         audit(
             &ctx,
             &user.name,
@@ -797,7 +849,7 @@ pub async fn change_password(
         );
         return Err(ApiError::invalid("current", "wrong password").audited());
     };
-    ctx.auth.succeeded(&user.name);
+    ctx.auth.succeeded(&user.name, peer.0);
     let hash = tokio::task::spawn_blocking(move || hash_password(&new))
         .await
         .map_err(ApiError::internal)?
@@ -847,27 +899,53 @@ mod tests {
     #[test]
     fn the_login_throttle_counts_failures_of_a_bounded_number_of_names() {
         let a = AuthState::default();
+        let here = Some(std::net::IpAddr::from([10, 0, 0, 1]));
         for _ in 0..5 {
-            assert!(a.try_attempt("admin", 5));
+            assert!(a.try_attempt("admin", here, 5));
         }
-        assert!(!a.try_attempt("admin", 5), "five attempts in a minute, none succeeded");
-        a.succeeded("admin");
-        assert!(a.try_attempt("admin", 5));
-        // Under attack, and made-up names besides: the name under attack keeps its attempts.
+        assert!(!a.try_attempt("admin", here, 5), "five attempts in a minute, none succeeded");
+        a.succeeded("admin", here);
+        assert!(a.try_attempt("admin", here, 5));
+        // Under attack, and made-up names besides: the name under attack keeps its attempts
+        // (each name takes two keys: from this client, and from any).
         for _ in 0..4 {
-            assert!(a.try_attempt("admin", 5));
+            assert!(a.try_attempt("admin", here, 5));
         }
-        for k in 0..THROTTLE_NAMES_MAX - 1 {
-            assert!(a.try_attempt(&format!("made-up-{k}"), 5));
+        for k in 0..THROTTLE_NAMES_MAX / 2 - 1 {
+            assert!(a.try_attempt(&format!("made-up-{k}"), here, 5));
         }
-        assert!(!a.try_attempt("admin", 5), "the name under attack is still throttled");
+        assert!(!a.try_attempt("admin", here, 5), "the name under attack is still throttled");
         // More names than the table holds (more than argon2 lets through in the minute the
         // attempts count): it stays bounded and a new name is never refused for it, the oldest
         // giving way.
         for k in 0..20 {
-            assert!(a.try_attempt(&format!("more-{k}"), 5));
+            assert!(a.try_attempt(&format!("more-{k}"), here, 5));
         }
         assert!(a.attempts.lock().unwrap().len() <= THROTTLE_NAMES_MAX);
-        assert!(a.try_attempt("someone-new", 5));
+        assert!(a.try_attempt("someone-new", here, 5));
+    }
+
+    /// Failures from one client throttle that client only; the owner logs in from another.
+    /// Spread over many clients a name is throttled at ten times one client's limit.
+    #[test]
+    fn the_login_throttle_is_per_client_with_a_cap_over_all_clients() {
+        let a = AuthState::default();
+        let client = |k: u8| Some(std::net::IpAddr::from([10, 0, 0, k]));
+        for _ in 0..5 {
+            assert!(a.try_attempt("admin", client(1), 5));
+        }
+        assert!(!a.try_attempt("admin", client(1), 5));
+        assert!(a.try_attempt("admin", client(2), 5), "the account's owner elsewhere is locked out");
+        for k in 3..=10 {
+            for _ in 0..5 {
+                assert!(a.try_attempt("admin", client(k), 5));
+            }
+        }
+        // 5 + 1 + 8 · 5 = 46 so far; four more from anywhere, then none.
+        for k in 11..=14 {
+            assert!(a.try_attempt("admin", client(k), 5));
+        }
+        assert!(!a.try_attempt("admin", client(15), 5), "fifty failures in the minute from anywhere");
+        assert!(a.try_attempt("otto", client(1), 5), "another name is not throttled by it");
     }
 }

@@ -897,6 +897,16 @@ async fn browser_sessions_csrf_login_flood_and_logout() {
         .await
         .unwrap();
     assert_eq!(r.status(), StatusCode::TOO_MANY_REQUESTS);
+    // Counted per client address: the account's owner at another machine (here 127.0.0.2)
+    // still logs in.
+    let elsewhere = reqwest::Client::builder().local_address(std::net::IpAddr::from([127, 0, 0, 2])).build().unwrap();
+    let r = elsewhere
+        .post(t.url("/api/v1/auth/login"))
+        .json(&json!({"username": "admin", "password": ADMIN_PW}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::OK, "locked out from every machine by one machine's failures");
     // Logout ends the session.
     let r =
         t.client.post(t.url("/api/v1/auth/logout")).header("origin", format!("http://{host}")).send().await.unwrap();
