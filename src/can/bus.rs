@@ -110,11 +110,65 @@ impl BusStats {
     }
 }
 
+/// Identifier of the drive command (`DriveCmd`), the frame no stale copy of may reach the bus.
+pub const DRIVE_CMD_ID: u16 = 0x200;
+
+/// Longest a drive command may wait in the port's queue before it is written (five of its
+/// 50 ms periods): one older is dropped and counted, never sent late (a gateway that reads
+/// slower than commands come, each write within [`WRITE_TIMEOUT`], would otherwise get a
+/// backlog of valid commands minutes old).
+pub const MAX_COMMAND_AGE: Duration = Duration::from_millis(250);
+
+/// The sending side of a [`Port`]: to a bus's pump, each frame stamped with when it was queued;
+/// or straight to a channel of frames (a line wired to a test or an in-process node, no pump).
+#[derive(Debug, Clone)]
+pub enum FrameTx {
+    /// To the connection's pump.
+    Stamped(mpsc::Sender<(tokio::time::Instant, Frame)>),
+    /// Straight to whoever reads the channel.
+    Plain(mpsc::Sender<Frame>),
+}
+
+impl From<mpsc::Sender<Frame>> for FrameTx {
+    fn from(tx: mpsc::Sender<Frame>) -> Self {
+        FrameTx::Plain(tx)
+    }
+}
+
+impl FrameTx {
+    /// Queues `f`, waiting for room.
+    pub async fn send(&self, f: Frame) -> Result<(), mpsc::error::SendError<Frame>> {
+        match self {
+            FrameTx::Stamped(tx) => {
+                tx.send((tokio::time::Instant::now(), f)).await.map_err(|e| mpsc::error::SendError(e.0.1))
+            }
+            FrameTx::Plain(tx) => tx.send(f).await,
+        }
+    }
+
+    /// Queues `f` if there is room now.
+    pub fn try_send(&self, f: Frame) -> Result<(), mpsc::error::TrySendError<Frame>> {
+        use mpsc::error::TrySendError::{Closed, Full};
+        match self {
+            FrameTx::Stamped(tx) => tx.try_send((tokio::time::Instant::now(), f)).map_err(|e| match e {
+                Full(x) => Full(x.1),
+                Closed(x) => Closed(x.1),
+            }),
+            FrameTx::Plain(tx) => tx.try_send(f),
+        }
+    }
+}
+
+/// Whether a frame queued at `at` is a drive command too old to send now.
+fn stale_command(f: &Frame, at: tokio::time::Instant, now: tokio::time::Instant) -> bool {
+    f.id == DRIVE_CMD_ID && now.saturating_duration_since(at) > MAX_COMMAND_AGE
+}
+
 /// An open bus.
 #[derive(Debug)]
 pub struct Port {
     /// Frames to send.
-    pub tx: mpsc::Sender<Frame>,
+    pub tx: FrameTx,
     /// Frames received.
     pub rx: mpsc::Receiver<Frame>,
     /// Statistics.
@@ -221,7 +275,7 @@ pub const WRITE_TIMEOUT: Duration = Duration::from_secs(1);
 /// Moves frames between the port's channels and one connection until either ends.
 async fn pump(
     link: &mut Link,
-    to_bus: &mut mpsc::Receiver<Frame>,
+    to_bus: &mut mpsc::Receiver<(tokio::time::Instant, Frame)>,
     from_bus: &mpsc::Sender<Frame>,
     st: &BusStats,
 ) -> Ended {
@@ -240,7 +294,10 @@ async fn pump(
         Link::Socketcand { rd, wr } => loop {
             tokio::select! {
                 f = to_bus.recv() => match f {
-                    Some(f) => match tokio::time::timeout(WRITE_TIMEOUT, socketcand::send(wr, &f)).await {
+                    Some((at, f)) if stale_command(&f, at, tokio::time::Instant::now()) => {
+                        st.dropped.fetch_add(1, Ordering::Relaxed);
+                    }
+                    Some((_, f)) => match tokio::time::timeout(WRITE_TIMEOUT, socketcand::send(wr, &f)).await {
                         Ok(Ok(())) => { st.tx_frames.fetch_add(1, Ordering::Relaxed); }
                         Ok(Err(e)) => return lost(format!("send failed: {e}")),
                         Err(_) => return lost(format!("send blocked for {} ms", WRITE_TIMEOUT.as_millis())),
@@ -265,7 +322,10 @@ async fn pump(
             loop {
                 tokio::select! {
                     f = to_bus.recv() => match f {
-                        Some(f) => {
+                        Some((at, f)) if stale_command(&f, at, tokio::time::Instant::now()) => {
+                            st.dropped.fetch_add(1, Ordering::Relaxed);
+                        }
+                        Some((_, f)) => {
                             let Some(frame) = StandardId::new(f.id).and_then(|id| CanFrame::new(id, f.bytes())) else {
                                 st.bad_frames.fetch_add(1, Ordering::Relaxed);
                                 continue;
@@ -315,7 +375,7 @@ fn queue_full(e: &std::io::Error) -> bool {
 /// after a reconnection). `None` when the port was dropped meanwhile.
 async fn discarding<F: std::future::Future>(
     fut: F,
-    to_bus: &mut mpsc::Receiver<Frame>,
+    to_bus: &mut mpsc::Receiver<(tokio::time::Instant, Frame)>,
     st: &BusStats,
 ) -> Option<F::Output> {
     tokio::pin!(fut);
@@ -332,7 +392,7 @@ async fn discarding<F: std::future::Future>(
 
 /// The port's task: pump the connection, and reconnect when it drops.
 fn supervise<T: Transport>(transport: T, first: Link) -> Port {
-    let (tx, mut to_bus) = mpsc::channel::<Frame>(4096);
+    let (tx, mut to_bus) = mpsc::channel::<(tokio::time::Instant, Frame)>(4096);
     let (from_bus, rx) = mpsc::channel::<Frame>(65_536);
     let stats = Arc::new(BusStats::default());
     let st = stats.clone();
@@ -372,7 +432,7 @@ fn supervise<T: Transport>(transport: T, first: Link) -> Port {
         }
         st.disconnected.store(1, Ordering::Relaxed);
     });
-    Port { tx, rx, stats, task }
+    Port { tx: FrameTx::Stamped(tx), rx, stats, task }
 }
 
 /// A socketcand server (a gateway or `filmline can-hub`): `socketcand://HOST:PORT/BUS`.
@@ -423,6 +483,19 @@ pub async fn open(url: &str) -> Result<Port, BusError> {
 
 #[cfg(test)]
 mod tests {
+    /// A drive command that waited past MAX_COMMAND_AGE in the queue is not sent; other frames
+    /// (lanes, heartbeats: nothing moves on them) go however late.
+    #[test]
+    fn only_a_drive_command_too_old_is_held_back() {
+        use super::{DRIVE_CMD_ID, Frame, MAX_COMMAND_AGE, stale_command};
+        let at = tokio::time::Instant::now();
+        let cmd = Frame { id: DRIVE_CMD_ID, len: 8, data: [0; 8] };
+        let lane = Frame { id: 0x310, len: 8, data: [0; 8] };
+        assert!(!stale_command(&cmd, at, at + MAX_COMMAND_AGE));
+        assert!(stale_command(&cmd, at, at + MAX_COMMAND_AGE + super::Duration::from_millis(1)));
+        assert!(!stale_command(&lane, at, at + 10 * MAX_COMMAND_AGE));
+    }
+
     /// Only a full transmit queue is passed over; an interface gone down (`ENETDOWN`) or any
     /// other error still drops the link and reconnects.
     #[test]

@@ -199,10 +199,20 @@ impl CanLine {
                     // No control task behind the commands: say nothing, the drive's watchdog acts.
                     continue;
                 }
+                // Queued without waiting: the loop judges the drive every 50 ms however slow
+                // the bus is (a full queue drops the frame, counted).
+                let queue = |f| match tx.try_send(f) {
+                    Ok(()) => true,
+                    Err(tokio::sync::mpsc::error::TrySendError::Full(_)) => {
+                        stats.dropped.fetch_add(1, Ordering::Relaxed);
+                        true
+                    }
+                    Err(tokio::sync::mpsc::error::TrySendError::Closed(_)) => false,
+                };
                 if n.is_multiple_of(10) {
                     match encode(&Message::Heartbeat { node: Node::Hmi, state: 1 }) {
                         Ok(f) => {
-                            if tx.send(f).await.is_err() {
+                            if !queue(f) {
                                 break;
                             }
                         }
@@ -225,7 +235,7 @@ impl CanLine {
                     Ok(f) => {
                         // Remembered before it can come back echoed.
                         sent_by_us.lock().unwrap_or_else(|p| p.into_inner()).record(f.data);
-                        if tx.send(f).await.is_err() {
+                        if !queue(f) {
                             break;
                         }
                     }

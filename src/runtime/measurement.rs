@@ -194,6 +194,11 @@ impl GaugeChannel {
         }
     }
 
+    /// Forgets the readings under way (they belong to another scan than the next one judged).
+    pub fn restart_readings(&mut self) {
+        self.readings = None;
+    }
+
     /// One reading of the scan under way (folded into a digest: only whether a whole scan's
     /// readings repeat is kept).
     pub fn on_reading(&mut self, lane: u16, thickness_um: f64, valid: bool) {

@@ -81,6 +81,10 @@ pub struct Station {
     thin: GaugeChannel,
     drive: Option<DriveStatus>,
     readings_per_scan: [u16; 2],
+    /// Per gauge, the scan the readings under way belong to: a reading of another scan starts
+    /// them afresh, and a scan judges only its own (a scan frame lost, or one repeated with its
+    /// readings after a gauge reset, would otherwise mix two scans' readings in one digest).
+    reading_scan: [Option<u8>; 2],
     /// The drive went silent since the last tick (the controller is told at the tick, after any
     /// shed, so the shed's own MAN target does not undo it).
     lost_pending: bool,
@@ -111,6 +115,7 @@ impl Station {
             thin: GaugeChannel::new(GaugeId::Thin, thin),
             drive: None,
             readings_per_scan: [0; 2],
+            reading_scan: [None; 2],
             lost_pending: false,
             silent: false,
             heard_once: false,
@@ -164,19 +169,28 @@ impl Station {
     /// Takes one line event.
     pub fn ingest(&mut self, e: &LineEvent) {
         match *e {
-            LineEvent::Lane { gauge, lane, lanes, thickness_um, valid, .. } => {
+            LineEvent::Lane { gauge, scan_id, lane, lanes, thickness_um, valid } => {
                 self.readings_per_scan[gauge as usize] = lanes.saturating_mul(2);
-                match gauge {
-                    GaugeId::Thick => self.thick.on_reading(lane, thickness_um, valid),
-                    GaugeId::Thin => self.thin.on_reading(lane, thickness_um, valid),
-                }
-            }
-            LineEvent::Scan { gauge, mean_um, valid_lanes, status, .. } => {
-                let readings = self.readings_per_scan[gauge as usize].max(1);
+                let fresh = self.reading_scan[gauge as usize].replace(scan_id) != Some(scan_id);
                 let ch = match gauge {
                     GaugeId::Thick => &mut self.thick,
                     GaugeId::Thin => &mut self.thin,
                 };
+                if fresh {
+                    ch.restart_readings();
+                }
+                ch.on_reading(lane, thickness_um, valid);
+            }
+            LineEvent::Scan { gauge, scan_id, mean_um, valid_lanes, status } => {
+                let readings = self.readings_per_scan[gauge as usize].max(1);
+                let own = self.reading_scan[gauge as usize].take() == Some(scan_id);
+                let ch = match gauge {
+                    GaugeId::Thick => &mut self.thick,
+                    GaugeId::Thin => &mut self.thin,
+                };
+                if !own {
+                    ch.restart_readings();
+                }
                 ch.on_scan(mean_um, valid_lanes, readings, status);
             }
             LineEvent::Drive { actual_m_per_min, applied_setpoint_m_per_min, ready, fault, silent } => {

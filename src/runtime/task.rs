@@ -658,6 +658,9 @@ struct Task {
     gauge_text: [String; 2],
     /// Lane sums and counts of the scan in progress, per gauge.
     lane_acc: [Vec<(f64, u32)>; 2],
+    /// The scan each gauge's `lane_acc` is of (a lane of another starts it afresh; a scan
+    /// publishes only its own lanes).
+    lane_scan: [Option<u8>; 2],
     /// The latest complete profile per gauge.
     profiles: Arc<Mutex<[Option<Arc<Profile>>; 2]>>,
     /// Minimum-variance benchmark per loop; slots as `last_verdict`: 0 = inner, 1 = outer.
@@ -820,6 +823,7 @@ pub fn spawn(
         gauge_runs: [ScanRun::default(); 2],
         gauge_text: ["gauge 1 scans not usable".into(), "gauge 2 scans not usable".into()],
         lane_acc: [Vec::new(), Vec::new()],
+        lane_scan: [None; 2],
         profiles: profiles.clone(),
         performance: [PERF_INNER, PERF_OUTER].map(|(w, min, order)| PerformanceMonitor::new(w, min, order)),
         perf_modes: ModeState::default(),
@@ -1286,19 +1290,25 @@ impl Task {
     /// Collects lane readings into per-gauge profiles; a completed scan publishes one.
     fn profile_event(&mut self, e: &LineEvent, t_ms: i64) {
         match *e {
-            LineEvent::Lane { gauge, lane, lanes, thickness_um, valid, .. } => {
+            LineEvent::Lane { gauge, scan_id, lane, lanes, thickness_um, valid } => {
+                let fresh = self.lane_scan[gauge as usize].replace(scan_id) != Some(scan_id);
                 let acc = &mut self.lane_acc[gauge as usize];
                 if acc.len() != usize::from(lanes) {
                     *acc = vec![(0.0, 0); usize::from(lanes)];
+                } else if fresh {
+                    acc.fill((0.0, 0));
                 }
                 if let (true, Some(slot)) = (valid && thickness_um.is_finite(), acc.get_mut(usize::from(lane))) {
                     slot.0 += thickness_um;
                     slot.1 += 1;
                 }
             }
-            LineEvent::Scan { gauge, .. } => {
+            LineEvent::Scan { gauge, scan_id, .. } => {
+                let own = self.lane_scan[gauge as usize].take() == Some(scan_id);
                 let acc = std::mem::take(&mut self.lane_acc[gauge as usize]);
-                if acc.is_empty() {
+                if acc.is_empty() || !own {
+                    // No lanes of this scan (those of another are dropped with it).
+                    self.lane_acc[gauge as usize] = vec![(0.0, 0); acc.len()];
                     return;
                 }
                 let lanes_um = acc.iter().map(|&(s, n)| (n > 0).then(|| s / f64::from(n))).collect();

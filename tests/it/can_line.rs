@@ -100,7 +100,7 @@ fn wired(drive_ms: u64, heartbeat_ms: u64) -> Wired {
     let (to_hmi, rx) = tokio::sync::mpsc::channel(1024);
     let (tx, from_hmi) = tokio::sync::mpsc::channel(1024);
     let stats = Arc::new(BusStats::default());
-    let port = Port { tx, rx, stats: stats.clone(), task: tokio::spawn(async {}) };
+    let port = Port { tx: tx.into(), rx, stats: stats.clone(), task: tokio::spawn(async {}) };
     let timeouts =
         CanTimeouts { drive: Duration::from_millis(drive_ms), heartbeat: Duration::from_millis(heartbeat_ms) };
     Wired { line: CanLine::new(port, timeouts, 30.0), to_hmi, from_hmi, stats }
@@ -690,7 +690,7 @@ async fn a_silent_node_is_reported_and_bad_frames_are_only_counted() {
     use filmline::plant::{GaugeId, Line, LineEvent, ScanStatus};
     let (to_hmi, rx) = tokio::sync::mpsc::channel(1024);
     let (tx, mut from_hmi) = tokio::sync::mpsc::channel(1024);
-    let port = Port { tx, rx, stats: Arc::new(BusStats::default()), task: tokio::spawn(async {}) };
+    let port = Port { tx: tx.into(), rx, stats: Arc::new(BusStats::default()), task: tokio::spawn(async {}) };
     let timeouts = CanTimeouts { drive: Duration::from_millis(300), heartbeat: Duration::from_millis(300) };
     let mut line = CanLine::new(port, timeouts, 30.0);
     let status = |counter| {

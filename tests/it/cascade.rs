@@ -602,6 +602,50 @@ fn thick_scan(k: usize) -> filmline::plant::LineEvent {
     }
 }
 
+/// A scan judges its own readings only: when a scan frame is lost, the readings of that scan
+/// are not folded into the next one's. Here scan 42 repeats scan 40 reading for reading (a frozen
+/// gauge) with scan 41's frame lost between: judged against 40, it is frozen.
+#[test]
+fn a_scan_whose_frame_was_lost_leaves_no_readings_in_the_next_one() {
+    use filmline::plant::{GaugeId, LineEvent, ScanStatus};
+    use filmline::runtime::measurement::{Rejection, Verdict};
+    let mut st = commissioned_station();
+    let lanes = |st: &mut filmline::runtime::Station, scan_id: u8, offset_um: f64| {
+        for pass in 0..2u16 {
+            for k in 0..32u16 {
+                let lane = if pass == 0 { k } else { 31 - k };
+                let thickness_um = THICK_UM + offset_um + 0.001 * f64::from(lane);
+                st.ingest(&LineEvent::Lane {
+                    gauge: GaugeId::Thick,
+                    scan_id,
+                    lane,
+                    lanes: 32,
+                    thickness_um,
+                    valid: true,
+                });
+            }
+        }
+    };
+    let scan = |scan_id: u8| LineEvent::Scan {
+        gauge: GaugeId::Thick,
+        scan_id,
+        mean_um: Some(THICK_UM),
+        valid_lanes: 64,
+        status: ScanStatus::Ok,
+    };
+    st.ingest(&drive_event(true, SPEED, None));
+    lanes(&mut st, 40, 0.0);
+    st.ingest(&scan(40));
+    let (t, _) = st.tick();
+    assert_eq!(t.thick, Verdict::Good(THICK_UM));
+    lanes(&mut st, 41, 0.5); // its Scan frame lost
+    lanes(&mut st, 42, 0.0);
+    st.ingest(&scan(42));
+    st.ingest(&drive_event(true, SPEED, None));
+    let (t, _) = st.tick();
+    assert_eq!(t.thick, Verdict::Rejected(Rejection::Frozen), "scan 41's readings were judged with 42's");
+}
+
 #[test]
 fn a_drive_power_cycled_between_ticks_sheds_the_loops_and_is_not_driven_back() {
     use filmline::plant::LineEvent;
