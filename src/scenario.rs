@@ -461,6 +461,36 @@ impl Scenario {
                 ));
             }
         }
+        // What the scenario's own keys set, set in `[config]` too: one would be overwritten
+        // without a word.
+        let in_config = |section: &str, sub: Option<&str>, key: &str| {
+            let t = raw.config.get(section).and_then(toml::Value::as_table);
+            let t = match sub {
+                Some(sub) => t.and_then(|t| t.get(sub)).and_then(toml::Value::as_table),
+                None => t,
+            };
+            t.is_some_and(|t| t.contains_key(key))
+        };
+        for (given, section, key, own) in [
+            (raw.initial.speed_m_per_min.is_some(), "sim", "speed_initial_m_per_min", "initial.speed_m_per_min"),
+            (raw.noise.thick_gauge_um.is_some(), "sim", "noise_thick_um", "noise.thick_gauge_um"),
+            (raw.noise.thin_gauge_um.is_some(), "sim", "noise_thin_um", "noise.thin_gauge_um"),
+        ] {
+            if given && in_config(section, None, key) {
+                return Err(err(
+                    format!("config.{section}.{key}"),
+                    format!("the scenario's `{own}` sets it: give one"),
+                ));
+            }
+        }
+        // The single loop runs at the cascade's thin setpoint, for a side-by-side comparison.
+        if in_config("single", Some("loop"), "setpoint") {
+            return Err(err(
+                "config.single.loop.setpoint",
+                "the single loop runs at the cascade's thin setpoint (`initial.thin_sp_um`, or \
+                 `config.cascade.outer.setpoint`)",
+            ));
+        }
         let own_line = raw.config.get("server").and_then(|s| s.get("line")).and_then(toml::Value::as_str);
         if own_line.is_some_and(|l| l != "sim") {
             return Err(err("config.server.line", "a scenario runs on the simulated line: \"sim\" only"));
@@ -480,6 +510,20 @@ impl Scenario {
             err(join_key("config", &e.key), e.message)
         })?;
         config.sim.seed = raw.seed;
+        // A setpoint that follows the measurement in MAN would move what the KPIs judge by (after
+        // a shed the scenario's setpoint is lost, and the offset left no longer counted).
+        for (on, key) in [
+            (config.cascade.inner.sp_tracks_pv, "config.cascade.inner.sp_tracks_pv"),
+            (config.cascade.outer.sp_tracks_pv, "config.cascade.outer.sp_tracks_pv"),
+            (config.single.lp.sp_tracks_pv, "config.single.loop.sp_tracks_pv"),
+        ] {
+            if on {
+                return Err(err(
+                    key,
+                    "must be false in a scenario: its KPIs are judged against the setpoints the scenario sets",
+                ));
+            }
+        }
         let i = &raw.initial;
         if let Some(v) = i.speed_m_per_min {
             config.sim.speed_initial_m_per_min = v;
@@ -566,6 +610,18 @@ impl Scenario {
         if i.thin_sp_um.is_none() {
             reachable_thin(config.cascade.outer.setpoint, &config)
                 .map_err(|(_, m)| err("config.cascade.outer.setpoint", m))?;
+            // The single loop runs at the same thin setpoint (compared side by side).
+            let (sp, c) = (config.cascade.outer.setpoint, &config.single.lp);
+            if !(c.sp_min..=c.sp_max).contains(&sp) {
+                return Err(err(
+                    "config.cascade.outer.setpoint",
+                    format!(
+                        "must lie within single.loop [{}, {}] too: the single loop runs at the same thin setpoint",
+                        c.sp_min, c.sp_max
+                    ),
+                ));
+            }
+            config.single.lp.setpoint = sp;
         }
         let o = &config.cascade.outer;
         if !(o.out_min..=o.out_max).contains(&thick_sp) {
@@ -644,17 +700,26 @@ impl Scenario {
             }
             // The excitation's levels are setpoints the loops must take: inside their limits, or
             // the runner's requests would be refused and the identification get no excitation.
-            let (inner, outer) = (&config.cascade.inner, &config.cascade.outer);
-            for (k, pct, sp, lo, hi) in [
-                ("inner_excitation_pct", *inner_excitation_pct, thick_sp, inner.sp_min, inner.sp_max),
-                ("outer_excitation_pct", *outer_excitation_pct, outer.setpoint, outer.sp_min, outer.sp_max),
+            let (inner, outer, single) = (&config.cascade.inner, &config.cascade.outer, &config.single.lp);
+            for (k, pct, sp, lo, hi, whose) in [
+                ("inner_excitation_pct", *inner_excitation_pct, thick_sp, inner.sp_min, inner.sp_max, "loop's"),
+                ("outer_excitation_pct", *outer_excitation_pct, outer.setpoint, outer.sp_min, outer.sp_max, "loop's"),
+                // The single loop identifies under the same thin-film PRBS.
+                (
+                    "outer_excitation_pct",
+                    *outer_excitation_pct,
+                    outer.setpoint,
+                    single.sp_min,
+                    single.sp_max,
+                    "single loop's",
+                ),
             ] {
                 let (down, up) = (sp * (1.0 - pct / 100.0), sp * (1.0 + pct / 100.0));
                 if down < lo || up > hi {
                     return Err(err(
                         format!("commissioning.{k}"),
                         format!(
-                            "±{pct} % around the setpoint {sp} takes it to {down:.2} … {up:.2}, outside the loop's \
+                            "±{pct} % around the setpoint {sp} takes it to {down:.2} … {up:.2}, outside the {whose} \
                              setpoint limits [{lo}, {hi}]"
                         ),
                     ));

@@ -241,6 +241,9 @@ struct Operator {
     /// The loops were shed to MAN (a fault) during the commissioning after the automatic start
     /// had closed them: warned once.
     shed_warned: bool,
+    /// Commissioning setpoints a loop refused (the first is warned): the scenario's checks
+    /// should make it none.
+    sp_refused: u32,
     /// A scenario mode event the controller accepted, changing a mode or asking for MAN, came
     /// before the automatic start had closed the loops: the scenario's modes stand, the
     /// automatic start stops.
@@ -271,6 +274,16 @@ impl Operator {
     /// single loop in AUTO.
     fn closed(&self) -> bool {
         self.started_s.is_some() && (self.kind == ControllerKind::Gpc || self.step2_started_s.is_some())
+    }
+
+    /// A commissioning setpoint the loop refused (`why`): the first is warned, once, so a fault
+    /// that refuses every level does not fill the log.
+    fn refused(&mut self, why: Option<String>, note: &mut impl FnMut(bool, String)) {
+        let Some(why) = why else { return };
+        self.sp_refused += 1;
+        if self.sp_refused == 1 {
+            note(true, format!("commissioning setpoint refused ({why}); later refusals are not listed"));
+        }
     }
 
     /// A commissioning step, `planned_s` long, that ends now (`t`) having run closed since
@@ -356,7 +369,8 @@ impl Operator {
                     );
                 }
                 if self.phase == Phase::Step1 && t >= step1_end {
-                    let _ = c.set_setpoint(LoopId::Inner, self.thick_sp);
+                    let r = c.set_setpoint(LoopId::Inner, self.thick_sp);
+                    self.refused(r.err().map(|e| format!("inner setpoint {}: {e}", self.thick_sp)), &mut note);
                     let planned = step1_end - first_tick;
                     if let Some(w) = self.shortened("step 1 (the inner loop)", self.started_s, planned, t) {
                         note(true, w);
@@ -365,7 +379,8 @@ impl Operator {
                 }
                 if self.phase == Phase::Step1 {
                     let v = self.thick_sp * (1.0 + exc_in / 100.0 * self.prbs_inner.next_level());
-                    let _ = c.set_setpoint(LoopId::Inner, v);
+                    let r = c.set_setpoint(LoopId::Inner, v);
+                    self.refused(r.err().map(|e| format!("inner setpoint {v}: {e}")), &mut note);
                 }
                 if self.phase != Phase::Step1 && self.step2_started_s.is_none() && !self.scenario_modes {
                     if matches!(self.commissioning, Commissioning::Auto { .. }) {
@@ -390,7 +405,8 @@ impl Operator {
                             note(true, w);
                         }
                         self.run_s = Some(t);
-                        let _ = c.set_setpoint(LoopId::Outer, self.thin_sp);
+                        let r = c.set_setpoint(LoopId::Outer, self.thin_sp);
+                        self.refused(r.err().map(|e| format!("outer setpoint {}: {e}", self.thin_sp)), &mut note);
                         self.models = Some(IdentifiedModels {
                             inner: spec(c.gpc(LoopId::Inner).model()),
                             outer: Some(spec(c.gpc(LoopId::Outer).model())),
@@ -416,7 +432,8 @@ impl Operator {
                         // wave of inner ticks.
                         let level = self.prbs_outer.step(c.report().outer.ran);
                         let v = self.thin_sp * (1.0 + exc_out / 100.0 * level);
-                        let _ = c.set_setpoint(LoopId::Outer, v);
+                        let r = c.set_setpoint(LoopId::Outer, v);
+                        self.refused(r.err().map(|e| format!("outer setpoint {v}: {e}")), &mut note);
                     }
                 }
             }
@@ -451,13 +468,15 @@ impl Operator {
                         note(true, w);
                     }
                     self.run_s = Some(t);
-                    let _ = s.set_setpoint(self.thin_sp);
+                    let r = s.set_setpoint(self.thin_sp);
+                    self.refused(r.err().map(|e| format!("single-loop setpoint {}: {e}", self.thin_sp)), &mut note);
                     self.models = Some(IdentifiedModels { inner: spec(s.gpc().model()), outer: None });
                     self.phase = Phase::Run;
                     note(false, "commissioning complete".into());
                 } else {
                     let v = self.thin_sp * (1.0 + exc_out / 100.0 * self.prbs_single.next_level());
-                    let _ = s.set_setpoint(v);
+                    let r = s.set_setpoint(v);
+                    self.refused(r.err().map(|e| format!("single-loop setpoint {v}: {e}")), &mut note);
                 }
             }
         }
@@ -516,6 +535,7 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
         commissioning: scenario.commissioning.clone(),
         phase: if matches!(scenario.commissioning, Commissioning::Configured) { Phase::Run } else { Phase::Step1 },
         shed_warned: false,
+        sp_refused: 0,
         scenario_modes: false,
         pi_tried: false,
         thick_sp: cfg.cascade.inner.setpoint,
@@ -534,7 +554,9 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
         run_s: None,
     };
     if let Controller::Single(s) = station.controller_mut() {
-        let _ = s.set_setpoint(op.thin_sp);
+        // (The scenario's checks keep the thin setpoint within the single loop's limits.)
+        s.set_setpoint(op.thin_sp)
+            .map_err(|e| RunError::Setup(format!("the single loop refuses the thin setpoint {}: {e}", op.thin_sp)))?;
     }
     let mut log = Vec::new();
     let mut rows = Vec::with_capacity(if opts.keep_rows { total_ticks as usize } else { 0 });
@@ -597,7 +619,9 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
                             .into(),
                     ));
                 }
-                if judged && e.at.0 >= kpi_from {
+                // From the commissioning's last sample on (its events are judged when the KPIs
+                // start, whether the commissioning ends as planned or the line delayed it).
+                if judged && e.at.0 > kpi_from - period + 1e-6 {
                     let reach = reach_s(&sim, period, cfg.cascade.outer_period_s);
                     judge(&mut recovery, &mut pending, op.phase, e.action.label(), e.at.0, reach);
                 }
@@ -622,7 +646,7 @@ pub fn run(scenario: &Scenario, kind: ControllerKind, opts: RunOptions) -> Resul
                     match sim.set_disturbances(d) {
                         Ok(()) => {
                             log.push(LogEntry::info(*at, "scenario", label.into()));
-                            if *at >= kpi_from {
+                            if *at > kpi_from - period + 1e-6 {
                                 let reach = reach_s(&sim, period, cfg.cascade.outer_period_s);
                                 judge(&mut recovery, &mut pending, op.phase, label.into(), *at, reach);
                             }

@@ -566,3 +566,18 @@ fn the_outer_benchmark_delay_is_the_delay_the_line_shows() {
     assert_eq!(first, want, "first window mean to move: {:?}", &outer[..first + 1]);
     assert_eq!(want, 2, "the shipped configuration's delays changed: check the test still probes the point");
 }
+
+/// An event in the commissioning's last sample is judged when the KPIs start (its transient is
+/// in their window), as when the line delays the commissioning; one before that sample is not.
+#[test]
+fn an_event_in_the_last_sample_of_commissioning_is_judged() {
+    let judged_at = |at_s: f64| {
+        let step = format!("at = {at_s}\nkind = \"throughput_step\"\npct = 2.0");
+        let s = Scenario::from_toml(&auto_commissioned("last sample", "2h", &step), &base()).unwrap();
+        let r = go(&s, ControllerKind::Cgpc, None, false).report;
+        r.recovery.iter().map(|x| x.at_s).collect::<Vec<_>>()
+    };
+    // Commissioning ends at 3600 s, its last sample is (3585, 3600].
+    assert_eq!(judged_at(3590.0), [3590.0]);
+    assert_eq!(judged_at(3580.0), Vec::<f64>::new());
+}

@@ -451,6 +451,29 @@ fn scenario_rules_that_protect_the_run() {
     assert_eq!(key, "events[0].over");
     let e = Scenario::from_toml(&MINIMAL.replace("\"2h\"", "\"40d\""), &base()).unwrap_err();
     assert_eq!(e.key, "duration");
+    // The single loop runs (and is judged) at the cascades' thin setpoint: a configured one
+    // outside its limits is refused, not left to a refusal the runner would have dropped.
+    let thin68 = "[config.cascade.outer]\nsp_min = 65.0\nsetpoint = 68.0\nout_min = 800.0\n";
+    let (key, message) = key_of(thin68);
+    assert_eq!(key, "config.cascade.outer.setpoint", "{message}");
+    assert!(message.contains("single.loop [70, 102]"), "{message}");
+    let s = load(&format!("{thin68}[config.single.loop]\nsp_min = 65.0\n")).unwrap();
+    assert_eq!(s.config.single.lp.setpoint, 68.0);
+    // So are its PRBS levels in the automatic commissioning.
+    let auto = "name = \"t\"\nduration = \"4h\"\nseed = 1\n[commissioning]\nmode = \"auto\"\nstep1 = \"30min\"\nstep2 = \"30min\"\n";
+    let e = Scenario::from_toml(&format!("{auto}[config.single.loop]\nsp_max = 85.0\n"), &base()).unwrap_err();
+    assert_eq!(e.key, "commissioning.outer_excitation_pct", "{e}");
+    assert!(e.message.contains("single loop's setpoint limits"), "{e}");
+    // A setpoint that tracks the measurement would move what the KPIs judge by.
+    let (key, _) = key_of("[config.cascade.inner]\nsp_tracks_pv = true\n");
+    assert_eq!(key, "config.cascade.inner.sp_tracks_pv");
+    // What the scenario's own keys set is not set in [config] as well (one would be lost).
+    let (key, _) = key_of("[initial]\nspeed_m_per_min = 31.0\n[config.sim]\nspeed_initial_m_per_min = 30.0\n");
+    assert_eq!(key, "config.sim.speed_initial_m_per_min");
+    let (key, _) = key_of("[noise]\nthin_gauge_um = 0.1\n[config.sim]\nnoise_thin_um = 0.2\n");
+    assert_eq!(key, "config.sim.noise_thin_um");
+    let (key, _) = key_of("[config.single.loop]\nsetpoint = 80.0\n");
+    assert_eq!(key, "config.single.loop.setpoint");
 }
 
 #[test]
