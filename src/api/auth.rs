@@ -344,6 +344,22 @@ pub fn same_origin(headers: &HeaderMap) -> bool {
     }
 }
 
+/// Audits a request another site made with `user`'s session cookie: not the user's own doing
+/// (kind `auth`, and rate-limited as refusals nobody is accountable for, so a page looping such
+/// requests neither fills the user's record nor crowds the historian).
+pub(crate) fn refused_cross_site(ctx: &ApiContext, user: &str, method: &str, path: &str) {
+    let method = crate::history::quote(method, super::METHOD_SHOWN_CHARS);
+    let path = crate::history::quote(path, super::PATH_SHOWN_CHARS);
+    audit_unattributed(
+        ctx,
+        "auth",
+        user,
+        &format!("{method} {path}"),
+        "rejected: cross-site",
+        format!("{method} {path} from another site with {user}'s session refused (Origin / Sec-Fetch-Site)"),
+    );
+}
+
 /// The user name behind a request's credentials, best effort (for the audit of rejections).
 pub async fn user_name(ctx: &ApiContext, headers: &HeaderMap) -> Option<String> {
     let token = bearer_token(headers).or_else(|| cookie_token(headers))?;
@@ -364,11 +380,15 @@ pub async fn authenticate(ctx: &ApiContext, parts: &Parts) -> Result<Option<User
     };
     let role = Role::parse(&role).unwrap_or(Role::Viewer);
     if via == Via::Cookie && !matches!(parts.method, Method::GET | Method::HEAD) && !same_origin(&parts.headers) {
+        // The path as asked (the router nested under /api/v1 sees the rest of it).
+        let path = parts.extensions.get::<axum::extract::OriginalUri>().map_or(parts.uri.path(), |u| u.0.path());
+        refused_cross_site(ctx, &name, parts.method.as_str(), path);
         return Err(ApiError::new(
             StatusCode::FORBIDDEN,
             "csrf",
             "cross-site request refused (Origin / Sec-Fetch-Site)",
-        ));
+        )
+        .audited());
     }
     Ok(Some(User { name, role, via, expires_ms, token_hash: hash }))
 }
@@ -686,12 +706,14 @@ pub async fn add_user(
 ) -> Result<Response, ApiError> {
     let NewUser { name, role, password } = body.0;
     let Some(r) = Role::parse(&role) else {
+        // The request's own words, cut and escaped (the stored text's one-line rule).
+        let (shown, role) = (crate::history::quote(&name, 64), crate::history::quote(&role, 16));
         audit(
             &ctx,
             &user.name,
             "user.add",
             "rejected: bad role",
-            format!("{} tried to add {name} as {role}", user.name),
+            format!("{} tried to add {shown} as {role}", user.name),
         );
         return Err(ApiError::invalid("role", "one of viewer, operator, engineer, admin").audited());
     };
@@ -765,8 +787,12 @@ pub async fn delete_user(
     Admin(user): Admin,
     axum::extract::Path(name): axum::extract::Path<String>,
 ) -> Result<Response, ApiError> {
+    // The path's own words (in the error's message too), cut and escaped: the stored text's
+    // one-line rule.
+    let shown = crate::history::quote(&name, 64).into_owned();
     let refuse = |result: &str, e: ApiError| {
-        audit(&ctx, &user.name, "user.delete", result, format!("{} tried to delete {name}: {}", user.name, e.message));
+        let why = crate::history::quote(&e.message, 200);
+        audit(&ctx, &user.name, "user.delete", result, format!("{} tried to delete {shown}: {why}", user.name));
         Err(e.audited())
     };
     if name == user.name {

@@ -26,11 +26,11 @@ use std::sync::{Arc, Mutex};
 use tokio::sync::mpsc;
 
 /// The longest part of a request's path an audit row quotes (characters).
-const PATH_SHOWN_CHARS: usize = 200;
+pub(crate) const PATH_SHOWN_CHARS: usize = 200;
 
 /// The longest part of a request's method an audit row quotes (characters; the standard ones
 /// have at most 7).
-const METHOD_SHOWN_CHARS: usize = 16;
+pub(crate) const METHOD_SHOWN_CHARS: usize = 16;
 
 /// Counters for `/metrics`.
 #[derive(Debug, Default)]

@@ -32,7 +32,8 @@ pub async fn upgrade(
     ws: WebSocketUpgrade,
 ) -> Result<Response, ApiError> {
     if !same_origin(&headers) {
-        return Err(ApiError::new(StatusCode::FORBIDDEN, "csrf", "WebSocket from another origin refused"));
+        super::auth::refused_cross_site(&ctx, &user.name, "GET", "/api/v1/ws");
+        return Err(ApiError::new(StatusCode::FORBIDDEN, "csrf", "WebSocket from another origin refused").audited());
     }
     let max = u64::from(ctx.cfg.server.ws_max_clients);
     let slot = Slot::take(&ctx.metrics, &user.name, max).map_err(|full| {

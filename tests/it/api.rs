@@ -879,6 +879,20 @@ async fn browser_sessions_csrf_login_flood_and_logout() {
         .await
         .unwrap();
     assert_eq!(r.status(), StatusCode::FORBIDDEN);
+    // Audited as what it is, another site's request with the admin's session (kind `auth`,
+    // rate-limited), not as the admin's own refused request.
+    let e = t
+        .event_where("auth", |e| {
+            e["result"] == "rejected: cross-site" && e["action"] == "PUT /api/v1/loops/inner/setpoint"
+        })
+        .await;
+    assert_eq!(e["user"], "admin");
+    let own = t.get("/api/v1/events?kind=operator&limit=10000").await;
+    assert!(
+        !own.as_array().unwrap().iter().any(|e| e["action"] == "PUT /api/v1/loops/inner/setpoint"
+            && e["result"].as_str().is_some_and(|r| r.starts_with("rejected"))),
+        "also in the admin's own record: {own:#}"
+    );
     // A login flood: the sixth failure within a minute is 429, even with the right password.
     let c = reqwest::Client::new();
     for _ in 0..5 {
@@ -2969,6 +2983,23 @@ async fn admins_list_and_delete_users_keep_an_admin_and_anyone_changes_their_own
     assert_error(s, &v, StatusCode::CONFLICT, "name");
     let (s, v) = t.call(&t.token, M::DELETE, "/api/v1/users/nobody", None).await;
     assert_error(s, &v, StatusCode::NOT_FOUND, "name");
+    // A name with a line break in the path (and one in a role refused): audited on one line.
+    let (s, v) = t.call(&t.token, M::DELETE, "/api/v1/users/a%0Afake%20row", None).await;
+    assert_error(s, &v, StatusCode::NOT_FOUND, "name");
+    let bad = json!({"name": "x\nadmin logged in", "role": "r\noot", "password": "0123456789ab"});
+    let (s, v) = t.call(&t.token, M::POST, "/api/v1/users", Some(bad)).await;
+    assert_error(s, &v, StatusCode::BAD_REQUEST, "role");
+    for (action, result) in [("user.delete", "rejected: unknown"), ("user.add", "rejected: bad role")] {
+        let e = t
+            .event_where("auth", |e| {
+                e["action"] == action
+                    && e["result"] == result
+                    && e["message"].as_str().is_some_and(|m| m.contains("fake") || m.contains("logged in"))
+            })
+            .await;
+        let m = e["message"].as_str().unwrap();
+        assert!(!m.contains('\n') && m.contains("\\n"), "{m}");
+    }
     assert_eq!(t.call(&erin, M::DELETE, "/api/v1/users/vera", None).await.0, StatusCode::FORBIDDEN);
     assert_eq!(t.call(&t.token, M::DELETE, "/api/v1/users/erin", None).await.0, StatusCode::NO_CONTENT);
     assert_eq!(t.call(&erin, M::GET, "/api/v1/status", None).await.0, StatusCode::UNAUTHORIZED);
