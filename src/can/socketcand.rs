@@ -296,6 +296,12 @@ pub async fn recv(rd: &mut Reader) -> Result<Option<Frame>, ProtocolError> {
                     other => other,
                 });
             }
+            // A CAN error frame the gateway's socket received (`< error CLASS SECS.USECS >`, as
+            // upstream socketcand forwards them when error frames are on): a bus event, counted
+            // by the caller, not the peer refusing the session.
+            Some(w) if error_frame(&w) => {
+                return Err(ProtocolError::Foreign(format!("a CAN error frame (class {})", w[1])));
+            }
             Some(w) if w.first().map(String::as_str) == Some("error") => return Err(ProtocolError::Peer(w.join(" "))),
             // A gateway on a CAN FD bus: another bus user's frame, counted by the caller.
             Some(w) if w.first().map(String::as_str) == Some("fdframe") => {
@@ -304,6 +310,19 @@ pub async fn recv(rd: &mut Reader) -> Result<Option<Frame>, ProtocolError> {
             Some(_) => {} // `< ok >` and others carry nothing for us
         }
     }
+}
+
+/// Whether an element is upstream socketcand's error frame: `error`, a hexadecimal error class
+/// and a `SECS.USECS` time stamp (a refusal is words).
+fn error_frame(w: &[String]) -> bool {
+    let [kind, class, stamp] = w else { return false };
+    kind == "error"
+        && !class.is_empty()
+        && class.len() <= 8
+        && class.chars().all(|c| c.is_ascii_hexdigit())
+        && stamp.split_once('.').is_some_and(|(s, u)| {
+            !s.is_empty() && !u.is_empty() && s.chars().chain(u.chars()).all(|c| c.is_ascii_digit())
+        })
 }
 
 /// Hub counters (for tests and the log).

@@ -582,8 +582,8 @@ async fn a_gateway_that_closes_each_session_at_once_is_reconnected_with_a_growin
     gateway.abort();
 }
 
-/// A gateway's extended and CAN FD frames, and complete frame elements whose data or identifier
-/// do not parse, are counted, not acted on, and the connection goes on: the frame after them
+/// A gateway's extended and CAN FD frames, its CAN error frames, and complete frame elements
+/// whose data or identifier do not parse, are counted, not acted on, and the connection goes on: the frame after them
 /// arrives (dropping the link would lose the frames behind them and, retried, starve the drive's
 /// watchdog).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -595,7 +595,8 @@ async fn a_gateways_extended_and_fd_frames_are_counted_and_the_connection_goes_o
         gateway_handshake(&mut s).await;
         s.write_all(
             b"< frame 00000311 1.000000 0000000000000000 >< fdframe 123 1.000000 0 AABB >< frame 311 1.000000 0G >\
-              < frame 31X 1.000000 00 >< frame 311 1.000000 000000000000000000 >< frame 005 1.000000 AA >",
+              < frame 31X 1.000000 00 >< frame 311 1.000000 000000000000000000 >< error 004 1700000000.123456 >\
+              < frame 005 1.000000 AA >",
         )
         .await
         .unwrap();
@@ -605,7 +606,8 @@ async fn a_gateways_extended_and_fd_frames_are_counted_and_the_connection_goes_o
     let got = tokio::time::timeout(Duration::from_secs(2), port.rx.recv()).await.unwrap().unwrap();
     assert_eq!((got.id, got.bytes()), (0x005, &[0xAA_u8][..]));
     let counts = port.stats.counts();
-    assert_eq!((counts.rx_frames, counts.bad_frames, counts.disconnected), (6, 5, false), "{counts:?}");
+    // (A CAN error frame the gateway forwards, too: a bus event, not the session refused.)
+    assert_eq!((counts.rx_frames, counts.bad_frames, counts.disconnected), (7, 6, false), "{counts:?}");
     gateway.abort();
 }
 
