@@ -116,9 +116,12 @@ impl Sent {
 /// The CAN-connected line.
 #[derive(Debug)]
 pub struct CanLine {
-    /// What the control task acts on, decoded and checked by the forwarder: accepted drive
-    /// statuses, gauge lanes and scans.
+    /// What the control task acts on, decoded and checked by the forwarder: gauge lanes and
+    /// scans; accepted drive statuses in a queue of their own (`drive_rx`), so a flood of lanes
+    /// (a babbling gauge, a gateway replaying) cannot crowd them out and the drive be judged
+    /// silent.
     rx: mpsc::Receiver<Message>,
+    drive_rx: mpsc::Receiver<Message>,
     stats: Arc<BusStats>,
     cmd: Arc<Mutex<Cmd>>,
     timeouts: CanTimeouts,
@@ -251,6 +254,7 @@ impl CanLine {
         // queue ahead of a scan or a drive fault. It signals every completed gauge-1 scan, which
         // the runtime ticks on.
         let (fwd_tx, rx) = mpsc::channel::<Message>(65_536);
+        let (drive_tx, drive_rx) = mpsc::channel::<Message>(1024);
         let (scan_tx, scans) = tokio::sync::watch::channel(0u64);
         let mut port_rx = port.rx;
         let st = stats_out.clone();
@@ -267,6 +271,9 @@ impl CanLine {
             let (mut confirmed, mut primed) = (false, None::<Instant>);
             // Each gauge's last scan: its id and when it came.
             let mut last_scan: [Option<(u8, Instant)>; 2] = [None; 2];
+            // Each gauge's lanes of the scan under way: its id and how many came. A scan reads
+            // each lane twice (across and back); past that, lanes are a gauge babbling.
+            let mut lanes_of: [(Option<u8>, u32); 2] = [(None, 0); 2];
             while let Some(f) = port_rx.recv().await {
                 let mut accepted = None;
                 // Decoded once, here: nothing from a bad frame is queued.
@@ -305,6 +312,17 @@ impl CanLine {
                     Message::Lane { lane, lanes, .. } if lanes == 0 || lanes > MAX_LANES || lane >= lanes => {
                         st.bad_frames.fetch_add(1, Ordering::Relaxed);
                         continue;
+                    }
+                    Message::Lane { gauge, scan_id, lanes, .. } => {
+                        let (id, n) = &mut lanes_of[gauge as usize];
+                        if *id != Some(scan_id) {
+                            (*id, *n) = (Some(scan_id), 0);
+                        }
+                        *n += 1;
+                        if *n > 2 * u32::from(lanes) {
+                            st.bad_frames.fetch_add(1, Ordering::Relaxed);
+                            continue;
+                        }
                     }
                     _ => {}
                 }
@@ -354,7 +372,8 @@ impl CanLine {
                 // heard without the status that made it so. A status that could not be queued
                 // (the control task that long behind) does not show the drive alive either: the
                 // sender finds it silent, as the control task would.
-                let queued = fwd_tx.try_send(msg).is_ok();
+                let queue = if matches!(msg, Message::DriveStatus { .. }) { &drive_tx } else { &fwd_tx };
+                let queued = queue.try_send(msg).is_ok();
                 if !queued {
                     st.dropped.fetch_add(1, Ordering::Relaxed);
                 }
@@ -374,6 +393,7 @@ impl CanLine {
         });
         Self {
             rx,
+            drive_rx,
             stats: stats_out.clone(),
             cmd,
             timeouts,
@@ -425,7 +445,8 @@ impl Line for CanLine {
                 silent: true,
             });
         }
-        while let Ok(m) = self.rx.try_recv() {
+        // The drive's statuses first (in their own order), then the gauges'.
+        while let Ok(m) = self.drive_rx.try_recv().or_else(|_| self.rx.try_recv()) {
             match m {
                 // Its counter was checked as it came (the forwarder).
                 Message::DriveStatus { ready, fault, actual_speed_m_per_min, fault_code, .. } => {

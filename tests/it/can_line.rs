@@ -778,6 +778,47 @@ async fn a_gauges_heartbeats_count_from_their_arrival_not_from_the_next_tick() {
     assert_eq!(faulty, 2, "{ev:?}");
 }
 
+/// A gauge babbling lanes (far more of one scan than its readings, at bus rate) between two
+/// ticks neither crowds the drive's statuses out of the queue (the drive stays heard) nor is
+/// queued beyond a scan's readings.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_flood_of_lanes_does_not_crowd_out_the_drive() {
+    use filmline::plant::{Line, LineEvent};
+    let mut w = wired(300, 60_000);
+    let lane = filmline::can::encode(&filmline::can::Message::Lane {
+        gauge: filmline::plant::GaugeId::Thick,
+        scan_id: 9,
+        lane: 3,
+        lanes: 32,
+        thickness_um: 1040.0,
+        valid: true,
+    })
+    .unwrap();
+    let mut counter = 0u8;
+    for k in 0..80_000u32 {
+        w.to_hmi.send(lane).await.unwrap();
+        if k % 4000 == 0 {
+            w.to_hmi.send(drive_status(counter, 30.0)).await.unwrap();
+            counter = (counter + 1) & 0x0F;
+        }
+    }
+    // Statuses on, every 50 ms, past the drive's timeout.
+    for _ in 0..10 {
+        w.to_hmi.send(drive_status(counter, 30.0)).await.unwrap();
+        counter = (counter + 1) & 0x0F;
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let mut ev = Vec::new();
+    w.line.advance(15.0, &mut ev);
+    assert!(
+        !ev.iter().any(|e| matches!(e, LineEvent::Drive { silent: true, .. })),
+        "the drive judged silent: {:?}",
+        w.stats.counts()
+    );
+    let lanes = ev.iter().filter(|e| matches!(e, LineEvent::Lane { .. })).count();
+    assert_eq!(lanes, 64, "a scan's readings of lanes, the rest counted: {:?}", w.stats.counts());
+}
+
 /// The HMI's heartbeat goes out while the control task runs, drive heard or not (the gauges
 /// listen for it too); no `DriveCmd` before the drive is heard.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
