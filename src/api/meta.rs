@@ -60,6 +60,12 @@ pub async fn metrics(State(ctx): State<ApiContext>) -> Response {
     x.metric("filmline_loop_ticks_total", "counter", "Control ticks run", t.ticks);
     x.metric("filmline_loop_overruns_total", "counter", "Control ticks skipped because the loop was late", t.overruns);
     x.metric(
+        "filmline_early_scans_total",
+        "counter",
+        "Gauge-1 scans sooner than half a period after the last tick (no tick of their own)",
+        t.early_scans,
+    );
+    x.metric(
         "filmline_loop_jitter_seconds",
         "gauge",
         "Last tick's |actual - nominal| interval",

@@ -345,6 +345,10 @@ pub struct Timing {
     pub ticks: u64,
     /// Ticks skipped because the loop was late (never replayed).
     pub overruns: u64,
+    /// On a scan-paced line, gauge-1 scans that came sooner than half a period after the last
+    /// tick (a gauge resending its buffer): no tick of their own (the next tick uses the newest
+    /// scan), so the loops' samples stay a period apart.
+    pub early_scans: u64,
     /// How far the last tick was off its schedule (ms): on the timer's path how late after its
     /// grid point it fired; on a scan-paced line |interval − nominal| between ticks on scans.
     pub jitter_last_ms: f64,
@@ -1048,6 +1052,16 @@ impl Task {
                     continue;
                 }
             };
+            if on_scan && last_on_scan && tokio::time::Instant::now().duration_since(last) < period / 2 {
+                // Too soon after the last scan's tick for a sample of the loops: counted, and
+                // taken at the next tick (it is not a scan the loop was too late for). After a
+                // tick on the deadline the gauge's next scan comes at a phase of its own.
+                seen_scans = *scans.borrow_and_update();
+                if let Ok(mut t) = self.timing.lock() {
+                    t.early_scans += 1;
+                }
+                continue;
+            }
             if on_scan {
                 tokio::time::sleep(grace).await;
             }

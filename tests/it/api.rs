@@ -2318,6 +2318,19 @@ async fn on_a_scan_paced_line_scans_missed_by_the_loop_are_overruns_and_a_silent
     assert_eq!(snap.borrow().tick, 5);
     let t = *timing.lock().unwrap();
     assert!(t.jitter_last_ms > 250.0 && t.jitter_last_ms < 350.0, "{t:?}");
+    // A scan a second after the last (a gauge resending its buffer): no tick of its own, counted
+    // as early, not as a tick the loop skipped; the next on time ticks.
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    scan_tx.send_modify(|n| *n += 1);
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    assert_eq!(snap.borrow().tick, 5, "an early scan ticked the loops");
+    let t = *timing.lock().unwrap();
+    assert_eq!((t.early_scans, t.overruns), (1, 1));
+    tokio::time::sleep(Duration::from_secs(13)).await;
+    scan_tx.send_modify(|n| *n += 1);
+    snap.changed().await.unwrap();
+    assert_eq!(snap.borrow().tick, 6);
+    assert_eq!(timing.lock().unwrap().overruns, 1, "the early scan counted as one the loop was late for");
 }
 
 /// Another controller heard between two ticks (15 s apart, its frames older than the bus's
