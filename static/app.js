@@ -475,6 +475,16 @@ function connect() {
   };
 }
 
+/// A fresh status for a request about to be made: true if read; false if not, said in
+/// `msgEl`, unless a sign-out came meanwhile (then nothing is said: it is another user's page).
+async function freshStatus(msgEl) {
+  const signin = S.signin;
+  const ok = (await refreshStatus()) && S.snap !== null;
+  if (S.signin !== signin) return false;
+  if (!ok) msgEl.textContent = "the status could not be read; try again";
+  return ok;
+}
+
 /// Fetches the status; resolves to whether it succeeded. The answer is never older than the
 /// call: with a fetch in flight (begun before whatever the caller just did) one more follows
 /// it, shared by every call made meanwhile. Older answers never replace newer ones.
@@ -574,7 +584,7 @@ $("#ov-drive-reset").addEventListener("click", async () => {
   msg.textContent = "";
   if (!S.connected || S.busy.has(b)) return;
   // From the drive's state now: it may have come back by itself.
-  if (!(await refreshStatus()) || !S.snap) { msg.textContent = "the status could not be read; try again"; return; }
+  if (!(await freshStatus(msg))) return;
   if (!S.connected) { msg.textContent = LOST; return; }
   const l = S.snap.line;
   if (l.ready) { msg.textContent = "the drive is ready: nothing to reset"; return; }
@@ -583,7 +593,7 @@ $("#ov-drive-reset").addEventListener("click", async () => {
   let sent = false;
   await whileBusy(b, async () => {
     // The edge takes Enable away for a moment: not sent to a drive that has come back meanwhile.
-    if (!(await refreshStatus()) || !S.snap) { msg.textContent = "the status could not be read; try again"; return; }
+    if (!(await freshStatus(msg))) return;
     if (S.snap.line.ready) { msg.textContent = "the drive reported ready meanwhile: not reset"; return; }
     try { await api("POST", "/api/v1/line/drive-reset"); sent = true; } catch (e) { showError(msg, e); }
   });
@@ -807,7 +817,7 @@ async function changeMode(id, mode, msgEl) {
   try {
     if (S.snap) render();
     // From the modes now: what else changes depends on the other loop's.
-    if (!(await refreshStatus()) || !S.snap) { msgEl.textContent = "the status could not be read; try again"; return; }
+    if (!(await freshStatus(msgEl))) return;
     if (!S.connected) { msgEl.textContent = LOST; return; }
     if (!(await confirmChange(modeText(id, mode, S.snap)))) return;
     if (!S.connected) return;
@@ -837,8 +847,9 @@ function valueEnds(id, what, v, s, ramp) {
   const followed = what === "setpoint" && !(id === "inner" && s.loops.inner.mode === "CAS");
   if (g && followed && v !== gradeValue(g, id)) {
     parts.push(`grade ${g.name} ends (not its ${id === "outer" ? "thin" : "thick"} setpoint ${gradeValue(g, id)} µm)`);
-  } else if (g && what === "output" && id === "outer") {
-    parts.push(`grade ${g.name} ends (the thick-sheet setpoint set by hand)`);
+  } else if (g && what === "output" && id === "outer" && v !== g.thick_um) {
+    // (Set to the grade's own thick sheet, the grade stays, as the server judges.)
+    parts.push(`grade ${g.name} ends (the thick-sheet setpoint set by hand, not its ${g.thick_um} µm)`);
   }
   return parts;
 }
@@ -1515,7 +1526,11 @@ async function wizardMode(id, mode) {
   S.modeBusy.add(id);
   try {
     // From the modes now: what else changes depends on the other loop's.
-    if (!(await refreshStatus()) || !S.snap) throw new Error("the status could not be read; try again");
+    const signin = S.signin;
+    if (!(await refreshStatus()) || !S.snap) {
+      if (S.signin !== signin) return; // signed out meanwhile: nobody's to say it to
+      throw new Error("the status could not be read; try again");
+    }
     if (!S.connected) throw new Error(LOST);
     if (!(await confirmChange(modeText(id, mode, S.snap)))) return;
     await api("PUT", `/api/v1/loops/${id}/mode`, { mode });
@@ -1768,7 +1783,7 @@ $("#mdl-load").addEventListener("click", async () => {
   const fields = modelFields();
   clearInvalid(fields);
   const id = $("#tun-loop").value;
-  if (!(await refreshStatus())) { $("#mdl-msg").textContent = "the status could not be read; try again"; return; }
+  if (!(await freshStatus($("#mdl-msg")))) return;
   if (!haveSnap("#mdl-msg")) return;
   const m = S.snap.loops[id].model;
   let a, b;
@@ -1858,7 +1873,7 @@ function renderAlgorithm(s) {
 $("#algo-switch").addEventListener("click", async () => {
   $("#algo-msg").textContent = "";
   // From the server's state now, not the last render: someone else may have switched.
-  if (!(await refreshStatus()) || !S.snap) { $("#algo-msg").textContent = "the status could not be read; try again"; return; }
+  if (!(await freshStatus($("#algo-msg")))) return;
   const from = S.snap.algorithm, to = otherAlgorithm(from);
   const text = `Controller of both loops: ${ALGO_NAME[from]} → ${ALGO_NAME[to]}` +
     (to === "pi" ? " (identification will be frozen; a running excitation ends)" : " (on the models last identified; identification runs again as before the PI)");
@@ -2125,8 +2140,9 @@ async function deleteOnce(btn, key, question, path, reload) {
   S.deleting.add(key);
   btn.disabled = true;
   let msg = "";
-  try { await api("DELETE", path); } catch (e) { if (voided(e)) return; msg = errorText(e); }
+  try { await api("DELETE", path); } catch (e) { if (!voided(e)) msg = errorText(e); }
   finally { S.deleting.delete(key); }
+  // Redrawn either way (the list of the session now: its Delete is not left off).
   await reload(msg);
 }
 
@@ -2158,7 +2174,7 @@ async function applyGrade() {
   // From the server's state now: the grade as stored and the modes decide what it does (and
   // the server refuses it if the grade is saved again before the apply).
   const name = $("#grade-select").value;
-  if (!(await refreshStatus()) || !S.snap) { $("#grade-msg").textContent = "the status could not be read; try again"; return; }
+  if (!(await freshStatus($("#grade-msg")))) return;
   let list;
   try { list = await freshGrades(); } catch (e) { showError($("#grade-msg"), e); return; }
   const g = list.find((x) => x.name === name);

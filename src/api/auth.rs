@@ -140,15 +140,27 @@ impl axum::extract::connect_info::Connected<axum::serve::IncomingStream<'_, supe
     }
 }
 
+/// A client address as the throttle counts it: an IPv6 address by its /64 (one host may hold
+/// the whole prefix and rotate through it).
+fn client_key(ip: std::net::IpAddr) -> std::net::IpAddr {
+    match ip {
+        std::net::IpAddr::V6(v6) => match v6.to_ipv4_mapped() {
+            Some(v4) => std::net::IpAddr::V4(v4),
+            None => std::net::IpAddr::V6(std::net::Ipv6Addr::from(u128::from(v6) & !((1u128 << 64) - 1))),
+        },
+        v4 => v4,
+    }
+}
+
 /// The client address of a request, when the server was started with it (not in a router
-/// called without a connection).
+/// called without a connection), as the throttle counts it ([`client_key`]).
 #[derive(Debug, Clone, Copy)]
 pub struct Peer(pub Option<std::net::IpAddr>);
 
 impl<S: Send + Sync> axum::extract::FromRequestParts<S> for Peer {
     type Rejection = std::convert::Infallible;
     async fn from_request_parts(parts: &mut axum::http::request::Parts, _: &S) -> Result<Self, Self::Rejection> {
-        Ok(Peer(parts.extensions.get::<axum::extract::ConnectInfo<PeerAddr>>().map(|c| c.0.0.ip())))
+        Ok(Peer(parts.extensions.get::<axum::extract::ConnectInfo<PeerAddr>>().map(|c| client_key(c.0.0.ip()))))
     }
 }
 
@@ -949,6 +961,17 @@ mod tests {
         }
         assert!(a.attempts.lock().unwrap().len() <= THROTTLE_NAMES_MAX);
         assert!(a.try_attempt("someone-new", here, 5));
+    }
+
+    /// An IPv6 client is counted by its /64 (a host can rotate through it); a v4-mapped one as
+    /// its IPv4 address.
+    #[test]
+    fn a_client_is_counted_by_its_address_or_its_ipv6_prefix() {
+        let v6 = |s: &str| client_key(s.parse().unwrap());
+        assert_eq!(v6("2001:db8:1:2:aaaa::1"), v6("2001:db8:1:2:bbbb::2"));
+        assert_ne!(v6("2001:db8:1:2::1"), v6("2001:db8:1:3::1"));
+        assert_eq!(v6("::ffff:10.0.0.1"), v6("10.0.0.1"));
+        assert_ne!(v6("10.0.0.1"), v6("10.0.0.2"));
     }
 
     /// Failures from one client throttle that client only; the owner logs in from another.

@@ -627,14 +627,18 @@ mod tests {
                 .unwrap();
             rows
         };
-        // Written and trimmed (a pass after each batch more than an hour on).
-        let mut waited = 0;
-        while stored_samples(&db).await != 25 && waited < 500 {
-            tokio::time::sleep(Duration::from_millis(10)).await;
-            waited += 1;
+        // Written and trimmed (a pass after each batch more than an hour on: where the last one
+        // fell depends on how the samples were batched, so a day and an hour may be kept).
+        let mut kept = -1;
+        for _ in 0..100 {
+            tokio::time::sleep(Duration::from_millis(50)).await;
+            let now = stored_samples(&db).await;
+            if now == kept && db.health.buffered.load(Ordering::Relaxed) == 0 {
+                break;
+            }
+            kept = now;
         }
-        tokio::time::sleep(Duration::from_millis(100)).await;
-        assert_eq!(stored_samples(&db).await, 25, "a day kept, the hours before it trimmed");
+        assert!((25..=26).contains(&kept), "a day kept, the hours before it trimmed: {kept}");
         assert_eq!(events().await, Vec::<String>::new(), "routine trimming is not an event");
         // Ten days later (a clock set wrong): the day kept is deleted at once, and said.
         tx.send(sample(t0 + 30 * hour + 10 * 24 * hour)).await.unwrap();
@@ -646,10 +650,8 @@ mod tests {
         assert_eq!(stored_samples(&db).await, 1);
         let said = events().await;
         assert_eq!(said.len(), 1, "{said:?}");
-        assert!(
-            said[0].starts_with("retention deleted 25 raw samples reaching back 10.0 days before the 1 days"),
-            "{said:?}"
-        );
+        let want = format!("retention deleted {kept} raw samples reaching back 10.0 days before the 1 days");
+        assert!(said[0].starts_with(&want), "{said:?}");
         stop.send(true).unwrap();
         tokio::time::timeout(Duration::from_secs(3), writer).await.expect("the writer stops").unwrap();
         db.close().await;

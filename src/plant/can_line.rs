@@ -254,7 +254,8 @@ impl CanLine {
         // queue ahead of a scan or a drive fault. It signals every completed gauge-1 scan, which
         // the runtime ticks on.
         let (fwd_tx, rx) = mpsc::channel::<Message>(65_536);
-        let (drive_tx, drive_rx) = mpsc::channel::<Message>(1024);
+        // As deep as the other (statuses every 50 ms: 55 min of them), drained at each tick.
+        let (drive_tx, drive_rx) = mpsc::channel::<Message>(65_536);
         let (scan_tx, scans) = tokio::sync::watch::channel(0u64);
         let mut port_rx = port.rx;
         let st = stats_out.clone();

@@ -747,7 +747,7 @@ fn loop_period_s(c: &Cascade, id: LoopId) -> f64 {
 }
 
 /// The most line time (s) one tick runs a simulated line over after a stall.
-pub const MAX_SIM_CATCH_UP_S: f64 = 600.0;
+pub const MAX_SIM_CATCH_UP_S: f64 = 3600.0;
 
 /// The periods a tick of the timer's path advances line time by (≥ 1), and how late it came
 /// (ms of real time): from the last grid point reached (`grid`, moved on) to the latest one at
@@ -1062,6 +1062,9 @@ impl Task {
                 }
                 continue;
             }
+            // The scans up to the one this tick is on; those that come in the grace after it are
+            // a burst (a gauge resending), early, not scans the loop was late for.
+            let woke_on = on_scan.then(|| *scans.borrow_and_update());
             if on_scan {
                 tokio::time::sleep(grace).await;
             }
@@ -1071,7 +1074,14 @@ impl Task {
             // came): skipped ticks, as on the timer's path. A scan that does not come is the
             // gauge's alarm, not the loop's: the tick on the deadline skipped nothing.
             let n = *scans.borrow_and_update();
-            let skipped = n.wrapping_sub(seen_scans).saturating_sub(1);
+            let upto = woke_on.unwrap_or(n);
+            let skipped = upto.wrapping_sub(seen_scans).saturating_sub(1);
+            let early = n.wrapping_sub(upto);
+            if early > 0
+                && let Ok(mut t) = self.timing.lock()
+            {
+                t.early_scans += early;
+            }
             seen_scans = n;
             let gap = now.duration_since(last).as_secs_f64();
             let jitter_ms = (gap - period.as_secs_f64() * (skipped + 1) as f64).abs() * 1000.0;

@@ -2186,17 +2186,17 @@ async fn a_late_tick_is_skipped_and_counted_never_replayed() {
     assert_eq!(outs.len(), 5);
 }
 
-/// A stall of an hour (a paused process): line time jumps the whole hour, but the simulated
-/// line is run over its last ten minutes only, and an event says so.
+/// A stall of two hours (a paused process): line time jumps the whole of it, but the simulated
+/// line is run over its last hour only, and an event says so.
 #[tokio::test(start_paused = true)]
-async fn a_long_stall_runs_the_simulated_line_over_its_last_minutes_and_says_so() {
+async fn a_long_stall_runs_the_simulated_line_over_its_last_hour_and_says_so() {
     let TaskAlone { rt, mut hist_rx, _stop, _join, .. } = spawn_task_alone(100_000);
     let mut snap = rt.snapshot.clone();
     let s = next_tick(&mut snap).await;
     assert_eq!(s.t_ms, 15_000);
-    tokio::time::advance(Duration::from_secs(3600)).await;
+    tokio::time::advance(Duration::from_secs(7200)).await;
     snap.changed().await.unwrap();
-    assert_eq!(snap.borrow().t_ms, 15_000 + 3600 * 1000, "line time kept up");
+    assert_eq!(snap.borrow().t_ms, 15_000 + 7200 * 1000, "line time kept up");
     let mut said = Vec::new();
     while let Ok(r) = hist_rx.try_recv() {
         if let filmline::history::Record::Event(e) = r
@@ -2206,7 +2206,7 @@ async fn a_long_stall_runs_the_simulated_line_over_its_last_minutes_and_says_so(
         }
     }
     assert_eq!(said.len(), 1, "{said:?}");
-    assert!(said[0].contains("3600 s of line time") && said[0].contains("the last 600 s"), "{said:?}");
+    assert!(said[0].contains("7200 s of line time") && said[0].contains("the last 3600 s"), "{said:?}");
 }
 
 /// The simulator behind the `Line` trait with what a test changes: a clock of its own (ticked
@@ -2331,6 +2331,15 @@ async fn on_a_scan_paced_line_scans_missed_by_the_loop_are_overruns_and_a_silent
     snap.changed().await.unwrap();
     assert_eq!(snap.borrow().tick, 6);
     assert_eq!(timing.lock().unwrap().overruns, 1, "the early scan counted as one the loop was late for");
+    // A resent scan 5 ms after the one a tick is on (within its grace): early too.
+    tokio::time::sleep(Duration::from_secs(15)).await;
+    scan_tx.send_modify(|n| *n += 1);
+    tokio::time::sleep(Duration::from_millis(5)).await;
+    scan_tx.send_modify(|n| *n += 1);
+    snap.changed().await.unwrap();
+    assert_eq!(snap.borrow().tick, 7);
+    let t = *timing.lock().unwrap();
+    assert_eq!((t.early_scans, t.overruns), (2, 1), "a resent scan in the grace taken for a skipped tick");
 }
 
 /// Another controller heard between two ticks (15 s apart, its frames older than the bus's

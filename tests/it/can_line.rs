@@ -778,25 +778,37 @@ async fn a_gauges_heartbeats_count_from_their_arrival_not_from_the_next_tick() {
     assert_eq!(faulty, 2, "{ev:?}");
 }
 
-/// A gauge babbling lanes (far more of one scan than its readings, at bus rate) between two
-/// ticks neither crowds the drive's statuses out of the queue (the drive stays heard) nor is
-/// queued beyond a scan's readings.
+/// A gauge babbling lanes between two ticks, at bus rate, does not crowd the drive's statuses
+/// out (they have their own queue: the drive stays heard), and of one scan no more lanes are
+/// queued than its readings.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_flood_of_lanes_does_not_crowd_out_the_drive() {
     use filmline::plant::{Line, LineEvent};
     let mut w = wired(300, 60_000);
-    let lane = filmline::can::encode(&filmline::can::Message::Lane {
-        gauge: filmline::plant::GaugeId::Thick,
-        scan_id: 9,
-        lane: 3,
-        lanes: 32,
-        thickness_um: 1040.0,
-        valid: true,
-    })
-    .unwrap();
+    let lane = |scan_id: u8| {
+        filmline::can::encode(&filmline::can::Message::Lane {
+            gauge: filmline::plant::GaugeId::Thick,
+            scan_id,
+            lane: 3,
+            lanes: 32,
+            thickness_um: 1040.0,
+            valid: true,
+        })
+        .unwrap()
+    };
+    // 200 lanes of one scan: its 64 readings are queued, the rest counted.
+    for _ in 0..200 {
+        w.to_hmi.send(lane(9)).await.unwrap();
+    }
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    let mut ev = Vec::new();
+    w.line.advance(15.0, &mut ev);
+    let lanes = ev.iter().filter(|e| matches!(e, LineEvent::Lane { .. })).count();
+    assert_eq!((lanes, w.stats.counts().bad_frames), (64, 136), "{:?}", w.stats.counts());
+    // 80 000 lanes of ever new scans (more than the gauges' queue holds), statuses between.
     let mut counter = 0u8;
     for k in 0..80_000u32 {
-        w.to_hmi.send(lane).await.unwrap();
+        w.to_hmi.send(lane(10u8.wrapping_add((k / 64) as u8))).await.unwrap();
         if k % 4000 == 0 {
             w.to_hmi.send(drive_status(counter, 30.0)).await.unwrap();
             counter = (counter + 1) & 0x0F;
@@ -815,8 +827,7 @@ async fn a_flood_of_lanes_does_not_crowd_out_the_drive() {
         "the drive judged silent: {:?}",
         w.stats.counts()
     );
-    let lanes = ev.iter().filter(|e| matches!(e, LineEvent::Lane { .. })).count();
-    assert_eq!(lanes, 64, "a scan's readings of lanes, the rest counted: {:?}", w.stats.counts());
+    assert!(w.stats.counts().dropped > 0, "the flood did not fill the gauges' queue: {:?}", w.stats.counts());
 }
 
 /// The HMI's heartbeat goes out while the control task runs, drive heard or not (the gauges

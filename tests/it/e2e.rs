@@ -490,13 +490,17 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.click("#note-add").await;
     b.wait("document.querySelector('#trend-events tbody').textContent.includes('die bolts 12-14 adjusted')", 20).await;
     b.wait("window.filmline.trend.events.some((e) => e.kind === 'note' && e.user === 'admin')", 10).await;
-    // A note dated back two hours takes its place by time in the event list, not the top.
+    // A note dated back two hours takes its place by time in the event list, not the top
+    // (checked once its live event has been handled).
+    b.eval(
+        "(() => { window.noteLive = false; const real = window.addLiveEvent; \
+           window.addLiveEvent = (e) => { real(e); if (e.message === 'gauge 2 head cleaned') window.noteLive = true; }; })()",
+    )
+    .await;
     b.fill("#note-text", "gauge 2 head cleaned").await;
     b.fill("#note-ago", "120").await;
     b.click("#note-add").await;
-    b.wait("document.querySelector('#note-text').value === ''", 10).await;
-    b.wait("window.filmline.events.some((e) => e.message === 'gauge 2 head cleaned') || window.filmline.events.length >= window.filmline.evShown", 10)
-        .await;
+    b.wait("document.querySelector('#note-text').value === '' && window.noteLive", 10).await;
     assert_eq!(
         b.eval("window.filmline.events.every((e, k, a) => k === 0 || a[k - 1].t_ms >= e.t_ms)").await,
         json!(true),
