@@ -106,6 +106,9 @@ pub struct AuthState {
     /// A random key of this process for [`unknown_name`]'s hash: without it a viewer could
     /// test candidate passwords against a name shown hashed.
     name_key: [u8; 32],
+    /// Bumped whenever sessions end here (logout, a password changed, a user replaced or
+    /// deleted): each WebSocket checks its own session then, not only at its 30 s re-check.
+    sessions_ended: tokio::sync::watch::Sender<u64>,
 }
 
 /// Audit rows a minute for refusals without a session and failed logins; the rest are counted
@@ -178,11 +181,22 @@ impl Default for AuthState {
                 OsRng.fill_bytes(&mut k);
                 k
             },
+            sessions_ended: tokio::sync::watch::Sender::new(0),
         }
     }
 }
 
 impl AuthState {
+    /// Says that sessions have ended (see `sessions_ended`).
+    pub fn sessions_ended(&self) {
+        self.sessions_ended.send_modify(|n| *n = n.wrapping_add(1));
+    }
+
+    /// Changes whenever sessions have ended.
+    pub fn watch_sessions_ended(&self) -> tokio::sync::watch::Receiver<u64> {
+        self.sessions_ended.subscribe()
+    }
+
     /// Records an attempt of `name` from `peer` unless `limit` were made from there in the last
     /// minute, or `limit` × [`THROTTLE_ANY_CLIENT`] from anywhere (a success removes them: what
     /// is counted is failures). Check and record are one step under the lock, so concurrent
@@ -665,6 +679,7 @@ pub async fn login(
 pub async fn logout(State(ctx): State<ApiContext>, user: User, headers: HeaderMap) -> Result<Response, ApiError> {
     if let Some(t) = bearer_token(&headers).or_else(|| cookie_token(&headers)) {
         queries::delete_session(&ctx.db, &token_hash(&t)).await.map_err(ApiError::history)?;
+        ctx.auth.sessions_ended();
     }
     audit(&ctx, &user.name, "logout", "ok", format!("{} logged out", user.name));
     let mut resp = StatusCode::NO_CONTENT.into_response();
@@ -745,6 +760,9 @@ pub async fn add_user(
         );
         return Err(last_admin("role", &name).audited());
     }
+    if before.is_some() {
+        ctx.auth.sessions_ended();
+    }
     // Old → new in the audit trail: a replaced user's role before, and that its password and
     // sessions went with it.
     let (old, message) = match &before {
@@ -817,6 +835,7 @@ pub async fn delete_user(
     let was = queries::user(&ctx.db, &name).await.map_err(ApiError::history)?.map(|u| u.role);
     match queries::delete_user(&ctx.db, &name).await.map_err(ApiError::history)? {
         queries::Deleted::Yes => {
+            ctx.auth.sessions_ended();
             let was = was.unwrap_or_else(|| "unknown".into());
             let message = format!("{} deleted {name} ({was})", user.name);
             audit_change(&ctx, &user.name, "user.delete", was, "deleted".into(), message);
@@ -910,6 +929,7 @@ pub async fn change_password(
         .with_field("current")
         .audited());
     }
+    ctx.auth.sessions_ended();
     audit(&ctx, &user.name, "password", "ok", format!("{} changed their password (other sessions ended)", user.name));
     Ok(StatusCode::NO_CONTENT.into_response())
 }

@@ -128,10 +128,17 @@ async fn client(ctx: ApiContext, mut socket: WebSocket, user: User, _slot: Slot)
     let expiry = user.expires_ms;
     let mut recheck = tokio::time::interval(Duration::from_secs(30));
     recheck.tick().await;
+    // Sessions ended on this server (a logout, a password or user changed): looked at at once.
+    let mut ended = ctx.auth.watch_sessions_ended();
     while ok {
         tokio::select! {
             _ = stop.changed() => break,
-            _ = recheck.tick() => {
+            _ = async {
+                tokio::select! {
+                    _ = recheck.tick() => {}
+                    r = ended.changed() => if r.is_err() { std::future::pending::<()>().await },
+                }
+            } => {
                 // The session may have ended (logout, expiry, user changed) since the upgrade.
                 // Only the database's "no such session" ends it: a busy database (a pool
                 // exhausted by long reports) does not drop every dashboard; the expiry holds.

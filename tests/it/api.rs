@@ -971,6 +971,24 @@ async fn websocket_gets_a_snapshot_then_samples() {
     })
     .await;
     assert_eq!(closed, Ok(true), "a 1 MiB message was taken");
+    // A session that ends (here a logout) ends its socket at once, not at the 30 s re-check.
+    let token = t.login("admin", ADMIN_PW).await;
+    let mut req = url.clone().into_client_request().unwrap();
+    req.headers_mut().insert("authorization", format!("Bearer {token}").parse().unwrap());
+    let (mut ws, _) = tokio_tungstenite::connect_async(req).await.unwrap();
+    let first: Value = serde_json::from_str(ws.next().await.unwrap().unwrap().to_text().unwrap()).unwrap();
+    assert_eq!(first["type"], "snapshot");
+    assert_eq!(t.call(&token, reqwest::Method::POST, "/api/v1/auth/logout", None).await.0, StatusCode::NO_CONTENT);
+    let closed = tokio::time::timeout(Duration::from_secs(10), async {
+        loop {
+            match ws.next().await {
+                None | Some(Err(_)) | Some(Ok(tokio_tungstenite::tungstenite::Message::Close(_))) => return true,
+                Some(Ok(_)) => {}
+            }
+        }
+    })
+    .await;
+    assert_eq!(closed, Ok(true), "the socket of an ended session still streams");
     // Without a login, or from another origin, no upgrade.
     let req = url.clone().into_client_request().unwrap();
     assert!(tokio_tungstenite::connect_async(req).await.is_err());
