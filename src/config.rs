@@ -48,6 +48,11 @@ pub struct ServerConfig {
     pub static_dir: String,
     /// Unauthenticated reads of status, loops and alarms (a kiosk).
     pub allow_anonymous_status: bool,
+    /// Host names (beyond IP addresses and `localhost`) requests may name in their `Host`
+    /// header: any other is refused, so a page whose own name an attacker re-points at this
+    /// server (DNS rebinding) cannot read or drive it from a browser inside the plant.
+    #[serde(default)]
+    pub allowed_hosts: Vec<String>,
     /// Session lifetime (h).
     pub session_hours: f64,
     /// Failed logins per user name, client address and minute before 429 (ten times as many
@@ -230,6 +235,14 @@ impl Config {
         }
         if !(sv.shutdown_drain_s > 0.0 && sv.shutdown_drain_s <= 300.0) {
             return Err(ConfigError::new("server.shutdown_drain_s", "must be within (0, 300]"));
+        }
+        if let Some(bad) = sv.allowed_hosts.iter().find(|h| {
+            h.is_empty() || h.len() > 253 || !h.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '.')
+        }) {
+            return Err(ConfigError::new(
+                "server.allowed_hosts",
+                format!("`{bad}` is not a host name (letters, digits, '-' and '.'; no port)"),
+            ));
         }
         if !(1..=10_000).contains(&sv.ws_max_clients) {
             return Err(ConfigError::new("server.ws_max_clients", "must be within [1, 10000]"));

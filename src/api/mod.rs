@@ -248,6 +248,24 @@ async fn no_route() -> ApiError {
 /// Counts every response, gives the body-limit 413 the API's error body, and writes refused
 /// writes that the control task did not see (403, 400 on a bad body, 404 …) to the audit trail:
 /// rejections are audited too.
+/// Whether a `Host` header names this server: an IP address (v4, or v6 in brackets), `localhost`
+/// (or a name under it), or one of `allowed` (case aside; a port and a final dot ignored).
+pub fn host_allowed(host: &str, allowed: &[String]) -> bool {
+    let name = if let Some(rest) = host.strip_prefix('[') {
+        return rest.split_once(']').is_some_and(|(ip, _)| ip.parse::<std::net::Ipv6Addr>().is_ok());
+    } else {
+        match host.rsplit_once(':') {
+            Some((name, port)) if port.chars().all(|c| c.is_ascii_digit()) => name,
+            _ => host,
+        }
+    };
+    let name = name.trim_end_matches('.').to_ascii_lowercase();
+    name.parse::<std::net::Ipv4Addr>().is_ok()
+        || name == "localhost"
+        || name.ends_with(".localhost")
+        || allowed.iter().any(|a| a.trim_end_matches('.').eq_ignore_ascii_case(&name))
+}
+
 async fn observe(
     axum::extract::State(ctx): axum::extract::State<ApiContext>,
     req: Request,
@@ -257,6 +275,31 @@ async fn observe(
     let method = req.method().clone();
     let path = req.uri().path().to_string();
     let headers = req.headers().clone();
+    if let Some(host) = headers.get(axum::http::header::HOST)
+        && !host_allowed(host.to_str().unwrap_or(""), &ctx.cfg.server.allowed_hosts)
+    {
+        ctx.metrics.requests[1].fetch_add(1, Ordering::Relaxed);
+        let shown = crate::history::quote(&String::from_utf8_lossy(host.as_bytes()), 100).into_owned();
+        let action = format!(
+            "{} {}",
+            crate::history::quote(method.as_str(), METHOD_SHOWN_CHARS),
+            crate::history::quote(&path, PATH_SHOWN_CHARS)
+        );
+        auth::audit_unattributed(
+            &ctx,
+            "auth",
+            "anonymous",
+            &action,
+            "rejected: host",
+            format!("{action} for host {shown} refused (not this server's name: server.allowed_hosts)"),
+        );
+        return ApiError::new(
+            axum::http::StatusCode::MISDIRECTED_REQUEST,
+            "host",
+            format!("`{shown}` is not a name of this server; an administrator can add it to server.allowed_hosts"),
+        )
+        .into_response();
+    }
     let mut resp = next.run(req).await;
     let status = resp.status();
     let class = match status.as_u16() {

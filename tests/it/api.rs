@@ -931,6 +931,42 @@ async fn browser_sessions_csrf_login_flood_and_logout() {
     t.stop().await;
 }
 
+/// A request naming another host than this server's (a page whose name was re-pointed here:
+/// DNS rebinding) is refused, the dashboard and the unauthenticated routes too; IP addresses,
+/// localhost and the configured names are this server's.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_request_for_another_host_is_refused() {
+    let names = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+    let allowed = names(&["hmi-line3.plant.example"]);
+    for host in
+        ["127.0.0.1:8080", "[::1]:8080", "localhost", "LOCALHOST.:8080", "a.localhost", "hmi-line3.plant.example:80"]
+    {
+        assert!(filmline::api::host_allowed(host, &allowed), "{host}");
+    }
+    for host in ["evil.example:8080", "hmi-line3", "127.0.0.1.evil.example", "[evil]:80", "localhost.evil.example"] {
+        assert!(!filmline::api::host_allowed(host, &allowed), "{host}");
+    }
+    let t = spawn_app(200.0).await;
+    let c = reqwest::Client::new();
+    for path in ["/", "/api/v1/auth/me", "/metrics"] {
+        let r = c.get(t.url(path)).header("host", "evil.example:8080").send().await.unwrap();
+        assert_eq!(r.status(), StatusCode::MISDIRECTED_REQUEST, "{path}");
+        let v: Value = r.json().await.unwrap();
+        assert_eq!(v["error"]["code"], "host", "{v}");
+    }
+    let login = json!({"username": "admin", "password": ADMIN_PW});
+    let r = c.post(t.url("/api/v1/auth/login")).header("host", "evil.example").json(&login).send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::MISDIRECTED_REQUEST);
+    t.event_where("auth", |e| e["result"] == "rejected: host").await;
+    // By its address, and by localhost, it answers.
+    let r = c.get(t.url("/")).send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::OK);
+    let port = t.base.rsplit(':').next().unwrap().to_string();
+    let r = c.get(t.url("/")).header("host", format!("localhost:{port}")).send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::OK);
+    t.stop().await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn websocket_gets_a_snapshot_then_samples() {
     use tokio_tungstenite::tungstenite::client::IntoClientRequest;

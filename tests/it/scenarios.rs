@@ -399,6 +399,12 @@ fn a_broken_configuration_file_names_the_key() {
     assert_ne!(text, DEFAULT_TOML);
     let e = Config::from_toml(&text).unwrap_err();
     assert!(e.key.ends_with("out_nominal") && e.message.contains("> 0"), "{e}");
+    // A host name the server may be reached by is a name, not a URL or name:port.
+    let text = DEFAULT_TOML.replace("allowed_hosts = []", "allowed_hosts = [\"hmi:8080\"]");
+    assert_ne!(text, DEFAULT_TOML);
+    assert_eq!(Config::from_toml(&text).unwrap_err().key, "server.allowed_hosts");
+    let text = DEFAULT_TOML.replace("allowed_hosts = []", "allowed_hosts = [\"hmi-line3.plant.example\"]");
+    assert_eq!(Config::from_toml(&text).unwrap().server.allowed_hosts, ["hmi-line3.plant.example"]);
     // Each retention key is named for its own fault.
     let text = DEFAULT_TOML.replace("retention_raw_days = 30.0", "retention_raw_days = 0.0");
     assert_eq!(Config::from_toml(&text).unwrap_err().key, "history.retention_raw_days");
