@@ -346,8 +346,9 @@ pub struct Timing {
     /// Ticks skipped because the loop was late (never replayed).
     pub overruns: u64,
     /// On a scan-paced line, gauge-1 scans that came sooner than half a period after the last
-    /// tick (a gauge resending its buffer): no tick of their own (the next tick uses the newest
-    /// scan), so the loops' samples stay a period apart.
+    /// scan's tick, or within the grace after the scan a tick is on (a gauge resending its
+    /// buffer): no tick of their own (the next tick uses the newest scan), so the loops' samples
+    /// stay a period apart.
     pub early_scans: u64,
     /// How far the last tick was off its schedule (ms): on the timer's path how late after its
     /// grid point it fired; on a scan-paced line |interval − nominal| between ticks on scans.
@@ -1086,13 +1087,13 @@ impl Task {
             let gap = now.duration_since(last).as_secs_f64();
             let jitter_ms = (gap - period.as_secs_f64() * (skipped + 1) as f64).abs() * 1000.0;
             last = now;
-            // Line time is the clock's, whatever the gauge's pace: a missed scan or a scan period
-            // a little off the configured one must not make every timestamp drift.
             // A tick on the deadline is a scan that did not come: the gauge's lateness, not
             // the loop's jitter; jitter is between two ticks on scans.
             let measured = on_scan && last_on_scan;
             last_on_scan = on_scan;
             self.note_tick_timing(measured.then_some(jitter_ms), skipped);
+            // Line time is the clock's, whatever the gauge's pace: a missed scan or a scan period
+            // a little off the configured one must not make every timestamp drift.
             self.step(gap * self.settings.speedup, skipped);
             self.note_work(work.elapsed().as_secs_f64() * 1000.0);
         }
