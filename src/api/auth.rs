@@ -374,15 +374,14 @@ pub fn same_origin(headers: &HeaderMap) -> bool {
 /// (kind `auth`, and rate-limited as refusals nobody is accountable for, so a page looping such
 /// requests neither fills the user's record nor crowds the historian).
 pub(crate) fn refused_cross_site(ctx: &ApiContext, user: &str, method: &str, path: &str) {
-    let method = crate::history::quote(method, super::METHOD_SHOWN_CHARS);
-    let path = crate::history::quote(path, super::PATH_SHOWN_CHARS);
+    let action = super::request_action(method, path);
     audit_unattributed(
         ctx,
         "auth",
         user,
-        &format!("{method} {path}"),
+        &action,
         "rejected: cross-site",
-        format!("{method} {path} from another site with {user}'s session refused (Origin / Sec-Fetch-Site)"),
+        format!("{action} from another site with {user}'s session refused (Origin / Sec-Fetch-Site)"),
     );
 }
 

@@ -26,11 +26,11 @@ use std::sync::{Arc, Mutex};
 use tokio::sync::mpsc;
 
 /// The longest part of a request's path an audit row quotes (characters).
-pub(crate) const PATH_SHOWN_CHARS: usize = 200;
+const PATH_SHOWN_CHARS: usize = 200;
 
 /// The longest part of a request's method an audit row quotes (characters; the standard ones
 /// have at most 7).
-pub(crate) const METHOD_SHOWN_CHARS: usize = 16;
+const METHOD_SHOWN_CHARS: usize = 16;
 
 /// Counters for `/metrics`.
 #[derive(Debug, Default)]
@@ -248,6 +248,14 @@ async fn no_route() -> ApiError {
 /// Counts every response, gives the body-limit 413 the API's error body, and writes refused
 /// writes that the control task did not see (403, 400 on a bad body, 404 …) to the audit trail:
 /// rejections are audited too.
+/// A request's method and path as the audit trail shows them, cut and escaped: a refused one may
+/// be tens of kilobytes long (an extension method too) and hold any character.
+pub(crate) fn request_action(method: &str, path: &str) -> String {
+    let method = crate::history::quote(method, METHOD_SHOWN_CHARS);
+    let path = crate::history::quote(path, PATH_SHOWN_CHARS);
+    format!("{method} {path}")
+}
+
 /// Whether a `Host` header names this server: an IP address (v4, or v6 in brackets), `localhost`
 /// (or a name under it), or one of `allowed` (case aside; a port and a final dot ignored).
 pub fn host_allowed(host: &str, allowed: &[String]) -> bool {
@@ -280,11 +288,7 @@ async fn observe(
     {
         ctx.metrics.requests[1].fetch_add(1, Ordering::Relaxed);
         let shown = crate::history::quote(&String::from_utf8_lossy(host.as_bytes()), 100).into_owned();
-        let action = format!(
-            "{} {}",
-            crate::history::quote(method.as_str(), METHOD_SHOWN_CHARS),
-            crate::history::quote(&path, PATH_SHOWN_CHARS)
-        );
+        let action = request_action(method.as_str(), &path);
         auth::audit_unattributed(
             &ctx,
             "auth",
@@ -330,9 +334,7 @@ async fn observe(
     if write && status.is_client_error() && resp.extensions().get::<error::Audited>().is_none() {
         // The method and path as asked, cut and escaped: a refused one may be tens of kilobytes
         // long (an extension method too) and hold any character.
-        let path = crate::history::quote(&path, PATH_SHOWN_CHARS);
-        let method = crate::history::quote(method.as_str(), METHOD_SHOWN_CHARS);
-        let action = format!("{method} {path}");
+        let action = request_action(method.as_str(), &path);
         let result = format!("rejected: {}", status.as_u16());
         match auth::user_name(&ctx, &headers).await {
             Some(user) => auth::audit_as(
@@ -341,7 +343,7 @@ async fn observe(
                 &user,
                 &action,
                 &result,
-                format!("{user}: {method} {path} refused ({status})"),
+                format!("{user}: {action} refused ({status})"),
             ),
             // Nobody to hold to account: rate-limited, so a flood of them cannot grow the trail
             // without bound or crowd the historian (the count of the rest is kept). Kind `auth`:
@@ -353,7 +355,7 @@ async fn observe(
                 "anonymous",
                 &action,
                 &result,
-                format!("anonymous: {method} {path} refused ({status})"),
+                format!("anonymous: {action} refused ({status})"),
             ),
         }
     }

@@ -1058,9 +1058,7 @@ impl Task {
                 // taken at the next tick (it is not a scan the loop was too late for). After a
                 // tick on the deadline the gauge's next scan comes at a phase of its own.
                 seen_scans = *scans.borrow_and_update();
-                if let Ok(mut t) = self.timing.lock() {
-                    t.early_scans += 1;
-                }
+                self.count_early_scans(1);
                 continue;
             }
             // The scans up to the one this tick is on; those that come in the grace after it are
@@ -1077,12 +1075,7 @@ impl Task {
             let n = *scans.borrow_and_update();
             let upto = woke_on.unwrap_or(n);
             let skipped = upto.wrapping_sub(seen_scans).saturating_sub(1);
-            let early = n.wrapping_sub(upto);
-            if early > 0
-                && let Ok(mut t) = self.timing.lock()
-            {
-                t.early_scans += early;
-            }
+            self.count_early_scans(n.wrapping_sub(upto));
             seen_scans = n;
             let gap = now.duration_since(last).as_secs_f64();
             let jitter_ms = (gap - period.as_secs_f64() * (skipped + 1) as f64).abs() * 1000.0;
@@ -1124,6 +1117,15 @@ impl Task {
                 t.jitter_max_ms = t.jitter_max_ms.max(j);
                 t.jitter_p99_ms = p99;
             }
+        }
+    }
+
+    /// Counts `n` scans that came too soon for a tick of their own (`Timing::early_scans`).
+    fn count_early_scans(&mut self, n: u64) {
+        if n > 0
+            && let Ok(mut t) = self.timing.lock()
+        {
+            t.early_scans += n;
         }
     }
 

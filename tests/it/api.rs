@@ -967,6 +967,25 @@ async fn a_request_for_another_host_is_refused() {
     t.stop().await;
 }
 
+/// Whether the server closes `ws` within `wait` (its messages until then read and dropped).
+async fn closed_within<S>(ws: &mut S, wait: Duration) -> Result<bool, tokio::time::error::Elapsed>
+where
+    S: futures_util::Stream<
+            Item = Result<tokio_tungstenite::tungstenite::Message, tokio_tungstenite::tungstenite::Error>,
+        > + Unpin,
+{
+    use futures_util::StreamExt;
+    tokio::time::timeout(wait, async {
+        loop {
+            match ws.next().await {
+                None | Some(Err(_)) | Some(Ok(tokio_tungstenite::tungstenite::Message::Close(_))) => return true,
+                Some(Ok(_)) => {}
+            }
+        }
+    })
+    .await
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn websocket_gets_a_snapshot_then_samples() {
     use tokio_tungstenite::tungstenite::client::IntoClientRequest;
@@ -997,15 +1016,7 @@ async fn websocket_gets_a_snapshot_then_samples() {
     use futures_util::SinkExt;
     let big = tokio_tungstenite::tungstenite::Message::text("x".repeat(1 << 20));
     let _ = ws.send(big).await;
-    let closed = tokio::time::timeout(Duration::from_secs(5), async {
-        loop {
-            match ws.next().await {
-                None | Some(Err(_)) | Some(Ok(tokio_tungstenite::tungstenite::Message::Close(_))) => return true,
-                Some(Ok(_)) => {}
-            }
-        }
-    })
-    .await;
+    let closed = closed_within(&mut ws, Duration::from_secs(5)).await;
     assert_eq!(closed, Ok(true), "a 1 MiB message was taken");
     // A session that ends (here a logout) ends its socket at once, not at the 30 s re-check.
     let token = t.login("admin", ADMIN_PW).await;
@@ -1015,15 +1026,7 @@ async fn websocket_gets_a_snapshot_then_samples() {
     let first: Value = serde_json::from_str(ws.next().await.unwrap().unwrap().to_text().unwrap()).unwrap();
     assert_eq!(first["type"], "snapshot");
     assert_eq!(t.call(&token, reqwest::Method::POST, "/api/v1/auth/logout", None).await.0, StatusCode::NO_CONTENT);
-    let closed = tokio::time::timeout(Duration::from_secs(10), async {
-        loop {
-            match ws.next().await {
-                None | Some(Err(_)) | Some(Ok(tokio_tungstenite::tungstenite::Message::Close(_))) => return true,
-                Some(Ok(_)) => {}
-            }
-        }
-    })
-    .await;
+    let closed = closed_within(&mut ws, Duration::from_secs(10)).await;
     assert_eq!(closed, Ok(true), "the socket of an ended session still streams");
     // Without a login, or from another origin, no upgrade.
     let req = url.clone().into_client_request().unwrap();
