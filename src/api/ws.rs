@@ -116,6 +116,11 @@ fn session_ended<E>(found: Result<bool, E>, now_ms: i64, expires_ms: i64) -> boo
     matches!(found, Ok(false)) || now_ms >= expires_ms
 }
 
+/// How long from `now_ms` until a session expiring at `expires_ms` ends (zero if it has).
+fn until_expiry(now_ms: i64, expires_ms: i64) -> Duration {
+    Duration::from_millis(u64::try_from(expires_ms.saturating_sub(now_ms)).unwrap_or(0))
+}
+
 async fn send(socket: &mut WebSocket, text: String) -> bool {
     matches!(tokio::time::timeout(SEND_TIMEOUT, socket.send(Message::Text(text.into()))).await, Ok(Ok(())))
 }
@@ -130,9 +135,19 @@ async fn client(ctx: ApiContext, mut socket: WebSocket, user: User, _slot: Slot)
     recheck.tick().await;
     // Sessions ended on this server (a logout, a password or user changed): looked at at once.
     let mut ended = ctx.auth.watch_sessions_ended();
+    // The session's expiry is fixed at login: the stream ends when it comes, not at the next
+    // re-check (up to 30 s later). A wall clock set back meanwhile is caught by the re-check.
+    let expires = tokio::time::sleep(until_expiry(super::now_ms(), expiry));
+    tokio::pin!(expires);
     while ok {
         tokio::select! {
             _ = stop.changed() => break,
+            () = &mut expires => {
+                if super::now_ms() >= expiry {
+                    break;
+                }
+                expires.as_mut().reset(tokio::time::Instant::now() + until_expiry(super::now_ms(), expiry));
+            }
             _ = async {
                 tokio::select! {
                     _ = recheck.tick() => {}

@@ -2956,13 +2956,25 @@ async fn a_kiosk_reads_status_only_and_sessions_expire() {
     }
     let r = anon.put(t.url("/api/v1/loops/inner/setpoint")).json(&json!({"value": 1040.4})).send().await.unwrap();
     assert_eq!(r.status(), StatusCode::UNAUTHORIZED, "writes always need a login");
-    let (s, me) = t.call(&t.token, reqwest::Method::GET, "/api/v1/auth/me", None).await;
+    let token = t.login("admin", ADMIN_PW).await;
+    let (s, me) = t.call(&token, reqwest::Method::GET, "/api/v1/auth/me", None).await;
     assert_eq!(s, StatusCode::OK);
     // What is left, by the server's clock (a client counts down from it on its own).
     let left = me["expires_in_s"].as_f64().unwrap();
     assert!(left > 0.0 && left <= 1.5, "{me}");
-    tokio::time::sleep(Duration::from_millis(1700)).await;
-    let (s, _) = t.call(&t.token, reqwest::Method::GET, "/api/v1/auth/me", None).await;
+    // A live stream ends with its session's expiry, not at the next 30 s re-check.
+    {
+        use futures_util::StreamExt;
+        use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+        let mut req = (t.base.replace("http://", "ws://") + "/api/v1/ws").into_client_request().unwrap();
+        req.headers_mut().insert("authorization", format!("Bearer {token}").parse().unwrap());
+        let (mut ws, _) = tokio_tungstenite::connect_async(req).await.unwrap();
+        let first: Value = serde_json::from_str(ws.next().await.unwrap().unwrap().to_text().unwrap()).unwrap();
+        assert_eq!(first["type"], "snapshot");
+        let closed = closed_within(&mut ws, Duration::from_secs(10)).await;
+        assert_eq!(closed, Ok(true), "the socket of an expired session still streams");
+    }
+    let (s, _) = t.call(&token, reqwest::Method::GET, "/api/v1/auth/me", None).await;
     assert_eq!(s, StatusCode::UNAUTHORIZED, "expired session");
     t.stop().await;
 }
