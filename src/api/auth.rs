@@ -100,6 +100,8 @@ impl User {
 pub struct AuthState {
     attempts: Mutex<HashMap<ThrottleKey, Vec<Instant>>>,
     verify: tokio::sync::Semaphore,
+    /// Verifications each client address has waiting for or holding a permit of `verify`.
+    verifying: Mutex<HashMap<Option<std::net::IpAddr>, usize>>,
     /// Audit rows written for refusals nobody is accountable for: the minute's start, the rows
     /// written in it, and those not written since the last one that was.
     unattributed: Mutex<(Option<Instant>, u32, u64)>,
@@ -170,11 +172,38 @@ impl<S: Send + Sync> axum::extract::FromRequestParts<S> for Peer {
 /// Concurrent argon2 verifications.
 pub const VERIFY_PARALLEL: usize = 2;
 
+/// Password checks (logins, password changes) one client address may have waiting or running
+/// at once; one more is refused at once (429). The per-name throttle does not bound a flood of
+/// made-up names from one machine, and the verifications queue in arrival order: without this,
+/// a script firing a thousand logins put every other client's login behind all of them.
+pub const VERIFY_QUEUE_PER_CLIENT: usize = 4;
+
+/// A client's place in the verification queue ([`AuthState::enter_verify`]), given back when
+/// dropped.
+#[derive(Debug)]
+pub(crate) struct VerifyTicket<'a> {
+    auth: &'a AuthState,
+    peer: Option<std::net::IpAddr>,
+}
+
+impl Drop for VerifyTicket<'_> {
+    fn drop(&mut self) {
+        let mut m = self.auth.verifying.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(n) = m.get_mut(&self.peer) {
+            *n = n.saturating_sub(1);
+            if *n == 0 {
+                m.remove(&self.peer);
+            }
+        }
+    }
+}
+
 impl Default for AuthState {
     fn default() -> Self {
         Self {
             attempts: Mutex::new(HashMap::new()),
             verify: tokio::sync::Semaphore::new(VERIFY_PARALLEL),
+            verifying: Mutex::new(HashMap::new()),
             unattributed: Mutex::new((None, 0, 0)),
             name_key: {
                 let mut k = [0u8; 32];
@@ -195,6 +224,17 @@ impl AuthState {
     /// Changes whenever sessions have ended.
     pub fn watch_sessions_ended(&self) -> tokio::sync::watch::Receiver<u64> {
         self.sessions_ended.subscribe()
+    }
+
+    /// A place for `peer` in the verification queue, unless it has [`VERIFY_QUEUE_PER_CLIENT`].
+    pub(crate) fn enter_verify(&self, peer: Option<std::net::IpAddr>) -> Option<VerifyTicket<'_>> {
+        let mut m = self.verifying.lock().unwrap_or_else(|p| p.into_inner());
+        let n = m.entry(peer).or_insert(0);
+        if *n >= VERIFY_QUEUE_PER_CLIENT {
+            return None;
+        }
+        *n += 1;
+        Some(VerifyTicket { auth: self, peer })
     }
 
     /// Records an attempt of `name` from `peer` unless `limit` were made from there in the last
@@ -584,6 +624,16 @@ pub(crate) fn audit_unattributed(
     }
 }
 
+/// The refusal of a password check past [`VERIFY_QUEUE_PER_CLIENT`].
+fn too_many_at_once() -> ApiError {
+    ApiError::new(
+        StatusCode::TOO_MANY_REQUESTS,
+        "rate_limited",
+        "too many password checks at once from this address; wait for them to finish",
+    )
+    .audited()
+}
+
 /// `POST /api/v1/auth/login`.
 pub async fn login(
     State(ctx): State<ApiContext>,
@@ -606,6 +656,19 @@ pub async fn login(
         );
         return Err(ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "wrong user name or password").audited());
     }
+    let Some(_ticket) = ctx.auth.enter_verify(peer.0) else {
+        // No lookup of the name: a flood is what this refuses.
+        let from = peer.0.map_or_else(|| "an unknown address".to_string(), |ip| ip.to_string());
+        audit_unattributed(
+            &ctx,
+            "auth",
+            "anonymous",
+            "login",
+            "rejected: too many at once",
+            format!("a login from {from} refused: {VERIFY_QUEUE_PER_CLIENT} password checks from there under way"),
+        );
+        return Err(too_many_at_once());
+    };
     let _permit = ctx.auth.verify.acquire().await.map_err(ApiError::internal)?;
     if !ctx.auth.try_attempt(&username, peer.0, ctx.cfg.server.login_failures_per_minute as usize) {
         let shown = shown_name(&ctx, &username).await;
@@ -874,6 +937,11 @@ pub async fn change_password(
     if new == current {
         return Err(ApiError::invalid("new", "the new password must differ from the current one"));
     }
+    let Some(_ticket) = ctx.auth.enter_verify(peer.0) else {
+        let message = format!("password change for {} refused: too many checks at once", user.name);
+        audit(&ctx, &user.name, "password", "rejected: too many at once", message);
+        return Err(too_many_at_once());
+    };
     let _permit = ctx.auth.verify.acquire().await.map_err(ApiError::internal)?;
     if !ctx.auth.try_attempt(&user.name, peer.0, ctx.cfg.server.login_failures_per_minute as usize) {
         audit(
@@ -1015,5 +1083,19 @@ mod tests {
         }
         assert!(!a.try_attempt("admin", client(15), 5), "fifty failures in the minute from anywhere");
         assert!(a.try_attempt("otto", client(1), 5), "another name is not throttled by it");
+    }
+
+    #[test]
+    fn a_client_has_a_few_places_in_the_verification_queue_given_back_when_done() {
+        let a = AuthState::default();
+        let client = |k: u8| Some(std::net::IpAddr::from([10, 0, 0, k]));
+        let held: Vec<_> = (0..VERIFY_QUEUE_PER_CLIENT).map(|_| a.enter_verify(client(1)).expect("a place")).collect();
+        assert!(a.enter_verify(client(1)).is_none(), "one more than the client's share");
+        let other = a.enter_verify(client(2)).expect("another client is not held up by it");
+        let unknown = a.enter_verify(None).expect("nor is a request without an address");
+        drop(held);
+        assert!(a.enter_verify(client(1)).is_some(), "given back");
+        drop((other, unknown));
+        assert!(a.verifying.lock().unwrap().is_empty(), "clients with nothing under way are forgotten");
     }
 }

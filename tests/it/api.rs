@@ -931,6 +931,47 @@ async fn browser_sessions_csrf_login_flood_and_logout() {
     t.stop().await;
 }
 
+/// One machine firing logins (made-up names, each under the per-name throttle) gets at most a
+/// few password checks under way at once and 429 for the rest, at once: another machine's login
+/// does not queue behind all of them.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_login_flood_from_one_address_is_refused_past_a_few_at_once() {
+    let t = spawn_app(10.0).await;
+    let flooder = reqwest::Client::builder().local_address(std::net::IpAddr::from([127, 0, 0, 3])).build().unwrap();
+    let flood = (0..40).map(|k| {
+        let (c, url) = (flooder.clone(), t.url("/api/v1/auth/login"));
+        async move {
+            let r =
+                c.post(url).json(&json!({"username": format!("made-up-{k}"), "password": "x"})).send().await.unwrap();
+            let status = r.status();
+            (status, r.json::<Value>().await.unwrap())
+        }
+    });
+    let (answers, own) = tokio::join!(futures_util::future::join_all(flood), async {
+        t.client
+            .post(t.url("/api/v1/auth/login"))
+            .json(&json!({"username": "admin", "password": ADMIN_PW}))
+            .send()
+            .await
+    });
+    assert_eq!(own.unwrap().status(), StatusCode::OK, "another machine's login");
+    let refused: Vec<&Value> =
+        answers.iter().filter(|(s, _)| *s == StatusCode::TOO_MANY_REQUESTS).map(|(_, v)| v).collect();
+    let checked = answers.iter().filter(|(s, _)| *s == StatusCode::UNAUTHORIZED).count();
+    assert!(!refused.is_empty(), "forty at once from one address all queued");
+    assert!(checked >= 4, "the first few are checked: {checked}");
+    assert_eq!(refused.len() + checked, answers.len());
+    for v in &refused {
+        assert_eq!(v["error"]["code"], "rate_limited", "{v}");
+        assert!(v["error"]["message"].as_str().unwrap().contains("at once"), "{v}");
+    }
+    t.event_where("auth", |e| e["result"] == "rejected: too many at once" && e["user"] == "anonymous").await;
+    // Given back: the next one from there is checked again.
+    let r = flooder.post(t.url("/api/v1/auth/login")).json(&json!({"username": "later", "password": "x"})).send().await;
+    assert_eq!(r.unwrap().status(), StatusCode::UNAUTHORIZED);
+    t.stop().await;
+}
+
 /// A request naming another host than this server's (a page whose name was re-pointed here:
 /// DNS rebinding) is refused, the dashboard and the unauthenticated routes too; IP addresses,
 /// localhost and the configured names are this server's.
