@@ -2362,6 +2362,95 @@ impl filmline::plant::Line for TestLine {
     }
 }
 
+/// The simulator with gauge 2's events replaced by what a test queues (one batch per tick).
+struct ScriptedThinGauge {
+    sim: filmline::plant::sim::SimLine,
+    batches: std::sync::Arc<std::sync::Mutex<std::collections::VecDeque<Vec<filmline::plant::LineEvent>>>>,
+}
+
+impl filmline::plant::Line for ScriptedThinGauge {
+    fn advance(&mut self, dt_s: f64, out: &mut Vec<filmline::plant::LineEvent>) {
+        use filmline::plant::{GaugeId, LineEvent};
+        let from = out.len();
+        filmline::plant::Line::advance(&mut self.sim, dt_s, out);
+        let mut own: Vec<LineEvent> = out.drain(from..).collect();
+        own.retain(|e| {
+            !matches!(e, LineEvent::Lane { gauge: GaugeId::Thin, .. } | LineEvent::Scan { gauge: GaugeId::Thin, .. })
+        });
+        out.extend(own);
+        if let Some(batch) = self.batches.lock().unwrap().pop_front() {
+            out.extend(batch);
+        }
+    }
+    fn command(&mut self, cmd: filmline::plant::LineCommand) {
+        filmline::plant::Line::command(&mut self.sim, cmd);
+    }
+    fn kind(&self) -> &'static str {
+        "sim"
+    }
+}
+
+/// A CD profile holds one scan's lanes: the lanes of a scan whose end never came (its `Scan`
+/// lost) are not averaged into the next scan's, and a scan's end for lanes of another scan
+/// publishes nothing.
+#[tokio::test(start_paused = true)]
+async fn a_cd_profile_holds_the_lanes_of_its_own_scan_only() {
+    use filmline::plant::{GaugeId, LineEvent, ScanStatus};
+    let cfg = Config::shipped().unwrap();
+    let batches = std::sync::Arc::new(std::sync::Mutex::new(std::collections::VecDeque::new()));
+    let sim = filmline::plant::sim::SimLine::new(cfg.sim.clone()).unwrap();
+    let line = Box::new(ScriptedThinGauge { sim, batches: batches.clone() });
+    let TaskAlone { rt, hist_rx: _hist_rx, _stop, _join, .. } = spawn_task_on(line, 100_000);
+    let lane = |scan_id: u8, lane: u16, um: f64| LineEvent::Lane {
+        gauge: GaugeId::Thin,
+        scan_id,
+        lane,
+        lanes: 4,
+        thickness_um: um,
+        valid: true,
+    };
+    let end = |scan_id: u8| LineEvent::Scan {
+        gauge: GaugeId::Thin,
+        scan_id,
+        mean_um: Some(85.0),
+        valid_lanes: 4,
+        status: ScanStatus::Ok,
+    };
+    {
+        let mut b = batches.lock().unwrap();
+        // Scan 1 read all four lanes; its end was lost. Scan 2 read two, and ended.
+        b.push_back(vec![lane(1, 0, 100.0), lane(1, 1, 100.0), lane(1, 2, 100.0), lane(1, 3, 100.0)]);
+        b.push_back(vec![lane(2, 0, 80.0), lane(2, 1, 82.0), lane(2, 0, 84.0), end(2)]);
+        // Lanes of scan 3, then the end of scan 4 (scan 3's lost): nothing published.
+        b.push_back(vec![lane(3, 0, 50.0), lane(3, 1, 50.0), end(4)]);
+    }
+    let thin = || rt.profiles.lock().unwrap()[1].clone();
+    for _ in 0..4 {
+        tokio::time::sleep(Duration::from_secs(15)).await;
+    }
+    tokio::task::yield_now().await;
+    assert!(batches.lock().unwrap().is_empty(), "the line was not advanced through the script");
+    let p = thin().expect("scan 2 published a profile");
+    assert_eq!(
+        p.lanes_um,
+        vec![Some(82.0), Some(82.0), None, None],
+        "not scan 2's lanes alone (scan 1's mixed in, or scan 3's published)"
+    );
+    let at = p.t_ms;
+    // Scan 5 reads every lane and ends: published, with nothing of scan 3 in it.
+    batches.lock().unwrap().push_back(vec![
+        lane(5, 0, 90.0),
+        lane(5, 1, 90.0),
+        lane(5, 2, 90.0),
+        lane(5, 3, 90.0),
+        end(5),
+    ]);
+    tokio::time::sleep(Duration::from_secs(30)).await;
+    let p = thin().expect("a profile");
+    assert!(p.t_ms > at, "scan 5 not published");
+    assert_eq!(p.lanes_um, vec![Some(90.0); 4]);
+}
+
 /// On a line that paces the loop with its scans, scans that came while the loop could not tick
 /// are skipped ticks (counted, alarmed, as on the timer's path); a scan that does not come is
 /// not: the tick on the deadline skipped nothing and is no jitter of the loop's.
