@@ -158,6 +158,68 @@ fn json_field(text: &str) -> Option<String> {
     field_of(rest)
 }
 
+/// Rust's type names in serde's "expected …", as a reader of the API says them.
+const TYPE_WORDS: [(&str, &str); 12] = [
+    ("usize", "a whole number ≥ 0"),
+    ("u64", "a whole number ≥ 0"),
+    ("u32", "a whole number ≥ 0"),
+    ("u16", "a whole number ≥ 0"),
+    ("u8", "a whole number ≥ 0"),
+    ("isize", "a whole number"),
+    ("i64", "a whole number"),
+    ("i32", "a whole number"),
+    ("i16", "a whole number"),
+    ("i8", "a whole number"),
+    ("f64", "a number"),
+    ("f32", "a number"),
+];
+
+/// A JSON body error as its reader wants it: axum's "Failed to deserialize …" preamble dropped;
+/// for a field's error also serde's position and Rust's type names, and the value given last
+/// (`n2: invalid type: floating point `7.5`, expected usize at line 1 column 9` →
+/// `n2: expected a whole number ≥ 0, got 7.5`). An error of the body itself (broken JSON)
+/// keeps its position.
+fn plain_json_message(text: &str) -> String {
+    let rest = ["target type: ", "as JSON: "].iter().find_map(|p| text.split_once(p)).map_or(text, |(_, r)| r);
+    let Some((path, message)) = rest
+        .split_once(": ")
+        .filter(|(p, _)| !p.is_empty() && p.chars().all(|c| c.is_ascii_alphanumeric() || "_.[]".contains(c)))
+    else {
+        return rest.to_string();
+    };
+    let message = match message.rfind(" at line ") {
+        Some(at)
+            if message[at + 9..].split_once(" column ").is_some_and(|(l, c)| {
+                !l.is_empty() && !c.is_empty() && l.bytes().chain(c.bytes()).all(|b| b.is_ascii_digit())
+            }) =>
+        {
+            &message[..at]
+        }
+        _ => message,
+    };
+    let Some((given, expected)) = ["invalid type: ", "invalid value: "]
+        .iter()
+        .find_map(|p| message.strip_prefix(p))
+        .and_then(|m| m.split_once(", expected "))
+    else {
+        return format!("{path}: {message}");
+    };
+    let expected = TYPE_WORDS.iter().find(|(t, _)| *t == expected).map_or(expected, |(_, w)| *w);
+    // serde quotes a number in backticks (`floating point `7.5``) and a string in double quotes.
+    let given = match (given.find('`'), given.rfind('`')) {
+        (Some(a), Some(b)) if b > a => &given[a + 1..b],
+        _ => match given.find('"') {
+            Some(a) => &given[a..],
+            None => match given {
+                "map" => "an object",
+                "sequence" => "a list",
+                other => other,
+            },
+        },
+    };
+    format!("{path}: expected {expected}, got {given}")
+}
+
 impl From<JsonRejection> for ApiError {
     fn from(r: JsonRejection) -> Self {
         let text = r.body_text();
@@ -170,7 +232,7 @@ impl From<JsonRejection> for ApiError {
         };
         let code = if status == StatusCode::PAYLOAD_TOO_LARGE { "too_large" } else { "invalid" };
         let status = if status == StatusCode::PAYLOAD_TOO_LARGE { status } else { StatusCode::BAD_REQUEST };
-        Self { status, code, message: text, field: Some(field), audited: false }
+        Self { status, code, message: plain_json_message(&text), field: Some(field), audited: false }
     }
 }
 
@@ -219,5 +281,50 @@ pub(super) fn from_framework(status: StatusCode, text: &str) -> ApiError {
 impl From<PathRejection> for ApiError {
     fn from(r: PathRejection) -> Self {
         Self::invalid("path", r.body_text())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::plain_json_message;
+
+    #[test]
+    fn a_json_field_error_reads_as_what_was_expected_and_what_came() {
+        let pre = "Failed to deserialize the JSON body into the target type: ";
+        for (text, want) in [
+            (
+                "n2: invalid type: floating point `7.5`, expected usize at line 1 column 9",
+                "n2: expected a whole number ≥ 0, got 7.5",
+            ),
+            (
+                "n2: invalid value: integer `-1`, expected usize at line 1 column 8",
+                "n2: expected a whole number ≥ 0, got -1",
+            ),
+            (
+                "value: invalid type: string \"75\", expected f64 at line 1 column 13",
+                "value: expected a number, got \"75\"",
+            ),
+            ("lambda: invalid type: map, expected f64 at line 1 column 11", "lambda: expected a number, got an object"),
+            (
+                "enabled: invalid type: integer `1`, expected a boolean at line 1 column 12",
+                "enabled: expected a boolean, got 1",
+            ),
+            (
+                "mode: unknown variant `AUTOX`, expected one of `MAN`, `AUTO`, `CAS` at line 1 column 16",
+                "mode: unknown variant `AUTOX`, expected one of `MAN`, `AUTO`, `CAS`",
+            ),
+            ("missing field `value` at line 1 column 2", "missing field `value` at line 1 column 2"),
+        ] {
+            assert_eq!(plain_json_message(&format!("{pre}{text}")), want, "{text}");
+        }
+        // Broken JSON: the position is what there is to go by.
+        let broken = "Failed to parse the request body as JSON: expected `,` or `}` at line 1 column 15";
+        assert_eq!(plain_json_message(broken), "expected `,` or `}` at line 1 column 15");
+        assert_eq!(
+            plain_json_message(
+                "Failed to parse the request body as JSON: value: number out of range at line 1 column 16"
+            ),
+            "value: number out of range"
+        );
     }
 }

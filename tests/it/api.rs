@@ -372,6 +372,10 @@ async fn every_refusal_has_the_error_body_and_names_its_field() {
         let v: Value = r.json().await.unwrap();
         assert_error(s, &v, StatusCode::BAD_REQUEST, field);
     }
+    // A wrong type says what was expected and what came, not the parser's internals.
+    let (s, v) = t.put("/api/v1/loops/inner/tuning", json!({"n2": 7.5})).await;
+    assert_error(s, &v, StatusCode::BAD_REQUEST, "n2");
+    assert_eq!(v["error"]["message"], "n2: expected a whole number ≥ 0, got 7.5", "{v}");
     t.stop().await;
 }
 
