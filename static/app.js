@@ -170,12 +170,43 @@ async function fetchMe() {
   return me;
 }
 
+/// Whether a failed `/auth/me` says there is no session (401), rather than that the server
+/// could not say (starting, busy, unreachable).
+const noSession = (e) => e instanceof ApiError && e.status === 401;
+
 async function boot() {
   try {
     S.me = await fetchMe();
     startApp();
-  } catch (_) {
+  } catch (e) {
     showLogin();
+    // A kiosk whose page loads before the server is up (or while it is busy) would stay at the
+    // login though its session is good: asked again until the server answers.
+    if (!noSession(e)) askAgainSoon(e);
+  }
+}
+
+function askAgainSoon(e) {
+  const said = `The server could not say whether you are logged in (${e.message}); asking again in 5 s.`;
+  // Said once (the line is an alert: not announced again every 5 s).
+  if ($("#login-error").textContent !== said) $("#login-error").textContent = said;
+  S.bootTimer = setTimeout(bootAgain, 5000);
+}
+
+async function bootAgain() {
+  S.bootTimer = null;
+  if (!$("#app-view").hidden) return;
+  try {
+    const me = await fetchMe();
+    // A login typed meanwhile started the page already.
+    if (!$("#app-view").hidden || S.loggingIn) return;
+    S.me = me;
+    $("#login-error").textContent = "";
+    startApp();
+  } catch (e) {
+    if (e instanceof Superseded || !$("#app-view").hidden || S.loggingIn) return;
+    if (noSession(e)) { $("#login-error").textContent = ""; return; }
+    askAgainSoon(e);
   }
 }
 
@@ -199,9 +230,13 @@ function showLogin() {
 
 $("#login-form").addEventListener("submit", async (ev) => {
   ev.preventDefault();
+  // A login typed meanwhile is what counts.
+  clearTimeout(S.bootTimer);
+  S.bootTimer = null;
   $("#login-error").textContent = "";
   const fields = { username: $("#login-user"), password: $("#login-pass") };
   clearInvalid(fields);
+  S.loggingIn = true;
   try {
     await api("POST", "/api/v1/auth/login", { username: $("#login-user").value, password: $("#login-pass").value });
     $("#login-pass").value = "";
@@ -209,6 +244,8 @@ $("#login-form").addEventListener("submit", async (ev) => {
     startApp();
   } catch (e) {
     showError($("#login-error"), e, fields);
+  } finally {
+    S.loggingIn = false;
   }
 });
 
@@ -373,15 +410,17 @@ function setConnected(on, note) {
   const c = $("#conn");
   c.classList.toggle("down", !on);
   c.textContent = on ? "connected" : (note || "disconnected");
-  // Every control is blocked while disconnected; inputs are cleared so nothing typed now is
-  // sent later.
+  // Every control is blocked while disconnected; value inputs are cleared so no number typed
+  // against the state before is sent later. Free text (`data-keep`: a shift-log note, a shelve
+  // reason, a grade's or user's name and description) is kept: whatever goes with it is
+  // confirmed afresh before it is sent.
   for (const el of $$("main button, main input, main select, #alarm-table button, #alarm-banner button")) {
     // Trends and the report only read (but a note is written).
     if ((el.closest("#tab-trends") && !el.id.startsWith("note-")) || el.closest("#tab-report") || ["ev-kind", "ev-refresh", "tun-loop", "wiz-inner-tune", "wiz-outer-tune"].includes(el.id)) continue;
     // A button whose request is still in flight stays off (an identification over a reconnect);
     // "Put into the form" has nothing to put before an identification answered.
     el.disabled = !on || S.busy.has(el) || (el.id === "mdl-id-use" && !S.identified);
-    if (!on && el.tagName === "INPUT") { el.value = ""; el.removeAttribute("aria-invalid"); }
+    if (!on && el.tagName === "INPUT" && !el.hasAttribute("data-keep")) { el.value = ""; el.removeAttribute("aria-invalid"); }
   }
   // The alarm rows are drawn afresh (an ack in flight keeps its button off).
   S.alarmsKey = "";
@@ -696,13 +735,13 @@ function buildFaceplate(el, id) {
     </div>
     <p class="muted small" data-k="why" hidden></p>
     <div class="row" data-k="sp-row">
-      <label>new setpoint <input type="number" step="${t.spStep}" data-k="sp-in"> ${t.pv}</label>
-      <label data-k="ramp-label" title="blank: at once; along a ramp GPC aims at the setpoint one dead time ahead">ramp <input type="number" class="short" min="0" step="any" data-k="ramp-in" placeholder="at once"> ${t.pv}/min</label>
-      <button type="button" data-k="sp-set">Set SP</button>
+      <label>new setpoint <input type="number" step="${t.spStep}" data-k="sp-in" aria-label="${id} loop new setpoint (${t.pv})"> ${t.pv}</label>
+      <label data-k="ramp-label" title="blank: at once; along a ramp GPC aims at the setpoint one dead time ahead">ramp <input type="number" class="short" min="0" step="any" data-k="ramp-in" placeholder="at once" aria-label="${id} loop setpoint ramp (${t.pv}/min, blank: at once)"> ${t.pv}/min</label>
+      <button type="button" data-k="sp-set" aria-label="Set the ${id} loop's setpoint">Set SP</button>
     </div>
     <div class="row" data-k="out-row">
-      <label>manual output <input type="number" step="any" data-k="out-in"> ${t.outUnit}</label>
-      <button type="button" data-k="out-set">Set output</button>
+      <label>manual output <input type="number" step="any" data-k="out-in" aria-label="${id} loop manual output (${t.outUnit})"> ${t.outUnit}</label>
+      <button type="button" data-k="out-set" aria-label="Set the ${id} loop's output">Set output</button>
     </div>
     <p class="error" data-k="msg" role="alert"></p>`;
   const msg = el.querySelector('[data-k="msg"]');
@@ -775,6 +814,13 @@ const filledIn = (input) => (input.validity && input.validity.badInput) || input
 /// outer AUTO needs the cascade closed already, outer MAN leaves the inner loop as it is. A loop
 /// whose mode changes ends its setpoint ramp where it got to, and its excitation (setpoint back
 /// to the base).
+/// A forgetting factor as an engineer weighs it: four decimals (0.9996 is not "1.000") and the
+/// memory it gives, 1 / (1 − β) samples.
+function betaText(b) {
+  if (b == null || !Number.isFinite(b)) return "—";
+  return b < 1 ? `${fmt(b, 4)} (memory ≈ ${Math.round(1 / (1 - b))} samples)` : `${fmt(b, 4)} (no forgetting)`;
+}
+
 function modeText(id, mode, s) {
   const o = s.loops.outer, i = s.loops.inner;
   const parts = [`${id} loop mode: ${s.loops[id].mode} → ${mode}`];
@@ -786,7 +832,7 @@ function modeText(id, mode, s) {
     if (moved[lp] && l.ramp) parts.push(`the ${lp} setpoint ramp to ${fmt(l.ramp.target, 3)} µm stops where it got to`);
   }
   const x = s.excitation;
-  if (x && moved[x.loop]) parts.push(`the ${x.loop} excitation ends (setpoint back to ${x.base_sp} µm)`);
+  if (x && moved[x.loop]) parts.push(`the ${x.loop} excitation ends (setpoint back to ${fmtSp(x.loop, x.base_sp)} µm)`);
   const g = s.grade;
   let gradeEnds = null;
   // Opening the cascade leaves the inner loop on the thick sheet it was following: a grade
@@ -808,6 +854,29 @@ function modeText(id, mode, s) {
   return parts.join("; ");
 }
 
+/// Confirms a mode change as `modeText` says it on the status now, then reads the status once
+/// more: if what the change would do is no longer what was confirmed (another station changed a
+/// mode, a grade or a ramp meanwhile), it is asked again. Resolves to whether to send it; false
+/// also when the status could not be read (said in `msgEl`) or the user signed out meanwhile.
+async function confirmModeChange(id, mode, msgEl) {
+  // What it does, without the values that move on by themselves (the thick sheet a cascade
+  // hands over follows the outer output).
+  const what = (t) => t.replace(/-?\d+(\.\d+)?/g, "#");
+  let text = modeText(id, mode, S.snap);
+  let said = text;
+  for (let k = 0; k < 3; k++) {
+    if (!(await confirmChange(said))) return false;
+    if (!(await freshStatus(msgEl))) return false;
+    if (!S.connected) { msgEl.textContent = LOST; return false; }
+    const now = modeText(id, mode, S.snap);
+    if (what(now) === what(text)) return true;
+    text = now;
+    said = `Changed meanwhile (another station?): ${now}`;
+  }
+  msgEl.textContent = "the loops' state kept changing while this was confirmed; nothing was sent";
+  return false;
+}
+
 async function changeMode(id, mode, msgEl) {
   if (!S.connected || S.modeBusy.has(id)) return;
   msgEl.textContent = "";
@@ -819,8 +888,7 @@ async function changeMode(id, mode, msgEl) {
     // From the modes now: what else changes depends on the other loop's.
     if (!(await freshStatus(msgEl))) return;
     if (!S.connected) { msgEl.textContent = LOST; return; }
-    if (!(await confirmChange(modeText(id, mode, S.snap)))) return;
-    if (!S.connected) return;
+    if (!(await confirmModeChange(id, mode, msgEl))) return;
     await api("PUT", `/api/v1/loops/${id}/mode`, { mode });
     await refreshStatus();
   } catch (e) {
@@ -907,6 +975,14 @@ function renderAlarms(s) {
   if (key === S.alarmsKey) return;
   S.alarmsKey = key;
   const banner = $("#alarm-banner");
+  // Keyboard focus is kept through the redraw: on the same alarm's Ack, else (after an Ack: its
+  // button goes off, which drops the focus, then away) the next one in the same place, else
+  // that place itself; not back at the top of the page.
+  const f = document.activeElement;
+  const table = $("#alarm-table");
+  const focusWas = f && f !== document.body && (banner.contains(f) || table.contains(f))
+    ? { inBanner: banner.contains(f), id: f.dataset ? f.dataset.id : undefined }
+    : (S.ackFocus && (!f || f === document.body) ? S.ackFocus : null);
   banner.hidden = active.length === 0 && s.shelved.length === 0;
   // An operator acknowledges from the banner on any tab, or from the alarm table.
   const ack = (a) => roleAtLeast("operator") && a.state !== "active_acked"
@@ -922,11 +998,17 @@ function renderAlarms(s) {
       <td>${iso(a.raised_ms)}</td>
       <td>${ack(a)}</td>
     </tr>`).join("") || `<tr><td colspan="6" class="muted">no alarms</td></tr>`;
+  if (focusWas) {
+    const box = focusWas.inBanner ? banner : $("#alarm-table");
+    const next = box.querySelector(`button.ack[data-id="${focusWas.id}"]:not([disabled])`) || box.querySelector("button.ack:not([disabled])");
+    if (next) next.focus(); else if (!box.hidden) box.focus();
+  }
   for (const b of [...tb.querySelectorAll("button.ack"), ...banner.querySelectorAll("button.ack")]) {
     const inBanner = !!b.closest("#alarm-banner");
     b.addEventListener("click", async () => {
       const id = b.dataset.id;
       if (S.acking.has(id)) return;
+      S.ackFocus = { inBanner, id };
       $("#alarm-msg").textContent = "";
       S.bannerError = null;
       // Off until the server answered, in the rows drawn meanwhile too.
@@ -939,6 +1021,7 @@ function renderAlarms(s) {
         S.acking.delete(id);
         b.disabled = !S.connected;
         if (S.snap) renderAlarms(S.snap);
+        S.ackFocus = null;
       }
       if (done) await refreshStatus();
     });
@@ -1433,7 +1516,7 @@ const coefList = (v) => v.map((x) => fmt(x, 4)).join(", ");
 
 function modelText(m) {
   return `A = [${coefList(m.a)}]\nB = [${coefList(m.b)}]  d = ${m.delay}\n` +
-    `gain ${fmt(m.gain, 4)} · ${m.source}${m.last_update_ms ? " " + iso(m.last_update_ms) : ""} · updates ${m.updates} · β ${fmt(m.beta, 3)} (β_min ${m.beta_min})` +
+    `gain ${fmt(m.gain, 4)} · ${m.source}${m.last_update_ms ? " " + iso(m.last_update_ms) : ""} · updates ${m.updates} · β ${betaText(m.beta)} (β_min ${m.beta_min})` +
     `${m.last_rejection ? "\nlast rejection: " + m.last_rejection : ""}\nRLS ${m.identification ? "running" : "frozen"}` +
     (m.identification_on_gpc == null ? "" : ` (back on GPC: ${m.identification_on_gpc ? "running" : "frozen"})`);
 }
@@ -1463,6 +1546,13 @@ function renderWizard(s) {
   $("#wiz-outer-perf").textContent = `performance: ${perfText(o)}`;
   for (const id of ["inner", "outer"]) renderExcitation(id, s);
   $("#wiz-inner-sp").placeholder = `${i.sp_min} … ${i.sp_max} (now ${fmt(i.sp, 1)})`;
+  // In CAS the thick-sheet setpoint is the outer loop's output (the faceplate hides its input
+  // then): not offered here either.
+  const cas = i.mode === "CAS";
+  for (const sel of ["#wiz-inner-sp", "#wiz-inner-sp-set"]) {
+    $(sel).disabled = !S.connected || S.busy.has($(sel)) || cas;
+    $(sel).title = cas ? "in CAS the outer loop sets the thick-sheet setpoint" : "";
+  }
   $("#wiz-outer-sp").placeholder = `${o.sp_min} … ${o.sp_max} (now ${fmt(o.sp, 2)})`;
   // The mode buttons as the faceplates': only for a mode permitted now, not the one in force.
   for (const [sel, l, m] of [["#wiz-inner-auto", i, "AUTO"], ["#wiz-cas", i, "CAS"], ["#wiz-outer-auto", o, "AUTO"]]) {
@@ -1502,9 +1592,17 @@ async function drawStepResponse(l) {
     const data = [g.map((_, k) => k + 1), g];
     const el = $("#wiz-inner-step");
     if (S.stepChart) S.stepChart.destroy();
+    el.textContent = ""; // a failure's words
     S.stepChart = new uPlot({ width: Math.max(300, el.clientWidth || 400), height: 160, scales: { x: { time: false } },
       series: [{ label: "sample" }, { label: "inner model step response (%/%)", stroke: "#1a1a1a" }] }, data, el);
-  } catch (_) { /* the model text still shows */ }
+  } catch (e) {
+    if (token !== S.stepToken || e instanceof Superseded) return;
+    // Not the last model's chart under this one's text: cleared, said, and asked again at the
+    // next redraw.
+    if (S.stepChart) { S.stepChart.destroy(); S.stepChart = null; }
+    $("#wiz-inner-step").textContent = `step response not drawn: ${e.message}`;
+    S.stepKey = null;
+  }
 }
 
 /// `fields`: the step's inputs by the API's field names, marked when an error names one.
@@ -1520,19 +1618,15 @@ function wizardAction(btn, msgSel, fn, fields = {}) {
   });
 }
 
-async function wizardMode(id, mode) {
+async function wizardMode(id, mode, msgEl) {
   // The faceplates' guard too: one mode change of a loop at a time, from either place.
   if (S.modeBusy.has(id)) return;
   S.modeBusy.add(id);
   try {
     // From the modes now: what else changes depends on the other loop's.
-    const signin = S.signin;
-    if (!(await refreshStatus()) || !S.snap) {
-      if (S.signin !== signin) return; // signed out meanwhile: nobody's to say it to
-      throw new Error("the status could not be read; try again");
-    }
+    if (!(await freshStatus(msgEl))) return;
     if (!S.connected) throw new Error(LOST);
-    if (!(await confirmChange(modeText(id, mode, S.snap)))) return;
+    if (!(await confirmModeChange(id, mode, msgEl))) return;
     await api("PUT", `/api/v1/loops/${id}/mode`, { mode });
   } finally {
     S.modeBusy.delete(id);
@@ -1545,12 +1639,12 @@ async function wizardSetpoint(id, sel) {
 }
 
 wizardAction("#wiz-inner-sp-set", "#wiz-1-msg", () => wizardSetpoint("inner", "#wiz-inner-sp"), { value: $("#wiz-inner-sp") });
-wizardAction("#wiz-inner-auto", "#wiz-1-msg", () => wizardMode("inner", "AUTO"));
+wizardAction("#wiz-inner-auto", "#wiz-1-msg", () => wizardMode("inner", "AUTO", $("#wiz-1-msg")));
 wizardAction("#wiz-inner-id-on", "#wiz-1-msg", () => api("PUT", "/api/v1/loops/inner/identification", { enabled: true }));
 wizardAction("#wiz-inner-id-off", "#wiz-1-msg", () => identificationOff("inner"));
 wizardAction("#wiz-inner-id-reset", "#wiz-1-msg", () => resetIdentification("inner"));
-wizardAction("#wiz-cas", "#wiz-2-msg", () => wizardMode("inner", "CAS"));
-wizardAction("#wiz-outer-auto", "#wiz-2-msg", () => wizardMode("outer", "AUTO"));
+wizardAction("#wiz-cas", "#wiz-2-msg", () => wizardMode("inner", "CAS", $("#wiz-2-msg")));
+wizardAction("#wiz-outer-auto", "#wiz-2-msg", () => wizardMode("outer", "AUTO", $("#wiz-2-msg")));
 wizardAction("#wiz-outer-id-on", "#wiz-2-msg", () => api("PUT", "/api/v1/loops/outer/identification", { enabled: true }));
 wizardAction("#wiz-outer-id-off", "#wiz-2-msg", () => identificationOff("outer"));
 wizardAction("#wiz-outer-id-reset", "#wiz-2-msg", () => resetIdentification("outer"));
@@ -1661,6 +1755,9 @@ function loadTuningForm(t) {
   $("#tun-n1").value = t.n1; $("#tun-n2").value = t.n2; $("#tun-nu").value = t.nu;
   $("#tun-lambda").value = t.lambda; $("#tun-out-min").value = t.out_min; $("#tun-out-max").value = t.out_max;
   $("#tun-rate").value = t.out_rate_max;
+  // What the form was filled with: an apply sends only what was edited from it, so a change
+  // someone else made meanwhile to another field is not put back.
+  S.tuningBase = { loop: $("#tun-loop").value, t: { n1: t.n1, n2: t.n2, nu: t.nu, lambda: t.lambda, out_min: t.out_min, out_max: t.out_max, out_rate_max: t.out_rate_max } };
   S.tuningLoaded = true;
   S.tuningEdited = false;
 }
@@ -1678,7 +1775,28 @@ function tuningFields() {
 
 function tuningForm() {
   const n = (sel, what) => numberFrom($(sel), what);
-  return { n1: n("#tun-n1", "N1"), n2: n("#tun-n2", "N2"), nu: n("#tun-nu", "Nu"), lambda: n("#tun-lambda", "λ"), out_min: n("#tun-out-min", "output min"), out_max: n("#tun-out-max", "output max"), out_rate_max: n("#tun-rate", "rate limit") };
+  // The horizons are sample counts: a fraction or a negative is refused here, by name.
+  const whole = (sel, what) => {
+    const v = n(sel, what);
+    if (!Number.isInteger(v) || v < 1) throw inputError($(sel), `${what}: a whole number of samples, 1 or more`);
+    return v;
+  };
+  return { n1: whole("#tun-n1", "N1"), n2: whole("#tun-n2", "N2"), nu: whole("#tun-nu", "Nu"), lambda: n("#tun-lambda", "λ"), out_min: n("#tun-out-min", "output min"), out_max: n("#tun-out-max", "output max"), out_rate_max: n("#tun-rate", "rate limit") };
+}
+
+const TUNING_NAMES = { n1: "N1", n2: "N2", nu: "Nu", lambda: "λ", out_min: "output min", out_max: "output max", out_rate_max: "rate limit" };
+
+/// What an apply of `form` on loop `id` sends: the fields edited from what the form was filled
+/// with (all of them if it was filled for another loop), and, for the confirmation, the fields
+/// someone else changed since (`theirs`: they are left as they are now).
+function tuningChange(id, form, live) {
+  const base = S.tuningBase && S.tuningBase.loop === id ? S.tuningBase.t : null;
+  const send = {}, theirs = [];
+  for (const k of Object.keys(TUNING_NAMES)) {
+    if (!base || form[k] !== base[k]) send[k] = form[k];
+    else if (live[k] !== base[k]) theirs.push(`${TUNING_NAMES[k]} (now ${live[k]})`);
+  }
+  return { send, theirs };
 }
 
 $("#tun-preview").addEventListener("click", async () => {
@@ -1709,11 +1827,17 @@ $("#tun-apply").addEventListener("click", async () => {
   let t;
   try { t = tuningForm(); } catch (e) { showError($("#tun-msg"), e); return; }
   const u = LOOP_TEXT[id].outUnit;
-  const text = `${id} tuning: N1 ${l.tuning.n1}→${t.n1}, N2 ${l.tuning.n2}→${t.n2}, Nu ${l.tuning.nu}→${t.nu}, λ ${l.tuning.lambda}→${t.lambda}, out [${l.out_min}, ${l.out_max}]→[${t.out_min}, ${t.out_max}] ${u}, rate ${l.out_rate_max}→${t.out_rate_max} ${u}/sample`;
+  const live = { ...l.tuning, out_min: l.out_min, out_max: l.out_max, out_rate_max: l.out_rate_max };
+  const { send, theirs } = tuningChange(id, t, live);
+  const keys = Object.keys(send);
+  if (keys.length === 0) { $("#tun-msg").textContent = "nothing to apply: the form is as it was loaded (Reload shows what is live)"; return; }
+  const unit = (k) => (k.startsWith("out_") ? (k === "out_rate_max" ? ` ${u}/sample` : ` ${u}`) : "");
+  let text = `${id} tuning: ${keys.map((k) => `${TUNING_NAMES[k]} ${live[k]}→${send[k]}${unit(k)}`).join(", ")}`;
+  if (theirs.length) text += `; changed by someone since this form was loaded, and kept as it is: ${theirs.join(", ")}`;
   if (!(await confirmChange(text))) return;
   // The form shows the server's answer: a status refresh already in flight may predate the change.
   await whileBusy($("#tun-apply"), async () => {
-    try { loadTuningForm(await api("PUT", `/api/v1/loops/${id}/tuning`, t)); await refreshStatus(); }
+    try { loadTuningForm(await api("PUT", `/api/v1/loops/${id}/tuning`, send)); await refreshStatus(); }
     catch (e) { showError($("#tun-msg"), e, fields); }
   });
 });
@@ -1837,7 +1961,7 @@ $("#mdl-id-run").addEventListener("click", async () => {
       S.identified = { loop: id, a: m.a, b: m.b };
       $("#mdl-id-use").disabled = !S.connected;
       $("#mdl-id-result").textContent =
-        `${id} loop, ${r.measured} of ${r.samples} samples measured, ${r.updates} updates, β ${fmt(r.forgetting_factor, 3)}\n` +
+        `${id} loop, ${r.measured} of ${r.samples} samples measured, ${r.updates} updates, β ${betaText(r.forgetting_factor)}\n` +
         `identified: A = [${coefList(m.a)}]  B = [${coefList(m.b)}]  gain ${fmt(m.gain, 3)}` +
         (r.passed_checks ? " · passes the loop's checks" : ` · refused by the loop's checks: ${r.rejection}`) + `\n  ${predictionText(m.prediction)}\n` +
         `in use:     gain ${fmt(r.in_use.gain, 3)}\n  ${predictionText(r.in_use.prediction)}\n` +

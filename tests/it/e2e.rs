@@ -376,6 +376,26 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     tokio::time::sleep(Duration::from_millis(500)).await;
     let modes = b.eval("[window.filmline.snap.loops.outer.mode, window.filmline.snap.loops.inner.mode]").await;
     assert_eq!(modes, json!(["AUTO", "CAS"]), "a cancelled mode change was sent");
+    // Asked with the outer loop in MAN, confirmed after another station put it in AUTO: what the
+    // change now does (the outer loop goes to MAN with it) is asked again, not sent unsaid.
+    assert_eq!(t.put("/api/v1/loops/outer/mode", json!({"mode": "MAN"})).await.0, reqwest::StatusCode::OK);
+    b.wait("window.filmline.snap.loops.outer.mode === 'MAN'", 10).await;
+    b.wait(&format!("!{inner_man}"), 10).await;
+    b.click(".faceplate[data-loop=inner] button[data-mode=MAN]").await;
+    b.wait("document.querySelector('#confirm').open", 10).await;
+    let asked = b.text("#confirm-text").await;
+    assert!(asked.starts_with("inner loop mode: CAS → MAN") && !asked.contains("outer loop"), "{asked}");
+    assert_eq!(t.put("/api/v1/loops/outer/mode", json!({"mode": "AUTO"})).await.0, reqwest::StatusCode::OK);
+    b.click("#confirm-ok").await;
+    b.wait("document.querySelector('#confirm').open && document.querySelector('#confirm-text').textContent.startsWith('Changed meanwhile')", 10)
+        .await;
+    let asked = b.text("#confirm-text").await;
+    assert!(asked.contains("outer loop AUTO → MAN too"), "{asked}");
+    b.click("#confirm button[value=cancel]").await;
+    b.wait("!document.querySelector('#confirm').open", 10).await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let modes = b.eval("[window.filmline.snap.loops.outer.mode, window.filmline.snap.loops.inner.mode]").await;
+    assert_eq!(modes, json!(["AUTO", "CAS"]), "sent though the second question was cancelled");
 
     // Values move; a bad setpoint is refused with the server's message.
     b.click(".tab[data-tab=overview]").await;
@@ -632,6 +652,27 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
         .await,
         json!(true)
     );
+    // A horizon is a whole number of samples: said by name before anything is sent.
+    b.fill("#tun-n1", "1.5").await;
+    b.click("#tun-apply").await;
+    b.wait("document.querySelector('#tun-msg').textContent === 'N1: a whole number of samples, 1 or more'", 10).await;
+    b.click("#tun-reload").await;
+    // Someone else changes N2 while this form is open; an apply of λ alone keeps their N2 and
+    // the confirmation says so.
+    let n2 = t.get("/api/v1/loops/outer/tuning").await["n2"].as_u64().unwrap();
+    assert_eq!(t.put("/api/v1/loops/outer/tuning", json!({"n2": n2 + 1})).await.0, reqwest::StatusCode::OK);
+    b.wait(&format!("window.filmline.snap.loops.outer.tuning.n2 === {}", n2 + 1), 10).await;
+    b.fill("#tun-lambda", "0.35").await;
+    b.click("#tun-apply").await;
+    b.wait("document.querySelector('#confirm').open", 10).await;
+    let said = b.eval("document.querySelector('#confirm-text').textContent").await;
+    let said = said.as_str().unwrap().to_string();
+    assert!(said.starts_with("outer tuning: λ ") && said.contains("→0.35"), "{said}");
+    assert!(said.contains(&format!("kept as it is: N2 (now {})", n2 + 1)), "{said}");
+    b.click("#confirm-ok").await;
+    b.wait("window.filmline.snap.loops.outer.tuning.lambda === 0.35", 10).await;
+    assert_eq!(t.get("/api/v1/loops/outer/tuning").await["n2"], json!(n2 + 1), "the other's N2 put back");
+    assert_eq!(b.eval("document.querySelector('#tun-n2').value").await, json!((n2 + 1).to_string()));
 
     // Users, as admin: add one, see it listed, delete it; oneself cannot be deleted.
     b.click(".tab[data-tab=users]").await;
@@ -652,6 +693,28 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.screenshot("users").await;
     b.click_confirm("#users-table button[data-del=pat]").await;
     b.wait("!document.querySelector('#users-table tbody').textContent.includes('pat')", 10).await;
+    // A page loaded while the server cannot answer (starting, busy) with a good session shows
+    // the login, says why, and asks again: it opens by itself once the server answers.
+    let script = b
+        .call(
+            "Page.addScriptToEvaluateOnNewDocument",
+            json!({"source": "(() => { const orig = window.fetch; let refused = 0;
+                window.fetch = (u, o) => String(u).includes('/api/v1/auth/me') && refused++ < 1
+                    ? Promise.resolve(new Response(JSON.stringify({error: {code: 'unavailable', message: 'the database is busy; try again', field: null}}),
+                        {status: 503, headers: {'content-type': 'application/json'}}))
+                    : orig(u, o); })()"}),
+        )
+        .await;
+    b.goto(&t.base).await;
+    b.wait("document.querySelector('#login-error').textContent.includes('the database is busy; try again')", 10).await;
+    assert_eq!(b.eval("document.querySelector('#app-view').hidden").await, json!(true));
+    b.wait(
+        "!document.querySelector('#app-view').hidden && document.querySelector('#conn').textContent === 'connected'",
+        20,
+    )
+    .await;
+    assert_eq!(b.text("#login-error").await, "");
+    b.call("Page.removeScriptToEvaluateOnNewDocument", json!({"identifier": script["identifier"]})).await;
     // A logout the server does not answer (busy) leaves the session valid (only the server
     // clears its cookie): the page says so and stays, rather than show a login a reload skips.
     b.eval(
@@ -709,8 +772,14 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     let addr = t.base.trim_start_matches("http://").to_string();
     b.click(".tab[data-tab=overview]").await;
     b.fill(".faceplate[data-loop=outer] [data-k=sp-in]", "86").await;
+    b.eval("document.querySelector('#note-text').value = 'die bolts 12-14 half a turn'").await;
     let dir = t.stop().await;
     b.wait("document.querySelector('#conn').classList.contains('down')", 20).await;
+    // A half-written shift-log note is kept (its sending is confirmed anyway), but not sendable.
+    assert_eq!(
+        b.eval("[document.querySelector('#note-text').value, document.querySelector('#note-add').disabled]").await,
+        json!(["die bolts 12-14 half a turn", true])
+    );
     // What was typed is gone and nothing can be typed or sent while down.
     assert_eq!(
         b.eval("(() => { const e = document.querySelector('.faceplate[data-loop=outer] [data-k=sp-in]'); return e.disabled && e.value === ''; })()").await,
@@ -841,8 +910,18 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.login(&base_of(&t), operator, "otto-password-1").await;
     b.click(".tab[data-tab=alarms]").await;
     b.wait("document.querySelector('#alarm-table button.ack[data-id=thin_gauge]')", 30).await;
+    // Acknowledged from the keyboard: the focus stays in the table through its redraws (on the
+    // next Ack, or the table), not back at the top of the page.
+    b.eval("document.querySelector('#alarm-table button.ack[data-id=thin_gauge]').focus()").await;
     b.click("#alarm-table button.ack[data-id=thin_gauge]").await;
     b.wait("window.filmline.snap.alarms.some(a => a.id === 'thin_gauge' && a.state === 'active_acked')", 20).await;
+    b.wait("!document.querySelector('#alarm-table button.ack[data-id=thin_gauge]')", 10).await;
+    b.wait("window.filmline.ackFocus === null", 10).await;
+    assert_eq!(
+        b.eval("document.querySelector('#alarm-table').contains(document.activeElement)").await,
+        json!(true),
+        "focus lost after an Ack"
+    );
     // Shelved for a calibration, with a reason; then unshelved by hand.
     b.wait("[...document.querySelectorAll('#shelve-id option')].some(o => o.value === 'thin_gauge')", 10).await;
     b.eval("(() => { const e = document.querySelector('#shelve-id'); e.value = 'thin_gauge'; })()").await;
