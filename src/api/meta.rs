@@ -35,7 +35,7 @@ pub async fn openapi() -> Response {
     Json(serde_json::json!({
         "openapi": "3.1.0",
         "info": {"title": "filmline HMI API", "version": env!("CARGO_PKG_VERSION"),
-                 "description": "Cascade GPC of film thickness. Units: µm and m/min; times RFC 3339."},
+                 "description": "Cascade GPC of film thickness. Units: µm and m/min; times in queries and `time` fields RFC 3339, `*_ms` fields epoch milliseconds of line time."},
         "components": {"securitySchemes": {
             "bearer": {"type": "http", "scheme": "bearer"},
             "cookie": {"type": "apiKey", "in": "cookie", "name": super::auth::COOKIE}

@@ -1,6 +1,6 @@
-//! The REST + WebSocket API (`/api/v1`): the only module that knows HTTP and JSON. Handlers
-//! validate, then ask the control task ([`RuntimeHandle`]) or read the historian; DTOs live
-//! here, separate from the control types.
+//! The REST + WebSocket API (`/api/v1`): the only module that handles requests and defines the
+//! wire DTOs (separate from the control types). Handlers validate, then ask the control task
+//! ([`RuntimeHandle`]) or read the historian.
 
 pub mod auth;
 pub mod error;
