@@ -2044,6 +2044,45 @@ async fn a_busy_historian_refuses_notes_and_grade_changes_whose_audit_it_could_n
     t.stop().await;
 }
 
+/// Every route of the table (`api::ROUTES`, from which the OpenAPI document is built) is refused
+/// without a session (401), refused below its least role (403, judged before the body: none is
+/// sent) and admitted at it and above (whatever the missing body then gets, not 401 or 403).
+/// The logout comes last: it ends the sessions it is admitted with.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_route_is_refused_below_its_least_role_and_admitted_at_it() {
+    let t = spawn_app(50.0).await;
+    let tokens = [
+        t.add_user("vera", "viewer").await,
+        t.add_user("otto", "operator").await,
+        t.add_user("erin", "engineer").await,
+        t.token.clone(),
+    ];
+    let level = |role: &str| ["viewer", "operator", "engineer", "admin"].iter().position(|r| *r == role);
+    let mut routes: Vec<_> = filmline::api::ROUTES.iter().filter(|r| r.2 != "none").collect();
+    routes.sort_by_key(|r| r.1 == "/api/v1/auth/logout");
+    assert!(routes.len() >= 39, "the table has {} routes that need a login", routes.len());
+    for (method, path, least, _) in routes {
+        let least = level(least).unwrap_or_else(|| panic!("{method} {path}: no such role {least}"));
+        let concrete = path.replace("{loop}", "inner").replace("{id}", "thin_deviation").replace("{name}", "nobody");
+        let m = reqwest::Method::from_bytes(method.as_bytes()).unwrap();
+        let (s, v) = t.call("not-a-token", m.clone(), &concrete, None).await;
+        assert_eq!(s, StatusCode::UNAUTHORIZED, "{method} {path} without a session: {v}");
+        for (k, token) in tokens.iter().enumerate() {
+            let (s, v) = t.call(token, m.clone(), &concrete, None).await;
+            if k < least {
+                assert_eq!(s, StatusCode::FORBIDDEN, "{method} {path} as level {k}: {v}");
+                assert_eq!(v["error"]["code"], "forbidden", "{method} {path} as level {k}: {v}");
+            } else {
+                assert!(
+                    s != StatusCode::FORBIDDEN && s != StatusCode::UNAUTHORIZED,
+                    "{method} {path} as level {k}: {s} {v}"
+                );
+            }
+        }
+    }
+    t.stop().await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn openapi_lists_every_route_and_each_answers_metrics_are_prometheus_text() {
     let t = spawn_app(200.0).await;
