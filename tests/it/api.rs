@@ -1242,9 +1242,10 @@ async fn slow_and_stuck_websocket_clients_are_resynced_or_dropped_never_waited_f
     // A loop that waited on a client would stall for the 2 s send timeout: at 2000× (a 7.5 ms
     // period) that skips about 260 ticks. A debug build sharing two cores with the rest of the
     // suite may be late by a tick or two on its own (seen once in CI), which is not what this
-    // test is about.
+    // test is about, nor is a loaded CI machine's scheduling (20 ticks are 150 ms): half a wait
+    // on a client is what is refused.
     let overruns = metric(&metrics().await, "filmline_loop_overruns_total");
-    assert!(overruns < 20, "{overruns} ticks skipped: the loop waited on a client");
+    assert!(overruns < 130, "{overruns} ticks skipped: the loop waited on a client");
     t.stop().await;
 }
 
@@ -1970,8 +1971,11 @@ async fn a_database_outage_loses_no_samples_and_raises_an_alarm() {
             .fetch_one(&app.db().reader)
             .await
             .unwrap();
-    let expected = (t_unlock - t_lock) / 15_000;
-    assert!(rows >= expected - 1 && expected > 20, "{rows} rows for {expected} ticks");
+    // (Both ends are ticks' times, on the 15 s grid: the range holds one more tick than periods.)
+    assert_eq!((t_unlock - t_lock) % 15_000, 0, "{t_lock} {t_unlock}");
+    let expected = (t_unlock - t_lock) / 15_000 + 1;
+    assert!(expected > 20, "an outage of {expected} ticks only");
+    assert_eq!(rows, expected, "{rows} rows for {expected} ticks");
     assert_eq!(app.db().health.dropped.load(std::sync::atomic::Ordering::Relaxed), 0);
     let m = reqwest::get(t.url("/metrics")).await.unwrap().text().await.unwrap();
     assert!(m.contains("filmline_history_dropped_total 0"), "{m}");
@@ -2317,14 +2321,37 @@ async fn a_late_tick_is_skipped_and_counted_never_replayed() {
     // The tick's own snapshot counts it and its skips.
     assert_eq!((s.timing.ticks, s.timing.overruns), (5, 9));
     assert!(s.alarms.iter().any(|a| a.id == "loop_overrun"));
-    // The controller made one move, at most its rate limit.
-    let mut outs = Vec::new();
-    while let Ok(r) = hist_rx.try_recv() {
-        if let filmline::history::Record::Samples { values, .. } = r {
-            outs.push(values.iter().find(|(t, _)| *t == "inner.out").map(|(_, v)| *v).unwrap());
+    // One sample for the one tick.
+    let inner_outs = |hist_rx: &mut tokio::sync::mpsc::Receiver<filmline::history::Record>| {
+        let mut outs = Vec::new();
+        while let Ok(r) = hist_rx.try_recv() {
+            if let filmline::history::Record::Samples { values, .. } = r {
+                outs.push(values.iter().find(|(t, _)| *t == "inner.out").map(|(_, v)| *v).unwrap());
+            }
         }
+        outs
+    };
+    assert_eq!(inner_outs(&mut hist_rx).len(), 5);
+    // In AUTO, after a setpoint step the drum speed moves at its rate limit each tick. Over a
+    // stall the controller steps once: one move of at most the limit, not ten replayed.
+    use filmline::control::modes::LoopId;
+    use filmline::runtime::task::Request;
+    inner_auto_once_permitted(&rt, &mut snap).await;
+    let sp = snap.borrow().inner.sp;
+    rt.request("test", Request::Setpoint(LoopId::Inner, sp - 60.0, None)).await.unwrap();
+    for _ in 0..2 {
+        tokio::time::sleep(Duration::from_secs(15)).await;
+        snap.changed().await.unwrap();
     }
-    assert_eq!(outs.len(), 5);
+    let rate = snap.borrow().inner.out_rate_max;
+    let before = snap.borrow().inner.out;
+    let moving = inner_outs(&mut hist_rx);
+    let last_move = (moving[moving.len() - 1] - moving[moving.len() - 2]).abs();
+    assert!(last_move > 0.5 * rate, "not moving at its limit before the stall: {last_move} of {rate}");
+    tokio::time::advance(Duration::from_secs(150)).await;
+    snap.changed().await.unwrap();
+    let moved = (snap.borrow().inner.out - before).abs();
+    assert!(moved > 0.0 && moved <= rate + 1e-9, "over the stall the output moved {moved} (limit {rate} a tick)");
 }
 
 /// A stall of two hours (a paused process): line time jumps the whole of it, but the simulated

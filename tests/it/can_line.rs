@@ -193,6 +193,7 @@ async fn commissioning_over_can_holds_the_thin_film_and_a_dead_drive_sheds_the_l
     let to = s["time"].as_str().unwrap().replace(':', "%3A").replace('+', "%2B");
     let h = t.get(&format!("/api/v1/history?tags=outer.pv&max_points=40&to={to}")).await;
     let pts = h["tags"]["outer.pv"]["points"].as_array().unwrap();
+    assert!(pts.len() >= 5, "too little thin-film history to judge: {h}");
     for p in pts.iter().rev().take(5) {
         let (lo, hi) = (p[2].as_f64().unwrap(), p[3].as_f64().unwrap());
         assert!(lo > 85.0 * 0.99 && hi < 85.0 * 1.01, "thin film off ±1 % over CAN: {p}");
@@ -255,7 +256,12 @@ async fn commissioning_over_can_holds_the_thin_film_and_a_dead_drive_sheds_the_l
     }
     // The bus comes back (a new line node): nothing resumes until an operator says so.
     let (_line_stop2, _line_task2) = start_line(&url, speedup).await;
-    tokio::time::sleep(Duration::from_millis(800)).await;
+    // (Heard again first: a node never heard would leave the loops in MAN anyway.)
+    t.status_until("the new line node heard", LONG_WAIT, |s| {
+        s["line"]["silent"] == false && s["loops"]["inner"]["pv_quality"] == "good"
+    })
+    .await;
+    t.wait_line(60.0).await;
     let s = t.status().await;
     assert_eq!(s["loops"]["inner"]["mode"], "MAN");
     assert_eq!(s["loops"]["outer"]["mode"], "MAN");

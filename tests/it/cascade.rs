@@ -1086,3 +1086,25 @@ fn setpoint_and_output_now_include_a_command_since_the_last_sample() {
     assert_abs_diff_eq!(c.output(LoopId::Outer), c.report().outer.out, epsilon = 1e-9);
     assert_abs_diff_eq!(c.output(LoopId::Inner), c.report().inner.out, epsilon = 1e-9);
 }
+
+/// The cascade's horizon rule (`N2_in · T_in ≤ N2_out · T_out`) holds for a tuning changed
+/// while running, from either side, and a refused one changes nothing.
+#[test]
+fn a_tuning_change_is_refused_when_the_inner_horizon_would_outlast_the_outer_one() {
+    use filmline::control::ControlError;
+    use filmline::control::gpc::GpcTuning;
+    let (_line, mut c) = commissioned(Algorithm::Gpc);
+    let field = |r: Result<(), CascadeError>| match r {
+        Err(CascadeError::Control(ControlError::Invalid { field, .. })) => Some(field),
+        other => panic!("not refused: {other:?}"),
+    };
+    // The outer horizon is 8 × 120 s = 960 s: 64 inner samples of 15 s, and no more.
+    let inner = GpcTuning { n2: 64, ..GpcTuning::PAPER_INNER };
+    assert!(c.set_tuning(LoopId::Inner, inner).is_ok(), "exactly the outer horizon");
+    let outer = GpcTuning { n2: 7, ..GpcTuning::PAPER_OUTER };
+    assert_eq!(field(c.set_tuning(LoopId::Outer, outer)), Some("n2"), "840 s outer against 960 s inner");
+    assert_eq!(c.loop_config(LoopId::Outer).tuning, GpcTuning::PAPER_OUTER, "a refused tuning was taken");
+    // Shorter again, the outer change is taken.
+    assert!(c.set_tuning(LoopId::Inner, GpcTuning::PAPER_INNER).is_ok());
+    assert!(c.set_tuning(LoopId::Outer, outer).is_ok());
+}

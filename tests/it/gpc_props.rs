@@ -60,13 +60,25 @@ proptest! {
         }
     }
 
+    /// A blocked direction (an actuator at a limit the controller does not know, anti-windup)
+    /// gets no planned move, whichever way the unblocked plan would first move.
     #[test]
     fn move_block_is_respected(model in stable_model(), w in -3.0f64..3.0) {
+        prop_assume!(w.abs() > 0.1);
         let t = GpcTuning { n1: model.delay(), n2: model.delay() + 10, nu: 2, lambda: 0.5, alpha: 0.0 };
+        let mut unblocked = Gpc::new(model.clone(), t, Constraints::NONE).unwrap();
+        let free = unblocked.step(0.0, 0.0, &Reference::constant(w), MoveBlock::default()).unwrap().clone();
+        let first = free.planned_du[0];
+        prop_assume!(first.abs() > 1e-6);
+        let block = MoveBlock { increase: first > 0.0, decrease: first < 0.0 };
         let mut gpc = Gpc::new(model, t, Constraints::NONE).unwrap();
-        let block = MoveBlock { increase: true, decrease: false };
         let r = gpc.step(0.0, 0.0, &Reference::constant(w), block).unwrap();
-        prop_assert!(r.planned_du.iter().all(|du| *du <= 1e-12), "{:?}", r.planned_du);
+        if block.increase {
+            prop_assert!(r.planned_du.iter().all(|du| *du <= 1e-12), "{:?}", r.planned_du);
+        } else {
+            prop_assert!(r.planned_du.iter().all(|du| *du >= -1e-12), "{:?}", r.planned_du);
+        }
+        prop_assert!((r.u - free.u).abs() > 1e-9, "the block changed nothing: {} vs {}", r.u, free.u);
     }
 }
 

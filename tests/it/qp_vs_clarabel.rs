@@ -124,9 +124,9 @@ fn gpc_shaped_case_matches_clarabel(
         }
     }
     let mut l = h.clone();
-    if cholesky_in_place(&mut l, n).is_err() {
-        return Ok(()); // numerically singular: GPC's design refuses such a model
-    }
+    // Numerically singular: GPC's design refuses such a model. A rejected case, counted (and
+    // capped by proptest), not a pass.
+    prop_assume!(cholesky_in_place(&mut l, n).is_ok(), "H not positive definite");
     let (rows, b) = gpc_rows(n, du_max, Some((0.5 - u_prev, u_prev + 0.5)));
     let mut qp = stored(n, &rows, &b);
     let mut x = vec![0.0; n]; // feasible: |u_prev| ≤ 0.5

@@ -139,6 +139,21 @@ fn pi_is_simc_tuned_from_the_models_the_commissioning_identified() {
 #[test]
 fn acceptance_thresholds_on_shortened_runs() {
     let mut failures = Vec::new();
+    // The library the issue asks for: a file renamed away from its `*throughput*` (or `*fault*`,
+    // `*grade*`, `*saturation*`) name would drop out of the check it is named for.
+    let names: Vec<String> = library().iter().map(|f| f.file_stem().unwrap().to_string_lossy().into_owned()).collect();
+    for want in [
+        "nominal",
+        "throughput_step",
+        "throughput_walk",
+        "throughput_surging",
+        "stretch_step",
+        "grade_change",
+        "gauge_faults",
+        "drive_saturation",
+    ] {
+        assert!(names.iter().any(|n| n == want), "no scenario {want} in {names:?}");
+    }
     for f in library() {
         let name = f.file_stem().unwrap().to_string_lossy().into_owned();
         let s = Scenario::load(&f, &base()).unwrap();
