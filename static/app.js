@@ -435,6 +435,7 @@ function connect() {
   // Line time of another server (one restarted) says nothing about this one's status.
   S.lastSampleT = null;
   S.statusLagMs = 0;
+  ws.onopen = () => { ws.opened = true; };
   ws.onmessage = (m) => {
     let msg;
     try { msg = JSON.parse(m.data); } catch (_) { return; }
@@ -496,6 +497,7 @@ function connect() {
     const why = S.wsNote ? ` (${S.wsNote})` : "";
     S.wsNote = null;
     setConnected(false, `disconnected${why} — reconnecting in ${Math.round(wait / 1000)} s`);
+    if (!ws.opened) explainRefusal(wait);
     clearTimeout(S.reconnectTimer);
     S.reconnectTimer = setTimeout(async () => {
       // After a server restart the session may be gone: back to the login.
@@ -512,6 +514,19 @@ function connect() {
       connect();
     }, wait);
   };
+}
+
+/// A socket refused at its upgrade tells the page nothing (the browser sees only a close): the
+/// server's reason (every place taken, this user's share held by other tabs) is asked for with a
+/// plain request to the same route, which the same checks answer, and shown while waiting.
+async function explainRefusal(wait) {
+  const signin = S.signin;
+  try { await api("GET", "/api/v1/ws"); } catch (e) {
+    if (S.signin !== signin || S.connected || S.ws) return;
+    if (e instanceof ApiError && (e.status === 503 || e.status === 403)) {
+      $("#conn").textContent = `disconnected (${e.message}) — reconnecting in ${Math.round(wait / 1000)} s`;
+    }
+  }
 }
 
 /// A fresh status for a request about to be made: true if read; false if not, said in

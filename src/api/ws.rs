@@ -10,6 +10,7 @@ use super::{ApiContext, Metrics};
 use crate::history::queries;
 use crate::runtime::task::{Broadcast, Snapshot};
 use axum::extract::State;
+use axum::extract::ws::rejection::WebSocketUpgradeRejection;
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
 use axum::http::{HeaderMap, StatusCode};
 use axum::response::Response;
@@ -24,12 +25,14 @@ const SEND_TIMEOUT: Duration = Duration::from_secs(2);
 /// is all that comes; a larger one (which would be buffered whole) closes the connection.
 const CLIENT_MESSAGE_MAX: usize = 4096;
 
-/// Upgrades after checking the login and the `Origin`.
+/// Upgrades after checking the login, the `Origin` and that a place is free. A plain request
+/// without the upgrade (the dashboard's, after its socket was refused: a browser sees only a
+/// close) gets those refusals too, with their reasons, before the missing upgrade's 400.
 pub async fn upgrade(
     State(ctx): State<ApiContext>,
     user: User,
     headers: HeaderMap,
-    ws: WebSocketUpgrade,
+    ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> Result<Response, ApiError> {
     if !same_origin(&headers) {
         super::auth::refused_cross_site(&ctx, &user.name, "GET", "/api/v1/ws");
@@ -48,6 +51,7 @@ pub async fn upgrade(
         };
         ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "unavailable", message)
     })?;
+    let ws = ws.map_err(|r| super::error::from_framework(r.status(), &r.body_text()))?;
     Ok(ws
         .max_message_size(CLIENT_MESSAGE_MAX)
         .max_frame_size(CLIENT_MESSAGE_MAX)

@@ -1116,6 +1116,12 @@ async fn websocket_clients_past_the_limits_are_refused_until_one_closes() {
     let (status, body) = refused(tokio_tungstenite::connect_async(request(&tokens[0])).await.unwrap_err());
     assert_eq!((status, &body["error"]["code"]), (503, &json!("unavailable")), "{body}");
     assert!(body["error"]["message"].as_str().unwrap().starts_with("admin holds 1 WebSocket connections"), "{body}");
+    // A plain request (the dashboard asks why its socket was refused) gets the same answer,
+    // not the missing upgrade's; with a place free, the missing upgrade's.
+    let (s, v) = t.call(&tokens[0], reqwest::Method::GET, "/api/v1/ws", None).await;
+    assert_eq!((s.as_u16(), &v["error"]["message"]), (503, &body["error"]["message"]), "{v}");
+    let (s, v) = t.call(&tokens[1], reqwest::Method::GET, "/api/v1/ws", None).await;
+    assert_error(s, &v, StatusCode::BAD_REQUEST, "upgrade");
     let mut others = Vec::new();
     for tok in &tokens[1..4] {
         others.push(tokio_tungstenite::connect_async(request(tok)).await.unwrap().0);

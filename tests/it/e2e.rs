@@ -831,6 +831,24 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
         .await;
     assert!(shown.as_str().is_some_and(|t| t.contains("(scans not received)")), "{shown}");
     b.click(".tab[data-tab=overview]").await;
+    // Refused at the upgrade (this user's share of the server's WebSocket places, a quarter of
+    // 64, held by other tabs): the page shows the server's reason, and connects again once a
+    // place is free. (Its reconnect is put 10 s off, so the sixteenth place is taken first.)
+    b.eval(
+        "window.extraSockets = []; window.openExtra = () => window.extraSockets.push(new WebSocket(`ws://${location.host}/api/v1/ws`));
+         for (let k = 0; k < 15; k++) window.openExtra();",
+    )
+    .await;
+    b.wait("window.extraSockets.every((w) => w.readyState === WebSocket.OPEN)", 10).await;
+    b.eval("window.filmline.backoff = 10000; window.filmline.ws.close()").await;
+    b.wait("document.querySelector('#conn').classList.contains('down')", 10).await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    b.eval("window.openExtra()").await;
+    b.wait("window.extraSockets.every((w) => w.readyState === WebSocket.OPEN)", 10).await;
+    b.wait("document.querySelector('#conn').textContent.includes('WebSocket connections, the most one user may')", 30)
+        .await;
+    b.eval("window.extraSockets.forEach((w) => w.close())").await;
+    b.wait("document.querySelector('#conn').textContent === 'connected'", 40).await;
     // Scans of one tick share its time: all are kept, newest on top, with no gap between; the
     // fetched latest scan the socket brought already is not added again, and one the socket
     // brings after it replaces it. A gauge that sent no scan while samples kept coming leaves a
