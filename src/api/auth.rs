@@ -719,6 +719,14 @@ pub async fn login(
         return Err(ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "wrong user name or password").audited());
     }
     audit(&ctx, &row.name, "login", "ok", format!("{} logged in ({})", row.name, row.role));
+    // The browser's session this login replaces (its cookie is overwritten by this one) ends
+    // now, rather than staying good until its expiry for whoever copied its cookie.
+    if let Some(old) = cookie_token(&headers) {
+        match queries::delete_session(&ctx.db, &token_hash(&old)).await {
+            Ok(()) => ctx.auth.sessions_ended(),
+            Err(e) => eprintln!("login: the session it replaces could not be ended (it expires as set): {e}"),
+        }
+    }
     let role = Role::parse(&row.role).unwrap_or(Role::Viewer);
     let max_age = (ctx.cfg.server.session_hours * 3600.0) as i64;
     // Behind a TLS proxy (it says so in `X-Forwarded-Proto`) the cookie is sent over HTTPS only.

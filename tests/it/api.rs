@@ -72,9 +72,10 @@ impl TestApp {
     pub fn url(&self, path: &str) -> String {
         format!("{}{path}", self.base)
     }
+    /// A login as a script makes it (no cookies: another login through the browser-like
+    /// `client` would end the session its cookie holds).
     pub async fn login(&self, user: &str, pw: &str) -> String {
-        let r = self
-            .client
+        let r = reqwest::Client::new()
             .post(self.url("/api/v1/auth/login"))
             .json(&json!({"username": user, "password": pw}))
             .send()
@@ -851,6 +852,48 @@ async fn browser_sessions_csrf_login_flood_and_logout() {
         .unwrap();
     assert!(behind_tls.headers()["set-cookie"].to_str().unwrap().ends_with("; Secure"));
     let r = t.client.get(t.url("/api/v1/auth/me")).send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::OK);
+    // A login from that browser (a shared workstation: the next user) ends the session its
+    // cookie held, which is not left good for whoever copied it; the new one goes on.
+    let token = t
+        .client
+        .post(t.url("/api/v1/auth/login"))
+        .json(&json!({"username": "admin", "password": ADMIN_PW}))
+        .send()
+        .await
+        .unwrap()
+        .json::<Value>()
+        .await
+        .unwrap()["token"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let vera = t.add_user("vera", "viewer").await;
+    assert_eq!(t.call(&token, reqwest::Method::GET, "/api/v1/auth/me", None).await.0, StatusCode::OK);
+    let r = t
+        .client
+        .post(t.url("/api/v1/auth/login"))
+        .json(&json!({"username": "vera", "password": "vera-password-1"}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::OK);
+    assert_eq!(
+        t.call(&token, reqwest::Method::GET, "/api/v1/auth/me", None).await.0,
+        StatusCode::UNAUTHORIZED,
+        "the replaced browser session still works"
+    );
+    let me: Value = t.client.get(t.url("/api/v1/auth/me")).send().await.unwrap().json().await.unwrap();
+    assert_eq!(me["username"], "vera", "{me}");
+    assert_eq!(t.call(&vera, reqwest::Method::GET, "/api/v1/auth/me", None).await.0, StatusCode::OK, "a script's own");
+    // Back to the admin in that browser for what follows.
+    let r = t
+        .client
+        .post(t.url("/api/v1/auth/login"))
+        .json(&json!({"username": "admin", "password": ADMIN_PW}))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), StatusCode::OK);
     // A cookie-authenticated write from another origin is refused; from the page's own, taken.
     let host = t.base.trim_start_matches("http://").to_string();
