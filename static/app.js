@@ -2138,7 +2138,14 @@ async function loadReport() {
       showError($("#rep-msg"), inputError(blank, `${blank === from ? "from" : "to"}: a time such as 2026-12-21T06:00:00Z (UTC)`));
       return;
     }
-    q = `from=${encodeURIComponent(from.value.trim())}&to=${encodeURIComponent(to.value.trim())}`;
+    // Every time on this page is UTC: one written without its zone (a shift start typed as
+    // "2026-12-21 06:00") is read as UTC, as shown; one with a zone as written.
+    const utc = (el) => {
+      const t = el.value.trim();
+      const m = /^(\d{4}-\d{2}-\d{2})[T ](\d{2}:\d{2})(:\d{2}(\.\d+)?)?$/.exec(t);
+      return m ? `${m[1]}T${m[2]}${m[3] || ":00"}Z` : t;
+    };
+    q = `from=${encodeURIComponent(utc(from))}&to=${encodeURIComponent(utc(to))}`;
   } else {
     const span = Number($("#rep-period").value) * 1000;
     const end = S.snap.t_ms + 1;

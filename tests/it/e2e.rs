@@ -1102,6 +1102,21 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.wait("document.querySelector('#rep-msg').textContent.startsWith('from: ')", 10).await;
     assert_eq!(b.eval("document.querySelector('#rep-from').getAttribute('aria-invalid')").await, json!("true"));
     assert_eq!(b.eval("document.querySelector('#rep-table tbody').children.length").await, json!(0));
+    // Written without its zone, as a shift start is typed ("2026-12-21 06:00"): read as UTC, as
+    // every time on the page.
+    let bare = |t: &Value| t.as_str().unwrap().trim_end_matches('Z').replacen('T', " ", 1);
+    b.fill("#rep-from", &bare(&run[0])).await;
+    b.fill("#rep-to", &bare(&run[1])).await;
+    b.click("#rep-refresh").await;
+    b.wait(
+        &format!(
+            "window.filmline.report && window.filmline.report.from === {} && window.filmline.report.to === {}",
+            run[0], run[1]
+        ),
+        10,
+    )
+    .await;
+    assert_eq!(b.text("#rep-msg").await, "");
     // Periods chosen in quick succession: the answer for the one chosen first comes last (held
     // until the other is shown), and does not replace it.
     let span_h = "(Date.parse(window.filmline.report.to) - Date.parse(window.filmline.report.from)) / 3.6e6";
