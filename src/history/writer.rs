@@ -561,6 +561,79 @@ mod tests {
         let _ = std::fs::remove_dir_all(&dir);
     }
 
+    /// An outage the buffer cannot hold: every record offered is written or counted lost,
+    /// samples give way first, every event is stored, and the two states waiting are one.
+    #[tokio::test]
+    async fn an_outage_past_the_buffer_accounts_for_every_record() {
+        let (db, dir) = temp_db("writer-overflow").await;
+        set_read_only(&db, true).await;
+        let cfg = WriterConfig { buffer_records: 10, ..WriterConfig::default() };
+        let (tx, stop, writer) = spawn_writer(&db, cfg);
+        for k in 0..50_i64 {
+            tx.send(sample(1_000 * (k + 1))).await.unwrap();
+            if k % 20 == 5 {
+                tx.send(Record::Event(EventRecord::system(1_000 * (k + 1), "system", "e"))).await.unwrap();
+            }
+            if k == 10 || k == 40 {
+                tx.send(Record::State { t_ms: 1_000 * (k + 1), json: format!("{{\"k\":{k}}}") }).await.unwrap();
+            }
+        }
+        assert!(db.health.failing.load(Ordering::Relaxed));
+        set_read_only(&db, false).await;
+        stop.send(true).unwrap();
+        tokio::time::timeout(Duration::from_secs(10), writer).await.expect("the writer stops").unwrap();
+        let (written, dropped) = (db.health.written.load(Ordering::Relaxed), db.health.dropped.load(Ordering::Relaxed));
+        // 50 samples, 3 events, 1 state (the later one replaced the earlier while waiting).
+        assert_eq!(written + dropped, 54, "written {written}, lost {dropped}");
+        assert!(dropped > 0, "the buffer of 10 held an outage of 54");
+        let events: i64 =
+            sqlx::query_scalar("SELECT COUNT(*) FROM events WHERE message = 'e'").fetch_one(&db.reader).await.unwrap();
+        assert_eq!(events, 3, "an event gave way while samples were there");
+        let state: String = sqlx::query_scalar("SELECT json FROM control_state").fetch_one(&db.reader).await.unwrap();
+        assert_eq!(state, r#"{"k":40}"#);
+        assert_eq!(stored_samples(&db).await as u64, written - 3 - 1, "written counts what is stored");
+        db.close().await;
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// A batch that fails after its samples went in (here its event is refused) leaves nothing
+    /// of them: the rollups hold exactly the raw samples once it is written again.
+    #[tokio::test]
+    async fn a_failed_batch_leaves_no_rollup_behind() {
+        let (db, dir) = temp_db("writer-rollback").await;
+        sqlx::query("CREATE TRIGGER refuse BEFORE INSERT ON events BEGIN SELECT RAISE(ABORT, 'refused (test)'); END")
+            .execute(&db.writer)
+            .await
+            .unwrap();
+        // All queued before the writer starts: one batch.
+        let (tx, rx) = mpsc::channel(16);
+        for k in 0..5_i64 {
+            tx.send(sample(1_000 * (k + 1))).await.unwrap();
+        }
+        tx.send(Record::Event(EventRecord::system(6_000, "system", "e"))).await.unwrap();
+        let (stop, stop_rx) = watch::channel(false);
+        let writer = tokio::spawn(run(db.clone(), WriterConfig::default(), rx, stop_rx));
+        let t0 = std::time::Instant::now();
+        while !db.health.failing.load(Ordering::Relaxed) {
+            assert!(t0.elapsed() < Duration::from_secs(5), "the batch never failed");
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+        sqlx::query("DROP TRIGGER refuse").execute(&db.writer).await.unwrap();
+        stop.send(true).unwrap();
+        tokio::time::timeout(Duration::from_secs(10), writer).await.expect("the writer stops").unwrap();
+        assert_eq!(db.health.dropped.load(Ordering::Relaxed), 0);
+        assert_eq!(stored_samples(&db).await, 5);
+        for table in ["samples_1m", "samples_1h"] {
+            let n: i64 = sqlx::query_scalar(&format!("SELECT COALESCE(SUM(n), 0) FROM {table}"))
+                .fetch_one(&db.reader)
+                .await
+                .unwrap();
+            assert_eq!(n, 5, "{table} counts samples of the failed batch");
+        }
+        db.close().await;
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
     /// An owner dropped without stopping stops the writer too (once it has written what it
     /// held) instead of leaving it to spin on a closed channel.
     #[tokio::test]
