@@ -518,7 +518,9 @@ mod tests {
     async fn a_stop_waits_out_an_outage_that_ends_within_the_grace() {
         let (db, dir) = temp_db("writer-grace-recover").await;
         set_read_only(&db, true).await;
-        let cfg = WriterConfig { stop_grace: Duration::from_secs(1), ..WriterConfig::default() };
+        // (A grace shorter than the back-off reached, with room for a loaded machine to turn the
+        // database back on within it.)
+        let cfg = WriterConfig { stop_grace: Duration::from_millis(2_500), ..WriterConfig::default() };
         let (tx, stop, writer) = spawn_writer(&db, cfg);
         tx.send(sample(1_000)).await.unwrap();
         // Six failures: the back-off is 3.2 s now.
@@ -702,15 +704,16 @@ mod tests {
         };
         // Written and trimmed (a pass after each batch more than an hour on: where the last one
         // fell depends on how the samples were batched, so a day and an hour may be kept).
-        let mut kept = -1;
-        for _ in 0..100 {
-            tokio::time::sleep(Duration::from_millis(50)).await;
-            let now = stored_samples(&db).await;
-            if now == kept && db.health.buffered.load(Ordering::Relaxed) == 0 {
+        // All 31 written (and each batch's pass done: it runs before the next batch is taken).
+        for _ in 0..500 {
+            if db.health.written.load(Ordering::Relaxed) == 31 {
                 break;
             }
-            kept = now;
+            tokio::time::sleep(Duration::from_millis(10)).await;
         }
+        assert_eq!(db.health.written.load(Ordering::Relaxed), 31);
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        let kept = stored_samples(&db).await;
         assert!((25..=26).contains(&kept), "a day kept, the hours before it trimmed: {kept}");
         assert_eq!(events().await, Vec::<String>::new(), "routine trimming is not an event");
         // Ten days later (a clock set wrong): the day kept is deleted at once, and said.

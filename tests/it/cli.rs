@@ -680,7 +680,27 @@ fn serve_refuses_bad_settings_and_survives_kill_9() {
     rt.block_on(async {
         let c = reqwest::Client::new();
         let tok = login(&c, &base, "admin", "kill-nine-password").await;
-        tokio::time::sleep(std::time::Duration::from_millis(400)).await; // > one outer window
+        // Both loops measure (the outer one after a window of scans): the modes can be set.
+        let status = || async {
+            c.get(format!("{base}/api/v1/status"))
+                .bearer_auth(&tok)
+                .send()
+                .await
+                .unwrap()
+                .json::<serde_json::Value>()
+                .await
+                .unwrap()
+        };
+        for _ in 0..300 {
+            let s = status().await;
+            let auto = s["loops"]["inner"]["permitted_modes"]
+                .as_array()
+                .is_some_and(|m| m.contains(&serde_json::json!("AUTO")));
+            if auto && s["loops"]["outer"]["pv_quality"] == "good" {
+                break;
+            }
+            tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+        }
         for (path, body) in [
             ("inner/mode", serde_json::json!({"mode": "AUTO"})),
             ("inner/mode", serde_json::json!({"mode": "CAS"})),
@@ -690,7 +710,24 @@ fn serve_refuses_bad_settings_and_survives_kill_9() {
             let r = c.put(format!("{base}/api/v1/loops/{path}")).bearer_auth(&tok).json(&body).send().await.unwrap();
             assert!(r.status().is_success(), "{path}: {}", r.text().await.unwrap());
         }
-        tokio::time::sleep(std::time::Duration::from_millis(500)).await;
+        // Killed once the state with all of it is saved (as it is each tick it changes).
+        use sqlx::Connection;
+        let opts = sqlx::sqlite::SqliteConnectOptions::new().filename(&db).read_only(true);
+        let mut conn = sqlx::SqliteConnection::connect_with(&opts).await.unwrap();
+        let mut saved = false;
+        for _ in 0..300 {
+            let json: Option<String> =
+                sqlx::query_scalar("SELECT json FROM control_state").fetch_optional(&mut conn).await.unwrap();
+            let v: serde_json::Value =
+                json.as_deref().map_or(serde_json::Value::Null, |j| serde_json::from_str(j).unwrap());
+            if v["modes"]["outer"] == "AUTO" && v["modes"]["inner"] == "CAS" && v["outer"]["sp"] == 86.0 {
+                saved = true;
+                break;
+            }
+            tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+        }
+        assert!(saved, "the state with the modes and setpoint was never saved");
+        conn.close().await.unwrap();
     });
     child.kill().unwrap(); // SIGKILL: no graceful shutdown
     child.wait().unwrap();
