@@ -100,6 +100,9 @@ impl User {
 pub struct AuthState {
     attempts: Mutex<HashMap<ThrottleKey, Vec<Instant>>>,
     verify: tokio::sync::Semaphore,
+    /// Refusals of each user's requests audited in the current minute (see
+    /// [`AuthState::admit_refusal`]): the minute's start, rows written, rows not written since.
+    refusals: Mutex<HashMap<String, (Instant, u32, u64)>>,
     /// Verifications each client address has waiting for or holding a permit of `verify`.
     verifying: Mutex<HashMap<Option<std::net::IpAddr>, usize>>,
     /// Audit rows written for refusals nobody is accountable for: the minute's start, the rows
@@ -116,6 +119,12 @@ pub struct AuthState {
 /// Audit rows a minute for refusals without a session and failed logins; the rest are counted
 /// (in the next row written and in `/metrics`).
 pub const UNATTRIBUTED_PER_MIN: u32 = 30;
+
+/// Audit rows a minute for one user's refused requests (a wrong role, a bad body) that no
+/// handler audited itself; the rest are counted, as [`UNATTRIBUTED_PER_MIN`]'s are. A viewer's
+/// script looping on a refused write cannot grow the trail without bound nor bury the rows
+/// that matter.
+pub const REFUSALS_PER_USER_PER_MIN: u32 = 60;
 
 /// Names tracked by the login throttle at once (see `AuthState::try_attempt`).
 const THROTTLE_NAMES_MAX: usize = 10_000;
@@ -204,6 +213,7 @@ impl Default for AuthState {
             attempts: Mutex::new(HashMap::new()),
             verify: tokio::sync::Semaphore::new(VERIFY_PARALLEL),
             verifying: Mutex::new(HashMap::new()),
+            refusals: Mutex::new(HashMap::new()),
             unattributed: Mutex::new((None, 0, 0)),
             name_key: {
                 let mut k = [0u8; 32];
@@ -281,6 +291,30 @@ impl AuthState {
     /// with the `n` not written before it, or `None` (counted) past [`UNATTRIBUTED_PER_MIN`].
     pub(crate) fn admit_unattributed(&self) -> Option<u64> {
         self.admit_unattributed_at(Instant::now())
+    }
+
+    /// Whether a row for a refusal of `user`'s request may be written now: `Some(n)` with the
+    /// `n` of theirs not written before it, or `None` past [`REFUSALS_PER_USER_PER_MIN`].
+    pub(crate) fn admit_refusal(&self, user: &str) -> Option<u64> {
+        self.admit_refusal_at(user, Instant::now())
+    }
+
+    fn admit_refusal_at(&self, user: &str, now: Instant) -> Option<u64> {
+        let mut m = self.refusals.lock().unwrap_or_else(|p| p.into_inner());
+        // Users whose minute is over are forgotten once their count was said (a user deleted
+        // meanwhile takes no room for good); users are the accounts, so the map stays small.
+        m.retain(|_, (start, _, skipped)| now.saturating_duration_since(*start).as_secs_f64() < 60.0 || *skipped > 0);
+        let (start, written, skipped) = m.entry(user.to_string()).or_insert((now, 0, 0));
+        if now.saturating_duration_since(*start).as_secs_f64() >= 60.0 {
+            *start = now;
+            *written = 0;
+        }
+        if *written >= REFUSALS_PER_USER_PER_MIN {
+            *skipped += 1;
+            return None;
+        }
+        *written += 1;
+        Some(std::mem::take(skipped))
     }
 
     fn admit_unattributed_at(&self, now: Instant) -> Option<u64> {
@@ -595,6 +629,28 @@ fn audit_change(ctx: &ApiContext, user: &str, action: &str, old: String, new: St
 
 fn audit(ctx: &ApiContext, user: &str, action: &str, result: &str, message: String) {
     audit_as(ctx, "auth", user, action, result, message)
+}
+
+/// An audit row for a refusal of `user`'s request that its handler did not audit, at most
+/// [`REFUSALS_PER_USER_PER_MIN`] a minute per user: the rest are counted, in `/metrics` and in
+/// that user's next row written.
+pub(crate) fn audit_refusal(ctx: &ApiContext, user: &str, action: &str, result: &str, message: String) {
+    match ctx.auth.admit_refusal(user) {
+        Some(0) => audit_as(ctx, "operator", user, action, result, message),
+        Some(n) => audit_as(
+            ctx,
+            "operator",
+            user,
+            action,
+            result,
+            format!(
+                "{message} ({n} more refusals of {user}'s requests before this one were counted, not logged one by one)"
+            ),
+        ),
+        None => {
+            ctx.metrics.audit_suppressed.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        }
+    }
 }
 
 /// An audit row for a refusal nobody is accountable for (no session; a failed login), at most
@@ -1105,5 +1161,23 @@ mod tests {
         assert!(a.enter_verify(client(1)).is_some(), "given back");
         drop((other, unknown));
         assert!(a.verifying.lock().unwrap().is_empty(), "clients with nothing under way are forgotten");
+    }
+
+    #[test]
+    fn a_users_refusals_are_audited_up_to_a_rate_then_counted() {
+        let a = AuthState::default();
+        let t0 = Instant::now();
+        for k in 0..REFUSALS_PER_USER_PER_MIN {
+            assert_eq!(a.admit_refusal_at("vera", t0 + Duration::from_millis(u64::from(k))), Some(0));
+        }
+        assert_eq!(a.admit_refusal_at("vera", t0 + Duration::from_secs(1)), None);
+        assert_eq!(a.admit_refusal_at("vera", t0 + Duration::from_secs(2)), None);
+        assert_eq!(a.admit_refusal_at("otto", t0 + Duration::from_secs(2)), Some(0), "another user's are their own");
+        // The next minute: written again, saying how many were not.
+        assert_eq!(a.admit_refusal_at("vera", t0 + Duration::from_secs(61)), Some(2));
+        assert_eq!(a.admit_refusal_at("vera", t0 + Duration::from_secs(62)), Some(0));
+        // A user quiet for a minute, with nothing left to say, is forgotten.
+        a.admit_refusal_at("vera", t0 + Duration::from_secs(200));
+        assert_eq!(a.refusals.lock().unwrap().len(), 1, "otto's minute is long over");
     }
 }

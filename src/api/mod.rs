@@ -337,14 +337,11 @@ async fn observe(
         let action = request_action(method.as_str(), &path);
         let result = format!("rejected: {}", status.as_u16());
         match auth::user_name(&ctx, &headers).await {
-            Some(user) => auth::audit_as(
-                &ctx,
-                "operator",
-                &user,
-                &action,
-                &result,
-                format!("{user}: {action} refused ({status})"),
-            ),
+            // Up to a rate per user: a script looping on a refused request cannot grow the
+            // trail without bound (the count of the rest is kept).
+            Some(user) => {
+                auth::audit_refusal(&ctx, &user, &action, &result, format!("{user}: {action} refused ({status})"))
+            }
             // Nobody to hold to account: rate-limited, so a flood of them cannot grow the trail
             // without bound or crowd the historian (the count of the rest is kept). Kind `auth`:
             // a request without a session is an access attempt, not an operator's request (the

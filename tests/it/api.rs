@@ -176,6 +176,33 @@ fn assert_error(status: StatusCode, v: &Value, want_status: StatusCode, field: &
     assert_eq!(v["error"]["field"], field, "{v}");
 }
 
+/// A user's refused requests that no handler audits (here a viewer's writes: 403) are audited
+/// up to a rate per user; the rest are counted, and the next row says how many.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_users_refusals_are_audited_up_to_a_rate() {
+    let t = spawn_app(10.0).await;
+    let vera = t.add_user("vera", "viewer").await;
+    let limit = filmline::api::auth::REFUSALS_PER_USER_PER_MIN as usize;
+    for _ in 0..limit + 15 {
+        let (s, _) =
+            t.call(&vera, reqwest::Method::PUT, "/api/v1/loops/inner/mode", Some(json!({"mode": "AUTO"}))).await;
+        assert_eq!(s, StatusCode::FORBIDDEN);
+    }
+    // Another user's are their own.
+    let otto = t.add_user("otto", "operator").await;
+    assert_eq!(
+        t.call(&otto, reqwest::Method::PUT, "/api/v1/sim/disturbances", Some(json!({}))).await.0,
+        StatusCode::FORBIDDEN
+    );
+    t.event_where("operator", |e| e["user"] == "otto" && e["result"] == "rejected: 403").await;
+    let rows = t.get("/api/v1/events?kind=operator&limit=10000").await;
+    let vera_rows = rows.as_array().unwrap().iter().filter(|e| e["user"] == "vera").count();
+    assert_eq!(vera_rows, limit, "{vera_rows} rows for {} refusals", limit + 15);
+    let m = reqwest::get(t.url("/metrics")).await.unwrap().text().await.unwrap();
+    assert!(m.lines().any(|l| l == "filmline_audit_suppressed_total 15"), "{m}");
+    t.stop().await;
+}
+
 /// Refusals nobody is accountable for are audited up to a rate (a flood of them cannot grow the
 /// trail without bound), the rest counted in `/metrics`; a refusal a handler audited itself is
 /// in the trail once.
