@@ -649,6 +649,10 @@ struct Task {
     resume: Option<ModeState>,
     /// Setpoint ramps to resume with them (`[outer, inner]`).
     resume_ramps: [Option<Ramp>; 2],
+    /// The local setpoints saved (`[outer, inner]`): a loop with `sp_tracks_pv` takes the
+    /// measurement as its setpoint going to AUTO (and in MAN meanwhile); resuming is not an
+    /// operator's switch, so the setpoint in force before the restart is put back.
+    resume_setpoints: [Option<f64>; 2],
     /// The outer loop's manual target to resume with them (outer MAN over a closed cascade: the
     /// thick-sheet setpoint an operator is moving it to).
     resume_outer_man: Option<f64>,
@@ -818,6 +822,9 @@ pub fn spawn(
         // Both in MAN: nothing to re-establish.
         resume: resume.map(|s| s.modes).filter(|m| *m != ModeState::default()),
         resume_ramps: resume.map_or([None; 2], |s| s.ramps),
+        resume_setpoints: resume
+            .filter(|s| s.modes != ModeState::default())
+            .map_or([None; 2], |s| [Some(s.outer.sp), Some(s.inner.sp)]),
         resume_outer_man: resume
             .filter(|s| s.modes.outer == Mode::Man && s.modes.inner == Mode::Cas)
             .map(|s| s.outer.man_target),
@@ -1415,6 +1422,21 @@ impl Task {
         self.record_event(EventRecord::system(t, "mode", text));
         if let Some((target, e)) = outer_refused {
             let text = format!("outer manual target {target} not restored after restart ({e})");
+            self.record_event(EventRecord::system(t, "control", text));
+        }
+        for id in [LoopId::Outer, LoopId::Inner] {
+            let Some(saved) = self.resume_setpoints[slot(id)].take() else { continue };
+            let c = self.cascade();
+            let now = c.setpoint(id);
+            if !c.loop_config(id).sp_tracks_pv || c.modes().get(id) == Mode::Man || now == saved {
+                continue;
+            }
+            let text = match self.cascade_mut().set_setpoint(id, saved) {
+                Ok(()) => format!(
+                    "{id} setpoint back at its saved {saved} after restart (sp_tracks_pv had set it to the measurement, {now})"
+                ),
+                Err(e) => format!("{id} setpoint {saved} not restored after restart ({e}); it stays at {now}"),
+            };
             self.record_event(EventRecord::system(t, "control", text));
         }
         // A grade move under way goes on from the saved setpoint, at the rate confirmed; it
@@ -2745,6 +2767,7 @@ impl Task {
     fn drop_resume(&mut self, why: &str) {
         let Some(want) = self.resume.take() else { return };
         self.resume_outer_man = None;
+        self.resume_setpoints = [None; 2];
         let text =
             format!("saved modes (outer {}, inner {}) not resumed after restart ({why})", want.outer, want.inner);
         self.record_event(EventRecord::system(self.now_ms(), "mode", text));

@@ -1376,6 +1376,39 @@ async fn restart_resumes_modes_setpoints_and_models_without_a_bump() {
     t.stop().await;
 }
 
+/// Loops whose setpoint tracks the measurement in MAN (`sp_tracks_pv`) are put back in their
+/// modes after a restart with the setpoints they had, not the measurements: resuming is no
+/// operator's switch to AUTO.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_restart_keeps_the_setpoints_of_loops_that_track_the_measurement() {
+    let dir = temp_dir("restart-tracking");
+    let config = |dir: &PathBuf| {
+        let mut cfg = test_config(dir, 1000.0);
+        cfg.cascade.outer.sp_tracks_pv = true;
+        cfg.cascade.inner.sp_tracks_pv = true;
+        cfg
+    };
+    let t = spawn_app_with(config(&dir), dir.clone()).await;
+    t.wait_line(150.0).await;
+    for (lp, mode) in [("inner", "AUTO"), ("inner", "CAS"), ("outer", "AUTO")] {
+        let (s, v) = t.put(&format!("/api/v1/loops/{lp}/mode"), json!({ "mode": mode })).await;
+        assert_eq!(s, StatusCode::OK, "{v}");
+    }
+    // A setpoint the film is not at when the line stops.
+    assert_eq!(t.put("/api/v1/loops/outer/setpoint", json!({"value": 84.0})).await.0, StatusCode::OK);
+    t.wait_line(30.0).await;
+    let dir = t.stop().await;
+    let t = spawn_app_with(config(&dir), dir.clone()).await;
+    let after = t.status_until("the modes back", LONG_WAIT, |s| s["loops"]["outer"]["mode"] == "AUTO").await;
+    assert_eq!(after["loops"]["inner"]["mode"], "CAS");
+    assert_eq!(after["loops"]["outer"]["sp"], 84.0, "the saved setpoint, not the measurement");
+    t.event_where("control", |e| {
+        e["message"].as_str().is_some_and(|m| m.starts_with("outer setpoint back at its saved 84 after restart"))
+    })
+    .await;
+    t.stop().await;
+}
+
 /// A saved state the configuration no longer admits (here: the outer output limits outside the
 /// narrowed thick-sheet setpoint range) is not used: the loops stay in MAN at the drum's speed,
 /// nothing closes by itself, and the models are reported as configured ones.
