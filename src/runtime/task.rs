@@ -619,8 +619,14 @@ pub fn build_cascade(
         // A drum speed an operator set in MAN is still the target (the drum ramps on to it from
         // where it is), unless it is outside the limits now; one only taken from the drive is
         // taken again from where the drive is now.
-        if s.modes.inner == Mode::Man && s.inner_man_chosen {
-            let _ = c.set_output(LoopId::Inner, s.inner.man_target);
+        if s.modes.inner == Mode::Man
+            && s.inner_man_chosen
+            && let Err(e) = c.set_output(LoopId::Inner, s.inner.man_target)
+        {
+            notes.push(format!(
+                "inner manual target saved as {} not restored ({e}): the target is taken from the drive's speed",
+                s.inner.man_target
+            ));
         }
     }
     Ok(c)

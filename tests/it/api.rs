@@ -4612,3 +4612,31 @@ async fn a_control_task_that_dies_stops_the_server_saying_so() {
     assert!(report.failed.contains(&"control task"), "{report}");
     assert!(!report.clean());
 }
+
+/// A drum speed an operator chose in MAN that the configuration no longer admits (its limit
+/// narrowed since) is not restored, and the start-up notes say so: the target is the drive's
+/// speed then, not a silent mix of the two (control task alone, paused time).
+#[tokio::test(start_paused = true)]
+async fn a_saved_manual_drum_speed_outside_new_limits_is_said_not_restored() {
+    use filmline::control::modes::LoopId;
+    use filmline::runtime::task::{Request, build_cascade};
+    let TaskAlone { rt, mut hist_rx, _stop, _join, .. } = spawn_task_alone(1_000_000);
+    let mut snap = rt.snapshot.clone();
+    snap.changed().await.unwrap();
+    rt.request("test", Request::Output(LoopId::Inner, 38.0)).await.unwrap();
+    tokio::time::sleep(Duration::from_secs(15)).await;
+    snap.changed().await.unwrap();
+    let state = last_saved_state(&mut hist_rx);
+    assert!(state.inner_man_chosen && state.inner.man_target == 38.0, "the chosen speed saved");
+    let mut cfg = Config::shipped().unwrap();
+    // As saved, it is restored, with nothing to say.
+    let mut notes = Vec::new();
+    let c = build_cascade(&cfg, Some(&state), 30.0, &mut notes).unwrap();
+    assert!(notes.is_empty(), "{notes:?}");
+    assert!(c.manual_target_chosen());
+    assert_eq!(c.manual_target(LoopId::Inner), 38.0);
+    cfg.cascade.inner.out_max = 35.0;
+    let c = build_cascade(&cfg, Some(&state), 30.0, &mut notes).unwrap();
+    assert!(!c.manual_target_chosen(), "taken from the drive");
+    assert!(notes.iter().any(|n| n.starts_with("inner manual target saved as 38 not restored")), "{notes:?}");
+}
