@@ -245,6 +245,7 @@ impl Application {
         );
         let history_queue = hist_tx.clone();
 
+        let metrics = Arc::new(Metrics::default());
         let ctx = ApiContext {
             runtime: runtime.clone(),
             db: db.clone(),
@@ -253,7 +254,7 @@ impl Application {
             auth: Arc::new(auth::AuthState::default()),
             dummy_hash,
             timing,
-            metrics: Arc::new(Metrics::default()),
+            metrics: metrics.clone(),
             shutdown: server_rx.clone(),
         };
         let dashboard = if cfg.server.static_dir.is_empty() {
@@ -263,14 +264,8 @@ impl Application {
         };
         let app = api::router(ctx, dashboard);
         let (listener, cutter) = api::listener::CuttableListener::new(listener);
-        let mut stop = server_rx;
-        let server = tokio::spawn(async move {
-            axum::serve(listener, app.into_make_service_with_connect_info::<api::auth::PeerAddr>())
-                .with_graceful_shutdown(async move {
-                    let _ = stop.wait_for(|s| *s).await;
-                })
-                .await
-        });
+        let limits = api::serve::Limits::of(&cfg.server);
+        let server = tokio::spawn(api::serve::serve(listener, app, limits, metrics, server_rx));
         Ok(Self {
             addr,
             stop_server,

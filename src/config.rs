@@ -73,6 +73,29 @@ pub struct ServerConfig {
     /// whole snapshot at any time. Optional (64).
     #[serde(default = "default_ws_max_clients")]
     pub ws_max_clients: u32,
+    /// HTTP connections open at once (a WebSocket is one while it lasts); one more is answered
+    /// 503 and closed. Optional (512).
+    #[serde(default = "default_max_connections")]
+    pub max_connections: u32,
+    /// Of those, from one client address (an IPv6 client by its /64). Optional (64).
+    #[serde(default = "default_max_connections_per_client")]
+    pub max_connections_per_client: u32,
+    /// A request's head (the first on a connection, each next one on a kept-alive connection)
+    /// must arrive within this, or the connection is closed (s). Optional (30 s).
+    #[serde(default = "default_header_read_timeout_s")]
+    pub header_read_timeout_s: f64,
+}
+
+fn default_max_connections() -> u32 {
+    512
+}
+
+fn default_max_connections_per_client() -> u32 {
+    64
+}
+
+fn default_header_read_timeout_s() -> f64 {
+    30.0
 }
 
 fn default_drain_s() -> f64 {
@@ -246,6 +269,18 @@ impl Config {
         }
         if !(1..=10_000).contains(&sv.ws_max_clients) {
             return Err(ConfigError::new("server.ws_max_clients", "must be within [1, 10000]"));
+        }
+        if !(1..=65_536).contains(&sv.max_connections) {
+            return Err(ConfigError::new("server.max_connections", "must be within [1, 65536]"));
+        }
+        if !(1..=sv.max_connections).contains(&sv.max_connections_per_client) {
+            return Err(ConfigError::new(
+                "server.max_connections_per_client",
+                format!("must be within [1, server.max_connections = {}]", sv.max_connections),
+            ));
+        }
+        if !(sv.header_read_timeout_s >= 1.0 && sv.header_read_timeout_s <= 3600.0) {
+            return Err(ConfigError::new("server.header_read_timeout_s", "must be within [1, 3600]"));
         }
         // (`inf`: kept for ever.)
         if !(h.retention_raw_days > 0.0) {

@@ -142,21 +142,13 @@ enum ThrottleKey {
 }
 
 /// The client's address of a connection (the socket's peer: behind a proxy, the proxy's), as
-/// `axum::serve` hands it over for the login throttle.
+/// [`super::serve::serve`] hands it over in each request's extensions for the login throttle.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct PeerAddr(pub std::net::SocketAddr);
 
-impl axum::extract::connect_info::Connected<axum::serve::IncomingStream<'_, super::listener::CuttableListener>>
-    for PeerAddr
-{
-    fn connect_info(stream: axum::serve::IncomingStream<'_, super::listener::CuttableListener>) -> Self {
-        PeerAddr(*stream.remote_addr())
-    }
-}
-
 /// A client address as the throttle counts it: an IPv6 address by its /64 (one host may hold
 /// the whole prefix and rotate through it).
-fn client_key(ip: std::net::IpAddr) -> std::net::IpAddr {
+pub(crate) fn client_key(ip: std::net::IpAddr) -> std::net::IpAddr {
     match ip {
         std::net::IpAddr::V6(v6) => match v6.to_ipv4_mapped() {
             Some(v4) => std::net::IpAddr::V4(v4),
@@ -174,7 +166,7 @@ pub struct Peer(pub Option<std::net::IpAddr>);
 impl<S: Send + Sync> axum::extract::FromRequestParts<S> for Peer {
     type Rejection = std::convert::Infallible;
     async fn from_request_parts(parts: &mut axum::http::request::Parts, _: &S) -> Result<Self, Self::Rejection> {
-        Ok(Peer(parts.extensions.get::<axum::extract::ConnectInfo<PeerAddr>>().map(|c| client_key(c.0.0.ip()))))
+        Ok(Peer(parts.extensions.get::<PeerAddr>().map(|c| client_key(c.0.ip()))))
     }
 }
 

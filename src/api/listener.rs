@@ -1,6 +1,6 @@
-//! The TCP listener `axum::serve` runs on, with connections that can be cut.
+//! The TCP listener [`super::serve::serve`] runs on, with connections that can be cut.
 //!
-//! axum's graceful shutdown waits for every open connection to finish its request. One that
+//! The graceful shutdown waits for every open connection to finish its request. One that
 //! never does (a client stopped half-way through a request line, a link gone half-open) would
 //! hold the stop for ever, so [`crate::app::Application::stop`] waits at most
 //! `server.shutdown_drain_s` and then [`Cutter::cut`]s: every connection accepted here fails its
@@ -8,7 +8,6 @@
 //! closed. Before the cut a read or write costs an atomic load and a waker comparison: the
 //! cut's future is polled (which takes the watch's lock) only when the task polling is another.
 
-use axum::serve::Listener;
 use std::future::Future;
 use std::io;
 use std::pin::Pin;
@@ -52,13 +51,15 @@ impl CuttableListener {
     }
 }
 
-impl Listener for CuttableListener {
-    type Io = CuttableStream;
-    type Addr = std::net::SocketAddr;
+impl CuttableListener {
+    /// The next connection the kernel has.
+    pub async fn accept(&mut self) -> io::Result<(TcpStream, std::net::SocketAddr)> {
+        self.inner.accept().await
+    }
 
-    async fn accept(&mut self) -> (Self::Io, Self::Addr) {
-        // axum's own accept loop (it retries, with a pause, on errors such as too many files).
-        let (io, addr) = Listener::accept(&mut self.inner).await;
+    /// `io`, as one the [`Cutter`] closes; `slot` (its place under the connection limits) is
+    /// given back when it is dropped.
+    pub fn wrap(&self, io: TcpStream, slot: Option<super::serve::Slot>) -> CuttableStream {
         let mut cut = self.cut.clone();
         let cut = Box::pin(async move {
             // A cutter dropped without cutting (the application dropped, not stopped) cuts
@@ -67,10 +68,11 @@ impl Listener for CuttableListener {
                 std::future::pending::<()>().await;
             }
         });
-        (CuttableStream { io, flag: self.flag.clone(), cut, registered: None }, addr)
+        CuttableStream { io, flag: self.flag.clone(), cut, registered: None, _slot: slot }
     }
 
-    fn local_addr(&self) -> io::Result<Self::Addr> {
+    /// The address it listens on.
+    pub fn local_addr(&self) -> io::Result<std::net::SocketAddr> {
         self.inner.local_addr()
     }
 }
@@ -83,6 +85,8 @@ pub struct CuttableStream {
     cut: Pin<Box<dyn Future<Output = ()> + Send>>,
     /// That task's waker.
     registered: Option<Waker>,
+    /// Its place under the connection limits.
+    _slot: Option<super::serve::Slot>,
 }
 
 impl std::fmt::Debug for CuttableStream {

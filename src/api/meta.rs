@@ -111,6 +111,19 @@ pub async fn metrics(State(ctx): State<ApiContext>) -> Response {
         "WebSocket resynchronisations after lagging",
         m.ws_resyncs.load(Ordering::Relaxed),
     );
+    x.metric("filmline_http_connections", "gauge", "HTTP connections open", m.connections.open());
+    x.metric(
+        "filmline_http_connections_refused_total",
+        "counter",
+        "Connections over server.max_connections or server.max_connections_per_client (answered 503, or closed)",
+        m.connections_refused.load(Ordering::Relaxed),
+    );
+    x.metric(
+        "filmline_http_header_timeouts_total",
+        "counter",
+        "Connections closed because a request head took longer than server.header_read_timeout_s",
+        m.header_timeouts.load(Ordering::Relaxed),
+    );
     x.metric(
         "filmline_audit_suppressed_total",
         "counter",

@@ -9,6 +9,7 @@ pub mod history;
 pub mod listener;
 pub mod loops;
 pub mod meta;
+pub mod serve;
 pub mod static_files;
 pub mod ws;
 
@@ -48,6 +49,14 @@ pub struct Metrics {
     /// Refusals nobody is accountable for (no session, failed logins) counted but not written
     /// one by one ([`auth::AuthState::admit_unattributed`]).
     pub audit_suppressed: AtomicU64,
+    /// HTTP connections open now ([`serve`]'s limits).
+    pub connections: serve::Connections,
+    /// Connections refused over a limit (answered 503, or closed beyond the refusals at once).
+    pub connections_refused: AtomicU64,
+    /// Refusal answers under way.
+    pub refusals_under_way: AtomicU64,
+    /// Connections closed because a request head did not arrive in time.
+    pub header_timeouts: AtomicU64,
 }
 
 /// What every handler gets.

@@ -2255,6 +2255,152 @@ async fn a_half_sent_request_does_not_hold_the_shutdown() {
     t.stop().await;
 }
 
+/// A connection from `source` (a loopback address of its own: the server tells clients apart
+/// by address) to the test server.
+async fn connect_from(t: &TestApp, source: &str) -> tokio::net::TcpStream {
+    let socket = tokio::net::TcpSocket::new_v4().unwrap();
+    socket.bind(format!("{source}:0").parse().unwrap()).unwrap();
+    socket.connect(t.base.trim_start_matches("http://").parse().unwrap()).await.unwrap()
+}
+
+/// Sends one `GET` on `conn` and reads its answer whole: the status line and the body.
+async fn raw_get(t: &TestApp, conn: &mut tokio::net::TcpStream, path: &str) -> (String, String) {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let host = t.base.trim_start_matches("http://");
+    conn.write_all(format!("GET {path} HTTP/1.1\r\nHost: {host}\r\n\r\n").as_bytes()).await.unwrap();
+    let mut got = Vec::new();
+    let mut buf = [0u8; 4096];
+    let read = async {
+        loop {
+            let text = String::from_utf8_lossy(&got).into_owned();
+            if let Some(end) = text.find("\r\n\r\n") {
+                let length = text[..end]
+                    .lines()
+                    .find_map(|l| l.to_ascii_lowercase().strip_prefix("content-length: ").map(|v| v.trim().to_string()))
+                    .map_or(0, |v| v.parse::<usize>().unwrap());
+                if got.len() >= end + 4 + length {
+                    let status = text.lines().next().unwrap_or_default().to_string();
+                    return (status, text[end + 4..].to_string());
+                }
+            }
+            let n = conn.read(&mut buf).await.unwrap();
+            assert!(n > 0, "the connection closed before the answer was whole: {text:?}");
+            got.extend_from_slice(&buf[..n]);
+        }
+    };
+    tokio::time::timeout(Duration::from_secs(10), read).await.expect("no answer in 10 s")
+}
+
+/// Whether the server has closed `conn` (it reads the end of it within 10 s).
+async fn closed_by_server(conn: &mut tokio::net::TcpStream) -> bool {
+    use tokio::io::AsyncReadExt;
+    let mut buf = [0u8; 256];
+    matches!(tokio::time::timeout(Duration::from_secs(10), conn.read(&mut buf)).await, Ok(Ok(0)) | Ok(Err(_)))
+}
+
+/// A client that does not finish a request's head within `server.header_read_timeout_s` (one
+/// byte now and then holds a connection and its task: "slowloris") has its connection closed,
+/// counted in `/metrics`; one that does is served.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_request_head_that_does_not_arrive_in_time_closes_its_connection() {
+    use tokio::io::AsyncWriteExt;
+    let dir = temp_dir("header-timeout");
+    let mut cfg = test_config(&dir, 100.0);
+    cfg.server.header_read_timeout_s = 1.0;
+    let t = spawn_app_with(cfg, dir).await;
+    let mut slow = connect_from(&t, "127.0.0.2").await;
+    let started = std::time::Instant::now();
+    slow.write_all(b"GET /api/v1/status HTTP/1.1\r\n").await.unwrap();
+    assert!(closed_by_server(&mut slow).await, "a half-sent head holds its connection");
+    assert!(started.elapsed() >= Duration::from_millis(900), "closed before its time: {:?}", started.elapsed());
+    let mut prompt = connect_from(&t, "127.0.0.2").await;
+    let (status, _) = raw_get(&t, &mut prompt, "/api/v1/openapi.json").await;
+    assert_eq!(status, "HTTP/1.1 200 OK");
+    // Kept alive, it has as long again for its next request's head.
+    assert!(closed_by_server(&mut prompt).await, "an idle kept-alive connection stays open");
+    let m = reqwest::get(t.url("/metrics")).await.unwrap().text().await.unwrap();
+    assert!(m.lines().any(|l| l == "filmline_http_header_timeouts_total 2"), "{m}");
+    t.stop().await;
+}
+
+/// One client address holds at most `server.max_connections_per_client` connections and the
+/// server at most `server.max_connections`: one more is answered 503 naming the limit and
+/// closed, and the place is there again once one has closed.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn connections_over_the_limits_are_refused_naming_the_limit_until_one_closes() {
+    let dir = temp_dir("connection-limits");
+    let mut cfg = test_config(&dir, 100.0);
+    cfg.server.max_connections = 6;
+    cfg.server.max_connections_per_client = 2;
+    let t = spawn_app_with(cfg, dir).await;
+    let admitted = |status: &str| status != "HTTP/1.1 503 Service Unavailable";
+    // Per client: two held open, kept alive.
+    let mut held = Vec::new();
+    for _ in 0..2 {
+        let mut c = connect_from(&t, "127.0.0.2").await;
+        let (status, _) = raw_get(&t, &mut c, "/api/v1/openapi.json").await;
+        assert_eq!(status, "HTTP/1.1 200 OK");
+        held.push(c);
+    }
+    let mut third = connect_from(&t, "127.0.0.2").await;
+    let (status, body) = raw_get(&t, &mut third, "/api/v1/openapi.json").await;
+    assert_eq!(status, "HTTP/1.1 503 Service Unavailable", "{body}");
+    let v: Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(v["error"]["code"], "unavailable");
+    assert!(v["error"]["message"].as_str().unwrap().contains("server.max_connections_per_client"), "{v}");
+    assert!(closed_by_server(&mut third).await, "a refused connection is closed");
+    // Another address is not refused for this one's.
+    let mut other = connect_from(&t, "127.0.0.3").await;
+    assert!(admitted(&raw_get(&t, &mut other, "/api/v1/openapi.json").await.0));
+    // One closed: its place is there again (once the server has read the end of it).
+    drop(held.pop());
+    let mut again = None;
+    for _ in 0..50 {
+        let mut c = connect_from(&t, "127.0.0.2").await;
+        if admitted(&raw_get(&t, &mut c, "/api/v1/openapi.json").await.0) {
+            again = Some(c);
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    held.push(again.expect("the closed connection's place came back"));
+    held.push(other);
+    // In all: the test's own client holds some from 127.0.0.1; one address after another
+    // fills the rest, until one more is refused for the server's limit.
+    let mut refused = None;
+    for i in 4..=12 {
+        let mut c = connect_from(&t, &format!("127.0.0.{i}")).await;
+        let (status, body) = raw_get(&t, &mut c, "/api/v1/openapi.json").await;
+        if admitted(&status) {
+            held.push(c);
+        } else {
+            refused = Some(body);
+            break;
+        }
+    }
+    let body = refused.expect("a seventh connection was admitted");
+    assert!(body.contains("server.max_connections)"), "{body}");
+    assert!(held.len() <= 6, "{} held", held.len());
+    drop(held);
+    // Read once the places are back (until then the metrics request may be one too many).
+    let mut m = String::new();
+    for _ in 0..50 {
+        let r = reqwest::get(t.url("/metrics")).await.unwrap();
+        if r.status() == StatusCode::OK {
+            m = r.text().await.unwrap();
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let refusals = m
+        .lines()
+        .find_map(|l| l.strip_prefix("filmline_http_connections_refused_total "))
+        .map(|v| v.parse::<u64>().unwrap())
+        .unwrap();
+    assert!(refusals >= 2, "{m}");
+    t.stop().await;
+}
+
 /// Users added with `filmline user add` before the first start, none an admin: the start still
 /// creates the admin (or, the name taken, overwrites nobody and says how to get one), so the
 /// users can be managed.

@@ -420,6 +420,26 @@ fn a_broken_configuration_file_names_the_key() {
         DEFAULT_TOML.lines().filter(|l| !l.starts_with("ws_max_clients")).collect::<Vec<_>>().join("\n");
     assert_ne!(older, DEFAULT_TOML.trim_end());
     assert_eq!(Config::from_toml(&older).unwrap().server.ws_max_clients, 64);
+    // The connection limits: each named for its own fault; a file without them takes the
+    // defaults.
+    for (from, to, key) in [
+        ("max_connections = 512 ", "max_connections = 0 ", "server.max_connections"),
+        ("max_connections_per_client = 64", "max_connections_per_client = 513", "server.max_connections_per_client"),
+        ("max_connections_per_client = 64", "max_connections_per_client = 0", "server.max_connections_per_client"),
+        ("header_read_timeout_s = 30.0", "header_read_timeout_s = 0.5", "server.header_read_timeout_s"),
+        ("header_read_timeout_s = 30.0", "header_read_timeout_s = nan", "server.header_read_timeout_s"),
+    ] {
+        let text = DEFAULT_TOML.replace(from, to);
+        assert_ne!(text, DEFAULT_TOML, "{from}");
+        assert_eq!(Config::from_toml(&text).unwrap_err().key, key, "{to}");
+    }
+    let older: String = DEFAULT_TOML
+        .lines()
+        .filter(|l| !l.starts_with("max_connections") && !l.starts_with("header_read_timeout_s"))
+        .collect::<Vec<_>>()
+        .join("\n");
+    let sv = Config::from_toml(&older).unwrap().server;
+    assert_eq!((sv.max_connections, sv.max_connections_per_client, sv.header_read_timeout_s), (512, 64, 30.0));
 }
 
 #[test]

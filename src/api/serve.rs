@@ -1,0 +1,269 @@
+//! The HTTP server loop: what `axum::serve` does, with the two bounds a plant network needs.
+//!
+//! `axum::serve` gives hyper no timer, so a client may take for ever to send a request's head
+//! (one byte a minute holds a connection and its task: "slowloris"), and it takes every
+//! connection the kernel hands it, so one client (a script opening connections in a loop) can
+//! hold every file descriptor the process has, and the dashboards with them. This loop serves the
+//! same router over HTTP/1.1, with upgrades for the WebSocket, and:
+//! * a request's head (the first on a connection, and each next one on a kept-alive connection)
+//!   must arrive within `server.header_read_timeout_s`, or hyper closes the connection;
+//! * at most `server.max_connections` connections are open at once (a WebSocket is one for as
+//!   long as it lasts), `server.max_connections_per_client` of them from one client address (as
+//!   the login throttle counts it: an IPv6 client by its /64). One more is answered `503`
+//!   `unavailable` with a message naming the limit, `Retry-After` and `Connection: close`, and
+//!   closed; at most [`REFUSALS_AT_ONCE`] such answers are under way, a connection beyond them is
+//!   closed unanswered. Both are counted in `/metrics`.
+//!
+//! Shutdown as axum's graceful one: the loop stops accepting, every connection is asked to end
+//! after the request it is serving, and the loop's task ends when the last has closed (the
+//! [`super::listener::Cutter`] ends those that do not, after `server.shutdown_drain_s`).
+
+use super::Metrics;
+use super::error::ApiError;
+use super::listener::CuttableListener;
+use axum::Router;
+use axum::http::{HeaderValue, StatusCode, header};
+use axum::response::IntoResponse;
+use hyper::body::Incoming;
+use hyper::server::conn::http1;
+use hyper_util::rt::{TokioIo, TokioTimer};
+use std::collections::HashMap;
+use std::net::{IpAddr, SocketAddr};
+use std::sync::atomic::Ordering;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use tokio::sync::watch;
+
+/// Refusal answers (`503`, over a connection limit) under way at once; a connection beyond them
+/// is closed at once. Each lasts at most the header timeout.
+pub const REFUSALS_AT_ONCE: u64 = 64;
+
+/// The server's connection bounds (`[server]`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Limits {
+    /// `server.header_read_timeout_s`.
+    pub header_read_timeout: Duration,
+    /// `server.max_connections`.
+    pub max_connections: u32,
+    /// `server.max_connections_per_client`.
+    pub max_connections_per_client: u32,
+}
+
+impl Limits {
+    /// The configuration's.
+    pub fn of(sv: &crate::config::ServerConfig) -> Self {
+        Self {
+            header_read_timeout: Duration::from_secs_f64(sv.header_read_timeout_s),
+            max_connections: sv.max_connections,
+            max_connections_per_client: sv.max_connections_per_client,
+        }
+    }
+}
+
+/// Connections open now: in all, and per client address.
+#[derive(Debug, Default)]
+pub struct Connections {
+    open: Mutex<(u32, HashMap<IpAddr, u32>)>,
+}
+
+impl Connections {
+    /// Connections open now.
+    pub fn open(&self) -> u32 {
+        self.open.lock().map_or_else(|e| e.into_inner().0, |g| g.0)
+    }
+
+    /// A place for a connection from `client`, or why there is none.
+    fn admit(metrics: &Arc<Metrics>, client: IpAddr, limits: &Limits) -> Result<Slot, String> {
+        let mut g = metrics.connections.open.lock().unwrap_or_else(|e| e.into_inner());
+        let (total, per_client) = &mut *g;
+        if *total >= limits.max_connections {
+            return Err(format!(
+                "the server has {total} connections open, its limit (server.max_connections); try again when one \
+                 has closed"
+            ));
+        }
+        let mine = per_client.entry(client).or_insert(0);
+        if *mine >= limits.max_connections_per_client {
+            return Err(format!(
+                "this client address has {mine} connections open, its limit (server.max_connections_per_client); \
+                 close one first"
+            ));
+        }
+        *mine += 1;
+        *total += 1;
+        Ok(Slot { metrics: metrics.clone(), client })
+    }
+}
+
+/// An admitted connection's place, given back when the connection (or the WebSocket it became)
+/// is dropped.
+#[derive(Debug)]
+pub struct Slot {
+    metrics: Arc<Metrics>,
+    client: IpAddr,
+}
+
+impl Drop for Slot {
+    fn drop(&mut self) {
+        let mut g = self.metrics.connections.open.lock().unwrap_or_else(|e| e.into_inner());
+        let (total, per_client) = &mut *g;
+        *total = total.saturating_sub(1);
+        if let Some(n) = per_client.get_mut(&self.client) {
+            *n = n.saturating_sub(1);
+            if *n == 0 {
+                per_client.remove(&self.client);
+            }
+        }
+    }
+}
+
+/// Serves `app` on `listener` until `stop` turns true, then drains (see the module's doc).
+pub async fn serve(
+    mut listener: CuttableListener,
+    app: Router,
+    limits: Limits,
+    metrics: Arc<Metrics>,
+    mut stop: watch::Receiver<bool>,
+) -> std::io::Result<()> {
+    let mut builder = http1::Builder::new();
+    builder.timer(TokioTimer::new()).header_read_timeout(limits.header_read_timeout);
+    // Every connection task holds a receiver: the loop's task ends when the last is dropped.
+    let (all_closed_tx, all_closed_rx) = watch::channel(());
+    loop {
+        let (tcp, addr) = tokio::select! {
+            biased;
+            () = stopped(&mut stop) => break,
+            accepted = listener.accept() => match accepted {
+                Ok(a) => a,
+                // The peer gave up before it was accepted: nothing to serve.
+                Err(e) if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::ConnectionAborted
+                        | std::io::ErrorKind::ConnectionReset
+                        | std::io::ErrorKind::ConnectionRefused
+                ) => continue,
+                // Out of file descriptors (or memory): nothing can be accepted until some close.
+                Err(e) => {
+                    eprintln!("filmline: accepting a connection failed ({e}); trying again in 1 s");
+                    tokio::time::sleep(Duration::from_secs(1)).await;
+                    continue;
+                }
+            },
+        };
+        let client = super::auth::client_key(addr.ip());
+        let (io, answer) = match Connections::admit(&metrics, client, &limits) {
+            Ok(slot) => (listener.wrap(tcp, Some(slot)), None),
+            Err(why) => {
+                metrics.connections_refused.fetch_add(1, Ordering::Relaxed);
+                // Bounded: a flood of refused connections is closed, not answered.
+                if metrics.refusals_under_way.fetch_add(1, Ordering::Relaxed) >= REFUSALS_AT_ONCE {
+                    metrics.refusals_under_way.fetch_sub(1, Ordering::Relaxed);
+                    drop(tcp);
+                    continue;
+                }
+                (listener.wrap(tcp, None), Some(why))
+            }
+        };
+        let mut builder = builder.clone();
+        let app = app.clone();
+        let metrics = metrics.clone();
+        let mut stop = stop.clone();
+        let held = all_closed_rx.clone();
+        tokio::spawn(async move {
+            let _held = held;
+            let refusing = answer.is_some();
+            let result = match answer {
+                None => serve_connection(&builder, io, admitted(app, addr), &mut stop).await,
+                Some(why) => {
+                    builder.keep_alive(false);
+                    let r = serve_connection(&builder, io, refused(why), &mut stop).await;
+                    metrics.refusals_under_way.fetch_sub(1, Ordering::Relaxed);
+                    r
+                }
+            };
+            if let Err(e) = result
+                && e.is_timeout()
+                && !refusing
+            {
+                metrics.header_timeouts.fetch_add(1, Ordering::Relaxed);
+            }
+        });
+    }
+    drop(listener);
+    drop(all_closed_rx);
+    all_closed_tx.closed().await;
+    Ok(())
+}
+
+/// Ready once `stop` is true (or its sender is gone: the server is going away).
+async fn stopped(stop: &mut watch::Receiver<bool>) {
+    let _ = stop.wait_for(|s| *s).await;
+}
+
+/// Serves one connection to its end; asked to stop, it finishes the request under way.
+async fn serve_connection<S>(
+    builder: &http1::Builder,
+    io: super::listener::CuttableStream,
+    service: S,
+    stop: &mut watch::Receiver<bool>,
+) -> hyper::Result<()>
+where
+    S: hyper::service::Service<hyper::Request<Incoming>, Response = axum::response::Response> + Send + 'static,
+    S::Future: Send + 'static,
+    S::Error: Into<Box<dyn std::error::Error + Send + Sync>>,
+{
+    let conn = builder.serve_connection(TokioIo::new(io), service).with_upgrades();
+    let mut conn = std::pin::pin!(conn);
+    let mut stopping = false;
+    loop {
+        tokio::select! {
+            r = conn.as_mut() => return r,
+            () = stopped(stop), if !stopping => {
+                stopping = true;
+                conn.as_mut().graceful_shutdown();
+            }
+        }
+    }
+}
+
+/// The router, with the connection's peer address for the handlers (the login throttle).
+fn admitted(
+    app: Router,
+    addr: SocketAddr,
+) -> impl hyper::service::Service<
+    hyper::Request<Incoming>,
+    Response = axum::response::Response,
+    Error = std::convert::Infallible,
+    Future = impl Future<Output = Result<axum::response::Response, std::convert::Infallible>> + Send,
+> + Send
++ 'static {
+    hyper::service::service_fn(move |mut req: hyper::Request<Incoming>| {
+        req.extensions_mut().insert(super::auth::PeerAddr(addr));
+        let mut app = app.clone();
+        async move {
+            std::future::poll_fn(|cx| {
+                <Router as tower_service::Service<hyper::Request<Incoming>>>::poll_ready(&mut app, cx)
+            })
+            .await?;
+            <Router as tower_service::Service<hyper::Request<Incoming>>>::call(&mut app, req).await
+        }
+    })
+}
+
+/// Every request answered `503`: the connection is over a limit.
+fn refused(
+    why: String,
+) -> impl hyper::service::Service<
+    hyper::Request<Incoming>,
+    Response = axum::response::Response,
+    Error = std::convert::Infallible,
+    Future = std::future::Ready<Result<axum::response::Response, std::convert::Infallible>>,
+> + Send
++ 'static {
+    hyper::service::service_fn(move |_req: hyper::Request<Incoming>| {
+        let mut resp = ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "unavailable", why.clone()).into_response();
+        resp.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from_static("5"));
+        resp.headers_mut().insert(header::CONNECTION, HeaderValue::from_static("close"));
+        std::future::ready(Ok(resp))
+    })
+}
