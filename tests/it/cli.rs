@@ -2,6 +2,32 @@
 
 use std::process::Command;
 
+/// A child process killed (and reaped) when dropped: a test that fails half-way leaves no
+/// server running behind it.
+struct Reaped(std::process::Child);
+
+impl std::ops::Deref for Reaped {
+    type Target = std::process::Child;
+    fn deref(&self) -> &Self::Target {
+        &self.0
+    }
+}
+
+impl std::ops::DerefMut for Reaped {
+    fn deref_mut(&mut self) -> &mut Self::Target {
+        &mut self.0
+    }
+}
+
+impl Drop for Reaped {
+    fn drop(&mut self) {
+        if matches!(self.0.try_wait(), Ok(None)) {
+            let _ = self.0.kill();
+        }
+        let _ = self.0.wait();
+    }
+}
+
 fn filmline(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_filmline")).args(args).output().unwrap()
 }
@@ -665,12 +691,14 @@ fn serve_refuses_bad_settings_and_survives_kill_9() {
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
     let start = || {
         use std::io::BufRead;
-        let mut child = Command::new(env!("CARGO_BIN_EXE_filmline"))
-            .args(["serve", "--bind", "127.0.0.1:0", "--speedup", "1000", "--db", db.to_str().unwrap()])
-            .env("FILMLINE_ADMIN_PASSWORD", "kill-nine-password")
-            .stdout(std::process::Stdio::piped())
-            .spawn()
-            .unwrap();
+        let mut child = Reaped(
+            Command::new(env!("CARGO_BIN_EXE_filmline"))
+                .args(["serve", "--bind", "127.0.0.1:0", "--speedup", "1000", "--db", db.to_str().unwrap()])
+                .env("FILMLINE_ADMIN_PASSWORD", "kill-nine-password")
+                .stdout(std::process::Stdio::piped())
+                .spawn()
+                .unwrap(),
+        );
         let mut line = String::new();
         std::io::BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
         let addr = line.split("http://").nth(1).unwrap().split_whitespace().next().unwrap().to_string();
@@ -822,29 +850,35 @@ fn can_hub_line_sim_and_serve_as_processes() {
         outputs.push(out);
         line
     };
-    let mut hub = Command::new(exe)
-        .args(["can-hub", "--listen", "127.0.0.1:0"])
-        .stdout(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
+    let mut hub = Reaped(
+        Command::new(exe)
+            .args(["can-hub", "--listen", "127.0.0.1:0"])
+            .stdout(std::process::Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
     let line = first_line(&mut hub);
     let addr = line.split("socketcand on ").nth(1).unwrap().split_whitespace().next().unwrap().to_string();
     let url = format!("socketcand://{addr}/can0");
-    let mut sim = Command::new(exe)
-        .args(["line-sim", "--can", &url, "--speedup", "100", "--watchdog-ms", "3000"])
-        .stdout(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
+    let mut sim = Reaped(
+        Command::new(exe)
+            .args(["line-sim", "--can", &url, "--speedup", "100", "--watchdog-ms", "3000"])
+            .stdout(std::process::Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
     assert!(first_line(&mut sim).contains("line-sim"));
     let dir = tempdir();
-    let mut hmi = Command::new(exe)
-        .args(["serve", "--line", "can", "--can", &url, "--bind", "127.0.0.1:0", "--speedup", "100"])
-        .args(["--db", dir.join("c.db").to_str().unwrap()])
-        .env("FILMLINE_ADMIN_PASSWORD", "can-process-pw1")
-        .env("FILMLINE_SERVER__CAN_DRIVE_TIMEOUT_MS", "3000")
-        .stdout(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
+    let mut hmi = Reaped(
+        Command::new(exe)
+            .args(["serve", "--line", "can", "--can", &url, "--bind", "127.0.0.1:0", "--speedup", "100"])
+            .args(["--db", dir.join("c.db").to_str().unwrap()])
+            .env("FILMLINE_ADMIN_PASSWORD", "can-process-pw1")
+            .env("FILMLINE_SERVER__CAN_DRIVE_TIMEOUT_MS", "3000")
+            .stdout(std::process::Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
     let line = first_line(&mut hmi);
     let base = format!("http://{}", line.split("http://").nth(1).unwrap().split_whitespace().next().unwrap());
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
@@ -919,14 +953,16 @@ fn a_second_sigterm_cuts_a_waiting_stop_short() {
     use std::io::BufRead;
     let dir = tempdir();
     let db = dir.join("held.db");
-    let mut serve = Command::new(env!("CARGO_BIN_EXE_filmline"))
-        .args(["serve", "--bind", "127.0.0.1:0", "--speedup", "200", "--db", db.to_str().unwrap()])
-        .env("FILMLINE_ADMIN_PASSWORD", "second-signal-pw1")
-        .env("FILMLINE_HISTORY__STOP_GRACE_S", "600")
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
+    let mut serve = Reaped(
+        Command::new(env!("CARGO_BIN_EXE_filmline"))
+            .args(["serve", "--bind", "127.0.0.1:0", "--speedup", "200", "--db", db.to_str().unwrap()])
+            .env("FILMLINE_ADMIN_PASSWORD", "second-signal-pw1")
+            .env("FILMLINE_HISTORY__STOP_GRACE_S", "600")
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
     let mut line = String::new();
     std::io::BufReader::new(serve.stdout.take().unwrap()).read_line(&mut line).unwrap();
     assert!(line.contains("serving"), "{line}");
