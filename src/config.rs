@@ -81,7 +81,10 @@ pub struct ServerConfig {
     #[serde(default = "default_max_connections_per_client")]
     pub max_connections_per_client: u32,
     /// A request's head (the first on a connection, each next one on a kept-alive connection)
-    /// must arrive within this, or the connection is closed (s). Optional (30 s).
+    /// must arrive within this, or the connection is closed (s). It is also how long an idle
+    /// kept-alive connection stays open: the default is longer than common client pools keep one
+    /// (90 s), so such a client closes it first and never sends a request into the server's
+    /// close. Optional (120 s).
     #[serde(default = "default_header_read_timeout_s")]
     pub header_read_timeout_s: f64,
 }
@@ -95,7 +98,7 @@ fn default_max_connections_per_client() -> u32 {
 }
 
 fn default_header_read_timeout_s() -> f64 {
-    30.0
+    120.0
 }
 
 fn default_drain_s() -> f64 {

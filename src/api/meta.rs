@@ -121,7 +121,7 @@ pub async fn metrics(State(ctx): State<ApiContext>) -> Response {
     x.metric(
         "filmline_http_header_timeouts_total",
         "counter",
-        "Connections closed because a request head took longer than server.header_read_timeout_s",
+        "Connections closed for a request head not whole within server.header_read_timeout_s (idle kept-alive ones included)",
         m.header_timeouts.load(Ordering::Relaxed),
     );
     x.metric(

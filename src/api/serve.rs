@@ -6,13 +6,16 @@
 //! hold every file descriptor the process has, and the dashboards with them. This loop serves the
 //! same router over HTTP/1.1, with upgrades for the WebSocket, and:
 //! * a request's head (the first on a connection, and each next one on a kept-alive connection)
-//!   must arrive within `server.header_read_timeout_s`, or hyper closes the connection;
+//!   must arrive within `server.header_read_timeout_s`, or hyper closes the connection (so it is
+//!   also how long an idle kept-alive connection lives). Only the head: a body trickled in, or an
+//!   answer the client stops reading, holds the connection, within the client's share below;
 //! * at most `server.max_connections` connections are open at once (a WebSocket is one for as
 //!   long as it lasts), `server.max_connections_per_client` of them from one client address (as
 //!   the login throttle counts it: an IPv6 client by its /64). One more is answered `503`
 //!   `unavailable` with a message naming the limit, `Retry-After` and `Connection: close`, and
-//!   closed; at most [`REFUSALS_AT_ONCE`] such answers are under way, a connection beyond them is
-//!   closed unanswered. Both are counted in `/metrics`.
+//!   closed; at most [`REFUSALS_AT_ONCE`] such answers are under way, each waiting at most
+//!   [`REFUSAL_HEAD_TIMEOUT`] for the request's head, and a connection beyond them is closed
+//!   unanswered. Both are counted in `/metrics`.
 //!
 //! Shutdown as axum's graceful one: the loop stops accepting, every connection is asked to end
 //! after the request it is serving, and the loop's task ends when the last has closed (the
@@ -37,6 +40,29 @@ use tokio::sync::watch;
 /// Refusal answers (`503`, over a connection limit) under way at once; a connection beyond them
 /// is closed at once. Each lasts at most the header timeout.
 pub const REFUSALS_AT_ONCE: u64 = 64;
+
+/// How long a refused connection's request head may take: a client trickling heads into refused
+/// connections does not hold the refusal answers' places for the whole header timeout.
+pub const REFUSAL_HEAD_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// A refusal answer's place among [`REFUSALS_AT_ONCE`], given back when dropped.
+struct Refusing(Arc<Metrics>);
+
+impl Refusing {
+    fn take(metrics: &Arc<Metrics>) -> Option<Self> {
+        if metrics.refusals_under_way.fetch_add(1, Ordering::Relaxed) >= REFUSALS_AT_ONCE {
+            metrics.refusals_under_way.fetch_sub(1, Ordering::Relaxed);
+            return None;
+        }
+        Some(Self(metrics.clone()))
+    }
+}
+
+impl Drop for Refusing {
+    fn drop(&mut self) {
+        self.0.refusals_under_way.fetch_sub(1, Ordering::Relaxed);
+    }
+}
 
 /// The server's connection bounds (`[server]`).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -142,26 +168,28 @@ pub async fn serve(
                         | std::io::ErrorKind::ConnectionReset
                         | std::io::ErrorKind::ConnectionRefused
                 ) => continue,
-                // Out of file descriptors (or memory): nothing can be accepted until some close.
+                // Out of file descriptors (or memory): nothing can be accepted until some close
+                // (a stop meanwhile is not kept waiting).
                 Err(e) => {
                     eprintln!("filmline: accepting a connection failed ({e}); trying again in 1 s");
-                    tokio::time::sleep(Duration::from_secs(1)).await;
-                    continue;
+                    tokio::select! {
+                        () = stopped(&mut stop) => break,
+                        () = tokio::time::sleep(Duration::from_secs(1)) => continue,
+                    }
                 }
             },
         };
         let client = super::auth::client_key(addr.ip());
-        let (io, answer) = match Connections::admit(&metrics, client, &limits) {
+        let (io, refusal) = match Connections::admit(&metrics, client, &limits) {
             Ok(slot) => (listener.wrap(tcp, Some(slot)), None),
             Err(why) => {
                 metrics.connections_refused.fetch_add(1, Ordering::Relaxed);
                 // Bounded: a flood of refused connections is closed, not answered.
-                if metrics.refusals_under_way.fetch_add(1, Ordering::Relaxed) >= REFUSALS_AT_ONCE {
-                    metrics.refusals_under_way.fetch_sub(1, Ordering::Relaxed);
+                let Some(place) = Refusing::take(&metrics) else {
                     drop(tcp);
                     continue;
-                }
-                (listener.wrap(tcp, None), Some(why))
+                };
+                (listener.wrap(tcp, None), Some((why, place)))
             }
         };
         let mut builder = builder.clone();
@@ -171,21 +199,18 @@ pub async fn serve(
         let held = all_closed_rx.clone();
         tokio::spawn(async move {
             let _held = held;
-            let refusing = answer.is_some();
-            let result = match answer {
-                None => serve_connection(&builder, io, admitted(app, addr), &mut stop).await,
-                Some(why) => {
-                    builder.keep_alive(false);
-                    let r = serve_connection(&builder, io, refused(why), &mut stop).await;
-                    metrics.refusals_under_way.fetch_sub(1, Ordering::Relaxed);
-                    r
+            match refusal {
+                None => {
+                    if let Err(e) = serve_connection(&builder, io, admitted(app, addr), &mut stop).await
+                        && e.is_timeout()
+                    {
+                        metrics.header_timeouts.fetch_add(1, Ordering::Relaxed);
+                    }
                 }
-            };
-            if let Err(e) = result
-                && e.is_timeout()
-                && !refusing
-            {
-                metrics.header_timeouts.fetch_add(1, Ordering::Relaxed);
+                Some((why, _place)) => {
+                    builder.keep_alive(false).header_read_timeout(REFUSAL_HEAD_TIMEOUT.min(limits.header_read_timeout));
+                    let _ = serve_connection(&builder, io, refused(why), &mut stop).await;
+                }
             }
         });
     }

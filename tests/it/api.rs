@@ -2308,8 +2308,9 @@ async fn a_request_head_that_does_not_arrive_in_time_closes_its_connection() {
     let mut cfg = test_config(&dir, 100.0);
     cfg.server.header_read_timeout_s = 1.0;
     let t = spawn_app_with(cfg, dir).await;
-    let mut slow = connect_from(&t, "127.0.0.2").await;
+    // (Timed from before the connection: the server's timer cannot have started earlier.)
     let started = std::time::Instant::now();
+    let mut slow = connect_from(&t, "127.0.0.2").await;
     slow.write_all(b"GET /api/v1/status HTTP/1.1\r\n").await.unwrap();
     assert!(closed_by_server(&mut slow).await, "a half-sent head holds its connection");
     assert!(started.elapsed() >= Duration::from_millis(900), "closed before its time: {:?}", started.elapsed());
@@ -2318,7 +2319,15 @@ async fn a_request_head_that_does_not_arrive_in_time_closes_its_connection() {
     assert_eq!(status, "HTTP/1.1 200 OK");
     // Kept alive, it has as long again for its next request's head.
     assert!(closed_by_server(&mut prompt).await, "an idle kept-alive connection stays open");
-    let m = reqwest::get(t.url("/metrics")).await.unwrap().text().await.unwrap();
+    // Counted as the connection task ends, just after the close the client read.
+    let mut m = String::new();
+    for _ in 0..50 {
+        m = reqwest::get(t.url("/metrics")).await.unwrap().text().await.unwrap();
+        if m.lines().any(|l| l == "filmline_http_header_timeouts_total 2") {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
     assert!(m.lines().any(|l| l == "filmline_http_header_timeouts_total 2"), "{m}");
     t.stop().await;
 }
@@ -2328,20 +2337,26 @@ async fn a_request_head_that_does_not_arrive_in_time_closes_its_connection() {
 /// closed, and the place is there again once one has closed.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn connections_over_the_limits_are_refused_naming_the_limit_until_one_closes() {
+    use futures_util::StreamExt;
+    use tokio_tungstenite::tungstenite::client::IntoClientRequest;
     let dir = temp_dir("connection-limits");
     let mut cfg = test_config(&dir, 100.0);
     cfg.server.max_connections = 6;
     cfg.server.max_connections_per_client = 2;
     let t = spawn_app_with(cfg, dir).await;
     let admitted = |status: &str| status != "HTTP/1.1 503 Service Unavailable";
-    // Per client: two held open, kept alive.
+    // Per client: two held open, one kept alive, one a WebSocket (which keeps its connection's
+    // place for as long as it lasts).
     let mut held = Vec::new();
-    for _ in 0..2 {
-        let mut c = connect_from(&t, "127.0.0.2").await;
-        let (status, _) = raw_get(&t, &mut c, "/api/v1/openapi.json").await;
-        assert_eq!(status, "HTTP/1.1 200 OK");
-        held.push(c);
-    }
+    let mut c = connect_from(&t, "127.0.0.2").await;
+    let (status, _) = raw_get(&t, &mut c, "/api/v1/openapi.json").await;
+    assert_eq!(status, "HTTP/1.1 200 OK");
+    held.push(c);
+    let mut req = (t.base.replace("http://", "ws://") + "/api/v1/ws").into_client_request().unwrap();
+    req.headers_mut().insert("authorization", format!("Bearer {}", t.token).parse().unwrap());
+    let (mut ws, _) = tokio_tungstenite::client_async(req, connect_from(&t, "127.0.0.2").await).await.unwrap();
+    let first = ws.next().await.unwrap().unwrap();
+    assert!(first.to_text().unwrap().contains("\"snapshot\""), "{first}");
     let mut third = connect_from(&t, "127.0.0.2").await;
     let (status, body) = raw_get(&t, &mut third, "/api/v1/openapi.json").await;
     assert_eq!(status, "HTTP/1.1 503 Service Unavailable", "{body}");
@@ -2349,6 +2364,9 @@ async fn connections_over_the_limits_are_refused_naming_the_limit_until_one_clos
     assert_eq!(v["error"]["code"], "unavailable");
     assert!(v["error"]["message"].as_str().unwrap().contains("server.max_connections_per_client"), "{v}");
     assert!(closed_by_server(&mut third).await, "a refused connection is closed");
+    // One that says nothing is closed sooner than the header timeout (120 s).
+    let mut silent = connect_from(&t, "127.0.0.2").await;
+    assert!(closed_by_server(&mut silent).await, "a silent refused connection holds its refusal's place");
     // Another address is not refused for this one's.
     let mut other = connect_from(&t, "127.0.0.3").await;
     assert!(admitted(&raw_get(&t, &mut other, "/api/v1/openapi.json").await.0));
@@ -2365,6 +2383,7 @@ async fn connections_over_the_limits_are_refused_naming_the_limit_until_one_clos
     }
     held.push(again.expect("the closed connection's place came back"));
     held.push(other);
+    assert!(ws.next().await.is_some(), "the WebSocket goes on");
     // In all: the test's own client holds some from 127.0.0.1; one address after another
     // fills the rest, until one more is refused for the server's limit.
     let mut refused = None;
@@ -2382,6 +2401,7 @@ async fn connections_over_the_limits_are_refused_naming_the_limit_until_one_clos
     assert!(body.contains("server.max_connections)"), "{body}");
     assert!(held.len() <= 6, "{} held", held.len());
     drop(held);
+    drop(ws);
     // Read once the places are back (until then the metrics request may be one too many).
     let mut m = String::new();
     for _ in 0..50 {

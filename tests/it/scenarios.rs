@@ -426,8 +426,8 @@ fn a_broken_configuration_file_names_the_key() {
         ("max_connections = 512 ", "max_connections = 0 ", "server.max_connections"),
         ("max_connections_per_client = 64", "max_connections_per_client = 513", "server.max_connections_per_client"),
         ("max_connections_per_client = 64", "max_connections_per_client = 0", "server.max_connections_per_client"),
-        ("header_read_timeout_s = 30.0", "header_read_timeout_s = 0.5", "server.header_read_timeout_s"),
-        ("header_read_timeout_s = 30.0", "header_read_timeout_s = nan", "server.header_read_timeout_s"),
+        ("header_read_timeout_s = 120.0", "header_read_timeout_s = 0.5", "server.header_read_timeout_s"),
+        ("header_read_timeout_s = 120.0", "header_read_timeout_s = nan", "server.header_read_timeout_s"),
     ] {
         let text = DEFAULT_TOML.replace(from, to);
         assert_ne!(text, DEFAULT_TOML, "{from}");
@@ -439,7 +439,7 @@ fn a_broken_configuration_file_names_the_key() {
         .collect::<Vec<_>>()
         .join("\n");
     let sv = Config::from_toml(&older).unwrap().server;
-    assert_eq!((sv.max_connections, sv.max_connections_per_client, sv.header_read_timeout_s), (512, 64, 30.0));
+    assert_eq!((sv.max_connections, sv.max_connections_per_client, sv.header_read_timeout_s), (512, 64, 120.0));
 }
 
 #[test]
