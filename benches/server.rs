@@ -85,6 +85,9 @@ fn main() {
         // 200 clients below, all the admin's: past the shipped limit of 64 at once and the
         // quarter of the places one user may hold.
         cfg.server.ws_max_clients = 800;
+        // And every connection from one address (loopback), past the shipped 64 per client.
+        cfg.server.max_connections = 1024;
+        cfg.server.max_connections_per_client = 1024;
         let app = Application::build_with(cfg, Some("bench-password-1".into())).await.expect("server");
         let base = format!("http://{}", app.addr());
         let login: serde_json::Value = reqwest::Client::new()
