@@ -1434,7 +1434,8 @@ impl Task {
             let Some(saved) = self.resume_setpoints[slot(id)].take() else { continue };
             let c = self.cascade();
             let now = c.setpoint(id);
-            if !c.loop_config(id).sp_tracks_pv || c.modes().get(id) == Mode::Man || now == saved {
+            // (In CAS the inner loop's own setpoint is not in force: the outer loop's output is.)
+            if !c.loop_config(id).sp_tracks_pv || c.modes().get(id) != Mode::Auto || now == saved {
                 continue;
             }
             let text = match self.cascade_mut().set_setpoint(id, saved) {

@@ -1406,6 +1406,12 @@ async fn a_restart_keeps_the_setpoints_of_loops_that_track_the_measurement() {
         e["message"].as_str().is_some_and(|m| m.starts_with("outer setpoint back at its saved 84 after restart"))
     })
     .await;
+    // The inner loop, in CAS, follows the outer loop: its own setpoint is not in force, and
+    // nothing is said of it.
+    let v = t.get("/api/v1/events?kind=control&limit=10000").await;
+    let inner: Vec<_> =
+        v.as_array().unwrap().iter().filter(|e| e["message"].as_str().unwrap().starts_with("inner setpoint")).collect();
+    assert!(inner.is_empty(), "{inner:?}");
     t.stop().await;
 }
 
