@@ -624,7 +624,8 @@ pub fn build_cascade(
             && let Err(e) = c.set_output(LoopId::Inner, s.inner.man_target)
         {
             notes.push(format!(
-                "inner manual target saved as {} not restored ({e}): the target is taken from the drive's speed",
+                "inner manual target saved as {} not restored ({e}): MAN leaves the drum where the drive has it and takes \
+                 the drive's speed as its target once that is within the output limits; set a speed to move it",
                 s.inner.man_target
             ));
         }
@@ -803,6 +804,8 @@ pub fn spawn(
     let profiles: Arc<Mutex<[Option<Arc<Profile>>; 2]>> = Arc::new(Mutex::new([None, None]));
     let (live, _) = broadcast::channel(1024);
     let settle_max_ms = settle_ms(&cascade, LoopId::Outer).max(settle_ms(&cascade, LoopId::Inner));
+    // The saved setpoints as the cascade took them (kept within the limits in force).
+    let saved_sp = [Some(cascade.setpoint(LoopId::Outer)), Some(cascade.setpoint(LoopId::Inner))];
     let station = Station::new(Controller::Cascade(Box::new(cascade)), cfg.gauges.thick, cfg.gauges.thin)
         .with_read_back(line.speed_read_back());
     let timing =
@@ -828,9 +831,7 @@ pub fn spawn(
         // Both in MAN: nothing to re-establish.
         resume: resume.map(|s| s.modes).filter(|m| *m != ModeState::default()),
         resume_ramps: resume.map_or([None; 2], |s| s.ramps),
-        resume_setpoints: resume
-            .filter(|s| s.modes != ModeState::default())
-            .map_or([None; 2], |s| [Some(s.outer.sp), Some(s.inner.sp)]),
+        resume_setpoints: resume.filter(|s| s.modes != ModeState::default()).map_or([None; 2], |_| saved_sp),
         resume_outer_man: resume
             .filter(|s| s.modes.outer == Mode::Man && s.modes.inner == Mode::Cas)
             .map(|s| s.outer.man_target),
@@ -1753,8 +1754,11 @@ impl Task {
                 // In CAS the inner loop follows the outer plan: resume from that setpoint, so
                 // re-closing the cascade after a restart moves nothing.
                 // While an experiment runs, its base: an excited setpoint is never saved.
-                sp: match &self.excitation {
-                    Some(x) if x.lp() == id => x.status().base_sp,
+                // Until the modes are back, a tracking loop's saved setpoint (in MAN it follows the
+                // measurement meanwhile).
+                sp: match (&self.excitation, self.pending_setpoint(id)) {
+                    (Some(x), _) if x.lp() == id => x.status().base_sp,
+                    (_, Some(saved)) => saved,
                     _ if id == LoopId::Inner => self.cascade().working_setpoint(LoopId::Inner),
                     _ => c.setpoint(id),
                 },
@@ -2713,8 +2717,9 @@ impl Task {
         let Some(g) = &self.grade else { return };
         let c = self.cascade();
         let at = |id: LoopId, want: f64| {
-            let sp = match &self.excitation {
-                Some(x) if x.lp() == id => x.status().base_sp,
+            let sp = match (&self.excitation, self.pending_setpoint(id)) {
+                (Some(x), _) if x.lp() == id => x.status().base_sp,
+                (_, Some(saved)) => saved,
                 _ => c.setpoint(id),
             };
             let going = c.ramp(id).or(self.resume_ramps[slot(id)]).map(|r| r.target);
@@ -2771,6 +2776,15 @@ impl Task {
     }
 
     /// Forgets the modes (and ramps) a restart would have resumed, with an event saying why.
+    /// A loop's saved setpoint while a restart's modes are not back yet, if the loop tracks the
+    /// measurement (`sp_tracks_pv`): in MAN meanwhile its setpoint follows the measurement, but
+    /// the saved one is what the resume puts back, so it is what is saved and what a grade is
+    /// judged by until then.
+    fn pending_setpoint(&self, id: LoopId) -> Option<f64> {
+        self.resume?;
+        self.resume_setpoints[slot(id)].filter(|_| self.cascade().loop_config(id).sp_tracks_pv)
+    }
+
     fn drop_resume(&mut self, why: &str) {
         let Some(want) = self.resume.take() else { return };
         self.resume_outer_man = None;

@@ -1412,6 +1412,18 @@ async fn a_restart_keeps_the_setpoints_of_loops_that_track_the_measurement() {
     let inner: Vec<_> =
         v.as_array().unwrap().iter().filter(|e| e["message"].as_str().unwrap().starts_with("inner setpoint")).collect();
     assert!(inner.is_empty(), "{inner:?}");
+    // Restarted with the setpoint limits narrowed past it: the setpoint put back is the saved
+    // one as the limits keep it, as the start-up note says.
+    let dir = t.stop().await;
+    let mut cfg = config(&dir);
+    cfg.cascade.outer.sp_min = 84.5;
+    let t = spawn_app_with(cfg, dir.clone()).await;
+    let after = t.status_until("the modes back", LONG_WAIT, |s| s["loops"]["outer"]["mode"] == "AUTO").await;
+    assert_eq!(after["loops"]["outer"]["sp"], 84.5, "the saved setpoint within the limits in force");
+    t.event_where("control", |e| {
+        e["message"].as_str().is_some_and(|m| m.starts_with("outer setpoint back at its saved 84.5 after restart"))
+    })
+    .await;
     t.stop().await;
 }
 
@@ -4811,4 +4823,46 @@ async fn a_saved_manual_drum_speed_outside_new_limits_is_said_not_restored() {
     let c = build_cascade(&cfg, Some(&state), 30.0, &mut notes).unwrap();
     assert!(!c.manual_target_chosen(), "taken from the drive");
     assert!(notes.iter().any(|n| n.starts_with("inner manual target saved as 38 not restored")), "{notes:?}");
+}
+
+/// While a restart's modes wait for a measurement (here gauge 2, off the sheet, for the outer
+/// loop in AUTO), a loop whose setpoint tracks the measurement in MAN follows it meanwhile, but
+/// the state saved keeps the setpoint saved before: a second restart in the wait still puts it
+/// back (control task alone, paused time).
+#[tokio::test(start_paused = true)]
+async fn a_tracking_loops_saved_setpoint_is_kept_while_the_resume_waits() {
+    use filmline::control::modes::{Mode, ModeState};
+    use filmline::runtime::task::{TaskSettings, build_cascade, spawn};
+    let TaskAlone { rt, mut hist_rx, _stop, _join, .. } = spawn_task_alone(1_000_000);
+    let mut snap = rt.snapshot.clone();
+    inner_auto_once_permitted(&rt, &mut snap).await;
+    let mut state = last_saved_state(&mut hist_rx);
+    // As saved with the cascade closed, the outer loop in AUTO, at a thick-sheet setpoint the
+    // sheet is not at.
+    state.modes = ModeState { outer: Mode::Auto, inner: Mode::Cas };
+    state.inner.sp = 1000.0;
+    let mut cfg = Config::shipped().unwrap();
+    cfg.cascade.inner.sp_tracks_pv = true;
+    let mut line = filmline::plant::sim::SimLine::new(cfg.sim.clone()).unwrap();
+    let mut d = line.disturbances().clone();
+    d.thin_gauge = filmline::plant::disturbance::GaugeFault::OffSheet;
+    line.set_disturbances(d).unwrap();
+    let cascade = build_cascade(&cfg, Some(&state), 30.0, &mut Vec::new()).unwrap();
+    let (hist_tx, mut hist_rx) = tokio::sync::mpsc::channel(1_000_000);
+    let (_stop2, stop_rx) = tokio::sync::watch::channel(false);
+    let health = std::sync::Arc::new(filmline::history::Health::default());
+    let settings = TaskSettings { speedup: 1.0, start_ms: 0 };
+    let (_rt, _timing, _join2) = spawn(cfg, settings, Box::new(line), cascade, Some(&state), hist_tx, health, stop_rx);
+    let mut snap = _rt.snapshot.clone();
+    // Two outer samples' worth of ticks: the state is saved meanwhile.
+    for _ in 0..20 {
+        tokio::time::sleep(Duration::from_secs(15)).await;
+        snap.changed().await.unwrap();
+    }
+    let now = snap.borrow().inner.clone();
+    assert_eq!(now.mode, Mode::Man, "still waiting for gauge 2");
+    assert!((now.sp - 1000.0).abs() > 10.0, "the setpoint tracks the measurement meanwhile: {}", now.sp);
+    let saved = last_saved_state(&mut hist_rx);
+    assert_eq!(saved.modes, state.modes, "the modes still to be resumed");
+    assert_eq!(saved.inner.sp, 1000.0, "the setpoint to be put back");
 }
