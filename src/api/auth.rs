@@ -95,10 +95,15 @@ impl User {
 /// all of them ([`THROTTLE_ANY_CLIENT`] times as many), in the last minute (an attempt counts
 /// from the moment it starts, so parallel guesses cannot slip past the check), and at most
 /// [`VERIFY_PARALLEL`] password verifications at once (each takes 19 MiB). Per client, so one
-/// machine guessing (or a script gone wrong) does not lock the account's owner out elsewhere.
+/// machine guessing (or a script gone wrong) does not lock the account's owner out elsewhere;
+/// and the limit from all addresses does not apply at an address the name has logged in from
+/// since the server started ([`KNOWN_CLIENTS_MAX`] kept), so guessing spread over many
+/// machines cannot lock the owner out at their own.
 #[derive(Debug)]
 pub struct AuthState {
     attempts: Mutex<HashMap<ThrottleKey, Vec<Instant>>>,
+    /// `(name, client address)` pairs that logged in (or changed the password) here, with when.
+    known: Mutex<HashMap<(String, std::net::IpAddr), Instant>>,
     verify: tokio::sync::Semaphore,
     /// Refusals of each user's requests audited in the current minute (see
     /// [`AuthState::admit_refusal`]): the minute's start, rows written, rows not written since.
@@ -125,6 +130,10 @@ pub const UNATTRIBUTED_PER_MIN: u32 = 30;
 /// script looping on a refused write cannot grow the trail without bound nor bury the rows
 /// that matter.
 pub const REFUSALS_PER_USER_PER_MIN: u32 = 60;
+
+/// `(name, client address)` pairs remembered as known at once; past that the one that logged in
+/// longest ago gives way.
+pub const KNOWN_CLIENTS_MAX: usize = 10_000;
 
 /// Names tracked by the login throttle at once (see `AuthState::try_attempt`).
 const THROTTLE_NAMES_MAX: usize = 10_000;
@@ -203,6 +212,7 @@ impl Default for AuthState {
     fn default() -> Self {
         Self {
             attempts: Mutex::new(HashMap::new()),
+            known: Mutex::new(HashMap::new()),
             verify: tokio::sync::Semaphore::new(VERIFY_PARALLEL),
             verifying: Mutex::new(HashMap::new()),
             refusals: Mutex::new(HashMap::new()),
@@ -240,18 +250,25 @@ impl AuthState {
     }
 
     /// Records an attempt of `name` from `peer` unless `limit` were made from there in the last
-    /// minute, or `limit` × [`THROTTLE_ANY_CLIENT`] from anywhere (a success removes them: what
-    /// is counted is failures). Check and record are one step under the lock, so concurrent
+    /// minute, or `limit` × [`THROTTLE_ANY_CLIENT`] from anywhere (not checked from an address
+    /// the name has logged in from: see [`AuthState`]; a success removes them: what is counted
+    /// is failures). Check and record are one step under the lock, so concurrent
     /// attempts cannot get past the limit; called holding a verification permit, so attempts
     /// come no faster than argon2 allows. At most [`THROTTLE_NAMES_MAX`] keys are kept: past that
     /// a new one takes the place of the key whose last attempt is the oldest, so made-up names
     /// cannot grow the table nor lock anyone out, and a name under attack keeps its recent
     /// attempts.
     fn try_attempt(&self, name: &str, peer: Option<std::net::IpAddr>, limit: usize) -> bool {
+        let known = peer.is_some_and(|ip| {
+            self.known.lock().unwrap_or_else(|p| p.into_inner()).contains_key(&(name.to_string(), ip))
+        });
         let mut m = self.attempts.lock().unwrap_or_else(|p| p.into_inner());
         let keys = [
             (ThrottleKey::Client(peer, name.to_string()), limit),
-            (ThrottleKey::Any(name.to_string()), limit.saturating_mul(THROTTLE_ANY_CLIENT)),
+            (
+                ThrottleKey::Any(name.to_string()),
+                if known { usize::MAX } else { limit.saturating_mul(THROTTLE_ANY_CLIENT) },
+            ),
         ];
         for (key, limit) in &keys {
             if let Some(v) = m.get_mut(key) {
@@ -328,6 +345,18 @@ impl AuthState {
         let mut m = self.attempts.lock().unwrap_or_else(|p| p.into_inner());
         m.remove(&ThrottleKey::Client(peer, name.to_string()));
         m.remove(&ThrottleKey::Any(name.to_string()));
+        drop(m);
+        if let Some(ip) = peer {
+            let mut k = self.known.lock().unwrap_or_else(|p| p.into_inner());
+            let pair = (name.to_string(), ip);
+            if !k.contains_key(&pair) && k.len() >= KNOWN_CLIENTS_MAX {
+                let oldest = k.iter().min_by_key(|(_, t)| **t).map(|(p, _)| p.clone());
+                if let Some(p) = oldest {
+                    k.remove(&p);
+                }
+            }
+            k.insert(pair, Instant::now());
+        }
     }
 }
 
@@ -1104,6 +1133,28 @@ mod tests {
         }
         assert!(a.attempts.lock().unwrap().len() <= THROTTLE_NAMES_MAX);
         assert!(a.try_attempt("someone-new", here, 5));
+    }
+
+    /// Guessing a name from many addresses hits the limit from all of them, but not at an
+    /// address the name has logged in from: there only that address's own failures count.
+    #[test]
+    fn the_limit_from_all_addresses_spares_an_address_the_name_logged_in_from() {
+        let a = AuthState::default();
+        let at = |k: u8| Some(std::net::IpAddr::from([10, 0, 1, k]));
+        a.succeeded("admin", at(1));
+        for k in 0..10 {
+            assert!(a.try_attempt("admin", at(100 + k), 1), "one from each of ten addresses");
+        }
+        assert!(!a.try_attempt("admin", at(200), 1), "the eleventh address: the limit from all");
+        assert!(!a.try_attempt("admin", None, 1), "an unknown address too");
+        assert!(a.try_attempt("admin", at(1), 1), "the owner's own address is not locked out");
+        assert!(!a.try_attempt("admin", at(1), 1), "but its own failures still count");
+        // Known per name: another name from that address is not spared.
+        a.succeeded("otto", at(2));
+        for k in 0..10 {
+            assert!(a.try_attempt("vera", at(100 + k), 1));
+        }
+        assert!(!a.try_attempt("vera", at(2), 1), "known for otto, not for vera");
     }
 
     /// An IPv6 client is counted by its /64 (a host can rotate through it); a v4-mapped one as

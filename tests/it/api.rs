@@ -1005,6 +1005,30 @@ async fn browser_sessions_csrf_login_flood_and_logout() {
     t.stop().await;
 }
 
+/// Guessing one name from many machines hits the limit from all addresses (ten times one
+/// address's), right password or not, but not at an address the name has logged in from: the
+/// owner at their own machine is not locked out.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_guess_spread_over_machines_does_not_lock_the_owner_out_at_theirs() {
+    let dir = temp_dir("spread-guess");
+    let mut cfg = test_config(&dir, 10.0);
+    cfg.server.login_failures_per_minute = 1;
+    // (The admin has logged in from 127.0.0.1 here.)
+    let t = spawn_app_with(cfg, dir).await;
+    let from =
+        |k: u8| reqwest::Client::builder().local_address(std::net::IpAddr::from([127, 0, 0, k])).build().unwrap();
+    let login = |c: reqwest::Client, password: &'static str| {
+        let url = t.url("/api/v1/auth/login");
+        async move { c.post(url).json(&json!({"username": "admin", "password": password})).send().await.unwrap().status() }
+    };
+    for k in 10..20 {
+        assert_eq!(login(from(k), "wrong-password").await, StatusCode::UNAUTHORIZED);
+    }
+    assert_eq!(login(from(30), ADMIN_PW).await, StatusCode::TOO_MANY_REQUESTS, "the limit from all addresses");
+    assert_eq!(login(from(1), ADMIN_PW).await, StatusCode::OK, "locked out at the owner's own machine");
+    t.stop().await;
+}
+
 /// One machine firing logins (made-up names, each under the per-name throttle) gets at most a
 /// few password checks under way at once and 429 for the rest, at once: another machine's login
 /// does not queue behind all of them.
