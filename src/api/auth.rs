@@ -135,6 +135,9 @@ pub const REFUSALS_PER_USER_PER_MIN: u32 = 60;
 /// longest ago gives way.
 pub const KNOWN_CLIENTS_MAX: usize = 10_000;
 
+/// Known addresses kept per name.
+pub const KNOWN_PER_NAME: usize = 16;
+
 /// Names tracked by the login throttle at once (see `AuthState::try_attempt`).
 const THROTTLE_NAMES_MAX: usize = 10_000;
 
@@ -345,18 +348,38 @@ impl AuthState {
         let mut m = self.attempts.lock().unwrap_or_else(|p| p.into_inner());
         m.remove(&ThrottleKey::Client(peer, name.to_string()));
         m.remove(&ThrottleKey::Any(name.to_string()));
-        drop(m);
-        if let Some(ip) = peer {
-            let mut k = self.known.lock().unwrap_or_else(|p| p.into_inner());
-            let pair = (name.to_string(), ip);
-            if !k.contains_key(&pair) && k.len() >= KNOWN_CLIENTS_MAX {
-                let oldest = k.iter().min_by_key(|(_, t)| **t).map(|(p, _)| p.clone());
-                if let Some(p) = oldest {
-                    k.remove(&p);
-                }
+    }
+
+    /// Remembers `peer` as an address `name` logged in from (see [`AuthState`]): at most
+    /// [`KNOWN_PER_NAME`] per name (its oldest gives way, so one account logging in from many
+    /// addresses crowds out only its own) and [`KNOWN_CLIENTS_MAX`] in all.
+    fn remember(&self, name: &str, peer: Option<std::net::IpAddr>) {
+        let Some(ip) = peer else { return };
+        let mut k = self.known.lock().unwrap_or_else(|p| p.into_inner());
+        let pair = (name.to_string(), ip);
+        if !k.contains_key(&pair) {
+            let oldest_of = |k: &HashMap<(String, std::net::IpAddr), Instant>, own: bool| {
+                k.iter().filter(|((n, _), _)| !own || n == name).min_by_key(|(_, t)| **t).map(|(p, _)| p.clone())
+            };
+            let own = k.keys().filter(|(n, _)| n == name).count();
+            let gone = if own >= KNOWN_PER_NAME {
+                oldest_of(&k, true)
+            } else if k.len() >= KNOWN_CLIENTS_MAX {
+                oldest_of(&k, false)
+            } else {
+                None
+            };
+            if let Some(p) = gone {
+                k.remove(&p);
             }
-            k.insert(pair, Instant::now());
         }
+        k.insert(pair, Instant::now());
+    }
+
+    /// Forgets the addresses `name` logged in from: its password was replaced, or the user
+    /// deleted (a name created again starts unknown).
+    pub(crate) fn forget_known(&self, name: &str) {
+        self.known.lock().unwrap_or_else(|p| p.into_inner()).retain(|(n, _), _| n != name);
     }
 }
 
@@ -795,6 +818,7 @@ pub async fn login(
         audit(&ctx, &username, "login", "rejected: account changed", format!("login for {username} refused"));
         return Err(ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "wrong user name or password").audited());
     }
+    ctx.auth.remember(&row.name, peer.0);
     audit(&ctx, &row.name, "login", "ok", format!("{} logged in ({})", row.name, row.role));
     // The browser's session this login replaces (its cookie is overwritten by this one) ends
     // now, rather than staying good until its expiry for whoever copied its cookie.
@@ -909,6 +933,7 @@ pub async fn add_user(
     }
     if before.is_some() {
         ctx.auth.sessions_ended();
+        ctx.auth.forget_known(&name);
     }
     // Old → new in the audit trail: a replaced user's role before, and that its password and
     // sessions went with it.
@@ -983,6 +1008,7 @@ pub async fn delete_user(
     match queries::delete_user(&ctx.db, &name).await.map_err(ApiError::history)? {
         queries::Deleted::Yes => {
             ctx.auth.sessions_ended();
+            ctx.auth.forget_known(&name);
             let was = was.unwrap_or_else(|| "unknown".into());
             let message = format!("{} deleted {name} ({was})", user.name);
             audit_change(&ctx, &user.name, "user.delete", was, "deleted".into(), message);
@@ -1082,6 +1108,9 @@ pub async fn change_password(
         .audited());
     }
     ctx.auth.sessions_ended();
+    // The addresses that knew the old password are not known for the new one; this one is.
+    ctx.auth.forget_known(&user.name);
+    ctx.auth.remember(&user.name, peer.0);
     audit(&ctx, &user.name, "password", "ok", format!("{} changed their password (other sessions ended)", user.name));
     Ok(StatusCode::NO_CONTENT.into_response())
 }
@@ -1141,7 +1170,7 @@ mod tests {
     fn the_limit_from_all_addresses_spares_an_address_the_name_logged_in_from() {
         let a = AuthState::default();
         let at = |k: u8| Some(std::net::IpAddr::from([10, 0, 1, k]));
-        a.succeeded("admin", at(1));
+        a.remember("admin", at(1));
         for k in 0..10 {
             assert!(a.try_attempt("admin", at(100 + k), 1), "one from each of ten addresses");
         }
@@ -1150,11 +1179,22 @@ mod tests {
         assert!(a.try_attempt("admin", at(1), 1), "the owner's own address is not locked out");
         assert!(!a.try_attempt("admin", at(1), 1), "but its own failures still count");
         // Known per name: another name from that address is not spared.
-        a.succeeded("otto", at(2));
+        a.remember("otto", at(2));
         for k in 0..10 {
             assert!(a.try_attempt("vera", at(100 + k), 1));
         }
         assert!(!a.try_attempt("vera", at(2), 1), "known for otto, not for vera");
+        // One account logging in from many addresses crowds out only its own oldest.
+        for k in 0..KNOWN_PER_NAME as u8 + 5 {
+            a.remember("otto", at(50 + k));
+        }
+        let known = a.known.lock().unwrap().clone();
+        assert_eq!(known.keys().filter(|(n, _)| n == "otto").count(), KNOWN_PER_NAME);
+        assert!(known.contains_key(&("admin".to_string(), at(1).unwrap())), "the admin's address stays");
+        // A replaced password (or a deleted user) forgets the name's addresses.
+        a.forget_known("admin");
+        assert!(!a.known.lock().unwrap().keys().any(|(n, _)| n == "admin"), "no longer spared");
+        assert!(a.known.lock().unwrap().keys().any(|(n, _)| n == "otto"), "others' stay");
     }
 
     /// An IPv6 client is counted by its /64 (a host can rotate through it); a v4-mapped one as

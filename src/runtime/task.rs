@@ -2775,7 +2775,6 @@ impl Task {
         Some(g.name)
     }
 
-    /// Forgets the modes (and ramps) a restart would have resumed, with an event saying why.
     /// A loop's saved setpoint while a restart's modes are not back yet, if the loop tracks the
     /// measurement (`sp_tracks_pv`): in MAN meanwhile its setpoint follows the measurement, but
     /// the saved one is what the resume puts back, so it is what is saved and what a grade is
@@ -2785,6 +2784,7 @@ impl Task {
         self.resume_setpoints[slot(id)].filter(|_| self.cascade().loop_config(id).sp_tracks_pv)
     }
 
+    /// Forgets the modes (and ramps) a restart would have resumed, with an event saying why.
     fn drop_resume(&mut self, why: &str) {
         let Some(want) = self.resume.take() else { return };
         self.resume_outer_man = None;

@@ -1436,16 +1436,18 @@ async fn a_restart_keeps_the_setpoints_of_loops_that_track_the_measurement() {
     let inner: Vec<_> =
         v.as_array().unwrap().iter().filter(|e| e["message"].as_str().unwrap().starts_with("inner setpoint")).collect();
     assert!(inner.is_empty(), "{inner:?}");
-    // Restarted with the setpoint limits narrowed past it: the setpoint put back is the saved
-    // one as the limits keep it, as the start-up note says.
+    // A setpoint well above the film, then a restart with the setpoint limits narrowed below
+    // it: the setpoint put back is the saved one as the limits keep it, as the start-up note
+    // says (the film, near 84, is not there when the loop takes it going to AUTO).
+    assert_eq!(t.put("/api/v1/loops/outer/setpoint", json!({"value": 86.0})).await.0, StatusCode::OK);
     let dir = t.stop().await;
     let mut cfg = config(&dir);
-    cfg.cascade.outer.sp_min = 84.5;
+    cfg.cascade.outer.sp_max = 85.5;
     let t = spawn_app_with(cfg, dir.clone()).await;
     let after = t.status_until("the modes back", LONG_WAIT, |s| s["loops"]["outer"]["mode"] == "AUTO").await;
-    assert_eq!(after["loops"]["outer"]["sp"], 84.5, "the saved setpoint within the limits in force");
+    assert_eq!(after["loops"]["outer"]["sp"], 85.5, "the saved setpoint within the limits in force");
     t.event_where("control", |e| {
-        e["message"].as_str().is_some_and(|m| m.starts_with("outer setpoint back at its saved 84.5 after restart"))
+        e["message"].as_str().is_some_and(|m| m.starts_with("outer setpoint back at its saved 85.5 after restart"))
     })
     .await;
     t.stop().await;
@@ -4851,8 +4853,8 @@ async fn a_saved_manual_drum_speed_outside_new_limits_is_said_not_restored() {
 
 /// While a restart's modes wait for a measurement (here gauge 2, off the sheet, for the outer
 /// loop in AUTO), a loop whose setpoint tracks the measurement in MAN follows it meanwhile, but
-/// the state saved keeps the setpoint saved before: a second restart in the wait still puts it
-/// back (control task alone, paused time).
+/// the state saved keeps the setpoint saved before (here the thick sheet the cascade was closed
+/// at), not the measurement (control task alone, paused time).
 #[tokio::test(start_paused = true)]
 async fn a_tracking_loops_saved_setpoint_is_kept_while_the_resume_waits() {
     use filmline::control::modes::{Mode, ModeState};
@@ -4889,4 +4891,89 @@ async fn a_tracking_loops_saved_setpoint_is_kept_while_the_resume_waits() {
     let saved = last_saved_state(&mut hist_rx);
     assert_eq!(saved.modes, state.modes, "the modes still to be resumed");
     assert_eq!(saved.inner.sp, 1000.0, "the setpoint to be put back");
+}
+
+/// A simulated line whose drive reports itself not ready, without a fault, for its first
+/// `starting_s` of line time: a drive starting up, waiting for its first command.
+struct StartingDrive {
+    sim: filmline::plant::sim::SimLine,
+    starting_s: f64,
+    t_s: f64,
+}
+
+impl filmline::plant::Line for StartingDrive {
+    fn advance(&mut self, dt_s: f64, out: &mut Vec<filmline::plant::LineEvent>) {
+        use filmline::plant::LineEvent;
+        let from = out.len();
+        filmline::plant::Line::advance(&mut self.sim, dt_s, out);
+        self.t_s += dt_s;
+        if self.t_s < self.starting_s {
+            for e in &mut out[from..] {
+                if let LineEvent::Drive { ready, .. } = e {
+                    *ready = false;
+                }
+            }
+        }
+    }
+    fn command(&mut self, cmd: filmline::plant::LineCommand) {
+        filmline::plant::Line::command(&mut self.sim, cmd);
+    }
+    fn kind(&self) -> &'static str {
+        "sim"
+    }
+}
+
+/// A grade in force over a restart whose resume waits for a drive starting up: the inner loop,
+/// in MAN meanwhile with its setpoint tracking the measurement, is judged by the setpoint it
+/// will get back, so the grade is not ended before the modes are back (control task alone,
+/// paused time).
+#[tokio::test(start_paused = true)]
+async fn a_grade_survives_a_resume_that_waits_for_the_drive_with_a_tracking_inner_loop() {
+    use filmline::control::modes::{Mode, ModeState};
+    use filmline::history::Record;
+    use filmline::runtime::task::{AppliedGrade, TaskSettings, build_cascade, spawn};
+    let TaskAlone { rt, mut hist_rx, _stop, _join, .. } = spawn_task_alone(1_000_000);
+    let mut snap = rt.snapshot.clone();
+    inner_auto_once_permitted(&rt, &mut snap).await;
+    let mut state = last_saved_state(&mut hist_rx);
+    // Saved with the cascade open, the inner loop in AUTO at a grade's thick sheet the sheet is
+    // not at.
+    state.modes = ModeState { outer: Mode::Man, inner: Mode::Auto };
+    state.inner.sp = 1000.0;
+    let thin = state.outer.sp;
+    state.grade = Some(AppliedGrade {
+        name: "g".into(),
+        thin_um: thin,
+        thick_um: 1000.0,
+        ramp_per_min: None,
+        applied_ms: 0,
+        by: "test".into(),
+    });
+    let mut cfg = Config::shipped().unwrap();
+    cfg.cascade.inner.sp_tracks_pv = true;
+    let sim = filmline::plant::sim::SimLine::new(cfg.sim.clone()).unwrap();
+    let line = StartingDrive { sim, starting_s: 50.0, t_s: 0.0 };
+    let cascade = build_cascade(&cfg, Some(&state), 30.0, &mut Vec::new()).unwrap();
+    let (hist_tx, mut hist_rx) = tokio::sync::mpsc::channel(1_000_000);
+    let (_stop2, stop_rx) = tokio::sync::watch::channel(false);
+    let health = std::sync::Arc::new(filmline::history::Health::default());
+    let settings = TaskSettings { speedup: 1.0, start_ms: 0 };
+    let (rt2, _timing, _join2) = spawn(cfg, settings, Box::new(line), cascade, Some(&state), hist_tx, health, stop_rx);
+    let mut snap = rt2.snapshot.clone();
+    let mut tracked = false;
+    for _ in 0..8 {
+        tokio::time::sleep(Duration::from_secs(15)).await;
+        snap.changed().await.unwrap();
+        let s = snap.borrow().clone();
+        tracked |= s.inner.mode == Mode::Man && (s.inner.sp - 1000.0).abs() > 10.0;
+    }
+    assert!(tracked, "the inner setpoint tracked the measurement while the resume waited");
+    let s = snap.borrow().clone();
+    assert_eq!((s.inner.mode, s.inner.sp), (Mode::Auto, 1000.0), "resumed at the grade's thick sheet");
+    assert!(s.grade.is_some(), "the grade ended while the resume waited");
+    while let Ok(r) = hist_rx.try_recv() {
+        if let Record::Event(e) = r {
+            assert!(e.kind != "grade" || !e.message.contains("no longer in force"), "{e:?}");
+        }
+    }
 }
