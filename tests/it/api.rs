@@ -2521,14 +2521,24 @@ fn spawn_task_alone(capacity: usize) -> TaskAlone {
 
 /// The control task alone (shipped configuration, line time from 0, speed-up 1) on `line`.
 fn spawn_task_on(line: Box<dyn filmline::plant::Line>, capacity: usize) -> TaskAlone {
+    spawn_task_with(Config::shipped().unwrap(), line, None, capacity)
+}
+
+/// The control task alone with `cfg` on `line`, started from a saved `state` (a restart) or
+/// afresh (line time from 0, speed-up 1, the drum at 30 m/min).
+fn spawn_task_with(
+    cfg: Config,
+    line: Box<dyn filmline::plant::Line>,
+    state: Option<&filmline::runtime::task::PersistedState>,
+    capacity: usize,
+) -> TaskAlone {
     use filmline::runtime::task::{TaskSettings, build_cascade, spawn};
-    let cfg = Config::shipped().unwrap();
-    let cascade = build_cascade(&cfg, None, 30.0, &mut Vec::new()).unwrap();
+    let cascade = build_cascade(&cfg, state, 30.0, &mut Vec::new()).unwrap();
     let (hist_tx, hist_rx) = tokio::sync::mpsc::channel(capacity);
     let (stop, stop_rx) = tokio::sync::watch::channel(false);
     let health = std::sync::Arc::new(filmline::history::Health::default());
     let settings = TaskSettings { speedup: 1.0, start_ms: 0 };
-    let (rt, timing, join) = spawn(cfg, settings, line, cascade, None, hist_tx, health, stop_rx);
+    let (rt, timing, join) = spawn(cfg, settings, line, cascade, state, hist_tx, health, stop_rx);
     TaskAlone { rt, timing, hist_rx, _stop: stop, _join: join }
 }
 
@@ -3041,7 +3051,6 @@ async fn a_cascade_closed_between_ticks_answers_and_saves_the_setpoint_it_closed
 async fn a_resume_waits_for_the_measurements_forty_scans_not_for_ever() {
     use filmline::control::modes::Mode;
     use filmline::history::Record;
-    use filmline::runtime::task::{TaskSettings, build_cascade, spawn};
     // A state saved with the inner loop in AUTO.
     let TaskAlone { rt, mut hist_rx, _stop, _join, .. } = spawn_task_alone(1_000_000);
     let mut snap = rt.snapshot.clone();
@@ -3054,12 +3063,8 @@ async fn a_resume_waits_for_the_measurements_forty_scans_not_for_ever() {
     let mut d = line.disturbances().clone();
     d.thick_gauge = filmline::plant::disturbance::GaugeFault::OffSheet;
     line.set_disturbances(d).unwrap();
-    let cascade = build_cascade(&cfg, Some(&state), 30.0, &mut Vec::new()).unwrap();
-    let (hist_tx, mut hist_rx) = tokio::sync::mpsc::channel(1_000_000);
-    let (_stop2, stop_rx) = tokio::sync::watch::channel(false);
-    let health = std::sync::Arc::new(filmline::history::Health::default());
-    let settings = TaskSettings { speedup: 1.0, start_ms: 0 };
-    let (rt, _timing, _join2) = spawn(cfg, settings, Box::new(line), cascade, Some(&state), hist_tx, health, stop_rx);
+    let TaskAlone { rt, mut hist_rx, _stop: _stop2, _join: _join2, .. } =
+        spawn_task_with(cfg, Box::new(line), Some(&state), 1_000_000);
     let mut snap = rt.snapshot.clone();
     let given_up = |rx: &mut tokio::sync::mpsc::Receiver<Record>| {
         let mut found = false;
@@ -4858,7 +4863,6 @@ async fn a_saved_manual_drum_speed_outside_new_limits_is_said_not_restored() {
 #[tokio::test(start_paused = true)]
 async fn a_tracking_loops_saved_setpoint_is_kept_while_the_resume_waits() {
     use filmline::control::modes::{Mode, ModeState};
-    use filmline::runtime::task::{TaskSettings, build_cascade, spawn};
     let TaskAlone { rt, mut hist_rx, _stop, _join, .. } = spawn_task_alone(1_000_000);
     let mut snap = rt.snapshot.clone();
     inner_auto_once_permitted(&rt, &mut snap).await;
@@ -4873,12 +4877,8 @@ async fn a_tracking_loops_saved_setpoint_is_kept_while_the_resume_waits() {
     let mut d = line.disturbances().clone();
     d.thin_gauge = filmline::plant::disturbance::GaugeFault::OffSheet;
     line.set_disturbances(d).unwrap();
-    let cascade = build_cascade(&cfg, Some(&state), 30.0, &mut Vec::new()).unwrap();
-    let (hist_tx, mut hist_rx) = tokio::sync::mpsc::channel(1_000_000);
-    let (_stop2, stop_rx) = tokio::sync::watch::channel(false);
-    let health = std::sync::Arc::new(filmline::history::Health::default());
-    let settings = TaskSettings { speedup: 1.0, start_ms: 0 };
-    let (_rt, _timing, _join2) = spawn(cfg, settings, Box::new(line), cascade, Some(&state), hist_tx, health, stop_rx);
+    let TaskAlone { rt: _rt, mut hist_rx, _stop: _stop2, _join: _join2, .. } =
+        spawn_task_with(cfg, Box::new(line), Some(&state), 1_000_000);
     let mut snap = _rt.snapshot.clone();
     // Two outer samples' worth of ticks: the state is saved meanwhile.
     for _ in 0..20 {
@@ -4931,7 +4931,7 @@ impl filmline::plant::Line for StartingDrive {
 async fn a_grade_survives_a_resume_that_waits_for_the_drive_with_a_tracking_inner_loop() {
     use filmline::control::modes::{Mode, ModeState};
     use filmline::history::Record;
-    use filmline::runtime::task::{AppliedGrade, TaskSettings, build_cascade, spawn};
+    use filmline::runtime::task::AppliedGrade;
     let TaskAlone { rt, mut hist_rx, _stop, _join, .. } = spawn_task_alone(1_000_000);
     let mut snap = rt.snapshot.clone();
     inner_auto_once_permitted(&rt, &mut snap).await;
@@ -4953,12 +4953,8 @@ async fn a_grade_survives_a_resume_that_waits_for_the_drive_with_a_tracking_inne
     cfg.cascade.inner.sp_tracks_pv = true;
     let sim = filmline::plant::sim::SimLine::new(cfg.sim.clone()).unwrap();
     let line = StartingDrive { sim, starting_s: 50.0, t_s: 0.0 };
-    let cascade = build_cascade(&cfg, Some(&state), 30.0, &mut Vec::new()).unwrap();
-    let (hist_tx, mut hist_rx) = tokio::sync::mpsc::channel(1_000_000);
-    let (_stop2, stop_rx) = tokio::sync::watch::channel(false);
-    let health = std::sync::Arc::new(filmline::history::Health::default());
-    let settings = TaskSettings { speedup: 1.0, start_ms: 0 };
-    let (rt2, _timing, _join2) = spawn(cfg, settings, Box::new(line), cascade, Some(&state), hist_tx, health, stop_rx);
+    let TaskAlone { rt: rt2, mut hist_rx, _stop: _stop2, _join: _join2, .. } =
+        spawn_task_with(cfg, Box::new(line), Some(&state), 1_000_000);
     let mut snap = rt2.snapshot.clone();
     let mut tracked = false;
     for _ in 0..8 {
