@@ -18,7 +18,7 @@ use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::collections::HashMap;
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 /// Session cookie name.
@@ -109,7 +109,7 @@ pub struct AuthState {
     /// [`AuthState::admit_refusal`]): the minute's start, rows written, rows not written since.
     refusals: Mutex<HashMap<String, (Instant, u32, u64)>>,
     /// Verifications each client address has waiting for or holding a permit of `verify`.
-    verifying: Mutex<HashMap<Option<std::net::IpAddr>, usize>>,
+    verifying: Arc<super::places::Places<Option<std::net::IpAddr>>>,
     /// Audit rows written for refusals nobody is accountable for: the minute's start, the rows
     /// written in it, and those not written since the last one that was.
     unattributed: Mutex<(Option<Instant>, u32, u64)>,
@@ -193,23 +193,7 @@ pub const VERIFY_QUEUE_PER_CLIENT: usize = 4;
 
 /// A client's place in the verification queue ([`AuthState::enter_verify`]), given back when
 /// dropped.
-#[derive(Debug)]
-pub(crate) struct VerifyTicket<'a> {
-    auth: &'a AuthState,
-    peer: Option<std::net::IpAddr>,
-}
-
-impl Drop for VerifyTicket<'_> {
-    fn drop(&mut self) {
-        let mut m = self.auth.verifying.lock().unwrap_or_else(|p| p.into_inner());
-        if let Some(n) = m.get_mut(&self.peer) {
-            *n = n.saturating_sub(1);
-            if *n == 0 {
-                m.remove(&self.peer);
-            }
-        }
-    }
-}
+pub(crate) type VerifyTicket = super::places::Place<Option<std::net::IpAddr>>;
 
 impl Default for AuthState {
     fn default() -> Self {
@@ -217,7 +201,7 @@ impl Default for AuthState {
             attempts: Mutex::new(HashMap::new()),
             known: Mutex::new(HashMap::new()),
             verify: tokio::sync::Semaphore::new(VERIFY_PARALLEL),
-            verifying: Mutex::new(HashMap::new()),
+            verifying: Arc::default(),
             refusals: Mutex::new(HashMap::new()),
             unattributed: Mutex::new((None, 0, 0)),
             name_key: {
@@ -242,14 +226,8 @@ impl AuthState {
     }
 
     /// A place for `peer` in the verification queue, unless it has [`VERIFY_QUEUE_PER_CLIENT`].
-    pub(crate) fn enter_verify(&self, peer: Option<std::net::IpAddr>) -> Option<VerifyTicket<'_>> {
-        let mut m = self.verifying.lock().unwrap_or_else(|p| p.into_inner());
-        let n = m.entry(peer).or_insert(0);
-        if *n >= VERIFY_QUEUE_PER_CLIENT {
-            return None;
-        }
-        *n += 1;
-        Some(VerifyTicket { auth: self, peer })
+    pub(crate) fn enter_verify(&self, peer: Option<std::net::IpAddr>) -> Option<VerifyTicket> {
+        self.verifying.take(peer, u64::MAX, VERIFY_QUEUE_PER_CLIENT as u64).ok()
     }
 
     /// Records an attempt of `name` from `peer` unless `limit` were made from there in the last
@@ -1243,7 +1221,7 @@ mod tests {
         drop(held);
         assert!(a.enter_verify(client(1)).is_some(), "given back");
         drop((other, unknown));
-        assert!(a.verifying.lock().unwrap().is_empty(), "clients with nothing under way are forgotten");
+        assert_eq!(a.verifying.keys(), 0, "clients with nothing under way are forgotten");
     }
 
     #[test]

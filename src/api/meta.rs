@@ -98,7 +98,7 @@ pub async fn metrics(State(ctx): State<ApiContext>) -> Response {
         "1 while the last write failed",
         u8::from(h.failing.load(Ordering::Relaxed)),
     );
-    x.metric("filmline_ws_clients", "gauge", "WebSocket clients connected", m.ws_clients.load(Ordering::Relaxed));
+    x.metric("filmline_ws_clients", "gauge", "WebSocket clients connected", m.ws.held());
     x.metric(
         "filmline_ws_dropped_total",
         "counter",
@@ -111,7 +111,7 @@ pub async fn metrics(State(ctx): State<ApiContext>) -> Response {
         "WebSocket resynchronisations after lagging",
         m.ws_resyncs.load(Ordering::Relaxed),
     );
-    x.metric("filmline_http_connections", "gauge", "HTTP connections open", m.connections.open());
+    x.metric("filmline_http_connections", "gauge", "HTTP connections open", m.connections.held());
     x.metric(
         "filmline_http_connections_refused_total",
         "counter",

@@ -9,6 +9,7 @@ pub mod history;
 pub mod listener;
 pub mod loops;
 pub mod meta;
+pub mod places;
 pub mod serve;
 pub mod static_files;
 pub mod ws;
@@ -38,10 +39,8 @@ const METHOD_SHOWN_CHARS: usize = 16;
 pub struct Metrics {
     /// HTTP requests answered, by class: 2xx, 4xx, 5xx (index 0, 1, 2; others in 0).
     pub requests: [AtomicU64; 3],
-    /// WebSocket clients connected now.
-    pub ws_clients: AtomicU64,
-    /// WebSocket clients connected now, per user name ([`ws`]'s per-user share).
-    pub ws_per_user: std::sync::Mutex<std::collections::HashMap<String, u64>>,
+    /// WebSocket clients connected now, in all and per user name ([`ws`]'s per-user share).
+    pub ws: Arc<places::Places<String>>,
     /// WebSocket clients dropped for being too slow.
     pub ws_dropped: AtomicU64,
     /// WebSocket resynchronisations after a lag.
@@ -49,8 +48,8 @@ pub struct Metrics {
     /// Refusals nobody is accountable for (no session, failed logins) counted but not written
     /// one by one ([`auth::AuthState::admit_unattributed`]).
     pub audit_suppressed: AtomicU64,
-    /// HTTP connections open now ([`serve`]'s limits).
-    pub connections: serve::Connections,
+    /// HTTP connections open now, in all and per client address ([`serve`]'s limits).
+    pub connections: Arc<places::Places<std::net::IpAddr>>,
     /// Connections refused over a limit (answered 503, or closed beyond the refusals at once).
     pub connections_refused: AtomicU64,
     /// Refusal answers under way.
@@ -254,9 +253,6 @@ async fn no_route() -> ApiError {
     ApiError::not_found("path", "no such API route (the routes are in GET /api/v1/openapi.json)")
 }
 
-/// Counts every response, gives the body-limit 413 the API's error body, and writes refused
-/// writes that the control task did not see (403, 400 on a bad body, 404 …) to the audit trail:
-/// rejections are audited too.
 /// A request's method and path as the audit trail shows them, cut and escaped: a refused one may
 /// be tens of kilobytes long (an extension method too) and hold any character.
 pub(crate) fn request_action(method: &str, path: &str) -> String {
@@ -283,6 +279,9 @@ pub fn host_allowed(host: &str, allowed: &[String]) -> bool {
         || allowed.iter().any(|a| a.trim_end_matches('.').eq_ignore_ascii_case(&name))
 }
 
+/// Refuses a `Host` that is not this server's name, counts every response, gives the body-limit 413 the API's error body, and writes refused
+/// writes that the control task did not see (403, 400 on a bad body, 404 …) to the audit trail:
+/// rejections are audited too.
 async fn observe(
     axum::extract::State(ctx): axum::extract::State<ApiContext>,
     req: Request,

@@ -24,16 +24,16 @@
 use super::Metrics;
 use super::error::ApiError;
 use super::listener::CuttableListener;
+use super::places::{Full, Place};
 use axum::Router;
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::IntoResponse;
 use hyper::body::Incoming;
 use hyper::server::conn::http1;
 use hyper_util::rt::{TokioIo, TokioTimer};
-use std::collections::HashMap;
 use std::net::{IpAddr, SocketAddr};
+use std::sync::Arc;
 use std::sync::atomic::Ordering;
-use std::sync::{Arc, Mutex};
 use std::time::Duration;
 use tokio::sync::watch;
 
@@ -86,61 +86,23 @@ impl Limits {
     }
 }
 
-/// Connections open now: in all, and per client address.
-#[derive(Debug, Default)]
-pub struct Connections {
-    open: Mutex<(u32, HashMap<IpAddr, u32>)>,
-}
-
-impl Connections {
-    /// Connections open now.
-    pub fn open(&self) -> u32 {
-        self.open.lock().map_or_else(|e| e.into_inner().0, |g| g.0)
-    }
-
-    /// A place for a connection from `client`, or why there is none.
-    fn admit(metrics: &Arc<Metrics>, client: IpAddr, limits: &Limits) -> Result<Slot, String> {
-        let mut g = metrics.connections.open.lock().unwrap_or_else(|e| e.into_inner());
-        let (total, per_client) = &mut *g;
-        if *total >= limits.max_connections {
-            return Err(format!(
-                "the server has {total} connections open, its limit (server.max_connections); try again when one \
-                 has closed"
-            ));
-        }
-        let mine = per_client.entry(client).or_insert(0);
-        if *mine >= limits.max_connections_per_client {
-            return Err(format!(
-                "this client address has {mine} connections open, its limit (server.max_connections_per_client); \
-                 close one first"
-            ));
-        }
-        *mine += 1;
-        *total += 1;
-        Ok(Slot { metrics: metrics.clone(), client })
-    }
-}
-
 /// An admitted connection's place, given back when the connection (or the WebSocket it became)
 /// is dropped.
-#[derive(Debug)]
-pub struct Slot {
-    metrics: Arc<Metrics>,
-    client: IpAddr,
-}
+pub type Slot = Place<IpAddr>;
 
-impl Drop for Slot {
-    fn drop(&mut self) {
-        let mut g = self.metrics.connections.open.lock().unwrap_or_else(|e| e.into_inner());
-        let (total, per_client) = &mut *g;
-        *total = total.saturating_sub(1);
-        if let Some(n) = per_client.get_mut(&self.client) {
-            *n = n.saturating_sub(1);
-            if *n == 0 {
-                per_client.remove(&self.client);
-            }
-        }
-    }
+/// A place for a connection from `client`, or why there is none.
+fn admit(metrics: &Metrics, client: IpAddr, limits: &Limits) -> Result<Slot, String> {
+    let max = u64::from(limits.max_connections);
+    metrics.connections.take(client, max, u64::from(limits.max_connections_per_client)).map_err(|full| match full {
+        Full::Key(mine) => format!(
+            "this client address has {mine} connections open, its limit (server.max_connections_per_client); close \
+             one first"
+        ),
+        Full::All(total) => format!(
+            "the server has {total} connections open, its limit (server.max_connections); try again when one has \
+             closed"
+        ),
+    })
 }
 
 /// Serves `app` on `listener` until `stop` turns true, then drains (see the module's doc).
@@ -180,7 +142,7 @@ pub async fn serve(
             },
         };
         let client = super::auth::client_key(addr.ip());
-        let (io, refusal) = match Connections::admit(&metrics, client, &limits) {
+        let (io, refusal) = match admit(&metrics, client, &limits) {
             Ok(slot) => (listener.wrap(tcp, Some(slot)), None),
             Err(why) => {
                 metrics.connections_refused.fetch_add(1, Ordering::Relaxed);

@@ -6,6 +6,7 @@
 
 use super::auth::{User, same_origin};
 use super::error::ApiError;
+use super::places::{Full, Place};
 use super::{ApiContext, Metrics};
 use crate::history::queries;
 use crate::runtime::task::{Broadcast, Snapshot};
@@ -14,7 +15,6 @@ use axum::extract::ws::rejection::WebSocketUpgradeRejection;
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
 use axum::http::{HeaderMap, StatusCode};
 use axum::response::Response;
-use std::sync::Arc;
 use std::sync::atomic::Ordering;
 use std::time::Duration;
 use tokio::sync::broadcast::error::RecvError;
@@ -39,12 +39,12 @@ pub async fn upgrade(
         return Err(ApiError::new(StatusCode::FORBIDDEN, "csrf", "WebSocket from another origin refused").audited());
     }
     let max = u64::from(ctx.cfg.server.ws_max_clients);
-    let slot = Slot::take(&ctx.metrics, &user.name, max).map_err(|full| {
+    let slot = take_slot(&ctx.metrics, &user.name, max).map_err(|full| {
         let message = match full {
-            Full::All => format!(
+            Full::All(_) => format!(
                 "{max} WebSocket clients are connected, the most server.ws_max_clients allows; try again once one has closed"
             ),
-            Full::User(n) => format!(
+            Full::Key(n) => format!(
                 "{} holds {n} WebSocket connections, the most one user may (a quarter of server.ws_max_clients): close one",
                 user.name
             ),
@@ -63,48 +63,11 @@ pub async fn upgrade(
 /// take every place and keep the operators' dashboards out): taken before the upgrade, so
 /// clients arriving together cannot pass the limits between them; given back when dropped,
 /// whether the connection ended or the upgrade never completed.
-struct Slot {
-    metrics: Arc<Metrics>,
-    user: String,
-}
+type Slot = Place<String>;
 
-/// Why no place was given.
-#[derive(Debug, PartialEq, Eq)]
-enum Full {
-    /// Every place is taken.
-    All,
-    /// The user holds this many, their share.
-    User(u64),
-}
-
-impl Slot {
-    fn take(metrics: &Arc<Metrics>, user: &str, max: u64) -> Result<Self, Full> {
-        let share = (max / 4).max(1);
-        let mut per_user = metrics.ws_per_user.lock().unwrap_or_else(|p| p.into_inner());
-        let held = per_user.get(user).copied().unwrap_or(0);
-        if held >= share {
-            return Err(Full::User(held));
-        }
-        metrics
-            .ws_clients
-            .fetch_update(Ordering::Relaxed, Ordering::Relaxed, |n| (n < max).then_some(n + 1))
-            .map_err(|_| Full::All)?;
-        per_user.insert(user.to_string(), held + 1);
-        Ok(Self { metrics: metrics.clone(), user: user.to_string() })
-    }
-}
-
-impl Drop for Slot {
-    fn drop(&mut self) {
-        let mut per_user = self.metrics.ws_per_user.lock().unwrap_or_else(|p| p.into_inner());
-        if let Some(n) = per_user.get_mut(&self.user) {
-            *n -= 1;
-            if *n == 0 {
-                per_user.remove(&self.user);
-            }
-        }
-        self.metrics.ws_clients.fetch_sub(1, Ordering::Relaxed);
-    }
+/// A place for one of `user`'s clients among `max`.
+fn take_slot(metrics: &Metrics, user: &str, max: u64) -> Result<Slot, Full> {
+    metrics.ws.take(user.to_string(), max, (max / 4).max(1))
 }
 
 fn snapshot_msg(s: &Snapshot, resync: bool) -> String {
@@ -217,30 +180,28 @@ async fn client(ctx: ApiContext, mut socket: WebSocket, user: User, _slot: Slot)
 
 #[cfg(test)]
 mod tests {
-    use super::{Full, Metrics, Slot, session_ended};
-    use std::sync::Arc;
-    use std::sync::atomic::Ordering;
+    use super::{Full, Metrics, Slot, session_ended, take_slot};
 
     #[test]
     fn a_slot_is_refused_at_the_limits_and_given_back_when_dropped() {
-        let m = Arc::new(Metrics::default());
+        let m = Metrics::default();
         // A limit of 8: a user's share is 2.
-        let a = Slot::take(&m, "otto", 8).expect("first");
-        let b = Slot::take(&m, "otto", 8).expect("second");
-        assert_eq!(Slot::take(&m, "otto", 8).err(), Some(Full::User(2)), "a third of one user");
+        let a = take_slot(&m, "otto", 8).expect("first");
+        let b = take_slot(&m, "otto", 8).expect("second");
+        assert_eq!(take_slot(&m, "otto", 8).err(), Some(Full::Key(2)), "a third of one user");
         let others: Vec<Slot> = ["vera", "vera", "erin", "erin", "ada", "ada"]
             .iter()
-            .map(|u| Slot::take(&m, u, 8).expect("another user's"))
+            .map(|u| take_slot(&m, u, 8).expect("another user's"))
             .collect();
-        assert_eq!(Slot::take(&m, "kim", 8).err(), Some(Full::All), "past the limit of eight");
-        assert_eq!(m.ws_clients.load(Ordering::Relaxed), 8, "a refusal takes nothing");
+        assert_eq!(take_slot(&m, "kim", 8).err(), Some(Full::All(8)), "past the limit of eight");
+        assert_eq!(m.ws.held(), 8, "a refusal takes nothing");
         drop(a);
-        assert_eq!(m.ws_clients.load(Ordering::Relaxed), 7);
-        let _c = Slot::take(&m, "otto", 8).expect("the place given back is taken again");
+        assert_eq!(m.ws.held(), 7);
+        let _c = take_slot(&m, "otto", 8).expect("the place given back is taken again");
         drop(b);
         drop(others);
-        assert_eq!(m.ws_clients.load(Ordering::Relaxed), 1);
-        assert_eq!(m.ws_per_user.lock().unwrap().len(), 1, "users without a connection are forgotten");
+        assert_eq!(m.ws.held(), 1);
+        assert_eq!(m.ws.keys(), 1, "users without a connection are forgotten");
     }
 
     #[test]
