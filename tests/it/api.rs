@@ -475,10 +475,18 @@ async fn two_step_commissioning_over_rest_then_history_events_and_kpis() {
     assert_eq!(s["loops"]["outer"]["sp"], 85.0, "back to the base");
     // The outer setpoint moved only between outer samples (every 8 inner samples), holding each
     // level at least two of them: a PRBS at the outer loop's own rate.
-    // The last hour (raw samples): 57 min of the experiment and the base after it.
-    let h = t.get("/api/v1/history?tags=outer.sp&max_points=10000").await;
-    let sps: Vec<f64> =
-        h["tags"]["outer.sp"]["points"].as_array().unwrap().iter().map(|p| p[1].as_f64().unwrap()).collect();
+    // The last hour (raw samples): 57 min of the experiment and the base after it, once the
+    // historian has written it (at 2000× an hour is under 2 s: under load the writer can be
+    // minutes of line time behind).
+    let mut sps: Vec<f64> = Vec::new();
+    for _ in 0..50 {
+        let h = t.get("/api/v1/history?tags=outer.sp&max_points=10000").await;
+        sps = h["tags"]["outer.sp"]["points"].as_array().unwrap().iter().map(|p| p[1].as_f64().unwrap()).collect();
+        if sps.len() > 200 {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
     let mut runs = vec![1usize];
     for w in sps.windows(2) {
         if w[0] == w[1] {
