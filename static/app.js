@@ -1814,14 +1814,48 @@ function tuningChange(id, form, live) {
   return { send, theirs };
 }
 
+/// The margins of a previewed tuning (`POST /design`'s `robustness`), each against the usual
+/// guideline for a sampled loop (modulus ≥ 0.5, gain ≥ 2, phase ≥ 30°, one sample of extra dead
+/// time); `sampleS` turns samples into seconds of line time.
+function marginItems(r, sampleS) {
+  if (!r.closed_loop_stable) return [{ text: `the closed loop is unstable with this model as the plant (largest pole |z| = ${r.pole_radius.toFixed(3)})`, weak: true }];
+  const items = [];
+  const hi = r.gain_margin, lo = r.gain_margin_low;
+  const range = hi == null ? (lo == null ? "any" : `above ×${lo.toFixed(2)}`) : `${lo == null ? "up to " : `×${lo.toFixed(2)} … `}×${hi.toFixed(2)}`;
+  items.push({ text: `plant gain it stands: ${range} the model's`, weak: (hi != null && hi < 2) || (lo != null && lo > 0.5) });
+  if (r.phase_margin_deg != null) items.push({ text: `phase margin: ${r.phase_margin_deg.toFixed(0)}°`, weak: r.phase_margin_deg < 30 });
+  else items.push({ text: "phase margin: — (the loop gain never crosses 1)", weak: false });
+  const dm = r.delay_margin_samples;
+  const secs = (n) => (sampleS > 0 ? ` (${n * sampleS >= 120 ? `${fmt(n * sampleS / 60, 1)} min` : `${Math.round(n * sampleS)} s`} of line time)` : "");
+  items.push(dm == null
+    ? { text: "extra dead time it stands: more than 32 samples", weak: false }
+    : { text: `extra dead time it stands: ${dm} sample${dm === 1 ? "" : "s"}${secs(dm)}`, weak: dm < 1 });
+  const m = r.modulus_margin;
+  items.push({ text: `modulus margin: ${m.toFixed(2)} (disturbances amplified at most ×${(1 / m).toFixed(2)})`, weak: m < 0.5 });
+  items.push({ text: `slowest closed-loop pole: |z| = ${r.pole_radius.toFixed(3)}`, weak: false });
+  return items;
+}
+
+function showMargins(r, sampleS) {
+  const ul = $("#tun-margins");
+  ul.replaceChildren(...marginItems(r, sampleS).map(({ text, weak }) => {
+    const li = document.createElement("li");
+    li.textContent = weak ? `${text} — below the usual guideline` : text;
+    if (weak) li.className = "weak";
+    return li;
+  }));
+}
+
 $("#tun-preview").addEventListener("click", async () => {
   $("#tun-msg").textContent = "";
+  $("#tun-margins").replaceChildren();
   const fields = tuningFields();
   clearInvalid(fields);
   const l = S.snap.loops[$("#tun-loop").value];
   try {
     const t = tuningForm();
-    const d = await api("POST", "/api/v1/design", { a: l.model.a, b: l.model.b, delay: l.model.delay, n1: t.n1, n2: t.n2, nu: t.nu, lambda: t.lambda, samples: 40 });
+    const d = await api("POST", "/api/v1/design", { a: l.model.a, b: l.model.b, delay: l.model.delay, n1: t.n1, n2: t.n2, nu: t.nu, lambda: t.lambda, alpha: l.tuning.alpha || 0, samples: 40 });
+    showMargins(d.robustness, l.sample_s);
     const y = d.closed_loop.y, u = d.closed_loop.u;
     const data = [y.map((_, k) => k), y.map(() => 1), y, u];
     const el = $("#tun-chart");

@@ -4,6 +4,7 @@
 use crate::control::batch::{self, Sample};
 use crate::control::design::{DIVERGED, Design, design};
 use crate::control::rls::{GainSign, ModelChecks, RlsConfig};
+use crate::control::robust::{MAX_DELAY_MARGIN, Robustness};
 use crate::control::{Carima, Constraints, ControlError, GpcTuning};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use serde::Serialize;
@@ -313,6 +314,43 @@ fn write_design_table(w: &mut impl Write, d: &Design) -> std::io::Result<()> {
     }
     if let Some(t) = d.closed_loop.diverged_at {
         writeln!(w, "  the closed loop diverges: |y| passed {:e} at t = {t}, the simulation stopped", DIVERGED)?;
+    }
+    let poly = |p: &[f64]| p.iter().map(|v| format!("{v:.6}")).collect::<Vec<_>>().join(", ");
+    writeln!(
+        w,
+        "control law (unconstrained): R Δu = −S y + …, R = [{}], S = [{}]",
+        poly(&d.controller.r),
+        poly(&d.controller.s)
+    )?;
+    write_robustness(w, &d.robustness)
+}
+
+/// The margins block of the `design` table.
+fn write_robustness(w: &mut impl Write, r: &Robustness) -> std::io::Result<()> {
+    let r_txt = format!("{:.4}", r.pole_radius);
+    if !r.closed_loop_stable {
+        writeln!(w, "robustness: the closed loop is unstable with the model as plant (largest pole |z| = {r_txt})")?;
+        return Ok(());
+    }
+    writeln!(w, "robustness (model as plant, unconstrained):")?;
+    writeln!(w, "  slowest closed-loop pole |z|  {r_txt}")?;
+    let gain = match (r.gain_margin_low, r.gain_margin) {
+        (Some(lo), Some(hi)) => format!("×{lo:.3} … ×{hi:.3}"),
+        (None, Some(hi)) => format!("up to ×{hi:.3}"),
+        (Some(lo), None) => format!("above ×{lo:.3}"),
+        (None, None) => "any (no limit found)".into(),
+    };
+    writeln!(w, "  plant gain the loop stands    {gain}")?;
+    match (r.phase_margin_deg, r.crossover_rad_per_sample) {
+        (Some(pm), Some(wc)) => writeln!(w, "  phase margin                  {pm:.1}° at {wc:.4} rad/sample")?,
+        _ => writeln!(w, "  phase margin                  — (|L| never crosses 1)")?,
+    }
+    match r.delay_margin_samples {
+        Some(n) => writeln!(w, "  extra dead time it stands     {n} sample(s)")?,
+        None => writeln!(w, "  extra dead time it stands     at least {MAX_DELAY_MARGIN} samples")?,
+    }
+    if let Some(m) = r.modulus_margin {
+        writeln!(w, "  modulus margin min|1 + L|     {m:.3} (sensitivity peak {:.2})", 1.0 / m)?;
     }
     Ok(())
 }

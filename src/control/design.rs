@@ -1,9 +1,12 @@
 //! The offline design computation behind `filmline design` and the tuning preview: step
-//! response, `G`, `K` and the closed loop with the model as plant.
+//! response, `G`, `K`, the closed loop with the model as plant, and the unconstrained loop's
+//! control law and [robustness margins](super::robust).
 
 use super::ControlError;
+use super::gpc::LinearLaw;
 use super::gpc::{Constraints, Gpc, GpcTuning, MoveBlock, Reference};
 use super::model::Carima;
+use super::robust::{Robustness, margins};
 use serde::Serialize;
 
 /// Largest closed-loop simulation length accepted.
@@ -36,6 +39,11 @@ pub struct Design {
     pub gain: Vec<f64>,
     /// Closed loop after a unit setpoint step at `t = 0` from rest, noise-free, model as plant.
     pub closed_loop: ClosedLoop,
+    /// The unconstrained control law `R Δu = −S y + …` ([`Gpc::linear_law`]).
+    pub controller: LinearLaw,
+    /// Margins of the unconstrained loop with the model as plant (constraints left out: they
+    /// only ever cut moves).
+    pub robustness: Robustness,
 }
 
 /// Runs the design computation. The closed loop honours `constraints` (use
@@ -54,6 +62,8 @@ pub fn design(
     let g_matrix = gpc.g_matrix().chunks(nu).map(<[f64]>::to_vec).collect();
     let step_response = gpc.step_response().to_vec();
     let gain = gpc.gain().to_vec();
+    let controller = gpc.linear_law();
+    let robustness = margins(model, &controller);
     let mut plant = Plant::new(model);
     let (mut y, mut u) = (Vec::with_capacity(samples), Vec::with_capacity(samples));
     let mut u_prev = 0.0;
@@ -75,7 +85,7 @@ pub fn design(
         u.push(ut);
         u_prev = ut;
     }
-    Ok(Design { step_response, g_matrix, gain, closed_loop: ClosedLoop { y, u, diverged_at } })
+    Ok(Design { step_response, g_matrix, gain, closed_loop: ClosedLoop { y, u, diverged_at }, controller, robustness })
 }
 
 /// The model used as a noise-free plant, from rest.

@@ -219,6 +219,22 @@ impl Clone for GpcReport {
     }
 }
 
+/// The unconstrained GPC as a linear controller `R(q⁻¹) Δu(t) = −S(q⁻¹) y(t) + …` (see
+/// [`Gpc::linear_law`]); `R` is monic.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct LinearLaw {
+    /// `R = [1, r1 …]`.
+    pub r: Vec<f64>,
+    /// `S = [s0, s1 …]`.
+    pub s: Vec<f64>,
+}
+
+fn trim_trailing_zeros(p: &mut Vec<f64>) {
+    while p.len() > 1 && p.last() == Some(&0.0) {
+        p.pop();
+    }
+}
+
 /// Past filtered outputs and applied moves, newest first. Sized for the largest model orders so
 /// that a model or tuning change never reallocates.
 #[derive(Debug, Clone)]
@@ -587,6 +603,44 @@ impl Gpc {
     ) -> Result<&GpcReport, ControlError> {
         self.observe(y, u_applied)?;
         Ok(self.compute(reference, block))
+    }
+
+    /// The unconstrained control law in polynomial (RST) form,
+    ///
+    /// ```text
+    /// R(q⁻¹) Δu(t) = −S(q⁻¹) y(t) + (terms in the setpoint)
+    /// ```
+    ///
+    /// read off the controller itself: `Δu(t)` is linear in the filtered past `y_f` and `Δu_f`
+    /// when no constraint binds, so each coefficient is the move for one unit history (a
+    /// reference trajectory's `r(t) = y(t)` is part of `S`). With `y_f = y/T` and
+    /// `Δu_f = Δu/T`, `Δu = (S′/T) y + (q⁻¹H′/T) Δu`, hence `R = T − q⁻¹H′` and `S = −S′`.
+    /// Trailing zero coefficients are dropped. Allocates; not for the per-step path.
+    pub fn linear_law(&self) -> LinearLaw {
+        let mut probe = self.clone();
+        probe.constraints = Constraints::NONE;
+        let zero = Reference::constant(0.0);
+        let unit_move = |probe: &mut Gpc, y_at: Option<usize>, du_at: Option<usize>| {
+            probe.hist = History { yf: [0.0; HY], duf: [0.0; HU], u_last: 0.0, initialised: true };
+            if let Some(i) = y_at {
+                probe.hist.yf[i] = 1.0;
+            }
+            if let Some(i) = du_at {
+                probe.hist.duf[i] = 1.0;
+            }
+            probe.compute(&zero, MoveBlock::default()).du
+        };
+        let mut s: Vec<f64> = (0..HY).map(|i| -unit_move(&mut probe, Some(i), None)).collect();
+        let h: Vec<f64> = (0..HU).map(|i| unit_move(&mut probe, None, Some(i))).collect();
+        let t = self.model.t();
+        let mut r = vec![0.0; HU + 1];
+        r[..t.len()].copy_from_slice(t);
+        for (k, hk) in h.iter().enumerate() {
+            r[k + 1] -= hk;
+        }
+        trim_trailing_zeros(&mut s);
+        trim_trailing_zeros(&mut r);
+        LinearLaw { r, s }
     }
 
     fn current_output(&self) -> f64 {

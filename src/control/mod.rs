@@ -36,9 +36,10 @@ pub mod modes;
 pub mod pid;
 pub mod qp;
 pub mod rls;
+pub mod robust;
 pub mod single;
 
-pub use gpc::{Constraints, Gpc, GpcReport, GpcTuning, MoveBlock, Reference, SolveStatus};
+pub use gpc::{Constraints, Gpc, GpcReport, GpcTuning, LinearLaw, MoveBlock, Reference, SolveStatus};
 pub use model::Carima;
 
 use serde::{Deserialize, Serialize};

@@ -266,6 +266,9 @@ pub struct LoopSnapshot {
     pub out_max: f64,
     /// Largest output change per sample.
     pub out_rate_max: f64,
+    /// The loop's sample time in line time (s): a model's delay and a design's margins are
+    /// counted in these samples.
+    pub sample_s: f64,
     /// GPC tuning.
     pub tuning: GpcTuning,
     /// The PI backup's tuning in the loop's normalised units (`kc` in % output per % PV, `ti_s`
@@ -914,6 +917,7 @@ fn empty_snapshot() -> Snapshot {
         out_min: 0.0,
         out_max: 0.0,
         out_rate_max: 0.0,
+        sample_s: 0.0,
         tuning: GpcTuning::PAPER_INNER,
         pi: PiTuning { kc: 0.0, ti_s: 1.0 },
         model: ModelSnapshot {
@@ -1875,6 +1879,7 @@ impl Task {
                 out_min: cfg.out_min,
                 out_max: cfg.out_max,
                 out_rate_max: cfg.out_rate_max,
+                sample_s: loop_period_s(c, id),
                 tuning: cfg.tuning,
                 pi: *c.pi(id).tuning(),
                 model: ModelSnapshot {

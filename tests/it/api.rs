@@ -1545,6 +1545,60 @@ async fn the_configured_output_limits_bound_the_api_and_a_restart() {
     t.stop().await;
 }
 
+/// The tuning preview of a loop's own model and tuning gives the unconstrained loop's control law
+/// and margins, counted in the loop's samples, which the status says in seconds of line time;
+/// a loop the model as plant would make unstable says so and gives no margins.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_tuning_preview_gives_the_margins_of_a_loop_in_its_own_samples() {
+    use filmline::control::design::design;
+    use filmline::control::{Carima, Constraints, GpcTuning};
+    let dir = temp_dir("design-margins");
+    let cfg = test_config(&dir, 1000.0);
+    let t = spawn_app_with(cfg.clone(), dir.clone()).await;
+    let s = t.status().await;
+    assert_eq!(s["loops"]["inner"]["sample_s"].as_f64(), Some(cfg.cascade.inner_period_s));
+    let outer_s = s["loops"]["outer"]["sample_s"].as_f64().unwrap();
+    assert!((outer_s - cfg.cascade.outer_period_s).abs() < 1e-9, "outer sample {outer_s} s");
+    let l = &s["loops"]["inner"];
+    let (m, tu) = (&l["model"], &l["tuning"]);
+    let body = json!({"a": m["a"], "b": m["b"], "delay": m["delay"], "n1": tu["n1"], "n2": tu["n2"],
+        "nu": tu["nu"], "lambda": tu["lambda"], "alpha": tu["alpha"], "samples": 1});
+    let (st, v) = t.call(&t.token, reqwest::Method::POST, "/api/v1/design", Some(body)).await;
+    assert_eq!(st, StatusCode::OK, "{v}");
+    let coef = |x: &Value| -> Vec<f64> { x.as_array().unwrap().iter().map(|c| c.as_f64().unwrap()).collect() };
+    let model = Carima::new(&coef(&m["a"]), &coef(&m["b"]), m["delay"].as_u64().unwrap() as usize).unwrap();
+    let tuning: GpcTuning = serde_json::from_value(tu.clone()).unwrap();
+    let want = design(&model, tuning, Constraints::NONE, 1).unwrap();
+    assert_eq!(v["controller"], serde_json::to_value(&want.controller).unwrap());
+    assert_eq!(v["robustness"], serde_json::to_value(&want.robustness).unwrap());
+    let r = &v["robustness"];
+    assert_eq!(r["closed_loop_stable"], json!(true), "{r}");
+    for k in ["gain_margin", "phase_margin_deg", "crossover_rad_per_sample", "modulus_margin"] {
+        assert!(r[k].as_f64().is_some_and(f64::is_finite), "{k} in {r}");
+    }
+    assert!(r["delay_margin_samples"].as_u64().is_some(), "{r}");
+    // One-step-ahead control (N1 = N2 = 1, λ = 0) of a plant with a zero outside the unit circle
+    // (B = 1 + 2 z⁻¹) cancels that zero: y is on the setpoint from the first sample while u
+    // doubles each sample. The preview says the loop is unstable, with no margins.
+    let (st, v) = t
+        .call(
+            &t.token,
+            reqwest::Method::POST,
+            "/api/v1/design",
+            Some(json!({"a": [1.0, -0.5], "b": [1.0, 2.0], "n2": 1, "lambda": 0.0, "samples": 4})),
+        )
+        .await;
+    assert_eq!(st, StatusCode::OK, "{v}");
+    assert_eq!(v["closed_loop"]["y"], json!([0.0, 1.0, 1.0, 1.0]));
+    let r = &v["robustness"];
+    assert_eq!(r["closed_loop_stable"], json!(false), "{r}");
+    assert!((r["pole_radius"].as_f64().unwrap() - 2.0).abs() < 1e-9, "{r}");
+    for k in ["gain_margin", "gain_margin_low", "phase_margin_deg", "delay_margin_samples", "modulus_margin"] {
+        assert!(r[k].is_null(), "{k} in {r}");
+    }
+    t.stop().await;
+}
+
 /// The inner model's alarm: raised while the identifier's estimates fail the loop's checks (here
 /// its gain beyond a bound set below the plant's), and its condition gone once identification
 /// is frozen, so it clears and an acknowledgement ends it.

@@ -61,6 +61,9 @@ fn design_json_has_the_documented_fields() {
     assert!((v["gain"][0].as_f64().unwrap() - 0.133391).abs() < 1e-6);
     assert!((v["closed_loop"]["y"][1].as_f64().unwrap() - 0.226566).abs() < 1e-6);
     assert_eq!(v["closed_loop"]["u"].as_array().unwrap().len(), 5);
+    assert_eq!(v["controller"]["r"][0], serde_json::json!(1.0));
+    assert_eq!(v["robustness"]["closed_loop_stable"], serde_json::json!(true));
+    assert!(v["robustness"]["gain_margin"].as_f64().unwrap() > 1.0, "{}", v["robustness"]);
     // A polynomial given twice is refused, not joined into one ([1, -0.8, 1, -0.5]).
     let out = filmline(&["design", "--a", "1,-0.8", "--a", "1,-0.5", "--b", "0.4", "--n2", "3", "--lambda", "1"]);
     assert_eq!(out.status.code(), Some(2));
@@ -118,6 +121,17 @@ fn design_prints_a_readable_table_without_json() {
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(text.contains("K = [0.000000, 0.231084, 0.415950, 0.563844]"), "{text}");
     assert!(text.contains("closed loop"), "{text}");
+    assert!(text.contains("control law (unconstrained): R Δu = −S y + …, R = [1.000000"), "{text}");
+    for line in ["plant gain the loop stands", "phase margin", "extra dead time it stands", "modulus margin"] {
+        assert!(text.contains(line), "{line}: {text}");
+    }
+    // A loop the model as plant makes unstable says so instead of margins.
+    let out = filmline(&["design", "--a", "1,-0.5", "--b", "1,2", "--n2", "1", "--lambda", "0"]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        text.contains("robustness: the closed loop is unstable with the model as plant (largest pole |z| = 2.0000)"),
+        "{text}"
+    );
 }
 
 #[test]

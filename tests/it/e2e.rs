@@ -640,6 +640,23 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
         json!(true),
         "the model form is the outer loop's"
     );
+    // The preview lists the margins of the outer loop with its model as plant, its dead-time
+    // margin in the outer loop's 2-min samples of line time.
+    b.click("#tun-preview").await;
+    b.wait("document.querySelectorAll('#tun-margins li').length === 5", 10).await;
+    let margins = b.eval("document.querySelector('#tun-margins').textContent").await;
+    let margins = margins.as_str().unwrap();
+    for part in [
+        "plant gain it stands: ",
+        "phase margin: ",
+        "extra dead time it stands: ",
+        "modulus margin: ",
+        "slowest closed-loop pole: |z| = 0.",
+    ] {
+        assert!(margins.contains(part), "{part}: {margins}");
+    }
+    assert!(margins.contains(" of line time)") || margins.contains("more than 32 samples"), "{margins}");
+    b.screenshot("tuning-margins").await;
     b.fill("#tun-lambda", "0.8").await;
     b.click(".tab[data-tab=trends]").await;
     b.click(".tab[data-tab=tuning]").await;

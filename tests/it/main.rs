@@ -19,5 +19,6 @@ mod historian;
 mod plant_physics;
 mod qp_vs_clarabel;
 mod rls_props;
+mod robust_props;
 mod runner;
 mod scenarios;

@@ -1,0 +1,288 @@
+//! Robustness margins of a linear loop: a [`Carima`] plant under a controller in RST form
+//! ([`LinearLaw`], e.g. the unconstrained GPC from [`Gpc::linear_law`](super::Gpc::linear_law)).
+//!
+//! With the plant `y = q⁻ᵈ B/A · u` and the controller `R Δu = −S y + …`, the loop broken at the
+//! plant input is
+//!
+//! ```text
+//! L(z⁻¹) = z⁻ᵈ B(z⁻¹) S(z⁻¹) / (A(z⁻¹) Δ(z⁻¹) R(z⁻¹)),   Δ = 1 − z⁻¹,
+//! ```
+//!
+//! and the closed loop's characteristic polynomial is `P = A Δ R + z⁻ᵈ B S` (monic in `z⁻¹`).
+//! On the unit circle `z = e^{jω}`, `0 < ω ≤ π` rad/sample:
+//!
+//! * **gain margin**: the loop stays stable for a plant gain `k · B` with
+//!   `gain_margin_low < k < gain_margin`; the bounds are `1/|L|` where `L` crosses the negative
+//!   real axis (`ω = 0` gives `k = 0`, through the integrator in `Δ`);
+//! * **phase margin**: the least phase shift, lag or lead, that puts a gain crossover
+//!   `|L(ω_c)| = 1` on `−1`: `|π + arg L(ω_c)|` (in `[0°, 180°]`, the smallest over several
+//!   crossovers; a lead counts too, as a loop can be stable only conditionally);
+//! * **delay margin**: how many whole samples of dead time the plant may have beyond the model's
+//!   `d` with the loop still stable, found on `P` itself (`A Δ R + z⁻⁽ᵈ⁺ⁿ⁾ B S` for
+//!   `n = 1, 2, …`). The continuous-time figure `(π + arg L(ω_c)) / ω_c` is not used: in a
+//!   sampled loop whose `|L|` is above 1 at `ω = π` one sample more can destabilise it well
+//!   short of that figure;
+//! * **modulus margin**: `min_ω |1 + L|`, the distance of the Nyquist curve from `−1`, which
+//!   bounds the others (`gain margin ≥ 1/(1 − m)`, `phase margin ≥ 2 asin(m/2)`); `1/m` is the
+//!   peak of the sensitivity `|1/(1 + L)|`, the most a disturbance is amplified at any frequency.
+//!
+//! Margins are `None` when the nominal loop is unstable (they would mean nothing), and a bound
+//! the loop never reaches (no crossing) is `None` too: unlimited.
+
+use super::gpc::LinearLaw;
+use super::model::Carima;
+use nalgebra::{Complex, DMatrix};
+use serde::Serialize;
+use std::f64::consts::PI;
+
+/// Frequency points on `(0, π]` before the crossings are refined by bisection.
+const GRID: usize = 4096;
+
+/// Longest extra dead time tried for the delay margin, in samples.
+pub const MAX_DELAY_MARGIN: usize = 32;
+
+/// The margins of one loop (see the [module documentation](self)).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Robustness {
+    /// Every closed-loop pole strictly inside the unit circle.
+    pub closed_loop_stable: bool,
+    /// Largest closed-loop pole modulus: how fast the slowest mode dies away (`< 1` stable).
+    pub pole_radius: f64,
+    /// Factor on the plant gain at which the loop goes unstable; `None`: unstable, or no limit.
+    pub gain_margin: Option<f64>,
+    /// Factor on the plant gain below which the loop goes unstable; `None`: unstable, or none
+    /// above 0 (only a gain of 0, which stops the integral action, ends it).
+    pub gain_margin_low: Option<f64>,
+    /// Phase margin in degrees at the gain crossover; `None`: unstable, or `|L|` never 1.
+    pub phase_margin_deg: Option<f64>,
+    /// Gain crossover frequency `ω_c` in rad/sample.
+    pub crossover_rad_per_sample: Option<f64>,
+    /// Whole samples of extra dead time the loop stands: every extra delay from 1 to this keeps
+    /// it stable, one more does not (0: one sample more destabilises it). `None`: unstable, or
+    /// stable with every extra delay up to [`MAX_DELAY_MARGIN`].
+    pub delay_margin_samples: Option<usize>,
+    /// `min |1 + L|`; `None`: unstable.
+    pub modulus_margin: Option<f64>,
+}
+
+/// `Σ p_k z^{−k}` at `z = e^{jω}`.
+fn eval(p: &[f64], w: f64) -> Complex<f64> {
+    p.iter().enumerate().map(|(k, c)| Complex::from_polar(*c, -(k as f64) * w)).sum()
+}
+
+/// Product of two polynomials in `z⁻¹`.
+pub fn poly_mul(p: &[f64], q: &[f64]) -> Vec<f64> {
+    let mut out = vec![0.0; p.len() + q.len() - 1];
+    for (i, a) in p.iter().enumerate() {
+        for (j, b) in q.iter().enumerate() {
+            out[i + j] += a * b;
+        }
+    }
+    out
+}
+
+/// Largest root modulus of `p(z) = z^n + p1 z^(n−1) + … + pn` (`p = [1, p1 … pn]`, any
+/// degree), from the eigenvalues of its companion matrix. Trailing zeros are roots at 0.
+pub fn spectral_radius(p: &[f64]) -> f64 {
+    let mut n = p.len().saturating_sub(1);
+    while n > 0 && p[n] == 0.0 {
+        n -= 1;
+    }
+    if n == 0 {
+        return 0.0;
+    }
+    if !p[..=n].iter().all(|v| v.is_finite()) || p[0] == 0.0 {
+        return f64::INFINITY;
+    }
+    let mut c = DMatrix::<f64>::zeros(n, n);
+    for j in 0..n {
+        c[(0, j)] = -p[j + 1] / p[0];
+    }
+    for i in 1..n {
+        c[(i, i - 1)] = 1.0;
+    }
+    c.complex_eigenvalues().iter().map(|z| z.norm()).fold(0.0, f64::max)
+}
+
+/// The closed-loop characteristic polynomial `A Δ R + z⁻ᵈ B S` with the plant gain scaled by
+/// `k` and `extra_delay` samples added to the plant's.
+pub fn characteristic(model: &Carima, law: &LinearLaw, k: f64, extra_delay: usize) -> Vec<f64> {
+    let adr = poly_mul(&poly_mul(model.a(), &[1.0, -1.0]), &law.r);
+    let bs = poly_mul(model.b(), &law.s);
+    let d = model.delay() + extra_delay;
+    let mut p = vec![0.0; adr.len().max(d + bs.len())];
+    p[..adr.len()].copy_from_slice(&adr);
+    for (i, v) in bs.iter().enumerate() {
+        p[d + i] += k * v;
+    }
+    p
+}
+
+/// The loop transfer `L(e^{jω})`.
+pub fn loop_transfer(model: &Carima, law: &LinearLaw, w: f64) -> Complex<f64> {
+    let num = eval(model.b(), w) * eval(&law.s, w) * Complex::from_polar(1.0, -(model.delay() as f64) * w);
+    let den = eval(model.a(), w) * eval(&[1.0, -1.0], w) * eval(&law.r, w);
+    num / den
+}
+
+/// Bisects `f` (continuous, of opposite signs at `lo` and `hi`) to a root.
+fn bisect(mut lo: f64, mut hi: f64, f: impl Fn(f64) -> f64) -> f64 {
+    let flo = f(lo);
+    for _ in 0..60 {
+        let mid = 0.5 * (lo + hi);
+        if (f(mid) > 0.0) == (flo > 0.0) {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    0.5 * (lo + hi)
+}
+
+/// The margins of `model` under `law`.
+pub fn margins(model: &Carima, law: &LinearLaw) -> Robustness {
+    let pole_radius = spectral_radius(&characteristic(model, law, 1.0, 0));
+    let stable = pole_radius < 1.0;
+    let mut out = Robustness {
+        closed_loop_stable: stable,
+        pole_radius,
+        gain_margin: None,
+        gain_margin_low: None,
+        phase_margin_deg: None,
+        crossover_rad_per_sample: None,
+        delay_margin_samples: None,
+        modulus_margin: None,
+    };
+    if !stable {
+        return out;
+    }
+    let l = |w: f64| loop_transfer(model, law, w);
+    let grid: Vec<f64> = (1..=GRID).map(|i| PI * i as f64 / GRID as f64).collect();
+    let values: Vec<Complex<f64>> = grid.iter().map(|w| l(*w)).collect();
+    let (mut gm_hi, mut gm_lo) = (f64::INFINITY, 0.0_f64);
+    let mut note_real_crossing = |v: Complex<f64>| {
+        if v.re < 0.0 && v.re.is_finite() {
+            let k = 1.0 / v.re.abs();
+            if k > 1.0 {
+                gm_hi = gm_hi.min(k);
+            } else if k < 1.0 {
+                gm_lo = gm_lo.max(k);
+            }
+        }
+    };
+    let (mut pm_rad, mut wc) = (f64::INFINITY, None::<f64>);
+    let mut min_dist = f64::INFINITY;
+    let mut min_at = 0;
+    for i in 0..GRID {
+        let v = values[i];
+        let dist = (v + 1.0).norm();
+        if dist < min_dist {
+            min_dist = dist;
+            min_at = i;
+        }
+        if i + 1 == GRID {
+            break;
+        }
+        let (w0, w1, v1) = (grid[i], grid[i + 1], values[i + 1]);
+        if (v.im > 0.0) != (v1.im > 0.0) && v1.im != 0.0 {
+            let w = bisect(w0, w1, |w| l(w).im);
+            let at = l(w);
+            // A sign change through a pole of L (infinite there) is no crossing of the axis.
+            if at.im.abs() <= 1e-6 * at.norm() {
+                note_real_crossing(at);
+            }
+        }
+        if (v.norm() > 1.0) != (v1.norm() > 1.0) {
+            let w = bisect(w0, w1, |w| l(w).norm() - 1.0);
+            // How far L(ω_c) is from −1 around the unit circle, either way: the least phase
+            // shift, lag or lead, that puts this crossover on −1.
+            let lag = (PI + l(w).arg()).rem_euclid(2.0 * PI);
+            let shift = lag.min(2.0 * PI - lag);
+            if shift < pm_rad {
+                pm_rad = shift;
+                wc = Some(w);
+            }
+        }
+    }
+    // L(e^{jπ}) is real: a crossing there has no sign change to find.
+    let at_pi = values[GRID - 1];
+    if at_pi.im.abs() <= 1e-12 * at_pi.norm().max(1.0) {
+        note_real_crossing(at_pi);
+    }
+    // Refine the closest approach to −1 (golden section between the grid neighbours).
+    let (mut a, mut b) = (grid[min_at.saturating_sub(1)], grid[(min_at + 1).min(GRID - 1)]);
+    let dist = |w: f64| (l(w) + 1.0).norm();
+    let g = (5.0_f64.sqrt() - 1.0) / 2.0;
+    for _ in 0..60 {
+        let (c, d) = (b - g * (b - a), a + g * (b - a));
+        if dist(c) < dist(d) {
+            b = d;
+        } else {
+            a = c;
+        }
+    }
+    out.modulus_margin = Some(min_dist.min(dist(0.5 * (a + b))));
+    out.gain_margin = gm_hi.is_finite().then_some(gm_hi);
+    out.gain_margin_low = (gm_lo > 0.0).then_some(gm_lo);
+    out.phase_margin_deg = pm_rad.is_finite().then(|| pm_rad.to_degrees());
+    out.crossover_rad_per_sample = wc;
+    out.delay_margin_samples =
+        (1..=MAX_DELAY_MARGIN).find(|n| spectral_radius(&characteristic(model, law, 1.0, *n)) >= 1.0).map(|n| n - 1);
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use approx::assert_relative_eq;
+
+    /// `L = k z⁻¹ / (1 − z⁻¹)`: the plant `y = z⁻¹ u` (A = 1, B = k) under `Δu = −y`.
+    fn integrator(k: f64) -> (Carima, LinearLaw) {
+        let m = Carima::new(&[1.0], &[k], 1).expect("model");
+        (m, LinearLaw { r: vec![1.0], s: vec![1.0] })
+    }
+
+    #[test]
+    fn an_integrator_with_one_sample_of_delay_has_its_analytic_margins() {
+        // arg L = −π/2 − ω/2 reaches −π at ω = π where |L| = k/2: gain margin 2/k. |L| = 1 at
+        // ω_c = 2 asin(k/2), phase margin π/2 − ω_c/2; with k = 1: ω_c = π/3, 60°, 1 sample.
+        let (m, law) = integrator(1.0);
+        let r = margins(&m, &law);
+        assert!(r.closed_loop_stable);
+        assert_relative_eq!(r.pole_radius, 0.0, epsilon = 1e-9); // P = 1 − z⁻¹ + z⁻¹ = 1
+        assert_relative_eq!(r.gain_margin.expect("gm"), 2.0, epsilon = 1e-9);
+        assert_eq!(r.gain_margin_low, None);
+        assert_relative_eq!(r.crossover_rad_per_sample.expect("wc"), PI / 3.0, epsilon = 1e-9);
+        assert_relative_eq!(r.phase_margin_deg.expect("pm"), 60.0, epsilon = 1e-7);
+        // 60° at π/3 rad/sample is one sample: one more puts the loop on the edge, not inside.
+        assert_eq!(r.delay_margin_samples, Some(0));
+        // |1 + L| = |1 − z⁻¹ + z⁻¹| / |1 − z⁻¹| = 1 / (2 sin(ω/2)), least (1/2) at ω = π.
+        assert_relative_eq!(r.modulus_margin.expect("mm"), 0.5, epsilon = 1e-9);
+        // One sample more and P = 1 − z⁻¹ + z⁻² has its roots on the unit circle.
+        assert_relative_eq!(spectral_radius(&characteristic(&m, &law, 1.0, 1)), 1.0, epsilon = 1e-9);
+        // At k = 0.5 (ω_c = 2 asin ¼, 75.5°): z⁻¹ … z⁻³ more keep 1 − z⁻¹ + 0.5 z⁻⁽¹⁺ⁿ⁾ stable?
+        let (m, law) = integrator(0.5);
+        let r = margins(&m, &law);
+        let tolerated = r.delay_margin_samples.expect("dm");
+        assert!(spectral_radius(&characteristic(&m, &law, 1.0, tolerated)) < 1.0);
+        assert!(spectral_radius(&characteristic(&m, &law, 1.0, tolerated + 1)) >= 1.0);
+        assert!(tolerated >= 1, "75° of phase margin at 0.5 rad/sample stands a sample more");
+    }
+
+    #[test]
+    fn an_unstable_loop_has_no_margins() {
+        let (m, law) = integrator(2.5);
+        let r = margins(&m, &law);
+        assert!(!r.closed_loop_stable);
+        assert!(r.pole_radius > 1.0);
+        assert_eq!((r.gain_margin, r.phase_margin_deg, r.modulus_margin), (None, None, None));
+    }
+
+    #[test]
+    fn spectral_radius_matches_known_roots() {
+        assert_relative_eq!(spectral_radius(&[1.0, -1.5, 0.7]), 0.7_f64.sqrt(), epsilon = 1e-12);
+        assert_relative_eq!(spectral_radius(&[1.0, 0.5, -0.6]), (0.25_f64 + 2.4).sqrt() / 2.0 + 0.25, epsilon = 1e-12);
+        assert_eq!(spectral_radius(&[1.0, 0.0, 0.0]), 0.0);
+        assert_eq!(spectral_radius(&[1.0]), 0.0);
+    }
+}
