@@ -1814,24 +1814,31 @@ function tuningChange(id, form, live) {
   return { send, theirs };
 }
 
+/// Extra dead time the server tries for a margin (`control::robust::MAX_DELAY_MARGIN`).
+const MAX_DELAY_MARGIN = 32;
+
 /// The margins of a previewed tuning (`POST /design`'s `robustness`), each against the usual
 /// guideline for a sampled loop (modulus ≥ 0.5, gain ≥ 2, phase ≥ 30°, one sample of extra dead
 /// time); `sampleS` turns samples into seconds of line time.
 function marginItems(r, sampleS) {
-  if (!r.closed_loop_stable) return [{ text: `the closed loop is unstable with this model as the plant (largest pole |z| = ${r.pole_radius.toFixed(3)})`, weak: true }];
+  if (!r.closed_loop_stable) return [{ text: `the closed loop is unstable with this model as the plant (largest pole |z| = ${fmt(r.pole_radius, 3)})`, weak: true }];
   const items = [];
+  // Each judged as shown, so a value is never flagged beside a figure that reads as meeting it.
+  const shown = (v, d) => Number(v.toFixed(d));
   const hi = r.gain_margin, lo = r.gain_margin_low;
-  const range = hi == null ? (lo == null ? "any" : `above ×${lo.toFixed(2)}`) : `${lo == null ? "up to " : `×${lo.toFixed(2)} … `}×${hi.toFixed(2)}`;
-  items.push({ text: `plant gain it stands: ${range} the model's`, weak: (hi != null && hi < 2) || (lo != null && lo > 0.5) });
-  if (r.phase_margin_deg != null) items.push({ text: `phase margin: ${r.phase_margin_deg.toFixed(0)}°`, weak: r.phase_margin_deg < 30 });
-  else items.push({ text: "phase margin: — (the loop gain never crosses 1)", weak: false });
+  const range = hi == null && lo == null ? "any gain (no limit found)"
+    : hi == null ? `above ×${lo.toFixed(2)} the model's`
+    : `${lo == null ? "up to " : `×${lo.toFixed(2)} … `}×${hi.toFixed(2)} the model's`;
+  items.push({ text: `plant gain it stands: ${range}`, weak: (hi != null && shown(hi, 2) < 2) || (lo != null && shown(lo, 2) > 0.5) });
+  if (r.phase_margin_deg != null) items.push({ text: `phase margin: ${r.phase_margin_deg.toFixed(1)}°`, weak: shown(r.phase_margin_deg, 1) < 30 });
+  else items.push({ text: "phase margin: — (the loop gain does not cross 1)", weak: false });
   const dm = r.delay_margin_samples;
   const secs = (n) => (sampleS > 0 ? ` (${n * sampleS >= 120 ? `${fmt(n * sampleS / 60, 1)} min` : `${Math.round(n * sampleS)} s`} of line time)` : "");
   items.push(dm == null
-    ? { text: "extra dead time it stands: more than 32 samples", weak: false }
+    ? { text: `extra dead time it stands: at least ${MAX_DELAY_MARGIN} samples${secs(MAX_DELAY_MARGIN)}`, weak: false }
     : { text: `extra dead time it stands: ${dm} sample${dm === 1 ? "" : "s"}${secs(dm)}`, weak: dm < 1 });
   const m = r.modulus_margin;
-  items.push({ text: `modulus margin: ${m.toFixed(2)} (disturbances amplified at most ×${(1 / m).toFixed(2)})`, weak: m < 0.5 });
+  items.push({ text: `modulus margin: ${m.toFixed(2)} (disturbances amplified at most ×${(1 / m).toFixed(2)})`, weak: shown(m, 2) < 0.5 });
   items.push({ text: `slowest closed-loop pole: |z| = ${r.pole_radius.toFixed(3)}`, weak: false });
   return items;
 }

@@ -479,9 +479,36 @@ pub async fn design(_u: User, body: ApiJson<DesignBody>) -> Result<Response, Api
         u_max: b.u_max.unwrap_or(f64::INFINITY),
         du_max: b.du_max.unwrap_or(f64::INFINITY),
     };
-    let d = gpc_design(&model, tuning, c, b.samples).map_err(ctl)?;
+    // Up to a few hundred ms for the largest models (the dead-time margin's eigenvalues): off
+    // the runtime's workers, which the control task shares, and one at a time.
+    // The turn goes with the computation: it is not given back early by a client going away.
+    let busy = || {
+        ApiError::new(
+            axum::http::StatusCode::SERVICE_UNAVAILABLE,
+            "unavailable",
+            "other design previews are being computed; try again",
+        )
+    };
+    let turn = tokio::time::timeout(DESIGN_WAIT, DESIGN_TURN.acquire())
+        .await
+        .map_err(|_| busy())?
+        .map_err(ApiError::internal)?;
+    let d = tokio::task::spawn_blocking(move || {
+        let _turn = turn;
+        gpc_design(&model, tuning, c, b.samples)
+    })
+    .await
+    .map_err(ApiError::internal)?
+    .map_err(ctl)?;
     Ok(Json(d).into_response())
 }
+
+/// One `POST /design` computed at a time; the others wait their turn, for at most
+/// [`DESIGN_WAIT`] (then 503).
+static DESIGN_TURN: tokio::sync::Semaphore = tokio::sync::Semaphore::const_new(1);
+
+/// The longest a `POST /design` waits for its turn.
+const DESIGN_WAIT: std::time::Duration = std::time::Duration::from_secs(5);
 
 /// `GET /api/v1/alarms`.
 pub async fn alarms(State(ctx): State<ApiContext>, _r: Reader) -> Response {

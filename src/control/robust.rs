@@ -9,7 +9,7 @@
 //! ```
 //!
 //! and the closed loop's characteristic polynomial is `P = A Δ R + z⁻ᵈ B S` (monic in `z⁻¹`).
-//! On the unit circle `z = e^{jω}`, `0 < ω ≤ π` rad/sample:
+//! On the unit circle `z = e^{jω}`, `10⁻⁶ ≤ ω ≤ π` rad/sample:
 //!
 //! * **gain margin**: the loop stays stable for a plant gain `k · B` with
 //!   `gain_margin_low < k < gain_margin`; the bounds are `1/|L|` where `L` crosses the negative
@@ -35,8 +35,16 @@ use nalgebra::{Complex, DMatrix};
 use serde::Serialize;
 use std::f64::consts::PI;
 
-/// Frequency points on `(0, π]` before the crossings are refined by bisection.
+/// Frequency points spaced evenly on `(0, π]`, before the crossings are refined by bisection.
 const GRID: usize = 4096;
+
+/// Points spaced evenly in `log ω` from [`W_MIN`] up to the first of [`GRID`] (0.7 % apart),
+/// where a slow loop's crossover lies.
+const LOW_GRID: usize = 1024;
+
+/// Lowest frequency looked at (rad/sample): a gain crossover below it (a loop more than a
+/// million samples slow) counts as none.
+pub const W_MIN: f64 = 1e-6;
 
 /// Longest extra dead time tried for the delay margin, in samples.
 pub const MAX_DELAY_MARGIN: usize = 32;
@@ -81,27 +89,102 @@ pub fn poly_mul(p: &[f64], q: &[f64]) -> Vec<f64> {
     out
 }
 
+/// Coefficients at or below this fraction of the largest are rounding (the predictor cancels a
+/// dead time's worth of them exactly) and are taken as 0: left in, an `m`-fold root at 0 moved
+/// by `ε` would read as a pole of modulus `ε^(1/m)`.
+const NOISE: f64 = 1e-12;
+
+/// A closed loop counts as stable when its largest pole is inside this radius: a loop on the
+/// unit circle to within rounding is not.
+pub const STABLE_RADIUS: f64 = 1.0 - 1e-9;
+
 /// Largest root modulus of `p(z) = z^n + p1 z^(n−1) + … + pn` (`p = [1, p1 … pn]`, any
-/// degree), from the eigenvalues of its companion matrix. Trailing zeros are roots at 0.
+/// degree; trailing zeros are roots at 0). From the eigenvalues of the companion matrix, with
+/// the QR iterations capped: where they do not converge (nalgebra 0.35 has no exceptional
+/// shifts, and a cyclic companion like `z³ + 0.5` can keep its shifts at 0), by bisection on the
+/// radius with the Schur–Cohn test, which always ends. Non-finite coefficients: `∞`.
 pub fn spectral_radius(p: &[f64]) -> f64 {
-    let mut n = p.len().saturating_sub(1);
-    while n > 0 && p[n] == 0.0 {
-        n -= 1;
+    if p.is_empty() || !p.iter().all(|v| v.is_finite()) || p[0] == 0.0 {
+        return f64::INFINITY;
     }
+    let scale = p.iter().fold(0.0_f64, |m, v| m.max(v.abs()));
+    let mut q: Vec<f64> = p.iter().map(|v| if v.abs() <= NOISE * scale { 0.0 } else { v / p[0] }).collect();
+    while q.len() > 1 && q.last() == Some(&0.0) {
+        q.pop();
+    }
+    let n = q.len() - 1;
     if n == 0 {
         return 0.0;
     }
-    if !p[..=n].iter().all(|v| v.is_finite()) || p[0] == 0.0 {
-        return f64::INFINITY;
-    }
     let mut c = DMatrix::<f64>::zeros(n, n);
     for j in 0..n {
-        c[(0, j)] = -p[j + 1] / p[0];
+        c[(0, j)] = -q[j + 1];
     }
     for i in 1..n {
         c[(i, i - 1)] = 1.0;
     }
-    c.complex_eigenvalues().iter().map(|z| z.norm()).fold(0.0, f64::max)
+    match nalgebra::linalg::Schur::try_new(c, f64::EPSILON, 100 * n) {
+        Some(schur) => schur
+            .complex_eigenvalues()
+            .iter()
+            .map(|z| if z.norm().is_finite() { z.norm() } else { f64::INFINITY })
+            .fold(0.0, f64::max),
+        None => radius_by_bisection(&q),
+    }
+}
+
+/// The root radius of monic `q` to 1e-12 relative, by bisection on [`roots_inside`].
+fn radius_by_bisection(q: &[f64]) -> f64 {
+    // Cauchy's bound: every root is within 1 + max |q_i|.
+    let (mut lo, mut hi) = (0.0, 1.0 + q[1..].iter().fold(0.0_f64, |m, v| m.max(v.abs())));
+    while hi - lo > 1e-12 * hi {
+        let mid = 0.5 * (lo + hi);
+        if roots_inside(q, mid) {
+            hi = mid;
+        } else {
+            lo = mid;
+        }
+    }
+    hi
+}
+
+/// Schur–Cohn test of any degree: are all roots of monic `q` strictly inside `|z| < radius`?
+/// The roots of `q(r w)` are those of `q` over `r`; its coefficients `q_i r^(−i)` are formed in
+/// logarithms and brought to a largest of 1, so no radius overflows them.
+pub fn roots_inside(q: &[f64], radius: f64) -> bool {
+    let n = q.len() - 1;
+    if n == 0 {
+        return true;
+    }
+    if !(radius > 0.0) {
+        return false;
+    }
+    let logs: Vec<f64> = q.iter().enumerate().map(|(i, v)| v.abs().ln() - i as f64 * radius.ln()).collect();
+    let top = logs.iter().copied().filter(|l| l.is_finite()).fold(f64::NEG_INFINITY, f64::max);
+    let mut c: Vec<f64> = q.iter().zip(&logs).map(|(v, l)| v.signum() * (l - top).exp()).collect();
+    for (ci, v) in c.iter_mut().zip(q) {
+        if *v == 0.0 {
+            *ci = 0.0;
+        }
+    }
+    let mut deg = n;
+    let mut next = vec![0.0; n + 1];
+    while deg > 0 {
+        if c[0] == 0.0 || !c[..=deg].iter().all(|v| v.is_finite()) {
+            return false;
+        }
+        let k = c[deg] / c[0];
+        if k.abs() >= 1.0 {
+            return false;
+        }
+        let den = 1.0 - k * k;
+        for i in 0..deg {
+            next[i] = (c[i] - k * c[deg - i]) / den;
+        }
+        c[..deg].copy_from_slice(&next[..deg]);
+        deg -= 1;
+    }
+    true
 }
 
 /// The closed-loop characteristic polynomial `A Δ R + z⁻ᵈ B S` with the plant gain scaled by
@@ -142,7 +225,7 @@ fn bisect(mut lo: f64, mut hi: f64, f: impl Fn(f64) -> f64) -> f64 {
 /// The margins of `model` under `law`.
 pub fn margins(model: &Carima, law: &LinearLaw) -> Robustness {
     let pole_radius = spectral_radius(&characteristic(model, law, 1.0, 0));
-    let stable = pole_radius < 1.0;
+    let stable = pole_radius < STABLE_RADIUS;
     let mut out = Robustness {
         closed_loop_stable: stable,
         pole_radius,
@@ -157,11 +240,19 @@ pub fn margins(model: &Carima, law: &LinearLaw) -> Robustness {
         return out;
     }
     let l = |w: f64| loop_transfer(model, law, w);
-    let grid: Vec<f64> = (1..=GRID).map(|i| PI * i as f64 / GRID as f64).collect();
+    // Evenly spaced in log ω up to the first linear point, then linearly: fine at both ends.
+    let first = PI / GRID as f64;
+    let step = (first / W_MIN).ln() / LOW_GRID as f64;
+    let grid: Vec<f64> = (0..LOW_GRID)
+        .map(|i| W_MIN * (step * i as f64).exp())
+        .chain((1..=GRID).map(|i| PI * i as f64 / GRID as f64))
+        .collect();
+    let points = grid.len();
     let values: Vec<Complex<f64>> = grid.iter().map(|w| l(*w)).collect();
     let (mut gm_hi, mut gm_lo) = (f64::INFINITY, 0.0_f64);
     let mut note_real_crossing = |v: Complex<f64>| {
-        if v.re < 0.0 && v.re.is_finite() {
+        // |L| ≈ 0 (a zero of B on the circle) is no crossing: no gain would bring it to −1.
+        if v.re < -1e-9 && v.re.is_finite() {
             let k = 1.0 / v.re.abs();
             if k > 1.0 {
                 gm_hi = gm_hi.min(k);
@@ -173,18 +264,18 @@ pub fn margins(model: &Carima, law: &LinearLaw) -> Robustness {
     let (mut pm_rad, mut wc) = (f64::INFINITY, None::<f64>);
     let mut min_dist = f64::INFINITY;
     let mut min_at = 0;
-    for i in 0..GRID {
+    for i in 0..points {
         let v = values[i];
         let dist = (v + 1.0).norm();
         if dist < min_dist {
             min_dist = dist;
             min_at = i;
         }
-        if i + 1 == GRID {
+        if i + 1 == points {
             break;
         }
         let (w0, w1, v1) = (grid[i], grid[i + 1], values[i + 1]);
-        if (v.im > 0.0) != (v1.im > 0.0) && v1.im != 0.0 {
+        if (v.im > 0.0) != (v1.im > 0.0) {
             let w = bisect(w0, w1, |w| l(w).im);
             let at = l(w);
             // A sign change through a pole of L (infinite there) is no crossing of the axis.
@@ -205,12 +296,12 @@ pub fn margins(model: &Carima, law: &LinearLaw) -> Robustness {
         }
     }
     // L(e^{jπ}) is real: a crossing there has no sign change to find.
-    let at_pi = values[GRID - 1];
+    let at_pi = values[points - 1];
     if at_pi.im.abs() <= 1e-12 * at_pi.norm().max(1.0) {
         note_real_crossing(at_pi);
     }
     // Refine the closest approach to −1 (golden section between the grid neighbours).
-    let (mut a, mut b) = (grid[min_at.saturating_sub(1)], grid[(min_at + 1).min(GRID - 1)]);
+    let (mut a, mut b) = (grid[min_at.saturating_sub(1)], grid[(min_at + 1).min(points - 1)]);
     let dist = |w: f64| (l(w) + 1.0).norm();
     let g = (5.0_f64.sqrt() - 1.0) / 2.0;
     for _ in 0..60 {
@@ -226,8 +317,9 @@ pub fn margins(model: &Carima, law: &LinearLaw) -> Robustness {
     out.gain_margin_low = (gm_lo > 0.0).then_some(gm_lo);
     out.phase_margin_deg = pm_rad.is_finite().then(|| pm_rad.to_degrees());
     out.crossover_rad_per_sample = wc;
-    out.delay_margin_samples =
-        (1..=MAX_DELAY_MARGIN).find(|n| spectral_radius(&characteristic(model, law, 1.0, *n)) >= 1.0).map(|n| n - 1);
+    out.delay_margin_samples = (1..=MAX_DELAY_MARGIN)
+        .find(|n| spectral_radius(&characteristic(model, law, 1.0, *n)) >= STABLE_RADIUS)
+        .map(|n| n - 1);
     out
 }
 
@@ -254,8 +346,11 @@ mod tests {
         assert_eq!(r.gain_margin_low, None);
         assert_relative_eq!(r.crossover_rad_per_sample.expect("wc"), PI / 3.0, epsilon = 1e-9);
         assert_relative_eq!(r.phase_margin_deg.expect("pm"), 60.0, epsilon = 1e-7);
-        // 60° at π/3 rad/sample is one sample: one more puts the loop on the edge, not inside.
+        // 60° at π/3 rad/sample is one sample: one more puts the loop on the edge, which is not
+        // stable (and at k = 1.01 past it).
         assert_eq!(r.delay_margin_samples, Some(0));
+        let (m101, law101) = integrator(1.01);
+        assert_eq!(margins(&m101, &law101).delay_margin_samples, Some(0));
         // |1 + L| = |1 − z⁻¹ + z⁻¹| / |1 − z⁻¹| = 1 / (2 sin(ω/2)), least (1/2) at ω = π.
         assert_relative_eq!(r.modulus_margin.expect("mm"), 0.5, epsilon = 1e-9);
         // One sample more and P = 1 − z⁻¹ + z⁻² has its roots on the unit circle.
@@ -264,9 +359,20 @@ mod tests {
         let (m, law) = integrator(0.5);
         let r = margins(&m, &law);
         let tolerated = r.delay_margin_samples.expect("dm");
-        assert!(spectral_radius(&characteristic(&m, &law, 1.0, tolerated)) < 1.0);
-        assert!(spectral_radius(&characteristic(&m, &law, 1.0, tolerated + 1)) >= 1.0);
+        assert!(spectral_radius(&characteristic(&m, &law, 1.0, tolerated)) < STABLE_RADIUS);
+        assert!(spectral_radius(&characteristic(&m, &law, 1.0, tolerated + 1)) >= STABLE_RADIUS);
         assert!(tolerated >= 1, "75° of phase margin at 0.5 rad/sample stands a sample more");
+    }
+
+    #[test]
+    fn a_slow_loops_crossover_far_below_the_first_linear_grid_point_is_found() {
+        // k = 10⁻⁴: ω_c = 2 asin(k/2) ≈ 10⁻⁴ rad/sample, phase margin 90° − ω_c/2.
+        let (m, law) = integrator(1e-4);
+        let r = margins(&m, &law);
+        let wc = 2.0 * (0.5e-4_f64).asin();
+        assert_relative_eq!(r.crossover_rad_per_sample.expect("wc"), wc, max_relative = 1e-9);
+        assert_relative_eq!(r.phase_margin_deg.expect("pm"), (PI / 2.0 - wc / 2.0).to_degrees(), epsilon = 1e-7);
+        assert_relative_eq!(r.gain_margin.expect("gm"), 2e4, max_relative = 1e-9);
     }
 
     #[test]
@@ -284,5 +390,28 @@ mod tests {
         assert_relative_eq!(spectral_radius(&[1.0, 0.5, -0.6]), (0.25_f64 + 2.4).sqrt() / 2.0 + 0.25, epsilon = 1e-12);
         assert_eq!(spectral_radius(&[1.0, 0.0, 0.0]), 0.0);
         assert_eq!(spectral_radius(&[1.0]), 0.0);
+        assert_eq!(spectral_radius(&[1.0, f64::NAN]), f64::INFINITY);
+        // The cyclic companion of z³ + 0.5 (nalgebra#611's shape): roots of modulus 0.5^(1/3).
+        assert_relative_eq!(spectral_radius(&[1.0, 0.0, 0.0, 0.5]), 0.5_f64.powf(1.0 / 3.0), epsilon = 1e-9);
+        // Rounding where a dead time cancels is no pole: 1 − 0.3 z⁻¹ + 0.02 z⁻² (roots 0.2, 0.1)
+        // with 1e-16 in the next 60 coefficients is still 0.2, not 1e-16^(1/60) ≈ 0.54.
+        let mut p = vec![1.0, -0.3, 0.02];
+        p.extend((0..60).map(|i| if i % 2 == 0 { 1e-16 } else { -1e-16 }));
+        assert_relative_eq!(spectral_radius(&p), 0.2, epsilon = 1e-9);
+    }
+
+    #[test]
+    fn the_bisection_and_the_eigenvalues_agree() {
+        for p in
+            [vec![1.0, -1.5, 0.7], vec![1.0, 0.5, -0.6], vec![1.0, 0.0, 0.0, 0.5], vec![1.0, -0.9, 0.2, 0.1, -0.05]]
+        {
+            assert_relative_eq!(radius_by_bisection(&p), spectral_radius(&p), max_relative = 1e-9);
+        }
+        // Far from 1 either way, where r^(−i) would overflow unscaled.
+        let mut tiny = vec![1.0];
+        tiny.extend(std::iter::repeat_n(0.0, 199));
+        tiny.push(1e-300);
+        assert_relative_eq!(radius_by_bisection(&tiny), 1e-300_f64.powf(1.0 / 200.0), max_relative = 1e-9);
+        assert!(roots_inside(&[1.0, -0.5], 0.5 + 1e-12) && !roots_inside(&[1.0, -0.5], 0.5 - 1e-12));
     }
 }

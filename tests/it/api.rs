@@ -1577,6 +1577,19 @@ async fn the_tuning_preview_gives_the_margins_of_a_loop_in_its_own_samples() {
         assert!(r[k].as_f64().is_some_and(f64::is_finite), "{k} in {r}");
     }
     assert!(r["delay_margin_samples"].as_u64().is_some(), "{r}");
+    // One-step-ahead control of y = u(t−1) + 0.5 u(t−4) leaves P = 1 + 0.5 z⁻³, whose companion
+    // matrix is the cyclic shape nalgebra's QR iterations can circle on for ever: answered.
+    let (st, v) = t
+        .call(
+            &t.token,
+            reqwest::Method::POST,
+            "/api/v1/design",
+            Some(json!({"a": [1.0], "b": [1.0, 0.0, 0.0, 0.5], "n2": 1, "lambda": 0.0, "samples": 1})),
+        )
+        .await;
+    assert_eq!(st, StatusCode::OK, "{v}");
+    let radius = v["robustness"]["pole_radius"].as_f64().unwrap();
+    assert!((radius - 0.5_f64.powf(1.0 / 3.0)).abs() < 1e-9, "{v}");
     // One-step-ahead control (N1 = N2 = 1, λ = 0) of a plant with a zero outside the unit circle
     // (B = 1 + 2 z⁻¹) cancels that zero: y is on the setpoint from the first sample while u
     // doubles each sample. The preview says the loop is unstable, with no margins.

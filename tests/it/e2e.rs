@@ -655,7 +655,7 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     ] {
         assert!(margins.contains(part), "{part}: {margins}");
     }
-    assert!(margins.contains(" of line time)") || margins.contains("more than 32 samples"), "{margins}");
+    assert!(margins.contains(" of line time)"), "{margins}");
     b.screenshot("tuning-margins").await;
     b.fill("#tun-lambda", "0.8").await;
     b.click(".tab[data-tab=trends]").await;

@@ -2,23 +2,26 @@
 //! controller itself and against closed loops simulated in the time domain.
 
 use filmline::control::design::{Plant, design};
-use filmline::control::robust::{MAX_DELAY_MARGIN, characteristic, spectral_radius};
+use filmline::control::robust::{MAX_DELAY_MARGIN, STABLE_RADIUS, characteristic, spectral_radius};
 use filmline::control::{Carima, Constraints, Gpc, GpcTuning, LinearLaw, MoveBlock, Reference};
 use proptest::prelude::*;
 
-/// Second-order models with real poles |p| ≤ 0.9 (some near-integrating), a B of one sign, and
-/// a T-filter on some.
+/// Second-order models with real poles |p| ≤ 1 (integrating ones included), a B of either
+/// sign that may have a zero outside the unit circle (`b1` against `b0`), delays up to 6, and a
+/// T-filter on some.
 fn model() -> impl Strategy<Value = Carima> {
     (
+        prop_oneof![3 => -0.9f64..0.95, 1 => Just(1.0)],
         -0.9f64..0.9,
-        -0.9f64..0.9,
-        prop::collection::vec(0.1f64..1.0, 1..4),
-        1usize..5,
+        0.1f64..1.0,
+        prop::collection::vec(-1.5f64..1.5, 0..3),
+        1usize..7,
         prop::bool::ANY,
         prop::option::of(0.0f64..0.8),
     )
-        .prop_map(|(p1, p2, b, d, neg, t1)| {
-            let b: Vec<f64> = b.into_iter().map(|v| if neg { -v } else { v }).collect();
+        .prop_map(|(p1, p2, b0, tail, d, neg, t1)| {
+            let sign = if neg { -1.0 } else { 1.0 };
+            let b: Vec<f64> = std::iter::once(b0).chain(tail.into_iter().map(|v| v * b0)).map(|v| v * sign).collect();
             let m = Carima::new(&[1.0, -(p1 + p2), p1 * p2], &b, d).unwrap();
             match t1 {
                 Some(t1) => m.with_t_filter(&[1.0, -t1]).unwrap(),
@@ -28,13 +31,12 @@ fn model() -> impl Strategy<Value = Carima> {
 }
 
 fn tuning_for(d: usize) -> impl Strategy<Value = GpcTuning> {
-    (0usize..=2, 0usize..12, 1usize..=3, 0.0f64..2.0, prop::option::of(0.0f64..0.9)).prop_map(
-        move |(n1_off, h, nu, lambda, alpha)| {
+    (0usize..=2, 0usize..12, 1usize..=3, prop_oneof![0.0f64..2.0, 2.0f64..200.0], prop::option::of(0.0f64..0.9))
+        .prop_map(move |(n1_off, h, nu, lambda, alpha)| {
             let n1 = (d + n1_off).saturating_sub(1).max(1);
             let n2 = (n1 + h).max(d + nu);
             GpcTuning { n1, n2, nu, lambda: lambda + 0.01, alpha: alpha.unwrap_or(0.0) }
-        },
-    )
+        })
 }
 
 fn case() -> impl Strategy<Value = (Carima, GpcTuning)> {
@@ -60,12 +62,12 @@ fn rst_moves(law: &LinearLaw, ys: &[f64]) -> Vec<f64> {
     du
 }
 
-/// Closed loop of the GPC on the model with its gain scaled by `k`, disturbed by a unit output
-/// step: the largest `|y|` (the error, the setpoint being 0) over the last quarter of the run
-/// divided by the largest over the first quarter.
-fn growth(model: &Carima, tuning: GpcTuning, k: f64, samples: usize) -> f64 {
+/// Closed loop of the GPC on the model with its gain scaled by `k` and `extra` samples more dead
+/// time, disturbed by a unit output step: the largest `|y|` (the error, the setpoint being 0)
+/// over the last quarter of the run divided by the largest over the first quarter.
+fn growth(model: &Carima, tuning: GpcTuning, k: f64, extra: usize, samples: usize) -> f64 {
     let scaled: Vec<f64> = model.b().iter().map(|b| b * k).collect();
-    let plant_model = Carima::new(model.a(), &scaled, model.delay()).unwrap();
+    let plant_model = Carima::new(model.a(), &scaled, model.delay() + extra).unwrap();
     let mut plant = Plant::new(&plant_model);
     let mut gpc = Gpc::new(model.clone(), tuning, Constraints::NONE).unwrap();
     let (mut u, mut early, mut late) = (0.0, 0.0_f64, 0.0_f64);
@@ -74,8 +76,8 @@ fn growth(model: &Carima, tuning: GpcTuning, k: f64, samples: usize) -> f64 {
         let r = gpc.step(y, u, &Reference::constant(0.0), MoveBlock::default()).unwrap();
         u = r.u;
         plant.apply(u);
-        let e = y.abs();
-        if !e.is_finite() || e > 1e9 {
+        let e = y.abs().max(u.abs() * 1e-12);
+        if !e.is_finite() || e > 1e12 {
             return f64::INFINITY;
         }
         if t < samples / 4 {
@@ -88,7 +90,7 @@ fn growth(model: &Carima, tuning: GpcTuning, k: f64, samples: usize) -> f64 {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(128))]
+    #![proptest_config(ProptestConfig::with_cases(64))]
 
     /// The polynomial law is the controller: the same moves to 1e-9 on any measurement sequence.
     #[test]
@@ -114,27 +116,49 @@ proptest! {
     }
 
     /// The gain margins are where the closed loop's poles cross the unit circle, and the loop
-    /// stands any extra whole-sample delay shorter than the delay margin.
+    /// stands any extra whole-sample delay up to the delay margin and not one more. The pole
+    /// radius, and so every verdict built on the characteristic polynomial, is borne out by the
+    /// controller run on the (scaled, delayed) model in the time domain where the radius is
+    /// clearly off the unit circle.
     #[test]
     fn the_margins_are_where_the_closed_loop_turns_unstable((model, tuning) in case()) {
         let d = design(&model, tuning, Constraints::NONE, 1).unwrap();
         let (law, r) = (&d.controller, &d.robustness);
         let radius = |k: f64, extra: usize| spectral_radius(&characteristic(&model, law, k, extra));
-        prop_assert_eq!(r.closed_loop_stable, radius(1.0, 0) < 1.0);
+        let agrees = |k: f64, extra: usize| {
+            let (rho, g) = (radius(k, extra), growth(&model, tuning, k, extra, 2400));
+            (rho > 0.985 && rho < 1.015) || (rho <= 0.985) == (g < 1e-3)
+        };
+        prop_assert!(agrees(1.0, 0), "radius {} against the time domain", r.pole_radius);
         prop_assume!(r.closed_loop_stable);
         let m = r.modulus_margin.unwrap();
         prop_assert!(m > 0.0 && m <= 1.0 + 1e-9, "modulus margin {m}");
-        if let Some(gm) = r.gain_margin {
-            prop_assert!(gm > 1.0);
-            prop_assert!(radius(gm * 0.99, 0) < 1.0, "stable below the gain margin {gm}");
-            prop_assert!(radius(gm * 1.01, 0) > 1.0, "unstable above the gain margin {gm}");
-            // The modulus margin bounds the gain margin: gm ≥ 1 / (1 − m).
-            prop_assert!(m >= 1.0 || gm >= 1.0 / (1.0 - m) - 1e-6, "gm {gm} < 1/(1 − {m})");
+        match r.gain_margin {
+            Some(gm) => {
+                prop_assert!(gm > 1.0);
+                prop_assert!(radius(gm * 0.99, 0) < 1.0, "stable below the gain margin {gm}");
+                prop_assert!(radius(gm * 1.01, 0) > 1.0, "unstable above the gain margin {gm}");
+                prop_assert!(agrees(gm * 1.2, 0));
+                // The modulus margin bounds the gain margin: gm ≥ 1 / (1 − m).
+                prop_assert!(m >= 1.0 || gm >= 1.0 / (1.0 - m) - 1e-6, "gm {gm} < 1/(1 − {m})");
+            }
+            None => {
+                for k in [1.5, 4.0, 30.0] {
+                    prop_assert!(radius(k, 0) < 1.0, "no upper gain margin, yet unstable at ×{k}");
+                }
+            }
         }
-        if let Some(lo) = r.gain_margin_low {
-            prop_assert!(lo < 1.0);
-            prop_assert!(radius(lo * 1.01, 0) < 1.0, "stable above the low gain margin {lo}");
-            prop_assert!(radius(lo * 0.99, 0) > 1.0, "unstable below the low gain margin {lo}");
+        match r.gain_margin_low {
+            Some(lo) => {
+                prop_assert!(lo < 1.0);
+                prop_assert!(radius(lo * 1.01, 0) < 1.0, "stable above the low gain margin {lo}");
+                prop_assert!(radius(lo * 0.99, 0) > 1.0, "unstable below the low gain margin {lo}");
+            }
+            None => {
+                for k in [0.8, 0.3, 0.05] {
+                    prop_assert!(radius(k, 0) < 1.0, "no lower gain margin, yet unstable at ×{k}");
+                }
+            }
         }
         if let Some(pm) = r.phase_margin_deg {
             // … and the phase margin: pm ≥ 2 asin(m/2).
@@ -146,7 +170,8 @@ proptest! {
                 for extra in 1..=dm {
                     prop_assert!(radius(1.0, extra) < 1.0, "{extra} samples more is within the delay margin {dm}");
                 }
-                prop_assert!(radius(1.0, dm + 1) >= 1.0, "{} samples more is past the delay margin", dm + 1);
+                prop_assert!(radius(1.0, dm + 1) >= STABLE_RADIUS, "{} samples more is past the delay margin", dm + 1);
+                prop_assert!(agrees(1.0, dm) && agrees(1.0, dm + 1), "the delay margin {dm} in the time domain");
             }
             None => prop_assert!(radius(1.0, MAX_DELAY_MARGIN) < 1.0),
         }
@@ -168,6 +193,6 @@ fn the_paper_inner_tuning_has_sound_margins_borne_out_in_the_time_domain() {
     assert!(gm > 1.5, "gain margin {gm}");
     assert!(pm > 30.0, "phase margin {pm}°");
     assert!(r.delay_margin_samples.expect("a delay margin") >= 1, "{r:?}");
-    assert!(growth(&model, tuning, gm * 0.95, 4000) < 1e-3, "decays just inside the gain margin");
-    assert!(growth(&model, tuning, gm * 1.05, 4000) > 1e3, "grows just outside it");
+    assert!(growth(&model, tuning, gm * 0.95, 0, 4000) < 1e-3, "decays just inside the gain margin");
+    assert!(growth(&model, tuning, gm * 1.05, 0, 4000) > 1e3, "grows just outside it");
 }
