@@ -360,6 +360,8 @@ pub(super) struct Loop {
     pub(super) rejected_run: bool,
     /// The last accepted estimate could not be made a controller of (reported once a run).
     pub(super) unusable_run: bool,
+    /// Samples were missed since the last: the identifier breaks its run at the next.
+    pub(super) gap: bool,
     pub(super) report: LoopReport,
     pub(super) ramp: Option<Ramp>,
 }
@@ -411,6 +413,7 @@ impl Loop {
             bad: 0,
             rejected_run: false,
             unusable_run: false,
+            gap: false,
             ramp: None,
             report,
         })
@@ -459,6 +462,9 @@ impl Loop {
             let _ = self.gpc.observe(self.s().pv_to_pct(held), u_pct);
         }
         let y_pct = pv.map(|v| self.s().pv_to_pct(v));
+        if std::mem::take(&mut self.gap) {
+            self.ident.break_run();
+        }
         let r = *self.ident.update(y_pct, if u_known { u_pct } else { f64::NAN }, inhibit);
         self.report.ident = r;
         if r.accepted {
@@ -806,6 +812,13 @@ impl Cascade {
     /// One loop's PI.
     pub fn pi(&self, id: LoopId) -> &Pi {
         &self.lp(id).pi
+    }
+    /// The line moved on by inner periods no sample saw (the control task stalled): each
+    /// loop's identifier breaks its run at that loop's next sample, so no regression takes two
+    /// samples periods apart for consecutive ones (a model identified across it is biased).
+    pub fn note_missed_samples(&mut self) {
+        self.inner.gap = true;
+        self.outer.gap = true;
     }
     /// One loop's identifier.
     pub fn identifier(&self, id: LoopId) -> &Identifier {

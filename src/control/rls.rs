@@ -528,6 +528,16 @@ impl<L: ForgettingLaw> Identifier<L> {
         &self.last_report
     }
 
+    /// The next sample does not follow the last one (the loop missed samples: a stalled
+    /// control task): no regression spans the gap. The next sample only starts the differences
+    /// again, and updates wait until the regressor holds samples from after it only, as after a
+    /// bad measurement.
+    pub fn break_run(&mut self) {
+        self.y_last = None;
+        self.u_last = None;
+        self.valid_run = 0;
+    }
+
     /// Feeds one sample: `y(t)` (`None` when the measurement is bad) and the applied `u(t−1)`.
     /// `inhibit` names a reason from the loop for not adapting now (MAN, saturated). The
     /// regressor is kept up to date in every case. Does not allocate.

@@ -1180,6 +1180,9 @@ impl Task {
             self.station.ingest(&e);
         }
         self.drive_excitation();
+        if skipped > 0 {
+            self.cascade_mut().note_missed_samples();
+        }
         let (tick, cmd) = self.station.tick();
         self.line.command(cmd);
         self.note_modes_for_benchmarks();

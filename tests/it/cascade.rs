@@ -1108,3 +1108,25 @@ fn a_tuning_change_is_refused_when_the_inner_horizon_would_outlast_the_outer_one
     assert!(c.set_tuning(LoopId::Inner, GpcTuning::PAPER_INNER).is_ok());
     assert!(c.set_tuning(LoopId::Outer, outer).is_ok());
 }
+
+/// Samples missed (a stalled control task) break each identifier's run at its loop's next
+/// sample, the outer loop's at its next outer sample, and only there.
+#[test]
+fn missed_samples_break_each_identifiers_run_at_its_next_sample() {
+    use filmline::control::rls::SkipReason;
+    let (mut line, mut c) = commissioned(Algorithm::Gpc);
+    run(&mut line, &mut c, 40);
+    step_until_outer_runs(&mut line, &mut c);
+    let skipped = |c: &Cascade, id| c.identifier(id).last_report().skipped;
+    assert_ne!(skipped(&c, LoopId::Inner), Some(SkipReason::BadData));
+    c.note_missed_samples();
+    line.step(&mut c);
+    assert_eq!(skipped(&c, LoopId::Inner), Some(SkipReason::BadData), "a break: the differences start again");
+    assert!(!c.report().outer.ran);
+    line.step(&mut c);
+    assert_ne!(skipped(&c, LoopId::Inner), Some(SkipReason::BadData), "the next one follows on");
+    step_until_outer_runs(&mut line, &mut c);
+    assert_eq!(skipped(&c, LoopId::Outer), Some(SkipReason::BadData), "the outer loop's at its next sample");
+    step_until_outer_runs(&mut line, &mut c);
+    assert_ne!(skipped(&c, LoopId::Outer), Some(SkipReason::BadData));
+}

@@ -306,3 +306,35 @@ fn restore_refuses_an_indefinite_covariance() {
     id.restore(&[0.1, 0.2], &[2.0, 1.0, 1.0, 2.0]).unwrap();
     assert_eq!(id.theta(), &[0.1, 0.2]);
 }
+
+/// Samples the loop missed (a stalled control task: the plant moved on two periods between two
+/// samples fed) bias a model identified across them; a break at each gap leaves it exact.
+#[test]
+fn a_break_at_each_missed_sample_keeps_the_model_unbiased() {
+    let identify = |breaks: bool| {
+        let mut sim = Sim { a: vec![-0.7], b: vec![0.3, 0.0], d: 1, y: vec![], u: vec![], seed: 7 };
+        let model = Carima::new(&[1.0, -0.5], &[0.1, 0.0], 1).unwrap();
+        let mut id = Identifier::new(cfg(1, 2, 1, 0.98), ANY, &model).unwrap();
+        let mut skipped = 0;
+        for t in 0..3000 {
+            let (y, u) = sim.sample();
+            // Every 23rd sample is never seen: the next one fed is two periods on.
+            if t % 23 == 11 {
+                if breaks {
+                    id.break_run();
+                }
+                continue;
+            }
+            let r = id.update(Some(y), u, None);
+            if r.skipped == Some(SkipReason::BadData) {
+                skipped += 1;
+            }
+        }
+        (id.good_gain().unwrap(), id.theta().to_vec(), skipped)
+    };
+    let (gain, theta, skipped) = identify(true);
+    assert!((gain - 1.0).abs() < 1e-6, "gain {gain}, θ {theta:?}");
+    assert!(skipped > 100, "each break starts the differences again: {skipped}");
+    let (gain, theta, _) = identify(false);
+    assert!((gain - 1.0).abs() > 0.02, "without the breaks the gaps bias it: gain {gain}, θ {theta:?}");
+}
