@@ -1843,8 +1843,8 @@ function marginItems(r, sampleS) {
   return items;
 }
 
-function showMargins(r, sampleS) {
-  const ul = $("#tun-margins");
+function showMargins(sel, r, sampleS) {
+  const ul = $(sel);
   ul.replaceChildren(...marginItems(r, sampleS).map(({ text, weak }) => {
     const li = document.createElement("li");
     li.textContent = weak ? `${text} — below the usual guideline` : text;
@@ -1855,14 +1855,22 @@ function showMargins(r, sampleS) {
 
 $("#tun-preview").addEventListener("click", async () => {
   $("#tun-msg").textContent = "";
-  $("#tun-margins").replaceChildren();
+  for (const sel of ["#tun-margins", "#tun-pi-margins"]) $(sel).replaceChildren();
+  $("#tun-pi-head").textContent = "";
   const fields = tuningFields();
   clearInvalid(fields);
   const l = S.snap.loops[$("#tun-loop").value];
   try {
     const t = tuningForm();
-    const d = await api("POST", "/api/v1/design", { a: l.model.a, b: l.model.b, delay: l.model.delay, n1: t.n1, n2: t.n2, nu: t.nu, lambda: t.lambda, alpha: l.tuning.alpha || 0, samples: 40 });
-    showMargins(d.robustness, l.sample_s);
+    // The PI backup on the same model beside it, as it stands now (SIMC from the model in use
+    // when the cascade last switched to PI).
+    const pi = l.pi && Number.isFinite(l.pi.kc) && l.pi.kc !== 0 && l.sample_s > 0 ? { kc: l.pi.kc, ti_s: l.pi.ti_s, period_s: l.sample_s } : undefined;
+    const d = await api("POST", "/api/v1/design", { a: l.model.a, b: l.model.b, delay: l.model.delay, n1: t.n1, n2: t.n2, nu: t.nu, lambda: t.lambda, alpha: l.tuning.alpha || 0, samples: 40, pi });
+    showMargins("#tun-margins", d.robustness, l.sample_s);
+    if (d.pi) {
+      $("#tun-pi-head").textContent = `The PI backup on the same model (Kc ${fmt(l.pi.kc, 3)}, τI ${fmt(l.pi.ti_s, 0)} s), for comparison:`;
+      showMargins("#tun-pi-margins", d.pi.robustness, l.sample_s);
+    }
     const y = d.closed_loop.y, u = d.closed_loop.u;
     const data = [y.map((_, k) => k), y.map(() => 1), y, u];
     const el = $("#tun-chart");

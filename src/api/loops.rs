@@ -7,6 +7,7 @@ use super::{ApiContext, ApiJson};
 use crate::control::cascade::ModelSpec;
 use crate::control::design::design as gpc_design;
 use crate::control::modes::{LoopId, Mode};
+use crate::control::pid::PiTuning;
 use crate::control::{Carima, Constraints, GpcTuning};
 use crate::plant::disturbance::Disturbances;
 use crate::runtime::excitation::ExcitationRequest;
@@ -446,6 +447,29 @@ pub struct DesignBody {
     /// Move bound.
     #[serde(default)]
     pub du_max: Option<f64>,
+    /// A PI on the same model to compare (the loop's backup): its margins as `pi`.
+    #[serde(default)]
+    pub pi: Option<PiBody>,
+}
+
+/// `POST /api/v1/design` `pi`: a PI in the model's units and its sample time.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PiBody {
+    /// Proportional gain (sign included).
+    pub kc: f64,
+    /// Integral time (s).
+    pub ti_s: f64,
+    /// Sample time (s).
+    pub period_s: f64,
+}
+
+/// `POST /api/v1/design` answer: the GPC's design, and the PI's margins when one was asked for.
+#[derive(Debug, Serialize)]
+struct DesignAnswer {
+    #[serde(flatten)]
+    gpc: crate::control::design::Design,
+    pi: Option<crate::control::design::PiDesign>,
 }
 
 fn one() -> usize {
@@ -493,14 +517,23 @@ pub async fn design(_u: User, body: ApiJson<DesignBody>) -> Result<Response, Api
         .await
         .map_err(|_| busy())?
         .map_err(ApiError::internal)?;
-    let d = tokio::task::spawn_blocking(move || {
+    let pi = b.pi.map(|p| (PiTuning { kc: p.kc, ti_s: p.ti_s }, p.period_s));
+    let (gpc, pi) = tokio::task::spawn_blocking(move || {
         let _turn = turn;
-        gpc_design(&model, tuning, c, b.samples)
+        let pi = pi.map(|(t, period_s)| crate::control::design::pi_design(&model, t, period_s));
+        (gpc_design(&model, tuning, c, b.samples), pi)
     })
     .await
-    .map_err(ApiError::internal)?
-    .map_err(ctl)?;
-    Ok(Json(d).into_response())
+    .map_err(ApiError::internal)?;
+    let gpc = gpc.map_err(ctl)?;
+    let pi = match pi {
+        Some(Err(crate::control::ControlError::Invalid { field, message })) => {
+            return Err(ApiError::invalid(&format!("pi.{field}"), message));
+        }
+        Some(r) => Some(r.map_err(ctl)?),
+        None => None,
+    };
+    Ok(Json(DesignAnswer { gpc, pi }).into_response())
 }
 
 /// One `POST /design` computed at a time; the others wait their turn, for at most

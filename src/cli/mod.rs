@@ -2,7 +2,8 @@
 //! calls [`run`].
 
 use crate::control::batch::{self, Sample};
-use crate::control::design::{DIVERGED, Design, design};
+use crate::control::design::{DIVERGED, Design, PiDesign, design, pi_design};
+use crate::control::pid::PiTuning;
 use crate::control::rls::{GainSign, ModelChecks, RlsConfig};
 use crate::control::robust::{MAX_DELAY_MARGIN, Robustness};
 use crate::control::{Carima, Constraints, ControlError, GpcTuning};
@@ -90,9 +91,28 @@ pub struct DesignArgs {
     /// Bound on |Δu| per sample for the closed loop.
     #[arg(long)]
     pub du_max: Option<f64>,
+    /// A PI's gain Kc to compare on the same model (with `--pi-ti-s` and `--period-s`).
+    #[arg(long, allow_hyphen_values = true, requires_all = ["pi_ti_s", "period_s"])]
+    pub pi_kc: Option<f64>,
+    /// That PI's integral time τI (s).
+    #[arg(long, requires = "pi_kc")]
+    pub pi_ti_s: Option<f64>,
+    /// The loop's sample time (s), for the PI.
+    #[arg(long, requires = "pi_kc")]
+    pub period_s: Option<f64>,
     /// Print one JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
+}
+
+/// What `filmline design` prints: the GPC's design, and a PI's margins when asked for.
+#[derive(Debug, Clone, Serialize)]
+pub struct DesignOutput {
+    /// The GPC.
+    #[serde(flatten)]
+    pub gpc: Design,
+    /// The PI (`--pi-kc`), or null.
+    pub pi: Option<PiDesign>,
 }
 
 /// Expected gain sign for `identify`.
@@ -281,7 +301,7 @@ pub fn run_design(args: &DesignArgs) -> Result<(), ArgError> {
 }
 
 /// The `design` computation from CLI arguments.
-pub fn design_output(args: &DesignArgs) -> Result<Design, ArgError> {
+pub fn design_output(args: &DesignArgs) -> Result<DesignOutput, ArgError> {
     let mut model = Carima::new(&args.a, &args.b, args.delay).map_err(ArgError::from_control)?;
     if let Some(t) = &args.t {
         model = model.with_t_filter(t).map_err(ArgError::from_control)?;
@@ -292,10 +312,23 @@ pub fn design_output(args: &DesignArgs) -> Result<Design, ArgError> {
         u_max: args.u_max.unwrap_or(f64::INFINITY),
         du_max: args.du_max.unwrap_or(f64::INFINITY),
     };
-    design(&model, tuning, constraints, args.samples).map_err(ArgError::from_control)
+    let gpc = design(&model, tuning, constraints, args.samples).map_err(ArgError::from_control)?;
+    let pi = match (args.pi_kc, args.pi_ti_s, args.period_s) {
+        (Some(kc), Some(ti_s), Some(period_s)) => {
+            Some(pi_design(&model, PiTuning { kc, ti_s }, period_s).map_err(|e| match e {
+                ControlError::Invalid { field: "kc", message } => ArgError::new("--pi-kc", message),
+                ControlError::Invalid { field: "ti_s", message } => ArgError::new("--pi-ti-s", message),
+                ControlError::Invalid { field: "period_s", message } => ArgError::new("--period-s", message),
+                other => ArgError::from_control(other),
+            })?)
+        }
+        _ => None,
+    };
+    Ok(DesignOutput { gpc, pi })
 }
 
-fn write_design_table(w: &mut impl Write, d: &Design) -> std::io::Result<()> {
+fn write_design_table(w: &mut impl Write, out: &DesignOutput) -> std::io::Result<()> {
+    let d = &out.gpc;
     writeln!(w, "step response g_k:")?;
     for (k, g) in d.step_response.iter().enumerate() {
         writeln!(w, "  g_{:<3} {:>12.6}", k + 1, g)?;
@@ -322,7 +355,12 @@ fn write_design_table(w: &mut impl Write, d: &Design) -> std::io::Result<()> {
         poly(&d.controller.r),
         poly(&d.controller.s)
     )?;
-    write_robustness(w, &d.robustness)
+    write_robustness(w, &d.robustness)?;
+    if let Some(pi) = &out.pi {
+        writeln!(w, "PI on the same model: R = [{}], S = [{}]", poly(&pi.controller.r), poly(&pi.controller.s))?;
+        write_robustness(w, &pi.robustness)?;
+    }
+    Ok(())
 }
 
 /// The margins block of the `design` table.

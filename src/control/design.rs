@@ -6,6 +6,7 @@ use super::ControlError;
 use super::gpc::LinearLaw;
 use super::gpc::{Constraints, Gpc, GpcTuning, MoveBlock, Reference};
 use super::model::Carima;
+use super::pid::PiTuning;
 use super::robust::{Robustness, margins};
 use serde::Serialize;
 
@@ -86,6 +87,27 @@ pub fn design(
         u_prev = ut;
     }
     Ok(Design { step_response, g_matrix, gain, closed_loop: ClosedLoop { y, u, diverged_at }, controller, robustness })
+}
+
+/// A PI loop on a model, for comparison with the GPC's (`filmline design --pi-kc`, the tuning
+/// preview's PI backup).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PiDesign {
+    /// The PI as `R Δu = −S y + …` ([`PiTuning::linear_law`]).
+    pub controller: LinearLaw,
+    /// Margins of that loop with the model as plant.
+    pub robustness: Robustness,
+}
+
+/// The margins of `pi`, sampled every `period_s`, on `model`.
+pub fn pi_design(model: &Carima, pi: PiTuning, period_s: f64) -> Result<PiDesign, ControlError> {
+    pi.validate()?;
+    if !period_s.is_finite() || period_s <= 0.0 {
+        return Err(ControlError::invalid("period_s", "must be finite and > 0"));
+    }
+    let controller = pi.linear_law(period_s);
+    let robustness = margins(model, &controller);
+    Ok(PiDesign { controller, robustness })
 }
 
 /// The model used as a noise-free plant, from rest.

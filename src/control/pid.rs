@@ -12,7 +12,7 @@
 //! `Kc = τ / (k (τc + θ))`, `τI = min(τ, 4 (τc + θ))`, with `τc = θ` by default ("tight" tuning).
 
 use super::ControlError;
-use super::gpc::{Constraints, MoveBlock};
+use super::gpc::{Constraints, LinearLaw, MoveBlock};
 use super::model::Carima;
 use serde::{Deserialize, Serialize};
 
@@ -26,6 +26,13 @@ pub struct PiTuning {
 }
 
 impl PiTuning {
+    /// The law in the RST form of [`Gpc::linear_law`](super::Gpc::linear_law), sampled every
+    /// `period_s`: `Δu = −Kc (1 + T/τI) y(t) + Kc y(t−1) + …`, so `R = [1]` and
+    /// `S = [Kc (1 + T/τI), −Kc]`.
+    pub fn linear_law(&self, period_s: f64) -> LinearLaw {
+        LinearLaw { r: vec![1.0], s: vec![self.kc * (1.0 + period_s / self.ti_s), -self.kc] }
+    }
+
     /// Checks the fields.
     pub fn validate(&self) -> Result<(), ControlError> {
         if !self.kc.is_finite() || self.kc == 0.0 {

@@ -149,6 +149,26 @@ impl TestApp {
             tokio::time::sleep(Duration::from_millis(10)).await;
         }
     }
+    /// Waits until the historian holds a control sample at or after `t_ms` (line time): it
+    /// stores in the order records are sent, and a tick's record is sent before its status, so
+    /// everything up to the status of `t_ms` is then stored too.
+    pub async fn stored_through(&self, t_ms: i64) {
+        let from = urlencode(&filmline::api::rfc3339(t_ms));
+        let t0 = std::time::Instant::now();
+        loop {
+            let h = self.get(&format!("/api/v1/history?tags=inner.mode&max_points=10000&from={from}")).await;
+            if h["tags"]["inner.mode"]["points"].as_array().is_some_and(|p| !p.is_empty()) {
+                return;
+            }
+            assert!(t0.elapsed() < LONG_WAIT, "the historian did not store the samples up to {t_ms} ms");
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
+    /// [`TestApp::stored_through`] the line time the status shows now.
+    pub async fn stored_now(&self) {
+        let now = self.status().await["t_ms"].as_i64().unwrap();
+        self.stored_through(now).await;
+    }
     /// Events of `kind` once one matches `pred` (the writer stores them asynchronously).
     pub async fn event_where(&self, kind: &str, pred: impl Fn(&Value) -> bool) -> Value {
         let mut last = Value::Null;
@@ -475,18 +495,18 @@ async fn two_step_commissioning_over_rest_then_history_events_and_kpis() {
     assert_eq!(s["loops"]["outer"]["sp"], 85.0, "back to the base");
     // The outer setpoint moved only between outer samples (every 8 inner samples), holding each
     // level at least two of them: a PRBS at the outer loop's own rate.
-    // The last hour (raw samples): 57 min of the experiment and the base after it, once the
-    // historian has written it (at 2000× an hour is under 2 s: under load the writer can be
-    // minutes of line time behind).
-    let mut sps: Vec<f64> = Vec::new();
-    for _ in 0..50 {
-        let h = t.get("/api/v1/history?tags=outer.sp&max_points=10000").await;
-        sps = h["tags"]["outer.sp"]["points"].as_array().unwrap().iter().map(|p| p[1].as_f64().unwrap()).collect();
-        if sps.len() > 200 {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
+    // The hour before the status that saw the end (raw samples): 57 min of the experiment and
+    // the base after it, once the historian has written it. (A range fixed in line time: at
+    // 2000× an hour is under 2 s, and under load the writer, or this test, can be minutes of
+    // line time behind.)
+    let end_ms = s["t_ms"].as_i64().unwrap();
+    t.stored_through(end_ms).await;
+    let (from, to) = (filmline::api::rfc3339(end_ms - 3_600_000), filmline::api::rfc3339(end_ms + 1));
+    let h = t
+        .get(&format!("/api/v1/history?tags=outer.sp&max_points=10000&from={}&to={}", urlencode(&from), urlencode(&to)))
+        .await;
+    let sps: Vec<f64> =
+        h["tags"]["outer.sp"]["points"].as_array().unwrap().iter().map(|p| p[1].as_f64().unwrap()).collect();
     let mut runs = vec![1usize];
     for w in sps.windows(2) {
         if w[0] == w[1] {
@@ -498,19 +518,33 @@ async fn two_step_commissioning_over_rest_then_history_events_and_kpis() {
     // Runs: the levels (the first cut by the window, the last by the end), then the base. (The
     // experiment's seed is its start's line time: some 10 levels in the hour, fewer than 3 whole
     // ones in about 1 draw of 10^5; fewer than 5, asked before, in about 1 of 1000.)
-    assert!(sps.len() > 200 && runs.len() > 4, "{} samples, runs {runs:?}", sps.len());
+    // (240 ticks in the hour, fewer where a loaded machine made the control task skip some.)
+    assert!(sps.len() > 120 && runs.len() > 4, "{} samples, runs {runs:?}", sps.len());
     let levels = &runs[1..runs.len() - 2];
     assert!(levels.iter().all(|&n| n >= 16 && n % 8 == 0), "{runs:?}");
     assert!(levels.iter().any(|&n| n > 16), "random lengths, not a square wave: {runs:?}");
     t.wait_line(1800.0).await;
-    let s = t.status().await;
+    let ticks_skipped = |s: &Value| s["timing"]["overruns"].as_u64().unwrap();
+    // The minimum-variance benchmark: the inner loop has a full hour in CAS behind it, unless
+    // the machine stalled the control task (at 2000× a stall of two samples is 15 ms): the
+    // window then starts again, by design, and the benchmark is back once it holds enough.
+    let s = t
+        .status_until("the inner loop's benchmark", LONG_WAIT, |s| {
+            !s["loops"]["inner"]["performance"]["benchmark"].is_null()
+        })
+        .await;
+    // The history reads below (trends, identification from history) need it stored.
+    t.stored_through(s["t_ms"].as_i64().unwrap()).await;
     assert_eq!(s["commissioning"]["step"], "done", "{}", s["commissioning"]);
     assert_eq!(s["loops"]["outer"]["model"]["source"], "identified");
-    // The minimum-variance benchmark: the inner loop has a full hour in CAS behind it; the outer
-    // window restarted at its last setpoint change and is still filling.
     let perf = &s["loops"]["inner"]["performance"];
     let b = &perf["benchmark"];
-    assert_eq!(b["samples"], 240, "{perf}");
+    let window = b["samples"].as_u64().unwrap();
+    if ticks_skipped(&s) == 0 {
+        assert_eq!(window, 240, "{perf}");
+    } else {
+        assert!(window >= perf["needed"].as_u64().unwrap() && window <= 240, "{perf}");
+    }
     assert_eq!(b["delay"], s["loops"]["inner"]["model"]["delay"]);
     let (eta, rms, mv) =
         (b["harris"].as_f64().unwrap(), b["two_sigma_pct"].as_f64().unwrap(), b["mv_two_sigma_pct"].as_f64().unwrap());
@@ -518,12 +552,23 @@ async fn two_step_commissioning_over_rest_then_history_events_and_kpis() {
     let perf = &s["loops"]["outer"]["performance"];
     assert!(perf["benchmark"].is_null(), "{perf}");
     let (got, needed) = (perf["collected"].as_u64().unwrap(), perf["needed"].as_u64().unwrap());
-    // (After the setpoint change the window waited for the loop to settle: 10 outer samples.)
-    assert!(got >= 4 && got < needed, "{perf}");
+    // (After the setpoint change the window waited for the loop to settle: 10 outer samples; a
+    // stall restarts it too.)
+    assert!(got < needed, "{perf}");
     let m = reqwest::get(t.url("/metrics")).await.unwrap().text().await.unwrap();
-    let line = m.lines().find(|l| l.starts_with("filmline_loop_harris_index{loop=\"inner\"} ")).expect("inner index");
-    let v: f64 = line.rsplit(' ').next().unwrap().parse().unwrap();
-    assert!(v > 0.0 && v <= 1.0, "{line}");
+    let line = m.lines().find(|l| l.starts_with("filmline_loop_harris_index{loop=\"inner\"} "));
+    match line {
+        Some(line) => {
+            let v: f64 = line.rsplit(' ').next().unwrap().parse().unwrap();
+            assert!(v > 0.0 && v <= 1.0, "{line}");
+        }
+        // A stall since the status can have emptied the window again: then the status says so.
+        None => {
+            let now = t.status().await;
+            assert!(now["loops"]["inner"]["performance"]["benchmark"].is_null(), "no inner index in the metrics: {m}");
+            assert!(ticks_skipped(&now) > ticks_skipped(&s), "the window emptied without a stall");
+        }
+    }
     assert!(!m.contains("filmline_loop_harris_index{loop=\"outer\"}"), "outer window is still filling");
     let h = t
         .get(&format!("/api/v1/history?tags=inner.harris&max_points=10&to={}", urlencode(s["time"].as_str().unwrap())))
@@ -1577,6 +1622,24 @@ async fn the_tuning_preview_gives_the_margins_of_a_loop_in_its_own_samples() {
         assert!(r[k].as_f64().is_some_and(f64::is_finite), "{k} in {r}");
     }
     assert!(r["delay_margin_samples"].as_u64().is_some(), "{r}");
+    assert!(v["pi"].is_null(), "no PI asked for: {v}");
+    // The loop's PI backup on the same model, for comparison; a bad PI is named under `pi`.
+    let pi = &l["pi"];
+    let mut body = json!({"a": m["a"], "b": m["b"], "delay": m["delay"], "n2": 4, "lambda": 0.5, "samples": 1,
+        "pi": {"kc": pi["kc"], "ti_s": pi["ti_s"], "period_s": cfg.cascade.inner_period_s}});
+    let (st, v) = t.call(&t.token, reqwest::Method::POST, "/api/v1/design", Some(body.clone())).await;
+    assert_eq!(st, StatusCode::OK, "{v}");
+    let pi_tuning: filmline::control::pid::PiTuning = serde_json::from_value(pi.clone()).unwrap();
+    let want = filmline::control::design::pi_design(&model, pi_tuning, cfg.cascade.inner_period_s).unwrap();
+    assert_eq!(v["pi"]["robustness"], serde_json::to_value(&want.robustness).unwrap());
+    assert_eq!(v["pi"]["controller"]["r"], json!([1.0]));
+    body["pi"]["ti_s"] = json!(0.0);
+    let (st, v) = t.call(&t.token, reqwest::Method::POST, "/api/v1/design", Some(body.clone())).await;
+    assert_error(st, &v, StatusCode::BAD_REQUEST, "pi.ti_s");
+    body["pi"] = json!({"kc": 1.0, "ti_s": 60.0});
+    let (st, v) = t.call(&t.token, reqwest::Method::POST, "/api/v1/design", Some(body)).await;
+    assert_eq!(st, StatusCode::BAD_REQUEST, "{v}");
+    assert!(v["error"]["message"].as_str().unwrap().contains("period_s"), "{v}");
     // One-step-ahead control of y = u(t−1) + 0.5 u(t−4) leaves P = 1 + 0.5 z⁻³, whose companion
     // matrix is the cyclic shape nalgebra's QR iterations can circle on for ever: answered.
     let (st, v) = t
@@ -1953,6 +2016,8 @@ async fn the_production_report_of_a_period_uses_the_logged_samples() {
     // 3660 s of line time less that minute.
     let now = t.status().await["t_ms"].as_i64().unwrap();
     let (from, to) = (filmline::api::rfc3339(now - 2 * 3_600_000), filmline::api::rfc3339(now - 60_000));
+    // Every read below of [from, to) sees the same rows.
+    t.stored_through(now).await;
     let q = format!("from={}&to={}", urlencode(&from), urlencode(&to));
     let r = t.get(&format!("/api/v1/report?{q}")).await;
     assert_eq!(r["from"], from.as_str());
@@ -2026,6 +2091,7 @@ async fn the_production_report_of_a_period_uses_the_logged_samples() {
 /// Largest step of the drum-speed command between consecutive samples over the last hour of line
 /// time (raw samples: 240 of them).
 async fn largest_speed_step(t: &TestApp) -> f64 {
+    t.stored_now().await;
     let v = t.get("/api/v1/history?tags=inner.out&max_points=10000").await;
     let pts: Vec<f64> =
         v["tags"]["inner.out"]["points"].as_array().unwrap().iter().map(|p| p[1].as_f64().unwrap()).collect();
@@ -2189,7 +2255,8 @@ async fn a_database_outage_loses_no_samples_and_raises_an_alarm() {
     sqlx::query("ROLLBACK").execute(&mut blocker).await.unwrap();
     drop(blocker);
     let t_unlock = t.status().await["t_ms"].as_i64().unwrap();
-    tokio::time::sleep(Duration::from_secs(3)).await;
+    // The writer catches up after its back-off: everything up to the unlock's tick stored.
+    t.stored_through(t_unlock).await;
     let app = t.app.as_ref().unwrap();
     // Every tick of the outage is in the table: one `inner.out` row per 15 s of line time.
     let rows: i64 =
@@ -3794,7 +3861,15 @@ async fn operators_keep_a_shift_log_that_the_events_the_trends_and_the_report_sh
     assert!(ev.as_array().unwrap().iter().all(|e| e["kind"] == "auth" || e["kind"] == "note"), "{ev:#}");
     // `until` alone: the day before it.
     let two_days = urlencode(&filmline::api::rfc3339(now - 2 * 86_400_000 + 1));
-    let ev = t.get(&format!("/api/v1/events?kind=note&until={two_days}")).await;
+    // (Posted after the note waited for above: polled until the writer has it too.)
+    let t0 = std::time::Instant::now();
+    let ev = loop {
+        let ev = t.get(&format!("/api/v1/events?kind=note&until={two_days}")).await;
+        if !ev.as_array().unwrap().is_empty() || t0.elapsed() > LONG_WAIT {
+            break ev;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    };
     let texts: Vec<&str> = ev.as_array().unwrap().iter().map(|e| e["message"].as_str().unwrap()).collect();
     assert_eq!(texts, ["found later: resin lot 4710 wet"]);
     let until = urlencode(&filmline::api::rfc3339(now - 60_000));
@@ -3904,9 +3979,14 @@ async fn events_can_leave_out_or_pick_the_refusals() {
         let (s, _) = t.put("/api/v1/loops/inner/setpoint", json!({"value": 1.0e9})).await;
         assert_eq!(s, StatusCode::BAD_REQUEST);
     }
-    t.event_where("operator", |e| e["result"].as_str().is_some_and(|r| r.starts_with("rejected"))).await;
     t.event_where("operator", |e| e["result"] == "ok").await;
     let refused = |e: &Value| e["result"].as_str().is_some_and(|r| r.starts_with("rejected"));
+    // All five refusals stored (one found does not say the batch after it is in).
+    let t0 = std::time::Instant::now();
+    while t.get("/api/v1/events?kind=operator&result=rejected").await.as_array().unwrap().len() < 5 {
+        assert!(t0.elapsed() < LONG_WAIT, "the five refusals were not stored");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
     let all = t.get("/api/v1/events?kind=operator").await;
     let all = all.as_array().unwrap();
     assert!(all.iter().filter(|e| refused(e)).count() >= 5, "{all:#?}");
@@ -4712,12 +4792,18 @@ async fn the_alarm_allowance_after_an_experiment_is_saved_with_the_state() {
     assert_eq!(t.call(&t.token, M::POST, "/api/v1/loops/inner/excitation", Some(exc)).await.0, StatusCode::CREATED);
     let ends = t.status().await["excitation"]["ends_ms"].as_i64().unwrap();
     t.wait_line(30.0).await;
-    let running = {
+    // The state saved with the excitation, once the writer has stored it.
+    let t0 = std::time::Instant::now();
+    let running = loop {
         let opts = sqlx::sqlite::SqliteConnectOptions::new().filename(dir.join("filmline.db")).read_only(true);
         let mut c = sqlx::SqliteConnection::connect_with(&opts).await.unwrap();
         let json: String = sqlx::query_scalar("SELECT json FROM control_state").fetch_one(&mut c).await.unwrap();
         c.close().await.unwrap();
-        serde_json::from_str::<Value>(&json).unwrap()
+        let v = serde_json::from_str::<Value>(&json).unwrap();
+        if v["settling"][0] == 1.5 || t0.elapsed() > LONG_WAIT {
+            break v;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
     };
     assert_eq!(running["settling"][0], 1.5, "saved while it runs: {}", running["settling"]);
     let until = running["settling"][1].as_i64().unwrap();

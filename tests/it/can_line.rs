@@ -190,6 +190,7 @@ async fn commissioning_over_can_holds_the_thin_film_and_a_dead_drive_sheds_the_l
     t.wait_line(1200.0).await;
     // The film is on target: the last 10 minutes of the thin film within ±1 %.
     let s = t.status().await;
+    t.stored_through(s["t_ms"].as_i64().unwrap()).await;
     let to = s["time"].as_str().unwrap().replace(':', "%3A").replace('+', "%2B");
     let h = t.get(&format!("/api/v1/history?tags=outer.pv&max_points=40&to={to}")).await;
     let pts = h["tags"]["outer.pv"]["points"].as_array().unwrap();

@@ -125,6 +125,18 @@ fn design_prints_a_readable_table_without_json() {
     for line in ["plant gain the loop stands", "phase margin", "extra dead time it stands", "modulus margin"] {
         assert!(text.contains(line), "{line}: {text}");
     }
+    // A PI on the same model beside it; its settings come together or not at all.
+    let pi = ["design", "--a", "1,-0.8", "--b", "0.4", "--delay", "2", "--n2", "4", "--lambda", "0.1"];
+    let out = filmline(&[&pi[..], &["--pi-kc", "0.5", "--pi-ti-s", "60", "--period-s", "15"]].concat());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("PI on the same model: R = [1.000000], S = [0.625000, -0.500000]"), "{text}");
+    assert_eq!(text.matches("phase margin").count(), 2, "{text}");
+    let out = filmline(&[&pi[..], &["--pi-kc", "0.5", "--period-s", "15"]].concat());
+    assert_eq!(out.status.code(), Some(2), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = filmline(&[&pi[..], &["--pi-kc", "0.5", "--pi-ti-s", "0", "--period-s", "15"]].concat());
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--pi-ti-s"), "{}", String::from_utf8_lossy(&out.stderr));
     // A loop the model as plant makes unstable says so instead of margins.
     let out = filmline(&["design", "--a", "1,-0.5", "--b", "1,2", "--n2", "1", "--lambda", "0"]);
     let text = String::from_utf8_lossy(&out.stdout);

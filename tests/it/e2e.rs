@@ -451,13 +451,18 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     // While an experiment runs the server refuses a grade: Apply is off and says why.
     let apply = "[document.querySelector('#grade-apply').disabled, document.querySelector('#grade-apply').title]";
     b.wait(&format!("!{apply}[0]"), 10).await;
-    b.eval("renderGrade({...window.filmline.snap, excitation: {loop: 'inner'}})").await;
+    // (Rendered and read in one script: a snapshot arriving in between would render again.)
     assert_eq!(
-        b.eval(apply).await,
+        b.eval(&format!(
+            "(() => {{ renderGrade({{...window.filmline.snap, excitation: {{loop: 'inner'}}}}); return {apply}; }})()"
+        ))
+        .await,
         json!([true, "the inner loop's identification experiment runs: stop it before applying a grade"])
     );
-    b.eval("renderGrade(window.filmline.snap)").await;
-    assert_eq!(b.eval(apply).await, json!([false, ""]));
+    assert_eq!(
+        b.eval(&format!("(() => {{ renderGrade(window.filmline.snap); return {apply}; }})()")).await,
+        json!([false, ""])
+    );
     b.wait("(window.filmline.snap.loops.outer.ramp || {}).target === 85.2", 10).await;
     b.screenshot("grade").await;
     // A small step, but one that ends the grade: confirmed, saying so.
@@ -504,8 +509,16 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.wait("(window.filmline.trend.data.inner || [])[4] && window.filmline.trend.data.inner[4].some((v) => v !== null && v > 20 && v < 40)", 20).await;
     // The inner loop's performance is trended once its window has filled.
     b.wait("(window.filmline.trend.data.perf || [[], []])[1].some((v) => v !== null && v > 0 && v <= 1)", 20).await;
-    // The commissioning's mode changes are marked on the trends; a note joins them.
+    // The commissioning's mode changes are marked on the trends; a note joins them. (Over the
+    // last 8 h: at 400× the last hour is 9 s, which a loaded machine can take since the CAS.)
+    let window = |w: &str| {
+        format!(
+            "(() => {{ const s = document.querySelector('#trend-window'); s.value = '{w}'; s.dispatchEvent(new Event('change')); }})()"
+        )
+    };
+    b.eval(&window("28800")).await;
     b.wait("(window.filmline.trend.events || []).some((e) => e.action === 'inner.mode' && e.new === 'CAS')", 20).await;
+    b.eval(&window("3600")).await;
     b.fill("#note-text", "die bolts 12-14 adjusted").await;
     b.click("#note-add").await;
     b.wait("document.querySelector('#trend-events tbody').textContent.includes('die bolts 12-14 adjusted')", 20).await;
@@ -656,6 +669,10 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
         assert!(margins.contains(part), "{part}: {margins}");
     }
     assert!(margins.contains(" of line time)"), "{margins}");
+    // … and the PI backup's on the same model beside them.
+    b.wait("document.querySelectorAll('#tun-pi-margins li').length === 5", 10).await;
+    let head = b.eval("document.querySelector('#tun-pi-head').textContent").await;
+    assert!(head.as_str().unwrap().starts_with("The PI backup on the same model (Kc "), "{head}");
     b.screenshot("tuning-margins").await;
     b.fill("#tun-lambda", "0.8").await;
     b.click(".tab[data-tab=trends]").await;
@@ -1229,7 +1246,9 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
         json!([false, "session ends in 10 min: log out and in again to go on"])
     );
     // While it shows, the session is asked afresh (a login in another tab replaces it): this one
-    // has hours left, so the warning goes.
+    // has hours left, so the warning goes. (Asked only while the live stream is up: a loaded
+    // machine can have it reconnecting after the tablet's resize.)
+    b.wait("window.filmline.connected", 20).await;
     b.eval("renderSession()").await;
     b.wait("document.querySelector('#session-warn').hidden", 10).await;
     // A browser clock that runs ahead by all but ten minutes of the session: the countdown is on

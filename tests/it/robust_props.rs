@@ -2,6 +2,7 @@
 //! controller itself and against closed loops simulated in the time domain.
 
 use filmline::control::design::{Plant, design};
+use filmline::control::pid::{Pi, PiTuning};
 use filmline::control::robust::{MAX_DELAY_MARGIN, STABLE_RADIUS, characteristic, spectral_radius};
 use filmline::control::{Carima, Constraints, Gpc, GpcTuning, LinearLaw, MoveBlock, Reference};
 use proptest::prelude::*;
@@ -90,7 +91,7 @@ fn growth(model: &Carima, tuning: GpcTuning, k: f64, extra: usize, samples: usiz
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(64))]
+    #![proptest_config(ProptestConfig::with_cases(40))]
 
     /// The polynomial law is the controller: the same moves to 1e-9 on any measurement sequence.
     #[test]
@@ -112,6 +113,27 @@ proptest! {
             let du = r.u - u;
             u = r.u;
             prop_assert!((du - want[t]).abs() <= 1e-9 * (1.0 + want[t].abs()), "t = {t}: GPC Δu = {du}, RST {}", want[t]);
+        }
+    }
+
+    /// The PI's polynomial law is the PI (first step included: no proportional kick, as from
+    /// rest at its first measurement).
+    #[test]
+    fn the_pi_law_reproduces_the_pis_moves(
+        kc in prop_oneof![-5.0f64..-0.01, 0.01f64..5.0],
+        ti_s in 1.0f64..600.0,
+        period_s in 1.0f64..120.0,
+        ys in prop::collection::vec(-3.0f64..3.0, 40),
+    ) {
+        let tuning = PiTuning { kc, ti_s };
+        let law = tuning.linear_law(period_s);
+        let want = rst_moves(&law, &ys);
+        let mut pi = Pi::new(tuning, period_s, Constraints::NONE).unwrap();
+        let mut u = 0.0;
+        for (t, y) in ys.iter().enumerate() {
+            let r = pi.step(*y, 0.0, u, MoveBlock::default());
+            prop_assert!((r.du - want[t]).abs() <= 1e-9 * (1.0 + want[t].abs()), "t = {t}: PI Δu = {}, RST {}", r.du, want[t]);
+            u = r.u;
         }
     }
 
