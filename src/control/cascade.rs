@@ -360,8 +360,9 @@ pub(super) struct Loop {
     pub(super) rejected_run: bool,
     /// The last accepted estimate could not be made a controller of (reported once a run).
     pub(super) unusable_run: bool,
-    /// Samples were missed since the last: the identifier breaks its run at the next.
-    pub(super) gap: bool,
+    /// Samples were missed: the identifier breaks its run at this many of the loop's next
+    /// samples (see [`Cascade::note_missed_samples`]).
+    pub(super) gap: u8,
     pub(super) report: LoopReport,
     pub(super) ramp: Option<Ramp>,
 }
@@ -413,7 +414,7 @@ impl Loop {
             bad: 0,
             rejected_run: false,
             unusable_run: false,
-            gap: false,
+            gap: 0,
             ramp: None,
             report,
         })
@@ -462,7 +463,8 @@ impl Loop {
             let _ = self.gpc.observe(self.s().pv_to_pct(held), u_pct);
         }
         let y_pct = pv.map(|v| self.s().pv_to_pct(v));
-        if std::mem::take(&mut self.gap) {
+        if self.gap > 0 {
+            self.gap -= 1;
             self.ident.break_run();
         }
         let r = *self.ident.update(y_pct, if u_known { u_pct } else { f64::NAN }, inhibit);
@@ -814,11 +816,14 @@ impl Cascade {
         &self.lp(id).pi
     }
     /// The line moved on by inner periods no sample saw (the control task stalled): each
-    /// loop's identifier breaks its run at that loop's next sample, so no regression takes two
-    /// samples periods apart for consecutive ones (a model identified across it is biased).
+    /// loop's identifier breaks its run, so no regression takes samples periods apart for
+    /// consecutive ones (a model identified across it is biased). The inner loop's at its next
+    /// sample; the outer loop's at its next two: the window the stall fell in spans more than
+    /// its M periods, so its mean is no regular sample either, and the differences start again
+    /// from the window after it.
     pub fn note_missed_samples(&mut self) {
-        self.inner.gap = true;
-        self.outer.gap = true;
+        self.inner.gap = 1;
+        self.outer.gap = 2;
     }
     /// One loop's identifier.
     pub fn identifier(&self, id: LoopId) -> &Identifier {

@@ -1109,8 +1109,8 @@ fn a_tuning_change_is_refused_when_the_inner_horizon_would_outlast_the_outer_one
     assert!(c.set_tuning(LoopId::Outer, outer).is_ok());
 }
 
-/// Samples missed (a stalled control task) break each identifier's run at its loop's next
-/// sample, the outer loop's at its next outer sample, and only there.
+/// Samples missed (a stalled control task) break each identifier's run: the inner loop's at its
+/// next sample, the outer loop's at its next two outer samples, and only there.
 #[test]
 fn missed_samples_break_each_identifiers_run_at_its_next_sample() {
     use filmline::control::rls::SkipReason;
@@ -1125,8 +1125,12 @@ fn missed_samples_break_each_identifiers_run_at_its_next_sample() {
     assert!(!c.report().outer.ran);
     line.step(&mut c);
     assert_ne!(skipped(&c, LoopId::Inner), Some(SkipReason::BadData), "the next one follows on");
-    step_until_outer_runs(&mut line, &mut c);
-    assert_eq!(skipped(&c, LoopId::Outer), Some(SkipReason::BadData), "the outer loop's at its next sample");
+    // The outer loop's at its next two samples: the window the stall fell in is no regular
+    // sample either.
+    for k in 1..=2 {
+        step_until_outer_runs(&mut line, &mut c);
+        assert_eq!(skipped(&c, LoopId::Outer), Some(SkipReason::BadData), "outer sample {k} after the gap");
+    }
     step_until_outer_runs(&mut line, &mut c);
     assert_ne!(skipped(&c, LoopId::Outer), Some(SkipReason::BadData));
 }
