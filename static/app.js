@@ -1868,7 +1868,7 @@ $("#tun-preview").addEventListener("click", async () => {
     const d = await api("POST", "/api/v1/design", { a: l.model.a, b: l.model.b, delay: l.model.delay, n1: t.n1, n2: t.n2, nu: t.nu, lambda: t.lambda, alpha: l.tuning.alpha || 0, samples: 40, pi });
     showMargins("#tun-margins", d.robustness, l.sample_s);
     if (d.pi) {
-      $("#tun-pi-head").textContent = `The PI backup on the same model (Kc ${fmt(l.pi.kc, 3)}, τI ${fmt(l.pi.ti_s, 0)} s), for comparison:`;
+      $("#tun-pi-head").textContent = `The PI backup's tuning held now on the same model (Kc ${fmt(l.pi.kc, 3)}, τI ${fmt(l.pi.ti_s, 0)} s; a switch to PI derives it again from the model in use), for comparison:`;
       showMargins("#tun-pi-margins", d.pi.robustness, l.sample_s);
     }
     const y = d.closed_loop.y, u = d.closed_loop.u;

@@ -503,6 +503,22 @@ pub async fn design(_u: User, body: ApiJson<DesignBody>) -> Result<Response, Api
         u_max: b.u_max.unwrap_or(f64::INFINITY),
         du_max: b.du_max.unwrap_or(f64::INFINITY),
     };
+    // A bad PI is refused before the request waits its turn.
+    let pi_err = |e: crate::control::ControlError| match e {
+        crate::control::ControlError::Invalid { field, message } => ApiError::invalid(&format!("pi.{field}"), message),
+        other => ctl(other),
+    };
+    let pi = match b.pi {
+        Some(p) => {
+            let t = PiTuning { kc: p.kc, ti_s: p.ti_s };
+            t.validate().map_err(pi_err)?;
+            if !p.period_s.is_finite() || p.period_s <= 0.0 {
+                return Err(ApiError::invalid("pi.period_s", "must be finite and > 0"));
+            }
+            Some((t, p.period_s))
+        }
+        None => None,
+    };
     // Up to a few hundred ms for the largest models (the dead-time margin's eigenvalues): off
     // the runtime's workers, which the control task shares, and one at a time.
     // The turn goes with the computation: it is not given back early by a client going away.
@@ -517,7 +533,6 @@ pub async fn design(_u: User, body: ApiJson<DesignBody>) -> Result<Response, Api
         .await
         .map_err(|_| busy())?
         .map_err(ApiError::internal)?;
-    let pi = b.pi.map(|p| (PiTuning { kc: p.kc, ti_s: p.ti_s }, p.period_s));
     let (gpc, pi) = tokio::task::spawn_blocking(move || {
         let _turn = turn;
         let pi = pi.map(|(t, period_s)| crate::control::design::pi_design(&model, t, period_s));
@@ -526,13 +541,7 @@ pub async fn design(_u: User, body: ApiJson<DesignBody>) -> Result<Response, Api
     .await
     .map_err(ApiError::internal)?;
     let gpc = gpc.map_err(ctl)?;
-    let pi = match pi {
-        Some(Err(crate::control::ControlError::Invalid { field, message })) => {
-            return Err(ApiError::invalid(&format!("pi.{field}"), message));
-        }
-        Some(r) => Some(r.map_err(ctl)?),
-        None => None,
-    };
+    let pi = pi.transpose().map_err(pi_err)?;
     Ok(Json(DesignAnswer { gpc, pi }).into_response())
 }
 

@@ -491,6 +491,10 @@ async fn two_step_commissioning_over_rest_then_history_events_and_kpis() {
         .await;
     assert_eq!(st, StatusCode::CREATED, "{v}");
     assert_eq!(v["min_hold_s"], 240.0, "two outer samples");
+    // Ticks skipped so far: more than two in a row restart a benchmark window (by design), and
+    // the inner one checked below fills over the last 240 ticks, well after this.
+    let ticks_skipped = |s: &Value| s["timing"]["overruns"].as_u64().unwrap();
+    let skipped_before = ticks_skipped(&t.status().await);
     let s = t.status_until("the excitation to end", LONG_WAIT, |s| s["excitation"].is_null()).await;
     assert_eq!(s["loops"]["outer"]["sp"], 85.0, "back to the base");
     // The outer setpoint moved only between outer samples (every 8 inner samples), holding each
@@ -524,10 +528,20 @@ async fn two_step_commissioning_over_rest_then_history_events_and_kpis() {
     assert!(levels.iter().all(|&n| n >= 16 && n % 8 == 0), "{runs:?}");
     assert!(levels.iter().any(|&n| n > 16), "random lengths, not a square wave: {runs:?}");
     t.wait_line(1800.0).await;
-    let ticks_skipped = |s: &Value| s["timing"]["overruns"].as_u64().unwrap();
+    // The outer window restarted at its last setpoint change and is still filling (judged now:
+    // it goes on filling while the inner benchmark is waited for).
+    let s0 = t.status().await;
+    let perf = &s0["loops"]["outer"]["performance"];
+    assert!(perf["benchmark"].is_null(), "{perf}");
+    let (got, needed) = (perf["collected"].as_u64().unwrap(), perf["needed"].as_u64().unwrap());
+    // (After the setpoint change the window waited for the loop to settle: 10 outer samples; a
+    // stall restarts it too.)
+    assert!(got < needed, "{perf}");
+    let m = reqwest::get(t.url("/metrics")).await.unwrap().text().await.unwrap();
+    assert!(!m.contains("filmline_loop_harris_index{loop=\"outer\"}"), "outer window is still filling");
     // The minimum-variance benchmark: the inner loop has a full hour in CAS behind it, unless
-    // the machine stalled the control task (at 2000× a stall of two samples is 15 ms): the
-    // window then starts again, by design, and the benchmark is back once it holds enough.
+    // the machine stalled the control task (at 2000× three ticks in a row are 22 ms): the
+    // window then starts again, and the benchmark is back once it holds enough.
     let s = t
         .status_until("the inner loop's benchmark", LONG_WAIT, |s| {
             !s["loops"]["inner"]["performance"]["benchmark"].is_null()
@@ -539,22 +553,13 @@ async fn two_step_commissioning_over_rest_then_history_events_and_kpis() {
     assert_eq!(s["loops"]["outer"]["model"]["source"], "identified");
     let perf = &s["loops"]["inner"]["performance"];
     let b = &perf["benchmark"];
-    let window = b["samples"].as_u64().unwrap();
-    if ticks_skipped(&s) == 0 {
-        assert_eq!(window, 240, "{perf}");
-    } else {
-        assert!(window >= perf["needed"].as_u64().unwrap() && window <= 240, "{perf}");
+    if ticks_skipped(&s) == skipped_before {
+        assert_eq!(b["samples"], 240, "no tick skipped in the last hours: the whole window ({perf})");
     }
     assert_eq!(b["delay"], s["loops"]["inner"]["model"]["delay"]);
     let (eta, rms, mv) =
         (b["harris"].as_f64().unwrap(), b["two_sigma_pct"].as_f64().unwrap(), b["mv_two_sigma_pct"].as_f64().unwrap());
     assert!(eta > 0.0 && eta <= 1.0 && mv <= rms && rms < 1.0, "{perf}");
-    let perf = &s["loops"]["outer"]["performance"];
-    assert!(perf["benchmark"].is_null(), "{perf}");
-    let (got, needed) = (perf["collected"].as_u64().unwrap(), perf["needed"].as_u64().unwrap());
-    // (After the setpoint change the window waited for the loop to settle: 10 outer samples; a
-    // stall restarts it too.)
-    assert!(got < needed, "{perf}");
     let m = reqwest::get(t.url("/metrics")).await.unwrap().text().await.unwrap();
     let line = m.lines().find(|l| l.starts_with("filmline_loop_harris_index{loop=\"inner\"} "));
     match line {
@@ -569,7 +574,6 @@ async fn two_step_commissioning_over_rest_then_history_events_and_kpis() {
             assert!(ticks_skipped(&now) > ticks_skipped(&s), "the window emptied without a stall");
         }
     }
-    assert!(!m.contains("filmline_loop_harris_index{loop=\"outer\"}"), "outer window is still filling");
     let h = t
         .get(&format!("/api/v1/history?tags=inner.harris&max_points=10&to={}", urlencode(s["time"].as_str().unwrap())))
         .await;
@@ -2247,18 +2251,21 @@ async fn a_database_outage_loses_no_samples_and_raises_an_alarm() {
     t.wait_line(60.0).await;
     // Another process holds the write lock for a while.
     let mut blocker = t.lock_database().await;
-    let t_lock = t.status().await["t_ms"].as_i64().unwrap();
+    let at_lock = t.status().await;
+    let t_lock = at_lock["t_ms"].as_i64().unwrap();
     tokio::time::sleep(Duration::from_secs(8)).await;
     let during = t.status().await;
     let ids: Vec<&str> = during["alarms"].as_array().unwrap().iter().map(|a| a["id"].as_str().unwrap()).collect();
     assert!(ids.contains(&"history"), "no history alarm during the outage: {ids:?}");
     sqlx::query("ROLLBACK").execute(&mut blocker).await.unwrap();
     drop(blocker);
-    let t_unlock = t.status().await["t_ms"].as_i64().unwrap();
+    let at_unlock = t.status().await;
+    let t_unlock = at_unlock["t_ms"].as_i64().unwrap();
     // The writer catches up after its back-off: everything up to the unlock's tick stored.
     t.stored_through(t_unlock).await;
     let app = t.app.as_ref().unwrap();
-    // Every tick of the outage is in the table: one `inner.out` row per 15 s of line time.
+    // Every tick of the outage is in the table: one `inner.out` row per tick (a tick a loaded
+    // machine made the task skip has none: counted by the ticks run, not by line time).
     let rows: i64 =
         sqlx::query_scalar("SELECT count(*) FROM samples WHERE tag = 'inner.out' AND t_ms >= ? AND t_ms <= ?")
             .bind(t_lock)
@@ -2268,7 +2275,8 @@ async fn a_database_outage_loses_no_samples_and_raises_an_alarm() {
             .unwrap();
     // (Both ends are ticks' times, on the 15 s grid: the range holds one more tick than periods.)
     assert_eq!((t_unlock - t_lock) % 15_000, 0, "{t_lock} {t_unlock}");
-    let expected = (t_unlock - t_lock) / 15_000 + 1;
+    let ticks = |s: &Value| s["tick"].as_i64().unwrap();
+    let expected = ticks(&at_unlock) - ticks(&at_lock) + 1;
     assert!(expected > 20, "an outage of {expected} ticks only");
     assert_eq!(rows, expected, "{rows} rows for {expected} ticks");
     assert_eq!(app.db().health.dropped.load(std::sync::atomic::Ordering::Relaxed), 0);

@@ -672,7 +672,7 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     // … and the PI backup's on the same model beside them.
     b.wait("document.querySelectorAll('#tun-pi-margins li').length === 5", 10).await;
     let head = b.eval("document.querySelector('#tun-pi-head').textContent").await;
-    assert!(head.as_str().unwrap().starts_with("The PI backup on the same model (Kc "), "{head}");
+    assert!(head.as_str().unwrap().starts_with("The PI backup's tuning held now on the same model (Kc "), "{head}");
     b.screenshot("tuning-margins").await;
     b.fill("#tun-lambda", "0.8").await;
     b.click(".tab[data-tab=trends]").await;
