@@ -9,6 +9,9 @@
 //! * `harris_inner_window`: the minimum-variance benchmark the runtime refits on every inner
 //!   sample (AR(10) on the last 240 deviations, delay 3 as the shipped inner model).
 //!
+//! * `design_paper_inner`, `design/largest_request`: the tuning preview's computation
+//!   (`POST /design`: step response, G, K, closed loop, RST law and robustness margins).
+//!
 //! Run: `cargo bench --bench control_step`.
 
 use criterion::{Criterion, criterion_group, criterion_main};
@@ -107,5 +110,33 @@ fn bench(c: &mut Criterion) {
     });
 }
 
-criterion_group!(benches, bench);
+/// `POST /design`'s computation: the paper's inner tuning on the shipped-like inner model, and
+/// the largest request the API accepts (d = 64, na = nb = 8, a T-filter of order 4, N2 = 64,
+/// Nu = 10) with a λ large enough that no dead-time limit is found, so all 32 extra delays
+/// are tried: its worst case.
+fn bench_design(c: &mut Criterion) {
+    use filmline::control::design::design;
+    let inner = Carima::new(&[1.0, -0.35, 0.0], &[-0.55, -0.1, 0.0], 2).expect("inner");
+    c.bench_function("design_paper_inner", |b| {
+        b.iter(|| black_box(design(&inner, GpcTuning::PAPER_INNER, Constraints::NONE, 40).expect("design")))
+    });
+    let largest = Carima::new(
+        &[1.0, -0.5, 0.1, 0.01, 0.01, 0.01, 0.01, 0.01, 0.001],
+        &[1.0, 0.5, 0.4, 0.3, 0.2, 0.1, 0.05, 0.01],
+        64,
+    )
+    .and_then(|m| m.with_t_filter(&[1.0, -0.5, 0.06, 0.001, 0.0001]))
+    .expect("largest");
+    let tuning = GpcTuning { n1: 1, n2: 64, nu: 10, lambda: 10_000.0, alpha: 0.0 };
+    let d = design(&largest, tuning, Constraints::NONE, 1000).expect("design");
+    assert_eq!(d.robustness.delay_margin_samples, None, "every extra delay tried");
+    let mut group = c.benchmark_group("design");
+    group.sample_size(10);
+    group.bench_function("largest_request", |b| {
+        b.iter(|| black_box(design(&largest, tuning, Constraints::NONE, 1000).expect("design")))
+    });
+    group.finish();
+}
+
+criterion_group!(benches, bench, bench_design);
 criterion_main!(benches);

@@ -519,8 +519,9 @@ pub async fn design(_u: User, body: ApiJson<DesignBody>) -> Result<Response, Api
         }
         None => None,
     };
-    // Up to a few hundred ms for the largest models (the dead-time margin's eigenvalues): off
-    // the runtime's workers, which the control task shares, and one at a time.
+    // About a quarter of a second for the largest request (BENCHMARKS.md, the dead-time
+    // margin's eigenvalues): off the runtime's workers, which the control task shares, and one
+    // at a time.
     // The turn goes with the computation: it is not given back early by a client going away.
     let busy = || {
         ApiError::new(
