@@ -5,7 +5,7 @@ use super::auth::{Engineer, Operator, Reader, User};
 use super::error::ApiError;
 use super::{ApiContext, ApiJson};
 use crate::control::cascade::ModelSpec;
-use crate::control::design::design as gpc_design;
+use crate::control::design::{DesignReport, check_pi, design as gpc_design, pi_design};
 use crate::control::modes::{LoopId, Mode};
 use crate::control::pid::PiTuning;
 use crate::control::{Carima, Constraints, GpcTuning};
@@ -464,14 +464,6 @@ pub struct PiBody {
     pub period_s: f64,
 }
 
-/// `POST /api/v1/design` answer: the GPC's design, and the PI's margins when one was asked for.
-#[derive(Debug, Serialize)]
-struct DesignAnswer {
-    #[serde(flatten)]
-    gpc: crate::control::design::Design,
-    pi: Option<crate::control::design::PiDesign>,
-}
-
 fn one() -> usize {
     1
 }
@@ -511,10 +503,7 @@ pub async fn design(_u: User, body: ApiJson<DesignBody>) -> Result<Response, Api
     let pi = match b.pi {
         Some(p) => {
             let t = PiTuning { kc: p.kc, ti_s: p.ti_s };
-            t.validate().map_err(pi_err)?;
-            if !p.period_s.is_finite() || p.period_s <= 0.0 {
-                return Err(ApiError::invalid("pi.period_s", "must be finite and > 0"));
-            }
+            check_pi(&t, p.period_s).map_err(pi_err)?;
             Some((t, p.period_s))
         }
         None => None,
@@ -536,14 +525,14 @@ pub async fn design(_u: User, body: ApiJson<DesignBody>) -> Result<Response, Api
         .map_err(ApiError::internal)?;
     let (gpc, pi) = tokio::task::spawn_blocking(move || {
         let _turn = turn;
-        let pi = pi.map(|(t, period_s)| crate::control::design::pi_design(&model, t, period_s));
+        let pi = pi.map(|(t, period_s)| pi_design(&model, t, period_s));
         (gpc_design(&model, tuning, c, b.samples), pi)
     })
     .await
     .map_err(ApiError::internal)?;
     let gpc = gpc.map_err(ctl)?;
     let pi = pi.transpose().map_err(pi_err)?;
-    Ok(Json(DesignAnswer { gpc, pi }).into_response())
+    Ok(Json(DesignReport { gpc, pi }).into_response())
 }
 
 /// One `POST /design` computed at a time; the others wait their turn, for at most

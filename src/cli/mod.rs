@@ -2,7 +2,7 @@
 //! calls [`run`].
 
 use crate::control::batch::{self, Sample};
-use crate::control::design::{DIVERGED, Design, PiDesign, design, pi_design};
+use crate::control::design::{DIVERGED, DesignReport, design, pi_design};
 use crate::control::pid::PiTuning;
 use crate::control::rls::{GainSign, ModelChecks, RlsConfig};
 use crate::control::robust::{MAX_DELAY_MARGIN, Robustness};
@@ -103,16 +103,6 @@ pub struct DesignArgs {
     /// Print one JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
-}
-
-/// What `filmline design` prints: the GPC's design, and a PI's margins when asked for.
-#[derive(Debug, Clone, Serialize)]
-pub struct DesignOutput {
-    /// The GPC.
-    #[serde(flatten)]
-    pub gpc: Design,
-    /// The PI (`--pi-kc`), or null.
-    pub pi: Option<PiDesign>,
 }
 
 /// Expected gain sign for `identify`.
@@ -301,7 +291,7 @@ pub fn run_design(args: &DesignArgs) -> Result<(), ArgError> {
 }
 
 /// The `design` computation from CLI arguments.
-pub fn design_output(args: &DesignArgs) -> Result<DesignOutput, ArgError> {
+pub fn design_output(args: &DesignArgs) -> Result<DesignReport, ArgError> {
     let mut model = Carima::new(&args.a, &args.b, args.delay).map_err(ArgError::from_control)?;
     if let Some(t) = &args.t {
         model = model.with_t_filter(t).map_err(ArgError::from_control)?;
@@ -324,10 +314,10 @@ pub fn design_output(args: &DesignArgs) -> Result<DesignOutput, ArgError> {
         }
         _ => None,
     };
-    Ok(DesignOutput { gpc, pi })
+    Ok(DesignReport { gpc, pi })
 }
 
-fn write_design_table(w: &mut impl Write, out: &DesignOutput) -> std::io::Result<()> {
+fn write_design_table(w: &mut impl Write, out: &DesignReport) -> std::io::Result<()> {
     let d = &out.gpc;
     writeln!(w, "step response g_k:")?;
     for (k, g) in d.step_response.iter().enumerate() {

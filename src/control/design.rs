@@ -99,12 +99,30 @@ pub struct PiDesign {
     pub robustness: Robustness,
 }
 
-/// The margins of `pi`, sampled every `period_s`, on `model`.
-pub fn pi_design(model: &Carima, pi: PiTuning, period_s: f64) -> Result<PiDesign, ControlError> {
+/// What `filmline design` prints and `POST /design` answers: the GPC's design, and a PI's
+/// margins when one was asked for (`null` otherwise).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct DesignReport {
+    /// The GPC.
+    #[serde(flatten)]
+    pub gpc: Design,
+    /// The PI, if asked for.
+    pub pi: Option<PiDesign>,
+}
+
+/// Checks a PI and its sample time for [`pi_design`]; the error names the field (`kc`, `ti_s`,
+/// `period_s`).
+pub fn check_pi(pi: &PiTuning, period_s: f64) -> Result<(), ControlError> {
     pi.validate()?;
     if !period_s.is_finite() || period_s <= 0.0 {
         return Err(ControlError::invalid("period_s", "must be finite and > 0"));
     }
+    Ok(())
+}
+
+/// The margins of `pi`, sampled every `period_s`, on `model`.
+pub fn pi_design(model: &Carima, pi: PiTuning, period_s: f64) -> Result<PiDesign, ControlError> {
+    check_pi(&pi, period_s)?;
     let controller = pi.linear_law(period_s);
     let robustness = margins(model, &controller);
     Ok(PiDesign { controller, robustness })

@@ -168,8 +168,15 @@ pub fn is_stable(p: &[f64], radius: f64) -> bool {
         c[i] = v * scale;
         scale /= radius;
     }
-    let mut deg = n;
     let mut next = [0.0_f64; MAX_NA + 1];
+    schur_cohn_unit(&mut c[..=n], &mut next[..=n])
+}
+
+/// The Schur–Cohn recursion itself: are all roots of `c[0] z^n + c[1] z^(n−1) + … + c[n]` strictly
+/// inside the unit circle? `c` is overwritten, `next` (as long as `c`) is scratch. No allocation;
+/// [`is_stable`] and the margins' [`roots_inside`](super::robust::roots_inside) both run it.
+pub fn schur_cohn_unit(c: &mut [f64], next: &mut [f64]) -> bool {
+    let mut deg = c.len().saturating_sub(1);
     while deg > 0 {
         if !c[..=deg].iter().all(|v| v.is_finite()) || c[0] == 0.0 {
             return false;

@@ -30,7 +30,7 @@
 //! the loop never reaches (no crossing) is `None` too: unlimited.
 
 use super::gpc::LinearLaw;
-use super::model::Carima;
+use super::model::{Carima, schur_cohn_unit};
 use nalgebra::{Complex, DMatrix};
 use serde::Serialize;
 use std::f64::consts::PI;
@@ -167,24 +167,8 @@ pub fn roots_inside(q: &[f64], radius: f64) -> bool {
             *ci = 0.0;
         }
     }
-    let mut deg = n;
     let mut next = vec![0.0; n + 1];
-    while deg > 0 {
-        if c[0] == 0.0 || !c[..=deg].iter().all(|v| v.is_finite()) {
-            return false;
-        }
-        let k = c[deg] / c[0];
-        if k.abs() >= 1.0 {
-            return false;
-        }
-        let den = 1.0 - k * k;
-        for i in 0..deg {
-            next[i] = (c[i] - k * c[deg - i]) / den;
-        }
-        c[..deg].copy_from_slice(&next[..deg]);
-        deg -= 1;
-    }
-    true
+    schur_cohn_unit(&mut c, &mut next)
 }
 
 /// The closed-loop characteristic polynomial `A Δ R + z⁻ᵈ B S` with the plant gain scaled by
