@@ -680,7 +680,8 @@ pub async fn identify(
     if u.is_empty() {
         return Err(ApiError::invalid("from", format!("no logged input (`{}`) in the period", tags[1])));
     }
-    let data = batch::from_log(&y, &u, period_s * 1000.0);
+    // A late sample is late by whole inner ticks (skipped ones): half an inner period of slack.
+    let data = batch::from_log(&y, &u, period_s * 1000.0, c.inner_period_s * 500.0);
     let samples = data.iter().filter(|x| x.u_applied.is_finite()).count();
     let measured = data.iter().filter(|x| x.y.is_some()).count();
     if measured < IDENTIFY_MIN_SAMPLES {

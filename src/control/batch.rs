@@ -28,17 +28,21 @@ pub struct Sample {
 
 /// A series from two logs of `(t_ms, value)` in normalised units, one sample per logged finite
 /// input (in time order): the input, and the measurement logged at the same time or `None`.
-/// Where consecutive inputs are more than 1.5 periods apart (the server was stopped, ticks were
-/// skipped, an input was not finite) a break is put in: a sample with neither (`u_applied`
-/// NaN), so that no prediction and no identifier update spans the gap. So a non-finite
-/// `u_applied` is always a break, and the samples that are not breaks are the finite inputs in
-/// order (the `k`-th is `u.iter().filter(finite)`'s `k`-th).
-pub fn from_log(y: &[(i64, f64)], u: &[(i64, f64)], period_ms: f64) -> Vec<Sample> {
+/// Where consecutive inputs are more than `period_ms + slack_ms` apart (the server was stopped,
+/// ticks were skipped, an input was not finite) a break is put in: a sample with neither
+/// (`u_applied` NaN), so that no prediction and no identifier update spans the gap. So a
+/// non-finite `u_applied` is always a break, and the samples that are not breaks are the finite
+/// inputs in order (the `k`-th is `u.iter().filter(finite)`'s `k`-th).
+///
+/// The slack is half the period a gap is counted in: a loop's own period for the inner loop,
+/// the inner period for the outer one, whose sample is late by whole inner samples when ticks
+/// were skipped (one skipped inner tick stretches an outer interval from 120 s to 135 s).
+pub fn from_log(y: &[(i64, f64)], u: &[(i64, f64)], period_ms: f64, slack_ms: f64) -> Vec<Sample> {
     let mut out = Vec::with_capacity(u.len());
     let mut j = 0;
     let mut last_t: Option<i64> = None;
     for &(t, u_applied) in u.iter().filter(|p| p.1.is_finite()) {
-        if last_t.is_some_and(|lt| (t - lt) as f64 > 1.5 * period_ms) {
+        if last_t.is_some_and(|lt| (t - lt) as f64 > period_ms + slack_ms) {
             out.push(Sample { y: None, u_applied: f64::NAN });
         }
         while j < y.len() && y[j].0 < t {

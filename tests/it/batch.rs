@@ -114,7 +114,7 @@ fn predict_scores_the_true_model_exactly_and_a_wrong_one_worse_than_no_change() 
 fn a_log_becomes_one_sample_per_input_with_breaks_at_gaps() {
     let u = [(0, 1.0), (15_000, 2.0), (30_000, 3.0), (90_000, 4.0), (105_000, 5.0)];
     let y = [(0, 10.0), (30_000, 30.0), (31_000, 99.0), (105_000, 50.0)];
-    let s = from_log(&y, &u, 15_000.0);
+    let s = from_log(&y, &u, 15_000.0, 7_500.0);
     let got: Vec<(Option<f64>, Option<f64>)> =
         s.iter().map(|x| (x.y, Some(x.u_applied).filter(|v| v.is_finite()))).collect();
     assert_eq!(
@@ -130,9 +130,23 @@ fn a_log_becomes_one_sample_per_input_with_breaks_at_gaps() {
     );
     // A non-finite input is no sample: the gap it leaves is a break like any other.
     let u = [(0, 1.0), (15_000, f64::NAN), (30_000, 3.0)];
-    let s = from_log(&[(30_000, 30.0)], &u, 15_000.0);
+    let s = from_log(&[(30_000, 30.0)], &u, 15_000.0, 7_500.0);
     let got: Vec<(Option<f64>, bool)> = s.iter().map(|x| (x.y, x.u_applied.is_finite())).collect();
     assert_eq!(got, [(None, true), (None, false), (Some(30.0), true)]);
+}
+
+#[test]
+fn an_outer_sample_late_by_one_skipped_inner_tick_is_a_break() {
+    // Outer samples every 120 s; a stall that skipped k inner ticks (15 s) makes the next one
+    // late by 15·k s. Each of k = 1…4 breaks the run; an on-time interval does not.
+    for k in 1..=4_i64 {
+        let late = 360_000 + 15_000 * k;
+        let u = [(0, 1.0), (120_000, 2.0), (240_000, 3.0), (late, 4.0), (late + 120_000, 5.0)];
+        let s = from_log(&[], &u, 120_000.0, 7_500.0);
+        let breaks: Vec<usize> =
+            s.iter().enumerate().filter(|(_, x)| !x.u_applied.is_finite()).map(|(i, _)| i).collect();
+        assert_eq!(breaks, [3], "{k} skipped tick(s)");
+    }
 }
 
 #[test]
