@@ -679,7 +679,7 @@ function renderFaceplate(id, s) {
     ? ` → ${fmt(l.manual_target, 3)} (manual target)` : "";
   set("out", `${fmt(l.out, 3)} ${t.out}${going}${l.saturated !== "none" ? " — saturated " + l.saturated : ""}`, l.saturated !== "none" ? "sev-medium" : "");
   set("limits", `out ${fmt(l.out_min, 1)} … ${fmt(l.out_max, 1)} ${t.outUnit}, rate ${fmt(l.out_rate_max, 2)} ${t.outUnit}/sample`);
-  set("model", `gain ${fmt(l.model.gain, 3)} · ${l.model.source} · ${l.model.identification ? "RLS on" : "RLS frozen"}` +
+  set("model", `gain ${fmt(l.model.gain, 3)} · ${l.model.source} · ${rlsText(l.model)}` +
     (l.model.identification_on_gpc === true ? " (on again back on GPC)" : ""));
   set("perf", perfText(l));
   el.querySelector('[data-k="mode"]').textContent = l.mode;
@@ -1529,10 +1529,24 @@ function check(ok, text) { return `<li class="${ok ? "ok" : "no"}">${escapeHtml(
 /// Polynomial coefficients as shown: four decimals, comma-separated.
 const coefList = (v) => v.map((x) => fmt(x, 4)).join(", ");
 
+/// Why the identifier's last sample did not update the estimate (`model.last_skip`).
+const SKIP_TEXT = {
+  manual: "loop in MAN", saturated: "output saturated", frozen: "frozen", bad_data: "bad measurement",
+  gap: "restarting after a gap in the data", warm_up: "warming up", not_excited: "not excited (nothing moves)",
+  dead_zone: "prediction error within the dead zone",
+};
+
+/// The identifier in a few words: frozen, or on and either adapting or why not at the last sample.
+function rlsText(m) {
+  if (!m.identification) return "RLS frozen";
+  if (m.last_skip == null) return "RLS on · adapting";
+  return `RLS on · not adapting: ${SKIP_TEXT[m.last_skip] ?? m.last_skip}`;
+}
+
 function modelText(m) {
   return `A = [${coefList(m.a)}]\nB = [${coefList(m.b)}]  d = ${m.delay}\n` +
     `gain ${fmt(m.gain, 4)} · ${m.source}${m.last_update_ms ? " " + iso(m.last_update_ms) : ""} · updates ${m.updates} · β ${betaText(m.beta)} (β_min ${m.beta_min})` +
-    `${m.last_rejection ? "\nlast rejection: " + m.last_rejection : ""}\nRLS ${m.identification ? "running" : "frozen"}` +
+    `${m.last_rejection ? "\nlast rejection: " + m.last_rejection : ""}\n${rlsText(m)}` +
     (m.identification_on_gpc == null ? "" : ` (back on GPC: ${m.identification_on_gpc ? "running" : "frozen"})`);
 }
 

@@ -288,6 +288,9 @@ pub enum SkipReason {
     Saturated,
     /// The measurement is missing or bad.
     BadData,
+    /// The sample follows a gap in the data (missed samples, a restart): the differences start
+    /// again ([`Identifier::break_run`]).
+    Gap,
     /// The regressor is not yet filled with valid data.
     WarmUp,
     /// No excitation in the regressor.
@@ -336,6 +339,8 @@ pub struct Identifier<L: ForgettingLaw = Fortescue> {
     y_last: Option<f64>,
     u_last: Option<f64>,
     valid_run: usize,
+    /// [`Identifier::break_run`] since the last sample.
+    broken: bool,
     good_a: [f64; MAX_NA],
     good_b: [f64; MAX_NB],
     good_gain: Option<f64>,
@@ -394,6 +399,7 @@ impl<L: ForgettingLaw> Identifier<L> {
             y_last: None,
             u_last: None,
             valid_run: 0,
+            broken: false,
             good_a,
             good_b,
             good_gain: None,
@@ -536,6 +542,7 @@ impl<L: ForgettingLaw> Identifier<L> {
         self.y_last = None;
         self.u_last = None;
         self.valid_run = 0;
+        self.broken = true;
     }
 
     /// Feeds one sample: `y(t)` (`None` when the measurement is bad) and the applied `u(t−1)`.
@@ -576,9 +583,11 @@ impl<L: ForgettingLaw> Identifier<L> {
             _ => None,
         };
         self.y_last = y.or(self.y_last);
+        let broken = std::mem::take(&mut self.broken);
         let (Some(dy_now), Some(_)) = (dy_now, du_now) else {
             self.valid_run = 0;
-            report.skipped = Some(SkipReason::BadData);
+            let good = y.is_some() && u_applied.is_finite();
+            report.skipped = Some(if broken && good { SkipReason::Gap } else { SkipReason::BadData });
             if y.is_none() {
                 self.y_last = None;
             }

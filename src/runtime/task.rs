@@ -310,6 +310,9 @@ pub struct ModelSnapshot {
     pub updates: u64,
     /// Why the last estimate was rejected, if it was.
     pub last_rejection: Option<String>,
+    /// Why the loop's last sample did not update the estimate (MAN, saturated, frozen, bad
+    /// data, a gap, warm-up, not excited, dead zone); null when it did.
+    pub last_skip: Option<crate::control::rls::SkipReason>,
     /// The acceptance checks an estimate must pass before the controller uses it.
     pub checks: crate::control::rls::ModelChecks,
 }
@@ -933,6 +936,7 @@ fn empty_snapshot() -> Snapshot {
             beta: 1.0,
             updates: 0,
             last_rejection: None,
+            last_skip: None,
             checks: crate::control::rls::ModelChecks {
                 gain_sign: crate::control::rls::GainSign::Any,
                 gain_min_abs: 0.0,
@@ -1902,6 +1906,7 @@ impl Task {
                     beta: last.beta,
                     updates: ident.updates(),
                     last_rejection: last.rejection.map(|x| x.to_string()),
+                    last_skip: last.skipped,
                     checks: cfg.checks,
                 },
                 performance: self.performance[k].status(),

@@ -454,6 +454,10 @@ async fn two_step_commissioning_over_rest_then_history_events_and_kpis() {
         )
         .await;
     assert_eq!(st, StatusCode::OK, "{v}");
+    // On, but the loop is in MAN: the model says why it does not adapt.
+    t.wait_line(30.0).await;
+    let m = t.get("/api/v1/loops/inner/model").await;
+    assert_eq!((&m["identification"], &m["last_skip"]), (&json!(true), &json!("manual")), "{m}");
     let (st, v) = t.put("/api/v1/loops/inner/mode", json!({"mode": "AUTO"})).await;
     assert_eq!(st, StatusCode::OK, "{v}");
     assert_eq!(v["mode"], "AUTO");

@@ -1118,19 +1118,19 @@ fn missed_samples_break_each_identifiers_run_at_its_next_sample() {
     run(&mut line, &mut c, 40);
     step_until_outer_runs(&mut line, &mut c);
     let skipped = |c: &Cascade, id| c.identifier(id).last_report().skipped;
-    assert_ne!(skipped(&c, LoopId::Inner), Some(SkipReason::BadData));
+    assert_ne!(skipped(&c, LoopId::Inner), Some(SkipReason::Gap));
     c.note_missed_samples();
     line.step(&mut c);
-    assert_eq!(skipped(&c, LoopId::Inner), Some(SkipReason::BadData), "a break: the differences start again");
+    assert_eq!(skipped(&c, LoopId::Inner), Some(SkipReason::Gap), "a break: the differences start again");
     assert!(!c.report().outer.ran);
     line.step(&mut c);
-    assert_ne!(skipped(&c, LoopId::Inner), Some(SkipReason::BadData), "the next one follows on");
+    assert_ne!(skipped(&c, LoopId::Inner), Some(SkipReason::Gap), "the next one follows on");
     // The outer loop's at its next two samples: the window the stall fell in is no regular
     // sample either.
     for k in 1..=2 {
         step_until_outer_runs(&mut line, &mut c);
-        assert_eq!(skipped(&c, LoopId::Outer), Some(SkipReason::BadData), "outer sample {k} after the gap");
+        assert_eq!(skipped(&c, LoopId::Outer), Some(SkipReason::Gap), "outer sample {k} after the gap");
     }
     step_until_outer_runs(&mut line, &mut c);
-    assert_ne!(skipped(&c, LoopId::Outer), Some(SkipReason::BadData));
+    assert_ne!(skipped(&c, LoopId::Outer), Some(SkipReason::Gap));
 }

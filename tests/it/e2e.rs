@@ -249,6 +249,9 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.click(".tab[data-tab=wizard]").await;
     b.click("#wiz-inner-id-on").await;
     b.click_confirm("#wiz-inner-id-reset").await;
+    // On but in MAN: the faceplate says the identifier is not adapting, and why.
+    let inner_rls = "document.querySelector('.faceplate[data-loop=inner] [data-k=model]').textContent";
+    b.wait(&format!("/RLS on · not adapting: (loop in MAN|warming up)$/.test({inner_rls})"), 20).await;
     b.wait("!document.querySelector('#wiz-inner-auto').disabled", 10).await;
     b.click_confirm("#wiz-inner-auto").await;
     b.wait("window.filmline.snap.loops.inner.mode === 'AUTO'", 20).await;
@@ -285,6 +288,7 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     )
     .await;
     b.wait("window.filmline.snap.commissioning.inner_identified", 90).await;
+    b.wait(&format!("{inner_rls}.endsWith('RLS on · adapting')"), 30).await;
     // Freezing identification would end the experiment (and step the setpoint back): asked
     // first, and nothing is sent when cancelled.
     b.click("#wiz-inner-id-off").await;

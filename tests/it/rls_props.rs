@@ -142,6 +142,31 @@ fn inhibited_and_bad_samples_do_not_update() {
     assert_eq!(id.theta(), &theta[..]);
 }
 
+/// A break reads as a gap, not as a measurement fault: the sample after it skips as `Gap`
+/// when its data are good, as `BadData` when they are not, and warm-up follows either.
+#[test]
+fn the_sample_after_a_break_skips_as_a_gap_unless_its_data_are_bad() {
+    let c = cfg(1, 1, 1, 0.8);
+    let init = Carima::new(&[1.0, -0.5], &[0.5], 1).unwrap();
+    let mut id = Identifier::new(c, ANY, &init).unwrap();
+    let mut sim = Sim { a: vec![-0.7], b: vec![0.2], d: 1, y: vec![], u: vec![], seed: 3 };
+    let mut feed = |id: &mut Identifier, good: bool| {
+        let (y, u) = sim.sample();
+        id.update(good.then_some(y), u, None).skipped
+    };
+    for _ in 0..5 {
+        feed(&mut id, true);
+    }
+    assert_eq!(feed(&mut id, true), None, "running");
+    id.break_run();
+    assert_eq!(feed(&mut id, true), Some(SkipReason::Gap));
+    assert_eq!(feed(&mut id, true), Some(SkipReason::WarmUp));
+    id.break_run();
+    assert_eq!(feed(&mut id, false), Some(SkipReason::BadData), "a bad measurement is reported as such");
+    assert_eq!(feed(&mut id, true), Some(SkipReason::BadData), "the restart after it is the bad data's");
+    assert_eq!(feed(&mut id, true), Some(SkipReason::WarmUp));
+}
+
 #[test]
 fn wrong_gain_sign_is_rejected_and_the_last_good_model_kept() {
     // The process has a positive gain; the checks expect a negative one.
@@ -326,7 +351,7 @@ fn a_break_at_each_missed_sample_keeps_the_model_unbiased() {
                 continue;
             }
             let r = id.update(Some(y), u, None);
-            if r.skipped == Some(SkipReason::BadData) {
+            if r.skipped == Some(SkipReason::Gap) {
                 skipped += 1;
             }
         }
