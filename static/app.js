@@ -682,6 +682,8 @@ function renderFaceplate(id, s) {
   set("model", `gain ${fmt(l.model.gain, 3)} · ${l.model.source} · ${rlsText(l.model)}` +
     (l.model.identification_on_gpc === true ? " (on again back on GPC)" : ""));
   set("perf", perfText(l));
+  const lm = liveMarginsText(l);
+  set("margins", lm.text, lm.weak ? "sev-low" : "");
   el.querySelector('[data-k="mode"]').textContent = l.mode;
   for (const b of el.querySelectorAll("button[data-mode]")) {
     const m = b.dataset.mode;
@@ -742,6 +744,7 @@ function buildFaceplate(el, id) {
       <span>limits</span><span class="v" data-k="limits">—</span>
       <span>model</span><span class="v" data-k="model">—</span>
       <span title="Harris index: 1 = no controller could do better with this loop's delay">performance</span><span class="v" data-k="perf">—</span>
+      <span title="Robustness margins of the law in force on the model in use, recomputed after each change of model or tuning">margins</span><span class="v" data-k="margins">—</span>
     </div>
     <div class="row fp-modes">
       <button type="button" data-mode="MAN">MAN</button>
@@ -1831,35 +1834,62 @@ function tuningChange(id, form, live) {
 /// Extra dead time the server tries for a margin (`control::robust::MAX_DELAY_MARGIN`).
 const MAX_DELAY_MARGIN = 32;
 
-/// The margins of a previewed tuning (`POST /design`'s `robustness`), each against the usual
-/// guideline for a sampled loop (modulus ≥ 0.5, gain ≥ 2, phase ≥ 30°, one sample of extra dead
-/// time); `sampleS` turns samples into seconds of line time.
-function marginItems(r, sampleS) {
+/// Line seconds (or minutes) of `n` samples, in brackets; nothing without a sample time.
+function samplesSecs(n, sampleS) {
+  return sampleS > 0 ? ` (${n * sampleS >= 120 ? `${fmt(n * sampleS / 60, 1)} min` : `${Math.round(n * sampleS)} s`} of line time)` : "";
+}
+
+/// The margins of a loop (`POST /design`'s `robustness`, or a loop's live `margins`), each
+/// marked when the server lists it in `below` (its `below_guideline`: short of the usual
+/// guideline, judged as shown); `sampleS` turns samples into seconds of line time.
+function marginItems(r, sampleS, below) {
+  const weak = (name) => below.includes(name);
   if (!r.closed_loop_stable) return [{ text: `the closed loop is unstable with this model as the plant (largest pole |z| = ${fmt(r.pole_radius, 3)})`, weak: true }];
   const items = [];
-  // Each judged as shown, so a value is never flagged beside a figure that reads as meeting it.
-  const shown = (v, d) => Number(v.toFixed(d));
   const hi = r.gain_margin, lo = r.gain_margin_low;
   const range = hi == null && lo == null ? "any gain (no limit found)"
     : hi == null ? `above ×${lo.toFixed(2)} the model's`
     : `${lo == null ? "up to " : `×${lo.toFixed(2)} … `}×${hi.toFixed(2)} the model's`;
-  items.push({ text: `plant gain it stands: ${range}`, weak: (hi != null && shown(hi, 2) < 2) || (lo != null && shown(lo, 2) > 0.5) });
-  if (r.phase_margin_deg != null) items.push({ text: `phase margin: ${r.phase_margin_deg.toFixed(1)}°`, weak: shown(r.phase_margin_deg, 1) < 30 });
+  items.push({ text: `plant gain it stands: ${range}`, weak: weak("gain_margin") || weak("gain_margin_low") });
+  if (r.phase_margin_deg != null) items.push({ text: `phase margin: ${r.phase_margin_deg.toFixed(1)}°`, weak: weak("phase_margin_deg") });
   else items.push({ text: "phase margin: — (the loop gain does not cross 1)", weak: false });
   const dm = r.delay_margin_samples;
-  const secs = (n) => (sampleS > 0 ? ` (${n * sampleS >= 120 ? `${fmt(n * sampleS / 60, 1)} min` : `${Math.round(n * sampleS)} s`} of line time)` : "");
   items.push(dm == null
-    ? { text: `extra dead time it stands: at least ${MAX_DELAY_MARGIN} samples${secs(MAX_DELAY_MARGIN)}`, weak: false }
-    : { text: `extra dead time it stands: ${dm} sample${dm === 1 ? "" : "s"}${secs(dm)}`, weak: dm < 1 });
+    ? { text: `extra dead time it stands: at least ${MAX_DELAY_MARGIN} samples${samplesSecs(MAX_DELAY_MARGIN, sampleS)}`, weak: false }
+    : { text: `extra dead time it stands: ${dm} sample${dm === 1 ? "" : "s"}${samplesSecs(dm, sampleS)}`, weak: weak("delay_margin_samples") });
   const m = r.modulus_margin;
-  items.push({ text: `modulus margin: ${m.toFixed(2)} (disturbances amplified at most ×${(1 / m).toFixed(2)})`, weak: shown(m, 2) < 0.5 });
+  items.push({ text: `modulus margin: ${m.toFixed(2)} (disturbances amplified at most ×${(1 / m).toFixed(2)})`, weak: weak("modulus_margin") });
   items.push({ text: `slowest closed-loop pole: |z| = ${r.pole_radius.toFixed(3)}`, weak: false });
   return items;
 }
 
-function showMargins(sel, r, sampleS) {
+/// A margin's name in `below_guideline`, as a faceplate says it.
+const MARGIN_NAMES = {
+  closed_loop_stable: "stability", gain_margin: "gain", gain_margin_low: "lower gain limit",
+  phase_margin_deg: "phase", delay_margin_samples: "dead time", modulus_margin: "modulus",
+};
+
+/// A loop's live margins (`loops.*.margins`) in one line, and whether any is short of the
+/// usual guideline.
+function liveMarginsText(l) {
+  const m = l.margins;
+  if (!m) return { text: "— (not computed yet)", weak: false };
+  const r = m.robustness, law = m.controller === "pi" ? "PI" : "GPC";
+  if (!r.closed_loop_stable) return { text: `${law}: unstable on its model (largest pole |z| = ${fmt(r.pole_radius, 3)})`, weak: true };
+  const parts = [];
+  parts.push(r.gain_margin == null ? "gain: no limit" : `gain ×${r.gain_margin.toFixed(2)}`);
+  if (r.gain_margin_low != null) parts.push(`not below ×${r.gain_margin_low.toFixed(2)}`);
+  parts.push(r.phase_margin_deg == null ? "phase —" : `phase ${r.phase_margin_deg.toFixed(1)}°`);
+  const dm = r.delay_margin_samples;
+  parts.push(dm == null ? `dead time +${MAX_DELAY_MARGIN} samples or more` : `dead time +${dm} sample${dm === 1 ? "" : "s"}${samplesSecs(dm, l.sample_s)}`);
+  parts.push(`modulus ${r.modulus_margin.toFixed(2)}`);
+  const below = m.below_guideline.map((n) => MARGIN_NAMES[n] ?? n);
+  return { text: `${law}: ${parts.join(" · ")}${below.length ? ` — below the usual guideline: ${below.join(", ")}` : ""}`, weak: below.length > 0 };
+}
+
+function showMargins(sel, r, sampleS, below) {
   const ul = $(sel);
-  ul.replaceChildren(...marginItems(r, sampleS).map(({ text, weak }) => {
+  ul.replaceChildren(...marginItems(r, sampleS, below).map(({ text, weak }) => {
     const li = document.createElement("li");
     li.textContent = weak ? `${text} — below the usual guideline` : text;
     if (weak) li.className = "weak";
@@ -1880,10 +1910,10 @@ $("#tun-preview").addEventListener("click", async () => {
     // when the cascade last switched to PI).
     const pi = l.pi && Number.isFinite(l.pi.kc) && l.pi.kc !== 0 && l.sample_s > 0 ? { kc: l.pi.kc, ti_s: l.pi.ti_s, period_s: l.sample_s } : undefined;
     const d = await api("POST", "/api/v1/design", { a: l.model.a, b: l.model.b, delay: l.model.delay, n1: t.n1, n2: t.n2, nu: t.nu, lambda: t.lambda, alpha: l.tuning.alpha || 0, samples: 40, pi });
-    showMargins("#tun-margins", d.robustness, l.sample_s);
+    showMargins("#tun-margins", d.robustness, l.sample_s, d.below_guideline);
     if (d.pi) {
       $("#tun-pi-head").textContent = `The PI backup's tuning held now on the same model (Kc ${fmt(l.pi.kc, 3)}, τI ${fmt(l.pi.ti_s, 0)} s; a switch to PI derives it again from the model in use), for comparison:`;
-      showMargins("#tun-pi-margins", d.pi.robustness, l.sample_s);
+      showMargins("#tun-pi-margins", d.pi.robustness, l.sample_s, d.pi.below_guideline);
     }
     const y = d.closed_loop.y, u = d.closed_loop.u;
     const data = [y.map((_, k) => k), y.map(() => 1), y, u];

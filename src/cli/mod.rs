@@ -5,7 +5,7 @@ use crate::control::batch::{self, Sample};
 use crate::control::design::{DIVERGED, DesignReport, design, pi_design};
 use crate::control::pid::PiTuning;
 use crate::control::rls::{GainSign, ModelChecks, RlsConfig};
-use crate::control::robust::{MAX_DELAY_MARGIN, Robustness};
+use crate::control::robust::{Guideline, MAX_DELAY_MARGIN, Robustness};
 use crate::control::{Carima, Constraints, ControlError, GpcTuning};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use serde::Serialize;
@@ -345,16 +345,16 @@ fn write_design_table(w: &mut impl Write, out: &DesignReport) -> std::io::Result
         poly(&d.controller.r),
         poly(&d.controller.s)
     )?;
-    write_robustness(w, &d.robustness)?;
+    write_robustness(w, &d.robustness, &d.below_guideline)?;
     if let Some(pi) = &out.pi {
         writeln!(w, "PI on the same model: R = [{}], S = [{}]", poly(&pi.controller.r), poly(&pi.controller.s))?;
-        write_robustness(w, &pi.robustness)?;
+        write_robustness(w, &pi.robustness, &pi.below_guideline)?;
     }
     Ok(())
 }
 
-/// The margins block of the `design` table.
-fn write_robustness(w: &mut impl Write, r: &Robustness) -> std::io::Result<()> {
+/// The margins block of the `design` table, and which fall short of the usual guideline.
+fn write_robustness(w: &mut impl Write, r: &Robustness, below: &[&str]) -> std::io::Result<()> {
     let r_txt = format!("{:.4}", r.pole_radius);
     if !r.closed_loop_stable {
         writeln!(w, "robustness: the closed loop is unstable with the model as plant (largest pole |z| = {r_txt})")?;
@@ -363,9 +363,9 @@ fn write_robustness(w: &mut impl Write, r: &Robustness) -> std::io::Result<()> {
     writeln!(w, "robustness (model as plant, unconstrained):")?;
     writeln!(w, "  slowest closed-loop pole |z|  {r_txt}")?;
     let gain = match (r.gain_margin_low, r.gain_margin) {
-        (Some(lo), Some(hi)) => format!("×{lo:.3} … ×{hi:.3}"),
-        (None, Some(hi)) => format!("up to ×{hi:.3}"),
-        (Some(lo), None) => format!("above ×{lo:.3}"),
+        (Some(lo), Some(hi)) => format!("×{lo:.2} … ×{hi:.2}"),
+        (None, Some(hi)) => format!("up to ×{hi:.2}"),
+        (Some(lo), None) => format!("above ×{lo:.2}"),
         (None, None) => "any (no limit found)".into(),
     };
     writeln!(w, "  plant gain the loop stands    {gain}")?;
@@ -378,7 +378,28 @@ fn write_robustness(w: &mut impl Write, r: &Robustness) -> std::io::Result<()> {
         None => writeln!(w, "  extra dead time it stands     at least {MAX_DELAY_MARGIN} samples")?,
     }
     if let Some(m) = r.modulus_margin {
-        writeln!(w, "  modulus margin min|1 + L|     {m:.3} (sensitivity peak {:.2})", 1.0 / m)?;
+        writeln!(w, "  modulus margin min|1 + L|     {m:.2} (sensitivity peak {:.2})", 1.0 / m)?;
+    }
+    let g = Guideline::USUAL;
+    let guide = format!(
+        "gain ×{} (lower limit ≤ ×{}), phase {}°, {} sample of dead time, modulus {}",
+        g.gain_min, g.gain_low_max, g.phase_min_deg, g.delay_min_samples, g.modulus_min
+    );
+    if below.is_empty() {
+        writeln!(w, "  every margin meets the usual guideline ({guide})")?;
+    } else {
+        let words: Vec<&str> = below
+            .iter()
+            .map(|n| match *n {
+                "gain_margin" => "gain margin",
+                "gain_margin_low" => "lower gain limit",
+                "phase_margin_deg" => "phase margin",
+                "delay_margin_samples" => "extra dead time",
+                "modulus_margin" => "modulus margin",
+                other => other,
+            })
+            .collect();
+        writeln!(w, "  below the usual guideline ({guide}): {}", words.join(", "))?;
     }
     Ok(())
 }

@@ -7,7 +7,7 @@ use super::gpc::LinearLaw;
 use super::gpc::{Constraints, Gpc, GpcTuning, MoveBlock, Reference};
 use super::model::Carima;
 use super::pid::PiTuning;
-use super::robust::{Robustness, margins};
+use super::robust::{Guideline, Robustness, margins};
 use serde::Serialize;
 
 /// Largest closed-loop simulation length accepted.
@@ -45,6 +45,8 @@ pub struct Design {
     /// Margins of the unconstrained loop with the model as plant (constraints left out: they
     /// only ever cut moves).
     pub robustness: Robustness,
+    /// Those of the margins short of [`Guideline::USUAL`] ([`Guideline::shortfalls`]).
+    pub below_guideline: Vec<&'static str>,
 }
 
 /// Runs the design computation. The closed loop honours `constraints` (use
@@ -65,6 +67,7 @@ pub fn design(
     let gain = gpc.gain().to_vec();
     let controller = gpc.linear_law();
     let robustness = margins(model, &controller);
+    let below_guideline = Guideline::USUAL.shortfalls(&robustness);
     let mut plant = Plant::new(model);
     let (mut y, mut u) = (Vec::with_capacity(samples), Vec::with_capacity(samples));
     let mut u_prev = 0.0;
@@ -86,7 +89,15 @@ pub fn design(
         u.push(ut);
         u_prev = ut;
     }
-    Ok(Design { step_response, g_matrix, gain, closed_loop: ClosedLoop { y, u, diverged_at }, controller, robustness })
+    Ok(Design {
+        step_response,
+        g_matrix,
+        gain,
+        closed_loop: ClosedLoop { y, u, diverged_at },
+        controller,
+        robustness,
+        below_guideline,
+    })
 }
 
 /// A PI loop on a model, for comparison with the GPC's (`filmline design --pi-kc`, the tuning
@@ -97,6 +108,8 @@ pub struct PiDesign {
     pub controller: LinearLaw,
     /// Margins of that loop with the model as plant.
     pub robustness: Robustness,
+    /// Those short of [`Guideline::USUAL`].
+    pub below_guideline: Vec<&'static str>,
 }
 
 /// What `filmline design` prints and `POST /design` answers: the GPC's design, and a PI's
@@ -125,7 +138,8 @@ pub fn pi_design(model: &Carima, pi: PiTuning, period_s: f64) -> Result<PiDesign
     check_pi(&pi, period_s)?;
     let controller = pi.linear_law(period_s);
     let robustness = margins(model, &controller);
-    Ok(PiDesign { controller, robustness })
+    let below_guideline = Guideline::USUAL.shortfalls(&robustness);
+    Ok(PiDesign { controller, robustness, below_guideline })
 }
 
 /// The model used as a noise-free plant, from rest.

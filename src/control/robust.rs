@@ -73,6 +73,77 @@ pub struct Robustness {
     pub modulus_margin: Option<f64>,
 }
 
+/// The usual guideline for a sampled loop's margins: modulus margin ≥ 0.5 (a disturbance
+/// amplified at most twofold), gain margin ≥ 2 (and, for a conditionally stable loop, a lower
+/// gain limit ≤ 0.5), phase margin ≥ 30°, and at least one sample of extra dead time.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Guideline {
+    /// Least modulus margin.
+    pub modulus_min: f64,
+    /// Least gain margin (factor on the plant gain).
+    pub gain_min: f64,
+    /// Largest lower gain limit.
+    pub gain_low_max: f64,
+    /// Least phase margin (degrees).
+    pub phase_min_deg: f64,
+    /// Least extra dead time (whole samples).
+    pub delay_min_samples: usize,
+}
+
+impl Guideline {
+    /// The usual values (see the type).
+    pub const USUAL: Self =
+        Self { modulus_min: 0.5, gain_min: 2.0, gain_low_max: 0.5, phase_min_deg: 30.0, delay_min_samples: 1 };
+
+    /// The guideline made stricter by `factor` (> 1) on the continuous margins, and by one
+    /// sample on the dead time (counted in whole samples): what margins must meet for an alarm
+    /// raised below [`Guideline::USUAL`] to clear, so a model hovering at a limit does not
+    /// chatter. A factor of 1 or less leaves the guideline as it is.
+    pub fn tightened(self, factor: f64) -> Self {
+        if factor <= 1.0 {
+            return self;
+        }
+        Self {
+            modulus_min: self.modulus_min * factor,
+            gain_min: self.gain_min * factor,
+            gain_low_max: self.gain_low_max / factor,
+            phase_min_deg: self.phase_min_deg * factor,
+            delay_min_samples: self.delay_min_samples + 1,
+        }
+    }
+
+    /// The margins of `r` that fall short of the guideline, by their [`Robustness`] field
+    /// names, judged as shown (gain and modulus margins to two decimals, the phase margin to
+    /// one), so a value is never flagged beside a figure that reads as meeting it. An unstable
+    /// loop gives `["closed_loop_stable"]`; a margin that is unlimited (`None`) meets it.
+    pub fn shortfalls(&self, r: &Robustness) -> Vec<&'static str> {
+        if !r.closed_loop_stable {
+            return vec!["closed_loop_stable"];
+        }
+        let shown = |v: f64, decimals: i32| {
+            let f = 10f64.powi(decimals);
+            (v * f).round() / f
+        };
+        let mut out = Vec::new();
+        if r.gain_margin.is_some_and(|g| shown(g, 2) < self.gain_min) {
+            out.push("gain_margin");
+        }
+        if r.gain_margin_low.is_some_and(|g| shown(g, 2) > self.gain_low_max) {
+            out.push("gain_margin_low");
+        }
+        if r.phase_margin_deg.is_some_and(|p| shown(p, 1) < self.phase_min_deg) {
+            out.push("phase_margin_deg");
+        }
+        if r.delay_margin_samples.is_some_and(|d| d < self.delay_min_samples) {
+            out.push("delay_margin_samples");
+        }
+        if r.modulus_margin.is_some_and(|m| shown(m, 2) < self.modulus_min) {
+            out.push("modulus_margin");
+        }
+        out
+    }
+}
+
 /// `Σ p_k z^{−k}` at `z = e^{jω}`.
 fn eval(p: &[f64], w: f64) -> Complex<f64> {
     p.iter().enumerate().map(|(k, c)| Complex::from_polar(*c, -(k as f64) * w)).sum()
@@ -316,6 +387,56 @@ mod tests {
     fn integrator(k: f64) -> (Carima, LinearLaw) {
         let m = Carima::new(&[1.0], &[k], 1).expect("model");
         (m, LinearLaw { r: vec![1.0], s: vec![1.0] })
+    }
+
+    #[test]
+    fn the_guideline_names_each_margin_short_of_it_as_shown_and_its_tightened_form_more() {
+        // The integrator at k = 1: gain margin 2 and modulus margin 0.5 to rounding, which meet
+        // the guideline as shown; no sample of extra dead time, which does not.
+        let (m, law) = integrator(1.0);
+        let r = margins(&m, &law);
+        assert_eq!(Guideline::USUAL.shortfalls(&r), ["delay_margin_samples"]);
+        let strict = Guideline::USUAL.tightened(1.05);
+        assert_eq!(strict.shortfalls(&r), ["gain_margin", "delay_margin_samples", "modulus_margin"]);
+        // At k = 0.5 every margin meets it, and the tightened form too (two samples of extra
+        // dead time, the one more it asks for); at k = 0.8 one sample only, which meets the
+        // guideline but not its tightened form; at k = 1.2 the gain margin (1.67) and the
+        // modulus margin fall short too.
+        let (m, law) = integrator(0.5);
+        let r = margins(&m, &law);
+        assert_eq!(r.delay_margin_samples, Some(2), "{r:?}");
+        assert!(Guideline::USUAL.shortfalls(&r).is_empty() && strict.shortfalls(&r).is_empty(), "{r:?}");
+        let (m, law) = integrator(0.8);
+        let r = margins(&m, &law);
+        assert_eq!(r.delay_margin_samples, Some(1), "{r:?}");
+        assert!(Guideline::USUAL.shortfalls(&r).is_empty(), "{r:?}");
+        assert_eq!(strict.shortfalls(&r), ["delay_margin_samples"]);
+        assert_eq!(Guideline::USUAL.tightened(1.0), Guideline::USUAL);
+        let (m, law) = integrator(1.2);
+        assert_eq!(
+            Guideline::USUAL.shortfalls(&margins(&m, &law)),
+            ["gain_margin", "delay_margin_samples", "modulus_margin"]
+        );
+        // Unstable (k past 2): that alone.
+        let (m, law) = integrator(2.5);
+        assert_eq!(Guideline::USUAL.shortfalls(&margins(&m, &law)), ["closed_loop_stable"]);
+        // A lower gain limit above 0.5, and a phase margin under 30°, are named too.
+        let low = Robustness {
+            closed_loop_stable: true,
+            pole_radius: 0.5,
+            gain_margin: None,
+            gain_margin_low: Some(0.6),
+            phase_margin_deg: Some(29.94),
+            crossover_rad_per_sample: Some(0.3),
+            delay_margin_samples: None,
+            modulus_margin: Some(0.6),
+        };
+        assert_eq!(Guideline::USUAL.shortfalls(&low), ["gain_margin_low", "phase_margin_deg"]);
+        // 29.96° shows as 30.0°: met.
+        assert_eq!(
+            Guideline::USUAL.shortfalls(&Robustness { phase_margin_deg: Some(29.96), ..low }),
+            ["gain_margin_low"]
+        );
     }
 
     #[test]

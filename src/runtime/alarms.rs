@@ -63,7 +63,7 @@ pub enum Severity {
 pub const ID_SHOWN_CHARS: usize = 64;
 
 /// Every alarm the runtime knows, with its id (stable, used in the API) and severity.
-pub const ALARMS: [(&str, Severity); 12] = [
+pub const ALARMS: [(&str, Severity); 14] = [
     ("thin_deviation", Severity::High),
     ("thick_deviation", Severity::Medium),
     ("thick_gauge", Severity::High),
@@ -76,6 +76,8 @@ pub const ALARMS: [(&str, Severity); 12] = [
     ("output_saturated", Severity::Medium),
     ("history", Severity::Medium),
     ("loop_overrun", Severity::Low),
+    ("inner_margins", Severity::Low),
+    ("outer_margins", Severity::Low),
 ];
 
 /// One alarm that is not in the normal state.

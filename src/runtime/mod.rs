@@ -8,6 +8,7 @@
 
 pub mod alarms;
 pub mod excitation;
+pub mod margins;
 pub mod measurement;
 pub mod performance;
 pub mod task;

@@ -14,6 +14,7 @@
 
 use super::alarms::{AlarmChange, AlarmState, Alarms, Debounce, ScanRun, ShelveError, Shelved};
 use super::excitation::{End, ExcitationRequest, ExcitationStatus, Experiment};
+use super::margins::{CLEAR_FACTOR, LiveMargins, MARGINS_EVERY, MarginsReport};
 use super::measurement::Verdict;
 use super::performance::{PerformanceMonitor, PerformanceStatus};
 use super::{Controller, Station};
@@ -276,6 +277,10 @@ pub struct LoopSnapshot {
     pub pi: PiTuning,
     /// The model in use.
     pub model: ModelSnapshot,
+    /// The loop's robustness margins on that model under the law in force (GPC or PI),
+    /// recomputed off the control task after each change of model, tuning or algorithm (at
+    /// most once a second; `basis_t_ms` says which status they are of); null until the first.
+    pub margins: Option<LiveMargins>,
     /// Minimum-variance benchmark over the loop's recent closed-loop samples.
     pub performance: PerformanceStatus,
 }
@@ -693,6 +698,13 @@ struct Task {
     perf_modes: ModeState,
     /// Inner periods skipped (stalls) since the outer loop's last sample.
     outer_skipped: u64,
+    /// The live margins' reports ([`super::margins`]), drained at each tick.
+    margins_rx: mpsc::Receiver<MarginsReport>,
+    /// Each loop's newest margins (inner, outer).
+    margins: [Option<LiveMargins>; 2],
+    /// Each loop's margins alarm condition (inner, outer), held until the margins clear the
+    /// tightened guideline.
+    margins_low: [bool; 2],
     /// The outer output (MAN over CAS) was moving to its target at the last tick: the inner
     /// working setpoint follows it a tick later.
     outer_out_moving: bool,
@@ -807,6 +819,7 @@ pub fn spawn(
     shutdown: watch::Receiver<bool>,
 ) -> (RuntimeHandle, Arc<Mutex<Timing>>, tokio::task::JoinHandle<()>) {
     let (cmd_tx, cmd_rx) = mpsc::channel(64);
+    let (margins_tx, margins_rx) = mpsc::channel(4);
     let profiles: Arc<Mutex<[Option<Arc<Profile>>; 2]>> = Arc::new(Mutex::new([None, None]));
     let (live, _) = broadcast::channel(1024);
     let settle_max_ms = settle_ms(&cascade, LoopId::Outer).max(settle_ms(&cascade, LoopId::Inner));
@@ -853,6 +866,9 @@ pub fn spawn(
         performance: [PERF_INNER, PERF_OUTER].map(|(w, min, order)| PerformanceMonitor::new(w, min, order)),
         perf_modes: ModeState::default(),
         outer_skipped: 0,
+        margins_rx,
+        margins: [None, None],
+        margins_low: [false, false],
         outer_out_moving: false,
         excitation: None,
         foreign_seen: 0,
@@ -891,12 +907,21 @@ pub fn spawn(
                 task.gauge_runs[k] = ScanRun::seeded(true);
             }
         }
+        for (k, id) in [(0, "inner_margins"), (1, "outer_margins")] {
+            task.margins_low[k] = active.contains(&id);
+        }
     }
     let first = Arc::new(task.build_snapshot());
     let (snap_tx, snap_rx) = watch::channel(first);
     task.snapshot = snap_tx;
+    let margins = tokio::spawn(super::margins::run(snap_rx.clone(), margins_tx, MARGINS_EVERY, shutdown.clone()));
     let handle = RuntimeHandle { commands: cmd_tx, snapshot: snap_rx, live, profiles };
-    let join = tokio::spawn(task.run(cmd_rx, shutdown));
+    // The margins task is the control task's helper: it ends with it (on the same shutdown, or
+    // when the control task's channels close), and the one handle waits for both.
+    let join = tokio::spawn(async move {
+        task.run(cmd_rx, shutdown).await;
+        let _ = margins.await;
+    });
     (handle, timing, join)
 }
 
@@ -945,6 +970,7 @@ fn empty_snapshot() -> Snapshot {
                 inverse_response_max: 0.0,
             },
         },
+        margins: None,
         performance: PerformanceStatus { benchmark: None, collected: 0, needed: 0, settling: 0, unavailable: None },
     };
     Snapshot {
@@ -1159,6 +1185,56 @@ impl Task {
         }
     }
 
+    /// Takes the live margins computed since the last tick and judges each loop's margins alarm:
+    /// raised while the loop is closed (AUTO or CAS, or to be put back in one by a resume) and
+    /// the margins of the law in force fall short of [`Guideline::USUAL`], held until they
+    /// clear it tightened by [`CLEAR_FACTOR`] or the loop opens. Until the law in force has
+    /// margins (after a restart, or a switch to the other algorithm) it stays as it was.
+    fn take_margins(&mut self, t: i64) {
+        use super::margins::{Law, shortfall_text};
+        use crate::control::robust::Guideline;
+        while let Ok(r) = self.margins_rx.try_recv() {
+            let k = usize::from(r.lp == LoopId::Outer);
+            self.margins[k] = r.margins;
+        }
+        let strict = Guideline::USUAL.tightened(CLEAR_FACTOR);
+        for (k, id, alarm) in [(0, LoopId::Inner, "inner_margins"), (1, LoopId::Outer, "outer_margins")] {
+            let c = self.cascade();
+            let law = Law::of(c.algorithm(), c.loop_config(id).tuning, *c.pi(id).tuning(), loop_period_s(c, id));
+            // Margins of the law and tuning in force only: those of the tuning before a change
+            // are not judged (the model may have moved a little since; identification moves
+            // it every sample).
+            let m = self.margins[k].as_ref().filter(|m| m.law == law);
+            let was = self.margins_low[k];
+            // Closed; or, held only, to be closed again by a restart's resume.
+            let closed = c.modes().get(id) != Mode::Man;
+            let resuming = self.resume.is_some_and(|m: ModeState| m.get(id) != Mode::Man);
+            let judged = closed || (resuming && was);
+            let low = match m {
+                _ if !judged => false,
+                // Not yet computed for the law in force (a restart, a switch, a new tuning):
+                // as it was.
+                None => was,
+                Some(m) if !m.below_guideline.is_empty() => true,
+                Some(m) => was && !strict.shortfalls(&m.robustness).is_empty(),
+            };
+            self.margins_low[k] = low;
+            let change = self.alarms.set(
+                alarm,
+                low,
+                || match m {
+                    Some(m) if !m.below_guideline.is_empty() => {
+                        shortfall_text(id, m, &m.below_guideline, Guideline::USUAL)
+                    }
+                    Some(m) => shortfall_text(id, m, &strict.shortfalls(&m.robustness), strict),
+                    None => format!("{id} loop's margins: not yet computed for the law in force"),
+                },
+                t,
+            );
+            self.publish_alarm(change);
+        }
+    }
+
     /// One control tick, `dt` (s) of line time after the last. After `skipped` missed periods
     /// the line still advances by all of them (line time keeps up with the clock) but the
     /// controller moves once: missed ticks are never replayed back to back.
@@ -1288,6 +1364,7 @@ impl Task {
         let change =
             self.alarms.set("loop_overrun", skipped > 0, || format!("control loop late: {skipped} tick(s) skipped"), t);
         self.publish_alarm(change);
+        self.take_margins(t);
         let mode_num = |m: Mode| match m {
             Mode::Man => 0.0,
             Mode::Auto => 1.0,
@@ -1909,6 +1986,7 @@ impl Task {
                     last_skip: last.skipped,
                     checks: cfg.checks,
                 },
+                margins: self.margins[k].clone(),
                 performance: self.performance[k].status(),
             }
         };

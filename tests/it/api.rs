@@ -1624,6 +1624,7 @@ async fn the_tuning_preview_gives_the_margins_of_a_loop_in_its_own_samples() {
     let want = design(&model, tuning, Constraints::NONE, 1).unwrap();
     assert_eq!(v["controller"], serde_json::to_value(&want.controller).unwrap());
     assert_eq!(v["robustness"], serde_json::to_value(&want.robustness).unwrap());
+    assert_eq!(v["below_guideline"], json!([]), "the shipped inner tuning on its starting model meets it");
     let r = &v["robustness"];
     assert_eq!(r["closed_loop_stable"], json!(true), "{r}");
     for k in ["gain_margin", "phase_margin_deg", "crossover_rad_per_sample", "modulus_margin"] {
@@ -1680,6 +1681,169 @@ async fn the_tuning_preview_gives_the_margins_of_a_loop_in_its_own_samples() {
     for k in ["gain_margin", "gain_margin_low", "phase_margin_deg", "delay_margin_samples", "modulus_margin"] {
         assert!(r[k].is_null(), "{k} in {r}");
     }
+    t.stop().await;
+}
+
+/// The live loops' margins: each loop's status carries the margins of the law in force on the
+/// model in use (the preview's figures for the same model and tuning), recomputed when the
+/// tuning changes; a tuning whose margins fall short of the usual guideline raises the
+/// advisory alarm once the loop is closed, and a sound one clears it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn each_loop_shows_its_live_margins_and_thin_ones_raise_an_advisory_while_closed() {
+    let dir = temp_dir("live-margins");
+    let t = spawn_app_with(test_config(&dir, 200.0), dir.clone()).await;
+    // The model holds still (frozen; in MAN it would not adapt anyway).
+    let (st, v) = t.put("/api/v1/loops/inner/identification", json!({"enabled": false})).await;
+    assert_eq!(st, StatusCode::OK, "{v}");
+    let s = t
+        .status_until("both loops' margins", LONG_WAIT, |s| {
+            s["loops"]["inner"]["margins"].is_object() && s["loops"]["outer"]["margins"].is_object()
+        })
+        .await;
+    for lp in ["inner", "outer"] {
+        let l = &s["loops"][lp];
+        let (m, tu) = (&l["model"], &l["tuning"]);
+        let body = json!({"a": m["a"], "b": m["b"], "delay": m["delay"], "n1": tu["n1"], "n2": tu["n2"],
+            "nu": tu["nu"], "lambda": tu["lambda"], "alpha": tu["alpha"], "samples": 1});
+        let (st, d) = t.call(&t.token, reqwest::Method::POST, "/api/v1/design", Some(body)).await;
+        assert_eq!(st, StatusCode::OK, "{d}");
+        assert_eq!(l["margins"]["controller"], "gpc", "{lp}: {l}");
+        assert_eq!(l["margins"]["robustness"], d["robustness"], "{lp}");
+        assert_eq!(l["margins"]["below_guideline"], json!([]), "{lp}");
+        assert!(l["margins"]["basis_t_ms"].as_i64().is_some_and(|b| b <= s["t_ms"].as_i64().unwrap()), "{l}");
+    }
+    // λ cut to 0.05 on the inner loop: short of the guideline, but no alarm while it is open.
+    let (st, v) = t.put("/api/v1/loops/inner/tuning", json!({"lambda": 0.05})).await;
+    assert_eq!(st, StatusCode::OK, "{v}");
+    let s = t
+        .status_until("the thin margins", LONG_WAIT, |s| {
+            s["loops"]["inner"]["margins"]["below_guideline"].as_array().is_some_and(|b| !b.is_empty())
+        })
+        .await;
+    let below = &s["loops"]["inner"]["margins"]["below_guideline"];
+    assert!(below.as_array().unwrap().contains(&json!("gain_margin")), "{below}");
+    t.wait_line(60.0).await;
+    let alarm = |s: &Value| s["alarms"].as_array().unwrap().iter().find(|a| a["id"] == "inner_margins").cloned();
+    assert_eq!(alarm(&t.status().await), None, "the loop is open");
+    // A sound tuning, then AUTO at once: the thin margins of the tuning before are not judged.
+    for (path, body) in [("tuning", json!({"lambda": 0.5})), ("mode", json!({"mode": "AUTO"}))] {
+        let (st, v) = t.put(&format!("/api/v1/loops/inner/{path}"), body).await;
+        assert_eq!(st, StatusCode::OK, "{v}");
+    }
+    t.wait_line(60.0).await;
+    assert_eq!(alarm(&t.status().await), None, "judged on the tuning before");
+    // Back to MAN, and the thin tuning closed: raised.
+    for (path, body) in [("mode", json!({"mode": "MAN"})), ("tuning", json!({"lambda": 0.05}))] {
+        let (st, v) = t.put(&format!("/api/v1/loops/inner/{path}"), body).await;
+        assert_eq!(st, StatusCode::OK, "{v}");
+    }
+    let (st, v) = t.put("/api/v1/loops/inner/mode", json!({"mode": "AUTO"})).await;
+    assert_eq!(st, StatusCode::OK, "{v}");
+    let s = t.status_until("the margins alarm", LONG_WAIT, |s| alarm(s).is_some()).await;
+    let a = alarm(&s).unwrap();
+    assert_eq!((&a["severity"], &a["state"]), (&json!("low"), &json!("active_unacked")), "{a}");
+    let text = a["message"].as_str().unwrap();
+    assert!(
+        text.starts_with("inner loop's GPC margins on its model below the usual guideline: gain margin ×"),
+        "{text}"
+    );
+    // λ = 0.25 meets the guideline only just (gain margin 2.08, modulus margin 0.518): not
+    // clear of it by the 5 % that returns the alarm to normal, so it stays (with the text it
+    // was raised with).
+    let (st, v) = t.put("/api/v1/loops/inner/tuning", json!({"lambda": 0.25})).await;
+    assert_eq!(st, StatusCode::OK, "{v}");
+    let s = t
+        .status_until("λ = 0.25's margins", LONG_WAIT, |s| {
+            s["loops"]["inner"]["margins"]["below_guideline"] == json!([])
+        })
+        .await;
+    let gm = s["loops"]["inner"]["margins"]["robustness"]["gain_margin"].as_f64().unwrap();
+    assert!((2.0..2.1).contains(&gm), "gain margin {gm}");
+    t.wait_line(60.0).await;
+    let held = alarm(&t.status().await).unwrap();
+    assert_eq!(held["state"], "active_unacked", "{held}");
+    assert_eq!(held["message"], a["message"]);
+    // The paper's λ again: the margins clear the guideline, the alarm returns to normal.
+    let (st, v) = t.put("/api/v1/loops/inner/tuning", json!({"lambda": 0.5})).await;
+    assert_eq!(st, StatusCode::OK, "{v}");
+    let s = t
+        .status_until("the alarm cleared", LONG_WAIT, |s| alarm(s).is_some_and(|a| a["state"] == "cleared_unacked"))
+        .await;
+    assert_eq!(s["loops"]["inner"]["margins"]["below_guideline"], json!([]));
+    assert_eq!(alarm(&s).unwrap()["message"], a["message"], "the text it was raised with");
+    // From normal, λ = 0.25 raises nothing: the alarm is raised below the guideline itself.
+    let (st, v) = t.call(&t.token, reqwest::Method::POST, "/api/v1/alarms/inner_margins/ack", None).await;
+    assert_eq!(st, StatusCode::OK, "{v}");
+    let (st, v) = t.put("/api/v1/loops/inner/tuning", json!({"lambda": 0.25})).await;
+    assert_eq!(st, StatusCode::OK, "{v}");
+    t.status_until("λ = 0.25's margins again", LONG_WAIT, |s| {
+        s["loops"]["inner"]["margins"]["robustness"]["gain_margin"].as_f64().is_some_and(|g| g < 2.1)
+    })
+    .await;
+    t.wait_line(60.0).await;
+    assert_eq!(alarm(&t.status().await), None);
+    // Raised again and acknowledged, it stays so across a restart: not cleared while the
+    // margins are computed afresh and the loop is put back in AUTO (which would end it, and
+    // raise it again unacknowledged).
+    let (st, v) = t.put("/api/v1/loops/inner/tuning", json!({"lambda": 0.05})).await;
+    assert_eq!(st, StatusCode::OK, "{v}");
+    t.status_until("raised again", LONG_WAIT, |s| alarm(s).is_some()).await;
+    let (st, v) = t.call(&t.token, reqwest::Method::POST, "/api/v1/alarms/inner_margins/ack", None).await;
+    assert_eq!(st, StatusCode::OK, "{v}");
+    let acked = alarm(&t.status().await).unwrap();
+    assert_eq!(acked["state"], "active_acked", "{acked}");
+    let dir = t.stop().await;
+    let t = spawn_app_with(test_config(&dir, 200.0), dir.clone()).await;
+    t.status_until("the loop back in AUTO with its margins", LONG_WAIT, |s| {
+        s["loops"]["inner"]["mode"] == "AUTO" && s["loops"]["inner"]["margins"].is_object()
+    })
+    .await;
+    t.wait_line(60.0).await;
+    assert_eq!(alarm(&t.status().await), Some(acked), "re-raised or ended across the restart");
+    t.stop().await;
+}
+
+/// An acknowledged margins alarm holds through a restart: the outer loop waits in MAN for a
+/// full thin-film window before the resume puts it back in AUTO, and the alarm is judged as
+/// that of a closed loop meanwhile (ended there and raised again, it would come back
+/// unacknowledged).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_acknowledged_margins_alarm_holds_while_a_restart_puts_the_loop_back() {
+    let dir = temp_dir("margins-restart");
+    let t = spawn_app_with(test_config(&dir, 200.0), dir.clone()).await;
+    t.wait_line(150.0).await; // one outer window, so the thin film is measured
+    for (lp, mode) in [("inner", "AUTO"), ("inner", "CAS"), ("outer", "AUTO")] {
+        let (st, v) = t.put(&format!("/api/v1/loops/{lp}/mode"), json!({"mode": mode})).await;
+        assert_eq!(st, StatusCode::OK, "{lp} {mode}: {v}");
+    }
+    // The models hold still, so the margins are those of the tuning alone.
+    for lp in ["inner", "outer"] {
+        let (st, v) = t.put(&format!("/api/v1/loops/{lp}/identification"), json!({"enabled": false})).await;
+        assert_eq!(st, StatusCode::OK, "{lp}: {v}");
+    }
+    // One-step-ahead-like outer tuning (N1 = 1, N2 = 3, λ = 0): gain margin 1.88.
+    let (st, v) = t.put("/api/v1/loops/outer/tuning", json!({"n1": 1, "n2": 3, "lambda": 0.0})).await;
+    assert_eq!(st, StatusCode::OK, "{v}");
+    let alarm = |s: &Value| s["alarms"].as_array().unwrap().iter().find(|a| a["id"] == "outer_margins").cloned();
+    let s = t.status_until("the outer margins alarm", LONG_WAIT, |s| alarm(s).is_some()).await;
+    let text = alarm(&s).unwrap()["message"].as_str().unwrap().to_string();
+    assert!(
+        text.starts_with("outer loop's GPC margins on its model below the usual guideline: gain margin ×1.8"),
+        "{text}"
+    );
+    let (st, v) = t.call(&t.token, reqwest::Method::POST, "/api/v1/alarms/outer_margins/ack", None).await;
+    assert_eq!(st, StatusCode::OK, "{v}");
+    let acked = alarm(&t.status().await).unwrap();
+    assert_eq!(acked["state"], "active_acked", "{acked}");
+    let dir = t.stop().await;
+    // Slower after the restart, so the first status comes well inside the outer loop's wait
+    // (one thin-film window: 3 s at 40×).
+    let t = spawn_app_with(test_config(&dir, 40.0), dir.clone()).await;
+    let first = t.status().await;
+    assert_eq!(first["loops"]["outer"]["mode"], "MAN", "the outer loop waits for its window");
+    t.status_until("the outer loop back in AUTO", LONG_WAIT, |s| s["loops"]["outer"]["mode"] == "AUTO").await;
+    t.wait_line(60.0).await;
+    assert_eq!(alarm(&t.status().await), Some(acked), "ended and raised again across the restart");
     t.stop().await;
 }
 

@@ -125,6 +125,14 @@ fn design_prints_a_readable_table_without_json() {
     for line in ["plant gain the loop stands", "phase margin", "extra dead time it stands", "modulus margin"] {
         assert!(text.contains(line), "{line}: {text}");
     }
+    // λ = 0.1 on this model: gain margin 1.62, no sample of extra dead time, modulus 0.38.
+    assert!(text.contains("below the usual guideline (gain ×2 (lower limit ≤ ×0.5), phase 30°, 1 sample of dead time, modulus 0.5): gain margin, extra dead time, modulus margin\n"), "{text}");
+    let out =
+        filmline(&["design", "--a", "1,-0.8", "--b", "0.4", "--delay", "2", "--n2", "4", "--lambda", "0.1", "--json"]);
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["below_guideline"], serde_json::json!(["gain_margin", "delay_margin_samples", "modulus_margin"]));
+    let out = filmline(&["design", "--a", "1,-0.8", "--b", "0.4", "--delay", "2", "--n2", "4", "--lambda", "5"]);
+    assert!(String::from_utf8_lossy(&out.stdout).contains("  every margin meets the usual guideline ("));
     // A PI on the same model beside it; its settings come together or not at all.
     let pi = ["design", "--a", "1,-0.8", "--b", "0.4", "--delay", "2", "--n2", "4", "--lambda", "0.1"];
     let out = filmline(&[&pi[..], &["--pi-kc", "0.5", "--pi-ti-s", "60", "--period-s", "15"]].concat());

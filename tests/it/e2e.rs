@@ -252,6 +252,13 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     // On but in MAN: the faceplate says the identifier is not adapting, and why.
     let inner_rls = "document.querySelector('.faceplate[data-loop=inner] [data-k=model]').textContent";
     b.wait(&format!("/RLS on · not adapting: (loop in MAN|warming up)$/.test({inner_rls})"), 20).await;
+    // The live margins of the law in force, on the model in use.
+    b.wait(
+        "/^GPC: gain ×\\d\\.\\d\\d · phase \\d+\\.\\d° · dead time \\+\\d+ samples? \\(\\d+ s of line time\\) · modulus \\d\\.\\d\\d$/
+          .test(document.querySelector('.faceplate[data-loop=inner] [data-k=margins]').textContent)",
+        20,
+    )
+    .await;
     b.wait("!document.querySelector('#wiz-inner-auto').disabled", 10).await;
     b.click_confirm("#wiz-inner-auto").await;
     b.wait("window.filmline.snap.loops.inner.mode === 'AUTO'", 20).await;
