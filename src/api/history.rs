@@ -193,12 +193,15 @@ pub struct EventsQuery {
     pub result: Option<String>,
 }
 
+/// The kind of the security trail, which only an admin reads.
+const AUTH_KIND: &str = "auth";
+
 const KINDS: [&str; 9] = ["operator", "mode", "control", "measurement", "alarm", "system", "auth", "note", "grade"];
 
 /// `GET /api/v1/events?since=…&kind=…&limit=…`.
 pub async fn events(
     State(ctx): State<ApiContext>,
-    _u: User,
+    u: User,
     q: Result<Query<EventsQuery>, QueryRejection>,
 ) -> Result<Response, ApiError> {
     let Query(q) = q?;
@@ -243,6 +246,23 @@ pub async fn events(
     if let Some(bad) = kinds.iter().find(|k| !KINDS.contains(k)) {
         return Err(ApiError::invalid("kind", format!("`{bad}`: each kind one of {}", KINDS.join(", "))));
     }
+    // The security trail (logins and their addresses, refused requests, user changes) is the
+    // admin's: asked for by anyone else, refused; left out of their listing of every kind.
+    let kinds = if u.role >= super::auth::Role::Admin {
+        kinds
+    } else if kinds.contains(&AUTH_KIND) {
+        let mut e = ApiError::new(
+            axum::http::StatusCode::FORBIDDEN,
+            "forbidden",
+            "the `auth` events (logins, refused requests, user changes) need the admin role",
+        );
+        e.field = Some("kind".into());
+        return Err(e);
+    } else if kinds.is_empty() {
+        KINDS.iter().copied().filter(|k| *k != AUTH_KIND).collect()
+    } else {
+        kinds
+    };
     let limit = q.limit.unwrap_or(1000);
     if !(1..=10_000).contains(&limit) {
         return Err(ApiError::invalid("limit", "must be within 1 … 10000"));

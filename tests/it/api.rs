@@ -223,6 +223,40 @@ async fn a_users_refusals_are_audited_up_to_a_rate() {
     t.stop().await;
 }
 
+/// The security trail (logins and their addresses, refusals, user changes) is the admin's:
+/// another role asking for `auth` events is refused, naming `kind`, and its listing of every
+/// kind leaves them out, every other event in it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn only_an_admin_reads_the_auth_events() {
+    use reqwest::Method as M;
+    let t = spawn_app(10.0).await;
+    let viewer = t.add_user("vic", "viewer").await;
+    let engineer = t.add_user("eng", "engineer").await;
+    t.event_where("auth", |e| e["action"] == "login" && e["user"] == "eng").await;
+    let all = t.get("/api/v1/events").await;
+    let all = all.as_array().unwrap();
+    let ids = |v: &[Value], auth: bool| -> Vec<i64> {
+        v.iter().filter(|e| (e["kind"] == "auth") == auth).map(|e| e["id"].as_i64().unwrap()).collect()
+    };
+    assert!(!ids(all, true).is_empty() && !ids(all, false).is_empty(), "{all:#?}");
+    for token in [&viewer, &engineer] {
+        for kinds in ["auth", "system,auth"] {
+            let (st, v) = t.call(token, M::GET, &format!("/api/v1/events?kind={kinds}"), None).await;
+            assert_error(st, &v, StatusCode::FORBIDDEN, "kind");
+        }
+        let (st, v) = t.call(token, M::GET, "/api/v1/events", None).await;
+        assert_eq!(st, StatusCode::OK, "{v}");
+        let listed = v.as_array().unwrap();
+        assert!(ids(listed, true).is_empty(), "{listed:#?}");
+        let seen = ids(listed, false);
+        assert!(ids(all, false).iter().all(|id| seen.contains(id)), "{listed:#?}");
+        let (st, v) = t.call(token, M::GET, "/api/v1/events?kind=system", None).await;
+        assert_eq!(st, StatusCode::OK, "{v}");
+        assert!(!v.as_array().unwrap().is_empty());
+    }
+    t.stop().await;
+}
+
 /// Refusals nobody is accountable for are audited up to a rate (a flood of them cannot grow the
 /// trail without bound), the rest counted in `/metrics`; a refusal a handler audited itself is
 /// in the trail once.
@@ -231,7 +265,7 @@ async fn anonymous_refusals_are_audited_up_to_a_rate_and_each_refusal_once() {
     use reqwest::Method as M;
     let t = spawn_app(10.0).await;
     let c = reqwest::Client::new();
-    // A password typed into the name field: the trail (any viewer's to read) never shows it,
+    // A password typed into the name field: the trail (an admin's to read) never shows it,
     // but a short hash of it, the same for the same name.
     // The sixth is throttled: not shown either.
     for k in 0..6 {

@@ -1051,6 +1051,12 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
         json!([]),
         "a viewer sees labels of inputs hidden from them"
     );
+    // The security trail is the admin's: no `auth` kind to choose in the event list.
+    assert_eq!(
+        b.eval("[...document.querySelectorAll('#ev-kind option')].filter((o) => !o.hidden).map((o) => o.textContent).includes('auth')")
+            .await,
+        json!(false)
+    );
     // The event list pages back from its oldest event by (time, id): pages of two here.
     b.eval("(() => { window.filmline.evPage = 2; const s = document.querySelector('#ev-kind'); s.value = 'operator'; s.dispatchEvent(new Event('change')); })()").await;
     b.wait("document.querySelectorAll('#ev-table tbody tr').length === 2", 10).await;
