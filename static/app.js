@@ -1217,7 +1217,9 @@ const TREND_TAGS = {
   outer: ["outer.pv", "outer.sp", "outer.out", "thin.scan"],
   // The drum's measured speed beside the command: during a trip or a saturation what it did.
   inner: ["inner.pv", "inner.sp", "inner.out", "drive.speed"],
-  perf: ["inner.harris", "outer.harris"],
+  // Both 0…1: how close each loop is to the minimum-variance bound, and how robust its law is
+  // on its model (guideline ≥ 0.5).
+  perf: ["inner.harris", "outer.harris", "inner.modulus_margin", "outer.modulus_margin"],
 };
 const TREND_IDS = Object.keys(TREND_TAGS);
 
@@ -1229,8 +1231,10 @@ function chartSeries(id) {
       scales: { x: { time: true, range: () => trendRange().map((t) => t / 1000) }, y: { range: [0, 1] } },
       series: [
         {},
-        { label: "inner loop", stroke: "#1a1a1a", width: 1.5, scale: "y" },
-        { label: "outer loop", stroke: "#2a5db0", width: 1.5, scale: "y" },
+        { label: "inner Harris", stroke: "#1a1a1a", width: 1.5, scale: "y" },
+        { label: "outer Harris", stroke: "#2a5db0", width: 1.5, scale: "y" },
+        { label: "inner modulus margin", stroke: "#1a1a1a", dash: [6, 4], width: 1, scale: "y" },
+        { label: "outer modulus margin", stroke: "#2a5db0", dash: [6, 4], width: 1, scale: "y" },
       ],
       axes: [{}, { scale: "y" }],
     };

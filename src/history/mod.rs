@@ -233,7 +233,7 @@ impl Db {
 }
 
 /// Tag names of the sample history (`GET /history?tags=…`).
-pub const TAGS: [(&str, &str); 16] = [
+pub const TAGS: [(&str, &str); 18] = [
     ("outer.pv", "thin film as the outer loop uses it: the mean of its last window of scans (µm)"),
     ("outer.u", "outer loop's model input at each outer sample: thick sheet delivered in the window (µm)"),
     ("thin.scan", "thin film, gauge 2's latest good scan mean (µm)"),
@@ -250,6 +250,14 @@ pub const TAGS: [(&str, &str); 16] = [
     ("outer.gain", "steady-state gain of the outer model in use (%/%)"),
     ("inner.harris", "Harris index of the inner loop over its last hour in AUTO/CAS (0…1)"),
     ("outer.harris", "Harris index of the outer loop over its last 2 h in AUTO (0…1)"),
+    (
+        "inner.modulus_margin",
+        "modulus margin min|1 + L| of the inner loop's law in force on its model (guideline ≥ 0.5)",
+    ),
+    (
+        "outer.modulus_margin",
+        "modulus margin min|1 + L| of the outer loop's law in force on its model (guideline ≥ 0.5)",
+    ),
 ];
 
 /// The tag name as stored, if known.

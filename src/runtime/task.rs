@@ -705,6 +705,9 @@ struct Task {
     /// Each loop's margins alarm condition (inner, outer), held until the margins clear the
     /// tightened guideline.
     margins_low: [bool; 2],
+    /// Each loop's modulus margin of the law in force (inner, outer), for the historian; `None`
+    /// while the law in force has no margins (or the loop is unstable on its model).
+    modulus_now: [Option<f64>; 2],
     /// The outer output (MAN over CAS) was moving to its target at the last tick: the inner
     /// working setpoint follows it a tick later.
     outer_out_moving: bool,
@@ -869,6 +872,7 @@ pub fn spawn(
         margins_rx,
         margins: [None, None],
         margins_low: [false, false],
+        modulus_now: [None, None],
         outer_out_moving: false,
         excitation: None,
         foreign_seen: 0,
@@ -1208,6 +1212,7 @@ impl Task {
             let was = self.margins_low[k];
             // Closed; or, held only, to be closed again by a restart's resume.
             let closed = c.modes().get(id) != Mode::Man;
+            self.modulus_now[k] = m.and_then(|m| m.robustness.modulus_margin);
             let resuming = self.resume.is_some_and(|m: ModeState| m.get(id) != Mode::Man);
             let judged = closed || (resuming && was);
             let low = match m {
@@ -1405,6 +1410,11 @@ impl Task {
         for (k, tag) in [(0, "inner.harris"), (1, "outer.harris")] {
             if let Some(b) = self.performance[k].status().benchmark {
                 values.push((tag, b.harris));
+            }
+        }
+        for (k, tag) in [(0, "inner.modulus_margin"), (1, "outer.modulus_margin")] {
+            if let Some(m) = self.modulus_now[k] {
+                values.push((tag, m));
             }
         }
         let sample = Arc::new(Sample { t_ms: t, values });

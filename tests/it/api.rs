@@ -1746,6 +1746,17 @@ async fn each_loop_shows_its_live_margins_and_thin_ones_raise_an_advisory_while_
         assert_eq!(l["margins"]["below_guideline"], json!([]), "{lp}");
         assert!(l["margins"]["basis_t_ms"].as_i64().is_some_and(|b| b <= s["t_ms"].as_i64().unwrap()), "{l}");
     }
+    // The historian keeps each loop's modulus margin, as the status gives it.
+    t.wait_line(30.0).await;
+    let s = t.status().await;
+    let at = urlencode(s["time"].as_str().unwrap());
+    t.stored_now().await;
+    for lp in ["inner", "outer"] {
+        let tag = format!("{lp}.modulus_margin");
+        let h = t.get(&format!("/api/v1/history?tags={tag}&max_points=10000&to={at}")).await;
+        let last = h["tags"][tag.as_str()]["points"].as_array().unwrap().last().cloned().expect("points");
+        assert_eq!(last[1], s["loops"][lp]["margins"]["robustness"]["modulus_margin"], "{lp}: {last}");
+    }
     // λ cut to 0.05 on the inner loop: short of the guideline, but no alarm while it is open.
     let (st, v) = t.put("/api/v1/loops/inner/tuning", json!({"lambda": 0.05})).await;
     assert_eq!(st, StatusCode::OK, "{v}");

@@ -520,6 +520,8 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.wait("(window.filmline.trend.data.inner || [])[4] && window.filmline.trend.data.inner[4].some((v) => v !== null && v > 20 && v < 40)", 20).await;
     // The inner loop's performance is trended once its window has filled.
     b.wait("(window.filmline.trend.data.perf || [[], []])[1].some((v) => v !== null && v > 0 && v <= 1)", 20).await;
+    // And both loops' modulus margins beside it.
+    b.wait("[3, 4].every((k) => ((window.filmline.trend.data.perf || [])[k] || []).some((v) => v !== null && v > 0 && v <= 1))", 20).await;
     // The commissioning's mode changes are marked on the trends; a note joins them. (Over the
     // last 8 h: at 400× the last hour is 9 s, which a loaded machine can take since the CAS.)
     let window = |w: &str| {
