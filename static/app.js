@@ -310,6 +310,8 @@ function follow(fresh) {
     text: `now signed in as ${fresh.username} (${fresh.role}): a login in another tab replaced this session`,
     until: Date.now() + 5 * 60000,
   };
+  // The last user's event list (an admin's may hold auth events) is not this one's.
+  S.events = [];
   startApp();
   return true;
 }
@@ -352,7 +354,13 @@ function startApp() {
   $("#login-view").hidden = true;
   $("#app-view").hidden = false;
   $("#who").textContent = `${S.me.username} (${S.me.role})`;
-  for (const el of $$("[data-role]")) el.hidden = !roleAtLeast(el.dataset.role);
+  for (const el of $$("[data-role]")) {
+    el.hidden = !roleAtLeast(el.dataset.role);
+    // An option hidden is not to be chosen either (some browsers still offer hidden ones).
+    if (el.tagName === "OPTION") el.disabled = el.hidden;
+  }
+  // A choice the last user made that this one may not (the admin's `auth` events kind) goes.
+  for (const sel of $$("select")) if (sel.selectedOptions[0] && sel.selectedOptions[0].disabled) sel.value = "";
   // A page the new user may not see (the last user's Users tab) gives way to the overview;
   // one they may is loaded afresh (the last user's lists were cleared at the logout).
   showTab($(`.tab[data-tab=${S.tab}]`).hidden ? "overview" : S.tab);

@@ -254,7 +254,7 @@ pub async fn events(
         let mut e = ApiError::new(
             axum::http::StatusCode::FORBIDDEN,
             "forbidden",
-            "the `auth` events (logins, refused requests, user changes) need the admin role",
+            "the `auth` events (logins, refused access, user and password changes) need the admin role",
         );
         e.field = Some("kind".into());
         return Err(e);
@@ -388,7 +388,7 @@ pub struct NoteDto {
 /// `GET /api/v1/report?from=…&to=…`: the production report of a period (default the last 8 h).
 pub async fn report(
     State(ctx): State<ApiContext>,
-    _u: User,
+    u: User,
     q: Result<Query<ReportQuery>, QueryRejection>,
 ) -> Result<Response, ApiError> {
     let Query(q) = q?;
@@ -402,6 +402,10 @@ pub async fn report(
     for (kind, n, rejected) in queries::event_counts(&ctx.db, from_ms, to_ms).await.map_err(ApiError::history)? {
         if kind == "operator" {
             events.rejected = rejected;
+        }
+        // Even the count of the security trail is the admin's (login volume tells of attacks).
+        if kind == AUTH_KIND && u.role < super::auth::Role::Admin {
+            continue;
         }
         events.by_kind.insert(kind, n);
     }

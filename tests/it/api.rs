@@ -253,7 +253,14 @@ async fn only_an_admin_reads_the_auth_events() {
         let (st, v) = t.call(token, M::GET, "/api/v1/events?kind=system", None).await;
         assert_eq!(st, StatusCode::OK, "{v}");
         assert!(!v.as_array().unwrap().is_empty());
+        // Nor the report's count of them.
+        let (st, v) = t.call(token, M::GET, "/api/v1/report", None).await;
+        assert_eq!(st, StatusCode::OK, "{v}");
+        let kinds = v["events"]["by_kind"].as_object().unwrap();
+        assert!(!kinds.contains_key("auth") && kinds.contains_key("system"), "{kinds:?}");
     }
+    let report = t.get("/api/v1/report").await;
+    assert!(report["events"]["by_kind"]["auth"].as_u64().is_some_and(|n| n > 0), "{report}");
     t.stop().await;
 }
 

@@ -972,6 +972,32 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     // An alarm: acknowledged by an operator; a viewer sees no ack and the server refuses one.
     let (s, v) = t.put("/api/v1/sim/disturbances", json!({"thin_gauge": {"kind": "off_sheet"}})).await;
     assert!(s.is_success(), "{v}");
+    // The admin's `auth` events kind, left chosen at a logout, is not the next user's: an
+    // operator signing in on the same page lists every kind they may read.
+    for (user, pw) in [("admin", ADMIN_PW), (operator, "otto-password-1")] {
+        if user == operator {
+            b.click(".tab[data-tab=alarms]").await;
+            b.eval("(() => { const s = document.querySelector('#ev-kind'); s.value = 'auth'; s.dispatchEvent(new Event('change')); })()").await;
+            b.wait("window.filmline.events.length > 0 && window.filmline.events.every((e) => e.kind === 'auth')", 20)
+                .await;
+        }
+        b.click("#logout-btn").await;
+        b.wait("!document.querySelector('#login-view').hidden", 10).await;
+        b.fill("#login-user", user).await;
+        b.fill("#login-pass", pw).await;
+        b.click("#login-btn").await;
+        b.wait("!document.querySelector('#app-view').hidden", 20).await;
+    }
+    b.click(".tab[data-tab=alarms]").await;
+    b.wait("document.querySelectorAll('#ev-table tbody tr').length > 0", 20).await;
+    assert_eq!(
+        b.eval(
+            "[document.querySelector('#ev-kind').value, document.querySelector('#ev-kind option[data-role=admin]').disabled,
+              document.querySelector('#ev-msg').textContent, window.filmline.events.some((e) => e.kind === 'auth')]"
+        )
+        .await,
+        json!(["", true, "", false])
+    );
     b.login(&base_of(&t), operator, "otto-password-1").await;
     b.click(".tab[data-tab=alarms]").await;
     b.wait("document.querySelector('#alarm-table button.ack[data-id=thin_gauge]')", 30).await;
