@@ -183,6 +183,25 @@ pub async fn run(
     }
 }
 
+/// Whether a loop's margins alarm condition holds now, given whether the loop is `closed`
+/// (AUTO or CAS), whether a restart's resume is still to close it (`resuming`), whether the
+/// condition held at the last tick (`was`), and the newest margins of the law in force (`None`
+/// while that law has none yet):
+///
+/// * open, and not held for a resume: no;
+/// * no margins of the law in force yet (a restart, a switch, a new tuning): as it was;
+/// * margins short of [`Guideline::USUAL`]: yes (raised, or kept);
+/// * otherwise, held only while they fall short of it tightened by [`CLEAR_FACTOR`]; raised
+///   only below the guideline itself.
+pub fn alarm_condition(closed: bool, resuming: bool, was: bool, m: Option<&LiveMargins>) -> bool {
+    match m {
+        _ if !(closed || (resuming && was)) => false,
+        None => was,
+        Some(m) if !m.below_guideline.is_empty() => true,
+        Some(m) => was && !Guideline::USUAL.tightened(CLEAR_FACTOR).shortfalls(&m.robustness).is_empty(),
+    }
+}
+
 /// The alarm text for the margins `names` (each short of `guideline`).
 pub fn shortfall_text(lp: LoopId, m: &LiveMargins, names: &[&str], guideline: Guideline) -> String {
     let r = &m.robustness;
@@ -264,6 +283,37 @@ mod tests {
             "inner loop's GPC margins on its model not yet clear of the usual guideline: gain margin ×2.08 (clears at ≥ ×2.1), \
              extra dead time it stands 1 sample(s) (clears at ≥ 2), modulus margin 0.52 (clears at ≥ 0.525)"
         );
+    }
+
+    #[test]
+    fn the_alarm_is_raised_below_the_guideline_cleared_past_it_and_held_while_unknown() {
+        let below = basis(0.05).margins(0).expect("margins");
+        let near = basis(0.25).margins(0).expect("margins");
+        let clear = basis(0.5).margins(0).expect("margins");
+        // (closed, resuming, was, margins) → condition
+        let cases: [(bool, bool, bool, Option<&LiveMargins>, bool); 14] = [
+            // Closed: raised below the guideline, not just short of its tightened form…
+            (true, false, false, Some(&below), true),
+            (true, false, false, Some(&near), false),
+            (true, false, false, Some(&clear), false),
+            // …held until clear of that, …
+            (true, false, true, Some(&below), true),
+            (true, false, true, Some(&near), true),
+            (true, false, true, Some(&clear), false),
+            // …and as it was while the law in force has no margins.
+            (true, false, true, None, true),
+            (true, false, false, None, false),
+            // Open: none, unless held for a resume (which never raises).
+            (false, false, true, Some(&below), false),
+            (false, true, true, Some(&below), true),
+            (false, true, true, None, true),
+            (false, true, false, Some(&below), false),
+            (false, true, true, Some(&clear), false),
+            (false, false, false, None, false),
+        ];
+        for (k, (closed, resuming, was, m, want)) in cases.into_iter().enumerate() {
+            assert_eq!(alarm_condition(closed, resuming, was, m), want, "case {k}");
+        }
     }
 
     #[test]

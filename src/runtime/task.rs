@@ -1189,11 +1189,8 @@ impl Task {
         }
     }
 
-    /// Takes the live margins computed since the last tick and judges each loop's margins alarm:
-    /// raised while the loop is closed (AUTO or CAS, or to be put back in one by a resume) and
-    /// the margins of the law in force fall short of [`Guideline::USUAL`], held until they
-    /// clear it tightened by [`CLEAR_FACTOR`] or the loop opens. Until the law in force has
-    /// margins (after a restart, or a switch to the other algorithm) it stays as it was.
+    /// Takes the live margins computed since the last tick and judges each loop's margins alarm
+    /// ([`super::margins::alarm_condition`]) on the margins of the law and tuning in force.
     fn take_margins(&mut self, t: i64) {
         use super::margins::{Law, shortfall_text};
         use crate::control::robust::Guideline;
@@ -1214,15 +1211,7 @@ impl Task {
             let closed = c.modes().get(id) != Mode::Man;
             self.modulus_now[k] = m.and_then(|m| m.robustness.modulus_margin);
             let resuming = self.resume.is_some_and(|m: ModeState| m.get(id) != Mode::Man);
-            let judged = closed || (resuming && was);
-            let low = match m {
-                _ if !judged => false,
-                // Not yet computed for the law in force (a restart, a switch, a new tuning):
-                // as it was.
-                None => was,
-                Some(m) if !m.below_guideline.is_empty() => true,
-                Some(m) => was && !strict.shortfalls(&m.robustness).is_empty(),
-            };
+            let low = super::margins::alarm_condition(closed, resuming, was, m);
             self.margins_low[k] = low;
             let change = self.alarms.set(
                 alarm,
