@@ -1631,11 +1631,13 @@ impl Task {
             } else if lr.ran && (lr.ident.updated || lr.ident.rejection.is_some() || lr.ident.covariance_guard) {
                 // Rejected estimates and a covariance that ran into its bound (RLS diverging).
                 let active = lr.ident.rejection.is_some() || lr.ident.covariance_guard;
-                let text = match lr.ident.rejection {
+                // Only formatted when the alarm takes it (raised, or shelved): not every update.
+                let rejection = lr.ident.rejection;
+                let text = move || match rejection {
                     Some(x) => format!("identified model rejected: {x}"),
                     None => "RLS covariance at its bound (estimate diverging); last good model kept".into(),
                 };
-                changes.push(self.alarms.set(id, active, || text, t));
+                changes.push(self.alarms.set(id, active, text, t));
             }
         }
         // As this tick judged it: a fault or not-ready reported since the last tick counts even
