@@ -208,12 +208,14 @@ pub async fn events(
     // Line time, as every event's: with a speed-up below 1 it runs behind the wall clock.
     let now = ctx.runtime.snapshot.borrow().t_ms;
     let until = q.until.as_deref().map(|s| parse_rfc3339("until", s)).transpose()?;
-    // The cursor: the event to go on after, by `(t_ms, id)`.
+    // The cursor: the event to go on after, by `(t_ms, id)`. An auth event is none to anyone
+    // but an admin (whether it exists, and when, is the security trail's).
+    let admin = u.role >= super::auth::Role::Admin;
     let after = match q.after {
         None => None,
         Some(id) => match queries::event_time(&ctx.db, id).await.map_err(ApiError::history)? {
-            Some(t_ms) => Some((t_ms, id)),
-            None => return Err(ApiError::invalid("after", format!("no event has id {id}"))),
+            Some((t_ms, kind)) if admin || kind != AUTH_KIND => Some((t_ms, id)),
+            _ => return Err(ApiError::invalid("after", format!("no event has id {id}"))),
         },
     };
     if let Some(id) = q.after_id {
@@ -248,7 +250,7 @@ pub async fn events(
     }
     // The security trail (logins and their addresses, refused requests, user changes) is the
     // admin's: asked for by anyone else, refused; left out of their listing of every kind.
-    let kinds = if u.role >= super::auth::Role::Admin {
+    let kinds = if admin {
         kinds
     } else if kinds.contains(&AUTH_KIND) {
         let mut e = ApiError::new(

@@ -351,9 +351,9 @@ pub struct EventFilter<'a> {
     pub rejected: Option<bool>,
 }
 
-/// The time of event `id`, if there is one.
-pub async fn event_time(db: &Db, id: i64) -> Result<Option<i64>, HistoryError> {
-    Ok(sqlx::query_scalar("SELECT t_ms FROM events WHERE id = ?1").bind(id).fetch_optional(&db.reader).await?)
+/// The time and kind of event `id`, if there is one.
+pub async fn event_time(db: &Db, id: i64) -> Result<Option<(i64, String)>, HistoryError> {
+    Ok(sqlx::query_as("SELECT t_ms, kind FROM events WHERE id = ?1").bind(id).fetch_optional(&db.reader).await?)
 }
 
 /// The statement of [`events`] for `filter`, and its kinds parameter (`?3`).

@@ -253,6 +253,14 @@ async fn only_an_admin_reads_the_auth_events() {
         let (st, v) = t.call(token, M::GET, "/api/v1/events?kind=system", None).await;
         assert_eq!(st, StatusCode::OK, "{v}");
         assert!(!v.as_array().unwrap().is_empty());
+        // Nor whether an auth event has an id, and when: as a cursor it is no event.
+        let auth_id = ids(all, true)[0];
+        let (st, v) = t.call(token, M::GET, &format!("/api/v1/events?after={auth_id}"), None).await;
+        assert_error(st, &v, StatusCode::BAD_REQUEST, "after");
+        assert_eq!(v["error"]["message"], format!("no event has id {auth_id}"));
+        let other_id = ids(all, false)[0];
+        let (st, v) = t.call(token, M::GET, &format!("/api/v1/events?after={other_id}"), None).await;
+        assert_eq!(st, StatusCode::OK, "{v}");
         // Nor the report's count of them.
         let (st, v) = t.call(token, M::GET, "/api/v1/report", None).await;
         assert_eq!(st, StatusCode::OK, "{v}");
@@ -261,6 +269,8 @@ async fn only_an_admin_reads_the_auth_events() {
     }
     let report = t.get("/api/v1/report").await;
     assert!(report["events"]["by_kind"]["auth"].as_u64().is_some_and(|n| n > 0), "{report}");
+    let auth_id = ids(all, true)[0];
+    assert!(t.get(&format!("/api/v1/events?after={auth_id}")).await.is_array(), "the admin pages from it");
     t.stop().await;
 }
 
