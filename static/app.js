@@ -2290,7 +2290,7 @@ async function loadReport() {
   // A loop without a good sample in the run has no KPI, not a 0 %.
   const within = (k) => (k.samples ? `${fmt(100 * k.within_1pct, 2)} %` : "—");
   $("#rep-grades tbody").innerHTML = r.grades.length
-    ? r.grades.map((g) => `<tr><td>${escapeHtml(g.name)}</td><td>${iso(Date.parse(g.from))}</td><td>${iso(Date.parse(g.to))}</td><td>${fmt(g.hours, 2)}</td>` +
+    ? r.grades.map((g) => `<tr><td>${escapeHtml(g.name)}</td><td>${iso(Date.parse(g.from))}</td><td>${iso(Date.parse(g.to))}</td><td>${fmt(g.hours, 2)}${g.logged_hours < g.hours - 0.005 ? ` (${fmt(g.logged_hours, 2)} logged)` : ""}</td>` +
         `<td>${within(g.thin)}</td><td>${g.thin.samples ? `${fmt(g.thin.two_sigma_pct, 3)} %` : "—"}</td><td>${within(g.thick)}</td><td>${g.samples}</td>` +
         `<td><button type="button" class="small" data-from="${escapeHtml(g.from)}" data-to="${escapeHtml(g.to)}">Report this run</button></td></tr>`).join("")
     : '<tr><td colspan="9" class="muted">no product grade was in force in this period</td></tr>';

@@ -358,8 +358,11 @@ pub struct GradeRunDto {
     pub from: String,
     /// End (RFC 3339; the period's end if still in force).
     pub to: String,
-    /// Hours.
+    /// Hours of line time from `from` to `to`, a shutdown or stall included.
     pub hours: f64,
+    /// Hours the control task logged: `samples` control periods (less than `hours` by the time
+    /// the server was stopped or ticks were skipped).
+    pub logged_hours: f64,
     /// Control samples logged.
     pub samples: usize,
     /// Thin film against its setpoint.
@@ -470,6 +473,7 @@ pub async fn report(
             from: rfc3339(r.from_ms),
             to: rfc3339(r.to_ms),
             hours: (r.to_ms - r.from_ms) as f64 / 3_600_000.0,
+            logged_hours: r.samples as f64 * ctx.cfg.cascade.inner_period_s / 3600.0,
             name: r.name,
             samples: r.samples,
             thin: r.thin,

@@ -4910,6 +4910,9 @@ async fn the_report_gives_each_grade_run_of_the_period_its_own_kpis() {
         // have none).
         let (n, minutes) = (g["samples"].as_f64().unwrap(), g["hours"].as_f64().unwrap() * 60.0);
         assert!(minutes >= 10.0 && n >= 1.0 && n <= minutes * 4.0 + 1.0, "{g}");
+        // The time logged: the samples' 15-s periods, at most the run's line time and a period.
+        let logged = g["logged_hours"].as_f64().unwrap();
+        assert!((logged - n * 15.0 / 3600.0).abs() < 1e-12 && logged * 60.0 <= minutes + 0.25, "{g}");
         assert!(g["thin"]["samples"].as_u64().unwrap() > 0, "{g}");
     }
     // A period starting inside A counts A from the period's start.
