@@ -117,30 +117,32 @@ impl Guideline {
     /// one), so a value is never flagged beside a figure that reads as meeting it. An unstable
     /// loop gives `["closed_loop_stable"]`; a margin that is unlimited (`None`) meets it.
     pub fn shortfalls(&self, r: &Robustness) -> Vec<&'static str> {
-        if !r.closed_loop_stable {
-            return vec!["closed_loop_stable"];
-        }
+        self.judge(r).filter_map(|(name, short)| short.then_some(name)).collect()
+    }
+
+    /// Every margin of `r` meets the guideline ([`Guideline::shortfalls`] is empty), without
+    /// allocating: what the control task asks each tick an alarm is held.
+    pub fn met_by(&self, r: &Robustness) -> bool {
+        !self.judge(r).any(|(_, short)| short)
+    }
+
+    /// Each margin by its field name, and whether it falls short (as [`Guideline::shortfalls`]
+    /// judges it).
+    fn judge(&self, r: &Robustness) -> impl Iterator<Item = (&'static str, bool)> {
         let shown = |v: f64, decimals: i32| {
             let f = 10f64.powi(decimals);
             (v * f).round() / f
         };
-        let mut out = Vec::new();
-        if r.gain_margin.is_some_and(|g| shown(g, 2) < self.gain_min) {
-            out.push("gain_margin");
-        }
-        if r.gain_margin_low.is_some_and(|g| shown(g, 2) > self.gain_low_max) {
-            out.push("gain_margin_low");
-        }
-        if r.phase_margin_deg.is_some_and(|p| shown(p, 1) < self.phase_min_deg) {
-            out.push("phase_margin_deg");
-        }
-        if r.delay_margin_samples.is_some_and(|d| d < self.delay_min_samples) {
-            out.push("delay_margin_samples");
-        }
-        if r.modulus_margin.is_some_and(|m| shown(m, 2) < self.modulus_min) {
-            out.push("modulus_margin");
-        }
-        out
+        let stable = r.closed_loop_stable;
+        // An unstable loop has no margins to judge: that alone.
+        let margins = [
+            ("gain_margin", r.gain_margin.is_some_and(|g| shown(g, 2) < self.gain_min)),
+            ("gain_margin_low", r.gain_margin_low.is_some_and(|g| shown(g, 2) > self.gain_low_max)),
+            ("phase_margin_deg", r.phase_margin_deg.is_some_and(|p| shown(p, 1) < self.phase_min_deg)),
+            ("delay_margin_samples", r.delay_margin_samples.is_some_and(|d| d < self.delay_min_samples)),
+            ("modulus_margin", r.modulus_margin.is_some_and(|m| shown(m, 2) < self.modulus_min)),
+        ];
+        std::iter::once(("closed_loop_stable", !stable)).chain(margins.into_iter().filter(move |_| stable))
     }
 }
 

@@ -134,10 +134,10 @@ pub async fn run(
     loop {
         let snap = snapshots.borrow_and_update().clone();
         let bases = [Basis::of(snap.algorithm, &snap.inner), Basis::of(snap.algorithm, &snap.outer)];
-        let changed = |k: usize| done[k].as_ref() != Some(&bases[k]);
+        let stale = [0, 1].map(|k| done[k].as_ref() != Some(&bases[k]));
         let law_changed = (0..2).any(|k| done[k].as_ref().is_none_or(|d| d.law != bases[k].law));
         let wait_until = last.map(|l| l + every).filter(|t| !law_changed && *t > tokio::time::Instant::now());
-        if (0..2).any(changed) {
+        if stale.contains(&true) {
             if let Some(until) = wait_until {
                 // Only the model moved, and margins were computed less than `every` ago: then,
                 // on the newest status (or at once on a change of the law meanwhile).
@@ -150,7 +150,7 @@ pub async fn run(
             }
             let mut due: Vec<(LoopId, Basis)> = Vec::with_capacity(2);
             for (k, (id, b)) in [LoopId::Inner, LoopId::Outer].into_iter().zip(bases).enumerate() {
-                if done[k].as_ref() != Some(&b) {
+                if stale[k] {
                     done[k] = Some(b.clone());
                     due.push((id, b));
                 }
@@ -198,7 +198,7 @@ pub fn alarm_condition(closed: bool, resuming: bool, was: bool, m: Option<&LiveM
         _ if !(closed || (resuming && was)) => false,
         None => was,
         Some(m) if !m.below_guideline.is_empty() => true,
-        Some(m) => was && !Guideline::USUAL.tightened(CLEAR_FACTOR).shortfalls(&m.robustness).is_empty(),
+        Some(m) => was && !Guideline::USUAL.tightened(CLEAR_FACTOR).met_by(&m.robustness),
     }
 }
 

@@ -705,9 +705,6 @@ struct Task {
     /// Each loop's margins alarm condition (inner, outer), held until the margins clear the
     /// tightened guideline.
     margins_low: [bool; 2],
-    /// Each loop's modulus margin of the law in force (inner, outer), for the historian; `None`
-    /// while the law in force has no margins (or the loop is unstable on its model).
-    modulus_now: [Option<f64>; 2],
     /// The outer output (MAN over CAS) was moving to its target at the last tick: the inner
     /// working setpoint follows it a tick later.
     outer_out_moving: bool,
@@ -872,7 +869,6 @@ pub fn spawn(
         margins_rx,
         margins: [None, None],
         margins_low: [false, false],
-        modulus_now: [None, None],
         outer_out_moving: false,
         excitation: None,
         foreign_seen: 0,
@@ -1191,7 +1187,9 @@ impl Task {
 
     /// Takes the live margins computed since the last tick and judges each loop's margins alarm
     /// ([`super::margins::alarm_condition`]) on the margins of the law and tuning in force.
-    fn take_margins(&mut self, t: i64) {
+    /// Returns each loop's modulus margin of that law (inner, outer), for the historian: `None`
+    /// while the law in force has no margins (or the loop is unstable on its model).
+    fn take_margins(&mut self, t: i64) -> [Option<f64>; 2] {
         use super::margins::{Law, shortfall_text};
         use crate::control::robust::Guideline;
         while let Ok(r) = self.margins_rx.try_recv() {
@@ -1199,6 +1197,7 @@ impl Task {
             self.margins[k] = r.margins;
         }
         let strict = Guideline::USUAL.tightened(CLEAR_FACTOR);
+        let mut modulus = [None; 2];
         for (k, id, alarm) in [(0, LoopId::Inner, "inner_margins"), (1, LoopId::Outer, "outer_margins")] {
             let c = self.cascade();
             let law = Law::of(c.algorithm(), c.loop_config(id).tuning, *c.pi(id).tuning(), loop_period_s(c, id));
@@ -1209,7 +1208,7 @@ impl Task {
             let was = self.margins_low[k];
             // Closed; or, held only, to be closed again by a restart's resume.
             let closed = c.modes().get(id) != Mode::Man;
-            self.modulus_now[k] = m.and_then(|m| m.robustness.modulus_margin);
+            modulus[k] = m.and_then(|m| m.robustness.modulus_margin);
             let resuming = self.resume.is_some_and(|m: ModeState| m.get(id) != Mode::Man);
             let low = super::margins::alarm_condition(closed, resuming, was, m);
             self.margins_low[k] = low;
@@ -1227,6 +1226,7 @@ impl Task {
             );
             self.publish_alarm(change);
         }
+        modulus
     }
 
     /// One control tick, `dt` (s) of line time after the last. After `skipped` missed periods
@@ -1358,7 +1358,7 @@ impl Task {
         let change =
             self.alarms.set("loop_overrun", skipped > 0, || format!("control loop late: {skipped} tick(s) skipped"), t);
         self.publish_alarm(change);
-        self.take_margins(t);
+        let modulus = self.take_margins(t);
         let mode_num = |m: Mode| match m {
             Mode::Man => 0.0,
             Mode::Auto => 1.0,
@@ -1402,7 +1402,7 @@ impl Task {
             }
         }
         for (k, tag) in [(0, "inner.modulus_margin"), (1, "outer.modulus_margin")] {
-            if let Some(m) = self.modulus_now[k] {
+            if let Some(m) = modulus[k] {
                 values.push((tag, m));
             }
         }

@@ -177,11 +177,15 @@ impl Browser {
             self.click("#logout-btn").await;
             self.wait("!document.querySelector('#login-view').hidden", 10).await;
         }
+        self.login_here(user, pw).await;
+        self.wait("document.querySelector('#conn').textContent === 'connected'", 20).await;
+    }
+    /// Signs in from the login form the page shows now (no reload).
+    async fn login_here(&mut self, user: &str, pw: &str) {
         self.fill("#login-user", user).await;
         self.fill("#login-pass", pw).await;
         self.click("#login-btn").await;
         self.wait("!document.querySelector('#app-view').hidden", 20).await;
-        self.wait("document.querySelector('#conn').textContent === 'connected'", 20).await;
     }
 }
 
@@ -796,9 +800,7 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.click("#logout-btn").await;
     b.wait("!document.querySelector('#login-view').hidden", 10).await;
     assert_eq!(b.eval("document.querySelector('#users-table tbody').children.length").await, json!(0));
-    b.fill("#login-user", operator).await;
-    b.fill("#login-pass", "otto-password-1").await;
-    b.click("#login-btn").await;
+    b.login_here(operator, "otto-password-1").await;
     b.wait("document.querySelector('#conn').textContent === 'connected'", 20).await;
     assert_eq!(
         b.eval("[document.querySelector('#tab-users').hidden, document.querySelector('#tab-overview').hidden]").await,
@@ -983,10 +985,7 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
         }
         b.click("#logout-btn").await;
         b.wait("!document.querySelector('#login-view').hidden", 10).await;
-        b.fill("#login-user", user).await;
-        b.fill("#login-pass", pw).await;
-        b.click("#login-btn").await;
-        b.wait("!document.querySelector('#app-view').hidden", 20).await;
+        b.login_here(user, pw).await;
     }
     b.click(".tab[data-tab=alarms]").await;
     b.wait("document.querySelectorAll('#ev-table tbody tr').length > 0", 20).await;
@@ -1215,10 +1214,7 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
     b.click("#logout-btn").await;
     b.wait("!document.querySelector('#login-view').hidden", 10).await;
     assert_eq!(b.eval("document.querySelector('#rep-table tbody').children.length").await, json!(0));
-    b.fill("#login-user", "vera").await;
-    b.fill("#login-pass", "vera-password-1").await;
-    b.click("#login-btn").await;
-    b.wait("!document.querySelector('#app-view').hidden", 20).await;
+    b.login_here("vera", "vera-password-1").await;
     b.wait("window.filmline.report && window.filmline.report !== window.oldReport", 20).await;
     b.wait("document.querySelector('#rep-table tbody').children.length > 0", 10).await;
 
