@@ -505,10 +505,16 @@ async fn two_step_commissioning_over_rest_then_history_events_and_kpis() {
         )
         .await;
     assert_eq!(st, StatusCode::OK, "{v}");
-    // On, but the loop is in MAN: the model says why it does not adapt.
-    t.wait_line(30.0).await;
-    let m = t.get("/api/v1/loops/inner/model").await;
-    assert_eq!((&m["identification"], &m["last_skip"]), (&json!(true), &json!("manual")), "{m}");
+    // On, but the loop is in MAN: the model says why it does not adapt (once the regressor is
+    // warm: a stalled tick under load starts its warm-up again, which it says meanwhile).
+    let s = t
+        .status_until("identification on, held by MAN", LONG_WAIT, |s| {
+            let m = &s["loops"]["inner"]["model"];
+            assert!(m["last_skip"] == "manual" || m["last_skip"] == "warm_up", "{m}");
+            m["last_skip"] == "manual"
+        })
+        .await;
+    assert_eq!(s["loops"]["inner"]["model"]["identification"], json!(true));
     let (st, v) = t.put("/api/v1/loops/inner/mode", json!({"mode": "AUTO"})).await;
     assert_eq!(st, StatusCode::OK, "{v}");
     assert_eq!(v["mode"], "AUTO");
