@@ -256,6 +256,7 @@ impl Application {
             timing,
             metrics: metrics.clone(),
             shutdown: server_rx.clone(),
+            design_turn: Arc::new(tokio::sync::Semaphore::new(1)),
         };
         let dashboard = if cfg.server.static_dir.is_empty() {
             api::Dashboard::Embedded

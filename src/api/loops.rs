@@ -472,7 +472,7 @@ fn thirty() -> usize {
 }
 
 /// `POST /api/v1/design`.
-pub async fn design(_u: User, body: ApiJson<DesignBody>) -> Result<Response, ApiError> {
+pub async fn design(State(ctx): State<ApiContext>, _u: User, body: ApiJson<DesignBody>) -> Result<Response, ApiError> {
     let b = body.0;
     if b.samples > 1000 {
         return Err(ApiError::invalid("samples", "at most 1000"));
@@ -512,17 +512,7 @@ pub async fn design(_u: User, body: ApiJson<DesignBody>) -> Result<Response, Api
     // margin's eigenvalues): off the runtime's workers, which the control task shares, and one
     // at a time.
     // The turn goes with the computation: it is not given back early by a client going away.
-    let busy = || {
-        ApiError::new(
-            axum::http::StatusCode::SERVICE_UNAVAILABLE,
-            "unavailable",
-            "other design previews are being computed; try again",
-        )
-    };
-    let turn = tokio::time::timeout(DESIGN_WAIT, DESIGN_TURN.acquire())
-        .await
-        .map_err(|_| busy())?
-        .map_err(ApiError::internal)?;
+    let turn = design_turn(ctx.design_turn.clone(), DESIGN_WAIT).await?;
     let (gpc, pi) = tokio::task::spawn_blocking(move || {
         let _turn = turn;
         let pi = pi.map(|(t, period_s)| pi_design(&model, t, period_s));
@@ -535,12 +525,27 @@ pub async fn design(_u: User, body: ApiJson<DesignBody>) -> Result<Response, Api
     Ok(Json(DesignReport { gpc, pi }).into_response())
 }
 
-/// One `POST /design` computed at a time; the others wait their turn, for at most
-/// [`DESIGN_WAIT`] (then 503).
-static DESIGN_TURN: tokio::sync::Semaphore = tokio::sync::Semaphore::const_new(1);
-
 /// The longest a `POST /design` waits for its turn.
 const DESIGN_WAIT: std::time::Duration = std::time::Duration::from_secs(5);
+
+/// A turn to compute a `POST /design`: one at a time per server (the computation is
+/// CPU-bound, on a blocking thread); a request that waits longer than `wait` for it is
+/// answered 503.
+pub async fn design_turn(
+    turn: Arc<tokio::sync::Semaphore>,
+    wait: std::time::Duration,
+) -> Result<tokio::sync::OwnedSemaphorePermit, ApiError> {
+    tokio::time::timeout(wait, turn.acquire_owned())
+        .await
+        .map_err(|_| {
+            ApiError::new(
+                axum::http::StatusCode::SERVICE_UNAVAILABLE,
+                "unavailable",
+                "other design previews are being computed; try again",
+            )
+        })?
+        .map_err(ApiError::internal)
+}
 
 /// `GET /api/v1/alarms`.
 pub async fn alarms(State(ctx): State<ApiContext>, _r: Reader) -> Response {
@@ -628,4 +633,32 @@ pub async fn profile(State(ctx): State<ApiContext>, _r: Reader) -> Response {
 pub async fn drive_reset(State(ctx): State<ApiContext>, Operator(user): Operator) -> Result<Response, ApiError> {
     let s = ctx.runtime.request(&user.name, Request::DriveReset).await?;
     Ok(Json(&s.line).into_response())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::design_turn;
+    use std::sync::Arc;
+    use std::time::Duration;
+
+    #[tokio::test(start_paused = true)]
+    async fn a_design_that_waits_too_long_for_its_turn_is_answered_503_and_the_next_gets_it() {
+        let turn = Arc::new(tokio::sync::Semaphore::new(1));
+        let wait = Duration::from_secs(5);
+        let held = design_turn(turn.clone(), wait).await.expect("the first takes the turn at once");
+        let t0 = tokio::time::Instant::now();
+        let refused = design_turn(turn.clone(), wait).await.expect_err("the turn is held");
+        assert_eq!(refused.status, axum::http::StatusCode::SERVICE_UNAVAILABLE);
+        assert_eq!(refused.code, "unavailable");
+        assert_eq!(t0.elapsed(), wait, "it waited its whole time");
+        // One that is waiting when the turn is given back gets it then.
+        let waiting = tokio::spawn(design_turn(turn.clone(), wait));
+        tokio::time::sleep(Duration::from_secs(2)).await;
+        drop(held);
+        assert!(waiting.await.expect("no panic").is_ok());
+        // Another server's turn is its own.
+        let other = Arc::new(tokio::sync::Semaphore::new(1));
+        let _busy = turn.clone().acquire_owned().await.expect("open");
+        assert!(design_turn(other, wait).await.is_ok());
+    }
 }

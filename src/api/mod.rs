@@ -79,6 +79,8 @@ pub struct ApiContext {
     pub metrics: Arc<Metrics>,
     /// Turns true when the server stops (WebSocket clients close).
     pub shutdown: tokio::sync::watch::Receiver<bool>,
+    /// One `POST /design` computed at a time, per server ([`loops::design_turn`]).
+    pub design_turn: Arc<tokio::sync::Semaphore>,
 }
 
 /// JSON body extractor whose rejection is the API error naming the field.
