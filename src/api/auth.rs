@@ -653,15 +653,15 @@ fn audit(ctx: &ApiContext, user: &str, action: &str, result: &str, message: Stri
     audit_as(ctx, "auth", user, action, result, message)
 }
 
-/// An audit row for a refusal of `user`'s request that its handler did not audit, at most
-/// [`REFUSALS_PER_USER_PER_MIN`] a minute per user: the rest are counted, in `/metrics` and in
-/// that user's next row written.
-pub(crate) fn audit_refusal(ctx: &ApiContext, user: &str, action: &str, result: &str, message: String) {
+/// An audit row (of `kind`) for a refusal of `user`'s request that its handler did not audit,
+/// at most [`REFUSALS_PER_USER_PER_MIN`] a minute per user: the rest are counted, in `/metrics`
+/// and in that user's next row written.
+pub(crate) fn audit_refusal(ctx: &ApiContext, kind: &str, user: &str, action: &str, result: &str, message: String) {
     match ctx.auth.admit_refusal(user) {
-        Some(0) => audit_as(ctx, "operator", user, action, result, message),
+        Some(0) => audit_as(ctx, kind, user, action, result, message),
         Some(n) => audit_as(
             ctx,
-            "operator",
+            kind,
             user,
             action,
             result,

@@ -115,6 +115,14 @@ pub fn parse_rfc3339(field: &str, s: &str) -> Result<i64, ApiError> {
         .map_err(|e| ApiError::invalid(field, format!("`{s}` is not an RFC 3339 time: {e}")))
 }
 
+/// A path on the users or the sessions (`/api/v1/users…`, `/api/v1/auth/…`): what is refused
+/// there is audited as `auth`.
+fn is_auth_path(path: &str) -> bool {
+    ["/api/v1/users", "/api/v1/auth"]
+        .iter()
+        .any(|p| path.strip_prefix(p).is_some_and(|rest| rest.is_empty() || rest.starts_with('/')))
+}
+
 /// Every route: `(method, path, least role, summary)`. The OpenAPI document is built from this
 /// table and a test calls every entry, so the two cannot drift apart.
 pub const ROUTES: &[(&str, &str, &str, &str)] = &[
@@ -349,9 +357,16 @@ async fn observe(
         match auth::user_name(&ctx, &headers).await {
             // Up to a rate per user: a script looping on a refused request cannot grow the
             // trail without bound (the count of the rest is kept).
-            Some(user) => {
-                auth::audit_refusal(&ctx, &user, &action, &result, format!("{user}: {action} refused ({status})"))
-            }
+            // A refused request on the users or the sessions is the admin's trail (`auth`): its
+            // path may name an account (`DELETE /api/v1/users/admin`).
+            Some(user) => auth::audit_refusal(
+                &ctx,
+                if is_auth_path(&path) { "auth" } else { "operator" },
+                &user,
+                &action,
+                &result,
+                format!("{user}: {action} refused ({status})"),
+            ),
             // Nobody to hold to account: rate-limited, so a flood of them cannot grow the trail
             // without bound or crowd the historian (the count of the rest is kept). Kind `auth`:
             // a request without a session is an access attempt, not an operator's request (the
@@ -367,4 +382,19 @@ async fn observe(
         }
     }
     resp
+}
+
+#[cfg(test)]
+mod tests {
+    use super::is_auth_path;
+
+    #[test]
+    fn the_users_and_sessions_paths_are_auth_paths_and_nothing_that_only_begins_alike() {
+        for p in ["/api/v1/users", "/api/v1/users/admin", "/api/v1/auth/login", "/api/v1/auth/password"] {
+            assert!(is_auth_path(p), "{p}");
+        }
+        for p in ["/api/v1/usersx", "/api/v1/authority", "/api/v1/loops/inner/mode", "/api/v1/events", "/users"] {
+            assert!(!is_auth_path(p), "{p}");
+        }
+    }
 }

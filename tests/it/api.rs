@@ -223,9 +223,9 @@ async fn a_users_refusals_are_audited_up_to_a_rate() {
     t.stop().await;
 }
 
-/// The security trail (logins and their addresses, refusals, user changes) is the admin's:
-/// another role asking for `auth` events is refused, naming `kind`, and its listing of every
-/// kind leaves them out, every other event in it.
+/// The security trail (logins and their addresses, refusals, user changes, refused requests on
+/// the users) is the admin's: another role asking for `auth` events is refused, naming `kind`,
+/// and its listing of every kind leaves them out, every other event in it.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn only_an_admin_reads_the_auth_events() {
     use reqwest::Method as M;
@@ -233,6 +233,15 @@ async fn only_an_admin_reads_the_auth_events() {
     let viewer = t.add_user("vic", "viewer").await;
     let engineer = t.add_user("eng", "engineer").await;
     t.event_where("auth", |e| e["action"] == "login" && e["user"] == "eng").await;
+    // A refused request on the user list is the admin's trail too: its path names an account.
+    let (st, v) = t.call(&engineer, M::DELETE, "/api/v1/users/admin", None).await;
+    assert_eq!(st, StatusCode::FORBIDDEN, "{v}");
+    let refused = t.event_where("auth", |e| e["action"] == "DELETE /api/v1/users/admin").await;
+    assert_eq!((refused["user"].as_str(), refused["result"].as_str()), (Some("eng"), Some("rejected: 403")));
+    // Other refusals of theirs stay operator events.
+    let (st, _) = t.call(&viewer, M::PUT, "/api/v1/loops/inner/mode", Some(json!({"mode": "AUTO"}))).await;
+    assert_eq!(st, StatusCode::FORBIDDEN);
+    t.event_where("operator", |e| e["user"] == "vic" && e["action"] == "PUT /api/v1/loops/inner/mode").await;
     let all = t.get("/api/v1/events").await;
     let all = all.as_array().unwrap();
     let ids = |v: &[Value], auth: bool| -> Vec<i64> {
