@@ -146,9 +146,10 @@ impl Guideline {
     }
 }
 
-/// `Σ p_k z^{−k}` at `z = e^{jω}`.
-fn eval(p: &[f64], w: f64) -> Complex<f64> {
-    p.iter().enumerate().map(|(k, c)| Complex::from_polar(*c, -(k as f64) * w)).sum()
+/// `Σ p_k z^{−k}` at `z⁻¹ = zi` (Horner's rule: one complex product a coefficient, no
+/// trigonometry).
+fn eval(p: &[f64], zi: Complex<f64>) -> Complex<f64> {
+    p.iter().rev().fold(Complex::new(0.0, 0.0), |acc, c| acc * zi + c)
 }
 
 /// Product of two polynomials in `z⁻¹`.
@@ -260,8 +261,9 @@ pub fn characteristic(model: &Carima, law: &LinearLaw, k: f64, extra_delay: usiz
 
 /// The loop transfer `L(e^{jω})`.
 pub fn loop_transfer(model: &Carima, law: &LinearLaw, w: f64) -> Complex<f64> {
-    let num = eval(model.b(), w) * eval(&law.s, w) * Complex::from_polar(1.0, -(model.delay() as f64) * w);
-    let den = eval(model.a(), w) * eval(&[1.0, -1.0], w) * eval(&law.r, w);
+    let zi = Complex::from_polar(1.0, -w);
+    let num = eval(model.b(), zi) * eval(&law.s, zi) * Complex::from_polar(1.0, -(model.delay() as f64) * w);
+    let den = eval(model.a(), zi) * (1.0 - zi) * eval(&law.r, zi);
     num / den
 }
 
@@ -281,6 +283,15 @@ fn bisect(mut lo: f64, mut hi: f64, f: impl Fn(f64) -> f64) -> f64 {
 
 /// The margins of `model` under `law`.
 pub fn margins(model: &Carima, law: &LinearLaw) -> Robustness {
+    margins_upto(model, law, MAX_DELAY_MARGIN)
+}
+
+/// [`margins`] with the dead-time search stopped after `max_extra_delay` samples (at most
+/// [`MAX_DELAY_MARGIN`]): `delay_margin_samples` is `None` when the loop stands every extra
+/// delay up to that. Enough to judge a [`Guideline`] with `max_extra_delay ≥
+/// delay_min_samples`, and much cheaper than the whole search on a robust loop (one
+/// eigenvalue problem a sample).
+pub fn margins_upto(model: &Carima, law: &LinearLaw, max_extra_delay: usize) -> Robustness {
     let pole_radius = spectral_radius(&characteristic(model, law, 1.0, 0));
     let stable = pole_radius < STABLE_RADIUS;
     let mut out = Robustness {
@@ -374,7 +385,7 @@ pub fn margins(model: &Carima, law: &LinearLaw) -> Robustness {
     out.gain_margin_low = (gm_lo > 0.0).then_some(gm_lo);
     out.phase_margin_deg = pm_rad.is_finite().then(|| pm_rad.to_degrees());
     out.crossover_rad_per_sample = wc;
-    out.delay_margin_samples = (1..=MAX_DELAY_MARGIN)
+    out.delay_margin_samples = (1..=max_extra_delay.min(MAX_DELAY_MARGIN))
         .find(|n| spectral_radius(&characteristic(model, law, 1.0, *n)) >= STABLE_RADIUS)
         .map(|n| n - 1);
     out

@@ -3,7 +3,9 @@
 
 use filmline::control::design::{Plant, design};
 use filmline::control::pid::{Pi, PiTuning};
-use filmline::control::robust::{MAX_DELAY_MARGIN, STABLE_RADIUS, characteristic, spectral_radius};
+use filmline::control::robust::{
+    Guideline, MAX_DELAY_MARGIN, STABLE_RADIUS, characteristic, margins, margins_upto, spectral_radius,
+};
 use filmline::control::{Carima, Constraints, Gpc, GpcTuning, LinearLaw, MoveBlock, Reference};
 use proptest::prelude::*;
 
@@ -88,6 +90,29 @@ fn growth(model: &Carima, tuning: GpcTuning, k: f64, extra: usize, samples: usiz
         }
     }
     late / early
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(20))]
+
+    /// The margins with the dead-time search cut short are the whole margins but a dead-time
+    /// margin of at least the cut, which reads as unlimited; so they judge a guideline whose
+    /// least dead time is within the cut as the whole margins do.
+    #[test]
+    fn margins_with_the_dead_time_search_cut_short_judge_as_the_whole(
+        (model, tuning) in case(),
+        cap in 0usize..5,
+    ) {
+        let law = Gpc::new(model.clone(), tuning, Constraints::NONE).unwrap().linear_law();
+        let (whole, cut) = (margins(&model, &law), margins_upto(&model, &law, cap));
+        prop_assert_eq!(cut.delay_margin_samples, whole.delay_margin_samples.filter(|d| *d < cap));
+        let rest = |r: &filmline::control::robust::Robustness| (r.closed_loop_stable, r.gain_margin, r.gain_margin_low, r.phase_margin_deg, r.modulus_margin);
+        prop_assert_eq!(rest(&cut), rest(&whole));
+        for delay_min_samples in 0..=cap {
+            let g = Guideline { delay_min_samples, ..Guideline::USUAL };
+            prop_assert_eq!(g.met_by(&cut), g.met_by(&whole));
+        }
+    }
 }
 
 proptest! {
