@@ -116,11 +116,38 @@ pub fn parse_rfc3339(field: &str, s: &str) -> Result<i64, ApiError> {
 }
 
 /// A path on the users or the sessions (`/api/v1/users…`, `/api/v1/auth/…`): what is refused
-/// there is audited as `auth`.
+/// there is audited as `auth`. Judged as a reader of the trail would read the path: percent
+/// escapes decoded, letters in lower case, empty and `.` segments dropped and `..` taken back
+/// (so `/api/v1/%75sers/admin` and `//API/v1/x/../users` are such paths too).
 fn is_auth_path(path: &str) -> bool {
-    ["/api/v1/users", "/api/v1/auth"]
-        .iter()
-        .any(|p| path.strip_prefix(p).is_some_and(|rest| rest.is_empty() || rest.starts_with('/')))
+    let bytes = path.as_bytes();
+    let mut decoded = Vec::with_capacity(bytes.len());
+    let mut i = 0;
+    while i < bytes.len() {
+        let hex = |b: u8| (b as char).to_digit(16);
+        match (bytes[i], bytes.get(i + 1).copied().and_then(hex), bytes.get(i + 2).copied().and_then(hex)) {
+            (b'%', Some(h), Some(l)) => {
+                decoded.push((h * 16 + l) as u8);
+                i += 3;
+            }
+            (b, ..) => {
+                decoded.push(b);
+                i += 1;
+            }
+        }
+    }
+    let text = String::from_utf8_lossy(&decoded).to_ascii_lowercase();
+    let mut segments: Vec<&str> = Vec::new();
+    for seg in text.split('/') {
+        match seg {
+            "" | "." => {}
+            ".." => {
+                segments.pop();
+            }
+            s => segments.push(s),
+        }
+    }
+    matches!(segments.as_slice(), ["api", "v1", "users" | "auth", ..])
 }
 
 /// Every route: `(method, path, least role, summary)`. The OpenAPI document is built from this
@@ -393,7 +420,25 @@ mod tests {
         for p in ["/api/v1/users", "/api/v1/users/admin", "/api/v1/auth/login", "/api/v1/auth/password"] {
             assert!(is_auth_path(p), "{p}");
         }
-        for p in ["/api/v1/usersx", "/api/v1/authority", "/api/v1/loops/inner/mode", "/api/v1/events", "/users"] {
+        // As a reader of the trail would read them.
+        for p in [
+            "/api/v1/%75sers/admin",
+            "//api/v1/users",
+            "/API/v1/Users/x",
+            "/api/v1/loops/../users/admin",
+            "/api/v1/%2e%2e/v1/auth",
+        ] {
+            assert!(is_auth_path(p), "{p}");
+        }
+        for p in [
+            "/api/v1/usersx",
+            "/api/v1/authority",
+            "/api/v1/loops/inner/mode",
+            "/api/v1/events",
+            "/users",
+            "/api/v1/users/../loops",
+            "%zz",
+        ] {
             assert!(!is_auth_path(p), "{p}");
         }
     }
