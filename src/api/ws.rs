@@ -93,6 +93,12 @@ async fn send(socket: &mut WebSocket, text: String) -> bool {
 }
 
 async fn client(ctx: ApiContext, mut socket: WebSocket, user: User, _slot: Slot) {
+    // Sessions ended on this server (a logout, a password or user changed): looked at at once.
+    // Watched from before anything is sent, and looked at once to begin with: a session that
+    // ended between the upgrade's check and this (a logout right after the first snapshot,
+    // on a loaded machine) ends the stream now, not at the 30 s re-check.
+    let mut ended = ctx.auth.watch_sessions_ended();
+    ended.mark_changed();
     let mut rx = ctx.runtime.live.subscribe();
     let first = snapshot_msg(&ctx.runtime.snapshot.borrow().clone(), false);
     let mut ok = send(&mut socket, first).await;
@@ -100,8 +106,6 @@ async fn client(ctx: ApiContext, mut socket: WebSocket, user: User, _slot: Slot)
     let expiry = user.expires_ms;
     let mut recheck = tokio::time::interval(Duration::from_secs(30));
     recheck.tick().await;
-    // Sessions ended on this server (a logout, a password or user changed): looked at at once.
-    let mut ended = ctx.auth.watch_sessions_ended();
     // The session's expiry is fixed at login: the stream ends when it comes, not at the next
     // re-check (up to 30 s later). A wall clock set back meanwhile is caught by the re-check.
     let expires = tokio::time::sleep(until_expiry(super::now_ms(), expiry));
