@@ -12,6 +12,10 @@
 //! * `design_paper_inner`, `design/largest_request`: the tuning preview's computation
 //!   (`POST /design`: step response, G, K, closed loop, RST law and robustness margins).
 //!
+//! * `inner_coverage`: the live margins' extra work for the inner loop
+//!   (`control::operating::coverage`: the thick-sheet range the paper tuning covers on the
+//!   shipped starting model, from 1040 µm at 30 m/min, within the shipped limits).
+//!
 //! Run: `cargo bench --bench control_step`.
 
 use criterion::{Criterion, criterion_group, criterion_main};
@@ -138,5 +142,20 @@ fn bench_design(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench, bench_design);
+/// The inner loop's coverage, as the live margins task computes it beside the margins.
+fn bench_coverage(c: &mut Criterion) {
+    use filmline::control::operating::{Bound, OperatingPoint, Span, coverage};
+    use filmline::control::robust::Guideline;
+    let model = Carima::new(&[1.0, -0.2, 0.0], &[-0.4, -0.24, 0.0], 3).expect("shipped");
+    let law = Gpc::new(model.clone(), GpcTuning::PAPER_INNER, Constraints::NONE).expect("gpc").linear_law();
+    let at = OperatingPoint { thick_um: 1040.0, speed_m_per_min: 30.0 };
+    let span = Span { transport_m: 15.0, sample_s: 15.0, thick_um: [800.0, 1300.0], speed_m_per_min: [20.0, 40.0] };
+    let c0 = coverage(&model, &law, Guideline::USUAL, at, at, span).expect("covered");
+    assert_eq!(c0.thickest.bound, Bound::Guideline, "a bisection on the thick side: {c0:?}");
+    c.bench_function("inner_coverage", |b| {
+        b.iter(|| black_box(coverage(&model, &law, Guideline::USUAL, at, at, span).expect("covered")))
+    });
+}
+
+criterion_group!(benches, bench, bench_design, bench_coverage);
 criterion_main!(benches);

@@ -186,6 +186,13 @@ impl Config {
         Ok(cfg)
     }
 
+    /// Cast drum → gauge 1 along the sheet (m), for the inner loop's operating range:
+    /// `cascade.drum_to_gauge1_m`, else the simulated line's `sim.gauge1_m`; `None` on a CAN
+    /// line without the key.
+    pub fn drum_to_gauge1_m(&self) -> Option<f64> {
+        self.cascade.drum_to_gauge1_m.or((self.server.line == "sim").then_some(self.sim.gauge1_m))
+    }
+
     /// Checks every section by building what it configures.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let sv = &self.server;
@@ -360,6 +367,20 @@ impl Config {
                     self.cascade.inner_period_s
                 ),
             ));
+        }
+        if let Some(l) = self.cascade.drum_to_gauge1_m {
+            if !(l > 0.0 && l <= 10_000.0) {
+                return Err(ConfigError::new("cascade.drum_to_gauge1_m", "must be within (0, 10000] m"));
+            }
+            if sv.line == "sim" && l != self.sim.gauge1_m {
+                return Err(ConfigError::new(
+                    "cascade.drum_to_gauge1_m",
+                    format!(
+                        "must be the simulated line's sim.gauge1_m ({} m), or left out to take it",
+                        self.sim.gauge1_m
+                    ),
+                ));
+            }
         }
         for (key, lp) in [("cascade.inner", &self.cascade.inner), ("single.loop", &self.single.lp)] {
             let v = self.sim.speed_initial_m_per_min;

@@ -692,6 +692,10 @@ function renderFaceplate(id, s) {
   set("perf", perfText(l));
   const lm = liveMarginsText(l);
   set("margins", lm.text, lm.weak ? "sev-low" : "");
+  if (id === "inner") {
+    const cv = coverageText(l.margins);
+    set("covers", cv.text, cv.weak ? "sev-low" : "");
+  }
   el.querySelector('[data-k="mode"]').textContent = l.mode;
   for (const b of el.querySelectorAll("button[data-mode]")) {
     const m = b.dataset.mode;
@@ -753,6 +757,7 @@ function buildFaceplate(el, id) {
       <span>model</span><span class="v" data-k="model">—</span>
       <span title="Harris index: 1 = no controller could do better with this loop's delay">performance</span><span class="v" data-k="perf">—</span>
       <span title="Robustness margins of the law in force on the model in use, recomputed after each change of model or tuning">margins</span><span class="v" data-k="margins">—</span>
+      ${id === "inner" ? `<span title="The thick-sheet thicknesses around the one made now at which this law, unchanged, keeps the usual margins guideline, at the throughput of now: a thicker sheet is cast slower, with more gain (× the thickness ratio squared) and a longer drum → gauge 1 delay">covers</span><span class="v" data-k="covers">—</span>` : ""}
     </div>
     <div class="row fp-modes">
       <button type="button" data-mode="MAN">MAN</button>
@@ -962,11 +967,18 @@ async function sendValue(id, what, input, rampInput) {
   const old = what === "setpoint" ? l.sp : l.out;
   const unit = what === "setpoint" ? LOOP_TEXT[id].pv : LOOP_TEXT[id].outUnit;
   const ends = valueEnds(id, what, v, S.snap, ramp).map((p) => `; ${p}`).join("");
+  // A thick-sheet setpoint (the inner one, or the outer output by hand) outside what the inner
+  // loop's law covers at this throughput is said, and confirmed.
+  const o = S.snap.loops.outer, i = S.snap.loops.inner;
+  // The thin film's setpoint with the cascade closed moves the thick sheet by the stretch now.
+  const thick = (id === "inner" && what === "setpoint") || (id === "outer" && what === "output") ? v
+    : id === "outer" && what === "setpoint" && i.mode === "CAS" && o.mode === "AUTO" && o.pv_quality === "good" && o.pv > 0 ? v * o.out / o.pv : null;
+  const warn = thick !== null ? coverageWarning(thick, i) : "";
   if (ramp !== null) {
     const minutes = Math.abs(v - old) / ramp;
-    if (!(await confirmChange(`${id} ${what}: ${fmt(old, 3)} ${unit} → ${fmt(v, 3)} ${unit} at ${ramp} ${LOOP_TEXT[id].pv}/min (${fmt(minutes, 1)} min)${ends}`))) return false;
-  } else if (Math.abs(v - old) > 0.02 * Math.abs(old) || ends) {
-    if (!(await confirmChange(`${id} ${what}: ${fmt(old, 3)} ${unit} → ${fmt(v, 3)} ${unit}${ends}`))) return false;
+    if (!(await confirmChange(`${id} ${what}: ${fmt(old, 3)} ${unit} → ${fmt(v, 3)} ${unit} at ${ramp} ${LOOP_TEXT[id].pv}/min (${fmt(minutes, 1)} min)${ends}${warn}`))) return false;
+  } else if (Math.abs(v - old) > 0.02 * Math.abs(old) || ends || warn) {
+    if (!(await confirmChange(`${id} ${what}: ${fmt(old, 3)} ${unit} → ${fmt(v, 3)} ${unit}${ends}${warn}`))) return false;
   }
   if (!S.connected) return false;
   await api("PUT", `/api/v1/loops/${id}/${what}`, ramp !== null ? { value: v, ramp_per_min: ramp } : { value: v });
@@ -1899,6 +1911,53 @@ function liveMarginsText(l) {
   return { text: `${law}: ${parts.join(" · ")}${below.length ? ` — below the usual guideline: ${below.join(", ")}` : ""}`, weak: below.length > 0 };
 }
 
+/// What ends a coverage on one side (`control::operating::Bound`), as a faceplate says it.
+const BOUND_NAMES = { guideline: "guideline", setpoint_limit: "setpoint limit", speed_limit: "drum speed limit", model_limit: "longest model delay" };
+
+/// The inner loop's coverage (`loops.inner.margins.coverage`) in one line, or why there is
+/// none, and whether to mark it (short of the guideline at the point now).
+function coverageText(m) {
+  if (!m) return { text: "— (not computed yet)", weak: false };
+  const c = m.coverage;
+  if (!c) return { text: `— (${m.no_coverage ? m.no_coverage.message : "none"})`, weak: !!m.no_coverage && m.no_coverage.code === "short_here" };
+  const end = (e) => `${fmt(e.thick_um, 0)} µm (${BOUND_NAMES[e.bound] ?? e.bound})`;
+  const at = c.at, ma = c.model_at;
+  // Where the model stands for another point (not adapting since), said: the range is judged
+  // with the model moved from there.
+  const moved = Math.abs(ma.thick_um - at.thick_um) > 0.005 * at.thick_um || Math.abs(ma.speed_m_per_min - at.speed_m_per_min) > 0.005 * at.speed_m_per_min
+    ? ` · its model stands for ${fmt(ma.thick_um, 0)} µm at ${fmt(ma.speed_m_per_min, 1)} m/min` : "";
+  return { text: `thick ${end(c.thinnest)} … ${end(c.thickest)} at this throughput · drum ${fmt(c.thinnest.speed_m_per_min, 1)} … ${fmt(c.thickest.speed_m_per_min, 1)} m/min${moved}`, weak: false };
+}
+
+/// A note for a thick-sheet setpoint with the inner loop `i` (its status): past a guideline
+/// end of what its law covers now, its margins; past a model end, that they cannot be judged
+/// there; past a drum speed end, the drum's limit; and a law already short of the guideline
+/// at the point now. Empty inside, past a setpoint limit (which the server refuses), or with
+/// no coverage to judge by.
+function coverageWarning(thickUm, i) {
+  const m = i.margins;
+  if (!m) return "";
+  const law = m.controller === "pi" ? "PI" : "GPC";
+  const c = m.coverage;
+  if (!c) {
+    return m.no_coverage && m.no_coverage.code === "short_here"
+      ? ` — Note: the inner loop's ${law} is already short of the usual margins guideline at the thickness made now (its model moved there from the point it stands for).`
+      : "";
+  }
+  const e = thickUm < c.thinnest.thick_um - 0.5 ? c.thinnest : thickUm > c.thickest.thick_um + 0.5 ? c.thickest : null;
+  if (!e || e.bound === "setpoint_limit") return "";
+  if (e.bound === "speed_limit") {
+    return ` — Note: at this throughput ${fmt(thickUm, 1)} µm needs the drum past its speed limit (${fmt(e.speed_m_per_min, 1)} m/min casts ${fmt(e.thick_um, 0)} µm): the inner loop will saturate there.`;
+  }
+  if (e.bound === "model_limit") {
+    return ` — Note: at this throughput the drum → gauge 1 delay at ${fmt(thickUm, 1)} µm is longer than a model may have: the inner loop's margins cannot be judged there.`;
+  }
+  const adapt = i.model && i.model.identification
+    ? "until its model adapts to the new speed (check the tuning first)"
+    : "and with identification frozen its model will not adapt (check the tuning first)";
+  return ` — Note: at this throughput the inner loop's ${law} keeps the usual margins guideline only ${e === c.thickest ? "up" : "down"} to ${fmt(e.thick_um, 0)} µm thick; at ${fmt(thickUm, 1)} µm it falls short of it, ${adapt}; the outer loop is not judged here.`;
+}
+
 function showMargins(sel, r, sampleS, below) {
   const ul = $(sel);
   ul.replaceChildren(...marginItems(r, sampleS, below).map(({ text, weak }) => {
@@ -2412,7 +2471,7 @@ function gradeEffect(g, s) {
     : i.mode === "AUTO" && g.ramp_per_min
       ? `thick sheet → ${g.thick_um} µm along a ramp at ${fmt(g.ramp_per_min * g.thick_um / g.thin_um, 2)} µm/min`
       : `thick-sheet setpoint ${fmt(i.sp, 1)} → ${g.thick_um} µm at once`;
-  return `${outer}; ${inner}`;
+  return `${outer}; ${inner}${coverageWarning(g.thick_um, i)}`;
 }
 
 $("#grade-apply").addEventListener("click", () => { if (!S.busy.has($("#grade-apply"))) whileBusy($("#grade-apply"), applyGrade); });

@@ -149,6 +149,12 @@ pub struct CascadeConfig {
     pub outer_period_s: f64,
     /// GPC or PI.
     pub algorithm: Algorithm,
+    /// Cast drum → gauge 1 along the sheet (m): how the inner loop's transport delay moves
+    /// with the drum speed, for the thicknesses its law covers
+    /// ([`operating`](super::operating)); `None`: the simulated line's `sim.gauge1_m`, and
+    /// none on another line.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub drum_to_gauge1_m: Option<f64>,
     /// Thin film → thick-sheet setpoint.
     pub outer: LoopConfig,
     /// Thick sheet → cast-drum speed.

@@ -33,6 +33,7 @@ pub mod gpc;
 pub mod linalg;
 pub mod model;
 pub mod modes;
+pub mod operating;
 pub mod pid;
 pub mod qp;
 pub mod rls;

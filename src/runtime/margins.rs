@@ -5,16 +5,20 @@
 //! fall short of the usual guideline.
 //!
 //! The control task never waits for it: this task reads the published [`Snapshot`]s, computes
-//! on a blocking thread (a few milliseconds; the control tick is never delayed by it), and
-//! sends its [`MarginsReport`]s into a channel the control task drains at its next tick. A new
-//! law (algorithm or tuning) is computed at once; while identification moves the model every
-//! sample, it computes at most once per [`MARGINS_EVERY`] of wall time, each time on the newest
-//! snapshot; a report says which snapshot's model it is of (`basis_t_ms`) and which law
-//! ([`LiveMargins::law`]), and the control task judges only margins of the law in force.
+//! on a blocking thread (about 10 ms with the inner loop's coverage, BENCHMARKS.md; the control
+//! tick is never delayed by it), and sends its [`MarginsReport`]s into a channel the control
+//! task drains at its next tick. A new law (algorithm or tuning) is computed at once; while
+//! identification moves the model every sample, it computes at most once per
+//! [`MARGINS_EVERY`] of wall time, each time on the newest snapshot; a report says which
+//! snapshot's model it is of (`basis_t_ms`) and which law ([`LiveMargins::law`]), and the
+//! control task judges only margins of the law in force. The inner loop's margins also say
+//! which thick-sheet thicknesses its law covers at the throughput of now
+//! ([`LiveMargins::coverage`], [`crate::control::operating`]).
 
-use super::task::{LoopSnapshot, Snapshot};
+use super::task::{LoopSnapshot, Quality, Snapshot};
 use crate::control::cascade::Algorithm;
 use crate::control::modes::LoopId;
+use crate::control::operating::{Coverage, NoCoverage, OperatingPoint, Span, coverage};
 use crate::control::pid::PiTuning;
 use crate::control::robust::{Guideline, Robustness, margins};
 use crate::control::{Carima, Constraints, Gpc, GpcTuning, LinearLaw};
@@ -71,6 +75,52 @@ pub struct LiveMargins {
     pub robustness: Robustness,
     /// Those short of [`Guideline::USUAL`].
     pub below_guideline: Vec<&'static str>,
+    /// The inner loop's: the thick-sheet thicknesses around the one made now, at the
+    /// throughput of now, at which the law (unchanged) meets [`Guideline::USUAL`] on the model
+    /// moved there from the point it stands for ([`crate::control::operating`]); `None` for
+    /// the outer loop, and for the inner loop when `no_coverage` says why.
+    pub coverage: Option<Coverage>,
+    /// Why the inner loop's margins have no `coverage`; `None` for the outer loop.
+    pub no_coverage: Option<Uncovered>,
+}
+
+/// Why the inner loop's margins have no coverage: a code and what it means.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct Uncovered {
+    /// `no_distance`, `unmeasured`, `outside_span`, `short_here` or `unmodelled`.
+    pub code: &'static str,
+    /// What it means.
+    pub message: &'static str,
+}
+
+impl Uncovered {
+    /// No drum → gauge 1 distance (a CAN line without `cascade.drum_to_gauge1_m`).
+    pub const NO_DISTANCE: Self = Self {
+        code: "no_distance",
+        message: "the line's drum → gauge 1 distance is not configured (cascade.drum_to_gauge1_m)",
+    };
+    /// The model's point is not known yet: no measured point since its last update.
+    pub const UNMEASURED: Self = Self {
+        code: "unmeasured",
+        message: "waiting for a measured point (a good gauge-1 scan at a known drum speed) to refer the model to",
+    };
+
+    fn of(why: NoCoverage) -> Self {
+        match why {
+            NoCoverage::OutsideSpan => Self {
+                code: "outside_span",
+                message: "the thickness made now is outside the setpoint limits or the drum's speeds",
+            },
+            NoCoverage::ShortHere => Self {
+                code: "short_here",
+                message: "the law is short of the guideline at the point of now, with the model moved there from the point it stands for",
+            },
+            NoCoverage::Unmodelled => Self {
+                code: "unmodelled",
+                message: "no model of the point of now (a stopped drum, or a delay longer than a model may have)",
+            },
+        }
+    }
 }
 
 /// One loop's new margins, for the control task: `None` when none could be computed for the
@@ -91,6 +141,171 @@ struct Basis {
     a: Vec<f64>,
     b: Vec<f64>,
     delay: usize,
+    /// The inner loop's operating point and span, for its coverage.
+    operating: Operating,
+}
+
+/// Whether a loop's margins say what thicknesses its law covers.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Operating {
+    /// Not the inner loop.
+    NotInner,
+    /// The inner loop on a line whose drum → gauge 1 distance is unknown.
+    NoDistance,
+    /// The inner loop at the point of now, with a model that stands for `model_at` (`None`:
+    /// not known yet), within this span.
+    At {
+        /// The point the model stands for.
+        model_at: Option<OperatingPoint>,
+        /// The point of now.
+        now: OperatingPoint,
+        /// The limits and geometry.
+        span: Span,
+    },
+}
+
+/// What the margins task knows of the inner loop's line.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct InnerLine {
+    /// Cast drum → gauge 1 along the sheet (m); `None`: unknown (no coverage).
+    pub transport_m: Option<f64>,
+    /// The point the configured model stands for: the loop's nominal scaling (µm at m/min).
+    pub nominal: OperatingPoint,
+}
+
+/// Statuses' drum speeds kept, to find the one a measured sheet was cast at.
+const TRAIL_LEN: usize = 512;
+
+/// The drum speeds of the statuses seen, oldest first (line time ms, m/min).
+#[derive(Debug, Default)]
+struct Trail(std::collections::VecDeque<(i64, f64)>);
+
+impl Trail {
+    /// Keeps `speed` at `t_ms` (a finite positive one); line time going back starts it afresh.
+    fn push(&mut self, t_ms: i64, speed: f64) {
+        if !(speed.is_finite() && speed > 0.0) {
+            return;
+        }
+        match self.0.back() {
+            Some((t, _)) if *t == t_ms => return,
+            Some((t, _)) if *t > t_ms => self.0.clear(),
+            _ => {}
+        }
+        if self.0.len() == TRAIL_LEN {
+            self.0.pop_front();
+        }
+        self.0.push_back((t_ms, speed));
+    }
+
+    /// The speed at `t_ms`, linear between the statuses around it; before the oldest kept,
+    /// the oldest; after the newest, the newest.
+    fn at(&self, t_ms: i64) -> Option<f64> {
+        let after = self.0.iter().position(|(t, _)| *t > t_ms);
+        match after {
+            None => self.0.back().map(|(_, v)| *v),
+            Some(0) => self.0.front().map(|(_, v)| *v),
+            Some(k) => {
+                let ((t0, v0), (t1, v1)) = (self.0[k - 1], self.0[k]);
+                Some(v0 + (v1 - v0) * (t_ms - t0) as f64 / (t1 - t0) as f64)
+            }
+        }
+    }
+}
+
+/// The point the inner model stands for, as the margins task follows it from the statuses:
+/// the nominal point for the configured model; a loaded or restored model, the first measured
+/// point once it is seen; and at each accepted estimate, the points it was fitted on weighted
+/// as the identifier weights its data (each sample 1, forgotten by β each sample after), in
+/// gain and delay coordinates (`h / v` and `1 / v`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct ModelPoint {
+    /// The model's source and last update it is of.
+    key: (&'static str, Option<i64>),
+    /// The estimates accepted at `key`.
+    updates: u64,
+    /// The point (`None`: no measured point yet).
+    at: Option<OperatingPoint>,
+    /// The weight of the samples `at` stands for.
+    weight: f64,
+}
+
+impl ModelPoint {
+    /// Follows the model of `m` given the point `measured` now (if there is one).
+    fn follow(
+        prev: Option<Self>,
+        m: &super::task::ModelSnapshot,
+        measured: Option<OperatingPoint>,
+        nominal: OperatingPoint,
+    ) -> Self {
+        let key = (m.source, m.last_update_ms);
+        if m.source == "configured" {
+            return Self { key, updates: m.updates, at: Some(nominal), weight: 0.0 };
+        }
+        match prev {
+            // Unchanged: taken from the first measured point if there was none.
+            Some(p) if p.key == key => {
+                Self { at: p.at.or(measured), weight: if p.at.is_some() { p.weight } else { 1.0 }, ..p }
+            }
+            // New estimates on the one the point stood for: the identifier's weighting.
+            Some(p) if m.source == "identified" && m.updates > p.updates && p.at.is_some() => match (p.at, measured) {
+                (Some(old), Some(new)) => {
+                    let n = (m.updates - p.updates).min(1000) as i32;
+                    let beta = m.beta.clamp(0.0, 1.0);
+                    let kept = beta.powi(n);
+                    let added = if beta < 1.0 { (1.0 - kept) / (1.0 - beta) } else { f64::from(n) };
+                    let weight = kept * p.weight + added;
+                    let mix = |a: f64, b: f64| (kept * p.weight * a + added * b) / weight;
+                    let g = mix(old.thick_um / old.speed_m_per_min, new.thick_um / new.speed_m_per_min);
+                    let r = mix(1.0 / old.speed_m_per_min, 1.0 / new.speed_m_per_min);
+                    // Nothing kept of the old point (the configured model's): the new one as it is.
+                    let at = if kept * p.weight == 0.0 {
+                        new
+                    } else {
+                        OperatingPoint { thick_um: g / r, speed_m_per_min: 1.0 / r }
+                    };
+                    Self { key, updates: m.updates, at: Some(at), weight }
+                }
+                // No measured point to add: the point it stood for, kept.
+                _ => Self { key, updates: m.updates, ..p },
+            },
+            // A load, a restored model, or the first estimate seen: the point now, once measured.
+            _ => Self { key, updates: m.updates, at: measured, weight: 1.0 },
+        }
+    }
+}
+
+/// The inner loop's points of now: the thickness made (its measurement while good, else its
+/// working setpoint) and the drum speed it was cast at, rounded to 1 µm and 0.01 m/min; and
+/// whether it is a measured point (a good measurement, a drum speed heard from the drive).
+/// For a measurement, the speed half a sample and one transport delay before it (the delay
+/// at the speed then, found in two steps from the speed now), which keeps the throughput `h v`
+/// right while the drum moves; else the speed now (measured, else commanded).
+fn point_now(snap: &Snapshot, transport_m: Option<f64>, trail: &Trail) -> (OperatingPoint, Option<OperatingPoint>) {
+    let l = &snap.inner;
+    let heard = snap.line.speed_m_per_min.filter(|v| v.is_finite() && *v > 0.0);
+    let speed_now = heard.unwrap_or(l.out);
+    let good_pv = match (l.pv_quality, l.pv) {
+        (Quality::Good, Some(pv)) if pv.is_finite() && pv > 0.0 => Some(pv),
+        _ => None,
+    };
+    let cast_speed = match (good_pv, l.pv_t_ms, transport_m) {
+        (Some(_), Some(t_pv), Some(transport_m)) if speed_now > 0.0 => {
+            let at = |v: f64| {
+                let back_s = l.sample_s / 2.0 + 60.0 * transport_m / v;
+                trail.at(t_pv - (back_s * 1000.0) as i64)
+            };
+            at(speed_now).and_then(|v| at(v).or(Some(v)))
+        }
+        _ => None,
+    };
+    let round = |h: f64, v: f64| OperatingPoint { thick_um: h.round(), speed_m_per_min: (v * 100.0).round() / 100.0 };
+    match good_pv {
+        Some(pv) => {
+            let p = round(pv, cast_speed.unwrap_or(speed_now));
+            (p, heard.map(|_| p))
+        }
+        None => (round(l.working_sp, speed_now), None),
+    }
 }
 
 impl Basis {
@@ -100,7 +315,32 @@ impl Basis {
             a: l.model.a.clone(),
             b: l.model.b.clone(),
             delay: l.model.delay,
+            operating: Operating::NotInner,
         }
+    }
+
+    /// The inner loop's basis, at the point of `now` with a model that stands for `model_at`,
+    /// given the drum → gauge 1 distance.
+    fn of_inner(
+        snap: &Snapshot,
+        transport_m: Option<f64>,
+        model_at: Option<OperatingPoint>,
+        now: OperatingPoint,
+    ) -> Self {
+        let l = &snap.inner;
+        let operating = match transport_m {
+            Some(transport_m) => {
+                let span = Span {
+                    transport_m,
+                    sample_s: l.sample_s,
+                    thick_um: [l.sp_min, l.sp_max],
+                    speed_m_per_min: [l.out_min, l.out_max],
+                };
+                Operating::At { model_at, now, span }
+            }
+            None => Operating::NoDistance,
+        };
+        Self { operating, ..Self::of(snap.algorithm, l) }
     }
 
     /// The margins of the law on the model; `None` when the basis is not a loop (see
@@ -116,24 +356,55 @@ impl Basis {
         };
         let robustness = margins(&model, &law);
         let below_guideline = Guideline::USUAL.shortfalls(&robustness);
-        Some(LiveMargins { controller: self.law.algorithm(), law: self.law, basis_t_ms, robustness, below_guideline })
+        let (coverage, no_coverage) = match self.operating {
+            Operating::NotInner => (None, None),
+            Operating::NoDistance => (None, Some(Uncovered::NO_DISTANCE)),
+            Operating::At { model_at: None, .. } => (None, Some(Uncovered::UNMEASURED)),
+            Operating::At { model_at: Some(model_at), now, span } => {
+                match coverage(&model, &law, Guideline::USUAL, model_at, now, span) {
+                    Ok(c) => (Some(c), None),
+                    Err(why) => (None, Some(Uncovered::of(why))),
+                }
+            }
+        };
+        Some(LiveMargins {
+            controller: self.law.algorithm(),
+            law: self.law,
+            basis_t_ms,
+            robustness,
+            below_guideline,
+            coverage,
+            no_coverage,
+        })
     }
 }
 
 /// Runs until `shutdown` or until the control task is gone (its snapshots or its report
 /// channel closed). A change of the law (algorithm or tuning) is computed at once; a change of
-/// the model alone (identification moves it every sample) at most once per `every`.
+/// the model or the operating point alone (identification moves the model every sample) at
+/// most once per `every`. `inner`: what is known of the inner loop's line, for its coverage;
+/// the point the inner model stands for is followed as [`ModelPoint`] says.
 pub async fn run(
     mut snapshots: watch::Receiver<Arc<Snapshot>>,
     reports: mpsc::Sender<MarginsReport>,
     every: Duration,
+    inner: InnerLine,
     mut shutdown: watch::Receiver<bool>,
 ) {
+    let mut trail = Trail::default();
+    let mut model_point: Option<ModelPoint> = None;
     let mut done: [Option<Basis>; 2] = [None, None];
     let mut last: Option<tokio::time::Instant> = None;
     loop {
         let snap = snapshots.borrow_and_update().clone();
-        let bases = [Basis::of(snap.algorithm, &snap.inner), Basis::of(snap.algorithm, &snap.outer)];
+        if let Some(v) = snap.line.speed_m_per_min {
+            trail.push(snap.t_ms, v);
+        }
+        let (now, measured) = point_now(&snap, inner.transport_m, &trail);
+        let followed = ModelPoint::follow(model_point, &snap.inner.model, measured, inner.nominal);
+        model_point = Some(followed);
+        let bases =
+            [Basis::of_inner(&snap, inner.transport_m, followed.at, now), Basis::of(snap.algorithm, &snap.outer)];
         let stale = [0, 1].map(|k| done[k].as_ref() != Some(&bases[k]));
         let law_changed = (0..2).any(|k| done[k].as_ref().is_none_or(|d| d.law != bases[k].law));
         let wait_until = last.map(|l| l + every).filter(|t| !law_changed && *t > tokio::time::Instant::now());
@@ -247,6 +518,7 @@ pub fn shortfall_text(lp: LoopId, m: &LiveMargins, names: &[&str], guideline: Gu
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::runtime::task::ModelSnapshot;
 
     fn basis(lambda: f64) -> Basis {
         Basis {
@@ -254,7 +526,153 @@ mod tests {
             a: vec![1.0, -0.2, 0.0],
             b: vec![-0.4, -0.24, 0.0],
             delay: 3,
+            operating: Operating::NotInner,
         }
+    }
+
+    #[test]
+    fn the_inner_loops_margins_say_what_thicknesses_its_law_covers_and_none_where_it_falls_short() {
+        let at = OperatingPoint { thick_um: 1040.0, speed_m_per_min: 30.0 };
+        let span = Span { transport_m: 15.0, sample_s: 15.0, thick_um: [800.0, 1300.0], speed_m_per_min: [20.0, 40.0] };
+        let model = Carima::new(&basis(0.5).a, &basis(0.5).b, 3).expect("model");
+        let law = Gpc::new(model.clone(), GpcTuning::PAPER_INNER, Constraints::NONE).expect("gpc").linear_law();
+        // The model standing for a point other than now's: the coverage is judged from there.
+        let stood = OperatingPoint { thick_um: 1000.0, speed_m_per_min: 31.0 };
+        let b = Basis { operating: Operating::At { model_at: Some(stood), now: at, span }, ..basis(0.5) };
+        let m = b.margins(0).expect("margins");
+        let c = m.coverage.expect("the paper tuning meets the guideline here");
+        assert_eq!(Ok(c), coverage(&model, &law, Guideline::USUAL, stood, at, span));
+        assert_ne!(Ok(c), coverage(&model, &law, Guideline::USUAL, at, at, span), "from where the model stands");
+        assert!(c.thinnest.thick_um < 1040.0 && 1040.0 < c.thickest.thick_um, "{c:?}");
+        assert_eq!(m.no_coverage, None);
+        // Short of the guideline at the point of now (here on its own model), a model whose
+        // point is not known yet, no distance, a point outside the span: none, and why; the
+        // outer loop: none, and no reason either.
+        let why = |operating: Operating, lambda: f64| {
+            let m = Basis { operating, ..basis(lambda) }.margins(0).expect("margins");
+            assert_eq!(m.coverage, None);
+            m.no_coverage.map(|u| u.code)
+        };
+        let here = Operating::At { model_at: Some(at), now: at, span };
+        assert_eq!(why(here, 0.05), Some("short_here"));
+        let thick_now = OperatingPoint { thick_um: 1250.0, speed_m_per_min: 24.96 };
+        assert_eq!(why(Operating::At { model_at: Some(at), now: thick_now, span }, 0.5), Some("short_here"));
+        assert_eq!(why(Operating::At { model_at: None, now: at, span }, 0.5), Some("unmeasured"));
+        assert_eq!(why(Operating::NoDistance, 0.5), Some("no_distance"));
+        assert!(Uncovered::NO_DISTANCE.message.contains("cascade.drum_to_gauge1_m"));
+        let off = OperatingPoint { thick_um: 1400.0, speed_m_per_min: 22.0 };
+        assert_eq!(why(Operating::At { model_at: Some(off), now: off, span }, 0.5), Some("outside_span"));
+        assert_eq!(why(Operating::NotInner, 0.5), None);
+    }
+
+    fn model_snapshot(source: &'static str, last_update_ms: Option<i64>, updates: u64, beta: f64) -> ModelSnapshot {
+        ModelSnapshot {
+            a: vec![1.0, -0.2],
+            b: vec![-0.4],
+            delay: 3,
+            gain: None,
+            source,
+            last_update_ms,
+            identification: true,
+            identification_on_gpc: None,
+            beta_min: 0.8,
+            beta,
+            updates,
+            last_rejection: None,
+            last_skip: None,
+            checks: crate::control::rls::ModelChecks {
+                gain_sign: crate::control::rls::GainSign::Negative,
+                gain_min_abs: 0.2,
+                gain_max_abs: 5.0,
+                pole_radius_max: 0.995,
+                inverse_response_max: 0.1,
+            },
+        }
+    }
+
+    #[test]
+    fn the_model_stands_for_the_nominal_point_the_loads_and_the_points_its_estimates_were_fitted_on() {
+        let nominal = OperatingPoint { thick_um: 1040.4, speed_m_per_min: 30.0 };
+        let p = |h: f64, v: f64| OperatingPoint { thick_um: h, speed_m_per_min: v };
+        // Configured: the nominal point, measured or not.
+        let c = ModelPoint::follow(None, &model_snapshot("configured", None, 0, 1.0), Some(p(900.0, 35.0)), nominal);
+        assert_eq!(c.at, Some(nominal));
+        // The first estimate: all of its weight on the point now.
+        let m1 = model_snapshot("identified", Some(10), 1, 0.9);
+        let e1 = ModelPoint::follow(Some(c), &m1, Some(p(1000.0, 30.0)), nominal);
+        assert_eq!((e1.at, e1.weight), (Some(p(1000.0, 30.0)), 1.0));
+        // Two more at another point, forgotten by β = 0.9: weights 0.81 (old) and 1.9 (new),
+        // in gain (h / v) and delay (1 / v) coordinates.
+        let m3 = model_snapshot("identified", Some(20), 3, 0.9);
+        let e3 = ModelPoint::follow(Some(e1), &m3, Some(p(1200.0, 25.0)), nominal);
+        let w = 0.81 + 1.9;
+        let g = (0.81 * 1000.0 / 30.0 + 1.9 * 1200.0 / 25.0) / w;
+        let r = (0.81 / 30.0 + 1.9 / 25.0) / w;
+        let at = e3.at.expect("a point");
+        assert!((at.speed_m_per_min - 1.0 / r).abs() < 1e-9 && (at.thick_um - g / r).abs() < 1e-9, "{at:?}");
+        assert!((e3.weight - w).abs() < 1e-12);
+        // Seen again unchanged: the same point, whatever is measured now.
+        assert_eq!(ModelPoint::follow(Some(e3), &m3, Some(p(800.0, 38.0)), nominal), e3);
+        // A load with no measured point: not known, until one is measured.
+        let loaded = model_snapshot("loaded", Some(30), 3, 0.9);
+        let l0 = ModelPoint::follow(Some(e3), &loaded, None, nominal);
+        assert_eq!(l0.at, None);
+        let l1 = ModelPoint::follow(Some(l0), &loaded, Some(p(1100.0, 28.0)), nominal);
+        assert_eq!(l1.at, Some(p(1100.0, 28.0)));
+        // An estimate with nothing measured keeps the point it stood for.
+        let m4 = model_snapshot("identified", Some(40), 4, 0.9);
+        assert_eq!(ModelPoint::follow(Some(l1), &m4, None, nominal).at, l1.at);
+    }
+
+    #[test]
+    fn the_point_now_is_the_measurement_at_the_speed_it_was_cast_at() {
+        let mut snap = crate::runtime::task::empty_snapshot();
+        let l = &mut snap.inner;
+        (l.pv, l.pv_quality, l.pv_t_ms, l.sample_s, l.working_sp, l.out) =
+            (Some(1040.2), Quality::Good, Some(100_000), 15.0, 1000.0, 31.0);
+        snap.line.speed_m_per_min = Some(30.0);
+        // The drum went from 28 to 30 m/min: the scan at 100 s was cast half a sample and 30 s
+        // (15 m at 30 m/min, and then at the speed found) before it, near 62.5 s.
+        let mut trail = Trail::default();
+        for (t, v) in [(40_000, 28.0), (60_000, 28.0), (80_000, 30.0), (100_000, 30.0)] {
+            trail.push(t, v);
+        }
+        let (now, measured) = point_now(&snap, Some(15.0), &trail);
+        assert_eq!(now.thick_um, 1040.0);
+        assert!(now.speed_m_per_min > 28.0 && now.speed_m_per_min < 28.6, "{now:?}");
+        assert_eq!(measured, Some(now));
+        // No drive status: the same point, but not a measured one.
+        snap.line.speed_m_per_min = None;
+        assert_eq!(point_now(&snap, Some(15.0), &trail).1, None);
+        // No good measurement: the working setpoint at the speed now (the command, here).
+        snap.inner.pv_quality = Quality::Stale;
+        assert_eq!(
+            point_now(&snap, Some(15.0), &trail),
+            (OperatingPoint { thick_um: 1000.0, speed_m_per_min: 31.0 }, None)
+        );
+        // A drive reporting a NaN speed is no speed.
+        snap.inner.pv_quality = Quality::Good;
+        snap.line.speed_m_per_min = Some(f64::NAN);
+        assert_eq!(point_now(&snap, Some(15.0), &trail).1, None);
+        trail.push(120_000, f64::NAN);
+        assert_eq!(trail.0.len(), 4);
+    }
+
+    #[test]
+    fn the_trail_gives_the_speed_a_sheet_was_cast_at() {
+        let mut t = Trail::default();
+        assert_eq!(t.at(0), None);
+        for (ms, v) in [(1000, 30.0), (2000, 31.0), (2000, 99.0), (3000, 32.0)] {
+            t.push(ms, v);
+        }
+        assert_eq!([t.at(500), t.at(1000), t.at(2500), t.at(9000)], [Some(30.0), Some(30.0), Some(31.5), Some(32.0)]);
+        // Line time going back: what came before is no guide.
+        t.push(1500, 20.0);
+        assert_eq!(t.at(1000), Some(20.0));
+        for k in 0..TRAIL_LEN as i64 + 10 {
+            t.push(2000 + k, 1.0);
+        }
+        assert_eq!(t.0.len(), TRAIL_LEN);
     }
 
     #[test]

@@ -22,6 +22,7 @@ use crate::config::Config;
 use crate::control::GpcTuning;
 use crate::control::cascade::{Algorithm, Cascade, CascadeError, CascadeEvent, ModelSpec, Ramp, Saturation};
 use crate::control::modes::{LoopId, Mode, ModeState};
+use crate::control::operating::OperatingPoint;
 use crate::control::pid::PiTuning;
 use crate::history::{EventRecord, Health, Record};
 use crate::plant::disturbance::Disturbances;
@@ -914,7 +915,13 @@ pub fn spawn(
     let first = Arc::new(task.build_snapshot());
     let (snap_tx, snap_rx) = watch::channel(first);
     task.snapshot = snap_tx;
-    let margins = tokio::spawn(super::margins::run(snap_rx.clone(), margins_tx, MARGINS_EVERY, shutdown.clone()));
+    let scaling = task.cfg.cascade.inner.scaling;
+    let inner_line = super::margins::InnerLine {
+        transport_m: task.cfg.drum_to_gauge1_m(),
+        nominal: OperatingPoint { thick_um: scaling.pv_nominal, speed_m_per_min: scaling.out_nominal },
+    };
+    let margins =
+        tokio::spawn(super::margins::run(snap_rx.clone(), margins_tx, MARGINS_EVERY, inner_line, shutdown.clone()));
     let handle = RuntimeHandle { commands: cmd_tx, snapshot: snap_rx, live, profiles };
     // The margins task is the control task's helper: it ends with it (on the same shutdown, or
     // when the control task's channels close), and the one handle waits for both.
@@ -925,7 +932,7 @@ pub fn spawn(
     (handle, timing, join)
 }
 
-fn empty_snapshot() -> Snapshot {
+pub(crate) fn empty_snapshot() -> Snapshot {
     let lp = LoopSnapshot {
         mode: Mode::Man,
         permitted_modes: Vec::new(),

@@ -1778,6 +1778,63 @@ async fn each_loop_shows_its_live_margins_and_thin_ones_raise_an_advisory_while_
         assert_eq!(l["margins"]["below_guideline"], json!([]), "{lp}");
         assert!(l["margins"]["basis_t_ms"].as_i64().is_some_and(|b| b <= s["t_ms"].as_i64().unwrap()), "{l}");
     }
+    // The inner loop's law covers a range of thick-sheet thicknesses around the one made now, at
+    // the throughput of now: what `control::operating` finds for this model and tuning, from the
+    // point it gives (the simulated line's 15 m to gauge 1), within the loop's limits.
+    for lp in ["inner", "outer"] {
+        assert_eq!(s["loops"][lp]["margins"]["no_coverage"], Value::Null, "{lp}");
+    }
+    assert_eq!(s["loops"]["outer"]["margins"]["coverage"], Value::Null);
+    let c = &s["loops"]["inner"]["margins"]["coverage"];
+    let l = &s["loops"]["inner"];
+    let num = |v: &Value| v.as_f64().unwrap_or_else(|| panic!("a number: {c}"));
+    let point = |p: &Value| filmline::control::operating::OperatingPoint {
+        thick_um: num(&p["thick_um"]),
+        speed_m_per_min: num(&p["speed_m_per_min"]),
+    };
+    let (at, model_at) = (point(&c["at"]), point(&c["model_at"]));
+    // The configured model stands for the loop's nominal point.
+    assert_eq!(l["model"]["source"], "configured");
+    assert_eq!((model_at.thick_um, model_at.speed_m_per_min), (1040.4, 30.0), "{c}");
+    assert!((at.speed_m_per_min - num(&s["line"]["speed_m_per_min"])).abs() < 0.5, "{c}");
+    assert!((at.thick_um - num(&l["sp"])).abs() < 30.0, "{c}");
+    let floats = |v: &Value| -> Vec<f64> { v.as_array().unwrap().iter().map(num).collect() };
+    let model = filmline::control::Carima::new(
+        &floats(&l["model"]["a"]),
+        &floats(&l["model"]["b"]),
+        l["model"]["delay"].as_u64().unwrap() as usize,
+    )
+    .unwrap();
+    let tuning: filmline::control::GpcTuning = serde_json::from_value(l["tuning"].clone()).unwrap();
+    let law =
+        filmline::control::Gpc::new(model.clone(), tuning, filmline::control::Constraints::NONE).unwrap().linear_law();
+    let span = filmline::control::operating::Span {
+        transport_m: 15.0,
+        sample_s: 15.0,
+        thick_um: [num(&l["sp_min"]), num(&l["sp_max"])],
+        speed_m_per_min: [num(&l["out_min"]), num(&l["out_max"])],
+    };
+    let guideline = filmline::control::robust::Guideline::USUAL;
+    let want = filmline::control::operating::coverage(&model, &law, guideline, model_at, at, span)
+        .expect("the shipped tuning covers the point of now");
+    assert_eq!(c, &serde_json::to_value(want).unwrap());
+    assert!(num(&c["thinnest"]["thick_um"]) <= at.thick_um && at.thick_um <= num(&c["thickest"]["thick_um"]), "{c}");
+    // The same model loaded by hand stands for the point measured at its load, no longer the
+    // nominal one.
+    let m = &l["model"];
+    let (st, v) = t.put("/api/v1/loops/inner/model", json!({"a": m["a"], "b": m["b"], "delay": m["delay"]})).await;
+    assert_eq!((st, &v["source"]), (StatusCode::OK, &json!("loaded")), "{v}");
+    let s2 = t
+        .status_until("the model's point moved to the load's", LONG_WAIT, |s| {
+            s["loops"]["inner"]["margins"]["coverage"]["model_at"]["thick_um"].as_f64().is_some_and(|h| h != 1040.4)
+        })
+        .await;
+    let c2 = &s2["loops"]["inner"]["margins"]["coverage"];
+    let loaded_at = point(&c2["model_at"]);
+    assert!(
+        (loaded_at.thick_um - at.thick_um).abs() < 30.0 && (loaded_at.speed_m_per_min - at.speed_m_per_min).abs() < 0.5,
+        "{c2}"
+    );
     // The historian keeps each loop's modulus margin, as the status gives it.
     t.wait_line(30.0).await;
     let s = t.status().await;
@@ -1799,6 +1856,8 @@ async fn each_loop_shows_its_live_margins_and_thin_ones_raise_an_advisory_while_
         .await;
     let below = &s["loops"]["inner"]["margins"]["below_guideline"];
     assert!(below.as_array().unwrap().contains(&json!("gain_margin")), "{below}");
+    assert_eq!(s["loops"]["inner"]["margins"]["coverage"], Value::Null, "short of the guideline now");
+    assert_eq!(s["loops"]["inner"]["margins"]["no_coverage"]["code"], "short_here");
     t.wait_line(60.0).await;
     let alarm = |s: &Value| s["alarms"].as_array().unwrap().iter().find(|a| a["id"] == "inner_margins").cloned();
     assert_eq!(alarm(&t.status().await), None, "the loop is open");

@@ -154,6 +154,15 @@ async fn commissioning_over_can_holds_the_thin_film_and_a_dead_drive_sheds_the_l
     assert_eq!(s["line"]["kind"], "can");
     assert!(s["line"]["ready"].as_bool().unwrap(), "{}", s["line"]);
     assert_eq!(s["loops"]["inner"]["pv_quality"], "good", "{}", s["loops"]["inner"]);
+    // A CAN line's geometry is not the simulator's: without cascade.drum_to_gauge1_m its inner
+    // loop's margins say no thickness range, and why.
+    let s = t
+        .status_until("the inner margins", Duration::from_secs(30), |s| s["loops"]["inner"]["margins"].is_object())
+        .await;
+    let m = &s["loops"]["inner"]["margins"];
+    assert_eq!(m["coverage"], serde_json::Value::Null, "{m}");
+    assert_eq!(m["no_coverage"]["code"], "no_distance", "{m}");
+    assert!(m["no_coverage"]["message"].as_str().is_some_and(|w| w.contains("cascade.drum_to_gauge1_m")), "{m}");
     // Two-step commissioning over REST, as in tests/it/api.rs but shorter.
     t.call(
         &t.token,

@@ -263,6 +263,29 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
         20,
     )
     .await;
+    // And the thicknesses it covers at this throughput: on the configured model the paper tuning
+    // reaches the guideline on the thick side (more gain, more transport delay).
+    b.wait(
+        "/^thick \\d+ µm \\((setpoint limit|guideline|drum speed limit)\\) … \\d+ µm \\(guideline\\) at this throughput · drum \\d+\\.\\d … \\d+\\.\\d m\\/min( · its model stands for \\d+ µm at \\d+\\.\\d m\\/min)?$/
+          .test(document.querySelector('.faceplate[data-loop=inner] [data-k=covers]').textContent)",
+        20,
+    )
+    .await;
+    // A thick-sheet setpoint past it is said in the confirmation; cancelled, nothing is sent.
+    let past = b.eval("Math.round(window.filmline.snap.loops.inner.margins.coverage.thickest.thick_um + 10)").await;
+    let past = past.as_f64().unwrap();
+    b.fill("#wiz-inner-sp", &format!("{past}")).await;
+    b.click("#wiz-inner-sp-set").await;
+    b.wait("document.querySelector('#confirm').open", 10).await;
+    let asked = b.text("#confirm-text").await;
+    assert!(
+        asked.contains(&format!("at {past:.1} µm it falls short of it"))
+            && asked.contains("keeps the usual margins guideline only up to"),
+        "{asked}"
+    );
+    b.click("#confirm button[value=cancel]").await;
+    b.wait("!document.querySelector('#confirm').open", 10).await;
+    assert_ne!(b.eval("window.filmline.snap.loops.inner.sp").await, json!(past));
     b.wait("!document.querySelector('#wiz-inner-auto').disabled", 10).await;
     b.click_confirm("#wiz-inner-auto").await;
     b.wait("window.filmline.snap.loops.inner.mode === 'AUTO'", 20).await;

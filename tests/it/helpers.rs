@@ -29,6 +29,7 @@ pub fn test_config() -> CascadeConfig {
         inner_period_s: 15.0,
         outer_period_s: 120.0,
         algorithm: Algorithm::Gpc,
+        drum_to_gauge1_m: None,
         inner: LoopConfig {
             scaling: Scaling { pv_nominal: THICK_UM, out_nominal: SPEED },
             out_min: 20.0,

@@ -207,3 +207,48 @@ fn invalid_parameters_are_named() {
     let e = SimLine::new(SimConfig { density_kg_per_m3: f64::NAN, ..SimConfig::default() }).unwrap_err();
     assert_eq!(e.field, "density_kg_per_m3");
 }
+
+/// What `control::operating` assumes of the line, on the simulator: at one throughput, a
+/// thickness `h` is cast at `v₀ h₀ / h`, where a small speed step moves the thickness at
+/// gauge 1 by `(h / h₀)²` times what it does at `h₀`, one transport delay `L / v` later.
+#[test]
+fn the_thick_sheets_gain_and_delay_at_another_thickness_are_what_the_operating_point_says() {
+    use filmline::control::operating::OperatingPoint;
+    /// The settled thickness at gauge 1 at `speed`, the change a `δ` m/min step makes there,
+    /// and how long after the step it first shows.
+    fn respond(speed: f64, delta: f64) -> (f64, f64, f64) {
+        let cfg = SimConfig { speed_initial_m_per_min: speed, ..quiet() };
+        let mut line = SimLine::new(cfg).unwrap();
+        let mut ev = Vec::new();
+        for _ in 0..64 * 20 {
+            line.advance(&mut ev);
+        }
+        let h = line.thick_at_gauge_um();
+        line.command(LineCommand::Speed { m_per_min: speed + delta });
+        let t0 = line.time_s();
+        let mut seen = None;
+        for _ in 0..64 * 40 {
+            line.advance(&mut ev);
+            if seen.is_none() && (line.thick_at_gauge_um() - h).abs() > 1e-9 * h {
+                seen = Some(line.time_s() - t0);
+            }
+        }
+        (h, line.thick_at_gauge_um() - h, seen.expect("a response"))
+    }
+    let delta = 0.01;
+    let (h0, dh0, t0_s) = respond(30.0, delta);
+    let at = OperatingPoint { thick_um: h0, speed_m_per_min: 30.0 };
+    for speed in [22.5, 40.0] {
+        let (h, dh, t_s) = respond(speed, delta);
+        // The same throughput: this speed casts the thickness the point says.
+        assert_abs_diff_eq!(at.speed_for(h), speed, epsilon = 1e-9);
+        let k = (h / h0).powi(2);
+        let gain_ratio = (dh / delta) / (dh0 / delta);
+        assert!((gain_ratio / k - 1.0).abs() < 2e-3, "at {speed} m/min: gain × {gain_ratio}, the point says × {k}");
+        // The response shows a transport delay later, 15 m at the speed (to the step, the drive
+        // lag's first moment, and the simulation step).
+        let moved_s = 60.0 * 15.0 * (1.0 / speed - 1.0 / 30.0);
+        let step = quiet().step_s();
+        assert!(((t_s - t0_s) - moved_s).abs() <= 2.0 * step, "at {speed} m/min: {t_s} s vs {t0_s} s + {moved_s} s");
+    }
+}

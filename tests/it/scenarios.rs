@@ -390,6 +390,19 @@ fn a_broken_configuration_file_names_the_key() {
     }
     let text = DEFAULT_TOML.replace("can_speed_band_m_per_min = 0.1", "can_speed_band_m_per_min = 0.0");
     assert_eq!(Config::from_toml(&text).unwrap_err().key, "server.can_speed_band_m_per_min");
+    // The drum → gauge 1 distance: left out, the simulated line's own, and none on a CAN line;
+    // given, a length, and on the simulated line that line's.
+    assert_eq!(Config::from_toml(DEFAULT_TOML).unwrap().drum_to_gauge1_m(), Some(15.0));
+    assert_eq!(Config::from_toml(&on_can).unwrap().drum_to_gauge1_m(), None);
+    let given = |toml: &str, l: &str| toml.replace("# drum_to_gauge1_m = 15.0", &format!("drum_to_gauge1_m = {l}"));
+    assert_ne!(given(&on_can, "22.0"), on_can);
+    assert_eq!(Config::from_toml(&given(&on_can, "22.0")).unwrap().drum_to_gauge1_m(), Some(22.0));
+    assert_eq!(Config::from_toml(&given(DEFAULT_TOML, "15.0")).unwrap().drum_to_gauge1_m(), Some(15.0));
+    for (toml, l) in [(on_can.as_str(), "0.0"), (on_can.as_str(), "nan"), (DEFAULT_TOML, "22.0")] {
+        let e = Config::from_toml(&given(toml, l)).unwrap_err();
+        assert_eq!(e.key, "cascade.drum_to_gauge1_m", "{l}: {e}");
+    }
+    assert!(Config::from_toml(&given(DEFAULT_TOML, "22.0")).unwrap_err().message.contains("sim.gauge1_m (15 m)"));
     // A nominal point is a positive thickness or speed (a negative one would turn the directions
     // the anti-windup judges by).
     let text = DEFAULT_TOML.replace(
