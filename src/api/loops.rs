@@ -7,10 +7,13 @@ use super::{ApiContext, ApiJson};
 use crate::control::cascade::ModelSpec;
 use crate::control::design::{DesignReport, check_pi, design as gpc_design, pi_design};
 use crate::control::modes::{LoopId, Mode};
+use crate::control::operating::{Coverage, OperatingPoint, Span, coverage};
 use crate::control::pid::PiTuning;
+use crate::control::robust::Guideline;
 use crate::control::{Carima, Constraints, GpcTuning};
 use crate::plant::disturbance::Disturbances;
 use crate::runtime::excitation::ExcitationRequest;
+use crate::runtime::margins::Uncovered;
 use crate::runtime::task::{LoopSnapshot, ModelSnapshot, Request, Snapshot, TuningRequest};
 use axum::Json;
 use axum::extract::{FromRequestParts, Path, State};
@@ -450,6 +453,87 @@ pub struct DesignBody {
     /// A PI on the same model to compare (the loop's backup): its margins as `pi`.
     #[serde(default)]
     pub pi: Option<PiBody>,
+    /// The inner loop's points and limits: the thick-sheet range this GPC covers there, as
+    /// `coverage` (or why none, `no_coverage`).
+    #[serde(default)]
+    pub coverage: Option<CoverageBody>,
+}
+
+/// `POST /api/v1/design` `coverage`: where the inner loop runs and the limits of its range, as
+/// `loops.inner.margins.operating` and the loop's limits give them.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CoverageBody {
+    /// The point now.
+    pub at: PointBody,
+    /// The point the model stands for.
+    pub model_at: PointBody,
+    /// Cast drum → gauge 1 (m).
+    pub transport_m: f64,
+    /// The loop's sample (s).
+    pub sample_s: f64,
+    /// The setpoint limits (µm), lower first.
+    pub thick_um: [f64; 2],
+    /// The drum's speed limits (m/min), lower first.
+    pub speed_m_per_min: [f64; 2],
+}
+
+/// A thick-sheet thickness and the drum speed it is cast at.
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PointBody {
+    /// µm.
+    pub thick_um: f64,
+    /// m/min.
+    pub speed_m_per_min: f64,
+}
+
+impl CoverageBody {
+    /// The points and span, each field checked by name (`coverage.at.thick_um`, …).
+    fn checked(&self) -> Result<(OperatingPoint, OperatingPoint, Span), ApiError> {
+        let positive = |field: &str, v: f64| {
+            if v.is_finite() && v > 0.0 {
+                Ok(v)
+            } else {
+                Err(ApiError::invalid(&format!("coverage.{field}"), format!("must be a positive number, not {v}")))
+            }
+        };
+        let point = |name: &str, p: PointBody| -> Result<OperatingPoint, ApiError> {
+            Ok(OperatingPoint {
+                thick_um: positive(&format!("{name}.thick_um"), p.thick_um)?,
+                speed_m_per_min: positive(&format!("{name}.speed_m_per_min"), p.speed_m_per_min)?,
+            })
+        };
+        let range = |name: &str, r: [f64; 2]| -> Result<[f64; 2], ApiError> {
+            let (lo, hi) = (positive(name, r[0])?, positive(name, r[1])?);
+            if lo > hi {
+                return Err(ApiError::invalid(&format!("coverage.{name}"), format!("[{lo}, {hi}]: the lower first")));
+            }
+            Ok([lo, hi])
+        };
+        if !(self.transport_m > 0.0 && self.transport_m <= 10_000.0) {
+            return Err(ApiError::invalid("coverage.transport_m", "must be within (0, 10000] m"));
+        }
+        let span = Span {
+            transport_m: self.transport_m,
+            sample_s: positive("sample_s", self.sample_s)?,
+            thick_um: range("thick_um", self.thick_um)?,
+            speed_m_per_min: range("speed_m_per_min", self.speed_m_per_min)?,
+        };
+        Ok((point("at", self.at)?, point("model_at", self.model_at)?, span))
+    }
+}
+
+/// `POST /api/v1/design` answer: the design, and the inner loop's coverage when asked for.
+#[derive(Debug, Serialize)]
+pub struct DesignAnswer {
+    /// The GPC's design and the PI's margins.
+    #[serde(flatten)]
+    pub report: DesignReport,
+    /// The thick-sheet range the GPC covers, when `coverage` was asked for and there is one.
+    pub coverage: Option<Coverage>,
+    /// Why there is none, when it was asked for.
+    pub no_coverage: Option<Uncovered>,
 }
 
 /// `POST /api/v1/design` `pi`: a PI in the model's units and its sample time.
@@ -512,17 +596,30 @@ pub async fn design(State(ctx): State<ApiContext>, _u: User, body: ApiJson<Desig
     // margin's eigenvalues): off the runtime's workers, which the control task shares, and one
     // at a time.
     // The turn goes with the computation: it is not given back early by a client going away.
+    let wanted = b.coverage.as_ref().map(CoverageBody::checked).transpose()?;
     let turn = design_turn(ctx.design_turn.clone(), DESIGN_WAIT).await?;
-    let (gpc, pi) = tokio::task::spawn_blocking(move || {
+    let (gpc, pi, covered) = tokio::task::spawn_blocking(move || {
         let _turn = turn;
         let pi = pi.map(|(t, period_s)| pi_design(&model, t, period_s));
-        (gpc_design(&model, tuning, c, b.samples), pi)
+        let gpc = gpc_design(&model, tuning, c, b.samples);
+        let covered = match (&gpc, wanted) {
+            (Ok(d), Some((at, model_at, span))) => {
+                Some(coverage(&model, &d.controller, Guideline::USUAL, model_at, at, span))
+            }
+            _ => None,
+        };
+        (gpc, pi, covered)
     })
     .await
     .map_err(ApiError::internal)?;
     let gpc = gpc.map_err(ctl)?;
     let pi = pi.transpose().map_err(pi_err)?;
-    Ok(Json(DesignReport { gpc, pi }).into_response())
+    let (coverage, no_coverage) = match covered {
+        Some(Ok(c)) => (Some(c), None),
+        Some(Err(why)) => (None, Some(Uncovered::of(why))),
+        None => (None, None),
+    };
+    Ok(Json(DesignAnswer { report: DesignReport { gpc, pi }, coverage, no_coverage }).into_response())
 }
 
 /// The longest a `POST /design` waits for its turn.

@@ -82,6 +82,21 @@ pub struct LiveMargins {
     pub coverage: Option<Coverage>,
     /// Why the inner loop's margins have no `coverage`; `None` for the outer loop.
     pub no_coverage: Option<Uncovered>,
+    /// The inner loop's points and the distance they were judged with, for a preview of
+    /// another tuning (`POST /design`'s `coverage`); `None` for the outer loop and without a
+    /// drum → gauge 1 distance.
+    pub operating: Option<InnerOperating>,
+}
+
+/// Where the inner loop runs, as its coverage was found.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct InnerOperating {
+    /// The point now.
+    pub at: OperatingPoint,
+    /// The point the model stands for; `None`: not known yet.
+    pub model_at: Option<OperatingPoint>,
+    /// Cast drum → gauge 1 (m).
+    pub transport_m: f64,
 }
 
 /// Why the inner loop's margins have no coverage: a code and what it means.
@@ -105,7 +120,8 @@ impl Uncovered {
         message: "waiting for a measured point (a good gauge-1 scan at a known drum speed) to refer the model to",
     };
 
-    fn of(why: NoCoverage) -> Self {
+    /// The reason of a [`NoCoverage`].
+    pub fn of(why: NoCoverage) -> Self {
         match why {
             NoCoverage::OutsideSpan => Self {
                 code: "outside_span",
@@ -367,6 +383,12 @@ impl Basis {
                 }
             }
         };
+        let operating = match self.operating {
+            Operating::At { model_at, now, span } => {
+                Some(InnerOperating { at: now, model_at, transport_m: span.transport_m })
+            }
+            _ => None,
+        };
         Some(LiveMargins {
             controller: self.law.algorithm(),
             law: self.law,
@@ -375,6 +397,7 @@ impl Basis {
             below_guideline,
             coverage,
             no_coverage,
+            operating,
         })
     }
 }

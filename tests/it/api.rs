@@ -1819,6 +1819,36 @@ async fn each_loop_shows_its_live_margins_and_thin_ones_raise_an_advisory_while_
         .expect("the shipped tuning covers the point of now");
     assert_eq!(c, &serde_json::to_value(want).unwrap());
     assert!(num(&c["thinnest"]["thick_um"]) <= at.thick_um && at.thick_um <= num(&c["thickest"]["thick_um"]), "{c}");
+    // Where it runs, for a preview of another tuning: a preview of this one covers what the
+    // status says; a slower one (λ = 2) covers more on the thick side; the points checked by name.
+    let op = &l["margins"]["operating"];
+    assert_eq!((&op["at"], &op["model_at"], &op["transport_m"]), (&c["at"], &c["model_at"], &json!(15.0)), "{op}");
+    let tu = &l["tuning"];
+    let preview = |lambda: f64, coverage: Value| {
+        json!({"a": l["model"]["a"], "b": l["model"]["b"], "delay": l["model"]["delay"], "n1": tu["n1"], "n2": tu["n2"],
+            "nu": tu["nu"], "lambda": lambda, "alpha": tu["alpha"], "samples": 1, "coverage": coverage})
+    };
+    let limits = json!({"at": op["at"], "model_at": op["model_at"], "transport_m": op["transport_m"], "sample_s": l["sample_s"],
+        "thick_um": [l["sp_min"], l["sp_max"]], "speed_m_per_min": [l["out_min"], l["out_max"]]});
+    let (st, d) = t.call(&t.token, reqwest::Method::POST, "/api/v1/design", Some(preview(0.5, limits.clone()))).await;
+    assert_eq!(st, StatusCode::OK, "{d}");
+    assert_eq!((&d["coverage"], &d["no_coverage"]), (c, &Value::Null));
+    let (st, d) = t.call(&t.token, reqwest::Method::POST, "/api/v1/design", Some(preview(2.0, limits.clone()))).await;
+    assert_eq!(st, StatusCode::OK, "{d}");
+    assert!(num(&d["coverage"]["thickest"]["thick_um"]) > num(&c["thickest"]["thick_um"]) + 20.0, "{}", d["coverage"]);
+    let (st, d) = t.call(&t.token, reqwest::Method::POST, "/api/v1/design", Some(preview(0.5, Value::Null))).await;
+    assert_eq!((st, &d["coverage"], &d["no_coverage"]), (StatusCode::OK, &Value::Null, &Value::Null), "{d}");
+    for (key, v, field) in [
+        ("transport_m", json!(0.0), "coverage.transport_m"),
+        ("thick_um", json!([1300.0, 800.0]), "coverage.thick_um"),
+        ("at", json!({"thick_um": 1040.0, "speed_m_per_min": -1.0}), "coverage.at.speed_m_per_min"),
+        ("model_at", json!({"thick_um": 0.0, "speed_m_per_min": 30.0}), "coverage.model_at.thick_um"),
+    ] {
+        let mut bad = limits.clone();
+        bad[key] = v;
+        let (st, e) = t.call(&t.token, reqwest::Method::POST, "/api/v1/design", Some(preview(0.5, bad))).await;
+        assert_error(st, &e, StatusCode::BAD_REQUEST, field);
+    }
     // The same model loaded by hand stands for the point measured at its load, no longer the
     // nominal one.
     let m = &l["model"];

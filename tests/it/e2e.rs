@@ -671,6 +671,16 @@ async fn the_dashboard_commissions_the_line_and_handles_faults_in_a_real_browser
         b.eval("document.querySelector('#mdl-b').value === window.filmline.identified.b.join(', ')").await,
         json!(true)
     );
+    // The inner loop's tuning preview also says which thick-sheet range the previewed tuning
+    // covers where the loop runs now (the loaded model referred to the point measured since).
+    assert_eq!(b.eval("document.querySelector('#tun-loop').value").await, json!("inner"));
+    b.wait("(window.filmline.snap.loops.inner.margins.operating || {}).model_at != null", 20).await;
+    b.click("#tun-preview").await;
+    b.wait(
+        "/^This tuning covers: (thick \\d+ µm \\(|— \\()/.test(document.querySelector('#tun-covers').textContent)",
+        10,
+    )
+    .await;
     // "Tune the outer loop…" in the wizard fills both forms for the outer loop, the model's too;
     // an edit not yet applied survives a look at another tab, until "Reload current".
     b.click(".tab[data-tab=wizard]").await;
