@@ -18,7 +18,7 @@
 use super::task::{LoopSnapshot, Quality, Snapshot};
 use crate::control::cascade::Algorithm;
 use crate::control::modes::LoopId;
-use crate::control::operating::{Coverage, NoCoverage, OperatingPoint, Span, coverage};
+use crate::control::operating::{Coverage, NoCoverage, OperatingPoint, Span, coverage, plant_at};
 use crate::control::pid::PiTuning;
 use crate::control::robust::{Guideline, Robustness, margins};
 use crate::control::{Carima, Constraints, Gpc, GpcTuning, LinearLaw};
@@ -86,6 +86,21 @@ pub struct LiveMargins {
     /// another tuning (`POST /design`'s `coverage`); `None` for the outer loop and without a
     /// drum → gauge 1 distance.
     pub operating: Option<InnerOperating>,
+    /// The inner loop's margins at the point now, with the model moved there from the point
+    /// it stands for (for the control task's alarm); `None` where that point is not known.
+    #[serde(skip)]
+    pub here: Option<Here>,
+}
+
+/// The margins of a law at the point now, with the model moved there.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Here {
+    /// The point now.
+    pub at: OperatingPoint,
+    /// The point the model stands for.
+    pub model_at: OperatingPoint,
+    /// The margins there.
+    pub robustness: Robustness,
 }
 
 /// Where the inner loop runs, as its coverage was found.
@@ -389,6 +404,16 @@ impl Basis {
             }
             _ => None,
         };
+        let here = match self.operating {
+            Operating::At { model_at: Some(model_at), now, span } => {
+                plant_at(&model, model_at, now, span.transport_m, span.sample_s).ok().map(|p| Here {
+                    at: now,
+                    model_at,
+                    robustness: margins(&p, &law),
+                })
+            }
+            _ => None,
+        };
         Some(LiveMargins {
             controller: self.law.algorithm(),
             law: self.law,
@@ -398,6 +423,7 @@ impl Basis {
             coverage,
             no_coverage,
             operating,
+            here,
         })
     }
 }
@@ -484,21 +510,55 @@ pub async fn run(
 ///
 /// * open, and not held for a resume: no;
 /// * no margins of the law in force yet (a restart, a switch, a new tuning): as it was;
-/// * margins short of [`Guideline::USUAL`]: yes (raised, or kept);
+/// * margins short of [`Guideline::USUAL`] on the model, or at the point now with the model
+///   moved there ([`LiveMargins::here`]): yes (raised, or kept);
 /// * otherwise, held only while they fall short of it tightened by [`CLEAR_FACTOR`]; raised
 ///   only below the guideline itself.
 pub fn alarm_condition(closed: bool, resuming: bool, was: bool, m: Option<&LiveMargins>) -> bool {
     match m {
         _ if !(closed || (resuming && was)) => false,
         None => was,
-        Some(m) if !m.below_guideline.is_empty() => true,
-        Some(m) => was && !Guideline::USUAL.tightened(CLEAR_FACTOR).met_by(&m.robustness),
+        Some(m) if short_of(m, Guideline::USUAL) => true,
+        Some(m) => was && short_of(m, Guideline::USUAL.tightened(CLEAR_FACTOR)),
     }
 }
 
-/// The alarm text for the margins `names` (each short of `guideline`).
+/// Whether `m` falls short of `guideline` on the model, or at the point now.
+pub fn short_of(m: &LiveMargins, guideline: Guideline) -> bool {
+    !guideline.met_by(&m.robustness) || m.here.as_ref().is_some_and(|h| !guideline.met_by(&h.robustness))
+}
+
+/// The margins alarm's text against `guideline`: the margins on the model that fall short of
+/// it, else those at the point now.
+pub fn alarm_text(lp: LoopId, m: &LiveMargins, guideline: Guideline) -> String {
+    let names = guideline.shortfalls(&m.robustness);
+    match &m.here {
+        Some(h) if names.is_empty() => {
+            let place = format!(
+                "at the point now ({:.0} µm at {:.1} m/min; its model stands for {:.0} µm at {:.1} m/min)",
+                h.at.thick_um, h.at.speed_m_per_min, h.model_at.thick_um, h.model_at.speed_m_per_min
+            );
+            text_of(lp, m.controller, &h.robustness, &guideline.shortfalls(&h.robustness), guideline, &place)
+        }
+        _ => shortfall_text(lp, m, &names, guideline),
+    }
+}
+
+/// The alarm text for the margins `names` (each short of `guideline`) on the model.
 pub fn shortfall_text(lp: LoopId, m: &LiveMargins, names: &[&str], guideline: Guideline) -> String {
-    let r = &m.robustness;
+    text_of(lp, m.controller, &m.robustness, names, guideline, "on its model")
+}
+
+/// The alarm text for the margins `names` of `r` (each short of `guideline`), `place` saying
+/// where they are judged.
+fn text_of(
+    lp: LoopId,
+    controller: Algorithm,
+    r: &Robustness,
+    names: &[&str],
+    guideline: Guideline,
+    place: &str,
+) -> String {
     let g = guideline;
     let gl = if guideline == Guideline::USUAL { "guideline" } else { "clears at" };
     // A limit to three decimals at most, without trailing zeros: 2, 2.1, 0.525.
@@ -525,7 +585,7 @@ pub fn shortfall_text(lp: LoopId, m: &LiveMargins, names: &[&str], guideline: Gu
         }
         other => other.to_string(),
     };
-    let law = match m.controller {
+    let law = match controller {
         Algorithm::Gpc => "GPC",
         Algorithm::Pi => "PI",
     };
@@ -535,7 +595,7 @@ pub fn shortfall_text(lp: LoopId, m: &LiveMargins, names: &[&str], guideline: Gu
     } else {
         "not yet clear of the usual guideline"
     };
-    format!("{lp} loop's {law} margins on its model {how}: {}", list.join(", "))
+    format!("{lp} loop's {law} margins {place} {how}: {}", list.join(", "))
 }
 
 #[cfg(test)]
@@ -755,6 +815,43 @@ mod tests {
         for (k, (closed, resuming, was, m, want)) in cases.into_iter().enumerate() {
             assert_eq!(alarm_condition(closed, resuming, was, m), want, "case {k}");
         }
+    }
+
+    #[test]
+    fn margins_short_of_the_guideline_at_the_point_now_raise_the_alarm_and_say_where() {
+        // The paper tuning on the shipped model, the model standing for 1040 µm at 30 m/min and
+        // the line at 1200 µm at 26 m/min (the same throughput): sound on the model, short there.
+        let span = Span { transport_m: 15.0, sample_s: 15.0, thick_um: [800.0, 1300.0], speed_m_per_min: [20.0, 40.0] };
+        let model_at = OperatingPoint { thick_um: 1040.0, speed_m_per_min: 30.0 };
+        let now = OperatingPoint { thick_um: 1200.0, speed_m_per_min: 26.0 };
+        let m = Basis { operating: Operating::At { model_at: Some(model_at), now, span }, ..basis(0.5) }
+            .margins(0)
+            .expect("margins");
+        assert!(m.below_guideline.is_empty(), "{:?}", m.below_guideline);
+        let here = m.here.clone().expect("margins at the point now");
+        assert_eq!((here.at, here.model_at), (now, model_at));
+        assert!(!Guideline::USUAL.met_by(&here.robustness), "{here:?}");
+        assert!(alarm_condition(true, false, false, Some(&m)));
+        assert!(!alarm_condition(false, false, false, Some(&m)), "open: none");
+        let text = alarm_text(LoopId::Inner, &m, Guideline::USUAL);
+        assert!(
+            text.starts_with(
+                "inner loop's GPC margins at the point now (1200 µm at 26.0 m/min; its model stands for 1040 µm at 30.0 m/min) below the usual guideline: "
+            ),
+            "{text}"
+        );
+        // At the point the model stands for, the same margins as on the model: none raised, and
+        // the model's text where they fall short.
+        let at_model =
+            Basis { operating: Operating::At { model_at: Some(model_at), now: model_at, span }, ..basis(0.5) };
+        let m = at_model.margins(0).expect("margins");
+        assert_eq!(m.here.as_ref().map(|h| &h.robustness), Some(&m.robustness));
+        assert!(!alarm_condition(true, false, false, Some(&m)));
+        let short = Basis { law: Law::Gpc(GpcTuning { lambda: 0.05, ..GpcTuning::PAPER_INNER }), ..at_model };
+        let m = short.margins(0).expect("margins");
+        assert!(
+            alarm_text(LoopId::Inner, &m, Guideline::USUAL).starts_with("inner loop's GPC margins on its model below")
+        );
     }
 
     #[test]

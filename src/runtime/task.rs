@@ -1197,7 +1197,7 @@ impl Task {
     /// Returns each loop's modulus margin of that law (inner, outer), for the historian: `None`
     /// while the law in force has no margins (or the loop is unstable on its model).
     fn take_margins(&mut self, t: i64) -> [Option<f64>; 2] {
-        use super::margins::{Law, shortfall_text};
+        use super::margins::{Law, alarm_text, short_of};
         use crate::control::robust::Guideline;
         while let Ok(r) = self.margins_rx.try_recv() {
             let k = usize::from(r.lp == LoopId::Outer);
@@ -1223,10 +1223,8 @@ impl Task {
                 alarm,
                 low,
                 || match m {
-                    Some(m) if !m.below_guideline.is_empty() => {
-                        shortfall_text(id, m, &m.below_guideline, Guideline::USUAL)
-                    }
-                    Some(m) => shortfall_text(id, m, &strict.shortfalls(&m.robustness), strict),
+                    Some(m) if short_of(m, Guideline::USUAL) => alarm_text(id, m, Guideline::USUAL),
+                    Some(m) => alarm_text(id, m, strict),
                     None => format!("{id} loop's margins: not yet computed for the law in force"),
                 },
                 t,

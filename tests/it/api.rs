@@ -1750,6 +1750,47 @@ async fn the_tuning_preview_gives_the_margins_of_a_loop_in_its_own_samples() {
     t.stop().await;
 }
 
+/// A thick grade with the model frozen where it was: the inner loop's margins on its model still
+/// meet the guideline, but at the point now, with the model moved there (more gain, more
+/// transport delay), they do not: the covers row says why and the advisory is raised, saying
+/// where; back at the model's point it clears.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_thick_sheet_past_what_the_tuning_covers_raises_the_margins_advisory_at_the_point_now() {
+    let dir = temp_dir("margins-here");
+    let t = spawn_app_with(test_config(&dir, 200.0), dir.clone()).await;
+    let (st, v) = t.put("/api/v1/loops/inner/identification", json!({"enabled": false})).await;
+    assert_eq!(st, StatusCode::OK, "{v}");
+    let s = t
+        .status_until("the inner coverage", LONG_WAIT, |s| s["loops"]["inner"]["margins"]["coverage"].is_object())
+        .await;
+    let thickest = s["loops"]["inner"]["margins"]["coverage"]["thickest"].clone();
+    assert_eq!(thickest["bound"], "guideline", "{thickest}");
+    let past = (thickest["thick_um"].as_f64().unwrap() + 60.0).round();
+    let alarm = |s: &Value| s["alarms"].as_array().unwrap().iter().find(|a| a["id"] == "inner_margins").cloned();
+    for (path, body) in [("mode", json!({"mode": "AUTO"})), ("setpoint", json!({"value": past}))] {
+        let (st, v) = t.put(&format!("/api/v1/loops/inner/{path}"), body).await;
+        assert_eq!(st, StatusCode::OK, "{v}");
+    }
+    let s = t.status_until("the advisory at the point now", LONG_WAIT, |s| alarm(s).is_some()).await;
+    let m = &s["loops"]["inner"]["margins"];
+    assert_eq!(m["below_guideline"], json!([]), "sound on its model: {m}");
+    let text = alarm(&s).unwrap()["message"].as_str().unwrap().to_string();
+    assert!(text.starts_with("inner loop's GPC margins at the point now ("), "{text}");
+    assert!(text.contains("its model stands for 1040 µm at 30.0 m/min) below the usual guideline: "), "{text}");
+    let s = t
+        .status_until("short here", LONG_WAIT, |s| {
+            s["loops"]["inner"]["margins"]["no_coverage"]["code"] == "short_here"
+        })
+        .await;
+    assert_eq!(s["loops"]["inner"]["margins"]["coverage"], Value::Null);
+    // Back at the model's point: clear.
+    let (st, v) = t.put("/api/v1/loops/inner/setpoint", json!({"value": 1040.4})).await;
+    assert_eq!(st, StatusCode::OK, "{v}");
+    t.status_until("the advisory cleared", LONG_WAIT, |s| alarm(s).is_some_and(|a| a["state"] == "cleared_unacked"))
+        .await;
+    t.stop().await;
+}
+
 /// The live loops' margins: each loop's status carries the margins of the law in force on the
 /// model in use (the preview's figures for the same model and tuning), recomputed when the
 /// tuning changes; a tuning whose margins fall short of the usual guideline raises the
