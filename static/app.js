@@ -1984,13 +1984,16 @@ $("#tun-preview").addEventListener("click", async () => {
     const pi = l.pi && Number.isFinite(l.pi.kc) && l.pi.kc !== 0 && l.sample_s > 0 ? { kc: l.pi.kc, ti_s: l.pi.ti_s, period_s: l.sample_s } : undefined;
     // The inner loop: the thick-sheet range this tuning would cover where the loop runs now.
     const op = $("#tun-loop").value === "inner" && l.margins ? l.margins.operating : null;
-    const coverage = op && op.model_at ? { at: op.at, model_at: op.model_at, transport_m: op.transport_m, sample_s: l.sample_s, thick_um: [l.sp_min, l.sp_max], speed_m_per_min: [l.out_min, l.out_max] } : undefined;
+    // The drum's speed limits as the form has them: a retune of them is previewed too.
+    const coverage = op && op.model_at ? { at: op.at, model_at: op.model_at, transport_m: op.transport_m, sample_s: l.sample_s, thick_um: [l.sp_min, l.sp_max], speed_m_per_min: [t.out_min, t.out_max] } : undefined;
     const d = await api("POST", "/api/v1/design", { a: l.model.a, b: l.model.b, delay: l.model.delay, n1: t.n1, n2: t.n2, nu: t.nu, lambda: t.lambda, alpha: l.tuning.alpha || 0, samples: 40, pi, coverage });
     showMargins("#tun-margins", d.robustness, l.sample_s, d.below_guideline);
     if (coverage) {
       const cv = coverageText(d);
       $("#tun-covers").textContent = `This tuning covers: ${cv.text}`;
       $("#tun-covers").className = cv.weak ? "muted weak" : "muted";
+    } else if (op) {
+      $("#tun-covers").textContent = `This tuning covers: — (${l.margins.no_coverage ? l.margins.no_coverage.message : "the point the model stands for is not known yet"})`;
     }
     if (d.pi) {
       $("#tun-pi-head").textContent = `The PI backup's tuning held now on the same model (Kc ${fmt(l.pi.kc, 3)}, τI ${fmt(l.pi.ti_s, 0)} s; a switch to PI derives it again from the model in use), for comparison:`;

@@ -23,7 +23,7 @@
 //! a scan, so a fraction of a sample's delay moves that fraction of each input's effect into
 //! the next sample. The delay stays at least one sample (the convention of [`super`]); with
 //! `B` at its longest ([`MAX_NB`] coefficients) a fraction is rounded up to a whole sample
-//! instead, more delay, never less.
+//! instead, more delay, never less (but for less than 1/20 of a sample, which is dropped).
 //!
 //! At the throughput of now, `h₀ v₀ = Q / (ρ W)`, a thickness `h` is cast at `v₀ h₀ / h`
 //! ([`OperatingPoint::speed_for`]), so there `k = (h / h₀)² · (h₀ / v₀) / (h_m / v_m)`: a
@@ -46,6 +46,9 @@ const STEPS: f64 = 20.0;
 
 /// Halvings of the step at which [`coverage`]'s walk falls short.
 const BISECTIONS: usize = 6;
+
+/// The least fraction of a sample rounded up to a whole one when `B` is at its longest.
+const ROUND_UP_FROM: f64 = 0.05;
 
 /// How far (a fraction of the setpoint range) the thickness of now may lie outside the
 /// thicknesses a [`Span`] allows and still start a [`coverage`] at the nearest one: a drum a
@@ -169,8 +172,10 @@ pub fn plant_at(
         return Carima::new(model.a(), &b, whole as usize);
     }
     if model.b().len() >= MAX_NB {
+        // Rounded up, but not for a trace of a sample (a point rounded to 0.01 m/min against
+        // one that is not): that would read as a whole sample more at the point itself.
         let b: Vec<f64> = scaled.collect();
-        return Carima::new(model.a(), &b, whole as usize + 1);
+        return Carima::new(model.a(), &b, whole as usize + usize::from(f >= ROUND_UP_FROM));
     }
     let mut b = vec![0.0; model.b().len() + 1];
     for (i, v) in scaled.enumerate() {
@@ -331,6 +336,9 @@ mod tests {
         let long = Carima::new(&[1.0, -0.5], &[-0.1; MAX_NB], 3).unwrap();
         let p = plant_at(&long, AT, cast(1250.0), 15.0, 15.0).unwrap();
         assert_eq!((p.delay(), p.b().len()), (4, MAX_NB));
+        // A trace of a sample (30.004 m/min against 30): not a whole sample more.
+        let near = OperatingPoint { thick_um: 1000.0, speed_m_per_min: 29.996 };
+        assert_eq!(plant_at(&long, AT, near, 15.0, 15.0).unwrap().delay(), 3);
     }
 
     #[test]

@@ -5,8 +5,8 @@
 //! fall short of the usual guideline.
 //!
 //! The control task never waits for it: this task reads the published [`Snapshot`]s, computes
-//! on a blocking thread (about 10 ms with the inner loop's coverage, BENCHMARKS.md; the control
-//! tick is never delayed by it), and sends its [`MarginsReport`]s into a channel the control
+//! on a blocking thread (about 10 ms with the inner loop's coverage, BENCHMARKS.md, and its
+//! margins at the point now; the control tick is never delayed by it), and sends its [`MarginsReport`]s into a channel the control
 //! task drains at its next tick. A new law (algorithm or tuning) is computed at once; while
 //! identification moves the model every sample, it computes at most once per
 //! [`MARGINS_EVERY`] of wall time, each time on the newest snapshot; a report says which
@@ -20,7 +20,7 @@ use crate::control::cascade::Algorithm;
 use crate::control::modes::LoopId;
 use crate::control::operating::{Coverage, NoCoverage, OperatingPoint, Span, coverage, plant_at};
 use crate::control::pid::PiTuning;
-use crate::control::robust::{Guideline, Robustness, margins};
+use crate::control::robust::{Guideline, Robustness, margins, margins_upto};
 use crate::control::{Carima, Constraints, Gpc, GpcTuning, LinearLaw};
 use serde::Serialize;
 use std::sync::Arc;
@@ -409,7 +409,8 @@ impl Basis {
                 plant_at(&model, model_at, now, span.transport_m, span.sample_s).ok().map(|p| Here {
                     at: now,
                     model_at,
-                    robustness: margins(&p, &law),
+                    // The dead-time search to what the alarm's tightened guideline asks.
+                    robustness: margins_upto(&p, &law, Guideline::USUAL.tightened(CLEAR_FACTOR).delay_min_samples),
                 })
             }
             _ => None,
@@ -512,6 +513,8 @@ pub async fn run(
 /// * no margins of the law in force yet (a restart, a switch, a new tuning): as it was;
 /// * margins short of [`Guideline::USUAL`] on the model, or at the point now with the model
 ///   moved there ([`LiveMargins::here`]): yes (raised, or kept);
+/// * the inner loop's margins at the point now not known (no measured point, a stopped drum):
+///   as it was;
 /// * otherwise, held only while they fall short of it tightened by [`CLEAR_FACTOR`]; raised
 ///   only below the guideline itself.
 pub fn alarm_condition(closed: bool, resuming: bool, was: bool, m: Option<&LiveMargins>) -> bool {
@@ -519,6 +522,9 @@ pub fn alarm_condition(closed: bool, resuming: bool, was: bool, m: Option<&LiveM
         _ if !(closed || (resuming && was)) => false,
         None => was,
         Some(m) if short_of(m, Guideline::USUAL) => true,
+        // The inner loop's margins at the point now cannot be judged (no measured point yet, a
+        // stopped drum): as it was.
+        Some(m) if m.operating.is_some() && m.here.is_none() => was,
         Some(m) => was && short_of(m, Guideline::USUAL.tightened(CLEAR_FACTOR)),
     }
 }
@@ -840,12 +846,22 @@ mod tests {
             ),
             "{text}"
         );
+        // The point now not known (no measured point yet): the alarm as it was.
+        let unknown = Basis { operating: Operating::At { model_at: None, now, span }, ..basis(0.5) };
+        let m = unknown.margins(0).expect("margins");
+        assert!(m.here.is_none() && m.operating.is_some());
+        assert!(alarm_condition(true, false, true, Some(&m)), "held");
+        assert!(!alarm_condition(true, false, false, Some(&m)), "not raised");
         // At the point the model stands for, the same margins as on the model: none raised, and
         // the model's text where they fall short.
         let at_model =
             Basis { operating: Operating::At { model_at: Some(model_at), now: model_at, span }, ..basis(0.5) };
         let m = at_model.margins(0).expect("margins");
-        assert_eq!(m.here.as_ref().map(|h| &h.robustness), Some(&m.robustness));
+        let h = m.here.as_ref().expect("here");
+        assert_eq!(
+            (h.robustness.gain_margin, h.robustness.modulus_margin),
+            (m.robustness.gain_margin, m.robustness.modulus_margin)
+        );
         assert!(!alarm_condition(true, false, false, Some(&m)));
         let short = Basis { law: Law::Gpc(GpcTuning { lambda: 0.05, ..GpcTuning::PAPER_INNER }), ..at_model };
         let m = short.margins(0).expect("margins");
