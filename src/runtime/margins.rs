@@ -6,8 +6,8 @@
 //!
 //! The control task never waits for it: this task reads the published [`Snapshot`]s, computes
 //! on a blocking thread (about 10 ms with the inner loop's coverage, BENCHMARKS.md, and its
-//! margins at the point now; the control tick is never delayed by it), and sends its [`MarginsReport`]s into a channel the control
-//! task drains at its next tick. A new law (algorithm or tuning) is computed at once; while
+//! margins at the point now; the control tick is never delayed by it), and sends its
+//! [`MarginsReport`]s into a channel the control task drains at its next tick. A new law (algorithm or tuning) is computed at once; while
 //! identification moves the model every sample, it computes at most once per
 //! [`MARGINS_EVERY`] of wall time, each time on the newest snapshot; a report says which
 //! snapshot's model it is of (`basis_t_ms`) and which law ([`LiveMargins::law`]), and the
@@ -86,21 +86,11 @@ pub struct LiveMargins {
     /// another tuning (`POST /design`'s `coverage`); `None` for the outer loop and without a
     /// drum → gauge 1 distance.
     pub operating: Option<InnerOperating>,
-    /// The inner loop's margins at the point now, with the model moved there from the point
-    /// it stands for (for the control task's alarm); `None` where that point is not known.
+    /// The inner loop's margins at the point now (`operating.at`), with the model moved there
+    /// from the point it stands for (`operating.model_at`), for the control task's alarm;
+    /// `None` where that point is not known.
     #[serde(skip)]
-    pub here: Option<Here>,
-}
-
-/// The margins of a law at the point now, with the model moved there.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Here {
-    /// The point now.
-    pub at: OperatingPoint,
-    /// The point the model stands for.
-    pub model_at: OperatingPoint,
-    /// The margins there.
-    pub robustness: Robustness,
+    pub here: Option<Robustness>,
 }
 
 /// Where the inner loop runs, as its coverage was found.
@@ -387,33 +377,27 @@ impl Basis {
         };
         let robustness = margins(&model, &law);
         let below_guideline = Guideline::USUAL.shortfalls(&robustness);
-        let (coverage, no_coverage) = match self.operating {
-            Operating::NotInner => (None, None),
-            Operating::NoDistance => (None, Some(Uncovered::NO_DISTANCE)),
-            Operating::At { model_at: None, .. } => (None, Some(Uncovered::UNMEASURED)),
-            Operating::At { model_at: Some(model_at), now, span } => {
-                match coverage(&model, &law, Guideline::USUAL, model_at, now, span) {
-                    Ok(c) => (Some(c), None),
-                    Err(why) => (None, Some(Uncovered::of(why))),
+        let (coverage, no_coverage, operating, here) = match self.operating {
+            Operating::NotInner => (None, None, None, None),
+            Operating::NoDistance => (None, Some(Uncovered::NO_DISTANCE), None, None),
+            Operating::At { model_at, now, span } => {
+                let operating = Some(InnerOperating { at: now, model_at, transport_m: span.transport_m });
+                match model_at {
+                    None => (None, Some(Uncovered::UNMEASURED), operating, None),
+                    Some(model_at) => {
+                        let (c, why) = match coverage(&model, &law, Guideline::USUAL, model_at, now, span) {
+                            Ok(c) => (Some(c), None),
+                            Err(why) => (None, Some(Uncovered::of(why))),
+                        };
+                        // The dead-time search to what the alarm's tightened guideline asks.
+                        let cap = Guideline::USUAL.tightened(CLEAR_FACTOR).delay_min_samples;
+                        let here = plant_at(&model, model_at, now, span.transport_m, span.sample_s)
+                            .ok()
+                            .map(|p| margins_upto(&p, &law, cap));
+                        (c, why, operating, here)
+                    }
                 }
             }
-        };
-        let operating = match self.operating {
-            Operating::At { model_at, now, span } => {
-                Some(InnerOperating { at: now, model_at, transport_m: span.transport_m })
-            }
-            _ => None,
-        };
-        let here = match self.operating {
-            Operating::At { model_at: Some(model_at), now, span } => {
-                plant_at(&model, model_at, now, span.transport_m, span.sample_s).ok().map(|p| Here {
-                    at: now,
-                    model_at,
-                    // The dead-time search to what the alarm's tightened guideline asks.
-                    robustness: margins_upto(&p, &law, Guideline::USUAL.tightened(CLEAR_FACTOR).delay_min_samples),
-                })
-            }
-            _ => None,
         };
         Some(LiveMargins {
             controller: self.law.algorithm(),
@@ -531,20 +515,21 @@ pub fn alarm_condition(closed: bool, resuming: bool, was: bool, m: Option<&LiveM
 
 /// Whether `m` falls short of `guideline` on the model, or at the point now.
 pub fn short_of(m: &LiveMargins, guideline: Guideline) -> bool {
-    !guideline.met_by(&m.robustness) || m.here.as_ref().is_some_and(|h| !guideline.met_by(&h.robustness))
+    !guideline.met_by(&m.robustness) || m.here.as_ref().is_some_and(|h| !guideline.met_by(h))
 }
 
 /// The margins alarm's text against `guideline`: the margins on the model that fall short of
 /// it, else those at the point now.
 pub fn alarm_text(lp: LoopId, m: &LiveMargins, guideline: Guideline) -> String {
     let names = guideline.shortfalls(&m.robustness);
-    match &m.here {
-        Some(h) if names.is_empty() => {
+    let points = m.operating.and_then(|o| o.model_at.map(|model_at| (o.at, model_at)));
+    match (&m.here, points) {
+        (Some(h), Some((at, model_at))) if names.is_empty() => {
             let place = format!(
                 "at the point now ({:.0} µm at {:.1} m/min; its model stands for {:.0} µm at {:.1} m/min)",
-                h.at.thick_um, h.at.speed_m_per_min, h.model_at.thick_um, h.model_at.speed_m_per_min
+                at.thick_um, at.speed_m_per_min, model_at.thick_um, model_at.speed_m_per_min
             );
-            text_of(lp, m.controller, &h.robustness, &guideline.shortfalls(&h.robustness), guideline, &place)
+            text_of(lp, m.controller, h, &guideline.shortfalls(h), guideline, &place)
         }
         _ => shortfall_text(lp, m, &names, guideline),
     }
@@ -835,8 +820,9 @@ mod tests {
             .expect("margins");
         assert!(m.below_guideline.is_empty(), "{:?}", m.below_guideline);
         let here = m.here.clone().expect("margins at the point now");
-        assert_eq!((here.at, here.model_at), (now, model_at));
-        assert!(!Guideline::USUAL.met_by(&here.robustness), "{here:?}");
+        let o = m.operating.expect("the points");
+        assert_eq!((o.at, o.model_at), (now, Some(model_at)));
+        assert!(!Guideline::USUAL.met_by(&here), "{here:?}");
         assert!(alarm_condition(true, false, false, Some(&m)));
         assert!(!alarm_condition(false, false, false, Some(&m)), "open: none");
         let text = alarm_text(LoopId::Inner, &m, Guideline::USUAL);
@@ -858,10 +844,7 @@ mod tests {
             Basis { operating: Operating::At { model_at: Some(model_at), now: model_at, span }, ..basis(0.5) };
         let m = at_model.margins(0).expect("margins");
         let h = m.here.as_ref().expect("here");
-        assert_eq!(
-            (h.robustness.gain_margin, h.robustness.modulus_margin),
-            (m.robustness.gain_margin, m.robustness.modulus_margin)
-        );
+        assert_eq!((h.gain_margin, h.modulus_margin), (m.robustness.gain_margin, m.robustness.modulus_margin));
         assert!(!alarm_condition(true, false, false, Some(&m)));
         let short = Basis { law: Law::Gpc(GpcTuning { lambda: 0.05, ..GpcTuning::PAPER_INNER }), ..at_model };
         let m = short.margins(0).expect("margins");
